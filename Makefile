@@ -1,0 +1,39 @@
+# The two commands a new user needs: `make run` and `make test`.
+# Everything installs into .venv with pip (torch comes from the machine's own wheels).
+
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-stamp
+HOST ?= 127.0.0.1
+PORT ?= 8000
+
+.PHONY: install run test lint typecheck pytest clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip 2>&1 | grep -v 'is ignored' || true
+	$(BIN)/python -m pip install --quiet -e '.[dev]' 2>&1 | grep -v 'is ignored' || true
+	$(BIN)/python -c "import torch, torchvision, app, ml, worker"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+run: install
+	$(BIN)/seagrass serve --host $(HOST) --port $(PORT)
+
+lint: install
+	$(BIN)/ruff check app worker ml tests bench
+	$(BIN)/ruff format --check app worker ml tests bench
+
+typecheck: install
+	$(BIN)/mypy app worker ml
+
+pytest: install
+	bash tests/ensure_services.sh
+	$(BIN)/python -m pytest
+
+test: lint typecheck pytest
+
+clean:
+	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache

@@ -1,0 +1,1 @@
+"""FastAPI service: REST API, auth, database models, storage and services."""

@@ -1,0 +1,170 @@
+"""Model bundle: one file with the weights and everything needed to use them.
+
+The file is a ``torch.save`` of plain Python data and tensors, so it loads with
+``torch.load(weights_only=True)`` and never executes code from the file.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+
+from ml.errors import BundleError
+from ml.grid import validate_grid
+from ml.models import PatchClassifier
+
+FORMAT_VERSION = 1
+ModelKind = Literal["seafeats", "seaclip"]
+InferencePath = Literal["patch", "whole"]
+MODEL_KINDS: tuple[str, ...] = ("seafeats", "seaclip")
+INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+# SeaFeats is trained on whole images, SeaCLIP on cropped patches (DESIGN section 2).
+DEFAULT_INFERENCE_PATH: dict[str, str] = {"seafeats": "whole", "seaclip": "patch"}
+
+
+@dataclass
+class BundleMeta:
+    """What a bundle says about its model, besides the weights."""
+
+    kind: str
+    classes: list[str]
+    rows: int
+    cols: int
+    # Side in pixels each cell is resized to; None means native resolution.
+    patch_size: int | None
+    inference_path: str
+    mean: tuple[float, float, float] = IMAGENET_MEAN
+    std: tuple[float, float, float] = IMAGENET_STD
+    provenance: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
+
+    def validate(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise BundleError(f"unknown model kind {self.kind!r}; expected one of {MODEL_KINDS}")
+        if self.inference_path not in INFERENCE_PATHS:
+            raise BundleError(
+                f"unknown inference path {self.inference_path!r}; expected {INFERENCE_PATHS}"
+            )
+        if len(self.classes) < 2 or len(set(self.classes)) != len(self.classes):
+            raise BundleError(f"class list must hold at least 2 distinct names: {self.classes}")
+        validate_grid(self.rows, self.cols)
+        if self.patch_size is not None and self.patch_size < 32:
+            raise BundleError(f"patch size must be at least 32 px, got {self.patch_size}")
+
+
+@dataclass
+class ModelBundle:
+    meta: BundleMeta
+    model: PatchClassifier
+
+
+def new_bundle(
+    kind: str,
+    classes: list[str],
+    *,
+    rows: int = 5,
+    cols: int = 8,
+    patch_size: int | None = 224,
+    inference_path: str | None = None,
+    provenance: dict[str, Any] | None = None,
+) -> ModelBundle:
+    """An untrained (randomly initialised) bundle."""
+    meta = BundleMeta(
+        kind=kind,
+        classes=list(classes),
+        rows=rows,
+        cols=cols,
+        patch_size=patch_size,
+        inference_path=inference_path or DEFAULT_INFERENCE_PATH.get(kind, "patch"),
+        provenance=dict(provenance or {"trained": False}),
+    )
+    meta.validate()
+    return ModelBundle(meta=meta, model=PatchClassifier(len(classes)))
+
+
+def save_bundle(bundle: ModelBundle, path: str | Path) -> str:
+    """Write atomically (temporary file, fsync, rename); return the file's SHA-256."""
+    bundle.meta.validate()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    meta = asdict(bundle.meta)
+    meta["mean"], meta["std"] = list(meta["mean"]), list(meta["std"])
+    payload = {
+        "format": "seagrass-bundle",
+        "meta": meta,
+        "state_dict": {k: v.detach().cpu() for k, v in bundle.model.state_dict().items()},
+    }
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            torch.save(payload, handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return file_sha256(path)
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_bundle(
+    path: str | Path,
+    *,
+    expected_classes: list[str] | None = None,
+    map_location: str | torch.device = "cpu",
+) -> ModelBundle:
+    """Read a bundle; raise BundleError with a clear reason when it cannot be used."""
+    path = Path(path)
+    if not path.is_file():
+        raise BundleError(f"model file not found: {path}")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # zip errors, pickle errors, EOF: all mean "corrupt"
+        raise BundleError(f"{path} is not a readable model bundle ({type(exc).__name__})") from exc
+    if not isinstance(payload, dict) or payload.get("format") != "seagrass-bundle":
+        raise BundleError(f"{path} is not a seagrass model bundle")
+    raw_meta = payload.get("meta")
+    if not isinstance(raw_meta, dict):
+        raise BundleError(f"{path} has no metadata")
+    version = raw_meta.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION:
+        raise BundleError(
+            f"{path} uses bundle format {version}, newer than this version of seagrass "
+            f"understands ({FORMAT_VERSION}); upgrade seagrass to use it"
+        )
+    try:
+        meta = BundleMeta(**raw_meta)
+        meta.mean = tuple(meta.mean)  # type: ignore[assignment]
+        meta.std = tuple(meta.std)  # type: ignore[assignment]
+    except TypeError as exc:
+        raise BundleError(f"{path} has unexpected metadata: {exc}") from exc
+    meta.validate()
+    if expected_classes is not None and list(expected_classes) != meta.classes:
+        raise BundleError(
+            f"{path} was trained for classes {meta.classes}, "
+            f"but the project uses {list(expected_classes)}"
+        )
+    model = PatchClassifier(len(meta.classes))
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except (KeyError, RuntimeError) as exc:
+        raise BundleError(f"{path} holds weights that do not fit its metadata: {exc}") from exc
+    model.eval()
+    return ModelBundle(meta=meta, model=model)

@@ -1,0 +1,17 @@
+"""User-facing errors: each carries a message the CLI prints as one line."""
+
+
+class SeagrassError(Exception):
+    """An error the user can act on (bad input, missing file, mismatched model)."""
+
+
+class ImageError(SeagrassError):
+    """An image could not be decoded or is not acceptable."""
+
+
+class GridError(SeagrassError):
+    """A patch grid is invalid for the image it is applied to."""
+
+
+class BundleError(SeagrassError):
+    """A model bundle is missing, corrupt, too new or does not fit the project."""

@@ -1,0 +1,118 @@
+"""Decode survey photos into RGB, whatever their mode and EXIF orientation."""
+
+from __future__ import annotations
+
+import io
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+from ml.errors import ImageError
+
+# Pillow's own bomb limit is about 89 Mpx; a 4624x2600 survey photo is 12 Mpx, and
+# large orthomosaic tiles reach ~100 Mpx. Callers can lower or raise it.
+DEFAULT_MAX_PIXELS = 150_000_000
+IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
+
+ImageSource = str | Path | bytes | BinaryIO
+
+
+@dataclass
+class LoadedImage:
+    """An RGB image and the size of the photo it came from (after EXIF rotation).
+
+    ``image`` may be smaller than ``width`` x ``height`` when it was decoded at reduced
+    scale (JPEG draft mode); grid boxes always refer to the full-size photo.
+    """
+
+    image: Image.Image
+    width: int
+    height: int
+
+
+def _describe(source: ImageSource) -> str:
+    return str(source) if isinstance(source, str | Path) else "uploaded image"
+
+
+def load_image(
+    source: ImageSource,
+    *,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    reduce_to: tuple[int, int] | None = None,
+) -> LoadedImage:
+    """Decode ``source`` to RGB with EXIF orientation applied.
+
+    ``reduce_to`` (width, height) lets JPEG decode at 1/2, 1/4 or 1/8 scale when that
+    still covers the requested size, which is several times faster than a full decode.
+    Raises ImageError with a one-line reason for anything that is not a usable image.
+    """
+    name = _describe(source)
+    stream: BinaryIO | str | Path = io.BytesIO(source) if isinstance(source, bytes) else source
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            image: Image.Image = Image.open(stream)
+            width, height = image.size
+            if width * height > max_pixels:
+                raise ImageError(
+                    f"{name}: {width}x{height} px exceeds the limit of {max_pixels:,} pixels "
+                    "(possible decompression bomb)"
+                )
+            orientation = image.getexif().get(0x0112, 1)
+            if orientation in (5, 6, 7, 8):
+                width, height = height, width
+            if reduce_to is not None and image.format == "JPEG":
+                target = reduce_to if orientation not in (5, 6, 7, 8) else reduce_to[::-1]
+                image.draft("RGB", target)
+            image.load()
+            image = ImageOps.exif_transpose(image)
+    except ImageError:
+        raise
+    except FileNotFoundError as exc:
+        raise ImageError(f"{name}: file not found") from exc
+    except IsADirectoryError as exc:
+        raise ImageError(f"{name}: is a directory, not an image") from exc
+    except UnidentifiedImageError as exc:
+        raise ImageError(f"{name}: not an image file (unrecognised format)") from exc
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as exc:
+        raise ImageError(f"{name}: too many pixels (decompression bomb): {exc}") from exc
+    except (OSError, SyntaxError, ValueError) as exc:
+        raise ImageError(f"{name}: corrupt or truncated image ({exc})") from exc
+    return LoadedImage(image=to_rgb(image), width=width, height=height)
+
+
+def to_rgb(image: Image.Image) -> Image.Image:
+    """Convert any Pillow mode to 8-bit RGB; transparency is flattened onto black."""
+    mode = image.mode
+    if mode == "RGB":
+        return image
+    if mode.startswith("I;16") or mode in ("I", "F"):
+        values = np.asarray(image, dtype=np.float64)
+        if mode != "F":
+            # 16-bit and 32-bit integer images: scale the full 16-bit range to 8 bits.
+            values = values / 257.0
+        grey = np.clip(values, 0, 255).astype(np.uint8)
+        return Image.fromarray(grey).convert("RGB")
+    if mode in ("RGBA", "LA", "PA") or (mode == "P" and "transparency" in image.info):
+        rgba = image.convert("RGBA")
+        background = Image.new("RGBA", rgba.size, (0, 0, 0, 255))
+        return Image.alpha_composite(background, rgba).convert("RGB")
+    return image.convert("RGB")
+
+
+def find_images(root: str | Path) -> list[Path]:
+    """Image files under ``root`` (recursively), sorted, hidden files skipped."""
+    root = Path(root)
+    if root.is_file():
+        return [root]
+    return sorted(
+        path
+        for path in root.rglob("*")
+        if path.is_file()
+        and path.suffix.lower() in IMAGE_SUFFIXES
+        and not any(part.startswith(".") for part in path.relative_to(root).parts)
+    )

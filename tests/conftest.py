@@ -1,0 +1,63 @@
+"""Shared fixtures: the real sample photo, and the real PostgreSQL and Redis servers.
+
+Tests that need a server are marked ``postgres`` or ``redis``. When the server does not
+answer, they are skipped with a loud reason, and under CI=true they fail instead, since
+CI machines start both servers before the run.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DIR = Path(os.environ.get("SEAGRASS_SHARED_DIR", REPO_ROOT.parent / "shared"))
+SAMPLE_PHOTO = SHARED_DIR / "data" / "luderick-example.jpg"
+
+POSTGRES_URL = os.environ.get(
+    "SEAGRASS_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+REDIS_URL = os.environ.get("SEAGRASS_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+
+
+def _port_open(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except OSError:
+        return False
+
+
+def require_server(name: str, host: str, port: int) -> None:
+    """Skip (or, under CI, fail) when a server the test needs is not reachable."""
+    if _port_open(host, port):
+        return
+    message = (
+        f"!!! {name} is not reachable at {host}:{port}; run `bash tests/ensure_services.sh` "
+        f"or start {name}. Tests that need it are NOT being run. !!!"
+    )
+    if os.environ.get("CI") == "true":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+@pytest.fixture(scope="session")
+def sample_photo() -> Path:
+    if not SAMPLE_PHOTO.is_file():
+        pytest.fail(f"the shared sample photo is missing: {SAMPLE_PHOTO}")
+    return SAMPLE_PHOTO
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> str:
+    require_server("PostgreSQL", "127.0.0.1", 5432)
+    return POSTGRES_URL
+
+
+@pytest.fixture(scope="session")
+def redis_url() -> str:
+    require_server("Redis", "127.0.0.1", 6379)
+    return REDIS_URL
