@@ -31,6 +31,7 @@ typecheck: install
 
 pytest: install
 	bash tests/ensure_services.sh
+	bash tests/ensure_chromium.sh
 	$(BIN)/python -m pytest
 
 test: lint typecheck pytest
