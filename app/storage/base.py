@@ -1,0 +1,163 @@
+"""The storage interface services use: content-addressed objects keyed by SHA-256.
+
+Services only see ``Storage``; the local folder store is one implementation and an
+S3-compatible store can be another (hash while uploading to a temporary key, then copy
+to the content key), without touching any service.
+"""
+
+from __future__ import annotations
+
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from ml.errors import SeagrassError
+
+CHUNK_SIZE = 1024 * 1024
+_KEY_RE = re.compile(r"[0-9a-f]{64}")
+
+
+class StorageError(SeagrassError):
+    """A storage operation failed for a reason the caller can report."""
+
+
+class InvalidKey(StorageError, ValueError):
+    """A key is not 64 lowercase hex digits (and so could never name a stored object)."""
+
+
+class ObjectNotFound(StorageError, KeyError):
+    """No object is stored under the key."""
+
+    def __str__(self) -> str:  # KeyError would print the repr of the message
+        return str(self.args[0]) if self.args else "object not found"
+
+
+class ObjectTooLarge(StorageError):
+    """A stream went past ``max_bytes``; nothing was stored."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"file is larger than the limit of {limit:,} bytes")
+        self.limit = limit
+
+
+@dataclass(frozen=True, slots=True)
+class StoredObject:
+    """Where an object was stored: its key (SHA-256 hex of the content) and size."""
+
+    key: str
+    size: int
+
+
+def validate_key(key: str) -> str:
+    """Return ``key`` if it is 64 lowercase hex digits, else raise InvalidKey.
+
+    Only hex gets through, so no key can contain ``/``, ``..`` or a NUL byte.
+    """
+    if not isinstance(key, str) or _KEY_RE.fullmatch(key) is None:
+        raise InvalidKey(f"invalid storage key {key!r}: expected 64 lowercase hex digits")
+    return key
+
+
+def iter_chunks(
+    source: Iterable[bytes] | BinaryIO, chunk_size: int = CHUNK_SIZE
+) -> Iterable[bytes]:
+    """Chunks of a file-like object (anything with ``read``) or of an iterable of bytes."""
+    read = getattr(source, "read", None)
+    if read is None:
+        yield from source
+        return
+    while True:
+        chunk = read(chunk_size)
+        if not chunk:
+            return
+        yield chunk
+
+
+class ObjectWriter(ABC):
+    """An object being written chunk by chunk; ``commit`` stores it, ``abort`` drops it.
+
+    For callers that receive data push-style (a streaming multipart parser). Use as a
+    context manager: leaving the block without ``commit`` aborts.
+    """
+
+    @abstractmethod
+    def write(self, chunk: bytes) -> None:
+        """Append ``chunk``; raises ObjectTooLarge (and aborts) once past the limit."""
+
+    @abstractmethod
+    def commit(self) -> StoredObject:
+        """Store what was written under its SHA-256 (or the fixed key) and return it."""
+
+    @abstractmethod
+    def abort(self) -> None:
+        """Drop what was written; safe to call more than once."""
+
+    @property
+    @abstractmethod
+    def size(self) -> int:
+        """Bytes written so far."""
+
+    def __enter__(self) -> ObjectWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.abort()
+
+
+class Storage(ABC):
+    """Content-addressed object store.
+
+    ``key`` arguments on the put methods are for derived objects (thumbnails) whose
+    name is computed from their source rather than from their bytes; leave it out for
+    ordinary content, which is then stored once however often it is put.
+    """
+
+    @abstractmethod
+    def open_writer(self, *, max_bytes: int | None = None, key: str | None = None) -> ObjectWriter:
+        """A writer for one new object (see ObjectWriter)."""
+
+    def put_stream(
+        self,
+        chunks: Iterable[bytes] | BinaryIO,
+        *,
+        max_bytes: int | None = None,
+        key: str | None = None,
+    ) -> StoredObject:
+        """Store a stream atomically; raises ObjectTooLarge as soon as ``max_bytes`` is
+        exceeded, leaving nothing behind."""
+        with self.open_writer(max_bytes=max_bytes, key=key) as writer:
+            for chunk in iter_chunks(chunks):
+                writer.write(chunk)
+            return writer.commit()
+
+    def put_bytes(
+        self, data: bytes, *, max_bytes: int | None = None, key: str | None = None
+    ) -> StoredObject:
+        return self.put_stream([data], max_bytes=max_bytes, key=key)
+
+    @abstractmethod
+    def open(self, key: str) -> BinaryIO:
+        """The object for reading (binary, seekable); raises ObjectNotFound."""
+
+    def read_bytes(self, key: str) -> bytes:
+        with self.open(key) as handle:
+            return handle.read()
+
+    @abstractmethod
+    def exists(self, key: str) -> bool: ...
+
+    @abstractmethod
+    def delete(self, key: str) -> None:
+        """Remove the object; deleting a missing object is not an error."""
+
+    @abstractmethod
+    def size(self, key: str) -> int:
+        """Size in bytes; raises ObjectNotFound."""
+
+    def local_path(self, key: str) -> Path | None:
+        """A filesystem path to the object when the store has one (for sendfile and
+        fast decoding), else None. Also None when the object does not exist."""
+        return None

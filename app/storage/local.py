@@ -1,0 +1,152 @@
+"""Objects as files under one folder, sharded ``ab/cd/abcdef...`` by key.
+
+Writes go to a temporary file in the same filesystem, are fsynced, then renamed into
+place with ``os.replace``, so a reader never sees a partial object and a crash leaves
+at most a stray temporary file (swept by ``clean_temp``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import BinaryIO
+
+from app.storage.base import (
+    ObjectNotFound,
+    ObjectTooLarge,
+    ObjectWriter,
+    Storage,
+    StoredObject,
+    validate_key,
+)
+
+TEMP_DIR_NAME = ".tmp"
+
+
+def _fsync_dir(path: Path) -> None:
+    # Makes the rename itself durable; not every platform can open a directory.
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+class _LocalWriter(ObjectWriter):
+    def __init__(self, storage: LocalStorage, max_bytes: int | None, key: str | None) -> None:
+        self._storage = storage
+        self._max_bytes = max_bytes
+        self._key = validate_key(key) if key is not None else None
+        self._hash = hashlib.sha256()
+        self._size = 0
+        fd, name = tempfile.mkstemp(dir=storage.temp_dir, prefix="put-")
+        self._path: Path | None = Path(name)
+        self._file: BinaryIO | None = os.fdopen(fd, "wb")
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def write(self, chunk: bytes) -> None:
+        if self._file is None:
+            raise ValueError("writer is closed")
+        self._size += len(chunk)
+        if self._max_bytes is not None and self._size > self._max_bytes:
+            self.abort()
+            raise ObjectTooLarge(self._max_bytes)
+        self._hash.update(chunk)
+        self._file.write(chunk)
+
+    def commit(self) -> StoredObject:
+        if self._file is None or self._path is None:
+            raise ValueError("writer is closed")
+        key = self._key or self._hash.hexdigest()
+        target = self._storage.path_for(key)
+        try:
+            self._file.flush()
+            if target.exists() and self._key is None:
+                # Same content is already there: keep the existing file.
+                self.abort()
+                return StoredObject(key=key, size=self._size)
+            os.fsync(self._file.fileno())
+            self._file.close()
+            self._file = None
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.chmod(self._path, 0o644)
+            os.replace(self._path, target)
+            self._path = None
+            _fsync_dir(target.parent)
+        except BaseException:
+            self.abort()
+            raise
+        return StoredObject(key=key, size=self._size)
+
+    def abort(self) -> None:
+        if self._file is not None:
+            with contextlib.suppress(OSError):
+                self._file.close()
+            self._file = None
+        if self._path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                self._path.unlink()
+            self._path = None
+
+
+class LocalStorage(Storage):
+    """A content-addressed store in a local folder."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root).resolve()
+        self.temp_dir = self.root / TEMP_DIR_NAME
+        self.temp_dir.mkdir(parents=True, exist_ok=True)
+
+    def path_for(self, key: str) -> Path:
+        """Where ``key`` lives (whether or not it exists); validates the key."""
+        validate_key(key)
+        return self.root / key[:2] / key[2:4] / key
+
+    def open_writer(self, *, max_bytes: int | None = None, key: str | None = None) -> ObjectWriter:
+        return _LocalWriter(self, max_bytes, key)
+
+    def open(self, key: str) -> BinaryIO:
+        try:
+            return self.path_for(key).open("rb")
+        except FileNotFoundError as exc:
+            raise ObjectNotFound(f"no stored object {key}") from exc
+
+    def exists(self, key: str) -> bool:
+        return self.path_for(key).is_file()
+
+    def delete(self, key: str) -> None:
+        with contextlib.suppress(FileNotFoundError):
+            self.path_for(key).unlink()
+
+    def size(self, key: str) -> int:
+        try:
+            return self.path_for(key).stat().st_size
+        except FileNotFoundError as exc:
+            raise ObjectNotFound(f"no stored object {key}") from exc
+
+    def local_path(self, key: str) -> Path | None:
+        path = self.path_for(key)
+        return path if path.is_file() else None
+
+    def clean_temp(self, older_than_s: float = 3600.0) -> int:
+        """Remove temporary files left by crashed writers; returns how many."""
+        cutoff = time.time() - older_than_s
+        removed = 0
+        for path in self.temp_dir.iterdir():
+            with contextlib.suppress(FileNotFoundError):
+                if path.stat().st_mtime < cutoff:
+                    path.unlink()
+                    removed += 1
+        return removed

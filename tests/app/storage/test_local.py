@@ -1,0 +1,178 @@
+"""Local content-addressed storage: atomic writes, dedup, size limit, key validation."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from app.config import Settings
+from app.storage import (
+    InvalidKey,
+    LocalStorage,
+    ObjectNotFound,
+    ObjectTooLarge,
+    StoredObject,
+    get_storage,
+)
+
+
+@pytest.fixture
+def storage(tmp_path: Path) -> LocalStorage:
+    return LocalStorage(tmp_path / "files")
+
+
+def _files(storage: LocalStorage) -> list[Path]:
+    return sorted(p for p in storage.root.rglob("*") if p.is_file())
+
+
+def test_put_bytes_is_content_addressed_and_sharded(storage: LocalStorage) -> None:
+    data = b"seagrass" * 1000
+    stored = storage.put_bytes(data)
+    key = hashlib.sha256(data).hexdigest()
+    assert stored == StoredObject(key=key, size=len(data))
+    path = storage.root / key[:2] / key[2:4] / key
+    assert path.read_bytes() == data
+    assert storage.local_path(key) == path
+    assert storage.exists(key)
+    assert storage.size(key) == len(data)
+    assert storage.read_bytes(key) == data
+    with storage.open(key) as handle:
+        assert handle.read(8) == b"seagrass"
+
+
+def test_identical_content_is_stored_once(storage: LocalStorage) -> None:
+    first = storage.put_bytes(b"x" * 5000)
+    second = storage.put_stream(io.BytesIO(b"x" * 5000))
+    third = storage.put_stream([b"x" * 2500, b"x" * 2500])
+    assert first == second == third
+    assert len(_files(storage)) == 1
+    assert list(storage.temp_dir.iterdir()) == []
+
+
+def test_failed_stream_leaves_nothing(storage: LocalStorage) -> None:
+    def broken() -> Iterator[bytes]:
+        yield b"a" * 1000
+        raise ConnectionError("client went away")
+
+    with pytest.raises(ConnectionError):
+        storage.put_stream(broken())
+    assert _files(storage) == []
+
+
+def test_object_is_invisible_until_committed(storage: LocalStorage) -> None:
+    data = b"partial-then-whole"
+    key = hashlib.sha256(data).hexdigest()
+    with storage.open_writer() as writer:
+        writer.write(data[:7])
+        assert not storage.exists(key)
+        assert storage.local_path(key) is None
+        writer.write(data[7:])
+        assert not storage.exists(key)
+        assert writer.commit().key == key
+    assert storage.read_bytes(key) == data
+    assert list(storage.temp_dir.iterdir()) == []
+
+
+def test_writer_left_without_commit_is_dropped(storage: LocalStorage) -> None:
+    with storage.open_writer() as writer:
+        writer.write(b"abandoned")
+    assert _files(storage) == []
+
+
+def test_two_gigabyte_stream_is_cut_off_without_filling_the_disk(
+    storage: LocalStorage,
+) -> None:
+    chunk = b"\0" * (1024 * 1024)
+    pulled = 0
+
+    def endless() -> Iterator[bytes]:
+        nonlocal pulled
+        for _ in range(2048):  # 2 GiB if anyone read it all
+            pulled += 1
+            yield chunk
+
+    free_before = shutil.disk_usage(storage.root).free
+    with pytest.raises(ObjectTooLarge) as excinfo:
+        storage.put_stream(endless(), max_bytes=3 * 1024 * 1024)
+    assert excinfo.value.limit == 3 * 1024 * 1024
+    assert "larger than the limit" in str(excinfo.value)
+    assert pulled == 4  # stopped at the first chunk past the limit
+    assert _files(storage) == []
+    # Other processes write too; what matters is that ~2 GB did not appear.
+    assert shutil.disk_usage(storage.root).free > free_before - 512 * 1024 * 1024
+
+
+def test_exactly_max_bytes_is_accepted(storage: LocalStorage) -> None:
+    stored = storage.put_bytes(b"y" * 100, max_bytes=100)
+    assert stored.size == 100
+    with pytest.raises(ObjectTooLarge):
+        storage.put_bytes(b"y" * 101, max_bytes=100)
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "../../etc/passwd",
+        "ab/cd/" + "a" * 58,
+        "a" * 63,
+        "a" * 65,
+        "A" * 64,
+        "g" * 64,
+        "a" * 63 + "\0",
+        "..",
+        "",
+        "/" + "a" * 63,
+    ],
+)
+def test_traversal_and_malformed_keys_are_refused(storage: LocalStorage, key: str) -> None:
+    for call in (storage.open, storage.exists, storage.delete, storage.size, storage.local_path):
+        with pytest.raises(InvalidKey):
+            call(key)
+    with pytest.raises(InvalidKey):
+        storage.put_bytes(b"data", key=key)
+    assert _files(storage) == []
+
+
+def test_missing_objects(storage: LocalStorage) -> None:
+    key = "0" * 64
+    assert not storage.exists(key)
+    assert storage.local_path(key) is None
+    with pytest.raises(ObjectNotFound):
+        storage.open(key)
+    with pytest.raises(ObjectNotFound):
+        storage.size(key)
+    storage.delete(key)  # no error
+
+
+def test_delete_removes_object(storage: LocalStorage) -> None:
+    stored = storage.put_bytes(b"to delete")
+    storage.delete(stored.key)
+    assert not storage.exists(stored.key)
+
+
+def test_fixed_key_put_replaces_atomically(storage: LocalStorage) -> None:
+    key = "ab" * 32
+    storage.put_bytes(b"first", key=key)
+    storage.put_bytes(b"second", key=key)
+    assert storage.read_bytes(key) == b"second"
+    assert len(_files(storage)) == 1
+
+
+def test_clean_temp_sweeps_stale_files(storage: LocalStorage) -> None:
+    stray = storage.temp_dir / "put-crashed"
+    stray.write_bytes(b"half")
+    assert storage.clean_temp(older_than_s=3600) == 0
+    assert storage.clean_temp(older_than_s=-1) == 1
+    assert not stray.exists()
+
+
+def test_get_storage_uses_settings_dir(tmp_path: Path) -> None:
+    storage = get_storage(Settings(storage_dir=tmp_path / "store"))
+    stored = storage.put_bytes(b"hello")
+    assert storage.local_path(stored.key) is not None
+    assert (tmp_path / "store").is_dir()
