@@ -5,7 +5,10 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
+from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+MB = 1024 * 1024
 
 
 class Settings(BaseSettings):
@@ -15,6 +18,28 @@ class Settings(BaseSettings):
     storage_dir: Path = Path("./data/files")
     host: str = "127.0.0.1"
     port: int = 8000
+    # Public base URL used in links the service prints (login links); empty = http://host:port.
+    public_url: str = ""
+    # Signs CSRF tokens. Without one set, a random key per process is used, which logs
+    # everyone out on restart; set SEAGRASS_SECRET_KEY in production.
+    secret_key: str = ""
+    # Per-file and per-request upload limits, checked as bytes arrive.
+    max_upload_bytes: int = Field(default=200 * MB, gt=0)
+    max_request_bytes: int = Field(default=2048 * MB, gt=0)
+    max_image_pixels: int = Field(default=150_000_000, gt=0)
+    # Login sessions and one-time login links.
+    session_days: int = Field(default=14, gt=0)
+    login_link_minutes: int = Field(default=60 * 24, gt=0)
+    # Cookies get the Secure flag when the service is reached over https.
+    cookie_secure: bool = False
+    broker_url: str = "redis://127.0.0.1:6379/0"
+    result_backend: str = ""
+    frontend_dir: Path | None = None
+    log_level: str = "INFO"
+    page_limit_max: int = Field(default=500, gt=0)
+
+    def base_url(self) -> str:
+        return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"
 
 
 @lru_cache(maxsize=1)

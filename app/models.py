@@ -1,0 +1,27 @@
+"""Every module that defines tables, imported for Alembic and ``create_all``.
+
+Add a domain's ``models`` module here when it defines tables.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from sqlalchemy import MetaData
+
+MODEL_MODULES: list[str] = [
+    "app.auth.models",
+    "app.projects.models",
+    "app.images.models",
+    "app.labels.models",
+    # H5: "app.modelversions.models", "app.predictions.models", "app.jobs.models",
+]
+
+
+def load_all_models() -> MetaData:
+    """Import every model module so all tables are on ``Base.metadata``; return it."""
+    from app.db import Base
+
+    for name in MODEL_MODULES:
+        importlib.import_module(name)
+    return Base.metadata
