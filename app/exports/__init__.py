@@ -1,0 +1,1 @@
+"""Exports: cells, labels, cover, COCO, CoralNet points and GeoJSON."""
