@@ -185,7 +185,7 @@ def _texture_for(name: str, index: int) -> TextureFn:
 def _plant_colour(rng: Rng) -> np.ndarray:
     """Olive to deep green, brightness varied; shared by all morphotypes."""
     green = np.array([rng.uniform(40, 110), rng.uniform(90, 170), rng.uniform(30, 90)], np.float32)
-    return green * rng.uniform(0.6, 1.3)
+    return green * rng.uniform(0.5, 1.1)
 
 
 def _draw_cell(
