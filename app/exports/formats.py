@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ml.grid import Cell, grid_cells
+from ml.metrics import percent_cover
 
 # Excel and LibreOffice run text starting with these as formulas (CSV injection).
 _FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
@@ -225,7 +226,8 @@ def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> 
 
 @dataclass(frozen=True)
 class ImageCover:
-    """Percent cover of one image (area-weighted over its labelled cells)."""
+    """Percent cover of one image over its labelled cells (cells count equally, as in
+    ml.metrics.percent_cover)."""
 
     record: ImageRecord
     cover: list[float] | None  # percent per class; None when no cell has a label
@@ -251,14 +253,10 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
         else "reviewed+prediction"
     )
     cover: list[float] | None = None
-    if labelled:
-        labels = np.array([rc.label for rc in labelled], dtype=np.int64)
-        areas = np.array([rc.cell.w * rc.cell.h for rc in labelled], dtype=np.float64)
-        n = len(project.classes)
-        valid = (labels >= 0) & (labels < n)
-        sums = np.bincount(labels[valid], weights=areas[valid], minlength=n)[:n]
-        total = float(areas[valid].sum())
-        cover = [float(v) for v in (sums / total * 100.0)] if total > 0 else None
+    n = len(project.classes)
+    labels = [rc.label for rc in labelled if rc.label is not None and 0 <= rc.label < n]
+    if labels:
+        cover = [float(v) for v in percent_cover(np.asarray(labels, dtype=np.int64), n)]
     return ImageCover(
         record=record,
         cover=cover,

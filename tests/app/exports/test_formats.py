@@ -112,16 +112,16 @@ def test_image_labels_csv() -> None:
     assert rows[1]["latitude"] == ""
 
 
-def test_cover_per_image_is_area_weighted_and_says_its_source() -> None:
+def test_cover_per_image_counts_cells_and_says_its_source() -> None:
     rows = _csv(cover_per_image_csv(PROJECT, _records()))
     a, b, c = rows
     assert a["source"] == "reviewed+prediction"
     assert (a["cells_reviewed"], a["cells_labelled"], a["cells_total"]) == ("1", "4", "4")
     assert a["model_version"] == "seafeats-v2"
-    # Cells are 51x25, 50x25, 51x25, 50x25 (total 101*50 = 5050 px).
-    assert float(a["cover_Strappy"]) == pytest.approx(51 * 25 / 5050 * 100, abs=1e-3)
-    assert float(a["cover_Ferny"]) == pytest.approx((50 + 51) * 25 / 5050 * 100, abs=1e-3)
-    assert float(a["cover_Background"]) == pytest.approx(50 * 25 / 5050 * 100, abs=1e-3)
+    # Cells count equally (as in ml.metrics.percent_cover): 1 Strappy, 2 Ferny, 1 Bg.
+    assert float(a["cover_Strappy"]) == 25.0
+    assert float(a["cover_Ferny"]) == 50.0
+    assert float(a["cover_Background"]) == 25.0
     assert sum(float(a[f"cover_{n}"]) for n in CLASSES) == pytest.approx(100, abs=1e-3)
     assert b["source"] == "reviewed" and float(b["cover_Rounded"]) == 100.0
     assert b["model_version"] == ""
