@@ -1,9 +1,106 @@
-"""Not implemented yet: registers no commands."""
+"""``pseudo-label``: zero-shot CLIP labels for every grid cell (SeaCLIP's training labels)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
+
+from ml.errors import SeagrassError
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    del subparsers
+    parser = subparsers.add_parser(
+        "pseudo-label",
+        help="zero-shot CLIP labels for every grid cell (training labels for SeaCLIP)",
+        description="Every cell of every image under --data (ROOT/<Class>/*.jpg) is "
+        "labelled by CLIP with prompt ensembles: cells whose top prompt is a seagrass "
+        "prompt take the image's class, the rest Background. Writes "
+        "image,row,col,label,prob_<group>...",
+    )
+    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
+    parser.add_argument("--out", required=True, help="cells CSV to write")
+    add_clip_arguments(parser)
+    parser.add_argument("--prompts", default=None, help="prompt set YAML (default: built in)")
+    parser.add_argument("--classes", default=None, help="class list, background first")
+    parser.add_argument("--rows", type=int, default=5, help="grid rows (default 5)")
+    parser.add_argument("--cols", type=int, default=8, help="grid columns (default 8)")
+    parser.add_argument("--batch-size", type=int, default=64, help="cells per CLIP batch")
+    parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: auto)")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    parser.set_defaults(func=run)
+
+
+def add_clip_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--clip-model",
+        default="ViT-B-32",
+        help="open_clip architecture, or a model config .json (default ViT-B-32)",
+    )
+    parser.add_argument(
+        "--clip-pretrained",
+        default="openai",
+        help="open_clip weights tag or local checkpoint file (default openai; needs "
+        "internet or a cached copy)",
+    )
+    parser.add_argument(
+        "--clip-cache-dir", default=None, help="where downloaded CLIP weights are cached"
+    )
+    parser.add_argument(
+        "--clip-quick-gelu",
+        action="store_true",
+        help="force QuickGELU (OpenAI weights given as a file to plain ViT-B-32)",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from ml.clip.loader import load_clip
+    from ml.clip.prompts import load_prompts
+    from ml.clip.pseudo_label import pseudo_label, summarise, write_pseudo_labels
+    from ml.training.common import resolve_device, torch_threads, tqdm_progress
+
+    data = Path(args.data)
+    if not data.is_dir():
+        raise SeagrassError(
+            f"data folder not found: {data}" if not data.exists() else f"not a folder: {data}"
+        )
+    if args.batch_size < 1:
+        raise SeagrassError(f"--batch-size must be at least 1, got {args.batch_size}")
+    if args.threads is not None and args.threads < 1:
+        raise SeagrassError(f"--threads must be at least 1, got {args.threads}")
+    out = Path(args.out)
+    if out.is_dir():
+        raise SeagrassError(f"--out is a folder, expected a CSV file path: {out}")
+    classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
+    prompts = load_prompts(args.prompts) if args.prompts else None
+    device = resolve_device(args.device)
+    with torch_threads(args.threads):
+        clip = load_clip(
+            args.clip_model,
+            args.clip_pretrained,
+            device=device,
+            cache_dir=args.clip_cache_dir,
+            quick_gelu=args.clip_quick_gelu,
+        )
+        if prompts is None:
+            from ml.clip.prompts import default_prompts
+            from ml.datasets import scan_labelled_folder
+
+            prompts = default_prompts(scan_labelled_folder(data, classes)[0])
+        with tqdm_progress("pseudo-label") as progress:
+            labels = pseudo_label(
+                data,
+                clip=clip,
+                prompts=prompts,
+                rows=args.rows,
+                cols=args.cols,
+                classes=classes,
+                batch_size=args.batch_size,
+                progress=progress,
+            )
+    write_pseudo_labels(out, labels, prompts)
+    counts = ", ".join(f"{label} {count}" for label, count in summarise(labels).items())
+    images = len({cell.image for cell in labels})
+    print(f"wrote {len(labels)} cells of {images} images to {out} ({counts})")
+    sys.stdout.flush()
+    return 0
