@@ -1,0 +1,1 @@
+"""Bulk import of DeepSeagrass-style folder trees (CLI) and zip archives (API)."""
