@@ -51,10 +51,18 @@ def load_image(
     Raises ImageError with a one-line reason for anything that is not a usable image.
     """
     name = _describe(source)
+    if (isinstance(source, bytes) and not source) or (
+        isinstance(source, str | Path)
+        and Path(source).is_file()
+        and Path(source).stat().st_size == 0
+    ):
+        raise ImageError(f"{name}: empty file (0 bytes)")
     stream: BinaryIO | str | Path = io.BytesIO(source) if isinstance(source, bytes) else source
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            # Pillow warns above its own ~89 Mpx limit; ``max_pixels`` below is the limit
+            # that counts (Pillow still refuses anything above twice its limit).
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             image: Image.Image = Image.open(stream)
             width, height = image.size
             if width * height > max_pixels:
