@@ -1,0 +1,391 @@
+"""SeaCLIP: a per-patch ResNet-18 classifier trained on CLIP's cell pseudo-labels.
+
+The pseudo-labels come from ``seagrass pseudo-label`` (``ml.clip.pseudo_label``), a
+cells CSV ``image,row,col,label,...``. Reviewed cells (``cell_labels``) override the
+pseudo-label of exactly those cells and may add cells that have none. Every labelled
+cell is cropped from its photo, resized to ``patch_size`` and classified alone
+(``PatchClassifier.forward``), which is the bundle's inference path ``patch``.
+
+Loss: class-weighted cross-entropy; optimiser Adam; batches of 32 patches by default.
+Augmentation: random flips, or with ``resume_from`` (fine-tuning a trained bundle on a
+new survey) the strong colour/contrast/blur/scale/flip augmentation of ``ml.augment``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from ml.augment import random_flips, strong_whole_image
+from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
+from ml.datasets import ImageRecord, scan_labelled_folder
+from ml.errors import BundleError
+from ml.labels import CellLabels, image_key, match_images, read_cell_labels
+from ml.metrics import classification_report
+from ml.models import PatchClassifier, create_model, load_encoder_weights
+from ml.patches import load_grid_patches, normalize
+from ml.training.common import (
+    ProgressCallback,
+    Reporter,
+    TrainingError,
+    TrainState,
+    autocast,
+    build_provenance,
+    checkpoint_path_for,
+    grad_scaler,
+    parse_class_weights,
+    resolve_device,
+    run_epochs,
+    seed_everything,
+    torch_threads,
+)
+
+AUGMENTATIONS = ("none", "flips", "strong")
+
+
+def _match_labels(
+    labels: CellLabels,
+    records: Sequence[ImageRecord],
+    root: Path,
+    rows: int,
+    cols: int,
+    source: str,
+) -> tuple[dict[Path, dict[tuple[int, int], int]], list[str]]:
+    """Labels keyed by image path; cells outside the grid are an error; unmatched keys back."""
+    paths = [record.path for record in records]
+    matched, missing = match_images(list(labels), paths, root)
+    by_path: dict[Path, dict[tuple[int, int], int]] = {}
+    for key, path in matched.items():
+        for row, col in labels[key]:
+            if row >= rows or col >= cols:
+                raise TrainingError(
+                    f"{source}: cell row {row} col {col} of {key} lies outside the "
+                    f"{rows} x {cols} grid"
+                )
+        by_path.setdefault(path, {}).update(labels[key])
+    return by_path, missing
+
+
+def combine_labels(
+    pseudo: dict[Path, dict[tuple[int, int], int]],
+    reviewed: dict[Path, dict[tuple[int, int], int]],
+) -> tuple[dict[Path, dict[tuple[int, int], int]], int]:
+    """Pseudo-labels with reviewed cells laid over them; also how many labels changed."""
+    combined = {path: dict(cells) for path, cells in pseudo.items()}
+    changed = 0
+    for path, cells in reviewed.items():
+        target = combined.setdefault(path, {})
+        for cell, label in cells.items():
+            if target.get(cell) != label:
+                changed += 1
+            target[cell] = label
+    return combined, changed
+
+
+def load_labelled_patches(
+    labels: dict[Path, dict[tuple[int, int], int]],
+    rows: int,
+    cols: int,
+    patch_size: int,
+    reporter: Reporter | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every labelled cell cropped and resized: (N, 3, p, p) uint8 and (N,) class indices."""
+    patches: list[torch.Tensor] = []
+    targets: list[int] = []
+    paths = sorted(labels)
+    for done, path in enumerate(paths, start=1):
+        cells = sorted(labels[path])
+        grid = load_grid_patches(path, rows, cols, patch_size)
+        index = torch.tensor([row * cols + col for row, col in cells], dtype=torch.long)
+        patches.append(grid[index])
+        targets.extend(labels[path][cell] for cell in cells)
+        if reporter is not None:
+            reporter(
+                epoch=0,
+                epochs=1,
+                step=0,
+                steps=1,
+                stage="load",
+                message=f"loaded {done}/{len(paths)}",
+            )
+    return torch.cat(patches), torch.tensor(targets, dtype=torch.long)
+
+
+def _initial_model(
+    init: str | Path, classes: Sequence[str]
+) -> tuple[PatchClassifier, dict[str, Any]]:
+    """``random``, a seagrass bundle (all weights; encoder only if classes differ), or
+    an encoder file (torchvision ResNet-18 state dict, or a SimCLR encoder)."""
+    if str(init) == "random":
+        return create_model(len(classes)), {"init": "random"}
+    path = Path(init)
+    if not path.is_file():
+        raise TrainingError(f"--init must be 'random' or an existing file, got {init}")
+    info: dict[str, Any] = {"init": str(path), "init_sha256": file_sha256(path)}
+    try:
+        bundle = load_bundle(path)
+    except BundleError:
+        bundle = None
+    model = create_model(len(classes))
+    if bundle is not None:
+        if bundle.meta.classes == list(classes):
+            model.load_state_dict(bundle.model.state_dict())
+            info["init_kind"] = f"bundle:{bundle.meta.kind}"
+        else:
+            model.encoder.load_state_dict(bundle.model.encoder.state_dict())
+            info["init_kind"] = f"bundle-encoder:{bundle.meta.kind}"
+        return model, info
+    try:
+        load_encoder_weights(model, path)
+    except (BundleError, RuntimeError) as exc:
+        raise TrainingError(
+            f"--init {path} is neither a model bundle nor ResNet-18 encoder weights: "
+            f"{str(exc).splitlines()[0]}"
+        ) from exc
+    info["init_kind"] = "encoder"
+    return model, info
+
+
+def _evaluate(
+    model: PatchClassifier,
+    patches: torch.Tensor,
+    targets: torch.Tensor,
+    classes: Sequence[str],
+    device: torch.device,
+    batch_size: int,
+) -> dict[str, Any]:
+    model.eval()
+    predictions = []
+    with torch.inference_mode():
+        for start in range(0, patches.shape[0], batch_size):
+            batch = normalize(patches[start : start + batch_size].to(device))
+            with autocast(device):
+                predictions.append(model(batch).float().argmax(dim=1).cpu())
+    report = classification_report(targets.numpy(), torch.cat(predictions).numpy(), classes)
+    return {
+        "val_f1": report.f1,
+        "val_macro_f1": report.macro_f1,
+        "val_presence_f1": report.presence_overall_f1,
+    }
+
+
+def train_seaclip(
+    data_dir: str | Path,
+    *,
+    pseudo_labels: str | Path,
+    out: str | Path,
+    init: str | Path = "random",
+    epochs: int = 10,
+    lr: float = 1e-4,
+    batch_size: int = 32,
+    patch_size: int = 64,
+    rows: int = 5,
+    cols: int = 8,
+    classes: Sequence[str] | None = None,
+    class_weights: str | Sequence[float] | None = None,
+    cell_labels: str | Path | None = None,
+    resume_from: str | Path | None = None,
+    resume: bool = False,
+    augment: str | None = None,
+    val_images: str | Path | None = None,
+    val_labels: str | Path | None = None,
+    seed: int = 0,
+    device: str | None = None,
+    progress: ProgressCallback | None = None,
+    num_threads: int | None = None,
+) -> ModelBundle:
+    """Train SeaCLIP on the pseudo-labelled cells of ``data_dir``; save a bundle to ``out``.
+
+    ``data_dir`` is ``ROOT/<Class>/`` (the folders fix the class list, background
+    first, unless ``classes`` is given). ``resume_from`` fine-tunes a trained bundle
+    (its weights and class list) with strong augmentation; ``resume`` continues an
+    interrupted run from ``out``'s checkpoint (``out.ckpt``). ``augment`` is one of
+    none/flips/strong (default flips, strong when fine-tuning).
+    """
+    if epochs < 1:
+        raise TrainingError(f"epochs must be at least 1, got {epochs}")
+    if batch_size < 1:
+        raise TrainingError(f"batch size must be at least 1, got {batch_size}")
+    if patch_size < 32:
+        raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
+    if not lr > 0:
+        raise TrainingError(f"learning rate must be positive, got {lr}")
+    if (val_images is None) != (val_labels is None):
+        raise TrainingError("validation needs both val_images and val_labels")
+    augmentation = augment or ("strong" if resume_from is not None else "flips")
+    if augmentation not in AUGMENTATIONS:
+        raise TrainingError(f"augment must be one of {', '.join(AUGMENTATIONS)}, got {augment!r}")
+    out = Path(out)
+    root = Path(data_dir)
+    run_device = resolve_device(device)
+    reporter = Reporter(progress, "seaclip")
+    warnings: list[str] = []
+
+    start_from = resume_from if resume_from is not None else init
+    if resume_from is not None:
+        base = load_bundle(resume_from)
+        if classes is not None and list(classes) != base.meta.classes:
+            raise TrainingError(
+                f"{resume_from} was trained for classes {base.meta.classes}, not {list(classes)}"
+            )
+        classes = base.meta.classes
+    class_list, records = scan_labelled_folder(root, classes)
+    weights = parse_class_weights(class_weights, class_list)
+
+    pseudo, missing = _match_labels(
+        read_cell_labels(pseudo_labels, class_list), records, root, rows, cols, str(pseudo_labels)
+    )
+    if not pseudo:
+        raise TrainingError(
+            f"none of the images in {pseudo_labels} are under {root} "
+            "(pseudo-label the same folder you train on)"
+        )
+    if missing:
+        warnings.append(f"{len(missing)} image(s) in {pseudo_labels} are not under {root}")
+    unlabelled = [r.path for r in records if r.path not in pseudo]
+    if unlabelled:
+        warnings.append(
+            f"{len(unlabelled)} image(s) have no pseudo-labels, "
+            f"e.g. {image_key(unlabelled[0], root)}"
+        )
+    reviewed: dict[Path, dict[tuple[int, int], int]] = {}
+    if cell_labels is not None:
+        reviewed, missing_reviewed = _match_labels(
+            read_cell_labels(cell_labels, class_list), records, root, rows, cols, str(cell_labels)
+        )
+        if missing_reviewed:
+            warnings.append(
+                f"{len(missing_reviewed)} image(s) in {cell_labels} are not under {root}"
+            )
+    labels, changed = combine_labels(pseudo, reviewed)
+
+    config: dict[str, Any] = {
+        "trainer": "seaclip",
+        "classes": class_list,
+        "epochs": epochs,
+        "lr": lr,
+        "batch_size": batch_size,
+        "patch_size": patch_size,
+        "rows": rows,
+        "cols": cols,
+        "class_weights": weights,
+        "init": str(start_from),
+        "fine_tune": resume_from is not None,
+        "augment": augmentation,
+        "pseudo_labels_sha256": file_sha256(pseudo_labels),
+        "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
+        "seed": seed,
+    }
+    with torch_threads(num_threads):
+        seed_everything(seed)
+        patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
+        val: tuple[torch.Tensor, torch.Tensor] | None = None
+        if val_images is not None and val_labels is not None:
+            val_root = Path(val_images)
+            _, val_records = scan_labelled_folder(val_root, class_list)
+            val_cells, _ = _match_labels(
+                read_cell_labels(val_labels, class_list),
+                val_records,
+                val_root,
+                rows,
+                cols,
+                str(val_labels),
+            )
+            if not val_cells:
+                raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
+            val = load_labelled_patches(val_cells, rows, cols, patch_size)
+        model, init_info = _initial_model(start_from, class_list)
+        model.to(run_device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        state = TrainState(model=model, optimizer=optimizer, config=config)
+        scaler = grad_scaler(run_device)
+        class_weight = torch.tensor(weights, dtype=torch.float32, device=run_device)
+        count = patches.shape[0]
+        steps = max(1, -(-count // batch_size))
+
+        def run_epoch(epoch: int) -> dict[str, Any]:
+            model.train()
+            order = torch.randperm(count)
+            total = 0.0
+            correct = 0
+            for step in range(steps):
+                index = order[step * batch_size : (step + 1) * batch_size]
+                batch = patches[index].to(run_device).float() / 255.0
+                target = targets[index].to(run_device)
+                if augmentation == "flips":
+                    batch = random_flips(batch)
+                elif augmentation == "strong":
+                    batch, _ = strong_whole_image(batch, target[:, None, None])
+                with autocast(run_device):
+                    logits = model(normalize(batch))
+                loss = F.cross_entropy(logits.float(), target, weight=class_weight)
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+                total += loss.item() * index.numel()
+                correct += int((logits.argmax(dim=1) == target).sum())
+                reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
+            record: dict[str, Any] = {"loss": total / count, "train_accuracy": correct / count}
+            if val is not None:
+                record.update(_evaluate(model, *val, class_list, run_device, max(batch_size, 64)))
+            return record
+
+        checkpoint = checkpoint_path_for(out)
+        started = time.perf_counter()
+        run_epochs(
+            state,
+            epochs=epochs,
+            run_epoch=run_epoch,
+            checkpoint=checkpoint,
+            resume=resume,
+            reporter=reporter,
+        )
+        label_counts = Counter(class_list[int(t)] for t in targets)
+        provenance = build_provenance(
+            trainer="seaclip",
+            hyperparameters=config,
+            files=sorted(labels),
+            root=root,
+            state=state,
+            device=run_device,
+            warnings=warnings,
+            extra={
+                **init_info,
+                "pseudo_labels": {"path": str(pseudo_labels), "images": len(pseudo)},
+                "cell_labels": (
+                    {
+                        "path": str(cell_labels),
+                        "cells": sum(len(c) for c in reviewed.values()),
+                        "changed": changed,
+                    }
+                    if cell_labels is not None
+                    else None
+                ),
+                "patches": count,
+                "label_counts": dict(label_counts),
+                "session_wall_s": time.perf_counter() - started,
+            },
+        )
+    bundle = new_bundle(
+        "seaclip",
+        class_list,
+        rows=rows,
+        cols=cols,
+        patch_size=patch_size,
+        inference_path="patch",
+        provenance=provenance,
+    )
+    bundle.model.load_state_dict({k: v.detach().cpu() for k, v in model.state_dict().items()})
+    bundle.model.eval()
+    last = state.history[-1] if state.history else {}
+    bundle.meta.metrics = {k: v for k, v in last.items() if k.startswith("val_")}
+    save_bundle(bundle, out)
+    checkpoint.unlink(missing_ok=True)
+    return bundle
