@@ -32,8 +32,8 @@ class Settings(BaseSettings):
     login_link_minutes: int = Field(default=60 * 24, gt=0)
     # Cookies get the Secure flag when the service is reached over https.
     cookie_secure: bool = False
-    broker_url: str = "redis://127.0.0.1:6379/0"
-    result_backend: str = ""
+    # Empty = the embedded broker (see app.queue, which reads the same variable).
+    broker_url: str = ""
     frontend_dir: Path | None = None
     log_level: str = "INFO"
     page_limit_max: int = Field(default=500, gt=0)

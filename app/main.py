@@ -2,14 +2,53 @@
 
 from __future__ import annotations
 
+import logging
+import secrets
+from pathlib import Path
+
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+
+from app.api import api_router
+from app.config import Settings, get_settings
+from app.db import engine_from_settings, make_sessionmaker
+from app.errors import RequestIdMiddleware, configure_logging, install_error_handlers
+from app.storage import get_storage
+
+log = logging.getLogger(__name__)
+DEFAULT_FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
 
 
-def create_app() -> FastAPI:
-    app = FastAPI(title="Seagrass survey service", version="0.1.0")
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = (settings or get_settings()).model_copy()
+    if not settings.secret_key:
+        # Sessions still work; they just do not survive a restart.
+        settings.secret_key = secrets.token_hex(32)
+        log.warning("SEAGRASS_SECRET_KEY is not set; using a random key for this process")
+    configure_logging(settings.log_level)
+    app = FastAPI(
+        title="Seagrass survey service",
+        version="0.1.0",
+        description="Upload survey images, tag them, review patch maps, train and export.",
+        openapi_url="/api/v1/openapi.json",
+        docs_url="/api/docs",
+        redoc_url=None,
+    )
+    engine = engine_from_settings(settings)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = make_sessionmaker(engine)
+    app.state.storage = get_storage(settings)
+    install_error_handlers(app)
+    app.add_middleware(RequestIdMiddleware)
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
+    app.include_router(api_router())
+
+    frontend = settings.frontend_dir or DEFAULT_FRONTEND_DIR
+    if (frontend / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=frontend, html=True), name="frontend")
     return app

@@ -1,0 +1,114 @@
+"""FastAPI dependencies: who is calling, and may they touch this project.
+
+Cookie-authenticated requests with unsafe methods must carry ``X-CSRF-Token`` equal to
+the ``seagrass_csrf`` cookie (double submit, HMAC-bound to the session); requests with
+``Authorization: Bearer <token>`` are not exposed to CSRF and skip the check.
+Projects the caller is not a member of answer 404, as if they did not exist.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from fastapi import Depends, HTTPException, Request
+from sqlalchemy.orm import Session
+
+from app.auth import service
+from app.auth.models import Role, User
+from app.config import Settings
+from app.db import get_session
+from app.deps import get_settings_dep
+from app.projects.models import Project
+
+SESSION_COOKIE = "seagrass_session"
+CSRF_COOKIE = "seagrass_csrf"
+CSRF_HEADER = "X-CSRF-Token"
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS", "TRACE"})
+
+
+def _unauthorised(detail: str) -> HTTPException:
+    return HTTPException(401, detail, headers={"WWW-Authenticate": "Bearer"})
+
+
+def optional_user(
+    request: Request,
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> User | None:
+    authorization = request.headers.get("authorization")
+    if authorization:
+        scheme, _, credentials = authorization.partition(" ")
+        if scheme.lower() != "bearer" or not credentials.strip():
+            raise _unauthorised("Authorization header must be 'Bearer <token>'")
+        user = service.user_for_api_token(session, credentials.strip())
+        if user is None:
+            raise _unauthorised("invalid or revoked API token")
+        session.commit()
+        return user
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if not cookie:
+        return None
+    user = service.user_for_browser_session(session, cookie)
+    if user is None:
+        raise _unauthorised("session expired or logged out; log in again")
+    if request.method not in SAFE_METHODS:
+        expected = service.csrf_token_for(settings.secret_key, cookie)
+        header = request.headers.get(CSRF_HEADER, "")
+        csrf_cookie = request.cookies.get(CSRF_COOKIE, "")
+        if not (
+            hmac.compare_digest(header, expected) and hmac.compare_digest(csrf_cookie, expected)
+        ):
+            raise HTTPException(403, f"missing or wrong {CSRF_HEADER} header (CSRF protection)")
+    return user
+
+
+def current_user(user: User | None = Depends(optional_user)) -> User:
+    if user is None:
+        raise _unauthorised("not logged in: send 'Authorization: Bearer <token>' or log in")
+    return user
+
+
+def site_admin(user: User = Depends(current_user)) -> User:
+    if not user.is_admin:
+        raise HTTPException(403, "only site administrators may do this")
+    return user
+
+
+@dataclass
+class ProjectAccess:
+    project: Project
+    user: User
+    role: Role
+
+
+def check_project(session: Session, user: User, project_id: int, minimum: Role) -> ProjectAccess:
+    """The project if ``user`` has at least ``minimum`` there; 404 when not a member."""
+    project = session.get(Project, project_id)
+    role = service.effective_role(session, user, project_id) if project is not None else None
+    if project is None or role is None:
+        raise HTTPException(404, f"project {project_id} not found")
+    if role.rank < minimum.rank:
+        raise HTTPException(
+            403, f"this needs the {minimum.value} role in the project; you are {role.value}"
+        )
+    return ProjectAccess(project=project, user=user, role=role)
+
+
+def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
+    """Dependency for routes with a ``project_id`` path parameter."""
+
+    def dependency(
+        project_id: int,
+        user: User = Depends(current_user),
+        session: Session = Depends(get_session),
+    ) -> ProjectAccess:
+        return check_project(session, user, project_id, minimum)
+
+    return dependency
+
+
+viewer = require_role(Role.viewer)
+annotator = require_role(Role.annotator)
+project_admin = require_role(Role.admin)

@@ -1,0 +1,72 @@
+"""Request and response bodies of the auth endpoints."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.auth.models import Role
+
+
+class LoginRequest(BaseModel):
+    email: str = Field(max_length=320)
+    password: str = Field(max_length=1024)
+
+
+class UserRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    email: str
+    display_name: str
+    is_admin: bool
+    is_active: bool
+    created_at: dt.datetime
+
+
+class MembershipBrief(BaseModel):
+    project_id: int
+    role: Role
+
+
+class MeRead(UserRead):
+    memberships: list[MembershipBrief]
+
+
+class LoginResponse(BaseModel):
+    user: UserRead
+    # Send this back as the X-CSRF-Token header on unsafe requests (also in a cookie).
+    csrf_token: str
+
+
+class UserCreate(BaseModel):
+    email: str = Field(max_length=320)
+    password: str | None = Field(default=None, min_length=8, max_length=1024)
+    display_name: str = Field(default="", max_length=200)
+    is_admin: bool = False
+
+
+class LoginLinkRead(BaseModel):
+    url: str
+    expires_at: dt.datetime
+
+
+class ApiTokenCreate(BaseModel):
+    name: str = Field(default="", max_length=200)
+
+
+class ApiTokenRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    prefix: str
+    created_at: dt.datetime
+    last_used_at: dt.datetime | None
+    revoked_at: dt.datetime | None
+
+
+class ApiTokenCreated(ApiTokenRead):
+    # Shown once: only a hash is stored.
+    token: str

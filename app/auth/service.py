@@ -1,0 +1,209 @@
+"""Users, password checks, API tokens, browser sessions and one-time login links.
+
+Services take a session and leave committing to the caller.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import hmac
+import secrets
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
+from app.db import utcnow
+
+_hasher = PasswordHasher()
+# Verifying against this when the email is unknown keeps the timing the same.
+_DUMMY_HASH = _hasher.hash("not-a-real-password")
+TOKEN_PREFIX = "sgt_"
+MIN_PASSWORD_LENGTH = 8
+
+
+class AuthError(Exception):
+    """A user-facing auth problem (message is safe to show)."""
+
+
+def hash_secret(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def normalise_email(email: str) -> str:
+    return email.strip().lower()
+
+
+def hash_password(password: str) -> str:
+    if len(password) < MIN_PASSWORD_LENGTH:
+        raise AuthError(f"password must have at least {MIN_PASSWORD_LENGTH} characters")
+    return _hasher.hash(password)
+
+
+def verify_password(password_hash: str | None, password: str) -> bool:
+    try:
+        return _hasher.verify(password_hash or _DUMMY_HASH, password) and bool(password_hash)
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def get_user_by_email(session: Session, email: str) -> User | None:
+    return session.scalar(select(User).where(User.email == normalise_email(email)))
+
+
+def create_user(
+    session: Session,
+    email: str,
+    password: str | None = None,
+    *,
+    is_admin: bool = False,
+    display_name: str = "",
+) -> User:
+    email = normalise_email(email)
+    if "@" not in email or len(email) > 320:
+        raise AuthError(f"not an email address: {email!r}")
+    if get_user_by_email(session, email) is not None:
+        raise AuthError(f"a user with email {email} already exists")
+    user = User(
+        email=email,
+        display_name=display_name or email.split("@", 1)[0],
+        password_hash=hash_password(password) if password is not None else None,
+        is_admin=is_admin,
+    )
+    session.add(user)
+    session.flush()
+    return user
+
+
+def authenticate(session: Session, email: str, password: str) -> User | None:
+    user = get_user_by_email(session, email)
+    ok = verify_password(user.password_hash if user else None, password)
+    if user is None or not ok or not user.is_active:
+        return None
+    if _hasher.check_needs_rehash(user.password_hash or ""):
+        user.password_hash = _hasher.hash(password)
+    return user
+
+
+def count_users(session: Session) -> int:
+    return int(session.scalar(select(func.count()).select_from(User)) or 0)
+
+
+# --- API tokens ---------------------------------------------------------------
+
+
+def create_api_token(session: Session, user: User, name: str) -> tuple[ApiToken, str]:
+    """A new token; the plain value is returned once and only its hash is stored."""
+    plain = TOKEN_PREFIX + secrets.token_urlsafe(32)
+    token = ApiToken(user_id=user.id, name=name, token_hash=hash_secret(plain), prefix=plain[:12])
+    session.add(token)
+    session.flush()
+    return token, plain
+
+
+def user_for_api_token(session: Session, plain: str) -> User | None:
+    token = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_secret(plain)))
+    if token is None or token.revoked_at is not None or not token.user.is_active:
+        return None
+    now = utcnow()
+    # Write at most once a minute: every request touching a row would serialise on SQLite.
+    if token.last_used_at is None or now - token.last_used_at > dt.timedelta(minutes=1):
+        token.last_used_at = now
+    return token.user
+
+
+def list_api_tokens(session: Session, user: User) -> list[ApiToken]:
+    return list(
+        session.scalars(select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id))
+    )
+
+
+def revoke_api_token(session: Session, user: User, token_id: int) -> ApiToken | None:
+    token = session.get(ApiToken, token_id)
+    if token is None or token.user_id != user.id:
+        return None
+    if token.revoked_at is None:
+        token.revoked_at = utcnow()
+    return token
+
+
+# --- browser sessions ---------------------------------------------------------
+
+
+def create_browser_session(session: Session, user: User, days: int) -> str:
+    plain = secrets.token_urlsafe(32)
+    session.add(
+        BrowserSession(
+            user_id=user.id,
+            token_hash=hash_secret(plain),
+            expires_at=utcnow() + dt.timedelta(days=days),
+        )
+    )
+    session.flush()
+    return plain
+
+
+def user_for_browser_session(session: Session, plain: str) -> User | None:
+    row = session.scalar(
+        select(BrowserSession).where(BrowserSession.token_hash == hash_secret(plain))
+    )
+    if row is None or row.expires_at <= utcnow() or not row.user.is_active:
+        return None
+    return row.user
+
+
+def end_browser_session(session: Session, plain: str) -> None:
+    row = session.scalar(
+        select(BrowserSession).where(BrowserSession.token_hash == hash_secret(plain))
+    )
+    if row is not None:
+        session.delete(row)
+
+
+def csrf_token_for(secret_key: str, session_token: str) -> str:
+    """The CSRF token bound to a browser session (HMAC, so it cannot be forged)."""
+    return hmac.new(secret_key.encode(), session_token.encode(), hashlib.sha256).hexdigest()
+
+
+# --- one-time login links -----------------------------------------------------
+
+
+def create_login_link(session: Session, user: User, minutes: int) -> str:
+    plain = secrets.token_urlsafe(32)
+    session.add(
+        LoginLink(
+            user_id=user.id,
+            token_hash=hash_secret(plain),
+            expires_at=utcnow() + dt.timedelta(minutes=minutes),
+        )
+    )
+    session.flush()
+    return plain
+
+
+def consume_login_link(session: Session, plain: str) -> User | None:
+    link = session.scalar(select(LoginLink).where(LoginLink.token_hash == hash_secret(plain)))
+    if link is None or link.used_at is not None or link.expires_at <= utcnow():
+        return None
+    link.used_at = utcnow()
+    return link.user if link.user.is_active else None
+
+
+# --- memberships --------------------------------------------------------------
+
+
+def membership(session: Session, project_id: int, user_id: int) -> Membership | None:
+    return session.scalar(
+        select(Membership).where(Membership.project_id == project_id, Membership.user_id == user_id)
+    )
+
+
+def effective_role(session: Session, user: User, project_id: int) -> Role | None:
+    """The user's role in the project; site admins act as project admins everywhere."""
+    if user.is_admin:
+        return Role.admin
+    member = membership(session, project_id, user.id)
+    return Role(member.role) if member is not None else None

@@ -1,0 +1,197 @@
+"""Auth endpoints: login/logout, one-time login links, the caller, API tokens, users."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi.responses import RedirectResponse
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.auth import service
+from app.auth.deps import (
+    CSRF_COOKIE,
+    SESSION_COOKIE,
+    current_user,
+    optional_user,
+    site_admin,
+)
+from app.auth.models import Membership, User
+from app.auth.schemas import (
+    ApiTokenCreate,
+    ApiTokenCreated,
+    ApiTokenRead,
+    LoginLinkRead,
+    LoginRequest,
+    LoginResponse,
+    MembershipBrief,
+    MeRead,
+    UserCreate,
+    UserRead,
+)
+from app.config import Settings
+from app.db import get_session
+from app.deps import get_settings_dep
+from app.errors import problem_responses
+
+router = APIRouter(tags=["auth"], responses=problem_responses(401, 403, 422))
+
+
+def _start_session(response: Response, session: Session, user: User, settings: Settings) -> str:
+    plain = service.create_browser_session(session, user, settings.session_days)
+    csrf = service.csrf_token_for(settings.secret_key, plain)
+    max_age = settings.session_days * 86400
+    common = {"max_age": max_age, "secure": settings.cookie_secure, "samesite": "lax"}
+    response.set_cookie(SESSION_COOKIE, plain, httponly=True, path="/", **common)  # type: ignore[arg-type]
+    # Readable by the page's script, which echoes it in the X-CSRF-Token header.
+    response.set_cookie(CSRF_COOKIE, csrf, httponly=False, path="/", **common)  # type: ignore[arg-type]
+    return csrf
+
+
+@router.post("/auth/login", response_model=LoginResponse)
+def login(
+    body: LoginRequest,
+    response: Response,
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> LoginResponse:
+    user = service.authenticate(session, body.email, body.password)
+    if user is None:
+        raise HTTPException(401, "wrong email or password")
+    csrf = _start_session(response, session, user, settings)
+    session.commit()
+    return LoginResponse(user=UserRead.model_validate(user), csrf_token=csrf)
+
+
+@router.post("/auth/logout", status_code=204, response_class=Response)
+def logout(
+    request: Request,
+    response: Response,
+    user: User | None = Depends(optional_user),
+    session: Session = Depends(get_session),
+) -> Response:
+    cookie = request.cookies.get(SESSION_COOKIE)
+    if cookie and user is not None:
+        service.end_browser_session(session, cookie)
+        session.commit()
+    out = Response(status_code=204)
+    out.delete_cookie(SESSION_COOKIE, path="/")
+    out.delete_cookie(CSRF_COOKIE, path="/")
+    return out
+
+
+@router.get(
+    "/auth/login-link",
+    status_code=303,
+    response_class=RedirectResponse,
+    responses={303: {"description": "Logged in; redirect to the web UI"}},
+)
+def use_login_link(
+    token: str = Query(min_length=1, max_length=200),
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> RedirectResponse:
+    user = service.consume_login_link(session, token)
+    if user is None:
+        raise HTTPException(401, "this login link is invalid, expired or already used")
+    response = RedirectResponse("/", status_code=303)
+    _start_session(response, session, user, settings)
+    session.commit()
+    return response
+
+
+@router.get("/auth/me", response_model=MeRead)
+def me(user: User = Depends(current_user), session: Session = Depends(get_session)) -> MeRead:
+    rows = session.scalars(
+        select(Membership).where(Membership.user_id == user.id).order_by(Membership.project_id)
+    )
+    return MeRead(
+        **UserRead.model_validate(user).model_dump(),
+        memberships=[MembershipBrief(project_id=m.project_id, role=m.role) for m in rows],  # type: ignore[arg-type]
+    )
+
+
+@router.get("/auth/tokens", response_model=list[ApiTokenRead])
+def list_tokens(
+    user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> list[ApiTokenRead]:
+    return [ApiTokenRead.model_validate(t) for t in service.list_api_tokens(session, user)]
+
+
+@router.post("/auth/tokens", response_model=ApiTokenCreated, status_code=201)
+def create_token(
+    body: ApiTokenCreate,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> ApiTokenCreated:
+    token, plain = service.create_api_token(session, user, body.name)
+    session.commit()
+    return ApiTokenCreated(**ApiTokenRead.model_validate(token).model_dump(), token=plain)
+
+
+@router.delete(
+    "/auth/tokens/{token_id}",
+    status_code=204,
+    response_class=Response,
+    responses=problem_responses(404),
+)
+def revoke_token(
+    token_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> Response:
+    if service.revoke_api_token(session, user, token_id) is None:
+        raise HTTPException(404, f"token {token_id} not found")
+    session.commit()
+    return Response(status_code=204)
+
+
+@router.get("/users", response_model=list[UserRead])
+def list_users(
+    _: User = Depends(site_admin), session: Session = Depends(get_session)
+) -> list[UserRead]:
+    return [UserRead.model_validate(u) for u in session.scalars(select(User).order_by(User.id))]
+
+
+@router.post("/users", response_model=UserRead, status_code=201, responses=problem_responses(409))
+def create_user(
+    body: UserCreate, _: User = Depends(site_admin), session: Session = Depends(get_session)
+) -> UserRead:
+    try:
+        user = service.create_user(
+            session,
+            body.email,
+            body.password,
+            is_admin=body.is_admin,
+            display_name=body.display_name,
+        )
+    except service.AuthError as exc:
+        raise HTTPException(409 if "exists" in str(exc) else 422, str(exc)) from exc
+    session.commit()
+    return UserRead.model_validate(user)
+
+
+@router.post(
+    "/users/{user_id}/login-link",
+    response_model=LoginLinkRead,
+    status_code=201,
+    responses=problem_responses(404),
+)
+def make_login_link(
+    user_id: int,
+    _: User = Depends(site_admin),
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> LoginLinkRead:
+    user = session.get(User, user_id)
+    if user is None:
+        raise HTTPException(404, f"user {user_id} not found")
+    plain = service.create_login_link(session, user, settings.login_link_minutes)
+    session.commit()
+    return LoginLinkRead(
+        url=login_link_url(settings, plain),
+        expires_at=dt.datetime.now(dt.UTC) + dt.timedelta(minutes=settings.login_link_minutes),
+    )
+
+
+def login_link_url(settings: Settings, plain: str) -> str:
+    return f"{settings.base_url()}/api/v1/auth/login-link?token={plain}"

@@ -1,0 +1,86 @@
+"""Request and response bodies of the image endpoints."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from app.labels.schemas import CellRead
+
+ReviewState = Literal["none", "partly", "reviewed"]
+
+
+class ImageRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    project_id: int
+    sha256: str
+    original_filename: str
+    width: int
+    height: int
+    size_bytes: int
+    mime: str
+    site: str | None
+    latitude: float | None
+    longitude: float | None
+    depth: float | None
+    taken_at: dt.datetime | None
+    uploaded_by: int | None
+    created_at: dt.datetime
+    labels_version: int
+    label: int | None = None
+    label_name: str | None = None
+    cells_reviewed: int = 0
+    review_state: ReviewState = "none"
+
+
+class ImageDetail(ImageRead):
+    grid_rows: int
+    grid_cols: int
+    label_set_by: int | None = None
+    label_set_at: dt.datetime | None = None
+    cells: list[CellRead]
+
+
+class ImagePage(BaseModel):
+    items: list[ImageRead]
+    # Pass as `cursor` for the next page; null on the last page.
+    next_cursor: str | None
+
+
+class ImageUpdate(BaseModel):
+    site: str | None = None
+    latitude: float | None = None
+    longitude: float | None = None
+    depth: float | None = None
+    taken_at: dt.datetime | None = None
+
+
+class FileOutcome(BaseModel):
+    index: int
+    filename: str
+    status: Literal["stored", "duplicate", "rejected"]
+    reason: str | None = None
+    image_id: int | None = None
+    sha256: str | None = None
+    size_bytes: int
+
+
+class MetadataProblem(BaseModel):
+    line: int
+    filename: str | None = None
+    problem: str
+
+
+class MetadataReport(BaseModel):
+    rows: int
+    matched: int
+    problems: list[MetadataProblem]
+
+
+class UploadResult(BaseModel):
+    files: list[FileOutcome]
+    metadata: MetadataReport | None = None

@@ -1,0 +1,208 @@
+"""Image queries (filters, keyset pages), detail, metadata edits and deletion."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+from fastapi import HTTPException
+from sqlalchemy import Select, and_, exists, func, not_, select
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, check_project
+from app.auth.models import Role, User
+from app.images.models import Image
+from app.images.schemas import ImageDetail, ImagePage, ImageRead, ImageUpdate, ReviewState
+from app.labels.models import ImageLabel, PatchLabel
+from app.labels.schemas import CellRead
+from app.projects.models import Project
+from app.storage import Storage
+from app.storage.derivatives import LONG_SIDE, derivative_key
+
+
+def _prediction_model() -> Any | None:
+    """The workers' Prediction model, when that domain is installed."""
+    try:
+        return importlib.import_module("app.predictions.models").Prediction
+    except ModuleNotFoundError:
+        return None
+
+
+def image_access(
+    session: Session, user: User, image_id: int, minimum: Role
+) -> tuple[Image, ProjectAccess]:
+    """The image and the caller's project access; 404 unless the caller is a member."""
+    image = session.get(Image, image_id)
+    if image is None:
+        raise HTTPException(404, f"image {image_id} not found")
+    try:
+        access = check_project(session, user, image.project_id, minimum)
+    except HTTPException as exc:
+        if exc.status_code == 404:
+            raise HTTPException(404, f"image {image_id} not found") from None
+        raise
+    return image, access
+
+
+@dataclass
+class ImageFilters:
+    label: int | None = None
+    unlabelled: bool | None = None
+    review: ReviewState | None = None
+    site: str | None = None
+    filename: str | None = None
+    has_prediction: bool | None = None
+    uncertainty_min: float | None = None
+    uncertainty_max: float | None = None
+
+
+def _cells_count() -> Any:
+    return (
+        select(func.count(PatchLabel.id))
+        .where(PatchLabel.image_id == Image.id)
+        .correlate(Image)
+        .scalar_subquery()
+    )
+
+
+def _escape_like(value: str) -> str:
+    return value.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
+
+
+def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
+    cells = _cells_count().label("cells_reviewed")
+    query = (
+        select(Image, ImageLabel.label, cells)
+        .outerjoin(ImageLabel, ImageLabel.image_id == Image.id)
+        .where(Image.project_id == project.id)
+    )
+    # Every value is a bound parameter: nothing from the request is spliced into SQL.
+    if filters.label is not None:
+        query = query.where(ImageLabel.label == filters.label)
+    if filters.unlabelled is True:
+        query = query.where(ImageLabel.id.is_(None))
+    elif filters.unlabelled is False:
+        query = query.where(ImageLabel.id.is_not(None))
+    if filters.site is not None:
+        query = query.where(Image.site == filters.site)
+    if filters.filename:
+        pattern = f"%{_escape_like(filters.filename)}%"
+        query = query.where(Image.original_filename.like(pattern, escape="\\"))
+    total = project.grid_rows * project.grid_cols
+    if filters.review == "none":
+        query = query.where(_cells_count() == 0)
+    elif filters.review == "partly":
+        query = query.where(and_(_cells_count() > 0, _cells_count() < total))
+    elif filters.review == "reviewed":
+        query = query.where(_cells_count() >= total)
+    prediction = _prediction_model()
+    wants_prediction = (
+        filters.has_prediction is not None
+        or filters.uncertainty_min is not None
+        or filters.uncertainty_max is not None
+    )
+    if wants_prediction:
+        if prediction is None:
+            # No predictions can exist yet: only "has_prediction=false" matches anything.
+            if (
+                filters.has_prediction is not False
+                or filters.uncertainty_min is not None
+                or (filters.uncertainty_max is not None)
+            ):
+                query = query.where(Image.id.is_(None))
+        else:
+            condition = prediction.image_id == Image.id
+            if filters.uncertainty_min is not None:
+                condition = and_(condition, prediction.uncertainty >= filters.uncertainty_min)
+            if filters.uncertainty_max is not None:
+                condition = and_(condition, prediction.uncertainty <= filters.uncertainty_max)
+            found = exists().where(condition)
+            query = query.where(not_(found) if filters.has_prediction is False else found)
+    return query
+
+
+def review_state(cells: int, total: int) -> ReviewState:
+    if cells <= 0:
+        return "none"
+    return "reviewed" if cells >= total else "partly"
+
+
+def _read(project: Project, image: Image, label: int | None, cells: int) -> ImageRead:
+    out = ImageRead.model_validate(image)
+    out.label = label
+    out.label_name = (
+        project.class_names[label] if label is not None and label < len(project.classes) else None
+    )
+    out.cells_reviewed = cells
+    out.review_state = review_state(cells, project.grid_rows * project.grid_cols)
+    return out
+
+
+def parse_cursor(cursor: str | None) -> int:
+    if cursor is None or cursor == "":
+        return 0
+    if not cursor.isdigit() or len(cursor) > 18:
+        raise HTTPException(422, "cursor: not a cursor returned by this endpoint")
+    return int(cursor)
+
+
+def list_images(
+    session: Session, project: Project, filters: ImageFilters, *, cursor: str | None, limit: int
+) -> ImagePage:
+    after = parse_cursor(cursor)
+    query = _filtered(project, filters).where(Image.id > after).order_by(Image.id).limit(limit + 1)
+    rows = session.execute(query).all()
+    items = [_read(project, image, label, cells or 0) for image, label, cells in rows[:limit]]
+    next_cursor = str(items[-1].id) if len(rows) > limit and items else None
+    return ImagePage(items=items, next_cursor=next_cursor)
+
+
+def image_detail(session: Session, project: Project, image: Image) -> ImageDetail:
+    label_row = session.scalar(select(ImageLabel).where(ImageLabel.image_id == image.id))
+    cells = session.scalars(
+        select(PatchLabel)
+        .where(PatchLabel.image_id == image.id)
+        .order_by(PatchLabel.row, PatchLabel.col)
+    ).all()
+    base = _read(project, image, label_row.label if label_row else None, len(cells))
+    return ImageDetail(
+        **base.model_dump(),
+        grid_rows=project.grid_rows,
+        grid_cols=project.grid_cols,
+        label_set_by=label_row.set_by if label_row else None,
+        label_set_at=label_row.set_at if label_row else None,
+        cells=[CellRead.model_validate(c) for c in cells],
+    )
+
+
+def update_image(session: Session, image: Image, body: ImageUpdate) -> Image:
+    for key, value in body.model_dump(exclude_unset=True).items():
+        setattr(image, key, value)
+    session.flush()
+    return image
+
+
+def _delete_files(session: Session, storage: Storage, keys: set[str]) -> None:
+    """Delete stored files (and their derivatives) no image references any more."""
+    for key in keys:
+        if session.scalar(select(Image.id).where(Image.sha256 == key).limit(1)) is None:
+            storage.delete(key)
+            for kind in LONG_SIDE:
+                storage.delete(derivative_key(key, kind))  # type: ignore[arg-type]
+
+
+def delete_image(session: Session, storage: Storage, image: Image) -> None:
+    key = image.sha256
+    session.delete(image)
+    session.commit()
+    _delete_files(session, storage, {key})
+
+
+def project_image_keys(session: Session, project: Project) -> set[str]:
+    """Storage keys of the project's images (the rows go by ON DELETE CASCADE)."""
+    return set(session.scalars(select(Image.sha256).where(Image.project_id == project.id)))
+
+
+def delete_unreferenced_files(session: Session, storage: Storage, keys: set[str]) -> None:
+    _delete_files(session, storage, keys)

@@ -1,0 +1,467 @@
+"""Streaming multipart upload of many images in one request.
+
+The body is parsed chunk by chunk as it arrives (python-multipart's push parser), so a
+request never sits in memory or in a spool file: each file part goes straight into a
+storage writer, the per-file and per-request limits are enforced as bytes arrive, and a
+file is refused from its first bytes when its header says it is not an image or has
+too many pixels. Each file gets its own outcome.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import io
+import logging
+import math
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from PIL import Image as PILImage
+from PIL import UnidentifiedImageError
+from python_multipart.exceptions import MultipartParseError
+from python_multipart.multipart import MultipartParser, parse_options_header
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.auth.models import User
+from app.images.models import Image
+from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
+from app.projects.models import Project
+from app.storage import ObjectTooLarge, ObjectWriter, Storage, StoredObject
+from ml.errors import ImageError
+from ml.imageio import load_image
+
+log = logging.getLogger(__name__)
+
+# Enough for the header of any format we accept (JPEG SOF can sit behind big EXIF).
+SNIFF_BYTES = 256 * 1024
+MAX_METADATA_BYTES = 10 * 1024 * 1024
+METADATA_FIELD = "metadata"
+MAGIC: list[tuple[bytes, str]] = [
+    (b"\xff\xd8\xff", "JPEG"),
+    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+    (b"BM", "BMP"),
+]
+METADATA_COLUMNS = ("filename", "site", "latitude", "longitude", "depth", "taken_at")
+
+
+class UploadAborted(Exception):
+    """The request as a whole must be refused (status and one-line reason)."""
+
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+@dataclass
+class UploadLimits:
+    max_file_bytes: int
+    max_request_bytes: int
+    max_pixels: int
+
+
+def sanitise_filename(raw: str) -> str:
+    """The last path component, without control characters (NUL included) or leading dots."""
+    name = raw.replace("\\", "/").rsplit("/", 1)[-1]
+    name = "".join(ch for ch in name if ch.isprintable()).strip().lstrip(".").strip()
+    if not name:
+        return "unnamed"
+    if len(name) > 255:
+        stem, dot, suffix = name.rpartition(".")
+        name = (stem[: 250 - len(suffix)] + dot + suffix) if dot and len(suffix) < 10 else name
+        name = name[:255]
+    return name
+
+
+def _format_from_magic(head: bytes) -> str | None:
+    for magic, name in MAGIC:
+        if head.startswith(magic):
+            return name
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "WEBP"
+    return None
+
+
+def sniff(head: bytes, complete: bool, max_pixels: int) -> str | None:
+    """A rejection reason from a file's first bytes, or None when it may be an image."""
+    if not head:
+        return "empty file"
+    if _format_from_magic(head) is None:
+        return "not an image (unrecognised format)"
+    try:
+        with PILImage.open(io.BytesIO(head)) as image:
+            width, height = image.size
+    except PILImage.DecompressionBombError:
+        return f"too many pixels (limit {max_pixels:,})"
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
+        # A partial header may just need more bytes; the full decode decides then.
+        return f"corrupt image ({exc})" if complete else None
+    if width * height > max_pixels:
+        return f"too many pixels: {width}x{height} exceeds the limit of {max_pixels:,}"
+    return None
+
+
+@dataclass
+class _Part:
+    name: str = ""
+    filename: str | None = None
+    kind: str = "ignored"  # file | metadata | ignored
+    index: int = 0
+    head: bytearray = field(default_factory=bytearray)
+    size: int = 0
+    writer: ObjectWriter | None = None
+    rejected: str | None = None
+    sniffed: bool = False
+
+
+class UploadProcessor:
+    """Feeds request body chunks through the multipart parser and stores each file."""
+
+    def __init__(
+        self,
+        *,
+        session: Session,
+        storage: Storage,
+        project: Project,
+        user: User,
+        limits: UploadLimits,
+        boundary: bytes,
+    ) -> None:
+        self.session = session
+        self.storage = storage
+        self.project_id = project.id
+        self.user_id = user.id
+        self.limits = limits
+        self.outcomes: list[FileOutcome] = []
+        self.metadata = bytearray()
+        self.metadata_seen = False
+        self.received = 0
+        self.ended = False
+        self._part = _Part()
+        self._header_field = bytearray()
+        self._header_value = bytearray()
+        self._headers: dict[str, bytes] = {}
+        callbacks: dict[str, Callable[..., None]] = {
+            "on_part_begin": self._on_part_begin,
+            "on_header_field": self._on_header_field,
+            "on_header_value": self._on_header_value,
+            "on_header_end": self._on_header_end,
+            "on_headers_finished": self._on_headers_finished,
+            "on_part_data": self._on_part_data,
+            "on_part_end": self._on_part_end,
+            "on_end": self._on_end,
+        }
+        self.parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
+
+    # --- driving -------------------------------------------------------------
+
+    def run(self, chunks: Iterator[bytes]) -> UploadResult:
+        try:
+            for chunk in chunks:
+                self.received += len(chunk)
+                if self.received > self.limits.max_request_bytes:
+                    raise UploadAborted(
+                        413,
+                        f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
+                        "bytes; upload fewer files per request",
+                    )
+                try:
+                    self.parser.write(chunk)
+                except MultipartParseError as exc:
+                    raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
+            self.parser.finalize()
+            if not self.ended:
+                raise UploadAborted(400, "multipart body ended before its closing boundary")
+        finally:
+            if self._part.writer is not None:
+                self._part.writer.abort()
+        report = self._apply_metadata() if self.metadata_seen else None
+        return UploadResult(files=self.outcomes, metadata=report)
+
+    # --- parser callbacks ----------------------------------------------------
+
+    def _on_part_begin(self) -> None:
+        self._part = _Part()
+        self._headers = {}
+
+    def _on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self._header_field += data[start:end]
+
+    def _on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self._header_value += data[start:end]
+
+    def _on_header_end(self) -> None:
+        self._headers[self._header_field.decode("latin-1").lower()] = bytes(self._header_value)
+        self._header_field.clear()
+        self._header_value.clear()
+
+    def _on_headers_finished(self) -> None:
+        _, options = parse_options_header(self._headers.get("content-disposition", b""))
+        part = self._part
+        part.name = options.get(b"name", b"").decode("utf-8", "replace")
+        raw_filename = options.get(b"filename")
+        if part.name == METADATA_FIELD:
+            part.kind = "metadata"
+            self.metadata_seen = True
+        elif raw_filename is not None:
+            part.kind = "file"
+            part.filename = sanitise_filename(raw_filename.decode("utf-8", "replace"))
+            part.index = len(self.outcomes)
+
+    def _on_part_data(self, data: bytes, start: int, end: int) -> None:
+        part = self._part
+        chunk = data[start:end]
+        if part.kind == "metadata":
+            if len(self.metadata) + len(chunk) > MAX_METADATA_BYTES:
+                raise UploadAborted(413, f"metadata CSV exceeds {MAX_METADATA_BYTES:,} bytes")
+            self.metadata += chunk
+            return
+        if part.kind != "file":
+            return
+        part.size += len(chunk)
+        if part.rejected is not None:
+            return  # drained without storing
+        if part.size > self.limits.max_file_bytes:
+            self._reject(part, f"too large: over the limit of {self.limits.max_file_bytes:,} bytes")
+            return
+        if not part.sniffed:
+            part.head += chunk
+            if len(part.head) >= SNIFF_BYTES:
+                self._sniff(part, complete=False)
+            return
+        assert part.writer is not None
+        try:
+            part.writer.write(chunk)
+        except ObjectTooLarge:
+            self._reject(part, f"too large: over the limit of {self.limits.max_file_bytes:,} bytes")
+
+    def _on_part_end(self) -> None:
+        part = self._part
+        if part.kind != "file":
+            return
+        if part.rejected is None and not part.sniffed:
+            self._sniff(part, complete=True)
+        if part.rejected is not None:
+            self._outcome(part, "rejected", reason=part.rejected)
+            return
+        assert part.writer is not None
+        stored = part.writer.commit()
+        part.writer = None
+        self._record(part, stored)
+
+    def _on_end(self) -> None:
+        self.ended = True
+
+    # --- per-file work -------------------------------------------------------
+
+    def _reject(self, part: _Part, reason: str) -> None:
+        part.rejected = reason
+        part.head = bytearray()
+        if part.writer is not None:
+            part.writer.abort()
+            part.writer = None
+
+    def _sniff(self, part: _Part, *, complete: bool) -> None:
+        part.sniffed = True
+        reason = sniff(bytes(part.head), complete, self.limits.max_pixels)
+        if reason is not None:
+            self._reject(part, reason)
+            return
+        part.writer = self.storage.open_writer(max_bytes=self.limits.max_file_bytes)
+        part.writer.write(bytes(part.head))
+        part.head = bytearray()
+
+    def _outcome(self, part: _Part, status: str, **kwargs: Any) -> None:
+        self.outcomes.append(
+            FileOutcome(
+                index=part.index,
+                filename=part.filename or "unnamed",
+                status=status,  # type: ignore[arg-type]
+                size_bytes=part.size,
+                **kwargs,
+            )
+        )
+
+    def _existing(self, sha256: str) -> Image | None:
+        return self.session.scalar(
+            select(Image).where(Image.project_id == self.project_id, Image.sha256 == sha256)
+        )
+
+    def _record(self, part: _Part, stored: StoredObject) -> None:
+        existing = self._existing(stored.key)
+        if existing is not None:
+            self._outcome(
+                part,
+                "duplicate",
+                image_id=existing.id,
+                sha256=stored.key,
+                reason=f"same content as image {existing.id} ({existing.original_filename})",
+            )
+            return
+        try:
+            width, height, mime = self._decode(stored.key)
+        except ImageError as exc:
+            self._drop_unreferenced(stored.key)
+            reason = str(exc).removeprefix("uploaded image: ")
+            self._outcome(part, "rejected", reason=reason, sha256=stored.key)
+            return
+        image = Image(
+            project_id=self.project_id,
+            sha256=stored.key,
+            original_filename=part.filename or "unnamed",
+            width=width,
+            height=height,
+            size_bytes=stored.size,
+            mime=mime,
+            uploaded_by=self.user_id,
+        )
+        self.session.add(image)
+        try:
+            self.session.commit()
+        except IntegrityError:
+            # The same file arrived in a concurrent request a moment earlier.
+            self.session.rollback()
+            existing = self._existing(stored.key)
+            if existing is None:
+                raise
+            self._outcome(
+                part,
+                "duplicate",
+                image_id=existing.id,
+                sha256=stored.key,
+                reason=f"same content as image {existing.id}",
+            )
+            return
+        self._outcome(part, "stored", image_id=image.id, sha256=stored.key)
+
+    def _decode(self, key: str) -> tuple[int, int, str]:
+        """Full decode (JPEG at reduced scale: it still reads every byte), so truncated
+        and corrupt files are refused here rather than when first displayed."""
+        path = self.storage.local_path(key)
+        source: Any = path if path is not None else self.storage.open(key)
+        loaded = load_image(source, max_pixels=self.limits.max_pixels, reduce_to=(256, 256))
+        source = path if path is not None else self.storage.open(key)
+        with PILImage.open(source) as header:
+            mime = PILImage.MIME.get(header.format or "", "application/octet-stream")
+        return loaded.width, loaded.height, mime
+
+    def _drop_unreferenced(self, key: str) -> None:
+        in_use = self.session.scalar(select(Image.id).where(Image.sha256 == key).limit(1))
+        if in_use is None:
+            self.storage.delete(key)
+
+    # --- metadata CSV ----------------------------------------------------------
+
+    def _apply_metadata(self) -> MetadataReport:
+        problems: list[MetadataProblem] = []
+        try:
+            text = bytes(self.metadata).decode("utf-8-sig")
+        except UnicodeDecodeError:
+            return MetadataReport(
+                rows=0, matched=0, problems=[MetadataProblem(line=0, problem="not UTF-8 text")]
+            )
+        reader = csv.DictReader(io.StringIO(text))
+        if reader.fieldnames is None:
+            return MetadataReport(rows=0, matched=0, problems=[])
+        columns = {name: (name or "").strip().lower() for name in reader.fieldnames}
+        if "filename" not in columns.values():
+            return MetadataReport(
+                rows=0,
+                matched=0,
+                problems=[MetadataProblem(line=1, problem="no 'filename' column")],
+            )
+        unknown = sorted(set(columns.values()) - set(METADATA_COLUMNS) - {""})
+        if unknown:
+            problems.append(
+                MetadataProblem(line=1, problem=f"ignored unknown columns: {', '.join(unknown)}")
+            )
+        by_name = {
+            o.filename: o.image_id
+            for o in self.outcomes
+            if o.image_id is not None and o.status in ("stored", "duplicate")
+        }
+        rows = matched = 0
+        seen: set[str] = set()
+        for raw in reader:
+            rows += 1
+            line = reader.line_num
+            row = {columns[k]: (v or "").strip() for k, v in raw.items() if k in columns}
+            filename = sanitise_filename(row.get("filename", ""))
+            if filename in seen:
+                problems.append(
+                    MetadataProblem(
+                        line=line, filename=filename, problem="filename listed more than once"
+                    )
+                )
+                continue
+            seen.add(filename)
+            image = self._match(filename, by_name)
+            if image is None:
+                problems.append(
+                    MetadataProblem(
+                        line=line, filename=filename, problem="no image with this filename"
+                    )
+                )
+                continue
+            try:
+                values = parse_metadata_row(row)
+            except ValueError as exc:
+                problems.append(MetadataProblem(line=line, filename=filename, problem=str(exc)))
+                continue
+            for key, value in values.items():
+                setattr(image, key, value)
+            matched += 1
+        self.session.commit()
+        return MetadataReport(rows=rows, matched=matched, problems=problems)
+
+    def _match(self, filename: str, by_name: Mapping[str, int | None]) -> Image | None:
+        image_id = by_name.get(filename)
+        if image_id is not None:
+            return self.session.get(Image, image_id)
+        # Not in this request: an image uploaded earlier, if exactly one has that name.
+        found = self.session.scalars(
+            select(Image)
+            .where(Image.project_id == self.project_id, Image.original_filename == filename)
+            .limit(2)
+        ).all()
+        return found[0] if len(found) == 1 else None
+
+
+def _number(value: str, name: str, low: float, high: float) -> float:
+    try:
+        number = float(value)
+    except ValueError:
+        raise ValueError(f"{name} is not a number: {value[:40]!r}") from None
+    if not math.isfinite(number) or not low <= number <= high:
+        raise ValueError(f"{name} {number} is outside {low}..{high}")
+    return number
+
+
+def parse_metadata_row(row: dict[str, str]) -> dict[str, Any]:
+    """The metadata values present in one CSV row; raises ValueError with the reason."""
+    values: dict[str, Any] = {}
+    if row.get("site"):
+        if len(row["site"]) > 200:
+            raise ValueError("site is longer than 200 characters")
+        values["site"] = row["site"]
+    if row.get("latitude"):
+        values["latitude"] = _number(row["latitude"], "latitude", -90, 90)
+    if row.get("longitude"):
+        values["longitude"] = _number(row["longitude"], "longitude", -180, 180)
+    if row.get("depth"):
+        values["depth"] = _number(row["depth"], "depth", -12000, 12000)
+    if row.get("taken_at"):
+        try:
+            taken = dt.datetime.fromisoformat(row["taken_at"].replace("Z", "+00:00"))
+        except ValueError:
+            raise ValueError(
+                f"taken_at is not an ISO 8601 date/time: {row['taken_at'][:40]!r}"
+            ) from None
+        values["taken_at"] = taken if taken.tzinfo else taken.replace(tzinfo=dt.UTC)
+    return values

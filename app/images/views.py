@@ -1,0 +1,288 @@
+"""Image endpoints: streamed multipart upload, filtered keyset listing, detail,
+metadata edit, delete, and the file / thumbnail / display-size downloads."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator, Iterator
+from typing import Any, Literal
+from urllib.parse import quote
+
+import anyio
+import anyio.from_thread
+import anyio.to_thread
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
+from python_multipart.multipart import parse_options_header
+from sqlalchemy.orm import Session
+from starlette.requests import ClientDisconnect
+
+from app.auth.deps import ProjectAccess, annotator, current_user, viewer
+from app.auth.models import Role, User
+from app.config import Settings
+from app.db import get_session
+from app.deps import get_settings_dep, get_storage_dep
+from app.errors import ProblemError, problem_responses
+from app.images import service
+from app.images.schemas import (
+    ImageDetail,
+    ImagePage,
+    ImageRead,
+    ImageUpdate,
+    ReviewState,
+    UploadResult,
+)
+from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
+from app.labels.service import resolve_label
+from app.storage import ObjectNotFound, Storage
+from app.storage.derivatives import get_derivative
+from ml.errors import ImageError
+
+router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
+
+_UPLOAD_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "files": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "Image files; each is answered separately.",
+                        },
+                        "metadata": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "Optional CSV: filename, site, latitude, "
+                            "longitude, depth, taken_at (ISO 8601), matched by filename.",
+                        },
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+async def _next_chunk(stream: AsyncIterator[bytes]) -> bytes | None:
+    try:
+        return await stream.__anext__()
+    except StopAsyncIteration:
+        return None
+
+
+def _body_chunks(request: Request) -> Iterator[bytes]:
+    """The request body, pulled chunk by chunk from the event loop into a worker thread."""
+    stream = request.stream().__aiter__()
+    while True:
+        chunk = anyio.from_thread.run(_next_chunk, stream)
+        if chunk is None:
+            return
+        if chunk:
+            yield chunk
+
+
+@router.post(
+    "/projects/{project_id}/images",
+    response_model=UploadResult,
+    openapi_extra=_UPLOAD_BODY,
+    responses=problem_responses(400, 413, 415),
+    summary="Upload many images (and an optional metadata CSV) in one multipart request",
+)
+async def upload_images(
+    request: Request,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+    settings: Settings = Depends(get_settings_dep),
+) -> UploadResult:
+    media_type, options = parse_options_header(request.headers.get("content-type", ""))
+    if media_type != b"multipart/form-data":
+        raise HTTPException(415, "send the images as multipart/form-data (field 'files')")
+    boundary = options.get(b"boundary")
+    if not boundary or len(boundary) > 200:
+        raise HTTPException(400, "multipart/form-data without a valid boundary parameter")
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > settings.max_request_bytes:
+        raise HTTPException(
+            413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
+        )
+    processor = UploadProcessor(
+        session=session,
+        storage=storage,
+        project=access.project,
+        user=access.user,
+        limits=UploadLimits(
+            max_file_bytes=settings.max_upload_bytes,
+            max_request_bytes=settings.max_request_bytes,
+            max_pixels=settings.max_image_pixels,
+        ),
+        boundary=boundary,
+    )
+    try:
+        return await anyio.to_thread.run_sync(processor.run, _body_chunks(request))
+    except UploadAborted as exc:
+        # Files completed before the abort are kept; say which.
+        raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
+    except ClientDisconnect:
+        raise ProblemError(
+            400, "client disconnected during upload", files=processor.outcomes
+        ) from None
+
+
+def label_filter(access: ProjectAccess, label: str | None) -> int | None:
+    return resolve_label(access.project, label) if label is not None else None
+
+
+@router.get("/projects/{project_id}/images", response_model=ImagePage)
+def list_images(
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+    label: str | None = Query(None, max_length=100, description="class index or name"),
+    unlabelled: bool | None = Query(
+        None, description="only images without (true) / with (false) an image label"
+    ),
+    review: ReviewState | None = Query(None, description="patch review state"),
+    site: str | None = Query(None, max_length=200),
+    filename: str | None = Query(None, max_length=255, description="substring of the file name"),
+    has_prediction: bool | None = None,
+    uncertainty_min: float | None = Query(None, ge=0, le=1),
+    uncertainty_max: float | None = Query(None, ge=0, le=1),
+    cursor: str | None = Query(None, max_length=32, description="next_cursor of the previous page"),
+    limit: int = Query(100, ge=1, le=500),
+) -> ImagePage:
+    filters = service.ImageFilters(
+        label=label_filter(access, label),
+        unlabelled=unlabelled,
+        review=review,
+        site=site,
+        filename=filename,
+        has_prediction=has_prediction,
+        uncertainty_min=uncertainty_min,
+        uncertainty_max=uncertainty_max,
+    )
+    return service.list_images(session, access.project, filters, cursor=cursor, limit=limit)
+
+
+@router.get("/images/{image_id}", response_model=ImageDetail)
+def get_image(
+    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> ImageDetail:
+    image, access = service.image_access(session, user, image_id, Role.viewer)
+    return service.image_detail(session, access.project, image)
+
+
+@router.patch("/images/{image_id}", response_model=ImageDetail)
+def update_image(
+    image_id: int,
+    body: ImageUpdate,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> ImageDetail:
+    image, access = service.image_access(session, user, image_id, Role.annotator)
+    service.update_image(session, image, body)
+    session.commit()
+    return service.image_detail(session, access.project, image)
+
+
+@router.delete("/images/{image_id}", status_code=204, response_class=Response)
+def delete_image(
+    image_id: int,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    image, _ = service.image_access(session, user, image_id, Role.annotator)
+    service.delete_image(session, storage, image)
+    return Response(status_code=204)
+
+
+_CACHE = "private, max-age=31536000, immutable"
+
+
+def _serve(
+    request: Request, storage: Storage, key: str, media_type: str, filename: str
+) -> Response:
+    etag = f'"{key}"'
+    headers = {
+        "ETag": etag,
+        "Cache-Control": _CACHE,
+        "Content-Disposition": f"inline; filename*=UTF-8''{quote(filename)}",
+        "X-Content-Type-Options": "nosniff",
+    }
+    if etag in [t.strip() for t in request.headers.get("if-none-match", "").split(",")]:
+        return Response(status_code=304, headers=headers)
+    path = storage.local_path(key)
+    if path is not None:
+        return FileResponse(path, media_type=media_type, headers=headers)
+    try:
+        handle = storage.open(key)
+    except ObjectNotFound:
+        raise HTTPException(404, "the image's file is missing from storage") from None
+    return StreamingResponse(
+        iter(lambda: handle.read(1024 * 1024), b""), media_type=media_type, headers=headers
+    )
+
+
+_BINARY: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"image/*": {}}, "description": "The image bytes"},
+    304: {"description": "Not modified"},
+}
+
+
+@router.get("/images/{image_id}/file", response_class=Response, responses=_BINARY)
+def image_file(
+    image_id: int,
+    request: Request,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    image, _ = service.image_access(session, user, image_id, Role.viewer)
+    return _serve(request, storage, image.sha256, image.mime, image.original_filename)
+
+
+def _derivative(
+    image_id: int,
+    kind: Literal["thumb", "display"],
+    request: Request,
+    user: User,
+    session: Session,
+    storage: Storage,
+) -> Response:
+    image, _ = service.image_access(session, user, image_id, Role.viewer)
+    try:
+        key = get_derivative(storage, image.sha256, kind)
+    except ObjectNotFound:
+        raise HTTPException(404, "the image's file is missing from storage") from None
+    except ImageError as exc:
+        raise HTTPException(422, str(exc)) from None
+    stem = image.original_filename.rsplit(".", 1)[0]
+    return _serve(request, storage, key, "image/jpeg", f"{stem}-{kind}.jpg")
+
+
+@router.get("/images/{image_id}/thumbnail", response_class=Response, responses=_BINARY)
+def image_thumbnail(
+    image_id: int,
+    request: Request,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    return _derivative(image_id, "thumb", request, user, session, storage)
+
+
+@router.get("/images/{image_id}/display", response_class=Response, responses=_BINARY)
+def image_display(
+    image_id: int,
+    request: Request,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    return _derivative(image_id, "display", request, user, session, storage)
+
+
+__all__ = ["ImageRead", "router"]

@@ -1,0 +1,96 @@
+"""Request and response bodies of the label endpoints.
+
+Labels may be given as a class index (0 = background) or as a class name.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+LabelValue = int | str
+Source = Literal["human", "model"]
+
+
+class CellRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    row: int
+    col: int
+    label: int
+    source: Source
+    reviewed_by: int | None
+    reviewed_at: dt.datetime
+    model_version_id: int | None
+    from_prediction: bool
+
+
+class CellsState(BaseModel):
+    """An image's reviewed patch labels and the version to base the next write on."""
+
+    image_id: int
+    version: int
+    rows: int
+    cols: int
+    cells: list[CellRead]
+
+
+class CellWrite(BaseModel):
+    row: int = Field(ge=0)
+    col: int = Field(ge=0)
+    # null removes the cell's reviewed label.
+    label: LabelValue | None
+    source: Source = "human"
+    model_version_id: int | None = None
+    from_prediction: bool = False
+
+
+class CellsWrite(BaseModel):
+    base_version: int = Field(ge=0, description="The `version` the client last read.")
+    cells: list[CellWrite] = Field(min_length=1, max_length=4096)
+
+
+class ImageLabelWrite(BaseModel):
+    label: LabelValue
+
+
+class ImageLabelRead(BaseModel):
+    image_id: int
+    label: int | None
+    label_name: str | None
+    set_by: int | None
+    set_at: dt.datetime | None
+
+
+class BulkImageLabelItem(BaseModel):
+    image_id: int
+    # null clears the image's label.
+    label: LabelValue | None
+
+
+class BulkImageLabels(BaseModel):
+    items: list[BulkImageLabelItem] = Field(min_length=1, max_length=10000)
+
+
+class BulkImageLabelsResult(BaseModel):
+    updated: int
+    unchanged: int
+    labels: list[ImageLabelRead]
+
+
+class LabelEventRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    image_id: int
+    row: int | None
+    col: int | None
+    old_label: int | None
+    new_label: int | None
+    source: Source
+    model_version_id: int | None
+    user_id: int | None
+    created_at: dt.datetime
+    labels_version: int | None

@@ -1,0 +1,236 @@
+"""Image labels, patch labels with optimistic concurrency, and the audit trail.
+
+Every change writes a LabelEvent in the same transaction as the change itself.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from fastapi import HTTPException
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from app.auth.models import User
+from app.db import utcnow
+from app.errors import ProblemError
+from app.images.models import Image
+from app.labels.models import ImageLabel, LabelEvent, LabelSource, PatchLabel
+from app.labels.schemas import (
+    BulkImageLabelItem,
+    BulkImageLabelsResult,
+    CellRead,
+    CellsState,
+    CellsWrite,
+    ImageLabelRead,
+    LabelValue,
+)
+from app.projects.models import Project
+
+
+def resolve_label(project: Project, value: LabelValue) -> int:
+    """A class index from an index or a (case-insensitive) class name; 422 otherwise."""
+    names = project.class_names
+    if isinstance(value, int) or (isinstance(value, str) and value.strip().isdigit()):
+        index = int(value)
+        if 0 <= index < len(names):
+            return index
+        raise HTTPException(422, f"label {index} is not a class index (0..{len(names) - 1})")
+    folded = {name.casefold(): i for i, name in enumerate(names)}
+    index_or_none = folded.get(str(value).strip().casefold())
+    if index_or_none is None:
+        shown = str(value)[:60]
+        raise HTTPException(422, f"unknown class {shown!r}; classes are {', '.join(names)}")
+    return index_or_none
+
+
+def _label_read(project: Project, image_id: int, row: ImageLabel | None) -> ImageLabelRead:
+    label = row.label if row is not None else None
+    return ImageLabelRead(
+        image_id=image_id,
+        label=label,
+        label_name=project.class_names[label] if label is not None else None,
+        set_by=row.set_by if row is not None else None,
+        set_at=row.set_at if row is not None else None,
+    )
+
+
+def get_image_label(session: Session, project: Project, image: Image) -> ImageLabelRead:
+    row = session.scalar(select(ImageLabel).where(ImageLabel.image_id == image.id))
+    return _label_read(project, image.id, row)
+
+
+def _set_image_label(
+    session: Session, project: Project, image_id: int, label: int | None, user: User
+) -> tuple[bool, ImageLabel | None]:
+    row = session.scalar(select(ImageLabel).where(ImageLabel.image_id == image_id))
+    old = row.label if row is not None else None
+    if old == label:
+        return False, row
+    if label is None:
+        assert row is not None
+        session.delete(row)
+        row = None
+    elif row is None:
+        row = ImageLabel(image_id=image_id, label=label, set_by=user.id, set_at=utcnow())
+        session.add(row)
+    else:
+        row.label, row.set_by, row.set_at = label, user.id, utcnow()
+    session.add(
+        LabelEvent(
+            project_id=project.id,
+            image_id=image_id,
+            old_label=old,
+            new_label=label,
+            source=LabelSource.human.value,
+            user_id=user.id,
+        )
+    )
+    session.flush()
+    return True, row
+
+
+def set_image_label(
+    session: Session, project: Project, image: Image, value: LabelValue | None, user: User
+) -> ImageLabelRead:
+    label = resolve_label(project, value) if value is not None else None
+    _, row = _set_image_label(session, project, image.id, label, user)
+    return _label_read(project, image.id, row)
+
+
+def bulk_image_labels(
+    session: Session, project: Project, items: Sequence[BulkImageLabelItem], user: User
+) -> BulkImageLabelsResult:
+    ids = [item.image_id for item in items]
+    if len(set(ids)) != len(ids):
+        raise HTTPException(422, "an image_id appears more than once")
+    found = set(
+        session.scalars(select(Image.id).where(Image.project_id == project.id, Image.id.in_(ids)))
+    )
+    missing = [i for i in ids if i not in found]
+    if missing:
+        shown = ", ".join(str(i) for i in missing[:20])
+        raise HTTPException(404, f"images not found in this project: {shown}")
+    labels = [resolve_label(project, i.label) if i.label is not None else None for i in items]
+    updated = 0
+    out = []
+    for item, label in zip(items, labels, strict=True):
+        changed, row = _set_image_label(session, project, item.image_id, label, user)
+        updated += int(changed)
+        out.append(_label_read(project, item.image_id, row))
+    return BulkImageLabelsResult(updated=updated, unchanged=len(items) - updated, labels=out)
+
+
+def cells_state(session: Session, project: Project, image_id: int) -> CellsState:
+    version = session.scalar(select(Image.labels_version).where(Image.id == image_id))
+    cells = session.scalars(
+        select(PatchLabel)
+        .where(PatchLabel.image_id == image_id)
+        .order_by(PatchLabel.row, PatchLabel.col)
+    ).all()
+    return CellsState(
+        image_id=image_id,
+        version=version or 0,
+        rows=project.grid_rows,
+        cols=project.grid_cols,
+        cells=[CellRead.model_validate(c) for c in cells],
+    )
+
+
+def write_cells(
+    session: Session, project: Project, image: Image, body: CellsWrite, user: User
+) -> CellsState:
+    """Apply cell labels if ``base_version`` is current; else 409 with the current state.
+
+    The version check and bump is one conditional UPDATE, so of two concurrent writers
+    based on the same version exactly one wins, on SQLite and PostgreSQL alike.
+    """
+    seen: set[tuple[int, int]] = set()
+    resolved: list[tuple[int, int, int | None]] = []
+    for cell in body.cells:
+        if cell.row >= project.grid_rows or cell.col >= project.grid_cols:
+            raise HTTPException(
+                422,
+                f"cell ({cell.row}, {cell.col}) is outside the "
+                f"{project.grid_rows}x{project.grid_cols} grid",
+            )
+        if (cell.row, cell.col) in seen:
+            raise HTTPException(422, f"cell ({cell.row}, {cell.col}) appears more than once")
+        seen.add((cell.row, cell.col))
+        label = resolve_label(project, cell.label) if cell.label is not None else None
+        resolved.append((cell.row, cell.col, label))
+    image_id = image.id
+    result = session.execute(
+        update(Image)
+        .where(Image.id == image_id, Image.labels_version == body.base_version)
+        .values(labels_version=Image.labels_version + 1)
+        .execution_options(synchronize_session=False)
+    )
+    if result.rowcount != 1:  # type: ignore[attr-defined]
+        session.rollback()
+        current = cells_state(session, project, image_id)
+        raise ProblemError(
+            409,
+            f"the cells changed since version {body.base_version} (now version "
+            f"{current.version}); reload, reapply your edits and send the new version",
+            current=current.model_dump(mode="json"),
+        )
+    version = body.base_version + 1
+    existing = {
+        (c.row, c.col): c
+        for c in session.scalars(select(PatchLabel).where(PatchLabel.image_id == image_id))
+    }
+    now = utcnow()
+    for (row, col, label), cell in zip(resolved, body.cells, strict=True):
+        current_row = existing.get((row, col))
+        old = current_row.label if current_row is not None else None
+        if label is None:
+            if current_row is None:
+                continue
+            session.delete(current_row)
+        elif current_row is None:
+            session.add(
+                PatchLabel(
+                    image_id=image_id,
+                    row=row,
+                    col=col,
+                    label=label,
+                    reviewed_by=user.id,
+                    reviewed_at=now,
+                    source=cell.source,
+                    model_version_id=cell.model_version_id,
+                    from_prediction=cell.from_prediction,
+                )
+            )
+        else:
+            if old == label and current_row.source == cell.source:
+                continue
+            current_row.label = label
+            current_row.reviewed_by, current_row.reviewed_at = user.id, now
+            current_row.source = cell.source
+            current_row.model_version_id = cell.model_version_id
+            current_row.from_prediction = cell.from_prediction
+        session.add(
+            LabelEvent(
+                project_id=project.id,
+                image_id=image_id,
+                row=row,
+                col=col,
+                old_label=old,
+                new_label=label,
+                source=cell.source,
+                model_version_id=cell.model_version_id,
+                user_id=user.id,
+                created_at=now,
+                labels_version=version,
+            )
+        )
+    session.commit()
+    return cells_state(session, project, image_id)
+
+
+def history(session: Session, image_id: int, *, limit: int, before: int | None) -> list[LabelEvent]:
+    query = select(LabelEvent).where(LabelEvent.image_id == image_id)
+    if before is not None:
+        query = query.where(LabelEvent.id < before)
+    return list(session.scalars(query.order_by(LabelEvent.id.desc()).limit(limit)))

@@ -1,0 +1,103 @@
+"""Label endpoints: an image's label (single and bulk), its cells, and its history."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Query, Response
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, annotator, current_user
+from app.auth.models import Role, User
+from app.db import get_session
+from app.errors import problem_responses
+from app.images.service import image_access
+from app.labels import service
+from app.labels.schemas import (
+    BulkImageLabels,
+    BulkImageLabelsResult,
+    CellsState,
+    CellsWrite,
+    ImageLabelRead,
+    ImageLabelWrite,
+    LabelEventRead,
+)
+
+router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 422))
+
+
+@router.get("/images/{image_id}/label", response_model=ImageLabelRead)
+def get_label(
+    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> ImageLabelRead:
+    image, access = image_access(session, user, image_id, Role.viewer)
+    return service.get_image_label(session, access.project, image)
+
+
+@router.put("/images/{image_id}/label", response_model=ImageLabelRead)
+def set_label(
+    image_id: int,
+    body: ImageLabelWrite,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> ImageLabelRead:
+    image, access = image_access(session, user, image_id, Role.annotator)
+    out = service.set_image_label(session, access.project, image, body.label, user)
+    session.commit()
+    return out
+
+
+@router.delete("/images/{image_id}/label", status_code=204, response_class=Response)
+def clear_label(
+    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> Response:
+    image, access = image_access(session, user, image_id, Role.annotator)
+    service.set_image_label(session, access.project, image, None, user)
+    session.commit()
+    return Response(status_code=204)
+
+
+@router.post("/projects/{project_id}/image-labels", response_model=BulkImageLabelsResult)
+def bulk_labels(
+    body: BulkImageLabels,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+) -> BulkImageLabelsResult:
+    out = service.bulk_image_labels(session, access.project, body.items, access.user)
+    session.commit()
+    return out
+
+
+@router.get("/images/{image_id}/cells", response_model=CellsState)
+def get_cells(
+    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> CellsState:
+    image, access = image_access(session, user, image_id, Role.viewer)
+    return service.cells_state(session, access.project, image.id)
+
+
+@router.put(
+    "/images/{image_id}/cells",
+    response_model=CellsState,
+    responses=problem_responses(409),
+    summary="Set cells; refused with 409 and the current state when base_version is stale",
+)
+def put_cells(
+    image_id: int,
+    body: CellsWrite,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> CellsState:
+    image, access = image_access(session, user, image_id, Role.annotator)
+    return service.write_cells(session, access.project, image, body, user)
+
+
+@router.get("/images/{image_id}/history", response_model=list[LabelEventRead])
+def get_history(
+    image_id: int,
+    limit: int = Query(200, ge=1, le=1000),
+    before: int | None = Query(None, ge=1, description="only events with a smaller id"),
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> list[LabelEventRead]:
+    image, _ = image_access(session, user, image_id, Role.viewer)
+    events = service.history(session, image.id, limit=limit, before=before)
+    return [LabelEventRead.model_validate(e) for e in events]

@@ -1,0 +1,111 @@
+"""Request and response bodies of the project endpoints."""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from app.auth.models import Role
+from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
+
+_COLOUR = re.compile(r"#[0-9A-Fa-f]{6}")
+MAX_GRID = 64
+
+
+class ClassDef(BaseModel):
+    name: str = Field(min_length=1, max_length=100)
+    colour: str = Field(pattern=_COLOUR.pattern, examples=["#E69F00"])
+
+    @field_validator("name")
+    @classmethod
+    def _strip(cls, value: str) -> str:
+        value = value.strip()
+        if not value or "\x00" in value:
+            raise ValueError("class name must be non-empty text")
+        return value
+
+
+def _check_classes(classes: list[ClassDef]) -> list[ClassDef]:
+    names = [c.name.casefold() for c in classes]
+    if len(set(names)) != len(names):
+        raise ValueError("class names must be unique")
+    return classes
+
+
+Prompts = dict[str, list[str]]
+
+
+class ProjectCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    description: str = Field(default="", max_length=2000)
+    classes: list[ClassDef] = Field(
+        default_factory=lambda: [ClassDef(**c) for c in DEFAULT_CLASSES],
+        min_length=2,
+        max_length=64,
+        description="Class 0 is the background class.",
+    )
+    grid_rows: int = Field(default=DEFAULT_ROWS, ge=1, le=MAX_GRID)
+    grid_cols: int = Field(default=DEFAULT_COLS, ge=1, le=MAX_GRID)
+    prompts: Prompts = Field(
+        default_factory=lambda: {k: list(v) for k, v in DEFAULT_PROMPTS.items()}
+    )
+
+    _classes = field_validator("classes")(_check_classes)
+
+
+class ProjectUpdate(BaseModel):
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    description: str | None = Field(default=None, max_length=2000)
+    classes: list[ClassDef] | None = Field(default=None, min_length=2, max_length=64)
+    grid_rows: int | None = Field(default=None, ge=1, le=MAX_GRID)
+    grid_cols: int | None = Field(default=None, ge=1, le=MAX_GRID)
+    prompts: Prompts | None = None
+
+    @field_validator("classes")
+    @classmethod
+    def _classes(cls, value: list[ClassDef] | None) -> list[ClassDef] | None:
+        return _check_classes(value) if value is not None else None
+
+
+class ProjectRead(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    description: str
+    classes: list[ClassDef]
+    grid_rows: int
+    grid_cols: int
+    prompts: Prompts
+    created_by: int | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    # The caller's role in this project.
+    role: Role | None = None
+
+
+class MemberAdd(BaseModel):
+    email: str | None = Field(default=None, max_length=320)
+    user_id: int | None = None
+    role: Role = Role.viewer
+
+
+class MemberUpdate(BaseModel):
+    role: Role
+
+
+class MemberRead(BaseModel):
+    user_id: int
+    email: str
+    display_name: str
+    role: Role
+    created_at: dt.datetime
+
+
+def project_read(project: Any, role: Role | None) -> ProjectRead:
+    out = ProjectRead.model_validate(project)
+    out.role = role
+    return out

@@ -1,0 +1,166 @@
+"""Project and membership services."""
+
+from __future__ import annotations
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.auth.models import Membership, Role, User
+from app.db import utcnow
+from app.errors import ProblemError
+from app.images.models import Image
+from app.labels.models import ImageLabel, PatchLabel
+from app.projects.models import Project
+from app.projects.schemas import MemberRead, ProjectCreate, ProjectUpdate
+
+
+def create_project(session: Session, body: ProjectCreate, user: User) -> Project:
+    project = Project(
+        name=body.name.strip(),
+        description=body.description,
+        classes=[c.model_dump() for c in body.classes],
+        grid_rows=body.grid_rows,
+        grid_cols=body.grid_cols,
+        prompts=body.prompts,
+        created_by=user.id,
+    )
+    session.add(project)
+    session.flush()
+    session.add(Membership(project_id=project.id, user_id=user.id, role=Role.admin.value))
+    session.flush()
+    return project
+
+
+def list_projects(session: Session, user: User) -> list[tuple[Project, Role]]:
+    if user.is_admin:
+        return [(p, Role.admin) for p in session.scalars(select(Project).order_by(Project.id))]
+    rows = session.execute(
+        select(Project, Membership.role)
+        .join(Membership, Membership.project_id == Project.id)
+        .where(Membership.user_id == user.id)
+        .order_by(Project.id)
+    )
+    return [(p, Role(role)) for p, role in rows]
+
+
+def _max_label_in_use(session: Session, project_id: int) -> int | None:
+    image_max = session.scalar(
+        select(func.max(ImageLabel.label))
+        .join(Image, Image.id == ImageLabel.image_id)
+        .where(Image.project_id == project_id)
+    )
+    patch_max = session.scalar(
+        select(func.max(PatchLabel.label))
+        .join(Image, Image.id == PatchLabel.image_id)
+        .where(Image.project_id == project_id)
+    )
+    values = [v for v in (image_max, patch_max) if v is not None]
+    return max(values) if values else None
+
+
+def update_project(session: Session, project: Project, body: ProjectUpdate) -> Project:
+    if body.classes is not None:
+        in_use = _max_label_in_use(session, project.id)
+        if in_use is not None and in_use >= len(body.classes):
+            raise ProblemError(
+                409,
+                f"class {in_use} ({project.class_names[in_use]!r}) is still used by labels; "
+                f"a list of {len(body.classes)} classes would orphan them. Relabel or delete "
+                "those labels first, or rename classes instead of removing them",
+            )
+        project.classes = [c.model_dump() for c in body.classes]
+    rows = body.grid_rows if body.grid_rows is not None else project.grid_rows
+    cols = body.grid_cols if body.grid_cols is not None else project.grid_cols
+    if (rows, cols) != (project.grid_rows, project.grid_cols):
+        has_cells = session.scalar(
+            select(PatchLabel.id)
+            .join(Image, Image.id == PatchLabel.image_id)
+            .where(Image.project_id == project.id)
+            .limit(1)
+        )
+        if has_cells is not None:
+            raise ProblemError(
+                409,
+                f"the project has patch labels on its {project.grid_rows}x{project.grid_cols} "
+                "grid; changing the grid would orphan them",
+            )
+        project.grid_rows, project.grid_cols = rows, cols
+    if body.name is not None:
+        project.name = body.name.strip()
+    if body.description is not None:
+        project.description = body.description
+    if body.prompts is not None:
+        project.prompts = body.prompts
+    project.updated_at = utcnow()
+    session.flush()
+    return project
+
+
+def list_members(session: Session, project_id: int) -> list[MemberRead]:
+    rows = session.execute(
+        select(Membership, User)
+        .join(User, User.id == Membership.user_id)
+        .where(Membership.project_id == project_id)
+        .order_by(Membership.id)
+    )
+    return [
+        MemberRead(
+            user_id=u.id,
+            email=u.email,
+            display_name=u.display_name,
+            role=Role(m.role),
+            created_at=m.created_at,
+        )
+        for m, u in rows
+    ]
+
+
+def _admins(session: Session, project_id: int) -> int:
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(Membership)
+            .where(Membership.project_id == project_id, Membership.role == Role.admin.value)
+        )
+        or 0
+    )
+
+
+def add_member(session: Session, project: Project, user: User, role: Role) -> Membership:
+    existing = session.scalar(
+        select(Membership).where(Membership.project_id == project.id, Membership.user_id == user.id)
+    )
+    if existing is not None:
+        raise ProblemError(409, f"{user.email} is already a member ({existing.role})")
+    member = Membership(project_id=project.id, user_id=user.id, role=role.value)
+    session.add(member)
+    session.flush()
+    return member
+
+
+def get_member(session: Session, project_id: int, user_id: int) -> Membership:
+    member = session.scalar(
+        select(Membership).where(Membership.project_id == project_id, Membership.user_id == user_id)
+    )
+    if member is None:
+        raise ProblemError(404, f"user {user_id} is not a member of this project")
+    return member
+
+
+def change_role(session: Session, member: Membership, role: Role) -> Membership:
+    if (
+        member.role == Role.admin.value
+        and role != Role.admin
+        and _admins(session, member.project_id) <= 1
+    ):
+        raise ProblemError(409, "a project needs at least one admin; promote someone else first")
+    member.role = role.value
+    session.flush()
+    return member
+
+
+def remove_member(session: Session, member: Membership) -> None:
+    if member.role == Role.admin.value and _admins(session, member.project_id) <= 1:
+        raise ProblemError(409, "cannot remove the project's last admin")
+    session.delete(member)
+    session.flush()

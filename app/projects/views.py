@@ -1,0 +1,138 @@
+"""Project endpoints: create, list mine, get, edit, delete, members."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, HTTPException, Response
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, current_user, project_admin, viewer
+from app.auth.models import Role, User
+from app.auth.service import get_user_by_email
+from app.db import get_session
+from app.deps import get_storage_dep
+from app.errors import problem_responses
+from app.images.service import delete_unreferenced_files, project_image_keys
+from app.projects import service
+from app.projects.schemas import (
+    MemberAdd,
+    MemberRead,
+    MemberUpdate,
+    ProjectCreate,
+    ProjectRead,
+    ProjectUpdate,
+    project_read,
+)
+from app.storage import Storage
+
+router = APIRouter(tags=["projects"], responses=problem_responses(401, 403, 404, 422))
+
+
+@router.post("/projects", response_model=ProjectRead, status_code=201)
+def create_project(
+    body: ProjectCreate, user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> ProjectRead:
+    project = service.create_project(session, body, user)
+    session.commit()
+    return project_read(project, Role.admin)
+
+
+@router.get("/projects", response_model=list[ProjectRead])
+def list_projects(
+    user: User = Depends(current_user), session: Session = Depends(get_session)
+) -> list[ProjectRead]:
+    return [project_read(p, role) for p, role in service.list_projects(session, user)]
+
+
+@router.get("/projects/{project_id}", response_model=ProjectRead)
+def get_project(access: ProjectAccess = Depends(viewer)) -> ProjectRead:
+    return project_read(access.project, access.role)
+
+
+@router.patch(
+    "/projects/{project_id}", response_model=ProjectRead, responses=problem_responses(409)
+)
+def update_project(
+    body: ProjectUpdate,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> ProjectRead:
+    project = service.update_project(session, access.project, body)
+    session.commit()
+    return project_read(project, access.role)
+
+
+@router.delete("/projects/{project_id}", status_code=204, response_class=Response)
+def delete_project(
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    keys = project_image_keys(session, access.project)
+    session.delete(access.project)
+    session.commit()
+    delete_unreferenced_files(session, storage, keys)
+    return Response(status_code=204)
+
+
+@router.get("/projects/{project_id}/members", response_model=list[MemberRead])
+def list_members(
+    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
+) -> list[MemberRead]:
+    return service.list_members(session, access.project.id)
+
+
+@router.post(
+    "/projects/{project_id}/members",
+    response_model=list[MemberRead],
+    status_code=201,
+    responses=problem_responses(409),
+)
+def add_member(
+    body: MemberAdd,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> list[MemberRead]:
+    user: User | None = None
+    if body.user_id is not None:
+        user = session.get(User, body.user_id)
+    elif body.email:
+        user = get_user_by_email(session, body.email)
+    else:
+        raise HTTPException(422, "give the new member's email or user_id")
+    if user is None:
+        raise HTTPException(404, "no such user; a site admin can create it (POST /api/v1/users)")
+    service.add_member(session, access.project, user, body.role)
+    session.commit()
+    return service.list_members(session, access.project.id)
+
+
+@router.patch(
+    "/projects/{project_id}/members/{user_id}",
+    response_model=list[MemberRead],
+    responses=problem_responses(409),
+)
+def change_member_role(
+    user_id: int,
+    body: MemberUpdate,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> list[MemberRead]:
+    service.change_role(session, service.get_member(session, access.project.id, user_id), body.role)
+    session.commit()
+    return service.list_members(session, access.project.id)
+
+
+@router.delete(
+    "/projects/{project_id}/members/{user_id}",
+    status_code=204,
+    response_class=Response,
+    responses=problem_responses(409),
+)
+def remove_member(
+    user_id: int,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> Response:
+    service.remove_member(session, service.get_member(session, access.project.id, user_id))
+    session.commit()
+    return Response(status_code=204)

@@ -1,0 +1,147 @@
+"""Fixtures for the service tests: the app on SQLite and on PostgreSQL, users, tokens.
+
+Every API test runs twice, once per database. PostgreSQL gets one random-named database
+per test session (created on the `test` server, dropped afterwards), emptied between
+tests; SQLite gets a fresh file per test copied from one migrated template.
+"""
+
+from __future__ import annotations
+
+import secrets
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import psycopg
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from sqlalchemy import MetaData, text
+from sqlalchemy.engine import make_url
+
+from app import migrate
+from app.auth import service as auth_service
+from app.config import Settings
+from app.db import create_db_engine
+from app.main import create_app
+
+PASSWORD = "correct horse battery"
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("sqlite-template") / "template.db"
+    migrate.upgrade(f"sqlite:///{path}")
+    engine = create_db_engine(f"sqlite:///{path}")
+    with engine.connect() as connection:
+        # Fold the WAL into the main file so a plain copy carries everything.
+        connection.execute(text("PRAGMA wal_checkpoint(TRUNCATE)"))
+    engine.dispose()
+    return path
+
+
+@pytest.fixture(scope="session")
+def postgres_database(postgres_url: str) -> Iterator[str]:
+    name = f"seagrass_test_{secrets.token_hex(4)}"
+    admin_url = make_url(postgres_url).set(drivername="postgresql")
+    dsn = admin_url.render_as_string(hide_password=False)
+    with psycopg.connect(dsn, autocommit=True) as connection:
+        connection.execute(f'CREATE DATABASE "{name}"')
+    url = make_url(postgres_url).set(database=name).render_as_string(hide_password=False)
+    try:
+        migrate.upgrade(url)
+        yield url
+    finally:
+        with psycopg.connect(dsn, autocommit=True) as connection:
+            connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _empty_postgres(url: str) -> None:
+    engine = create_db_engine(url)
+    try:
+        metadata = MetaData()
+        metadata.reflect(engine)
+        tables = [t for t in metadata.tables if t != "alembic_version"]
+        if tables:
+            with engine.begin() as connection:
+                names = ", ".join(f'"{t}"' for t in tables)
+                connection.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+    finally:
+        engine.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
+    if request.param == "sqlite":
+        path = tmp_path / "seagrass.db"
+        shutil.copyfile(request.getfixturevalue("sqlite_template"), path)
+        return f"sqlite:///{path}"
+    url: str = request.getfixturevalue("postgres_database")
+    _empty_postgres(url)
+    return url
+
+
+@pytest.fixture
+def settings(database_url: str, tmp_path: Path) -> Settings:
+    return Settings(
+        database_url=database_url,
+        storage_dir=tmp_path / "files",
+        secret_key="test-secret",
+        max_upload_bytes=2 * 1024 * 1024,
+        max_request_bytes=16 * 1024 * 1024,
+        max_image_pixels=20_000_000,
+        frontend_dir=tmp_path / "no-frontend",
+    )
+
+
+@dataclass
+class Api:
+    """The app, a TestClient, and helpers that make users and tokens directly."""
+
+    app: FastAPI
+    client: TestClient
+    users: dict[str, int] = field(default_factory=dict)
+
+    def user(self, email: str, *, admin: bool = False) -> dict[str, str]:
+        """Create a user; return Bearer headers for a fresh API token of theirs."""
+        with self.app.state.sessionmaker() as session:
+            user = auth_service.create_user(session, email, PASSWORD, is_admin=admin)
+            _, token = auth_service.create_api_token(session, user, "tests")
+            session.commit()
+            self.users[email] = user.id
+        return {"Authorization": f"Bearer {token}"}
+
+    def project(self, headers: dict[str, str], **body: Any) -> dict[str, Any]:
+        response = self.client.post("/api/v1/projects", json={"name": "Survey", **body},
+                                    headers=headers)
+        assert response.status_code == 201, response.text
+        return response.json()
+
+    def add_member(self, owner: dict[str, str], project_id: int, email: str, role: str) -> None:
+        response = self.client.post(
+            f"/api/v1/projects/{project_id}/members",
+            json={"email": email, "role": role},
+            headers=owner,
+        )
+        assert response.status_code == 201, response.text
+
+
+@pytest.fixture
+def api(settings: Settings) -> Iterator[Api]:
+    app = create_app(settings)
+    with TestClient(app) as client:
+        yield Api(app=app, client=client)
+    app.state.engine.dispose()
+
+
+def assert_problem(response: Any, status: int) -> dict[str, Any]:
+    """The response is an RFC 9457 problem with a request id, and the status given."""
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body: dict[str, Any] = response.json()
+    assert body["status"] == status
+    assert body["title"] and isinstance(body["detail"], str) and body["detail"]
+    assert body["request_id"] == response.headers["x-request-id"]
+    return body
