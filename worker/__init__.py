@@ -1,4 +1,5 @@
-"""Celery application and tasks (pseudo-label, pretrain, train, predict, evaluate).
+"""The Celery worker: ``worker.celery_app`` and thin tasks over the app's job functions.
 
-Placeholder: the workers arrive with their own issue. Nothing here runs jobs yet.
+Start one with ``seagrass worker --queues cpu,train,inference`` (or
+``celery -A worker.celery_app worker``).
 """

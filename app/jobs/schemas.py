@@ -1,0 +1,126 @@
+"""Job request and response bodies; per-kind parameters are validated strictly."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from app.jobs.models import JobKind
+
+MAX_IMAGE_IDS = 100_000
+ImageIds = list[int] | None
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PseudoLabelParams(_Params):
+    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
+    patch_size: int = Field(default=224, ge=16, le=1024)
+    batch_size: int = Field(default=64, ge=1, le=1024)
+
+
+class TrainParams(_Params):
+    epochs: int = Field(default=10, ge=1, le=1000)
+    batch_size: int | None = Field(default=None, ge=1, le=1024)
+    lr: float | None = Field(default=None, gt=0, le=1.0)
+    patch_size: int = Field(default=64, ge=16, le=1024)
+    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
+
+
+class PretrainParams(TrainParams):
+    crop_size: int | None = Field(default=None, ge=8, le=1024)
+
+
+class SeaFeatsParams(TrainParams):
+    # "random", "simclr" (the project's latest pretrained encoder) or "model:<id>"
+    # (fine-tune a registered SeaFeats version).
+    init: str = Field(default="simclr", pattern=r"^(random|simclr|model:[0-9]{1,12})$")
+    threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
+
+
+class SeaClipParams(TrainParams):
+    init: str = Field(default="random", pattern=r"^(random|model:[0-9]{1,12})$")
+    # The pseudo-label job whose labels to train on; the latest succeeded one by default.
+    pseudo_label_job_id: int | None = Field(default=None, ge=1)
+
+
+class PredictParams(_Params):
+    # Either a list of image ids, or all images of the project (image_ids left out).
+    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
+    # The version to predict with; the project's active model by default.
+    model_version_id: int | None = Field(default=None, ge=1)
+    # Skip images that already have a prediction from this version.
+    skip_existing: bool = True
+
+
+class EvaluateParams(_Params):
+    model_version_id: int = Field(ge=1)
+
+
+class ExportParams(_Params):
+    format: str = Field(min_length=1, max_length=40, pattern=r"^[a-z0-9_-]+$")
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+PARAMS: dict[str, type[_Params]] = {
+    JobKind.pseudo_label.value: PseudoLabelParams,
+    JobKind.pretrain_simclr.value: PretrainParams,
+    JobKind.train_seafeats.value: SeaFeatsParams,
+    JobKind.train_seaclip.value: SeaClipParams,
+    JobKind.predict.value: PredictParams,
+    JobKind.evaluate.value: EvaluateParams,
+    JobKind.export.value: ExportParams,
+}
+
+KindName = Literal[
+    "pseudo_label",
+    "pretrain_simclr",
+    "train_seafeats",
+    "train_seaclip",
+    "predict",
+    "evaluate",
+    "export",
+]
+
+
+class JobSubmit(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: KindName
+    params: dict[str, Any] = Field(default_factory=dict)
+
+
+class JobOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    project_id: int
+    kind: str
+    state: str
+    progress: float
+    stage: str
+    message: str
+    eta_at: dt.datetime | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    heartbeat_at: dt.datetime | None
+    error: str | None
+    inputs: dict[str, Any]
+    result: dict[str, Any] | None
+    created_by: int | None
+    cancel_requested: bool
+    attempts: int
+    retry_of: int | None
+    worker: str | None
+
+
+class JobList(BaseModel):
+    items: list[JobOut]
+    next_before: int | None = None

@@ -1,0 +1,237 @@
+"""Jobs API: submit, list (with ETag), get, cancel, retry, and server-sent events."""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import hashlib
+import json
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import ValidationError
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
+
+from app.auth.deps import ProjectAccess, annotator, viewer
+from app.db import get_session
+from app.errors import ProblemError, problem_responses
+from app.jobs import service
+from app.jobs.models import JobState
+from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
+from app.queue import QueueClient, QueueUnavailable, get_queue_client
+
+router = APIRouter(tags=["jobs"])
+
+SSE_POLL_S = 1.0
+SSE_KEEPALIVE_S = 15.0
+
+
+def queue_client(request: Request) -> QueueClient:
+    """The app's queue client (tests and ``create_app`` may set ``app.state.queue``)."""
+    client = getattr(request.app.state, "queue", None)
+    return client if client is not None else get_queue_client()
+
+
+def _problem(exc: service.JobError) -> ProblemError:
+    extra: dict[str, Any] = {}
+    if isinstance(exc, service.JobConflict):
+        extra["existing_job"] = JobOut.model_validate(exc.existing).model_dump(mode="json")
+    return ProblemError(exc.status, exc.detail, **extra)
+
+
+def validate_params(kind: str, params: dict[str, Any]) -> dict[str, Any]:
+    try:
+        parsed = PARAMS[kind].model_validate(params)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ()))
+        raise ProblemError(
+            422,
+            f"params.{where}: {first.get('msg')}" if where else str(first.get("msg")),
+        ) from None
+    return parsed.model_dump(mode="json", exclude_none=True)
+
+
+@router.post(
+    "/projects/{project_id}/jobs",
+    status_code=202,
+    response_model=JobOut,
+    responses=problem_responses(404, 409, 422, 503),
+)
+def submit_job(
+    body: JobSubmit,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+    queue: QueueClient = Depends(queue_client),
+) -> JobOut:
+    """Start a job. ``params`` depend on ``kind`` (see the job schemas); training kinds
+    run one at a time per project (409 names the job already running)."""
+    params = validate_params(body.kind, body.params)
+    try:
+        from app.jobs import inputs
+
+        params = inputs.check_inputs(session, access.project, body.kind, params)
+        job = service.submit_job(
+            session,
+            queue,
+            project_id=access.project.id,
+            kind=body.kind,
+            inputs=params,
+            user_id=access.user.id,
+        )
+    except service.JobError as exc:
+        raise _problem(exc) from None
+    except QueueUnavailable as exc:
+        raise ProblemError(503, exc.detail) from None
+    return JobOut.model_validate(job)
+
+
+@router.get(
+    "/projects/{project_id}/jobs",
+    response_model=JobList,
+    responses={304: {"description": "Not modified (ETag matched)"}},
+)
+def list_jobs(
+    request: Request,
+    state: list[JobState] = Query(default=[]),
+    kind: list[str] = Query(default=[], max_length=20),
+    limit: int = Query(default=50, ge=1, le=500),
+    before: int | None = Query(default=None, ge=1, le=2**62),
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+) -> Response:
+    """Jobs of a project, newest first. Send ``If-None-Match`` to poll cheaply."""
+    jobs = service.list_jobs(
+        session, access.project.id, [s.value for s in state], kind, limit + 1, before
+    )
+    more = len(jobs) > limit
+    jobs = jobs[:limit]
+    body = JobList(
+        items=[JobOut.model_validate(j) for j in jobs],
+        next_before=jobs[-1].id if more and jobs else None,
+    ).model_dump(mode="json")
+    payload = json.dumps(body, sort_keys=True, separators=(",", ":")).encode()
+    etag = '"' + hashlib.sha256(payload).hexdigest()[:32] + '"'
+    headers = {"ETag": etag, "Cache-Control": "no-cache"}
+    match = request.headers.get("if-none-match", "")
+    if etag in [m.strip() for m in match.split(",")] or match.strip() == "*":
+        return Response(status_code=304, headers=headers)
+    return Response(payload, media_type="application/json", headers=headers)
+
+
+@router.get(
+    "/projects/{project_id}/jobs/events", responses={200: {"content": {"text/event-stream": {}}}}
+)
+async def job_events(
+    request: Request,
+    timeout: float = Query(
+        default=300.0, gt=0, le=3600, description="close after this many seconds"
+    ),
+    access: ProjectAccess = Depends(viewer),
+) -> StreamingResponse:
+    """Server-sent events: one ``job`` event (a JobOut) per change of a project's jobs.
+
+    The stream starts with the current state of recent jobs, then sends changes; it
+    closes after ``timeout`` seconds and EventSource reconnects on its own."""
+    factory: sessionmaker[Session] = request.app.state.sessionmaker
+    project_id = access.project.id
+    loop = asyncio.get_running_loop()
+
+    def poll(since: dt.datetime | None) -> list[dict[str, Any]]:
+        with factory() as session:
+            jobs = service.jobs_changed_since(session, project_id, since)
+            return [JobOut.model_validate(j).model_dump(mode="json") for j in jobs]
+
+    async def stream() -> AsyncIterator[bytes]:
+        deadline = loop.time() + timeout
+        since: dt.datetime | None = None
+        seen: dict[int, str] = {}
+        last_sent = loop.time()
+        yield b"retry: 2000\n\n"
+        while loop.time() < deadline:
+            if await request.is_disconnected():
+                return
+            for job in await run_in_threadpool(poll, since):
+                updated = dt.datetime.fromisoformat(job["updated_at"])
+                # Timestamps can tie; compare the whole body to avoid repeats.
+                text = json.dumps(job, sort_keys=True)
+                since = updated if since is None or updated > since else since
+                if seen.get(job["id"]) == text:
+                    continue
+                seen[job["id"]] = text
+                yield f"id: {job['id']}-{job['updated_at']}\nevent: job\ndata: {text}\n\n".encode()
+                last_sent = loop.time()
+            if since is not None:
+                # Re-read the last instant next time: rows committed in the same
+                # timestamp tick as the newest one would otherwise be missed.
+                since = since - dt.timedelta(milliseconds=1)
+            if loop.time() - last_sent > SSE_KEEPALIVE_S:
+                yield b": keep-alive\n\n"
+                last_sent = loop.time()
+            await asyncio.sleep(min(SSE_POLL_S, max(0.0, deadline - loop.time())))
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@router.get(
+    "/projects/{project_id}/jobs/{job_id}", response_model=JobOut, responses=problem_responses(404)
+)
+def get_job(
+    job_id: int,
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+) -> JobOut:
+    try:
+        return JobOut.model_validate(service.get_job(session, job_id, access.project.id))
+    except service.JobError as exc:
+        raise _problem(exc) from None
+
+
+@router.post(
+    "/projects/{project_id}/jobs/{job_id}/cancel",
+    response_model=JobOut,
+    responses=problem_responses(404, 409),
+)
+def cancel_job(
+    job_id: int,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+) -> JobOut:
+    """Cancel a job: queued jobs at once, running ones within one training batch."""
+    try:
+        job = service.get_job(session, job_id, access.project.id)
+        return JobOut.model_validate(service.cancel_job(session, job))
+    except service.JobError as exc:
+        raise _problem(exc) from None
+
+
+@router.post(
+    "/projects/{project_id}/jobs/{job_id}/retry",
+    status_code=202,
+    response_model=JobOut,
+    responses=problem_responses(404, 409, 503),
+)
+def retry_job(
+    job_id: int,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+    queue: QueueClient = Depends(queue_client),
+) -> JobOut:
+    """Submit a failed or cancelled job again with the same inputs (a new job)."""
+    try:
+        job = service.get_job(session, job_id, access.project.id)
+        return JobOut.model_validate(service.retry_job(session, queue, job, access.user.id))
+    except service.JobError as exc:
+        raise _problem(exc) from None
+    except QueueUnavailable as exc:
+        raise ProblemError(503, exc.detail) from None
+
+
+__all__ = ["JSONResponse", "router"]

@@ -1,0 +1,124 @@
+"""Model registry API: list, get, promote, roll back, build an ensemble, delete."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Query, Response
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, project_admin, viewer
+from app.db import get_session
+from app.deps import get_storage_dep
+from app.errors import ProblemError, problem_responses
+from app.modelversions import service
+from app.modelversions.models import ModelKind, ModelStatus
+from app.modelversions.schemas import (
+    EnsembleRequest,
+    ModelVersionDetail,
+    ModelVersionOut,
+    RollbackRequest,
+)
+from app.storage import Storage
+
+router = APIRouter(prefix="/projects/{project_id}/models", tags=["models"])
+
+
+def _problem(exc: service.RegistryError) -> ProblemError:
+    return ProblemError(exc.status, exc.detail)
+
+
+@router.get("", response_model=list[ModelVersionOut])
+def list_versions(
+    kind: ModelKind | None = Query(default=None),
+    status: ModelStatus | None = Query(default=None),
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+) -> list[ModelVersionOut]:
+    versions = service.list_versions(
+        session,
+        access.project.id,
+        kind.value if kind else None,
+        status.value if status else None,
+    )
+    return [ModelVersionOut.model_validate(v) for v in versions]
+
+
+@router.get("/{version_id}", response_model=ModelVersionDetail, responses=problem_responses(404))
+def get_version(
+    version_id: int,
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+) -> ModelVersionDetail:
+    try:
+        return ModelVersionDetail.model_validate(
+            service.get_version(session, access.project.id, version_id)
+        )
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+
+
+@router.post(
+    "/{version_id}/promote", response_model=ModelVersionOut, responses=problem_responses(404)
+)
+def promote(
+    version_id: int,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> ModelVersionOut:
+    """Make this version the project's active model of its kind (the previous is retired)."""
+    try:
+        version = service.get_version(session, access.project.id, version_id)
+        return ModelVersionOut.model_validate(service.promote(session, version, access.user.id))
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+
+
+@router.post("/rollback", response_model=ModelVersionOut, responses=problem_responses(409))
+def rollback(
+    body: RollbackRequest,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> ModelVersionOut:
+    """Retire the active version of ``kind`` and reactivate the one promoted before it."""
+    try:
+        version = service.rollback(session, access.project.id, body.kind.value, access.user.id)
+        return ModelVersionOut.model_validate(version)
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+
+
+@router.post(
+    "/ensemble",
+    response_model=ModelVersionOut,
+    status_code=201,
+    responses=problem_responses(404, 422),
+)
+def create_ensemble(
+    body: EnsembleRequest,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> ModelVersionOut:
+    """A candidate ensemble of existing versions (standardised logits averaged)."""
+    try:
+        version = service.create_ensemble(
+            session, access.project.id, body.component_ids, access.user.id
+        )
+        return ModelVersionOut.model_validate(version)
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+
+
+@router.delete("/{version_id}", status_code=204, responses=problem_responses(404, 409))
+def delete_version(
+    version_id: int,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+    store: Storage = Depends(get_storage_dep),
+) -> Response:
+    """Delete a non-active version and its predictions; its file stays while another
+    version still uses it."""
+    try:
+        version = service.get_version(session, access.project.id, version_id)
+        service.delete_version(session, store, version)
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+    return Response(status_code=204)

@@ -1,0 +1,246 @@
+"""The queue client the API uses to enqueue worker tasks by name.
+
+The app never imports ``worker/``: it knows task names and queues, and sends messages
+through a bare Celery client. The same ``celery_config`` is what the worker process
+loads, so both sides agree on broker, serializer and routing.
+
+Brokers:
+- ``SEAGRASS_BROKER_URL=redis://...``: production; Redis is also the result backend.
+- unset: the embedded broker, kombu's filesystem transport in a folder under the data
+  directory. It needs no server, so ``seagrass serve`` works alone; a worker started
+  by the same command (or ``seagrass worker`` on the same machine) consumes it.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Literal
+
+from celery import Celery
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+log = logging.getLogger(__name__)
+
+QUEUES = ("cpu", "train", "inference")
+
+# Task name -> queue. Pseudo-labelling runs CLIP, which wants the GPU workers.
+TASK_QUEUES: dict[str, str] = {
+    "seagrass.pseudo_label": "train",
+    "seagrass.pretrain_simclr": "train",
+    "seagrass.train_seafeats": "train",
+    "seagrass.train_seaclip": "train",
+    "seagrass.predict": "inference",
+    "seagrass.evaluate": "inference",
+    "seagrass.export": "cpu",
+}
+
+
+class QueueSettings(BaseSettings):
+    """Broker, worker and job-supervision settings (``SEAGRASS_*``)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="SEAGRASS_", env_file=".env", extra="ignore", frozen=True
+    )
+
+    broker_url: str = ""
+    # Where the embedded broker keeps its message files when no broker URL is set.
+    broker_dir: Path = Path("./data/broker")
+    # Seconds to wait for the broker before answering 503.
+    broker_connect_timeout_s: float = 2.0
+    # How often the embedded (polling) broker looks for new messages.
+    broker_poll_interval_s: float = 0.05
+    # Time limits of the longest task; the visibility timeout is set above the hard one.
+    task_soft_time_limit_s: int = 6 * 3600
+    task_time_limit_s: int = 6 * 3600 + 300
+    # Heartbeats from running jobs, and when the reaper calls a job dead.
+    job_heartbeat_s: float = 5.0
+    job_stale_after_s: float = 90.0
+    reaper_interval_s: float = 30.0
+    # A job re-delivered after its worker died is retried at most this many times.
+    job_max_attempts: int = 2
+    # Torch threads per worker process and for the API process (0: leave torch's default).
+    worker_torch_threads: int = 0
+    api_torch_threads: int = 0
+    # `seagrass serve` starts a worker subprocess beside the API: "auto" does so only
+    # with the embedded broker (with Redis, workers are usually run on their own).
+    embedded_worker: Literal["auto", "always", "never"] = "auto"
+    embedded_worker_concurrency: int = 1
+    # CLIP for pseudo-labelling: an open_clip model name (or config JSON) and weights
+    # (an open_clip tag such as "openai", or a local checkpoint file for offline use).
+    clip_model: str = "ViT-B-32"
+    clip_pretrained: str = "openai"
+
+
+@lru_cache(maxsize=1)
+def get_queue_settings() -> QueueSettings:
+    return QueueSettings()
+
+
+class QueueUnavailable(Exception):
+    """The broker did not answer; the API maps this to 503."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+def is_embedded(settings: QueueSettings) -> bool:
+    return not settings.broker_url.strip()
+
+
+def embedded_folders(settings: QueueSettings) -> dict[str, Path]:
+    root = settings.broker_dir.resolve()
+    return {
+        "messages": root / "messages",
+        "processed": root / "processed",
+        "control": root / "control",
+    }
+
+
+def celery_config(settings: QueueSettings) -> dict[str, Any]:
+    """Celery settings shared by the API's client and the worker processes."""
+    conf: dict[str, Any] = {
+        "task_serializer": "json",
+        "result_serializer": "json",
+        "accept_content": ["json"],
+        "task_default_queue": "cpu",
+        "task_routes": {name: {"queue": q} for name, q in TASK_QUEUES.items()},
+        # Survive worker loss: ack after the task ran, give the message back when the
+        # worker process dies, take one message at a time.
+        "task_acks_late": True,
+        "task_reject_on_worker_lost": True,
+        "worker_prefetch_multiplier": 1,
+        "task_soft_time_limit": settings.task_soft_time_limit_s,
+        "task_time_limit": settings.task_time_limit_s,
+        # Job state lives in the database; Celery results are only a convenience.
+        "task_ignore_result": True,
+        "result_expires": 24 * 3600,
+        "broker_connection_timeout": settings.broker_connect_timeout_s,
+        "broker_connection_retry_on_startup": True,
+        "worker_hijack_root_logger": False,
+        "worker_send_task_events": False,
+        "task_send_sent_event": False,
+    }
+    if is_embedded(settings):
+        folders = embedded_folders(settings)
+        conf["broker_url"] = "filesystem://"
+        conf["broker_transport_options"] = {
+            "data_folder_in": str(folders["messages"]),
+            "data_folder_out": str(folders["messages"]),
+            # Processed files are moved (renamed) here, on the same file system, so two
+            # consumers can never take the same message.
+            "store_processed": True,
+            "processed_folder": str(folders["processed"]),
+            "control_folder": str(folders["control"]),
+            "polling_interval": settings.broker_poll_interval_s,
+        }
+        conf["result_backend"] = None
+    else:
+        url = settings.broker_url.strip()
+        conf["broker_url"] = url
+        conf["result_backend"] = url
+        timeout = settings.broker_connect_timeout_s
+        conf["broker_transport_options"] = {
+            # Longer than the longest task, or Redis would hand a running task's
+            # message to a second worker.
+            "visibility_timeout": settings.task_time_limit_s + 600,
+            "socket_connect_timeout": timeout,
+            "socket_timeout": max(timeout, 5.0),
+            "max_retries": 0,
+        }
+        conf["redis_socket_connect_timeout"] = timeout
+        conf["redis_socket_timeout"] = max(timeout, 5.0)
+        conf["result_backend_transport_options"] = {"retry_policy": {"max_retries": 0}}
+        conf["broker_pool_limit"] = 10
+    return conf
+
+
+def ensure_embedded_folders(settings: QueueSettings) -> None:
+    if is_embedded(settings):
+        for folder in embedded_folders(settings).values():
+            folder.mkdir(parents=True, exist_ok=True)
+
+
+@dataclass
+class QueueClient:
+    """Sends tasks by name; never imports the task code."""
+
+    settings: QueueSettings
+    celery: Celery
+
+    def send(self, task_name: str, kwargs: dict[str, Any], task_id: str) -> str:
+        """Enqueue ``task_name``; raise ``QueueUnavailable`` quickly when the broker is down."""
+        if task_name not in TASK_QUEUES:
+            raise ValueError(f"unknown task {task_name!r}")
+        queue = TASK_QUEUES[task_name]
+        ensure_embedded_folders(self.settings)
+        started = time.monotonic()
+        try:
+            result = self.celery.send_task(
+                task_name, kwargs=kwargs, queue=queue, task_id=task_id, retry=False
+            )
+        except Exception as exc:  # kombu/redis raise many types for a dead broker
+            if not _is_connection_error(exc):
+                raise
+            waited = time.monotonic() - started
+            log.warning("broker unavailable after %.2fs: %s", waited, exc)
+            raise QueueUnavailable(
+                "the job queue (broker) is not reachable, so the job was not started; "
+                "check that Redis at SEAGRASS_BROKER_URL is running, then retry"
+            ) from exc
+        return str(result.id)
+
+    def ping(self) -> bool:
+        """True when the broker accepts a connection within the timeout."""
+        try:
+            with self.celery.connection_for_write() as conn:
+                conn.ensure_connection(
+                    max_retries=0, timeout=self.settings.broker_connect_timeout_s
+                )
+            return True
+        except Exception:
+            return False
+
+
+def _is_connection_error(exc: BaseException) -> bool:
+    from kombu.exceptions import OperationalError
+
+    names = {type(e).__name__ for e in _chain(exc)}
+    if names & {"ConnectionError", "TimeoutError", "ConnectionRefusedError"}:
+        return True
+    return any(isinstance(e, (OperationalError, OSError, socket.timeout)) for e in _chain(exc))
+
+
+def _chain(exc: BaseException) -> list[BaseException]:
+    seen: list[BaseException] = []
+    current: BaseException | None = exc
+    while current is not None and current not in seen:
+        seen.append(current)
+        current = current.__cause__ or current.__context__
+    return seen
+
+
+def make_celery(settings: QueueSettings, main: str = "seagrass", results: bool = True) -> Celery:
+    app = Celery(main, set_as_current=False)
+    app.conf.update(celery_config(settings))
+    if not results:
+        # The API's client never reads Celery results (job state is in the database), and
+        # a result backend that once failed to connect stays broken for the process.
+        app.conf.result_backend = None
+    return app
+
+
+@lru_cache(maxsize=4)
+def _client_for(settings: QueueSettings) -> QueueClient:
+    return QueueClient(
+        settings=settings, celery=make_celery(settings, "seagrass-client", results=False)
+    )
+
+
+def get_queue_client(settings: QueueSettings | None = None) -> QueueClient:
+    return _client_for(settings or get_queue_settings())

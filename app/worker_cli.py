@@ -1,0 +1,160 @@
+"""``seagrass worker``: start a Celery worker process; and the embedded worker that
+``seagrass serve`` runs beside the API.
+
+The app never imports ``worker/``: both start ``celery -A worker.celery_app worker`` as
+a process (exec or subprocess), so the worker code runs only in worker processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+
+from app.queue import (
+    QUEUES,
+    QueueSettings,
+    ensure_embedded_folders,
+    get_queue_settings,
+    is_embedded,
+)
+from ml.errors import SeagrassError
+
+log = logging.getLogger(__name__)
+
+POOLS = ("prefork", "solo", "threads")
+
+
+def parse_queues(text: str) -> list[str]:
+    queues = [q.strip() for q in text.split(",") if q.strip()]
+    unknown = sorted(set(queues) - set(QUEUES))
+    if not queues or unknown:
+        raise SeagrassError(
+            f"unknown queue(s) {', '.join(unknown) or '(none given)'}; "
+            f"choose from {', '.join(QUEUES)}"
+        )
+    return list(dict.fromkeys(queues))
+
+
+def worker_command(
+    queues: Sequence[str],
+    concurrency: int = 1,
+    pool: str = "prefork",
+    loglevel: str = "INFO",
+    hostname: str | None = None,
+) -> list[str]:
+    """The argv of a worker process."""
+    if concurrency < 1:
+        raise SeagrassError(f"--concurrency must be at least 1, got {concurrency}")
+    if pool not in POOLS:
+        raise SeagrassError(f"--pool must be one of {', '.join(POOLS)}, got {pool!r}")
+    argv = [
+        sys.executable,
+        "-m",
+        "celery",
+        "-A",
+        "worker.celery_app",
+        "worker",
+        "--queues",
+        ",".join(queues),
+        "--concurrency",
+        str(concurrency),
+        "--pool",
+        pool,
+        "--loglevel",
+        loglevel,
+        # Job state lives in the database; worker-to-worker chatter only costs start-up time.
+        "--without-gossip",
+        "--without-mingle",
+    ]
+    if hostname:
+        argv += ["--hostname", hostname]
+    return argv
+
+
+def thread_budget(settings: QueueSettings, cores: int | None = None) -> tuple[int, int]:
+    """(API threads, worker threads) when the API and one worker share this machine:
+    two torch processes each using every core slow each other several-fold."""
+    cores = cores or os.cpu_count() or 1
+    worker = settings.worker_torch_threads or max(1, cores // 2)
+    api = settings.api_torch_threads or max(1, cores - worker)
+    return api, worker
+
+
+def start_embedded_worker(settings: QueueSettings | None = None) -> subprocess.Popen[bytes] | None:
+    """Start the worker beside ``seagrass serve`` (see ``SEAGRASS_EMBEDDED_WORKER``)."""
+    settings = settings or get_queue_settings()
+    mode = settings.embedded_worker
+    if mode == "never" or (mode == "auto" and not is_embedded(settings)):
+        return None
+    ensure_embedded_folders(settings)
+    api_threads, worker_threads = thread_budget(settings)
+    env = dict(os.environ)
+    env["SEAGRASS_WORKER_TORCH_THREADS"] = str(worker_threads)
+    try:
+        import torch
+
+        torch.set_num_threads(api_threads)
+    except Exception:  # torch is optional for the API process itself
+        pass
+    argv = worker_command(
+        QUEUES, concurrency=settings.embedded_worker_concurrency, pool="prefork", loglevel="WARNING"
+    )
+    process = subprocess.Popen(argv, env=env)
+    broker = (
+        "embedded (files under " + str(settings.broker_dir) + ")"
+        if is_embedded(settings)
+        else "Redis"
+    )
+    print(
+        f"Started a worker (pid {process.pid}, queues {','.join(QUEUES)}, broker {broker}, "
+        f"{worker_threads} torch thread(s); API {api_threads})",
+        flush=True,
+    )
+    return process
+
+
+def stop_embedded_worker(process: subprocess.Popen[bytes] | None, timeout_s: float = 20.0) -> None:
+    """Warm shutdown (SIGTERM lets the running task finish), then kill after a timeout."""
+    if process is None or process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def _worker(args: argparse.Namespace) -> int:
+    queues = parse_queues(args.queues)
+    argv = worker_command(queues, args.concurrency, args.pool, args.loglevel, args.hostname)
+    settings = get_queue_settings()
+    ensure_embedded_folders(settings)
+    where = "the embedded broker" if is_embedded(settings) else "Redis at SEAGRASS_BROKER_URL"
+    print(f"Starting a worker on {where} for queues {','.join(queues)}", flush=True)
+    sys.stdout.flush()
+    os.execvp(argv[0], argv)
+    return 0  # pragma: no cover - exec does not return
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "worker",
+        help="run a job worker (Celery) for the given queues",
+        description=(
+            "Start a Celery worker process. Any number of workers may run on any number "
+            "of machines against one broker (SEAGRASS_BROKER_URL) and one database."
+        ),
+    )
+    parser.add_argument(
+        "--queues", default=",".join(QUEUES), help=f"comma-separated, from {','.join(QUEUES)}"
+    )
+    parser.add_argument("--concurrency", type=int, default=1, help="worker processes (default 1)")
+    parser.add_argument("--pool", default="prefork", choices=POOLS)
+    parser.add_argument("--loglevel", default="INFO")
+    parser.add_argument("--hostname", default=None, help="worker name (default celery@host)")
+    parser.set_defaults(func=_worker)

@@ -1,0 +1,94 @@
+"""The worker's Celery application, configured exactly like the API's queue client.
+
+Each worker process gets its own database engine (created after the fork), its own
+torch thread budget (``SEAGRASS_WORKER_TORCH_THREADS``), and on start-up runs the
+reaper once, so jobs left ``running`` by a killed worker are failed with a reason.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from functools import lru_cache
+from typing import Any
+
+from celery import signals
+from kombu import Queue
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.queue import QUEUES, ensure_embedded_folders, get_queue_settings, make_celery
+
+log = logging.getLogger("worker")
+
+settings = get_queue_settings()
+ensure_embedded_folders(settings)
+app = make_celery(settings, "seagrass")
+app.conf.task_queues = [Queue(name, routing_key=name) for name in QUEUES]
+app.conf.include = ["worker.tasks.jobs"]
+# Processed message files of the embedded broker older than this are removed at start.
+PROCESSED_KEEP_S = 3600.0
+
+
+@lru_cache(maxsize=1)
+def _factory_for_pid(pid: int) -> sessionmaker[Session]:
+    from app.config import get_settings
+    from app.db import engine_from_settings, make_sessionmaker
+
+    del pid  # the cache key: a forked child must not reuse its parent's engine
+    return make_sessionmaker(engine_from_settings(get_settings()))
+
+
+def session_factory() -> sessionmaker[Session]:
+    return _factory_for_pid(os.getpid())
+
+
+def set_torch_threads() -> None:
+    threads = settings.worker_torch_threads
+    if threads > 0:
+        import torch
+
+        torch.set_num_threads(threads)
+        with contextlib.suppress(RuntimeError):  # already set in this process
+            torch.set_num_interop_threads(max(1, threads))
+
+
+@signals.worker_process_init.connect
+def _on_process_init(**_: Any) -> None:
+    set_torch_threads()
+
+
+@signals.worker_init.connect
+def _on_worker_init(**_: Any) -> None:
+    # The solo pool runs tasks in this process; prefork children get the signal above.
+    set_torch_threads()
+
+
+@signals.worker_ready.connect
+def _on_worker_ready(**_: Any) -> None:
+    from app.jobs.service import reap_stale_jobs
+
+    try:
+        with session_factory()() as session:
+            reaped = reap_stale_jobs(session, settings.job_stale_after_s)
+        if reaped:
+            log.warning("reaped stale jobs at start-up: %s", reaped)
+    except Exception:
+        log.exception("start-up reaper failed")
+    _prune_processed()
+
+
+def _prune_processed() -> None:
+    from app.queue import embedded_folders, is_embedded
+
+    if not is_embedded(settings):
+        return
+    folder = embedded_folders(settings)["processed"]
+    cutoff = time.time() - PROCESSED_KEEP_S
+    for entry in folder.glob("*.msg"):
+        try:
+            if entry.stat().st_mtime < cutoff:
+                entry.unlink()
+        except OSError:
+            pass

@@ -1,0 +1,1 @@
+"""Celery tasks: one per job kind, each a thin call into the app's job functions."""
