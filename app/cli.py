@@ -67,7 +67,13 @@ def _serve(args: argparse.Namespace) -> int:
         print("Created the first user, admin@localhost (site admin).", flush=True)
         print(f"Log in once with this link (it works one time): {link}", flush=True)
     print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
-    uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port)
+    from app.worker_cli import start_embedded_worker, stop_embedded_worker  # H5
+
+    worker = start_embedded_worker()
+    try:
+        uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port)
+    finally:
+        stop_embedded_worker(worker)
     return 0
 
 

@@ -13,6 +13,7 @@ from app.api import api_router
 from app.config import Settings, get_settings
 from app.db import engine_from_settings, make_sessionmaker
 from app.errors import RequestIdMiddleware, configure_logging, install_error_handlers
+from app.jobs.service import install_reaper
 from app.storage import get_storage
 
 log = logging.getLogger(__name__)
@@ -47,6 +48,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {"status": "ok"}
 
     app.include_router(api_router())
+    install_reaper(app)  # H5: fails jobs whose worker stopped sending heartbeats
 
     frontend = settings.frontend_dir or DEFAULT_FRONTEND_DIR
     if (frontend / "index.html").is_file():

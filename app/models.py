@@ -14,7 +14,9 @@ MODEL_MODULES: list[str] = [
     "app.projects.models",
     "app.images.models",
     "app.labels.models",
-    # H5: "app.modelversions.models", "app.predictions.models", "app.jobs.models",
+    "app.jobs.models",
+    "app.modelversions.models",
+    "app.predictions.models",
 ]
 
 
