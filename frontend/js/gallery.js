@@ -1,0 +1,419 @@
+// Gallery: virtualised thumbnail grid (only visible rows exist in the DOM, so 10 000
+// images scroll smoothly), filters and sort, multi-select, bulk and keyboard tagging.
+
+import { api } from "./api.js";
+import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
+import { imageUrl, loadImages, saveImageOrder, imageConfidence } from "./data.js";
+import { navigate } from "./state.js";
+
+const GAP = 14;
+const MIN_TILE = 190;
+const INFO_H = 52;
+const REVIEW_LABEL = { none: "Unreviewed", partly: "Partly reviewed", reviewed: "Reviewed" };
+
+const SORTS = {
+  upload: ["Upload order", (a, b) => a.id - b.id],
+  newest: ["Newest first", (a, b) => b.id - a.id],
+  filename: ["File name", (a, b) => a.original_filename.localeCompare(b.original_filename, undefined, { numeric: true })],
+  site: ["Site", (a, b) => (a.site || "\uffff").localeCompare(b.site || "\uffff") || a.id - b.id],
+  uncertain: ["Least confident first", (a, b, conf) => (conf.get(a.id) ?? 2) - (conf.get(b.id) ?? 2) || a.id - b.id],
+  unreviewed: ["Least reviewed first", (a, b) => a.cells_reviewed - b.cells_reviewed || a.id - b.id],
+  label: ["Image tag", (a, b) => (a.label ?? 99) - (b.label ?? 99) || a.id - b.id],
+};
+
+export async function render(root, ctx) {
+  const project = ctx.project;
+  const classes = project.classList;
+  const saved = JSON.parse(sessionStorage.getItem(`seagrass.gallery.${project.id}`) || "{}");
+  const filters = { tag: saved.tag ?? "", review: saved.review ?? "", site: saved.site ?? "", filename: saved.filename ?? "", confMax: saved.confMax ?? "" };
+  let sortKey = saved.sort ?? "upload";
+  let all = [];
+  let view = [];
+  let conf = new Map();
+  let confModel = null;
+  let focus = 0;
+  let anchor = 0;
+  const selected = new Set();
+  let loadToken = 0;
+  let doneLoading = false;
+
+  // ---------- filters panel
+  const tagSel = h("select", { id: "f-tag" },
+    h("option", { value: "" }, "Any"),
+    h("option", { value: "unlabelled" }, "Not tagged"),
+    classes.map((c) => h("option", { value: String(c.index) }, c.name)));
+  const reviewSel = h("select", { id: "f-review" },
+    h("option", { value: "" }, "Any"),
+    Object.entries(REVIEW_LABEL).map(([k, v]) => h("option", { value: k }, v)));
+  const siteInput = h("input", { type: "text", id: "f-site", list: "site-list", placeholder: "All sites" });
+  const siteList = h("datalist", { id: "site-list" });
+  const nameInput = h("input", { type: "search", id: "f-name", placeholder: "Part of a file name" });
+  const confSel = h("select", { id: "f-conf" },
+    h("option", { value: "" }, "Any"),
+    h("option", { value: "0.5" }, "Below 50 %"),
+    h("option", { value: "0.7" }, "Below 70 %"),
+    h("option", { value: "0.9" }, "Below 90 %"));
+  const sortSel = h("select", { id: "f-sort" }, Object.entries(SORTS).map(([k, [label]]) => h("option", { value: k }, label)));
+  tagSel.value = filters.tag;
+  reviewSel.value = filters.review;
+  siteInput.value = filters.site;
+  nameInput.value = filters.filename;
+  confSel.value = filters.confMax;
+  sortSel.value = sortKey;
+  const countEl = h("p", { class: "small muted", id: "gallery-count", "aria-live": "polite" }, "Loading…");
+
+  const panel = h("aside", { class: "card filters", "aria-label": "Filters" },
+    h("h3", {}, "Filter"),
+    h("div", { class: "field" }, h("label", { for: "f-tag" }, "Image tag"), tagSel),
+    h("div", { class: "field" }, h("label", { for: "f-review" }, "Patch review"), reviewSel),
+    h("div", { class: "field" }, h("label", { for: "f-site" }, "Site"), siteInput, siteList),
+    h("div", { class: "field" }, h("label", { for: "f-conf" }, "Model confidence"), confSel),
+    h("div", { class: "field" }, h("label", { for: "f-name" }, "File name"), nameInput),
+    h("h3", { style: { marginTop: "6px" } }, "Sort"),
+    h("div", { class: "field" }, h("label", { for: "f-sort", class: "sr-only" }, "Sort by"), sortSel),
+    countEl,
+    h("hr"),
+    h("div", { class: "shortcuts small" },
+      h("kbd", {}, `1–${Math.min(9, classes.length)}`), "tag focused / selected",
+      h("kbd", {}, "0"), "clear tag",
+      h("kbd", {}, "Arrows"), "move",
+      h("kbd", {}, "Space"), "select",
+      h("kbd", {}, "Shift+Arrows"), "extend selection",
+      h("kbd", {}, "Enter"), "review patches",
+      h("kbd", {}, "Ctrl A"), "select all"),
+  );
+
+  // ---------- bulk bar
+  const selInfo = h("span", { class: "small", id: "selection-info" }, "");
+  const bulkButtons = classes.map((c) => h("button", { type: "button", class: "btn small", "data-bulk": String(c.index),
+    onclick: () => tagImages(targets(true), c.index) },
+  h("span", { class: "dot", style: { background: c.colour, width: "10px", height: "10px", borderRadius: "50%", display: "inline-block" } }),
+  c.index < 9 ? h("kbd", {}, String(c.index + 1)) : null, c.name));
+  const bulk = h("div", { class: "bulkbar", role: "toolbar", "aria-label": "Tag images" },
+    h("strong", { class: "small" }, "Tag as"), bulkButtons,
+    h("button", { type: "button", class: "btn small ghost", onclick: () => tagImages(targets(true), null) }, "Clear tag"),
+    h("span", { class: "spacer" }), selInfo,
+    h("button", { type: "button", class: "btn small ghost", id: "select-all", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "Select all"),
+    h("button", { type: "button", class: "btn small ghost", id: "select-none", onclick: () => { selected.clear(); paint(); } }, "Select none"),
+  );
+
+  // ---------- virtual grid
+  const inner = h("div", { class: "vgrid-inner" });
+  const scroller = h("div", {
+    class: "vgrid-scroller", id: "gallery-grid", tabindex: "0", role: "listbox", "aria-multiselectable": "true",
+    "aria-label": "Images. Arrow keys move, number keys tag, Enter opens the review.",
+  }, inner);
+  const emptyEl = h("div", { class: "empty", hidden: true });
+  const legend = h("div", { class: "legend", style: { marginBottom: "10px" } });
+
+  root.append(
+    h("div", { class: "page-head" },
+      h("div", { class: "grow" }, h("h1", {}, "Gallery"),
+        h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
+      h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
+      h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "start-review" }, "Review patches")),
+    h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, legend, emptyEl, scroller)),
+  );
+
+  let cols = 1;
+  let tileW = MIN_TILE;
+  let tileH = MIN_TILE;
+  const pool = new Map(); // index -> tile element
+  let frame = 0;
+
+  function layout() {
+    const width = scroller.clientWidth - 4;
+    cols = Math.max(1, Math.floor((width + GAP) / (MIN_TILE + GAP)));
+    tileW = (width - GAP * (cols - 1)) / cols;
+    tileH = Math.round(tileW * 0.72) + INFO_H;
+    const rowsN = Math.ceil(view.length / cols);
+    inner.style.height = `${Math.max(0, rowsN * (tileH + GAP) - GAP + 4)}px`;
+    for (const el of pool.values()) el.remove();
+    pool.clear();
+    paint();
+  }
+
+  function schedule() {
+    if (!frame) frame = requestAnimationFrame(() => { frame = 0; paint(); });
+  }
+
+  function paint() {
+    const top = scroller.scrollTop;
+    const height = scroller.clientHeight || 600;
+    const rowH = tileH + GAP;
+    const first = Math.max(0, Math.floor(top / rowH) - 2) * cols;
+    const last = Math.min(view.length, (Math.ceil((top + height) / rowH) + 2) * cols);
+    for (const [i, el] of pool) {
+      if (i < first || i >= last || !view[i] || Number(el.dataset.id) !== view[i].id) {
+        el.remove();
+        pool.delete(i);
+      }
+    }
+    for (let i = first; i < last; i++) {
+      let el = pool.get(i);
+      if (!el) {
+        el = tile(view[i], i);
+        pool.set(i, el);
+        inner.append(el);
+      } else updateTile(el, view[i]);
+      el.classList.toggle("selected", selected.has(view[i].id));
+      el.classList.toggle("focused", i === focus);
+      el.setAttribute("aria-selected", String(selected.has(view[i].id)));
+    }
+    const cur = view[focus];
+    if (cur) scroller.setAttribute("aria-activedescendant", `tile-${cur.id}`);
+    else scroller.removeAttribute("aria-activedescendant");
+    selInfo.textContent = selected.size ? `${selected.size} selected` : view.length ? "Tip: Space or Ctrl-click selects" : "";
+  }
+
+  function tile(it, i) {
+    const row = Math.floor(i / cols);
+    const col = i % cols;
+    const el = h("div", {
+      class: "tile", role: "option", id: `tile-${it.id}`, "data-id": String(it.id), "data-index": String(i),
+      style: { width: `${tileW}px`, height: `${tileH}px`, transform: `translate(${col * (tileW + GAP)}px, ${row * (tileH + GAP)}px)` },
+    });
+    const img = h("img", { alt: "", decoding: "async", loading: "lazy", draggable: "false", src: imageUrl(it.id, "thumbnail") });
+    el.append(
+      h("div", { class: "thumb" }, img),
+      h("div", { class: "labelchip" }),
+      h("div", { class: "review" }),
+      h("span", { class: "sel", "aria-hidden": "true" }),
+      h("div", { class: "info" }, h("div", { class: "fname" }), h("div", { class: "chips" })),
+    );
+    updateTile(el, it);
+    return el;
+  }
+
+  function updateTile(el, it) {
+    const label = it.label !== null && it.label !== undefined ? classes[it.label] : null;
+    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${conf.get(it.id)}`;
+    if (el.dataset.sig === sig) return;
+    el.dataset.sig = sig;
+    const chip = el.querySelector(".labelchip");
+    clear(chip).append(label
+      ? h("span", { class: "chip", style: { borderColor: label.colour } }, h("span", { class: "dot", style: { background: label.colour } }), label.name)
+      : h("span", { class: "chip muted" }, "untagged"));
+    const rv = el.querySelector(".review");
+    const state = it.review_state || "none";
+    clear(rv).append(h("span", { class: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`, title: `${it.cells_reviewed} cells reviewed` },
+      state === "reviewed" ? "✓ reviewed" : state === "partly" ? `◐ ${it.cells_reviewed}` : "○"));
+    el.querySelector(".fname").textContent = it.original_filename;
+    el.querySelector(".fname").title = it.original_filename;
+    const chips = clear(el.querySelector(".chips"));
+    if (it.site) chips.append(h("span", { class: "small muted" }, it.site));
+    const c = conf.get(it.id);
+    chips.append(h("span", { class: "conf", title: confModel ? `Confidence of ${confModel.kind} #${confModel.id}` : "" },
+      c !== undefined ? `conf ${fmtPct(c)}` : "no prediction"));
+    el.setAttribute("aria-label", `${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
+  }
+
+  // ---------- data
+  async function reload() {
+    const token = ++loadToken;
+    doneLoading = false;
+    sessionStorage.setItem(`seagrass.gallery.${project.id}`, JSON.stringify({ ...filters, sort: sortKey }));
+    const query = {};
+    if (filters.tag === "unlabelled") query.unlabelled = true;
+    else if (filters.tag !== "") query.label = filters.tag;
+    if (filters.review) query.review = filters.review;
+    if (filters.site) query.site = filters.site;
+    if (filters.filename) query.filename = filters.filename;
+    if (filters.confMax) query.uncertainty_min = (1 - Number(filters.confMax)).toFixed(2);
+    countEl.textContent = "Loading…";
+    await loadImages(project.id, query, (items, done) => {
+      if (token !== loadToken) return;
+      all = items;
+      doneLoading = done;
+      apply();
+    });
+  }
+
+  function apply() {
+    const keepId = view[focus]?.id;
+    const cmp = SORTS[sortKey]?.[1] || SORTS.upload[1];
+    view = all.slice().sort((a, b) => cmp(a, b, conf));
+    const idx = keepId !== undefined ? view.findIndex((it) => it.id === keepId) : -1;
+    focus = idx >= 0 ? idx : Math.min(focus, Math.max(0, view.length - 1));
+    const sites = [...new Set(all.map((it) => it.site).filter(Boolean))].sort();
+    clear(siteList).append(...sites.map((s) => h("option", { value: s })));
+    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
+    countEl.textContent = `${view.length} image${view.length === 1 ? "" : "s"}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
+    emptyEl.hidden = view.length > 0;
+    scroller.hidden = view.length === 0;
+    if (!view.length) {
+      clear(emptyEl).append(all.length === 0 && !Object.values(filters).some(Boolean)
+        ? h("div", {}, h("h2", {}, "No images yet"), h("p", {}, "Upload a survey folder to start."),
+          h("a", { class: "btn primary", href: `#/p/${project.id}/upload` }, "Upload images"))
+        : h("div", {}, h("h2", {}, "No image matches these filters")));
+    }
+    if (doneLoading) saveImageOrder(project.id, view.map((it) => it.id));
+    layout();
+  }
+
+  function targets(preferSelection) {
+    if (preferSelection && selected.size) return view.filter((it) => selected.has(it.id));
+    const cur = view[focus];
+    if (!cur) return [];
+    if (selected.size > 1 && selected.has(cur.id)) return view.filter((it) => selected.has(it.id));
+    return [cur];
+  }
+
+  async function tagImages(list, label) {
+    if (!list.length) {
+      toast("Select images first (click, Space, or Shift+arrows).");
+      return false;
+    }
+    const before = list.map((it) => [it, it.label, it.label_name]);
+    for (const it of list) {
+      it.label = label;
+      it.label_name = label === null ? null : classes[label].name;
+    }
+    paint();
+    try {
+      if (list.length === 1) {
+        if (label === null) await api.del(`/images/${list[0].id}/label`);
+        else await api.put(`/images/${list[0].id}/label`, { label });
+      } else {
+        await api.post(`/projects/${project.id}/image-labels`, { items: list.map((it) => ({ image_id: it.id, label })) });
+      }
+      if (list.length > 1) toast(`Tagged ${list.length} images as ${label === null ? "untagged" : classes[label].name}`, "ok");
+      return true;
+    } catch (err) {
+      for (const [it, l, n] of before) {
+        it.label = l;
+        it.label_name = n;
+      }
+      paint();
+      toast(`Tag not saved: ${err.message}`, "bad");
+      return false;
+    }
+  }
+
+  function moveFocus(to, extend = false) {
+    if (!view.length) return;
+    focus = Math.max(0, Math.min(view.length - 1, to));
+    if (extend) {
+      const [a, b] = [Math.min(anchor, focus), Math.max(anchor, focus)];
+      for (let i = a; i <= b; i++) selected.add(view[i].id);
+    } else anchor = focus;
+    ensureVisible();
+    paint();
+  }
+
+  function ensureVisible() {
+    const rowH = tileH + GAP;
+    const row = Math.floor(focus / cols);
+    const top = row * rowH;
+    if (top < scroller.scrollTop) scroller.scrollTop = top;
+    else if (top + tileH > scroller.scrollTop + scroller.clientHeight) scroller.scrollTop = top + tileH - scroller.clientHeight + 4;
+  }
+
+  scroller.addEventListener("scroll", schedule, { passive: true });
+  scroller.addEventListener("keydown", async (e) => {
+    if (isTyping(e)) return;
+    const perPage = Math.max(1, Math.floor(scroller.clientHeight / (tileH + GAP))) * cols;
+    const key = e.key;
+    if (key === "ArrowRight") moveFocus(focus + 1, e.shiftKey);
+    else if (key === "ArrowLeft") moveFocus(focus - 1, e.shiftKey);
+    else if (key === "ArrowDown") moveFocus(focus + cols, e.shiftKey);
+    else if (key === "ArrowUp") moveFocus(focus - cols, e.shiftKey);
+    else if (key === "PageDown") moveFocus(focus + perPage, e.shiftKey);
+    else if (key === "PageUp") moveFocus(focus - perPage, e.shiftKey);
+    else if (key === "Home") moveFocus(0, e.shiftKey);
+    else if (key === "End") moveFocus(view.length - 1, e.shiftKey);
+    else if (key === " ") {
+      const cur = view[focus];
+      if (cur) {
+        if (selected.has(cur.id)) selected.delete(cur.id);
+        else selected.add(cur.id);
+        anchor = focus;
+        paint();
+      }
+    } else if (key === "Enter") {
+      const cur = view[focus];
+      if (cur) {
+        saveImageOrder(project.id, view.map((it) => it.id));
+        navigate(`/p/${project.id}/review/${cur.id}`);
+      }
+    } else if ((e.ctrlKey || e.metaKey) && key.toLowerCase() === "a") {
+      view.forEach((it) => selected.add(it.id));
+      paint();
+    } else if (key === "Escape") {
+      selected.clear();
+      paint();
+    } else if (/^[0-9]$/.test(key) && !e.ctrlKey && !e.metaKey && !e.altKey) {
+      const label = key === "0" ? null : Number(key) - 1;
+      if (label !== null && label >= classes.length) return;
+      const list = targets(false);
+      e.preventDefault();
+      const ok = await tagImages(list, label);
+      // Tagging one image moves on to the next: fast keyboard tagging.
+      if (ok && list.length === 1) moveFocus(focus + 1);
+      return;
+    } else return;
+    e.preventDefault();
+  });
+  inner.addEventListener("click", (e) => {
+    const el = e.target.closest(".tile");
+    if (!el) return;
+    const i = Number(el.dataset.index);
+    const it = view[i];
+    if (!it) return;
+    if (e.shiftKey) {
+      moveFocus(i, true);
+    } else if (e.ctrlKey || e.metaKey || e.target.classList.contains("sel")) {
+      if (selected.has(it.id)) selected.delete(it.id);
+      else selected.add(it.id);
+      focus = anchor = i;
+      paint();
+    } else {
+      focus = anchor = i;
+      paint();
+    }
+    scroller.focus({ preventScroll: true });
+  });
+  inner.addEventListener("dblclick", (e) => {
+    const el = e.target.closest(".tile");
+    if (!el) return;
+    saveImageOrder(project.id, view.map((it) => it.id));
+    navigate(`/p/${project.id}/review/${el.dataset.id}`);
+  });
+
+  const onFilter = () => {
+    filters.tag = tagSel.value;
+    filters.review = reviewSel.value;
+    filters.site = siteInput.value.trim();
+    filters.filename = nameInput.value.trim();
+    filters.confMax = confSel.value;
+    selected.clear();
+    focus = 0;
+    reload().catch((err) => toast(err.message, "bad"));
+  };
+  tagSel.addEventListener("change", onFilter);
+  reviewSel.addEventListener("change", onFilter);
+  confSel.addEventListener("change", onFilter);
+  siteInput.addEventListener("change", onFilter);
+  nameInput.addEventListener("input", debounce(onFilter, 300));
+  sortSel.addEventListener("change", () => { sortKey = sortSel.value; apply(); });
+
+  const ro = new ResizeObserver(() => layout());
+  ro.observe(scroller);
+
+  // Legend: the classes and their keys.
+  legend.append(...classes.map((c) => h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.index < 9 ? `${c.index + 1} · ${c.name}` : c.name)));
+
+  await reload();
+  // Confidence comes from a second, slower read; the grid is usable before it lands.
+  imageConfidence(project.id).then((res) => {
+    conf = res.byImage;
+    confModel = res.model;
+    if (sortKey === "uncertain") apply();
+    else paint();
+  }).catch(() => {});
+  scroller.focus({ preventScroll: true });
+  return () => {
+    ro.disconnect();
+    loadToken++;
+  };
+}

@@ -1,0 +1,169 @@
+// Jobs: live progress (stage, message, ETA) from the server's event stream, cancel,
+// retry, failures with their message. Falls back to polling when SSE is unavailable.
+
+import { api, BASE } from "./api.js";
+import { h, clear, toast, progressBar, stateBadge, fmtDuration, fmtTime } from "./ui.js";
+import { actionsPanel } from "./actions.js";
+
+export const KIND_LABELS = {
+  pseudo_label: "CLIP pseudo-labels",
+  pretrain_simclr: "SimCLR pretraining",
+  train_seafeats: "Train SeaFeats",
+  train_seaclip: "Train SeaCLIP",
+  predict: "Predict",
+  evaluate: "Evaluate model",
+  export: "Export",
+};
+const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
+
+export async function render(root, ctx) {
+  const project = ctx.project;
+  const jobs = new Map();
+  const views = new Map();
+  const listEl = h("div", { id: "job-list", "aria-live": "polite" });
+  const live = h("span", { class: "small muted", id: "live-state" }, "connecting…");
+  let es = null;
+  let poll = 0;
+  let tick = 0;
+
+  root.append(
+    h("div", { class: "page-head" },
+      h("div", { class: "grow" }, h("h1", {}, "Jobs"),
+        h("p", {}, "Training and prediction run on the workers; this page follows them live.")),
+      live),
+    await actionsPanel(project, { compact: true }),
+    h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "jobs-title" },
+      h("h2", { id: "jobs-title" }, "Recent jobs"), listEl),
+  );
+
+  const upsert = (job) => {
+    jobs.set(job.id, job);
+    let view = views.get(job.id);
+    if (!view) {
+      view = jobView(job);
+      views.set(job.id, view);
+    }
+    view.update(job);
+    order();
+  };
+  const order = () => {
+    const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
+    if (!sorted.length) {
+      clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
+      return;
+    }
+    const empty = listEl.querySelector(".empty");
+    if (empty) empty.remove();
+    sorted.forEach((job, i) => {
+      const el = views.get(job.id).el;
+      if (listEl.children[i] !== el) listEl.insertBefore(el, listEl.children[i] || null);
+    });
+  };
+
+  const load = async () => {
+    const data = await api.get(`/projects/${project.id}/jobs`, { query: { limit: 50 } });
+    for (const job of data.items) upsert(job);
+    order();
+  };
+  await load();
+
+  const connect = () => {
+    if (!("EventSource" in window)) {
+      startPolling();
+      return;
+    }
+    es = new EventSource(`${BASE}/projects/${project.id}/jobs/events`, { withCredentials: true });
+    es.addEventListener("open", () => { live.textContent = "● live"; live.style.color = "var(--ok)"; });
+    es.addEventListener("job", (e) => {
+      try {
+        upsert(JSON.parse(e.data));
+      } catch (err) {
+        console.warn("bad job event", err);
+      }
+    });
+    es.addEventListener("error", () => {
+      live.textContent = "reconnecting…";
+      live.style.color = "";
+    });
+  };
+  const startPolling = () => {
+    live.textContent = "polling";
+    poll = window.setInterval(() => load().catch(() => {}), 2000);
+  };
+  connect();
+  // ETAs count down between events.
+  tick = window.setInterval(() => { for (const v of views.values()) v.tick(); }, 1000);
+
+  function jobView(job) {
+    const bar = progressBar(job.progress, { label: `Progress of job ${job.id}` });
+    const pct = h("span", { class: "num small" });
+    const title = h("span", { class: "title" });
+    const badge = h("span");
+    const stage = h("span");
+    const eta = h("span", { class: "num" });
+    const times = h("span");
+    const msg = h("div", { class: "msg" });
+    const err = h("div", { class: "err", role: "alert", hidden: true });
+    const actions = h("div", { class: "actions" });
+    const el = h("article", { class: "job", "data-job-id": String(job.id), "aria-label": `Job ${job.id}` },
+      h("div", {},
+        h("div", { class: "row", style: { gap: "10px" } }, title, badge),
+        h("div", { class: "meta" }, stage, eta, times),
+      ),
+      actions,
+      h("div", { class: "bar" }, bar, pct),
+      h("div", { style: { gridColumn: "1 / -1" } }, msg, err),
+    );
+    let current = job;
+    const cancelBtn = h("button", { class: "btn small danger", type: "button", onclick: async () => {
+      try {
+        upsert(await api.post(`/projects/${project.id}/jobs/${current.id}/cancel`, {}));
+        toast(`Cancelling job ${current.id}`);
+      } catch (e) {
+        toast(e.message, "bad");
+      }
+    } }, "Cancel");
+    const retryBtn = h("button", { class: "btn small", type: "button", onclick: async () => {
+      try {
+        const again = await api.post(`/projects/${project.id}/jobs/${current.id}/retry`, {});
+        upsert(again);
+        toast(`Retrying as job ${again.id}`, "ok");
+      } catch (e) {
+        toast(e.message, "bad");
+      }
+    } }, "Retry");
+    const update = (j) => {
+      current = j;
+      title.textContent = `${KIND_LABELS[j.kind] || j.kind} · #${j.id}`;
+      clear(badge).append(stateBadge(j.cancel_requested && !FINISHED.has(j.state) ? "cancelling" : j.state));
+      const kind = j.state === "failed" ? "bad" : j.state === "succeeded" ? "ok" : "";
+      bar.set(j.state === "succeeded" ? 1 : j.progress, kind);
+      bar.classList.toggle("indeterminate", j.state === "queued");
+      pct.textContent = `${Math.round((j.state === "succeeded" ? 1 : j.progress) * 100)}%`;
+      stage.textContent = j.stage ? `Stage: ${j.stage}` : j.state === "queued" ? "Waiting for a worker" : "";
+      msg.textContent = j.message || "";
+      err.hidden = !j.error;
+      err.textContent = j.error || "";
+      const started = j.started_at ? `started ${fmtTime(j.started_at)}` : `submitted ${fmtTime(j.created_at)}`;
+      const took = j.finished_at && j.started_at ? ` · took ${fmtDuration((new Date(j.finished_at) - new Date(j.started_at)) / 1000)}` : "";
+      times.textContent = started + took;
+      clear(actions);
+      if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
+      if (j.state === "failed" || j.state === "cancelled") actions.append(retryBtn);
+      tickEta();
+    };
+    const tickEta = () => {
+      if (current.eta_at && current.state === "running") {
+        const left = (new Date(current.eta_at) - Date.now()) / 1000;
+        eta.textContent = left > 0 ? `ETA ${fmtDuration(left)}` : "finishing…";
+      } else eta.textContent = "";
+    };
+    return { el, update, tick: tickEta };
+  }
+
+  return () => {
+    es?.close();
+    window.clearInterval(poll);
+    window.clearInterval(tick);
+  };
+}

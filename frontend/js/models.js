@@ -1,0 +1,278 @@
+// Models: the registry's versions with status, training data and metrics (per-class
+// table and a confusion-matrix heat map), promote, roll back, evaluate, ensemble.
+
+import { api } from "./api.js";
+import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
+import { heat } from "./palette.js";
+import { actionsPanel } from "./actions.js";
+import { modelVersions } from "./data.js";
+import { navigate } from "./state.js";
+
+const KIND = { seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble", simclr: "SimCLR encoder" };
+
+export async function render(root, ctx) {
+  const project = ctx.project;
+  const classes = project.classList;
+  const isAdmin = project.role === "admin";
+  let versions = [];
+  let current = null;
+  const listEl = h("div", { id: "version-list", role: "list" });
+  const detailEl = h("div", { id: "version-detail" });
+
+  root.append(
+    h("div", { class: "page-head" },
+      h("div", { class: "grow" }, h("h1", {}, "Models"),
+        h("p", {}, "Every trained version, what it learned from and how well it scores on reviewed cells it never saw.")),
+      h("button", { class: "btn", type: "button", id: "make-ensemble", onclick: makeEnsemble }, "Combine into ensemble…")),
+    await actionsPanel(project),
+    h("div", { class: "models-layout", style: { marginTop: "16px" } },
+      h("section", { class: "card", "aria-labelledby": "v-title" }, h("h2", { id: "v-title" }, "Versions"), listEl),
+      detailEl),
+  );
+
+  async function load(selectId) {
+    versions = await modelVersions(project.id, { fresh: true });
+    versions.sort((a, b) => b.id - a.id);
+    clear(listEl);
+    if (!versions.length) {
+      listEl.append(h("div", { class: "empty" }, "No models yet. Tag images, then train SeaFeats or SeaCLIP above."));
+      clear(detailEl);
+      return;
+    }
+    for (const v of versions) {
+      const f1 = headline(v.metrics);
+      listEl.append(h("button", {
+        type: "button", class: "version", role: "listitem", "data-version": String(v.id),
+        "aria-current": String(current?.id === v.id), onclick: () => select(v.id),
+      },
+      h("div", { class: "top" }, h("strong", {}, `${KIND[v.kind] || v.kind} #${v.id}`), h("span", { class: "spacer" }), stateBadge(v.status)),
+      h("div", { class: "small muted" }, fmtTime(v.created_at), f1 !== null ? ` · F1 ${fmtNum(f1 * 100, 1)}` : "")));
+    }
+    const target = selectId ?? current?.id ?? (versions.find((v) => v.status === "active") || versions[0]).id;
+    await select(target);
+  }
+
+  async function select(id) {
+    const v = await api.get(`/projects/${project.id}/models/${id}`);
+    current = v;
+    listEl.querySelectorAll(".version").forEach((b) => b.setAttribute("aria-current", String(Number(b.dataset.version) === id)));
+    drawDetail(v);
+  }
+
+  function drawDetail(v) {
+    clear(detailEl);
+    const ts = v.training_set || {};
+    const perClass = new Array(classes.length).fill(0);
+    for (const row of ts.images || []) perClass[row[2]] = (perClass[row[2]] || 0) + 1;
+    const promote = h("button", { class: "btn primary", type: "button", id: "promote", disabled: v.status === "active" || !isAdmin,
+      title: isAdmin ? "" : "Only project admins promote models", onclick: () => doPromote(v) }, v.status === "active" ? "Active" : "Promote to active");
+    const rollback = h("button", { class: "btn", type: "button", id: "rollback", disabled: v.status !== "active" || !isAdmin,
+      onclick: () => doRollback(v) }, "Roll back");
+    const evaluate = h("button", { class: "btn", type: "button", id: "evaluate", onclick: () => doEvaluate(v) }, "Evaluate…");
+    const predict = h("button", { class: "btn", type: "button", id: "predict-with", onclick: () => doPredict(v) }, "Predict with this…");
+    const metrics = v.metrics || {};
+    const held = metrics.held_out && metrics.held_out.per_class ? metrics.held_out : null;
+    const report = held || (metrics.per_class ? metrics : null);
+    detailEl.append(
+      h("section", { class: "card", "aria-labelledby": "d-title" },
+        h("div", { class: "row" },
+          h("h2", { id: "d-title", style: { margin: 0 } }, `${KIND[v.kind] || v.kind} #${v.id}`), stateBadge(v.status),
+          h("span", { class: "spacer" }), evaluate, predict, rollback, promote),
+        h("dl", { class: "summary" },
+          h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
+          v.promoted_at ? [h("dt", {}, "Promoted"), h("dd", {}, fmtTime(v.promoted_at))] : null,
+          v.parent_id ? [h("dt", {}, "Fine-tuned from"), h("dd", {}, `#${v.parent_id}`)] : null,
+          v.components?.length ? [h("dt", {}, "Members"), h("dd", {}, v.components.map((c) => `#${c}`).join(" + "))] : null,
+          h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },
+            ts.num_images !== undefined
+              ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}`
+              : v.kind === "ensemble" ? "its members' data" : "–"),
+          ts.images?.length ? [h("dt", {}, "Tags"), h("dd", {}, classes.map((c, i) => `${c.name} ${perClass[i]}`).join(" · "))] : null,
+          ts.hash ? [h("dt", {}, "Snapshot"), h("dd", { class: "mono" }, ts.hash.slice(0, 16))] : null,
+          Object.keys(v.hyperparameters || {}).length ? [h("dt", {}, "Settings"),
+            h("dd", { class: "mono" }, Object.entries(v.hyperparameters).filter(([, x]) => typeof x !== "object").map(([k, x]) => `${k}=${x}`).join("  "))] : null,
+          v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
+        ),
+      ),
+      metricsCard(metrics, report, held, classes),
+    );
+  }
+
+  async function doPromote(v) {
+    const active = versions.find((x) => x.kind === v.kind && x.status === "active");
+    const ok = await confirmRun(`Promote ${KIND[v.kind] || v.kind} #${v.id}?`, [
+      ["Becomes active", `${KIND[v.kind] || v.kind} #${v.id}`],
+      ["Retired", active ? `#${active.id}` : "none"],
+      ["Effect", "New uploads and 'Predict' use this version"],
+    ]);
+    if (!ok) return;
+    try {
+      await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
+      toast(`#${v.id} is now the active ${KIND[v.kind] || v.kind} model`, "ok");
+      await load(v.id);
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  }
+
+  async function doRollback(v) {
+    const ok = await dialog({ title: `Roll back ${KIND[v.kind] || v.kind}?`,
+      body: h("p", {}, `Retires #${v.id} and reactivates the version that was active before it.`),
+      buttons: [{ label: "Cancel", value: false }, { label: "Roll back", value: true, primary: true }] });
+    if (!ok) return;
+    try {
+      const back = await api.post(`/projects/${project.id}/models/rollback`, { kind: v.kind });
+      toast(`Rolled back: #${back.id} is active again`, "ok");
+      await load(back.id);
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  }
+
+  async function doEvaluate(v) {
+    const ok = await confirmRun(`Evaluate #${v.id}`, [
+      ["Model", `${KIND[v.kind] || v.kind} #${v.id}`],
+      ["Data", "reviewed cells of images this version was not trained on"],
+    ]);
+    if (!ok) return;
+    try {
+      const job = await api.post(`/projects/${project.id}/jobs`, { kind: "evaluate", params: { model_version_id: v.id } });
+      toast(`Evaluation queued as job #${job.id}`, "ok");
+      navigate(`/p/${project.id}/jobs`);
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  }
+
+  async function doPredict(v) {
+    const ok = await confirmRun(`Predict with #${v.id}`, [
+      ["Model", `${KIND[v.kind] || v.kind} #${v.id} (${v.status})`],
+      ["Data", "every image of the project without a prediction from this version"],
+      ["Grid", `${project.rows} × ${project.cols}`],
+    ]);
+    if (!ok) return;
+    try {
+      const job = await api.post(`/projects/${project.id}/jobs`, { kind: "predict", params: { model_version_id: v.id } });
+      toast(`Prediction queued as job #${job.id}`, "ok");
+      navigate(`/p/${project.id}/jobs`);
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  }
+
+  async function makeEnsemble() {
+    const pick = (kind) => versions.find((v) => v.kind === kind && v.status === "active") || versions.find((v) => v.kind === kind);
+    const a = pick("seafeats");
+    const b = pick("seaclip");
+    if (!a || !b) {
+      toast("An ensemble needs a SeaFeats and a SeaCLIP version: train both first.", "bad");
+      return;
+    }
+    const ok = await confirmRun("Combine into an ensemble", [
+      ["Members", `SeaFeats #${a.id} + SeaCLIP #${b.id}`],
+      ["Method", "standardised logits averaged, then softmax"],
+      ["Status", "a new candidate; promote it to use it"],
+    ]);
+    if (!ok) return;
+    try {
+      const v = await api.post(`/projects/${project.id}/models/ensemble`, { component_ids: [a.id, b.id] });
+      toast(`Ensemble #${v.id} created`, "ok");
+      await load(v.id);
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  }
+
+  await load();
+}
+
+function headline(metrics) {
+  if (!metrics) return null;
+  const held = metrics.held_out;
+  for (const x of [held?.f1_weighted, metrics.f1_weighted, metrics.f1, metrics.val_f1, metrics.val_f1_weighted]) {
+    if (typeof x === "number") return x;
+  }
+  return null;
+}
+
+function metricsCard(metrics, report, held, classes) {
+  const card = h("section", { class: "card", "aria-labelledby": "m-title" }, h("h2", { id: "m-title" }, "Metrics"));
+  const scalars = Object.entries(metrics).filter(([, x]) => typeof x === "number");
+  if (held) {
+    card.append(h("p", { class: "small muted" },
+      `Scored on ${held.cells ?? held.held_out_cells} reviewed cells of ${held.held_out_images ?? "?"} held-out images${held.evaluated_at ? `, ${fmtTime(held.evaluated_at)}` : ""}.`));
+  } else if (metrics.held_out?.note) {
+    card.append(h("p", { class: "notice small" }, metrics.held_out.note));
+  }
+  if (!report && !scalars.length) {
+    card.append(h("p", { class: "muted" }, "No metrics yet: review some cells on images outside the training set, then press Evaluate."));
+    return card;
+  }
+  if (scalars.length) {
+    card.append(h("div", { class: "row", style: { gap: "18px", marginBottom: "12px" } },
+      scalars.map(([k, x]) => h("div", {}, h("div", { class: "small muted" }, k.replace(/_/g, " ")),
+        h("div", { class: "num", style: { fontSize: "18px", fontWeight: 650 } }, Math.abs(x) <= 1 ? fmtNum(x, 3) : fmtNum(x, 1))))));
+  }
+  if (report) {
+    const names = Object.keys(report.per_class);
+    const overall = [["Weighted F1", report.f1_weighted ?? report.f1], ["Presence F1 (seagrass vs background)", report.binary_f1 ?? report.presence?.f1], ["Accuracy", report.accuracy]];
+    card.append(
+      h("div", { class: "row", style: { gap: "24px", marginBottom: "12px" } }, overall.filter(([, x]) => typeof x === "number").map(([k, x]) =>
+        h("div", {}, h("div", { class: "small muted" }, k), h("div", { class: "num", style: { fontSize: "22px", fontWeight: 700, color: "var(--accent-strong)" } }, `${(x * 100).toFixed(1)}`)))),
+      h("table", { class: "data", id: "metrics-table" },
+        h("thead", {}, h("tr", {}, h("th", {}, "Class"), h("th", { class: "num" }, "Precision"), h("th", { class: "num" }, "Recall"), h("th", { class: "num" }, "F1"), h("th", { class: "num" }, "Cells"))),
+        h("tbody", {}, names.map((n) => {
+          const s = report.per_class[n];
+          const c = classes.find((x) => x.name === n);
+          return h("tr", {},
+            h("td", {}, h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c?.colour || "#999" } }), n)),
+            h("td", { class: "num" }, fmtNum(s.precision * 100, 1)), h("td", { class: "num" }, fmtNum(s.recall * 100, 1)),
+            h("td", { class: "num" }, h("strong", {}, fmtNum(s.f1 * 100, 1))), h("td", { class: "num" }, String(s.support)));
+        }))),
+    );
+    const matrix = report.confusion || report.confusion_matrix;
+    if (Array.isArray(matrix) && matrix.length) {
+      card.append(h("h3", { style: { marginTop: "18px" } }, "Confusion matrix"), heatmap(matrix, names.length ? names : classes.map((c) => c.name)));
+    }
+  }
+  return card;
+}
+
+/** Confusion matrix as an SVG heat map, rows = reviewed truth, columns = prediction,
+ *  shaded by row-normalised share with the count printed in each cell. */
+export function heatmap(matrix, names) {
+  const n = matrix.length;
+  const cell = Math.max(42, Math.min(76, 380 / n));
+  const left = 110;
+  const top = 70;
+  const width = left + n * cell + 10;
+  const height = top + n * cell + 30;
+  const el = svg("svg", { class: "heatmap", width, height, viewBox: `0 0 ${width} ${height}`, role: "img", id: "confusion",
+    "aria-label": `Confusion matrix for ${n} classes; rows are the reviewed truth, columns the prediction` });
+  el.append(svg("text", { x: left + (n * cell) / 2, y: 14, "text-anchor": "middle", "font-size": 12, "font-weight": 650, fill: "#4c5a61" }, "Predicted"));
+  el.append(svg("text", { x: 14, y: top + (n * cell) / 2, "text-anchor": "middle", "font-size": 12, "font-weight": 650, fill: "#4c5a61",
+    transform: `rotate(-90 14 ${top + (n * cell) / 2})` }, "Reviewed"));
+  names.forEach((name, j) => {
+    el.append(svg("text", { x: left + j * cell + cell / 2, y: top - 10, "text-anchor": "middle", "font-size": 11.5, fill: "#1d2a30" }, short(name)));
+    el.append(svg("text", { x: left - 8, y: top + j * cell + cell / 2 + 4, "text-anchor": "end", "font-size": 11.5, fill: "#1d2a30" }, short(name)));
+  });
+  matrix.forEach((row, i) => {
+    const total = row.reduce((a, b) => a + b, 0) || 1;
+    row.forEach((count, j) => {
+      const share = count / total;
+      const x = left + j * cell;
+      const y = top + i * cell;
+      el.append(svg("rect", { x, y, width: cell - 2, height: cell - 2, rx: 3, fill: heat(share), stroke: i === j ? "#0a4f57" : "none", "stroke-width": i === j ? 1.5 : 0 },
+        svg("title", {}, `${names[i]} reviewed, ${names[j]} predicted: ${count} cells (${(share * 100).toFixed(1)}% of the row)`)));
+      el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 1, "text-anchor": "middle", "font-size": 12, "font-weight": 650,
+        fill: share > 0.55 ? "#fff" : "#1d2a30", "pointer-events": "none" }, String(count)));
+      el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 14, "text-anchor": "middle", "font-size": 9.5,
+        fill: share > 0.55 ? "#e0efef" : "#6e7a80", "pointer-events": "none" }, `${Math.round(share * 100)}%`));
+    });
+  });
+  return el;
+}
+
+function short(name) {
+  return name.length > 12 ? `${name.slice(0, 11)}…` : name;
+}

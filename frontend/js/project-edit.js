@@ -1,0 +1,248 @@
+// Create or edit a project: classes with colours, the patch grid, CLIP prompt sets, members.
+
+import { api, page, ApiError } from "./api.js";
+import { h, clear, toast, dialog } from "./ui.js";
+import { classCodes, defaultColour } from "./palette.js";
+import { invalidateProject, navigate, session } from "./state.js";
+
+const DEFAULT_CLASSES = [
+  { name: "Background", colour: "#999999" },
+  { name: "Ferny", colour: "#E69F00" },
+  { name: "Rounded", colour: "#56B4E9" },
+  { name: "Strappy", colour: "#009E73" },
+];
+const DEFAULT_PROMPTS = {
+  background: ["a photo of sand", "a photo of water", "a photo of sand or water", "a blurry photo of water", "a blurry photo of sand"],
+  seagrass: [
+    "a blurry photo of seagrass", "a photo containing some seagrass", "a photo of underwater plants",
+    "a photo of underwater grass", "a photo of green, grass-like leaves underwater", "a photo of seagrass",
+  ],
+};
+
+export async function render(root, ctx) {
+  const existing = ctx.project;
+  const state = {
+    name: existing?.name ?? "",
+    description: existing?.description ?? "",
+    classes: (existing?.classes ?? DEFAULT_CLASSES).map((c, i) => ({ name: c.name, colour: c.colour || defaultColour(i) })),
+    rows: existing?.rows ?? 5,
+    cols: existing?.cols ?? 8,
+    prompts: structuredClone(existing?.prompts ?? DEFAULT_PROMPTS),
+  };
+
+  root.append(h("div", { class: "page-head" },
+    h("div", { class: "grow" },
+      existing ? h("div", { class: "crumbs" }, existing.name) : null,
+      h("h1", {}, existing ? "Project settings" : "New project"),
+      h("p", {}, "Classes, grid and prompts decide what the models learn. Class 0 is always the background."),
+    ),
+  ));
+
+  const errorBox = h("div", { class: "error-box", role: "alert", hidden: true });
+  const nameInput = h("input", { type: "text", id: "p-name", value: state.name, required: true, maxlength: "200",
+    oninput: (e) => { state.name = e.target.value; } });
+  const descInput = h("textarea", { id: "p-desc", rows: "2", maxlength: "2000", oninput: (e) => { state.description = e.target.value; } }, state.description);
+
+  // ---- classes
+  const classBox = h("div", { id: "class-list" });
+  const drawClasses = () => {
+    clear(classBox);
+    const codes = classCodes(state.classes.map((c) => c.name));
+    state.classes.forEach((c, i) => {
+      classBox.append(h("div", { class: "class-row" },
+        h("span", { class: "idx", title: "Class index and key" }, String(i + 1)),
+        h("input", { type: "color", value: c.colour, "aria-label": `Colour of class ${i + 1}`,
+          oninput: (e) => { c.colour = e.target.value; } }),
+        h("input", { type: "text", value: c.name, "aria-label": `Name of class ${i + 1}`, maxlength: "100",
+          oninput: (e) => { c.name = e.target.value; }, onchange: drawClasses }),
+        h("span", { class: "chip", title: "Letter drawn in grid cells" }, codes[i]),
+        i === 0
+          ? h("span", { class: "muted small" }, "background")
+          : h("button", { type: "button", class: "btn ghost small", "aria-label": `Remove class ${c.name}`,
+            onclick: () => { state.classes.splice(i, 1); drawClasses(); } }, "Remove"),
+      ));
+    });
+  };
+  drawClasses();
+  const addClass = h("button", { type: "button", class: "btn small", onclick: () => {
+    state.classes.push({ name: `Class ${state.classes.length}`, colour: defaultColour(state.classes.length) });
+    drawClasses();
+    classBox.querySelector(".class-row:last-child input[type=text]")?.select();
+  } }, "Add class");
+
+  // ---- grid
+  const preview = h("div", { class: "grid-preview", "aria-hidden": "true" });
+  const drawPreview = () => {
+    clear(preview);
+    preview.style.gridTemplateColumns = `repeat(${state.cols}, 1fr)`;
+    preview.style.gridTemplateRows = `repeat(${state.rows}, 1fr)`;
+    for (let i = 0; i < state.rows * state.cols && i < 2500; i++) preview.append(h("span"));
+  };
+  drawPreview();
+  const num = (id, key, label) => h("div", { class: "field" },
+    h("label", { for: id }, label),
+    h("input", { type: "number", id, min: "1", max: "50", value: String(state[key]), style: { width: "90px" },
+      oninput: (e) => { const v = Number(e.target.value); if (v >= 1 && v <= 50) { state[key] = Math.round(v); drawPreview(); } } }),
+  );
+
+  // ---- prompts
+  const promptBox = h("div");
+  const drawPrompts = () => {
+    clear(promptBox);
+    for (const key of Object.keys(state.prompts)) {
+      const id = `prompts-${key.replace(/\W/g, "_")}`;
+      promptBox.append(h("div", { class: "field" },
+        h("label", { for: id }, key, h("span", { class: "hint" }, " · one prompt per line")),
+        h("textarea", { id, rows: String(Math.min(7, Math.max(3, state.prompts[key].length))),
+          oninput: (e) => { state.prompts[key] = e.target.value.split("\n").map((s) => s.trim()).filter(Boolean); } },
+          state.prompts[key].join("\n")),
+      ));
+    }
+  };
+  drawPrompts();
+  const addSet = h("button", { type: "button", class: "btn small", onclick: async () => {
+    const input = h("input", { type: "text", id: "new-set", "aria-label": "Name of the prompt set (an outlier class name, e.g. Fish)" });
+    const ok = await dialog({ title: "Add a prompt set", body: h("div", { class: "field" }, h("label", { for: "new-set" }, "Class the prompts describe"), input),
+      buttons: [{ label: "Cancel", value: false }, { label: "Add", value: true, primary: true }] });
+    const name = input.value.trim();
+    if (ok && name && !state.prompts[name]) {
+      state.prompts[name] = [`a photo of ${name.toLowerCase()}`];
+      drawPrompts();
+    }
+  } }, "Add prompt set");
+
+  const save = h("button", { type: "submit", class: "btn primary" }, existing ? "Save changes" : "Create project");
+  const form = h("form", { novalidate: true },
+    h("div", { class: "grid-2" },
+      h("section", { class: "card", "aria-labelledby": "sec-about" },
+        h("h2", { id: "sec-about" }, "About"),
+        h("div", { class: "field" }, h("label", { for: "p-name" }, "Name"), nameInput),
+        h("div", { class: "field" }, h("label", { for: "p-desc" }, "Description"), descInput),
+        h("h2", { style: { marginTop: "8px" } }, "Patch grid"),
+        h("div", { class: "row", style: { alignItems: "flex-start", gap: "20px" } },
+          h("div", {}, num("p-rows", "rows", "Rows"), num("p-cols", "cols", "Columns")),
+          h("div", { style: { flex: 1 } }, preview,
+            h("p", { class: "muted small", style: { marginTop: "6px" } }, "DeepSeagrass uses 5 × 8; Global Wetlands 5 × 10; FloatyBoat 4 × 6.")),
+        ),
+      ),
+      h("section", { class: "card", "aria-labelledby": "sec-classes" },
+        h("h2", { id: "sec-classes" }, "Classes"),
+        h("p", { class: "muted small" }, "Keys 1…N pick these classes while tagging and reviewing. Default colours are colour-blind safe (Okabe-Ito)."),
+        existing ? h("p", { class: "notice small" }, "Renaming is safe; removing or reordering classes changes what existing labels mean.") : null,
+        classBox, addClass,
+      ),
+    ),
+    h("section", { class: "card", "aria-labelledby": "sec-prompts", style: { marginTop: "16px" } },
+      h("h2", { id: "sec-prompts" }, "CLIP prompt sets"),
+      h("p", { class: "muted small" }, "SeaCLIP labels a training patch as seagrass when the most likely prompt is a seagrass prompt."),
+      promptBox, addSet,
+    ),
+    errorBox,
+    h("div", { class: "row end", style: { marginTop: "16px" } },
+      h("a", { class: "btn", href: existing ? `#/p/${existing.id}/gallery` : "#/projects" }, "Cancel"), save),
+  );
+  form.addEventListener("submit", async (e) => {
+    e.preventDefault();
+    errorBox.hidden = true;
+    const problem = validate(state);
+    if (problem) {
+      errorBox.textContent = problem;
+      errorBox.hidden = false;
+      return;
+    }
+    const body = {
+      name: state.name.trim(),
+      description: state.description,
+      classes: state.classes.map((c) => ({ name: c.name.trim(), colour: c.colour.toUpperCase() })),
+      grid_rows: state.rows,
+      grid_cols: state.cols,
+      prompts: state.prompts,
+    };
+    save.disabled = true;
+    try {
+      const saved = existing ? await api.patch(`/projects/${existing.id}`, body) : await api.post("/projects", body);
+      invalidateProject();
+      toast(existing ? "Project saved" : "Project created", "ok");
+      navigate(existing ? `/p/${saved.id ?? existing.id}/gallery` : `/p/${saved.id}/upload`);
+    } catch (err) {
+      errorBox.textContent = err.message;
+      errorBox.hidden = false;
+    } finally {
+      save.disabled = false;
+    }
+  });
+  root.append(form);
+  if (existing) root.append(await membersCard(existing));
+  nameInput.focus();
+}
+
+function validate(state) {
+  if (!state.name.trim()) return "Give the project a name.";
+  if (state.classes.length < 2) return "A project needs the background class and at least one more.";
+  const names = state.classes.map((c) => c.name.trim().toLowerCase());
+  if (names.some((n) => !n)) return "Every class needs a name.";
+  if (new Set(names).size !== names.length) return "Class names must be different.";
+  return "";
+}
+
+async function membersCard(project) {
+  const card = h("section", { class: "card", "aria-labelledby": "sec-members", style: { marginTop: "16px" } },
+    h("h2", { id: "sec-members" }, "Members"));
+  const list = h("div");
+  const draw = async () => {
+    clear(list);
+    let members = [];
+    try {
+      members = page(await api.get(`/projects/${project.id}/members`)).items;
+    } catch (err) {
+      list.append(h("p", { class: "muted" }, err.status === 403 ? "Only project admins see the member list." : err.message));
+      return;
+    }
+    for (const m of members) {
+      const who = m.user?.email ?? m.email ?? `user ${m.user_id}`;
+      const uid = m.user_id ?? m.user?.id;
+      const role = h("select", { "aria-label": `Role of ${who}` },
+        ["viewer", "annotator", "admin"].map((r) => h("option", { value: r, selected: m.role === r }, r)));
+      role.addEventListener("change", async () => {
+        try {
+          await api.patch(`/projects/${project.id}/members/${uid}`, { role: role.value });
+          toast(`${who} is now ${role.value}`, "ok");
+        } catch (err) {
+          toast(err.message, "bad");
+          role.value = m.role;
+        }
+      });
+      list.append(h("div", { class: "member-row" },
+        h("span", {}, who, uid === session.me?.id ? h("span", { class: "muted" }, " (you)") : null),
+        role,
+        h("button", { type: "button", class: "btn ghost small danger", "aria-label": `Remove ${who}`, onclick: async () => {
+          try {
+            await api.del(`/projects/${project.id}/members/${uid}`);
+            draw();
+          } catch (err) {
+            toast(err.message, "bad");
+          }
+        } }, "Remove"),
+      ));
+    }
+  };
+  const email = h("input", { type: "email", id: "m-email", placeholder: "colleague@example.org" });
+  const role = h("select", { id: "m-role", "aria-label": "Role" }, ["annotator", "viewer", "admin"].map((r) => h("option", { value: r }, r)));
+  const add = h("form", { class: "row", style: { marginTop: "12px" } },
+    h("label", { for: "m-email", class: "sr-only" }, "Email of the member to add"), email, role,
+    h("button", { type: "submit", class: "btn small" }, "Add member"));
+  add.addEventListener("submit", async (e) => {
+    e.preventDefault();
+    if (!email.value.trim()) return;
+    try {
+      await api.post(`/projects/${project.id}/members`, { email: email.value.trim(), role: role.value });
+      email.value = "";
+      draw();
+    } catch (err) {
+      toast(err instanceof ApiError && err.status === 404 ? "No user with that email: create them with `seagrass create-user` first." : err.message, "bad");
+    }
+  });
+  card.append(list, add);
+  await draw();
+  return card;
+}

@@ -1,0 +1,579 @@
+// Review: the photo with its grid overlay; paint cells, accept model labels, undo/redo,
+// save without a reload, and merge when another reviewer saved first (409).
+
+import { api, ApiError } from "./api.js";
+import { h, clear, toast, dialog, fmtPct, isTyping } from "./ui.js";
+import { GridOverlay, mark, perf } from "./grid-overlay.js";
+import { imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions } from "./data.js";
+import { navigate } from "./state.js";
+
+const SOURCES = [
+  ["human", "Human"],
+  ["seafeats", "SeaFeats"],
+  ["seaclip", "SeaCLIP"],
+  ["ensemble", "Ensemble"],
+];
+
+/** Called by the router as soon as a review route is entered: the timing starts here. */
+export function markOpen() {
+  mark("review:open");
+  delete perf.marks["review:interactive"];
+  delete perf.marks["review:photo"];
+}
+
+export async function render(root, ctx) {
+  const project = ctx.project;
+  const classes = project.classList;
+  let imageId = ctx.params.imageId;
+  if (!imageId) {
+    const order = await loadImageOrder(project.id);
+    if (!order.length) {
+      root.append(h("div", { class: "empty", style: { maxWidth: "720px", margin: "40px auto" } },
+        h("h2", {}, "Nothing to review yet"), h("p", {}, "Upload survey photos first."),
+        h("a", { class: "btn primary", href: `#/p/${project.id}/upload` }, "Upload")));
+      return;
+    }
+    navigate(`/p/${project.id}/review/${order[0]}`, { replace: true });
+    return;
+  }
+
+  // Start the photo and every read at once; the overlay needs only the metadata.
+  const photo = new Image();
+  photo.decoding = "async";
+  photo.alt = "";
+  photo.src = imageUrl(imageId, "display");
+  const [detail, layers, versions] = await Promise.all([
+    api.get(`/images/${imageId}`),
+    predictionLayers(project.id, imageId).catch(() => ({})),
+    modelVersions(project.id).catch(() => []),
+  ]);
+  if (!ctx.isCurrent()) return;
+
+  const rows = detail.grid_rows ?? project.rows;
+  const cols = detail.grid_cols ?? project.cols;
+  const n = rows * cols;
+  const state = {
+    version: detail.labels_version ?? 0,
+    base: new Array(n).fill(null), // server's reviewed labels
+    edits: new Array(n).fill(null), // working reviewed labels
+    source: layers.ensemble ? "ensemble" : layers.seafeats ? "seafeats" : layers.seaclip ? "seaclip" : "human",
+    current: 0,
+    undo: [],
+    redo: [],
+    stroke: null,
+    saving: false,
+    threshold: 0.8,
+  };
+  for (const c of detail.cells || []) {
+    state.base[c.row * cols + c.col] = c.label;
+    state.edits[c.row * cols + c.col] = c.label;
+  }
+  // Painting defaults to the image's own tag: usually the class the reviewer wants.
+  if (detail.label !== null && detail.label !== undefined) state.current = detail.label;
+
+  // ---------- layout
+  const stage = h("div", { class: "stage", id: "stage" });
+  const canvas = h("canvas", {
+    id: "grid-canvas",
+    tabindex: "0",
+    role: "application",
+    "aria-roledescription": "patch grid",
+    "aria-label": `Patch grid, ${rows} rows by ${cols} columns. Arrow keys move, Space paints the selected class, keys 1 to ${Math.min(9, classes.length)} pick a class.`,
+  });
+  const hover = h("div", { class: "hovercard", hidden: true, id: "hovercard" });
+  const loading = h("div", { class: "loading" }, "Loading photo…");
+  stage.append(photo, canvas, hover, loading);
+  const stageWrap = h("div", { class: "stage-wrap" }, stage);
+  const announce = h("div", { class: "sr-only", "aria-live": "polite", id: "cell-announce" });
+
+  const saveState = h("span", { class: "save-state saved", id: "save-state", role: "status" }, "Saved");
+  const saveBtn = h("button", { class: "btn primary", type: "button", id: "save", onclick: () => save() }, "Save ", h("kbd", {}, "Ctrl S"));
+  const undoBtn = h("button", { class: "btn small", type: "button", id: "undo", onclick: () => undo(), "aria-label": "Undo (Ctrl+Z)" }, "Undo");
+  const redoBtn = h("button", { class: "btn small", type: "button", id: "redo", onclick: () => redo(), "aria-label": "Redo (Ctrl+Shift+Z)" }, "Redo");
+  const prevBtn = h("button", { class: "btn small", type: "button", id: "prev", onclick: () => go(-1), "aria-label": "Previous image (P)" }, "← Prev");
+  const nextBtn = h("button", { class: "btn small", type: "button", id: "next", onclick: () => go(1), "aria-label": "Next image (N)" }, "Next →");
+  const position = h("span", { class: "muted small num", id: "position" });
+  const tagChip = detail.label !== null && detail.label !== undefined
+    ? h("span", { class: "chip" }, h("span", { class: "dot", style: { background: classes[detail.label]?.colour } }), `Image tag: ${classes[detail.label]?.name}`)
+    : h("span", { class: "chip" }, "Image not tagged");
+
+  const toolbar = h("div", { class: "review-toolbar" },
+    prevBtn, nextBtn, position,
+    h("span", { class: "title", title: detail.original_filename }, detail.original_filename),
+    tagChip,
+    detail.site ? h("span", { class: "chip" }, `Site: ${detail.site}`) : null,
+    h("span", { class: "spacer" }), undoBtn, redoBtn, saveState, saveBtn);
+
+  // Source switch
+  const sourceSwitch = h("div", { class: "segmented", role: "radiogroup", "aria-label": "Labels shown" });
+  for (const [key, label] of SOURCES) {
+    const available = key === "human" || layers[key];
+    sourceSwitch.append(h("button", {
+      type: "button", role: "radio", "data-source": key, disabled: !available,
+      title: available ? "" : `No ${label} prediction for this image yet`,
+      "aria-checked": String(state.source === key), onclick: () => setSource(key),
+    }, label));
+  }
+  sourceSwitch.addEventListener("keydown", (e) => {
+    if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
+    const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
+    const i = keys.indexOf(state.source);
+    const next = keys[(i + (e.key === "ArrowRight" ? 1 : keys.length - 1)) % keys.length];
+    setSource(next);
+    sourceSwitch.querySelector(`[data-source="${next}"]`).focus();
+    e.preventDefault();
+  });
+
+  // Class picker
+  const counts = new Array(classes.length).fill(0);
+  const countEls = [];
+  const picker = h("div", { class: "class-picker", role: "radiogroup", "aria-label": "Paint class" });
+  classes.forEach((c, i) => {
+    const count = h("span", { class: "count" });
+    countEls.push(count);
+    picker.append(h("button", {
+      type: "button", class: "class-btn", "data-class": String(i), role: "radio",
+      "aria-pressed": String(i === state.current), "aria-checked": String(i === state.current),
+      onclick: () => pick(i),
+    },
+    h("kbd", {}, i < 9 ? String(i + 1) : ""),
+    h("span", { class: "sw", style: { background: c.colour } }, c.code),
+    h("span", {}, c.name), count));
+  });
+
+  const opacity = h("input", { type: "range", id: "opacity", min: "0", max: "100", value: "45", style: { width: "100%" } });
+  opacity.addEventListener("input", () => overlay.setOpacity(Number(opacity.value) / 100));
+  const threshold = h("input", { type: "range", id: "threshold", min: "50", max: "99", value: String(state.threshold * 100), style: { flex: 1 } });
+  const thresholdOut = h("output", { for: "threshold", class: "num small", id: "threshold-out" }, fmtPct(state.threshold));
+  threshold.addEventListener("input", () => {
+    state.threshold = Number(threshold.value) / 100;
+    thresholdOut.textContent = fmtPct(state.threshold);
+    acceptAboveBtn.textContent = `Accept cells ≥ ${fmtPct(state.threshold)}`;
+  });
+  const acceptAllBtn = h("button", { class: "btn small", type: "button", id: "accept-all", onclick: () => accept(0) }, "Accept all");
+  const acceptAboveBtn = h("button", { class: "btn small", type: "button", id: "accept-above", onclick: () => accept(state.threshold) }, `Accept cells ≥ ${fmtPct(state.threshold)}`);
+  const clearBtn = h("button", { class: "btn small ghost danger", type: "button", id: "clear-review", onclick: clearAll }, "Clear my review");
+  const progress = h("div", { class: "small muted num", id: "review-progress" });
+
+  const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
+    h("section", { class: "card" }, h("h3", {}, "Show"), sourceSwitch,
+      h("div", { class: "field", style: { marginTop: "12px", marginBottom: 0 } },
+        h("label", { for: "opacity" }, "Overlay opacity"), opacity)),
+    h("section", { class: "card" }, h("h3", {}, "Paint class"), picker,
+      h("p", { class: "small muted", style: { marginTop: "8px", marginBottom: 0 } }, "Click or drag across cells to paint.")),
+    h("section", { class: "card" }, h("h3", {}, "Accept model labels"),
+      h("div", { class: "row", style: { gap: "8px" } }, h("label", { for: "threshold", class: "small" }, "Confidence"), threshold, thresholdOut),
+      h("div", { class: "row", style: { gap: "8px", marginTop: "8px" } }, acceptAboveBtn, acceptAllBtn),
+      h("div", { style: { marginTop: "10px" } }, progress),
+      h("div", { class: "row", style: { marginTop: "8px" } }, clearBtn)),
+    h("section", { class: "card" }, h("h3", {}, "Legend"),
+      h("div", { class: "legend-row" }, h("span", { class: "sq reviewed" }), "Reviewed by a person (solid, ✓)"),
+      h("div", { class: "legend-row", style: { marginTop: "6px" } }, h("span", { class: "sq unreviewed" }), "Model suggestion, not reviewed (hatched)"),
+      h("hr"),
+      h("div", { class: "shortcuts" },
+        h("kbd", {}, `1–${Math.min(9, classes.length)}`), "pick class",
+        h("kbd", {}, "Space"), "paint focused cell",
+        h("kbd", {}, "Arrows"), "move in grid",
+        h("kbd", {}, "N / P"), "next / previous image",
+        h("kbd", {}, "A"), "accept above confidence",
+        h("kbd", {}, "V"), "next label source",
+        h("kbd", {}, "Ctrl Z"), "undo (Shift: redo)",
+        h("kbd", {}, "Ctrl S"), "save")),
+  );
+  root.append(toolbar, h("div", { class: "review-layout" }, h("div", {}, stageWrap, announce), side));
+
+  // ---------- overlay
+  const overlay = new GridOverlay(canvas, { width: detail.width, height: detail.height, rows, cols, classes });
+  const fit = () => {
+    const avail = stageWrap.clientWidth - 20;
+    const maxH = Math.max(240, window.innerHeight - stageWrap.getBoundingClientRect().top - 36);
+    const ratio = detail.width / detail.height;
+    const w = Math.min(avail, maxH * ratio);
+    stage.style.width = `${Math.floor(w)}px`;
+    stage.style.height = `${Math.floor(w / ratio)}px`;
+  };
+  fit();
+  const ro = new ResizeObserver(fit);
+  ro.observe(stageWrap);
+  window.addEventListener("resize", fit);
+
+  const display = (i) => {
+    const reviewed = state.edits[i];
+    const layer = layers[state.source];
+    const conf = layer ? layer.conf[i] : null;
+    if (reviewed !== null) return { label: reviewed, reviewed: true, conf };
+    if (layer) return { label: layer.labels[i], reviewed: false, conf };
+    return { label: null, reviewed: false, conf: null };
+  };
+  overlay.setCells(Array.from({ length: n }, (_, i) => display(i)));
+  overlay.drawNow();
+  overlay.setOpacity(0.45);
+  refreshCounts();
+  refreshButtons();
+  mark("review:interactive");
+  canvas.dataset.ready = "1";
+  const onPhoto = () => {
+    mark("review:photo");
+    loading.remove();
+  };
+  if (photo.complete && photo.naturalWidth) onPhoto();
+  else {
+    photo.addEventListener("load", onPhoto, { once: true });
+    photo.addEventListener("error", () => { loading.textContent = "The photo could not be loaded."; }, { once: true });
+  }
+
+  overlay.on("paint", (row, col, first) => {
+    if (first) state.stroke = [];
+    paintCell(row * cols + col, state.current);
+  });
+  overlay.on("strokeEnd", () => endStroke());
+  overlay.on("hover", (i, e) => showHover(i, e));
+  overlay.on("cursor", (i) => describe(i));
+
+  // Neighbours for next/previous; also preloads the next photo.
+  const order = await loadImageOrder(project.id);
+  const nb = neighbours(order, imageId);
+  position.textContent = nb.index >= 0 ? `${nb.index + 1} / ${order.length}` : "";
+  prevBtn.disabled = !nb.prev;
+  nextBtn.disabled = !nb.next;
+  if (nb.next) new Image().src = imageUrl(nb.next, "display");
+
+  // ---------- editing
+  function paintCell(i, label, record = true) {
+    const before = state.edits[i];
+    if (before === label) return;
+    state.edits[i] = label;
+    if (record && state.stroke) state.stroke.push([i, before, label]);
+    overlay.setCell(Math.floor(i / cols), i % cols, display(i));
+  }
+  function endStroke() {
+    if (state.stroke && state.stroke.length) {
+      state.undo.push(state.stroke);
+      state.redo = [];
+    }
+    state.stroke = null;
+    refreshCounts();
+    refreshButtons();
+  }
+  function applyBatch(changes) {
+    state.stroke = [];
+    for (const [i, label] of changes) paintCell(i, label);
+    endStroke();
+  }
+  function undo() {
+    const stroke = state.undo.pop();
+    if (!stroke) return;
+    for (let k = stroke.length - 1; k >= 0; k--) paintCell(stroke[k][0], stroke[k][1], false);
+    state.redo.push(stroke);
+    refreshCounts();
+    refreshButtons();
+  }
+  function redo() {
+    const stroke = state.redo.pop();
+    if (!stroke) return;
+    for (const [i, , after] of stroke) paintCell(i, after, false);
+    state.undo.push(stroke);
+    refreshCounts();
+    refreshButtons();
+  }
+  function accept(min) {
+    const layer = layers[state.source];
+    if (!layer) {
+      toast("Choose SeaFeats, SeaCLIP or Ensemble first: there is nothing to accept in the human layer.", "bad");
+      return;
+    }
+    const changes = [];
+    for (let i = 0; i < n; i++) {
+      if (state.edits[i] === null && layer.conf[i] >= min) changes.push([i, layer.labels[i]]);
+    }
+    applyBatch(changes);
+    state.acceptedFrom = layer;
+    toast(changes.length ? `Accepted ${changes.length} cell${changes.length === 1 ? "" : "s"} from ${layer.name}` : "No unreviewed cell reaches that confidence.");
+  }
+  async function clearAll() {
+    const changes = [];
+    for (let i = 0; i < n; i++) if (state.edits[i] !== null) changes.push([i, null]);
+    if (!changes.length) return;
+    const ok = await dialog({ title: "Clear the review of this image?", body: h("p", {}, `${changes.length} reviewed cells become unreviewed (you can undo before saving).`),
+      buttons: [{ label: "Keep", value: false }, { label: "Clear", value: true, danger: true, primary: true }] });
+    if (ok) applyBatch(changes);
+  }
+  function pick(i) {
+    if (i < 0 || i >= classes.length) return;
+    state.current = i;
+    picker.querySelectorAll(".class-btn").forEach((b) => {
+      const on = Number(b.dataset.class) === i;
+      b.setAttribute("aria-pressed", String(on));
+      b.setAttribute("aria-checked", String(on));
+    });
+  }
+  function setSource(key) {
+    if (key !== "human" && !layers[key]) return;
+    state.source = key;
+    sourceSwitch.querySelectorAll("button").forEach((b) => b.setAttribute("aria-checked", String(b.dataset.source === key)));
+    overlay.setCells(Array.from({ length: n }, (_, i) => display(i)));
+    acceptAllBtn.disabled = acceptAboveBtn.disabled = key === "human";
+  }
+  function dirtyCells() {
+    const out = [];
+    for (let i = 0; i < n; i++) if (state.edits[i] !== state.base[i]) out.push(i);
+    return out;
+  }
+  function refreshCounts() {
+    counts.fill(0);
+    let reviewed = 0;
+    for (let i = 0; i < n; i++) {
+      if (state.edits[i] !== null) {
+        counts[state.edits[i]] += 1;
+        reviewed += 1;
+      }
+    }
+    counts.forEach((v, i) => { countEls[i].textContent = v ? String(v) : ""; });
+    progress.textContent = `${reviewed} of ${n} cells reviewed`;
+  }
+  function refreshButtons() {
+    const dirty = dirtyCells().length;
+    undoBtn.disabled = !state.undo.length;
+    redoBtn.disabled = !state.redo.length;
+    saveBtn.disabled = state.saving || !dirty;
+    saveState.className = `save-state ${state.saving ? "" : dirty ? "dirty" : "saved"}`;
+    saveState.textContent = state.saving ? "Saving…" : dirty ? `${dirty} unsaved change${dirty === 1 ? "" : "s"}` : "Saved";
+    acceptAllBtn.disabled = acceptAboveBtn.disabled = state.source === "human";
+  }
+
+  function cellPayload(i) {
+    const label = state.edits[i];
+    const layer = layers[state.source];
+    const fromPrediction = label !== null && layer && layer.labels[i] === label && state.acceptedFrom === layer;
+    return {
+      row: Math.floor(i / cols), col: i % cols, label,
+      source: "human",
+      from_prediction: Boolean(fromPrediction),
+      model_version_id: fromPrediction ? layer.modelVersionId ?? null : null,
+    };
+  }
+
+  async function save() {
+    const changed = dirtyCells();
+    if (!changed.length || state.saving) return true;
+    state.saving = true;
+    refreshButtons();
+    try {
+      const res = await api.put(`/images/${imageId}/cells`, { base_version: state.version, cells: changed.map(cellPayload) });
+      adoptServer(res);
+      state.saving = false;
+      refreshButtons();
+      toast("Saved", "ok");
+      return true;
+    } catch (err) {
+      state.saving = false;
+      refreshButtons();
+      if (err instanceof ApiError && err.status === 409) return merge(err.problem);
+      saveState.className = "save-state error";
+      saveState.textContent = "Not saved";
+      toast(`Not saved: ${err.message}`, "bad");
+      return false;
+    }
+  }
+
+  function adoptServer(res) {
+    const cells = res?.cells ?? res?.current?.cells;
+    if (!cells) return;
+    state.version = res.version ?? res.current?.version ?? state.version;
+    state.base = new Array(n).fill(null);
+    for (const c of cells) state.base[c.row * cols + c.col] = c.label;
+  }
+
+  /** Another reviewer saved first: show their changes and let the user pick per cell. */
+  async function merge(problem) {
+    const current = problem?.current ?? problem;
+    if (!current?.cells) {
+      toast("Someone else changed this image; reload it to see their version.", "bad");
+      return false;
+    }
+    const theirs = new Array(n).fill(null);
+    for (const c of current.cells) theirs[c.row * cols + c.col] = c.label;
+    const name = (l) => (l === null ? "unreviewed" : classes[l]?.name ?? String(l));
+    const conflicts = [];
+    const theirOnly = [];
+    for (let i = 0; i < n; i++) {
+      const mine = state.edits[i] !== state.base[i];
+      const their = theirs[i] !== state.base[i];
+      if (their && mine && theirs[i] !== state.edits[i]) conflicts.push(i);
+      else if (their && !mine) theirOnly.push(i);
+    }
+    const choice = new Map();
+    const rowsEl = conflicts.map((i) => {
+      const sel = h("select", { "aria-label": `Cell row ${Math.floor(i / cols) + 1}, column ${(i % cols) + 1}` },
+        h("option", { value: "mine" }, `Mine: ${name(state.edits[i])}`),
+        h("option", { value: "theirs" }, `Theirs: ${name(theirs[i])}`));
+      choice.set(i, sel);
+      return h("tr", {}, h("td", {}, `R${Math.floor(i / cols) + 1} C${(i % cols) + 1}`), h("td", {}, name(state.base[i])),
+        h("td", {}, name(theirs[i])), h("td", {}, name(state.edits[i])), h("td", {}, sel));
+    });
+    const body = h("div", { id: "merge-dialog" },
+      h("p", {}, `Another reviewer saved this image while you worked (version ${state.version} → ${current.version}).`),
+      h("p", {}, `${theirOnly.length} of their cell changes do not touch yours and are taken as they are.`),
+      conflicts.length
+        ? h("table", { class: "data merge-table" },
+          h("thead", {}, h("tr", {}, h("th", {}, "Cell"), h("th", {}, "Before"), h("th", {}, "Theirs"), h("th", {}, "Mine"), h("th", {}, "Keep"))),
+          h("tbody", {}, rowsEl))
+        : h("p", {}, "None of their changes conflicts with yours."),
+    );
+    const result = await dialog({ title: "Merge with the other reviewer's changes", body, wide: true,
+      buttons: [
+        { label: "Take all of theirs", value: "theirs" },
+        { label: "Merge and save", value: "merge", primary: true },
+      ] });
+    const mergedEdits = state.edits.slice();
+    for (const i of theirOnly) mergedEdits[i] = theirs[i];
+    for (const i of conflicts) {
+      if (result === "theirs" || choice.get(i).value === "theirs") mergedEdits[i] = theirs[i];
+    }
+    if (result === "theirs") for (let i = 0; i < n; i++) mergedEdits[i] = theirs[i];
+    state.base = theirs;
+    state.version = current.version;
+    state.undo = [];
+    state.redo = [];
+    for (let i = 0; i < n; i++) paintCell(i, mergedEdits[i], false);
+    refreshCounts();
+    refreshButtons();
+    if (result === null) return false;
+    return dirtyCells().length ? save() : true;
+  }
+
+  // ---------- hover, keyboard
+  function cellText(i) {
+    const r = Math.floor(i / cols);
+    const c = i % cols;
+    const parts = [`Row ${r + 1}, column ${c + 1}`];
+    if (state.edits[i] !== null) parts.push(`reviewed: ${classes[state.edits[i]].name}`);
+    else parts.push("unreviewed");
+    for (const key of ["seafeats", "seaclip", "ensemble"]) {
+      const layer = layers[key];
+      if (layer) parts.push(`${layer.name}: ${classes[layer.labels[i]]?.name} ${fmtPct(layer.conf[i])}`);
+    }
+    return parts;
+  }
+  function showHover(i, e) {
+    if (i < 0) {
+      hover.hidden = true;
+      return;
+    }
+    const parts = cellText(i);
+    clear(hover).append(h("b", {}, parts[0]), h("br"), parts.slice(1).join(" · "));
+    const rect = stage.getBoundingClientRect();
+    const x = e.clientX - rect.left;
+    const y = e.clientY - rect.top;
+    hover.style.left = `${Math.min(x, rect.width - 260)}px`;
+    hover.style.top = `${Math.min(y, rect.height - 60)}px`;
+    hover.hidden = false;
+  }
+  function describe(i) {
+    announce.textContent = cellText(i).join(", ");
+  }
+  canvas.addEventListener("focus", () => {
+    // Keyboard focus shows the cell cursor; a mouse click does not.
+    if (canvas.matches(":focus-visible")) overlay.setCursor(overlay.cursor < 0 ? 0 : overlay.cursor, true);
+  });
+  canvas.addEventListener("keyup", () => {
+    if (!overlay.showCursor) overlay.setCursor(overlay.cursor < 0 ? 0 : overlay.cursor, true);
+  });
+  canvas.addEventListener("blur", () => overlay.setCursor(overlay.cursor, false));
+  canvas.addEventListener("keydown", (e) => {
+    const cur = overlay.cursor < 0 ? 0 : overlay.cursor;
+    const r = Math.floor(cur / cols);
+    const c = cur % cols;
+    const moves = { ArrowLeft: [0, -1], ArrowRight: [0, 1], ArrowUp: [-1, 0], ArrowDown: [1, 0] };
+    if (moves[e.key]) {
+      const [dr, dc] = moves[e.key];
+      const nr = Math.max(0, Math.min(rows - 1, r + dr));
+      const nc = Math.max(0, Math.min(cols - 1, c + dc));
+      overlay.setCursor(nr * cols + nc, true);
+      if (e.shiftKey) {
+        state.stroke = [];
+        paintCell(nr * cols + nc, state.current);
+        endStroke();
+      }
+      e.preventDefault();
+    } else if (e.key === " " || e.key === "Enter") {
+      state.stroke = [];
+      paintCell(cur, state.current);
+      endStroke();
+      describe(cur);
+      e.preventDefault();
+    } else if (e.key === "Delete" || e.key === "Backspace") {
+      state.stroke = [];
+      paintCell(cur, null);
+      endStroke();
+      describe(cur);
+      e.preventDefault();
+    }
+  });
+
+  const onKey = (e) => {
+    if (document.querySelector("dialog[open]")) return;
+    if (isTyping(e)) return;
+    const mod = e.ctrlKey || e.metaKey;
+    if (mod && e.key.toLowerCase() === "s") {
+      e.preventDefault();
+      save();
+    } else if (mod && e.key.toLowerCase() === "z") {
+      e.preventDefault();
+      if (e.shiftKey) redo();
+      else undo();
+    } else if (mod && e.key.toLowerCase() === "y") {
+      e.preventDefault();
+      redo();
+    } else if (mod || e.altKey) {
+      /* leave browser shortcuts alone */
+    } else if (/^[1-9]$/.test(e.key)) {
+      pick(Number(e.key) - 1);
+      e.preventDefault();
+    } else if (e.key === "n" || e.key === "PageDown") {
+      go(1);
+      e.preventDefault();
+    } else if (e.key === "p" || e.key === "PageUp") {
+      go(-1);
+      e.preventDefault();
+    } else if (e.key === "a") {
+      accept(state.threshold);
+    } else if (e.key === "A") {
+      accept(0);
+    } else if (e.key === "v") {
+      const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
+      setSource(keys[(keys.indexOf(state.source) + 1) % keys.length]);
+    }
+  };
+  document.addEventListener("keydown", onKey);
+
+  const beforeUnload = (e) => {
+    if (dirtyCells().length) {
+      e.preventDefault();
+      e.returnValue = "";
+    }
+  };
+  window.addEventListener("beforeunload", beforeUnload);
+
+  async function go(delta) {
+    const target = delta > 0 ? nb.next : nb.prev;
+    if (!target) return;
+    // Save on the way: the next image opens only once this one is safe.
+    if (dirtyCells().length && !(await save())) return;
+    navigate(`/p/${project.id}/review/${target}`);
+  }
+
+  return () => {
+    document.removeEventListener("keydown", onKey);
+    window.removeEventListener("beforeunload", beforeUnload);
+    window.removeEventListener("resize", fit);
+    ro.disconnect();
+    overlay.destroy();
+    if (dirtyCells().length) {
+      // Leaving by the nav bar: keep the work rather than drop it silently.
+      api.put(`/images/${imageId}/cells`, { base_version: state.version, cells: dirtyCells().map(cellPayload) })
+        .then(() => toast("Saved your review changes", "ok"))
+        .catch((err) => toast(`Review changes not saved: ${err.message}`, "bad"));
+    }
+  };
+}

@@ -1,0 +1,188 @@
+// Small DOM toolkit: an element builder, toasts, dialogs and formatters.
+
+/** Build an element. attrs: class, dataset, on* handlers, aria-*, style (object or string). */
+export function h(tag, attrs = {}, ...children) {
+  const el = document.createElement(tag);
+  for (const [key, value] of Object.entries(attrs || {})) {
+    if (value === undefined || value === null || value === false) continue;
+    if (key === "class") el.className = value;
+    else if (key === "dataset") Object.assign(el.dataset, value);
+    else if (key === "style" && typeof value === "object") Object.assign(el.style, value);
+    else if (key.startsWith("on") && typeof value === "function") el.addEventListener(key.slice(2), value);
+    else if (key === "html") el.innerHTML = value;
+    else if (key in el && typeof value !== "string" && key !== "list") el[key] = value;
+    else el.setAttribute(key, value === true ? "" : String(value));
+  }
+  append(el, children);
+  return el;
+}
+
+function append(el, children) {
+  for (const child of children) {
+    if (child === null || child === undefined || child === false) continue;
+    if (Array.isArray(child)) append(el, child);
+    else el.append(child instanceof Node ? child : document.createTextNode(String(child)));
+  }
+}
+
+export function svg(tag, attrs = {}, ...children) {
+  const el = document.createElementNS("http://www.w3.org/2000/svg", tag);
+  for (const [key, value] of Object.entries(attrs)) {
+    if (value === undefined || value === null) continue;
+    if (key.startsWith("on") && typeof value === "function") el.addEventListener(key.slice(2), value);
+    else el.setAttribute(key, String(value));
+  }
+  for (const child of children.flat()) {
+    if (child === null || child === undefined || child === false) continue;
+    el.append(child instanceof Node ? child : document.createTextNode(String(child)));
+  }
+  return el;
+}
+
+export function clear(el) {
+  while (el.firstChild) el.removeChild(el.firstChild);
+  return el;
+}
+
+let toastTimer = 0;
+export function toast(message, kind = "") {
+  const box = document.getElementById("toasts");
+  if (!box) return;
+  const item = h("div", { class: `toast ${kind}` }, message);
+  box.append(item);
+  toastTimer = window.setTimeout(() => item.remove(), kind === "bad" ? 7000 : 3500);
+  return toastTimer;
+}
+
+/** A modal dialog; resolves with the value of the button pressed (or null on Escape). */
+export function dialog({ title, body, buttons = [{ label: "OK", value: true, primary: true }], wide = false }) {
+  return new Promise((resolve) => {
+    const dlg = h("dialog", { "aria-labelledby": "dlg-title", style: wide ? { maxWidth: "min(900px, 96vw)" } : {} });
+    const foot = h("div", { class: "dlg-foot" });
+    for (const btn of buttons) {
+      foot.append(
+        h("button", {
+          type: "button",
+          class: `btn ${btn.primary ? "primary" : ""} ${btn.danger ? "danger" : ""}`,
+          "data-value": String(btn.value),
+          onclick: () => { dlg.close(); resolve(typeof btn.value === "function" ? btn.value() : btn.value); },
+        }, btn.label),
+      );
+    }
+    dlg.append(
+      h("div", { class: "dlg-head" }, h("h2", { id: "dlg-title" }, title)),
+      h("div", { class: "dlg-body" }, body),
+      foot,
+    );
+    dlg.addEventListener("cancel", () => resolve(null));
+    dlg.addEventListener("close", () => window.setTimeout(() => dlg.remove(), 0));
+    document.body.append(dlg);
+    dlg.showModal();
+    const primary = foot.querySelector(".btn.primary") || foot.querySelector(".btn");
+    primary?.focus();
+  });
+}
+
+/** Confirm a job start: shows what will run on which data before anything is submitted. */
+export function confirmRun(title, rows, note) {
+  const dl = h("dl", { class: "summary" });
+  for (const [k, v] of rows) dl.append(h("dt", {}, k), h("dd", {}, v));
+  return dialog({
+    title,
+    body: h("div", {}, dl, note ? h("p", { class: "muted small" }, note) : null),
+    buttons: [
+      { label: "Cancel", value: false },
+      { label: "Start", value: true, primary: true },
+    ],
+  });
+}
+
+export function fmtPct(x, digits = 0) {
+  if (x === null || x === undefined || Number.isNaN(x)) return "–";
+  return `${(x * 100).toFixed(digits)}%`;
+}
+
+export function fmtNum(x, digits = 3) {
+  if (x === null || x === undefined || Number.isNaN(Number(x))) return "–";
+  return Number(x).toFixed(digits);
+}
+
+export function fmtBytes(n) {
+  if (!Number.isFinite(n)) return "";
+  if (n < 1024) return `${n} B`;
+  if (n < 1024 ** 2) return `${(n / 1024).toFixed(1)} KB`;
+  if (n < 1024 ** 3) return `${(n / 1024 ** 2).toFixed(1)} MB`;
+  return `${(n / 1024 ** 3).toFixed(2)} GB`;
+}
+
+export function fmtDuration(seconds) {
+  if (seconds === null || seconds === undefined || !Number.isFinite(seconds)) return "";
+  const s = Math.max(0, Math.round(seconds));
+  if (s < 60) return `${s}s`;
+  if (s < 3600) return `${Math.floor(s / 60)}m ${String(s % 60).padStart(2, "0")}s`;
+  return `${Math.floor(s / 3600)}h ${String(Math.floor((s % 3600) / 60)).padStart(2, "0")}m`;
+}
+
+export function fmtTime(iso) {
+  if (!iso) return "";
+  const d = new Date(iso);
+  if (Number.isNaN(d.getTime())) return String(iso);
+  return d.toLocaleString(undefined, { dateStyle: "medium", timeStyle: "short" });
+}
+
+export function progressBar(value, { big = false, kind = "", label = "Progress" } = {}) {
+  const pct = Math.max(0, Math.min(1, Number(value) || 0)) * 100;
+  const span = h("span", { style: { width: `${pct}%` } });
+  const bar = h("div", {
+    class: `progress ${big ? "big" : ""} ${kind}`,
+    role: "progressbar",
+    "aria-label": label,
+    "aria-valuemin": "0",
+    "aria-valuemax": "100",
+    "aria-valuenow": String(Math.round(pct)),
+  }, span);
+  bar.set = (v, k) => {
+    const p = Math.max(0, Math.min(1, Number(v) || 0)) * 100;
+    span.style.width = `${p}%`;
+    bar.setAttribute("aria-valuenow", String(Math.round(p)));
+    if (k !== undefined) bar.className = `progress ${big ? "big" : ""} ${k}`;
+  };
+  return bar;
+}
+
+export function stateBadge(state) {
+  const map = {
+    queued: "neutral", pending: "neutral", running: "info", started: "info", succeeded: "ok",
+    success: "ok", failed: "bad", failure: "bad", cancelled: "warn", canceled: "warn",
+    active: "ok", candidate: "info", retired: "neutral", reviewed: "ok", partial: "warn",
+    partly: "warn", unreviewed: "neutral", none: "neutral", stored: "ok", duplicate: "warn",
+    rejected: "bad", error: "bad", uploading: "info", waiting: "neutral", cancelling: "warn", skipped: "neutral", failed_upload: "bad",
+  };
+  return h("span", { class: `badge ${map[String(state).toLowerCase()] || "neutral"}` }, String(state));
+}
+
+export const LOGO = () => {
+  const wrap = document.createElement("span");
+  wrap.innerHTML =
+    '<svg viewBox="0 0 32 32" aria-hidden="true"><rect width="32" height="32" rx="7" fill="#0f6b74"/>' +
+    '<path d="M10 27c0-8 2-14 5-19M16 27c0-6 0-12 3-17M22 27c0-5-1-9 1-13" stroke="#a6e3c8" ' +
+    'stroke-width="2.4" fill="none" stroke-linecap="round"/></svg>';
+  return wrap.firstChild;
+};
+
+/** Debounce a function (used by filter inputs). */
+export function debounce(fn, ms = 250) {
+  let t = 0;
+  return (...args) => {
+    window.clearTimeout(t);
+    t = window.setTimeout(() => fn(...args), ms);
+  };
+}
+
+export function isTyping(event) {
+  const t = event.target;
+  if (!(t instanceof HTMLElement)) return false;
+  const tag = t.tagName;
+  if (tag === "INPUT" && ["range", "checkbox", "radio", "button", "color"].includes(t.type)) return false;
+  return tag === "INPUT" || tag === "TEXTAREA" || tag === "SELECT" || t.isContentEditable;
+}

@@ -1,0 +1,262 @@
+// Upload: files or whole folders by drag and drop or picker, an optional metadata CSV,
+// per-file and overall progress, each file's outcome, and retry of failed batches only.
+
+import { uploadBatch, ApiError } from "./api.js";
+import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
+
+const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
+const BATCH_FILES = 16;
+const BATCH_BYTES = 24 * 1024 * 1024;
+
+export async function render(root, ctx) {
+  const project = ctx.project;
+  const items = []; // {file, path, state, reason, loaded, row, bar, badge, why}
+  let metadata = null;
+  let running = false;
+  const abort = new AbortController();
+
+  const listEl = h("div", { class: "upload-list", role: "list", "aria-label": "Files to upload" });
+  const overallBar = progressBar(0, { big: true, label: "Overall upload progress" });
+  const overallText = h("span", { class: "num small", id: "overall-text" }, "No files yet");
+  const summary = h("p", { class: "small", id: "upload-summary", "aria-live": "polite" });
+  const startBtn = h("button", { class: "btn primary", type: "button", disabled: true, onclick: () => start(false) }, "Upload");
+  const retryBtn = h("button", { class: "btn", type: "button", hidden: true, onclick: () => start(true) }, "Retry failed");
+  const clearBtn = h("button", { class: "btn ghost", type: "button", disabled: true, onclick: () => {
+    if (running) return;
+    items.length = 0;
+    clear(listEl);
+    refresh();
+  } }, "Clear list");
+
+  const fileInput = h("input", { type: "file", multiple: true, accept: "image/*", id: "file-input", class: "sr-only", tabindex: "-1",
+    onchange: (e) => { addFiles([...e.target.files].map((f) => ({ file: f, path: f.name }))); e.target.value = ""; } });
+  const dirInput = h("input", { type: "file", multiple: true, webkitdirectory: "", id: "dir-input", class: "sr-only", tabindex: "-1",
+    onchange: (e) => { addFiles([...e.target.files].map((f) => ({ file: f, path: f.webkitRelativePath || f.name }))); e.target.value = ""; } });
+  const csvInput = h("input", { type: "file", accept: ".csv,text/csv", id: "csv-input", class: "sr-only", tabindex: "-1",
+    onchange: (e) => { if (e.target.files[0]) setMetadata(e.target.files[0]); e.target.value = ""; } });
+  const csvLabel = h("span", { class: "small muted", id: "csv-name" }, "None: site, depth and GPS can be added later.");
+
+  const drop = h("div", { class: "dropzone", id: "dropzone" },
+    h("div", { class: "big" }, "Drop survey photos or a whole folder here"),
+    h("p", { class: "muted" }, "JPEG, PNG or TIFF. Files are checked on the server: duplicates are recognised by content."),
+    h("div", { class: "row", style: { justifyContent: "center", marginTop: "12px" } },
+      h("button", { class: "btn", type: "button", onclick: () => fileInput.click() }, "Choose files…"),
+      h("button", { class: "btn", type: "button", onclick: () => dirInput.click() }, "Choose folder…"),
+    ),
+    fileInput, dirInput,
+  );
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", async (e) => {
+    e.preventDefault();
+    drop.classList.remove("over");
+    const found = await filesFromDrop(e.dataTransfer);
+    addFiles(found);
+  });
+
+  root.append(
+    h("div", { class: "page-head" },
+      h("div", { class: "grow" },
+        h("h1", {}, "Upload"),
+        h("p", {}, `Add photos to ${project.name}. Tag them in the gallery afterwards; the models learn from those tags.`)),
+    ),
+    h("div", { class: "grid-2", style: { gridTemplateColumns: "minmax(0, 2fr) minmax(280px, 1fr)" } },
+      drop,
+      h("section", { class: "card", "aria-labelledby": "csv-title" },
+        h("h2", { id: "csv-title" }, "Metadata CSV (optional)"),
+        h("p", { class: "muted small" }, "Columns: ", h("code", {}, "filename, site, latitude, longitude, depth, taken_at"), ". Rows are matched by file name."),
+        h("div", { class: "row" },
+          h("button", { class: "btn small", type: "button", onclick: () => csvInput.click() }, "Choose CSV…"),
+          csvInput, csvLabel),
+      ),
+    ),
+    h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "queue-title" },
+      h("div", { class: "row", style: { marginBottom: "12px" } },
+        h("h2", { id: "queue-title", style: { margin: 0 } }, "Files"), h("span", { class: "spacer" }), clearBtn, retryBtn, startBtn),
+      h("div", { class: "overall", style: { marginBottom: "12px" } }, overallBar, overallText),
+      summary,
+      listEl,
+    ),
+  );
+
+  function setMetadata(file) {
+    metadata = file;
+    csvLabel.textContent = `${file.name} (${fmtBytes(file.size)})`;
+    csvLabel.classList.remove("muted");
+  }
+
+  function addFiles(found) {
+    if (running) {
+      toast("Wait for the current upload to finish.", "bad");
+      return;
+    }
+    const seen = new Set(items.map((it) => `${it.path}:${it.file.size}`));
+    for (const { file, path } of found) {
+      const base = path.split("/").pop();
+      if (base.startsWith(".")) continue;
+      if (/\.csv$/i.test(base) && !metadata) {
+        setMetadata(file);
+        continue;
+      }
+      const key = `${path}:${file.size}`;
+      if (seen.has(key)) continue;
+      seen.add(key);
+      const it = { file, path, state: "waiting", reason: "", loaded: 0 };
+      if (!IMAGE_EXT.test(base)) {
+        it.state = "skipped";
+        it.reason = "not an image file type; not sent";
+      }
+      it.bar = progressBar(0, { label: `Upload progress of ${path}` });
+      it.badge = h("span", {}, stateBadge(it.state));
+      it.why = h("span", { class: "why" }, it.reason);
+      it.row = h("div", { class: "upload-item", role: "listitem", "data-file": base },
+        h("span", { class: "name", title: path }, path), h("span", { class: "muted small num" }, fmtBytes(file.size)), it.bar,
+        h("span", { class: "row", style: { gap: "8px", flexWrap: "nowrap" } }, it.badge, it.why));
+      items.push(it);
+      listEl.append(it.row);
+    }
+    refresh();
+  }
+
+  function setState(it, state, reason = "") {
+    it.state = state;
+    it.reason = reason;
+    it.row.className = `upload-item ${state}`;
+    clear(it.badge).append(stateBadge(state));
+    it.why.textContent = reason;
+    if (state === "stored" || state === "duplicate") it.bar.set(1, "ok");
+    else if (state === "rejected" || state === "failed") it.bar.set(1, "bad");
+  }
+
+  function refresh() {
+    const sendable = items.filter((it) => it.state !== "skipped");
+    const total = sendable.reduce((s, it) => s + it.file.size, 0) || 1;
+    const loaded = sendable.reduce((s, it) => s + (["stored", "duplicate", "rejected"].includes(it.state) ? it.file.size : it.loaded), 0);
+    overallBar.set(loaded / total);
+    const counts = {};
+    for (const it of items) counts[it.state] = (counts[it.state] || 0) + 1;
+    overallText.textContent = items.length ? `${Math.round((loaded / total) * 100)}% of ${fmtBytes(total)}` : "No files yet";
+    summary.textContent = items.length
+      ? Object.entries(counts).map(([k, v]) => `${v} ${k}`).join(" · ")
+      : "";
+    startBtn.disabled = running || !items.some((it) => it.state === "waiting");
+    retryBtn.hidden = running || !items.some((it) => it.state === "failed");
+    clearBtn.disabled = running || !items.length;
+  }
+
+  async function start(retry) {
+    if (running) return;
+    const todo = items.filter((it) => it.state === "waiting" || (retry && it.state === "failed"));
+    if (!todo.length) return;
+    running = true;
+    for (const it of todo) {
+      it.loaded = 0;
+      it.bar.set(0, "");
+      setState(it, "waiting");
+    }
+    refresh();
+    for (const batch of batches(todo)) {
+      if (abort.signal.aborted) break;
+      await sendBatch(batch);
+      refresh();
+    }
+    running = false;
+    refresh();
+    const stored = items.filter((it) => it.state === "stored").length;
+    const failed = items.filter((it) => it.state === "failed").length;
+    if (failed) toast(`${failed} file(s) did not reach the server; press "Retry failed".`, "bad");
+    else toast(`Upload finished: ${stored} stored.`, "ok");
+  }
+
+  async function sendBatch(batch) {
+    const form = new FormData();
+    for (const it of batch) {
+      setState(it, "uploading");
+      form.append("files", it.file, it.path.split("/").pop());
+    }
+    if (metadata) form.append("metadata", metadata, metadata.name);
+    const sizes = batch.map((it) => it.file.size);
+    try {
+      const res = await uploadBatch(`/projects/${project.id}/images`, form, (loaded) => {
+        // Multipart sends the files in order: spread the loaded bytes over them.
+        let rest = loaded;
+        batch.forEach((it, i) => {
+          it.loaded = Math.max(0, Math.min(sizes[i], rest));
+          rest -= sizes[i];
+          if (it.state === "uploading") it.bar.set((it.loaded / (sizes[i] || 1)) * 0.97);
+        });
+        refresh();
+      }, abort.signal);
+      applyOutcomes(batch, res);
+    } catch (err) {
+      const reason = err instanceof ApiError && err.status ? `server answered ${err.status}: ${err.message}` : err.message;
+      for (const it of batch) {
+        it.loaded = 0;
+        setState(it, "failed", reason);
+      }
+    }
+  }
+
+  function applyOutcomes(batch, res) {
+    const results = Array.isArray(res) ? res : res?.results ?? res?.files ?? res?.items ?? [];
+    const byName = new Map();
+    results.forEach((r, i) => {
+      const name = r.filename ?? r.original_filename ?? r.name;
+      if (name !== undefined && !byName.has(name)) byName.set(name, r);
+      else byName.set(`#${i}`, r);
+    });
+    batch.forEach((it, i) => {
+      const name = it.path.split("/").pop();
+      const r = byName.get(name) ?? results[i];
+      byName.delete(name);
+      if (!r) {
+        setState(it, "failed", "the server gave no outcome for this file");
+        return;
+      }
+      const status = String(r.status ?? r.outcome ?? r.state ?? "stored").toLowerCase();
+      const reason = r.reason ?? r.detail ?? r.error ?? "";
+      if (status === "duplicate") setState(it, "duplicate", reason || "already in this project");
+      else if (status === "rejected" || status === "error") setState(it, "rejected", reason || "rejected");
+      else setState(it, "stored", r.image_id || r.id ? "" : reason);
+    });
+  }
+
+  return () => abort.abort();
+}
+
+function* batches(list) {
+  let batch = [];
+  let bytes = 0;
+  for (const it of list) {
+    if (batch.length && (batch.length >= BATCH_FILES || bytes + it.file.size > BATCH_BYTES)) {
+      yield batch;
+      batch = [];
+      bytes = 0;
+    }
+    batch.push(it);
+    bytes += it.file.size;
+  }
+  if (batch.length) yield batch;
+}
+
+/** Files from a drop, walking dropped folders (webkitGetAsEntry) recursively. */
+async function filesFromDrop(dt) {
+  const entries = [...(dt.items || [])].map((item) => item.webkitGetAsEntry?.()).filter(Boolean);
+  if (!entries.length) return [...(dt.files || [])].map((f) => ({ file: f, path: f.name }));
+  const out = [];
+  const walk = async (entry, prefix) => {
+    if (entry.isFile) {
+      const file = await new Promise((res, rej) => entry.file(res, rej));
+      out.push({ file, path: prefix + file.name });
+    } else if (entry.isDirectory) {
+      const reader = entry.createReader();
+      for (;;) {
+        const chunk = await new Promise((res, rej) => reader.readEntries(res, rej));
+        if (!chunk.length) break;
+        for (const child of chunk) await walk(child, `${prefix}${entry.name}/`);
+      }
+    }
+  };
+  for (const entry of entries) await walk(entry, "");
+  return out;
+}
