@@ -1,0 +1,147 @@
+"""Read a project's images, labels and predictions as plain export records.
+
+Images are read in keyset batches (by id), each batch with three ``IN`` queries for
+its image labels, reviewed cells and predictions, so memory stays flat and the query
+count is about 4 per 500 images however large the project.
+
+Which prediction an export uses, per image: one from the project's active model
+version (an active ensemble first), else the most recent prediction of any version.
+Predictions made on another grid than the project's are ignored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.exports.formats import (
+    ExportImage,
+    ExportPrediction,
+    ExportProject,
+    ImageRecord,
+    ReviewedCell,
+)
+from app.images.models import Image
+from app.labels.models import ImageLabel, PatchLabel
+from app.modelversions.models import ModelStatus, ModelVersion
+from app.predictions.models import Prediction
+from app.projects.models import Project
+
+BATCH_SIZE = 500
+
+
+def export_project(project: Project) -> ExportProject:
+    return ExportProject(
+        id=project.id,
+        name=project.name,
+        classes=list(project.class_names),
+        rows=project.grid_rows,
+        cols=project.grid_cols,
+    )
+
+
+def model_version_name(version: ModelVersion) -> str:
+    """How exports name a model version: its kind and id, e.g. ``seafeats-12``."""
+    return f"{version.kind}-{version.id}"
+
+
+def _prediction_rank(prediction: Prediction, version: ModelVersion | None) -> tuple[int, ...]:
+    active = version is not None and version.status == ModelStatus.active.value
+    ensemble = version is not None and version.kind == "ensemble"
+    return (int(active), int(active and ensemble), prediction.id)
+
+
+def _flatten(probs: Sequence[Any], rows: int, cols: int) -> list[list[float]] | None:
+    """probs[r][c][k] as a row-major list of cells, or None if the shape is off."""
+    try:
+        if len(probs) != rows or any(len(row) != cols for row in probs):
+            return None
+        return [[float(p) for p in cell] for row in probs for cell in row]
+    except (TypeError, ValueError):
+        return None
+
+
+def iter_records(
+    session: Session, project: ExportProject, *, batch_size: int = BATCH_SIZE
+) -> Iterator[ImageRecord]:
+    """Every image of the project, in id order, with its labels and chosen prediction."""
+    versions = {
+        v.id: v
+        for v in session.scalars(select(ModelVersion).where(ModelVersion.project_id == project.id))
+    }
+    last_id = 0
+    while True:
+        images = list(
+            session.scalars(
+                select(Image)
+                .where(Image.project_id == project.id, Image.id > last_id)
+                .order_by(Image.id)
+                .limit(batch_size)
+            )
+        )
+        if not images:
+            return
+        last_id = images[-1].id
+        ids = [image.id for image in images]
+        image_labels = {
+            image_id: label
+            for image_id, label in session.execute(
+                select(ImageLabel.image_id, ImageLabel.label).where(ImageLabel.image_id.in_(ids))
+            )
+        }
+        reviewed: dict[int, dict[tuple[int, int], ReviewedCell]] = {}
+        for cell in session.scalars(select(PatchLabel).where(PatchLabel.image_id.in_(ids))):
+            version = versions.get(cell.model_version_id) if cell.model_version_id else None
+            reviewed.setdefault(cell.image_id, {})[(cell.row, cell.col)] = ReviewedCell(
+                label=cell.label,
+                source=cell.source,
+                model_version=model_version_name(version) if version is not None else None,
+            )
+        chosen: dict[int, Prediction] = {}
+        for prediction in session.scalars(
+            select(Prediction).where(
+                Prediction.image_id.in_(ids),
+                Prediction.rows == project.rows,
+                Prediction.cols == project.cols,
+            )
+        ):
+            version = versions.get(prediction.model_version_id)
+            current = chosen.get(prediction.image_id)
+            if current is None or _prediction_rank(prediction, version) > _prediction_rank(
+                current, versions.get(current.model_version_id)
+            ):
+                chosen[prediction.image_id] = prediction
+        for image in images:
+            best = chosen.get(image.id)
+            export_prediction = None
+            if best is not None:
+                flat = _flatten(best.probs, project.rows, project.cols)
+                version = versions.get(best.model_version_id)
+                if flat is not None:
+                    export_prediction = ExportPrediction(
+                        model_version=model_version_name(version)
+                        if version is not None
+                        else str(best.model_version_id),
+                        probs=flat,
+                    )
+            yield ImageRecord(
+                image=ExportImage(
+                    id=image.id,
+                    filename=image.original_filename,
+                    width=image.width,
+                    height=image.height,
+                    site=image.site,
+                    latitude=image.latitude,
+                    longitude=image.longitude,
+                    depth=image.depth,
+                    taken_at=image.taken_at,
+                    image_label=image_labels.get(image.id),
+                ),
+                reviewed=reviewed.get(image.id, {}),
+                prediction=export_prediction,
+            )
+        # Drop the batch's ORM objects so a long export does not grow the identity map.
+        session.expunge_all()
