@@ -19,8 +19,7 @@ from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Rol
 from app.db import utcnow
 
 _hasher = PasswordHasher()
-# Verifying against this when the email is unknown keeps the timing the same.
-_DUMMY_HASH = _hasher.hash("not-a-real-password")
+_dummy_hashes: dict[int, str] = {}
 TOKEN_PREFIX = "sgt_"
 MIN_PASSWORD_LENGTH = 8
 
@@ -43,9 +42,17 @@ def hash_password(password: str) -> str:
     return _hasher.hash(password)
 
 
+def _dummy_hash() -> str:
+    # Verifying against this when the email is unknown keeps the timing the same.
+    key = id(_hasher)
+    if key not in _dummy_hashes:
+        _dummy_hashes[key] = _hasher.hash("not-a-real-password")
+    return _dummy_hashes[key]
+
+
 def verify_password(password_hash: str | None, password: str) -> bool:
     try:
-        return _hasher.verify(password_hash or _DUMMY_HASH, password) and bool(password_hash)
+        return _hasher.verify(password_hash or _dummy_hash(), password) and bool(password_hash)
     except (VerificationError, InvalidHashError):
         return False
 

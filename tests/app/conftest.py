@@ -16,6 +16,7 @@ from typing import Any
 
 import psycopg
 import pytest
+from argon2 import PasswordHasher
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy import MetaData, text
@@ -28,6 +29,14 @@ from app.db import create_db_engine
 from app.main import create_app
 
 PASSWORD = "correct horse battery"
+
+
+@pytest.fixture(autouse=True)
+def cheap_password_hashing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Argon2 at minimal cost: the real parameters take ~0.1 s per hash on these CPUs."""
+    monkeypatch.setattr(
+        auth_service, "_hasher", PasswordHasher(time_cost=1, memory_cost=64, parallelism=1)
+    )
 
 
 @pytest.fixture(scope="session")
@@ -58,12 +67,17 @@ def postgres_database(postgres_url: str) -> Iterator[str]:
             connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
+_pg_tables: dict[str, list[str]] = {}
+
+
 def _empty_postgres(url: str) -> None:
     engine = create_db_engine(url)
     try:
-        metadata = MetaData()
-        metadata.reflect(engine)
-        tables = [t for t in metadata.tables if t != "alembic_version"]
+        if url not in _pg_tables:
+            metadata = MetaData()
+            metadata.reflect(engine)
+            _pg_tables[url] = [t for t in metadata.tables if t != "alembic_version"]
+        tables = _pg_tables[url]
         if tables:
             with engine.begin() as connection:
                 names = ", ".join(f'"{t}"' for t in tables)
@@ -114,8 +128,9 @@ class Api:
         return {"Authorization": f"Bearer {token}"}
 
     def project(self, headers: dict[str, str], **body: Any) -> dict[str, Any]:
-        response = self.client.post("/api/v1/projects", json={"name": "Survey", **body},
-                                    headers=headers)
+        response = self.client.post(
+            "/api/v1/projects", json={"name": "Survey", **body}, headers=headers
+        )
         assert response.status_code == 201, response.text
         return response.json()
 

@@ -1,0 +1,197 @@
+"""Streamed multipart upload: per-file outcomes, hostile files, limits, metadata CSV."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import httpx
+
+from tests.app.conftest import Api, assert_problem
+from tests.app.helpers import (
+    BOUNDARY,
+    jpeg_bytes,
+    multipart,
+    multipart_headers,
+    png_bytes,
+    png_header_claiming,
+)
+
+
+def _storage_bytes(api: Api) -> int:
+    root = Path(api.app.state.settings.storage_dir)
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file()) if root.exists() else 0
+
+
+def test_many_files_each_answered(api: Api, sample_photo: Path) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photo = sample_photo.read_bytes()
+    truncated = photo[: len(photo) // 2]
+    body = multipart(
+        [
+            ("files", "luderick.jpg", photo),
+            ("files", "copy-of-luderick.jpg", photo),
+            ("files", "notes.jpg", b"just some text, not a photo\n" * 10),
+            ("files", "truncated.jpg", truncated),
+            ("files", "empty.jpg", b""),
+            ("files", "bomb.png", png_header_claiming(100_000, 100_000)),
+            ("files", b"../../etc/pass\x00wd.png", png_bytes()),
+            ("files", "too-big.jpg", b"\xff\xd8\xff" + b"\x00" * (3 * 1024 * 1024)),
+        ]
+    )
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=body, headers=multipart_headers(ann)
+    )
+    assert response.status_code == 200, response.text
+    files = response.json()["files"]
+    assert [f["index"] for f in files] == list(range(8))
+    by_name = {f["filename"]: f for f in files}
+    assert by_name["luderick.jpg"]["status"] == "stored"
+    assert by_name["copy-of-luderick.jpg"]["status"] == "duplicate"
+    assert by_name["copy-of-luderick.jpg"]["image_id"] == by_name["luderick.jpg"]["image_id"]
+    assert by_name["notes.jpg"]["status"] == "rejected"
+    assert "not an image" in by_name["notes.jpg"]["reason"]
+    assert by_name["truncated.jpg"]["status"] == "rejected"
+    assert (
+        "truncated" in by_name["truncated.jpg"]["reason"]
+        or "corrupt" in by_name["truncated.jpg"]["reason"]
+    )
+    assert (
+        by_name["empty.jpg"]["status"] == "rejected" and "empty" in by_name["empty.jpg"]["reason"]
+    )
+    assert by_name["bomb.png"]["status"] == "rejected" and "pixels" in by_name["bomb.png"]["reason"]
+    # The path is dropped and the NUL removed: only a plain file name is kept.
+    assert by_name["passwd.png"]["status"] == "stored"
+    assert (
+        by_name["too-big.jpg"]["status"] == "rejected"
+        and "too large" in by_name["too-big.jpg"]["reason"]
+    )
+
+    image = api.client.get(
+        f"/api/v1/images/{by_name['luderick.jpg']['image_id']}", headers=ann
+    ).json()
+    assert (image["width"], image["height"], image["mime"]) == (904, 470, "image/jpeg")
+    assert image["size_bytes"] == len(photo) and image["original_filename"] == "luderick.jpg"
+    listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    assert sorted(i["original_filename"] for i in listed) == ["luderick.jpg", "passwd.png"]
+    # Rejected files left nothing behind: just the two stored originals.
+    assert _storage_bytes(api) == len(photo) + len(png_bytes())
+
+
+def test_reupload_is_duplicate_and_same_file_in_two_projects_is_stored_once(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    first = api.project(ann)["id"]
+    second = api.project(ann, name="Second")["id"]
+    data = jpeg_bytes()
+    for pid, expected in [(first, "stored"), (first, "duplicate"), (second, "stored")]:
+        out = api.client.post(
+            f"/api/v1/projects/{pid}/images",
+            files=[("files", ("a.jpg", data, "image/jpeg"))],
+            headers=ann,
+        )
+        assert out.json()["files"][0]["status"] == expected
+    assert _storage_bytes(api) == len(data)
+
+
+def test_metadata_csv_matched_by_filename_with_row_problems(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    csv = (
+        b"filename,site,latitude,longitude,depth,taken_at,colour\n"
+        b"a.jpg,Moreton Bay,-27.45,153.2,2.5,2024-03-01T10:00:00Z,x\n"
+        b"b.jpg,Site B,95,153,1,2024-03-01,x\n"
+        b"c.jpg,Site C,-27,153,1,yesterday,x\n"
+        b"missing.jpg,Nowhere,1,1,1,,x\n"
+        b"a.jpg,Again,1,1,1,,x\n"
+    )
+    files = [
+        ("files", ("a.jpg", jpeg_bytes(colour=(1, 2, 3)), "image/jpeg")),
+        ("files", ("b.jpg", jpeg_bytes(colour=(4, 5, 6)), "image/jpeg")),
+        ("files", ("c.jpg", jpeg_bytes(colour=(7, 8, 9)), "image/jpeg")),
+        ("metadata", ("meta.csv", csv, "text/csv")),
+    ]
+    out = api.client.post(f"/api/v1/projects/{pid}/images", files=files, headers=ann)
+    assert out.status_code == 200, out.text
+    report = out.json()["metadata"]
+    assert report["rows"] == 5 and report["matched"] == 1
+    problems = {(p["line"], p["filename"]): p["problem"] for p in report["problems"]}
+    assert "colour" in problems[(1, None)]
+    assert "latitude" in problems[(3, "b.jpg")]
+    assert "taken_at" in problems[(4, "c.jpg")]
+    assert "no image" in problems[(5, "missing.jpg")]
+    assert "more than once" in problems[(6, "a.jpg")]
+    a = next(f for f in out.json()["files"] if f["filename"] == "a.jpg")
+    image = api.client.get(f"/api/v1/images/{a['image_id']}", headers=ann).json()
+    assert image["site"] == "Moreton Bay" and image["latitude"] == -27.45
+    assert image["longitude"] == 153.2 and image["depth"] == 2.5
+    assert image["taken_at"].startswith("2024-03-01T10:00:00")
+    # A CSV alone later updates images uploaded earlier.
+    later = api.client.post(
+        f"/api/v1/projects/{pid}/images",
+        files=[("metadata", ("m.csv", b"filename,site\nb.jpg,Late site\n", "text/csv"))],
+        headers=ann,
+    )
+    assert later.json()["metadata"]["matched"] == 1 and later.json()["files"] == []
+    sites = api.client.get(f"/api/v1/projects/{pid}/images?site=Late%20site", headers=ann).json()
+    assert [i["original_filename"] for i in sites["items"]] == ["b.jpg"]
+
+
+def test_wrong_content_types_and_malformed_bodies(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    url = f"/api/v1/projects/{pid}/images"
+    assert_problem(api.client.post(url, json={"files": []}, headers=ann), 415)
+    assert_problem(
+        api.client.post(url, content=b"x", headers={**ann, "Content-Type": "image/jpeg"}), 415
+    )
+    no_boundary = {**ann, "Content-Type": "multipart/form-data"}
+    assert_problem(api.client.post(url, content=b"x", headers=no_boundary), 400)
+    unterminated = multipart([("files", "a.jpg", jpeg_bytes())])[:-40]
+    assert_problem(api.client.post(url, content=unterminated, headers=multipart_headers(ann)), 400)
+    garbage = api.client.post(url, content=b"\x00" * 1000, headers=multipart_headers(ann))
+    assert_problem(garbage, 400)
+    declared = {**multipart_headers(ann), "Content-Length": str(10**12)}
+    assert_problem(api.client.post(url, content=b"", headers=declared), 413)
+
+
+def test_two_gigabyte_upload_is_cut_off_without_filling_the_disk(api: Api) -> None:
+    """A 2 GB body streamed with no Content-Length: 413 once past the request limit,
+    long before the client has sent it all, and storage keeps nothing of it."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    total = 2 * 1024**3
+    chunk = b"\x00" * (1024 * 1024)
+    sent = 0
+
+    async def body() -> AsyncIterator[bytes]:
+        nonlocal sent
+        head = (
+            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="files"; '
+            'filename="huge.jpg"\r\nContent-Type: image/jpeg\r\n\r\n'
+        ).encode() + b"\xff\xd8\xff"
+        yield head
+        while sent < total:
+            sent += len(chunk)
+            yield chunk
+        yield f"\r\n--{BOUNDARY}--\r\n".encode()
+
+    async def run() -> httpx.Response:
+        transport = httpx.ASGITransport(app=api.app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+            return await client.post(
+                f"/api/v1/projects/{pid}/images", content=body(), headers=multipart_headers(ann)
+            )
+
+    started = time.monotonic()
+    response = asyncio.run(run())
+    elapsed = time.monotonic() - started
+    problem = assert_problem(response, 413)
+    assert "limit" in problem["detail"]
+    limit = api.app.state.settings.max_request_bytes
+    assert sent <= limit + 2 * len(chunk)  # stopped reading at the limit
+    assert elapsed < 30
+    assert _storage_bytes(api) == 0
+    assert api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"] == []
