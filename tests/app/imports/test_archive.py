@@ -27,7 +27,7 @@ def _zip(entries: dict[str, bytes], compression: int = zipfile.ZIP_STORED) -> zi
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=compression) as archive:
         for name, data in entries.items():
-            archive.writestr(zipfile.ZipInfo(name), data)
+            archive.writestr(zipfile.ZipInfo(name), data, compress_type=compression)
     buffer.seek(0)
     return zipfile.ZipFile(buffer)
 
