@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ml.bundle import ModelBundle, file_sha256, load_bundle
-from ml.datasets import scan_images, scan_labelled_folder
+from ml.datasets import BACKGROUND, default_class_order, scan_images, scan_labelled_folder
 from ml.errors import SeagrassError
 from ml.labels import CellLabels, match_images, read_cell_labels
 from ml.metrics import Report, classification_report, cover_error, percent_cover
@@ -186,9 +186,13 @@ def _cell_labels(prediction: ImagePrediction, cells: dict[tuple[int, int], int])
 def score_naive(root: Path, labels_csv: Path, classes: Sequence[str] | None = None) -> Evaluation:
     """The naive baseline: every labelled cell gets its image's folder label.
 
-    Without ``classes`` the class list is the folder names, sorted, ``Background``
-    first; a CSV label that is not one of them is an error.
+    Without ``classes`` the class list is the folder names and ``Background``, sorted,
+    ``Background`` first (class 0 is background even when no image is all background);
+    a CSV label that is not one of them is an error.
     """
+    if classes is None and root.is_dir():
+        folders = {p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")}
+        classes = default_class_order(sorted(folders | {BACKGROUND}))
     classes, records = scan_labelled_folder(root, classes)
     labels = read_cell_labels(labels_csv, classes)
     if not labels:
@@ -217,13 +221,20 @@ def score_naive(root: Path, labels_csv: Path, classes: Sequence[str] | None = No
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Atomic write; a path that cannot be written is a one-line error."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise SeagrassError(f"cannot write {path}: {exc.strerror or exc}") from exc
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as handle:
             json.dump(data, handle, indent=2)
             handle.write("\n")
         os.replace(tmp_name, path)
+    except OSError as exc:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise SeagrassError(f"cannot write {path}: {exc.strerror or exc}") from exc
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise

@@ -225,6 +225,14 @@ def _cells_csv(tmp_path: Path, rows: str) -> Path:
             "at least 1 row",
         ),
         (["--images", "{root}", "--labels", "{tmp}/no.csv", "--naive"], "labels file not found"),
+        (["--images", "{tmp}/nope", "--labels", "{cells}", "--naive"], "not found"),
+        (["--images", "{root}", "--labels", "{header}", "--naive"], "labels no cells"),
+        (
+            ["--images", "{root}", "--labels", "{cells}", "--naive", "--out", "{tmp}"],
+            "cannot write",
+        ),
+        (["--images", "{tmp}/nope", "--labels", "{cells}", "--model", "{seaclip}"], "not found"),
+        (["--images", "{tmp}/empty", "--labels", "{cells}", "--model", "{seaclip}"], "no images"),
     ],
 )
 def test_hostile_input_gives_one_line_error(
@@ -243,6 +251,7 @@ def test_hostile_input_gives_one_line_error(
         "unknown": str(_cells_csv(tmp_path / "u", f"{key},0,0,Seaweed\n")),
         "absent": str(_cells_csv(tmp_path / "a", f"{key},0,0,Ferny\nFerny/gone.png,0,0,Ferny\n")),
         "outside": str(_cells_csv(tmp_path / "o", f"{key},0,{COLS},Ferny\n")),
+        "header": str(_cells_csv(tmp_path / "h", "")),
     }
     code, _, stderr = _run([arg.format(**names) for arg in argv], capsys)
     assert code == 1
@@ -255,3 +264,38 @@ def test_requires_a_data_source(data: dict[str, Path]) -> None:
     with pytest.raises(SystemExit) as info:
         main(["evaluate", "--model", str(data["seaclip"])])
     assert info.value.code == 2
+
+
+def test_real_photo_by_file_name(
+    data: dict[str, Path],
+    sample_photo: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    spy: dict[Path, np.ndarray],
+) -> None:
+    """A real JPEG, matched by bare file name, with only some cells labelled."""
+    photo = tmp_path / "data" / "Strappy" / sample_photo.name
+    photo.parent.mkdir(parents=True)
+    photo.write_bytes(sample_photo.read_bytes())
+    cells = _cells_csv(
+        tmp_path, f"{sample_photo.name},0,0,Background\n{sample_photo.name},1,2,Strappy\n"
+    )
+    out = tmp_path / "r.json"
+    root = str(tmp_path / "data")
+    argv = ["--model", str(data["seaclip"]), "--images", root, "--labels", str(cells)]
+    code, _, _ = _run([*argv, "--out", str(out)], capsys)
+    assert code == 0
+    report = json.loads(out.read_text())
+    grid = spy[photo]
+    assert grid.shape == (ROWS, COLS)
+    expected = classification_report([0, 3], [grid[0, 0], grid[1, 2]], CLASSES).to_dict()
+    assert report["report"] == json.loads(json.dumps(expected))
+    assert report["scored_patches"] == 2
+    code, _, _ = _run(
+        ["--naive", "--images", root, "--labels", str(cells), "--out", str(out)], capsys
+    )
+    assert code == 0
+    naive = json.loads(out.read_text())
+    assert naive["report"]["accuracy"] == 0.5
+    # No Background folder, but class 0 is background all the same.
+    assert naive["report"]["classes"] == ["Background", "Strappy"]
