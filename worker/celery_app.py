@@ -18,10 +18,13 @@ from celery import signals
 from kombu import Queue
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.models import load_all_models
 from app.queue import QUEUES, ensure_embedded_folders, get_queue_settings, make_celery
 
 log = logging.getLogger("worker")
 
+# Every table on the metadata, so foreign keys between domains resolve.
+load_all_models()
 settings = get_queue_settings()
 ensure_embedded_folders(settings)
 app = make_celery(settings, "seagrass")

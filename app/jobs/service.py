@@ -494,7 +494,21 @@ def run_job(
     """Run ``function`` as job ``job_id``: the whole worker-side lifecycle. Returns the
     final state (or "skipped")."""
     with factory() as session:
-        job = begin_job(session, job_id, settings)
+        try:
+            job = begin_job(session, job_id, settings)
+        except Exception as exc:
+            # Never leave a delivered job queued forever because starting it broke.
+            session.rollback()
+            log.error("job %s could not start:\n%s", job_id, traceback.format_exc())
+            failed = session.get(Job, job_id)
+            if failed is not None and failed.state not in FINISHED_STATES:
+                _finish(
+                    session,
+                    failed,
+                    JobState.failed,
+                    error=f"could not start: {describe_error(exc)}",
+                )
+            return "failed"
         if job is None:
             return "skipped"
         handle = JobHandle(job_id=job.id, attempt=job.attempts, factory=factory)

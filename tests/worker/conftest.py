@@ -1,0 +1,114 @@
+"""A real worker subprocess against real Redis (a dedicated, flushed db number) and a
+migrated SQLite file shared with the test process, plus a tiny CLIP checkpoint."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import redis
+from sqlalchemy.orm import Session, sessionmaker
+
+from app import migrate
+from app.db import create_db_engine, make_sessionmaker
+from app.queue import QueueClient, QueueSettings, get_queue_client
+from app.storage import LocalStorage
+from tests.worker.helpers import WorkerProcess, worker_env
+
+# Not the shared default (15): these tests flush their db.
+WORKER_REDIS_DB = 11
+
+TINY_CLIP = {
+    "embed_dim": 32,
+    "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "patch_size": 16, "head_width": 16},
+    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
+}
+
+
+@pytest.fixture(scope="session")
+def worker_redis_url(redis_url: str) -> str:
+    base = redis_url.rsplit("/", 1)[0]
+    url = f"{base}/{WORKER_REDIS_DB}"
+    redis.Redis.from_url(url).flushdb()
+    return url
+
+
+@pytest.fixture(scope="session")
+def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(model config JSON, checkpoint) of a randomly initialised, very small open_clip."""
+    import open_clip
+    import torch
+
+    folder = tmp_path_factory.mktemp("clip")
+    config = folder / "TinyCLIP.json"
+    config.write_text(json.dumps(TINY_CLIP))
+    open_clip.add_model_config(config)
+    torch.manual_seed(0)
+    model = open_clip.create_model("TinyCLIP")
+    checkpoint = folder / "tiny-clip.pt"
+    torch.save(model.state_dict(), checkpoint)
+    return config, checkpoint
+
+
+@dataclass
+class Stack:
+    database_url: str
+    storage_dir: Path
+    broker_url: str
+    broker_dir: Path
+    factory: sessionmaker[Session]
+    store: LocalStorage
+    queue: QueueClient
+    root: Path
+    clip: tuple[Path, Path]
+
+    def env(self, **extra: str) -> dict[str, str]:
+        return worker_env(
+            self.database_url,
+            self.storage_dir,
+            self.broker_url,
+            self.broker_dir,
+            SEAGRASS_CLIP_MODEL=str(self.clip[0]),
+            SEAGRASS_CLIP_PRETRAINED=str(self.clip[1]),
+            **extra,
+        )
+
+    def worker(self, name: str, **kwargs: str) -> WorkerProcess:
+        pool = kwargs.pop("pool", "solo")
+        return WorkerProcess(self.env(**kwargs), self.root / f"{name}.log", pool=pool)
+
+
+def make_stack(root: Path, broker_url: str, clip: tuple[Path, Path]) -> Stack:
+    root.mkdir(parents=True, exist_ok=True)
+    database_url = f"sqlite:///{root / 'seagrass.db'}"
+    migrate.upgrade(database_url)
+    broker_dir = root / "broker"
+    settings = QueueSettings(broker_url=broker_url, broker_dir=broker_dir)
+    return Stack(
+        database_url=database_url,
+        storage_dir=root / "files",
+        broker_url=broker_url,
+        broker_dir=broker_dir,
+        factory=make_sessionmaker(create_db_engine(database_url)),
+        store=LocalStorage(root / "files"),
+        queue=get_queue_client(settings),
+        root=root,
+        clip=clip,
+    )
+
+
+@pytest.fixture(scope="module")
+def stack(
+    tmp_path_factory: pytest.TempPathFactory, worker_redis_url: str, tiny_clip: tuple[Path, Path]
+) -> Stack:
+    return make_stack(tmp_path_factory.mktemp("stack"), worker_redis_url, tiny_clip)
+
+
+@pytest.fixture(scope="module")
+def worker(stack: Stack) -> Iterator[WorkerProcess]:
+    process = stack.worker("worker").wait_ready()
+    yield process
+    process.stop()

@@ -1,0 +1,140 @@
+"""Every job kind through Redis and a real worker subprocess, on a tiny synthetic survey:
+CLIP pseudo-labels, SimCLR, SeaFeats, SeaCLIP, promote, predict, evaluate, export."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import func, select
+
+from app.jobs import service as jobs
+from app.jobs.models import Job
+from app.modelversions import service as registry
+from app.modelversions.models import ModelVersion
+from app.predictions.models import Prediction
+from tests.worker.conftest import Stack
+from tests.worker.helpers import ROWS, WorkerProcess, make_project, wait_for
+
+pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(240)]
+
+TRAIN = {"epochs": 2, "patch_size": 32, "batch_size": 8}
+
+
+def run(
+    stack: Stack,
+    worker: WorkerProcess,
+    project_id: int,
+    kind: str,
+    inputs: dict[str, Any],
+    timeout_s: float = 90.0,
+) -> tuple[Job, list[float]]:
+    """Submit a job, watch it finish; return it and the progress values seen while running."""
+    with stack.factory() as session:
+        job = jobs.submit_job(
+            session, stack.queue, project_id=project_id, kind=kind, inputs=inputs, user_id=None
+        )
+    seen: list[float] = []
+
+    def record(row: Job) -> None:
+        if row.state == "running" and (not seen or seen[-1] != row.progress):
+            seen.append(row.progress)
+
+    done = wait_for(
+        stack.factory,
+        job.id,
+        lambda j: j.state in ("succeeded", "failed", "cancelled"),
+        timeout_s,
+        record,
+        worker,
+    )
+    assert done.state == "succeeded", f"{kind}: {done.error}\n{worker.text()[-3000:]}"
+    assert done.progress == 1.0 and done.finished_at is not None and done.started_at is not None
+    assert seen == sorted(seen), f"{kind} progress went backwards: {seen}"
+    return done, seen
+
+
+def test_every_job_kind_succeeds_with_progress(
+    stack: Stack, worker: WorkerProcess, tmp_path: Path
+) -> None:
+    with stack.factory() as session:
+        survey = make_project(session, stack.store, tmp_path, images=8, reviewed=2)
+    pid = survey.project_id
+
+    pseudo, _ = run(stack, worker, pid, "pseudo_label", {"patch_size": 32})
+    assert pseudo.result is not None
+    assert pseudo.result["cells"] == 8 * ROWS * 3 and stack.store.exists(pseudo.result["cells_key"])
+
+    simclr, seen = run(stack, worker, pid, "pretrain_simclr", TRAIN)
+    assert simclr.result is not None and stack.store.exists(simclr.result["encoder_key"])
+    assert len(seen) >= 2, seen  # progress moved while it ran
+
+    seafeats, seen = run(
+        stack, worker, pid, "train_seafeats", {**TRAIN, "init": "simclr", "batch_size": 3}
+    )
+    assert len(seen) >= 2, seen
+    run(stack, worker, pid, "train_seaclip", TRAIN)
+    with stack.factory() as session:
+        versions = {v.kind: v for v in registry.list_versions(session, pid)}
+        assert set(versions) == {"seafeats", "seaclip"}
+        sf = versions["seafeats"]
+        assert sf.id == seafeats.result["model_version_id"]  # type: ignore[index]
+        assert sf.status == "candidate" and sf.job_id == seafeats.id
+        assert stack.store.exists(sf.file_key or "") and sf.file_sha256 == sf.file_key
+        assert (
+            sf.training_set["num_images"] == 8
+            and sf.training_set["num_reviewed_cells"] == 2 * ROWS * 3
+        )
+        assert sf.hyperparameters["init"].startswith("simclr job")
+        registry.promote(session, sf, None)
+
+    predicted, _ = run(stack, worker, pid, "predict", {})
+    assert predicted.result == {
+        "model_version_id": sf.id,
+        "predicted": 8,
+        "skipped_existing": 0,
+        "failed": [],
+    }
+    with stack.factory() as session:
+        rows = list(session.scalars(select(Prediction).where(Prediction.model_version_id == sf.id)))
+        assert len(rows) == 8
+        assert all(len(p.probs) == ROWS and len(p.probs[0][0]) == 4 for p in rows)
+        assert all(0.0 <= p.uncertainty <= 1.0 for p in rows)
+
+    # Evaluate: the reviewed images were in the training set, so nothing is held out...
+    evaluated, _ = run(stack, worker, pid, "evaluate", {"model_version_id": sf.id})
+    assert evaluated.result["metrics"]["held_out_cells"] == 0  # type: ignore[index]
+    # ... until a new, reviewed image arrives that the model has not seen.
+    with stack.factory() as session:
+        from app.labels.models import PatchLabel
+
+        extra = make_project(session, stack.store, tmp_path / "extra", images=1, seed=9)
+        from app.images.models import Image
+
+        image = session.get(Image, extra.image_ids[0])
+        assert image is not None
+        image.project_id = pid
+        for (row, col), label in extra.truth[image.id].items():
+            session.add(PatchLabel(image_id=image.id, row=row, col=col, label=label))
+        session.commit()
+    evaluated, _ = run(stack, worker, pid, "evaluate", {"model_version_id": sf.id})
+    metrics = evaluated.result["metrics"]  # type: ignore[index]
+    assert metrics["held_out_cells"] == ROWS * 3 and metrics["cells"] == ROWS * 3
+    assert 0.0 <= metrics["f1_weighted"] <= 1.0 and len(metrics["confusion"]) == 4
+    with stack.factory() as session:
+        version = session.get(ModelVersion, sf.id)
+        assert version is not None and version.metrics["held_out"]["held_out_cells"] == ROWS * 3
+
+    exported, _ = run(stack, worker, pid, "export", {"format": "cells"})
+    text = stack.store.read_bytes(exported.result["file_key"]).decode()  # type: ignore[index]
+    assert text.splitlines()[0].startswith("image") and len(text.splitlines()) == 1 + 9 * ROWS * 3
+
+    # Re-running predict skips what is done; the new image gets its prediction.
+    again, _ = run(stack, worker, pid, "predict", {})
+    assert again.result["predicted"] == 1 and again.result["skipped_existing"] == 8  # type: ignore[index]
+    with stack.factory() as session:
+        count = session.scalar(
+            select(func.count(Prediction.id)).where(Prediction.model_version_id == sf.id)
+        )
+        assert count == 9
