@@ -12,12 +12,16 @@ import getpass
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from ml.cli import COMMAND_MODULES as ML_COMMAND_MODULES
 from ml.cli import register_modules, run_parsed
 from ml.errors import SeagrassError
 
-SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
+if TYPE_CHECKING:
+    from app.config import Settings
+
+    SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
 
 SERVICE_COMMAND_MODULES: list[str] = [
     "app.imports.cli",  # seagrass import (H4b)
@@ -25,7 +29,7 @@ SERVICE_COMMAND_MODULES: list[str] = [
 ]
 
 
-def _settings():  # type: ignore[no-untyped-def]
+def _settings() -> Settings:
     from app.config import get_settings
 
     return get_settings()

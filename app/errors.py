@@ -62,6 +62,7 @@ def problem_response(
     detail: str,
     *,
     headers: Mapping[str, str] | None = None,
+    instance: str | None = None,
     **extra: Any,
 ) -> JSONResponse:
     try:
@@ -73,7 +74,7 @@ def problem_response(
         "title": title,
         "status": status,
         "detail": detail,
-        "instance": request.url.path if request is not None else "",
+        "instance": instance if instance is not None else (request.url.path if request else ""),
         "request_id": request_id_var.get(),
     }
     body.update(jsonable_encoder(extra))
@@ -158,8 +159,30 @@ class RequestIdMiddleware:
                 message["headers"] = headers
             await send(message)
 
+        started_response = False
+
+        async def send_tracked(message: Message) -> None:
+            nonlocal started_response
+            if message["type"] == "http.response.start":
+                started_response = True
+            await send_with_id(message)
+
         try:
-            await self.app(scope, receive, send_with_id)
+            await self.app(scope, receive, send_tracked)
+        except Exception:
+            # Answer here rather than in Starlette's outer error middleware, so the
+            # 500 still carries the request id (header, body and log line).
+            log.exception("unhandled error", extra={"path": scope.get("path")})
+            if started_response:
+                raise
+            status = 500
+            response = problem_response(
+                None,
+                500,
+                "internal server error; quote the request id when reporting it",
+                instance=str(scope.get("path", "")),
+            )
+            await response(scope, receive, send_with_id)
         finally:
             log.info(
                 "request",

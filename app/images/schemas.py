@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from app.labels.schemas import CellRead
 
@@ -52,10 +52,10 @@ class ImagePage(BaseModel):
 
 
 class ImageUpdate(BaseModel):
-    site: str | None = None
-    latitude: float | None = None
-    longitude: float | None = None
-    depth: float | None = None
+    site: str | None = Field(default=None, max_length=200)
+    latitude: float | None = Field(default=None, ge=-90, le=90)
+    longitude: float | None = Field(default=None, ge=-180, le=180)
+    depth: float | None = Field(default=None, ge=-12000, le=12000)
     taken_at: dt.datetime | None = None
 
 

@@ -1,0 +1,63 @@
+"""The service CLI: db upgrade/current/downgrade, create-user, first-start admin."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import pytest
+
+from app import cli
+from app.config import get_settings
+
+
+@pytest.fixture
+def cli_database(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    url = f"sqlite:///{tmp_path / 'cli.db'}"
+    monkeypatch.setenv("SEAGRASS_DATABASE_URL", url)
+    monkeypatch.chdir(tmp_path)  # migrations must be found from any working directory
+    get_settings.cache_clear()
+    yield url
+    get_settings.cache_clear()
+
+
+def test_db_commands(cli_database: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["db", "current"]) == 0
+    assert "(empty)" in capsys.readouterr().out
+    assert cli.main(["db", "upgrade"]) == 0
+    assert "up to date" in capsys.readouterr().out
+    assert cli.main(["db", "downgrade", "base"]) == 0
+    assert "(empty)" in capsys.readouterr().out
+
+
+def test_create_user_and_duplicate(
+    cli_database: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("sys.stdin", io.StringIO("long enough password\n"))
+    assert (
+        cli.main(["create-user", "--email", "Ann@Example.org", "--password-stdin", "--admin"]) == 0
+    )
+    assert "ann@example.org (site admin)" in capsys.readouterr().out
+    monkeypatch.setattr("sys.stdin", io.StringIO("another password\n"))
+    assert cli.main(["create-user", "--email", "ann@example.org", "--password-stdin"]) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert cli.main(["create-user", "--email", "bob@example.org", "--password", "short"]) == 1
+    assert "at least 8" in capsys.readouterr().err
+
+
+def test_first_start_creates_admin_once(cli_database: str) -> None:
+    from app import migrate
+
+    migrate.upgrade(cli_database)
+    link = cli._first_start_admin(cli_database, "http://127.0.0.1:9999")
+    assert link is not None and link.startswith(
+        "http://127.0.0.1:9999/api/v1/auth/login-link?token="
+    )
+    assert cli._first_start_admin(cli_database, "http://127.0.0.1:9999") is None
+
+
+def test_parser_lists_service_and_ml_commands() -> None:
+    parser = cli.build_parser()
+    help_text = parser.format_help()
+    for command in ["serve", "db", "create-user", "predict", "train"]:
+        assert command in help_text

@@ -1,0 +1,83 @@
+"""Errors are RFC 9457 problem+json with a request id; unhandled errors too."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.errors import JsonFormatter
+from app.main import create_app
+from tests.app.conftest import Api, assert_problem
+
+
+def test_problem_shape_for_404_422_401_and_405(api: Api) -> None:
+    assert_problem(api.client.get("/api/v1/no-such-thing"), 404)
+    assert_problem(api.client.get("/api/v1/projects"), 401)
+    headers = api.user("ann@example.org")
+    body = assert_problem(
+        api.client.post("/api/v1/projects", json={"name": 5}, headers=headers), 422
+    )
+    assert body["errors"] and body["errors"][0]["loc"] == ["body", "name"]
+    assert body["instance"] == "/api/v1/projects"
+    bad_json = api.client.post(
+        "/api/v1/projects",
+        content=b"{nope",
+        headers={**headers, "Content-Type": "application/json"},
+    )
+    assert_problem(bad_json, 422)
+    assert_problem(api.client.get("/api/v1/projects/not-a-number", headers=headers), 422)
+    assert_problem(api.client.put("/api/v1/projects", headers=headers), 405)
+
+
+def test_request_id_is_echoed_or_generated(api: Api) -> None:
+    mine = api.client.get("/healthz", headers={"X-Request-ID": "trace-123"})
+    assert mine.headers["x-request-id"] == "trace-123"
+    hostile = api.client.get("/healthz", headers={"X-Request-ID": "a\tb<script>"})
+    assert hostile.headers["x-request-id"] != "a\tb<script>"
+    assert len(hostile.headers["x-request-id"]) == 16
+
+
+def test_unhandled_error_is_a_500_problem_without_internals(settings: object) -> None:
+    app = create_app(settings)  # type: ignore[arg-type]
+
+    @app.get("/boom")
+    def boom() -> None:
+        raise RuntimeError("secret internal detail")
+
+    with TestClient(app, raise_server_exceptions=False) as client:
+        response = client.get("/boom")
+    body = assert_problem(response, 500)
+    assert "secret" not in response.text and "request id" in body["detail"]
+    app.state.engine.dispose()
+
+
+def test_json_log_lines() -> None:
+    record = logging.LogRecord("app.request", logging.INFO, __file__, 1, "request", None, None)
+    record.status = 200
+    line = json.loads(JsonFormatter().format(record))
+    assert line["message"] == "request" and line["status"] == 200 and "request_id" in line
+
+
+def test_openapi_documents_every_route(api: Api) -> None:
+    schema = api.client.get("/api/v1/openapi.json").json()
+    paths = schema["paths"]
+    upload = paths["/api/v1/projects/{project_id}/images"]["post"]
+    assert "multipart/form-data" in upload["requestBody"]["content"]
+    mine = {"auth", "projects", "images", "labels"}
+    for path, methods in paths.items():
+        for method, operation in methods.items():
+            if not mine & set(operation.get("tags", [])):
+                continue  # other domains test their own routes
+            ok = [code for code in operation["responses"] if code[0] in "23"]
+            assert ok, f"{method} {path} documents no success response"
+            if path.startswith("/api/v1") and "404" in operation["responses"]:
+                content = operation["responses"]["404"]["content"]
+                assert "application/problem+json" in content
+
+
+@pytest.mark.parametrize("path", ["/healthz", "/api/docs"])
+def test_health_and_docs(api: Api, path: str) -> None:
+    assert api.client.get(path).status_code == 200

@@ -1,0 +1,92 @@
+"""The models and the Alembic migrations agree, and the chain upgrades and downgrades,
+on SQLite and on PostgreSQL."""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator
+from pathlib import Path
+
+import psycopg
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import inspect, text
+from sqlalchemy.engine import make_url
+
+from app import migrate
+from app.db import create_db_engine
+from app.models import load_all_models
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def empty_database(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'migrate.db'}"
+        return
+    base: str = request.getfixturevalue("postgres_url")
+    name = f"seagrass_migrate_{secrets.token_hex(4)}"
+    dsn = make_url(base).set(drivername="postgresql").render_as_string(hide_password=False)
+    with psycopg.connect(dsn, autocommit=True) as connection:
+        connection.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield make_url(base).set(database=name).render_as_string(hide_password=False)
+    finally:
+        with psycopg.connect(dsn, autocommit=True) as connection:
+            connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def _diff(url: str) -> list[object]:
+    engine = create_db_engine(url)
+    try:
+        with engine.connect() as connection:
+            context = MigrationContext.configure(connection, opts={"compare_type": True})
+            return list(compare_metadata(context, load_all_models()))
+    finally:
+        engine.dispose()
+
+
+def _tables(url: str) -> set[str]:
+    engine = create_db_engine(url)
+    try:
+        return set(inspect(engine).get_table_names()) - {"alembic_version"}
+    finally:
+        engine.dispose()
+
+
+def test_models_and_migrations_agree(empty_database: str) -> None:
+    migrate.upgrade(empty_database)
+    assert migrate.current_revision(empty_database) == migrate.head_revision()
+    assert _diff(empty_database) == []
+
+
+def test_upgrade_downgrade_round_trip(empty_database: str) -> None:
+    migrate.upgrade(empty_database)
+    assert {"users", "projects", "images", "patch_labels", "label_events"} <= _tables(
+        empty_database
+    )
+    migrate.downgrade(empty_database, "base")
+    assert _tables(empty_database) == set()
+    migrate.upgrade(empty_database)
+    assert _diff(empty_database) == []
+
+
+def test_first_revision_is_0001_initial() -> None:
+    config = migrate.alembic_config("sqlite://")
+    from alembic.script import ScriptDirectory
+
+    script = ScriptDirectory.from_config(config)
+    base = [r for r in script.walk_revisions() if r.down_revision is None]
+    assert [r.revision for r in base] == ["0001_initial"]
+    assert len(script.get_heads()) == 1  # one chain, no branches
+
+
+def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) -> None:
+    engine = create_db_engine(f"sqlite:///{tmp_path / 'sub' / 'x.db'}")
+    try:
+        with engine.connect() as connection:
+            assert connection.execute(text("PRAGMA journal_mode")).scalar() == "wal"
+            assert connection.execute(text("PRAGMA foreign_keys")).scalar() == 1
+            assert connection.execute(text("PRAGMA busy_timeout")).scalar() == 10000
+    finally:
+        engine.dispose()
