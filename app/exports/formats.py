@@ -15,11 +15,13 @@ import csv
 import datetime as dt
 import io
 import json
+import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ml.errors import GridError
 from ml.grid import Cell, grid_cells
 from ml.metrics import percent_cover
 
@@ -88,7 +90,10 @@ class ResolvedCell:
 def resolve_cells(project: ExportProject, record: ImageRecord) -> list[ResolvedCell]:
     """Every cell of the image's grid: reviewed label where present, else prediction."""
     image = record.image
-    cells = grid_cells(image.width, image.height, project.rows, project.cols)
+    try:
+        cells = grid_cells(image.width, image.height, project.rows, project.cols)
+    except GridError:
+        return []  # an image smaller than the grid has no cells to export
     prediction = record.prediction
     if prediction is not None and len(prediction.probs) != len(cells):
         prediction = None  # predicted on another grid: not usable for this one
@@ -444,7 +449,8 @@ def coco_json(project: ExportProject, records: Iterable[ImageRecord]) -> Iterato
                 },
             }
             if rc.probs is not None and rc.source == "model":
-                ann["score"] = float(rc.probs[rc.label])
+                score = float(rc.probs[rc.label])
+                ann["score"] = score if math.isfinite(score) else None
             yield ("" if next_id == 1 else ", ") + json.dumps(ann)
             next_id += 1
     yield '], "images": ['

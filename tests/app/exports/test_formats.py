@@ -101,6 +101,19 @@ def test_prediction_on_another_grid_is_ignored() -> None:
     assert all(r["label"] == "" for r in rows)
 
 
+def test_image_smaller_than_the_grid_has_no_cells() -> None:
+    project = ExportProject(id=1, name="p", classes=CLASSES, rows=5, cols=8)
+    tiny = ImageRecord(image=ExportImage(5, "tiny.jpg", 4, 3, latitude=1.0, longitude=2.0))
+    for fmt in EXPORTS.values():
+        text = "".join(fmt.render(project, [tiny]))
+        assert text
+    assert len(_csv(cells_csv(project, [tiny]))) == 0
+    rows = _csv(cover_per_image_csv(project, [tiny]))
+    assert rows[0]["source"] == "none" and rows[0]["cells_total"] == "0"
+    data = json.loads("".join(coco_json(project, [tiny])))
+    assert len(data["images"]) == 1 and data["annotations"] == []
+
+
 def test_image_labels_csv() -> None:
     rows = _csv(image_labels_csv(PROJECT, _records()))
     assert [(r["image"], r["label"], r["site"]) for r in rows] == [
