@@ -360,8 +360,10 @@ def run_epochs(
 
 def json_safe(value: Any) -> Any:
     """A copy of ``value`` made of JSON types only (tensors and paths become plain data)."""
-    if value is None or isinstance(value, bool | str):
+    if value is None or isinstance(value, bool):
         return value
+    if isinstance(value, str):
+        return str(value)  # plain str: subclasses such as TorchVersion do not unpickle safely
     if isinstance(value, int):
         return int(value)
     if isinstance(value, float):
@@ -397,7 +399,10 @@ def data_fingerprint(files: Iterable[str | Path], root: str | Path | None = None
     entries = []
     for raw in files:
         path = Path(raw)
-        name = path.relative_to(base).as_posix() if base is not None else path.as_posix()
+        try:
+            name = path.relative_to(base).as_posix() if base is not None else path.as_posix()
+        except ValueError:  # a file outside the data folder (e.g. a labels CSV)
+            name = f"<external>/{path.name}"
         entries.append((name, path.stat().st_size, _file_sha256(path)))
     digest = hashlib.sha256()
     for name, size, sha in sorted(entries):

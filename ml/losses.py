@@ -1,0 +1,79 @@
+"""Losses of the paper: NT-Xent (SimCLR pretext) and SeaFeats' template pseudo-labels.
+
+SeaFeats' feature-similarity loss is a class-weighted cross-entropy between the
+classifier's per-cell softmax and pseudo-labels that come from comparing each cell's
+L2-normalised encoder feature with per-class templates (:func:`class_templates`,
+:func:`template_pseudo_labels`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+BACKGROUND = 0
+
+
+def nt_xent(z1: torch.Tensor, z2: torch.Tensor, temperature: float = 0.07) -> torch.Tensor:
+    """Normalised-temperature cross-entropy over the 2B views of a batch (SimCLR).
+
+    ``z1[i]`` and ``z2[i]`` are two views of sample ``i``; each of the 2B views must
+    pick its partner out of the other 2B - 1 views. Returns the mean over all 2B.
+    """
+    if z1.shape != z2.shape or z1.dim() != 2:
+        raise ValueError(f"views must both be (B, D), got {tuple(z1.shape)} and {tuple(z2.shape)}")
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    batch = z1.shape[0]
+    z = F.normalize(torch.cat([z1, z2]).float(), dim=1)
+    logits = z @ z.T / temperature
+    # A view is never its own candidate.
+    logits.fill_diagonal_(float("-inf"))
+    index = torch.arange(batch, device=z.device)
+    targets = torch.cat([index + batch, index])
+    return F.cross_entropy(logits, targets)
+
+
+def class_templates(
+    features: torch.Tensor, classes: torch.Tensor, num_classes: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean L2-normalised feature per class, re-normalised: ((C, D), present (C,) bool).
+
+    ``features`` (N, D) are cell features and ``classes`` (N,) the class each cell
+    counts for (its image-level label, or its reviewed label); cells with class < 0
+    are left out. Absent classes get a zero template (cosine 0 with everything).
+    """
+    features = F.normalize(features.float(), dim=1)
+    dim = features.shape[1]
+    keep = classes >= 0
+    sums = torch.zeros(num_classes, dim, dtype=features.dtype, device=features.device)
+    sums.index_add_(0, classes[keep], features[keep])
+    counts = torch.bincount(classes[keep], minlength=num_classes)
+    present = counts > 0
+    templates = F.normalize(sums, dim=1) * present[:, None]
+    return templates, present
+
+
+def template_pseudo_labels(
+    features: torch.Tensor,
+    image_labels: torch.Tensor,
+    templates: torch.Tensor,
+    threshold: float | None = None,
+) -> torch.Tensor:
+    """SeaFeats pseudo-labels for cells (N, D) of images labelled ``image_labels`` (N,).
+
+    A cell of an image of class c > 0 is background when it is more similar to the
+    background template than to c's template, or (when ``threshold`` is set, as in the
+    reference code) when its similarity to background exceeds ``threshold``; otherwise
+    it is c. Cells of background images are background.
+    """
+    features = F.normalize(features.float(), dim=1)
+    templates = F.normalize(templates.float(), dim=1)
+    similarity = features @ templates.T  # (N, C) cosines
+    to_background = similarity[:, BACKGROUND]
+    to_own = similarity.gather(1, image_labels.long().clamp(min=0)[:, None]).squeeze(1)
+    is_background = to_background > to_own
+    if threshold is not None:
+        is_background |= to_background > threshold
+    labels = torch.where(is_background, torch.zeros_like(image_labels), image_labels)
+    return labels.where(image_labels != BACKGROUND, torch.zeros_like(image_labels)).long()

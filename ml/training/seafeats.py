@@ -1,0 +1,533 @@
+"""SeaFeats: a patch classifier trained from image-level labels alone (paper section 3).
+
+Whole images go through the encoder once; layer-4 features are pooled per grid cell.
+Before every epoch the L2-normalised cell features of all training images are averaged
+per image-level class into templates (background included). During the epoch each
+cell of an image labelled c is pseudo-labelled background when it is closer to the
+background template than to c's (and, optionally, when its similarity to background
+exceeds ``threshold``, as in the reference code), else c; cells of background images
+are background. Reviewed cells (``cell_labels``) keep their reviewed label and count
+towards their reviewed class's template. The loss is class-weighted cross-entropy.
+
+Known trap: the ``threshold`` rule assumes a pretrained encoder. A randomly
+initialised ResNet-18 gives nearly parallel features (cosine about 0.99), so any
+threshold below that marks every cell background and training collapses. The run
+detects that (nearly all cells of seagrass images pseudo-labelled background),
+reports it through progress and records it in the bundle's provenance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from ml.augment import flip_grid, strong_whole_image
+from ml.bundle import ModelBundle, load_bundle, new_bundle, save_bundle
+from ml.datasets import scan_labelled_folder
+from ml.errors import BundleError, SeagrassError
+from ml.grid import validate_grid
+from ml.imageio import find_images
+from ml.labels import image_key, match_images, read_cell_labels
+from ml.losses import class_templates, template_pseudo_labels
+from ml.metrics import classification_report
+from ml.models import PatchClassifier, create_model, load_encoder_weights
+from ml.patches import load_many, load_whole_image, normalize
+from ml.training.common import (
+    ProgressCallback,
+    Reporter,
+    TrainingError,
+    TrainState,
+    autocast,
+    build_provenance,
+    checkpoint_path_for,
+    grad_scaler,
+    parse_class_weights,
+    resolve_device,
+    run_epochs,
+    seed_everything,
+    torch_threads,
+)
+
+# Share of the cells of seagrass images pseudo-labelled background that means collapse.
+COLLAPSE_SHARE = 0.95
+COLLAPSE_EXPLANATION = (
+    "pseudo-labelling collapsed: {share:.0%} of the cells of seagrass images became "
+    "background at epoch {epoch}. The similarity threshold rule ({threshold}) assumes a "
+    "pretrained encoder, whose features separate classes; a randomly initialised or "
+    "briefly trained encoder gives nearly parallel features, so the background "
+    "similarity exceeds the threshold everywhere. Use --threshold none (template "
+    "comparison only) or initialise from a SimCLR encoder (--init encoder.pt)."
+)
+
+
+@dataclass
+class LabelledImages:
+    """Whole-image tensors of a labelled folder and what is known about their cells."""
+
+    paths: list[Path]
+    keys: list[str]
+    images: torch.Tensor  # (N, 3, rows*p, cols*p) uint8
+    labels: torch.Tensor  # (N,) image-level class index
+    reviewed: torch.Tensor  # (N, rows, cols) class index, -1 where not reviewed
+
+
+def load_cell_grid(
+    csv_path: str | Path,
+    paths: list[Path],
+    root: str | Path,
+    classes: list[str],
+    rows: int,
+    cols: int,
+) -> tuple[torch.Tensor, list[str]]:
+    """(N, rows, cols) class indices from a cells CSV (-1: not given); unmatched keys."""
+    labels = read_cell_labels(csv_path, classes)
+    matched, missing = match_images(labels.keys(), paths, root)
+    position = {path: i for i, path in enumerate(paths)}
+    grid = torch.full((len(paths), rows, cols), -1, dtype=torch.long)
+    for key, path in matched.items():
+        for (row, col), label in labels[key].items():
+            if row >= rows or col >= cols:
+                raise SeagrassError(
+                    f"{csv_path}: cell row {row} col {col} of {key} is outside the "
+                    f"{rows} x {cols} grid"
+                )
+            grid[position[path], row, col] = label
+    return grid, missing
+
+
+def load_labelled_images(
+    data_dir: str | Path,
+    *,
+    classes: list[str] | None,
+    rows: int,
+    cols: int,
+    patch_size: int | None,
+    cell_labels: str | Path | None,
+    reporter: Reporter | None = None,
+) -> tuple[list[str], LabelledImages, list[str]]:
+    """Scan ``DIR/<Class>/`` and decode every image; returns classes, data, warnings."""
+    found_classes, records = scan_labelled_folder(data_dir, classes)
+    index = {name: i for i, name in enumerate(found_classes)}
+    paths = [record.path for record in records]
+    warnings: list[str] = []
+
+    def on_image(done: int, total: int) -> None:
+        if reporter is not None:
+            reporter(
+                epoch=0,
+                epochs=1,
+                step=0,
+                steps=1,
+                stage="load",
+                message=f"loaded {done}/{total} images",
+            )
+
+    images = torch.stack(
+        load_many(paths, lambda p: load_whole_image(p, rows, cols, patch_size), on_image)
+    )
+    labels = torch.tensor([index[str(record.label)] for record in records], dtype=torch.long)
+    reviewed = torch.full((len(paths), rows, cols), -1, dtype=torch.long)
+    if cell_labels is not None:
+        reviewed, missing = load_cell_grid(cell_labels, paths, data_dir, found_classes, rows, cols)
+        if missing:
+            warnings.append(
+                f"{len(missing)} image(s) in {cell_labels} are not in the training data "
+                f"(first: {missing[0]}); their cells are ignored"
+            )
+    keys = [image_key(path, data_dir) for path in paths]
+    return found_classes, LabelledImages(paths, keys, images, labels, reviewed), warnings
+
+
+@torch.no_grad()
+def extract_cell_features(
+    model: PatchClassifier,
+    images: torch.Tensor,
+    rows: int,
+    cols: int,
+    device: torch.device,
+    batch_size: int = 8,
+) -> torch.Tensor:
+    """L2-normalised encoder features of every cell, (N, rows, cols, 512), eval mode."""
+    was_training = model.training
+    model.eval()
+    chunks = []
+    for start in range(0, images.shape[0], batch_size):
+        batch = normalize(images[start : start + batch_size].to(device))
+        with autocast(device):
+            features = model.grid_features(batch, rows, cols)
+        chunks.append(F.normalize(features.float(), dim=-1).cpu())
+    model.train(was_training)
+    return torch.cat(chunks)
+
+
+@torch.no_grad()
+def predict_cells(
+    model: PatchClassifier,
+    images: torch.Tensor,
+    rows: int,
+    cols: int,
+    device: torch.device,
+    batch_size: int = 8,
+) -> torch.Tensor:
+    """Predicted class of every cell by the whole-image path, (N, rows, cols)."""
+    was_training = model.training
+    model.eval()
+    chunks = []
+    for start in range(0, images.shape[0], batch_size):
+        batch = normalize(images[start : start + batch_size].to(device))
+        with autocast(device):
+            logits = model.forward_grid(batch, rows, cols)
+        chunks.append(logits.float().argmax(dim=-1).cpu())
+    model.train(was_training)
+    return torch.cat(chunks)
+
+
+def pseudo_label_cells(
+    features: torch.Tensor,
+    image_labels: torch.Tensor,
+    reviewed: torch.Tensor,
+    num_classes: int,
+    threshold: float | None,
+    templates: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo-labels (N, rows, cols) and templates (C, D) for cell features (N, r, c, D).
+
+    Templates average cells per image-level class, except reviewed cells, which count
+    for their reviewed class; reviewed cells keep their reviewed labels.
+    """
+    n, rows, cols, dim = features.shape
+    per_cell_image = image_labels[:, None, None].expand(n, rows, cols)
+    flat = features.reshape(-1, dim)
+    if templates is None:
+        template_class = torch.where(reviewed >= 0, reviewed, per_cell_image)
+        templates, _ = class_templates(flat, template_class.reshape(-1), num_classes)
+    labels = template_pseudo_labels(flat, per_cell_image.reshape(-1), templates, threshold)
+    labels = labels.view(n, rows, cols)
+    return torch.where(reviewed >= 0, reviewed, labels), templates
+
+
+def pseudo_label_stats(
+    pseudo: torch.Tensor, image_labels: torch.Tensor, reviewed: torch.Tensor, classes: list[str]
+) -> dict[str, Any]:
+    """How the pseudo-labels of seagrass images split; which classes got no cells."""
+    seagrass = (image_labels > 0)[:, None, None].expand_as(pseudo) & (reviewed < 0)
+    guessed = pseudo[seagrass]
+    share = float((guessed == 0).float().mean()) if guessed.numel() else 0.0
+    counts = torch.bincount(pseudo.reshape(-1), minlength=len(classes))
+    present = set(image_labels.tolist())
+    lost = [classes[c] for c in range(1, len(classes)) if c in present and counts[c] == 0]
+    return {
+        "seagrass_cells_to_background": round(share, 4),
+        "cells_per_class": {classes[c]: int(counts[c]) for c in range(len(classes))},
+        "classes_lost": lost,
+    }
+
+
+def _initial_model(
+    init: str | Path, classes: list[str], resume_from: str | Path | None
+) -> tuple[PatchClassifier, dict[str, Any]]:
+    """The starting model for --init / --resume-from and a record of where it came from."""
+    if resume_from is not None:
+        bundle = load_bundle(resume_from, expected_classes=classes)
+        return bundle.model, {"resume_from": str(resume_from), "resume_from_kind": bundle.meta.kind}
+    if str(init) == "random":
+        return create_model(len(classes)), {"init": "random"}
+    path = Path(init)
+    if not path.is_file():
+        raise TrainingError(
+            f"--init must be 'random', an encoder file or a bundle; not found: {path}"
+        )
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt or foreign file
+        raise TrainingError(f"--init {path} is not a readable encoder or bundle: {exc}") from exc
+    if isinstance(payload, dict) and payload.get("format") == "seagrass-bundle":
+        bundle = load_bundle(path)
+        model = create_model(len(classes))
+        if bundle.meta.classes == classes:
+            model.load_state_dict(bundle.model.state_dict())
+            return model, {"init": str(path), "init_kind": "bundle"}
+        model.encoder.load_state_dict(bundle.model.encoder.state_dict())
+        return model, {"init": str(path), "init_kind": "bundle encoder (other classes)"}
+    model = create_model(len(classes))
+    try:
+        load_encoder_weights(model, path)
+    except (BundleError, RuntimeError) as exc:
+        raise TrainingError(
+            f"--init {path} does not hold ResNet-18 encoder weights: {exc}"
+        ) from exc
+    return model, {"init": str(path), "init_kind": "encoder"}
+
+
+def _validation_set(
+    val_images: str | Path,
+    val_labels: str | Path,
+    classes: list[str],
+    rows: int,
+    cols: int,
+    patch_size: int | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    root = Path(val_images)
+    if not root.is_dir():
+        raise TrainingError(f"validation folder not found: {root}")
+    paths = find_images(root)
+    if not paths:
+        raise TrainingError(f"no images found under {root}")
+    truth, _ = load_cell_grid(val_labels, paths, root, classes, rows, cols)
+    keep = (truth >= 0).flatten(1).any(dim=1)
+    if not bool(keep.any()):
+        raise TrainingError(f"{val_labels} labels no cell of the images under {root}")
+    kept = [path for path, k in zip(paths, keep.tolist(), strict=True) if k]
+    images = torch.stack([load_whole_image(p, rows, cols, patch_size) for p in kept])
+    return images, truth[keep]
+
+
+def score_cells(predicted: torch.Tensor, truth: torch.Tensor, classes: list[str]) -> dict[str, Any]:
+    """Validation scores over the labelled cells (truth >= 0)."""
+    mask = truth >= 0
+    report = classification_report(truth[mask].numpy(), predicted[mask].numpy(), classes)
+    return {
+        "val_f1": report.f1,
+        "val_presence_f1": report.presence_f1,
+        "val_macro_f1": report.macro_f1,
+        "val_per_class_f1": {s.name: s.f1 for s in report.per_class},
+    }
+
+
+def train_seafeats(
+    data_dir: str | Path,
+    *,
+    out: str | Path,
+    init: str | Path = "random",
+    epochs: int = 30,
+    lr: float = 1e-4,
+    batch_size: int = 3,
+    patch_size: int | None = 64,
+    rows: int = 5,
+    cols: int = 8,
+    threshold: float | None = None,
+    class_weights: str | list[float] | None = None,
+    classes: list[str] | None = None,
+    cell_labels: str | Path | None = None,
+    resume_from: str | Path | None = None,
+    resume: bool = False,
+    val_images: str | Path | None = None,
+    val_labels: str | Path | None = None,
+    augment: str | None = None,
+    seed: int = 0,
+    device: str | None = None,
+    progress: ProgressCallback | None = None,
+    num_threads: int | None = None,
+) -> ModelBundle:
+    """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
+
+    ``init``: "random", an encoder from ``train_simclr`` or a bundle. ``resume_from``
+    fine-tunes a trained bundle with strong augmentation (``augment`` "strong"; the
+    default otherwise is random flips). ``threshold`` None compares templates only
+    (the default: see the module docstring). ``resume`` continues an interrupted run
+    from ``out.ckpt``. Returns the trained bundle (kind seafeats, whole-image path).
+    """
+    validate_grid(rows, cols)
+    if patch_size is not None and patch_size < 32:
+        raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
+    if batch_size < 1:
+        raise TrainingError(f"batch size must be at least 1, got {batch_size}")
+    if (val_images is None) != (val_labels is None):
+        raise TrainingError("validation needs both val_images and val_labels")
+    augment = augment or ("strong" if resume_from is not None else "flip")
+    if augment not in ("none", "flip", "strong"):
+        raise TrainingError(f"augment must be none, flip or strong, got {augment!r}")
+    out = Path(out)
+    run_device = resolve_device(device)
+    reporter = Reporter(progress, "seafeats")
+    with torch_threads(num_threads):
+        seed_everything(seed)
+        class_list, data, warnings = load_labelled_images(
+            data_dir,
+            classes=classes,
+            rows=rows,
+            cols=cols,
+            patch_size=patch_size,
+            cell_labels=cell_labels,
+            reporter=reporter,
+        )
+        num_classes = len(class_list)
+        weights = parse_class_weights(class_weights, class_list)
+        if not bool((data.labels > 0).any()):
+            warnings.append("no seagrass images: every cell is background")
+        val = (
+            _validation_set(val_images, val_labels, class_list, rows, cols, patch_size)
+            if val_images is not None and val_labels is not None
+            else None
+        )
+        model, init_record = _initial_model(init, class_list, resume_from)
+        model.to(run_device)
+        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
+            optimizer, mode="max" if val is not None else "min", factor=0.5, patience=5
+        )
+        config: dict[str, Any] = {
+            "trainer": "seafeats",
+            "classes": class_list,
+            "epochs": epochs,
+            "lr": lr,
+            "batch_size": batch_size,
+            "patch_size": patch_size,
+            "rows": rows,
+            "cols": cols,
+            "threshold": threshold,
+            "class_weights": weights,
+            "augment": augment,
+            "seed": seed,
+            "cell_labels": str(cell_labels) if cell_labels is not None else None,
+            **init_record,
+        }
+        state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=config)
+        scaler = grad_scaler(run_device)
+        weight_tensor = torch.tensor(weights, dtype=torch.float32, device=run_device)
+        n_images = data.images.shape[0]
+        steps = max(1, -(-n_images // batch_size))
+        collapse_reported = False
+
+        def run_epoch(epoch: int) -> dict[str, Any]:
+            nonlocal collapse_reported
+            reporter(
+                epoch=epoch,
+                epochs=epochs,
+                step=0,
+                steps=steps,
+                stage="templates",
+                message="computing class templates",
+            )
+            features = extract_cell_features(model, data.images, rows, cols, run_device)
+            pseudo, templates = pseudo_label_cells(
+                features, data.labels, data.reviewed, num_classes, threshold
+            )
+            stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, class_list)
+            record: dict[str, Any] = {"pseudo_labels": stats}
+            share = stats["seagrass_cells_to_background"]
+            if share >= COLLAPSE_SHARE and bool((data.labels > 0).any()):
+                record["collapsed"] = True
+                if not collapse_reported:
+                    message = COLLAPSE_EXPLANATION.format(
+                        share=share,
+                        epoch=epoch + 1,
+                        threshold=f"threshold {threshold}"
+                        if threshold is not None
+                        else "template comparison",
+                    )
+                    warnings.append(message)
+                    reporter(
+                        epoch=epoch,
+                        epochs=epochs,
+                        step=0,
+                        steps=steps,
+                        message=f"warning: {message}",
+                    )
+                    collapse_reported = True
+            template_device = templates.to(run_device)
+            model.train()
+            order = torch.randperm(n_images)
+            total, count = 0.0, 0
+            for step in range(steps):
+                index = order[step * batch_size : (step + 1) * batch_size]
+                batch = data.images[index].to(run_device).float() / 255.0
+                reviewed = data.reviewed[index].to(run_device)
+                if augment == "strong":
+                    batch, reviewed = strong_whole_image(batch, reviewed)
+                elif augment == "flip":
+                    batch, reviewed = flip_grid(batch, reviewed)
+                image_labels = data.labels[index].to(run_device)
+                with autocast(run_device):
+                    cell_features = model.grid_features(normalize(batch), rows, cols)
+                    logits = model.head(cell_features)
+                targets, _ = pseudo_label_cells(
+                    cell_features.detach().float(),
+                    image_labels,
+                    reviewed,
+                    num_classes,
+                    threshold,
+                    templates=template_device,
+                )
+                loss = F.cross_entropy(
+                    logits.float().reshape(-1, num_classes),
+                    targets.reshape(-1),
+                    weight=weight_tensor,
+                )
+                optimizer.zero_grad(set_to_none=True)
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
+                total += loss.item() * index.numel()
+                count += index.numel()
+                reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
+            record["loss"] = total / count
+            record["lr"] = optimizer.param_groups[0]["lr"]
+            if val is not None:
+                predicted = predict_cells(model, val[0], rows, cols, run_device)
+                record.update(score_cells(predicted, val[1], class_list))
+                scheduler.step(record["val_f1"])
+            else:
+                scheduler.step(record["loss"])
+            return record
+
+        run_epochs(
+            state,
+            epochs=epochs,
+            run_epoch=run_epoch,
+            checkpoint=checkpoint_path_for(out),
+            resume=resume,
+            reporter=reporter,
+        )
+        history_collapsed = any(h.get("collapsed") for h in state.history)
+        if history_collapsed and not collapse_reported:
+            # A resumed run whose collapse was seen before the interruption.
+            warnings.append(
+                COLLAPSE_EXPLANATION.format(
+                    share=COLLAPSE_SHARE,
+                    epoch="(earlier)",
+                    threshold=f"threshold {threshold}"
+                    if threshold is not None
+                    else "template comparison",
+                )
+            )
+        files = list(data.paths)
+        if cell_labels is not None:
+            files.append(Path(cell_labels))
+        provenance = build_provenance(
+            trainer="seafeats",
+            hyperparameters=config,
+            files=files,
+            root=data_dir,
+            state=state,
+            device=run_device,
+            warnings=warnings,
+            extra={
+                "images": n_images,
+                "images_per_class": {
+                    name: int((data.labels == i).sum()) for i, name in enumerate(class_list)
+                },
+                "reviewed_cells": int((data.reviewed >= 0).sum()),
+                "collapsed": history_collapsed,
+            },
+        )
+    model.cpu().eval()
+    bundle = new_bundle(
+        "seafeats",
+        class_list,
+        rows=rows,
+        cols=cols,
+        patch_size=patch_size,
+        inference_path="whole",
+        provenance=provenance,
+    )
+    bundle.model = model
+    last = state.history[-1] if state.history else {}
+    bundle.meta.metrics = {k: v for k, v in last.items() if k.startswith("val_")}
+    save_bundle(bundle, out)
+    checkpoint_path_for(out).unlink(missing_ok=True)
+    return bundle
