@@ -1,0 +1,511 @@
+"""API benchmark (a script, not a test): listing latency, cells latency, upload speed.
+
+    .venv/bin/python bench/api.py                 # start a server on a temp SQLite DB
+    .venv/bin/python bench/api.py --images 2000   # smaller project
+
+It seeds a project with N images straight into the database (bulk SQL through the
+models; a subset of them backed by real files in storage), starts ``uvicorn`` on
+loopback in a subprocess, then measures over HTTP with one keep-alive client:
+
+- p50 / p99 latency of image list pages (first page, deep keyset pages, filters);
+- p50 / p99 latency of getting one image's cells;
+- upload throughput (MB/s) of 200 JPEGs of ~2 MB, in requests of 10 files, next to
+  the raw write speed of the same bytes written and fsynced by plain Python into the
+  same filesystem.
+
+Targets (issue 4): list p99 < 50 ms on SQLite; upload >= half the raw write speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import os
+import random
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from PIL import Image as PILImage
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SITES = [f"site-{i:02d}" for i in range(20)]
+ROWS, COLS = 5, 8
+CLASSES = 4
+MB = 1024 * 1024
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _noise_jpeg(target_bytes: int, seed: int) -> bytes:
+    """A small JPEG of about ``target_bytes`` (noise compresses badly)."""
+    rng = np.random.default_rng(seed)
+    side = int(target_bytes**0.5)
+    pixels = rng.integers(0, 256, size=(side * 3 // 4, side * 4 // 3, 3), dtype=np.uint8)
+    out = io.BytesIO()
+    PILImage.fromarray(pixels).save(out, format="JPEG", quality=90)
+    return out.getvalue()
+
+
+def _photo_jpeg(target_bytes: int, seed: int, size: tuple[int, int] = (4624, 2600)) -> bytes:
+    """A survey-photo-like JPEG (DeepSeagrass size, smooth scene plus sensor noise),
+    with the noise level tuned so the file is close to ``target_bytes``."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    scene = PILImage.fromarray(rng.integers(0, 256, (26, 46, 3), dtype=np.uint8))
+    base = np.asarray(scene.resize(size, PILImage.Resampling.BICUBIC), dtype=np.int16)
+    noise = rng.normal(0, 1, (height, width, 1)).astype(np.float32)
+    sigma, data = 5.0, b""
+    for _ in range(4):
+        pixels = np.clip(base + noise * sigma, 0, 255).astype(np.uint8)
+        out = io.BytesIO()
+        PILImage.fromarray(pixels).save(out, format="JPEG", quality=85)
+        data = out.getvalue()
+        if abs(len(data) - target_bytes) < 0.05 * target_bytes:
+            break
+        sigma *= (target_bytes / len(data)) ** 1.3
+    return data
+
+
+def _variant(jpeg: bytes, index: int) -> bytes:
+    """The same JPEG with a distinct comment segment, so every file has its own hash."""
+    text = f"bench image {index}".encode()
+    segment = b"\xff\xfe" + (len(text) + 2).to_bytes(2, "big") + text
+    return jpeg[:2] + segment + jpeg[2:]
+
+
+# --- seeding -------------------------------------------------------------------
+
+
+def seed(database_url: str, storage_dir: Path, n_images: int, n_files: int) -> dict[str, Any]:
+    """Create user, token, project and ``n_images`` images; return ids and the token."""
+    from sqlalchemy import insert
+
+    from app import migrate
+    from app.auth import service as auth_service
+    from app.db import create_db_engine, make_sessionmaker, utcnow
+    from app.images.models import Image
+    from app.labels.models import ImageLabel, PatchLabel
+    from app.models import load_all_models
+    from app.projects import service as project_service
+    from app.projects.schemas import ProjectCreate
+    from app.storage import LocalStorage
+
+    migrate.upgrade(database_url)
+    load_all_models()
+    engine = create_db_engine(database_url)
+    factory = make_sessionmaker(engine)
+    storage = LocalStorage(storage_dir)
+    rng = random.Random(0)
+    started = time.perf_counter()
+    with factory() as session:
+        user = auth_service.create_user(session, "bench@example.org", "bench-password")
+        _, token = auth_service.create_api_token(session, user, "bench")
+        project = project_service.create_project(session, ProjectCreate(name="bench"), user)
+        session.commit()
+        project_id, user_id = project.id, user.id
+
+        # Real files for the first n_files images (small JPEGs: cells and thumbs work).
+        real: list[tuple[str, int, int, int]] = []
+        for index in range(n_files):
+            data = _variant(_noise_jpeg(40_000, index), index)
+            stored = storage.put_bytes(data)
+            real.append((stored.key, 320, 240, stored.size))
+        now = utcnow()
+        rows = []
+        for index in range(n_images):
+            if index < n_files:
+                key, width, height, size = real[index]
+            else:
+                key = hashlib.sha256(f"fake-{index}".encode()).hexdigest()
+                width, height, size = 4624, 2600, 2_000_000
+            rows.append(
+                {
+                    "project_id": project_id,
+                    "sha256": key,
+                    "original_filename": f"IMG_{index:05d}.jpg",
+                    "width": width,
+                    "height": height,
+                    "size_bytes": size,
+                    "mime": "image/jpeg",
+                    "site": rng.choice(SITES),
+                    "latitude": -27.0 - rng.random(),
+                    "longitude": 153.0 + rng.random(),
+                    "depth": rng.uniform(1, 10),
+                    "taken_at": now,
+                    "uploaded_by": user_id,
+                    "created_at": now,
+                    "labels_version": 0,
+                }
+            )
+        session.execute(insert(Image), rows)
+        session.commit()
+        ids = [
+            row[0]
+            for row in session.execute(
+                Image.__table__.select()
+                .with_only_columns(Image.id)
+                .where(Image.project_id == project_id)
+                .order_by(Image.id)
+            )
+        ]
+        # 70 % tagged; 10 % with some reviewed cells.
+        labels = [
+            {"image_id": i, "label": rng.randrange(CLASSES), "set_by": user_id, "set_at": now}
+            for i in ids
+            if rng.random() < 0.7
+        ]
+        session.execute(insert(ImageLabel), labels)
+        cells = []
+        for image_id in ids:
+            if rng.random() < 0.1:
+                for r in range(ROWS):
+                    for c in range(COLS):
+                        if rng.random() < 0.6:
+                            cells.append(
+                                {
+                                    "image_id": image_id,
+                                    "row": r,
+                                    "col": c,
+                                    "label": rng.randrange(CLASSES),
+                                    "reviewed_by": user_id,
+                                    "reviewed_at": now,
+                                    "source": "human",
+                                    "from_prediction": False,
+                                }
+                            )
+        session.execute(insert(PatchLabel), cells)
+        n_predictions = _seed_predictions(session, project_id, ids, rng)
+        session.commit()
+    engine.dispose()
+    return {
+        "token": token,
+        "project_id": project_id,
+        "image_ids": ids,
+        "real_ids": ids[:n_files],
+        "seed_s": time.perf_counter() - started,
+        "labels": len(labels),
+        "cells": len(cells),
+        "predictions": n_predictions,
+    }
+
+
+def _seed_predictions(session: Any, project_id: int, ids: list[int], rng: random.Random) -> int:
+    """Predictions for half the images, when the predictions domain exists."""
+    try:
+        from sqlalchemy import insert
+
+        from app.db import utcnow
+        from app.modelversions.models import ModelVersion
+        from app.predictions.models import Prediction
+    except ImportError:
+        return 0
+    version = ModelVersion(project_id=project_id, kind="seafeats", status="active")
+    session.add(version)
+    session.flush()
+    now = utcnow()
+    rows = []
+    for image_id in ids[::2]:
+        probs = np.random.default_rng(image_id).dirichlet(np.ones(CLASSES), size=(ROWS, COLS))
+        rows.append(
+            {
+                "image_id": image_id,
+                "model_version_id": version.id,
+                "rows": ROWS,
+                "cols": COLS,
+                "probs": np.round(probs, 4).tolist(),
+                "labels": probs.argmax(-1).tolist(),
+                "uncertainty": rng.random(),
+                "margin": rng.random(),
+                "created_at": now,
+            }
+        )
+    session.execute(insert(Prediction), rows)
+    return len(rows)
+
+
+def _add_index(database_url: str) -> None:
+    """The index the keyset listing needs (walk one project's images in id order)."""
+    from sqlalchemy import text
+
+    from app.db import create_db_engine
+
+    engine = create_db_engine(database_url)
+    with engine.begin() as connection:
+        connection.execute(
+            text(
+                "CREATE INDEX IF NOT EXISTS ix_bench_images_project_id_id "
+                "ON images (project_id, id)"
+            )
+        )
+        connection.execute(text("ANALYZE"))
+    engine.dispose()
+
+
+# --- server --------------------------------------------------------------------
+
+
+def start_server(env: dict[str, str], port: int, log_path: Path) -> subprocess.Popen[bytes]:
+    log = log_path.open("wb")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
+         "--no-access-log"],
+        cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit(
+                f"server exited early; see {log_path}:\n{log_path.read_text()[-3000:]}"
+            )
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return process
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    process.terminate()
+    raise SystemExit("server did not answer /healthz within 60 s")
+
+
+# --- measuring -----------------------------------------------------------------
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q))
+
+
+def measure(
+    client: httpx.Client, name: str, make_url: Callable[[int], str], n: int, warmup: int = 5
+) -> dict[str, Any]:
+    for i in range(warmup):
+        client.get(make_url(i)).raise_for_status()
+    times = []
+    size = 0
+    for i in range(n):
+        started = time.perf_counter()
+        response = client.get(make_url(i))
+        times.append((time.perf_counter() - started) * 1000)
+        response.raise_for_status()
+        size += len(response.content)
+    return {
+        "name": name,
+        "n": n,
+        "p50_ms": round(statistics.median(times), 2),
+        "p99_ms": round(_percentile(times, 99), 2),
+        "max_ms": round(max(times), 2),
+        "avg_bytes": size // n,
+    }
+
+
+def collect_cursors(client: httpx.Client, base: str, pages: int, limit: int) -> list[str | None]:
+    """Cursors of the first ``pages`` pages (None = first page), by walking the list."""
+    cursors: list[str | None] = [None]
+    cursor: str | None = None
+    for _ in range(pages - 1):
+        params: dict[str, Any] = {"limit": limit}
+        if cursor:
+            params["cursor"] = cursor
+        page = client.get(base, params=params).raise_for_status().json()
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+        cursors.append(cursor)
+    return cursors
+
+
+def _decode_ms(data: bytes, repeats: int = 5) -> float:
+    """What the upload pipeline's full decode of one file costs (JPEG draft at 1/8)."""
+    from ml.imageio import load_image
+
+    started = time.perf_counter()
+    for _ in range(repeats):
+        load_image(data, reduce_to=(256, 256))
+    return (time.perf_counter() - started) / repeats * 1000
+
+
+def raw_write_speed(directory: Path, blobs: list[bytes]) -> float:
+    """MB/s of writing and fsyncing each blob to its own new file (plain Python)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    for index, blob in enumerate(blobs):
+        with open(directory / f"raw-{index}.bin", "wb") as handle:
+            handle.write(blob)
+            handle.flush()
+            os.fsync(handle.fileno())
+    elapsed = time.perf_counter() - started
+    for index in range(len(blobs)):
+        (directory / f"raw-{index}.bin").unlink()
+    return sum(map(len, blobs)) / MB / elapsed
+
+
+def upload_speed(
+    client: httpx.Client, url: str, blobs: list[bytes], per_request: int
+) -> dict[str, Any]:
+    started = time.perf_counter()
+    stored = 0
+    for offset in range(0, len(blobs), per_request):
+        files = [
+            ("files", (f"upload_{offset + i:04d}.jpg", blob, "image/jpeg"))
+            for i, blob in enumerate(blobs[offset : offset + per_request])
+        ]
+        response = client.post(url, files=files, timeout=120)
+        response.raise_for_status()
+        body = response.json()
+        stored += sum(1 for f in body["files"] if f["status"] == "stored")
+    elapsed = time.perf_counter() - started
+    total = sum(map(len, blobs)) / MB
+    return {
+        "files": len(blobs),
+        "stored": stored,
+        "mb": round(total, 1),
+        "seconds": round(elapsed, 2),
+        "mb_per_s": round(total / elapsed, 1),
+    }
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    workdir = Path(tempfile.mkdtemp(prefix="seagrass-bench-", dir=args.workdir))
+    database_url = f"sqlite:///{workdir / 'bench.db'}"
+    storage_dir = workdir / "files"
+    print(f"workdir {workdir}", flush=True)
+    seeded = seed(database_url, storage_dir, args.images, args.real_files)
+    if args.add_index:
+        _add_index(database_url)
+    print(
+        f"seeded {args.images} images ({args.real_files} with files), {seeded['labels']} image "
+        f"labels, {seeded['cells']} reviewed cells, {seeded['predictions']} predictions "
+        f"in {seeded['seed_s']:.1f} s",
+        flush=True,
+    )
+    env = dict(os.environ)
+    env.update(
+        {
+            "SEAGRASS_DATABASE_URL": database_url,
+            "SEAGRASS_STORAGE_DIR": str(storage_dir),
+            "SEAGRASS_LOG_LEVEL": "WARNING",
+            "PYTHONPATH": str(REPO),
+        }
+    )
+    port = _free_port()
+    server = start_server(env, port, workdir / "server.log")
+    results: dict[str, Any] = {
+        "images": args.images,
+        "database": "sqlite" + (" + (project_id, id) index" if args.add_index else ""),
+    }
+    try:
+        api = f"http://127.0.0.1:{port}/api/v1"
+        base = f"{api}/projects/{seeded['project_id']}"
+        headers = {"Authorization": f"Bearer {seeded['token']}"}
+        with httpx.Client(headers=headers, timeout=30) as client:
+            images_url = f"{base}/images"
+            limit = args.page_size
+            cursors = collect_cursors(client, images_url, 40, limit)
+            print(f"walked {len(cursors)} pages of {limit}", flush=True)
+
+            def page(i: int, extra: dict[str, str] | None = None) -> str:
+                params: dict[str, Any] = {"limit": limit, **(extra or {})}
+                cursor = cursors[i % len(cursors)]
+                if cursor and not extra:
+                    params["cursor"] = cursor
+                return str(httpx.URL(images_url, params=params))
+
+            n = args.requests
+            lists = [
+                measure(client, "list first page", lambda i: page(0), n),
+                measure(client, "list pages 1-40 (keyset)", page, n),
+                measure(client, "list label=Strappy", lambda i: page(0, {"label": "Strappy"}), n),
+                measure(client, "list site=site-07", lambda i: page(0, {"site": "site-07"}), n),
+                measure(client, "list unlabelled", lambda i: page(0, {"unlabelled": "true"}), n),
+                measure(client, "list review=partly", lambda i: page(0, {"review": "partly"}), n),
+                measure(client, "list has_prediction",
+                        lambda i: page(0, {"has_prediction": "true"}), n),
+            ]  # fmt: skip
+            ids = seeded["image_ids"]
+            cells = measure(
+                client, "get one image's cells",
+                lambda i: f"{api}/images/{ids[(i * 7919) % len(ids)]}/cells", n,
+            )  # fmt: skip
+            results["latency"] = [*lists, cells]
+            base_jpeg = _photo_jpeg(2 * MB, 1)
+            blobs = [_variant(base_jpeg, i) for i in range(args.uploads)]
+            results["decode_ms"] = round(_decode_ms(base_jpeg), 1)
+            raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
+            upload = upload_speed(client, f"{images_url}", blobs, args.per_request)
+            raw_after = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
+            results["upload"] = upload
+            results["raw_write_mb_per_s"] = round((raw + raw_after) / 2, 1)
+            results["raw_write_runs"] = [round(raw, 1), round(raw_after, 1)]
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    return results
+
+
+def report(results: dict[str, Any]) -> None:
+    print()
+    print(f"API benchmark: {results['images']} images, {results['database']}, loopback")
+    print(f"{'request':34} {'n':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'bytes':>8}")
+    for row in results["latency"]:
+        print(f"{row['name']:34} {row['n']:5d} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} "
+              f"{row['max_ms']:8.2f} {row['avg_bytes']:8d}")  # fmt: skip
+    up = results["upload"]
+    raw = results["raw_write_mb_per_s"]
+    print(
+        f"upload: {up['files']} files, {up['mb']} MB in {up['seconds']} s = {up['mb_per_s']} MB/s "
+        f"({up['stored']} stored); raw write+fsync {raw} MB/s (runs {results['raw_write_runs']}); "
+        f"ratio {up['mb_per_s'] / raw:.2f}"
+    )
+    worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
+    decode = results["decode_ms"]
+    print(
+        f"one full decode of an upload (draft 1/8): {decode} ms, so at most "
+        f"{up['mb'] / up['files'] / decode * 1000:.0f} MB/s on one core"
+    )
+    print(f"target list p99 < 50 ms: {'met' if worst < 50 else 'NOT met'} (worst {worst} ms)")
+    ratio = up["mb_per_s"] / raw
+    print(f"target upload >= 0.5 x raw: {'met' if ratio >= 0.5 else 'NOT met'} ({ratio:.2f})")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--images", type=int, default=10_000)
+    parser.add_argument("--real-files", type=int, default=50)
+    parser.add_argument("--requests", type=int, default=300, help="requests per measurement")
+    parser.add_argument("--page-size", type=int, default=50)
+    parser.add_argument("--uploads", type=int, default=200)
+    parser.add_argument("--per-request", type=int, default=10, help="files per upload request")
+    parser.add_argument("--workdir", default=None, help="parent folder of the temp dir")
+    parser.add_argument("--json", action="store_true", help="also print the results as JSON")
+    parser.add_argument(
+        "--add-index",
+        action="store_true",
+        help="create an images (project_id, id) index after seeding, to compare",
+    )
+    args = parser.parse_args()
+    results = run(args)
+    report(results)
+    if args.json:
+        print(json.dumps(results, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
