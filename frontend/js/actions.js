@@ -5,6 +5,7 @@ import { api, ApiError } from "./api.js";
 import { h, toast, dialog } from "./ui.js";
 import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
+import { modelVersions } from "./data.js";
 
 const ACTIONS = [
   {
@@ -46,11 +47,11 @@ const ACTIONS = [
   },
 ];
 
-export async function actionsPanel(project, { compact = false } = {}) {
+export async function actionsPanel(project) {
   const grid = h("div", { class: "action-grid" });
   for (const action of ACTIONS) {
     const btn = h("button", { class: "btn primary small", type: "button", "data-action": action.kind,
-      onclick: () => startJob(project, action) }, compact ? "Start…" : `${action.title}…`);
+      "aria-label": `Start ${action.title}`, onclick: () => startJob(project, action) }, "Start…");
     grid.append(h("div", { class: "action-card" },
       h("strong", {}, action.title), h("p", {}, action.text), h("div", {}, btn)));
   }
@@ -96,7 +97,7 @@ async function startJob(project, action) {
     action.data === "tagged" ? [h("dt", {}, "Tags"), h("dd", {}, perClass)] : null,
     h("dt", {}, "Grid"), h("dd", {}, `${project.rows} × ${project.cols} patches per image`),
     h("dt", {}, "Classes"), h("dd", {}, project.classList.map((c) => c.name).join(", ")),
-    action.kind === "predict" ? [h("dt", {}, "Model"), h("dd", {}, model ? `${model.kind} v${model.version ?? model.id} (active)` : "the project's active model")] : null,
+    action.kind === "predict" ? [h("dt", {}, "Model"), h("dd", {}, model ? `${{ seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble" }[model.kind] || model.kind} #${model.id} (active)` : "the project's active model (none yet: promote one on the Models screen)")] : null,
   );
   const warn = action.data === "tagged" && stats.tagged === 0
     ? h("p", { class: "notice small" }, "No image is tagged yet: tag images in the gallery first (keys 1…N).")
@@ -116,6 +117,8 @@ async function startJob(project, action) {
   try {
     const job = await api.post(`/projects/${project.id}/jobs`, { kind: action.kind, params });
     toast(`Job #${job.id} queued: ${action.title}`, "ok");
+    // The jobs screen shows it at once, before the event stream reports it.
+    window.dispatchEvent(new CustomEvent("seagrass:job", { detail: job }));
     if (!location.hash.endsWith("/jobs")) navigate(`/p/${project.id}/jobs`);
   } catch (err) {
     const existing = err instanceof ApiError ? err.problem?.existing_job : null;
@@ -125,9 +128,8 @@ async function startJob(project, action) {
 
 async function activeModel(project) {
   try {
-    const data = await api.get(`/projects/${project.id}/model-versions`);
-    const items = Array.isArray(data) ? data : data.items || [];
-    return items.find((m) => m.status === "active") || null;
+    const list = await modelVersions(project.id, { fresh: true });
+    return list.find((m) => m.status === "active" && m.kind === "ensemble") || list.find((m) => m.status === "active") || null;
   } catch {
     return null;
   }

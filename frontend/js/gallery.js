@@ -92,9 +92,9 @@ export async function render(root, ctx) {
   const bulk = h("div", { class: "bulkbar", role: "toolbar", "aria-label": "Tag images" },
     h("strong", { class: "small" }, "Tag as"), bulkButtons,
     h("button", { type: "button", class: "btn small ghost", onclick: () => tagImages(targets(true), null) }, "Clear tag"),
-    h("span", { class: "spacer" }), selInfo,
-    h("button", { type: "button", class: "btn small ghost", id: "select-all", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "Select all"),
-    h("button", { type: "button", class: "btn small ghost", id: "select-none", onclick: () => { selected.clear(); paint(); } }, "Select none"),
+    h("span", { class: "spacer" }), selInfo, h("span", { class: "small muted" }, "Select:"),
+    h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "All"),
+    h("button", { type: "button", class: "btn small ghost", id: "select-none", "aria-label": "Clear the selection", onclick: () => { selected.clear(); paint(); } }, "None"),
   );
 
   // ---------- virtual grid
@@ -163,7 +163,7 @@ export async function render(root, ctx) {
     const cur = view[focus];
     if (cur) scroller.setAttribute("aria-activedescendant", `tile-${cur.id}`);
     else scroller.removeAttribute("aria-activedescendant");
-    selInfo.textContent = selected.size ? `${selected.size} selected` : view.length ? "Tip: Space or Ctrl-click selects" : "";
+    selInfo.textContent = selected.size ? `${selected.size} selected` : "";
   }
 
   function tile(it, i) {
@@ -310,7 +310,7 @@ export async function render(root, ctx) {
   }
 
   scroller.addEventListener("scroll", schedule, { passive: true });
-  scroller.addEventListener("keydown", async (e) => {
+  scroller.addEventListener("keydown", (e) => {
     if (isTyping(e)) return;
     const perPage = Math.max(1, Math.floor(scroller.clientHeight / (tileH + GAP))) * cols;
     const key = e.key;
@@ -347,9 +347,10 @@ export async function render(root, ctx) {
       if (label !== null && label >= classes.length) return;
       const list = targets(false);
       e.preventDefault();
-      const ok = await tagImages(list, label);
-      // Tagging one image moves on to the next: fast keyboard tagging.
-      if (ok && list.length === 1) moveFocus(focus + 1);
+      // Tagging one image moves on to the next at once (optimistic), so a reviewer can
+      // type tags as fast as they can look; a failed save reverts and says so.
+      if (list.length === 1) moveFocus(focus + 1);
+      tagImages(list, label);
       return;
     } else return;
     e.preventDefault();

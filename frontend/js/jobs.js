@@ -31,7 +31,7 @@ export async function render(root, ctx) {
       h("div", { class: "grow" }, h("h1", {}, "Jobs"),
         h("p", {}, "Training and prediction run on the workers; this page follows them live.")),
       live),
-    await actionsPanel(project, { compact: true }),
+    await actionsPanel(project),
     h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "jobs-title" },
       h("h2", { id: "jobs-title" }, "Recent jobs"), listEl),
   );
@@ -91,6 +91,8 @@ export async function render(root, ctx) {
     poll = window.setInterval(() => load().catch(() => {}), 2000);
   };
   connect();
+  const onLocalJob = (e) => upsert(e.detail);
+  window.addEventListener("seagrass:job", onLocalJob);
   // ETAs count down between events.
   tick = window.setInterval(() => { for (const v of views.values()) v.tick(); }, 1000);
 
@@ -162,6 +164,7 @@ export async function render(root, ctx) {
   }
 
   return () => {
+    window.removeEventListener("seagrass:job", onLocalJob);
     es?.close();
     window.clearInterval(poll);
     window.clearInterval(tick);

@@ -104,7 +104,7 @@ export async function render(root, ctx) {
       ["Becomes active", `${KIND[v.kind] || v.kind} #${v.id}`],
       ["Retired", active ? `#${active.id}` : "none"],
       ["Effect", "New uploads and 'Predict' use this version"],
-    ]);
+    ], null, "Promote");
     if (!ok) return;
     try {
       await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
@@ -133,7 +133,7 @@ export async function render(root, ctx) {
     const ok = await confirmRun(`Evaluate #${v.id}`, [
       ["Model", `${KIND[v.kind] || v.kind} #${v.id}`],
       ["Data", "reviewed cells of images this version was not trained on"],
-    ]);
+    ], null, "Start evaluation");
     if (!ok) return;
     try {
       const job = await api.post(`/projects/${project.id}/jobs`, { kind: "evaluate", params: { model_version_id: v.id } });
@@ -149,7 +149,7 @@ export async function render(root, ctx) {
       ["Model", `${KIND[v.kind] || v.kind} #${v.id} (${v.status})`],
       ["Data", "every image of the project without a prediction from this version"],
       ["Grid", `${project.rows} × ${project.cols}`],
-    ]);
+    ], null, "Start prediction");
     if (!ok) return;
     try {
       const job = await api.post(`/projects/${project.id}/jobs`, { kind: "predict", params: { model_version_id: v.id } });
@@ -172,7 +172,7 @@ export async function render(root, ctx) {
       ["Members", `SeaFeats #${a.id} + SeaCLIP #${b.id}`],
       ["Method", "standardised logits averaged, then softmax"],
       ["Status", "a new candidate; promote it to use it"],
-    ]);
+    ], null, "Create ensemble");
     if (!ok) return;
     try {
       const v = await api.post(`/projects/${project.id}/models/ensemble`, { component_ids: [a.id, b.id] });

@@ -105,7 +105,7 @@ export async function render(root, ctx) {
     h("span", { class: "spacer" }), undoBtn, redoBtn, saveState, saveBtn);
 
   // Source switch
-  const sourceSwitch = h("div", { class: "segmented", role: "radiogroup", "aria-label": "Labels shown" });
+  const sourceSwitch = h("div", { class: "segmented full", role: "radiogroup", "aria-label": "Labels shown" });
   for (const [key, label] of SOURCES) {
     const available = key === "human" || layers[key];
     sourceSwitch.append(h("button", {

@@ -84,7 +84,7 @@ export function dialog({ title, body, buttons = [{ label: "OK", value: true, pri
 }
 
 /** Confirm a job start: shows what will run on which data before anything is submitted. */
-export function confirmRun(title, rows, note) {
+export function confirmRun(title, rows, note, confirmLabel = "Start") {
   const dl = h("dl", { class: "summary" });
   for (const [k, v] of rows) dl.append(h("dt", {}, k), h("dd", {}, v));
   return dialog({
@@ -92,7 +92,7 @@ export function confirmRun(title, rows, note) {
     body: h("div", {}, dl, note ? h("p", { class: "muted small" }, note) : null),
     buttons: [
       { label: "Cancel", value: false },
-      { label: "Start", value: true, primary: true },
+      { label: confirmLabel, value: true, primary: true },
     ],
   });
 }

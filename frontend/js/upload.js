@@ -5,7 +5,8 @@ import { uploadBatch, ApiError } from "./api.js";
 import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
-const BATCH_FILES = 16;
+// Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
+const batchFiles = () => window.__seagrassUploadBatchFiles || 16;
 const BATCH_BYTES = 24 * 1024 * 1024;
 
 export async function render(root, ctx) {
@@ -19,8 +20,8 @@ export async function render(root, ctx) {
   const overallBar = progressBar(0, { big: true, label: "Overall upload progress" });
   const overallText = h("span", { class: "num small", id: "overall-text" }, "No files yet");
   const summary = h("p", { class: "small", id: "upload-summary", "aria-live": "polite" });
-  const startBtn = h("button", { class: "btn primary", type: "button", disabled: true, onclick: () => start(false) }, "Upload");
-  const retryBtn = h("button", { class: "btn", type: "button", hidden: true, onclick: () => start(true) }, "Retry failed");
+  const startBtn = h("button", { class: "btn primary", type: "button", id: "start-upload", disabled: true, onclick: () => start(false) }, "Upload");
+  const retryBtn = h("button", { class: "btn", type: "button", id: "retry-failed", hidden: true, onclick: () => start(true) }, "Retry failed");
   const clearBtn = h("button", { class: "btn ghost", type: "button", disabled: true, onclick: () => {
     if (running) return;
     items.length = 0;
@@ -228,7 +229,7 @@ function* batches(list) {
   let batch = [];
   let bytes = 0;
   for (const it of list) {
-    if (batch.length && (batch.length >= BATCH_FILES || bytes + it.file.size > BATCH_BYTES)) {
+    if (batch.length && (batch.length >= batchFiles() || bytes + it.file.size > BATCH_BYTES)) {
       yield batch;
       batch = [];
       bytes = 0;

@@ -156,14 +156,48 @@ class Service:
                 proc.wait()
 
 
-def make_service(root: Path, port: int | None = None) -> Service:
+def make_tiny_clip(folder: Path) -> tuple[Path, Path]:
+    """A randomly initialised, tiny open_clip model (config JSON and checkpoint): the real
+    pseudo-label code path runs offline in seconds; its labels are arbitrary."""
+    import json
+
+    import open_clip
+    import torch
+
+    folder.mkdir(parents=True, exist_ok=True)
+    config = folder / "TinyClip.json"
+    weights = folder / "tinyclip.pt"
+    spec = {
+        "embed_dim": 16,
+        "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "patch_size": 16, "head_width": 16},
+        "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
+    }
+    config.write_text(json.dumps(spec))
+    open_clip.add_model_config(config)
+    torch.manual_seed(0)
+    torch.save(open_clip.create_model("TinyClip").state_dict(), weights)
+    return config, weights
+
+
+def make_service(root: Path, port: int | None = None, *, tiny_clip: bool = True) -> Service:
     port = port or free_port()
-    return Service(root=root, port=port, env=service_env(root, port))
+    env = service_env(root, port)
+    if tiny_clip:
+        config, weights = make_tiny_clip(root / "clip")
+        env["SEAGRASS_CLIP_MODEL"] = str(config)
+        env["SEAGRASS_CLIP_PRETRAINED"] = str(weights)
+    return Service(root=root, port=port, env=env)
 
 
 if __name__ == "__main__":  # pragma: no cover - manual use
     root = Path(sys.argv[1] if len(sys.argv) > 1 else "/tmp/sgdev")
     service = make_service(root, int(sys.argv[2]) if len(sys.argv) > 2 else None)
+    import signal
+
+    def _stop(*_: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)
     service.start(worker="--no-worker" not in sys.argv)
     print(f"{service.url}/  sign in as {EMAIL} / {PASSWORD}", flush=True)
     try:

@@ -1,0 +1,102 @@
+"""Fixtures of the browser suite: a real service (API + worker) on a temporary SQLite
+database, and Debian's chromium driven by Playwright's sync API."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.frontend.server import Service, make_service
+
+CHROMIUM = Path(os.environ.get("SEAGRASS_CHROMIUM", "/usr/bin/chromium"))
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SCREENSHOTS = Path(os.environ.get("SEAGRASS_SCREENSHOTS", REPO_ROOT / "artifacts" / "screenshots"))
+
+
+def require_chromium() -> None:
+    if CHROMIUM.is_file() and os.access(CHROMIUM, os.X_OK):
+        return
+    message = (
+        f"!!! chromium is not installed at {CHROMIUM}; run `apt-get install -y chromium` "
+        "(or `bash tests/ensure_chromium.sh`). The browser tests are NOT being run. !!!"
+    )
+    if os.environ.get("CI") == "true":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+@dataclass
+class Console:
+    """Console errors and uncaught exceptions of every page, with the expected ones
+    (HTTP statuses a test provokes on purpose) filtered out by the test itself."""
+
+    errors: list[str] = field(default_factory=list)
+    allowed: list[str] = field(default_factory=list)
+
+    def unexpected(self) -> list[str]:
+        return [e for e in self.errors if not any(a in e for a in self.allowed)]
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    require_chromium()
+    svc = make_service(tmp_path_factory.mktemp("ui-service"))
+    try:
+        svc.start(worker=True)
+    except Exception:
+        svc.stop()
+        raise
+    yield svc
+    svc.stop()
+
+
+@pytest.fixture(scope="module")
+def browser(service: Service) -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def console() -> Console:
+    return Console()
+
+
+@pytest.fixture(scope="module")
+def page(browser: Any, console: Console) -> Iterator[Any]:
+    context = browser.new_context(viewport={"width": 1440, "height": 900}, device_scale_factor=1)
+    pg = context.new_page()
+    pg.set_default_timeout(20_000)
+    pg.on(
+        "console",
+        lambda m: console.errors.append(f"console.{m.type}: {m.text} @ {m.location.get('url', '')}")
+        if m.type == "error"
+        else None,
+    )
+    pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
+    yield pg
+    context.close()
+
+
+@pytest.fixture(scope="module")
+def shots() -> Path:
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    return SCREENSHOTS

@@ -1,0 +1,484 @@
+"""The whole survey loop in a real browser against a real service and worker.
+
+Sign in, create a project, upload a folder (one corrupt file, one failed batch retried),
+tag with the keyboard, run pseudo-labels, training and prediction from the UI, promote a
+model, review and paint cells (saved, reloaded, checked through the API), merge after a
+409, the cover report; then the review timings on a 4624x2600 photo, keyboard
+reachability and console errors. The tests run in order and share one page.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.frontend.conftest import Console
+from tests.frontend.server import EMAIL, PASSWORD, Service
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
+ROWS, COLS = 5, 8
+STATE: dict[str, Any] = {}
+
+
+def shot(page: Any, shots: Path, name: str, *, full: bool = False) -> None:
+    page.wait_for_timeout(150)  # let the last frame and transitions settle
+    page.screenshot(path=str(shots / f"{name}.png"), full_page=full)
+
+
+def csrf(page: Any) -> str:
+    for cookie in page.context.cookies():
+        if "csrf" in cookie["name"]:
+            return str(cookie["value"])
+    raise AssertionError("no CSRF cookie after signing in")
+
+
+def api(page: Any, service: Service, method: str, path: str, **kwargs: Any) -> Any:
+    headers = kwargs.pop("headers", {})
+    if method != "GET":
+        headers["X-CSRF-Token"] = csrf(page)
+    res = page.request.fetch(f"{service.url}/api/v1{path}", method=method, headers=headers, **kwargs)
+    assert res.ok, f"{method} {path}: {res.status} {res.text()[:300]}"
+    return res.json() if res.status != 204 else None
+
+
+def wait_job(page: Any, kind_label: str, timeout_s: float = 120) -> dict[str, Any]:
+    """Wait on the jobs screen until the newest job card finishes; return its text."""
+    card = page.locator(f"article.job:has(.title:has-text('{kind_label}'))").first
+    card.wait_for()
+    deadline = time.monotonic() + timeout_s
+    seen_progress = set()
+    while time.monotonic() < deadline:
+        badge = card.locator(".badge").first.inner_text().lower()
+        seen_progress.add(card.locator("[role=progressbar]").get_attribute("aria-valuenow"))
+        if badge in ("succeeded", "failed", "cancelled"):
+            return {
+                "state": badge,
+                "text": card.inner_text(),
+                "progress": seen_progress,
+            }
+        page.wait_for_timeout(250)
+    raise AssertionError(f"{kind_label} did not finish in {timeout_s} s: {card.inner_text()}")
+
+
+def start_job(page: Any, action: str, fields: dict[str, str] | None = None) -> str:
+    page.click(f"button[data-action={action}]")
+    dialog = page.locator("dialog[open]")
+    dialog.wait_for()
+    summary = dialog.inner_text()
+    for selector, value in (fields or {}).items():
+        element = dialog.locator(selector)
+        if element.evaluate("e => e.tagName") == "SELECT":
+            element.select_option(value)
+        else:
+            element.fill(value)
+    dialog.get_by_role("button", name="Start job").click()
+    page.wait_for_url("**/jobs")
+    return str(summary)
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def test_sign_in(page: Any, service: Service, shots: Path, console: Console) -> None:
+    page.goto(f"{service.url}/")
+    page.wait_for_selector("#email")
+    shot(page, shots, "01-sign-in")
+    page.fill("#email", EMAIL)
+    page.fill("#password", "not the password")
+    console.allowed.append("status of 401")  # the wrong password, on purpose
+    page.click("form button[type=submit]")
+    page.wait_for_selector(".error-box:not([hidden]):has-text('Wrong email or password')")
+    page.fill("#password", PASSWORD)
+    page.click("form button[type=submit]")
+    page.wait_for_selector("text=No projects yet")
+    shot(page, shots, "02-projects-empty")
+
+
+def test_create_project(page: Any, service: Service, shots: Path) -> None:
+    page.click("text=New project")
+    page.wait_for_selector("#p-name")
+    page.fill("#p-name", "Moreton Bay winter survey")
+    page.fill("#p-desc", "Towed camera transects, June 2024")
+    codes = page.locator("#class-list .chip").all_inner_texts()
+    assert codes == ["B", "F", "R", "S"]
+    shot(page, shots, "03-project-new", full=True)
+    page.click("form button[type=submit]")
+    page.wait_for_selector("#dropzone")
+    projects = api(page, service, "GET", "/projects")
+    assert [p["name"] for p in projects] == ["Moreton Bay winter survey"]
+    STATE["pid"] = projects[0]["id"]
+    assert [c["name"] for c in projects[0]["classes"]] == CLASSES
+
+
+def test_upload_folder_with_corrupt_file_and_retry(
+    page: Any, service: Service, shots: Path, console: Console, tmp_path_factory: Any
+) -> None:
+    from ml.synthetic import make_survey
+
+    root = tmp_path_factory.mktemp("survey")
+    survey = make_survey(root, images=8, seed=3, rows=ROWS, cols=COLS, cell_size=(32, 24))
+    folder = survey.root
+    (folder / "Ferny" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x13" * 300)
+    sites = ["North bank", "South channel"]
+    rows = ["filename,site,depth"] + [
+        f"{Path(k).name},{sites[i % 2]},{2 + i * 0.5}" for i, k in enumerate(survey.image_keys)
+    ]
+    (folder / "metadata.csv").write_text("\n".join(rows) + "\n")
+    STATE["truth_labels"] = {Path(k).name: CLASSES.index(Path(k).parent.name) for k in survey.image_keys}
+
+    # Batches of 3 files; the second batch's request is cut off once.
+    page.evaluate("window.__seagrassUploadBatchFiles = 3")
+    sent: list[int] = []
+
+    def route(r: Any) -> None:
+        sent.append(r.request.post_data_buffer.count(b'name="files"'))
+        if len(sent) == 2:
+            r.abort()
+        else:
+            r.continue_()
+
+    console.allowed.append("net::ERR_FAILED")
+    page.route("**/api/v1/projects/*/images", route)
+    page.set_input_files("#dir-input", str(folder))
+    page.wait_for_selector("#csv-name:has-text('metadata.csv')")
+    assert page.locator(".upload-item").count() == 9
+    page.click("#start-upload")
+    page.wait_for_selector("#retry-failed:not([hidden])", timeout=30_000)
+    assert page.locator(".upload-item.failed").count() == 3
+    before = list(sent)
+    page.click("#retry-failed")
+    page.wait_for_function(
+        "!document.querySelector('#upload-summary').textContent.match(/uploading|waiting|failed/)"
+    )
+    page.unroute("**/api/v1/projects/*/images")
+    # Only the failed batch went again: nothing that was stored was sent twice.
+    assert sent[len(before) :] == [3], (before, sent)
+    assert sum(sent) == 9 + 3
+    rejected = page.locator(".upload-item.rejected")
+    assert rejected.count() == 1
+    assert rejected.get_attribute("data-file") == "broken.jpg"
+    assert rejected.locator(".why").inner_text().strip(), "the rejection reason is shown"
+    assert page.locator(".upload-item.stored").count() == 8
+    shot(page, shots, "04-upload", full=True)
+    images = api(page, service, "GET", f"/projects/{STATE['pid']}/images")["items"]
+    assert len(images) == 8
+    assert {i["site"] for i in images} == set(sites)
+
+
+def test_tag_with_keyboard(page: Any, service: Service, shots: Path) -> None:
+    pid = STATE["pid"]
+    page.click("a[data-nav=gallery]")
+    page.wait_for_selector(".tile")
+    page.select_option("#f-sort", "filename")
+    page.wait_for_timeout(100)
+    names = page.locator(".tile .fname").all_inner_texts()
+    assert names == sorted(names)
+    page.locator(".tile").first.click()
+    truth = STATE["truth_labels"]
+    # Keys 1..N tag the focused image and move on to the next.
+    for name in names[:6]:
+        page.keyboard.press(str(truth[name] + 1))
+    page.wait_for_timeout(300)
+    # Multi-select with Shift+Arrow, then a bulk tag from the toolbar.
+    page.keyboard.press("Shift+ArrowRight")
+    bulk_name = CLASSES[truth[names[6]]]
+    page.locator(f"button[data-bulk='{truth[names[6]]}']").click()
+    page.wait_for_selector(f"text=Tagged 2 images as {bulk_name}")
+    # Fix the last one with its key (focus is on it after the selection).
+    page.locator("#gallery-grid").focus()
+    page.keyboard.press("Escape")
+    page.keyboard.press(str(truth[names[7]] + 1))
+    page.wait_for_timeout(400)
+    items = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    got = {i["original_filename"]: i["label"] for i in items}
+    assert got == truth
+    assert page.locator(".tile .labelchip:has-text('untagged')").count() == 0
+    shot(page, shots, "05-gallery")
+    STATE["image_ids"] = {i["original_filename"]: i["id"] for i in items}
+
+
+def test_jobs_pseudo_label_train_predict(page: Any, service: Service, shots: Path) -> None:
+    pid = STATE["pid"]
+    page.click("a[data-nav=jobs]")
+    page.wait_for_selector("#live-state:has-text('live')")
+    summary = start_job(page, "pseudo_label", {"#job-patch_size": "32"})
+    assert "8 tagged images of 8" in summary and "5 × 8" in summary
+    result = wait_job(page, "CLIP pseudo-labels")
+    assert result["state"] == "succeeded", result["text"]
+
+    start_job(page, "train_seafeats", {"#job-epochs": "1", "#job-patch_size": "32", "#job-init": "random"})
+    page.wait_for_timeout(600)
+    shot(page, shots, "06-jobs-running")
+    result = wait_job(page, "Train SeaFeats")
+    assert result["state"] == "succeeded", result["text"]
+
+    start_job(page, "train_seaclip", {"#job-epochs": "1", "#job-patch_size": "32"})
+    result = wait_job(page, "Train SeaCLIP")
+    assert result["state"] == "succeeded", result["text"]
+
+    versions = api(page, service, "GET", f"/projects/{pid}/models")
+    assert {v["kind"] for v in versions} >= {"seafeats", "seaclip"}
+    STATE["versions"] = versions
+
+
+def test_models_promote_and_predict(page: Any, service: Service, shots: Path) -> None:
+    pid = STATE["pid"]
+    page.click("a[data-nav=models]")
+    page.wait_for_selector(".version")
+    seafeats = next(v for v in STATE["versions"] if v["kind"] == "seafeats")
+    page.click(f".version[data-version='{seafeats['id']}']")
+    page.wait_for_selector("#training-summary:has-text('8 tagged images')")
+    page.click("#promote")
+    page.locator("dialog[open]").get_by_role("button", name="Promote").click()
+    page.wait_for_selector("#promote:has-text('Active')")
+    active = [v for v in api(page, service, "GET", f"/projects/{pid}/models") if v["status"] == "active"]
+    assert [v["id"] for v in active] == [seafeats["id"]]
+    shot(page, shots, "07-models", full=True)
+
+    summary = start_job(page, "predict")
+    assert "(active)" in summary and "all 8 images" in summary
+    result = wait_job(page, "Predict")
+    assert result["state"] == "succeeded", result["text"]
+    shot(page, shots, "08-jobs-done", full=True)
+    preds = api(page, service, "GET", f"/projects/{pid}/predictions")
+    assert len(preds) == 8
+
+
+def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> None:
+    pid = STATE["pid"]
+    image_id = STATE["image_ids"][sorted(STATE["image_ids"])[1]]
+    page.goto(f"{service.url}/#/p/{pid}/review/{image_id}")
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    assert page.locator("[data-source=seafeats]").is_enabled()
+    page.click("[data-source=seafeats]")
+    box = page.locator("#grid-canvas").bounding_box()
+    cw, ch = box["width"] / COLS, box["height"] / ROWS
+
+    def centre(r: int, c: int) -> tuple[float, float]:
+        return box["x"] + (c + 0.5) * cw, box["y"] + (r + 0.5) * ch
+
+    page.keyboard.press("2")  # Ferny
+    assert page.locator(".class-btn[data-class='1']").get_attribute("aria-pressed") == "true"
+    # Drag across the whole first row.
+    page.mouse.move(*centre(0, 0))
+    page.mouse.down()
+    page.mouse.move(*centre(0, COLS - 1), steps=12)
+    page.mouse.up()
+    assert page.locator("#review-progress").inner_text().startswith(f"{COLS} of 40")
+    # One click on row 2, then undo and redo it.
+    page.keyboard.press("4")
+    page.mouse.click(*centre(2, 3))
+    assert page.locator("#review-progress").inner_text().startswith(f"{COLS + 1} of 40")
+    page.keyboard.press("Control+z")
+    assert page.locator("#review-progress").inner_text().startswith(f"{COLS} of 40")
+    page.keyboard.press("Control+Shift+z")
+    assert page.locator("#review-progress").inner_text().startswith(f"{COLS + 1} of 40")
+    # Accept the model for every other cell above 0 % (i.e. all).
+    page.click("#accept-all")
+    assert page.locator("#review-progress").inner_text().startswith("40 of 40")
+    page.mouse.move(*centre(3, 5))
+    page.wait_for_selector("#hovercard:not([hidden])")
+    assert "SeaFeats" in page.locator("#hovercard").inner_text()
+    shot(page, shots, "09-review")
+    page.keyboard.press("Control+s")
+    page.wait_for_selector("#save-state:has-text('Saved')")
+    cells = api(page, service, "GET", f"/images/{image_id}/cells")
+    by_cell = {(c["row"], c["col"]): c["label"] for c in cells["cells"]}
+    assert len(by_cell) == 40
+    assert all(by_cell[(0, c)] == 1 for c in range(COLS))
+    assert by_cell[(2, 3)] == 3
+    page.reload()
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    assert page.locator("#review-progress").inner_text().startswith("40 of 40")
+    assert page.locator("#save-state").inner_text() == "Saved"
+    STATE["review_image"] = image_id
+
+
+def test_review_conflict_merge(page: Any, service: Service, shots: Path, console: Console) -> None:
+    image_id = STATE["review_image"]
+    box = page.locator("#grid-canvas").bounding_box()
+    cw, ch = box["width"] / COLS, box["height"] / ROWS
+    page.keyboard.press("3")  # Rounded
+    page.mouse.click(box["x"] + 0.5 * cw, box["y"] + 4.5 * ch)  # cell (4, 0)
+    # Meanwhile another reviewer changes cells (4, 0) and (4, 7).
+    state = api(page, service, "GET", f"/images/{image_id}/cells")
+    base = {(c["row"], c["col"]): c["label"] for c in state["cells"]}
+    theirs_40 = next(x for x in range(4) if x not in (base[(4, 0)], 2))
+    theirs_47 = (base[(4, 7)] + 1) % 4
+    api(
+        page,
+        service,
+        "PUT",
+        f"/images/{image_id}/cells",
+        data=json.dumps(
+            {
+                "base_version": state["version"],
+                "cells": [
+                    {"row": 4, "col": 0, "label": theirs_40},
+                    {"row": 4, "col": 7, "label": theirs_47},
+                ],
+            }
+        ),
+        headers={"Content-Type": "application/json"},
+    )
+    console.allowed.append("status of 409")  # the stale save, on purpose
+    page.click("#save")
+    dialog = page.locator("dialog[open]")
+    dialog.wait_for()
+    assert "Another reviewer saved this image" in dialog.inner_text()
+    assert dialog.locator("table tbody tr").count() == 1  # the one conflicting cell
+    shot(page, shots, "10-review-merge")
+    dialog.locator("select").select_option("mine")
+    dialog.get_by_role("button", name="Merge and save").click()
+    page.wait_for_selector("#save-state:has-text('Saved')")
+    cells = api(page, service, "GET", f"/images/{image_id}/cells")
+    by_cell = {(c["row"], c["col"]): c["label"] for c in cells["cells"]}
+    assert by_cell[(4, 0)] == 2, "mine kept where I chose mine"
+    assert by_cell[(4, 7)] == theirs_47, "their non-conflicting change taken"
+
+
+def test_project_settings_and_cover(page: Any, service: Service, shots: Path) -> None:
+    page.click("a[data-nav=settings]")
+    page.wait_for_selector("#sec-members")
+    page.wait_for_selector(".member-row")
+    shot(page, shots, "11-settings", full=True)
+    page.click("a[data-nav=cover]")
+    page.wait_for_selector(".chart svg rect")
+    text = page.locator("main").inner_text()
+    assert "North bank" in text and "South channel" in text
+    assert page.locator("a[href$='/exports/cover-sites']").count() == 1
+    shot(page, shots, "12-cover", full=True)
+
+
+def test_review_timings_on_a_4624x2600_photo(page: Any, service: Service, shots: Path) -> None:
+    from PIL import Image, ImageFilter
+
+    pid = STATE["pid"]
+    small = Image.effect_noise((578, 325), 60).convert("RGB").filter(ImageFilter.GaussianBlur(2))
+    big = small.resize((4624, 2600), Image.Resampling.BICUBIC)
+    buffer = io.BytesIO()
+    big.save(buffer, format="JPEG", quality=85)
+    res = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/images",
+        multipart={"files": {"name": "DSC_4624x2600.jpg", "mimeType": "image/jpeg", "buffer": buffer.getvalue()}},
+    )
+    image_id = res["files"][0]["image_id"]
+    assert image_id, res
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.wait_for_selector(".tile")
+    page.evaluate(f"location.hash = '#/p/{pid}/review/{image_id}'")
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    marks = page.evaluate("window.__seagrassPerf.marks")
+    interactive_ms = marks["review:interactive"] - marks["review:open"]
+    page.wait_for_function("window.__seagrassPerf.marks['review:photo'] !== undefined", timeout=20_000)
+    photo_ms = page.evaluate(
+        "window.__seagrassPerf.marks['review:photo'] - window.__seagrassPerf.marks['review:open']"
+    )
+    box = page.locator("#grid-canvas").bounding_box()
+    cw, ch = box["width"] / COLS, box["height"] / ROWS
+    page.keyboard.press("4")
+    page.evaluate("window.__seagrassPerf.paintFrames.length = 0; window.__seagrassPerf.drawMs.length = 0")
+    # 40 cells in one serpentine stroke, one pointer event per cell.
+    path = [(r, c if r % 2 == 0 else COLS - 1 - c) for r in range(ROWS) for c in range(COLS)]
+    page.mouse.move(box["x"] + 0.5 * cw, box["y"] + 0.5 * ch)
+    page.mouse.down()
+    for r, c in path:
+        page.mouse.move(box["x"] + (c + 0.5) * cw, box["y"] + (r + 0.5) * ch)
+    page.mouse.up()
+    page.wait_for_timeout(100)
+    frames = page.evaluate("window.__seagrassPerf.paintFrames.slice()")
+    draws = page.evaluate("window.__seagrassPerf.drawMs.slice()")
+    assert page.locator("#review-progress").inner_text().startswith("40 of 40")
+    frames_sorted = sorted(frames)
+    p95 = frames_sorted[int(0.95 * (len(frames_sorted) - 1))] if frames else float("nan")
+    print(
+        f"\nREVIEW TIMINGS (4624x2600 photo, {ROWS}x{COLS} grid, headless chromium): "
+        f"open -> interactive grid {interactive_ms:.0f} ms; open -> display photo shown "
+        f"{photo_ms:.0f} ms; painting 40 cells: {len(frames)} frames, frame time "
+        f"(input -> repaint done) mean {sum(frames) / max(1, len(frames)):.2f} ms, p95 {p95:.2f} ms, "
+        f"max {max(frames or [float('nan')]):.2f} ms; canvas work per frame max "
+        f"{max(draws or [float('nan')]):.2f} ms"
+    )
+    (shots.parent / "review-timings.json").write_text(
+        json.dumps({"interactive_ms": interactive_ms, "photo_ms": photo_ms, "paint_frames_ms": frames, "draw_ms": draws})
+    )
+    shot(page, shots, "13-review-4624x2600")
+    page.keyboard.press("Control+s")
+    page.wait_for_selector("#save-state:has-text('Saved')")
+
+
+def test_models_evaluate_heatmap(page: Any, service: Service, shots: Path) -> None:
+    """The 4624x2600 photo was never trained on: its reviewed cells are held out."""
+    pid = STATE["pid"]
+    seafeats = next(v for v in STATE["versions"] if v["kind"] == "seafeats")
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    page.click(f".version[data-version='{seafeats['id']}']")
+    page.click("#evaluate")
+    page.locator("dialog[open]").get_by_role("button", name="Start evaluation").click()
+    page.wait_for_url("**/jobs")
+    result = wait_job(page, "Evaluate model")
+    assert result["state"] == "succeeded", result["text"]
+    page.click("a[data-nav=models]")
+    page.click(f".version[data-version='{seafeats['id']}']")
+    page.wait_for_selector("#confusion rect")
+    assert page.locator("#confusion rect").count() == len(CLASSES) ** 2
+    assert page.locator("#metrics-table tbody tr").count() == len(CLASSES)
+    shot(page, shots, "14-models-metrics", full=True)
+
+
+def focus_walk(page: Any, presses: int) -> list[str]:
+    seen = []
+    for _ in range(presses):
+        page.keyboard.press("Tab")
+        seen.append(
+            page.evaluate(
+                """() => { const e = document.activeElement; if (!e) return '';
+                const s = getComputedStyle(e);
+                const visible = s.outlineStyle !== 'none' && parseFloat(s.outlineWidth) > 0;
+                return (e.id || e.dataset.nav || e.dataset.source || e.dataset.class || e.dataset.action
+                        || e.getAttribute('aria-label') || e.textContent.trim().slice(0, 20))
+                       + (visible ? '' : ' [NO FOCUS RING]'); }"""
+            )
+        )
+    return seen
+
+
+def test_keyboard_reachability(page: Any, service: Service) -> None:
+    pid = STATE["pid"]
+    page.goto(f"{service.url}/#/p/{pid}/review/{STATE['review_image']}")
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    page.locator("body").focus()
+    seen = focus_walk(page, 40)
+    for wanted in ["gallery", "upload", "jobs", "models", "prev", "next", "grid-canvas",
+                   "seafeats", "1", "opacity", "threshold", "accept-above", "accept-all"]:
+        assert any(s == wanted or s.startswith(wanted + " ") for s in seen), (wanted, seen)
+    assert not [s for s in seen if "[NO FOCUS RING]" in s], seen
+
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.wait_for_selector(".tile")
+    page.locator("body").focus()
+    seen = focus_walk(page, 30)
+    for wanted in ["f-tag", "f-review", "f-site", "f-sort", "gallery-grid", "select-all"]:
+        assert any(s.startswith(wanted) or wanted in s for s in seen), (wanted, seen)
+    assert not [s for s in seen if "[NO FOCUS RING]" in s], seen
+
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    page.wait_for_selector(".version")
+    page.locator("body").focus()
+    seen = focus_walk(page, 25)
+    for wanted in ["pseudo_label", "train_seafeats", "predict", "make-ensemble"]:
+        assert any(wanted in s for s in seen), (wanted, seen)
+
+
+def test_no_console_errors(console: Console) -> None:
+    assert console.unexpected() == []
