@@ -10,6 +10,7 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
+from app import cli
 from app.config import Settings, get_settings
 from app.labels.models import LabelEvent
 from tests.app.conftest import Api, assert_problem
@@ -164,8 +165,6 @@ def cli_env(api: Api, settings: Settings, monkeypatch: pytest.MonkeyPatch) -> Ap
 def test_cli_import_folder(
     cli_env: Api, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from app import cli
-
     api = cli_env
     owner = api.user("admin@example.org", admin=True)
     pid = api.project(owner, name="Moreton Bay")["id"]
