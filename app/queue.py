@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from celery import Celery
+from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 log = logging.getLogger(__name__)
@@ -74,6 +75,18 @@ class QueueSettings(BaseSettings):
     # (an open_clip tag such as "openai", or a local checkpoint file for offline use).
     clip_model: str = "ViT-B-32"
     clip_pretrained: str = "openai"
+
+    @model_validator(mode="after")
+    def _check_limits(self) -> QueueSettings:
+        if self.task_soft_time_limit_s > self.task_time_limit_s:
+            raise ValueError(
+                "SEAGRASS_TASK_SOFT_TIME_LIMIT_S must not exceed SEAGRASS_TASK_TIME_LIMIT_S"
+            )
+        if self.job_stale_after_s <= 2 * self.job_heartbeat_s:
+            raise ValueError(
+                "SEAGRASS_JOB_STALE_AFTER_S must be more than twice SEAGRASS_JOB_HEARTBEAT_S"
+            )
+        return self
 
 
 @lru_cache(maxsize=1)

@@ -84,8 +84,11 @@ def thread_budget(settings: QueueSettings, cores: int | None = None) -> tuple[in
     return api, worker
 
 
-def start_embedded_worker(settings: QueueSettings | None = None) -> subprocess.Popen[bytes] | None:
-    """Start the worker beside ``seagrass serve`` (see ``SEAGRASS_EMBEDDED_WORKER``)."""
+def start_embedded_worker(
+    settings: QueueSettings | None = None, *, limit_api_threads: bool = True
+) -> subprocess.Popen[bytes] | None:
+    """Start the worker beside ``seagrass serve`` (see ``SEAGRASS_EMBEDDED_WORKER``);
+    with ``limit_api_threads`` this process keeps only its share of the cores for torch."""
     settings = settings or get_queue_settings()
     mode = settings.embedded_worker
     if mode == "never" or (mode == "auto" and not is_embedded(settings)):
@@ -94,12 +97,10 @@ def start_embedded_worker(settings: QueueSettings | None = None) -> subprocess.P
     api_threads, worker_threads = thread_budget(settings)
     env = dict(os.environ)
     env["SEAGRASS_WORKER_TORCH_THREADS"] = str(worker_threads)
-    try:
+    if limit_api_threads:
         import torch
 
         torch.set_num_threads(api_threads)
-    except Exception:  # torch is optional for the API process itself
-        pass
     argv = worker_command(
         QUEUES, concurrency=settings.embedded_worker_concurrency, pool="prefork", loglevel="WARNING"
     )

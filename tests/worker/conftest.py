@@ -104,6 +104,8 @@ def make_stack(root: Path, broker_url: str, clip: tuple[Path, Path]) -> Stack:
 def stack(
     tmp_path_factory: pytest.TempPathFactory, worker_redis_url: str, tiny_clip: tuple[Path, Path]
 ) -> Stack:
+    # Each module starts from an empty broker: nothing left over from a killed worker.
+    redis.Redis.from_url(worker_redis_url).flushdb()
     return make_stack(tmp_path_factory.mktemp("stack"), worker_redis_url, tiny_clip)
 
 

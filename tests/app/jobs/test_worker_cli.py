@@ -1,0 +1,64 @@
+"""``seagrass worker`` argument handling and the thread budget (no processes started)."""
+
+from __future__ import annotations
+
+import pytest
+
+from app.cli import build_parser
+from app.queue import QueueSettings, celery_config
+from app.worker_cli import parse_queues, thread_budget, worker_command
+from ml.errors import SeagrassError
+
+
+def test_queues_are_checked() -> None:
+    assert parse_queues("cpu, train,cpu") == ["cpu", "train"]
+    for bad in ("", ",", "gpu", "cpu;rm -rf /", "../train"):
+        with pytest.raises(SeagrassError, match="queue"):
+            parse_queues(bad)
+
+
+def test_worker_command_runs_celery_on_the_worker_app() -> None:
+    argv = worker_command(["train"], concurrency=2, pool="solo")
+    assert argv[1:6] == ["-m", "celery", "-A", "worker.celery_app", "worker"]
+    assert (
+        argv[argv.index("--queues") + 1] == "train" and argv[argv.index("--concurrency") + 1] == "2"
+    )
+    with pytest.raises(SeagrassError, match="concurrency"):
+        worker_command(["cpu"], concurrency=0)
+    with pytest.raises(SeagrassError, match="pool"):
+        worker_command(["cpu"], pool="gevent; echo")
+
+
+def test_cli_registers_worker() -> None:
+    args = build_parser().parse_args(["worker", "--queues", "inference", "--concurrency", "3"])
+    assert args.queues == "inference" and args.concurrency == 3
+
+
+def test_thread_budget_splits_the_cores() -> None:
+    assert thread_budget(QueueSettings(), cores=2) == (1, 1)
+    assert thread_budget(QueueSettings(), cores=16) == (8, 8)
+    assert thread_budget(QueueSettings(worker_torch_threads=3, api_torch_threads=2), cores=16) == (
+        2,
+        3,
+    )
+
+
+def test_task_settings_survive_failure() -> None:
+    redis = celery_config(
+        QueueSettings(
+            broker_url="redis://h:6379/0", task_soft_time_limit_s=90, task_time_limit_s=100
+        )
+    )
+    assert redis["task_acks_late"] and redis["task_reject_on_worker_lost"]
+    assert redis["worker_prefetch_multiplier"] == 1
+    assert redis["broker_transport_options"]["visibility_timeout"] > redis["task_time_limit"]
+    assert redis["task_soft_time_limit"] <= redis["task_time_limit"]
+    assert redis["result_backend"] == "redis://h:6379/0"
+    with pytest.raises(ValueError, match="SOFT_TIME_LIMIT"):
+        QueueSettings(task_soft_time_limit_s=200, task_time_limit_s=100)
+    with pytest.raises(ValueError, match="STALE_AFTER"):
+        QueueSettings(job_heartbeat_s=5, job_stale_after_s=6)
+    embedded = celery_config(QueueSettings(broker_url=""))
+    assert embedded["broker_url"] == "filesystem://"
+    options = embedded["broker_transport_options"]
+    assert options["data_folder_in"] == options["data_folder_out"] and options["store_processed"]
