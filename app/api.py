@@ -26,6 +26,8 @@ OPTIONAL_ROUTER_MODULES: list[str] = [
     "app.modelversions.views",
     "app.predictions.views",
     "app.jobs.views",
+    "app.inference.views",
+    "app.review.views",
 ]
 
 

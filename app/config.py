@@ -26,6 +26,8 @@ class Settings(BaseSettings):
     # Per-file and per-request upload limits, checked as bytes arrive.
     max_upload_bytes: int = Field(default=200 * MB, gt=0)
     max_request_bytes: int = Field(default=2048 * MB, gt=0)
+    # Every other request body (JSON) is refused with 413 past this size.
+    max_body_bytes: int = Field(default=16 * MB, gt=0)
     max_image_pixels: int = Field(default=150_000_000, gt=0)
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)

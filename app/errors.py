@@ -132,7 +132,12 @@ def install_error_handlers(app: FastAPI) -> None:
 
 
 class RequestIdMiddleware:
-    """Pure ASGI middleware (no body buffering, so streaming uploads stay streamed)."""
+    """Pure ASGI middleware (no body buffering, so streaming uploads stay streamed).
+
+    Installed outermost (see ``install_outermost``) so that it also sees the plain-text
+    errors Starlette's own middleware sends (413 body limit, 500) and turns them into
+    problems with the request id.
+    """
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -149,40 +154,42 @@ class RequestIdMiddleware:
         token = request_id_var.set(request_id)
         started = time.perf_counter()
         status = 500
+        response_started = False
+        plain_error: list[bytes] | None = None
+
+        async def send_problem(code: int, detail: str) -> None:
+            response = problem_response(None, code, detail, instance=str(scope.get("path", "")))
+            await response(scope, receive, send_with_id)
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, response_started, plain_error
             if message["type"] == "http.response.start":
                 status = message["status"]
                 headers = list(message.get("headers", []))
+                content_type = dict(headers).get(b"content-type", b"")
+                if status >= 400 and content_type.startswith(b"text/plain"):
+                    plain_error = []  # rewritten as a problem once the body is in
+                    return
+                response_started = True
                 headers.append((b"x-request-id", request_id.encode()))
                 message["headers"] = headers
+            elif message["type"] == "http.response.body" and plain_error is not None:
+                plain_error.append(message.get("body", b""))
+                if not message.get("more_body", False):
+                    text = b"".join(plain_error).decode("utf-8", "replace")[:500]
+                    plain_error = None
+                    await send_problem(status, text or HTTPStatus(status).phrase)
+                return
             await send(message)
 
-        started_response = False
-
-        async def send_tracked(message: Message) -> None:
-            nonlocal started_response
-            if message["type"] == "http.response.start":
-                started_response = True
-            await send_with_id(message)
-
         try:
-            await self.app(scope, receive, send_tracked)
+            await self.app(scope, receive, send_with_id)
         except Exception:
-            # Answer here rather than in Starlette's outer error middleware, so the
-            # 500 still carries the request id (header, body and log line).
+            if response_started:
+                # The error handler already answered (and logged); nothing left to say.
+                return
             log.exception("unhandled error", extra={"path": scope.get("path")})
-            if started_response:
-                raise
-            status = 500
-            response = problem_response(
-                None,
-                500,
-                "internal server error; quote the request id when reporting it",
-                instance=str(scope.get("path", "")),
-            )
-            await response(scope, receive, send_with_id)
+            await send_problem(500, "internal server error; quote the request id when reporting it")
         finally:
             log.info(
                 "request",
@@ -194,6 +201,16 @@ class RequestIdMiddleware:
                 },
             )
             request_id_var.reset(token)
+
+
+def install_outermost(app: FastAPI) -> None:
+    """Wrap the whole middleware stack (Starlette's error middleware included)."""
+    build = app.build_middleware_stack
+
+    def build_with_request_id() -> ASGIApp:
+        return RequestIdMiddleware(build())
+
+    app.build_middleware_stack = build_with_request_id  # type: ignore[method-assign]
 
 
 _STANDARD_ATTRS = set(vars(logging.LogRecord("", 0, "", 0, "", None, None))) | {

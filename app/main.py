@@ -12,7 +12,7 @@ from fastapi.staticfiles import StaticFiles
 from app.api import api_router
 from app.config import Settings, get_settings
 from app.db import engine_from_settings, make_sessionmaker
-from app.errors import RequestIdMiddleware, configure_logging, install_error_handlers
+from app.errors import configure_logging, install_error_handlers, install_outermost
 from app.jobs.service import install_reaper
 from app.storage import get_storage
 
@@ -34,6 +34,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         openapi_url="/api/v1/openapi.json",
         docs_url="/api/docs",
         redoc_url=None,
+        # JSON bodies are read into memory; the upload route sets its own (streamed) limit.
+        max_body_size=settings.max_body_bytes,
     )
     engine = engine_from_settings(settings)
     app.state.settings = settings
@@ -41,7 +43,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.storage = get_storage(settings)
     install_error_handlers(app)
-    app.add_middleware(RequestIdMiddleware)
+    install_outermost(app)
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> dict[str, str]:

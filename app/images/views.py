@@ -39,6 +39,7 @@ from ml.errors import ImageError
 
 router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
 
+UNLIMITED_BODY = 2**62
 _UPLOAD_BODY: dict[str, Any] = {
     "requestBody": {
         "required": True,
@@ -90,6 +91,9 @@ def _body_chunks(request: Request) -> Iterator[bytes]:
     openapi_extra=_UPLOAD_BODY,
     responses=problem_responses(400, 413, 415),
     summary="Upload many images (and an optional metadata CSV) in one multipart request",
+    # The app-wide JSON body limit does not apply: the upload enforces its own limits
+    # (SEAGRASS_MAX_UPLOAD_BYTES per file, SEAGRASS_MAX_REQUEST_BYTES per request).
+    max_body_size=UNLIMITED_BODY,
 )
 async def upload_images(
     request: Request,

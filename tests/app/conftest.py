@@ -105,6 +105,8 @@ def settings(database_url: str, tmp_path: Path) -> Settings:
         secret_key="test-secret",
         max_upload_bytes=2 * 1024 * 1024,
         max_request_bytes=16 * 1024 * 1024,
+        # Smaller than an upload request: uploads have their own streamed limits.
+        max_body_bytes=1024 * 1024,
         max_image_pixels=20_000_000,
         frontend_dir=tmp_path / "no-frontend",
     )

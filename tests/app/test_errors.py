@@ -81,3 +81,13 @@ def test_openapi_documents_every_route(api: Api) -> None:
 @pytest.mark.parametrize("path", ["/healthz", "/api/docs"])
 def test_health_and_docs(api: Api, path: str) -> None:
     assert api.client.get(path).status_code == 200
+
+
+def test_oversized_json_body_is_413(api: Api) -> None:
+    headers = api.user("ann@example.org")
+    limit = api.app.state.settings.max_body_bytes
+    huge = b'{"name": "' + b"x" * (limit + 10) + b'"}'
+    response = api.client.post(
+        "/api/v1/projects", content=huge, headers={**headers, "Content-Type": "application/json"}
+    )
+    assert_problem(response, 413)
