@@ -1,0 +1,201 @@
+"""The worker-side job lifecycle (``run_job``) and the reaper, in process, on both
+databases: success with progress, failures, cancellation, re-delivery, reaping."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db import create_db_engine, make_sessionmaker, utcnow
+from app.jobs import service as jobs
+from app.jobs.models import Job
+from app.models import load_all_models
+from app.modelversions.models import ModelVersion
+from app.projects.models import DEFAULT_CLASSES, Project
+from app.queue import QueueSettings
+from ml.errors import SeagrassError
+from ml.training.common import Progress
+
+SETTINGS = QueueSettings(job_heartbeat_s=0.05, job_stale_after_s=30, job_max_attempts=2)
+
+
+@pytest.fixture
+def factory(database_url: str) -> Iterator[sessionmaker[Session]]:
+    load_all_models()
+    engine = create_db_engine(database_url)
+    yield make_sessionmaker(engine)
+    engine.dispose()
+
+
+def new_job(factory: sessionmaker[Session], kind: str = "train_seafeats", **values: Any) -> int:
+    with factory() as session:
+        project = Project(name="p", classes=list(DEFAULT_CLASSES), prompts={})
+        session.add(project)
+        session.flush()
+        job = Job(
+            project_id=project.id,
+            kind=kind,
+            inputs={},
+            exclusive_key=jobs.exclusive_key(project.id, kind),
+            **values,
+        )
+        session.add(job)
+        session.commit()
+        return job.id
+
+
+def get(factory: sessionmaker[Session], job_id: int) -> Job:
+    with factory() as session:
+        job = session.get(Job, job_id)
+        assert job is not None
+        return job
+
+
+def test_success_records_progress_result_and_frees_the_slot(factory: sessionmaker[Session]) -> None:
+    job_id = new_job(factory)
+    seen: list[float] = []
+
+    def work(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        assert job.state == "running" and job.attempts == 1
+        handle.report(0.25, "training", "epoch 1", force=True)
+        seen.append(get(factory, job_id).progress)
+        handle.report(0.75, "training", "epoch 2", force=True)
+        seen.append(get(factory, job_id).progress)
+        assert get(factory, job_id).eta_at is not None
+        return {"answer": 42}
+
+    assert jobs.run_job(factory, job_id, work, SETTINGS) == "succeeded"
+    job = get(factory, job_id)
+    assert seen == [0.25, 0.75]
+    assert job.state == "succeeded" and job.progress == 1.0 and job.result == {"answer": 42}
+    assert job.started_at and job.finished_at and job.heartbeat_at and job.exclusive_key is None
+    # A second delivery of a finished job does nothing.
+    assert jobs.run_job(factory, job_id, work, SETTINGS) == "skipped"
+
+
+def test_failures_keep_the_reason(factory: sessionmaker[Session]) -> None:
+    def user_error(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        raise SeagrassError("the project has no labelled images")
+
+    def crash(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        raise ValueError("boom")
+
+    first, second = new_job(factory), new_job(factory, kind="predict")
+    assert jobs.run_job(factory, first, user_error, SETTINGS) == "failed"
+    assert get(factory, first).error == "the project has no labelled images"
+    assert jobs.run_job(factory, second, crash, SETTINGS) == "failed"
+    assert get(factory, second).error == "ValueError: boom"
+
+
+def test_cancel_flag_stops_the_job_and_discards_its_rows(factory: sessionmaker[Session]) -> None:
+    from app.modelversions.service import training_progress
+
+    job_id = new_job(factory)
+
+    def train(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        session.add(ModelVersion(project_id=job.project_id, kind="seafeats", classes=[]))
+        callback = training_progress(handle)
+        for step in range(100):
+            if step == 3:
+                with factory() as other:
+                    row = other.get(Job, job_id)
+                    assert row is not None
+                    jobs.cancel_job(other, row)
+            callback(
+                Progress(
+                    stage="seafeats", epoch=0, epochs=1, step=step, steps=100, fraction=step / 100
+                )
+            )
+        raise AssertionError("training went on after cancellation")
+
+    assert jobs.run_job(factory, job_id, train, SETTINGS) == "cancelled"
+    job = get(factory, job_id)
+    assert job.state == "cancelled" and job.exclusive_key is None
+    with factory() as session:
+        assert session.scalar(select(func.count(ModelVersion.id))) == 0
+
+
+def test_cancelled_before_start_never_runs(factory: sessionmaker[Session]) -> None:
+    job_id = new_job(factory, cancel_requested=True)
+
+    def never(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        raise AssertionError("ran")
+
+    assert jobs.run_job(factory, job_id, never, SETTINGS) == "skipped"
+    assert get(factory, job_id).state == "cancelled"
+
+
+def test_redelivery_after_worker_loss_is_bounded(factory: sessionmaker[Session]) -> None:
+    job_id = new_job(factory, state="running", attempts=1)
+
+    def ok(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        return {}
+
+    assert jobs.run_job(factory, job_id, ok, SETTINGS) == "succeeded"
+    assert get(factory, job_id).attempts == 2
+    lost_twice = new_job(factory, kind="predict", state="running", attempts=2)
+    assert jobs.run_job(factory, lost_twice, ok, SETTINGS) == "skipped"
+    job = get(factory, lost_twice)
+    assert job.state == "failed" and "lost 2 times" in (job.error or "")
+
+
+def test_reaper_fails_only_stale_running_jobs(factory: sessionmaker[Session]) -> None:
+    old = utcnow() - dt.timedelta(minutes=10)
+    stale = new_job(factory, state="running", heartbeat_at=old, started_at=old, worker="host:123")
+    fresh = new_job(factory, kind="predict", state="running", heartbeat_at=utcnow())
+    queued = new_job(factory, kind="export", created_at=old)
+    with factory() as session:
+        assert jobs.reap_stale_jobs(session, 60) == [stale]
+    job = get(factory, stale)
+    assert (
+        job.state == "failed"
+        and "host:123" in (job.error or "")
+        and "heartbeats" in (job.error or "")
+    )
+    assert job.exclusive_key is None and job.finished_at is not None
+    assert get(factory, fresh).state == "running" and get(factory, queued).state == "queued"
+
+
+def test_a_reaped_job_keeps_its_failure_when_the_worker_comes_back(
+    factory: sessionmaker[Session],
+) -> None:
+    job_id = new_job(factory)
+
+    def slow(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        session.add(ModelVersion(project_id=job.project_id, kind="seafeats", classes=[]))
+        with factory() as other:
+            future = utcnow() + dt.timedelta(hours=1)
+            assert jobs.reap_stale_jobs(other, 1, now=future) == [job_id]
+        return {"late": True}
+
+    assert jobs.run_job(factory, job_id, slow, SETTINGS) == "discarded"
+    job = get(factory, job_id)
+    assert job.state == "failed" and job.result is None
+    with factory() as session:
+        assert session.scalar(select(func.count(ModelVersion.id))) == 0
+
+
+def test_heartbeat_thread_keeps_the_job_alive(
+    factory: sessionmaker[Session], tmp_path: Path
+) -> None:
+    import time
+
+    job_id = new_job(factory)
+    beats: list[dt.datetime] = []
+
+    def wait(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        for _ in range(3):
+            time.sleep(0.2)
+            beat = get(factory, job_id).heartbeat_at
+            assert beat is not None
+            beats.append(beat)
+        return {}
+
+    assert jobs.run_job(factory, job_id, wait, SETTINGS) == "succeeded"
+    assert beats == sorted(beats) and beats[0] < beats[-1]

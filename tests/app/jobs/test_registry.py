@@ -1,0 +1,150 @@
+"""Model registry and predictions on both databases: promote, roll back, ensembles,
+deletion that keeps shared files, idempotent prediction upserts, and the read API."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from app.modelversions import service as registry
+from app.modelversions.models import ModelVersion
+from app.predictions import service as predictions
+from app.predictions.models import Prediction
+from tests.app.conftest import assert_problem
+from tests.app.jobs.conftest import JobsEnv
+from tests.worker.helpers import add_model_version
+
+
+def test_promote_rollback_and_delete(jobs_env: JobsEnv, tmp_path: Path) -> None:
+    api, owner = jobs_env.api, jobs_env.owner
+    pid = jobs_env.survey.project_id
+    store = api.app.state.storage
+    with api.app.state.sessionmaker() as session:
+        first = add_model_version(session, store, tmp_path, pid, seed=1)
+        second = add_model_version(session, store, tmp_path, pid, seed=2)
+        ids = first.id, second.id
+    base = f"{jobs_env.base}/models"
+    assert [v["id"] for v in api.client.get(base, headers=owner).json()] == [ids[1], ids[0]]
+    assert api.client.post(f"{base}/{ids[0]}/promote", headers=owner).json()["status"] == "active"
+    promoted = api.client.post(f"{base}/{ids[1]}/promote", headers=owner).json()
+    assert promoted["status"] == "active" and promoted["promoted_by"] is not None
+    statuses = {v["id"]: v["status"] for v in api.client.get(base, headers=owner).json()}
+    assert statuses == {ids[0]: "retired", ids[1]: "active"}
+    rolled = api.client.post(f"{base}/rollback", json={"kind": "seafeats"}, headers=owner).json()
+    assert rolled["id"] == ids[0] and rolled["status"] == "active"
+    assert_problem(
+        api.client.post(f"{base}/rollback", json={"kind": "seaclip"}, headers=owner), 409
+    )
+    assert_problem(api.client.delete(f"{base}/{ids[0]}", headers=owner), 409)  # active
+    detail = api.client.get(f"{base}/{ids[1]}", headers=owner).json()
+    assert "training_set" in detail and detail["file_sha256"]
+    # Roles: an annotator may not promote; strangers see nothing.
+    api.user("ann@example.org")
+    api.add_member(owner, pid, "ann@example.org", "annotator")
+    annotator = api.user("ann2@example.org")
+    api.add_member(owner, pid, "ann2@example.org", "annotator")
+    assert_problem(api.client.post(f"{base}/{ids[1]}/promote", headers=annotator), 403)
+    stranger = api.user("x@example.org")
+    assert_problem(api.client.get(f"{base}/{ids[1]}", headers=stranger), 404)
+    assert_problem(api.client.get(f"{base}/999999", headers=owner), 404)
+    assert_problem(api.client.post(f"{base}/rollback", json={"kind": "../x"}, headers=owner), 422)
+
+
+def test_deleting_keeps_files_still_in_use(jobs_env: JobsEnv, tmp_path: Path) -> None:
+    api, owner = jobs_env.api, jobs_env.owner
+    pid = jobs_env.survey.project_id
+    store = api.app.state.storage
+    with api.app.state.sessionmaker() as session:
+        version = add_model_version(session, store, tmp_path, pid, seed=1)
+        twin = ModelVersion(
+            project_id=pid,
+            kind="seafeats",
+            file_key=version.file_key,
+            file_sha256=version.file_sha256,
+            classes=list(version.classes),
+        )
+        other = add_model_version(session, store, tmp_path, pid, kind="seaclip", seed=3)
+        session.add(twin)
+        session.commit()
+        key, twin_id, other_id, version_id = version.file_key, twin.id, other.id, version.id
+    base = f"{jobs_env.base}/models"
+    ensemble = api.client.post(
+        f"{base}/ensemble", json={"component_ids": [version_id, other_id]}, headers=owner
+    )
+    assert ensemble.status_code == 201 and ensemble.json()["kind"] == "ensemble"
+    assert_problem(
+        api.client.post(
+            f"{base}/ensemble", json={"component_ids": [version_id, version_id]}, headers=owner
+        ),
+        422,
+    )
+    # A member of an ensemble cannot go while the ensemble is there.
+    assert_problem(api.client.delete(f"{base}/{version_id}", headers=owner), 409)
+    assert api.client.delete(f"{base}/{ensemble.json()['id']}", headers=owner).status_code == 204
+    assert api.client.delete(f"{base}/{version_id}", headers=owner).status_code == 204
+    assert store.exists(key)  # the twin still names the file
+    assert api.client.delete(f"{base}/{twin_id}", headers=owner).status_code == 204
+    assert not store.exists(key)
+
+
+def test_prediction_upsert_is_idempotent(jobs_env: JobsEnv, tmp_path: Path) -> None:
+    api, owner = jobs_env.api, jobs_env.owner
+    pid, image_id = jobs_env.survey.project_id, jobs_env.survey.image_ids[0]
+    probs = np.full((6, 4), 0.25)
+    with api.app.state.sessionmaker() as session:
+        version = add_model_version(session, api.app.state.storage, tmp_path, pid)
+        predictions.upsert_prediction(session, image_id, version.id, 2, 3, probs)
+        session.commit()
+        first_id = session.scalar(select(Prediction.id))
+        sharp = np.zeros((6, 4))
+        sharp[:, 2] = 1.0
+        predictions.upsert_prediction(session, image_id, version.id, 2, 3, sharp)
+        session.commit()
+        rows = list(session.scalars(select(Prediction)))
+        assert len(rows) == 1 and rows[0].id == first_id
+        assert rows[0].labels == [[2, 2, 2], [2, 2, 2]] and rows[0].uncertainty == pytest.approx(
+            0.0, abs=1e-6
+        )
+        version_id = version.id
+    uniform = predictions.grid_summary(probs, 2, 3)
+    assert uniform["uncertainty"] == pytest.approx(1.0) and uniform["margin"] == pytest.approx(0.0)
+    got = api.client.get(f"{jobs_env.base}/images/{image_id}/predictions", headers=owner).json()
+    assert (
+        len(got) == 1
+        and got[0]["model_version_id"] == version_id
+        and got[0]["labels"][0] == [2, 2, 2]
+    )
+    listed = api.client.get(
+        f"{jobs_env.base}/predictions?max_uncertainty=0.1", headers=owner
+    ).json()
+    assert [p["image_id"] for p in listed] == [image_id]
+    assert_problem(api.client.get(f"{jobs_env.base}/images/999999/predictions", headers=owner), 404)
+    assert_problem(
+        api.client.get(f"{jobs_env.base}/predictions?min_uncertainty=2", headers=owner), 422
+    )
+    with api.app.state.sessionmaker() as session:
+        assert registry.active_version(session, pid) is None
+        assert session.scalar(select(func.count(Prediction.id))) == 1
+
+
+def test_upload_hook_queues_prediction_only_with_an_active_model(
+    jobs_env: JobsEnv, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import app.queue as queue_module
+
+    api = jobs_env.api
+    pid, image_ids = jobs_env.survey.project_id, jobs_env.survey.image_ids
+    monkeypatch.setattr(queue_module, "get_queue_client", lambda settings=None: api.app.state.queue)
+    with api.app.state.sessionmaker() as session:
+        assert predictions.on_images_uploaded(session, pid, image_ids, None) is None
+        version = add_model_version(session, api.app.state.storage, tmp_path, pid)
+        registry.promote(session, version, None)
+        job_id = predictions.on_images_uploaded(session, pid, image_ids, None)
+        assert job_id is not None
+    job = api.client.get(f"{jobs_env.base}/jobs/{job_id}", headers=jobs_env.owner).json()
+    assert job["kind"] == "predict" and job["inputs"]["image_ids"] == image_ids
+    assert job["inputs"]["model_version_id"] == version.id
+    assert len(jobs_env.messages()) == 1
