@@ -100,8 +100,8 @@ export function drawBars(box, rows, classes, emptyText) {
     return;
   }
   const labelW = 230;
-  const barW = 560;
-  const rowH = 30;
+  const barW = Math.max(320, Math.min(1000, (box.clientWidth || 900) - labelW - 30));
+  const rowH = 36;
   const top = 24;
   const width = labelW + barW + 20;
   const height = top + rows.length * rowH + 8;
@@ -110,23 +110,23 @@ export function drawBars(box, rows, classes, emptyText) {
   for (const t of [0, 25, 50, 75, 100]) {
     const x = labelW + (barW * t) / 100;
     chart.append(svg("line", { x1: x, x2: x, y1: top - 6, y2: height - 6, stroke: "#e2ddd3" }),
-      svg("text", { x, y: 14, "text-anchor": "middle", "font-size": 11 }, `${t}%`));
+      svg("text", { x, y: 14, "text-anchor": "middle", "font-size": 11, fill: "#6e7a80" }, `${t}%`));
   }
   rows.forEach((r, i) => {
     const y = top + i * rowH;
     const name = r.label.length > 30 ? `${r.label.slice(0, 29)}…` : r.label;
-    const labelEl = svg("text", { x: labelW - 10, y: y + 12, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" }, name);
+    const labelEl = svg("text", { x: labelW - 10, y: y + 13, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" }, name);
     chart.append(r.href ? svg("a", { href: r.href }, labelEl) : labelEl,
-      svg("text", { x: labelW - 10, y: y + 25, "text-anchor": "end", "font-size": 10.5 }, r.sub));
+      svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#6e7a80" }, r.sub));
     let x = labelW;
     r.values.forEach((v, c) => {
       const w = (barW * v) / 100;
       if (w <= 0) return;
-      const rect = svg("rect", { x, y: y + 3, width: Math.max(0, w - 1), height: rowH - 9, fill: classes[c].colour, rx: 2 },
+      const rect = svg("rect", { x, y: y + 3, width: Math.max(0, w - 1), height: rowH - 12, fill: classes[c].colour, rx: 2 },
         svg("title", {}, `${r.label}: ${classes[c].name} ${v.toFixed(1)}%`));
       chart.append(rect);
       if (w > 26) {
-        chart.append(svg("text", { x: x + w / 2, y: y + rowH / 2 + 1, "text-anchor": "middle", "font-size": 11, "font-weight": 700,
+        chart.append(svg("text", { x: x + w / 2, y: y + rowH / 2 - 1, "text-anchor": "middle", "font-size": 11, "font-weight": 700,
           fill: inkFor(classes[c].colour), "pointer-events": "none" }, `${classes[c].code} ${Math.round(v)}`));
       }
       x += w;

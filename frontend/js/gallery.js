@@ -196,8 +196,10 @@ export async function render(root, ctx) {
       : h("span", { class: "chip muted" }, "untagged"));
     const rv = el.querySelector(".review");
     const state = it.review_state || "none";
-    clear(rv).append(h("span", { class: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`, title: `${it.cells_reviewed} cells reviewed` },
-      state === "reviewed" ? "✓ reviewed" : state === "partly" ? `◐ ${it.cells_reviewed}` : "○"));
+    const total = project.rows * project.cols;
+    clear(rv).append(h("span", { class: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`,
+      title: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells` },
+    `${state === "reviewed" ? "✓ " : ""}${it.cells_reviewed}/${total}`));
     el.querySelector(".fname").textContent = it.original_filename;
     el.querySelector(".fname").title = it.original_filename;
     const chips = clear(el.querySelector(".chips"));
@@ -237,8 +239,7 @@ export async function render(root, ctx) {
     focus = idx >= 0 ? idx : Math.min(focus, Math.max(0, view.length - 1));
     const sites = [...new Set(all.map((it) => it.site).filter(Boolean))].sort();
     clear(siteList).append(...sites.map((s) => h("option", { value: s })));
-    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
-    countEl.textContent = `${view.length} image${view.length === 1 ? "" : "s"}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
+    refreshCount();
     emptyEl.hidden = view.length > 0;
     scroller.hidden = view.length === 0;
     if (!view.length) {
@@ -249,6 +250,11 @@ export async function render(root, ctx) {
     }
     if (doneLoading) saveImageOrder(project.id, view.map((it) => it.id));
     layout();
+  }
+
+  function refreshCount() {
+    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
+    countEl.textContent = `${view.length} image${view.length === 1 ? "" : "s"}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
   }
 
   function targets(preferSelection) {
@@ -270,6 +276,7 @@ export async function render(root, ctx) {
       it.label_name = label === null ? null : classes[label].name;
     }
     paint();
+    refreshCount();
     try {
       if (list.length === 1) {
         if (label === null) await api.del(`/images/${list[0].id}/label`);
@@ -285,6 +292,7 @@ export async function render(root, ctx) {
         it.label_name = n;
       }
       paint();
+      refreshCount();
       toast(`Tag not saved: ${err.message}`, "bad");
       return false;
     }

@@ -226,8 +226,10 @@ function metricsCard(metrics, report, held, classes) {
           const c = classes.find((x) => x.name === n);
           return h("tr", {},
             h("td", {}, h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c?.colour || "#999" } }), n)),
-            h("td", { class: "num" }, fmtNum(s.precision * 100, 1)), h("td", { class: "num" }, fmtNum(s.recall * 100, 1)),
-            h("td", { class: "num" }, h("strong", {}, fmtNum(s.f1 * 100, 1))), h("td", { class: "num" }, String(s.support)));
+            // No reviewed cell of a class: its recall and F1 are undefined, not zero.
+            h("td", { class: "num" }, fmtNum(s.precision * 100, 1)),
+            h("td", { class: "num" }, s.support ? fmtNum(s.recall * 100, 1) : "–"),
+            h("td", { class: "num" }, h("strong", {}, s.support ? fmtNum(s.f1 * 100, 1) : "–")), h("td", { class: "num" }, String(s.support)));
         }))),
     );
     const matrix = report.confusion || report.confusion_matrix;

@@ -227,7 +227,11 @@ export async function render(root, ctx) {
     paintCell(row * cols + col, state.current);
   });
   overlay.on("strokeEnd", () => endStroke());
-  overlay.on("hover", (i, e) => showHover(i, e));
+  let lastHover = null;
+  overlay.on("hover", (i, e) => {
+    lastHover = e;
+    showHover(i, e);
+  });
   overlay.on("cursor", (i) => describe(i));
 
   // Neighbours for next/previous; also preloads the next photo.
@@ -245,6 +249,7 @@ export async function render(root, ctx) {
     state.edits[i] = label;
     if (record && state.stroke) state.stroke.push([i, before, label]);
     overlay.setCell(Math.floor(i / cols), i % cols, display(i));
+    if (i === overlay.hover && lastHover) showHover(i, lastHover);
   }
   function endStroke() {
     if (state.stroke && state.stroke.length) {

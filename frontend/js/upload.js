@@ -1,7 +1,7 @@
 // Upload: files or whole folders by drag and drop or picker, an optional metadata CSV,
 // per-file and overall progress, each file's outcome, and retry of failed batches only.
 
-import { uploadBatch, ApiError } from "./api.js";
+import { api, uploadBatch, ApiError } from "./api.js";
 import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
@@ -36,6 +36,11 @@ export async function render(root, ctx) {
   const csvInput = h("input", { type: "file", accept: ".csv,text/csv", id: "csv-input", class: "sr-only", tabindex: "-1",
     onchange: (e) => { if (e.target.files[0]) setMetadata(e.target.files[0]); e.target.value = ""; } });
   const csvLabel = h("span", { class: "small muted", id: "csv-name" }, "None: site, depth and GPS can be added later.");
+  // DeepSeagrass-style folders (ROOT/<Class>/*.jpg): offer the folder name as the tag.
+  const folderTag = h("input", { type: "checkbox", id: "folder-tags" });
+  const folderTagText = h("span", {}, "");
+  const folderTagRow = h("label", { class: "inline-field small", for: "folder-tags", hidden: true, style: { marginTop: "10px" } }, folderTag, folderTagText);
+  const classByName = new Map(project.classList.map((c) => [c.name.toLowerCase(), c.index]));
 
   const drop = h("div", { class: "dropzone", id: "dropzone" },
     h("div", { class: "big" }, "Drop survey photos or a whole folder here"),
@@ -69,6 +74,7 @@ export async function render(root, ctx) {
         h("div", { class: "row" },
           h("button", { class: "btn small", type: "button", onclick: () => csvInput.click() }, "Choose CSV…"),
           csvInput, csvLabel),
+        folderTagRow,
       ),
     ),
     h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "queue-title" },
@@ -102,7 +108,9 @@ export async function render(root, ctx) {
       const key = `${path}:${file.size}`;
       if (seen.has(key)) continue;
       seen.add(key);
-      const it = { file, path, state: "waiting", reason: "", loaded: 0 };
+      const parts = path.split("/");
+      const folderClass = parts.length > 1 ? classByName.get(parts[parts.length - 2].toLowerCase()) : undefined;
+      const it = { file, path, state: "waiting", reason: "", loaded: 0, folderClass };
       if (!IMAGE_EXT.test(base)) {
         it.state = "skipped";
         it.reason = "not an image file type; not sent";
@@ -129,7 +137,15 @@ export async function render(root, ctx) {
     else if (state === "rejected" || state === "failed") it.bar.set(1, "bad");
   }
 
+  function refreshFolderTags() {
+    const matched = items.filter((it) => it.folderClass !== undefined);
+    folderTagRow.hidden = !matched.length;
+    const folders = new Set(matched.map((it) => it.folderClass));
+    folderTagText.textContent = `Tag each image with its folder's class (${matched.length} images in ${folders.size} class folder${folders.size === 1 ? "" : "s"})`;
+  }
+
   function refresh() {
+    refreshFolderTags();
     const sendable = items.filter((it) => it.state !== "skipped");
     const total = sendable.reduce((s, it) => s + it.file.size, 0) || 1;
     const loaded = sendable.reduce((s, it) => s + (["stored", "duplicate", "rejected"].includes(it.state) ? it.file.size : it.loaded), 0);
@@ -189,6 +205,7 @@ export async function render(root, ctx) {
         refresh();
       }, abort.signal);
       applyOutcomes(batch, res);
+      await applyFolderTags(batch);
     } catch (err) {
       const reason = err instanceof ApiError && err.status ? `server answered ${err.status}: ${err.message}` : err.message;
       for (const it of batch) {
@@ -198,28 +215,40 @@ export async function render(root, ctx) {
     }
   }
 
+  async function applyFolderTags(batch) {
+    if (!folderTag.checked) return;
+    const todo = batch.filter((it) => it.state === "stored" && it.imageId && it.folderClass !== undefined);
+    if (!todo.length) return;
+    try {
+      await api.post(`/projects/${project.id}/image-labels`, { items: todo.map((it) => ({ image_id: it.imageId, label: it.folderClass })) });
+      for (const it of todo) it.why.textContent = `tagged ${project.classList[it.folderClass].name}`;
+    } catch (err) {
+      toast(`Folder tags not saved: ${err.message}`, "bad");
+    }
+  }
+
   function applyOutcomes(batch, res) {
-    const results = Array.isArray(res) ? res : res?.results ?? res?.files ?? res?.items ?? [];
-    const byName = new Map();
-    results.forEach((r, i) => {
-      const name = r.filename ?? r.original_filename ?? r.name;
-      if (name !== undefined && !byName.has(name)) byName.set(name, r);
-      else byName.set(`#${i}`, r);
-    });
+    const results = Array.isArray(res) ? res : res?.files ?? [];
     batch.forEach((it, i) => {
-      const name = it.path.split("/").pop();
-      const r = byName.get(name) ?? results[i];
-      byName.delete(name);
+      // Outcomes carry the file's position in the request; fall back to list order.
+      const r = results.find((x) => x.index === i) ?? results[i];
       if (!r) {
         setState(it, "failed", "the server gave no outcome for this file");
         return;
       }
-      const status = String(r.status ?? r.outcome ?? r.state ?? "stored").toLowerCase();
-      const reason = r.reason ?? r.detail ?? r.error ?? "";
-      if (status === "duplicate") setState(it, "duplicate", reason || "already in this project");
-      else if (status === "rejected" || status === "error") setState(it, "rejected", reason || "rejected");
-      else setState(it, "stored", r.image_id || r.id ? "" : reason);
+      const status = String(r.status ?? "stored").toLowerCase();
+      if (status === "duplicate") setState(it, "duplicate", r.reason || "already in this project");
+      else if (status === "rejected") setState(it, "rejected", r.reason || "rejected");
+      else {
+        it.imageId = r.image_id;
+        setState(it, "stored", "");
+      }
     });
+    const meta = res?.metadata;
+    if (meta) {
+      const problems = meta.problems?.length ? `; ${meta.problems.length} problem(s): ${meta.problems.slice(0, 3).map((p) => `line ${p.line}: ${p.problem}`).join("; ")}` : "";
+      csvLabel.textContent = `${metadata?.name ?? "CSV"}: ${meta.matched} of ${meta.rows} rows matched so far${problems}`;
+    }
   }
 
   return () => abort.abort();

@@ -280,6 +280,7 @@ def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> N
     assert page.locator("#review-progress").inner_text().startswith(f"{COLS} of 40")
     page.keyboard.press("Control+Shift+z")
     assert page.locator("#review-progress").inner_text().startswith(f"{COLS + 1} of 40")
+    shot(page, shots, "09a-review-partly")
     # Accept the model for every other cell above 0 % (i.e. all).
     page.click("#accept-all")
     assert page.locator("#review-progress").inner_text().startswith("40 of 40")
@@ -442,7 +443,8 @@ def focus_walk(page: Any, presses: int) -> list[str]:
         page.keyboard.press("Tab")
         seen.append(
             page.evaluate(
-                """() => { const e = document.activeElement; if (!e) return '';
+                """() => { const e = document.activeElement;
+                if (!e || e === document.body) return '(body)';
                 const s = getComputedStyle(e);
                 const visible = s.outlineStyle !== 'none' && parseFloat(s.outlineWidth) > 0;
                 return (e.id || e.dataset.nav || e.dataset.source || e.dataset.class || e.dataset.action
