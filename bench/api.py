@@ -24,6 +24,7 @@ import io
 import json
 import os
 import random
+import shutil
 import socket
 import statistics
 import subprocess
@@ -456,6 +457,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         server.terminate()
         server.wait(timeout=30)
+        if not args.keep:
+            shutil.rmtree(workdir, ignore_errors=True)
     return results
 
 
@@ -494,6 +497,7 @@ def main() -> int:
     parser.add_argument("--per-request", type=int, default=10, help="files per upload request")
     parser.add_argument("--workdir", default=None, help="parent folder of the temp dir")
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")
+    parser.add_argument("--keep", action="store_true", help="keep the temp DB and files")
     parser.add_argument(
         "--add-index",
         action="store_true",

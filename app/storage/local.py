@@ -84,7 +84,8 @@ class _LocalWriter(ObjectWriter):
             os.chmod(self._path, 0o644)
             os.replace(self._path, target)
             self._path = None
-            _fsync_dir(target.parent)
+            if self._storage.fsync_directories:
+                _fsync_dir(target.parent)
         except BaseException:
             self.abort()
             raise
@@ -104,8 +105,13 @@ class _LocalWriter(ObjectWriter):
 class LocalStorage(Storage):
     """A content-addressed store in a local folder."""
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, *, fsync_directories: bool = True) -> None:
+        """``fsync_directories`` also syncs the folder after each rename, so a stored
+        object survives a power cut as soon as ``put`` returns (it costs about as much
+        as the file's own fsync; turn it off only where the filesystem journals renames
+        in order with data, or losing the last few uploads on a crash is acceptable)."""
         self.root = Path(root).resolve()
+        self.fsync_directories = fsync_directories
         self.temp_dir = self.root / TEMP_DIR_NAME
         self.temp_dir.mkdir(parents=True, exist_ok=True)
 

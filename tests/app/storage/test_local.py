@@ -176,3 +176,9 @@ def test_get_storage_uses_settings_dir(tmp_path: Path) -> None:
     stored = storage.put_bytes(b"hello")
     assert storage.local_path(stored.key) is not None
     assert (tmp_path / "store").is_dir()
+
+
+def test_without_directory_fsync_objects_are_still_stored(tmp_path: Path) -> None:
+    storage = LocalStorage(tmp_path / "fast", fsync_directories=False)
+    stored = storage.put_bytes(b"quick")
+    assert storage.read_bytes(stored.key) == b"quick"
