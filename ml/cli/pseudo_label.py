@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ml.errors import SeagrassError
+from ml.grid import validate_grid
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -64,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise SeagrassError(
             f"data folder not found: {data}" if not data.exists() else f"not a folder: {data}"
         )
+    validate_grid(args.rows, args.cols)
     if args.batch_size < 1:
         raise SeagrassError(f"--batch-size must be at least 1, got {args.batch_size}")
     if args.threads is not None and args.threads < 1:

@@ -170,7 +170,9 @@ def _convert_errors(name: str, source: str) -> Iterator[None]:
     """open_clip raises RuntimeError/FileNotFoundError; give the user one line instead."""
     try:
         yield
-    except (RuntimeError, FileNotFoundError, OSError, ValueError, KeyError) as exc:
+    except SeagrassError:
+        raise
+    except Exception as exc:  # open_clip and torch.load raise many types for bad files
         text = " ".join(str(exc).split())
         if "download" in text.lower() or "hub" in text.lower():
             raise ClipWeightsUnavailable(

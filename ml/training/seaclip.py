@@ -26,6 +26,7 @@ from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
 from ml.datasets import ImageRecord, scan_labelled_folder
 from ml.errors import BundleError
+from ml.grid import validate_grid
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
 from ml.metrics import classification_report
 from ml.models import PatchClassifier, create_model, load_encoder_weights
@@ -208,6 +209,7 @@ def train_seaclip(
     interrupted run from ``out``'s checkpoint (``out.ckpt``). ``augment`` is one of
     none/flips/strong (default flips, strong when fine-tuning).
     """
+    validate_grid(rows, cols)
     if epochs < 1:
         raise TrainingError(f"epochs must be at least 1, got {epochs}")
     if batch_size < 1:
