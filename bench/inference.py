@@ -20,11 +20,11 @@ from __future__ import annotations
 
 import argparse
 import copy
+import io
 import os
 import resource
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from functools import partial
@@ -72,8 +72,12 @@ def fmt_times(times: list[float]) -> str:
     )
 
 
-def make_image(photo: Path, out: Path, variant: int = 0) -> Path:
-    """The sample photo upscaled to 4624x2600 and saved as JPEG (variants: flips/crops)."""
+def make_image(photo: Path, variant: int = 0) -> bytes:
+    """The sample photo upscaled to 4624x2600 as JPEG bytes (variants: flips and crops).
+
+    Kept in memory rather than in /tmp, so nothing can remove it mid-run; decoding from
+    bytes costs the same as from a cached file.
+    """
     with Image.open(photo) as source:
         image = source.convert("RGB")
     if variant % 2 == 1:
@@ -83,8 +87,9 @@ def make_image(photo: Path, out: Path, variant: int = 0) -> Path:
         shift = variant * 23
         image = image.crop((shift, shift // 2, w - shift // 3, h - shift // 4))
     image = image.resize((WIDTH, HEIGHT), Image.Resampling.BICUBIC)
-    image.save(out, format="JPEG", quality=92)
-    return out
+    buffer = io.BytesIO()
+    image.save(buffer, format="JPEG", quality=92)
+    return buffer.getvalue()
 
 
 def matmul_gflops(dtype: torch.dtype, device: torch.device, n: int, runs: int) -> float:
@@ -118,9 +123,9 @@ def count_flops(bundle: ModelBundle, path: str) -> int:
     return int(counter.get_total_flops())
 
 
-def reference_predict(image_path: Path, bundles: list[ModelBundle]) -> torch.Tensor:
+def reference_predict(jpeg: bytes, bundles: list[ModelBundle]) -> torch.Tensor:
     """The reference way: decode, then every patch alone through each model, fp32."""
-    with Image.open(image_path) as source:
+    with Image.open(io.BytesIO(jpeg)) as source:
         image = source.convert("RGB")
     cells = grid_cells(image.width, image.height, ROWS, COLS)
     logits = []
@@ -141,12 +146,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer runs and images")
     parser.add_argument("--runs", type=int, default=None, help="timed runs per setting")
+    parser.add_argument("--ref-runs", type=int, default=None, help="runs of (a) (slow)")
+    parser.add_argument(
+        "--accuracy-images", type=int, default=None, help="images (x40 patches) for accuracy"
+    )
     parser.add_argument("--photo", type=Path, default=DEFAULT_PHOTO)
     parser.add_argument("--device", default=None)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     runs = args.runs or (2 if args.quick else 5)
-    accuracy_images = 1 if args.quick else 4
+    accuracy_images = args.accuracy_images or (1 if args.quick else 5)
     device = pick_device(args.device)
     started = time.perf_counter()
 
@@ -156,13 +165,9 @@ def main() -> int:
     if device.type == "cuda":
         print(f"gpu {torch.cuda.get_device_name(device)}")
 
-    workdir = Path(tempfile.mkdtemp(prefix="seagrass-bench-"))
-    images = [
-        make_image(args.photo, workdir / f"survey-{k}.jpg", variant=k)
-        for k in range(accuracy_images)
-    ]
-    image_path = images[0]
-    print(f"image {image_path} {WIDTH}x{HEIGHT}, {image_path.stat().st_size / 1e6:.1f} MB JPEG")
+    images = [make_image(args.photo, variant=k) for k in range(accuracy_images)]
+    jpeg = images[0]  # JPEG bytes
+    print(f"image {WIDTH}x{HEIGHT} from {args.photo}, {len(jpeg) / 1e6:.1f} MB JPEG")
 
     torch.manual_seed(args.seed)
     seafeats = new_bundle("seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None)
@@ -188,8 +193,12 @@ def main() -> int:
     )
 
     print("\n== (a) reference: 40 patches one at a time, fp32, no_grad, both models")
-    reference_predict(image_path, bundles)  # warm-up (allocator, oneDNN kernels)
-    ref_times = timed(lambda: reference_predict(image_path, bundles), runs)
+    warm = torch.zeros(1, 3, HEIGHT // ROWS, WIDTH // COLS)
+    with torch.no_grad():
+        for bundle in bundles:  # warm-up (allocator, oneDNN kernels) on one patch
+            bundle.model(warm)
+    ref_runs = args.ref_runs or runs
+    ref_times = timed(lambda: reference_predict(jpeg, bundles), ref_runs)
     print(f"(a) {fmt_times(ref_times)}   peak RSS so far {peak_rss_mib():.0f} MiB")
     print(f"    {flops_ref / statistics.median(ref_times) / 1e9:.0f} GFLOP/s")
 
@@ -197,12 +206,17 @@ def main() -> int:
     fast = Predictor(bundles, device=device, patch_size=None, precision="auto", compile=True)
     print(f"    {fast.describe()}")
     start = time.perf_counter()
-    fast.predict(image_path)
+    fast.predict(jpeg)
     print(f"    first call (compiles both models): {time.perf_counter() - start:.1f} s")
-    fast_times = timed(lambda: fast.predict(image_path), runs)
-    loaded = fast.load(image_path)
+    fast_times = timed(lambda: fast.predict(jpeg), runs)
+    loaded = fast.load(jpeg)
     compute_times = timed(lambda: fast.model_logits(loaded), runs)
     b_median = statistics.median(fast_times)
+    # Other processes may share the CPU: re-measure the matmul rate right next to (b).
+    bf16_rate_b = matmul_gflops(torch.bfloat16, device, 4096, mm_runs)
+    print(f"    bf16 matmul re-measured next to (b): {bf16_rate_b:.0f} GFLOP/s")
+    # The higher of the two measurements gives the stricter (lower) percentage.
+    bf16_rate = max(bf16_rate, bf16_rate_b)
     print(f"(b) {fmt_times(fast_times)}   (decode + preprocessing + both models)")
     print(f"    models only: {fmt_times(compute_times)}")
     achieved = flops_ours / statistics.median(compute_times) / 1e9
@@ -217,8 +231,8 @@ def main() -> int:
     print(f"(a)/(b) = {ratio:.1f}x")
 
     eager = Predictor(bundles, device=device, patch_size=None, precision="auto", compile=False)
-    eager.predict(image_path)
-    eager_times = timed(lambda: eager.predict(image_path), runs)
+    eager.predict(jpeg)
+    eager_times = timed(lambda: eager.predict(jpeg), runs)
     print(f"(b') same, not compiled: {fmt_times(eager_times)}")
 
     print(f"\n== accuracy of (b) against the same paths in plain fp32 ({len(images)} images)")
@@ -250,9 +264,9 @@ def main() -> int:
                 bundles, device=device, patch_size=size, precision="auto", compile=compiled
             )
             start = time.perf_counter()
-            small.predict(image_path)
+            small.predict(jpeg)
             first = time.perf_counter() - start
-            times = timed(partial(small.predict, image_path), runs)
+            times = timed(partial(small.predict, jpeg), runs)
             label = "compiled" if compiled else "eager   "
             print(
                 f"(c) patch {size} px, {label}: {fmt_times(times)}  first call {first:.1f} s"
