@@ -20,12 +20,28 @@ log = logging.getLogger(__name__)
 DEFAULT_FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
 
 
+def _stored_secret_key(settings: Settings) -> str:
+    """A key kept beside the data (created once), so every process and restart agrees."""
+    path = settings.storage_dir.parent / "secret_key"
+    try:
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            temp = path.with_name(f".secret_key.{secrets.token_hex(4)}")
+            temp.write_text(secrets.token_hex(32))
+            temp.chmod(0o600)
+            temp.replace(path) if not path.exists() else temp.unlink()
+        key = path.read_text().strip()
+        if key:
+            return key
+    except OSError as exc:
+        log.warning("cannot keep a secret key at %s (%s); using one for this process", path, exc)
+    return secrets.token_hex(32)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = (settings or get_settings()).model_copy()
     if not settings.secret_key:
-        # Sessions still work; they just do not survive a restart.
-        settings.secret_key = secrets.token_hex(32)
-        log.warning("SEAGRASS_SECRET_KEY is not set; using a random key for this process")
+        settings.secret_key = _stored_secret_key(settings)
     configure_logging(settings.log_level)
     app = FastAPI(
         title="Seagrass survey service",

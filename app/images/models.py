@@ -14,6 +14,8 @@ class Image(Base):
     __tablename__ = "images"
     __table_args__ = (
         UniqueConstraint("project_id", "sha256"),
+        # Keyset pages: WHERE project_id = ? AND id > ? ORDER BY id.
+        Index("ix_images_project_id_id", "project_id", "id"),
         Index("ix_images_project_id_site", "project_id", "site"),
         Index("ix_images_project_id_original_filename", "project_id", "original_filename"),
     )

@@ -93,7 +93,7 @@ def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
     if filters.review == "none":
         query = query.where(_cells_count() == 0)
     elif filters.review == "partly":
-        query = query.where(and_(_cells_count() > 0, _cells_count() < total))
+        query = query.where(_cells_count().between(1, total - 1))
     elif filters.review == "reviewed":
         query = query.where(_cells_count() >= total)
     prediction = _prediction_model()

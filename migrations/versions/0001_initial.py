@@ -147,6 +147,7 @@ def upgrade() -> None:
             unique=False,
         )
         batch_op.create_index("ix_images_project_id_site", ["project_id", "site"], unique=False)
+        batch_op.create_index("ix_images_project_id_id", ["project_id", "id"], unique=False)
         batch_op.create_index(batch_op.f("ix_images_sha256"), ["sha256"], unique=False)
 
     op.create_table(
@@ -287,6 +288,7 @@ def downgrade() -> None:
     op.drop_table("memberships")
     with op.batch_alter_table("images", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_images_sha256"))
+        batch_op.drop_index("ix_images_project_id_id")
         batch_op.drop_index("ix_images_project_id_site")
         batch_op.drop_index("ix_images_project_id_original_filename")
 

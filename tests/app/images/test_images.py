@@ -201,3 +201,35 @@ def test_delete_keeps_a_file_another_image_still_uses(api: Api) -> None:
     second_project = api.client.get("/api/v1/projects", headers=ann).json()[-1]["id"]
     assert api.client.delete(f"/api/v1/projects/{second_project}", headers=ann).status_code == 204
     assert not api.app.state.storage.exists(images[1]["sha256"])
+
+
+def test_prediction_and_uncertainty_filters(api: Api) -> None:
+    from app.modelversions.models import ModelVersion
+    from app.predictions.models import Prediction
+
+    ann = api.user("ann@example.org")
+    pid = api.project(ann, grid_rows=1, grid_cols=1)["id"]
+    sure, unsure, none = _upload(api, ann, pid, 3)
+    with api.app.state.sessionmaker() as session:
+        version = ModelVersion(project_id=pid, kind="seafeats")
+        session.add(version)
+        session.flush()
+        for image_id, uncertainty in [(sure, 0.05), (unsure, 0.8)]:
+            session.add(
+                Prediction(
+                    image_id=image_id,
+                    model_version_id=version.id,
+                    rows=1,
+                    cols=1,
+                    probs=[[[0.5, 0.5, 0, 0]]],
+                    labels=[[0]],
+                    uncertainty=uncertainty,
+                    margin=0.1,
+                )
+            )
+        session.commit()
+    assert _ids(api, ann, pid, has_prediction="true") == [sure, unsure]
+    assert _ids(api, ann, pid, has_prediction="false") == [none]
+    assert _ids(api, ann, pid, uncertainty_min=0.5) == [unsure]
+    assert _ids(api, ann, pid, uncertainty_max=0.5) == [sure]
+    assert _ids(api, ann, pid, uncertainty_min=0.9) == []
