@@ -232,3 +232,17 @@ def test_bad_arguments_are_usage_errors(tmp_path: Path, capsys: pytest.CaptureFi
         )
         == 1
     )
+
+
+def test_many_images_show_progress_on_stderr(
+    models: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "survey"
+    folder.mkdir()
+    for index in range(6):
+        Image.new("RGB", (80, 50), (index * 40, 100, 80)).save(folder / f"{index}.png")
+    out = tmp_path / "preds.jsonl"
+    assert main(["predict", "--model", str(models[0]), "--out", str(out), str(folder)]) == 0
+    assert len(out.read_text().splitlines()) == 6
+    err = capsys.readouterr().err
+    assert "6/6" in err and "wrote 6 prediction(s)" in err

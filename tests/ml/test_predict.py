@@ -220,3 +220,23 @@ def test_prediction_json_is_design_section_4_and_round_trips(sample_photo: Path)
         ImagePrediction.from_json(broken)
     with pytest.raises(SeagrassError, match="not a valid prediction record"):
         ImagePrediction.from_json({"image": "x"})
+
+
+def test_failed_compile_falls_back_to_eager(
+    sample_photo: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def broken_compile(module: object, **kwargs: object) -> object:
+        def run(*args: object) -> object:
+            raise RuntimeError("no C compiler")
+
+        return run
+
+    bundle = _bundle("seaclip", 16)
+    loaded = load_image(sample_photo)
+    eager = Predictor([bundle], precision="fp32").predict(loaded)
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    predictor = Predictor([bundle], precision="fp32", compile=True)
+    with pytest.warns(RuntimeWarning, match="running uncompiled"):
+        result = predictor.predict(loaded)
+    assert not predictor.compile
+    assert np.allclose(result.probs, eager.probs, atol=1e-5)
