@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
-from fastapi import Request
+from typing import Annotated
+
+from fastapi import Path, Request
+from pydantic import Field
 
 from app.config import Settings
 from app.storage import Storage
+
+# Ids are 32-bit integer columns; larger values would be a database error, not a 404.
+MAX_DB_ID = 2**31 - 1
+DbId = Annotated[int, Path(ge=0, le=MAX_DB_ID)]
+BodyId = Annotated[int, Field(ge=0, le=MAX_DB_ID)]
 
 
 def get_settings_dep(request: Request) -> Settings:

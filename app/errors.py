@@ -22,6 +22,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
+from sqlalchemy.exc import DataError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -122,6 +123,14 @@ def install_error_handlers(app: FastAPI) -> None:
         loc = ".".join(first["loc"])
         detail = f"{loc}: {first['msg']}" if loc else str(first["msg"])
         return problem_response(request, 422, detail, errors=errors)
+
+    @app.exception_handler(DataError)
+    async def data_error(request: Request, exc: DataError) -> JSONResponse:
+        # e.g. a NUL byte in text (PostgreSQL refuses it) or a number out of range.
+        log.info("database refused a value", extra={"error": str(exc.orig)[:200]})
+        return problem_response(
+            request, 422, "a value in the request cannot be stored (NUL byte or out of range)"
+        )
 
     @app.exception_handler(Exception)
     async def unhandled_error(request: Request, exc: Exception) -> JSONResponse:

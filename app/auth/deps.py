@@ -19,7 +19,7 @@ from app.auth import service
 from app.auth.models import Role, User
 from app.config import Settings
 from app.db import get_session
-from app.deps import get_settings_dep
+from app.deps import DbId, get_settings_dep
 from app.projects.models import Project
 
 SESSION_COOKIE = "seagrass_session"
@@ -100,7 +100,7 @@ def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
     """Dependency for routes with a ``project_id`` path parameter."""
 
     def dependency(
-        project_id: int,
+        project_id: DbId,
         user: User = Depends(current_user),
         session: Session = Depends(get_session),
     ) -> ProjectAccess:

@@ -32,7 +32,7 @@ from app.auth.schemas import (
 )
 from app.config import Settings
 from app.db import get_session
-from app.deps import get_settings_dep
+from app.deps import DbId, get_settings_dep
 from app.errors import problem_responses
 
 router = APIRouter(tags=["auth"], responses=problem_responses(401, 403, 422))
@@ -137,7 +137,7 @@ def create_token(
     responses=problem_responses(404),
 )
 def revoke_token(
-    token_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+    token_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
 ) -> Response:
     if service.revoke_api_token(session, user, token_id) is None:
         raise HTTPException(404, f"token {token_id} not found")
@@ -177,7 +177,7 @@ def create_user(
     responses=problem_responses(404),
 )
 def make_login_link(
-    user_id: int,
+    user_id: DbId,
     _: User = Depends(site_admin),
     session: Session = Depends(get_session),
     settings: Settings = Depends(get_settings_dep),

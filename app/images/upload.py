@@ -446,6 +446,8 @@ def _number(value: str, name: str, low: float, high: float) -> float:
 def parse_metadata_row(row: dict[str, str]) -> dict[str, Any]:
     """The metadata values present in one CSV row; raises ValueError with the reason."""
     values: dict[str, Any] = {}
+    if any("\x00" in value for value in row.values()):
+        raise ValueError("contains a NUL byte")
     if row.get("site"):
         if len(row["site"]) > 200:
             raise ValueError("site is longer than 200 characters")

@@ -20,7 +20,7 @@ from app.auth.deps import ProjectAccess, annotator, current_user, viewer
 from app.auth.models import Role, User
 from app.config import Settings
 from app.db import get_session
-from app.deps import get_settings_dep, get_storage_dep
+from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import ProblemError, problem_responses
 from app.images import service
 from app.images.schemas import (
@@ -172,7 +172,7 @@ def list_images(
 
 @router.get("/images/{image_id}", response_model=ImageDetail)
 def get_image(
-    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
 ) -> ImageDetail:
     image, access = service.image_access(session, user, image_id, Role.viewer)
     return service.image_detail(session, access.project, image)
@@ -180,7 +180,7 @@ def get_image(
 
 @router.patch("/images/{image_id}", response_model=ImageDetail)
 def update_image(
-    image_id: int,
+    image_id: DbId,
     body: ImageUpdate,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
@@ -193,7 +193,7 @@ def update_image(
 
 @router.delete("/images/{image_id}", status_code=204, response_class=Response)
 def delete_image(
-    image_id: int,
+    image_id: DbId,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
     storage: Storage = Depends(get_storage_dep),
@@ -238,7 +238,7 @@ _BINARY: dict[int | str, dict[str, Any]] = {
 
 @router.get("/images/{image_id}/file", response_class=Response, responses=_BINARY)
 def image_file(
-    image_id: int,
+    image_id: DbId,
     request: Request,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
@@ -249,7 +249,7 @@ def image_file(
 
 
 def _derivative(
-    image_id: int,
+    image_id: DbId,
     kind: Literal["thumb", "display"],
     request: Request,
     user: User,
@@ -269,7 +269,7 @@ def _derivative(
 
 @router.get("/images/{image_id}/thumbnail", response_class=Response, responses=_BINARY)
 def image_thumbnail(
-    image_id: int,
+    image_id: DbId,
     request: Request,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
@@ -280,7 +280,7 @@ def image_thumbnail(
 
 @router.get("/images/{image_id}/display", response_class=Response, responses=_BINARY)
 def image_display(
-    image_id: int,
+    image_id: DbId,
     request: Request,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),

@@ -10,6 +10,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.deps import MAX_DB_ID, BodyId
+
 LabelValue = int | str
 Source = Literal["human", "model"]
 
@@ -43,12 +45,12 @@ class CellWrite(BaseModel):
     # null removes the cell's reviewed label.
     label: LabelValue | None
     source: Source = "human"
-    model_version_id: int | None = None
+    model_version_id: BodyId | None = None
     from_prediction: bool = False
 
 
 class CellsWrite(BaseModel):
-    base_version: int = Field(ge=0, description="The `version` the client last read.")
+    base_version: int = Field(ge=0, le=MAX_DB_ID, description="The `version` the client last read.")
     cells: list[CellWrite] = Field(min_length=1, max_length=4096)
 
 
@@ -65,7 +67,7 @@ class ImageLabelRead(BaseModel):
 
 
 class BulkImageLabelItem(BaseModel):
-    image_id: int
+    image_id: BodyId
     # null clears the image's label.
     label: LabelValue | None
 

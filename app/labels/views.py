@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 from app.auth.deps import ProjectAccess, annotator, current_user
 from app.auth.models import Role, User
 from app.db import get_session
+from app.deps import MAX_DB_ID, DbId
 from app.errors import problem_responses
 from app.images.service import image_access
 from app.labels import service
@@ -26,7 +27,7 @@ router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 4
 
 @router.get("/images/{image_id}/label", response_model=ImageLabelRead)
 def get_label(
-    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
 ) -> ImageLabelRead:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.get_image_label(session, access.project, image)
@@ -34,7 +35,7 @@ def get_label(
 
 @router.put("/images/{image_id}/label", response_model=ImageLabelRead)
 def set_label(
-    image_id: int,
+    image_id: DbId,
     body: ImageLabelWrite,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
@@ -47,7 +48,7 @@ def set_label(
 
 @router.delete("/images/{image_id}/label", status_code=204, response_class=Response)
 def clear_label(
-    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
 ) -> Response:
     image, access = image_access(session, user, image_id, Role.annotator)
     service.set_image_label(session, access.project, image, None, user)
@@ -68,7 +69,7 @@ def bulk_labels(
 
 @router.get("/images/{image_id}/cells", response_model=CellsState)
 def get_cells(
-    image_id: int, user: User = Depends(current_user), session: Session = Depends(get_session)
+    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
 ) -> CellsState:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.cells_state(session, access.project, image.id)
@@ -81,7 +82,7 @@ def get_cells(
     summary="Set cells; refused with 409 and the current state when base_version is stale",
 )
 def put_cells(
-    image_id: int,
+    image_id: DbId,
     body: CellsWrite,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
@@ -92,9 +93,11 @@ def put_cells(
 
 @router.get("/images/{image_id}/history", response_model=list[LabelEventRead])
 def get_history(
-    image_id: int,
+    image_id: DbId,
     limit: int = Query(200, ge=1, le=1000),
-    before: int | None = Query(None, ge=1, description="only events with a smaller id"),
+    before: int | None = Query(
+        None, ge=1, le=MAX_DB_ID, description="only events with a smaller id"
+    ),
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
 ) -> list[LabelEventRead]:

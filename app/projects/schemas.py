@@ -9,6 +9,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from app.auth.models import Role
+from app.deps import BodyId
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 
 _COLOUR = re.compile(r"#[0-9A-Fa-f]{6}")
@@ -89,7 +90,7 @@ class ProjectRead(BaseModel):
 
 class MemberAdd(BaseModel):
     email: str | None = Field(default=None, max_length=320)
-    user_id: int | None = None
+    user_id: BodyId | None = None
     role: Role = Role.viewer
 
 

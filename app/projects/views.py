@@ -9,7 +9,7 @@ from app.auth.deps import ProjectAccess, current_user, project_admin, viewer
 from app.auth.models import Role, User
 from app.auth.service import get_user_by_email
 from app.db import get_session
-from app.deps import get_storage_dep
+from app.deps import DbId, get_storage_dep
 from app.errors import problem_responses
 from app.images.service import delete_unreferenced_files, project_image_keys
 from app.projects import service
@@ -112,7 +112,7 @@ def add_member(
     responses=problem_responses(409),
 )
 def change_member_role(
-    user_id: int,
+    user_id: DbId,
     body: MemberUpdate,
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
@@ -129,7 +129,7 @@ def change_member_role(
     responses=problem_responses(409),
 )
 def remove_member(
-    user_id: int,
+    user_id: DbId,
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
 ) -> Response:

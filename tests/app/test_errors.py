@@ -91,3 +91,26 @@ def test_oversized_json_body_is_413(api: Api) -> None:
         "/api/v1/projects", content=huge, headers={**headers, "Content-Type": "application/json"}
     )
     assert_problem(response, 413)
+
+
+def test_nul_bytes_and_huge_ids_are_client_errors(api: Api) -> None:
+    headers = api.user("ann@example.org")
+    pid = api.project(headers)["id"]
+    for name in ["bad\x00name", "\x00"]:
+        response = api.client.post("/api/v1/projects", json={"name": name}, headers=headers)
+        assert response.status_code in (201, 422)  # SQLite stores NUL; PostgreSQL cannot
+        assert response.status_code == 201 or assert_problem(response, 422)
+    site = api.client.get(
+        f"/api/v1/projects/{pid}/images", params={"site": "a\x00b"}, headers=headers
+    )
+    assert site.status_code in (200, 422)
+    for path in [f"/api/v1/images/{2**40}", f"/api/v1/projects/{2**63}", "/api/v1/images/-1"]:
+        assert_problem(api.client.get(path, headers=headers), 422)
+    bulk = api.client.post(
+        f"/api/v1/projects/{pid}/image-labels",
+        json={"items": [{"image_id": 2**70, "label": 1}]},
+        headers=headers,
+    )
+    assert_problem(bulk, 422)
+    login = api.client.post("/api/v1/auth/login", json={"email": "a\x00@x", "password": "x" * 9})
+    assert login.status_code in (401, 422)
