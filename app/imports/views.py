@@ -31,6 +31,7 @@ from app.storage import Storage
 
 router = APIRouter(tags=["imports"])
 
+UNLIMITED_BODY = 2**62
 ZIP_TYPES = frozenset({b"application/zip", b"application/x-zip-compressed"})
 FIELD = "file"
 
@@ -159,6 +160,9 @@ def _result(report: service.ImportReport) -> ImportResult:
     openapi_extra=_BODY,
     responses=problem_responses(400, 401, 403, 404, 413, 415, 422),
     summary="Import a zip of a DeepSeagrass-style folder tree (folder names = image labels)",
+    # Not the app-wide JSON body limit: the archive is capped at SEAGRASS_MAX_REQUEST_BYTES
+    # as it streams in (and its members by SEAGRASS_MAX_UPLOAD_BYTES each).
+    max_body_size=UNLIMITED_BODY,
 )
 async def import_archive(
     request: Request,

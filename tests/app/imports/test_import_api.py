@@ -7,12 +7,15 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from PIL import Image as PILImage
 
 from app import cli
 from app.config import Settings, get_settings
 from app.labels.models import LabelEvent
+from app.main import create_app
 from tests.app.conftest import Api, assert_problem
 
 
@@ -146,6 +149,16 @@ def test_hostile_imports(api: Api, settings: Settings) -> None:
     huge = b"PK" + b"\0" * (17 * mib)
     assert_problem(_post(api, pid, owner, huge), 413)
 
+    # ... also when no Content-Length is declared (chunked): counted as bytes arrive.
+    # (TestClient buffers the body client-side, so only the answer is checked here.)
+    def endless() -> Any:
+        for _ in range(40):
+            yield b"\0" * mib
+
+    response = api.client.post(f"/api/v1/projects/{pid}/imports", content=endless(),
+                               headers={**owner, "Content-Type": "application/zip"})  # fmt: skip
+    assert "exceeds the limit" in assert_problem(response, 413)["detail"]
+
     assert_problem(_post(api, pid, viewer, good), 403)
     assert_problem(_post(api, pid, stranger, good), 404)
     assert_problem(_post(api, 424242, owner, good), 404)
@@ -190,3 +203,22 @@ def test_cli_import_folder(
     assert "not a folder" in capsys.readouterr().err
     assert cli.main(["import", "--project", str(pid), "--user", "x@y.z", str(root)]) == 1
     assert "no user with email" in capsys.readouterr().err
+
+
+def test_archive_is_not_held_to_the_json_body_limit(settings: Settings) -> None:
+    # A zip larger than the app-wide JSON body limit, well within the import limits.
+    small_bodies = settings.model_copy(update={"max_body_bytes": 64 * 1024})
+    app = create_app(small_bodies)
+    with TestClient(app) as client:
+        api = Api(app=app, client=client)
+        owner = api.user("big@example.org")
+        pid = api.project(owner)["id"]
+        noise = np.random.default_rng(0).integers(0, 256, (300, 400, 3), dtype=np.uint8)
+        out = io.BytesIO()
+        PILImage.fromarray(noise).save(out, "JPEG", quality=95)
+        archive = _zip({"Strappy/big.jpg": out.getvalue()}, zipfile.ZIP_STORED)
+        assert len(archive) > 64 * 1024
+        response = _post(api, pid, owner, archive)
+        assert response.status_code == 200, response.text
+        assert response.json()["stored"] == 1
+    app.state.engine.dispose()
