@@ -1,0 +1,1 @@
+"""REST inference: synchronous ``POST /api/v1/predict`` and batch prediction jobs."""

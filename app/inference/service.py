@@ -1,0 +1,685 @@
+"""REST inference: which models answer a request, running them off the event loop, and
+batch prediction jobs over stored images.
+
+Synchronous requests run in a thread pool owned by the app (``InferenceState`` on
+``app.state``) with Predictors kept loaded in an LRU cache; batch jobs are ordinary
+``predict`` jobs of the job service, their results read back from the predictions table.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import datetime as dt
+import hashlib
+import io
+import logging
+import time
+from collections.abc import AsyncIterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI
+from python_multipart.exceptions import MultipartParseError
+from python_multipart.multipart import MultipartParser, parse_options_header
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.auth import service as auth_service
+from app.auth.models import Role, User
+from app.config import Settings
+from app.db import utcnow
+from app.errors import ProblemError
+from app.images.models import Image
+from app.images.upload import SNIFF_BYTES, sniff
+from app.inference.cache import BundleRef, PredictorCache
+from app.inference.config import InferenceSettings
+from app.inference.limits import ConcurrencyLimiter, RateLimiter
+from app.jobs.models import Job, JobKind, JobState
+from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
+from app.predictions.models import Prediction
+from app.projects.models import Project
+from ml.errors import GridError, ImageError, SeagrassError
+from ml.grid import grid_cells, validate_grid
+
+log = logging.getLogger(__name__)
+
+# Raw image bodies accepted besides multipart (a robot posting a frame as is).
+IMAGE_MEDIA_TYPES = frozenset(
+    {"image/jpeg", "image/png", "image/tiff", "image/webp", "image/bmp", "image/x-ms-bmp"}
+)
+FORM_FIELDS = ("project_id", "model_version_id", "rows", "cols", "overlay")
+MAX_FIELD_BYTES = 1024
+BATCH_SOURCE = "predict_api"
+
+
+# ------------------------------------------------------------------ per-app state
+
+
+@dataclass
+class InferenceState:
+    """Everything the inference endpoints keep between requests, one per app."""
+
+    settings: InferenceSettings
+    cache: PredictorCache
+    rate: RateLimiter
+    concurrency: ConcurrencyLimiter
+    executor: ThreadPoolExecutor
+    torch_threads: int = 0
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=False, cancel_futures=True)
+        self.cache.clear()
+
+
+def _torch_threads(settings: InferenceSettings) -> int:
+    if settings.predict_torch_threads:
+        return settings.predict_torch_threads
+    from app.queue import get_queue_settings
+
+    return get_queue_settings().api_torch_threads
+
+
+def create_state(app: FastAPI, settings: InferenceSettings | None = None) -> InferenceState:
+    settings = settings or getattr(app.state, "inference_settings", None) or InferenceSettings()
+    core: Settings = app.state.settings
+    threads = _torch_threads(settings)
+    if threads:
+        import torch
+
+        # Torch's intra-op pool is per process: this is the API process's budget.
+        torch.set_num_threads(threads)
+    state = InferenceState(
+        settings=settings,
+        cache=PredictorCache(
+            app.state.storage,
+            size=settings.predict_cache_size,
+            device=settings.predict_device or None,
+            precision=settings.predict_precision,
+            compile=settings.predict_compile,
+            patch_size=settings.predict_patch_size,
+            max_pixels=core.max_image_pixels,
+        ),
+        rate=RateLimiter(settings.predict_rate_per_minute, settings.predict_rate_burst),
+        concurrency=ConcurrencyLimiter(
+            settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
+        ),
+        executor=ThreadPoolExecutor(
+            max_workers=settings.predict_max_concurrent, thread_name_prefix="predict"
+        ),
+        torch_threads=threads,
+    )
+    app.router.on_shutdown.append(state.close)
+    return state
+
+
+def get_state(app: FastAPI) -> InferenceState:
+    """The app's inference state, made on first use (called on the event loop only)."""
+    state: InferenceState | None = getattr(app.state, "inference", None)
+    if state is None:
+        state = create_state(app)
+        app.state.inference = state
+    return state
+
+
+def caller_key(authorization: str | None, user: User) -> str:
+    """Rate-limit key: the API token (hashed) or, for browser sessions, the user."""
+    if authorization:
+        _, _, credentials = authorization.partition(" ")
+        return "token:" + hashlib.sha256(credentials.strip().encode()).hexdigest()[:32]
+    return f"user:{user.id}"
+
+
+# ------------------------------------------------------------------ request body
+
+
+@dataclass
+class PredictBody:
+    data: bytes | None = None
+    filename: str = "image"
+    fields: dict[str, str] = field(default_factory=dict)
+    files: int = 0
+
+
+async def read_predict_body(
+    chunks: AsyncIterator[bytes], content_type: str, content_length: str | None, max_bytes: int
+) -> PredictBody:
+    """The image (multipart field ``file``, or a raw image body) and the form fields,
+    with the size limit enforced as bytes arrive."""
+    media, options = parse_options_header(content_type or "")
+    media_type = media.decode("latin-1").lower()
+    if content_length and content_length.isdigit() and int(content_length) > max_bytes:
+        raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
+    if media_type in IMAGE_MEDIA_TYPES:
+        raw = await read_limited(chunks, max_bytes)
+        return PredictBody(data=raw, files=1)
+    if media_type != "multipart/form-data":
+        raise ProblemError(
+            415,
+            "send the image as multipart/form-data (field 'file') or as a raw image body "
+            f"(Content-Type image/jpeg, image/png, ...); got {media_type or 'no content type'!r}",
+        )
+    boundary = options.get(b"boundary")
+    if not boundary or len(boundary) > 200:
+        raise ProblemError(400, "multipart/form-data without a valid boundary parameter")
+    return await _parse_multipart(chunks, boundary, max_bytes)
+
+
+async def read_limited(chunks: AsyncIterator[bytes], max_bytes: int) -> bytes:
+    out = bytearray()
+    async for chunk in chunks:
+        out += chunk
+        if len(out) > max_bytes:
+            raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
+    return bytes(out)
+
+
+async def _parse_multipart(
+    chunks: AsyncIterator[bytes], boundary: bytes, max_bytes: int
+) -> PredictBody:
+    body = PredictBody()
+    headers: dict[str, bytes] = {}
+    header_field = bytearray()
+    header_value = bytearray()
+    part: dict[str, Any] = {}
+    ended = False
+
+    def on_part_begin() -> None:
+        headers.clear()
+        part.clear()
+        part.update(name="", filename=None, data=bytearray())
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        header_field.extend(data[start:end])
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        header_value.extend(data[start:end])
+
+    def on_header_end() -> None:
+        headers[bytes(header_field).decode("latin-1").lower()] = bytes(header_value)
+        header_field.clear()
+        header_value.clear()
+
+    def on_headers_finished() -> None:
+        _, opts = parse_options_header(headers.get("content-disposition", b""))
+        part["name"] = opts.get(b"name", b"").decode("utf-8", "replace")
+        filename = opts.get(b"filename")
+        part["filename"] = None if filename is None else filename.decode("utf-8", "replace")
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        buffer: bytearray = part["data"]
+        buffer.extend(data[start:end])
+        if part["name"] != "file" and len(buffer) > MAX_FIELD_BYTES:
+            raise ProblemError(422, f"form field {part['name']!r} is longer than 1 KiB")
+
+    def on_part_end() -> None:
+        name = part["name"]
+        if name == "file":
+            body.files += 1
+            if body.files > 1:
+                raise ProblemError(
+                    400, "send one image per request; use POST /api/v1/predict/jobs for many"
+                )
+            body.data = bytes(part["data"])
+            body.filename = _display_name(part["filename"])
+        elif name in FORM_FIELDS:
+            body.fields[name] = bytes(part["data"]).decode("utf-8", "replace").strip()
+
+    def on_end() -> None:
+        nonlocal ended
+        ended = True
+
+    parser = MultipartParser(
+        boundary,
+        {
+            "on_part_begin": on_part_begin,
+            "on_header_field": on_header_field,
+            "on_header_value": on_header_value,
+            "on_header_end": on_header_end,
+            "on_headers_finished": on_headers_finished,
+            "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+            "on_end": on_end,
+        },
+    )
+    received = 0
+    async for chunk in chunks:
+        received += len(chunk)
+        if received > max_bytes:
+            raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
+        try:
+            parser.write(chunk)
+        except MultipartParseError as exc:
+            raise ProblemError(400, f"malformed multipart body: {exc}") from None
+    parser.finalize()
+    if not ended:
+        raise ProblemError(400, "multipart body ended before its closing boundary")
+    return body
+
+
+def _display_name(raw: str | None) -> str:
+    from app.images.upload import sanitise_filename
+
+    return sanitise_filename(raw) if raw else "image"
+
+
+def check_image_bytes(data: bytes | None, max_pixels: int) -> bytes:
+    """Refuse what is not an image from its header, with the matching status."""
+    if data is None:
+        raise ProblemError(400, "no image: send it in the multipart field 'file'")
+    reason = sniff(data[:SNIFF_BYTES], complete=len(data) <= SNIFF_BYTES, max_pixels=max_pixels)
+    if reason is None:
+        return data
+    if reason.startswith("empty"):
+        raise ProblemError(400, "the image is empty (0 bytes)")
+    if reason.startswith("not an image"):
+        raise ProblemError(415, "the file is not an image (JPEG, PNG, TIFF, WebP or BMP)")
+    if reason.startswith("too many pixels"):
+        raise ProblemError(413, f"image has {reason}")
+    raise ProblemError(422, reason)
+
+
+def parse_int(name: str, value: str | int | None, low: int, high: int) -> int | None:
+    if value is None or value == "":
+        return None
+    try:
+        number = int(value)
+    except (TypeError, ValueError):
+        raise ProblemError(422, f"{name}: expected an integer, got {str(value)[:40]!r}") from None
+    if not low <= number <= high:
+        raise ProblemError(422, f"{name}: must be between {low} and {high}, got {number}")
+    return number
+
+
+def parse_bool(name: str, value: str | bool | None) -> bool:
+    if value is None or value == "" or isinstance(value, bool):
+        return bool(value)
+    text = value.strip().lower()
+    if text in ("1", "true", "yes", "on"):
+        return True
+    if text in ("0", "false", "no", "off"):
+        return False
+    raise ProblemError(422, f"{name}: expected true or false, got {value[:40]!r}")
+
+
+# ------------------------------------------------------------------ which models
+
+
+@dataclass
+class ResolvedModels:
+    project: Project
+    versions: list[ModelVersion]
+
+    @property
+    def refs(self) -> tuple[BundleRef, ...]:
+        return tuple(
+            BundleRef(version_id=v.id, file_key=v.file_key or "", sha256=v.file_sha256)
+            for v in self.versions
+        )
+
+    def describe(self) -> list[dict[str, Any]]:
+        return [
+            {"id": v.id, "kind": v.kind, "status": v.status, "file_sha256": v.file_sha256}
+            for v in self.versions
+        ]
+
+
+def member_project(session: Session, user: User, project_id: int) -> Project:
+    project = session.get(Project, project_id)
+    if project is None or auth_service.effective_role(session, user, project_id) is None:
+        raise ProblemError(404, f"project {project_id} not found")
+    return project
+
+
+def _members(session: Session, version: ModelVersion) -> list[ModelVersion]:
+    if version.kind != ModelKind.ensemble.value:
+        return [version]
+    members = [session.get(ModelVersion, i) for i in version.components or []]
+    if not members or any(m is None for m in members):
+        raise ProblemError(409, f"ensemble version {version.id} has a deleted member")
+    return [m for m in members if m is not None]
+
+
+def active_versions(session: Session, project_id: int) -> list[ModelVersion]:
+    """The project's default models: an active ensemble's members, else the active
+    SeaFeats and SeaCLIP versions together (either alone when only one is active)."""
+    active = list(
+        session.scalars(
+            select(ModelVersion)
+            .where(
+                ModelVersion.project_id == project_id,
+                ModelVersion.status == ModelStatus.active.value,
+            )
+            .order_by(ModelVersion.promoted_at.desc(), ModelVersion.id.desc())
+        )
+    )
+    for version in active:
+        if version.kind == ModelKind.ensemble.value:
+            return _members(session, version)
+    chosen: dict[str, ModelVersion] = {}
+    for version in active:
+        chosen.setdefault(version.kind, version)
+    return [chosen[k] for k in (ModelKind.seafeats.value, ModelKind.seaclip.value) if k in chosen]
+
+
+def resolve_models(
+    session: Session, user: User, project_id: int | None, version_id: int | None
+) -> ResolvedModels:
+    """Models for a request; projects and versions the caller cannot see answer 404."""
+    if version_id is not None:
+        version = session.get(ModelVersion, version_id)
+        visible = version is not None and (
+            auth_service.effective_role(session, user, version.project_id) is not None
+        )
+        if version is None or not visible or (project_id not in (None, version.project_id)):
+            raise ProblemError(404, f"model version {version_id} not found")
+        project = member_project(session, user, version.project_id)
+        versions = _members(session, version)
+    else:
+        if project_id is None:
+            raise ProblemError(
+                422, "give project_id (its active models answer) or model_version_id"
+            )
+        project = member_project(session, user, project_id)
+        versions = active_versions(session, project.id)
+        if not versions:
+            raise ProblemError(
+                422,
+                f"project {project.id} has no active model: promote a model version or "
+                "pass model_version_id",
+            )
+    for member in versions:
+        if not member.file_key:
+            raise ProblemError(409, f"model version {member.id} has no model file")
+    return ResolvedModels(project=project, versions=versions)
+
+
+# ------------------------------------------------------------------ running
+
+
+@dataclass
+class PredictOutcome:
+    prediction: dict[str, Any]
+    overlay_png: bytes | None
+    seconds: float
+
+
+def infer(
+    cache: PredictorCache,
+    refs: tuple[BundleRef, ...],
+    rows: int,
+    cols: int,
+    data: bytes,
+    name: str,
+    overlay: bool,
+) -> PredictOutcome:
+    """Runs in an inference thread: load (or reuse) the Predictor, decode, predict."""
+    started = time.perf_counter()
+    try:
+        predictor = cache.get(refs, rows, cols)
+        loaded = predictor.load(data)
+        prediction = predictor.predict(loaded, name=name)
+    except ImageError as exc:
+        raise ProblemError(422, str(exc).removeprefix("uploaded image: ")) from None
+    except GridError as exc:
+        raise ProblemError(422, str(exc)) from None
+    except SeagrassError as exc:
+        log.error("inference failed: %s", exc)
+        raise ProblemError(500, f"the model could not be loaded or run: {exc}") from None
+    png = None
+    if overlay:
+        from ml.overlay import render_overlay
+
+        out = io.BytesIO()
+        render_overlay(loaded.image, prediction).save(out, format="PNG", optimize=False)
+        png = out.getvalue()
+    return PredictOutcome(prediction.to_json(), png, time.perf_counter() - started)
+
+
+async def run_inference(
+    state: InferenceState,
+    refs: tuple[BundleRef, ...],
+    rows: int,
+    cols: int,
+    data: bytes,
+    name: str,
+    overlay: bool,
+) -> PredictOutcome:
+    loop = asyncio.get_running_loop()
+    return await loop.run_in_executor(
+        state.executor, infer, state.cache, refs, rows, cols, data, name, overlay
+    )
+
+
+def check_grid(
+    rows: int | None, cols: int | None, project: Project, max_grid: int
+) -> tuple[int, int]:
+    rows = project.grid_rows if rows is None else rows
+    cols = project.grid_cols if cols is None else cols
+    try:
+        validate_grid(rows, cols)
+    except GridError as exc:
+        raise ProblemError(422, str(exc)) from None
+    if rows > max_grid or cols > max_grid:
+        raise ProblemError(
+            422, f"grid of {rows} x {cols} exceeds the maximum of {max_grid} per side"
+        )
+    return rows, cols
+
+
+def response_body(outcome: PredictOutcome, models: ResolvedModels, overlay: bool) -> dict[str, Any]:
+    body = dict(outcome.prediction)
+    body["project_id"] = models.project.id
+    body["model_versions"] = models.describe()
+    body["inference_ms"] = round(outcome.seconds * 1000, 2)
+    if overlay and outcome.overlay_png is not None:
+        body["overlay_png"] = base64.b64encode(outcome.overlay_png).decode("ascii")
+    return body
+
+
+# ------------------------------------------------------------------ batch jobs
+
+
+def batch_version(
+    session: Session, project_id: int, version_id: int | None, user: User
+) -> ModelVersion:
+    """One registry version for a predict job (its predictions are stored per version).
+
+    Without an explicit version: the active ensemble, else an ensemble version over the
+    active SeaFeats and SeaCLIP versions (reused when one with those members exists,
+    otherwise registered as a candidate), else the single active version."""
+    from app.modelversions import service as registry
+
+    if version_id is not None:
+        version = session.get(ModelVersion, version_id)
+        if version is None or version.project_id != project_id:
+            raise ProblemError(404, f"model version {version_id} not found")
+        return version
+    active = list(
+        session.scalars(
+            select(ModelVersion)
+            .where(
+                ModelVersion.project_id == project_id,
+                ModelVersion.status == ModelStatus.active.value,
+            )
+            .order_by(ModelVersion.promoted_at.desc(), ModelVersion.id.desc())
+        )
+    )
+    for version in active:
+        if version.kind == ModelKind.ensemble.value:
+            return version
+    members = active_versions(session, project_id)
+    if not members:
+        raise ProblemError(
+            422,
+            f"project {project_id} has no active model: promote a model version or pass "
+            "model_version_id",
+        )
+    if len(members) == 1:
+        return members[0]
+    ids = [m.id for m in members]
+    for version in session.scalars(
+        select(ModelVersion).where(
+            ModelVersion.project_id == project_id, ModelVersion.kind == ModelKind.ensemble.value
+        )
+    ):
+        if list(version.components or []) == ids:
+            return version
+    ensemble = registry.create_ensemble(session, project_id, ids, user.id)
+    ensemble.note = "registered by the batch predict API for the active models"
+    session.commit()
+    return ensemble
+
+
+def submit_batch(
+    session: Session,
+    queue: Any,
+    project: Project,
+    user: User,
+    image_ids: Sequence[int],
+    version: ModelVersion,
+    uploads: list[dict[str, Any]] | None = None,
+) -> Job:
+    from app.jobs import service as jobs
+    from app.queue import QueueUnavailable
+
+    unique = sorted(set(int(i) for i in image_ids))
+    try:
+        return jobs.submit_job(
+            session,
+            queue,
+            project_id=project.id,
+            kind=JobKind.predict.value,
+            inputs={
+                "image_ids": unique,
+                "model_version_id": version.id,
+                # Stored predictions of this version are the same; no need to redo them.
+                "skip_existing": True,
+                "source": BATCH_SOURCE,
+                **({"uploads": uploads} if uploads is not None else {}),
+            },
+            user_id=user.id,
+        )
+    except QueueUnavailable as exc:
+        raise ProblemError(503, exc.detail) from None
+    except jobs.JobError as exc:
+        raise ProblemError(exc.status, exc.detail) from None
+
+
+def check_image_ids(session: Session, project: Project, image_ids: Sequence[int]) -> list[int]:
+    unique = sorted(set(image_ids))
+    if any(not 1 <= i <= 2**31 - 1 for i in unique):
+        raise ProblemError(422, "image_ids: ids are positive 32-bit integers")
+    found = set(
+        session.scalars(
+            select(Image.id).where(Image.project_id == project.id, Image.id.in_(unique))
+        )
+    )
+    missing = [i for i in unique if i not in found]
+    if missing:
+        shown = ", ".join(str(i) for i in missing[:5]) + (", ..." if len(missing) > 5 else "")
+        raise ProblemError(
+            404, f"{len(missing)} image id(s) not found in project {project.id}: {shown}"
+        )
+    return unique
+
+
+def get_batch_job(session: Session, user: User, job_id: int) -> Job:
+    """A predict job the caller can see (viewer of its project); others answer 404."""
+    job = session.get(Job, job_id)
+    if (
+        job is None
+        or job.kind != JobKind.predict.value
+        or auth_service.effective_role(session, user, job.project_id) is None
+    ):
+        raise ProblemError(404, f"prediction job {job_id} not found")
+    return job
+
+
+def can_write(session: Session, user: User, project_id: int) -> bool:
+    role = auth_service.effective_role(session, user, project_id)
+    return role is not None and role.rank >= Role.annotator.rank
+
+
+def expires_at(job: Job, ttl_s: int) -> dt.datetime | None:
+    if job.finished_at is None:
+        return None
+    return job.finished_at + dt.timedelta(seconds=ttl_s)
+
+
+def prediction_record(image: Image, row: Prediction, classes: list[str]) -> dict[str, Any]:
+    """A stored prediction as the prediction JSON of DESIGN section 4."""
+    rows, cols = int(row.rows), int(row.cols)
+    probs = np.asarray(row.probs, dtype=np.float64).reshape(rows * cols, -1)
+    labels = probs.argmax(axis=1)
+    cells = grid_cells(image.width, image.height, rows, cols)
+    return {
+        "image": image.original_filename,
+        "image_id": image.id,
+        "width": image.width,
+        "height": image.height,
+        "rows": rows,
+        "cols": cols,
+        "classes": list(classes),
+        "patches": [
+            {
+                **cell.to_dict(),
+                "label": classes[int(labels[i])]
+                if int(labels[i]) < len(classes)
+                else str(labels[i]),
+                "probs": [float(p) for p in probs[i]],
+            }
+            for i, cell in enumerate(cells)
+        ],
+    }
+
+
+def batch_results(session: Session, job: Job, ttl_s: int) -> dict[str, Any]:
+    if job.state != JobState.succeeded.value:
+        if job.state in (JobState.failed.value, JobState.cancelled.value):
+            raise ProblemError(
+                409, f"prediction job {job.id} {job.state}: {job.error or job.message}"
+            )
+        raise ProblemError(
+            409, f"prediction job {job.id} is {job.state} ({job.progress:.0%}); poll its status"
+        )
+    expiry = expires_at(job, ttl_s)
+    if expiry is not None and utcnow() > expiry:
+        raise ProblemError(
+            410, f"results of prediction job {job.id} expired at {expiry.isoformat()}"
+        )
+    inputs = job.inputs or {}
+    version_id = int(
+        inputs.get("model_version_id") or (job.result or {}).get("model_version_id") or 0
+    )
+    image_ids = [int(i) for i in inputs.get("image_ids") or []]
+    version = session.get(ModelVersion, version_id)
+    classes = list(version.classes) if version is not None else []
+    images = {
+        image.id: image for image in session.scalars(select(Image).where(Image.id.in_(image_ids)))
+    }
+    stored = {
+        row.image_id: row
+        for row in session.scalars(
+            select(Prediction).where(
+                Prediction.model_version_id == version_id, Prediction.image_id.in_(image_ids)
+            )
+        )
+    }
+    items = [
+        prediction_record(images[i], stored[i], classes)
+        for i in image_ids
+        if i in images and i in stored
+    ]
+    missing = [i for i in image_ids if i not in images or i not in stored]
+    return {
+        "job_id": job.id,
+        "model_version_id": version_id,
+        "expires_at": expiry,
+        "items": items,
+        "failed": list((job.result or {}).get("failed", [])),
+        "missing": missing,
+        "uploads": inputs.get("uploads"),
+    }

@@ -1,0 +1,1 @@
+"""Review queue (active learning) and the pseudo-label confusion matrix."""
