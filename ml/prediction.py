@@ -96,8 +96,11 @@ class ImagePrediction:
             image = str(data["image"])
         except (KeyError, TypeError, ValueError) as exc:
             raise SeagrassError(f"not a valid prediction record: {exc!r}") from exc
-        if probs.ndim != 2:
-            probs = probs.reshape(len(cells), len(classes))
+        if probs.shape != (len(cells), len(classes)):
+            raise SeagrassError(
+                f"prediction record: probs of shape {probs.shape} for {len(cells)} patches "
+                f"and {len(classes)} classes"
+            )
         if cells != grid_cells(width, height, rows, cols):
             raise SeagrassError("prediction record: patches do not form its rows x cols grid")
         return cls(

@@ -1,4 +1,5 @@
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -220,6 +221,11 @@ def test_prediction_json_is_design_section_4_and_round_trips(sample_photo: Path)
         ImagePrediction.from_json(broken)
     with pytest.raises(SeagrassError, match="not a valid prediction record"):
         ImagePrediction.from_json({"image": "x"})
+    ragged = json.loads(json.dumps(data))
+    ragged["patches"][3]["probs"] = [1.0]
+    with pytest.raises(SeagrassError):
+        ImagePrediction.from_json(ragged)
+    assert ImagePrediction.from_json(json.loads(json.dumps(data))).classes == CLASSES
 
 
 def test_failed_compile_falls_back_to_eager(
