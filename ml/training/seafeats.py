@@ -6,8 +6,8 @@ per image-level class into templates (background included). During the epoch eac
 cell of an image labelled c is pseudo-labelled background when it is closer to the
 background template than to c's (and, optionally, when its similarity to background
 exceeds ``threshold``, as in the reference code), else c; cells of background images
-are background. Reviewed cells (``cell_labels``) keep their reviewed label and count
-towards their reviewed class's template. The loss is class-weighted cross-entropy.
+are background. Reviewed cells (``cell_labels``) keep their reviewed label instead of
+the template guess. The loss is class-weighted cross-entropy.
 
 Known trap: the ``threshold`` rule assumes a pretrained encoder. A randomly
 initialised ResNet-18 gives nearly parallel features (cosine about 0.99), so any
@@ -196,15 +196,15 @@ def pseudo_label_cells(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (N, rows, cols) and templates (C, D) for cell features (N, r, c, D).
 
-    Templates average cells per image-level class, except reviewed cells, which count
-    for their reviewed class; reviewed cells keep their reviewed labels.
+    Templates average all cells per image-level class, as without reviews, so a
+    review changes the labels of exactly the reviewed cells: they keep their reviewed
+    label instead of the template guess.
     """
     n, rows, cols, dim = features.shape
     per_cell_image = image_labels[:, None, None].expand(n, rows, cols)
     flat = features.reshape(-1, dim)
     if templates is None:
-        template_class = torch.where(reviewed >= 0, reviewed, per_cell_image)
-        templates, _ = class_templates(flat, template_class.reshape(-1), num_classes)
+        templates, _ = class_templates(flat, per_cell_image.reshape(-1), num_classes)
     labels = template_pseudo_labels(flat, per_cell_image.reshape(-1), templates, threshold)
     labels = labels.view(n, rows, cols)
     return torch.where(reviewed >= 0, reviewed, labels), templates
