@@ -241,24 +241,6 @@ def _seed_predictions(session: Any, project_id: int, ids: list[int], rng: random
     return len(rows)
 
 
-def _add_index(database_url: str) -> None:
-    """The index the keyset listing needs (walk one project's images in id order)."""
-    from sqlalchemy import text
-
-    from app.db import create_db_engine
-
-    engine = create_db_engine(database_url)
-    with engine.begin() as connection:
-        connection.execute(
-            text(
-                "CREATE INDEX IF NOT EXISTS ix_bench_images_project_id_id "
-                "ON images (project_id, id)"
-            )
-        )
-        connection.execute(text("ANALYZE"))
-    engine.dispose()
-
-
 # --- server --------------------------------------------------------------------
 
 
@@ -388,8 +370,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     storage_dir = workdir / "files"
     print(f"workdir {workdir}", flush=True)
     seeded = seed(database_url, storage_dir, args.images, args.real_files)
-    if args.add_index:
-        _add_index(database_url)
     print(
         f"seeded {args.images} images ({args.real_files} with files), {seeded['labels']} image "
         f"labels, {seeded['cells']} reviewed cells, {seeded['predictions']} predictions "
@@ -409,7 +389,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     server = start_server(env, port, workdir / "server.log")
     results: dict[str, Any] = {
         "images": args.images,
-        "database": "sqlite" + (" + (project_id, id) index" if args.add_index else ""),
+        "database": "sqlite",
+        "cpus": os.cpu_count(),
+        "load_before": round(os.getloadavg()[0], 1),
     }
     try:
         api = f"http://127.0.0.1:{port}/api/v1"
@@ -454,6 +436,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             results["upload"] = upload
             results["raw_write_mb_per_s"] = round((raw + raw_after) / 2, 1)
             results["raw_write_runs"] = [round(raw, 1), round(raw_after, 1)]
+        results["load_after"] = round(os.getloadavg()[0], 1)
     finally:
         server.terminate()
         server.wait(timeout=30)
@@ -464,7 +447,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def report(results: dict[str, Any]) -> None:
     print()
-    print(f"API benchmark: {results['images']} images, {results['database']}, loopback")
+    print(
+        f"API benchmark: {results['images']} images, {results['database']}, loopback; "
+        f"{results['cpus']} CPUs, load average {results['load_before']} before, "
+        f"{results['load_after']} after (latency tails grow with load)"
+    )
     print(f"{'request':34} {'n':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'bytes':>8}")
     for row in results["latency"]:
         print(f"{row['name']:34} {row['n']:5d} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} "
@@ -498,11 +485,6 @@ def main() -> int:
     parser.add_argument("--workdir", default=None, help="parent folder of the temp dir")
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")
     parser.add_argument("--keep", action="store_true", help="keep the temp DB and files")
-    parser.add_argument(
-        "--add-index",
-        action="store_true",
-        help="create an images (project_id, id) index after seeding, to compare",
-    )
     args = parser.parse_args()
     results = run(args)
     report(results)
