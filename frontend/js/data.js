@@ -35,8 +35,9 @@ export function saveImageOrder(pid, ids) {
   }
 }
 
-export async function loadImageOrder(pid) {
+export async function loadImageOrder(pid, { fresh = false } = {}) {
   try {
+    if (fresh) throw new Error("fresh");
     const saved = JSON.parse(sessionStorage.getItem(ORDER_KEY(pid)) || "null");
     if (Array.isArray(saved) && saved.length) return saved;
   } catch {

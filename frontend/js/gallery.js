@@ -5,6 +5,7 @@ import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
 import { imageUrl, loadImages, saveImageOrder, imageConfidence } from "./data.js";
 import { navigate } from "./state.js";
+import { perf } from "./grid-overlay.js";
 
 const GAP = 14;
 const MIN_TILE = 190;
@@ -128,7 +129,10 @@ export async function render(root, ctx) {
     tileH = Math.round(tileW * 0.72) + INFO_H;
     const rowsN = Math.ceil(view.length / cols);
     inner.style.height = `${Math.max(0, rowsN * (tileH + GAP) - GAP + 4)}px`;
-    for (const el of pool.values()) el.remove();
+    for (const el of pool.values()) {
+      el.hidden = true;
+      spare.push(el);
+    }
     pool.clear();
     paint();
   }
@@ -137,7 +141,10 @@ export async function render(root, ctx) {
     if (!frame) frame = requestAnimationFrame(() => { frame = 0; paint(); });
   }
 
+  const spare = []; // recycled tiles: scrolling moves and refills nodes instead of rebuilding
+
   function paint() {
+    const t0 = performance.now();
     const top = scroller.scrollTop;
     const height = scroller.clientHeight || 600;
     const rowH = tileH + GAP;
@@ -145,44 +152,64 @@ export async function render(root, ctx) {
     const last = Math.min(view.length, (Math.ceil((top + height) / rowH) + 2) * cols);
     for (const [i, el] of pool) {
       if (i < first || i >= last || !view[i] || Number(el.dataset.id) !== view[i].id) {
-        el.remove();
         pool.delete(i);
+        el.hidden = true;
+        spare.push(el);
       }
     }
     for (let i = first; i < last; i++) {
       let el = pool.get(i);
       if (!el) {
-        el = tile(view[i], i);
+        el = spare.pop() || newTile();
+        place(el, view[i], i);
         pool.set(i, el);
-        inner.append(el);
       } else updateTile(el, view[i]);
-      el.classList.toggle("selected", selected.has(view[i].id));
-      el.classList.toggle("focused", i === focus);
-      el.setAttribute("aria-selected", String(selected.has(view[i].id)));
+      const sel = selected.has(view[i].id);
+      if (el.classList.contains("selected") !== sel) {
+        el.classList.toggle("selected", sel);
+        el.setAttribute("aria-selected", String(sel));
+      }
+      if (el.classList.contains("focused") !== (i === focus)) el.classList.toggle("focused", i === focus);
     }
     const cur = view[focus];
     if (cur) scroller.setAttribute("aria-activedescendant", `tile-${cur.id}`);
     else scroller.removeAttribute("aria-activedescendant");
     selInfo.textContent = selected.size ? `${selected.size} selected` : "";
+    const spent = (perf.galleryPaintMs = perf.galleryPaintMs || []);
+    spent.push(performance.now() - t0);
+    if (spent.length > 1000) spent.splice(0, 500);
   }
 
-  function tile(it, i) {
-    const row = Math.floor(i / cols);
-    const col = i % cols;
-    const el = h("div", {
-      class: "tile", role: "option", id: `tile-${it.id}`, "data-id": String(it.id), "data-index": String(i),
-      style: { width: `${tileW}px`, height: `${tileH}px`, transform: `translate(${col * (tileW + GAP)}px, ${row * (tileH + GAP)}px)` },
-    });
-    const img = h("img", { alt: "", decoding: "async", loading: "lazy", draggable: "false", src: imageUrl(it.id, "thumbnail") });
-    el.append(
-      h("div", { class: "thumb" }, img),
+  function newTile() {
+    const el = h("div", { class: "tile", role: "option", "aria-selected": "false" },
+      h("div", { class: "thumb" }, h("img", { alt: "", decoding: "async", draggable: "false" })),
       h("div", { class: "labelchip" }),
       h("div", { class: "review" }),
       h("span", { class: "sel", "aria-hidden": "true" }),
-      h("div", { class: "info" }, h("div", { class: "fname" }), h("div", { class: "chips" })),
-    );
-    updateTile(el, it);
+      h("div", { class: "info" }, h("div", { class: "fname" }), h("div", { class: "chips" })));
+    inner.append(el);
     return el;
+  }
+
+  function place(el, it, i) {
+    const row = Math.floor(i / cols);
+    const col = i % cols;
+    el.id = `tile-${it.id}`;
+    el.dataset.id = String(it.id);
+    el.dataset.index = String(i);
+    el.dataset.sig = "";
+    el.style.width = `${tileW}px`;
+    el.style.height = `${tileH}px`;
+    el.style.transform = `translate(${col * (tileW + GAP)}px, ${row * (tileH + GAP)}px)`;
+    const img = el.querySelector("img");
+    const src = imageUrl(it.id, "thumbnail");
+    if (img.getAttribute("src") !== src) {
+      // Blank first so a recycled tile never flashes the previous photo.
+      img.removeAttribute("src");
+      img.setAttribute("src", src);
+    }
+    el.hidden = false;
+    updateTile(el, it);
   }
 
   function updateTile(el, it) {

@@ -235,7 +235,9 @@ export async function render(root, ctx) {
   overlay.on("cursor", (i) => describe(i));
 
   // Neighbours for next/previous; also preloads the next photo.
-  const order = await loadImageOrder(project.id);
+  let order = await loadImageOrder(project.id);
+  // A remembered order from an older gallery view may not hold this image: refresh it.
+  if (!order.includes(imageId)) order = await loadImageOrder(project.id, { fresh: true });
   const nb = neighbours(order, imageId);
   position.textContent = nb.index >= 0 ? `${nb.index + 1} / ${order.length}` : "";
   prevBtn.disabled = !nb.prev;

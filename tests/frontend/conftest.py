@@ -87,9 +87,11 @@ def page(browser: Any, console: Console) -> Iterator[Any]:
     pg.set_default_timeout(20_000)
     pg.on(
         "console",
-        lambda m: console.errors.append(f"console.{m.type}: {m.text} @ {m.location.get('url', '')}")
-        if m.type == "error"
-        else None,
+        lambda m: (
+            console.errors.append(f"console.{m.type}: {m.text} @ {m.location.get('url', '')}")
+            if m.type == "error"
+            else None
+        ),
     )
     pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
     yield pg

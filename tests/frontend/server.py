@@ -121,7 +121,11 @@ class Service:
         self.logs.append(worker_log)
         argv = worker_command(QUEUES, concurrency=1, pool="solo", loglevel="WARNING")
         self.worker = subprocess.Popen(
-            argv, env=self.env, cwd=REPO_ROOT, stdout=worker_log.open("wb"), stderr=subprocess.STDOUT
+            argv,
+            env=self.env,
+            cwd=REPO_ROOT,
+            stdout=worker_log.open("wb"),
+            stderr=subprocess.STDOUT,
         )
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
@@ -169,8 +173,20 @@ def make_tiny_clip(folder: Path) -> tuple[Path, Path]:
     weights = folder / "tinyclip.pt"
     spec = {
         "embed_dim": 16,
-        "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "patch_size": 16, "head_width": 16},
-        "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
+        "vision_cfg": {
+            "image_size": 32,
+            "layers": 1,
+            "width": 32,
+            "patch_size": 16,
+            "head_width": 16,
+        },
+        "text_cfg": {
+            "context_length": 77,
+            "vocab_size": 49408,
+            "width": 32,
+            "heads": 2,
+            "layers": 1,
+        },
     }
     config.write_text(json.dumps(spec))
     open_clip.add_model_config(config)

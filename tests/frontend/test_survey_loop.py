@@ -43,7 +43,9 @@ def api(page: Any, service: Service, method: str, path: str, **kwargs: Any) -> A
     headers = kwargs.pop("headers", {})
     if method != "GET":
         headers["X-CSRF-Token"] = csrf(page)
-    res = page.request.fetch(f"{service.url}/api/v1{path}", method=method, headers=headers, **kwargs)
+    res = page.request.fetch(
+        f"{service.url}/api/v1{path}", method=method, headers=headers, **kwargs
+    )
     assert res.ok, f"{method} {path}: {res.status} {res.text()[:300]}"
     return res.json() if res.status != 204 else None
 
@@ -125,13 +127,17 @@ def test_upload_folder_with_corrupt_file_and_retry(
     root = tmp_path_factory.mktemp("survey")
     survey = make_survey(root, images=8, seed=3, rows=ROWS, cols=COLS, cell_size=(32, 24))
     folder = survey.root
-    (folder / "Ferny" / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x13" * 300)
+    (folder / "Ferny" / "broken.jpg").write_bytes(
+        b"\xff\xd8\xff\xe0\x00\x10JFIF\x00" + b"\x13" * 300
+    )
     sites = ["North bank", "South channel"]
     rows = ["filename,site,depth"] + [
         f"{Path(k).name},{sites[i % 2]},{2 + i * 0.5}" for i, k in enumerate(survey.image_keys)
     ]
     (folder / "metadata.csv").write_text("\n".join(rows) + "\n")
-    STATE["truth_labels"] = {Path(k).name: CLASSES.index(Path(k).parent.name) for k in survey.image_keys}
+    STATE["truth_labels"] = {
+        Path(k).name: CLASSES.index(Path(k).parent.name) for k in survey.image_keys
+    }
 
     # Batches of 3 files; the second batch's request is cut off once.
     page.evaluate("window.__seagrassUploadBatchFiles = 3")
@@ -178,9 +184,13 @@ def test_tag_with_keyboard(page: Any, service: Service, shots: Path) -> None:
     page.wait_for_selector(".tile")
     page.select_option("#f-sort", "filename")
     page.wait_for_timeout(100)
-    names = page.locator(".tile .fname").all_inner_texts()
+    names = page.evaluate(
+        """[...document.querySelectorAll('.tile:not([hidden])')]
+            .sort((a, b) => a.dataset.index - b.dataset.index)
+            .map(t => t.querySelector('.fname').textContent)"""
+    )
     assert names == sorted(names)
-    page.locator(".tile").first.click()
+    page.locator(".tile[data-index='0']").click()
     truth = STATE["truth_labels"]
     # Keys 1..N tag the focused image and move on to the next.
     for name in names[:6]:
@@ -209,11 +219,13 @@ def test_jobs_pseudo_label_train_predict(page: Any, service: Service, shots: Pat
     page.click("a[data-nav=jobs]")
     page.wait_for_selector("#live-state:has-text('live')")
     summary = start_job(page, "pseudo_label", {"#job-patch_size": "32"})
-    assert "8 tagged images of 8" in summary and "5 × 8" in summary
+    assert "8 tagged images of 8" in summary and "5 \u00d7 8" in summary
     result = wait_job(page, "CLIP pseudo-labels")
     assert result["state"] == "succeeded", result["text"]
 
-    start_job(page, "train_seafeats", {"#job-epochs": "1", "#job-patch_size": "32", "#job-init": "random"})
+    start_job(
+        page, "train_seafeats", {"#job-epochs": "1", "#job-patch_size": "32", "#job-init": "random"}
+    )
     page.wait_for_timeout(600)
     shot(page, shots, "06-jobs-running")
     result = wait_job(page, "Train SeaFeats")
@@ -238,7 +250,9 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     page.click("#promote")
     page.locator("dialog[open]").get_by_role("button", name="Promote").click()
     page.wait_for_selector("#promote:has-text('Active')")
-    active = [v for v in api(page, service, "GET", f"/projects/{pid}/models") if v["status"] == "active"]
+    active = [
+        v for v in api(page, service, "GET", f"/projects/{pid}/models") if v["status"] == "active"
+    ]
     assert [v["id"] for v in active] == [seafeats["id"]]
     shot(page, shots, "07-models", full=True)
 
@@ -371,7 +385,13 @@ def test_review_timings_on_a_4624x2600_photo(page: Any, service: Service, shots:
         service,
         "POST",
         f"/projects/{pid}/images",
-        multipart={"files": {"name": "DSC_4624x2600.jpg", "mimeType": "image/jpeg", "buffer": buffer.getvalue()}},
+        multipart={
+            "files": {
+                "name": "DSC_4624x2600.jpg",
+                "mimeType": "image/jpeg",
+                "buffer": buffer.getvalue(),
+            }
+        },
     )
     image_id = res["files"][0]["image_id"]
     assert image_id, res
@@ -381,14 +401,18 @@ def test_review_timings_on_a_4624x2600_photo(page: Any, service: Service, shots:
     page.wait_for_selector("#grid-canvas[data-ready='1']")
     marks = page.evaluate("window.__seagrassPerf.marks")
     interactive_ms = marks["review:interactive"] - marks["review:open"]
-    page.wait_for_function("window.__seagrassPerf.marks['review:photo'] !== undefined", timeout=20_000)
+    page.wait_for_function(
+        "window.__seagrassPerf.marks['review:photo'] !== undefined", timeout=20_000
+    )
     photo_ms = page.evaluate(
         "window.__seagrassPerf.marks['review:photo'] - window.__seagrassPerf.marks['review:open']"
     )
     box = page.locator("#grid-canvas").bounding_box()
     cw, ch = box["width"] / COLS, box["height"] / ROWS
     page.keyboard.press("4")
-    page.evaluate("window.__seagrassPerf.paintFrames.length = 0; window.__seagrassPerf.drawMs.length = 0")
+    page.evaluate(
+        "window.__seagrassPerf.paintFrames.length = 0; window.__seagrassPerf.drawMs.length = 0"
+    )
     # 40 cells in one serpentine stroke, one pointer event per cell.
     path = [(r, c if r % 2 == 0 else COLS - 1 - c) for r in range(ROWS) for c in range(COLS)]
     page.mouse.move(box["x"] + 0.5 * cw, box["y"] + 0.5 * ch)
@@ -406,12 +430,20 @@ def test_review_timings_on_a_4624x2600_photo(page: Any, service: Service, shots:
         f"\nREVIEW TIMINGS (4624x2600 photo, {ROWS}x{COLS} grid, headless chromium): "
         f"open -> interactive grid {interactive_ms:.0f} ms; open -> display photo shown "
         f"{photo_ms:.0f} ms; painting 40 cells: {len(frames)} frames, frame time "
-        f"(input -> repaint done) mean {sum(frames) / max(1, len(frames)):.2f} ms, p95 {p95:.2f} ms, "
+        f"(input -> repaint done) mean {sum(frames) / max(1, len(frames)):.2f} ms, "
+        f"p95 {p95:.2f} ms, "
         f"max {max(frames or [float('nan')]):.2f} ms; canvas work per frame max "
         f"{max(draws or [float('nan')]):.2f} ms"
     )
     (shots.parent / "review-timings.json").write_text(
-        json.dumps({"interactive_ms": interactive_ms, "photo_ms": photo_ms, "paint_frames_ms": frames, "draw_ms": draws})
+        json.dumps(
+            {
+                "interactive_ms": interactive_ms,
+                "photo_ms": photo_ms,
+                "paint_frames_ms": frames,
+                "draw_ms": draws,
+            }
+        )
     )
     shot(page, shots, "13-review-4624x2600")
     page.keyboard.press("Control+s")
@@ -437,6 +469,104 @@ def test_models_evaluate_heatmap(page: Any, service: Service, shots: Path) -> No
     shot(page, shots, "14-models-metrics", full=True)
 
 
+def test_gallery_stays_smooth_at_10000_images(page: Any, service: Service, shots: Path) -> None:
+    """The list endpoint is answered with 10 000 synthetic rows (pages of 500) to check the
+    virtual grid: only visible rows exist in the DOM and scroll frames stay cheap."""
+    pid = STATE["pid"]
+    thumb = (Path(__file__).parent / "fixtures" / "thumb.jpg").read_bytes()
+
+    def images(route: Any) -> None:
+        from urllib.parse import parse_qs, urlparse
+
+        q = parse_qs(urlparse(route.request.url).query)
+        start = int(q.get("cursor", ["0"])[0] or 0)
+        limit = int(q.get("limit", ["100"])[0])
+        stop = min(10_000, start + limit)
+        items = [
+            {
+                "id": 100_000 + i,
+                "project_id": pid,
+                "sha256": "0" * 64,
+                "original_filename": f"transect_{i // 500:02d}/DSC_{i:05d}.JPG",
+                "width": 4624,
+                "height": 2600,
+                "size_bytes": 1,
+                "mime": "image/jpeg",
+                "site": f"Site {i % 7}",
+                "latitude": None,
+                "longitude": None,
+                "depth": None,
+                "taken_at": None,
+                "uploaded_by": None,
+                "created_at": "2024-06-01T00:00:00Z",
+                "labels_version": 0,
+                "label": (i % 5) if i % 5 < 4 else None,
+                "label_name": None,
+                "cells_reviewed": (i * 7) % 41,
+                "review_state": "partly",
+            }
+            for i in range(start, stop)
+        ]
+        body = {"items": items, "next_cursor": str(stop) if stop < 10_000 else None}
+        route.fulfill(status=200, content_type="application/json", body=json.dumps(body))
+
+    def is_list(url: str) -> bool:
+        return f"/api/v1/projects/{pid}/images?" in url
+
+    def is_fake_thumb(url: str) -> bool:
+        return "/api/v1/images/1000" in url or (
+            "/api/v1/images/10" in url and url.endswith("/thumbnail")
+        )
+
+    def thumbs(route: Any) -> None:
+        route.fulfill(status=200, content_type="image/jpeg", body=thumb)
+
+    page.route(is_list, images)
+    page.route(is_fake_thumb, thumbs)
+    try:
+        page.goto(f"{service.url}/#/p/{pid}/gallery")
+        page.wait_for_selector("#gallery-count:has-text('10000 images')", timeout=30_000)
+        tiles = page.locator(".tile").count()
+        result = page.evaluate(
+            """async () => {
+                const s = document.querySelector('#gallery-grid');
+                const frames = [];
+                let last = performance.now();
+                for (let i = 0; i < 120; i++) {
+                    s.scrollTop += 420;
+                    await new Promise(requestAnimationFrame);
+                    const now = performance.now();
+                    frames.push(now - last);
+                    last = now;
+                }
+                s.scrollTop = s.scrollHeight;
+                await new Promise(requestAnimationFrame);
+                await new Promise(requestAnimationFrame);
+                const names = [...document.querySelectorAll('.tile:not([hidden]) .fname')]
+                    .map(e => e.textContent).sort();
+                return { frames, names: names.length, last: names.pop(),
+                         tilesAtEnd: document.querySelectorAll('.tile').length,
+                         paint: window.__seagrassPerf.galleryPaintMs.slice(-120) };
+            }"""
+        )
+        frames = sorted(result["frames"])
+        print(
+            f"\nGALLERY 10 000 images: {tiles} tiles in the DOM; scrolling 120 frames: "
+            f"median {frames[len(frames) // 2]:.1f} ms, "
+            f"p95 {frames[int(0.95 * (len(frames) - 1))]:.1f} ms, max {frames[-1]:.1f} ms between "
+            f"frames; grid JS per frame max {max(result['paint']):.2f} ms"
+        )
+        assert tiles < 200 and result["tilesAtEnd"] < 200
+        assert result["last"] == "transect_19/DSC_09999.JPG"
+        page.locator("#gallery-grid").focus()
+        page.keyboard.press("End")
+        assert page.locator(".tile.focused .fname").inner_text() == "transect_19/DSC_09999.JPG"
+        shot(page, shots, "15-gallery-10000")
+    finally:
+        page.unroute(is_list)
+        page.unroute(is_fake_thumb)
+
+
 def focus_walk(page: Any, presses: int) -> list[str]:
     seen = []
     for _ in range(presses):
@@ -447,7 +577,8 @@ def focus_walk(page: Any, presses: int) -> list[str]:
                 if (!e || e === document.body) return '(body)';
                 const s = getComputedStyle(e);
                 const visible = s.outlineStyle !== 'none' && parseFloat(s.outlineWidth) > 0;
-                return (e.id || e.dataset.nav || e.dataset.source || e.dataset.class || e.dataset.action
+                const d = e.dataset;
+                return (e.id || d.nav || d.source || d.class || d.action
                         || e.getAttribute('aria-label') || e.textContent.trim().slice(0, 20))
                        + (visible ? '' : ' [NO FOCUS RING]'); }"""
             )
@@ -461,8 +592,21 @@ def test_keyboard_reachability(page: Any, service: Service) -> None:
     page.wait_for_selector("#grid-canvas[data-ready='1']")
     page.locator("body").focus()
     seen = focus_walk(page, 40)
-    for wanted in ["gallery", "upload", "jobs", "models", "prev", "next", "grid-canvas",
-                   "seafeats", "1", "opacity", "threshold", "accept-above", "accept-all"]:
+    for wanted in [
+        "gallery",
+        "upload",
+        "jobs",
+        "models",
+        "prev",
+        "next",
+        "grid-canvas",
+        "seafeats",
+        "1",
+        "opacity",
+        "threshold",
+        "accept-above",
+        "accept-all",
+    ]:
         assert any(s == wanted or s.startswith(wanted + " ") for s in seen), (wanted, seen)
     assert not [s for s in seen if "[NO FOCUS RING]" in s], seen
 
