@@ -241,6 +241,39 @@ def _seed_predictions(session: Any, project_id: int, ids: list[int], rng: random
     return len(rows)
 
 
+def service_latency(database_url: str, project_id: int, n: int) -> list[dict[str, Any]]:
+    """Median / p99 of the list query in-process (no HTTP, no JSON): the DB's share."""
+    from app.db import create_db_engine, make_sessionmaker
+    from app.images import service
+    from app.images.service import ImageFilters
+    from app.projects.models import Project
+
+    engine = create_db_engine(database_url)
+    out = []
+    with make_sessionmaker(engine)() as session:
+        project = session.get(Project, project_id)
+        assert project is not None
+        cases = [
+            ("service: list pages (keyset)", ImageFilters(), True),
+            ("service: list label=3", ImageFilters(label=3), False),
+            ("service: list unlabelled", ImageFilters(unlabelled=True), False),
+            ("service: list review=partly", ImageFilters(review="partly"), False),
+            ("service: list has_prediction", ImageFilters(has_prediction=True), False),
+        ]
+        for name, filters, deep in cases:
+            times = []
+            for i in range(n):
+                cursor = str((i * 197) % 9000) if deep else None
+                started = time.perf_counter()
+                service.list_images(session, project, filters, cursor=cursor, limit=50)
+                times.append((time.perf_counter() - started) * 1000)
+            out.append({"name": name, "n": n, "p50_ms": round(statistics.median(times), 2),
+                        "p99_ms": round(_percentile(times, 99), 2),
+                        "max_ms": round(max(times), 2), "avg_bytes": 0})  # fmt: skip
+    engine.dispose()
+    return out
+
+
 # --- server --------------------------------------------------------------------
 
 
@@ -426,7 +459,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 client, "get one image's cells",
                 lambda i: f"{api}/images/{ids[(i * 7919) % len(ids)]}/cells", n,
             )  # fmt: skip
-            results["latency"] = [*lists, cells]
+            direct = service_latency(database_url, seeded["project_id"], n)
+            results["latency"] = [*lists, cells, *direct]
             base_jpeg = _photo_jpeg(2 * MB, 1)
             blobs = [_variant(base_jpeg, i) for i in range(args.uploads)]
             results["decode_ms"] = round(_decode_ms(base_jpeg), 1)
