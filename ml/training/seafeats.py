@@ -18,6 +18,7 @@ reports it through progress and records it in the bundle's provenance.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -322,6 +323,8 @@ def train_seafeats(
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
+    online_labels: bool = False,
+    pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
 
@@ -329,7 +332,11 @@ def train_seafeats(
     fine-tunes a trained bundle with strong augmentation (``augment`` "strong"; the
     default otherwise is random flips). ``threshold`` None compares templates only
     (the default: see the module docstring). ``resume`` continues an interrupted run
-    from ``out.ckpt``. Returns the trained bundle (kind seafeats, whole-image path).
+    from ``out.ckpt``. ``online_labels`` pseudo-labels each batch from its own
+    training-mode features instead of the epoch's template pass.
+    ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
+    pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
+    (kind seafeats, whole-image path).
     """
     validate_grid(rows, cols)
     if patch_size is not None and patch_size < 32:
@@ -382,6 +389,7 @@ def train_seafeats(
             "threshold": threshold,
             "class_weights": weights,
             "augment": augment,
+            "online_labels": online_labels,
             "seed": seed,
             "cell_labels": str(cell_labels) if cell_labels is not None else None,
             **init_record,
@@ -408,6 +416,8 @@ def train_seafeats(
                 features, data.labels, data.reviewed, num_classes, threshold
             )
             stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, class_list)
+            if pseudo_label_hook is not None:
+                pseudo_label_hook(epoch, pseudo, data.keys)
             record: dict[str, Any] = {"pseudo_labels": stats}
             share = stats["seagrass_cells_to_background"]
             if share >= COLLAPSE_SHARE and bool((data.labels > 0).any()):
@@ -436,23 +446,29 @@ def train_seafeats(
             for step in range(steps):
                 index = order[step * batch_size : (step + 1) * batch_size]
                 batch = data.images[index].to(run_device).float() / 255.0
-                reviewed = data.reviewed[index].to(run_device)
+                # Online labels come from the batch's own (train-mode) features; by
+                # default the epoch's labels from the template pass are used, which
+                # compares like with like (eval-mode features against eval templates).
+                grid = data.reviewed[index] if online_labels else pseudo[index]
+                grid = grid.to(run_device)
                 if augment == "strong":
-                    batch, reviewed = strong_whole_image(batch, reviewed)
+                    batch, grid = strong_whole_image(batch, grid)
                 elif augment == "flip":
-                    batch, reviewed = flip_grid(batch, reviewed)
-                image_labels = data.labels[index].to(run_device)
+                    batch, grid = flip_grid(batch, grid)
                 with autocast(run_device):
                     cell_features = model.grid_features(normalize(batch), rows, cols)
                     logits = model.head(cell_features)
-                targets, _ = pseudo_label_cells(
-                    cell_features.detach().float(),
-                    image_labels,
-                    reviewed,
-                    num_classes,
-                    threshold,
-                    templates=template_device,
-                )
+                if online_labels:
+                    targets, _ = pseudo_label_cells(
+                        cell_features.detach().float(),
+                        data.labels[index].to(run_device),
+                        grid,
+                        num_classes,
+                        threshold,
+                        templates=template_device,
+                    )
+                else:
+                    targets = grid
                 loss = F.cross_entropy(
                     logits.float().reshape(-1, num_classes),
                     targets.reshape(-1),
