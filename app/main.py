@@ -12,7 +12,12 @@ from fastapi.staticfiles import StaticFiles
 from app.api import api_router
 from app.config import Settings, get_settings
 from app.db import engine_from_settings, make_sessionmaker
-from app.errors import configure_logging, install_error_handlers, install_outermost
+from app.errors import (
+    configure_logging,
+    document_problems,
+    install_error_handlers,
+    install_outermost,
+)
 from app.jobs.service import install_reaper
 from app.storage import get_storage
 
@@ -59,6 +64,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.storage = get_storage(settings)
     install_error_handlers(app)
+    document_problems(app)
     install_outermost(app)
 
     @app.get("/healthz", tags=["health"])

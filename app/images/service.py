@@ -142,7 +142,7 @@ def _read(project: Project, image: Image, label: int | None, cells: int) -> Imag
 def parse_cursor(cursor: str | None) -> int:
     if cursor is None or cursor == "":
         return 0
-    if not cursor.isdigit() or len(cursor) > 18:
+    if not (cursor.isascii() and cursor.isdigit()) or len(cursor) > 18:
         raise HTTPException(422, "cursor: not a cursor returned by this endpoint")
     return int(cursor)
 

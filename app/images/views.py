@@ -109,7 +109,7 @@ async def upload_images(
     if not boundary or len(boundary) > 200:
         raise HTTPException(400, "multipart/form-data without a valid boundary parameter")
     declared = request.headers.get("content-length", "")
-    if declared.isdigit() and int(declared) > settings.max_request_bytes:
+    if declared.isascii() and declared.isdigit() and int(declared) > settings.max_request_bytes:
         raise HTTPException(
             413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
         )

@@ -31,7 +31,9 @@ from app.projects.models import Project
 def resolve_label(project: Project, value: LabelValue) -> int:
     """A class index from an index or a (case-insensitive) class name; 422 otherwise."""
     names = project.class_names
-    if isinstance(value, int) or (isinstance(value, str) and value.strip().isdigit()):
+    text = value.strip() if isinstance(value, str) else ""
+    # ASCII digits only: "²".isdigit() is true but int("²") fails.
+    if isinstance(value, int) or (text.isascii() and text.isdigit()):
         index = int(value)
         if 0 <= index < len(names):
             return index

@@ -45,7 +45,7 @@ def test_keyset_pagination_walks_every_image_once(api: Api) -> None:
         if cursor is None:
             break
     assert seen == sorted(ids) and pages == 3
-    for bad in ["abc", "-1", "1 OR 1=1", "9" * 40]:
+    for bad in ["abc", "-1", "1 OR 1=1", "9" * 40, "²", "١٢"]:
         out = api.client.get(f"/api/v1/projects/{pid}/images", params={"cursor": bad}, headers=ann)
         assert_problem(out, 422)
     for limit in [0, 501, -5]:
@@ -121,6 +121,7 @@ def test_filter_values_that_look_like_sql_are_harmless(api: Api, params: dict[st
         {"label": "1 OR 1=1"},
         {"label": "Ferny'; --"},
         {"label": "99"},
+        {"label": "²"},
         {"review": "all' --"},
         {"uncertainty_min": "1; DROP TABLE images"},
         {"uncertainty_max": "2"},
