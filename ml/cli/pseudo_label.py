@@ -22,8 +22,19 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser.add_argument("--data", required=True, help="folder with one subfolder per class")
     parser.add_argument("--out", required=True, help="cells CSV to write")
     add_clip_arguments(parser)
-    parser.add_argument("--prompts", default=None, help="prompt set YAML (default: built in)")
+    parser.add_argument(
+        "--prompts",
+        default=None,
+        help="prompt set: a YAML file or a preset (deepseagrass, the default; "
+        "global-wetlands, with the Fish outlier group)",
+    )
     parser.add_argument("--classes", default=None, help="class list, background first")
+    parser.add_argument(
+        "--no-image-labels",
+        action="store_true",
+        help="ignore class folders (any layout): seagrass cells take the class named like "
+        "their prompt group (needs --classes, e.g. Background,Seagrass,Fish)",
+    )
     parser.add_argument("--rows", type=int, default=5, help="grid rows (default 5)")
     parser.add_argument("--cols", type=int, default=8, help="grid columns (default 8)")
     parser.add_argument("--batch-size", type=int, default=64, help="cells per CLIP batch")
@@ -56,8 +67,14 @@ def add_clip_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ml.clip.loader import load_clip
-    from ml.clip.prompts import load_prompts
-    from ml.clip.pseudo_label import pseudo_label, summarise, write_pseudo_labels
+    from ml.clip.prompts import resolve_prompts
+    from ml.clip.pseudo_label import (
+        check_prompts_fit,
+        pseudo_label,
+        summarise,
+        write_pseudo_labels,
+    )
+    from ml.datasets import scan_labelled_folder
     from ml.training.common import resolve_device, torch_threads, tqdm_progress
 
     data = Path(args.data)
@@ -74,7 +91,13 @@ def run(args: argparse.Namespace) -> int:
     if out.is_dir():
         raise SeagrassError(f"--out is a folder, expected a CSV file path: {out}")
     classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
-    prompts = load_prompts(args.prompts) if args.prompts else None
+    image_labels = not args.no_image_labels
+    if not image_labels and classes is None:
+        raise SeagrassError("--no-image-labels needs --classes (background first)")
+    if image_labels:
+        classes = scan_labelled_folder(data, classes)[0]
+    prompts = resolve_prompts(args.prompts, classes)
+    check_prompts_fit(prompts, classes or [], image_labels)
     device = resolve_device(args.device)
     with torch_threads(args.threads):
         clip = load_clip(
@@ -84,11 +107,6 @@ def run(args: argparse.Namespace) -> int:
             cache_dir=args.clip_cache_dir,
             quick_gelu=args.clip_quick_gelu,
         )
-        if prompts is None:
-            from ml.clip.prompts import default_prompts
-            from ml.datasets import scan_labelled_folder
-
-            prompts = default_prompts(scan_labelled_folder(data, classes)[0])
         with tqdm_progress("pseudo-label") as progress:
             labels = pseudo_label(
                 data,
@@ -98,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
                 cols=args.cols,
                 classes=classes,
                 batch_size=args.batch_size,
+                image_labels=image_labels,
                 progress=progress,
             )
     write_pseudo_labels(out, labels, prompts)

@@ -47,6 +47,15 @@ SEAGRASS_PROMPTS: tuple[str, ...] = (
     "a photo of green, grass-like leaves underwater",
     "a photo of seagrass",
 )
+# Global Wetlands (supplement): two more background prompts for its greener water.
+WETLANDS_BACKGROUND_PROMPTS: tuple[str, ...] = (
+    "a photo of sand",
+    "a photo of blue water",
+    "a photo of murky, green water",
+    "a photo of sand or water",
+    "a blurry photo of water",
+    "a blurry photo of sand",
+)
 FISH_PROMPTS: tuple[str, ...] = (
     "a photo of fish",
     "a close-up photo of fish",
@@ -184,6 +193,31 @@ def default_prompts(classes: Sequence[str] | None = None) -> PromptSet:
         groups["Fish"] = list(FISH_PROMPTS)
         outliers["Fish"] = "Fish"
     return PromptSet(groups=groups, background_groups={"Background"}, outliers=outliers)
+
+
+def wetlands_prompts() -> PromptSet:
+    """The supplement's Global Wetlands set: Background, Seagrass and the Fish outlier."""
+    return PromptSet(
+        groups={
+            "Background": list(WETLANDS_BACKGROUND_PROMPTS),
+            "Seagrass": list(SEAGRASS_PROMPTS),
+            "Fish": list(FISH_PROMPTS),
+        },
+        background_groups={"Background"},
+        outliers={"Fish": "Fish"},
+    )
+
+
+PRESETS: tuple[str, ...] = ("deepseagrass", "global-wetlands")
+
+
+def resolve_prompts(spec: str | Path | None, classes: Sequence[str] | None = None) -> PromptSet:
+    """A preset name (deepseagrass, global-wetlands), a YAML file, or None for the default."""
+    if spec is None or str(spec) == "deepseagrass":
+        return default_prompts(classes)
+    if str(spec) == "global-wetlands":
+        return wetlands_prompts()
+    return load_prompts(spec)
 
 
 def prompts_from_dict(data: Any, source: str = "prompt set") -> PromptSet:

@@ -10,6 +10,8 @@ rule), and its label follows from that group:
 * an outlier group (Fish) -> the class it maps to when the project has it, else background;
 * a seagrass group -> the image's folder label, unless that label is background or an
   outlier class (an image tagged as such has no seagrass of a known kind) -> background.
+  Images without labels (``image_labels=False``, the Global Wetlands case where CLIP is
+  the only supervision) take the class named like the seagrass group instead.
 
 The CSV written is ``image,row,col,label,prob_<group>...`` (see :mod:`ml.labels`).
 """
@@ -27,7 +29,7 @@ import torch
 
 from ml.clip.loader import ClipModel
 from ml.clip.prompts import PromptSet, default_prompts
-from ml.datasets import ImageRecord, default_class_order, scan_labelled_folder
+from ml.datasets import ImageRecord, default_class_order, scan_images, scan_labelled_folder
 from ml.device import autocast_dtype
 from ml.errors import SeagrassError
 from ml.grid import grid_cells, validate_grid
@@ -67,33 +69,63 @@ def group_probabilities(
     return grouped, owner[probs.argmax(dim=1)]
 
 
-def decide_label(group: str, image_label: str, prompts: PromptSet, classes: Sequence[str]) -> str:
+def decide_label(
+    group: str, image_label: str | None, prompts: PromptSet, classes: Sequence[str]
+) -> str:
     """The class of a cell whose top prompt is in ``group`` (rules in the module docstring)."""
     background = classes[0]
     if group in prompts.background_groups:
         return background
     if group in prompts.outliers:
         return prompts.outlier_class(group, classes) or background
+    if image_label is None:
+        if group not in classes:
+            raise SeagrassError(
+                f"seagrass prompt group {group!r} is not a class of {list(classes)}; "
+                "without image labels every seagrass group must name a class"
+            )
+        return group
     outlier_classes = set(prompts.outliers.values())
     if image_label == background or image_label in outlier_classes:
         return background
     return image_label
 
 
+def check_prompts_fit(prompts: PromptSet, classes: Sequence[str], image_labels: bool) -> None:
+    """Raise before any work when the prompt groups cannot label cells of these classes."""
+    if not image_labels:
+        for group in prompts.seagrass_groups:
+            decide_label(group, None, prompts, classes)
+
+
 def _records_from(
     data: str | Path | Sequence[ImageRecord],
     classes: Sequence[str] | None,
     root: str | Path | None,
+    image_labels: bool,
 ) -> tuple[list[str], list[ImageRecord], Path]:
+    if not image_labels and classes is None:
+        raise SeagrassError("pseudo-labelling without image labels needs the class list")
     if isinstance(data, str | Path):
+        if not image_labels:
+            return list(classes or []), scan_images(data), Path(data)
         found_classes, records = scan_labelled_folder(data, classes)
         return found_classes, records, Path(data)
     records = list(data)
     if not records:
         raise SeagrassError("no images to pseudo-label")
+    if not image_labels:
+        records = [ImageRecord(path=r.path, label=None) for r in records]
+        base = (
+            root if root is not None else os.path.commonpath([str(r.path.parent) for r in records])
+        )
+        return list(classes or []), records, Path(base)
     unlabelled = [str(r.path) for r in records if r.label is None]
     if unlabelled:
-        raise SeagrassError(f"pseudo-labelling needs image labels; {unlabelled[0]} has none")
+        raise SeagrassError(
+            f"{unlabelled[0]} has no image label (pass image_labels=False to label "
+            "cells by prompt group alone)"
+        )
     names = [str(r.label) for r in records]
     found = list(classes) if classes is not None else default_class_order(sorted(set(names)))
     unknown = sorted(set(names) - set(found))
@@ -121,6 +153,7 @@ def pseudo_label(
     classes: Sequence[str] | None = None,
     root: str | Path | None = None,
     batch_size: int = 64,
+    image_labels: bool = True,
     mixed_precision: bool = True,
     progress: ProgressCallback | None = None,
 ) -> list[CellPseudoLabel]:
@@ -130,14 +163,17 @@ def pseudo_label(
     are made relative to ``root``, by default their class folders' common parent).
     ``classes`` defaults to the folders' order (background first). ``prompts``
     defaults to the supplement's set, with the Fish group when the project has Fish.
+    ``image_labels=False`` ignores folders (any layout): seagrass cells then take the
+    class named like their prompt group, and ``classes`` must be given.
     """
     validate_grid(rows, cols)
     if batch_size < 1:
         raise SeagrassError(f"batch size must be at least 1, got {batch_size}")
-    class_list, records, base = _records_from(data, classes, root)
+    class_list, records, base = _records_from(data, classes, root, image_labels)
     if len(class_list) < 2:
         raise SeagrassError(f"need at least 2 classes (background first), got {class_list}")
     prompt_set = prompts if prompts is not None else default_prompts(class_list)
+    check_prompts_fit(prompt_set, class_list, image_labels)
     groups = prompt_set.group_names
     texts, owners = prompt_set.flat()
     reporter = Reporter(progress, STAGE)
@@ -154,7 +190,7 @@ def pseudo_label(
     scale = clip.logit_scale
     side = _clip_input_size(clip)
     results: list[CellPseudoLabel] = []
-    pending: list[tuple[str, str, int, int]] = []  # key, image label, row, col
+    pending: list[tuple[str, str | None, int, int]] = []  # key, image label, row, col
     batch: list[torch.Tensor] = []
 
     def flush() -> None:
@@ -188,7 +224,7 @@ def pseudo_label(
             key = image_key(record.path, base)
             for cell in grid_cells(image.width, image.height, rows, cols):
                 batch.append(clip.preprocess(image.crop(cell.box())))
-                pending.append((key, str(record.label), cell.row, cell.col))
+                pending.append((key, record.label, cell.row, cell.col))
                 if len(batch) >= batch_size:
                     flush()
             reporter(epoch=0, epochs=1, step=index + 1, steps=len(records), message=key)

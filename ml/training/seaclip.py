@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
-from ml.datasets import ImageRecord, scan_labelled_folder
+from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
 from ml.errors import BundleError
 from ml.grid import validate_grid
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
@@ -203,11 +203,12 @@ def train_seaclip(
 ) -> ModelBundle:
     """Train SeaCLIP on the pseudo-labelled cells of ``data_dir``; save a bundle to ``out``.
 
-    ``data_dir`` is ``ROOT/<Class>/`` (the folders fix the class list, background
-    first, unless ``classes`` is given). ``resume_from`` fine-tunes a trained bundle
-    (its weights and class list) with strong augmentation; ``resume`` continues an
-    interrupted run from ``out``'s checkpoint (``out.ckpt``). ``augment`` is one of
-    none/flips/strong (default flips, strong when fine-tuning).
+    ``data_dir`` is the folder the pseudo-labels were made for: ``ROOT/<Class>/``
+    (the folders fix the class list, background first) or any layout with ``classes``.
+    ``resume_from`` fine-tunes a trained bundle (its weights and class list) with
+    strong augmentation; ``resume`` continues an interrupted run from ``out``'s
+    checkpoint (``out.ckpt``). ``augment`` is one of none/flips/strong (default flips,
+    strong when fine-tuning).
     """
     validate_grid(rows, cols)
     if epochs < 1:
@@ -237,7 +238,10 @@ def train_seaclip(
                 f"{resume_from} was trained for classes {base.meta.classes}, not {list(classes)}"
             )
         classes = base.meta.classes
-    class_list, records = scan_labelled_folder(root, classes)
+    # Only the cells CSV carries labels, so any layout works once the classes are known;
+    # without them the class folders give the list (background first).
+    class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
+    records = scan_images(root)
     weights = parse_class_weights(class_weights, class_list)
 
     pseudo, missing = _match_labels(
@@ -290,7 +294,7 @@ def train_seaclip(
         val: tuple[torch.Tensor, torch.Tensor] | None = None
         if val_images is not None and val_labels is not None:
             val_root = Path(val_images)
-            _, val_records = scan_labelled_folder(val_root, class_list)
+            val_records = scan_images(val_root)
             val_cells, _ = _match_labels(
                 read_cell_labels(val_labels, class_list),
                 val_records,

@@ -15,7 +15,8 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
         "seaclip",
         help="SeaCLIP: per-patch classifier trained on CLIP pseudo-labels (`pseudo-label`)",
         description="Trains a ResNet-18 patch classifier on the cells CSV written by "
-        "`seagrass pseudo-label` for the same --data folder (ROOT/<Class>/*.jpg). "
+        "`seagrass pseudo-label` for the same --data folder (ROOT/<Class>/*.jpg, or any "
+        "layout with --classes). "
         "Reviewed cells (--cell-labels) override the pseudo-labels of those cells.",
     )
     parser.add_argument("--data", required=True, help="folder with one subfolder per class")

@@ -104,6 +104,7 @@ def test_cli_offline_error_is_one_line(
     no_hub: None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     (tmp_path / "data" / "Background").mkdir(parents=True)
+    _grey_image().save(tmp_path / "data" / "Background" / "a.png")
     out = tmp_path / "cells.csv"
     argv = ["pseudo-label", "--data", str(tmp_path / "data"), "--out", str(out)]
     code = cli_main([*argv, "--clip-cache-dir", str(tmp_path / "cache")])

@@ -143,3 +143,20 @@ def test_bad_prompt_files(tmp_path: Path) -> None:
     empty.write_text("", encoding="utf-8")
     with pytest.raises(PromptError, match="expected a mapping"):
         load_prompts(empty)
+
+
+def test_presets_and_resolution(tmp_path: Path) -> None:
+    from ml.clip.prompts import WETLANDS_BACKGROUND_PROMPTS, resolve_prompts
+
+    wetlands = resolve_prompts("global-wetlands")
+    assert wetlands.groups["Background"] == list(WETLANDS_BACKGROUND_PROMPTS)
+    assert "a photo of murky, green water" in wetlands.groups["Background"]
+    assert wetlands.outliers == {"Fish": "Fish"}
+    assert resolve_prompts(None).fingerprint() == default_prompts().fingerprint()
+    assert resolve_prompts("deepseagrass", ["Background", "Fish", "Seagrass"]).outliers == {
+        "Fish": "Fish"
+    }
+    path = save_prompts(wetlands, tmp_path / "w.yaml")
+    assert resolve_prompts(path).fingerprint() == wetlands.fingerprint()
+    with pytest.raises(PromptError, match="not found"):
+        resolve_prompts("no-such-preset")

@@ -4,6 +4,7 @@ pipeline (library and CLI) on a tiny CLIP saved as a local checkpoint."""
 from __future__ import annotations
 
 import csv
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -23,10 +24,18 @@ from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError
 from ml.labels import read_cell_label_rows
 from ml.synthetic import SyntheticSurvey, make_survey
+from ml.training.common import torch_threads
 from tests.ml.clip_helpers import TinyClip, build_tiny_clip
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 ROWS, COLS = 3, 4
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    # The suite shares 2 cores with other processes (DESIGN section 6).
+    with torch_threads(1):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +97,12 @@ def test_decide_label() -> None:
     # A project without Fish: the outlier group falls back to background.
     assert decide_label("Fish", "Ferny", prompts, CLASSES) == "Background"
     assert decide_label("Seagrass", "Strappy", prompts, CLASSES) == "Strappy"
+    # No image labels (Global Wetlands): a seagrass group names its own class.
+    assert decide_label("Seagrass", None, prompts, wetlands) == "Seagrass"
+    assert decide_label("Fish", None, prompts, wetlands) == "Fish"
+    assert decide_label("Background", None, prompts, wetlands) == "Background"
+    with pytest.raises(SeagrassError, match="not a class"):
+        decide_label("Seagrass", None, prompts, CLASSES)
     several = PromptSet(
         {"Background": ["sand"], "Grass": ["grass"], "Plants": ["plants"]}, {"Background"}
     )
@@ -216,6 +231,35 @@ def test_bad_library_input(clip: ClipModel, survey: SyntheticSurvey, tmp_path: P
         pseudo_label(tmp_path / "data", clip=clip, classes=["Background", "Ferny"])
 
 
+def test_without_image_labels_cells_take_their_group_class(
+    clip: ClipModel, survey: SyntheticSurvey, tmp_path: Path
+) -> None:
+    # A flat folder, no tags: CLIP is the only supervision (the Global Wetlands case).
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    for key in survey.image_keys[:2]:
+        (flat / key.replace("/", "_")).write_bytes((survey.root / key).read_bytes())
+    wetlands = ["Background", "Seagrass", "Fish"]
+    prompts = default_prompts(wetlands)
+    labels = pseudo_label(
+        flat,
+        clip=clip,
+        prompts=prompts,
+        rows=ROWS,
+        cols=COLS,
+        classes=wetlands,
+        image_labels=False,
+    )
+    assert len(labels) == 2 * ROWS * COLS
+    for cell in labels:
+        assert cell.label == cell.group  # every group here is named like its class
+        assert "/" not in cell.image
+    with pytest.raises(SeagrassError, match="needs the class list"):
+        pseudo_label(flat, clip=clip, image_labels=False)
+    with pytest.raises(SeagrassError, match="not a class"):
+        pseudo_label(flat, clip=clip, classes=CLASSES, image_labels=False)
+
+
 # ------------------------------------------------------------------ the CLI
 
 
@@ -275,6 +319,11 @@ def test_cli_with_local_checkpoint_and_prompt_file(
         (["--prompts", "/nonexistent/prompts.yaml"], "prompts file not found"),
         (["--rows", "0"], "grid"),
         (["--device", "cuda:7"], "cuda"),
+        (["--no-image-labels"], "needs --classes"),
+        (
+            ["--prompts", "global-wetlands", "--no-image-labels", "--classes", "Background,Kelp"],
+            "not a class",
+        ),
     ],
 )
 def test_cli_bad_arguments_give_one_line(

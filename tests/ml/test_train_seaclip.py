@@ -11,16 +11,30 @@ import torch
 from ml.bundle import load_bundle
 from ml.cli import main as cli_main
 from ml.datasets import scan_labelled_folder
+from ml.errors import SeagrassError
 from ml.labels import CellLabel, read_cell_label_rows, read_cell_labels, write_cell_labels
 from ml.metrics import classification_report
 from ml.predict import Predictor
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import TrainingCancelled, TrainingError, checkpoint_path_for
+from ml.training.common import (
+    TrainingCancelled,
+    TrainingError,
+    checkpoint_path_for,
+    torch_threads,
+)
 from ml.training.seaclip import _match_labels, combine_labels, train_seaclip
 
 ROWS, COLS = 4, 5
 CLASSES = ("Background", "Strappy")
-FAST = {"rows": ROWS, "cols": COLS, "patch_size": 32, "lr": 1e-3, "device": "cpu"}
+# One thread: the suite shares 2 cores with other processes (see DESIGN section 6).
+FAST = {
+    "rows": ROWS,
+    "cols": COLS,
+    "patch_size": 32,
+    "lr": 1e-3,
+    "device": "cpu",
+    "num_threads": 1,
+}
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +113,8 @@ def test_learns_from_cell_labels_and_beats_the_naive_baseline(
     losses = [epoch["loss"] for epoch in provenance["history"]]
     assert losses[-1] < losses[0]
     del bundle
-    seaclip_f1 = _scores(test_survey, Predictor([saved], device="cpu", precision="fp32"))
+    with torch_threads(1):
+        seaclip_f1 = _scores(test_survey, Predictor([saved], device="cpu", precision="fp32"))
     naive_f1 = _scores(test_survey, None)
     assert seaclip_f1 > naive_f1 + 0.05, (seaclip_f1, naive_f1)
 
@@ -240,6 +255,8 @@ def test_cli_trains_and_reports(
             "32",
             "--device",
             "cpu",
+            "--threads",
+            "1",
         ]
     )
     captured = capsys.readouterr()
@@ -304,6 +321,8 @@ def test_cli_bad_input_gives_one_line(
             "1",
             "--device",
             "cpu",
+            "--threads",
+            "1",
             *extra,
         ]
     )
@@ -321,3 +340,23 @@ def test_library_rejects_bad_settings(train_survey: SyntheticSurvey, tmp_path: P
         train_seaclip(train_survey.root, val_images=train_survey.root, **common)
     with pytest.raises(TrainingError, match="class weights"):
         train_seaclip(train_survey.root, class_weights="1,2,3", **common)
+
+
+def test_any_layout_with_a_class_list(train_survey: SyntheticSurvey, tmp_path: Path) -> None:
+    # Global Wetlands: untagged photos in one folder, labels from CLIP alone.
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    rows = []
+    for row in read_cell_label_rows(train_survey.cells_csv):
+        name = row.image.replace("/", "_")
+        if not (flat / name).exists():
+            (flat / name).write_bytes((train_survey.root / row.image).read_bytes())
+        rows.append(CellLabel(name, row.row, row.col, row.label))
+    labels = write_cell_labels(tmp_path / "flat.csv", rows)
+    bundle = train_seaclip(
+        flat, pseudo_labels=labels, out=tmp_path / "m.pt", classes=CLASSES, epochs=1, **FAST
+    )
+    assert bundle.meta.classes == list(CLASSES)
+    assert bundle.meta.provenance["patches"] == len(rows)
+    with pytest.raises(SeagrassError, match="no class folders"):
+        train_seaclip(flat, pseudo_labels=labels, out=tmp_path / "n.pt", epochs=1, **FAST)
