@@ -3,7 +3,7 @@
 
 import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
-import { imageUrl, loadImages, saveImageOrder, imageConfidence } from "./data.js";
+import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions } from "./data.js";
 import { navigate } from "./state.js";
 import { perf } from "./grid-overlay.js";
 
@@ -105,6 +105,7 @@ export async function render(root, ctx) {
     "aria-label": "Images. Arrow keys move, number keys tag, Enter opens the review.",
   }, inner);
   const emptyEl = h("div", { class: "empty", hidden: true });
+  const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
   const legend = h("div", { class: "legend", style: { marginBottom: "10px" } });
 
   root.append(
@@ -113,8 +114,31 @@ export async function render(root, ctx) {
         h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
       h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
       h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "start-review" }, "Review patches")),
+    steps,
     h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, legend, emptyEl, scroller)),
   );
+
+  /** Where the project stands: done steps in green, the next one highlighted. */
+  async function drawSteps() {
+    const versions = await modelVersions(project.id).catch(() => []);
+    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
+    const reviewed = all.filter((it) => it.cells_reviewed > 0).length;
+    const unfiltered = !Object.values(filters).some(Boolean);
+    const list = [
+      ["Upload photos", all.length > 0 || !unfiltered, `#/p/${project.id}/upload`],
+      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", unfiltered ? all.length > 0 && tagged === all.length : tagged > 0, null],
+      ["Train models", versions.some((v) => v.kind !== "ensemble"), `#/p/${project.id}/models`],
+      ["Promote one", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
+      ["Predict", conf.size > 0, `#/p/${project.id}/models`],
+      ["Review patches", reviewed > 0, `#/p/${project.id}/review`],
+      ["Cover report", false, `#/p/${project.id}/cover`],
+    ];
+    const current = list.findIndex(([, done]) => !done);
+    clear(steps).append(...list.map(([text, done, href], i) =>
+      h("li", { class: done ? "done" : i === current ? "current" : "", "aria-current": i === current ? "step" : null },
+        h("span", { class: "n", "aria-hidden": "true" }, done ? "✓" : String(i + 1)),
+        href ? h("a", { href }, text) : h("span", {}, text))));
+  }
 
   let cols = 1;
   let tileW = MIN_TILE;
@@ -181,12 +205,21 @@ export async function render(root, ctx) {
   }
 
   function newTile() {
+    // Fixed children, filled in by updateTile with text and style only (no rebuilds).
+    const dot = h("span", { class: "dot" });
+    const chipText = document.createTextNode("");
+    const chip = h("span", { class: "chip" }, dot, chipText);
+    const badge = h("span", { class: "badge" });
+    const fname = h("div", { class: "fname" });
+    const site = h("span", { class: "small muted" });
+    const confEl = h("span", { class: "conf" });
     const el = h("div", { class: "tile", role: "option", "aria-selected": "false" },
       h("div", { class: "thumb" }, h("img", { alt: "", decoding: "async", draggable: "false" })),
-      h("div", { class: "labelchip" }),
-      h("div", { class: "review" }),
+      h("div", { class: "labelchip" }, chip),
+      h("div", { class: "review" }, badge),
       h("span", { class: "sel", "aria-hidden": "true" }),
-      h("div", { class: "info" }, h("div", { class: "fname" }), h("div", { class: "chips" })));
+      h("div", { class: "info" }, fname, h("div", { class: "chips" }, site, confEl)));
+    el.refs = { dot, chipText, chip, badge, fname, site, conf: confEl, img: el.querySelector("img") };
     inner.append(el);
     return el;
   }
@@ -201,7 +234,7 @@ export async function render(root, ctx) {
     el.style.width = `${tileW}px`;
     el.style.height = `${tileH}px`;
     el.style.transform = `translate(${col * (tileW + GAP)}px, ${row * (tileH + GAP)}px)`;
-    const img = el.querySelector("img");
+    const img = el.refs.img;
     const src = imageUrl(it.id, "thumbnail");
     if (img.getAttribute("src") !== src) {
       // Blank first so a recycled tile never flashes the previous photo.
@@ -214,26 +247,26 @@ export async function render(root, ctx) {
 
   function updateTile(el, it) {
     const label = it.label !== null && it.label !== undefined ? classes[it.label] : null;
-    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${conf.get(it.id)}`;
+    const c = conf.get(it.id);
+    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}`;
     if (el.dataset.sig === sig) return;
     el.dataset.sig = sig;
-    const chip = el.querySelector(".labelchip");
-    clear(chip).append(label
-      ? h("span", { class: "chip", style: { borderColor: label.colour } }, h("span", { class: "dot", style: { background: label.colour } }), label.name)
-      : h("span", { class: "chip muted" }, "untagged"));
-    const rv = el.querySelector(".review");
+    const r = el.refs;
+    r.chipText.data = label ? label.name : "untagged";
+    r.dot.hidden = !label;
+    r.dot.style.background = label ? label.colour : "";
+    r.chip.style.borderColor = label ? label.colour : "";
+    r.chip.classList.toggle("muted", !label);
     const state = it.review_state || "none";
     const total = project.rows * project.cols;
-    clear(rv).append(h("span", { class: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`,
-      title: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells` },
-    `${state === "reviewed" ? "✓ " : ""}${it.cells_reviewed}/${total}`));
-    el.querySelector(".fname").textContent = it.original_filename;
-    el.querySelector(".fname").title = it.original_filename;
-    const chips = clear(el.querySelector(".chips"));
-    if (it.site) chips.append(h("span", { class: "small muted" }, it.site));
-    const c = conf.get(it.id);
-    chips.append(h("span", { class: "conf", title: confModel ? `Confidence of ${confModel.kind} #${confModel.id}` : "" },
-      c !== undefined ? `conf ${fmtPct(c)}` : "no prediction"));
+    r.badge.className = `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`;
+    r.badge.title = `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells`;
+    r.badge.textContent = `${state === "reviewed" ? "✓ " : ""}${it.cells_reviewed}/${total}`;
+    r.fname.textContent = it.original_filename;
+    r.fname.title = it.original_filename;
+    r.site.textContent = it.site || "";
+    r.conf.textContent = c !== undefined ? `conf ${fmtPct(c)}` : "no prediction";
+    r.conf.title = confModel ? `Confidence of ${confModel.kind} #${confModel.id}` : "";
     el.setAttribute("aria-label", `${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
   }
 
@@ -275,7 +308,10 @@ export async function render(root, ctx) {
           h("a", { class: "btn primary", href: `#/p/${project.id}/upload` }, "Upload images"))
         : h("div", {}, h("h2", {}, "No image matches these filters")));
     }
-    if (doneLoading) saveImageOrder(project.id, view.map((it) => it.id));
+    if (doneLoading) {
+      saveImageOrder(project.id, view.map((it) => it.id));
+      drawSteps();
+    }
     layout();
   }
 
@@ -304,6 +340,7 @@ export async function render(root, ctx) {
     }
     paint();
     refreshCount();
+    drawSteps();
     try {
       if (list.length === 1) {
         if (label === null) await api.del(`/images/${list[0].id}/label`);
@@ -444,6 +481,7 @@ export async function render(root, ctx) {
   imageConfidence(project.id).then((res) => {
     conf = res.byImage;
     confModel = res.model;
+    drawSteps();
     if (sortKey === "uncertain") apply();
     else paint();
   }).catch(() => {});

@@ -138,7 +138,7 @@ export async function render(root, ctx) {
       current = j;
       title.textContent = `${KIND_LABELS[j.kind] || j.kind} · #${j.id}`;
       clear(badge).append(stateBadge(j.cancel_requested && !FINISHED.has(j.state) ? "cancelling" : j.state));
-      const kind = j.state === "failed" ? "bad" : j.state === "succeeded" ? "ok" : "";
+      const kind = j.state === "failed" ? "bad" : j.state === "succeeded" ? "ok" : j.state === "cancelled" ? "warn" : "";
       bar.set(j.state === "succeeded" ? 1 : j.progress, kind);
       bar.classList.toggle("indeterminate", j.state === "queued");
       pct.textContent = `${Math.round((j.state === "succeeded" ? 1 : j.progress) * 100)}%`;

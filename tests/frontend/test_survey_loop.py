@@ -235,6 +235,23 @@ def test_jobs_pseudo_label_train_predict(page: Any, service: Service, shots: Pat
     result = wait_job(page, "Train SeaCLIP")
     assert result["state"] == "succeeded", result["text"]
 
+    # Cancel a long job while it runs, then retry it and cancel the retry while queued.
+    start_job(page, "pretrain_simclr", {"#job-epochs": "200", "#job-patch_size": "32"})
+    card = page.locator("article.job:has(.title:has-text('SimCLR'))").first
+    card.locator(".badge:has-text('running')").wait_for(timeout=60_000)
+    card.get_by_role("button", name="Cancel").click()
+    card.locator(".badge:has-text('cancelled')").wait_for(timeout=60_000)
+    shot(page, shots, "06b-jobs-cancelled")
+    card.get_by_role("button", name="Retry").click()
+    retry = page.locator("article.job:has(.title:has-text('SimCLR'))").first
+    page.wait_for_function("document.querySelectorAll('article.job .title').length >= 5")
+    retry.get_by_role("button", name="Cancel").click()
+    retry.locator(".badge:has-text('cancelled')").wait_for(timeout=60_000)
+    jobs = api(page, service, "GET", f"/projects/{pid}/jobs")["items"]
+    simclr = [j for j in jobs if j["kind"] == "pretrain_simclr"]
+    assert [j["state"] for j in simclr] == ["cancelled", "cancelled"]
+    assert simclr[0]["retry_of"] == simclr[1]["id"]
+
     versions = api(page, service, "GET", f"/projects/{pid}/models")
     assert {v["kind"] for v in versions} >= {"seafeats", "seaclip"}
     STATE["versions"] = versions
@@ -313,6 +330,13 @@ def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> N
     page.wait_for_selector("#grid-canvas[data-ready='1']")
     assert page.locator("#review-progress").inner_text().startswith("40 of 40")
     assert page.locator("#save-state").inner_text() == "Saved"
+    # Next and previous image by key.
+    page.keyboard.press("n")
+    page.wait_for_function(f"!location.hash.endsWith('/review/{image_id}')")
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    page.keyboard.press("p")
+    page.wait_for_function(f"location.hash.endsWith('/review/{image_id}')")
+    page.wait_for_selector("#grid-canvas[data-ready='1']")
     STATE["review_image"] = image_id
 
 
@@ -613,7 +637,7 @@ def test_keyboard_reachability(page: Any, service: Service) -> None:
     page.goto(f"{service.url}/#/p/{pid}/gallery")
     page.wait_for_selector(".tile")
     page.locator("body").focus()
-    seen = focus_walk(page, 30)
+    seen = focus_walk(page, 45)
     for wanted in ["f-tag", "f-review", "f-site", "f-sort", "gallery-grid", "select-all"]:
         assert any(s.startswith(wanted) or wanted in s for s in seen), (wanted, seen)
     assert not [s for s in seen if "[NO FOCUS RING]" in s], seen
