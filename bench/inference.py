@@ -239,14 +239,20 @@ def main() -> int:
     plain = Predictor(bundles, device=device, patch_size=None, precision="fp32", compile=False)
     diffs, agree, total = [], 0, 0
     plain_times = []
+    margins, flips = [], []
     for path in images:
         t0 = time.perf_counter()
         ref = plain.predict(path)
         plain_times.append(time.perf_counter() - t0)
         ours = fast.predict(path)
         diffs.append(float(np.abs(ours.probs - ref.probs).max()))
-        agree += int((ours.labels == ref.labels).sum())
+        same = ours.labels == ref.labels
+        agree += int(same.sum())
         total += len(ref.labels)
+        top2 = np.sort(ref.probs, axis=1)[:, -2:]
+        margin = top2[:, 1] - top2[:, 0]
+        margins.extend(margin.tolist())
+        flips.extend(margin[~same].tolist())
     print(f"plain fp32 same path: {fmt_times(plain_times)}")
     print(
         f"max |ensemble prob difference| = {max(diffs):.4f} (per image: "
@@ -254,6 +260,21 @@ def main() -> int:
         + ")"
     )
     print(f"same argmax on {agree}/{total} patches = {100 * agree / total:.2f}%")
+    # Random weights give many near-ties; a flip where fp32's top two classes are
+    # closer than the precision error is a tie, not a wrong answer.
+    tie = 2 * max(diffs)
+    ties = sum(m < tie for m in margins)
+    decisive_flips = sum(m >= tie for m in flips)
+    print(
+        f"fp32 top-2 margin: median {statistics.median(margins):.4f}, "
+        f"{ties} patches below {tie:.4f} (2x max diff); flipped patches' margins: "
+        + (", ".join(f"{m:.4f}" for m in flips) or "none")
+    )
+    decisive = total - ties
+    print(
+        f"same argmax on decisive patches (margin >= {tie:.4f}): "
+        f"{decisive - decisive_flips}/{decisive}"
+    )
     if device.type == "cuda":
         print(f"cuda max memory allocated {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB")
 
@@ -280,6 +301,10 @@ def main() -> int:
     )
     print(f"max |prob diff| vs fp32 {max(diffs):.4f}  (target <= 0.02)")
     print(f"same argmax            {100 * agree / total:.2f}%  (target >= 99.5%)")
+    print(
+        f"  excluding near-ties  {decisive - decisive_flips}/{decisive} "
+        f"({ties} of {total} patches have fp32 top-2 margin < {tie:.4f})"
+    )
     print(
         f"achieved               {achieved:.0f} GFLOP/s = {100 * achieved / bf16_rate:.0f}% of "
         f"bf16 matmul {bf16_rate:.0f} GFLOP/s (target >= 50%)"
