@@ -53,7 +53,8 @@ def add_clip_arguments(parser: argparse.ArgumentParser) -> None:
         "--clip-pretrained",
         default="openai",
         help="open_clip weights tag or local checkpoint file (default openai; needs "
-        "internet or a cached copy)",
+        "internet or a cached copy). OpenAI's weights as a file need QuickGELU: use "
+        "--clip-model ViT-B-32-quickgelu or --clip-quick-gelu",
     )
     parser.add_argument(
         "--clip-cache-dir", default=None, help="where downloaded CLIP weights are cached"

@@ -227,6 +227,17 @@ def test_interrupted_run_resumes_to_the_same_epoch_count(
     assert bundle.meta.provenance["epochs_run"] == 2
     assert len(bundle.meta.provenance["history"]) == 2
     assert not checkpoint_path_for(out).exists()
+    # Seeded CPU runs repeat: the resumed run ends where an uninterrupted one does.
+    straight = train_seaclip(
+        train_survey.root,
+        pseudo_labels=train_survey.cells_csv,
+        out=tmp_path / "straight.pt",
+        epochs=2,
+        **FAST,
+    )
+    resumed_state = bundle.model.state_dict()
+    for key, value in straight.model.state_dict().items():
+        assert torch.equal(value, resumed_state[key]), key
 
 
 def test_cli_trains_and_reports(
