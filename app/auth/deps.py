@@ -54,14 +54,18 @@ def optional_user(
     if user is None:
         raise _unauthorised("session expired or logged out; log in again")
     if request.method not in SAFE_METHODS:
-        expected = service.csrf_token_for(settings.secret_key, cookie)
-        header = request.headers.get(CSRF_HEADER, "")
-        csrf_cookie = request.cookies.get(CSRF_COOKIE, "")
-        if not (
-            hmac.compare_digest(header, expected) and hmac.compare_digest(csrf_cookie, expected)
-        ):
-            raise HTTPException(403, f"missing or wrong {CSRF_HEADER} header (CSRF protection)")
+        check_csrf(request, settings, cookie)
     return user
+
+
+def check_csrf(request: Request, settings: Settings, session_cookie: str) -> None:
+    """403 unless the X-CSRF-Token header and the csrf cookie both carry this session's
+    token (compared as bytes: header text may hold any byte)."""
+    expected = service.csrf_token_for(settings.secret_key, session_cookie).encode()
+    header = request.headers.get(CSRF_HEADER, "").encode("utf-8", "replace")
+    csrf_cookie = request.cookies.get(CSRF_COOKIE, "").encode("utf-8", "replace")
+    if not (hmac.compare_digest(header, expected) and hmac.compare_digest(csrf_cookie, expected)):
+        raise HTTPException(403, f"missing or wrong {CSRF_HEADER} header (CSRF protection)")
 
 
 def current_user(user: User | None = Depends(optional_user)) -> User:

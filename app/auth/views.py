@@ -13,8 +13,8 @@ from app.auth import service
 from app.auth.deps import (
     CSRF_COOKIE,
     SESSION_COOKIE,
+    check_csrf,
     current_user,
-    optional_user,
     site_admin,
 )
 from app.auth.models import Membership, User
@@ -67,12 +67,13 @@ def login(
 @router.post("/auth/logout", status_code=204, response_class=Response)
 def logout(
     request: Request,
-    response: Response,
-    user: User | None = Depends(optional_user),
     session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
 ) -> Response:
+    """End the browser session. Always clears the cookies, even of an expired session."""
     cookie = request.cookies.get(SESSION_COOKIE)
-    if cookie and user is not None:
+    if cookie and service.user_for_browser_session(session, cookie) is not None:
+        check_csrf(request, settings, cookie)
         service.end_browser_session(session, cookie)
         session.commit()
     out = Response(status_code=204)

@@ -132,3 +132,29 @@ def test_passwords_are_stored_as_argon2_hashes(api: Api) -> None:
         user = service.get_user_by_email(session, "ann@example.org")
         assert user is not None and user.password_hash is not None
         assert user.password_hash.startswith("$argon2") and PASSWORD not in user.password_hash
+
+
+def test_non_ascii_csrf_header_is_403_not_500(api: Api) -> None:
+    api.user("ann@example.org")
+    _login(api, "ann@example.org")
+    response = api.client.post(
+        "/api/v1/projects",
+        json={"name": "P"},
+        headers={"X-CSRF-Token": "é\xff".encode("latin-1")},
+    )
+    assert_problem(response, 403)
+
+
+def test_logout_with_a_stale_cookie_still_clears_it(api: Api) -> None:
+    api.client.cookies.set("seagrass_session", "no-such-session")
+    response = api.client.post("/api/v1/auth/logout")
+    assert response.status_code == 204
+    assert any(
+        c.startswith('seagrass_session=""') or "Max-Age=0" in c
+        for c in response.headers.get_list("set-cookie")
+    )
+    # A live session still needs the CSRF token to be ended (no forced logout by CSRF).
+    api.user("ann@example.org")
+    csrf = _login(api, "ann@example.org")
+    assert_problem(api.client.post("/api/v1/auth/logout"), 403)
+    assert api.client.post("/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}).status_code == 204
