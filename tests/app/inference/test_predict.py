@@ -56,7 +56,8 @@ def test_predicts_sample_photo_with_both_active_models(
     ImagePrediction.from_json(body)  # the DESIGN section 4 record round-trips
 
 
-def test_model_version_and_grid_override(infer_env: InferEnv, sample_bytes: bytes) -> None:
+def test_model_version_and_grid_override(infer_env: InferEnv) -> None:
+    sample_bytes = jpeg_bytes(120, 90)
     version = infer_env.versions["seaclip"]
     response = post(infer_env, sample_bytes, model_version_id=version, rows=2, cols=3)
     assert response.status_code == 200, response.text
@@ -80,11 +81,11 @@ def test_model_version_and_grid_override(infer_env: InferEnv, sample_bytes: byte
     assert (response.json()["rows"], response.json()["cols"]) == (1, 4)
 
 
-def test_raw_image_body(infer_env: InferEnv, sample_bytes: bytes) -> None:
+def test_raw_image_body(infer_env: InferEnv) -> None:
     response = infer_env.api.client.post(
         "/api/v1/predict",
         params={"project_id": infer_env.project_id},
-        content=sample_bytes,
+        content=jpeg_bytes(120, 90),
         headers={**infer_env.owner, "Content-Type": "image/jpeg"},
     )
     assert response.status_code == 200, response.text
@@ -124,7 +125,7 @@ def test_models_stay_loaded_across_requests(
     assert cache.loads == 1
     first = next(iter(cache._items.values()))
     for _ in range(2):
-        assert post(infer_env, sample_bytes, project_id=infer_env.project_id).status_code == 200
+        assert post(infer_env, small, project_id=infer_env.project_id).status_code == 200
     assert cache.loads == 1
     assert next(iter(cache._items.values())) is first
     # Another grid is another Predictor; the first stays cached.
@@ -209,10 +210,9 @@ def test_concurrency_caps_answer_429(api: Api, bundle_files: dict[str, bytes]) -
     assert limiter.in_flight == 1  # the finished request gave its slot back
 
 
-def test_concurrent_requests_share_the_cap(
-    api: Api, bundle_files: dict[str, bytes], sample_bytes: bytes
-) -> None:
+def test_concurrent_requests_share_the_cap(api: Api, bundle_files: dict[str, bytes]) -> None:
     """Real parallel requests from one token: those over its cap get 429, none fail."""
+    sample_bytes = jpeg_bytes(80, 60)
     import threading
     import time
 
@@ -325,10 +325,9 @@ def test_hostile_inputs(
     )
 
 
-def test_other_users_projects_and_models_are_404(
-    infer_env: InferEnv, sample_bytes: bytes, bundle_files: dict[str, bytes]
-) -> None:
+def test_other_users_projects_and_models_are_404(infer_env: InferEnv) -> None:
     env = infer_env
+    sample_bytes = jpeg_bytes(80, 60)
     stranger = env.api.user("stranger@example.org")
     own = env.api.project(stranger, name="Stranger's")
     assert_problem(post(env, sample_bytes, headers=stranger, project_id=env.project_id), 404)
