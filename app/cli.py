@@ -29,6 +29,22 @@ SERVICE_COMMAND_MODULES: list[str] = [
 ]
 
 
+# uvicorn's own messages as JSON lines too, like the service's.
+UVICORN_LOG_CONFIG: dict[str, object] = {
+    "version": 1,
+    "disable_existing_loggers": False,
+    "formatters": {"json": {"()": "app.errors.JsonFormatter"}},
+    "handlers": {
+        "json": {
+            "class": "logging.StreamHandler",
+            "formatter": "json",
+            "stream": "ext://sys.stderr",
+        }
+    },
+    "loggers": {"uvicorn": {"handlers": ["json"], "level": "INFO", "propagate": False}},
+}
+
+
 def _settings() -> Settings:
     from app.config import get_settings
 
@@ -75,7 +91,14 @@ def _serve(args: argparse.Namespace) -> int:
 
     worker = start_embedded_worker()
     try:
-        uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port)
+        uvicorn.run(
+            "app.main:create_app",
+            factory=True,
+            host=args.host,
+            port=args.port,
+            log_config=UVICORN_LOG_CONFIG,
+            access_log=False,  # the request-id middleware logs every request as JSON
+        )
     finally:
         stop_embedded_worker(worker)
     return 0
