@@ -146,7 +146,14 @@ export async function render(root, ctx) {
   const pool = new Map(); // index -> tile element
   let frame = 0;
 
+  function fitHeight() {
+    // The grid fills the window below its own top edge, so the page itself never scrolls.
+    const top = scroller.getBoundingClientRect().top + window.scrollY;
+    scroller.style.height = `${Math.max(320, window.innerHeight - top - 20)}px`;
+  }
+
   function layout() {
+    fitHeight();
     const width = scroller.clientWidth - 4;
     cols = Math.max(1, Math.floor((width + GAP) / (MIN_TILE + GAP)));
     tileW = (width - GAP * (cols - 1)) / cols;
@@ -472,6 +479,8 @@ export async function render(root, ctx) {
 
   const ro = new ResizeObserver(() => layout());
   ro.observe(scroller);
+  const onResize = () => layout();
+  window.addEventListener("resize", onResize);
 
   // Legend: the classes and their keys.
   legend.append(...classes.map((c) => h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.index < 9 ? `${c.index + 1} · ${c.name}` : c.name)));
@@ -487,6 +496,7 @@ export async function render(root, ctx) {
   }).catch(() => {});
   scroller.focus({ preventScroll: true });
   return () => {
+    window.removeEventListener("resize", onResize);
     ro.disconnect();
     loadToken++;
   };

@@ -50,6 +50,7 @@ export function toast(message, kind = "") {
   if (!box) return;
   const item = h("div", { class: `toast ${kind}` }, message);
   box.append(item);
+  while (box.children.length > 3) box.firstChild.remove();
   toastTimer = window.setTimeout(() => item.remove(), kind === "bad" ? 7000 : 3500);
   return toastTimer;
 }

@@ -574,11 +574,13 @@ def test_gallery_stays_smooth_at_10000_images(page: Any, service: Service, shots
             }"""
         )
         frames = sorted(result["frames"])
+        paint = sorted(result["paint"])
         print(
             f"\nGALLERY 10 000 images: {tiles} tiles in the DOM; scrolling 120 frames: "
             f"median {frames[len(frames) // 2]:.1f} ms, "
             f"p95 {frames[int(0.95 * (len(frames) - 1))]:.1f} ms, max {frames[-1]:.1f} ms between "
-            f"frames; grid JS per frame max {max(result['paint']):.2f} ms"
+            f"frames; grid JS per frame median {paint[len(paint) // 2]:.2f} ms, "
+            f"p95 {paint[int(0.95 * (len(paint) - 1))]:.2f} ms, max {paint[-1]:.2f} ms"
         )
         assert tiles < 200 and result["tilesAtEnd"] < 200
         assert result["last"] == "transect_19/DSC_09999.JPG"
