@@ -138,3 +138,33 @@ def test_bad_sources_get_clear_errors(tiny_clip: TinyClip, tmp_path: Path) -> No
 
 def _grey_image() -> Image.Image:
     return Image.new("RGB", (90, 70), (120, 130, 110))
+
+
+def test_cached_tag_loads_offline_without_retries(
+    tiny_clip: TinyClip, no_hub: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A tag whose weights are in the hub cache loads at once with no network at all."""
+    import open_clip.pretrained as pretrained_module
+
+    repo_id = "seagrass-test/tiny-clip"
+    tag_cfg = pretrained_module._pcfg(hf_hub=f"{repo_id}/")
+    monkeypatch.setitem(pretrained_module._PRETRAINED, TINY_NAME, {"cachedtag": tag_cfg})
+    load_clip(str(tiny_clip.config), str(tiny_clip.checkpoint), device="cpu")  # registers
+    # Lay the weights out as huggingface_hub caches a download.
+    repo = tmp_path / ("models--" + repo_id.replace("/", "--"))
+    commit = "1" * 40
+    (repo / "refs").mkdir(parents=True)
+    (repo / "refs" / "main").write_text(commit, encoding="utf-8")
+    (repo / "snapshots" / commit).mkdir(parents=True)
+    torch.save(tiny_clip.state, repo / "snapshots" / commit / "open_clip_pytorch_model.bin")
+    from huggingface_hub import constants
+
+    offline_before = constants.HF_HUB_OFFLINE
+    started = time.perf_counter()
+    clip = load_clip(TINY_NAME, "cachedtag", device="cpu", cache_dir=tmp_path)
+    assert time.perf_counter() - started < OFFLINE_LIMIT_S
+    assert clip.weights_id == "cachedtag"
+    state = clip.model.state_dict()
+    for key, value in tiny_clip.state.items():
+        assert torch.equal(state[key], value), key
+    assert constants.HF_HUB_OFFLINE == offline_before  # the offline switch is undone
