@@ -167,4 +167,4 @@ def test_cached_tag_loads_offline_without_retries(
     state = clip.model.state_dict()
     for key, value in tiny_clip.state.items():
         assert torch.equal(state[key], value), key
-    assert constants.HF_HUB_OFFLINE == offline_before  # the offline switch is undone
+    assert offline_before == constants.HF_HUB_OFFLINE  # the offline switch is undone
