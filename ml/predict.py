@@ -225,7 +225,13 @@ def _source_name(source: ImageSource | LoadedImage) -> str:
 
 
 class Predictor:
-    """Ensemble predictions for photos from bundles loaded once onto a device."""
+    """Ensemble predictions for photos from bundles loaded once onto a device.
+
+    Build one per set of models and reuse it: with ``compile=True`` the first image of
+    each input shape compiles (tens of seconds on a small CPU), later ones reuse the
+    graph. torch's own compile cache is per process and bounded (8 graphs per code
+    object), so making many short-lived compiled Predictors falls back to eager.
+    """
 
     def __init__(
         self,
