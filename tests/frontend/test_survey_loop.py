@@ -281,13 +281,35 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     preds = api(page, service, "GET", f"/projects/{pid}/predictions")
     assert len(preds) == 8
 
+    # SeaCLIP's own predictions, and an ensemble of the two, so review can switch layers.
+    seaclip = next(v for v in STATE["versions"] if v["kind"] == "seaclip")
+    page.click("a[data-nav=models]")
+    page.click(f".version[data-version='{seaclip['id']}']")
+    page.click("#predict-with")
+    page.locator("dialog[open]").get_by_role("button", name="Start prediction").click()
+    page.wait_for_url("**/jobs")
+    assert wait_job(page, "Predict")["state"] == "succeeded"
+    page.click("a[data-nav=models]")
+    page.wait_for_selector(".version")
+    page.click("#make-ensemble")
+    page.locator("dialog[open]").get_by_role("button", name="Create ensemble").click()
+    page.wait_for_selector("#d-title:has-text('Ensemble')")
+    page.click("#predict-with")
+    page.locator("dialog[open]").get_by_role("button", name="Start prediction").click()
+    page.wait_for_url("**/jobs")
+    assert wait_job(page, "Predict")["state"] == "succeeded"
+    kinds = {v["id"]: v["kind"] for v in api(page, service, "GET", f"/projects/{pid}/models")}
+    preds = api(page, service, "GET", f"/projects/{pid}/predictions", params={"limit": 1000})
+    assert {kinds[p["model_version_id"]] for p in preds} == {"seafeats", "seaclip", "ensemble"}
+
 
 def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> None:
     pid = STATE["pid"]
     image_id = STATE["image_ids"][sorted(STATE["image_ids"])[1]]
     page.goto(f"{service.url}/#/p/{pid}/review/{image_id}")
     page.wait_for_selector("#grid-canvas[data-ready='1']")
-    assert page.locator("[data-source=seafeats]").is_enabled()
+    for source in ("seafeats", "seaclip", "ensemble"):
+        assert page.locator(f"[data-source={source}]").is_enabled(), source
     page.click("[data-source=seafeats]")
     box = page.locator("#grid-canvas").bounding_box()
     cw, ch = box["width"] / COLS, box["height"] / ROWS
@@ -384,6 +406,11 @@ def test_review_conflict_merge(page: Any, service: Service, shots: Path, console
 
 
 def test_project_settings_and_cover(page: Any, service: Service, shots: Path) -> None:
+    page.goto(f"{service.url}/#/projects")
+    page.wait_for_selector(".project-card")
+    shot(page, shots, "02b-projects")
+    page.click(".project-card")
+    page.wait_for_selector(".tile")
     page.click("a[data-nav=settings]")
     page.wait_for_selector("#sec-members")
     page.wait_for_selector(".member-row")
