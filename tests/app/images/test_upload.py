@@ -195,3 +195,21 @@ def test_two_gigabyte_upload_is_cut_off_without_filling_the_disk(api: Api) -> No
     assert elapsed < 30
     assert _storage_bytes(api) == 0
     assert api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"] == []
+
+
+def test_oversized_part_headers_and_odd_parts(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    url = f"/api/v1/projects/{pid}/images"
+    long_name = multipart([("files", "a" * 10_000 + ".jpg", jpeg_bytes())])
+    assert_problem(api.client.post(url, content=long_name, headers=multipart_headers(ann)), 400)
+    # Plain form fields are ignored; a file part with an empty name is "unnamed" and empty.
+    body = (
+        f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="note"\r\n\r\nhello\r\n'
+        f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="files"; filename=""\r\n'
+        f"Content-Type: application/octet-stream\r\n\r\n\r\n--{BOUNDARY}--\r\n"
+    ).encode()
+    out = api.client.post(url, content=body, headers=multipart_headers(ann))
+    assert out.status_code == 200, out.text
+    (only,) = out.json()["files"]
+    assert only["filename"] == "unnamed" and only["status"] == "rejected"
