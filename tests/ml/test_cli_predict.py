@@ -246,3 +246,18 @@ def test_many_images_show_progress_on_stderr(
     assert len(out.read_text().splitlines()) == 6
     err = capsys.readouterr().err
     assert "6/6" in err and "wrote 6 prediction(s)" in err
+
+
+def test_the_seagrass_console_script_mounts_both_commands(
+    sample_photo: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import main as seagrass
+
+    model, out = tmp_path / "m.pt", tmp_path / "p.jsonl"
+    init = ["init-model", "--kind", "seaclip", "--classes", CLASSES, "--out", str(model)]
+    assert seagrass([*init, "--patch-size", "32"]) == 0
+    assert seagrass(["predict", "--model", str(model), "--out", str(out), str(sample_photo)]) == 0
+    assert len(json.loads(out.read_text())["patches"]) == 40
+    assert seagrass(["predict", "--model", str(model), "--out", str(out), str(tmp_path)]) == 1
+    err = capsys.readouterr().err
+    assert "no images found" in err and "Traceback" not in err
