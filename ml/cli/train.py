@@ -200,6 +200,13 @@ def _register_seafeats(
         help="also mark a cell background when its cosine to the background template "
         "exceeds this (the reference code's 0.6; needs a pretrained encoder); default none",
     )
+    parser.add_argument(
+        "--encoder-lr",
+        type=float,
+        default=None,
+        help="encoder learning rate (default min(lr, 1e-5), the paper's rate: a fast "
+        "encoder drifts until every cell looks like its image's class)",
+    )
     parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
     parser.add_argument("--classes", default=None, help="class list, background first")
     parser.add_argument("--cell-labels", default=None, help="reviewed cells CSV (overrides)")
@@ -215,7 +222,9 @@ def _run_seafeats(args: argparse.Namespace) -> int:
     from ml.training.seafeats import train_seafeats
 
     require_data_dir(args.data)
-    require_positive(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr)
+    require_positive(
+        epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, encoder_lr=args.encoder_lr
+    )
     if (args.val_images is None) != (args.val_labels is None):
         raise SeagrassError("--val-images and --val-labels go together")
     classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
@@ -227,6 +236,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         init=args.init,
         epochs=args.epochs,
         lr=args.lr,
+        encoder_lr=args.encoder_lr,
         batch_size=args.batch_size,
         patch_size=args.patch_size,
         rows=args.rows,

@@ -53,6 +53,8 @@ from ml.training.common import (
     torch_threads,
 )
 
+# The paper's learning rate; by default the encoder never fine-tunes faster than this.
+PAPER_LR = 1e-5
 # Share of the cells of seagrass images pseudo-labelled background that means collapse.
 COLLAPSE_SHARE = 0.95
 COLLAPSE_EXPLANATION = (
@@ -151,15 +153,29 @@ def extract_cell_features(
     cols: int,
     device: torch.device,
     batch_size: int = 8,
+    mode: str = "whole",
 ) -> torch.Tensor:
-    """L2-normalised encoder features of every cell, (N, rows, cols, 512), eval mode."""
+    """L2-normalised encoder features of every cell, (N, rows, cols, 512), eval mode.
+
+    ``mode`` "whole" pools the whole-image feature map per cell (the paper's way);
+    "patch" encodes each cell alone (its tile of the resized image), which keeps
+    neighbouring cells out of a cell's feature when cells are only a few dozen pixels
+    and layer 4's receptive field spans several of them.
+    """
     was_training = model.training
     model.eval()
     chunks = []
-    for start in range(0, images.shape[0], batch_size):
+    n, _, height, width = images.shape
+    for start in range(0, n, batch_size):
         batch = normalize(images[start : start + batch_size].to(device))
         with autocast(device):
-            features = model.grid_features(batch, rows, cols)
+            if mode == "patch":
+                b, ph, pw = batch.shape[0], height // rows, width // cols
+                tiles = batch.view(b, 3, rows, ph, cols, pw).permute(0, 2, 4, 1, 3, 5)
+                pooled = model.patch_features(tiles.reshape(b * rows * cols, 3, ph, pw))
+                features = pooled.view(b, rows, cols, -1)
+            else:
+                features = model.grid_features(batch, rows, cols)
         chunks.append(F.normalize(features.float(), dim=-1).cpu())
     model.train(was_training)
     return torch.cat(chunks)
@@ -324,6 +340,8 @@ def train_seafeats(
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
     online_labels: bool = False,
+    encoder_lr: float | None = None,
+    label_features: str = "whole",
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
@@ -333,7 +351,10 @@ def train_seafeats(
     default otherwise is random flips). ``threshold`` None compares templates only
     (the default: see the module docstring). ``resume`` continues an interrupted run
     from ``out.ckpt``. ``online_labels`` pseudo-labels each batch from its own
-    training-mode features instead of the epoch's template pass.
+    training-mode features instead of the epoch's template pass. ``encoder_lr``
+    (default ``min(lr, 1e-5)``, the paper's rate) is the encoder's learning rate; ``lr``
+    is the head's. ``label_features`` "whole" (the paper) or "patch" picks how cells
+    are encoded for templates and pseudo-labels (see :func:`extract_cell_features`).
     ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
     pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
     (kind seafeats, whole-image path).
@@ -345,6 +366,10 @@ def train_seafeats(
         raise TrainingError(f"batch size must be at least 1, got {batch_size}")
     if (val_images is None) != (val_labels is None):
         raise TrainingError("validation needs both val_images and val_labels")
+    if label_features not in ("whole", "patch"):
+        raise TrainingError(f"label features must be whole or patch, got {label_features!r}")
+    if label_features == "patch" and patch_size is None:
+        raise TrainingError("per-patch label features need a fixed patch size")
     augment = augment or ("strong" if resume_from is not None else "flip")
     if augment not in ("none", "flip", "strong"):
         raise TrainingError(f"augment must be none, flip or strong, got {augment!r}")
@@ -373,7 +398,17 @@ def train_seafeats(
         )
         model, init_record = _initial_model(init, class_list, resume_from)
         model.to(run_device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+        # The feature-similarity labels come from the encoder being trained: fine-tuning
+        # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
+        # like its image's class. A separate, lower encoder rate keeps the features'
+        # structure while the head learns quickly.
+        encoder_rate = min(lr, PAPER_LR) if encoder_lr is None else encoder_lr
+        optimizer = torch.optim.Adam(
+            [
+                {"params": model.encoder.parameters(), "lr": encoder_rate},
+                {"params": model.head.parameters(), "lr": lr},
+            ]
+        )
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             optimizer, mode="max" if val is not None else "min", factor=0.5, patience=5
         )
@@ -390,6 +425,8 @@ def train_seafeats(
             "class_weights": weights,
             "augment": augment,
             "online_labels": online_labels,
+            "encoder_lr": encoder_lr,
+            "label_features": label_features,
             "seed": seed,
             "cell_labels": str(cell_labels) if cell_labels is not None else None,
             **init_record,
@@ -411,7 +448,9 @@ def train_seafeats(
                 stage="templates",
                 message="computing class templates",
             )
-            features = extract_cell_features(model, data.images, rows, cols, run_device)
+            features = extract_cell_features(
+                model, data.images, rows, cols, run_device, mode=label_features
+            )
             pseudo, templates = pseudo_label_cells(
                 features, data.labels, data.reviewed, num_classes, threshold
             )
@@ -482,7 +521,8 @@ def train_seafeats(
                 count += index.numel()
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
             record["loss"] = total / count
-            record["lr"] = optimizer.param_groups[0]["lr"]
+            record["lr"] = optimizer.param_groups[1]["lr"]
+            record["encoder_lr"] = optimizer.param_groups[0]["lr"]
             if val is not None:
                 predicted = predict_cells(model, val[0], rows, cols, run_device)
                 record.update(score_cells(predicted, val[1], class_list))
