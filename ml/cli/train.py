@@ -207,6 +207,14 @@ def _register_seafeats(
         help="encoder learning rate (default min(lr, 1e-5), the paper's rate: a fast "
         "encoder drifts until every cell looks like its image's class)",
     )
+    parser.add_argument(
+        "--label-features",
+        choices=("whole", "patch"),
+        default="whole",
+        help="how cells are encoded for templates and pseudo-labels: whole (pooled from "
+        "the whole-image pass, the paper) or patch (each cell alone; better when cells "
+        "are small, e.g. CPU runs at 32-64 px)",
+    )
     parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
     parser.add_argument("--classes", default=None, help="class list, background first")
     parser.add_argument("--cell-labels", default=None, help="reviewed cells CSV (overrides)")
@@ -237,6 +245,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         lr=args.lr,
         encoder_lr=args.encoder_lr,
+        label_features=args.label_features,
         batch_size=args.batch_size,
         patch_size=args.patch_size,
         rows=args.rows,
