@@ -5,7 +5,7 @@ import { api, ApiError } from "./api.js";
 import { h, toast, dialog } from "./ui.js";
 import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
-import { modelVersions } from "./data.js";
+import { modelVersions, latestActive } from "./data.js";
 
 const ACTIONS = [
   {
@@ -129,7 +129,7 @@ async function startJob(project, action) {
 async function activeModel(project) {
   try {
     const list = await modelVersions(project.id, { fresh: true });
-    return list.find((m) => m.status === "active" && m.kind === "ensemble") || list.find((m) => m.status === "active") || null;
+    return latestActive(list);
   } catch {
     return null;
   }

@@ -101,11 +101,18 @@ export async function predictionLayers(pid, imageId) {
   return layers;
 }
 
+/** The project's model for predictions, as the server picks it: the most recently
+ *  promoted active version. */
+export function latestActive(versions) {
+  const active = versions.filter((v) => v.status === "active");
+  active.sort((a, b) => String(b.promoted_at || "").localeCompare(String(a.promoted_at || "")) || b.id - a.id);
+  return active[0] || null;
+}
+
 /** Per-image confidence (1 - normalised entropy) from the active model's predictions. */
 export async function imageConfidence(pid) {
   const versions = await modelVersions(pid).catch(() => []);
-  const active = versions.find((v) => v.status === "active" && v.kind === "ensemble")
-    || versions.find((v) => v.status === "active");
+  const active = latestActive(versions);
   if (!active) return { model: null, byImage: new Map() };
   const byImage = new Map();
   let after = 0;

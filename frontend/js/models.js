@@ -52,8 +52,11 @@ export async function render(root, ctx) {
     await select(target);
   }
 
+  let selectToken = 0;
   async function select(id) {
+    const token = ++selectToken;
     const v = await api.get(`/projects/${project.id}/models/${id}`);
+    if (token !== selectToken) return; // a later click won
     current = v;
     listEl.querySelectorAll(".version").forEach((b) => b.setAttribute("aria-current", String(Number(b.dataset.version) === id)));
     drawDetail(v);
@@ -81,6 +84,7 @@ export async function render(root, ctx) {
         h("dl", { class: "summary" },
           h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
           v.promoted_at ? [h("dt", {}, "Promoted"), h("dd", {}, fmtTime(v.promoted_at))] : null,
+          v.note ? [h("dt", {}, "Note"), h("dd", { id: "version-note" }, v.note)] : null,
           v.parent_id ? [h("dt", {}, "Fine-tuned from"), h("dd", {}, `#${v.parent_id}`)] : null,
           v.components?.length ? [h("dt", {}, "Members"), h("dd", {}, v.components.map((c) => `#${c}`).join(" + "))] : null,
           h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },

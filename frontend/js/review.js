@@ -467,14 +467,31 @@ export async function render(root, ctx) {
       hover.hidden = true;
       return;
     }
-    const parts = cellText(i);
-    clear(hover).append(h("b", {}, parts[0]), h("br"), parts.slice(1).join(" · "));
+    const r = Math.floor(i / cols);
+    const c = i % cols;
+    const rowsEl = [];
+    for (const key of ["seafeats", "seaclip", "ensemble"]) {
+      const layer = layers[key];
+      if (!layer) continue;
+      const cls = classes[layer.labels[i]];
+      rowsEl.push(h("tr", {}, h("td", {}, layer.name), h("td", {}, h("span", { class: "dot", style: { background: cls?.colour } }), ` ${cls?.name}`),
+        h("td", { class: "num" }, fmtPct(layer.conf[i]))));
+    }
+    const reviewed = state.edits[i] !== null ? classes[state.edits[i]].name : null;
+    clear(hover).append(
+      h("b", {}, `Row ${r + 1}, column ${c + 1}`),
+      h("div", {}, reviewed ? `Reviewed: ${reviewed}` : "Not reviewed"),
+      rowsEl.length ? h("table", { class: "hover-table" }, h("tbody", {}, rowsEl)) : h("div", { class: "muted" }, "No prediction yet"),
+    );
+    hover.hidden = false;
     const rect = stage.getBoundingClientRect();
     const x = e.clientX - rect.left;
     const y = e.clientY - rect.top;
-    hover.style.left = `${Math.min(x, rect.width - 260)}px`;
-    hover.style.top = `${Math.min(y, rect.height - 60)}px`;
-    hover.hidden = false;
+    const w = hover.offsetWidth + 16;
+    const hh = hover.offsetHeight + 16;
+    // Keep the card inside the photo: flip to the other side of the pointer near edges.
+    hover.style.left = `${x + w > rect.width ? Math.max(0, x - w) : x}px`;
+    hover.style.top = `${y + hh > rect.height ? Math.max(0, y - hh) : y}px`;
   }
   function describe(i) {
     announce.textContent = cellText(i).join(", ");

@@ -259,36 +259,35 @@ def test_jobs_pseudo_label_train_predict(page: Any, service: Service, shots: Pat
 
 def test_models_promote_and_predict(page: Any, service: Service, shots: Path) -> None:
     pid = STATE["pid"]
+    seafeats = next(v for v in STATE["versions"] if v["kind"] == "seafeats")
+    seaclip = next(v for v in STATE["versions"] if v["kind"] == "seaclip")
     page.click("a[data-nav=models]")
     page.wait_for_selector(".version")
-    seafeats = next(v for v in STATE["versions"] if v["kind"] == "seafeats")
+    # The project's first model was promoted by the service itself (and predicted with).
     page.click(f".version[data-version='{seafeats['id']}']")
+    page.wait_for_selector(f"#d-title:has-text('SeaFeats #{seafeats['id']}')")
     page.wait_for_selector("#training-summary:has-text('8 tagged images')")
+    assert "automatically" in page.locator("#version-note").inner_text()
+    # Promote SeaCLIP by hand.
+    page.click(f".version[data-version='{seaclip['id']}']")
+    page.wait_for_selector(f"#d-title:has-text('SeaCLIP #{seaclip['id']}')")
     page.click("#promote")
     page.locator("dialog[open]").get_by_role("button", name="Promote").click()
     page.wait_for_selector("#promote:has-text('Active')")
-    active = [
-        v for v in api(page, service, "GET", f"/projects/{pid}/models") if v["status"] == "active"
-    ]
-    assert [v["id"] for v in active] == [seafeats["id"]]
+    active = {
+        v["kind"]: v["id"]
+        for v in api(page, service, "GET", f"/projects/{pid}/models")
+        if v["status"] == "active"
+    }
+    assert active == {"seafeats": seafeats["id"], "seaclip": seaclip["id"]}
     shot(page, shots, "07-models", full=True)
 
     summary = start_job(page, "predict")
-    assert "(active)" in summary and "all 8 images" in summary
-    result = wait_job(page, "Predict")
-    assert result["state"] == "succeeded", result["text"]
-    shot(page, shots, "08-jobs-done", full=True)
-    preds = api(page, service, "GET", f"/projects/{pid}/predictions")
-    assert len(preds) == 8
-
-    # SeaCLIP's own predictions, and an ensemble of the two, so review can switch layers.
-    seaclip = next(v for v in STATE["versions"] if v["kind"] == "seaclip")
-    page.click("a[data-nav=models]")
-    page.click(f".version[data-version='{seaclip['id']}']")
-    page.click("#predict-with")
-    page.locator("dialog[open]").get_by_role("button", name="Start prediction").click()
-    page.wait_for_url("**/jobs")
+    assert f"SeaCLIP #{seaclip['id']} (active)" in summary and "all 8 images" in summary
     assert wait_job(page, "Predict")["state"] == "succeeded"
+    shot(page, shots, "08-jobs-done", full=True)
+
+    # An ensemble of the two, predicted with from its own page.
     page.click("a[data-nav=models]")
     page.wait_for_selector(".version")
     page.click("#make-ensemble")
@@ -298,6 +297,12 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     page.locator("dialog[open]").get_by_role("button", name="Start prediction").click()
     page.wait_for_url("**/jobs")
     assert wait_job(page, "Predict")["state"] == "succeeded"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        jobs = api(page, service, "GET", f"/projects/{pid}/jobs")["items"]
+        if all(j["state"] in ("succeeded", "failed", "cancelled") for j in jobs):
+            break
+        page.wait_for_timeout(300)
     kinds = {v["id"]: v["kind"] for v in api(page, service, "GET", f"/projects/{pid}/models")}
     preds = api(page, service, "GET", f"/projects/{pid}/predictions", params={"limit": 1000})
     assert {kinds[p["model_version_id"]] for p in preds} == {"seafeats", "seaclip", "ensemble"}
@@ -507,6 +512,7 @@ def test_models_evaluate_heatmap(page: Any, service: Service, shots: Path) -> No
     seafeats = next(v for v in STATE["versions"] if v["kind"] == "seafeats")
     page.goto(f"{service.url}/#/p/{pid}/models")
     page.click(f".version[data-version='{seafeats['id']}']")
+    page.wait_for_selector(f"#d-title:has-text('SeaFeats #{seafeats['id']}')")
     page.click("#evaluate")
     page.locator("dialog[open]").get_by_role("button", name="Start evaluation").click()
     page.wait_for_url("**/jobs")
