@@ -13,15 +13,24 @@ Brokers:
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import socket
 import time
+import uuid
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from queue import Empty
 from typing import Any, Literal
 
 from celery import Celery
+from kombu.exceptions import ChannelError
+from kombu.transport import TRANSPORT_ALIASES
+from kombu.transport import filesystem as _filesystem
+from kombu.utils.encoding import str_to_bytes
+from kombu.utils.json import dumps
 from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -71,6 +80,8 @@ class QueueSettings(BaseSettings):
     # with the embedded broker (with Redis, workers are usually run on their own).
     embedded_worker: Literal["auto", "always", "never"] = "auto"
     embedded_worker_concurrency: int = 1
+    # A project's first trained model becomes active and predicts every image.
+    auto_promote_first_model: bool = True
     # CLIP for pseudo-labelling: an open_clip model name (or config JSON) and weights
     # (an open_clip tag such as "openai", or a local checkpoint file for offline use).
     clip_model: str = "ViT-B-32"
@@ -100,6 +111,47 @@ class QueueUnavailable(Exception):
     def __init__(self, detail: str) -> None:
         super().__init__(detail)
         self.detail = detail
+
+
+class _AtomicFilesystemChannel(_filesystem.Channel):
+    """kombu's filesystem channel with atomic message files.
+
+    The stock ``_put`` creates the message file under its final name and then writes
+    it; a consumer can move it away in between and read an empty file, which kills the
+    worker (seen under load here). Writing to a hidden temporary name and renaming
+    makes a message appear whole or not at all."""
+
+    def _put(self, queue: Any, payload: Any, **kwargs: Any) -> Any:  # type: ignore[override]
+        name = f"{round(time.monotonic() * 1000)}_{uuid.uuid4()}.{queue}.msg"
+        final = os.path.join(self.data_folder_out, name)
+        # A leading dot keeps the partial file out of every queue's listing.
+        temporary = os.path.join(self.data_folder_out, f".{name}.tmp")
+        try:
+            with open(temporary, "wb") as handle:
+                handle.write(str_to_bytes(dumps(payload)))
+            os.replace(temporary, final)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.unlink(temporary)
+            raise ChannelError(f"cannot add a message file to {self.data_folder_out}") from exc
+
+    def _get(self, queue: Any, timeout: Any = None) -> Any:
+        try:
+            return super()._get(queue)
+        except ValueError:
+            # An unreadable file (written by an older client) was moved aside; skip it.
+            log.error("dropped an unreadable message file in queue %s", queue)
+            raise Empty() from None
+
+
+class AtomicFilesystemTransport(_filesystem.Transport):
+    Channel = _AtomicFilesystemChannel
+
+
+# The embedded broker's URL scheme; registered here, so the API's client and every
+# worker process (which imports this module through worker.celery_app) resolve it.
+EMBEDDED_SCHEME = "seagrassfs"
+TRANSPORT_ALIASES.setdefault(EMBEDDED_SCHEME, "app.queue:AtomicFilesystemTransport")
 
 
 def is_embedded(settings: QueueSettings) -> bool:
@@ -141,7 +193,7 @@ def celery_config(settings: QueueSettings) -> dict[str, Any]:
     }
     if is_embedded(settings):
         folders = embedded_folders(settings)
-        conf["broker_url"] = "filesystem://"
+        conf["broker_url"] = f"{EMBEDDED_SCHEME}://"
         conf["broker_transport_options"] = {
             "data_folder_in": str(folders["messages"]),
             "data_folder_out": str(folders["messages"]),

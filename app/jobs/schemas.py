@@ -37,15 +37,16 @@ class PretrainParams(TrainParams):
 
 
 class SeaFeatsParams(TrainParams):
-    # "random", "simclr" (the project's latest pretrained encoder) or "model:<id>"
-    # (fine-tune a registered SeaFeats version).
-    init: str = Field(default="simclr", pattern=r"^(random|simclr|model:[0-9]{1,12})$")
+    # "auto" (the project's latest SimCLR encoder if any, else random), "random",
+    # "simclr" (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
+    init: str = Field(default="auto", pattern=r"^(auto|random|simclr|model:[0-9]{1,12})$")
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
 
 class SeaClipParams(TrainParams):
     init: str = Field(default="random", pattern=r"^(random|model:[0-9]{1,12})$")
-    # The pseudo-label job whose labels to train on; the latest succeeded one by default.
+    # The pseudo-label job whose labels to train on; by default the latest succeeded one,
+    # or, when there is none, pseudo-labels made by CLIP within this job.
     pseudo_label_job_id: int | None = Field(default=None, ge=1)
 
 

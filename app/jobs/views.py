@@ -6,22 +6,24 @@ import asyncio
 import datetime as dt
 import hashlib
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Iterator
 from typing import Any
 
 from fastapi import APIRouter, Depends, Query, Request, Response
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from app.auth.deps import ProjectAccess, annotator, viewer
 from app.db import get_session
+from app.deps import get_storage_dep
 from app.errors import ProblemError, problem_responses
 from app.jobs import service
 from app.jobs.models import JobState
 from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
+from app.storage import ObjectNotFound, Storage
 
 router = APIRouter(tags=["jobs"])
 
@@ -234,4 +236,38 @@ def retry_job(
         raise ProblemError(503, exc.detail) from None
 
 
-__all__ = ["JSONResponse", "router"]
+@router.get(
+    "/projects/{project_id}/jobs/{job_id}/file",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}, **problem_responses(404, 409)},
+)
+def job_file(
+    job_id: int,
+    access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
+    store: Storage = Depends(get_storage_dep),
+) -> StreamingResponse:
+    """Download the file an export job built."""
+    try:
+        job = service.get_job(session, job_id, access.project.id)
+    except service.JobError as exc:
+        raise _problem(exc) from None
+    result = job.result or {}
+    if job.state != JobState.succeeded.value or "file_key" not in result:
+        raise ProblemError(409, f"job {job_id} has no file (it is a {job.kind} job, {job.state})")
+    try:
+        handle = store.open(str(result["file_key"]))
+    except ObjectNotFound:
+        raise ProblemError(404, f"the file of job {job_id} is no longer stored") from None
+
+    def chunks() -> Iterator[bytes]:
+        with handle:
+            while chunk := handle.read(1 << 16):
+                yield chunk
+
+    filename = str(result.get("filename", f"job-{job_id}")).replace('"', "")
+    return StreamingResponse(
+        chunks(),
+        media_type=str(result.get("media_type", "application/octet-stream")),
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )

@@ -494,50 +494,68 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
     }
 
 
-def run_pseudo_label(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
+def clip_pseudo_labels(
+    project: Project,
+    folder: TrainingFolder,
+    out: Path,
+    handle: JobHandle,
+    low: float,
+    high: float,
+    batch_size: int = 64,
+) -> dict[str, Any]:
+    """Zero-shot CLIP labels for every cell of the folder's images, written to ``out``
+    (a cells CSV with ``prob_<group>`` columns) and stored; returns the summary."""
     from app.queue import get_queue_settings
     from ml.clip.loader import load_clip
     from ml.clip.prompts import prompts_from_dict
-    from ml.clip.pseudo_label import pseudo_label, to_cell_labels
+    from ml.clip.pseudo_label import pseudo_label, summarise, to_cell_labels
     from ml.labels import write_cell_labels
 
-    params = job.inputs or {}
-    project = project_of(session, job.project_id)
-    store = storage()
     settings = get_queue_settings()
-    with work_dir() as tmp:
-        handle.report(0.0, "preparing data", force=True)
-        folder = build_training_folder(
-            session, store, project, Path(tmp) / "data", params.get("image_ids")
-        )
-        session.commit()
-        handle.report(0.05, "loading CLIP", force=True)
-        clip = load_clip(settings.clip_model, settings.clip_pretrained)
-        prompts = project_prompts(project, folder.classes, prompts_from_dict)
-        labels = pseudo_label(
-            folder.root,
-            clip=clip,
-            prompts=prompts,
-            rows=project.grid_rows,
-            cols=project.grid_cols,
-            classes=folder.classes,
-            root=folder.root,
-            batch_size=int(params.get("batch_size", 64)),
-            progress=training_progress(handle, 0.1, 0.95),
-        )
-        out = write_cell_labels(Path(tmp) / "pseudo_labels.csv", to_cell_labels(labels, prompts))
-        key, size = store_artefact(store, out)
-    counts: dict[str, int] = {}
-    for cell in labels:
-        counts[cell.label] = counts.get(cell.label, 0) + 1
+    handle.report(low, "loading CLIP", force=True)
+    clip = load_clip(settings.clip_model, settings.clip_pretrained)
+    prompts = project_prompts(project, folder.classes, prompts_from_dict)
+    labels = pseudo_label(
+        folder.root,
+        clip=clip,
+        prompts=prompts,
+        rows=project.grid_rows,
+        cols=project.grid_cols,
+        classes=folder.classes,
+        root=folder.root,
+        batch_size=batch_size,
+        progress=training_progress(handle, low + 0.02, high),
+    )
+    write_cell_labels(out, to_cell_labels(labels, prompts))
+    key, size = store_artefact(storage(), out)
     return {
         "cells_key": key,
         "size": size,
         "cells": len(labels),
-        "label_counts": counts,
+        "label_counts": summarise(labels),
         "clip": clip.identity,
         "training_set": {k: folder.snapshot[k] for k in ("num_images", "hash")},
     }
+
+
+def run_pseudo_label(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
+    params = job.inputs or {}
+    project = project_of(session, job.project_id)
+    with work_dir() as tmp:
+        handle.report(0.0, "preparing data", force=True)
+        folder = build_training_folder(
+            session, storage(), project, Path(tmp) / "data", params.get("image_ids")
+        )
+        session.commit()
+        return clip_pseudo_labels(
+            project,
+            folder,
+            Path(tmp) / "pseudo_labels.csv",
+            handle,
+            0.05,
+            0.95,
+            int(params.get("batch_size", 64)),
+        )
 
 
 def project_prompts(project: Project, classes: Sequence[str], build: Any) -> Any:
@@ -605,6 +623,14 @@ def _init_from(
     """(path of the init/resume file, parent version id, how) for an ``init`` parameter."""
     if init == "random":
         return None, None, "random"
+    if init == "auto":
+        # The project's SimCLR encoder when one was pretrained, else random init
+        # (SeaFeats' template rule works from random init; SimCLR init is better).
+        try:
+            latest_result(session, job.project_id, JobKind.pretrain_simclr.value)
+        except JobInputError:
+            return None, None, "random (no SimCLR encoder in the project yet)"
+        init = "simclr"
     if init == "simclr":
         pretrain = latest_result(session, job.project_id, JobKind.pretrain_simclr.value)
         path = fetch_artefact(store, str(pretrain.result["encoder_key"]), tmp / "encoder.pt")  # type: ignore[index]
@@ -633,23 +659,38 @@ def _train_model(session: Session, job: Job, handle: JobHandle, kind: ModelKind)
         )
         pseudo_job_id = None
         pseudo_csv = None
+        inline_pseudo: dict[str, Any] | None = None
         if kind == ModelKind.seaclip:
-            pseudo = latest_result(
-                session,
-                job.project_id,
-                JobKind.pseudo_label.value,
-                params.get("pseudo_label_job_id"),
-            )
-            pseudo_job_id = pseudo.id
-            pseudo_csv = fetch_artefact(store, str(pseudo.result["cells_key"]), tmp / "pseudo.csv")  # type: ignore[index]
+            try:
+                pseudo = latest_result(
+                    session,
+                    job.project_id,
+                    JobKind.pseudo_label.value,
+                    params.get("pseudo_label_job_id"),
+                )
+            except JobInputError:
+                if params.get("pseudo_label_job_id") is not None:
+                    raise
+                pseudo = None
+            if pseudo is not None:
+                pseudo_job_id = pseudo.id
+                pseudo_csv = fetch_artefact(
+                    store, str((pseudo.result or {})["cells_key"]), tmp / "pseudo.csv"
+                )
         session.commit()  # no transaction stays open while training
+        low = 0.05
+        if kind == ModelKind.seaclip and pseudo_csv is None:
+            # No pseudo-labels yet: make them first, within this job.
+            pseudo_csv = tmp / "pseudo.csv"
+            inline_pseudo = clip_pseudo_labels(project, folder, pseudo_csv, handle, 0.02, 0.3)
+            low = 0.3
         out = tmp / "model.pt"
         common: dict[str, Any] = {
             "out": out,
             "epochs": int(params.get("epochs", 10)),
             "patch_size": int(params.get("patch_size", 64)),
             "seed": int(params.get("seed", 0)),
-            "progress": training_progress(handle),
+            "progress": training_progress(handle, low),
             "num_threads": torch_threads(),
             "rows": project.grid_rows,
             "cols": project.grid_cols,
@@ -677,6 +718,10 @@ def _train_model(session: Session, job: Job, handle: JobHandle, kind: ModelKind)
             from ml.training.seaclip import train_seaclip
 
             hyper["pseudo_label_job_id"] = pseudo_job_id
+            if inline_pseudo is not None:
+                hyper["pseudo_labels"] = {
+                    k: inline_pseudo[k] for k in ("cells_key", "clip", "label_counts")
+                }
             assert pseudo_csv is not None
             train_seaclip(
                 folder.root, pseudo_labels=pseudo_csv, init=init_path or "random", **common
@@ -828,3 +873,43 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
         "filename": f"project-{project.id}-{fmt.filename}",
         "media_type": fmt.media_type,
     }
+
+
+def after_training(factory: Any, job_id: int, queue: Any = None) -> int | None:
+    """After a training job succeeded: a project's first model becomes active, so the
+    project is useful on day one, and predictions for all its images are queued (the id
+    of that predict job is returned). Later versions stay candidates until promoted.
+    Off with ``SEAGRASS_AUTO_PROMOTE_FIRST_MODEL=false``."""
+    from app.jobs import service as jobs
+    from app.queue import QueueUnavailable, get_queue_client, get_queue_settings
+
+    if not get_queue_settings().auto_promote_first_model:
+        return None
+    with factory() as session:
+        job = session.get(Job, job_id)
+        if (
+            job is None
+            or job.state != JobState.succeeded.value
+            or job.kind not in (JobKind.train_seafeats.value, JobKind.train_seaclip.value)
+        ):
+            return None
+        version = session.get(ModelVersion, (job.result or {}).get("model_version_id"))
+        if version is None or active_version(session, job.project_id) is not None:
+            return None
+        version.note = "promoted automatically: the project's first model"
+        promote(session, version, None)
+        try:
+            predict = jobs.submit_job(
+                session,
+                queue or get_queue_client(),
+                project_id=job.project_id,
+                kind=JobKind.predict.value,
+                inputs={"model_version_id": version.id, "skip_existing": True},
+                user_id=job.created_by,
+            )
+        except QueueUnavailable:
+            log.warning("first model %s promoted; its predictions could not be queued", version.id)
+            return None
+        job.result = {**(job.result or {}), "auto_promoted": True, "predict_job_id": predict.id}
+        session.commit()
+        return predict.id

@@ -74,22 +74,42 @@ def test_every_job_kind_succeeds_with_progress(
         stack, worker, pid, "train_seafeats", {**TRAIN, "init": "simclr", "batch_size": 3}
     )
     assert len(seen) >= 2, seen
-    run(stack, worker, pid, "train_seaclip", TRAIN)
+    # The project's first model is promoted and predicts every image by itself.
+    assert seafeats.result is not None
+    sf_id = seafeats.result["model_version_id"]
+    tagged = wait_for(
+        stack.factory, seafeats.id, lambda j: "predict_job_id" in (j.result or {}), 10
+    )
+    auto = wait_for(
+        stack.factory,
+        tagged.result["predict_job_id"],
+        lambda j: j.state in ("succeeded", "failed"),
+        60,
+        None,
+        worker,
+    )
+    assert auto.state == "succeeded", auto.error
+    assert auto.result == {
+        "model_version_id": sf_id,
+        "predicted": 8,
+        "skipped_existing": 0,
+        "failed": [],
+    }
+    seaclip, _ = run(stack, worker, pid, "train_seaclip", TRAIN)
     with stack.factory() as session:
         versions = {v.kind: v for v in registry.list_versions(session, pid)}
         assert set(versions) == {"seafeats", "seaclip"}
         sf = versions["seafeats"]
-        assert sf.id == seafeats.result["model_version_id"]  # type: ignore[index]
-        assert sf.status == "candidate" and sf.job_id == seafeats.id
+        assert sf.id == sf_id and sf.status == "active" and sf.job_id == seafeats.id
+        assert versions["seaclip"].status == "candidate"  # later versions wait for a person
+        assert versions["seaclip"].hyperparameters["pseudo_label_job_id"] == pseudo.id
         assert stack.store.exists(sf.file_key or "") and sf.file_sha256 == sf.file_key
-        assert (
-            sf.training_set["num_images"] == 8
-            and sf.training_set["num_reviewed_cells"] == 2 * ROWS * 3
-        )
+        assert sf.training_set["num_images"] == 8
+        assert sf.training_set["num_reviewed_cells"] == 2 * ROWS * 3
         assert sf.hyperparameters["init"].startswith("simclr job")
-        registry.promote(session, sf, None)
+        assert seaclip.result is not None and "predict_job_id" not in seaclip.result
 
-    predicted, _ = run(stack, worker, pid, "predict", {})
+    predicted, _ = run(stack, worker, pid, "predict", {"skip_existing": False})
     assert predicted.result == {
         "model_version_id": sf.id,
         "predicted": 8,
@@ -98,7 +118,7 @@ def test_every_job_kind_succeeds_with_progress(
     }
     with stack.factory() as session:
         rows = list(session.scalars(select(Prediction).where(Prediction.model_version_id == sf.id)))
-        assert len(rows) == 8
+        assert len(rows) == 8  # predicting again rewrote the same rows
         assert all(len(p.probs) == ROWS and len(p.probs[0][0]) == 4 for p in rows)
         assert all(0.0 <= p.uncertainty <= 1.0 for p in rows)
 
@@ -138,3 +158,29 @@ def test_every_job_kind_succeeds_with_progress(
             select(func.count(Prediction.id)).where(Prediction.model_version_id == sf.id)
         )
         assert count == 9
+
+
+def test_pressing_train_alone_gives_a_model_and_predictions(
+    stack: Stack, worker: WorkerProcess, tmp_path: Path
+) -> None:
+    """A fresh project, one SeaCLIP training request: CLIP pseudo-labels are made inside
+    the job, the model is registered and promoted, and every image gets predicted."""
+    with stack.factory() as session:
+        survey = make_project(session, stack.store, tmp_path, images=4, seed=2, name="Fresh")
+    job, seen = run(stack, worker, survey.project_id, "train_seaclip", {**TRAIN, "epochs": 1})
+    assert job.result is not None and job.result["auto_promoted"] is True
+    assert any(0.02 < p < 0.3 for p in seen) or len(seen) >= 2  # the labelling stage reported
+    predict = wait_for(
+        stack.factory,
+        job.result["predict_job_id"],
+        lambda j: j.state in ("succeeded", "failed"),
+        60,
+        None,
+        worker,
+    )
+    assert predict.state == "succeeded" and predict.result["predicted"] == 4  # type: ignore[index]
+    with stack.factory() as session:
+        (version,) = registry.list_versions(session, survey.project_id)
+        assert version.kind == "seaclip" and version.status == "active"
+        assert version.hyperparameters["pseudo_labels"]["label_counts"]
+        assert stack.store.exists(version.hyperparameters["pseudo_labels"]["cells_key"])

@@ -27,12 +27,16 @@ def pretrain_simclr(job_id: int) -> str:
 
 @app.task(name="seagrass.train_seafeats")
 def train_seafeats(job_id: int) -> str:
-    return _run(job_id, models.run_train_seafeats)
+    state = _run(job_id, models.run_train_seafeats)
+    models.after_training(session_factory(), int(job_id))
+    return state
 
 
 @app.task(name="seagrass.train_seaclip")
 def train_seaclip(job_id: int) -> str:
-    return _run(job_id, models.run_train_seaclip)
+    state = _run(job_id, models.run_train_seaclip)
+    models.after_training(session_factory(), int(job_id))
+    return state
 
 
 @app.task(name="seagrass.predict")

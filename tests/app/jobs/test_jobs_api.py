@@ -213,3 +213,29 @@ def test_events_stream_sends_job_changes(jobs_env: JobsEnv) -> None:
     data = json.loads(lines["data"])
     assert data["id"] == job["id"] and data["state"] == "queued"
     assert text.startswith("retry: 2000")
+
+
+def test_export_job_file_download(jobs_env: JobsEnv) -> None:
+    api, owner = jobs_env.api, jobs_env.owner
+    job = api.client.post(
+        f"{jobs_env.base}/jobs",
+        json={"kind": "export", "params": {"format": "cells"}},
+        headers=owner,
+    ).json()
+    assert_problem(api.client.get(f"{jobs_env.base}/jobs/{job['id']}/file", headers=owner), 409)
+    stored = api.app.state.storage.put_bytes(b"image,row,col\n")
+    with api.app.state.sessionmaker() as session:
+        row = session.get(Job, job["id"])
+        assert row is not None
+        row.state = "succeeded"
+        row.result = {
+            "file_key": stored.key,
+            "filename": 'cells".csv',
+            "media_type": "text/csv",
+        }
+        session.commit()
+    got = api.client.get(f"{jobs_env.base}/jobs/{job['id']}/file", headers=owner)
+    assert got.status_code == 200 and got.content == b"image,row,col\n"
+    assert got.headers["content-type"].startswith("text/csv")
+    assert got.headers["content-disposition"] == 'attachment; filename="cells.csv"'
+    assert_problem(api.client.get(f"{jobs_env.base}/jobs/999999/file", headers=owner), 404)

@@ -59,6 +59,49 @@ def test_task_settings_survive_failure() -> None:
     with pytest.raises(ValueError, match="STALE_AFTER"):
         QueueSettings(job_heartbeat_s=5, job_stale_after_s=6)
     embedded = celery_config(QueueSettings(broker_url=""))
-    assert embedded["broker_url"] == "filesystem://"
+    assert embedded["broker_url"] == "seagrassfs://"
     options = embedded["broker_transport_options"]
     assert options["data_folder_in"] == options["data_folder_out"] and options["store_processed"]
+
+
+PAD = 1 << 20  # large messages widen the window between creating and writing a file
+
+
+def test_embedded_broker_never_delivers_a_partial_message(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Producers and a consumer racing on the embedded broker: every message arrives
+    whole, exactly once (the stock filesystem transport can hand out empty files)."""
+    import threading
+
+    from kombu import Connection
+
+    from app.queue import ensure_embedded_folders
+
+    settings = QueueSettings(broker_url="", broker_dir=tmp_path / "broker")
+    ensure_embedded_folders(settings)
+    conf = celery_config(settings)
+    sent = 90
+
+    def produce(offset: int) -> None:
+        with Connection(
+            conf["broker_url"], transport_options=conf["broker_transport_options"]
+        ) as conn:
+            queue = conn.SimpleQueue("race")
+            for i in range(sent // 3):
+                queue.put({"n": offset + i, "pad": "x" * PAD})
+            queue.close()
+
+    threads = [threading.Thread(target=produce, args=(k * 1000,)) for k in range(3)]
+    for thread in threads:
+        thread.start()
+    got: list[int] = []
+    with Connection(conf["broker_url"], transport_options=conf["broker_transport_options"]) as conn:
+        queue = conn.SimpleQueue("race")
+        while len(got) < sent:
+            message = queue.get(timeout=10)
+            assert message.payload["pad"] == "x" * PAD
+            got.append(message.payload["n"])
+            message.ack()
+        queue.close()
+    for thread in threads:
+        thread.join()
+    assert sorted(got) == sorted(k * 1000 + i for k in range(3) for i in range(sent // 3))
