@@ -148,7 +148,11 @@ export async function render(root, ctx) {
       err.textContent = j.error || "";
       const started = j.started_at ? `started ${fmtTime(j.started_at)}` : `submitted ${fmtTime(j.created_at)}`;
       const took = j.finished_at && j.started_at ? ` · took ${fmtDuration((new Date(j.finished_at) - new Date(j.started_at)) / 1000)}` : "";
-      times.textContent = started + took;
+      const params = Object.entries(j.inputs || {})
+        .filter(([k, v]) => v !== null && typeof v !== "object" && k !== "skip_existing")
+        .map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`);
+      if (Array.isArray(j.inputs?.image_ids)) params.unshift(`${j.inputs.image_ids.length} images`);
+      times.textContent = started + took + (params.length ? ` · ${params.join(", ")}` : "") + (j.retry_of ? ` · retry of #${j.retry_of}` : "");
       clear(actions);
       if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
       if (j.state === "failed" || j.state === "cancelled") actions.append(retryBtn);

@@ -22,6 +22,7 @@ export async function render(root, ctx) {
   const summary = h("p", { class: "small", id: "upload-summary", "aria-live": "polite" });
   const startBtn = h("button", { class: "btn primary", type: "button", id: "start-upload", disabled: true, onclick: () => start(false) }, "Upload");
   const retryBtn = h("button", { class: "btn", type: "button", id: "retry-failed", hidden: true, onclick: () => start(true) }, "Retry failed");
+  const nextLink = h("a", { class: "btn primary", href: `#/p/${project.id}/gallery`, id: "to-gallery", hidden: true }, "Tag them in the gallery →");
   const clearBtn = h("button", { class: "btn ghost", type: "button", disabled: true, onclick: () => {
     if (running) return;
     items.length = 0;
@@ -79,7 +80,7 @@ export async function render(root, ctx) {
     ),
     h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "queue-title" },
       h("div", { class: "row", style: { marginBottom: "12px" } },
-        h("h2", { id: "queue-title", style: { margin: 0 } }, "Files"), h("span", { class: "spacer" }), clearBtn, retryBtn, startBtn),
+        h("h2", { id: "queue-title", style: { margin: 0 } }, "Files"), h("span", { class: "spacer" }), clearBtn, retryBtn, startBtn, nextLink),
       h("div", { class: "overall", style: { marginBottom: "12px" } }, overallBar, overallText),
       summary,
       listEl,
@@ -159,6 +160,9 @@ export async function render(root, ctx) {
     startBtn.disabled = running || !items.some((it) => it.state === "waiting");
     retryBtn.hidden = running || !items.some((it) => it.state === "failed");
     clearBtn.disabled = running || !items.length;
+    const finished = items.length && !running && !items.some((it) => ["waiting", "uploading"].includes(it.state));
+    nextLink.hidden = !(finished && items.some((it) => it.state === "stored" || it.state === "duplicate"));
+    startBtn.hidden = !nextLink.hidden;
   }
 
   async function start(retry) {
