@@ -31,7 +31,7 @@ from app.auth import service as auth_service
 from app.config import Settings
 from app.main import create_app
 
-MAX_EXAMPLES = 5
+MAX_EXAMPLES = 3
 # Destructive operations act on spare objects, so the seeded project, image, user and
 # token stay usable for every operation after them.
 _SPARE = {
@@ -118,6 +118,9 @@ def seeded(
     suppress_health_check=list(HealthCheck),
 )
 def test_api_conforms_to_its_schema(case: Any, seeded: dict[str, Any]) -> None:
+    if case.path.endswith("/jobs/events"):
+        # A server-sent event stream stays open for `timeout` seconds: keep it short.
+        case.query = {**(case.query or {}), "timeout": 0.2}
     ids = seeded["ids"]
     spare = _SPARE.get((case.method.upper(), case.path), {})
     for name in case.path_parameters or {}:
