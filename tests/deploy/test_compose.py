@@ -5,16 +5,25 @@ PostgreSQL and Redis with the commands and environment the file gives them."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import secrets
 import shutil
+import signal
+import socket
 import subprocess
+import sys
+import time
 import tomllib
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from app.auth.deps import CSRF_COOKIE
 from app.queue import QUEUES
 from tests.deploy.compose import (
     COMPOSE_FILE,
@@ -170,3 +179,330 @@ def test_dockerfile_pins_torch_like_pyproject_and_runs_unprivileged() -> None:
         for source in line.split():
             assert (REPO_ROOT / source).exists(), source
             assert source not in ignored, source
+
+
+# ---------------------------------------------------------------------------------------
+# The compose process set, by hand: PostgreSQL and Redis are the local servers, the
+# app services are subprocesses of this test with the file's commands and environment.
+
+DEPLOY_REDIS_DB = 9  # dedicated: other suites use 11, 12 and 15
+USER_EMAIL = "deploy-user@example.org"
+USER_PASSWORD = "deploy-meadow-2024"
+SEAGRASS_BIN = Path(sys.executable).with_name("seagrass")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+@dataclass
+class LocalHosts:
+    """Where the compose hostnames point here, and where the named volumes live."""
+
+    database_url: str
+    broker_url: str
+    volumes: dict[str, Path]
+    port: int
+
+    def service_env(self, service: dict[str, Any]) -> dict[str, str]:
+        env = environment(service)
+        env["SEAGRASS_DATABASE_URL"] = self.database_url
+        env["SEAGRASS_BROKER_URL"] = self.broker_url
+        mounts = dict(reversed(m.split(":")[:2]) for m in service.get("volumes", []))
+        for key, value in env.items():
+            for target, volume in mounts.items():
+                if value == target or value.startswith(target + "/"):
+                    env[key] = str(self.volumes[volume]) + value[len(target) :]
+        if "SEAGRASS_PUBLIC_URL" in env:
+            env["SEAGRASS_PUBLIC_URL"] = f"http://127.0.0.1:{self.port}"
+        base = {k: v for k, v in os.environ.items() if not k.startswith("SEAGRASS_")}
+        return {**base, **env}
+
+    def argv(self, service: dict[str, Any]) -> list[str]:
+        argv = command(service)
+        assert argv[0] == "seagrass", argv
+        argv[0] = str(SEAGRASS_BIN)
+        if "--host" in argv:
+            argv[argv.index("--host") + 1] = "127.0.0.1"
+        if "--port" in argv:
+            argv[argv.index("--port") + 1] = str(self.port)
+        return argv
+
+
+@dataclass
+class Proc:
+    name: str
+    process: subprocess.Popen[bytes]
+    log: Path
+
+    def text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.exists() else ""
+
+    def terminate(self) -> None:
+        """What ``docker compose stop`` does: SIGTERM to the service's main process."""
+        if self.process.poll() is None:
+            self.process.terminate()
+
+    def finish(self, deadline: float) -> None:
+        """Wait for the warm shutdown until ``deadline``, then kill the whole group."""
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=max(0.1, deadline - time.monotonic()))
+        # Prefork children share the group; none may outlive the test.
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.process.pid, signal.SIGKILL)
+        self.process.wait(timeout=10)
+
+
+def _stop_all(procs: list[Proc], grace_s: float = 10.0) -> None:
+    for proc in procs:
+        proc.terminate()
+    deadline = time.monotonic() + grace_s
+    for proc in procs:
+        proc.finish(deadline)
+
+
+@pytest.fixture
+def fresh_database(postgres_url: str) -> Iterator[str]:
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    url = make_url(postgres_url)
+    name = f"seagrass_deploy_{os.getpid()}_{secrets.token_hex(3)}"
+    admin = url.set(drivername="postgresql").render_as_string(hide_password=False)
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield url.set(database=name).render_as_string(hide_password=False)
+    finally:
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def deploy_redis_url(redis_url: str) -> Iterator[str]:
+    import redis
+
+    url = f"{redis_url.rsplit('/', 1)[0]}/{DEPLOY_REDIS_DB}"
+    client = redis.Redis.from_url(url)
+    client.flushdb()
+    try:
+        yield url
+    finally:
+        client.flushdb()
+        client.close()
+
+
+def _start(name: str, argv: list[str], env: dict[str, str], root: Path) -> Proc:
+    log = root / f"{name}.log"
+    process = subprocess.Popen(
+        argv,
+        env=env,
+        cwd=root,  # no .env of a developer's checkout applies
+        stdout=log.open("wb"),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    return Proc(name, process, log)
+
+
+def _wait(what: str, check: Callable[[], bool], procs: list[Proc], timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if check():
+            return
+        for proc in procs:
+            if proc.process.poll() is not None:
+                raise AssertionError(f"{proc.name} exited early:\n{proc.text()[-3000:]}")
+        time.sleep(0.2)
+    logs = "\n".join(f"--- {p.name}\n{p.text()[-2000:]}" for p in procs)
+    raise AssertionError(f"{what} not within {timeout_s}s\n{logs}")
+
+
+def _ran_on(job: dict[str, Any], right: Proc, wrong: Proc) -> None:
+    """The job's task was executed by ``right`` (its Celery log names the task)."""
+    task = f"Task seagrass.{job['kind']}["
+    assert task in right.text(), f"{job['kind']} not run by {right.name}:\n{right.text()[-2000:]}"
+    assert task not in wrong.text(), f"{job['kind']} ran on {wrong.name}"
+
+
+def _tiny_survey(folder: Path) -> list[tuple[str, bytes, str]]:
+    from ml.synthetic import make_survey
+
+    survey = make_survey(folder, images=4, seed=3, rows=2, cols=3, cell_size=(32, 32))
+    return [
+        (Path(key).name, (survey.root / key).read_bytes(), key.split("/")[-2])
+        for key in survey.image_keys
+    ]
+
+
+@pytest.mark.postgres
+@pytest.mark.redis
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_compose_process_set_runs_by_hand(
+    tmp_path: Path, fresh_database: str, deploy_redis_url: str
+) -> None:
+    import httpx
+
+    # One torch thread per process on this shared machine: the file's variables at work.
+    spec = load_compose(
+        {
+            **COMPOSE_ENV,
+            "SEAGRASS_API_TORCH_THREADS": "1",
+            "SEAGRASS_WORKER_TORCH_THREADS": "1",
+            "SEAGRASS_GPU_WORKER_TORCH_THREADS": "1",
+            "SEAGRASS_WORKER_CONCURRENCY": "1",
+        }
+    )
+    services = spec["services"]
+    hosts = LocalHosts(
+        database_url=fresh_database,
+        broker_url=deploy_redis_url,
+        volumes={name: tmp_path / "volumes" / name for name in spec["volumes"]},
+        port=_free_port(),
+    )
+    for folder in hosts.volumes.values():
+        folder.mkdir(parents=True)
+    run_root = tmp_path / "run"
+    run_root.mkdir()
+    procs: list[Proc] = []  # the long-running services, watched while waiting
+    extras: list[Proc] = []
+    try:
+        t0 = time.monotonic()
+        # migrate: once, to completion, before anything else (service_completed_successfully).
+        migrate = subprocess.run(
+            hosts.argv(services["migrate"]),
+            env=hosts.service_env(services["migrate"]),
+            cwd=run_root,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert migrate.returncode == 0, migrate.stdout + migrate.stderr
+        assert "up to date" in migrate.stdout, migrate.stdout
+        print(f"migrated in {time.monotonic() - t0:.1f}s")
+
+        for name in ("api", "worker", "worker-gpu"):
+            env = hosts.service_env(services[name])
+            procs.append(_start(name, hosts.argv(services[name]), env, run_root))
+        api, cpu_worker, gpu_worker = procs
+        base = f"http://127.0.0.1:{hosts.port}"
+
+        def healthy() -> bool:
+            try:
+                return httpx.get(f"{base}/healthz", timeout=1.0).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        started = time.monotonic()
+        _wait("api /healthz", healthy, procs, 60)
+        for worker in (cpu_worker, gpu_worker):
+            _wait(f"{worker.name} ready", lambda w=worker: "ready." in w.text(), procs, 60)
+        assert "Started a worker" not in api.text(), "the api started an embedded worker"
+        # More accounts, as the README says: `docker compose run --rm api seagrass create-user`.
+        created = subprocess.Popen(
+            [str(SEAGRASS_BIN), "create-user", "--email", USER_EMAIL, "--password-stdin"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=hosts.service_env(services["api"]),
+            cwd=run_root,
+            text=True,
+            start_new_session=True,
+        )
+        extras.append(Proc("create-user", created, run_root / "create-user.none"))
+        assert created.stdin is not None
+        created.stdin.write(USER_PASSWORD + "\n")
+        created.stdin.close()
+
+        print(f"process set up in {time.monotonic() - started:.1f}s")
+        with httpx.Client(base_url=f"{base}/api/v1", timeout=30.0) as http:
+            # First start on an empty database: the api made an admin and printed a
+            # one-time login link (README: `docker compose logs api`).
+            link = re.search(r"Log in once with this link \(it works one time\): (\S+)", api.text())
+            assert link, api.text()[-2000:]
+            assert link.group(1).startswith(base + "/"), link.group(1)
+            landed = http.get(link.group(1), follow_redirects=False)
+            assert landed.status_code == 303, landed.text
+            token = http.post(
+                "/auth/tokens",
+                json={"name": "deploy-test"},
+                headers={"X-CSRF-Token": http.cookies[CSRF_COOKIE]},
+            )
+            assert token.status_code == 201, token.text
+            http.cookies.clear()
+            http.headers["Authorization"] = f"Bearer {token.json()['token']}"
+
+            project = http.post(
+                "/projects", json={"name": "Deploy", "grid_rows": 2, "grid_cols": 3}
+            )
+            assert project.status_code == 201, project.text
+            pid = project.json()["id"]
+            survey = _tiny_survey(tmp_path / "survey")
+            upload = http.post(
+                f"/projects/{pid}/images",
+                files=[("files", (name, data, "image/png")) for name, data, _ in survey],
+            )
+            assert upload.status_code == 200, upload.text
+            ids = [f["image_id"] for f in upload.json()["files"]]
+            assert [f["status"] for f in upload.json()["files"]] == ["stored"] * len(survey)
+            labels = http.post(
+                f"/projects/{pid}/image-labels",
+                json={
+                    "items": [
+                        {"image_id": i, "label": tag}
+                        for i, (_, _, tag) in zip(ids, survey, strict=True)
+                    ]
+                },
+            )
+            assert labels.status_code == 200, labels.text
+
+            def run_job(kind: str, params: dict[str, Any]) -> dict[str, Any]:
+                sent = http.post(f"/projects/{pid}/jobs", json={"kind": kind, "params": params})
+                assert sent.status_code == 202, sent.text
+                job_id = sent.json()["id"]
+                box: dict[str, Any] = {}
+
+                def finished() -> bool:
+                    box.update(http.get(f"/projects/{pid}/jobs/{job_id}").json())
+                    return box["state"] in ("succeeded", "failed", "cancelled")
+
+                begun = time.monotonic()
+                _wait(f"{kind} job", finished, procs, 60)
+                print(f"{kind} job: {time.monotonic() - begun:.1f}s")
+                assert box["state"] == "succeeded", f"{kind}: {box.get('error')}"
+                return box
+
+            # train queue -> worker-gpu (on CPU here); inference and cpu queues -> worker.
+            trained = run_job(
+                "train_seafeats", {"epochs": 1, "patch_size": 32, "batch_size": 6, "init": "random"}
+            )
+            _ran_on(trained, gpu_worker, cpu_worker)
+            versions = http.get(f"/projects/{pid}/models").json()
+            assert [v["kind"] for v in versions] == ["seafeats"], versions
+            predicted = run_job("predict", {"model_version_id": versions[0]["id"]})
+            _ran_on(predicted, cpu_worker, gpu_worker)
+            cells = http.get(f"/projects/{pid}/images/{ids[0]}/predictions").json()
+            assert cells and cells[0]["model_version_id"] == versions[0]["id"], cells
+            exported = run_job("export", {"format": "cells"})
+            _ran_on(exported, cpu_worker, gpu_worker)
+
+            out = created.stdout.read() if created.stdout else ""
+            assert created.wait(timeout=60) == 0, out
+            http.headers.pop("Authorization")
+            login = http.post("/auth/login", json={"email": USER_EMAIL, "password": USER_PASSWORD})
+            assert login.status_code == 200, login.text
+
+        # Files went to the shared volume, the only place the services share.
+        files = hosts.volumes["seagrass-data"]
+        assert sum(1 for p in files.rglob("*") if p.is_file()) >= len(survey) + 1
+    finally:
+        stopping = time.monotonic()
+        _stop_all([*extras, *procs])
+        print(f"stopped in {time.monotonic() - stopping:.1f}s")
+    # A warm shutdown, not the kill: each main process exited on its SIGTERM.
+    for proc in procs:
+        assert proc.process.returncode in (0, -signal.SIGTERM), (proc.name, proc.process.returncode)
