@@ -62,8 +62,28 @@ def _on_process_init(**_: Any) -> None:
     set_torch_threads()
 
 
+# Imported once in the parent, so prefork children (including one replacing a killed
+# child) start with torch and the job code already loaded.
+PRELOAD = (
+    "torch",
+    "app.modelversions.service",
+    "app.predictions.service",
+    "ml.predict",
+    "ml.training.seafeats",
+    "ml.training.seaclip",
+    "ml.training.simclr",
+)
+
+
 @signals.worker_init.connect
 def _on_worker_init(**_: Any) -> None:
+    import importlib
+
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # a missing optional part fails its own jobs, not the worker
+            log.exception("could not preload %s", name)
     # The solo pool runs tasks in this process; prefork children get the signal above.
     set_torch_threads()
 

@@ -22,49 +22,42 @@ from tests.worker.test_reliability import (
     versions_of,
 )
 
-pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(120)]
+pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(200)]
 
 
-def test_sigkill_of_a_solo_worker_ends_failed_with_the_reason(stack: Stack, tmp_path: Path) -> None:
+def test_sigkill_mid_training_never_leaves_a_job_running(stack: Stack, tmp_path: Path) -> None:
+    with stack.factory() as session:
+        first = make_project(session, stack.store, tmp_path, images=4, seed=5)
+        second = make_project(session, stack.store, tmp_path, images=4, seed=6, name="Second")
+
+    # 1. The solo pool: the worker process itself dies mid-training.
     victim = stack.worker("victim").wait_ready()
     try:
-        with stack.factory() as session:
-            survey = make_project(session, stack.store, tmp_path, images=4, seed=5)
-        job = submit(stack, survey.project_id, "train_seafeats", LONG_TRAINING)
-        wait_for(stack.factory, job.id, training_started, 60, worker=victim)
+        lost = submit(stack, first.project_id, "train_seafeats", LONG_TRAINING)
+        wait_for(stack.factory, lost.id, training_started, 60, worker=victim)
         victim.kill()
-        with stack.factory() as session:
-            row = session.get(Job, job.id)
-            assert row is not None and row.state == "running"  # what the kill left behind
-        time.sleep(3.5)  # past SEAGRASS_JOB_STALE_AFTER_S=3
-        # A worker starting up reaps it (the API process's reaper does the same periodically).
-        successor = stack.worker("successor").wait_ready()
-        try:
-            done = wait_for(
-                stack.factory, job.id, lambda j: j.state in FINISHED, 30, worker=successor
-            )
-        finally:
-            successor.stop()
     finally:
         victim.stop()
-    assert done.state == "failed"
-    assert done.error is not None and "stopped sending heartbeats" in done.error
-    assert done.finished_at is not None and versions_of(stack, job.id) == 0
     with stack.factory() as session:
-        row = session.get(Job, job.id)
-        assert row is not None and row.exclusive_key is None
+        row = session.get(Job, lost.id)
+        assert row is not None and row.state == "running"  # what the kill left behind
+    time.sleep(3.5)  # past SEAGRASS_JOB_STALE_AFTER_S=3
 
-
-def test_sigkill_of_a_pool_process_is_redelivered_and_completes(
-    stack: Stack, tmp_path: Path
-) -> None:
+    # 2. The next worker to start reaps it with the reason (the API's reaper does the
+    # same periodically) ...
     pool = stack.worker("prefork", pool="prefork").wait_ready()
     try:
-        with stack.factory() as session:
-            survey = make_project(session, stack.store, tmp_path, images=4, seed=6)
+        reaped = wait_for(stack.factory, lost.id, lambda j: j.state in FINISHED, 30, worker=pool)
+        assert reaped.state == "failed"
+        assert reaped.error is not None and "stopped sending heartbeats" in reaped.error
+        assert reaped.finished_at is not None and versions_of(stack, lost.id) == 0
+        assert reaped.exclusive_key is None
+
+        # 3. ... and with the prefork pool, a killed pool process gives its message back:
+        # the job is re-delivered and completes.
         job = submit(
             stack,
-            survey.project_id,
+            second.project_id,
             "train_seafeats",
             {**LONG_TRAINING, "epochs": 3, "batch_size": 2},
         )
