@@ -6,6 +6,7 @@ PostgreSQL and Redis with the commands and environment the file gives them."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import re
 import secrets
@@ -235,7 +236,7 @@ class LocalHosts:
 @dataclass
 class Proc:
     name: str
-    process: subprocess.Popen[bytes]
+    process: subprocess.Popen[Any]
     log: Path
 
     def text(self) -> str:
@@ -321,6 +322,10 @@ def _wait(what: str, check: Callable[[], bool], procs: list[Proc], timeout_s: fl
     raise AssertionError(f"{what} not within {timeout_s}s\n{logs}")
 
 
+def _is_ready(worker: Proc) -> bool:
+    return "ready." in worker.text()
+
+
 def _ran_on(job: dict[str, Any], right: Proc, wrong: Proc) -> None:
     """The job's task was executed by ``right`` (its Celery log names the task)."""
     task = f"Task seagrass.{job['kind']}["
@@ -400,7 +405,7 @@ def test_compose_process_set_runs_by_hand(
         started = time.monotonic()
         _wait("api /healthz", healthy, procs, 60)
         for worker in (cpu_worker, gpu_worker):
-            _wait(f"{worker.name} ready", lambda w=worker: "ready." in w.text(), procs, 60)
+            _wait(f"{worker.name} ready", functools.partial(_is_ready, worker), procs, 60)
         assert "Started a worker" not in api.text(), "the api started an embedded worker"
         # More accounts, as the README says: `docker compose run --rm api seagrass create-user`.
         created = subprocess.Popen(
