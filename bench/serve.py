@@ -6,8 +6,9 @@ temporary SQLite database and file store, untrained SeaFeats and SeaCLIP bundles
 registered and active, so every request runs the two-model ensemble), then:
 
 * times single-image inference with ``ml.predict.Predictor`` on the same bundles, image
-  and settings in this process while the server is idle (the path bench/inference.py
-  times: decode + both models + ensemble);
+  and settings in this process (the path bench/inference.py times: decode + both models
+  + ensemble), each run right before one request of the 1-client series, so both see
+  the same machine load;
 * sends bounded numbers of requests from 1, 2 and 4 client threads (httpx, one
   connection per thread) and prints p50/p99 latency, throughput and errors;
 * prints p50 at 1 client / single-image time (target <= 1.5) and the error count
@@ -24,6 +25,7 @@ import argparse
 import io
 import os
 import secrets
+import signal
 import socket
 import statistics
 import subprocess
@@ -229,9 +231,41 @@ def load_clients(
     return Run(clients, latencies, errors[0], time.perf_counter() - start)
 
 
-def single_image_time(
-    paths: list[Path], data: bytes, native: bool, runs: int, compile: bool
-) -> float:
+def paired_single_client(
+    url: str, token: str, project_id: int, data: bytes, predictor: Predictor, pairs: int
+) -> tuple[list[float], Run]:
+    """One client, each request right after one in-process ``Predictor.predict`` of the
+    same image: on a shared, busy machine the two see the same load."""
+    singles: list[float] = []
+    latencies: list[float] = []
+    errors = 0
+    busy = 0.0
+    with httpx.Client(timeout=600, headers={"Authorization": f"Bearer {token}"}) as http:
+        for _ in range(pairs):
+            start = time.perf_counter()
+            predictor.predict(data)
+            singles.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            try:
+                response = http.post(
+                    url,
+                    params={"project_id": project_id},
+                    files={"file": ("frame.jpg", data, "image/jpeg")},
+                )
+                ok = response.status_code == 200 and len(response.json()["patches"]) == ROWS * COLS
+            except httpx.HTTPError:
+                ok = False
+            elapsed = time.perf_counter() - start
+            busy += elapsed
+            if ok:
+                latencies.append(elapsed)
+            else:
+                errors += 1
+    return singles, Run(1, latencies, errors, busy)
+
+
+def make_predictor(paths: list[Path], native: bool, compile: bool) -> Predictor:
+    """The Predictor the server builds (same bundles, grid, size, precision), warmed."""
     predictor = Predictor(
         [load_bundle(p) for p in paths],
         rows=ROWS,
@@ -239,13 +273,7 @@ def single_image_time(
         patch_size=None if native else ...,
         compile=compile,
     )
-    predictor.predict(data)  # warm up (and compile)
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        predictor.predict(data)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return predictor
 
 
 def bench(label: str, native: bool, args: argparse.Namespace, data: bytes) -> int:
@@ -255,31 +283,66 @@ def bench(label: str, native: bool, args: argparse.Namespace, data: bytes) -> in
         port = free_port()
         server = start_server(root, port, native, args.threads, args.compile)
         url = f"http://127.0.0.1:{port}/api/v1/predict"
+        size = "native" if native else f"{args.patch_size} px/cell"
+        print(
+            f"\n== {label}: {WIDTH}x{HEIGHT} JPEG, {ROWS}x{COLS} grid, SeaFeats+SeaCLIP at {size}",
+            flush=True,
+        )
         try:
-            warm = load_clients(url, token, project_id, data, 1, 2)  # loads the models
+            warm = load_clients(url, token, project_id, data, 1, 3)  # loads and warms the models
             if warm.errors:
                 log = (root / "server.log").read_text()[-2000:]
                 print(f"{label}: warm-up failed; server log:\n{log}")
                 return warm.errors
-            single = single_image_time(paths, data, native, args.single_runs(native), args.compile)
-            runs = [
-                load_clients(url, token, project_id, data, clients, args.requests(native, clients))
-                for clients in (1, 2, 4)
-            ]
+            predictor = make_predictor(paths, native, args.compile)
+            for _ in range(2):  # warm up (oneDNN primitives, compiled graphs)
+                predictor.predict(data)
+            singles, first = paired_single_client(
+                url, token, project_id, data, predictor, args.requests(native, 1)
+            )
+            del predictor
+            single = statistics.median(singles)
+            print(
+                f"single-image Predictor.predict (in-process, interleaved with the 1-client "
+                f"requests): median {single * 1000:.1f} ms (n={len(singles)})",
+                flush=True,
+            )
+            print(first.line(label), flush=True)
+            runs = [first]
+            for clients in (2, 4, 1):
+                run = load_clients(
+                    url, token, project_id, data, clients, args.requests(native, clients)
+                )
+                print(run.line(label) + ("  (alone)" if clients == 1 else ""), flush=True)
+                runs.append(run)
         finally:
             server.terminate()
             server.wait(30)
-        size = "native" if native else f"{args.patch_size} px/cell"
+        # And the in-process time with no server process at all.
+        predictor = make_predictor(paths, native, args.compile)
+        predictor.predict(data)
+        alone = []
+        for _ in range(args.requests(native, 1)):
+            start = time.perf_counter()
+            predictor.predict(data)
+            alone.append(time.perf_counter() - start)
+        single_alone = statistics.median(alone)
         print(
-            f"\n== {label}: {WIDTH}x{HEIGHT} JPEG, {ROWS}x{COLS} grid, SeaFeats+SeaCLIP at {size}"
+            f"single-image Predictor.predict (server stopped): median {single_alone * 1000:.1f} ms "
+            f"(n={len(alone)})"
         )
-        print(f"single-image Predictor.predict (in-process, idle server): {single * 1000:.1f} ms")
-        for run in runs:
-            print(run.line(label))
         p50 = statistics.median(runs[0].latencies) if runs[0].latencies else float("nan")
+        p50_alone = statistics.median(runs[-1].latencies) if runs[-1].latencies else float("nan")
         errors = sum(run.errors for run in runs)
-        print(f"ratio p50 (1 client) / single-image time: {p50 / single:.2f} (target <= 1.5)")
-        print(f"errors: {errors} (target 0)")
+        print(
+            f"ratio p50 (1 client, interleaved) / single-image time: {p50 / single:.2f} "
+            "(target <= 1.5)"
+        )
+        print(
+            f"ratio p50 (1 client, alone) / single-image time (server stopped): "
+            f"{p50_alone / single_alone:.2f} (target <= 1.5)"
+        )
+        print(f"errors: {errors} (target 0)", flush=True)
         return errors
 
 
@@ -297,11 +360,10 @@ def main() -> int:
     parser.add_argument("--skip-native", action="store_true")
     args = parser.parse_args()
     args.requests = lambda native, clients: (
-        (3 if args.quick else 6) * clients if native else (8 if args.quick else 20) * clients
+        (2 if args.quick else 4) * clients if native else (6 if args.quick else 15) * clients
     )
-    args.single_runs = lambda native: (
-        (2 if args.quick else 4) if native else (5 if args.quick else 15)
-    )
+    # SIGTERM (e.g. a timeout) still stops the server subprocess via the finally blocks.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     torch.set_num_threads(args.threads)
     data = make_jpeg(args.photo)
     print(
