@@ -133,7 +133,7 @@ export async function render(root, ctx) {
     countEls.push(count);
     picker.append(h("button", {
       type: "button", class: "class-btn", "data-class": String(i), role: "radio",
-      "aria-pressed": String(i === state.current), "aria-checked": String(i === state.current),
+      "aria-checked": String(i === state.current),
       onclick: () => pick(i),
     },
     h("kbd", {}, i < 9 ? String(i + 1) : ""),
@@ -310,7 +310,6 @@ export async function render(root, ctx) {
     state.current = i;
     picker.querySelectorAll(".class-btn").forEach((b) => {
       const on = Number(b.dataset.class) === i;
-      b.setAttribute("aria-pressed", String(on));
       b.setAttribute("aria-checked", String(on));
     });
   }

@@ -323,7 +323,7 @@ def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> N
         return box["x"] + (c + 0.5) * cw, box["y"] + (r + 0.5) * ch
 
     page.keyboard.press("2")  # Ferny
-    assert page.locator(".class-btn[data-class='1']").get_attribute("aria-pressed") == "true"
+    assert page.locator(".class-btn[data-class='1']").get_attribute("aria-checked") == "true"
     # Drag across the whole first row.
     page.mouse.move(*centre(0, 0))
     page.mouse.down()
@@ -526,6 +526,28 @@ def test_models_evaluate_heatmap(page: Any, service: Service, shots: Path) -> No
     shot(page, shots, "14-models-metrics", full=True)
 
 
+def test_hostile_file_name_is_shown_as_text(page: Any, service: Service) -> None:
+    pid = STATE["pid"]
+    thumb = (Path(__file__).parent / "fixtures" / "thumb.jpg").read_bytes()
+    name = '<img src=x onerror="window.__xss=1">.jpg'
+    res = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/images",
+        multipart={"files": {"name": name, "mimeType": "image/jpeg", "buffer": thumb}},
+    )
+    assert res["files"][0]["status"] == "stored", res
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.fill("#f-name", "onerror")
+    page.wait_for_selector("#gallery-count:has-text('1 image')")
+    assert "onerror" in page.locator(".tile:not([hidden]) .fname").inner_text()
+    assert page.evaluate("window.__xss") is None
+    assert page.locator(".tile img[src='x']").count() == 0
+    page.fill("#f-name", "")
+    page.wait_for_selector("#gallery-count:has-text('10 images')")
+
+
 def test_gallery_stays_smooth_at_10000_images(page: Any, service: Service, shots: Path) -> None:
     """The list endpoint is answered with 10 000 synthetic rows (pages of 500) to check the
     virtual grid: only visible rows exist in the DOM and scroll frames stay cheap."""
@@ -582,6 +604,7 @@ def test_gallery_stays_smooth_at_10000_images(page: Any, service: Service, shots
     page.route(is_fake_thumb, thumbs)
     try:
         page.goto(f"{service.url}/#/p/{pid}/gallery")
+        page.reload()  # the same URL as before: load it again, now through the routes
         page.wait_for_selector("#gallery-count:has-text('10000 images')", timeout=30_000)
         tiles = page.locator(".tile").count()
         result = page.evaluate(
