@@ -77,6 +77,7 @@ def browser(service: Service) -> Iterator[Any]:
 
 @pytest.fixture(scope="module")
 def console() -> Console:
+    require_chromium()
     return Console()
 
 
