@@ -28,6 +28,7 @@ OPTIONAL_ROUTER_MODULES: list[str] = [
     "app.jobs.views",
     "app.inference.views",
     "app.review.views",
+    "app.retraining.views",
 ]
 
 

@@ -17,6 +17,7 @@ MODEL_MODULES: list[str] = [
     "app.jobs.models",
     "app.modelversions.models",
     "app.predictions.models",
+    "app.retraining.models",
 ]
 
 

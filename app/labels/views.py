@@ -21,6 +21,7 @@ from app.labels.schemas import (
     ImageLabelWrite,
     LabelEventRead,
 )
+from app.retraining.service import on_labels_changed
 
 router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 422))
 
@@ -43,6 +44,7 @@ def set_label(
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.set_image_label(session, access.project, image, body.label, user)
     session.commit()
+    on_labels_changed(session, access.project, user.id)
     return out
 
 
@@ -53,6 +55,7 @@ def clear_label(
     image, access = image_access(session, user, image_id, Role.annotator)
     service.set_image_label(session, access.project, image, None, user)
     session.commit()
+    on_labels_changed(session, access.project, user.id)
     return Response(status_code=204)
 
 
@@ -64,6 +67,7 @@ def bulk_labels(
 ) -> BulkImageLabelsResult:
     out = service.bulk_image_labels(session, access.project, body.items, access.user)
     session.commit()
+    on_labels_changed(session, access.project, access.user.id)
     return out
 
 
@@ -88,7 +92,9 @@ def put_cells(
     session: Session = Depends(get_session),
 ) -> CellsState:
     image, access = image_access(session, user, image_id, Role.annotator)
-    return service.write_cells(session, access.project, image, body, user)
+    out = service.write_cells(session, access.project, image, body, user)
+    on_labels_changed(session, access.project, user.id)
+    return out
 
 
 @router.get("/images/{image_id}/history", response_model=list[LabelEventRead])

@@ -651,9 +651,10 @@ def _train_model(session: Session, job: Job, handle: JobHandle, kind: ModelKind)
     with work_dir() as tmp_name:
         tmp = Path(tmp_name)
         handle.report(0.0, "preparing data", force=True)
-        folder = build_training_folder(
-            session, store, project, tmp / "data", params.get("image_ids")
-        )
+        from app.retraining.service import training_image_ids  # held-out images stay out
+
+        image_ids = training_image_ids(session, project, params.get("image_ids"))
+        folder = build_training_folder(session, store, project, tmp / "data", image_ids)
         init_path, parent_id, init_how = _init_from(
             session, store, job, str(params.get("init", "random")), tmp
         )

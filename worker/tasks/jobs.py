@@ -8,6 +8,7 @@ from __future__ import annotations
 from app.jobs.service import JobFunction, run_job
 from app.modelversions import service as models
 from app.predictions import service as predictions
+from app.retraining import service as retraining
 from worker.celery_app import app, session_factory, settings
 
 
@@ -29,6 +30,7 @@ def pretrain_simclr(job_id: int) -> str:
 def train_seafeats(job_id: int) -> str:
     state = _run(job_id, models.run_train_seafeats)
     models.after_training(session_factory(), int(job_id))
+    retraining.after_model_registered(session_factory(), int(job_id))
     return state
 
 
@@ -36,6 +38,7 @@ def train_seafeats(job_id: int) -> str:
 def train_seaclip(job_id: int) -> str:
     state = _run(job_id, models.run_train_seaclip)
     models.after_training(session_factory(), int(job_id))
+    retraining.after_model_registered(session_factory(), int(job_id))
     return state
 
 

@@ -1,0 +1,1 @@
+"""Retraining policy, the held-out split, and automatic model choice (issue 7)."""

@@ -1,0 +1,51 @@
+"""A project's retraining policy: when training starts by itself, what is held out, and
+when a new model replaces the active one. A project without a row uses the defaults."""
+
+from __future__ import annotations
+
+import datetime as dt
+import enum
+from typing import Any
+
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.db import Base, UTCDateTime, utcnow
+
+DEFAULT_MIN_NEW_CELLS = 200
+DEFAULT_MIN_NEW_IMAGE_LABELS = 50
+DEFAULT_HELD_OUT_SHARE = 0.2
+DEFAULT_PROMOTE_MARGIN_F1_POINTS = 1.0
+DEFAULT_KINDS = ["seafeats", "seaclip"]
+
+
+class RetrainingMode(enum.StrEnum):
+    manual = "manual"
+    auto = "auto"
+
+
+class RetrainingPolicy(Base):
+    __tablename__ = "retraining_policies"
+
+    project_id: Mapped[int] = mapped_column(
+        ForeignKey("projects.id", ondelete="CASCADE"), primary_key=True
+    )
+    mode: Mapped[str] = mapped_column(String(16), default=RetrainingMode.manual.value)
+    # Freeze: no automatic training and no automatic promotion (manual actions still work).
+    frozen: Mapped[bool] = mapped_column(Boolean, default=False)
+    min_new_cells: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_CELLS)
+    min_new_image_labels: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_IMAGE_LABELS)
+    # Model kinds trained automatically, and their job parameters (H5's TrainParams).
+    kinds: Mapped[list[str]] = mapped_column(JSON, default=lambda: list(DEFAULT_KINDS))
+    train_params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    held_out_share: Mapped[float] = mapped_column(Float, default=DEFAULT_HELD_OUT_SHARE)
+    auto_promote: Mapped[bool] = mapped_column(Boolean, default=True)
+    promote_margin_f1_points: Mapped[float] = mapped_column(
+        Float, default=DEFAULT_PROMOTE_MARGIN_F1_POINTS
+    )
+    # The last automatic trigger: {"at", "reason", "jobs": {kind: job id}}.
+    last_trigger: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    updated_by: Mapped[int | None] = mapped_column(
+        ForeignKey("users.id", ondelete="SET NULL"), nullable=True
+    )

@@ -1,0 +1,595 @@
+"""Retraining policy, the held-out split, the automatic trigger and model choice.
+
+* The policy (manual or auto, thresholds, freeze) is a row per project; a project
+  without one uses the defaults.
+* The held-out split is a fixed share of the *reviewed* images, chosen by hashing
+  (project id, image sha256): an image's place never changes, and the set grows as
+  review grows. Held-out images are left out of every training (``training_image_ids``).
+* ``on_labels_changed`` runs after label writes: in auto mode it enqueues trainings whose
+  thresholds have passed, through the job service (whose exclusive key keeps one
+  training per project and kind).
+* ``after_model_registered`` runs in the worker after a training job: it scores the new
+  version and the project's active model on the held-out cells, stores both in the new
+  version's metrics, promotes it when it wins by the margin, and then queues predictions.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import distinct, func, select
+from sqlalchemy.orm import Session
+
+from app.db import utcnow
+from app.images.models import Image
+from app.jobs.models import Job, JobKind, JobState
+from app.labels.models import LabelEvent, PatchLabel
+from app.modelversions.models import ModelVersion
+from app.projects.models import Project
+from app.queue import QueueClient
+from app.retraining.models import (
+    DEFAULT_HELD_OUT_SHARE,
+    DEFAULT_KINDS,
+    DEFAULT_MIN_NEW_CELLS,
+    DEFAULT_MIN_NEW_IMAGE_LABELS,
+    DEFAULT_PROMOTE_MARGIN_F1_POINTS,
+    RetrainingMode,
+    RetrainingPolicy,
+)
+from app.retraining.schemas import (
+    HeldOutSummary,
+    KindStatus,
+    NextTraining,
+    PolicyRead,
+    PolicyWrite,
+)
+
+log = logging.getLogger(__name__)
+
+TRAIN_KINDS = {"seafeats": JobKind.train_seafeats.value, "seaclip": JobKind.train_seaclip.value}
+# Job states that count as "a training happened (or is happening)" for the thresholds.
+_COUNTED_STATES = (JobState.queued.value, JobState.running.value, JobState.succeeded.value)
+_ACTIVE_STATES = (JobState.queued.value, JobState.running.value)
+
+DEFAULTS: dict[str, Any] = {
+    "mode": RetrainingMode.manual.value,
+    "frozen": False,
+    "min_new_cells": DEFAULT_MIN_NEW_CELLS,
+    "min_new_image_labels": DEFAULT_MIN_NEW_IMAGE_LABELS,
+    "kinds": list(DEFAULT_KINDS),
+    "train_params": {},
+    "held_out_share": DEFAULT_HELD_OUT_SHARE,
+    "auto_promote": True,
+    "promote_margin_f1_points": DEFAULT_PROMOTE_MARGIN_F1_POINTS,
+}
+
+
+class PolicyError(Exception):
+    """A policy value that cannot be used; the API answers 422."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail)
+        self.detail = detail
+
+
+# ------------------------------------------------------------------ policy
+
+
+def get_policy(session: Session, project_id: int) -> RetrainingPolicy:
+    """The project's policy; an unsaved row with the defaults when it has none."""
+    policy = session.get(RetrainingPolicy, project_id)
+    if policy is None:
+        policy = RetrainingPolicy(project_id=project_id, last_trigger={}, updated_at=None)
+        for key, value in DEFAULTS.items():
+            setattr(policy, key, list(value) if isinstance(value, list) else value)
+        policy.train_params = {}
+    return policy
+
+
+def _check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    from pydantic import ValidationError
+
+    from app.jobs.schemas import PARAMS
+
+    checked: dict[str, dict[str, Any]] = {}
+    for kind, values in params.items():
+        if "image_ids" in values:
+            raise PolicyError(
+                f"train_params.{kind}.image_ids: not allowed (trainings use every "
+                "labelled image except the held-out ones)"
+            )
+        try:
+            parsed = PARAMS[TRAIN_KINDS[kind]].model_validate(values)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            where = ".".join(str(p) for p in first.get("loc", ()))
+            raise PolicyError(f"train_params.{kind}.{where}: {first.get('msg')}") from None
+        checked[kind] = parsed.model_dump(mode="json", exclude_none=True, exclude={"image_ids"})
+    return checked
+
+
+def update_policy(
+    session: Session, project: Project, body: PolicyWrite, user_id: int | None
+) -> RetrainingPolicy:
+    policy = get_policy(session, project.id)
+    values = body.model_dump(exclude_none=True)
+    if "train_params" in values:
+        values["train_params"] = _check_train_params(values["train_params"])
+    for key, value in values.items():
+        setattr(policy, key, value)
+    policy.updated_at = utcnow()
+    policy.updated_by = user_id
+    if session.get(RetrainingPolicy, project.id) is None:
+        session.add(policy)
+    session.commit()
+    return policy
+
+
+# ------------------------------------------------------------------ held-out split
+
+
+def held_out_rank(project_id: int, sha256: str) -> float:
+    """Where an image falls in [0, 1): fixed by the project and the image's content."""
+    digest = hashlib.sha256(f"seagrass-held-out:{project_id}:{sha256}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2**64
+
+
+def is_held_out(project_id: int, sha256: str, share: float) -> bool:
+    return held_out_rank(project_id, sha256) < share
+
+
+def reviewed_images(session: Session, project_id: int) -> list[tuple[int, str]]:
+    """(id, sha256) of the project's images with at least one reviewed cell."""
+    reviewed = select(PatchLabel.image_id).distinct().subquery()
+    return [
+        (int(i), str(s))
+        for i, s in session.execute(
+            select(Image.id, Image.sha256)
+            .join(reviewed, reviewed.c.image_id == Image.id)
+            .where(Image.project_id == project_id)
+            .order_by(Image.id)
+        )
+    ]
+
+
+def held_out_image_ids(session: Session, project_id: int, share: float | None = None) -> list[int]:
+    """The reviewed images held out for evaluation (sorted ids)."""
+    if share is None:
+        share = get_policy(session, project_id).held_out_share
+    return [
+        i for i, sha in reviewed_images(session, project_id) if is_held_out(project_id, sha, share)
+    ]
+
+
+def training_image_ids(
+    session: Session, project: Project, requested: Sequence[int] | None
+) -> list[int] | None:
+    """The images a training may use: ``requested`` (or all) minus the held-out ones.
+    None (= all images) when nothing is held out, so the trainer's own rule applies."""
+    held = set(held_out_image_ids(session, project.id))
+    if not held:
+        return None if requested is None else list(requested)
+    if requested is None:
+        requested = list(session.scalars(select(Image.id).where(Image.project_id == project.id)))
+    return [int(i) for i in requested if int(i) not in held]
+
+
+def held_out_summary(session: Session, project_id: int, share: float) -> HeldOutSummary:
+    reviewed = reviewed_images(session, project_id)
+    ids = [i for i, sha in reviewed if is_held_out(project_id, sha, share)]
+    return HeldOutSummary(
+        share=share, reviewed_images=len(reviewed), held_out_images=len(ids), image_ids=ids
+    )
+
+
+# ------------------------------------------------------------------ thresholds
+
+
+def last_training(session: Session, project_id: int, kind: str) -> Job | None:
+    return session.scalars(
+        select(Job)
+        .where(
+            Job.project_id == project_id,
+            Job.kind == TRAIN_KINDS[kind],
+            Job.state.in_(_COUNTED_STATES),
+        )
+        .order_by(Job.created_at.desc(), Job.id.desc())
+        .limit(1)
+    ).first()
+
+
+def counts_since(session: Session, project_id: int, since: Any) -> tuple[int, int]:
+    """(distinct reviewed cells changed, distinct images whose label changed) after ``since``."""
+    base = [LabelEvent.project_id == project_id]
+    if since is not None:
+        base.append(LabelEvent.created_at > since)
+    cells = select(LabelEvent.image_id, LabelEvent.row, LabelEvent.col).where(
+        *base, LabelEvent.row.is_not(None)
+    )
+    n_cells = session.scalar(select(func.count()).select_from(cells.distinct().subquery())) or 0
+    n_labels = (
+        session.scalar(
+            select(func.count(distinct(LabelEvent.image_id))).where(*base, LabelEvent.row.is_(None))
+        )
+        or 0
+    )
+    return int(n_cells), int(n_labels)
+
+
+def next_training(session: Session, project: Project, policy: RetrainingPolicy) -> NextTraining:
+    """When and why each kind trains next, from the counts since its last training."""
+    kinds: list[KindStatus] = []
+    for kind in policy.kinds:
+        last = last_training(session, project.id, kind)
+        since = last.created_at if last is not None else None
+        cells, labels = counts_since(session, project.id, since)
+        cells_needed = max(0, policy.min_new_cells - cells)
+        labels_needed = max(0, policy.min_new_image_labels - labels)
+        passed = cells_needed == 0 or labels_needed == 0
+        active = last if last is not None and last.state in _ACTIVE_STATES else None
+        what = (
+            f"{cells} new reviewed cells (threshold {policy.min_new_cells}) and "
+            f"{labels} new image labels (threshold {policy.min_new_image_labels}) "
+            + ("since the last training" if last is not None else "so far (never trained)")
+        )
+        due = False
+        if active is not None:
+            reason = f"training job #{active.id} is {active.state}; the next one waits for it"
+        elif policy.mode == RetrainingMode.manual.value:
+            reason = f"manual: trains only when started by hand; {what}"
+        elif policy.frozen:
+            reason = f"frozen: no automatic training; {what}"
+        elif passed:
+            due = True
+            reason = f"due now: {what}"
+        else:
+            reason = (
+                f"starts after {cells_needed} more reviewed cells or "
+                f"{labels_needed} more image labels; {what}"
+            )
+        kinds.append(
+            KindStatus(
+                kind=kind,
+                last_training_job_id=last.id if last is not None else None,
+                last_training_state=last.state if last is not None else None,
+                last_training_at=since,
+                active_job_id=active.id if active is not None else None,
+                new_reviewed_cells=cells,
+                new_image_labels=labels,
+                cells_needed=cells_needed,
+                image_labels_needed=labels_needed,
+                due=due,
+                reason=reason,
+            )
+        )
+    summary = "; ".join(f"{k.kind}: {k.reason}" for k in kinds)
+    return NextTraining(
+        mode=policy.mode,
+        frozen=policy.frozen,
+        due=any(k.due for k in kinds),
+        summary=summary,
+        kinds=kinds,
+    )
+
+
+def default_queue() -> QueueClient:
+    from app import queue
+
+    return queue.get_queue_client()
+
+
+def evaluate_trigger(
+    session: Session,
+    project: Project,
+    queue: QueueClient | None = None,
+    user_id: int | None = None,
+) -> dict[str, int]:
+    """Enqueue the trainings that are due; returns {kind: job id} of those started."""
+    from app.jobs import service as jobs
+    from app.queue import QueueUnavailable
+
+    policy = get_policy(session, project.id)
+    if policy.mode != RetrainingMode.auto.value or policy.frozen:
+        return {}
+    plan = next_training(session, project, policy)
+    started: dict[str, int] = {}
+    reasons: list[str] = []
+    for status in plan.kinds:
+        if not status.due:
+            continue
+        inputs = _check_train_params({status.kind: dict(policy.train_params.get(status.kind, {}))})
+        try:
+            job = jobs.submit_job(
+                session,
+                queue or default_queue(),
+                project_id=project.id,
+                kind=TRAIN_KINDS[status.kind],
+                inputs=inputs[status.kind],
+                user_id=user_id,
+            )
+        except jobs.JobConflict:  # another request started it a moment ago
+            continue
+        except QueueUnavailable:
+            log.warning("automatic %s training for project %s not queued", status.kind, project.id)
+            continue
+        started[status.kind] = job.id
+        reasons.append(f"{status.kind}: {status.reason}")
+    if started:
+        stored = session.get(RetrainingPolicy, project.id)
+        if stored is not None:
+            stored.last_trigger = {
+                "at": utcnow().isoformat(),
+                "jobs": started,
+                "reason": "; ".join(reasons),
+            }
+            session.commit()
+    return started
+
+
+def on_labels_changed(session: Session, project: Project, user_id: int | None = None) -> None:
+    """Hook after a committed label or cell change; never fails the label write."""
+    try:
+        evaluate_trigger(session, project, user_id=user_id)
+    except Exception:
+        session.rollback()
+        log.exception("retraining trigger for project %s failed", project.id)
+
+
+def policy_read(session: Session, project: Project) -> PolicyRead:
+    policy = get_policy(session, project.id)
+    return PolicyRead(
+        project_id=project.id,
+        mode=policy.mode,
+        frozen=policy.frozen,
+        min_new_cells=policy.min_new_cells,
+        min_new_image_labels=policy.min_new_image_labels,
+        kinds=list(policy.kinds),
+        train_params=dict(policy.train_params or {}),
+        held_out_share=policy.held_out_share,
+        auto_promote=policy.auto_promote,
+        promote_margin_f1_points=policy.promote_margin_f1_points,
+        last_trigger=dict(policy.last_trigger or {}),
+        updated_at=policy.updated_at,
+        updated_by=policy.updated_by,
+        defaults={k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()},
+        next_training=next_training(session, project, policy),
+        held_out=held_out_summary(session, project.id, policy.held_out_share),
+    )
+
+
+# ------------------------------------------------------------------ model choice
+
+
+def decide_promotion(
+    candidate_f1: float, baseline_f1: float | None, margin_points: float
+) -> tuple[bool, str]:
+    """Promote when the candidate's held-out F1 (0..1) beats the baseline's by at least
+    ``margin_points`` F1 points; without a baseline there is nothing to beat here."""
+    if baseline_f1 is None:
+        return False, "no active model to compare with"
+    gain = 100.0 * (candidate_f1 - baseline_f1)
+    if gain >= margin_points:
+        return True, (
+            f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
+            f"(+{gain:.2f} points, margin {margin_points:g})"
+        )
+    return False, (
+        f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
+        f"({gain:+.2f} points, needs {margin_points:+g})"
+    )
+
+
+def held_out_truth(
+    session: Session, image_ids: Sequence[int]
+) -> dict[int, dict[tuple[int, int], int]]:
+    cells: dict[int, dict[tuple[int, int], int]] = {}
+    if not image_ids:
+        return cells
+    for image_id, row, col, label in session.execute(
+        select(PatchLabel.image_id, PatchLabel.row, PatchLabel.col, PatchLabel.label).where(
+            PatchLabel.image_id.in_(list(image_ids))
+        )
+    ):
+        cells.setdefault(int(image_id), {})[(int(row), int(col))] = int(label)
+    return cells
+
+
+def score_predictions(
+    truth: dict[int, dict[tuple[int, int], int]],
+    grids: dict[int, Any],
+    classes: Sequence[str],
+) -> dict[str, Any]:
+    """Per-class and overall F1, binary (presence) F1 and mean cover error per class
+    (percentage points, over the reviewed cells of each image) with ``ml.metrics``."""
+    import numpy as np
+
+    from ml.metrics import classification_report, cover_error, percent_cover
+
+    y_true: list[int] = []
+    y_pred: list[int] = []
+    errors = []
+    for image_id, cells in truth.items():
+        grid = grids[image_id]
+        t = [lab for (r, c), lab in cells.items() if r < grid.shape[0] and c < grid.shape[1]]
+        p = [int(grid[r, c]) for (r, c) in cells if r < grid.shape[0] and c < grid.shape[1]]
+        if not t:
+            continue
+        y_true.extend(t)
+        y_pred.extend(p)
+        errors.append(
+            cover_error(
+                percent_cover(np.asarray(p), len(classes)),
+                percent_cover(np.asarray(t), len(classes)),
+            )
+        )
+    report = classification_report(y_true, y_pred, classes).to_dict()
+    mean_error = np.mean(np.stack(errors), axis=0) if errors else np.zeros(len(classes))
+    return {
+        "f1": report["f1"],
+        "macro_f1": report["macro_f1"],
+        "binary_f1": report["presence"]["f1"],
+        "accuracy": report["accuracy"],
+        "per_class": report["per_class"],
+        "cover_error": {name: float(e) for name, e in zip(classes, mean_error, strict=True)},
+        "confusion_matrix": report["confusion_matrix"],
+        "cells": report["support"],
+    }
+
+
+def score_version(
+    session: Session,
+    project: Project,
+    version: ModelVersion,
+    truth: dict[int, dict[tuple[int, int], int]],
+) -> dict[str, Any]:
+    from app.modelversions.service import predictor_for, storage
+
+    predictor = predictor_for(session, version, project.grid_rows, project.grid_cols)
+    store = storage()
+    grids = {}
+    for image in session.scalars(select(Image).where(Image.id.in_(list(truth)))):
+        grids[image.id] = predictor.predict(
+            store.read_bytes(image.sha256), name=str(image.id)
+        ).grid_labels()
+    scores = score_predictions(truth, grids, project.class_names)
+    scores["model_version_id"] = version.id
+    return scores
+
+
+def after_model_registered(
+    factory: Any, job_id: int, queue: QueueClient | None = None
+) -> dict[str, Any] | None:
+    """After a training job succeeded: score its version next to the active model on the
+    held-out cells, promote it when it wins by the margin (and the policy allows), and
+    queue predictions for the project after a promotion. Returns the evaluation stored
+    in the version's ``metrics["held_out_eval"]``."""
+    try:
+        return _after_model_registered(factory, job_id, queue)
+    except Exception:  # scoring must never turn a finished training into a broken task
+        log.exception("held-out evaluation after job %s failed", job_id)
+        return None
+
+
+def _after_model_registered(
+    factory: Any, job_id: int, queue: QueueClient | None
+) -> dict[str, Any] | None:
+    from app.jobs import service as jobs
+    from app.modelversions import service as registry
+    from app.queue import QueueUnavailable
+
+    with factory() as session:
+        job = session.get(Job, job_id)
+        if (
+            job is None
+            or job.state != JobState.succeeded.value
+            or job.kind not in TRAIN_KINDS.values()
+        ):
+            return None
+        version = session.get(ModelVersion, (job.result or {}).get("model_version_id"))
+        project = session.get(Project, job.project_id)
+        if version is None or project is None:
+            return None
+        policy = get_policy(session, project.id)
+        held = held_out_image_ids(session, project.id, policy.held_out_share)
+        trained_on = {int(row[0]) for row in (version.training_set or {}).get("images", [])}
+        evaluation: dict[str, Any] = {
+            "evaluated_at": utcnow().isoformat(),
+            "held_out_share": policy.held_out_share,
+            "held_out_images": len(held),
+            "image_ids": held,
+            "trained_on_held_out": sorted(trained_on & set(held)),
+            "margin_f1_points": policy.promote_margin_f1_points,
+        }
+        baseline = registry.active_version(session, project.id)
+        if baseline is not None and baseline.id == version.id:
+            baseline = None  # promoted just now by the first-model rule
+            evaluation["first_model"] = True
+        truth = held_out_truth(session, held)
+        if not any(truth.values()):
+            evaluation["decision"] = "kept" if version.status != "active" else "active"
+            evaluation["note"] = "no reviewed held-out images yet: nothing to score on; " + (
+                "promoted as the project's first model"
+                if evaluation.get("first_model")
+                else "stays a candidate (promote by hand)"
+            )
+        else:
+            evaluation["candidate"] = score_version(session, project, version, truth)
+            evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
+            baseline_f1 = None
+            if baseline is not None:
+                evaluation["active"] = score_version(session, project, baseline, truth)
+                baseline_f1 = float(evaluation["active"]["f1"])
+            promote, reason = decide_promotion(
+                float(evaluation["candidate"]["f1"]), baseline_f1, policy.promote_margin_f1_points
+            )
+            if evaluation.get("first_model"):
+                promote, reason = False, "promoted as the project's first model"
+            elif promote and policy.frozen:
+                promote, reason = False, f"frozen policy: not promoted although {reason}"
+            elif promote and not policy.auto_promote:
+                promote, reason = False, f"automatic promotion is off: {reason}"
+            evaluation["reason"] = reason
+            evaluation["decision"] = (
+                "promoted" if promote else ("active" if evaluation.get("first_model") else "kept")
+            )
+            if baseline is not None:
+                baseline.metrics = {
+                    **(baseline.metrics or {}),
+                    "held_out_eval": {
+                        "evaluated_at": evaluation["evaluated_at"],
+                        "against_candidate": version.id,
+                        "scores": evaluation["active"],
+                    },
+                }
+            if promote:
+                version.note = f"promoted automatically: {reason}"
+                version.metrics = {**(version.metrics or {}), "held_out_eval": evaluation}
+                registry.promote(session, version, None)
+                try:
+                    predict = jobs.submit_job(
+                        session,
+                        queue or default_queue(),
+                        project_id=project.id,
+                        kind=JobKind.predict.value,
+                        inputs={"model_version_id": version.id, "skip_existing": True},
+                        user_id=job.created_by,
+                    )
+                    evaluation["predict_job_id"] = predict.id
+                except QueueUnavailable:
+                    log.warning(
+                        "version %s promoted; its predictions could not be queued", version.id
+                    )
+        version.metrics = {**(version.metrics or {}), "held_out_eval": evaluation}
+        job.result = {
+            **(job.result or {}),
+            "held_out_decision": evaluation["decision"],
+            **(
+                {"predict_job_id": evaluation["predict_job_id"]}
+                if "predict_job_id" in evaluation
+                else {}
+            ),
+        }
+        session.commit()
+        return evaluation
+
+
+__all__ = [
+    "DEFAULTS",
+    "PolicyError",
+    "after_model_registered",
+    "decide_promotion",
+    "evaluate_trigger",
+    "get_policy",
+    "held_out_image_ids",
+    "held_out_rank",
+    "is_held_out",
+    "next_training",
+    "on_labels_changed",
+    "policy_read",
+    "score_predictions",
+    "training_image_ids",
+    "update_policy",
+]

@@ -1,0 +1,43 @@
+"""Retraining policy API: read it with when and why the next training starts, change it."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, project_admin, viewer
+from app.db import get_session
+from app.errors import ProblemError, problem_responses
+from app.retraining import service
+from app.retraining.schemas import PolicyRead, PolicyWrite
+
+router = APIRouter(
+    prefix="/projects/{project_id}/retraining-policy",
+    tags=["retraining"],
+    responses=problem_responses(401, 403, 404),
+)
+
+
+@router.get("", response_model=PolicyRead)
+def get_policy(
+    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
+) -> PolicyRead:
+    """The policy (defaults when never set), the held-out split, and ``next_training``:
+    per model kind, the counts since its last training against the thresholds."""
+    return service.policy_read(session, access.project)
+
+
+@router.put("", response_model=PolicyRead, responses=problem_responses(422))
+def put_policy(
+    body: PolicyWrite,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+) -> PolicyRead:
+    """Change the policy (fields left out keep their value); in auto mode the trigger
+    is evaluated at once, so trainings already due start now."""
+    try:
+        service.update_policy(session, access.project, body, access.user.id)
+    except service.PolicyError as exc:
+        raise ProblemError(422, exc.detail) from None
+    service.on_labels_changed(session, access.project, access.user.id)
+    return service.policy_read(session, access.project)

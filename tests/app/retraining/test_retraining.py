@@ -1,0 +1,300 @@
+"""Retraining policy API (SQLite and PostgreSQL), the held-out split, the automatic
+trigger through label writes, and the promotion decision."""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Any
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from app.images.models import Image
+from app.jobs.models import Job
+from app.labels.models import PatchLabel
+from app.projects.models import Project
+from app.retraining import service
+from tests.app.conftest import Api, assert_problem
+
+
+class FakeQueue:
+    """Records what would be sent to the broker."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, dict[str, Any]]] = []
+
+    def send(self, task_name: str, kwargs: dict[str, Any], task_id: str) -> str:
+        self.sent.append((task_name, kwargs))
+        return task_id
+
+
+@pytest.fixture
+def queue(monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
+    fake = FakeQueue()
+    monkeypatch.setattr(service, "default_queue", lambda: fake)
+    return fake
+
+
+def add_images(api: Api, project_id: int, count: int, start: int = 0) -> list[int]:
+    with api.app.state.sessionmaker() as session:
+        images = [
+            Image(
+                project_id=project_id,
+                sha256=hashlib.sha256(f"image-{i}".encode()).hexdigest(),
+                original_filename=f"img_{i}.png",
+                width=96,
+                height=64,
+                size_bytes=100,
+                mime="image/png",
+            )
+            for i in range(start, start + count)
+        ]
+        session.add_all(images)
+        session.commit()
+        return [i.id for i in images]
+
+
+def review(api: Api, project_id: int, image_ids: list[int]) -> None:
+    with api.app.state.sessionmaker() as session:
+        for image_id in image_ids:
+            session.add(PatchLabel(image_id=image_id, row=0, col=0, label=1))
+        session.commit()
+
+
+def put_cells(api: Api, headers: dict[str, str], image_id: int, labels: list[int]) -> None:
+    state = api.client.get(f"/api/v1/images/{image_id}/cells", headers=headers).json()
+    cells = [{"row": 0, "col": c, "label": lab} for c, lab in enumerate(labels)]
+    response = api.client.put(
+        f"/api/v1/images/{image_id}/cells",
+        json={"base_version": state["version"], "cells": cells},
+        headers=headers,
+    )
+    assert response.status_code == 200, response.text
+
+
+def test_policy_defaults_update_and_access(api: Api) -> None:
+    owner = api.user("owner@example.org")
+    project = api.project(owner, grid_rows=2, grid_cols=3)
+    url = f"/api/v1/projects/{project['id']}/retraining-policy"
+    body = api.client.get(url, headers=owner).json()
+    assert body["mode"] == "manual" and body["frozen"] is False
+    assert (body["min_new_cells"], body["min_new_image_labels"]) == (200, 50)
+    assert body["defaults"]["min_new_cells"] == 200 and body["held_out_share"] == 0.2
+    assert body["promote_margin_f1_points"] == 1.0 and body["kinds"] == ["seafeats", "seaclip"]
+    nxt = body["next_training"]
+    assert nxt["due"] is False and [k["kind"] for k in nxt["kinds"]] == ["seafeats", "seaclip"]
+    assert "manual" in nxt["kinds"][0]["reason"] and nxt["kinds"][0]["cells_needed"] == 200
+    assert body["held_out"] == {
+        "share": 0.2,
+        "reviewed_images": 0,
+        "held_out_images": 0,
+        "image_ids": [],
+    }
+
+    changed = api.client.put(
+        url,
+        json={
+            "mode": "auto",
+            "min_new_cells": 7,
+            "train_params": {"seafeats": {"epochs": 2, "patch_size": 32}},
+        },
+        headers=owner,
+    )
+    assert changed.status_code == 200, changed.text
+    body = changed.json()
+    assert body["mode"] == "auto" and body["min_new_cells"] == 7
+    assert body["min_new_image_labels"] == 50  # left out: kept
+    assert body["train_params"]["seafeats"]["epochs"] == 2
+    assert body["train_params"]["seafeats"]["init"] == "auto"  # the job schema's default
+    reason = body["next_training"]["kinds"][0]["reason"]
+    assert "starts after 7 more reviewed cells or 50 more image labels" in reason
+    assert api.client.get(url, headers=owner).json()["min_new_cells"] == 7  # stored
+
+    viewer = api.user("viewer@example.org")
+    api.add_member(owner, project["id"], "viewer@example.org", "viewer")
+    assert api.client.get(url, headers=viewer).status_code == 200
+    assert_problem(api.client.put(url, json={"frozen": True}, headers=viewer), 403)
+    stranger = api.user("stranger@example.org")
+    assert_problem(api.client.get(url, headers=stranger), 404)
+    assert_problem(api.client.get(url), 401)
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"mode": "sometimes"},
+        {"min_new_cells": 0},
+        {"min_new_image_labels": -3},
+        {"held_out_share": 1.5},
+        {"held_out_share": "lots"},
+        {"kinds": []},
+        {"kinds": ["seafeats", "seafeats"]},
+        {"kinds": ["yolo"]},
+        {"promote_margin_f1_points": 1e9},
+        {"train_params": {"seafeats": {"image_ids": [1]}}},
+        {"train_params": {"seafeats": {"epochs": "many"}}},
+        {"train_params": {"seaclip": {"threshold": 0.5}}},
+        {"train_params": {"predict": {}}},
+        {"unknown": 1},
+    ],
+)
+def test_policy_hostile_input(api: Api, body: dict[str, Any]) -> None:
+    owner = api.user("owner@example.org")
+    project = api.project(owner)
+    url = f"/api/v1/projects/{project['id']}/retraining-policy"
+    detail = assert_problem(api.client.put(url, json=body, headers=owner), 422)["detail"]
+    assert "\n" not in detail
+    assert api.client.get(url, headers=owner).json()["mode"] == "manual"  # nothing stored
+
+
+def test_policy_hostile_paths(api: Api) -> None:
+    owner = api.user("owner@example.org")
+    assert_problem(api.client.get("/api/v1/projects/99999/retraining-policy", headers=owner), 404)
+    response = api.client.get("/api/v1/projects/abc/retraining-policy", headers=owner)
+    assert response.status_code == 422
+    project = api.project(owner)
+    url = f"/api/v1/projects/{project['id']}/retraining-policy"
+    bad = api.client.put(
+        url, content=b"{not json", headers={**owner, "content-type": "application/json"}
+    )
+    assert_problem(bad, 422)
+
+
+def test_held_out_split_is_stable_and_grows(api: Api) -> None:
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    ids = add_images(api, pid, 60)
+    with api.app.state.sessionmaker() as session:
+        assert service.held_out_image_ids(session, pid) == []  # nothing reviewed yet
+    review(api, pid, ids[:30])
+    with api.app.state.sessionmaker() as session:
+        first = service.held_out_image_ids(session, pid)
+        assert first == service.held_out_image_ids(session, pid)
+        assert set(first) <= set(ids[:30]) and first
+    review(api, pid, ids[30:])
+    with api.app.state.sessionmaker() as session:
+        second = service.held_out_image_ids(session, pid)
+        assert set(first) <= set(second) and len(second) > len(first)
+        # Training uses every image but the held-out ones.
+        project = session.get(Project, pid)
+        assert project is not None
+        allowed = service.training_image_ids(session, project, None)
+        assert allowed is not None and set(allowed) == set(ids) - set(second)
+        assert service.training_image_ids(session, project, ids[:5]) == [
+            i for i in ids[:5] if i not in second
+        ]
+    # The choice depends on the project and the content only, near the share asked for.
+    shas = [hashlib.sha256(str(i).encode()).hexdigest() for i in range(2000)]
+    chosen = [s for s in shas if service.is_held_out(7, s, 0.2)]
+    assert 0.17 < len(chosen) / len(shas) < 0.23
+    assert chosen == [s for s in shas if service.is_held_out(7, s, 0.2)]
+    assert set(chosen) <= {s for s in shas if service.is_held_out(7, s, 0.3)}
+    assert chosen != [s for s in shas if service.is_held_out(8, s, 0.2)]
+
+
+def test_auto_trigger_enqueues_one_training_per_kind(api: Api, queue: FakeQueue) -> None:
+    owner = api.user("owner@example.org")
+    pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
+    url = f"/api/v1/projects/{pid}/retraining-policy"
+    ids = add_images(api, pid, 4)
+    assert (
+        api.client.put(url, json={"mode": "auto", "min_new_cells": 6}, headers=owner).status_code
+        == 200
+    )
+    put_cells(api, owner, ids[0], [1, 1, 0, 0])
+    assert queue.sent == []  # 4 < 6
+    status = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]
+    assert status["new_reviewed_cells"] == 4 and status["cells_needed"] == 2
+    put_cells(api, owner, ids[0], [2, 1, 0, 0])  # the same cells again: still 4 distinct
+    assert queue.sent == []
+    put_cells(api, owner, ids[1], [1, 1, 1, 1])
+    kinds = sorted(name for name, _ in queue.sent)
+    assert kinds == ["seagrass.train_seaclip", "seagrass.train_seafeats"]
+    # More labels while those are queued: no second training of a kind.
+    put_cells(api, owner, ids[2], [1, 1, 1, 1])
+    put_cells(api, owner, ids[3], [3, 3, 3, 3])
+    assert len(queue.sent) == 2
+    with api.app.state.sessionmaker() as session:
+        jobs = list(session.scalars(select(Job).where(Job.project_id == pid)))
+        assert sorted(j.kind for j in jobs) == ["train_seaclip", "train_seafeats"]
+    body = api.client.get(url, headers=owner).json()
+    assert set(body["last_trigger"]["jobs"]) == {"seafeats", "seaclip"}
+    assert all(k["active_job_id"] for k in body["next_training"]["kinds"])
+    assert "is queued" in body["next_training"]["kinds"][0]["reason"]
+    # Once finished, counting starts again from that training.
+    with api.app.state.sessionmaker() as session:
+        for job in session.scalars(select(Job).where(Job.project_id == pid)):
+            job.state, job.exclusive_key = "succeeded", None
+        session.commit()
+    status = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]
+    # The 8 cells written after those trainings were queued count towards the next one.
+    assert status["active_job_id"] is None and status["new_reviewed_cells"] == 8
+    assert status["due"] is True and status["reason"].startswith("due now")
+    put_cells(api, owner, ids[3], [3, 3, 3, 0])
+    assert len(queue.sent) == 4
+
+
+def test_frozen_or_manual_never_enqueues(api: Api, queue: FakeQueue) -> None:
+    owner = api.user("owner@example.org")
+    pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
+    url = f"/api/v1/projects/{pid}/retraining-policy"
+    ids = add_images(api, pid, 2)
+    put_cells(api, owner, ids[0], [1, 1, 1, 1])  # manual (default)
+    api.client.put(url, json={"mode": "auto", "frozen": True, "min_new_cells": 1}, headers=owner)
+    put_cells(api, owner, ids[1], [1, 1, 1, 1])
+    response = api.client.put(
+        f"/api/v1/images/{ids[0]}/label", json={"label": "Ferny"}, headers=owner
+    )
+    assert response.status_code == 200
+    assert queue.sent == []
+    body = api.client.get(url, headers=owner).json()
+    assert body["next_training"]["due"] is False
+    assert body["next_training"]["kinds"][0]["reason"].startswith("frozen")
+    # Unfreezing evaluates at once: both kinds start (image labels count too).
+    api.client.put(url, json={"frozen": False}, headers=owner)
+    assert sorted(name for name, _ in queue.sent) == [
+        "seagrass.train_seaclip",
+        "seagrass.train_seafeats",
+    ]
+
+
+def test_image_labels_threshold(api: Api, queue: FakeQueue) -> None:
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    url = f"/api/v1/projects/{pid}/retraining-policy"
+    ids = add_images(api, pid, 3)
+    api.client.put(
+        url, json={"mode": "auto", "min_new_image_labels": 3, "kinds": ["seafeats"]}, headers=owner
+    )
+    items = [{"image_id": i, "label": 1} for i in ids[:2]]
+    api.client.post(f"/api/v1/projects/{pid}/image-labels", json={"items": items}, headers=owner)
+    assert queue.sent == []
+    api.client.put(f"/api/v1/images/{ids[2]}/label", json={"label": 2}, headers=owner)
+    assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"]
+
+
+def test_promotion_decision_with_margin() -> None:
+    assert service.decide_promotion(0.80, 0.78, 1.0)[0] is True
+    promote, reason = service.decide_promotion(0.785, 0.78, 1.0)
+    assert promote is False and "+0.50 points" in reason
+    assert service.decide_promotion(0.79, 0.78, 1.0)[0] is True  # exactly one point
+    assert service.decide_promotion(0.70, 0.78, 0.0)[0] is False
+    assert service.decide_promotion(0.70, 0.78, -10.0)[0] is True
+    assert service.decide_promotion(0.9, None, 1.0) == (False, "no active model to compare with")
+
+
+def test_scores_on_hand_made_grids() -> None:
+    classes = ["Background", "Ferny", "Rounded"]
+    truth = {1: {(0, 0): 0, (0, 1): 1, (1, 0): 1, (1, 1): 2}, 2: {(0, 0): 0, (0, 1): 0}}
+    perfect = {1: np.array([[0, 1], [1, 2]]), 2: np.array([[0, 0], [9, 9]])}
+    scores = service.score_predictions(truth, perfect, classes)
+    assert scores["f1"] == 1.0 and scores["binary_f1"] == 1.0 and scores["cells"] == 6
+    assert scores["cover_error"] == {"Background": 0.0, "Ferny": 0.0, "Rounded": 0.0}
+    wrong = {1: np.array([[0, 0], [1, 2]]), 2: np.array([[0, 1], [0, 0]])}
+    scores = service.score_predictions(truth, wrong, classes)
+    assert scores["per_class"]["Rounded"]["f1"] == 1.0
+    assert scores["per_class"]["Ferny"]["f1"] == pytest.approx(0.5)
+    # Image 1: Ferny 25 % predicted vs 50 % true; image 2: 50 % vs 0 %: mean 37.5 points.
+    assert scores["cover_error"]["Ferny"] == pytest.approx(37.5)
+    assert scores["f1"] < 1.0 and 0.0 < scores["binary_f1"] < 1.0
