@@ -14,6 +14,13 @@ initialised ResNet-18 gives nearly parallel features (cosine about 0.99), so any
 threshold below that marks every cell background and training collapses. The run
 detects that (nearly all cells of seagrass images pseudo-labelled background),
 reports it through progress and records it in the bundle's provenance.
+
+Two settings matter on CPU-sized runs (measured in bench/weak_supervision.py): the
+encoder's learning rate (``encoder_lr``; the pseudo-labels come from the encoder being
+trained, and a fast encoder drifts until every cell looks like its image's class) and
+how cells are encoded for the templates (``label_features``: at 32-64 px cells the
+whole-image pass mixes neighbouring cells into each cell's feature; encoding each
+cell alone avoids that).
 """
 
 from __future__ import annotations

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
 
-from ml.bundle import load_bundle, save_bundle
+from ml.bundle import ModelBundle, load_bundle, save_bundle
 from ml.cli import main as cli_main
 from ml.errors import SeagrassError
 from ml.imageio import find_images
@@ -29,7 +30,7 @@ from ml.training.seafeats import (
 
 BINARY = ("Background", "Strappy")
 FOUR = ("Background", "Ferny", "Rounded", "Strappy")
-FAST = {"patch_size": 32, "num_threads": 1, "device": "cpu"}
+FAST: dict[str, Any] = {"patch_size": 32, "num_threads": 1, "device": "cpu"}
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +41,8 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> SyntheticSurvey:
     )
 
 
-def _train(survey: SyntheticSurvey, out: Path, **kwargs: object) -> object:
-    options = {
+def _train(survey: SyntheticSurvey, out: Path, **kwargs: Any) -> ModelBundle:
+    options: dict[str, Any] = {
         "epochs": 2,
         "lr": 1e-3,
         "batch_size": 4,
@@ -50,22 +51,22 @@ def _train(survey: SyntheticSurvey, out: Path, **kwargs: object) -> object:
         **FAST,
         **kwargs,
     }
-    return train_seafeats(survey.root, out=out, **options)  # type: ignore[arg-type]
+    return train_seafeats(survey.root, out=out, **options)
 
 
 @pytest.mark.slow
 def test_beats_the_naive_baseline_on_held_out_images(tmp_path: Path) -> None:
     # Sparse meadows make the naive baseline (every cell gets the image label) poor;
     # SeaFeats must find which cells hold seagrass from image labels alone.
-    kwargs = {
+    kwargs: dict[str, Any] = {
         "rows": 3,
         "cols": 4,
         "cell_size": (32, 32),
         "classes": BINARY,
         "seagrass_share": (0.2, 0.5),
     }
-    train = make_survey(tmp_path / "train", images=16, seed=11, **kwargs)  # type: ignore[arg-type]
-    test = make_survey(tmp_path / "test", images=12, seed=12, **kwargs)  # type: ignore[arg-type]
+    train = make_survey(tmp_path / "train", images=16, seed=11, **kwargs)
+    test = make_survey(tmp_path / "test", images=12, seed=12, **kwargs)
     # Random init: at 32 px cells, per-patch label features keep neighbours out of a
     # cell's feature, and a moderate encoder rate lets features improve without drift.
     bundle = train_seafeats(
@@ -80,7 +81,7 @@ def test_beats_the_naive_baseline_on_held_out_images(tmp_path: Path) -> None:
         cols=4,
         seed=0,
         **FAST,
-    )  # type: ignore[arg-type]
+    )
 
     paths = find_images(test.root)
     truth, _ = load_cell_grid(test.cells_csv, paths, test.root, list(BINARY), 3, 4)
@@ -116,8 +117,8 @@ def test_bundle_records_provenance_and_loads(tiny: SyntheticSurvey, tmp_path: Pa
 def test_seeded_runs_repeat_exactly(tiny: SyntheticSurvey, tmp_path: Path) -> None:
     first = _train(tiny, tmp_path / "a.pt", epochs=1, seed=5)
     second = _train(tiny, tmp_path / "b.pt", epochs=1, seed=5)
-    for key, value in first.model.state_dict().items():  # type: ignore[attr-defined]
-        assert torch.equal(value, second.model.state_dict()[key]), key  # type: ignore[attr-defined]
+    for key, value in first.model.state_dict().items():
+        assert torch.equal(value, second.model.state_dict()[key]), key
 
 
 def test_interrupted_run_resumes_to_the_full_epoch_count(
@@ -137,14 +138,14 @@ def test_interrupted_run_resumes_to_the_full_epoch_count(
         _train(tiny, out, epochs=3, seed=1, progress=cancel_in_second_epoch)
     assert seen_epochs == [1] and not out.exists()
     resumed = _train(tiny, out, epochs=3, seed=1, resume=True)
-    ref_prov = reference.meta.provenance  # type: ignore[attr-defined]
-    prov = resumed.meta.provenance  # type: ignore[attr-defined]
+    ref_prov = reference.meta.provenance
+    prov = resumed.meta.provenance
     assert prov["epochs_run"] == ref_prov["epochs_run"] == 3
     assert [h["loss"] for h in prov["history"]] == pytest.approx(
         [h["loss"] for h in ref_prov["history"]], rel=1e-4
     )
-    for key, value in reference.model.state_dict().items():  # type: ignore[attr-defined]
-        assert torch.allclose(value.float(), resumed.model.state_dict()[key].float(), atol=1e-4)  # type: ignore[attr-defined]
+    for key, value in reference.model.state_dict().items():
+        assert torch.allclose(value.float(), resumed.model.state_dict()[key].float(), atol=1e-4)
 
 
 def test_cell_labels_change_exactly_those_cells(tiny: SyntheticSurvey, tmp_path: Path) -> None:
@@ -184,7 +185,7 @@ def test_threshold_on_random_init_reports_collapse(tiny: SyntheticSurvey, tmp_pa
         threshold=0.6,
         progress=lambda p: messages.append(p.message),
     )
-    prov = bundle.meta.provenance  # type: ignore[attr-defined]
+    prov = bundle.meta.provenance
     assert prov["collapsed"] is True
     assert prov["history"][0]["pseudo_labels"]["seagrass_cells_to_background"] >= 0.95
     assert any("--threshold none" in w for w in prov["warnings"])
@@ -202,11 +203,11 @@ def test_validation_metrics_and_fine_tuning(tiny: SyntheticSurvey, tmp_path: Pat
         val_images=tiny.root,
         val_labels=tiny.cells_csv,
     )
-    prov = tuned.meta.provenance  # type: ignore[attr-defined]
+    prov = tuned.meta.provenance
     assert prov["hyperparameters"]["augment"] == "strong"
     assert prov["hyperparameters"]["resume_from"] == str(base)
     assert 0.0 <= prov["history"][0]["val_f1"] <= 1.0
-    assert tuned.meta.metrics["val_f1"] == prov["history"][0]["val_f1"]  # type: ignore[attr-defined]
+    assert tuned.meta.metrics["val_f1"] == prov["history"][0]["val_f1"]
     with pytest.raises(SeagrassError, match="trained for classes"):
         _train(
             tiny,
@@ -223,7 +224,7 @@ def test_init_from_a_bundle_and_from_garbage(tiny: SyntheticSurvey, tmp_path: Pa
     source = new_bundle("seafeats", list(FOUR), rows=2, cols=2, patch_size=32)
     save_bundle(source, tmp_path / "init.pt")
     bundle = _train(tiny, tmp_path / "m.pt", epochs=1, init=tmp_path / "init.pt")
-    assert bundle.meta.provenance["hyperparameters"]["init_kind"] == "bundle"  # type: ignore[attr-defined]
+    assert bundle.meta.provenance["hyperparameters"]["init_kind"] == "bundle"
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"\x00not torch")
     with pytest.raises(SeagrassError, match="not a readable encoder or bundle"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -22,7 +23,14 @@ from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.common import Progress, TrainingCancelled, checkpoint_path_for, load_checkpoint
 from ml.training.simclr import train_simclr
 
-FAST = {"patch_size": 32, "rows": 2, "cols": 2, "batch_size": 8, "num_threads": 1, "device": "cpu"}
+FAST: dict[str, Any] = {
+    "patch_size": 32,
+    "rows": 2,
+    "cols": 2,
+    "batch_size": 8,
+    "num_threads": 1,
+    "device": "cpu",
+}
 
 
 @pytest.fixture(scope="module")
