@@ -26,6 +26,7 @@ from queue import Empty
 from typing import Any, Literal
 
 from celery import Celery
+from kombu import Exchange, Queue
 from kombu.exceptions import ChannelError
 from kombu.transport import TRANSPORT_ALIASES
 from kombu.transport import filesystem as _filesystem
@@ -174,6 +175,8 @@ def celery_config(settings: QueueSettings) -> dict[str, Any]:
         "result_serializer": "json",
         "accept_content": ["json"],
         "task_default_queue": "cpu",
+        # Each queue on its own direct exchange, declared the same way on both sides.
+        "task_queues": [Queue(q, Exchange(q, type="direct"), routing_key=q) for q in QUEUES],
         "task_routes": {name: {"queue": q} for name, q in TASK_QUEUES.items()},
         # Survive worker loss: ack after the task ran, give the message back when the
         # worker process dies, take one message at a time.

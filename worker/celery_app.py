@@ -15,11 +15,10 @@ from functools import lru_cache
 from typing import Any
 
 from celery import signals
-from kombu import Queue
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.models import load_all_models
-from app.queue import QUEUES, ensure_embedded_folders, get_queue_settings, make_celery
+from app.queue import ensure_embedded_folders, get_queue_settings, make_celery
 
 log = logging.getLogger("worker")
 
@@ -28,7 +27,6 @@ load_all_models()
 settings = get_queue_settings()
 ensure_embedded_folders(settings)
 app = make_celery(settings, "seagrass")
-app.conf.task_queues = [Queue(name, routing_key=name) for name in QUEUES]
 app.conf.include = ["worker.tasks.jobs"]
 # Processed message files of the embedded broker older than this are removed at start.
 PROCESSED_KEEP_S = 3600.0
