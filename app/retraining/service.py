@@ -546,7 +546,7 @@ def _after_model_registered(
                 }
             if promote:
                 version.note = f"promoted automatically: {reason}"
-                version.metrics = {**(version.metrics or {}), "held_out_eval": evaluation}
+                version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
                 registry.promote(session, version, None)
                 try:
                     predict = jobs.submit_job(
@@ -562,7 +562,8 @@ def _after_model_registered(
                     log.warning(
                         "version %s promoted; its predictions could not be queued", version.id
                     )
-        version.metrics = {**(version.metrics or {}), "held_out_eval": evaluation}
+        # Fresh objects: JSON columns are compared by value against what was loaded.
+        version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
         job.result = {
             **(job.result or {}),
             "held_out_decision": evaluation["decision"],
