@@ -204,16 +204,16 @@ def _register_seafeats(
         "--encoder-lr",
         type=float,
         default=None,
-        help="encoder learning rate (default min(lr, 1e-5), the paper's rate: a fast "
-        "encoder drifts until every cell looks like its image's class)",
+        help="encoder learning rate (default min(lr, 1e-4): a fast encoder drifts until "
+        "every cell looks like its image's class)",
     )
     parser.add_argument(
         "--label-features",
         choices=("whole", "patch"),
-        default="whole",
-        help="how cells are encoded for templates and pseudo-labels: whole (pooled from "
-        "the whole-image pass, the paper) or patch (each cell alone; better when cells "
-        "are small, e.g. CPU runs at 32-64 px)",
+        default="patch",
+        help="how cells are encoded for templates and pseudo-labels: patch (each cell "
+        "alone; default, measured better at small cells) or whole (pooled from the "
+        "whole-image pass, as the paper)",
     )
     parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
     parser.add_argument("--classes", default=None, help="class list, background first")

@@ -60,8 +60,10 @@ from ml.training.common import (
     torch_threads,
 )
 
-# The paper's learning rate; by default the encoder never fine-tunes faster than this.
-PAPER_LR = 1e-5
+# By default the encoder never fine-tunes faster than this (the paper uses 1e-5 for
+# everything over 150 epochs; the weak-supervision bench, at CPU scale and 15 epochs,
+# keeps 94-98 % pseudo-label accuracy at 1e-4 while 1e-3 drifts to the naive labels).
+ENCODER_LR_CAP = 1e-4
 # Share of the cells of seagrass images pseudo-labelled background that means collapse.
 COLLAPSE_SHARE = 0.95
 COLLAPSE_EXPLANATION = (
@@ -348,7 +350,7 @@ def train_seafeats(
     num_threads: int | None = None,
     online_labels: bool = False,
     encoder_lr: float | None = None,
-    label_features: str = "whole",
+    label_features: str = "patch",
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
@@ -359,9 +361,10 @@ def train_seafeats(
     (the default: see the module docstring). ``resume`` continues an interrupted run
     from ``out.ckpt``. ``online_labels`` pseudo-labels each batch from its own
     training-mode features instead of the epoch's template pass. ``encoder_lr``
-    (default ``min(lr, 1e-5)``, the paper's rate) is the encoder's learning rate; ``lr``
-    is the head's. ``label_features`` "whole" (the paper) or "patch" picks how cells
-    are encoded for templates and pseudo-labels (see :func:`extract_cell_features`).
+    (default ``min(lr, 1e-4)``) is the encoder's learning rate; ``lr`` is the head's.
+    ``label_features`` "patch" (default) or "whole" (the paper's pooling of the
+    whole-image pass) picks how cells are encoded for templates and pseudo-labels
+    (see :func:`extract_cell_features`; the bench measured patch better at 32 px).
     ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
     pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
     (kind seafeats, whole-image path).
@@ -409,7 +412,7 @@ def train_seafeats(
         # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
         # like its image's class. A separate, lower encoder rate keeps the features'
         # structure while the head learns quickly.
-        encoder_rate = min(lr, PAPER_LR) if encoder_lr is None else encoder_lr
+        encoder_rate = min(lr, ENCODER_LR_CAP) if encoder_lr is None else encoder_lr
         optimizer = torch.optim.Adam(
             [
                 {"params": model.encoder.parameters(), "lr": encoder_rate},
