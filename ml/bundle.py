@@ -18,12 +18,11 @@ import torch
 from ml.errors import BundleError
 from ml.grid import validate_grid
 from ml.models import PatchClassifier
+from ml.options import INFERENCE_PATHS, MODEL_KINDS
 
 FORMAT_VERSION = 1
 ModelKind = Literal["seafeats", "seaclip"]
 InferencePath = Literal["patch", "whole"]
-MODEL_KINDS: tuple[str, ...] = ("seafeats", "seaclip")
-INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # SeaFeats is trained on whole images, SeaCLIP on cropped patches (DESIGN section 2).

@@ -41,10 +41,10 @@ from ml.ensemble import ensemble_logits
 from ml.errors import BundleError, GridError, SeagrassError
 from ml.grid import Cell, grid_cells, validate_grid
 from ml.imageio import DEFAULT_MAX_PIXELS, ImageSource, LoadedImage, load_image
+from ml.options import PRECISIONS
 from ml.prediction import ImagePrediction
 
 Precision = Literal["auto", "fp32", "bf16"]
-PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 MIN_PATCH_SIZE = 32
 # Cells per forward pass on the per-patch path: 8 cells of 520x578 keep activations
 # under ~0.5 GB in bf16 while still being large enough to keep the matrix units busy.

@@ -25,12 +25,13 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from ml.bundle import ModelBundle, file_sha256, load_bundle
 from ml.errors import SeagrassError
-from ml.evaluate import score_images, score_naive, score_patch_set
-from ml.predict import PRECISIONS, Predictor
+from ml.options import PRECISIONS
+
+if TYPE_CHECKING:
+    from ml.bundle import ModelBundle
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -104,6 +105,8 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def _models_info(paths: Sequence[Path], bundles: Sequence[ModelBundle]) -> list[dict[str, Any]]:
+    from ml.bundle import file_sha256
+
     return [
         {
             "path": str(path),
@@ -117,6 +120,11 @@ def _models_info(paths: Sequence[Path], bundles: Sequence[ModelBundle]) -> list[
 
 
 def run(args: argparse.Namespace) -> int:
+    # Heavy imports (torch) wait until the command runs, so `seagrass --help` is quick.
+    from ml.bundle import load_bundle
+    from ml.evaluate import score_images, score_naive, score_patch_set
+    from ml.predict import Predictor
+
     _check_args(args)
     output: dict[str, Any] = {}
     if args.naive:

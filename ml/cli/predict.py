@@ -11,10 +11,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ml.bundle import INFERENCE_PATHS, MODEL_KINDS, load_bundle, new_bundle, save_bundle
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.imageio import IMAGE_SUFFIXES, ImageSource, LoadedImage, find_images
-from ml.predict import PRECISIONS, Predictor
+from ml.options import INFERENCE_PATHS, MODEL_KINDS, PRECISIONS
 
 # Compiling costs tens of seconds per model on a small CPU and saves a fraction of a
 # second per image, so ``--compile auto`` only compiles for runs at least this long.
@@ -98,6 +97,8 @@ def init_model(args: argparse.Namespace) -> int:
         "created_at": datetime.now(UTC).isoformat(timespec="seconds"),
         "note": "untrained: predictions are meaningless until the model is trained",
     }
+    from ml.bundle import new_bundle, save_bundle
+
     bundle = new_bundle(
         args.kind,
         args.classes,
@@ -141,6 +142,9 @@ def _overlay_name(path: Path, used: set[str]) -> str:
 
 def predict_images(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+
+    from ml.bundle import load_bundle
+    from ml.predict import Predictor
 
     failures: list[str] = []
 
