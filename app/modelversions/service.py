@@ -508,21 +508,28 @@ def clip_pseudo_labels(
     from app.queue import get_queue_settings
     from ml.clip.loader import load_clip
     from ml.clip.prompts import prompts_from_dict
-    from ml.clip.pseudo_label import pseudo_label, summarise, to_cell_labels
+    from ml.clip.pseudo_label import summarise, to_cell_labels
     from ml.labels import write_cell_labels
 
     settings = get_queue_settings()
     handle.report(low, "loading CLIP", force=True)
     clip = load_clip(settings.clip_model, settings.clip_pretrained)
     prompts = project_prompts(project, folder.classes, prompts_from_dict)
-    labels = pseudo_label(
+    from app.retraining.pseudo_cache import cached_pseudo_labels  # CLIP once per image
+
+    images = [
+        (folder.keys[i], sha, folder.keys[i].split("/")[0])
+        for i, sha, _ in folder.snapshot["images"]
+    ]
+    labels, reuse = cached_pseudo_labels(
+        handle.factory,
         folder.root,
+        images,
         clip=clip,
         prompts=prompts,
         rows=project.grid_rows,
         cols=project.grid_cols,
         classes=folder.classes,
-        root=folder.root,
         batch_size=batch_size,
         progress=training_progress(handle, low + 0.02, high),
     )
@@ -533,6 +540,7 @@ def clip_pseudo_labels(
         "size": size,
         "cells": len(labels),
         "label_counts": summarise(labels),
+        "images_cached": reuse,
         "clip": clip.identity,
         "training_set": {k: folder.snapshot[k] for k in ("num_images", "hash")},
     }

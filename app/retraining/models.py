@@ -7,7 +7,7 @@ import datetime as dt
 import enum
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, String
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, String, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
@@ -49,3 +49,20 @@ class RetrainingPolicy(Base):
     updated_by: Mapped[int | None] = mapped_column(
         ForeignKey("users.id", ondelete="SET NULL"), nullable=True
     )
+
+
+class PseudoLabelCache(Base):
+    """CLIP's verdict on every cell of one image for one labelling setup: computed once
+    per (image content, ``ml.clip.pseudo_label.labelling_fingerprint``) and reused by
+    every later pseudo-label run. The image label is not part of it: the cell label is
+    re-decided from the cached winning group when the image's label changes."""
+
+    __tablename__ = "pseudo_label_cache"
+    __table_args__ = (UniqueConstraint("sha256", "fingerprint"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64))
+    fingerprint: Mapped[str] = mapped_column(String(64))
+    # [[row, col, group, {group: probability}], ...]
+    cells: Mapped[list[Any]] = mapped_column(JSON, default=list)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
