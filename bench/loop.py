@@ -1,0 +1,199 @@
+"""Human-in-the-loop benchmark: patch F1 on held-out images before and after a reviewer
+corrects a share of the training cells and the model is retrained.
+
+On a synthetic survey (a training split and a held-out split that is never trained on),
+SeaFeats is trained from image labels alone (the model a project starts with). Then,
+for each share (default 1 %, 5 %, 10 % of all training cells), the cells a reviewer
+would look at are given their true labels through ``cell_labels`` (the trainers'
+``--cell-labels``, exactly what the service passes for reviewed cells) and SeaFeats is
+trained again with the same init, schedule and seed, so the corrections are the only
+difference. Which cells: ``--pick uncertain`` (default) takes the cells where the
+model trained without corrections is least sure (highest softmax entropy), as the
+review queue orders them; ``--pick random`` takes a random sample (same seed).
+
+Target: correcting 5 % of the cells raises held-out F1 by at least 3 points over the
+model trained without corrections.
+
+    .venv/bin/python -m bench.loop                    # the default scale (a few minutes)
+    .venv/bin/python -m bench.loop --pick random
+    .venv/bin/python -m bench.loop --quick            # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from ml.imageio import find_images
+from ml.labels import CellLabel, image_key, read_cell_label_rows, write_cell_labels
+from ml.metrics import Report, classification_report
+from ml.models import PatchClassifier
+from ml.patches import load_whole_image, normalize
+from ml.synthetic import make_survey
+from ml.training.seafeats import load_cell_grid, train_seafeats
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train-images", type=int, default=48)
+    parser.add_argument("--test-images", type=int, default=32, help="held-out images")
+    parser.add_argument("--rows", type=int, default=3)
+    parser.add_argument("--cols", type=int, default=4)
+    parser.add_argument("--patch-size", type=int, default=32, help="cell size in px")
+    parser.add_argument("--epochs", type=int, default=10)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--encoder-lr", type=float, default=1e-4)
+    parser.add_argument("--batch-size", type=int, default=8, help="images per step")
+    parser.add_argument(
+        "--shares", default="0.01,0.05,0.10", help="shares of training cells corrected"
+    )
+    parser.add_argument("--pick", choices=("uncertain", "random"), default="uncertain")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workdir", default=None, help="keep data and models here")
+    parser.add_argument("--quick", action="store_true", help="tiny smoke-test scale")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.train_images, args.test_images, args.epochs = 12, 8, 2
+    return args
+
+
+class LoopBench:
+    def __init__(self, args: argparse.Namespace, work: Path) -> None:
+        self.args = args
+        self.work = work
+        self.rows, self.cols, self.p = args.rows, args.cols, args.patch_size
+        grid = {"rows": self.rows, "cols": self.cols, "cell_size": (self.p, self.p)}
+        self.train = make_survey(work / "train", images=args.train_images, seed=1, **grid)
+        self.test = make_survey(work / "held_out", images=args.test_images, seed=2, **grid)
+        self.classes = list(self.train.classes)
+        self.test_paths = find_images(self.test.root)
+        self.truth, _ = load_cell_grid(
+            self.test.cells_csv, self.test_paths, self.test.root, self.classes, self.rows, self.cols
+        )
+        self.test_images = self._stack(self.test_paths)
+        self.train_paths = find_images(self.train.root)
+        self.train_images = self._stack(self.train_paths)
+        self.train_cells = {
+            (c.image, c.row, c.col): c for c in read_cell_label_rows(self.train.cells_csv)
+        }
+
+    def _stack(self, paths: list[Path]) -> torch.Tensor:
+        return torch.stack([load_whole_image(p, self.rows, self.cols, self.p) for p in paths])
+
+    @torch.no_grad()
+    def logits(self, model: PatchClassifier, images: torch.Tensor) -> torch.Tensor:
+        model.eval()
+        return model.forward_grid(normalize(images), self.rows, self.cols).float()
+
+    def fit(self, name: str, cell_labels: Path | None) -> tuple[PatchClassifier, Report, float]:
+        started = time.perf_counter()
+        bundle = train_seafeats(
+            self.train.root,
+            out=self.work / f"{name}.pt",
+            epochs=self.args.epochs,
+            lr=self.args.lr,
+            encoder_lr=self.args.encoder_lr,
+            batch_size=self.args.batch_size,
+            patch_size=self.p,
+            rows=self.rows,
+            cols=self.cols,
+            seed=self.args.seed,
+            num_threads=self.args.threads,
+            label_features="patch",
+            cell_labels=cell_labels,
+        )
+        seconds = time.perf_counter() - started
+        predicted = self.logits(bundle.model, self.test_images).argmax(-1)
+        report = classification_report(
+            self.truth.flatten().numpy(), predicted.flatten().numpy(), self.classes
+        )
+        return bundle.model, report, seconds
+
+    def ranked_cells(self, model: PatchClassifier) -> list[tuple[str, int, int]]:
+        """Training cells in the order a reviewer would correct them."""
+        keys = [image_key(p, self.train.root) for p in self.train_paths]
+        cells = [(k, r, c) for k in keys for r in range(self.rows) for c in range(self.cols)]
+        if self.args.pick == "random":
+            random.Random(self.args.seed).shuffle(cells)
+            return cells
+        probs = self.logits(model, self.train_images).softmax(-1)
+        entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1)  # (N, rows, cols)
+        order = torch.argsort(entropy.flatten(), descending=True, stable=True).tolist()
+        return [cells[i] for i in order]
+
+    def run(self) -> None:
+        shares = [float(s) for s in self.args.shares.split(",") if s.strip()]
+        base_model, base, base_s = self.fit("no_corrections", None)
+        rows: list[tuple[str, int, Report, float]] = [("no corrections", 0, base, base_s)]
+        print(f"\n== no corrections ({base_s:.0f} s)\n{base.format_table()}", flush=True)
+        ranked = self.ranked_cells(base_model)
+        for share in shares:
+            count = max(1, round(share * len(ranked)))
+            chosen = [self.train_cells[key] for key in ranked[:count]]
+            csv = write_cell_labels(
+                self.work / f"corrected_{share:g}.csv",
+                [CellLabel(c.image, c.row, c.col, c.label) for c in chosen],
+            )
+            name = f"{100 * share:g} % corrected"
+            _, report, seconds = self.fit(f"corrected_{share:g}", csv)
+            rows.append((name, count, report, seconds))
+            print(f"\n== {name}: {count} cells ({seconds:.0f} s)\n{report.format_table()}")
+        self.summary(rows, base)
+
+    def summary(self, rows: list[tuple[str, int, Report, float]], base: Report) -> None:
+        total = len(self.train_paths) * self.rows * self.cols
+        print(
+            f"\n== Held-out patch F1 (%) after correcting training cells "
+            f"({self.args.pick} cells first; {total} training cells)"
+        )
+        header = " ".join(f"{c[:8]:>8}" for c in self.classes)
+        columns = f"{'overall':>8}  {'binary':>7}  {'gain':>6}  {'s':>4}"
+        print(f"{'run':<18} {'cells':>6}  {header}  {columns}")
+        for name, count, report, seconds in rows:
+            per_class = " ".join(f"{100 * s.f1:8.1f}" for s in report.per_class)
+            gain = 100 * (report.f1 - base.f1)
+            print(
+                f"{name:<18} {count:>6}  {per_class}  {100 * report.f1:8.1f}  "
+                f"{100 * report.presence_f1:7.1f}  {gain:+6.1f}  {seconds:4.0f}"
+            )
+        five = [r for n, _, r, _ in rows if n.startswith("5 %")]
+        if five:
+            gain = 100 * (five[0].f1 - base.f1)
+            verdict = "met" if gain >= 3.0 else "NOT met"
+            print(f"\n5 % corrected vs none: {gain:+.1f} F1 points (target >= +3): {verdict}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    started = time.perf_counter()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"loop benchmark: {args.train_images} training / {args.test_images} held-out images, "
+        f"{args.rows}x{args.cols} grid of {args.patch_size} px cells, SeaFeats random init, "
+        f"{args.epochs} epochs, lr {args.lr:g} (encoder {args.encoder_lr:g}), seed {args.seed}, "
+        f"pick {args.pick}, torch threads {torch.get_num_threads()}, load average {load:.1f}",
+        flush=True,
+    )
+    if args.workdir:
+        work = Path(args.workdir)
+        work.mkdir(parents=True, exist_ok=True)
+        LoopBench(args, work).run()
+    else:
+        with tempfile.TemporaryDirectory(prefix="seagrass-loop-") as tmp:
+            LoopBench(args, Path(tmp)).run()
+    print(f"\ntotal wall time {time.perf_counter() - started:.0f} s", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
