@@ -17,7 +17,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.auth.deps import ProjectAccess, annotator, viewer
 from app.db import get_session
-from app.deps import get_storage_dep
+from app.deps import DbId, get_storage_dep
 from app.errors import ProblemError, problem_responses
 from app.jobs import service
 from app.jobs.models import JobState
@@ -186,7 +186,7 @@ async def job_events(
     "/projects/{project_id}/jobs/{job_id}", response_model=JobOut, responses=problem_responses(404)
 )
 def get_job(
-    job_id: int,
+    job_id: DbId,
     access: ProjectAccess = Depends(viewer),
     session: Session = Depends(get_session),
 ) -> JobOut:
@@ -202,7 +202,7 @@ def get_job(
     responses=problem_responses(404, 409),
 )
 def cancel_job(
-    job_id: int,
+    job_id: DbId,
     access: ProjectAccess = Depends(annotator),
     session: Session = Depends(get_session),
 ) -> JobOut:
@@ -221,7 +221,7 @@ def cancel_job(
     responses=problem_responses(404, 409, 503),
 )
 def retry_job(
-    job_id: int,
+    job_id: DbId,
     access: ProjectAccess = Depends(annotator),
     session: Session = Depends(get_session),
     queue: QueueClient = Depends(queue_client),
@@ -242,7 +242,7 @@ def retry_job(
     responses={200: {"content": {"application/octet-stream": {}}}, **problem_responses(404, 409)},
 )
 def job_file(
-    job_id: int,
+    job_id: DbId,
     access: ProjectAccess = Depends(viewer),
     session: Session = Depends(get_session),
     store: Storage = Depends(get_storage_dep),

@@ -7,7 +7,7 @@ from sqlalchemy.orm import Session
 
 from app.auth.deps import ProjectAccess, project_admin, viewer
 from app.db import get_session
-from app.deps import get_storage_dep
+from app.deps import DbId, get_storage_dep
 from app.errors import ProblemError, problem_responses
 from app.modelversions import service
 from app.modelversions.models import ModelKind, ModelStatus
@@ -44,7 +44,7 @@ def list_versions(
 
 @router.get("/{version_id}", response_model=ModelVersionDetail, responses=problem_responses(404))
 def get_version(
-    version_id: int,
+    version_id: DbId,
     access: ProjectAccess = Depends(viewer),
     session: Session = Depends(get_session),
 ) -> ModelVersionDetail:
@@ -60,7 +60,7 @@ def get_version(
     "/{version_id}/promote", response_model=ModelVersionOut, responses=problem_responses(404)
 )
 def promote(
-    version_id: int,
+    version_id: DbId,
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
 ) -> ModelVersionOut:
@@ -109,7 +109,7 @@ def create_ensemble(
 
 @router.delete("/{version_id}", status_code=204, responses=problem_responses(404, 409))
 def delete_version(
-    version_id: int,
+    version_id: DbId,
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
     store: Storage = Depends(get_storage_dep),

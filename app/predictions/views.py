@@ -7,6 +7,7 @@ from sqlalchemy.orm import Session
 
 from app.auth.deps import ProjectAccess, viewer
 from app.db import get_session
+from app.deps import DbId
 from app.errors import problem_responses
 from app.images.models import Image
 from app.predictions import service
@@ -21,7 +22,7 @@ router = APIRouter(prefix="/projects/{project_id}", tags=["predictions"])
     responses=problem_responses(404),
 )
 def image_predictions(
-    image_id: int,
+    image_id: DbId,
     access: ProjectAccess = Depends(viewer),
     session: Session = Depends(get_session),
 ) -> list[PredictionOut]:
