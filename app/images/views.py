@@ -33,6 +33,7 @@ from app.images.schemas import (
 )
 from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
 from app.labels.service import resolve_label
+from app.predictions import service as predictions_service
 from app.storage import ObjectNotFound, Storage
 from app.storage.derivatives import get_derivative
 from ml.errors import ImageError
@@ -126,7 +127,7 @@ async def upload_images(
         boundary=boundary,
     )
     try:
-        return await anyio.to_thread.run_sync(processor.run, _body_chunks(request))
+        result = await anyio.to_thread.run_sync(processor.run, _body_chunks(request))
     except UploadAborted as exc:
         # Files completed before the abort are kept; say which.
         raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
@@ -134,6 +135,12 @@ async def upload_images(
         raise ProblemError(
             400, "client disconnected during upload", files=processor.outcomes
         ) from None
+    # New images are predicted in the background when the project has an active model.
+    stored = [f.image_id for f in result.files if f.status == "stored" and f.image_id]
+    await anyio.to_thread.run_sync(
+        predictions_service.on_images_uploaded, session, access.project.id, stored, access.user.id
+    )
+    return result
 
 
 def label_filter(access: ProjectAccess, label: str | None) -> int | None:

@@ -148,3 +148,28 @@ def test_upload_hook_queues_prediction_only_with_an_active_model(
     assert job["kind"] == "predict" and job["inputs"]["image_ids"] == image_ids
     assert job["inputs"]["model_version_id"] == version.id
     assert len(jobs_env.messages()) == 1
+
+
+def test_uploading_into_a_project_with_an_active_model_queues_their_prediction(
+    jobs_env: JobsEnv, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import app.queue as queue_module
+    from tests.app.helpers import jpeg_bytes, multipart, multipart_headers
+
+    api = jobs_env.api
+    pid = jobs_env.survey.project_id
+    monkeypatch.setattr(queue_module, "get_queue_client", lambda settings=None: api.app.state.queue)
+    with api.app.state.sessionmaker() as session:
+        registry.promote(
+            session, add_model_version(session, api.app.state.storage, tmp_path, pid), None
+        )
+    body = multipart([("files", "new.jpg", jpeg_bytes(64, 48))])
+    response = api.client.post(
+        f"{jobs_env.base}/images", content=body, headers=multipart_headers(jobs_env.owner)
+    )
+    assert response.status_code == 200, response.text
+    (stored,) = [f["image_id"] for f in response.json()["files"] if f["status"] == "stored"]
+    jobs = api.client.get(f"{jobs_env.base}/jobs?kind=predict", headers=jobs_env.owner).json()[
+        "items"
+    ]
+    assert [job["inputs"]["image_ids"] for job in jobs] == [[stored]]
