@@ -71,6 +71,7 @@ def cached_pseudo_labels(
         pseudo_label,
     )
     from ml.datasets import ImageRecord
+    from ml.labels import image_key
 
     fingerprint = labelling_fingerprint(prompts, clip, rows, cols)
     with factory() as session:
@@ -94,7 +95,8 @@ def cached_pseudo_labels(
             batch_size=batch_size,
             progress=progress,
         )
-        sha_of_key = {key: sha for sha, (key, _) in first.items()}
+        # Keys as ``pseudo_label`` writes them (a symlinked file may come out as its name).
+        sha_of_key = {image_key(root / key, root): sha for sha, (key, _) in first.items()}
         for cell in fresh:
             computed.setdefault(sha_of_key[cell.image], []).append(
                 [cell.row, cell.col, cell.group, dict(cell.probs)]
@@ -102,10 +104,11 @@ def cached_pseudo_labels(
         _store(factory, fingerprint, computed)
     out: list[Any] = []
     for key, sha, label in images:
+        written = image_key(root / key, root)
         for row, col, group, probs in cached.get(sha) or computed.get(sha, []):
             out.append(
                 CellPseudoLabel(
-                    image=key,
+                    image=written,
                     row=int(row),
                     col=int(col),
                     label=decide_label(str(group), label, prompts, classes),

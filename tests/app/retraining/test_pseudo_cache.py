@@ -30,11 +30,15 @@ def test_pseudo_labels_reused_per_image_and_prompt_set(
     tiny = build_tiny_clip(tmp_path / "clip")
     clip = load_clip(str(tiny.config), str(tiny.checkpoint))
     survey = make_survey(tmp_path / "s", images=5, seed=0, rows=2, cols=2, cell_size=(16, 16))
-    root = survey.root
-    images = [
-        (k, hashlib.sha256((root / k).read_bytes()).hexdigest(), k.split("/")[0])
-        for k in survey.image_keys
-    ]
+    # Laid out as the service does: class folders of symlinks into the file store.
+    root = tmp_path / "data"
+    images = []
+    for index, k in enumerate(survey.image_keys):
+        link = root / k.split("/")[0] / f"{index}.png"
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(survey.root / k)
+        key = f"{k.split('/')[0]}/{index}.png"
+        images.append((key, hashlib.sha256(link.read_bytes()).hexdigest(), k.split("/")[0]))
     passes: list[int] = []
     real = pl.pseudo_label
 
