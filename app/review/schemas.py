@@ -51,6 +51,9 @@ class ReviewQueue(BaseModel):
 class PseudoLabelConfusion(BaseModel):
     classes: list[str]
     pseudo_label_job_id: int | None
+    source: dict[str, Any] | None = Field(
+        default=None, description="{kind: pseudo_label_job | model_version, id}"
+    )
     cells_compared: int
     matrix: list[list[int]] = Field(description="matrix[human][pseudo]")
     agreement: float | None

@@ -409,8 +409,27 @@ def latest_pseudo_label_job(session: Session, project_id: int, job_id: int | Non
     return session.scalar(query.order_by(Job.id.desc()).limit(1))
 
 
+def inline_pseudo_labels(session: Session, project_id: int) -> tuple[int, str] | None:
+    """(version id, cells key) of the newest SeaCLIP version (active first) whose
+    training made its own pseudo-labels (no separate pseudo-label job)."""
+    versions = session.scalars(
+        select(ModelVersion)
+        .where(ModelVersion.project_id == project_id, ModelVersion.kind == ModelKind.seaclip.value)
+        .order_by(ModelVersion.id.desc())
+    )
+    found = [
+        (v.status == ModelStatus.active.value, v.id, str(key))
+        for v in versions
+        if (key := ((v.hyperparameters or {}).get("pseudo_labels") or {}).get("cells_key"))
+    ]
+    if not found:
+        return None
+    _, version_id, key = max(found)
+    return version_id, key
+
+
 def read_pseudo_labels(
-    storage: Storage, job: Job, classes: Sequence[str]
+    storage: Storage, job: Job | str, classes: Sequence[str]
 ) -> dict[tuple[int, int, int], int]:
     """{(image id, row, col): class index} from a pseudo-label job's cells CSV.
 
@@ -421,9 +440,9 @@ def read_pseudo_labels(
     from app.modelversions.service import class_folder_names
     from ml.labels import read_cell_label_rows
 
-    key = (job.result or {}).get("cells_key")
+    key = job if isinstance(job, str) else (job.result or {}).get("cells_key")
     if not key:
-        raise ProblemError(409, f"pseudo-label job {job.id} has no stored labels")
+        raise ProblemError(409, f"pseudo-label job {getattr(job, 'id', '?')} has no stored labels")
     index = {name: i for i, name in enumerate(classes)}
     index.update({name: i for i, name in enumerate(class_folder_names(classes))})
     with tempfile.TemporaryDirectory(prefix="seagrass-pseudo-") as tmp:
@@ -455,12 +474,21 @@ def pseudo_label_confusion(
         "matrix": [[0] * n for _ in range(n)],
         "agreement": None,
         "per_class": {},
+        "source": None,
         "rows": "human-reviewed label",
         "columns": "CLIP pseudo-label",
     }
-    if job is None:
-        return {**empty, "note": "no pseudo-label job has succeeded in this project yet"}
-    pseudo = read_pseudo_labels(storage, job, classes)
+    source: Job | str
+    if job is not None:
+        source = job
+        empty["source"] = {"kind": "pseudo_label_job", "id": job.id}
+    else:
+        inline = inline_pseudo_labels(session, project.id)
+        if inline is None:
+            return {**empty, "note": "no pseudo-labels in this project yet"}
+        source = inline[1]
+        empty["source"] = {"kind": "model_version", "id": inline[0]}
+    pseudo = read_pseudo_labels(storage, source, classes)
     human = session.execute(
         select(PatchLabel.image_id, PatchLabel.row, PatchLabel.col, PatchLabel.label)
         .join(Image, Image.id == PatchLabel.image_id)
@@ -473,7 +501,11 @@ def pseudo_label_confusion(
         if found is not None and 0 <= label < n:
             truth.append(int(label))
             predicted.append(found)
-    result = {**empty, "pseudo_label_job_id": job.id, "cells_compared": len(truth)}
+    result = {
+        **empty,
+        "pseudo_label_job_id": job.id if job is not None else None,
+        "cells_compared": len(truth),
+    }
     if not truth:
         return {**result, "note": "no reviewed cell has a pseudo-label yet"}
     matrix = confusion_matrix(truth, predicted, n)

@@ -261,7 +261,7 @@ def test_queue_hostile_and_access(survey: Survey) -> None:
 def test_pseudo_label_confusion(survey: Survey, tmp_path: Path) -> None:
     url = f"/api/v1/projects/{survey.project_id}/pseudo-label-confusion"
     body = survey.api.client.get(url, headers=survey.owner).json()
-    assert body["pseudo_label_job_id"] is None and "no pseudo-label job" in body["note"]
+    assert body["pseudo_label_job_id"] is None and "no pseudo-labels" in body["note"]
 
     ferny = survey.image("ferny.jpg", 1)
     strappy = survey.image("strappy.jpg", 3)
@@ -300,6 +300,7 @@ def test_pseudo_label_confusion(survey: Survey, tmp_path: Path) -> None:
     assert response.status_code == 200, response.text
     body = response.json()
     assert body["classes"] == CLASSES and body["pseudo_label_job_id"] == job_id
+    assert body["source"] == {"kind": "pseudo_label_job", "id": job_id}
     assert body["cells_compared"] == 4
     expected = np.zeros((4, 4), dtype=int)
     expected[1, 1] += 1  # Ferny, CLIP Ferny
@@ -317,3 +318,14 @@ def test_pseudo_label_confusion(survey: Survey, tmp_path: Path) -> None:
     )
     stranger = survey.api.user("stranger@example.org")
     assert_problem(survey.api.client.get(url, headers=stranger), 404)
+
+    # Without a pseudo-label job: a SeaCLIP version's own (inline) pseudo-labels.
+    with survey.api.app.state.sessionmaker() as session:
+        session.delete(session.get(Job, job_id))
+        seaclip = session.get(ModelVersion, survey.versions["seaclip"])
+        assert seaclip is not None
+        seaclip.hyperparameters = {"pseudo_labels": {"cells_key": stored.key}}
+        session.commit()
+    inline = survey.api.client.get(url, headers=survey.owner).json()
+    assert inline["source"] == {"kind": "model_version", "id": survey.versions["seaclip"]}
+    assert inline["matrix"] == expected.tolist() and inline["pseudo_label_job_id"] is None
