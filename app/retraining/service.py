@@ -329,10 +329,15 @@ def evaluate_trigger(
     return started
 
 
-def on_labels_changed(session: Session, project: Project, user_id: int | None = None) -> None:
+def on_labels_changed(
+    session: Session,
+    project: Project,
+    user_id: int | None = None,
+    queue: QueueClient | None = None,
+) -> None:
     """Hook after a committed label or cell change; never fails the label write."""
     try:
-        evaluate_trigger(session, project, user_id=user_id)
+        evaluate_trigger(session, project, queue, user_id=user_id)
     except Exception:
         session.rollback()
         log.exception("retraining trigger for project %s failed", project.id)

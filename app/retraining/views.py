@@ -8,6 +8,8 @@ from sqlalchemy.orm import Session
 from app.auth.deps import ProjectAccess, project_admin, viewer
 from app.db import get_session
 from app.errors import ProblemError, problem_responses
+from app.jobs.views import queue_client
+from app.queue import QueueClient
 from app.retraining import service
 from app.retraining.schemas import PolicyRead, PolicyWrite
 
@@ -32,6 +34,7 @@ def put_policy(
     body: PolicyWrite,
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
+    queue: QueueClient = Depends(queue_client),
 ) -> PolicyRead:
     """Change the policy (fields left out keep their value); in auto mode the trigger
     is evaluated at once, so trainings already due start now."""
@@ -39,5 +42,5 @@ def put_policy(
         service.update_policy(session, access.project, body, access.user.id)
     except service.PolicyError as exc:
         raise ProblemError(422, exc.detail) from None
-    service.on_labels_changed(session, access.project, access.user.id)
+    service.on_labels_changed(session, access.project, access.user.id, queue)
     return service.policy_read(session, access.project)

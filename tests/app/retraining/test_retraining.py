@@ -30,9 +30,10 @@ class FakeQueue:
 
 
 @pytest.fixture
-def queue(monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
+def queue(api: Api, monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
     fake = FakeQueue()
-    monkeypatch.setattr(service, "default_queue", lambda: fake)
+    api.app.state.queue = fake  # the policy endpoint's queue
+    monkeypatch.setattr(service, "default_queue", lambda: fake)  # the label hooks'
     return fake
 
 
