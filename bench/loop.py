@@ -16,6 +16,7 @@ model trained without corrections.
 
     .venv/bin/python -m bench.loop                    # the default scale (a few minutes)
     .venv/bin/python -m bench.loop --pick random
+    .venv/bin/python -m bench.loop --seeds 0,1,2     # mean over three training seeds
     .venv/bin/python -m bench.loop --quick            # smoke run
 """
 
@@ -49,7 +50,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--patch-size", type=int, default=32, help="cell size in px")
     parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--lr", type=float, default=1e-3)
-    parser.add_argument("--encoder-lr", type=float, default=1e-4)
+    parser.add_argument(
+        "--encoder-lr", type=float, default=1e-3, help="encoder lr (strong cell labels train it)"
+    )
     parser.add_argument("--batch-size", type=int, default=8, help="images per step")
     parser.add_argument(
         "--shares", default="0.01,0.05,0.10", help="shares of training cells corrected"
@@ -57,6 +60,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--pick", choices=("uncertain", "random"), default="uncertain")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seeds", default=None, help="comma-separated training seeds: runs each, reports the mean"
+    )
     parser.add_argument("--workdir", default=None, help="keep data and models here")
     parser.add_argument("--quick", action="store_true", help="tiny smoke-test scale")
     args = parser.parse_args(argv)
@@ -129,7 +135,7 @@ class LoopBench:
         order = torch.argsort(entropy.flatten(), descending=True, stable=True).tolist()
         return [cells[i] for i in order]
 
-    def run(self) -> None:
+    def run(self) -> dict[str, float]:
         shares = [float(s) for s in self.args.shares.split(",") if s.strip()]
         base_model, base, base_s = self.fit("no_corrections", None)
         rows: list[tuple[str, int, Report, float]] = [("no corrections", 0, base, base_s)]
@@ -147,6 +153,7 @@ class LoopBench:
             rows.append((name, count, report, seconds))
             print(f"\n== {name}: {count} cells ({seconds:.0f} s)\n{report.format_table()}")
         self.summary(rows, base)
+        return {name: report.f1 for name, _, report, _ in rows}
 
     def summary(self, rows: list[tuple[str, int, Report, float]], base: Report) -> None:
         total = len(self.train_paths) * self.rows * self.cols
@@ -184,13 +191,27 @@ def main(argv: list[str] | None = None) -> int:
         f"pick {args.pick}, torch threads {torch.get_num_threads()}, load average {load:.1f}",
         flush=True,
     )
-    if args.workdir:
-        work = Path(args.workdir)
-        work.mkdir(parents=True, exist_ok=True)
-        LoopBench(args, work).run()
-    else:
-        with tempfile.TemporaryDirectory(prefix="seagrass-loop-") as tmp:
-            LoopBench(args, Path(tmp)).run()
+    seeds = [int(x) for x in args.seeds.split(",")] if args.seeds else [args.seed]
+    runs: list[dict[str, float]] = []
+    for seed in seeds:
+        args.seed = seed
+        print(f"\n######## training seed {seed}", flush=True)
+        if args.workdir:
+            work = Path(args.workdir) / f"seed_{seed}"
+            work.mkdir(parents=True, exist_ok=True)
+            runs.append(LoopBench(args, work).run())
+        else:
+            with tempfile.TemporaryDirectory(prefix="seagrass-loop-") as tmp:
+                runs.append(LoopBench(args, Path(tmp)).run())
+    if len(runs) > 1:
+        print(f"\n== Mean over seeds {seeds}: held-out overall F1 and gain (points)")
+        for name in runs[0]:
+            f1s = [100 * r[name] for r in runs]
+            gains = [100 * (r[name] - r["no corrections"]) for r in runs]
+            print(
+                f"{name:<18} F1 {sum(f1s) / len(f1s):6.1f}   gain {sum(gains) / len(gains):+6.1f}"
+                f"   (per seed {', '.join(f'{g:+.1f}' for g in gains)})"
+            )
     print(f"\ntotal wall time {time.perf_counter() - started:.0f} s", flush=True)
     return 0
 
