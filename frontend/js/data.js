@@ -124,3 +124,35 @@ export async function imageConfidence(pid) {
   }
   return { model: active, byImage };
 }
+
+const QUEUE_KEY = (pid) => `seagrass.queue.${pid}`;
+const QUEUE_LIMIT = 200;
+
+/**
+ * The review queue (active learning): images whose unreviewed cells the models are least
+ * sure about or disagree on, label contradictions first. One page of up to 200 items is
+ * plenty for a review session; the ids are remembered so next/previous stay stable while
+ * reviewed images drop out of the server's ranking.
+ */
+export async function reviewQueue(pid, { by = "entropy", cells = 5 } = {}) {
+  return api.get(`/projects/${pid}/review-queue`, { query: { limit: QUEUE_LIMIT, by, cells } });
+}
+
+export function saveQueueOrder(pid, order) {
+  try {
+    sessionStorage.setItem(QUEUE_KEY(pid), JSON.stringify(order));
+  } catch {
+    /* storage full: the queue is fetched again next time */
+  }
+}
+
+/** {ids, queued}: the remembered review order and how many of its head came from the queue. */
+export function savedQueueOrder(pid) {
+  try {
+    const saved = JSON.parse(sessionStorage.getItem(QUEUE_KEY(pid)) || "null");
+    if (saved && Array.isArray(saved.ids)) return { ids: saved.ids, queued: Number(saved.queued) || 0 };
+  } catch {
+    /* ignore */
+  }
+  return { ids: [], queued: 0 };
+}

@@ -3,7 +3,7 @@
 
 import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
-import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions } from "./data.js";
+import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue } from "./data.js";
 import { navigate } from "./state.js";
 import { perf } from "./grid-overlay.js";
 
@@ -108,12 +108,19 @@ export async function render(root, ctx) {
   const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
   const legend = h("div", { class: "legend", style: { marginBottom: "10px" } });
 
+  // The review screen opens at the head of the review queue when there is one.
+  const reviewLink = h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "open-queue" }, "Review patches");
+  reviewQueue(project.id).then((q) => {
+    if (!q?.total) return;
+    reviewLink.textContent = `Review queue · ${q.total}`;
+    reviewLink.title = "Images the models are least sure about, label contradictions first";
+  }).catch(() => {});
   root.append(
     h("div", { class: "page-head" },
       h("div", { class: "grow" }, h("h1", {}, "Gallery"),
         h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
       h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
-      h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "start-review" }, "Review patches")),
+      reviewLink),
     steps,
     h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, legend, emptyEl, scroller)),
   );

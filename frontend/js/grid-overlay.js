@@ -45,6 +45,7 @@ export class GridOverlay {
     this.hover = -1;
     this.cursor = -1;
     this.showCursor = false;
+    this.focus = new Set(); // cells the review queue points at
     this.dirty = new Set();
     this.frameRequested = false;
     this.inputStart = 0;
@@ -102,6 +103,14 @@ export class GridOverlay {
   setOpacity(value) {
     this.opacity = value;
     this.redrawAll();
+  }
+
+  /** Outline these cells (row-major indices): where the models are least sure. */
+  setFocus(indices) {
+    const old = this.focus;
+    this.focus = new Set(indices);
+    for (const i of old) this.invalidate(i);
+    for (const i of this.focus) this.invalidate(i);
   }
 
   setCursor(index, visible = true) {
@@ -273,6 +282,18 @@ export class GridOverlay {
         ctx.lineTo(x + w - s * 0.75, y + s * 0.8);
         ctx.stroke();
       }
+    }
+    if (this.focus.has(i)) {
+      // Review queue: a thick orange outline with a dark edge reads over any photo.
+      const fw = Math.max(3, Math.round(3.5 * dpr));
+      const o = fw / 2 + Math.max(1, dpr);
+      ctx.setLineDash([]);
+      ctx.lineWidth = fw + 2 * dpr;
+      ctx.strokeStyle = "rgba(20, 20, 20, 0.65)";
+      ctx.strokeRect(x + o, y + o, w - 2 * o, hgt - 2 * o);
+      ctx.lineWidth = fw;
+      ctx.strokeStyle = "#ff9f1c";
+      ctx.strokeRect(x + o, y + o, w - 2 * o, hgt - 2 * o);
     }
     if (i === this.hover || (this.showCursor && i === this.cursor)) {
       ctx.lineWidth = Math.max(2, 3 * dpr);

@@ -7,6 +7,7 @@ import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
 import { modelVersions } from "./data.js";
 import { navigate } from "./state.js";
+import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
 
 const KIND = { seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble", simclr: "SimCLR encoder" };
 
@@ -18,6 +19,7 @@ export async function render(root, ctx) {
   let current = null;
   const listEl = h("div", { id: "version-list", role: "list" });
   const detailEl = h("div", { id: "version-detail" });
+  const loopEl = h("div", { class: "loop-layout", style: { marginTop: "16px" } });
 
   root.append(
     h("div", { class: "page-head" },
@@ -28,7 +30,12 @@ export async function render(root, ctx) {
     h("div", { class: "models-layout", style: { marginTop: "16px" } },
       h("section", { class: "card", "aria-labelledby": "v-title" }, h("h2", { id: "v-title" }, "Versions"), listEl),
       detailEl),
+    loopEl,
   );
+  // The loop's panels load beside the versions; neither blocks the other.
+  Promise.all([policyPanel(project), clipConfusionCard(project, heatmap)])
+    .then(([policy, clip]) => { if (ctx.isCurrent()) loopEl.append(policy, clip); })
+    .catch((err) => toast(err.message, "bad"));
 
   async function load(selectId) {
     versions = await modelVersions(project.id, { fresh: true });
@@ -98,6 +105,7 @@ export async function render(root, ctx) {
           v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
         ),
       ),
+      heldOutCard(v, classes),
       metricsCard(metrics, report, held, classes),
     );
   }
@@ -246,18 +254,18 @@ function metricsCard(metrics, report, held, classes) {
 
 /** Confusion matrix as an SVG heat map, rows = reviewed truth, columns = prediction,
  *  shaded by row-normalised share with the count printed in each cell. */
-export function heatmap(matrix, names) {
+export function heatmap(matrix, names, { id = "confusion", rowsLabel = "Reviewed", colsLabel = "Predicted", what = "Confusion matrix" } = {}) {
   const n = matrix.length;
   const cell = Math.max(42, Math.min(76, 380 / n));
   const left = 110;
   const top = 70;
   const width = left + n * cell + 10;
   const height = top + n * cell + 30;
-  const el = svg("svg", { class: "heatmap", width, height, viewBox: `0 0 ${width} ${height}`, role: "img", id: "confusion",
-    "aria-label": `Confusion matrix for ${n} classes; rows are the reviewed truth, columns the prediction` });
-  el.append(svg("text", { x: left + (n * cell) / 2, y: 14, "text-anchor": "middle", "font-size": 12, "font-weight": 650, fill: "#4c5a61" }, "Predicted"));
+  const el = svg("svg", { class: "heatmap", width, height, viewBox: `0 0 ${width} ${height}`, role: "img", id,
+    "aria-label": `${what} for ${n} classes; rows are ${rowsLabel.toLowerCase()}, columns ${colsLabel.toLowerCase()}` });
+  el.append(svg("text", { x: left + (n * cell) / 2, y: 14, "text-anchor": "middle", "font-size": 12, "font-weight": 650, fill: "#4c5a61" }, colsLabel));
   el.append(svg("text", { x: 14, y: top + (n * cell) / 2, "text-anchor": "middle", "font-size": 12, "font-weight": 650, fill: "#4c5a61",
-    transform: `rotate(-90 14 ${top + (n * cell) / 2})` }, "Reviewed"));
+    transform: `rotate(-90 14 ${top + (n * cell) / 2})` }, rowsLabel));
   names.forEach((name, j) => {
     el.append(svg("text", { x: left + j * cell + cell / 2, y: top - 10, "text-anchor": "middle", "font-size": 11.5, fill: "#1d2a30" }, short(name)));
     el.append(svg("text", { x: left - 8, y: top + j * cell + cell / 2 + 4, "text-anchor": "end", "font-size": 11.5, fill: "#1d2a30" }, short(name)));
@@ -269,7 +277,7 @@ export function heatmap(matrix, names) {
       const x = left + j * cell;
       const y = top + i * cell;
       el.append(svg("rect", { x, y, width: cell - 2, height: cell - 2, rx: 3, fill: heat(share), stroke: i === j ? "#0a4f57" : "none", "stroke-width": i === j ? 1.5 : 0 },
-        svg("title", {}, `${names[i]} reviewed, ${names[j]} predicted: ${count} cells (${(share * 100).toFixed(1)}% of the row)`)));
+        svg("title", {}, `${rowsLabel} ${names[i]}, ${colsLabel.toLowerCase()} ${names[j]}: ${count} cells (${(share * 100).toFixed(1)}% of the row)`)));
       el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 1, "text-anchor": "middle", "font-size": 12, "font-weight": 650,
         fill: share > 0.55 ? "#fff" : "#1d2a30", "pointer-events": "none" }, String(count)));
       el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 14, "text-anchor": "middle", "font-size": 9.5,

@@ -4,7 +4,7 @@
 import { api, ApiError } from "./api.js";
 import { h, clear, toast, dialog, fmtPct, isTyping } from "./ui.js";
 import { GridOverlay, mark, perf } from "./grid-overlay.js";
-import { imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions } from "./data.js";
+import { imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
 import { navigate } from "./state.js";
 
 const SOURCES = [
@@ -26,7 +26,9 @@ export async function render(root, ctx) {
   const classes = project.classList;
   let imageId = ctx.params.imageId;
   if (!imageId) {
-    const order = await loadImageOrder(project.id);
+    // The default order: the review queue (most useful images first), then the rest.
+    const [queue, gallery] = await Promise.all([reviewQueue(project.id).catch(() => null), loadImageOrder(project.id)]);
+    const order = queueOrder(project.id, queue, gallery);
     if (!order.length) {
       root.append(h("div", { class: "empty", style: { maxWidth: "720px", margin: "40px auto" } },
         h("h2", {}, "Nothing to review yet"), h("p", {}, "Upload survey photos first."),
@@ -38,6 +40,8 @@ export async function render(root, ctx) {
   }
 
   // Start the photo and every read at once; the overlay needs only the metadata.
+  // The queue is not needed to become interactive: it is awaited after the first paint.
+  const queuePromise = reviewQueue(project.id).catch(() => null);
   const photo = new Image();
   photo.decoding = "async";
   photo.alt = "";
@@ -97,6 +101,7 @@ export async function render(root, ctx) {
     ? h("span", { class: "chip" }, h("span", { class: "dot", style: { background: classes[detail.label]?.colour } }), `Image tag: ${classes[detail.label]?.name}`)
     : h("span", { class: "chip" }, "Image not tagged");
 
+  const reasonsEl = h("div", { class: "queue-reasons", id: "queue-reasons", "aria-live": "polite" });
   const toolbar = h("div", { class: "review-toolbar" },
     prevBtn, nextBtn, position,
     h("span", { class: "title", title: detail.original_filename }, detail.original_filename),
@@ -169,6 +174,7 @@ export async function render(root, ctx) {
     h("section", { class: "card" }, h("h3", {}, "Legend"),
       h("div", { class: "legend-row" }, h("span", { class: "sq reviewed" }), "Reviewed by a person (solid, ✓)"),
       h("div", { class: "legend-row", style: { marginTop: "6px" } }, h("span", { class: "sq unreviewed" }), "Model suggestion, not reviewed (hatched)"),
+      h("div", { class: "legend-row", style: { marginTop: "6px" } }, h("span", { class: "sq focus" }), "Least sure: look here first (review queue)"),
       h("hr"),
       h("div", { class: "shortcuts" },
         h("kbd", {}, `1–${Math.min(9, classes.length)}`), "pick class",
@@ -180,7 +186,7 @@ export async function render(root, ctx) {
         h("kbd", {}, "Ctrl Z"), "undo (Shift: redo)",
         h("kbd", {}, "Ctrl S"), "save")),
   );
-  root.append(toolbar, h("div", { class: "review-layout" }, h("div", {}, stageWrap, announce), side));
+  root.append(toolbar, reasonsEl, h("div", { class: "review-layout" }, h("div", {}, stageWrap, announce), side));
 
   // ---------- overlay
   const overlay = new GridOverlay(canvas, { width: detail.width, height: detail.height, rows, cols, classes });
@@ -211,6 +217,7 @@ export async function render(root, ctx) {
   refreshCounts();
   refreshButtons();
   mark("review:interactive");
+  canvas.dataset.image = String(imageId);
   canvas.dataset.ready = "1";
   const onPhoto = () => {
     mark("review:photo");
@@ -234,15 +241,55 @@ export async function render(root, ctx) {
   });
   overlay.on("cursor", (i) => describe(i));
 
-  // Neighbours for next/previous; also preloads the next photo.
-  let order = await loadImageOrder(project.id);
-  // A remembered order from an older gallery view may not hold this image: refresh it.
-  if (!order.includes(imageId)) order = await loadImageOrder(project.id, { fresh: true });
+  // Neighbours for next/previous (the queue first, then the gallery's order); also
+  // preloads the next photo. A remembered order keeps next/previous stable while
+  // reviewed images drop out of the server's ranking.
+  const queue = await queuePromise;
+  const item = queue?.items?.find((it) => it.image_id === imageId) || null;
+  showReasons(item, queue);
+  let saved = savedQueueOrder(project.id);
+  let order = saved.ids;
+  if (!order.includes(imageId)) {
+    let gallery = await loadImageOrder(project.id);
+    // A remembered order from an older gallery view may not hold this image: refresh it.
+    if (!gallery.includes(imageId)) gallery = await loadImageOrder(project.id, { fresh: true });
+    order = queueOrder(project.id, queue, gallery);
+    saved = savedQueueOrder(project.id);
+  }
   const nb = neighbours(order, imageId);
-  position.textContent = nb.index >= 0 ? `${nb.index + 1} / ${order.length}` : "";
+  const queued = nb.index >= 0 && nb.index < saved.queued;
+  position.textContent = nb.index < 0 ? "" : queued ? `Queue ${nb.index + 1} / ${saved.queued}` : `${nb.index + 1} / ${order.length}`;
+  position.title = queued ? "Position in the review queue: images the models are least sure about come first" : "";
   prevBtn.disabled = !nb.prev;
   nextBtn.disabled = !nb.next;
   if (nb.next) new Image().src = imageUrl(nb.next, "display");
+
+  function showReasons(it, q) {
+    clear(reasonsEl);
+    if (!q) return;
+    if (!it) {
+      if (q.items?.length) reasonsEl.append(h("span", { class: "small muted" }, "Not in the review queue: no unreviewed cell with a prediction."));
+      return;
+    }
+    const text = {
+      contradicts_label: () => "contradicts its label",
+      models_disagree: () => `models disagree on ${it.disagreements} cell${it.disagreements === 1 ? "" : "s"}`,
+      uncertain: () => "uncertain",
+    };
+    reasonsEl.append(h("span", { class: "small muted" }, "Why review this image:"));
+    for (const r of it.reasons || []) {
+      reasonsEl.append(h("span", { class: `chip reason ${r.code}`, "data-reason": r.code, title: r.detail },
+        (text[r.code] || (() => r.code.replace(/_/g, " ")))()));
+    }
+    if (!it.reasons?.length) reasonsEl.append(h("span", { class: "chip reason" }, "ranked by uncertainty"));
+    const spots = (it.cells || []).filter((c) => c.row < rows && c.col < cols);
+    overlay.setFocus(spots.map((c) => c.row * cols + c.col));
+    if (spots.length) {
+      reasonsEl.append(h("span", { class: "small muted", id: "queue-cells" },
+        `Outlined in orange: the ${spots.length} cell${spots.length === 1 ? "" : "s"} the models are least sure about`,
+        ` (${spots.map((c) => `R${c.row + 1} C${c.col + 1}`).join(", ")}).`));
+    }
+  }
 
   // ---------- editing
   function paintCell(i, label, record = true) {
@@ -599,4 +646,14 @@ export async function render(root, ctx) {
         .catch((err) => toast(`Review changes not saved: ${err.message}`, "bad"));
     }
   };
+}
+
+/** Queue first (server's ranking), then every other image in the gallery's order;
+ *  remembered for the tab with the queue's length. */
+function queueOrder(pid, queue, gallery) {
+  const head = (queue?.items || []).map((it) => it.image_id);
+  const inHead = new Set(head);
+  const ids = [...head, ...gallery.filter((id) => !inHead.has(id))];
+  saveQueueOrder(pid, { ids, queued: head.length });
+  return ids;
 }

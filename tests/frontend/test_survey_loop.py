@@ -360,10 +360,13 @@ def test_review_paint_save_reload(page: Any, service: Service, shots: Path) -> N
     # Next and previous image by key.
     page.keyboard.press("n")
     page.wait_for_function(f"!location.hash.endsWith('/review/{image_id}')")
-    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    page.wait_for_selector(f"#grid-canvas[data-ready='1']:not([data-image='{image_id}'])")
+    page.wait_for_selector("#position:not(:empty)")  # next/previous are wired
     page.keyboard.press("p")
     page.wait_for_function(f"location.hash.endsWith('/review/{image_id}')")
-    page.wait_for_selector("#grid-canvas[data-ready='1']")
+    # The new screen's canvas, not the previous image's one still on the page.
+    page.wait_for_selector(f"#grid-canvas[data-ready='1'][data-image='{image_id}']")
+    page.wait_for_selector("#position:not(:empty)")
     STATE["review_image"] = image_id
 
 
@@ -371,12 +374,19 @@ def test_review_conflict_merge(page: Any, service: Service, shots: Path, console
     image_id = STATE["review_image"]
     box = page.locator("#grid-canvas").bounding_box()
     cw, ch = box["width"] / COLS, box["height"] / ROWS
-    page.keyboard.press("3")  # Rounded
+    # Mine: Rounded, unless the accepted model label there already is Rounded.
+    before = {
+        (c["row"], c["col"]): c["label"]
+        for c in api(page, service, "GET", f"/images/{image_id}/cells")["cells"]
+    }
+    mine = 2 if before[(4, 0)] != 2 else 3
+    page.keyboard.press(str(mine + 1))
     page.mouse.click(box["x"] + 0.5 * cw, box["y"] + 4.5 * ch)  # cell (4, 0)
+    page.wait_for_selector("#save-state:has-text('1 unsaved change')")
     # Meanwhile another reviewer changes cells (4, 0) and (4, 7).
     state = api(page, service, "GET", f"/images/{image_id}/cells")
     base = {(c["row"], c["col"]): c["label"] for c in state["cells"]}
-    theirs_40 = next(x for x in range(4) if x not in (base[(4, 0)], 2))
+    theirs_40 = next(x for x in range(4) if x not in (base[(4, 0)], mine))
     theirs_47 = (base[(4, 7)] + 1) % 4
     api(
         page,
@@ -406,7 +416,7 @@ def test_review_conflict_merge(page: Any, service: Service, shots: Path, console
     page.wait_for_selector("#save-state:has-text('Saved')")
     cells = api(page, service, "GET", f"/images/{image_id}/cells")
     by_cell = {(c["row"], c["col"]): c["label"] for c in cells["cells"]}
-    assert by_cell[(4, 0)] == 2, "mine kept where I chose mine"
+    assert by_cell[(4, 0)] == mine, "mine kept where I chose mine"
     assert by_cell[(4, 7)] == theirs_47, "their non-conflicting change taken"
 
 
@@ -524,6 +534,112 @@ def test_models_evaluate_heatmap(page: Any, service: Service, shots: Path) -> No
     assert page.locator("#confusion rect").count() == len(CLASSES) ** 2
     assert page.locator("#metrics-table tbody tr").count() == len(CLASSES)
     shot(page, shots, "14-models-metrics", full=True)
+
+
+# ---------------------------------------------------------------- the human in the loop
+
+
+def test_review_follows_the_review_queue(page: Any, service: Service, shots: Path) -> None:
+    """The gallery's queue button opens the queue's head; next follows the API's ranking;
+    the reasons and the top uncertain cells (an orange outline) are shown."""
+    pid = STATE["pid"]
+    queue = api(page, service, "GET", f"/projects/{pid}/review-queue", params={"limit": 200})
+    ids = [it["image_id"] for it in queue["items"]]
+    assert len(ids) >= 3, queue
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.wait_for_selector(f"#open-queue:has-text('Review queue · {queue['total']}')")
+    page.click("#open-queue")
+    for k, image_id in enumerate(ids[:3]):
+        if k:
+            page.keyboard.press("n")
+        page.wait_for_function(f"location.hash.endsWith('/review/{image_id}')")
+        page.wait_for_selector(f"#position:has-text('Queue {k + 1} / {len(ids)}')")
+        item = queue["items"][k]
+        page.wait_for_selector("#queue-reasons .chip.reason")
+        codes = page.locator("#queue-reasons .chip.reason").evaluate_all(
+            "els => els.map(e => e.dataset.reason || '')"
+        )
+        assert codes == ([r["code"] for r in item["reasons"]] or [""]), (codes, item)
+        if k == 0:
+            first = item
+            shot(page, shots, "16-review-queue")
+    texts = {
+        "contradicts_label": "contradicts its label",
+        "models_disagree": f"models disagree on {first['disagreements']} cell",
+        "uncertain": "uncertain",
+    }
+    # Back to the head: every reason in words, the outlined cells named and drawn.
+    page.keyboard.press("p")
+    page.wait_for_selector("#position:has-text('Queue 2 /')")
+    page.keyboard.press("p")
+    page.wait_for_function(f"location.hash.endsWith('/review/{ids[0]}')")
+    page.wait_for_selector("#position:has-text('Queue 1 /')")
+    page.wait_for_selector("#queue-cells")
+    reasons = page.locator("#queue-reasons").inner_text()
+    for r in first["reasons"]:
+        assert texts[r["code"]] in reasons, (reasons, r)
+    cell = first["cells"][0]
+    assert f"R{cell['row'] + 1} C{cell['col'] + 1}" in page.locator("#queue-cells").inner_text()
+    page.wait_for_timeout(100)  # the outline is drawn in the next animation frame
+    rgb = page.evaluate(
+        f"""() => {{
+            const cv = document.querySelector('#grid-canvas');
+            const x = Math.round(cv.width * {cell["col"]} / {COLS}) + 3;
+            const y = Math.round(cv.height * ({cell["row"]} + 0.5) / {ROWS});
+            return [...cv.getContext('2d').getImageData(x, y, 1, 1).data].slice(0, 3);
+        }}"""
+    )
+    assert rgb[0] > 200 and 120 < rgb[1] < 190 and rgb[2] < 90, rgb
+
+
+def test_retraining_policy_panel(page: Any, service: Service, shots: Path) -> None:
+    pid = STATE["pid"]
+    policy = api(page, service, "GET", f"/projects/{pid}/retraining-policy")
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    page.wait_for_selector("#policy-form")
+    assert page.input_value("#pol-mode") == policy["mode"] == "manual"
+    assert page.input_value("#pol-cells") == str(policy["min_new_cells"])
+    defaults = policy["defaults"]
+    assert (
+        f"default {defaults['min_new_cells']}" in page.locator("label[for=pol-cells]").inner_text()
+    )
+    assert "by hand" in page.locator("#next-training").inner_text()
+    assert page.locator("#next-training li").count() == len(policy["next_training"]["kinds"])
+    # Keyboard: the form is reachable in order.
+    page.locator("#pol-mode").focus()
+    page.keyboard.press("Tab")
+    assert page.evaluate("document.activeElement.id") == "pol-cells"
+    wanted = policy["min_new_cells"] + 7
+    page.fill("#pol-cells", str(wanted))
+    page.fill("#pol-margin", "2.5")
+    page.click("#pol-save")
+    page.wait_for_selector("text=Retraining policy saved")
+    after = api(page, service, "GET", f"/projects/{pid}/retraining-policy")
+    assert after["min_new_cells"] == wanted and after["promote_margin_f1_points"] == 2.5
+    assert after["mode"] == "manual" and after["updated_at"]
+    page.reload()
+    page.wait_for_selector("#policy-form")
+    assert page.input_value("#pol-cells") == str(wanted)
+    assert "Last changed" in page.locator("#pol-updated").inner_text()
+    page.locator("#retraining-policy").scroll_into_view_if_needed()
+    shot(page, shots, "17-retraining-policy")
+
+
+def test_clip_pseudo_label_confusion(page: Any, service: Service, shots: Path) -> None:
+    """The reviewed image of the flow was pseudo-labelled: its cells fill the matrix."""
+    pid = STATE["pid"]
+    data = api(page, service, "GET", f"/projects/{pid}/pseudo-label-confusion")
+    assert data["cells_compared"] > 0, data
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    page.wait_for_selector("#clip-confusion rect")
+    n = len(data["classes"])
+    assert page.locator("#clip-confusion rect").count() == n * n
+    counts = page.locator("#clip-confusion text").evaluate_all("els => els.map(e => e.textContent)")
+    assert "CLIP pseudo-label" in counts
+    assert sum(int(t) for t in counts if t.isdigit()) == data["cells_compared"]
+    assert page.locator("#edit-prompts").get_attribute("href") == f"#/p/{pid}/settings"
+    page.locator("#clip-confusion-card").scroll_into_view_if_needed()
+    shot(page, shots, "18-clip-confusion")
 
 
 def test_hostile_file_name_is_shown_as_text(page: Any, service: Service) -> None:
