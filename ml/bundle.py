@@ -6,6 +6,7 @@ The file is a ``torch.save`` of plain Python data and tensors, so it loads with
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tempfile
@@ -102,6 +103,14 @@ def save_bundle(bundle: ModelBundle, path: str | Path) -> str:
         "meta": meta,
         "state_dict": {k: v.detach().cpu() for k, v in bundle.model.state_dict().items()},
     }
+    atomic_torch_save(payload, path)
+    return file_sha256(path)
+
+
+def atomic_torch_save(payload: Any, path: str | Path) -> None:
+    """torch.save to a temporary file, fsync, then rename: the path is never half-written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as handle:
@@ -112,7 +121,12 @@ def save_bundle(bundle: ModelBundle, path: str | Path) -> str:
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
-    return file_sha256(path)
+    with contextlib.suppress(OSError):  # make the rename itself durable where possible
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
 
 
 def file_sha256(path: str | Path) -> str:

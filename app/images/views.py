@@ -3,7 +3,6 @@ metadata edit, delete, and the file / thumbnail / display-size downloads."""
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Iterator
 from typing import Any, Literal
 from urllib.parse import quote
 
@@ -36,6 +35,7 @@ from app.labels.service import resolve_label
 from app.predictions import service as predictions_service
 from app.storage import ObjectNotFound, Storage
 from app.storage.derivatives import get_derivative
+from app.streaming import body_chunks
 from ml.errors import ImageError
 
 router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
@@ -66,24 +66,6 @@ _UPLOAD_BODY: dict[str, Any] = {
         },
     }
 }
-
-
-async def _next_chunk(stream: AsyncIterator[bytes]) -> bytes | None:
-    try:
-        return await stream.__anext__()
-    except StopAsyncIteration:
-        return None
-
-
-def _body_chunks(request: Request) -> Iterator[bytes]:
-    """The request body, pulled chunk by chunk from the event loop into a worker thread."""
-    stream = request.stream().__aiter__()
-    while True:
-        chunk = anyio.from_thread.run(_next_chunk, stream)
-        if chunk is None:
-            return
-        if chunk:
-            yield chunk
 
 
 @router.post(
@@ -127,7 +109,7 @@ async def upload_images(
         boundary=boundary,
     )
     try:
-        result = await anyio.to_thread.run_sync(processor.run, _body_chunks(request))
+        result = await anyio.to_thread.run_sync(processor.run, body_chunks(request))
     except UploadAborted as exc:
         # Files completed before the abort are kept; say which.
         raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None

@@ -7,7 +7,6 @@ Limits, in order: authentication (401), the caller's token bucket and concurrenc
 from __future__ import annotations
 
 import json
-from collections.abc import AsyncIterator, Iterator
 from typing import Any
 
 import anyio
@@ -34,6 +33,7 @@ from app.jobs.models import Job
 from app.jobs.views import queue_client
 from app.queue import QueueClient
 from app.storage import Storage
+from app.streaming import body_chunks
 
 router = APIRouter(tags=["inference"], responses=problem_responses(401, 404, 422, 429))
 
@@ -168,24 +168,6 @@ async def predict(
 # ------------------------------------------------------------------ batch
 
 
-async def _next_chunk(stream: AsyncIterator[bytes]) -> bytes | None:
-    try:
-        return await stream.__anext__()
-    except StopAsyncIteration:
-        return None
-
-
-def _body_chunks(request: Request) -> Iterator[bytes]:
-    """The request body pulled from the event loop into a worker thread."""
-    stream = request.stream().__aiter__()
-    while True:
-        chunk = anyio.from_thread.run(_next_chunk, stream)
-        if chunk is None:
-            return
-        if chunk:
-            yield chunk
-
-
 def _job_out(job: Job, ttl_s: int) -> BatchJob:
     inputs = job.inputs or {}
     return BatchJob(
@@ -301,7 +283,7 @@ async def submit_batch(
         boundary=boundary,
     )
     try:
-        result = await anyio.to_thread.run_sync(processor.run, _body_chunks(request))
+        result = await anyio.to_thread.run_sync(processor.run, body_chunks(request))
     except UploadAborted as exc:
         raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
     except ClientDisconnect:

@@ -14,11 +14,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import math
-import os
 import platform
 import random
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ml.bundle import atomic_torch_save
 from ml.device import autocast_dtype, pick_device
 from ml.errors import SeagrassError
 
@@ -188,28 +187,6 @@ def checkpoint_path_for(out: str | Path) -> Path:
     """Where the training checkpoint of a run writing ``out`` lives (beside it)."""
     out = Path(out)
     return out.with_name(out.name + ".ckpt")
-
-
-def atomic_torch_save(payload: Any, path: str | Path) -> None:
-    """torch.save to a temporary file, fsync, then rename: the path is never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
-    with contextlib.suppress(OSError):  # make the rename itself durable where possible
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
 
 
 @dataclass
