@@ -642,6 +642,65 @@ def test_clip_pseudo_label_confusion(page: Any, service: Service, shots: Path) -
     shot(page, shots, "18-clip-confusion")
 
 
+def test_held_out_scores_candidate_vs_active(page: Any, service: Service, shots: Path) -> None:
+    """A retraining after the reviews is scored on the held-out reviewed images next to the
+    active SeaFeats; the Models screen shows both sides (automatic promotion off here, so
+    the rest of the flow keeps its active model)."""
+    pid = STATE["pid"]
+    api(
+        page,
+        service,
+        "PUT",
+        f"/projects/{pid}/retraining-policy",
+        data=json.dumps({"auto_promote": False}),
+        headers={"Content-Type": "application/json"},
+    )
+    job = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/jobs",
+        data=json.dumps(
+            {
+                "kind": "train_seafeats",
+                "params": {"epochs": 1, "patch_size": 32, "init": "random"},
+            }
+        ),
+        headers={"Content-Type": "application/json"},
+    )
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline:
+        job = api(page, service, "GET", f"/projects/{pid}/jobs/{job['id']}")
+        if job["state"] in ("succeeded", "failed", "cancelled"):
+            break
+        page.wait_for_timeout(300)
+    assert job["state"] == "succeeded", job
+    version_id = job["result"]["model_version_id"]
+    while time.monotonic() < deadline:  # scored right after the training registers it
+        version = api(page, service, "GET", f"/projects/{pid}/models/{version_id}")
+        ev = (version["metrics"] or {}).get("held_out_eval") or {}
+        if "decision" in ev:
+            break
+        page.wait_for_timeout(300)
+    assert ev.get("candidate") and ev.get("active"), ev
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    page.reload()  # the same URL as the step before: load the new version list
+    page.click(f".version[data-version='{version_id}']")
+    page.wait_for_selector("#held-out-table")
+    head = [t.lower() for t in page.locator("#held-out-table thead th").all_inner_texts()]
+    assert head[1:] == [
+        f"this version #{version_id}",
+        f"active #{ev['active']['model_version_id']}",
+    ], head
+    first = page.locator("#held-out-table tbody tr").first.locator("td").all_inner_texts()
+    assert first[1] == f"{ev['candidate']['f1'] * 100:.1f}" and first[2] == (
+        f"{ev['active']['f1'] * 100:.1f}"
+    ), (first, ev)
+    assert "kept as candidate" in page.locator("#held-out-eval").inner_text().lower()
+    page.locator("#held-out-eval").scroll_into_view_if_needed()
+    shot(page, shots, "19-held-out-scores")
+
+
 def test_hostile_file_name_is_shown_as_text(page: Any, service: Service) -> None:
     pid = STATE["pid"]
     thumb = (Path(__file__).parent / "fixtures" / "thumb.jpg").read_bytes()
