@@ -130,7 +130,7 @@ const ROWS = [
 ];
 
 /** A version's held-out evaluation next to the active version's, when its metrics have one. */
-export function heldOutCard(version, classes) {
+export function heldOutCard(version, classes, versions = []) {
   const ev = version.metrics?.held_out_eval;
   if (!ev) return null;
   const card = h("section", { class: "card", id: "held-out-eval", "aria-labelledby": "ho-title" },
@@ -145,7 +145,12 @@ export function heldOutCard(version, classes) {
     ev.evaluated_at ? h("span", { class: "muted" }, ` · ${fmtTime(ev.evaluated_at)}`) : null));
   if (!mine) return card;
   const cols = [[`This version #${version.id}`, mine]];
-  if (other) cols.push([`Active #${other.model_version_id ?? "?"}`, other]);
+  if (other) {
+    // The project's active model, which may be of the other kind (the newest promoted).
+    const kind = versions.find((x) => x.id === other.model_version_id)?.kind;
+    const name = { ...KIND, ensemble: "Ensemble" }[kind] || "";
+    cols.push([`Active ${name ? `${name} ` : ""}#${other.model_version_id ?? "?"}`, other]);
+  }
   const pct = (x) => (typeof x === "number" ? fmtNum(x * 100, 1) : "–");
   const better = (key, a, b) => (other && typeof a?.[key] === "number" && typeof b?.[key] === "number" && a[key] > b[key]);
   const rows = ROWS.map(([key, label]) => h("tr", {}, h("td", {}, label),

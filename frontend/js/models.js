@@ -105,7 +105,7 @@ export async function render(root, ctx) {
           v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
         ),
       ),
-      heldOutCard(v, classes),
+      heldOutCard(v, classes, versions),
       metricsCard(metrics, report, held, classes),
     );
   }

@@ -688,10 +688,10 @@ def test_held_out_scores_candidate_vs_active(page: Any, service: Service, shots:
     page.click(f".version[data-version='{version_id}']")
     page.wait_for_selector("#held-out-table")
     head = [t.lower() for t in page.locator("#held-out-table thead th").all_inner_texts()]
-    assert head[1:] == [
-        f"this version #{version_id}",
-        f"active #{ev['active']['model_version_id']}",
-    ], head
+    assert head[1] == f"this version #{version_id}", head
+    assert head[2].startswith("active ") and head[2].endswith(
+        f"#{ev['active']['model_version_id']}"
+    ), head
     first = page.locator("#held-out-table tbody tr").first.locator("td").all_inner_texts()
     assert first[1] == f"{ev['candidate']['f1'] * 100:.1f}" and first[2] == (
         f"{ev['active']['f1'] * 100:.1f}"
