@@ -67,10 +67,23 @@ def test_task_settings_survive_failure() -> None:
 PAD = 1 << 20  # large messages widen the window between creating and writing a file
 
 
+def _produce(broker_dir: str, offset: int, count: int) -> None:
+    """One producer process publishing ``count`` large messages to queue "race"."""
+    from kombu import Connection
+
+    conf = celery_config(QueueSettings(broker_url="", broker_dir=broker_dir))
+    with Connection(conf["broker_url"], transport_options=conf["broker_transport_options"]) as conn:
+        queue = conn.SimpleQueue("race")
+        for i in range(count):
+            queue.put({"n": offset + i, "pad": "x" * PAD})
+        queue.close()
+
+
 def test_embedded_broker_never_delivers_a_partial_message(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Producers and a consumer racing on the embedded broker: every message arrives
-    whole, exactly once (the stock filesystem transport can hand out empty files)."""
-    import threading
+    """Producer processes (as the API and workers are) and a consumer racing on the
+    embedded broker: every message arrives whole, exactly once (the stock filesystem
+    transport can hand out empty files)."""
+    import multiprocessing
 
     from kombu import Connection
 
@@ -80,28 +93,28 @@ def test_embedded_broker_never_delivers_a_partial_message(tmp_path) -> None:  # 
     ensure_embedded_folders(settings)
     conf = celery_config(settings)
     sent = 90
-
-    def produce(offset: int) -> None:
-        with Connection(
-            conf["broker_url"], transport_options=conf["broker_transport_options"]
-        ) as conn:
-            queue = conn.SimpleQueue("race")
-            for i in range(sent // 3):
-                queue.put({"n": offset + i, "pad": "x" * PAD})
-            queue.close()
-
-    threads = [threading.Thread(target=produce, args=(k * 1000,)) for k in range(3)]
-    for thread in threads:
-        thread.start()
+    # Bind the queue once up front: kombu's filesystem transport is not safe for
+    # threads of one process binding at the same moment; the service binds once per
+    # process, and the race under test is between processes writing and reading files.
+    with Connection(conf["broker_url"], transport_options=conf["broker_transport_options"]) as conn:
+        conn.SimpleQueue("race").close()
+    context = multiprocessing.get_context("fork")
+    producers = [
+        context.Process(target=_produce, args=(str(tmp_path / "broker"), k * 1000, sent // 3))
+        for k in range(3)
+    ]
+    for producer in producers:
+        producer.start()
     got: list[int] = []
     with Connection(conf["broker_url"], transport_options=conf["broker_transport_options"]) as conn:
         queue = conn.SimpleQueue("race")
         while len(got) < sent:
-            message = queue.get(timeout=10)
+            message = queue.get(timeout=20)
             assert message.payload["pad"] == "x" * PAD
             got.append(message.payload["n"])
             message.ack()
         queue.close()
-    for thread in threads:
-        thread.join()
+    for producer in producers:
+        producer.join(timeout=20)
+        assert producer.exitcode == 0
     assert sorted(got) == sorted(k * 1000 + i for k in range(3) for i in range(sent // 3))
