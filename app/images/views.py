@@ -13,14 +13,13 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
-from starlette.requests import ClientDisconnect
 
 from app.auth.deps import ProjectAccess, annotator, current_user, viewer
 from app.auth.models import Role, User
 from app.config import Settings
 from app.db import get_session
 from app.deps import DbId, get_settings_dep, get_storage_dep
-from app.errors import ProblemError, problem_responses
+from app.errors import problem_responses
 from app.images import service
 from app.images.schemas import (
     ImageDetail,
@@ -30,12 +29,11 @@ from app.images.schemas import (
     ReviewState,
     UploadResult,
 )
-from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
 from app.labels.service import resolve_label
 from app.predictions import service as predictions_service
 from app.storage import ObjectNotFound, Storage
 from app.storage.derivatives import get_derivative
-from app.streaming import body_chunks
+from app.streaming import receive_upload
 from ml.errors import ImageError
 
 router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
@@ -96,27 +94,15 @@ async def upload_images(
         raise HTTPException(
             413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
         )
-    processor = UploadProcessor(
+    result = await receive_upload(
+        request,
         session=session,
         storage=storage,
+        settings=settings,
         project=access.project,
         user=access.user,
-        limits=UploadLimits(
-            max_file_bytes=settings.max_upload_bytes,
-            max_request_bytes=settings.max_request_bytes,
-            max_pixels=settings.max_image_pixels,
-        ),
         boundary=boundary,
     )
-    try:
-        result = await anyio.to_thread.run_sync(processor.run, body_chunks(request))
-    except UploadAborted as exc:
-        # Files completed before the abort are kept; say which.
-        raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
-    except ClientDisconnect:
-        raise ProblemError(
-            400, "client disconnected during upload", files=processor.outcomes
-        ) from None
     # New images are predicted in the background when the project has an active model.
     stored = [f.image_id for f in result.files if f.status == "stored" and f.image_id]
     await anyio.to_thread.run_sync(

@@ -9,9 +9,6 @@ from __future__ import annotations
 import json
 from typing import Any
 
-import anyio
-import anyio.from_thread
-import anyio.to_thread
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
@@ -33,7 +30,7 @@ from app.jobs.models import Job
 from app.jobs.views import queue_client
 from app.queue import QueueClient
 from app.storage import Storage
-from app.streaming import body_chunks
+from app.streaming import receive_upload
 
 router = APIRouter(tags=["inference"], responses=problem_responses(401, 404, 422, 429))
 
@@ -259,8 +256,6 @@ async def submit_batch(
             413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
         )
 
-    from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
-
     def check_project() -> Any:
         project = service.member_project(session, user, project_id)
         if not service.can_write(session, user, project.id):
@@ -270,26 +265,15 @@ async def submit_batch(
         return project
 
     project = await run_in_threadpool(check_project)
-    processor = UploadProcessor(
+    result = await receive_upload(
+        request,
         session=session,
         storage=storage,
+        settings=settings,
         project=project,
         user=user,
-        limits=UploadLimits(
-            max_file_bytes=settings.max_upload_bytes,
-            max_request_bytes=settings.max_request_bytes,
-            max_pixels=settings.max_image_pixels,
-        ),
         boundary=boundary,
     )
-    try:
-        result = await anyio.to_thread.run_sync(processor.run, body_chunks(request))
-    except UploadAborted as exc:
-        raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
-    except ClientDisconnect:
-        raise ProblemError(
-            400, "client disconnected during upload", files=processor.outcomes
-        ) from None
     uploads = [o.model_dump(mode="json") for o in result.files]
     ids = [o.image_id for o in result.files if o.image_id is not None]
     if not ids:
