@@ -11,7 +11,8 @@ loopback in a subprocess, then measures over HTTP with one keep-alive client:
 - p50 / p99 latency of getting one image's cells;
 - upload throughput (MB/s) of 200 JPEGs of ~2 MB, in requests of 10 files, next to
   the raw write speed of the same bytes written and fsynced by plain Python into the
-  same filesystem.
+  same filesystem; five interleaved rounds (each after ``os.sync()``), medians and
+  per-round ratios.
 
 Targets (issue 4): list p99 < 50 ms on SQLite; upload >= half the raw write speed.
 """
@@ -372,14 +373,51 @@ def raw_write_speed(directory: Path, blobs: list[bytes]) -> float:
     return sum(map(len, blobs)) / MB / elapsed
 
 
+def upload_rounds(
+    client: httpx.Client, url: str, base_jpeg: bytes, storage_dir: Path, args: argparse.Namespace
+) -> list[dict[str, Any]]:
+    """Raw write speed and upload speed, interleaved over several rounds.
+
+    fsync on ext4 also flushes other files' dirty pages, so each measurement starts
+    after ``os.sync()``; every round uploads new content (no duplicates).
+    """
+    rounds = []
+    for round_index in range(args.rounds):
+        first = round_index * args.uploads
+        blobs = [_variant(base_jpeg, first + i) for i in range(args.uploads)]
+        os.sync()
+        raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
+        os.sync()
+        upload = upload_speed(client, url, blobs, args.per_request, first)
+        rounds.append({"raw_mb_per_s": round(raw, 1), **upload})
+        print(
+            f"upload round {round_index + 1}: {upload['mb_per_s']} MB/s, "
+            f"raw {raw:.1f} MB/s, ratio {upload['mb_per_s'] / raw:.2f}",
+            flush=True,
+        )
+    return rounds
+
+
+def _check_ms(data: bytes, repeats: int = 5) -> float:
+    """What the upload pipeline's structural integrity check costs per file."""
+    from ml.integrity import inspect_image
+
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        inspect_image(data)
+        times.append((time.perf_counter() - started) * 1000)
+    return statistics.median(times)
+
+
 def upload_speed(
-    client: httpx.Client, url: str, blobs: list[bytes], per_request: int
+    client: httpx.Client, url: str, blobs: list[bytes], per_request: int, first: int = 0
 ) -> dict[str, Any]:
     started = time.perf_counter()
     stored = 0
     for offset in range(0, len(blobs), per_request):
         files = [
-            ("files", (f"upload_{offset + i:04d}.jpg", blob, "image/jpeg"))
+            ("files", (f"upload_{first + offset + i:05d}.jpg", blob, "image/jpeg"))
             for i, blob in enumerate(blobs[offset : offset + per_request])
         ]
         response = client.post(url, files=files, timeout=120)
@@ -462,14 +500,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             direct = service_latency(database_url, seeded["project_id"], n)
             results["latency"] = [*lists, cells, *direct]
             base_jpeg = _photo_jpeg(2 * MB, 1)
-            blobs = [_variant(base_jpeg, i) for i in range(args.uploads)]
             results["decode_ms"] = round(_decode_ms(base_jpeg), 1)
-            raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
-            upload = upload_speed(client, f"{images_url}", blobs, args.per_request)
-            raw_after = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
-            results["upload"] = upload
-            results["raw_write_mb_per_s"] = round((raw + raw_after) / 2, 1)
-            results["raw_write_runs"] = [round(raw, 1), round(raw_after, 1)]
+            results["check_ms"] = round(_check_ms(base_jpeg), 1)
+            results["upload_rounds"] = upload_rounds(
+                client, images_url, base_jpeg, storage_dir, args
+            )
         results["load_after"] = round(os.getloadavg()[0], 1)
     finally:
         server.terminate()
@@ -490,21 +525,25 @@ def report(results: dict[str, Any]) -> None:
     for row in results["latency"]:
         print(f"{row['name']:34} {row['n']:5d} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} "
               f"{row['max_ms']:8.2f} {row['avg_bytes']:8d}")  # fmt: skip
-    up = results["upload"]
-    raw = results["raw_write_mb_per_s"]
+    rounds = results["upload_rounds"]
+    up_mb = statistics.median(r["mb_per_s"] for r in rounds)
+    raw = statistics.median(r["raw_mb_per_s"] for r in rounds)
+    ratios = [r["mb_per_s"] / r["raw_mb_per_s"] for r in rounds]
+    first = rounds[0]
     print(
-        f"upload: {up['files']} files, {up['mb']} MB in {up['seconds']} s = {up['mb_per_s']} MB/s "
-        f"({up['stored']} stored); raw write+fsync {raw} MB/s (runs {results['raw_write_runs']}); "
-        f"ratio {up['mb_per_s'] / raw:.2f}"
+        f"upload: {len(rounds)} rounds of {first['files']} files ({first['mb']} MB, "
+        f"{sum(r['stored'] for r in rounds)} stored in all): median {up_mb:.1f} MB/s "
+        f"(runs {[r['mb_per_s'] for r in rounds]}); raw write+fsync median {raw:.1f} MB/s "
+        f"(runs {[r['raw_mb_per_s'] for r in rounds]}); ratio of medians {up_mb / raw:.2f}, "
+        f"per round {', '.join(f'{x:.2f}' for x in ratios)}"
     )
     worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
-    decode = results["decode_ms"]
     print(
-        f"one full decode of an upload (draft 1/8): {decode} ms, so at most "
-        f"{up['mb'] / up['files'] / decode * 1000:.0f} MB/s on one core"
+        f"per 2 MB file: structural integrity check {results['check_ms']} ms "
+        f"(a full decode, draft 1/8, would be {results['decode_ms']} ms)"
     )
     print(f"target list p99 < 50 ms: {'met' if worst < 50 else 'NOT met'} (worst {worst} ms)")
-    ratio = up["mb_per_s"] / raw
+    ratio = up_mb / raw
     print(f"target upload >= 0.5 x raw: {'met' if ratio >= 0.5 else 'NOT met'} ({ratio:.2f})")
 
 
@@ -516,6 +555,7 @@ def main() -> int:
     parser.add_argument("--page-size", type=int, default=50)
     parser.add_argument("--uploads", type=int, default=200)
     parser.add_argument("--per-request", type=int, default=10, help="files per upload request")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved raw/upload rounds")
     parser.add_argument("--workdir", default=None, help="parent folder of the temp dir")
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")
     parser.add_argument("--keep", action="store_true", help="keep the temp DB and files")

@@ -15,6 +15,7 @@ import io
 import logging
 import math
 from collections.abc import Callable, Iterator, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,7 +33,7 @@ from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, Upl
 from app.projects.models import Project
 from app.storage import ObjectTooLarge, ObjectWriter, Storage, StoredObject
 from ml.errors import ImageError
-from ml.imageio import load_image
+from ml.integrity import ImageInfo, inspect_image
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,7 @@ log = logging.getLogger(__name__)
 SNIFF_BYTES = 256 * 1024
 MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
+MAX_FILES_IN_FLIGHT = 8
 MAGIC: list[tuple[bytes, str]] = [
     (b"\xff\xd8\xff", "JPEG"),
     (b"\x89PNG\r\n\x1a\n", "PNG"),
@@ -99,8 +101,10 @@ def sniff(head: bytes, complete: bool, max_pixels: int) -> str | None:
             width, height = image.size
     except PILImage.DecompressionBombError:
         return f"too many pixels (limit {max_pixels:,})"
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        # A partial header may just need more bytes; the full decode decides then.
+    except UnidentifiedImageError:
+        # Its message is a repr of our buffer; a partial header may need more bytes.
+        return "corrupt image (its header cannot be read)" if complete else None
+    except (OSError, SyntaxError, ValueError) as exc:
         return f"corrupt image ({exc})" if complete else None
     if width * height > max_pixels:
         return f"too many pixels: {width}x{height} exceeds the limit of {max_pixels:,}"
@@ -144,6 +148,10 @@ class UploadProcessor:
         self.received = 0
         self.ended = False
         self._part = _Part()
+        self._files_seen = 0
+        self._finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="upload-finish")
+        self._pending: list[Future[None]] = []
+        self._settled = 0
         self._header_field = bytearray()
         self._header_value = bytearray()
         self._headers: dict[str, bytes] = {}
@@ -163,26 +171,43 @@ class UploadProcessor:
 
     def run(self, chunks: Iterator[bytes]) -> UploadResult:
         try:
-            for chunk in chunks:
-                self.received += len(chunk)
-                if self.received > self.limits.max_request_bytes:
-                    raise UploadAborted(
-                        413,
-                        f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
-                        "bytes; upload fewer files per request",
-                    )
-                try:
-                    self.parser.write(chunk)
-                except MultipartParseError as exc:
-                    raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
-            self.parser.finalize()
-            if not self.ended:
-                raise UploadAborted(400, "multipart body ended before its closing boundary")
+            self._receive(chunks)
         finally:
             if self._part.writer is not None:
                 self._part.writer.abort()
+            # Files received in full are kept even when the request fails later.
+            self._finisher.shutdown(wait=True)
+        for future in self._pending:
+            future.result()  # a failure while storing a file fails the request
         report = self._apply_metadata() if self.metadata_seen else None
         return UploadResult(files=self.outcomes, metadata=report)
+
+    def _receive(self, chunks: Iterator[bytes]) -> None:
+        for chunk in chunks:
+            self.received += len(chunk)
+            if self.received > self.limits.max_request_bytes:
+                raise UploadAborted(
+                    413,
+                    f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
+                    "bytes; upload fewer files per request",
+                )
+            try:
+                self.parser.write(chunk)
+            except MultipartParseError as exc:
+                raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
+        self.parser.finalize()
+        if not self.ended:
+            raise UploadAborted(400, "multipart body ended before its closing boundary")
+
+    def _finish_later(self, work: Callable[..., None], *args: Any, **kwargs: Any) -> None:
+        """Run a file's last steps (fsync, integrity check, database row) on the finisher
+        thread while the next file streams in. One thread keeps outcomes in order and
+        the session used by one thread at a time; a bound on files in flight keeps open
+        temp files few."""
+        while len(self._pending) - self._settled >= MAX_FILES_IN_FLIGHT:
+            self._pending[self._settled].result()
+            self._settled += 1
+        self._pending.append(self._finisher.submit(work, *args, **kwargs))
 
     # --- parser callbacks ----------------------------------------------------
 
@@ -212,7 +237,8 @@ class UploadProcessor:
         elif raw_filename is not None:
             part.kind = "file"
             part.filename = sanitise_filename(raw_filename.decode("utf-8", "replace"))
-            part.index = len(self.outcomes)
+            part.index = self._files_seen
+            self._files_seen += 1
 
     def _on_part_data(self, data: bytes, start: int, end: int) -> None:
         part = self._part
@@ -248,12 +274,11 @@ class UploadProcessor:
         if part.rejected is None and not part.sniffed:
             self._sniff(part, complete=True)
         if part.rejected is not None:
-            self._outcome(part, "rejected", reason=part.rejected)
+            self._finish_later(self._outcome, part, "rejected", reason=part.rejected)
             return
-        assert part.writer is not None
-        stored = part.writer.commit()
-        part.writer = None
-        self._record(part, stored)
+        writer, part.writer = part.writer, None
+        assert writer is not None
+        self._finish_later(self._store, part, writer)
 
     def _on_end(self) -> None:
         self.ended = True
@@ -293,6 +318,9 @@ class UploadProcessor:
             select(Image).where(Image.project_id == self.project_id, Image.sha256 == sha256)
         )
 
+    def _store(self, part: _Part, writer: ObjectWriter) -> None:
+        self._record(part, writer.commit())
+
     def _record(self, part: _Part, stored: StoredObject) -> None:
         existing = self._existing(stored.key)
         if existing is not None:
@@ -305,7 +333,7 @@ class UploadProcessor:
             )
             return
         try:
-            width, height, mime = self._decode(stored.key)
+            info = self._inspect(stored.key)
         except ImageError as exc:
             self._drop_unreferenced(stored.key)
             reason = str(exc).removeprefix("uploaded image: ")
@@ -315,10 +343,10 @@ class UploadProcessor:
             project_id=self.project_id,
             sha256=stored.key,
             original_filename=part.filename or "unnamed",
-            width=width,
-            height=height,
+            width=info.width,
+            height=info.height,
             size_bytes=stored.size,
-            mime=mime,
+            mime=info.mime,
             uploaded_by=self.user_id,
         )
         self.session.add(image)
@@ -340,16 +368,11 @@ class UploadProcessor:
             return
         self._outcome(part, "stored", image_id=image.id, sha256=stored.key)
 
-    def _decode(self, key: str) -> tuple[int, int, str]:
-        """Full decode (JPEG at reduced scale: it still reads every byte), so truncated
-        and corrupt files are refused here rather than when first displayed."""
-        path = self.storage.local_path(key)
-        source: Any = path if path is not None else self.storage.open(key)
-        loaded = load_image(source, max_pixels=self.limits.max_pixels, reduce_to=(256, 256))
-        source = path if path is not None else self.storage.open(key)
-        with PILImage.open(source) as header:
-            mime = PILImage.MIME.get(header.format or "", "application/octet-stream")
-        return loaded.width, loaded.height, mime
+    def _inspect(self, key: str) -> ImageInfo:
+        """Size, type and integrity, so truncated and corrupt files are refused here
+        rather than when first displayed: a structural check where the format allows
+        (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
+        return inspect_image(self.storage.read_bytes(key), max_pixels=self.limits.max_pixels)
 
     def _drop_unreferenced(self, key: str) -> None:
         in_use = self.session.scalar(select(Image.id).where(Image.sha256 == key).limit(1))

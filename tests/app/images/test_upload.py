@@ -213,3 +213,51 @@ def test_oversized_part_headers_and_odd_parts(api: Api) -> None:
     assert out.status_code == 200, out.text
     (only,) = out.json()["files"]
     assert only["filename"] == "unnamed" and only["status"] == "rejected"
+
+
+def test_files_are_finished_in_order_while_the_next_ones_stream(api: Api) -> None:
+    """More files than the finisher keeps in flight, duplicates within the request, a
+    JPEG with random bytes in its image data and one with a trailer after its end."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photos = [jpeg_bytes(96, 64, (i * 9 % 256, 80, 200 - i * 5)) for i in range(20)]
+    damaged = bytearray(jpeg_bytes(640, 480, (30, 140, 70)))
+    damaged[len(damaged) // 2 : len(damaged) // 2 + 256] = bytes(range(256))
+    with_trailer = jpeg_bytes(80, 60, (200, 10, 10)) + b"maker notes after the image" * 4
+    parts = [("files", f"p{i:02d}.jpg", data) for i, data in enumerate(photos)]
+    parts += [
+        ("files", "p03-again.jpg", photos[3]),
+        ("files", "damaged.jpg", bytes(damaged)),
+        ("files", "trailer.jpg", with_trailer),
+    ]
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=multipart(parts), headers=multipart_headers(ann)
+    )
+    assert response.status_code == 200, response.text
+    files = response.json()["files"]
+    assert [f["index"] for f in files] == list(range(23))
+    assert [f["filename"] for f in files[:20]] == [f"p{i:02d}.jpg" for i in range(20)]
+    assert all(f["status"] == "stored" for f in files[:20])
+    assert files[20]["status"] == "duplicate" and files[20]["image_id"] == files[3]["image_id"]
+    assert files[21]["status"] == "rejected" and "unexpected marker" in files[21]["reason"]
+    assert files[22]["status"] == "stored"
+    image = api.client.get(f"/api/v1/images/{files[22]['image_id']}", headers=ann).json()
+    assert (image["width"], image["height"]) == (80, 60)
+
+
+def test_files_received_before_an_abort_are_kept_and_listed(api: Api) -> None:
+    """The body breaks off inside the fourth file: the first three stay stored."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photos = [jpeg_bytes(64, 48, (i * 40, 90, 90)) for i in range(4)]
+    body = multipart([("files", f"kept{i}.jpg", data) for i, data in enumerate(photos)])
+    cut = body[: body.rindex(photos[3]) + len(photos[3]) // 2]
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=cut, headers=multipart_headers(ann)
+    )
+    problem = assert_problem(response, 400)
+    assert "closing boundary" in problem["detail"]
+    stored = [f["filename"] for f in problem["files"] if f["status"] == "stored"]
+    assert stored == ["kept0.jpg", "kept1.jpg", "kept2.jpg"]
+    listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    assert sorted(i["original_filename"] for i in listed) == stored

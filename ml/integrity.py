@@ -1,0 +1,195 @@
+"""Is a stored image file whole? A cheap structural check, with a full decode as fallback.
+
+Decoding a 12 Mpx survey JPEG just to refuse broken uploads costs ~20 ms even at 1/8
+scale (the entropy data must be Huffman-decoded), which is slower than writing the
+file. What a decode actually refuses is structural: a file cut short, or a marker
+where none may be (random bytes in the entropy data). Both are visible without
+decoding:
+
+- baseline JPEG: the header segments fit in the file, and inside the entropy-coded
+  data every 0xFF byte is stuffing (``FF 00``), a restart marker (``FF D0-D7``) or
+  fill, up to an end-of-image marker that ends the file;
+- PNG: every chunk fits and its CRC-32 matches, ending with IEND.
+
+Anything these rules cannot settle (progressive JPEG, several scans, data after the
+end marker, TIFF, BMP, WebP) is decoded in full, so the answer never gets weaker
+than a decode's. Bit flips that keep the structure valid pass both ways: libjpeg only
+warns about them.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from PIL import Image
+
+from ml.errors import ImageError
+from ml.imageio import DEFAULT_MAX_PIXELS, load_image
+
+Checked = Literal["structure", "decoded"]
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Markers that may sit between the scans of a valid JPEG: the structural rules stop
+# there and a full decode decides.
+_BETWEEN_SCANS = frozenset({0xC4, 0xDA, 0xDB, 0xDC, 0xDD, 0xFE, *range(0xE0, 0xF0)})
+_STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    """Size after EXIF orientation, format and MIME type, and how it was verified."""
+
+    width: int
+    height: int
+    format: str
+    mime: str
+    checked: Checked
+
+
+class _Undecided(Exception):
+    """The structural rules cannot settle this file; decode it."""
+
+
+def _corrupt(name: str, reason: str) -> ImageError:
+    return ImageError(f"{name}: corrupt or truncated image ({reason})")
+
+
+def _check_jpeg(data: bytes, name: str) -> None:
+    size = len(data)
+    pos = 2
+    while True:  # header segments up to the (first) start of scan
+        if pos + 4 > size:
+            raise _corrupt(name, "truncated: the file ends inside its header")
+        if data[pos] != 0xFF:
+            raise _corrupt(name, f"no marker at byte {pos} of the header")
+        while pos + 1 < size and data[pos + 1] == 0xFF:
+            pos += 1  # fill bytes before a marker
+        marker = data[pos + 1]
+        if marker in _STANDALONE:
+            pos += 2
+            continue
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        end = pos + 2 + length
+        if length < 2 or end > size:
+            raise _corrupt(name, f"truncated: segment 0xFF{marker:02X} runs past the end")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and marker > 0xC1:
+            raise _Undecided  # progressive, lossless or arithmetic-coded
+        if marker == 0xDA:
+            pos = end
+            break
+        if marker == 0xD9:
+            raise _corrupt(name, "end-of-image marker before any image data")
+        pos = end
+    scan = np.frombuffer(data, dtype=np.uint8, offset=pos)
+    after_ff = np.flatnonzero(scan[:-1] == 0xFF) + 1
+    following = scan[after_ff]
+    allowed = (
+        (following == 0x00) | (following == 0xFF) | ((following >= 0xD0) & (following <= 0xD7))
+    )
+    markers = after_ff[~allowed]
+    if markers.size == 0:
+        raise _corrupt(name, "truncated: the image data ends before its end-of-image marker")
+    first = int(markers[0])
+    marker = int(scan[first])
+    if marker == 0xD9:
+        if pos + first + 1 != size:
+            raise _Undecided  # data after the end marker (a second image, a trailer)
+        return
+    if marker in _BETWEEN_SCANS:
+        raise _Undecided
+    raise _corrupt(name, f"unexpected marker 0xFF{marker:02X} inside the image data")
+
+
+def _check_png(data: bytes, name: str) -> None:
+    pos, size = len(_PNG_SIGNATURE), len(data)
+    while True:
+        if pos + 12 > size:
+            raise _corrupt(name, "truncated: the file ends inside a chunk")
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        if end > size:
+            raise _corrupt(name, f"truncated: chunk {kind!r} runs past the end")
+        (crc,) = struct.unpack_from(">I", data, end - 4)
+        if zlib.crc32(data[pos + 4 : end - 4]) != crc:
+            raise _corrupt(name, f"chunk {kind.decode('latin-1')!r} fails its CRC check")
+        if kind == b"IEND":
+            if end != size:
+                raise _Undecided
+            return
+        pos = end
+
+
+def check_structure(data: bytes, image_format: str, name: str = "uploaded image") -> bool:
+    """True when ``data`` (a whole file) is structurally complete, False when only a
+    decode can tell; raises ImageError with the reason when it is broken."""
+    try:
+        if image_format == "JPEG" and data.startswith(b"\xff\xd8"):
+            _check_jpeg(data, name)
+            return True
+        if image_format == "PNG" and data.startswith(_PNG_SIGNATURE):
+            _check_png(data, name)
+            return True
+    except _Undecided:
+        pass
+    return False
+
+
+def _header(data: bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            width, height = image.size
+            image_format = image.format or ""
+            try:
+                orientation = image.getexif().get(0x0112, 1)
+            except Exception:  # PNG reads past IDAT for eXIf: the structure check decides
+                orientation = 1
+    except Image.DecompressionBombError as exc:
+        raise ImageError(f"{name}: too many pixels (decompression bomb): {exc}") from exc
+    except Exception:  # Pillow raises many types; the decode gives the one-line reason
+        return 0, 0, ""
+    if width * height > max_pixels:
+        raise ImageError(
+            f"{name}: {width}x{height} px exceeds the limit of {max_pixels:,} pixels "
+            "(possible decompression bomb)"
+        )
+    if orientation in (5, 6, 7, 8):
+        width, height = height, width
+    return width, height, image_format
+
+
+def inspect_image(source: str | Path | bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageInfo:
+    """Size, format and integrity of an image file, as cheaply as the format allows.
+
+    Raises ImageError (one line) for anything that is not a whole, usable image.
+    """
+    name = str(source) if isinstance(source, str | Path) else "uploaded image"
+    if isinstance(source, bytes):
+        data = source
+    else:
+        try:
+            data = Path(source).read_bytes()
+        except FileNotFoundError as exc:
+            raise ImageError(f"{name}: file not found") from exc
+        except IsADirectoryError as exc:
+            raise ImageError(f"{name}: is a directory, not an image") from exc
+    width, height, image_format = _header(data, name, max_pixels)
+    checked: Checked = "structure"
+    if not image_format or not check_structure(data, image_format, name):
+        # A path is passed on so that the decode's error names the file.
+        loaded = load_image(
+            data if isinstance(source, bytes) else source,
+            max_pixels=max_pixels,
+            reduce_to=(256, 256),
+        )
+        width, height, checked = loaded.width, loaded.height, "decoded"
+        if not image_format:
+            with Image.open(io.BytesIO(data)) as image:
+                image_format = image.format or ""
+    mime = Image.MIME.get(image_format, "application/octet-stream")
+    return ImageInfo(width=width, height=height, format=image_format, mime=mime, checked=checked)

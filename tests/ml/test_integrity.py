@@ -1,0 +1,168 @@
+"""The upload integrity check: structural rules where they decide, a decode otherwise,
+and never weaker than a decode."""
+
+import io
+import random
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from ml.errors import ImageError
+from ml.imageio import load_image
+from ml.integrity import check_structure, inspect_image
+
+
+def _photo(width: int = 640, height: int = 360, seed: int = 0) -> Image.Image:
+    rng = np.random.default_rng(seed)
+    coarse = Image.fromarray(rng.integers(0, 256, (9, 16, 3), dtype=np.uint8))
+    base = np.asarray(coarse.resize((width, height), Image.Resampling.BICUBIC), dtype=np.int16)
+    noisy = np.clip(base + rng.normal(0, 6, (height, width, 1)), 0, 255).astype(np.uint8)
+    return Image.fromarray(noisy)
+
+
+def _encode(image: Image.Image, fmt: str, **params: object) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, format=fmt, **params)
+    return buffer.getvalue()
+
+
+@pytest.fixture(scope="module")
+def jpeg() -> bytes:
+    return _encode(_photo(), "JPEG", quality=90)
+
+
+def _decodes(data: bytes) -> bool:
+    try:
+        load_image(data, reduce_to=(256, 256))
+    except ImageError:
+        return False
+    return True
+
+
+def test_whole_baseline_jpeg_is_checked_without_decoding(jpeg: bytes) -> None:
+    info = inspect_image(jpeg)
+    assert (info.width, info.height, info.format, info.mime) == (640, 360, "JPEG", "image/jpeg")
+    assert info.checked == "structure"
+
+
+def test_exif_orientation_swaps_the_reported_size(jpeg: bytes) -> None:
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    rotated = _encode(Image.open(io.BytesIO(jpeg)), "JPEG", exif=exif.tobytes(), quality=90)
+    info = inspect_image(rotated)
+    assert (info.width, info.height, info.checked) == (360, 640, "structure")
+
+
+@pytest.mark.parametrize("keep", [0.1, 0.5, 0.99])
+def test_truncated_jpeg_is_refused(jpeg: bytes, keep: float) -> None:
+    with pytest.raises(ImageError, match="corrupt or truncated image \\(truncated"):
+        inspect_image(jpeg[: int(len(jpeg) * keep)])
+
+
+def test_jpeg_cut_inside_its_header_is_refused(jpeg: bytes) -> None:
+    with pytest.raises(ImageError, match="corrupt or truncated"):
+        inspect_image(jpeg[:300])
+
+
+def test_random_bytes_inside_the_image_data_are_refused(jpeg: bytes) -> None:
+    data = bytearray(jpeg)
+    start = len(data) // 2
+    data[start : start + 2048] = random.Random(1).randbytes(2048)
+    with pytest.raises(ImageError, match="unexpected marker"):
+        inspect_image(bytes(data))
+
+
+def test_never_accepts_what_a_decode_refuses(jpeg: bytes) -> None:
+    """Damaged copies of one photo: whatever a full decode refuses, the check refuses."""
+    rng = random.Random(7)
+    scan = jpeg.find(b"\xff\xda") + 20
+    refused_by_decode = 0
+    for trial in range(60):
+        data = bytearray(jpeg)
+        if trial % 3 == 0:
+            data = data[: rng.randrange(scan, len(data) - 1)]
+        elif trial % 3 == 1:
+            where = rng.randrange(scan, len(data) - 600)
+            data[where : where + 512] = rng.randbytes(512)
+        else:
+            for _ in range(8):
+                where = rng.randrange(scan, len(data) - 2)
+                data[where] ^= 1 << rng.randrange(8)
+        damaged = bytes(data)
+        if not _decodes(damaged):
+            refused_by_decode += 1
+            with pytest.raises(ImageError):
+                inspect_image(damaged)
+    assert refused_by_decode >= 30  # the trial really damaged most copies
+
+
+def test_data_after_the_end_marker_falls_back_to_a_decode(jpeg: bytes) -> None:
+    info = inspect_image(jpeg + b"camera trailer" * 10)
+    assert (info.width, info.height, info.checked) == (640, 360, "decoded")
+
+
+def test_progressive_jpeg_is_decoded(sample_photo: Path) -> None:
+    info = inspect_image(sample_photo.read_bytes())
+    assert info.checked == "decoded"
+    with pytest.raises(ImageError, match="corrupt or truncated"):
+        inspect_image(sample_photo.read_bytes()[:40_000])
+
+
+def test_whole_png_is_checked_by_its_crcs() -> None:
+    png = _encode(_photo(200, 100), "PNG")
+    info = inspect_image(png)
+    assert (info.width, info.height, info.mime, info.checked) == (
+        200,
+        100,
+        "image/png",
+        "structure",
+    )
+    with pytest.raises(ImageError, match="truncated"):
+        inspect_image(png[: len(png) // 2])
+    flipped = bytearray(png)
+    flipped[len(png) // 2] ^= 0x10
+    with pytest.raises(ImageError, match="CRC"):
+        inspect_image(bytes(flipped))
+
+
+def test_other_formats_are_decoded() -> None:
+    info = inspect_image(_encode(_photo(64, 48), "BMP"))
+    assert (info.width, info.height, info.format, info.checked) == (64, 48, "BMP", "decoded")
+
+
+@pytest.mark.parametrize("side", [8_000, 100_000])
+def test_declared_size_over_the_pixel_limit_is_refused_from_the_header(side: int) -> None:
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        )
+
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0)
+    header = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+    header += chunk(b"IEND", b"")
+    with pytest.raises(ImageError, match="pixels"):
+        inspect_image(header, max_pixels=50_000_000)
+
+
+@pytest.mark.parametrize("data", [b"", b"hello, not an image", b"\xff\xd8\xff"])
+def test_not_an_image(data: bytes) -> None:
+    with pytest.raises(ImageError):
+        inspect_image(data)
+
+
+def test_file_paths_name_the_file_in_errors(tmp_path: Path, jpeg: bytes) -> None:
+    path = tmp_path / "cut.jpg"
+    path.write_bytes(jpeg[: len(jpeg) // 2])
+    with pytest.raises(ImageError, match=r"cut\.jpg: corrupt or truncated"):
+        inspect_image(path)
+    with pytest.raises(ImageError, match="file not found"):
+        inspect_image(tmp_path / "missing.jpg")
+
+
+def test_check_structure_leaves_unknown_formats_to_the_caller(jpeg: bytes) -> None:
+    assert check_structure(jpeg, "JPEG") is True
+    assert check_structure(b"GIF89a", "GIF") is False
