@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import os
 import random
+import statistics
 import sys
 import tempfile
 import time
@@ -44,7 +45,7 @@ from ml.training.seafeats import load_cell_grid, train_seafeats
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train-images", type=int, default=48)
-    parser.add_argument("--test-images", type=int, default=32, help="held-out images")
+    parser.add_argument("--test-images", type=int, default=96, help="held-out images")
     parser.add_argument("--rows", type=int, default=3)
     parser.add_argument("--cols", type=int, default=4)
     parser.add_argument("--patch-size", type=int, default=32, help="cell size in px")
@@ -57,7 +58,29 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--shares", default="0.01,0.05,0.10", help="shares of training cells corrected"
     )
-    parser.add_argument("--pick", choices=("uncertain", "random"), default="uncertain")
+    parser.add_argument(
+        "--pick",
+        choices=("wrong-uncertain", "wrong-random", "uncertain", "random"),
+        default="wrong-uncertain",
+        help="which cells the reviewer corrects (see LoopBench.ranked_cells)",
+    )
+    parser.add_argument(
+        "--retrain",
+        choices=("finetune", "scratch"),
+        default="finetune",
+        help="finetune: continue from the uncorrected model, as the service's automatic "
+        "retraining does; scratch: train again from random init",
+    )
+    parser.add_argument(
+        "--review-prior",
+        type=float,
+        default=None,
+        help="reviewed cells sharpen the class templates (prior in cells; default off)",
+    )
+    parser.add_argument("--finetune-epochs", type=int, default=None, help="default: --epochs")
+    parser.add_argument(
+        "--reviewed-weight", type=float, default=1.0, help="loss weight of a reviewed cell"
+    )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
@@ -69,6 +92,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.quick:
         args.train_images, args.test_images, args.epochs = 12, 8, 2
     return args
+
+
+CONTROL = "fine-tuned, none"
 
 
 class LoopBench:
@@ -99,12 +125,20 @@ class LoopBench:
         model.eval()
         return model.forward_grid(normalize(images), self.rows, self.cols).float()
 
-    def fit(self, name: str, cell_labels: Path | None) -> tuple[PatchClassifier, Report, float]:
+    def fit(
+        self, name: str, cell_labels: Path | None, init: Path | None = None
+    ) -> tuple[PatchClassifier, Report, float]:
         started = time.perf_counter()
+        epochs = self.args.epochs
+        if init is not None and self.args.finetune_epochs is not None:
+            epochs = self.args.finetune_epochs
         bundle = train_seafeats(
             self.train.root,
             out=self.work / f"{name}.pt",
-            epochs=self.args.epochs,
+            init=init if init is not None else "random",
+            epochs=epochs,
+            reviewed_weight=self.args.reviewed_weight,
+            review_prior=self.args.review_prior,
             lr=self.args.lr,
             encoder_lr=self.args.encoder_lr,
             batch_size=self.args.batch_size,
@@ -124,15 +158,27 @@ class LoopBench:
         return bundle.model, report, seconds
 
     def ranked_cells(self, model: PatchClassifier) -> list[tuple[str, int, int]]:
-        """Training cells in the order a reviewer would correct them."""
+        """Training cells in the order a reviewer would correct them.
+
+        The reviewer looks at the uncorrected model's predictions on the training
+        images; ``wrong-*`` picks only cells it got wrong (a correction changes a
+        label), ``uncertain`` and ``random`` any cell (some are confirmed, not changed).
+        """
         keys = [image_key(p, self.train.root) for p in self.train_paths]
         cells = [(k, r, c) for k in keys for r in range(self.rows) for c in range(self.cols)]
-        if self.args.pick == "random":
-            random.Random(self.args.seed).shuffle(cells)
-            return cells
-        probs = self.logits(model, self.train_images).softmax(-1)
-        entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1)  # (N, rows, cols)
-        order = torch.argsort(entropy.flatten(), descending=True, stable=True).tolist()
+        probs = self.logits(model, self.train_images).softmax(-1).flatten(0, 2)
+        entropy = -(probs * probs.clamp_min(1e-12).log()).sum(-1)
+        order = list(range(len(cells)))
+        if self.args.pick.endswith("random"):
+            random.Random(self.args.seed).shuffle(order)
+        else:
+            order = torch.argsort(entropy, descending=True, stable=True).tolist()
+        if self.args.pick.startswith("wrong"):
+            predicted = [self.classes[i] for i in probs.argmax(-1).tolist()]
+            order = [i for i in order if predicted[i] != self.train_cells[cells[i]].label]
+            print(
+                f"\nthe uncorrected model is wrong on {len(order)} of {len(cells)} training cells"
+            )
         return [cells[i] for i in order]
 
     def run(self) -> dict[str, float]:
@@ -140,16 +186,26 @@ class LoopBench:
         base_model, base, base_s = self.fit("no_corrections", None)
         rows: list[tuple[str, int, Report, float]] = [("no corrections", 0, base, base_s)]
         print(f"\n== no corrections ({base_s:.0f} s)\n{base.format_table()}", flush=True)
+        init = self.work / "no_corrections.pt" if self.args.retrain == "finetune" else None
+        if init is not None:
+            # The control: the same extra training without corrections, so a gain is the
+            # corrections' and not the extra epochs'.
+            _, control, control_s = self.fit("finetuned_no_corrections", None, init)
+            rows.append(("fine-tuned, none", 0, control, control_s))
+            print(
+                f"\n== fine-tuned without corrections ({control_s:.0f} s)\n{control.format_table()}"
+            )
         ranked = self.ranked_cells(base_model)
         for share in shares:
-            count = max(1, round(share * len(ranked)))
+            total = len(self.train_paths) * self.rows * self.cols
+            count = min(len(ranked), max(1, round(share * total)))
             chosen = [self.train_cells[key] for key in ranked[:count]]
             csv = write_cell_labels(
                 self.work / f"corrected_{share:g}.csv",
                 [CellLabel(c.image, c.row, c.col, c.label) for c in chosen],
             )
             name = f"{100 * share:g} % corrected"
-            _, report, seconds = self.fit(f"corrected_{share:g}", csv)
+            _, report, seconds = self.fit(f"corrected_{share:g}", csv, init)
             rows.append((name, count, report, seconds))
             print(f"\n== {name}: {count} cells ({seconds:.0f} s)\n{report.format_table()}")
         self.summary(rows, base)
@@ -157,25 +213,31 @@ class LoopBench:
 
     def summary(self, rows: list[tuple[str, int, Report, float]], base: Report) -> None:
         total = len(self.train_paths) * self.rows * self.cols
+        control = next((r for n, _, r, _ in rows if n == CONTROL), None)
         print(
             f"\n== Held-out patch F1 (%) after correcting training cells "
-            f"({self.args.pick} cells first; {total} training cells)"
+            f"({self.args.pick} cells first; {total} training cells; retrain {self.args.retrain})"
         )
         header = " ".join(f"{c[:8]:>8}" for c in self.classes)
-        columns = f"{'overall':>8}  {'binary':>7}  {'gain':>6}  {'s':>4}"
+        columns = f"{'overall':>8}  {'binary':>7}  {'gain':>6}  {'vs ctrl':>7}  {'s':>4}"
         print(f"{'run':<18} {'cells':>6}  {header}  {columns}")
         for name, count, report, seconds in rows:
             per_class = " ".join(f"{100 * s.f1:8.1f}" for s in report.per_class)
             gain = 100 * (report.f1 - base.f1)
+            versus = f"{100 * (report.f1 - control.f1):+7.1f}" if control else f"{'':>7}"
             print(
                 f"{name:<18} {count:>6}  {per_class}  {100 * report.f1:8.1f}  "
-                f"{100 * report.presence_f1:7.1f}  {gain:+6.1f}  {seconds:4.0f}"
+                f"{100 * report.presence_f1:7.1f}  {gain:+6.1f}  {versus}  {seconds:4.0f}"
             )
         five = [r for n, _, r, _ in rows if n.startswith("5 %")]
         if five:
             gain = 100 * (five[0].f1 - base.f1)
-            verdict = "met" if gain >= 3.0 else "NOT met"
-            print(f"\n5 % corrected vs none: {gain:+.1f} F1 points (target >= +3): {verdict}")
+            print(f"\n5 % corrected vs none: {gain:+.1f} F1 points (target >= +3)")
+            if control is not None:
+                print(
+                    f"5 % corrected vs fine-tuned without corrections: "
+                    f"{100 * (five[0].f1 - control.f1):+.1f} F1 points"
+                )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -187,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"loop benchmark: {args.train_images} training / {args.test_images} held-out images, "
         f"{args.rows}x{args.cols} grid of {args.patch_size} px cells, SeaFeats random init, "
+        f"retrain {args.retrain} (reviewed weight {args.reviewed_weight:g}, "
+        f"review prior {args.review_prior}), "
         f"{args.epochs} epochs, lr {args.lr:g} (encoder {args.encoder_lr:g}), seed {args.seed}, "
         f"pick {args.pick}, torch threads {torch.get_num_threads()}, load average {load:.1f}",
         flush=True,
@@ -208,9 +272,23 @@ def main(argv: list[str] | None = None) -> int:
         for name in runs[0]:
             f1s = [100 * r[name] for r in runs]
             gains = [100 * (r[name] - r["no corrections"]) for r in runs]
+            line = (
+                f"{name:<18} F1 {statistics.mean(f1s):6.1f}   gain {statistics.mean(gains):+6.1f}"
+                f" (per seed {', '.join(f'{g:+.1f}' for g in gains)})"
+            )
+            if CONTROL in runs[0]:
+                versus = [100 * (r[name] - r[CONTROL]) for r in runs]
+                line += f"   vs control {statistics.mean(versus):+6.1f}"
+            print(line)
+        five = next((n for n in runs[0] if n.startswith("5 %")), None)
+        if five is not None:
+            gains = [100 * (r[five] - r["no corrections"]) for r in runs]
+            mean = statistics.mean(gains)
+            spread = statistics.stdev(gains) / len(gains) ** 0.5
+            verdict = "met" if mean >= 3.0 else "NOT met"
             print(
-                f"{name:<18} F1 {sum(f1s) / len(f1s):6.1f}   gain {sum(gains) / len(gains):+6.1f}"
-                f"   (per seed {', '.join(f'{g:+.1f}' for g in gains)})"
+                f"\n5 % corrected vs none, mean over {len(gains)} seeds: {mean:+.1f} "
+                f"(standard error {spread:.1f}) F1 points; target >= +3: {verdict}"
             )
     print(f"\ntotal wall time {time.perf_counter() - started:.0f} s", flush=True)
     return 0

@@ -6,13 +6,12 @@ temporary SQLite database and file store, untrained SeaFeats and SeaCLIP bundles
 registered and active, so every request runs the two-model ensemble), then:
 
 * times single-image inference with ``ml.predict.Predictor`` on the same bundles, image
-  and settings in this process (the path bench/inference.py times: decode + both models
-  + ensemble), each run right before one request of the 1-client series, so both see
-  the same machine load;
+  and settings (the path bench/inference.py times: decode + both models + ensemble) in
+  a fresh process with no server running, before and after the server's series;
 * sends bounded numbers of requests from 1, 2 and 4 client threads (httpx, one
   connection per thread) and prints p50/p99 latency, throughput and errors;
-* prints p50 at 1 client / single-image time (target <= 1.5) and the error count
-  (target 0).
+* prints p50 at 1 client / the median single-image time (target <= 1.5) and the error
+  count (target 0).
 
 Resolutions: reduced (each model at ``--patch-size`` px per cell, 128 by default, on the
 sample photo upscaled to 4624x2600) and full (native resolution, the same 4624x2600
@@ -231,118 +230,106 @@ def load_clients(
     return Run(clients, latencies, errors[0], time.perf_counter() - start)
 
 
-def paired_single_client(
-    url: str, token: str, project_id: int, data: bytes, predictor: Predictor, pairs: int
-) -> tuple[list[float], Run]:
-    """One client, each request right after one in-process ``Predictor.predict`` of the
-    same image: on a shared, busy machine the two see the same load."""
-    singles: list[float] = []
-    latencies: list[float] = []
-    errors = 0
-    busy = 0.0
-    with httpx.Client(timeout=600, headers={"Authorization": f"Bearer {token}"}) as http:
-        for _ in range(pairs):
-            start = time.perf_counter()
-            predictor.predict(data)
-            singles.append(time.perf_counter() - start)
-            start = time.perf_counter()
-            try:
-                response = http.post(
-                    url,
-                    params={"project_id": project_id},
-                    files={"file": ("frame.jpg", data, "image/jpeg")},
-                )
-                ok = response.status_code == 200 and len(response.json()["patches"]) == ROWS * COLS
-            except httpx.HTTPError:
-                ok = False
-            elapsed = time.perf_counter() - start
-            busy += elapsed
-            if ok:
-                latencies.append(elapsed)
-            else:
-                errors += 1
-    return singles, Run(1, latencies, errors, busy)
-
-
 def make_predictor(paths: list[Path], native: bool, compile: bool) -> Predictor:
-    """The Predictor the server builds (same bundles, grid, size, precision), warmed."""
-    predictor = Predictor(
+    """The Predictor the server builds (same bundles, grid, size, precision)."""
+    return Predictor(
         [load_bundle(p) for p in paths],
         rows=ROWS,
         cols=COLS,
         patch_size=None if native else ...,
         compile=compile,
     )
-    return predictor
+
+
+def single_image_times(
+    paths: list[Path], native: bool, compile: bool, image: Path, runs: int
+) -> list[float]:
+    """Seconds per ``Predictor.predict`` of the JPEG bytes (decode + both models +
+    ensemble: what bench/inference.py times), after two warm-up calls."""
+    predictor = make_predictor(paths, native, compile)
+    data = image.read_bytes()
+    for _ in range(2):  # oneDNN primitives, compiled graphs
+        predictor.predict(data)
+    times = []
+    for _ in range(runs):
+        started = time.perf_counter()
+        predictor.predict(data)
+        times.append(time.perf_counter() - started)
+    return times
+
+
+def baseline_in_subprocess(
+    paths: list[Path], native: bool, args: argparse.Namespace, image: Path, runs: int
+) -> list[float]:
+    """The single-image time in a fresh process with no server running, so neither
+    steals the other's cores or caches (timed in-process next to the server, the
+    figure was distorted several times over)."""
+    argv = [
+        sys.executable, str(Path(__file__).resolve()), "--single-image", str(image),
+        "--runs", str(runs), "--threads", str(args.threads),
+        *(["--native"] if native else []), *(["--compile"] if args.compile else []),
+        *[str(p) for p in paths],
+    ]  # fmt: skip
+    done = subprocess.run(argv, capture_output=True, text=True, check=False, cwd=REPO_ROOT)
+    if done.returncode != 0:
+        raise SystemExit(f"single-image baseline failed:\n{done.stderr[-3000:]}")
+    return [float(x) for x in done.stdout.split()]
 
 
 def bench(label: str, native: bool, args: argparse.Namespace, data: bytes) -> int:
     with tempfile.TemporaryDirectory(prefix="seagrass-bench-serve-") as tmp:
         root = Path(tmp)
         token, project_id, paths = prepare(root, args.patch_size)
-        port = free_port()
-        server = start_server(root, port, native, args.threads, args.compile)
-        url = f"http://127.0.0.1:{port}/api/v1/predict"
+        image = root / "frame.jpg"
+        image.write_bytes(data)
         size = "native" if native else f"{args.patch_size} px/cell"
         print(
             f"\n== {label}: {WIDTH}x{HEIGHT} JPEG, {ROWS}x{COLS} grid, SeaFeats+SeaCLIP at {size}",
             flush=True,
         )
+        runs = args.requests(native, 1)
+        singles = baseline_in_subprocess(paths, native, args, image, runs)
+        single = statistics.median(singles)
+        print(
+            f"single-image Predictor.predict (fresh process, no server): median "
+            f"{single * 1000:.1f} ms (n={len(singles)}, min {min(singles) * 1000:.1f}, "
+            f"max {max(singles) * 1000:.1f})",
+            flush=True,
+        )
+        port = free_port()
+        server = start_server(root, port, native, args.threads, args.compile)
+        url = f"http://127.0.0.1:{port}/api/v1/predict"
+        series: list[Run] = []
         try:
             warm = load_clients(url, token, project_id, data, 1, 3)  # loads and warms the models
             if warm.errors:
                 log = (root / "server.log").read_text()[-2000:]
                 print(f"{label}: warm-up failed; server log:\n{log}")
                 return warm.errors
-            predictor = make_predictor(paths, native, args.compile)
-            for _ in range(2):  # warm up (oneDNN primitives, compiled graphs)
-                predictor.predict(data)
-            singles, first = paired_single_client(
-                url, token, project_id, data, predictor, args.requests(native, 1)
-            )
-            del predictor
-            single = statistics.median(singles)
-            print(
-                f"single-image Predictor.predict (in-process, interleaved with the 1-client "
-                f"requests): median {single * 1000:.1f} ms (n={len(singles)})",
-                flush=True,
-            )
-            print(first.line(label), flush=True)
-            runs = [first]
-            for clients in (2, 4, 1):
+            for clients in (1, 2, 4):
                 run = load_clients(
                     url, token, project_id, data, clients, args.requests(native, clients)
                 )
-                print(run.line(label) + ("  (alone)" if clients == 1 else ""), flush=True)
-                runs.append(run)
+                print(run.line(label), flush=True)
+                series.append(run)
         finally:
             server.terminate()
             server.wait(30)
-        # And the in-process time with no server process at all.
-        predictor = make_predictor(paths, native, args.compile)
-        predictor.predict(data)
-        alone = []
-        for _ in range(args.requests(native, 1)):
-            start = time.perf_counter()
-            predictor.predict(data)
-            alone.append(time.perf_counter() - start)
-        single_alone = statistics.median(alone)
+        after = baseline_in_subprocess(paths, native, args, image, runs)
         print(
-            f"single-image Predictor.predict (server stopped): median {single_alone * 1000:.1f} ms "
-            f"(n={len(alone)})"
+            f"single-image again after the server stopped: median "
+            f"{statistics.median(after) * 1000:.1f} ms (n={len(after)})"
         )
-        p50 = statistics.median(runs[0].latencies) if runs[0].latencies else float("nan")
-        p50_alone = statistics.median(runs[-1].latencies) if runs[-1].latencies else float("nan")
-        errors = sum(run.errors for run in runs)
+        p50 = statistics.median(series[0].latencies) if series[0].latencies else float("nan")
+        baseline = statistics.median(singles + after)
+        errors = sum(run.errors for run in series)
+        verdict = "met" if p50 <= 1.5 * baseline and not errors else "NOT met"
         print(
-            f"ratio p50 (1 client, interleaved) / single-image time: {p50 / single:.2f} "
-            "(target <= 1.5)"
+            f"ratio p50 (1 client) / single-image time (median of both baseline runs, "
+            f"{baseline * 1000:.1f} ms): {p50 / baseline:.2f} (target <= 1.5); "
+            f"errors: {errors} (target 0): {verdict}",
+            flush=True,
         )
-        print(
-            f"ratio p50 (1 client, alone) / single-image time (server stopped): "
-            f"{p50_alone / single_alone:.2f} (target <= 1.5)"
-        )
-        print(f"errors: {errors} (target 0)", flush=True)
         return errors
 
 
@@ -358,7 +345,19 @@ def main() -> int:
     parser.add_argument("--compile", action="store_true", help="torch.compile (server and single)")
     parser.add_argument("--quick", action="store_true", help="fewer requests")
     parser.add_argument("--skip-native", action="store_true")
+    # Internal: the baseline subprocess (prints one time per line, in seconds).
+    parser.add_argument("--single-image", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--runs", type=int, default=5, help=argparse.SUPPRESS)
+    parser.add_argument("--native", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("bundles", nargs="*", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.single_image is not None:
+        torch.set_num_threads(args.threads)
+        times = single_image_times(
+            args.bundles, args.native, args.compile, args.single_image, args.runs
+        )
+        print("\n".join(f"{t:.6f}" for t in times))
+        return 0
     args.requests = lambda native, clients: (
         (2 if args.quick else 4) * clients if native else (6 if args.quick else 15) * clients
     )

@@ -77,3 +77,20 @@ def template_pseudo_labels(
         is_background |= to_background > threshold
     labels = torch.where(is_background, torch.zeros_like(image_labels), image_labels)
     return labels.where(image_labels != BACKGROUND, torch.zeros_like(image_labels)).long()
+
+
+def weighted_cross_entropy(
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    class_weight: torch.Tensor,
+    sample_weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Class-weighted cross-entropy (M, C) x (M,) where some samples count more.
+
+    ``sample_weight`` (M,) lets reviewed cells outweigh pseudo-labelled ones; with None
+    or all ones it equals ``F.cross_entropy(logits, targets, weight=class_weight)``.
+    """
+    per_sample = F.cross_entropy(logits, targets, weight=class_weight, reduction="none")
+    if sample_weight is None:
+        sample_weight = torch.ones_like(per_sample)
+    return (per_sample * sample_weight).sum() / (class_weight[targets] * sample_weight).sum()

@@ -66,6 +66,7 @@ def _run(args: argparse.Namespace) -> int:
                 session, get_storage(settings), project, user, root,
                 limits=limits, overwrite_labels=args.overwrite_labels,
             )  # fmt: skip
+            service.after_import(session, project, user, report)
     finally:
         engine.dispose()
     for entry in report.files:

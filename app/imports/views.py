@@ -196,4 +196,7 @@ async def import_archive(
             )
         except ArchiveError as exc:
             raise HTTPException(exc.status, str(exc)) from None
+    await anyio.to_thread.run_sync(
+        service.after_import, session, access.project, access.user, report
+    )
     return _result(report)

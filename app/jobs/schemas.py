@@ -36,15 +36,33 @@ class PretrainParams(TrainParams):
     crop_size: int | None = Field(default=None, ge=8, le=1024)
 
 
-class SeaFeatsParams(TrainParams):
-    # "auto" (the project's latest SimCLR encoder if any, else random), "random",
-    # "simclr" (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
-    init: str = Field(default="auto", pattern=r"^(auto|random|simclr|model:[0-9]{1,12})$")
+# Measured in bench/loop.py: fine-tuning the active model with reviewed cells weighted
+# 5x gains 5 F1 points over the same fine-tuning without corrections, where weight 1 gains
+# little (5 % of cells are 5 % of the loss).
+REVIEWED_WEIGHT = 5.0
+
+
+class _ClassifierParams(TrainParams):
+    reviewed_weight: float = Field(
+        default=REVIEWED_WEIGHT,
+        ge=1.0,
+        le=100.0,
+        description="how many pseudo-labelled cells one reviewed cell counts for in the loss",
+    )
+
+
+class SeaFeatsParams(_ClassifierParams):
+    # "active" (fine-tune the project's active SeaFeats model, else as "auto"), "auto"
+    # (the project's latest SimCLR encoder if any, else random), "random", "simclr"
+    # (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
+    init: str = Field(default="active", pattern=r"^(active|auto|random|simclr|model:[0-9]{1,12})$")
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
 
-class SeaClipParams(TrainParams):
-    init: str = Field(default="random", pattern=r"^(random|model:[0-9]{1,12})$")
+class SeaClipParams(_ClassifierParams):
+    # "active" (fine-tune the project's active SeaCLIP model, else random), "random" or
+    # "model:<id>" (fine-tune a SeaCLIP version).
+    init: str = Field(default="active", pattern=r"^(active|random|model:[0-9]{1,12})$")
     # The pseudo-label job whose labels to train on; by default the latest succeeded one,
     # or, when there is none, pseudo-labels made by CLIP within this job.
     pseudo_label_job_id: int | None = Field(default=None, ge=1)

@@ -115,6 +115,20 @@ def resolve_version(session: Session, project_id: int, version_id: int | None) -
     return version
 
 
+def active_version_of_kind(session: Session, project_id: int, kind: str) -> ModelVersion | None:
+    """The project's active version of ``kind`` (promoting one retires the other)."""
+    return session.scalars(
+        select(ModelVersion)
+        .where(
+            ModelVersion.project_id == project_id,
+            ModelVersion.kind == kind,
+            ModelVersion.status == ModelStatus.active.value,
+        )
+        .order_by(ModelVersion.id.desc())
+        .limit(1)
+    ).first()
+
+
 # ------------------------------------------------------------------ registry writes
 
 
@@ -628,7 +642,16 @@ def _register(
 def _init_from(
     session: Session, store: Storage, job: Job, init: str, tmp: Path
 ) -> tuple[str | None, int | None, str]:
-    """(path of the init/resume file, parent version id, how) for an ``init`` parameter."""
+    """(path of the init file, parent version id, how) for an ``init`` parameter."""
+    if init == "active":
+        # Retraining after corrections continues from the model people corrected.
+        kind = ModelKind.seafeats if job.kind == JobKind.train_seafeats.value else ModelKind.seaclip
+        current = active_version_of_kind(session, job.project_id, kind.value)
+        if current is None or current.file_key is None:
+            fallback = "auto" if kind == ModelKind.seafeats else "random"
+            start, parent, how = _init_from(session, store, job, fallback, tmp)
+            return start, parent, f"{how}; no active {kind.value} model to fine-tune yet"
+        init = f"model:{current.id}"
     if init == "random":
         return None, None, "random"
     if init == "auto":
@@ -707,16 +730,17 @@ def _train_model(session: Session, job: Job, handle: JobHandle, kind: ModelKind)
         }
         if params.get("batch_size"):
             common["batch_size"] = int(params["batch_size"])
+        if params.get("reviewed_weight"):
+            common["reviewed_weight"] = float(params["reviewed_weight"])
         if params.get("lr"):
             common["lr"] = float(params["lr"])
         if folder.cells_csv is not None:
             common["cell_labels"] = folder.cells_csv
         hyper = {k: v for k, v in params.items() if k != "image_ids"}
         hyper.update(init=init_how, rows=project.grid_rows, cols=project.grid_cols)
-        if init_how.startswith("model version"):
-            # Fine-tuning a registered version: its weights and class list, strong augmentation.
-            common["resume_from"] = init_path
-            init_path = None
+        # A registered version as init: its weights, or its encoder when the class list
+        # changed since (the trainers' bundle init); the usual augmentation (bench/loop.py
+        # measured fine-tuning this way).
         if kind == ModelKind.seafeats:
             from ml.training.seafeats import train_seafeats
 

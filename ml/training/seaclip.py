@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
 from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
@@ -28,6 +27,7 @@ from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
 from ml.errors import BundleError
 from ml.grid import validate_grid
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
+from ml.losses import weighted_cross_entropy
 from ml.metrics import classification_report
 from ml.models import PatchClassifier, create_model, load_encoder_weights
 from ml.patches import load_grid_patches, normalize
@@ -87,6 +87,21 @@ def combine_labels(
                 changed += 1
             target[cell] = label
     return combined, changed
+
+
+def reviewed_mask(
+    labels: dict[Path, dict[tuple[int, int], int]],
+    reviewed: dict[Path, dict[tuple[int, int], int]],
+) -> torch.Tensor:
+    """(N,) bool in :func:`load_labelled_patches` order: which patches a person labelled."""
+    return torch.tensor(
+        [
+            cell in reviewed.get(path, {})
+            for path in sorted(labels)
+            for cell in sorted(labels[path])
+        ],
+        dtype=torch.bool,
+    )
 
 
 def load_labelled_patches(
@@ -200,6 +215,7 @@ def train_seaclip(
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
+    reviewed_weight: float = 1.0,
 ) -> ModelBundle:
     """Train SeaCLIP on the pseudo-labelled cells of ``data_dir``; save a bundle to ``out``.
 
@@ -208,7 +224,8 @@ def train_seaclip(
     ``resume_from`` fine-tunes a trained bundle (its weights and class list) with
     strong augmentation; ``resume`` continues an interrupted run from ``out``'s
     checkpoint (``out.ckpt``). ``augment`` is one of none/flips/strong (default flips,
-    strong when fine-tuning).
+    strong when fine-tuning). ``reviewed_weight``: how many pseudo-labelled patches one
+    reviewed patch counts for in the loss.
     """
     validate_grid(rows, cols)
     if epochs < 1:
@@ -219,6 +236,8 @@ def train_seaclip(
         raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
     if not lr > 0:
         raise TrainingError(f"learning rate must be positive, got {lr}")
+    if not 0 < reviewed_weight < float("inf"):
+        raise TrainingError(f"reviewed weight must be a positive number, got {reviewed_weight}")
     if (val_images is None) != (val_labels is None):
         raise TrainingError("validation needs both val_images and val_labels")
     augmentation = augment or ("strong" if resume_from is not None else "flips")
@@ -286,11 +305,13 @@ def train_seaclip(
         "augment": augmentation,
         "pseudo_labels_sha256": file_sha256(pseudo_labels),
         "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
+        "reviewed_weight": reviewed_weight,
         "seed": seed,
     }
     with torch_threads(num_threads):
         seed_everything(seed)
         patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
+        patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
         val: tuple[torch.Tensor, torch.Tensor] | None = None
         if val_images is not None and val_labels is not None:
             val_root = Path(val_images)
@@ -330,7 +351,9 @@ def train_seaclip(
                     batch, _ = strong_whole_image(batch, target[:, None, None])
                 with autocast(run_device):
                     logits = model(normalize(batch))
-                loss = F.cross_entropy(logits.float(), target, weight=class_weight)
+                loss = weighted_cross_entropy(
+                    logits.float(), target, class_weight, patch_weight[index].to(run_device)
+                )
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)

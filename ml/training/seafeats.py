@@ -40,7 +40,7 @@ from ml.errors import BundleError, SeagrassError
 from ml.grid import validate_grid
 from ml.imageio import find_images
 from ml.labels import image_key, match_images, read_cell_labels
-from ml.losses import class_templates, template_pseudo_labels
+from ml.losses import class_templates, template_pseudo_labels, weighted_cross_entropy
 from ml.metrics import classification_report
 from ml.models import PatchClassifier, create_model, load_encoder_weights
 from ml.patches import load_many, load_whole_image, normalize
@@ -219,21 +219,62 @@ def pseudo_label_cells(
     num_classes: int,
     threshold: float | None,
     templates: torch.Tensor | None = None,
+    review_prior: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (N, rows, cols) and templates (C, D) for cell features (N, r, c, D).
 
-    Templates average all cells per image-level class, as without reviews, so a
-    review changes the labels of exactly the reviewed cells: they keep their reviewed
-    label instead of the template guess.
+    Templates average all cells per image-level class. Reviewed cells keep their
+    reviewed label instead of the template guess; with ``review_prior`` they also
+    sharpen the templates (see :func:`blend_reviewed_templates`), so a review corrects
+    the cells that look like it too. Without it a review changes exactly the reviewed
+    cells.
     """
     n, rows, cols, dim = features.shape
     per_cell_image = image_labels[:, None, None].expand(n, rows, cols)
     flat = features.reshape(-1, dim)
     if templates is None:
         templates, _ = class_templates(flat, per_cell_image.reshape(-1), num_classes)
+        if review_prior is not None and bool((reviewed >= 0).any()):
+            templates = blend_reviewed_templates(
+                templates, flat, reviewed.reshape(-1), num_classes, review_prior
+            )
     labels = template_pseudo_labels(flat, per_cell_image.reshape(-1), templates, threshold)
     labels = labels.view(n, rows, cols)
     return torch.where(reviewed >= 0, reviewed, labels), templates
+
+
+def mark_reviewed(labels: torch.Tensor, reviewed: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """Labels (B, rows, cols) with reviewed cells shifted by +num_classes, so the mark
+    travels with its cell through flips and scaling; :func:`split_marked` undoes it.
+    Labels of -1 (no label) stay -1."""
+    return torch.where(labels >= 0, labels + num_classes * (reviewed >= 0), labels)
+
+
+def split_marked(grid: torch.Tensor, num_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(labels, reviewed mask) from a :func:`mark_reviewed` grid."""
+    is_reviewed = grid >= num_classes
+    return torch.where(is_reviewed, grid - num_classes, grid), is_reviewed
+
+
+def blend_reviewed_templates(
+    templates: torch.Tensor,
+    features: torch.Tensor,
+    reviewed: torch.Tensor,
+    num_classes: int,
+    prior: float,
+) -> torch.Tensor:
+    """Move each class template towards the mean of that class's reviewed cells.
+
+    An image-level template of a seagrass class averages every cell of its images,
+    background cells included; reviewed cells are pure examples. The weight of the
+    reviewed mean is n / (n + prior) for n reviewed cells of the class, so a handful
+    of reviews nudges a template and many of them define it.
+    """
+    reviewed_templates, present = class_templates(features, reviewed, num_classes)
+    counts = torch.bincount(reviewed[reviewed >= 0], minlength=num_classes).float()
+    share = (counts / (counts + prior)).to(templates.device)[:, None]
+    blended = F.normalize((1 - share) * templates + share * reviewed_templates, dim=1)
+    return torch.where(present[:, None].to(templates.device), blended, templates)
 
 
 def pseudo_label_stats(
@@ -351,6 +392,8 @@ def train_seafeats(
     online_labels: bool = False,
     encoder_lr: float | None = None,
     label_features: str = "patch",
+    reviewed_weight: float = 1.0,
+    review_prior: float | None = None,
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
@@ -365,6 +408,8 @@ def train_seafeats(
     ``label_features`` "patch" (default) or "whole" (the paper's pooling of the
     whole-image pass) picks how cells are encoded for templates and pseudo-labels
     (see :func:`extract_cell_features`; the bench measured patch better at 32 px).
+    ``reviewed_weight`` makes each reviewed cell count that many times a pseudo-labelled
+    one in the loss (a person's label is worth more than a template guess).
     ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
     pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
     (kind seafeats, whole-image path).
@@ -374,6 +419,8 @@ def train_seafeats(
         raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
     if batch_size < 1:
         raise TrainingError(f"batch size must be at least 1, got {batch_size}")
+    if not 0 < reviewed_weight < float("inf"):
+        raise TrainingError(f"reviewed weight must be a positive number, got {reviewed_weight}")
     if (val_images is None) != (val_labels is None):
         raise TrainingError("validation needs both val_images and val_labels")
     if label_features not in ("whole", "patch"):
@@ -437,6 +484,8 @@ def train_seafeats(
             "online_labels": online_labels,
             "encoder_lr": encoder_lr,
             "label_features": label_features,
+            "reviewed_weight": reviewed_weight,
+            "review_prior": review_prior,
             "seed": seed,
             "cell_labels": str(cell_labels) if cell_labels is not None else None,
             **init_record,
@@ -462,7 +511,12 @@ def train_seafeats(
                 model, data.images, rows, cols, run_device, mode=label_features
             )
             pseudo, templates = pseudo_label_cells(
-                features, data.labels, data.reviewed, num_classes, threshold
+                features,
+                data.labels,
+                data.reviewed,
+                num_classes,
+                threshold,
+                review_prior=review_prior,
             )
             stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, class_list)
             if pseudo_label_hook is not None:
@@ -499,11 +553,12 @@ def train_seafeats(
                 # default the epoch's labels from the template pass are used, which
                 # compares like with like (eval-mode features against eval templates).
                 grid = data.reviewed[index] if online_labels else pseudo[index]
-                grid = grid.to(run_device)
+                grid = mark_reviewed(grid, data.reviewed[index], num_classes).to(run_device)
                 if augment == "strong":
                     batch, grid = strong_whole_image(batch, grid)
                 elif augment == "flip":
                     batch, grid = flip_grid(batch, grid)
+                grid, is_reviewed = split_marked(grid, num_classes)
                 with autocast(run_device):
                     cell_features = model.grid_features(normalize(batch), rows, cols)
                     logits = model.head(cell_features)
@@ -518,10 +573,12 @@ def train_seafeats(
                     )
                 else:
                     targets = grid
-                loss = F.cross_entropy(
+                cell_weight = 1.0 + (reviewed_weight - 1.0) * is_reviewed.reshape(-1).float()
+                loss = weighted_cross_entropy(
                     logits.float().reshape(-1, num_classes),
                     targets.reshape(-1),
-                    weight=weight_tensor,
+                    weight_tensor,
+                    cell_weight,
                 )
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()

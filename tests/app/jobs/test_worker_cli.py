@@ -118,3 +118,37 @@ def test_embedded_broker_never_delivers_a_partial_message(tmp_path) -> None:  # 
         producer.join(timeout=20)
         assert producer.exitcode == 0
     assert sorted(got) == sorted(k * 1000 + i for k in range(3) for i in range(sent // 3))
+
+
+def test_embedded_broker_keeps_every_message_from_threads_of_one_process(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The API sends from many request threads at once through one client: kombu's
+    filesystem transport binds queues with an unlocked read-modify-write of a file, so
+    without the client's lock some sends were silently dropped."""
+    import threading
+    import uuid
+
+    from app.queue import QueueClient, embedded_folders, make_celery
+
+    settings = QueueSettings(broker_url="", broker_dir=tmp_path / "broker")
+    threads, per_thread = 8, 6
+    # A fresh client and fresh broker folder, so the first sends race on the binding.
+    client = QueueClient(settings=settings, celery=make_celery(settings, results=False))
+    start = threading.Barrier(threads)
+    errors: list[BaseException] = []
+
+    def send_some() -> None:
+        try:
+            start.wait()
+            for _ in range(per_thread):
+                client.send("seagrass.export", {"job_id": 1}, str(uuid.uuid4()))
+        except BaseException as exc:  # reported below
+            errors.append(exc)
+
+    workers = [threading.Thread(target=send_some) for _ in range(threads)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join(timeout=60)
+    assert not errors
+    messages = list(embedded_folders(settings)["messages"].glob("*.cpu.msg"))
+    assert len(messages) == threads * per_thread

@@ -163,7 +163,9 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
             # Any retrained model wins here, so the refresh is seen; the margin rule
             # itself is tested on hand-made scores.
             "promote_margin_f1_points": -100,
-            "train_params": {"seafeats": {**TRAIN, "init": "random"}, "seaclip": TRAIN},
+            # The default init, "active": SeaFeats fine-tunes the active sf1; SeaCLIP has
+            # no active version (sc1 stayed a candidate), so it starts from random init.
+            "train_params": {"seafeats": TRAIN, "seaclip": TRAIN},
         },
         headers=owner,
     ).json()
@@ -187,6 +189,10 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
     sf2 = finish(triggered["seafeats"])["result"]["model_version_id"]
     sc2 = finish(triggered["seaclip"])["result"]["model_version_id"]
 
+    assert version(sf2)["parent_id"] == sf1
+    assert version(sf2)["hyperparameters"]["init"] == f"model version {sf1}"
+    assert version(sc2)["parent_id"] is None
+    assert "no active seaclip model" in version(sc2)["hyperparameters"]["init"]
     held_ids = {ids[k] for k in held_keys}
     for new in (sf2, sc2):
         body = evaluated(new)

@@ -107,7 +107,8 @@ def test_policy_defaults_update_and_access(api: Api) -> None:
     assert body["mode"] == "auto" and body["min_new_cells"] == 7
     assert body["min_new_image_labels"] == 50  # left out: kept
     assert body["train_params"]["seafeats"]["epochs"] == 2
-    assert body["train_params"]["seafeats"]["init"] == "auto"  # the job schema's default
+    assert body["train_params"]["seafeats"]["init"] == "active"  # the job schema's default
+    assert body["train_params"]["seafeats"]["reviewed_weight"] == 5.0
     reason = body["next_training"]["kinds"][0]["reason"]
     assert "starts after 7 more reviewed cells or 50 more image labels" in reason
     assert api.client.get(url, headers=owner).json()["min_new_cells"] == 7  # stored
@@ -299,3 +300,34 @@ def test_scores_on_hand_made_grids() -> None:
     # Image 1: Ferny 25 % predicted vs 50 % true; image 2: 50 % vs 0 %: mean 37.5 points.
     assert scores["cover_error"]["Ferny"] == pytest.approx(37.5)
     assert scores["f1"] < 1.0 and 0.0 < scores["binary_f1"] < 1.0
+
+
+def test_zip_import_labels_count_towards_automatic_retraining(api: Api, queue: FakeQueue) -> None:
+    """Folder names are image labels: an import that brings enough of them starts the
+    trainings, as label writes through the API do."""
+    import io
+    import zipfile
+
+    from tests.app.helpers import jpeg_bytes
+
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    url = f"/api/v1/projects/{pid}/retraining-policy"
+    policy = {"mode": "auto", "min_new_image_labels": 3, "min_new_cells": 1000}
+    assert api.client.put(url, json=policy, headers=owner).status_code == 200
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        for i, label in enumerate(["Ferny", "Strappy", "Rounded", "Background"]):
+            archive.writestr(f"Train/{label}/img_{i}.jpg", jpeg_bytes(64, 48, (i * 50, 90, 90)))
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/imports",
+        files={"file": ("survey.zip", buffer.getvalue(), "application/zip")},
+        headers=owner,
+    )
+    assert response.status_code == 200, response.text
+    assert sorted(name for name, _ in queue.sent) == [
+        "seagrass.train_seaclip",
+        "seagrass.train_seafeats",
+    ]
+    trigger = api.client.get(url, headers=owner).json()["last_trigger"]
+    assert "image labels" in trigger["reason"]
