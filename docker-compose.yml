@@ -58,7 +58,7 @@ services:
 
   api:
     <<: *seagrass-service
-    command: ["seagrass", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    command: ["seagrass", "serve", "--host", "0.0.0.0", "--port", "8000", "--no-migrate"]
     environment:
       <<: *seagrass-env
       # Workers run as their own services; the API only enqueues.

@@ -80,7 +80,19 @@ def _serve(args: argparse.Namespace) -> int:
     from app import migrate
 
     settings = _settings()
-    migrate.upgrade(settings.database_url)
+    if args.no_migrate:
+        # Replicas behind a one-off migrate step: refuse an out-of-date schema instead
+        # of racing each other to upgrade it.
+        current, head = migrate.current_revision(settings.database_url), migrate.head_revision()
+        if current != head:
+            print(
+                f"error: the database is at revision {current or '(empty)'} but this version "
+                f"needs {head}; run `seagrass db upgrade` first (or serve without --no-migrate)",
+                file=sys.stderr,
+            )
+            return 1
+    else:
+        migrate.upgrade(settings.database_url)
     base_url = settings.public_url.rstrip("/") or f"http://{args.host}:{args.port}"
     link = _first_start_admin(settings.database_url, base_url)
     if link is not None:
@@ -109,6 +121,11 @@ def _register_serve(subparsers: SubParsers) -> None:
     serve = subparsers.add_parser("serve", help="migrate the database and run the web service")
     serve.add_argument("--host", default=settings.host)
     serve.add_argument("--port", type=int, default=settings.port)
+    serve.add_argument(
+        "--no-migrate",
+        action="store_true",
+        help="do not upgrade the database; refuse to start when it is not up to date",
+    )
     serve.set_defaults(func=_serve)
 
 

@@ -79,6 +79,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--finetune-epochs", type=int, default=None, help="default: --epochs")
     parser.add_argument(
+        "--finetune-lr", type=float, default=None, help="head and encoder lr when fine-tuning"
+    )
+    parser.add_argument(
         "--reviewed-weight", type=float, default=1.0, help="loss weight of a reviewed cell"
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -129,9 +132,11 @@ class LoopBench:
         self, name: str, cell_labels: Path | None, init: Path | None = None
     ) -> tuple[PatchClassifier, Report, float]:
         started = time.perf_counter()
-        epochs = self.args.epochs
+        epochs, lr, encoder_lr = self.args.epochs, self.args.lr, self.args.encoder_lr
         if init is not None and self.args.finetune_epochs is not None:
             epochs = self.args.finetune_epochs
+        if init is not None and self.args.finetune_lr is not None:
+            lr = encoder_lr = self.args.finetune_lr
         bundle = train_seafeats(
             self.train.root,
             out=self.work / f"{name}.pt",
@@ -139,8 +144,8 @@ class LoopBench:
             epochs=epochs,
             reviewed_weight=self.args.reviewed_weight,
             review_prior=self.args.review_prior,
-            lr=self.args.lr,
-            encoder_lr=self.args.encoder_lr,
+            lr=lr,
+            encoder_lr=encoder_lr,
             batch_size=self.args.batch_size,
             patch_size=self.p,
             rows=self.rows,

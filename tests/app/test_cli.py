@@ -61,3 +61,11 @@ def test_parser_lists_service_and_ml_commands() -> None:
     help_text = parser.format_help()
     for command in ["serve", "db", "create-user", "predict", "train"]:
         assert command in help_text
+
+
+def test_serve_without_migrating_refuses_an_old_schema(
+    cli_database: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["serve", "--no-migrate", "--port", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "database is at revision (empty)" in err and "seagrass db upgrade" in err

@@ -143,6 +143,7 @@ def test_compose_structure() -> None:
 
     api = services["api"]
     assert command(api)[:2] == ["seagrass", "serve"]
+    assert "--no-migrate" in command(api)  # the migrate service upgrades, once
     assert environment(api)["SEAGRASS_EMBEDDED_WORKER"] == "never"
     assert "/healthz" in " ".join(api["healthcheck"]["test"])
     assert any(str(p).endswith(":8000") for p in api["ports"])
