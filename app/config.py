@@ -32,6 +32,10 @@ class Settings(BaseSettings):
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)
     login_link_minutes: int = Field(default=60 * 24, gt=0)
+    # Failed logins per email and per client address: a burst, then a steady rate
+    # (0 = no limit). Guessing passwords stays slow; a mistyped one is no trouble.
+    login_failures_burst: int = Field(default=10, ge=1)
+    login_failures_per_minute: float = Field(default=5.0, ge=0)
     # Cookies get the Secure flag when the service is reached over https.
     cookie_secure: bool = False
     # Empty = the embedded broker (see app.queue, which reads the same variable).

@@ -19,6 +19,7 @@ from app.errors import (
     install_outermost,
 )
 from app.jobs.service import install_reaper
+from app.ratelimit import RateLimiter
 from app.storage import get_storage
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.storage = get_storage(settings)
+    app.state.login_limiter = RateLimiter(
+        settings.login_failures_per_minute, settings.login_failures_burst, what="failed logins"
+    )
     install_error_handlers(app)
     document_problems(app)
     install_outermost(app)

@@ -12,7 +12,7 @@ import secrets
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
@@ -138,6 +138,13 @@ def revoke_api_token(session: Session, user: User, token_id: int) -> ApiToken | 
 
 
 # --- browser sessions ---------------------------------------------------------
+
+
+def purge_expired_sessions(session: Session) -> int:
+    """Delete browser sessions past their expiry (run at each login, so the table stays
+    the size of the live ones)."""
+    removed = session.execute(delete(BrowserSession).where(BrowserSession.expires_at < utcnow()))
+    return int(getattr(removed, "rowcount", 0) or 0)
 
 
 def create_browser_session(session: Session, user: User, days: int) -> str:

@@ -36,11 +36,12 @@ from app.images.models import Image
 from app.images.upload import SNIFF_BYTES, sniff
 from app.inference.cache import BundleRef, PredictorCache
 from app.inference.config import InferenceSettings
-from app.inference.limits import ConcurrencyLimiter, RateLimiter
+from app.inference.limits import ConcurrencyLimiter
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.ratelimit import RateLimiter
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.grid import grid_cells, validate_grid
 
@@ -102,7 +103,9 @@ def create_state(app: FastAPI, settings: InferenceSettings | None = None) -> Inf
             patch_size=settings.predict_patch_size,
             max_pixels=core.max_image_pixels,
         ),
-        rate=RateLimiter(settings.predict_rate_per_minute, settings.predict_rate_burst),
+        rate=RateLimiter(
+            settings.predict_rate_per_minute, settings.predict_rate_burst, what="predictions"
+        ),
         concurrency=ConcurrencyLimiter(
             settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
         ),

@@ -24,11 +24,11 @@ from app.db import get_session
 from app.deps import MAX_DB_ID, get_settings_dep, get_storage_dep
 from app.errors import ProblemError, problem_response, problem_responses
 from app.inference import service
-from app.inference.limits import Refused
 from app.inference.schemas import BatchJob, BatchRequest, BatchResults, PredictResponse
 from app.jobs.models import Job
 from app.jobs.views import queue_client
 from app.queue import QueueClient
+from app.ratelimit import Refused
 from app.storage import Storage
 from app.streaming import receive_upload
 

@@ -158,3 +158,47 @@ def test_logout_with_a_stale_cookie_still_clears_it(api: Api) -> None:
     csrf = _login(api, "ann@example.org")
     assert_problem(api.client.post("/api/v1/auth/logout"), 403)
     assert api.client.post("/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}).status_code == 204
+
+
+def test_failed_logins_are_rate_limited_per_email_and_address(api: Api) -> None:
+    api.user("ann@example.org")
+    api.user("bob@example.org")
+    limiter = api.app.state.login_limiter
+    now = [1000.0]
+    limiter.clock = lambda: now[0]
+    wrong = {"email": "ann@example.org", "password": "not the password"}
+    for _ in range(int(limiter.burst)):
+        assert_problem(api.client.post("/api/v1/auth/login", json=wrong), 401)
+    # Past the burst even the right password waits, and says how long.
+    right = {"email": "ann@example.org", "password": PASSWORD}
+    refused = api.client.post("/api/v1/auth/login", json=right)
+    problem = assert_problem(refused, 429)
+    assert "too many failed logins" in problem["detail"]
+    assert int(refused.headers["retry-after"]) >= 1
+    # The guesses came from one address, which is held back too.
+    other = {"email": "bob@example.org", "password": PASSWORD}
+    assert_problem(api.client.post("/api/v1/auth/login", json=other), 429)
+    now[0] += 60  # tokens refill at the configured rate
+    assert api.client.post("/api/v1/auth/login", json=right).status_code == 200
+
+
+def test_successful_logins_are_not_limited_and_purge_expired_sessions(api: Api) -> None:
+    import datetime as dt
+
+    from app.auth.models import BrowserSession, User
+    from app.db import utcnow
+
+    api.user("ann@example.org")
+    with api.app.state.sessionmaker() as session:
+        user = session.query(User).filter_by(email="ann@example.org").one()
+        session.add(
+            BrowserSession(
+                user_id=user.id, token_hash="0" * 64, expires_at=utcnow() - dt.timedelta(days=1)
+            )
+        )
+        session.commit()
+    for _ in range(int(api.app.state.login_limiter.burst) + 2):
+        _login(api, "ann@example.org")
+    with api.app.state.sessionmaker() as session:
+        hashes = [s.token_hash for s in session.query(BrowserSession)]
+    assert "0" * 64 not in hashes and len(hashes) >= 1
