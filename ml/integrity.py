@@ -70,6 +70,8 @@ def _check_jpeg(data: bytes, name: str) -> None:
             raise _corrupt(name, f"no marker at byte {pos} of the header")
         while pos + 1 < size and data[pos + 1] == 0xFF:
             pos += 1  # fill bytes before a marker
+        if pos + 4 > size:
+            raise _corrupt(name, "truncated: the file ends inside its header")
         marker = data[pos + 1]
         if marker in _STANDALONE:
             pos += 2
@@ -78,8 +80,11 @@ def _check_jpeg(data: bytes, name: str) -> None:
         end = pos + 2 + length
         if length < 2 or end > size:
             raise _corrupt(name, f"truncated: segment 0xFF{marker:02X} runs past the end")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC) and marker > 0xC1:
-            raise _Undecided  # progressive, lossless or arithmetic-coded
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if length < 8:
+                raise _corrupt(name, f"frame header 0xFF{marker:02X} is too short")
+            if marker > 0xC1 or data[pos + 4] != 8:
+                raise _Undecided  # progressive, lossless, arithmetic-coded or 12-bit
         if marker == 0xDA:
             pos = end
             break

@@ -166,3 +166,42 @@ def test_file_paths_name_the_file_in_errors(tmp_path: Path, jpeg: bytes) -> None
 def test_check_structure_leaves_unknown_formats_to_the_caller(jpeg: bytes) -> None:
     assert check_structure(jpeg, "JPEG") is True
     assert check_structure(b"GIF89a", "GIF") is False
+
+
+def test_twelve_bit_and_short_frame_headers(jpeg: bytes) -> None:
+    sof = jpeg.find(b"\xff\xc0")
+    twelve_bit = bytearray(jpeg)
+    twelve_bit[sof + 4] = 12
+    assert check_structure(bytes(twelve_bit), "JPEG") is False  # a decode decides
+    short = jpeg[: sof + 2] + b"\x00\x02" + jpeg[sof + 4 :]
+    with pytest.raises(ImageError, match="too short"):
+        check_structure(short, "JPEG")
+
+
+def _verdict(data: bytes, image_format: str) -> tuple[str, str]:
+    """(structure check, inspection): "whole", "undecided"/"image" or "refused"."""
+    try:
+        structure = "whole" if check_structure(data, image_format) else "undecided"
+    except ImageError as exc:
+        assert "\n" not in str(exc)
+        structure = "refused"
+    try:
+        inspect_image(data)
+        inspection = "image"
+    except ImageError as exc:
+        assert "\n" not in str(exc)
+        inspection = "refused"
+    return structure, inspection
+
+
+def test_random_headers_give_one_line_errors_not_crashes() -> None:
+    """Garbage after a JPEG or PNG signature is refused with a one-line ImageError
+    (anything else raised fails the test), never taken for a whole image."""
+    rng = random.Random(3)
+    png_signature = b"\x89PNG\r\n\x1a\n"
+    for trial in range(300):
+        jpeg_trial = trial % 2 == 1
+        head = b"\xff\xd8" if jpeg_trial else png_signature
+        data = head + rng.randbytes(rng.randrange(0, 64)) + b"\xff" * rng.randrange(0, 4)
+        structure, inspection = _verdict(data, "JPEG" if jpeg_trial else "PNG")
+        assert structure != "whole" and inspection == "refused", data
