@@ -3,20 +3,26 @@ corrects a share of the training cells and the model is retrained.
 
 On a synthetic survey (a training split and a held-out split that is never trained on),
 SeaFeats is trained from image labels alone (the model a project starts with). Then,
-for each share (default 1 %, 5 %, 10 % of all training cells), the cells a reviewer
-would look at are given their true labels through ``cell_labels`` (the trainers'
-``--cell-labels``, exactly what the service passes for reviewed cells) and SeaFeats is
-trained again with the same init, schedule and seed, so the corrections are the only
-difference. Which cells: ``--pick uncertain`` (default) takes the cells where the
-model trained without corrections is least sure (highest softmax entropy), as the
-review queue orders them; ``--pick random`` takes a random sample (same seed).
+for each share (default 1 %, 5 %, 10 % of all training cells), a reviewer's corrections
+are given through ``cell_labels`` (the trainers' ``--cell-labels``, exactly what the
+service passes for reviewed cells) and the model is retrained as the service retrains:
+``--retrain finetune`` (default) continues from the uncorrected model (train jobs'
+``init: "active"``) with each reviewed cell weighted ``--reviewed-weight`` in the loss
+(the service's default is 5); ``--retrain scratch`` trains again from random init.
+Fine-tuning also gets a control: the same fine-tune without corrections, so the gain
+of the corrections is told apart from that of the extra epochs.
+
+Which cells the reviewer corrects, looking at the uncorrected model's predictions on
+the training images: ``--pick wrong-uncertain`` (default) the cells it got wrong, least
+sure first (the review queue's order); ``wrong-random`` wrong cells in random order;
+``uncertain`` / ``random`` any cells (some are then confirmed rather than changed).
 
 Target: correcting 5 % of the cells raises held-out F1 by at least 3 points over the
-model trained without corrections.
+model trained without corrections (mean over training seeds; the spread between seeds
+is large, so use several).
 
-    .venv/bin/python -m bench.loop                    # the default scale (a few minutes)
-    .venv/bin/python -m bench.loop --pick random
-    .venv/bin/python -m bench.loop --seeds 0,1,2     # mean over three training seeds
+    .venv/bin/python -m bench.loop --seeds 0,1,2,3,4   # the reported run (~10 min)
+    .venv/bin/python -m bench.loop --retrain scratch --reviewed-weight 1  # the old way
     .venv/bin/python -m bench.loop --quick            # smoke run
 """
 
@@ -37,6 +43,7 @@ from ml.imageio import find_images
 from ml.labels import CellLabel, image_key, read_cell_label_rows, write_cell_labels
 from ml.metrics import Report, classification_report
 from ml.models import PatchClassifier
+from ml.options import REVIEWED_WEIGHT
 from ml.patches import load_whole_image, normalize
 from ml.synthetic import make_survey
 from ml.training.seafeats import load_cell_grid, train_seafeats
@@ -82,7 +89,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--finetune-lr", type=float, default=None, help="head and encoder lr when fine-tuning"
     )
     parser.add_argument(
-        "--reviewed-weight", type=float, default=1.0, help="loss weight of a reviewed cell"
+        "--reviewed-weight",
+        type=float,
+        default=REVIEWED_WEIGHT,
+        help="loss weight of a reviewed cell (default: the train jobs')",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=0)

@@ -8,6 +8,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.jobs.models import JobKind
+from ml.options import REVIEWED_WEIGHT
 
 MAX_IMAGE_IDS = 100_000
 ImageIds = list[int] | None
@@ -34,12 +35,6 @@ class TrainParams(_Params):
 
 class PretrainParams(TrainParams):
     crop_size: int | None = Field(default=None, ge=8, le=1024)
-
-
-# Measured in bench/loop.py: fine-tuning the active model with reviewed cells weighted
-# 5x gains 5 F1 points over the same fine-tuning without corrections, where weight 1 gains
-# little (5 % of cells are 5 % of the loss).
-REVIEWED_WEIGHT = 5.0
 
 
 class _ClassifierParams(TrainParams):
