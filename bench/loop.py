@@ -86,7 +86,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--finetune-epochs", type=int, default=None, help="default: --epochs")
     parser.add_argument(
-        "--finetune-lr", type=float, default=None, help="head and encoder lr when fine-tuning"
+        "--finetune-lr",
+        type=float,
+        default=1e-4,
+        help="head and encoder lr when fine-tuning (the trainers' default lr, which the "
+        "service's fine-tunes use; the base model trains at --lr to be quick on a CPU)",
     )
     parser.add_argument(
         "--reviewed-weight",
@@ -264,7 +268,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"loop benchmark: {args.train_images} training / {args.test_images} held-out images, "
         f"{args.rows}x{args.cols} grid of {args.patch_size} px cells, SeaFeats random init, "
-        f"retrain {args.retrain} (reviewed weight {args.reviewed_weight:g}, "
+        f"retrain {args.retrain} at lr {args.finetune_lr:g} "
+        f"(reviewed weight {args.reviewed_weight:g}, "
         f"review prior {args.review_prior}), "
         f"{args.epochs} epochs, lr {args.lr:g} (encoder {args.encoder_lr:g}), seed {args.seed}, "
         f"pick {args.pick}, torch threads {torch.get_num_threads()}, load average {load:.1f}",
