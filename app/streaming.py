@@ -22,19 +22,34 @@ from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
 from app.projects.models import Project
 from app.storage import Storage
 
+# The server hands the body over in socket-sized pieces (~64 KiB); one hop between the
+# worker thread and the event loop per piece cost a sixth of an upload's time.
+BATCH_BYTES = 1024 * 1024
 
-async def _next_chunk(stream: AsyncIterator[bytes]) -> bytes | None:
-    try:
-        return await stream.__anext__()
-    except StopAsyncIteration:
+
+async def _next_batch(stream: AsyncIterator[bytes], min_bytes: int) -> bytes | None:
+    """The next pieces of the body joined, at least ``min_bytes`` unless it ends first;
+    None at the end."""
+    pieces: list[bytes] = []
+    size = 0
+    while size < min_bytes:
+        try:
+            piece = await stream.__anext__()
+        except StopAsyncIteration:
+            break
+        pieces.append(piece)
+        size += len(piece)
+    if not pieces:
         return None
+    return pieces[0] if len(pieces) == 1 else b"".join(pieces)
 
 
-def body_chunks(request: Request) -> Iterator[bytes]:
-    """The request body as an iterator for a worker thread (started by anyio.to_thread)."""
+def body_chunks(request: Request, min_bytes: int = BATCH_BYTES) -> Iterator[bytes]:
+    """The request body as an iterator for a worker thread (started by anyio.to_thread),
+    in chunks of about ``min_bytes``."""
     stream = request.stream().__aiter__()
     while True:
-        chunk = anyio.from_thread.run(_next_chunk, stream)
+        chunk = anyio.from_thread.run(_next_batch, stream, min_bytes)
         if chunk is None:
             return
         if chunk:
