@@ -9,7 +9,7 @@ INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 
 # How many pseudo-labelled cells one reviewed cell counts for when a model is
-# fine-tuned on corrections (the train jobs' default). Measured in bench/loop.py:
-# weight 1 leaves 5 % of corrected cells at 5 % of the loss, and the fine-tune gains no
-# more than the same fine-tune without them; weight 5 makes them show.
+# fine-tuned on corrections (the train jobs' default). Measured in bench/loop.py (3
+# seeds): with 5 % of cells corrected, weight 5 added 5.4 F1 points over the same
+# fine-tune without corrections, weight 1 added 2.4; weight 20 did worse.
 REVIEWED_WEIGHT = 5.0
