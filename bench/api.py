@@ -278,10 +278,13 @@ def service_latency(database_url: str, project_id: int, n: int) -> list[dict[str
 # --- server --------------------------------------------------------------------
 
 
-def start_server(env: dict[str, str], port: int, log_path: Path) -> subprocess.Popen[bytes]:
+def start_server(
+    env: dict[str, str], port: int, log_path: Path, target: str = "app.main:create_app"
+) -> subprocess.Popen[bytes]:
     log = log_path.open("wb")
+    factory = ["--factory"] if target.endswith("create_app") else []
     process = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory",
+        [sys.executable, "-m", "uvicorn", target, *factory,
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
          "--no-access-log"],
         cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
@@ -398,6 +401,29 @@ def upload_rounds(
     return rounds
 
 
+def http_ceiling(
+    env: dict[str, str], workdir: Path, base_jpeg: bytes, args: argparse.Namespace
+) -> dict[str, float]:
+    """MB/s of the same upload requests sent to routes that only read the body, or read
+    and SHA-256 it (bench/http_ceiling.py): what any handler on this machine can reach."""
+    port = _free_port()
+    server = start_server(env, port, workdir / "ceiling.log", "bench.http_ceiling:app")
+    blobs = [_variant(base_jpeg, 10**6 + i) for i in range(args.uploads)]
+    speeds: dict[str, float] = {}
+    try:
+        with httpx.Client(timeout=60) as client:
+            for route in ("read", "hash"):
+                runs = []
+                for _ in range(3):
+                    url = f"http://127.0.0.1:{port}/{route}"
+                    runs.append(upload_speed(client, url, blobs, args.per_request, counted=False))
+                speeds[route] = statistics.median(r["mb_per_s"] for r in runs)
+    finally:
+        server.terminate()
+        server.wait(timeout=30)
+    return speeds
+
+
 def _check_ms(data: bytes, repeats: int = 5) -> float:
     """What the upload pipeline's structural integrity check costs per file."""
     from ml.integrity import inspect_image
@@ -411,7 +437,12 @@ def _check_ms(data: bytes, repeats: int = 5) -> float:
 
 
 def upload_speed(
-    client: httpx.Client, url: str, blobs: list[bytes], per_request: int, first: int = 0
+    client: httpx.Client,
+    url: str,
+    blobs: list[bytes],
+    per_request: int,
+    first: int = 0,
+    counted: bool = True,
 ) -> dict[str, Any]:
     started = time.perf_counter()
     stored = 0
@@ -422,8 +453,8 @@ def upload_speed(
         ]
         response = client.post(url, files=files, timeout=120)
         response.raise_for_status()
-        body = response.json()
-        stored += sum(1 for f in body["files"] if f["status"] == "stored")
+        if counted:
+            stored += sum(1 for f in response.json()["files"] if f["status"] == "stored")
     elapsed = time.perf_counter() - started
     total = sum(map(len, blobs)) / MB
     return {
@@ -505,6 +536,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             results["upload_rounds"] = upload_rounds(
                 client, images_url, base_jpeg, storage_dir, args
             )
+            results["http_ceiling"] = http_ceiling(env, workdir, base_jpeg, args)
         results["load_after"] = round(os.getloadavg()[0], 1)
     finally:
         server.terminate()
@@ -536,6 +568,13 @@ def report(results: dict[str, Any]) -> None:
         f"(runs {[r['mb_per_s'] for r in rounds]}); raw write+fsync median {raw:.1f} MB/s "
         f"(runs {[r['raw_mb_per_s'] for r in rounds]}); ratio of medians {up_mb / raw:.2f}, "
         f"per round {', '.join(f'{x:.2f}' for x in ratios)}"
+    )
+    ceiling = results["http_ceiling"]
+    print(
+        f"HTTP ceiling on this machine (same requests, bare routes): reading the body "
+        f"{ceiling['read']:.1f} MB/s ({ceiling['read'] / raw:.2f} x raw), reading and "
+        f"SHA-256 {ceiling['hash']:.1f} MB/s ({ceiling['hash'] / raw:.2f} x raw); the upload "
+        f"reaches {up_mb / ceiling['hash']:.2f} of the latter"
     )
     worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
     print(
