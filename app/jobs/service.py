@@ -582,18 +582,34 @@ def _complete(
 
 
 def install_reaper(app: Any) -> None:
-    """Run the reaper in the API process while ``app`` is up (startup/shutdown hooks)."""
+    """Run the reaper in the API process while ``app`` is up (startup/shutdown hooks).
+
+    One reaper per app however many lifespans overlap (tests open several clients on
+    one app): the last shutdown stops it; before, each startup replaced the one to stop
+    and the others ran on after their database was gone.
+    """
     from app.queue import get_queue_settings
 
+    lock = threading.Lock()
+    running: list[Reaper] = []
+    users = [0]
+
     def start() -> None:
-        reaper = Reaper(app.state.sessionmaker, get_queue_settings())
-        app.state.job_reaper = reaper
-        reaper.start()
+        with lock:
+            users[0] += 1
+            if not running:
+                reaper = Reaper(app.state.sessionmaker, get_queue_settings())
+                app.state.job_reaper = reaper
+                running.append(reaper)
+                reaper.start()
 
     def stop() -> None:
-        reaper = getattr(app.state, "job_reaper", None)
-        if reaper is not None:
-            reaper.stop()
+        with lock:
+            users[0] -= 1
+            if users[0] > 0 or not running:
+                return
+            reaper = running.pop()
+        reaper.stop()
 
     app.router.on_startup.append(start)
     app.router.on_shutdown.append(stop)
