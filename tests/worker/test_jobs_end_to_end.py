@@ -168,6 +168,10 @@ def test_pressing_train_alone_gives_a_model_and_predictions(
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=2, name="Fresh")
     job, seen = run(stack, worker, survey.project_id, "train_seaclip", {**TRAIN, "epochs": 1})
+    # The promotion is recorded just after the job has succeeded, in its own transaction.
+    job = wait_for(
+        stack.factory, job.id, lambda j: "auto_promoted" in (j.result or {}), 30, None, worker
+    )
     assert job.result is not None and job.result["auto_promoted"] is True
     assert any(0.02 < p < 0.3 for p in seen) or len(seen) >= 2  # the labelling stage reported
     predict = wait_for(
