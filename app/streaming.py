@@ -22,8 +22,8 @@ from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
 from app.projects.models import Project
 from app.storage import Storage
 
-# The server hands the body over in socket-sized pieces (~64 KiB); one hop between the
-# worker thread and the event loop per piece cost a sixth of an upload's time.
+# The server hands the body over in socket-sized pieces (~64 KiB); fetching them in
+# batches saves a hop between the worker thread and the event loop for each piece.
 BATCH_BYTES = 1024 * 1024
 
 
@@ -76,11 +76,7 @@ async def receive_upload(
         storage=storage,
         project=project,
         user=user,
-        limits=UploadLimits(
-            max_file_bytes=settings.max_upload_bytes,
-            max_request_bytes=settings.max_request_bytes,
-            max_pixels=settings.max_image_pixels,
-        ),
+        limits=UploadLimits.from_settings(settings),
         boundary=boundary,
     )
     try:

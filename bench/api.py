@@ -192,7 +192,8 @@ def seed(database_url: str, storage_dir: Path, n_images: int, n_files: int) -> d
                                     "from_prediction": False,
                                 }
                             )
-        session.execute(insert(PatchLabel), cells)
+        if cells:  # a tiny project may have no reviewed image
+            session.execute(insert(PatchLabel), cells)
         n_predictions = _seed_predictions(session, project_id, ids, rng)
         session.commit()
     engine.dispose()

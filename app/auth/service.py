@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
 from app.db import utcnow
+from app.ratelimit import RateLimiter
 
 _hasher = PasswordHasher()
 _dummy_hashes: dict[int, str] = {}
@@ -95,6 +96,24 @@ def authenticate(session: Session, email: str, password: str) -> User | None:
     return user
 
 
+def authenticate_throttled(
+    session: Session, limiter: RateLimiter, email: str, password: str, address: str | None
+) -> User | None:
+    """``authenticate`` behind a limit on failed attempts per email and per client
+    address; raises Refused (429) once either has failed too often, even for the
+    right password, and counts only failures."""
+    keys = [f"email:{email.strip().lower()}"]
+    if address is not None:
+        keys.append(f"address:{address}")
+    for key in keys:
+        limiter.check(key)
+    user = authenticate(session, email, password)
+    if user is None:
+        for key in keys:
+            limiter.spend(key)
+    return user
+
+
 def count_users(session: Session) -> int:
     return int(session.scalar(select(func.count()).select_from(User)) or 0)
 
@@ -141,13 +160,14 @@ def revoke_api_token(session: Session, user: User, token_id: int) -> ApiToken | 
 
 
 def purge_expired_sessions(session: Session) -> int:
-    """Delete browser sessions past their expiry (run at each login, so the table stays
-    the size of the live ones)."""
+    """Delete browser sessions past their expiry (run whenever one is created, so the
+    table stays the size of the live ones)."""
     removed = session.execute(delete(BrowserSession).where(BrowserSession.expires_at < utcnow()))
     return int(getattr(removed, "rowcount", 0) or 0)
 
 
 def create_browser_session(session: Session, user: User, days: int) -> str:
+    purge_expired_sessions(session)
     plain = secrets.token_urlsafe(32)
     session.add(
         BrowserSession(

@@ -34,7 +34,7 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import DbId, get_settings_dep
 from app.errors import problem_responses
-from app.ratelimit import RateLimiter, Refused
+from app.ratelimit import Refused
 
 router = APIRouter(tags=["auth"], responses=problem_responses(401, 403, 422))
 
@@ -62,23 +62,17 @@ def login(
     session: Session = Depends(get_session),
     settings: Settings = Depends(get_settings_dep),
 ) -> LoginResponse:
-    limiter: RateLimiter = request.app.state.login_limiter
-    keys = [f"email:{body.email.strip().lower()}"]
-    if request.client is not None:
-        keys.append(f"address:{request.client.host}")
+    address = request.client.host if request.client is not None else None
     try:
-        for key in keys:
-            limiter.check(key)
+        user = service.authenticate_throttled(
+            session, request.app.state.login_limiter, body.email, body.password, address
+        )
     except Refused as exc:
         raise HTTPException(
             429, f"too many failed logins: {exc.detail}", {"Retry-After": str(exc.retry_after)}
         ) from None
-    user = service.authenticate(session, body.email, body.password)
     if user is None:
-        for key in keys:
-            limiter.spend(key)
         raise HTTPException(401, "wrong email or password")
-    service.purge_expired_sessions(session)
     csrf = _start_session(response, session, user, settings)
     session.commit()
     return LoginResponse(user=UserRead.model_validate(user), csrf_token=csrf)

@@ -28,6 +28,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.auth.models import User
+from app.config import Settings
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.projects.models import Project
@@ -66,6 +67,14 @@ class UploadLimits:
     max_file_bytes: int
     max_request_bytes: int
     max_pixels: int
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> UploadLimits:
+        return cls(
+            max_file_bytes=settings.max_upload_bytes,
+            max_request_bytes=settings.max_request_bytes,
+            max_pixels=settings.max_image_pixels,
+        )
 
 
 def sanitise_filename(raw: str) -> str:

@@ -57,11 +57,7 @@ def _run(args: argparse.Namespace) -> int:
         with make_sessionmaker(engine)() as session:
             project = find_project(session, args.project)
             user = find_user(session, args.user)
-            limits = UploadLimits(
-                max_file_bytes=settings.max_upload_bytes,
-                max_request_bytes=settings.max_request_bytes,
-                max_pixels=settings.max_image_pixels,
-            )
+            limits = UploadLimits.from_settings(settings)
             report = service.import_folder(
                 session, get_storage(settings), project, user, root,
                 limits=limits, overwrite_labels=args.overwrite_labels,

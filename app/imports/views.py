@@ -176,11 +176,7 @@ async def import_archive(
 ) -> ImportResult:
     with tempfile.TemporaryFile(prefix="seagrass-import-") as spool:
         await _receive_zip(request, spool, settings.max_request_bytes)
-        limits = UploadLimits(
-            max_file_bytes=settings.max_upload_bytes,
-            max_request_bytes=settings.max_request_bytes,
-            max_pixels=settings.max_image_pixels,
-        )
+        limits = UploadLimits.from_settings(settings)
         try:
             report = await anyio.to_thread.run_sync(
                 lambda: service.import_zip(

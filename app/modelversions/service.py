@@ -913,8 +913,8 @@ def after_training(factory: Any, job_id: int, queue: Any = None) -> int | None:
     project is useful on day one, and predictions for all its images are queued (the id
     of that predict job is returned). Later versions stay candidates until promoted.
     Off with ``SEAGRASS_AUTO_PROMOTE_FIRST_MODEL=false``."""
-    from app.jobs import service as jobs
-    from app.queue import QueueUnavailable, get_queue_client, get_queue_settings
+    from app.predictions.service import queue_predictions
+    from app.queue import get_queue_settings
 
     if not get_queue_settings().auto_promote_first_model:
         return None
@@ -931,18 +931,9 @@ def after_training(factory: Any, job_id: int, queue: Any = None) -> int | None:
             return None
         version.note = "promoted automatically: the project's first model"
         promote(session, version, None)
-        try:
-            predict = jobs.submit_job(
-                session,
-                queue or get_queue_client(),
-                project_id=job.project_id,
-                kind=JobKind.predict.value,
-                inputs={"model_version_id": version.id, "skip_existing": True},
-                user_id=job.created_by,
-            )
-        except QueueUnavailable:
-            log.warning("first model %s promoted; its predictions could not be queued", version.id)
+        predict_id = queue_predictions(session, version, job.created_by, queue=queue)
+        if predict_id is None:
             return None
-        job.result = {**(job.result or {}), "auto_promoted": True, "predict_job_id": predict.id}
+        job.result = {**(job.result or {}), "auto_promoted": True, "predict_job_id": predict_id}
         session.commit()
-        return predict.id
+        return predict_id

@@ -196,38 +196,57 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
     return result
 
 
+def queue_predictions(
+    session: Session,
+    version: ModelVersion,
+    user_id: int | None,
+    image_ids: Sequence[int] | None = None,
+    queue: Any = None,
+) -> int | None:
+    """Queue a predict job with ``version`` for ``image_ids`` (all the project's images
+    when None), skipping images it has already predicted. Returns the job id, or None
+    when the broker is down: what triggered it (an upload, a promotion) never fails
+    because prediction could not be queued."""
+    from app.jobs import service as jobs
+    from app.queue import QueueUnavailable, get_queue_client
+
+    inputs: dict[str, Any] = {"model_version_id": version.id, "skip_existing": True}
+    if image_ids is not None:
+        inputs["image_ids"] = list(image_ids)
+    try:
+        job = jobs.submit_job(
+            session,
+            queue or get_queue_client(),
+            project_id=version.project_id,
+            kind="predict",
+            inputs=inputs,
+            user_id=user_id,
+        )
+    except QueueUnavailable:
+        log.warning("predictions with version %s not queued: broker down", version.id)
+        return None
+    return job.id
+
+
 def on_images_uploaded(
     session: Session, project_id: int, image_ids: Sequence[int], user_id: int | None
 ) -> int | None:
     """Hook for the upload service: predict new images when the project has an active
-    model. Returns the job id, or None when there is no active model or the queue is down
-    (uploads never fail because prediction could not be queued)."""
-    from app.jobs import service as jobs
+    model. Returns the job id, or None when there is no active model or the queue is down."""
     from app.modelversions import service as models
-    from app.queue import QueueUnavailable, get_queue_client
 
     if not image_ids:
         return None
     active = models.active_version(session, project_id)
     if active is None:
         return None
-    try:
-        job = jobs.submit_job(
-            session,
-            get_queue_client(),
-            project_id=project_id,
-            kind="predict",
-            inputs={
-                "image_ids": list(image_ids),
-                "model_version_id": active.id,
-                "skip_existing": True,
-            },
-            user_id=user_id,
-        )
-    except QueueUnavailable:
-        log.warning("could not queue prediction of %d new images: broker down", len(image_ids))
-        return None
-    return job.id
+    return queue_predictions(session, active, user_id, image_ids)
 
 
-__all__ = ["ModelVersion", "on_images_uploaded", "run_predict", "upsert_prediction"]
+__all__ = [
+    "ModelVersion",
+    "on_images_uploaded",
+    "queue_predictions",
+    "run_predict",
+    "upsert_prediction",
+]

@@ -481,9 +481,8 @@ def after_model_registered(
 def _after_model_registered(
     factory: Any, job_id: int, queue: QueueClient | None
 ) -> dict[str, Any] | None:
-    from app.jobs import service as jobs
     from app.modelversions import service as registry
-    from app.queue import QueueUnavailable
+    from app.predictions.service import queue_predictions
 
     with factory() as session:
         job = session.get(Job, job_id)
@@ -553,20 +552,11 @@ def _after_model_registered(
                 version.note = f"promoted automatically: {reason}"
                 version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
                 registry.promote(session, version, None)
-                try:
-                    predict = jobs.submit_job(
-                        session,
-                        queue or default_queue(),
-                        project_id=project.id,
-                        kind=JobKind.predict.value,
-                        inputs={"model_version_id": version.id, "skip_existing": True},
-                        user_id=job.created_by,
-                    )
-                    evaluation["predict_job_id"] = predict.id
-                except QueueUnavailable:
-                    log.warning(
-                        "version %s promoted; its predictions could not be queued", version.id
-                    )
+                predict_id = queue_predictions(
+                    session, version, job.created_by, queue=queue or default_queue()
+                )
+                if predict_id is not None:
+                    evaluation["predict_job_id"] = predict_id
         # Fresh objects: JSON columns are compared by value against what was loaded.
         version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
         job.result = {
