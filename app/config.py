@@ -16,6 +16,12 @@ class Settings(BaseSettings):
 
     database_url: str = "sqlite:///./data/seagrass.db"
     storage_dir: Path = Path("./data/files")
+    # Sync the folder after each stored file's rename, so that it survives a power cut
+    # as soon as its upload is answered; off only where losing the last few is fine.
+    storage_fsync_directories: bool = True
+    # Write uploaded files with O_DIRECT where the filesystem allows (see
+    # app/storage/directio.py); off makes every write go through the page cache.
+    storage_direct_writes: bool = True
     host: str = "127.0.0.1"
     port: int = 8000
     # Public base URL used in links the service prints (login links); empty = http://host:port.

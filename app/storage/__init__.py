@@ -19,7 +19,11 @@ from app.storage.local import LocalStorage
 
 def get_storage(settings: Settings) -> Storage:
     """The store the settings name (the local folder ``storage_dir`` for now)."""
-    return LocalStorage(settings.storage_dir)
+    return LocalStorage(
+        settings.storage_dir,
+        fsync_directories=settings.storage_fsync_directories,
+        direct_writes=settings.storage_direct_writes,
+    )
 
 
 __all__ = [

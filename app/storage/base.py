@@ -84,8 +84,12 @@ class ObjectWriter(ABC):
     """
 
     @abstractmethod
-    def write(self, chunk: bytes) -> None:
+    def write(self, chunk: bytes | memoryview) -> None:
         """Append ``chunk``; raises ObjectTooLarge (and aborts) once past the limit."""
+
+    @abstractmethod
+    def written(self) -> bytes:
+        """Everything written so far, so that it can be checked before ``commit``."""
 
     @abstractmethod
     def commit(self) -> StoredObject:

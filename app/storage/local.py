@@ -23,6 +23,7 @@ from app.storage.base import (
     StoredObject,
     validate_key,
 )
+from app.storage.directio import AlignedBuffers, write_file
 
 TEMP_DIR_NAME = ".tmp"
 
@@ -56,7 +57,7 @@ class _LocalWriter(ObjectWriter):
     def size(self) -> int:
         return self._size
 
-    def write(self, chunk: bytes) -> None:
+    def write(self, chunk: bytes | memoryview) -> None:
         if self._file is None:
             raise ValueError("writer is closed")
         self._size += len(chunk)
@@ -66,26 +67,27 @@ class _LocalWriter(ObjectWriter):
         self._hash.update(chunk)
         self._file.write(chunk)
 
+    def written(self) -> bytes:
+        if self._file is None or self._path is None:
+            raise ValueError("writer is closed")
+        self._file.flush()
+        return self._path.read_bytes()
+
     def commit(self) -> StoredObject:
         if self._file is None or self._path is None:
             raise ValueError("writer is closed")
         key = self._key or self._hash.hexdigest()
-        target = self._storage.path_for(key)
         try:
             self._file.flush()
-            if target.exists() and self._key is None:
+            if self._key is None and self._storage.exists(key):
                 # Same content is already there: keep the existing file.
                 self.abort()
                 return StoredObject(key=key, size=self._size)
             os.fsync(self._file.fileno())
             self._file.close()
             self._file = None
-            target.parent.mkdir(parents=True, exist_ok=True)
-            os.chmod(self._path, 0o644)
-            os.replace(self._path, target)
+            self._storage.install(self._path, key)
             self._path = None
-            if self._storage.fsync_directories:
-                _fsync_dir(target.parent)
         except BaseException:
             self.abort()
             raise
@@ -105,15 +107,54 @@ class _LocalWriter(ObjectWriter):
 class LocalStorage(Storage):
     """A content-addressed store in a local folder."""
 
-    def __init__(self, root: str | Path, *, fsync_directories: bool = True) -> None:
+    def __init__(
+        self, root: str | Path, *, fsync_directories: bool = True, direct_writes: bool = True
+    ) -> None:
         """``fsync_directories`` also syncs the folder after each rename, so a stored
         object survives a power cut as soon as ``put`` returns (it costs about as much
         as the file's own fsync; turn it off only where the filesystem journals renames
-        in order with data, or losing the last few uploads on a crash is acceptable)."""
+        in order with data, or losing the last few uploads on a crash is acceptable).
+        ``direct_writes`` lets ``put_bytes`` bypass the page cache (see directio)."""
         self.root = Path(root).resolve()
         self.fsync_directories = fsync_directories
+        self.direct_writes = direct_writes
         self.temp_dir = self.root / TEMP_DIR_NAME
         self.temp_dir.mkdir(parents=True, exist_ok=True)
+        self._buffers = AlignedBuffers()
+
+    def install(self, temp_path: Path, key: str) -> None:
+        """Move a complete, fsynced temporary file into place as ``key``, atomically."""
+        target = self.path_for(key)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.chmod(temp_path, 0o644)
+        os.replace(temp_path, target)
+        if self.fsync_directories:
+            _fsync_dir(target.parent)
+
+    def put_bytes(
+        self, data: bytes, *, max_bytes: int | None = None, key: str | None = None
+    ) -> StoredObject:
+        """As ``put_stream``, for an object already in memory: written in one go,
+        with direct I/O where the filesystem allows."""
+        if max_bytes is not None and len(data) > max_bytes:
+            raise ObjectTooLarge(max_bytes)
+        fixed = key is not None
+        key = validate_key(key) if key is not None else hashlib.sha256(data).hexdigest()
+        if not fixed and self.exists(key):
+            return StoredObject(key=key, size=len(data))
+        fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
+        try:
+            try:
+                write_file(fd, data, self._buffers, direct=self.direct_writes)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            self.install(Path(name), key)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(name)
+            raise
+        return StoredObject(key=key, size=len(data))
 
     def path_for(self, key: str) -> Path:
         """Where ``key`` lives (whether or not it exists); validates the key."""

@@ -1,0 +1,184 @@
+"""Direct-I/O writes: exact bytes at every size, and a plain write where it is refused."""
+
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.config import Settings
+from app.storage import LocalStorage, directio, get_storage
+from app.storage.directio import ALIGNMENT, AlignedBuffers, write_file
+
+SIZES = [0, 1, ALIGNMENT - 1, ALIGNMENT, ALIGNMENT + 1, 3 * 1024 * 1024 + 17]
+
+
+def _write(path: Path, data: bytes, buffers: AlignedBuffers, **kwargs: Any) -> bool:
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        return write_file(fd, data, buffers, **kwargs)
+    finally:
+        os.close(fd)
+
+
+def _takes_direct_io(folder: Path) -> bool:
+    """Whether this folder's filesystem accepts an aligned O_DIRECT write (ext4 and
+    xfs do, tmpfs may not): the plain path must give the same bytes either way."""
+    if not directio.O_DIRECT:
+        return False
+    try:
+        fd = os.open(folder / "probe", os.O_WRONLY | os.O_CREAT | directio.O_DIRECT, 0o600)
+    except OSError:
+        return False
+    try:
+        with AlignedBuffers(size=ALIGNMENT).take() as buffer:
+            os.pwrite(fd, buffer, 0)
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+        os.unlink(folder / "probe")
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_every_size_is_written_exactly(tmp_path: Path, size: int) -> None:
+    data = os.urandom(size)
+    # Small pieces make a multi-megabyte file go through the buffer several times.
+    buffers = AlignedBuffers(size=64 * 1024)
+    used = _write(tmp_path / "out", data, buffers)
+    assert (tmp_path / "out").read_bytes() == data
+    assert used is (size >= ALIGNMENT and _takes_direct_io(tmp_path))
+
+
+def test_direct_writes_can_be_turned_off(tmp_path: Path) -> None:
+    data = os.urandom(3 * ALIGNMENT)
+    assert _write(tmp_path / "out", data, AlignedBuffers(), direct=False) is False
+    assert (tmp_path / "out").read_bytes() == data
+
+
+def test_a_filesystem_that_refuses_the_flag_gets_a_plain_write(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = fcntl.fcntl
+
+    def refuse(fd: int, cmd: int, arg: int = 0) -> int:
+        if cmd == fcntl.F_SETFL and arg & directio.O_DIRECT:
+            raise OSError(errno.EINVAL, "Invalid argument")
+        return real(fd, cmd, arg)
+
+    monkeypatch.setattr(directio.fcntl, "fcntl", refuse)
+    data = os.urandom(5 * ALIGNMENT + 3)
+    assert _write(tmp_path / "out", data, AlignedBuffers()) is False
+    assert (tmp_path / "out").read_bytes() == data
+
+
+def test_a_refused_first_direct_write_falls_back_without_losing_bytes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not directio.O_DIRECT:
+        pytest.skip("this platform has no O_DIRECT")
+    real = os.pwrite
+    refused = []
+
+    def pwrite(fd: int, data: Any, offset: int) -> int:
+        if fcntl.fcntl(fd, fcntl.F_GETFL) & directio.O_DIRECT:
+            refused.append(offset)
+            raise OSError(errno.EINVAL, "Invalid argument")
+        return real(fd, data, offset)
+
+    monkeypatch.setattr(directio.os, "pwrite", pwrite)
+    data = os.urandom(4 * ALIGNMENT + 100)
+    assert _write(tmp_path / "out", data, AlignedBuffers()) is False
+    assert refused == [0]
+    assert (tmp_path / "out").read_bytes() == data
+
+
+def test_a_short_direct_write_is_finished_plainly(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not directio.O_DIRECT:
+        pytest.skip("this platform has no O_DIRECT")
+    real = os.pwrite
+    shortened = []
+
+    def pwrite(fd: int, data: Any, offset: int) -> int:
+        if not shortened and fcntl.fcntl(fd, fcntl.F_GETFL) & directio.O_DIRECT:
+            shortened.append(offset)
+            return real(fd, memoryview(data)[:ALIGNMENT], offset)
+        return real(fd, data, offset)
+
+    monkeypatch.setattr(directio.os, "pwrite", pwrite)
+    data = os.urandom(6 * ALIGNMENT + 5)
+    try:
+        _write(tmp_path / "out", data, AlignedBuffers())
+    except OSError as exc:  # the filesystem refused O_DIRECT outright
+        pytest.skip(f"no direct I/O here: {exc}")
+    assert (tmp_path / "out").read_bytes() == data
+
+
+def test_a_disk_error_is_raised_not_swallowed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def full(fd: int, data: Any, offset: int) -> int:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(directio.os, "pwrite", full)
+    with pytest.raises(OSError) as excinfo:
+        _write(tmp_path / "out", os.urandom(2 * ALIGNMENT), AlignedBuffers())
+    assert excinfo.value.errno == errno.ENOSPC
+
+
+def test_buffers_are_reused_and_the_pool_is_bounded() -> None:
+    buffers = AlignedBuffers(size=ALIGNMENT, keep=1)
+    with buffers.take() as first, buffers.take() as second:
+        assert first is not second
+    with buffers.take() as again:
+        assert again is second or again is first
+    assert len(buffers._free) == 1
+
+
+def test_put_bytes_stores_what_put_stream_stores(tmp_path: Path) -> None:
+    direct = LocalStorage(tmp_path / "direct")
+    plain = LocalStorage(tmp_path / "plain", direct_writes=False)
+    for size in SIZES:
+        data = os.urandom(size)
+        stored = direct.put_bytes(data)
+        assert stored == plain.put_stream([data[:7], data[7:]])
+        assert stored.key == hashlib.sha256(data).hexdigest()
+        assert direct.read_bytes(stored.key) == data
+        assert os.stat(direct.path_for(stored.key)).st_mode & 0o777 == 0o644
+    assert list(direct.temp_dir.iterdir()) == []
+
+
+def test_a_failed_put_leaves_no_temporary_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    storage = LocalStorage(tmp_path / "files")
+
+    def broken_fsync(fd: int) -> None:
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr("app.storage.local.os.fsync", broken_fsync)
+    with pytest.raises(OSError):
+        storage.put_bytes(os.urandom(2 * ALIGNMENT))
+    assert list(storage.temp_dir.iterdir()) == []
+    assert [p for p in storage.root.rglob("*") if p.is_file()] == []
+
+
+def test_settings_reach_the_store(tmp_path: Path) -> None:
+    storage = get_storage(
+        Settings(
+            storage_dir=tmp_path / "s",
+            storage_direct_writes=False,
+            storage_fsync_directories=False,
+        )
+    )
+    assert isinstance(storage, LocalStorage)
+    assert storage.direct_writes is False
+    assert storage.fsync_directories is False
