@@ -5,9 +5,9 @@
 The multipart bodies bench/api.py sends are built up front and fed to
 ``UploadProcessor`` in 1 MiB chunks (what the request handler does), against a temporary
 SQLite database and file store. Prints MB/s and ms per file over all, and the time per
-file spent in each stage on the finisher thread: the storage commit (fsync + rename +
-directory fsync), the integrity check (reading the file back + ml.integrity), the
-duplicate lookup and the whole record step (check + database row). Then the same
+file spent in each stage: on the check threads, the integrity check and storing the
+file (hash, write, fsyncs, rename); on the record thread, the duplicate lookup and the
+database row (its time includes waiting for the file's check). Then the same
 integrity check against a full 1/8-scale decode, and plain SHA-256 speed, to put the
 stages next to what cannot be avoided. Not a test: nothing here asserts.
 """
@@ -18,6 +18,7 @@ import argparse
 import collections
 import functools
 import hashlib
+import resource
 import statistics
 import sys
 import tempfile
@@ -100,12 +101,15 @@ def run(args: argparse.Namespace) -> None:
     ]
     total_mb = sum(len(b) for b, _ in bodies) / MB
     clock = StageClock()
-    clock.wrap(local_storage._LocalWriter, "commit", "storage commit (fsync + rename + dir fsync)")
-    clock.wrap(local_storage, "_fsync_dir", "  of which directory fsync")
-    clock.wrap(UploadProcessor, "_inspect", "integrity check (read back + ml.integrity)")
-    clock.wrap(UploadProcessor, "_existing", "duplicate lookup")
-    clock.wrap(UploadProcessor, "_record", "record (lookup + check + database row)")
+    clock.wrap(UploadProcessor, "_check_and_put", "check stage (join, check, store)")
+    clock.wrap(upload, "inspect_image", "  integrity check (ml.integrity)")
+    clock.wrap(LocalStorage, "put_bytes", "  store (SHA-256, write, fsync, rename, dir fsync)")
+    clock.wrap(local_storage, "write_file", "    of which writing")
+    clock.wrap(local_storage.os, "fsync", "    of which fsync of file and directory")
+    clock.wrap(UploadProcessor, "_record", "record stage (waiting for the check, lookup, row)")
+    clock.wrap(UploadProcessor, "_existing", "  duplicate lookup")
     limits = UploadLimits(max_file_bytes=10**9, max_request_bytes=10**11, max_pixels=10**9)
+    usage_before = resource.getrusage(resource.RUSAGE_SELF)
     started = time.perf_counter()
     try:
         for body, boundary in bodies:
@@ -126,12 +130,20 @@ def run(args: argparse.Namespace) -> None:
     finally:
         clock.restore()
     elapsed = time.perf_counter() - started
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    user_s = usage.ru_utime - usage_before.ru_utime
+    system_s = usage.ru_stime - usage_before.ru_stime
     print(
         f"upload pipeline in-process: {args.files} files, {total_mb:.1f} MB in {elapsed:.2f} s = "
         f"{total_mb / elapsed:.1f} MB/s, {elapsed / args.files * 1000:.2f} ms per file "
-        f"(one finisher thread, at most {upload.MAX_FILES_IN_FLIGHT} files in flight)"
+        f"({upload.CHECK_THREADS} check threads, one record thread, at most "
+        f"{upload.MAX_FILES_IN_FLIGHT} files in flight)"
     )
-    print("finisher thread, per file:")
+    print(
+        f"CPU time: {user_s:.2f} s user + {system_s:.2f} s system = "
+        f"{(user_s + system_s) / elapsed:.2f} cores busy on average"
+    )
+    print("time per file in each stage (the check threads run side by side):")
     for label, seconds in clock.seconds.items():
         print(f"  {seconds / args.files * 1000:6.2f} ms  {label}")
 

@@ -5,6 +5,14 @@ request never sits in memory or in a spool file: each file part goes straight in
 storage writer, the per-file and per-request limits are enforced as bytes arrive, and a
 file is refused from its first bytes when its header says it is not an image or has
 too many pixels. Each file gets its own outcome.
+
+A file is held in memory while it arrives (one larger than ``SPOOL_BYTES`` goes to a
+storage writer instead) and then goes through two stages off the receiving thread,
+so the next file streams in meanwhile: a pool of check threads hashes it, verifies
+its structure and only then stores it (several at once: a disk absorbs parallel
+writes and fsyncs far faster than one after another), and one record thread looks
+up duplicates and writes the database rows in the order the files arrived, keeping
+the session on a single thread. A corrupt file never reaches the store.
 """
 
 from __future__ import annotations
@@ -42,7 +50,13 @@ log = logging.getLogger(__name__)
 SNIFF_BYTES = 256 * 1024
 MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
+CHECK_THREADS = 4
+# Files up to this size are kept in memory until checked; larger ones are streamed
+# to a storage writer as they arrive and read back for the check.
+SPOOL_BYTES = 32 * 1024 * 1024
+# Files received but not yet recorded: bounds the memory they hold and open files.
 MAX_FILES_IN_FLIGHT = 8
+MAX_BYTES_IN_FLIGHT = 256 * 1024 * 1024
 MAGIC: list[tuple[bytes, str]] = [
     (b"\xff\xd8\xff", "JPEG"),
     (b"\x89PNG\r\n\x1a\n", "PNG"),
@@ -128,9 +142,19 @@ class _Part:
     index: int = 0
     head: bytearray = field(default_factory=bytearray)
     size: int = 0
-    writer: ObjectWriter | None = None
+    chunks: list[bytes | memoryview] = field(default_factory=list)
+    writer: ObjectWriter | None = None  # once past SPOOL_BYTES
     rejected: str | None = None
     sniffed: bool = False
+
+
+@dataclass(frozen=True)
+class _Checked:
+    """What the check stage made of a received file: stored, or refused with a reason."""
+
+    stored: StoredObject | None = None
+    info: ImageInfo | None = None
+    rejected: str | None = None
 
 
 class UploadProcessor:
@@ -158,9 +182,11 @@ class UploadProcessor:
         self.ended = False
         self._part = _Part()
         self._files_seen = 0
-        self._finisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="upload-finish")
-        self._pending: list[Future[None]] = []
+        self._checkers = ThreadPoolExecutor(CHECK_THREADS, thread_name_prefix="upload-check")
+        self._recorder = ThreadPoolExecutor(1, thread_name_prefix="upload-record")
+        self._pending: list[tuple[Future[None], int]] = []
         self._settled = 0
+        self._bytes_in_flight = 0
         self._header_field = bytearray()
         self._header_value = bytearray()
         self._headers: dict[str, bytes] = {}
@@ -185,8 +211,9 @@ class UploadProcessor:
             if self._part.writer is not None:
                 self._part.writer.abort()
             # Files received in full are kept even when the request fails later.
-            self._finisher.shutdown(wait=True)
-        for future in self._pending:
+            self._checkers.shutdown(wait=True)
+            self._recorder.shutdown(wait=True)
+        for future, _ in self._pending:
             future.result()  # a failure while storing a file fails the request
         report = self._apply_metadata() if self.metadata_seen else None
         return UploadResult(files=self.outcomes, metadata=report)
@@ -208,15 +235,19 @@ class UploadProcessor:
         if not self.ended:
             raise UploadAborted(400, "multipart body ended before its closing boundary")
 
-    def _finish_later(self, work: Callable[..., None], *args: Any, **kwargs: Any) -> None:
-        """Run a file's last steps (fsync, integrity check, database row) on the finisher
-        thread while the next file streams in. One thread keeps outcomes in order and
-        the session used by one thread at a time; a bound on files in flight keeps open
-        temp files few."""
-        while len(self._pending) - self._settled >= MAX_FILES_IN_FLIGHT:
-            self._pending[self._settled].result()
+    def _finish_later(self, part: _Part, checked: Future[_Checked] | None) -> None:
+        """Queue a received file's database record behind the files before it, first
+        waiting while too many files or bytes are in flight."""
+        while self._settled < len(self._pending) and (
+            len(self._pending) - self._settled >= MAX_FILES_IN_FLIGHT
+            or self._bytes_in_flight + part.size > MAX_BYTES_IN_FLIGHT
+        ):
+            oldest, size = self._pending[self._settled]
+            oldest.result()
             self._settled += 1
-        self._pending.append(self._finisher.submit(work, *args, **kwargs))
+            self._bytes_in_flight -= size
+        self._bytes_in_flight += part.size
+        self._pending.append((self._recorder.submit(self._record, part, checked), part.size))
 
     # --- parser callbacks ----------------------------------------------------
 
@@ -251,7 +282,7 @@ class UploadProcessor:
 
     def _on_part_data(self, data: bytes, start: int, end: int) -> None:
         part = self._part
-        chunk = data[start:end]
+        chunk = memoryview(data)[start:end]  # no copy: the parser is done with data
         if part.kind == "metadata":
             if len(self.metadata) + len(chunk) > MAX_METADATA_BYTES:
                 raise UploadAborted(413, f"metadata CSV exceeds {MAX_METADATA_BYTES:,} bytes")
@@ -270,7 +301,17 @@ class UploadProcessor:
             if len(part.head) >= SNIFF_BYTES:
                 self._sniff(part, complete=False)
             return
-        assert part.writer is not None
+        self._keep(part, chunk)
+
+    def _keep(self, part: _Part, chunk: bytes | memoryview) -> None:
+        if part.writer is None and part.size <= SPOOL_BYTES:
+            part.chunks.append(chunk)
+            return
+        if part.writer is None:
+            part.writer = self.storage.open_writer(max_bytes=self.limits.max_file_bytes)
+            for kept in part.chunks:
+                part.writer.write(kept)
+            part.chunks = []
         try:
             part.writer.write(chunk)
         except ObjectTooLarge:
@@ -283,11 +324,14 @@ class UploadProcessor:
         if part.rejected is None and not part.sniffed:
             self._sniff(part, complete=True)
         if part.rejected is not None:
-            self._finish_later(self._outcome, part, "rejected", reason=part.rejected)
+            self._finish_later(part, None)
             return
         writer, part.writer = part.writer, None
-        assert writer is not None
-        self._finish_later(self._store, part, writer)
+        if writer is not None:
+            self._finish_later(part, self._checkers.submit(self._check_and_commit, writer))
+            return
+        chunks, part.chunks = part.chunks, []
+        self._finish_later(part, self._checkers.submit(self._check_and_put, chunks))
 
     def _on_end(self) -> None:
         self.ended = True
@@ -297,6 +341,7 @@ class UploadProcessor:
     def _reject(self, part: _Part, reason: str) -> None:
         part.rejected = reason
         part.head = bytearray()
+        part.chunks = []
         if part.writer is not None:
             part.writer.abort()
             part.writer = None
@@ -307,8 +352,7 @@ class UploadProcessor:
         if reason is not None:
             self._reject(part, reason)
             return
-        part.writer = self.storage.open_writer(max_bytes=self.limits.max_file_bytes)
-        part.writer.write(bytes(part.head))
+        part.chunks.append(bytes(part.head))
         part.head = bytearray()
 
     def _outcome(self, part: _Part, status: str, **kwargs: Any) -> None:
@@ -327,10 +371,45 @@ class UploadProcessor:
             select(Image).where(Image.project_id == self.project_id, Image.sha256 == sha256)
         )
 
-    def _store(self, part: _Part, writer: ObjectWriter) -> None:
-        self._record(part, writer.commit())
+    def _inspect(self, data: bytes) -> ImageInfo:
+        """Size, type and integrity, so truncated and corrupt files are refused here
+        rather than when first displayed: a structural check where the format allows
+        (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
+        return inspect_image(data, max_pixels=self.limits.max_pixels)
 
-    def _record(self, part: _Part, stored: StoredObject) -> None:
+    def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
+        """Check a file held in memory, then store it. Runs on a check thread."""
+        data = b"".join(chunks)
+        try:
+            info = self._inspect(data)
+        except ImageError as exc:
+            return _Checked(rejected=_reason(exc))
+        stored = self.storage.put_bytes(data, max_bytes=self.limits.max_file_bytes)
+        return _Checked(stored=stored, info=info)
+
+    def _check_and_commit(self, writer: ObjectWriter) -> _Checked:
+        """Check a file streamed to a writer, then commit it. Runs on a check thread."""
+        try:
+            info = self._inspect(writer.written())
+        except ImageError as exc:
+            writer.abort()
+            return _Checked(rejected=_reason(exc))
+        except BaseException:
+            writer.abort()
+            raise
+        return _Checked(stored=writer.commit(), info=info)
+
+    def _record(self, part: _Part, checked_later: Future[_Checked] | None) -> None:
+        """The file's outcome and, when it is new, its database row. Runs on the
+        record thread, in the order the files arrived."""
+        if checked_later is None:
+            self._outcome(part, "rejected", reason=part.rejected)
+            return
+        checked = checked_later.result()
+        stored, info = checked.stored, checked.info
+        if stored is None or info is None:
+            self._outcome(part, "rejected", reason=checked.rejected)
+            return
         existing = self._existing(stored.key)
         if existing is not None:
             self._outcome(
@@ -340,13 +419,6 @@ class UploadProcessor:
                 sha256=stored.key,
                 reason=f"same content as image {existing.id} ({existing.original_filename})",
             )
-            return
-        try:
-            info = self._inspect(stored.key)
-        except ImageError as exc:
-            self._drop_unreferenced(stored.key)
-            reason = str(exc).removeprefix("uploaded image: ")
-            self._outcome(part, "rejected", reason=reason, sha256=stored.key)
             return
         image = Image(
             project_id=self.project_id,
@@ -376,17 +448,6 @@ class UploadProcessor:
             )
             return
         self._outcome(part, "stored", image_id=image.id, sha256=stored.key)
-
-    def _inspect(self, key: str) -> ImageInfo:
-        """Size, type and integrity, so truncated and corrupt files are refused here
-        rather than when first displayed: a structural check where the format allows
-        (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
-        return inspect_image(self.storage.read_bytes(key), max_pixels=self.limits.max_pixels)
-
-    def _drop_unreferenced(self, key: str) -> None:
-        in_use = self.session.scalar(select(Image.id).where(Image.sha256 == key).limit(1))
-        if in_use is None:
-            self.storage.delete(key)
 
     # --- metadata CSV ----------------------------------------------------------
 
@@ -463,6 +524,10 @@ class UploadProcessor:
             .limit(2)
         ).all()
         return found[0] if len(found) == 1 else None
+
+
+def _reason(exc: ImageError) -> str:
+    return str(exc).removeprefix("uploaded image: ")
 
 
 def _number(value: str, name: str, low: float, high: float) -> float:

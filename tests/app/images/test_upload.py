@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import asyncio
+import io
+import json
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import httpx
+import numpy as np
+import pytest
+from PIL import Image as PILImage
 
+from app.images import upload
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import (
     BOUNDARY,
@@ -261,3 +268,96 @@ def test_files_received_before_an_abort_are_kept_and_listed(api: Api) -> None:
     assert stored == ["kept0.jpg", "kept1.jpg", "kept2.jpg"]
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == stored
+
+
+def _noisy_jpeg(width: int, height: int, seed: int) -> bytes:
+    pixels = np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    out = io.BytesIO()
+    PILImage.fromarray(pixels).save(out, "JPEG", quality=90)
+    return out.getvalue()
+
+
+def test_large_files_stream_to_storage_and_refused_ones_leave_nothing(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Files past the in-memory spool limit go to a storage writer as they arrive;
+    either way a stored file is byte for byte what was sent, and a file its check
+    refuses never reaches the store (nor stays in its temporary folder)."""
+    monkeypatch.setattr(upload, "SPOOL_BYTES", 16 * 1024)
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    large = _noisy_jpeg(320, 240, seed=1)
+    small = jpeg_bytes(32, 24, (200, 30, 30))
+    assert len(large) > 16 * 1024 > len(small)
+    damaged = bytearray(_noisy_jpeg(300, 200, seed=2))
+    damaged[len(damaged) // 2 : len(damaged) // 2 + 256] = bytes(range(256))
+    parts = [
+        ("files", "large.jpg", large),
+        ("files", "small.jpg", small),
+        ("files", "damaged-large.jpg", bytes(damaged)),
+        ("files", "cut-large.jpg", large[: len(large) * 2 // 3]),
+    ]
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=multipart(parts), headers=multipart_headers(ann)
+    )
+    assert response.status_code == 200, response.text
+    files = {f["filename"]: f for f in response.json()["files"]}
+    assert [files[n]["status"] for n in ("large.jpg", "small.jpg")] == ["stored", "stored"]
+    assert files["damaged-large.jpg"]["status"] == "rejected"
+    assert "unexpected marker" in files["damaged-large.jpg"]["reason"]
+    assert files["cut-large.jpg"]["status"] == "rejected"
+    for name, data in (("large.jpg", large), ("small.jpg", small)):
+        got = api.client.get(f"/api/v1/images/{files[name]['image_id']}/file", headers=ann)
+        assert got.content == data
+    assert _storage_bytes(api) == len(large) + len(small)
+
+
+def test_client_gone_mid_upload_answers_and_keeps_the_files_before(api: Api) -> None:
+    """The server is told the client disconnected inside the third file: the two
+    received in full stay stored, the third leaves nothing behind."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photos = [jpeg_bytes(64, 48, (i * 60, 90, 90)) for i in range(3)]
+    body = multipart([("files", f"f{i}.jpg", data) for i, data in enumerate(photos)])
+    cut = body.rindex(photos[2]) + len(photos[2]) // 2
+    messages: list[dict[str, Any]] = [
+        {"type": "http.request", "body": body[:cut], "more_body": True},
+        {"type": "http.disconnect"},
+    ]
+    sent: list[dict[str, Any]] = []
+
+    async def receive() -> dict[str, Any]:
+        if messages:
+            return messages.pop(0)
+        await asyncio.sleep(3600)  # nothing more ever arrives
+        raise AssertionError("unreachable")
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    headers = {**multipart_headers(ann), "content-length": str(len(body))}
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "POST",
+        "scheme": "http",
+        "path": f"/api/v1/projects/{pid}/images",
+        "raw_path": f"/api/v1/projects/{pid}/images".encode(),
+        "query_string": b"",
+        "root_path": "",
+        "headers": [(k.lower().encode(), v.encode()) for k, v in headers.items()],
+        "client": ("127.0.0.1", 50000),
+        "server": ("test", 80),
+    }
+    asyncio.run(asyncio.wait_for(api.app(scope, receive, send), timeout=30))
+    start = next(m for m in sent if m["type"] == "http.response.start")
+    assert start["status"] == 400
+    problem = json.loads(
+        b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+    )
+    assert "disconnected" in problem["detail"]
+    assert [f["filename"] for f in problem["files"]] == ["f0.jpg", "f1.jpg"]
+    listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    assert sorted(i["original_filename"] for i in listed) == ["f0.jpg", "f1.jpg"]
+    assert _storage_bytes(api) == len(photos[0]) + len(photos[1])
