@@ -5,8 +5,8 @@
 The multipart bodies bench/api.py sends are built up front and fed to
 ``UploadProcessor`` in 1 MiB chunks (what the request handler does), against a temporary
 SQLite database and file store. Prints MB/s and ms per file over all, and the time per
-file spent in each stage: on the check threads, the integrity check and storing the
-file (hash, write, fsyncs, rename); on the record thread, the duplicate lookup and the
+file spent in each stage: on the check threads, assembling the file, the integrity
+check, hashing, writing and the fsyncs; on the record thread, the duplicate lookup and the
 database row (its time includes waiting for the file's check). Then the same
 integrity check against a full 1/8-scale decode, and plain SHA-256 speed, to put the
 stages next to what cannot be avoided. Not a test: nothing here asserts.
@@ -101,11 +101,12 @@ def run(args: argparse.Namespace) -> None:
     ]
     total_mb = sum(len(b) for b, _ in bodies) / MB
     clock = StageClock()
-    clock.wrap(UploadProcessor, "_check_and_put", "check stage (join, check, store)")
+    clock.wrap(UploadProcessor, "_check_and_put", "check stage (all of it)")
+    clock.wrap(local_storage, "fill", "  assembling the file in a buffer")
     clock.wrap(upload, "inspect_image", "  integrity check (ml.integrity)")
-    clock.wrap(LocalStorage, "put_bytes", "  store (SHA-256, write, fsync, rename, dir fsync)")
-    clock.wrap(local_storage, "write_file", "    of which writing")
-    clock.wrap(local_storage.os, "fsync", "    of which fsync of file and directory")
+    clock.wrap(local_storage.hashlib, "sha256", "  SHA-256")
+    clock.wrap(local_storage, "write_file", "  writing")
+    clock.wrap(local_storage.os, "fsync", "  fsync of file and directory")
     clock.wrap(UploadProcessor, "_record", "record stage (waiting for the check, lookup, row)")
     clock.wrap(UploadProcessor, "_existing", "  duplicate lookup")
     limits = UploadLimits(max_file_bytes=10**9, max_request_bytes=10**11, max_pixels=10**9)

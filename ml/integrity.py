@@ -24,7 +24,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, BinaryIO, Literal
 
 import numpy as np
 from PIL import Image
@@ -33,6 +33,8 @@ from ml.errors import ImageError
 from ml.imageio import DEFAULT_MAX_PIXELS, load_image
 
 Checked = Literal["structure", "decoded"]
+# A whole file in memory: bytes, or a view of a buffer the caller reuses.
+Bytes = bytes | memoryview
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Markers that may sit between the scans of a valid JPEG: the structural rules stop
@@ -60,7 +62,7 @@ def _corrupt(name: str, reason: str) -> ImageError:
     return ImageError(f"{name}: corrupt or truncated image ({reason})")
 
 
-def _check_jpeg(data: bytes, name: str) -> None:
+def _check_jpeg(data: Bytes, name: str) -> None:
     size = len(data)
     pos = 2
     while True:  # header segments up to the (first) start of scan
@@ -111,7 +113,7 @@ def _check_jpeg(data: bytes, name: str) -> None:
     raise _corrupt(name, f"unexpected marker 0xFF{marker:02X} inside the image data")
 
 
-def _check_png(data: bytes, name: str) -> None:
+def _check_png(data: Bytes, name: str) -> None:
     pos, size = len(_PNG_SIGNATURE), len(data)
     while True:
         if pos + 12 > size:
@@ -130,14 +132,14 @@ def _check_png(data: bytes, name: str) -> None:
         pos = end
 
 
-def check_structure(data: bytes, image_format: str, name: str = "uploaded image") -> bool:
+def check_structure(data: Bytes, image_format: str, name: str = "uploaded image") -> bool:
     """True when ``data`` (a whole file) is structurally complete, False when only a
     decode can tell; raises ImageError with the reason when it is broken."""
     try:
-        if image_format == "JPEG" and data.startswith(b"\xff\xd8"):
+        if image_format == "JPEG" and data[:2] == b"\xff\xd8":
             _check_jpeg(data, name)
             return True
-        if image_format == "PNG" and data.startswith(_PNG_SIGNATURE):
+        if image_format == "PNG" and data[: len(_PNG_SIGNATURE)] == _PNG_SIGNATURE:
             _check_png(data, name)
             return True
     except _Undecided:
@@ -145,9 +147,9 @@ def check_structure(data: bytes, image_format: str, name: str = "uploaded image"
     return False
 
 
-def _header(data: bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
+def _header(data: Bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
     try:
-        with Image.open(io.BytesIO(data)) as image:
+        with Image.open(_reader(data)) as image:
             width, height = image.size
             image_format = image.format or ""
             try:
@@ -168,13 +170,47 @@ def _header(data: bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
     return width, height, image_format
 
 
-def inspect_image(source: str | Path | bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageInfo:
+class _ViewReader(io.RawIOBase):
+    """A read-only file over a memoryview, without copying it (BytesIO would)."""
+
+    def __init__(self, view: memoryview) -> None:
+        self._view = view
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        chunk = self._view[self._pos : self._pos + len(buffer)]
+        buffer[: len(chunk)] = chunk
+        self._pos += len(chunk)
+        return len(chunk)
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: len(self._view)}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+
+def _reader(data: Bytes) -> BinaryIO:
+    if isinstance(data, bytes):
+        return io.BytesIO(data)  # shares the bytes object
+    return io.BufferedReader(_ViewReader(data))
+
+
+def inspect_image(source: str | Path | Bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageInfo:
     """Size, format and integrity of an image file, as cheaply as the format allows.
 
     Raises ImageError (one line) for anything that is not a whole, usable image.
     """
     name = str(source) if isinstance(source, str | Path) else "uploaded image"
-    if isinstance(source, bytes):
+    if isinstance(source, bytes | memoryview):
         data = source
     else:
         try:
@@ -188,13 +224,13 @@ def inspect_image(source: str | Path | bytes, *, max_pixels: int = DEFAULT_MAX_P
     if not image_format or not check_structure(data, image_format, name):
         # A path is passed on so that the decode's error names the file.
         loaded = load_image(
-            data if isinstance(source, bytes) else source,
+            bytes(data) if isinstance(source, memoryview) else source,
             max_pixels=max_pixels,
             reduce_to=(256, 256),
         )
         width, height, checked = loaded.width, loaded.height, "decoded"
         if not image_format:
-            with Image.open(io.BytesIO(data)) as image:
+            with Image.open(_reader(data)) as image:
                 image_format = image.format or ""
     mime = Image.MIME.get(image_format, "application/octet-stream")
     return ImageInfo(width=width, height=height, format=image_format, mime=mime, checked=checked)

@@ -371,7 +371,7 @@ class UploadProcessor:
             select(Image).where(Image.project_id == self.project_id, Image.sha256 == sha256)
         )
 
-    def _inspect(self, data: bytes) -> ImageInfo:
+    def _inspect(self, data: bytes | memoryview) -> ImageInfo:
         """Size, type and integrity, so truncated and corrupt files are refused here
         rather than when first displayed: a structural check where the format allows
         (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
@@ -379,12 +379,12 @@ class UploadProcessor:
 
     def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
         """Check a file held in memory, then store it. Runs on a check thread."""
-        data = b"".join(chunks)
         try:
-            info = self._inspect(data)
+            stored, info = self.storage.put_checked(
+                chunks, self._inspect, max_bytes=self.limits.max_file_bytes
+            )
         except ImageError as exc:
             return _Checked(rejected=_reason(exc))
-        stored = self.storage.put_bytes(data, max_bytes=self.limits.max_file_bytes)
         return _Checked(stored=stored, info=info)
 
     def _check_and_commit(self, writer: ObjectWriter) -> _Checked:

@@ -9,15 +9,16 @@ from __future__ import annotations
 
 import re
 from abc import ABC, abstractmethod
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, TypeVar
 
 from ml.errors import SeagrassError
 
 CHUNK_SIZE = 1024 * 1024
 _KEY_RE = re.compile(r"[0-9a-f]{64}")
+T = TypeVar("T")
 
 
 class StorageError(SeagrassError):
@@ -141,6 +142,21 @@ class Storage(ABC):
         self, data: bytes, *, max_bytes: int | None = None, key: str | None = None
     ) -> StoredObject:
         return self.put_stream([data], max_bytes=max_bytes, key=key)
+
+    def put_checked(
+        self,
+        pieces: Sequence[bytes | memoryview],
+        check: Callable[[memoryview], T],
+        *,
+        max_bytes: int | None = None,
+    ) -> tuple[StoredObject, T]:
+        """Store an object held in memory as ``pieces`` only if ``check`` accepts the
+        whole of it: whatever ``check`` raises propagates and nothing is stored.
+        Returns the stored object and what ``check`` returned. ``check`` must not
+        keep the view it is given."""
+        data = b"".join(pieces)
+        checked = check(memoryview(data))
+        return self.put_bytes(data, max_bytes=max_bytes), checked
 
     @abstractmethod
     def open(self, key: str) -> BinaryIO:

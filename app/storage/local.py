@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import mmap
 import os
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, TypeVar
 
 from app.storage.base import (
     ObjectNotFound,
@@ -23,9 +25,14 @@ from app.storage.base import (
     StoredObject,
     validate_key,
 )
-from app.storage.directio import AlignedBuffers, write_file
+from app.storage.directio import AlignedBuffers, fill, write_file
 
 TEMP_DIR_NAME = ".tmp"
+T = TypeVar("T")
+
+
+def _accept(view: memoryview) -> None:
+    return None
 
 
 def _fsync_dir(path: Path) -> None:
@@ -131,21 +138,47 @@ class LocalStorage(Storage):
         if self.fsync_directories:
             _fsync_dir(target.parent)
 
+    def put_checked(
+        self,
+        pieces: Sequence[bytes | memoryview],
+        check: Callable[[memoryview], T],
+        *,
+        max_bytes: int | None = None,
+    ) -> tuple[StoredObject, T]:
+        """As the base method, assembling the object in a reused page-aligned buffer
+        that is hashed, checked and then written from directly (see directio)."""
+        size = sum(map(len, pieces))
+        if max_bytes is not None and size > max_bytes:
+            raise ObjectTooLarge(max_bytes)
+        with self._buffers.take(size) as buffer:
+            fill(buffer, pieces)
+            # Views are left to the GC: a check's traceback may still hold one.
+            view = memoryview(buffer)[:size]
+            checked = check(view)
+            key = hashlib.sha256(view).hexdigest()
+            del view
+            if not self.exists(key):
+                self._write_new(buffer, size, key)
+        return StoredObject(key=key, size=size), checked
+
     def put_bytes(
         self, data: bytes, *, max_bytes: int | None = None, key: str | None = None
     ) -> StoredObject:
-        """As ``put_stream``, for an object already in memory: written in one go,
-        with direct I/O where the filesystem allows."""
+        if key is None:
+            return self.put_checked([data], _accept, max_bytes=max_bytes)[0]
+        # A fixed key (a derivative) replaces whatever is there.
         if max_bytes is not None and len(data) > max_bytes:
             raise ObjectTooLarge(max_bytes)
-        fixed = key is not None
-        key = validate_key(key) if key is not None else hashlib.sha256(data).hexdigest()
-        if not fixed and self.exists(key):
-            return StoredObject(key=key, size=len(data))
+        validate_key(key)
+        with self._buffers.take(len(data)) as buffer:
+            self._write_new(buffer, fill(buffer, [data]), key)
+        return StoredObject(key=key, size=len(data))
+
+    def _write_new(self, buffer: mmap.mmap, size: int, key: str) -> None:
         fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
         try:
             try:
-                write_file(fd, data, self._buffers, direct=self.direct_writes)
+                write_file(fd, buffer, size, direct=self.direct_writes)
                 os.fsync(fd)
             finally:
                 os.close(fd)
@@ -154,7 +187,6 @@ class LocalStorage(Storage):
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(name)
             raise
-        return StoredObject(key=key, size=len(data))
 
     def path_for(self, key: str) -> Path:
         """Where ``key`` lives (whether or not it exists); validates the key."""

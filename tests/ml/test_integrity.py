@@ -205,3 +205,27 @@ def test_random_headers_give_one_line_errors_not_crashes() -> None:
         data = head + rng.randbytes(rng.randrange(0, 64)) + b"\xff" * rng.randrange(0, 4)
         structure, inspection = _verdict(data, "JPEG" if jpeg_trial else "PNG")
         assert structure != "whole" and inspection == "refused", data
+
+
+def _view_in_a_larger_buffer(data: bytes) -> memoryview:
+    """``data`` as a view at the start of a reused buffer whose tail holds old bytes."""
+    buffer = bytearray(data + b"\xff\xd9stale bytes of an earlier, longer file" * 100)
+    return memoryview(buffer)[: len(data)]
+
+
+def test_a_view_of_a_reused_buffer_is_checked_like_the_bytes(jpeg: bytes) -> None:
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    rotated = _encode(Image.open(io.BytesIO(jpeg)), "JPEG", exif=exif.tobytes(), quality=90)
+    png = _encode(_photo(64, 48), "PNG")
+    tiff = _encode(_photo(64, 48), "TIFF")
+    for data in (jpeg, rotated, png, tiff, jpeg + b"trailer" * 5):
+        assert inspect_image(_view_in_a_larger_buffer(data)) == inspect_image(data)
+    damaged = bytearray(jpeg)
+    damaged[len(jpeg) // 2 : len(jpeg) // 2 + 2048] = random.Random(1).randbytes(2048)
+    for broken in (jpeg[: len(jpeg) // 2], bytes(damaged), png[:-20], tiff[: len(tiff) // 2]):
+        with pytest.raises(ImageError) as from_bytes:
+            inspect_image(broken)
+        with pytest.raises(ImageError) as from_view:
+            inspect_image(_view_in_a_larger_buffer(broken))
+        assert str(from_view.value) == str(from_bytes.value)

@@ -12,16 +12,20 @@ from typing import Any
 import pytest
 
 from app.config import Settings
-from app.storage import LocalStorage, directio, get_storage
-from app.storage.directio import ALIGNMENT, AlignedBuffers, write_file
+from app.storage import LocalStorage, ObjectTooLarge, directio, get_storage
+from app.storage.directio import ALIGNMENT, AlignedBuffers, fill, write_file
 
-SIZES = [0, 1, ALIGNMENT - 1, ALIGNMENT, ALIGNMENT + 1, 3 * 1024 * 1024 + 17]
+SIZES = [0, 1, ALIGNMENT - 1, ALIGNMENT, ALIGNMENT + 1, 9 * 1024 * 1024 + 17]
 
 
 def _write(path: Path, data: bytes, buffers: AlignedBuffers, **kwargs: Any) -> bool:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     try:
-        return write_file(fd, data, buffers, **kwargs)
+        with buffers.take(len(data)) as buffer:
+            buffer[: directio.BUFFER_STEP] = b"\xee" * directio.BUFFER_STEP  # stale bytes
+            size = fill(buffer, [data[:5], memoryview(data)[5:]])
+            assert size == len(data)
+            return write_file(fd, buffer, size, **kwargs)
     finally:
         os.close(fd)
 
@@ -36,8 +40,8 @@ def _takes_direct_io(folder: Path) -> bool:
     except OSError:
         return False
     try:
-        with AlignedBuffers(size=ALIGNMENT).take() as buffer:
-            os.pwrite(fd, buffer, 0)
+        with AlignedBuffers().take(ALIGNMENT) as buffer:
+            os.pwrite(fd, memoryview(buffer)[:ALIGNMENT], 0)
         return True
     except OSError:
         return False
@@ -49,9 +53,7 @@ def _takes_direct_io(folder: Path) -> bool:
 @pytest.mark.parametrize("size", SIZES)
 def test_every_size_is_written_exactly(tmp_path: Path, size: int) -> None:
     data = os.urandom(size)
-    # Small pieces make a multi-megabyte file go through the buffer several times.
-    buffers = AlignedBuffers(size=64 * 1024)
-    used = _write(tmp_path / "out", data, buffers)
+    used = _write(tmp_path / "out", data, AlignedBuffers())
     assert (tmp_path / "out").read_bytes() == data
     assert used is (size >= ALIGNMENT and _takes_direct_io(tmp_path))
 
@@ -134,13 +136,17 @@ def test_a_disk_error_is_raised_not_swallowed(
     assert excinfo.value.errno == errno.ENOSPC
 
 
-def test_buffers_are_reused_and_the_pool_is_bounded() -> None:
-    buffers = AlignedBuffers(size=ALIGNMENT, keep=1)
-    with buffers.take() as first, buffers.take() as second:
-        assert first is not second
-    with buffers.take() as again:
-        assert again is second or again is first
-    assert len(buffers._free) == 1
+def test_buffers_fit_the_request_are_reused_and_the_pool_is_bounded() -> None:
+    step = directio.BUFFER_STEP
+    buffers = AlignedBuffers(keep_bytes=3 * step)
+    with buffers.take(1) as first, buffers.take(step + 1) as second:
+        assert (len(first), len(second)) == (step, 2 * step)
+    assert buffers.free_bytes() == 3 * step
+    with buffers.take(10) as again:
+        assert again is first  # the smallest that fits
+    with buffers.take(5 * step) as big:
+        assert len(big) == 5 * step
+    assert buffers.free_bytes() == 3 * step  # the big one was not kept
 
 
 def test_put_bytes_stores_what_put_stream_stores(tmp_path: Path) -> None:
@@ -182,3 +188,27 @@ def test_settings_reach_the_store(tmp_path: Path) -> None:
     assert isinstance(storage, LocalStorage)
     assert storage.direct_writes is False
     assert storage.fsync_directories is False
+
+
+def test_put_checked_stores_only_what_its_check_accepts(tmp_path: Path) -> None:
+    storage = LocalStorage(tmp_path / "files")
+    pieces = [os.urandom(3000), memoryview(os.urandom(9000))]
+    whole = bytes(pieces[0]) + bytes(pieces[1])
+    seen: list[bytes] = []
+
+    def accept(view: memoryview) -> int:
+        seen.append(bytes(view))
+        return len(view)
+
+    stored, checked = storage.put_checked(pieces, accept)
+    assert seen == [whole] and checked == len(whole)
+    assert storage.read_bytes(stored.key) == whole
+
+    def refuse(view: memoryview) -> None:
+        raise ValueError("not an image")
+
+    with pytest.raises(ValueError, match="not an image"):
+        storage.put_checked([os.urandom(5000)], refuse)
+    assert [p for p in storage.root.rglob("*") if p.is_file()] == [storage.path_for(stored.key)]
+    with pytest.raises(ObjectTooLarge):
+        storage.put_checked(pieces, accept, max_bytes=len(whole) - 1)
