@@ -7,7 +7,8 @@ The multipart bodies bench/api.py sends are built up front and fed to
 SQLite database and file store. Prints MB/s and ms per file over all, and the time per
 file spent in each stage: on the check threads, assembling the file, the integrity
 check, hashing, writing and the fsyncs; on the record thread, the duplicate lookup and the
-database row (its time includes waiting for the file's check). Then the same
+database rows, several files per transaction when they are ready together (its time
+includes waiting for the file's check). Then the same
 integrity check against a full 1/8-scale decode, and plain SHA-256 speed, to put the
 stages next to what cannot be avoided. Not a test: nothing here asserts.
 """
@@ -107,8 +108,8 @@ def run(args: argparse.Namespace) -> None:
     clock.wrap(local_storage.hashlib, "sha256", "  SHA-256")
     clock.wrap(local_storage, "write_file", "  writing")
     clock.wrap(local_storage.os, "fsync", "  fsync of file and directory")
-    clock.wrap(UploadProcessor, "_record", "record stage (waiting for the check, lookup, row)")
-    clock.wrap(UploadProcessor, "_existing", "  duplicate lookup")
+    clock.wrap(UploadProcessor, "_record", "record stage (waiting for the check, rows)")
+    clock.wrap(UploadProcessor, "_record_batch", "  writing rows (lookup + insert + commit)")
     limits = UploadLimits(max_file_bytes=10**9, max_request_bytes=10**11, max_pixels=10**9)
     usage_before = resource.getrusage(resource.RUSAGE_SELF)
     started = time.perf_counter()

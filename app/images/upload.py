@@ -57,6 +57,8 @@ SPOOL_BYTES = 32 * 1024 * 1024
 # Files received but not yet recorded: bounds the memory they hold and open files.
 MAX_FILES_IN_FLIGHT = 8
 MAX_BYTES_IN_FLIGHT = 256 * 1024 * 1024
+# Most rows written in one transaction.
+RECORD_BATCH = 32
 MAGIC: list[tuple[bytes, str]] = [
     (b"\xff\xd8\xff", "JPEG"),
     (b"\x89PNG\r\n\x1a\n", "PNG"),
@@ -187,6 +189,10 @@ class UploadProcessor:
         self._pending: list[tuple[Future[None], int]] = []
         self._settled = 0
         self._bytes_in_flight = 0
+        # Each received file's check (None: refused while receiving), in order, and
+        # those whose rows wait to be written in one transaction.
+        self._checks: list[Future[_Checked] | None] = []
+        self._unrecorded: list[tuple[_Part, _Checked | None]] = []
         self._header_field = bytearray()
         self._header_value = bytearray()
         self._headers: dict[str, bytes] = {}
@@ -247,7 +253,9 @@ class UploadProcessor:
             self._settled += 1
             self._bytes_in_flight -= size
         self._bytes_in_flight += part.size
-        self._pending.append((self._recorder.submit(self._record, part, checked), part.size))
+        self._checks.append(checked)
+        recorded = self._recorder.submit(self._record, len(self._checks) - 1, part, checked)
+        self._pending.append((recorded, part.size))
 
     # --- parser callbacks ----------------------------------------------------
 
@@ -366,11 +374,6 @@ class UploadProcessor:
             )
         )
 
-    def _existing(self, sha256: str) -> Image | None:
-        return self.session.scalar(
-            select(Image).where(Image.project_id == self.project_id, Image.sha256 == sha256)
-        )
-
     def _inspect(self, data: bytes | memoryview) -> ImageInfo:
         """Size, type and integrity, so truncated and corrupt files are refused here
         rather than when first displayed: a structural check where the format allows
@@ -399,28 +402,82 @@ class UploadProcessor:
             raise
         return _Checked(stored=writer.commit(), info=info)
 
-    def _record(self, part: _Part, checked_later: Future[_Checked] | None) -> None:
-        """The file's outcome and, when it is new, its database row. Runs on the
-        record thread, in the order the files arrived."""
-        if checked_later is None:
-            self._outcome(part, "rejected", reason=part.rejected)
+    def _record(self, index: int, part: _Part, checked_later: Future[_Checked] | None) -> None:
+        """Queue the file's outcome and row; write the queue in one transaction
+        unless the next file has arrived already (then its task takes this one's
+        along). Runs on the record thread, in the order the files arrived, so the
+        last file's task always writes."""
+        checked = checked_later.result() if checked_later is not None else None
+        self._unrecorded.append((part, checked))
+        next_arrived = index + 1 < len(self._checks)
+        if not next_arrived or len(self._unrecorded) >= RECORD_BATCH:
+            batch, self._unrecorded = self._unrecorded, []
+            self._record_batch(batch)
+
+    def _record_batch(self, batch: list[tuple[_Part, _Checked | None]]) -> None:
+        """Outcomes for consecutive files, with one duplicate lookup and one commit
+        for all their new rows (a commit per file cost ~1 ms of the GIL each)."""
+        keys = {c.stored.key for _, c in batch if c is not None and c.stored is not None}
+        existing = self._existing_many(keys)
+        first_with: dict[str, tuple[_Part, Image]] = {}
+        for part, checked in batch:
+            if checked is None or checked.stored is None or checked.info is None:
+                continue
+            key = checked.stored.key
+            if key not in existing and key not in first_with:
+                first_with[key] = (part, self._new_image(part, checked.stored, checked.info))
+                self.session.add(first_with[key][1])
+        if first_with:
+            try:
+                self.session.commit()
+            except IntegrityError:
+                # One of them arrived in a concurrent request a moment earlier.
+                self.session.rollback()
+                for part, checked in batch:
+                    self._record_one(part, checked)
+                return
+        for part, checked in batch:
+            if checked is None or checked.stored is None:
+                reason = part.rejected if checked is None else checked.rejected
+                self._outcome(part, "rejected", reason=reason)
+                continue
+            key = checked.stored.key
+            if key in existing:
+                image_id, filename = existing[key]
+                self._duplicate(part, key, image_id, filename)
+                continue
+            first, image = first_with[key]
+            if first is part:
+                self._outcome(part, "stored", image_id=image.id, sha256=key)
+            else:
+                self._duplicate(part, key, image.id, image.original_filename)
+
+    def _record_one(self, part: _Part, checked: _Checked | None) -> None:
+        """One file's outcome and row in a transaction of its own."""
+        if checked is None or checked.stored is None or checked.info is None:
+            reason = part.rejected if checked is None else checked.rejected
+            self._outcome(part, "rejected", reason=reason)
             return
-        checked = checked_later.result()
-        stored, info = checked.stored, checked.info
-        if stored is None or info is None:
-            self._outcome(part, "rejected", reason=checked.rejected)
+        key = checked.stored.key
+        found = self._existing_many({key}).get(key)
+        if found is not None:
+            self._duplicate(part, key, *found)
             return
-        existing = self._existing(stored.key)
-        if existing is not None:
-            self._outcome(
-                part,
-                "duplicate",
-                image_id=existing.id,
-                sha256=stored.key,
-                reason=f"same content as image {existing.id} ({existing.original_filename})",
-            )
+        image = self._new_image(part, checked.stored, checked.info)
+        self.session.add(image)
+        try:
+            self.session.commit()
+        except IntegrityError:
+            self.session.rollback()
+            found = self._existing_many({key}).get(key)
+            if found is None:
+                raise
+            self._duplicate(part, key, *found)
             return
-        image = Image(
+        self._outcome(part, "stored", image_id=image.id, sha256=key)
+
+    def _new_image(self, part: _Part, stored: StoredObject, info: ImageInfo) -> Image:
+        return Image(
             project_id=self.project_id,
             sha256=stored.key,
             original_filename=part.filename or "unnamed",
@@ -430,24 +487,26 @@ class UploadProcessor:
             mime=info.mime,
             uploaded_by=self.user_id,
         )
-        self.session.add(image)
-        try:
-            self.session.commit()
-        except IntegrityError:
-            # The same file arrived in a concurrent request a moment earlier.
-            self.session.rollback()
-            existing = self._existing(stored.key)
-            if existing is None:
-                raise
-            self._outcome(
-                part,
-                "duplicate",
-                image_id=existing.id,
-                sha256=stored.key,
-                reason=f"same content as image {existing.id}",
+
+    def _existing_many(self, keys: set[str]) -> dict[str, tuple[int, str]]:
+        """Images of this project with these content hashes: id and file name."""
+        if not keys:
+            return {}
+        rows = self.session.execute(
+            select(Image.sha256, Image.id, Image.original_filename).where(
+                Image.project_id == self.project_id, Image.sha256.in_(keys)
             )
-            return
-        self._outcome(part, "stored", image_id=image.id, sha256=stored.key)
+        )
+        return {sha256: (image_id, filename) for sha256, image_id, filename in rows}
+
+    def _duplicate(self, part: _Part, key: str, image_id: int, filename: str) -> None:
+        self._outcome(
+            part,
+            "duplicate",
+            image_id=image_id,
+            sha256=key,
+            reason=f"same content as image {image_id} ({filename})",
+        )
 
     # --- metadata CSV ----------------------------------------------------------
 
