@@ -407,11 +407,19 @@ class UploadProcessor:
         unless the next file has arrived already (then its task takes this one's
         along). Runs on the record thread, in the order the files arrived, so the
         last file's task always writes."""
-        checked = checked_later.result() if checked_later is not None else None
+        try:
+            checked = checked_later.result() if checked_later is not None else None
+        except BaseException:
+            self._flush()  # the files before this one are kept
+            raise
         self._unrecorded.append((part, checked))
         next_arrived = index + 1 < len(self._checks)
         if not next_arrived or len(self._unrecorded) >= RECORD_BATCH:
-            batch, self._unrecorded = self._unrecorded, []
+            self._flush()
+
+    def _flush(self) -> None:
+        batch, self._unrecorded = self._unrecorded, []
+        if batch:
             self._record_batch(batch)
 
     def _record_batch(self, batch: list[tuple[_Part, _Checked | None]]) -> None:

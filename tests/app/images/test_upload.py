@@ -13,6 +13,7 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
 from PIL import Image as PILImage
 
 from app.images import upload
@@ -361,3 +362,28 @@ def test_client_gone_mid_upload_answers_and_keeps_the_files_before(api: Api) -> 
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == ["f0.jpg", "f1.jpg"]
     assert _storage_bytes(api) == len(photos[0]) + len(photos[1])
+
+
+def test_a_disk_error_fails_the_request_but_keeps_the_files_before_it(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photos = [jpeg_bytes(64, 48, (i * 50, 90, 90)) for i in range(4)]
+    storage = api.app.state.storage
+    real = storage.put_checked
+
+    def failing_on_the_last(pieces: Any, check: Any, **kwargs: Any) -> Any:
+        if b"".join(bytes(piece) for piece in pieces) == photos[3]:
+            raise OSError(28, "No space left on device")
+        return real(pieces, check, **kwargs)
+
+    monkeypatch.setattr(storage, "put_checked", failing_on_the_last)
+    body = multipart([("files", f"d{i}.jpg", data) for i, data in enumerate(photos)])
+    failed = TestClient(api.app, raise_server_exceptions=False).post(
+        f"/api/v1/projects/{pid}/images", content=body, headers=multipart_headers(ann)
+    )
+    assert_problem(failed, 500)
+    listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    assert sorted(i["original_filename"] for i in listed) == ["d0.jpg", "d1.jpg", "d2.jpg"]
+    assert _storage_bytes(api) == sum(map(len, photos[:3]))
