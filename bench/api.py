@@ -11,8 +11,8 @@ loopback in a subprocess, then measures over HTTP with one keep-alive client:
 - p50 / p99 latency of getting one image's cells;
 - upload throughput (MB/s) of 200 JPEGs of ~2 MB, in requests of 10 files, next to
   the raw write speed of the same bytes written and fsynced by plain Python into the
-  same filesystem; five interleaved rounds (each after ``os.sync()``), medians and
-  per-round ratios.
+  same filesystem, and written with O_DIRECT (no page cache); five interleaved rounds
+  (each after ``os.sync()``), medians and per-round ratios.
 
 Targets (issue 4): list p99 < 50 ms on SQLite; upload >= half the raw write speed.
 """
@@ -42,6 +42,8 @@ from PIL import Image as PILImage
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from app.storage.directio import AlignedBuffers, fill, write_file  # noqa: E402
 
 SITES = [f"site-{i:02d}" for i in range(20)]
 ROWS, COLS = 5, 8
@@ -377,6 +379,27 @@ def raw_write_speed(directory: Path, blobs: list[bytes]) -> float:
     return sum(map(len, blobs)) / MB / elapsed
 
 
+def raw_direct_write_speed(directory: Path, blobs: list[bytes]) -> float:
+    """The same with O_DIRECT (app.storage.directio, as the upload writes): the disk
+    without the page cache, whose fresh pages are slow on a VM and make the plain
+    figure swing between rounds."""
+    directory.mkdir(parents=True, exist_ok=True)
+    buffers = AlignedBuffers()
+    with buffers.take(max(map(len, blobs))) as buffer:
+        started = time.perf_counter()
+        for index, blob in enumerate(blobs):
+            fd = os.open(directory / f"direct-{index}.bin", os.O_WRONLY | os.O_CREAT, 0o644)
+            try:
+                write_file(fd, buffer, fill(buffer, [blob]))
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        elapsed = time.perf_counter() - started
+    for index in range(len(blobs)):
+        (directory / f"direct-{index}.bin").unlink()
+    return sum(map(len, blobs)) / MB / elapsed
+
+
 def upload_rounds(
     client: httpx.Client, url: str, base_jpeg: bytes, storage_dir: Path, args: argparse.Namespace
 ) -> list[dict[str, Any]]:
@@ -392,11 +415,16 @@ def upload_rounds(
         os.sync()
         raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
         os.sync()
+        direct = raw_direct_write_speed(storage_dir / ".tmp" / "raw", blobs)
+        os.sync()
         upload = upload_speed(client, url, blobs, args.per_request, first)
-        rounds.append({"raw_mb_per_s": round(raw, 1), **upload})
+        rounds.append(
+            {"raw_mb_per_s": round(raw, 1), "raw_direct_mb_per_s": round(direct, 1), **upload}
+        )
         print(
             f"upload round {round_index + 1}: {upload['mb_per_s']} MB/s, "
-            f"raw {raw:.1f} MB/s, ratio {upload['mb_per_s'] / raw:.2f}",
+            f"raw {raw:.1f} MB/s (ratio {upload['mb_per_s'] / raw:.2f}), "
+            f"raw O_DIRECT {direct:.1f} MB/s (ratio {upload['mb_per_s'] / direct:.2f})",
             flush=True,
         )
     return rounds
@@ -577,14 +605,27 @@ def report(results: dict[str, Any]) -> None:
         f"SHA-256 {ceiling['hash']:.1f} MB/s ({ceiling['hash'] / raw:.2f} x raw); the upload "
         f"reaches {up_mb / ceiling['hash']:.2f} of the latter"
     )
+    direct = statistics.median(r["raw_direct_mb_per_s"] for r in rounds)
+    direct_ratios = [r["mb_per_s"] / r["raw_direct_mb_per_s"] for r in rounds]
+    print(
+        f"raw write+fsync with O_DIRECT (the disk without the page cache) median "
+        f"{direct:.1f} MB/s (runs {[r['raw_direct_mb_per_s'] for r in rounds]}); upload / "
+        f"that: {up_mb / direct:.2f}, per round "
+        f"{', '.join(f'{x:.2f}' for x in direct_ratios)}"
+    )
     worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
     print(
         f"per 2 MB file: structural integrity check {results['check_ms']} ms "
         f"(a full decode, draft 1/8, would be {results['decode_ms']} ms)"
     )
     print(f"target list p99 < 50 ms: {'met' if worst < 50 else 'NOT met'} (worst {worst} ms)")
-    ratio = up_mb / raw
-    print(f"target upload >= 0.5 x raw: {'met' if ratio >= 0.5 else 'NOT met'} ({ratio:.2f})")
+    # Judged against the faster of the two baselines: the disk can do that much.
+    ratio = up_mb / max(raw, direct)
+    print(
+        f"target upload >= 0.5 x raw (the faster baseline): "
+        f"{'met' if ratio >= 0.5 else 'NOT met'} ({ratio:.2f}; against plain raw alone "
+        f"{up_mb / raw:.2f})"
+    )
 
 
 def main() -> int:
