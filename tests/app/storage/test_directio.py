@@ -6,6 +6,7 @@ import errno
 import fcntl
 import hashlib
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -80,21 +81,35 @@ def test_a_filesystem_that_refuses_the_flag_gets_a_plain_write(
     assert (tmp_path / "out").read_bytes() == data
 
 
-def test_a_refused_first_direct_write_falls_back_without_losing_bytes(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+def _on_direct_pwrite(
+    monkeypatch: pytest.MonkeyPatch, replace: Callable[[int, Any, int], int | None]
 ) -> None:
+    """Route pwrite calls on a file in O_DIRECT mode through ``replace`` (None: do
+    the real write)."""
     if not directio.O_DIRECT:
         pytest.skip("this platform has no O_DIRECT")
     real = os.pwrite
-    refused = []
 
     def pwrite(fd: int, data: Any, offset: int) -> int:
         if fcntl.fcntl(fd, fcntl.F_GETFL) & directio.O_DIRECT:
-            refused.append(offset)
-            raise OSError(errno.EINVAL, "Invalid argument")
+            written = replace(fd, data, offset)
+            if written is not None:
+                return written
         return real(fd, data, offset)
 
     monkeypatch.setattr(directio.os, "pwrite", pwrite)
+
+
+def test_a_refused_first_direct_write_falls_back_without_losing_bytes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    refused = []
+
+    def refuse(fd: int, data: Any, offset: int) -> int:
+        refused.append(offset)
+        raise OSError(errno.EINVAL, "Invalid argument")
+
+    _on_direct_pwrite(monkeypatch, refuse)
     data = os.urandom(4 * ALIGNMENT + 100)
     assert _write(tmp_path / "out", data, AlignedBuffers()) is False
     assert refused == [0]
@@ -104,23 +119,20 @@ def test_a_refused_first_direct_write_falls_back_without_losing_bytes(
 def test_a_short_direct_write_is_finished_plainly(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if not directio.O_DIRECT:
-        pytest.skip("this platform has no O_DIRECT")
-    real = os.pwrite
+    direct_here = _takes_direct_io(tmp_path)
+    real = os.pwrite  # captured before the patch, which replaces os.pwrite itself
     shortened = []
 
-    def pwrite(fd: int, data: Any, offset: int) -> int:
-        if not shortened and fcntl.fcntl(fd, fcntl.F_GETFL) & directio.O_DIRECT:
-            shortened.append(offset)
-            return real(fd, memoryview(data)[:ALIGNMENT], offset)
-        return real(fd, data, offset)
+    def write_one_block(fd: int, data: Any, offset: int) -> int | None:
+        if shortened:
+            return None
+        shortened.append(offset)
+        return real(fd, memoryview(data)[:ALIGNMENT], offset)
 
-    monkeypatch.setattr(directio.os, "pwrite", pwrite)
+    _on_direct_pwrite(monkeypatch, write_one_block)
     data = os.urandom(6 * ALIGNMENT + 5)
-    try:
-        _write(tmp_path / "out", data, AlignedBuffers())
-    except OSError as exc:  # the filesystem refused O_DIRECT outright
-        pytest.skip(f"no direct I/O here: {exc}")
+    assert _write(tmp_path / "out", data, AlignedBuffers()) is direct_here
+    assert shortened == ([0] if direct_here else [])
     assert (tmp_path / "out").read_bytes() == data
 
 
