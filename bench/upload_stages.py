@@ -20,6 +20,7 @@ import collections
 import functools
 import hashlib
 import resource
+import shutil
 import statistics
 import sys
 import tempfile
@@ -90,6 +91,14 @@ def chunks(body: bytes) -> Iterator[bytes]:
 
 def run(args: argparse.Namespace) -> None:
     work = Path(tempfile.mkdtemp(prefix="seagrass-bench-stages-"))
+    try:
+        measure(args, work)
+    finally:
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)  # 400 MB of stored files per run
+
+
+def measure(args: argparse.Namespace, work: Path) -> None:
     database_url = f"sqlite:///{work / 'bench.db'}"
     seeded = seed(database_url, work / "files", 10, 1)
     factory = make_sessionmaker(create_db_engine(database_url))
@@ -172,6 +181,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--files", type=int, default=200)
     parser.add_argument("--per-request", type=int, default=10)
+    parser.add_argument("--keep", action="store_true", help="keep the temp DB and files")
     run(parser.parse_args())
     return 0
 
