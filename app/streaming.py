@@ -8,7 +8,8 @@ instead of taking turns.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import TypeVar
 
 import anyio
 import anyio.from_thread
@@ -32,6 +33,7 @@ BATCH_BYTES = 1024 * 1024
 READ_AHEAD = 8
 
 _Batch = list[bytes] | BaseException
+T = TypeVar("T")
 
 
 async def _pump(request: Request, send: MemoryObjectSendStream[_Batch], max_bytes: int) -> None:
@@ -74,6 +76,28 @@ def _pieces(receive: MemoryObjectReceiveStream[_Batch]) -> Iterator[bytes]:
         yield from batch
 
 
+async def consume_body_in_thread(
+    request: Request, consume: Callable[[Iterator[bytes]], T], max_bytes: int
+) -> T:
+    """Run ``consume`` in a worker thread on the request body's pieces, read ahead
+    on the event loop (up to ``max_bytes``; past that the pieces simply stop). What
+    ``consume`` raises, the client going away included (ClientDisconnect), is
+    raised here, and the rest of the body is then left unread."""
+    send, receive = anyio.create_memory_object_stream[_Batch](READ_AHEAD)
+    failure: Exception | None = None
+    async with anyio.create_task_group() as pumping, receive:
+        pumping.start_soon(_pump, request, send, max_bytes)
+        try:
+            result = await anyio.to_thread.run_sync(consume, _pieces(receive))
+        except Exception as exc:  # raised below, outside the task group (no wrapping)
+            failure = exc
+        finally:
+            pumping.cancel_scope.cancel()
+    if failure is not None:
+        raise failure
+    return result
+
+
 async def receive_upload(
     request: Request,
     *,
@@ -97,16 +121,11 @@ async def receive_upload(
         limits=UploadLimits.from_settings(settings),
         boundary=boundary,
     )
-    send, receive = anyio.create_memory_object_stream[_Batch](READ_AHEAD)
-    failure: UploadAborted | ClientDisconnect | None = None
-    async with anyio.create_task_group() as pumping, receive:
-        pumping.start_soon(_pump, request, send, settings.max_request_bytes)
-        try:
-            return await anyio.to_thread.run_sync(processor.run, _pieces(receive))
-        except (UploadAborted, ClientDisconnect) as exc:
-            failure = exc
-        finally:
-            pumping.cancel_scope.cancel()  # the rest of a refused body is not read
-    if isinstance(failure, UploadAborted):
-        raise ProblemError(failure.status, failure.detail, files=processor.outcomes)
-    raise ProblemError(400, "client disconnected during upload", files=processor.outcomes)
+    try:
+        return await consume_body_in_thread(request, processor.run, settings.max_request_bytes)
+    except UploadAborted as exc:
+        raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
+    except ClientDisconnect:
+        raise ProblemError(
+            400, "client disconnected during upload", files=processor.outcomes
+        ) from None

@@ -441,7 +441,7 @@ def http_ceiling(
     speeds: dict[str, float] = {}
     try:
         with httpx.Client(timeout=60) as client:
-            for route in ("read", "hash"):
+            for route in ("read", "hash", "parse"):
                 runs = []
                 for _ in range(3):
                     url = f"http://127.0.0.1:{port}/{route}"
@@ -599,13 +599,15 @@ def report(results: dict[str, Any]) -> None:
         f"per round {', '.join(f'{x:.2f}' for x in ratios)}"
     )
     ceiling = results["http_ceiling"]
+    direct = statistics.median(r["raw_direct_mb_per_s"] for r in rounds)
     print(
         f"HTTP ceiling on this machine (same requests, bare routes): reading the body "
         f"{ceiling['read']:.1f} MB/s ({ceiling['read'] / raw:.2f} x raw), reading and "
-        f"SHA-256 {ceiling['hash']:.1f} MB/s ({ceiling['hash'] / raw:.2f} x raw); the upload "
-        f"reaches {up_mb / ceiling['hash']:.2f} of the latter"
+        f"SHA-256 {ceiling['hash']:.1f} MB/s ({ceiling['hash'] / raw:.2f} x raw), receiving "
+        f"and parsing as the upload does, files dropped, {ceiling['parse']:.1f} MB/s "
+        f"({ceiling['parse'] / max(raw, direct):.2f} x the faster raw); the upload reaches "
+        f"{up_mb / ceiling['parse']:.2f} of the last"
     )
-    direct = statistics.median(r["raw_direct_mb_per_s"] for r in rounds)
     direct_ratios = [r["mb_per_s"] / r["raw_direct_mb_per_s"] for r in rounds]
     print(
         f"raw write+fsync with O_DIRECT (the disk without the page cache) median "

@@ -1,18 +1,25 @@
 """What moving an upload over HTTP costs on this machine, with no service behind it.
 
 A bare Starlette app (run by the same uvicorn) whose routes only read the request body,
-or read it and SHA-256 it as content addressing must: the ceiling any upload handler
-here can reach. ``bench/api.py`` prints it next to the upload figure.
+read it and SHA-256 it as content addressing must, or receive it as the upload does
+(read ahead on the event loop, multipart-parsed in a worker thread, each file's pieces
+collected) and do nothing with the files: the ceilings any upload handler here can
+reach, the last one being the upload without checking, storing or recording.
+``bench/api.py`` prints them next to the upload figure.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Iterator
 
+from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.applications import Starlette
 from starlette.requests import Request
 from starlette.responses import JSONResponse
 from starlette.routing import Route
+
+from app.streaming import consume_body_in_thread
 
 
 async def read_body(request: Request) -> JSONResponse:
@@ -31,6 +38,29 @@ async def read_and_hash(request: Request) -> JSONResponse:
     return JSONResponse({"bytes": size, "sha256": digest.hexdigest()})
 
 
+async def receive_and_parse(request: Request) -> JSONResponse:
+    _, options = parse_options_header(request.headers.get("content-type", ""))
+    files: list[list[memoryview]] = []
+
+    def consume(pieces: Iterator[bytes]) -> int:
+        parser = MultipartParser(
+            options[b"boundary"],
+            {
+                "on_part_begin": lambda: files.append([]),
+                "on_part_data": lambda data, start, end: files[-1].append(
+                    memoryview(data)[start:end]
+                ),
+            },
+        )
+        for piece in pieces:
+            parser.write(piece)
+        parser.finalize()
+        return len(files)
+
+    count = await consume_body_in_thread(request, consume, max_bytes=1 << 40)
+    return JSONResponse({"files": count})
+
+
 async def healthz(request: Request) -> JSONResponse:
     return JSONResponse({"status": "ok"})
 
@@ -40,5 +70,6 @@ app = Starlette(
         Route("/healthz", healthz),
         Route("/read", read_body, methods=["POST"]),
         Route("/hash", read_and_hash, methods=["POST"]),
+        Route("/parse", receive_and_parse, methods=["POST"]),
     ]
 )
