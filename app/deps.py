@@ -16,11 +16,15 @@ DbId = Annotated[int, Path(ge=0, le=MAX_DB_ID)]
 BodyId = Annotated[int, Field(ge=0, le=MAX_DB_ID)]
 
 
-def get_settings_dep(request: Request) -> Settings:
+# Plain lookups are ``async``: FastAPI runs a sync dependency in its thread pool, a hop
+# per dependency per request that costs more than the lookup.
+
+
+async def get_settings_dep(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
 
 
-def get_storage_dep(request: Request) -> Storage:
+async def get_storage_dep(request: Request) -> Storage:
     storage: Storage = request.app.state.storage
     return storage

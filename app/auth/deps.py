@@ -68,13 +68,13 @@ def check_csrf(request: Request, settings: Settings, session_cookie: str) -> Non
         raise HTTPException(403, f"missing or wrong {CSRF_HEADER} header (CSRF protection)")
 
 
-def current_user(user: User | None = Depends(optional_user)) -> User:
+async def current_user(user: User | None = Depends(optional_user)) -> User:
     if user is None:
         raise _unauthorised("not logged in: send 'Authorization: Bearer <token>' or log in")
     return user
 
 
-def site_admin(user: User = Depends(current_user)) -> User:
+async def site_admin(user: User = Depends(current_user)) -> User:
     if not user.is_admin:
         raise HTTPException(403, "only site administrators may do this")
     return user
