@@ -1,18 +1,19 @@
 """Streaming multipart upload of many images in one request.
 
 The body is parsed chunk by chunk as it arrives (python-multipart's push parser), so a
-request never sits in memory or in a spool file: each file part goes straight into a
-storage writer, the per-file and per-request limits are enforced as bytes arrive, and a
-file is refused from its first bytes when its header says it is not an image or has
-too many pixels. Each file gets its own outcome.
+request never sits in memory or in a spool file as a whole: the per-file and
+per-request limits are enforced as bytes arrive, and a file is refused from its first
+bytes when its header says it is not an image or has too many pixels. Each file gets
+its own outcome.
 
 A file is held in memory while it arrives (one larger than ``SPOOL_BYTES`` goes to a
-storage writer instead) and then goes through two stages off the receiving thread,
-so the next file streams in meanwhile: a pool of check threads hashes it, verifies
-its structure and only then stores it (several at once: a disk absorbs parallel
-writes and fsyncs far faster than one after another), and one record thread looks
-up duplicates and writes the database rows in the order the files arrived, keeping
-the session on a single thread. A corrupt file never reaches the store.
+storage writer instead; at most ``MAX_BYTES_IN_FLIGHT`` wait at once) and then goes
+through two stages off the receiving thread, so the next file streams in meanwhile: a
+pool of check threads hashes it, verifies its structure and only then stores it
+(several at once: a disk absorbs parallel writes and fsyncs far faster than one after
+another), and one record thread looks up duplicates and writes the database rows in
+the order the files arrived, several per transaction, keeping the session on a single
+thread. A corrupt file never reaches the store.
 """
 
 from __future__ import annotations
