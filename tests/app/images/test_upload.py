@@ -387,3 +387,41 @@ def test_a_disk_error_fails_the_request_but_keeps_the_files_before_it(
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == ["d0.jpg", "d1.jpg", "d2.jpg"]
     assert _storage_bytes(api) == sum(map(len, photos[:3]))
+
+
+def test_a_file_another_request_stored_first_becomes_a_duplicate(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two requests carry the same new photo: the other one commits between this
+    one's duplicate lookup and its commit. The batch is redone file by file, the
+    photo answers 'duplicate' of the other request's image, the rest are stored."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    shared, own = jpeg_bytes(64, 48, (10, 200, 10)), jpeg_bytes(64, 48, (200, 10, 200))
+    real = upload.UploadProcessor._existing_many
+    raced: list[int] = []
+
+    def lookup_then_lose_the_race(self: Any, keys: set[str]) -> dict[str, tuple[int, str]]:
+        found = real(self, keys)
+        if not raced:  # the first (batch) lookup: the other request commits right after
+            raced.append(0)  # before posting: the other request looks up too
+            other = api.client.post(
+                f"/api/v1/projects/{pid}/images",
+                files=[("files", ("other.jpg", shared, "image/jpeg"))],
+                headers=ann,
+            )
+            raced[0] = other.json()["files"][0]["image_id"]
+        return found
+
+    monkeypatch.setattr(upload.UploadProcessor, "_existing_many", lookup_then_lose_the_race)
+    body = multipart([("files", "mine.jpg", own), ("files", "shared.jpg", shared)])
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=body, headers=multipart_headers(ann)
+    )
+    assert response.status_code == 200, response.text
+    files = {f["filename"]: f for f in response.json()["files"]}
+    assert files["mine.jpg"]["status"] == "stored"
+    assert files["shared.jpg"]["status"] == "duplicate"
+    assert files["shared.jpg"]["image_id"] == raced[0]
+    listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    assert sorted(i["original_filename"] for i in listed) == ["mine.jpg", "other.jpg"]
