@@ -57,7 +57,7 @@ CHECK_THREADS = 4
 SPOOL_BYTES = 32 * 1024 * 1024
 # Files received but not yet recorded: bounds the memory they hold and open files.
 MAX_FILES_IN_FLIGHT = 8
-MAX_BYTES_IN_FLIGHT = 256 * 1024 * 1024
+MAX_BYTES_IN_FLIGHT = 128 * 1024 * 1024  # four spooled files of the largest size
 # Most rows written in one transaction.
 RECORD_BATCH = 32
 MAGIC: list[tuple[bytes, str]] = [
