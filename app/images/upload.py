@@ -439,11 +439,9 @@ class UploadProcessor:
         if first_with:
             try:
                 self.session.commit()
-            except IntegrityError:
-                # One of them arrived in a concurrent request a moment earlier.
+            except IntegrityError as conflict:
                 self.session.rollback()
-                for part, checked in batch:
-                    self._record_one(part, checked)
+                self._record_after_a_race(batch, conflict)
                 return
         for part, checked in batch:
             if checked is None or checked.stored is None:
@@ -461,29 +459,22 @@ class UploadProcessor:
             else:
                 self._duplicate(part, key, image.id, image.original_filename)
 
-    def _record_one(self, part: _Part, checked: _Checked | None) -> None:
-        """One file's outcome and row in a transaction of its own."""
-        if checked is None or checked.stored is None or checked.info is None:
-            reason = part.rejected if checked is None else checked.rejected
-            self._outcome(part, "rejected", reason=reason)
+    def _record_after_a_race(
+        self, batch: list[tuple[_Part, _Checked | None]], conflict: IntegrityError
+    ) -> None:
+        """A file of ``batch`` arrived in a concurrent request a moment earlier: redo
+        the files one transaction each; the one that lost the race is a duplicate."""
+        if len(batch) > 1:
+            for item in batch:
+                self._record_batch([item])
             return
+        part, checked = batch[0]
+        assert checked is not None and checked.stored is not None
         key = checked.stored.key
         found = self._existing_many({key}).get(key)
-        if found is not None:
-            self._duplicate(part, key, *found)
-            return
-        image = self._new_image(part, checked.stored, checked.info)
-        self.session.add(image)
-        try:
-            self.session.commit()
-        except IntegrityError:
-            self.session.rollback()
-            found = self._existing_many({key}).get(key)
-            if found is None:
-                raise
-            self._duplicate(part, key, *found)
-            return
-        self._outcome(part, "stored", image_id=image.id, sha256=key)
+        if found is None:
+            raise conflict  # not the race: some other constraint
+        self._duplicate(part, key, *found)
 
     def _new_image(self, part: _Part, stored: StoredObject, info: ImageInfo) -> Image:
         return Image(

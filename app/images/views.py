@@ -7,7 +7,6 @@ from typing import Any, Literal
 from urllib.parse import quote
 
 import anyio
-import anyio.from_thread
 import anyio.to_thread
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
