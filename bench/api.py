@@ -400,10 +400,27 @@ def raw_direct_write_speed(directory: Path, blobs: list[bytes]) -> float:
     return sum(map(len, blobs)) / MB / elapsed
 
 
+def process_cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a process, its finished threads included (Linux
+    /proc; None elsewhere). The upload's check threads live one request each."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def upload_rounds(
-    client: httpx.Client, url: str, base_jpeg: bytes, storage_dir: Path, args: argparse.Namespace
+    client: httpx.Client,
+    url: str,
+    base_jpeg: bytes,
+    storage_dir: Path,
+    args: argparse.Namespace,
+    server_pid: int,
 ) -> list[dict[str, Any]]:
-    """Raw write speed and upload speed, interleaved over several rounds.
+    """Raw write speed and upload speed, interleaved over several rounds, with the
+    CPU time the server and this client spent on each upload.
 
     fsync on ext4 also flushes other files' dirty pages, so each measurement starts
     after ``os.sync()``; every round uploads new content (no duplicates).
@@ -417,14 +434,29 @@ def upload_rounds(
         os.sync()
         direct = raw_direct_write_speed(storage_dir / ".tmp" / "raw", blobs)
         os.sync()
+        server_before, client_before = process_cpu_seconds(server_pid), os.times()
         upload = upload_speed(client, url, blobs, args.per_request, first)
+        server_after, client_after = process_cpu_seconds(server_pid), os.times()
+        client_cpu = sum(client_after[:2]) - sum(client_before[:2])
+        cpu = {"client_cpu_ms_per_mb": round(client_cpu * 1000 / upload["mb"], 2)}
+        if server_before is not None and server_after is not None:
+            server_cpu = server_after - server_before
+            cpu["server_cpu_ms_per_mb"] = round(server_cpu * 1000 / upload["mb"], 2)
+            cpu["cores_busy"] = round((server_cpu + client_cpu) / upload["seconds"], 2)
         rounds.append(
-            {"raw_mb_per_s": round(raw, 1), "raw_direct_mb_per_s": round(direct, 1), **upload}
+            {
+                "raw_mb_per_s": round(raw, 1),
+                "raw_direct_mb_per_s": round(direct, 1),
+                **upload,
+                **cpu,
+            }
         )
         print(
             f"upload round {round_index + 1}: {upload['mb_per_s']} MB/s, "
             f"raw {raw:.1f} MB/s (ratio {upload['mb_per_s'] / raw:.2f}), "
-            f"raw O_DIRECT {direct:.1f} MB/s (ratio {upload['mb_per_s'] / direct:.2f})",
+            f"raw O_DIRECT {direct:.1f} MB/s (ratio {upload['mb_per_s'] / direct:.2f}); "
+            f"CPU per MB: server {cpu.get('server_cpu_ms_per_mb', '?')} ms, client "
+            f"{cpu['client_cpu_ms_per_mb']} ms ({cpu.get('cores_busy', '?')} cores busy)",
             flush=True,
         )
     return rounds
@@ -563,7 +595,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             results["decode_ms"] = round(_decode_ms(base_jpeg), 1)
             results["check_ms"] = round(_check_ms(base_jpeg), 1)
             results["upload_rounds"] = upload_rounds(
-                client, images_url, base_jpeg, storage_dir, args
+                client, images_url, base_jpeg, storage_dir, args, server.pid
             )
             results["http_ceiling"] = http_ceiling(env, workdir, base_jpeg, args)
         results["load_after"] = round(os.getloadavg()[0], 1)
@@ -615,6 +647,16 @@ def report(results: dict[str, Any]) -> None:
         f"that: {up_mb / direct:.2f}, per round "
         f"{', '.join(f'{x:.2f}' for x in direct_ratios)}"
     )
+    if all("server_cpu_ms_per_mb" in r for r in rounds):
+        per_mb = statistics.median(
+            r["server_cpu_ms_per_mb"] + r["client_cpu_ms_per_mb"] for r in rounds
+        )
+        cpus = results["cpus"] or 1
+        print(
+            f"upload CPU: server + client {per_mb:.2f} ms per MB (median), "
+            f"{statistics.median(r['cores_busy'] for r in rounds):.2f} of {cpus} cores busy; "
+            f"with every core busy that would cap the upload at {cpus * 1000 / per_mb:.0f} MB/s"
+        )
     worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
     print(
         f"per 2 MB file: structural integrity check {results['check_ms']} ms "

@@ -13,7 +13,9 @@ pool of check threads hashes it, verifies its structure and only then stores it
 (several at once: a disk absorbs parallel writes and fsyncs far faster than one after
 another), and one record thread looks up duplicates and writes the database rows in
 the order the files arrived, several per transaction, keeping the session on a single
-thread. A corrupt file never reaches the store.
+thread; the new files' folder entries are synced together just before their rows
+commit, so a row never names a file a power cut could take away. A corrupt file never
+reaches the store.
 """
 
 from __future__ import annotations
@@ -385,7 +387,7 @@ class UploadProcessor:
         """Check a file held in memory, then store it. Runs on a check thread."""
         try:
             stored, info = self.storage.put_checked(
-                chunks, self._inspect, max_bytes=self.limits.max_file_bytes
+                chunks, self._inspect, max_bytes=self.limits.max_file_bytes, defer_sync=True
             )
         except ImageError as exc:
             return _Checked(rejected=_reason(exc))
@@ -424,8 +426,9 @@ class UploadProcessor:
             self._record_batch(batch)
 
     def _record_batch(self, batch: list[tuple[_Part, _Checked | None]]) -> None:
-        """Outcomes for consecutive files, with one duplicate lookup and one commit
-        for all their new rows (a commit per file cost ~1 ms of the GIL each)."""
+        """Outcomes for consecutive files, with one duplicate lookup, one storage sync
+        and one commit for all their new rows (a commit per file cost ~1 ms of the GIL
+        each; a folder sync per file, one more disk flush each)."""
         keys = {c.stored.key for _, c in batch if c is not None and c.stored is not None}
         existing = self._existing_many(keys)
         first_with: dict[str, tuple[_Part, Image]] = {}
@@ -437,6 +440,8 @@ class UploadProcessor:
                 first_with[key] = (part, self._new_image(part, checked.stored, checked.info))
                 self.session.add(first_with[key][1])
         if first_with:
+            # The new files' names become durable together, before any row names them.
+            self.storage.sync(first_with)
             try:
                 self.session.commit()
             except IntegrityError as conflict:

@@ -149,14 +149,24 @@ class Storage(ABC):
         check: Callable[[memoryview], T],
         *,
         max_bytes: int | None = None,
+        defer_sync: bool = False,
     ) -> tuple[StoredObject, T]:
         """Store an object held in memory as ``pieces`` only if ``check`` accepts the
         whole of it: whatever ``check`` raises propagates and nothing is stored.
         Returns the stored object and what ``check`` returned. ``check`` must not
-        keep the view it is given."""
+        keep the view it is given.
+
+        With ``defer_sync`` the object's bytes are durable when this returns but its
+        name may not survive a power cut until ``sync`` is called with its key: a
+        caller storing many objects syncs them together before recording any."""
         data = b"".join(pieces)
         checked = check(memoryview(data))
         return self.put_bytes(data, max_bytes=max_bytes), checked
+
+    def sync(self, keys: Iterable[str]) -> None:
+        """Make objects put with ``defer_sync`` durable (a no-op where every put
+        already is)."""
+        return None
 
     @abstractmethod
     def open(self, key: str) -> BinaryIO:

@@ -12,8 +12,10 @@ import hashlib
 import mmap
 import os
 import tempfile
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO, TypeVar
 
@@ -28,6 +30,8 @@ from app.storage.base import (
 from app.storage.directio import AlignedBuffers, fill, write_file
 
 TEMP_DIR_NAME = ".tmp"
+# Folder syncs issued together by ``sync`` (an upload batch is at most 32 files).
+SYNC_THREADS = 8
 T = TypeVar("T")
 
 
@@ -118,9 +122,10 @@ class LocalStorage(Storage):
         self, root: str | Path, *, fsync_directories: bool = True, direct_writes: bool = True
     ) -> None:
         """``fsync_directories`` also syncs the folder after each rename, so a stored
-        object survives a power cut as soon as ``put`` returns (it costs about as much
-        as the file's own fsync; turn it off only where the filesystem journals renames
-        in order with data, or losing the last few uploads on a crash is acceptable).
+        object survives a power cut as soon as ``put`` returns, or, put with
+        ``defer_sync``, once ``sync`` returns (a sync costs about as much as the file's
+        own fsync; turn it off only where the filesystem journals renames in order
+        with data, or losing the last few uploads on a crash is acceptable).
         ``direct_writes`` lets ``put_bytes`` bypass the page cache (see directio)."""
         self.root = Path(root).resolve()
         self.fsync_directories = fsync_directories
@@ -128,15 +133,36 @@ class LocalStorage(Storage):
         self.temp_dir = self.root / TEMP_DIR_NAME
         self.temp_dir.mkdir(parents=True, exist_ok=True)
         self._buffers = AlignedBuffers()
+        self._sync_pool: ThreadPoolExecutor | None = None  # started by the first sync
+        self._sync_pool_lock = threading.Lock()
 
-    def install(self, temp_path: Path, key: str) -> None:
-        """Move a complete, fsynced temporary file into place as ``key``, atomically."""
+    def install(self, temp_path: Path, key: str, *, sync_directory: bool = True) -> None:
+        """Move a complete, fsynced temporary file into place as ``key``, atomically
+        (its folder synced unless the caller does that later, see ``sync``)."""
         target = self.path_for(key)
         target.parent.mkdir(parents=True, exist_ok=True)
         os.chmod(temp_path, 0o644)
         os.replace(temp_path, target)
-        if self.fsync_directories:
+        if self.fsync_directories and sync_directory:
             _fsync_dir(target.parent)
+
+    def sync(self, keys: Iterable[str]) -> None:
+        """Sync the folders of ``keys``, all at once: a journalling filesystem commits
+        their renames in one transaction and the disk merges the flushes that arrive
+        together, so a batch costs about one sync (one after another, each its own)."""
+        if not self.fsync_directories:
+            return
+        folders = sorted({self.path_for(key).parent for key in keys})
+        if len(folders) <= 1:
+            for folder in folders:
+                _fsync_dir(folder)
+            return
+        with self._sync_pool_lock:
+            if self._sync_pool is None:
+                self._sync_pool = ThreadPoolExecutor(SYNC_THREADS, "storage-sync")
+            pool = self._sync_pool
+        for done in [pool.submit(_fsync_dir, folder) for folder in folders]:
+            done.result()
 
     def put_checked(
         self,
@@ -144,6 +170,7 @@ class LocalStorage(Storage):
         check: Callable[[memoryview], T],
         *,
         max_bytes: int | None = None,
+        defer_sync: bool = False,
     ) -> tuple[StoredObject, T]:
         """As the base method, assembling the object in a reused page-aligned buffer
         that is hashed, checked and then written from directly (see directio)."""
@@ -158,7 +185,7 @@ class LocalStorage(Storage):
             key = hashlib.sha256(view).hexdigest()
             del view
             if not self.exists(key):
-                self._write_new(buffer, size, key)
+                self._write_new(buffer, size, key, sync_directory=not defer_sync)
         return StoredObject(key=key, size=size), checked
 
     def put_bytes(
@@ -174,7 +201,9 @@ class LocalStorage(Storage):
             self._write_new(buffer, fill(buffer, [data]), key)
         return StoredObject(key=key, size=len(data))
 
-    def _write_new(self, buffer: mmap.mmap, size: int, key: str) -> None:
+    def _write_new(
+        self, buffer: mmap.mmap, size: int, key: str, *, sync_directory: bool = True
+    ) -> None:
         fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
         try:
             try:
@@ -182,7 +211,7 @@ class LocalStorage(Storage):
                 os.fsync(fd)
             finally:
                 os.close(fd)
-            self.install(Path(name), key)
+            self.install(Path(name), key, sync_directory=sync_directory)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(name)

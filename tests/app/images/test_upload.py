@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from PIL import Image as PILImage
+from sqlalchemy import func, select
 
 from app.images import upload
+from app.images.models import Image
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import (
     BOUNDARY,
@@ -362,6 +364,43 @@ def test_client_gone_mid_upload_answers_and_keeps_the_files_before(api: Api) -> 
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == ["f0.jpg", "f1.jpg"]
     assert _storage_bytes(api) == len(photos[0]) + len(photos[1])
+
+
+def test_new_files_are_synced_before_any_row_names_them(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The folder entries of a batch's new files are made durable in one storage sync,
+    and only then are their rows committed (a crash in between leaves unnamed files,
+    never a row without its file)."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photos = [jpeg_bytes(64, 48, (i * 40, 60, 200)) for i in range(5)]
+    storage = api.app.state.storage
+    real_sync = storage.sync
+    syncs: list[tuple[set[str], int]] = []
+
+    def watched_sync(keys: Any) -> None:
+        keys = set(keys)
+        with api.app.state.sessionmaker() as session:
+            named = session.scalar(
+                select(func.count()).select_from(Image).where(Image.sha256.in_(keys))
+            )
+        syncs.append((keys, int(named or 0)))
+        real_sync(keys)
+
+    monkeypatch.setattr(storage, "sync", watched_sync)
+    body = multipart(
+        [("files", f"s{i}.jpg", data) for i, data in enumerate(photos)]
+        + [("files", "again.jpg", photos[0])]
+    )
+    response = api.client.post(
+        f"/api/v1/projects/{pid}/images", content=body, headers=multipart_headers(ann)
+    )
+    assert response.status_code == 200, response.text
+    files = response.json()["files"]
+    assert [f["status"] for f in files] == ["stored"] * 5 + ["duplicate"]
+    assert syncs and all(named == 0 for _, named in syncs)
+    assert set().union(*(keys for keys, _ in syncs)) == {f["sha256"] for f in files}
 
 
 def test_a_disk_error_fails_the_request_but_keeps_the_files_before_it(

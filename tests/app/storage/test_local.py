@@ -182,3 +182,37 @@ def test_without_directory_fsync_objects_are_still_stored(tmp_path: Path) -> Non
     storage = LocalStorage(tmp_path / "fast", fsync_directories=False)
     stored = storage.put_bytes(b"quick")
     assert storage.read_bytes(stored.key) == b"quick"
+
+
+def test_deferred_sync_syncs_each_folder_once_when_asked(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    synced: list[Path] = []
+    monkeypatch.setattr("app.storage.local._fsync_dir", synced.append)
+    storage = LocalStorage(tmp_path / "files")
+    immediate, _ = storage.put_checked([b"synced at once"], len)
+    assert synced == [storage.path_for(immediate.key).parent]
+    synced.clear()
+    later = [
+        storage.put_checked([f"later {i}".encode()], len, defer_sync=True)[0] for i in range(3)
+    ]
+    assert synced == []  # the bytes are fsynced, the folders wait for sync()
+    assert all(storage.read_bytes(s.key) == f"later {i}".encode() for i, s in enumerate(later))
+    storage.sync([s.key for s in later] + [later[0].key])
+    assert sorted(synced) == sorted({storage.path_for(s.key).parent for s in later})
+
+
+def test_sync_without_directory_fsync_does_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    synced: list[Path] = []
+    monkeypatch.setattr("app.storage.local._fsync_dir", synced.append)
+    storage = LocalStorage(tmp_path / "fast", fsync_directories=False)
+    stored, _ = storage.put_checked([b"quick"], len, defer_sync=True)
+    storage.sync([stored.key])
+    assert synced == [] and storage.read_bytes(stored.key) == b"quick"
+
+
+def test_sync_refuses_malformed_keys(storage: LocalStorage) -> None:
+    with pytest.raises(InvalidKey):
+        storage.sync(["../../etc/passwd"])
