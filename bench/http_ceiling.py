@@ -2,24 +2,21 @@
 
 A bare Starlette app (run by the same uvicorn) whose routes only read the request body,
 read it and SHA-256 it as content addressing must, or receive it as the upload does
-(read ahead on the event loop, multipart-parsed in a worker thread, each file's pieces
-collected) and do nothing with the files: the ceilings any upload handler here can
-reach, the last one being the upload without checking, storing or recording.
+(multipart-parsed on the event loop as it arrives, each file's pieces collected) and
+do nothing with the files: the ceilings any upload handler here can reach, the last
+one being the upload without checking, storing or recording.
 ``bench/api.py`` prints them next to the upload figure.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterator
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.applications import Starlette
 from starlette.requests import Request
 from starlette.responses import JSONResponse
 from starlette.routing import Route
-
-from app.streaming import consume_body_in_thread
 
 
 async def read_body(request: Request) -> JSONResponse:
@@ -41,24 +38,17 @@ async def read_and_hash(request: Request) -> JSONResponse:
 async def receive_and_parse(request: Request) -> JSONResponse:
     _, options = parse_options_header(request.headers.get("content-type", ""))
     files: list[list[memoryview]] = []
-
-    def consume(pieces: Iterator[bytes]) -> int:
-        parser = MultipartParser(
-            options[b"boundary"],
-            {
-                "on_part_begin": lambda: files.append([]),
-                "on_part_data": lambda data, start, end: files[-1].append(
-                    memoryview(data)[start:end]
-                ),
-            },
-        )
-        for piece in pieces:
-            parser.write(piece)
-        parser.finalize()
-        return len(files)
-
-    count = await consume_body_in_thread(request, consume, max_bytes=1 << 40)
-    return JSONResponse({"files": count})
+    parser = MultipartParser(
+        options[b"boundary"],
+        {
+            "on_part_begin": lambda: files.append([]),
+            "on_part_data": lambda data, start, end: files[-1].append(memoryview(data)[start:end]),
+        },
+    )
+    async for piece in request.stream():
+        parser.write(piece)
+    parser.finalize()
+    return JSONResponse({"files": len(files)})
 
 
 async def healthz(request: Request) -> JSONResponse:

@@ -25,7 +25,7 @@ import datetime as dt
 import io
 import logging
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -212,49 +212,78 @@ class UploadProcessor:
         self.parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
 
     # --- driving -------------------------------------------------------------
+    # The request handler pushes body pieces with ``feed`` on the event loop (parsing
+    # there saves a thread hop per piece; the files' checks and rows run on threads),
+    # waits for ``next_to_wait`` while too much is in flight, then calls ``end``,
+    # ``close`` and ``result`` (the last two block: off the event loop). ``run`` does
+    # the same on one thread.
 
-    def run(self, chunks: Iterator[bytes]) -> UploadResult:
+    def run(self, chunks: Iterable[bytes]) -> UploadResult:
         try:
-            self._receive(chunks)
+            for chunk in chunks:
+                self.feed(chunk)
+                while (oldest := self.next_to_wait()) is not None:
+                    oldest.result()
+            self.end()
         finally:
-            if self._part.writer is not None:
-                self._part.writer.abort()
-            # Files received in full are kept even when the request fails later.
-            self._checkers.shutdown(wait=True)
-            self._recorder.shutdown(wait=True)
+            self.close()
+        return self.result()
+
+    def feed(self, chunk: bytes) -> None:
+        """Parse the next piece of the body; raises UploadAborted when the request as
+        a whole must be refused."""
+        self.received += len(chunk)
+        if self.received > self.limits.max_request_bytes:
+            raise UploadAborted(
+                413,
+                f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
+                "bytes; upload fewer files per request",
+            )
+        try:
+            self.parser.write(chunk)
+        except MultipartParseError as exc:
+            raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
+
+    def next_to_wait(self) -> Future[None] | None:
+        """The oldest received file's record, while too many files or bytes are in
+        flight to take more of the body (wait for it, then ask again), else None."""
+        while self._settled < len(self._pending):
+            oldest, size = self._pending[self._settled]
+            if not oldest.done():
+                over = (
+                    len(self._pending) - self._settled > MAX_FILES_IN_FLIGHT
+                    or self._bytes_in_flight > MAX_BYTES_IN_FLIGHT
+                )
+                return oldest if over else None
+            oldest.result()  # a failure while storing a file fails the request
+            self._settled += 1
+            self._bytes_in_flight -= size
+        return None
+
+    def end(self) -> None:
+        """The body is complete: it must have ended with its closing boundary."""
+        self.parser.finalize()
+        if not self.ended:
+            raise UploadAborted(400, "multipart body ended before its closing boundary")
+
+    def close(self) -> None:
+        """Wait for the received files' checks and rows (blocks). Files received in
+        full are kept even when the request fails later."""
+        if self._part.writer is not None:
+            self._part.writer.abort()
+        self._checkers.shutdown(wait=True)
+        self._recorder.shutdown(wait=True)
+
+    def result(self) -> UploadResult:
+        """Each file's outcome and the metadata report, once closed (blocks: the
+        metadata goes to the database)."""
         for future, _ in self._pending:
             future.result()  # a failure while storing a file fails the request
         report = self._apply_metadata() if self.metadata_seen else None
         return UploadResult(files=self.outcomes, metadata=report)
 
-    def _receive(self, chunks: Iterator[bytes]) -> None:
-        for chunk in chunks:
-            self.received += len(chunk)
-            if self.received > self.limits.max_request_bytes:
-                raise UploadAborted(
-                    413,
-                    f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
-                    "bytes; upload fewer files per request",
-                )
-            try:
-                self.parser.write(chunk)
-            except MultipartParseError as exc:
-                raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
-        self.parser.finalize()
-        if not self.ended:
-            raise UploadAborted(400, "multipart body ended before its closing boundary")
-
     def _finish_later(self, part: _Part, checked: Future[_Checked] | None) -> None:
-        """Queue a received file's database record behind the files before it, first
-        waiting while too many files or bytes are in flight."""
-        while self._settled < len(self._pending) and (
-            len(self._pending) - self._settled >= MAX_FILES_IN_FLIGHT
-            or self._bytes_in_flight + part.size > MAX_BYTES_IN_FLIGHT
-        ):
-            oldest, size = self._pending[self._settled]
-            oldest.result()
-            self._settled += 1
-            self._bytes_in_flight -= size
+        """Queue a received file's database record behind the files before it."""
         self._bytes_in_flight += part.size
         self._checks.append(checked)
         recorded = self._recorder.submit(self._record, len(self._checks) - 1, part, checked)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import io
 import json
+import threading
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -364,6 +365,50 @@ def test_client_gone_mid_upload_answers_and_keeps_the_files_before(api: Api) -> 
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == ["f0.jpg", "f1.jpg"]
     assert _storage_bytes(api) == len(photos[0]) + len(photos[1])
+
+
+def test_files_waiting_for_storage_do_not_hold_up_other_requests(
+    api: Api, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """More files than may be in flight, the store stalled: the upload waits for its
+    oldest file without blocking the event loop, so another request is answered
+    meanwhile, and once the store moves again every file is stored."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    monkeypatch.setattr(upload, "MAX_FILES_IN_FLIGHT", 1)
+    storage = api.app.state.storage
+    real = storage.put_checked
+    storing, released = threading.Event(), threading.Event()
+
+    def stalled(pieces: Any, check: Any, **kwargs: Any) -> Any:
+        storing.set()
+        released.wait(5)
+        return real(pieces, check, **kwargs)
+
+    monkeypatch.setattr(storage, "put_checked", stalled)
+    photos = [jpeg_bytes(64, 48, (i * 60, 30, 90)) for i in range(4)]
+    body = multipart([("files", f"w{i}.jpg", data) for i, data in enumerate(photos)])
+
+    async def run() -> tuple[float, httpx.Response, httpx.Response]:
+        transport = httpx.ASGITransport(app=api.app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+            uploading = asyncio.create_task(
+                client.post(
+                    f"/api/v1/projects/{pid}/images", content=body, headers=multipart_headers(ann)
+                )
+            )
+            assert await asyncio.to_thread(storing.wait, 10)
+            started = time.monotonic()
+            other = await client.get(f"/api/v1/projects/{pid}/images", headers=ann)
+            waited = time.monotonic() - started
+            assert not uploading.done()
+            released.set()
+            return waited, other, await uploading
+
+    waited, other, uploaded = asyncio.run(run())
+    assert other.status_code == 200 and waited < 10
+    assert uploaded.status_code == 200, uploaded.text
+    assert [f["status"] for f in uploaded.json()["files"]] == ["stored"] * 4
 
 
 def test_new_files_are_synced_before_any_row_names_them(
