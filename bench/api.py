@@ -282,15 +282,20 @@ def service_latency(database_url: str, project_id: int, n: int) -> list[dict[str
 
 
 def start_server(
-    env: dict[str, str], port: int, log_path: Path, target: str = "app.main:create_app"
+    env: dict[str, str],
+    port: int,
+    log_path: Path,
+    target: str = "app.main:create_app",
+    repo: Path = REPO,
 ) -> subprocess.Popen[bytes]:
+    """uvicorn serving ``target`` from the checkout ``repo`` (give it PYTHONPATH too)."""
     log = log_path.open("wb")
     factory = ["--factory"] if target.endswith("create_app") else []
     process = subprocess.Popen(
         [sys.executable, "-m", "uvicorn", target, *factory,
          "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
          "--no-access-log"],
-        cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
+        cwd=repo, env=env, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
@@ -418,16 +423,18 @@ def upload_rounds(
     storage_dir: Path,
     args: argparse.Namespace,
     server_pid: int,
+    first_variant: int = 0,
 ) -> list[dict[str, Any]]:
     """Raw write speed and upload speed, interleaved over several rounds, with the
     CPU time the server and this client spent on each upload.
 
     fsync on ext4 also flushes other files' dirty pages, so each measurement starts
-    after ``os.sync()``; every round uploads new content (no duplicates).
+    after ``os.sync()``; every round uploads new content (no duplicates; a caller
+    measuring the same server again passes a ``first_variant`` past the last one).
     """
     rounds = []
     for round_index in range(args.rounds):
-        first = round_index * args.uploads
+        first = first_variant + round_index * args.uploads
         blobs = [_variant(base_jpeg, first + i) for i in range(args.uploads)]
         os.sync()
         raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)

@@ -348,6 +348,8 @@ class UploadProcessor:
             part.chunks.append(chunk)
             return
         if part.writer is None:
+            # Past SPOOL_BYTES (rare for survey photos) the pieces are written as they
+            # arrive, on the receiving event loop: one page-cache write per piece.
             part.writer = self.storage.open_writer(max_bytes=self.limits.max_file_bytes)
             for kept in part.chunks:
                 part.writer.write(kept)

@@ -153,10 +153,6 @@ class LocalStorage(Storage):
         if not self.fsync_directories:
             return
         folders = sorted({self.path_for(key).parent for key in keys})
-        if len(folders) <= 1:
-            for folder in folders:
-                _fsync_dir(folder)
-            return
         with self._sync_pool_lock:
             if self._sync_pool is None:
                 self._sync_pool = ThreadPoolExecutor(SYNC_THREADS, "storage-sync")
