@@ -19,6 +19,7 @@ from app.errors import (
     install_outermost,
 )
 from app.jobs.service import install_reaper
+from app.memory import retain_freed_memory
 from app.ratelimit import RateLimiter
 from app.storage import get_storage
 
@@ -49,6 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if not settings.secret_key:
         settings.secret_key = _stored_secret_key(settings)
     configure_logging(settings.log_level)
+    retain_freed_memory()  # process-wide: this process serves the app
     app = FastAPI(
         title="Seagrass survey service",
         version="0.1.0",

@@ -5,7 +5,9 @@ read it and SHA-256 it as content addressing must, or receive it as the upload d
 (multipart-parsed on the event loop as it arrives, each file's pieces collected) and
 do nothing with the files: the ceilings any upload handler here can reach, the last
 one being the upload without checking, storing or recording.
-``bench/api.py`` prints them next to the upload figure.
+``bench/api.py`` prints them next to the upload figure. The process keeps freed heap
+memory as the service's does (app.memory); without that, receiving alone costs ~4x
+the CPU here.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from starlette.applications import Starlette
 from starlette.requests import Request
 from starlette.responses import JSONResponse
 from starlette.routing import Route
+
+from app.memory import retain_freed_memory
 
 
 async def read_body(request: Request) -> JSONResponse:
@@ -55,6 +59,8 @@ async def healthz(request: Request) -> JSONResponse:
     return JSONResponse({"status": "ok"})
 
 
+# The same heap padding as the service's process (see app.memory).
+retain_freed_memory()
 app = Starlette(
     routes=[
         Route("/healthz", healthz),
