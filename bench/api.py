@@ -5,14 +5,16 @@
 
 It seeds a project with N images straight into the database (bulk SQL through the
 models; a subset of them backed by real files in storage), starts ``uvicorn`` on
-loopback in a subprocess, then measures over HTTP with one keep-alive client:
+loopback in a subprocess, then measures over HTTP with keep-alive clients:
 
 - p50 / p99 latency of image list pages (first page, deep keyset pages, filters);
 - p50 / p99 latency of getting one image's cells;
-- upload throughput (MB/s) of 200 JPEGs of ~2 MB, in requests of 10 files, next to
-  the raw write speed of the same bytes written and fsynced by plain Python into the
-  same filesystem, and written with O_DIRECT (no page cache); five interleaved rounds
-  (each after ``os.sync()``), medians and per-round ratios.
+- upload throughput (MB/s) of 200 JPEGs of ~2 MB, in requests of 10 files, sent as
+  the web UI sends them (two requests in flight, each on its own connection) and one
+  request at a time, next to the raw write speed of the same bytes written and fsynced
+  by plain Python into the same filesystem, and written with O_DIRECT (no page cache);
+  after one warm-up request, five interleaved rounds (each measurement after
+  ``os.sync()``), medians and per-round ratios.
 
 Targets (issue 4): list p99 < 50 ms on SQLite; upload >= half the raw write speed.
 """
@@ -33,6 +35,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +52,8 @@ SITES = [f"site-{i:02d}" for i in range(20)]
 ROWS, COLS = 5, 8
 CLASSES = 4
 MB = 1024 * 1024
+# Upload requests the web UI keeps in flight (frontend/js/upload.js, UPLOADS_IN_FLIGHT).
+WEB_UI_IN_FLIGHT = 2
 
 
 def _free_port() -> int:
@@ -426,47 +431,81 @@ def upload_rounds(
     first_variant: int = 0,
 ) -> list[dict[str, Any]]:
     """Raw write speed and upload speed, interleaved over several rounds, with the
-    CPU time the server and this client spent on each upload.
+    CPU time the server and this client spent on each upload. Each round uploads once
+    per entry of ``args.in_flight`` (requests kept in flight at once; the first entry
+    is the round's headline figure), after one warm-up request that is not counted.
 
     fsync on ext4 also flushes other files' dirty pages, so each measurement starts
-    after ``os.sync()``; every round uploads new content (no duplicates; a caller
-    measuring the same server again passes a ``first_variant`` past the last one).
+    after ``os.sync()``; every upload sends new content (no duplicates; a caller
+    measuring the same server again passes a ``first_variant`` past the last one,
+    see ``variants_used``).
     """
+    warm = [_variant(base_jpeg, first_variant + i) for i in range(args.per_request)]
+    upload_speed(client, url, warm, args.per_request, first_variant, counted=False)
     rounds = []
+    next_variant = first_variant + args.per_request
     for round_index in range(args.rounds):
-        first = first_variant + round_index * args.uploads
+        first = next_variant
         blobs = [_variant(base_jpeg, first + i) for i in range(args.uploads)]
         os.sync()
         raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
         os.sync()
         direct = raw_direct_write_speed(storage_dir / ".tmp" / "raw", blobs)
-        os.sync()
-        server_before, client_before = process_cpu_seconds(server_pid), os.times()
-        upload = upload_speed(client, url, blobs, args.per_request, first)
-        server_after, client_after = process_cpu_seconds(server_pid), os.times()
-        client_cpu = sum(client_after[:2]) - sum(client_before[:2])
-        cpu = {"client_cpu_ms_per_mb": round(client_cpu * 1000 / upload["mb"], 2)}
-        if server_before is not None and server_after is not None:
-            server_cpu = server_after - server_before
-            cpu["server_cpu_ms_per_mb"] = round(server_cpu * 1000 / upload["mb"], 2)
-            cpu["cores_busy"] = round((server_cpu + client_cpu) / upload["seconds"], 2)
+        by_mode: dict[int, dict[str, Any]] = {}
+        for in_flight in args.in_flight:
+            blobs = [_variant(base_jpeg, next_variant + i) for i in range(args.uploads)]
+            os.sync()
+            by_mode[in_flight] = _measured_upload(
+                client, url, blobs, args.per_request, next_variant, in_flight, server_pid
+            )
+            next_variant += args.uploads
+        headline = by_mode[args.in_flight[0]]
         rounds.append(
             {
                 "raw_mb_per_s": round(raw, 1),
                 "raw_direct_mb_per_s": round(direct, 1),
-                **upload,
-                **cpu,
+                **headline,
+                "by_in_flight": by_mode,
             }
         )
+        figures = "; ".join(
+            f"{n} in flight {m['mb_per_s']} MB/s (ratio {m['mb_per_s'] / max(raw, direct):.2f})"
+            for n, m in by_mode.items()
+        )
         print(
-            f"upload round {round_index + 1}: {upload['mb_per_s']} MB/s, "
-            f"raw {raw:.1f} MB/s (ratio {upload['mb_per_s'] / raw:.2f}), "
-            f"raw O_DIRECT {direct:.1f} MB/s (ratio {upload['mb_per_s'] / direct:.2f}); "
-            f"CPU per MB: server {cpu.get('server_cpu_ms_per_mb', '?')} ms, client "
-            f"{cpu['client_cpu_ms_per_mb']} ms ({cpu.get('cores_busy', '?')} cores busy)",
+            f"upload round {round_index + 1}: raw {raw:.1f} MB/s, raw O_DIRECT {direct:.1f} "
+            f"MB/s; upload {figures}; CPU per MB at {args.in_flight[0]} in flight: server "
+            f"{headline.get('server_cpu_ms_per_mb', '?')} ms, client "
+            f"{headline['client_cpu_ms_per_mb']} ms ({headline.get('cores_busy', '?')} cores busy)",
             flush=True,
         )
     return rounds
+
+
+def variants_used(args: argparse.Namespace) -> int:
+    """How many distinct files ``upload_rounds`` sends with these arguments."""
+    return args.per_request + args.rounds * len(args.in_flight) * args.uploads
+
+
+def _measured_upload(
+    client: httpx.Client,
+    url: str,
+    blobs: list[bytes],
+    per_request: int,
+    first: int,
+    in_flight: int,
+    server_pid: int,
+) -> dict[str, Any]:
+    server_before, client_before = process_cpu_seconds(server_pid), os.times()
+    upload = upload_speed(client, url, blobs, per_request, first, in_flight=in_flight)
+    server_after, client_after = process_cpu_seconds(server_pid), os.times()
+    client_cpu = sum(client_after[:2]) - sum(client_before[:2])
+    upload["client_cpu_ms_per_mb"] = round(client_cpu * 1000 / upload["mb"], 2)
+    if server_before is not None and server_after is not None:
+        server_cpu = server_after - server_before
+        upload["server_cpu_ms_per_mb"] = round(server_cpu * 1000 / upload["mb"], 2)
+        upload["cores_busy"] = round((server_cpu + client_cpu) / upload["seconds"], 2)
+    return upload
 
 
 def http_ceiling(
@@ -484,7 +523,12 @@ def http_ceiling(
                 runs = []
                 for _ in range(3):
                     url = f"http://127.0.0.1:{port}/{route}"
-                    runs.append(upload_speed(client, url, blobs, args.per_request, counted=False))
+                    runs.append(
+                        upload_speed(
+                            client, url, blobs, args.per_request, counted=False,
+                            in_flight=args.in_flight[0],
+                        )
+                    )  # fmt: skip
                 speeds[route] = statistics.median(r["mb_per_s"] for r in runs)
     finally:
         server.terminate()
@@ -511,19 +555,47 @@ def upload_speed(
     per_request: int,
     first: int = 0,
     counted: bool = True,
+    in_flight: int = 1,
 ) -> dict[str, Any]:
-    started = time.perf_counter()
-    stored = 0
-    for offset in range(0, len(blobs), per_request):
-        files = [
+    """Upload ``blobs`` in requests of ``per_request`` files, ``in_flight`` requests
+    at once (each on its own connection, as a browser sends them; 1: one after
+    another on ``client``)."""
+    requests = [
+        [
             ("files", (f"upload_{first + offset + i:05d}.jpg", blob, "image/jpeg"))
             for i, blob in enumerate(blobs[offset : offset + per_request])
         ]
-        response = client.post(url, files=files, timeout=120)
+        for offset in range(0, len(blobs), per_request)
+    ]
+
+    def send(on: httpx.Client, files: list[Any]) -> int:
+        response = on.post(url, files=files, timeout=120)
         response.raise_for_status()
-        if counted:
-            stored += sum(1 for f in response.json()["files"] if f["status"] == "stored")
-    elapsed = time.perf_counter() - started
+        if not counted:
+            return 0
+        return sum(1 for f in response.json()["files"] if f["status"] == "stored")
+
+    lanes = [client] + [
+        httpx.Client(headers=client.headers, timeout=120) for _ in range(in_flight - 1)
+    ]
+    try:
+        for lane in lanes[1:]:
+            lane.get(str(httpx.URL(url).join("/healthz"))).raise_for_status()  # connect
+        started = time.perf_counter()
+        if in_flight == 1:
+            stored = sum(send(client, files) for files in requests)
+        else:
+            with ThreadPoolExecutor(in_flight) as pool:
+                queue = iter(requests)
+
+                def lane_sends(lane: httpx.Client) -> int:
+                    return sum(send(lane, files) for files in queue)
+
+                stored = sum(pool.map(lane_sends, lanes))
+        elapsed = time.perf_counter() - started
+    finally:
+        for lane in lanes[1:]:
+            lane.close()
     total = sum(map(len, blobs)) / MB
     return {
         "files": len(blobs),
@@ -626,57 +698,72 @@ def report(results: dict[str, Any]) -> None:
         print(f"{row['name']:34} {row['n']:5d} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} "
               f"{row['max_ms']:8.2f} {row['avg_bytes']:8d}")  # fmt: skip
     rounds = results["upload_rounds"]
-    up_mb = statistics.median(r["mb_per_s"] for r in rounds)
     raw = statistics.median(r["raw_mb_per_s"] for r in rounds)
-    ratios = [r["mb_per_s"] / r["raw_mb_per_s"] for r in rounds]
+    direct = statistics.median(r["raw_direct_mb_per_s"] for r in rounds)
+    faster = max(raw, direct)
+    modes = list(rounds[0]["by_in_flight"])
     first = rounds[0]
     print(
-        f"upload: {len(rounds)} rounds of {first['files']} files ({first['mb']} MB, "
-        f"{sum(r['stored'] for r in rounds)} stored in all): median {up_mb:.1f} MB/s "
-        f"(runs {[r['mb_per_s'] for r in rounds]}); raw write+fsync median {raw:.1f} MB/s "
-        f"(runs {[r['raw_mb_per_s'] for r in rounds]}); ratio of medians {up_mb / raw:.2f}, "
-        f"per round {', '.join(f'{x:.2f}' for x in ratios)}"
+        f"raw write+fsync of the same files: plain median {raw:.1f} MB/s (runs "
+        f"{[r['raw_mb_per_s'] for r in rounds]}); O_DIRECT (the disk without the page "
+        f"cache) median {direct:.1f} MB/s (runs {[r['raw_direct_mb_per_s'] for r in rounds]})"
     )
-    ceiling = results["http_ceiling"]
-    direct = statistics.median(r["raw_direct_mb_per_s"] for r in rounds)
-    print(
-        f"HTTP ceiling on this machine (same requests, bare routes): reading the body "
-        f"{ceiling['read']:.1f} MB/s ({ceiling['read'] / raw:.2f} x raw), reading and "
-        f"SHA-256 {ceiling['hash']:.1f} MB/s ({ceiling['hash'] / raw:.2f} x raw), receiving "
-        f"and parsing as the upload does, files dropped, {ceiling['parse']:.1f} MB/s "
-        f"({ceiling['parse'] / max(raw, direct):.2f} x the faster raw); the upload reaches "
-        f"{up_mb / ceiling['parse']:.2f} of the last"
-    )
-    direct_ratios = [r["mb_per_s"] / r["raw_direct_mb_per_s"] for r in rounds]
-    print(
-        f"raw write+fsync with O_DIRECT (the disk without the page cache) median "
-        f"{direct:.1f} MB/s (runs {[r['raw_direct_mb_per_s'] for r in rounds]}); upload / "
-        f"that: {up_mb / direct:.2f}, per round "
-        f"{', '.join(f'{x:.2f}' for x in direct_ratios)}"
-    )
-    if all("server_cpu_ms_per_mb" in r for r in rounds):
-        per_mb = statistics.median(
-            r["server_cpu_ms_per_mb"] + r["client_cpu_ms_per_mb"] for r in rounds
-        )
-        cpus = results["cpus"] or 1
+    upload_mb: dict[int, float] = {}
+    for mode in modes:
+        runs = [r["by_in_flight"][mode] for r in rounds]
+        upload_mb[mode] = statistics.median(u["mb_per_s"] for u in runs)
+        ratios = [u["mb_per_s"] / max(r["raw_mb_per_s"], r["raw_direct_mb_per_s"])
+                  for u, r in zip(runs, rounds, strict=True)]  # fmt: skip
         print(
-            f"upload CPU: server + client {per_mb:.2f} ms per MB (median), "
-            f"{statistics.median(r['cores_busy'] for r in rounds):.2f} of {cpus} cores busy; "
-            f"with every core busy that would cap the upload at {cpus * 1000 / per_mb:.0f} MB/s"
+            f"upload, {_in_flight_words(mode)}: {len(rounds)} rounds of {first['files']} files "
+            f"({first['mb']} MB, {sum(u['stored'] for u in runs)} stored in all), median "
+            f"{upload_mb[mode]:.1f} MB/s (runs {[u['mb_per_s'] for u in runs]}); / the faster "
+            f"raw: median {upload_mb[mode] / faster:.2f}, per round "
+            f"{', '.join(f'{x:.2f}' for x in ratios)}; / plain raw {upload_mb[mode] / raw:.2f}"
         )
+        if all("server_cpu_ms_per_mb" in u for u in runs):
+            per_mb = statistics.median(
+                u["server_cpu_ms_per_mb"] + u["client_cpu_ms_per_mb"] for u in runs
+            )
+            cpus = results["cpus"] or 1
+            print(
+                f"    CPU: server {statistics.median(u['server_cpu_ms_per_mb'] for u in runs):.2f}"
+                f" + client {statistics.median(u['client_cpu_ms_per_mb'] for u in runs):.2f} ms "
+                f"per MB (medians), {statistics.median(u['cores_busy'] for u in runs):.2f} of "
+                f"{cpus} cores busy; with every core busy that would cap the upload at "
+                f"{cpus * 1000 / per_mb:.0f} MB/s"
+            )
+    headline = upload_mb[modes[0]]
+    ceiling = results["http_ceiling"]
+    print(
+        f"HTTP ceiling on this machine (same requests, {_in_flight_words(modes[0])}, bare "
+        f"routes): reading the body {ceiling['read']:.1f} MB/s, reading and SHA-256 "
+        f"{ceiling['hash']:.1f} MB/s, receiving and parsing as the upload does, files "
+        f"dropped, {ceiling['parse']:.1f} MB/s ({ceiling['parse'] / faster:.2f} x the faster "
+        f"raw); the upload reaches {headline / ceiling['parse']:.2f} of the last"
+    )
     worst = max(r["p99_ms"] for r in results["latency"] if r["name"].startswith("list"))
     print(
         f"per 2 MB file: structural integrity check {results['check_ms']} ms "
         f"(a full decode, draft 1/8, would be {results['decode_ms']} ms)"
     )
     print(f"target list p99 < 50 ms: {'met' if worst < 50 else 'NOT met'} (worst {worst} ms)")
-    # Judged against the faster of the two baselines: the disk can do that much.
-    ratio = up_mb / max(raw, direct)
-    print(
-        f"target upload >= 0.5 x raw (the faster baseline): "
-        f"{'met' if ratio >= 0.5 else 'NOT met'} ({ratio:.2f}; against plain raw alone "
-        f"{up_mb / raw:.2f})"
-    )
+    # Judged against the faster of the two baselines (the disk can do that much), for
+    # the upload sent as the web UI sends it, then for each other way measured.
+    for index, mode in enumerate(modes):
+        ratio = upload_mb[mode] / faster
+        what = "target upload >= 0.5 x raw (the faster baseline)" if index == 0 else "    the same"
+        print(
+            f"{what}, {_in_flight_words(mode)}: {'met' if ratio >= 0.5 else 'NOT met'} "
+            f"({ratio:.2f}; against plain raw alone {upload_mb[mode] / raw:.2f})"
+        )
+
+
+def _in_flight_words(in_flight: int) -> str:
+    if in_flight == 1:
+        return "one request at a time"
+    ui = " as the web UI sends them" if in_flight == WEB_UI_IN_FLIGHT else ""
+    return f"{in_flight} requests in flight{ui}"
 
 
 def main() -> int:
@@ -687,6 +774,11 @@ def main() -> int:
     parser.add_argument("--page-size", type=int, default=50)
     parser.add_argument("--uploads", type=int, default=200)
     parser.add_argument("--per-request", type=int, default=10, help="files per upload request")
+    parser.add_argument(
+        "--in-flight", type=int, nargs="+", default=[WEB_UI_IN_FLIGHT, 1],
+        help="requests kept in flight at once, one upload per value and round; the first "
+        "is judged against the target (default: as the web UI uploads, then one at a time)",
+    )  # fmt: skip
     parser.add_argument("--rounds", type=int, default=5, help="interleaved raw/upload rounds")
     parser.add_argument("--workdir", default=None, help="parent folder of the temp dir")
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")

@@ -7,7 +7,8 @@ one run (a script, not a test).
 Each checkout's server (this interpreter and its packages, the checkout's own code,
 its own temporary SQLite database and file store, seeded by this checkout: the schemas
 must match) takes turns with the other, ``--rounds`` rounds of bench/api.py's upload
-measurement each (200 files of ~2 MB, 10 per request, next to the disk's raw write
+measurement each (200 files of ~2 MB, 10 per request, two requests in flight as the
+web UI sends them unless ``--in-flight`` says otherwise, next to the disk's raw write
 speeds), the order swapped every pair, so both see the same drift in disk and CPU
 speed. Prints each pair's medians and ratio, the median ratio, and the server CPU time
 per MB of each side.
@@ -32,7 +33,16 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bench.api import MB, _free_port, _photo_jpeg, seed, start_server, upload_rounds  # noqa: E402
+from bench.api import (  # noqa: E402
+    MB,
+    WEB_UI_IN_FLIGHT,
+    _free_port,
+    _photo_jpeg,
+    seed,
+    start_server,
+    upload_rounds,
+    variants_used,
+)
 
 
 @dataclass
@@ -75,7 +85,7 @@ def measure(side: Side, base_jpeg: bytes, args: argparse.Namespace) -> tuple[flo
             client, side.url, base_jpeg, side.storage_dir, args, side.server.pid,
             first_variant=side.uploads_done,
         )  # fmt: skip
-    side.uploads_done += args.rounds * args.uploads
+    side.uploads_done += variants_used(args)
     speed = statistics.median(r["mb_per_s"] for r in rounds)
     cpu = statistics.median(r.get("server_cpu_ms_per_mb", float("nan")) for r in rounds)
     return speed, cpu
@@ -88,6 +98,10 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=3, help="upload rounds per turn")
     parser.add_argument("--uploads", type=int, default=200)
     parser.add_argument("--per-request", type=int, default=10)
+    parser.add_argument(
+        "--in-flight", type=int, nargs="+", default=[WEB_UI_IN_FLIGHT],
+        help="requests in flight at once (bench/api.py); the first is compared",
+    )  # fmt: skip
     args = parser.parse_args()
     baseline = args.baseline.resolve()
     if not (baseline / "app" / "main.py").is_file():

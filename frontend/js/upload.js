@@ -8,6 +8,10 @@ const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
 const batchFiles = () => window.__seagrassUploadBatchFiles || 16;
 const BATCH_BYTES = 24 * 1024 * 1024;
+// Batches sent at once: the next one streams in while the server stores and syncs the
+// last files of the one before (one at a time left it idle for that; bench/api.py
+// measures both). Kept in step with bench/api.py's WEB_UI_IN_FLIGHT.
+const UPLOADS_IN_FLIGHT = 2;
 
 export async function render(root, ctx) {
   const project = ctx.project;
@@ -176,11 +180,15 @@ export async function render(root, ctx) {
       setState(it, "waiting");
     }
     refresh();
-    for (const batch of batches(todo)) {
-      if (abort.signal.aborted) break;
-      await sendBatch(batch);
-      refresh();
-    }
+    const queue = batches(todo);
+    const lane = async () => {
+      for (const batch of queue) {
+        if (abort.signal.aborted) break;
+        await sendBatch(batch);
+        refresh();
+      }
+    };
+    await Promise.all(Array.from({ length: UPLOADS_IN_FLIGHT }, lane));
     running = false;
     refresh();
     const stored = items.filter((it) => it.state === "stored").length;

@@ -150,6 +150,15 @@ def test_upload_folder_with_corrupt_file_and_retry(
         else:
             r.continue_()
 
+    # The upload keeps two batches in flight: the second is sent before the first ends.
+    traffic: list[str] = []
+
+    def uploads(request: Any) -> bool:
+        return request.method == "POST" and request.url.endswith("/images")
+
+    page.on("request", lambda r: traffic.append("sent") if uploads(r) else None)
+    for event in ("requestfinished", "requestfailed"):
+        page.on(event, lambda r: traffic.append("ended") if uploads(r) else None)
     console.allowed.append("net::ERR_FAILED")
     page.route("**/api/v1/projects/*/images", route)
     page.set_input_files("#dir-input", str(folder))
@@ -158,6 +167,7 @@ def test_upload_folder_with_corrupt_file_and_retry(
     page.click("#start-upload")
     page.wait_for_selector("#retry-failed:not([hidden])", timeout=30_000)
     assert page.locator(".upload-item.failed").count() == 3
+    assert traffic[:2] == ["sent", "sent"], traffic
     before = list(sent)
     page.click("#retry-failed")
     page.wait_for_function(
