@@ -3,9 +3,9 @@
 An upload arrives as ~256 KiB socket reads, each a new buffer that is copied on and
 freed moments later. With glibc's defaults the freed top of the heap goes back to the
 kernel at once (``brk``) and the next read faults it in again, page by page, zeroed:
-on this project's VMs that costs several times what parsing the bytes does (bench/api.py
-measured receiving over loopback at about 4x the CPU per MB it needs with the padding
-below). Keeping some padding at the top of each heap stops that churn; the memory held
+on this project's VMs that costs several times what parsing the bytes does
+(bench/heap_padding.py: receiving over loopback took ~4x the CPU per MB without the
+padding below). Keeping some padding at the top of each heap stops that churn; the memory held
 is bounded by the pad and what the process used at its peak anyway.
 """
 

@@ -445,8 +445,7 @@ def upload_rounds(
     rounds = []
     next_variant = first_variant + args.per_request
     for round_index in range(args.rounds):
-        first = next_variant
-        blobs = [_variant(base_jpeg, first + i) for i in range(args.uploads)]
+        blobs = [_variant(base_jpeg, next_variant + i) for i in range(args.uploads)]
         os.sync()
         raw = raw_write_speed(storage_dir / ".tmp" / "raw", blobs)
         os.sync()
@@ -784,6 +783,8 @@ def main() -> int:
     parser.add_argument("--json", action="store_true", help="also print the results as JSON")
     parser.add_argument("--keep", action="store_true", help="keep the temp DB and files")
     args = parser.parse_args()
+    if len(set(args.in_flight)) != len(args.in_flight) or min(args.in_flight) < 1:
+        parser.error("--in-flight takes distinct values of at least 1")
     results = run(args)
     report(results)
     if args.json:

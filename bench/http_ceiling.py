@@ -6,13 +6,14 @@ read it and SHA-256 it as content addressing must, or receive it as the upload d
 do nothing with the files: the ceilings any upload handler here can reach, the last
 one being the upload without checking, storing or recording.
 ``bench/api.py`` prints them next to the upload figure. The process keeps freed heap
-memory as the service's does (app.memory); without that, receiving alone costs ~4x
-the CPU here.
+memory as the service's does (app.memory) unless ``SEAGRASS_BENCH_GLIBC_DEFAULTS=1``,
+which bench/heap_padding.py sets to measure what that padding saves.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.applications import Starlette
@@ -60,7 +61,8 @@ async def healthz(request: Request) -> JSONResponse:
 
 
 # The same heap padding as the service's process (see app.memory).
-retain_freed_memory()
+if os.environ.get("SEAGRASS_BENCH_GLIBC_DEFAULTS") != "1":
+    retain_freed_memory()
 app = Starlette(
     routes=[
         Route("/healthz", healthz),
