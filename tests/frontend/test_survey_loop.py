@@ -283,7 +283,9 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     page.wait_for_selector(f"#d-title:has-text('SeaCLIP #{seaclip['id']}')")
     page.click("#promote")
     page.locator("dialog[open]").get_by_role("button", name="Promote").click()
-    page.wait_for_selector("#promote:has-text('Active')")
+    # Exactly "Active": :has-text() ignores case and "Promote to active" matched it at
+    # once, racing the promote request.
+    page.wait_for_selector("#promote:text-is('Active')")
     active = {
         v["kind"]: v["id"]
         for v in api(page, service, "GET", f"/projects/{pid}/models")
