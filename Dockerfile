@@ -37,13 +37,15 @@ COPY migrations ./migrations
 COPY frontend ./frontend
 RUN pip install --no-deps -e . && python -c "import app.main, worker, ml"
 
-# Files (uploads, models, exports, the kept secret key) live on a volume at /data.
+# Files (uploads, models, exports, installed weights, the kept secret key) live on a
+# volume at /data.
 RUN useradd --create-home --uid 1000 seagrass \
     && mkdir -p /data/files \
     && chown -R seagrass:seagrass /data
 USER seagrass
 VOLUME ["/data"]
-ENV SEAGRASS_STORAGE_DIR=/data/files \
+ENV SEAGRASS_DATA_DIR=/data \
+    SEAGRASS_STORAGE_DIR=/data/files \
     SEAGRASS_HOST=0.0.0.0 \
     SEAGRASS_PORT=8000
 

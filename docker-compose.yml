@@ -19,6 +19,7 @@
 x-seagrass-env: &seagrass-env
   SEAGRASS_DATABASE_URL: postgresql+psycopg://seagrass:${SEAGRASS_DB_PASSWORD:-seagrass}@postgres:5432/seagrass
   SEAGRASS_BROKER_URL: redis://redis:6379/0
+  SEAGRASS_DATA_DIR: /data
   SEAGRASS_STORAGE_DIR: /data/files
   SEAGRASS_SECRET_KEY: ${SEAGRASS_SECRET_KEY:?set SEAGRASS_SECRET_KEY (e.g. openssl rand -hex 32) in .env}
   SEAGRASS_PUBLIC_URL: ${SEAGRASS_PUBLIC_URL:-http://localhost:8000}

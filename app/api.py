@@ -16,6 +16,7 @@ ROUTER_MODULES: list[str] = [
     "app.projects.views",
     "app.images.views",
     "app.labels.views",
+    "app.installation.views",
 ]
 
 # Domains built alongside the core; mounted when their module is present.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import getpass
 import importlib
+import signal
 import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -26,6 +27,7 @@ if TYPE_CHECKING:
 SERVICE_COMMAND_MODULES: list[str] = [
     "app.imports.cli",  # seagrass import (H4b)
     "app.worker_cli",  # seagrass worker (H5)
+    "app.installation.cli",  # seagrass weights
 ]
 
 
@@ -101,6 +103,7 @@ def _serve(args: argparse.Namespace) -> int:
     print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
     from app.worker_cli import start_embedded_worker, stop_embedded_worker  # H5
 
+    _exit_on_termination()
     worker = start_embedded_worker()
     try:
         uvicorn.run(
@@ -114,6 +117,20 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         stop_embedded_worker(worker)
     return 0
+
+
+def _exit_on_termination() -> None:
+    """Turn SIGTERM into SystemExit, so ``serve`` stops its embedded worker on the way out.
+
+    uvicorn handles SIGTERM and SIGINT while it runs, then restores the handlers it found
+    and raises the signal again; with the default SIGTERM handler that killed the process
+    before its ``finally`` ran, leaving the worker behind with parent 1.
+    """
+
+    def stop(_signum: int, _frame: object) -> None:
+        raise SystemExit(0)  # a stop that was asked for, done in order
+
+    signal.signal(signal.SIGTERM, stop)
 
 
 def _register_serve(subparsers: SubParsers) -> None:

@@ -29,7 +29,7 @@ DEFAULT_FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
 
 def _stored_secret_key(settings: Settings) -> str:
     """A key kept beside the data (created once), so every process and restart agrees."""
-    path = settings.storage_dir.parent / "secret_key"
+    path = settings.secret_key_file
     try:
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)

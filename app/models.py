@@ -18,6 +18,7 @@ MODEL_MODULES: list[str] = [
     "app.modelversions.models",
     "app.predictions.models",
     "app.retraining.models",
+    "app.installation.models",
 ]
 
 

@@ -32,8 +32,10 @@ from kombu.transport import TRANSPORT_ALIASES
 from kombu.transport import filesystem as _filesystem
 from kombu.utils.encoding import str_to_bytes
 from kombu.utils.json import dumps
-from pydantic import model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from app.config import DEFAULT_DATA_DIR, fill_from_data_dir
 
 log = logging.getLogger(__name__)
 
@@ -58,9 +60,11 @@ class QueueSettings(BaseSettings):
         env_prefix="SEAGRASS_", env_file=".env", extra="ignore", frozen=True
     )
 
+    data_dir: Path = DEFAULT_DATA_DIR
     broker_url: str = ""
-    # Where the embedded broker keeps its message files when no broker URL is set.
-    broker_dir: Path = Path("./data/broker")
+    # Where the embedded broker keeps its message files when no broker URL is set
+    # (default <data_dir>/broker, so two installations never share a queue).
+    broker_dir: Path = DEFAULT_DATA_DIR / "broker"
     # Seconds to wait for the broker before answering 503.
     broker_connect_timeout_s: float = 2.0
     # How often the embedded (polling) broker looks for new messages.
@@ -83,10 +87,14 @@ class QueueSettings(BaseSettings):
     embedded_worker_concurrency: int = 1
     # A project's first trained model becomes active and predicts every image.
     auto_promote_first_model: bool = True
-    # CLIP for pseudo-labelling: an open_clip model name (or config JSON) and weights
-    # (an open_clip tag such as "openai", or a local checkpoint file for offline use).
-    clip_model: str = "ViT-B-32"
-    clip_pretrained: str = "openai"
+    # How often each worker says which queues it serves (GET /api/v1/capabilities); a
+    # worker is counted live for three of these after its last word.
+    worker_heartbeat_s: float = Field(default=10.0, gt=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _paths_under_data_dir(cls, values: Any) -> Any:
+        return fill_from_data_dir(values, {"broker_dir": "broker"})
 
     @model_validator(mode="after")
     def _check_limits(self) -> QueueSettings:

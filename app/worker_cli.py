@@ -8,8 +8,11 @@ a process (exec or subprocess), so the worker code runs only in worker processes
 from __future__ import annotations
 
 import argparse
+import contextlib
+import ctypes
 import logging
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -26,6 +29,7 @@ from ml.errors import SeagrassError
 log = logging.getLogger(__name__)
 
 POOLS = ("prefork", "solo", "threads")
+PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 
 
 def parse_queues(text: str) -> list[str]:
@@ -104,7 +108,9 @@ def start_embedded_worker(
     argv = worker_command(
         QUEUES, concurrency=settings.embedded_worker_concurrency, pool="prefork", loglevel="WARNING"
     )
-    process = subprocess.Popen(argv, env=env)
+    # Its own session, so a Ctrl-C in the terminal reaches only `serve`, which then stops
+    # the worker in order; and it dies with `serve` even when that is killed outright.
+    process = subprocess.Popen(argv, env=env, start_new_session=True, preexec_fn=_die_with_parent)
     broker = (
         "embedded (files under " + str(settings.broker_dir) + ")"
         if is_embedded(settings)
@@ -118,16 +124,27 @@ def start_embedded_worker(
     return process
 
 
+def _die_with_parent() -> None:
+    """In the child before exec: ask Linux to send SIGTERM when the parent dies."""
+    if sys.platform.startswith("linux"):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def stop_embedded_worker(process: subprocess.Popen[bytes] | None, timeout_s: float = 20.0) -> None:
-    """Warm shutdown (SIGTERM lets the running task finish), then kill after a timeout."""
-    if process is None or process.poll() is not None:
+    """Warm shutdown (SIGTERM lets the running task finish), then kill after a timeout;
+    then kill whatever is left in its process group (pool children of a killed worker)."""
+    if process is None:
         return
-    process.terminate()
-    try:
-        process.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        os.killpg(process.pid, signal.SIGKILL)
 
 
 def _worker(args: argparse.Namespace) -> int:

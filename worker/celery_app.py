@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import threading
 import time
 from functools import lru_cache
 from typing import Any
@@ -17,6 +18,7 @@ from typing import Any
 from celery import signals
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.installation.service import describe_device, forget_worker, record_heartbeat
 from app.models import load_all_models
 from app.queue import ensure_embedded_folders, get_queue_settings, make_celery
 
@@ -86,9 +88,55 @@ def _on_worker_init(**_: Any) -> None:
     set_torch_threads()
 
 
+class Heartbeat:
+    """Records, every ``SEAGRASS_WORKER_HEARTBEAT_S``, that this worker serves its queues
+    (``GET /api/v1/capabilities`` reads it), and removes the record at shutdown."""
+
+    def __init__(self, hostname: str, queues: list[str]) -> None:
+        self.hostname, self.queues = hostname, queues
+        self.pid = os.getpid()
+        self.stop = threading.Event()
+        self._device = ""
+        self.thread = threading.Thread(target=self._run, name="worker-heartbeat", daemon=True)
+
+    def _beat(self) -> None:
+        with session_factory()() as session:
+            record_heartbeat(session, self.hostname, self.pid, self.queues, self._device)
+
+    def _run(self) -> None:
+        self._device = describe_device()
+        while True:
+            try:
+                self._beat()
+            except Exception:  # the database may be briefly away; try again next beat
+                log.warning("could not record the worker heartbeat", exc_info=True)
+            if self.stop.wait(settings.worker_heartbeat_s):
+                return
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5)
+        with contextlib.suppress(Exception), session_factory()() as session:
+            forget_worker(session, self.hostname, self.pid)
+
+
+_heartbeat: list[Heartbeat] = []
+
+
+def _consumed_queues(consumer: Any) -> list[str]:
+    try:
+        return sorted(q.name for q in consumer.task_consumer.queues)
+    except AttributeError:
+        return sorted(app.amqp.queues.consume_from or app.amqp.queues)
+
+
 @signals.worker_ready.connect
-def _on_worker_ready(**_: Any) -> None:
+def _on_worker_ready(sender: Any = None, **_: Any) -> None:
     from app.jobs.service import reap_stale_jobs
+
+    heartbeat = Heartbeat(getattr(sender, "hostname", "worker"), _consumed_queues(sender))
+    heartbeat.thread.start()
+    _heartbeat.append(heartbeat)
 
     try:
         with session_factory()() as session:
@@ -98,6 +146,12 @@ def _on_worker_ready(**_: Any) -> None:
     except Exception:
         log.exception("start-up reaper failed")
     _prune_processed()
+
+
+@signals.worker_shutdown.connect
+def _on_worker_shutdown(**_: Any) -> None:
+    while _heartbeat:
+        _heartbeat.pop().close()
 
 
 def _prune_processed() -> None:

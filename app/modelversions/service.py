@@ -519,15 +519,16 @@ def clip_pseudo_labels(
 ) -> dict[str, Any]:
     """Zero-shot CLIP labels for every cell of the folder's images, written to ``out``
     (a cells CSV with ``prob_<group>`` columns) and stored; returns the summary."""
-    from app.queue import get_queue_settings
+    from app.config import get_settings
+    from app.installation.service import clip_for_pseudo_labels
     from ml.clip.loader import load_clip
     from ml.clip.prompts import prompts_from_dict
     from ml.clip.pseudo_label import summarise, to_cell_labels
     from ml.labels import write_cell_labels
 
-    settings = get_queue_settings()
+    clip_model, clip_pretrained = clip_for_pseudo_labels(get_settings())
     handle.report(low, "loading CLIP", force=True)
-    clip = load_clip(settings.clip_model, settings.clip_pretrained)
+    clip = load_clip(clip_model, clip_pretrained)
     prompts = project_prompts(project, folder.classes, prompts_from_dict)
     from app.retraining.pseudo_cache import cached_pseudo_labels  # CLIP once per image
 

@@ -148,6 +148,20 @@ def load_clip(
     )
 
 
+def weights_cached(
+    model_name: str, pretrained: str | Path, cache_dir: str | Path | None = None
+) -> bool:
+    """Whether ``load_clip`` would find these weights without the network: a local file,
+    or a tag already in open_clip's cache. Never touches the network."""
+    import open_clip
+
+    source = str(pretrained)
+    if Path(source).is_file():
+        return True
+    tag_cfg = open_clip.get_pretrained_cfg(_resolve_model_name(model_name), source)
+    return bool(tag_cfg) and _tag_cached(tag_cfg, str(cache_dir) if cache_dir else None)
+
+
 def _resolve_model_name(model_name: str) -> str:
     import open_clip
 

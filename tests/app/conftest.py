@@ -100,6 +100,7 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
 @pytest.fixture
 def settings(database_url: str, tmp_path: Path) -> Settings:
     return Settings(
+        data_dir=tmp_path,
         database_url=database_url,
         storage_dir=tmp_path / "files",
         secret_key="test-secret",

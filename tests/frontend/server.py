@@ -32,6 +32,7 @@ def service_env(root: Path, port: int) -> dict[str, str]:
     env.update(
         {
             "SEAGRASS_DATABASE_URL": f"sqlite:///{root / 'seagrass.db'}",
+            "SEAGRASS_DATA_DIR": str(root),
             "SEAGRASS_STORAGE_DIR": str(root / "files"),
             "SEAGRASS_BROKER_URL": "",
             "SEAGRASS_BROKER_DIR": str(root / "broker"),

@@ -130,6 +130,7 @@ def worker_env(
 ) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("SEAGRASS_")}
     env.update(
+        SEAGRASS_DATA_DIR=str(storage_dir.parent),
         SEAGRASS_DATABASE_URL=database_url,
         SEAGRASS_STORAGE_DIR=str(storage_dir),
         SEAGRASS_BROKER_URL=broker_url,

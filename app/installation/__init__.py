@@ -1,0 +1,1 @@
+"""What this installation can run: installed model weights and live workers."""

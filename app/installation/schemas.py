@@ -1,0 +1,36 @@
+"""What ``GET /api/v1/capabilities`` answers."""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from pydantic import BaseModel
+
+
+class WeightStatusRead(BaseModel):
+    available: bool
+    name: str
+    # Where the file lies on the server; shown to site admins only.
+    path: str | None = None
+    reason: str | None = None
+    how_to_add: str | None = None
+
+
+class WorkerRead(BaseModel):
+    name: str
+    device: str
+    seen_at: dt.datetime
+
+
+class QueueRead(BaseModel):
+    live: bool
+    workers: list[WorkerRead]
+
+
+class CapabilitiesRead(BaseModel):
+    clip: WeightStatusRead
+    imagenet_resnet18: WeightStatusRead
+    # The API process's own device (synchronous /predict runs there).
+    device: str
+    broker: str
+    queues: dict[str, QueueRead]

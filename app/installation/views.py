@@ -1,0 +1,52 @@
+"""``GET /api/v1/capabilities``: what this installation can run, for the UI and scripts."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from sqlalchemy.orm import Session
+
+from app.auth.deps import current_user
+from app.auth.models import User
+from app.config import Settings
+from app.db import get_session
+from app.deps import get_settings_dep
+from app.installation import service
+from app.installation.schemas import CapabilitiesRead, QueueRead, WeightStatusRead, WorkerRead
+from app.queue import get_queue_settings, is_embedded
+
+router = APIRouter(tags=["installation"])
+
+
+def _weights(status: service.WeightStatus, user: User) -> WeightStatusRead:
+    path = str(status.path) if status.path is not None and user.is_admin else None
+    return WeightStatusRead(
+        available=status.available,
+        name=status.name,
+        path=path,
+        reason=status.reason,
+        how_to_add=status.how_to_add,
+    )
+
+
+@router.get("/capabilities", response_model=CapabilitiesRead)
+def capabilities(
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> CapabilitiesRead:
+    queues = {
+        name: QueueRead(
+            live=bool(workers),
+            workers=[
+                WorkerRead(name=w.worker_id, device=w.device, seen_at=w.seen_at) for w in workers
+            ],
+        )
+        for name, workers in service.by_queue(service.live_workers(session)).items()
+    }
+    return CapabilitiesRead(
+        clip=_weights(service.clip_weights(settings), user),
+        imagenet_resnet18=_weights(service.imagenet_resnet18(settings), user),
+        device=service.describe_device(),
+        broker="embedded" if is_embedded(get_queue_settings()) else "redis",
+        queues=queues,
+    )
