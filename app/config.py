@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MB = 1024 * 1024
@@ -22,6 +22,20 @@ class Settings(BaseSettings):
     # Write uploaded files with O_DIRECT where the filesystem allows (see
     # app/storage/directio.py); off makes every write go through the page cache.
     storage_direct_writes: bool = True
+    # Empty: files live in the local folder storage_dir. ``s3://bucket/prefix``: in an
+    # S3-compatible bucket, so that API and workers on different machines share them.
+    # Endpoint, region and credentials left empty follow boto3's own lookup (AWS_*
+    # variables such as AWS_ENDPOINT_URL, ~/.aws, an instance role).
+    storage_url: str = ""
+    s3_endpoint_url: str = ""
+    s3_region: str = ""
+    s3_access_key_id: str = ""
+    s3_secret_access_key: str = ""
+    # Multipart part size of S3 writes (S3 needs at least 5 MiB).
+    s3_part_size: int = Field(default=8 * MB, ge=5 * MB)
+    # A job's scratch folders (training data, downloaded bundles); empty: beside the
+    # local store, or the system temp folder with an S3 store. Each job cleans its own.
+    scratch_dir: Path | None = None
     host: str = "127.0.0.1"
     port: int = 8000
     # Public base URL used in links the service prints (login links); empty = http://host:port.
@@ -49,6 +63,15 @@ class Settings(BaseSettings):
     frontend_dir: Path | None = None
     log_level: str = "INFO"
     page_limit_max: int = Field(default=500, gt=0)
+
+    @field_validator("storage_url")
+    @classmethod
+    def _check_storage_url(cls, value: str) -> str:
+        if value and not value.startswith("s3://"):
+            raise ValueError(
+                "SEAGRASS_STORAGE_URL must be empty (local folder) or s3://bucket/prefix"
+            )
+        return value
 
     def base_url(self) -> str:
         return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"

@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.support.s3server import S3Server, start_server
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = Path(os.environ.get("SEAGRASS_SHARED_DIR", REPO_ROOT.parent / "shared"))
@@ -61,3 +64,13 @@ def postgres_url() -> str:
 def redis_url() -> str:
     require_server("Redis", "127.0.0.1", 6379)
     return REDIS_URL
+
+
+@pytest.fixture(scope="session")
+def s3_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[S3Server]:
+    """A real S3 HTTP server on loopback for the whole run (moto's server mode)."""
+    server = start_server(tmp_path_factory.mktemp("s3") / "server.log")
+    try:
+        yield server
+    finally:
+        server.stop()

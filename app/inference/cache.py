@@ -10,7 +10,6 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
-from pathlib import Path
 from types import EllipsisType
 
 from app.storage import Storage
@@ -95,16 +94,14 @@ class PredictorCache:
             self._items.clear()
 
     def _load(self, refs: tuple[BundleRef, ...], rows: int, cols: int) -> Predictor:
-        from app.modelversions.service import bundle_path
-
         bundles = []
         for ref in refs:
-            path: Path = bundle_path(self.storage, ref.file_key)
-            if ref.sha256 and file_sha256(path) != ref.sha256:
-                raise BundleError(
-                    f"the stored file of model version {ref.version_id} fails its SHA-256 check"
-                )
-            bundles.append(load_bundle(path))
+            with self.storage.materialise(ref.file_key) as path:
+                if ref.sha256 and file_sha256(path) != ref.sha256:
+                    raise BundleError(
+                        f"the stored file of model version {ref.version_id} fails its SHA-256 check"
+                    )
+                bundles.append(load_bundle(path))
         patch_size: int | EllipsisType | None = (
             ... if self.patch_size == 0 else None if self.patch_size < 0 else self.patch_size
         )

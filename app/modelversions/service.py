@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import shutil
 import tempfile
 import threading
 from collections import OrderedDict
@@ -34,7 +33,7 @@ from app.jobs.service import JobCancelled, JobHandle
 from app.labels.models import ImageLabel, PatchLabel
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.projects.models import Project
-from app.storage import Storage, get_storage
+from app.storage import Storage, get_storage, scratch_root
 from ml.errors import SeagrassError
 
 log = logging.getLogger(__name__)
@@ -264,16 +263,6 @@ _PREDICTORS: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
 _PREDICTORS_LOCK = threading.Lock()
 
 
-def bundle_path(store: Storage, key: str, tmp: Path | None = None) -> Path:
-    local = store.local_path(key)
-    if local is not None:
-        return local
-    target = (tmp or Path(tempfile.mkdtemp(prefix="seagrass-bundle-"))) / f"{key}.pt"
-    with store.open(key) as src, target.open("wb") as dst:
-        shutil.copyfileobj(src, dst)
-    return target
-
-
 def predictor_for(session: Session, version: ModelVersion, rows: int, cols: int) -> Any:
     """A loaded ``ml.predict.Predictor`` for a version, reused across jobs in a worker."""
     from ml.bundle import load_bundle
@@ -295,7 +284,10 @@ def predictor_for(session: Session, version: ModelVersion, rows: int, cols: int)
             _PREDICTORS.move_to_end(cache_key)
             return _PREDICTORS[cache_key]
     store = storage()
-    bundles = [load_bundle(bundle_path(store, key)) for key in keys]
+    bundles = []
+    for key in keys:
+        with store.materialise(key) as path:
+            bundles.append(load_bundle(path))
     predictor = Predictor(bundles, rows=rows, cols=cols)
     with _PREDICTORS_LOCK:
         _PREDICTORS[cache_key] = predictor
@@ -380,8 +372,7 @@ def build_training_folder(
         if source is not None:
             target.symlink_to(source)
         else:
-            with store.open(image.sha256) as src, target.open("wb") as dst:
-                shutil.copyfileobj(src, dst)
+            store.fetch_to(image.sha256, target)
         result.keys[image.id] = key
         images_snapshot.append([image.id, image.sha256, int(label)])
     if not result.keys:
@@ -431,8 +422,9 @@ def training_progress(handle: JobHandle, low: float = 0.05, high: float = 0.95) 
 
 
 def work_dir() -> tempfile.TemporaryDirectory[str]:
-    """A scratch folder beside the file store (same disk, so renames stay cheap)."""
-    base = get_settings().storage_dir.resolve().parent / "tmp"
+    """A scratch folder of this process's own (see app.storage.scratch_root), removed
+    when the job ends."""
+    base = scratch_root(get_settings())
     base.mkdir(parents=True, exist_ok=True)
     return tempfile.TemporaryDirectory(prefix="job-", dir=base)
 
@@ -458,9 +450,7 @@ def latest_result(session: Session, project_id: int, kind: str, job_id: int | No
 
 
 def fetch_artefact(store: Storage, key: str, target: Path) -> Path:
-    with store.open(key) as src, target.open("wb") as dst:
-        shutil.copyfileobj(src, dst)
-    return target
+    return store.fetch_to(key, target)
 
 
 # ------------------------------------------------------------------ job functions

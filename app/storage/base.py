@@ -7,9 +7,12 @@ to the content key), without touching any service.
 
 from __future__ import annotations
 
+import contextlib
 import re
+import shutil
+import tempfile
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, TypeVar
@@ -118,7 +121,12 @@ class Storage(ABC):
     ``key`` arguments on the put methods are for derived objects (thumbnails) whose
     name is computed from their source rather than from their bytes; leave it out for
     ordinary content, which is then stored once however often it is put.
+
+    ``scratch_dir`` is where the store puts private copies of objects (``materialise``);
+    None is the system temp folder.
     """
+
+    scratch_dir: Path | None = None
 
     @abstractmethod
     def open_writer(self, *, max_bytes: int | None = None, key: str | None = None) -> ObjectWriter:
@@ -186,6 +194,39 @@ class Storage(ABC):
     @abstractmethod
     def size(self, key: str) -> int:
         """Size in bytes; raises ObjectNotFound."""
+
+    def open_range(self, key: str, start: int, length: int) -> bytes:
+        """Up to ``length`` bytes from offset ``start`` (fewer at the end of the object);
+        raises ObjectNotFound."""
+        if start < 0 or length < 0:
+            raise ValueError("a range starts and runs at zero or more bytes")
+        with self.open(key) as handle:
+            handle.seek(start)
+            return handle.read(length)
+
+    def fetch_to(self, key: str, target: Path) -> Path:
+        """Copy the object into the new file ``target`` (written beside it under another
+        name, then renamed), for code that needs a file of its own; returns ``target``."""
+        partial = target.with_name(f".{target.name}.part")
+        try:
+            with self.open(key) as src, partial.open("wb") as dst:
+                shutil.copyfileobj(src, dst, CHUNK_SIZE)
+            partial.replace(target)
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
+        return target
+
+    @contextlib.contextmanager
+    def materialise(self, key: str) -> Iterator[Path]:
+        """A file holding the object, to read only, for as long as the block runs: the
+        store's own file where it has one, else a private copy removed afterwards."""
+        path = self.local_path(key)
+        if path is not None:
+            yield path
+            return
+        with tempfile.TemporaryDirectory(prefix="seagrass-object-", dir=self.scratch_dir) as tmp:
+            yield self.fetch_to(key, Path(tmp) / key)
 
     def local_path(self, key: str) -> Path | None:
         """A filesystem path to the object when the store has one (for sendfile and
