@@ -20,6 +20,7 @@ from app.db import get_session
 from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
 from app.images import service
+from app.images.ranges import RangeNotSatisfiable, byte_range, object_chunks
 from app.images.schemas import (
     ImageDetail,
     ImagePage,
@@ -196,11 +197,21 @@ def _serve(
     if path is not None:
         return FileResponse(path, media_type=media_type, headers=headers)
     try:
-        handle = storage.open(key)
+        size = storage.size(key)
+        span = byte_range(request.headers.get("range"), size)
     except ObjectNotFound:
         raise HTTPException(404, "the image's file is missing from storage") from None
+    except RangeNotSatisfiable:
+        return Response(status_code=416, headers={**headers, "Content-Range": f"bytes */{size}"})
+    start, end = span or (0, size)
+    headers.update({"Accept-Ranges": "bytes", "Content-Length": str(end - start)})
+    if span is not None:
+        headers["Content-Range"] = f"bytes {start}-{end - 1}/{size}"
     return StreamingResponse(
-        iter(lambda: handle.read(1024 * 1024), b""), media_type=media_type, headers=headers
+        object_chunks(storage, key, start, end),
+        status_code=206 if span is not None else 200,
+        media_type=media_type,
+        headers=headers,
     )
 
 
