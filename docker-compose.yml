@@ -3,6 +3,7 @@
 #   echo "SEAGRASS_SECRET_KEY=$(openssl rand -hex 32)" > .env
 #   docker compose up -d --build                   # api + cpu/inference worker
 #   docker compose --profile gpu up -d --build     # ... plus the training worker on a GPU
+#   docker compose --profile s3 up -d --build      # ... files in a MinIO bucket (see below)
 #   docker compose run --rm api seagrass create-user --email you@lab.org --admin --password-stdin
 #
 # Processes: `migrate` runs the database migrations once and exits; `api` serves the web
@@ -13,6 +14,16 @@
 # jobs wait until a worker for it starts. Uploaded images, model bundles and exports live
 # on the `seagrass-data` volume, which every service that touches files mounts.
 #
+# Profile `s3`: files live in an S3-compatible bucket instead (`minio`, created by
+# `minio-bucket`), so workers may also run on other machines (README, "Several
+# machines"). Put in .env, beside SEAGRASS_SECRET_KEY:
+#   COMPOSE_PROFILES=s3
+#   SEAGRASS_STORAGE_URL=s3://seagrass/files
+#   SEAGRASS_S3_ACCESS_KEY=seagrass
+#   SEAGRASS_S3_SECRET_KEY=<openssl rand -hex 24>
+# For AWS S3 or a lab's own object store, leave the profile off and set
+# SEAGRASS_S3_ENDPOINT_URL (empty for AWS) and SEAGRASS_S3_REGION instead.
+#
 # Kept compatible with docker-compose 1.29 (the `make test` validator): profiles need
 # 1.28+, `service_completed_successfully` 1.29+.
 
@@ -20,6 +31,13 @@ x-seagrass-env: &seagrass-env
   SEAGRASS_DATABASE_URL: postgresql+psycopg://seagrass:${SEAGRASS_DB_PASSWORD:-seagrass}@postgres:5432/seagrass
   SEAGRASS_BROKER_URL: redis://redis:6379/0
   SEAGRASS_STORAGE_DIR: /data/files
+  # Empty: the seagrass-data volume. s3://bucket/prefix: the bucket (profile s3, or any
+  # S3-compatible store at SEAGRASS_S3_ENDPOINT_URL).
+  SEAGRASS_STORAGE_URL: ${SEAGRASS_STORAGE_URL:-}
+  SEAGRASS_S3_ENDPOINT_URL: ${SEAGRASS_S3_ENDPOINT_URL-http://minio:9000}
+  SEAGRASS_S3_REGION: ${SEAGRASS_S3_REGION:-us-east-1}
+  AWS_ACCESS_KEY_ID: ${SEAGRASS_S3_ACCESS_KEY:-}
+  AWS_SECRET_ACCESS_KEY: ${SEAGRASS_S3_SECRET_KEY:-}
   SEAGRASS_SECRET_KEY: ${SEAGRASS_SECRET_KEY:?set SEAGRASS_SECRET_KEY (e.g. openssl rand -hex 32) in .env}
   SEAGRASS_PUBLIC_URL: ${SEAGRASS_PUBLIC_URL:-http://localhost:8000}
   SEAGRASS_COOKIE_SECURE: ${SEAGRASS_COOKIE_SECURE:-false}
@@ -115,6 +133,38 @@ services:
               count: 1
               capabilities: [gpu]
 
+  minio:
+    image: minio/minio:latest
+    profiles: ["s3"]
+    command: ["server", "/data", "--console-address", ":9001"]
+    restart: unless-stopped
+    environment:
+      # MinIO refuses to start without a secret of at least 8 characters.
+      MINIO_ROOT_USER: ${SEAGRASS_S3_ACCESS_KEY:-}
+      MINIO_ROOT_PASSWORD: ${SEAGRASS_S3_SECRET_KEY:-}
+    volumes:
+      - minio-data:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+
+  # Creates the bucket SEAGRASS_STORAGE_URL names, once, then exits.
+  minio-bucket:
+    image: minio/mc:latest
+    profiles: ["s3"]
+    restart: "no"
+    environment:
+      SEAGRASS_STORAGE_URL: ${SEAGRASS_STORAGE_URL:-}
+      MC_HOST_store: http://${SEAGRASS_S3_ACCESS_KEY:-}:${SEAGRASS_S3_SECRET_KEY:-}@minio:9000
+    entrypoint: ["sh", "-c"]
+    command:
+      - 'bucket=$${SEAGRASS_STORAGE_URL#s3://}; bucket=$${bucket%%/*}; test -n "$$bucket" || { echo "set SEAGRASS_STORAGE_URL=s3://bucket/prefix in .env"; exit 1; }; mc mb --ignore-existing "store/$$bucket"'
+    depends_on:
+      minio:
+        condition: service_healthy
+
   redis:
     image: redis:7
     # The queue holds job messages only (job state is in PostgreSQL); AOF keeps queued
@@ -148,3 +198,4 @@ volumes:
   pgdata:
   redis-data:
   seagrass-data:
+  minio-data:

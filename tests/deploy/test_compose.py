@@ -39,6 +39,12 @@ from tests.deploy.compose import (
 DOCKERFILE = REPO_ROOT / "Dockerfile"
 # What `make test` feeds Compose: the one variable without a default.
 COMPOSE_ENV = {"SEAGRASS_SECRET_KEY": "test-secret-key"}
+# What a lab's .env adds for the s3 profile.
+S3_ENV = {
+    "SEAGRASS_STORAGE_URL": "s3://seagrass/files",
+    "SEAGRASS_S3_ACCESS_KEY": "seagrass",
+    "SEAGRASS_S3_SECRET_KEY": "a-long-minio-secret",
+}
 APP_SERVICES = ("migrate", "api", "worker", "worker-gpu")
 
 
@@ -70,9 +76,46 @@ def _run_compose(args: list[str], env: dict[str, str]) -> subprocess.CompletedPr
 
 
 def test_compose_file_validates_with_docker_compose() -> None:
-    for profile in ([], ["--profile", "gpu"]):
-        done = _run_compose([*profile, "config", "-q"], COMPOSE_ENV)
+    for profile in ([], ["--profile", "gpu"], ["--profile", "s3"]):
+        done = _run_compose([*profile, "config", "-q"], {**COMPOSE_ENV, **S3_ENV})
         assert done.returncode == 0, f"docker-compose config -q {profile}:\n{done.stderr}"
+    done = _run_compose(["config", "-q"], {**COMPOSE_ENV, "COMPOSE_PROFILES": "s3,gpu"})
+    assert done.returncode == 0, done.stderr
+
+
+def test_s3_profile_points_api_and_workers_at_the_bucket() -> None:
+    import yaml
+
+    done = _run_compose(["--profile", "s3", "config"], {**COMPOSE_ENV, **S3_ENV})
+    assert done.returncode == 0, done.stderr
+    services = yaml.safe_load(done.stdout)["services"]
+    assert {"minio", "minio-bucket"} <= set(services)
+    for name in ("api", "worker"):
+        env = environment(services[name])
+        assert env["SEAGRASS_STORAGE_URL"] == S3_ENV["SEAGRASS_STORAGE_URL"], name
+        assert env["SEAGRASS_S3_ENDPOINT_URL"] == "http://minio:9000", name
+        assert env["AWS_ACCESS_KEY_ID"] == S3_ENV["SEAGRASS_S3_ACCESS_KEY"], name
+        assert env["AWS_SECRET_ACCESS_KEY"] == S3_ENV["SEAGRASS_S3_SECRET_KEY"], name
+    minio = environment(services["minio"])
+    assert minio["MINIO_ROOT_USER"] == S3_ENV["SEAGRASS_S3_ACCESS_KEY"]
+    assert minio["MINIO_ROOT_PASSWORD"] == S3_ENV["SEAGRASS_S3_SECRET_KEY"]
+    bucket = services["minio-bucket"]
+    assert bucket["depends_on"]["minio"]["condition"] == "service_healthy"
+    assert environment(bucket)["SEAGRASS_STORAGE_URL"] == S3_ENV["SEAGRASS_STORAGE_URL"]
+    # The bucket comes from the storage URL (one setting), by the same reading as the app.
+    script = str(bucket["command"][0]).replace("$$", "$")
+    made = subprocess.run(
+        ["sh", "-c", script.replace("mc mb", "echo")],
+        env={"SEAGRASS_STORAGE_URL": S3_ENV["SEAGRASS_STORAGE_URL"], "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+    )
+    assert made.returncode == 0 and made.stdout.split() == ["--ignore-existing", "store/seagrass"]
+    # Without the settings nothing points at a bucket: files stay on the volume.
+    done = _run_compose(["config"], COMPOSE_ENV)
+    services = yaml.safe_load(done.stdout)["services"]
+    for name in ("api", "worker", "worker-gpu"):
+        assert environment(services[name])["SEAGRASS_STORAGE_URL"] == "", name
 
 
 def test_compose_refuses_to_start_without_a_secret_key() -> None:
@@ -113,8 +156,9 @@ def test_interpolation_rules() -> None:
 def test_compose_structure() -> None:
     spec = load_compose(COMPOSE_ENV)
     services: dict[str, Any] = spec["services"]
-    assert set(services) == {*APP_SERVICES, "redis", "postgres"}
-    assert {"pgdata", "redis-data", "seagrass-data"} <= set(spec["volumes"])
+    assert set(services) == {*APP_SERVICES, "redis", "postgres", "minio", "minio-bucket"}
+    assert {"pgdata", "redis-data", "seagrass-data", "minio-data"} <= set(spec["volumes"])
+    assert services["minio"]["profiles"] == services["minio-bucket"]["profiles"] == ["s3"]
 
     for backing in ("redis", "postgres"):
         assert services[backing]["healthcheck"]["test"], backing
