@@ -228,6 +228,11 @@ class Storage(ABC):
         with tempfile.TemporaryDirectory(prefix="seagrass-object-", dir=self.scratch_dir) as tmp:
             yield self.fetch_to(key, Path(tmp) / key)
 
+    def clean_temp(self, older_than_s: float = 3600.0) -> int:
+        """Remove what writers that crashed left behind (temporary files, temporary
+        objects, unfinished uploads) older than ``older_than_s``; returns how many."""
+        return 0
+
     def local_path(self, key: str) -> Path | None:
         """A filesystem path to the object when the store has one (for sendfile and
         fast decoding), else None. Also None when the object does not exist."""

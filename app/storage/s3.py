@@ -4,7 +4,8 @@ Writes are streamed: each chunk is hashed as it arrives and sent in multipart pa
 a temporary key under ``<prefix>/.tmp/``; only once the whole stream is in and its
 SHA-256 known is the object copied to its final key ``<prefix>/<ab>/<sha256>`` and the
 temporary one deleted. Objects smaller than one part skip the temporary key: a single
-PUT is atomic in S3 and carries the SHA-256 for the server to check. So a final key
+PUT is atomic in S3, and it carries the SHA-256 for servers that check checksums (AWS
+S3, MinIO) to refuse bytes damaged on the way. So a final key
 never names half an object, and a crashed writer leaves at most a temporary key or an
 unfinished multipart upload (swept by ``clean_temp``, or a bucket lifecycle rule).
 
@@ -23,8 +24,8 @@ import hashlib
 import io
 import os
 import tempfile
+import time
 import uuid
-from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
@@ -318,7 +319,10 @@ class S3Storage(Storage):
         return self._join(f"{key[:2]}/{key}")
 
     def temp_key(self) -> str:
-        return self._join(f"{TEMP_PREFIX}/{uuid.uuid4().hex}")
+        """A fresh temporary key; its name starts with the time it was made, so that
+        ``clean_temp`` can tell a crashed writer's from a live one whatever dates the
+        server reports for unfinished uploads."""
+        return self._join(f"{TEMP_PREFIX}/{time.time_ns()}-{uuid.uuid4().hex}")
 
     # --- writes ----------------------------------------------------------------
 
@@ -326,8 +330,8 @@ class S3Storage(Storage):
         return _S3Writer(self, max_bytes, key)
 
     def put_whole(self, key: str, data: bytes, digest: bytes) -> None:
-        """One PUT of a whole object under its final key; the server checks the
-        SHA-256 it is sent and refuses bytes that do not match."""
+        """One PUT of a whole object under its final key, atomic in S3; servers that
+        check checksums refuse it when the bytes do not match the SHA-256 sent."""
         self.client.put_object(
             Bucket=self.bucket,
             Key=self.object_name(key),
@@ -442,19 +446,24 @@ class S3Storage(Storage):
     def clean_temp(self, older_than_s: float = 3600.0) -> int:
         """Remove temporary objects and abort multipart uploads left by crashed
         writers; returns how many."""
-        cutoff = datetime.now(UTC) - timedelta(seconds=older_than_s)
+        cutoff_ns = time.time_ns() - int(older_than_s * 1e9)
         prefix = self._join(f"{TEMP_PREFIX}/")
+
+        def stale(name: str) -> bool:
+            made, _, _ = name[len(prefix) :].partition("-")
+            return not made.isdigit() or int(made) < cutoff_ns
+
         removed = 0
         for page in self.client.get_paginator("list_objects_v2").paginate(
             Bucket=self.bucket, Prefix=prefix
         ):
             for item in page.get("Contents", []):
-                if item["LastModified"] < cutoff:
+                if stale(item["Key"]):
                     self.client.delete_object(Bucket=self.bucket, Key=item["Key"])
                     removed += 1
         uploads = self.client.list_multipart_uploads(Bucket=self.bucket, Prefix=prefix)
         for upload in uploads.get("Uploads", []):
-            if upload["Initiated"] < cutoff:
+            if stale(upload["Key"]):
                 self.client.abort_multipart_upload(
                     Bucket=self.bucket, Key=upload["Key"], UploadId=upload["UploadId"]
                 )

@@ -277,3 +277,17 @@ def test_settings_choose_the_store(tmp_path: Path, s3_server: S3Server) -> None:
             get_storage(Settings(storage_url=bad))
     with pytest.raises(ValidationError):
         Settings(s3_part_size=1024)
+
+
+def test_clean_temp_sweeps_what_a_crashed_writer_left(store: Storage) -> None:
+    data = blob(LARGE, seed=9)
+    crashed = store.open_writer()
+    for piece in pieces(data):
+        crashed.write(piece)  # and then the process "dies": no commit, no abort
+    assert leftovers(store), "a writer mid-stream keeps its bytes somewhere temporary"
+    assert stored_keys(store) == []
+    assert store.clean_temp(older_than_s=3600) == 0  # too recent to be a crash's
+    assert store.clean_temp(older_than_s=-1) >= 1
+    assert leftovers(store) == []
+    assert stored_keys(store) == []
+    crashed.abort()  # the late abort of a swept writer is harmless
