@@ -8,6 +8,7 @@ to the content key), without touching any service.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import re
 import shutil
 import tempfile
@@ -115,6 +116,38 @@ class ObjectWriter(ABC):
         self.abort()
 
 
+class LimitedWriter(ObjectWriter):
+    """What every store's writer does with a chunk before keeping it: count it, stop
+    past ``max_bytes`` (aborting), hash it. Subclasses keep the bytes (``_keep``)."""
+
+    def __init__(self, max_bytes: int | None, key: str | None) -> None:
+        self._max_bytes = max_bytes
+        self._key = validate_key(key) if key is not None else None
+        self._hash = hashlib.sha256()
+        self._size = 0
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    @abstractmethod
+    def _is_closed(self) -> bool: ...
+
+    @abstractmethod
+    def _keep(self, chunk: bytes | memoryview) -> None:
+        """Keep a counted, hashed chunk."""
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        if self._is_closed():
+            raise ValueError("writer is closed")
+        self._size += len(chunk)
+        if self._max_bytes is not None and self._size > self._max_bytes:
+            self.abort()
+            raise ObjectTooLarge(self._max_bytes)
+        self._hash.update(chunk)
+        self._keep(chunk)
+
+
 class Storage(ABC):
     """Content-addressed object store.
 
@@ -209,13 +242,17 @@ class Storage(ABC):
         name, then renamed), for code that needs a file of its own; returns ``target``."""
         partial = target.with_name(f".{target.name}.part")
         try:
-            with self.open(key) as src, partial.open("wb") as dst:
-                shutil.copyfileobj(src, dst, CHUNK_SIZE)
+            self._download(key, partial)
             partial.replace(target)
         except BaseException:
             partial.unlink(missing_ok=True)
             raise
         return target
+
+    def _download(self, key: str, path: Path) -> None:
+        """Write the object into the new file ``path`` (for ``fetch_to``)."""
+        with self.open(key) as src, path.open("wb") as dst:
+            shutil.copyfileobj(src, dst, CHUNK_SIZE)
 
     @contextlib.contextmanager
     def materialise(self, key: str) -> Iterator[Path]:

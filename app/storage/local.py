@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import BinaryIO, TypeVar
 
 from app.storage.base import (
+    LimitedWriter,
     ObjectNotFound,
     ObjectTooLarge,
     ObjectWriter,
@@ -53,29 +54,19 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-class _LocalWriter(ObjectWriter):
+class _LocalWriter(LimitedWriter):
     def __init__(self, storage: LocalStorage, max_bytes: int | None, key: str | None) -> None:
+        super().__init__(max_bytes, key)
         self._storage = storage
-        self._max_bytes = max_bytes
-        self._key = validate_key(key) if key is not None else None
-        self._hash = hashlib.sha256()
-        self._size = 0
         fd, name = tempfile.mkstemp(dir=storage.temp_dir, prefix="put-")
         self._path: Path | None = Path(name)
         self._file: BinaryIO | None = os.fdopen(fd, "wb")
 
-    @property
-    def size(self) -> int:
-        return self._size
+    def _is_closed(self) -> bool:
+        return self._file is None
 
-    def write(self, chunk: bytes | memoryview) -> None:
-        if self._file is None:
-            raise ValueError("writer is closed")
-        self._size += len(chunk)
-        if self._max_bytes is not None and self._size > self._max_bytes:
-            self.abort()
-            raise ObjectTooLarge(self._max_bytes)
-        self._hash.update(chunk)
+    def _keep(self, chunk: bytes | memoryview) -> None:
+        assert self._file is not None
         self._file.write(chunk)
 
     def written(self) -> bytes:

@@ -26,6 +26,7 @@ import os
 import tempfile
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, BinaryIO, cast
 
@@ -35,8 +36,8 @@ from botocore.config import Config
 from botocore.exceptions import ClientError
 
 from app.storage.base import (
+    LimitedWriter,
     ObjectNotFound,
-    ObjectTooLarge,
     ObjectWriter,
     Storage,
     StorageError,
@@ -51,11 +52,19 @@ DEFAULT_PART_SIZE = 8 * 1024 * 1024
 FIRST_WINDOW = 256 * 1024
 MAX_WINDOW = 64 * 1024 * 1024
 TEMP_PREFIX = ".tmp"
-_MISSING = {"404", "NoSuchKey", "NotFound"}
+# InvalidRange: a range past the end, which only an object changed under a reader gives.
+_MISSING = {"404", "NoSuchKey", "NotFound", "InvalidRange"}
 
 
-def _missing(exc: ClientError) -> bool:
-    return str(exc.response.get("Error", {}).get("Code")) in _MISSING
+@contextlib.contextmanager
+def _not_found_as_missing(key: str) -> Iterator[None]:
+    """A request's "no such key" raised as ObjectNotFound."""
+    try:
+        yield
+    except ClientError as exc:
+        if str(exc.response.get("Error", {}).get("Code")) in _MISSING:
+            raise ObjectNotFound(f"no stored object {key}") from exc
+        raise
 
 
 def _b64(digest: bytes) -> str:
@@ -101,13 +110,10 @@ def _client(
     )
 
 
-class _S3Writer(ObjectWriter):
+class _S3Writer(LimitedWriter):
     def __init__(self, storage: S3Storage, max_bytes: int | None, key: str | None) -> None:
+        super().__init__(max_bytes, key)
         self._storage = storage
-        self._max_bytes = max_bytes
-        self._key = validate_key(key) if key is not None else None
-        self._hash = hashlib.sha256()
-        self._size = 0
         self._part = bytearray()
         # Everything written, for ``written()`` (the upload check reads it back) and so
         # that nothing needs re-reading from the bucket; deleted when the writer closes.
@@ -119,18 +125,11 @@ class _S3Writer(ObjectWriter):
         self._upload_id: str | None = None
         self._parts: list[dict[str, Any]] = []
 
-    @property
-    def size(self) -> int:
-        return self._size
+    def _is_closed(self) -> bool:
+        return self._spool is None
 
-    def write(self, chunk: bytes | memoryview) -> None:
-        if self._spool is None:
-            raise ValueError("writer is closed")
-        self._size += len(chunk)
-        if self._max_bytes is not None and self._size > self._max_bytes:
-            self.abort()
-            raise ObjectTooLarge(self._max_bytes)
-        self._hash.update(chunk)
+    def _keep(self, chunk: bytes | memoryview) -> None:
+        assert self._spool is not None
         self._spool.write(chunk)
         self._part += chunk
         if len(self._part) >= self._storage.part_size:
@@ -359,14 +358,10 @@ class S3Storage(Storage):
 
     def get_range(self, name: str, start: int, end: int) -> Any:
         """The streaming body of bytes ``start`` up to (not including) ``end``."""
-        try:
+        with _not_found_as_missing(name):
             response = self.client.get_object(
                 Bucket=self.bucket, Key=name, Range=f"bytes={start}-{end - 1}"
             )
-        except ClientError as exc:
-            if _missing(exc) or exc.response.get("Error", {}).get("Code") == "InvalidRange":
-                raise ObjectNotFound(f"no stored object {name}") from exc
-            raise
         return response["Body"]
 
     def open(self, key: str) -> BinaryIO:
@@ -376,12 +371,8 @@ class S3Storage(Storage):
         return cast(BinaryIO, io.BufferedReader(raw, buffer_size=FIRST_WINDOW))
 
     def read_bytes(self, key: str) -> bytes:
-        try:
+        with _not_found_as_missing(key):
             response = self.client.get_object(Bucket=self.bucket, Key=self.object_name(key))
-        except ClientError as exc:
-            if _missing(exc):
-                raise ObjectNotFound(f"no stored object {key}") from exc
-            raise
         return bytes(response["Body"].read())
 
     def open_range(self, key: str, start: int, length: int) -> bytes:
@@ -393,21 +384,12 @@ class S3Storage(Storage):
             return b""
         return bytes(self.get_range(self.object_name(key), start, end).read())
 
-    def fetch_to(self, key: str, target: Path) -> Path:
-        name = self.object_name(key)
-        partial = target.with_name(f".{target.name}.part")
-        try:
-            self.client.download_file(self.bucket, name, str(partial), Config=self._transfer)
-        except ClientError as exc:
-            partial.unlink(missing_ok=True)
-            if _missing(exc):
-                raise ObjectNotFound(f"no stored object {key}") from exc
-            raise
-        except BaseException:
-            partial.unlink(missing_ok=True)
-            raise
-        partial.replace(target)
-        return target
+    def _download(self, key: str, path: Path) -> None:
+        # Parallel ranged GETs for large objects.
+        with _not_found_as_missing(key):
+            self.client.download_file(
+                self.bucket, self.object_name(key), str(path), Config=self._transfer
+            )
 
     def exists(self, key: str) -> bool:
         try:
@@ -417,12 +399,8 @@ class S3Storage(Storage):
         return True
 
     def size(self, key: str) -> int:
-        try:
+        with _not_found_as_missing(key):
             head = self.client.head_object(Bucket=self.bucket, Key=self.object_name(key))
-        except ClientError as exc:
-            if _missing(exc):
-                raise ObjectNotFound(f"no stored object {key}") from exc
-            raise
         return int(head["ContentLength"])
 
     def delete(self, key: str) -> None:
