@@ -26,9 +26,9 @@ import os
 import tempfile
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, BinaryIO, cast
+from typing import Any, BinaryIO, TypeVar, cast
 
 import boto3
 from boto3.s3.transfer import TransferConfig
@@ -38,6 +38,7 @@ from botocore.exceptions import ClientError
 from app.storage.base import (
     LimitedWriter,
     ObjectNotFound,
+    ObjectTooLarge,
     ObjectWriter,
     Storage,
     StorageError,
@@ -52,6 +53,7 @@ DEFAULT_PART_SIZE = 8 * 1024 * 1024
 FIRST_WINDOW = 256 * 1024
 MAX_WINDOW = 64 * 1024 * 1024
 TEMP_PREFIX = ".tmp"
+T = TypeVar("T")
 # InvalidRange: a range past the end, which only an object changed under a reader gives.
 _MISSING = {"404", "NoSuchKey", "NotFound", "InvalidRange"}
 
@@ -327,6 +329,41 @@ class S3Storage(Storage):
 
     def open_writer(self, *, max_bytes: int | None = None, key: str | None = None) -> ObjectWriter:
         return _S3Writer(self, max_bytes, key)
+
+    def put_checked(
+        self,
+        pieces: Sequence[bytes | memoryview],
+        check: Callable[[memoryview], T],
+        *,
+        max_bytes: int | None = None,
+        defer_sync: bool = False,
+    ) -> tuple[StoredObject, T]:
+        """As the base method; every put is durable once S3 answers, so ``defer_sync``
+        changes nothing."""
+        size = sum(map(len, pieces))
+        if max_bytes is not None and size > max_bytes:
+            raise ObjectTooLarge(max_bytes)
+        data = b"".join(pieces)
+        checked = check(memoryview(data))
+        return self._put_held(data, None), checked
+
+    def put_bytes(
+        self, data: bytes, *, max_bytes: int | None = None, key: str | None = None
+    ) -> StoredObject:
+        if max_bytes is not None and len(data) > max_bytes:
+            raise ObjectTooLarge(max_bytes)
+        return self._put_held(data, key)
+
+    def _put_held(self, data: bytes, key: str | None) -> StoredObject:
+        """Store an object already in memory: one PUT when it fits a part (no spool
+        file, no temporary key), else the streamed multipart path."""
+        if len(data) >= self.part_size:
+            return self.put_stream([data], key=key)
+        digest = hashlib.sha256(data).digest()
+        final = validate_key(key) if key is not None else digest.hex()
+        if key is not None or not self.exists(final):
+            self.put_whole(final, data, digest)
+        return StoredObject(key=final, size=len(data))
 
     def put_whole(self, key: str, data: bytes, digest: bytes) -> None:
         """One PUT of a whole object under its final key, atomic in S3; servers that
