@@ -75,6 +75,16 @@ def test_upload_serve_ranges_derivatives_and_delete(s3_api: Api, sample_photo: P
     )
     assert outside.status_code == 416
     assert outside.headers["content-range"] == f"bytes */{len(data)}"
+    for hostile in ("bytes=5-2", f"bytes={10**30}-", "bytes=-0"):
+        refused = api.client.get(
+            f"/api/v1/images/{image_id}/file", headers={**ann, "Range": hostile}
+        )
+        assert refused.status_code == 416, hostile
+    for ignored in ("bytes=abc", "items=0-5", "bytes=-", "bytes=0-1,5-9", "x" * 5000):
+        whole_again = api.client.get(
+            f"/api/v1/images/{image_id}/file", headers={**ann, "Range": ignored}
+        )
+        assert whole_again.status_code == 200 and whole_again.content == data, ignored
     odd = api.client.get(
         f"/api/v1/images/{image_id}/file", headers={**ann, "Range": "bytes=0-1,5-9"}
     )
