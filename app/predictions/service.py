@@ -175,17 +175,24 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
     done_count = 0
     for batch in _batches(image_ids, PREDICT_BATCH):
         handle.check_cancel()
-        for image in session.scalars(select(Image).where(Image.id.in_(list(batch)))):
-            try:
-                prediction = predictor.predict(storage.read_bytes(image.sha256), name=str(image.id))
-            except Exception as exc:  # one bad file must not sink the whole job
-                log.warning("predict image %s failed: %s", image.id, exc)
-                result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})
-                continue
-            upsert_prediction(
-                session, image.id, version.id, prediction.rows, prediction.cols, prediction.probs
-            )
-            done_count += 1
+        images = list(session.scalars(select(Image).where(Image.id.in_(list(batch)))))
+        with storage.prefetch(image.sha256 for image in images) as read:
+            for image in images:
+                try:
+                    prediction = predictor.predict(read(image.sha256), name=str(image.id))
+                except Exception as exc:  # one bad file must not sink the whole job
+                    log.warning("predict image %s failed: %s", image.id, exc)
+                    result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})
+                    continue
+                upsert_prediction(
+                    session,
+                    image.id,
+                    version.id,
+                    prediction.rows,
+                    prediction.cols,
+                    prediction.probs,
+                )
+                done_count += 1
         session.commit()
         handle.report(
             (done_count + len(result["failed"])) / total,

@@ -228,6 +228,13 @@ class Storage(ABC):
     def size(self, key: str) -> int:
         """Size in bytes; raises ObjectNotFound."""
 
+    @contextlib.contextmanager
+    def prefetch(self, keys: Iterable[str]) -> Iterator[Callable[[str], bytes]]:
+        """A reader of the objects' bytes for a block that reads ``keys`` one after
+        another; stores where each read is a network round trip start them all at
+        once. Here (a local read is cheap) it reads on demand."""
+        yield self.read_bytes
+
     def open_range(self, key: str, start: int, length: int) -> bytes:
         """Up to ``length`` bytes from offset ``start`` (fewer at the end of the object);
         raises ObjectNotFound."""

@@ -26,7 +26,8 @@ import os
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, BinaryIO, TypeVar, cast
 
@@ -52,6 +53,8 @@ DEFAULT_PART_SIZE = 8 * 1024 * 1024
 # A reader's first ranged GET, doubled for each window read through, up to the max.
 FIRST_WINDOW = 256 * 1024
 MAX_WINDOW = 64 * 1024 * 1024
+# Objects fetched at once by ``prefetch`` (a predict batch's photos).
+PREFETCH_THREADS = 8
 TEMP_PREFIX = ".tmp"
 T = TypeVar("T")
 # InvalidRange: a range past the end, which only an object changed under a reader gives.
@@ -411,6 +414,23 @@ class S3Storage(Storage):
         with _not_found_as_missing(key):
             response = self.client.get_object(Bucket=self.bucket, Key=self.object_name(key))
         return bytes(response["Body"].read())
+
+    @contextlib.contextmanager
+    def prefetch(self, keys: Iterable[str]) -> Iterator[Callable[[str], bytes]]:
+        """Every key fetched at once on PREFETCH_THREADS threads (each read would
+        otherwise wait a round trip); what the block does not read is dropped."""
+        with ThreadPoolExecutor(PREFETCH_THREADS, "s3-prefetch") as pool:
+            pending = {key: pool.submit(self.read_bytes, key) for key in dict.fromkeys(keys)}
+
+            def read(key: str) -> bytes:
+                future = pending.pop(key, None)
+                return future.result() if future is not None else self.read_bytes(key)
+
+            try:
+                yield read
+            finally:
+                for future in pending.values():
+                    future.cancel()
 
     def open_range(self, key: str, start: int, length: int) -> bytes:
         if start < 0 or length < 0:

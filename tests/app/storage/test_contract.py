@@ -291,3 +291,16 @@ def test_clean_temp_sweeps_what_a_crashed_writer_left(store: Storage) -> None:
     assert leftovers(store) == []
     assert stored_keys(store) == []
     crashed.abort()  # the late abort of a swept writer is harmless
+
+
+def test_prefetch_reads_each_key_and_reports_a_missing_one_when_read(store: Storage) -> None:
+    blobs = [blob(3000 + i, seed=10 + i) for i in range(12)]
+    keys = [store.put_bytes(b).key for b in blobs]
+    missing = "e" * 64
+    with store.prefetch([*keys, missing, keys[0]]) as read:
+        assert [read(k) for k in keys] == blobs
+        assert read(keys[0]) == blobs[0]  # again: read once more, not from a spent future
+        with pytest.raises(ObjectNotFound):
+            read(missing)
+    with store.prefetch(keys) as read:  # leaving early drops what was not read
+        assert read(keys[3]) == blobs[3]
