@@ -5,6 +5,7 @@ on a real S3 HTTP server on loopback (moto's server mode, as the tests use).
     .venv/bin/python bench/storage.py --runs 5 --predict-images 200
 
 For each store, in this one process, median of ``--runs``:
+- put: the store alone, ``put_bytes`` of ``--upload-files`` new photos, MB/s.
 - upload: ``--upload-files`` distinct JPEG photos (about 1.5 MB each) posted through the
   real upload route (in-process ASGI client: parse, check, store, rows), in requests
   of 8; MB/s of photo bytes. New photos every run, so nothing is deduplicated.
@@ -13,7 +14,9 @@ For each store, in this one process, median of ``--runs``:
   worker runs it (``run_job``); seconds and images/s.
 - export: the export job (cells CSV of those images with their predictions) written to
   the store and read back as the download route does; seconds.
-The ratio printed is S3 / local (over 1 = S3 slower). The database is SQLite in a temp
+The ratio printed is S3 / local (over 1 = S3 slower). This process's CPU time per MB
+put, and the S3 server's own CPU time, are printed too: the server runs on the same
+cores, so on a small machine it slows the client. The database is SQLite in a temp
 folder; loopback S3 has no network latency, so a real bucket adds its round trips to
 every request on top of these figures.
 """
@@ -155,6 +158,31 @@ def bench_upload(settings: Settings, files: int, runs: int) -> tuple[float, list
     return statistics.median(rates), rates
 
 
+def bench_put(settings: Settings, files: int, runs: int) -> tuple[float, list[float]]:
+    """The store alone: ``put_bytes`` of new photos one after another, MB/s."""
+    store = get_storage(settings)
+    rates: list[float] = []
+    cpu_per_mb: list[float] = []
+    for run in range(runs):
+        photos = [photo(10**5 + run * 1000 + i) for i in range(files)]
+        megabytes = sum(map(len, photos)) / 1e6
+        started, cpu = time.perf_counter(), time.process_time()
+        for data in photos:
+            store.put_bytes(data)
+        rates.append(megabytes / (time.perf_counter() - started))
+        cpu_per_mb.append((time.process_time() - cpu) / megabytes * 1000)
+    print(
+        f"put on {store.__class__.__name__}: {statistics.median(cpu_per_mb):.1f} ms CPU per MB here"
+    )
+    return statistics.median(rates), rates
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def new_job(factory: Any, project_id: int, kind: str, inputs: dict[str, Any]) -> int:
     with factory() as session:
         job = Job(project_id=project_id, kind=kind, inputs=inputs)
@@ -232,11 +260,18 @@ def main() -> None:
                 root.mkdir()
                 settings = store_settings(kind, root, server)
                 migrate.upgrade(settings.database_url)
-                results[kind] = {"upload": bench_upload(settings, args.upload_files, args.runs)}
+                server_cpu = cpu_seconds(server.process.pid)
+                results[kind] = {
+                    "put": bench_put(settings, args.upload_files, args.runs),
+                    "upload": bench_upload(settings, args.upload_files, args.runs),
+                }
                 results[kind].update(bench_jobs(settings, root, args.predict_images, args.runs))
+                if kind == "s3":
+                    spent = cpu_seconds(server.process.pid) - server_cpu
+                    print(f"the S3 server (moto, on these cores) used {spent:.1f} s of CPU")
         finally:
             server.stop()
-    units = {"upload": "MB/s", "predict": "s", "export": "s"}
+    units = {"put": "MB/s", "upload": "MB/s", "predict": "s", "export": "s"}
     print(f"{'stage':<8} {'local':>10} {'s3':>10} {'s3/local':>9}   runs (local | s3)")
     for stage, unit in units.items():
         local, s3 = results["local"][stage], results["s3"][stage]

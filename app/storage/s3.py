@@ -5,9 +5,9 @@ a temporary key under ``<prefix>/.tmp/``; only once the whole stream is in and i
 SHA-256 known is the object copied to its final key ``<prefix>/<ab>/<sha256>`` and the
 temporary one deleted. Objects smaller than one part skip the temporary key: a single
 PUT is atomic in S3, and it carries the SHA-256 for servers that check checksums (AWS
-S3, MinIO) to refuse bytes damaged on the way. So a final key
-never names half an object, and a crashed writer leaves at most a temporary key or an
-unfinished multipart upload (swept by ``clean_temp``, or a bucket lifecycle rule).
+S3, MinIO) to refuse bytes damaged on the way. So a final key never names half an
+object, and a crashed writer leaves at most a temporary key or an unfinished multipart
+upload (swept by ``clean_temp``, or a bucket lifecycle rule).
 
 Reads are streamed with ranged GETs: a reader fetches a window that grows while it
 reads on, so decoding an image header costs one small request and a whole-file read a
