@@ -9,13 +9,14 @@ are found and removed before a new one starts.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import shutil
+import signal
 import subprocess
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -52,10 +53,16 @@ def existing() -> list[str]:
 
 
 def remove_all() -> None:
-    """Delete every namespace this module makes (their veths and bridge go with them)."""
+    """Delete every namespace this module makes (their veths and bridge go with them),
+    first killing what still runs inside them (a crashed run's servers)."""
     for name in existing():
-        if name.startswith(PREFIX):
-            subprocess.run(["ip", "netns", "delete", name], capture_output=True)
+        if not name.startswith(PREFIX):
+            continue
+        pids = subprocess.run(["ip", "netns", "pids", name], capture_output=True, text=True)
+        for pid in pids.stdout.split():
+            with contextlib.suppress(ProcessLookupError, ValueError):
+                os.kill(int(pid), signal.SIGKILL)
+        subprocess.run(["ip", "netns", "delete", name], capture_output=True)
 
 
 @dataclass(frozen=True)
@@ -135,7 +142,7 @@ class InHost:
         self._pool.shutdown(wait=True)
 
 
-@contextmanager
+@contextlib.contextmanager
 def network(names: list[str]) -> Iterator[dict[str, Host]]:
     """The hosts, removed at the end whatever happens (and any leftovers first)."""
     remove_all()

@@ -225,7 +225,9 @@ def _app_env(d: str, endpoint: str) -> dict[str, str]:
 @pytest.fixture
 def cluster(tmp_path: Path) -> Iterator[Cluster]:
     _require_namespaces()
-    pg_root = Path(tempfile.mkdtemp(prefix="sgt-pg-"))  # postgres must reach it
+    for stale in Path(tempfile.gettempdir()).glob(f"{netns.PREFIX}pg-*"):  # a crashed run's
+        shutil.rmtree(stale, ignore_errors=True)
+    pg_root = Path(tempfile.mkdtemp(prefix=f"{netns.PREFIX}pg-"))  # postgres must reach it
     shutil.chown(pg_root, "postgres", "postgres")
     with netns.network(["a", "b", "c", "d"]) as hosts:
         folders = {}
