@@ -6,7 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 MB = 1024 * 1024
@@ -46,6 +46,20 @@ class Settings(BaseSettings):
     # Write uploaded files with O_DIRECT where the filesystem allows (see
     # app/storage/directio.py); off makes every write go through the page cache.
     storage_direct_writes: bool = True
+    # Empty: files live in the local folder storage_dir. ``s3://bucket/prefix``: in an
+    # S3-compatible bucket, so that API and workers on different machines share them.
+    # Endpoint, region and credentials left empty follow boto3's own lookup (AWS_*
+    # variables such as AWS_ENDPOINT_URL, ~/.aws, an instance role).
+    storage_url: str = ""
+    s3_endpoint_url: str = ""
+    s3_region: str = ""
+    s3_access_key_id: str = ""
+    s3_secret_access_key: str = ""
+    # Multipart part size of S3 writes (S3 needs at least 5 MiB).
+    s3_part_size: int = Field(default=8 * MB, ge=5 * MB)
+    # A job's scratch folders (training data, downloaded bundles); empty: beside the
+    # local store, or the system temp folder with an S3 store. Each job cleans its own.
+    scratch_dir: Path | None = None
     host: str = "127.0.0.1"
     port: int = 8000
     # Public base URL used in links the service prints (login links); empty = http://host:port.
@@ -95,6 +109,15 @@ class Settings(BaseSettings):
     @property
     def secret_key_file(self) -> Path:
         return self.data_dir / "secret_key"
+
+    @field_validator("storage_url")
+    @classmethod
+    def _check_storage_url(cls, value: str) -> str:
+        if value and not value.startswith("s3://"):
+            raise ValueError(
+                "SEAGRASS_STORAGE_URL must be empty (local folder) or s3://bucket/prefix"
+            )
+        return value
 
     def base_url(self) -> str:
         return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"

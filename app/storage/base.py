@@ -7,9 +7,13 @@ to the content key), without touching any service.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import re
+import shutil
+import tempfile
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, TypeVar
@@ -112,13 +116,50 @@ class ObjectWriter(ABC):
         self.abort()
 
 
+class LimitedWriter(ObjectWriter):
+    """What every store's writer does with a chunk before keeping it: count it, stop
+    past ``max_bytes`` (aborting), hash it. Subclasses keep the bytes (``_keep``)."""
+
+    def __init__(self, max_bytes: int | None, key: str | None) -> None:
+        self._max_bytes = max_bytes
+        self._key = validate_key(key) if key is not None else None
+        self._hash = hashlib.sha256()
+        self._size = 0
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    @abstractmethod
+    def _is_closed(self) -> bool: ...
+
+    @abstractmethod
+    def _keep(self, chunk: bytes | memoryview) -> None:
+        """Keep a counted, hashed chunk."""
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        if self._is_closed():
+            raise ValueError("writer is closed")
+        self._size += len(chunk)
+        if self._max_bytes is not None and self._size > self._max_bytes:
+            self.abort()
+            raise ObjectTooLarge(self._max_bytes)
+        self._hash.update(chunk)
+        self._keep(chunk)
+
+
 class Storage(ABC):
     """Content-addressed object store.
 
     ``key`` arguments on the put methods are for derived objects (thumbnails) whose
     name is computed from their source rather than from their bytes; leave it out for
     ordinary content, which is then stored once however often it is put.
+
+    ``scratch_dir`` is where the store puts private copies of objects (``materialise``);
+    None is the system temp folder.
     """
+
+    scratch_dir: Path | None = None
 
     @abstractmethod
     def open_writer(self, *, max_bytes: int | None = None, key: str | None = None) -> ObjectWriter:
@@ -186,6 +227,55 @@ class Storage(ABC):
     @abstractmethod
     def size(self, key: str) -> int:
         """Size in bytes; raises ObjectNotFound."""
+
+    @contextlib.contextmanager
+    def prefetch(self, keys: Iterable[str]) -> Iterator[Callable[[str], bytes]]:
+        """A reader of the objects' bytes for a block that reads ``keys`` one after
+        another; stores where each read is a network round trip start them all at
+        once. Here (a local read is cheap) it reads on demand."""
+        yield self.read_bytes
+
+    def open_range(self, key: str, start: int, length: int) -> bytes:
+        """Up to ``length`` bytes from offset ``start`` (fewer at the end of the object);
+        raises ObjectNotFound."""
+        if start < 0 or length < 0:
+            raise ValueError("a range starts and runs at zero or more bytes")
+        with self.open(key) as handle:
+            handle.seek(start)
+            return handle.read(length)
+
+    def fetch_to(self, key: str, target: Path) -> Path:
+        """Copy the object into the new file ``target`` (written beside it under another
+        name, then renamed), for code that needs a file of its own; returns ``target``."""
+        partial = target.with_name(f".{target.name}.part")
+        try:
+            self._download(key, partial)
+            partial.replace(target)
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
+        return target
+
+    def _download(self, key: str, path: Path) -> None:
+        """Write the object into the new file ``path`` (for ``fetch_to``)."""
+        with self.open(key) as src, path.open("wb") as dst:
+            shutil.copyfileobj(src, dst, CHUNK_SIZE)
+
+    @contextlib.contextmanager
+    def materialise(self, key: str) -> Iterator[Path]:
+        """A file holding the object, to read only, for as long as the block runs: the
+        store's own file where it has one, else a private copy removed afterwards."""
+        path = self.local_path(key)
+        if path is not None:
+            yield path
+            return
+        with tempfile.TemporaryDirectory(prefix="seagrass-object-", dir=self.scratch_dir) as tmp:
+            yield self.fetch_to(key, Path(tmp) / key)
+
+    def clean_temp(self, older_than_s: float = 3600.0) -> int:
+        """Remove what writers that crashed left behind (temporary files, temporary
+        objects, unfinished uploads) older than ``older_than_s``; returns how many."""
+        return 0
 
     def local_path(self, key: str) -> Path | None:
         """A filesystem path to the object when the store has one (for sendfile and
