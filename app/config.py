@@ -48,6 +48,17 @@ class Settings(BaseSettings):
     broker_url: str = ""
     frontend_dir: Path | None = None
     log_level: str = "INFO"
+    # Database connections per API process. Sync routes run on a thread pool of 40
+    # (anyio's default) and each holds one connection, so pool + overflow = 40 keeps
+    # them from waiting; with several API processes on PostgreSQL, keep the sum of
+    # theirs (and the workers') under the server's max_connections. A request that
+    # still waits longer than the timeout answers 503 with Retry-After.
+    db_pool_size: int = Field(default=10, ge=1)
+    db_max_overflow: int = Field(default=30, ge=0)
+    db_pool_timeout_s: float = Field(default=10.0, gt=0)
+    # Open job event streams (GET .../jobs/events) per user; they hold no database
+    # connection, but each is a socket and a task.
+    event_streams_per_user: int = Field(default=8, ge=1)
     page_limit_max: int = Field(default=500, gt=0)
 
     def base_url(self) -> str:

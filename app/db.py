@@ -83,7 +83,11 @@ def create_db_engine(url: str, **kwargs: Any) -> Engine:
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database
-        if database and database != ":memory:" and not database.startswith("file:"):
+        if not database or database == ":memory:":
+            # One shared in-memory connection: no pool to size.
+            for option in ("pool_size", "max_overflow", "pool_timeout"):
+                kwargs.pop(option, None)
+        elif not database.startswith("file:"):
             Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "timeout": 10}, **kwargs
@@ -94,7 +98,12 @@ def create_db_engine(url: str, **kwargs: Any) -> Engine:
 
 
 def engine_from_settings(settings: Settings) -> Engine:
-    return create_db_engine(settings.database_url)
+    return create_db_engine(
+        settings.database_url,
+        pool_size=settings.db_pool_size,
+        max_overflow=settings.db_max_overflow,
+        pool_timeout=settings.db_pool_timeout_s,
+    )
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

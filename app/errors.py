@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from sqlalchemy.exc import DataError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -157,6 +158,16 @@ def install_error_handlers(app: FastAPI) -> None:
         log.info("database refused a value", extra={"error": str(exc.orig)[:200]})
         return problem_response(
             request, 422, "a value in the request cannot be stored (NUL byte or out of range)"
+        )
+
+    @app.exception_handler(PoolTimeout)
+    async def pool_exhausted(request: Request, exc: PoolTimeout) -> JSONResponse:
+        log.warning("no database connection free", extra={"path": request.url.path})
+        return problem_response(
+            request,
+            503,
+            "the service is busy (no database connection free); retry shortly",
+            headers={"Retry-After": "5"},
         )
 
     @app.exception_handler(Exception)

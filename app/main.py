@@ -18,6 +18,7 @@ from app.errors import (
     install_error_handlers,
     install_outermost,
 )
+from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
 from app.memory import retain_freed_memory
 from app.ratelimit import RateLimiter
@@ -68,6 +69,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.storage = get_storage(settings)
     app.state.login_limiter = RateLimiter(
         settings.login_failures_per_minute, settings.login_failures_burst, what="failed logins"
+    )
+    app.state.job_events = JobEventHub(
+        app.state.sessionmaker, per_user_limit=settings.event_streams_per_user
     )
     install_error_handlers(app)
     document_problems(app)

@@ -3,23 +3,23 @@
 from __future__ import annotations
 
 import asyncio
-import datetime as dt
 import hashlib
 import json
 from collections.abc import AsyncIterator, Iterator
 from typing import Any
 
-from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
-from sqlalchemy.orm import Session, sessionmaker
-from starlette.concurrency import run_in_threadpool
+from sqlalchemy.orm import Session
+from starlette.background import BackgroundTask
 
 from app.auth.deps import ProjectAccess, annotator, viewer
 from app.db import get_session
 from app.deps import DbId, get_storage_dep
 from app.errors import ProblemError, problem_responses
 from app.jobs import service
+from app.jobs.events import JobEventHub, TooManyStreams
 from app.jobs.models import JobState
 from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
@@ -27,8 +27,9 @@ from app.storage import ObjectNotFound, Storage
 
 router = APIRouter(tags=["jobs"])
 
-SSE_POLL_S = 1.0
 SSE_KEEPALIVE_S = 15.0
+# Seconds an EventSource waits before reconnecting.
+SSE_RETRY_S = 2
 
 
 def queue_client(request: Request) -> QueueClient:
@@ -125,7 +126,8 @@ def list_jobs(
 
 
 @router.get(
-    "/projects/{project_id}/jobs/events", responses={200: {"content": {"text/event-stream": {}}}}
+    "/projects/{project_id}/jobs/events",
+    responses={200: {"content": {"text/event-stream": {}}}, **problem_responses(429)},
 )
 async def job_events(
     request: Request,
@@ -133,52 +135,50 @@ async def job_events(
         default=300.0, gt=0, le=3600, description="close after this many seconds"
     ),
     access: ProjectAccess = Depends(viewer),
+    session: Session = Depends(get_session),
 ) -> StreamingResponse:
     """Server-sent events: one ``job`` event (a JobOut) per change of a project's jobs.
 
     The stream starts with the current state of recent jobs, then sends changes; it
-    closes after ``timeout`` seconds and EventSource reconnects on its own."""
-    factory: sessionmaker[Session] = request.app.state.sessionmaker
-    project_id = access.project.id
+    closes after ``timeout`` seconds and EventSource reconnects on its own. Each user
+    may hold a few streams open at once (429 past that)."""
+    hub: JobEventHub = request.app.state.job_events
+    user_id, project_id = access.user.id, access.project.id
+    try:
+        release = hub.reserve(user_id)
+    except TooManyStreams as exc:
+        raise HTTPException(429, str(exc), {"Retry-After": str(SSE_RETRY_S)}) from None
+    # The caller is known: give the request's connection back before the long wait.
+    session.close()
     loop = asyncio.get_running_loop()
-
-    def poll(since: dt.datetime | None) -> list[dict[str, Any]]:
-        with factory() as session:
-            jobs = service.jobs_changed_since(session, project_id, since)
-            return [JobOut.model_validate(j).model_dump(mode="json") for j in jobs]
 
     async def stream() -> AsyncIterator[bytes]:
         deadline = loop.time() + timeout
-        since: dt.datetime | None = None
-        seen: dict[int, str] = {}
-        last_sent = loop.time()
-        yield b"retry: 2000\n\n"
-        while loop.time() < deadline:
-            if await request.is_disconnected():
-                return
-            for job in await run_in_threadpool(poll, since):
-                updated = dt.datetime.fromisoformat(job["updated_at"])
-                # Timestamps can tie; compare the whole body to avoid repeats.
-                text = json.dumps(job, sort_keys=True)
-                since = updated if since is None or updated > since else since
-                if seen.get(job["id"]) == text:
-                    continue
-                seen[job["id"]] = text
-                yield f"id: {job['id']}-{job['updated_at']}\nevent: job\ndata: {text}\n\n".encode()
-                last_sent = loop.time()
-            if since is not None:
-                # Re-read the last instant next time: rows committed in the same
-                # timestamp tick as the newest one would otherwise be missed.
-                since = since - dt.timedelta(milliseconds=1)
-            if loop.time() - last_sent > SSE_KEEPALIVE_S:
-                yield b": keep-alive\n\n"
-                last_sent = loop.time()
-            await asyncio.sleep(min(SSE_POLL_S, max(0.0, deadline - loop.time())))
+        yield f"retry: {SSE_RETRY_S * 1000}\n\n".encode()
+        try:
+            async with hub.subscribe(project_id) as changes:
+                while (left := deadline - loop.time()) > 0:
+                    try:
+                        text = await asyncio.wait_for(
+                            changes.get(), timeout=min(left, SSE_KEEPALIVE_S)
+                        )
+                    except TimeoutError:
+                        yield b": keep-alive\n\n"
+                        continue
+                    if text is None:
+                        return  # fell behind: the client reconnects and starts afresh
+                    job = json.loads(text)
+                    event_id = f"{job['id']}-{job['updated_at']}"
+                    yield f"id: {event_id}\nevent: job\ndata: {text}\n\n".encode()
+        finally:
+            release()
 
     return StreamingResponse(
         stream(),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+        # Also when the stream never starts (the client left before the first byte).
+        background=BackgroundTask(release),
     )
 
 

@@ -1,0 +1,171 @@
+"""Job change feeds for server-sent event streams, one database poll per project.
+
+An open event stream holds no database connection: one feed per project polls the jobs
+table once a second with a short session of its own and hands each change to every
+stream of that project, so a thousand open streams cost one query a second, not a
+thousand, and never take connections from the pool that other requests need. Streams
+are capped per user, since any viewer can open them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime as dt
+import json
+import logging
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from app.jobs import service
+from app.jobs.schemas import JobOut
+
+log = logging.getLogger(__name__)
+
+# Changes a stream may fall behind by before it is closed (its EventSource reconnects
+# and starts again from the current state).
+STREAM_BACKLOG = 1000
+# Jobs whose latest state a feed remembers, to greet a new stream with.
+SNAPSHOT_JOBS = 200
+
+
+class TooManyStreams(Exception):
+    """The user has as many streams open as allowed (answer 429)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"at most {limit} open event streams per user; close one first")
+        self.limit = limit
+
+
+class StreamLagged(Exception):
+    """The stream did not keep up with its project's changes."""
+
+
+@dataclass
+class _Feed:
+    """One project's poller and the queues of the streams listening to it."""
+
+    project_id: int
+    listeners: set[asyncio.Queue[str | None]] = field(default_factory=set)
+    # job id -> (updated_at, serialised JobOut) of the latest state seen.
+    latest: dict[int, tuple[str, str]] = field(default_factory=dict)
+    ready: asyncio.Event = field(default_factory=asyncio.Event)
+    task: asyncio.Task[None] | None = None
+
+
+class JobEventHub:
+    """Per-project job feeds shared by all event streams of one app instance."""
+
+    def __init__(
+        self,
+        sessionmaker: Callable[[], Session],
+        *,
+        per_user_limit: int,
+        poll_s: float = 1.0,
+    ) -> None:
+        self.sessionmaker = sessionmaker
+        self.per_user_limit = per_user_limit
+        self.poll_s = poll_s
+        self._feeds: dict[int, _Feed] = {}
+        self._open: dict[int, int] = {}
+
+    def open_streams(self, user_id: int) -> int:
+        return self._open.get(user_id, 0)
+
+    def reserve(self, user_id: int) -> Callable[[], None]:
+        """Count one more open stream of ``user_id`` and return the function that ends
+        it (safe to call twice); raise TooManyStreams when the user already has the
+        most allowed."""
+        if self._open.get(user_id, 0) >= self.per_user_limit:
+            raise TooManyStreams(self.per_user_limit)
+        self._open[user_id] = self._open.get(user_id, 0) + 1
+        released = False
+
+        def release() -> None:
+            nonlocal released
+            if released:
+                return
+            released = True
+            left = self._open[user_id] - 1
+            if left:
+                self._open[user_id] = left
+            else:
+                del self._open[user_id]
+
+        return release
+
+    @contextlib.asynccontextmanager
+    async def subscribe(self, project_id: int) -> AsyncIterator[asyncio.Queue[str | None]]:
+        """A queue that first receives the project's recent jobs, then each change
+        (serialised JobOut); None in it means the stream fell behind."""
+        feed = self._feeds.get(project_id)
+        if feed is None:
+            feed = self._feeds[project_id] = _Feed(project_id)
+            feed.task = asyncio.create_task(self._run(feed))
+        queue: asyncio.Queue[str | None] = asyncio.Queue(STREAM_BACKLOG)
+        try:
+            await feed.ready.wait()
+            for _, text in sorted(feed.latest.values()):
+                queue.put_nowait(text)
+            feed.listeners.add(queue)
+            yield queue
+        finally:
+            feed.listeners.discard(queue)
+            if not feed.listeners and feed.task is not None and self._feeds.get(project_id) is feed:
+                del self._feeds[project_id]
+                feed.task.cancel()
+
+    def _poll(self, project_id: int, since: dt.datetime | None) -> list[dict[str, Any]]:
+        with self.sessionmaker() as session:
+            jobs = service.jobs_changed_since(session, project_id, since)
+            return [JobOut.model_validate(j).model_dump(mode="json") for j in jobs]
+
+    async def _run(self, feed: _Feed) -> None:
+        since: dt.datetime | None = None
+        while True:
+            try:
+                changed = await run_in_threadpool(self._poll, feed.project_id, since)
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                # A database hiccup: keep the streams open and try again next tick.
+                log.warning("job feed poll failed", exc_info=True)
+                changed = []
+            for job in changed:
+                updated = dt.datetime.fromisoformat(job["updated_at"])
+                since = updated if since is None or updated > since else since
+                # Timestamps can tie; compare the whole body to avoid repeats.
+                text = json.dumps(job, sort_keys=True)
+                previous = feed.latest.get(job["id"])
+                if previous is not None and previous[1] == text:
+                    continue
+                feed.latest[job["id"]] = (job["updated_at"], text)
+                self._publish(feed, text)
+            self._trim(feed)
+            if since is not None:
+                # Re-read the last instant next time: rows committed in the same
+                # timestamp tick as the newest one would otherwise be missed.
+                since = since - dt.timedelta(milliseconds=1)
+            feed.ready.set()
+            await asyncio.sleep(self.poll_s)
+
+    @staticmethod
+    def _publish(feed: _Feed, text: str) -> None:
+        for queue in list(feed.listeners):
+            try:
+                queue.put_nowait(text)
+            except asyncio.QueueFull:
+                feed.listeners.discard(queue)
+                with contextlib.suppress(asyncio.QueueEmpty):
+                    queue.get_nowait()
+                queue.put_nowait(None)
+
+    @staticmethod
+    def _trim(feed: _Feed) -> None:
+        if len(feed.latest) > SNAPSHOT_JOBS:
+            newest = sorted(feed.latest.items(), key=lambda item: item[1][0])[-SNAPSHOT_JOBS:]
+            feed.latest = dict(newest)
