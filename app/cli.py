@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import getpass
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -99,6 +100,11 @@ def _serve(args: argparse.Namespace) -> int:
         print("Created the first user, admin@localhost (site admin).", flush=True)
         print(f"Log in once with this link (it works one time): {link}", flush=True)
     print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
+    # The app (made by uvicorn's factory call) builds its links from these.
+    os.environ["SEAGRASS_HOST"], os.environ["SEAGRASS_PORT"] = args.host, str(args.port)
+    from app.config import get_settings
+
+    get_settings.cache_clear()
     from app.worker_cli import start_embedded_worker, stop_embedded_worker  # H5
 
     worker = start_embedded_worker()
@@ -110,6 +116,8 @@ def _serve(args: argparse.Namespace) -> int:
             port=args.port,
             log_config=UVICORN_LOG_CONFIG,
             access_log=False,  # the request-id middleware logs every request as JSON
+            # The app reads forwarded headers itself, from SEAGRASS_TRUSTED_PROXIES only.
+            proxy_headers=False,
         )
     finally:
         stop_embedded_worker(worker)
@@ -196,6 +204,35 @@ def _register_create_user(subparsers: SubParsers) -> None:
     parser.set_defaults(func=_create_user)
 
 
+def _login_link(args: argparse.Namespace) -> int:
+    from app.auth import service
+    from app.auth.views import login_link_url
+    from app.db import create_db_engine, make_sessionmaker
+
+    settings = _settings()
+    engine = create_db_engine(settings.database_url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            user = service.get_user_by_email(session, args.email)
+            if user is None:
+                raise SeagrassError(f"no user with email {args.email}")
+            plain = service.create_login_link(session, user, settings.login_link_minutes)
+            session.commit()
+    finally:
+        engine.dispose()
+    print(login_link_url(settings, plain))
+    return 0
+
+
+def _register_login_link(subparsers: SubParsers) -> None:
+    parser = subparsers.add_parser(
+        "login-link",
+        help="print a one-time sign-in link for a user (e.g. a locked-out admin)",
+    )
+    parser.add_argument("--email", required=True)
+    parser.set_defaults(func=_login_link)
+
+
 def _register_service_modules(subparsers: SubParsers) -> None:
     for name in SERVICE_COMMAND_MODULES:
         try:
@@ -215,6 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     _register_serve(subparsers)
     _register_db(subparsers)
     _register_create_user(subparsers)
+    _register_login_link(subparsers)
     _register_service_modules(subparsers)
     register_modules(subparsers, ML_COMMAND_MODULES)
     return parser

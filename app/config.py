@@ -38,12 +38,22 @@ class Settings(BaseSettings):
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)
     login_link_minutes: int = Field(default=60 * 24, gt=0)
-    # Failed logins per email and per client address: a burst, then a steady rate
-    # (0 = no limit). Guessing passwords stays slow; a mistyped one is no trouble.
+    # Failed logins per (email, client address): a burst, then a steady rate (0 = no
+    # limit). Guessing passwords stays slow; a mistyped one is no trouble, and one
+    # address hammering an account does not lock its owner out elsewhere.
     login_failures_burst: int = Field(default=10, ge=1)
     login_failures_per_minute: float = Field(default=5.0, ge=0)
-    # Cookies get the Secure flag when the service is reached over https.
+    # Failed logins per email from all addresses together (guessing spread over many
+    # addresses): a larger burst, refilled no faster than one address may guess.
+    login_account_failures_burst: int = Field(default=50, ge=1)
+    login_account_failures_per_minute: float = Field(default=5.0, ge=0)
+    # Cookies always get the Secure flag when set; without it they get it when the
+    # public URL is https or a trusted proxy says the request came over https.
     cookie_secure: bool = False
+    # Addresses of reverse proxies whose X-Forwarded-For / X-Forwarded-Proto headers
+    # are believed (comma-separated IPs or networks; "*" trusts everyone). Empty: the
+    # headers are ignored and the client address is the socket's.
+    trusted_proxies: str = ""
     # Empty = the embedded broker (see app.queue, which reads the same variable).
     broker_url: str = ""
     frontend_dir: Path | None = None

@@ -10,6 +10,7 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from app.api import api_router
+from app.auth.service import LoginThrottle
 from app.config import Settings, get_settings
 from app.db import engine_from_settings, make_sessionmaker
 from app.errors import (
@@ -18,6 +19,7 @@ from app.errors import (
     install_error_handlers,
     install_outermost,
 )
+from app.headers import install_http_middleware
 from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
 from app.memory import retain_freed_memory
@@ -67,12 +69,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.storage = get_storage(settings)
-    app.state.login_limiter = RateLimiter(
-        settings.login_failures_per_minute, settings.login_failures_burst, what="failed logins"
+    # Files a crashed writer left half-written (only ones old enough not to be live).
+    swept = app.state.storage.clean_temp()
+    if swept:
+        log.info("removed %d stale temporary files from storage", swept)
+    app.state.login_throttle = LoginThrottle(
+        pair=RateLimiter(
+            settings.login_failures_per_minute,
+            settings.login_failures_burst,
+            what="failed logins from this address",
+        ),
+        account=RateLimiter(
+            settings.login_account_failures_per_minute,
+            settings.login_account_failures_burst,
+            what="failed logins to this account",
+        ),
     )
     app.state.job_events = JobEventHub(
         app.state.sessionmaker, per_user_limit=settings.event_streams_per_user
     )
+    install_http_middleware(app, settings)
     install_error_handlers(app)
     document_problems(app)
     install_outermost(app)

@@ -32,6 +32,8 @@ class MembershipBrief(BaseModel):
 
 class MeRead(UserRead):
     memberships: list[MembershipBrief]
+    # False for an account made by invitation that has not set a password yet.
+    has_password: bool
 
 
 class LoginResponse(BaseModel):
@@ -47,6 +49,16 @@ class UserCreate(BaseModel):
     is_admin: bool = False
 
 
+class UserUpdate(BaseModel):
+    is_active: bool | None = None
+
+
+class PasswordChange(BaseModel):
+    # Needed to change an existing password; absent when setting the first one.
+    current_password: str | None = Field(default=None, max_length=1024)
+    new_password: str = Field(min_length=8, max_length=1024)
+
+
 class LoginLinkRead(BaseModel):
     url: str
     expires_at: dt.datetime
@@ -54,6 +66,8 @@ class LoginLinkRead(BaseModel):
 
 class ApiTokenCreate(BaseModel):
     name: str = Field(default="", max_length=200)
+    # None: valid until revoked.
+    expires_in_days: int | None = Field(default=None, ge=1, le=3650)
 
 
 class ApiTokenRead(BaseModel):
@@ -65,6 +79,7 @@ class ApiTokenRead(BaseModel):
     created_at: dt.datetime
     last_used_at: dt.datetime | None
     revoked_at: dt.datetime | None
+    expires_at: dt.datetime | None
 
 
 class ApiTokenCreated(ApiTokenRead):

@@ -9,10 +9,11 @@ import datetime as dt
 import hashlib
 import hmac
 import secrets
+from dataclasses import dataclass
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
@@ -96,22 +97,35 @@ def authenticate(session: Session, email: str, password: str) -> User | None:
     return user
 
 
-def authenticate_throttled(
-    session: Session, limiter: RateLimiter, email: str, password: str, address: str | None
-) -> User | None:
-    """``authenticate`` behind a limit on failed attempts per email and per client
-    address; raises Refused (429) once either has failed too often, even for the
-    right password, and counts only failures."""
-    keys = [f"email:{email.strip().lower()}"]
-    if address is not None:
-        keys.append(f"address:{address}")
-    for key in keys:
-        limiter.check(key)
-    user = authenticate(session, email, password)
-    if user is None:
-        for key in keys:
-            limiter.spend(key)
-    return user
+@dataclass
+class LoginThrottle:
+    """Limits on failed logins, so that guessing stays slow without letting anyone lock
+    an account's owner out.
+
+    ``pair`` counts failures per (account, client address): one address that hammers
+    an account is refused, even with the right password, while the owner elsewhere
+    still gets in. ``account`` counts failures per account from every address, with a
+    larger burst: it slows guessing spread over many addresses. A refused attempt is
+    not checked and not counted, so one hammering address adds to the account's count
+    only at the rate its own limit lets through.
+    """
+
+    pair: RateLimiter
+    account: RateLimiter
+
+    def attempt(
+        self, session: Session, email: str, password: str, address: str | None
+    ) -> User | None:
+        """``authenticate`` within the limits; raises Refused (429) past either."""
+        account_key = normalise_email(email)
+        pair_key = f"{account_key}|{address or '-'}"
+        self.pair.check(pair_key)
+        self.account.check(account_key)
+        user = authenticate(session, email, password)
+        if user is None:
+            self.pair.spend(pair_key)
+            self.account.spend(account_key)
+        return user
 
 
 def count_users(session: Session) -> int:
@@ -121,10 +135,20 @@ def count_users(session: Session) -> int:
 # --- API tokens ---------------------------------------------------------------
 
 
-def create_api_token(session: Session, user: User, name: str) -> tuple[ApiToken, str]:
-    """A new token; the plain value is returned once and only its hash is stored."""
+def create_api_token(
+    session: Session, user: User, name: str, *, expires_in_days: int | None = None
+) -> tuple[ApiToken, str]:
+    """A new token (valid until revoked, or for ``expires_in_days``); the plain value
+    is returned once and only its hash is stored."""
     plain = TOKEN_PREFIX + secrets.token_urlsafe(32)
-    token = ApiToken(user_id=user.id, name=name, token_hash=hash_secret(plain), prefix=plain[:12])
+    expires_at = utcnow() + dt.timedelta(days=expires_in_days) if expires_in_days else None
+    token = ApiToken(
+        user_id=user.id,
+        name=name,
+        token_hash=hash_secret(plain),
+        prefix=plain[:12],
+        expires_at=expires_at,
+    )
     session.add(token)
     session.flush()
     return token, plain
@@ -132,9 +156,11 @@ def create_api_token(session: Session, user: User, name: str) -> tuple[ApiToken,
 
 def user_for_api_token(session: Session, plain: str) -> User | None:
     token = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_secret(plain)))
+    now = utcnow()
     if token is None or token.revoked_at is not None or not token.user.is_active:
         return None
-    now = utcnow()
+    if token.expires_at is not None and token.expires_at <= now:
+        return None
     # Write at most once a minute: every request touching a row would serialise on SQLite.
     if token.last_used_at is None or now - token.last_used_at > dt.timedelta(minutes=1):
         token.last_used_at = now
@@ -218,12 +244,76 @@ def create_login_link(session: Session, user: User, minutes: int) -> str:
     return plain
 
 
-def consume_login_link(session: Session, plain: str) -> User | None:
-    link = session.scalar(select(LoginLink).where(LoginLink.token_hash == hash_secret(plain)))
-    if link is None or link.used_at is not None or link.expires_at <= utcnow():
-        return None
-    link.used_at = utcnow()
-    return link.user if link.user.is_active else None
+class LinkRefused(Exception):
+    """A login link that cannot be used; ``reason`` is one of unknown, used, expired,
+    inactive."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def consume_login_link(session: Session, plain: str) -> User:
+    """Spend a one-time login link and return its user; raise LinkRefused otherwise.
+
+    Spending is one conditional UPDATE (unused and unexpired -> used), so of parallel
+    requests with the same link exactly one changes the row and wins: SQLite takes
+    its writers one at a time and PostgreSQL re-checks the condition on the locked
+    row. The caller commits."""
+    token_hash = hash_secret(plain)
+    now = utcnow()
+    spent = session.execute(
+        update(LoginLink)
+        .where(
+            LoginLink.token_hash == token_hash,
+            LoginLink.used_at.is_(None),
+            LoginLink.expires_at > now,
+        )
+        .values(used_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    link = session.scalar(select(LoginLink).where(LoginLink.token_hash == token_hash))
+    if getattr(spent, "rowcount", 0) != 1 or link is None:
+        if link is None:
+            raise LinkRefused("unknown")
+        raise LinkRefused("used" if link.used_at is not None else "expired")
+    if not link.user.is_active:
+        raise LinkRefused("inactive")
+    return link.user
+
+
+# --- account changes ----------------------------------------------------------
+
+
+def set_password(
+    session: Session,
+    user: User,
+    new_password: str,
+    *,
+    current_password: str | None,
+    keep_session: str | None,
+) -> None:
+    """Set or change ``user``'s password. Changing one needs the current password; a
+    user without one (fresh from a login link) sets it without. The user's other
+    browser sessions end (whoever knew the old password is signed out); the one
+    ``keep_session`` names stays."""
+    if user.password_hash is not None and not verify_password(
+        user.password_hash, current_password or ""
+    ):
+        raise AuthError("the current password is wrong")
+    user.password_hash = hash_password(new_password)
+    others = delete(BrowserSession).where(BrowserSession.user_id == user.id)
+    if keep_session is not None:
+        others = others.where(BrowserSession.token_hash != hash_secret(keep_session))
+    session.execute(others)
+
+
+def set_active(session: Session, user: User, active: bool) -> None:
+    """Deactivate (or reactivate) a user. A deactivated user's sessions are deleted
+    and their tokens and links stop working at once (every check reads is_active)."""
+    user.is_active = active
+    if not active:
+        session.execute(delete(BrowserSession).where(BrowserSession.user_id == user.id))
 
 
 # --- memberships --------------------------------------------------------------

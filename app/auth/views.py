@@ -18,6 +18,7 @@ from app.auth.deps import (
     site_admin,
 )
 from app.auth.models import Membership, User
+from app.auth.pages import link_refused_page
 from app.auth.schemas import (
     ApiTokenCreate,
     ApiTokenCreated,
@@ -27,8 +28,10 @@ from app.auth.schemas import (
     LoginResponse,
     MembershipBrief,
     MeRead,
+    PasswordChange,
     UserCreate,
     UserRead,
+    UserUpdate,
 )
 from app.config import Settings
 from app.db import get_session
@@ -39,11 +42,24 @@ from app.ratelimit import Refused
 router = APIRouter(tags=["auth"], responses=problem_responses(401, 403, 422))
 
 
-def _start_session(response: Response, session: Session, user: User, settings: Settings) -> str:
+def use_secure_cookies(request: Request, settings: Settings) -> bool:
+    """Secure cookies when set so, when the public URL is https, or when the request
+    came over https (directly, or as a trusted proxy's X-Forwarded-Proto says)."""
+    return (
+        settings.cookie_secure
+        or settings.public_url.lower().startswith("https://")
+        or request.url.scheme == "https"
+    )
+
+
+def _start_session(
+    request: Request, response: Response, session: Session, user: User, settings: Settings
+) -> str:
     plain = service.create_browser_session(session, user, settings.session_days)
     csrf = service.csrf_token_for(settings.secret_key, plain)
     max_age = settings.session_days * 86400
-    common = {"max_age": max_age, "secure": settings.cookie_secure, "samesite": "lax"}
+    secure = use_secure_cookies(request, settings)
+    common = {"max_age": max_age, "secure": secure, "samesite": "lax"}
     response.set_cookie(SESSION_COOKIE, plain, httponly=True, path="/", **common)  # type: ignore[arg-type]
     # Readable by the page's script, which echoes it in the X-CSRF-Token header.
     response.set_cookie(CSRF_COOKIE, csrf, httponly=False, path="/", **common)  # type: ignore[arg-type]
@@ -63,17 +79,16 @@ def login(
     settings: Settings = Depends(get_settings_dep),
 ) -> LoginResponse:
     address = request.client.host if request.client is not None else None
+    throttle: service.LoginThrottle = request.app.state.login_throttle
     try:
-        user = service.authenticate_throttled(
-            session, request.app.state.login_limiter, body.email, body.password, address
-        )
+        user = throttle.attempt(session, body.email, body.password, address)
     except Refused as exc:
         raise HTTPException(
             429, f"too many failed logins: {exc.detail}", {"Retry-After": str(exc.retry_after)}
         ) from None
     if user is None:
         raise HTTPException(401, "wrong email or password")
-    csrf = _start_session(response, session, user, settings)
+    csrf = _start_session(request, response, session, user, settings)
     session.commit()
     return LoginResponse(user=UserRead.model_validate(user), csrf_token=csrf)
 
@@ -100,20 +115,56 @@ def logout(
     "/auth/login-link",
     status_code=303,
     response_class=RedirectResponse,
-    responses={303: {"description": "Logged in; redirect to the web UI"}},
+    responses={
+        303: {"description": "Logged in; redirect to the web UI"},
+        404: {"description": "Unknown link (an HTML page)", "content": {"text/html": {}}},
+        410: {"description": "Used or expired link (an HTML page)", "content": {"text/html": {}}},
+    },
 )
 def use_login_link(
+    request: Request,
     token: str = Query(min_length=1, max_length=200),
     session: Session = Depends(get_session),
     settings: Settings = Depends(get_settings_dep),
-) -> RedirectResponse:
-    user = service.consume_login_link(session, token)
-    if user is None:
-        raise HTTPException(401, "this login link is invalid, expired or already used")
-    response = RedirectResponse("/", status_code=303)
-    _start_session(response, session, user, settings)
+) -> Response:
+    """Sign in with a one-time link. A person without a password yet lands on the
+    account screen to set one; a spent or expired link shows a page saying what next."""
+    try:
+        user = service.consume_login_link(session, token)
+    except service.LinkRefused as exc:
+        session.rollback()
+        return link_refused_page(exc.reason)
+    response = RedirectResponse(
+        "/" if user.password_hash is not None else "/#/account?set-password", status_code=303
+    )
+    _start_session(request, response, session, user, settings)
     session.commit()
     return response
+
+
+@router.post(
+    "/auth/password", status_code=204, response_class=Response, responses=problem_responses(422)
+)
+def change_password(
+    body: PasswordChange,
+    request: Request,
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+) -> Response:
+    """Set a first password (none yet) or change it (give the current one). The
+    caller's other browser sessions end."""
+    try:
+        service.set_password(
+            session,
+            user,
+            body.new_password,
+            current_password=body.current_password,
+            keep_session=request.cookies.get(SESSION_COOKIE),
+        )
+    except service.AuthError as exc:
+        raise HTTPException(422, str(exc)) from None
+    session.commit()
+    return Response(status_code=204)
 
 
 @router.get("/auth/me", response_model=MeRead)
@@ -123,6 +174,7 @@ def me(user: User = Depends(current_user), session: Session = Depends(get_sessio
     )
     return MeRead(
         **UserRead.model_validate(user).model_dump(),
+        has_password=user.password_hash is not None,
         memberships=[MembershipBrief(project_id=m.project_id, role=m.role) for m in rows],  # type: ignore[arg-type]
     )
 
@@ -140,7 +192,9 @@ def create_token(
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
 ) -> ApiTokenCreated:
-    token, plain = service.create_api_token(session, user, body.name)
+    token, plain = service.create_api_token(
+        session, user, body.name, expires_in_days=body.expires_in_days
+    )
     session.commit()
     return ApiTokenCreated(**ApiTokenRead.model_validate(token).model_dump(), token=plain)
 
@@ -185,6 +239,24 @@ def create_user(
     return UserRead.model_validate(user)
 
 
+@router.patch("/users/{user_id}", response_model=UserRead, responses=problem_responses(404, 409))
+def update_user(
+    user_id: DbId,
+    body: UserUpdate,
+    admin: User = Depends(site_admin),
+    session: Session = Depends(get_session),
+) -> UserRead:
+    """Deactivate or reactivate a user: a deactivated user's sessions, API tokens and
+    login links stop working at once."""
+    user = _user_or_404(session, user_id)
+    if body.is_active is not None:
+        if user.id == admin.id and not body.is_active:
+            raise HTTPException(409, "you cannot deactivate yourself")
+        service.set_active(session, user, body.is_active)
+    session.commit()
+    return UserRead.model_validate(user)
+
+
 @router.post(
     "/users/{user_id}/login-link",
     response_model=LoginLinkRead,
@@ -197,11 +269,24 @@ def make_login_link(
     session: Session = Depends(get_session),
     settings: Settings = Depends(get_settings_dep),
 ) -> LoginLinkRead:
+    """A one-time sign-in link (e.g. to reset a forgotten password: the user signs in
+    with it and sets a new one on the account screen)."""
+    user = _user_or_404(session, user_id)
+    link = issue_login_link(session, user, settings)
+    session.commit()
+    return link
+
+
+def _user_or_404(session: Session, user_id: int) -> User:
     user = session.get(User, user_id)
     if user is None:
         raise HTTPException(404, f"user {user_id} not found")
+    return user
+
+
+def issue_login_link(session: Session, user: User, settings: Settings) -> LoginLinkRead:
+    """A new one-time login link for ``user`` as the API shows it (the caller commits)."""
     plain = service.create_login_link(session, user, settings.login_link_minutes)
-    session.commit()
     return LoginLinkRead(
         url=login_link_url(settings, plain),
         expires_at=dt.datetime.now(dt.UTC) + dt.timedelta(minutes=settings.login_link_minutes),

@@ -107,10 +107,14 @@ def test_one_time_login_link(api: Api) -> None:
     assert link.status_code == 201
     path = link.json()["url"].split("://", 1)[1].split("/", 1)[1]
     first = api.client.get("/" + path, follow_redirects=False)
-    assert first.status_code == 303 and first.headers["location"] == "/"
-    assert api.client.get("/api/v1/auth/me").json()["email"] == "new@example.org"
+    # No password yet: the account screen asks for one.
+    assert first.status_code == 303 and first.headers["location"] == "/#/account?set-password"
+    me = api.client.get("/api/v1/auth/me").json()
+    assert me["email"] == "new@example.org" and me["has_password"] is False
     api.client.cookies.clear()
-    assert_problem(api.client.get("/" + path, follow_redirects=False), 401)  # used once only
+    spent = api.client.get("/" + path, follow_redirects=False)  # used once only
+    assert spent.status_code == 410 and spent.headers["content-type"].startswith("text/html")
+    assert "already been used" in spent.text and 'href="/#/login"' in spent.text
 
 
 def test_only_site_admins_manage_users(api: Api) -> None:
@@ -160,24 +164,24 @@ def test_logout_with_a_stale_cookie_still_clears_it(api: Api) -> None:
     assert api.client.post("/api/v1/auth/logout", headers={"X-CSRF-Token": csrf}).status_code == 204
 
 
-def test_failed_logins_are_rate_limited_per_email_and_address(api: Api) -> None:
+def test_failed_logins_are_limited_per_account_and_address(api: Api) -> None:
     api.user("ann@example.org")
     api.user("bob@example.org")
-    limiter = api.app.state.login_limiter
+    throttle = api.app.state.login_throttle
     now = [1000.0]
-    limiter.clock = lambda: now[0]
+    throttle.pair.clock = throttle.account.clock = lambda: now[0]
     wrong = {"email": "ann@example.org", "password": "not the password"}
-    for _ in range(int(limiter.burst)):
+    for _ in range(int(throttle.pair.burst)):
         assert_problem(api.client.post("/api/v1/auth/login", json=wrong), 401)
-    # Past the burst even the right password waits, and says how long.
+    # Past the burst even the right password waits, from this address, and says how long.
     right = {"email": "ann@example.org", "password": PASSWORD}
     refused = api.client.post("/api/v1/auth/login", json=right)
     problem = assert_problem(refused, 429)
     assert "too many failed logins" in problem["detail"]
     assert int(refused.headers["retry-after"]) >= 1
-    # The guesses came from one address, which is held back too.
+    # Another account from the same address is not held back.
     other = {"email": "bob@example.org", "password": PASSWORD}
-    assert_problem(api.client.post("/api/v1/auth/login", json=other), 429)
+    assert api.client.post("/api/v1/auth/login", json=other).status_code == 200
     now[0] += 60  # tokens refill at the configured rate
     assert api.client.post("/api/v1/auth/login", json=right).status_code == 200
 
@@ -197,7 +201,7 @@ def test_successful_logins_are_not_limited_and_purge_expired_sessions(api: Api) 
             )
         )
         session.commit()
-    for _ in range(int(api.app.state.login_limiter.burst) + 2):
+    for _ in range(int(api.app.state.login_throttle.pair.burst) + 2):
         _login(api, "ann@example.org")
     with api.app.state.sessionmaker() as session:
         hashes = [s.token_hash for s in session.query(BrowserSession)]
