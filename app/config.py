@@ -66,6 +66,12 @@ class Settings(BaseSettings):
     db_pool_size: int = Field(default=10, ge=1)
     db_max_overflow: int = Field(default=30, ge=0)
     db_pool_timeout_s: float = Field(default=10.0, gt=0)
+    # Decoded image memory the whole process may use at once (uploads' checks,
+    # thumbnails and display images, synchronous predictions); work past it waits, up
+    # to image_memory_waiters requests for image_memory_wait_s, then gets 503.
+    image_memory_mb: int = Field(default=1024, ge=16)
+    image_memory_waiters: int = Field(default=16, ge=0)
+    image_memory_wait_s: float = Field(default=20.0, gt=0)
     # Open job event streams (GET .../jobs/events) per user; they hold no database
     # connection, but each is a socket and a task.
     event_streams_per_user: int = Field(default=8, ge=1)

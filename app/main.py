@@ -20,6 +20,7 @@ from app.errors import (
     install_outermost,
 )
 from app.headers import install_http_middleware
+from app.imagebudget import MB, ImageMemoryBudget
 from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
 from app.memory import retain_freed_memory
@@ -84,6 +85,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.login_account_failures_burst,
             what="failed logins to this account",
         ),
+    )
+    app.state.image_budget = ImageMemoryBudget(
+        settings.image_memory_mb * MB,
+        max_waiting=settings.image_memory_waiters,
+        wait_s=settings.image_memory_wait_s,
     )
     app.state.job_events = JobEventHub(
         app.state.sessionmaker, per_user_limit=settings.event_streams_per_user

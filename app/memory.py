@@ -50,3 +50,19 @@ def retain_freed_memory() -> bool:
     if not done:
         log.warning("mallopt refused the heap padding; uploads will use more CPU")
     return done
+
+
+def give_back_freed_memory() -> bool:
+    """Return freed heap memory to the system now (glibc's ``malloc_trim``), from every
+    arena, not only above each heap's top. Called after a burst of large image decodes,
+    whose buffers would otherwise stay in the process's resident size; False where the
+    C library has no malloc_trim."""
+    name = ctypes.util.find_library("c")
+    try:
+        malloc_trim = ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return False
+    malloc_trim.argtypes = [ctypes.c_size_t]
+    malloc_trim.restype = ctypes.c_int
+    malloc_trim(0)
+    return True

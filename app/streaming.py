@@ -66,6 +66,7 @@ async def receive_upload(
         user=user,
         limits=UploadLimits.from_settings(settings),
         boundary=boundary,
+        budget=request.app.state.image_budget,
     )
     try:
         return await drive_upload(request, processor)

@@ -19,6 +19,16 @@ DEFAULT_MAX_PIXELS = 150_000_000
 IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"})
 
 ImageSource = str | Path | bytes | BinaryIO
+# EXIF orientation -> the transpose that shows the photo upright.
+_TRANSPOSE = {
+    2: Image.Transpose.FLIP_LEFT_RIGHT,
+    3: Image.Transpose.ROTATE_180,
+    4: Image.Transpose.FLIP_TOP_BOTTOM,
+    5: Image.Transpose.TRANSPOSE,
+    6: Image.Transpose.ROTATE_270,
+    7: Image.Transpose.TRANSVERSE,
+    8: Image.Transpose.ROTATE_90,
+}
 
 
 @dataclass
@@ -73,11 +83,24 @@ def load_image(
             orientation = image.getexif().get(0x0112, 1)
             if orientation in (5, 6, 7, 8):
                 width, height = height, width
-            if reduce_to is not None and image.format == "JPEG":
+            if reduce_to is not None:
                 target = reduce_to if orientation not in (5, 6, 7, 8) else reduce_to[::-1]
+            if reduce_to is not None and image.format == "JPEG":
                 image.draft("RGB", target)
             image.load()
-            image = ImageOps.exif_transpose(image)
+            reduced = None
+            if reduce_to is not None and image.format != "JPEG":
+                reduced = _reduce_early(image, target)
+            if reduced is None:
+                image = ImageOps.exif_transpose(image)
+            else:
+                # The reduced copy carries no EXIF: apply the orientation read above.
+                image.close()
+                image = (
+                    reduced
+                    if orientation not in _TRANSPOSE
+                    else reduced.transpose(_TRANSPOSE[orientation])
+                )
     except ImageError:
         raise
     except FileNotFoundError as exc:
@@ -91,6 +114,23 @@ def load_image(
     except (OSError, SyntaxError, ValueError) as exc:
         raise ImageError(f"{name}: corrupt or truncated image ({exc})") from exc
     return LoadedImage(image=to_rgb(image), width=width, height=height)
+
+
+def _reduce_early(image: Image.Image, target: tuple[int, int]) -> Image.Image | None:
+    """A copy shrunk by the largest whole factor that still covers ``target``, made
+    before anything else copies the image (orientation, mode conversion), so that a
+    large photo is held at full size once; None when it is small enough already. For
+    formats without scaled decoding (PNG, TIFF...): a JPEG is near the target after
+    ``draft``."""
+    factor = min(image.width // max(1, target[0]), image.height // max(1, target[1]))
+    if factor < 2:
+        return None
+    if image.mode == "P":
+        image = to_rgb(image)  # reduce() cannot average palette indices
+    try:
+        return image.reduce(factor)
+    except ValueError:  # a mode reduce() does not handle: convert at full size
+        return to_rgb(image).reduce(factor)
 
 
 def to_rgb(image: Image.Image) -> Image.Image:

@@ -40,6 +40,7 @@ from sqlalchemy.orm import Session
 
 from app.auth.models import User
 from app.config import Settings
+from app.imagebudget import DECODE_BYTES_PER_PIXEL, BudgetBusy, ImageMemoryBudget, declared_pixels
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.projects.models import Project
@@ -174,8 +175,12 @@ class UploadProcessor:
         user: User,
         limits: UploadLimits,
         boundary: bytes,
+        budget: ImageMemoryBudget | None = None,
     ) -> None:
         self.session = session
+        # Decoding a file to check it takes its pixels' worth of the process's image
+        # memory (None: unaccounted, for tools that run alone).
+        self.budget = budget
         self.storage = storage
         self.project_id = project.id
         self.user_id = user.id
@@ -412,7 +417,11 @@ class UploadProcessor:
         """Size, type and integrity, so truncated and corrupt files are refused here
         rather than when first displayed: a structural check where the format allows
         (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
-        return inspect_image(data, max_pixels=self.limits.max_pixels)
+        if self.budget is None:
+            return inspect_image(data, max_pixels=self.limits.max_pixels)
+        pixels = declared_pixels(data, fallback=self.limits.max_pixels)
+        with self.budget.hold(min(pixels, self.limits.max_pixels) * DECODE_BYTES_PER_PIXEL):
+            return inspect_image(data, max_pixels=self.limits.max_pixels)
 
     def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
         """Check a file held in memory, then store it. Runs on a check thread."""
@@ -422,6 +431,8 @@ class UploadProcessor:
             )
         except ImageError as exc:
             return _Checked(rejected=_reason(exc))
+        except BudgetBusy as exc:
+            return _Checked(rejected=f"not stored: {exc.detail}")
         return _Checked(stored=stored, info=info)
 
     def _check_and_commit(self, writer: ObjectWriter) -> _Checked:
@@ -431,6 +442,9 @@ class UploadProcessor:
         except ImageError as exc:
             writer.abort()
             return _Checked(rejected=_reason(exc))
+        except BudgetBusy as exc:
+            writer.abort()
+            return _Checked(rejected=f"not stored: {exc.detail}")
         except BaseException:
             writer.abort()
             raise

@@ -19,6 +19,7 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
+from app.imagebudget import DECODE_BYTES_PER_PIXEL, BudgetBusy, ImageMemoryBudget
 from app.images import service
 from app.images.schemas import (
     ImageDetail,
@@ -31,7 +32,7 @@ from app.images.schemas import (
 from app.labels.service import resolve_label
 from app.predictions import service as predictions_service
 from app.storage import ObjectNotFound, Storage
-from app.storage.derivatives import get_derivative
+from app.storage.derivatives import derivative_key, get_derivative
 from app.streaming import receive_upload
 from ml.errors import ImageError
 
@@ -231,8 +232,17 @@ def _derivative(
     storage: Storage,
 ) -> Response:
     image, _ = service.image_access(session, user, image_id, Role.viewer)
+    # Making a derivative decodes the whole photo and may wait for image memory:
+    # give the database connection back first.
+    session.close()
+    budget: ImageMemoryBudget = request.app.state.image_budget
     try:
-        key = get_derivative(storage, image.sha256, kind)
+        key = derivative_key(image.sha256, kind)
+        if not storage.exists(key):
+            with budget.hold(image.width * image.height * DECODE_BYTES_PER_PIXEL):
+                key = get_derivative(storage, image.sha256, kind)
+    except BudgetBusy as exc:
+        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
     except ObjectNotFound:
         raise HTTPException(404, "the image's file is missing from storage") from None
     except ImageError as exc:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from python_multipart.multipart import parse_options_header
@@ -23,6 +23,12 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import MAX_DB_ID, get_settings_dep, get_storage_dep
 from app.errors import ProblemError, problem_response, problem_responses
+from app.imagebudget import (
+    OVERLAY_BYTES_PER_PIXEL,
+    PREDICT_BYTES_PER_PIXEL,
+    BudgetBusy,
+    declared_pixels,
+)
 from app.inference import service
 from app.inference.schemas import BatchJob, BatchRequest, BatchResults, PredictResponse
 from app.jobs.models import Job
@@ -147,9 +153,14 @@ async def predict(
             return models.refs, grid, models
 
         refs, (grid_rows, grid_cols), models = await run_in_threadpool(resolve)
-        outcome = await service.run_inference(
-            state, refs, grid_rows, grid_cols, data, body.filename, overlay or png
-        )
+        per_pixel = PREDICT_BYTES_PER_PIXEL + (OVERLAY_BYTES_PER_PIXEL if overlay or png else 0)
+        pixels = declared_pixels(data, fallback=settings.max_image_pixels)
+        async with request.app.state.image_budget.hold_async(pixels * per_pixel):
+            outcome = await service.run_inference(
+                state, refs, grid_rows, grid_cols, data, body.filename, overlay or png
+            )
+    except BudgetBusy as exc:
+        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
     except ClientDisconnect:
         raise ProblemError(400, "client disconnected during upload") from None
     finally:

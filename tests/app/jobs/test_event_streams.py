@@ -63,7 +63,7 @@ def test_open_streams_leave_the_pool_free_and_are_capped(settings: Settings) -> 
     async def scenario(base: str) -> None:
         limits = httpx.Limits(max_connections=200, max_keepalive_connections=0)
         async with httpx.AsyncClient(base_url=base, timeout=30, limits=limits) as client:
-            project = (await client.post("/api/v1/projects", json={"name": "S"}, headers=owner))
+            project = await client.post("/api/v1/projects", json={"name": "S"}, headers=owner)
             assert project.status_code == 201, project.text
             pid = project.json()["id"]
             events = f"/api/v1/projects/{pid}/jobs/events?timeout=30"
