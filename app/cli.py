@@ -55,7 +55,6 @@ def _settings() -> Settings:
 def _first_start_admin(database_url: str, base_url: str) -> str | None:
     """On an empty database: create an admin and return a one-time login link."""
     from app.auth import service
-    from app.auth.views import login_link_url
     from app.config import get_settings
     from app.db import create_db_engine, make_sessionmaker
 
@@ -72,7 +71,7 @@ def _first_start_admin(database_url: str, base_url: str) -> str | None:
             session.commit()
     finally:
         engine.dispose()
-    return login_link_url(settings.model_copy(update={"public_url": base_url}), plain)
+    return service.login_link_url(base_url, plain)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -206,7 +205,6 @@ def _register_create_user(subparsers: SubParsers) -> None:
 
 def _login_link(args: argparse.Namespace) -> int:
     from app.auth import service
-    from app.auth.views import login_link_url
     from app.db import create_db_engine, make_sessionmaker
 
     settings = _settings()
@@ -220,7 +218,7 @@ def _login_link(args: argparse.Namespace) -> int:
             session.commit()
     finally:
         engine.dispose()
-    print(login_link_url(settings, plain))
+    print(service.login_link_url(settings.base_url(), plain))
     return 0
 
 

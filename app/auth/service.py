@@ -244,6 +244,26 @@ def create_login_link(session: Session, user: User, minutes: int) -> str:
     return plain
 
 
+def login_link_url(base_url: str, plain: str) -> str:
+    """The address a person opens to use a login link (``base_url``: the service's
+    public URL, see Settings.base_url)."""
+    return f"{base_url.rstrip('/')}/api/v1/auth/login-link?token={plain}"
+
+
+@dataclass
+class IssuedLink:
+    url: str
+    expires_at: dt.datetime
+
+
+def issue_login_link(session: Session, user: User, minutes: int, base_url: str) -> IssuedLink:
+    """A new one-time login link for ``user``, as shown to whoever passes it on."""
+    plain = create_login_link(session, user, minutes)
+    return IssuedLink(
+        url=login_link_url(base_url, plain), expires_at=utcnow() + dt.timedelta(minutes=minutes)
+    )
+
+
 class LinkRefused(Exception):
     """A login link that cannot be used; ``reason`` is one of unknown, used, expired,
     inactive."""

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
-
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import RedirectResponse
 from sqlalchemy import select
@@ -272,9 +270,9 @@ def make_login_link(
     """A one-time sign-in link (e.g. to reset a forgotten password: the user signs in
     with it and sets a new one on the account screen)."""
     user = _user_or_404(session, user_id)
-    link = issue_login_link(session, user, settings)
+    link = service.issue_login_link(session, user, settings.login_link_minutes, settings.base_url())
     session.commit()
-    return link
+    return LoginLinkRead(url=link.url, expires_at=link.expires_at)
 
 
 def _user_or_404(session: Session, user_id: int) -> User:
@@ -282,16 +280,3 @@ def _user_or_404(session: Session, user_id: int) -> User:
     if user is None:
         raise HTTPException(404, f"user {user_id} not found")
     return user
-
-
-def issue_login_link(session: Session, user: User, settings: Settings) -> LoginLinkRead:
-    """A new one-time login link for ``user`` as the API shows it (the caller commits)."""
-    plain = service.create_login_link(session, user, settings.login_link_minutes)
-    return LoginLinkRead(
-        url=login_link_url(settings, plain),
-        expires_at=dt.datetime.now(dt.UTC) + dt.timedelta(minutes=settings.login_link_minutes),
-    )
-
-
-def login_link_url(settings: Settings, plain: str) -> str:
-    return f"{settings.base_url()}/api/v1/auth/login-link?token={plain}"

@@ -54,6 +54,9 @@ log = logging.getLogger(__name__)
 SNIFF_BYTES = 256 * 1024
 MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
+# One part header line at most (python-multipart's default, ~4 KiB, refused a long
+# file name and with it the whole request); the stored name is cut to 255 characters.
+MAX_PART_HEADER_BYTES = 64 * 1024
 CHECK_THREADS = 4
 # Files up to this size are kept in memory until checked; larger ones are streamed
 # to a storage writer as they arrive and read back for the check.
@@ -214,7 +217,11 @@ class UploadProcessor:
             "on_part_end": self._on_part_end,
             "on_end": self._on_end,
         }
-        self.parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
+        self.parser = MultipartParser(
+            boundary,
+            callbacks,  # type: ignore[arg-type]
+            max_header_size=MAX_PART_HEADER_BYTES,
+        )
 
     # --- driving -------------------------------------------------------------
     # The request handler pushes body pieces with ``feed`` on the event loop (parsing
@@ -319,9 +326,11 @@ class UploadProcessor:
         if part.name == METADATA_FIELD:
             part.kind = "metadata"
             self.metadata_seen = True
-        elif raw_filename is not None:
+        elif raw_filename is not None or "content-type" in self._headers:
+            # A file part, even when the client left out an empty file name: it gets
+            # an outcome ("unnamed") rather than being dropped without a word.
             part.kind = "file"
-            part.filename = sanitise_filename(raw_filename.decode("utf-8", "replace"))
+            part.filename = sanitise_filename((raw_filename or b"").decode("utf-8", "replace"))
             part.index = self._files_seen
             self._files_seen += 1
 

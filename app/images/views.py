@@ -173,7 +173,9 @@ def delete_image(
     session: Session = Depends(get_session),
     storage: Storage = Depends(get_storage_dep),
 ) -> Response:
-    image, _ = service.image_access(session, user, image_id, Role.annotator)
+    """Delete an image with its labels and predictions, for good: project admins only
+    (an annotator's mistake must not cost the project its work)."""
+    image, _ = service.image_access(session, user, image_id, Role.admin)
     service.delete_image(session, storage, image)
     return Response(status_code=204)
 

@@ -7,11 +7,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.deps import BodyId
 from app.jobs.models import JobKind
 from ml.options import REVIEWED_WEIGHT
 
 MAX_IMAGE_IDS = 100_000
-ImageIds = list[int] | None
+# Ids are bounded like database ids: 2**63 is a 422, not a database error.
+ImageIds = list[BodyId] | None
 
 
 class _Params(BaseModel):
@@ -50,30 +52,30 @@ class SeaFeatsParams(_ClassifierParams):
     # "active" (fine-tune the project's active SeaFeats model, else as "auto"), "auto"
     # (the project's latest SimCLR encoder if any, else random), "random", "simclr"
     # (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
-    init: str = Field(default="active", pattern=r"^(active|auto|random|simclr|model:[0-9]{1,12})$")
+    init: str = Field(default="active", pattern=r"^(active|auto|random|simclr|model:[0-9]{1,9})$")
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
 
 class SeaClipParams(_ClassifierParams):
     # "active" (fine-tune the project's active SeaCLIP model, else random), "random" or
     # "model:<id>" (fine-tune a SeaCLIP version).
-    init: str = Field(default="active", pattern=r"^(active|random|model:[0-9]{1,12})$")
+    init: str = Field(default="active", pattern=r"^(active|random|model:[0-9]{1,9})$")
     # The pseudo-label job whose labels to train on; by default the latest succeeded one,
     # or, when there is none, pseudo-labels made by CLIP within this job.
-    pseudo_label_job_id: int | None = Field(default=None, ge=1)
+    pseudo_label_job_id: BodyId | None = None
 
 
 class PredictParams(_Params):
     # Either a list of image ids, or all images of the project (image_ids left out).
     image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
     # The version to predict with; the project's active model by default.
-    model_version_id: int | None = Field(default=None, ge=1)
+    model_version_id: BodyId | None = None
     # Skip images that already have a prediction from this version.
     skip_existing: bool = True
 
 
 class EvaluateParams(_Params):
-    model_version_id: int = Field(ge=1)
+    model_version_id: BodyId
 
 
 class ExportParams(_Params):

@@ -7,6 +7,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.deps import BodyId
 from app.modelversions.models import ModelKind
 
 
@@ -45,4 +46,4 @@ class RollbackRequest(BaseModel):
 class EnsembleRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    component_ids: list[int] = Field(min_length=2, max_length=8)
+    component_ids: list[BodyId] = Field(min_length=2, max_length=8)

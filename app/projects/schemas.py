@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import datetime as dt
 import re
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from app.auth.models import Role
-from app.deps import BodyId
+from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 
-_COLOUR = re.compile(r"#[0-9A-Fa-f]{6}")
+# Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
+_COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
 MAX_GRID = 64
 
 
@@ -36,7 +37,18 @@ def _check_classes(classes: list[ClassDef]) -> list[ClassDef]:
     return classes
 
 
-Prompts = dict[str, list[str]]
+# Prompt sets go out with every project listing: bounded like any other text.
+MAX_PROMPT_CLASSES = 64
+MAX_PROMPTS_PER_CLASS = 50
+MAX_PROMPT_CHARS = 300
+PromptText = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT_CHARS)]
+Prompts = Annotated[
+    dict[
+        Annotated[str, Field(min_length=1, max_length=100)],
+        Annotated[list[PromptText], Field(max_length=MAX_PROMPTS_PER_CLASS)],
+    ],
+    Field(max_length=MAX_PROMPT_CLASSES),
+]
 
 
 class ProjectCreate(BaseModel):
@@ -80,7 +92,7 @@ class ProjectRead(BaseModel):
     classes: list[ClassDef]
     grid_rows: int
     grid_cols: int
-    prompts: Prompts
+    prompts: dict[str, list[str]]  # as stored (older rows may predate the limits)
     created_by: int | None
     created_at: dt.datetime
     updated_at: dt.datetime
@@ -89,9 +101,16 @@ class ProjectRead(BaseModel):
 
 
 class MemberAdd(BaseModel):
-    email: str | None = Field(default=None, max_length=320)
-    user_id: BodyId | None = None
+    model_config = ConfigDict(extra="forbid")  # e.g. user_id: members come by email
+
+    email: str = Field(min_length=3, max_length=320)
     role: Role = Role.viewer
+
+
+class InviteRead(BaseModel):
+    members: list[MemberRead]
+    # Pass this on to the person: it signs them in once, to set their password.
+    login_link: LoginLinkRead
 
 
 class MemberUpdate(BaseModel):

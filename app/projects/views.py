@@ -7,13 +7,17 @@ from sqlalchemy.orm import Session
 
 from app.auth.deps import ProjectAccess, current_user, project_admin, viewer
 from app.auth.models import Role, User
+from app.auth.schemas import LoginLinkRead
 from app.auth.service import get_user_by_email
+from app.config import Settings
 from app.db import get_session
-from app.deps import DbId, get_storage_dep
+from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
+from app.flows.invites import invite_member
 from app.images.service import delete_unreferenced_files, project_image_keys
 from app.projects import service
 from app.projects.schemas import (
+    InviteRead,
     MemberAdd,
     MemberRead,
     MemberUpdate,
@@ -92,18 +96,43 @@ def add_member(
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
 ) -> list[MemberRead]:
-    user: User | None = None
-    if body.user_id is not None:
-        user = session.get(User, body.user_id)
-    elif body.email:
-        user = get_user_by_email(session, body.email)
-    else:
-        raise HTTPException(422, "give the new member's email or user_id")
+    """Add a person who has an account, by email (ids are not accepted: a project
+    admin must not be able to list accounts by trying them)."""
+    user = get_user_by_email(session, body.email)
     if user is None:
-        raise HTTPException(404, "no such user; a site admin can create it (POST /api/v1/users)")
+        raise HTTPException(404, f"no account for {body.email.strip()}; invite them instead")
     service.add_member(session, access.project, user, body.role)
     session.commit()
     return service.list_members(session, access.project.id)
+
+
+@router.post(
+    "/projects/{project_id}/invites",
+    response_model=InviteRead,
+    status_code=201,
+    responses=problem_responses(409),
+)
+def invite(
+    body: MemberAdd,
+    access: ProjectAccess = Depends(project_admin),
+    session: Session = Depends(get_session),
+    settings: Settings = Depends(get_settings_dep),
+) -> InviteRead:
+    """Invite a person without an account: creates it, adds it to the project and
+    returns a one-time sign-in link to pass on (shown once)."""
+    link = invite_member(
+        session,
+        access.project,
+        body.email,
+        body.role,
+        link_minutes=settings.login_link_minutes,
+        base_url=settings.base_url(),
+    )
+    session.commit()
+    return InviteRead(
+        members=service.list_members(session, access.project.id),
+        login_link=LoginLinkRead(url=link.url, expires_at=link.expires_at),
+    )
 
 
 @router.patch(

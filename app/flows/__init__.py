@@ -1,0 +1,1 @@
+"""Work that spans domains, above the domain services (which stay leaves)."""
