@@ -13,10 +13,12 @@ import * as review from "./review.js";
 import * as jobs from "./jobs.js";
 import * as models from "./models.js";
 import * as cover from "./cover.js";
+import * as account from "./account.js";
 
 const ROUTES = [
   { re: /^\/login$/, screen: signin, public: true, title: "Sign in" },
   { re: /^\/projects$/, screen: projects, title: "Projects" },
+  { re: /^\/account(?:\?.*)?$/, screen: account, title: "Your account" },
   { re: /^\/projects\/new$/, screen: projectEdit, title: "New project" },
   { re: /^\/p\/(\d+)\/settings$/, screen: projectEdit, keys: ["pid"], nav: "settings", title: "Project settings" },
   { re: /^\/p\/(\d+)\/upload$/, screen: upload, keys: ["pid"], nav: "upload", title: "Upload" },
@@ -71,7 +73,7 @@ function header(project, nav) {
   }
   if (me) {
     bar.append(h("div", { class: "header-right" },
-      h("span", { class: "user" }, me.display_name || me.email || ""),
+      h("a", { class: "user", href: "#/account", title: "Your account" }, me.display_name || me.email || ""),
       h("button", { class: "btn ghost small", type: "button", onclick: signOut }, "Sign out"),
     ));
   }

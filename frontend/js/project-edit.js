@@ -1,7 +1,7 @@
 // Create or edit a project: classes with colours, the patch grid, CLIP prompt sets, members.
 
 import { api, page, ApiError } from "./api.js";
-import { h, clear, toast, dialog } from "./ui.js";
+import { h, clear, toast, dialog, showOnce } from "./ui.js";
 import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
 
@@ -228,9 +228,11 @@ async function membersCard(project) {
   };
   const email = h("input", { type: "email", id: "m-email", placeholder: "colleague@example.org" });
   const role = h("select", { id: "m-role", "aria-label": "Role" }, ["annotator", "viewer", "admin"].map((r) => h("option", { value: r }, r)));
+  const inviteBtn = h("button", { type: "button", class: "btn small ghost" }, "Invite new person");
   const add = h("form", { class: "row", style: { marginTop: "12px" } },
-    h("label", { for: "m-email", class: "sr-only" }, "Email of the member to add"), email, role,
-    h("button", { type: "submit", class: "btn small" }, "Add member"));
+    h("label", { for: "m-email", class: "sr-only" }, "Email of the member to add or invite"), email, role,
+    h("button", { type: "submit", class: "btn small" }, "Add member"), inviteBtn);
+  const hint = h("p", { class: "muted small" }, "Add someone who has an account, or invite a new person: the invitation makes their account and gives you a one-time sign-in link to pass on.");
   add.addEventListener("submit", async (e) => {
     e.preventDefault();
     if (!email.value.trim()) return;
@@ -239,10 +241,26 @@ async function membersCard(project) {
       email.value = "";
       draw();
     } catch (err) {
-      toast(err instanceof ApiError && err.status === 404 ? "No user with that email: create them with `seagrass create-user` first." : err.message, "bad");
+      toast(err instanceof ApiError && err.status === 404 ? "No account with that email: use “Invite new person”." : err.message, "bad");
     }
   });
-  card.append(list, add);
+  inviteBtn.addEventListener("click", async () => {
+    const address = email.value.trim();
+    if (!address) {
+      email.focus();
+      return;
+    }
+    try {
+      const made = await api.post(`/projects/${project.id}/invites`, { email: address, role: role.value });
+      email.value = "";
+      draw();
+      await showOnce(`Invitation for ${address}`, made.login_link.url,
+        "Send this link to them privately. It signs them in once, to set their password; it is shown only now.");
+    } catch (err) {
+      toast(err.message, "bad");
+    }
+  });
+  card.append(list, add, hint);
   await draw();
   return card;
 }

@@ -27,8 +27,8 @@ export async function render(root) {
     error,
     h("div", { style: { marginTop: "14px" } }, submit),
     h("p", { class: "muted small", style: { marginTop: "14px", marginBottom: 0 } },
-      "First time? ", h("code", {}, "seagrass serve"), " printed a one-time sign-in link, and ",
-      h("code", {}, "seagrass create-user"), " adds colleagues."),
+      "Invited? Open the one-time link you were sent and set your password. Forgot it? Ask an admin for a new sign-in link (on the server: ",
+      h("code", {}, "seagrass login-link --email you@example.org"), ")."),
   );
   form.addEventListener("submit", async (e) => {
     e.preventDefault();

@@ -84,6 +84,24 @@ export function dialog({ title, body, buttons = [{ label: "OK", value: true, pri
   });
 }
 
+/** Show a one-time link or token with a copy button; it is not shown again. */
+export function showOnce(title, value, note) {
+  const field = h("input", { type: "text", readonly: true, value, class: "mono", style: { width: "100%" }, "aria-label": title });
+  const copy = h("button", { type: "button", class: "btn small", onclick: async () => {
+    field.select();
+    try {
+      await navigator.clipboard.writeText(value);
+      toast("Copied", "ok");
+    } catch {
+      document.execCommand?.("copy");
+    }
+  } }, "Copy");
+  return dialog({
+    title,
+    body: h("div", {}, h("div", { class: "row" }, field, copy), h("p", { class: "muted small" }, note)),
+  });
+}
+
 /** Confirm a job start: shows what will run on which data before anything is submitted. */
 export function confirmRun(title, rows, note, confirmLabel = "Start") {
   const dl = h("dl", { class: "summary" });
