@@ -50,11 +50,16 @@ class _Feed:
     """One project's poller and the queues of the streams listening to it."""
 
     project_id: int
-    listeners: set[asyncio.Queue[str | None]] = field(default_factory=set)
-    # job id -> (updated_at, serialised JobOut) of the latest state seen.
-    latest: dict[int, tuple[str, str]] = field(default_factory=dict)
+    listeners: set[asyncio.Queue[bytes | None]] = field(default_factory=set)
+    # job id -> (updated_at, its latest state as a server-sent event).
+    latest: dict[int, tuple[str, bytes]] = field(default_factory=dict)
     ready: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
+
+
+def sse_event(job: dict[str, Any], text: str) -> bytes:
+    """One job's state as a server-sent event (made once, sent to every stream)."""
+    return f"id: {job['id']}-{job['updated_at']}\nevent: job\ndata: {text}\n\n".encode()
 
 
 class JobEventHub:
@@ -99,18 +104,19 @@ class JobEventHub:
         return release
 
     @contextlib.asynccontextmanager
-    async def subscribe(self, project_id: int) -> AsyncIterator[asyncio.Queue[str | None]]:
-        """A queue that first receives the project's recent jobs, then each change
-        (serialised JobOut); None in it means the stream fell behind."""
+    async def subscribe(self, project_id: int) -> AsyncIterator[asyncio.Queue[bytes | None]]:
+        """A queue that first receives the project's recent jobs, then each change,
+        each as a whole server-sent ``job`` event (a JobOut); None in it means the
+        stream fell behind."""
         feed = self._feeds.get(project_id)
         if feed is None:
             feed = self._feeds[project_id] = _Feed(project_id)
             feed.task = asyncio.create_task(self._run(feed))
-        queue: asyncio.Queue[str | None] = asyncio.Queue(STREAM_BACKLOG)
+        queue: asyncio.Queue[bytes | None] = asyncio.Queue(STREAM_BACKLOG)
         try:
             await feed.ready.wait()
-            for _, text in sorted(feed.latest.values()):
-                queue.put_nowait(text)
+            for _, event in sorted(feed.latest.values()):
+                queue.put_nowait(event)
             feed.listeners.add(queue)
             yield queue
         finally:
@@ -140,11 +146,12 @@ class JobEventHub:
                 since = updated if since is None or updated > since else since
                 # Timestamps can tie; compare the whole body to avoid repeats.
                 text = json.dumps(job, sort_keys=True)
+                event = sse_event(job, text)
                 previous = feed.latest.get(job["id"])
-                if previous is not None and previous[1] == text:
+                if previous is not None and previous[1] == event:
                     continue
-                feed.latest[job["id"]] = (job["updated_at"], text)
-                self._publish(feed, text)
+                feed.latest[job["id"]] = (job["updated_at"], event)
+                self._publish(feed, event)
             self._trim(feed)
             if since is not None:
                 # Re-read the last instant next time: rows committed in the same
@@ -154,10 +161,10 @@ class JobEventHub:
             await asyncio.sleep(self.poll_s)
 
     @staticmethod
-    def _publish(feed: _Feed, text: str) -> None:
+    def _publish(feed: _Feed, event: bytes) -> None:
         for queue in list(feed.listeners):
             try:
-                queue.put_nowait(text)
+                queue.put_nowait(event)
             except asyncio.QueueFull:
                 feed.listeners.discard(queue)
                 with contextlib.suppress(asyncio.QueueEmpty):

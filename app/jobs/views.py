@@ -159,17 +159,19 @@ async def job_events(
             async with hub.subscribe(project_id) as changes:
                 while (left := deadline - loop.time()) > 0:
                     try:
-                        text = await asyncio.wait_for(
+                        event = await asyncio.wait_for(
                             changes.get(), timeout=min(left, SSE_KEEPALIVE_S)
                         )
                     except TimeoutError:
                         yield b": keep-alive\n\n"
                         continue
-                    if text is None:
+                    # Whatever else is queued goes out in the same write.
+                    events = [event]
+                    while not changes.empty() and events[-1] is not None:
+                        events.append(changes.get_nowait())
+                    if events[-1] is None:
                         return  # fell behind: the client reconnects and starts afresh
-                    job = json.loads(text)
-                    event_id = f"{job['id']}-{job['updated_at']}"
-                    yield f"id: {event_id}\nevent: job\ndata: {text}\n\n".encode()
+                    yield b"".join(e for e in events if e is not None)
         finally:
             release()
 

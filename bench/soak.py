@@ -1,0 +1,523 @@
+"""Soak: a bounded mixed load on loopback against a real ``seagrass serve``.
+
+Run ``.venv/bin/python bench/soak.py`` (``--duration 120`` seconds of load by default,
+then ``--settle 60`` seconds of quiet). It seeds a temporary SQLite database (a site
+admin, ``--viewers`` viewer accounts, one project with untrained SeaFeats and SeaCLIP
+bundles active), starts ``seagrass serve`` on a free port with its embedded worker,
+warms it up (one prediction loads the models), then at once:
+
+* holds ``--streams`` job event streams open, spread over the viewers (and checks that
+  one stream past a viewer's cap is refused with 429);
+* lists the project's images in a loop (the figure to watch while the streams are open);
+* uploads batches of small JPEGs, and every few batches a PNG of ~0.5 MB that declares
+  12000 x 12000 px (with a byte after its end, so the upload check must decode it);
+* asks for thumbnails of what was uploaded (the derivative path decodes the large PNGs);
+* sends synchronous predictions (small JPEGs, now and then the large PNG);
+* saves patch cells (read the version, write a cell).
+
+It prints requests by route and status, p50/p99 per route, the server's resident memory
+before the load, its peak, and 60 s after the load, and the CPU model. Targets: no 5xx,
+image-list p99 under 100 ms while the streams are open, RSS after at most 1.2x before,
+and the server still running. The client runs on the same machine and takes CPU from
+the server: figures from a 2-core machine are pessimistic. Not a test: nothing asserts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import os
+import random
+import signal
+import socket
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+import zlib
+from collections import Counter, defaultdict
+from pathlib import Path
+from typing import Any
+
+import httpx
+from PIL import Image
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+if str(REPO_ROOT) not in sys.path:
+    sys.path.insert(0, str(REPO_ROOT))
+
+CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
+ADMIN_EMAIL, PASSWORD = "soak-admin@example.org", "soak password 1"
+BIG_SIDE = 12_000
+STREAMS_PER_VIEWER = 10
+
+
+# ------------------------------------------------------------------ inputs
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def big_png(side: int) -> bytes:
+    """A flat RGB PNG of side x side px, compressed row by row (never held decoded)."""
+    compressor = zlib.compressobj(9)
+    row = b"\x00" + bytes([20, 110, 70]) * side
+    idat = bytearray()
+    for _ in range(side):
+        idat += compressor.compress(row)
+    idat += compressor.flush()
+    ihdr = struct.pack(">IIBBBBB", side, side, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _chunk(b"IHDR", ihdr)
+        + _chunk(b"IDAT", bytes(idat))
+        + _chunk(b"IEND", b"")
+    )
+
+
+def small_jpeg(rng: random.Random) -> bytes:
+    image = Image.effect_noise((320, 240), 40).convert("RGB")
+    image.paste((rng.randrange(256), rng.randrange(256), rng.randrange(256)), (0, 0, 40, 40))
+    out = io.BytesIO()
+    image.save(out, format="JPEG", quality=85)
+    return out.getvalue()
+
+
+# ------------------------------------------------------------------ server
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def _env(root: Path, port: int) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SEAGRASS_")}
+    env.update(
+        SEAGRASS_DATABASE_URL=f"sqlite:///{root / 'seagrass.db'}",
+        SEAGRASS_STORAGE_DIR=str(root / "files"),
+        SEAGRASS_BROKER_DIR=str(root / "broker"),
+        SEAGRASS_SECRET_KEY="soak",
+        SEAGRASS_LOG_LEVEL="WARNING",
+        SEAGRASS_PORT=str(port),
+        SEAGRASS_PREDICT_RATE_PER_MINUTE="0",
+        SEAGRASS_PREDICT_PATCH_SIZE="0",
+        SEAGRASS_EVENT_STREAMS_PER_USER=str(STREAMS_PER_VIEWER),
+        SEAGRASS_FRONTEND_DIR=str(root / "no-frontend"),
+        SEAGRASS_WORKER_TORCH_THREADS="1",
+        SEAGRASS_API_TORCH_THREADS="1",
+        OMP_NUM_THREADS="1",
+        PYTHONPATH=str(REPO_ROOT),
+    )
+    return env
+
+
+def seed(root: Path, env: dict[str, str], viewers: int, patch_size: int) -> dict[str, Any]:
+    """Database rows made before the server starts (so it creates no first admin)."""
+    import torch
+
+    os.environ.update({k: v for k, v in env.items() if k.startswith("SEAGRASS_")})
+    from app import migrate
+    from app.auth import service as auth_service
+    from app.auth.models import Membership
+    from app.db import create_db_engine, make_sessionmaker, utcnow
+    from app.modelversions.models import ModelVersion
+    from app.projects.models import DEFAULT_CLASSES, DEFAULT_PROMPTS, Project
+    from app.storage.local import LocalStorage
+    from ml.bundle import new_bundle, save_bundle
+
+    url = env["SEAGRASS_DATABASE_URL"]
+    migrate.upgrade(url)
+    engine = create_db_engine(url)
+    store = LocalStorage(root / "files")
+    emails = [f"viewer{n:03d}@example.org" for n in range(viewers)]
+    with make_sessionmaker(engine)() as session:
+        admin = auth_service.create_user(session, ADMIN_EMAIL, PASSWORD, is_admin=True)
+        _, token = auth_service.create_api_token(session, admin, "soak")
+        project = Project(
+            name="soak",
+            classes=[dict(c) for c in DEFAULT_CLASSES],
+            grid_rows=5,
+            grid_cols=8,
+            prompts=dict(DEFAULT_PROMPTS),
+            created_by=admin.id,
+        )
+        session.add(project)
+        session.flush()
+        session.add(Membership(project_id=project.id, user_id=admin.id, role="admin"))
+        for email in emails:
+            user = auth_service.create_user(session, email, PASSWORD)
+            session.add(Membership(project_id=project.id, user_id=user.id, role="viewer"))
+        for seed_value, kind in enumerate(("seafeats", "seaclip")):
+            torch.manual_seed(seed_value)
+            path = root / f"{kind}.pt"
+            save_bundle(new_bundle(kind, CLASSES, rows=5, cols=8, patch_size=patch_size), path)
+            stored = store.put_bytes(path.read_bytes())
+            session.add(
+                ModelVersion(
+                    project_id=project.id,
+                    kind=kind,
+                    file_key=stored.key,
+                    file_sha256=stored.key,
+                    file_size=stored.size,
+                    classes=CLASSES,
+                    status="active",
+                    promoted_at=utcnow(),
+                )
+            )
+        session.commit()
+        project_id = project.id
+    engine.dispose()
+    return {"token": token, "project_id": project_id, "viewers": emails}
+
+
+def start_serve(root: Path, env: dict[str, str], port: int) -> subprocess.Popen[bytes]:
+    seagrass = Path(sys.executable).with_name("seagrass")
+    argv = [str(seagrass), "serve", "--host", "127.0.0.1", "--port", str(port)]
+    with (root / "server.log").open("wb") as log:
+        process = subprocess.Popen(
+            argv, env=env, cwd=root, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return process
+        except httpx.HTTPError:
+            pass
+        if process.poll() is not None:
+            raise SystemExit(f"server exited:\n{(root / 'server.log').read_text()[-3000:]}")
+        time.sleep(0.3)
+    process.kill()
+    raise SystemExit("server did not start within 120 s")
+
+
+def memory_kib(pid: int) -> dict[str, int]:
+    """VmRSS and VmHWM (peak) of a process, in KiB."""
+    values: dict[str, int] = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, rest = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            values[key] = int(rest.split()[0])
+    return values
+
+
+def cpu_model() -> str:
+    for line in Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return "unknown"
+
+
+# ------------------------------------------------------------------ load
+
+
+class Stats:
+    def __init__(self) -> None:
+        self.latencies: dict[str, list[float]] = defaultdict(list)
+        self.statuses: dict[str, Counter[int]] = defaultdict(Counter)
+        self.outcomes: Counter[str] = Counter()
+
+    async def call(self, route: str, send: Any) -> httpx.Response | None:
+        started = time.perf_counter()
+        try:
+            response: httpx.Response = await send
+        except httpx.HTTPError as exc:
+            self.statuses[route][-1] += 1
+            self.outcomes[f"{route}: {type(exc).__name__}"] += 1
+            return None
+        self.latencies[route].append(time.perf_counter() - started)
+        self.statuses[route][response.status_code] += 1
+        return response
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, max(0, round(q * len(ordered)) - 1))]
+
+
+async def hold_streams(
+    base: str, pid: int, viewers: list[str], count: int, stats: Stats, stop: asyncio.Event
+) -> dict[str, int]:
+    """Open ``count`` event streams (STREAMS_PER_VIEWER per viewer) and keep reading
+    them until ``stop``; one more for the first viewer must be refused (429)."""
+    limits = httpx.Limits(max_connections=STREAMS_PER_VIEWER + 2, max_keepalive_connections=0)
+    clients: list[httpx.AsyncClient] = []
+    for email in viewers[: -(-count // STREAMS_PER_VIEWER)]:
+        client = httpx.AsyncClient(base_url=base, timeout=60, limits=limits)
+        login = await client.post("/api/v1/auth/login", json={"email": email, "password": PASSWORD})
+        login.raise_for_status()
+        clients.append(client)
+    url = f"/api/v1/projects/{pid}/jobs/events?timeout=3600"
+    opened = {"open": 0, "refused_past_cap": 0, "bytes": 0}
+    responses: list[httpx.Response] = []
+
+    async def read(response: httpx.Response) -> None:
+        async for chunk in response.aiter_raw():
+            opened["bytes"] += len(chunk)
+
+    readers = []
+    for n in range(count):
+        client = clients[n // STREAMS_PER_VIEWER]
+        response = await stats.call(
+            "GET events (open)", client.send(client.build_request("GET", url), stream=True)
+        )
+        if response is not None and response.status_code == 200:
+            opened["open"] += 1
+            responses.append(response)
+            readers.append(asyncio.create_task(read(response)))
+    extra = await clients[0].get(url)
+    opened["refused_past_cap"] = int(extra.status_code == 429)
+    await stop.wait()
+    for task in readers:
+        task.cancel()
+    for response in responses:
+        await response.aclose()
+    for client in clients:
+        await client.aclose()
+    return opened
+
+
+async def run_load(
+    base: str, token: str, pid: int, duration: float, stats: Stats, big: bytes
+) -> None:
+    rng = random.Random(7)
+    auth = {"Authorization": f"Bearer {token}"}
+    client = httpx.AsyncClient(
+        base_url=base, headers=auth, timeout=120, limits=httpx.Limits(max_connections=32)
+    )
+    deadline = time.monotonic() + duration
+    images: list[int] = []
+    big_count = 0
+
+    async def list_images() -> None:
+        while time.monotonic() < deadline:
+            await stats.call(
+                "GET images", client.get(f"/api/v1/projects/{pid}/images", params={"limit": 100})
+            )
+            await asyncio.sleep(0.05)
+
+    async def uploads() -> None:
+        nonlocal big_count
+        batch = 0
+        while time.monotonic() < deadline:
+            files = [
+                ("files", (f"s{batch}-{i}.jpg", small_jpeg(rng), "image/jpeg")) for i in range(4)
+            ]
+            if batch % 4 == 3:
+                big_count += 1
+                # Byte-distinct, and a byte after the end: the check must decode it.
+                files.append(
+                    (
+                        "files",
+                        (
+                            f"big{batch}.png",
+                            big + bytes([0, big_count % 256, batch % 256]),
+                            "image/png",
+                        ),
+                    )
+                )
+            response = await stats.call(
+                "POST upload", client.post(f"/api/v1/projects/{pid}/images", files=files)
+            )
+            if response is not None and response.status_code == 200:
+                for outcome in response.json()["files"]:
+                    stats.outcomes[f"upload file {outcome['status']}"] += 1
+                    if outcome.get("image_id"):
+                        images.append(outcome["image_id"])
+            batch += 1
+            await asyncio.sleep(0.5)
+
+    async def thumbnails() -> None:
+        while time.monotonic() < deadline:
+            if images:
+                image_id = rng.choice(images[-20:])
+                await stats.call(
+                    "GET thumbnail", client.get(f"/api/v1/images/{image_id}/thumbnail")
+                )
+            await asyncio.sleep(0.2)
+
+    async def predicts() -> None:
+        n = 0
+        while time.monotonic() < deadline:
+            data, kind = (big, "image/png") if n % 8 == 7 else (small_jpeg(rng), "image/jpeg")
+            route = "POST predict (big PNG)" if kind == "image/png" else "POST predict"
+            await stats.call(
+                route,
+                client.post(
+                    "/api/v1/predict",
+                    params={"project_id": pid},
+                    content=data,
+                    headers={"Content-Type": kind},
+                ),
+            )
+            n += 1
+            await asyncio.sleep(0.3)
+
+    async def cell_saves() -> None:
+        while time.monotonic() < deadline:
+            if images:
+                image_id = rng.choice(images)
+                state = await stats.call(
+                    "GET cells", client.get(f"/api/v1/images/{image_id}/cells")
+                )
+                if state is not None and state.status_code == 200:
+                    body = {
+                        "base_version": state.json()["version"],
+                        "cells": [
+                            {
+                                "row": rng.randrange(5),
+                                "col": rng.randrange(8),
+                                "label": rng.randrange(4),
+                            }
+                        ],
+                    }
+                    await stats.call(
+                        "PUT cells", client.put(f"/api/v1/images/{image_id}/cells", json=body)
+                    )
+            await asyncio.sleep(0.1)
+
+    await asyncio.gather(list_images(), uploads(), thumbnails(), predicts(), cell_saves())
+    await client.aclose()
+
+
+async def soak(
+    args: argparse.Namespace, base: str, seeded: dict[str, Any], server_pid: int
+) -> dict[str, Any]:
+    stats = Stats()
+    big = big_png(BIG_SIDE)
+    pid, token = seeded["project_id"], seeded["token"]
+    async with httpx.AsyncClient(
+        base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=120
+    ) as warm:
+        # Load the models and make one derivative, so 'before' includes what stays cached.
+        rng = random.Random(1)
+        await warm.post(
+            "/api/v1/predict",
+            params={"project_id": pid},
+            content=small_jpeg(rng),
+            headers={"Content-Type": "image/jpeg"},
+        )
+        up = await warm.post(
+            f"/api/v1/projects/{pid}/images",
+            files=[("files", ("warm.jpg", small_jpeg(rng), "image/jpeg"))],
+        )
+        image_id = up.json()["files"][0]["image_id"]
+        await warm.get(f"/api/v1/images/{image_id}/thumbnail")
+        await warm.get(f"/api/v1/projects/{pid}/images")
+    await asyncio.sleep(5)
+    before = memory_kib(server_pid)
+    stop = asyncio.Event()
+    streams_task = asyncio.create_task(
+        hold_streams(base, pid, seeded["viewers"], args.streams, stats, stop)
+    )
+    # Let the streams open before the load starts (their opening is timed too).
+    while (
+        len(stats.latencies["GET events (open)"])
+        + sum(stats.statuses["GET events (open)"].values())
+        < args.streams
+        and not streams_task.done()
+    ):
+        await asyncio.sleep(0.2)
+    peak_rss = 0
+
+    async def sample() -> None:
+        nonlocal peak_rss
+        while not stop.is_set():
+            peak_rss = max(peak_rss, memory_kib(server_pid)["VmRSS"])
+            await asyncio.sleep(0.5)
+
+    sampler = asyncio.create_task(sample())
+    started = time.monotonic()
+    await run_load(base, token, pid, args.duration, stats, big)
+    load_s = time.monotonic() - started
+    stop.set()
+    streams = await streams_task
+    await sampler
+    await asyncio.sleep(args.settle)
+    after = memory_kib(server_pid)
+    return {
+        "stats": stats,
+        "streams": streams,
+        "before": before,
+        "after": after,
+        "peak_sampled": peak_rss,
+        "load_s": load_s,
+    }
+
+
+def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> None:
+    stats: Stats = result["stats"]
+    print(f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared with the load client)")
+    print(
+        f"load {result['load_s']:.0f} s, then {args.settle:.0f} s quiet; "
+        f"streams: {result['streams']}"
+    )
+    print(f"{'route':26s} {'n':>6s} {'p50 ms':>9s} {'p99 ms':>9s}  statuses")
+    errors_5xx = 0
+    for route in sorted(stats.statuses):
+        counts = stats.statuses[route]
+        errors_5xx += sum(v for k, v in counts.items() if k >= 500)
+        lat = stats.latencies.get(route, [])
+        p50 = statistics.median(lat) * 1000 if lat else float("nan")
+        p99 = _pct(lat, 0.99) * 1000 if lat else float("nan")
+        codes = ", ".join(
+            f"{k if k >= 0 else 'conn-error'}: {v}" for k, v in sorted(counts.items())
+        )
+        print(f"{route:26s} {sum(counts.values()):6d} {p50:9.1f} {p99:9.1f}  {codes}")
+    for what, n in sorted(stats.outcomes.items()):
+        print(f"  {what}: {n}")
+    before, after = result["before"]["VmRSS"], result["after"]["VmRSS"]
+    peak = max(result["after"]["VmHWM"], result["peak_sampled"])
+    print(
+        f"server RSS before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
+        f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
+        f"(after/before {after / before:.2f}, target <= 1.2)"
+    )
+    image_lat = stats.latencies.get("GET images", [])
+    if image_lat:
+        print(
+            f"image-list p99 with streams open: {_pct(image_lat, 0.99) * 1000:.1f} ms "
+            "(target < 100)"
+        )
+    print(f"5xx responses: {errors_5xx} (target 0); server still running: {alive}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=120.0, help="seconds of mixed load")
+    parser.add_argument("--settle", type=float, default=60.0, help="quiet seconds before 'after'")
+    parser.add_argument("--streams", type=int, default=500)
+    parser.add_argument("--viewers", type=int, default=0, help="default: streams / 10 + 1")
+    parser.add_argument("--patch-size", type=int, default=32)
+    args = parser.parse_args()
+    viewers = args.viewers or args.streams // STREAMS_PER_VIEWER + 1
+    with tempfile.TemporaryDirectory(prefix="seagrass-soak-") as tmp:
+        root = Path(tmp)
+        port = _free_port()
+        env = _env(root, port)
+        seeded = seed(root, env, viewers, args.patch_size)
+        server = start_serve(root, env, port)
+        try:
+            result = asyncio.run(soak(args, f"http://127.0.0.1:{port}", seeded, server.pid))
+            alive = server.poll() is None
+        finally:
+            os.killpg(server.pid, signal.SIGINT)
+            try:
+                server.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(server.pid, signal.SIGKILL)
+        report(result, args, alive)
+        log = (root / "server.log").read_text(errors="replace")
+        if "Traceback" in log:
+            print("server log has tracebacks; last lines:\n" + log[-2000:])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
