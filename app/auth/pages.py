@@ -35,7 +35,8 @@ def link_refused_page(reason: str) -> HTMLResponse:
     body = f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
-<title>{html.escape(title)}</title><link rel="stylesheet" href="/css/app.css"></head>
+<title>{html.escape(title)}</title><link rel="icon" href="data:,">
+<link rel="stylesheet" href="/css/app.css"></head>
 <body class="signin-page"><main class="signin-wrap"><div class="signin card">
 <h1>{html.escape(title)}</h1><p>{html.escape(advice)}</p>
 <p><a class="btn primary" href="/#/login">Go to sign in</a></p>

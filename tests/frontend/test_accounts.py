@@ -66,7 +66,8 @@ def test_invite_set_password_and_sign_in(
     other.click("text=Go to sign in")
     context.clear_cookies()
     _sign_in(other, service, INVITED, NEW_PASSWORD)
-    assert errors == []
+    # The spent link's 410 is the one error the browser reports.
+    assert [e for e in errors if "status of 410" not in e] == []
     context.close()
 
 
