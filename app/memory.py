@@ -7,6 +7,11 @@ on this project's VMs that costs several times what parsing the bytes does
 (bench/heap_padding.py: receiving over loopback took ~4x the CPU per MB without the
 padding below). Keeping some padding at the top of each heap stops that churn; the memory held
 is bounded by the pad and what the process used at its peak anyway.
+
+The price: large buffers freed together (a burst of big image decodes) stay in the
+process's resident memory (bench/heap_after_burst.py shows RSS staying at the burst's
+peak with the padding and falling back without it). So whoever frees such a burst
+calls ``give_back_freed_memory`` (the image memory budget does, when it empties).
 """
 
 from __future__ import annotations
