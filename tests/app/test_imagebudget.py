@@ -154,3 +154,20 @@ def test_derivative_waits_then_answers_503_with_retry_after(api: Api) -> None:
     finally:
         budget.release(held)
     assert again.status_code == 200
+
+
+def test_memory_is_handed_back_when_a_burst_ends(monkeypatch: pytest.MonkeyPatch) -> None:
+    import app.imagebudget as imagebudget
+
+    calls: list[int] = []
+    monkeypatch.setattr(imagebudget, "give_back_freed_memory", lambda: calls.append(1) or True)
+    budget = ImageMemoryBudget(1024 * MB, max_waiting=4, wait_s=5)
+    first, second = budget.acquire(200 * MB), budget.acquire(200 * MB)
+    budget.release(first)
+    assert calls == []  # still busy: nothing to give back yet
+    budget.release(second)
+    assert calls == [1]
+    # Small decodes alone do not trim on every release.
+    for _ in range(3):
+        budget.release(budget.acquire(MB))
+    assert calls == [1]
