@@ -125,7 +125,11 @@ def document_problems(app: FastAPI) -> None:
             for operation in methods.values():
                 for code, response in operation.get("responses", {}).items():
                     if code[:1] in ("4", "5"):
-                        response["content"] = problem
+                        # A route may also answer a browser with an HTML page.
+                        html = {
+                            k: v for k, v in response.get("content", {}).items() if k == "text/html"
+                        }
+                        response["content"] = {**problem, **html}
         for name in ("HTTPValidationError", "ValidationError"):
             schemas.pop(name, None)
         app.openapi_schema = document
