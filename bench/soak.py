@@ -1,10 +1,10 @@
 """Soak: a bounded mixed load on loopback against a real ``seagrass serve``.
 
 Run ``.venv/bin/python bench/soak.py`` (``--duration 120`` seconds of load by default,
-then ``--settle 60`` seconds of quiet). It seeds a temporary SQLite database (a site
-admin, ``--viewers`` viewer accounts, one project with untrained SeaFeats and SeaCLIP
-bundles active), starts ``seagrass serve`` on a free port with its embedded worker,
-warms it up (one prediction loads the models), then at once:
+then ``--settle 60`` seconds of quiet). It seeds a temporary SQLite database (the
+serving benchmark's user and project with untrained SeaFeats and SeaCLIP bundles
+active, and ``--viewers`` viewer accounts), starts ``seagrass serve`` on a free port
+with its embedded worker, warms it up (one prediction loads the models), then at once:
 
 * holds ``--streams`` job event streams open, spread over the viewers (and checks that
   one stream past a viewer's cap is refused with 429);
@@ -49,8 +49,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
-ADMIN_EMAIL, PASSWORD = "soak-admin@example.org", "soak password 1"
+from bench.serve import prepare  # noqa: E402
+
+PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
 STREAMS_PER_VIEWER = 10
 
@@ -118,60 +119,21 @@ def _env(root: Path, port: int) -> dict[str, str]:
 
 
 def seed(root: Path, env: dict[str, str], viewers: int, patch_size: int) -> dict[str, Any]:
-    """Database rows made before the server starts (so it creates no first admin)."""
-    import torch
-
+    """Database rows made before the server starts (so it creates no first admin): the
+    serving benchmark's user, project and two active versions, plus viewer accounts."""
     os.environ.update({k: v for k, v in env.items() if k.startswith("SEAGRASS_")})
-    from app import migrate
     from app.auth import service as auth_service
     from app.auth.models import Membership
-    from app.db import create_db_engine, make_sessionmaker, utcnow
-    from app.modelversions.models import ModelVersion
-    from app.projects.models import DEFAULT_CLASSES, DEFAULT_PROMPTS, Project
-    from app.storage.local import LocalStorage
-    from ml.bundle import new_bundle, save_bundle
+    from app.db import create_db_engine, make_sessionmaker
 
-    url = env["SEAGRASS_DATABASE_URL"]
-    migrate.upgrade(url)
-    engine = create_db_engine(url)
-    store = LocalStorage(root / "files")
+    token, project_id, _ = prepare(root, patch_size)
+    engine = create_db_engine(env["SEAGRASS_DATABASE_URL"])
     emails = [f"viewer{n:03d}@example.org" for n in range(viewers)]
     with make_sessionmaker(engine)() as session:
-        admin = auth_service.create_user(session, ADMIN_EMAIL, PASSWORD, is_admin=True)
-        _, token = auth_service.create_api_token(session, admin, "soak")
-        project = Project(
-            name="soak",
-            classes=[dict(c) for c in DEFAULT_CLASSES],
-            grid_rows=5,
-            grid_cols=8,
-            prompts=dict(DEFAULT_PROMPTS),
-            created_by=admin.id,
-        )
-        session.add(project)
-        session.flush()
-        session.add(Membership(project_id=project.id, user_id=admin.id, role="admin"))
         for email in emails:
             user = auth_service.create_user(session, email, PASSWORD)
-            session.add(Membership(project_id=project.id, user_id=user.id, role="viewer"))
-        for seed_value, kind in enumerate(("seafeats", "seaclip")):
-            torch.manual_seed(seed_value)
-            path = root / f"{kind}.pt"
-            save_bundle(new_bundle(kind, CLASSES, rows=5, cols=8, patch_size=patch_size), path)
-            stored = store.put_bytes(path.read_bytes())
-            session.add(
-                ModelVersion(
-                    project_id=project.id,
-                    kind=kind,
-                    file_key=stored.key,
-                    file_sha256=stored.key,
-                    file_size=stored.size,
-                    classes=CLASSES,
-                    status="active",
-                    promoted_at=utcnow(),
-                )
-            )
+            session.add(Membership(project_id=project_id, user_id=user.id, role="viewer"))
         session.commit()
-        project_id = project.id
     engine.dispose()
     return {"token": token, "project_id": project_id, "viewers": emails}
 
