@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
 
 import anyio.to_thread
 from PIL import Image
@@ -35,6 +38,44 @@ OVERLAY_BYTES_PER_PIXEL = 8
 HEADER_BYTES = 1024 * 1024
 # Hand freed memory back once at least this much was decoded since the last time.
 GIVE_BACK_AFTER_BYTES = 64 * MB
+
+
+# Threads that decode large images run this much nicer than the rest of the process, so
+# that a burst of them leaves the CPU to the requests that are quick (Linux sets the
+# priority per thread).
+DECODE_NICENESS = 10
+# Threads making derivatives (thumbnails, display images) at that priority.
+DERIVATIVE_THREADS = 2
+
+T = TypeVar("T")
+
+
+def lower_thread_priority() -> None:
+    """Lower the calling thread's CPU priority to DECODE_NICENESS (never raise it);
+    a no-op where the system does not allow it."""
+    try:
+        tid = threading.get_native_id()
+        current = os.getpriority(os.PRIO_PROCESS, tid)
+        os.setpriority(os.PRIO_PROCESS, tid, max(current, DECODE_NICENESS))
+    except (OSError, AttributeError):
+        pass
+
+
+_derivative_pool: ThreadPoolExecutor | None = None
+_pool_guard = threading.Lock()
+
+
+def run_at_low_priority(fn: Callable[..., T], *args: object) -> T:
+    """Run ``fn(*args)`` on one of the low-priority derivative threads and wait for it."""
+    global _derivative_pool
+    with _pool_guard:
+        if _derivative_pool is None:
+            _derivative_pool = ThreadPoolExecutor(
+                DERIVATIVE_THREADS,
+                thread_name_prefix="image-derivative",
+                initializer=lower_thread_priority,
+            )
+    return _derivative_pool.submit(fn, *args).result()
 
 
 class BudgetBusy(Exception):

@@ -40,7 +40,13 @@ from sqlalchemy.orm import Session
 
 from app.auth.models import User
 from app.config import Settings
-from app.imagebudget import DECODE_BYTES_PER_PIXEL, BudgetBusy, ImageMemoryBudget, declared_pixels
+from app.imagebudget import (
+    DECODE_BYTES_PER_PIXEL,
+    BudgetBusy,
+    ImageMemoryBudget,
+    declared_pixels,
+    lower_thread_priority,
+)
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.projects.models import Project
@@ -195,7 +201,10 @@ class UploadProcessor:
         self.ended = False
         self._part = _Part()
         self._files_seen = 0
-        self._checkers = ThreadPoolExecutor(CHECK_THREADS, thread_name_prefix="upload-check")
+        # The checks may decode whole images: at a lower priority than serving requests.
+        self._checkers = ThreadPoolExecutor(
+            CHECK_THREADS, thread_name_prefix="upload-check", initializer=lower_thread_priority
+        )
         self._recorder = ThreadPoolExecutor(1, thread_name_prefix="upload-record")
         self._pending: list[tuple[Future[None], int]] = []
         self._settled = 0

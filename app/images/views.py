@@ -19,7 +19,12 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
-from app.imagebudget import DECODE_BYTES_PER_PIXEL, BudgetBusy, ImageMemoryBudget
+from app.imagebudget import (
+    DECODE_BYTES_PER_PIXEL,
+    BudgetBusy,
+    ImageMemoryBudget,
+    run_at_low_priority,
+)
 from app.images import service
 from app.images.schemas import (
     ImageDetail,
@@ -242,7 +247,7 @@ def _derivative(
         key = derivative_key(image.sha256, kind)
         if not storage.exists(key):
             with budget.hold(image.width * image.height * DECODE_BYTES_PER_PIXEL):
-                key = get_derivative(storage, image.sha256, kind)
+                key = run_at_low_priority(get_derivative, storage, image.sha256, kind)
     except BudgetBusy as exc:
         raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
     except ObjectNotFound:
