@@ -63,8 +63,10 @@ def test_invite_set_password_and_sign_in(
     assert spent is not None and spent.status == 410
     assert other.locator("text=already been used").count() == 1
     shot(other, shots, "acc-04-spent-link")
-    other.click("text=Go to sign in")
+    # Signed out (cookies gone), the page's button leads to the sign-in form.
     context.clear_cookies()
+    other.click("text=Go to sign in")
+    other.wait_for_selector("#email")
     _sign_in(other, service, INVITED, NEW_PASSWORD)
     # The spent link's 410 is the one error the browser reports.
     assert [e for e in errors if "status of 410" not in e] == []
