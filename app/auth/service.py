@@ -30,6 +30,10 @@ class AuthError(Exception):
     """A user-facing auth problem (message is safe to show)."""
 
 
+class WrongPassword(AuthError):
+    """The password given to confirm a change is not the user's."""
+
+
 def hash_secret(secret: str) -> str:
     return hashlib.sha256(secret.encode()).hexdigest()
 
@@ -113,18 +117,27 @@ class LoginThrottle:
     pair: RateLimiter
     account: RateLimiter
 
-    def attempt(
-        self, session: Session, email: str, password: str, address: str | None
-    ) -> User | None:
-        """``authenticate`` within the limits; raises Refused (429) past either."""
+    def check(self, email: str, address: str | None) -> tuple[str, str]:
+        """Raise Refused (429) when either limit is spent; returns the keys to pass to
+        ``failed`` when the password then turns out wrong."""
         account_key = normalise_email(email)
         pair_key = f"{account_key}|{address or '-'}"
         self.pair.check(pair_key)
         self.account.check(account_key)
+        return pair_key, account_key
+
+    def failed(self, keys: tuple[str, str]) -> None:
+        self.pair.spend(keys[0])
+        self.account.spend(keys[1])
+
+    def attempt(
+        self, session: Session, email: str, password: str, address: str | None
+    ) -> User | None:
+        """``authenticate`` within the limits; raises Refused (429) past either."""
+        keys = self.check(email, address)
         user = authenticate(session, email, password)
         if user is None:
-            self.pair.spend(pair_key)
-            self.account.spend(account_key)
+            self.failed(keys)
         return user
 
 
@@ -320,7 +333,7 @@ def set_password(
     if user.password_hash is not None and not verify_password(
         user.password_hash, current_password or ""
     ):
-        raise AuthError("the current password is wrong")
+        raise WrongPassword("the current password is wrong")
     user.password_hash = hash_password(new_password)
     others = delete(BrowserSession).where(BrowserSession.user_id == user.id)
     if keep_session is not None:

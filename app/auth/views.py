@@ -141,7 +141,10 @@ def use_login_link(
 
 
 @router.post(
-    "/auth/password", status_code=204, response_class=Response, responses=problem_responses(422)
+    "/auth/password",
+    status_code=204,
+    response_class=Response,
+    responses=problem_responses(422, 429),
 )
 def change_password(
     body: PasswordChange,
@@ -149,8 +152,17 @@ def change_password(
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
 ) -> Response:
-    """Set a first password (none yet) or change it (give the current one). The
+    """Set a first password (none yet) or change it (give the current one, checked
+    within the login limits: a stolen session must not become a way to guess it). The
     caller's other browser sessions end."""
+    throttle: service.LoginThrottle = request.app.state.login_throttle
+    address = request.client.host if request.client is not None else None
+    try:
+        keys = throttle.check(user.email, address)
+    except Refused as exc:
+        raise HTTPException(
+            429, f"too many wrong passwords: {exc.detail}", {"Retry-After": str(exc.retry_after)}
+        ) from None
     try:
         service.set_password(
             session,
@@ -160,6 +172,8 @@ def change_password(
             keep_session=request.cookies.get(SESSION_COOKIE),
         )
     except service.AuthError as exc:
+        if isinstance(exc, service.WrongPassword):
+            throttle.failed(keys)
         raise HTTPException(422, str(exc)) from None
     session.commit()
     return Response(status_code=204)

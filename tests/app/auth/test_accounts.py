@@ -137,6 +137,13 @@ def test_invited_person_sets_then_changes_password(api: Api) -> None:
     assert_problem(api.client.post("/api/v1/auth/password", json=change, headers=csrf), 422)
     wrong = {**change, "current_password": "nope"}
     assert_problem(api.client.post("/api/v1/auth/password", json=wrong, headers=csrf), 422)
+    # Guessing the current password through a session meets the login limits.
+    throttle = api.app.state.login_throttle
+    for _ in range(int(throttle.pair.burst)):
+        api.client.post("/api/v1/auth/password", json=wrong, headers=csrf)
+    guessed = api.client.post("/api/v1/auth/password", json=wrong, headers=csrf)
+    assert int(assert_problem(guessed, 429) and guessed.headers["retry-after"]) >= 1
+    throttle.pair = type(throttle.pair)(per_minute=0, burst=1)  # lift it for the rest
     # A second browser signed in with the first password is signed out by the change.
     other = TestClient(api.app)
     login = {"email": "new@example.org", "password": "first password 1"}
