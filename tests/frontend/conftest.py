@@ -83,7 +83,12 @@ def console() -> Console:
 
 @pytest.fixture(scope="module")
 def page(browser: Any, console: Console) -> Iterator[Any]:
-    context = browser.new_context(viewport={"width": 1440, "height": 900}, device_scale_factor=1)
+    # Playwright's wait_for_function evaluates its predicate from a string, which the
+    # service's content security policy forbids; tests/frontend/test_accounts.py drives
+    # a context of its own with the policy in force.
+    context = browser.new_context(
+        viewport={"width": 1440, "height": 900}, device_scale_factor=1, bypass_csp=True
+    )
     pg = context.new_page()
     pg.set_default_timeout(20_000)
     pg.on(

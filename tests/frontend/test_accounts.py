@@ -1,7 +1,7 @@
 """Accounts in the browser: invite a person from the members screen, who opens the
 one-time link, sets a password and signs in with it later; a spent link shows a page
 with the way forward; a site admin makes a sign-in link and deactivates a user; the
-pages run under the content security policy without a violation."""
+invited person's pages run under the content security policy without a violation."""
 
 from __future__ import annotations
 
@@ -68,7 +68,8 @@ def test_invite_set_password_and_sign_in(
     other.click("text=Go to sign in")
     other.wait_for_selector("#email")
     _sign_in(other, service, INVITED, NEW_PASSWORD)
-    # The spent link's 410 is the one error the browser reports.
+    # The policy is in force in this context: any violation is a console error. The spent
+    # link's 410 is the one error the browser reports.
     assert [e for e in errors if "status of 410" not in e] == []
     context.close()
 
@@ -89,7 +90,5 @@ def test_admin_makes_link_and_deactivates(page: Any, service: Service, shots: Pa
     assert users[INVITED]["is_active"] is False
 
 
-def test_pages_keep_to_the_content_security_policy(console: Console) -> None:
-    violations = [e for e in console.errors if "Content Security Policy" in e]
-    assert violations == []
+def test_no_console_errors(console: Console) -> None:
     assert console.unexpected() == []
