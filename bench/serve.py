@@ -172,6 +172,13 @@ def start_server(
     with (root / "server.log").open("wb") as log:
         # The child keeps its own copy of the descriptor.
         process = subprocess.Popen(argv, env=env, cwd=REPO_ROOT, stderr=log)
+    return wait_until_serving(process, port, root / "server.log")
+
+
+def wait_until_serving(
+    process: subprocess.Popen[bytes], port: int, log: Path
+) -> subprocess.Popen[bytes]:
+    """Wait for the server's /healthz (at most 120 s); exit with its log if it dies."""
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         try:
@@ -180,7 +187,7 @@ def start_server(
         except httpx.HTTPError:
             pass
         if process.poll() is not None:
-            raise SystemExit(f"server exited:\n{(root / 'server.log').read_text()[-3000:]}")
+            raise SystemExit(f"server exited:\n{log.read_text()[-3000:]}")
         time.sleep(0.2)
     process.kill()
     raise SystemExit("server did not start within 120 s")

@@ -49,7 +49,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from bench.serve import prepare  # noqa: E402
+from bench.serve import prepare, wait_until_serving  # noqa: E402
 
 PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
@@ -145,18 +145,7 @@ def start_serve(root: Path, env: dict[str, str], port: int) -> subprocess.Popen[
         process = subprocess.Popen(
             argv, env=env, cwd=root, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
         )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return process
-        except httpx.HTTPError:
-            pass
-        if process.poll() is not None:
-            raise SystemExit(f"server exited:\n{(root / 'server.log').read_text()[-3000:]}")
-        time.sleep(0.3)
-    process.kill()
-    raise SystemExit("server did not start within 120 s")
+    return wait_until_serving(process, port, root / "server.log")
 
 
 def memory_kib(pid: int) -> dict[str, int]:
