@@ -56,6 +56,24 @@ def test_first_start_creates_admin_once(cli_database: str) -> None:
     assert cli._first_start_admin(cli_database, "http://127.0.0.1:9999") is None
 
 
+def test_locked_out_admin_gets_a_fresh_link(
+    cli_database: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The first admin spent its link and has no password: the server's owner prints
+    # another (create-user refuses the existing email).
+    from app import migrate
+
+    migrate.upgrade(cli_database)
+    assert cli._first_start_admin(cli_database, "http://127.0.0.1:9999") is not None
+    monkeypatch.setenv("SEAGRASS_PUBLIC_URL", "https://seagrass.example.org")
+    get_settings.cache_clear()
+    assert cli.main(["login-link", "--email", "admin@localhost"]) == 0
+    link = capsys.readouterr().out.strip()
+    assert link.startswith("https://seagrass.example.org/api/v1/auth/login-link?token=")
+    assert cli.main(["login-link", "--email", "nobody@example.org"]) == 1
+    assert "no user" in capsys.readouterr().err
+
+
 def test_parser_lists_service_and_ml_commands() -> None:
     parser = cli.build_parser()
     help_text = parser.format_help()
