@@ -76,16 +76,43 @@ class Settings(BaseSettings):
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)
     login_link_minutes: int = Field(default=60 * 24, gt=0)
-    # Failed logins per email and per client address: a burst, then a steady rate
-    # (0 = no limit). Guessing passwords stays slow; a mistyped one is no trouble.
+    # Failed logins per (email, client address): a burst, then a steady rate (0 = no
+    # limit). Guessing passwords stays slow; a mistyped one is no trouble, and one
+    # address hammering an account does not lock its owner out elsewhere.
     login_failures_burst: int = Field(default=10, ge=1)
     login_failures_per_minute: float = Field(default=5.0, ge=0)
-    # Cookies get the Secure flag when the service is reached over https.
+    # Failed logins per email from all addresses together (guessing spread over many
+    # addresses): a larger burst, refilled no faster than one address may guess.
+    login_account_failures_burst: int = Field(default=50, ge=1)
+    login_account_failures_per_minute: float = Field(default=5.0, ge=0)
+    # Cookies always get the Secure flag when set; without it they get it when the
+    # public URL is https or a trusted proxy says the request came over https.
     cookie_secure: bool = False
+    # Addresses of reverse proxies whose X-Forwarded-For / X-Forwarded-Proto headers
+    # are believed (comma-separated IPs or networks; "*" trusts everyone). Empty: the
+    # headers are ignored and the client address is the socket's.
+    trusted_proxies: str = ""
     # Empty = the embedded broker (see app.queue, which reads the same variable).
     broker_url: str = ""
     frontend_dir: Path | None = None
     log_level: str = "INFO"
+    # Database connections per API process. Sync routes run on a thread pool of 40
+    # (anyio's default) and each holds one connection, so pool + overflow = 40 keeps
+    # them from waiting; with several API processes on PostgreSQL, keep the sum of
+    # theirs (and the workers') under the server's max_connections. A request that
+    # still waits longer than the timeout answers 503 with Retry-After.
+    db_pool_size: int = Field(default=10, ge=1)
+    db_max_overflow: int = Field(default=30, ge=0)
+    db_pool_timeout_s: float = Field(default=10.0, gt=0)
+    # Decoded image memory the whole process may use at once (uploads' checks,
+    # thumbnails and display images, synchronous predictions); work past it waits, up
+    # to image_memory_waiters requests for image_memory_wait_s, then gets 503.
+    image_memory_mb: int = Field(default=1024, ge=16)
+    image_memory_waiters: int = Field(default=16, ge=0)
+    image_memory_wait_s: float = Field(default=20.0, gt=0)
+    # Open job event streams (GET .../jobs/events) per user; they hold no database
+    # connection, but each is a socket and a task.
+    event_streams_per_user: int = Field(default=8, ge=1)
     page_limit_max: int = Field(default=500, gt=0)
     # CLIP for pseudo-labelling when no weights are installed under <data_dir>/weights
     # (`seagrass weights`): an open_clip model name (or config JSON) and an open_clip tag

@@ -7,6 +7,11 @@ on this project's VMs that costs several times what parsing the bytes does
 (bench/heap_padding.py: receiving over loopback took ~4x the CPU per MB without the
 padding below). Keeping some padding at the top of each heap stops that churn; the memory held
 is bounded by the pad and what the process used at its peak anyway.
+
+The price: large buffers freed together (a burst of big image decodes) stay in the
+process's resident memory (bench/heap_after_burst.py shows RSS staying at the burst's
+peak with the padding and falling back without it). So whoever frees such a burst
+calls ``give_back_freed_memory`` (the image memory budget does, when it empties).
 """
 
 from __future__ import annotations
@@ -14,6 +19,8 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
+import threading
+import time
 
 log = logging.getLogger(__name__)
 
@@ -50,3 +57,42 @@ def retain_freed_memory() -> bool:
     if not done:
         log.warning("mallopt refused the heap padding; uploads will use more CPU")
     return done
+
+
+def give_back_freed_memory() -> bool:
+    """Return freed heap memory to the system now (glibc's ``malloc_trim``), from every
+    arena, not only above each heap's top. Called after a burst of large image decodes,
+    whose buffers would otherwise stay in the process's resident size; False where the
+    C library has no malloc_trim."""
+    name = ctypes.util.find_library("c")
+    try:
+        malloc_trim = ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return False
+    malloc_trim.argtypes = [ctypes.c_size_t]
+    malloc_trim.restype = ctypes.c_int
+    malloc_trim(0)
+    return True
+
+
+# Seconds between the background hand-backs (see give_back_periodically).
+GIVE_BACK_INTERVAL_S = 30.0
+_give_back_started = threading.Event()
+
+
+def give_back_periodically(interval_s: float = GIVE_BACK_INTERVAL_S) -> None:
+    """Hand freed memory back every ``interval_s`` from a daemon thread (one per
+    process, however often called). With the padding, every thread's heap may keep up
+    to the trim threshold of freed memory; a burst that touched many heaps would stay
+    resident for good. A hand-back costs milliseconds, and the socket buffers it
+    returns are faulted in again once per interval at most."""
+    if _give_back_started.is_set():
+        return
+    _give_back_started.set()
+
+    def loop() -> None:
+        while True:
+            time.sleep(interval_s)
+            give_back_freed_memory()
+
+    threading.Thread(target=loop, name="give-back-memory", daemon=True).start()

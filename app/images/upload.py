@@ -40,6 +40,13 @@ from sqlalchemy.orm import Session
 
 from app.auth.models import User
 from app.config import Settings
+from app.imagebudget import (
+    DECODE_BYTES_PER_PIXEL,
+    BudgetBusy,
+    ImageMemoryBudget,
+    declared_pixels,
+    lower_thread_priority,
+)
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.projects.models import Project
@@ -53,6 +60,9 @@ log = logging.getLogger(__name__)
 SNIFF_BYTES = 256 * 1024
 MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
+# One part header line at most (python-multipart's default, ~4 KiB, refused a long
+# file name and with it the whole request); the stored name is cut to 255 characters.
+MAX_PART_HEADER_BYTES = 64 * 1024
 CHECK_THREADS = 4
 # Files up to this size are kept in memory until checked; larger ones are streamed
 # to a storage writer as they arrive and read back for the check.
@@ -174,8 +184,12 @@ class UploadProcessor:
         user: User,
         limits: UploadLimits,
         boundary: bytes,
+        budget: ImageMemoryBudget | None = None,
     ) -> None:
         self.session = session
+        # Decoding a file to check it takes its pixels' worth of the process's image
+        # memory (None: unaccounted, for tools that run alone).
+        self.budget = budget
         self.storage = storage
         self.project_id = project.id
         self.user_id = user.id
@@ -187,7 +201,10 @@ class UploadProcessor:
         self.ended = False
         self._part = _Part()
         self._files_seen = 0
-        self._checkers = ThreadPoolExecutor(CHECK_THREADS, thread_name_prefix="upload-check")
+        # The checks may decode whole images: at a lower priority than serving requests.
+        self._checkers = ThreadPoolExecutor(
+            CHECK_THREADS, thread_name_prefix="upload-check", initializer=lower_thread_priority
+        )
         self._recorder = ThreadPoolExecutor(1, thread_name_prefix="upload-record")
         self._pending: list[tuple[Future[None], int]] = []
         self._settled = 0
@@ -209,7 +226,11 @@ class UploadProcessor:
             "on_part_end": self._on_part_end,
             "on_end": self._on_end,
         }
-        self.parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
+        self.parser = MultipartParser(
+            boundary,
+            callbacks,  # type: ignore[arg-type]
+            max_header_size=MAX_PART_HEADER_BYTES,
+        )
 
     # --- driving -------------------------------------------------------------
     # The request handler pushes body pieces with ``feed`` on the event loop (parsing
@@ -314,9 +335,11 @@ class UploadProcessor:
         if part.name == METADATA_FIELD:
             part.kind = "metadata"
             self.metadata_seen = True
-        elif raw_filename is not None:
+        elif raw_filename is not None or "content-type" in self._headers:
+            # A file part, even when the client left out an empty file name: it gets
+            # an outcome ("unnamed") rather than being dropped without a word.
             part.kind = "file"
-            part.filename = sanitise_filename(raw_filename.decode("utf-8", "replace"))
+            part.filename = sanitise_filename((raw_filename or b"").decode("utf-8", "replace"))
             part.index = self._files_seen
             self._files_seen += 1
 
@@ -412,7 +435,11 @@ class UploadProcessor:
         """Size, type and integrity, so truncated and corrupt files are refused here
         rather than when first displayed: a structural check where the format allows
         (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
-        return inspect_image(data, max_pixels=self.limits.max_pixels)
+        if self.budget is None:
+            return inspect_image(data, max_pixels=self.limits.max_pixels)
+        pixels = declared_pixels(data, fallback=self.limits.max_pixels)
+        with self.budget.hold(min(pixels, self.limits.max_pixels) * DECODE_BYTES_PER_PIXEL):
+            return inspect_image(data, max_pixels=self.limits.max_pixels)
 
     def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
         """Check a file held in memory, then store it. Runs on a check thread."""
@@ -422,6 +449,8 @@ class UploadProcessor:
             )
         except ImageError as exc:
             return _Checked(rejected=_reason(exc))
+        except BudgetBusy as exc:
+            return _Checked(rejected=f"not stored: {exc.detail}")
         return _Checked(stored=stored, info=info)
 
     def _check_and_commit(self, writer: ObjectWriter) -> _Checked:
@@ -431,6 +460,9 @@ class UploadProcessor:
         except ImageError as exc:
             writer.abort()
             return _Checked(rejected=_reason(exc))
+        except BudgetBusy as exc:
+            writer.abort()
+            return _Checked(rejected=f"not stored: {exc.detail}")
         except BaseException:
             writer.abort()
             raise
