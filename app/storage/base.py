@@ -281,8 +281,3 @@ class Storage(ABC):
         """A filesystem path to the object when the store has one (for sendfile and
         fast decoding), else None. Also None when the object does not exist."""
         return None
-
-    def clean_temp(self, older_than_s: float = 3600.0) -> int:
-        """Remove temporary files left by crashed writers; returns how many. Stores
-        that keep no temporary files have nothing to do."""
-        return 0
