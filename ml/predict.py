@@ -11,8 +11,11 @@ inference path it was trained with (``meta.inference_path``):
   of the largest cell) and the cells are classified alone, in batches.
 
 The fast path keeps pixels as uint8 until they are on the device, then normalises
-them in one step; the encoder runs channels-last in bf16 where the hardware has bf16
-units (AMX / AVX-512 BF16 on CPU, any recent GPU) and in fp32 otherwise. The head
+them in one step; the encoder's BatchNorms are folded into its convolutions. Which
+precision and memory layout the encoder runs in is measured the first time a path
+meets an input shape on a machine and remembered per device model and shape
+(``ml.inference_plan``): fp32 contiguous or channels-last everywhere, bf16 too where
+the hardware has bf16 units (AMX / AVX-512 BF16 on CPU, any recent GPU). The head
 always runs in fp32 on pooled features, which keeps bf16 probabilities within about
 0.01 of fp32.
 """
@@ -22,9 +25,10 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import threading
 import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import EllipsisType
 from typing import Literal
@@ -34,13 +38,15 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 from torch import nn
+from torch.fx.experimental.optimization import fuse
 
 from ml.bundle import ModelBundle
-from ml.device import autocast_dtype, pick_device
+from ml.device import device_name, pick_device
 from ml.ensemble import ensemble_logits
 from ml.errors import BundleError, GridError, SeagrassError
 from ml.grid import Cell, grid_cells, validate_grid
 from ml.imageio import DEFAULT_MAX_PIXELS, ImageSource, LoadedImage, load_image
+from ml.inference_plan import PlanCache, Variant, candidate_variants, measure_variants, plan_key
 from ml.options import PRECISIONS
 from ml.prediction import ImagePrediction
 
@@ -51,17 +57,6 @@ MIN_PATCH_SIZE = 32
 DEFAULT_MAX_BATCH = 8
 # Training code should resize with the same filter, so train and test inputs match.
 RESIZE_FILTER = Image.Resampling.BILINEAR
-
-
-def resolve_dtype(precision: str, device: torch.device) -> torch.dtype | None:
-    """The reduced precision to run the encoder in, or None for plain fp32."""
-    if precision not in PRECISIONS:
-        raise SeagrassError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
-    if precision == "fp32":
-        return None
-    if precision == "bf16":
-        return torch.bfloat16
-    return autocast_dtype(device)
 
 
 def whole_image_pixels(image: Image.Image, size: tuple[int, int] | None) -> np.ndarray:
@@ -126,10 +121,11 @@ def pixels_to_tensor(pixels: np.ndarray, device: torch.device) -> torch.Tensor:
 class InferenceNetwork(nn.Module):
     """Normalise uint8 pixels and run one inference path; fp32 logits (N, C).
 
-    ``dtype`` is the encoder's reduced precision (None: fp32). With ``autocast`` the
-    weights stay fp32 and autocast casts per op (what the compiler fuses best);
-    without it the encoder's BatchNorms are folded into the convolutions and its
-    weights converted once (fastest in eager mode).
+    ``variant`` sets the encoder's precision and memory layout. With ``autocast`` the
+    weights stay fp32 and autocast casts per op (what the compiler fuses best; its
+    freezing pass folds BatchNorm itself); without it the encoder's BatchNorms are
+    folded into the convolutions and its weights converted once (fastest in eager
+    mode, in fp32 as much as in bf16).
     """
 
     scale: torch.Tensor
@@ -142,17 +138,20 @@ class InferenceNetwork(nn.Module):
         path: str,
         rows: int,
         cols: int,
-        dtype: torch.dtype | None,
-        autocast: bool,
+        variant: Variant,
+        autocast: bool = False,
     ) -> None:
         super().__init__()
         model = bundle.model
         encoder: nn.Module = copy.deepcopy(model.encoder).eval()
-        if dtype is not None and not autocast:
-            from torch.fx.experimental.optimization import fuse
-
-            encoder = fuse(encoder).to(dtype)
-        self.encoder = encoder.to(memory_format=torch.channels_last)
+        if not autocast:
+            encoder = fuse(encoder)
+            if variant.dtype is not None:
+                encoder = encoder.to(variant.dtype)
+        self.memory_format = (
+            torch.channels_last if variant.channels_last else torch.contiguous_format
+        )
+        self.encoder = encoder.to(memory_format=self.memory_format)
         self.head = copy.deepcopy(model.head).eval()
         mean = torch.tensor(bundle.meta.mean, dtype=torch.float32).view(1, 3, 1, 1)
         std = torch.tensor(bundle.meta.std, dtype=torch.float32).view(1, 3, 1, 1)
@@ -162,11 +161,12 @@ class InferenceNetwork(nn.Module):
         self.path = path
         self.rows = rows
         self.cols = cols
-        self.dtype = dtype
+        self.dtype = variant.dtype
         self.autocast = autocast
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x = torch.addcmul(self.shift, pixels.float(), self.scale)
+        x = x.contiguous(memory_format=self.memory_format)
         if self.dtype is None:
             features = self.encoder(x)
         elif self.autocast:
@@ -184,16 +184,21 @@ class InferenceNetwork(nn.Module):
         return logits
 
 
+Shape = tuple[int, ...]
+
+
 @dataclass
 class _Runner:
-    """One bundle prepared for inference."""
+    """One bundle prepared for inference: its networks per variant, its plan per shape."""
 
     name: str
     bundle: ModelBundle
     path: str
     patch_size: int | None
-    network: InferenceNetwork
-    compiled: dict[tuple[int, ...], Callable[[torch.Tensor], torch.Tensor]]
+    networks: dict[tuple[Variant, bool], InferenceNetwork] = field(default_factory=dict)
+    plans: dict[Shape, Variant] = field(default_factory=dict)
+    timings: dict[Shape, dict[str, float]] = field(default_factory=dict)
+    compiled: dict[Shape, Callable[[torch.Tensor], torch.Tensor]] = field(default_factory=dict)
 
 
 @dataclass
@@ -231,6 +236,12 @@ class Predictor:
     each input shape compiles (tens of seconds on a small CPU), later ones reuse the
     graph. torch's own compile cache is per process and bounded (8 graphs per code
     object), so making many short-lived compiled Predictors falls back to eager.
+
+    ``precision`` "auto" measures fp32 (both layouts) and, where the hardware has it,
+    bf16 on the first input of each shape and keeps the fastest; "fp32" measures the
+    two fp32 layouts only; "bf16" forces bf16. The choices live in ``plan_cache`` (a
+    JSON file; default under the user's cache folder, see
+    ``ml.inference_plan.default_plan_path``), so a machine measures each shape once.
     """
 
     def __init__(
@@ -245,6 +256,7 @@ class Predictor:
         compile: bool = False,
         max_batch: int = DEFAULT_MAX_BATCH,
         max_pixels: int = DEFAULT_MAX_PIXELS,
+        plan_cache: PlanCache | str | Path | None = None,
     ) -> None:
         """``patch_size``: ``...`` uses each bundle's own, None means native resolution."""
         if not bundles:
@@ -274,31 +286,24 @@ class Predictor:
             raise SeagrassError(f"unknown device {device!r}: {exc}") from exc
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise SeagrassError(f"device {device!r} requested but CUDA is not available")
-        self.dtype = resolve_dtype(precision, self.device)
+        if precision not in PRECISIONS:
+            raise SeagrassError(f"unknown precision {precision!r}; expected one of {PRECISIONS}")
+        self.precision: Precision = precision
+        self.candidates = candidate_variants(precision, self.device)
+        self.plan_cache = plan_cache if isinstance(plan_cache, PlanCache) else PlanCache(plan_cache)
         self.compile = compile
         self.max_batch = max_batch
         self.max_pixels = max_pixels
-        self._runners: list[_Runner] = []
-        for name, bundle in zip(_model_names(bundles), bundles, strict=True):
-            size = bundle.meta.patch_size if patch_size is ... else patch_size
-            network = InferenceNetwork(
-                bundle,
+        self._plan_lock = threading.Lock()
+        self._runners = [
+            _Runner(
+                name=name,
+                bundle=bundle,
                 path=bundle.meta.inference_path,
-                rows=self.rows,
-                cols=self.cols,
-                dtype=self.dtype,
-                autocast=compile,
-            ).to(self.device)
-            self._runners.append(
-                _Runner(
-                    name=name,
-                    bundle=bundle,
-                    path=bundle.meta.inference_path,
-                    patch_size=size,
-                    network=network,
-                    compiled={},
-                )
+                patch_size=bundle.meta.patch_size if patch_size is ... else patch_size,
             )
+            for name, bundle in zip(_model_names(bundles), bundles, strict=True)
+        ]
 
     @property
     def model_names(self) -> list[str]:
@@ -307,14 +312,25 @@ class Predictor:
     def describe(self) -> dict[str, object]:
         """What runs where, for logs and benchmark output."""
         return {
-            "device": str(self.device),
-            "precision": "fp32" if self.dtype is None else str(self.dtype).removeprefix("torch."),
+            "device": f"{self.device} ({device_name(self.device)})",
+            "precision": self.precision,
             "compile": self.compile,
             "grid": [self.rows, self.cols],
             "models": [
-                {"name": r.name, "path": r.path, "patch_size": r.patch_size} for r in self._runners
+                {
+                    "name": r.name,
+                    "path": r.path,
+                    "patch_size": r.patch_size,
+                    # the variant each input shape ran in, e.g. {"1x3x320x512": "fp32-..."}
+                    "ran": {_shape_text(k): v.name for k, v in r.plans.items()},
+                }
+                for r in self._runners
             ],
         }
+
+    def variants_used(self) -> set[str]:
+        """Names of the variants the models have run in so far ("fp32-contiguous", ...)."""
+        return {variant.name for runner in self._runners for variant in runner.plans.values()}
 
     def decode_size(self) -> tuple[int, int] | None:
         """Smallest decoded (width, height) that serves every model; None: full size."""
@@ -411,12 +427,14 @@ class Predictor:
         return torch.cat(outputs)
 
     def _run(self, runner: _Runner, pixels: torch.Tensor) -> torch.Tensor:
+        variant, measured = self._plan(runner, pixels)
         if not self.compile:
-            return runner.network(pixels)
+            return measured if measured is not None else self._network(runner, variant)(pixels)
         key = tuple(pixels.shape)
         compiled = runner.compiled.get(key)
         if compiled is None:
-            compiled = torch.compile(runner.network, dynamic=False)
+            network = self._network(runner, variant, autocast=True)
+            compiled = torch.compile(network, dynamic=False)
             runner.compiled[key] = compiled
         try:
             with _freezing():
@@ -430,8 +448,64 @@ class Predictor:
             self.compile = False
             for item in self._runners:
                 item.compiled.clear()
-            return runner.network(pixels)
+            return self._network(runner, variant)(pixels)
         return result
+
+    def _network(
+        self, runner: _Runner, variant: Variant, autocast: bool = False
+    ) -> InferenceNetwork:
+        key = (variant, autocast)
+        network = runner.networks.get(key)
+        if network is None:
+            network = InferenceNetwork(
+                runner.bundle,
+                path=runner.path,
+                rows=self.rows,
+                cols=self.cols,
+                variant=variant,
+                autocast=autocast,
+            ).to(self.device)
+            runner.networks[key] = network
+        return network
+
+    def _plan(self, runner: _Runner, pixels: torch.Tensor) -> tuple[Variant, torch.Tensor | None]:
+        """The variant for this input shape, and the output when choosing it ran it."""
+        shape = tuple(pixels.shape)
+        known = runner.plans.get(shape)
+        if known is not None:
+            return known, None
+        with self._plan_lock:
+            if shape in runner.plans:
+                return runner.plans[shape], None
+            key = plan_key(self.device, runner.path, shape, self.candidates)
+            cached = self.plan_cache.lookup(key)
+            output = None
+            if cached in self.candidates:
+                variant = cached
+            elif len(self.candidates) == 1:
+                variant = self.candidates[0]
+            else:
+                variant, output, seconds = measure_variants(
+                    self.candidates,
+                    lambda v: self._network(runner, v)(pixels),
+                    lambda: _synchronize(self.device),
+                )
+                self.plan_cache.record(key, variant, seconds)
+                runner.timings[shape] = seconds
+            runner.plans[shape] = variant
+            # Networks of the variants that lost are not needed for this shape any more.
+            for other in [k for k in runner.networks if k[0] not in runner.plans.values()]:
+                del runner.networks[other]
+            return variant, output
+
+
+def _shape_text(shape: Shape) -> str:
+    return "x".join(str(size) for size in shape)
+
+
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 @contextlib.contextmanager

@@ -121,8 +121,8 @@ def test_bf16_is_within_002_of_fp32(sample_photo: Path) -> None:
     loaded = load_image(sample_photo)
     fp32 = Predictor(bundles, precision="fp32").predict(loaded)
     bf16_predictor = Predictor(bundles, precision="bf16")
-    assert bf16_predictor.dtype == torch.bfloat16
     bf16 = bf16_predictor.predict(loaded)
+    assert bf16_predictor.variants_used() == {"bf16-channels_last"}
     assert np.abs(bf16.probs - fp32.probs).max() < 0.02
     for name in fp32.model_probs:
         assert np.abs(bf16.model_probs[name] - fp32.model_probs[name]).max() < 0.02
