@@ -1,18 +1,27 @@
-"""Inference benchmark: the reference implementation's way against ``ml.predict``.
+"""Inference benchmark: the reference loop, the Predictor, and which resolution to serve.
 
-Run ``.venv/bin/python bench/inference.py`` (``--quick`` for a short run). In one
-process, on the same 2600x4624 JPEG and the same random weights of two models (a
-SeaFeats bundle on the whole-image path, a SeaCLIP bundle on the per-patch path, 4
-classes, 5 x 8 grid), it times:
+Run ``.venv/bin/python bench/inference.py`` (``--precision fp32`` forces fp32 even where
+the CPU has bf16 units; ``--quick`` for a smoke run). It finishes in under 10 minutes
+on any CPU: bf16 is only measured where the CPU has bf16 units (elsewhere it is
+emulated and one large matmul can take minutes), every matmul probe grows only while
+a call stays short, and optional sections are skipped, saying so, when the run's time
+budget (``--budget-s``) would not allow them. In one process it prints:
 
-(a) the reference way: each of the 40 patches alone as a batch of one, fp32,
-    ``torch.no_grad()``, native resolution, first one model then the other;
-(b) ``Predictor`` at the same native resolution (each bundle on its own path, bf16
-    where the hardware has it, compiled);
-(c) ``Predictor`` at reduced resolution for CPU use.
+1. the CPU (or GPU) model, threads, load average, and the fp32 (and bf16) matmul rate;
+2. (a) the reference way: each of the 40 patches of a 4624x2600 JPEG alone as a batch
+   of one, fp32, ``torch.no_grad()``, native resolution, two random-init models (a
+   SeaFeats bundle on the whole-image path, a SeaCLIP bundle on the per-patch path);
+3. (b) ``Predictor`` at the same native resolution: the variant (precision and layout)
+   each path ran in, the ratio (a)/(b), and the achieved GFLOP/s as a share of the
+   matmul rate of the precision it used (against plain fp32 when bf16 ran);
+4. the resolution question, on photographic composites (``bench/photographic.py``):
+   a SeaFeats trained for a bounded time at 64 px cells, its F1 on test images with
+   192 px cells and its seconds per 4624x2600 photo at the trained size, at 2x and at
+   native resolution; the default is the fastest size within 0.5 F1 of the best;
+5. the two-model ensemble at that default size, eager and compiled (compile time too),
+   and int8 (PyTorch x86 quantization) measured against its gate: faster, same argmax
+   on >= 99 % of patches, ensemble probabilities within 0.02 of fp32.
 
-and prints medians, the (a)/(b) ratio, the accuracy of (b) against the same path in
-plain fp32, peak memory, and achieved GFLOP/s next to the machine's own matmul rate.
 Timings include decoding the JPEG. Not a test: nothing here asserts.
 """
 
@@ -21,12 +30,14 @@ from __future__ import annotations
 import argparse
 import copy
 import io
+import math
 import os
-import resource
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -39,21 +50,43 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
+from bench.photographic import make_photographic_survey  # noqa: E402
 from ml.bundle import ModelBundle, new_bundle  # noqa: E402
-from ml.device import cpu_has_fast_bf16, pick_device  # noqa: E402
+from ml.device import autocast_dtype, cpu_has_fast_bf16, device_name, pick_device  # noqa: E402
 from ml.ensemble import ensemble_logits  # noqa: E402
+from ml.evaluate import score_images  # noqa: E402
 from ml.grid import grid_cells  # noqa: E402
-from ml.predict import Predictor  # noqa: E402
+from ml.imageio import load_image  # noqa: E402
+from ml.inference_plan import PlanCache, Variant  # noqa: E402
+from ml.models import PatchClassifier  # noqa: E402
+from ml.predict import InferenceNetwork, Predictor, pixels_to_tensor, whole_image_pixels  # noqa: E402
+from ml.quantize import Int8Gate, int8_gate, quantize_network  # noqa: E402
+from ml.training.seafeats import train_seafeats  # noqa: E402
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 ROWS, COLS = 5, 8
 WIDTH, HEIGHT = 4624, 2600
+TRAIN_CELL_PX, TEST_CELL_PX = 64, 192
+F1_TOLERANCE = 0.5  # points: a size this close to the best F1 counts as as good
 DEFAULT_PHOTO = REPO_ROOT.parent / "shared" / "data" / "luderick-example.jpg"
 
 
-def peak_rss_mib() -> float:
-    # ru_maxrss is in KiB on Linux: the process's peak resident set so far.
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+class Budget:
+    """The run's wall-time budget: optional sections ask before they start."""
+
+    def __init__(self, seconds: float) -> None:
+        self.started = time.perf_counter()
+        self.seconds = seconds
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.started
+
+    def allows(self, needed_s: float, what: str) -> bool:
+        left = self.seconds - self.elapsed()
+        if needed_s <= left:
+            return True
+        print(f"    skipped {what}: needs ~{needed_s:.0f} s, {max(left, 0):.0f} s of budget left")
+        return False
 
 
 def timed(fn: Callable[[], object], runs: int) -> list[float]:
@@ -72,38 +105,13 @@ def fmt_times(times: list[float]) -> str:
     )
 
 
-def make_image(photo: Path, variant: int = 0) -> bytes:
-    """The sample photo upscaled to 4624x2600 as JPEG bytes (variants: flips and crops).
-
-    Kept in memory rather than in /tmp, so nothing can remove it mid-run; decoding from
-    bytes costs the same as from a cached file.
-    """
+def make_image(photo: Path) -> bytes:
+    """The sample photo upscaled to 4624x2600 as JPEG bytes (kept in memory)."""
     with Image.open(photo) as source:
-        image = source.convert("RGB")
-    if variant % 2 == 1:
-        image = image.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
-    if variant >= 2:
-        w, h = image.size
-        shift = variant * 23
-        image = image.crop((shift, shift // 2, w - shift // 3, h - shift // 4))
-    image = image.resize((WIDTH, HEIGHT), Image.Resampling.BICUBIC)
+        image = source.convert("RGB").resize((WIDTH, HEIGHT), Image.Resampling.BICUBIC)
     buffer = io.BytesIO()
     image.save(buffer, format="JPEG", quality=92)
     return buffer.getvalue()
-
-
-def matmul_gflops(dtype: torch.dtype, device: torch.device, n: int, runs: int) -> float:
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
-    torch.mm(a, b)
-    _sync(device)
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        torch.mm(a, b)
-        _sync(device)
-        times.append(time.perf_counter() - start)
-    return 2 * n**3 / statistics.median(times) / 1e9
 
 
 def _sync(device: torch.device) -> None:
@@ -111,15 +119,41 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def count_flops(bundle: ModelBundle, path: str) -> int:
-    """FLOPs of one image at native resolution on ``path`` (counted on the meta device)."""
+def matmul_gflops(dtype: torch.dtype, device: torch.device, max_call_s: float = 0.3) -> float:
+    """Best square-matmul rate, growing n from 256 while one call stays under max_call_s.
+
+    Bounded on any CPU: where ``dtype`` is emulated the first small sizes are already
+    slow and growth stops there.
+    """
+    best, n = 0.0, 256
+    while n <= 4096:
+        a = torch.randn(n, n, device=device).to(dtype)
+        b = torch.randn(n, n, device=device).to(dtype)
+        torch.mm(a, b)
+        _sync(device)
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            torch.mm(a, b)
+            _sync(device)
+            times.append(time.perf_counter() - start)
+        best = max(best, 2 * n**3 / min(times) / 1e9)
+        if max(times) > max_call_s:
+            break
+        n *= 2
+    return best
+
+
+def count_flops(bundle: ModelBundle, path: str, width: int, height: int) -> int:
+    """FLOPs of one image on ``path`` at width x height (counted on the meta device)."""
     model = copy.deepcopy(bundle.model).to("meta").eval()
     counter = FlopCounterMode(display=False)
     with counter, torch.no_grad():
         if path == "whole":
-            model.forward_grid(torch.empty(1, 3, HEIGHT, WIDTH, device="meta"), ROWS, COLS)
+            model.forward_grid(torch.empty(1, 3, height, width, device="meta"), ROWS, COLS)
         else:
-            model(torch.empty(ROWS * COLS, 3, HEIGHT // ROWS, WIDTH // COLS, device="meta"))
+            cells = torch.empty(ROWS * COLS, 3, height // ROWS, width // COLS, device="meta")
+            model(cells)
     return int(counter.get_total_flops())
 
 
@@ -136,184 +170,361 @@ def reference_predict(jpeg: bytes, bundles: list[ModelBundle]) -> torch.Tensor:
             rows = []
             for cell in cells:
                 crop = np.asarray(image.crop(cell.box()), dtype=np.float32) / 255.0
-                x = (torch.from_numpy(crop).permute(2, 0, 1) - mean) / std
+                # contiguous CHW, as torchvision's ToTensor gives the reference code
+                x = (torch.from_numpy(crop).permute(2, 0, 1).contiguous() - mean) / std
                 rows.append(bundle.model(x[None]))
             logits.append(torch.cat(rows))
     return ensemble_logits(logits)
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer runs and images")
-    parser.add_argument("--runs", type=int, default=None, help="timed runs per setting")
-    parser.add_argument("--ref-runs", type=int, default=None, help="runs of (a) (slow)")
-    parser.add_argument(
-        "--accuracy-images", type=int, default=None, help="images (x40 patches) for accuracy"
-    )
-    parser.add_argument("--photo", type=Path, default=DEFAULT_PHOTO)
-    parser.add_argument("--device", default=None)
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
-    runs = args.runs or (2 if args.quick else 5)
-    accuracy_images = args.accuracy_images or (1 if args.quick else 5)
-    device = pick_device(args.device)
-    started = time.perf_counter()
+def ran_in(predictor: Predictor) -> str:
+    return ", ".join(sorted(predictor.variants_used())) or "nothing yet"
 
-    print("== environment")
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, device {device}")
-    print(f"cpu has bf16 units: {cpu_has_fast_bf16()}; load average {os.getloadavg()}")
-    if device.type == "cuda":
-        print(f"gpu {torch.cuda.get_device_name(device)}")
 
-    images = [make_image(args.photo, variant=k) for k in range(accuracy_images)]
-    jpeg = images[0]  # JPEG bytes
-    print(f"image {WIDTH}x{HEIGHT} from {args.photo}, {len(jpeg) / 1e6:.1f} MB JPEG")
+@dataclass
+class Rates:
+    fp32: float
+    bf16: float | None
 
+    def of(self, predictor: Predictor) -> tuple[str, float]:
+        """The matmul rate of the precision the predictor ran in (bf16 if any path did)."""
+        if any(name.startswith("bf16") for name in predictor.variants_used()) and self.bf16:
+            return "bf16", self.bf16
+        return "fp32", self.fp32
+
+
+def measure_rates(device: torch.device) -> Rates:
+    fp32 = matmul_gflops(torch.float32, device)
+    has_units = device.type == "cuda" or cpu_has_fast_bf16()
+    bf16 = matmul_gflops(torch.bfloat16, device) if has_units else None
+    shown = f"{bf16:8.0f} GFLOP/s" if bf16 else "not measured: no bf16 units (emulated)"
+    print(f"fp32 {fp32:8.0f} GFLOP/s   bf16 {shown}")
+    return Rates(fp32, bf16)
+
+
+def section_reference_and_native(
+    args: argparse.Namespace, device: torch.device, jpeg: bytes, rates: Rates, budget: Budget
+) -> dict[str, float]:
     torch.manual_seed(args.seed)
-    seafeats = new_bundle("seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None)
-    seaclip = new_bundle("seaclip", CLASSES, rows=ROWS, cols=COLS, patch_size=None)
-    bundles = [seafeats, seaclip]
+    bundles = [
+        new_bundle("seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None),
+        new_bundle("seaclip", CLASSES, rows=ROWS, cols=COLS, patch_size=None),
+    ]
     for bundle in bundles:
         bundle.model.eval()
-    print(
-        "models: seafeats (whole-image path), seaclip (per-patch path), random init, "
-        f"{len(CLASSES)} classes, {ROWS}x{COLS} grid, native resolution"
+    flops_ours = count_flops(bundles[0], "whole", WIDTH, HEIGHT) + count_flops(
+        bundles[1], "patch", WIDTH, HEIGHT
     )
-
-    print("\n== machine matmul rate (4096x4096)")
-    mm_runs = 3 if args.quick else 5
-    fp32_rate = matmul_gflops(torch.float32, device, 4096, mm_runs)
-    bf16_rate = matmul_gflops(torch.bfloat16, device, 4096, mm_runs)
-    print(f"fp32 {fp32_rate:8.0f} GFLOP/s   bf16 {bf16_rate:8.0f} GFLOP/s")
-
-    flops_ours = count_flops(seafeats, "whole") + count_flops(seaclip, "patch")
-    flops_ref = count_flops(seafeats, "patch") + count_flops(seaclip, "patch")
+    flops_ref = sum(count_flops(b, "patch", WIDTH, HEIGHT) for b in bundles)
     print(
-        f"model FLOPs per image: ours {flops_ours / 1e9:.0f} G, reference {flops_ref / 1e9:.0f} G"
+        f"models: seafeats (whole-image path) + seaclip (per-patch path), random init; "
+        f"FLOPs per photo: ours {flops_ours / 1e9:.0f} G, reference {flops_ref / 1e9:.0f} G"
     )
 
     print("\n== (a) reference: 40 patches one at a time, fp32, no_grad, both models")
-    warm = torch.zeros(1, 3, HEIGHT // ROWS, WIDTH // COLS)
     with torch.no_grad():
         for bundle in bundles:  # warm-up (allocator, oneDNN kernels) on one patch
-            bundle.model(warm)
-    ref_runs = args.ref_runs or runs
-    ref_times = timed(lambda: reference_predict(jpeg, bundles), ref_runs)
-    print(f"(a) {fmt_times(ref_times)}   peak RSS so far {peak_rss_mib():.0f} MiB")
-    print(f"    {flops_ref / statistics.median(ref_times) / 1e9:.0f} GFLOP/s")
+            bundle.model(torch.zeros(1, 3, HEIGHT // ROWS, WIDTH // COLS))
+    ref_times = timed(lambda: reference_predict(jpeg, bundles), args.ref_runs)
+    ref = statistics.median(ref_times)
+    print(f"(a) {fmt_times(ref_times)}   {flops_ref / ref / 1e9:.0f} GFLOP/s (fp32)")
 
-    print("\n== (b) Predictor, native resolution, each model on its own path")
-    fast = Predictor(bundles, device=device, patch_size=None, precision="auto", compile=True)
-    print(f"    {fast.describe()}")
+    print(f"\n== (b) Predictor, native resolution, precision {args.precision!r}")
+    fast = Predictor(
+        bundles, device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
+    )
     start = time.perf_counter()
     fast.predict(jpeg)
-    print(f"    first call (compiles both models): {time.perf_counter() - start:.1f} s")
-    fast_times = timed(lambda: fast.predict(jpeg), runs)
+    print(
+        f"    first call {time.perf_counter() - start:.1f} s (measures the variants of "
+        f"each path unless {args.plans.path} already knows this CPU and shape)"
+    )
+    print(f"    {fast.describe()}")
+    fast_times = timed(lambda: fast.predict(jpeg), args.runs)
     loaded = fast.load(jpeg)
-    compute_times = timed(lambda: fast.model_logits(loaded), runs)
+    compute_times = timed(lambda: fast.model_logits(loaded), args.runs)
     b_median = statistics.median(fast_times)
-    # Other processes may share the CPU: re-measure the matmul rate right next to (b).
-    bf16_rate_b = matmul_gflops(torch.bfloat16, device, 4096, mm_runs)
-    print(f"    bf16 matmul re-measured next to (b): {bf16_rate_b:.0f} GFLOP/s")
-    # The higher of the two measurements gives the stricter (lower) percentage.
-    bf16_rate = max(bf16_rate, bf16_rate_b)
+    used, rate = rates.of(fast)
+    rate = max(rate, matmul_gflops(torch.float32 if used == "fp32" else torch.bfloat16, device))
+    achieved = flops_ours / statistics.median(compute_times) / 1e9
     print(f"(b) {fmt_times(fast_times)}   (decode + preprocessing + both models)")
     print(f"    models only: {fmt_times(compute_times)}")
-    achieved = flops_ours / statistics.median(compute_times) / 1e9
     print(
-        f"    achieved {achieved:.0f} GFLOP/s on the models "
-        f"({flops_ours / b_median / 1e9:.0f} end to end) = "
-        f"{100 * achieved / bf16_rate:.0f}% of bf16 matmul, "
-        f"{100 * achieved / fp32_rate:.0f}% of fp32 matmul"
+        f"    ran in: {ran_in(fast)}; achieved {achieved:.0f} GFLOP/s on the models = "
+        f"{100 * achieved / rate:.0f}% of the {used} matmul rate {rate:.0f} GFLOP/s "
+        f"(the higher of two measurements); {100 * achieved / rates.fp32:.0f}% of fp32"
     )
-    print(f"    peak RSS so far {peak_rss_mib():.0f} MiB")
-    ratio = statistics.median(ref_times) / b_median
-    print(f"(a)/(b) = {ratio:.1f}x")
+    print(f"(a)/(b) = {ref / b_median:.1f}x")
+    if used != "fp32" and budget.allows(3 * b_median, "the bf16-vs-fp32 accuracy check"):
+        plain = Predictor(bundles, device=device, patch_size=None, precision="fp32")
+        ours, exact = fast.predict(jpeg), plain.predict(jpeg)
+        print(
+            f"    {used} vs fp32 on this photo: max |prob diff| "
+            f"{np.abs(ours.probs - exact.probs).max():.4f}, same argmax "
+            f"{int((ours.labels == exact.labels).sum())}/{len(exact.labels)}"
+        )
+    return {
+        "ref": ref,
+        "native": b_median,
+        "share": achieved / rate,
+        "rate": rate,
+        "used": float(used == "fp32"),
+    }
 
-    eager = Predictor(bundles, device=device, patch_size=None, precision="auto", compile=False)
+
+def train_budgeted(train_root: Path, out: Path, budget_s: float, max_epochs: int) -> ModelBundle:
+    """SeaFeats at the service's settings, with as many epochs as fit in ``budget_s``.
+
+    The epoch count comes from one timed training step of the same shape, so a slow
+    CPU trains fewer epochs instead of running past the budget.
+    """
+    images = len(list(train_root.rglob("*.png")))
+    model = PatchClassifier(len(CLASSES)).train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
+    batch = torch.randn(3, 3, ROWS * TRAIN_CELL_PX, COLS * TRAIN_CELL_PX)
+    step_s = []
+    for _ in range(2):  # the second step is the steady one
+        start = time.perf_counter()
+        optimiser.zero_grad()
+        model.forward_grid(batch, ROWS, COLS).sum().backward()
+        optimiser.step()
+        step_s.append(time.perf_counter() - start)
+    # Per epoch: the training steps, plus the template pass (forward only, about a third).
+    epoch_s = math.ceil(images / 3) * step_s[-1] * (1 + 1 / 3) * 1.2
+    epochs = max(1, min(max_epochs, int(budget_s / epoch_s)))
+    print(
+        f"    one training step {step_s[-1]:.2f} s -> ~{epoch_s:.0f} s per epoch; "
+        f"{epochs} epochs fit in {budget_s:.0f} s"
+    )
+    start = time.perf_counter()
+    bundle = train_seafeats(train_root, out=out, epochs=epochs, patch_size=TRAIN_CELL_PX)
+    print(f"    trained {epochs} epochs in {time.perf_counter() - start:.0f} s")
+    return bundle
+
+
+@dataclass
+class SizeResult:
+    label: str
+    patch_size: int | None
+    f1: float
+    seconds: float
+
+
+def section_resolution(
+    args: argparse.Namespace, device: torch.device, jpeg: bytes, work: Path, budget: Budget
+) -> tuple[ModelBundle, SizeResult, tuple[Path, Path]]:
+    print(f"\n== resolution: photographic composites, {ROWS}x{COLS} cells")
+    train = make_photographic_survey(
+        work / "train", images=args.train_images, seed=1, cell_px=96, classes=tuple(CLASSES)
+    )
+    test = make_photographic_survey(
+        work / "test",
+        images=args.test_images,
+        seed=2,
+        cell_px=TEST_CELL_PX,
+        classes=tuple(CLASSES),
+    )
+    print(
+        f"    {args.train_images} train images (96 px cells), {args.test_images} test "
+        f"images ({TEST_CELL_PX} px cells); SeaFeats trained at {TRAIN_CELL_PX} px"
+    )
+    bundle = train_budgeted(train.root, work / "seafeats.pt", args.train_budget_s, args.epochs)
+    results = []
+    sizes: list[tuple[str, int | None]] = [
+        (f"trained {TRAIN_CELL_PX} px", TRAIN_CELL_PX),
+        (f"2x {2 * TRAIN_CELL_PX} px", 2 * TRAIN_CELL_PX),
+        ("native", None),
+    ]
+    for label, size in sizes:
+        predictor = Predictor(
+            [bundle],
+            device=device,
+            patch_size=size,
+            precision=args.precision,
+            plan_cache=args.plans,
+        )
+        f1 = 100 * score_images(predictor, test.root, test.cells_csv).report().f1
+        predictor.predict(jpeg)  # the photo's shape measures its plan once
+        runs = args.runs if size is not None else max(1, args.runs - 1)
+        seconds = statistics.median(timed(partial(predictor.predict, jpeg), runs))
+        results.append(SizeResult(label, size, f1, seconds))
+        print(
+            f"    {label:<14} F1 {f1:5.1f}   {seconds:7.3f} s per {WIDTH}x{HEIGHT} photo "
+            f"(seafeats alone, ran in {ran_in(predictor)})"
+        )
+    best = max(result.f1 for result in results)
+    good = [r for r in results if r.f1 >= best - F1_TOLERANCE]
+    default = min(good, key=lambda r: r.seconds)
+    print(
+        f"    default: {default.label} (fastest within {F1_TOLERANCE} F1 of the best, "
+        f"{best:.1f}); the service predicts at each bundle's own size unless told otherwise"
+    )
+    return bundle, default, (train.root, test.root)
+
+
+def section_default(
+    args: argparse.Namespace,
+    device: torch.device,
+    jpeg: bytes,
+    trained: ModelBundle,
+    default: SizeResult,
+    roots: tuple[Path, Path],
+    budget: Budget,
+) -> tuple[float, Int8Gate | None]:
+    size = default.patch_size
+    print(f"\n== default resolution ({default.label}): two-model ensemble on the photo")
+    torch.manual_seed(args.seed + 1)
+    seaclip = new_bundle("seaclip", CLASSES, rows=ROWS, cols=COLS, patch_size=size)
+    seaclip.model.eval()
+    bundles = [trained, seaclip]
+    eager = Predictor(
+        bundles, device=device, patch_size=size, precision=args.precision, plan_cache=args.plans
+    )
     eager.predict(jpeg)
-    eager_times = timed(lambda: eager.predict(jpeg), runs)
-    print(f"(b') same, not compiled: {fmt_times(eager_times)}")
+    eager_s = statistics.median(timed(lambda: eager.predict(jpeg), args.runs))
+    print(
+        f"    eager    {eager_s:7.3f} s per photo (trained seafeats + random seaclip, "
+        f"ran in {ran_in(eager)}); F1 of seafeats alone {default.f1:.1f}"
+    )
+    if budget.allows(150, "torch.compile at the default size"):
+        compiled = Predictor(
+            bundles,
+            device=device,
+            patch_size=size,
+            precision=args.precision,
+            compile=True,
+            plan_cache=args.plans,
+        )
+        start = time.perf_counter()
+        compiled.predict(jpeg)
+        first = time.perf_counter() - start
+        compiled_s = statistics.median(timed(lambda: compiled.predict(jpeg), args.runs))
+        verdict = "pays" if compiled_s < 0.9 * eager_s else "does not pay"
+        print(
+            f"    compiled {compiled_s:7.3f} s per photo; first call {first:.1f} s "
+            f"(compiling both models): {verdict}"
+        )
+    gate = None
+    if device.type != "cpu":
+        print("    int8: not measured (PyTorch's x86 quantization runs on CPUs only)")
+    elif budget.allows(60, "the int8 measurement"):
+        gate = section_int8(args, trained, size, jpeg, *roots)
+    return eager_s, gate
 
-    print(f"\n== accuracy of (b) against the same paths in plain fp32 ({len(images)} images)")
-    plain = Predictor(bundles, device=device, patch_size=None, precision="fp32", compile=False)
-    diffs, agree, total = [], 0, 0
-    plain_times = []
-    margins, flips = [], []
-    for path in images:
-        t0 = time.perf_counter()
-        ref = plain.predict(path)
-        plain_times.append(time.perf_counter() - t0)
-        ours = fast.predict(path)
-        diffs.append(float(np.abs(ours.probs - ref.probs).max()))
-        same = ours.labels == ref.labels
-        agree += int(same.sum())
-        total += len(ref.labels)
-        top2 = np.sort(ref.probs, axis=1)[:, -2:]
-        margin = top2[:, 1] - top2[:, 0]
-        margins.extend(margin.tolist())
-        flips.extend(margin[~same].tolist())
-    print(f"plain fp32 same path: {fmt_times(plain_times)}")
-    print(
-        f"max |ensemble prob difference| = {max(diffs):.4f} (per image: "
-        + ", ".join(f"{d:.4f}" for d in diffs)
-        + ")"
-    )
-    print(f"same argmax on {agree}/{total} patches = {100 * agree / total:.2f}%")
-    # Random weights give many near-ties; a flip where fp32's top two classes are
-    # closer than the precision error is a tie, not a wrong answer.
-    tie = 2 * max(diffs)
-    ties = sum(m < tie for m in margins)
-    decisive_flips = sum(m >= tie for m in flips)
-    print(
-        f"fp32 top-2 margin: median {statistics.median(margins):.4f}, "
-        f"{ties} patches below {tie:.4f} (2x max diff); flipped patches' margins: "
-        + (", ".join(f"{m:.4f}" for m in flips) or "none")
-    )
-    decisive = total - ties
-    print(
-        f"same argmax on decisive patches (margin >= {tie:.4f}): "
-        f"{decisive - decisive_flips}/{decisive}"
-    )
-    if device.type == "cuda":
-        print(f"cuda max memory allocated {torch.cuda.max_memory_allocated() / 2**20:.0f} MiB")
 
-    print("\n== (c) reduced resolution for CPU use (JPEG draft decode)")
-    for size in (224, 128):
-        for compiled in (False, True):
-            small = Predictor(
-                bundles, device=device, patch_size=size, precision="auto", compile=compiled
-            )
-            start = time.perf_counter()
-            small.predict(jpeg)
-            first = time.perf_counter() - start
-            times = timed(partial(small.predict, jpeg), runs)
-            label = "compiled" if compiled else "eager   "
-            print(
-                f"(c) patch {size} px, {label}: {fmt_times(times)}  first call {first:.1f} s"
-                f"  -> (a)/(c) = {statistics.median(ref_times) / statistics.median(times):.0f}x"
-            )
+def whole_pixels(source: Path | bytes, size: int | None) -> torch.Tensor:
+    """uint8 (1, 3, H, W) of a whole image as the whole-image path sees it at ``size``."""
+    target = None if size is None else (COLS * size, ROWS * size)
+    loaded = load_image(source, reduce_to=target)
+    return pixels_to_tensor(whole_image_pixels(loaded.image, target), torch.device("cpu"))
+
+
+def section_int8(
+    args: argparse.Namespace,
+    trained: ModelBundle,
+    size: int | None,
+    jpeg: bytes,
+    train_root: Path,
+    test_root: Path,
+) -> Int8Gate:
+    """int8 of the trained SeaFeats against fp32: its gate on the test images, its speed."""
+    fp32 = InferenceNetwork(
+        trained, path="whole", rows=ROWS, cols=COLS, variant=Variant(None, channels_last=False)
+    )
+    calibration = [whole_pixels(p, size) for p in sorted(train_root.rglob("*.png"))[:8]]
+    start = time.perf_counter()
+    int8 = quantize_network(fp32, calibration)
+    quantize_s = time.perf_counter() - start
+    fp32_probs, int8_probs = [], []
+    with torch.inference_mode():
+        for path in sorted(test_root.rglob("*.png")):
+            pixels = whole_pixels(path, size)
+            fp32_probs.append(ensemble_logits([fp32(pixels)]).numpy())
+            int8_probs.append(ensemble_logits([int8(pixels)]).numpy())
+        photo = whole_pixels(jpeg, size)
+        speeds = {}
+        for name, network in (("fp32", fp32), ("int8", int8)):
+            network(photo)
+            speeds[name] = statistics.median(timed(partial(network, photo), args.runs + 2))
+    gate = int8_gate(np.concatenate(fp32_probs), np.concatenate(int8_probs))
+    print(
+        f"    int8 (torch.ao x86 FX quantization of seafeats, calibrated on 8 train images "
+        f"in {quantize_s:.1f} s): model {speeds['int8']:.4f} s vs fp32 {speeds['fp32']:.4f} s "
+        f"on the photo; same argmax on {100 * gate.agree:.1f}% of {gate.patches} test "
+        f"patches, max |prob diff| {gate.max_prob_diff:.4f}"
+    )
+    faster = speeds["int8"] < speeds["fp32"]
+    if gate.passed and faster:
+        print("    int8: qualifies (faster, >= 99% same argmax, probabilities within 0.02)")
+    else:
+        why = ([] if faster else ["not faster than fp32"]) + ([] if gate.passed else [gate.reason])
+        print(f"    int8: not offered ({'; '.join(why)})")
+    return gate
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer runs, images and epochs")
+    parser.add_argument("--precision", choices=("auto", "fp32"), default="auto")
+    parser.add_argument("--runs", type=int, default=None, help="timed runs per setting")
+    parser.add_argument("--ref-runs", type=int, default=None, help="runs of (a) (slow)")
+    parser.add_argument("--train-images", type=int, default=64)
+    parser.add_argument("--test-images", type=int, default=40)
+    parser.add_argument("--epochs", type=int, default=10, help="most SeaFeats epochs")
+    parser.add_argument("--train-budget-s", type=float, default=150.0)
+    parser.add_argument("--budget-s", type=float, default=540.0, help="whole run's budget")
+    parser.add_argument("--photo", type=Path, default=DEFAULT_PHOTO)
+    parser.add_argument("--device", default=None)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workdir", type=Path, default=None, help="keep data and models here")
+    parser.add_argument(
+        "--plans",
+        type=Path,
+        default=None,
+        help="plan cache file (default: a fresh one, so every variant is measured)",
+    )
+    args = parser.parse_args()
+    if args.quick:
+        args.train_images, args.test_images, args.epochs = 16, 8, 2
+        args.train_budget_s = min(args.train_budget_s, 40.0)
+    args.runs = args.runs or (2 if args.quick else 3)
+    args.ref_runs = args.ref_runs or (1 if args.quick else 2)
+    budget = Budget(args.budget_s)
+    device = pick_device(args.device)
+    work = args.workdir or Path(tempfile.mkdtemp(prefix="bench-inference-"))
+    args.plans = PlanCache(args.plans or work / "plans.json")
+
+    print("== environment")
+    print(f"{device_name(device)}; device {device}; torch {torch.__version__}")
+    print(
+        f"threads {torch.get_num_threads()} of {os.cpu_count()} CPUs; bf16 units: "
+        f"{autocast_dtype(device) is not None}; load average {os.getloadavg()}"
+    )
+    print(f"requested precision {args.precision!r}; plan file {args.plans.path}")
+    jpeg = make_image(args.photo)
+    print(f"photo {WIDTH}x{HEIGHT} from {args.photo.name}, {len(jpeg) / 1e6:.1f} MB JPEG")
+
+    print("\n== machine matmul rate (n grows while one call stays short)")
+    rates = measure_rates(device)
+    native = section_reference_and_native(args, device, jpeg, rates, budget)
+    trained, default, roots = section_resolution(args, device, jpeg, work, budget)
+    default_s, gate = section_default(args, device, jpeg, trained, default, roots, budget)
 
     print("\n== summary")
-    print(f"(a) reference          {statistics.median(ref_times):7.3f} s/image")
+    print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
+    print(f"(a) reference          {native['ref']:7.3f} s/photo (fp32)")
     print(
-        f"(b) ours, native       {b_median:7.3f} s/image   (a)/(b) = {ratio:.1f}x  (target >= 5x)"
-    )
-    print(f"max |prob diff| vs fp32 {max(diffs):.4f}  (target <= 0.02)")
-    print(f"same argmax            {100 * agree / total:.2f}%  (target >= 99.5%)")
-    print(
-        f"  excluding near-ties  {decisive - decisive_flips}/{decisive} "
-        f"({ties} of {total} patches have fp32 top-2 margin < {tie:.4f})"
+        f"(b) Predictor, native  {native['native']:7.3f} s/photo   (a)/(b) = "
+        f"{native['ref'] / native['native']:.1f}x; {100 * native['share']:.0f}% of the "
+        f"{'fp32' if native['used'] else 'bf16'} matmul rate (target >= 60% of fp32)"
     )
     print(
-        f"achieved               {achieved:.0f} GFLOP/s = {100 * achieved / bf16_rate:.0f}% of "
-        f"bf16 matmul {bf16_rate:.0f} GFLOP/s (target >= 50%)"
+        f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
+        f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"
     )
-    print(f"peak RSS               {peak_rss_mib():.0f} MiB")
-    print(
-        f"bench wall time        {time.perf_counter() - started:.0f} s; "
-        f"load average {os.getloadavg()}"
-    )
+    if gate is not None:
+        print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
+    print(f"bench wall time        {budget.elapsed():.0f} s; load average {os.getloadavg()}")
     return 0
 
 

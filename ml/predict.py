@@ -164,9 +164,13 @@ class InferenceNetwork(nn.Module):
         self.dtype = variant.dtype
         self.autocast = autocast
 
-    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+    def normalise(self, pixels: torch.Tensor) -> torch.Tensor:
+        """uint8 pixels (N, 3, H, W) -> the encoder's fp32 input, in its memory layout."""
         x = torch.addcmul(self.shift, pixels.float(), self.scale)
-        x = x.contiguous(memory_format=self.memory_format)
+        return x.contiguous(memory_format=self.memory_format)
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        x = self.normalise(pixels)
         if self.dtype is None:
             features = self.encoder(x)
         elif self.autocast:
