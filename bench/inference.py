@@ -157,11 +157,12 @@ def count_flops(bundle: ModelBundle, path: str, width: int, height: int) -> int:
     return int(counter.get_total_flops())
 
 
-def reference_predict(jpeg: bytes, bundles: list[ModelBundle]) -> torch.Tensor:
-    """The reference way: decode, then every patch alone through each model, fp32."""
+def reference_predict(jpeg: bytes, bundles: list[ModelBundle], patches: int) -> torch.Tensor:
+    """The reference way: decode, then each of the first ``patches`` patches alone through
+    each model, fp32 (all 40 unless a slow CPU needs the run shortened)."""
     with Image.open(io.BytesIO(jpeg)) as source:
         image = source.convert("RGB")
-    cells = grid_cells(image.width, image.height, ROWS, COLS)
+    cells = grid_cells(image.width, image.height, ROWS, COLS)[:patches]
     logits = []
     with torch.no_grad():
         for bundle in bundles:
@@ -175,6 +176,11 @@ def reference_predict(jpeg: bytes, bundles: list[ModelBundle]) -> torch.Tensor:
                 rows.append(bundle.model(x[None]))
             logits.append(torch.cat(rows))
     return ensemble_logits(logits)
+
+
+def runs_within(call_s: float, wanted: int, seconds: float) -> int:
+    """How many of ``wanted`` timed runs of a ``call_s`` call fit in ``seconds`` (>= 1)."""
+    return max(1, min(wanted, int(seconds / max(call_s, 1e-9))))
 
 
 def ran_in(predictor: Predictor) -> str:
@@ -222,12 +228,23 @@ def section_reference_and_native(
     )
 
     print("\n== (a) reference: 40 patches one at a time, fp32, no_grad, both models")
+    patch = torch.zeros(1, 3, HEIGHT // ROWS, WIDTH // COLS)
     with torch.no_grad():
         for bundle in bundles:  # warm-up (allocator, oneDNN kernels) on one patch
-            bundle.model(torch.zeros(1, 3, HEIGHT // ROWS, WIDTH // COLS))
-    ref_times = timed(lambda: reference_predict(jpeg, bundles), args.ref_runs)
-    ref = statistics.median(ref_times)
-    print(f"(a) {fmt_times(ref_times)}   {flops_ref / ref / 1e9:.0f} GFLOP/s (fp32)")
+            bundle.model(patch)
+        start = time.perf_counter()
+        bundles[0].model(patch)
+        per_patch = time.perf_counter() - start
+    # (a) may take at most a fifth of the budget: a slow CPU times fewer patches.
+    share = budget.seconds / 5 / args.ref_runs
+    patches = max(4, min(ROWS * COLS, int(share / (2 * per_patch))))
+    ref_times = timed(partial(reference_predict, jpeg, bundles, patches), args.ref_runs)
+    ref = statistics.median(ref_times) * ROWS * COLS / patches
+    scaled = "" if patches == ROWS * COLS else f", timed on {patches} of 40 patches and scaled"
+    print(
+        f"(a) {fmt_times(ref_times)}   -> {ref:.3f} s per photo{scaled}; "
+        f"{flops_ref / ref / 1e9:.0f} GFLOP/s (fp32)"
+    )
 
     print(f"\n== (b) Predictor, native resolution, precision {args.precision!r}")
     fast = Predictor(
@@ -235,14 +252,17 @@ def section_reference_and_native(
     )
     start = time.perf_counter()
     fast.predict(jpeg)
+    first = time.perf_counter() - start
     print(
-        f"    first call {time.perf_counter() - start:.1f} s (measures the variants of "
+        f"    first call {first:.1f} s (measures the variants of "
         f"each path unless {args.plans.path} already knows this CPU and shape)"
     )
     print(f"    {fast.describe()}")
-    fast_times = timed(lambda: fast.predict(jpeg), args.runs)
+    # The first call ran each candidate variant once: a call takes about its share.
+    runs = runs_within(first / len(fast.candidates), args.runs, budget.seconds / 10)
+    fast_times = timed(lambda: fast.predict(jpeg), runs)
     loaded = fast.load(jpeg)
-    compute_times = timed(lambda: fast.model_logits(loaded), args.runs)
+    compute_times = timed(lambda: fast.model_logits(loaded), runs)
     b_median = statistics.median(fast_times)
     used, rate = rates.of(fast)
     rate = max(rate, matmul_gflops(torch.float32 if used == "fp32" else torch.bfloat16, device))
@@ -344,8 +364,10 @@ def section_resolution(
             plan_cache=args.plans,
         )
         f1 = 100 * score_images(predictor, test.root, test.cells_csv).report().f1
+        start = time.perf_counter()
         predictor.predict(jpeg)  # the photo's shape measures its plan once
-        runs = args.runs if size is not None else max(1, args.runs - 1)
+        first = (time.perf_counter() - start) / len(predictor.candidates)
+        runs = runs_within(first, args.runs, budget.seconds / 20)
         seconds = statistics.median(timed(partial(predictor.predict, jpeg), runs))
         results.append(SizeResult(label, size, f1, seconds))
         print(
