@@ -6,8 +6,10 @@ contiguous fp32 at different sizes (one layout can be twice as slow as the other
 whole survey photo and equal on a small one), and bf16 only pays with bf16 units. So
 the first time a model path meets an input shape, each candidate ``Variant`` runs the
 real input once and the fastest wins. The choice is stored in a small JSON file keyed
-by device model, torch version, thread count, path, shape and the candidates, so later
-processes on any machine with the same processor skip the measurement.
+by device model, torch version, path, shape and the candidates, so later processes on
+any machine with the same processor skip the measurement, and every process on a
+machine (API, workers, whatever their thread budgets) runs the same variant and so
+gives the same probabilities.
 
 bf16 is only a candidate where ``ml.device.autocast_dtype`` finds hardware for it:
 emulated bf16 is so slow that measuring it once would cost more than it could save.
@@ -35,6 +37,9 @@ PLAN_FILE_NAME = "inference-plans.json"
 # A candidate faster than this is timed twice (best of two): a first call also pays for
 # kernel selection and allocator growth, which matter only when the call is short.
 RETIME_BELOW_S = 0.5
+# A later candidate must beat the best so far by this share: near-ties (small inputs,
+# a busy machine) then go to the first candidate every time instead of to the noise.
+CLEAR_WIN = 0.05
 
 _DTYPE_NAMES: dict[str, torch.dtype | None] = {
     "fp32": None,
@@ -97,7 +102,6 @@ def plan_key(
         [
             device_name(device),
             f"torch {torch.__version__}",
-            f"{torch.get_num_threads()} threads",
             path,
             "x".join(str(size) for size in shape),
             ",".join(variant.name for variant in candidates),
@@ -166,7 +170,8 @@ class PlanCache:
 def measure_variants(
     candidates: Sequence[Variant], run: Callable[[Variant], Result], sync: Callable[[], None]
 ) -> tuple[Variant, Result, dict[str, float]]:
-    """Run each candidate on the real input; the fastest, its output and every timing."""
+    """Run each candidate on the real input; the fastest (see ``CLEAR_WIN``), its output
+    and every timing."""
     if not candidates:
         raise SeagrassError("no inference variant to measure")
     best: tuple[Variant, Result] | None = None
@@ -181,7 +186,7 @@ def measure_variants(
             if elapsed >= RETIME_BELOW_S:
                 break
         seconds[variant.name] = round(elapsed, 4)
-        if best is None or elapsed < seconds[best[0].name]:
+        if best is None or elapsed < (1 - CLEAR_WIN) * seconds[best[0].name]:
             best = (variant, output)
     assert best is not None
     return best[0], best[1], seconds

@@ -102,6 +102,17 @@ def test_candidates_never_include_bf16_without_hardware_for_it(
         candidate_variants("fp8", CPU)
 
 
+def test_near_ties_go_to_the_first_candidate(monkeypatch: pytest.MonkeyPatch) -> None:
+    import ml.inference_plan as plan
+
+    first, second = Variant(None, False), Variant(None, True)
+    clock = iter([0.0, 1.0, 1.0, 1.97])  # second is 3 % faster: not a clear win
+    monkeypatch.setattr(plan.time, "perf_counter", lambda: next(clock))
+    chosen, _, seconds = measure_variants([first, second], lambda v: v.name, lambda: None)
+    monkeypatch.undo()
+    assert chosen == first and seconds[second.name] < seconds[first.name]
+
+
 def test_measure_variants_picks_the_fastest_and_returns_its_output() -> None:
     slow, fast = Variant(None, False), Variant(None, True)
     calls: list[str] = []
@@ -132,7 +143,7 @@ def test_plan_file_is_written_once_and_reused_by_the_next_predictor(tmp_path: Pa
     data = json.loads(plans.read_text())
     assert data["version"] == 1 and len(data["plans"]) == 1
     key, record = next(iter(data["plans"].items()))
-    assert "1x3x160x256" in key and "whole" in key and "threads" in key
+    assert "1x3x160x256" in key and "whole" in key
     assert set(record["seconds"]) == {"fp32-contiguous", "fp32-channels_last"}
     chosen = record["variant"]
     assert first.variants_used() == {chosen}
@@ -205,9 +216,16 @@ def test_default_plan_path_follows_xdg_cache_home(
     assert default_plan_path() == Path.home() / ".cache" / "seagrass" / "inference-plans.json"
 
 
-def test_plan_key_names_device_shape_threads_and_candidates() -> None:
+def test_plan_key_names_device_shape_and_candidates_not_threads() -> None:
     candidates = candidate_variants("fp32", CPU)
     key = plan_key(CPU, "patch", (8, 3, 64, 64), candidates)
     assert "8x3x64x64" in key and "patch" in key and torch.__version__ in key
     assert "fp32-contiguous,fp32-channels_last" in key
     assert key != plan_key(CPU, "whole", (8, 3, 64, 64), candidates)
+    # Processes with other thread budgets share one choice, so they agree on results.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        assert plan_key(CPU, "patch", (8, 3, 64, 64), candidates) == key
+    finally:
+        torch.set_num_threads(threads)
