@@ -208,9 +208,17 @@ def measure_rates(device: torch.device) -> Rates:
     return Rates(fp32, bf16)
 
 
+@dataclass
+class NativeResult:
+    reference_s: float
+    predictor_s: float
+    share: float  # of the matmul rate of the precision ``used``
+    used: str
+
+
 def section_reference_and_native(
     args: argparse.Namespace, device: torch.device, jpeg: bytes, rates: Rates, budget: Budget
-) -> dict[str, float]:
+) -> NativeResult:
     torch.manual_seed(args.seed)
     bundles = [
         new_bundle("seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None),
@@ -283,13 +291,7 @@ def section_reference_and_native(
             f"{np.abs(ours.probs - exact.probs).max():.4f}, same argmax "
             f"{int((ours.labels == exact.labels).sum())}/{len(exact.labels)}"
         )
-    return {
-        "ref": ref,
-        "native": b_median,
-        "share": achieved / rate,
-        "rate": rate,
-        "used": float(used == "fp32"),
-    }
+    return NativeResult(reference_s=ref, predictor_s=b_median, share=achieved / rate, used=used)
 
 
 def train_budgeted(train_root: Path, out: Path, budget_s: float, max_epochs: int) -> ModelBundle:
@@ -534,11 +536,11 @@ def main() -> int:
 
     print("\n== summary")
     print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
-    print(f"(a) reference          {native['ref']:7.3f} s/photo (fp32)")
+    print(f"(a) reference          {native.reference_s:7.3f} s/photo (fp32)")
     print(
-        f"(b) Predictor, native  {native['native']:7.3f} s/photo   (a)/(b) = "
-        f"{native['ref'] / native['native']:.1f}x; {100 * native['share']:.0f}% of the "
-        f"{'fp32' if native['used'] else 'bf16'} matmul rate (target >= 60% of fp32)"
+        f"(b) Predictor, native  {native.predictor_s:7.3f} s/photo   (a)/(b) = "
+        f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
+        f"{native.used} matmul rate (target >= 60% of fp32)"
     )
     print(
         f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
