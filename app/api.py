@@ -29,6 +29,7 @@ OPTIONAL_ROUTER_MODULES: list[str] = [
     "app.inference.views",
     "app.review.views",
     "app.retraining.views",
+    "app.flows.views",
 ]
 
 

@@ -48,6 +48,8 @@ TASK_QUEUES: dict[str, str] = {
     "seagrass.predict": "inference",
     "seagrass.evaluate": "inference",
     "seagrass.export": "cpu",
+    # The chain runs its steps in the same worker, so it goes where training runs.
+    "seagrass.train": "train",
 }
 
 

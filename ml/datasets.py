@@ -100,3 +100,13 @@ def scan_images(root: str | Path) -> list[ImageRecord]:
     if not images:
         raise SeagrassError(f"no images found in {root}")
     return [ImageRecord(path=path, label=None) for path in images]
+
+
+def class_folder_names(classes: Sequence[str]) -> list[str]:
+    """Folder names for class names: the names themselves when they are safe path parts
+    (a training folder made from a project is laid out with these)."""
+    names = []
+    for index, name in enumerate(classes):
+        safe = "".join(ch if ch.isalnum() or ch in "-_ " else "_" for ch in name).strip()
+        names.append(safe if safe and safe not in names else f"class_{index}")
+    return names

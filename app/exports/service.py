@@ -4,9 +4,9 @@ Images are read in keyset batches (by id), each batch with three ``IN`` queries 
 its image labels, reviewed cells and predictions, so memory stays flat and the query
 count is about 4 per 500 images however large the project.
 
-Which prediction an export uses, per image: one from the project's active model
-version (an active ensemble first), else the most recent prediction of any version.
-Predictions made on another grid than the project's are ignored.
+Which prediction an export uses, per image: the one of the version that serves the
+project (the caller passes it, from ``app.serving``), else the most recent prediction
+of any version. Predictions made on another grid than the project's are ignored.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from app.exports.formats import (
 )
 from app.images.models import Image
 from app.labels.models import ImageLabel, PatchLabel
-from app.modelversions.models import ModelStatus, ModelVersion
+from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
 
@@ -48,10 +48,8 @@ def model_version_name(version: ModelVersion) -> str:
     return f"{version.kind}-{version.id}"
 
 
-def _prediction_rank(prediction: Prediction, version: ModelVersion | None) -> tuple[int, ...]:
-    active = version is not None and version.status == ModelStatus.active.value
-    ensemble = version is not None and version.kind == "ensemble"
-    return (int(active), int(active and ensemble), prediction.id)
+def _prediction_rank(prediction: Prediction, shown_id: int | None) -> tuple[int, int]:
+    return (int(prediction.model_version_id == shown_id), prediction.id)
 
 
 def _flatten(probs: Sequence[Any], rows: int, cols: int) -> list[list[float]] | None:
@@ -65,9 +63,15 @@ def _flatten(probs: Sequence[Any], rows: int, cols: int) -> list[list[float]] | 
 
 
 def iter_records(
-    session: Session, project: ExportProject, *, batch_size: int = BATCH_SIZE
+    session: Session,
+    project: ExportProject,
+    shown: ModelVersion | None,
+    *,
+    batch_size: int = BATCH_SIZE,
 ) -> Iterator[ImageRecord]:
-    """Every image of the project, in id order, with its labels and chosen prediction."""
+    """Every image of the project, in id order, with its labels and chosen prediction
+    (``shown``'s where it has one)."""
+    shown_id = shown.id if shown is not None else None
     versions = {
         v.id: v
         for v in session.scalars(select(ModelVersion).where(ModelVersion.project_id == project.id))
@@ -108,10 +112,9 @@ def iter_records(
                 Prediction.cols == project.cols,
             )
         ):
-            version = versions.get(prediction.model_version_id)
             current = chosen.get(prediction.image_id)
-            if current is None or _prediction_rank(prediction, version) > _prediction_rank(
-                current, versions.get(current.model_version_id)
+            if current is None or _prediction_rank(prediction, shown_id) > _prediction_rank(
+                current, shown_id
             ):
                 chosen[prediction.image_id] = prediction
         for image in images:

@@ -13,6 +13,7 @@ from app.auth.deps import ProjectAccess, viewer
 from app.errors import problem_responses
 from app.exports import service
 from app.exports.formats import EXPORTS
+from app.serving.service import serving
 
 router = APIRouter(prefix="/projects/{project_id}/exports", tags=["exports"])
 
@@ -39,7 +40,9 @@ def _stream(
     with factory() as session:
         pending: list[str] = []
         size = 0
-        for piece in EXPORTS[kind].render(project, service.iter_records(session, project)):
+        shown = serving(session, project.id).version
+        records = service.iter_records(session, project, shown)
+        for piece in EXPORTS[kind].render(project, records):
             pending.append(piece)
             size += len(piece)
             if size >= FLUSH_BYTES:

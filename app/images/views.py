@@ -19,6 +19,7 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
+from app.flows.predicting import on_images_uploaded
 from app.images import service
 from app.images.schemas import (
     ImageDetail,
@@ -29,7 +30,6 @@ from app.images.schemas import (
     UploadResult,
 )
 from app.labels.service import resolve_label
-from app.predictions import service as predictions_service
 from app.storage import ObjectNotFound, Storage
 from app.storage.derivatives import get_derivative
 from app.streaming import receive_upload
@@ -102,10 +102,10 @@ async def upload_images(
         user=access.user,
         boundary=boundary,
     )
-    # New images are predicted in the background when the project has an active model.
+    # New images are predicted in the background by what serves the project.
     stored = [f.image_id for f in result.files if f.status == "stored" and f.image_id]
     await anyio.to_thread.run_sync(
-        predictions_service.on_images_uploaded, session, access.project.id, stored, access.user.id
+        on_images_uploaded, session, access.project.id, stored, access.user.id
     )
     return result
 

@@ -12,6 +12,7 @@ from app.auth import service as auth_service
 from app.auth.models import User
 from app.config import get_settings
 from app.db import engine_from_settings, make_sessionmaker
+from app.flows.uploads import after_import
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.projects.models import Project
@@ -62,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
                 session, get_storage(settings), project, user, root,
                 limits=limits, overwrite_labels=args.overwrite_labels,
             )  # fmt: skip
-            service.after_import(session, project, user, report)
+            after_import(session, project, user, report)
     finally:
         engine.dispose()
     for entry in report.files:

@@ -251,16 +251,3 @@ def import_zip(
             archive=archive, metadata=_metadata_member(archive, None), limits=limits,
             overwrite_labels=overwrite_labels,
         )  # fmt: skip
-
-
-def after_import(session: Session, project: Project, user: User, report: ImportReport) -> None:
-    """What an upload and a label write trigger, once per import: prediction of the new
-    images when the project has an active model, and the retraining policy's check
-    (folder labels count towards an automatic retraining). Neither fails the import."""
-    from app.predictions.service import on_images_uploaded
-    from app.retraining.service import on_labels_changed
-
-    stored = [f.image_id for f in report.files if f.status == "stored" and f.image_id]
-    on_images_uploaded(session, project.id, stored, user.id)
-    if report.labelled:
-        on_labels_changed(session, project, user.id)

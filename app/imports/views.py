@@ -23,6 +23,7 @@ from app.config import Settings
 from app.db import get_session
 from app.deps import get_settings_dep, get_storage_dep
 from app.errors import problem_responses
+from app.flows.uploads import after_import
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError
@@ -192,7 +193,5 @@ async def import_archive(
             )
         except ArchiveError as exc:
             raise HTTPException(exc.status, str(exc)) from None
-    await anyio.to_thread.run_sync(
-        service.after_import, session, access.project, access.user, report
-    )
+    await anyio.to_thread.run_sync(after_import, session, access.project, access.user, report)
     return _result(report)

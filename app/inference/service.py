@@ -34,14 +34,16 @@ from app.db import utcnow
 from app.errors import ProblemError
 from app.images.models import Image
 from app.images.upload import SNIFF_BYTES, sniff
-from app.inference.cache import BundleRef, PredictorCache
 from app.inference.config import InferenceSettings
 from app.inference.limits import ConcurrencyLimiter
 from app.jobs.models import Job, JobKind, JobState
-from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
+from app.modelversions.models import ModelVersion
+from app.modelversions.service import RegistryError
 from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.ratelimit import RateLimiter
+from app.serving import service as serving_service
+from app.serving.predictors import BundleRef, PredictorCache
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.grid import grid_cells, validate_grid
 
@@ -314,13 +316,12 @@ def parse_bool(name: str, value: str | bool | None) -> bool:
 class ResolvedModels:
     project: Project
     versions: list[ModelVersion]
+    # The registry version that answered (an ensemble row, or the one model).
+    version: ModelVersion | None = None
 
     @property
     def refs(self) -> tuple[BundleRef, ...]:
-        return tuple(
-            BundleRef(version_id=v.id, file_key=v.file_key or "", sha256=v.file_sha256)
-            for v in self.versions
-        )
+        return tuple(BundleRef.of(v) for v in self.versions)
 
     def describe(self) -> list[dict[str, Any]]:
         return [
@@ -336,41 +337,11 @@ def member_project(session: Session, user: User, project_id: int) -> Project:
     return project
 
 
-def _members(session: Session, version: ModelVersion) -> list[ModelVersion]:
-    if version.kind != ModelKind.ensemble.value:
-        return [version]
-    members = [session.get(ModelVersion, i) for i in version.components or []]
-    if not members or any(m is None for m in members):
-        raise ProblemError(409, f"ensemble version {version.id} has a deleted member")
-    return [m for m in members if m is not None]
-
-
-def active_versions(session: Session, project_id: int) -> list[ModelVersion]:
-    """The project's default models: an active ensemble's members, else the active
-    SeaFeats and SeaCLIP versions together (either alone when only one is active)."""
-    active = list(
-        session.scalars(
-            select(ModelVersion)
-            .where(
-                ModelVersion.project_id == project_id,
-                ModelVersion.status == ModelStatus.active.value,
-            )
-            .order_by(ModelVersion.promoted_at.desc(), ModelVersion.id.desc())
-        )
-    )
-    for version in active:
-        if version.kind == ModelKind.ensemble.value:
-            return _members(session, version)
-    chosen: dict[str, ModelVersion] = {}
-    for version in active:
-        chosen.setdefault(version.kind, version)
-    return [chosen[k] for k in (ModelKind.seafeats.value, ModelKind.seaclip.value) if k in chosen]
-
-
 def resolve_models(
     session: Session, user: User, project_id: int | None, version_id: int | None
 ) -> ResolvedModels:
-    """Models for a request; projects and versions the caller cannot see answer 404."""
+    """Models for a request (what serves the project unless a version is given);
+    projects and versions the caller cannot see answer 404."""
     if version_id is not None:
         version = session.get(ModelVersion, version_id)
         visible = version is not None and (
@@ -379,24 +350,15 @@ def resolve_models(
         if version is None or not visible or (project_id not in (None, version.project_id)):
             raise ProblemError(404, f"model version {version_id} not found")
         project = member_project(session, user, version.project_id)
-        versions = _members(session, version)
+    elif project_id is None:
+        raise ProblemError(422, "give project_id (its active models answer) or model_version_id")
     else:
-        if project_id is None:
-            raise ProblemError(
-                422, "give project_id (its active models answer) or model_version_id"
-            )
         project = member_project(session, user, project_id)
-        versions = active_versions(session, project.id)
-        if not versions:
-            raise ProblemError(
-                422,
-                f"project {project.id} has no active model: promote a model version or "
-                "pass model_version_id",
-            )
-    for member in versions:
-        if not member.file_key:
-            raise ProblemError(409, f"model version {member.id} has no model file")
-    return ResolvedModels(project=project, versions=versions)
+    try:
+        chosen, members = serving_service.version_for_request(session, project.id, version_id)
+    except RegistryError as exc:
+        raise ProblemError(exc.status, exc.detail) from None
+    return ResolvedModels(project=project, versions=members, version=chosen)
 
 
 # ------------------------------------------------------------------ running
@@ -488,52 +450,23 @@ def response_body(outcome: PredictOutcome, models: ResolvedModels, overlay: bool
 def batch_version(
     session: Session, project_id: int, version_id: int | None, user: User
 ) -> ModelVersion:
-    """One registry version for a predict job (its predictions are stored per version).
-
-    Without an explicit version: the active ensemble, else an ensemble version over the
-    active SeaFeats and SeaCLIP versions (reused when one with those members exists,
-    otherwise registered as a candidate), else the single active version."""
-    from app.modelversions import service as registry
-
+    """One registry version for a predict job (its predictions are stored per version):
+    the given one, else what serves the project (its ensemble row registered if new)."""
     if version_id is not None:
         version = session.get(ModelVersion, version_id)
         if version is None or version.project_id != project_id:
             raise ProblemError(404, f"model version {version_id} not found")
         return version
-    active = list(
-        session.scalars(
-            select(ModelVersion)
-            .where(
-                ModelVersion.project_id == project_id,
-                ModelVersion.status == ModelStatus.active.value,
-            )
-            .order_by(ModelVersion.promoted_at.desc(), ModelVersion.id.desc())
-        )
+    answer = serving_service.ensure_version(
+        session, serving_service.serving(session, project_id), user.id
     )
-    for version in active:
-        if version.kind == ModelKind.ensemble.value:
-            return version
-    members = active_versions(session, project_id)
-    if not members:
+    if answer.version is None:
         raise ProblemError(
             422,
-            f"project {project_id} has no active model: promote a model version or pass "
-            "model_version_id",
+            f"project {project_id} has no active model: press Train, promote a model "
+            "version or pass model_version_id",
         )
-    if len(members) == 1:
-        return members[0]
-    ids = [m.id for m in members]
-    for version in session.scalars(
-        select(ModelVersion).where(
-            ModelVersion.project_id == project_id, ModelVersion.kind == ModelKind.ensemble.value
-        )
-    ):
-        if list(version.components or []) == ids:
-            return version
-    ensemble = registry.create_ensemble(session, project_id, ids, user.id)
-    ensemble.note = "registered by the batch predict API for the active models"
-    session.commit()
-    return ensemble
+    return answer.version
 
 
 def submit_batch(

@@ -8,11 +8,13 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from app.exports.formats import EXPORTS
 from app.images.models import Image
 from app.jobs.models import JobKind
 from app.jobs.service import JobError
 from app.modelversions.models import ModelVersion
 from app.projects.models import Project
+from app.serving.service import serving
 
 
 class InputError(JobError):
@@ -47,17 +49,12 @@ def check_inputs(
         wanted = "seafeats" if kind == JobKind.train_seafeats.value else "seaclip"
         if parent is None or parent.project_id != project.id or parent.kind != wanted:
             raise InputError(f"params.init: no {wanted} model version {init[6:]} in this project")
-    if kind == JobKind.export.value:
-        from app.exports.formats import EXPORTS
-
-        if params.get("format") not in EXPORTS:
-            raise InputError(f"params.format: expected one of {', '.join(EXPORTS)}")
-    if kind == JobKind.predict.value and version_id is None:
-        from app.modelversions.service import active_version
-
-        if active_version(session, project.id) is None:
-            raise InputError(
-                "the project has no active model to predict with: promote a model version "
-                "or pass params.model_version_id"
-            )
+    if kind == JobKind.export.value and params.get("format") not in EXPORTS:
+        raise InputError(f"params.format: expected one of {', '.join(EXPORTS)}")
+    predict_default = kind == JobKind.predict.value and version_id is None
+    if predict_default and not serving(session, project.id).answers:
+        raise InputError(
+            "the project has no active model to predict with: promote a model version "
+            "or pass params.model_version_id"
+        )
     return params

@@ -31,6 +31,8 @@ class JobKind(enum.StrEnum):
     predict = "predict"
     evaluate = "evaluate"
     export = "export"
+    # The paper's recipe as one chain of the kinds above (app.flows.recipe).
+    train = "train"
 
 
 class Job(Base):

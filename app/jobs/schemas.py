@@ -37,7 +37,7 @@ class PretrainParams(TrainParams):
     crop_size: int | None = Field(default=None, ge=8, le=1024)
 
 
-class _ClassifierParams(TrainParams):
+class ClassifierParams(TrainParams):
     reviewed_weight: float = Field(
         default=REVIEWED_WEIGHT,
         ge=1.0,
@@ -46,7 +46,7 @@ class _ClassifierParams(TrainParams):
     )
 
 
-class SeaFeatsParams(_ClassifierParams):
+class SeaFeatsParams(ClassifierParams):
     # "active" (fine-tune the project's active SeaFeats model, else as "auto"), "auto"
     # (the project's latest SimCLR encoder if any, else random), "random", "simclr"
     # (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
@@ -54,7 +54,7 @@ class SeaFeatsParams(_ClassifierParams):
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
 
-class SeaClipParams(_ClassifierParams):
+class SeaClipParams(ClassifierParams):
     # "active" (fine-tune the project's active SeaCLIP model, else random), "random" or
     # "model:<id>" (fine-tune a SeaCLIP version).
     init: str = Field(default="active", pattern=r"^(active|random|model:[0-9]{1,12})$")
@@ -81,6 +81,16 @@ class ExportParams(_Params):
     options: dict[str, Any] = Field(default_factory=dict)
 
 
+class TrainRecipeParams(_Params):
+    """The One Train chain: each step's parameters (their own defaults otherwise).
+    Images are chosen by the recipe (every tagged image except the held-out ones)."""
+
+    simclr: PretrainParams = Field(default_factory=PretrainParams)
+    pseudo_label: PseudoLabelParams = Field(default_factory=PseudoLabelParams)
+    seafeats: SeaFeatsParams = Field(default_factory=SeaFeatsParams)
+    seaclip: SeaClipParams = Field(default_factory=SeaClipParams)
+
+
 PARAMS: dict[str, type[_Params]] = {
     JobKind.pseudo_label.value: PseudoLabelParams,
     JobKind.pretrain_simclr.value: PretrainParams,
@@ -89,6 +99,7 @@ PARAMS: dict[str, type[_Params]] = {
     JobKind.predict.value: PredictParams,
     JobKind.evaluate.value: EvaluateParams,
     JobKind.export.value: ExportParams,
+    JobKind.train.value: TrainRecipeParams,
 }
 
 KindName = Literal[
@@ -99,6 +110,7 @@ KindName = Literal[
     "predict",
     "evaluate",
     "export",
+    "train",
 ]
 
 

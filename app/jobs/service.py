@@ -38,6 +38,7 @@ EXCLUSIVE_KINDS: dict[str, str] = {
     JobKind.pretrain_simclr.value: "simclr",
     JobKind.train_seafeats.value: "seafeats",
     JobKind.train_seaclip.value: "seaclip",
+    JobKind.train.value: "train",
 }
 
 # How often progress reports reach the database (the cancel flag is read every time).
@@ -137,6 +138,22 @@ def jobs_version(session: Session, project_id: int) -> str:
     return f"{count}-{top}-{latest_s}"
 
 
+def identical_job(
+    session: Session, project_id: int, kind: str, inputs: dict[str, Any]
+) -> Job | None:
+    """A queued or running job of the project with the same kind and inputs."""
+    for job in session.scalars(
+        select(Job).where(
+            Job.project_id == project_id,
+            Job.kind == kind,
+            Job.state.in_((JobState.queued.value, JobState.running.value)),
+        )
+    ):
+        if (job.inputs or {}) == inputs:
+            return job
+    return None
+
+
 def submit_job(
     session: Session,
     queue: QueueClient,
@@ -149,23 +166,59 @@ def submit_job(
 ) -> Job:
     """Create the job row and enqueue its task.
 
-    Raises JobConflict when a job of the same exclusive kind is queued or running for the
-    project, and QueueUnavailable (after recording the job as failed) when the broker is down.
+    Raises JobConflict when an identical job (same kind and inputs) or a job of the same
+    exclusive kind is queued or running for the project, and QueueUnavailable (after
+    recording the job as failed) when the broker is down.
     """
+    twin = identical_job(session, project_id, kind, inputs)
+    if twin is not None:
+        raise JobConflict(
+            f"an identical {kind} job (#{twin.id}, {twin.state}) is already {twin.state} for "
+            "this project; wait for it to finish or cancel it",
+            twin,
+        )
+    job = create_job(
+        session,
+        project_id=project_id,
+        kind=kind,
+        inputs=inputs,
+        user_id=user_id,
+        retry_of=retry_of,
+    )
+    try:
+        queue.send(TASK_NAMES[kind], {"job_id": job.id}, str(job.celery_task_id))
+    except QueueUnavailable as exc:
+        _finish(session, job, JobState.failed, error=f"not queued: {exc.detail}")
+        raise
+    return job
+
+
+def create_job(
+    session: Session,
+    *,
+    project_id: int,
+    kind: str,
+    inputs: dict[str, Any],
+    user_id: int | None,
+    retry_of: int | None = None,
+    message: str = "waiting for a worker",
+) -> Job:
+    """Add a queued job row without sending its task (a chain runs its steps itself).
+
+    Raises JobConflict when a job of the same exclusive kind is queued or running."""
     if kind not in TASK_NAMES:
         raise JobError(f"unknown job kind {kind!r}; expected one of {', '.join(TASK_NAMES)}")
     key = exclusive_key(project_id, kind)
-    task_id = str(uuid.uuid4())
     job = Job(
         project_id=project_id,
         kind=kind,
         state=JobState.queued.value,
         inputs=inputs,
         created_by=user_id,
-        celery_task_id=task_id,
+        celery_task_id=str(uuid.uuid4()),
         exclusive_key=key,
         retry_of=retry_of,
-        message="waiting for a worker",
+        message=message,
     )
     session.add(job)
     try:
@@ -183,11 +236,6 @@ def submit_job(
                 "wait for it to finish or cancel it",
                 existing,
             ) from None
-    try:
-        queue.send(TASK_NAMES[kind], {"job_id": job.id}, task_id)
-    except QueueUnavailable as exc:
-        _finish(session, job, JobState.failed, error=f"not queued: {exc.detail}")
-        raise
     return job
 
 
@@ -210,6 +258,10 @@ def retry_job(session: Session, queue: QueueClient, job: Job, user_id: int | Non
         raise JobStateError(
             f"only failed or cancelled jobs can be retried; job {job.id} is {job.state}"
         )
+    if (job.result or {}).get("retryable") is False:
+        raise JobStateError(
+            f"job {job.id} cannot succeed by running it again: {job.message or job.error}"
+        )
     return submit_job(
         session,
         queue,
@@ -219,6 +271,11 @@ def retry_job(session: Session, queue: QueueClient, job: Job, user_id: int | Non
         user_id=user_id,
         retry_of=job.id,
     )
+
+
+def fail_abandoned(session: Session, job: Job, reason: str) -> None:
+    """Fail a job whose runner is known to be gone (its chain restarted it)."""
+    _finish(session, job, JobState.failed, error=reason)
 
 
 def _finish(
@@ -526,6 +583,9 @@ def run_job(
                     state, message = JobState.cancelled, "cancelled"
                 else:
                     state, error = JobState.failed, describe_error(exc)
+                    if getattr(exc, "retryable", True) is False:
+                        # Running it again cannot help (e.g. missing weights): no Retry.
+                        result = {"retryable": False}
                     log.error("job %s failed:\n%s", job_id, traceback.format_exc())
         return _complete(
             session, job_id, handle, state, error=error, message=message, result=result

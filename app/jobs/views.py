@@ -37,7 +37,7 @@ def queue_client(request: Request) -> QueueClient:
     return client if client is not None else get_queue_client()
 
 
-def _problem(exc: service.JobError) -> ProblemError:
+def job_problem(exc: service.JobError) -> ProblemError:
     extra: dict[str, Any] = {}
     if isinstance(exc, service.JobConflict):
         extra["existing_job"] = JobOut.model_validate(exc.existing).model_dump(mode="json")
@@ -85,7 +85,7 @@ def submit_job(
             user_id=access.user.id,
         )
     except service.JobError as exc:
-        raise _problem(exc) from None
+        raise job_problem(exc) from None
     except QueueUnavailable as exc:
         raise ProblemError(503, exc.detail) from None
     return JobOut.model_validate(job)
@@ -193,7 +193,7 @@ def get_job(
     try:
         return JobOut.model_validate(service.get_job(session, job_id, access.project.id))
     except service.JobError as exc:
-        raise _problem(exc) from None
+        raise job_problem(exc) from None
 
 
 @router.post(
@@ -211,7 +211,7 @@ def cancel_job(
         job = service.get_job(session, job_id, access.project.id)
         return JobOut.model_validate(service.cancel_job(session, job))
     except service.JobError as exc:
-        raise _problem(exc) from None
+        raise job_problem(exc) from None
 
 
 @router.post(
@@ -231,7 +231,7 @@ def retry_job(
         job = service.get_job(session, job_id, access.project.id)
         return JobOut.model_validate(service.retry_job(session, queue, job, access.user.id))
     except service.JobError as exc:
-        raise _problem(exc) from None
+        raise job_problem(exc) from None
     except QueueUnavailable as exc:
         raise ProblemError(503, exc.detail) from None
 
@@ -251,7 +251,7 @@ def job_file(
     try:
         job = service.get_job(session, job_id, access.project.id)
     except service.JobError as exc:
-        raise _problem(exc) from None
+        raise job_problem(exc) from None
     result = job.result or {}
     if job.state != JobState.succeeded.value or "file_key" not in result:
         raise ProblemError(409, f"job {job_id} has no file (it is a {job.kind} job, {job.state})")

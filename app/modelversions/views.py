@@ -9,6 +9,7 @@ from app.auth.deps import ProjectAccess, project_admin, viewer
 from app.db import get_session
 from app.deps import DbId, get_storage_dep
 from app.errors import ProblemError, problem_responses
+from app.flows import promotion
 from app.modelversions import service
 from app.modelversions.models import ModelKind, ModelStatus
 from app.modelversions.schemas import (
@@ -64,10 +65,11 @@ def promote(
     access: ProjectAccess = Depends(project_admin),
     session: Session = Depends(get_session),
 ) -> ModelVersionOut:
-    """Make this version the project's active model of its kind (the previous is retired)."""
+    """Make this version the project's active model of its kind (the previous is retired)
+    and refresh the stored predictions to what serves now."""
     try:
         version = service.get_version(session, access.project.id, version_id)
-        return ModelVersionOut.model_validate(service.promote(session, version, access.user.id))
+        return ModelVersionOut.model_validate(promotion.promote(session, version, access.user.id))
     except service.RegistryError as exc:
         raise _problem(exc) from None
 
@@ -80,7 +82,7 @@ def rollback(
 ) -> ModelVersionOut:
     """Retire the active version of ``kind`` and reactivate the one promoted before it."""
     try:
-        version = service.rollback(session, access.project.id, body.kind.value, access.user.id)
+        version = promotion.rollback(session, access.project.id, body.kind.value, access.user.id)
         return ModelVersionOut.model_validate(version)
     except service.RegistryError as exc:
         raise _problem(exc) from None
@@ -99,7 +101,7 @@ def create_ensemble(
 ) -> ModelVersionOut:
     """A candidate ensemble of existing versions (standardised logits averaged)."""
     try:
-        version = service.create_ensemble(
+        version = promotion.create_ensemble(
             session, access.project.id, body.component_ids, access.user.id
         )
         return ModelVersionOut.model_validate(version)

@@ -1,11 +1,9 @@
-"""Predictions: idempotent writes keyed by (image, model version), reads, the predict
-job, and the hook the upload service calls for new images."""
+"""Predictions: idempotent writes keyed by (image, model version) and reads. The
+predict job and what queues it live in ``app.flows.predicting``."""
 
 from __future__ import annotations
 
-import logging
 import math
-from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -16,14 +14,7 @@ from sqlalchemy.orm import Session
 
 from app.db import utcnow
 from app.images.models import Image
-from app.jobs.models import Job
-from app.jobs.service import JobHandle
-from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
-
-log = logging.getLogger(__name__)
-
-PREDICT_BATCH = 16
 
 
 def grid_summary(probs: np.ndarray, rows: int, cols: int) -> dict[str, Any]:
@@ -113,140 +104,3 @@ def delete_for_version(session: Session, model_version_id: int) -> int:
         delete(Prediction).where(Prediction.model_version_id == model_version_id)
     )
     return int(getattr(result, "rowcount", 0) or 0)
-
-
-# ------------------------------------------------------------------ predict job
-
-
-def _batches(items: Sequence[int], size: int) -> Iterator[Sequence[int]]:
-    for start in range(0, len(items), size):
-        yield items[start : start + size]
-
-
-def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
-    """The predict job: the given images (or all of the project's) with one version.
-
-    Predictions are committed a batch at a time and upserted, so a re-delivered task
-    picks up where the last one stopped and never writes a row twice."""
-    from app.modelversions import service as models
-
-    params = job.inputs or {}
-    version = models.resolve_version(session, job.project_id, params.get("model_version_id"))
-    image_ids = params.get("image_ids")
-    if image_ids is None:
-        image_ids = list(
-            session.scalars(
-                select(Image.id).where(Image.project_id == job.project_id).order_by(Image.id)
-            )
-        )
-    else:
-        image_ids = list(
-            session.scalars(
-                select(Image.id)
-                .where(Image.project_id == job.project_id, Image.id.in_(image_ids))
-                .order_by(Image.id)
-            )
-        )
-    skipped = 0
-    if params.get("skip_existing", True) and image_ids:
-        done = set(
-            session.scalars(
-                select(Prediction.image_id).where(
-                    Prediction.model_version_id == version.id, Prediction.image_id.in_(image_ids)
-                )
-            )
-        )
-        skipped = len(done)
-        image_ids = [i for i in image_ids if i not in done]
-    session.commit()
-    total = len(image_ids)
-    result: dict[str, Any] = {
-        "model_version_id": version.id,
-        "predicted": 0,
-        "skipped_existing": skipped,
-        "failed": [],
-    }
-    if total == 0:
-        return result
-    handle.report(0.0, "loading model", f"model version {version.id}", force=True)
-    project = models.project_of(session, job.project_id)
-    predictor = models.predictor_for(session, version, project.grid_rows, project.grid_cols)
-    storage = models.storage()
-    done_count = 0
-    for batch in _batches(image_ids, PREDICT_BATCH):
-        handle.check_cancel()
-        for image in session.scalars(select(Image).where(Image.id.in_(list(batch)))):
-            try:
-                prediction = predictor.predict(storage.read_bytes(image.sha256), name=str(image.id))
-            except Exception as exc:  # one bad file must not sink the whole job
-                log.warning("predict image %s failed: %s", image.id, exc)
-                result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})
-                continue
-            upsert_prediction(
-                session, image.id, version.id, prediction.rows, prediction.cols, prediction.probs
-            )
-            done_count += 1
-        session.commit()
-        handle.report(
-            (done_count + len(result["failed"])) / total,
-            "predicting",
-            f"{done_count}/{total} images",
-        )
-    result["predicted"] = done_count
-    return result
-
-
-def queue_predictions(
-    session: Session,
-    version: ModelVersion,
-    user_id: int | None,
-    image_ids: Sequence[int] | None = None,
-    queue: Any = None,
-) -> int | None:
-    """Queue a predict job with ``version`` for ``image_ids`` (all the project's images
-    when None), skipping images it has already predicted. Returns the job id, or None
-    when the broker is down: what triggered it (an upload, a promotion) never fails
-    because prediction could not be queued."""
-    from app.jobs import service as jobs
-    from app.queue import QueueUnavailable, get_queue_client
-
-    inputs: dict[str, Any] = {"model_version_id": version.id, "skip_existing": True}
-    if image_ids is not None:
-        inputs["image_ids"] = list(image_ids)
-    try:
-        job = jobs.submit_job(
-            session,
-            queue or get_queue_client(),
-            project_id=version.project_id,
-            kind="predict",
-            inputs=inputs,
-            user_id=user_id,
-        )
-    except QueueUnavailable:
-        log.warning("predictions with version %s not queued: broker down", version.id)
-        return None
-    return job.id
-
-
-def on_images_uploaded(
-    session: Session, project_id: int, image_ids: Sequence[int], user_id: int | None
-) -> int | None:
-    """Hook for the upload service: predict new images when the project has an active
-    model. Returns the job id, or None when there is no active model or the queue is down."""
-    from app.modelversions import service as models
-
-    if not image_ids:
-        return None
-    active = models.active_version(session, project_id)
-    if active is None:
-        return None
-    return queue_predictions(session, active, user_id, image_ids)
-
-
-__all__ = [
-    "ModelVersion",
-    "on_images_uploaded",
-    "queue_predictions",
-    "run_predict",
-    "upsert_prediction",
-]

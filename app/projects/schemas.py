@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from app.auth.models import Role
 from app.deps import BodyId
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
+from app.serving.schemas import ServingRead
 
 _COLOUR = re.compile(r"#[0-9A-Fa-f]{6}")
 MAX_GRID = 64
@@ -86,6 +87,8 @@ class ProjectRead(BaseModel):
     updated_at: dt.datetime
     # The caller's role in this project.
     role: Role | None = None
+    # What answers for the project (``app.serving``); on single-project reads.
+    serving: ServingRead | None = None
 
 
 class MemberAdd(BaseModel):
@@ -106,7 +109,10 @@ class MemberRead(BaseModel):
     created_at: dt.datetime
 
 
-def project_read(project: Any, role: Role | None) -> ProjectRead:
+def project_read(
+    project: Any, role: Role | None, serving: ServingRead | None = None
+) -> ProjectRead:
     out = ProjectRead.model_validate(project)
     out.role = role
+    out.serving = serving
     return out

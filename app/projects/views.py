@@ -22,6 +22,7 @@ from app.projects.schemas import (
     ProjectUpdate,
     project_read,
 )
+from app.serving.service import serving
 from app.storage import Storage
 
 router = APIRouter(tags=["projects"], responses=problem_responses(401, 403, 404, 422))
@@ -44,8 +45,11 @@ def list_projects(
 
 
 @router.get("/projects/{project_id}", response_model=ProjectRead)
-def get_project(access: ProjectAccess = Depends(viewer)) -> ProjectRead:
-    return project_read(access.project, access.role)
+def get_project(
+    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
+) -> ProjectRead:
+    answer = serving(session, access.project.id)
+    return project_read(access.project, access.role, answer.describe())
 
 
 @router.patch(

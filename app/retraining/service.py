@@ -8,9 +8,8 @@
 * ``on_labels_changed`` runs after label writes: in auto mode it enqueues trainings whose
   thresholds have passed, through the job service (whose exclusive key keeps one
   training per project and kind).
-* ``after_model_registered`` runs in the worker after a training job: it scores the new
-  version and the project's active model on the held-out cells, stores both in the new
-  version's metrics, promotes it when it wins by the margin, and then queues predictions.
+* ``decide_promotion`` and ``score_predictions`` are the rule and the scores that
+  ``app.flows.after_training`` applies after each training.
 """
 
 from __future__ import annotations
@@ -27,7 +26,6 @@ from app.db import utcnow
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
 from app.labels.models import LabelEvent, PatchLabel
-from app.modelversions.models import ModelVersion
 from app.projects.models import Project
 from app.queue import QueueClient
 from app.retraining.models import (
@@ -175,6 +173,38 @@ def training_image_ids(
     if requested is None:
         requested = list(session.scalars(select(Image.id).where(Image.project_id == project.id)))
     return [int(i) for i in requested if int(i) not in held]
+
+
+def held_out_advice(session: Session, project_id: int, share: float) -> str:
+    """What would let a training be scored, in plain words, when no held-out image has
+    reviewed cells yet. Which images are held out is fixed by their content, so the
+    advice names how many unreviewed images are set aside and a few of them."""
+    if share <= 0:
+        return (
+            "no images are held out for scoring (held-out share 0): set a held-out share in "
+            "the retraining policy, or promote by hand"
+        )
+    reviewed = {i for i, _ in reviewed_images(session, project_id)}
+    waiting = [
+        name or f"image {i}"
+        for i, sha, name in session.execute(
+            select(Image.id, Image.sha256, Image.original_filename)
+            .where(Image.project_id == project_id)
+            .order_by(Image.id)
+        )
+        if i not in reviewed and is_held_out(project_id, sha, share)
+    ]
+    if not waiting:
+        return (
+            "no reviewed held-out image yet, and none of the project's images is set aside "
+            f"for scoring ({share:.0%} are): upload more photos, review one of the held-out "
+            "ones and the next training will be scored"
+        )
+    shown = ", ".join(waiting[:3]) + (", ..." if len(waiting) > 3 else "")
+    return (
+        f"no reviewed held-out image yet: review 1 of the {len(waiting)} images set aside "
+        f"for scoring ({shown}) and the next training will be scored against the active model"
+    )
 
 
 def held_out_summary(session: Session, project_id: int, share: float) -> HeldOutSummary:
@@ -444,141 +474,13 @@ def score_predictions(
     }
 
 
-def score_version(
-    session: Session,
-    project: Project,
-    version: ModelVersion,
-    truth: dict[int, dict[tuple[int, int], int]],
-) -> dict[str, Any]:
-    from app.modelversions.service import predictor_for, storage
-
-    predictor = predictor_for(session, version, project.grid_rows, project.grid_cols)
-    store = storage()
-    grids = {}
-    for image in session.scalars(select(Image).where(Image.id.in_(list(truth)))):
-        grids[image.id] = predictor.predict(
-            store.read_bytes(image.sha256), name=str(image.id)
-        ).grid_labels()
-    scores = score_predictions(truth, grids, project.class_names)
-    scores["model_version_id"] = version.id
-    return scores
-
-
-def after_model_registered(
-    factory: Any, job_id: int, queue: QueueClient | None = None
-) -> dict[str, Any] | None:
-    """After a training job succeeded: score its version next to the active model on the
-    held-out cells, promote it when it wins by the margin (and the policy allows), and
-    queue predictions for the project after a promotion. Returns the evaluation stored
-    in the version's ``metrics["held_out_eval"]``."""
-    try:
-        return _after_model_registered(factory, job_id, queue)
-    except Exception:  # scoring must never turn a finished training into a broken task
-        log.exception("held-out evaluation after job %s failed", job_id)
-        return None
-
-
-def _after_model_registered(
-    factory: Any, job_id: int, queue: QueueClient | None
-) -> dict[str, Any] | None:
-    from app.modelversions import service as registry
-    from app.predictions.service import queue_predictions
-
-    with factory() as session:
-        job = session.get(Job, job_id)
-        if (
-            job is None
-            or job.state != JobState.succeeded.value
-            or job.kind not in TRAIN_KINDS.values()
-        ):
-            return None
-        version = session.get(ModelVersion, (job.result or {}).get("model_version_id"))
-        project = session.get(Project, job.project_id)
-        if version is None or project is None:
-            return None
-        policy = get_policy(session, project.id)
-        held = held_out_image_ids(session, project.id, policy.held_out_share)
-        trained_on = {int(row[0]) for row in (version.training_set or {}).get("images", [])}
-        evaluation: dict[str, Any] = {
-            "evaluated_at": utcnow().isoformat(),
-            "held_out_share": policy.held_out_share,
-            "held_out_images": len(held),
-            "image_ids": held,
-            "trained_on_held_out": sorted(trained_on & set(held)),
-            "margin_f1_points": policy.promote_margin_f1_points,
-        }
-        baseline = registry.active_version(session, project.id)
-        if baseline is not None and baseline.id == version.id:
-            baseline = None  # promoted just now by the first-model rule
-            evaluation["first_model"] = True
-        truth = held_out_truth(session, held)
-        if not any(truth.values()):
-            evaluation["decision"] = "kept" if version.status != "active" else "active"
-            evaluation["note"] = "no reviewed held-out images yet: nothing to score on; " + (
-                "promoted as the project's first model"
-                if evaluation.get("first_model")
-                else "stays a candidate (promote by hand)"
-            )
-        else:
-            evaluation["candidate"] = score_version(session, project, version, truth)
-            evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
-            baseline_f1 = None
-            if baseline is not None:
-                evaluation["active"] = score_version(session, project, baseline, truth)
-                baseline_f1 = float(evaluation["active"]["f1"])
-            promote, reason = decide_promotion(
-                float(evaluation["candidate"]["f1"]), baseline_f1, policy.promote_margin_f1_points
-            )
-            if evaluation.get("first_model"):
-                promote, reason = False, "promoted as the project's first model"
-            elif promote and policy.frozen:
-                promote, reason = False, f"frozen policy: not promoted although {reason}"
-            elif promote and not policy.auto_promote:
-                promote, reason = False, f"automatic promotion is off: {reason}"
-            evaluation["reason"] = reason
-            evaluation["decision"] = (
-                "promoted" if promote else ("active" if evaluation.get("first_model") else "kept")
-            )
-            if baseline is not None:
-                baseline.metrics = {
-                    **(baseline.metrics or {}),
-                    "held_out_eval": {
-                        "evaluated_at": evaluation["evaluated_at"],
-                        "against_candidate": version.id,
-                        "scores": evaluation["active"],
-                    },
-                }
-            if promote:
-                version.note = f"promoted automatically: {reason}"
-                version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
-                registry.promote(session, version, None)
-                predict_id = queue_predictions(
-                    session, version, job.created_by, queue=queue or default_queue()
-                )
-                if predict_id is not None:
-                    evaluation["predict_job_id"] = predict_id
-        # Fresh objects: JSON columns are compared by value against what was loaded.
-        version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
-        job.result = {
-            **(job.result or {}),
-            "held_out_decision": evaluation["decision"],
-            **(
-                {"predict_job_id": evaluation["predict_job_id"]}
-                if "predict_job_id" in evaluation
-                else {}
-            ),
-        }
-        session.commit()
-        return evaluation
-
-
 __all__ = [
     "DEFAULTS",
     "PolicyError",
-    "after_model_registered",
     "decide_promotion",
     "evaluate_trigger",
     "get_policy",
+    "held_out_advice",
     "held_out_image_ids",
     "held_out_rank",
     "is_held_out",

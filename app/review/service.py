@@ -40,7 +40,9 @@ from app.labels.models import ImageLabel, PatchLabel
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.serving.service import serving
 from app.storage import Storage
+from ml.datasets import class_folder_names
 
 TOP_CELLS = 5
 DISAGREEMENT_WEIGHT = 0.5
@@ -118,21 +120,6 @@ def contradiction(
 # ------------------------------------------------------------------ data
 
 
-def active_by_kind(session: Session, project_id: int) -> dict[str, ModelVersion]:
-    """The active version of each kind (most recently promoted first wins)."""
-    chosen: dict[str, ModelVersion] = {}
-    for version in session.scalars(
-        select(ModelVersion)
-        .where(
-            ModelVersion.project_id == project_id,
-            ModelVersion.status == ModelStatus.active.value,
-        )
-        .order_by(ModelVersion.promoted_at.desc(), ModelVersion.id.desc())
-    ):
-        chosen.setdefault(version.kind, version)
-    return chosen
-
-
 @dataclass
 class RankedCell:
     row: int
@@ -208,9 +195,11 @@ def rank_images(
     classes = project.class_names
     n_classes = len(classes)
     rows, cols = project.grid_rows, project.grid_cols
-    active = active_by_kind(session, project.id)
-    kind_of = {version.id: kind for kind, version in active.items()}
-    models = {kind: version.id for kind, version in active.items()}
+    # The models that serve the project, one per kind: their grids are compared cell by
+    # cell (an ensemble's members disagreeing is the strongest signal).
+    members = serving(session, project.id).members
+    kind_of = {version.id: version.kind for version in members}
+    models = {version.kind: version.id for version in members}
     if not kind_of:
         return [], models
     by_image: dict[int, dict[str, np.ndarray]] = {}
@@ -434,10 +423,9 @@ def read_pseudo_labels(
     """{(image id, row, col): class index} from a pseudo-label job's cells CSV.
 
     The job labels a training folder laid out as ``<class folder>/<image id>.<ext>``
-    (app.modelversions.service.build_training_folder), so the key's stem is the id."""
+    (app.flows.training_data.build_training_folder), so the key's stem is the id."""
     import tempfile
 
-    from app.modelversions.service import class_folder_names
     from ml.labels import read_cell_label_rows
 
     key = job if isinstance(job, str) else (job.result or {}).get("cells_key")

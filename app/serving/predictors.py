@@ -1,19 +1,26 @@
-"""Loaded Predictors kept across requests: an LRU keyed by (model versions, grid, device).
+"""The one predictor cache: loaded Predictors kept across requests and jobs, an LRU
+keyed by (model versions, grid, device).
 
 Bundles are read from storage by file key and their SHA-256 checked against the
-registry before use, so a damaged or swapped file is never served. Loading happens in
-the inference threads; concurrent requests for the same key wait for one load.
+registry before use, so a damaged or swapped file is never served, by the API or by a
+worker. Concurrent requests for the same key wait for one load. The API keeps one cache
+on its app state; a worker process keeps one from ``process_cache``.
 """
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 import threading
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import EllipsisType
 
-from app.storage import Storage
+from app.config import get_settings
+from app.modelversions.models import ModelVersion
+from app.storage import Storage, get_storage
 from ml.bundle import file_sha256, load_bundle
 from ml.errors import BundleError
 from ml.predict import Precision, Predictor
@@ -26,6 +33,22 @@ class BundleRef:
     version_id: int
     file_key: str
     sha256: str | None
+
+    @classmethod
+    def of(cls, version: ModelVersion) -> BundleRef:
+        assert version.file_key is not None  # members_of refuses versions without a file
+        return cls(version.id, version.file_key, version.file_sha256)
+
+
+def bundle_path(store: Storage, key: str, tmp: Path | None = None) -> Path:
+    """A local path of a stored bundle (copied to a temporary file for remote stores)."""
+    local = store.local_path(key)
+    if local is not None:
+        return local
+    target = (tmp or Path(tempfile.mkdtemp(prefix="seagrass-bundle-"))) / f"{key}.pt"
+    with store.open(key) as src, target.open("wb") as dst:
+        shutil.copyfileobj(src, dst)
+    return target
 
 
 CacheKey = tuple[tuple[int, ...], int, int, str, int]
@@ -95,8 +118,6 @@ class PredictorCache:
             self._items.clear()
 
     def _load(self, refs: tuple[BundleRef, ...], rows: int, cols: int) -> Predictor:
-        from app.modelversions.service import bundle_path
-
         bundles = []
         for ref in refs:
             path: Path = bundle_path(self.storage, ref.file_key)
@@ -118,3 +139,34 @@ class PredictorCache:
             compile=self.compile,
             max_pixels=self.max_pixels,
         )
+
+
+_PROCESS_CACHES: dict[Path, PredictorCache] = {}
+_PROCESS_LOCK = threading.Lock()
+# Workers keep few models loaded: each predict or scoring job uses one or two.
+PROCESS_CACHE_SIZE = 2
+
+
+def process_cache() -> PredictorCache:
+    """This process's cache for jobs (workers), one per storage folder, made on first use."""
+    settings = get_settings()
+    where = settings.storage_dir.resolve()
+    with _PROCESS_LOCK:
+        cache = _PROCESS_CACHES.get(where)
+        if cache is None:
+            cache = PredictorCache(
+                get_storage(settings),
+                size=PROCESS_CACHE_SIZE,
+                device=None,
+                precision="auto",
+                compile=False,
+                patch_size=0,
+                max_pixels=settings.max_image_pixels,
+            )
+            _PROCESS_CACHES[where] = cache
+        return cache
+
+
+def predictor_for(members: Sequence[ModelVersion], rows: int, cols: int) -> Predictor:
+    """A loaded Predictor for ``members`` (see ``app.serving.service.members_of``)."""
+    return process_cache().get(tuple(BundleRef.of(m) for m in members), rows, cols)

@@ -1,0 +1,162 @@
+"""What follows a successful training, decided in one place: the first-model rule, the
+held-out scoring, the promotion decision, and the prediction refresh.
+
+* The first model of its kind in a project becomes active at once, so the project is
+  useful on day one (off with ``SEAGRASS_AUTO_PROMOTE_FIRST_MODEL=false``).
+* Otherwise the new version and the active one of its kind are scored on the held-out
+  reviewed cells; it is promoted when it wins by the policy's margin and the policy
+  allows. Without held-out cells it stays a candidate, and says what would change that.
+* After any promotion, stored predictions are refreshed to what serves the project.
+
+The outcome is stored in the version's ``metrics["held_out_eval"]`` (``decision``,
+``reason``, ``what_next``) and summarised in the training job's result.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db import utcnow
+from app.flows.evaluation import score_version
+from app.flows.predicting import refresh_predictions
+from app.jobs.models import Job, JobState
+from app.modelversions import service as registry
+from app.modelversions.models import ModelVersion
+from app.projects.models import Project
+from app.queue import QueueClient, get_queue_settings
+from app.retraining import service as retraining
+from app.retraining.models import RetrainingPolicy
+
+log = logging.getLogger(__name__)
+
+
+def on_training_succeeded(
+    factory: sessionmaker[Session],
+    job_id: int,
+    queue: QueueClient | None = None,
+    refresh: bool = True,
+) -> dict[str, Any] | None:
+    """Apply the rules above to training job ``job_id``; returns the stored evaluation
+    (None when the job is not a succeeded training). ``refresh=False`` leaves the
+    prediction refresh to the caller (the Train chain predicts at its end). Never
+    raises: a finished training must not turn into a broken task because scoring failed."""
+    try:
+        with factory() as session:
+            return _decide(session, job_id, queue, refresh)
+    except Exception:
+        log.exception("deciding on the model of training job %s failed", job_id)
+        return None
+
+
+def _decide(
+    session: Session, job_id: int, queue: QueueClient | None, refresh: bool
+) -> dict[str, Any] | None:
+    job = session.get(Job, job_id)
+    if (
+        job is None
+        or job.state != JobState.succeeded.value
+        or job.kind not in retraining.TRAIN_KINDS.values()
+    ):
+        return None
+    version = session.get(ModelVersion, (job.result or {}).get("model_version_id"))
+    project = session.get(Project, job.project_id)
+    if version is None or project is None:
+        return None
+    policy = retraining.get_policy(session, project.id)
+    baseline = registry.active_version_of_kind(session, project.id, version.kind)
+    if baseline is None and get_queue_settings().auto_promote_first_model:
+        evaluation = {
+            "evaluated_at": utcnow().isoformat(),
+            "first_model": True,
+            "decision": "promoted",
+            "reason": f"the project's first {version.kind} model",
+            "what_next": "",
+        }
+    else:
+        evaluation = _score(session, project, policy, version, baseline)
+    promoted = evaluation["decision"] == "promoted"
+    if promoted:
+        version.note = f"promoted automatically: {evaluation['reason']}"
+        registry.promote(session, version, None)
+    else:
+        version.note = f"not promoted: {evaluation['reason']}" + (
+            f"; {evaluation['what_next']}" if evaluation["what_next"] else ""
+        )
+    # Fresh objects: JSON columns are compared by value against what was loaded.
+    version.metrics = {**(version.metrics or {}), "held_out_eval": dict(evaluation)}
+    session.commit()
+    summary: dict[str, Any] = {
+        "held_out_decision": evaluation["decision"],
+        "decision_reason": evaluation["reason"],
+    }
+    if promoted:
+        summary["auto_promoted"] = True
+    if promoted and refresh:
+        predict_ids = refresh_predictions(session, project.id, job.created_by, queue=queue)
+        if predict_ids:
+            summary["predict_job_ids"] = predict_ids
+    job.result = {**(job.result or {}), **summary}
+    session.commit()
+    return evaluation
+
+
+def _score(
+    session: Session,
+    project: Project,
+    policy: RetrainingPolicy,
+    version: ModelVersion,
+    baseline: ModelVersion | None,
+) -> dict[str, Any]:
+    """Score ``version`` next to ``baseline`` on the held-out cells and decide."""
+    held = retraining.held_out_image_ids(session, project.id, policy.held_out_share)
+    trained_on = {int(row[0]) for row in (version.training_set or {}).get("images", [])}
+    evaluation: dict[str, Any] = {
+        "evaluated_at": utcnow().isoformat(),
+        "held_out_share": policy.held_out_share,
+        "held_out_images": len(held),
+        "image_ids": held,
+        "trained_on_held_out": sorted(trained_on & set(held)),
+        "margin_f1_points": policy.promote_margin_f1_points,
+        "what_next": "",
+    }
+    truth = retraining.held_out_truth(session, held)
+    if not any(truth.values()):
+        evaluation.update(
+            decision="kept",
+            reason="nothing to score it on yet",
+            what_next=retraining.held_out_advice(session, project.id, policy.held_out_share)
+            + ", or promote it by hand",
+        )
+        return evaluation
+    evaluation["candidate"] = score_version(session, project, version, truth)
+    evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
+    baseline_f1 = None
+    if baseline is not None:
+        evaluation["active"] = score_version(session, project, baseline, truth)
+        baseline_f1 = float(evaluation["active"]["f1"])
+        baseline.metrics = {
+            **(baseline.metrics or {}),
+            "held_out_eval": {
+                "evaluated_at": evaluation["evaluated_at"],
+                "against_candidate": version.id,
+                "scores": evaluation["active"],
+            },
+        }
+    promote, reason = retraining.decide_promotion(
+        float(evaluation["candidate"]["f1"]), baseline_f1, policy.promote_margin_f1_points
+    )
+    what_next = ""
+    if promote and policy.frozen:
+        promote, reason = False, f"the policy is frozen, although {reason}"
+        what_next = "unfreeze the retraining policy or promote it by hand"
+    elif promote and not policy.auto_promote:
+        promote, reason = False, f"automatic promotion is off, although {reason}"
+        what_next = "turn on automatic promotion in the retraining policy or promote it by hand"
+    elif not promote:
+        what_next = "more reviewed cells may make the next training better; or promote it by hand"
+    evaluation.update(decision="promoted" if promote else "kept", reason=reason)
+    evaluation["what_next"] = what_next
+    return evaluation

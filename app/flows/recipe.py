@@ -1,0 +1,249 @@
+"""One Train: the paper's recipe as one chain of the existing jobs.
+
+SimCLR pretraining when the project has no encoder yet, SeaFeats, CLIP pseudo-labels and
+SeaCLIP when CLIP weights are installed, then the promotion rule after each training
+(``on_training_succeeded``: the first model of a kind becomes active, later ones are
+scored on held-out cells), which makes the SeaFeats + SeaCLIP ensemble serve when both
+are active, and finally prediction of every image with what serves.
+
+The plan, with the reason for each skipped step, is made before the chain starts
+(``plan_recipe``) and shown by the API and the browser. The chain is one ``train`` job
+whose worker runs each step as its own job row (visible in the job list, with its own
+progress) in the same process; the chain's own progress names the step. Its result
+holds the plan with each step's job id and state, so a chain re-delivered after its
+worker was lost skips the steps that already succeeded.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.config import get_settings
+from app.flows import predicting, training
+from app.flows.after_training import on_training_succeeded
+from app.flows.training_data import job_params
+from app.installation import service as installation
+from app.jobs import service as jobs
+from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
+from app.jobs.schemas import TrainRecipeParams
+from app.jobs.service import JobFunction, JobHandle
+from app.queue import QueueSettings
+from app.serving.service import ensure_version, serving
+
+
+class RecipeStep(BaseModel):
+    step: str
+    kind: str
+    title: str
+    run: bool
+    # Why the step is skipped (plain words), or what it does.
+    why: str
+    how_to_enable: str | None = None
+    job_id: int | None = None
+    state: str | None = None
+
+
+class RecipePlan(BaseModel):
+    steps: list[RecipeStep]
+    # One sentence for the UI before anyone presses Train.
+    summary: str
+
+
+TRAININGS = (JobKind.train_seafeats.value, JobKind.train_seaclip.value)
+RUNNERS: dict[str, JobFunction] = {
+    JobKind.pretrain_simclr.value: training.run_pretrain_simclr,
+    JobKind.pseudo_label.value: training.run_pseudo_label,
+    JobKind.train_seafeats.value: training.run_train_seafeats,
+    JobKind.train_seaclip.value: training.run_train_seaclip,
+    JobKind.predict.value: predicting.run_predict,
+}
+
+
+def _has_encoder(session: Session, project_id: int) -> bool:
+    return (
+        session.scalar(
+            select(Job.id).where(
+                Job.project_id == project_id,
+                Job.kind == JobKind.pretrain_simclr.value,
+                Job.state == JobState.succeeded.value,
+            )
+        )
+        is not None
+    )
+
+
+def plan_recipe(session: Session, project_id: int) -> RecipePlan:
+    """What pressing Train will do for the project, step by step, with reasons."""
+    clip = installation.clip_weights(get_settings())
+    encoder = _has_encoder(session, project_id)
+    steps = [
+        RecipeStep(
+            step="simclr",
+            kind=JobKind.pretrain_simclr.value,
+            title="SimCLR encoder",
+            run=not encoder,
+            why="the project already has a SimCLR encoder; SeaFeats starts from it"
+            if encoder
+            else "learns what the project's photos look like, without labels, as "
+            "SeaFeats' starting point",
+        ),
+        RecipeStep(
+            step="seafeats",
+            kind=JobKind.train_seafeats.value,
+            title="SeaFeats",
+            run=True,
+            why="learns the patch grid from the image tags",
+        ),
+    ]
+    skip_clip = None if clip.available else (clip.reason or "no CLIP weights are installed")
+    for step, kind, title, does in (
+        ("pseudo_label", JobKind.pseudo_label.value, "CLIP pseudo-labels", "CLIP labels cells"),
+        ("seaclip", JobKind.train_seaclip.value, "SeaCLIP", "learns from CLIP's labels"),
+    ):
+        steps.append(
+            RecipeStep(
+                step=step,
+                kind=kind,
+                title=title,
+                run=skip_clip is None,
+                why=f"skipped: {skip_clip}" if skip_clip else does,
+                how_to_enable=clip.how_to_add if skip_clip else None,
+            )
+        )
+    steps.append(
+        RecipeStep(
+            step="predict",
+            kind=JobKind.predict.value,
+            title="Predict every image",
+            run=True,
+            why="with what serves the project after the trainings: the SeaFeats + SeaCLIP "
+            "ensemble when both are active, else the one active model",
+        )
+    )
+    summary = "Train runs " + ", ".join(s.title for s in steps if s.run) + "."
+    if skip_clip:
+        summary += f" SeaCLIP will be skipped: {skip_clip} {clip.how_to_add or ''}".rstrip()
+    return RecipePlan(steps=steps, summary=summary)
+
+
+def _inputs(step: RecipeStep, params: TrainRecipeParams) -> dict[str, Any]:
+    chosen: BaseModel = {
+        "simclr": params.simclr,
+        "pseudo_label": params.pseudo_label,
+        "seafeats": params.seafeats,
+        "seaclip": params.seaclip,
+    }[step.step]
+    return chosen.model_dump(mode="json", exclude_none=True)
+
+
+def _save_plan(factory: sessionmaker[Session], job_id: int, plan: RecipePlan) -> None:
+    """The chain's live plan in its result (its own session: the work session commits
+    only at the end)."""
+    with factory() as session:
+        session.execute(
+            update(Job)
+            .where(Job.id == job_id, Job.state == JobState.running.value)
+            .values(result={"plan": plan.model_dump(mode="json")})
+        )
+        session.commit()
+
+
+def runner(factory: sessionmaker[Session], settings: QueueSettings) -> JobFunction:
+    """The ``train`` job's function, running each step with ``settings``."""
+
+    def run(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
+        return run_recipe(factory, settings, session, job, handle)
+
+    return run
+
+
+def run_recipe(
+    factory: sessionmaker[Session],
+    settings: QueueSettings,
+    session: Session,
+    job: Job,
+    handle: JobHandle,
+) -> dict[str, Any]:
+    params = job_params(job, TrainRecipeParams)
+    earlier = RecipePlan.model_validate((job.result or {}).get("plan")) if job.result else None
+    plan = earlier or plan_recipe(session, job.project_id)
+    session.commit()
+    todo = [s for s in plan.steps if s.run]
+    for index, step in enumerate(todo):
+        handle.report(index / len(todo), f"step {index + 1} of {len(todo)}: {step.title}")
+        if step.state == JobState.succeeded.value:
+            continue  # done before this chain's worker was lost
+        _abandon(session, step.job_id)
+        if step.kind == JobKind.predict.value:
+            step.state = _predict_all(factory, settings, session, job, step, plan)
+        else:
+            child = jobs.create_job(
+                session,
+                project_id=job.project_id,
+                kind=step.kind,
+                inputs=_inputs(step, params),
+                user_id=job.created_by,
+                message=f"step {index + 1} of {len(todo)} of Train (job #{job.id})",
+            )
+            step.job_id = child.id
+            _save_plan(factory, job.id, plan)
+            step.state = jobs.run_job(factory, child.id, RUNNERS[step.kind], settings)
+            if step.kind in TRAININGS:
+                # The chain predicts everything at its end; no separate refresh jobs.
+                on_training_succeeded(factory, child.id, refresh=False)
+        _save_plan(factory, job.id, plan)
+        if step.state != JobState.succeeded.value:
+            child_job = session.get(Job, step.job_id, populate_existing=True)
+            why = (child_job.message or child_job.error) if child_job is not None else ""
+            raise training.JobInputError(
+                f"Train stopped at step {index + 1} ({step.title}): job #{step.job_id} "
+                f"{step.state}{': ' + why if why else ''}"
+            )
+    handle.report(1.0, "done", force=True)
+    answer = serving(session, job.project_id)
+    return {
+        "plan": plan.model_dump(mode="json"),
+        "serving": answer.describe().model_dump(mode="json"),
+        "summary": f"Train finished: {answer.label()} serves the project",
+    }
+
+
+def _abandon(session: Session, job_id: int | None) -> None:
+    """A step job left running by this chain's lost worker fails, freeing its slot."""
+    if job_id is None:
+        return
+    child = session.get(Job, job_id, populate_existing=True)
+    if child is not None and child.state not in FINISHED_STATES:
+        jobs.fail_abandoned(session, child, "the Train chain's worker was lost; step restarted")
+
+
+def _predict_all(
+    factory: sessionmaker[Session],
+    settings: QueueSettings,
+    session: Session,
+    job: Job,
+    step: RecipeStep,
+    plan: RecipePlan,
+) -> str:
+    """Predict every image with the serving version and each of its members."""
+    answer = ensure_version(session, serving(session, job.project_id), job.created_by)
+    state = JobState.succeeded.value
+    for version_id in answer.stored_version_ids:
+        child = jobs.create_job(
+            session,
+            project_id=job.project_id,
+            kind=JobKind.predict.value,
+            inputs=predicting.predict_inputs(version_id, None),
+            user_id=job.created_by,
+            message=f"last step of Train (job #{job.id})",
+        )
+        step.job_id = child.id
+        _save_plan(factory, job.id, plan)
+        state = jobs.run_job(factory, child.id, predicting.run_predict, settings)
+        if state != JobState.succeeded.value:
+            break
+    return state

@@ -1,0 +1,21 @@
+"""What an import of photos triggers, once per import."""
+
+from __future__ import annotations
+
+from sqlalchemy.orm import Session
+
+from app.auth.models import User
+from app.flows.predicting import on_images_uploaded
+from app.imports.service import ImportReport
+from app.projects.models import Project
+from app.retraining.service import on_labels_changed
+
+
+def after_import(session: Session, project: Project, user: User, report: ImportReport) -> None:
+    """Prediction of the new images by what serves the project, and the retraining
+    policy's check (folder labels count towards an automatic retraining). Neither fails
+    the import."""
+    stored = [f.image_id for f in report.files if f.status == "stored" and f.image_id]
+    on_images_uploaded(session, project.id, stored, user.id)
+    if report.labelled:
+        on_labels_changed(session, project, user.id)

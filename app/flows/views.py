@@ -1,0 +1,76 @@
+"""One Train: the plan before it starts, and the call that starts the chain."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Body, Depends
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app.auth.deps import ProjectAccess, annotator, viewer
+from app.db import get_session
+from app.errors import ProblemError, problem_responses
+from app.flows.recipe import plan_recipe
+from app.flows.schemas import TrainRead
+from app.images.models import Image
+from app.jobs import service as jobs
+from app.jobs.models import JobKind
+from app.jobs.schemas import JobOut, TrainRecipeParams
+from app.jobs.views import job_problem, queue_client
+from app.labels.models import ImageLabel
+from app.queue import QueueClient, QueueUnavailable
+from app.serving.service import serving
+
+router = APIRouter(prefix="/projects/{project_id}/train", tags=["train"])
+
+
+def _read(session: Session, project_id: int) -> TrainRead:
+    latest = jobs.list_jobs(session, project_id, kinds=[JobKind.train.value], limit=1)
+    return TrainRead(
+        plan=plan_recipe(session, project_id),
+        job=JobOut.model_validate(latest[0]) if latest else None,
+        serving=serving(session, project_id).describe(),
+    )
+
+
+@router.get("", response_model=TrainRead)
+def train_plan(
+    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
+) -> TrainRead:
+    """What Train would run now (skipped steps say why), and the latest Train chain."""
+    return _read(session, access.project.id)
+
+
+@router.post(
+    "", status_code=202, response_model=TrainRead, responses=problem_responses(409, 422, 503)
+)
+def train(
+    body: TrainRecipeParams = Body(default_factory=TrainRecipeParams),
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+    queue: QueueClient = Depends(queue_client),
+) -> TrainRead:
+    """Start the paper's recipe as one chain (409 names a Train already queued or
+    running). Each step's parameters are optional; their defaults suit a new project."""
+    tagged = session.scalar(
+        select(func.count(ImageLabel.image_id))
+        .join(Image, Image.id == ImageLabel.image_id)
+        .where(Image.project_id == access.project.id)
+    )
+    if not tagged:
+        raise ProblemError(
+            422, "the project has no tagged images yet: upload a folder per class, or tag images"
+        )
+    try:
+        jobs.submit_job(
+            session,
+            queue,
+            project_id=access.project.id,
+            kind=JobKind.train.value,
+            inputs=body.model_dump(mode="json", exclude_none=True),
+            user_id=access.user.id,
+        )
+    except jobs.JobError as exc:
+        raise job_problem(exc) from None
+    except QueueUnavailable as exc:
+        raise ProblemError(503, exc.detail) from None
+    return _read(session, access.project.id)
