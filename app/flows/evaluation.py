@@ -23,7 +23,7 @@ from app.modelversions.models import ModelVersion
 from app.projects.models import Project
 from app.retraining.service import score_predictions
 from app.serving import predictors
-from app.serving.service import members_of
+from app.serving.service import members_of, runnable_members
 
 Truth = dict[int, dict[tuple[int, int], int]]
 
@@ -59,7 +59,7 @@ def score_version(
 ) -> dict[str, Any]:
     """The version's scores on ``truth`` (reviewed cells by image)."""
     predictor = predictors.predictor_for(
-        members_of(session, version), project.grid_rows, project.grid_cols
+        runnable_members(session, version), project.grid_rows, project.grid_cols
     )
     store = storage()
     grids = {}

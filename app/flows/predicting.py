@@ -11,6 +11,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app import queue as queues
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.images.models import Image
 from app.jobs import service as jobs
@@ -21,9 +22,9 @@ from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.predictions.service import upsert_prediction
-from app.queue import QueueClient, QueueUnavailable, get_queue_client
+from app.queue import QueueClient, QueueUnavailable
 from app.serving import predictors
-from app.serving.service import ensure_version, members_of, serving
+from app.serving.service import ensure_version, runnable_members, serving
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
         )
         skipped = len(done)
         image_ids = [i for i in image_ids if i not in done]
-    members = members_of(session, version)
+    members = runnable_members(session, version)
     project = project_of(session, job.project_id)
     session.commit()
     total = len(image_ids)
@@ -141,7 +142,7 @@ def refresh_predictions(
         try:
             job = jobs.submit_job(
                 session,
-                queue or get_queue_client(),
+                queue or queues.get_queue_client(),
                 project_id=project_id,
                 kind=JobKind.predict.value,
                 inputs=predict_inputs(version_id, image_ids),

@@ -195,11 +195,12 @@ def rank_images(
     classes = project.class_names
     n_classes = len(classes)
     rows, cols = project.grid_rows, project.grid_cols
-    # The models that serve the project, one per kind: their grids are compared cell by
-    # cell (an ensemble's members disagreeing is the strongest signal).
-    members = serving(session, project.id).members
-    kind_of = {version.id: version.kind for version in members}
-    models = {version.kind: version.id for version in members}
+    # The models that serve the project, one per kind, and their ensemble row: members'
+    # grids are compared cell by cell (the models disagreeing is the strongest signal).
+    answer = serving(session, project.id)
+    shown = [*answer.members, *([answer.version] if answer.version is not None else [])]
+    kind_of = {version.id: version.kind for version in shown}
+    models = {version.kind: version.id for version in shown}
     if not kind_of:
         return [], models
     by_image: dict[int, dict[str, np.ndarray]] = {}

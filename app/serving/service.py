@@ -87,14 +87,18 @@ KIND_NAMES = {"seafeats": "SeaFeats", "seaclip": "SeaCLIP", "ensemble": "Ensembl
 
 
 def members_of(session: Session, version: ModelVersion) -> list[ModelVersion]:
-    """The models a version runs: itself, or an ensemble's members (each with a file)."""
+    """The models a version runs: itself, or an ensemble's members (expanded here only)."""
     if version.kind != ModelKind.ensemble.value:
-        members = [version]
-    else:
-        found = [session.get(ModelVersion, i) for i in version.components or []]
-        if not found or any(m is None for m in found):
-            raise ServingError(f"ensemble version {version.id} has a deleted member")
-        members = [m for m in found if m is not None]
+        return [version]
+    found = [session.get(ModelVersion, i) for i in version.components or []]
+    if not found or any(m is None for m in found):
+        raise ServingError(f"ensemble version {version.id} has a deleted member")
+    return [m for m in found if m is not None]
+
+
+def runnable_members(session: Session, version: ModelVersion) -> list[ModelVersion]:
+    """``members_of`` a version that is about to run: each must have its model file."""
+    members = members_of(session, version)
     for member in members:
         if not member.file_key:
             raise ServingError(f"model version {member.id} has no model file")
@@ -174,7 +178,7 @@ def version_for_request(
     what serves the project when none is given. Raises ``RegistryError`` (404/422)."""
     if version_id is not None:
         version = registry.get_version(session, project_id, version_id)
-        return version, members_of(session, version)
+        return version, runnable_members(session, version)
     answer = serving(session, project_id)
     if not answer.answers:
         raise registry.RegistryError(
@@ -182,4 +186,6 @@ def version_for_request(
             "a model version",
             status=422,
         )
-    return answer.version, list(answer.members)
+    if answer.version is not None:
+        return answer.version, runnable_members(session, answer.version)
+    return None, [runnable_members(session, m)[0] for m in answer.members]

@@ -94,7 +94,7 @@ def test_failures_keep_the_reason(factory: sessionmaker[Session]) -> None:
 
 
 def test_cancel_flag_stops_the_job_and_discards_its_rows(factory: sessionmaker[Session]) -> None:
-    from app.modelversions.service import training_progress
+    from app.flows.training_data import training_progress
 
     job_id = new_job(factory)
 

@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
+from app.flows.predicting import on_images_uploaded
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions import service as predictions
 from app.predictions.models import Prediction
+from app.serving.service import serving
 from tests.app.conftest import assert_problem
 from tests.app.jobs.conftest import JobsEnv
 from tests.worker.helpers import add_model_version
@@ -126,7 +128,7 @@ def test_prediction_upsert_is_idempotent(jobs_env: JobsEnv, tmp_path: Path) -> N
         api.client.get(f"{jobs_env.base}/predictions?min_uncertainty=2", headers=owner), 422
     )
     with api.app.state.sessionmaker() as session:
-        assert registry.active_version(session, pid) is None
+        assert not serving(session, pid).answers
         assert session.scalar(select(func.count(Prediction.id))) == 1
 
 
@@ -139,11 +141,10 @@ def test_upload_hook_queues_prediction_only_with_an_active_model(
     pid, image_ids = jobs_env.survey.project_id, jobs_env.survey.image_ids
     monkeypatch.setattr(queue_module, "get_queue_client", lambda settings=None: api.app.state.queue)
     with api.app.state.sessionmaker() as session:
-        assert predictions.on_images_uploaded(session, pid, image_ids, None) is None
+        assert on_images_uploaded(session, pid, image_ids, None) == []
         version = add_model_version(session, api.app.state.storage, tmp_path, pid)
         registry.promote(session, version, None)
-        job_id = predictions.on_images_uploaded(session, pid, image_ids, None)
-        assert job_id is not None
+        (job_id,) = on_images_uploaded(session, pid, image_ids, None)
     job = api.client.get(f"{jobs_env.base}/jobs/{job_id}", headers=jobs_env.owner).json()
     assert job["kind"] == "predict" and job["inputs"]["image_ids"] == image_ids
     assert job["inputs"]["model_version_id"] == version.id

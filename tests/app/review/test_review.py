@@ -51,6 +51,7 @@ class Survey:
                     classes=CLASSES,
                     status="active",
                     promoted_at=utcnow(),
+                    components=list(self.versions.values()) if kind == "ensemble" else [],
                 )
                 session.add(version)
                 session.flush()
@@ -189,7 +190,8 @@ def test_ensemble_rebuilt_from_the_two_kinds(api: Api) -> None:
     with api.app.state.sessionmaker() as session:
         version = session.get(ModelVersion, survey.versions["ensemble"])
         assert version is not None
-        version.status = "retired"
+        # Not over the active pair either, so no ensemble row serves.
+        version.status, version.components = "retired", [version.id + 100]
         session.commit()
     sea = [[0.7, 0.1, 0.1, 0.1], CERTAIN, CERTAIN, [0.4, 0.3, 0.2, 0.1]]
     clip = [[0.6, 0.2, 0.1, 0.1], CERTAIN, certain(3), [0.1, 0.2, 0.3, 0.4]]

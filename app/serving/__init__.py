@@ -1,0 +1,1 @@
+"""Which model versions answer for a project, and the one predictor cache."""
