@@ -91,6 +91,7 @@ def _decide(
     summary: dict[str, Any] = {
         "held_out_decision": evaluation["decision"],
         "decision_reason": evaluation["reason"],
+        "what_next": evaluation["what_next"],
     }
     if promoted:
         summary["auto_promoted"] = True

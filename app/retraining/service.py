@@ -19,12 +19,14 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
+from pydantic import ValidationError
 from sqlalchemy import distinct, func, select
 from sqlalchemy.orm import Session
 
 from app.db import utcnow
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
+from app.jobs.schemas import PARAMS
 from app.labels.models import LabelEvent, PatchLabel
 from app.projects.models import Project
 from app.queue import QueueClient
@@ -88,10 +90,6 @@ def get_policy(session: Session, project_id: int) -> RetrainingPolicy:
 
 
 def _check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    from pydantic import ValidationError
-
-    from app.jobs.schemas import PARAMS
-
     checked: dict[str, dict[str, Any]] = {}
     for kind, values in params.items():
         if "image_ids" in values:
@@ -389,7 +387,16 @@ def policy_read(session: Session, project: Project) -> PolicyRead:
         last_trigger=dict(policy.last_trigger or {}),
         updated_at=policy.updated_at,
         updated_by=policy.updated_by,
-        defaults={k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()},
+        defaults={
+            **{k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()},
+            # What a training uses for a setting train_params leaves out.
+            "train_params": {
+                kind: PARAMS[job_kind]().model_dump(
+                    mode="json", exclude_none=True, exclude={"image_ids"}
+                )
+                for kind, job_kind in TRAIN_KINDS.items()
+            },
+        },
         next_training=next_training(session, project, policy),
         held_out=held_out_summary(session, project.id, policy.held_out_share),
     )

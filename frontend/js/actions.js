@@ -1,16 +1,18 @@
-// Buttons that start pseudo-labelling, training and prediction. Each first shows what
-// will run on which data (a summary dialog), and only then submits the job.
+// The primary Train button (the whole recipe as one chain, its plan shown before it
+// starts) and, for experts, one card per step. Each first shows what will run on which
+// data (a summary dialog), and only then submits the job.
 
 import { api, ApiError } from "./api.js";
 import { h, toast, dialog } from "./ui.js";
 import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
-import { modelVersions, latestActive } from "./data.js";
+import { servingOf } from "./data.js";
 
 const ACTIONS = [
   {
     kind: "pseudo_label",
     title: "CLIP pseudo-labels",
+    needsClip: true,
     text: "Zero-shot CLIP marks each patch of the tagged images as background or seagrass: SeaCLIP's training labels.",
     params: [["patch_size", "Patch size (px)", 224, 16, 1024]],
     data: "tagged",
@@ -27,12 +29,14 @@ const ACTIONS = [
     title: "Train SeaFeats",
     text: "Learns patch maps from the image tags with the feature-similarity loss.",
     params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
-    choices: [["init", "Encoder start", [["simclr", "SimCLR-pretrained (latest)"], ["random", "Random"]]]],
+    // "active" works on a fresh project: the active SeaFeats, else the SimCLR encoder, else random.
+    choices: [["init", "Start from", [["active", "Active SeaFeats if any, else the SimCLR encoder if any, else random"], ["auto", "The SimCLR encoder if any, else random"], ["random", "Random"]]]],
     data: "tagged",
   },
   {
     kind: "train_seaclip",
     title: "Train SeaCLIP",
+    needsClip: true,
     text: "Trains on the latest CLIP pseudo-labels (run those first).",
     params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
     data: "tagged",
@@ -40,7 +44,7 @@ const ACTIONS = [
   {
     kind: "predict",
     title: "Predict",
-    text: "Runs the active model on the project's images and stores a grid for each.",
+    text: "Runs what serves the project on its images and stores a grid for each.",
     params: [],
     bools: [["skip_existing", "Skip images already predicted by this model", true]],
     data: "all",
@@ -48,15 +52,58 @@ const ACTIONS = [
 ];
 
 export async function actionsPanel(project) {
+  const plan = await api.get(`/projects/${project.id}/train`).catch(() => null);
+  const clipStep = plan?.plan.steps.find((s) => s.step === "seaclip");
+  const clipMissing = clipStep && !clipStep.run ? clipStep : null;
   const grid = h("div", { class: "action-grid" });
   for (const action of ACTIONS) {
-    const btn = h("button", { class: "btn primary small", type: "button", "data-action": action.kind,
-      "aria-label": `Start ${action.title}`, onclick: () => startJob(project, action) }, "Start…");
+    const blocked = action.needsClip && clipMissing;
+    const btn = h("button", { class: "btn small", type: "button", "data-action": action.kind,
+      "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? clipMissing.why : "",
+      onclick: () => startJob(project, action) }, "Start…");
     grid.append(h("div", { class: "action-card" },
-      h("strong", {}, action.title), h("p", {}, action.text), h("div", {}, btn)));
+      h("strong", {}, action.title), h("p", {}, action.text),
+      blocked ? h("p", { class: "notice small" }, `${clipMissing.why.replace(/^skipped: /, "")} ${clipMissing.how_to_enable || ""}`) : null,
+      h("div", {}, btn)));
   }
+  const train = h("button", { class: "btn primary", type: "button", id: "train", "aria-label": "Train",
+    onclick: () => startTrain(project) }, "Train");
   return h("section", { class: "card", "aria-labelledby": "actions-title" },
-    h("h2", { id: "actions-title" }, "Train and predict"), grid);
+    h("h2", { id: "actions-title" }, "Train and predict"),
+    h("div", { class: "train-main" },
+      h("p", {}, "Train runs the whole recipe: every step below, in order, then predicts every image with the result."),
+      plan ? h("p", { id: "train-plan", class: clipMissing ? "notice" : "" }, plan.plan.summary) : null,
+      plan ? h("p", { class: "small muted", id: "serving-label" }, `Serving now: ${plan.serving.label}`) : null,
+      train),
+    h("details", { class: "expert" }, h("summary", {}, "Steps one at a time (for experts)"), grid));
+}
+
+async function startTrain(project) {
+  let plan;
+  try {
+    plan = await api.get(`/projects/${project.id}/train`);
+  } catch (err) {
+    toast(err.message, "bad");
+    return;
+  }
+  const steps = h("ol", { class: "train-steps" }, plan.plan.steps.map((s) =>
+    h("li", { "data-step": s.step, class: s.run ? "" : "step-skipped" }, h("strong", {}, s.title), " · ",
+      s.run ? s.why : h("span", {}, s.why, s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+  const ok = await dialog({
+    title: "Train: check before starting",
+    body: h("div", {}, h("p", {}, plan.plan.summary), steps),
+    buttons: [{ label: "Cancel", value: false }, { label: "Start Train", value: true, primary: true }],
+  });
+  if (!ok) return;
+  try {
+    const started = await api.post(`/projects/${project.id}/train`, {});
+    toast(`Train started (job #${started.job.id})`, "ok");
+    window.dispatchEvent(new CustomEvent("seagrass:job", { detail: started.job }));
+    if (!location.hash.endsWith("/jobs")) navigate(`/p/${project.id}/jobs`);
+  } catch (err) {
+    const existing = err instanceof ApiError ? err.problem?.existing_job : null;
+    toast(existing ? `${err.message} (job #${existing.id})` : err.message, "bad");
+  }
 }
 
 async function startJob(project, action) {
@@ -88,8 +135,7 @@ async function startJob(project, action) {
     ? `${stats.tagged} tagged image${stats.tagged === 1 ? "" : "s"} of ${stats.total}`
     : `all ${stats.total} image${stats.total === 1 ? "" : "s"}`;
   const perClass = project.classList.map((c, i) => `${c.name} ${stats.perClass[i] ?? 0}`).join(" · ");
-  let model = null;
-  if (action.kind === "predict") model = await activeModel(project);
+  const serving = action.kind === "predict" ? await servingOf(project.id).catch(() => null) : null;
   const dl = h("dl", { class: "summary" },
     h("dt", {}, "Job"), h("dd", {}, action.title),
     h("dt", {}, "Project"), h("dd", {}, project.name),
@@ -97,7 +143,7 @@ async function startJob(project, action) {
     action.data === "tagged" ? [h("dt", {}, "Tags"), h("dd", {}, perClass)] : null,
     h("dt", {}, "Grid"), h("dd", {}, `${project.rows} × ${project.cols} patches per image`),
     h("dt", {}, "Classes"), h("dd", {}, project.classList.map((c) => c.name).join(", ")),
-    action.kind === "predict" ? [h("dt", {}, "Model"), h("dd", {}, model ? `${{ seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble" }[model.kind] || model.kind} #${model.id} (active)` : "the project's active model (none yet: promote one on the Models screen)")] : null,
+    action.kind === "predict" ? [h("dt", {}, "Model"), h("dd", {}, serving?.version_id != null ? `${serving.label} (serving)` : "what serves the project (nothing yet: press Train)")] : null,
   );
   const warn = action.data === "tagged" && stats.tagged === 0
     ? h("p", { class: "notice small" }, "No image is tagged yet: tag images in the gallery first (keys 1…N).")
@@ -123,14 +169,5 @@ async function startJob(project, action) {
   } catch (err) {
     const existing = err instanceof ApiError ? err.problem?.existing_job : null;
     toast(existing ? `${err.message} (job #${existing.id})` : err.message, "bad");
-  }
-}
-
-async function activeModel(project) {
-  try {
-    const list = await modelVersions(project.id, { fresh: true });
-    return latestActive(list);
-  } catch {
-    return null;
   }
 }

@@ -4,6 +4,7 @@
 import { request, BASE } from "./api.js";
 import { h, svg, clear } from "./ui.js";
 import { inkFor } from "./palette.js";
+import { servingOf } from "./data.js";
 
 const PAGE = 60;
 
@@ -50,10 +51,13 @@ async function fetchCsv(pid, kind) {
 export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
+  const servingLine = h("p", { class: "small muted", id: "cover-serving" });
+  servingOf(project.id).then((s) => { servingLine.textContent = `Predictions by ${s.label}`; }).catch(() => {});
   const dl = (kind, label) => h("a", { class: "btn", href: `${BASE}/projects/${project.id}/exports/${kind}`, download: "" }, label);
   root.append(h("div", { class: "page-head" },
     h("div", { class: "grow" }, h("h1", {}, "Cover report"),
-      h("p", {}, "Percent cover per class from reviewed cells where they exist, otherwise from the active model's predictions.")),
+      h("p", {}, "Percent cover per class from reviewed cells where they exist, otherwise from the predictions of what serves the project."),
+      servingLine),
     dl("cover-sites", "Download per-site CSV"),
     dl("cover-images", "Download per-image CSV"),
   ));

@@ -69,20 +69,33 @@ export async function modelVersions(pid, { fresh = false } = {}) {
 const KIND_NAMES = { seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble" };
 
 /**
- * One layer per model kind for an image: the prediction of the kind's active version,
- * else its newest. Each layer: {name, modelVersionId, labels[i], conf[i], probs[i]}.
+ * What answers for the project, as the server decides it (one rule, on the server):
+ * {version_id, kind, member_ids, kinds, since, rule, label}. Read fresh, so a promote
+ * shows on the next screen.
+ */
+export async function servingOf(pid) {
+  const project = await api.get(`/projects/${pid}`);
+  return project.serving || { version_id: null, member_ids: [], kinds: [], label: "no model yet" };
+}
+
+/**
+ * One layer per model kind for an image, from the versions that serve the project (the
+ * ensemble and each member). Each layer: {name, modelVersionId, labels[i], conf[i],
+ * probs[i], version}; `layers.serving` is the server's serving block.
  */
 export async function predictionLayers(pid, imageId) {
-  const [preds, versions] = await Promise.all([
+  const [preds, versions, serving] = await Promise.all([
     api.get(`/projects/${pid}/images/${imageId}/predictions`),
-    modelVersions(pid),
+    modelVersions(pid, { fresh: true }),
+    servingOf(pid),
   ]);
   const byId = new Map(versions.map((v) => [v.id, v]));
+  const wanted = [serving.version_id, ...serving.member_ids].filter((id) => id != null);
   const layers = {};
-  for (const kind of Object.keys(KIND_NAMES)) {
-    const mine = preds.filter((p) => byId.get(p.model_version_id)?.kind === kind);
-    if (!mine.length) continue;
-    const pick = mine.find((p) => byId.get(p.model_version_id)?.status === "active") || mine[0];
+  for (const id of wanted) {
+    const pick = preds.find((p) => p.model_version_id === id);
+    const version = byId.get(id);
+    if (!pick || !version || layers[version.kind]) continue;
     const labels = [];
     const conf = [];
     const probs = [];
@@ -95,34 +108,25 @@ export async function predictionLayers(pid, imageId) {
         conf.push(p[l]);
       }
     }
-    layers[kind] = { name: KIND_NAMES[kind], modelVersionId: pick.model_version_id, labels, conf, probs,
-      version: byId.get(pick.model_version_id) };
+    layers[version.kind] = { name: `${KIND_NAMES[version.kind] || version.kind} #${id}`, modelVersionId: id, labels, conf, probs, version };
   }
+  Object.defineProperty(layers, "serving", { value: serving, enumerable: false });
   return layers;
 }
 
-/** The project's model for predictions, as the server picks it: the most recently
- *  promoted active version. */
-export function latestActive(versions) {
-  const active = versions.filter((v) => v.status === "active");
-  active.sort((a, b) => String(b.promoted_at || "").localeCompare(String(a.promoted_at || "")) || b.id - a.id);
-  return active[0] || null;
-}
-
-/** Per-image confidence (1 - normalised entropy) from the active model's predictions. */
+/** Per-image confidence (1 - normalised entropy) from the serving version's predictions. */
 export async function imageConfidence(pid) {
-  const versions = await modelVersions(pid).catch(() => []);
-  const active = latestActive(versions);
-  if (!active) return { model: null, byImage: new Map() };
+  const serving = await servingOf(pid).catch(() => null);
+  if (!serving || serving.version_id == null) return { model: null, serving, byImage: new Map() };
   const byImage = new Map();
   let after = 0;
   for (;;) {
-    const rows = await api.get(`/projects/${pid}/predictions`, { query: { model_version_id: active.id, limit: 1000, after } });
+    const rows = await api.get(`/projects/${pid}/predictions`, { query: { model_version_id: serving.version_id, limit: 1000, after } });
     for (const p of rows) byImage.set(p.image_id, 1 - p.uncertainty);
     if (rows.length < 1000) break;
     after = rows[rows.length - 1].id;
   }
-  return { model: active, byImage };
+  return { model: { id: serving.version_id, kind: serving.kind, label: serving.label }, serving, byImage };
 }
 
 const QUEUE_KEY = (pid) => `seagrass.queue.${pid}`;

@@ -107,6 +107,7 @@ export async function render(root, ctx) {
   const emptyEl = h("div", { class: "empty", hidden: true });
   const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
   const legend = h("div", { class: "legend", style: { marginBottom: "10px" } });
+  const servingLine = h("p", { class: "small muted", id: "gallery-serving" });
 
   // The review screen opens at the head of the review queue when there is one.
   const reviewLink = h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "open-queue" }, "Review patches");
@@ -122,7 +123,7 @@ export async function render(root, ctx) {
       h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
       reviewLink),
     steps,
-    h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, legend, emptyEl, scroller)),
+    h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, servingLine, legend, emptyEl, scroller)),
   );
 
   /** Where the project stands: done steps in green, the next one highlighted. */
@@ -134,9 +135,8 @@ export async function render(root, ctx) {
     const list = [
       ["Upload photos", all.length > 0 || !unfiltered, `#/p/${project.id}/upload`],
       ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", unfiltered ? all.length > 0 && tagged === all.length : tagged > 0, null],
-      ["Train models", versions.some((v) => v.kind !== "ensemble"), `#/p/${project.id}/models`],
-      ["Promote one", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
-      ["Predict", conf.size > 0, `#/p/${project.id}/models`],
+      ["Press Train", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
+      ["Every photo predicted", conf.size > 0 && conf.size >= all.length, `#/p/${project.id}/jobs`],
       ["Review patches", reviewed > 0, `#/p/${project.id}/review`],
       ["Cover report", false, `#/p/${project.id}/cover`],
     ];
@@ -280,7 +280,7 @@ export async function render(root, ctx) {
     r.fname.title = it.original_filename;
     r.site.textContent = it.site || "";
     r.conf.textContent = c !== undefined ? `conf ${fmtPct(c)}` : "no prediction";
-    r.conf.title = confModel ? `Confidence of ${confModel.kind} #${confModel.id}` : "";
+    r.conf.title = confModel ? `Confidence of ${confModel.label}` : "";
     el.setAttribute("aria-label", `${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
   }
 
@@ -497,6 +497,7 @@ export async function render(root, ctx) {
   imageConfidence(project.id).then((res) => {
     conf = res.byImage;
     confModel = res.model;
+    servingLine.textContent = res.model ? `Predictions by ${res.model.label}` : "No model serves this project yet: press Train on the Models screen.";
     drawSteps();
     if (sortKey === "uncertain") apply();
     else paint();

@@ -13,6 +13,7 @@ export const KIND_LABELS = {
   predict: "Predict",
   evaluate: "Evaluate model",
   export: "Export",
+  train: "Train",
 };
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 
@@ -106,6 +107,7 @@ export async function render(root, ctx) {
     const times = h("span");
     const msg = h("div", { class: "msg" });
     const err = h("div", { class: "err", role: "alert", hidden: true });
+    const outcome = h("div", { class: "outcome small" });
     const actions = h("div", { class: "actions" });
     const el = h("article", { class: "job", "data-job-id": String(job.id), "aria-label": `Job ${job.id}` },
       h("div", {},
@@ -114,7 +116,7 @@ export async function render(root, ctx) {
       ),
       actions,
       h("div", { class: "bar" }, bar, pct),
-      h("div", { style: { gridColumn: "1 / -1" } }, msg, err),
+      h("div", { style: { gridColumn: "1 / -1" } }, msg, err, outcome),
     );
     let current = job;
     const cancelBtn = h("button", { class: "btn small danger", type: "button", onclick: async () => {
@@ -155,7 +157,9 @@ export async function render(root, ctx) {
       times.textContent = started + took + (params.length ? ` · ${params.join(", ")}` : "") + (j.retry_of ? ` · retry of #${j.retry_of}` : "");
       clear(actions);
       if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
-      if (j.state === "failed" || j.state === "cancelled") actions.append(retryBtn);
+      // A job that cannot succeed by running again (e.g. no CLIP weights) offers no Retry.
+      if ((j.state === "failed" || j.state === "cancelled") && j.result?.retryable !== false) actions.append(retryBtn);
+      renderOutcome(outcome, j);
       tickEta();
     };
     const tickEta = () => {
@@ -165,6 +169,26 @@ export async function render(root, ctx) {
       } else eta.textContent = "";
     };
     return { el, update, tick: tickEta };
+  }
+
+  /** What became of a job: the Train chain's steps, a training's promotion decision. */
+  function renderOutcome(box, j) {
+    clear(box);
+    const plan = j.result?.plan;
+    if (plan) {
+      box.append(h("ol", { class: "train-steps", "aria-label": `Steps of Train job ${j.id}` }, plan.steps.map((s) =>
+        h("li", { "data-step": s.step, class: s.run ? `step-${s.state || "waiting"}` : "step-skipped" },
+          h("strong", {}, s.title), " · ",
+          s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
+          s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+    }
+    if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
+    if (j.result?.held_out_decision) {
+      const promoted = j.result.held_out_decision === "promoted";
+      box.append(h("p", { "data-decision": j.result.held_out_decision },
+        promoted ? `Promoted: ${j.result.decision_reason}.` : `Kept as a candidate: ${j.result.decision_reason}.`,
+        j.result.what_next ? h("div", { class: "muted" }, `What would change that: ${j.result.what_next}.`) : null));
+    }
   }
 
   return () => {

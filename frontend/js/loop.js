@@ -6,6 +6,8 @@ import { api } from "./api.js";
 import { h, clear, toast, dialog, fmtTime, fmtNum } from "./ui.js";
 
 const KIND = { seafeats: "SeaFeats", seaclip: "SeaCLIP" };
+// [key, label, min, max]; the defaults come from the server (policy.defaults.train_params).
+const TRAIN_FIELDS = [["epochs", "epochs", 1, 1000], ["patch_size", "patch size (px)", 16, 1024]];
 
 /** The retraining policy card; `onSaved` runs after a successful save. */
 export async function policyPanel(project, { onSaved = () => {} } = {}) {
@@ -48,6 +50,15 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
       `Held out for scoring: ${held.held_out_images ?? 0} of ${held.reviewed_images ?? 0} reviewed images `,
       `(${fmtNum((held.share ?? p.held_out_share) * 100, 0)} %; never trained on, chosen by a stable hash so the set only grows as review grows).`);
 
+    // The settings automatic retraining trains with (each kind's own defaults otherwise).
+    const tp = p.train_params || {};
+    const trainSettings = h("fieldset", { class: "train-settings", id: "pol-train-params" },
+      h("legend", {}, "Settings automatic trainings use"),
+      h("div", { class: "policy-grid" }, Object.entries(KIND).flatMap(([k, name]) => TRAIN_FIELDS.map(([key, label, min, max]) => {
+        const fallback = d.train_params?.[k]?.[key];
+        return field(`pol-${k}-${key}`, `${name}: ${label}`, tp[k]?.[key] === undefined ? ` · default ${fallback}` : "",
+          num(`pol-${k}-${key}`, tp[k]?.[key] ?? fallback, { min: String(min), max: String(max), step: "1" }));
+      }))));
     const save = h("button", { class: "btn primary", type: "submit", id: "pol-save", disabled: !isAdmin }, "Save policy");
     const form = h("form", { id: "policy-form", "aria-label": "Retraining policy" },
       h("div", { class: "policy-grid" },
@@ -60,6 +71,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
           num("pol-margin", p.promote_margin_f1_points, { min: "-100", max: "100", step: "0.5" })),
         h("div", { class: "field" }, h("span", { class: "small", style: { fontWeight: 600 } }, "Retrain"), kinds),
       ),
+      trainSettings,
       check("pol-frozen", "Freeze: start no training and promote nothing automatically", p.frozen),
       check("pol-promote", "Promote a better new version automatically", p.auto_promote, "(otherwise it stays a candidate)"),
       h("div", { class: "row" }, save,
@@ -78,6 +90,8 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
         held_out_share: Number(form.querySelector("#pol-share").value) / 100,
         promote_margin_f1_points: Number(form.querySelector("#pol-margin").value),
         kinds: Object.keys(KIND).filter((k) => form.querySelector(`#pol-kind-${k}`).checked),
+        train_params: Object.fromEntries(Object.keys(KIND).map((k) => [k, { ...(tp[k] || {}),
+          ...Object.fromEntries(TRAIN_FIELDS.map(([key]) => [key, Number(form.querySelector(`#pol-${k}-${key}`).value)])) }])),
       };
       const bad = [["min_new_cells", "New reviewed cells"], ["min_new_image_labels", "New image labels"]]
         .find(([k]) => !Number.isInteger(body[k]) || body[k] < 1);

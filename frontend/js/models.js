@@ -5,7 +5,7 @@ import { api } from "./api.js";
 import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
-import { modelVersions } from "./data.js";
+import { modelVersions, servingOf } from "./data.js";
 import { navigate } from "./state.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
 
@@ -110,17 +110,25 @@ export async function render(root, ctx) {
     );
   }
 
+  /** The serving line of the Train panel, after a change of what serves. */
+  async function showServing() {
+    const serving = await servingOf(project.id).catch(() => null);
+    const line = root.querySelector("#serving-label");
+    if (serving && line) line.textContent = `Serving now: ${serving.label}`;
+  }
+
   async function doPromote(v) {
     const active = versions.find((x) => x.kind === v.kind && x.status === "active");
     const ok = await confirmRun(`Promote ${KIND[v.kind] || v.kind} #${v.id}?`, [
       ["Becomes active", `${KIND[v.kind] || v.kind} #${v.id}`],
       ["Retired", active ? `#${active.id}` : "none"],
-      ["Effect", "New uploads and 'Predict' use this version"],
+      ["Effect", "What serves the project changes: every image is predicted again, and the gallery, review, cover report and /predict show it"],
     ], null, "Promote");
     if (!ok) return;
     try {
       await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
       toast(`#${v.id} is now the active ${KIND[v.kind] || v.kind} model`, "ok");
+      await showServing();
       await load(v.id);
     } catch (err) {
       toast(err.message, "bad");
@@ -135,6 +143,7 @@ export async function render(root, ctx) {
     try {
       const back = await api.post(`/projects/${project.id}/models/rollback`, { kind: v.kind });
       toast(`Rolled back: #${back.id} is active again`, "ok");
+      await showServing();
       await load(back.id);
     } catch (err) {
       toast(err.message, "bad");
@@ -200,8 +209,9 @@ export async function render(root, ctx) {
 
 function headline(metrics) {
   if (!metrics) return null;
-  const held = metrics.held_out;
-  for (const x of [held?.f1_weighted, metrics.f1_weighted, metrics.f1, metrics.val_f1, metrics.val_f1_weighted]) {
+  // One key schema (ml.metrics): `f1` in the evaluate job's and the held-out scores,
+  // `val_f1` from the trainer's own validation split.
+  for (const x of [metrics.held_out?.f1, metrics.held_out_eval?.candidate?.f1, metrics.val_f1]) {
     if (typeof x === "number") return x;
   }
   return null;
@@ -227,7 +237,7 @@ function metricsCard(metrics, report, held, classes) {
   }
   if (report) {
     const names = Object.keys(report.per_class);
-    const overall = [["Weighted F1", report.f1_weighted ?? report.f1], ["Presence F1 (seagrass vs background)", report.binary_f1 ?? report.presence?.f1], ["Accuracy", report.accuracy]];
+    const overall = [["Weighted F1", report.f1], ["Presence F1 (seagrass vs background)", report.binary_f1], ["Accuracy", report.accuracy]];
     card.append(
       h("div", { class: "row", style: { gap: "24px", marginBottom: "12px" } }, overall.filter(([, x]) => typeof x === "number").map(([k, x]) =>
         h("div", {}, h("div", { class: "small muted" }, k), h("div", { class: "num", style: { fontSize: "22px", fontWeight: 700, color: "var(--accent-strong)" } }, `${(x * 100).toFixed(1)}`)))),
@@ -244,7 +254,7 @@ function metricsCard(metrics, report, held, classes) {
             h("td", { class: "num" }, h("strong", {}, s.support ? fmtNum(s.f1 * 100, 1) : "–")), h("td", { class: "num" }, String(s.support)));
         }))),
     );
-    const matrix = report.confusion || report.confusion_matrix;
+    const matrix = report.confusion_matrix;
     if (Array.isArray(matrix) && matrix.length) {
       card.append(h("h3", { style: { marginTop: "18px" } }, "Confusion matrix"), heatmap(matrix, names.length ? names : classes.map((c) => c.name)));
     }

@@ -115,10 +115,13 @@ export async function render(root, ctx) {
     const available = key === "human" || layers[key];
     sourceSwitch.append(h("button", {
       type: "button", role: "radio", "data-source": key, disabled: !available,
-      title: available ? "" : `No ${label} prediction for this image yet`,
+      title: available ? (layers[key]?.name || "") : `No ${label} prediction for this image yet`,
       "aria-checked": String(state.source === key), onclick: () => setSource(key),
     }, label));
   }
+  // Which versions these predictions come from (the server's serving rule).
+  const servingNote = h("p", { class: "small muted", id: "review-serving" },
+    layers.serving ? `Predictions by ${layers.serving.label}` : "");
   sourceSwitch.addEventListener("keydown", (e) => {
     if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
     const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
@@ -161,7 +164,7 @@ export async function render(root, ctx) {
   const progress = h("div", { class: "small muted num", id: "review-progress" });
 
   const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
-    h("section", { class: "card" }, h("h3", {}, "Show"), sourceSwitch,
+    h("section", { class: "card" }, h("h3", {}, "Show"), sourceSwitch, servingNote,
       h("div", { class: "field", style: { marginTop: "12px", marginBottom: 0 } },
         h("label", { for: "opacity" }, "Overlay opacity"), opacity)),
     h("section", { class: "card" }, h("h3", {}, "Paint class"), picker,
