@@ -14,8 +14,11 @@ from app.jobs.models import Job
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
+from app.serving.service import serving
 from tests.worker.conftest import Stack
 from tests.worker.helpers import ROWS, WorkerProcess, make_project, wait_for
+
+FINISHED = ("succeeded", "failed", "cancelled")
 
 pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(240)]
 
@@ -78,11 +81,11 @@ def test_every_job_kind_succeeds_with_progress(
     assert seafeats.result is not None
     sf_id = seafeats.result["model_version_id"]
     tagged = wait_for(
-        stack.factory, seafeats.id, lambda j: "predict_job_id" in (j.result or {}), 10
+        stack.factory, seafeats.id, lambda j: "predict_job_ids" in (j.result or {}), 10
     )
     auto = wait_for(
         stack.factory,
-        tagged.result["predict_job_id"],
+        tagged.result["predict_job_ids"][0],
         lambda j: j.state in ("succeeded", "failed"),
         60,
         None,
@@ -96,28 +99,40 @@ def test_every_job_kind_succeeds_with_progress(
         "failed": [],
     }
     seaclip, _ = run(stack, worker, pid, "train_seaclip", TRAIN)
+    # What follows a training is recorded just after it succeeded.
+    seaclip = wait_for(
+        stack.factory, seaclip.id, lambda j: "predict_job_ids" in (j.result or {}), 10
+    )
     with stack.factory() as session:
         versions = {v.kind: v for v in registry.list_versions(session, pid)}
-        assert set(versions) == {"seafeats", "seaclip"}
+        # The ensemble row over the two is registered when they both become active.
+        assert set(versions) == {"seafeats", "seaclip", "ensemble"}
         sf = versions["seafeats"]
         assert sf.id == sf_id and sf.status == "active" and sf.job_id == seafeats.id
-        assert versions["seaclip"].status == "candidate"  # later versions wait for a person
+        # The first model of each kind becomes active: the two now serve as an ensemble.
+        assert versions["seaclip"].status == "active"
+        ensemble = serving(session, pid).version
+        assert ensemble is not None and ensemble.components == [sf.id, versions["seaclip"].id]
         assert versions["seaclip"].hyperparameters["pseudo_label_job_id"] == pseudo.id
         assert stack.store.exists(sf.file_key or "") and sf.file_sha256 == sf.file_key
         assert sf.training_set["num_images"] == 8
         assert sf.training_set["num_reviewed_cells"] == 2 * ROWS * 3
         assert sf.hyperparameters["init"].startswith("simclr job")
-        assert seaclip.result is not None and "predict_job_id" not in seaclip.result
+    for refresh in seaclip.result["predict_job_ids"]:  # type: ignore[index]
+        done = wait_for(stack.factory, refresh, lambda j: j.state in FINISHED, 60, None, worker)
+        assert done.state == "succeeded", done.error
 
     predicted, _ = run(stack, worker, pid, "predict", {"skip_existing": False})
     assert predicted.result == {
-        "model_version_id": sf.id,
+        "model_version_id": ensemble.id,
         "predicted": 8,
         "skipped_existing": 0,
         "failed": [],
     }
     with stack.factory() as session:
-        rows = list(session.scalars(select(Prediction).where(Prediction.model_version_id == sf.id)))
+        rows = list(
+            session.scalars(select(Prediction).where(Prediction.model_version_id == ensemble.id))
+        )
         assert len(rows) == 8  # predicting again rewrote the same rows
         assert all(len(p.probs) == ROWS and len(p.probs[0][0]) == 4 for p in rows)
         assert all(0.0 <= p.uncertainty <= 1.0 for p in rows)
@@ -141,7 +156,7 @@ def test_every_job_kind_succeeds_with_progress(
     evaluated, _ = run(stack, worker, pid, "evaluate", {"model_version_id": sf.id})
     metrics = evaluated.result["metrics"]  # type: ignore[index]
     assert metrics["held_out_cells"] == ROWS * 3 and metrics["cells"] == ROWS * 3
-    assert 0.0 <= metrics["f1_weighted"] <= 1.0 and len(metrics["confusion"]) == 4
+    assert 0.0 <= metrics["f1"] <= 1.0 and len(metrics["confusion_matrix"]) == 4
     with stack.factory() as session:
         version = session.get(ModelVersion, sf.id)
         assert version is not None and version.metrics["held_out"]["held_out_cells"] == ROWS * 3
@@ -155,7 +170,7 @@ def test_every_job_kind_succeeds_with_progress(
     assert again.result["predicted"] == 1 and again.result["skipped_existing"] == 8  # type: ignore[index]
     with stack.factory() as session:
         count = session.scalar(
-            select(func.count(Prediction.id)).where(Prediction.model_version_id == sf.id)
+            select(func.count(Prediction.id)).where(Prediction.model_version_id == ensemble.id)
         )
         assert count == 9
 
@@ -176,7 +191,7 @@ def test_pressing_train_alone_gives_a_model_and_predictions(
     assert any(0.02 < p < 0.3 for p in seen) or len(seen) >= 2  # the labelling stage reported
     predict = wait_for(
         stack.factory,
-        job.result["predict_job_id"],
+        job.result["predict_job_ids"][0],
         lambda j: j.state in ("succeeded", "failed"),
         60,
         None,

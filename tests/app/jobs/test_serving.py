@@ -134,7 +134,9 @@ def test_every_consumer_answers_the_active_pair_and_follows_a_manual_promote(
         after = serving(session, jobs_env.survey.project_id)
         assert after.member_ids == [newer.id, seaclip.id]
         assert after.version is not None and after.version.id != ensemble_id
-        assert sorted(j.inputs["model_version_id"] for j in refresh) == sorted(after.stored_version_ids)
+        assert sorted(j.inputs["model_version_id"] for j in refresh) == sorted(
+            after.stored_version_ids
+        )
         assert all("image_ids" not in j.inputs for j in refresh)  # every image
         assert (
             after.label()

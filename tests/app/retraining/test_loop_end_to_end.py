@@ -136,16 +136,17 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
         client,
         f"{base}/jobs/{sf_job['id']}",
         owner,
-        lambda j: "predict_job_id" in (j["result"] or {}),
+        lambda j: "predict_job_ids" in (j["result"] or {}),
         30,
-    )["result"]["predict_job_id"]
+    )["result"]["predict_job_ids"][0]
     assert finish(first_predict)["result"]["predicted"] == 30
     assert version(sf1)["status"] == "active"
-    # Nothing reviewed yet: no held-out data, said so; the SeaCLIP model stays a candidate.
+    # The first SeaCLIP model becomes active too: the two serve together as an ensemble.
     sc1_eval = evaluated(sc1)
-    assert sc1_eval["status"] == "candidate"
-    assert sc1_eval["metrics"]["held_out_eval"]["held_out_images"] == 0
-    assert "no reviewed held-out images" in sc1_eval["metrics"]["held_out_eval"]["note"]
+    assert sc1_eval["status"] == "active"
+    assert sc1_eval["metrics"]["held_out_eval"]["first_model"] is True
+    serving_now = client.get(base, headers=owner).json()["serving"]
+    assert serving_now["member_ids"] == [sf1, sc1] and serving_now["kind"] == "ensemble"
     assert version(sc1)["hyperparameters"]["pseudo_label_job_id"] == pseudo["id"]
 
     # Auto policy: half the reviewed images held out, retrain after 8 corrected images.
@@ -163,8 +164,7 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
             # Any retrained model wins here, so the refresh is seen; the margin rule
             # itself is tested on hand-made scores.
             "promote_margin_f1_points": -100,
-            # The default init, "active": SeaFeats fine-tunes the active sf1; SeaCLIP has
-            # no active version (sc1 stayed a candidate), so it starts from random init.
+            # The default init, "active": each kind fine-tunes its active version.
             "train_params": {"seafeats": TRAIN, "seaclip": TRAIN},
         },
         headers=owner,
@@ -191,10 +191,10 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
 
     assert version(sf2)["parent_id"] == sf1
     assert version(sf2)["hyperparameters"]["init"] == f"model version {sf1}"
-    assert version(sc2)["parent_id"] is None
-    assert "no active seaclip model" in version(sc2)["hyperparameters"]["init"]
+    assert version(sc2)["parent_id"] == sc1
+    assert version(sc2)["hyperparameters"]["init"] == f"model version {sc1}"
     held_ids = {ids[k] for k in held_keys}
-    for new in (sf2, sc2):
+    for new, job_id in ((sf2, triggered["seafeats"]), (sc2, triggered["seaclip"])):
         body = evaluated(new)
         trained_on = {row[0] for row in body["training_set"]["images"]}
         assert not trained_on & held_ids and len(trained_on) == 30 - len(held_ids)
@@ -209,10 +209,19 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
             )
         assert result["candidate"]["model_version_id"] == new
         assert result["decision"] == "promoted", result
-        assert body["status"] in ("active", "retired")  # sf2 is retired once sc2 wins
-        assert finish(result["predict_job_id"])["result"]["predicted"] == 30
-    # SeaCLIP was compared with the SeaFeats model promoted just before it.
-    assert version(sc2)["metrics"]["held_out_eval"]["active"]["model_version_id"] == sf2
+        assert body["status"] == "active"
+        trained = wait(
+            client,
+            f"{base}/jobs/{job_id}",
+            owner,
+            lambda j: "predict_job_ids" in (j["result"] or {}),
+            60,
+        )
+        refresh = [finish(i)["result"] for i in trained["result"]["predict_job_ids"]]
+        assert {r["model_version_id"]: r["predicted"] for r in refresh}[new] == 30
+    # Each was compared with the active version of its own kind.
+    assert version(sc2)["metrics"]["held_out_eval"]["active"]["model_version_id"] == sc1
+    assert version(sf2)["metrics"]["held_out_eval"]["active"]["model_version_id"] == sf1
     active = client.get(f"{base}/models?status=active", headers=owner).json()
     assert {v["id"] for v in active} == {sf2, sc2}
     # Unreviewed images are shown with the newest active model's predictions.
