@@ -158,7 +158,13 @@ def refresh_predictions(
 
 
 def on_images_uploaded(
-    session: Session, project_id: int, image_ids: Sequence[int], user_id: int | None
+    session: Session,
+    project_id: int,
+    image_ids: Sequence[int],
+    user_id: int | None,
+    queue: QueueClient | None = None,
 ) -> list[int]:
     """After an upload: predict the new images with what serves the project."""
-    return refresh_predictions(session, project_id, user_id, image_ids) if image_ids else []
+    if not image_ids:
+        return []
+    return refresh_predictions(session, project_id, user_id, image_ids, queue)

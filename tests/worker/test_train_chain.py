@@ -33,12 +33,23 @@ RECIPE = TrainRecipeParams.model_validate(
     {"simclr": TINY, "seafeats": TINY, "seaclip": TINY, "pseudo_label": {"patch_size": 32}}
 ).model_dump(mode="json", exclude_none=True)
 FINISHED = ("succeeded", "failed", "cancelled")
+NO_WEIGHTS = "/nonexistent/clip-weights.pt"
 
 
 @pytest.fixture
 def no_clip(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """This process sees no CLIP weights (a tag that is not installed)."""
-    monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", "openai")
+    monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", NO_WEIGHTS)
+    get_queue_settings.cache_clear()
+    yield
+    get_queue_settings.cache_clear()
+
+
+@pytest.fixture
+def with_clip(stack: Stack, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """This process sees the workers' tiny CLIP."""
+    monkeypatch.setenv("SEAGRASS_CLIP_MODEL", str(stack.clip[0]))
+    monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", str(stack.clip[1]))
     get_queue_settings.cache_clear()
     yield
     get_queue_settings.cache_clear()
@@ -101,7 +112,8 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
     assert "weights import" in (before["seaclip"].how_to_enable or "")
     assert "SeaCLIP will be skipped" in plan.summary
     assert before["simclr"].run  # no encoder yet
-    worker = stack.worker("no-clip", SEAGRASS_CLIP_PRETRAINED="openai").wait_ready()
+    env = {**stack.env(), "SEAGRASS_CLIP_PRETRAINED": NO_WEIGHTS}
+    worker = WorkerProcess(env, stack.root / "no-clip.log", pool="solo").wait_ready()
     try:
         chain = _train(stack, worker, survey.project_id)
     finally:
@@ -116,7 +128,7 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
 
 
 def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_models(
-    stack: Stack, worker: WorkerProcess, tmp_path: Path
+    stack: Stack, worker: WorkerProcess, tmp_path: Path, with_clip: None
 ) -> None:
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=4, name="CLIP")
@@ -135,7 +147,7 @@ def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_mode
         assert image is not None
         image.project_id = survey.project_id
         session.commit()
-        queued = on_images_uploaded(session, survey.project_id, [image.id], None)
+        queued = on_images_uploaded(session, survey.project_id, [image.id], None, stack.queue)
     assert len(queued) == 3
     for job_id in queued:
         done = wait_for(stack.factory, job_id, lambda j: j.state in FINISHED, 60, None, worker)
