@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Body, Depends
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -18,9 +20,21 @@ from app.jobs.schemas import JobOut, TrainRecipeParams
 from app.jobs.views import job_problem, queue_client
 from app.labels.models import ImageLabel
 from app.queue import QueueClient, QueueUnavailable
+from app.retraining import service as retraining
 from app.serving.service import serving
 
 router = APIRouter(prefix="/projects/{project_id}/train", tags=["train"])
+
+
+def recipe_inputs(session: Session, project_id: int, body: TrainRecipeParams) -> dict[str, Any]:
+    """The chain's inputs: the body, with the policy's settings for the trainings it
+    leaves out (the same settings automatic retraining uses)."""
+    values = body.model_dump(mode="json", exclude_none=True)
+    policy = retraining.get_policy(session, project_id)
+    for step in ("seafeats", "seaclip"):
+        if step not in body.model_fields_set and policy.train_params.get(step):
+            values[step] = {**values[step], **policy.train_params[step]}
+    return TrainRecipeParams.model_validate(values).model_dump(mode="json", exclude_none=True)
 
 
 def _read(session: Session, project_id: int) -> TrainRead:
@@ -50,7 +64,9 @@ def train(
     queue: QueueClient = Depends(queue_client),
 ) -> TrainRead:
     """Start the paper's recipe as one chain (409 names a Train already queued or
-    running). Each step's parameters are optional; their defaults suit a new project."""
+    running). Each step's parameters are optional: SeaFeats and SeaCLIP take the
+    retraining policy's training settings, the rest their defaults (fit for a new
+    project)."""
     tagged = session.scalar(
         select(func.count(ImageLabel.image_id))
         .join(Image, Image.id == ImageLabel.image_id)
@@ -66,7 +82,7 @@ def train(
             queue,
             project_id=access.project.id,
             kind=JobKind.train.value,
-            inputs=body.model_dump(mode="json", exclude_none=True),
+            inputs=recipe_inputs(session, access.project.id, body),
             user_id=access.user.id,
         )
     except jobs.JobError as exc:

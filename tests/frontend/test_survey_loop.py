@@ -70,6 +70,10 @@ def wait_job(page: Any, kind_label: str, timeout_s: float = 120) -> dict[str, An
 
 
 def start_job(page: Any, action: str, fields: dict[str, str] | None = None) -> str:
+    # The per-step cards sit under Train, in a disclosure for experts.
+    expert = page.locator("details.expert").first
+    if not expert.evaluate("e => e.open"):
+        expert.locator("summary").click()
     page.click(f"button[data-action={action}]")
     dialog = page.locator("dialog[open]")
     dialog.wait_for()
@@ -278,14 +282,11 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     page.wait_for_selector(f"#d-title:has-text('SeaFeats #{seafeats['id']}')")
     page.wait_for_selector("#training-summary:has-text('8 tagged images')")
     assert "automatically" in page.locator("#version-note").inner_text()
-    # Promote SeaCLIP by hand.
+    # The first SeaCLIP model became active by itself too: the two serve as an ensemble.
     page.click(f".version[data-version='{seaclip['id']}']")
     page.wait_for_selector(f"#d-title:has-text('SeaCLIP #{seaclip['id']}')")
-    page.click("#promote")
-    page.locator("dialog[open]").get_by_role("button", name="Promote").click()
-    # Exactly "Active": :has-text() ignores case and "Promote to active" matched it at
-    # once, racing the promote request.
     page.wait_for_selector("#promote:text-is('Active')")
+    assert "automatically" in page.locator("#version-note").inner_text()
     active = {
         v["kind"]: v["id"]
         for v in api(page, service, "GET", f"/projects/{pid}/models")
@@ -295,7 +296,7 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     shot(page, shots, "07-models", full=True)
 
     summary = start_job(page, "predict")
-    assert f"SeaCLIP #{seaclip['id']} (active)" in summary and "all 8 images" in summary
+    assert f"SeaCLIP #{seaclip['id']}) (serving)" in summary and "all 8 images" in summary
     assert wait_job(page, "Predict")["state"] == "succeeded"
     shot(page, shots, "08-jobs-done", full=True)
 

@@ -1,0 +1,103 @@
+"""The One Train endpoints: the plan before anything starts (SeaCLIP's skip reason in
+plain words when no CLIP weights are installed), starting the chain, 409 for a second
+press, the policy's training settings, and hostile requests."""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+
+from app.jobs.models import Job
+from tests.app.conftest import assert_problem
+from tests.app.jobs.conftest import JobsEnv
+
+
+def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: JobsEnv) -> None:
+    body = jobs_env.api.client.get(f"{jobs_env.base}/train", headers=jobs_env.owner).json()
+    steps = {s["step"]: s for s in body["plan"]["steps"]}
+    assert list(steps) == ["simclr", "seafeats", "pseudo_label", "seaclip", "predict"]
+    assert steps["simclr"]["run"] and steps["seafeats"]["run"] and steps["predict"]["run"]
+    for skipped in ("pseudo_label", "seaclip"):
+        assert not steps[skipped]["run"]
+        assert steps[skipped]["why"].startswith("skipped: No CLIP weights")
+        assert "seagrass weights import FILE" in steps[skipped]["how_to_enable"]
+    assert "SeaCLIP will be skipped" in body["plan"]["summary"]
+    assert body["job"] is None and body["serving"]["label"] == "no model yet"
+
+
+def test_train_starts_one_chain_with_the_policy_settings_and_a_second_press_is_409(
+    jobs_env: JobsEnv,
+) -> None:
+    client, base, owner = jobs_env.api.client, jobs_env.base, jobs_env.owner
+    tiny = {"epochs": 2, "patch_size": 32}
+    saved = client.put(
+        f"{base}/retraining-policy", json={"train_params": {"seafeats": tiny}}, headers=owner
+    )
+    assert saved.status_code == 200, saved.text
+    started = client.post(f"{base}/train", json={"simclr": {"epochs": 1}}, headers=owner)
+    assert started.status_code == 202, started.text
+    job = started.json()["job"]
+    assert job["kind"] == "train" and job["state"] == "queued"
+    assert job["inputs"]["simclr"]["epochs"] == 1
+    assert (
+        job["inputs"]["seafeats"]["epochs"] == 2 and job["inputs"]["seafeats"]["patch_size"] == 32
+    )
+    assert job["inputs"]["seaclip"]["epochs"] == 10  # its own default
+    assert len(jobs_env.messages()) == 1
+    again = client.post(f"{base}/train", headers=owner)
+    assert_problem(again, 409)
+    assert again.json()["existing_job"]["id"] == job["id"]
+    assert len(jobs_env.messages()) == 1
+    assert client.get(f"{base}/train", headers=owner).json()["job"]["id"] == job["id"]
+
+
+def test_identical_job_answers_409_with_that_job(jobs_env: JobsEnv) -> None:
+    client, base, owner = jobs_env.api.client, jobs_env.base, jobs_env.owner
+    body = {"kind": "export", "params": {"format": "cells"}}
+    first = client.post(f"{base}/jobs", json=body, headers=owner)
+    assert first.status_code == 202, first.text
+    second = client.post(f"{base}/jobs", json=body, headers=owner)
+    assert_problem(second, 409)
+    assert second.json()["existing_job"]["id"] == first.json()["id"]
+    other = client.post(
+        f"{base}/jobs", json={"kind": "export", "params": {"format": "coco"}}, headers=owner
+    )
+    assert other.status_code == 202, other.text
+
+
+def test_job_that_cannot_succeed_offers_no_retry(jobs_env: JobsEnv) -> None:
+    api = jobs_env.api
+    with api.app.state.sessionmaker() as session:
+        job = Job(
+            project_id=jobs_env.survey.project_id,
+            kind="pseudo_label",
+            state="failed",
+            inputs={},
+            error="No CLIP weights are installed on this machine",
+            message="No CLIP weights are installed on this machine",
+            result={"retryable": False},
+        )
+        session.add(job)
+        session.commit()
+        job_id = job.id
+    response = api.client.post(f"{jobs_env.base}/jobs/{job_id}/retry", headers=jobs_env.owner)
+    assert_problem(response, 409)
+    assert "cannot succeed by running it again" in response.json()["detail"]
+    with api.app.state.sessionmaker() as session:
+        assert session.scalars(select(Job).where(Job.retry_of == job_id)).first() is None
+
+
+def test_hostile_train_requests(jobs_env: JobsEnv) -> None:
+    api = jobs_env.api
+    client, base, owner = api.client, jobs_env.base, jobs_env.owner
+    for body in ({"seafeats": {"epochs": 0}}, {"nope": {}}, {"seafeats": "ten"}, [1, 2]):
+        assert_problem(client.post(f"{base}/train", json=body, headers=owner), 422)
+    assert_problem(client.post("/api/v1/projects/999999/train", headers=owner), 404)
+    stranger = api.user("stranger@example.org")
+    assert_problem(client.post(f"{base}/train", headers=stranger), 404)
+    assert_problem(client.get(f"{base}/train", headers=stranger), 404)
+    # A project without tagged images cannot train yet: said at once, nothing queued.
+    empty = api.project(owner)["id"]
+    response = client.post(f"/api/v1/projects/{empty}/train", headers=owner)
+    assert_problem(response, 422)
+    assert "no tagged images" in response.json()["detail"]
+    assert jobs_env.messages() == []
