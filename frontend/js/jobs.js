@@ -183,6 +183,9 @@ export async function render(root, ctx) {
           s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
     }
     if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
+    // The Train panel above says what serves; a finished chain changed it.
+    const servingLine = document.querySelector("#serving-label");
+    if (j.kind === "train" && j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
     if (j.result?.held_out_decision) {
       const promoted = j.result.held_out_decision === "promoted";
       box.append(h("p", { "data-decision": j.result.held_out_decision },

@@ -51,7 +51,7 @@ def tagged_folder_zip(root: Path, images: int) -> bytes:
     survey = make_survey(root, images=images, seed=5, rows=ROWS, cols=COLS, cell_size=(32, 32))
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
-        for path in sorted(survey.root.rglob("*.jpg")):
+        for path in sorted(survey.root.rglob("*.png")):
             archive.write(path, str(path.relative_to(survey.root)))
     return buffer.getvalue()
 
