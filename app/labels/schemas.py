@@ -37,6 +37,8 @@ class CellsState(BaseModel):
     rows: int
     cols: int
     cells: list[CellRead]
+    # Trainings this save started under an automatic retraining policy ({kind: job id}).
+    trainings_started: dict[str, int] = Field(default_factory=dict)
 
 
 class CellWrite(BaseModel):

@@ -93,7 +93,7 @@ def put_cells(
 ) -> CellsState:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.write_cells(session, access.project, image, body, user)
-    on_labels_changed(session, access.project, user.id)
+    out.trainings_started = on_labels_changed(session, access.project, user.id)
     return out
 
 

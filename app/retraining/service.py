@@ -362,13 +362,15 @@ def on_labels_changed(
     project: Project,
     user_id: int | None = None,
     queue: QueueClient | None = None,
-) -> None:
-    """Hook after a committed label or cell change; never fails the label write."""
+) -> dict[str, int]:
+    """Hook after a committed label or cell change; returns {kind: job id} of the
+    trainings it started, so the save can say so. Never fails the label write."""
     try:
-        evaluate_trigger(session, project, queue, user_id=user_id)
+        return evaluate_trigger(session, project, queue, user_id=user_id)
     except Exception:
         session.rollback()
         log.exception("retraining trigger for project %s failed", project.id)
+        return {}
 
 
 def policy_read(session: Session, project: Project) -> PolicyRead:

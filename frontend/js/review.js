@@ -419,7 +419,10 @@ export async function render(root, ctx) {
       adoptServer(res);
       state.saving = false;
       refreshButtons();
-      toast("Saved", "ok");
+      const started = Object.entries(res.trainings_started || {});
+      toast(started.length
+        ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${{ seafeats: "SeaFeats", seaclip: "SeaCLIP" }[k] || k} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
+        : "Saved", "ok");
       return true;
     } catch (err) {
       state.saving = false;

@@ -63,7 +63,9 @@ def review(api: Api, project_id: int, image_ids: list[int]) -> None:
         session.commit()
 
 
-def put_cells(api: Api, headers: dict[str, str], image_id: int, labels: list[int]) -> None:
+def put_cells(
+    api: Api, headers: dict[str, str], image_id: int, labels: list[int]
+) -> dict[str, Any]:
     state = api.client.get(f"/api/v1/images/{image_id}/cells", headers=headers).json()
     cells = [{"row": 0, "col": c, "label": lab} for c, lab in enumerate(labels)]
     response = api.client.put(
@@ -72,6 +74,7 @@ def put_cells(api: Api, headers: dict[str, str], image_id: int, labels: list[int
         headers=headers,
     )
     assert response.status_code == 200, response.text
+    return dict(response.json())
 
 
 def test_policy_defaults_update_and_access(api: Api) -> None:
@@ -204,13 +207,14 @@ def test_auto_trigger_enqueues_one_training_per_kind(api: Api, queue: FakeQueue)
         api.client.put(url, json={"mode": "auto", "min_new_cells": 6}, headers=owner).status_code
         == 200
     )
-    put_cells(api, owner, ids[0], [1, 1, 0, 0])
+    assert put_cells(api, owner, ids[0], [1, 1, 0, 0])["trainings_started"] == {}
     assert queue.sent == []  # 4 < 6
     status = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]
     assert status["new_reviewed_cells"] == 4 and status["cells_needed"] == 2
     put_cells(api, owner, ids[0], [2, 1, 0, 0])  # the same cells again: still 4 distinct
     assert queue.sent == []
-    put_cells(api, owner, ids[1], [1, 1, 1, 1])
+    # The save that starts the trainings says so.
+    started = put_cells(api, owner, ids[1], [1, 1, 1, 1])["trainings_started"]
     kinds = sorted(name for name, _ in queue.sent)
     assert kinds == ["seagrass.train_seaclip", "seagrass.train_seafeats"]
     # More labels while those are queued: no second training of a kind.
@@ -220,6 +224,7 @@ def test_auto_trigger_enqueues_one_training_per_kind(api: Api, queue: FakeQueue)
     with api.app.state.sessionmaker() as session:
         jobs = list(session.scalars(select(Job).where(Job.project_id == pid)))
         assert sorted(j.kind for j in jobs) == ["train_seaclip", "train_seafeats"]
+        assert started == {j.kind.removeprefix("train_"): j.id for j in jobs}
     body = api.client.get(url, headers=owner).json()
     assert set(body["last_trigger"]["jobs"]) == {"seafeats", "seaclip"}
     assert all(k["active_job_id"] for k in body["next_training"]["kinds"])
@@ -331,3 +336,23 @@ def test_zip_import_labels_count_towards_automatic_retraining(api: Api, queue: F
     ]
     trigger = api.client.get(url, headers=owner).json()["last_trigger"]
     assert "image labels" in trigger["reason"]
+
+
+def test_candidate_advice_names_the_held_out_images_waiting_for_review(api: Api) -> None:
+    """Without reviewed held-out images a new version cannot be scored: the advice says
+    how many images are set aside for scoring and names some of them."""
+    owner = api.user("owner@example.org")
+    pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
+    ids = add_images(api, pid, 12)
+    with api.app.state.sessionmaker() as session:
+        shas = {i: session.get(Image, i).sha256 for i in ids}  # type: ignore[union-attr]
+        held = [i for i in ids if service.is_held_out(pid, shas[i], 0.5)]
+        advice = service.held_out_advice(session, pid, 0.5)
+        assert f"review 1 of the {len(held)} images set aside for scoring" in advice
+        assert service.held_out_advice(session, pid, 0.0).startswith("no images are held out")
+    for image_id in held:
+        put_cells(api, owner, image_id, [1, 1, 1, 1])
+    with api.app.state.sessionmaker() as session:
+        assert "none of the project's images is set aside" in service.held_out_advice(
+            session, pid, 0.5
+        )
