@@ -3,6 +3,7 @@ database, and Debian's chromium driven by Playwright's sync API."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -52,17 +53,22 @@ class Console:
         return [e for e in self.errors if not any(a in e for a in self.allowed)]
 
 
-@pytest.fixture(scope="module")
-def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+@contextlib.contextmanager
+def running_service(root: Path, *, tiny_clip: bool = True) -> Iterator[Service]:
+    """A started service (API and worker) under ``root``, stopped afterwards."""
     require_chromium()
-    svc = make_service(tmp_path_factory.mktemp("ui-service"))
+    svc = make_service(root, tiny_clip=tiny_clip)
     try:
         svc.start(worker=True)
-    except Exception:
+        yield svc
+    finally:
         svc.stop()
-        raise
-    yield svc
-    svc.stop()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    with running_service(tmp_path_factory.mktemp("ui-service")) as svc:
+        yield svc
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,8 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import require_chromium
-from tests.frontend.server import EMAIL, PASSWORD, Service, make_service
+from tests.frontend.conftest import running_service
+from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
@@ -31,17 +31,9 @@ TINY = {"epochs": 1, "patch_size": 32, "batch_size": 8}
 def service(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Service]:
-    require_chromium()
-    svc = make_service(
-        tmp_path_factory.mktemp(f"train-{request.param}"), tiny_clip=request.param == "tiny-clip"
-    )
-    try:
-        svc.start(worker=True)
-    except Exception:
-        svc.stop()
-        raise
-    yield svc
-    svc.stop()
+    root = tmp_path_factory.mktemp(f"train-{request.param}")
+    with running_service(root, tiny_clip=request.param == "tiny-clip") as svc:
+        yield svc
 
 
 def tagged_folder_zip(root: Path, images: int) -> bytes:
