@@ -124,9 +124,9 @@ def plan_recipe(session: Session, project_id: int) -> RecipePlan:
             "ensemble when both are active, else the one active model",
         )
     )
-    summary = "Train runs " + ", ".join(s.title for s in steps if s.run) + "."
+    summary = "Train runs: " + ", ".join(s.title for s in steps if s.run) + "."
     if skip_clip:
-        summary += f" SeaCLIP will be skipped: {skip_clip} {clip.how_to_add or ''}".rstrip()
+        summary += f" SeaCLIP will be skipped. {skip_clip} {clip.how_to_add or ''}".rstrip()
     return RecipePlan(steps=steps, summary=summary)
 
 

@@ -20,7 +20,6 @@ from app.jobs.models import Job
 from app.jobs.schemas import TrainRecipeParams
 from app.predictions.models import Prediction
 from app.projects.models import Project
-from app.queue import get_queue_settings
 from app.review.service import rank_images
 from app.serving.service import serving
 from tests.worker.conftest import Stack
@@ -40,9 +39,7 @@ NO_WEIGHTS = "/nonexistent/clip-weights.pt"
 def no_clip(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """This process sees no CLIP weights (a tag that is not installed)."""
     monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", NO_WEIGHTS)
-    get_queue_settings.cache_clear()
     yield
-    get_queue_settings.cache_clear()
 
 
 @pytest.fixture
@@ -50,9 +47,7 @@ def with_clip(stack: Stack, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """This process sees the workers' tiny CLIP."""
     monkeypatch.setenv("SEAGRASS_CLIP_MODEL", str(stack.clip[0]))
     monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", str(stack.clip[1]))
-    get_queue_settings.cache_clear()
     yield
-    get_queue_settings.cache_clear()
 
 
 def _train(stack: Stack, worker: WorkerProcess, project_id: int) -> Job:

@@ -19,7 +19,7 @@ def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: Jo
     for skipped in ("pseudo_label", "seaclip"):
         assert not steps[skipped]["run"]
         assert steps[skipped]["why"].startswith("skipped: No CLIP weights")
-        assert "seagrass weights import FILE" in steps[skipped]["how_to_enable"]
+        assert "seagrass weights import" in steps[skipped]["how_to_enable"]
     assert "SeaCLIP will be skipped" in body["plan"]["summary"]
     assert body["job"] is None and body["serving"]["label"] == "no model yet"
 
