@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 from sqlalchemy import select
 
+from app.config import get_settings
 from app.flows.predicting import on_images_uploaded
 from app.flows.recipe import plan_recipe
 from app.images.models import Image
@@ -39,7 +40,9 @@ NO_WEIGHTS = "/nonexistent/clip-weights.pt"
 def no_clip(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """This process sees no CLIP weights (a tag that is not installed)."""
     monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", NO_WEIGHTS)
+    get_settings.cache_clear()
     yield
+    get_settings.cache_clear()
 
 
 @pytest.fixture
@@ -47,7 +50,9 @@ def with_clip(stack: Stack, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     """This process sees the workers' tiny CLIP."""
     monkeypatch.setenv("SEAGRASS_CLIP_MODEL", str(stack.clip[0]))
     monkeypatch.setenv("SEAGRASS_CLIP_PRETRAINED", str(stack.clip[1]))
+    get_settings.cache_clear()
     yield
+    get_settings.cache_clear()
 
 
 def _train(stack: Stack, worker: WorkerProcess, project_id: int) -> Job:
@@ -127,7 +132,8 @@ def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_mode
 ) -> None:
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=4, name="CLIP")
-        assert all(s.run for s in plan_recipe(session, survey.project_id).steps)
+        steps = plan_recipe(session, survey.project_id).steps
+        assert all(s.run for s in steps), steps
     chain = _train(stack, worker, survey.project_id)
     steps = _steps(chain)
     assert all(s["state"] == "succeeded" for s in steps.values()), steps
