@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.config import get_settings
 from app.flows import predicting, training
 from app.flows.after_training import on_training_succeeded
-from app.flows.training_data import job_params
+from app.flows.training_data import JobInputError, job_params
 from app.installation import service as installation
 from app.jobs import service as jobs
 from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
@@ -199,7 +199,7 @@ def run_recipe(
         if step.state != JobState.succeeded.value:
             child_job = session.get(Job, step.job_id, populate_existing=True)
             why = (child_job.message or child_job.error) if child_job is not None else ""
-            raise training.JobInputError(
+            raise JobInputError(
                 f"Train stopped at step {index + 1} ({step.title}): job #{step.job_id} "
                 f"{step.state}{': ' + why if why else ''}"
             )
