@@ -121,12 +121,13 @@ def _active(session: Session, project_id: int) -> list[ModelVersion]:
 def ensemble_over(
     session: Session, project_id: int, member_ids: Sequence[int]
 ) -> ModelVersion | None:
-    """The registered ensemble version with exactly these members, if any."""
+    """The registered ensemble version with exactly these members, if any (the first
+    one, so registering another over the same members does not change what serves)."""
     wanted = list(member_ids)
     for version in session.scalars(
         select(ModelVersion)
         .where(ModelVersion.project_id == project_id, ModelVersion.kind == ModelKind.ensemble.value)
-        .order_by(ModelVersion.id.desc())
+        .order_by(ModelVersion.id)
     ):
         if list(version.components or []) == wanted:
             return version

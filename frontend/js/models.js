@@ -1,7 +1,7 @@
 // Models: the registry's versions with status, training data and metrics (per-class
 // table and a confusion-matrix heat map), promote, roll back, evaluate, ensemble.
 
-import { api } from "./api.js";
+import { api, ApiError } from "./api.js";
 import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
@@ -177,7 +177,10 @@ export async function render(root, ctx) {
       toast(`Prediction queued as job #${job.id}`, "ok");
       navigate(`/p/${project.id}/jobs`);
     } catch (err) {
-      toast(err.message, "bad");
+      // The same prediction already queued or running: follow that one.
+      const existing = err instanceof ApiError ? err.problem?.existing_job : null;
+      toast(existing ? `Already queued as job #${existing.id}` : err.message, existing ? "ok" : "bad");
+      if (existing) navigate(`/p/${project.id}/jobs`);
     }
   }
 

@@ -890,9 +890,10 @@ def test_keyboard_reachability(page: Any, service: Service) -> None:
 
     page.goto(f"{service.url}/#/p/{pid}/models")
     page.wait_for_selector(".version")
+    page.locator("details.expert").evaluate("e => { e.open = true; }")  # the expert cards
     page.locator("body").focus()
-    seen = focus_walk(page, 25)
-    for wanted in ["pseudo_label", "train_seafeats", "predict", "make-ensemble"]:
+    seen = focus_walk(page, 30)
+    for wanted in ["train", "pseudo_label", "train_seafeats", "predict", "make-ensemble"]:
         assert any(wanted in s for s in seen), (wanted, seen)
 
 
