@@ -100,20 +100,27 @@ def plan_recipe(session: Session, project_id: int) -> RecipePlan:
         ),
     ]
     skip_clip = None if clip.available else (clip.reason or "no CLIP weights are installed")
-    for step, kind, title, does in (
-        ("pseudo_label", JobKind.pseudo_label.value, "CLIP pseudo-labels", "CLIP labels cells"),
-        ("seaclip", JobKind.train_seaclip.value, "SeaCLIP", "learns from CLIP's labels"),
-    ):
-        steps.append(
-            RecipeStep(
-                step=step,
-                kind=kind,
-                title=title,
-                run=skip_clip is None,
-                why=f"skipped: {skip_clip}" if skip_clip else does,
-                how_to_enable=clip.how_to_add if skip_clip else None,
-            )
+    steps.append(
+        RecipeStep(
+            step="pseudo_label",
+            kind=JobKind.pseudo_label.value,
+            title="CLIP pseudo-labels",
+            run=skip_clip is None,
+            why="skipped: they need CLIP weights, like SeaCLIP (below)"
+            if skip_clip
+            else "CLIP labels each cell: SeaCLIP's training labels",
         )
+    )
+    steps.append(
+        RecipeStep(
+            step="seaclip",
+            kind=JobKind.train_seaclip.value,
+            title="SeaCLIP",
+            run=skip_clip is None,
+            why=f"skipped: {skip_clip}" if skip_clip else "learns from CLIP's labels",
+            how_to_enable=clip.how_to_add if skip_clip else None,
+        )
+    )
     steps.append(
         RecipeStep(
             step="predict",

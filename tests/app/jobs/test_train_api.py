@@ -16,10 +16,10 @@ def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: Jo
     steps = {s["step"]: s for s in body["plan"]["steps"]}
     assert list(steps) == ["simclr", "seafeats", "pseudo_label", "seaclip", "predict"]
     assert steps["simclr"]["run"] and steps["seafeats"]["run"] and steps["predict"]["run"]
-    for skipped in ("pseudo_label", "seaclip"):
-        assert not steps[skipped]["run"]
-        assert steps[skipped]["why"].startswith("skipped: No CLIP weights")
-        assert "seagrass weights import" in steps[skipped]["how_to_enable"]
+    assert not steps["pseudo_label"]["run"] and not steps["seaclip"]["run"]
+    assert steps["pseudo_label"]["why"].startswith("skipped: they need CLIP weights")
+    assert steps["seaclip"]["why"].startswith("skipped: No CLIP weights")
+    assert "seagrass weights import" in steps["seaclip"]["how_to_enable"]
     assert "SeaCLIP will be skipped" in body["plan"]["summary"]
     assert body["job"] is None and body["serving"]["label"] == "no model yet"
 
