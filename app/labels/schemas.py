@@ -37,7 +37,12 @@ class CellsState(BaseModel):
     rows: int
     cols: int
     cells: list[CellRead]
-    # Trainings this save started under an automatic retraining policy ({kind: job id}).
+
+
+class CellsWritten(CellsState):
+    """The state after a write, and the trainings it started under an automatic
+    retraining policy ({kind: job id}), so the review screen can say so."""
+
     trainings_started: dict[str, int] = Field(default_factory=dict)
 
 

@@ -17,6 +17,7 @@ from app.labels.schemas import (
     BulkImageLabelsResult,
     CellsState,
     CellsWrite,
+    CellsWritten,
     ImageLabelRead,
     ImageLabelWrite,
     LabelEventRead,
@@ -81,7 +82,7 @@ def get_cells(
 
 @router.put(
     "/images/{image_id}/cells",
-    response_model=CellsState,
+    response_model=CellsWritten,
     responses=problem_responses(409),
     summary="Set cells; refused with 409 and the current state when base_version is stale",
 )
@@ -90,11 +91,11 @@ def put_cells(
     body: CellsWrite,
     user: User = Depends(current_user),
     session: Session = Depends(get_session),
-) -> CellsState:
+) -> CellsWritten:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.write_cells(session, access.project, image, body, user)
-    out.trainings_started = on_labels_changed(session, access.project, user.id)
-    return out
+    started = on_labels_changed(session, access.project, user.id)
+    return CellsWritten(**out.model_dump(), trainings_started=started)
 
 
 @router.get("/images/{image_id}/history", response_model=list[LabelEventRead])
