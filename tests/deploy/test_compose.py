@@ -468,8 +468,11 @@ def test_compose_process_set_runs_by_hand(
 
             def run_job(kind: str, params: dict[str, Any]) -> dict[str, Any]:
                 sent = http.post(f"/projects/{pid}/jobs", json={"kind": kind, "params": params})
-                assert sent.status_code == 202, sent.text
-                job_id = sent.json()["id"]
+                # 409: the identical job is already queued (the first model's own
+                # prediction refresh); follow that one.
+                assert sent.status_code in (202, 409), sent.text
+                body = sent.json()
+                job_id = body["id"] if sent.status_code == 202 else body["existing_job"]["id"]
                 box: dict[str, Any] = {}
 
                 def finished() -> bool:
