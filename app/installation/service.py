@@ -31,6 +31,8 @@ FORGET_AFTER = dt.timedelta(days=1)
 class WeightsMissing(SeagrassError):
     """Weights a job needs are not installed; the message says how to add them."""
 
+    retryable = False  # running the job again cannot help until weights are added
+
 
 @dataclass(frozen=True)
 class WeightStatus:

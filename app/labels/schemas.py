@@ -39,6 +39,13 @@ class CellsState(BaseModel):
     cells: list[CellRead]
 
 
+class CellsWritten(CellsState):
+    """The state after a write, and the trainings it started under an automatic
+    retraining policy ({kind: job id}), so the review screen can say so."""
+
+    trainings_started: dict[str, int] = Field(default_factory=dict)
+
+
 class CellWrite(BaseModel):
     row: int = Field(ge=0)
     col: int = Field(ge=0)

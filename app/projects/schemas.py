@@ -11,6 +11,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
+from app.serving.schemas import ServingRead
 
 # Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
 _COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
@@ -98,6 +99,8 @@ class ProjectRead(BaseModel):
     updated_at: dt.datetime
     # The caller's role in this project.
     role: Role | None = None
+    # What answers for the project (``app.serving``); on single-project reads.
+    serving: ServingRead | None = None
 
 
 class MemberAdd(BaseModel):
@@ -125,7 +128,10 @@ class MemberRead(BaseModel):
     created_at: dt.datetime
 
 
-def project_read(project: Any, role: Role | None) -> ProjectRead:
+def project_read(
+    project: Any, role: Role | None, serving: ServingRead | None = None
+) -> ProjectRead:
     out = ProjectRead.model_validate(project)
     out.role = role
+    out.serving = serving
     return out
