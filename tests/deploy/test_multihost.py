@@ -356,13 +356,17 @@ def test_upload_train_predict_export_across_hosts(cluster: Cluster, tmp_path: Pa
     assert trained["state"] == "succeeded", f"{trained}\n{cluster.tail('worker-b')}"
     assert cluster.ran_in(trained, "worker-b"), trained["worker"]
     version_id = trained["result"]["model_version_id"]
+    # The promotion and its prediction refresh are recorded just after the job succeeds.
+    with_predict = wait_job(
+        base, train.json()["id"], lambda j: "predict_job_ids" in j["result"], 30
+    )
     version = call("GET", f"{base}/models/{version_id}").json()
     assert version["status"] == "active"
     bundle_key = version["file_sha256"]
     bundle = bucket_objects()[f"{PREFIX}/{bundle_key[:2]}/{bundle_key}"]
     assert hashlib.sha256(bundle).hexdigest() == bundle_key
-    with_predict = wait_job(base, train.json()["id"], lambda j: "predict_job_id" in j["result"], 30)
-    predict = wait_job(base, with_predict["result"]["predict_job_id"], finished, 120)
+    (predict_id,) = with_predict["result"]["predict_job_ids"]
+    predict = wait_job(base, predict_id, finished, 120)
     assert predict["state"] == "succeeded", f"{predict}\n{cluster.tail('worker-c')}"
     assert cluster.ran_in(predict, "worker-c") and predict["result"]["predicted"] == IMAGES
     for image_id in ids.values():
