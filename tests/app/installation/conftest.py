@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 import torch
 from torchvision.models import resnet18
 
-from tests.worker.conftest import TINY_CLIP
+from tests.ml.clip_helpers import build_tiny_clip
 
 
 @pytest.fixture(scope="session")
@@ -24,13 +23,5 @@ def resnet18_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_clip_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """(model config JSON, checkpoint) of a very small open_clip, as a lab might carry in."""
-    import open_clip
-
-    folder = tmp_path_factory.mktemp("tinyclip")
-    config = folder / "TinyCLIP.json"
-    config.write_text(json.dumps(TINY_CLIP))
-    open_clip.add_model_config(config)
-    torch.manual_seed(0)
-    checkpoint = folder / "tiny-clip.pt"
-    torch.save(open_clip.create_model("TinyCLIP").state_dict(), checkpoint)
-    return config, checkpoint
+    tiny = build_tiny_clip(tmp_path_factory.mktemp("tinyclip"))
+    return tiny.config, tiny.checkpoint
