@@ -18,14 +18,12 @@ import torch
 
 from ml.errors import BundleError
 from ml.grid import validate_grid
-from ml.models import PatchClassifier
+from ml.models import BACKBONES, DEFAULT_BACKBONE, IMAGENET_MEAN, IMAGENET_STD, PatchClassifier
 from ml.options import INFERENCE_PATHS, MODEL_KINDS
 
 FORMAT_VERSION = 1
 ModelKind = Literal["seafeats", "seaclip"]
 InferencePath = Literal["patch", "whole"]
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 # SeaFeats is trained on whole images, SeaCLIP on cropped patches (DESIGN section 2).
 DEFAULT_INFERENCE_PATH: dict[str, str] = {"seafeats": "whole", "seaclip": "patch"}
 
@@ -46,6 +44,8 @@ class BundleMeta:
     provenance: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
+    # The encoder family (ml.models.BACKBONES); bundles written before it are ResNet-18.
+    backbone: str = DEFAULT_BACKBONE
 
     def validate(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -59,6 +59,10 @@ class BundleMeta:
         validate_grid(self.rows, self.cols)
         if self.patch_size is not None and self.patch_size < 32:
             raise BundleError(f"patch size must be at least 32 px, got {self.patch_size}")
+        if self.backbone not in BACKBONES:
+            raise BundleError(
+                f"unknown backbone {self.backbone!r}; expected one of {sorted(BACKBONES)}"
+            )
 
 
 @dataclass
@@ -76,6 +80,7 @@ def new_bundle(
     patch_size: int | None = 224,
     inference_path: str | None = None,
     provenance: dict[str, Any] | None = None,
+    backbone: str = DEFAULT_BACKBONE,
 ) -> ModelBundle:
     """An untrained (randomly initialised) bundle."""
     meta = BundleMeta(
@@ -86,9 +91,10 @@ def new_bundle(
         patch_size=patch_size,
         inference_path=inference_path or DEFAULT_INFERENCE_PATH.get(kind, "patch"),
         provenance=dict(provenance or {"trained": False}),
+        backbone=backbone,
     )
     meta.validate()
-    return ModelBundle(meta=meta, model=PatchClassifier(len(classes)))
+    return ModelBundle(meta=meta, model=PatchClassifier(len(classes), backbone=backbone))
 
 
 def save_bundle(bundle: ModelBundle, path: str | Path) -> str:
@@ -174,7 +180,7 @@ def load_bundle(
             f"{path} was trained for classes {meta.classes}, "
             f"but the project uses {list(expected_classes)}"
         )
-    model = PatchClassifier(len(meta.classes))
+    model = PatchClassifier(len(meta.classes), backbone=meta.backbone)
     try:
         model.load_state_dict(payload["state_dict"])
     except (KeyError, RuntimeError) as exc:

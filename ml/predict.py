@@ -150,8 +150,12 @@ class InferenceNetwork(nn.Module):
         encoder: nn.Module = copy.deepcopy(model.encoder).eval()
         if dtype is not None and not autocast:
             from torch.fx.experimental.optimization import fuse
+            from torch.fx.proxy import TraceError
 
-            encoder = fuse(encoder).to(dtype)
+            try:
+                encoder = fuse(encoder).to(dtype)
+            except TraceError:  # EfficientNet's same-padding branches on input size
+                encoder = encoder.to(dtype)
         self.encoder = encoder.to(memory_format=torch.channels_last)
         self.head = copy.deepcopy(model.head).eval()
         mean = torch.tensor(bundle.meta.mean, dtype=torch.float32).view(1, 3, 1, 1)

@@ -57,6 +57,17 @@ def add_grid_arguments(parser: argparse.ArgumentParser, *, patch_size: int = 64)
     )
 
 
+def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
+    from ml.models import BACKBONES, DEFAULT_BACKBONE
+
+    parser.add_argument(
+        "--backbone",
+        choices=sorted(BACKBONES),
+        default=DEFAULT_BACKBONE,
+        help=f"encoder network (default {DEFAULT_BACKBONE}; an --init bundle brings its own)",
+    )
+
+
 def add_run_arguments(
     parser: argparse.ArgumentParser, *, epochs: int, lr: float, batch_size: int
 ) -> None:
@@ -137,6 +148,7 @@ def _register_simclr(train_subparsers: argparse._SubParsersAction[argparse.Argum
     )
     parser.add_argument("--data", required=True, help="folder of images (any layout)")
     parser.add_argument("--out", required=True, help="encoder file to write")
+    add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=64)
     add_run_arguments(parser, epochs=20, lr=1e-3, batch_size=64)
     parser.add_argument("--crop-size", type=int, default=None, help="view size (default: patch)")
@@ -164,6 +176,7 @@ def _run_simclr(args: argparse.Namespace) -> int:
         cols=args.cols,
         lr=args.lr,
         temperature=args.temperature,
+        backbone=args.backbone,
         seed=args.seed,
         device=args.device,
         num_threads=args.threads,
@@ -190,8 +203,10 @@ def _register_seafeats(
     parser.add_argument(
         "--init",
         default="random",
-        help="random, an encoder file from `train simclr`, or a model bundle",
+        help="random, imagenet (the backbone's packaged ImageNet weights), an ImageNet "
+        "state dict file, an encoder file from `train simclr`, or a model bundle",
     )
+    add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=64)
     add_run_arguments(parser, epochs=30, lr=1e-4, batch_size=3)
     parser.add_argument(
@@ -242,6 +257,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         data_dir=args.data,
         out=args.out,
         init=args.init,
+        backbone=args.backbone,
         epochs=args.epochs,
         lr=args.lr,
         encoder_lr=args.encoder_lr,

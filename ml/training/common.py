@@ -27,9 +27,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from ml.bundle import atomic_torch_save
+from ml.bundle import atomic_torch_save, file_sha256, load_bundle
 from ml.device import autocast_dtype, pick_device
-from ml.errors import SeagrassError
+from ml.errors import BundleError, SeagrassError
+from ml.models import IMAGENET, PatchClassifier, create_model, load_encoder_weights
 
 CHECKPOINT_FORMAT = "seagrass-train-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -483,6 +484,59 @@ class _TqdmProgress:
 
     def __exit__(self, *exc: object) -> None:
         self.bar.close()
+
+
+# ----------------------------------------------------------------------- initial model
+
+
+def initial_model(
+    init: str | Path, classes: Sequence[str], backbone: str
+) -> tuple[PatchClassifier, dict[str, Any]]:
+    """The starting model for ``init`` and a record of where it came from.
+
+    ``init``: "random" or "imagenet" (the backbone's packaged ImageNet weights), a
+    seagrass bundle (all weights; only the encoder when its classes differ) or an
+    encoder file (an ImageNet state dict or a SimCLR encoder). A bundle brings its own
+    backbone; ``backbone`` applies to everything else.
+    """
+    if str(init) in ("random", IMAGENET):
+        try:
+            model = create_model(
+                len(classes), backbone=backbone, encoder_weights=None if init == "random" else init
+            )
+        except BundleError as exc:
+            raise TrainingError(f"--init {init}: {exc}") from exc
+        return model, {"init": str(init), "backbone": backbone}
+    path = Path(init)
+    if not path.is_file():
+        raise TrainingError(
+            f"--init must be 'random', 'imagenet', an encoder file or a bundle; not found: {path}"
+        )
+    info: dict[str, Any] = {"init": str(path), "init_sha256": file_sha256(path)}
+    try:
+        bundle = load_bundle(path)
+    except BundleError:
+        bundle = None
+    if bundle is not None:
+        model = create_model(len(classes), backbone=bundle.meta.backbone)
+        if bundle.meta.classes == list(classes):
+            model.load_state_dict(bundle.model.state_dict())
+            info["init_kind"] = f"bundle:{bundle.meta.kind}"
+        else:
+            model.encoder.load_state_dict(bundle.model.encoder.state_dict())
+            info["init_kind"] = f"bundle-encoder:{bundle.meta.kind}"
+        info["backbone"] = model.backbone
+        return model, info
+    model = create_model(len(classes), backbone=backbone)
+    try:
+        load_encoder_weights(model, path)
+    except BundleError as exc:
+        raise TrainingError(
+            f"--init {path} is not a readable encoder or bundle for {backbone}: "
+            f"{str(exc).splitlines()[0]}"
+        ) from exc
+    info.update(init_kind="encoder", backbone=backbone)
+    return model, info
 
 
 # ----------------------------------------------------------------------- class weights

@@ -24,12 +24,11 @@ import torch
 from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
 from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
-from ml.errors import BundleError
 from ml.grid import validate_grid
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
 from ml.losses import weighted_cross_entropy
 from ml.metrics import classification_report
-from ml.models import PatchClassifier, create_model, load_encoder_weights
+from ml.models import DEFAULT_BACKBONE, PatchClassifier
 from ml.patches import load_grid_patches, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -40,6 +39,7 @@ from ml.training.common import (
     build_provenance,
     checkpoint_path_for,
     grad_scaler,
+    initial_model,
     parse_class_weights,
     resolve_device,
     run_epochs,
@@ -133,41 +133,6 @@ def load_labelled_patches(
     return torch.cat(patches), torch.tensor(targets, dtype=torch.long)
 
 
-def _initial_model(
-    init: str | Path, classes: Sequence[str]
-) -> tuple[PatchClassifier, dict[str, Any]]:
-    """``random``, a seagrass bundle (all weights; encoder only if classes differ), or
-    an encoder file (torchvision ResNet-18 state dict, or a SimCLR encoder)."""
-    if str(init) == "random":
-        return create_model(len(classes)), {"init": "random"}
-    path = Path(init)
-    if not path.is_file():
-        raise TrainingError(f"--init must be 'random' or an existing file, got {init}")
-    info: dict[str, Any] = {"init": str(path), "init_sha256": file_sha256(path)}
-    try:
-        bundle = load_bundle(path)
-    except BundleError:
-        bundle = None
-    model = create_model(len(classes))
-    if bundle is not None:
-        if bundle.meta.classes == list(classes):
-            model.load_state_dict(bundle.model.state_dict())
-            info["init_kind"] = f"bundle:{bundle.meta.kind}"
-        else:
-            model.encoder.load_state_dict(bundle.model.encoder.state_dict())
-            info["init_kind"] = f"bundle-encoder:{bundle.meta.kind}"
-        return model, info
-    try:
-        load_encoder_weights(model, path)
-    except (BundleError, RuntimeError) as exc:
-        raise TrainingError(
-            f"--init {path} is neither a model bundle nor ResNet-18 encoder weights: "
-            f"{str(exc).splitlines()[0]}"
-        ) from exc
-    info["init_kind"] = "encoder"
-    return model, info
-
-
 def _evaluate(
     model: PatchClassifier,
     patches: torch.Tensor,
@@ -216,6 +181,7 @@ def train_seaclip(
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
     reviewed_weight: float = 1.0,
+    backbone: str = DEFAULT_BACKBONE,
 ) -> ModelBundle:
     """Train SeaCLIP on the pseudo-labelled cells of ``data_dir``; save a bundle to ``out``.
 
@@ -225,7 +191,8 @@ def train_seaclip(
     strong augmentation; ``resume`` continues an interrupted run from ``out``'s
     checkpoint (``out.ckpt``). ``augment`` is one of none/flips/strong (default flips,
     strong when fine-tuning). ``reviewed_weight``: how many pseudo-labelled patches one
-    reviewed patch counts for in the loss.
+    reviewed patch counts for in the loss. ``init``: "random", "imagenet" (for a
+    ``backbone`` with packaged ImageNet weights), an encoder file or a bundle.
     """
     validate_grid(rows, cols)
     if epochs < 1:
@@ -327,7 +294,7 @@ def train_seaclip(
             if not val_cells:
                 raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
             val = load_labelled_patches(val_cells, rows, cols, patch_size)
-        model, init_info = _initial_model(start_from, class_list)
+        model, init_info = initial_model(start_from, class_list, backbone)
         model.to(run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=lr)
         state = TrainState(model=model, optimizer=optimizer, config=config)
@@ -410,6 +377,7 @@ def train_seaclip(
         patch_size=patch_size,
         inference_path="patch",
         provenance=provenance,
+        backbone=model.backbone,
     )
     bundle.model.load_state_dict({k: v.detach().cpu() for k, v in model.state_dict().items()})
     bundle.model.eval()

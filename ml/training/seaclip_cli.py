@@ -9,7 +9,7 @@ from ml.errors import SeagrassError
 
 
 def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from ml.cli.train import add_grid_arguments, add_run_arguments
+    from ml.cli.train import add_backbone_argument, add_grid_arguments, add_run_arguments
 
     parser = train_subparsers.add_parser(
         "seaclip",
@@ -25,9 +25,10 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
     parser.add_argument(
         "--init",
         default="random",
-        help="random, a ResNet-18 state dict file (e.g. ImageNet), an encoder from "
-        "`train simclr`, or a model bundle",
+        help="random, imagenet (the backbone's packaged ImageNet weights), an ImageNet "
+        "state dict file, an encoder from `train simclr`, or a model bundle",
     )
+    add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=64)
     add_run_arguments(parser, epochs=10, lr=1e-4, batch_size=32)
     parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
@@ -77,6 +78,7 @@ def run_seaclip(args: argparse.Namespace) -> int:
         pseudo_labels=args.pseudo_labels,
         out=args.out,
         init=args.init,
+        backbone=args.backbone,
         epochs=args.epochs,
         lr=args.lr,
         batch_size=args.batch_size,

@@ -36,13 +36,13 @@ import torch.nn.functional as F
 from ml.augment import flip_grid, strong_whole_image
 from ml.bundle import ModelBundle, load_bundle, new_bundle, save_bundle
 from ml.datasets import scan_labelled_folder
-from ml.errors import BundleError, SeagrassError
+from ml.errors import SeagrassError
 from ml.grid import validate_grid
 from ml.imageio import find_images
 from ml.labels import image_key, match_images, read_cell_labels
 from ml.losses import class_templates, template_pseudo_labels, weighted_cross_entropy
 from ml.metrics import classification_report
-from ml.models import PatchClassifier, create_model, load_encoder_weights
+from ml.models import DEFAULT_BACKBONE, PatchClassifier
 from ml.patches import load_many, load_whole_image, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -53,6 +53,7 @@ from ml.training.common import (
     build_provenance,
     checkpoint_path_for,
     grad_scaler,
+    initial_model,
     parse_class_weights,
     resolve_device,
     run_epochs,
@@ -295,39 +296,17 @@ def pseudo_label_stats(
 
 
 def _initial_model(
-    init: str | Path, classes: list[str], resume_from: str | Path | None
+    init: str | Path, classes: list[str], resume_from: str | Path | None, backbone: str
 ) -> tuple[PatchClassifier, dict[str, Any]]:
     """The starting model for --init / --resume-from and a record of where it came from."""
     if resume_from is not None:
         bundle = load_bundle(resume_from, expected_classes=classes)
-        return bundle.model, {"resume_from": str(resume_from), "resume_from_kind": bundle.meta.kind}
-    if str(init) == "random":
-        return create_model(len(classes)), {"init": "random"}
-    path = Path(init)
-    if not path.is_file():
-        raise TrainingError(
-            f"--init must be 'random', an encoder file or a bundle; not found: {path}"
-        )
-    try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # corrupt or foreign file
-        raise TrainingError(f"--init {path} is not a readable encoder or bundle: {exc}") from exc
-    if isinstance(payload, dict) and payload.get("format") == "seagrass-bundle":
-        bundle = load_bundle(path)
-        model = create_model(len(classes))
-        if bundle.meta.classes == classes:
-            model.load_state_dict(bundle.model.state_dict())
-            return model, {"init": str(path), "init_kind": "bundle"}
-        model.encoder.load_state_dict(bundle.model.encoder.state_dict())
-        return model, {"init": str(path), "init_kind": "bundle encoder (other classes)"}
-    model = create_model(len(classes))
-    try:
-        load_encoder_weights(model, path)
-    except (BundleError, RuntimeError) as exc:
-        raise TrainingError(
-            f"--init {path} does not hold ResNet-18 encoder weights: {exc}"
-        ) from exc
-    return model, {"init": str(path), "init_kind": "encoder"}
+        return bundle.model, {
+            "resume_from": str(resume_from),
+            "resume_from_kind": bundle.meta.kind,
+            "backbone": bundle.meta.backbone,
+        }
+    return initial_model(init, classes, backbone)
 
 
 def _validation_set(
@@ -395,10 +374,12 @@ def train_seafeats(
     reviewed_weight: float = 1.0,
     review_prior: float | None = None,
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
+    backbone: str = DEFAULT_BACKBONE,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
 
-    ``init``: "random", an encoder from ``train_simclr`` or a bundle. ``resume_from``
+    ``init``: "random", "imagenet" (for a ``backbone`` with packaged ImageNet weights),
+    an encoder file (SimCLR's, or ImageNet weights) or a bundle. ``resume_from``
     fine-tunes a trained bundle with strong augmentation (``augment`` "strong"; the
     default otherwise is random flips). ``threshold`` None compares templates only
     (the default: see the module docstring). ``resume`` continues an interrupted run
@@ -453,7 +434,7 @@ def train_seafeats(
             if val_images is not None and val_labels is not None
             else None
         )
-        model, init_record = _initial_model(init, class_list, resume_from)
+        model, init_record = _initial_model(init, class_list, resume_from, backbone)
         model.to(run_device)
         # The feature-similarity labels come from the encoder being trained: fine-tuning
         # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
@@ -647,6 +628,7 @@ def train_seafeats(
         patch_size=patch_size,
         inference_path="whole",
         provenance=provenance,
+        backbone=model.backbone,
     )
     bundle.model = model
     last = state.history[-1] if state.history else {}

@@ -1,4 +1,4 @@
-"""SimCLR pretext training of the ResNet-18 encoder on unlabeled grid patches.
+"""SimCLR pretext training of the encoder (ResNet-18 by default) on unlabeled grid patches.
 
 Every image under the data folder (any layout) is split into the grid; every cell is
 one unlabeled patch. Each step draws two augmented views of a batch of patches
@@ -19,7 +19,7 @@ from torch import nn
 from ml.augment import simclr_views
 from ml.imageio import find_images
 from ml.losses import nt_xent
-from ml.models import FEATURE_DIM, PatchClassifier
+from ml.models import DEFAULT_BACKBONE, PatchClassifier
 from ml.patches import load_grid_patches, load_many, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -44,13 +44,17 @@ PROJECTION_DIM = 128
 class SimCLRModel(nn.Module):
     """The classifier's encoder plus a projection head used only for the pretext."""
 
-    def __init__(self, projection_dim: int = PROJECTION_DIM) -> None:
+    def __init__(
+        self, projection_dim: int = PROJECTION_DIM, backbone: str = DEFAULT_BACKBONE
+    ) -> None:
         super().__init__()
-        self.encoder = PatchClassifier(2).encoder
+        classifier = PatchClassifier(2, backbone=backbone)
+        self.encoder = classifier.encoder
+        width = classifier.feature_dim
         self.projector = nn.Sequential(
-            nn.Linear(FEATURE_DIM, FEATURE_DIM),
+            nn.Linear(width, width),
             nn.ReLU(inplace=True),
-            nn.Linear(FEATURE_DIM, projection_dim),
+            nn.Linear(width, projection_dim),
         )
 
     def forward(self, views: torch.Tensor) -> torch.Tensor:
@@ -105,6 +109,7 @@ def train_simclr(
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
     resume: bool = False,
+    backbone: str = DEFAULT_BACKBONE,
 ) -> dict[str, Any]:
     """Train the encoder contrastively and save it to ``out``; return the saved payload.
 
@@ -135,6 +140,7 @@ def train_simclr(
         "weight_decay": weight_decay,
         "seed": seed,
         "projection_dim": PROJECTION_DIM,
+        "backbone": backbone,
     }
     with torch_threads(num_threads):
         seed_everything(seed)
@@ -143,7 +149,7 @@ def train_simclr(
             raise TrainingError("SimCLR needs at least 2 patches")
         steps = max(1, patches.shape[0] // batch_size)
         effective_batch = min(batch_size, patches.shape[0])
-        model = SimCLRModel().to(run_device)
+        model = SimCLRModel(backbone=backbone).to(run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs)
         state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=config)
@@ -195,7 +201,13 @@ def train_simclr(
     payload = {
         "format": ENCODER_FORMAT,
         "encoder": {k: v.detach().cpu() for k, v in model.encoder.state_dict().items()},
-        "meta": {"rows": rows, "cols": cols, "patch_size": patch_size, "provenance": provenance},
+        "meta": {
+            "rows": rows,
+            "cols": cols,
+            "patch_size": patch_size,
+            "backbone": backbone,
+            "provenance": provenance,
+        },
     }
     atomic_torch_save(payload, out)
     checkpoint.unlink(missing_ok=True)

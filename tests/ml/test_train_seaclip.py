@@ -291,7 +291,7 @@ def _bad_csv(tmp_path: Path, name: str, body: str) -> Path:
         ("elsewhere", "none of the images"),
         ("epochs", "--epochs must be positive"),
         ("patch", "patch size must be at least 32"),
-        ("init", "--init must be 'random' or an existing file"),
+        ("init", "--init must be 'random', 'imagenet', an encoder file or a bundle"),
     ],
 )
 def test_cli_bad_input_gives_one_line(

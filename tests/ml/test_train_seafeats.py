@@ -224,7 +224,7 @@ def test_init_from_a_bundle_and_from_garbage(tiny: SyntheticSurvey, tmp_path: Pa
     source = new_bundle("seafeats", list(FOUR), rows=2, cols=2, patch_size=32)
     save_bundle(source, tmp_path / "init.pt")
     bundle = _train(tiny, tmp_path / "m.pt", epochs=1, init=tmp_path / "init.pt")
-    assert bundle.meta.provenance["hyperparameters"]["init_kind"] == "bundle"
+    assert bundle.meta.provenance["hyperparameters"]["init_kind"] == "bundle:seafeats"
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"\x00not torch")
     with pytest.raises(SeagrassError, match="not a readable encoder or bundle"):

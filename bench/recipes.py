@@ -1,0 +1,323 @@
+"""Which SeaFeats recipe makes the best map: a thin driver over the trainers.
+
+On two benches with true cell labels, the photographic one (``bench.photographic``:
+crops of real photos) and the procedural one (``ml.synthetic``), trains each recipe
+with several seeds and scores every test cell: class-weighted F1 (support-weighted over
+the four classes) and binary F1 (seagrass vs background). Beside them it prints the
+naive baseline (every cell gets its image's label) and, as recipes named
+``supervised*``, the same network trained on the true cells of the training images.
+
+Every run appends one JSON line to ``--results`` as soon as it ends, so a sweep can be
+cut short, resumed (runs already in the file are skipped) and summarised later::
+
+    .venv/bin/python -m bench.recipes --bench photographic --recipes random,supervised \\
+        --seeds 0,1,2 --results /tmp/recipes.jsonl
+    .venv/bin/python -m bench.recipes --summary /tmp/recipes.jsonl
+    .venv/bin/python -m bench.recipes --list
+
+Recipes differ from the service's Train SeaFeats settings (``BASE``) only where their
+entry says so. CPU threads, the CPU model and the load average go into every record:
+F1 does not depend on load, wall time does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ml.device import cpu_has_fast_bf16, cpu_model
+from ml.evaluate import score_naive
+from ml.imageio import find_images
+from ml.metrics import Report, classification_report
+from ml.patches import load_whole_image
+from ml.synthetic import SyntheticSurvey, make_survey
+from ml.training.seafeats import load_cell_grid, predict_cells, train_seafeats
+from ml.training.simclr import train_simclr
+
+CPU = torch.device("cpu")
+
+# What the service's Train SeaFeats job runs today (10 epochs at 64 px, random init,
+# the trainer's own lr, batch, pseudo-label rule and class weights).
+BASE: dict[str, Any] = {"epochs": 10, "init": "random"}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """SeaFeats settings over ``BASE``; ``simclr`` pretrains the encoder first."""
+
+    about: str
+    seafeats: dict[str, Any] = field(default_factory=dict)
+    simclr: dict[str, Any] | None = None
+    supervised: bool = False
+
+
+RECIPES: dict[str, Recipe] = {
+    "random": Recipe("the service's settings: random init, 10 epochs"),
+    "random-5ep": Recipe("random init, 5 epochs", {"epochs": 5}),
+    "random-20ep": Recipe("random init, 20 epochs", {"epochs": 20}),
+    "random-whole": Recipe(
+        "random init, templates from whole-image features (the paper's pooling)",
+        {"label_features": "whole"},
+    ),
+    "random-online": Recipe(
+        "random init, pseudo-labels updated every batch", {"online_labels": True}
+    ),
+    "random-uniform-weights": Recipe(
+        "random init, all class weights 1", {"class_weights": [1.0, 1.0, 1.0, 1.0]}
+    ),
+    "random-enc-lr-1e-5": Recipe("random init, encoder lr 1e-5", {"encoder_lr": 1e-5}),
+    "random-lr-1e-3": Recipe("random init, head lr 1e-3 (encoder 1e-4)", {"lr": 1e-3}),
+    "effnet-imagenet": Recipe(
+        "EfficientNet-Lite0, ImageNet init",
+        {"backbone": "efficientnet_lite0", "init": "imagenet"},
+    ),
+    "effnet-imagenet-5ep": Recipe(
+        "EfficientNet-Lite0, ImageNet init, 5 epochs",
+        {"backbone": "efficientnet_lite0", "init": "imagenet", "epochs": 5},
+    ),
+    "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
+    "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
+    "simclr-crop48": Recipe(
+        "SimCLR 10 epochs with 48 px crops of 64 px patches, then SeaFeats",
+        simclr={"epochs": 10, "crop_size": 48},
+    ),
+    "supervised": Recipe(
+        "upper bound: random init trained on the true cells",
+        supervised=True,
+    ),
+    "supervised-effnet": Recipe(
+        "upper bound: EfficientNet-Lite0 ImageNet init trained on the true cells",
+        {"backbone": "efficientnet_lite0", "init": "imagenet"},
+        supervised=True,
+    ),
+}
+
+
+@dataclass
+class BenchData:
+    """A train and a test survey with true cells, and the test images as tensors."""
+
+    name: str
+    train: SyntheticSurvey
+    test: SyntheticSurvey
+    patch_size: int
+    test_images: torch.Tensor
+    truth: torch.Tensor
+
+
+def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -> BenchData:
+    """Write (or reuse) the named bench's surveys under ``work``."""
+    if name == "photographic":
+        from bench.photographic import make_photographic_survey
+
+        rows, cols, patch = 5, 8, 64
+
+        def make(folder: Path, images: int, seed: int) -> SyntheticSurvey:
+            return make_photographic_survey(folder, images=images, seed=seed, rows=rows, cols=cols)
+
+    elif name == "procedural":
+        rows, cols, patch = 3, 4, 32
+
+        def make(folder: Path, images: int, seed: int) -> SyntheticSurvey:
+            return make_survey(
+                folder, images=images, seed=seed, rows=rows, cols=cols, cell_size=(patch, patch)
+            )
+
+    else:
+        raise SystemExit(f"unknown bench {name!r}: photographic or procedural")
+    folders = {
+        split: work / f"{name}-{split}-{count}"
+        for split, count in (("train", train_images), ("test", test_images))
+    }
+    surveys = {}
+    for (split, folder), seed in zip(folders.items(), (1, 2), strict=True):
+        if not (folder / "cells.csv").is_file():
+            count = train_images if split == "train" else test_images
+            surveys[split] = make(folder, count, seed)
+        else:
+            surveys[split] = _existing_survey(folder, rows, cols)
+    test = surveys["test"]
+    paths = find_images(test.root)
+    classes = list(test.classes)
+    truth, _ = load_cell_grid(test.cells_csv, paths, test.root, classes, rows, cols)
+    images = torch.stack([load_whole_image(p, rows, cols, patch) for p in paths])
+    return BenchData(name, surveys["train"], test, patch, images, truth)
+
+
+def _existing_survey(folder: Path, rows: int, cols: int) -> SyntheticSurvey:
+    root = folder / "images"
+    classes = ("Background", "Ferny", "Rounded", "Strappy")
+    keys = tuple(p.relative_to(root).as_posix() for p in find_images(root))
+    return SyntheticSurvey(root, folder / "cells.csv", classes, rows, cols, keys)
+
+
+def score(data: BenchData, predicted: torch.Tensor) -> Report:
+    mask = data.truth >= 0
+    classes = list(data.test.classes)
+    return classification_report(data.truth[mask].numpy(), predicted[mask].numpy(), classes)
+
+
+def run_recipe(data: BenchData, name: str, seed: int, work: Path) -> dict[str, Any]:
+    """Train one recipe with one seed; its scores and timings as a JSON-safe record."""
+    recipe = RECIPES[name]
+    settings = {**BASE, **recipe.seafeats}
+    grid = {"rows": data.train.rows, "cols": data.train.cols, "patch_size": data.patch_size}
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    if recipe.simclr is not None:
+        encoder = work / f"{data.name}-{name}-{seed}-simclr.pt"
+        train_simclr(
+            data.train.root,
+            out=encoder,
+            seed=seed,
+            backbone=settings.get("backbone", "resnet18"),
+            **grid,
+            **recipe.simclr,
+        )
+        settings["init"] = encoder
+        timings["simclr_s"] = time.perf_counter() - started
+    if recipe.supervised:
+        settings["cell_labels"] = data.train.cells_csv
+    trained = time.perf_counter()
+    bundle = train_seafeats(
+        data.train.root, out=work / f"{data.name}-{name}-{seed}.pt", seed=seed, **grid, **settings
+    )
+    timings["seafeats_s"] = time.perf_counter() - trained
+    predicted = predict_cells(bundle.model, data.test_images, data.train.rows, data.train.cols, CPU)
+    timings["total_s"] = time.perf_counter() - started
+    report = score(data, predicted)
+    return {
+        "bench": data.name,
+        "recipe": name,
+        "seed": seed,
+        "f1": report.f1,
+        "binary_f1": report.presence_f1,
+        "per_class_f1": {s.name: s.f1 for s in report.per_class},
+        "collapsed": bool(bundle.meta.provenance.get("collapsed")),
+        **{k: round(v, 1) for k, v in timings.items()},
+        **machine(),
+    }
+
+
+def machine() -> dict[str, Any]:
+    return {
+        "cpu": cpu_model(),
+        "bf16_units": cpu_has_fast_bf16(),
+        "threads": torch.get_num_threads(),
+        "load_1min": round(os.getloadavg()[0], 1),
+        "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+
+
+def naive_record(data: BenchData) -> dict[str, Any]:
+    report = score_naive(data.test.root, data.test.cells_csv, list(data.test.classes)).report()
+    return {
+        "bench": data.name,
+        "recipe": "naive",
+        "seed": 0,
+        "f1": report.f1,
+        "binary_f1": report.presence_f1,
+        "total_s": 0.0,
+        **machine(),
+    }
+
+
+def read_results(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def summary(records: list[dict[str, Any]]) -> str:
+    """Mean, standard deviation and range over seeds per (bench, recipe)."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for record in records:
+        groups.setdefault((record["bench"], record["recipe"]), []).append(record)
+    lines = [
+        f"{'bench':<13} {'recipe':<24} {'n':>2}  {'F1 mean +- sd (min-max)':<26} "
+        f"{'binary F1 mean +- sd':<21} {'wall s':>7}  cpu / load"
+    ]
+    for (bench, recipe), runs in sorted(groups.items()):
+        f1 = [100 * r["f1"] for r in runs]
+        binary = [100 * r["binary_f1"] for r in runs]
+        wall = statistics.median(r.get("total_s", 0.0) for r in runs)
+        sd = statistics.stdev(f1) if len(f1) > 1 else 0.0
+        bsd = statistics.stdev(binary) if len(binary) > 1 else 0.0
+        spread = f"{statistics.mean(f1):5.1f} +- {sd:4.1f} ({min(f1):.1f}-{max(f1):.1f})"
+        loads = sorted({r["load_1min"] for r in runs})
+        lines.append(
+            f"{bench:<13} {recipe:<24} {len(runs):>2}  {spread:<26} "
+            f"{statistics.mean(binary):5.1f} +- {bsd:4.1f}{'':<8} {wall:7.0f}  "
+            f"{runs[0]['cpu']} / load {loads[0]}-{loads[-1]}"
+        )
+    return "\n".join(lines)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bench", choices=("photographic", "procedural"), default="photographic")
+    parser.add_argument("--recipes", default="random,supervised", help="comma-separated")
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
+    parser.add_argument("--train-images", type=int, default=64)
+    parser.add_argument("--test-images", type=int, default=40)
+    parser.add_argument("--workdir", type=Path, default=Path("/tmp/seagrass-recipes"))
+    parser.add_argument("--results", type=Path, default=None, help="JSON lines file to append")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--summary", type=Path, default=None, help="only summarise this file")
+    parser.add_argument("--list", action="store_true", help="list the recipes and exit")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.list:
+        for name, recipe in RECIPES.items():
+            print(f"{name:<24} {recipe.about}")
+        return 0
+    if args.summary is not None:
+        print(summary(read_results(args.summary)))
+        return 0
+    names = [n.strip() for n in args.recipes.split(",") if n.strip()]
+    unknown = [n for n in names if n not in RECIPES]
+    if unknown:
+        raise SystemExit(f"unknown recipes {unknown}; see --list")
+    seeds = [int(s) for s in args.seeds.split(",")]
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = args.results or args.workdir / "results.jsonl"
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    data = build_bench(
+        args.bench, args.workdir, train_images=args.train_images, test_images=args.test_images
+    )
+    done = {(r["bench"], r["recipe"], r["seed"]) for r in read_results(results)}
+    pending = [("naive", 0)] + [(name, seed) for seed in seeds for name in names]
+    print(f"{args.bench} bench: {len(data.test_images)} test images; {cpu_model()}", flush=True)
+    for name, seed in pending:
+        if (args.bench, name, seed) in done:
+            continue
+        record = (
+            naive_record(data) if name == "naive" else run_recipe(data, name, seed, args.workdir)
+        )
+        with results.open("a", encoding="utf-8") as handle:
+            handle.write(json.dumps(record) + "\n")
+        print(
+            f"{name} seed {seed}: F1 {100 * record['f1']:.1f}, "
+            f"binary {100 * record['binary_f1']:.1f}, {record.get('total_s', 0):.0f} s "
+            f"(load {record['load_1min']})",
+            flush=True,
+        )
+    print(summary([r for r in read_results(results) if r["bench"] == args.bench]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
