@@ -40,14 +40,16 @@ from ml.imageio import find_images
 from ml.metrics import Report, classification_report
 from ml.patches import load_whole_image
 from ml.synthetic import SyntheticSurvey, make_survey
+from ml.training.common import checkpoint_path_for
 from ml.training.seafeats import load_cell_grid, predict_cells, train_seafeats
 from ml.training.simclr import train_simclr
 
 CPU = torch.device("cpu")
 
-# What the service's Train SeaFeats job runs today (10 epochs at 64 px, random init,
-# the trainer's own lr, batch, pseudo-label rule and class weights).
-BASE: dict[str, Any] = {"epochs": 10, "init": "random"}
+# What the service's Train SeaFeats job runs (10 epochs at 64 px, random init, the
+# trainer's own lr, batch, pseudo-label rule and class weights), spelled out so a run
+# stays comparable when the defaults move.
+BASE: dict[str, Any] = {"epochs": 10, "init": "random", "lr": 1e-4, "batch_size": 3}
 
 
 @dataclass(frozen=True)
@@ -166,7 +168,9 @@ def score(data: BenchData, predicted: torch.Tensor) -> Report:
     return classification_report(data.truth[mask].numpy(), predicted[mask].numpy(), classes)
 
 
-def run_recipe(data: BenchData, name: str, seed: int, work: Path) -> dict[str, Any]:
+def run_recipe(
+    data: BenchData, name: str, seed: int, work: Path, threads: int | None
+) -> dict[str, Any]:
     """Train one recipe with one seed; its scores and timings as a JSON-safe record."""
     recipe = RECIPES[name]
     settings = {**BASE, **recipe.seafeats}
@@ -179,6 +183,7 @@ def run_recipe(data: BenchData, name: str, seed: int, work: Path) -> dict[str, A
             data.train.root,
             out=encoder,
             seed=seed,
+            num_threads=threads,
             backbone=settings.get("backbone", "resnet18"),
             **grid,
             **recipe.simclr,
@@ -188,8 +193,17 @@ def run_recipe(data: BenchData, name: str, seed: int, work: Path) -> dict[str, A
     if recipe.supervised:
         settings["cell_labels"] = data.train.cells_csv
     trained = time.perf_counter()
+    out = work / f"{data.name}-{name}-{seed}.pt"
+    # A run cut short (a killed sweep) continues from its last epoch's checkpoint.
+    resume = checkpoint_path_for(out).is_file()
     bundle = train_seafeats(
-        data.train.root, out=work / f"{data.name}-{name}-{seed}.pt", seed=seed, **grid, **settings
+        data.train.root,
+        out=out,
+        seed=seed,
+        resume=resume,
+        num_threads=threads,
+        **grid,
+        **settings,
     )
     timings["seafeats_s"] = time.perf_counter() - trained
     predicted = predict_cells(bundle.model, data.test_images, data.train.rows, data.train.cols, CPU)
@@ -305,7 +319,9 @@ def main(argv: list[str] | None = None) -> int:
         if (args.bench, name, seed) in done:
             continue
         record = (
-            naive_record(data) if name == "naive" else run_recipe(data, name, seed, args.workdir)
+            naive_record(data)
+            if name == "naive"
+            else run_recipe(data, name, seed, args.workdir, args.threads)
         )
         with results.open("a", encoding="utf-8") as handle:
             handle.write(json.dumps(record) + "\n")

@@ -13,3 +13,16 @@ PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 # seeds): with 5 % of cells corrected, weight 5 added 5.4 F1 points over the same
 # fine-tune without corrections, weight 1 added 2.4; weight 20 did worse.
 REVIEWED_WEIGHT = 5.0
+
+# The SeaFeats recipe every entry point starts from: ``train_seafeats``'s defaults, the
+# ``train seafeats`` CLI and (through these names) the service's train jobs. Measured
+# in bench/recipes.py on the photographic and procedural benches (see the README's
+# "Which recipe" section): 10 epochs from random init at 64 px cells, templates from
+# each cell encoded alone, scored best of the image-label recipes measured there, and
+# keeps the time to a first map of 64 images on two CPU cores within minutes.
+SEAFEATS_EPOCHS = 10
+SEAFEATS_INIT = "random"
+SEAFEATS_PATCH_SIZE = 64
+SEAFEATS_LR = 1e-4
+SEAFEATS_BATCH_SIZE = 3
+SEAFEATS_LABEL_FEATURES = "patch"

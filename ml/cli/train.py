@@ -17,6 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from ml.errors import SeagrassError
+from ml.options import (
+    SEAFEATS_BATCH_SIZE,
+    SEAFEATS_EPOCHS,
+    SEAFEATS_INIT,
+    SEAFEATS_LABEL_FEATURES,
+    SEAFEATS_LR,
+    SEAFEATS_PATCH_SIZE,
+)
 
 TRAINER_REGISTRARS: tuple[str, ...] = ("ml.training.seaclip_cli:register_seaclip",)
 
@@ -202,13 +210,15 @@ def _register_seafeats(
     parser.add_argument("--out", required=True, help="model bundle to write")
     parser.add_argument(
         "--init",
-        default="random",
-        help="random, imagenet (the backbone's packaged ImageNet weights), an ImageNet "
-        "state dict file, an encoder file from `train simclr`, or a model bundle",
+        default=SEAFEATS_INIT,
+        help="random (default), imagenet (the backbone's packaged ImageNet weights), an "
+        "ImageNet state dict file, an encoder file from `train simclr`, or a model bundle",
     )
     add_backbone_argument(parser)
-    add_grid_arguments(parser, patch_size=64)
-    add_run_arguments(parser, epochs=30, lr=1e-4, batch_size=3)
+    add_grid_arguments(parser, patch_size=SEAFEATS_PATCH_SIZE)
+    add_run_arguments(
+        parser, epochs=SEAFEATS_EPOCHS, lr=SEAFEATS_LR, batch_size=SEAFEATS_BATCH_SIZE
+    )
     parser.add_argument(
         "--threshold",
         default="none",
@@ -225,7 +235,7 @@ def _register_seafeats(
     parser.add_argument(
         "--label-features",
         choices=("whole", "patch"),
-        default="patch",
+        default=SEAFEATS_LABEL_FEATURES,
         help="how cells are encoded for templates and pseudo-labels: patch (each cell "
         "alone; default, measured better at small cells) or whole (pooled from the "
         "whole-image pass, as the paper)",

@@ -43,6 +43,14 @@ from ml.labels import image_key, match_images, read_cell_labels
 from ml.losses import class_templates, template_pseudo_labels, weighted_cross_entropy
 from ml.metrics import classification_report
 from ml.models import DEFAULT_BACKBONE, PatchClassifier
+from ml.options import (
+    SEAFEATS_BATCH_SIZE,
+    SEAFEATS_EPOCHS,
+    SEAFEATS_INIT,
+    SEAFEATS_LABEL_FEATURES,
+    SEAFEATS_LR,
+    SEAFEATS_PATCH_SIZE,
+)
 from ml.patches import load_many, load_whole_image, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -348,11 +356,11 @@ def train_seafeats(
     data_dir: str | Path,
     *,
     out: str | Path,
-    init: str | Path = "random",
-    epochs: int = 30,
-    lr: float = 1e-4,
-    batch_size: int = 3,
-    patch_size: int | None = 64,
+    init: str | Path = SEAFEATS_INIT,
+    epochs: int = SEAFEATS_EPOCHS,
+    lr: float = SEAFEATS_LR,
+    batch_size: int = SEAFEATS_BATCH_SIZE,
+    patch_size: int | None = SEAFEATS_PATCH_SIZE,
     rows: int = 5,
     cols: int = 8,
     threshold: float | None = None,
@@ -370,7 +378,7 @@ def train_seafeats(
     num_threads: int | None = None,
     online_labels: bool = False,
     encoder_lr: float | None = None,
-    label_features: str = "patch",
+    label_features: str = SEAFEATS_LABEL_FEATURES,
     reviewed_weight: float = 1.0,
     review_prior: float | None = None,
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
