@@ -36,7 +36,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from ml.bundle import new_bundle, save_bundle  # noqa: E402
+from ml.bundle import load_bundle, new_bundle, save_bundle  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from ml.ensemble import ensemble_logits  # noqa: E402
 from ml.imageio import load_image  # noqa: E402
@@ -175,7 +175,7 @@ def photo_jpeg(width: int, height: int, variant: int) -> bytes:
     return buffer.getvalue()
 
 
-def timed_rate(fn: Callable[[], None], count: int, device: torch.device, runs: int) -> float:
+def timed_rate(fn: Callable[[], object], count: int, device: torch.device, runs: int) -> float:
     """Items per second: ``count`` items per call, median of ``runs`` calls after a warm-up."""
     fn()
     times = []
@@ -196,11 +196,9 @@ def inference_stage(args: argparse.Namespace, work: Path, device: torch.device) 
         bundle = new_bundle(kind, CLASSES, rows=ROWS, cols=COLS, patch_size=None)
         paths.append(work / f"{kind}-random.pt")
         save_bundle(bundle, paths[-1])
-    from ml.bundle import load_bundle
-
     bundles = [load_bundle(p) for p in paths]
     jpegs = [photo_jpeg(args.width, args.height, i) for i in range(min(args.images, 4))]
-    decode = timed_rate(lambda: [load_image(j) for j in jpegs] and None, len(jpegs), device, 3)
+    decode = timed_rate(lambda: [load_image(j) for j in jpegs], len(jpegs), device, 3)
     say(
         f"JPEG decode {args.width}x{args.height} with Pillow, one CPU thread: {decode:.1f} images/s"
     )
@@ -208,20 +206,18 @@ def inference_stage(args: argparse.Namespace, work: Path, device: torch.device) 
         from torchvision.io import decode_jpeg
 
         data = [torch.frombuffer(bytearray(j), dtype=torch.uint8) for j in jpegs]
-        gpu_decode = timed_rate(
-            lambda: decode_jpeg(data, device=device) and None, len(data), device, 3
-        )
+        gpu_decode = timed_rate(lambda: decode_jpeg(data, device=device), len(data), device, 3)
         say(f"JPEG decode on the GPU (nvjpeg, batch {len(data)}): {gpu_decode:.1f} images/s")
 
     for compile in (False, True) if device.type == "cuda" and not args.no_compile else (False,):
         predictor = Predictor(bundles, device=device, patch_size=None, compile=compile)
         loaded = [predictor.load(j) for j in jpegs]
-        rate = timed_rate(
-            lambda p=predictor, ls=loaded: [p.predict(x) for x in ls] and None,
-            len(loaded),
-            device,
-            args.runs,
-        )
+
+        def predict_all(predictor: Predictor = predictor, loaded: list[Any] = loaded) -> None:
+            for image in loaded:
+                predictor.predict(image)
+
+        rate = timed_rate(predict_all, len(loaded), device, args.runs)
         say(
             f"(a) Predictor, two models, native resolution, decoded photos, "
             f"{predictor.describe()['precision']}, compile={compile}: {rate:.1f} images/s"

@@ -174,7 +174,11 @@ def run_recipe(
     """Train one recipe with one seed; its scores and timings as a JSON-safe record."""
     recipe = RECIPES[name]
     settings = {**BASE, **recipe.seafeats}
-    grid = {"rows": data.train.rows, "cols": data.train.cols, "patch_size": data.patch_size}
+    grid: dict[str, Any] = {
+        "rows": data.train.rows,
+        "cols": data.train.cols,
+        "patch_size": data.patch_size,
+    }
     timings: dict[str, float] = {}
     started = time.perf_counter()
     if recipe.simclr is not None:
