@@ -257,8 +257,9 @@ def read_results(path: Path) -> list[dict[str, Any]]:
 
 def summary(records: list[dict[str, Any]]) -> str:
     """Mean, standard deviation and range over seeds per (bench, recipe)."""
+    latest = {(r["bench"], r["recipe"], r["seed"]): r for r in records}  # reruns: the last
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for record in records:
+    for record in latest.values():
         groups.setdefault((record["bench"], record["recipe"]), []).append(record)
     lines = [
         f"{'bench':<13} {'recipe':<24} {'n':>2}  {'F1 mean +- sd (min-max)':<26} "
@@ -290,7 +291,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/seagrass-recipes"))
     parser.add_argument("--results", type=Path, default=None, help="JSON lines file to append")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    parser.add_argument("--summary", type=Path, default=None, help="only summarise this file")
+    parser.add_argument(
+        "--summary", type=Path, nargs="+", default=None, help="only summarise these files"
+    )
     parser.add_argument("--list", action="store_true", help="list the recipes and exit")
     return parser.parse_args(argv)
 
@@ -302,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<24} {recipe.about}")
         return 0
     if args.summary is not None:
-        print(summary(read_results(args.summary)))
+        print(summary([r for path in args.summary for r in read_results(path)]))
         return 0
     names = [n.strip() for n in args.recipes.split(",") if n.strip()]
     unknown = [n for n in names if n not in RECIPES]
