@@ -302,7 +302,14 @@ def start_server(
          "--no-access-log"],
         cwd=repo, env=env, stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
+    return wait_until_healthy(process, port, log_path, 60)
+
+
+def wait_until_healthy(
+    process: subprocess.Popen[bytes], port: int, log_path: Path, seconds: float
+) -> subprocess.Popen[bytes]:
+    """Wait for a server on ``port`` to answer /healthz; stop it if it never does."""
+    deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise SystemExit(
@@ -315,7 +322,7 @@ def start_server(
             pass
         time.sleep(0.2)
     process.terminate()
-    raise SystemExit("server did not answer /healthz within 60 s")
+    raise SystemExit(f"server did not answer /healthz within {seconds:.0f} s")
 
 
 # --- measuring -----------------------------------------------------------------

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from bench.api import wait_until_healthy
 from ml.device import cpu_has_fast_bf16, cpu_model
 from ml.labels import read_cell_labels
 from ml.metrics import classification_report
@@ -83,18 +84,7 @@ def start_serve(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[b
         stdout=log.open("wb"),
         stderr=subprocess.STDOUT,
     )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise SystemExit(f"seagrass serve exited early:\n{log.read_text()[-3000:]}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return process
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    process.terminate()
-    raise SystemExit("seagrass serve did not answer /healthz within 120 s")
+    return wait_until_healthy(process, port, log, 120)
 
 
 def photo_bytes(path: Path, native: bool) -> tuple[str, bytes]:
