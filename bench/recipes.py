@@ -96,6 +96,11 @@ RECIPES: dict[str, Recipe] = {
         "upper bound: random init trained on the true cells",
         supervised=True,
     ),
+    "supervised-lr-1e-3": Recipe(
+        "upper bound: random init trained on the true cells, lr 1e-3 for head and encoder",
+        {"lr": 1e-3, "encoder_lr": 1e-3},
+        supervised=True,
+    ),
     "supervised-effnet": Recipe(
         "upper bound: EfficientNet-Lite0 ImageNet init trained on the true cells",
         {"backbone": "efficientnet_lite0", "init": "imagenet"},
