@@ -15,11 +15,11 @@ PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 REVIEWED_WEIGHT = 5.0
 
 # The SeaFeats recipe every entry point starts from: ``train_seafeats``'s defaults, the
-# ``train seafeats`` CLI and (through these names) the service's train jobs. Measured
-# in bench/recipes.py on the photographic and procedural benches (see the README's
-# "Which recipe" section): 10 epochs from random init at 64 px cells, templates from
-# each cell encoded alone, scored best of the image-label recipes measured there, and
-# keeps the time to a first map of 64 images on two CPU cores within minutes.
+# ``train seafeats`` CLI and (through these names) the service's train jobs. It is the
+# service's recipe (10 epochs from random init at 64 px cells, templates from each cell
+# encoded alone); 10 epochs keep a first map of 64 images within minutes on two CPU
+# cores. The README's "Which recipe makes the best map" gives bench/recipes.py's figures
+# for it and its alternatives, and what is still open.
 SEAFEATS_EPOCHS = 10
 SEAFEATS_INIT = "random"
 SEAFEATS_PATCH_SIZE = 64
