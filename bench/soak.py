@@ -50,6 +50,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from bench.serve import prepare, wait_until_serving  # noqa: E402
+from ml.device import cpu_model  # noqa: E402
 
 PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
@@ -156,13 +157,6 @@ def memory_kib(pid: int) -> dict[str, int]:
         if key in ("VmRSS", "VmHWM"):
             values[key] = int(rest.split()[0])
     return values
-
-
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return "unknown"
 
 
 # ------------------------------------------------------------------ load

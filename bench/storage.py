@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -54,21 +53,12 @@ from app.modelversions import service as models  # noqa: E402
 from app.predictions import service as predictions  # noqa: E402
 from app.queue import QueueSettings  # noqa: E402
 from app.storage import Storage, get_storage  # noqa: E402
+from ml.device import cpu_model  # noqa: E402
 from tests.app.helpers import multipart, multipart_headers  # noqa: E402
 from tests.support.s3server import S3Server, start_server  # noqa: E402
 from tests.worker.helpers import add_model_version, make_project  # noqa: E402
 
 UPLOAD_BATCH = 8
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def photo(seed: int, size: tuple[int, int] = (1600, 1200)) -> bytes:

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from PIL import Image
 from torch import nn
 from torch.fx.experimental.optimization import fuse
+from torch.fx.proxy import TraceError
 
 from ml.bundle import ModelBundle
 from ml.device import device_name, pick_device
@@ -145,7 +146,9 @@ class InferenceNetwork(nn.Module):
         model = bundle.model
         encoder: nn.Module = copy.deepcopy(model.encoder).eval()
         if not autocast:
-            encoder = fuse(encoder)
+            # EfficientNet's same-padding branches on the input size: it cannot be traced.
+            with contextlib.suppress(TraceError):
+                encoder = fuse(encoder)
             if variant.dtype is not None:
                 encoder = encoder.to(variant.dtype)
         self.memory_format = (

@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import BodyId
 from app.jobs.models import JobKind
-from ml.options import REVIEWED_WEIGHT
+from ml.options import REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
 
 MAX_IMAGE_IDS = 100_000
 # Ids are bounded like database ids: 2**63 is a 422, not a database error.
@@ -49,6 +49,9 @@ class ClassifierParams(TrainParams):
 
 
 class SeaFeatsParams(ClassifierParams):
+    # The library's measured defaults, so the CLI, the jobs and Train agree.
+    epochs: int = Field(default=SEAFEATS_EPOCHS, ge=1, le=1000)
+    patch_size: int = Field(default=SEAFEATS_PATCH_SIZE, ge=16, le=1024)
     # "active" (fine-tune the project's active SeaFeats model, else as "auto"), "auto"
     # (the project's latest SimCLR encoder if any, else random), "random", "simclr"
     # (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).

@@ -17,6 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from ml.errors import SeagrassError
+from ml.options import (
+    SEAFEATS_BATCH_SIZE,
+    SEAFEATS_EPOCHS,
+    SEAFEATS_INIT,
+    SEAFEATS_LABEL_FEATURES,
+    SEAFEATS_LR,
+    SEAFEATS_PATCH_SIZE,
+)
 
 TRAINER_REGISTRARS: tuple[str, ...] = ("ml.training.seaclip_cli:register_seaclip",)
 
@@ -54,6 +62,17 @@ def add_grid_arguments(parser: argparse.ArgumentParser, *, patch_size: int = 64)
         type=int,
         default=patch_size,
         help=f"pixels each grid cell is resized to (default {patch_size}; small on CPU)",
+    )
+
+
+def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
+    from ml.models import BACKBONES, DEFAULT_BACKBONE
+
+    parser.add_argument(
+        "--backbone",
+        choices=sorted(BACKBONES),
+        default=DEFAULT_BACKBONE,
+        help=f"encoder network (default {DEFAULT_BACKBONE}; an --init bundle brings its own)",
     )
 
 
@@ -137,6 +156,7 @@ def _register_simclr(train_subparsers: argparse._SubParsersAction[argparse.Argum
     )
     parser.add_argument("--data", required=True, help="folder of images (any layout)")
     parser.add_argument("--out", required=True, help="encoder file to write")
+    add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=64)
     add_run_arguments(parser, epochs=20, lr=1e-3, batch_size=64)
     parser.add_argument("--crop-size", type=int, default=None, help="view size (default: patch)")
@@ -164,6 +184,7 @@ def _run_simclr(args: argparse.Namespace) -> int:
         cols=args.cols,
         lr=args.lr,
         temperature=args.temperature,
+        backbone=args.backbone,
         seed=args.seed,
         device=args.device,
         num_threads=args.threads,
@@ -189,11 +210,15 @@ def _register_seafeats(
     parser.add_argument("--out", required=True, help="model bundle to write")
     parser.add_argument(
         "--init",
-        default="random",
-        help="random, an encoder file from `train simclr`, or a model bundle",
+        default=SEAFEATS_INIT,
+        help="random (default), imagenet (the backbone's packaged ImageNet weights), an "
+        "ImageNet state dict file, an encoder file from `train simclr`, or a model bundle",
     )
-    add_grid_arguments(parser, patch_size=64)
-    add_run_arguments(parser, epochs=30, lr=1e-4, batch_size=3)
+    add_backbone_argument(parser)
+    add_grid_arguments(parser, patch_size=SEAFEATS_PATCH_SIZE)
+    add_run_arguments(
+        parser, epochs=SEAFEATS_EPOCHS, lr=SEAFEATS_LR, batch_size=SEAFEATS_BATCH_SIZE
+    )
     parser.add_argument(
         "--threshold",
         default="none",
@@ -210,7 +235,7 @@ def _register_seafeats(
     parser.add_argument(
         "--label-features",
         choices=("whole", "patch"),
-        default="patch",
+        default=SEAFEATS_LABEL_FEATURES,
         help="how cells are encoded for templates and pseudo-labels: patch (each cell "
         "alone; default, measured better at small cells) or whole (pooled from the "
         "whole-image pass, as the paper)",
@@ -242,6 +267,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         data_dir=args.data,
         out=args.out,
         init=args.init,
+        backbone=args.backbone,
         epochs=args.epochs,
         lr=args.lr,
         encoder_lr=args.encoder_lr,
