@@ -23,7 +23,6 @@ from app.headers import install_http_middleware
 from app.imagebudget import MB, ImageMemoryBudget
 from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
-from app.memory import give_back_periodically, retain_freed_memory
 from app.ratelimit import RateLimiter
 from app.storage import get_storage
 
@@ -54,8 +53,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if not settings.secret_key:
         settings.secret_key = _stored_secret_key(settings)
     configure_logging(settings.log_level)
-    if retain_freed_memory():  # process-wide: this process serves the app
-        give_back_periodically()  # what the padding keeps after a burst goes back
     app = FastAPI(
         title="Seagrass survey service",
         version="0.1.0",

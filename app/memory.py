@@ -1,4 +1,9 @@
-"""Keep freed heap memory in the process for reuse (glibc only).
+"""Keep freed heap memory in the process for reuse, or give it back (glibc only).
+
+The service itself does not set the padding below: under bench/soak.py's mixed load it
+kept a burst of large image decodes resident (server RSS 60 s after the burst 1.5x what
+it was before, against 0.9x without it), and no user feels the receiving CPU it saves.
+The HTTP ceiling benchmarks still use it, to measure that saving.
 
 An upload arrives as ~256 KiB socket reads, each a new buffer that is copied on and
 freed moments later. With glibc's defaults the freed top of the heap goes back to the
@@ -19,8 +24,6 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import logging
-import threading
-import time
 
 log = logging.getLogger(__name__)
 
@@ -73,26 +76,3 @@ def give_back_freed_memory() -> bool:
     malloc_trim.restype = ctypes.c_int
     malloc_trim(0)
     return True
-
-
-# Seconds between the background hand-backs (see give_back_periodically).
-GIVE_BACK_INTERVAL_S = 30.0
-_give_back_started = threading.Event()
-
-
-def give_back_periodically(interval_s: float = GIVE_BACK_INTERVAL_S) -> None:
-    """Hand freed memory back every ``interval_s`` from a daemon thread (one per
-    process, however often called). With the padding, every thread's heap may keep up
-    to the trim threshold of freed memory; a burst that touched many heaps would stay
-    resident for good. A hand-back costs milliseconds, and the socket buffers it
-    returns are faulted in again once per interval at most."""
-    if _give_back_started.is_set():
-        return
-    _give_back_started.set()
-
-    def loop() -> None:
-        while True:
-            time.sleep(interval_s)
-            give_back_freed_memory()
-
-    threading.Thread(target=loop, name="give-back-memory", daemon=True).start()

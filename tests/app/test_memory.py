@@ -6,12 +6,10 @@ import ctypes
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import pytest
 
 from app import memory
-from app.config import Settings
 
 # Receiving an upload, as uvicorn does it: a new buffer per ~256 KiB socket read, copied
 # into the request's bytearray and out again as a message, all freed a moment later.
@@ -61,19 +59,3 @@ def test_without_glibc_nothing_changes(monkeypatch: pytest.MonkeyPatch) -> None:
 
     monkeypatch.setattr(memory.ctypes, "CDLL", no_library)
     assert memory.retain_freed_memory() is False
-
-
-def test_the_app_factory_asks_for_the_padding(
-    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
-) -> None:
-    from app import main
-
-    calls: list[bool] = []
-    monkeypatch.setattr(main, "retain_freed_memory", lambda: calls.append(True) or True)
-    settings = Settings(
-        database_url=f"sqlite:///{tmp_path / 'seagrass.db'}",
-        storage_dir=tmp_path / "files",
-        secret_key="test-secret",
-    )
-    main.create_app(settings).state.engine.dispose()
-    assert calls == [True]
