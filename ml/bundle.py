@@ -24,7 +24,7 @@ from ml.options import INFERENCE_PATHS, MODEL_KINDS
 FORMAT_VERSION = 1
 ModelKind = Literal["seafeats", "seaclip"]
 InferencePath = Literal["patch", "whole"]
-# SeaFeats is trained on whole images, SeaCLIP on cropped patches (DESIGN section 2).
+# SeaFeats is trained on whole images, SeaCLIP on cropped patches (as in the paper).
 DEFAULT_INFERENCE_PATH: dict[str, str] = {"seafeats": "whole", "seaclip": "patch"}
 
 

@@ -1,4 +1,4 @@
-"""Combine several models' logits per patch (DESIGN section 2).
+"""Combine several models' logits per patch (the paper's ensemble).
 
 Models trained differently produce logits on different scales (SeaFeats' are often
 much larger than SeaCLIP's), so averaging raw logits would let one model dominate.

@@ -1,6 +1,6 @@
 """The prediction record of one image: its grid, class probabilities and JSON form.
 
-The JSON form is DESIGN section 4, one object per image, patches in row-major order:
+The JSON form, one object per image, patches in row-major order:
 ``{"image", "width", "height", "rows", "cols", "classes", "patches": [{"row", "col",
 "x", "y", "w", "h", "label", "probs"}]}``.
 """

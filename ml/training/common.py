@@ -541,7 +541,7 @@ def initial_model(
 
 # ----------------------------------------------------------------------- class weights
 
-# DESIGN section 2: [Background, Ferny, Rounded, Strappy].
+# The paper's class weights for [Background, Ferny, Rounded, Strappy].
 DEFAULT_CLASSES = ("Background", "Ferny", "Rounded", "Strappy")
 DEFAULT_CLASS_WEIGHTS = (1.0, 1.5, 1.2, 1.2)
 

@@ -33,7 +33,7 @@ ROWS, COLS = 3, 4
 
 @pytest.fixture(autouse=True)
 def one_thread() -> Iterator[None]:
-    # The suite shares 2 cores with other processes (DESIGN section 6).
+    # The suite shares 2 cores with other processes (2-core build machines).
     with torch_threads(1):
         yield
 

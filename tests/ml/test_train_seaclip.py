@@ -26,7 +26,7 @@ from ml.training.seaclip import _match_labels, combine_labels, train_seaclip
 
 ROWS, COLS = 4, 5
 CLASSES = ("Background", "Strappy")
-# One thread: the suite shares 2 cores with other processes (see DESIGN section 6).
+# One thread: the suite shares 2 cores with other processes (2-core build machines).
 FAST = {
     "rows": ROWS,
     "cols": COLS,

@@ -53,7 +53,7 @@ def test_predicts_sample_photo_with_both_active_models(
     used = {v["kind"]: v["id"] for v in body["model_versions"]}
     assert used == infer_env.versions
     assert "overlay_png" not in body
-    ImagePrediction.from_json(body)  # the DESIGN section 4 record round-trips
+    ImagePrediction.from_json(body)  # the prediction JSON record round-trips
 
 
 def test_model_version_and_grid_override(infer_env: InferEnv) -> None:
