@@ -1,59 +1,49 @@
 """The routers mounted under ``/api/v1``, in one explicit list.
 
-Each entry names a module with a module-level ``router`` (a FastAPI APIRouter whose
-paths start below /api/v1, e.g. ``/projects/{project_id}/images``). Add your domain's
-line here; a module listed as optional is skipped while it does not exist yet.
+Each domain's ``views`` module has a module-level ``router`` (a FastAPI APIRouter whose
+paths start below /api/v1, e.g. ``/projects/{project_id}/images``). Import yours here
+and add it to ``ROUTERS``.
 """
 
 from __future__ import annotations
 
-import importlib
-
 from fastapi import APIRouter
 
-ROUTER_MODULES: list[str] = [
-    "app.auth.views",
-    "app.projects.views",
-    "app.images.views",
-    "app.labels.views",
-    "app.installation.views",
-]
+from app.auth import views as auth
+from app.exports import views as exports
+from app.flows import views as flows
+from app.images import views as images
+from app.imports import views as imports
+from app.inference import views as inference
+from app.installation import views as installation
+from app.jobs import views as jobs
+from app.labels import views as labels
+from app.modelversions import views as modelversions
+from app.predictions import views as predictions
+from app.projects import views as projects
+from app.retraining import views as retraining
+from app.review import views as review
 
-# Domains built alongside the core; mounted when their module is present.
-OPTIONAL_ROUTER_MODULES: list[str] = [
-    "app.storage.views",
-    "app.imports.views",
-    "app.exports.views",
-    "app.modelversions.views",
-    "app.predictions.views",
-    "app.jobs.views",
-    "app.inference.views",
-    "app.review.views",
-    "app.retraining.views",
-    "app.flows.views",
-]
-
-
-def _load(name: str, *, optional: bool) -> APIRouter | None:
-    try:
-        module = importlib.import_module(name)
-    except ModuleNotFoundError as exc:
-        # Only a missing module itself is tolerated, never a broken import inside it.
-        if optional and exc.name is not None and name.startswith(exc.name):
-            return None
-        raise
-    router: APIRouter = module.router
-    return router
+ROUTERS: tuple[APIRouter, ...] = (
+    auth.router,
+    projects.router,
+    images.router,
+    labels.router,
+    installation.router,
+    imports.router,
+    exports.router,
+    modelversions.router,
+    predictions.router,
+    jobs.router,
+    inference.router,
+    review.router,
+    retraining.router,
+    flows.router,
+)
 
 
 def api_router() -> APIRouter:
     api = APIRouter(prefix="/api/v1")
-    for name in ROUTER_MODULES:
-        router = _load(name, optional=False)
-        assert router is not None
+    for router in ROUTERS:
         api.include_router(router)
-    for name in OPTIONAL_ROUTER_MODULES:
-        router = _load(name, optional=True)
-        if router is not None:
-            api.include_router(router)
     return api

@@ -1,35 +1,39 @@
 """The ``seagrass`` console script: service commands plus the ml library's commands.
 
-Service command groups register through ``SERVICE_COMMAND_MODULES``: each module
-exposes ``register(subparsers)`` like the ml CLI modules do. Add yours to the list
-(a module that does not exist yet is skipped).
+Service command groups live beside their domain; each module exposes
+``register(subparsers)`` like the ml CLI modules do. Import yours here and add it to
+``SERVICE_COMMANDS``.
 """
 
 from __future__ import annotations
 
 import argparse
 import getpass
-import importlib
 import os
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
+from app import worker_cli
+from app.auth import service as auth_service
+from app.config import get_settings
+from app.db import create_db_engine, make_sessionmaker
+from app.imports import cli as import_cli
+from app.installation import cli as weights_cli
 from ml.cli import COMMAND_MODULES as ML_COMMAND_MODULES
 from ml.cli import register_modules, run_parsed
 from ml.errors import SeagrassError
 
 if TYPE_CHECKING:
-    from app.config import Settings
-
     SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
 
-SERVICE_COMMAND_MODULES: list[str] = [
-    "app.imports.cli",  # seagrass import (H4b)
-    "app.worker_cli",  # seagrass worker (H5)
-    "app.installation.cli",  # seagrass weights
-]
+# seagrass import, seagrass worker, seagrass weights.
+SERVICE_COMMANDS: tuple[Callable[[SubParsers], None], ...] = (
+    import_cli.register,
+    worker_cli.register,
+    weights_cli.register,
+)
 
 
 # uvicorn's own messages as JSON lines too, like the service's.
@@ -48,32 +52,22 @@ UVICORN_LOG_CONFIG: dict[str, object] = {
 }
 
 
-def _settings() -> Settings:
-    from app.config import get_settings
-
-    return get_settings()
-
-
 def _first_start_admin(database_url: str, base_url: str) -> str | None:
     """On an empty database: create an admin and return a one-time login link."""
-    from app.auth import service
-    from app.config import get_settings
-    from app.db import create_db_engine, make_sessionmaker
-
     settings = get_settings()
     engine = create_db_engine(database_url)
     try:
         with make_sessionmaker(engine)() as session:
-            if service.count_users(session) > 0:
+            if auth_service.count_users(session) > 0:
                 return None
-            user = service.create_user(
+            user = auth_service.create_user(
                 session, "admin@localhost", None, is_admin=True, display_name="admin"
             )
-            plain = service.create_login_link(session, user, settings.login_link_minutes)
+            plain = auth_service.create_login_link(session, user, settings.login_link_minutes)
             session.commit()
     finally:
         engine.dispose()
-    return service.login_link_url(base_url, plain)
+    return auth_service.login_link_url(base_url, plain)
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -81,7 +75,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     from app import migrate
 
-    settings = _settings()
+    settings = get_settings()
     if args.no_migrate:
         # Replicas behind a one-off migrate step: refuse an out-of-date schema instead
         # of racing each other to upgrade it.
@@ -103,13 +97,9 @@ def _serve(args: argparse.Namespace) -> int:
     print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
     # The app (made by uvicorn's factory call) builds its links from these.
     os.environ["SEAGRASS_HOST"], os.environ["SEAGRASS_PORT"] = args.host, str(args.port)
-    from app.config import get_settings
-
     get_settings.cache_clear()
-    from app.worker_cli import start_embedded_worker, stop_embedded_worker  # H5
-
     _exit_on_termination()
-    worker = start_embedded_worker()
+    worker = worker_cli.start_embedded_worker()
     try:
         uvicorn.run(
             "app.main:create_app",
@@ -122,7 +112,7 @@ def _serve(args: argparse.Namespace) -> int:
             proxy_headers=False,
         )
     finally:
-        stop_embedded_worker(worker)
+        worker_cli.stop_embedded_worker(worker)
     return 0
 
 
@@ -141,7 +131,7 @@ def _exit_on_termination() -> None:
 
 
 def _register_serve(subparsers: SubParsers) -> None:
-    settings = _settings()
+    settings = get_settings()
     serve = subparsers.add_parser("serve", help="migrate the database and run the web service")
     serve.add_argument("--host", default=settings.host)
     serve.add_argument("--port", type=int, default=settings.port)
@@ -156,7 +146,7 @@ def _register_serve(subparsers: SubParsers) -> None:
 def _db(args: argparse.Namespace) -> int:
     from app import migrate
 
-    url = _settings().database_url
+    url = get_settings().database_url
     if args.db_command == "upgrade":
         migrate.upgrade(url, args.revision)
     elif args.db_command == "downgrade":
@@ -183,8 +173,6 @@ def _register_db(subparsers: SubParsers) -> None:
 
 def _create_user(args: argparse.Namespace) -> int:
     from app import migrate
-    from app.auth import service
-    from app.db import create_db_engine, make_sessionmaker
 
     if args.password_stdin:
         password: str | None = sys.stdin.readline().rstrip("\r\n")
@@ -194,14 +182,14 @@ def _create_user(args: argparse.Namespace) -> int:
         password = getpass.getpass("Password: ")
     else:
         password = None
-    url = _settings().database_url
+    url = get_settings().database_url
     migrate.upgrade(url)
     engine = create_db_engine(url)
     try:
         with make_sessionmaker(engine)() as session:
             try:
-                user = service.create_user(session, args.email, password, is_admin=args.admin)
-            except service.AuthError as exc:
+                user = auth_service.create_user(session, args.email, password, is_admin=args.admin)
+            except auth_service.AuthError as exc:
                 raise SeagrassError(str(exc)) from None
             session.commit()
             print(f"created user {user.id} {user.email}{' (site admin)' if user.is_admin else ''}")
@@ -221,21 +209,18 @@ def _register_create_user(subparsers: SubParsers) -> None:
 
 
 def _login_link(args: argparse.Namespace) -> int:
-    from app.auth import service
-    from app.db import create_db_engine, make_sessionmaker
-
-    settings = _settings()
+    settings = get_settings()
     engine = create_db_engine(settings.database_url)
     try:
         with make_sessionmaker(engine)() as session:
-            user = service.get_user_by_email(session, args.email)
+            user = auth_service.get_user_by_email(session, args.email)
             if user is None:
                 raise SeagrassError(f"no user with email {args.email}")
-            plain = service.create_login_link(session, user, settings.login_link_minutes)
+            plain = auth_service.create_login_link(session, user, settings.login_link_minutes)
             session.commit()
     finally:
         engine.dispose()
-    print(service.login_link_url(settings.base_url(), plain))
+    print(auth_service.login_link_url(settings.base_url(), plain))
     return 0
 
 
@@ -248,17 +233,6 @@ def _register_login_link(subparsers: SubParsers) -> None:
     parser.set_defaults(func=_login_link)
 
 
-def _register_service_modules(subparsers: SubParsers) -> None:
-    for name in SERVICE_COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name is not None and name.startswith(exc.name):
-                continue
-            raise
-        module.register(subparsers)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="seagrass", description="Seagrass survey annotation, training and review service"
@@ -268,7 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     _register_db(subparsers)
     _register_create_user(subparsers)
     _register_login_link(subparsers)
-    _register_service_modules(subparsers)
+    for register in SERVICE_COMMANDS:
+        register(subparsers)
     register_modules(subparsers, ML_COMMAND_MODULES)
     return parser
 

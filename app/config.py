@@ -1,10 +1,16 @@
-"""Service settings from ``SEAGRASS_*`` environment variables or a ``.env`` file."""
+"""The service's one settings object, from ``SEAGRASS_*`` environment variables or ``.env``.
+
+The API, the CLI and the worker processes all read ``get_settings()``: web and storage,
+accounts and limits, the job queue and workers, training switches and the REST
+inference endpoints. Each field is the variable of its name upper-cased behind the
+prefix (``broker_url`` is ``SEAGRASS_BROKER_URL``).
+"""
 
 from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -13,7 +19,7 @@ MB = 1024 * 1024
 DEFAULT_DATA_DIR = Path("./data")
 
 
-def fill_from_data_dir(values: Any, defaults: dict[str, str]) -> Any:
+def _fill_from_data_dir(values: Any, defaults: dict[str, str]) -> Any:
     """Give each unset field in ``defaults`` its place under ``data_dir``.
 
     ``defaults`` maps a field to a name inside the data folder; ``database_url`` becomes
@@ -32,8 +38,13 @@ def fill_from_data_dir(values: Any, defaults: dict[str, str]) -> Any:
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="SEAGRASS_", env_file=".env", extra="ignore")
+    # Frozen, so that one object can key caches (the queue client per settings); make a
+    # changed copy with ``model_copy(update=...)``.
+    model_config = SettingsConfigDict(
+        env_prefix="SEAGRASS_", env_file=".env", extra="ignore", frozen=True
+    )
 
+    # ------------------------------------------------------------ files and database
     # Everything an installation keeps on disk lives here unless a setting below moves it.
     data_dir: Path = DEFAULT_DATA_DIR
     # Default: SQLite in <data_dir>/seagrass.db.
@@ -60,6 +71,16 @@ class Settings(BaseSettings):
     # A job's scratch folders (training data, downloaded bundles); empty: beside the
     # local store, or the system temp folder with an S3 store. Each job cleans its own.
     scratch_dir: Path | None = None
+    # Database connections per API process. Sync routes run on a thread pool of 40
+    # (anyio's default) and each holds one connection, so pool + overflow = 40 keeps
+    # them from waiting; with several API processes on PostgreSQL, keep the sum of
+    # theirs (and the workers') under the server's max_connections. A request that
+    # still waits longer than the timeout answers 503 with Retry-After.
+    db_pool_size: int = Field(default=10, ge=1)
+    db_max_overflow: int = Field(default=30, ge=0)
+    db_pool_timeout_s: float = Field(default=10.0, gt=0)
+
+    # ------------------------------------------------------------ web service
     host: str = "127.0.0.1"
     port: int = 8000
     # Public base URL used in links the service prints (login links); empty = http://host:port.
@@ -67,12 +88,26 @@ class Settings(BaseSettings):
     # Signs CSRF tokens. Without one set, a random key per process is used, which logs
     # everyone out on restart; set SEAGRASS_SECRET_KEY in production.
     secret_key: str = ""
+    frontend_dir: Path | None = None
+    log_level: str = "INFO"
     # Per-file and per-request upload limits, checked as bytes arrive.
     max_upload_bytes: int = Field(default=200 * MB, gt=0)
     max_request_bytes: int = Field(default=2048 * MB, gt=0)
     # Every other request body (JSON) is refused with 413 past this size.
     max_body_bytes: int = Field(default=16 * MB, gt=0)
     max_image_pixels: int = Field(default=150_000_000, gt=0)
+    page_limit_max: int = Field(default=500, gt=0)
+    # Decoded image memory the whole process may use at once (uploads' checks,
+    # thumbnails and display images, synchronous predictions); work past it waits, up
+    # to image_memory_waiters requests for image_memory_wait_s, then gets 503.
+    image_memory_mb: int = Field(default=1024, ge=16)
+    image_memory_waiters: int = Field(default=16, ge=0)
+    image_memory_wait_s: float = Field(default=20.0, gt=0)
+    # Open job event streams (GET .../jobs/events) per user; they hold no database
+    # connection, but each is a socket and a task.
+    event_streams_per_user: int = Field(default=8, ge=1)
+
+    # ------------------------------------------------------------ accounts
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)
     login_link_minutes: int = Field(default=60 * 24, gt=0)
@@ -92,28 +127,40 @@ class Settings(BaseSettings):
     # are believed (comma-separated IPs or networks; "*" trusts everyone). Empty: the
     # headers are ignored and the client address is the socket's.
     trusted_proxies: str = ""
-    # Empty = the embedded broker (see app.queue, which reads the same variable).
+
+    # ------------------------------------------------------------ job queue and workers
+    # Empty: the embedded broker (see app.queue); ``redis://...`` for separate workers.
     broker_url: str = ""
-    frontend_dir: Path | None = None
-    log_level: str = "INFO"
-    # Database connections per API process. Sync routes run on a thread pool of 40
-    # (anyio's default) and each holds one connection, so pool + overflow = 40 keeps
-    # them from waiting; with several API processes on PostgreSQL, keep the sum of
-    # theirs (and the workers') under the server's max_connections. A request that
-    # still waits longer than the timeout answers 503 with Retry-After.
-    db_pool_size: int = Field(default=10, ge=1)
-    db_max_overflow: int = Field(default=30, ge=0)
-    db_pool_timeout_s: float = Field(default=10.0, gt=0)
-    # Decoded image memory the whole process may use at once (uploads' checks,
-    # thumbnails and display images, synchronous predictions); work past it waits, up
-    # to image_memory_waiters requests for image_memory_wait_s, then gets 503.
-    image_memory_mb: int = Field(default=1024, ge=16)
-    image_memory_waiters: int = Field(default=16, ge=0)
-    image_memory_wait_s: float = Field(default=20.0, gt=0)
-    # Open job event streams (GET .../jobs/events) per user; they hold no database
-    # connection, but each is a socket and a task.
-    event_streams_per_user: int = Field(default=8, ge=1)
-    page_limit_max: int = Field(default=500, gt=0)
+    # Where the embedded broker keeps its message files when no broker URL is set
+    # (default <data_dir>/broker, so two installations never share a queue).
+    broker_dir: Path = DEFAULT_DATA_DIR / "broker"
+    # Seconds to wait for the broker before answering 503.
+    broker_connect_timeout_s: float = 2.0
+    # How often the embedded (polling) broker looks for new messages.
+    broker_poll_interval_s: float = 0.05
+    # Time limits of the longest task; the visibility timeout is set above the hard one.
+    task_soft_time_limit_s: int = 6 * 3600
+    task_time_limit_s: int = 6 * 3600 + 300
+    # Heartbeats from running jobs, and when the reaper calls a job dead.
+    job_heartbeat_s: float = 5.0
+    job_stale_after_s: float = 90.0
+    reaper_interval_s: float = 30.0
+    # A job re-delivered after its worker died is retried at most this many times.
+    job_max_attempts: int = 2
+    # Torch threads per worker process and for the API process (0: leave torch's default).
+    worker_torch_threads: int = 0
+    api_torch_threads: int = 0
+    # `seagrass serve` starts a worker subprocess beside the API: "auto" does so only
+    # with the embedded broker (with Redis, workers are usually run on their own).
+    embedded_worker: Literal["auto", "always", "never"] = "auto"
+    embedded_worker_concurrency: int = 1
+    # How often each worker says which queues it serves (GET /api/v1/capabilities); a
+    # worker is counted live for three of these after its last word.
+    worker_heartbeat_s: float = Field(default=10.0, gt=0)
+
+    # ------------------------------------------------------------ training and weights
+    # A project's first trained model becomes active and predicts every image.
+    auto_promote_first_model: bool = True
     # CLIP for pseudo-labelling when no weights are installed under <data_dir>/weights
     # (`seagrass weights`): an open_clip model name (or config JSON) and an open_clip tag
     # such as "openai" (needs the internet or its cache) or a local checkpoint file.
@@ -123,10 +170,51 @@ class Settings(BaseSettings):
     # servers (a lab's mirror holding the same file names); empty = the publishers.
     weights_mirror: str = ""
 
+    # ------------------------------------------------------------ REST inference
+    # Token bucket per API token (or per browser session's user): the sustained rate and
+    # how many requests may arrive at once after a quiet spell. 0 disables the limit.
+    predict_rate_per_minute: float = Field(default=120.0, ge=0)
+    predict_rate_burst: int = Field(default=10, ge=1)
+    # Requests of one token being served at the same time, and of everyone together
+    # (so inference cannot take every API thread); more answer 429 at once.
+    predict_max_concurrent_per_token: int = Field(default=2, ge=1)
+    predict_max_concurrent: int = Field(default=4, ge=1)
+    # Torch intra-op threads for the API process's inference (0: leave torch's default,
+    # or SEAGRASS_API_TORCH_THREADS when that is set). Set it below the core count when
+    # workers share the machine: two torch processes on the same cores slow each other.
+    predict_torch_threads: int = Field(default=0, ge=0)
+    # Loaded Predictors kept (keyed by model versions, grid, device).
+    predict_cache_size: int = Field(default=4, ge=1)
+    predict_device: str = ""  # empty: CUDA when present, else CPU
+    predict_precision: Literal["auto", "fp32", "bf16"] = "auto"
+    predict_compile: bool = False
+    # Input size per patch: 0 uses each bundle's own, -1 runs at native resolution.
+    predict_patch_size: int = Field(default=0, ge=-1)
+    # One synchronous request's body, and the largest grid a caller may ask for.
+    predict_max_bytes: int = Field(default=64 * MB, gt=0)
+    predict_max_grid: int = Field(default=64, ge=1)
+    # Batch jobs: files per upload request, and how long results stay fetchable.
+    predict_batch_max_images: int = Field(default=1000, ge=1)
+    predict_results_ttl_s: int = Field(default=7 * 24 * 3600, gt=0)
+
     @model_validator(mode="before")
     @classmethod
     def _paths_under_data_dir(cls, values: Any) -> Any:
-        return fill_from_data_dir(values, {"database_url": "seagrass.db", "storage_dir": "files"})
+        return _fill_from_data_dir(
+            values, {"database_url": "seagrass.db", "storage_dir": "files", "broker_dir": "broker"}
+        )
+
+    @model_validator(mode="after")
+    def _check_limits(self) -> Settings:
+        if self.task_soft_time_limit_s > self.task_time_limit_s:
+            raise ValueError(
+                "SEAGRASS_TASK_SOFT_TIME_LIMIT_S must not exceed SEAGRASS_TASK_TIME_LIMIT_S"
+            )
+        if self.job_stale_after_s <= 2 * self.job_heartbeat_s:
+            raise ValueError(
+                "SEAGRASS_JOB_STALE_AFTER_S must be more than twice SEAGRASS_JOB_HEARTBEAT_S"
+            )
+        return self
 
     @property
     def weights_dir(self) -> Path:

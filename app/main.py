@@ -49,9 +49,9 @@ def _stored_secret_key(settings: Settings) -> str:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    settings = (settings or get_settings()).model_copy()
+    settings = settings or get_settings()
     if not settings.secret_key:
-        settings.secret_key = _stored_secret_key(settings)
+        settings = settings.model_copy(update={"secret_key": _stored_secret_key(settings)})
     configure_logging(settings.log_level)
     app = FastAPI(
         title="Seagrass survey service",
@@ -102,7 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {"status": "ok"}
 
     app.include_router(api_router())
-    install_reaper(app)  # H5: fails jobs whose worker stopped sending heartbeats
+    install_reaper(app)  # fails jobs whose worker stopped sending heartbeats
 
     frontend = settings.frontend_dir or DEFAULT_FRONTEND_DIR
     if (frontend / "index.html").is_file():

@@ -2,7 +2,8 @@
 
 The app never imports ``worker/``: it knows task names and queues, and sends messages
 through a bare Celery client. The same ``celery_config`` is what the worker process
-loads, so both sides agree on broker, serializer and routing.
+loads, so both sides agree on broker, serializer and routing; its settings (broker,
+time limits, heartbeats) are fields of ``app.config.Settings``.
 
 Brokers:
 - ``SEAGRASS_BROKER_URL=redis://...``: production; Redis is also the result backend.
@@ -23,7 +24,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from queue import Empty
-from typing import Any, Literal
+from typing import Any
 
 from celery import Celery
 from kombu import Exchange, Queue
@@ -32,10 +33,8 @@ from kombu.transport import TRANSPORT_ALIASES
 from kombu.transport import filesystem as _filesystem
 from kombu.utils.encoding import str_to_bytes
 from kombu.utils.json import dumps
-from pydantic import Field, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from app.config import DEFAULT_DATA_DIR, fill_from_data_dir
+from app.config import Settings, get_settings
 
 log = logging.getLogger(__name__)
 
@@ -53,67 +52,6 @@ TASK_QUEUES: dict[str, str] = {
     # The chain runs its steps in the same worker, so it goes where training runs.
     "seagrass.train": "train",
 }
-
-
-class QueueSettings(BaseSettings):
-    """Broker, worker and job-supervision settings (``SEAGRASS_*``)."""
-
-    model_config = SettingsConfigDict(
-        env_prefix="SEAGRASS_", env_file=".env", extra="ignore", frozen=True
-    )
-
-    data_dir: Path = DEFAULT_DATA_DIR
-    broker_url: str = ""
-    # Where the embedded broker keeps its message files when no broker URL is set
-    # (default <data_dir>/broker, so two installations never share a queue).
-    broker_dir: Path = DEFAULT_DATA_DIR / "broker"
-    # Seconds to wait for the broker before answering 503.
-    broker_connect_timeout_s: float = 2.0
-    # How often the embedded (polling) broker looks for new messages.
-    broker_poll_interval_s: float = 0.05
-    # Time limits of the longest task; the visibility timeout is set above the hard one.
-    task_soft_time_limit_s: int = 6 * 3600
-    task_time_limit_s: int = 6 * 3600 + 300
-    # Heartbeats from running jobs, and when the reaper calls a job dead.
-    job_heartbeat_s: float = 5.0
-    job_stale_after_s: float = 90.0
-    reaper_interval_s: float = 30.0
-    # A job re-delivered after its worker died is retried at most this many times.
-    job_max_attempts: int = 2
-    # Torch threads per worker process and for the API process (0: leave torch's default).
-    worker_torch_threads: int = 0
-    api_torch_threads: int = 0
-    # `seagrass serve` starts a worker subprocess beside the API: "auto" does so only
-    # with the embedded broker (with Redis, workers are usually run on their own).
-    embedded_worker: Literal["auto", "always", "never"] = "auto"
-    embedded_worker_concurrency: int = 1
-    # A project's first trained model becomes active and predicts every image.
-    auto_promote_first_model: bool = True
-    # How often each worker says which queues it serves (GET /api/v1/capabilities); a
-    # worker is counted live for three of these after its last word.
-    worker_heartbeat_s: float = Field(default=10.0, gt=0)
-
-    @model_validator(mode="before")
-    @classmethod
-    def _paths_under_data_dir(cls, values: Any) -> Any:
-        return fill_from_data_dir(values, {"broker_dir": "broker"})
-
-    @model_validator(mode="after")
-    def _check_limits(self) -> QueueSettings:
-        if self.task_soft_time_limit_s > self.task_time_limit_s:
-            raise ValueError(
-                "SEAGRASS_TASK_SOFT_TIME_LIMIT_S must not exceed SEAGRASS_TASK_TIME_LIMIT_S"
-            )
-        if self.job_stale_after_s <= 2 * self.job_heartbeat_s:
-            raise ValueError(
-                "SEAGRASS_JOB_STALE_AFTER_S must be more than twice SEAGRASS_JOB_HEARTBEAT_S"
-            )
-        return self
-
-
-@lru_cache(maxsize=1)
-def get_queue_settings() -> QueueSettings:
-    return QueueSettings()
 
 
 class QueueUnavailable(Exception):
@@ -165,11 +103,11 @@ EMBEDDED_SCHEME = "seagrassfs"
 TRANSPORT_ALIASES.setdefault(EMBEDDED_SCHEME, "app.queue:AtomicFilesystemTransport")
 
 
-def is_embedded(settings: QueueSettings) -> bool:
+def is_embedded(settings: Settings) -> bool:
     return not settings.broker_url.strip()
 
 
-def embedded_folders(settings: QueueSettings) -> dict[str, Path]:
+def embedded_folders(settings: Settings) -> dict[str, Path]:
     root = settings.broker_dir.resolve()
     return {
         "messages": root / "messages",
@@ -178,7 +116,7 @@ def embedded_folders(settings: QueueSettings) -> dict[str, Path]:
     }
 
 
-def celery_config(settings: QueueSettings) -> dict[str, Any]:
+def celery_config(settings: Settings) -> dict[str, Any]:
     """Celery settings shared by the API's client and the worker processes."""
     conf: dict[str, Any] = {
         "task_serializer": "json",
@@ -238,7 +176,7 @@ def celery_config(settings: QueueSettings) -> dict[str, Any]:
     return conf
 
 
-def ensure_embedded_folders(settings: QueueSettings) -> None:
+def ensure_embedded_folders(settings: Settings) -> None:
     if is_embedded(settings):
         for folder in embedded_folders(settings).values():
             folder.mkdir(parents=True, exist_ok=True)
@@ -248,7 +186,7 @@ def ensure_embedded_folders(settings: QueueSettings) -> None:
 class QueueClient:
     """Sends tasks by name; never imports the task code."""
 
-    settings: QueueSettings
+    settings: Settings
     celery: Celery
 
     def send(self, task_name: str, kwargs: dict[str, Any], task_id: str) -> str:
@@ -303,7 +241,7 @@ def _chain(exc: BaseException) -> list[BaseException]:
     return seen
 
 
-def make_celery(settings: QueueSettings, main: str = "seagrass", results: bool = True) -> Celery:
+def make_celery(settings: Settings, main: str = "seagrass", results: bool = True) -> Celery:
     app = Celery(main, set_as_current=False)
     app.conf.update(celery_config(settings))
     if not results:
@@ -314,11 +252,11 @@ def make_celery(settings: QueueSettings, main: str = "seagrass", results: bool =
 
 
 @lru_cache(maxsize=4)
-def _client_for(settings: QueueSettings) -> QueueClient:
+def _client_for(settings: Settings) -> QueueClient:
     return QueueClient(
         settings=settings, celery=make_celery(settings, "seagrass-client", results=False)
     )
 
 
-def get_queue_client(settings: QueueSettings | None = None) -> QueueClient:
-    return _client_for(settings or get_queue_settings())
+def get_queue_client(settings: Settings | None = None) -> QueueClient:
+    return _client_for(settings or get_settings())

@@ -17,13 +17,8 @@ import subprocess
 import sys
 from collections.abc import Sequence
 
-from app.queue import (
-    QUEUES,
-    QueueSettings,
-    ensure_embedded_folders,
-    get_queue_settings,
-    is_embedded,
-)
+from app.config import Settings, get_settings
+from app.queue import QUEUES, ensure_embedded_folders, is_embedded
 from ml.errors import SeagrassError
 
 log = logging.getLogger(__name__)
@@ -79,7 +74,7 @@ def worker_command(
     return argv
 
 
-def thread_budget(settings: QueueSettings, cores: int | None = None) -> tuple[int, int]:
+def thread_budget(settings: Settings, cores: int | None = None) -> tuple[int, int]:
     """(API threads, worker threads) when the API and one worker share this machine:
     two torch processes each using every core slow each other several-fold."""
     cores = cores or os.cpu_count() or 1
@@ -89,11 +84,11 @@ def thread_budget(settings: QueueSettings, cores: int | None = None) -> tuple[in
 
 
 def start_embedded_worker(
-    settings: QueueSettings | None = None, *, limit_api_threads: bool = True
+    settings: Settings | None = None, *, limit_api_threads: bool = True
 ) -> subprocess.Popen[bytes] | None:
     """Start the worker beside ``seagrass serve`` (see ``SEAGRASS_EMBEDDED_WORKER``);
     with ``limit_api_threads`` this process keeps only its share of the cores for torch."""
-    settings = settings or get_queue_settings()
+    settings = settings or get_settings()
     mode = settings.embedded_worker
     if mode == "never" or (mode == "auto" and not is_embedded(settings)):
         return None
@@ -150,7 +145,7 @@ def stop_embedded_worker(process: subprocess.Popen[bytes] | None, timeout_s: flo
 def _worker(args: argparse.Namespace) -> int:
     queues = parse_queues(args.queues)
     argv = worker_command(queues, args.concurrency, args.pool, args.loglevel, args.hostname)
-    settings = get_queue_settings()
+    settings = get_settings()
     ensure_embedded_folders(settings)
     where = "the embedded broker" if is_embedded(settings) else "Redis at SEAGRASS_BROKER_URL"
     print(f"Starting a worker on {where} for queues {','.join(queues)}", flush=True)

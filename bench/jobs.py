@@ -36,13 +36,14 @@ from sqlalchemy import func, select  # noqa: E402
 from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 
 from app import migrate  # noqa: E402
+from app.config import Settings  # noqa: E402
 from app.db import create_db_engine, make_sessionmaker  # noqa: E402
 from app.jobs import service as jobs  # noqa: E402
 from app.jobs.models import FINISHED_STATES, Job  # noqa: E402
 from app.models import load_all_models  # noqa: E402
 from app.modelversions.models import ModelVersion  # noqa: E402
 from app.projects.models import DEFAULT_CLASSES, Project  # noqa: E402
-from app.queue import QueueClient, QueueSettings, get_queue_client  # noqa: E402
+from app.queue import QueueClient, get_queue_client  # noqa: E402
 
 POLL_S = 0.002
 
@@ -155,7 +156,7 @@ def throughput(
 
 def run_broker(name: str, broker_url: str, database_url: str, root: Path, n: int) -> None:
     broker_dir = root / f"broker-{name}"
-    settings = QueueSettings(broker_url=broker_url, broker_dir=broker_dir)
+    settings = Settings(broker_url=broker_url, broker_dir=broker_dir)
     queue = get_queue_client(settings)
     factory = make_sessionmaker(create_db_engine(database_url))
     project_id = seed(factory)

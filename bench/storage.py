@@ -51,7 +51,6 @@ from app.jobs.service import run_job  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.modelversions import service as models  # noqa: E402
 from app.predictions import service as predictions  # noqa: E402
-from app.queue import QueueSettings  # noqa: E402
 from app.storage import Storage, get_storage  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from tests.app.helpers import multipart, multipart_headers  # noqa: E402
@@ -190,7 +189,7 @@ def bench_jobs(
     with factory() as session:
         survey = make_project(session, store, root / "survey", images=images, seed=1)
         version = add_model_version(session, store, root, survey.project_id, status="active")
-    queue_settings = QueueSettings()
+    queue_settings = Settings()
 
     def predict(run: int) -> float:
         models._PREDICTORS.clear()  # the bundle is fetched from the store every run

@@ -18,15 +18,16 @@ from typing import Any
 from celery import signals
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.config import get_settings
 from app.installation.service import describe_device, forget_worker, record_heartbeat
 from app.models import load_all_models
-from app.queue import ensure_embedded_folders, get_queue_settings, make_celery
+from app.queue import ensure_embedded_folders, make_celery
 
 log = logging.getLogger("worker")
 
 # Every table on the metadata, so foreign keys between domains resolve.
 load_all_models()
-settings = get_queue_settings()
+settings = get_settings()
 ensure_embedded_folders(settings)
 app = make_celery(settings, "seagrass")
 app.conf.include = ["worker.tasks.jobs"]
@@ -36,7 +37,6 @@ PROCESSED_KEEP_S = 3600.0
 
 @lru_cache(maxsize=1)
 def _factory_for_pid(pid: int) -> sessionmaker[Session]:
-    from app.config import get_settings
     from app.db import engine_from_settings, make_sessionmaker
 
     del pid  # the cache key: a forked child must not reuse its parent's engine

@@ -19,6 +19,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.config import get_settings
 from app.db import utcnow
 from app.flows.evaluation import score_version
 from app.flows.predicting import refresh_predictions
@@ -26,7 +27,7 @@ from app.jobs.models import Job, JobState
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.projects.models import Project
-from app.queue import QueueClient, get_queue_settings
+from app.queue import QueueClient
 from app.retraining import service as retraining
 from app.retraining.models import RetrainingPolicy
 
@@ -67,7 +68,7 @@ def _decide(
         return None
     policy = retraining.get_policy(session, project.id)
     baseline = registry.active_version_of_kind(session, project.id, version.kind)
-    if baseline is None and get_queue_settings().auto_promote_first_model:
+    if baseline is None and get_settings().auto_promote_first_model:
         evaluation = {
             "evaluated_at": utcnow().isoformat(),
             "first_model": True,

@@ -22,7 +22,7 @@ from pydantic import BaseModel
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import get_settings
+from app.config import Settings, get_settings
 from app.flows import predicting, training
 from app.flows.after_training import on_training_succeeded
 from app.flows.training_data import JobInputError, job_params
@@ -31,7 +31,6 @@ from app.jobs import service as jobs
 from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
 from app.jobs.schemas import TrainRecipeParams
 from app.jobs.service import JobFunction, JobHandle
-from app.queue import QueueSettings
 from app.serving.service import ensure_version, serving
 
 
@@ -159,7 +158,7 @@ def _save_plan(factory: sessionmaker[Session], job_id: int, plan: RecipePlan) ->
         session.commit()
 
 
-def runner(factory: sessionmaker[Session], settings: QueueSettings) -> JobFunction:
+def runner(factory: sessionmaker[Session], settings: Settings) -> JobFunction:
     """The ``train`` job's function, running each step with ``settings``."""
 
     def run(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
@@ -170,7 +169,7 @@ def runner(factory: sessionmaker[Session], settings: QueueSettings) -> JobFuncti
 
 def run_recipe(
     factory: sessionmaker[Session],
-    settings: QueueSettings,
+    settings: Settings,
     session: Session,
     job: Job,
     handle: JobHandle,
@@ -230,7 +229,7 @@ def _abandon(session: Session, job_id: int | None) -> None:
 
 def _predict_all(
     factory: sessionmaker[Session],
-    settings: QueueSettings,
+    settings: Settings,
     session: Session,
     job: Job,
     step: RecipeStep,

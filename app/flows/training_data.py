@@ -21,7 +21,6 @@ from app.jobs.models import Job, JobState
 from app.jobs.service import JobCancelled, JobHandle
 from app.labels.models import ImageLabel, PatchLabel
 from app.projects.models import Project
-from app.queue import get_queue_settings
 from app.storage import Storage, get_storage, scratch_root
 from ml.datasets import class_folder_names
 from ml.errors import SeagrassError
@@ -180,7 +179,7 @@ def work_dir() -> tempfile.TemporaryDirectory[str]:
 
 
 def torch_threads() -> int | None:
-    threads = get_queue_settings().worker_torch_threads
+    threads = get_settings().worker_torch_threads
     return threads if threads > 0 else None
 
 

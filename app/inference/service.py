@@ -34,7 +34,6 @@ from app.db import utcnow
 from app.errors import ProblemError
 from app.images.models import Image
 from app.images.upload import SNIFF_BYTES, sniff
-from app.inference.config import InferenceSettings
 from app.inference.limits import ConcurrencyLimiter
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
@@ -65,7 +64,7 @@ BATCH_SOURCE = "predict_api"
 class InferenceState:
     """Everything the inference endpoints keep between requests, one per app."""
 
-    settings: InferenceSettings
+    settings: Settings
     cache: PredictorCache
     rate: RateLimiter
     concurrency: ConcurrencyLimiter
@@ -77,17 +76,12 @@ class InferenceState:
         self.cache.clear()
 
 
-def _torch_threads(settings: InferenceSettings) -> int:
-    if settings.predict_torch_threads:
-        return settings.predict_torch_threads
-    from app.queue import get_queue_settings
-
-    return get_queue_settings().api_torch_threads
+def _torch_threads(settings: Settings) -> int:
+    return settings.predict_torch_threads or settings.api_torch_threads
 
 
-def create_state(app: FastAPI, settings: InferenceSettings | None = None) -> InferenceState:
-    settings = settings or getattr(app.state, "inference_settings", None) or InferenceSettings()
-    core: Settings = app.state.settings
+def create_state(app: FastAPI) -> InferenceState:
+    settings: Settings = app.state.settings
     threads = _torch_threads(settings)
     if threads:
         import torch
@@ -103,7 +97,7 @@ def create_state(app: FastAPI, settings: InferenceSettings | None = None) -> Inf
             precision=settings.predict_precision,
             compile=settings.predict_compile,
             patch_size=settings.predict_patch_size,
-            max_pixels=core.max_image_pixels,
+            max_pixels=settings.max_image_pixels,
         ),
         rate=RateLimiter(
             settings.predict_rate_per_minute, settings.predict_rate_burst, what="predictions"

@@ -331,12 +331,5 @@ def batch_results(
 
 
 def _ttl(request: Request) -> int:
-    state: service.InferenceState | None = getattr(request.app.state, "inference", None)
-    if state is not None:
-        return state.settings.predict_results_ttl_s
-    settings = getattr(request.app.state, "inference_settings", None)
-    if settings is None:
-        from app.inference.config import InferenceSettings
-
-        settings = InferenceSettings()
-    return int(settings.predict_results_ttl_s)
+    settings: Settings = request.app.state.settings
+    return settings.predict_results_ttl_s

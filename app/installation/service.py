@@ -14,12 +14,12 @@ import torch
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from app.config import Settings
+from app.config import Settings, get_settings
 from app.db import utcnow
 from app.installation.catalog import CATALOG, WeightKind
 from app.installation.models import WorkerHeartbeat
 from app.installation.weights import installed
-from app.queue import QUEUES, get_queue_settings
+from app.queue import QUEUES
 from ml.clip.loader import weights_cached
 from ml.device import pick_device
 from ml.errors import SeagrassError
@@ -152,7 +152,7 @@ def forget_worker(session: Session, hostname: str, pid: int) -> None:
 def live_workers(session: Session, within_s: float | None = None) -> list[WorkerHeartbeat]:
     """Workers heard from in the last ``within_s`` seconds (default: three heartbeats)."""
     if within_s is None:
-        within_s = 3 * get_queue_settings().worker_heartbeat_s
+        within_s = 3 * get_settings().worker_heartbeat_s
     cutoff = utcnow() - dt.timedelta(seconds=within_s)
     query = select(WorkerHeartbeat).where(WorkerHeartbeat.seen_at >= cutoff)
     return list(session.scalars(query.order_by(WorkerHeartbeat.worker_id)))

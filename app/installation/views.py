@@ -12,7 +12,7 @@ from app.db import get_session
 from app.deps import get_settings_dep
 from app.installation import service
 from app.installation.schemas import CapabilitiesRead, QueueRead, WeightStatusRead, WorkerRead
-from app.queue import get_queue_settings, is_embedded
+from app.queue import is_embedded
 
 router = APIRouter(tags=["installation"])
 
@@ -47,6 +47,6 @@ def capabilities(
         clip=_weights(service.clip_weights(settings), user),
         imagenet_resnet18=_weights(service.imagenet_resnet18(settings), user),
         device=service.describe_device(),
-        broker="embedded" if is_embedded(get_queue_settings()) else "redis",
+        broker="embedded" if is_embedded(settings) else "redis",
         queues=queues,
     )

@@ -24,9 +24,10 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.config import Settings, get_settings
 from app.db import utcnow
 from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
-from app.queue import QueueClient, QueueSettings, QueueUnavailable
+from app.queue import QueueClient, QueueUnavailable
 
 log = logging.getLogger(__name__)
 
@@ -357,7 +358,7 @@ def reap_stale_jobs(
 class Reaper:
     """Runs ``reap_stale_jobs`` every ``interval_s`` in a daemon thread (API process)."""
 
-    def __init__(self, factory: sessionmaker[Session], settings: QueueSettings) -> None:
+    def __init__(self, factory: sessionmaker[Session], settings: Settings) -> None:
         self.factory = factory
         self.settings = settings
         self._stop = threading.Event()
@@ -501,7 +502,7 @@ class _Heartbeat:
 JobFunction = Callable[[Session, Job, JobHandle], dict[str, Any]]
 
 
-def begin_job(session: Session, job_id: int, settings: QueueSettings) -> Job | None:
+def begin_job(session: Session, job_id: int, settings: Settings) -> Job | None:
     """Move a delivered job to running; None when it must not run (finished, cancelled,
     deleted, or lost its worker too often)."""
     job = session.get(Job, job_id, with_for_update=True)
@@ -546,7 +547,7 @@ def run_job(
     factory: sessionmaker[Session],
     job_id: int,
     function: JobFunction,
-    settings: QueueSettings,
+    settings: Settings,
 ) -> str:
     """Run ``function`` as job ``job_id``: the whole worker-side lifecycle. Returns the
     final state (or "skipped")."""
@@ -648,8 +649,6 @@ def install_reaper(app: Any) -> None:
     one app): the last shutdown stops it; before, each startup replaced the one to stop
     and the others ran on after their database was gone.
     """
-    from app.queue import get_queue_settings
-
     lock = threading.Lock()
     running: list[Reaper] = []
     users = [0]
@@ -658,7 +657,7 @@ def install_reaper(app: Any) -> None:
         with lock:
             users[0] += 1
             if not running:
-                reaper = Reaper(app.state.sessionmaker, get_queue_settings())
+                reaper = Reaper(app.state.sessionmaker, get_settings())
                 app.state.job_reaper = reaper
                 running.append(reaper)
                 reaper.start()

@@ -35,7 +35,7 @@ class RetrainingPolicy(Base):
     frozen: Mapped[bool] = mapped_column(Boolean, default=False)
     min_new_cells: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_CELLS)
     min_new_image_labels: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_IMAGE_LABELS)
-    # Model kinds trained automatically, and their job parameters (H5's TrainParams).
+    # Model kinds trained automatically, and their job parameters (app.jobs.schemas.TrainParams).
     kinds: Mapped[list[str]] = mapped_column(JSON, default=lambda: list(DEFAULT_KINDS))
     train_params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     held_out_share: Mapped[float] = mapped_column(Float, default=DEFAULT_HELD_OUT_SHARE)

@@ -79,6 +79,12 @@ def test_parser_lists_service_and_ml_commands() -> None:
     help_text = parser.format_help()
     for command in ["serve", "db", "create-user", "predict", "train"]:
         assert command in help_text
+    # Each service module with a ``register`` is mounted (imported by name, none skipped).
+    for command in ["import", "worker", "weights"]:
+        assert f"\n    {command} " in help_text, command
+    app_dir = Path(cli.__file__).parent
+    registering = [p for p in app_dir.rglob("*.py") if "\ndef register(" in p.read_text()]
+    assert len(registering) == len(cli.SERVICE_COMMANDS)
 
 
 def test_serve_without_migrating_refuses_an_old_schema(

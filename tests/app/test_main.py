@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 
 from fastapi.testclient import TestClient
 
+from app import api
 from app.config import Settings
 from app.main import create_app
 from tests.app.conftest import assert_problem
@@ -37,3 +39,18 @@ def test_secret_key_is_created_once_and_reused(settings: Settings) -> None:
     assert path.read_text().strip() == key and (path.stat().st_mode & 0o077) == 0
     for app in (first, second):
         app.state.engine.dispose()
+
+
+def test_every_domain_router_is_mounted() -> None:
+    # Routers are imported by name in app.api; a views module left out of ROUTERS would
+    # serve nothing without any error.
+    app_dir = Path(api.__file__).parent
+    views = sorted(
+        ".".join(path.relative_to(app_dir.parent).with_suffix("").parts)
+        for path in app_dir.glob("*/views.py")
+        if "\nrouter = " in path.read_text()
+    )
+    assert views and len(views) == len(api.ROUTERS)
+    mounted = {id(router) for router in api.ROUTERS}
+    for name in views:
+        assert id(importlib.import_module(name).router) in mounted, name

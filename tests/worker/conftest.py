@@ -13,8 +13,9 @@ import redis
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import migrate
+from app.config import Settings
 from app.db import create_db_engine, make_sessionmaker
-from app.queue import QueueClient, QueueSettings, get_queue_client
+from app.queue import QueueClient, get_queue_client
 from app.storage import LocalStorage
 from tests.worker.helpers import WorkerProcess, worker_env
 
@@ -86,7 +87,7 @@ def make_stack(root: Path, broker_url: str, clip: tuple[Path, Path]) -> Stack:
     database_url = f"sqlite:///{root / 'seagrass.db'}"
     migrate.upgrade(database_url)
     broker_dir = root / "broker"
-    settings = QueueSettings(broker_url=broker_url, broker_dir=broker_dir)
+    settings = Settings(broker_url=broker_url, broker_dir=broker_dir)
     return Stack(
         database_url=database_url,
         storage_dir=root / "files",

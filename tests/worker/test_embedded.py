@@ -16,7 +16,6 @@ from app.auth.models import Membership
 from app.config import Settings
 from app.main import create_app
 from app.modelversions import service as registry
-from app.queue import QueueSettings
 from app.worker_cli import start_embedded_worker, stop_embedded_worker
 from tests.worker.conftest import make_stack
 from tests.worker.helpers import add_model_version, make_project, worker_env
@@ -27,19 +26,17 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 @pytest.fixture
 def embedded(
     tmp_path: Path, tiny_clip: tuple[Path, Path], monkeypatch: pytest.MonkeyPatch
-) -> Iterator[QueueSettings]:
+) -> Iterator[Settings]:
     stack = make_stack(tmp_path / "embedded", "", tiny_clip)
     for key, value in worker_env(
         stack.database_url, stack.storage_dir, "", stack.broker_dir
     ).items():
         monkeypatch.setenv(key, value)
-    settings = QueueSettings(broker_url="", broker_dir=stack.broker_dir, worker_torch_threads=1)
+    settings = Settings(broker_url="", broker_dir=stack.broker_dir, worker_torch_threads=1)
     yield settings
 
 
-def test_serve_path_runs_a_job_on_the_embedded_broker(
-    embedded: QueueSettings, tmp_path: Path
-) -> None:
+def test_serve_path_runs_a_job_on_the_embedded_broker(embedded: Settings, tmp_path: Path) -> None:
     import os
 
     database_url = os.environ["SEAGRASS_DATABASE_URL"]
@@ -87,7 +84,7 @@ def test_serve_path_runs_a_job_on_the_embedded_broker(
 
 
 def test_embedded_worker_is_not_started_with_redis_unless_asked() -> None:
-    redis = QueueSettings(broker_url="redis://127.0.0.1:6379/11")
+    redis = Settings(broker_url="redis://127.0.0.1:6379/11")
     assert start_embedded_worker(redis, limit_api_threads=False) is None
-    never = QueueSettings(broker_url="", embedded_worker="never")
+    never = Settings(broker_url="", embedded_worker="never")
     assert start_embedded_worker(never, limit_api_threads=False) is None

@@ -12,7 +12,6 @@ from typing import Any
 import pytest
 
 from app.db import utcnow
-from app.inference.config import InferenceSettings
 from app.inference.service import InferenceState, get_state
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES
@@ -78,7 +77,8 @@ _LOADED: dict[Any, Any] = {}
 def make_env(
     api: Api, bundle_files: dict[str, bytes], *, warm: bool = True, **settings: object
 ) -> InferEnv:
-    api.app.state.inference_settings = InferenceSettings(**settings)  # type: ignore[arg-type]
+    # Read by the inference state, which the first inference request builds.
+    api.app.state.settings = api.app.state.settings.model_copy(update=settings)
     if warm:
         cache = get_state(api.app).cache
         cache._items.update(_LOADED)

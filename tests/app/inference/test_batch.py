@@ -9,9 +9,10 @@ from typing import Any
 
 import numpy as np
 
+from app.config import Settings
 from app.jobs.models import Job
 from app.modelversions.models import ModelVersion
-from app.queue import QueueSettings, get_queue_client
+from app.queue import get_queue_client
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import jpeg_bytes, multipart, multipart_headers
 from tests.app.inference.conftest import InferEnv, make_env
@@ -43,7 +44,7 @@ def test_batch_jobs_end_to_end(
 ) -> None:
     env = make_env(api, bundle_files, predict_rate_per_minute=0)
     broker_dir = tmp_path / "broker"
-    api.app.state.queue = get_queue_client(QueueSettings(broker_url="", broker_dir=broker_dir))
+    api.app.state.queue = get_queue_client(Settings(broker_url="", broker_dir=broker_dir))
     ids = upload(env, [("sample.jpg", sample_bytes), ("small.jpg", jpeg_bytes(80, 60))])
 
     response = submit(env, image_ids=ids)
@@ -137,9 +138,7 @@ def test_batch_jobs_end_to_end(
 
 def test_batch_hostile_input(api: Api, bundle_files: dict[str, bytes], tmp_path: Path) -> None:
     env = make_env(api, bundle_files, predict_rate_per_minute=0, predict_batch_max_images=3)
-    api.app.state.queue = get_queue_client(
-        QueueSettings(broker_url="", broker_dir=tmp_path / "broker")
-    )
+    api.app.state.queue = get_queue_client(Settings(broker_url="", broker_dir=tmp_path / "broker"))
     [image] = upload(env, [("a.jpg", jpeg_bytes(80, 60))])
     client = api.client
     assert "not found" in assert_problem(submit(env, image_ids=[image, 777_777]), 404)["detail"]

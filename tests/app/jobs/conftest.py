@@ -9,7 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from app.queue import QueueSettings, get_queue_client
+from app.config import Settings
+from app.queue import get_queue_client
 from tests.app.conftest import Api
 from tests.worker.helpers import SurveyProject, make_project
 
@@ -32,7 +33,7 @@ class JobsEnv:
 @pytest.fixture
 def jobs_env(api: Api, tmp_path: Path) -> Iterator[JobsEnv]:
     broker_dir = tmp_path / "broker"
-    api.app.state.queue = get_queue_client(QueueSettings(broker_url="", broker_dir=broker_dir))
+    api.app.state.queue = get_queue_client(Settings(broker_url="", broker_dir=broker_dir))
     owner = api.user("owner@example.org")
     project = api.project(owner)
     with api.app.state.sessionmaker() as session:

@@ -8,8 +8,9 @@ import base64
 import json
 import time
 
+from app.config import Settings
 from app.jobs.models import Job
-from app.queue import QueueSettings, get_queue_client
+from app.queue import get_queue_client
 from tests.app.conftest import assert_problem
 from tests.app.jobs.conftest import JobsEnv
 
@@ -175,7 +176,7 @@ def test_roles_and_membership(jobs_env: JobsEnv) -> None:
 def test_broker_down_answers_503_fast_and_reads_still_work(jobs_env: JobsEnv) -> None:
     api, owner = jobs_env.api, jobs_env.owner
     api.app.state.queue = get_queue_client(
-        QueueSettings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=1.0)
+        Settings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=1.0)
     )
     started = time.monotonic()
     response = api.client.post(

@@ -12,17 +12,17 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.config import Settings
 from app.db import create_db_engine, make_sessionmaker, utcnow
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.models import load_all_models
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES, Project
-from app.queue import QueueSettings
 from ml.errors import SeagrassError
 from ml.training.common import Progress
 
-SETTINGS = QueueSettings(job_heartbeat_s=0.05, job_stale_after_s=30, job_max_attempts=2)
+SETTINGS = Settings(job_heartbeat_s=0.05, job_stale_after_s=30, job_max_attempts=2)
 
 
 @pytest.fixture

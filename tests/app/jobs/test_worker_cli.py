@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from app.cli import build_parser
-from app.queue import QueueSettings, celery_config
+from app.config import Settings
+from app.queue import celery_config
 from app.worker_cli import parse_queues, thread_budget, worker_command
 from ml.errors import SeagrassError
 
@@ -35,9 +36,9 @@ def test_cli_registers_worker() -> None:
 
 
 def test_thread_budget_splits_the_cores() -> None:
-    assert thread_budget(QueueSettings(), cores=2) == (1, 1)
-    assert thread_budget(QueueSettings(), cores=16) == (8, 8)
-    assert thread_budget(QueueSettings(worker_torch_threads=3, api_torch_threads=2), cores=16) == (
+    assert thread_budget(Settings(), cores=2) == (1, 1)
+    assert thread_budget(Settings(), cores=16) == (8, 8)
+    assert thread_budget(Settings(worker_torch_threads=3, api_torch_threads=2), cores=16) == (
         2,
         3,
     )
@@ -45,9 +46,7 @@ def test_thread_budget_splits_the_cores() -> None:
 
 def test_task_settings_survive_failure() -> None:
     redis = celery_config(
-        QueueSettings(
-            broker_url="redis://h:6379/0", task_soft_time_limit_s=90, task_time_limit_s=100
-        )
+        Settings(broker_url="redis://h:6379/0", task_soft_time_limit_s=90, task_time_limit_s=100)
     )
     assert redis["task_acks_late"] and redis["task_reject_on_worker_lost"]
     assert redis["worker_prefetch_multiplier"] == 1
@@ -55,10 +54,10 @@ def test_task_settings_survive_failure() -> None:
     assert redis["task_soft_time_limit"] <= redis["task_time_limit"]
     assert redis["result_backend"] == "redis://h:6379/0"
     with pytest.raises(ValueError, match="SOFT_TIME_LIMIT"):
-        QueueSettings(task_soft_time_limit_s=200, task_time_limit_s=100)
+        Settings(task_soft_time_limit_s=200, task_time_limit_s=100)
     with pytest.raises(ValueError, match="STALE_AFTER"):
-        QueueSettings(job_heartbeat_s=5, job_stale_after_s=6)
-    embedded = celery_config(QueueSettings(broker_url=""))
+        Settings(job_heartbeat_s=5, job_stale_after_s=6)
+    embedded = celery_config(Settings(broker_url=""))
     assert embedded["broker_url"] == "seagrassfs://"
     options = embedded["broker_transport_options"]
     assert options["data_folder_in"] == options["data_folder_out"] and options["store_processed"]
@@ -71,7 +70,7 @@ def _produce(broker_dir: str, offset: int, count: int) -> None:
     """One producer process publishing ``count`` large messages to queue "race"."""
     from kombu import Connection
 
-    conf = celery_config(QueueSettings(broker_url="", broker_dir=broker_dir))
+    conf = celery_config(Settings(broker_url="", broker_dir=broker_dir))
     with Connection(conf["broker_url"], transport_options=conf["broker_transport_options"]) as conn:
         queue = conn.SimpleQueue("race")
         for i in range(count):
@@ -89,7 +88,7 @@ def test_embedded_broker_never_delivers_a_partial_message(tmp_path) -> None:  # 
 
     from app.queue import ensure_embedded_folders
 
-    settings = QueueSettings(broker_url="", broker_dir=tmp_path / "broker")
+    settings = Settings(broker_url="", broker_dir=tmp_path / "broker")
     ensure_embedded_folders(settings)
     conf = celery_config(settings)
     sent = 90
@@ -129,7 +128,7 @@ def test_embedded_broker_keeps_every_message_from_threads_of_one_process(tmp_pat
 
     from app.queue import QueueClient, embedded_folders, make_celery
 
-    settings = QueueSettings(broker_url="", broker_dir=tmp_path / "broker")
+    settings = Settings(broker_url="", broker_dir=tmp_path / "broker")
     threads, per_thread = 8, 6
     # A fresh client and fresh broker folder, so the first sends race on the binding.
     client = QueueClient(settings=settings, celery=make_celery(settings, results=False))
