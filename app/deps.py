@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Path, Request
+from fastapi import Depends, Path, Request
 from pydantic import Field
+from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.db import get_session
 from app.storage import Storage
 
 # Ids are 32-bit integer columns; larger values would be a database error, not a 404.
@@ -28,3 +30,9 @@ async def get_settings_dep(request: Request) -> Settings:
 async def get_storage_dep(request: Request) -> Storage:
     storage: Storage = request.app.state.storage
     return storage
+
+
+# Route parameters say what they need once: ``session: SessionDep``.
+SessionDep = Annotated[Session, Depends(get_session)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+StorageDep = Annotated[Storage, Depends(get_storage_dep)]

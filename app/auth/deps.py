@@ -11,6 +11,7 @@ from __future__ import annotations
 import hmac
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy.orm import Session
@@ -18,8 +19,7 @@ from sqlalchemy.orm import Session
 from app.auth import service
 from app.auth.models import Role, User
 from app.config import Settings
-from app.db import get_session
-from app.deps import DbId, get_settings_dep
+from app.deps import DbId, SessionDep, SettingsDep
 from app.projects.models import Project
 
 SESSION_COOKIE = "seagrass_session"
@@ -34,8 +34,8 @@ def _unauthorised(detail: str) -> HTTPException:
 
 def optional_user(
     request: Request,
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> User | None:
     authorization = request.headers.get("authorization")
     if authorization:
@@ -74,10 +74,16 @@ async def current_user(user: User | None = Depends(optional_user)) -> User:
     return user
 
 
-async def site_admin(user: User = Depends(current_user)) -> User:
+CurrentUser = Annotated[User, Depends(current_user)]
+
+
+async def site_admin(user: CurrentUser) -> User:
     if not user.is_admin:
         raise HTTPException(403, "only site administrators may do this")
     return user
+
+
+SiteAdmin = Annotated[User, Depends(site_admin)]
 
 
 @dataclass
@@ -105,8 +111,8 @@ def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
 
     def dependency(
         project_id: DbId,
-        user: User = Depends(current_user),
-        session: Session = Depends(get_session),
+        user: CurrentUser,
+        session: SessionDep,
     ) -> ProjectAccess:
         return check_project(session, user, project_id, minimum)
 
@@ -116,3 +122,8 @@ def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
 viewer = require_role(Role.viewer)
 annotator = require_role(Role.annotator)
 project_admin = require_role(Role.admin)
+
+# The caller's access to the route's project, at least at that role.
+ViewerAccess = Annotated[ProjectAccess, Depends(viewer)]
+AnnotatorAccess = Annotated[ProjectAccess, Depends(annotator)]
+AdminAccess = Annotated[ProjectAccess, Depends(project_admin)]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import RedirectResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -11,9 +11,9 @@ from app.auth import service
 from app.auth.deps import (
     CSRF_COOKIE,
     SESSION_COOKIE,
+    CurrentUser,
+    SiteAdmin,
     check_csrf,
-    current_user,
-    site_admin,
 )
 from app.auth.models import Membership, User
 from app.auth.pages import link_refused_page
@@ -32,8 +32,7 @@ from app.auth.schemas import (
     UserUpdate,
 )
 from app.config import Settings
-from app.db import get_session
-from app.deps import DbId, get_settings_dep
+from app.deps import DbId, SessionDep, SettingsDep
 from app.errors import problem_responses
 from app.ratelimit import Refused
 
@@ -73,8 +72,8 @@ def login(
     body: LoginRequest,
     request: Request,
     response: Response,
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> LoginResponse:
     address = request.client.host if request.client is not None else None
     throttle: service.LoginThrottle = request.app.state.login_throttle
@@ -94,8 +93,8 @@ def login(
 @router.post("/auth/logout", status_code=204, response_class=Response)
 def logout(
     request: Request,
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> Response:
     """End the browser session. Always clears the cookies, even of an expired session."""
     cookie = request.cookies.get(SESSION_COOKIE)
@@ -121,9 +120,9 @@ def logout(
 )
 def use_login_link(
     request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
     token: str = Query(min_length=1, max_length=200),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
 ) -> Response:
     """Sign in with a one-time link. A person without a password yet lands on the
     account screen to set one; a spent or expired link shows a page saying what next."""
@@ -149,8 +148,8 @@ def use_login_link(
 def change_password(
     body: PasswordChange,
     request: Request,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
+    user: CurrentUser,
+    session: SessionDep,
 ) -> Response:
     """Set a first password (none yet) or change it (give the current one, checked
     within the login limits: a stolen session must not become a way to guess it). The
@@ -180,7 +179,7 @@ def change_password(
 
 
 @router.get("/auth/me", response_model=MeRead)
-def me(user: User = Depends(current_user), session: Session = Depends(get_session)) -> MeRead:
+def me(user: CurrentUser, session: SessionDep) -> MeRead:
     rows = session.scalars(
         select(Membership).where(Membership.user_id == user.id).order_by(Membership.project_id)
     )
@@ -192,17 +191,15 @@ def me(user: User = Depends(current_user), session: Session = Depends(get_sessio
 
 
 @router.get("/auth/tokens", response_model=list[ApiTokenRead])
-def list_tokens(
-    user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> list[ApiTokenRead]:
+def list_tokens(user: CurrentUser, session: SessionDep) -> list[ApiTokenRead]:
     return [ApiTokenRead.model_validate(t) for t in service.list_api_tokens(session, user)]
 
 
 @router.post("/auth/tokens", response_model=ApiTokenCreated, status_code=201)
 def create_token(
     body: ApiTokenCreate,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
+    user: CurrentUser,
+    session: SessionDep,
 ) -> ApiTokenCreated:
     token, plain = service.create_api_token(
         session, user, body.name, expires_in_days=body.expires_in_days
@@ -217,9 +214,7 @@ def create_token(
     response_class=Response,
     responses=problem_responses(404),
 )
-def revoke_token(
-    token_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> Response:
+def revoke_token(token_id: DbId, user: CurrentUser, session: SessionDep) -> Response:
     if service.revoke_api_token(session, user, token_id) is None:
         raise HTTPException(404, f"token {token_id} not found")
     session.commit()
@@ -227,16 +222,12 @@ def revoke_token(
 
 
 @router.get("/users", response_model=list[UserRead])
-def list_users(
-    _: User = Depends(site_admin), session: Session = Depends(get_session)
-) -> list[UserRead]:
+def list_users(_: SiteAdmin, session: SessionDep) -> list[UserRead]:
     return [UserRead.model_validate(u) for u in session.scalars(select(User).order_by(User.id))]
 
 
 @router.post("/users", response_model=UserRead, status_code=201, responses=problem_responses(409))
-def create_user(
-    body: UserCreate, _: User = Depends(site_admin), session: Session = Depends(get_session)
-) -> UserRead:
+def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead:
     try:
         user = service.create_user(
             session,
@@ -255,8 +246,8 @@ def create_user(
 def update_user(
     user_id: DbId,
     body: UserUpdate,
-    admin: User = Depends(site_admin),
-    session: Session = Depends(get_session),
+    admin: SiteAdmin,
+    session: SessionDep,
 ) -> UserRead:
     """Deactivate or reactivate a user: a deactivated user's sessions, API tokens and
     login links stop working at once."""
@@ -277,9 +268,9 @@ def update_user(
 )
 def make_login_link(
     user_id: DbId,
-    _: User = Depends(site_admin),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    _: SiteAdmin,
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> LoginLinkRead:
     """A one-time sign-in link (e.g. to reset a forgotten password: the user signs in
     with it and sets a new one on the account screen)."""

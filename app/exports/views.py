@@ -5,11 +5,11 @@ from __future__ import annotations
 import enum
 from collections.abc import Iterator
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.auth.deps import ProjectAccess, viewer
+from app.auth.deps import ViewerAccess
 from app.errors import problem_responses
 from app.exports import service
 from app.exports.formats import EXPORTS
@@ -80,7 +80,7 @@ def _stream(
 def download_export(
     kind: ExportKind,
     request: Request,
-    access: ProjectAccess = Depends(viewer),
+    access: ViewerAccess,
 ) -> StreamingResponse:
     fmt = EXPORTS[kind.value]
     project = service.export_project(access.project)

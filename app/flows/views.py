@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Body, Depends
+from fastapi import APIRouter, Body
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.auth.deps import ProjectAccess, annotator, viewer
-from app.db import get_session
+from app.auth.deps import AnnotatorAccess, ViewerAccess
+from app.deps import SessionDep
 from app.errors import ProblemError, problem_responses
 from app.flows.recipe import plan_recipe
 from app.flows.schemas import TrainRead
@@ -17,9 +17,9 @@ from app.images.models import Image
 from app.jobs import service as jobs
 from app.jobs.models import JobKind
 from app.jobs.schemas import JobOut, TrainRecipeParams
-from app.jobs.views import job_problem, queue_client
+from app.jobs.views import QueueDep, job_problem
 from app.labels.models import ImageLabel
-from app.queue import QueueClient, QueueUnavailable
+from app.queue import QueueUnavailable
 from app.retraining import service as retraining
 from app.serving.service import serving
 
@@ -47,9 +47,7 @@ def _read(session: Session, project_id: int) -> TrainRead:
 
 
 @router.get("", response_model=TrainRead)
-def train_plan(
-    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
-) -> TrainRead:
+def train_plan(access: ViewerAccess, session: SessionDep) -> TrainRead:
     """What Train would run now (skipped steps say why), and the latest Train chain."""
     return _read(session, access.project.id)
 
@@ -58,10 +56,10 @@ def train_plan(
     "", status_code=202, response_model=TrainRead, responses=problem_responses(409, 422, 503)
 )
 def train(
+    access: AnnotatorAccess,
+    session: SessionDep,
+    queue: QueueDep,
     body: TrainRecipeParams = Body(default_factory=TrainRecipeParams),
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
-    queue: QueueClient = Depends(queue_client),
 ) -> TrainRead:
     """Start the paper's recipe as one chain (409 names a Train already queued or
     running). Each step's parameters are optional: SeaFeats and SeaCLIP take the

@@ -8,16 +8,19 @@ from urllib.parse import quote
 
 import anyio
 import anyio.to_thread
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
 
-from app.auth.deps import ProjectAccess, annotator, current_user, viewer
+from app.auth.deps import (
+    AnnotatorAccess,
+    CurrentUser,
+    ProjectAccess,
+    ViewerAccess,
+)
 from app.auth.models import Role, User
-from app.config import Settings
-from app.db import get_session
-from app.deps import DbId, get_settings_dep, get_storage_dep
+from app.deps import DbId, SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses
 from app.flows.predicting import on_images_uploaded
 from app.imagebudget import (
@@ -84,10 +87,10 @@ _UPLOAD_BODY: dict[str, Any] = {
 )
 async def upload_images(
     request: Request,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
-    settings: Settings = Depends(get_settings_dep),
+    access: AnnotatorAccess,
+    session: SessionDep,
+    storage: StorageDep,
+    settings: SettingsDep,
 ) -> UploadResult:
     media_type, options = parse_options_header(request.headers.get("content-type", ""))
     if media_type != b"multipart/form-data":
@@ -123,8 +126,8 @@ def label_filter(access: ProjectAccess, label: str | None) -> int | None:
 
 @router.get("/projects/{project_id}/images", response_model=ImagePage)
 def list_images(
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
+    access: ViewerAccess,
+    session: SessionDep,
     label: str | None = Query(None, max_length=100, description="class index or name"),
     unlabelled: bool | None = Query(
         None, description="only images without (true) / with (false) an image label"
@@ -152,9 +155,7 @@ def list_images(
 
 
 @router.get("/images/{image_id}", response_model=ImageDetail)
-def get_image(
-    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> ImageDetail:
+def get_image(image_id: DbId, user: CurrentUser, session: SessionDep) -> ImageDetail:
     image, access = service.image_access(session, user, image_id, Role.viewer)
     return service.image_detail(session, access.project, image)
 
@@ -163,8 +164,8 @@ def get_image(
 def update_image(
     image_id: DbId,
     body: ImageUpdate,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
+    user: CurrentUser,
+    session: SessionDep,
 ) -> ImageDetail:
     image, access = service.image_access(session, user, image_id, Role.annotator)
     service.update_image(session, image, body)
@@ -175,9 +176,9 @@ def update_image(
 @router.delete("/images/{image_id}", status_code=204, response_class=Response)
 def delete_image(
     image_id: DbId,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
+    user: CurrentUser,
+    session: SessionDep,
+    storage: StorageDep,
 ) -> Response:
     """Delete an image with its labels and predictions, for good: project admins only
     (an annotator's mistake must not cost the project its work)."""
@@ -233,9 +234,9 @@ _BINARY: dict[int | str, dict[str, Any]] = {
 def image_file(
     image_id: DbId,
     request: Request,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
+    user: CurrentUser,
+    session: SessionDep,
+    storage: StorageDep,
 ) -> Response:
     image, _ = service.image_access(session, user, image_id, Role.viewer)
     return _serve(request, storage, image.sha256, image.mime, image.original_filename)
@@ -273,9 +274,9 @@ def _derivative(
 def image_thumbnail(
     image_id: DbId,
     request: Request,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
+    user: CurrentUser,
+    session: SessionDep,
+    storage: StorageDep,
 ) -> Response:
     return _derivative(image_id, "thumb", request, user, session, storage)
 
@@ -284,9 +285,9 @@ def image_thumbnail(
 def image_display(
     image_id: DbId,
     request: Request,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
+    user: CurrentUser,
+    session: SessionDep,
+    storage: StorageDep,
 ) -> Response:
     return _derivative(image_id, "display", request, user, session, storage)
 

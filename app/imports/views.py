@@ -12,23 +12,19 @@ from dataclasses import asdict
 from typing import IO, Any
 
 import anyio.to_thread
-from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
-from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
-from app.auth.deps import ProjectAccess, annotator
-from app.config import Settings
-from app.db import get_session
-from app.deps import get_settings_dep, get_storage_dep
+from app.auth.deps import AnnotatorAccess
+from app.deps import SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses
 from app.flows.uploads import after_import
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError
 from app.imports.schemas import ImportedFileRead, ImportResult
-from app.storage import Storage
 
 router = APIRouter(tags=["imports"])
 
@@ -167,13 +163,13 @@ def _result(report: service.ImportReport) -> ImportResult:
 )
 async def import_archive(
     request: Request,
+    access: AnnotatorAccess,
+    session: SessionDep,
+    storage: StorageDep,
+    settings: SettingsDep,
     overwrite_labels: bool = Query(
         False, description="replace image labels that differ from the folder's class"
     ),
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
-    settings: Settings = Depends(get_settings_dep),
 ) -> ImportResult:
     with tempfile.TemporaryFile(prefix="seagrass-import-") as spool:
         await _receive_zip(request, spool, settings.max_request_bytes)

@@ -9,19 +9,21 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from python_multipart.multipart import parse_options_header
-from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
-from app.auth.deps import current_user
-from app.auth.models import User
+from app.auth.deps import CurrentUser
 from app.config import Settings
-from app.db import get_session
-from app.deps import MAX_DB_ID, get_settings_dep, get_storage_dep
+from app.deps import (
+    MAX_DB_ID,
+    SessionDep,
+    SettingsDep,
+    StorageDep,
+)
 from app.errors import ProblemError, problem_response, problem_responses
 from app.imagebudget import (
     OVERLAY_BYTES_PER_PIXEL,
@@ -32,10 +34,8 @@ from app.imagebudget import (
 from app.inference import service
 from app.inference.schemas import BatchJob, BatchRequest, BatchResults, PredictResponse
 from app.jobs.models import Job
-from app.jobs.views import queue_client
-from app.queue import QueueClient
+from app.jobs.views import QueueDep
 from app.ratelimit import Refused
-from app.storage import Storage
 from app.streaming import receive_upload
 
 router = APIRouter(tags=["inference"], responses=problem_responses(401, 404, 422, 429))
@@ -106,14 +106,14 @@ def _wants_png(request: Request) -> bool:
 )
 async def predict(
     request: Request,
+    user: CurrentUser,
+    session: SessionDep,
+    settings: SettingsDep,
     project_id: int | None = Query(None, ge=1, le=MAX_ID),
     model_version_id: int | None = Query(None, ge=1, le=MAX_ID),
     rows: int | None = Query(None, ge=1, le=10_000),
     cols: int | None = Query(None, ge=1, le=10_000),
     overlay: bool = Query(False, description="also render the overlay PNG (base64 in JSON)"),
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
 ) -> Response:
     """One image as multipart field ``file`` (or a raw ``image/*`` body). Without
     ``model_version_id`` the project's active models answer (SeaFeats and SeaCLIP
@@ -206,13 +206,13 @@ def _job_out(job: Job, ttl_s: int) -> BatchJob:
 )
 async def submit_batch(
     request: Request,
+    user: CurrentUser,
+    session: SessionDep,
+    settings: SettingsDep,
+    storage: StorageDep,
+    queue: QueueDep,
     project_id: int | None = Query(None, ge=1, le=MAX_ID, description="for multipart uploads"),
     model_version_id: int | None = Query(None, ge=1, le=MAX_ID),
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
-    storage: Storage = Depends(get_storage_dep),
-    queue: QueueClient = Depends(queue_client),
 ) -> BatchJob:
     """JSON ``{"project_id", "image_ids", "model_version_id"?}`` predicts stored images;
     multipart ``files`` (with ``?project_id=``) stores them in the project first (the
@@ -305,9 +305,9 @@ async def submit_batch(
 @router.get("/predict/jobs/{job_id}", response_model=BatchJob)
 def batch_status(
     request: Request,
+    user: CurrentUser,
+    session: SessionDep,
     job_id: int = Path(ge=1, le=MAX_ID),
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
 ) -> BatchJob:
     ttl = _ttl(request)
     return _job_out(service.get_batch_job(session, user, job_id), ttl)
@@ -320,9 +320,9 @@ def batch_status(
 )
 def batch_results(
     request: Request,
+    user: CurrentUser,
+    session: SessionDep,
     job_id: int = Path(ge=1, le=MAX_ID),
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
 ) -> BatchResults:
     """The prediction JSON of every image once the job succeeded (409 before; 410 after
     SEAGRASS_PREDICT_RESULTS_TTL_S)."""

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
-from sqlalchemy.orm import Session
+from fastapi import APIRouter
 
-from app.auth.deps import current_user
+from app.auth.deps import CurrentUser
 from app.auth.models import User
-from app.config import Settings
-from app.db import get_session
-from app.deps import get_settings_dep
+from app.deps import SessionDep, SettingsDep
 from app.installation import service
 from app.installation.schemas import CapabilitiesRead, QueueRead, WeightStatusRead, WorkerRead
 from app.queue import is_embedded
@@ -30,9 +27,9 @@ def _weights(status: service.WeightStatus, user: User) -> WeightStatusRead:
 
 @router.get("/capabilities", response_model=CapabilitiesRead)
 def capabilities(
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    user: CurrentUser,
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> CapabilitiesRead:
     queues = {
         name: QueueRead(

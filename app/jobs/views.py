@@ -6,24 +6,22 @@ import asyncio
 import hashlib
 import json
 from collections.abc import AsyncIterator, Iterator
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
-from sqlalchemy.orm import Session
 from starlette.background import BackgroundTask
 
-from app.auth.deps import ProjectAccess, annotator, viewer
-from app.db import get_session
-from app.deps import DbId, get_storage_dep
+from app.auth.deps import AnnotatorAccess, ViewerAccess
+from app.deps import DbId, SessionDep, StorageDep
 from app.errors import ProblemError, problem_responses
 from app.jobs import service
 from app.jobs.events import JobEventHub, TooManyStreams
 from app.jobs.models import JobState
 from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
-from app.storage import ObjectNotFound, Storage
+from app.storage import ObjectNotFound
 
 router = APIRouter(tags=["jobs"])
 
@@ -36,6 +34,9 @@ def queue_client(request: Request) -> QueueClient:
     """The app's queue client (tests and ``create_app`` may set ``app.state.queue``)."""
     client = getattr(request.app.state, "queue", None)
     return client if client is not None else get_queue_client()
+
+
+QueueDep = Annotated[QueueClient, Depends(queue_client)]
 
 
 def job_problem(exc: service.JobError) -> ProblemError:
@@ -66,9 +67,9 @@ def validate_params(kind: str, params: dict[str, Any]) -> dict[str, Any]:
 )
 def submit_job(
     body: JobSubmit,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
-    queue: QueueClient = Depends(queue_client),
+    access: AnnotatorAccess,
+    session: SessionDep,
+    queue: QueueDep,
 ) -> JobOut:
     """Start a job. ``params`` depend on ``kind`` (see the job schemas); training kinds
     run one at a time per project (409 names the job already running)."""
@@ -99,12 +100,12 @@ def submit_job(
 )
 def list_jobs(
     request: Request,
+    access: ViewerAccess,
+    session: SessionDep,
     state: list[JobState] = Query(default=[]),
     kind: list[str] = Query(default=[], max_length=20),
     limit: int = Query(default=50, ge=1, le=500),
     before: int | None = Query(default=None, ge=1, le=2**62),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
 ) -> Response:
     """Jobs of a project, newest first. Send ``If-None-Match`` to poll cheaply."""
     jobs = service.list_jobs(
@@ -131,11 +132,11 @@ def list_jobs(
 )
 async def job_events(
     request: Request,
+    access: ViewerAccess,
+    session: SessionDep,
     timeout: float = Query(
         default=300.0, gt=0, le=3600, description="close after this many seconds"
     ),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
 ) -> StreamingResponse:
     """Server-sent events: one ``job`` event (a JobOut) per change of a project's jobs.
 
@@ -189,8 +190,8 @@ async def job_events(
 )
 def get_job(
     job_id: DbId,
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
+    access: ViewerAccess,
+    session: SessionDep,
 ) -> JobOut:
     try:
         return JobOut.model_validate(service.get_job(session, job_id, access.project.id))
@@ -205,8 +206,8 @@ def get_job(
 )
 def cancel_job(
     job_id: DbId,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
+    access: AnnotatorAccess,
+    session: SessionDep,
 ) -> JobOut:
     """Cancel a job: queued jobs at once, running ones within one training batch."""
     try:
@@ -224,9 +225,9 @@ def cancel_job(
 )
 def retry_job(
     job_id: DbId,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
-    queue: QueueClient = Depends(queue_client),
+    access: AnnotatorAccess,
+    session: SessionDep,
+    queue: QueueDep,
 ) -> JobOut:
     """Submit a failed or cancelled job again with the same inputs (a new job)."""
     try:
@@ -245,9 +246,9 @@ def retry_job(
 )
 def job_file(
     job_id: DbId,
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
-    store: Storage = Depends(get_storage_dep),
+    access: ViewerAccess,
+    session: SessionDep,
+    store: StorageDep,
 ) -> StreamingResponse:
     """Download the file an export job built."""
     try:

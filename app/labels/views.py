@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Query, Response
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, Query, Response
 
-from app.auth.deps import ProjectAccess, annotator, current_user
-from app.auth.models import Role, User
-from app.db import get_session
-from app.deps import MAX_DB_ID, DbId
+from app.auth.deps import AnnotatorAccess, CurrentUser
+from app.auth.models import Role
+from app.deps import MAX_DB_ID, DbId, SessionDep
 from app.errors import problem_responses
 from app.images.service import image_access
 from app.labels import service
@@ -28,9 +26,7 @@ router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 4
 
 
 @router.get("/images/{image_id}/label", response_model=ImageLabelRead)
-def get_label(
-    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> ImageLabelRead:
+def get_label(image_id: DbId, user: CurrentUser, session: SessionDep) -> ImageLabelRead:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.get_image_label(session, access.project, image)
 
@@ -39,8 +35,8 @@ def get_label(
 def set_label(
     image_id: DbId,
     body: ImageLabelWrite,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
+    user: CurrentUser,
+    session: SessionDep,
 ) -> ImageLabelRead:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.set_image_label(session, access.project, image, body.label, user)
@@ -50,9 +46,7 @@ def set_label(
 
 
 @router.delete("/images/{image_id}/label", status_code=204, response_class=Response)
-def clear_label(
-    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> Response:
+def clear_label(image_id: DbId, user: CurrentUser, session: SessionDep) -> Response:
     image, access = image_access(session, user, image_id, Role.annotator)
     service.set_image_label(session, access.project, image, None, user)
     session.commit()
@@ -63,8 +57,8 @@ def clear_label(
 @router.post("/projects/{project_id}/image-labels", response_model=BulkImageLabelsResult)
 def bulk_labels(
     body: BulkImageLabels,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
+    access: AnnotatorAccess,
+    session: SessionDep,
 ) -> BulkImageLabelsResult:
     out = service.bulk_image_labels(session, access.project, body.items, access.user)
     session.commit()
@@ -73,9 +67,7 @@ def bulk_labels(
 
 
 @router.get("/images/{image_id}/cells", response_model=CellsState)
-def get_cells(
-    image_id: DbId, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> CellsState:
+def get_cells(image_id: DbId, user: CurrentUser, session: SessionDep) -> CellsState:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.cells_state(session, access.project, image.id)
 
@@ -89,8 +81,8 @@ def get_cells(
 def put_cells(
     image_id: DbId,
     body: CellsWrite,
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
+    user: CurrentUser,
+    session: SessionDep,
 ) -> CellsWritten:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.write_cells(session, access.project, image, body, user)
@@ -101,12 +93,12 @@ def put_cells(
 @router.get("/images/{image_id}/history", response_model=list[LabelEventRead])
 def get_history(
     image_id: DbId,
+    user: CurrentUser,
+    session: SessionDep,
     limit: int = Query(200, ge=1, le=1000),
     before: int | None = Query(
         None, ge=1, le=MAX_DB_ID, description="only events with a smaller id"
     ),
-    user: User = Depends(current_user),
-    session: Session = Depends(get_session),
 ) -> list[LabelEventRead]:
     image, _ = image_access(session, user, image_id, Role.viewer)
     events = service.history(session, image.id, limit=limit, before=before)

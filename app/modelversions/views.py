@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Query, Response
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, Query, Response
 
-from app.auth.deps import ProjectAccess, project_admin, viewer
-from app.db import get_session
-from app.deps import DbId, get_storage_dep
+from app.auth.deps import AdminAccess, ViewerAccess
+from app.deps import DbId, SessionDep, StorageDep
 from app.errors import ProblemError, problem_responses
 from app.flows import promotion
 from app.modelversions import service
@@ -18,7 +16,6 @@ from app.modelversions.schemas import (
     ModelVersionOut,
     RollbackRequest,
 )
-from app.storage import Storage
 
 router = APIRouter(prefix="/projects/{project_id}/models", tags=["models"])
 
@@ -29,10 +26,10 @@ def _problem(exc: service.RegistryError) -> ProblemError:
 
 @router.get("", response_model=list[ModelVersionOut])
 def list_versions(
+    access: ViewerAccess,
+    session: SessionDep,
     kind: ModelKind | None = Query(default=None),
     status: ModelStatus | None = Query(default=None),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
 ) -> list[ModelVersionOut]:
     versions = service.list_versions(
         session,
@@ -46,8 +43,8 @@ def list_versions(
 @router.get("/{version_id}", response_model=ModelVersionDetail, responses=problem_responses(404))
 def get_version(
     version_id: DbId,
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
+    access: ViewerAccess,
+    session: SessionDep,
 ) -> ModelVersionDetail:
     try:
         return ModelVersionDetail.model_validate(
@@ -62,8 +59,8 @@ def get_version(
 )
 def promote(
     version_id: DbId,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> ModelVersionOut:
     """Make this version the project's active model of its kind (the previous is retired)
     and refresh the stored predictions to what serves now."""
@@ -77,8 +74,8 @@ def promote(
 @router.post("/rollback", response_model=ModelVersionOut, responses=problem_responses(409))
 def rollback(
     body: RollbackRequest,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> ModelVersionOut:
     """Retire the active version of ``kind`` and reactivate the one promoted before it."""
     try:
@@ -96,8 +93,8 @@ def rollback(
 )
 def create_ensemble(
     body: EnsembleRequest,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> ModelVersionOut:
     """A candidate ensemble of existing versions (standardised logits averaged)."""
     try:
@@ -112,9 +109,9 @@ def create_ensemble(
 @router.delete("/{version_id}", status_code=204, responses=problem_responses(404, 409))
 def delete_version(
     version_id: DbId,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
-    store: Storage = Depends(get_storage_dep),
+    access: AdminAccess,
+    session: SessionDep,
+    store: StorageDep,
 ) -> Response:
     """Delete a non-active version and its predictions; its file stays while another
     version still uses it."""

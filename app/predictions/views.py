@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, HTTPException, Query
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, HTTPException, Query
 
-from app.auth.deps import ProjectAccess, viewer
-from app.db import get_session
-from app.deps import DbId
+from app.auth.deps import ViewerAccess
+from app.deps import DbId, SessionDep
 from app.errors import problem_responses
 from app.images.models import Image
 from app.predictions import service
@@ -23,8 +21,8 @@ router = APIRouter(prefix="/projects/{project_id}", tags=["predictions"])
 )
 def image_predictions(
     image_id: DbId,
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
+    access: ViewerAccess,
+    session: SessionDep,
 ) -> list[PredictionOut]:
     """Every prediction of one image, newest first, each naming its model version."""
     image = session.get(Image, image_id)
@@ -35,13 +33,13 @@ def image_predictions(
 
 @router.get("/predictions", response_model=list[PredictionSummary])
 def project_predictions(
+    access: ViewerAccess,
+    session: SessionDep,
     model_version_id: int | None = Query(default=None, ge=1, le=2**62),
     min_uncertainty: float | None = Query(default=None, ge=0, le=1),
     max_uncertainty: float | None = Query(default=None, ge=0, le=1),
     limit: int = Query(default=100, ge=1, le=1000),
     after: int | None = Query(default=None, ge=0, le=2**62),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
 ) -> list[PredictionSummary]:
     """Prediction summaries of a project (keyset pages by id, ``after`` the last one)."""
     rows = service.list_for_project(

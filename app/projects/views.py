@@ -2,16 +2,17 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, HTTPException, Response
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, HTTPException, Response
 
-from app.auth.deps import ProjectAccess, current_user, project_admin, viewer
-from app.auth.models import Role, User
+from app.auth.deps import (
+    AdminAccess,
+    CurrentUser,
+    ViewerAccess,
+)
+from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.auth.service import get_user_by_email
-from app.config import Settings
-from app.db import get_session
-from app.deps import DbId, get_settings_dep, get_storage_dep
+from app.deps import DbId, SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses
 from app.flows.invites import invite_member
 from app.images.service import delete_unreferenced_files, project_image_keys
@@ -27,31 +28,24 @@ from app.projects.schemas import (
     project_read,
 )
 from app.serving.service import serving
-from app.storage import Storage
 
 router = APIRouter(tags=["projects"], responses=problem_responses(401, 403, 404, 422))
 
 
 @router.post("/projects", response_model=ProjectRead, status_code=201)
-def create_project(
-    body: ProjectCreate, user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> ProjectRead:
+def create_project(body: ProjectCreate, user: CurrentUser, session: SessionDep) -> ProjectRead:
     project = service.create_project(session, body, user)
     session.commit()
     return project_read(project, Role.admin)
 
 
 @router.get("/projects", response_model=list[ProjectRead])
-def list_projects(
-    user: User = Depends(current_user), session: Session = Depends(get_session)
-) -> list[ProjectRead]:
+def list_projects(user: CurrentUser, session: SessionDep) -> list[ProjectRead]:
     return [project_read(p, role) for p, role in service.list_projects(session, user)]
 
 
 @router.get("/projects/{project_id}", response_model=ProjectRead)
-def get_project(
-    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
-) -> ProjectRead:
+def get_project(access: ViewerAccess, session: SessionDep) -> ProjectRead:
     answer = serving(session, access.project.id)
     return project_read(access.project, access.role, answer.describe())
 
@@ -61,8 +55,8 @@ def get_project(
 )
 def update_project(
     body: ProjectUpdate,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> ProjectRead:
     project = service.update_project(session, access.project, body)
     session.commit()
@@ -71,9 +65,9 @@ def update_project(
 
 @router.delete("/projects/{project_id}", status_code=204, response_class=Response)
 def delete_project(
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
+    access: AdminAccess,
+    session: SessionDep,
+    storage: StorageDep,
 ) -> Response:
     keys = project_image_keys(session, access.project)
     session.delete(access.project)
@@ -83,9 +77,7 @@ def delete_project(
 
 
 @router.get("/projects/{project_id}/members", response_model=list[MemberRead])
-def list_members(
-    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
-) -> list[MemberRead]:
+def list_members(access: ViewerAccess, session: SessionDep) -> list[MemberRead]:
     return service.list_members(session, access.project.id)
 
 
@@ -97,8 +89,8 @@ def list_members(
 )
 def add_member(
     body: MemberAdd,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> list[MemberRead]:
     """Add a person who has an account, by email (ids are not accepted: a project
     admin must not be able to list accounts by trying them)."""
@@ -118,9 +110,9 @@ def add_member(
 )
 def invite(
     body: MemberAdd,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
-    settings: Settings = Depends(get_settings_dep),
+    access: AdminAccess,
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> InviteRead:
     """Invite a person without an account: creates it, adds it to the project and
     returns a one-time sign-in link to pass on (shown once)."""
@@ -147,8 +139,8 @@ def invite(
 def change_member_role(
     user_id: DbId,
     body: MemberUpdate,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> list[MemberRead]:
     service.change_role(session, service.get_member(session, access.project.id, user_id), body.role)
     session.commit()
@@ -163,8 +155,8 @@ def change_member_role(
 )
 def remove_member(
     user_id: DbId,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
+    access: AdminAccess,
+    session: SessionDep,
 ) -> Response:
     service.remove_member(session, service.get_member(session, access.project.id, user_id))
     session.commit()

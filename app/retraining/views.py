@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends
-from sqlalchemy.orm import Session
+from fastapi import APIRouter
 
-from app.auth.deps import ProjectAccess, project_admin, viewer
-from app.db import get_session
+from app.auth.deps import AdminAccess, ViewerAccess
+from app.deps import SessionDep
 from app.errors import ProblemError, problem_responses
-from app.jobs.views import queue_client
-from app.queue import QueueClient
+from app.jobs.views import QueueDep
 from app.retraining import service
 from app.retraining.schemas import PolicyRead, PolicyWrite
 
@@ -21,9 +19,7 @@ router = APIRouter(
 
 
 @router.get("", response_model=PolicyRead)
-def get_policy(
-    access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
-) -> PolicyRead:
+def get_policy(access: ViewerAccess, session: SessionDep) -> PolicyRead:
     """The policy (defaults when never set), the held-out split, and ``next_training``:
     per model kind, the counts since its last training against the thresholds."""
     return service.policy_read(session, access.project)
@@ -32,9 +28,9 @@ def get_policy(
 @router.put("", response_model=PolicyRead, responses=problem_responses(422))
 def put_policy(
     body: PolicyWrite,
-    access: ProjectAccess = Depends(project_admin),
-    session: Session = Depends(get_session),
-    queue: QueueClient = Depends(queue_client),
+    access: AdminAccess,
+    session: SessionDep,
+    queue: QueueDep,
 ) -> PolicyRead:
     """Change the policy (fields left out keep their value); in auto mode the trigger
     is evaluated at once, so trainings already due start now."""

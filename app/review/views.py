@@ -4,28 +4,25 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fastapi import APIRouter, Depends, Query
-from sqlalchemy.orm import Session
+from fastapi import APIRouter, Query
 
-from app.auth.deps import ProjectAccess, viewer
-from app.db import get_session
-from app.deps import get_storage_dep
+from app.auth.deps import ViewerAccess
+from app.deps import SessionDep, StorageDep
 from app.errors import problem_responses
 from app.review import service
 from app.review.schemas import PseudoLabelConfusion, ReviewQueue
-from app.storage import Storage
 
 router = APIRouter(tags=["review"], responses=problem_responses(401, 404, 422))
 
 
 @router.get("/projects/{project_id}/review-queue", response_model=ReviewQueue)
 def review_queue(
+    access: ViewerAccess,
+    session: SessionDep,
     limit: int = Query(20, ge=1, le=200),
     cursor: str | None = Query(None, max_length=200),
     by: Literal["entropy", "margin"] = Query("entropy", description="uncertainty measure"),
     cells: int = Query(service.TOP_CELLS, ge=1, le=100, description="top cells per image"),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
 ) -> ReviewQueue:
     """Images to review first: label contradictions, then ensemble uncertainty and
     SeaFeats/SeaCLIP disagreement over unreviewed cells, with the top uncertain cells."""
@@ -42,10 +39,10 @@ def review_queue(
     responses=problem_responses(409),
 )
 def pseudo_label_confusion(
+    access: ViewerAccess,
+    session: SessionDep,
+    storage: StorageDep,
     job_id: int | None = Query(None, ge=1, le=2**31 - 1, description="default: the latest"),
-    access: ProjectAccess = Depends(viewer),
-    session: Session = Depends(get_session),
-    storage: Storage = Depends(get_storage_dep),
 ) -> PseudoLabelConfusion:
     """CLIP pseudo-labels (columns) against human-reviewed cells (rows), so users see
     which prompts to fix."""
