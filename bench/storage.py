@@ -54,8 +54,8 @@ from app.predictions import service as predictions  # noqa: E402
 from app.storage import Storage, get_storage  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from tests.app.helpers import multipart, multipart_headers  # noqa: E402
+from tests.support.factories import add_model_version, make_project  # noqa: E402
 from tests.support.s3server import S3Server, start_server  # noqa: E402
-from tests.worker.helpers import add_model_version, make_project  # noqa: E402
 
 UPLOAD_BATCH = 8
 

@@ -24,9 +24,12 @@ from sqlalchemy.engine import make_url
 
 from app import migrate
 from app.auth import service as auth_service
+from app.auth.models import Membership
 from app.config import Settings
 from app.db import create_db_engine
 from app.main import create_app
+from app.queue import get_queue_client
+from tests.support.factories import SurveyProject, make_project
 
 PASSWORD = "correct horse battery"
 
@@ -152,6 +155,42 @@ def api(settings: Settings) -> Iterator[Api]:
     with TestClient(app) as client:
         yield Api(app=app, client=client)
     app.state.engine.dispose()
+
+
+@dataclass
+class JobsEnv:
+    """The app with a real embedded-broker queue client (message files in a temp folder)
+    and the owner's project of tagged synthetic photos."""
+
+    api: Api
+    owner: dict[str, str]
+    survey: SurveyProject
+    broker_dir: Path
+
+    @property
+    def base(self) -> str:
+        return f"/api/v1/projects/{self.survey.project_id}"
+
+    def messages(self) -> list[Path]:
+        return sorted((self.broker_dir / "messages").glob("*.msg"))
+
+
+@pytest.fixture
+def jobs_env(api: Api, tmp_path: Path) -> Iterator[JobsEnv]:
+    broker_dir = tmp_path / "broker"
+    api.app.state.queue = get_queue_client(Settings(broker_url="", broker_dir=broker_dir))
+    owner = api.user("owner@example.org")
+    api.project(owner)  # the synthetic project below is the owner's second
+    with api.app.state.sessionmaker() as session:
+        survey = make_project(session, api.app.state.storage, tmp_path, images=4)
+        # Hand the synthetic project to the API user: same rows, owner's membership.
+        session.add(
+            Membership(
+                project_id=survey.project_id, user_id=api.users["owner@example.org"], role="admin"
+            )
+        )
+        session.commit()
+    yield JobsEnv(api=api, owner=owner, survey=survey, broker_dir=broker_dir)
 
 
 def assert_problem(response: Any, status: int) -> dict[str, Any]:

@@ -15,6 +15,8 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tests.support.tiny_clip import build_tiny_clip
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EMAIL = "ecologist@example.org"
 PASSWORD = "seagrass-meadow-2024"
@@ -161,48 +163,13 @@ class Service:
                 proc.wait()
 
 
-def make_tiny_clip(folder: Path) -> tuple[Path, Path]:
-    """A randomly initialised, tiny open_clip model (config JSON and checkpoint): the real
-    pseudo-label code path runs offline in seconds; its labels are arbitrary."""
-    import json
-
-    import open_clip
-    import torch
-
-    folder.mkdir(parents=True, exist_ok=True)
-    config = folder / "TinyClip.json"
-    weights = folder / "tinyclip.pt"
-    spec = {
-        "embed_dim": 16,
-        "vision_cfg": {
-            "image_size": 32,
-            "layers": 1,
-            "width": 32,
-            "patch_size": 16,
-            "head_width": 16,
-        },
-        "text_cfg": {
-            "context_length": 77,
-            "vocab_size": 49408,
-            "width": 32,
-            "heads": 2,
-            "layers": 1,
-        },
-    }
-    config.write_text(json.dumps(spec))
-    open_clip.add_model_config(config)
-    torch.manual_seed(0)
-    torch.save(open_clip.create_model("TinyClip").state_dict(), weights)
-    return config, weights
-
-
 def make_service(root: Path, port: int | None = None, *, tiny_clip: bool = True) -> Service:
     port = port or free_port()
     env = service_env(root, port)
     if tiny_clip:
-        config, weights = make_tiny_clip(root / "clip")
-        env["SEAGRASS_CLIP_MODEL"] = str(config)
-        env["SEAGRASS_CLIP_PRETRAINED"] = str(weights)
+        tiny = build_tiny_clip(root / "clip")
+        env["SEAGRASS_CLIP_MODEL"] = str(tiny.config)
+        env["SEAGRASS_CLIP_PRETRAINED"] = str(tiny.checkpoint)
     return Service(root=root, port=port, env=env)
 
 

@@ -18,7 +18,7 @@ from ml.clip.loader import (
     _tag_cached,
     load_clip,
 )
-from tests.ml.clip_helpers import TINY_NAME, TinyClip, build_tiny_clip
+from tests.support.tiny_clip import TINY_NAME, TinyClip, build_tiny_clip
 
 # The offline path must fail within seconds; open_clip's own retries take ~50 s.
 OFFLINE_LIMIT_S = 15.0
@@ -47,7 +47,7 @@ def test_local_checkpoint_loads_its_weights(tiny_clip: TinyClip) -> None:
     assert text.shape == (2, 32)
     assert torch.allclose(text.norm(dim=1), torch.ones(2), atol=1e-5)
     image = clip.preprocess(_grey_image())
-    assert image.shape == (3, 64, 64)  # CLIP's own preprocess at the model's input size
+    assert image.shape == (3, 32, 32)  # CLIP's own preprocess at the model's input size
     features = clip.encode_images(image[None])
     assert features.shape == (1, 32)
     assert 1.0 < clip.logit_scale <= 100.0

@@ -25,7 +25,7 @@ from ml.errors import SeagrassError
 from ml.labels import read_cell_label_rows
 from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.common import torch_threads
-from tests.ml.clip_helpers import TinyClip, build_tiny_clip
+from tests.support.tiny_clip import TinyClip, build_tiny_clip
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 ROWS, COLS = 3, 4

@@ -3,7 +3,6 @@ migrated SQLite file shared with the test process, plus a tiny CLIP checkpoint."
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,16 +16,11 @@ from app.config import Settings
 from app.db import create_db_engine, make_sessionmaker
 from app.queue import QueueClient, get_queue_client
 from app.storage import LocalStorage
-from tests.worker.helpers import WorkerProcess, worker_env
+from tests.support.tiny_clip import build_tiny_clip
+from tests.support.worker import WorkerProcess, worker_env
 
 # Not the shared default (15): these tests flush their db.
 WORKER_REDIS_DB = 11
-
-TINY_CLIP = {
-    "embed_dim": 32,
-    "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "patch_size": 16, "head_width": 16},
-    "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
-}
 
 
 @pytest.fixture(scope="session")
@@ -39,19 +33,9 @@ def worker_redis_url(redis_url: str) -> str:
 
 @pytest.fixture(scope="session")
 def tiny_clip(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """(model config JSON, checkpoint) of a randomly initialised, very small open_clip."""
-    import open_clip
-    import torch
-
-    folder = tmp_path_factory.mktemp("clip")
-    config = folder / "TinyCLIP.json"
-    config.write_text(json.dumps(TINY_CLIP))
-    open_clip.add_model_config(config)
-    torch.manual_seed(0)
-    model = open_clip.create_model("TinyCLIP")
-    checkpoint = folder / "tiny-clip.pt"
-    torch.save(model.state_dict(), checkpoint)
-    return config, checkpoint
+    """(model config JSON, checkpoint) of the tests' tiny open_clip."""
+    tiny = build_tiny_clip(tmp_path_factory.mktemp("clip"))
+    return tiny.config, tiny.checkpoint
 
 
 @dataclass

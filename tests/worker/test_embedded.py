@@ -17,8 +17,9 @@ from app.config import Settings
 from app.main import create_app
 from app.modelversions import service as registry
 from app.worker_cli import start_embedded_worker, stop_embedded_worker
+from tests.support.factories import add_model_version, make_project
+from tests.support.worker import worker_env
 from tests.worker.conftest import make_stack
-from tests.worker.helpers import add_model_version, make_project, worker_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(120)]
 

@@ -15,8 +15,9 @@ from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.serving.service import serving
+from tests.support.factories import ROWS, make_project
+from tests.support.worker import WorkerProcess, wait_for
 from tests.worker.conftest import Stack
-from tests.worker.helpers import ROWS, WorkerProcess, make_project, wait_for
 
 FINISHED = ("succeeded", "failed", "cancelled")
 

@@ -14,8 +14,9 @@ from app.jobs.models import Job
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
+from tests.support.factories import add_model_version, make_project
+from tests.support.worker import WorkerProcess, wait_for
 from tests.worker.conftest import Stack
-from tests.worker.helpers import WorkerProcess, add_model_version, make_project, wait_for
 
 pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(180)]
 

@@ -12,8 +12,9 @@ from pathlib import Path
 import pytest
 
 from app.jobs.models import Job
+from tests.support.factories import make_project
+from tests.support.worker import wait_for
 from tests.worker.conftest import Stack
-from tests.worker.helpers import make_project, wait_for
 from tests.worker.test_reliability import (
     FINISHED,
     LONG_TRAINING,

@@ -23,8 +23,9 @@ from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.review.service import rank_images
 from app.serving.service import serving
+from tests.support.factories import make_project
+from tests.support.worker import WorkerProcess, wait_for
 from tests.worker.conftest import Stack
-from tests.worker.helpers import WorkerProcess, make_project, wait_for
 
 pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(400)]
 

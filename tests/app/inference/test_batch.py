@@ -16,7 +16,7 @@ from app.queue import get_queue_client
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import jpeg_bytes, multipart, multipart_headers
 from tests.app.inference.conftest import InferEnv, make_env
-from tests.worker.helpers import WorkerProcess, wait_for, worker_env
+from tests.support.worker import WorkerProcess, wait_for, worker_env
 
 FINISHED = ("succeeded", "failed", "cancelled")
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torchvision.models import resnet18
 
-from tests.ml.clip_helpers import build_tiny_clip
+from tests.support.tiny_clip import build_tiny_clip
 
 
 @pytest.fixture(scope="session")

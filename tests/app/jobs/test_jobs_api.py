@@ -11,8 +11,7 @@ import time
 from app.config import Settings
 from app.jobs.models import Job
 from app.queue import get_queue_client
-from tests.app.conftest import assert_problem
-from tests.app.jobs.conftest import JobsEnv
+from tests.app.conftest import JobsEnv, assert_problem
 
 
 def test_submit_queues_a_message_and_lists_with_etag(jobs_env: JobsEnv) -> None:
@@ -125,7 +124,7 @@ def test_hostile_and_invalid_submissions(jobs_env: JobsEnv) -> None:
     # Image ids of another project, or that do not exist.
     other = api.project(owner, name="Other")
     with api.app.state.sessionmaker() as session:
-        from tests.worker.helpers import make_project
+        from tests.support.factories import make_project
 
         foreign = make_project(
             session, api.app.state.storage, jobs_env.broker_dir.parent, images=1, seed=3

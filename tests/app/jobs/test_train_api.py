@@ -7,8 +7,7 @@ from __future__ import annotations
 from sqlalchemy import select
 
 from app.jobs.models import Job
-from tests.app.conftest import assert_problem
-from tests.app.jobs.conftest import JobsEnv
+from tests.app.conftest import JobsEnv, assert_problem
 
 
 def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: JobsEnv) -> None:

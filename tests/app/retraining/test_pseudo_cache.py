@@ -18,7 +18,7 @@ from ml.clip import pseudo_label as pl
 from ml.clip.loader import load_clip
 from ml.clip.prompts import default_prompts, prompts_from_dict
 from ml.synthetic import make_survey
-from tests.ml.clip_helpers import build_tiny_clip
+from tests.support.tiny_clip import build_tiny_clip
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 

@@ -15,9 +15,8 @@ from app.modelversions.models import ModelVersion
 from app.predictions import service as predictions
 from app.predictions.models import Prediction
 from app.serving.service import serving
-from tests.app.conftest import assert_problem
-from tests.app.jobs.conftest import JobsEnv
-from tests.worker.helpers import add_model_version
+from tests.app.conftest import JobsEnv, assert_problem
+from tests.support.factories import add_model_version
 
 
 def test_promote_rollback_and_delete(jobs_env: JobsEnv, tmp_path: Path) -> None:

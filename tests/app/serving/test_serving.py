@@ -21,9 +21,9 @@ from app.modelversions.models import ModelVersion
 from app.predictions.service import upsert_prediction
 from app.projects.models import Project
 from app.serving.service import serving
+from tests.app.conftest import JobsEnv
 from tests.app.helpers import jpeg_bytes, multipart, multipart_headers
-from tests.app.jobs.conftest import JobsEnv
-from tests.worker.helpers import COLS, ROWS, add_model_version
+from tests.support.factories import COLS, ROWS, add_model_version
 
 
 def _versions(env: JobsEnv, tmp_path: Path, *specs: tuple[str, str]) -> list[ModelVersion]:

@@ -1,8 +1,10 @@
-"""A tiny open_clip model built by the tests and saved as a local checkpoint.
+"""The one tiny open_clip model the tests build, saved as a local checkpoint.
 
-It goes through exactly the loading code real weights use
-(``open_clip.create_model_and_transforms(name, pretrained=PATH)``); its config is a
-JSON file, which ``load_clip`` accepts as the model name.
+Randomly initialised and very small, so the real pseudo-labelling path runs offline in
+seconds (its labels are arbitrary). It goes through exactly the loading code real
+weights use (``open_clip.create_model_and_transforms(name, pretrained=PATH)``); its
+config is a JSON file, which ``load_clip`` (and ``SEAGRASS_CLIP_MODEL``) accepts as the
+model name.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import torch
 TINY_NAME = "seagrass-test-tiny-clip"
 TINY_CONFIG = {
     "embed_dim": 32,
-    "vision_cfg": {"image_size": 64, "layers": 2, "width": 64, "patch_size": 16, "head_width": 32},
+    "vision_cfg": {"image_size": 32, "layers": 1, "width": 32, "patch_size": 16, "head_width": 16},
     "text_cfg": {"context_length": 77, "vocab_size": 49408, "width": 32, "heads": 2, "layers": 1},
 }
 
