@@ -32,11 +32,7 @@ def _unauthorised(detail: str) -> HTTPException:
     return HTTPException(401, detail, headers={"WWW-Authenticate": "Bearer"})
 
 
-def optional_user(
-    request: Request,
-    session: SessionDep,
-    settings: SettingsDep,
-) -> User | None:
+def optional_user(request: Request, session: SessionDep, settings: SettingsDep) -> User | None:
     authorization = request.headers.get("authorization")
     if authorization:
         scheme, _, credentials = authorization.partition(" ")
@@ -109,11 +105,7 @@ def check_project(session: Session, user: User, project_id: int, minimum: Role) 
 def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
     """Dependency for routes with a ``project_id`` path parameter."""
 
-    def dependency(
-        project_id: DbId,
-        user: CurrentUser,
-        session: SessionDep,
-    ) -> ProjectAccess:
+    def dependency(project_id: DbId, user: CurrentUser, session: SessionDep) -> ProjectAccess:
         return check_project(session, user, project_id, minimum)
 
     return dependency

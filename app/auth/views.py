@@ -8,13 +8,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.auth import service
-from app.auth.deps import (
-    CSRF_COOKIE,
-    SESSION_COOKIE,
-    CurrentUser,
-    SiteAdmin,
-    check_csrf,
-)
+from app.auth.deps import CSRF_COOKIE, SESSION_COOKIE, CurrentUser, SiteAdmin, check_csrf
 from app.auth.models import Membership, User
 from app.auth.pages import link_refused_page
 from app.auth.schemas import (
@@ -91,11 +85,7 @@ def login(
 
 
 @router.post("/auth/logout", status_code=204, response_class=Response)
-def logout(
-    request: Request,
-    session: SessionDep,
-    settings: SettingsDep,
-) -> Response:
+def logout(request: Request, session: SessionDep, settings: SettingsDep) -> Response:
     """End the browser session. Always clears the cookies, even of an expired session."""
     cookie = request.cookies.get(SESSION_COOKIE)
     if cookie and service.user_for_browser_session(session, cookie) is not None:
@@ -196,11 +186,7 @@ def list_tokens(user: CurrentUser, session: SessionDep) -> list[ApiTokenRead]:
 
 
 @router.post("/auth/tokens", response_model=ApiTokenCreated, status_code=201)
-def create_token(
-    body: ApiTokenCreate,
-    user: CurrentUser,
-    session: SessionDep,
-) -> ApiTokenCreated:
+def create_token(body: ApiTokenCreate, user: CurrentUser, session: SessionDep) -> ApiTokenCreated:
     token, plain = service.create_api_token(
         session, user, body.name, expires_in_days=body.expires_in_days
     )
@@ -243,12 +229,7 @@ def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead
 
 
 @router.patch("/users/{user_id}", response_model=UserRead, responses=problem_responses(404, 409))
-def update_user(
-    user_id: DbId,
-    body: UserUpdate,
-    admin: SiteAdmin,
-    session: SessionDep,
-) -> UserRead:
+def update_user(user_id: DbId, body: UserUpdate, admin: SiteAdmin, session: SessionDep) -> UserRead:
     """Deactivate or reactivate a user: a deactivated user's sessions, API tokens and
     login links stop working at once."""
     user = _user_or_404(session, user_id)

@@ -77,11 +77,7 @@ def _stream(
         **problem_responses(401, 403, 404, 422),
     },
 )
-def download_export(
-    kind: ExportKind,
-    request: Request,
-    access: ViewerAccess,
-) -> StreamingResponse:
+def download_export(kind: ExportKind, request: Request, access: ViewerAccess) -> StreamingResponse:
     fmt = EXPORTS[kind.value]
     project = service.export_project(access.project)
     filename = f"project-{project.id}-{fmt.filename}"

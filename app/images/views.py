@@ -13,12 +13,7 @@ from fastapi.responses import FileResponse, StreamingResponse
 from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
 
-from app.auth.deps import (
-    AnnotatorAccess,
-    CurrentUser,
-    ProjectAccess,
-    ViewerAccess,
-)
+from app.auth.deps import AnnotatorAccess, CurrentUser, ProjectAccess, ViewerAccess
 from app.auth.models import Role, User
 from app.deps import DbId, SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses

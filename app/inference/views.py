@@ -18,12 +18,7 @@ from starlette.requests import ClientDisconnect
 
 from app.auth.deps import CurrentUser
 from app.config import Settings
-from app.deps import (
-    MAX_DB_ID,
-    SessionDep,
-    SettingsDep,
-    StorageDep,
-)
+from app.deps import MAX_DB_ID, SessionDep, SettingsDep, StorageDep
 from app.errors import ProblemError, problem_response, problem_responses
 from app.imagebudget import (
     OVERLAY_BYTES_PER_PIXEL,

@@ -26,11 +26,7 @@ def _weights(status: service.WeightStatus, user: User) -> WeightStatusRead:
 
 
 @router.get("/capabilities", response_model=CapabilitiesRead)
-def capabilities(
-    user: CurrentUser,
-    session: SessionDep,
-    settings: SettingsDep,
-) -> CapabilitiesRead:
+def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) -> CapabilitiesRead:
     queues = {
         name: QueueRead(
             live=bool(workers),

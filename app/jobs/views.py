@@ -188,11 +188,7 @@ async def job_events(
 @router.get(
     "/projects/{project_id}/jobs/{job_id}", response_model=JobOut, responses=problem_responses(404)
 )
-def get_job(
-    job_id: DbId,
-    access: ViewerAccess,
-    session: SessionDep,
-) -> JobOut:
+def get_job(job_id: DbId, access: ViewerAccess, session: SessionDep) -> JobOut:
     try:
         return JobOut.model_validate(service.get_job(session, job_id, access.project.id))
     except service.JobError as exc:
@@ -204,11 +200,7 @@ def get_job(
     response_model=JobOut,
     responses=problem_responses(404, 409),
 )
-def cancel_job(
-    job_id: DbId,
-    access: AnnotatorAccess,
-    session: SessionDep,
-) -> JobOut:
+def cancel_job(job_id: DbId, access: AnnotatorAccess, session: SessionDep) -> JobOut:
     """Cancel a job: queued jobs at once, running ones within one training batch."""
     try:
         job = service.get_job(session, job_id, access.project.id)

@@ -41,11 +41,7 @@ def list_versions(
 
 
 @router.get("/{version_id}", response_model=ModelVersionDetail, responses=problem_responses(404))
-def get_version(
-    version_id: DbId,
-    access: ViewerAccess,
-    session: SessionDep,
-) -> ModelVersionDetail:
+def get_version(version_id: DbId, access: ViewerAccess, session: SessionDep) -> ModelVersionDetail:
     try:
         return ModelVersionDetail.model_validate(
             service.get_version(session, access.project.id, version_id)
@@ -57,11 +53,7 @@ def get_version(
 @router.post(
     "/{version_id}/promote", response_model=ModelVersionOut, responses=problem_responses(404)
 )
-def promote(
-    version_id: DbId,
-    access: AdminAccess,
-    session: SessionDep,
-) -> ModelVersionOut:
+def promote(version_id: DbId, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
     """Make this version the project's active model of its kind (the previous is retired)
     and refresh the stored predictions to what serves now."""
     try:
@@ -72,11 +64,7 @@ def promote(
 
 
 @router.post("/rollback", response_model=ModelVersionOut, responses=problem_responses(409))
-def rollback(
-    body: RollbackRequest,
-    access: AdminAccess,
-    session: SessionDep,
-) -> ModelVersionOut:
+def rollback(body: RollbackRequest, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
     """Retire the active version of ``kind`` and reactivate the one promoted before it."""
     try:
         version = promotion.rollback(session, access.project.id, body.kind.value, access.user.id)

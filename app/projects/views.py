@@ -4,11 +4,7 @@ from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Response
 
-from app.auth.deps import (
-    AdminAccess,
-    CurrentUser,
-    ViewerAccess,
-)
+from app.auth.deps import AdminAccess, CurrentUser, ViewerAccess
 from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.auth.service import get_user_by_email
@@ -53,22 +49,14 @@ def get_project(access: ViewerAccess, session: SessionDep) -> ProjectRead:
 @router.patch(
     "/projects/{project_id}", response_model=ProjectRead, responses=problem_responses(409)
 )
-def update_project(
-    body: ProjectUpdate,
-    access: AdminAccess,
-    session: SessionDep,
-) -> ProjectRead:
+def update_project(body: ProjectUpdate, access: AdminAccess, session: SessionDep) -> ProjectRead:
     project = service.update_project(session, access.project, body)
     session.commit()
     return project_read(project, access.role)
 
 
 @router.delete("/projects/{project_id}", status_code=204, response_class=Response)
-def delete_project(
-    access: AdminAccess,
-    session: SessionDep,
-    storage: StorageDep,
-) -> Response:
+def delete_project(access: AdminAccess, session: SessionDep, storage: StorageDep) -> Response:
     keys = project_image_keys(session, access.project)
     session.delete(access.project)
     session.commit()
@@ -87,11 +75,7 @@ def list_members(access: ViewerAccess, session: SessionDep) -> list[MemberRead]:
     status_code=201,
     responses=problem_responses(409),
 )
-def add_member(
-    body: MemberAdd,
-    access: AdminAccess,
-    session: SessionDep,
-) -> list[MemberRead]:
+def add_member(body: MemberAdd, access: AdminAccess, session: SessionDep) -> list[MemberRead]:
     """Add a person who has an account, by email (ids are not accepted: a project
     admin must not be able to list accounts by trying them)."""
     user = get_user_by_email(session, body.email)
@@ -153,11 +137,7 @@ def change_member_role(
     response_class=Response,
     responses=problem_responses(409),
 )
-def remove_member(
-    user_id: DbId,
-    access: AdminAccess,
-    session: SessionDep,
-) -> Response:
+def remove_member(user_id: DbId, access: AdminAccess, session: SessionDep) -> Response:
     service.remove_member(session, service.get_member(session, access.project.id, user_id))
     session.commit()
     return Response(status_code=204)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -15,6 +14,7 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.jobs.models import Job
+from app.worker_cli import worker_command
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -53,27 +53,10 @@ class WorkerProcess:
     ) -> None:
         self.log_path = log_path
         self.log = log_path.open("wb")
-        argv = [
-            sys.executable,
-            "-m",
-            "celery",
-            "-A",
-            "worker.celery_app",
-            "worker",
-            "--queues",
-            queues,
-            "--pool",
-            pool,
-            "--concurrency",
-            str(concurrency),
-            "--loglevel",
-            "INFO",
-            "--without-gossip",
-            "--without-mingle",
-            "--without-heartbeat",
-            "--hostname",
-            f"test-{os.getpid()}-{time.monotonic_ns()}@%h",
-        ]
+        # The same argv ``seagrass worker`` runs, without Celery's own heartbeats.
+        hostname = f"test-{os.getpid()}-{time.monotonic_ns()}@%h"
+        argv = worker_command(queues.split(","), concurrency, pool, hostname=hostname)
+        argv.append("--without-heartbeat")
         self.process = subprocess.Popen(
             argv,
             env=env,
