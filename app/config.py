@@ -1,8 +1,8 @@
 """The service's one settings object, from ``SEAGRASS_*`` environment variables or ``.env``.
 
-The API, the CLI and the worker processes all read ``get_settings()``: web and storage,
-accounts and limits, the job queue and workers, training switches and the REST
-inference endpoints. Each field is the variable of its name upper-cased behind the
+The API (``create_app``, default ``get_settings()``), the CLI and the worker processes
+read this one class: files and database, the web service and accounts, the job queue
+and workers, training switches and the REST inference endpoints. Each field is the variable of its name upper-cased behind the
 prefix (``broker_url`` is ``SEAGRASS_BROKER_URL``).
 """
 

@@ -189,7 +189,6 @@ def bench_jobs(
     with factory() as session:
         survey = make_project(session, store, root / "survey", images=images, seed=1)
         version = add_model_version(session, store, root, survey.project_id, status="active")
-    queue_settings = Settings()
 
     def predict(run: int) -> float:
         models._PREDICTORS.clear()  # the bundle is fetched from the store every run
@@ -200,7 +199,7 @@ def bench_jobs(
             {"model_version_id": version.id, "skip_existing": False},
         )
         started = time.perf_counter()
-        state = run_job(factory, job_id, predictions.run_predict, queue_settings)
+        state = run_job(factory, job_id, predictions.run_predict, settings)
         elapsed = time.perf_counter() - started
         with factory() as session:
             job = session.get(Job, job_id)
@@ -211,7 +210,7 @@ def bench_jobs(
     def export(run: int) -> float:
         job_id = new_job(factory, survey.project_id, "export", {"format": "cells"})
         started = time.perf_counter()
-        state = run_job(factory, job_id, models.run_export, queue_settings)
+        state = run_job(factory, job_id, models.run_export, settings)
         with factory() as session:
             job = session.get(Job, job_id)
             assert state == "succeeded" and job is not None and job.result, (state, job)
