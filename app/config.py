@@ -2,8 +2,9 @@
 
 The API (``create_app``, default ``get_settings()``), the CLI and the worker processes
 read this one class: files and database, the web service and accounts, the job queue
-and workers, training switches and the REST inference endpoints. Each field is the variable of its name upper-cased behind the
-prefix (``broker_url`` is ``SEAGRASS_BROKER_URL``).
+and workers, training switches and the REST inference endpoints. Each field is the
+variable of its name upper-cased behind the prefix (``broker_url`` is
+``SEAGRASS_BROKER_URL``).
 """
 
 from __future__ import annotations
