@@ -6,7 +6,9 @@ a survey of any size without holding the whole export in memory.
 
 A cell's label is the reviewed label where a reviewer set one, else the argmax of the
 image's prediction; the ``source`` column says which (``human`` / ``model``). Cover
-tables say per image whether they come from reviews, predictions or both.
+tables say per image whether they come from reviews, predictions or both. Cells a
+reviewer marked Unclassified (hidden by a fish or the frame) are named so in the cell
+tables, left out of cover, COCO and CoralNet, and counted as a share in the cover tables.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME
 from ml.errors import GridError
 from ml.grid import Cell, grid_cells
 from ml.metrics import percent_cover
@@ -127,6 +130,8 @@ def _number(value: float | int | None) -> str:
 def _class_name(project: ExportProject, label: int | None) -> str:
     if label is None:
         return ""
+    if label == UNCLASSIFIED:
+        return UNCLASSIFIED_NAME
     if 0 <= label < len(project.classes):
         return _text(project.classes[label])
     return str(label)
@@ -232,15 +237,21 @@ def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> 
 @dataclass(frozen=True)
 class ImageCover:
     """Percent cover of one image over its labelled cells (cells count equally, as in
-    ml.metrics.percent_cover)."""
+    ml.metrics.percent_cover); Unclassified cells count in no class."""
 
     record: ImageRecord
-    cover: list[float] | None  # percent per class; None when no cell has a label
+    cover: list[float] | None  # percent per class; None when no cell has a class
     source: str  # "reviewed", "prediction", "reviewed+prediction" or "none"
     cells_reviewed: int
     cells_labelled: int
     cells_total: int
     model_version: str | None
+    cells_unclassified: int = 0
+
+    @property
+    def unclassified_share(self) -> float:
+        """Percent of the image's cells marked Unclassified."""
+        return 100.0 * self.cells_unclassified / self.cells_total if self.cells_total else 0.0
 
 
 def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
@@ -270,6 +281,7 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
         cells_labelled=len(labelled),
         cells_total=len(resolved),
         model_version=record.prediction.model_version if record.prediction and predicted else None,
+        cells_unclassified=sum(1 for rc in labelled if rc.label == UNCLASSIFIED),
     )
 
 
@@ -291,6 +303,8 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
             "cells_total",
             "model_version",
             *_class_columns(project, "cover_"),
+            "cells_unclassified",
+            "unclassified_share",
         ]
     )
     for record in records:
@@ -309,6 +323,8 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
                 str(ic.cells_total),
                 _text(ic.model_version),
                 *covers,
+                str(ic.cells_unclassified),
+                _percent(ic.unclassified_share),
             ]
         )
 
@@ -326,9 +342,19 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
         site = record.image.site or ""
         tally = counts.setdefault(
             site,
-            {"images": 0, "labelled": 0, "reviewed": 0, "prediction": 0, "reviewed+prediction": 0},
+            {
+                "images": 0,
+                "labelled": 0,
+                "reviewed": 0,
+                "prediction": 0,
+                "reviewed+prediction": 0,
+                "cells": 0,
+                "unclassified": 0,
+            },
         )
         tally["images"] += 1
+        tally["cells"] += ic.cells_total
+        tally["unclassified"] += ic.cells_unclassified
         if ic.cover is None:
             continue
         tally["labelled"] += 1
@@ -345,6 +371,7 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
             "images_mixed",
             "source",
             *_class_columns(project, "cover_"),
+            "unclassified_share",
         ]
     )
     for site in sorted(counts):
@@ -363,6 +390,7 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
                 str(tally["reviewed+prediction"]),
                 source,
                 *covers,
+                _percent(100.0 * tally["unclassified"] / tally["cells"] if tally["cells"] else 0.0),
             ]
         )
 
@@ -377,8 +405,8 @@ def coralnet_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iter
     yield line(["Name", "Row", "Column", "Label"])
     for record in records:
         for rc in resolve_cells(project, record):
-            if rc.label is None:
-                continue
+            if rc.label is None or rc.label == UNCLASSIFIED:
+                continue  # CoralNet's label sets have no "hidden" label
             c = rc.cell
             yield line(
                 [
@@ -479,6 +507,8 @@ def geojson(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[
             "source": ic.source,
             "cells_reviewed": ic.cells_reviewed,
             "cells_labelled": ic.cells_labelled,
+            "cells_unclassified": ic.cells_unclassified,
+            "unclassified_share": round(ic.unclassified_share, 4),
             "model_version": ic.model_version,
         }
         for index, name in enumerate(project.classes):

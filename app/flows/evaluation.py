@@ -17,7 +17,7 @@ from app.images.models import Image
 from app.jobs.models import Job
 from app.jobs.schemas import EvaluateParams
 from app.jobs.service import JobHandle
-from app.labels.models import PatchLabel
+from app.labels.models import CLASSIFIED_CELL, PatchLabel
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.projects.models import Project
@@ -42,7 +42,7 @@ def reviewed_cells_outside(session: Session, project_id: int, exclude: set[int])
     rows = session.execute(
         select(PatchLabel.image_id, PatchLabel.row, PatchLabel.col, PatchLabel.label)
         .join(Image, Image.id == PatchLabel.image_id)
-        .where(Image.project_id == project_id)
+        .where(Image.project_id == project_id, CLASSIFIED_CELL)
     ).all()
     for image_id, row, col, label in rows:
         if image_id not in exclude:

@@ -19,7 +19,7 @@ from app.config import get_settings
 from app.images.models import Image
 from app.jobs.models import Job, JobState
 from app.jobs.service import JobCancelled, JobHandle
-from app.labels.models import ImageLabel, PatchLabel
+from app.labels.models import CLASSIFIED_CELL, ImageLabel, PatchLabel
 from app.projects.models import Project
 from app.queue import get_queue_settings
 from app.storage import Storage, get_storage, scratch_root
@@ -131,7 +131,7 @@ def build_training_folder(
         raise JobInputError("the project has no labelled images to train on; tag some images first")
     cells = session.execute(
         select(PatchLabel.image_id, PatchLabel.row, PatchLabel.col, PatchLabel.label)
-        .where(PatchLabel.image_id.in_(list(result.keys)))
+        .where(PatchLabel.image_id.in_(list(result.keys)), CLASSIFIED_CELL)
         .order_by(PatchLabel.image_id, PatchLabel.row, PatchLabel.col)
     ).all()
     cell_rows = [

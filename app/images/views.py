@@ -17,7 +17,7 @@ from app.auth.deps import ProjectAccess, annotator, current_user, viewer
 from app.auth.models import Role, User
 from app.config import Settings
 from app.db import get_session
-from app.deps import DbId, get_settings_dep, get_storage_dep
+from app.deps import MAX_DB_ID, DbId, get_settings_dep, get_storage_dep
 from app.errors import problem_responses
 from app.flows.predicting import on_images_uploaded
 from app.imagebudget import (
@@ -28,6 +28,7 @@ from app.imagebudget import (
 )
 from app.images import service
 from app.images.ranges import RangeNotSatisfiable, byte_range, object_chunks
+from app.images.region import MAX_REGION_SIDE, check_region, render_region
 from app.images.schemas import (
     ImageDetail,
     ImagePage,
@@ -289,6 +290,59 @@ def image_display(
     storage: Storage = Depends(get_storage_dep),
 ) -> Response:
     return _derivative(image_id, "display", request, user, session, storage)
+
+
+@router.get(
+    "/images/{image_id}/region",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}}, "description": "The crop as JPEG"}},
+    summary="A box of the original photo, scaled down to a width (for zooming)",
+)
+def image_region(
+    image_id: DbId,
+    request: Request,
+    x: int = Query(ge=0, le=MAX_DB_ID, description="left edge, photo pixels"),
+    y: int = Query(ge=0, le=MAX_DB_ID, description="top edge, photo pixels"),
+    w: int = Query(ge=1, le=MAX_DB_ID, description="width of the box, photo pixels"),
+    h: int = Query(ge=1, le=MAX_DB_ID, description="height of the box, photo pixels"),
+    width: int | None = Query(
+        None,
+        ge=1,
+        le=MAX_REGION_SIDE,
+        description="output width in pixels (at most w: crops are never enlarged); "
+        "default w, the original's own resolution",
+    ),
+    user: User = Depends(current_user),
+    session: Session = Depends(get_session),
+    storage: Storage = Depends(get_storage_dep),
+) -> Response:
+    """Pixels are the photo's own after EXIF rotation, the frame of the patch grid."""
+    image, _ = service.image_access(session, user, image_id, Role.viewer)
+    region = check_region(image.width, image.height, x, y, w, h, width)
+    size = (image.width, image.height)
+    sha = image.sha256
+    # Decoding may wait for image memory: give the database connection back first.
+    session.close()
+    budget: ImageMemoryBudget = request.app.state.image_budget
+    try:
+        with budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
+            data = run_at_low_priority(render_region, storage, sha, region, size)
+    except BudgetBusy as exc:
+        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
+    except ObjectNotFound:
+        raise HTTPException(404, "the image's file is missing from storage") from None
+    except ImageError as exc:
+        raise HTTPException(422, str(exc)) from None
+    return Response(
+        data,
+        media_type="image/jpeg",
+        headers={
+            # A photo's pixels never change under its id, so a crop can be kept.
+            "Cache-Control": "private, max-age=86400",
+            "X-Content-Type-Options": "nosniff",
+            "X-Region-Scale": f"{region.scale:.6f}",
+        },
+    )
 
 
 __all__ = ["ImageRead", "router"]

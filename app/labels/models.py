@@ -13,6 +13,11 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
 
+# The reviewed label of a cell nobody can classify (a fish, the frame), where the project
+# allows it: never a class, so training, metrics and cover leave such cells out.
+UNCLASSIFIED = -1
+UNCLASSIFIED_NAME = "Unclassified"
+
 
 class LabelSource(enum.StrEnum):
     human = "human"
@@ -50,6 +55,10 @@ class PatchLabel(Base):
     model_version_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # True when a reviewer accepted the model's prediction for this cell unchanged.
     from_prediction: Mapped[bool] = mapped_column(Boolean, default=False)
+
+
+# Reviewed cells that carry a class (not UNCLASSIFIED): what training and scoring read.
+CLASSIFIED_CELL = PatchLabel.label >= 0
 
 
 class LabelEvent(Base):

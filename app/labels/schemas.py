@@ -34,6 +34,8 @@ class CellsState(BaseModel):
 
     image_id: int
     version: int
+    # The user whose write made ``version`` (null before any write, or when unknown).
+    saved_by: int | None = None
     rows: int
     cols: int
     cells: list[CellRead]

@@ -15,7 +15,14 @@ from app.auth.models import User
 from app.db import utcnow
 from app.errors import ProblemError
 from app.images.models import Image
-from app.labels.models import ImageLabel, LabelEvent, LabelSource, PatchLabel
+from app.labels.models import (
+    UNCLASSIFIED,
+    UNCLASSIFIED_NAME,
+    ImageLabel,
+    LabelEvent,
+    LabelSource,
+    PatchLabel,
+)
 from app.labels.schemas import (
     BulkImageLabelItem,
     BulkImageLabelsResult,
@@ -44,6 +51,21 @@ def resolve_label(project: Project, value: LabelValue) -> int:
         shown = str(value)[:60]
         raise HTTPException(422, f"unknown class {shown!r}; classes are {', '.join(names)}")
     return index_or_none
+
+
+def resolve_cell_label(project: Project, value: LabelValue) -> int:
+    """A cell's label: a class (as ``resolve_label``) or, where the project allows it,
+    UNCLASSIFIED given as -1 or "Unclassified"; 422 otherwise."""
+    text = value.strip().casefold() if isinstance(value, str) else None
+    if value == UNCLASSIFIED or text in ("-1", UNCLASSIFIED_NAME.casefold()):
+        if not project.unclassified_cells:
+            raise HTTPException(
+                422,
+                "this project has no Unclassified cell label; a project admin can allow "
+                "it in the project's settings (unclassified_cells)",
+            )
+        return UNCLASSIFIED
+    return resolve_label(project, value)
 
 
 def _label_read(project: Project, image_id: int, row: ImageLabel | None) -> ImageLabelRead:
@@ -130,9 +152,18 @@ def cells_state(session: Session, project: Project, image_id: int) -> CellsState
         .where(PatchLabel.image_id == image_id)
         .order_by(PatchLabel.row, PatchLabel.col)
     ).all()
+    # Who made the current version: the review screen tells "you, in another tab" from
+    # "another reviewer" when its save meets a newer version.
+    saved_by = session.scalar(
+        select(LabelEvent.user_id)
+        .where(LabelEvent.image_id == image_id, LabelEvent.labels_version == version)
+        .order_by(LabelEvent.id.desc())
+        .limit(1)
+    )
     return CellsState(
         image_id=image_id,
         version=version or 0,
+        saved_by=saved_by,
         rows=project.grid_rows,
         cols=project.grid_cols,
         cells=[CellRead.model_validate(c) for c in cells],
@@ -159,7 +190,7 @@ def write_cells(
         if (cell.row, cell.col) in seen:
             raise HTTPException(422, f"cell ({cell.row}, {cell.col}) appears more than once")
         seen.add((cell.row, cell.col))
-        label = resolve_label(project, cell.label) if cell.label is not None else None
+        label = resolve_cell_label(project, cell.label) if cell.label is not None else None
         resolved.append((cell.row, cell.col, label))
     image_id = image.id
     result = session.execute(

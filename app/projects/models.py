@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, ForeignKey, Integer, String
+from sqlalchemy import JSON, Boolean, ForeignKey, Integer, String, false
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
@@ -52,6 +52,9 @@ class Project(Base):
     grid_cols: Mapped[int] = mapped_column(Integer, default=DEFAULT_COLS)
     # {"background": [...], "seagrass": [...], <outlier class>: [...]}
     prompts: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # Reviewers may mark cells "Unclassified" (hidden by a fish or the frame): such cells
+    # are kept out of training data, metrics and cover, and cover reports their share.
+    unclassified_cells: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_by: Mapped[int | None] = mapped_column(
         ForeignKey("users.id", ondelete="SET NULL"), nullable=True
     )

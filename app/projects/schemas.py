@@ -16,6 +16,10 @@ from app.serving.schemas import ServingRead
 # Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
 _COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
 MAX_GRID = 64
+UNCLASSIFIED_HELP = (
+    "Allow the cell label 'Unclassified' (-1) for cells a fish or the frame hides: "
+    "left out of training data, metrics and cover; cover reports their share."
+)
 
 
 class ClassDef(BaseModel):
@@ -66,6 +70,7 @@ class ProjectCreate(BaseModel):
     prompts: Prompts = Field(
         default_factory=lambda: {k: list(v) for k, v in DEFAULT_PROMPTS.items()}
     )
+    unclassified_cells: bool = Field(default=False, description=UNCLASSIFIED_HELP)
 
     _classes = field_validator("classes")(_check_classes)
 
@@ -77,6 +82,7 @@ class ProjectUpdate(BaseModel):
     grid_rows: int | None = Field(default=None, ge=1, le=MAX_GRID)
     grid_cols: int | None = Field(default=None, ge=1, le=MAX_GRID)
     prompts: Prompts | None = None
+    unclassified_cells: bool | None = Field(default=None, description=UNCLASSIFIED_HELP)
 
     @field_validator("classes")
     @classmethod
@@ -94,6 +100,7 @@ class ProjectRead(BaseModel):
     grid_rows: int
     grid_cols: int
     prompts: dict[str, list[str]]  # as stored (older rows may predate the limits)
+    unclassified_cells: bool
     created_by: int | None
     created_at: dt.datetime
     updated_at: dt.datetime

@@ -9,7 +9,7 @@ from app.auth.models import Membership, Role, User
 from app.db import utcnow
 from app.errors import ProblemError
 from app.images.models import Image
-from app.labels.models import ImageLabel, PatchLabel
+from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME, ImageLabel, PatchLabel
 from app.projects.models import Project
 from app.projects.schemas import MemberRead, ProjectCreate, ProjectUpdate
 
@@ -22,8 +22,10 @@ def create_project(session: Session, body: ProjectCreate, user: User) -> Project
         grid_rows=body.grid_rows,
         grid_cols=body.grid_cols,
         prompts=body.prompts,
+        unclassified_cells=body.unclassified_cells,
         created_by=user.id,
     )
+    _check_unclassified_name(project)
     session.add(project)
     session.flush()
     session.add(Membership(project_id=project.id, user_id=user.id, role=Role.admin.value))
@@ -56,6 +58,18 @@ def _max_label_in_use(session: Session, project_id: int) -> int | None:
     )
     values = [v for v in (image_max, patch_max) if v is not None]
     return max(values) if values else None
+
+
+def _check_unclassified_name(project: Project) -> None:
+    """A class named "Unclassified" and the Unclassified cell label cannot both exist."""
+    if project.unclassified_cells and UNCLASSIFIED_NAME.casefold() in (
+        n.casefold() for n in project.class_names
+    ):
+        raise ProblemError(
+            422,
+            f"a class is named {UNCLASSIFIED_NAME!r}, the name of the Unclassified cell "
+            "label; rename the class or leave unclassified_cells off",
+        )
 
 
 def update_project(session: Session, project: Project, body: ProjectUpdate) -> Project:
@@ -91,6 +105,22 @@ def update_project(session: Session, project: Project, body: ProjectUpdate) -> P
         project.description = body.description
     if body.prompts is not None:
         project.prompts = body.prompts
+    if body.unclassified_cells is False and project.unclassified_cells:
+        in_use = session.scalar(
+            select(PatchLabel.id)
+            .join(Image, Image.id == PatchLabel.image_id)
+            .where(Image.project_id == project.id, PatchLabel.label == UNCLASSIFIED)
+            .limit(1)
+        )
+        if in_use is not None:
+            raise ProblemError(
+                409,
+                "cells are still marked Unclassified; review them as a class or clear them "
+                "before turning the Unclassified label off",
+            )
+    if body.unclassified_cells is not None:
+        project.unclassified_cells = body.unclassified_cells
+    _check_unclassified_name(project)
     project.updated_at = utcnow()
     session.flush()
     return project

@@ -27,7 +27,7 @@ from app.db import utcnow
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
 from app.jobs.schemas import PARAMS
-from app.labels.models import LabelEvent, PatchLabel
+from app.labels.models import CLASSIFIED_CELL, LabelEvent, PatchLabel
 from app.projects.models import Project
 from app.queue import QueueClient
 from app.retraining.models import (
@@ -434,7 +434,7 @@ def held_out_truth(
         return cells
     for image_id, row, col, label in session.execute(
         select(PatchLabel.image_id, PatchLabel.row, PatchLabel.col, PatchLabel.label).where(
-            PatchLabel.image_id.in_(list(image_ids))
+            PatchLabel.image_id.in_(list(image_ids)), CLASSIFIED_CELL
         )
     ):
         cells.setdefault(int(image_id), {})[(int(row), int(col))] = int(label)

@@ -56,7 +56,8 @@ export async function render(root, ctx) {
   const dl = (kind, label) => h("a", { class: "btn", href: `${BASE}/projects/${project.id}/exports/${kind}`, download: "" }, label);
   root.append(h("div", { class: "page-head" },
     h("div", { class: "grow" }, h("h1", {}, "Cover report"),
-      h("p", {}, "Percent cover per class from reviewed cells where they exist, otherwise from the predictions of what serves the project."),
+      h("p", {}, "Percent cover per class from reviewed cells where they exist, otherwise from the predictions of what serves the project.",
+        project.unclassified_cells ? " Cells marked Unclassified (hidden by a fish or the frame) are left out of cover; each row gives their share." : ""),
       servingLine),
     dl("cover-sites", "Download per-site CSV"),
     dl("cover-images", "Download per-image CSV"),
@@ -74,13 +75,13 @@ export async function render(root, ctx) {
   const [sites, images] = await Promise.all([fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images")]);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
-    sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
+    sub: `${r.images_labelled}/${r.images} images · ${r.source}${unclassifiedNote(r)}`,
     values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
   }));
   drawBars(siteBox, siteRows, classes, "No site has labelled or predicted cells yet. Tag, review or predict first.");
   const imageRows = images.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.image,
-    sub: `${r.site ? `${r.site} · ` : ""}${r.source}${r.cells_reviewed && r.cells_reviewed !== "0" ? ` · ${r.cells_reviewed} reviewed` : ""}`,
+    sub: `${r.site ? `${r.site} · ` : ""}${r.source}${r.cells_reviewed && r.cells_reviewed !== "0" ? ` · ${r.cells_reviewed} reviewed` : ""}${unclassifiedNote(r)}`,
     values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
     href: `#/p/${project.id}/review/${r.image_id}`,
   }));
@@ -94,6 +95,12 @@ export async function render(root, ctx) {
     }
   };
   drawImages();
+}
+
+/** " · 5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */
+function unclassifiedNote(r) {
+  const share = Number(r.unclassified_share);
+  return share > 0 ? ` · ${share < 1 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
 }
 
 /** Horizontal stacked bars (0..100 %), with a table alternative for screen readers. */

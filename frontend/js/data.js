@@ -160,3 +160,16 @@ export function savedQueueOrder(pid) {
   }
   return { ids: [], queued: 0 };
 }
+
+// A model whose mean confidence is within this share of the way from a uniform guess
+// (1 / classes) to certainty has hardly learnt anything.
+const NEAR_CHANCE_MARGIN = 0.15;
+
+/** {mean, chance} when the confidences `conf` sit near chance for `numClasses`, else null. */
+export function nearChance(conf, numClasses) {
+  const values = (conf || []).filter((v) => Number.isFinite(v));
+  if (!values.length || numClasses < 2) return null;
+  const mean = values.reduce((a, b) => a + b, 0) / values.length;
+  const chance = 1 / numClasses;
+  return mean <= chance + NEAR_CHANCE_MARGIN * (1 - chance) ? { mean, chance } : null;
+}

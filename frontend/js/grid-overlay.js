@@ -2,7 +2,8 @@
 // pixel size with the same split as ml/grid.py (numpy array_split), then scaled to the
 // displayed size, so boxes match the server's exactly. Changes are batched into one
 // requestAnimationFrame and only the changed cells are repainted, which keeps a paint
-// stroke well inside one frame even on big grids.
+// stroke well inside one frame even on big grids. A view (scale and offset, from the
+// zoom) maps image pixels to the canvas, so the grid stays registered with the photo.
 
 import { hexToRgb, inkFor } from "./palette.js";
 
@@ -19,6 +20,11 @@ export function splitBounds(length, parts) {
   }
   return out;
 }
+
+/** The label value of a cell a reviewer marked as hidden (a fish, the frame): the
+ *  server's UNCLASSIFIED. Drawn grey with "?", never counted as a class. */
+export const UNCLASSIFIED = -1;
+const UNCLASSIFIED_STYLE = { rgb: "70, 70, 78", ink: "#fff", code: "?", name: "Unclassified" };
 
 /** Performance marks the browser tests read (window.__seagrassPerf). */
 export const perf = (window.__seagrassPerf = window.__seagrassPerf || { marks: {}, paintFrames: [], drawMs: [] });
@@ -42,6 +48,13 @@ export class GridOverlay {
     this.colBounds = splitBounds(spec.width, spec.cols);
     this.cells = new Array(this.rows * this.cols).fill(null).map(() => ({ label: null, reviewed: false, conf: null }));
     this.opacity = 0.45;
+    this.hidden = false; // the "hide overlay" key: nothing drawn, like opacity 0
+    this.view = { scale: 1, tx: 0, ty: 0 }; // CSS px: screen = t + scale * fitted
+    this.panMode = false; // dragging pans (the zoom handles it) instead of painting
+    this.preview = new Set(); // cells of the rectangle being dragged out
+    this.previewLabel = null;
+    this.rectStart = -1;
+    this.clearFirst = false;
     this.hover = -1;
     this.cursor = -1;
     this.showCursor = false;
@@ -49,7 +62,7 @@ export class GridOverlay {
     this.dirty = new Set();
     this.frameRequested = false;
     this.inputStart = 0;
-    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [] };
+    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [], rect: [] };
     this.painting = false;
     this.lastPainted = -1;
     this.classStyles = [];
@@ -80,7 +93,7 @@ export class GridOverlay {
 
   destroy() {
     this.observer.disconnect();
-    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [] };
+    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [], rect: [] };
   }
 
   index(row, col) {
@@ -103,6 +116,34 @@ export class GridOverlay {
   setOpacity(value) {
     this.opacity = value;
     this.redrawAll();
+  }
+
+  setHidden(hidden) {
+    this.hidden = Boolean(hidden);
+    this.redrawAll();
+  }
+
+  /** Nothing at all is drawn: hidden by the key, or opacity 0. */
+  get invisible() {
+    return this.hidden || this.opacity <= 0;
+  }
+
+  /** The zoom's view: CSS px offset and scale over the fitted photo. */
+  setView(view) {
+    this.view = { scale: view.scale, tx: view.tx, ty: view.ty };
+    this.computeEdges();
+    this.clearFirst = true;
+    this.drawNow();
+  }
+
+  /** Stop a paint stroke (a second finger came down: the gesture is a pinch). */
+  cancelPaint() {
+    if (this.painting) {
+      this.painting = false;
+      this.lastPainted = -1;
+      this.emit("strokeEnd");
+    }
+    if (this.rectStart >= 0) this.endRect(false);
   }
 
   /** Outline these cells (row-major indices): where the models are least sure. */
@@ -150,6 +191,10 @@ export class GridOverlay {
     this.frameRequested = false;
     const dirty = this.dirty;
     this.dirty = new Set();
+    if (this.clearFirst) {
+      this.clearFirst = false;
+      this.ctx.clearRect(0, 0, this.canvas.width, this.canvas.height);
+    }
     for (const i of dirty) this.drawCell(i);
     const t1 = performance.now();
     if (!sync && this.inputStart) {
@@ -171,17 +216,23 @@ export class GridOverlay {
       this.canvas.width = w;
       this.canvas.height = hgt;
       this.hatch = null;
-      this.xEdges = this.edges(this.colBounds, w / this.spec.width);
-      this.yEdges = this.edges(this.rowBounds, hgt / this.spec.height);
       this.dpr = dpr;
+      this.computeEdges();
       this.drawNow();
     }
   }
 
-  edges(bounds, scale) {
+  computeEdges() {
+    const dpr = this.dpr || window.devicePixelRatio || 1;
+    const { scale, tx, ty } = this.view;
+    this.xEdges = this.edges(this.colBounds, (this.canvas.width / this.spec.width) * scale, tx * dpr);
+    this.yEdges = this.edges(this.rowBounds, (this.canvas.height / this.spec.height) * scale, ty * dpr);
+  }
+
+  edges(bounds, scale, offset = 0) {
     // Integer device-pixel edges that tile exactly: no seams, no overlaps.
-    const e = bounds.map(([s]) => Math.round(s * scale));
-    e.push(Math.round(bounds[bounds.length - 1][1] * scale));
+    const e = bounds.map(([s]) => Math.round(s * scale + offset));
+    e.push(Math.round(bounds[bounds.length - 1][1] * scale + offset));
     return e;
   }
 
@@ -221,7 +272,9 @@ export class GridOverlay {
     const cell = this.cells[i];
     const dpr = this.dpr || 1;
     ctx.clearRect(x, y, w, hgt);
-    const style = cell.label !== null && cell.label !== undefined ? this.classStyles[cell.label] : null;
+    if (this.invisible) return; // opacity 0 or hidden: no fill, hatching, letters or lines
+    const style = cell.label === UNCLASSIFIED ? UNCLASSIFIED_STYLE
+      : cell.label !== null && cell.label !== undefined ? this.classStyles[cell.label] : null;
     const a = this.opacity;
     if (style) {
       if (cell.reviewed) {
@@ -247,7 +300,8 @@ export class GridOverlay {
 
     if (style) {
       // Class letter: never colour alone. A badge keeps it legible over any photo.
-      const fs = Math.max(10 * dpr, Math.min(w, hgt) * 0.2);
+      // Capped: zoomed in, a cell fills the screen and its letter must not.
+      const fs = Math.min(28 * dpr, Math.max(10 * dpr, Math.min(w, hgt) * 0.2));
       ctx.font = `${cell.reviewed ? 800 : 600} ${Math.round(fs)}px system-ui, "DejaVu Sans", sans-serif`;
       ctx.textAlign = "center";
       ctx.textBaseline = "middle";
@@ -269,7 +323,7 @@ export class GridOverlay {
       ctx.fillText(style.code, cx, cy + fs * 0.04);
       if (cell.reviewed) {
         // A small tick in the corner marks human-reviewed cells.
-        const s = Math.max(7 * dpr, Math.min(w, hgt) * 0.09);
+        const s = Math.min(12 * dpr, Math.max(7 * dpr, Math.min(w, hgt) * 0.09));
         ctx.fillStyle = "rgba(255,255,255,0.95)";
         ctx.beginPath();
         ctx.arc(x + w - s * 1.1, y + s * 1.1, s * 0.75, 0, Math.PI * 2);
@@ -295,6 +349,19 @@ export class GridOverlay {
       ctx.strokeStyle = "#ff9f1c";
       ctx.strokeRect(x + o, y + o, w - 2 * o, hgt - 2 * o);
     }
+    if (this.preview.has(i)) {
+      // The rectangle being dragged out: the class it will get, outlined.
+      const ps = this.previewLabel === UNCLASSIFIED ? UNCLASSIFIED_STYLE : this.classStyles[this.previewLabel];
+      if (ps) {
+        ctx.fillStyle = `rgba(${ps.rgb}, 0.45)`;
+        ctx.fillRect(x, y, w, hgt);
+      }
+      ctx.setLineDash([6 * dpr, 4 * dpr]);
+      ctx.lineWidth = Math.max(2, 2.5 * dpr);
+      ctx.strokeStyle = "#ffffff";
+      ctx.strokeRect(x + 1.5 * dpr, y + 1.5 * dpr, w - 3 * dpr, hgt - 3 * dpr);
+      ctx.setLineDash([]);
+    }
     if (i === this.hover || (this.showCursor && i === this.cursor)) {
       ctx.lineWidth = Math.max(2, 3 * dpr);
       ctx.strokeStyle = i === this.cursor && this.showCursor ? "#1b72e8" : "rgba(255, 236, 120, 0.95)";
@@ -305,8 +372,10 @@ export class GridOverlay {
 
   cellAt(clientX, clientY) {
     const rect = this.canvas.getBoundingClientRect();
-    const fx = (clientX - rect.left) / rect.width;
-    const fy = (clientY - rect.top) / rect.height;
+    const { scale, tx, ty } = this.view;
+    // Undo the view: the fraction of the photo under the pointer.
+    const fx = (clientX - rect.left - tx) / (rect.width * scale);
+    const fy = (clientY - rect.top - ty) / (rect.height * scale);
     if (fx < 0 || fy < 0 || fx >= 1 || fy >= 1) return -1;
     const px = fx * this.spec.width;
     const py = fy * this.spec.height;
@@ -326,11 +395,18 @@ export class GridOverlay {
   bindPointer() {
     const cv = this.canvas;
     cv.addEventListener("pointerdown", (e) => {
-      if (e.button !== 0) return;
+      if (e.button !== 0 || this.panMode || e.altKey) return; // the zoom pans these
       this.inputStart = this.inputStart || performance.now();
       const i = this.cellAt(e.clientX, e.clientY);
       if (i < 0) return;
       cv.setPointerCapture?.(e.pointerId);
+      if (e.shiftKey) {
+        // Shift+drag: a rectangle, filled on release.
+        this.rectStart = i;
+        this.setPreview(i, i);
+        e.preventDefault();
+        return;
+      }
       this.painting = true;
       this.lastPainted = i;
       this.emit("paint", Math.floor(i / this.cols), i % this.cols, true);
@@ -341,6 +417,7 @@ export class GridOverlay {
       const i = this.cellAt(e.clientX, e.clientY);
       this.setHover(i);
       this.emit("hover", i, e);
+      if (this.rectStart >= 0 && i >= 0) this.setPreview(this.rectStart, i);
       if (this.painting && i >= 0 && i !== this.lastPainted) {
         // Fill every cell the pointer crossed since the last event (fast drags skip cells).
         for (const j of this.cellsBetween(this.lastPainted, i)) {
@@ -350,6 +427,7 @@ export class GridOverlay {
       }
     });
     const end = () => {
+      if (this.rectStart >= 0) this.endRect(true);
       if (this.painting) {
         this.painting = false;
         this.lastPainted = -1;
@@ -362,6 +440,34 @@ export class GridOverlay {
       this.setHover(-1);
       this.emit("hover", -1, e);
     });
+  }
+
+  /** Show the rectangle spanned by cells a and b as the preview. */
+  setPreview(a, b) {
+    const old = this.preview;
+    this.preview = new Set(this.cellsInRect(a, b));
+    for (const i of old) if (!this.preview.has(i)) this.invalidate(i);
+    for (const i of this.preview) if (!old.has(i)) this.invalidate(i);
+    this.previewEnd = b;
+  }
+
+  endRect(apply) {
+    const start = this.rectStart;
+    const stop = this.previewEnd ?? start;
+    this.rectStart = -1;
+    const old = this.preview;
+    this.preview = new Set();
+    for (const i of old) this.invalidate(i);
+    if (apply && start >= 0) this.emit("rect", this.cellsInRect(start, stop));
+  }
+
+  /** Row-major indices of the cells in the rectangle with corners a and b. */
+  cellsInRect(a, b) {
+    const [r0, r1] = [Math.floor(a / this.cols), Math.floor(b / this.cols)].sort((p, q) => p - q);
+    const [c0, c1] = [a % this.cols, b % this.cols].sort((p, q) => p - q);
+    const out = [];
+    for (let r = r0; r <= r1; r++) for (let c = c0; c <= c1; c++) out.push(this.index(r, c));
+    return out;
   }
 
   cellsBetween(from, to) {

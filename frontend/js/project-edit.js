@@ -28,6 +28,7 @@ export async function render(root, ctx) {
     rows: existing?.rows ?? 5,
     cols: existing?.cols ?? 8,
     prompts: structuredClone(existing?.prompts ?? DEFAULT_PROMPTS),
+    unclassified: Boolean(existing?.unclassified_cells),
   };
 
   root.append(h("div", { class: "page-head" },
@@ -130,6 +131,11 @@ export async function render(root, ctx) {
         h("p", { class: "muted small" }, "Keys 1…N pick these classes while tagging and reviewing. Default colours are colour-blind safe (Okabe-Ito)."),
         existing ? h("p", { class: "notice small" }, "Renaming is safe; removing or reordering classes changes what existing labels mean.") : null,
         classBox, addClass,
+        h("label", { class: "row small", style: { gap: "8px", marginTop: "12px", alignItems: "flex-start" } },
+          h("input", { type: "checkbox", id: "p-unclassified", checked: state.unclassified,
+            onchange: (e) => { state.unclassified = e.target.checked; } }),
+          h("span", {}, h("b", {}, "Allow “Unclassified” cells"),
+            " for cells a fish, the frame or murk hides: reviewers mark them with U; they are left out of training data, metrics and cover, and the cover report gives their share.")),
       ),
     ),
     h("section", { class: "card", "aria-labelledby": "sec-prompts", style: { marginTop: "16px" } },
@@ -157,6 +163,7 @@ export async function render(root, ctx) {
       grid_rows: state.rows,
       grid_cols: state.cols,
       prompts: state.prompts,
+      unclassified_cells: state.unclassified,
     };
     save.disabled = true;
     try {

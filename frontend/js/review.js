@@ -1,10 +1,12 @@
-// Review: the photo with its grid overlay; paint cells, accept model labels, undo/redo,
-// save without a reload, and merge when another reviewer saved first (409).
+// Review: the photo with its grid overlay; zoom into the original, paint cells (freehand
+// or Shift+drag rectangles), accept model labels, undo/redo, save without a reload, and
+// merge when another reviewer (or another tab of yours) saved first (409).
 
 import { api, ApiError } from "./api.js";
 import { h, clear, toast, dialog, fmtPct, isTyping } from "./ui.js";
-import { GridOverlay, mark, perf } from "./grid-overlay.js";
-import { imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
+import { GridOverlay, UNCLASSIFIED, mark, perf } from "./grid-overlay.js";
+import { ZoomView } from "./zoom.js";
+import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
 import { navigate } from "./state.js";
 
 const SOURCES = [
@@ -24,6 +26,7 @@ export function markOpen() {
 export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
+  const me = ctx.me;
   let imageId = ctx.params.imageId;
   if (!imageId) {
     // The default order: the review queue (most useful images first), then the rest.
@@ -86,20 +89,40 @@ export async function render(root, ctx) {
   });
   const hover = h("div", { class: "hovercard", hidden: true, id: "hovercard" });
   const loading = h("div", { class: "loading" }, "Loading photo…");
-  stage.append(photo, canvas, hover, loading);
-  const stageWrap = h("div", { class: "stage-wrap" }, stage);
+  // The photo layer moves with the zoom; the canvas draws the grid with the same view.
+  const layer = h("div", { class: "zoom-layer", id: "zoom-layer" }, photo);
+  stage.append(layer, canvas, hover, loading);
+  const zoomOut = h("button", { class: "btn small", type: "button", id: "zoom-out", "aria-label": "Zoom out (minus key)", onclick: () => zoom.zoomBy(1 / 1.6) }, "−");
+  const zoomIn = h("button", { class: "btn small", type: "button", id: "zoom-in", "aria-label": "Zoom in (plus key)", onclick: () => zoom.zoomBy(1.6) }, "+");
+  const zoomFit = h("button", { class: "btn small", type: "button", id: "zoom-fit", onclick: () => zoom.fit() }, "Fit ", h("kbd", {}, "0"));
+  const zoomNative = h("button", { class: "btn small", type: "button", id: "zoom-native", title: "One photo pixel per screen pixel: the original's full detail", onclick: () => zoom.zoomToNative() }, "Full detail");
+  const zoomLevel = h("span", { class: "small num zoom-level", id: "zoom-level", "aria-live": "polite" }, "Fitted");
+  const panBtn = h("button", { class: "btn small", type: "button", id: "pan-mode", "aria-pressed": "false", onclick: () => setPanMode(!overlay.panMode) }, "Pan ", h("kbd", {}, "M"));
+  const hideBtn = h("button", { class: "btn small", type: "button", id: "toggle-overlay", "aria-pressed": "false", onclick: () => setOverlayHidden(!overlay.hidden) }, "Hide grid ", h("kbd", {}, "H"));
+  const stageTools = h("div", { class: "stage-tools", role: "toolbar", "aria-label": "Zoom and view" },
+    zoomOut, zoomIn, zoomFit, zoomNative, zoomLevel, h("span", { class: "spacer" }), panBtn, hideBtn);
+  const stageWrap = h("div", { class: "stage-wrap" }, stageTools, stage,
+    h("p", { class: "small stage-hint" }, "Wheel or pinch to zoom; drag with the right button, Alt or Pan to move."));
   const announce = h("div", { class: "sr-only", "aria-live": "polite", id: "cell-announce" });
 
   const saveState = h("span", { class: "save-state saved", id: "save-state", role: "status" }, "Saved");
+  const reloadBtn = h("button", { class: "btn small", type: "button", id: "load-latest", hidden: true, onclick: () => loadLatest() }, "Load latest");
   const saveBtn = h("button", { class: "btn primary", type: "button", id: "save", onclick: () => save() }, "Save ", h("kbd", {}, "Ctrl S"));
   const undoBtn = h("button", { class: "btn small", type: "button", id: "undo", onclick: () => undo(), "aria-label": "Undo (Ctrl+Z)" }, "Undo");
   const redoBtn = h("button", { class: "btn small", type: "button", id: "redo", onclick: () => redo(), "aria-label": "Redo (Ctrl+Shift+Z)" }, "Redo");
   const prevBtn = h("button", { class: "btn small", type: "button", id: "prev", onclick: () => go(-1), "aria-label": "Previous image (P)" }, "← Prev");
   const nextBtn = h("button", { class: "btn small", type: "button", id: "next", onclick: () => go(1), "aria-label": "Next image (N)" }, "Next →");
   const position = h("span", { class: "muted small num", id: "position" });
-  const tagChip = detail.label !== null && detail.label !== undefined
-    ? h("span", { class: "chip" }, h("span", { class: "dot", style: { background: classes[detail.label]?.colour } }), `Image tag: ${classes[detail.label]?.name}`)
-    : h("span", { class: "chip" }, "Image not tagged");
+  // The image tag, changeable here: the reasons below may say the cells contradict it.
+  const tagDot = h("span", { class: "dot" });
+  const tagSelect = h("select", { id: "image-tag", "aria-label": "Image tag" },
+    h("option", { value: "" }, "not tagged"),
+    ...classes.map((c, i) => h("option", { value: String(i) }, c.name)));
+  tagSelect.value = detail.label ?? "";
+  const tagChip = h("label", { class: "chip tag-chip", for: "image-tag" }, tagDot, "Image tag: ", tagSelect);
+  const showTag = () => { tagDot.style.background = detail.label != null ? classes[detail.label]?.colour : "transparent"; };
+  showTag();
+  tagSelect.addEventListener("change", () => setTag(tagSelect.value === "" ? null : Number(tagSelect.value)));
 
   const reasonsEl = h("div", { class: "queue-reasons", id: "queue-reasons", "aria-live": "polite" });
   const toolbar = h("div", { class: "review-toolbar" },
@@ -107,7 +130,7 @@ export async function render(root, ctx) {
     h("span", { class: "title", title: detail.original_filename }, detail.original_filename),
     tagChip,
     detail.site ? h("span", { class: "chip" }, `Site: ${detail.site}`) : null,
-    h("span", { class: "spacer" }), undoBtn, redoBtn, saveState, saveBtn);
+    h("span", { class: "spacer" }), undoBtn, redoBtn, saveState, reloadBtn, saveBtn);
 
   // Source switch
   const sourceSwitch = h("div", { class: "segmented full", role: "radiogroup", "aria-label": "Labels shown" });
@@ -121,7 +144,10 @@ export async function render(root, ctx) {
   }
   // Which versions these predictions come from (the server's serving rule).
   const servingNote = h("p", { class: "small muted", id: "review-serving" },
-    layers.serving ? `Predictions by ${layers.serving.label}` : "");
+    layers.serving ? `Serving: ${layers.serving.label}` : "");
+  // The version whose cells are on screen, by name (the overlay's source).
+  const shownVersion = h("p", { class: "small shown-version", id: "shown-version", "aria-live": "polite" });
+  const chanceWarning = h("p", { class: "notice small chance-warning", id: "chance-warning", role: "note", hidden: true });
   sourceSwitch.addEventListener("keydown", (e) => {
     if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
     const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
@@ -148,6 +174,16 @@ export async function render(root, ctx) {
     h("span", { class: "sw", style: { background: c.colour } }, c.code),
     h("span", {}, c.name), count));
   });
+  // A project may allow "Unclassified" for cells a fish or the frame hides.
+  const unclassifiedCount = h("span", { class: "count" });
+  if (project.unclassified_cells) {
+    picker.append(h("button", {
+      type: "button", class: "class-btn", "data-class": String(UNCLASSIFIED), role: "radio", id: "pick-unclassified",
+      "aria-checked": "false", title: "Hidden by a fish, the frame or murk: left out of training, metrics and cover",
+      onclick: () => pick(UNCLASSIFIED),
+    }, h("kbd", {}, "U"), h("span", { class: "sw unclassified" }, "?"), h("span", {}, "Unclassified"), unclassifiedCount));
+  }
+  const fillBtn = h("button", { class: "btn small", type: "button", id: "fill-unreviewed", onclick: () => fillUnreviewed() });
 
   const opacity = h("input", { type: "range", id: "opacity", min: "0", max: "100", value: "45", style: { width: "100%" } });
   opacity.addEventListener("input", () => overlay.setOpacity(Number(opacity.value) / 100));
@@ -165,10 +201,12 @@ export async function render(root, ctx) {
 
   const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
     h("section", { class: "card" }, h("h3", {}, "Show"), sourceSwitch, servingNote,
+      shownVersion, chanceWarning,
       h("div", { class: "field", style: { marginTop: "12px", marginBottom: 0 } },
-        h("label", { for: "opacity" }, "Overlay opacity"), opacity)),
+        h("label", { for: "opacity" }, "Overlay opacity (0: nothing drawn)"), opacity)),
     h("section", { class: "card" }, h("h3", {}, "Paint class"), picker,
-      h("p", { class: "small muted", style: { marginTop: "8px", marginBottom: 0 } }, "Click or drag across cells to paint.")),
+      h("p", { class: "small muted", style: { marginTop: "8px", marginBottom: "8px" } }, "Click or drag across cells to paint; Shift+drag fills a rectangle."),
+      fillBtn),
     h("section", { class: "card" }, h("h3", {}, "Accept model labels"),
       h("div", { class: "row", style: { gap: "8px" } }, h("label", { for: "threshold", class: "small" }, "Confidence"), threshold, thresholdOut),
       h("div", { class: "row", style: { gap: "8px", marginTop: "8px" } }, acceptAboveBtn, acceptAllBtn),
@@ -182,6 +220,10 @@ export async function render(root, ctx) {
       h("div", { class: "shortcuts" },
         h("kbd", {}, `1–${Math.min(9, classes.length)}`), "pick class",
         h("kbd", {}, "Space"), "paint focused cell",
+        h("kbd", {}, "Shift drag"), "fill a rectangle",
+        h("kbd", {}, "H"), "hide / show the grid",
+        h("kbd", {}, "+ / − / 0"), "zoom in / out / fit",
+        h("kbd", {}, "M"), "drag pans instead of painting",
         h("kbd", {}, "Arrows"), "move in grid",
         h("kbd", {}, "N / P"), "next / previous image",
         h("kbd", {}, "A"), "accept above confidence",
@@ -193,6 +235,16 @@ export async function render(root, ctx) {
 
   // ---------- overlay
   const overlay = new GridOverlay(canvas, { width: detail.width, height: detail.height, rows, cols, classes });
+  const zoom = new ZoomView({
+    stage, layer, overlay, imageId, width: detail.width, height: detail.height,
+    onChange: (v) => {
+      const dpr = window.devicePixelRatio || 1;
+      const perPixel = (stage.clientWidth / detail.width) * v.scale * dpr;
+      zoomLevel.textContent = v.scale <= 1.0001 ? "Fitted" : `${Math.round(perPixel * 100)}% of full detail`;
+      zoomOut.disabled = zoomFit.disabled = v.scale <= 1.0001;
+      zoomIn.disabled = v.scale >= zoom.maxScale - 1e-6;
+    },
+  });
   const fit = () => {
     const avail = stageWrap.clientWidth - 20;
     const maxH = Math.max(240, window.innerHeight - stageWrap.getBoundingClientRect().top - 36);
@@ -200,6 +252,7 @@ export async function render(root, ctx) {
     const w = Math.min(avail, maxH * ratio);
     stage.style.width = `${Math.floor(w)}px`;
     stage.style.height = `${Math.floor(w / ratio)}px`;
+    zoom?.refresh();
   };
   fit();
   const ro = new ResizeObserver(fit);
@@ -217,6 +270,9 @@ export async function render(root, ctx) {
   overlay.setCells(Array.from({ length: n }, (_, i) => display(i)));
   overlay.drawNow();
   overlay.setOpacity(0.45);
+  zoom.refresh();
+  showShownVersion();
+  refreshFill();
   refreshCounts();
   refreshButtons();
   mark("review:interactive");
@@ -237,6 +293,11 @@ export async function render(root, ctx) {
     paintCell(row * cols + col, state.current);
   });
   overlay.on("strokeEnd", () => endStroke());
+  overlay.on("rect", (cells) => {
+    applyBatch(cells.map((i) => [i, state.current]));
+    toast(`Filled ${cells.length} cell${cells.length === 1 ? "" : "s"} with ${labelName(state.current)}`);
+  });
+  overlay.previewLabel = state.current;
   let lastHover = null;
   overlay.on("hover", (i, e) => {
     lastHover = e;
@@ -355,9 +416,67 @@ export async function render(root, ctx) {
       buttons: [{ label: "Keep", value: false }, { label: "Clear", value: true, danger: true, primary: true }] });
     if (ok) applyBatch(changes);
   }
+  function labelName(l) {
+    return l === UNCLASSIFIED ? "Unclassified" : l === null ? "unreviewed" : classes[l]?.name ?? String(l);
+  }
+  function fillUnreviewed() {
+    const changes = [];
+    for (let i = 0; i < n; i++) if (state.edits[i] === null) changes.push([i, state.current]);
+    applyBatch(changes);
+    toast(changes.length ? `Filled ${changes.length} unreviewed cell${changes.length === 1 ? "" : "s"} with ${labelName(state.current)}` : "Every cell is reviewed already.");
+  }
+  function refreshFill() {
+    fillBtn.textContent = `Fill unreviewed cells with ${labelName(state.current)}`;
+  }
+  function setOverlayHidden(hidden) {
+    overlay.setHidden(hidden);
+    hideBtn.setAttribute("aria-pressed", String(hidden));
+    hideBtn.firstChild.textContent = hidden ? "Show grid " : "Hide grid ";
+    canvas.dataset.hidden = hidden ? "1" : "0";
+  }
+  function setPanMode(on) {
+    overlay.panMode = on;
+    panBtn.setAttribute("aria-pressed", String(on));
+    stage.classList.toggle("pan-mode", on);
+  }
+  function showShownVersion() {
+    const layer = layers[state.source];
+    if (!layer) {
+      shownVersion.textContent = state.source === "human" ? "Showing reviewed cells only." : "";
+      chanceWarning.hidden = true;
+      return;
+    }
+    const v = layer.version;
+    shownVersion.textContent = `Showing ${layer.name}${v?.name ? ` (${v.name})` : ""}${v?.created_at ? `, trained ${v.created_at.slice(0, 10)}` : ""}.`;
+    // Confidences near 1/number of classes: the model has hardly learnt anything yet.
+    const chance = nearChance(layer.conf, classes.length);
+    chanceWarning.hidden = !chance;
+    if (chance) {
+      chanceWarning.textContent = `Model barely trained: its confidence averages ${fmtPct(chance.mean)}, close to the ${fmtPct(chance.chance)} of a guess among ${classes.length} classes. Treat its cells as rough suggestions; train longer or review more cells.`;
+    }
+  }
+  async function setTag(label) {
+    const before = detail.label ?? null;
+    try {
+      if (label === null) await api.del(`/images/${imageId}/label`);
+      else await api.put(`/images/${imageId}/label`, { label });
+      detail.label = label;
+      showTag();
+      toast(label === null ? "Image tag removed" : `Image tagged ${classes[label].name}`, "ok");
+      // The reasons (e.g. "contradicts its label") depend on the tag: ask again.
+      const q = await reviewQueue(project.id).catch(() => null);
+      showReasons(q?.items?.find((it) => it.image_id === imageId) || null, q);
+    } catch (err) {
+      tagSelect.value = before ?? "";
+      toast(`Tag not changed: ${err.message}`, "bad");
+    }
+  }
   function pick(i) {
-    if (i < 0 || i >= classes.length) return;
+    if (i !== UNCLASSIFIED && (i < 0 || i >= classes.length)) return;
+    if (i === UNCLASSIFIED && !project.unclassified_cells) return;
     state.current = i;
+    overlay.previewLabel = i;
+    refreshFill();
     picker.querySelectorAll(".class-btn").forEach((b) => {
       const on = Number(b.dataset.class) === i;
       b.setAttribute("aria-checked", String(on));
@@ -369,6 +488,7 @@ export async function render(root, ctx) {
     sourceSwitch.querySelectorAll("button").forEach((b) => b.setAttribute("aria-checked", String(b.dataset.source === key)));
     overlay.setCells(Array.from({ length: n }, (_, i) => display(i)));
     acceptAllBtn.disabled = acceptAboveBtn.disabled = key === "human";
+    showShownVersion();
   }
   function dirtyCells() {
     const out = [];
@@ -378,13 +498,14 @@ export async function render(root, ctx) {
   function refreshCounts() {
     counts.fill(0);
     let reviewed = 0;
+    let hidden = 0;
     for (let i = 0; i < n; i++) {
-      if (state.edits[i] !== null) {
-        counts[state.edits[i]] += 1;
-        reviewed += 1;
-      }
+      if (state.edits[i] === UNCLASSIFIED) hidden += 1;
+      else if (state.edits[i] !== null) counts[state.edits[i]] += 1;
+      if (state.edits[i] !== null) reviewed += 1;
     }
     counts.forEach((v, i) => { countEls[i].textContent = v ? String(v) : ""; });
+    unclassifiedCount.textContent = hidden ? String(hidden) : "";
     progress.textContent = `${reviewed} of ${n} cells reviewed`;
   }
   function refreshButtons() {
@@ -392,8 +513,11 @@ export async function render(root, ctx) {
     undoBtn.disabled = !state.undo.length;
     redoBtn.disabled = !state.redo.length;
     saveBtn.disabled = state.saving || !dirty;
-    saveState.className = `save-state ${state.saving ? "" : dirty ? "dirty" : "saved"}`;
-    saveState.textContent = state.saving ? "Saving…" : dirty ? `${dirty} unsaved change${dirty === 1 ? "" : "s"}` : "Saved";
+    saveState.className = `save-state ${state.saving ? "" : state.stale ? "stale" : dirty ? "dirty" : "saved"}`;
+    saveState.textContent = state.saving ? "Saving…"
+      : state.stale ? `Out of date: ${state.stale}${dirty ? `; ${dirty} unsaved change${dirty === 1 ? "" : "s"} will be merged` : ""}`
+        : dirty ? `${dirty} unsaved change${dirty === 1 ? "" : "s"}` : "Saved";
+    reloadBtn.hidden = !state.stale || Boolean(dirty);
     acceptAllBtn.disabled = acceptAboveBtn.disabled = state.source === "human";
   }
 
@@ -417,6 +541,8 @@ export async function render(root, ctx) {
     try {
       const res = await api.put(`/images/${imageId}/cells`, { base_version: state.version, cells: changed.map(cellPayload) });
       adoptServer(res);
+      state.stale = null;
+      announceSave(res.version);
       state.saving = false;
       refreshButtons();
       const started = Object.entries(res.trainings_started || {});
@@ -443,7 +569,15 @@ export async function render(root, ctx) {
     for (const c of cells) state.base[c.row * cols + c.col] = c.label;
   }
 
-  /** Another reviewer saved first: show their changes and let the user pick per cell. */
+  /** Who saved the version we did not have: this user in another tab, or someone else. */
+  function savedByText(current) {
+    if (current.saved_by != null && me && current.saved_by === me.id) return "You saved this image in another tab or window";
+    if (current.saved_by != null) return "Another reviewer saved this image";
+    return "This image was saved elsewhere";
+  }
+
+  /** Another reviewer, or this user in another tab, saved first: show their changes and
+   *  let the user pick per cell. */
   async function merge(problem) {
     const current = problem?.current ?? problem;
     if (!current?.cells) {
@@ -452,7 +586,9 @@ export async function render(root, ctx) {
     }
     const theirs = new Array(n).fill(null);
     for (const c of current.cells) theirs[c.row * cols + c.col] = c.label;
-    const name = (l) => (l === null ? "unreviewed" : classes[l]?.name ?? String(l));
+    const name = labelName;
+    const mineSelf = current.saved_by != null && me && current.saved_by === me.id;
+    const them = mineSelf ? "the other tab" : "the other reviewer";
     const conflicts = [];
     const theirOnly = [];
     for (let i = 0; i < n; i++) {
@@ -464,24 +600,24 @@ export async function render(root, ctx) {
     const choice = new Map();
     const rowsEl = conflicts.map((i) => {
       const sel = h("select", { "aria-label": `Cell row ${Math.floor(i / cols) + 1}, column ${(i % cols) + 1}` },
-        h("option", { value: "mine" }, `Mine: ${name(state.edits[i])}`),
-        h("option", { value: "theirs" }, `Theirs: ${name(theirs[i])}`));
+        h("option", { value: "mine" }, `${mineSelf ? "This tab" : "Mine"}: ${name(state.edits[i])}`),
+        h("option", { value: "theirs" }, `${mineSelf ? "Other tab" : "Theirs"}: ${name(theirs[i])}`));
       choice.set(i, sel);
       return h("tr", {}, h("td", {}, `R${Math.floor(i / cols) + 1} C${(i % cols) + 1}`), h("td", {}, name(state.base[i])),
         h("td", {}, name(theirs[i])), h("td", {}, name(state.edits[i])), h("td", {}, sel));
     });
     const body = h("div", { id: "merge-dialog" },
-      h("p", {}, `Another reviewer saved this image while you worked (version ${state.version} → ${current.version}).`),
-      h("p", {}, `${theirOnly.length} of their cell changes do not touch yours and are taken as they are.`),
+      h("p", {}, `${savedByText(current)} while you worked here (version ${state.version} → ${current.version}).`),
+      h("p", {}, `${theirOnly.length} of ${mineSelf ? "that tab's" : "their"} cell changes do not touch yours and are taken as they are.`),
       conflicts.length
         ? h("table", { class: "data merge-table" },
-          h("thead", {}, h("tr", {}, h("th", {}, "Cell"), h("th", {}, "Before"), h("th", {}, "Theirs"), h("th", {}, "Mine"), h("th", {}, "Keep"))),
+          h("thead", {}, h("tr", {}, h("th", {}, "Cell"), h("th", {}, "Before"), h("th", {}, mineSelf ? "Other tab" : "Theirs"), h("th", {}, mineSelf ? "This tab" : "Mine"), h("th", {}, "Keep"))),
           h("tbody", {}, rowsEl))
-        : h("p", {}, "None of their changes conflicts with yours."),
+        : h("p", {}, `None of ${mineSelf ? "that tab's" : "their"} changes conflicts with yours.`),
     );
-    const result = await dialog({ title: "Merge with the other reviewer's changes", body, wide: true,
+    const result = await dialog({ title: `Merge with ${them}'s changes`, body, wide: true,
       buttons: [
-        { label: "Take all of theirs", value: "theirs" },
+        { label: mineSelf ? "Take all of the other tab's" : "Take all of theirs", value: "theirs" },
         { label: "Merge and save", value: "merge", primary: true },
       ] });
     const mergedEdits = state.edits.slice();
@@ -492,6 +628,7 @@ export async function render(root, ctx) {
     if (result === "theirs") for (let i = 0; i < n; i++) mergedEdits[i] = theirs[i];
     state.base = theirs;
     state.version = current.version;
+    state.stale = null;
     state.undo = [];
     state.redo = [];
     for (let i = 0; i < n; i++) paintCell(i, mergedEdits[i], false);
@@ -506,7 +643,7 @@ export async function render(root, ctx) {
     const r = Math.floor(i / cols);
     const c = i % cols;
     const parts = [`Row ${r + 1}, column ${c + 1}`];
-    if (state.edits[i] !== null) parts.push(`reviewed: ${classes[state.edits[i]].name}`);
+    if (state.edits[i] !== null) parts.push(`reviewed: ${labelName(state.edits[i])}`);
     else parts.push("unreviewed");
     for (const key of ["seafeats", "seaclip", "ensemble"]) {
       const layer = layers[key];
@@ -529,7 +666,7 @@ export async function render(root, ctx) {
       rowsEl.push(h("tr", {}, h("td", {}, layer.name), h("td", {}, h("span", { class: "dot", style: { background: cls?.colour } }), ` ${cls?.name}`),
         h("td", { class: "num" }, fmtPct(layer.conf[i]))));
     }
-    const reviewed = state.edits[i] !== null ? classes[state.edits[i]].name : null;
+    const reviewed = state.edits[i] !== null ? labelName(state.edits[i]) : null;
     clear(hover).append(
       h("b", {}, `Row ${r + 1}, column ${c + 1}`),
       h("div", {}, reviewed ? `Reviewed: ${reviewed}` : "Not reviewed"),
@@ -606,6 +743,18 @@ export async function render(root, ctx) {
     } else if (/^[1-9]$/.test(e.key)) {
       pick(Number(e.key) - 1);
       e.preventDefault();
+    } else if (e.key === "u" && project.unclassified_cells) {
+      pick(UNCLASSIFIED);
+    } else if (e.key === "h") {
+      setOverlayHidden(!overlay.hidden);
+    } else if (e.key === "m") {
+      setPanMode(!overlay.panMode);
+    } else if (e.key === "+" || e.key === "=") {
+      zoom.zoomBy(1.6);
+    } else if (e.key === "-") {
+      zoom.zoomBy(1 / 1.6);
+    } else if (e.key === "0") {
+      zoom.fit();
     } else if (e.key === "n" || e.key === "PageDown") {
       go(1);
       e.preventDefault();
@@ -631,6 +780,46 @@ export async function render(root, ctx) {
   };
   window.addEventListener("beforeunload", beforeUnload);
 
+  // A tab goes stale when the image is saved elsewhere: another tab of this browser says
+  // so at once (BroadcastChannel); any other change is found when the tab is looked at
+  // again. A stale tab never claims "Saved".
+  const channel = "BroadcastChannel" in window ? new BroadcastChannel("seagrass.review") : null;
+  function announceSave(version) {
+    channel?.postMessage({ imageId, version });
+  }
+  if (channel) {
+    channel.onmessage = (e) => {
+      if (e.data?.imageId === imageId && e.data.version > state.version) checkStale();
+    };
+  }
+  async function checkStale() {
+    if (state.saving) return;
+    try {
+      const cur = await api.get(`/images/${imageId}/cells`);
+      if (cur.version > state.version && !state.saving) {
+        state.stale = `${savedByText(cur).replace(" saved this image", " saved it")} (version ${cur.version})`;
+        state.latest = cur;
+        refreshButtons();
+      }
+    } catch {
+      /* offline: checked again next time the tab is looked at */
+    }
+  }
+  const onVisible = () => { if (document.visibilityState === "visible") checkStale(); };
+  window.addEventListener("focus", checkStale);
+  document.addEventListener("visibilitychange", onVisible);
+  function loadLatest() {
+    const cur = state.latest;
+    if (!cur) return;
+    adoptServer(cur);
+    state.stale = null;
+    state.undo = [];
+    state.redo = [];
+    for (let i = 0; i < n; i++) paintCell(i, state.base[i], false);
+    refreshCounts();
+    refreshButtons();
+  }
+
   async function go(delta) {
     const target = delta > 0 ? nb.next : nb.prev;
     if (!target) return;
@@ -641,6 +830,10 @@ export async function render(root, ctx) {
 
   return () => {
     document.removeEventListener("keydown", onKey);
+    window.removeEventListener("focus", checkStale);
+    document.removeEventListener("visibilitychange", onVisible);
+    channel?.close();
+    zoom.destroy();
     window.removeEventListener("beforeunload", beforeUnload);
     window.removeEventListener("resize", fit);
     ro.disconnect();

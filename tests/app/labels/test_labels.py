@@ -78,6 +78,7 @@ def test_cells_versioning_and_stale_write_gets_409_with_current_state(api: Api) 
     assert api.client.get(url, headers=ann).json() == {
         "image_id": image_id,
         "version": 0,
+        "saved_by": None,
         "rows": 2,
         "cols": 3,
         "cells": [],
