@@ -3,6 +3,8 @@ metadata edit, delete, and the file / thumbnail / display-size downloads."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from typing import Any, Literal
 from urllib.parse import quote
 
@@ -242,6 +244,19 @@ def image_file(
     return _serve(request, storage, image.sha256, image.mime, image.original_filename)
 
 
+@contextlib.contextmanager
+def _decode_errors() -> Iterator[None]:
+    """What decoding a stored photo may raise, as the answers it means."""
+    try:
+        yield
+    except BudgetBusy as exc:
+        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
+    except ObjectNotFound:
+        raise HTTPException(404, "the image's file is missing from storage") from None
+    except ImageError as exc:
+        raise HTTPException(422, str(exc)) from None
+
+
 def _derivative(
     image_id: DbId,
     kind: Literal["thumb", "display"],
@@ -255,17 +270,11 @@ def _derivative(
     # give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    try:
+    with _decode_errors():
         key = derivative_key(image.sha256, kind)
         if not storage.exists(key):
             with budget.hold(image.width * image.height * DECODE_BYTES_PER_PIXEL):
                 key = run_at_low_priority(get_derivative, storage, image.sha256, kind)
-    except BudgetBusy as exc:
-        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
-    except ObjectNotFound:
-        raise HTTPException(404, "the image's file is missing from storage") from None
-    except ImageError as exc:
-        raise HTTPException(422, str(exc)) from None
     stem = image.original_filename.rsplit(".", 1)[0]
     return _serve(request, storage, key, "image/jpeg", f"{stem}-{kind}.jpg")
 
@@ -324,15 +333,8 @@ def image_region(
     # Decoding may wait for image memory: give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    try:
-        with budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
-            data = run_at_low_priority(render_region, storage, sha, region, size)
-    except BudgetBusy as exc:
-        raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
-    except ObjectNotFound:
-        raise HTTPException(404, "the image's file is missing from storage") from None
-    except ImageError as exc:
-        raise HTTPException(422, str(exc)) from None
+    with _decode_errors(), budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
+        data = run_at_low_priority(render_region, storage, sha, region, size)
     return Response(
         data,
         media_type="image/jpeg",

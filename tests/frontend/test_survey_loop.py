@@ -421,7 +421,8 @@ def test_review_conflict_merge(page: Any, service: Service, shots: Path, console
     page.click("#save")
     dialog = page.locator("dialog[open]")
     dialog.wait_for()
-    assert "Another reviewer saved this image" in dialog.inner_text()
+    # The change came from this same user (the test's own API calls): another tab.
+    assert "You saved this image in another tab or window" in dialog.inner_text()
     assert dialog.locator("table tbody tr").count() == 1  # the one conflicting cell
     shot(page, shots, "10-review-merge")
     dialog.locator("select").select_option("mine")

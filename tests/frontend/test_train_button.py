@@ -36,11 +36,13 @@ def service(
         yield svc
 
 
-def tagged_folder_zip(root: Path, images: int) -> bytes:
+def tagged_folder_zip(
+    root: Path, images: int, *, rows: int = ROWS, cols: int = COLS, seed: int = 5
+) -> bytes:
     """A DeepSeagrass-style tree (one folder per class) of synthetic survey photos."""
     from ml.synthetic import make_survey
 
-    survey = make_survey(root, images=images, seed=5, rows=ROWS, cols=COLS, cell_size=(32, 32))
+    survey = make_survey(root, images=images, seed=seed, rows=rows, cols=cols, cell_size=(32, 32))
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
         for path in sorted(survey.root.rglob("*.png")):

@@ -14,7 +14,6 @@ from PIL import Image
 from app.images.region import MAX_REGION_SIDE
 from tests.app.conftest import Api, assert_problem
 
-
 BIG = (4624, 2600)
 
 
