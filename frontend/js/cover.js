@@ -100,7 +100,7 @@ export async function render(root, ctx) {
 /** " · 5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */
 function unclassifiedNote(r) {
   const share = Number(r.unclassified_share);
-  return share > 0 ? ` · ${share < 1 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
+  return share > 0 ? ` · ${share < 10 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
 }
 
 /** Horizontal stacked bars (0..100 %), with a table alternative for screen readers. */

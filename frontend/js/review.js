@@ -346,6 +346,12 @@ export async function render(root, ctx) {
         (text[r.code] || (() => r.code.replace(/_/g, " ")))()));
     }
     if (!it.reasons?.length) reasonsEl.append(h("span", { class: "chip reason" }, "ranked by uncertainty"));
+    const major = majorityLabel();
+    if ((it.reasons || []).some((r) => r.code === "contradicts_label") && major !== null && major !== detail.label) {
+      // The fix is often the tag, not the cells: offer it where the contradiction is said.
+      reasonsEl.append(h("button", { class: "btn small", type: "button", id: "retag-majority",
+        onclick: () => { tagSelect.value = String(major); setTag(major); } }, `Tag as ${classes[major].name}`));
+    }
     const spots = (it.cells || []).filter((c) => c.row < rows && c.col < cols);
     overlay.setFocus(spots.map((c) => c.row * cols + c.col));
     if (spots.length) {
@@ -419,6 +425,16 @@ export async function render(root, ctx) {
   function labelName(l) {
     return l === UNCLASSIFIED ? "Unclassified" : l === null ? "unreviewed" : classes[l]?.name ?? String(l);
   }
+  /** The class most cells show (reviewed, else the shown layer's); null when none. */
+  function majorityLabel() {
+    const tally = new Array(classes.length).fill(0);
+    for (let i = 0; i < n; i++) {
+      const l = display(i).label;
+      if (l !== null && l >= 0 && l < classes.length) tally[l] += 1;
+    }
+    const best = tally.indexOf(Math.max(...tally));
+    return tally[best] > 0 ? best : null;
+  }
   function fillUnreviewed() {
     const changes = [];
     for (let i = 0; i < n; i++) if (state.edits[i] === null) changes.push([i, state.current]);
@@ -430,6 +446,7 @@ export async function render(root, ctx) {
   }
   function setOverlayHidden(hidden) {
     overlay.setHidden(hidden);
+    if (hidden) hover.hidden = true;
     hideBtn.setAttribute("aria-pressed", String(hidden));
     hideBtn.firstChild.textContent = hidden ? "Show grid " : "Hide grid ";
     canvas.dataset.hidden = hidden ? "1" : "0";
@@ -652,7 +669,7 @@ export async function render(root, ctx) {
     return parts;
   }
   function showHover(i, e) {
-    if (i < 0) {
+    if (i < 0 || overlay.invisible) {
       hover.hidden = true;
       return;
     }

@@ -119,6 +119,7 @@ export class ZoomView {
     }
     const r = this.visibleRegion();
     const seq = ++this.regionSeq;
+    perf.regionWanted = r; // the browser tests wait for this crop to be the one shown
     const url = `${BASE}/images/${this.imageId}/region?x=${r.x}&y=${r.y}&w=${r.w}&h=${r.h}&width=${r.width}`;
     const next = new Image();
     next.decoding = "async";

@@ -34,6 +34,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
 ROWS, COLS = 5, 8
 BIG = (4624, 2600)
+CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 TINY = {"epochs": 1, "patch_size": 32, "batch_size": 8}
 STATE: dict[str, Any] = {}
 COPY_TO = os.environ.get("SEAGRASS_SHOTS_COPY", "")
@@ -121,6 +122,17 @@ def cell_under(page: Any, x: float, y: float) -> tuple[int, int, float]:
     return int(row), int(col), float(margin)
 
 
+def wait_region(page: Any) -> None:
+    """Until the crop shown is the one asked for the view as it rests now."""
+    page.wait_for_timeout(300)  # past the zoom's wait for the view to rest
+    page.wait_for_function(
+        """() => { const r = document.querySelector('#zoom-layer img.region');
+        const want = window.__seagrassPerf.regionWanted;
+        return r && want && !r.hidden && r.complete && r.naturalWidth > 0
+          && ['x', 'y', 'w', 'h', 'width'].every((k) => Number(r.dataset[k]) === want[k]); }"""
+    )
+
+
 def open_review(page: Any, service: Service, pid: int, image_id: int) -> None:
     page.goto(f"{service.url}/#/p/{pid}/review/{image_id}")
     page.wait_for_selector(f"#grid-canvas[data-ready='1'][data-image='{image_id}']")
@@ -201,14 +213,20 @@ def test_zoom_to_native_resolution_keeps_the_grid_registered(
     pid, image_id = STATE["pid"], STATE["image_id"]
     open_review(page, service, pid, image_id)
     page.wait_for_selector("#shown-version:has-text('SeaFeats #')")
+    page.wait_for_selector("#queue-reasons .chip")
+    if page.locator("[data-reason=contradicts_label]").count():
+        # Where the screen says the cells contradict the tag, it offers the tag they show.
+        pred = next(
+            p for p in STATE["preds"] if p["model_version_id"] == STATE["serving"]["version_id"]
+        )
+        labels = [label for row in pred["labels"] for label in row]
+        major = max(range(4), key=labels.count)
+        assert page.locator("#retag-majority").inner_text() == f"Tag as {CLASSES[major]}"
     shot(page, shots, "review-1440-fitted")
     # "Full detail": one photo pixel per screen pixel, from a crop of the original.
     page.click("#zoom-native")
     page.wait_for_selector("#zoom-level:has-text('100% of full detail')")
-    page.wait_for_function(
-        """() => { const r = document.querySelector('#zoom-layer img.region');
-        return r && !r.hidden && r.complete && r.naturalWidth > 0; }"""
-    )
+    wait_region(page)
     page.wait_for_timeout(400)
     shot(page, shots, "review-1440-full-detail")
     stage = page.locator("#stage").bounding_box()
@@ -219,11 +237,7 @@ def test_zoom_to_native_resolution_keeps_the_grid_registered(
         if page.locator("#zoom-in").is_disabled():
             break
     assert page.locator("#zoom-in").is_disabled(), "the zoom never reached its limit"
-    page.wait_for_function(
-        """() => { const r = document.querySelector('#zoom-layer img.region');
-        return r && !r.hidden && r.complete && r.naturalWidth > 0; }"""
-    )
-    page.wait_for_timeout(400)  # the last crop for the resting view
+    wait_region(page)
     region = page.evaluate(
         """() => { const r = document.querySelector('#zoom-layer img.region');
         return { ...r.dataset, naturalWidth: r.naturalWidth, naturalHeight: r.naturalHeight,
@@ -382,12 +396,12 @@ def test_unclassified_cell_left_out_of_the_cover(page: Any, service: Service, sh
     assert float(row["unclassified_share"]) == 2.5
     classified = [v for v in cells.values() if v >= 0]
     assert len(classified) == 39
-    for index, name in enumerate(["Background", "Ferny", "Rounded", "Strappy"]):
+    for index, name in enumerate(CLASSES):
         expected = 100 * classified.count(index) / 39
         assert float(row[f"cover_{name}"]) == pytest.approx(expected, abs=1e-3), name
     page.goto(f"{service.url}/#/p/{pid}/cover")
     page.wait_for_selector(".chart svg rect")
-    assert "2.5% unclassified" in page.locator("main").inner_text()
+    assert "2.5% unclassified" in (page.locator(".chart").last.text_content() or "")
     shot(page, shots, "cover-1440-unclassified", full=True)
 
 
@@ -459,10 +473,7 @@ def test_phone_width_review_and_zoom(
     assert stage["width"] <= 390
     shot(phone, shots, "review-390-fitted")
     phone.click("#zoom-native")
-    phone.wait_for_function(
-        """() => { const r = document.querySelector('#zoom-layer img.region');
-        return r && !r.hidden && r.complete && r.naturalWidth > 0; }"""
-    )
+    wait_region(phone)
     phone.wait_for_timeout(400)
     region = phone.evaluate(
         """() => { const r = document.querySelector('#zoom-layer img.region');
