@@ -75,13 +75,15 @@ export async function render(root, ctx) {
   const [sites, images] = await Promise.all([fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images")]);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
-    sub: `${r.images_labelled}/${r.images} images · ${r.source}${unclassifiedNote(r)}`,
+    sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
+    after: unclassifiedNote(r),
     values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
   }));
   drawBars(siteBox, siteRows, classes, "No site has labelled or predicted cells yet. Tag, review or predict first.");
   const imageRows = images.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.image,
-    sub: `${r.site ? `${r.site} · ` : ""}${r.source}${r.cells_reviewed && r.cells_reviewed !== "0" ? ` · ${r.cells_reviewed} reviewed` : ""}${unclassifiedNote(r)}`,
+    sub: `${r.site ? `${r.site} · ` : ""}${r.source}${r.cells_reviewed && r.cells_reviewed !== "0" ? ` · ${r.cells_reviewed} reviewed` : ""}`,
+    after: unclassifiedNote(r),
     values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
     href: `#/p/${project.id}/review/${r.image_id}`,
   }));
@@ -97,10 +99,10 @@ export async function render(root, ctx) {
   drawImages();
 }
 
-/** " · 5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */
+/** "5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */
 function unclassifiedNote(r) {
   const share = Number(r.unclassified_share);
-  return share > 0 ? ` · ${share < 10 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
+  return share > 0 ? `${share < 10 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
 }
 
 /** Horizontal stacked bars (0..100 %), with a table alternative for screen readers. */
@@ -111,10 +113,12 @@ export function drawBars(box, rows, classes, emptyText) {
     return;
   }
   const labelW = 230;
-  const barW = Math.max(320, Math.min(1000, (box.clientWidth || 900) - labelW - 30));
+  // Room right of the bars for a note (the share of Unclassified cells) where a row has one.
+  const afterW = rows.some((r) => r.after) ? 120 : 0;
+  const barW = Math.max(320, Math.min(1000, (box.clientWidth || 900) - labelW - 30 - afterW));
   const rowH = 36;
   const top = 24;
-  const width = labelW + barW + 20;
+  const width = labelW + barW + 20 + afterW;
   const height = top + rows.length * rowH + 8;
   const chart = svg("svg", { width, height, viewBox: `0 0 ${width} ${height}`, role: "img",
     "aria-label": `Stacked percent cover for ${rows.length} rows` });
@@ -129,6 +133,9 @@ export function drawBars(box, rows, classes, emptyText) {
     const labelEl = svg("text", { x: labelW - 10, y: y + 13, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" }, name);
     chart.append(r.href ? svg("a", { href: r.href }, labelEl) : labelEl,
       svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#6e7a80" }, r.sub));
+    if (r.after) {
+      chart.append(svg("text", { x: labelW + barW + 10, y: y + rowH / 2 - 1, "font-size": 11, fill: "#4a565c", class: "bar-after" }, r.after));
+    }
     let x = labelW;
     r.values.forEach((v, c) => {
       const w = (barW * v) / 100;
@@ -144,7 +151,7 @@ export function drawBars(box, rows, classes, emptyText) {
     });
   });
   const table = h("table", { class: "sr-only" },
-    h("thead", {}, h("tr", {}, h("th", {}, "Row"), classes.map((c) => h("th", {}, `${c.name} %`)))),
-    h("tbody", {}, rows.map((r) => h("tr", {}, h("td", {}, r.label), r.values.map((v) => h("td", {}, v.toFixed(1)))))));
+    h("thead", {}, h("tr", {}, h("th", {}, "Row"), classes.map((c) => h("th", {}, `${c.name} %`)), afterW ? h("th", {}, "Unclassified") : null)),
+    h("tbody", {}, rows.map((r) => h("tr", {}, h("td", {}, r.label), r.values.map((v) => h("td", {}, v.toFixed(1))), afterW ? h("td", {}, r.after || "") : null))));
   box.append(chart, table);
 }

@@ -532,7 +532,7 @@ export async function render(root, ctx) {
     saveBtn.disabled = state.saving || !dirty;
     saveState.className = `save-state ${state.saving ? "" : state.stale ? "stale" : dirty ? "dirty" : "saved"}`;
     saveState.textContent = state.saving ? "Saving…"
-      : state.stale ? `Out of date: ${state.stale}${dirty ? `; ${dirty} unsaved change${dirty === 1 ? "" : "s"} will be merged` : ""}`
+      : state.stale ? `Out of date: ${state.stale}${dirty ? `; saving merges your ${dirty} change${dirty === 1 ? "" : "s"}` : ""}`
         : dirty ? `${dirty} unsaved change${dirty === 1 ? "" : "s"}` : "Saved";
     reloadBtn.hidden = !state.stale || Boolean(dirty);
     acceptAllBtn.disabled = acceptAboveBtn.disabled = state.source === "human";
@@ -814,7 +814,9 @@ export async function render(root, ctx) {
     try {
       const cur = await api.get(`/images/${imageId}/cells`);
       if (cur.version > state.version && !state.saving) {
-        state.stale = `${savedByText(cur).replace(" saved this image", " saved it")} (version ${cur.version})`;
+        const own = cur.saved_by != null && me && cur.saved_by === me.id;
+        const who = own ? "saved in your other tab" : cur.saved_by != null ? "another reviewer saved" : "saved elsewhere";
+        state.stale = `${who} (version ${cur.version})`;
         state.latest = cur;
         refreshButtons();
       }

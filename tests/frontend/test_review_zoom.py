@@ -82,6 +82,38 @@ def put_json(page: Any, service: Service, path: str, body: Any, method: str = "P
     )
 
 
+def import_survey(page: Any, service: Service, pid: int, root: Path) -> None:
+    imported = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/imports",
+        multipart={
+            "file": {
+                "name": "survey.zip",
+                "mimeType": "application/zip",
+                "buffer": tagged_folder_zip(root, 6, rows=ROWS, cols=COLS, seed=3),
+            }
+        },
+    )
+    assert imported["labelled"] == 6, imported
+
+
+def train(page: Any, service: Service, pid: int, seafeats: dict[str, Any]) -> None:
+    """Press Train (through the API) and wait for the chain to succeed."""
+    put_json(
+        page, service, f"/projects/{pid}/train", {"simclr": TINY, "seafeats": seafeats}, "POST"
+    )
+    deadline = time.monotonic() + 400
+    job = None
+    while time.monotonic() < deadline:
+        job = api(page, service, "GET", f"/projects/{pid}/train")["job"]
+        if job and job["state"] in ("succeeded", "failed", "cancelled"):
+            break
+        page.wait_for_timeout(500)
+    assert job and job["state"] == "succeeded", job
+
+
 def set_opacity(page: Any, value: int) -> None:
     page.evaluate(
         """(v) => { const o = document.querySelector('#opacity'); o.value = String(v);
@@ -161,29 +193,9 @@ def test_setup_project_model_and_photo(page: Any, service: Service, tmp_path: Pa
     page.click("form button[type=submit]")
     page.wait_for_url("**/gallery")
     assert api(page, service, "GET", f"/projects/{pid}")["unclassified_cells"] is True
-    imported = api(
-        page,
-        service,
-        "POST",
-        f"/projects/{pid}/imports",
-        multipart={
-            "file": {
-                "name": "survey.zip",
-                "mimeType": "application/zip",
-                "buffer": tagged_folder_zip(tmp_path, 6, rows=ROWS, cols=COLS, seed=3),
-            }
-        },
-    )
-    assert imported["labelled"] == 6, imported
-    # A barely trained SeaFeats (one epoch on six small images) serves the project.
-    put_json(page, service, f"/projects/{pid}/train", {"simclr": TINY, "seafeats": TINY}, "POST")
-    deadline = time.monotonic() + 400
-    while time.monotonic() < deadline:
-        job = api(page, service, "GET", f"/projects/{pid}/train")["job"]
-        if job and job["state"] in ("succeeded", "failed", "cancelled"):
-            break
-        page.wait_for_timeout(500)
-    assert job["state"] == "succeeded", job
+    import_survey(page, service, pid, tmp_path)
+    # A SeaFeats of one epoch on six small images serves the project.
+    train(page, service, pid, TINY)
     serving = api(page, service, "GET", f"/projects/{pid}")["serving"]
     assert serving["version_id"] is not None
     uploaded = api(
@@ -430,7 +442,7 @@ def test_same_user_other_tab_is_not_another_reviewer(
     page.bring_to_front()
     page.wait_for_selector("#save-state.stale")
     text = page.locator("#save-state").inner_text()
-    assert "Out of date" in text and "You saved it in another tab" in text, text
+    assert "Out of date" in text and "saved in your other tab" in text, text
     assert page.locator("#load-latest").is_visible()
     shot(page, shots, "review-1440-stale-tab")
     # An edit here, saved: the merge dialog names the other tab, not another reviewer.
@@ -485,6 +497,38 @@ def test_phone_width_review_and_zoom(
     shot(phone, shots, "review-390-tools", full=True)
     context.close()
     assert csrf(page)
+
+
+def test_untrained_model_warns_it_is_barely_trained(
+    page: Any, service: Service, shots: Path, tmp_path: Path
+) -> None:
+    """A model that has learnt next to nothing (a learning rate of 1e-9: its head as
+    initialised) gives confidences near 1/4; the review screen says so."""
+    page.set_viewport_size({"width": 1440, "height": 900})
+    pid = api(
+        page,
+        service,
+        "POST",
+        "/projects",
+        data={"name": "Barely trained", "grid_rows": ROWS, "grid_cols": COLS},
+    )["id"]
+    import_survey(page, service, pid, tmp_path)
+    train(page, service, pid, {**TINY, "lr": 1e-9})
+    serving = api(page, service, "GET", f"/projects/{pid}")["serving"]
+    images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    image_id = images[0]["id"]
+    preds = api(page, service, "GET", f"/projects/{pid}/images/{image_id}/predictions")
+    pred = next(p for p in preds if p["model_version_id"] == serving["version_id"])
+    conf = [max(p) for row in pred["probs"] for p in row]
+    mean = sum(conf) / len(conf)
+    open_review(page, service, pid, image_id)
+    page.wait_for_selector("#shown-version:has-text('SeaFeats #')")
+    near = mean <= 0.25 + 0.15 * 0.75
+    print(f"\nuntrained model: mean confidence {mean:.3f}; warning {near}")
+    assert page.locator("#chance-warning").is_visible() is near
+    if near:
+        assert "Model barely trained" in page.locator("#chance-warning").inner_text()
+    shot(page, shots, "review-1440-barely-trained")
 
 
 def test_no_console_errors(console: Console) -> None:
