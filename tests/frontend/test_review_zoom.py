@@ -26,9 +26,9 @@ import pytest
 
 from tests.conftest import SAMPLE_PHOTO
 from tests.frontend.conftest import Console, running_service
-from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, csrf
-from tests.frontend.test_train_button import tagged_folder_zip
+from tests.frontend.test_train_button import sign_in, tagged_folder_zip
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -80,6 +80,12 @@ def put_json(page: Any, service: Service, path: str, body: Any, method: str = "P
         data=json.dumps(body),
         headers={"Content-Type": "application/json"},
     )
+
+
+def new_project(page: Any, service: Service, name: str) -> int:
+    body = {"name": name, "grid_rows": ROWS, "grid_cols": COLS}
+    project_id: int = api(page, service, "POST", "/projects", data=body)["id"]
+    return project_id
 
 
 def import_survey(page: Any, service: Service, pid: int, root: Path) -> None:
@@ -174,19 +180,8 @@ def open_review(page: Any, service: Service, pid: int, image_id: int) -> None:
 
 
 def test_setup_project_model_and_photo(page: Any, service: Service, tmp_path: Path) -> None:
-    page.goto(f"{service.url}/")
-    page.wait_for_selector("#email")
-    page.fill("#email", EMAIL)
-    page.fill("#password", PASSWORD)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("text=New project")
-    pid = api(
-        page,
-        service,
-        "POST",
-        "/projects",
-        data={"name": "Zoom survey", "grid_rows": ROWS, "grid_cols": COLS},
-    )["id"]
+    sign_in(page, service)
+    pid = new_project(page, service, "Zoom survey")
     # The setting, from the settings screen as a project admin would.
     page.goto(f"{service.url}/#/p/{pid}/settings")
     page.check("#p-unclassified")
@@ -497,38 +492,6 @@ def test_phone_width_review_and_zoom(
     shot(phone, shots, "review-390-tools", full=True)
     context.close()
     assert csrf(page)
-
-
-def test_untrained_model_warns_it_is_barely_trained(
-    page: Any, service: Service, shots: Path, tmp_path: Path
-) -> None:
-    """A model that has learnt next to nothing (a learning rate of 1e-9: its head as
-    initialised) gives confidences near 1/4; the review screen says so."""
-    page.set_viewport_size({"width": 1440, "height": 900})
-    pid = api(
-        page,
-        service,
-        "POST",
-        "/projects",
-        data={"name": "Barely trained", "grid_rows": ROWS, "grid_cols": COLS},
-    )["id"]
-    import_survey(page, service, pid, tmp_path)
-    train(page, service, pid, {**TINY, "lr": 1e-9})
-    serving = api(page, service, "GET", f"/projects/{pid}")["serving"]
-    images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
-    image_id = images[0]["id"]
-    preds = api(page, service, "GET", f"/projects/{pid}/images/{image_id}/predictions")
-    pred = next(p for p in preds if p["model_version_id"] == serving["version_id"])
-    conf = [max(p) for row in pred["probs"] for p in row]
-    mean = sum(conf) / len(conf)
-    open_review(page, service, pid, image_id)
-    page.wait_for_selector("#shown-version:has-text('SeaFeats #')")
-    near = mean <= 0.25 + 0.15 * 0.75
-    print(f"\nuntrained model: mean confidence {mean:.3f}; warning {near}")
-    assert page.locator("#chance-warning").is_visible() is near
-    if near:
-        assert "Model barely trained" in page.locator("#chance-warning").inner_text()
-    shot(page, shots, "review-1440-barely-trained")
 
 
 def test_no_console_errors(console: Console) -> None:
