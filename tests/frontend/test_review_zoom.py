@@ -28,7 +28,7 @@ from tests.conftest import SAMPLE_PHOTO
 from tests.frontend.conftest import Console, running_service
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, csrf
-from tests.frontend.test_train_button import sign_in, tagged_folder_zip
+from tests.frontend.test_train_button import import_survey, sign_in, tagged_folder_zip
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 
@@ -86,23 +86,6 @@ def new_project(page: Any, service: Service, name: str) -> int:
     body = {"name": name, "grid_rows": ROWS, "grid_cols": COLS}
     project_id: int = api(page, service, "POST", "/projects", data=body)["id"]
     return project_id
-
-
-def import_survey(page: Any, service: Service, pid: int, root: Path) -> None:
-    imported = api(
-        page,
-        service,
-        "POST",
-        f"/projects/{pid}/imports",
-        multipart={
-            "file": {
-                "name": "survey.zip",
-                "mimeType": "application/zip",
-                "buffer": tagged_folder_zip(root, 6, rows=ROWS, cols=COLS, seed=3),
-            }
-        },
-    )
-    assert imported["labelled"] == 6, imported
 
 
 def train(page: Any, service: Service, pid: int, seafeats: dict[str, Any]) -> None:
@@ -188,7 +171,7 @@ def test_setup_project_model_and_photo(page: Any, service: Service, tmp_path: Pa
     page.click("form button[type=submit]")
     page.wait_for_url("**/gallery")
     assert api(page, service, "GET", f"/projects/{pid}")["unclassified_cells"] is True
-    import_survey(page, service, pid, tmp_path)
+    import_survey(page, service, pid, tagged_folder_zip(tmp_path, 6, rows=ROWS, cols=COLS), 6)
     # A SeaFeats of one epoch on six small images serves the project.
     train(page, service, pid, TINY)
     serving = api(page, service, "GET", f"/projects/{pid}")["serving"]

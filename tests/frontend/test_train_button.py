@@ -50,6 +50,20 @@ def tagged_folder_zip(
     return buffer.getvalue()
 
 
+def import_survey(page: Any, service: Service, pid: int, archive: bytes, images: int) -> None:
+    """Import a tagged-folder zip into the project; every image arrives tagged."""
+    imported = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/imports",
+        multipart={
+            "file": {"name": "survey.zip", "mimeType": "application/zip", "buffer": archive}
+        },
+    )
+    assert imported["labelled"] == images, imported
+
+
 def sign_in(page: Any, service: Service) -> None:
     page.goto(f"{service.url}/")
     page.wait_for_selector("#email")
@@ -89,20 +103,7 @@ def test_press_train_once(
         f"/projects/{pid}/retraining-policy",
         data={"train_params": {"seafeats": TINY, "seaclip": TINY}},
     )
-    imported = api(
-        page,
-        service,
-        "POST",
-        f"/projects/{pid}/imports",
-        multipart={
-            "file": {
-                "name": "survey.zip",
-                "mimeType": "application/zip",
-                "buffer": tagged_folder_zip(tmp_path, 6),
-            }
-        },
-    )
-    assert imported["labelled"] == 6, imported
+    import_survey(page, service, pid, tagged_folder_zip(tmp_path, 6), 6)
 
     # Before pressing: the plan, and why SeaCLIP will be skipped.
     page.goto(f"{service.url}/#/p/{pid}/models")
