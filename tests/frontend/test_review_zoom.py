@@ -423,7 +423,23 @@ def test_same_user_other_tab_is_not_another_reviewer(
     assert "Out of date" in text and "saved in your other tab" in text, text
     assert page.locator("#load-latest").is_visible()
     shot(page, shots, "review-1440-stale-tab")
-    # An edit here, saved: the merge dialog names the other tab, not another reviewer.
+    # "Load latest" takes the other tab's cells: up to date, and "Saved" again.
+    page.click("#load-latest")
+    page.wait_for_selector("#save-state.saved:has-text('Saved')")
+    latest = api(page, service, "GET", f"/images/{image_id}/cells")["cells"]
+    hidden = sum(1 for c in latest if c["label"] == -1)
+    shown = page.locator("#pick-unclassified .count").inner_text()
+    assert shown == (str(hidden) if hidden else ""), (shown, hidden)
+    # The other tab saves once more; an edit here, saved: the merge dialog names the
+    # other tab, not another reviewer.
+    other.bring_to_front()
+    other.keyboard.press("4")
+    box = other.locator("#grid-canvas").bounding_box()
+    other.mouse.click(box["x"] + box["width"] / COLS * 1.5, box["y"] + box["height"] / ROWS / 2)
+    other.keyboard.press("Control+s")
+    other.wait_for_selector("#save-state:has-text('Saved')")
+    page.bring_to_front()
+    page.wait_for_selector("#save-state.stale")
     console.allowed.append("status of 409")
     page.keyboard.press("2")
     box = page.locator("#grid-canvas").bounding_box()
