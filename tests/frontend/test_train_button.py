@@ -36,16 +36,32 @@ def service(
         yield svc
 
 
-def tagged_folder_zip(root: Path, images: int) -> bytes:
+def tagged_folder_zip(
+    root: Path, images: int, *, rows: int = ROWS, cols: int = COLS, seed: int = 5
+) -> bytes:
     """A DeepSeagrass-style tree (one folder per class) of synthetic survey photos."""
     from ml.synthetic import make_survey
 
-    survey = make_survey(root, images=images, seed=5, rows=ROWS, cols=COLS, cell_size=(32, 32))
+    survey = make_survey(root, images=images, seed=seed, rows=rows, cols=cols, cell_size=(32, 32))
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
         for path in sorted(survey.root.rglob("*.png")):
             archive.write(path, str(path.relative_to(survey.root)))
     return buffer.getvalue()
+
+
+def import_survey(page: Any, service: Service, pid: int, archive: bytes, images: int) -> None:
+    """Import a tagged-folder zip into the project; every image arrives tagged."""
+    imported = api(
+        page,
+        service,
+        "POST",
+        f"/projects/{pid}/imports",
+        multipart={
+            "file": {"name": "survey.zip", "mimeType": "application/zip", "buffer": archive}
+        },
+    )
+    assert imported["labelled"] == images, imported
 
 
 def sign_in(page: Any, service: Service) -> None:
@@ -87,20 +103,7 @@ def test_press_train_once(
         f"/projects/{pid}/retraining-policy",
         data={"train_params": {"seafeats": TINY, "seaclip": TINY}},
     )
-    imported = api(
-        page,
-        service,
-        "POST",
-        f"/projects/{pid}/imports",
-        multipart={
-            "file": {
-                "name": "survey.zip",
-                "mimeType": "application/zip",
-                "buffer": tagged_folder_zip(tmp_path, 6),
-            }
-        },
-    )
-    assert imported["labelled"] == 6, imported
+    import_survey(page, service, pid, tagged_folder_zip(tmp_path, 6), 6)
 
     # Before pressing: the plan, and why SeaCLIP will be skipped.
     page.goto(f"{service.url}/#/p/{pid}/models")
