@@ -43,9 +43,6 @@ class Settings(BaseSettings):
     # Sync the folder after each stored file's rename, so that it survives a power cut
     # as soon as its upload is answered; off only where losing the last few is fine.
     storage_fsync_directories: bool = True
-    # Write uploaded files with O_DIRECT where the filesystem allows (see
-    # app/storage/directio.py); off makes every write go through the page cache.
-    storage_direct_writes: bool = True
     # Empty: files live in the local folder storage_dir. ``s3://bucket/prefix``: in an
     # S3-compatible bucket, so that API and workers on different machines share them.
     # Endpoint, region and credentials left empty follow boto3's own lookup (AWS_*

@@ -1,11 +1,11 @@
 """A multipart upload received on the event loop and stored by the upload pipeline.
 
 The body is parsed on the event loop as it arrives: parsing holds the GIL wherever it
-runs, and a worker thread between the socket and the parser only adds a hop per piece
-(measured: about 10% of the upload's CPU time). Everything that blocks (the files'
-checks, writes and database rows, the metadata CSV, waiting for them at the end) runs
-on threads, and while too many files are in flight the handler awaits the oldest one,
-so the loop keeps serving other requests.
+runs, and a worker thread between the socket and the parser only adds a hop per piece.
+Everything that blocks (the files' checks, writes and database rows, the metadata CSV,
+waiting for them at the end) runs on threads, and while too many files are in flight
+the handler awaits the oldest one, then writes the rows of those checked, so the loop
+keeps serving other requests.
 """
 
 from __future__ import annotations
@@ -21,14 +21,15 @@ from app.auth.models import User
 from app.config import Settings
 from app.errors import ProblemError
 from app.images.schemas import UploadResult
-from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
+from app.images.upload import UploadLimits, UploadProcessor
+from app.multipart import BodyRefused
 from app.projects.models import Project
 from app.storage import Storage
 
 
 async def drive_upload(request: Request, processor: UploadProcessor) -> UploadResult:
     """Feed the request body to ``processor`` and return each file's outcome. What it
-    raises (UploadAborted, ClientDisconnect, a storage failure) is raised here, after
+    raises (BodyRefused, ClientDisconnect, a storage failure) is raised here, after
     the files received in full have been stored and recorded; the rest of the body is
     then left unread."""
     try:
@@ -38,6 +39,7 @@ async def drive_upload(request: Request, processor: UploadProcessor) -> UploadRe
             processor.feed(piece)
             while (oldest := processor.next_to_wait()) is not None:
                 await asyncio.wrap_future(oldest)
+                await anyio.to_thread.run_sync(processor.record_ready)
         processor.end()
     finally:
         await anyio.to_thread.run_sync(processor.close)
@@ -70,7 +72,7 @@ async def receive_upload(
     )
     try:
         return await drive_upload(request, processor)
-    except UploadAborted as exc:
+    except BodyRefused as exc:
         raise ProblemError(exc.status, exc.detail, files=processor.outcomes) from None
     except ClientDisconnect:
         raise ProblemError(

@@ -22,6 +22,8 @@ from __future__ import annotations
 import io
 import struct
 import zlib
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Literal
@@ -204,9 +206,17 @@ def _reader(data: Bytes) -> BinaryIO:
     return io.BufferedReader(_ViewReader(data))
 
 
-def inspect_image(source: str | Path | Bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> ImageInfo:
+def inspect_image(
+    source: str | Path | Bytes,
+    *,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+    decode_guard: Callable[[int], AbstractContextManager[object]] | None = None,
+) -> ImageInfo:
     """Size, format and integrity of an image file, as cheaply as the format allows.
 
+    Only a file the structural rules cannot settle is decoded; that decode runs inside
+    ``decode_guard(pixels)`` when given (the pixels its header declares, ``max_pixels``
+    when it declares none), so a caller can account for the memory only decodes take.
     Raises ImageError (one line) for anything that is not a whole, usable image.
     """
     name = str(source) if isinstance(source, str | Path) else "uploaded image"
@@ -222,12 +232,14 @@ def inspect_image(source: str | Path | Bytes, *, max_pixels: int = DEFAULT_MAX_P
     width, height, image_format = _header(data, name, max_pixels)
     checked: Checked = "structure"
     if not image_format or not check_structure(data, image_format, name):
-        # A path is passed on so that the decode's error names the file.
-        loaded = load_image(
-            bytes(data) if isinstance(source, memoryview) else source,
-            max_pixels=max_pixels,
-            reduce_to=(256, 256),
-        )
+        guard = decode_guard(width * height or max_pixels) if decode_guard else nullcontext()
+        with guard:
+            # A path is passed on so that the decode's error names the file.
+            loaded = load_image(
+                bytes(data) if isinstance(source, memoryview) else source,
+                max_pixels=max_pixels,
+                reduce_to=(256, 256),
+            )
         width, height, checked = loaded.width, loaded.height, "decoded"
         if not image_format:
             with Image.open(_reader(data)) as image:

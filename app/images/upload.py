@@ -1,21 +1,20 @@
 """Streaming multipart upload of many images in one request.
 
-The body is parsed chunk by chunk as it arrives (python-multipart's push parser), so a
-request never sits in memory or in a spool file as a whole: the per-file and
-per-request limits are enforced as bytes arrive, and a file is refused from its first
-bytes when its header says it is not an image or has too many pixels. Each file gets
-its own outcome.
+The body is parsed chunk by chunk as it arrives (``app.multipart``), so a request
+never sits in memory or in a spool file as a whole: the per-file and per-request
+limits are enforced as bytes arrive, and a file is refused from its first bytes when
+its header says it is not an image or has too many pixels. Each file gets its own
+outcome.
 
 A file is held in memory while it arrives (one larger than ``SPOOL_BYTES`` goes to a
-storage writer instead; at most ``MAX_BYTES_IN_FLIGHT`` wait at once) and then goes
-through two stages off the receiving thread, so the next file streams in meanwhile: a
-pool of check threads hashes it, verifies its structure and only then stores it
-(several at once: a disk absorbs parallel writes and fsyncs far faster than one after
-another), and one record thread looks up duplicates and writes the database rows in
-the order the files arrived, several per transaction, keeping the session on a single
-thread; the new files' folder entries are synced together just before their rows
-commit, so a row never names a file a power cut could take away. A corrupt file never
-reaches the store.
+storage writer instead) and is then checked and stored on a small pool of check
+threads, so the next file streams in meanwhile: it is hashed, its structure verified
+(decoded in full only where the structure cannot settle it, and only then does it
+take image memory from the process's budget) and only then stored. Rows are written
+by whoever drives the processor, in the order the files arrived, several per
+transaction; the new files' folder entries are synced together just before their
+rows commit, so a row never names a file a power cut could take away. A corrupt file
+never reaches the store.
 """
 
 from __future__ import annotations
@@ -25,15 +24,15 @@ import datetime as dt
 import io
 import logging
 import math
-from collections.abc import Callable, Iterable, Mapping
-from concurrent.futures import Future, ThreadPoolExecutor
+from collections import deque
+from collections.abc import Iterable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any
 
 from PIL import Image as PILImage
 from PIL import UnidentifiedImageError
-from python_multipart.exceptions import MultipartParseError
-from python_multipart.multipart import MultipartParser, parse_options_header
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -44,11 +43,11 @@ from app.imagebudget import (
     DECODE_BYTES_PER_PIXEL,
     BudgetBusy,
     ImageMemoryBudget,
-    declared_pixels,
     lower_thread_priority,
 )
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
+from app.multipart import BodyRefused, MultipartReader, PartHeaders, PartSink, too_large
 from app.projects.models import Project
 from app.storage import ObjectTooLarge, ObjectWriter, Storage, StoredObject
 from ml.errors import ImageError
@@ -60,9 +59,6 @@ log = logging.getLogger(__name__)
 SNIFF_BYTES = 256 * 1024
 MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
-# One part header line at most (python-multipart's default, ~4 KiB, refused a long
-# file name and with it the whole request); the stored name is cut to 255 characters.
-MAX_PART_HEADER_BYTES = 64 * 1024
 CHECK_THREADS = 4
 # Files up to this size are kept in memory until checked; larger ones are streamed
 # to a storage writer as they arrive and read back for the check.
@@ -80,15 +76,6 @@ MAGIC: list[tuple[bytes, str]] = [
     (b"BM", "BMP"),
 ]
 METADATA_COLUMNS = ("filename", "site", "latitude", "longitude", "depth", "taken_at")
-
-
-class UploadAborted(Exception):
-    """The request as a whole must be refused (status and one-line reason)."""
-
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
 
 
 @dataclass
@@ -151,9 +138,7 @@ def sniff(head: bytes, complete: bool, max_pixels: int) -> str | None:
 
 @dataclass
 class _Part:
-    name: str = ""
-    filename: str | None = None
-    kind: str = "ignored"  # file | metadata | ignored
+    filename: str = "unnamed"
     index: int = 0
     head: bytearray = field(default_factory=bytearray)
     size: int = 0
@@ -172,8 +157,41 @@ class _Checked:
     rejected: str | None = None
 
 
+def _settled(checked: _Checked) -> Future[_Checked]:
+    done: Future[_Checked] = Future()
+    done.set_result(checked)
+    return done
+
+
+class _FileSink:
+    """One file part's bytes, handed to the processor as they arrive."""
+
+    def __init__(self, processor: UploadProcessor, part: _Part) -> None:
+        self.processor = processor
+        self.part = part
+
+    def data(self, chunk: memoryview) -> None:
+        self.processor._file_data(self.part, chunk)
+
+    def end(self) -> None:
+        self.processor._file_end(self.part)
+
+
+class _MetadataSink:
+    def __init__(self, into: bytearray) -> None:
+        self.into = into
+
+    def data(self, chunk: memoryview) -> None:
+        if len(self.into) + len(chunk) > MAX_METADATA_BYTES:
+            raise BodyRefused(413, f"metadata CSV exceeds {MAX_METADATA_BYTES:,} bytes")
+        self.into += chunk
+
+    def end(self) -> None:
+        return None
+
+
 class UploadProcessor:
-    """Feeds request body chunks through the multipart parser and stores each file."""
+    """Feeds request body chunks through the multipart reader and stores each file."""
 
     def __init__(
         self,
@@ -187,8 +205,8 @@ class UploadProcessor:
         budget: ImageMemoryBudget | None = None,
     ) -> None:
         self.session = session
-        # Decoding a file to check it takes its pixels' worth of the process's image
-        # memory (None: unaccounted, for tools that run alone).
+        # A file that must be decoded to be checked takes its pixels' worth of the
+        # process's image memory (None: unaccounted, for tools that run alone).
         self.budget = budget
         self.storage = storage
         self.project_id = project.id
@@ -197,162 +215,123 @@ class UploadProcessor:
         self.outcomes: list[FileOutcome] = []
         self.metadata = bytearray()
         self.metadata_seen = False
-        self.received = 0
-        self.ended = False
-        self._part = _Part()
+        self._open_part: _Part | None = None
         self._files_seen = 0
         # The checks may decode whole images: at a lower priority than serving requests.
         self._checkers = ThreadPoolExecutor(
             CHECK_THREADS, thread_name_prefix="upload-check", initializer=lower_thread_priority
         )
-        self._recorder = ThreadPoolExecutor(1, thread_name_prefix="upload-record")
-        self._pending: list[tuple[Future[None], int]] = []
-        self._settled = 0
+        # Received files whose rows are not written yet, in arrival order, each with
+        # its check, and the bytes they hold.
+        self._unrecorded: deque[tuple[_Part, Future[_Checked]]] = deque()
         self._bytes_in_flight = 0
-        # Each received file's check (None: refused while receiving), in order, and
-        # those whose rows wait to be written in one transaction.
-        self._checks: list[Future[_Checked] | None] = []
-        self._unrecorded: list[tuple[_Part, _Checked | None]] = []
-        self._header_field = bytearray()
-        self._header_value = bytearray()
-        self._headers: dict[str, bytes] = {}
-        callbacks: dict[str, Callable[..., None]] = {
-            "on_part_begin": self._on_part_begin,
-            "on_header_field": self._on_header_field,
-            "on_header_value": self._on_header_value,
-            "on_header_end": self._on_header_end,
-            "on_headers_finished": self._on_headers_finished,
-            "on_part_data": self._on_part_data,
-            "on_part_end": self._on_part_end,
-            "on_end": self._on_end,
-        }
-        self.parser = MultipartParser(
+        self._failure: BaseException | None = None
+        self.reader = MultipartReader(
             boundary,
-            callbacks,  # type: ignore[arg-type]
-            max_header_size=MAX_PART_HEADER_BYTES,
+            self._on_part,
+            max_bytes=limits.max_request_bytes,
+            too_large=too_large(limits.max_request_bytes) + "; upload fewer files per request",
         )
 
     # --- driving -------------------------------------------------------------
     # The request handler pushes body pieces with ``feed`` on the event loop (parsing
-    # there saves a thread hop per piece; the files' checks and rows run on threads),
-    # waits for ``next_to_wait`` while too much is in flight, then calls ``end``,
-    # ``close`` and ``result`` (the last two block: off the event loop). ``run`` does
-    # the same on one thread.
+    # there saves a thread hop per piece; the files' checks run on threads). While
+    # ``next_to_wait`` names a file it waits for that file's check and then calls
+    # ``record_ready``; at the end it calls ``end``, ``close`` and ``result``. The
+    # last three and ``record_ready`` block (off the event loop), one call at a time,
+    # so the session is only ever used by one thread. ``run`` does all of it on one
+    # thread.
 
     def run(self, chunks: Iterable[bytes]) -> UploadResult:
         try:
             for chunk in chunks:
                 self.feed(chunk)
                 while (oldest := self.next_to_wait()) is not None:
-                    oldest.result()
+                    wait([oldest])
+                    self.record_ready()
             self.end()
         finally:
             self.close()
         return self.result()
 
-    def feed(self, chunk: bytes) -> None:
-        """Parse the next piece of the body; raises UploadAborted when the request as
-        a whole must be refused."""
-        self.received += len(chunk)
-        if self.received > self.limits.max_request_bytes:
-            raise UploadAborted(
-                413,
-                f"request body exceeds the limit of {self.limits.max_request_bytes:,} "
-                "bytes; upload fewer files per request",
-            )
-        try:
-            self.parser.write(chunk)
-        except MultipartParseError as exc:
-            raise UploadAborted(400, f"malformed multipart body: {exc}") from exc
+    @property
+    def received(self) -> int:
+        return self.reader.received
 
-    def next_to_wait(self) -> Future[None] | None:
-        """The oldest received file's record, while too many files or bytes are in
-        flight to take more of the body (wait for it, then ask again), else None."""
-        while self._settled < len(self._pending):
-            oldest, size = self._pending[self._settled]
-            if not oldest.done():
-                over = (
-                    len(self._pending) - self._settled > MAX_FILES_IN_FLIGHT
-                    or self._bytes_in_flight > MAX_BYTES_IN_FLIGHT
-                )
-                return oldest if over else None
-            oldest.result()  # a failure while storing a file fails the request
-            self._settled += 1
-            self._bytes_in_flight -= size
-        return None
+    def feed(self, chunk: bytes) -> None:
+        """Parse the next piece of the body; raises BodyRefused when the request as
+        a whole must be refused."""
+        self.reader.feed(chunk)
+
+    def next_to_wait(self) -> Future[_Checked] | None:
+        """The oldest unrecorded file's check while too many files or bytes are in
+        flight to take more of the body, else None."""
+        over = (
+            len(self._unrecorded) > MAX_FILES_IN_FLIGHT
+            or self._bytes_in_flight > MAX_BYTES_IN_FLIGHT
+        )
+        return self._unrecorded[0][1] if over and self._unrecorded else None
+
+    def record_ready(self) -> None:
+        """Write the rows of the oldest files whose checks are done, in arrival order,
+        up to RECORD_BATCH per transaction (blocks). A check that failed (a storage
+        error) fails the request, but the files around it are still recorded."""
+        batch: list[tuple[_Part, _Checked]] = []
+        while self._unrecorded and self._unrecorded[0][1].done():
+            part, check = self._unrecorded.popleft()
+            self._bytes_in_flight -= part.size
+            try:
+                batch.append((part, check.result()))
+            except Exception as exc:
+                self._failure = self._failure or exc
+                continue
+            if len(batch) >= RECORD_BATCH:
+                self._record_batch(batch)
+                batch = []
+        if batch:
+            self._record_batch(batch)
 
     def end(self) -> None:
         """The body is complete: it must have ended with its closing boundary."""
-        self.parser.finalize()
-        if not self.ended:
-            raise UploadAborted(400, "multipart body ended before its closing boundary")
+        self.reader.finish()
 
     def close(self) -> None:
-        """Wait for the received files' checks and rows (blocks). Files received in
-        full are kept even when the request fails later."""
-        if self._part.writer is not None:
-            self._part.writer.abort()
+        """Wait for the received files' checks and write their rows (blocks). Files
+        received in full are kept even when the request fails later."""
+        if self._open_part is not None and self._open_part.writer is not None:
+            self._open_part.writer.abort()
         self._checkers.shutdown(wait=True)
-        self._recorder.shutdown(wait=True)
+        self.record_ready()
 
     def result(self) -> UploadResult:
         """Each file's outcome and the metadata report, once closed (blocks: the
         metadata goes to the database)."""
-        for future, _ in self._pending:
-            future.result()  # a failure while storing a file fails the request
+        if self._failure is not None:
+            raise self._failure  # a failure while storing a file fails the request
         report = self._apply_metadata() if self.metadata_seen else None
         return UploadResult(files=self.outcomes, metadata=report)
 
-    def _finish_later(self, part: _Part, checked: Future[_Checked] | None) -> None:
-        """Queue a received file's database record behind the files before it."""
+    def _finish_later(self, part: _Part, checked: Future[_Checked]) -> None:
+        """Queue a received file's row behind the files before it."""
         self._bytes_in_flight += part.size
-        self._checks.append(checked)
-        recorded = self._recorder.submit(self._record, len(self._checks) - 1, part, checked)
-        self._pending.append((recorded, part.size))
+        self._unrecorded.append((part, checked))
 
-    # --- parser callbacks ----------------------------------------------------
+    # --- what the reader hands over ---------------------------------------------
 
-    def _on_part_begin(self) -> None:
-        self._part = _Part()
-        self._headers = {}
-
-    def _on_header_field(self, data: bytes, start: int, end: int) -> None:
-        self._header_field += data[start:end]
-
-    def _on_header_value(self, data: bytes, start: int, end: int) -> None:
-        self._header_value += data[start:end]
-
-    def _on_header_end(self) -> None:
-        self._headers[self._header_field.decode("latin-1").lower()] = bytes(self._header_value)
-        self._header_field.clear()
-        self._header_value.clear()
-
-    def _on_headers_finished(self) -> None:
-        _, options = parse_options_header(self._headers.get("content-disposition", b""))
-        part = self._part
-        part.name = options.get(b"name", b"").decode("utf-8", "replace")
-        raw_filename = options.get(b"filename")
-        if part.name == METADATA_FIELD:
-            part.kind = "metadata"
+    def _on_part(self, headers: PartHeaders) -> PartSink | None:
+        if headers.name == METADATA_FIELD:
             self.metadata_seen = True
-        elif raw_filename is not None or "content-type" in self._headers:
-            # A file part, even when the client left out an empty file name: it gets
-            # an outcome ("unnamed") rather than being dropped without a word.
-            part.kind = "file"
-            part.filename = sanitise_filename((raw_filename or b"").decode("utf-8", "replace"))
-            part.index = self._files_seen
-            self._files_seen += 1
+            return _MetadataSink(self.metadata)
+        if not headers.is_file:
+            return None
+        # A file part, even when the client left out an empty file name: it gets an
+        # outcome ("unnamed") rather than being dropped without a word.
+        part = _Part(filename=sanitise_filename(headers.filename or ""), index=self._files_seen)
+        self._files_seen += 1
+        self._open_part = part
+        return _FileSink(self, part)
 
-    def _on_part_data(self, data: bytes, start: int, end: int) -> None:
-        part = self._part
-        chunk = memoryview(data)[start:end]  # no copy: the parser is done with data
-        if part.kind == "metadata":
-            if len(self.metadata) + len(chunk) > MAX_METADATA_BYTES:
-                raise UploadAborted(413, f"metadata CSV exceeds {MAX_METADATA_BYTES:,} bytes")
-            self.metadata += chunk
-            return
-        if part.kind != "file":
-            return
+    def _file_data(self, part: _Part, chunk: memoryview) -> None:
         part.size += len(chunk)
         if part.rejected is not None:
             return  # drained without storing
@@ -382,14 +361,12 @@ class UploadProcessor:
         except ObjectTooLarge:
             self._reject(part, f"too large: over the limit of {self.limits.max_file_bytes:,} bytes")
 
-    def _on_part_end(self) -> None:
-        part = self._part
-        if part.kind != "file":
-            return
+    def _file_end(self, part: _Part) -> None:
+        self._open_part = None
         if part.rejected is None and not part.sniffed:
             self._sniff(part, complete=True)
         if part.rejected is not None:
-            self._finish_later(part, None)
+            self._finish_later(part, _settled(_Checked(rejected=part.rejected)))
             return
         writer, part.writer = part.writer, None
         if writer is not None:
@@ -397,9 +374,6 @@ class UploadProcessor:
             return
         chunks, part.chunks = part.chunks, []
         self._finish_later(part, self._checkers.submit(self._check_and_put, chunks))
-
-    def _on_end(self) -> None:
-        self.ended = True
 
     # --- per-file work -------------------------------------------------------
 
@@ -431,15 +405,17 @@ class UploadProcessor:
             )
         )
 
+    def _decode_guard(self, pixels: int) -> AbstractContextManager[None]:
+        assert self.budget is not None
+        return self.budget.hold(min(pixels, self.limits.max_pixels) * DECODE_BYTES_PER_PIXEL)
+
     def _inspect(self, data: bytes | memoryview) -> ImageInfo:
         """Size, type and integrity, so truncated and corrupt files are refused here
         rather than when first displayed: a structural check where the format allows
-        (baseline JPEG, PNG: ~1 ms), a full decode otherwise (see ml.integrity)."""
-        if self.budget is None:
-            return inspect_image(data, max_pixels=self.limits.max_pixels)
-        pixels = declared_pixels(data, fallback=self.limits.max_pixels)
-        with self.budget.hold(min(pixels, self.limits.max_pixels) * DECODE_BYTES_PER_PIXEL):
-            return inspect_image(data, max_pixels=self.limits.max_pixels)
+        (baseline JPEG, PNG), a full decode within the image memory budget otherwise
+        (see ml.integrity)."""
+        guard = self._decode_guard if self.budget is not None else None
+        return inspect_image(data, max_pixels=self.limits.max_pixels, decode_guard=guard)
 
     def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
         """Check a file held in memory, then store it. Runs on a check thread."""
@@ -468,35 +444,15 @@ class UploadProcessor:
             raise
         return _Checked(stored=writer.commit(), info=info)
 
-    def _record(self, index: int, part: _Part, checked_later: Future[_Checked] | None) -> None:
-        """Queue the file's outcome and row; write the queue in one transaction
-        unless the next file has arrived already (then its task takes this one's
-        along). Runs on the record thread, in the order the files arrived, so the
-        last file's task always writes."""
-        try:
-            checked = checked_later.result() if checked_later is not None else None
-        except BaseException:
-            self._flush()  # the files before this one are kept
-            raise
-        self._unrecorded.append((part, checked))
-        next_arrived = index + 1 < len(self._checks)
-        if not next_arrived or len(self._unrecorded) >= RECORD_BATCH:
-            self._flush()
-
-    def _flush(self) -> None:
-        batch, self._unrecorded = self._unrecorded, []
-        if batch:
-            self._record_batch(batch)
-
-    def _record_batch(self, batch: list[tuple[_Part, _Checked | None]]) -> None:
+    def _record_batch(self, batch: list[tuple[_Part, _Checked]]) -> None:
         """Outcomes for consecutive files, with one duplicate lookup, one storage sync
         and one commit for all their new rows (a commit per file cost ~1 ms of the GIL
         each; a folder sync per file, one more disk flush each)."""
-        keys = {c.stored.key for _, c in batch if c is not None and c.stored is not None}
+        keys = {c.stored.key for _, c in batch if c.stored is not None}
         existing = self._existing_many(keys)
         first_with: dict[str, tuple[_Part, Image]] = {}
         for part, checked in batch:
-            if checked is None or checked.stored is None or checked.info is None:
+            if checked.stored is None or checked.info is None:
                 continue
             key = checked.stored.key
             if key not in existing and key not in first_with:
@@ -512,9 +468,8 @@ class UploadProcessor:
                 self._record_after_a_race(batch, conflict)
                 return
         for part, checked in batch:
-            if checked is None or checked.stored is None:
-                reason = part.rejected if checked is None else checked.rejected
-                self._outcome(part, "rejected", reason=reason)
+            if checked.stored is None:
+                self._outcome(part, "rejected", reason=checked.rejected)
                 continue
             key = checked.stored.key
             if key in existing:
@@ -528,7 +483,7 @@ class UploadProcessor:
                 self._duplicate(part, key, image.id, image.original_filename)
 
     def _record_after_a_race(
-        self, batch: list[tuple[_Part, _Checked | None]], conflict: IntegrityError
+        self, batch: list[tuple[_Part, _Checked]], conflict: IntegrityError
     ) -> None:
         """A file of ``batch`` arrived in a concurrent request a moment earlier: redo
         the files one transaction each; the one that lost the race is a duplicate."""
@@ -537,7 +492,7 @@ class UploadProcessor:
                 self._record_batch([item])
             return
         part, checked = batch[0]
-        assert checked is not None and checked.stored is not None
+        assert checked.stored is not None
         key = checked.stored.key
         found = self._existing_many({key}).get(key)
         if found is None:

@@ -10,9 +10,9 @@ import anyio
 import anyio.to_thread
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
-from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
 
+from app import multipart
 from app.auth.deps import ProjectAccess, annotator, current_user, viewer
 from app.auth.models import Role, User
 from app.config import Settings
@@ -89,17 +89,16 @@ async def upload_images(
     storage: Storage = Depends(get_storage_dep),
     settings: Settings = Depends(get_settings_dep),
 ) -> UploadResult:
-    media_type, options = parse_options_header(request.headers.get("content-type", ""))
-    if media_type != b"multipart/form-data":
+    media, options = multipart.media_type(request.headers.get("content-type"))
+    if media != multipart.MULTIPART:
         raise HTTPException(415, "send the images as multipart/form-data (field 'files')")
-    boundary = options.get(b"boundary")
-    if not boundary or len(boundary) > 200:
-        raise HTTPException(400, "multipart/form-data without a valid boundary parameter")
-    declared = request.headers.get("content-length", "")
-    if declared.isascii() and declared.isdigit() and int(declared) > settings.max_request_bytes:
-        raise HTTPException(
-            413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
+    try:
+        boundary = multipart.boundary_of(options)
+        multipart.check_declared_length(
+            request.headers.get("content-length"), settings.max_request_bytes
         )
+    except multipart.BodyRefused as exc:
+        raise HTTPException(exc.status, exc.detail) from None
     result = await receive_upload(
         request,
         session=session,

@@ -20,9 +20,10 @@ from typing import BinaryIO, Literal
 from sqlalchemy.orm import Session
 
 from app.auth.models import User
+from app.imagebudget import ImageMemoryBudget
 from app.images.models import Image
 from app.images.schemas import MetadataReport
-from app.images.upload import UploadAborted, UploadLimits, UploadProcessor
+from app.images.upload import UploadLimits, UploadProcessor
 from app.imports.archive import (
     ArchiveError,
     Member,
@@ -35,6 +36,7 @@ from app.imports.archive import (
 )
 from app.labels import service as labels_service
 from app.labels.models import ImageLabel
+from app.multipart import BodyRefused
 from app.projects.models import Project
 from app.storage import Storage
 
@@ -137,11 +139,13 @@ def import_members(
     metadata: Member | None,
     limits: UploadLimits,
     overwrite_labels: bool = False,
+    budget: ImageMemoryBudget | None = None,
 ) -> ImportReport:
     """Store ``members`` as images of ``project`` and label them from their folders.
 
     An image that already has a different label keeps it unless ``overwrite_labels``;
-    the file's entry then says so in ``reason``.
+    the file's entry then says so in ``reason``. Decoding a member to check it takes
+    image memory from ``budget`` as an upload's does (None: a tool running alone).
     """
     boundary = b"seagrass-import-" + secrets.token_hex(16).encode()
     # Sizes were checked member by member; the request cap only has to fit them all.
@@ -157,10 +161,11 @@ def import_members(
             max_pixels=limits.max_pixels,
         ),
         boundary=boundary,
+        budget=budget,
     )
     try:
         result = processor.run(_multipart(archive, members, metadata, boundary))
-    except UploadAborted as exc:
+    except BodyRefused as exc:
         raise ArchiveError(exc.detail, exc.status) from None
     except zipfile.BadZipFile as exc:
         # A member whose bytes do not match its header (CRC or size): stop there.
@@ -219,12 +224,13 @@ def import_folder(
     *,
     limits: UploadLimits,
     overwrite_labels: bool = False,
+    budget: ImageMemoryBudget | None = None,
 ) -> ImportReport:
     members, skipped = folder_members(root)
     return import_members(
         session, storage, project, user, members, _without_metadata(skipped),
         archive=None, metadata=_metadata_member(None, root), limits=limits,
-        overwrite_labels=overwrite_labels,
+        overwrite_labels=overwrite_labels, budget=budget,
     )  # fmt: skip
 
 
@@ -238,6 +244,7 @@ def import_zip(
     limits: UploadLimits,
     max_total_bytes: int,
     overwrite_labels: bool = False,
+    budget: ImageMemoryBudget | None = None,
 ) -> ImportReport:
     """Import a zip archive (seekable stream); ArchiveError for the archive as a whole."""
     with open_zip(stream) as archive:
@@ -249,5 +256,5 @@ def import_zip(
         return import_members(
             session, storage, project, user, members, _without_metadata(skipped),
             archive=archive, metadata=_metadata_member(archive, None), limits=limits,
-            overwrite_labels=overwrite_labels,
+            overwrite_labels=overwrite_labels, budget=budget,
         )  # fmt: skip

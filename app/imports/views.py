@@ -7,14 +7,11 @@ the request limit enforced as bytes arrive, then imported in a worker thread.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Callable
 from dataclasses import asdict
 from typing import IO, Any
 
 import anyio.to_thread
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
-from python_multipart.exceptions import MultipartParseError
-from python_multipart.multipart import MultipartParser, parse_options_header
 from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
@@ -28,12 +25,22 @@ from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError
 from app.imports.schemas import ImportedFileRead, ImportResult
+from app.multipart import (
+    MULTIPART,
+    BodyRefused,
+    MultipartReader,
+    PartHeaders,
+    boundary_of,
+    check_declared_length,
+    media_type,
+    too_large,
+)
 from app.storage import Storage
 
 router = APIRouter(tags=["imports"])
 
 UNLIMITED_BODY = 2**62
-ZIP_TYPES = frozenset({b"application/zip", b"application/x-zip-compressed"})
+ZIP_TYPES = frozenset({"application/zip", "application/x-zip-compressed"})
 FIELD = "file"
 
 _BODY: dict[str, Any] = {
@@ -60,86 +67,52 @@ _BODY: dict[str, Any] = {
 }
 
 
-class _ZipPart:
-    """Collects the ``file`` part of a multipart body into ``target``."""
+class _ZipSink:
+    """Writes the ``file`` part's bytes to the spool file."""
 
-    def __init__(self, target: IO[bytes], boundary: bytes) -> None:
+    def __init__(self, target: IO[bytes]) -> None:
         self.target = target
-        self.found = False
-        self.ended = False
-        self._in_file = False
-        self._field = bytearray()
-        self._value = bytearray()
-        self._headers: dict[str, bytes] = {}
-        callbacks: dict[str, Callable[..., None]] = {
-            "on_part_begin": self._begin,
-            "on_header_field": lambda d, s, e: self._field.extend(d[s:e]),
-            "on_header_value": lambda d, s, e: self._value.extend(d[s:e]),
-            "on_header_end": self._header_end,
-            "on_headers_finished": self._headers_finished,
-            "on_part_data": self._data,
-            "on_end": self._end,
-        }
-        self.parser = MultipartParser(boundary, callbacks)  # type: ignore[arg-type]
 
-    def _begin(self) -> None:
-        self._headers = {}
-        self._in_file = False
+    def data(self, chunk: memoryview) -> None:
+        self.target.write(chunk)
 
-    def _header_end(self) -> None:
-        self._headers[self._field.decode("latin-1").lower()] = bytes(self._value)
-        self._field.clear()
-        self._value.clear()
-
-    def _headers_finished(self) -> None:
-        _, options = parse_options_header(self._headers.get("content-disposition", b""))
-        if options.get(b"name") == FIELD.encode() and not self.found:
-            self._in_file = self.found = True
-
-    def _data(self, data: bytes, start: int, end: int) -> None:
-        if self._in_file:
-            self.target.write(data[start:end])
-
-    def _end(self) -> None:
-        self.ended = True
+    def end(self) -> None:
+        return None
 
 
 async def _receive_zip(request: Request, target: IO[bytes], limit: int) -> None:
-    media_type, options = parse_options_header(request.headers.get("content-type", ""))
-    multipart: _ZipPart | None = None
-    if media_type == b"multipart/form-data":
-        boundary = options.get(b"boundary")
-        if not boundary or len(boundary) > 200:
-            raise HTTPException(400, "multipart/form-data without a valid boundary parameter")
-        multipart = _ZipPart(target, boundary)
-    elif media_type not in ZIP_TYPES:
-        raise HTTPException(
-            415, f"send the zip as multipart/form-data (field '{FIELD}') or as application/zip"
-        )
-    declared = request.headers.get("content-length", "")
-    if declared.isdigit() and int(declared) > limit:
-        raise HTTPException(413, f"request body exceeds the limit of {limit:,} bytes")
-    received = 0
+    media, options = media_type(request.headers.get("content-type"))
     try:
-        async for chunk in request.stream():
-            received += len(chunk)
-            if received > limit:
-                raise HTTPException(413, f"request body exceeds the limit of {limit:,} bytes")
-            if multipart is None:
+        check_declared_length(request.headers.get("content-length"), limit)
+        if media in ZIP_TYPES:
+            received = 0
+            async for chunk in request.stream():
+                received += len(chunk)
+                if received > limit:
+                    raise BodyRefused(413, too_large(limit))
                 target.write(chunk)
-                continue
-            try:
-                multipart.parser.write(chunk)
-            except MultipartParseError as exc:
-                raise HTTPException(400, f"malformed multipart body: {exc}") from None
+        elif media == MULTIPART:
+            found: list[_ZipSink] = []
+
+            def on_part(headers: PartHeaders) -> _ZipSink | None:
+                if headers.name != FIELD or found:
+                    return None
+                found.append(_ZipSink(target))
+                return found[0]
+
+            await MultipartReader(boundary_of(options), on_part, max_bytes=limit).read(
+                request.stream()
+            )
+            if not found:
+                raise BodyRefused(422, f"no '{FIELD}' part in the multipart body")
+        else:
+            raise BodyRefused(
+                415, f"send the zip as multipart/form-data (field '{FIELD}') or as application/zip"
+            )
+    except BodyRefused as exc:
+        raise HTTPException(exc.status, exc.detail) from None
     except ClientDisconnect:
         raise HTTPException(400, "client disconnected during upload") from None
-    if multipart is not None:
-        multipart.parser.finalize()
-        if not multipart.ended:
-            raise HTTPException(400, "multipart body ended before its closing boundary")
-        if not multipart.found:
-            raise HTTPException(422, f"no '{FIELD}' part in the multipart body")
     target.flush()
     target.seek(0)
 
@@ -189,6 +162,7 @@ async def import_archive(
                     limits=limits,
                     max_total_bytes=settings.max_request_bytes,
                     overwrite_labels=overwrite_labels,
+                    budget=request.app.state.image_budget,
                 )
             )
         except ArchiveError as exc:

@@ -15,15 +15,13 @@ import hashlib
 import io
 import logging
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from fastapi import FastAPI
-from python_multipart.exceptions import MultipartParseError
-from python_multipart.multipart import MultipartParser, parse_options_header
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -33,12 +31,22 @@ from app.config import Settings
 from app.db import utcnow
 from app.errors import ProblemError
 from app.images.models import Image
-from app.images.upload import SNIFF_BYTES, sniff
+from app.images.upload import SNIFF_BYTES, sanitise_filename, sniff
 from app.inference.config import InferenceSettings
 from app.inference.limits import ConcurrencyLimiter
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
 from app.modelversions.service import RegistryError
+from app.multipart import (
+    MULTIPART,
+    BodyRefused,
+    MultipartReader,
+    PartHeaders,
+    boundary_of,
+    check_declared_length,
+    media_type,
+    too_large,
+)
 from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.ratelimit import RateLimiter
@@ -148,28 +156,69 @@ class PredictBody:
     files: int = 0
 
 
+class _Collect:
+    """One part's bytes in memory, at most ``limit`` of them (None: the body's limit)."""
+
+    def __init__(self, name: str, limit: int | None, on_end: Callable[[_Collect], None]) -> None:
+        self.name = name
+        self.limit = limit
+        self.buffer = bytearray()
+        self._on_end = on_end
+
+    def data(self, chunk: memoryview) -> None:
+        self.buffer += chunk
+        if self.limit is not None and len(self.buffer) > self.limit:
+            raise ProblemError(422, f"form field {self.name!r} is longer than 1 KiB")
+
+    def end(self) -> None:
+        self._on_end(self)
+
+
 async def read_predict_body(
     chunks: AsyncIterator[bytes], content_type: str, content_length: str | None, max_bytes: int
 ) -> PredictBody:
     """The image (multipart field ``file``, or a raw image body) and the form fields,
     with the size limit enforced as bytes arrive."""
-    media, options = parse_options_header(content_type or "")
-    media_type = media.decode("latin-1").lower()
-    if content_length and content_length.isdigit() and int(content_length) > max_bytes:
-        raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
-    if media_type in IMAGE_MEDIA_TYPES:
-        raw = await read_limited(chunks, max_bytes)
-        return PredictBody(data=raw, files=1)
-    if media_type != "multipart/form-data":
-        raise ProblemError(
-            415,
-            "send the image as multipart/form-data (field 'file') or as a raw image body "
-            f"(Content-Type image/jpeg, image/png, ...); got {media_type or 'no content type'!r}",
-        )
-    boundary = options.get(b"boundary")
-    if not boundary or len(boundary) > 200:
-        raise ProblemError(400, "multipart/form-data without a valid boundary parameter")
-    return await _parse_multipart(chunks, boundary, max_bytes)
+    media, options = media_type(content_type)
+    try:
+        check_declared_length(content_length, max_bytes)
+        if media in IMAGE_MEDIA_TYPES:
+            return PredictBody(data=await read_limited(chunks, max_bytes), files=1)
+        if media != MULTIPART:
+            raise ProblemError(
+                415,
+                "send the image as multipart/form-data (field 'file') or as a raw image body "
+                f"(Content-Type image/jpeg, image/png, ...); got {media or 'no content type'!r}",
+            )
+        body = PredictBody()
+
+        def file_done(part: _Collect) -> None:
+            body.files += 1
+            if body.files > 1:
+                raise ProblemError(
+                    400, "send one image per request; use POST /api/v1/predict/jobs for many"
+                )
+            body.data = bytes(part.buffer)
+
+        def field_done(part: _Collect) -> None:
+            body.fields[part.name] = part.buffer.decode("utf-8", "replace").strip()
+
+        def on_part(headers: PartHeaders) -> _Collect | None:
+            if headers.name == "file":
+                body.filename = _display_name(headers.filename)
+                return _Collect("file", None, file_done)
+            # Other fields are read (within their limit) and only the known ones kept.
+            known = headers.name in FORM_FIELDS
+            return _Collect(headers.name, MAX_FIELD_BYTES, field_done if known else _ignore)
+
+        await MultipartReader(boundary_of(options), on_part, max_bytes=max_bytes).read(chunks)
+        return body
+    except BodyRefused as exc:
+        raise ProblemError(exc.status, exc.detail) from None
+
+
+def _ignore(part: _Collect) -> None:
+    return None
 
 
 async def read_limited(chunks: AsyncIterator[bytes], max_bytes: int) -> bytes:
@@ -177,96 +226,11 @@ async def read_limited(chunks: AsyncIterator[bytes], max_bytes: int) -> bytes:
     async for chunk in chunks:
         out += chunk
         if len(out) > max_bytes:
-            raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
+            raise ProblemError(413, too_large(max_bytes))
     return bytes(out)
 
 
-async def _parse_multipart(
-    chunks: AsyncIterator[bytes], boundary: bytes, max_bytes: int
-) -> PredictBody:
-    body = PredictBody()
-    headers: dict[str, bytes] = {}
-    header_field = bytearray()
-    header_value = bytearray()
-    part: dict[str, Any] = {}
-    ended = False
-
-    def on_part_begin() -> None:
-        headers.clear()
-        part.clear()
-        part.update(name="", filename=None, data=bytearray())
-
-    def on_header_field(data: bytes, start: int, end: int) -> None:
-        header_field.extend(data[start:end])
-
-    def on_header_value(data: bytes, start: int, end: int) -> None:
-        header_value.extend(data[start:end])
-
-    def on_header_end() -> None:
-        headers[bytes(header_field).decode("latin-1").lower()] = bytes(header_value)
-        header_field.clear()
-        header_value.clear()
-
-    def on_headers_finished() -> None:
-        _, opts = parse_options_header(headers.get("content-disposition", b""))
-        part["name"] = opts.get(b"name", b"").decode("utf-8", "replace")
-        filename = opts.get(b"filename")
-        part["filename"] = None if filename is None else filename.decode("utf-8", "replace")
-
-    def on_part_data(data: bytes, start: int, end: int) -> None:
-        buffer: bytearray = part["data"]
-        buffer.extend(data[start:end])
-        if part["name"] != "file" and len(buffer) > MAX_FIELD_BYTES:
-            raise ProblemError(422, f"form field {part['name']!r} is longer than 1 KiB")
-
-    def on_part_end() -> None:
-        name = part["name"]
-        if name == "file":
-            body.files += 1
-            if body.files > 1:
-                raise ProblemError(
-                    400, "send one image per request; use POST /api/v1/predict/jobs for many"
-                )
-            body.data = bytes(part["data"])
-            body.filename = _display_name(part["filename"])
-        elif name in FORM_FIELDS:
-            body.fields[name] = bytes(part["data"]).decode("utf-8", "replace").strip()
-
-    def on_end() -> None:
-        nonlocal ended
-        ended = True
-
-    parser = MultipartParser(
-        boundary,
-        {
-            "on_part_begin": on_part_begin,
-            "on_header_field": on_header_field,
-            "on_header_value": on_header_value,
-            "on_header_end": on_header_end,
-            "on_headers_finished": on_headers_finished,
-            "on_part_data": on_part_data,
-            "on_part_end": on_part_end,
-            "on_end": on_end,
-        },
-    )
-    received = 0
-    async for chunk in chunks:
-        received += len(chunk)
-        if received > max_bytes:
-            raise ProblemError(413, f"request body exceeds the limit of {max_bytes:,} bytes")
-        try:
-            parser.write(chunk)
-        except MultipartParseError as exc:
-            raise ProblemError(400, f"malformed multipart body: {exc}") from None
-    parser.finalize()
-    if not ended:
-        raise ProblemError(400, "multipart body ended before its closing boundary")
-    return body
-
-
 def _display_name(raw: str | None) -> str:
-    from app.images.upload import sanitise_filename
-
     return sanitise_filename(raw) if raw else "image"
 
 
@@ -434,10 +398,12 @@ def check_grid(
     return rows, cols
 
 
-def response_body(outcome: PredictOutcome, models: ResolvedModels, overlay: bool) -> dict[str, Any]:
+def response_body(
+    outcome: PredictOutcome, project_id: int, versions: list[dict[str, Any]], overlay: bool
+) -> dict[str, Any]:
     body = dict(outcome.prediction)
-    body["project_id"] = models.project.id
-    body["model_versions"] = models.describe()
+    body["project_id"] = project_id
+    body["model_versions"] = versions
     body["inference_ms"] = round(outcome.seconds * 1000, 2)
     if overlay and outcome.overlay_png is not None:
         body["overlay_png"] = base64.b64encode(outcome.overlay_png).decode("ascii")

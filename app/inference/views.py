@@ -12,11 +12,11 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, Response
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
-from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from app import multipart
 from app.auth.deps import current_user
 from app.auth.models import User
 from app.config import Settings
@@ -150,9 +150,13 @@ async def predict(
         def resolve() -> tuple[Any, ...]:
             models = service.resolve_models(session, user, project_id, model_version_id)
             grid = service.check_grid(rows, cols, models.project, state.settings.predict_max_grid)
-            return models.refs, grid, models
+            described = models.describe()
+            # Everything the answer needs is loaded: give the connection back before
+            # waiting for image memory and running the models.
+            session.close()
+            return models.refs, grid, models, described
 
-        refs, (grid_rows, grid_cols), models = await run_in_threadpool(resolve)
+        refs, (grid_rows, grid_cols), models, described = await run_in_threadpool(resolve)
         per_pixel = PREDICT_BYTES_PER_PIXEL + (OVERLAY_BYTES_PER_PIXEL if overlay or png else 0)
         pixels = declared_pixels(data, fallback=settings.max_image_pixels)
         async with request.app.state.image_budget.hold_async(pixels * per_pixel):
@@ -165,12 +169,12 @@ async def predict(
         raise ProblemError(400, "client disconnected during upload") from None
     finally:
         state.concurrency.release(key)
-    used = ",".join(str(v["id"]) for v in models.describe())
+    used = ",".join(str(v["id"]) for v in described)
     if png and outcome.overlay_png is not None:
         return Response(
             outcome.overlay_png, media_type="image/png", headers={"X-Model-Versions": used}
         )
-    return JSONResponse(service.response_body(outcome, models, overlay))
+    return JSONResponse(service.response_body(outcome, models.project.id, described, overlay))
 
 
 # ------------------------------------------------------------------ batch
@@ -218,10 +222,9 @@ async def submit_batch(
     multipart ``files`` (with ``?project_id=``) stores them in the project first (the
     annotator role is needed) and predicts them. Poll ``GET /predict/jobs/{id}``."""
     state = service.get_state(request.app)
-    media, options = parse_options_header(request.headers.get("content-type", ""))
-    media_type = media.decode("latin-1").lower()
+    media, options = multipart.media_type(request.headers.get("content-type"))
     uploads: list[dict[str, Any]] | None = None
-    if media_type == "application/json":
+    if media == "application/json":
         raw = await service.read_limited(request.stream(), settings.max_body_bytes)
         try:
             parsed = BatchRequest.model_validate(json.loads(raw or b"null"))
@@ -252,20 +255,19 @@ async def submit_batch(
 
         job = await run_in_threadpool(prepare_ids)
         return _job_out(job, state.settings.predict_results_ttl_s)
-    if media_type != "multipart/form-data":
+    if media != multipart.MULTIPART:
         raise ProblemError(
             415, "send JSON {project_id, image_ids} or multipart/form-data files (field 'files')"
         )
     if project_id is None:
         raise ProblemError(422, "project_id: a query parameter is required with uploaded files")
-    boundary = options.get(b"boundary")
-    if not boundary or len(boundary) > 200:
-        raise ProblemError(400, "multipart/form-data without a valid boundary parameter")
-    declared = request.headers.get("content-length", "")
-    if declared.isdigit() and int(declared) > settings.max_request_bytes:
-        raise ProblemError(
-            413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
+    try:
+        boundary = multipart.boundary_of(options)
+        multipart.check_declared_length(
+            request.headers.get("content-length"), settings.max_request_bytes
         )
+    except multipart.BodyRefused as exc:
+        raise ProblemError(exc.status, exc.detail) from None
 
     def check_project() -> Any:
         project = service.member_project(session, user, project_id)

@@ -46,11 +46,7 @@ def get_storage(settings: Settings) -> Storage:
             part_size=settings.s3_part_size,
             scratch_dir=scratch_root(settings),
         )
-    return LocalStorage(
-        settings.storage_dir,
-        fsync_directories=settings.storage_fsync_directories,
-        direct_writes=settings.storage_direct_writes,
-    )
+    return LocalStorage(settings.storage_dir, fsync_directories=settings.storage_fsync_directories)
 
 
 __all__ = [

@@ -8,8 +8,8 @@ at most a stray temporary file (swept by ``clean_temp``).
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
-import mmap
 import os
 import tempfile
 import threading
@@ -28,7 +28,6 @@ from app.storage.base import (
     StoredObject,
     validate_key,
 )
-from app.storage.directio import AlignedBuffers, fill, write_file
 
 TEMP_DIR_NAME = ".tmp"
 # Folder syncs issued together by ``sync`` (an upload batch is at most 32 files).
@@ -38,6 +37,14 @@ T = TypeVar("T")
 
 def _accept(view: memoryview) -> None:
     return None
+
+
+def _write_all(fd: int, data: memoryview) -> None:
+    while data:
+        written = os.write(fd, data)
+        if written <= 0:
+            raise OSError(errno.EIO, "write made no progress")
+        data = data[written:]
 
 
 def _fsync_dir(path: Path) -> None:
@@ -109,21 +116,16 @@ class _LocalWriter(LimitedWriter):
 class LocalStorage(Storage):
     """A content-addressed store in a local folder."""
 
-    def __init__(
-        self, root: str | Path, *, fsync_directories: bool = True, direct_writes: bool = True
-    ) -> None:
+    def __init__(self, root: str | Path, *, fsync_directories: bool = True) -> None:
         """``fsync_directories`` also syncs the folder after each rename, so a stored
         object survives a power cut as soon as ``put`` returns, or, put with
         ``defer_sync``, once ``sync`` returns (a sync costs about as much as the file's
         own fsync; turn it off only where the filesystem journals renames in order
-        with data, or losing the last few uploads on a crash is acceptable).
-        ``direct_writes`` lets ``put_bytes`` bypass the page cache (see directio)."""
+        with data, or losing the last few uploads on a crash is acceptable)."""
         self.root = Path(root).resolve()
         self.fsync_directories = fsync_directories
-        self.direct_writes = direct_writes
         self.temp_dir = self.root / TEMP_DIR_NAME
         self.temp_dir.mkdir(parents=True, exist_ok=True)
-        self._buffers = AlignedBuffers()
         self._sync_pool: ThreadPoolExecutor | None = None  # started by the first sync
         self._sync_pool_lock = threading.Lock()
 
@@ -159,20 +161,15 @@ class LocalStorage(Storage):
         max_bytes: int | None = None,
         defer_sync: bool = False,
     ) -> tuple[StoredObject, T]:
-        """As the base method, assembling the object in a reused page-aligned buffer
-        that is hashed, checked and then written from directly (see directio)."""
+        """As the base method, writing the checked bytes straight from memory."""
         size = sum(map(len, pieces))
         if max_bytes is not None and size > max_bytes:
             raise ObjectTooLarge(max_bytes)
-        with self._buffers.take(size) as buffer:
-            fill(buffer, pieces)
-            # Views are left to the GC: a check's traceback may still hold one.
-            view = memoryview(buffer)[:size]
-            checked = check(view)
-            key = hashlib.sha256(view).hexdigest()
-            del view
-            if not self.exists(key):
-                self._write_new(buffer, size, key, sync_directory=not defer_sync)
+        view = memoryview(pieces[0] if len(pieces) == 1 else b"".join(pieces))
+        checked = check(view)
+        key = hashlib.sha256(view).hexdigest()
+        if not self.exists(key):
+            self._write_new(view, key, sync_directory=not defer_sync)
         return StoredObject(key=key, size=size), checked
 
     def put_bytes(
@@ -184,17 +181,14 @@ class LocalStorage(Storage):
         if max_bytes is not None and len(data) > max_bytes:
             raise ObjectTooLarge(max_bytes)
         validate_key(key)
-        with self._buffers.take(len(data)) as buffer:
-            self._write_new(buffer, fill(buffer, [data]), key)
+        self._write_new(memoryview(data), key)
         return StoredObject(key=key, size=len(data))
 
-    def _write_new(
-        self, buffer: mmap.mmap, size: int, key: str, *, sync_directory: bool = True
-    ) -> None:
+    def _write_new(self, data: memoryview, key: str, *, sync_directory: bool = True) -> None:
         fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
         try:
             try:
-                write_file(fd, buffer, size, direct=self.direct_writes)
+                _write_all(fd, data)
                 os.fsync(fd)
             finally:
                 os.close(fd)

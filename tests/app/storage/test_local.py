@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
+import os
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -216,3 +218,64 @@ def test_sync_without_directory_fsync_does_nothing(
 def test_sync_refuses_malformed_keys(storage: LocalStorage) -> None:
     with pytest.raises(InvalidKey):
         storage.sync(["../../etc/passwd"])
+
+
+SIZES = [0, 1, 4095, 4096, 4097, 9 * 1024 * 1024 + 17]
+
+
+def test_put_bytes_stores_what_put_stream_stores(tmp_path: Path) -> None:
+    whole = LocalStorage(tmp_path / "whole")
+    streamed = LocalStorage(tmp_path / "streamed")
+    for size in SIZES:
+        data = os.urandom(size)
+        stored = whole.put_bytes(data)
+        assert stored == streamed.put_stream([data[:7], data[7:]])
+        assert stored.key == hashlib.sha256(data).hexdigest()
+        assert whole.read_bytes(stored.key) == data
+        assert os.stat(whole.path_for(stored.key)).st_mode & 0o777 == 0o644
+    assert list(whole.temp_dir.iterdir()) == []
+
+
+def test_a_failed_put_leaves_no_temporary_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    storage = LocalStorage(tmp_path / "files")
+
+    def broken_fsync(fd: int) -> None:
+        raise OSError(errno.EIO, "Input/output error")
+
+    monkeypatch.setattr("app.storage.local.os.fsync", broken_fsync)
+    with pytest.raises(OSError):
+        storage.put_bytes(os.urandom(8192))
+    assert list(storage.temp_dir.iterdir()) == []
+    assert [p for p in storage.root.rglob("*") if p.is_file()] == []
+
+
+def test_settings_reach_the_store(tmp_path: Path) -> None:
+    storage = get_storage(Settings(storage_dir=tmp_path / "s", storage_fsync_directories=False))
+    assert isinstance(storage, LocalStorage)
+    assert storage.fsync_directories is False
+
+
+def test_put_checked_stores_only_what_its_check_accepts(tmp_path: Path) -> None:
+    storage = LocalStorage(tmp_path / "files")
+    pieces = [os.urandom(3000), memoryview(os.urandom(9000))]
+    whole = bytes(pieces[0]) + bytes(pieces[1])
+    seen: list[bytes] = []
+
+    def accept(view: memoryview) -> int:
+        seen.append(bytes(view))
+        return len(view)
+
+    stored, checked = storage.put_checked(pieces, accept)
+    assert seen == [whole] and checked == len(whole)
+    assert storage.read_bytes(stored.key) == whole
+
+    def refuse(view: memoryview) -> None:
+        raise ValueError("not an image")
+
+    with pytest.raises(ValueError, match="not an image"):
+        storage.put_checked([os.urandom(5000)], refuse)
+    assert [p for p in storage.root.rglob("*") if p.is_file()] == [storage.path_for(stored.key)]
+    with pytest.raises(ObjectTooLarge):
+        storage.put_checked(pieces, accept, max_bytes=len(whole) - 1)
