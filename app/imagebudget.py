@@ -18,7 +18,7 @@ import os
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import TypeVar
 
 import anyio.to_thread
@@ -62,7 +62,18 @@ def lower_thread_priority() -> None:
 
 
 _derivative_pool: ThreadPoolExecutor | None = None
+_give_back: ThreadPoolExecutor | None = None
 _pool_guard = threading.Lock()
+
+
+def _give_back_pool() -> ThreadPoolExecutor:
+    """The one thread that hands freed memory back (at normal priority: it holds the
+    allocator's locks while it works)."""
+    global _give_back
+    with _pool_guard:
+        if _give_back is None:
+            _give_back = ThreadPoolExecutor(1, thread_name_prefix="give-back-memory")
+    return _give_back
 
 
 def run_at_low_priority(fn: Callable[..., T], *args: object) -> T:
@@ -112,6 +123,8 @@ class ImageMemoryBudget:
         self.peak = 0
         self._since_give_back = 0
         self._cond = threading.Condition()
+        # The latest hand-back of freed memory, once one was started.
+        self.given_back: Future[bool] | None = None
 
     def _busy(self, what: str) -> BudgetBusy:
         retry = max(1, round(self.wait_s / 4))
@@ -155,7 +168,9 @@ class ImageMemoryBudget:
             if give_back:
                 self._since_give_back = 0
         if give_back:
-            give_back_freed_memory()
+            # Trimming walks the heaps: never on the releasing thread, which may be the
+            # event loop (an async hold).
+            self.given_back = _give_back_pool().submit(give_back_freed_memory)
 
     @contextlib.contextmanager
     def hold(self, nbytes: int) -> Iterator[None]:

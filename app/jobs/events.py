@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 STREAM_BACKLOG = 1000
 # Jobs whose latest state a feed remembers, to greet a new stream with.
 SNAPSHOT_JOBS = 200
+# Streams woken together with a poll's changes before the feed yields to the loop.
+PUBLISH_SLICE = 25
 
 
 class TooManyStreams(Exception):
@@ -141,6 +143,7 @@ class JobEventHub:
                 # A database hiccup: keep the streams open and try again next tick.
                 log.warning("job feed poll failed", exc_info=True)
                 changed = []
+            events: list[bytes] = []
             for job in changed:
                 updated = dt.datetime.fromisoformat(job["updated_at"])
                 since = updated if since is None or updated > since else since
@@ -151,7 +154,9 @@ class JobEventHub:
                 if previous is not None and previous[1] == event:
                     continue
                 feed.latest[job["id"]] = (job["updated_at"], event)
-                self._publish(feed, event)
+                events.append(event)
+            if events:
+                await self._publish(feed, b"".join(events))
             self._trim(feed)
             if since is not None:
                 # Re-read the last instant next time: rows committed in the same
@@ -161,15 +166,20 @@ class JobEventHub:
             await asyncio.sleep(self.poll_s)
 
     @staticmethod
-    def _publish(feed: _Feed, event: bytes) -> None:
-        for queue in list(feed.listeners):
+    async def _publish(feed: _Feed, events: bytes) -> None:
+        """Hand a poll's changes to every stream, PUBLISH_SLICE streams at a time: each
+        stream woken costs the event loop a write, and hundreds woken at once would
+        hold up every other request for the whole round."""
+        for n, queue in enumerate(list(feed.listeners), start=1):
             try:
-                queue.put_nowait(event)
+                queue.put_nowait(events)
             except asyncio.QueueFull:
                 feed.listeners.discard(queue)
                 with contextlib.suppress(asyncio.QueueEmpty):
                     queue.get_nowait()
                 queue.put_nowait(None)
+            if n % PUBLISH_SLICE == 0:
+                await asyncio.sleep(0)  # let those streams write and other requests run
 
     @staticmethod
     def _trim(feed: _Feed) -> None:

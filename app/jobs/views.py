@@ -153,17 +153,23 @@ async def job_events(
     loop = asyncio.get_running_loop()
 
     async def stream() -> AsyncIterator[bytes]:
-        deadline = loop.time() + timeout
+        opened = loop.time()
+        deadline = opened + timeout
+        keepalive = opened + SSE_KEEPALIVE_S
         yield f"retry: {SSE_RETRY_S * 1000}\n\n".encode()
         try:
             async with hub.subscribe(project_id) as changes:
-                while (left := deadline - loop.time()) > 0:
+                while (now := loop.time()) < deadline:
+                    if now >= keepalive:
+                        # On the stream's own schedule, not reset by events: streams
+                        # that received the same event do not all wake again together.
+                        keepalive += SSE_KEEPALIVE_S * (1 + (now - keepalive) // SSE_KEEPALIVE_S)
+                        yield b": keep-alive\n\n"
                     try:
                         event = await asyncio.wait_for(
-                            changes.get(), timeout=min(left, SSE_KEEPALIVE_S)
+                            changes.get(), timeout=min(deadline, keepalive) - now
                         )
                     except TimeoutError:
-                        yield b": keep-alive\n\n"
                         continue
                     # Whatever else is queued goes out in the same write.
                     events = [event]

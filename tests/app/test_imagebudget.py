@@ -114,7 +114,8 @@ def test_uploads_share_the_budget_and_refuse_past_it(api: Api) -> None:
     assert [f["status"] for f in out.json()["files"]] == ["stored"] * 3
     assert 0 < budget.peak <= budget.limit
     # While the memory is taken, a file that needs decoding is refused with a reason
-    # (not the whole request), and the request answers without a 5xx.
+    # (not the whole request), and the request answers without a 5xx; a file whose
+    # structure settles its check is never decoded, so it needs no image memory.
     budget.wait_s, budget.max_waiting = 0.3, 0
     held = budget.acquire(budget.limit)
     try:
@@ -128,7 +129,7 @@ def test_uploads_share_the_budget_and_refuse_past_it(api: Api) -> None:
     assert out.status_code < 500, out.text
     late, small = out.json()["files"]
     assert late["status"] == "rejected" and "busy" in late["reason"]
-    assert small["status"] == "rejected" and "busy" in small["reason"]
+    assert small["status"] == "stored", small
     assert budget.in_use == 0
 
 
@@ -160,17 +161,24 @@ def test_memory_is_handed_back_when_a_burst_ends(monkeypatch: pytest.MonkeyPatch
     import app.imagebudget as imagebudget
 
     calls: list[int] = []
-    monkeypatch.setattr(imagebudget, "give_back_freed_memory", lambda: calls.append(1) or True)
+
+    def give_back() -> bool:
+        calls.append(threading.get_ident())
+        return True
+
+    monkeypatch.setattr(imagebudget, "give_back_freed_memory", give_back)
     budget = ImageMemoryBudget(1024 * MB, max_waiting=4, wait_s=5)
     first, second = budget.acquire(200 * MB), budget.acquire(200 * MB)
     budget.release(first)
-    assert calls == []  # still busy: nothing to give back yet
+    assert calls == [] and budget.given_back is None  # still busy: nothing to give back yet
     budget.release(second)
-    assert calls == [1]
+    assert budget.given_back is not None and budget.given_back.result(10) is True
+    # On a thread of its own: the releasing thread may be the event loop.
+    assert len(calls) == 1 and calls[0] != threading.get_ident()
     # Small decodes alone do not trim on every release.
     for _ in range(3):
         budget.release(budget.acquire(MB))
-    assert calls == [1]
+    assert len(calls) == 1
 
 
 def test_decoding_threads_run_at_a_lower_priority() -> None:

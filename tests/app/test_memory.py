@@ -1,4 +1,4 @@
-"""The heap padding that keeps an upload's socket buffers from being faulted in anew."""
+"""Freed heap memory handed back to the system after a burst of large buffers."""
 
 from __future__ import annotations
 
@@ -11,51 +11,57 @@ import pytest
 
 from app import memory
 
-# Receiving an upload, as uvicorn does it: a new buffer per ~256 KiB socket read, copied
-# into the request's bytearray and out again as a message, all freed a moment later.
-RECEIVE_LIKE_UVICORN = textwrap.dedent(
+# Many heap blocks freed together, except the last one, which pins the top of the heap
+# (so glibc's own trimming of the free top cannot give any of it back).
+BURST_THEN_GIVE_BACK = textwrap.dedent(
     """
-    import os, resource, sys
-    from app.memory import retain_freed_memory
-    if sys.argv[1] == "retain":
-        assert retain_freed_memory()
-    data = os.urandom(256 * 1024)
-    def faults():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    before = faults()
-    for _ in range(400):
-        piece = data[1:] + b"x"
-        body = bytearray()
-        body += piece
-        message = bytes(body)
-        del piece, body, message
-    print((faults() - before) / 100)  # page faults per MB received
+    from pathlib import Path
+    from app.memory import give_back_freed_memory
+    def rss_mb():
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    blocks = [bytes(1000) + bytes([i % 256]) for i in range(200_000)]
+    last = blocks[-1]
+    del blocks
+    held = rss_mb()
+    assert give_back_freed_memory()
+    print(held - rss_mb())
     """
 )
 
 
-def _faults_per_mb(mode: str) -> float:
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc_trim")
+def test_a_freed_burst_is_handed_back() -> None:
     done = subprocess.run(
-        [sys.executable, "-c", RECEIVE_LIKE_UVICORN, mode],
-        capture_output=True,
-        text=True,
-        check=True,
+        [sys.executable, "-c", BURST_THEN_GIVE_BACK], capture_output=True, text=True, check=True
     )
-    return float(done.stdout)
+    assert float(done.stdout) > 100  # of the ~200 MB the burst held
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc malloc tuning")
-def test_freed_receive_buffers_are_reused_not_faulted_in_again() -> None:
-    # 256 pages make a MB: with the padding a received MB costs next to no fresh pages.
-    assert _faults_per_mb("retain") < 16
-    # glibc's defaults hand each freed buffer back (hundreds of faults per MB here);
-    # printed, not asserted, since other C libraries and versions may differ.
-    print("page faults per MB without the padding:", _faults_per_mb("default"))
-
-
-def test_without_glibc_nothing_changes(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_without_glibc_nothing_happens(monkeypatch: pytest.MonkeyPatch) -> None:
     def no_library(name: str | None) -> ctypes.CDLL:
         raise OSError(f"no C library {name}")
 
+    memory._malloc_trim.cache_clear()
     monkeypatch.setattr(memory.ctypes, "CDLL", no_library)
-    assert memory.retain_freed_memory() is False
+    try:
+        assert memory.give_back_freed_memory() is False
+    finally:
+        memory._malloc_trim.cache_clear()
+
+
+def test_the_c_library_is_looked_up_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Looking it up may run ldconfig in a subprocess: never once per call."""
+    memory._malloc_trim.cache_clear()
+    lookups: list[str | None] = []
+    real = memory.ctypes.util.find_library
+
+    def counted(name: str) -> str | None:
+        lookups.append(name)
+        return real(name)
+
+    monkeypatch.setattr(memory.ctypes.util, "find_library", counted)
+    for _ in range(3):
+        memory.give_back_freed_memory()
+    assert len(lookups) == 1
