@@ -16,6 +16,8 @@ from typing import Protocol
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
+from app.errors import ProblemError
+
 MULTIPART = "multipart/form-data"
 MAX_BOUNDARY = 200
 # One part header line at most (python-multipart's default, ~4 KiB, refused a long
@@ -23,13 +25,12 @@ MAX_BOUNDARY = 200
 MAX_PART_HEADER_BYTES = 64 * 1024
 
 
-class BodyRefused(Exception):
-    """The request body as a whole must be refused (status and one-line reason)."""
+class BodyRefused(ProblemError):
+    """The request body as a whole must be refused (status and one-line reason); it
+    answers as a problem wherever it is not caught."""
 
     def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
+        super().__init__(status, detail)
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,15 @@ def boundary_of(options: dict[bytes, bytes]) -> bytes:
     boundary = options.get(b"boundary")
     if not boundary or len(boundary) > MAX_BOUNDARY:
         raise BodyRefused(400, "multipart/form-data without a valid boundary parameter")
+    return boundary
+
+
+def upload_boundary(
+    options: dict[bytes, bytes], content_length: str | None, max_bytes: int
+) -> bytes:
+    """The boundary of a multipart upload whose declared length is within the limit."""
+    boundary = boundary_of(options)
+    check_declared_length(content_length, max_bytes)
     return boundary
 
 

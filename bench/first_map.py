@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from bench.api import wait_until_healthy
+from bench.serve import wait_until_serving
 from ml.device import cpu_has_fast_bf16, cpu_model
 from ml.labels import read_cell_labels
 from ml.metrics import classification_report
@@ -84,7 +84,7 @@ def start_serve(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[b
         stdout=log.open("wb"),
         stderr=subprocess.STDOUT,
     )
-    return wait_until_healthy(process, port, log, 120)
+    return wait_until_serving(process, port, log)
 
 
 def photo_bytes(path: Path, native: bool) -> tuple[str, bytes]:

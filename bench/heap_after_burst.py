@@ -1,11 +1,11 @@
-"""Does the server's heap padding (app/memory.py) keep memory after a burst of large
-image decodes, and does handing freed memory back (malloc_trim) undo it?
+"""How much memory does a process keep after a burst of large image decodes, and how
+much does handing freed memory back (app/memory.py, malloc_trim) return?
 
-Run ``.venv/bin/python bench/heap_after_burst.py``. For each setting, a fresh process
+Run ``.venv/bin/python bench/heap_after_burst.py``. Each time, a fresh process
 decodes ``--images`` PNGs declaring ``--side`` x ``--side`` px on ``--threads`` threads at
 once (as uploads' checks and derivatives do: ml.imageio.load_image, full decode), drops
 them, waits a second and prints its resident memory before, at the peak and after,
-then after ``malloc_trim``. Repeats ``--repeats`` times per setting and prints the median.
+then after ``malloc_trim``. Repeats ``--repeats`` times and prints the medians.
 Not a test: nothing asserts.
 """
 
@@ -24,10 +24,7 @@ CHILD = r"""
 import gc, io, json, struct, sys, threading, time, zlib
 sys.path.insert(0, sys.argv[1])
 side, images, threads = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
-pad = sys.argv[5] == "1"
-from app.memory import give_back_freed_memory, retain_freed_memory
-if pad:
-    retain_freed_memory()
+from app.memory import give_back_freed_memory
 from ml.imageio import load_image
 
 def rss():
@@ -64,10 +61,9 @@ print(json.dumps({"before": before, "peak": hwm(), "after": after, "after_trim":
 """
 
 
-def run(side: int, images: int, threads: int, pad: bool) -> dict[str, int]:
+def run(side: int, images: int, threads: int) -> dict[str, int]:
     out = subprocess.run(
-        [sys.executable, "-c", CHILD, str(REPO_ROOT), str(side), str(images), str(threads),
-         "1" if pad else "0"],
+        [sys.executable, "-c", CHILD, str(REPO_ROOT), str(side), str(images), str(threads)],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     result: dict[str, int] = json.loads(out.stdout.strip().splitlines()[-1])
@@ -88,16 +84,10 @@ def main() -> int:
     print(
         f"CPU: {cpu}; {args.images} decodes of {args.side}x{args.side} px on {args.threads} threads"
     )
-    print(
-        f"{'heap padding':14s} {'before':>8s} {'peak':>8s} {'after':>8s} {'after trim':>11s}  (MiB)"
-    )
-    for pad in (True, False):
-        runs = [run(args.side, args.images, args.threads, pad) for _ in range(args.repeats)]
-        med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
-        print(
-            f"{'on' if pad else 'off':14s} {med['before']:8.0f} {med['peak']:8.0f} "
-            f"{med['after']:8.0f} {med['after_trim']:11.0f}"
-        )
+    print(f"{'before':>8s} {'peak':>8s} {'after':>8s} {'after trim':>11s}  (MiB)")
+    runs = [run(args.side, args.images, args.threads) for _ in range(args.repeats)]
+    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    print(f"{med['before']:8.0f} {med['peak']:8.0f} {med['after']:8.0f} {med['after_trim']:11.0f}")
     return 0
 
 

@@ -92,13 +92,9 @@ async def upload_images(
     media, options = multipart.media_type(request.headers.get("content-type"))
     if media != multipart.MULTIPART:
         raise HTTPException(415, "send the images as multipart/form-data (field 'files')")
-    try:
-        boundary = multipart.boundary_of(options)
-        multipart.check_declared_length(
-            request.headers.get("content-length"), settings.max_request_bytes
-        )
-    except multipart.BodyRefused as exc:
-        raise HTTPException(exc.status, exc.detail) from None
+    boundary = multipart.upload_boundary(
+        options, request.headers.get("content-length"), settings.max_request_bytes
+    )
     result = await receive_upload(
         request,
         session=session,

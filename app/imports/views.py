@@ -15,6 +15,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from sqlalchemy.orm import Session
 from starlette.requests import ClientDisconnect
 
+from app import multipart
 from app.auth.deps import ProjectAccess, annotator
 from app.config import Settings
 from app.db import get_session
@@ -25,16 +26,6 @@ from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError
 from app.imports.schemas import ImportedFileRead, ImportResult
-from app.multipart import (
-    MULTIPART,
-    BodyRefused,
-    MultipartReader,
-    PartHeaders,
-    boundary_of,
-    check_declared_length,
-    media_type,
-    too_large,
-)
 from app.storage import Storage
 
 router = APIRouter(tags=["imports"])
@@ -81,36 +72,35 @@ class _ZipSink:
 
 
 async def _receive_zip(request: Request, target: IO[bytes], limit: int) -> None:
-    media, options = media_type(request.headers.get("content-type"))
+    media, options = multipart.media_type(request.headers.get("content-type"))
+    if media not in ZIP_TYPES and media != multipart.MULTIPART:
+        raise HTTPException(
+            415, f"send the zip as multipart/form-data (field '{FIELD}') or as application/zip"
+        )
+    multipart.check_declared_length(request.headers.get("content-length"), limit)
     try:
-        check_declared_length(request.headers.get("content-length"), limit)
         if media in ZIP_TYPES:
             received = 0
             async for chunk in request.stream():
                 received += len(chunk)
                 if received > limit:
-                    raise BodyRefused(413, too_large(limit))
+                    raise multipart.BodyRefused(413, multipart.too_large(limit))
                 target.write(chunk)
-        elif media == MULTIPART:
+        else:
             found: list[_ZipSink] = []
 
-            def on_part(headers: PartHeaders) -> _ZipSink | None:
+            def on_part(headers: multipart.PartHeaders) -> _ZipSink | None:
                 if headers.name != FIELD or found:
                     return None
                 found.append(_ZipSink(target))
                 return found[0]
 
-            await MultipartReader(boundary_of(options), on_part, max_bytes=limit).read(
+            boundary = multipart.boundary_of(options)
+            await multipart.MultipartReader(boundary, on_part, max_bytes=limit).read(
                 request.stream()
             )
             if not found:
-                raise BodyRefused(422, f"no '{FIELD}' part in the multipart body")
-        else:
-            raise BodyRefused(
-                415, f"send the zip as multipart/form-data (field '{FIELD}') or as application/zip"
-            )
-    except BodyRefused as exc:
-        raise HTTPException(exc.status, exc.detail) from None
+                raise multipart.BodyRefused(422, f"no '{FIELD}' part in the multipart body")
     except ClientDisconnect:
         raise HTTPException(400, "client disconnected during upload") from None
     target.flush()

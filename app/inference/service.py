@@ -25,6 +25,7 @@ from fastapi import FastAPI
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app import multipart
 from app.auth import service as auth_service
 from app.auth.models import Role, User
 from app.config import Settings
@@ -37,16 +38,6 @@ from app.inference.limits import ConcurrencyLimiter
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
 from app.modelversions.service import RegistryError
-from app.multipart import (
-    MULTIPART,
-    BodyRefused,
-    MultipartReader,
-    PartHeaders,
-    boundary_of,
-    check_declared_length,
-    media_type,
-    too_large,
-)
 from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.ratelimit import RateLimiter
@@ -179,42 +170,40 @@ async def read_predict_body(
 ) -> PredictBody:
     """The image (multipart field ``file``, or a raw image body) and the form fields,
     with the size limit enforced as bytes arrive."""
-    media, options = media_type(content_type)
-    try:
-        check_declared_length(content_length, max_bytes)
-        if media in IMAGE_MEDIA_TYPES:
-            return PredictBody(data=await read_limited(chunks, max_bytes), files=1)
-        if media != MULTIPART:
+    media, options = multipart.media_type(content_type)
+    multipart.check_declared_length(content_length, max_bytes)
+    if media in IMAGE_MEDIA_TYPES:
+        return PredictBody(data=await read_limited(chunks, max_bytes), files=1)
+    if media != multipart.MULTIPART:
+        raise ProblemError(
+            415,
+            "send the image as multipart/form-data (field 'file') or as a raw image body "
+            f"(Content-Type image/jpeg, image/png, ...); got {media or 'no content type'!r}",
+        )
+    body = PredictBody()
+
+    def file_done(part: _Collect) -> None:
+        body.files += 1
+        if body.files > 1:
             raise ProblemError(
-                415,
-                "send the image as multipart/form-data (field 'file') or as a raw image body "
-                f"(Content-Type image/jpeg, image/png, ...); got {media or 'no content type'!r}",
+                400, "send one image per request; use POST /api/v1/predict/jobs for many"
             )
-        body = PredictBody()
+        body.data = bytes(part.buffer)
 
-        def file_done(part: _Collect) -> None:
-            body.files += 1
-            if body.files > 1:
-                raise ProblemError(
-                    400, "send one image per request; use POST /api/v1/predict/jobs for many"
-                )
-            body.data = bytes(part.buffer)
+    def field_done(part: _Collect) -> None:
+        body.fields[part.name] = part.buffer.decode("utf-8", "replace").strip()
 
-        def field_done(part: _Collect) -> None:
-            body.fields[part.name] = part.buffer.decode("utf-8", "replace").strip()
+    def on_part(headers: multipart.PartHeaders) -> _Collect | None:
+        if headers.name == "file":
+            body.filename = _display_name(headers.filename)
+            return _Collect("file", None, file_done)
+        # Other fields are read (within their limit) and only the known ones kept.
+        known = headers.name in FORM_FIELDS
+        return _Collect(headers.name, MAX_FIELD_BYTES, field_done if known else _ignore)
 
-        def on_part(headers: PartHeaders) -> _Collect | None:
-            if headers.name == "file":
-                body.filename = _display_name(headers.filename)
-                return _Collect("file", None, file_done)
-            # Other fields are read (within their limit) and only the known ones kept.
-            known = headers.name in FORM_FIELDS
-            return _Collect(headers.name, MAX_FIELD_BYTES, field_done if known else _ignore)
-
-        await MultipartReader(boundary_of(options), on_part, max_bytes=max_bytes).read(chunks)
-        return body
-    except BodyRefused as exc:
-        raise ProblemError(exc.status, exc.detail) from None
+    reader = multipart.MultipartReader(multipart.boundary_of(options), on_part, max_bytes=max_bytes)
+    await reader.read(chunks)
+    return body
 
 
 def _ignore(part: _Collect) -> None:
@@ -226,7 +215,7 @@ async def read_limited(chunks: AsyncIterator[bytes], max_bytes: int) -> bytes:
     async for chunk in chunks:
         out += chunk
         if len(out) > max_bytes:
-            raise ProblemError(413, too_large(max_bytes))
+            raise ProblemError(413, multipart.too_large(max_bytes))
     return bytes(out)
 
 

@@ -261,13 +261,9 @@ async def submit_batch(
         )
     if project_id is None:
         raise ProblemError(422, "project_id: a query parameter is required with uploaded files")
-    try:
-        boundary = multipart.boundary_of(options)
-        multipart.check_declared_length(
-            request.headers.get("content-length"), settings.max_request_bytes
-        )
-    except multipart.BodyRefused as exc:
-        raise ProblemError(exc.status, exc.detail) from None
+    boundary = multipart.upload_boundary(
+        options, request.headers.get("content-length"), settings.max_request_bytes
+    )
 
     def check_project() -> Any:
         project = service.member_project(session, user, project_id)

@@ -14,9 +14,11 @@ from PIL import Image as PILImage
 
 from app import cli
 from app.config import Settings, get_settings
+from app.imagebudget import ImageMemoryBudget
 from app.labels.models import LabelEvent
 from app.main import create_app
 from tests.app.conftest import Api, assert_problem
+from tests.app.test_imagebudget import bomb_png
 
 
 def _jpeg(seed: int) -> bytes:
@@ -222,3 +224,36 @@ def test_archive_is_not_held_to_the_json_body_limit(settings: Settings) -> None:
         assert response.status_code == 200, response.text
         assert response.json()["stored"] == 1
     app.state.engine.dispose()
+
+
+def test_zip_import_takes_image_memory_for_the_members_it_decodes(api: Api) -> None:
+    """An archive's members go through the process's image memory budget as uploaded
+    files do: a member that must be decoded waits for it (and is refused as busy when
+    none frees up), one whose structure settles its check needs none."""
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    budget: ImageMemoryBudget = api.app.state.image_budget
+    archive = _zip({"Strappy/bomb.png": bomb_png(3000, 2000), "Ferny/plain.png": _png(1)})
+    imported = _post(api, pid, owner, archive)
+    assert imported.status_code == 200, imported.text
+    assert imported.json()["stored"] == 2
+    # The decode took its pixels' worth (4 bytes each) and gave it back.
+    assert budget.peak >= 3000 * 2000 * 4 and budget.in_use == 0
+
+    budget.wait_s, budget.max_waiting = 0.3, 0
+    held = budget.acquire(budget.limit)
+    try:
+        busy = _post(
+            api,
+            pid,
+            owner,
+            _zip({"Strappy/late.png": bomb_png(3000, 1999), "Ferny/p.png": _png(2)}),
+        )
+    finally:
+        budget.release(held)
+    assert busy.status_code == 200, busy.text
+    files = {f["path"]: f for f in busy.json()["files"]}
+    assert files["Strappy/late.png"]["status"] == "rejected"
+    assert "busy" in files["Strappy/late.png"]["reason"]
+    assert files["Ferny/p.png"]["status"] == "stored"
+    assert budget.in_use == 0

@@ -387,3 +387,26 @@ def test_single_active_model_answers_alone(
     response = post(env, jpeg_bytes(80, 60), project_id=env.project_id)
     assert response.status_code == 200, response.text
     assert [v["kind"] for v in response.json()["model_versions"]] == [only]
+
+
+def test_inference_runs_without_holding_a_database_connection(
+    infer_env: InferEnv, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The request reads what it needs (caller, project, models, grid), gives its
+    connection back to the pool, and only then waits for image memory and runs the
+    models, so slow predictions cannot starve other requests of connections."""
+    from app.inference import service
+
+    pool = infer_env.api.app.state.sessionmaker.kw["bind"].pool
+    checked_out: list[int] = []
+    real = service.infer
+
+    def watched(*args: Any) -> Any:
+        checked_out.append(pool.checkedout())
+        return real(*args)
+
+    monkeypatch.setattr(service, "infer", watched)
+    response = post(infer_env, jpeg_bytes(64, 48, (30, 120, 60)), project_id=infer_env.project_id)
+    assert response.status_code == 200, response.text
+    assert response.json()["model_versions"]  # the answer still names the models
+    assert checked_out == [0]
