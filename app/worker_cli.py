@@ -30,8 +30,6 @@ log = logging.getLogger(__name__)
 
 POOLS = ("prefork", "solo", "threads")
 PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
-# Added to the embedded worker's niceness: its jobs yield the CPU to the API's requests.
-EMBEDDED_WORKER_NICENESS = 5
 
 
 def parse_queues(text: str) -> list[str]:
@@ -112,7 +110,7 @@ def start_embedded_worker(
     )
     # Its own session, so a Ctrl-C in the terminal reaches only `serve`, which then stops
     # the worker in order; and it dies with `serve` even when that is killed outright.
-    process = subprocess.Popen(argv, env=env, start_new_session=True, preexec_fn=_prepare_worker)
+    process = subprocess.Popen(argv, env=env, start_new_session=True, preexec_fn=_die_with_parent)
     broker = (
         "embedded (files under " + str(settings.broker_dir) + ")"
         if is_embedded(settings)
@@ -126,15 +124,11 @@ def start_embedded_worker(
     return process
 
 
-def _prepare_worker() -> None:
-    """In the child before exec: ask Linux to send SIGTERM when the parent dies, and
-    run the jobs at a lower CPU priority than the API beside them, so that a training
-    or a predict job on the same cores does not slow the requests people wait for."""
+def _die_with_parent() -> None:
+    """In the child before exec: ask Linux to send SIGTERM when the parent dies."""
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    with contextlib.suppress(OSError):
-        os.nice(EMBEDDED_WORKER_NICENESS)
 
 
 def stop_embedded_worker(process: subprocess.Popen[bytes] | None, timeout_s: float = 20.0) -> None:

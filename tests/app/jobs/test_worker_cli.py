@@ -153,19 +153,3 @@ def test_embedded_broker_keeps_every_message_from_threads_of_one_process(tmp_pat
     messages = list(embedded_folders(settings)["messages"].glob("*.cpu.msg"))
     assert len(messages) == threads * per_thread
 
-
-def test_the_embedded_worker_runs_at_a_lower_cpu_priority() -> None:
-    import os
-    import subprocess
-    import sys
-
-    from app.worker_cli import EMBEDDED_WORKER_NICENESS, _prepare_worker
-
-    child = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.nice(0))"],
-        preexec_fn=_prepare_worker,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    assert int(child.stdout) == min(19, os.nice(0) + EMBEDDED_WORKER_NICENESS)
