@@ -152,4 +152,3 @@ def test_embedded_broker_keeps_every_message_from_threads_of_one_process(tmp_pat
     assert not errors
     messages = list(embedded_folders(settings)["messages"].glob("*.cpu.msg"))
     assert len(messages) == threads * per_thread
-
