@@ -17,8 +17,8 @@ With ``--baseline TREE`` a second server runs the code of another checkout (same
 interpreter and packages, PYTHONPATH=TREE, its own database seeded by its own code),
 and the runs alternate between the two (order swapped every pair), so both see the
 same drift in disk and CPU speed. Prints each run's seconds and MB/s, the medians,
-the server's CPU seconds per run, the ratio of median seconds (this / baseline), the
-CPU model and the load average.
+the server's CPU seconds per run, the ratios of median seconds and of median server
+CPU seconds (this / baseline), the CPU model and the load average.
 """
 
 from __future__ import annotations
@@ -297,7 +297,9 @@ def main() -> int:
         )
     if len(sides) == 2:
         ratio = statistics.median(sides[0].seconds) / statistics.median(sides[1].seconds)
+        cpu = statistics.median(sides[0].cpu_s) / statistics.median(sides[1].cpu_s)
         print(f"median seconds this / baseline: {ratio:.2f} (target <= 1.2)")
+        print(f"median server CPU this / baseline: {cpu:.2f} (steadier on a busy machine)")
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0
 
