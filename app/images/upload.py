@@ -446,8 +446,8 @@ class UploadProcessor:
 
     def _record_batch(self, batch: list[tuple[_Part, _Checked]]) -> None:
         """Outcomes for consecutive files, with one duplicate lookup, one storage sync
-        and one commit for all their new rows (a commit per file cost ~1 ms of the GIL
-        each; a folder sync per file, one more disk flush each)."""
+        and one commit for all their new rows (a commit per file holds the GIL once
+        per file; a folder sync per file, one more disk flush each)."""
         keys = {c.stored.key for _, c in batch if c.stored is not None}
         existing = self._existing_many(keys)
         first_with: dict[str, tuple[_Part, Image]] = {}
