@@ -541,7 +541,17 @@ class UploadProcessor:
             return MetadataReport(
                 rows=0, matched=0, problems=[MetadataProblem(line=0, problem="not UTF-8 text")]
             )
-        reader = csv.DictReader(io.StringIO(text))
+        reader = csv.DictReader(io.StringIO(text, newline=""))
+        try:
+            # Read in full first: a row the csv module cannot parse refuses the CSV
+            # before any of it is applied.
+            parsed = [(reader.line_num, raw) for raw in reader]
+        except csv.Error as exc:
+            return MetadataReport(
+                rows=0,
+                matched=0,
+                problems=[MetadataProblem(line=reader.line_num, problem=f"not a CSV: {exc}")],
+            )
         if reader.fieldnames is None:
             return MetadataReport(rows=0, matched=0, problems=[])
         columns = {name: (name or "").strip().lower() for name in reader.fieldnames}
@@ -563,9 +573,8 @@ class UploadProcessor:
         }
         rows = matched = 0
         seen: set[str] = set()
-        for raw in reader:
+        for line, raw in parsed:
             rows += 1
-            line = reader.line_num
             row = {columns[k]: (v or "").strip() for k, v in raw.items() if k in columns}
             filename = sanitise_filename(row.get("filename", ""))
             if filename in seen:

@@ -107,6 +107,35 @@ def test_reupload_is_duplicate_and_same_file_in_two_projects_is_stored_once(api:
     assert _storage_bytes(api) == len(data)
 
 
+def test_metadata_the_csv_module_cannot_read_is_a_problem_not_a_500(api: Api) -> None:
+    """A lone carriage return splits a line as any newline does; a field past the csv
+    module's size limit refuses the CSV with a reason, and the files are still stored."""
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    photo = ("files", ("a.jpg", jpeg_bytes(colour=(9, 9, 9)), "image/jpeg"))
+    lone_cr = b"filename,site\ra.jpg,Moreton Bay\r"
+    out = api.client.post(
+        f"/api/v1/projects/{pid}/images",
+        files=[photo, ("metadata", ("meta.csv", lone_cr, "text/csv"))],
+        headers=ann,
+    )
+    assert out.status_code == 200, out.text
+    assert out.json()["metadata"]["matched"] == 1
+    huge = b"filename,site\nb.jpg," + b"x" * 200_000 + b"\n"
+    out = api.client.post(
+        f"/api/v1/projects/{pid}/images",
+        files=[
+            ("files", ("b.jpg", jpeg_bytes(colour=(8, 8, 8)), "image/jpeg")),
+            ("metadata", ("meta.csv", huge, "text/csv")),
+        ],
+        headers=ann,
+    )
+    assert out.status_code == 200, out.text
+    assert out.json()["files"][0]["status"] == "stored"
+    report = out.json()["metadata"]
+    assert report["matched"] == 0 and "not a CSV" in report["problems"][0]["problem"]
+
+
 def test_metadata_csv_matched_by_filename_with_row_problems(api: Api) -> None:
     ann = api.user("ann@example.org")
     pid = api.project(ann)["id"]
