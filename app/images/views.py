@@ -12,9 +12,9 @@ import anyio
 import anyio.to_thread
 from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
-from python_multipart.multipart import parse_options_header
 from sqlalchemy.orm import Session
 
+from app import multipart
 from app.auth.deps import AnnotatorAccess, CurrentUser, ProjectAccess, ViewerAccess
 from app.auth.models import Role, User
 from app.deps import MAX_DB_ID, DbId, SessionDep, SettingsDep, StorageDep
@@ -90,17 +90,12 @@ async def upload_images(
     storage: StorageDep,
     settings: SettingsDep,
 ) -> UploadResult:
-    media_type, options = parse_options_header(request.headers.get("content-type", ""))
-    if media_type != b"multipart/form-data":
+    media, options = multipart.media_type(request.headers.get("content-type"))
+    if media != multipart.MULTIPART:
         raise HTTPException(415, "send the images as multipart/form-data (field 'files')")
-    boundary = options.get(b"boundary")
-    if not boundary or len(boundary) > 200:
-        raise HTTPException(400, "multipart/form-data without a valid boundary parameter")
-    declared = request.headers.get("content-length", "")
-    if declared.isascii() and declared.isdigit() and int(declared) > settings.max_request_bytes:
-        raise HTTPException(
-            413, f"request body exceeds the limit of {settings.max_request_bytes:,} bytes"
-        )
+    boundary = multipart.upload_boundary(
+        options, request.headers.get("content-length"), settings.max_request_bytes
+    )
     result = await receive_upload(
         request,
         session=session,
