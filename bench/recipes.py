@@ -49,7 +49,13 @@ CPU = torch.device("cpu")
 # What the service's Train SeaFeats job runs (10 epochs at 64 px, random init, the
 # trainer's own lr, batch, pseudo-label rule and class weights), spelled out so a run
 # stays comparable when the defaults move.
-BASE: dict[str, Any] = {"epochs": 10, "init": "random", "lr": 1e-4, "batch_size": 3}
+BASE: dict[str, Any] = {
+    "epochs": 10,
+    "init": "random",
+    "backbone": "resnet18",
+    "lr": 1e-4,
+    "batch_size": 3,
+}
 
 
 @dataclass(frozen=True)

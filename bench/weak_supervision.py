@@ -29,13 +29,15 @@ import torch
 from ml.imageio import find_images
 from ml.labels import read_cell_labels
 from ml.metrics import Report, classification_report
-from ml.models import PatchClassifier
+from ml.models import PAPER_BACKBONE, PatchClassifier
 from ml.patches import load_grid_patches, load_whole_image, normalize
 from ml.synthetic import make_survey
 from ml.training.seafeats import load_cell_grid, train_seafeats
 from ml.training.simclr import train_simclr
 
 CPU = torch.device("cpu")
+# Table 1 of the paper is about its network, from random init unless a recipe says.
+PAPER = PAPER_BACKBONE
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -151,11 +153,13 @@ class Bench:
     def seafeats(self, name: str, **kwargs: Any) -> Any:
         accuracy: list[float] = []
         kwargs.setdefault("encoder_lr", self.args.encoder_lr)
+        kwargs.setdefault("init", "random")
         kwargs.setdefault("label_features", self.args.label_features)
         started = time.perf_counter()
         bundle = train_seafeats(
             self.train.root,
             out=self.work / f"{name.replace(' ', '_')}.pt",
+            backbone=PAPER,
             epochs=self.args.epochs,
             lr=self.args.lr,
             batch_size=self.args.batch_size,
@@ -190,6 +194,7 @@ class Bench:
         train_simclr(
             self.train.root,
             out=encoder,
+            backbone=PAPER,
             epochs=args.simclr_epochs,
             batch_size=args.simclr_batch,
             patch_size=self.p,
@@ -252,6 +257,8 @@ class Bench:
             self.train.root,
             pseudo_labels=csv_path,
             out=self.work / "seaclip.pt",
+            backbone=PAPER,
+            init="random",
             epochs=args.epochs,
             lr=args.lr,
             batch_size=32,

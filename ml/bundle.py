@@ -18,14 +18,12 @@ import torch
 
 from ml.errors import BundleError
 from ml.grid import validate_grid
-from ml.models import BACKBONES, DEFAULT_BACKBONE, IMAGENET_MEAN, IMAGENET_STD, PatchClassifier
-from ml.options import INFERENCE_PATHS, MODEL_KINDS
+from ml.kinds import BUNDLE_KINDS, get_kind
+from ml.models import BACKBONES, IMAGENET_MEAN, IMAGENET_STD, PAPER_BACKBONE, PatchClassifier
+from ml.options import INFERENCE_PATHS, LEGACY_BACKBONE
 
 FORMAT_VERSION = 1
-ModelKind = Literal["seafeats", "seaclip"]
 InferencePath = Literal["patch", "whole"]
-# SeaFeats is trained on whole images, SeaCLIP on cropped patches (as in the paper).
-DEFAULT_INFERENCE_PATH: dict[str, str] = {"seafeats": "whole", "seaclip": "patch"}
 
 
 @dataclass
@@ -45,11 +43,11 @@ class BundleMeta:
     metrics: dict[str, Any] = field(default_factory=dict)
     format_version: int = FORMAT_VERSION
     # The encoder family (ml.models.BACKBONES); bundles written before it are ResNet-18.
-    backbone: str = DEFAULT_BACKBONE
+    backbone: str = LEGACY_BACKBONE
 
     def validate(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise BundleError(f"unknown model kind {self.kind!r}; expected one of {MODEL_KINDS}")
+        if self.kind not in BUNDLE_KINDS:
+            raise BundleError(f"unknown model kind {self.kind!r}; expected one of {BUNDLE_KINDS}")
         if self.inference_path not in INFERENCE_PATHS:
             raise BundleError(
                 f"unknown inference path {self.inference_path!r}; expected {INFERENCE_PATHS}"
@@ -80,7 +78,7 @@ def new_bundle(
     patch_size: int | None = 224,
     inference_path: str | None = None,
     provenance: dict[str, Any] | None = None,
-    backbone: str = DEFAULT_BACKBONE,
+    backbone: str = PAPER_BACKBONE,
 ) -> ModelBundle:
     """An untrained (randomly initialised) bundle."""
     meta = BundleMeta(
@@ -89,12 +87,18 @@ def new_bundle(
         rows=rows,
         cols=cols,
         patch_size=patch_size,
-        inference_path=inference_path or DEFAULT_INFERENCE_PATH.get(kind, "patch"),
+        inference_path=inference_path or _default_inference_path(kind),
         provenance=dict(provenance or {"trained": False}),
         backbone=backbone,
     )
     meta.validate()
     return ModelBundle(meta=meta, model=PatchClassifier(len(classes), backbone=backbone))
+
+
+def _default_inference_path(kind: str) -> str:
+    """SeaFeats is trained on whole images, SeaCLIP on cropped patches (as in the paper)."""
+    spec = get_kind(kind) if kind in BUNDLE_KINDS else None
+    return spec.inference_path if spec is not None and spec.inference_path else "patch"
 
 
 def save_bundle(bundle: ModelBundle, path: str | Path) -> str:

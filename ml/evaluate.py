@@ -24,10 +24,10 @@ from tqdm import tqdm
 
 from ml.datasets import BACKGROUND, default_class_order, scan_images, scan_labelled_folder
 from ml.errors import SeagrassError
+from ml.image_prediction import ImagePrediction
 from ml.labels import CellLabels, match_images, read_cell_labels
 from ml.metrics import Report, classification_report, cover_error, percent_cover
 from ml.predict import Predictor
-from ml.prediction import ImagePrediction
 
 __all__ = ["Evaluation", "score_images", "score_naive", "score_patch_set"]
 
@@ -82,7 +82,7 @@ def _check_grid(labels: CellLabels, rows: int, cols: int, labels_csv: Path) -> N
             if row >= rows or col >= cols:
                 raise SeagrassError(
                     f"{labels_csv}: {key} has a label for row {row} col {col}, outside the "
-                    f"{rows} x {cols} grid; pass --rows and --cols to match the labels"
+                    f"{rows} x {cols} grid; pass rows and cols that match the labels"
                 )
 
 

@@ -1,10 +1,11 @@
 """The patch classifier of the paper: an image encoder and a small MLP head.
 
-The encoder is a backbone from :data:`BACKBONES`: ResNet-18 (the paper's, the default)
-or EfficientNet-Lite0, whose ImageNet weights ship in a PyPI package, so an ImageNet
-init needs no download. A backbone maps images to a stride-32 feature map; the head's
-width follows the backbone's feature dimension. Bundles and encoder files record the
-backbone's name, so inference rebuilds the same network.
+The encoder is a backbone from :data:`BACKBONES`: ResNet-18 (the paper's) or
+EfficientNet-Lite0 (the trainers' default, ``ml.options.DEFAULT_BACKBONE``), whose
+ImageNet weights ship in a PyPI package, so an ImageNet init needs no download. A
+backbone maps images to a stride-32 feature map; the head's width follows the
+backbone's feature dimension. Bundles and encoder files record the backbone's name, so
+inference rebuilds the same network.
 
 Two ways to classify the cells of a grid, which are *not* numerically equal because
 receptive fields cross cell borders:
@@ -29,9 +30,12 @@ from torch import nn
 from torchvision.models import resnet18
 
 from ml.errors import BundleError
+from ml.options import DEFAULT_BACKBONE, DEFAULT_INIT, LEGACY_BACKBONE
 
 HEAD_DROPOUT = 0.15
-DEFAULT_BACKBONE = "resnet18"
+# A bare PatchClassifier is the paper's network; trainers and create_model default to
+# DEFAULT_BACKBONE.
+PAPER_BACKBONE = LEGACY_BACKBONE
 # The inputs every model sees (ml.patches.normalize and the bundles' mean/std).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -123,7 +127,7 @@ class PatchClassifier(nn.Module):
     """Backbone encoder (no pooling, no classifier) followed by Linear-ReLU-Dropout-Linear."""
 
     def __init__(
-        self, num_classes: int, dropout: float = HEAD_DROPOUT, backbone: str = DEFAULT_BACKBONE
+        self, num_classes: int, dropout: float = HEAD_DROPOUT, backbone: str = PAPER_BACKBONE
     ) -> None:
         super().__init__()
         if num_classes < 2:
@@ -187,7 +191,7 @@ def create_model(
 
 
 # The init name for "the ImageNet weights this installation holds for the backbone".
-IMAGENET = "imagenet"
+IMAGENET = DEFAULT_INIT
 
 
 def load_imagenet_weights(model: PatchClassifier) -> None:
@@ -200,6 +204,11 @@ def load_imagenet_weights(model: PatchClassifier) -> None:
             "`seagrass weights fetch --kind resnet18`)"
         )
     load_encoder_state(model, spec.packaged_imagenet())
+
+
+def has_packaged_imagenet(backbone: str) -> bool:
+    """Whether an ``"imagenet"`` init works for ``backbone`` without a weights file."""
+    return get_backbone(backbone).packaged_imagenet is not None
 
 
 def _read_state(path: Path) -> dict[str, torch.Tensor]:
@@ -220,7 +229,7 @@ def load_encoder_weights(model: PatchClassifier, path: str | Path) -> None:
     state = _read_state(path)
     if "encoder" in state and isinstance(state["encoder"], dict):
         meta = state.get("meta")
-        saved = meta.get("backbone", DEFAULT_BACKBONE) if isinstance(meta, dict) else None
+        saved = meta.get("backbone", LEGACY_BACKBONE) if isinstance(meta, dict) else None
         if saved is not None and saved != model.backbone:
             raise BundleError(
                 f"{path} holds a {saved} encoder, but the model's backbone is {model.backbone}"

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 from PIL import Image, ImageDraw, ImageFont
 
-from ml.prediction import ImagePrediction
+from ml.image_prediction import ImagePrediction
 
 RGB = tuple[int, int, int]
 

@@ -46,10 +46,10 @@ from ml.device import device_name, pick_device
 from ml.ensemble import ensemble_logits
 from ml.errors import BundleError, GridError, SeagrassError
 from ml.grid import Cell, grid_cells, validate_grid
+from ml.image_prediction import ImagePrediction
 from ml.imageio import DEFAULT_MAX_PIXELS, ImageSource, LoadedImage, load_image
 from ml.inference_plan import PlanCache, Variant, candidate_variants, measure_variants, plan_key
 from ml.options import PRECISIONS
-from ml.prediction import ImagePrediction
 
 Precision = Literal["auto", "fp32", "bf16"]
 MIN_PATCH_SIZE = 32

@@ -1,10 +1,12 @@
 """One Train: the paper's recipe as one chain of the existing jobs.
 
-SimCLR pretraining when the project has no encoder yet, SeaFeats, CLIP pseudo-labels and
-SeaCLIP when CLIP weights are installed, then the promotion rule after each training
-(``on_training_succeeded``: the first model of a kind becomes active, later ones are
-scored on held-out cells), which makes the SeaFeats + SeaCLIP ensemble serve when both
-are active, and finally prediction of every image with what serves.
+SeaFeats (from its backbone's ImageNet weights by default; SimCLR pretraining first
+only when SeaFeats is to start from a SimCLR encoder the project lacks), CLIP
+pseudo-labels and SeaCLIP when CLIP weights are installed, then the promotion rule
+after each training (``on_training_succeeded``: the first model of a kind becomes
+active, later ones are scored on held-out cells), which makes the SeaFeats + SeaCLIP
+ensemble serve when both are active, and finally prediction of every image with what
+serves.
 
 The plan, with the reason for each skipped step, is made before the chain starts
 (``plan_recipe``) and shown by the API and the browser. The chain is one ``train`` job
@@ -19,13 +21,13 @@ from __future__ import annotations
 from typing import Any
 
 from pydantic import BaseModel
-from sqlalchemy import select, update
+from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
 from app.flows import predicting, training
 from app.flows.after_training import on_training_succeeded
-from app.flows.training_data import JobInputError, job_params
+from app.flows.training_data import JobInputError, job_params, latest_encoder
 from app.installation import service as installation
 from app.jobs import service as jobs
 from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
@@ -33,6 +35,7 @@ from app.jobs.schemas import TrainRecipeParams
 from app.jobs.service import JobFunction, JobHandle
 from app.queue import QueueSettings
 from app.serving.service import ensure_version, serving
+from ml.models import has_packaged_imagenet
 
 
 class RecipeStep(BaseModel):
@@ -63,34 +66,42 @@ RUNNERS: dict[str, JobFunction] = {
 }
 
 
-def _has_encoder(session: Session, project_id: int) -> bool:
-    return (
-        session.scalar(
-            select(Job.id).where(
-                Job.project_id == project_id,
-                Job.kind == JobKind.pretrain_simclr.value,
-                Job.state == JobState.succeeded.value,
-            )
-        )
-        is not None
+def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -> RecipeStep:
+    """SimCLR runs only when SeaFeats will start from a SimCLR encoder the project lacks:
+    asked for (``init`` "simclr"), or the random-init case (a backbone without packaged
+    ImageNet weights), where it pays."""
+    init, backbone = params.seafeats.init, params.seafeats.backbone
+    wants = init == "simclr" or (init in ("active", "auto") and not has_packaged_imagenet(backbone))
+    step = RecipeStep(
+        step="simclr",
+        kind=JobKind.pretrain_simclr.value,
+        title="SimCLR encoder",
+        run=False,
+        why="",
     )
+    if not wants:
+        start = f"{backbone}'s ImageNet weights" if init in ("active", "auto", "imagenet") else init
+        step.why = f"skipped: SeaFeats starts from {start}; SimCLR pays for a random init"
+        step.how_to_enable = 'Train with seafeats init "simclr" pretrains one first'
+    elif latest_encoder(session, project_id, backbone) is not None:
+        step.why = f"the project already has a SimCLR {backbone} encoder; SeaFeats starts from it"
+    else:
+        step.run = True
+        step.why = (
+            "learns what the project's photos look like, without labels, as SeaFeats' "
+            "starting point"
+        )
+    return step
 
 
-def plan_recipe(session: Session, project_id: int) -> RecipePlan:
-    """What pressing Train will do for the project, step by step, with reasons."""
+def plan_recipe(
+    session: Session, project_id: int, params: TrainRecipeParams | None = None
+) -> RecipePlan:
+    """What pressing Train with ``params`` will do for the project, step by step, with
+    reasons."""
     clip = installation.clip_weights(get_settings())
-    encoder = _has_encoder(session, project_id)
     steps = [
-        RecipeStep(
-            step="simclr",
-            kind=JobKind.pretrain_simclr.value,
-            title="SimCLR encoder",
-            run=not encoder,
-            why="the project already has a SimCLR encoder; SeaFeats starts from it"
-            if encoder
-            else "learns what the project's photos look like, without labels, as "
-            "SeaFeats' starting point",
-        ),
+        _simclr_step(session, project_id, params or TrainRecipeParams()),
         RecipeStep(
             step="seafeats",
             kind=JobKind.train_seafeats.value,
@@ -177,7 +188,7 @@ def run_recipe(
 ) -> dict[str, Any]:
     params = job_params(job, TrainRecipeParams)
     earlier = RecipePlan.model_validate((job.result or {}).get("plan")) if job.result else None
-    plan = earlier or plan_recipe(session, job.project_id)
+    plan = earlier or plan_recipe(session, job.project_id, params)
     session.commit()
     todo = [s for s in plan.steps if s.run]
     for index, step in enumerate(todo):

@@ -22,6 +22,7 @@ from app.flows.training_data import (
     build_training_folder,
     fetch_artefact,
     job_params,
+    latest_encoder,
     latest_result,
     project_of,
     storage,
@@ -49,7 +50,11 @@ from ml.clip.loader import load_clip
 from ml.clip.prompts import default_prompts, prompts_from_dict
 from ml.clip.pseudo_label import summarise, to_cell_labels
 from ml.datasets import class_folder_names
+from ml.kinds import kind_of_job
 from ml.labels import write_cell_labels
+from ml.models import IMAGENET, has_packaged_imagenet
+from ml.options import LEGACY_BACKBONE
+from ml.training.config import SeaClipConfig, SeaFeatsConfig, SimCLRConfig
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats
 from ml.training.simclr import train_simclr
@@ -75,9 +80,8 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
         )
         session.commit()
         out = Path(tmp) / "encoder.pt"
-        train_simclr(
-            folder.root,
-            out=out,
+        config = SimCLRConfig(
+            backbone=params.backbone,
             epochs=params.epochs,
             batch_size=params.batch_size or SIMCLR_BATCH_SIZE,
             crop_size=params.crop_size,
@@ -86,12 +90,18 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
             cols=project.grid_cols,
             lr=params.lr or SIMCLR_LR,
             seed=params.seed,
+        )
+        train_simclr(
+            folder.root,
+            out=out,
+            config=config,
             progress=training_progress(handle),
             num_threads=torch_threads(),
         )
         handle.report(0.97, "storing encoder", force=True)
         key, size = registry.store_artefact(store, out)
     return {
+        "backbone": params.backbone,
         "encoder_key": key,
         "sha256": key,
         "size": size,
@@ -200,6 +210,8 @@ def _register(
     """Store a finished bundle and add its version row (committed with the job)."""
     bundle = load_bundle(out)  # refuses a truncated or foreign file
     key, size = registry.store_artefact(store, out)
+    # A fine-tuned version keeps its parent's network, whatever the job asked for.
+    hyperparameters = {**hyperparameters, "backbone": bundle.meta.backbone}
     version = ModelVersion(
         project_id=job.project_id,
         kind=kind.value,
@@ -220,31 +232,47 @@ def _register(
     return version
 
 
+def version_backbone(version: ModelVersion) -> str:
+    """The backbone a registered version was trained with (older ones: ResNet-18)."""
+    return str((version.hyperparameters or {}).get("backbone", LEGACY_BACKBONE))
+
+
 def _init_from(
-    session: Session, store: Storage, job: Job, init: str, tmp: Path
-) -> tuple[str | None, int | None, str]:
-    """(path of the init file, parent version id, how) for an ``init`` parameter."""
+    session: Session, store: Storage, job: Job, init: str, backbone: str, tmp: Path
+) -> tuple[str, int | None, str]:
+    """(the trainer's init: "random", "imagenet" or a file; parent version id; how) for
+    an ``init`` parameter and the job's backbone."""
+    kind = ModelKind(kind_of_job(job.kind).name)
     if init == "active":
         # Retraining after corrections continues from the model people corrected.
-        kind = ModelKind.seafeats if job.kind == JobKind.train_seafeats.value else ModelKind.seaclip
         current = registry.active_version_of_kind(session, job.project_id, kind.value)
         if current is None or current.file_key is None:
-            fallback = "auto" if kind == ModelKind.seafeats else "random"
-            start, parent, how = _init_from(session, store, job, fallback, tmp)
-            return start, parent, f"{how}; no active {kind.value} model to fine-tune yet"
-        init = f"model:{current.id}"
-    if init == "random":
-        return None, None, "random"
+            why = f"no active {kind.value} model to fine-tune yet"
+        elif version_backbone(current) != backbone:
+            why = f"the active {kind.value} model is a {version_backbone(current)}, not {backbone}"
+        else:
+            why = ""
+        if why:
+            start, parent, how = _init_from(session, store, job, "auto", backbone, tmp)
+            return start, parent, f"{how}; {why}"
+        init = f"model:{current.id}"  # type: ignore[union-attr]
     if init == "auto":
-        # The project's SimCLR encoder when one was pretrained, else random init
-        # (SeaFeats' template rule works from random init; SimCLR init is better).
-        try:
-            latest_result(session, job.project_id, JobKind.pretrain_simclr.value)
-        except JobInputError:
-            return None, None, "random (no SimCLR encoder in the project yet)"
+        # ImageNet weights where the backbone ships them (measured best), else SeaFeats'
+        # SimCLR encoder (the paper's recipe for a random start), else random.
+        if has_packaged_imagenet(backbone):
+            return IMAGENET, None, IMAGENET
+        if kind == ModelKind.seaclip or latest_encoder(session, job.project_id, backbone) is None:
+            return "random", None, f"random (no packaged ImageNet weights for {backbone})"
         init = "simclr"
+    if init in ("random", IMAGENET):
+        return init, None, init
     if init == "simclr":
-        pretrain = latest_result(session, job.project_id, JobKind.pretrain_simclr.value)
+        pretrain = latest_encoder(session, job.project_id, backbone)
+        if pretrain is None:
+            raise JobInputError(
+                f"this job needs a succeeded pretrain_simclr job of backbone {backbone} in "
+                "the project first"
+            )
         path = fetch_artefact(store, str(pretrain.result["encoder_key"]), tmp / "encoder.pt")  # type: ignore[index]
         return str(path), None, f"simclr job {pretrain.id}"
     version_id = int(init.split(":", 1)[1])
@@ -271,7 +299,9 @@ def _train_model(
         # Held-out images stay out of every training.
         image_ids = training_image_ids(session, project, params.image_ids)
         folder = build_training_folder(session, store, project, tmp / "data", image_ids)
-        init_path, parent_id, init_how = _init_from(session, store, job, params.init, tmp)
+        start, parent_id, init_how = _init_from(
+            session, store, job, params.init, params.backbone, tmp
+        )
         pseudo_job_id = None
         pseudo_csv = None
         inline_pseudo: dict[str, Any] | None = None
@@ -297,33 +327,36 @@ def _train_model(
             inline_pseudo = clip_pseudo_labels(project, folder, pseudo_csv, handle, 0.02, 0.3)
             low = 0.3
         out = tmp / "model.pt"
-        common: dict[str, Any] = {
-            "out": out,
+        # The job's settings as the trainer's config; what the job leaves out keeps the
+        # library's default.
+        settings: dict[str, Any] = {
+            "init": start,
+            "backbone": params.backbone,
             "epochs": params.epochs,
             "patch_size": params.patch_size,
             "seed": params.seed,
             "reviewed_weight": params.reviewed_weight,
-            "progress": training_progress(handle, low),
-            "num_threads": torch_threads(),
             "rows": project.grid_rows,
             "cols": project.grid_cols,
             "classes": class_folder_names(folder.classes),
         }
-        if params.batch_size:
-            common["batch_size"] = params.batch_size
-        if params.lr:
-            common["lr"] = params.lr
-        if folder.cells_csv is not None:
-            common["cell_labels"] = folder.cells_csv
+        settings.update(
+            {k: v for k, v in (("batch_size", params.batch_size), ("lr", params.lr)) if v}
+        )
+        run: dict[str, Any] = {
+            "out": out,
+            "cell_labels": folder.cells_csv,
+            "progress": training_progress(handle, low),
+            "num_threads": torch_threads(),
+        }
         hyper = params.model_dump(mode="json", exclude={"image_ids"}, exclude_none=True)
         hyper.update(init=init_how, rows=project.grid_rows, cols=project.grid_cols)
         # A registered version as init: its weights, or its encoder when the class list
         # changed since (the trainers' bundle init); the usual augmentation (bench/loop.py
         # measured fine-tuning this way).
         if isinstance(params, SeaFeatsParams):
-            if params.threshold is not None:
-                common["threshold"] = params.threshold
-            train_seafeats(folder.root, init=init_path or "random", **common)
+            config = SeaFeatsConfig(threshold=params.threshold, **settings)
+            train_seafeats(folder.root, config=config, **run)
         else:
             hyper["pseudo_label_job_id"] = pseudo_job_id
             if inline_pseudo is not None:
@@ -332,7 +365,7 @@ def _train_model(
                 }
             assert pseudo_csv is not None
             train_seaclip(
-                folder.root, pseudo_labels=pseudo_csv, init=init_path or "random", **common
+                folder.root, pseudo_labels=pseudo_csv, config=SeaClipConfig(**settings), **run
             )
         handle.report(0.97, "registering model", force=True)
         version = _register(session, store, job, kind, out, folder, hyper, parent_id)

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from app.config import get_settings
 from app.images.models import Image
-from app.jobs.models import Job, JobState
+from app.jobs.models import Job, JobKind, JobState
 from app.jobs.service import JobCancelled, JobHandle
 from app.labels.models import ImageLabel, PatchLabel
 from app.projects.models import Project
@@ -26,6 +26,7 @@ from app.storage import Storage, get_storage, scratch_root
 from ml.datasets import class_folder_names
 from ml.errors import SeagrassError
 from ml.labels import CellLabel, write_cell_labels
+from ml.options import LEGACY_BACKBONE
 from ml.training.common import Progress, TrainingCancelled
 
 
@@ -195,6 +196,24 @@ def latest_result(session: Session, project_id: int, kind: str, job_id: int | No
         what = f"job {job_id}" if job_id is not None else f"a succeeded {kind} job"
         raise JobInputError(f"this job needs {what} in the project first")
     return job
+
+
+def encoder_backbone(pretrain: Job) -> str:
+    """The backbone a succeeded SimCLR job pretrained (older jobs: ResNet-18)."""
+    return str((pretrain.result or {}).get("backbone", LEGACY_BACKBONE))
+
+
+def latest_encoder(session: Session, project_id: int, backbone: str) -> Job | None:
+    """The project's latest succeeded SimCLR job that pretrained ``backbone``."""
+    query = select(Job).where(
+        Job.project_id == project_id,
+        Job.kind == JobKind.pretrain_simclr.value,
+        Job.state == JobState.succeeded.value,
+    )
+    for job in session.scalars(query.order_by(Job.id.desc())):
+        if job.result and encoder_backbone(job) == backbone:
+            return job
+    return None
 
 
 def fetch_artefact(store: Storage, key: str, target: Path) -> Path:

@@ -37,10 +37,12 @@ def recipe_inputs(session: Session, project_id: int, body: TrainRecipeParams) ->
     return TrainRecipeParams.model_validate(values).model_dump(mode="json", exclude_none=True)
 
 
-def _read(session: Session, project_id: int) -> TrainRead:
+def _read(session: Session, project_id: int, body: TrainRecipeParams) -> TrainRead:
+    """The plan for ``body`` (with the policy's settings), and the latest chain."""
     latest = jobs.list_jobs(session, project_id, kinds=[JobKind.train.value], limit=1)
+    params = TrainRecipeParams.model_validate(recipe_inputs(session, project_id, body))
     return TrainRead(
-        plan=plan_recipe(session, project_id),
+        plan=plan_recipe(session, project_id, params),
         job=JobOut.model_validate(latest[0]) if latest else None,
         serving=serving(session, project_id).describe(),
     )
@@ -51,7 +53,7 @@ def train_plan(
     access: ProjectAccess = Depends(viewer), session: Session = Depends(get_session)
 ) -> TrainRead:
     """What Train would run now (skipped steps say why), and the latest Train chain."""
-    return _read(session, access.project.id)
+    return _read(session, access.project.id, TrainRecipeParams())
 
 
 @router.post(
@@ -89,4 +91,4 @@ def train(
         raise job_problem(exc) from None
     except QueueUnavailable as exc:
         raise ProblemError(503, exc.detail) from None
-    return _read(session, access.project.id)
+    return _read(session, access.project.id, body)

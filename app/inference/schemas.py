@@ -27,7 +27,7 @@ class ModelUsed(BaseModel):
 
 
 class PredictResponse(BaseModel):
-    """The prediction JSON (see ml.prediction) plus which models answered."""
+    """The prediction JSON (see ml.image_prediction) plus which models answered."""
 
     image: str
     width: int

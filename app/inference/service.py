@@ -546,7 +546,7 @@ def expires_at(job: Job, ttl_s: int) -> dt.datetime | None:
 
 
 def prediction_record(image: Image, row: Prediction, classes: list[str]) -> dict[str, Any]:
-    """A stored prediction as the prediction JSON (see ml.prediction)."""
+    """A stored prediction as the prediction JSON (see ml.image_prediction)."""
     rows, cols = int(row.rows), int(row.cols)
     probs = np.asarray(row.probs, dtype=np.float64).reshape(rows * cols, -1)
     labels = probs.argmax(axis=1)

@@ -5,11 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from app.deps import BodyId
 from app.jobs.models import JobKind
-from ml.options import REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
+from ml.models import BACKBONES
+from ml.options import DEFAULT_BACKBONE, REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
 
 MAX_IMAGE_IDS = 100_000
 # Ids are bounded like database ids: 2**63 is a 422, not a database error.
@@ -33,6 +34,17 @@ class TrainParams(_Params):
     patch_size: int = Field(default=64, ge=16, le=1024)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
+    backbone: str = Field(
+        default=DEFAULT_BACKBONE,
+        description=f"the encoder network, one of {sorted(BACKBONES)}",
+    )
+
+    @field_validator("backbone")
+    @classmethod
+    def _known_backbone(cls, value: str) -> str:
+        if value not in BACKBONES:
+            raise ValueError(f"unknown backbone {value!r}; expected one of {sorted(BACKBONES)}")
+        return value
 
 
 class PretrainParams(TrainParams):
@@ -52,17 +64,22 @@ class SeaFeatsParams(ClassifierParams):
     # The library's measured defaults, so the CLI, the jobs and Train agree.
     epochs: int = Field(default=SEAFEATS_EPOCHS, ge=1, le=1000)
     patch_size: int = Field(default=SEAFEATS_PATCH_SIZE, ge=16, le=1024)
-    # "active" (fine-tune the project's active SeaFeats model, else as "auto"), "auto"
-    # (the project's latest SimCLR encoder if any, else random), "random", "simclr"
-    # (requires a pretrained encoder) or "model:<id>" (fine-tune a SeaFeats version).
-    init: str = Field(default="active", pattern=r"^(active|auto|random|simclr|model:[0-9]{1,9})$")
+    # "active" (fine-tune the project's active SeaFeats model of this backbone, else as
+    # "auto"), "auto" (the backbone's packaged ImageNet weights where it has them, else
+    # the project's latest SimCLR encoder of this backbone, else random), "imagenet",
+    # "random", "simclr" (the latest SimCLR encoder of this backbone; Train pretrains
+    # one first when there is none) or "model:<id>" (fine-tune a SeaFeats version).
+    init: str = Field(
+        default="active", pattern=r"^(active|auto|imagenet|random|simclr|model:[0-9]{1,9})$"
+    )
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
 
 class SeaClipParams(ClassifierParams):
-    # "active" (fine-tune the project's active SeaCLIP model, else random), "random" or
-    # "model:<id>" (fine-tune a SeaCLIP version).
-    init: str = Field(default="active", pattern=r"^(active|random|model:[0-9]{1,9})$")
+    # "active" (fine-tune the project's active SeaCLIP model of this backbone, else as
+    # "auto"), "auto" (the backbone's packaged ImageNet weights where it has them, else
+    # random), "imagenet", "random" or "model:<id>" (fine-tune a SeaCLIP version).
+    init: str = Field(default="active", pattern=r"^(active|auto|imagenet|random|model:[0-9]{1,9})$")
     # The pseudo-label job whose labels to train on; by default the latest succeeded one,
     # or, when there is none, pseudo-labels made by CLIP within this job.
     pseudo_label_job_id: BodyId | None = None
@@ -90,10 +107,25 @@ class TrainRecipeParams(_Params):
     """The One Train chain: each step's parameters (their own defaults otherwise).
     Images are chosen by the recipe (every tagged image except the held-out ones)."""
 
+    # SimCLR pretrains SeaFeats' encoder: it runs only when SeaFeats starts from one
+    # (``seafeats.init`` "simclr", or a backbone without packaged ImageNet weights) and
+    # the project has none of that backbone yet, always for SeaFeats' backbone.
     simclr: PretrainParams = Field(default_factory=PretrainParams)
     pseudo_label: PseudoLabelParams = Field(default_factory=PseudoLabelParams)
     seafeats: SeaFeatsParams = Field(default_factory=SeaFeatsParams)
     seaclip: SeaClipParams = Field(default_factory=SeaClipParams)
+
+    @model_validator(mode="after")
+    def _one_encoder(self) -> TrainRecipeParams:
+        if "backbone" in self.simclr.model_fields_set:
+            if self.simclr.backbone != self.seafeats.backbone:
+                raise ValueError(
+                    f"simclr.backbone {self.simclr.backbone!r} differs from seafeats.backbone "
+                    f"{self.seafeats.backbone!r}: SimCLR pretrains SeaFeats' encoder"
+                )
+        else:
+            self.simclr.backbone = self.seafeats.backbone
+        return self
 
 
 PARAMS: dict[str, type[_Params]] = {

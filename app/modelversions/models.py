@@ -13,6 +13,8 @@ from app.db import Base, UTCDateTime, utcnow
 
 
 class ModelKind(enum.StrEnum):
+    """The kinds of ``ml.kinds`` a version row can hold (a test keeps them in step)."""
+
     seafeats = "seafeats"
     seaclip = "seaclip"
     ensemble = "ensemble"

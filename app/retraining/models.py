@@ -11,12 +11,13 @@ from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, String, Unique
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
+from ml.kinds import ENSEMBLE_MEMBERS
 
 DEFAULT_MIN_NEW_CELLS = 200
 DEFAULT_MIN_NEW_IMAGE_LABELS = 50
 DEFAULT_HELD_OUT_SHARE = 0.2
 DEFAULT_PROMOTE_MARGIN_F1_POINTS = 1.0
-DEFAULT_KINDS = ["seafeats", "seaclip"]
+DEFAULT_KINDS = list(ENSEMBLE_MEMBERS)
 
 
 class RetrainingMode(enum.StrEnum):

@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.db import utcnow
 from app.images.models import Image
-from app.jobs.models import Job, JobKind, JobState
+from app.jobs.models import Job, JobState
 from app.jobs.schemas import PARAMS
 from app.labels.models import LabelEvent, PatchLabel
 from app.projects.models import Project
@@ -46,10 +46,11 @@ from app.retraining.schemas import (
     PolicyRead,
     PolicyWrite,
 )
+from ml.kinds import ENSEMBLE_MEMBERS, get_kind
 
 log = logging.getLogger(__name__)
 
-TRAIN_KINDS = {"seafeats": JobKind.train_seafeats.value, "seaclip": JobKind.train_seaclip.value}
+TRAIN_KINDS = {name: str(get_kind(name).job_kind) for name in ENSEMBLE_MEMBERS}
 # Job states that count as "a training happened (or is happening)" for the thresholds.
 _COUNTED_STATES = (JobState.queued.value, JobState.running.value, JobState.succeeded.value)
 _ACTIVE_STATES = (JobState.queued.value, JobState.running.value)

@@ -19,9 +19,10 @@ from sqlalchemy.orm import Session
 from app.modelversions import service as registry
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.serving.schemas import ServingRead
+from ml.kinds import ENSEMBLE_MEMBERS, MODEL_KINDS_REGISTRY
 
 # The kinds that make up the default ensemble, in the order their members are listed.
-ENSEMBLE_KINDS = (ModelKind.seafeats.value, ModelKind.seaclip.value)
+ENSEMBLE_KINDS = ENSEMBLE_MEMBERS
 
 
 class ServingError(registry.RegistryError):
@@ -83,7 +84,7 @@ class Serving:
         return f"Ensemble #{self.version.id} ({parts})"
 
 
-KIND_NAMES = {"seafeats": "SeaFeats", "seaclip": "SeaCLIP", "ensemble": "Ensemble"}
+KIND_NAMES = {name: spec.title for name, spec in MODEL_KINDS_REGISTRY.items()}
 
 
 def members_of(session: Session, version: ModelVersion) -> list[ModelVersion]:

@@ -29,8 +29,8 @@ const ACTIONS = [
     title: "Train SeaFeats",
     text: "Learns patch maps from the image tags with the feature-similarity loss.",
     params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
-    // "active" works on a fresh project: the active SeaFeats, else the SimCLR encoder, else random.
-    choices: [["init", "Start from", [["active", "Active SeaFeats if any, else the SimCLR encoder if any, else random"], ["auto", "The SimCLR encoder if any, else random"], ["random", "Random"]]]],
+    // "active" works on a fresh project: the active SeaFeats, else ImageNet weights.
+    choices: [["init", "Start from", [["active", "Active SeaFeats if any, else ImageNet weights"], ["imagenet", "ImageNet weights (EfficientNet-Lite0)"], ["simclr", "The project's SimCLR encoder (pretrain one first)"], ["random", "Random"]]]],
     data: "tagged",
   },
   {

@@ -13,7 +13,8 @@ from typing import Any
 
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.imageio import IMAGE_SUFFIXES, ImageSource, LoadedImage, find_images
-from ml.options import INFERENCE_PATHS, MODEL_KINDS, PRECISIONS
+from ml.kinds import BUNDLE_KINDS
+from ml.options import INFERENCE_PATHS, PRECISIONS
 
 # Compiling costs tens of seconds per model on a small CPU and saves a fraction of a
 # second per image, so ``--compile auto`` only compiles for runs at least this long.
@@ -46,7 +47,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="write an untrained (randomly initialised) model bundle",
         description="Write an untrained model bundle, so the pipeline runs before training.",
     )
-    init.add_argument("--kind", required=True, choices=MODEL_KINDS)
+    init.add_argument("--kind", required=True, choices=BUNDLE_KINDS)
     init.add_argument("--classes", required=True, type=_class_list, help="e.g. Background,Ferny")
     init.add_argument("--out", required=True, type=Path)
     init.add_argument("--rows", type=int, default=5)

@@ -1,21 +1,24 @@
-"""``train`` commands: ``train simclr``, ``train seafeats`` and (hooked in) ``train seaclip``.
-
-Other trainers join through ``TRAINER_REGISTRARS``: each entry names
-``module:function``, a function taking the ``train`` subparsers and adding its own
-subcommand (SeaCLIP: ``ml.training.seaclip_cli:register_seaclip``). A registrar whose
-module does not exist yet is skipped. Registrars can reuse the helpers below
-(``add_grid_arguments``, ``add_run_arguments``, ``run_with_progress``,
-``require_data_dir``) so every trainer takes its options the same way.
+"""``train`` commands: ``train simclr``, ``train seafeats`` and ``train seaclip``
+(``ml.cli.train_seaclip``). Each builds its trainer's config dataclass from the
+options; the options every trainer shares come from ``ml.cli.common``.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
-from collections.abc import Callable
-from pathlib import Path
-from typing import Any
 
+from ml.cli.common import (
+    add_backbone_argument,
+    add_grid_arguments,
+    add_run_arguments,
+    parse_class_list,
+    parse_threshold,
+    report_bundle,
+    require_data_dir,
+    require_positive,
+    run_with_progress,
+)
+from ml.cli.train_seaclip import register_seaclip
 from ml.errors import SeagrassError
 from ml.options import (
     SEAFEATS_BATCH_SIZE,
@@ -26,8 +29,6 @@ from ml.options import (
     SEAFEATS_PATCH_SIZE,
 )
 
-TRAINER_REGISTRARS: tuple[str, ...] = ("ml.training.seaclip_cli:register_seaclip",)
-
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     train = subparsers.add_parser("train", help="train models (SimCLR, SeaFeats, SeaCLIP)")
@@ -35,113 +36,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     train.set_defaults(func=lambda args: _print_help(train))
     _register_simclr(train_subparsers)
     _register_seafeats(train_subparsers)
-    for entry in TRAINER_REGISTRARS:
-        module_name, _, function = entry.partition(":")
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue  # that trainer is not part of this installation
-            raise
-        getattr(module, function)(train_subparsers)
+    register_seaclip(train_subparsers)
 
 
 def _print_help(parser: argparse.ArgumentParser) -> int:
     parser.print_help()
     return 2
-
-
-# ------------------------------------------------------------------ shared helpers
-
-
-def add_grid_arguments(parser: argparse.ArgumentParser, *, patch_size: int = 64) -> None:
-    parser.add_argument("--rows", type=int, default=5, help="grid rows (default 5)")
-    parser.add_argument("--cols", type=int, default=8, help="grid columns (default 8)")
-    parser.add_argument(
-        "--patch-size",
-        type=int,
-        default=patch_size,
-        help=f"pixels each grid cell is resized to (default {patch_size}; small on CPU)",
-    )
-
-
-def add_backbone_argument(parser: argparse.ArgumentParser) -> None:
-    from ml.models import BACKBONES, DEFAULT_BACKBONE
-
-    parser.add_argument(
-        "--backbone",
-        choices=sorted(BACKBONES),
-        default=DEFAULT_BACKBONE,
-        help=f"encoder network (default {DEFAULT_BACKBONE}; an --init bundle brings its own)",
-    )
-
-
-def add_run_arguments(
-    parser: argparse.ArgumentParser, *, epochs: int, lr: float, batch_size: int
-) -> None:
-    parser.add_argument("--epochs", type=int, default=epochs, help=f"(default {epochs})")
-    parser.add_argument("--lr", type=float, default=lr, help=f"learning rate (default {lr:g})")
-    parser.add_argument(
-        "--batch-size", type=int, default=batch_size, help=f"(default {batch_size})"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: auto)")
-    parser.add_argument(
-        "--threads", type=int, default=None, help="CPU threads for torch (default: torch's)"
-    )
-    parser.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue an interrupted run from its checkpoint (OUT.ckpt)",
-    )
-
-
-def require_data_dir(path: str | Path) -> Path:
-    path = Path(path)
-    if not path.exists():
-        raise SeagrassError(f"data folder not found: {path}")
-    if not path.is_dir():
-        raise SeagrassError(f"data path is not a folder: {path}")
-    return path
-
-
-def require_positive(**values: int | float | None) -> None:
-    for name, value in values.items():
-        if value is not None and value <= 0:
-            raise SeagrassError(f"--{name.replace('_', '-')} must be positive, got {value}")
-
-
-def run_with_progress(desc: str, trainer: Callable[..., Any], **kwargs: Any) -> Any:
-    """Call ``trainer(progress=..., **kwargs)`` with a tqdm bar on stderr."""
-    from ml.training.common import tqdm_progress
-
-    with tqdm_progress(desc) as progress:
-        return trainer(progress=progress, **kwargs)
-
-
-def parse_threshold(text: str) -> float | None:
-    if text.strip().lower() in ("none", "off", ""):
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise SeagrassError(f"--threshold must be a number or 'none', got {text!r}") from None
-    if not -1.0 <= value <= 1.0:
-        raise SeagrassError(f"--threshold is a cosine similarity in [-1, 1], got {value}")
-    return value
-
-
-def _report(bundle: Any, out: str) -> None:
-    provenance = bundle.meta.provenance if hasattr(bundle, "meta") else {}
-    for warning in provenance.get("warnings", []):
-        print(f"warning: {warning}")
-    history = provenance.get("history") or []
-    last = history[-1] if history else {}
-    loss = last.get("loss")
-    summary = f"saved {out}"
-    if isinstance(loss, float):
-        summary += f" (final loss {loss:.4f})"
-    print(summary)
 
 
 # ------------------------------------------------------------------ simclr
@@ -151,8 +51,9 @@ def _register_simclr(train_subparsers: argparse._SubParsersAction[argparse.Argum
     parser = train_subparsers.add_parser(
         "simclr",
         help="SimCLR pretext on unlabeled patches (encoder init for SeaFeats)",
-        description="Contrastive pretraining of the ResNet-18 encoder on every grid patch "
-        "of every image under --data (any layout); writes an encoder file.",
+        description="Contrastive pretraining of an encoder on every grid patch of every "
+        "image under --data (any layout); writes an encoder file. It pays for a random-init "
+        "backbone; with --init imagenet SeaFeats needs none.",
     )
     parser.add_argument("--data", required=True, help="folder of images (any layout)")
     parser.add_argument("--out", required=True, help="encoder file to write")
@@ -165,17 +66,15 @@ def _register_simclr(train_subparsers: argparse._SubParsersAction[argparse.Argum
 
 
 def _run_simclr(args: argparse.Namespace) -> int:
+    from ml.training.config import SimCLRConfig
     from ml.training.simclr import train_simclr
 
     require_data_dir(args.data)
     require_positive(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, temperature=args.temperature
     )
-    run_with_progress(
-        "simclr",
-        train_simclr,
-        data_dir=args.data,
-        out=args.out,
+    config = SimCLRConfig(
+        backbone=args.backbone,
         epochs=args.epochs,
         batch_size=args.batch_size,
         crop_size=args.crop_size,
@@ -184,8 +83,14 @@ def _run_simclr(args: argparse.Namespace) -> int:
         cols=args.cols,
         lr=args.lr,
         temperature=args.temperature,
-        backbone=args.backbone,
         seed=args.seed,
+    )
+    run_with_progress(
+        "simclr",
+        train_simclr,
+        data_dir=args.data,
+        out=args.out,
+        config=config,
         device=args.device,
         num_threads=args.threads,
         resume=args.resume,
@@ -211,8 +116,9 @@ def _register_seafeats(
     parser.add_argument(
         "--init",
         default=SEAFEATS_INIT,
-        help="random (default), imagenet (the backbone's packaged ImageNet weights), an "
-        "ImageNet state dict file, an encoder file from `train simclr`, or a model bundle",
+        help=f"imagenet (the backbone's packaged ImageNet weights; default {SEAFEATS_INIT}), "
+        "random, an ImageNet state dict file, an encoder file from `train simclr`, or a "
+        "model bundle",
     )
     add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=SEAFEATS_PATCH_SIZE)
@@ -252,6 +158,7 @@ def _register_seafeats(
 
 
 def _run_seafeats(args: argparse.Namespace) -> int:
+    from ml.training.config import SeaFeatsConfig
     from ml.training.seafeats import train_seafeats
 
     require_data_dir(args.data)
@@ -260,12 +167,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
     )
     if (args.val_images is None) != (args.val_labels is None):
         raise SeagrassError("--val-images and --val-labels go together")
-    classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
-    bundle = run_with_progress(
-        "seafeats",
-        train_seafeats,
-        data_dir=args.data,
-        out=args.out,
+    config = SeaFeatsConfig(
         init=args.init,
         backbone=args.backbone,
         epochs=args.epochs,
@@ -278,15 +180,22 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         cols=args.cols,
         threshold=parse_threshold(args.threshold),
         class_weights=args.class_weights,
-        classes=classes,
+        classes=parse_class_list(args.classes),
+        seed=args.seed,
+    )
+    bundle = run_with_progress(
+        "seafeats",
+        train_seafeats,
+        data_dir=args.data,
+        out=args.out,
+        config=config,
         cell_labels=args.cell_labels,
         resume_from=args.resume_from,
         resume=args.resume,
         val_images=args.val_images,
         val_labels=args.val_labels,
-        seed=args.seed,
         device=args.device,
         num_threads=args.threads,
     )
-    _report(bundle, args.out)
+    report_bundle(bundle, args.out)
     return 0

@@ -254,7 +254,7 @@ def restore_checkpoint(path: str | Path, state: TrainState) -> None:
     if changed:
         raise TrainingError(
             f"cannot resume from {path}: it was written with other settings "
-            f"({', '.join(changed)}); rerun with the same settings or without --resume"
+            f"({', '.join(changed)}); rerun with the same settings or with resume=False"
         )
     try:
         state.model.load_state_dict(payload["model"])
@@ -292,7 +292,7 @@ def run_epochs(
         raise TrainingError(f"epochs must be at least 1, got {epochs}")
     if resume:
         if checkpoint is None:
-            raise TrainingError("--resume needs a checkpoint path")
+            raise TrainingError("resume needs a checkpoint path")
         if Path(checkpoint).is_file():
             restore_checkpoint(checkpoint, state)
             if reporter is not None:
@@ -304,10 +304,10 @@ def run_epochs(
                     message=f"resumed after epoch {state.epoch} from {checkpoint}",
                 )
         else:
-            raise TrainingError(f"--resume given but there is no checkpoint at {checkpoint}")
+            raise TrainingError(f"resume=True but there is no checkpoint at {checkpoint}")
     if state.epoch > epochs:
         raise TrainingError(
-            f"the checkpoint has already run {state.epoch} epochs, more than --epochs {epochs}"
+            f"the checkpoint has already run {state.epoch} epochs, more than epochs={epochs}"
         )
     while state.epoch < epochs:
         started = time.perf_counter()
@@ -505,12 +505,12 @@ def initial_model(
                 len(classes), backbone=backbone, encoder_weights=None if init == "random" else init
             )
         except BundleError as exc:
-            raise TrainingError(f"--init {init}: {exc}") from exc
+            raise TrainingError(f"init {init!r}: {exc}") from exc
         return model, {"init": str(init), "backbone": backbone}
     path = Path(init)
     if not path.is_file():
         raise TrainingError(
-            f"--init must be 'random', 'imagenet', an encoder file or a bundle; not found: {path}"
+            f"init must be 'random', 'imagenet', an encoder file or a bundle; not found: {path}"
         )
     info: dict[str, Any] = {"init": str(path), "init_sha256": file_sha256(path)}
     try:
@@ -532,7 +532,7 @@ def initial_model(
         load_encoder_weights(model, path)
     except BundleError as exc:
         raise TrainingError(
-            f"--init {path} is not a readable encoder or bundle for {backbone}: "
+            f"init {str(path)!r} is not a readable encoder or bundle for {backbone}: "
             f"{str(exc).splitlines()[0]}"
         ) from exc
     info.update(init_kind="encoder", backbone=backbone)

@@ -1,4 +1,4 @@
-"""SeaCLIP: a per-patch ResNet-18 classifier trained on CLIP's cell pseudo-labels.
+"""SeaCLIP: a per-patch classifier trained on CLIP's cell pseudo-labels.
 
 The pseudo-labels come from ``seagrass pseudo-label`` (``ml.clip.pseudo_label``), a
 cells CSV ``image,row,col,label,...``. Reviewed cells (``cell_labels``) override the
@@ -7,8 +7,9 @@ cell is cropped from its photo, resized to ``patch_size`` and classified alone
 (``PatchClassifier.forward``), which is the bundle's inference path ``patch``.
 
 Loss: class-weighted cross-entropy; optimiser Adam; batches of 32 patches by default.
-Augmentation: random flips, or with ``resume_from`` (fine-tuning a trained bundle on a
-new survey) the strong colour/contrast/blur/scale/flip augmentation of ``ml.augment``.
+Augmentation: random flips (``augment`` "flip"), or with ``resume_from`` (fine-tuning a
+trained bundle on a new survey) the strong colour/contrast/blur/scale/flip augmentation
+of ``ml.augment``.
 """
 
 from __future__ import annotations
@@ -24,11 +25,10 @@ import torch
 from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
 from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
-from ml.grid import validate_grid
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
 from ml.losses import weighted_cross_entropy
 from ml.metrics import classification_report
-from ml.models import DEFAULT_BACKBONE, PatchClassifier
+from ml.models import PatchClassifier
 from ml.patches import load_grid_patches, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -46,8 +46,7 @@ from ml.training.common import (
     seed_everything,
     torch_threads,
 )
-
-AUGMENTATIONS = ("none", "flips", "strong")
+from ml.training.config import SeaClipConfig, with_overrides
 
 
 def _match_labels(
@@ -161,62 +160,41 @@ def train_seaclip(
     *,
     pseudo_labels: str | Path,
     out: str | Path,
-    init: str | Path = "random",
-    epochs: int = 10,
-    lr: float = 1e-4,
-    batch_size: int = 32,
-    patch_size: int = 64,
-    rows: int = 5,
-    cols: int = 8,
-    classes: Sequence[str] | None = None,
-    class_weights: str | Sequence[float] | None = None,
+    config: SeaClipConfig | None = None,
     cell_labels: str | Path | None = None,
     resume_from: str | Path | None = None,
     resume: bool = False,
-    augment: str | None = None,
     val_images: str | Path | None = None,
     val_labels: str | Path | None = None,
-    seed: int = 0,
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
-    reviewed_weight: float = 1.0,
-    backbone: str = DEFAULT_BACKBONE,
+    **options: Any,
 ) -> ModelBundle:
     """Train SeaCLIP on the pseudo-labelled cells of ``data_dir``; save a bundle to ``out``.
 
     ``data_dir`` is the folder the pseudo-labels were made for: ``ROOT/<Class>/``
-    (the folders fix the class list, background first) or any layout with ``classes``.
-    ``resume_from`` fine-tunes a trained bundle (its weights and class list) with
-    strong augmentation; ``resume`` continues an interrupted run from ``out``'s
-    checkpoint (``out.ckpt``). ``augment`` is one of none/flips/strong (default flips,
-    strong when fine-tuning). ``reviewed_weight``: how many pseudo-labelled patches one
-    reviewed patch counts for in the loss. ``init``: "random", "imagenet" (for a
-    ``backbone`` with packaged ImageNet weights), an encoder file or a bundle.
+    (the folders fix the class list, background first) or any layout with
+    ``config.classes``. ``config`` (:class:`SeaClipConfig`) holds what the run learns
+    with; keyword ``options`` named like its fields override it. ``resume_from``
+    fine-tunes a trained bundle (its weights and class list) with strong augmentation;
+    ``resume`` continues an interrupted run from ``out``'s checkpoint (``out.ckpt``).
+    ``cell_labels`` (reviewed cells) override the pseudo-labels of those cells.
     """
-    validate_grid(rows, cols)
-    if epochs < 1:
-        raise TrainingError(f"epochs must be at least 1, got {epochs}")
-    if batch_size < 1:
-        raise TrainingError(f"batch size must be at least 1, got {batch_size}")
-    if patch_size < 32:
-        raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
-    if not lr > 0:
-        raise TrainingError(f"learning rate must be positive, got {lr}")
-    if not 0 < reviewed_weight < float("inf"):
-        raise TrainingError(f"reviewed weight must be a positive number, got {reviewed_weight}")
+    config = with_overrides(SeaClipConfig, config, options)
     if (val_images is None) != (val_labels is None):
         raise TrainingError("validation needs both val_images and val_labels")
-    augmentation = augment or ("strong" if resume_from is not None else "flips")
-    if augmentation not in AUGMENTATIONS:
-        raise TrainingError(f"augment must be one of {', '.join(AUGMENTATIONS)}, got {augment!r}")
+    rows, cols, patch_size = config.rows, config.cols, config.patch_size
+    epochs, batch_size, reviewed_weight = config.epochs, config.batch_size, config.reviewed_weight
+    augmentation = config.augmentation(fine_tuning=resume_from is not None)
+    classes = config.classes
     out = Path(out)
     root = Path(data_dir)
     run_device = resolve_device(device)
     reporter = Reporter(progress, "seaclip")
     warnings: list[str] = []
 
-    start_from = resume_from if resume_from is not None else init
+    start_from = resume_from if resume_from is not None else config.init
     if resume_from is not None:
         base = load_bundle(resume_from)
         if classes is not None and list(classes) != base.meta.classes:
@@ -228,7 +206,7 @@ def train_seaclip(
     # without them the class folders give the list (background first).
     class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
     records = scan_images(root)
-    weights = parse_class_weights(class_weights, class_list)
+    weights = parse_class_weights(config.class_weights, class_list)
 
     pseudo, missing = _match_labels(
         read_cell_labels(pseudo_labels, class_list), records, root, rows, cols, str(pseudo_labels)
@@ -257,26 +235,19 @@ def train_seaclip(
             )
     labels, changed = combine_labels(pseudo, reviewed)
 
-    config: dict[str, Any] = {
+    record: dict[str, Any] = {
         "trainer": "seaclip",
+        **config.record(),
         "classes": class_list,
-        "epochs": epochs,
-        "lr": lr,
-        "batch_size": batch_size,
-        "patch_size": patch_size,
-        "rows": rows,
-        "cols": cols,
         "class_weights": weights,
         "init": str(start_from),
         "fine_tune": resume_from is not None,
         "augment": augmentation,
         "pseudo_labels_sha256": file_sha256(pseudo_labels),
         "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
-        "reviewed_weight": reviewed_weight,
-        "seed": seed,
     }
     with torch_threads(num_threads):
-        seed_everything(seed)
+        seed_everything(config.seed)
         patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
         patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
         val: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -294,10 +265,10 @@ def train_seaclip(
             if not val_cells:
                 raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
             val = load_labelled_patches(val_cells, rows, cols, patch_size)
-        model, init_info = initial_model(start_from, class_list, backbone)
+        model, init_info = initial_model(start_from, class_list, config.backbone)
         model.to(run_device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-        state = TrainState(model=model, optimizer=optimizer, config=config)
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+        state = TrainState(model=model, optimizer=optimizer, config=record)
         scaler = grad_scaler(run_device)
         class_weight = torch.tensor(weights, dtype=torch.float32, device=run_device)
         count = patches.shape[0]
@@ -312,7 +283,7 @@ def train_seaclip(
                 index = order[step * batch_size : (step + 1) * batch_size]
                 batch = patches[index].to(run_device).float() / 255.0
                 target = targets[index].to(run_device)
-                if augmentation == "flips":
+                if augmentation == "flip":
                     batch = random_flips(batch)
                 elif augmentation == "strong":
                     batch, _ = strong_whole_image(batch, target[:, None, None])
@@ -346,7 +317,7 @@ def train_seaclip(
         label_counts = Counter(class_list[int(t)] for t in targets)
         provenance = build_provenance(
             trainer="seaclip",
-            hyperparameters=config,
+            hyperparameters=record,
             files=sorted(labels),
             root=root,
             state=state,

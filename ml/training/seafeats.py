@@ -37,20 +37,11 @@ from ml.augment import flip_grid, strong_whole_image
 from ml.bundle import ModelBundle, load_bundle, new_bundle, save_bundle
 from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError
-from ml.grid import validate_grid
 from ml.imageio import find_images
 from ml.labels import image_key, match_images, read_cell_labels
 from ml.losses import class_templates, template_pseudo_labels, weighted_cross_entropy
 from ml.metrics import classification_report
-from ml.models import DEFAULT_BACKBONE, PatchClassifier
-from ml.options import (
-    SEAFEATS_BATCH_SIZE,
-    SEAFEATS_EPOCHS,
-    SEAFEATS_INIT,
-    SEAFEATS_LABEL_FEATURES,
-    SEAFEATS_LR,
-    SEAFEATS_PATCH_SIZE,
-)
+from ml.models import PatchClassifier
 from ml.patches import load_many, load_whole_image, normalize
 from ml.training.common import (
     ProgressCallback,
@@ -68,6 +59,7 @@ from ml.training.common import (
     seed_everything,
     torch_threads,
 )
+from ml.training.config import SeaFeatsConfig, with_overrides
 
 # By default the encoder never fine-tunes faster than this (the paper uses 1e-5 for
 # everything over 150 epochs; the weak-supervision bench, at CPU scale and 15 epochs,
@@ -80,8 +72,8 @@ COLLAPSE_EXPLANATION = (
     "background at epoch {epoch}. The similarity threshold rule ({threshold}) assumes a "
     "pretrained encoder, whose features separate classes; a randomly initialised or "
     "briefly trained encoder gives nearly parallel features, so the background "
-    "similarity exceeds the threshold everywhere. Use --threshold none (template "
-    "comparison only) or initialise from a SimCLR encoder (--init encoder.pt)."
+    "similarity exceeds the threshold everywhere. Use threshold None (template "
+    "comparison only) or a pretrained init (init 'imagenet' or a SimCLR encoder file)."
 )
 
 
@@ -306,7 +298,7 @@ def pseudo_label_stats(
 def _initial_model(
     init: str | Path, classes: list[str], resume_from: str | Path | None, backbone: str
 ) -> tuple[PatchClassifier, dict[str, Any]]:
-    """The starting model for --init / --resume-from and a record of where it came from."""
+    """The starting model for ``init`` / ``resume_from`` and a record of where it came from."""
     if resume_from is not None:
         bundle = load_bundle(resume_from, expected_classes=classes)
         return bundle.model, {
@@ -356,77 +348,43 @@ def train_seafeats(
     data_dir: str | Path,
     *,
     out: str | Path,
-    init: str | Path = SEAFEATS_INIT,
-    epochs: int = SEAFEATS_EPOCHS,
-    lr: float = SEAFEATS_LR,
-    batch_size: int = SEAFEATS_BATCH_SIZE,
-    patch_size: int | None = SEAFEATS_PATCH_SIZE,
-    rows: int = 5,
-    cols: int = 8,
-    threshold: float | None = None,
-    class_weights: str | list[float] | None = None,
-    classes: list[str] | None = None,
+    config: SeaFeatsConfig | None = None,
     cell_labels: str | Path | None = None,
     resume_from: str | Path | None = None,
     resume: bool = False,
     val_images: str | Path | None = None,
     val_labels: str | Path | None = None,
-    augment: str | None = None,
-    seed: int = 0,
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
-    online_labels: bool = False,
-    encoder_lr: float | None = None,
-    label_features: str = SEAFEATS_LABEL_FEATURES,
-    reviewed_weight: float = 1.0,
-    review_prior: float | None = None,
     pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
-    backbone: str = DEFAULT_BACKBONE,
+    **options: Any,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
 
-    ``init``: "random", "imagenet" (for a ``backbone`` with packaged ImageNet weights),
-    an encoder file (SimCLR's, or ImageNet weights) or a bundle. ``resume_from``
-    fine-tunes a trained bundle with strong augmentation (``augment`` "strong"; the
-    default otherwise is random flips). ``threshold`` None compares templates only
-    (the default: see the module docstring). ``resume`` continues an interrupted run
-    from ``out.ckpt``. ``online_labels`` pseudo-labels each batch from its own
-    training-mode features instead of the epoch's template pass. ``encoder_lr``
-    (default ``min(lr, 1e-4)``) is the encoder's learning rate; ``lr`` is the head's.
-    ``label_features`` "patch" (default) or "whole" (the paper's pooling of the
-    whole-image pass) picks how cells are encoded for templates and pseudo-labels
-    (see :func:`extract_cell_features`; the bench measured patch better at 32 px).
-    ``reviewed_weight`` makes each reviewed cell count that many times a pseudo-labelled
-    one in the loss (a person's label is worth more than a template guess).
+    ``config`` (:class:`SeaFeatsConfig`, the library's recipe by default) holds what the
+    run learns with; keyword ``options`` named like its fields override it. ``cell_labels``
+    is a reviewed cells CSV (those cells keep their label). ``resume_from`` fine-tunes a
+    trained bundle with strong augmentation. ``resume`` continues an interrupted run from
+    ``out.ckpt``. ``val_images`` with ``val_labels`` (a cells CSV) score each epoch.
     ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
     pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
     (kind seafeats, whole-image path).
     """
-    validate_grid(rows, cols)
-    if patch_size is not None and patch_size < 32:
-        raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
-    if batch_size < 1:
-        raise TrainingError(f"batch size must be at least 1, got {batch_size}")
-    if not 0 < reviewed_weight < float("inf"):
-        raise TrainingError(f"reviewed weight must be a positive number, got {reviewed_weight}")
+    config = with_overrides(SeaFeatsConfig, config, options)
     if (val_images is None) != (val_labels is None):
         raise TrainingError("validation needs both val_images and val_labels")
-    if label_features not in ("whole", "patch"):
-        raise TrainingError(f"label features must be whole or patch, got {label_features!r}")
-    if label_features == "patch" and patch_size is None:
-        raise TrainingError("per-patch label features need a fixed patch size")
-    augment = augment or ("strong" if resume_from is not None else "flip")
-    if augment not in ("none", "flip", "strong"):
-        raise TrainingError(f"augment must be none, flip or strong, got {augment!r}")
+    rows, cols, patch_size = config.rows, config.cols, config.patch_size
+    threshold, batch_size, epochs = config.threshold, config.batch_size, config.epochs
+    augment = config.augmentation(fine_tuning=resume_from is not None)
     out = Path(out)
     run_device = resolve_device(device)
     reporter = Reporter(progress, "seafeats")
     with torch_threads(num_threads):
-        seed_everything(seed)
+        seed_everything(config.seed)
         class_list, data, warnings = load_labelled_images(
             data_dir,
-            classes=classes,
+            classes=list(config.classes) if config.classes is not None else None,
             rows=rows,
             cols=cols,
             patch_size=patch_size,
@@ -434,7 +392,7 @@ def train_seafeats(
             reporter=reporter,
         )
         num_classes = len(class_list)
-        weights = parse_class_weights(class_weights, class_list)
+        weights = parse_class_weights(config.class_weights, class_list)
         if not bool((data.labels > 0).any()):
             warnings.append("no seagrass images: every cell is background")
         val = (
@@ -442,44 +400,34 @@ def train_seafeats(
             if val_images is not None and val_labels is not None
             else None
         )
-        model, init_record = _initial_model(init, class_list, resume_from, backbone)
+        model, init_record = _initial_model(config.init, class_list, resume_from, config.backbone)
         model.to(run_device)
         # The feature-similarity labels come from the encoder being trained: fine-tuning
         # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
         # like its image's class. A separate, lower encoder rate keeps the features'
         # structure while the head learns quickly.
-        encoder_rate = min(lr, ENCODER_LR_CAP) if encoder_lr is None else encoder_lr
+        encoder_rate = (
+            min(config.lr, ENCODER_LR_CAP) if config.encoder_lr is None else config.encoder_lr
+        )
         optimizer = torch.optim.Adam(
             [
                 {"params": model.encoder.parameters(), "lr": encoder_rate},
-                {"params": model.head.parameters(), "lr": lr},
+                {"params": model.head.parameters(), "lr": config.lr},
             ]
         )
         scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
             optimizer, mode="max" if val is not None else "min", factor=0.5, patience=5
         )
-        config: dict[str, Any] = {
+        record: dict[str, Any] = {
             "trainer": "seafeats",
+            **config.record(),
             "classes": class_list,
-            "epochs": epochs,
-            "lr": lr,
-            "batch_size": batch_size,
-            "patch_size": patch_size,
-            "rows": rows,
-            "cols": cols,
-            "threshold": threshold,
             "class_weights": weights,
             "augment": augment,
-            "online_labels": online_labels,
-            "encoder_lr": encoder_lr,
-            "label_features": label_features,
-            "reviewed_weight": reviewed_weight,
-            "review_prior": review_prior,
-            "seed": seed,
             "cell_labels": str(cell_labels) if cell_labels is not None else None,
             **init_record,
         }
-        state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=config)
+        state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=record)
         scaler = grad_scaler(run_device)
         weight_tensor = torch.tensor(weights, dtype=torch.float32, device=run_device)
         n_images = data.images.shape[0]
@@ -497,7 +445,7 @@ def train_seafeats(
                 message="computing class templates",
             )
             features = extract_cell_features(
-                model, data.images, rows, cols, run_device, mode=label_features
+                model, data.images, rows, cols, run_device, mode=config.label_features
             )
             pseudo, templates = pseudo_label_cells(
                 features,
@@ -505,15 +453,15 @@ def train_seafeats(
                 data.reviewed,
                 num_classes,
                 threshold,
-                review_prior=review_prior,
+                review_prior=config.review_prior,
             )
             stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, class_list)
             if pseudo_label_hook is not None:
                 pseudo_label_hook(epoch, pseudo, data.keys)
-            record: dict[str, Any] = {"pseudo_labels": stats}
+            epoch_record: dict[str, Any] = {"pseudo_labels": stats}
             share = stats["seagrass_cells_to_background"]
             if share >= COLLAPSE_SHARE and bool((data.labels > 0).any()):
-                record["collapsed"] = True
+                epoch_record["collapsed"] = True
                 if not collapse_reported:
                     message = COLLAPSE_EXPLANATION.format(
                         share=share,
@@ -541,7 +489,7 @@ def train_seafeats(
                 # Online labels come from the batch's own (train-mode) features; by
                 # default the epoch's labels from the template pass are used, which
                 # compares like with like (eval-mode features against eval templates).
-                grid = data.reviewed[index] if online_labels else pseudo[index]
+                grid = data.reviewed[index] if config.online_labels else pseudo[index]
                 grid = mark_reviewed(grid, data.reviewed[index], num_classes).to(run_device)
                 if augment == "strong":
                     batch, grid = strong_whole_image(batch, grid)
@@ -551,7 +499,7 @@ def train_seafeats(
                 with autocast(run_device):
                     cell_features = model.grid_features(normalize(batch), rows, cols)
                     logits = model.head(cell_features)
-                if online_labels:
+                if config.online_labels:
                     targets, _ = pseudo_label_cells(
                         cell_features.detach().float(),
                         data.labels[index].to(run_device),
@@ -562,7 +510,7 @@ def train_seafeats(
                     )
                 else:
                     targets = grid
-                cell_weight = 1.0 + (reviewed_weight - 1.0) * is_reviewed.reshape(-1).float()
+                cell_weight = 1.0 + (config.reviewed_weight - 1.0) * is_reviewed.reshape(-1).float()
                 loss = weighted_cross_entropy(
                     logits.float().reshape(-1, num_classes),
                     targets.reshape(-1),
@@ -576,16 +524,16 @@ def train_seafeats(
                 total += loss.item() * index.numel()
                 count += index.numel()
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
-            record["loss"] = total / count
-            record["lr"] = optimizer.param_groups[1]["lr"]
-            record["encoder_lr"] = optimizer.param_groups[0]["lr"]
+            epoch_record["loss"] = total / count
+            epoch_record["lr"] = optimizer.param_groups[1]["lr"]
+            epoch_record["encoder_lr"] = optimizer.param_groups[0]["lr"]
             if val is not None:
                 predicted = predict_cells(model, val[0], rows, cols, run_device)
-                record.update(score_cells(predicted, val[1], class_list))
-                scheduler.step(record["val_f1"])
+                epoch_record.update(score_cells(predicted, val[1], class_list))
+                scheduler.step(epoch_record["val_f1"])
             else:
-                scheduler.step(record["loss"])
-            return record
+                scheduler.step(epoch_record["loss"])
+            return epoch_record
 
         run_epochs(
             state,
@@ -612,7 +560,7 @@ def train_seafeats(
             files.append(Path(cell_labels))
         provenance = build_provenance(
             trainer="seafeats",
-            hyperparameters=config,
+            hyperparameters=record,
             files=files,
             root=data_dir,
             state=state,

@@ -36,6 +36,7 @@ from ml.training.common import (
     seed_everything,
     torch_threads,
 )
+from ml.training.config import SimCLRConfig, with_overrides
 
 ENCODER_FORMAT = "seagrass-encoder"
 PROJECTION_DIM = 128
@@ -95,64 +96,47 @@ def train_simclr(
     data_dir: str | Path,
     *,
     out: str | Path,
-    epochs: int = 20,
-    batch_size: int = 64,
-    crop_size: int | None = None,
-    patch_size: int = 64,
-    rows: int = 5,
-    cols: int = 8,
-    lr: float = 1e-3,
-    temperature: float = 0.07,
-    weight_decay: float = 1e-6,
-    seed: int = 0,
+    config: SimCLRConfig | None = None,
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
     resume: bool = False,
-    backbone: str = DEFAULT_BACKBONE,
+    **options: Any,
 ) -> dict[str, Any]:
     """Train the encoder contrastively and save it to ``out``; return the saved payload.
 
-    The encoder file holds ``{"format", "encoder": state dict, "meta": {...}}`` with
-    the run's provenance in ``meta``. ``resume`` continues an interrupted run from
-    ``out``'s checkpoint (``out.ckpt``, removed once the encoder is saved).
+    ``config`` (:class:`SimCLRConfig`) holds the pretext's settings; keyword ``options``
+    named like its fields override it. The encoder file holds ``{"format", "encoder":
+    state dict, "meta": {...}}`` with the run's provenance in ``meta``. ``resume``
+    continues an interrupted run from ``out``'s checkpoint (``out.ckpt``, removed once
+    the encoder is saved).
     """
-    if batch_size < 2:
-        raise TrainingError(f"SimCLR needs a batch of at least 2 patches, got {batch_size}")
-    if patch_size < 32:
-        raise TrainingError(f"patch size must be at least 32 px, got {patch_size}")
-    crop = crop_size or patch_size
-    if crop < 32:
-        raise TrainingError(f"crop size must be at least 32 px, got {crop}")
+    config = with_overrides(SimCLRConfig, config, options)
+    rows, cols, patch_size, epochs = config.rows, config.cols, config.patch_size, config.epochs
+    batch_size, backbone = config.batch_size, config.backbone
+    crop = config.crop_size or patch_size
     out = Path(out)
     run_device = resolve_device(device)
     reporter = Reporter(progress, "simclr")
-    config = {
+    record = {
         "trainer": "simclr",
-        "epochs": epochs,
-        "batch_size": batch_size,
+        **config.record(),
         "crop_size": crop,
-        "patch_size": patch_size,
-        "rows": rows,
-        "cols": cols,
-        "lr": lr,
-        "temperature": temperature,
-        "weight_decay": weight_decay,
-        "seed": seed,
         "projection_dim": PROJECTION_DIM,
-        "backbone": backbone,
     }
     with torch_threads(num_threads):
-        seed_everything(seed)
+        seed_everything(config.seed)
         paths, patches = load_unlabeled_patches(data_dir, rows, cols, patch_size, reporter)
         if patches.shape[0] < 2:
             raise TrainingError("SimCLR needs at least 2 patches")
         steps = max(1, patches.shape[0] // batch_size)
         effective_batch = min(batch_size, patches.shape[0])
         model = SimCLRModel(backbone=backbone).to(run_device)
-        optimizer = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+        optimizer = torch.optim.Adam(
+            model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        )
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=epochs)
-        state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=config)
+        state = TrainState(model=model, optimizer=optimizer, scheduler=scheduler, config=record)
         scaler = grad_scaler(run_device)
 
         def run_epoch(epoch: int) -> dict[str, Any]:
@@ -166,7 +150,7 @@ def train_simclr(
                 with autocast(run_device):
                     z = model(normalize(views))
                 z1, z2 = z.float().chunk(2)
-                loss = nt_xent(z1, z2, temperature=temperature)
+                loss = nt_xent(z1, z2, temperature=config.temperature)
                 optimizer.zero_grad(set_to_none=True)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)
@@ -188,7 +172,7 @@ def train_simclr(
         )
         provenance = build_provenance(
             trainer="simclr",
-            hyperparameters=config,
+            hyperparameters=record,
             files=paths,
             root=data_dir,
             state=state,

@@ -93,7 +93,7 @@ def test_packaged_weights_land_in_every_encoder_tensor() -> None:
 
 def test_resnet18_has_no_packaged_imagenet_weights() -> None:
     with pytest.raises(BundleError, match="pass the weights file"):
-        create_model(4, encoder_weights="imagenet")
+        create_model(4, backbone="resnet18", encoder_weights="imagenet")
 
 
 def test_encoder_file_of_another_backbone_is_refused(tmp_path: Path) -> None:
@@ -176,7 +176,15 @@ def test_simclr_encoder_of_a_backbone_initialises_only_that_backbone(
     )
     assert bundle.meta.provenance["hyperparameters"]["init_kind"] == "encoder"
     with pytest.raises(TrainingError, match="holds a efficientnet_lite0 encoder"):
-        train_seafeats(tiny.root, out=tmp_path / "b.pt", init=encoder, rows=2, cols=2, **FAST)
+        train_seafeats(
+            tiny.root,
+            out=tmp_path / "b.pt",
+            init=encoder,
+            backbone="resnet18",
+            rows=2,
+            cols=2,
+            **FAST,
+        )
 
 
 def test_cli_imagenet_init_needs_a_backbone_with_packaged_weights(
@@ -184,8 +192,10 @@ def test_cli_imagenet_init_needs_a_backbone_with_packaged_weights(
 ) -> None:
     common = ["train", "seafeats", "--data", str(tiny.root), "--rows", "2", "--cols", "2"]
     common += ["--patch-size", "32", "--epochs", "1", "--threads", "1", "--init", "imagenet"]
-    assert cli_main([*common, "--out", str(tmp_path / "r.pt")]) != 0
+    resnet = [*common, "--backbone", "resnet18", "--out", str(tmp_path / "r.pt")]
+    assert cli_main(resnet) != 0
     assert "no packaged ImageNet weights for resnet18" in capsys.readouterr().err
     out = tmp_path / "e.pt"
-    assert cli_main([*common, "--backbone", EFFNET, "--out", str(out)]) == 0
+    # EfficientNet-Lite0 from ImageNet is the default recipe.
+    assert cli_main([*common[:-2], "--out", str(out)]) == 0
     assert load_bundle(out).meta.backbone == EFFNET

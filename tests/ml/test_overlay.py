@@ -5,6 +5,7 @@ import pytest
 from PIL import Image
 
 from ml.grid import grid_cells
+from ml.image_prediction import ImagePrediction
 from ml.imageio import load_image
 from ml.overlay import (
     BACKGROUND_COLOUR,
@@ -13,7 +14,6 @@ from ml.overlay import (
     render_overlay,
     short_names,
 )
-from ml.prediction import ImagePrediction
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 

@@ -203,7 +203,7 @@ def test_bad_configuration_is_refused() -> None:
 
 
 def test_prediction_json_is_design_section_4_and_round_trips(sample_photo: Path) -> None:
-    from ml.prediction import ImagePrediction
+    from ml.image_prediction import ImagePrediction
 
     prediction = Predictor([_bundle("seaclip", 15)]).predict(sample_photo, name="a.jpg")
     data = prediction.to_json()

@@ -91,5 +91,5 @@ def test_seaclip_mask_lines_up_with_the_patches(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("weight", [0.0, -1.0, float("inf")])
 def test_reviewed_weight_must_be_positive(tmp_path: Path, weight: float) -> None:
-    with pytest.raises(TrainingError, match="reviewed weight"):
+    with pytest.raises(TrainingError, match="reviewed_weight must be a positive number"):
         train_seafeats(tmp_path, out=tmp_path / "m.pt", reviewed_weight=weight)

@@ -190,6 +190,7 @@ def test_fine_tuning_and_init_from_a_bundle(train_survey: SyntheticSurvey, tmp_p
         pseudo_labels=train_survey.cells_csv,
         out=tmp_path / "enc.pt",
         init=encoder,
+        backbone="resnet18",
         epochs=1,
         augment="none",
         **FAST,
@@ -290,8 +291,8 @@ def _bad_csv(tmp_path: Path, name: str, body: str) -> Path:
         ("unknown", "unknown label 'Kelp'"),
         ("elsewhere", "none of the images"),
         ("epochs", "--epochs must be positive"),
-        ("patch", "patch size must be at least 32"),
-        ("init", "--init must be 'random', 'imagenet', an encoder file or a bundle"),
+        ("patch", "patch_size must be at least 32"),
+        ("init", "init must be 'random', 'imagenet', an encoder file or a bundle"),
     ],
 )
 def test_cli_bad_input_gives_one_line(

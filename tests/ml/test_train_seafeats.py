@@ -183,12 +183,15 @@ def test_threshold_on_random_init_reports_collapse(tiny: SyntheticSurvey, tmp_pa
         tmp_path / "m.pt",
         epochs=1,
         threshold=0.6,
+        # The trap is a randomly initialised ResNet-18's nearly parallel features.
+        init="random",
+        backbone="resnet18",
         progress=lambda p: messages.append(p.message),
     )
     prov = bundle.meta.provenance
     assert prov["collapsed"] is True
     assert prov["history"][0]["pseudo_labels"]["seagrass_cells_to_background"] >= 0.95
-    assert any("--threshold none" in w for w in prov["warnings"])
+    assert any("threshold None" in w for w in prov["warnings"])
     assert any(m.startswith("warning: pseudo-labelling collapsed") for m in messages)
 
 
@@ -248,7 +251,7 @@ def _cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
         (["--class-weights", "1,a,1,1"], "comma-separated numbers"),
         (["--threshold", "high"], "--threshold must be a number"),
         (["--epochs", "0"], "--epochs must be positive"),
-        (["--patch-size", "8"], "patch size must be at least 32"),
+        (["--patch-size", "8"], "patch_size must be at least 32"),
         (["--val-images", "x"], "go together"),
         (["--cell-labels", "/nonexistent/cells.csv"], "labels file not found"),
         (["--resume"], "no checkpoint"),
@@ -323,6 +326,11 @@ def test_cli_trains_and_writes_a_bundle(
             "1",
             "--threshold",
             "0.6",
+            # The collapse trap needs a random ResNet-18's nearly parallel features.
+            "--init",
+            "random",
+            "--backbone",
+            "resnet18",
             "--class-weights",
             "1,1,1,1",
         ]

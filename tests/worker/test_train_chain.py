@@ -19,6 +19,7 @@ from app.images.models import Image
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.jobs.schemas import TrainRecipeParams
+from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.review.service import rank_images
@@ -31,6 +32,10 @@ pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(400)]
 TINY = {"epochs": 1, "patch_size": 32, "batch_size": 8}
 RECIPE = TrainRecipeParams.model_validate(
     {"simclr": TINY, "seafeats": TINY, "seaclip": TINY, "pseudo_label": {"patch_size": 32}}
+).model_dump(mode="json", exclude_none=True)
+# SimCLR on request: SeaFeats then starts from the encoder the chain pretrains first.
+WITH_SIMCLR = TrainRecipeParams.model_validate(
+    {**RECIPE, "seafeats": {**TINY, "init": "simclr"}}
 ).model_dump(mode="json", exclude_none=True)
 FINISHED = ("succeeded", "failed", "cancelled")
 NO_WEIGHTS = "/nonexistent/clip-weights.pt"
@@ -55,10 +60,12 @@ def with_clip(stack: Stack, monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
     get_settings.cache_clear()
 
 
-def _train(stack: Stack, worker: WorkerProcess, project_id: int) -> Job:
+def _train(
+    stack: Stack, worker: WorkerProcess, project_id: int, recipe: dict[str, Any] = RECIPE
+) -> Job:
     with stack.factory() as session:
         chain = jobs.submit_job(
-            session, stack.queue, project_id=project_id, kind="train", inputs=RECIPE, user_id=None
+            session, stack.queue, project_id=project_id, kind="train", inputs=recipe, user_id=None
         )
         # Pressing twice answers with the chain already queued or running.
         with pytest.raises(jobs.JobConflict) as conflict:
@@ -67,7 +74,7 @@ def _train(stack: Stack, worker: WorkerProcess, project_id: int) -> Job:
                 stack.queue,
                 project_id=project_id,
                 kind="train",
-                inputs=RECIPE,
+                inputs=recipe,
                 user_id=None,
             )
         assert conflict.value.existing.id == chain.id
@@ -111,7 +118,8 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
     assert not before["seaclip"].run and before["seaclip"].why.startswith("skipped: ")
     assert "weights import" in (before["seaclip"].how_to_enable or "")
     assert "SeaCLIP will be skipped" in plan.summary
-    assert before["simclr"].run  # no encoder yet
+    # SeaFeats starts from EfficientNet-Lite0's ImageNet weights: no SimCLR pretext.
+    assert not before["simclr"].run and "ImageNet weights" in before["simclr"].why
     env = {**stack.env(), "SEAGRASS_CLIP_PRETRAINED": NO_WEIGHTS}
     worker = WorkerProcess(env, stack.root / "no-clip.log", pool="solo").wait_ready()
     try:
@@ -119,8 +127,8 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
     finally:
         worker.stop()
     steps = _steps(chain)
-    assert [s for s, v in steps.items() if v["run"]] == ["simclr", "seafeats", "predict"]
-    assert all(steps[s]["state"] == "succeeded" for s in ("simclr", "seafeats", "predict"))
+    assert [s for s, v in steps.items() if v["run"]] == ["seafeats", "predict"]
+    assert all(steps[s]["state"] == "succeeded" for s in ("seafeats", "predict"))
     assert steps["seaclip"]["why"] == before["seaclip"].why  # and after
     assert chain.result is not None and "SeaFeats #" in chain.result["summary"]
     (only,) = _assert_every_image_predicted(stack, survey.project_id)
@@ -132,11 +140,20 @@ def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_mode
 ) -> None:
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=4, name="CLIP")
-        steps = plan_recipe(session, survey.project_id).steps
+        asked = TrainRecipeParams.model_validate(WITH_SIMCLR)
+        steps = plan_recipe(session, survey.project_id, asked).steps
         assert all(s.run for s in steps), steps
-    chain = _train(stack, worker, survey.project_id)
+    chain = _train(stack, worker, survey.project_id, WITH_SIMCLR)
     steps = _steps(chain)
     assert all(s["state"] == "succeeded" for s in steps.values()), steps
+    with stack.factory() as session:
+        trained = session.get(Job, steps["seafeats"]["job_id"])
+        assert trained is not None and trained.result is not None
+        version = session.get(ModelVersion, trained.result["model_version_id"])
+        assert version is not None
+        pretrain = steps["simclr"]["job_id"]
+        assert version.hyperparameters["init"] == f"simclr job {pretrain}"
+        assert version.hyperparameters["backbone"] == "efficientnet_lite0"
     stored = _assert_every_image_predicted(stack, survey.project_id)
     with stack.factory() as session:
         answer = serving(session, survey.project_id)

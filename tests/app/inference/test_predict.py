@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from app.inference.service import caller_key
-from ml.prediction import ImagePrediction
+from ml.image_prediction import ImagePrediction
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import jpeg_bytes, multipart, multipart_headers, png_header_claiming
 from tests.app.inference.conftest import CLASSES, InferEnv, make_env

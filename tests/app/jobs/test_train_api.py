@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from sqlalchemy import select
 
+from app.flows.recipe import plan_recipe
 from app.jobs.models import Job
+from app.jobs.schemas import TrainRecipeParams
 from tests.app.conftest import assert_problem
 from tests.app.jobs.conftest import JobsEnv
 
@@ -15,7 +17,12 @@ def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: Jo
     body = jobs_env.api.client.get(f"{jobs_env.base}/train", headers=jobs_env.owner).json()
     steps = {s["step"]: s for s in body["plan"]["steps"]}
     assert list(steps) == ["simclr", "seafeats", "pseudo_label", "seaclip", "predict"]
-    assert steps["simclr"]["run"] and steps["seafeats"]["run"] and steps["predict"]["run"]
+    assert steps["seafeats"]["run"] and steps["predict"]["run"]
+    # SeaFeats starts from EfficientNet-Lite0's ImageNet weights: no SimCLR by default,
+    # and the plan says how to ask for it.
+    assert not steps["simclr"]["run"]
+    assert "efficientnet_lite0's ImageNet weights" in steps["simclr"]["why"]
+    assert '"simclr"' in steps["simclr"]["how_to_enable"]
     assert not steps["pseudo_label"]["run"] and not steps["seaclip"]["run"]
     assert steps["pseudo_label"]["why"].startswith("skipped: they need CLIP weights")
     assert steps["seaclip"]["why"].startswith("skipped: No CLIP weights")
@@ -48,6 +55,24 @@ def test_train_starts_one_chain_with_the_policy_settings_and_a_second_press_is_4
     assert again.json()["existing_job"]["id"] == job["id"]
     assert len(jobs_env.messages()) == 1
     assert client.get(f"{base}/train", headers=owner).json()["job"]["id"] == job["id"]
+
+
+def test_asking_for_simclr_or_a_random_init_backbone_plans_the_pretraining(
+    jobs_env: JobsEnv,
+) -> None:
+    client, base, owner = jobs_env.api.client, jobs_env.base, jobs_env.owner
+    started = client.post(f"{base}/train", json={"seafeats": {"init": "simclr"}}, headers=owner)
+    assert started.status_code == 202, started.text
+    steps = {s["step"]: s for s in started.json()["plan"]["steps"]}
+    assert steps["simclr"]["run"] and "starting point" in steps["simclr"]["why"]
+    inputs = started.json()["job"]["inputs"]
+    # SimCLR pretrains SeaFeats' network, whichever it is.
+    assert inputs["simclr"]["backbone"] == inputs["seafeats"]["backbone"] == "efficientnet_lite0"
+    with jobs_env.api.app.state.sessionmaker() as session:
+        resnet = TrainRecipeParams.model_validate({"seafeats": {"backbone": "resnet18"}})
+        plan = plan_recipe(session, jobs_env.survey.project_id, resnet)
+    assert plan.steps[0].run  # ResNet-18 has no packaged ImageNet weights: SimCLR pays
+    assert resnet.simclr.backbone == "resnet18"
 
 
 def test_identical_job_answers_409_with_that_job(jobs_env: JobsEnv) -> None:
@@ -94,6 +119,20 @@ def test_hostile_train_requests(jobs_env: JobsEnv) -> None:
     assert_problem(client.post("/api/v1/projects/999999/train", headers=owner), 404)
     stranger = api.user("stranger@example.org")
     assert_problem(client.post(f"{base}/train", headers=stranger), 404)
+    # A backbone that does not exist, or a SimCLR encoder of another network than SeaFeats'.
+    for body in (
+        {"seafeats": {"backbone": "vgg99"}},
+        {"simclr": {"backbone": "resnet18"}, "seafeats": {"backbone": "efficientnet_lite0"}},
+        {"seaclip": {"init": "simclr"}},
+    ):
+        response = client.post(f"{base}/train", json=body, headers=owner)
+        assert_problem(response, 422)
+    assert (
+        "unknown backbone 'vgg99'"
+        in client.post(
+            f"{base}/train", json={"seafeats": {"backbone": "vgg99"}}, headers=owner
+        ).text
+    )
     assert_problem(client.get(f"{base}/train", headers=stranger), 404)
     # A project without tagged images cannot train yet: said at once, nothing queued.
     empty = api.project(owner)["id"]

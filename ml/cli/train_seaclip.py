@@ -1,20 +1,29 @@
-"""``train seaclip``: registered into ``train`` through ``ml.cli.train.TRAINER_REGISTRARS``."""
+"""``train seaclip``: a subcommand of ``train`` (``ml.cli.train``)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from ml.cli.common import (
+    add_backbone_argument,
+    add_grid_arguments,
+    add_run_arguments,
+    parse_class_list,
+    report_bundle,
+    require_data_dir,
+    require_positive,
+    run_with_progress,
+)
 from ml.errors import SeagrassError
+from ml.options import AUGMENTATIONS, DEFAULT_INIT
 
 
 def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from ml.cli.train import add_backbone_argument, add_grid_arguments, add_run_arguments
-
     parser = train_subparsers.add_parser(
         "seaclip",
         help="SeaCLIP: per-patch classifier trained on CLIP pseudo-labels (`pseudo-label`)",
-        description="Trains a ResNet-18 patch classifier on the cells CSV written by "
+        description="Trains a patch classifier on the cells CSV written by "
         "`seagrass pseudo-label` for the same --data folder (ROOT/<Class>/*.jpg, or any "
         "layout with --classes). "
         "Reviewed cells (--cell-labels) override the pseudo-labels of those cells.",
@@ -24,9 +33,9 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
     parser.add_argument("--out", required=True, help="model bundle to write")
     parser.add_argument(
         "--init",
-        default="random",
-        help="random, imagenet (the backbone's packaged ImageNet weights), an ImageNet "
-        "state dict file, an encoder from `train simclr`, or a model bundle",
+        default=DEFAULT_INIT,
+        help=f"imagenet (the backbone's packaged ImageNet weights; default {DEFAULT_INIT}), "
+        "random, an ImageNet state dict file, an encoder from `train simclr`, or a bundle",
     )
     add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=64)
@@ -39,9 +48,9 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
     )
     parser.add_argument(
         "--augment",
-        choices=("none", "flips", "strong"),
+        choices=AUGMENTATIONS,
         default=None,
-        help="training augmentation (default flips; strong with --resume-from)",
+        help="training augmentation (default flip; strong with --resume-from)",
     )
     parser.add_argument("--val-images", default=None, help="validation images folder")
     parser.add_argument("--val-labels", default=None, help="validation cells CSV")
@@ -49,7 +58,7 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
 
 
 def run_seaclip(args: argparse.Namespace) -> int:
-    from ml.cli.train import require_data_dir, require_positive, run_with_progress
+    from ml.training.config import SeaClipConfig
     from ml.training.seaclip import train_seaclip
 
     require_data_dir(args.data)
@@ -70,13 +79,7 @@ def run_seaclip(args: argparse.Namespace) -> int:
         raise SeagrassError("--val-images and --val-labels go together")
     if Path(args.out).is_dir():
         raise SeagrassError(f"--out is a folder, expected a model file path: {args.out}")
-    classes = [c.strip() for c in args.classes.split(",")] if args.classes else None
-    bundle = run_with_progress(
-        "seaclip",
-        train_seaclip,
-        data_dir=args.data,
-        pseudo_labels=args.pseudo_labels,
-        out=args.out,
+    config = SeaClipConfig(
         init=args.init,
         backbone=args.backbone,
         epochs=args.epochs,
@@ -85,21 +88,25 @@ def run_seaclip(args: argparse.Namespace) -> int:
         patch_size=args.patch_size,
         rows=args.rows,
         cols=args.cols,
-        classes=classes,
+        classes=parse_class_list(args.classes),
         class_weights=args.class_weights,
+        augment=args.augment,
+        seed=args.seed,
+    )
+    bundle = run_with_progress(
+        "seaclip",
+        train_seaclip,
+        data_dir=args.data,
+        pseudo_labels=args.pseudo_labels,
+        out=args.out,
+        config=config,
         cell_labels=args.cell_labels,
         resume_from=args.resume_from,
         resume=args.resume,
-        augment=args.augment,
         val_images=args.val_images,
         val_labels=args.val_labels,
-        seed=args.seed,
         device=args.device,
         num_threads=args.threads,
     )
-    for warning in bundle.meta.provenance.get("warnings", []):
-        print(f"warning: {warning}")
-    history = bundle.meta.provenance.get("history") or [{}]
-    loss = history[-1].get("loss")
-    print(f"saved {args.out}" + (f" (final loss {loss:.4f})" if isinstance(loss, float) else ""))
+    report_bundle(bundle, args.out)
     return 0
