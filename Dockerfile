@@ -20,9 +20,10 @@ RUN pip install --index-url "${TORCH_INDEX_URL}" \
 
 WORKDIR /opt/seagrass
 
-# The other dependencies, read from pyproject.toml, so code edits do not reinstall them.
+# The other dependencies (the library's and the service extra's), read from
+# pyproject.toml, so code edits do not reinstall them.
 COPY pyproject.toml ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print('\n'.join(p['dependencies'] + p['optional-dependencies']['service']))" \
         > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
@@ -35,7 +36,7 @@ COPY worker ./worker
 COPY ml ./ml
 COPY migrations ./migrations
 COPY frontend ./frontend
-RUN pip install --no-deps -e . && python -c "import app.main, worker, ml"
+RUN pip install --no-deps -e ".[service]" && python -c "import app.main, worker, ml"
 
 # Files (uploads, models, exports, installed weights, the kept secret key) live on a
 # volume at /data.
