@@ -42,3 +42,6 @@ SEAFEATS_PATCH_SIZE = 64
 SEAFEATS_LR = 1e-4
 SEAFEATS_BATCH_SIZE = 3
 SEAFEATS_LABEL_FEATURES = "patch"
+# How SeaFeats encodes cells for its templates: each cell alone, or pooled from the
+# whole-image pass (the paper's way).
+LABEL_FEATURES: tuple[str, ...] = ("whole", "patch")

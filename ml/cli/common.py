@@ -103,3 +103,67 @@ def report_bundle(bundle: Any, out: str) -> None:
     if isinstance(loss, float):
         summary += f" (final loss {loss:.4f})"
     print(summary)
+
+
+def add_classifier_arguments(
+    parser: argparse.ArgumentParser, *, init: str, epochs: int, lr: float, batch_size: int
+) -> None:
+    """The options SeaFeats and SeaCLIP share (their ``ClassifierConfig`` fields and what
+    each run reads: reviewed cells, a bundle to fine-tune, a validation set)."""
+    parser.add_argument(
+        "--init",
+        default=init,
+        help=f"imagenet (the backbone's packaged ImageNet weights; default {init}), random, "
+        "an ImageNet state dict file, an encoder file from `train simclr`, or a model bundle",
+    )
+    add_backbone_argument(parser)
+    add_run_arguments(parser, epochs=epochs, lr=lr, batch_size=batch_size)
+    parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
+    parser.add_argument("--classes", default=None, help="class list, background first")
+    parser.add_argument("--cell-labels", default=None, help="reviewed cells CSV (overrides)")
+    parser.add_argument(
+        "--resume-from", default=None, help="fine-tune a trained bundle (strong augmentation)"
+    )
+    parser.add_argument("--val-images", default=None, help="validation images folder")
+    parser.add_argument("--val-labels", default=None, help="validation cells CSV")
+
+
+def classifier_fields(args: argparse.Namespace) -> dict[str, Any]:
+    """The ``ClassifierConfig`` fields the shared options give."""
+    if (args.val_images is None) != (args.val_labels is None):
+        raise SeagrassError("--val-images and --val-labels go together")
+    return {
+        "init": args.init,
+        "backbone": args.backbone,
+        "epochs": args.epochs,
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "patch_size": args.patch_size,
+        "rows": args.rows,
+        "cols": args.cols,
+        "classes": parse_class_list(args.classes),
+        "class_weights": args.class_weights,
+        "seed": args.seed,
+    }
+
+
+def train_classifier(
+    desc: str, trainer: Callable[..., Any], args: argparse.Namespace, **inputs: Any
+) -> int:
+    """Run a classifier trainer on the shared options' data and report the bundle."""
+    bundle = run_with_progress(
+        desc,
+        trainer,
+        data_dir=args.data,
+        out=args.out,
+        cell_labels=args.cell_labels,
+        resume_from=args.resume_from,
+        resume=args.resume,
+        val_images=args.val_images,
+        val_labels=args.val_labels,
+        device=args.device,
+        num_threads=args.threads,
+        **inputs,
+    )
+    report_bundle(bundle, args.out)
+    return 0

@@ -9,18 +9,19 @@ import argparse
 
 from ml.cli.common import (
     add_backbone_argument,
+    add_classifier_arguments,
     add_grid_arguments,
     add_run_arguments,
-    parse_class_list,
+    classifier_fields,
     parse_threshold,
-    report_bundle,
     require_data_dir,
     require_positive,
     run_with_progress,
+    train_classifier,
 )
 from ml.cli.train_seaclip import register_seaclip
-from ml.errors import SeagrassError
 from ml.options import (
+    LABEL_FEATURES,
     SEAFEATS_BATCH_SIZE,
     SEAFEATS_EPOCHS,
     SEAFEATS_INIT,
@@ -113,18 +114,14 @@ def _register_seafeats(
     )
     parser.add_argument("--data", required=True, help="folder with one subfolder per class")
     parser.add_argument("--out", required=True, help="model bundle to write")
-    parser.add_argument(
-        "--init",
-        default=SEAFEATS_INIT,
-        help=f"imagenet (the backbone's packaged ImageNet weights; default {SEAFEATS_INIT}), "
-        "random, an ImageNet state dict file, an encoder file from `train simclr`, or a "
-        "model bundle",
+    add_classifier_arguments(
+        parser,
+        init=SEAFEATS_INIT,
+        epochs=SEAFEATS_EPOCHS,
+        lr=SEAFEATS_LR,
+        batch_size=SEAFEATS_BATCH_SIZE,
     )
-    add_backbone_argument(parser)
     add_grid_arguments(parser, patch_size=SEAFEATS_PATCH_SIZE)
-    add_run_arguments(
-        parser, epochs=SEAFEATS_EPOCHS, lr=SEAFEATS_LR, batch_size=SEAFEATS_BATCH_SIZE
-    )
     parser.add_argument(
         "--threshold",
         default="none",
@@ -140,20 +137,12 @@ def _register_seafeats(
     )
     parser.add_argument(
         "--label-features",
-        choices=("whole", "patch"),
+        choices=LABEL_FEATURES,
         default=SEAFEATS_LABEL_FEATURES,
         help="how cells are encoded for templates and pseudo-labels: patch (each cell "
         "alone; default, measured better at small cells) or whole (pooled from the "
         "whole-image pass, as the paper)",
     )
-    parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
-    parser.add_argument("--classes", default=None, help="class list, background first")
-    parser.add_argument("--cell-labels", default=None, help="reviewed cells CSV (overrides)")
-    parser.add_argument(
-        "--resume-from", default=None, help="fine-tune a trained bundle (strong augmentation)"
-    )
-    parser.add_argument("--val-images", default=None, help="validation images folder")
-    parser.add_argument("--val-labels", default=None, help="validation cells CSV")
     parser.set_defaults(func=_run_seafeats)
 
 
@@ -165,37 +154,10 @@ def _run_seafeats(args: argparse.Namespace) -> int:
     require_positive(
         epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, encoder_lr=args.encoder_lr
     )
-    if (args.val_images is None) != (args.val_labels is None):
-        raise SeagrassError("--val-images and --val-labels go together")
     config = SeaFeatsConfig(
-        init=args.init,
-        backbone=args.backbone,
-        epochs=args.epochs,
-        lr=args.lr,
+        **classifier_fields(args),
         encoder_lr=args.encoder_lr,
         label_features=args.label_features,
-        batch_size=args.batch_size,
-        patch_size=args.patch_size,
-        rows=args.rows,
-        cols=args.cols,
         threshold=parse_threshold(args.threshold),
-        class_weights=args.class_weights,
-        classes=parse_class_list(args.classes),
-        seed=args.seed,
     )
-    bundle = run_with_progress(
-        "seafeats",
-        train_seafeats,
-        data_dir=args.data,
-        out=args.out,
-        config=config,
-        cell_labels=args.cell_labels,
-        resume_from=args.resume_from,
-        resume=args.resume,
-        val_images=args.val_images,
-        val_labels=args.val_labels,
-        device=args.device,
-        num_threads=args.threads,
-    )
-    report_bundle(bundle, args.out)
-    return 0
+    return train_classifier("seafeats", train_seafeats, args, config=config)

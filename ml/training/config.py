@@ -22,6 +22,7 @@ from ml.models import BACKBONES, DEFAULT_BACKBONE
 from ml.options import (
     AUGMENTATIONS,
     DEFAULT_INIT,
+    LABEL_FEATURES,
     SEAFEATS_BATCH_SIZE,
     SEAFEATS_EPOCHS,
     SEAFEATS_INIT,
@@ -30,8 +31,6 @@ from ml.options import (
     SEAFEATS_PATCH_SIZE,
 )
 from ml.training.common import TrainingError
-
-LABEL_FEATURES = ("whole", "patch")
 
 
 class ConfigError(TrainingError):

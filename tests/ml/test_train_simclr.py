@@ -131,7 +131,7 @@ def test_errors(survey: SyntheticSurvey, tmp_path: Path) -> None:
         train_simclr(tmp_path / "empty", out=tmp_path / "e.pt", epochs=1)
     with pytest.raises(SeagrassError, match="at least 2"):
         train_simclr(survey.root, out=tmp_path / "e.pt", epochs=1, batch_size=1)
-    with pytest.raises(SeagrassError, match="crop size"):
+    with pytest.raises(SeagrassError, match="crop_size must be at least 32"):
         train_simclr(survey.root, out=tmp_path / "e.pt", epochs=1, crop_size=16)
 
 
