@@ -251,11 +251,9 @@ def _init_from(
         elif version_backbone(current) != backbone:
             why = f"the active {kind.value} model is a {version_backbone(current)}, not {backbone}"
         else:
-            why = ""
-        if why:
-            start, parent, how = _init_from(session, store, job, "auto", backbone, tmp)
-            return start, parent, f"{how}; {why}"
-        init = f"model:{current.id}"  # type: ignore[union-attr]
+            return _init_from(session, store, job, f"model:{current.id}", backbone, tmp)
+        start, parent, how = _init_from(session, store, job, "auto", backbone, tmp)
+        return start, parent, f"{how}; {why}"
     if init == "auto":
         # ImageNet weights where the backbone ships them (measured best), else SeaFeats'
         # SimCLR encoder (the paper's recipe for a random start), else random.
