@@ -80,7 +80,12 @@ def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -
         why="",
     )
     if not wants:
-        start = f"{backbone}'s ImageNet weights" if init in ("active", "auto", "imagenet") else init
+        starts = {
+            "active": f"the active SeaFeats model, else {backbone}'s ImageNet weights",
+            "auto": f"{backbone}'s ImageNet weights",
+            "imagenet": f"{backbone}'s ImageNet weights",
+        }
+        start = starts.get(init, init)
         step.why = f"skipped: SeaFeats starts from {start}; SimCLR pays for a random init"
         step.how_to_enable = 'Train with seafeats init "simclr" pretrains one first'
     elif latest_encoder(session, project_id, backbone) is not None:
