@@ -144,6 +144,52 @@ def matmul_gflops(dtype: torch.dtype, device: torch.device, max_call_s: float = 
     return best
 
 
+# The matmul probed beside each timed model run: big enough for full-rate kernels, short
+# enough (tens of ms) to sit between runs without moving the load it measures.
+PAIRED_MATMUL_N = 1024
+
+
+def matmul_rate_at(dtype: torch.dtype, device: torch.device, n: int = PAIRED_MATMUL_N) -> float:
+    """GFLOP/s of the best of three n x n matmuls right now."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        _sync(device)
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+@dataclass
+class Paired:
+    """Model run times, each with the matmul rate measured right after it.
+
+    On a shared machine the load moves between a rate measured once and the runs it
+    is compared with; a share taken per pair compares like with like.
+    """
+
+    seconds: list[float]
+    rates: list[float]
+
+    def shares(self, flops: float) -> list[float]:
+        return [flops / s / 1e9 / r for s, r in zip(self.seconds, self.rates, strict=True)]
+
+
+def timed_paired(
+    fn: Callable[[], object], runs: int, dtype: torch.dtype, device: torch.device
+) -> Paired:
+    seconds, rates = [], []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        seconds.append(time.perf_counter() - start)
+        rates.append(matmul_rate_at(dtype, device))
+    return Paired(seconds, rates)
+
+
 def count_flops(bundle: ModelBundle, path: str, width: int, height: int) -> int:
     """FLOPs of one image on ``path`` at width x height (counted on the meta device)."""
     model = copy.deepcopy(bundle.model).to("meta").eval()
@@ -269,19 +315,9 @@ def section_reference_and_native(
     # The first call ran each candidate variant once: a call takes about its share.
     runs = runs_within(first / len(fast.candidates), args.runs, budget.seconds / 10)
     fast_times = timed(lambda: fast.predict(jpeg), runs)
-    loaded = fast.load(jpeg)
-    compute_times = timed(lambda: fast.model_logits(loaded), runs)
     b_median = statistics.median(fast_times)
-    used, rate = rates.of(fast)
-    rate = max(rate, matmul_gflops(torch.float32 if used == "fp32" else torch.bfloat16, device))
-    achieved = flops_ours / statistics.median(compute_times) / 1e9
     print(f"(b) {fmt_times(fast_times)}   (decode + preprocessing + both models)")
-    print(f"    models only: {fmt_times(compute_times)}")
-    print(
-        f"    ran in: {ran_in(fast)}; achieved {achieved:.0f} GFLOP/s on the models = "
-        f"{100 * achieved / rate:.0f}% of the {used} matmul rate {rate:.0f} GFLOP/s "
-        f"(the higher of two measurements); {100 * achieved / rates.fp32:.0f}% of fp32"
-    )
+    used, share = report_share(fast, jpeg, flops_ours, runs, rates, device)
     print(f"(a)/(b) = {ref / b_median:.1f}x")
     if used != "fp32" and budget.allows(3 * b_median, "the bf16-vs-fp32 accuracy check"):
         plain = Predictor(bundles, device=device, patch_size=None, precision="fp32")
@@ -291,7 +327,79 @@ def section_reference_and_native(
             f"{np.abs(ours.probs - exact.probs).max():.4f}, same argmax "
             f"{int((ours.labels == exact.labels).sum())}/{len(exact.labels)}"
         )
-    return NativeResult(reference_s=ref, predictor_s=b_median, share=achieved / rate, used=used)
+    return NativeResult(reference_s=ref, predictor_s=b_median, share=share, used=used)
+
+
+def report_share(
+    predictor: Predictor, jpeg: bytes, flops: int, runs: int, rates: Rates, device: torch.device
+) -> tuple[str, float]:
+    """Time the models alone and print their share of the matmul rate of the precision
+    they ran in: per run against a matmul measured right after it (the median of those
+    shares), and against the rate measured at the start."""
+    loaded = predictor.load(jpeg)
+    used, start_rate = rates.of(predictor)
+    paired = timed_paired(
+        lambda: predictor.model_logits(loaded),
+        runs,
+        torch.float32 if used == "fp32" else torch.bfloat16,
+        device,
+    )
+    share = statistics.median(paired.shares(flops))
+    achieved = flops / statistics.median(paired.seconds) / 1e9
+    print(f"    models only: {fmt_times(paired.seconds)}")
+    print(
+        f"    ran in: {ran_in(predictor)}; achieved {achieved:.0f} GFLOP/s on the models = "
+        f"{100 * share:.0f}% of the {used} matmul rate (median of per-run shares against "
+        f"a {PAIRED_MATMUL_N}^3 matmul right after each run: "
+        f"{', '.join(f'{r:.0f}' for r in paired.rates)} GFLOP/s); "
+        f"{100 * achieved / start_rate:.0f}% of the {start_rate:.0f} GFLOP/s measured at the start"
+    )
+    return used, share
+
+
+@dataclass
+class BackboneResult:
+    backbone: str
+    seconds: float
+    share: float
+    used: str
+
+
+def section_native_backbone(
+    args: argparse.Namespace,
+    device: torch.device,
+    jpeg: bytes,
+    rates: Rates,
+    budget: Budget,
+    native: NativeResult,
+    backbone: str,
+) -> BackboneResult | None:
+    """SeaFeats on another backbone at native resolution: its share of the matmul rate."""
+    print(f"\n== (b) again for SeaFeats on {backbone} alone, native resolution")
+    # Its FLOPs are a fraction of ResNet-18's, its time need not be: a few of (b)'s calls.
+    if not budget.allows(3 * native.predictor_s, f"the {backbone} measurement"):
+        return None
+    torch.manual_seed(args.seed)
+    bundle = new_bundle(
+        "seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None, backbone=backbone
+    )
+    bundle.model.eval()
+    flops = count_flops(bundle, "whole", WIDTH, HEIGHT)
+    predictor = Predictor(
+        [bundle], device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
+    )
+    start = time.perf_counter()
+    predictor.predict(jpeg)
+    first = time.perf_counter() - start
+    print(
+        f"    FLOPs per photo {flops / 1e9:.0f} G (depthwise convolutions counted per "
+        f"group); first call {first:.1f} s (measures the variants)"
+    )
+    runs = runs_within(first / len(predictor.candidates), args.runs, budget.seconds / 20)
+    photo_s = statistics.median(timed(lambda: predictor.predict(jpeg), runs))
+    print(f"    {photo_s:.3f} s per photo (decode + preprocessing + the model)")
+    used, share = report_share(predictor, jpeg, flops, runs, rates, device)
+    return BackboneResult(backbone, photo_s, share, used)
 
 
 def train_budgeted(train_root: Path, out: Path, budget_s: float, max_epochs: int) -> ModelBundle:
@@ -531,6 +639,7 @@ def main() -> int:
     print("\n== machine matmul rate (n grows while one call stays short)")
     rates = measure_rates(device)
     native = section_reference_and_native(args, device, jpeg, rates, budget)
+    other = section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
     trained, default, roots = section_resolution(args, device, jpeg, work, budget)
     default_s, gate = section_default(args, device, jpeg, trained, default, roots, budget)
 
@@ -542,6 +651,11 @@ def main() -> int:
         f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
         f"{native.used} matmul rate (target >= 60% of fp32)"
     )
+    if other is not None:
+        print(
+            f"(b) {other.backbone:<18} {other.seconds:7.3f} s/photo (seafeats alone); "
+            f"{100 * other.share:.0f}% of the {other.used} matmul rate"
+        )
     print(
         f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
         f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"

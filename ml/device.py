@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 from functools import lru_cache
 
@@ -32,7 +33,26 @@ def cpu_has_fast_bf16() -> bool:
     even try it there: a single large bf16 matmul can take minutes.
     """
     flags = _cpuinfo()
-    return "amx_bf16" in flags or "avx512_bf16" in flags
+    return ("amx_bf16" in flags or "avx512_bf16" in flags) and not _onednn_caps_bf16()
+
+
+# ``ONEDNN_MAX_CPU_ISA`` values (oneDNN's ISA names) that still include bf16 units.
+_BF16_ISAS = ("BF16", "AMX", "FP16", "AVX10")
+
+
+def onednn_isa_cap() -> str | None:
+    """The instruction set ``ONEDNN_MAX_CPU_ISA`` (or ``DNNL_MAX_CPU_ISA``) limits oneDNN
+    to ("AVX2", ...), or None when it may use everything the CPU has."""
+    cap = os.environ.get("ONEDNN_MAX_CPU_ISA") or os.environ.get("DNNL_MAX_CPU_ISA") or ""
+    cap = cap.strip().upper()
+    return None if cap in ("", "ALL", "DEFAULT") else cap
+
+
+def _onednn_caps_bf16() -> bool:
+    """True when oneDNN's ISA cap (``AVX2``, ``AVX512_CORE``...) excludes bf16 units:
+    oneDNN then emulates bf16 even on a CPU whose flags list it."""
+    cap = onednn_isa_cap()
+    return cap is not None and not any(name in cap for name in _BF16_ISAS)
 
 
 @lru_cache(maxsize=1)
@@ -48,7 +68,9 @@ def device_name(device: torch.device) -> str:
     """What a timing on ``device`` depends on: the GPU's or the CPU's model name."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return cpu_model()
+    cap = onednn_isa_cap()
+    # A capped oneDNN runs other kernels on the same CPU: its timings are another machine's.
+    return f"{cpu_model()} (oneDNN ISA capped at {cap})" if cap else cpu_model()
 
 
 def autocast_dtype(device: torch.device) -> torch.dtype | None:

@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from bench.inference import Budget, matmul_gflops, runs_within
+from bench.inference import Budget, Paired, matmul_gflops, runs_within, timed_paired
 
 
 def test_matmul_probe_stops_at_the_first_size_that_is_slow() -> None:
@@ -29,3 +29,12 @@ def test_budget_says_what_it_skips(capsys: pytest.CaptureFixture[str]) -> None:
     assert budget.allows(30.0, "something short")
     assert not budget.allows(120.0, "the long part")
     assert "skipped the long part" in capsys.readouterr().out
+
+
+def test_paired_shares_compare_each_run_with_the_rate_measured_after_it() -> None:
+    paired = timed_paired(lambda: None, 2, torch.float32, torch.device("cpu"))
+    assert len(paired.seconds) == len(paired.rates) == 2
+    assert all(rate > 0 for rate in paired.rates)
+    fixed = Paired(seconds=[1.0, 2.0], rates=[100.0, 50.0])
+    # 100 GFLOP in 1 s at 100 GFLOP/s and in 2 s at 50 GFLOP/s: both all of the rate.
+    assert fixed.shares(100e9) == pytest.approx([1.0, 1.0])
