@@ -107,6 +107,8 @@ class Stages:
     def mark(self, name: str) -> float:
         now = time.perf_counter() - self.start
         self.marks.append((name, now))
+        # Printed as it happens too: a run stopped early still shows where the time went.
+        print(f"    [{now:7.1f} s] {name}", flush=True)
         return now
 
 

@@ -58,6 +58,10 @@ BASE: dict[str, Any] = {
 }
 
 
+# The default backbone and init (EfficientNet-Lite0 from its packaged ImageNet weights).
+EFFNET: dict[str, Any] = {"backbone": "efficientnet_lite0", "init": "imagenet"}
+
+
 @dataclass(frozen=True)
 class Recipe:
     """SeaFeats settings over ``BASE``; ``simclr`` pretrains the encoder first."""
@@ -84,16 +88,32 @@ RECIPES: dict[str, Recipe] = {
     ),
     "random-enc-lr-1e-5": Recipe("random init, encoder lr 1e-5", {"encoder_lr": 1e-5}),
     "random-lr-1e-3": Recipe("random init, head lr 1e-3 (encoder 1e-4)", {"lr": 1e-3}),
-    "effnet-imagenet": Recipe(
-        "EfficientNet-Lite0, ImageNet init",
-        {"backbone": "efficientnet_lite0", "init": "imagenet"},
-    ),
+    "effnet-imagenet": Recipe("EfficientNet-Lite0, ImageNet init", EFFNET),
     "effnet-imagenet-5ep": Recipe(
-        "EfficientNet-Lite0, ImageNet init, 5 epochs",
-        {"backbone": "efficientnet_lite0", "init": "imagenet", "epochs": 5},
+        "EfficientNet-Lite0, ImageNet init, 5 epochs", {**EFFNET, "epochs": 5}
+    ),
+    # The template rule measured on the default backbone and init.
+    "effnet-imagenet-whole": Recipe(
+        "EfficientNet-Lite0 ImageNet, templates from whole-image features",
+        {**EFFNET, "label_features": "whole"},
+    ),
+    "effnet-imagenet-online": Recipe(
+        "EfficientNet-Lite0 ImageNet, pseudo-labels updated every batch",
+        {**EFFNET, "online_labels": True},
+    ),
+    "effnet-imagenet-uniform-weights": Recipe(
+        "EfficientNet-Lite0 ImageNet, all class weights 1",
+        {**EFFNET, "class_weights": [1.0, 1.0, 1.0, 1.0]},
+    ),
+    "effnet-imagenet-enc-lr-1e-5": Recipe(
+        "EfficientNet-Lite0 ImageNet, encoder lr 1e-5", {**EFFNET, "encoder_lr": 1e-5}
     ),
     "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
     "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
+    "simclr-crop32": Recipe(
+        "SimCLR 10 epochs with 32 px crops of 64 px patches, then SeaFeats",
+        simclr={"epochs": 10, "crop_size": 32},
+    ),
     "simclr-crop48": Recipe(
         "SimCLR 10 epochs with 48 px crops of 64 px patches, then SeaFeats",
         simclr={"epochs": 10, "crop_size": 48},
@@ -109,7 +129,12 @@ RECIPES: dict[str, Recipe] = {
     ),
     "supervised-effnet": Recipe(
         "upper bound: EfficientNet-Lite0 ImageNet init trained on the true cells",
-        {"backbone": "efficientnet_lite0", "init": "imagenet"},
+        EFFNET,
+        supervised=True,
+    ),
+    "supervised-effnet-20ep": Recipe(
+        "upper bound: EfficientNet-Lite0 ImageNet init on the true cells, 20 epochs",
+        {**EFFNET, "epochs": 20},
         supervised=True,
     ),
 }
@@ -313,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.list:
         for name, recipe in RECIPES.items():
-            print(f"{name:<24} {recipe.about}")
+            print(f"{name:<32} {recipe.about}")
         return 0
     if args.summary is not None:
         print(summary([r for path in args.summary for r in read_results(path)]))
