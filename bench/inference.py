@@ -68,6 +68,8 @@ ROWS, COLS = 5, 8
 WIDTH, HEIGHT = 4624, 2600
 TRAIN_CELL_PX, TEST_CELL_PX = 64, 192
 F1_TOLERANCE = 0.5  # points: a size this close to the best F1 counts as as good
+# native: (a) and (b); backbone: (b) for EfficientNet-Lite0; resolution: sizes, ensemble, int8
+SECTIONS = ("native", "backbone", "resolution")
 DEFAULT_PHOTO = REPO_ROOT.parent / "shared" / "data" / "luderick-example.jpg"
 
 
@@ -371,13 +373,14 @@ def section_native_backbone(
     jpeg: bytes,
     rates: Rates,
     budget: Budget,
-    native: NativeResult,
+    native: NativeResult | None,
     backbone: str,
 ) -> BackboneResult | None:
     """SeaFeats on another backbone at native resolution: its share of the matmul rate."""
     print(f"\n== (b) again for SeaFeats on {backbone} alone, native resolution")
     # Its FLOPs are a fraction of ResNet-18's, its time need not be: a few of (b)'s calls.
-    if not budget.allows(3 * native.predictor_s, f"the {backbone} measurement"):
+    needed = 3 * native.predictor_s if native is not None else 0.0
+    if not budget.allows(needed, f"the {backbone} measurement"):
         return None
     torch.manual_seed(args.seed)
     bundle = new_bundle(
@@ -605,6 +608,12 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=10, help="most SeaFeats epochs")
     parser.add_argument("--train-budget-s", type=float, default=150.0)
     parser.add_argument("--budget-s", type=float, default=540.0, help="whole run's budget")
+    parser.add_argument(
+        "--sections",
+        type=lambda text: set(text.split(",")),
+        default=set(SECTIONS),
+        help=f"comma-separated subset of {','.join(SECTIONS)} (default: all)",
+    )
     parser.add_argument("--photo", type=Path, default=DEFAULT_PHOTO)
     parser.add_argument("--device", default=None)
     parser.add_argument("--seed", type=int, default=0)
@@ -638,30 +647,51 @@ def main() -> int:
 
     print("\n== machine matmul rate (n grows while one call stays short)")
     rates = measure_rates(device)
-    native = section_reference_and_native(args, device, jpeg, rates, budget)
-    other = section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
-    trained, default, roots = section_resolution(args, device, jpeg, work, budget)
-    default_s, gate = section_default(args, device, jpeg, trained, default, roots, budget)
+    native = (
+        section_reference_and_native(args, device, jpeg, rates, budget)
+        if "native" in args.sections
+        else None
+    )
+    other = (
+        section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
+        if "backbone" in args.sections
+        else None
+    )
+    # Training alone takes --train-budget-s; sizes, ensemble and int8 about as long again.
+    resolution = None
+    if "resolution" in args.sections and budget.allows(
+        2 * args.train_budget_s, "the resolution question and the default size"
+    ):
+        trained, default, roots = section_resolution(args, device, jpeg, work, budget)
+        resolution = (
+            default,
+            *section_default(args, device, jpeg, trained, default, roots, budget),
+        )
 
     print("\n== summary")
     print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
-    print(f"(a) reference          {native.reference_s:7.3f} s/photo (fp32)")
-    print(
-        f"(b) Predictor, native  {native.predictor_s:7.3f} s/photo   (a)/(b) = "
-        f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
-        f"{native.used} matmul rate (target >= 60% of fp32)"
-    )
+    if native is not None:
+        print(f"(a) reference          {native.reference_s:7.3f} s/photo (fp32)")
+        print(
+            f"(b) Predictor, native  {native.predictor_s:7.3f} s/photo   (a)/(b) = "
+            f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
+            f"{native.used} matmul rate (target >= 60% of fp32)"
+        )
     if other is not None:
         print(
             f"(b) {other.backbone:<18} {other.seconds:7.3f} s/photo (seafeats alone); "
             f"{100 * other.share:.0f}% of the {other.used} matmul rate"
         )
-    print(
-        f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
-        f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"
-    )
-    if gate is not None:
-        print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
+    if resolution is None:
+        print("default resolution     not measured (out of budget)")
+    else:
+        default, default_s, gate = resolution
+        print(
+            f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
+            f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"
+        )
+        if gate is not None:
+            print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
     print(f"bench wall time        {budget.elapsed():.0f} s; load average {os.getloadavg()}")
     return 0
 
