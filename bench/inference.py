@@ -303,12 +303,7 @@ def section_reference_and_native(
     )
 
     print(f"\n== (b) Predictor, native resolution, precision {args.precision!r}")
-    fast = Predictor(
-        bundles, device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
-    )
-    start = time.perf_counter()
-    fast.predict(jpeg)
-    first = time.perf_counter() - start
+    fast, first = native_predictor(args, device, bundles, jpeg)
     print(
         f"    first call {first:.1f} s (measures the variants of "
         f"each path unless {args.plans.path} already knows this CPU and shape)"
@@ -330,6 +325,19 @@ def section_reference_and_native(
             f"{int((ours.labels == exact.labels).sum())}/{len(exact.labels)}"
         )
     return NativeResult(reference_s=ref, predictor_s=b_median, share=share, used=used)
+
+
+def native_predictor(
+    args: argparse.Namespace, device: torch.device, bundles: list[ModelBundle], jpeg: bytes
+) -> tuple[Predictor, float]:
+    """A native-resolution Predictor after its first call (which measures its variants),
+    and that call's seconds."""
+    predictor = Predictor(
+        bundles, device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
+    )
+    start = time.perf_counter()
+    predictor.predict(jpeg)
+    return predictor, time.perf_counter() - start
 
 
 def report_share(
@@ -388,12 +396,7 @@ def section_native_backbone(
     )
     bundle.model.eval()
     flops = count_flops(bundle, "whole", WIDTH, HEIGHT)
-    predictor = Predictor(
-        [bundle], device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
-    )
-    start = time.perf_counter()
-    predictor.predict(jpeg)
-    first = time.perf_counter() - start
+    predictor, first = native_predictor(args, device, [bundle], jpeg)
     print(
         f"    FLOPs per photo {flops / 1e9:.0f} G (depthwise convolutions counted per "
         f"group); first call {first:.1f} s (measures the variants)"
