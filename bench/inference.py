@@ -5,7 +5,8 @@ the CPU has bf16 units; ``--quick`` for a smoke run). It finishes in under 10 mi
 on any CPU: bf16 is only measured where the CPU has bf16 units (elsewhere it is
 emulated and one large matmul can take minutes), every matmul probe grows only while
 a call stays short, and optional sections are skipped, saying so, when the run's time
-budget (``--budget-s``) would not allow them. In one process it prints:
+budget (``--budget-s``) would not allow them; ``--sections`` runs a subset. In one
+process it prints:
 
 1. the CPU (or GPU) model, threads, load average, and the fp32 (and bf16) matmul rate;
 2. (a) the reference way: each of the 40 patches of a 4624x2600 JPEG alone as a batch
@@ -13,7 +14,9 @@ budget (``--budget-s``) would not allow them. In one process it prints:
    SeaFeats bundle on the whole-image path, a SeaCLIP bundle on the per-patch path);
 3. (b) ``Predictor`` at the same native resolution: the variant (precision and layout)
    each path ran in, the ratio (a)/(b), and the achieved GFLOP/s as a share of the
-   matmul rate of the precision it used (against plain fp32 when bf16 ran);
+   matmul rate of the precision it used, per run against a matmul timed right after
+   it (and against the rate measured at the start); then the same for SeaFeats on
+   EfficientNet-Lite0 (depthwise convolutions, counted per group);
 4. the resolution question, on photographic composites (``bench/photographic.py``):
    a SeaFeats trained for a bounded time at 64 px cells, its F1 on test images with
    192 px cells and its seconds per 4624x2600 photo at the trained size, at 2x and at
