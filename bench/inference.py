@@ -5,7 +5,8 @@ the CPU has bf16 units; ``--quick`` for a smoke run). It finishes in under 10 mi
 on any CPU: bf16 is only measured where the CPU has bf16 units (elsewhere it is
 emulated and one large matmul can take minutes), every matmul probe grows only while
 a call stays short, and optional sections are skipped, saying so, when the run's time
-budget (``--budget-s``) would not allow them. In one process it prints:
+budget (``--budget-s``) would not allow them; ``--sections`` runs a subset. In one
+process it prints:
 
 1. the CPU (or GPU) model, threads, load average, and the fp32 (and bf16) matmul rate;
 2. (a) the reference way: each of the 40 patches of a 4624x2600 JPEG alone as a batch
@@ -13,7 +14,9 @@ budget (``--budget-s``) would not allow them. In one process it prints:
    SeaFeats bundle on the whole-image path, a SeaCLIP bundle on the per-patch path);
 3. (b) ``Predictor`` at the same native resolution: the variant (precision and layout)
    each path ran in, the ratio (a)/(b), and the achieved GFLOP/s as a share of the
-   matmul rate of the precision it used (against plain fp32 when bf16 ran);
+   matmul rate of the precision it used, per run against a matmul timed right after
+   it (and against the rate measured at the start); then the same for SeaFeats on
+   EfficientNet-Lite0 (depthwise convolutions, counted per group);
 4. the resolution question, on photographic composites (``bench/photographic.py``):
    a SeaFeats trained for a bounded time at 64 px cells, its F1 on test images with
    192 px cells and its seconds per 4624x2600 photo at the trained size, at 2x and at
@@ -68,6 +71,8 @@ ROWS, COLS = 5, 8
 WIDTH, HEIGHT = 4624, 2600
 TRAIN_CELL_PX, TEST_CELL_PX = 64, 192
 F1_TOLERANCE = 0.5  # points: a size this close to the best F1 counts as as good
+# native: (a) and (b); backbone: (b) for EfficientNet-Lite0; resolution: sizes, ensemble, int8
+SECTIONS = ("native", "backbone", "resolution")
 DEFAULT_PHOTO = REPO_ROOT.parent / "shared" / "data" / "luderick-example.jpg"
 
 
@@ -142,6 +147,52 @@ def matmul_gflops(dtype: torch.dtype, device: torch.device, max_call_s: float = 
             break
         n *= 2
     return best
+
+
+# The matmul probed beside each timed model run: big enough for full-rate kernels, short
+# enough (tens of ms) to sit between runs without moving the load it measures.
+PAIRED_MATMUL_N = 1024
+
+
+def matmul_rate_at(dtype: torch.dtype, device: torch.device, n: int = PAIRED_MATMUL_N) -> float:
+    """GFLOP/s of the best of three n x n matmuls right now."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    best = float("inf")
+    for _ in range(3):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        _sync(device)
+        best = min(best, time.perf_counter() - start)
+    return 2 * n**3 / best / 1e9
+
+
+@dataclass
+class Paired:
+    """Model run times, each with the matmul rate measured right after it.
+
+    On a shared machine the load moves between a rate measured once and the runs it
+    is compared with; a share taken per pair compares like with like.
+    """
+
+    seconds: list[float]
+    rates: list[float]
+
+    def shares(self, flops: float) -> list[float]:
+        return [flops / s / 1e9 / r for s, r in zip(self.seconds, self.rates, strict=True)]
+
+
+def timed_paired(
+    fn: Callable[[], object], runs: int, dtype: torch.dtype, device: torch.device
+) -> Paired:
+    seconds, rates = [], []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        _sync(device)
+        seconds.append(time.perf_counter() - start)
+        rates.append(matmul_rate_at(dtype, device))
+    return Paired(seconds, rates)
 
 
 def count_flops(bundle: ModelBundle, path: str, width: int, height: int) -> int:
@@ -255,12 +306,7 @@ def section_reference_and_native(
     )
 
     print(f"\n== (b) Predictor, native resolution, precision {args.precision!r}")
-    fast = Predictor(
-        bundles, device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
-    )
-    start = time.perf_counter()
-    fast.predict(jpeg)
-    first = time.perf_counter() - start
+    fast, first = native_predictor(args, device, bundles, jpeg)
     print(
         f"    first call {first:.1f} s (measures the variants of "
         f"each path unless {args.plans.path} already knows this CPU and shape)"
@@ -269,19 +315,9 @@ def section_reference_and_native(
     # The first call ran each candidate variant once: a call takes about its share.
     runs = runs_within(first / len(fast.candidates), args.runs, budget.seconds / 10)
     fast_times = timed(lambda: fast.predict(jpeg), runs)
-    loaded = fast.load(jpeg)
-    compute_times = timed(lambda: fast.model_logits(loaded), runs)
     b_median = statistics.median(fast_times)
-    used, rate = rates.of(fast)
-    rate = max(rate, matmul_gflops(torch.float32 if used == "fp32" else torch.bfloat16, device))
-    achieved = flops_ours / statistics.median(compute_times) / 1e9
     print(f"(b) {fmt_times(fast_times)}   (decode + preprocessing + both models)")
-    print(f"    models only: {fmt_times(compute_times)}")
-    print(
-        f"    ran in: {ran_in(fast)}; achieved {achieved:.0f} GFLOP/s on the models = "
-        f"{100 * achieved / rate:.0f}% of the {used} matmul rate {rate:.0f} GFLOP/s "
-        f"(the higher of two measurements); {100 * achieved / rates.fp32:.0f}% of fp32"
-    )
+    used, share = report_share(fast, jpeg, flops_ours, runs, rates, device)
     print(f"(a)/(b) = {ref / b_median:.1f}x")
     if used != "fp32" and budget.allows(3 * b_median, "the bf16-vs-fp32 accuracy check"):
         plain = Predictor(bundles, device=device, patch_size=None, precision="fp32")
@@ -291,7 +327,88 @@ def section_reference_and_native(
             f"{np.abs(ours.probs - exact.probs).max():.4f}, same argmax "
             f"{int((ours.labels == exact.labels).sum())}/{len(exact.labels)}"
         )
-    return NativeResult(reference_s=ref, predictor_s=b_median, share=achieved / rate, used=used)
+    return NativeResult(reference_s=ref, predictor_s=b_median, share=share, used=used)
+
+
+def native_predictor(
+    args: argparse.Namespace, device: torch.device, bundles: list[ModelBundle], jpeg: bytes
+) -> tuple[Predictor, float]:
+    """A native-resolution Predictor after its first call (which measures its variants),
+    and that call's seconds."""
+    predictor = Predictor(
+        bundles, device=device, patch_size=None, precision=args.precision, plan_cache=args.plans
+    )
+    start = time.perf_counter()
+    predictor.predict(jpeg)
+    return predictor, time.perf_counter() - start
+
+
+def report_share(
+    predictor: Predictor, jpeg: bytes, flops: int, runs: int, rates: Rates, device: torch.device
+) -> tuple[str, float]:
+    """Time the models alone and print their share of the matmul rate of the precision
+    they ran in: per run against a matmul measured right after it (the median of those
+    shares), and against the rate measured at the start."""
+    loaded = predictor.load(jpeg)
+    used, start_rate = rates.of(predictor)
+    paired = timed_paired(
+        lambda: predictor.model_logits(loaded),
+        runs,
+        torch.float32 if used == "fp32" else torch.bfloat16,
+        device,
+    )
+    share = statistics.median(paired.shares(flops))
+    achieved = flops / statistics.median(paired.seconds) / 1e9
+    print(f"    models only: {fmt_times(paired.seconds)}")
+    print(
+        f"    ran in: {ran_in(predictor)}; achieved {achieved:.0f} GFLOP/s on the models = "
+        f"{100 * share:.0f}% of the {used} matmul rate (median of per-run shares against "
+        f"a {PAIRED_MATMUL_N}^3 matmul right after each run: "
+        f"{', '.join(f'{r:.0f}' for r in paired.rates)} GFLOP/s); "
+        f"{100 * achieved / start_rate:.0f}% of the {start_rate:.0f} GFLOP/s measured at the start"
+    )
+    return used, share
+
+
+@dataclass
+class BackboneResult:
+    backbone: str
+    seconds: float
+    share: float
+    used: str
+
+
+def section_native_backbone(
+    args: argparse.Namespace,
+    device: torch.device,
+    jpeg: bytes,
+    rates: Rates,
+    budget: Budget,
+    native: NativeResult | None,
+    backbone: str,
+) -> BackboneResult | None:
+    """SeaFeats on another backbone at native resolution: its share of the matmul rate."""
+    print(f"\n== (b) again for SeaFeats on {backbone} alone, native resolution")
+    # Its FLOPs are a fraction of ResNet-18's, its time need not be: a few of (b)'s calls.
+    needed = 3 * native.predictor_s if native is not None else 0.0
+    if not budget.allows(needed, f"the {backbone} measurement"):
+        return None
+    torch.manual_seed(args.seed)
+    bundle = new_bundle(
+        "seafeats", CLASSES, rows=ROWS, cols=COLS, patch_size=None, backbone=backbone
+    )
+    bundle.model.eval()
+    flops = count_flops(bundle, "whole", WIDTH, HEIGHT)
+    predictor, first = native_predictor(args, device, [bundle], jpeg)
+    print(
+        f"    FLOPs per photo {flops / 1e9:.0f} G (depthwise convolutions counted per "
+        f"group); first call {first:.1f} s (measures the variants)"
+    )
+    runs = runs_within(first / len(predictor.candidates), args.runs, budget.seconds / 20)
+    photo_s = statistics.median(timed(lambda: predictor.predict(jpeg), runs))
+    print(f"    {photo_s:.3f} s per photo (decode + preprocessing + the model)")
+    used, share = report_share(predictor, jpeg, flops, runs, rates, device)
+    return BackboneResult(backbone, photo_s, share, used)
 
 
 def train_budgeted(train_root: Path, out: Path, budget_s: float, max_epochs: int) -> ModelBundle:
@@ -497,6 +614,12 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=10, help="most SeaFeats epochs")
     parser.add_argument("--train-budget-s", type=float, default=150.0)
     parser.add_argument("--budget-s", type=float, default=540.0, help="whole run's budget")
+    parser.add_argument(
+        "--sections",
+        type=lambda text: set(text.split(",")),
+        default=set(SECTIONS),
+        help=f"comma-separated subset of {','.join(SECTIONS)} (default: all)",
+    )
     parser.add_argument("--photo", type=Path, default=DEFAULT_PHOTO)
     parser.add_argument("--device", default=None)
     parser.add_argument("--seed", type=int, default=0)
@@ -530,24 +653,51 @@ def main() -> int:
 
     print("\n== machine matmul rate (n grows while one call stays short)")
     rates = measure_rates(device)
-    native = section_reference_and_native(args, device, jpeg, rates, budget)
-    trained, default, roots = section_resolution(args, device, jpeg, work, budget)
-    default_s, gate = section_default(args, device, jpeg, trained, default, roots, budget)
+    native = (
+        section_reference_and_native(args, device, jpeg, rates, budget)
+        if "native" in args.sections
+        else None
+    )
+    other = (
+        section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
+        if "backbone" in args.sections
+        else None
+    )
+    # Training alone takes --train-budget-s; sizes, ensemble and int8 about as long again.
+    resolution = None
+    if "resolution" in args.sections and budget.allows(
+        2 * args.train_budget_s, "the resolution question and the default size"
+    ):
+        trained, default, roots = section_resolution(args, device, jpeg, work, budget)
+        resolution = (
+            default,
+            *section_default(args, device, jpeg, trained, default, roots, budget),
+        )
 
     print("\n== summary")
     print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
-    print(f"(a) reference          {native.reference_s:7.3f} s/photo (fp32)")
-    print(
-        f"(b) Predictor, native  {native.predictor_s:7.3f} s/photo   (a)/(b) = "
-        f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
-        f"{native.used} matmul rate (target >= 60% of fp32)"
-    )
-    print(
-        f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
-        f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"
-    )
-    if gate is not None:
-        print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
+    if native is not None:
+        print(f"(a) reference          {native.reference_s:7.3f} s/photo (fp32)")
+        print(
+            f"(b) Predictor, native  {native.predictor_s:7.3f} s/photo   (a)/(b) = "
+            f"{native.reference_s / native.predictor_s:.1f}x; {100 * native.share:.0f}% of the "
+            f"{native.used} matmul rate (target >= 60% of fp32)"
+        )
+    if other is not None:
+        print(
+            f"(b) {other.backbone:<18} {other.seconds:7.3f} s/photo (seafeats alone); "
+            f"{100 * other.share:.0f}% of the {other.used} matmul rate"
+        )
+    if resolution is None:
+        print("default resolution     not measured (out of budget)")
+    else:
+        default, default_s, gate = resolution
+        print(
+            f"default resolution     {default.label}: {default_s:.3f} s/photo for the two-model "
+            f"ensemble (target < 1 s on 2 cores), seafeats F1 {default.f1:.1f}"
+        )
+        if gate is not None:
+            print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
     print(f"bench wall time        {budget.elapsed():.0f} s; load average {os.getloadavg()}")
     return 0
 
