@@ -32,6 +32,7 @@ typecheck: install
 pytest: install
 	bash tests/ensure_services.sh
 	bash tests/ensure_chromium.sh
+	bash tests/ensure_axe.sh
 	bash tests/ensure_docker_compose.sh
 	$(BIN)/python -m pytest
 

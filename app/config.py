@@ -92,6 +92,10 @@ class Settings(BaseSettings):
     # are believed (comma-separated IPs or networks; "*" trusts everyone). Empty: the
     # headers are ignored and the client address is the socket's.
     trusted_proxies: str = ""
+    # A map tile URL template ({z}/{x}/{y}, e.g. an OpenStreetMap tile server) drawn
+    # under the cover report's map; its origin is allowed as an image source. Empty:
+    # the map is drawn without tiles, as offline installations need.
+    map_tile_url: str = Field(default="", max_length=500, pattern=r"^(https?://[^/\s]+/\S*)?$")
     # Empty = the embedded broker (see app.queue, which reads the same variable).
     broker_url: str = ""
     frontend_dir: Path | None = None

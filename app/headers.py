@@ -8,6 +8,8 @@ that no URL (e.g. one carrying a login link's token) leaks to another site.
 
 from __future__ import annotations
 
+from urllib.parse import urlsplit
+
 from fastapi import FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
@@ -19,19 +21,35 @@ CONTENT_SECURITY_POLICY = (
     "img-src 'self' data: blob:; connect-src 'self'; object-src 'none'; "
     "base-uri 'self'; form-action 'self'; frame-ancestors 'none'"
 )
-SECURITY_HEADERS: list[tuple[bytes, bytes]] = [
-    (b"content-security-policy", CONTENT_SECURITY_POLICY.encode()),
-    (b"x-frame-options", b"DENY"),
-    (b"referrer-policy", b"no-referrer"),
-    (b"x-content-type-options", b"nosniff"),
-]
+
+
+def content_security_policy(map_tile_url: str = "") -> str:
+    """The policy, with the map tile server's origin allowed as an image source."""
+    if not map_tile_url:
+        return CONTENT_SECURITY_POLICY
+    parts = urlsplit(map_tile_url)
+    origin = f"{parts.scheme}://{parts.netloc}"
+    return CONTENT_SECURITY_POLICY.replace("img-src 'self'", f"img-src 'self' {origin}")
+
+
+def security_headers(map_tile_url: str = "") -> list[tuple[bytes, bytes]]:
+    return [
+        (b"content-security-policy", content_security_policy(map_tile_url).encode()),
+        (b"x-frame-options", b"DENY"),
+        (b"referrer-policy", b"no-referrer"),
+        (b"x-content-type-options", b"nosniff"),
+    ]
+
+
+SECURITY_HEADERS = security_headers()
 
 
 class SecurityHeadersMiddleware:
-    """Pure ASGI (streams stay streamed): adds SECURITY_HEADERS unless already set."""
+    """Pure ASGI (streams stay streamed): adds the security headers unless already set."""
 
-    def __init__(self, app: ASGIApp) -> None:
+    def __init__(self, app: ASGIApp, headers: list[tuple[bytes, bytes]] = SECURITY_HEADERS) -> None:
         self.app = app
+        self.headers = headers
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -42,7 +60,7 @@ class SecurityHeadersMiddleware:
             if message["type"] == "http.response.start":
                 headers = list(message.get("headers", []))
                 present = {name.lower() for name, _ in headers}
-                headers.extend(h for h in SECURITY_HEADERS if h[0] not in present)
+                headers.extend(h for h in self.headers if h[0] not in present)
                 message["headers"] = headers
             await send(message)
 
@@ -56,7 +74,7 @@ def trusted_proxy_list(settings: Settings) -> list[str]:
 def install_http_middleware(app: FastAPI, settings: Settings) -> None:
     """Security headers on every response; the client address and scheme taken from
     X-Forwarded-For / X-Forwarded-Proto when the peer is a trusted proxy."""
-    app.add_middleware(SecurityHeadersMiddleware)
+    app.add_middleware(SecurityHeadersMiddleware, headers=security_headers(settings.map_tile_url))
     proxies = trusted_proxy_list(settings)
     if proxies:
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=proxies)

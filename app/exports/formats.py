@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from app.predictions.service import image_uncertainty
 from ml.errors import GridError
 from ml.grid import Cell, grid_cells
 from ml.metrics import percent_cover
@@ -241,6 +242,8 @@ class ImageCover:
     cells_labelled: int
     cells_total: int
     model_version: str | None
+    # The prediction's image uncertainty (0 certain .. 1 uniform); None unpredicted.
+    uncertainty: float | None = None
 
 
 def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
@@ -262,6 +265,7 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
     labels = [rc.label for rc in labelled if rc.label is not None and 0 <= rc.label < n]
     if labels:
         cover = [float(v) for v in percent_cover(np.asarray(labels, dtype=np.int64), n)]
+    probs = [rc.probs for rc in resolved if rc.probs is not None]
     return ImageCover(
         record=record,
         cover=cover,
@@ -270,6 +274,7 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
         cells_labelled=len(labelled),
         cells_total=len(resolved),
         model_version=record.prediction.model_version if record.prediction and predicted else None,
+        uncertainty=image_uncertainty(np.asarray(probs)) if probs else None,
     )
 
 
@@ -284,12 +289,16 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
         [
             "image_id",
             "image",
+            "image_label",
             "site",
+            "latitude",
+            "longitude",
             "source",
             "cells_reviewed",
             "cells_labelled",
             "cells_total",
             "model_version",
+            "uncertainty",
             *_class_columns(project, "cover_"),
         ]
     )
@@ -298,16 +307,21 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
         covers = (
             [_percent(v) for v in ic.cover] if ic.cover is not None else [""] * len(project.classes)
         )
+        image = record.image
         yield line(
             [
-                str(record.image.id),
-                _text(record.image.filename),
-                _text(record.image.site),
+                str(image.id),
+                _text(image.filename),
+                _class_name(project, image.image_label),
+                _text(image.site),
+                _number(image.latitude),
+                _number(image.longitude),
                 ic.source,
                 str(ic.cells_reviewed),
                 str(ic.cells_labelled),
                 str(ic.cells_total),
                 _text(ic.model_version),
+                _percent(ic.uncertainty) if ic.uncertainty is not None else "",
                 *covers,
             ]
         )

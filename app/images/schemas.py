@@ -78,6 +78,9 @@ class MetadataProblem(BaseModel):
 class MetadataReport(BaseModel):
     rows: int
     matched: int
+    # The CSV lines that matched an image, so a client sending the CSV with each of
+    # several batches can add up what matched over all of them.
+    matched_lines: list[int] = Field(default_factory=list)
     problems: list[MetadataProblem]
 
 

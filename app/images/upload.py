@@ -606,7 +606,8 @@ class UploadProcessor:
             for o in self.outcomes
             if o.image_id is not None and o.status in ("stored", "duplicate")
         }
-        rows = matched = 0
+        rows = 0
+        matched: list[int] = []
         seen: set[str] = set()
         for raw in reader:
             rows += 1
@@ -636,9 +637,11 @@ class UploadProcessor:
                 continue
             for key, value in values.items():
                 setattr(image, key, value)
-            matched += 1
+            matched.append(line)
         self.session.commit()
-        return MetadataReport(rows=rows, matched=matched, problems=problems)
+        return MetadataReport(
+            rows=rows, matched=len(matched), matched_lines=matched, problems=problems
+        )
 
     def _match(self, filename: str, by_name: Mapping[str, int | None]) -> Image | None:
         image_id = by_name.get(filename)

@@ -34,3 +34,5 @@ class CapabilitiesRead(BaseModel):
     device: str
     broker: str
     queues: dict[str, QueueRead]
+    # Tile URL template for the cover report's map; empty: drawn without tiles.
+    map_tile_url: str = ""

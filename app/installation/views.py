@@ -49,4 +49,5 @@ def capabilities(
         device=service.describe_device(),
         broker="embedded" if is_embedded(get_queue_settings()) else "redis",
         queues=queues,
+        map_tile_url=settings.map_tile_url,
     )

@@ -81,11 +81,18 @@ class BulkImageLabelItem(BaseModel):
 
 class BulkImageLabels(BaseModel):
     items: list[BulkImageLabelItem] = Field(min_length=1, max_length=10000)
+    only_unlabelled: bool = Field(
+        default=False,
+        description="Leave images that already have a label as they are (folder tags "
+        "applied again on a re-upload fill gaps, never overwrite a reviewer's tag).",
+    )
 
 
 class BulkImageLabelsResult(BaseModel):
     updated: int
     unchanged: int
+    # The images whose label this request changed.
+    updated_ids: list[int] = Field(default_factory=list)
     labels: list[ImageLabelRead]
 
 

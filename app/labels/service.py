@@ -101,7 +101,12 @@ def set_image_label(
 
 
 def bulk_image_labels(
-    session: Session, project: Project, items: Sequence[BulkImageLabelItem], user: User
+    session: Session,
+    project: Project,
+    items: Sequence[BulkImageLabelItem],
+    user: User,
+    *,
+    only_unlabelled: bool = False,
 ) -> BulkImageLabelsResult:
     ids = [item.image_id for item in items]
     if len(set(ids)) != len(ids):
@@ -114,13 +119,28 @@ def bulk_image_labels(
         shown = ", ".join(str(i) for i in missing[:20])
         raise HTTPException(404, f"images not found in this project: {shown}")
     labels = [resolve_label(project, i.label) if i.label is not None else None for i in items]
-    updated = 0
+    labelled: set[int] = set()
+    if only_unlabelled:
+        labelled = set(
+            session.scalars(select(ImageLabel.image_id).where(ImageLabel.image_id.in_(ids)))
+        )
+    updated_ids = []
     out = []
     for item, label in zip(items, labels, strict=True):
+        if item.image_id in labelled:
+            row = session.scalar(select(ImageLabel).where(ImageLabel.image_id == item.image_id))
+            out.append(_label_read(project, item.image_id, row))
+            continue
         changed, row = _set_image_label(session, project, item.image_id, label, user)
-        updated += int(changed)
+        if changed:
+            updated_ids.append(item.image_id)
         out.append(_label_read(project, item.image_id, row))
-    return BulkImageLabelsResult(updated=updated, unchanged=len(items) - updated, labels=out)
+    return BulkImageLabelsResult(
+        updated=len(updated_ids),
+        unchanged=len(items) - len(updated_ids),
+        updated_ids=updated_ids,
+        labels=out,
+    )
 
 
 def cells_state(session: Session, project: Project, image_id: int) -> CellsState:

@@ -66,7 +66,9 @@ def bulk_labels(
     access: ProjectAccess = Depends(annotator),
     session: Session = Depends(get_session),
 ) -> BulkImageLabelsResult:
-    out = service.bulk_image_labels(session, access.project, body.items, access.user)
+    out = service.bulk_image_labels(
+        session, access.project, body.items, access.user, only_unlabelled=body.only_unlabelled
+    )
     session.commit()
     on_labels_changed(session, access.project, access.user.id)
     return out

@@ -17,16 +17,24 @@ from app.images.models import Image
 from app.predictions.models import Prediction
 
 
-def grid_summary(probs: np.ndarray, rows: int, cols: int) -> dict[str, Any]:
-    """Per-cell labels and the image's uncertainty from (rows*cols, C) probabilities.
-
-    Uncertainty is the mean per-cell entropy divided by log(C) (0 = certain, 1 = uniform);
-    margin is the mean gap between the two most probable classes."""
+def image_uncertainty(probs: np.ndarray) -> float:
+    """The mean per-cell entropy of (cells, C) probabilities divided by log(C): 0 when
+    every cell is certain, 1 when every cell is uniform."""
     probs = np.asarray(probs, dtype=np.float64)
     classes = probs.shape[1]
     clipped = np.clip(probs, 1e-12, 1.0)
     entropy = -(clipped * np.log(clipped)).sum(axis=1)
     uncertainty = float(entropy.mean() / math.log(classes)) if classes > 1 else 0.0
+    return min(1.0, max(0.0, uncertainty))
+
+
+def grid_summary(probs: np.ndarray, rows: int, cols: int) -> dict[str, Any]:
+    """Per-cell labels and the image's uncertainty (``image_uncertainty``) from
+    (rows*cols, C) probabilities; margin is the mean gap between the two most probable
+    classes."""
+    probs = np.asarray(probs, dtype=np.float64)
+    classes = probs.shape[1]
+    uncertainty = image_uncertainty(probs)
     top2 = np.sort(probs, axis=1)[:, -2:] if classes > 1 else np.ones((len(probs), 2))
     margin = float((top2[:, -1] - top2[:, 0]).mean()) if classes > 1 else 1.0
     labels = probs.argmax(axis=1).reshape(rows, cols)
@@ -34,7 +42,7 @@ def grid_summary(probs: np.ndarray, rows: int, cols: int) -> dict[str, Any]:
     return {
         "probs": [[[round(float(p), 5) for p in cell] for cell in row] for row in grid],
         "labels": labels.tolist(),
-        "uncertainty": min(1.0, max(0.0, uncertainty)),
+        "uncertainty": uncertainty,
         "margin": min(1.0, max(0.0, margin)),
     }
 

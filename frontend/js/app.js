@@ -69,7 +69,20 @@ function header(project, nav) {
         "data-nav": key,
       }, label));
     }
-    bar.append(navEl);
+    // At phone width the navigation folds into a menu button.
+    const menuBtn = h("button", { class: "btn ghost small menu-btn", type: "button", id: "menu-btn",
+      "aria-expanded": "false", "aria-controls": "app-nav", onclick: () => {
+        const open = bar.classList.toggle("nav-open");
+        menuBtn.setAttribute("aria-expanded", String(open));
+      } }, "Menu");
+    navEl.id = "app-nav";
+    navEl.addEventListener("click", (e) => {
+      if (e.target.closest("a")) {
+        bar.classList.remove("nav-open");
+        menuBtn.setAttribute("aria-expanded", "false");
+      }
+    });
+    bar.append(menuBtn, navEl);
   }
   if (me) {
     bar.append(h("div", { class: "header-right" },

@@ -1,46 +1,15 @@
-// Cover report: percent cover per class per site and per image as stacked bars, drawn
-// from the same CSV exports the user can download.
+// Cover report: totals (seagrass cover, reviewed share, cells, uncertainty, model
+// version), a map, percent cover per class per site and per image as stacked bars, all
+// drawn from the same exports the user can download, and every export for download.
 
-import { request, BASE } from "./api.js";
+import { api, request, BASE } from "./api.js";
 import { h, svg, clear } from "./ui.js";
 import { inkFor } from "./palette.js";
 import { servingOf } from "./data.js";
+import { parseCsv } from "./csv.js";
+import { drawCoverMap } from "./cover-map.js";
 
 const PAGE = 60;
-
-export function parseCsv(text) {
-  const rows = [];
-  let row = [];
-  let field = "";
-  let quoted = false;
-  for (let i = 0; i < text.length; i++) {
-    const ch = text[i];
-    if (quoted) {
-      if (ch === '"') {
-        if (text[i + 1] === '"') {
-          field += '"';
-          i++;
-        } else quoted = false;
-      } else field += ch;
-    } else if (ch === '"') quoted = true;
-    else if (ch === ",") {
-      row.push(field);
-      field = "";
-    } else if (ch === "\n" || ch === "\r") {
-      if (ch === "\r" && text[i + 1] === "\n") i++;
-      row.push(field);
-      rows.push(row);
-      row = [];
-      field = "";
-    } else field += ch;
-  }
-  if (field || row.length) {
-    row.push(field);
-    rows.push(row);
-  }
-  const [head = [], ...body] = rows;
-  return body.filter((r) => r.length > 1 || r[0]).map((r) => Object.fromEntries(head.map((k, i) => [k, r[i] ?? ""])));
-}
 
 async function fetchCsv(pid, kind) {
   const res = await request("GET", `/projects/${pid}/exports/${kind}`, { raw: true, headers: { Accept: "text/csv" } });
@@ -48,30 +17,56 @@ async function fetchCsv(pid, kind) {
   return parseCsv(await res.text());
 }
 
+// Every export of the project, with one line on what each is for.
+export const EXPORT_KINDS = [
+  ["cover-sites", "Cover per site (CSV)", "Mean percent cover per class for each site: the survey's headline table."],
+  ["cover-images", "Cover per image (CSV)", "Percent cover per class for each image, with its tag, position, cell counts, uncertainty and model version."],
+  ["cells", "Cells (CSV)", "One row per grid cell: its box, label, whether a person or the model gave it, and class probabilities."],
+  ["image-labels", "Image tags (CSV)", "Each image's tag with its site, position, depth and time: the training labels."],
+  ["coco", "COCO (JSON)", "Each cell as a polygon annotation of its class, for detection and segmentation tools."],
+  ["coralnet", "CoralNet points (CSV)", "One point per cell centre with its label, for importing into CoralNet."],
+  ["geojson", "GeoJSON", "Images with a position as points, percent cover as properties: opens in QGIS or any web map."],
+];
+
 export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
   const servingLine = h("p", { class: "small muted", id: "cover-serving" });
-  servingOf(project.id).then((s) => { servingLine.textContent = `Predictions by ${s.label}`; }).catch(() => {});
-  const dl = (kind, label) => h("a", { class: "btn", href: `${BASE}/projects/${project.id}/exports/${kind}`, download: "" }, label);
+  const servingP = servingOf(project.id).catch(() => null);
+  servingP.then((s) => { if (s) servingLine.textContent = `Predictions by ${s.label}`; });
+  const exportHref = (kind) => `${BASE}/projects/${project.id}/exports/${kind}`;
+  const dl = (kind, label) => h("a", { class: "btn", href: exportHref(kind), download: "" }, label);
   root.append(h("div", { class: "page-head" },
     h("div", { class: "grow" }, h("h1", {}, "Cover report"),
       h("p", {}, "Percent cover per class from reviewed cells where they exist, otherwise from the predictions of what serves the project."),
       servingLine),
-    dl("cover-sites", "Download per-site CSV"),
-    dl("cover-images", "Download per-image CSV"),
+    h("div", { class: "row head-actions" },
+      dl("cover-sites", "Download per-site CSV"),
+      dl("cover-images", "Download per-image CSV")),
   ));
   const legend = h("div", { class: "legend", "aria-label": "Classes" }, classes.map((c) =>
     h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), `${c.code} · ${c.name}`)));
+  const totals = h("dl", { class: "cover-totals", id: "cover-totals" });
   const siteBox = h("div", { class: "chart chart-scroll" });
   const imageBox = h("div", { class: "chart chart-scroll" });
+  const mapBox = h("div", { class: "map-box", id: "map-box" });
+  const exportsList = h("ul", { class: "export-list", id: "export-list" }, EXPORT_KINDS.map(([kind, label, what]) =>
+    h("li", {}, h("a", { class: "btn small", href: exportHref(kind), download: "", "data-export": kind }, label), h("span", { class: "small muted" }, what))));
   root.append(
+    h("section", { class: "card", "aria-labelledby": "c-summary" }, h("h2", { id: "c-summary" }, "Summary"), totals),
+    h("section", { class: "card", "aria-labelledby": "c-map" }, h("h2", { id: "c-map" }, "Map"), mapBox),
     h("section", { class: "card", "aria-labelledby": "c-sites" },
       h("div", { class: "row" }, h("h2", { id: "c-sites", style: { margin: 0 } }, "By site"), h("span", { class: "spacer" }), legend),
       siteBox),
     h("section", { class: "card", "aria-labelledby": "c-images" }, h("h2", { id: "c-images" }, "By image"), imageBox),
+    h("section", { class: "card", "aria-labelledby": "c-exports" }, h("h2", { id: "c-exports" }, "Exports"), exportsList),
   );
-  const [sites, images] = await Promise.all([fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images")]);
+  const [sites, images, serving, caps] = await Promise.all([
+    fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images"), servingP,
+    api.get("/capabilities").catch(() => ({})),
+  ]);
+  drawTotals(totals, images, classes, serving);
+  const seagrass = (r) => seagrassCover(r, classes);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
     sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
@@ -80,7 +75,9 @@ export async function render(root, ctx) {
   drawBars(siteBox, siteRows, classes, "No site has labelled or predicted cells yet. Tag, review or predict first.");
   const imageRows = images.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
     label: r.image,
-    sub: `${r.site ? `${r.site} · ` : ""}${r.source}${r.cells_reviewed && r.cells_reviewed !== "0" ? ` · ${r.cells_reviewed} reviewed` : ""}`,
+    sub: [r.image_label ? `tag ${r.image_label}` : "untagged", r.site, r.source,
+      r.cells_reviewed && r.cells_reviewed !== "0" ? `${r.cells_reviewed} reviewed` : "",
+      r.uncertainty !== "" && r.uncertainty !== undefined ? `uncertainty ${Number(r.uncertainty).toFixed(2)}` : ""].filter(Boolean).join(" · "),
     values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
     href: `#/p/${project.id}/review/${r.image_id}`,
   }));
@@ -94,6 +91,60 @@ export async function render(root, ctx) {
     }
   };
   drawImages();
+  const points = images.filter((r) => r.latitude !== "" && r.longitude !== "").map((r) => ({
+    kind: "image", lat: Number(r.latitude), lon: Number(r.longitude), cover: seagrass(r),
+    label: r.image, href: `#/p/${project.id}/review/${r.image_id}`,
+  }));
+  drawCoverMap(mapBox, [...sitePoints(images, seagrass), ...points], {
+    width: Math.max(340, Math.min(1100, mapBox.clientWidth || 900)),
+    height: (mapBox.clientWidth || 900) < 600 ? 320 : 420,
+    tileUrl: caps.map_tile_url || "",
+  });
+}
+
+/** Seagrass cover of a cover row: every class but Background (index 0); null unlabelled. */
+export function seagrassCover(row, classes) {
+  if (!classes.some((c) => row[`cover_${c.name}`] !== "")) return null;
+  return classes.slice(1).reduce((s, c) => s + (Number(row[`cover_${c.name}`]) || 0), 0);
+}
+
+/** One point per site: the mean position and mean seagrass cover of its images. */
+function sitePoints(images, seagrass) {
+  const bySite = new Map();
+  for (const r of images) {
+    if (!r.site || r.latitude === "" || r.longitude === "") continue;
+    const s = bySite.get(r.site) || { lat: 0, lon: 0, n: 0, cover: 0, covered: 0 };
+    s.lat += Number(r.latitude);
+    s.lon += Number(r.longitude);
+    s.n += 1;
+    const c = seagrass(r);
+    if (c != null) {
+      s.cover += c;
+      s.covered += 1;
+    }
+    bySite.set(r.site, s);
+  }
+  return [...bySite].map(([site, s]) => ({ kind: "site", label: site, lat: s.lat / s.n, lon: s.lon / s.n,
+    cover: s.covered ? s.cover / s.covered : null }));
+}
+
+function drawTotals(box, images, classes, serving) {
+  const sum = (key) => images.reduce((s, r) => s + (Number(r[key]) || 0), 0);
+  const labelled = images.filter((r) => seagrassCover(r, classes) != null);
+  const cover = labelled.length ? labelled.reduce((s, r) => s + seagrassCover(r, classes), 0) / labelled.length : null;
+  const cellsTotal = sum("cells_total");
+  const cellsReviewed = sum("cells_reviewed");
+  const cellsLabelled = sum("cells_labelled");
+  const unc = images.filter((r) => r.uncertainty !== "" && r.uncertainty !== undefined).map((r) => Number(r.uncertainty));
+  const item = (id, term, value, note = "") => [h("dt", {}, term), h("dd", { id }, h("strong", {}, value), note ? h("span", { class: "small muted" }, ` ${note}`) : null)];
+  const pct = (v) => `${v.toFixed(1)}%`;
+  box.append(
+    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${labelled.length} image${labelled.length === 1 ? "" : "s"} with labels, all classes but ${classes[0]?.name ?? "Background"}`),
+    ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${cellsTotal} cells checked by a person`),
+    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${images.length} images (${cellsLabelled - cellsReviewed} from the model)`),
+    ...item("mean-uncertainty", "Uncertainty", unc.length ? (unc.reduce((a, b) => a + b, 0) / unc.length).toFixed(2) : "—", unc.length ? `mean over ${unc.length} predicted images (0 certain, 1 guessing); per image below` : "no predictions yet"),
+    ...item("cover-model", "Model version", serving?.label || "no model yet", serving?.since ? `serving since ${new Date(serving.since).toLocaleDateString()}` : ""),
+  );
 }
 
 /** Horizontal stacked bars (0..100 %), with a table alternative for screen readers. */
@@ -103,8 +154,14 @@ export function drawBars(box, rows, classes, emptyText) {
     box.append(h("div", { class: "empty" }, emptyText));
     return;
   }
-  const labelW = 230;
-  const barW = Math.max(320, Math.min(1000, (box.clientWidth || 900) - labelW - 30));
+  // Narrow screens give the bars the room and cut the labels (full text in a tooltip).
+  const boxW = box.clientWidth || 900;
+  const labelW = boxW < 600 ? 120 : 300;
+  const barW = Math.max(160, Math.min(1000, boxW - labelW - 30));
+  const cut = (text, px) => {
+    const n = Math.floor(px);
+    return text.length > n ? `${text.slice(0, n - 1)}…` : text;
+  };
   const rowH = 36;
   const top = 24;
   const width = labelW + barW + 20;
@@ -118,10 +175,12 @@ export function drawBars(box, rows, classes, emptyText) {
   }
   rows.forEach((r, i) => {
     const y = top + i * rowH;
-    const name = r.label.length > 30 ? `${r.label.slice(0, 29)}…` : r.label;
-    const labelEl = svg("text", { x: labelW - 10, y: y + 13, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" }, name);
+    const name = cut(r.label, (labelW - 10) / 7.5);
+    const labelEl = svg("text", { x: labelW - 10, y: y + 13, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" },
+      svg("title", {}, r.label), name);
     chart.append(r.href ? svg("a", { href: r.href }, labelEl) : labelEl,
-      svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#6e7a80" }, r.sub));
+      svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#6e7a80" },
+        svg("title", {}, r.sub), cut(r.sub, (labelW - 10) / 5.8)));
     let x = labelW;
     r.values.forEach((v, c) => {
       const w = (barW * v) / 100;
@@ -136,8 +195,9 @@ export function drawBars(box, rows, classes, emptyText) {
       x += w;
     });
   });
-  const table = h("table", { class: "sr-only" },
+  // In a hidden box: a table ignores the 1 px width and would widen the page.
+  const table = h("div", { class: "sr-only" }, h("table", {},
     h("thead", {}, h("tr", {}, h("th", {}, "Row"), classes.map((c) => h("th", {}, `${c.name} %`)))),
-    h("tbody", {}, rows.map((r) => h("tr", {}, h("td", {}, r.label), r.values.map((v) => h("td", {}, v.toFixed(1)))))));
+    h("tbody", {}, rows.map((r) => h("tr", {}, h("td", {}, r.label), r.values.map((v) => h("td", {}, v.toFixed(1))))))));
   box.append(chart, table);
 }

@@ -129,14 +129,16 @@ export async function render(root, ctx) {
   /** Where the project stands: done steps in green, the next one highlighted. */
   async function drawSteps() {
     const versions = await modelVersions(project.id).catch(() => []);
-    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
-    const reviewed = all.filter((it) => it.cells_reviewed > 0).length;
+    // The steps say where the project stands, whatever the filter shows.
     const unfiltered = !Object.values(filters).some(Boolean);
+    const whole = unfiltered ? all : await loadImages(project.id).catch(() => all);
+    const tagged = whole.filter((it) => it.label !== null && it.label !== undefined).length;
+    const reviewed = whole.filter((it) => it.cells_reviewed > 0).length;
     const list = [
-      ["Upload photos", all.length > 0 || !unfiltered, `#/p/${project.id}/upload`],
-      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", unfiltered ? all.length > 0 && tagged === all.length : tagged > 0, null],
+      ["Upload photos", whole.length > 0, `#/p/${project.id}/upload`],
+      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", whole.length > 0 && tagged === whole.length, null],
       ["Press Train", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
-      ["Every photo predicted", conf.size > 0 && conf.size >= all.length, `#/p/${project.id}/jobs`],
+      ["Every photo predicted", conf.size > 0 && conf.size >= whole.length, `#/p/${project.id}/jobs`],
       ["Review patches", reviewed > 0, `#/p/${project.id}/review`],
       ["Cover report", false, `#/p/${project.id}/cover`],
     ];

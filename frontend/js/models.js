@@ -76,8 +76,11 @@ export async function render(root, ctx) {
     for (const row of ts.images || []) perClass[row[2]] = (perClass[row[2]] || 0) + 1;
     const promote = h("button", { class: "btn primary", type: "button", id: "promote", disabled: v.status === "active" || !isAdmin,
       title: isAdmin ? "" : "Only project admins promote models", onclick: () => doPromote(v) }, v.status === "active" ? "Active" : "Promote to active");
-    const rollback = h("button", { class: "btn", type: "button", id: "rollback", disabled: v.status !== "active" || !isAdmin,
-      onclick: () => doRollback(v) }, "Roll back");
+    // Offered only where the server would do it: an earlier promoted version of this kind.
+    const canRollBack = v.status === "active" && versions.some((o) => o.kind === v.kind && o.id !== v.id && o.status === "retired" && o.promoted_at);
+    const rollback = canRollBack
+      ? h("button", { class: "btn", type: "button", id: "rollback", disabled: !isAdmin, onclick: () => doRollback(v) }, "Roll back")
+      : null;
     const evaluate = h("button", { class: "btn", type: "button", id: "evaluate", onclick: () => doEvaluate(v) }, "Evaluate…");
     const predict = h("button", { class: "btn", type: "button", id: "predict-with", onclick: () => doPredict(v) }, "Predict with this…");
     const metrics = v.metrics || {};

@@ -1,8 +1,12 @@
 // Upload: files or whole folders by drag and drop or picker, an optional metadata CSV,
 // per-file and overall progress, each file's outcome, and retry of failed batches only.
+// The batch is remembered in the browser (what was sent, what was not), so a closed tab
+// or a crash leaves an offer to finish it, and leaving while files send asks first.
 
 import { api, uploadBatch, ApiError } from "./api.js";
 import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
+import { checkMetadataCsv, isMetadataCsv } from "./metadata-csv.js";
+import * as saved from "./upload-memory.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
@@ -17,8 +21,19 @@ export async function render(root, ctx) {
   const project = ctx.project;
   const items = []; // {file, path, state, reason, loaded, row, bar, badge, why}
   let metadata = null;
+  const csvMatched = new Set();
+  const csvProblems = new Map();
   let running = false;
+  let folderTagTouched = false;
   const abort = new AbortController();
+  // Closing or reloading the tab while files are sending asks first.
+  const beforeUnload = (e) => {
+    if (!running) return;
+    e.preventDefault();
+    e.returnValue = "";
+  };
+  window.addEventListener("beforeunload", beforeUnload);
+  let remembered = saved.load(project.id);
 
   const listEl = h("div", { class: "upload-list", role: "list", "aria-label": "Files to upload" });
   const overallBar = progressBar(0, { big: true, label: "Overall upload progress" });
@@ -41,8 +56,9 @@ export async function render(root, ctx) {
   const csvInput = h("input", { type: "file", accept: ".csv,text/csv", id: "csv-input", class: "sr-only", tabindex: "-1",
     onchange: (e) => { if (e.target.files[0]) setMetadata(e.target.files[0]); e.target.value = ""; } });
   const csvLabel = h("span", { class: "small muted", id: "csv-name" }, "None: site, depth and GPS can be added later.");
+  const csvCheck = h("p", { class: "small", id: "csv-check", "aria-live": "polite", hidden: true });
   // DeepSeagrass-style folders (ROOT/<Class>/*.jpg): offer the folder name as the tag.
-  const folderTag = h("input", { type: "checkbox", id: "folder-tags" });
+  const folderTag = h("input", { type: "checkbox", id: "folder-tags", onchange: () => { folderTagTouched = true; } });
   const folderTagText = h("span", {}, "");
   const folderTagRow = h("label", { class: "inline-field small", for: "folder-tags", hidden: true, style: { marginTop: "10px" } }, folderTag, folderTagText);
   const classByName = new Map(project.classList.map((c) => [c.name.toLowerCase(), c.index]));
@@ -65,13 +81,30 @@ export async function render(root, ctx) {
     addFiles(found);
   });
 
+  const resume = h("section", { class: "card resume-box", id: "resume-upload", role: "region", "aria-labelledby": "resume-title", hidden: true });
+  function showResume() {
+    clear(resume);
+    resume.hidden = !remembered;
+    if (!remembered) return;
+    const c = saved.counts(remembered);
+    resume.append(
+      h("h2", { id: "resume-title" }, "An upload did not finish"),
+      h("p", { id: "resume-text" }, `Started ${new Date(remembered.startedAt).toLocaleString()}: ${c.sent} of ${c.total} files reached the server, ${c.unsent} did not${c.untagged ? `, ${c.untagged} still need their folder tag` : ""}. `,
+        "Choose the same folder (or files) again to finish it: what was sent is not sent twice."),
+      h("div", { class: "row" },
+        h("button", { class: "btn primary", type: "button", id: "resume-choose", onclick: () => (remembered.folder ? dirInput : fileInput).click() }, remembered.folder ? "Choose the folder again…" : "Choose the files again…"),
+        h("button", { class: "btn ghost", type: "button", id: "resume-forget", onclick: () => { saved.forget(project.id); remembered = null; showResume(); } }, "Forget it")));
+  }
+  showResume();
+
   root.append(
     h("div", { class: "page-head" },
       h("div", { class: "grow" },
         h("h1", {}, "Upload"),
         h("p", {}, `Add photos to ${project.name}. Tag them in the gallery afterwards; the models learn from those tags.`)),
     ),
-    h("div", { class: "grid-2", style: { gridTemplateColumns: "minmax(0, 2fr) minmax(280px, 1fr)" } },
+    resume,
+    h("div", { class: "grid-2 upload-grid" },
       drop,
       h("section", { class: "card", "aria-labelledby": "csv-title" },
         h("h2", { id: "csv-title" }, "Metadata CSV (optional)"),
@@ -79,6 +112,7 @@ export async function render(root, ctx) {
         h("div", { class: "row" },
           h("button", { class: "btn small", type: "button", onclick: () => csvInput.click() }, "Choose CSV…"),
           csvInput, csvLabel),
+        csvCheck,
         folderTagRow,
       ),
     ),
@@ -91,10 +125,24 @@ export async function render(root, ctx) {
     ),
   );
 
-  function setMetadata(file) {
+  async function setMetadata(file) {
     metadata = file;
+    csvMatched.clear();
+    csvProblems.clear();
     csvLabel.textContent = `${file.name} (${fmtBytes(file.size)})`;
     csvLabel.classList.remove("muted");
+    await showCsvCheck();
+  }
+
+  // The CSV is checked in the browser when picked: columns found, rows matched against
+  // the chosen files, before anything is sent.
+  async function showCsvCheck() {
+    if (!metadata) return;
+    const names = items.filter((it) => it.state !== "skipped").map((it) => it.path.split("/").pop());
+    const check = await checkMetadataCsv(metadata, names);
+    csvCheck.hidden = false;
+    csvCheck.className = `small ${check.ok ? "" : "bad-text"}`;
+    csvCheck.textContent = check.message;
   }
 
   function addFiles(found) {
@@ -103,11 +151,12 @@ export async function render(root, ctx) {
       return;
     }
     const seen = new Set(items.map((it) => `${it.path}:${it.file.size}`));
+    const csvs = [];
     for (const { file, path } of found) {
       const base = path.split("/").pop();
       if (base.startsWith(".")) continue;
-      if (/\.csv$/i.test(base) && !metadata) {
-        setMetadata(file);
+      if (/\.csv$/i.test(base)) {
+        csvs.push(file);
         continue;
       }
       const key = `${path}:${file.size}`;
@@ -115,10 +164,18 @@ export async function render(root, ctx) {
       seen.add(key);
       const parts = path.split("/");
       const folderClass = parts.length > 1 ? classByName.get(parts[parts.length - 2].toLowerCase()) : undefined;
-      const it = { file, path, state: "waiting", reason: "", loaded: 0, folderClass };
+      const it = { file, path, state: "waiting", reason: "", loaded: 0, folderClass, inFolder: parts.length > 1 };
+      const before = remembered && saved.find(remembered, path, file.size);
       if (!IMAGE_EXT.test(base)) {
         it.state = "skipped";
         it.reason = "not an image file type; not sent";
+      } else if (before && ["stored", "duplicate", "rejected"].includes(before.state)) {
+        // Sent by the unfinished upload: not sent again; still tagged below if needed.
+        it.state = before.state;
+        it.imageId = before.imageId;
+        it.tagged = before.tagged ? "before" : null;
+        it.earlier = true;
+        it.reason = before.state === "rejected" ? before.reason : "sent earlier";
       }
       it.bar = progressBar(0, { label: `Upload progress of ${path}` });
       it.badge = h("span", {}, stateBadge(it.state));
@@ -128,8 +185,29 @@ export async function render(root, ctx) {
         h("span", { class: "row", style: { gap: "8px", flexWrap: "nowrap" } }, it.badge, it.why));
       items.push(it);
       listEl.append(it.row);
+      if (it.earlier) setState(it, it.state, it.reason);
+    }
+    if (remembered?.folderTags && items.some((it) => it.earlier)) {
+      folderTag.checked = true;
+      folderTagTouched = true;
     }
     refresh();
+    // Only a CSV with a filename column is taken as metadata by itself (a survey folder
+    // may hold other tables, such as cells.csv).
+    if (!metadata && csvs.length) pickCsv(csvs);
+    else if (metadata) showCsvCheck();
+  }
+
+  async function pickCsv(csvs) {
+    for (const file of csvs) {
+      if (await isMetadataCsv(file)) {
+        await setMetadata(file);
+        return;
+      }
+    }
+    csvCheck.hidden = false;
+    csvCheck.className = "small muted";
+    csvCheck.textContent = `Not taken as metadata (no filename column): ${csvs.map((f) => f.name).join(", ")}.`;
   }
 
   function setState(it, state, reason = "") {
@@ -146,6 +224,9 @@ export async function render(root, ctx) {
     const matched = items.filter((it) => it.folderClass !== undefined);
     folderTagRow.hidden = !matched.length;
     const folders = new Set(matched.map((it) => it.folderClass));
+    // On by default when every folder holding images is named after a class.
+    const inFolders = items.filter((it) => it.inFolder && it.state !== "skipped");
+    if (!folderTagTouched && !running) folderTag.checked = matched.length > 0 && matched.length >= inFolders.length;
     folderTagText.textContent = `Tag each image with its folder's class (${matched.length} images in ${folders.size} class folder${folders.size === 1 ? "" : "s"})`;
   }
 
@@ -158,22 +239,37 @@ export async function render(root, ctx) {
     const counts = {};
     for (const it of items) counts[it.state] = (counts[it.state] || 0) + 1;
     overallText.textContent = items.length ? `${Math.round((loaded / total) * 100)}% of ${fmtBytes(total)}` : "No files yet";
+    const tagged = items.filter((it) => it.tagged === "now").length;
     summary.textContent = items.length
-      ? Object.entries(counts).map(([k, v]) => `${v} ${k}`).join(" · ")
+      ? [...Object.entries(counts).map(([k, v]) => `${v} ${k}`), ...(tagged ? [`${tagged} tagged`] : [])].join(" · ")
       : "";
     startBtn.disabled = running || !items.some((it) => it.state === "waiting");
     retryBtn.hidden = running || !items.some((it) => it.state === "failed");
     clearBtn.disabled = running || !items.length;
     const finished = items.length && !running && !items.some((it) => ["waiting", "uploading"].includes(it.state));
-    nextLink.hidden = !(finished && items.some((it) => it.state === "stored" || it.state === "duplicate"));
+    nextLink.hidden = !(finished && items.some((it) => it.state === "stored" || it.state === "duplicate") && !needsTags().length);
     startBtn.hidden = !nextLink.hidden;
+    startBtn.disabled = running || !(items.some((it) => it.state === "waiting") || needsTags().length);
+  }
+
+  /** Sent images (this time or by an earlier try) still missing their folder tag. */
+  function needsTags() {
+    if (!folderTag.checked) return [];
+    return items.filter((it) => ["stored", "duplicate"].includes(it.state) && it.imageId && it.folderClass !== undefined && !it.tagged);
+  }
+
+  function remember() {
+    saved.save(project.id, { startedAt: remembered?.startedAt ?? Date.now(), folder: items.some((it) => it.inFolder), folderTags: folderTag.checked, items });
   }
 
   async function start(retry) {
     if (running) return;
     const todo = items.filter((it) => it.state === "waiting" || (retry && it.state === "failed"));
-    if (!todo.length) return;
+    if (!todo.length && !needsTags().length) return;
     running = true;
+    remembered = remembered ?? { startedAt: Date.now() };
+    remember();
+    resume.hidden = true;
     for (const it of todo) {
       it.loaded = 0;
       it.bar.set(0, "");
@@ -189,12 +285,26 @@ export async function render(root, ctx) {
       }
     };
     await Promise.all(Array.from({ length: UPLOADS_IN_FLIGHT }, lane));
+    // Images sent by an earlier, interrupted try that never got their folder tag.
+    await applyFolderTags(needsTags());
     running = false;
     refresh();
-    const stored = items.filter((it) => it.state === "stored").length;
+    const stored = items.filter((it) => it.state === "stored" && !it.earlier).length;
     const failed = items.filter((it) => it.state === "failed").length;
-    if (failed) toast(`${failed} file(s) did not reach the server; press "Retry failed".`, "bad");
-    else toast(`Upload finished: ${stored} stored.`, "ok");
+    const tagged = items.filter((it) => it.tagged === "now").length;
+    const taggedText = tagged ? `, ${tagged} tagged with their folder's class` : "";
+    if (failed) {
+      remember();
+      toast(`${failed} file(s) did not reach the server; press "Retry failed".`, "bad");
+    } else {
+      saved.forget(project.id);
+      remembered = null;
+      const dup = items.filter((it) => it.state === "duplicate").length;
+      const rejected = items.filter((it) => it.state === "rejected").length;
+      // Nothing new stored is not a success to celebrate: say what happened instead.
+      if (stored) toast(`Upload finished: ${stored} stored${taggedText}.`, "ok");
+      else toast(`Upload finished: nothing new stored (${dup} already in the project, ${rejected} rejected)${taggedText}.`, tagged ? "" : "warn");
+    }
   }
 
   async function sendBatch(batch) {
@@ -217,7 +327,9 @@ export async function render(root, ctx) {
         refresh();
       }, abort.signal);
       applyOutcomes(batch, res);
-      await applyFolderTags(batch);
+      remember();
+      await applyFolderTags(batch.filter((it) => !it.tagged));
+      remember();
     } catch (err) {
       const reason = err instanceof ApiError && err.status ? `server answered ${err.status}: ${err.message}` : err.message;
       for (const it of batch) {
@@ -227,17 +339,32 @@ export async function render(root, ctx) {
     }
   }
 
+  // Folder tags go to images without a tag only: a duplicate keeps a tag someone set.
   async function applyFolderTags(batch) {
     if (!folderTag.checked) return;
-    const todo = batch.filter((it) => it.state === "stored" && it.imageId && it.folderClass !== undefined);
-    if (!todo.length) return;
+    const byId = new Map();
+    for (const it of batch) {
+      if (["stored", "duplicate"].includes(it.state) && it.imageId && it.folderClass !== undefined && !byId.has(it.imageId)) byId.set(it.imageId, it);
+    }
+    if (!byId.size) return;
     try {
-      await api.post(`/projects/${project.id}/image-labels`, { items: todo.map((it) => ({ image_id: it.imageId, label: it.folderClass })) });
-      for (const it of todo) it.why.textContent = `tagged ${project.classList[it.folderClass].name}`;
+      const res = await api.post(`/projects/${project.id}/image-labels`, {
+        only_unlabelled: true,
+        items: [...byId.values()].map((it) => ({ image_id: it.imageId, label: it.folderClass })),
+      });
+      const changed = new Set(res.updated_ids || []);
+      for (const it of byId.values()) {
+        const name = project.classList[it.folderClass].name;
+        it.tagged = changed.has(it.imageId) ? "now" : "before";
+        const head = it.state === "duplicate" ? `${it.reason}; ` : "";
+        it.why.textContent = changed.has(it.imageId) ? `${head}tagged ${name}` : `${head}already tagged`;
+      }
     } catch (err) {
       toast(`Folder tags not saved: ${err.message}`, "bad");
     }
   }
+
+  const sendingMore = () => items.some((it) => it.state === "waiting" || it.state === "uploading");
 
   function applyOutcomes(batch, res) {
     const results = Array.isArray(res) ? res : res?.files ?? [];
@@ -249,7 +376,10 @@ export async function render(root, ctx) {
         return;
       }
       const status = String(r.status ?? "stored").toLowerCase();
-      if (status === "duplicate") setState(it, "duplicate", r.reason || "already in this project");
+      if (status === "duplicate") {
+        it.imageId = r.image_id;
+        setState(it, "duplicate", r.reason || "already in this project");
+      }
       else if (status === "rejected") setState(it, "rejected", r.reason || "rejected");
       else {
         it.imageId = r.image_id;
@@ -258,12 +388,21 @@ export async function render(root, ctx) {
     });
     const meta = res?.metadata;
     if (meta) {
-      const problems = meta.problems?.length ? `; ${meta.problems.length} problem(s): ${meta.problems.slice(0, 3).map((p) => `line ${p.line}: ${p.problem}`).join("; ")}` : "";
-      csvLabel.textContent = `${metadata?.name ?? "CSV"}: ${meta.matched} of ${meta.rows} rows matched so far${problems}`;
+      // The CSV goes with every batch: a row counts as matched once any batch matched it,
+      // and a row's problem stands only while no batch has matched it.
+      for (const line of meta.matched_lines || []) csvMatched.add(line);
+      for (const p of meta.problems || []) csvProblems.set(`${p.line}:${p.problem}`, p);
+      const open = [...csvProblems.values()].filter((p) => !csvMatched.has(p.line) && !(p.problem === "no image with this filename" && sendingMore()));
+      const problems = open.length ? `; ${open.length} problem(s): ${open.slice(0, 3).map((p) => `line ${p.line}: ${p.problem}`).join("; ")}` : "";
+      const soFar = sendingMore() ? " so far" : "";
+      csvLabel.textContent = `${metadata?.name ?? "CSV"}: ${csvMatched.size} of ${meta.rows} rows matched${soFar}${problems}`;
     }
   }
 
-  return () => abort.abort();
+  return () => {
+    window.removeEventListener("beforeunload", beforeUnload);
+    abort.abort();
+  };
 }
 
 function* batches(list) {

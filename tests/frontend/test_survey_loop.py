@@ -168,6 +168,9 @@ def test_upload_folder_with_corrupt_file_and_retry(
     page.set_input_files("#dir-input", str(folder))
     page.wait_for_selector("#csv-name:has-text('metadata.csv')")
     assert page.locator(".upload-item").count() == 9
+    # The folders are class names, so folder-as-tag is on; this test tags by keyboard.
+    assert page.is_checked("#folder-tags")
+    page.uncheck("#folder-tags")
     page.click("#start-upload")
     page.wait_for_selector("#retry-failed:not([hidden])", timeout=30_000)
     assert page.locator(".upload-item.failed").count() == 3

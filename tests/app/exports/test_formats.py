@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -139,6 +140,13 @@ def test_cover_per_image_counts_cells_and_says_its_source() -> None:
     assert b["source"] == "reviewed" and float(b["cover_Rounded"]) == 100.0
     assert b["model_version"] == ""
     assert c["source"] == "none" and c["cover_Background"] == ""
+    # The image tag, the position and the prediction's uncertainty come along.
+    assert (a["image_label"], b["image_label"]) == ("Strappy", "")
+    assert (float(a["latitude"]), float(a["longitude"])) == (-27.4, 153.2)
+    assert b["latitude"] == "" and b["uncertainty"] == ""
+    cell = [0.1, 0.1, 0.1, 0.7]
+    expected = -sum(p * math.log(p) for p in cell) / math.log(4)
+    assert float(a["uncertainty"]) == pytest.approx(expected, abs=1e-4)
 
 
 def test_cover_per_site_means_labelled_images() -> None:

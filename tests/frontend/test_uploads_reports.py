@@ -1,0 +1,415 @@
+"""Uploads that survive people, the cover report with its map and every export, and the
+accessibility of the main screens, in a real browser against a real service and worker.
+
+An upload is cut off (the tab closed while batches are sending: the server stored some
+files whose answers never reached the page), the page is reopened, offers to finish the
+batch and finishes it with every image tagged with its folder's class; the cover report
+shows totals and a map of sites coloured by seagrass cover; every export is downloaded
+from the UI and read back (COCO with pycocotools, GeoJSON with a GeoJSON library); axe
+finds no serious or critical violation. Screenshots at 1440x900 and 390x844.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.frontend.conftest import Console
+from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.test_survey_loop import api
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
+ROWS, COLS = 2, 3
+IMAGES = 10
+SITES = {
+    "North bank": (-27.380, 153.300),
+    "Mud flat": (-27.392, 153.318),
+    "Channel": (-27.401, 153.296),
+}
+DESKTOP = {"width": 1440, "height": 900}
+PHONE = {"width": 390, "height": 844}
+AXE_DIR = Path(os.environ.get("SEAGRASS_AXE_DIR", Path.home() / ".cache" / "seagrass-axe"))
+AXE_JS = AXE_DIR / "node_modules" / "axe-core" / "axe.min.js"
+STATE: dict[str, Any] = {}
+
+
+@pytest.fixture(scope="module")
+def context(browser: Any, console: Console) -> Iterator[Any]:
+    ctx = browser.new_context(
+        viewport=DESKTOP, device_scale_factor=1, bypass_csp=True, accept_downloads=True
+    )
+    ctx.set_default_timeout(20_000)
+
+    def watch(pg: Any) -> None:
+        pg.on(
+            "console",
+            lambda m: (
+                console.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None
+            ),
+        )
+        pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
+
+    ctx.on("page", watch)
+    yield ctx
+    ctx.close()
+
+
+def shot(page: Any, shots: Path, name: str, *, full: bool = False) -> None:
+    page.wait_for_timeout(200)
+    page.screenshot(path=str(shots / f"{name}.png"), full_page=full)
+
+
+def phone_shot(browser: Any, context: Any, url: str, ready: str, shots: Path, name: str) -> Any:
+    """The same screen, signed in as the same user, at phone size."""
+    phone = browser.new_context(
+        viewport=PHONE, device_scale_factor=1, bypass_csp=True,
+        storage_state=context.storage_state(), is_mobile=True, has_touch=True,
+    )  # fmt: skip
+    pg = phone.new_page()
+    pg.goto(url)
+    pg.wait_for_selector(ready)
+    shot(pg, shots, name, full=True)
+    return phone, pg
+
+
+def assert_fits(page: Any) -> None:
+    """Nothing makes the page scroll sideways (the widest offenders are named)."""
+    width = page.evaluate("document.documentElement.scrollWidth")
+    wide = page.evaluate(
+        """w => [...document.querySelectorAll('body *')]
+            .filter(e => e.getBoundingClientRect().right > w + 1)
+            .slice(0, 5).map(e => `${e.tagName}.${e.className?.baseVal ?? e.className}`
+                                 + ` ${Math.round(e.getBoundingClientRect().right)}px`)""",
+        PHONE["width"],
+    )
+    assert width <= PHONE["width"], f"the page scrolls sideways: {width}px wide; {wide}"
+
+
+def survey_folder(root: Path) -> tuple[Path, dict[str, int]]:
+    """A DeepSeagrass-style folder (one sub-folder per class), the truth's cells.csv in
+    it (a table that is not image metadata) and a metadata CSV with sites and positions."""
+    from ml.synthetic import make_survey
+
+    survey = make_survey(root, images=IMAGES, seed=4, rows=ROWS, cols=COLS, cell_size=(32, 32))
+    folder = survey.root
+    shutil.copy(survey.cells_csv, folder / "cells.csv")
+    names = list(SITES)
+    lines = ["filename,site,latitude,longitude,depth"]
+    for i, key in enumerate(survey.image_keys):
+        site = names[i % len(names)]
+        lat, lon = SITES[site]
+        position = f"{lat + i * 0.0003:.5f},{lon - i * 0.0002:.5f}"
+        lines.append(f"{Path(key).name},{site},{position},{1 + i}")
+    (folder / "metadata.csv").write_text("\n".join(lines) + "\n")
+    truth = {Path(k).name: CLASSES.index(Path(k).parent.name) for k in survey.image_keys}
+    return folder, truth
+
+
+def test_sign_in_and_project(context: Any, service: Service) -> None:
+    page = context.new_page()
+    page.goto(f"{service.url}/")
+    page.fill("#email", EMAIL)
+    page.fill("#password", PASSWORD)
+    page.click("form button[type=submit]")
+    page.wait_for_selector("text=New project")
+    project = api(
+        page, service, "POST", "/projects",
+        data={"name": "Moreton Bay resurvey", "grid_rows": ROWS, "grid_cols": COLS},
+    )  # fmt: skip
+    STATE["pid"] = project["id"]
+    STATE["page"] = page
+
+
+def test_interrupted_upload_is_finished_after_reopening(
+    context: Any,
+    browser: Any,
+    service: Service,
+    shots: Path,
+    console: Console,
+    tmp_path_factory: Any,
+) -> None:
+    pid = STATE["pid"]
+    folder, truth = survey_folder(tmp_path_factory.mktemp("survey"))
+    page = STATE["page"]
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#dropzone")
+    page.evaluate("window.__seagrassUploadBatchFiles = 2")
+    requests: list[Any] = []
+    answered: list[tuple[int, str]] = []
+
+    def cut_off(route: Any) -> None:
+        requests.append(route)
+        if len(requests) == 1:
+            route.continue_()
+        else:
+            # The server gets the files and stores them; its answer never reaches the
+            # page, as when the tab closes while the response is on its way.
+            res = route.fetch()
+            answered.append((res.status, res.text()[:200]))
+
+    page.route("**/api/v1/projects/*/images", cut_off)
+    page.set_input_files("#dir-input", str(folder))
+    # cells.csv is not a metadata CSV; metadata.csv is, and it is checked before sending.
+    page.wait_for_selector("#csv-name:has-text('metadata.csv')")
+    page.wait_for_selector(f"#csv-check:has-text('{IMAGES} of {IMAGES} rows match')")
+    assert "site, latitude, longitude, depth" in page.inner_text("#csv-check")
+    # The folder names are the project's class names: folder-as-tag is on by itself.
+    assert page.is_checked("#folder-tags")
+    assert page.locator(".upload-item").count() == IMAGES
+    page.click("#start-upload")
+    page.wait_for_function("document.querySelectorAll('.upload-item.stored').length === 2")
+    deadline = time.monotonic() + 30
+    while len(answered) < 2 and time.monotonic() < deadline:
+        page.wait_for_timeout(100)
+    assert len(answered) >= 2, "two more batches reached the server"
+    assert all(status == 200 for status, _ in answered), answered
+    page.wait_for_timeout(300)
+    shot(page, shots, "16b-01-upload-sending")
+
+    # Leaving while files are sending asks first.
+    dialogs: list[str] = []
+
+    def answer(dialog: Any) -> None:
+        dialogs.append(dialog.type)
+        dialog.accept()
+
+    page.on("dialog", answer)
+    reopened = context.new_page()
+    page.close(run_before_unload=True)
+    deadline = time.monotonic() + 10
+    while not page.is_closed() and time.monotonic() < deadline:
+        reopened.wait_for_timeout(100)  # lets Playwright deliver the dialog
+    assert dialogs == ["beforeunload"], dialogs
+    assert page.is_closed()
+    # Reopening the page offers to finish the batch.
+    page = reopened
+    STATE["page"] = page
+    deadline = time.monotonic() + 20
+    stored = []
+    while len(stored) < 4 and time.monotonic() < deadline:
+        stored = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+        page.wait_for_timeout(200)
+    assert len(stored) >= 4, "the cut-off batches reached the server"
+    assert sum(i["label"] is None for i in stored) >= 2, "and were left untagged"
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#resume-upload:not([hidden])")
+    text = page.inner_text("#resume-text")
+    assert f"2 of {IMAGES} files reached the server" in text, text
+    shot(page, shots, "16b-02-upload-resume-offer")
+    phone, _ = phone_shot(
+        browser, context, f"{service.url}/#/p/{pid}/upload", "#resume-upload:not([hidden])",
+        shots, "16b-02-upload-resume-offer-phone",
+    )  # fmt: skip
+    phone.close()
+    page.set_input_files("#dir-input", str(folder))
+    assert page.locator(".upload-item.stored:has-text('sent earlier')").count() == 2
+    assert page.is_checked("#folder-tags")
+    page.click("#start-upload")
+    page.wait_for_selector("#to-gallery:not([hidden])", timeout=30_000)
+    summary = page.inner_text("#upload-summary")
+    assert f"{IMAGES - 2} tagged" in summary, summary
+    # Files the server had stored without a tag answer DUPLICATE and get their tag now.
+    duplicates = page.locator(".upload-item.duplicate")
+    assert duplicates.count() >= 2
+    for row in duplicates.all():
+        assert "tagged" in row.locator(".why").inner_text()
+    assert "rows matched" in page.inner_text("#csv-name")
+    assert "so far" not in page.inner_text("#csv-name")
+    assert "problem" not in page.inner_text("#csv-name"), page.inner_text("#csv-name")
+    shot(page, shots, "16b-03-upload-finished", full=True)
+    images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    assert len(images) == IMAGES
+    assert {i["original_filename"]: i["label"] for i in images} == truth
+    assert all(i["latitude"] is not None and i["site"] in SITES for i in images)
+    assert page.evaluate(f"localStorage.getItem('seagrass.upload.{pid}')") is None
+    STATE["truth"] = truth
+    STATE["images"] = images
+
+    # Uploading the same folder again stores nothing new: said plainly, not in green.
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#resume-upload[hidden]", state="attached")
+    page.set_input_files("#dir-input", str(folder))
+    page.click("#start-upload")
+    toast = page.locator(".toast:has-text('Upload finished: nothing new stored')").last
+    toast.wait_for()
+    assert f"{IMAGES} already in the project" in toast.inner_text()
+    assert "ok" not in (toast.get_attribute("class") or "").split()
+    console.allowed.append("ERR_")  # the requests cut off with the closed tab
+
+
+def background_cells(filename: str) -> int:
+    """How many cells of an image its review marks Background (so sites differ)."""
+    return 1 + int(Path(filename).stem.split("_")[-1]) % 3
+
+
+def review_every_cell(page: Any, service: Service) -> None:
+    """Reviewed cells: each image its tag's class but its first few cells Background."""
+    for image in STATE["images"]:
+        background = background_cells(image["original_filename"])
+        cells = [
+            {"row": r, "col": c, "label": 0 if r * COLS + c < background else image["label"]}
+            for r in range(ROWS)
+            for c in range(COLS)
+        ]
+        api(
+            page, service, "PUT", f"/images/{image['id']}/cells",
+            data={"base_version": image["labels_version"], "cells": cells},
+        )  # fmt: skip
+
+
+def test_cover_report_with_totals_and_map(
+    context: Any, browser: Any, service: Service, shots: Path
+) -> None:
+    pid = STATE["pid"]
+    page = STATE["page"]
+    review_every_cell(page, service)
+    page.goto(f"{service.url}/#/p/{pid}/cover")
+    page.wait_for_selector("#cover-map")
+    assert "100.0%" in page.inner_text("#reviewed-share")
+    assert f"{IMAGES * ROWS * COLS} labelled" in page.inner_text("#cell-counts")
+    seagrass = [
+        (ROWS * COLS - background_cells(name)) / (ROWS * COLS) * 100 if label else 0.0
+        for name, label in STATE["truth"].items()
+    ]
+    expected = f"{sum(seagrass) / len(seagrass):.1f}%"
+    assert expected in page.inner_text("#total-cover"), page.inner_text("#total-cover")
+    assert "no model yet" in page.inner_text("#cover-model")
+    # One large circle per site, coloured by its mean seagrass cover; one small per image.
+    sites = page.locator("#cover-map circle.map-site")
+    assert sites.count() == len(SITES)
+    assert page.locator("#cover-map circle.map-image").count() == IMAGES
+    fills = {sites.nth(i).get_attribute("fill") for i in range(sites.count())}
+    assert len(fills) == len(SITES), fills
+    assert page.locator("#map-scale text").text_content().strip().endswith(("m", "km"))
+    assert page.locator("#map-north text").text_content() == "N"
+    # The per-image rows name the image tag.
+    assert page.locator("#c-images ~ .chart text:has-text('tag Strappy')").count() >= 1
+    shot(page, shots, "16b-04-cover-report", full=True)
+    page.locator("#cover-map").screenshot(path=str(shots / "16b-05-cover-map.png"))
+    phone, pg = phone_shot(
+        browser, context, f"{service.url}/#/p/{pid}/cover", "#cover-map", shots,
+        "16b-04-cover-report-phone",
+    )  # fmt: skip
+    assert_fits(pg)
+    phone.close()
+
+
+def test_every_export_downloads_from_the_ui(context: Any, service: Service, shots: Path) -> None:
+    import geojson
+    from pycocotools.coco import COCO
+
+    page = STATE["page"]
+    links = page.locator("#export-list a[data-export]")
+    kinds = [links.nth(i).get_attribute("data-export") for i in range(links.count())]
+    assert sorted(kinds) == sorted(
+        ["cells", "image-labels", "cover-images", "cover-sites", "coco", "coralnet", "geojson"]
+    )
+    for li in page.locator("#export-list li").all():
+        assert len(li.locator(".muted").inner_text()) > 20, "each export says what it is for"
+    files: dict[str, Path] = {}
+    out = shots.parent / "16b-downloads"
+    out.mkdir(parents=True, exist_ok=True)
+    for kind in kinds:
+        with page.expect_download() as info:
+            page.click(f"#export-list a[data-export='{kind}']")
+        download = info.value
+        target = out / download.suggested_filename
+        download.save_as(str(target))
+        files[str(kind)] = target
+    n_cells = IMAGES * ROWS * COLS
+    truth = STATE["truth"]
+
+    def rows(kind: str) -> list[dict[str, str]]:
+        return list(csv.DictReader(io.StringIO(files[kind].read_text())))
+
+    cells = rows("cells")
+    assert len(cells) == n_cells and {r["source"] for r in cells} == {"human"}
+    labels = {r["image"]: r["label"] for r in rows("image-labels")}
+    assert labels == {name: CLASSES[label] for name, label in truth.items()}
+    per_image = rows("cover-images")
+    assert {r["image"]: r["image_label"] for r in per_image} == labels
+    assert all(r["latitude"] and r["longitude"] for r in per_image)
+    assert {r["site"] for r in rows("cover-sites")} == set(SITES)
+    assert len(rows("coralnet")) == n_cells
+    coco = COCO(str(files["coco"]))
+    assert len(coco.getImgIds()) == IMAGES
+    assert len(coco.getAnnIds()) == n_cells
+    assert [c["name"] for c in coco.loadCats(coco.getCatIds())] == CLASSES
+    collection = geojson.loads(files["geojson"].read_text())
+    assert collection.is_valid, collection.errors()
+    assert len(collection["features"]) == IMAGES
+    for feature in collection["features"]:
+        lon, lat = feature["geometry"]["coordinates"]
+        assert -27.5 < lat < -27.3 and 153.2 < lon < 153.4
+        assert feature["properties"]["site"] in SITES
+
+
+# ---------------------------------------------------------------- accessibility
+
+SCREENS = {
+    "gallery": ("gallery", ".tile"),
+    "review": ("review", "#review-canvas, .review-stage, canvas"),
+    "models": ("models", "h1"),
+    "jobs": ("jobs", "h1"),
+    "cover": ("cover", "#cover-map"),
+}
+
+
+def axe_violations(page: Any) -> list[str]:
+    page.add_script_tag(path=str(AXE_JS))
+    found = page.evaluate(
+        """async () => (await axe.run(document, {resultTypes: ['violations']})).violations
+            .filter(v => v.impact === 'serious' || v.impact === 'critical')
+            .map(v => `${v.impact} ${v.id}: ${v.help} -> ` +
+                 v.nodes.slice(0, 3).map(n => n.target.join(' ')).join(' | '))"""
+    )
+    return list(found)
+
+
+def require_axe() -> None:
+    if AXE_JS.is_file():
+        return
+    message = (
+        f"!!! axe-core is not installed at {AXE_JS}; run `bash tests/ensure_axe.sh` "
+        "(needs npm). The accessibility checks are NOT being run. !!!"
+    )
+    if os.environ.get("CI") == "true":
+        pytest.fail(message)
+    pytest.skip(message)
+
+
+def test_no_serious_accessibility_violations(browser: Any, service: Service) -> None:
+    require_axe()
+    pid = STATE["pid"]
+    first = STATE["images"][0]["id"]
+    found: dict[str, list[str]] = {}
+    for size, viewport in (("desktop", DESKTOP), ("phone", PHONE)):
+        ctx = browser.new_context(viewport=viewport, bypass_csp=True)
+        page = ctx.new_page()
+        page.goto(f"{service.url}/")
+        page.wait_for_selector("#email")
+        found[f"sign-in/{size}"] = axe_violations(page)
+        page.fill("#email", EMAIL)
+        page.fill("#password", PASSWORD)
+        page.click("form button[type=submit]")
+        page.wait_for_selector("text=New project")
+        for name, (route, ready) in SCREENS.items():
+            path = f"review/{first}" if name == "review" else route
+            page.goto(f"{service.url}/#/p/{pid}/{path}")
+            page.wait_for_selector(ready)
+            page.wait_for_timeout(300)
+            found[f"{name}/{size}"] = axe_violations(page)
+        ctx.close()
+    bad = {screen: v for screen, v in found.items() if v}
+    assert not bad, bad
