@@ -60,7 +60,8 @@ export function drawCoverMap(box, points, { width = 900, height = 420, tileUrl =
   const px = (lon) => (mx(lon) - x0) * scale;
   const py = (lat) => (my(lat) - y0) * scale;
 
-  const map = svg("svg", { id: "cover-map", width: "100%", viewBox: `0 0 ${width} ${height}`, role: "img",
+  // A group, not an image: the images' circles are links to their review.
+  const map = svg("svg", { id: "cover-map", width: "100%", viewBox: `0 0 ${width} ${height}`, role: "group",
     "aria-label": `Map of ${placed.length} positions coloured by seagrass cover`, class: "cover-map" });
   map.append(svg("rect", { x: 0, y: 0, width, height, fill: "#dbe9ef" }));
   if (tileUrl) drawTiles(map, tileUrl, { x0, y0, x1, y1, scale });

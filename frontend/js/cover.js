@@ -166,12 +166,13 @@ export function drawBars(box, rows, classes, emptyText) {
   const top = 24;
   const width = labelW + barW + 20;
   const height = top + rows.length * rowH + 8;
-  const chart = svg("svg", { width, height, viewBox: `0 0 ${width} ${height}`, role: "img",
+  // A chart whose rows are links is a group of them, not one image.
+  const chart = svg("svg", { width, height, viewBox: `0 0 ${width} ${height}`, role: rows.some((r) => r.href) ? "group" : "img",
     "aria-label": `Stacked percent cover for ${rows.length} rows` });
   for (const t of [0, 25, 50, 75, 100]) {
     const x = labelW + (barW * t) / 100;
     chart.append(svg("line", { x1: x, x2: x, y1: top - 6, y2: height - 6, stroke: "#e2ddd3" }),
-      svg("text", { x, y: 14, "text-anchor": "middle", "font-size": 11, fill: "#6e7a80" }, `${t}%`));
+      svg("text", { x, y: 14, "text-anchor": "middle", "font-size": 11, fill: "#5b676d" }, `${t}%`));
   }
   rows.forEach((r, i) => {
     const y = top + i * rowH;
@@ -179,7 +180,7 @@ export function drawBars(box, rows, classes, emptyText) {
     const labelEl = svg("text", { x: labelW - 10, y: y + 13, "text-anchor": "end", "font-size": 12.5, "font-weight": 600, fill: "#1d2a30" },
       svg("title", {}, r.label), name);
     chart.append(r.href ? svg("a", { href: r.href }, labelEl) : labelEl,
-      svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#6e7a80" },
+      svg("text", { x: labelW - 10, y: y + 27, "text-anchor": "end", "font-size": 10.5, fill: "#5b676d" },
         svg("title", {}, r.sub), cut(r.sub, (labelW - 10) / 5.8)));
     let x = labelW;
     r.values.forEach((v, c) => {

@@ -372,7 +372,8 @@ def axe_violations(page: Any) -> list[str]:
         """async () => (await axe.run(document, {resultTypes: ['violations']})).violations
             .filter(v => v.impact === 'serious' || v.impact === 'critical')
             .map(v => `${v.impact} ${v.id}: ${v.help} -> ` +
-                 v.nodes.slice(0, 3).map(n => n.target.join(' ')).join(' | '))"""
+                 v.nodes.slice(0, 6).map(n => n.target.join(' ') + ' [' +
+                   (n.any[0]?.message || '').slice(0, 90) + ']').join(' | '))"""
     )
     return list(found)
 
@@ -412,4 +413,4 @@ def test_no_serious_accessibility_violations(browser: Any, service: Service) -> 
             found[f"{name}/{size}"] = axe_violations(page)
         ctx.close()
     bad = {screen: v for screen, v in found.items() if v}
-    assert not bad, bad
+    assert not bad, "\n".join(f"{screen}: {v}" for screen, v in bad.items())
