@@ -47,6 +47,7 @@ from app.imagebudget import (
     declared_pixels,
     lower_thread_priority,
 )
+from app.images.exif import exif_metadata, has_exif
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.projects.models import Project
@@ -161,6 +162,8 @@ class _Part:
     writer: ObjectWriter | None = None  # once past SPOOL_BYTES
     rejected: str | None = None
     sniffed: bool = False
+    # Position and capture time from the file's EXIF (app.images.exif).
+    exif: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -417,6 +420,8 @@ class UploadProcessor:
         if reason is not None:
             self._reject(part, reason)
             return
+        if has_exif(part.head):
+            part.exif = exif_metadata(part.head)
         part.chunks.append(bytes(part.head))
         part.head = bytearray()
 
@@ -554,6 +559,7 @@ class UploadProcessor:
             size_bytes=stored.size,
             mime=info.mime,
             uploaded_by=self.user_id,
+            **part.exif,
         )
 
     def _existing_many(self, keys: set[str]) -> dict[str, tuple[int, str]]:
