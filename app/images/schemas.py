@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.deps import BodyId
 from app.labels.schemas import CellRead
 
 ReviewState = Literal["none", "partly", "reviewed"]
@@ -57,6 +58,16 @@ class ImageUpdate(BaseModel):
     longitude: float | None = Field(default=None, ge=-180, le=180)
     depth: float | None = Field(default=None, ge=-12000, le=12000)
     taken_at: dt.datetime | None = None
+
+
+class ImageBulkUpdate(ImageUpdate):
+    """The same metadata for many images; fields left out stay as they are, null clears."""
+
+    image_ids: list[BodyId] = Field(min_length=1, max_length=10000)
+
+
+class ImageBulkUpdated(BaseModel):
+    updated: int
 
 
 class FileOutcome(BaseModel):

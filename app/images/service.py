@@ -13,7 +13,14 @@ from sqlalchemy.orm import Session
 from app.auth.deps import ProjectAccess, check_project
 from app.auth.models import Role, User
 from app.images.models import Image
-from app.images.schemas import ImageDetail, ImagePage, ImageRead, ImageUpdate, ReviewState
+from app.images.schemas import (
+    ImageBulkUpdate,
+    ImageDetail,
+    ImagePage,
+    ImageRead,
+    ImageUpdate,
+    ReviewState,
+)
 from app.labels.models import ImageLabel, PatchLabel
 from app.labels.schemas import CellRead
 from app.projects.models import Project
@@ -181,6 +188,27 @@ def update_image(session: Session, image: Image, body: ImageUpdate) -> Image:
         setattr(image, key, value)
     session.flush()
     return image
+
+
+def update_images(session: Session, project: Project, body: ImageBulkUpdate) -> int:
+    """Set the given metadata fields on every listed image of the project (404 names
+    the ids that are not in it)."""
+    ids = list(dict.fromkeys(body.image_ids))
+    images = session.scalars(
+        select(Image).where(Image.project_id == project.id, Image.id.in_(ids))
+    ).all()
+    missing = sorted(set(ids) - {image.id for image in images})
+    if missing:
+        shown = ", ".join(str(i) for i in missing[:20])
+        raise HTTPException(404, f"images not found in this project: {shown}")
+    values = body.model_dump(exclude_unset=True, exclude={"image_ids"})
+    if not values:
+        raise HTTPException(422, "give at least one of site, latitude, longitude, depth, taken_at")
+    for image in images:
+        for key, value in values.items():
+            setattr(image, key, value)
+    session.flush()
+    return len(images)
 
 
 def _delete_files(session: Session, storage: Storage, keys: set[str]) -> None:

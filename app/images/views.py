@@ -29,6 +29,8 @@ from app.imagebudget import (
 from app.images import service
 from app.images.ranges import RangeNotSatisfiable, byte_range, object_chunks
 from app.images.schemas import (
+    ImageBulkUpdate,
+    ImageBulkUpdated,
     ImageDetail,
     ImagePage,
     ImageRead,
@@ -149,6 +151,21 @@ def list_images(
         uncertainty_max=uncertainty_max,
     )
     return service.list_images(session, access.project, filters, cursor=cursor, limit=limit)
+
+
+@router.patch(
+    "/projects/{project_id}/images",
+    response_model=ImageBulkUpdated,
+    summary="Set site, position, depth or time on many images at once",
+)
+def update_images(
+    body: ImageBulkUpdate,
+    access: ProjectAccess = Depends(annotator),
+    session: Session = Depends(get_session),
+) -> ImageBulkUpdated:
+    updated = service.update_images(session, access.project, body)
+    session.commit()
+    return ImageBulkUpdated(updated=updated)
 
 
 @router.get("/images/{image_id}", response_model=ImageDetail)

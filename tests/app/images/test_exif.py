@@ -54,3 +54,33 @@ def test_upload_reads_exif_unless_the_csv_gives_the_value(api: Api) -> None:
     assert round(gps["latitude"], 4) == -27.38 and round(gps["longitude"], 2) == 153.3
     assert gps["taken_at"].startswith("2024-06-11T23:30")
     assert (by_name["csv.jpg"]["latitude"], by_name["csv.jpg"]["longitude"]) == (-20.5, 150.25)
+
+
+def test_bulk_metadata_edit_validates_and_sets_only_given_fields(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    files = [
+        ("files", (f"b{i}.jpg", exif_jpeg(lat=(10 + i, 0, 0.0)), "image/jpeg")) for i in range(3)
+    ]
+    out = api.client.post(f"/api/v1/projects/{pid}/images", files=files, headers=ann)
+    ids = [f["image_id"] for f in out.json()["files"]]
+    url = f"/api/v1/projects/{pid}/images"
+    body = {"image_ids": ids[:2], "site": "Reef flat", "depth": 3.5}
+    out = api.client.patch(url, json=body, headers=ann)
+    assert out.status_code == 200 and out.json() == {"updated": 2}, out.text
+    for bad in (
+        {"image_ids": ids, "latitude": 91},
+        {"image_ids": ids, "longitude": -181},
+        {"image_ids": ids},
+        {"image_ids": [], "site": "x"},
+        {"image_ids": ids, "taken_at": "yesterday"},
+    ):
+        assert api.client.patch(url, json=bad, headers=ann).status_code == 422, bad
+    missing = api.client.patch(url, json={"image_ids": [ids[0], 99999], "site": "x"}, headers=ann)
+    assert missing.status_code == 404 and "99999" in missing.text
+    items = {i["id"]: i for i in api.client.get(url, headers=ann).json()["items"]}
+    assert [items[i]["site"] for i in ids] == ["Reef flat", "Reef flat", None]
+    assert items[ids[0]]["depth"] == 3.5
+    assert items[ids[0]]["latitude"] == -10.0, "fields not given are kept"
+    one = api.client.patch(f"/api/v1/images/{ids[2]}", json={"latitude": -95}, headers=ann)
+    assert one.status_code == 422
