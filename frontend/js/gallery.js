@@ -5,6 +5,7 @@ import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
 import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue } from "./data.js";
 import { navigate } from "./state.js";
+import { editMetadata } from "./metadata-edit.js";
 import { perf } from "./grid-overlay.js";
 
 const GAP = 14;
@@ -93,6 +94,17 @@ export async function render(root, ctx) {
   const bulk = h("div", { class: "bulkbar", role: "toolbar", "aria-label": "Tag images" },
     h("strong", { class: "small" }, "Tag as"), bulkButtons,
     h("button", { type: "button", class: "btn small ghost", onclick: () => tagImages(targets(true), null) }, "Clear tag"),
+    h("button", { type: "button", class: "btn small", id: "edit-metadata", onclick: async () => {
+      const list = targets(true);
+      if (!list.length) {
+        toast("Select images first (click, Space, or Shift+arrows).");
+        return;
+      }
+      if (await editMetadata(project, list)) {
+        for (const el of pool.values()) delete el.dataset.sig;
+        paint();
+      }
+    } }, "Site & position…"),
     h("span", { class: "spacer" }), selInfo, h("span", { class: "small muted" }, "Select:"),
     h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "All"),
     h("button", { type: "button", class: "btn small ghost", id: "select-none", "aria-label": "Clear the selection", onclick: () => { selected.clear(); paint(); } }, "None"),
@@ -227,7 +239,7 @@ export async function render(root, ctx) {
     const chip = h("span", { class: "chip" }, dot, chipText);
     const badge = h("span", { class: "badge" });
     const fname = h("div", { class: "fname" });
-    const site = h("span", { class: "small muted" });
+    const site = h("span", { class: "small muted site" });
     const confEl = h("span", { class: "conf" });
     const el = h("div", { class: "tile", role: "option", "aria-selected": "false" },
       h("div", { class: "thumb" }, h("img", { alt: "", decoding: "async", draggable: "false" })),
@@ -264,7 +276,7 @@ export async function render(root, ctx) {
   function updateTile(el, it) {
     const label = it.label !== null && it.label !== undefined ? classes[it.label] : null;
     const c = conf.get(it.id);
-    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}`;
+    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}`;
     if (el.dataset.sig === sig) return;
     el.dataset.sig = sig;
     const r = el.refs;

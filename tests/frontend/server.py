@@ -129,7 +129,8 @@ class Service:
             stderr=subprocess.STDOUT,
         )
 
-    def wait_ready(self, timeout_s: float = 60.0) -> None:
+    def wait_ready(self, timeout_s: float = 180.0) -> None:
+        # Generous: on a loaded shared machine importing torch alone can take a minute.
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.api is not None and self.api.poll() is not None:

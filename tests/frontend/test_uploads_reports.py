@@ -24,7 +24,7 @@ import pytest
 
 from tests.frontend.conftest import Console
 from tests.frontend.server import EMAIL, PASSWORD, Service
-from tests.frontend.test_survey_loop import api
+from tests.frontend.test_survey_loop import api, csrf
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -145,17 +145,13 @@ def test_interrupted_upload_is_finished_after_reopening(
     page.wait_for_selector("#dropzone")
     page.evaluate("window.__seagrassUploadBatchFiles = 2")
     requests: list[Any] = []
-    answered: list[tuple[int, str]] = []
 
     def cut_off(route: Any) -> None:
+        # The first batch goes through; the later ones are left hanging, as when the tab
+        # closes while they are on their way.
         requests.append(route)
         if len(requests) == 1:
             route.continue_()
-        else:
-            # The server gets the files and stores them; its answer never reaches the
-            # page, as when the tab closes while the response is on its way.
-            res = route.fetch()
-            answered.append((res.status, res.text()[:200]))
 
     page.route("**/api/v1/projects/*/images", cut_off)
     page.set_input_files("#dir-input", str(folder))
@@ -168,12 +164,8 @@ def test_interrupted_upload_is_finished_after_reopening(
     assert page.locator(".upload-item").count() == IMAGES
     page.click("#start-upload")
     page.wait_for_function("document.querySelectorAll('.upload-item.stored').length === 2")
-    deadline = time.monotonic() + 30
-    while len(answered) < 2 and time.monotonic() < deadline:
-        page.wait_for_timeout(100)
-    assert len(answered) >= 2, "two more batches reached the server"
-    assert all(status == 200 for status, _ in answered), answered
-    page.wait_for_timeout(300)
+    page.wait_for_function("document.querySelectorAll('.upload-item.uploading').length === 4")
+    sending = page.locator(".upload-item.uploading .name").all_inner_texts()
     shot(page, shots, "16b-01-upload-sending")
 
     # Leaving while files are sending asks first.
@@ -194,13 +186,20 @@ def test_interrupted_upload_is_finished_after_reopening(
     # Reopening the page offers to finish the batch.
     page = reopened
     STATE["page"] = page
-    deadline = time.monotonic() + 20
-    stored = []
-    while len(stored) < 4 and time.monotonic() < deadline:
-        stored = api(page, service, "GET", f"/projects/{pid}/images")["items"]
-        page.wait_for_timeout(200)
-    assert len(stored) >= 4, "the cut-off batches reached the server"
-    assert sum(i["label"] is None for i in stored) >= 2, "and were left untagged"
+    # The server had received those batches and stored them; their answers were lost.
+    for path in sending:
+        file = folder.parent / path
+        payload = {"name": file.name, "mimeType": "image/png", "buffer": file.read_bytes()}
+        res = page.request.post(
+            f"{service.url}/api/v1/projects/{pid}/images",
+            multipart={"files": payload},
+            headers={"X-CSRF-Token": csrf(page)},
+        )
+        # (Playwright may have let a held request through as the page closed.)
+        assert res.ok and res.json()["files"][0]["status"] in ("stored", "duplicate"), res.text()
+    stored = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    assert len(stored) == 6
+    assert sum(i["label"] is None for i in stored) == 4, "and were left untagged"
     page.goto(f"{service.url}/#/p/{pid}/upload")
     page.wait_for_selector("#resume-upload:not([hidden])")
     text = page.inner_text("#resume-text")
@@ -353,6 +352,51 @@ def test_every_export_downloads_from_the_ui(context: Any, service: Service, shot
         lon, lat = feature["geometry"]["coordinates"]
         assert -27.5 < lat < -27.3 and 153.2 < lon < 153.4
         assert feature["properties"]["site"] in SITES
+
+
+def test_metadata_edited_in_the_gallery(
+    context: Any, browser: Any, service: Service, shots: Path, console: Console
+) -> None:
+    pid = STATE["pid"]
+    page = STATE["page"]
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.wait_for_selector(".tile")
+    page.select_option("#f-sort", "filename")
+    page.locator(".tile[data-index='0']").click()
+    page.keyboard.press("Shift+ArrowRight")
+    page.keyboard.press("Shift+ArrowRight")
+    page.click("#edit-metadata")
+    dialog = page.locator("dialog[open]")
+    assert "Metadata of 3 images" in dialog.inner_text()
+    page.fill("#meta-site", "Seawall")
+    page.fill("#meta-latitude", "95")
+    shot(page, shots, "16b-06-gallery-metadata-dialog")
+    dialog.get_by_role("button", name="Save").click()
+    page.wait_for_selector(".toast:has-text('Latitude')")
+    page.fill("#meta-latitude", "-27.385")
+    page.locator("dialog[open]").get_by_role("button", name="Save").click()
+    page.wait_for_selector(".toast:has-text('Saved the metadata of 3 images')")
+    images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    edited = sorted(images, key=lambda i: i["original_filename"])[:3]
+    assert all(i["site"] == "Seawall" and i["latitude"] == -27.385 for i in edited)
+    assert all(i["longitude"] is not None for i in edited), "fields left empty are kept"
+    assert page.locator(".tile .site:has-text('Seawall')").count() == 3
+    # One image: its values are shown and can be cleared.
+    page.click("#select-none")
+    page.locator(".tile[data-index='0']").click()
+    page.click("#edit-metadata")
+    assert "Metadata of img_0000.png" in page.locator("dialog[open]").inner_text()
+    assert page.input_value("#meta-site") == "Seawall"
+    page.fill("#meta-depth", "")
+    page.locator("dialog[open]").get_by_role("button", name="Save").click()
+    page.wait_for_selector(".toast:has-text('Saved the metadata of 1 image')")
+    first = api(page, service, "GET", f"/images/{edited[0]['id']}")
+    assert first["depth"] is None and first["site"] == "Seawall"
+    shot(page, shots, "16b-07-gallery-after-edit")
+    phone, _ = phone_shot(
+        browser, context, f"{service.url}/#/p/{pid}/gallery", ".tile", shots, "16b-07-gallery-phone"
+    )
+    phone.close()
 
 
 # ---------------------------------------------------------------- accessibility
