@@ -133,6 +133,18 @@ def _class_name(project: ExportProject, label: int | None) -> str:
     return str(label)
 
 
+def _image_columns(project: ExportProject, image: ExportImage) -> list[str]:
+    """id, file name, tag, site, latitude, longitude: the first columns of image rows."""
+    return [
+        str(image.id),
+        _text(image.filename),
+        _class_name(project, image.image_label),
+        _text(image.site),
+        _number(image.latitude),
+        _number(image.longitude),
+    ]
+
+
 class _CsvLines:
     """Turns rows into CSV text one row at a time."""
 
@@ -216,12 +228,7 @@ def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> 
         image = record.image
         yield line(
             [
-                str(image.id),
-                _text(image.filename),
-                _class_name(project, image.image_label),
-                _text(image.site),
-                _number(image.latitude),
-                _number(image.longitude),
+                *_image_columns(project, image),
                 _number(image.depth),
                 image.taken_at.isoformat() if image.taken_at else "",
                 str(image.width),
@@ -310,12 +317,7 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
         image = record.image
         yield line(
             [
-                str(image.id),
-                _text(image.filename),
-                _class_name(project, image.image_label),
-                _text(image.site),
-                _number(image.latitude),
-                _number(image.longitude),
+                *_image_columns(project, image),
                 ic.source,
                 str(ic.cells_reviewed),
                 str(ic.cells_labelled),

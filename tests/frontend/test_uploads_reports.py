@@ -301,6 +301,15 @@ def test_cover_report_with_totals_and_map(
         "16b-04-cover-report-phone",
     )  # fmt: skip
     assert_fits(pg)
+    # At phone width the navigation is behind a menu button, and reachable.
+    assert not pg.is_visible("a[data-nav=gallery]")
+    pg.click("#menu-btn")
+    pg.wait_for_selector("a[data-nav=gallery]", state="visible")
+    assert pg.get_attribute("#menu-btn", "aria-expanded") == "true"
+    shot(pg, shots, "16b-08-phone-menu-open")
+    pg.click("a[data-nav=gallery]")
+    pg.wait_for_selector(".tile")
+    assert not pg.is_visible("a[data-nav=gallery]")
     phone.close()
 
 
