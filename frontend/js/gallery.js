@@ -9,7 +9,8 @@ import { editMetadata } from "./metadata-edit.js";
 import { perf } from "./grid-overlay.js";
 
 const GAP = 14;
-const MIN_TILE = 190;
+// Small enough for six columns at 1280 px and two at phone width.
+const MIN_TILE = 150;
 const INFO_H = 52;
 const REVIEW_LABEL = { none: "Unreviewed", partly: "Partly reviewed", reviewed: "Reviewed" };
 
