@@ -314,6 +314,7 @@ export async function render(root, ctx) {
       form.append("files", it.file, it.path.split("/").pop());
     }
     if (metadata) form.append("metadata", metadata, metadata.name);
+    refresh();
     const sizes = batch.map((it) => it.file.size);
     try {
       const res = await uploadBatch(`/projects/${project.id}/images`, form, (loaded) => {

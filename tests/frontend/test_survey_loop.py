@@ -450,7 +450,8 @@ def test_project_settings_and_cover(page: Any, service: Service, shots: Path) ->
     page.wait_for_selector(".chart svg rect")
     text = page.locator("main").inner_text()
     assert "North bank" in text and "South channel" in text
-    assert page.locator("a[href$='/exports/cover-sites']").count() == 1
+    assert page.locator(".page-head a[href$='/exports/cover-sites']").count() == 1
+    assert page.locator("#export-list a[data-export='cover-sites']").count() == 1
     shot(page, shots, "12-cover", full=True)
 
 
