@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME
+from app.predictions.service import image_uncertainty
 from ml.errors import GridError
 from ml.grid import Cell, grid_cells
 from ml.metrics import percent_cover
@@ -137,6 +138,18 @@ def _class_name(project: ExportProject, label: int | None) -> str:
     return str(label)
 
 
+def _image_columns(project: ExportProject, image: ExportImage) -> list[str]:
+    """id, file name, tag, site, latitude, longitude: the first columns of image rows."""
+    return [
+        str(image.id),
+        _text(image.filename),
+        _class_name(project, image.image_label),
+        _text(image.site),
+        _number(image.latitude),
+        _number(image.longitude),
+    ]
+
+
 class _CsvLines:
     """Turns rows into CSV text one row at a time."""
 
@@ -220,12 +233,7 @@ def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> 
         image = record.image
         yield line(
             [
-                str(image.id),
-                _text(image.filename),
-                _class_name(project, image.image_label),
-                _text(image.site),
-                _number(image.latitude),
-                _number(image.longitude),
+                *_image_columns(project, image),
                 _number(image.depth),
                 image.taken_at.isoformat() if image.taken_at else "",
                 str(image.width),
@@ -247,6 +255,8 @@ class ImageCover:
     cells_total: int
     model_version: str | None
     cells_unclassified: int = 0
+    # The prediction's image uncertainty (0 certain .. 1 uniform); None unpredicted.
+    uncertainty: float | None = None
 
     @property
     def unclassified_share(self) -> float:
@@ -273,6 +283,7 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
     labels = [rc.label for rc in labelled if rc.label is not None and 0 <= rc.label < n]
     if labels:
         cover = [float(v) for v in percent_cover(np.asarray(labels, dtype=np.int64), n)]
+    probs = [rc.probs for rc in resolved if rc.probs is not None]
     return ImageCover(
         record=record,
         cover=cover,
@@ -282,6 +293,7 @@ def image_cover(project: ExportProject, record: ImageRecord) -> ImageCover:
         cells_total=len(resolved),
         model_version=record.prediction.model_version if record.prediction and predicted else None,
         cells_unclassified=sum(1 for rc in labelled if rc.label == UNCLASSIFIED),
+        uncertainty=image_uncertainty(np.asarray(probs)) if probs else None,
     )
 
 
@@ -296,12 +308,16 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
         [
             "image_id",
             "image",
+            "image_label",
             "site",
+            "latitude",
+            "longitude",
             "source",
             "cells_reviewed",
             "cells_labelled",
             "cells_total",
             "model_version",
+            "uncertainty",
             *_class_columns(project, "cover_"),
             "cells_unclassified",
             "unclassified_share",
@@ -312,16 +328,16 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
         covers = (
             [_percent(v) for v in ic.cover] if ic.cover is not None else [""] * len(project.classes)
         )
+        image = record.image
         yield line(
             [
-                str(record.image.id),
-                _text(record.image.filename),
-                _text(record.image.site),
+                *_image_columns(project, image),
                 ic.source,
                 str(ic.cells_reviewed),
                 str(ic.cells_labelled),
                 str(ic.cells_total),
                 _text(ic.model_version),
+                _percent(ic.uncertainty) if ic.uncertainty is not None else "",
                 *covers,
                 str(ic.cells_unclassified),
                 _percent(ic.unclassified_share),

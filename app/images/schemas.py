@@ -7,6 +7,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.deps import BodyId
 from app.labels.schemas import CellRead
 
 ReviewState = Literal["none", "partly", "reviewed"]
@@ -59,6 +60,16 @@ class ImageUpdate(BaseModel):
     taken_at: dt.datetime | None = None
 
 
+class ImageBulkUpdate(ImageUpdate):
+    """The same metadata for many images; fields left out stay as they are, null clears."""
+
+    image_ids: list[BodyId] = Field(min_length=1, max_length=10000)
+
+
+class ImageBulkUpdated(BaseModel):
+    updated: int
+
+
 class FileOutcome(BaseModel):
     index: int
     filename: str
@@ -78,6 +89,9 @@ class MetadataProblem(BaseModel):
 class MetadataReport(BaseModel):
     rows: int
     matched: int
+    # The CSV lines that matched an image, so a client sending the CSV with each of
+    # several batches can add up what matched over all of them.
+    matched_lines: list[int] = Field(default_factory=list)
     problems: list[MetadataProblem]
 
 

@@ -45,6 +45,7 @@ from app.imagebudget import (
     ImageMemoryBudget,
     lower_thread_priority,
 )
+from app.images.exif import exif_metadata, has_exif
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
 from app.multipart import BodyRefused, MultipartReader, PartHeaders, PartSink, too_large
@@ -146,6 +147,8 @@ class _Part:
     writer: ObjectWriter | None = None  # once past SPOOL_BYTES
     rejected: str | None = None
     sniffed: bool = False
+    # Position and capture time from the file's EXIF (app.images.exif).
+    exif: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -391,6 +394,8 @@ class UploadProcessor:
         if reason is not None:
             self._reject(part, reason)
             return
+        if has_exif(part.head):
+            part.exif = exif_metadata(part.head)
         part.chunks.append(bytes(part.head))
         part.head = bytearray()
 
@@ -509,6 +514,7 @@ class UploadProcessor:
             size_bytes=stored.size,
             mime=info.mime,
             uploaded_by=self.user_id,
+            **part.exif,
         )
 
     def _existing_many(self, keys: set[str]) -> dict[str, tuple[int, str]]:
@@ -571,7 +577,8 @@ class UploadProcessor:
             for o in self.outcomes
             if o.image_id is not None and o.status in ("stored", "duplicate")
         }
-        rows = matched = 0
+        rows = 0
+        matched: list[int] = []
         seen: set[str] = set()
         for line, raw in parsed:
             rows += 1
@@ -600,9 +607,11 @@ class UploadProcessor:
                 continue
             for key, value in values.items():
                 setattr(image, key, value)
-            matched += 1
+            matched.append(line)
         self.session.commit()
-        return MetadataReport(rows=rows, matched=matched, problems=problems)
+        return MetadataReport(
+            rows=rows, matched=len(matched), matched_lines=matched, problems=problems
+        )
 
     def _match(self, filename: str, by_name: Mapping[str, int | None]) -> Image | None:
         image_id = by_name.get(filename)

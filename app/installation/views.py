@@ -42,4 +42,5 @@ def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) 
         device=service.describe_device(),
         broker="embedded" if is_embedded(settings) else "redis",
         queues=queues,
+        map_tile_url=settings.map_tile_url,
     )

@@ -60,7 +60,9 @@ def bulk_labels(
     access: AnnotatorAccess,
     session: SessionDep,
 ) -> BulkImageLabelsResult:
-    out = service.bulk_image_labels(session, access.project, body.items, access.user)
+    out = service.bulk_image_labels(
+        session, access.project, body.items, access.user, only_unlabelled=body.only_unlabelled
+    )
     session.commit()
     on_labels_changed(session, access.project, access.user.id)
     return out

@@ -5,10 +5,12 @@ import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
 import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue } from "./data.js";
 import { navigate } from "./state.js";
+import { editMetadata } from "./metadata-edit.js";
 import { perf } from "./grid-overlay.js";
 
 const GAP = 14;
-const MIN_TILE = 190;
+// Small enough for six columns at 1280 px and two at phone width.
+const MIN_TILE = 150;
 const INFO_H = 52;
 const REVIEW_LABEL = { none: "Unreviewed", partly: "Partly reviewed", reviewed: "Reviewed" };
 
@@ -93,6 +95,17 @@ export async function render(root, ctx) {
   const bulk = h("div", { class: "bulkbar", role: "toolbar", "aria-label": "Tag images" },
     h("strong", { class: "small" }, "Tag as"), bulkButtons,
     h("button", { type: "button", class: "btn small ghost", onclick: () => tagImages(targets(true), null) }, "Clear tag"),
+    h("button", { type: "button", class: "btn small", id: "edit-metadata", onclick: async () => {
+      const list = targets(true);
+      if (!list.length) {
+        toast("Select images first (click, Space, or Shift+arrows).");
+        return;
+      }
+      if (await editMetadata(project, list)) {
+        for (const el of pool.values()) delete el.dataset.sig;
+        paint();
+      }
+    } }, "Site & position…"),
     h("span", { class: "spacer" }), selInfo, h("span", { class: "small muted" }, "Select:"),
     h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "All"),
     h("button", { type: "button", class: "btn small ghost", id: "select-none", "aria-label": "Clear the selection", onclick: () => { selected.clear(); paint(); } }, "None"),
@@ -129,14 +142,16 @@ export async function render(root, ctx) {
   /** Where the project stands: done steps in green, the next one highlighted. */
   async function drawSteps() {
     const versions = await modelVersions(project.id).catch(() => []);
-    const tagged = all.filter((it) => it.label !== null && it.label !== undefined).length;
-    const reviewed = all.filter((it) => it.cells_reviewed > 0).length;
+    // The steps say where the project stands, whatever the filter shows.
     const unfiltered = !Object.values(filters).some(Boolean);
+    const whole = unfiltered ? all : await loadImages(project.id).catch(() => all);
+    const tagged = whole.filter((it) => it.label !== null && it.label !== undefined).length;
+    const reviewed = whole.filter((it) => it.cells_reviewed > 0).length;
     const list = [
-      ["Upload photos", all.length > 0 || !unfiltered, `#/p/${project.id}/upload`],
-      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", unfiltered ? all.length > 0 && tagged === all.length : tagged > 0, null],
+      ["Upload photos", whole.length > 0, `#/p/${project.id}/upload`],
+      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", whole.length > 0 && tagged === whole.length, null],
       ["Press Train", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
-      ["Every photo predicted", conf.size > 0 && conf.size >= all.length, `#/p/${project.id}/jobs`],
+      ["Every photo predicted", conf.size > 0 && conf.size >= whole.length, `#/p/${project.id}/jobs`],
       ["Review patches", reviewed > 0, `#/p/${project.id}/review`],
       ["Cover report", false, `#/p/${project.id}/cover`],
     ];
@@ -225,7 +240,7 @@ export async function render(root, ctx) {
     const chip = h("span", { class: "chip" }, dot, chipText);
     const badge = h("span", { class: "badge" });
     const fname = h("div", { class: "fname" });
-    const site = h("span", { class: "small muted" });
+    const site = h("span", { class: "small muted site" });
     const confEl = h("span", { class: "conf" });
     const el = h("div", { class: "tile", role: "option", "aria-selected": "false" },
       h("div", { class: "thumb" }, h("img", { alt: "", decoding: "async", draggable: "false" })),
@@ -262,7 +277,7 @@ export async function render(root, ctx) {
   function updateTile(el, it) {
     const label = it.label !== null && it.label !== undefined ? classes[it.label] : null;
     const c = conf.get(it.id);
-    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}`;
+    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}`;
     if (el.dataset.sig === sig) return;
     el.dataset.sig = sig;
     const r = el.refs;

@@ -168,6 +168,9 @@ def test_upload_folder_with_corrupt_file_and_retry(
     page.set_input_files("#dir-input", str(folder))
     page.wait_for_selector("#csv-name:has-text('metadata.csv')")
     assert page.locator(".upload-item").count() == 9
+    # The folders are class names, so folder-as-tag is on; this test tags by keyboard.
+    assert page.is_checked("#folder-tags")
+    page.uncheck("#folder-tags")
     page.click("#start-upload")
     page.wait_for_selector("#retry-failed:not([hidden])", timeout=30_000)
     assert page.locator(".upload-item.failed").count() == 3
@@ -448,7 +451,8 @@ def test_project_settings_and_cover(page: Any, service: Service, shots: Path) ->
     page.wait_for_selector(".chart svg rect")
     text = page.locator("main").inner_text()
     assert "North bank" in text and "South channel" in text
-    assert page.locator("a[href$='/exports/cover-sites']").count() == 1
+    assert page.locator(".page-head a[href$='/exports/cover-sites']").count() == 1
+    assert page.locator("#export-list a[data-export='cover-sites']").count() == 1
     shot(page, shots, "12-cover", full=True)
 
 
