@@ -155,9 +155,7 @@ def list_images(
     summary="Set site, position, depth or time on many images at once",
 )
 def update_images(
-    body: ImageBulkUpdate,
-    access: ProjectAccess = Depends(annotator),
-    session: Session = Depends(get_session),
+    body: ImageBulkUpdate, access: AnnotatorAccess, session: SessionDep
 ) -> ImageBulkUpdated:
     updated = service.update_images(session, access.project, body)
     session.commit()
