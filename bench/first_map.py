@@ -185,12 +185,15 @@ def run(args: argparse.Namespace, work: Path) -> None:
                 client, f"{api}/projects/{pid}/jobs/{job.raise_for_status().json()['id']}",
                 stages, "train", args.timeout,
             )  # fmt: skip
-            predict_id = (train["result"] or {}).get("predict_job_id")
+            # The first model of a kind becomes active and predicts every image: the
+            # training's result names that prediction job once it is queued.
+            predict_ids = (train["result"] or {}).get("predict_job_ids") or []
             deadline = time.monotonic() + 60
-            while predict_id is None and time.monotonic() < deadline:
+            while not predict_ids and time.monotonic() < deadline:
                 time.sleep(0.5)
                 url = f"{api}/projects/{pid}/jobs/{train['id']}"
-                predict_id = (client.get(url).json()["result"] or {}).get("predict_job_id")
+                predict_ids = (client.get(url).json()["result"] or {}).get("predict_job_ids") or []
+            predict_id = predict_ids[0] if predict_ids else None
             if predict_id is None:
                 raise SystemExit("the first model started no prediction job")
             wait_job(
