@@ -119,7 +119,11 @@ def test_press_train_once(
     page.click("#train")
     dialog = page.locator("dialog[open]")
     dialog.wait_for()
-    assert ("skipped" in dialog.inner_text()) is not with_clip
+    # SeaCLIP's step is skipped exactly when there are no CLIP weights (SimCLR's is
+    # skipped either way: both trainings start from ImageNet weights).
+    seaclip_step = dialog.locator("li[data-step='seaclip']")
+    assert ("step-skipped" in (seaclip_step.get_attribute("class") or "")) is not with_clip
+    assert "step-skipped" in (dialog.locator("li[data-step='simclr']").get_attribute("class") or "")
     shot(page, shots, f"21-train-dialog-{tag}")
     dialog.get_by_role("button", name="Start Train").click()
     page.wait_for_url("**/jobs")
