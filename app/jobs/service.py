@@ -385,6 +385,23 @@ class Reaper:
 # ------------------------------------------------------------------ worker side
 
 
+# An ETA needs this much measured progress behind it, or it is noise.
+ETA_MIN_PROGRESS = 0.01
+
+
+def remaining_seconds(
+    origin: tuple[float, float] | None, now: float, fraction: float
+) -> float | None:
+    """Seconds left at the rate measured since ``origin``; None while too little is known."""
+    if origin is None or fraction >= 1.0:
+        return None
+    started, at_start = origin
+    done, spent = fraction - at_start, now - started
+    if done < ETA_MIN_PROGRESS or spent <= 0.0:
+        return None
+    return spent * (1.0 - fraction) / done
+
+
 @dataclass
 class JobHandle:
     """What a running job's code gets: progress reports and the cancel check.
@@ -401,6 +418,10 @@ class JobHandle:
     _last_write: float = 0.0
     _last_stage: str = ""
     _last_fraction: float = 0.0
+    # Where measured progress began (monotonic time, fraction): the first report past
+    # zero. The ETA extrapolates from there, so set-up before the first step (decoding,
+    # loading) does not distort the rate of the steps that remain.
+    _origin: tuple[float, float] | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     def check_cancel(self) -> None:
@@ -431,10 +452,11 @@ class JobHandle:
             self._last_write = now
             self._last_stage = stage
             self._last_fraction = fraction
-        elapsed = now - self.started
-        eta = None
-        if 0.02 <= fraction < 1.0:
-            eta = utcnow() + dt.timedelta(seconds=elapsed * (1.0 - fraction) / fraction)
+            if self._origin is None and fraction > 0.0:
+                self._origin = (now, fraction)
+            origin = self._origin
+        seconds_left = remaining_seconds(origin, now, fraction)
+        eta = None if seconds_left is None else utcnow() + dt.timedelta(seconds=seconds_left)
         with self.factory() as session:
             session.execute(
                 update(Job)

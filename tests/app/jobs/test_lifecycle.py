@@ -199,3 +199,43 @@ def test_heartbeat_thread_keeps_the_job_alive(
 
     assert jobs.run_job(factory, job_id, wait, SETTINGS) == "succeeded"
     assert beats == sorted(beats) and beats[0] < beats[-1]
+
+
+def test_eta_follows_measured_step_times_not_the_set_up(
+    factory: sessionmaker[Session], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A job that spends long decoding before its first step: from the end of the first
+    epoch on, the ETA is within 30 % of the time the rest really takes (timing the whole
+    job instead would count the decoding in every step's rate)."""
+    from app.flows.training_data import training_progress
+
+    job_id = new_job(factory)
+    clock = [1000.0]
+    monkeypatch.setattr(jobs.time, "monotonic", lambda: clock[0])
+    epochs, steps, step_s, set_up_s, store_s = 10, 6, 1.5, 40.0, 2.0
+    errors: list[float] = []
+
+    def work(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+        handle.report(0.0, "preparing data", force=True)
+        clock[0] += set_up_s
+        progress = training_progress(handle)
+        total_left = epochs * steps * step_s + store_s
+        for epoch in range(epochs):
+            for step in range(1, steps + 1):
+                clock[0] += step_s
+                total_left -= step_s
+                fraction = (epoch + step / steps) / epochs
+                progress(Progress("training", epoch, epochs, step, steps, fraction))
+                if step < steps or epoch == epochs - 1:
+                    continue
+                # The end of each epoch but the last, when a person glances at the ETA.
+                eta_at = get(factory, job_id).eta_at
+                assert eta_at is not None
+                shown = (eta_at.replace(tzinfo=dt.UTC) - utcnow()).total_seconds()
+                errors.append(abs(shown - total_left) / total_left)
+        handle.report(0.97, "registering model", force=True)
+        clock[0] += store_s
+        return {}
+
+    assert jobs.run_job(factory, job_id, work, SETTINGS) == "succeeded"
+    assert errors and max(errors) < 0.30, errors
