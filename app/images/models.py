@@ -25,6 +25,9 @@ class Image(Base):
     # The storage key: SHA-256 of the file's bytes (hex).
     sha256: Mapped[str] = mapped_column(String(64), index=True)
     original_filename: Mapped[str] = mapped_column(String(255))
+    # The folder the file came from inside the uploaded tree ("site-a/Ferny"); None when
+    # sent on its own. It tells same-named files from different folders apart.
+    folder: Mapped[str | None] = mapped_column(String(255), nullable=True)
     width: Mapped[int] = mapped_column(Integer)
     height: Mapped[int] = mapped_column(Integer)
     size_bytes: Mapped[int] = mapped_column(BigInteger)

@@ -20,6 +20,7 @@ class ImageRead(BaseModel):
     project_id: int
     sha256: str
     original_filename: str
+    folder: str | None = None
     width: int
     height: int
     size_bytes: int

@@ -107,6 +107,16 @@ def sanitise_filename(raw: str) -> str:
     return name
 
 
+def sanitise_folder(raw: str) -> str | None:
+    """The folder part of a sent path ("survey/site-a/img.jpg" -> "survey/site-a"), without
+    empty, "." or ".." components or control characters; None when there is none. The
+    start is cut when long: the folders nearest the file tell same-named files apart."""
+    parts = raw.replace("\\", "/").split("/")[:-1]
+    kept = ["".join(ch for ch in p if ch.isprintable()).strip() for p in parts]
+    folder = "/".join(p for p in kept if p and p not in (".", ".."))
+    return folder[-255:].lstrip("/") or None
+
+
 def _format_from_magic(head: bytes) -> str | None:
     for magic, name in MAGIC:
         if head.startswith(magic):
@@ -140,6 +150,7 @@ def sniff(head: bytes, complete: bool, max_pixels: int) -> str | None:
 @dataclass
 class _Part:
     filename: str = "unnamed"
+    folder: str | None = None
     index: int = 0
     head: bytearray = field(default_factory=bytearray)
     size: int = 0
@@ -329,7 +340,10 @@ class UploadProcessor:
             return None
         # A file part, even when the client left out an empty file name: it gets an
         # outcome ("unnamed") rather than being dropped without a word.
-        part = _Part(filename=sanitise_filename(headers.filename or ""), index=self._files_seen)
+        sent = headers.filename or ""
+        part = _Part(
+            filename=sanitise_filename(sent), folder=sanitise_folder(sent), index=self._files_seen
+        )
         self._files_seen += 1
         self._open_part = part
         return _FileSink(self, part)
@@ -509,6 +523,7 @@ class UploadProcessor:
             project_id=self.project_id,
             sha256=stored.key,
             original_filename=part.filename or "unnamed",
+            folder=part.folder,
             width=info.width,
             height=info.height,
             size_bytes=stored.size,

@@ -32,6 +32,8 @@ export async function render(root, ctx) {
   let sortKey = saved.sort ?? "upload";
   let all = [];
   let view = [];
+  // File names that more than one loaded image has (shown with their folder).
+  let sharedNames = new Set();
   let conf = new Map();
   let confModel = null;
   let focus = 0;
@@ -277,7 +279,7 @@ export async function render(root, ctx) {
   function updateTile(el, it) {
     const label = it.label !== null && it.label !== undefined ? classes[it.label] : null;
     const c = conf.get(it.id);
-    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}`;
+    const sig = `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${sharedNames.has(it.original_filename)}`;
     if (el.dataset.sig === sig) return;
     el.dataset.sig = sig;
     const r = el.refs;
@@ -291,12 +293,14 @@ export async function render(root, ctx) {
     r.badge.className = `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`;
     r.badge.title = `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells`;
     r.badge.textContent = `${state === "reviewed" ? "✓ " : ""}${it.cells_reviewed}/${total}`;
-    r.fname.textContent = it.original_filename;
-    r.fname.title = it.original_filename;
+    // Same-named files from different folders carry their folder, or they look alike.
+    const where = it.folder && sharedNames.has(it.original_filename) ? `${it.folder}/` : "";
+    r.fname.textContent = `${where}${it.original_filename}`;
+    r.fname.title = it.folder ? `${it.folder}/${it.original_filename}` : it.original_filename;
     r.site.textContent = it.site || "";
     r.conf.textContent = c !== undefined ? `conf ${fmtPct(c)}` : "no prediction";
     r.conf.title = confModel ? `Confidence of ${confModel.label}` : "";
-    el.setAttribute("aria-label", `${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
+    el.setAttribute("aria-label", `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
   }
 
   // ---------- data
@@ -326,6 +330,9 @@ export async function render(root, ctx) {
     view = all.slice().sort((a, b) => cmp(a, b, conf));
     const idx = keepId !== undefined ? view.findIndex((it) => it.id === keepId) : -1;
     focus = idx >= 0 ? idx : Math.min(focus, Math.max(0, view.length - 1));
+    const names = new Map();
+    for (const it of all) names.set(it.original_filename, (names.get(it.original_filename) || 0) + 1);
+    sharedNames = new Set([...names].filter(([, n]) => n > 1).map(([name]) => name));
     const sites = [...new Set(all.map((it) => it.site).filter(Boolean))].sort();
     clear(siteList).append(...sites.map((s) => h("option", { value: s })));
     refreshCount();

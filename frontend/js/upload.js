@@ -311,7 +311,8 @@ export async function render(root, ctx) {
     const form = new FormData();
     for (const it of batch) {
       setState(it, "uploading");
-      form.append("files", it.file, it.path.split("/").pop());
+      // The whole relative path: the server keeps the folder beside the file name.
+      form.append("files", it.file, it.path);
     }
     if (metadata) form.append("metadata", metadata, metadata.name);
     refresh();

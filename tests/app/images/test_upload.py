@@ -107,6 +107,49 @@ def test_reupload_is_duplicate_and_same_file_in_two_projects_is_stored_once(api:
     assert _storage_bytes(api) == len(data)
 
 
+@pytest.mark.parametrize(
+    ("sent", "folder"),
+    [
+        ("img.jpg", None),
+        ("survey/site-a/img.jpg", "survey/site-a"),
+        ("./a//b/./c.png", "a/b"),
+        ("../../etc/passwd.png", "etc"),
+        ("dive\\day 2\\img.jpg", "dive/day 2"),
+        ("\x00/\x1bx/y.png", "x"),
+        ("a" * 300 + "/b/c.jpg", ("a" * 300 + "/b")[-255:]),
+    ],
+)
+def test_folder_of_a_sent_path(sent: str, folder: str | None) -> None:
+    assert upload.sanitise_folder(sent) == folder
+
+
+def test_same_named_files_from_two_folders_keep_their_folders(api: Api) -> None:
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    sent = [
+        ("survey/site-a/img_0019.jpg", jpeg_bytes(colour=(10, 90, 40))),
+        ("survey/site-b/img_0019.jpg", jpeg_bytes(colour=(90, 10, 40))),
+        ("loose.jpg", jpeg_bytes(colour=(40, 40, 90))),
+        # A hostile path: nothing climbs out of the tree.
+        ("../../etc/../x.jpg", jpeg_bytes(colour=(1, 2, 3))),
+    ]
+    out = api.client.post(
+        f"/api/v1/projects/{pid}/images",
+        files=[("files", (name, data, "image/jpeg")) for name, data in sent],
+        headers=ann,
+    )
+    assert [f["status"] for f in out.json()["files"]] == ["stored"] * len(sent)
+    images = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
+    by_id = {i["id"]: i for i in images}
+    got = [by_id[f["image_id"]] for f in out.json()["files"]]
+    assert [(i["folder"], i["original_filename"]) for i in got] == [
+        ("survey/site-a", "img_0019.jpg"),
+        ("survey/site-b", "img_0019.jpg"),
+        (None, "loose.jpg"),
+        ("etc", "x.jpg"),
+    ]
+
+
 def test_metadata_the_csv_module_cannot_read_is_a_problem_not_a_500(api: Api) -> None:
     """A lone carriage return splits a line as any newline does; a field past the csv
     module's size limit refuses the CSV with a reason, and the files are still stored."""
