@@ -12,6 +12,21 @@ from ml.errors import SeagrassError
 from ml.options import BACKBONE_NAMES, DEFAULT_BACKBONE
 
 
+def add_dataset_command(
+    subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
+    name: str,
+    *,
+    help: str,
+    description: str,
+    out_help: str,
+) -> argparse.ArgumentParser:
+    """A subcommand that reads a class-folder survey (``--data``) and writes ``--out``."""
+    parser = subparsers.add_parser(name, help=help, description=description)
+    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
+    parser.add_argument("--out", required=True, help=out_help)
+    return parser
+
+
 def add_grid_arguments(parser: argparse.ArgumentParser, *, patch_size: int = 64) -> None:
     parser.add_argument("--rows", type=int, default=5, help="grid rows (default 5)")
     parser.add_argument("--cols", type=int, default=8, help="grid columns (default 8)")

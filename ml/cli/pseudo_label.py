@@ -6,21 +6,22 @@ import argparse
 import sys
 from pathlib import Path
 
+from ml.cli.common import add_dataset_command
 from ml.errors import SeagrassError
 from ml.grid import validate_grid
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = subparsers.add_parser(
+    parser = add_dataset_command(
+        subparsers,
         "pseudo-label",
         help="zero-shot CLIP labels for every grid cell (training labels for SeaCLIP)",
         description="Every cell of every image under --data (ROOT/<Class>/*.jpg) is "
         "labelled by CLIP with prompt ensembles: cells whose top prompt is a seagrass "
         "prompt take the image's class, the rest Background. Writes "
         "image,row,col,label,prob_<group>...",
+        out_help="cells CSV to write",
     )
-    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
-    parser.add_argument("--out", required=True, help="cells CSV to write")
     add_clip_arguments(parser)
     parser.add_argument(
         "--prompts",

@@ -10,6 +10,7 @@ import argparse
 from ml.cli.common import (
     add_backbone_argument,
     add_classifier_arguments,
+    add_dataset_command,
     add_grid_arguments,
     add_run_arguments,
     classifier_fields,
@@ -106,14 +107,14 @@ def _run_simclr(args: argparse.Namespace) -> int:
 def _register_seafeats(
     train_subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
-    parser = train_subparsers.add_parser(
+    parser = add_dataset_command(
+        train_subparsers,
         "seafeats",
         help="SeaFeats: patch classifier from image-level labels (feature-similarity loss)",
         description="Class folders under --data are the image-level labels; the first "
         "class is background (Background first, then the rest in sorted order).",
+        out_help="model bundle to write",
     )
-    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
-    parser.add_argument("--out", required=True, help="model bundle to write")
     add_classifier_arguments(
         parser,
         init=SEAFEATS_INIT,

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ml.cli.common import (
     add_classifier_arguments,
+    add_dataset_command,
     add_grid_arguments,
     classifier_fields,
     require_data_dir,
@@ -18,17 +19,17 @@ from ml.options import AUGMENTATIONS, DEFAULT_INIT
 
 
 def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    parser = train_subparsers.add_parser(
+    parser = add_dataset_command(
+        train_subparsers,
         "seaclip",
         help="SeaCLIP: per-patch classifier trained on CLIP pseudo-labels (`pseudo-label`)",
         description="Trains a patch classifier on the cells CSV written by "
         "`seagrass pseudo-label` for the same --data folder (ROOT/<Class>/*.jpg, or any "
         "layout with --classes). "
         "Reviewed cells (--cell-labels) override the pseudo-labels of those cells.",
+        out_help="model bundle to write",
     )
-    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
     parser.add_argument("--pseudo-labels", required=True, help="cells CSV from pseudo-label")
-    parser.add_argument("--out", required=True, help="model bundle to write")
     add_classifier_arguments(parser, init=DEFAULT_INIT, epochs=10, lr=1e-4, batch_size=32)
     add_grid_arguments(parser, patch_size=64)
     parser.add_argument(

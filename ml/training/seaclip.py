@@ -30,22 +30,8 @@ from ml.losses import weighted_cross_entropy
 from ml.metrics import classification_report
 from ml.models import PatchClassifier
 from ml.patches import load_grid_patches, normalize
-from ml.training.common import (
-    ProgressCallback,
-    Reporter,
-    TrainingError,
-    TrainState,
-    autocast,
-    build_provenance,
-    checkpoint_path_for,
-    grad_scaler,
-    initial_model,
-    parse_class_weights,
-    resolve_device,
-    run_epochs,
-    seed_everything,
-    torch_threads,
-)
+from ml.training import common
+from ml.training.common import ProgressCallback, TrainingError, TrainState
 from ml.training.config import SeaClipConfig, with_overrides
 
 
@@ -108,7 +94,7 @@ def load_labelled_patches(
     rows: int,
     cols: int,
     patch_size: int,
-    reporter: Reporter | None = None,
+    reporter: common.Reporter | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Every labelled cell cropped and resized: (N, 3, p, p) uint8 and (N,) class indices."""
     patches: list[torch.Tensor] = []
@@ -145,7 +131,7 @@ def _evaluate(
     with torch.inference_mode():
         for start in range(0, patches.shape[0], batch_size):
             batch = normalize(patches[start : start + batch_size].to(device))
-            with autocast(device):
+            with common.autocast(device):
                 predictions.append(model(batch).float().argmax(dim=1).cpu())
     report = classification_report(targets.numpy(), torch.cat(predictions).numpy(), classes)
     return {
@@ -190,8 +176,8 @@ def train_seaclip(
     classes = config.classes
     out = Path(out)
     root = Path(data_dir)
-    run_device = resolve_device(device)
-    reporter = Reporter(progress, "seaclip")
+    run_device = common.resolve_device(device)
+    reporter = common.Reporter(progress, "seaclip")
     warnings: list[str] = []
 
     start_from = resume_from if resume_from is not None else config.init
@@ -206,7 +192,7 @@ def train_seaclip(
     # without them the class folders give the list (background first).
     class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
     records = scan_images(root)
-    weights = parse_class_weights(config.class_weights, class_list)
+    weights = common.parse_class_weights(config.class_weights, class_list)
 
     pseudo, missing = _match_labels(
         read_cell_labels(pseudo_labels, class_list), records, root, rows, cols, str(pseudo_labels)
@@ -246,8 +232,8 @@ def train_seaclip(
         "pseudo_labels_sha256": file_sha256(pseudo_labels),
         "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
     }
-    with torch_threads(num_threads):
-        seed_everything(config.seed)
+    with common.torch_threads(num_threads):
+        common.seed_everything(config.seed)
         patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
         patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
         val: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -265,11 +251,11 @@ def train_seaclip(
             if not val_cells:
                 raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
             val = load_labelled_patches(val_cells, rows, cols, patch_size)
-        model, init_info = initial_model(start_from, class_list, config.backbone)
+        model, init_info = common.initial_model(start_from, class_list, config.backbone)
         model.to(run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
         state = TrainState(model=model, optimizer=optimizer, config=record)
-        scaler = grad_scaler(run_device)
+        scaler = common.grad_scaler(run_device)
         class_weight = torch.tensor(weights, dtype=torch.float32, device=run_device)
         count = patches.shape[0]
         steps = max(1, -(-count // batch_size))
@@ -287,7 +273,7 @@ def train_seaclip(
                     batch = random_flips(batch)
                 elif augmentation == "strong":
                     batch, _ = strong_whole_image(batch, target[:, None, None])
-                with autocast(run_device):
+                with common.autocast(run_device):
                     logits = model(normalize(batch))
                 loss = weighted_cross_entropy(
                     logits.float(), target, class_weight, patch_weight[index].to(run_device)
@@ -304,9 +290,9 @@ def train_seaclip(
                 record.update(_evaluate(model, *val, class_list, run_device, max(batch_size, 64)))
             return record
 
-        checkpoint = checkpoint_path_for(out)
+        checkpoint = common.checkpoint_path_for(out)
         started = time.perf_counter()
-        run_epochs(
+        common.run_epochs(
             state,
             epochs=epochs,
             run_epoch=run_epoch,
@@ -315,7 +301,7 @@ def train_seaclip(
             reporter=reporter,
         )
         label_counts = Counter(class_list[int(t)] for t in targets)
-        provenance = build_provenance(
+        provenance = common.build_provenance(
             trainer="seaclip",
             hyperparameters=record,
             files=sorted(labels),
