@@ -385,6 +385,8 @@ def test_metadata_edited_in_the_gallery(
     page.fill("#meta-latitude", "-27.385")
     page.locator("dialog[open]").get_by_role("button", name="Save").click()
     page.wait_for_selector(".toast:has-text('Saved the metadata of 3 images')")
+    # The toast comes a moment before the dialog closes: wait, or the next click hits it.
+    page.wait_for_selector("dialog[open]", state="detached")
     images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
     edited = sorted(images, key=lambda i: i["original_filename"])[:3]
     assert all(i["site"] == "Seawall" and i["latitude"] == -27.385 for i in edited)
@@ -399,6 +401,8 @@ def test_metadata_edited_in_the_gallery(
     page.fill("#meta-depth", "")
     page.locator("dialog[open]").get_by_role("button", name="Save").click()
     page.wait_for_selector(".toast:has-text('Saved the metadata of 1 image')")
+    # The toast comes a moment before the dialog closes: wait, or the next click hits it.
+    page.wait_for_selector("dialog[open]", state="detached")
     first = api(page, service, "GET", f"/images/{edited[0]['id']}")
     assert first["depth"] is None and first["site"] == "Seawall"
     shot(page, shots, "16b-07-gallery-after-edit")
@@ -406,6 +410,33 @@ def test_metadata_edited_in_the_gallery(
         browser, context, f"{service.url}/#/p/{pid}/gallery", ".tile", shots, "16b-07-gallery-phone"
     )
     phone.close()
+
+
+def test_same_named_files_show_their_folders(
+    context: Any, service: Service, shots: Path, tmp_path_factory: Any
+) -> None:
+    """Two cameras both wrote img_0000.png: the gallery names each with its folder."""
+    from PIL import Image as PILImage
+
+    pid = STATE["pid"]
+    page = STATE["page"]
+    root = tmp_path_factory.mktemp("dupes") / "dive"
+    for i, site in enumerate(["site-a", "site-b"]):
+        (root / site).mkdir(parents=True)
+        PILImage.new("RGB", (96, 64), (20 + 90 * i, 120, 60)).save(root / site / "img_0000.png")
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#dropzone")
+    page.set_input_files("#dir-input", str(root))
+    page.click("#start-upload")
+    page.locator(".toast:has-text('Upload finished: 2 stored')").last.wait_for()
+    stored = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    folders = sorted(i["folder"] for i in stored if i["folder"] and "site-" in i["folder"])
+    assert folders == ["dive/site-a", "dive/site-b"]
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.fill("#f-name", "img_0000")
+    for folder in folders:
+        page.wait_for_selector(f".tile .fname:has-text('{folder}/img_0000.png')")
+    shot(page, shots, "16b-09-gallery-same-named-files")
 
 
 # ---------------------------------------------------------------- accessibility
