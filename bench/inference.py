@@ -63,7 +63,7 @@ from ml.imageio import load_image  # noqa: E402
 from ml.inference_plan import PlanCache, Variant  # noqa: E402
 from ml.models import PatchClassifier  # noqa: E402
 from ml.predict import InferenceNetwork, Predictor, pixels_to_tensor, whole_image_pixels  # noqa: E402
-from ml.quantize import Int8Gate, int8_gate, quantize_network  # noqa: E402
+from ml.quantize import Int8Gate, Int8Unsupported, int8_gate, quantize_network  # noqa: E402
 from ml.training.seafeats import train_seafeats  # noqa: E402
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
@@ -567,14 +567,18 @@ def section_int8(
     jpeg: bytes,
     train_root: Path,
     test_root: Path,
-) -> Int8Gate:
+) -> Int8Gate | None:
     """int8 of the trained SeaFeats against fp32: its gate on the test images, its speed."""
     fp32 = InferenceNetwork(
         trained, path="whole", rows=ROWS, cols=COLS, variant=Variant(None, channels_last=False)
     )
     calibration = [whole_pixels(p, size) for p in sorted(train_root.rglob("*.png"))[:8]]
     start = time.perf_counter()
-    int8 = quantize_network(fp32, calibration)
+    try:
+        int8 = quantize_network(fp32, calibration)
+    except Int8Unsupported as exc:
+        print(f"    int8: not offered ({exc})")
+        return None
     quantize_s = time.perf_counter() - start
     fp32_probs, int8_probs = [], []
     with torch.inference_mode():

@@ -26,6 +26,10 @@ MAX_PROB_DIFF = 0.02
 QUANTIZATION_ENGINE = "x86"
 
 
+class Int8Unsupported(ValueError):
+    """The encoder cannot be quantized here (e.g. control flow FX cannot trace)."""
+
+
 @dataclass(frozen=True)
 class Int8Gate:
     """How int8 probabilities compare with fp32 ones, and whether that is good enough."""
@@ -90,9 +94,16 @@ def quantize_network(
     with warnings.catch_warnings():
         # FX quantization announces its own future deprecation on every call.
         warnings.simplefilter("ignore")
-        prepared = prepare_fx(
-            quantized.encoder, get_default_qconfig_mapping(QUANTIZATION_ENGINE), (example,)
-        )
+        try:
+            prepared = prepare_fx(
+                quantized.encoder, get_default_qconfig_mapping(QUANTIZATION_ENGINE), (example,)
+            )
+        except torch.fx.proxy.TraceError as exc:
+            # timm's "same" padding branches on input sizes (EfficientNet-Lite0).
+            raise Int8Unsupported(
+                f"int8 needs an encoder torch.fx can trace; {type(quantized.encoder).__name__} "
+                f"cannot be: {exc}"
+            ) from exc
         with torch.no_grad():
             for pixels in batches:
                 prepared(quantized.normalise(pixels))

@@ -13,7 +13,7 @@ from ml.ensemble import ensemble_logits
 from ml.imageio import load_image
 from ml.inference_plan import Variant
 from ml.predict import InferenceNetwork, pixels_to_tensor, whole_image_pixels
-from ml.quantize import MAX_PROB_DIFF, int8_gate, quantize_network
+from ml.quantize import MAX_PROB_DIFF, Int8Unsupported, int8_gate, quantize_network
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 
@@ -93,3 +93,13 @@ def test_quantize_refuses_reduced_precision_and_no_calibration(sample_photo: Pat
     )
     with pytest.raises(ValueError, match="fp32"):
         quantize_network(bf16, [_photo_pixels(sample_photo)])
+
+
+def test_an_encoder_fx_cannot_trace_is_refused_by_name() -> None:
+    """timm's "same" padding in EfficientNet-Lite0 branches on input sizes: no int8."""
+    bundle = new_bundle("seafeats", CLASSES, patch_size=32, backbone="efficientnet_lite0")
+    bundle.model.eval()
+    network = InferenceNetwork(bundle, path="whole", rows=5, cols=8, variant=Variant(None, False))
+    pixels = torch.randint(0, 256, (1, 3, 160, 256), dtype=torch.uint8)
+    with pytest.raises(Int8Unsupported, match=r"torch\.fx can trace"):
+        quantize_network(network, [pixels])
