@@ -662,12 +662,8 @@ def main() -> int:
         if "native" in args.sections
         else None
     )
-    other = (
-        section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
-        if "backbone" in args.sections
-        else None
-    )
     # Training alone takes --train-budget-s; sizes, ensemble and int8 about as long again.
+    # It runs before the second backbone: the default-size figures are what a user feels.
     resolution = None
     if "resolution" in args.sections and budget.allows(
         2 * args.train_budget_s, "the resolution question and the default size"
@@ -677,6 +673,11 @@ def main() -> int:
             default,
             *section_default(args, device, jpeg, trained, default, roots, budget),
         )
+    other = (
+        section_native_backbone(args, device, jpeg, rates, budget, native, "efficientnet_lite0")
+        if "backbone" in args.sections
+        else None
+    )
 
     print("\n== summary")
     print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
