@@ -34,11 +34,13 @@ from app.errors import ProblemError
 from app.images.models import Image
 from app.images.upload import SNIFF_BYTES, sanitise_filename, sniff
 from app.inference.limits import ConcurrencyLimiter
+from app.jobs import service as jobs
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
 from app.modelversions.service import RegistryError
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.queue import QueueUnavailable
 from app.ratelimit import RateLimiter
 from app.serving import service as serving_service
 from app.serving.predictors import BundleRef, PredictorCache
@@ -427,9 +429,6 @@ def submit_batch(
     version: ModelVersion,
     uploads: list[dict[str, Any]] | None = None,
 ) -> Job:
-    from app.jobs import service as jobs
-    from app.queue import QueueUnavailable
-
     unique = sorted(set(int(i) for i in image_ids))
     try:
         return jobs.submit_job(

@@ -16,7 +16,7 @@ from starlette.background import BackgroundTask
 from app.auth.deps import AnnotatorAccess, ViewerAccess
 from app.deps import DbId, SessionDep, StorageDep
 from app.errors import ProblemError, problem_responses
-from app.jobs import service
+from app.jobs import inputs, service
 from app.jobs.events import JobEventHub, TooManyStreams
 from app.jobs.models import JobState
 from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
@@ -75,8 +75,6 @@ def submit_job(
     run one at a time per project (409 names the job already running)."""
     params = validate_params(body.kind, body.params)
     try:
-        from app.jobs import inputs
-
         params = inputs.check_inputs(session, access.project, body.kind, params)
         job = service.submit_job(
             session,

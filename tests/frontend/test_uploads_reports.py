@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from PIL import Image as PILImage
 
 from tests.frontend.conftest import Console
 from tests.frontend.server import EMAIL, PASSWORD, Service
@@ -416,8 +417,6 @@ def test_same_named_files_show_their_folders(
     context: Any, service: Service, shots: Path, tmp_path_factory: Any
 ) -> None:
     """Two cameras both wrote img_0000.png: the gallery names each with its folder."""
-    from PIL import Image as PILImage
-
     pid = STATE["pid"]
     page = STATE["page"]
     root = tmp_path_factory.mktemp("dupes") / "dive"
