@@ -156,6 +156,9 @@ class Settings(BaseSettings):
     # with the embedded broker (with Redis, workers are usually run on their own).
     embedded_worker: Literal["auto", "always", "never"] = "auto"
     embedded_worker_concurrency: int = 1
+    # The embedded worker's CPU niceness (0-19): its training and batch predictions
+    # yield the CPU to the API's requests on a machine they share.
+    embedded_worker_niceness: int = Field(default=10, ge=0, le=19)
     # How often each worker says which queues it serves (GET /api/v1/capabilities); a
     # worker is counted live for three of these after its last word.
     worker_heartbeat_s: float = Field(default=10.0, gt=0)

@@ -105,7 +105,13 @@ def start_embedded_worker(
     )
     # Its own session, so a Ctrl-C in the terminal reaches only `serve`, which then stops
     # the worker in order; and it dies with `serve` even when that is killed outright.
-    process = subprocess.Popen(argv, env=env, start_new_session=True, preexec_fn=_die_with_parent)
+    niceness = settings.embedded_worker_niceness
+    process = subprocess.Popen(
+        argv,
+        env=env,
+        start_new_session=True,
+        preexec_fn=lambda: _prepare_child(niceness),
+    )
     broker = (
         "embedded (files under " + str(settings.broker_dir) + ")"
         if is_embedded(settings)
@@ -113,14 +119,16 @@ def start_embedded_worker(
     )
     print(
         f"Started a worker (pid {process.pid}, queues {','.join(QUEUES)}, broker {broker}, "
-        f"{worker_threads} torch thread(s); API {api_threads})",
+        f"{worker_threads} torch thread(s), niceness {niceness}; API {api_threads})",
         flush=True,
     )
     return process
 
 
-def _die_with_parent() -> None:
-    """In the child before exec: ask Linux to send SIGTERM when the parent dies."""
+def _prepare_child(niceness: int) -> None:
+    """In the child before exec: lower its CPU priority, and ask Linux to send SIGTERM
+    when the parent dies."""
+    os.nice(niceness)
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)

@@ -31,6 +31,7 @@ from app.auth.models import Role, User
 from app.config import Settings
 from app.db import utcnow
 from app.errors import ProblemError
+from app.imagebudget import lower_thread_priority
 from app.images.models import Image
 from app.images.upload import SNIFF_BYTES, sanitise_filename, sniff
 from app.inference.limits import ConcurrencyLimiter
@@ -106,8 +107,12 @@ def create_state(app: FastAPI) -> InferenceState:
         concurrency=ConcurrencyLimiter(
             settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
         ),
+        # Predictions run at the decode threads' lower priority: a second of inference
+        # then delays a quick request (a listing, a cell save) by little on a busy CPU.
         executor=ThreadPoolExecutor(
-            max_workers=settings.predict_max_concurrent, thread_name_prefix="predict"
+            max_workers=settings.predict_max_concurrent,
+            thread_name_prefix="predict",
+            initializer=lower_thread_priority,
         ),
         torch_threads=threads,
     )

@@ -57,6 +57,9 @@ def test_serve_path_runs_a_job_on_the_embedded_broker(embedded: Settings, tmp_pa
     headers = {"Authorization": f"Bearer {token}"}
     process = start_embedded_worker(embedded, limit_api_threads=False)
     assert process is not None
+    # Its jobs yield the CPU to the API's requests.
+    expected = min(19, os.getpriority(os.PRIO_PROCESS, 0) + embedded.embedded_worker_niceness)
+    assert os.getpriority(os.PRIO_PROCESS, process.pid) == expected
     try:
         with TestClient(app) as client:
             base = f"/api/v1/projects/{survey.project_id}/jobs"

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from app.imagebudget import ImageMemoryBudget
+import os
+import threading
+
+from app.imagebudget import DECODE_NICENESS, ImageMemoryBudget
+from app.inference.service import get_state
 from tests.app.conftest import assert_problem
 from tests.app.inference.conftest import InferEnv
 from tests.app.test_imagebudget import bomb_png
@@ -32,3 +36,14 @@ def test_predict_answers_503_when_no_image_memory_is_free(infer_env: InferEnv) -
     )
     assert ok.status_code == 200, ok.text
     assert budget.in_use == 0 and budget.peak > 0
+
+
+def test_predictions_run_at_the_decode_threads_lower_priority(infer_env: InferEnv) -> None:
+    """A second of inference must not starve a quick request on a busy CPU."""
+    state = get_state(infer_env.api.app)
+
+    def own_priority() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    assert state.executor.submit(own_priority).result() >= DECODE_NICENESS
+    assert own_priority() < DECODE_NICENESS
