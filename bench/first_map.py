@@ -275,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{torch.get_num_threads()}, load average {args.load_before:.1f}",
         flush=True,
     )
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="seagrass-first-map-", dir=args.workdir) as tmp:
         run(args, Path(tmp))
     return 0
