@@ -118,6 +118,14 @@ RECIPES: dict[str, Recipe] = {
         "SimCLR 10 epochs with 48 px crops of 64 px patches, then SeaFeats",
         simclr={"epochs": 10, "crop_size": 48},
     ),
+    "simclr-jitter-0.8": Recipe(
+        "SimCLR 10 epochs with colour jitter 0.8 (SimCLR paper's strength), then SeaFeats",
+        simclr={"epochs": 10, "colour_jitter": 0.8},
+    ),
+    "simclr-jitter-0": Recipe(
+        "SimCLR 10 epochs without colour jitter, then SeaFeats",
+        simclr={"epochs": 10, "colour_jitter": 0.0},
+    ),
     "supervised": Recipe(
         "upper bound: random init trained on the true cells",
         supervised=True,

@@ -125,11 +125,18 @@ def gaussian_blur(
     return flat.reshape(b, c, h, w)
 
 
-def simclr_views(patches: torch.Tensor, crop_size: int) -> torch.Tensor:
-    """One SimCLR view of each patch: (B, 3, H, W) 0..1 -> (B, 3, crop, crop) 0..1."""
+def simclr_views(patches: torch.Tensor, crop_size: int, jitter: float = 0.4) -> torch.Tensor:
+    """One SimCLR view of each patch: (B, 3, H, W) 0..1 -> (B, 3, crop, crop) 0..1.
+
+    ``jitter`` is the colour jitter's strength: brightness, contrast and saturation
+    factors in 1 +- jitter, hue shifts up to jitter / 4 (0 turns it off).
+    """
     views = random_resized_crop(patches, crop_size)
     views = random_flips(views)
-    views = colour_jitter(views)
+    if jitter > 0:
+        views = colour_jitter(
+            views, brightness=jitter, contrast=jitter, saturation=jitter, hue=jitter / 4
+        )
     # The paper's blur range is for 132 px crops; scale it to the crop size.
     top = max(0.2, 2.0 * crop_size / 132)
     return gaussian_blur(views, (0.1, top), p=0.5)

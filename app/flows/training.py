@@ -85,6 +85,7 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
             epochs=params.epochs,
             batch_size=params.batch_size or SIMCLR_BATCH_SIZE,
             crop_size=params.crop_size,
+            colour_jitter=params.colour_jitter,
             patch_size=params.patch_size,
             rows=project.grid_rows,
             cols=project.grid_cols,

@@ -11,6 +11,7 @@ from app.deps import BodyId
 from app.jobs.models import JobKind
 from ml.models import BACKBONES
 from ml.options import DEFAULT_BACKBONE, REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
+from ml.training.config import SimCLRConfig
 
 MAX_IMAGE_IDS = 100_000
 # Ids are bounded like database ids: 2**63 is a 422, not a database error.
@@ -49,6 +50,12 @@ class TrainParams(_Params):
 
 class PretrainParams(TrainParams):
     crop_size: int | None = Field(default=None, ge=8, le=1024)
+    colour_jitter: float = Field(
+        default=SimCLRConfig.colour_jitter,
+        ge=0.0,
+        le=1.0,
+        description="colour jitter strength of SimCLR's views (0 turns it off)",
+    )
 
 
 class ClassifierParams(TrainParams):

@@ -63,6 +63,12 @@ def _register_simclr(train_subparsers: argparse._SubParsersAction[argparse.Argum
     add_grid_arguments(parser, patch_size=64)
     add_run_arguments(parser, epochs=20, lr=1e-3, batch_size=64)
     parser.add_argument("--crop-size", type=int, default=None, help="view size (default: patch)")
+    parser.add_argument(
+        "--colour-jitter",
+        type=float,
+        default=0.4,
+        help="colour jitter strength of the views, 0 (off) to 1 (default 0.4)",
+    )
     parser.add_argument("--temperature", type=float, default=0.07, help="NT-Xent temperature")
     parser.set_defaults(func=_run_simclr)
 
@@ -80,6 +86,7 @@ def _run_simclr(args: argparse.Namespace) -> int:
         epochs=args.epochs,
         batch_size=args.batch_size,
         crop_size=args.crop_size,
+        colour_jitter=args.colour_jitter,
         patch_size=args.patch_size,
         rows=args.rows,
         cols=args.cols,

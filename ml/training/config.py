@@ -164,6 +164,8 @@ class SimCLRConfig(TrainConfig):
     batch_size: int = 64
     patch_size: int = 64
     crop_size: int | None = None
+    # Colour jitter strength of the views (0 turns it off; at most 1).
+    colour_jitter: float = 0.4
     temperature: float = 0.07
     weight_decay: float = 1e-6
 
@@ -172,6 +174,8 @@ class SimCLRConfig(TrainConfig):
         _at_least("batch_size", self.batch_size, 2)
         _at_least("patch_size", self.patch_size, 32, " px")
         _at_least("crop_size", self.crop_size, 32, " px")
+        if not 0 <= self.colour_jitter <= 1:
+            raise ConfigError(f"colour_jitter must be between 0 and 1, got {self.colour_jitter}")
         _positive("temperature", self.temperature)
         if self.weight_decay < 0:
             raise ConfigError(f"weight_decay must not be negative, got {self.weight_decay}")

@@ -146,7 +146,10 @@ def train_simclr(
             for step in range(steps):
                 index = order[step * effective_batch : (step + 1) * effective_batch]
                 batch = patches[index].to(run_device).float() / 255.0
-                views = torch.cat([simclr_views(batch, crop), simclr_views(batch, crop)])
+                jitter = config.colour_jitter
+                views = torch.cat(
+                    [simclr_views(batch, crop, jitter), simclr_views(batch, crop, jitter)]
+                )
                 with autocast(run_device):
                     z = model(normalize(views))
                 z1, z2 = z.float().chunk(2)

@@ -21,6 +21,7 @@ from ml.errors import SeagrassError
 from ml.models import create_model, load_encoder_weights
 from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.common import Progress, TrainingCancelled, checkpoint_path_for, load_checkpoint
+from ml.training.config import ConfigError, SimCLRConfig
 from ml.training.simclr import train_simclr
 
 FAST: dict[str, Any] = {
@@ -47,6 +48,16 @@ def test_views_keep_shape_and_range_and_differ() -> None:
     assert first.shape == (6, 3, 32, 32)
     assert float(first.min()) >= 0.0 and float(first.max()) <= 1.0
     assert not torch.allclose(first, second)
+
+
+def test_colour_jitter_strength_is_a_setting() -> None:
+    torch.manual_seed(0)
+    grey = torch.full((8, 3, 40, 40), 0.5)
+    # Crops, flips and blur leave a constant patch as it is; only the jitter changes it.
+    assert torch.allclose(simclr_views(grey, 32, jitter=0.0), torch.full((8, 3, 32, 32), 0.5))
+    assert not torch.allclose(simclr_views(grey, 32, jitter=0.8), torch.full((8, 3, 32, 32), 0.5))
+    with pytest.raises(ConfigError, match="colour_jitter"):
+        SimCLRConfig(colour_jitter=1.5)
 
 
 def test_full_crop_of_a_constant_image_is_that_image() -> None:
@@ -157,10 +168,13 @@ def test_cli(survey: SyntheticSurvey, tmp_path: Path, capsys: pytest.CaptureFixt
             "2",
             "--threads",
             "1",
+            "--colour-jitter",
+            "0.8",
         ]
     )
     assert code == 0 and out.is_file()
     assert f"saved encoder {out}" in capsys.readouterr().out
+    assert "'colour_jitter': 0.8" in str(torch.load(out, weights_only=False)["meta"])
     code = cli_main(["train", "simclr", "--data", str(tmp_path / "nope"), "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1 and "data folder not found" in err and len(err.strip().splitlines()) == 1
@@ -168,3 +182,7 @@ def test_cli(survey: SyntheticSurvey, tmp_path: Path, capsys: pytest.CaptureFixt
         ["train", "simclr", "--data", str(survey.root), "--out", str(out), "--batch-size", "0"]
     )
     assert code == 1 and "--batch-size must be positive" in capsys.readouterr().err
+    code = cli_main(
+        ["train", "simclr", "--data", str(survey.root), "--out", str(out), "--colour-jitter", "2"]
+    )
+    assert code == 1 and "colour_jitter must be between 0 and 1" in capsys.readouterr().err

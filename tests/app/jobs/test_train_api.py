@@ -60,13 +60,15 @@ def test_asking_for_simclr_or_a_random_init_backbone_plans_the_pretraining(
     jobs_env: JobsEnv,
 ) -> None:
     client, base, owner = jobs_env.api.client, jobs_env.base, jobs_env.owner
-    started = client.post(f"{base}/train", json={"seafeats": {"init": "simclr"}}, headers=owner)
+    body = {"seafeats": {"init": "simclr"}, "simclr": {"colour_jitter": 0.8}}
+    started = client.post(f"{base}/train", json=body, headers=owner)
     assert started.status_code == 202, started.text
     steps = {s["step"]: s for s in started.json()["plan"]["steps"]}
     assert steps["simclr"]["run"] and "starting point" in steps["simclr"]["why"]
     inputs = started.json()["job"]["inputs"]
     # SimCLR pretrains SeaFeats' network, whichever it is.
     assert inputs["simclr"]["backbone"] == inputs["seafeats"]["backbone"] == "efficientnet_lite0"
+    assert inputs["simclr"]["colour_jitter"] == 0.8
     with jobs_env.api.app.state.sessionmaker() as session:
         resnet = TrainRecipeParams.model_validate({"seafeats": {"backbone": "resnet18"}})
         plan = plan_recipe(session, jobs_env.survey.project_id, resnet)
@@ -113,7 +115,14 @@ def test_job_that_cannot_succeed_offers_no_retry(jobs_env: JobsEnv) -> None:
 def test_hostile_train_requests(jobs_env: JobsEnv) -> None:
     api = jobs_env.api
     client, base, owner = api.client, jobs_env.base, jobs_env.owner
-    for body in ({"seafeats": {"epochs": 0}}, {"nope": {}}, {"seafeats": "ten"}, [1, 2]):
+    for body in (
+        {"seafeats": {"epochs": 0}},
+        {"nope": {}},
+        {"seafeats": "ten"},
+        [1, 2],
+        {"simclr": {"colour_jitter": 1.5}},
+        {"simclr": {"colour_jitter": "strong"}},
+    ):
         assert_problem(client.post(f"{base}/train", json=body, headers=owner), 422)
     assert_problem(client.post("/api/v1/projects/999999/train", headers=owner), 404)
     stranger = api.user("stranger@example.org")
