@@ -1,4 +1,4 @@
-"""What ``GET /api/v1/capabilities`` answers."""
+"""What ``GET /api/v1/capabilities`` and ``GET /api/v1/model-kinds`` answer."""
 
 from __future__ import annotations
 
@@ -36,3 +36,17 @@ class CapabilitiesRead(BaseModel):
     queues: dict[str, QueueRead]
     # Tile URL template for the cover report's map; empty: drawn without tiles.
     map_tile_url: str = ""
+
+
+class ModelKindRead(BaseModel):
+    """One entry of the ``ml.kinds`` registry, for the UI's names and scripts."""
+
+    name: str
+    title: str
+    # "bundle", "encoder" or "ensemble".
+    artefact: str
+    description: str
+    # The job kind that trains it, if the service trains it.
+    job_kind: str | None
+    # Whether the ensemble combines it (automatic retraining trains these).
+    ensemble_member: bool

@@ -1,4 +1,5 @@
-"""``GET /api/v1/capabilities``: what this installation can run, for the UI and scripts."""
+"""``GET /api/v1/capabilities``: what this installation can run, for the UI and scripts;
+``GET /api/v1/model-kinds``: the model kinds it knows, with their names for people."""
 
 from __future__ import annotations
 
@@ -8,8 +9,15 @@ from app.auth.deps import CurrentUser
 from app.auth.models import User
 from app.deps import SessionDep, SettingsDep
 from app.installation import service
-from app.installation.schemas import CapabilitiesRead, QueueRead, WeightStatusRead, WorkerRead
+from app.installation.schemas import (
+    CapabilitiesRead,
+    ModelKindRead,
+    QueueRead,
+    WeightStatusRead,
+    WorkerRead,
+)
 from app.queue import is_embedded
+from ml.kinds import MODEL_KINDS_REGISTRY
 
 router = APIRouter(tags=["installation"])
 
@@ -44,3 +52,19 @@ def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) 
         queues=queues,
         map_tile_url=settings.map_tile_url,
     )
+
+
+@router.get("/model-kinds", response_model=list[ModelKindRead])
+def model_kinds(user: CurrentUser) -> list[ModelKindRead]:
+    """The ``ml.kinds`` registry in its order, so the UI names kinds as the library does."""
+    return [
+        ModelKindRead(
+            name=spec.name,
+            title=spec.title,
+            artefact=spec.artefact,
+            description=spec.description,
+            job_kind=spec.job_kind,
+            ensemble_member=spec.ensemble_member,
+        )
+        for spec in MODEL_KINDS_REGISTRY.values()
+    ]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -139,22 +139,11 @@ PARAMS: dict[str, type[_Params]] = {
     JobKind.train.value: TrainRecipeParams,
 }
 
-KindName = Literal[
-    "pseudo_label",
-    "pretrain_simclr",
-    "train_seafeats",
-    "train_seaclip",
-    "predict",
-    "evaluate",
-    "export",
-    "train",
-]
-
 
 class JobSubmit(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    kind: KindName
+    kind: JobKind
     params: dict[str, Any] = Field(default_factory=dict)
 
 

@@ -3,11 +3,27 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, WithJsonSchema, field_validator
 
-KindName = Literal["seafeats", "seaclip"]
+from ml.kinds import ENSEMBLE_MEMBERS
+
+
+def _retrained_kind(name: str) -> str:
+    if name not in ENSEMBLE_MEMBERS:
+        raise ValueError(
+            f"unknown kind {name!r}; automatic retraining trains {', '.join(ENSEMBLE_MEMBERS)}"
+        )
+    return name
+
+
+# What automatic retraining trains: the ensemble's members in the ``ml.kinds`` registry.
+KindName = Annotated[
+    str,
+    AfterValidator(_retrained_kind),
+    WithJsonSchema({"type": "string", "enum": list(ENSEMBLE_MEMBERS)}),
+]
 
 
 class PolicyWrite(BaseModel):
@@ -19,7 +35,9 @@ class PolicyWrite(BaseModel):
     frozen: bool | None = None
     min_new_cells: int | None = Field(default=None, ge=1, le=10_000_000)
     min_new_image_labels: int | None = Field(default=None, ge=1, le=10_000_000)
-    kinds: list[KindName] | None = Field(default=None, min_length=1, max_length=2)
+    kinds: list[KindName] | None = Field(
+        default=None, min_length=1, max_length=len(ENSEMBLE_MEMBERS)
+    )
     # Job parameters per kind, as for POST /jobs (``image_ids`` is not allowed here).
     train_params: dict[KindName, dict[str, Any]] | None = None
     held_out_share: float | None = Field(default=None, ge=0.0, le=0.9)

@@ -66,7 +66,22 @@ export async function modelVersions(pid, { fresh = false } = {}) {
   return list;
 }
 
-const KIND_NAMES = { seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble" };
+let kindsRead = null;
+/**
+ * The server's model-kind registry by name ({title, artefact, ensemble_member, ...}),
+ * read once per page load; screens name kinds with `kindTitle`.
+ */
+export function modelKinds() {
+  kindsRead ||= api.get("/model-kinds")
+    .then((list) => Object.fromEntries(list.map((k) => [k.name, k])))
+    .catch((err) => { kindsRead = null; throw err; });
+  return kindsRead;
+}
+
+/** A kind's name for people; the registry's name where it has no title. */
+export function kindTitle(kinds, name) {
+  return kinds[name]?.title || name;
+}
 
 /**
  * What answers for the project, as the server decides it (one rule, on the server):
@@ -84,10 +99,11 @@ export async function servingOf(pid) {
  * probs[i], version}; `layers.serving` is the server's serving block.
  */
 export async function predictionLayers(pid, imageId) {
-  const [preds, versions, serving] = await Promise.all([
+  const [preds, versions, serving, kinds] = await Promise.all([
     api.get(`/projects/${pid}/images/${imageId}/predictions`),
     modelVersions(pid, { fresh: true }),
     servingOf(pid),
+    modelKinds(),
   ]);
   const byId = new Map(versions.map((v) => [v.id, v]));
   const wanted = [serving.version_id, ...serving.member_ids].filter((id) => id != null);
@@ -108,7 +124,7 @@ export async function predictionLayers(pid, imageId) {
         conf.push(p[l]);
       }
     }
-    layers[version.kind] = { name: `${KIND_NAMES[version.kind] || version.kind} #${id}`, modelVersionId: id, labels, conf, probs, version };
+    layers[version.kind] = { name: `${kindTitle(kinds, version.kind)} #${id}`, modelVersionId: id, labels, conf, probs, version };
   }
   Object.defineProperty(layers, "serving", { value: serving, enumerable: false });
   return layers;

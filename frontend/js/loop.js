@@ -4,8 +4,8 @@
 
 import { api } from "./api.js";
 import { h, clear, toast, dialog, fmtTime, fmtNum } from "./ui.js";
+import { modelKinds, kindTitle } from "./data.js";
 
-const KIND = { seafeats: "SeaFeats", seaclip: "SeaCLIP" };
 // [key, label, min, max]; the defaults come from the server (policy.defaults.train_params).
 const TRAIN_FIELDS = [["epochs", "epochs", 1, 1000], ["patch_size", "patch size (px)", 16, 1024]];
 
@@ -15,8 +15,12 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
   const card = h("section", { class: "card", id: "retraining-policy", "aria-labelledby": "pol-title" },
     h("h2", { id: "pol-title" }, "Retraining policy"), h("p", { class: "muted small" }, "Loading…"));
   let policy;
+  let registry;
+  let retrained;
   try {
-    policy = await api.get(`/projects/${project.id}/retraining-policy`);
+    [policy, registry] = await Promise.all([api.get(`/projects/${project.id}/retraining-policy`), modelKinds()]);
+    // Automatic retraining trains the ensemble's members (as the server's policy checks).
+    retrained = Object.fromEntries(Object.values(registry).filter((k) => k.ensemble_member).map((k) => [k.name, k.title]));
   } catch (err) {
     clear(card).append(h("h2", { id: "pol-title" }, "Retraining policy"), h("div", { class: "error-box" }, err.message));
     return card;
@@ -38,13 +42,13 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
       h("option", { value: "manual", selected: p.mode === "manual" }, "By hand (train from the buttons above)"),
       h("option", { value: "auto", selected: p.mode === "auto" }, "Automatically, when enough new labels arrived"));
     const kinds = h("div", { class: "row", role: "group", "aria-label": "Models retrained automatically" },
-      Object.entries(KIND).map(([k, name]) => check(`pol-kind-${k}`, name, p.kinds.includes(k))));
+      Object.entries(retrained).map(([k, name]) => check(`pol-kind-${k}`, name, p.kinds.includes(k))));
 
     const next = p.next_training || {};
     const nextEl = h("div", { id: "next-training", class: next.due && next.mode === "auto" && !next.frozen ? "next-training notice" : "next-training" },
       h("strong", {}, "Next training: "), plain(next),
       h("ul", { class: "small" }, (next.kinds || []).map((k) => h("li", { "data-kind": k.kind, title: k.reason || "" },
-        h("strong", {}, `${KIND[k.kind] || k.kind}: `), kindText(k, p)))));
+        h("strong", {}, `${kindTitle(registry, k.kind)}: `), kindText(k, p)))));
     const held = p.held_out || {};
     const heldEl = h("p", { class: "small muted", id: "held-out-summary" },
       `Held out for scoring: ${held.held_out_images ?? 0} of ${held.reviewed_images ?? 0} reviewed images `,
@@ -54,7 +58,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
     const tp = p.train_params || {};
     const trainSettings = h("fieldset", { class: "train-settings", id: "pol-train-params" },
       h("legend", {}, "Settings automatic trainings use"),
-      h("div", { class: "policy-grid" }, Object.entries(KIND).flatMap(([k, name]) => TRAIN_FIELDS.map(([key, label, min, max]) => {
+      h("div", { class: "policy-grid" }, Object.entries(retrained).flatMap(([k, name]) => TRAIN_FIELDS.map(([key, label, min, max]) => {
         const fallback = d.train_params?.[k]?.[key];
         return field(`pol-${k}-${key}`, `${name}: ${label}`, tp[k]?.[key] === undefined ? ` · default ${fallback}` : "",
           num(`pol-${k}-${key}`, tp[k]?.[key] ?? fallback, { min: String(min), max: String(max), step: "1" }));
@@ -89,8 +93,8 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
         min_new_image_labels: Number(form.querySelector("#pol-labels").value),
         held_out_share: Number(form.querySelector("#pol-share").value) / 100,
         promote_margin_f1_points: Number(form.querySelector("#pol-margin").value),
-        kinds: Object.keys(KIND).filter((k) => form.querySelector(`#pol-kind-${k}`).checked),
-        train_params: Object.fromEntries(Object.keys(KIND).map((k) => [k, { ...(tp[k] || {}),
+        kinds: Object.keys(retrained).filter((k) => form.querySelector(`#pol-kind-${k}`).checked),
+        train_params: Object.fromEntries(Object.keys(retrained).map((k) => [k, { ...(tp[k] || {}),
           ...Object.fromEntries(TRAIN_FIELDS.map(([key]) => [key, Number(form.querySelector(`#pol-${k}-${key}`).value)])) }])),
       };
       const bad = [["min_new_cells", "New reviewed cells"], ["min_new_image_labels", "New image labels"]]
@@ -144,7 +148,7 @@ const ROWS = [
 ];
 
 /** A version's held-out evaluation next to the active version's, when its metrics have one. */
-export function heldOutCard(version, classes, versions = []) {
+export function heldOutCard(version, classes, versions = [], kinds = {}) {
   const ev = version.metrics?.held_out_eval;
   if (!ev) return null;
   const card = h("section", { class: "card", id: "held-out-eval", "aria-labelledby": "ho-title" },
@@ -162,7 +166,7 @@ export function heldOutCard(version, classes, versions = []) {
   if (other) {
     // The project's active model, which may be of the other kind (the newest promoted).
     const kind = versions.find((x) => x.id === other.model_version_id)?.kind;
-    const name = { ...KIND, ensemble: "Ensemble" }[kind] || "";
+    const name = kind ? kindTitle(kinds, kind) : "";
     cols.push([`Active ${name ? `${name} ` : ""}#${other.model_version_id ?? "?"}`, other]);
   }
   const pct = (x) => (typeof x === "number" ? fmtNum(x * 100, 1) : "–");

@@ -5,16 +5,16 @@ import { api, ApiError } from "./api.js";
 import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
-import { modelVersions, servingOf } from "./data.js";
+import { modelKinds, kindTitle, modelVersions, servingOf } from "./data.js";
 import { navigate } from "./state.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
-
-const KIND = { seafeats: "SeaFeats", seaclip: "SeaCLIP", ensemble: "Ensemble", simclr: "SimCLR encoder" };
 
 export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
   const isAdmin = project.role === "admin";
+  const kinds = await modelKinds();
+  const title = (kind) => kindTitle(kinds, kind);
   let versions = [];
   let current = null;
   const listEl = h("div", { id: "version-list", role: "list" });
@@ -52,7 +52,7 @@ export async function render(root, ctx) {
         type: "button", class: "version", role: "listitem", "data-version": String(v.id),
         "aria-current": String(current?.id === v.id), onclick: () => select(v.id),
       },
-      h("div", { class: "top" }, h("strong", {}, `${KIND[v.kind] || v.kind} #${v.id}`), h("span", { class: "spacer" }), stateBadge(v.status)),
+      h("div", { class: "top" }, h("strong", {}, `${title(v.kind)} #${v.id}`), h("span", { class: "spacer" }), stateBadge(v.status)),
       h("div", { class: "small muted" }, fmtTime(v.created_at), f1 !== null ? ` · F1 ${fmtNum(f1 * 100, 1)}` : "")));
     }
     const target = selectId ?? current?.id ?? (versions.find((v) => v.status === "active") || versions[0]).id;
@@ -89,7 +89,7 @@ export async function render(root, ctx) {
     detailEl.append(
       h("section", { class: "card", "aria-labelledby": "d-title" },
         h("div", { class: "row" },
-          h("h2", { id: "d-title", style: { margin: 0 } }, `${KIND[v.kind] || v.kind} #${v.id}`), stateBadge(v.status),
+          h("h2", { id: "d-title", style: { margin: 0 } }, `${title(v.kind)} #${v.id}`), stateBadge(v.status),
           h("span", { class: "spacer" }), evaluate, predict, rollback, promote),
         h("dl", { class: "summary" },
           h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
@@ -108,7 +108,7 @@ export async function render(root, ctx) {
           v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
         ),
       ),
-      heldOutCard(v, classes, versions),
+      heldOutCard(v, classes, versions, kinds),
       metricsCard(metrics, report, held, classes),
     );
   }
@@ -122,15 +122,15 @@ export async function render(root, ctx) {
 
   async function doPromote(v) {
     const active = versions.find((x) => x.kind === v.kind && x.status === "active");
-    const ok = await confirmRun(`Promote ${KIND[v.kind] || v.kind} #${v.id}?`, [
-      ["Becomes active", `${KIND[v.kind] || v.kind} #${v.id}`],
+    const ok = await confirmRun(`Promote ${title(v.kind)} #${v.id}?`, [
+      ["Becomes active", `${title(v.kind)} #${v.id}`],
       ["Retired", active ? `#${active.id}` : "none"],
       ["Effect", "What serves the project changes: every image is predicted again, and the gallery, review, cover report and /predict show it"],
     ], null, "Promote");
     if (!ok) return;
     try {
       await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
-      toast(`#${v.id} is now the active ${KIND[v.kind] || v.kind} model`, "ok");
+      toast(`#${v.id} is now the active ${title(v.kind)} model`, "ok");
       await showServing();
       await load(v.id);
     } catch (err) {
@@ -139,7 +139,7 @@ export async function render(root, ctx) {
   }
 
   async function doRollback(v) {
-    const ok = await dialog({ title: `Roll back ${KIND[v.kind] || v.kind}?`,
+    const ok = await dialog({ title: `Roll back ${title(v.kind)}?`,
       body: h("p", {}, `Retires #${v.id} and reactivates the version that was active before it.`),
       buttons: [{ label: "Cancel", value: false }, { label: "Roll back", value: true, primary: true }] });
     if (!ok) return;
@@ -155,7 +155,7 @@ export async function render(root, ctx) {
 
   async function doEvaluate(v) {
     const ok = await confirmRun(`Evaluate #${v.id}`, [
-      ["Model", `${KIND[v.kind] || v.kind} #${v.id}`],
+      ["Model", `${title(v.kind)} #${v.id}`],
       ["Data", "reviewed cells of images this version was not trained on"],
     ], null, "Start evaluation");
     if (!ok) return;
@@ -170,7 +170,7 @@ export async function render(root, ctx) {
 
   async function doPredict(v) {
     const ok = await confirmRun(`Predict with #${v.id}`, [
-      ["Model", `${KIND[v.kind] || v.kind} #${v.id} (${v.status})`],
+      ["Model", `${title(v.kind)} #${v.id} (${v.status})`],
       ["Data", "every image of the project without a prediction from this version"],
       ["Grid", `${project.rows} × ${project.cols}`],
     ], null, "Start prediction");

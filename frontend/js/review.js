@@ -6,7 +6,7 @@ import { api, ApiError } from "./api.js";
 import { h, clear, toast, dialog, fmtPct, isTyping } from "./ui.js";
 import { GridOverlay, UNCLASSIFIED, mark, perf } from "./grid-overlay.js";
 import { ZoomView } from "./zoom.js";
-import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
+import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelKinds, kindTitle, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
 import { navigate } from "./state.js";
 
 const SOURCES = [
@@ -563,8 +563,9 @@ export async function render(root, ctx) {
       state.saving = false;
       refreshButtons();
       const started = Object.entries(res.trainings_started || {});
+      const kinds = started.length ? await modelKinds().catch(() => ({})) : {};
       toast(started.length
-        ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${{ seafeats: "SeaFeats", seaclip: "SeaCLIP" }[k] || k} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
+        ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${kindTitle(kinds, k)} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
         : "Saved", "ok");
       return true;
     } catch (err) {
