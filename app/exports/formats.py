@@ -19,7 +19,7 @@ import io
 import json
 import math
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -31,6 +31,8 @@ from ml.metrics import percent_cover
 
 # Excel and LibreOffice run text starting with these as formulas (CSV injection).
 _FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
+# A cell's columns: its grid position and pixel box, named as ``ml.grid.Cell`` names them.
+_CELL_COLUMNS = tuple(f.name for f in fields(Cell))
 
 
 @dataclass(frozen=True)
@@ -138,6 +140,11 @@ def _class_name(project: ExportProject, label: int | None) -> str:
     return str(label)
 
 
+def _image_header(label: str) -> list[str]:
+    """The names of ``_image_columns``; ``label`` names the tag's column."""
+    return ["image_id", "image", label, "site", "latitude", "longitude"]
+
+
 def _image_columns(project: ExportProject, image: ExportImage) -> list[str]:
     """id, file name, tag, site, latitude, longitude: the first columns of image rows."""
     return [
@@ -172,22 +179,8 @@ def _class_columns(project: ExportProject, prefix: str) -> list[str]:
 def cells_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[str]:
     """One row per grid cell: box, label, source, model version, class probabilities."""
     line = _CsvLines()
-    yield line(
-        [
-            "image_id",
-            "image",
-            "row",
-            "col",
-            "x",
-            "y",
-            "w",
-            "h",
-            "label",
-            "source",
-            "model_version",
-            *_class_columns(project, "prob_"),
-        ]
-    )
+    head = ["image_id", "image", *_CELL_COLUMNS, "label", "source", "model_version"]
+    yield line([*head, *_class_columns(project, "prob_")])
     for record in records:
         image = record.image
         for rc in resolve_cells(project, record):
@@ -198,12 +191,7 @@ def cells_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterato
                 [
                     str(image.id),
                     _text(image.filename),
-                    str(c.row),
-                    str(c.col),
-                    str(c.x),
-                    str(c.y),
-                    str(c.w),
-                    str(c.h),
+                    *(str(getattr(c, name)) for name in _CELL_COLUMNS),
                     _class_name(project, rc.label),
                     rc.source or "",
                     _text(rc.model_version),
@@ -215,20 +203,7 @@ def cells_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterato
 def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[str]:
     """One row per image with its image-level label (empty when untagged) and metadata."""
     line = _CsvLines()
-    yield line(
-        [
-            "image_id",
-            "image",
-            "label",
-            "site",
-            "latitude",
-            "longitude",
-            "depth",
-            "taken_at",
-            "width",
-            "height",
-        ]
-    )
+    yield line([*_image_header("label"), "depth", "taken_at", "width", "height"])
     for record in records:
         image = record.image
         yield line(
@@ -306,12 +281,7 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
     line = _CsvLines()
     yield line(
         [
-            "image_id",
-            "image",
-            "image_label",
-            "site",
-            "latitude",
-            "longitude",
+            *_image_header("image_label"),
             "source",
             "cells_reviewed",
             "cells_labelled",
