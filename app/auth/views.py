@@ -57,11 +57,7 @@ def _start_session(
     return csrf
 
 
-@router.post(
-    "/auth/login",
-    response_model=LoginResponse,
-    responses=problem_responses(401, 429),
-)
+@router.post("/auth/login", responses=problem_responses(401, 429))
 def login(
     body: LoginRequest,
     request: Request,
@@ -168,7 +164,7 @@ def change_password(
     return Response(status_code=204)
 
 
-@router.get("/auth/me", response_model=MeRead)
+@router.get("/auth/me")
 def me(user: CurrentUser, session: SessionDep) -> MeRead:
     rows = session.scalars(
         select(Membership).where(Membership.user_id == user.id).order_by(Membership.project_id)
@@ -180,12 +176,12 @@ def me(user: CurrentUser, session: SessionDep) -> MeRead:
     )
 
 
-@router.get("/auth/tokens", response_model=list[ApiTokenRead])
+@router.get("/auth/tokens")
 def list_tokens(user: CurrentUser, session: SessionDep) -> list[ApiTokenRead]:
     return [ApiTokenRead.model_validate(t) for t in service.list_api_tokens(session, user)]
 
 
-@router.post("/auth/tokens", response_model=ApiTokenCreated, status_code=201)
+@router.post("/auth/tokens", status_code=201)
 def create_token(body: ApiTokenCreate, user: CurrentUser, session: SessionDep) -> ApiTokenCreated:
     token, plain = service.create_api_token(
         session, user, body.name, expires_in_days=body.expires_in_days
@@ -207,12 +203,12 @@ def revoke_token(token_id: DbId, user: CurrentUser, session: SessionDep) -> Resp
     return Response(status_code=204)
 
 
-@router.get("/users", response_model=list[UserRead])
+@router.get("/users")
 def list_users(_: SiteAdmin, session: SessionDep) -> list[UserRead]:
     return [UserRead.model_validate(u) for u in session.scalars(select(User).order_by(User.id))]
 
 
-@router.post("/users", response_model=UserRead, status_code=201, responses=problem_responses(409))
+@router.post("/users", status_code=201, responses=problem_responses(409))
 def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead:
     try:
         user = service.create_user(
@@ -228,7 +224,7 @@ def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead
     return UserRead.model_validate(user)
 
 
-@router.patch("/users/{user_id}", response_model=UserRead, responses=problem_responses(404, 409))
+@router.patch("/users/{user_id}", responses=problem_responses(404, 409))
 def update_user(user_id: DbId, body: UserUpdate, admin: SiteAdmin, session: SessionDep) -> UserRead:
     """Deactivate or reactivate a user: a deactivated user's sessions, API tokens and
     login links stop working at once."""
@@ -241,12 +237,7 @@ def update_user(user_id: DbId, body: UserUpdate, admin: SiteAdmin, session: Sess
     return UserRead.model_validate(user)
 
 
-@router.post(
-    "/users/{user_id}/login-link",
-    response_model=LoginLinkRead,
-    status_code=201,
-    responses=problem_responses(404),
-)
+@router.post("/users/{user_id}/login-link", status_code=201, responses=problem_responses(404))
 def make_login_link(
     user_id: DbId,
     _: SiteAdmin,

@@ -48,15 +48,13 @@ def _read(session: Session, project_id: int, body: TrainRecipeParams) -> TrainRe
     )
 
 
-@router.get("", response_model=TrainRead)
+@router.get("")
 def train_plan(access: ViewerAccess, session: SessionDep) -> TrainRead:
     """What Train would run now (skipped steps say why), and the latest Train chain."""
     return _read(session, access.project.id, TrainRecipeParams())
 
 
-@router.post(
-    "", status_code=202, response_model=TrainRead, responses=problem_responses(409, 422, 503)
-)
+@router.post("", status_code=202, responses=problem_responses(409, 422, 503))
 def train(
     access: AnnotatorAccess,
     session: SessionDep,

@@ -77,7 +77,6 @@ _UPLOAD_BODY: dict[str, Any] = {
 
 @router.post(
     "/projects/{project_id}/images",
-    response_model=UploadResult,
     openapi_extra=_UPLOAD_BODY,
     responses=problem_responses(400, 413, 415),
     summary="Upload many images (and an optional metadata CSV) in one multipart request",
@@ -119,7 +118,7 @@ def label_filter(access: ProjectAccess, label: str | None) -> int | None:
     return resolve_label(access.project, label) if label is not None else None
 
 
-@router.get("/projects/{project_id}/images", response_model=ImagePage)
+@router.get("/projects/{project_id}/images")
 def list_images(
     access: ViewerAccess,
     session: SessionDep,
@@ -151,7 +150,6 @@ def list_images(
 
 @router.patch(
     "/projects/{project_id}/images",
-    response_model=ImageBulkUpdated,
     summary="Set site, position, depth or time on many images at once",
 )
 def update_images(
@@ -162,13 +160,13 @@ def update_images(
     return ImageBulkUpdated(updated=updated)
 
 
-@router.get("/images/{image_id}", response_model=ImageDetail)
+@router.get("/images/{image_id}")
 def get_image(image_id: DbId, user: CurrentUser, session: SessionDep) -> ImageDetail:
     image, access = service.image_access(session, user, image_id, Role.viewer)
     return service.image_detail(session, access.project, image)
 
 
-@router.patch("/images/{image_id}", response_model=ImageDetail)
+@router.patch("/images/{image_id}")
 def update_image(
     image_id: DbId,
     body: ImageUpdate,

@@ -116,7 +116,6 @@ def _result(report: service.ImportReport) -> ImportResult:
 
 @router.post(
     "/projects/{project_id}/imports",
-    response_model=ImportResult,
     openapi_extra=_BODY,
     responses=problem_responses(400, 401, 403, 404, 413, 415, 422),
     summary="Import a zip of a DeepSeagrass-style folder tree (folder names = image labels)",

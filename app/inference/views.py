@@ -197,7 +197,6 @@ def _job_out(job: Job, ttl_s: int) -> BatchJob:
 @router.post(
     "/predict/jobs",
     status_code=202,
-    response_model=BatchJob,
     openapi_extra=_BATCH_BODY,
     responses=problem_responses(400, 403, 409, 413, 415, 503),
     summary="Predict many images in the background (stored image ids or uploaded files)",
@@ -295,7 +294,7 @@ async def submit_batch(
     return _job_out(job, state.settings.predict_results_ttl_s)
 
 
-@router.get("/predict/jobs/{job_id}", response_model=BatchJob)
+@router.get("/predict/jobs/{job_id}")
 def batch_status(
     request: Request,
     user: CurrentUser,
@@ -306,11 +305,7 @@ def batch_status(
     return _job_out(service.get_batch_job(session, user, job_id), ttl)
 
 
-@router.get(
-    "/predict/jobs/{job_id}/results",
-    response_model=BatchResults,
-    responses=problem_responses(409, 410),
-)
+@router.get("/predict/jobs/{job_id}/results", responses=problem_responses(409, 410))
 def batch_results(
     request: Request,
     user: CurrentUser,

@@ -33,7 +33,7 @@ def _weights(status: service.WeightStatus, user: User) -> WeightStatusRead:
     )
 
 
-@router.get("/capabilities", response_model=CapabilitiesRead)
+@router.get("/capabilities")
 def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) -> CapabilitiesRead:
     queues = {
         name: QueueRead(
@@ -54,7 +54,7 @@ def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) 
     )
 
 
-@router.get("/model-kinds", response_model=list[ModelKindRead])
+@router.get("/model-kinds")
 def model_kinds(user: CurrentUser) -> list[ModelKindRead]:
     """The ``ml.kinds`` registry in its order, so the UI names kinds as the library does."""
     return [

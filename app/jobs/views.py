@@ -60,10 +60,7 @@ def validate_params(kind: str, params: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.post(
-    "/projects/{project_id}/jobs",
-    status_code=202,
-    response_model=JobOut,
-    responses=problem_responses(404, 409, 422, 503),
+    "/projects/{project_id}/jobs", status_code=202, responses=problem_responses(404, 409, 422, 503)
 )
 def submit_job(
     body: JobSubmit,
@@ -189,9 +186,7 @@ async def job_events(
     )
 
 
-@router.get(
-    "/projects/{project_id}/jobs/{job_id}", response_model=JobOut, responses=problem_responses(404)
-)
+@router.get("/projects/{project_id}/jobs/{job_id}", responses=problem_responses(404))
 def get_job(job_id: DbId, access: ViewerAccess, session: SessionDep) -> JobOut:
     try:
         return JobOut.model_validate(service.get_job(session, job_id, access.project.id))
@@ -199,11 +194,7 @@ def get_job(job_id: DbId, access: ViewerAccess, session: SessionDep) -> JobOut:
         raise job_problem(exc) from None
 
 
-@router.post(
-    "/projects/{project_id}/jobs/{job_id}/cancel",
-    response_model=JobOut,
-    responses=problem_responses(404, 409),
-)
+@router.post("/projects/{project_id}/jobs/{job_id}/cancel", responses=problem_responses(404, 409))
 def cancel_job(job_id: DbId, access: AnnotatorAccess, session: SessionDep) -> JobOut:
     """Cancel a job: queued jobs at once, running ones within one training batch."""
     try:
@@ -216,7 +207,6 @@ def cancel_job(job_id: DbId, access: AnnotatorAccess, session: SessionDep) -> Jo
 @router.post(
     "/projects/{project_id}/jobs/{job_id}/retry",
     status_code=202,
-    response_model=JobOut,
     responses=problem_responses(404, 409, 503),
 )
 def retry_job(

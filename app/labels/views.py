@@ -25,13 +25,13 @@ from app.retraining.service import on_labels_changed
 router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 422))
 
 
-@router.get("/images/{image_id}/label", response_model=ImageLabelRead)
+@router.get("/images/{image_id}/label")
 def get_label(image_id: DbId, user: CurrentUser, session: SessionDep) -> ImageLabelRead:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.get_image_label(session, access.project, image)
 
 
-@router.put("/images/{image_id}/label", response_model=ImageLabelRead)
+@router.put("/images/{image_id}/label")
 def set_label(
     image_id: DbId,
     body: ImageLabelWrite,
@@ -54,7 +54,7 @@ def clear_label(image_id: DbId, user: CurrentUser, session: SessionDep) -> Respo
     return Response(status_code=204)
 
 
-@router.post("/projects/{project_id}/image-labels", response_model=BulkImageLabelsResult)
+@router.post("/projects/{project_id}/image-labels")
 def bulk_labels(
     body: BulkImageLabels,
     access: AnnotatorAccess,
@@ -68,7 +68,7 @@ def bulk_labels(
     return out
 
 
-@router.get("/images/{image_id}/cells", response_model=CellsState)
+@router.get("/images/{image_id}/cells")
 def get_cells(image_id: DbId, user: CurrentUser, session: SessionDep) -> CellsState:
     image, access = image_access(session, user, image_id, Role.viewer)
     return service.cells_state(session, access.project, image.id)
@@ -76,7 +76,6 @@ def get_cells(image_id: DbId, user: CurrentUser, session: SessionDep) -> CellsSt
 
 @router.put(
     "/images/{image_id}/cells",
-    response_model=CellsWritten,
     responses=problem_responses(409),
     summary="Set cells; refused with 409 and the current state when base_version is stale",
 )
@@ -92,7 +91,7 @@ def put_cells(
     return CellsWritten(**out.model_dump(), trainings_started=started)
 
 
-@router.get("/images/{image_id}/history", response_model=list[LabelEventRead])
+@router.get("/images/{image_id}/history")
 def get_history(
     image_id: DbId,
     user: CurrentUser,

@@ -24,7 +24,7 @@ def _problem(exc: service.RegistryError) -> ProblemError:
     return ProblemError(exc.status, exc.detail)
 
 
-@router.get("", response_model=list[ModelVersionOut])
+@router.get("")
 def list_versions(
     access: ViewerAccess,
     session: SessionDep,
@@ -40,7 +40,7 @@ def list_versions(
     return [ModelVersionOut.model_validate(v) for v in versions]
 
 
-@router.get("/{version_id}", response_model=ModelVersionDetail, responses=problem_responses(404))
+@router.get("/{version_id}", responses=problem_responses(404))
 def get_version(version_id: DbId, access: ViewerAccess, session: SessionDep) -> ModelVersionDetail:
     try:
         return ModelVersionDetail.model_validate(
@@ -50,9 +50,7 @@ def get_version(version_id: DbId, access: ViewerAccess, session: SessionDep) -> 
         raise _problem(exc) from None
 
 
-@router.post(
-    "/{version_id}/promote", response_model=ModelVersionOut, responses=problem_responses(404)
-)
+@router.post("/{version_id}/promote", responses=problem_responses(404))
 def promote(version_id: DbId, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
     """Make this version the project's active model of its kind (the previous is retired)
     and refresh the stored predictions to what serves now."""
@@ -63,7 +61,7 @@ def promote(version_id: DbId, access: AdminAccess, session: SessionDep) -> Model
         raise _problem(exc) from None
 
 
-@router.post("/rollback", response_model=ModelVersionOut, responses=problem_responses(409))
+@router.post("/rollback", responses=problem_responses(409))
 def rollback(body: RollbackRequest, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
     """Retire the active version of ``kind`` and reactivate the one promoted before it."""
     try:
@@ -73,12 +71,7 @@ def rollback(body: RollbackRequest, access: AdminAccess, session: SessionDep) ->
         raise _problem(exc) from None
 
 
-@router.post(
-    "/ensemble",
-    response_model=ModelVersionOut,
-    status_code=201,
-    responses=problem_responses(404, 422),
-)
+@router.post("/ensemble", status_code=201, responses=problem_responses(404, 422))
 def create_ensemble(
     body: EnsembleRequest,
     access: AdminAccess,

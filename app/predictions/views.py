@@ -14,11 +14,7 @@ from app.predictions.schemas import PredictionOut, PredictionSummary
 router = APIRouter(prefix="/projects/{project_id}", tags=["predictions"])
 
 
-@router.get(
-    "/images/{image_id}/predictions",
-    response_model=list[PredictionOut],
-    responses=problem_responses(404),
-)
+@router.get("/images/{image_id}/predictions", responses=problem_responses(404))
 def image_predictions(
     image_id: DbId,
     access: ViewerAccess,
@@ -31,7 +27,7 @@ def image_predictions(
     return [PredictionOut.model_validate(p) for p in service.list_for_image(session, image_id)]
 
 
-@router.get("/predictions", response_model=list[PredictionSummary])
+@router.get("/predictions")
 def project_predictions(
     access: ViewerAccess,
     session: SessionDep,

@@ -28,27 +28,25 @@ from app.serving.service import serving
 router = APIRouter(tags=["projects"], responses=problem_responses(401, 403, 404, 422))
 
 
-@router.post("/projects", response_model=ProjectRead, status_code=201)
+@router.post("/projects", status_code=201)
 def create_project(body: ProjectCreate, user: CurrentUser, session: SessionDep) -> ProjectRead:
     project = service.create_project(session, body, user)
     session.commit()
     return project_read(project, Role.admin)
 
 
-@router.get("/projects", response_model=list[ProjectRead])
+@router.get("/projects")
 def list_projects(user: CurrentUser, session: SessionDep) -> list[ProjectRead]:
     return [project_read(p, role) for p, role in service.list_projects(session, user)]
 
 
-@router.get("/projects/{project_id}", response_model=ProjectRead)
+@router.get("/projects/{project_id}")
 def get_project(access: ViewerAccess, session: SessionDep) -> ProjectRead:
     answer = serving(session, access.project.id)
     return project_read(access.project, access.role, answer.describe())
 
 
-@router.patch(
-    "/projects/{project_id}", response_model=ProjectRead, responses=problem_responses(409)
-)
+@router.patch("/projects/{project_id}", responses=problem_responses(409))
 def update_project(body: ProjectUpdate, access: AdminAccess, session: SessionDep) -> ProjectRead:
     project = service.update_project(session, access.project, body)
     session.commit()
@@ -64,17 +62,12 @@ def delete_project(access: AdminAccess, session: SessionDep, storage: StorageDep
     return Response(status_code=204)
 
 
-@router.get("/projects/{project_id}/members", response_model=list[MemberRead])
+@router.get("/projects/{project_id}/members")
 def list_members(access: ViewerAccess, session: SessionDep) -> list[MemberRead]:
     return service.list_members(session, access.project.id)
 
 
-@router.post(
-    "/projects/{project_id}/members",
-    response_model=list[MemberRead],
-    status_code=201,
-    responses=problem_responses(409),
-)
+@router.post("/projects/{project_id}/members", status_code=201, responses=problem_responses(409))
 def add_member(body: MemberAdd, access: AdminAccess, session: SessionDep) -> list[MemberRead]:
     """Add a person who has an account, by email (ids are not accepted: a project
     admin must not be able to list accounts by trying them)."""
@@ -86,12 +79,7 @@ def add_member(body: MemberAdd, access: AdminAccess, session: SessionDep) -> lis
     return service.list_members(session, access.project.id)
 
 
-@router.post(
-    "/projects/{project_id}/invites",
-    response_model=InviteRead,
-    status_code=201,
-    responses=problem_responses(409),
-)
+@router.post("/projects/{project_id}/invites", status_code=201, responses=problem_responses(409))
 def invite(
     body: MemberAdd,
     access: AdminAccess,
@@ -115,11 +103,7 @@ def invite(
     )
 
 
-@router.patch(
-    "/projects/{project_id}/members/{user_id}",
-    response_model=list[MemberRead],
-    responses=problem_responses(409),
-)
+@router.patch("/projects/{project_id}/members/{user_id}", responses=problem_responses(409))
 def change_member_role(
     user_id: DbId,
     body: MemberUpdate,

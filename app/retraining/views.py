@@ -18,14 +18,14 @@ router = APIRouter(
 )
 
 
-@router.get("", response_model=PolicyRead)
+@router.get("")
 def get_policy(access: ViewerAccess, session: SessionDep) -> PolicyRead:
     """The policy (defaults when never set), the held-out split, and ``next_training``:
     per model kind, the counts since its last training against the thresholds."""
     return service.policy_read(session, access.project)
 
 
-@router.put("", response_model=PolicyRead, responses=problem_responses(422))
+@router.put("", responses=problem_responses(422))
 def put_policy(
     body: PolicyWrite,
     access: AdminAccess,

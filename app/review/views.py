@@ -15,7 +15,7 @@ from app.review.schemas import PseudoLabelConfusion, ReviewQueue
 router = APIRouter(tags=["review"], responses=problem_responses(401, 404, 422))
 
 
-@router.get("/projects/{project_id}/review-queue", response_model=ReviewQueue)
+@router.get("/projects/{project_id}/review-queue")
 def review_queue(
     access: ViewerAccess,
     session: SessionDep,
@@ -33,11 +33,7 @@ def review_queue(
     )
 
 
-@router.get(
-    "/projects/{project_id}/pseudo-label-confusion",
-    response_model=PseudoLabelConfusion,
-    responses=problem_responses(409),
-)
+@router.get("/projects/{project_id}/pseudo-label-confusion", responses=problem_responses(409))
 def pseudo_label_confusion(
     access: ViewerAccess,
     session: SessionDep,
