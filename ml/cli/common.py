@@ -11,6 +11,13 @@ from typing import Any
 from ml.errors import SeagrassError
 from ml.options import BACKBONE_NAMES, DEFAULT_BACKBONE
 
+# Help that several commands give, written once.
+DATA_HELP = "survey folder, ROOT/<Class>/*.jpg: one subfolder per class"
+CLASSES_HELP = "class list, background first"
+BUNDLE_OUT_HELP = "model bundle to write"
+CELLS_OUT_HELP = "cells CSV to write (image,row,col,label,prob_<group>...)"
+DEVICE_HELP = "cpu, cuda or cuda:N (default: auto)"
+
 
 def add_dataset_command(
     subparsers: argparse._SubParsersAction[argparse.ArgumentParser],
@@ -22,7 +29,7 @@ def add_dataset_command(
 ) -> argparse.ArgumentParser:
     """A subcommand that reads a class-folder survey (``--data``) and writes ``--out``."""
     parser = subparsers.add_parser(name, help=help, description=description)
-    parser.add_argument("--data", required=True, help="folder with one subfolder per class")
+    parser.add_argument("--data", required=True, help=DATA_HELP)
     parser.add_argument("--out", required=True, help=out_help)
     return parser
 
@@ -56,7 +63,7 @@ def add_run_arguments(
         "--batch-size", type=int, default=batch_size, help=f"(default {batch_size})"
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: auto)")
+    parser.add_argument("--device", default=None, help=DEVICE_HELP)
     parser.add_argument(
         "--threads", type=int, default=None, help="CPU threads for torch (default: torch's)"
     )
@@ -134,7 +141,7 @@ def add_classifier_arguments(
     add_backbone_argument(parser)
     add_run_arguments(parser, epochs=epochs, lr=lr, batch_size=batch_size)
     parser.add_argument("--class-weights", default=None, help="e.g. 1.0,1.5,1.2,1.2")
-    parser.add_argument("--classes", default=None, help="class list, background first")
+    parser.add_argument("--classes", default=None, help=CLASSES_HELP)
     parser.add_argument("--cell-labels", default=None, help="reviewed cells CSV (overrides)")
     parser.add_argument(
         "--resume-from", default=None, help="fine-tune a trained bundle (strong augmentation)"

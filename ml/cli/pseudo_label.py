@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ml.cli.common import add_dataset_command
+from ml.cli.common import CELLS_OUT_HELP, CLASSES_HELP, DEVICE_HELP, add_dataset_command
 from ml.errors import SeagrassError
 from ml.grid import validate_grid
 
@@ -16,11 +16,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         subparsers,
         "pseudo-label",
         help="zero-shot CLIP labels for every grid cell (training labels for SeaCLIP)",
-        description="Every cell of every image under --data (ROOT/<Class>/*.jpg) is "
-        "labelled by CLIP with prompt ensembles: cells whose top prompt is a seagrass "
-        "prompt take the image's class, the rest Background. Writes "
-        "image,row,col,label,prob_<group>...",
-        out_help="cells CSV to write",
+        description="CLIP labels every cell under --data with prompt ensembles: a cell whose "
+        "top prompt is a seagrass prompt takes its image's class, any other Background.",
+        out_help=CELLS_OUT_HELP,
     )
     add_clip_arguments(parser)
     parser.add_argument(
@@ -29,7 +27,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="prompt set: a YAML file or a preset (deepseagrass, the default; "
         "global-wetlands, with the Fish outlier group)",
     )
-    parser.add_argument("--classes", default=None, help="class list, background first")
+    parser.add_argument("--classes", default=None, help=CLASSES_HELP)
     parser.add_argument(
         "--no-image-labels",
         action="store_true",
@@ -39,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser.add_argument("--rows", type=int, default=5, help="grid rows (default 5)")
     parser.add_argument("--cols", type=int, default=8, help="grid columns (default 8)")
     parser.add_argument("--batch-size", type=int, default=64, help="cells per CLIP batch")
-    parser.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: auto)")
+    parser.add_argument("--device", default=None, help=DEVICE_HELP)
     parser.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
     parser.set_defaults(func=run)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 
 from ml.cli.common import (
+    BUNDLE_OUT_HELP,
     add_backbone_argument,
     add_classifier_arguments,
     add_dataset_command,
@@ -113,7 +114,7 @@ def _register_seafeats(
         help="SeaFeats: patch classifier from image-level labels (feature-similarity loss)",
         description="Class folders under --data are the image-level labels; the first "
         "class is background (Background first, then the rest in sorted order).",
-        out_help="model bundle to write",
+        out_help=BUNDLE_OUT_HELP,
     )
     add_classifier_arguments(
         parser,

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ml.cli.common import (
+    BUNDLE_OUT_HELP,
     add_classifier_arguments,
     add_dataset_command,
     add_grid_arguments,
@@ -23,11 +24,10 @@ def register_seaclip(train_subparsers: argparse._SubParsersAction[argparse.Argum
         train_subparsers,
         "seaclip",
         help="SeaCLIP: per-patch classifier trained on CLIP pseudo-labels (`pseudo-label`)",
-        description="Trains a patch classifier on the cells CSV written by "
-        "`seagrass pseudo-label` for the same --data folder (ROOT/<Class>/*.jpg, or any "
-        "layout with --classes). "
-        "Reviewed cells (--cell-labels) override the pseudo-labels of those cells.",
-        out_help="model bundle to write",
+        description="Trains a patch classifier on the cells CSV that `seagrass pseudo-label` "
+        "wrote for the same --data folder (any layout once --classes names the classes); "
+        "reviewed cells (--cell-labels) override their pseudo-labels.",
+        out_help=BUNDLE_OUT_HELP,
     )
     parser.add_argument("--pseudo-labels", required=True, help="cells CSV from pseudo-label")
     add_classifier_arguments(parser, init=DEFAULT_INIT, epochs=10, lr=1e-4, batch_size=32)
