@@ -156,6 +156,7 @@ def classifier_fields(args: argparse.Namespace) -> dict[str, Any]:
         raise SeagrassError("--val-images and --val-labels go together")
     return {
         "init": args.init,
+        "resume_from": args.resume_from,
         "backbone": args.backbone,
         "epochs": args.epochs,
         "lr": args.lr,
@@ -179,10 +180,8 @@ def train_classifier(
         data_dir=args.data,
         out=args.out,
         cell_labels=args.cell_labels,
-        resume_from=args.resume_from,
         resume=args.resume,
-        val_images=args.val_images,
-        val_labels=args.val_labels,
+        validation=(args.val_images, args.val_labels) if args.val_images is not None else None,
         device=args.device,
         num_threads=args.threads,
         **inputs,

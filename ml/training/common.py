@@ -137,6 +137,30 @@ def grad_scaler(device: torch.device, enabled: bool = True) -> torch.amp.GradSca
     return torch.amp.GradScaler(device.type, enabled=active)
 
 
+def optimizer_step(
+    optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler, loss: torch.Tensor
+) -> None:
+    """Backpropagate ``loss`` through the loss scaler and take one optimizer step."""
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+
+
+# A validation set: a folder of images and the cells CSV that labels them.
+Validation = tuple[str | Path, str | Path]
+
+
+def validation_files(validation: Validation | None) -> tuple[Path, Path] | None:
+    """``validation`` as (images folder, cells CSV) paths; None: no validation."""
+    if validation is None:
+        return None
+    if isinstance(validation, str | Path) or len(validation) != 2:
+        raise TrainingError(f"validation is (images folder, cells CSV), got {validation!r}")
+    images, labels = validation
+    return Path(images), Path(labels)
+
+
 # ----------------------------------------------------------------------- seeding
 
 

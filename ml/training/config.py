@@ -4,7 +4,8 @@
 ``config`` (the CLI and the service's jobs build them); keyword arguments named like a
 field override it, so ``train_seafeats(data, out=..., epochs=3)`` works from a notebook.
 What a run reads and where it reports (data folders, reviewed cells, validation set,
-device, threads, progress) stay arguments of the trainer. Errors name the field.
+device, threads, progress) stay arguments of the trainer; where its weights start
+(``init``, or a bundle to fine-tune) is a setting. Errors name the field.
 """
 
 from __future__ import annotations
@@ -82,12 +83,14 @@ class ClassifierConfig(TrainConfig):
 
     ``init``: "random", "imagenet" (the backbone's packaged ImageNet weights), an encoder
     file (SimCLR's, or ImageNet weights) or a bundle (which brings its own backbone).
+    ``resume_from``: a trained bundle to fine-tune instead (its weights and class list).
     ``augment``: one of ``ml.options.AUGMENTATIONS``; None means "flip", or "strong"
     when fine-tuning a bundle. ``reviewed_weight``: how many pseudo-labelled cells one
     reviewed cell counts for in the loss.
     """
 
     init: str | Path = DEFAULT_INIT
+    resume_from: str | Path | None = None
     classes: Sequence[str] | None = None
     class_weights: str | Sequence[float] | None = None
     augment: str | None = None
@@ -103,8 +106,8 @@ class ClassifierConfig(TrainConfig):
         if self.classes is not None and len(self.classes) < 2:
             raise ConfigError(f"classes must name at least 2 classes, got {list(self.classes)}")
 
-    def augmentation(self, fine_tuning: bool) -> str:
-        return self.augment or ("strong" if fine_tuning else "flip")
+    def augmentation(self) -> str:
+        return self.augment or ("strong" if self.resume_from is not None else "flip")
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from ml.metrics import classification_report
 from ml.models import PatchClassifier
 from ml.patches import load_grid_patches, normalize
 from ml.training import common
-from ml.training.common import ProgressCallback, TrainingError, TrainState
+from ml.training.common import ProgressCallback, TrainingError, TrainState, Validation
 from ml.training.config import SeaClipConfig, with_overrides
 
 
@@ -148,10 +148,8 @@ def train_seaclip(
     out: str | Path,
     config: SeaClipConfig | None = None,
     cell_labels: str | Path | None = None,
-    resume_from: str | Path | None = None,
     resume: bool = False,
-    val_images: str | Path | None = None,
-    val_labels: str | Path | None = None,
+    validation: Validation | None = None,
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
@@ -162,17 +160,18 @@ def train_seaclip(
     ``data_dir`` is the folder the pseudo-labels were made for: ``ROOT/<Class>/``
     (the folders fix the class list, background first) or any layout with
     ``config.classes``. ``config`` (:class:`SeaClipConfig`) holds what the run learns
-    with; keyword ``options`` named like its fields override it. ``resume_from``
+    with; keyword ``options`` named like its fields override it. ``config.resume_from``
     fine-tunes a trained bundle (its weights and class list) with strong augmentation;
     ``resume`` continues an interrupted run from ``out``'s checkpoint (``out.ckpt``).
     ``cell_labels`` (reviewed cells) override the pseudo-labels of those cells.
+    ``validation`` (an images folder and the cells CSV that labels it) scores each epoch.
     """
     config = with_overrides(SeaClipConfig, config, options)
-    if (val_images is None) != (val_labels is None):
-        raise TrainingError("validation needs both val_images and val_labels")
+    val_files = common.validation_files(validation)
     rows, cols, patch_size = config.rows, config.cols, config.patch_size
     epochs, batch_size, reviewed_weight = config.epochs, config.batch_size, config.reviewed_weight
-    augmentation = config.augmentation(fine_tuning=resume_from is not None)
+    augmentation = config.augmentation()
+    resume_from = config.resume_from
     classes = config.classes
     out = Path(out)
     root = Path(data_dir)
@@ -237,8 +236,8 @@ def train_seaclip(
         patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
         patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
         val: tuple[torch.Tensor, torch.Tensor] | None = None
-        if val_images is not None and val_labels is not None:
-            val_root = Path(val_images)
+        if val_files is not None:
+            val_root, val_labels = val_files
             val_records = scan_images(val_root)
             val_cells, _ = _match_labels(
                 read_cell_labels(val_labels, class_list),
@@ -278,10 +277,7 @@ def train_seaclip(
                 loss = weighted_cross_entropy(
                     logits.float(), target, class_weight, patch_weight[index].to(run_device)
                 )
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
+                common.optimizer_step(optimizer, scaler, loss)
                 total += loss.item() * index.numel()
                 correct += int((logits.argmax(dim=1) == target).sum())
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())

@@ -48,16 +48,19 @@ from ml.training.common import (
     Reporter,
     TrainingError,
     TrainState,
+    Validation,
     autocast,
     build_provenance,
     checkpoint_path_for,
     grad_scaler,
     initial_model,
+    optimizer_step,
     parse_class_weights,
     resolve_device,
     run_epochs,
     seed_everything,
     torch_threads,
+    validation_files,
 )
 from ml.training.config import SeaFeatsConfig, with_overrides
 
@@ -350,10 +353,8 @@ def train_seafeats(
     out: str | Path,
     config: SeaFeatsConfig | None = None,
     cell_labels: str | Path | None = None,
-    resume_from: str | Path | None = None,
     resume: bool = False,
-    val_images: str | Path | None = None,
-    val_labels: str | Path | None = None,
+    validation: Validation | None = None,
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
@@ -364,19 +365,19 @@ def train_seafeats(
 
     ``config`` (:class:`SeaFeatsConfig`, the library's recipe by default) holds what the
     run learns with; keyword ``options`` named like its fields override it. ``cell_labels``
-    is a reviewed cells CSV (those cells keep their label). ``resume_from`` fine-tunes a
-    trained bundle with strong augmentation. ``resume`` continues an interrupted run from
-    ``out.ckpt``. ``val_images`` with ``val_labels`` (a cells CSV) score each epoch.
+    is a reviewed cells CSV (those cells keep their label). ``config.resume_from``
+    fine-tunes a trained bundle with strong augmentation. ``resume`` continues an
+    interrupted run from ``out.ckpt``. ``validation`` (an images folder and the cells
+    CSV that labels it) scores each epoch.
     ``pseudo_label_hook(epoch, labels (N, rows, cols), image keys)`` sees each epoch's
     pseudo-labels (benchmarks score them against the truth). Returns the trained bundle
     (kind seafeats, whole-image path).
     """
     config = with_overrides(SeaFeatsConfig, config, options)
-    if (val_images is None) != (val_labels is None):
-        raise TrainingError("validation needs both val_images and val_labels")
+    val_files = validation_files(validation)
     rows, cols, patch_size = config.rows, config.cols, config.patch_size
     threshold, batch_size, epochs = config.threshold, config.batch_size, config.epochs
-    augment = config.augmentation(fine_tuning=resume_from is not None)
+    augment = config.augmentation()
     out = Path(out)
     run_device = resolve_device(device)
     reporter = Reporter(progress, "seafeats")
@@ -396,11 +397,13 @@ def train_seafeats(
         if not bool((data.labels > 0).any()):
             warnings.append("no seagrass images: every cell is background")
         val = (
-            _validation_set(val_images, val_labels, class_list, rows, cols, patch_size)
-            if val_images is not None and val_labels is not None
+            _validation_set(*val_files, class_list, rows, cols, patch_size)
+            if val_files is not None
             else None
         )
-        model, init_record = _initial_model(config.init, class_list, resume_from, config.backbone)
+        model, init_record = _initial_model(
+            config.init, class_list, config.resume_from, config.backbone
+        )
         model.to(run_device)
         # The feature-similarity labels come from the encoder being trained: fine-tuning
         # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
@@ -517,10 +520,7 @@ def train_seafeats(
                     weight_tensor,
                     cell_weight,
                 )
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
+                optimizer_step(optimizer, scaler, loss)
                 total += loss.item() * index.numel()
                 count += index.numel()
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())

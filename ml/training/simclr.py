@@ -31,6 +31,7 @@ from ml.training.common import (
     build_provenance,
     checkpoint_path_for,
     grad_scaler,
+    optimizer_step,
     resolve_device,
     run_epochs,
     seed_everything,
@@ -151,10 +152,7 @@ def train_simclr(
                     z = model(normalize(views))
                 z1, z2 = z.float().chunk(2)
                 loss = nt_xent(z1, z2, temperature=config.temperature)
-                optimizer.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
+                optimizer_step(optimizer, scaler, loss)
                 total += loss.item()
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
             scheduler.step()

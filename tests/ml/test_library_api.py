@@ -84,8 +84,8 @@ def test_configs_refuse_bad_settings_by_field_name(
 
 def test_one_augmentation_spelling_for_every_trainer() -> None:
     assert AUGMENTATIONS == ("none", "flip", "strong")
-    assert SeaClipConfig().augmentation(fine_tuning=False) == "flip"
-    assert SeaFeatsConfig().augmentation(fine_tuning=True) == "strong"
+    assert SeaClipConfig().augmentation() == "flip"
+    assert SeaFeatsConfig(resume_from="base.pt").augmentation() == "strong"
 
 
 def test_trainer_options_override_the_config_and_unknown_ones_are_named(tmp_path: Path) -> None:

@@ -348,8 +348,10 @@ def test_library_rejects_bad_settings(train_survey: SyntheticSurvey, tmp_path: P
     common = {"pseudo_labels": train_survey.cells_csv, "out": tmp_path / "m.pt"}
     with pytest.raises(TrainingError, match="augment"):
         train_seaclip(train_survey.root, augment="wild", **common)
-    with pytest.raises(TrainingError, match="val_images and val_labels"):
-        train_seaclip(train_survey.root, val_images=train_survey.root, **common)
+    with pytest.raises(TrainingError, match=r"validation is \(images folder, cells CSV\)"):
+        train_seaclip(train_survey.root, validation=train_survey.root, **common)
+    with pytest.raises(TrainingError, match=r"validation is \(images folder, cells CSV\)"):
+        train_seaclip(train_survey.root, validation=(train_survey.root,), **common)
     with pytest.raises(TrainingError, match="class weights"):
         train_seaclip(train_survey.root, class_weights="1,2,3", **common)
 

@@ -203,8 +203,7 @@ def test_validation_metrics_and_fine_tuning(tiny: SyntheticSurvey, tmp_path: Pat
         tmp_path / "tuned.pt",
         epochs=1,
         resume_from=base,
-        val_images=tiny.root,
-        val_labels=tiny.cells_csv,
+        validation=(tiny.root, tiny.cells_csv),
     )
     prov = tuned.meta.provenance
     assert prov["hyperparameters"]["augment"] == "strong"
