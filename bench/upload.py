@@ -114,16 +114,16 @@ class Link:
         self._lock = threading.Lock()
 
     def send(self, data: bytes) -> Iterator[bytes]:
-        for start in range(0, len(data), PIECE):
-            piece = data[start : start + PIECE]
+        for offset in range(0, len(data), PIECE):
+            piece = data[offset : offset + PIECE]
             if self.bytes_per_s:
+                # Every lane shares the one link: each piece takes the next free slot.
                 with self._lock:
                     now = time.perf_counter()
-                    start = max(self._next, now)
-                    self._next = start + len(piece) / self.bytes_per_s
-                    wait = start - now
-                if wait > 0:
-                    time.sleep(wait)
+                    slot = max(self._next, now)
+                    self._next = slot + len(piece) / self.bytes_per_s
+                if slot > now:
+                    time.sleep(slot - now)
             yield piece
 
 
