@@ -103,7 +103,7 @@ export async function predictionLayers(pid, imageId) {
     api.get(`/projects/${pid}/images/${imageId}/predictions`),
     modelVersions(pid, { fresh: true }),
     servingOf(pid),
-    modelKinds(),
+    modelKinds().catch(() => ({})),
   ]);
   const byId = new Map(versions.map((v) => [v.id, v]));
   const wanted = [serving.version_id, ...serving.member_ids].filter((id) => id != null);

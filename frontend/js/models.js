@@ -13,7 +13,7 @@ export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
   const isAdmin = project.role === "admin";
-  const kinds = await modelKinds();
+  const kinds = await modelKinds().catch(() => ({})); // unnamed kinds show their ids
   const title = (kind) => kindTitle(kinds, kind);
   let versions = [];
   let current = null;
