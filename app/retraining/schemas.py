@@ -13,7 +13,7 @@ from ml.kinds import ENSEMBLE_MEMBERS
 def _retrained_kind(name: str) -> str:
     if name not in ENSEMBLE_MEMBERS:
         raise ValueError(
-            f"unknown kind {name!r}; automatic retraining trains {', '.join(ENSEMBLE_MEMBERS)}"
+            f"kind {name!r} is not one automatic retraining trains: {', '.join(ENSEMBLE_MEMBERS)}"
         )
     return name
 
