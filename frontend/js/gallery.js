@@ -8,10 +8,10 @@ import { navigate } from "./state.js";
 import { editMetadata } from "./metadata-edit.js";
 import { perf } from "./grid-overlay.js";
 
-const GAP = 14;
-// Small enough for six columns at 1280 px and two at phone width.
-const MIN_TILE = 150;
-const INFO_H = 52;
+const GAP = 10;
+// Small enough for seven columns (three rows in view) at 1280x720 and two at phone width.
+const MIN_TILE = 128;
+const INFO_H = 40;
 const REVIEW_LABEL = { none: "Unreviewed", partly: "Partly reviewed", reviewed: "Reviewed" };
 
 const SORTS = {
@@ -121,7 +121,7 @@ export async function render(root, ctx) {
   }, inner);
   const emptyEl = h("div", { class: "empty", hidden: true });
   const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
-  const legend = h("div", { class: "legend", style: { marginBottom: "10px" } });
+  const legend = h("div", { class: "legend" });
   const servingLine = h("p", { class: "small muted", id: "gallery-serving" });
 
   // The review screen opens at the head of the review queue when there is one.
@@ -132,13 +132,13 @@ export async function render(root, ctx) {
     reviewLink.title = "Images the models are least sure about, label contradictions first";
   }).catch(() => {});
   root.append(
-    h("div", { class: "page-head" },
+    h("div", { class: "page-head gallery-head" },
       h("div", { class: "grow" }, h("h1", {}, "Gallery"),
         h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
       h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
       reviewLink),
     steps,
-    h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, servingLine, legend, emptyEl, scroller)),
+    h("div", { class: "gallery-layout" }, panel, h("div", {}, bulk, h("div", { class: "gallery-meta" }, legend, servingLine), emptyEl, scroller)),
   );
 
   /** Where the project stands: done steps in green, the next one highlighted. */
@@ -173,7 +173,7 @@ export async function render(root, ctx) {
   function fitHeight() {
     // The grid fills the window below its own top edge, so the page itself never scrolls.
     const top = scroller.getBoundingClientRect().top + window.scrollY;
-    scroller.style.height = `${Math.max(320, window.innerHeight - top - 20)}px`;
+    scroller.style.height = `${Math.max(320, window.innerHeight - top - 12)}px`;
   }
 
   function layout() {
