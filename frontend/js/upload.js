@@ -1,12 +1,16 @@
 // Upload: files or whole folders by drag and drop or picker, an optional metadata CSV,
 // per-file and overall progress, each file's outcome, and retry of failed batches only.
 // The batch is remembered in the browser (what was sent, what was not), so a closed tab
-// or a crash leaves an offer to finish it, and leaving while files send asks first.
+// or a crash leaves an offer to finish it, and closing the tab while files send asks
+// first. Moving to another screen does not stop it: the upload goes on in the
+// background, its progress in the strip at the foot of every screen, and coming back
+// shows the same screen with each file's outcome.
 
 import { api, uploadBatch, ApiError } from "./api.js";
 import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
 import { checkMetadataCsv, isMetadataCsv } from "./metadata-csv.js";
 import * as saved from "./upload-memory.js";
+import { showUploadProgress, showUploadFinished, hideUpload } from "./upload-strip.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
@@ -16,9 +20,20 @@ const BATCH_BYTES = 24 * 1024 * 1024;
 // last files of the one before (one at a time left it idle for that; bench/api.py
 // measures both). Kept in step with bench/api.py's WEB_UI_IN_FLIGHT.
 const UPLOADS_IN_FLIGHT = 2;
+// Upload screens left while their files were still sending, by project id: the screen
+// (detached, still running) and the cleanup that lets it go.
+const background = new Map();
 
 export async function render(root, ctx) {
   const project = ctx.project;
+  const kept = background.get(project.id);
+  if (kept) {
+    // Back on the screen of an upload that went on without it: the same screen again.
+    background.delete(project.id);
+    hideUpload(project.id);
+    root.append(kept.screen);
+    return kept.leave;
+  }
   const items = []; // {file, path, state, reason, loaded, row, bar, badge, why}
   let metadata = null;
   const csvMatched = new Set();
@@ -26,6 +41,7 @@ export async function render(root, ctx) {
   let running = false;
   let folderTagTouched = false;
   const abort = new AbortController();
+  const screen = h("div", { class: "upload-screen" });
   // Closing or reloading the tab while files are sending asks first.
   const beforeUnload = (e) => {
     if (!running) return;
@@ -97,7 +113,8 @@ export async function render(root, ctx) {
   }
   showResume();
 
-  root.append(
+  root.append(screen);
+  screen.append(
     h("div", { class: "page-head" },
       h("div", { class: "grow" },
         h("h1", {}, "Upload"),
@@ -250,6 +267,10 @@ export async function render(root, ctx) {
     nextLink.hidden = !(finished && items.some((it) => it.state === "stored" || it.state === "duplicate") && !needsTags().length);
     startBtn.hidden = !nextLink.hidden;
     startBtn.disabled = running || !(items.some((it) => it.state === "waiting") || needsTags().length);
+    if (running && background.has(project.id)) {
+      const sent = sendable.filter((it) => ["stored", "duplicate", "rejected", "failed"].includes(it.state)).length;
+      showUploadProgress(project.id, project.name, `Uploading to ${project.name}: ${sent} of ${sendable.length} files, ${Math.round((loaded / total) * 100)}%`, loaded / total);
+    }
   }
 
   /** Sent images (this time or by an earlier try) still missing their folder tag. */
@@ -293,9 +314,19 @@ export async function render(root, ctx) {
     const failed = items.filter((it) => it.state === "failed").length;
     const tagged = items.filter((it) => it.tagged === "now").length;
     const taggedText = tagged ? `, ${tagged} tagged with their folder's class` : "";
+    if (background.has(project.id)) {
+      const text = failed
+        ? `Upload to ${project.name}: ${failed} file(s) did not reach the server`
+        : `Upload to ${project.name} finished: ${stored} stored${taggedText}`;
+      showUploadFinished(project.id, project.name, text, { failed: failed > 0, onGone: () => {
+        if (background.get(project.id)?.screen === screen) background.delete(project.id);
+        dispose();
+      } });
+    }
     if (failed) {
       remember();
-      toast(`${failed} file(s) did not reach the server; press "Retry failed".`, "bad");
+      // Sticky: it may be read on another screen, long after the upload ended.
+      toast(`${failed} file(s) did not reach the server; press "Retry failed" on the upload screen.`, "bad", { sticky: true });
     } else {
       saved.forget(project.id);
       remembered = null;
@@ -362,7 +393,7 @@ export async function render(root, ctx) {
         it.why.textContent = changed.has(it.imageId) ? `${head}tagged ${name}` : `${head}already tagged`;
       }
     } catch (err) {
-      toast(`Folder tags not saved: ${err.message}`, "bad");
+      toast(`Folder tags not saved: ${err.message}`, "bad", { sticky: true });
     }
   }
 
@@ -401,10 +432,21 @@ export async function render(root, ctx) {
     }
   }
 
-  return () => {
+  function dispose() {
     window.removeEventListener("beforeunload", beforeUnload);
     abort.abort();
-  };
+  }
+
+  // Leaving the screen while files send keeps the upload going (the router's cleanup).
+  function leave() {
+    if (!running) {
+      dispose();
+      return;
+    }
+    background.set(project.id, { screen, leave });
+    refresh();
+  }
+  return leave;
 }
 
 function* batches(list) {

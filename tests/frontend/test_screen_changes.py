@@ -13,6 +13,7 @@ size: real seagrass, but no more detail than the small frame holds.
 from __future__ import annotations
 
 import io
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from tests.frontend.conftest import Console
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api
 from tests.frontend.test_train_button import sign_in
+from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -142,3 +144,146 @@ def test_gallery_shows_many_thumbnails_at_1280x720(
         print(f"gallery at {name}: {fully_visible_tiles(pg)} thumbnails fully visible")
         shot(pg, shots, f"16c-gallery-{name}")
         ctx.close()
+
+
+# ---------------------------------------------------------------- background upload
+
+
+def class_folders(root: Path, images: int, seed: int) -> tuple[Path, dict[str, int]]:
+    """A survey folder with one sub-folder per class, and each file's true tag."""
+    from ml.synthetic import make_survey
+
+    survey = make_survey(root, images=images, seed=seed, rows=2, cols=3, cell_size=(32, 32))
+    truth = {Path(k).name: CLASSES.index(Path(k).parent.name) for k in survey.image_keys}
+    return survey.root, truth
+
+
+class HeldUploads:
+    """Upload requests held back by the test and let through one at a time: a slow
+    network the test controls. Other requests to the same path (the gallery's image
+    list) pass."""
+
+    def __init__(self, page: Any) -> None:
+        self.page = page
+        self.held: list[Any] = []
+        self.sent = 0
+        page.route("**/api/v1/projects/*/images", self.handle)
+
+    def handle(self, route: Any) -> None:
+        if route.request.method != "POST":
+            route.continue_()
+            return
+        self.held.append(route)
+
+    def wait_held(self, count: int, timeout_s: float = 20) -> None:
+        deadline = time.monotonic() + timeout_s
+        while len(self.held) < count and time.monotonic() < deadline:
+            self.page.wait_for_timeout(50)
+        assert len(self.held) >= count, f"{len(self.held)} upload requests, not {count}"
+
+    def release(self, count: int = 1) -> None:
+        for _ in range(count):
+            self.held.pop(0).continue_()
+            self.sent += 1
+
+    def drain_until(self, done: str, timeout_s: float = 60) -> None:
+        """Let each request through as it comes, until selector `done` shows."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.held:
+                self.release()
+            if self.page.locator(done).count():
+                return
+            self.page.wait_for_timeout(100)
+        raise AssertionError(f"{done} never showed; {self.sent} requests let through")
+
+    def stop(self) -> None:
+        self.page.unroute("**/api/v1/projects/*/images")
+
+
+def strip_row(pid: int) -> str:
+    return f"#upload-strip .upload-strip-row[data-project='{pid}']"
+
+
+def test_upload_goes_on_while_other_screens_are_open(
+    service: Service, shots: Path, tmp_path_factory: Any
+) -> None:
+    pid = STATE["upload_pid"]
+    page = STATE["page"]
+    folder, truth = class_folders(tmp_path_factory.mktemp("survey"), 8, seed=11)
+    dialogs: list[str] = []
+    page.on("dialog", lambda d: (dialogs.append(d.type), d.dismiss()))
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#dropzone")
+    page.evaluate("window.__seagrassUploadBatchFiles = 2")
+    uploads = HeldUploads(page)
+    page.set_input_files("#dir-input", str(folder))
+    assert page.is_checked("#folder-tags")
+    page.click("#start-upload")
+    uploads.wait_held(2)  # two batches in flight
+    uploads.release()
+    page.wait_for_function("document.querySelectorAll('.upload-item.stored').length === 2")
+
+    # Another screen while six files are still to send: nothing asks, nothing stops.
+    page.click("a[data-nav=gallery]")
+    page.wait_for_selector("#gallery-count:has-text('image')")
+    row = page.locator(strip_row(pid))
+    row.wait_for()
+    assert "Uploading to Upload: 2 of 8 files" in row.inner_text(), row.inner_text()
+    assert row.locator("a").get_attribute("href") == f"#/p/{pid}/upload"
+    shot(page, shots, "16c-upload-strip-sending-1440")
+    require_axe()
+    found = axe_violations(page)
+    assert not found, found
+    page.click("a[data-nav=jobs]")
+    page.wait_for_selector("h1:has-text('Jobs')")
+    row.wait_for()
+    uploads.drain_until(f"{strip_row(pid)}.finished")
+    uploads.stop()
+    text = row.inner_text()
+    assert "Upload to Upload finished: 8 stored, 8 tagged with their folder's class" in text, text
+    page.wait_for_selector(".toast:has-text('Upload finished: 8 stored')")
+    assert dialogs == [], dialogs
+    shot(page, shots, "16c-upload-strip-finished-1440")
+    images = api(page, service, "GET", f"/projects/{pid}/images")["items"]
+    assert {i["original_filename"]: i["label"] for i in images} == truth
+
+    # Back on the upload screen: the same screen, each file's outcome, no strip.
+    row.locator("a").click()
+    page.wait_for_selector(".upload-item.stored")
+    assert page.locator(".upload-item.stored").count() == 8
+    assert "8 stored · 8 tagged" in page.inner_text("#upload-summary")
+    assert page.locator("#upload-strip").count() == 0
+    STATE["upload_truth"] = truth
+
+
+def test_upload_goes_on_at_phone_width(
+    browser: Any, context: Any, service: Service, shots: Path, tmp_path_factory: Any
+) -> None:
+    pid = STATE["upload_pid"]
+    folder, truth = class_folders(tmp_path_factory.mktemp("phone-survey"), 3, seed=12)
+    ctx = new_context(browser, context, PHONE, is_mobile=True, has_touch=True)
+    phone = ctx.new_page()
+    phone.goto(f"{service.url}/#/p/{pid}/upload")
+    phone.wait_for_selector("#dropzone")
+    phone.evaluate("window.__seagrassUploadBatchFiles = 1")
+    uploads = HeldUploads(phone)
+    phone.set_input_files("#dir-input", str(folder))
+    phone.click("#start-upload")
+    uploads.wait_held(2)
+    phone.click("#menu-btn")
+    phone.click("a[data-nav=gallery]")
+    phone.wait_for_selector(".tile")
+    row = phone.locator(strip_row(pid))
+    row.wait_for()
+    assert "0 of 3 files" in row.inner_text()
+    shot(phone, shots, "16c-upload-strip-sending-390")
+    uploads.drain_until(f"{strip_row(pid)}.finished")
+    uploads.stop()
+    assert "finished: 3 stored" in row.inner_text()
+    shot(phone, shots, "16c-upload-strip-finished-390")
+    ctx.close()
+    images = api(STATE["page"], service, "GET", f"/projects/{pid}/images")["items"]
+    labels = {i["original_filename"]: i["label"] for i in images}
+    assert len(images) == 8 + 3
+    assert all(labels[name] == label for name, label in truth.items())
