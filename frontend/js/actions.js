@@ -97,7 +97,7 @@ async function startTrain(project) {
   if (!ok) return;
   try {
     const started = await api.post(`/projects/${project.id}/train`, {});
-    toast(`Train started (job #${started.job.id})`, "ok");
+    toast(`Train started (job #${started.job.id})`, "ok", { carry: !location.hash.endsWith("/jobs") });
     window.dispatchEvent(new CustomEvent("seagrass:job", { detail: started.job }));
     if (!location.hash.endsWith("/jobs")) navigate(`/p/${project.id}/jobs`);
   } catch (err) {
@@ -162,7 +162,7 @@ async function startJob(project, action) {
   }
   try {
     const job = await api.post(`/projects/${project.id}/jobs`, { kind: action.kind, params });
-    toast(`Job #${job.id} queued: ${action.title}`, "ok");
+    toast(`Job #${job.id} queued: ${action.title}`, "ok", { carry: !location.hash.endsWith("/jobs") });
     // The jobs screen shows it at once, before the event stream reports it.
     window.dispatchEvent(new CustomEvent("seagrass:job", { detail: job }));
     if (!location.hash.endsWith("/jobs")) navigate(`/p/${project.id}/jobs`);

@@ -2,7 +2,7 @@
 // render(root, ctx) and may return a cleanup function that runs when the route changes.
 
 import { api, ApiError, csrfToken, setUnauthorizedHandler } from "./api.js";
-import { h, clear, LOGO, toast } from "./ui.js";
+import { h, clear, LOGO, toast, clearScreenToasts } from "./ui.js";
 import { loadProject, invalidateProject, session, navigate } from "./state.js";
 import * as signin from "./signin.js";
 import * as projects from "./projects.js";
@@ -106,6 +106,8 @@ async function signOut() {
 
 async function route() {
   const token = ++renderToken;
+  // Messages of the screen being left no longer apply.
+  clearScreenToasts();
   const path = (location.hash || "#/projects").slice(1) || "/projects";
   const found = ROUTES.map((r) => [r, r.re.exec(path)]).find(([, m]) => m);
   if (!found) {
@@ -146,7 +148,7 @@ async function route() {
       project = await loadProject(params.pid);
     } catch (err) {
       if (token !== renderToken) return;
-      toast(err.status === 404 || err.status === 403 ? "That project does not exist or you are not a member." : err.message, "bad");
+      toast(err.status === 404 || err.status === 403 ? "That project does not exist or you are not a member." : err.message, "bad", { carry: true });
       navigate("/projects", { replace: true });
       return;
     }

@@ -161,7 +161,7 @@ export async function render(root, ctx) {
     if (!ok) return;
     try {
       const job = await api.post(`/projects/${project.id}/jobs`, { kind: "evaluate", params: { model_version_id: v.id } });
-      toast(`Evaluation queued as job #${job.id}`, "ok");
+      toast(`Evaluation queued as job #${job.id}`, "ok", { carry: true });
       navigate(`/p/${project.id}/jobs`);
     } catch (err) {
       toast(err.message, "bad");
@@ -177,12 +177,12 @@ export async function render(root, ctx) {
     if (!ok) return;
     try {
       const job = await api.post(`/projects/${project.id}/jobs`, { kind: "predict", params: { model_version_id: v.id } });
-      toast(`Prediction queued as job #${job.id}`, "ok");
+      toast(`Prediction queued as job #${job.id}`, "ok", { carry: true });
       navigate(`/p/${project.id}/jobs`);
     } catch (err) {
       // The same prediction already queued or running: follow that one.
       const existing = err instanceof ApiError ? err.problem?.existing_job : null;
-      toast(existing ? `Already queued as job #${existing.id}` : err.message, existing ? "ok" : "bad");
+      toast(existing ? `Already queued as job #${existing.id}` : err.message, existing ? "ok" : "bad", { carry: Boolean(existing) });
       if (existing) navigate(`/p/${project.id}/jobs`);
     }
   }

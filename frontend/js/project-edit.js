@@ -169,7 +169,7 @@ export async function render(root, ctx) {
     try {
       const saved = existing ? await api.patch(`/projects/${existing.id}`, body) : await api.post("/projects", body);
       invalidateProject();
-      toast(existing ? "Project saved" : "Project created", "ok");
+      toast(existing ? "Project saved" : "Project created", "ok", { carry: true });
       navigate(existing ? `/p/${saved.id ?? existing.id}/gallery` : `/p/${saved.id}/upload`);
     } catch (err) {
       errorBox.textContent = err.message;

@@ -565,7 +565,7 @@ export async function render(root, ctx) {
       const started = Object.entries(res.trainings_started || {});
       toast(started.length
         ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${{ seafeats: "SeaFeats", seaclip: "SeaCLIP" }[k] || k} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
-        : "Saved", "ok");
+        : "Saved", "ok", { carry: started.length > 0 });
       return true;
     } catch (err) {
       state.saving = false;
@@ -861,7 +861,7 @@ export async function render(root, ctx) {
       // Leaving by the nav bar: keep the work rather than drop it silently.
       api.put(`/images/${imageId}/cells`, { base_version: state.version, cells: dirtyCells().map(cellPayload) })
         .then(() => toast("Saved your review changes", "ok"))
-        .catch((err) => toast(`Review changes not saved: ${err.message}`, "bad"));
+        .catch((err) => toast(`Review changes of ${detail.original_filename} not saved: ${err.message}`, "bad", { sticky: true }));
     }
   };
 }

@@ -44,15 +44,38 @@ export function clear(el) {
   return el;
 }
 
-let toastTimer = 0;
-export function toast(message, kind = "") {
+// Toasts belong to the screen that showed them and go when the screen changes; a
+// sticky one (an error that matters) stays across screens until it is dismissed.
+let screenGeneration = 0;
+const TOAST_MS = { bad: 7000, warn: 6000 };
+
+/**
+ * Show a message. opts.sticky: stays, across screens, until dismissed (errors that
+ * matter). opts.carry: also outlives the next screen change (said just before
+ * navigating, or news that applies wherever the reviewer goes next).
+ */
+export function toast(message, kind = "", { sticky = false, carry = false } = {}) {
+  const box = document.getElementById("toasts");
+  if (!box) return null;
+  const text = h("span", { class: "toast-text" }, message);
+  const close = h("button", { type: "button", class: "toast-close", "aria-label": "Dismiss this message", onclick: () => item.remove() }, "×");
+  const item = h("div", { class: `toast ${kind}${sticky ? " sticky" : ""}`, dataset: { screen: String(screenGeneration + (carry ? 1 : 0)) } }, text, close);
+  box.append(item);
+  // The oldest passing messages make room first; sticky ones are dismissed by hand.
+  const passing = [...box.children].filter((el) => !el.classList.contains("sticky"));
+  while (passing.length > 3) passing.shift().remove();
+  if (!sticky) window.setTimeout(() => item.remove(), TOAST_MS[kind] ?? 3500);
+  return item;
+}
+
+/** The router calls this on every screen change: the last screen's toasts go. */
+export function clearScreenToasts() {
+  screenGeneration += 1;
   const box = document.getElementById("toasts");
   if (!box) return;
-  const item = h("div", { class: `toast ${kind}` }, message);
-  box.append(item);
-  while (box.children.length > 3) box.firstChild.remove();
-  toastTimer = window.setTimeout(() => item.remove(), kind === "bad" ? 7000 : 3500);
-  return toastTimer;
+  for (const el of [...box.children]) {
+    if (!el.classList.contains("sticky") && Number(el.dataset.screen) < screenGeneration) el.remove();
+  }
 }
 
 /** A modal dialog; resolves with the value of the button pressed (or null on Escape). */

@@ -287,3 +287,90 @@ def test_upload_goes_on_at_phone_width(
     labels = {i["original_filename"]: i["label"] for i in images}
     assert len(images) == 8 + 3
     assert all(labels[name] == label for name, label in truth.items())
+
+
+# ---------------------------------------------------------------- toasts
+
+
+def visible_toasts(page: Any) -> list[str]:
+    return [t.strip() for t in page.locator("#toasts .toast .toast-text").all_inner_texts()]
+
+
+def test_toasts_belong_to_their_screen(
+    browser: Any, context: Any, service: Service, shots: Path, console: Console
+) -> None:
+    pid = STATE["upload_pid"]
+    page = STATE["page"]
+    image_id = api(page, service, "GET", f"/projects/{pid}/images")["items"][0]["id"]
+    page.goto(f"{service.url}/#/p/{pid}/review/{image_id}")
+    page.wait_for_selector(f"#grid-canvas[data-ready='1'][data-image='{image_id}']")
+    page.click("#fill-unreviewed")
+    page.wait_for_selector(".toast:has-text('Filled 6 unreviewed cells')")
+    # Leaving the review: its toast goes; the one about saving on the way is the new
+    # screen's, and an "ok" toast goes by itself.
+    page.click("a[data-nav=gallery]")
+    page.wait_for_selector(".toast:has-text('Saved your review changes')")
+    assert not any("Filled" in t for t in visible_toasts(page)), visible_toasts(page)
+    ok = page.locator(".toast.ok:has-text('Saved your review changes')")
+    ok.wait_for(state="detached", timeout=6_000)
+    # A toast said just before a screen change belongs to the screen it leads to.
+    page.goto(f"{service.url}/#/p/{pid}/settings")
+    page.wait_for_selector("form button[type=submit]")
+    page.click("form button[type=submit]")
+    page.wait_for_url("**/gallery")
+    page.wait_for_selector(".toast:has-text('Project saved')")
+
+    # An error that matters (files that never reached the server) stays across screens
+    # until dismissed.
+    console.allowed.append("ERR_FAILED")
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#dropzone")
+    page.route(
+        "**/api/v1/projects/*/images",
+        lambda r: r.abort() if r.request.method == "POST" else r.continue_(),
+    )
+    page.set_input_files(
+        "#file-input",
+        files=[{"name": "lost.png", "mimeType": "image/png", "buffer": png((9, 9, 9))}],
+    )
+    page.click("#start-upload")
+    sticky = page.locator(".toast.sticky:has-text('did not reach the server')")
+    sticky.wait_for()
+    page.unroute("**/api/v1/projects/*/images")
+    page.click("a[data-nav=models]")
+    page.wait_for_selector("h1:has-text('Models')")
+    page.click("a[data-nav=gallery]")
+    page.wait_for_selector(".tile")
+    page.wait_for_timeout(7_500)  # longer than any passing toast lasts
+    assert sticky.is_visible()
+    shot(page, shots, "16c-toast-sticky-error-1440")
+    require_axe()
+    found = axe_violations(page)
+    assert not found, found
+    sticky.get_by_role("button", name="Dismiss this message").click()
+    sticky.wait_for(state="detached")
+    assert visible_toasts(page) == []
+
+    # At phone width: the same rule, and the dismiss button within reach.
+    ctx = new_context(browser, context, PHONE, is_mobile=True, has_touch=True)
+    phone = ctx.new_page()
+    phone.goto(f"{service.url}/#/p/{pid}/upload")
+    phone.wait_for_selector("#dropzone")
+    phone.route(
+        "**/api/v1/projects/*/images",
+        lambda r: r.abort() if r.request.method == "POST" else r.continue_(),
+    )
+    phone.set_input_files(
+        "#file-input",
+        files=[{"name": "lost.png", "mimeType": "image/png", "buffer": png((9, 9, 9))}],
+    )
+    phone.click("#start-upload")
+    phone.locator(".toast.sticky").wait_for()
+    phone.click("#menu-btn")
+    phone.click("a[data-nav=jobs]")
+    phone.wait_for_selector("h1:has-text('Jobs')")
+    assert phone.locator(".toast.sticky").is_visible()
+    box = phone.locator(".toast.sticky .toast-close").bounding_box()
+    assert box and box["x"] + box["width"] <= PHONE["width"]
+    shot(phone, shots, "16c-toast-sticky-error-390")
+    ctx.close()
