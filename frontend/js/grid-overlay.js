@@ -62,7 +62,7 @@ export class GridOverlay {
     this.dirty = new Set();
     this.frameRequested = false;
     this.inputStart = 0;
-    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [], rect: [] };
+    this.listeners = { paint: [], hover: [], strokeEnd: [], strokeCancel: [], cursor: [], rect: [] };
     this.painting = false;
     this.lastPainted = -1;
     this.classStyles = [];
@@ -93,7 +93,7 @@ export class GridOverlay {
 
   destroy() {
     this.observer.disconnect();
-    this.listeners = { paint: [], hover: [], strokeEnd: [], cursor: [], rect: [] };
+    this.listeners = { paint: [], hover: [], strokeEnd: [], strokeCancel: [], cursor: [], rect: [] };
   }
 
   index(row, col) {
@@ -136,12 +136,12 @@ export class GridOverlay {
     this.drawNow();
   }
 
-  /** Stop a paint stroke (a second finger came down: the gesture is a pinch). */
+  /** Take back a paint stroke (a second finger came down: the gesture is a pinch). */
   cancelPaint() {
     if (this.painting) {
       this.painting = false;
       this.lastPainted = -1;
-      this.emit("strokeEnd");
+      this.emit("strokeCancel");
     }
     if (this.rectStart >= 0) this.endRect(false);
   }
@@ -396,6 +396,7 @@ export class GridOverlay {
     const cv = this.canvas;
     cv.addEventListener("pointerdown", (e) => {
       if (e.button !== 0 || this.panMode || e.altKey) return; // the zoom pans these
+      if (!e.isPrimary) return; // a second finger: a pinch, which the zoom takes
       this.inputStart = this.inputStart || performance.now();
       const i = this.cellAt(e.clientX, e.clientY);
       if (i < 0) return;

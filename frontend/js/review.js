@@ -293,6 +293,7 @@ export async function render(root, ctx) {
     paintCell(row * cols + col, state.current);
   });
   overlay.on("strokeEnd", () => endStroke());
+  overlay.on("strokeCancel", () => cancelStroke());
   overlay.on("rect", (cells) => {
     applyBatch(cells.map((i) => [i, state.current]));
     toast(`Filled ${cells.length} cell${cells.length === 1 ? "" : "s"} with ${labelName(state.current)}`);
@@ -375,6 +376,14 @@ export async function render(root, ctx) {
       state.undo.push(state.stroke);
       state.redo = [];
     }
+    state.stroke = null;
+    refreshCounts();
+    refreshButtons();
+  }
+  // The first finger of a pinch painted before the second came down: undo it unseen.
+  function cancelStroke() {
+    const stroke = state.stroke || [];
+    for (let k = stroke.length - 1; k >= 0; k--) paintCell(stroke[k][0], stroke[k][1], false);
     state.stroke = null;
     refreshCounts();
     refreshButtons();

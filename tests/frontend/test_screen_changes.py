@@ -21,8 +21,10 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
+from tests.conftest import SAMPLE_PHOTO
 from tests.frontend.conftest import Console
 from tests.frontend.server import Service
+from tests.frontend.test_review_zoom import BIG, big_photo, open_review, wait_region
 from tests.frontend.test_survey_loop import api
 from tests.frontend.test_train_button import sign_in
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
@@ -34,27 +36,31 @@ DESKTOP = {"width": 1440, "height": 900}
 PHONE = {"width": 390, "height": 844}
 SMALL_LAPTOP = {"width": 1280, "height": 720}
 GALLERY_IMAGES = 40
+PINCH_ROWS, PINCH_COLS = 5, 8
 STATE: dict[str, Any] = {}
+
+
+def watch(ctx: Any, console: Console) -> None:
+    """Console errors and uncaught exceptions of every page of `ctx` go to `console`."""
+
+    def on_page(pg: Any) -> None:
+        pg.on(
+            "console",
+            lambda m: (
+                console.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None
+            ),
+        )
+        pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
+
+    ctx.on("page", on_page)
 
 
 @pytest.fixture(scope="module")
 def context(browser: Any, console: Console) -> Iterator[Any]:
     ctx = browser.new_context(viewport=DESKTOP, device_scale_factor=1, bypass_csp=True)
     ctx.set_default_timeout(20_000)
-    ctx.on(
-        "page",
-        lambda pg: (
-            pg.on(
-                "console",
-                lambda m: (
-                    console.errors.append(f"console.{m.type}: {m.text}")
-                    if m.type == "error"
-                    else None
-                ),
-            ),
-            pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}")),
-        ),
-    )
+    watch(ctx, console)
+    STATE["console"] = console
     yield ctx
     ctx.close()
 
@@ -76,6 +82,7 @@ def new_context(browser: Any, context: Any, viewport: dict[str, int], **extra: A
         **extra,
     )
     ctx.set_default_timeout(20_000)
+    watch(ctx, STATE["console"])
     return ctx
 
 
@@ -374,3 +381,116 @@ def test_toasts_belong_to_their_screen(
     assert box and box["x"] + box["width"] <= PHONE["width"]
     shot(phone, shots, "16c-toast-sticky-error-390")
     ctx.close()
+
+
+# ---------------------------------------------------------------- review: pinch and chance
+
+
+NO_PHOTO = (
+    f"!!! the shared underwater photo is missing ({SAMPLE_PHOTO}): the pinch zoom and "
+    "near-chance review tests are NOT being run. !!!"
+)
+
+
+def review_photo() -> tuple[int, int]:
+    """(project id, image id) of the 4624x2600 photo; skips loudly without it."""
+    if "pinch_image" not in STATE:
+        pytest.skip(NO_PHOTO)
+    return STATE["pinch_pid"], STATE["pinch_image"]
+
+
+def test_setup_review_photo(service: Service) -> None:
+    if not SAMPLE_PHOTO.is_file():
+        pytest.skip(NO_PHOTO)
+    page = STATE["page"]
+    body = {"name": "Pinch survey", "grid_rows": PINCH_ROWS, "grid_cols": PINCH_COLS}
+    pid = api(page, service, "POST", "/projects", data=body)["id"]
+    photo = {"name": "luderick-4624.jpg", "mimeType": "image/jpeg", "buffer": big_photo()}
+    uploaded = api(page, service, "POST", f"/projects/{pid}/images", multipart={"files": photo})
+    (image_id,) = [f["image_id"] for f in uploaded["files"] if f["status"] == "stored"]
+    assert api(page, service, "GET", f"/images/{image_id}")["width"] == BIG[0]
+    STATE.update(pinch_pid=pid, pinch_image=image_id)
+
+
+def pinch(cdp: Any, cx: float, cy: float, start: float, end: float, steps: int = 10) -> None:
+    """Two fingers on (cx, cy), `start` px apart, moving to `end` px apart: real touch
+    events, as a phone or touch screen sends them."""
+
+    def points(d: float) -> list[dict[str, float]]:
+        return [{"x": cx - d / 2, "y": cy, "id": 0}, {"x": cx + d / 2, "y": cy, "id": 1}]
+
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchStart", "touchPoints": points(start)})
+    for k in range(1, steps + 1):
+        d = start + (end - start) * k / steps
+        cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": points(d)})
+    cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+
+
+def detail_percent(page: Any) -> int:
+    level = page.locator("#zoom-level").inner_text()
+    return 0 if level == "Fitted" else int(level.split("%")[0])
+
+
+class Fingers:
+    """Two-finger touch on the review photo of a context with touch: where on the stage,
+    and how far apart the fingers start and end a pinch."""
+
+    def __init__(self, ctx: Any, page: Any) -> None:
+        self.page = page
+        self.cdp = ctx.new_cdp_session(page)
+        stage = page.locator("#stage").bounding_box()
+        # Over the seagrass below the fish, right of centre; both fingers on the photo.
+        self.cx = stage["x"] + stage["width"] * 0.78
+        self.cy = stage["y"] + stage["height"] * 0.78
+        # Small pinches, as a hand zooms: each spreads the fingers 1.6x.
+        self.spread = min(1.6 * (stage["x"] + stage["width"] - self.cx), 240)
+
+    def pinch_in(self) -> int:
+        pinch(self.cdp, self.cx, self.cy, self.spread / 1.6, self.spread)
+        return detail_percent(self.page)
+
+    def pinch_out(self) -> int:
+        pinch(self.cdp, self.cx, self.cy, self.spread, self.spread / 1.6)
+        return detail_percent(self.page)
+
+
+def touch_review(browser: Any, context: Any, service: Service, size: str) -> tuple[Any, Any]:
+    """(context, page): the review photo opened fitted, on a touch screen of `size`."""
+    pid, image_id = review_photo()
+    viewport = DESKTOP if size == "1440" else PHONE
+    ctx = new_context(browser, context, viewport, has_touch=True, is_mobile=size == "390")
+    page = ctx.new_page()
+    open_review(page, service, pid, image_id)
+    assert page.locator("#zoom-level").inner_text() == "Fitted"
+    return ctx, page
+
+
+@pytest.mark.parametrize("size", ["1440", "390"])
+def test_pinch_zooms_in_and_out(
+    browser: Any, context: Any, service: Service, shots: Path, size: str
+) -> None:
+    ctx, page = touch_review(browser, context, service, size)
+    regions: list[str] = []
+    page.on("request", lambda r: regions.append(r.url) if "/region?" in r.url else None)
+    fingers = Fingers(ctx, page)
+    first = fingers.pinch_in()
+    second = fingers.pinch_in()
+    assert 0 < first < second, (first, second)
+    # A crop of the original comes for the zoomed view.
+    wait_region(page)
+    assert regions, "no region of the original was asked for"
+    # The two fingers zoomed; the first finger down painted nothing.
+    assert page.locator("#save-state").inner_text() == "Saved"
+    assert api(page, service, "GET", f"/images/{STATE['pinch_image']}/cells")["cells"] == []
+    page.keyboard.press("h")
+    wait_region(page)
+    shot(page, shots, f"16c-review-pinch-in-{size}-no-grid")
+    page.keyboard.press("h")
+    # Fingers moving together zoom back out.
+    assert fingers.pinch_out() < second
+    print(f"\npinch at {size}: {first}% then {second}% of full detail")
+    ctx.close()
+
+
+def test_no_console_errors(console: Console) -> None:
+    assert console.unexpected() == []
