@@ -492,5 +492,36 @@ def test_pinch_zooms_in_and_out(
     ctx.close()
 
 
+@pytest.mark.parametrize("size", ["1440", "390"])
+def test_pinch_down_to_the_originals_own_pixels(
+    browser: Any, context: Any, service: Service, shots: Path, size: str
+) -> None:
+    ctx, page = touch_review(browser, context, service, size)
+    fingers = Fingers(ctx, page)
+    levels = [fingers.pinch_in()]
+    while levels[-1] < 100 and len(levels) < 12:
+        levels.append(fingers.pinch_in())
+    assert levels == sorted(levels), levels
+    # One screen pixel shows at most one photo pixel: the crop asked for is the
+    # original's own pixels, and the server says it did not scale them.
+    assert levels[-1] >= 100, levels
+    wait_region(page)
+    region = page.evaluate(
+        """() => { const r = document.querySelector('#zoom-layer img.region');
+        return { ...r.dataset, naturalWidth: r.naturalWidth, src: r.src }; }"""
+    )
+    assert int(region["naturalWidth"]) == int(region["w"]) == int(region["width"]), region
+    assert int(region["w"]) < BIG[0] / 4, region
+    res = page.request.get(region["src"])
+    assert res.ok and float(res.headers["x-region-scale"]) == 1.0
+    shot(page, shots, f"16c-review-pinch-native-{size}")
+    # Without the grid: the photo's own pixels.
+    page.keyboard.press("h")
+    page.wait_for_timeout(150)
+    shot(page, shots, f"16c-review-pinch-native-{size}-no-grid")
+    print(f"\npinch at {size}: {levels}% of full detail; crop {region['w']}x{region['h']}")
+    ctx.close()
+
+
 def test_no_console_errors(console: Console) -> None:
     assert console.unexpected() == []
