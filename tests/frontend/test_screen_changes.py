@@ -386,6 +386,33 @@ def test_toasts_belong_to_their_screen(
 # ---------------------------------------------------------------- review: pinch and chance
 
 
+def near_chance_model(service: Service, pid: int, image_id: int, tmp: Path) -> list[float]:
+    """An active SeaFeats version with a stored prediction whose confidences sit near a
+    guess among four classes (what an untrained model answers); its per-cell maxima."""
+    import numpy as np
+
+    from app.db import create_db_engine, make_sessionmaker, utcnow
+    from app.models import load_all_models
+    from app.predictions.service import upsert_prediction
+    from app.storage import LocalStorage
+    from tests.support.factories import add_model_version
+
+    load_all_models()  # the foreign keys between tables resolve
+    engine = create_db_engine(service.env["SEAGRASS_DATABASE_URL"])
+    store = LocalStorage(Path(service.env["SEAGRASS_STORAGE_DIR"]))
+    probs = np.random.default_rng(16).dirichlet([60.0] * len(CLASSES), size=PINCH_ROWS * PINCH_COLS)
+    try:
+        with make_sessionmaker(engine)() as session:
+            version = add_model_version(session, store, tmp, pid, status="active")
+            version.promoted_at = utcnow()
+            upsert_prediction(session, image_id, version.id, PINCH_ROWS, PINCH_COLS, probs)
+            session.commit()
+    finally:
+        engine.dispose()
+    # As stored: rounded to five places.
+    return [round(float(p.max()), 5) for p in probs]
+
+
 NO_PHOTO = (
     f"!!! the shared underwater photo is missing ({SAMPLE_PHOTO}): the pinch zoom and "
     "near-chance review tests are NOT being run. !!!"
@@ -399,7 +426,7 @@ def review_photo() -> tuple[int, int]:
     return STATE["pinch_pid"], STATE["pinch_image"]
 
 
-def test_setup_review_photo(service: Service) -> None:
+def test_setup_review_photo(service: Service, tmp_path: Path) -> None:
     if not SAMPLE_PHOTO.is_file():
         pytest.skip(NO_PHOTO)
     page = STATE["page"]
@@ -409,6 +436,7 @@ def test_setup_review_photo(service: Service) -> None:
     uploaded = api(page, service, "POST", f"/projects/{pid}/images", multipart={"files": photo})
     (image_id,) = [f["image_id"] for f in uploaded["files"] if f["status"] == "stored"]
     assert api(page, service, "GET", f"/images/{image_id}")["width"] == BIG[0]
+    STATE["conf"] = near_chance_model(service, pid, image_id, tmp_path)
     STATE.update(pinch_pid=pid, pinch_image=image_id)
 
 
@@ -521,6 +549,33 @@ def test_pinch_down_to_the_originals_own_pixels(
     shot(page, shots, f"16c-review-pinch-native-{size}-no-grid")
     print(f"\npinch at {size}: {levels}% of full detail; crop {region['w']}x{region['h']}")
     ctx.close()
+
+
+def test_near_chance_confidences_carry_a_warning(
+    browser: Any, context: Any, service: Service, shots: Path
+) -> None:
+    pid, image_id = review_photo()
+    conf = STATE["conf"]
+    mean = sum(conf) / len(conf)
+    assert mean < 0.25 + 0.15 * 0.75, mean  # the rule's own bound: near chance
+    expected = (
+        f"Model barely trained: its confidence averages {round(mean * 100)}%, close to the "
+        "25% of a guess among 4 classes."
+    )
+    for size, viewport in (("1440", DESKTOP), ("390", PHONE)):
+        ctx = new_context(browser, context, viewport)
+        page = ctx.new_page()
+        open_review(page, service, pid, image_id)
+        warning = page.locator("#chance-warning")
+        warning.wait_for()
+        assert warning.inner_text().startswith(expected), warning.inner_text()
+        assert "SeaFeats #" in page.inner_text("#shown-version")
+        shot(page, shots, f"16c-review-near-chance-{size}", full=size == "390")
+        if size == "1440":
+            require_axe()
+            found = axe_violations(page)
+            assert not found, found
+        ctx.close()
 
 
 def test_no_console_errors(console: Console) -> None:
