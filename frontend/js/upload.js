@@ -65,11 +65,11 @@ export async function render(root, ctx) {
     refresh();
   } }, "Clear list");
 
-  const fileInput = h("input", { type: "file", multiple: true, accept: "image/*", id: "file-input", class: "sr-only", tabindex: "-1",
+  const fileInput = h("input", { type: "file", multiple: true, accept: "image/*", id: "file-input", class: "sr-only", tabindex: "-1", "aria-label": "Survey photos",
     onchange: (e) => { addFiles([...e.target.files].map((f) => ({ file: f, path: f.name }))); e.target.value = ""; } });
-  const dirInput = h("input", { type: "file", multiple: true, webkitdirectory: "", id: "dir-input", class: "sr-only", tabindex: "-1",
+  const dirInput = h("input", { type: "file", multiple: true, webkitdirectory: "", id: "dir-input", class: "sr-only", tabindex: "-1", "aria-label": "A folder of survey photos",
     onchange: (e) => { addFiles([...e.target.files].map((f) => ({ file: f, path: f.webkitRelativePath || f.name }))); e.target.value = ""; } });
-  const csvInput = h("input", { type: "file", accept: ".csv,text/csv", id: "csv-input", class: "sr-only", tabindex: "-1",
+  const csvInput = h("input", { type: "file", accept: ".csv,text/csv", id: "csv-input", class: "sr-only", tabindex: "-1", "aria-label": "Metadata CSV",
     onchange: (e) => { if (e.target.files[0]) setMetadata(e.target.files[0]); e.target.value = ""; } });
   const csvLabel = h("span", { class: "small muted", id: "csv-name" }, "None: site, depth and GPS can be added later.");
   const csvCheck = h("p", { class: "small", id: "csv-check", "aria-live": "polite", hidden: true });

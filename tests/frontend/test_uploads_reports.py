@@ -442,6 +442,7 @@ def test_same_named_files_show_their_folders(
 
 SCREENS = {
     "gallery": ("gallery", ".tile"),
+    "upload": ("upload", "#dropzone"),
     "review": ("review", "#review-canvas, .review-stage, canvas"),
     "models": ("models", "h1"),
     "jobs": ("jobs", "h1"),
