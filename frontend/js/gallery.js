@@ -298,8 +298,9 @@ export async function render(root, ctx) {
     r.fname.textContent = `${where}${it.original_filename}`;
     r.fname.title = it.folder ? `${it.folder}/${it.original_filename}` : it.original_filename;
     r.site.textContent = it.site || "";
-    r.conf.textContent = c !== undefined ? `conf ${fmtPct(c)}` : "no prediction";
-    r.conf.title = confModel ? `Confidence of ${confModel.label}` : "";
+    // Short either way: narrow tiles keep the site name readable beside it.
+    r.conf.textContent = c !== undefined ? `conf ${fmtPct(c)}` : "conf –";
+    r.conf.title = c === undefined ? "No prediction yet" : confModel ? `Confidence of ${confModel.label}` : "";
     el.setAttribute("aria-label", `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`);
   }
 
