@@ -293,6 +293,7 @@ export async function render(root, ctx) {
     paintCell(row * cols + col, state.current);
   });
   overlay.on("strokeEnd", () => endStroke());
+  overlay.on("strokeCancel", () => cancelStroke());
   overlay.on("rect", (cells) => {
     applyBatch(cells.map((i) => [i, state.current]));
     toast(`Filled ${cells.length} cell${cells.length === 1 ? "" : "s"} with ${labelName(state.current)}`);
@@ -375,6 +376,14 @@ export async function render(root, ctx) {
       state.undo.push(state.stroke);
       state.redo = [];
     }
+    state.stroke = null;
+    refreshCounts();
+    refreshButtons();
+  }
+  // The first finger of a pinch painted before the second came down: undo it unseen.
+  function cancelStroke() {
+    const stroke = state.stroke || [];
+    for (let k = stroke.length - 1; k >= 0; k--) paintCell(stroke[k][0], stroke[k][1], false);
     state.stroke = null;
     refreshCounts();
     refreshButtons();
@@ -566,7 +575,7 @@ export async function render(root, ctx) {
       const kinds = started.length ? await modelKinds().catch(() => ({})) : {};
       toast(started.length
         ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${kindTitle(kinds, k)} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
-        : "Saved", "ok");
+        : "Saved", "ok", { carry: started.length > 0 });
       return true;
     } catch (err) {
       state.saving = false;
@@ -862,7 +871,7 @@ export async function render(root, ctx) {
       // Leaving by the nav bar: keep the work rather than drop it silently.
       api.put(`/images/${imageId}/cells`, { base_version: state.version, cells: dirtyCells().map(cellPayload) })
         .then(() => toast("Saved your review changes", "ok"))
-        .catch((err) => toast(`Review changes not saved: ${err.message}`, "bad"));
+        .catch((err) => toast(`Review changes of ${detail.original_filename} not saved: ${err.message}`, "bad", { sticky: true }));
     }
   };
 }
