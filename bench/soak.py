@@ -228,8 +228,17 @@ async def hold_streams(
     return opened
 
 
+LOADS = ("uploads", "big", "thumbnails", "predicts", "cells")
+
+
 async def run_load(
-    base: str, token: str, pid: int, duration: float, stats: Stats, big: bytes
+    base: str,
+    token: str,
+    pid: int,
+    duration: float,
+    stats: Stats,
+    big: bytes,
+    without: frozenset[str] = frozenset(),
 ) -> None:
     rng = random.Random(7)
     auth = {"Authorization": f"Bearer {token}"}
@@ -254,7 +263,7 @@ async def run_load(
             files = [
                 ("files", (f"s{batch}-{i}.jpg", small_jpeg(rng), "image/jpeg")) for i in range(4)
             ]
-            if batch % 4 == 3:
+            if batch % 4 == 3 and "big" not in without:
                 big_count += 1
                 # Byte-distinct, and a byte after the end: the check must decode it.
                 files.append(
@@ -290,7 +299,8 @@ async def run_load(
     async def predicts() -> None:
         n = 0
         while time.monotonic() < deadline:
-            data, kind = (big, "image/png") if n % 8 == 7 else (small_jpeg(rng), "image/jpeg")
+            with_big = n % 8 == 7 and "big" not in without
+            data, kind = (big, "image/png") if with_big else (small_jpeg(rng), "image/jpeg")
             route = "POST predict (big PNG)" if kind == "image/png" else "POST predict"
             await stats.call(
                 route,
@@ -327,7 +337,15 @@ async def run_load(
                     )
             await asyncio.sleep(0.1)
 
-    await asyncio.gather(list_images(), uploads(), thumbnails(), predicts(), cell_saves())
+    loads = {
+        "uploads": uploads,
+        "thumbnails": thumbnails,
+        "predicts": predicts,
+        "cells": cell_saves,
+    }
+    await asyncio.gather(
+        list_images(), *(run() for name, run in loads.items() if name not in without)
+    )
     await client.aclose()
 
 
@@ -379,7 +397,7 @@ async def soak(
 
     sampler = asyncio.create_task(sample())
     started = time.monotonic()
-    await run_load(base, token, pid, args.duration, stats, big)
+    await run_load(base, token, pid, args.duration, stats, big, args.without)
     load_s = time.monotonic() - started
     stop.set()
     streams = await streams_task
@@ -403,6 +421,8 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
         f"load {result['load_s']:.0f} s, then {args.settle:.0f} s quiet; "
         f"streams: {result['streams']}"
     )
+    if args.without:
+        print(f"left out: {', '.join(sorted(args.without))} (not the full soak)")
     print(f"{'route':26s} {'n':>6s} {'p50 ms':>9s} {'p99 ms':>9s}  statuses")
     errors_5xx = 0
     for route in sorted(stats.statuses):
@@ -440,7 +460,15 @@ def main() -> int:
     parser.add_argument("--streams", type=int, default=500)
     parser.add_argument("--viewers", type=int, default=0, help="default: streams / 10 + 1")
     parser.add_argument("--patch-size", type=int, default=32)
+    parser.add_argument(
+        "--without",
+        default="",
+        help=f"comma-separated loads to leave out, to find what slows a route: {', '.join(LOADS)}",
+    )
     args = parser.parse_args()
+    args.without = frozenset(name for name in args.without.split(",") if name)
+    if args.without - set(LOADS):
+        parser.error(f"--without: unknown {sorted(args.without - set(LOADS))}; known {LOADS}")
     viewers = args.viewers or args.streams // STREAMS_PER_VIEWER + 1
     with tempfile.TemporaryDirectory(prefix="seagrass-soak-") as tmp:
         root = Path(tmp)
