@@ -19,16 +19,13 @@ from app.storage import LocalStorage
 from tests.support.tiny_clip import build_tiny_clip
 from tests.support.worker import WorkerProcess, worker_env
 
-# Not the shared default (15): these tests flush their db.
-WORKER_REDIS_DB = 11
-
 
 @pytest.fixture(scope="session")
 def worker_redis_url(redis_url: str) -> str:
-    base = redis_url.rsplit("/", 1)[0]
-    url = f"{base}/{WORKER_REDIS_DB}"
-    redis.Redis.from_url(url).flushdb()
-    return url
+    """The db SEAGRASS_TEST_REDIS_URL names, flushed: runs given different URLs (another
+    port or db number) never see each other's messages."""
+    redis.Redis.from_url(redis_url).flushdb()
+    return redis_url
 
 
 @pytest.fixture(scope="session")
