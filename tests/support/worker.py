@@ -75,8 +75,11 @@ class WorkerProcess:
             if "ready." in self.text():
                 return self
             if self.process.poll() is not None:
+                self.stop()
                 raise AssertionError(f"worker exited early:\n{self.text()[-3000:]}")
-            time.sleep(0.1)
+            time.sleep(0.05)
+        # Nobody else holds this process yet: a failed start must not leave it running.
+        self.stop()
         raise AssertionError(f"worker not ready after {timeout_s}s:\n{self.text()[-3000:]}")
 
     def kill(self) -> None:
