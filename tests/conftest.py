@@ -11,6 +11,7 @@ import os
 import socket
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import pytest
 
@@ -54,15 +55,21 @@ def sample_photo() -> Path:
     return SAMPLE_PHOTO
 
 
+def _host_port(url: str, default_port: int) -> tuple[str, int]:
+    # The server the URL names, not a fixed one: a run on its own port checks that port.
+    parts = urlsplit(url)
+    return parts.hostname or "127.0.0.1", parts.port or default_port
+
+
 @pytest.fixture(scope="session")
 def postgres_url() -> str:
-    require_server("PostgreSQL", "127.0.0.1", 5432)
+    require_server("PostgreSQL", *_host_port(POSTGRES_URL, 5432))
     return POSTGRES_URL
 
 
 @pytest.fixture(scope="session")
 def redis_url() -> str:
-    require_server("Redis", "127.0.0.1", 6379)
+    require_server("Redis", *_host_port(REDIS_URL, 6379))
     return REDIS_URL
 
 
