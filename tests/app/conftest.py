@@ -70,21 +70,49 @@ def postgres_database(postgres_url: str) -> Iterator[str]:
             connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
-_pg_tables: dict[str, list[str]] = {}
+@dataclass(frozen=True)
+class _PgLayout:
+    tables: list[str]  # children before parents, so plain DELETEs satisfy every FK
+    sequences: list[str]
+
+
+_pg_layouts: dict[str, _PgLayout] = {}
 
 
 def _empty_postgres(url: str) -> None:
+    # DELETE, not TRUNCATE: TRUNCATE makes new files for every table, which costs far
+    # more than emptying the few rows a test leaves behind.
     engine = create_db_engine(url)
     try:
-        if url not in _pg_tables:
+        if url not in _pg_layouts:
             metadata = MetaData()
             metadata.reflect(engine)
-            _pg_tables[url] = [t for t in metadata.tables if t != "alembic_version"]
-        tables = _pg_tables[url]
-        if tables:
-            with engine.begin() as connection:
-                names = ", ".join(f'"{t}"' for t in tables)
-                connection.execute(text(f"TRUNCATE {names} RESTART IDENTITY CASCADE"))
+            tables = [t.name for t in reversed(metadata.sorted_tables)]
+            with engine.connect() as connection:
+                sequences = connection.execute(
+                    text(
+                        "SELECT c.oid::regclass::text FROM pg_class c"
+                        " JOIN pg_namespace n ON n.oid = c.relnamespace"
+                        " WHERE c.relkind = 'S' AND n.nspname = current_schema()"
+                    )
+                ).scalars()
+                _pg_layouts[url] = _PgLayout(
+                    tables=[t for t in tables if t != "alembic_version"],
+                    sequences=list(sequences),
+                )
+        layout = _pg_layouts[url]
+        with engine.begin() as connection:
+            for table in layout.tables:
+                connection.execute(text(f'DELETE FROM "{table}"'))
+            # Ids start at 1 again, as after TRUNCATE ... RESTART IDENTITY.
+            if layout.sequences:
+                connection.execute(
+                    text(
+                        "SELECT setval(CAST(s AS regclass), 1, false)"
+                        " FROM unnest(CAST(:names AS text[])) AS s"
+                    ),
+                    {"names": layout.sequences},
+                )
     finally:
         engine.dispose()
 
