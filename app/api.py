@@ -7,6 +7,8 @@ and add it to ``ROUTERS``.
 
 from __future__ import annotations
 
+import functools
+
 from fastapi import APIRouter
 
 from app.auth import views as auth
@@ -42,7 +44,11 @@ ROUTERS: tuple[APIRouter, ...] = (
 )
 
 
+@functools.cache
 def api_router() -> APIRouter:
+    # Built once per process: FastAPI builds each route's handler (dependencies, models)
+    # when a router is included and keeps it on the router object, so every further app
+    # (one per API test) reuses that work instead of repeating it.
     api = APIRouter(prefix="/api/v1")
     for router in ROUTERS:
         api.include_router(router)
