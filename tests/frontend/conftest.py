@@ -4,6 +4,7 @@ database, and Debian's chromium driven by Playwright's sync API."""
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -12,7 +13,8 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.server import Service, make_service
+from tests.frontend.server import Service, make_service, seed_database
+from tests.support.tiny_clip import TinyClip, build_tiny_clip
 
 CHROMIUM = Path(os.environ.get("SEAGRASS_CHROMIUM", "/usr/bin/chromium"))
 CHROMIUM_ARGS = [
@@ -53,16 +55,27 @@ class Console:
         return [e for e in self.errors if not any(a in e for a in self.allowed)]
 
 
+@functools.cache
+def _shared_parts(base: Path) -> tuple[Path, TinyClip]:
+    """The seeded database and the tiny CLIP, built once per test session (``base`` is
+    the session's temporary folder) and copied or read by every service."""
+    parts = base / "service-parts"
+    return seed_database(parts / "seed"), build_tiny_clip(parts / "clip")
+
+
 @contextlib.contextmanager
 def running_service(root: Path, *, tiny_clip: bool = True) -> Iterator[Service]:
     """A started service (API and worker) under ``root``, stopped afterwards."""
     require_chromium()
-    svc = make_service(root, tiny_clip=tiny_clip)
+    # Folders from tmp_path_factory.mktemp share the session's temporary folder.
+    seed, clip = _shared_parts(root.parent)
+    svc = make_service(root, tiny_clip=tiny_clip, clip=clip, seed=seed)
     try:
         svc.start(worker=True)
         yield svc
     finally:
-        svc.stop()
+        # The service is thrown away: a short grace, not a patient warm shutdown.
+        svc.stop(grace_s=3.0)
 
 
 @pytest.fixture(scope="module")

@@ -7,6 +7,7 @@ Also usable by hand for looking at the UI:
 from __future__ import annotations
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tests.support.tiny_clip import build_tiny_clip
+from tests.support.tiny_clip import TinyClip, build_tiny_clip
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EMAIL = "ecologist@example.org"
@@ -55,6 +56,7 @@ def service_env(root: Path, port: int) -> dict[str, str]:
 
 
 _SETUP = """
+from sqlalchemy import text
 from app import migrate
 from app.auth import service
 from app.db import create_db_engine, make_sessionmaker
@@ -65,8 +67,23 @@ engine = create_db_engine(url)
 with make_sessionmaker(engine)() as session:
     service.create_user(session, {email!r}, {password!r}, is_admin=True)
     session.commit()
+with engine.connect() as connection:
+    # Fold the WAL into the main file so a plain copy of it is a whole database.
+    connection.execute(text("PRAGMA wal_checkpoint(TRUNCATE)"))
 engine.dispose()
 """
+
+
+def seed_database(root: Path) -> Path:
+    """A migrated SQLite file holding the tests' admin user, under ``root``."""
+    root.mkdir(parents=True, exist_ok=True)
+    subprocess.run(
+        [sys.executable, "-c", _SETUP.format(email=EMAIL, password=PASSWORD)],
+        env=service_env(root, free_port()),
+        cwd=REPO_ROOT,
+        check=True,
+    )
+    return root / "seagrass.db"
 
 
 @dataclass
@@ -74,6 +91,8 @@ class Service:
     root: Path
     port: int
     env: dict[str, str]
+    # A database from seed_database to copy; without one, start() makes its own.
+    seed: Path | None = None
     api: subprocess.Popen[bytes] | None = None
     worker: subprocess.Popen[bytes] | None = None
     logs: list[Path] = field(default_factory=list)
@@ -84,12 +103,10 @@ class Service:
 
     def start(self, *, worker: bool = True) -> Service:
         self.root.mkdir(parents=True, exist_ok=True)
-        subprocess.run(
-            [sys.executable, "-c", _SETUP.format(email=EMAIL, password=PASSWORD)],
-            env=self.env,
-            cwd=REPO_ROOT,
-            check=True,
-        )
+        if self.seed is not None:
+            shutil.copyfile(self.seed, self.root / "seagrass.db")
+        else:
+            seed_database(self.root)
         api_log = self.root / "api.log"
         self.logs.append(api_log)
         self.api = subprocess.Popen(
@@ -152,26 +169,37 @@ class Service:
                 out.append(f"--- {path.name}\n{path.read_text(errors='replace')[-chars:]}")
         return "\n".join(out)
 
-    def stop(self) -> None:
-        for proc in (self.worker, self.api):
-            if proc is None or proc.poll() is not None:
-                continue
+    def stop(self, grace_s: float = 15.0) -> None:
+        """SIGTERM to the worker and the API at once; whatever is still running after
+        ``grace_s`` is killed."""
+        running = [p for p in (self.worker, self.api) if p is not None and p.poll() is None]
+        for proc in running:
             proc.terminate()
+        deadline = time.monotonic() + grace_s
+        for proc in running:
             try:
-                proc.wait(timeout=15)
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
 
 
-def make_service(root: Path, port: int | None = None, *, tiny_clip: bool = True) -> Service:
+def make_service(
+    root: Path,
+    port: int | None = None,
+    *,
+    tiny_clip: bool = True,
+    clip: TinyClip | None = None,
+    seed: Path | None = None,
+) -> Service:
+    """A service under ``root``; ``clip`` and ``seed`` reuse parts built once for many."""
     port = port or free_port()
     env = service_env(root, port)
     if tiny_clip:
-        tiny = build_tiny_clip(root / "clip")
+        tiny = clip or build_tiny_clip(root / "clip")
         env["SEAGRASS_CLIP_MODEL"] = str(tiny.config)
         env["SEAGRASS_CLIP_PRETRAINED"] = str(tiny.checkpoint)
-    return Service(root=root, port=port, env=env)
+    return Service(root=root, port=port, env=env, seed=seed)
 
 
 if __name__ == "__main__":  # pragma: no cover - manual use
