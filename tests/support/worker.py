@@ -98,6 +98,12 @@ class WorkerProcess:
         if not self.log.closed:
             self.log.close()
 
+    def discard(self) -> None:
+        """Kill it and close its log: for teardown, where nothing checks how it stops
+        and a warm shutdown only costs seconds of waiting for Celery's loop."""
+        self.kill()
+        self.stop()
+
 
 def wait_for(
     factory: sessionmaker[Session],

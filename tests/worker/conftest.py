@@ -95,4 +95,4 @@ def stack(
 def worker(stack: Stack) -> Iterator[WorkerProcess]:
     process = stack.worker("worker").wait_ready()
     yield process
-    process.stop()
+    process.discard()

@@ -68,7 +68,7 @@ def test_sigkill_mid_training_never_leaves_a_job_running(stack: Stack, tmp_path:
         os.kill(child, signal.SIGKILL)
         done = wait_for(stack.factory, job.id, lambda j: j.state in FINISHED, 120, worker=pool)
     finally:
-        pool.stop()
+        pool.discard()
     assert done.state == "succeeded", f"{done.error}\n{pool.text()[-3000:]}"
     assert done.attempts == 2
     assert versions_of(stack, job.id) == 1

@@ -126,7 +126,7 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
     try:
         chain = _train(stack, worker, survey.project_id)
     finally:
-        worker.stop()
+        worker.discard()
     steps = _steps(chain)
     assert [s for s, v in steps.items() if v["run"]] == ["seafeats", "predict"]
     assert all(steps[s]["state"] == "succeeded" for s in ("seafeats", "predict"))

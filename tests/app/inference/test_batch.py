@@ -89,7 +89,7 @@ def test_batch_jobs_end_to_end(
             done = wait_for(factory, job_id, lambda j: j.state in FINISHED, 120, worker=worker)
             assert done.state == "succeeded", (done.error, worker.text()[-3000:])
     finally:
-        worker.stop()
+        worker.discard()
 
     status = api.client.get(f"/api/v1/predict/jobs/{job['id']}", headers=env.owner).json()
     assert status["state"] == "succeeded" and status["results_expire_at"] is not None

@@ -59,7 +59,7 @@ def test_correct_retrain_promote_refresh(
         with TestClient(app) as client:
             _loop(client, owner, tmp_path, worker)
     finally:
-        worker.stop()
+        worker.discard()
 
 
 def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any) -> None:
