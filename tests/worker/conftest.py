@@ -1,5 +1,5 @@
-"""A real worker subprocess against real Redis (a dedicated, flushed db number) and a
-migrated SQLite file shared with the test process, plus a tiny CLIP checkpoint."""
+"""A real worker subprocess against real Redis (the flushed db of SEAGRASS_TEST_REDIS_URL)
+and a migrated SQLite file shared with the test process, plus a tiny CLIP checkpoint."""
 
 from __future__ import annotations
 
