@@ -75,8 +75,11 @@ class WorkerProcess:
             if "ready." in self.text():
                 return self
             if self.process.poll() is not None:
+                self.stop()
                 raise AssertionError(f"worker exited early:\n{self.text()[-3000:]}")
-            time.sleep(0.1)
+            time.sleep(0.05)
+        # Nobody else holds this process yet: a failed start must not leave it running.
+        self.stop()
         raise AssertionError(f"worker not ready after {timeout_s}s:\n{self.text()[-3000:]}")
 
     def kill(self) -> None:
@@ -94,6 +97,12 @@ class WorkerProcess:
                 self.kill()
         if not self.log.closed:
             self.log.close()
+
+    def discard(self) -> None:
+        """Kill it and close its log: for teardown, where nothing checks how it stops
+        and a warm shutdown only costs seconds of waiting for Celery's loop."""
+        self.kill()
+        self.stop()
 
 
 def wait_for(
