@@ -22,6 +22,7 @@ photos are the photographic bench's composites (``bench.photographic``, real tex
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import io
 import os
 import re
@@ -112,12 +113,25 @@ class Stages:
         return now
 
 
+def print_eta_check(label: str, etas: list[tuple[str, float, float]], ended: float) -> None:
+    """The remaining time the job's ETA promised at each epoch against what it took."""
+    if not etas:
+        return
+    print(f"\n{label}: ETA shown at each epoch's start vs the time it really took to the end")
+    for epoch, at, eta in etas:
+        shown, took = eta - at, ended - at
+        error = f"{100 * (shown - took) / took:+.0f} %" if took > 0 else "-"
+        print(f"  {epoch:>14s}: shown {shown:7.1f} s, took {took:7.1f} s, error {error}")
+
+
 def wait_job(
     client: httpx.Client, url: str, stages: Stages, label: str, timeout_s: float
 ) -> dict[str, Any]:
     """Poll a job until it ends, marking each new stage or message it reports."""
     deadline = time.monotonic() + timeout_s
     seen: set[tuple[str, str]] = set()
+    # (when, the ETA the job showed then) at each epoch's first step, to check the ETA.
+    etas: list[tuple[str, float, float]] = []
     while time.monotonic() < deadline:
         job = client.get(url).raise_for_status().json()
         message = job["message"]
@@ -127,10 +141,14 @@ def wait_job(
         if job["state"] == "running" and key not in seen:
             seen.add(key)
             stages.mark(f"{label}: {job['stage']} {message}".strip())
+            if epoch and job.get("eta_at"):
+                eta = dt.datetime.fromisoformat(job["eta_at"]).timestamp()
+                etas.append((epoch.group(0), time.time(), eta))
         if job["state"] in ("succeeded", "failed", "cancelled"):
             stages.mark(f"{label}: {job['state']}")
             if job["state"] != "succeeded":
                 raise SystemExit(f"{label} {job['state']}: {job.get('error')}")
+            print_eta_check(label, etas, time.time())
             return dict(job)
         time.sleep(0.5)
     raise SystemExit(f"{label} did not finish within {timeout_s:.0f} s")
