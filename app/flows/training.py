@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from app.config import get_settings
 from app.flows.training_data import (
+    TRAINER_END,
     JobInputError,
     TrainingFolder,
     build_training_folder,
@@ -99,7 +100,7 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
             progress=training_progress(handle),
             num_threads=torch_threads(),
         )
-        handle.report(0.97, "storing encoder", force=True)
+        handle.report(TRAINER_END, "storing encoder", force=True)
         key, size = registry.store_artefact(store, out)
     return {
         "backbone": params.backbone,
@@ -366,7 +367,7 @@ def _train_model(
             train_seaclip(
                 folder.root, pseudo_labels=pseudo_csv, config=SeaClipConfig(**settings), **run
             )
-        handle.report(0.97, "registering model", force=True)
+        handle.report(TRAINER_END, "registering model", force=True)
         version = _register(session, store, job, kind, out, folder, hyper, parent_id)
     return {"model_version_id": version.id, "kind": kind.value, "file_sha256": version.file_sha256}
 

@@ -155,7 +155,12 @@ def build_training_folder(
     return result
 
 
-def training_progress(handle: JobHandle, low: float = 0.05, high: float = 0.95) -> Any:
+# Where a trainer's own progress ends in its job: storing and registering the result
+# take a second or two, so a larger share would hold the last epochs' ETA too high.
+TRAINER_END = 0.99
+
+
+def training_progress(handle: JobHandle, low: float = 0.05, high: float = TRAINER_END) -> Any:
     """A trainer progress callback writing into the job; cancellation becomes
     ``TrainingCancelled`` so the trainer stops within one batch."""
 

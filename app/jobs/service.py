@@ -447,8 +447,13 @@ class JobHandle:
             )
             if not due:
                 return
-            # Progress never runs backwards across stages of one job.
-            fraction = max(fraction, self._last_fraction) if stage == self._last_stage else fraction
+            # Progress never runs backwards within a stage. A stage that starts the scale
+            # again (a trainer's set-up reports its own 0-1 before the epochs do) starts
+            # the measured rate again too.
+            if stage == self._last_stage:
+                fraction = max(fraction, self._last_fraction)
+            elif fraction < self._last_fraction:
+                self._origin = None
             self._last_write = now
             self._last_stage = stage
             self._last_fraction = fraction

@@ -217,8 +217,12 @@ def test_eta_follows_measured_step_times_not_the_set_up(
 
     def work(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
         handle.report(0.0, "preparing data", force=True)
-        clock[0] += set_up_s
         progress = training_progress(handle)
+        # The trainer's set-up reports its own 0-1 (decoding each image) before the first
+        # epoch, as the real trainers do.
+        for image in range(1, 9):
+            clock[0] += set_up_s / 8
+            progress(Progress("load", 0, 1, image, 8, image / 8, message=f"loaded {image}/8"))
         total_left = epochs * steps * step_s + store_s
         for epoch in range(epochs):
             for step in range(1, steps + 1):
@@ -233,7 +237,7 @@ def test_eta_follows_measured_step_times_not_the_set_up(
                 assert eta_at is not None
                 shown = (eta_at.replace(tzinfo=dt.UTC) - utcnow()).total_seconds()
                 errors.append(abs(shown - total_left) / total_left)
-        handle.report(0.97, "registering model", force=True)
+        handle.report(0.99, "registering model", force=True)
         clock[0] += store_s
         return {}
 
