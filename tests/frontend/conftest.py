@@ -110,6 +110,13 @@ def page(browser: Any, console: Console) -> Iterator[Any]:
     )
     pg = context.new_page()
     pg.set_default_timeout(20_000)
+    watch_console(pg, console)
+    yield pg
+    context.close()
+
+
+def watch_console(pg: Any, console: Console) -> None:
+    """Record the page's console errors and uncaught exceptions in ``console``."""
     pg.on(
         "console",
         lambda m: (
@@ -119,8 +126,6 @@ def page(browser: Any, console: Console) -> Iterator[Any]:
         ),
     )
     pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
-    yield pg
-    context.close()
 
 
 @pytest.fixture(scope="module")

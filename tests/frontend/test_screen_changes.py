@@ -22,7 +22,7 @@ import pytest
 from PIL import Image as PILImage
 
 from tests.conftest import SAMPLE_PHOTO
-from tests.frontend.conftest import Console
+from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import Service
 from tests.frontend.test_review_zoom import BIG, big_photo, open_review, wait_region
 from tests.frontend.test_survey_loop import api
@@ -43,16 +43,7 @@ STATE: dict[str, Any] = {}
 def watch(ctx: Any, console: Console) -> None:
     """Console errors and uncaught exceptions of every page of `ctx` go to `console`."""
 
-    def on_page(pg: Any) -> None:
-        pg.on(
-            "console",
-            lambda m: (
-                console.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None
-            ),
-        )
-        pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
-
-    ctx.on("page", on_page)
+    ctx.on("page", lambda pg: watch_console(pg, console))
 
 
 @pytest.fixture(scope="module")

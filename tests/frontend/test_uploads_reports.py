@@ -23,7 +23,7 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
-from tests.frontend.conftest import Console
+from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, csrf
 
@@ -51,16 +51,7 @@ def context(browser: Any, console: Console) -> Iterator[Any]:
     )
     ctx.set_default_timeout(20_000)
 
-    def watch(pg: Any) -> None:
-        pg.on(
-            "console",
-            lambda m: (
-                console.errors.append(f"console.{m.type}: {m.text}") if m.type == "error" else None
-            ),
-        )
-        pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
-
-    ctx.on("page", watch)
+    ctx.on("page", lambda pg: watch_console(pg, console))
     yield ctx
     ctx.close()
 
