@@ -294,6 +294,21 @@ def visible_toasts(page: Any) -> list[str]:
     return [t.strip() for t in page.locator("#toasts .toast .toast-text").all_inner_texts()]
 
 
+def upload_that_never_arrives(page: Any, service: Service, pid: int) -> None:
+    """Start uploading one file whose request the network drops."""
+    page.goto(f"{service.url}/#/p/{pid}/upload")
+    page.wait_for_selector("#dropzone")
+    page.route(
+        "**/api/v1/projects/*/images",
+        lambda r: r.abort() if r.request.method == "POST" else r.continue_(),
+    )
+    page.set_input_files(
+        "#file-input",
+        files=[{"name": "lost.png", "mimeType": "image/png", "buffer": png((9, 9, 9))}],
+    )
+    page.click("#start-upload")
+
+
 def test_toasts_belong_to_their_screen(
     browser: Any, context: Any, service: Service, shots: Path, console: Console
 ) -> None:
@@ -321,17 +336,7 @@ def test_toasts_belong_to_their_screen(
     # An error that matters (files that never reached the server) stays across screens
     # until dismissed.
     console.allowed.append("ERR_FAILED")
-    page.goto(f"{service.url}/#/p/{pid}/upload")
-    page.wait_for_selector("#dropzone")
-    page.route(
-        "**/api/v1/projects/*/images",
-        lambda r: r.abort() if r.request.method == "POST" else r.continue_(),
-    )
-    page.set_input_files(
-        "#file-input",
-        files=[{"name": "lost.png", "mimeType": "image/png", "buffer": png((9, 9, 9))}],
-    )
-    page.click("#start-upload")
+    upload_that_never_arrives(page, service, pid)
     sticky = page.locator(".toast.sticky:has-text('did not reach the server')")
     sticky.wait_for()
     page.unroute("**/api/v1/projects/*/images")
@@ -352,17 +357,7 @@ def test_toasts_belong_to_their_screen(
     # At phone width: the same rule, and the dismiss button within reach.
     ctx = new_context(browser, context, PHONE, is_mobile=True, has_touch=True)
     phone = ctx.new_page()
-    phone.goto(f"{service.url}/#/p/{pid}/upload")
-    phone.wait_for_selector("#dropzone")
-    phone.route(
-        "**/api/v1/projects/*/images",
-        lambda r: r.abort() if r.request.method == "POST" else r.continue_(),
-    )
-    phone.set_input_files(
-        "#file-input",
-        files=[{"name": "lost.png", "mimeType": "image/png", "buffer": png((9, 9, 9))}],
-    )
-    phone.click("#start-upload")
+    upload_that_never_arrives(phone, service, pid)
     phone.locator(".toast.sticky").wait_for()
     phone.click("#menu-btn")
     phone.click("a[data-nav=jobs]")
