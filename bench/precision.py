@@ -2,7 +2,8 @@
 
 A training step at the service's defaults (a batch of 3 whole images of a 5 x 8 grid of
 64 px cells through ResNet-18 and the head, loss, backward, Adam), timed in plain fp32
-and under CPU bf16 autocast, median of ``--runs`` after a warm-up, with what
+and under CPU bf16 autocast (both with the trainers' channels-last weights, and fp32
+once more with contiguous ones), median of ``--runs`` after a warm-up, with what
 ``ml.device.autocast_dtype`` picks here. Processors with bf16 matrix units (AMX,
 AVX-512 BF16) should gain; without them bf16 is emulated and loses by a wide margin.
 
@@ -26,9 +27,13 @@ from ml.device import autocast_dtype, cpu_has_fast_bf16, cpu_model
 from ml.models import create_model
 
 
-def step_seconds(bf16: bool, runs: int, batch: int, cell: int, backbone: str) -> list[float]:
+def step_seconds(
+    bf16: bool, runs: int, batch: int, cell: int, backbone: str, channels_last: bool = True
+) -> list[float]:
     torch.manual_seed(0)
     model = create_model(4, backbone=backbone).train()
+    if channels_last:  # as the trainers place it (ml.training.common.place_model)
+        model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     images = torch.randn(batch, 3, 5 * cell, 8 * cell)
     targets = torch.randint(0, 4, (batch * 40,))
@@ -65,9 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     medians = {}
-    for bf16 in (False, True):
-        times = step_seconds(bf16, args.runs, args.batch, args.cell, args.backbone)
-        name = "bf16" if bf16 else "fp32"
+    for bf16, channels_last in ((False, False), (False, True), (True, True)):
+        times = step_seconds(bf16, args.runs, args.batch, args.cell, args.backbone, channels_last)
+        name = ("bf16" if bf16 else "fp32") + ("" if channels_last else " contiguous")
         medians[name] = statistics.median(times)
         print(
             f"{args.backbone} SeaFeats step, batch {args.batch} at {args.cell} px cells, "
@@ -75,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     picked = autocast_dtype(torch.device("cpu"))
+    print(
+        f"fp32 channels-last / contiguous step time: "
+        f"{medians['fp32'] / medians['fp32 contiguous']:.2f} (the trainers use channels-last)"
+    )
     print(
         f"bf16 / fp32 step time: {medians['bf16'] / medians['fp32']:.2f}; the trainers pick "
         f"{'bf16' if picked is not None else 'fp32'} here"

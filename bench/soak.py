@@ -8,7 +8,10 @@ with its embedded worker, warms it up (one prediction loads the models), then at
 
 * holds ``--streams`` job event streams open, spread over the viewers (and checks that
   one stream past a viewer's cap is refused with 429);
-* lists the project's images in a loop (the figure to watch while the streams are open);
+* lists the project's images in a loop (the figure to watch while the streams are open),
+  from a process of its own, as a person's browser would: the load client's event
+  loop is busy with the streams and uploads, and a listing timed there would include
+  that loop's lateness (printed too);
 * uploads batches of small JPEGs, and every few batches a PNG of ~0.5 MB that declares
   12000 x 12000 px (with a byte after its end, so the upload check must decode it);
 * asks for thumbnails of what was uploaded (the derivative path decodes the large PNGs);
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import multiprocessing
 import os
 import random
 import signal
@@ -87,6 +91,20 @@ def small_jpeg(rng: random.Random) -> bytes:
     out = io.BytesIO()
     image.save(out, format="JPEG", quality=85)
     return out.getvalue()
+
+
+class JpegPool:
+    """Distinct small JPEGs made before the load starts, so encoding them does not
+    take the load client's CPU (and delay its requests) while it measures."""
+
+    def __init__(self, rng: random.Random, count: int) -> None:
+        self._photos = [small_jpeg(rng) for _ in range(count)]
+        self._next = 0
+
+    def take(self) -> bytes:
+        photo = self._photos[self._next % len(self._photos)]
+        self._next += 1
+        return photo
 
 
 # ------------------------------------------------------------------ server
@@ -249,20 +267,14 @@ async def run_load(
     images: list[int] = []
     big_count = 0
 
-    async def list_images() -> None:
-        while time.monotonic() < deadline:
-            await stats.call(
-                "GET images", client.get(f"/api/v1/projects/{pid}/images", params={"limit": 100})
-            )
-            await asyncio.sleep(0.05)
+    # Uploads every 0.5 s (4 each) and predictions every 0.3 s, with room to spare.
+    jpegs = JpegPool(rng, int(duration * 12) + 50)
 
     async def uploads() -> None:
         nonlocal big_count
         batch = 0
         while time.monotonic() < deadline:
-            files = [
-                ("files", (f"s{batch}-{i}.jpg", small_jpeg(rng), "image/jpeg")) for i in range(4)
-            ]
+            files = [("files", (f"s{batch}-{i}.jpg", jpegs.take(), "image/jpeg")) for i in range(4)]
             if batch % 4 == 3 and "big" not in without:
                 big_count += 1
                 # Byte-distinct, and a byte after the end: the check must decode it.
@@ -300,7 +312,7 @@ async def run_load(
         n = 0
         while time.monotonic() < deadline:
             with_big = n % 8 == 7 and "big" not in without
-            data, kind = (big, "image/png") if with_big else (small_jpeg(rng), "image/jpeg")
+            data, kind = (big, "image/png") if with_big else (jpegs.take(), "image/jpeg")
             route = "POST predict (big PNG)" if kind == "image/png" else "POST predict"
             await stats.call(
                 route,
@@ -343,10 +355,68 @@ async def run_load(
         "predicts": predicts,
         "cells": cell_saves,
     }
+    probe = ListingProbe(base, token, pid, duration)
     await asyncio.gather(
-        list_images(), *(run() for name, run in loads.items() if name not in without)
+        probe.run(stats),
+        watch_loop_lag(stats, deadline),
+        *(run() for name, run in loads.items() if name not in without),
     )
     await client.aclose()
+
+
+async def watch_loop_lag(stats: Stats, deadline: float) -> None:
+    """How late the load client's own event loop wakes up: what its busy loop would
+    add to any latency it timed itself."""
+    while time.monotonic() < deadline:
+        asked = time.perf_counter()
+        await asyncio.sleep(0.05)
+        stats.latencies["(load client loop lag)"].append(time.perf_counter() - asked - 0.05)
+
+
+async def _list_images(base: str, token: str, pid: int, duration: float) -> list[tuple[int, float]]:
+    """(status, seconds) of each listing; status -1 for a connection error."""
+    timed: list[tuple[int, float]] = []
+    async with httpx.AsyncClient(
+        base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=120
+    ) as client:
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            started = time.perf_counter()
+            try:
+                response = await client.get(f"/api/v1/projects/{pid}/images", params={"limit": 100})
+                status = response.status_code
+            except httpx.HTTPError:
+                status = -1
+            timed.append((status, time.perf_counter() - started))
+            await asyncio.sleep(0.05)
+    return timed
+
+
+def _probe_main(base: str, token: str, pid: int, duration: float, conn: Any) -> None:
+    conn.send(asyncio.run(_list_images(base, token, pid, duration)))
+    conn.close()
+
+
+class ListingProbe:
+    """Lists the project's images every 50 ms from a process of its own, as a person's
+    browser would: the load client's 500 streams and uploads share one event loop,
+    and a listing timed there would include the time that loop was busy."""
+
+    def __init__(self, base: str, token: str, pid: int, duration: float) -> None:
+        self.args = (base, token, pid, duration)
+
+    async def run(self, stats: Stats) -> None:
+        context = multiprocessing.get_context("spawn")
+        ours, theirs = context.Pipe(duplex=False)
+        process = context.Process(target=_probe_main, args=(*self.args, theirs), daemon=True)
+        process.start()
+        theirs.close()
+        timed: list[tuple[int, float]] = await asyncio.to_thread(ours.recv)
+        process.join()
+        for status, seconds in timed:
+            stats.statuses["GET images"][status] += 1
+            if status > 0:
+                stats.latencies["GET images"].append(seconds)
 
 
 async def soak(
@@ -444,6 +514,12 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
         f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
         f"(after/before {after / before:.2f}, target <= 1.2)"
     )
+    lag = stats.latencies.get("(load client loop lag)", [])
+    if lag:
+        print(
+            f"load client's event loop late by p50 {statistics.median(lag) * 1000:.1f} / "
+            f"p99 {_pct(lag, 0.99) * 1000:.1f} ms (in its own figures, not the listing's)"
+        )
     image_lat = stats.latencies.get("GET images", [])
     if image_lat:
         print(

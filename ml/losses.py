@@ -79,6 +79,45 @@ def template_pseudo_labels(
     return labels.where(image_labels != BACKGROUND, torch.zeros_like(image_labels)).long()
 
 
+def refine_pseudo_labels(
+    features: torch.Tensor,
+    image_labels: torch.Tensor,
+    templates: torch.Tensor,
+    *,
+    rounds: int,
+    threshold: float | None = None,
+    fixed: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo-labels (N,) from ``templates`` (C, D), then sharpened: each template is
+    rebuilt from the cells that carry its label and the cells relabelled, until no
+    cell changes (at most ``rounds`` times; 0 is :func:`template_pseudo_labels`).
+    Returns the labels and the templates that gave them.
+
+    An image-level template of a seagrass class averages every cell of its images,
+    background cells included, which pulls it towards background; a template of the
+    cells labelled with the class is purer, and each round moves the boundary cells
+    that the impure one misplaced (two-means within each image class, with one shared
+    background). ``fixed`` (N,) holds labels that never change (reviewed cells; -1
+    elsewhere). A class left with no cells keeps its previous template.
+    """
+    if fixed is None:
+        fixed = torch.full_like(image_labels, -1)
+
+    def assign(current: torch.Tensor) -> torch.Tensor:
+        labels = template_pseudo_labels(features, image_labels, current, threshold)
+        return torch.where(fixed >= 0, fixed, labels)
+
+    labels = assign(templates)
+    for _ in range(rounds):
+        rebuilt, present = class_templates(features, labels, templates.shape[0])
+        templates = torch.where(present[:, None].to(templates.device), rebuilt, templates)
+        relabelled = assign(templates)
+        if torch.equal(relabelled, labels):
+            break
+        labels = relabelled
+    return labels, templates
+
+
 def weighted_cross_entropy(
     logits: torch.Tensor,
     targets: torch.Tensor,

@@ -42,6 +42,9 @@ SEAFEATS_PATCH_SIZE = 64
 SEAFEATS_LR = 1e-4
 SEAFEATS_BATCH_SIZE = 3
 SEAFEATS_LABEL_FEATURES = "patch"
+# Rounds of template refinement per epoch (0: the paper's templates, the mean of all
+# cells of each image-level class). Refining stops early once no cell changes label.
+SEAFEATS_REFINE_ROUNDS = 0
 # How SeaFeats encodes cells for its templates: each cell alone, or pooled from the
 # whole-image pass (the paper's way).
 LABEL_FEATURES: tuple[str, ...] = ("whole", "patch")

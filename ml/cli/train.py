@@ -30,6 +30,7 @@ from ml.options import (
     SEAFEATS_LABEL_FEATURES,
     SEAFEATS_LR,
     SEAFEATS_PATCH_SIZE,
+    SEAFEATS_REFINE_ROUNDS,
 )
 
 
@@ -152,6 +153,14 @@ def _register_seafeats(
         "alone; default, measured better at small cells) or whole (pooled from the "
         "whole-image pass, as the paper)",
     )
+    parser.add_argument(
+        "--refine-rounds",
+        type=int,
+        default=SEAFEATS_REFINE_ROUNDS,
+        help="rebuild the class templates from the cells each label claims, at most this "
+        "many times per epoch (stops once no cell changes); 0 keeps the paper's "
+        f"image-level templates; default {SEAFEATS_REFINE_ROUNDS}",
+    )
     parser.set_defaults(func=_run_seafeats)
 
 
@@ -167,6 +176,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         **classifier_fields(args),
         encoder_lr=args.encoder_lr,
         label_features=args.label_features,
+        refine_rounds=args.refine_rounds,
         threshold=parse_threshold(args.threshold),
     )
     return train_classifier("seafeats", train_seafeats, args, config=config)

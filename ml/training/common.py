@@ -21,7 +21,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -121,6 +121,22 @@ def resolve_device(name: str | None) -> torch.device:
     if device.type not in ("cpu", "cuda"):
         raise TrainingError(f"unsupported device {name!r}; use cpu or cuda")
     return device
+
+
+ModelT = TypeVar("ModelT", bound=nn.Module)
+
+
+def place_model(model: ModelT, device: torch.device) -> ModelT:
+    """Move a model to the training device with channels-last convolution weights.
+
+    oneDNN's CPU convolutions, the depthwise ones above all, run faster on that layout:
+    one SeaFeats step (EfficientNet-Lite0, batch 3 at 64 px cells, fp32) took 1.36 s
+    against 2.2 s contiguous on a 2-core AVX-512 Xeon (``bench/precision.py`` compares
+    the layouts). Outputs follow the weights' layout; the maths is the same.
+    """
+    model.to(device)
+    model.to(memory_format=torch.channels_last)
+    return model
 
 
 def autocast(device: torch.device, enabled: bool = True) -> contextlib.AbstractContextManager[Any]:

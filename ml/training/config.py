@@ -30,6 +30,7 @@ from ml.options import (
     SEAFEATS_LABEL_FEATURES,
     SEAFEATS_LR,
     SEAFEATS_PATCH_SIZE,
+    SEAFEATS_REFINE_ROUNDS,
 )
 from ml.training.common import TrainingError
 
@@ -120,7 +121,8 @@ class SeaFeatsConfig(ClassifierConfig):
     ``label_features`` "patch" encodes each cell alone for the templates, "whole" pools
     the whole-image pass (the paper's way). ``online_labels`` pseudo-labels each batch
     from its own training-mode features. ``review_prior`` lets reviewed cells sharpen the
-    templates too.
+    templates too. ``refine_rounds`` (0: the paper's image-level templates) rebuilds the
+    templates from the cells each label claims, at most that many times per epoch.
     """
 
     init: str | Path = SEAFEATS_INIT
@@ -133,10 +135,12 @@ class SeaFeatsConfig(ClassifierConfig):
     label_features: str = SEAFEATS_LABEL_FEATURES
     online_labels: bool = False
     review_prior: float | None = None
+    refine_rounds: int = SEAFEATS_REFINE_ROUNDS
 
     def __post_init__(self) -> None:
         super().__post_init__()
         _at_least("patch_size", self.patch_size, 32, " px")
+        _at_least("refine_rounds", self.refine_rounds, 0)
         _positive("encoder_lr", self.encoder_lr)
         _positive("review_prior", self.review_prior)
         if self.threshold is not None and not -1.0 <= self.threshold <= 1.0:

@@ -251,7 +251,7 @@ def train_seaclip(
                 raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
             val = load_labelled_patches(val_cells, rows, cols, patch_size)
         model, init_info = common.initial_model(start_from, class_list, config.backbone)
-        model.to(run_device)
+        common.place_model(model, run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
         state = TrainState(model=model, optimizer=optimizer, config=record)
         scaler = common.grad_scaler(run_device)

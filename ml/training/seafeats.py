@@ -39,7 +39,11 @@ from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError
 from ml.imageio import find_images
 from ml.labels import image_key, match_images, read_cell_labels
-from ml.losses import class_templates, template_pseudo_labels, weighted_cross_entropy
+from ml.losses import (
+    class_templates,
+    refine_pseudo_labels,
+    weighted_cross_entropy,
+)
 from ml.metrics import classification_report
 from ml.models import PatchClassifier
 from ml.patches import load_many, load_whole_image, normalize
@@ -56,6 +60,7 @@ from ml.training.common import (
     initial_model,
     optimizer_step,
     parse_class_weights,
+    place_model,
     resolve_device,
     run_epochs,
     seed_everything,
@@ -224,10 +229,13 @@ def pseudo_label_cells(
     threshold: float | None,
     templates: torch.Tensor | None = None,
     review_prior: float | None = None,
+    refine_rounds: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (N, rows, cols) and templates (C, D) for cell features (N, r, c, D).
 
-    Templates average all cells per image-level class. Reviewed cells keep their
+    Templates average all cells per image-level class; with ``refine_rounds`` they are
+    then rebuilt from the cells each label claims until the labels settle (see
+    :func:`ml.losses.refine_pseudo_labels`). Reviewed cells keep their
     reviewed label instead of the template guess; with ``review_prior`` they also
     sharpen the templates (see :func:`blend_reviewed_templates`), so a review corrects
     the cells that look like it too. Without it a review changes exactly the reviewed
@@ -242,9 +250,15 @@ def pseudo_label_cells(
             templates = blend_reviewed_templates(
                 templates, flat, reviewed.reshape(-1), num_classes, review_prior
             )
-    labels = template_pseudo_labels(flat, per_cell_image.reshape(-1), templates, threshold)
-    labels = labels.view(n, rows, cols)
-    return torch.where(reviewed >= 0, reviewed, labels), templates
+    labels, templates = refine_pseudo_labels(
+        flat,
+        per_cell_image.reshape(-1),
+        templates,
+        rounds=refine_rounds,
+        threshold=threshold,
+        fixed=reviewed.reshape(-1),
+    )
+    return labels.view(n, rows, cols), templates
 
 
 def mark_reviewed(labels: torch.Tensor, reviewed: torch.Tensor, num_classes: int) -> torch.Tensor:
@@ -404,7 +418,7 @@ def train_seafeats(
         model, init_record = _initial_model(
             config.init, class_list, config.resume_from, config.backbone
         )
-        model.to(run_device)
+        place_model(model, run_device)
         # The feature-similarity labels come from the encoder being trained: fine-tuning
         # it fast (lr far above the paper's 1e-5) lets it drift until every cell looks
         # like its image's class. A separate, lower encoder rate keeps the features'
@@ -457,6 +471,7 @@ def train_seafeats(
                 num_classes,
                 threshold,
                 review_prior=config.review_prior,
+                refine_rounds=config.refine_rounds,
             )
             stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, class_list)
             if pseudo_label_hook is not None:

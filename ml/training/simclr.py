@@ -32,6 +32,7 @@ from ml.training.common import (
     checkpoint_path_for,
     grad_scaler,
     optimizer_step,
+    place_model,
     resolve_device,
     run_epochs,
     seed_everything,
@@ -132,7 +133,7 @@ def train_simclr(
             raise TrainingError("SimCLR needs at least 2 patches")
         steps = max(1, patches.shape[0] // batch_size)
         effective_batch = min(batch_size, patches.shape[0])
-        model = SimCLRModel(backbone=backbone).to(run_device)
+        model = place_model(SimCLRModel(backbone=backbone), run_device)
         optimizer = torch.optim.Adam(
             model.parameters(), lr=config.lr, weight_decay=config.weight_decay
         )

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ml.losses import class_templates, nt_xent, template_pseudo_labels
+from ml.losses import class_templates, nt_xent, refine_pseudo_labels, template_pseudo_labels
 from ml.training.seafeats import pseudo_label_cells, pseudo_label_stats
 
 
@@ -147,3 +147,62 @@ def test_reviewed_cells_override_exactly_their_pseudo_labels() -> None:
     mixed, _ = pseudo_label_cells(features, image_labels, reviewed, 2, threshold=None)
     assert mixed[1, 0].tolist() == [1, 0, 1, 0]
     assert torch.equal(mixed[0], plain[0])
+
+
+def _image_with_background_cells() -> tuple[torch.Tensor, torch.Tensor]:
+    """Four background-image cells at 0 degrees; one class-1 image whose cells at 10-40
+    degrees are seabed and at 80-90 degrees seagrass."""
+    angles = [0, 0, 0, 0, 10, 20, 30, 40, 80, 85, 90]
+    return torch.stack([_at(a) for a in angles]), torch.tensor([0] * 4 + [1] * 7)
+
+
+def test_refined_templates_move_the_boundary_until_it_settles() -> None:
+    features, image_labels = _image_with_background_cells()
+    templates, _ = class_templates(features, image_labels, 2)
+    # The class template averages all seven cells (about 50.6 degrees), so the boundary
+    # sits near 25 degrees and the seabed cells at 30 and 40 are taken for seagrass.
+    first, same = refine_pseudo_labels(features, image_labels, templates, rounds=0)
+    assert first.tolist() == [0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1]
+    assert torch.equal(first, template_pseudo_labels(features, image_labels, templates))
+    assert torch.equal(same, templates)
+    # Round 1: class template of {30..90} (about 65), background of {0 x4, 10, 20}
+    # (about 5): 30 goes. Round 2: {40..90} (about 74) against about 9: 40 goes.
+    # Round 3 changes nothing.
+    one, _ = refine_pseudo_labels(features, image_labels, templates, rounds=1)
+    assert one.tolist() == [0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1]
+    settled, refined = refine_pseudo_labels(features, image_labels, templates, rounds=20)
+    assert settled.tolist() == [0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1]
+    assert torch.allclose(refined[1], _at(85), atol=1e-5)
+    # The templates returned are the ones that give the labels returned.
+    assert torch.equal(template_pseudo_labels(features, image_labels, refined), settled)
+
+
+def test_refinement_keeps_fixed_cells_and_never_loses_a_class() -> None:
+    features, image_labels = _image_with_background_cells()
+    templates, _ = class_templates(features, image_labels, 2)
+    fixed = torch.full_like(image_labels, -1)
+    fixed[7] = 1  # a reviewer says the 40-degree cell is seagrass
+    labels, _ = refine_pseudo_labels(features, image_labels, templates, rounds=20, fixed=fixed)
+    assert labels[7] == 1 and labels[6] == 0
+    # A class whose cells all look like background keeps its last template instead
+    # of a zero one (which would turn every cell of its images background for good).
+    bg_like = torch.stack([_at(0)] * 4 + [_at(a) for a in (1, 2, 3)])
+    three = torch.tensor([0] * 4 + [1] * 3)
+    start = torch.stack([_at(0), _at(60)])
+    labels, kept = refine_pseudo_labels(bg_like, three, start, rounds=5)
+    assert labels.tolist() == [0] * 7
+    assert torch.equal(kept[1], start[1])
+
+
+def test_pseudo_label_cells_refines_when_asked() -> None:
+    # Image 0: seven background cells at 0 degrees; image 1 (class 1): the cells of
+    # the example above, as 1 x 7 grids.
+    angles = [[0] * 7, [10, 20, 30, 40, 80, 85, 90]]
+    grid = torch.stack([torch.stack([_at(a) for a in row]) for row in angles]).view(2, 1, 7, 3)
+    labels = torch.tensor([0, 1])
+    none = torch.full((2, 1, 7), -1)
+    plain, _ = pseudo_label_cells(grid, labels, none, 2, threshold=None)
+    refined, _ = pseudo_label_cells(grid, labels, none, 2, threshold=None, refine_rounds=20)
+    assert plain[1, 0].tolist() == [0, 0, 1, 1, 1, 1, 1]
+    assert refined[1, 0].tolist() == [0, 0, 0, 0, 1, 1, 1]
+    assert refined[0, 0].tolist() == [0] * 7
