@@ -46,15 +46,17 @@ from ml.training.simclr import train_simclr
 
 CPU = torch.device("cpu")
 
-# What the service's Train SeaFeats job runs (10 epochs at 64 px, random init, the
-# trainer's own lr, batch, pseudo-label rule and class weights), spelled out so a run
-# stays comparable when the defaults move.
+# What the service's Train SeaFeats job ran when this bench began (10 epochs at 64 px,
+# random init, the trainer's lr, batch, pseudo-label rule and class weights), spelled
+# out so a run stays comparable when the defaults move; recipes say what they change.
 BASE: dict[str, Any] = {
     "epochs": 10,
     "init": "random",
     "backbone": "resnet18",
     "lr": 1e-4,
     "batch_size": 3,
+    # The paper's image-level templates, as every recipe had before refinement existed.
+    "refine_rounds": 0,
 }
 
 

@@ -18,11 +18,12 @@ with its embedded worker, warms it up (one prediction loads the models), then at
 * sends synchronous predictions (small JPEGs, now and then the large PNG);
 * saves patch cells (read the version, write a cell).
 
-It prints requests by route and status, p50/p99 per route, the server's resident memory
-before the load, its peak, and 60 s after the load, and the CPU model. Targets: no 5xx,
-image-list p99 under 100 ms while the streams are open, RSS after at most 1.2x before,
-and the server still running. The client runs on the same machine and takes CPU from
-the server: figures from a 2-core machine are pessimistic. Not a test: nothing asserts.
+It prints requests by route and status, p50/p99 per route, the server's resident
+memory (summed over its processes) before the load, its peak, and 60 s after the load,
+and the CPU model. Targets: no 5xx, image-list p99 under 100 ms while the streams are
+open, RSS after at most 1.2x before, and the server still running. The client runs on
+the same machine and takes CPU from the server: figures from a 2-core machine are
+pessimistic. Not a test: nothing asserts.
 """
 
 from __future__ import annotations
@@ -167,14 +168,37 @@ def start_serve(root: Path, env: dict[str, str], port: int) -> subprocess.Popen[
     return wait_until_serving(process, port, root / "server.log")
 
 
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            # The parent pid is the second field after the parenthesised command.
+            if int(stat.rpartition(")")[2].split()[1]) == pid:
+                found.append(int(entry.name))
+    return found
+
+
 def memory_kib(pid: int) -> dict[str, int]:
-    """VmRSS and VmHWM (peak) of a process, in KiB."""
-    values: dict[str, int] = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            values[key] = int(rest.split()[0])
-    return values
+    """Resident memory in KiB of the server and every process under it (its image
+    work processes and embedded worker): VmRSS summed, and how many processes."""
+    total, count, pending = 0, 0, [pid]
+    while pending:
+        current = pending.pop()
+        try:
+            status = Path(f"/proc/{current}/status").read_text()
+        except OSError:
+            continue  # ended meanwhile
+        for line in status.splitlines():
+            key, _, rest = line.partition(":")
+            if key == "VmRSS":
+                total += int(rest.split()[0])
+        count += 1
+        pending.extend(_children(current))
+    return {"VmRSS": total, "processes": count}
 
 
 # ------------------------------------------------------------------ load
@@ -508,9 +532,10 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
     for what, n in sorted(stats.outcomes.items()):
         print(f"  {what}: {n}")
     before, after = result["before"]["VmRSS"], result["after"]["VmRSS"]
-    peak = max(result["after"]["VmHWM"], result["peak_sampled"])
+    peak = max(result["after"]["VmRSS"], result["peak_sampled"])
     print(
-        f"server RSS before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
+        f"server RSS ({result['after']['processes']} processes: API, image work, "
+        f"embedded worker) before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
         f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
         f"(after/before {after / before:.2f}, target <= 1.2)"
     )

@@ -34,8 +34,8 @@ LEGACY_BACKBONE = "resnet18"
 # ``train seafeats`` CLI and (through these names) the service's train jobs: 10 epochs
 # from the default backbone's ImageNet init at 64 px cells, templates from each cell
 # encoded alone; 10 epochs keep a first map of 64 images within minutes on two CPU
-# cores. The README's "Which recipe makes the best map" gives bench/recipes.py's figures
-# for it and its alternatives, and what is still open.
+# cores. The README's "Which recipe makes the best map" gives bench/recipes.py's
+# figures for it and its alternatives, and what is still open.
 SEAFEATS_EPOCHS = 10
 SEAFEATS_INIT = DEFAULT_INIT
 SEAFEATS_PATCH_SIZE = 64
@@ -43,7 +43,11 @@ SEAFEATS_LR = 1e-4
 SEAFEATS_BATCH_SIZE = 3
 SEAFEATS_LABEL_FEATURES = "patch"
 # Rounds of template refinement per epoch (0: the paper's templates, the mean of all
-# cells of each image-level class). Refining stops early once no cell changes label.
+# cells of each image-level class; see ml.losses.refine_pseudo_labels). Off by default:
+# on the photographic bench it lifted the default recipe to 97.8 +- 0.5 F1 (3 seeds, the
+# supervised bound 99.2), but on the procedural bench it lost about 10 points in both
+# seeds run, and on a sparse 16-image survey its models under-detected seagrass on a
+# new survey (the README's "Which recipe makes the best map").
 SEAFEATS_REFINE_ROUNDS = 0
 # How SeaFeats encodes cells for its templates: each cell alone, or pooled from the
 # whole-image pass (the paper's way).

@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
 from app.installation.service import describe_device, forget_worker, record_heartbeat
+from app.memory import give_back_freed_memory
 from app.models import load_all_models
 from app.queue import ensure_embedded_folders, make_celery
 
@@ -60,6 +61,14 @@ def set_torch_threads() -> None:
 @signals.worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
     set_torch_threads()
+
+
+@signals.task_postrun.connect
+def _give_back_memory(**_: Any) -> None:
+    # A job that predicted on a 144-megapixel photo leaves gigabytes of freed buffers
+    # in the child's heap (2.6 GB resident after the soak's bursts); the child lives
+    # on to run more jobs, so hand them back to the system between jobs.
+    give_back_freed_memory()
 
 
 # Imported once in the parent, so prefork children (including one replacing a killed

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -11,12 +12,21 @@ from PIL import Image
 
 from app.storage import LocalStorage, ObjectNotFound, derivatives
 from app.storage.derivatives import derivative_key, get_derivative
+from app.workpool import WorkPool
 from ml.errors import ImageError
 
 
 @pytest.fixture
 def storage(tmp_path: Path) -> LocalStorage:
     return LocalStorage(tmp_path / "files")
+
+
+@pytest.fixture(scope="module")
+def work() -> Iterator[WorkPool]:
+    """Threads: the same functions as the processes run, patchable by the tests."""
+    pool = WorkPool(0)
+    yield pool
+    pool.close()
 
 
 def _jpeg(size: tuple[int, int], orientation: int | None = None) -> bytes:
@@ -32,26 +42,26 @@ def _jpeg(size: tuple[int, int], orientation: int | None = None) -> bytes:
 
 
 def test_thumb_and_display_sizes_of_the_sample_photo(
-    storage: LocalStorage, sample_photo: Path
+    storage: LocalStorage, sample_photo: Path, work: WorkPool
 ) -> None:
     source = storage.put_bytes(sample_photo.read_bytes()).key
-    thumb = Image.open(storage.open(get_derivative(storage, source, "thumb")))
+    thumb = Image.open(storage.open(get_derivative(storage, source, "thumb", work)))
     assert thumb.format == "JPEG"
     assert thumb.size == (256, 133)  # 904x470 scaled to a 256 px long side
-    display = Image.open(storage.open(get_derivative(storage, source, "display")))
+    display = Image.open(storage.open(get_derivative(storage, source, "display", work)))
     assert display.size == (904, 470)  # never upscaled
 
 
-def test_large_jpeg_is_reduced_to_the_long_side(storage: LocalStorage) -> None:
+def test_large_jpeg_is_reduced_to_the_long_side(storage: LocalStorage, work: WorkPool) -> None:
     source = storage.put_bytes(_jpeg((3200, 1800))).key
-    display = Image.open(storage.open(get_derivative(storage, source, "display")))
+    display = Image.open(storage.open(get_derivative(storage, source, "display", work)))
     assert display.size == (1600, 900)
 
 
-def test_exif_orientation_is_applied(storage: LocalStorage) -> None:
+def test_exif_orientation_is_applied(storage: LocalStorage, work: WorkPool) -> None:
     # Orientation 6: stored landscape, shown portrait (rotated 90 degrees clockwise).
     source = storage.put_bytes(_jpeg((400, 200), orientation=6)).key
-    thumb = Image.open(storage.open(get_derivative(storage, source, "thumb"))).convert("RGB")
+    thumb = Image.open(storage.open(get_derivative(storage, source, "thumb", work))).convert("RGB")
     assert thumb.size == (128, 256)
     # The red top-left block of the stored pixels is now at the top right.
     assert thumb.getpixel((120, 5))[0] > 200
@@ -59,39 +69,43 @@ def test_exif_orientation_is_applied(storage: LocalStorage) -> None:
 
 
 def test_derivative_is_generated_once_and_cached(
-    storage: LocalStorage, sample_photo: Path, monkeypatch: pytest.MonkeyPatch
+    storage: LocalStorage, sample_photo: Path, monkeypatch: pytest.MonkeyPatch, work: WorkPool
 ) -> None:
     source = storage.put_bytes(sample_photo.read_bytes()).key
     calls: list[str] = []
     original = derivatives.render_derivative
 
-    def counting(storage_: LocalStorage, key: str, kind: derivatives.DerivativeKind) -> bytes:
+    def counting(
+        source: derivatives.FileSource, kind: derivatives.DerivativeKind, name: str
+    ) -> bytes:
         calls.append(kind)
-        return original(storage_, key, kind)
+        return original(source, kind, name)
 
     monkeypatch.setattr(derivatives, "render_derivative", counting)
     results: list[str] = []
     threads = [
-        threading.Thread(target=lambda: results.append(get_derivative(storage, source, "thumb")))
+        threading.Thread(
+            target=lambda: results.append(get_derivative(storage, source, "thumb", work))
+        )
         for _ in range(6)
     ]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join()
-    assert get_derivative(storage, source, "thumb") == results[0]
+    assert get_derivative(storage, source, "thumb", work) == results[0]
     assert len(set(results)) == 1 and len(results) == 6
     assert calls == ["thumb"]
     assert results[0] == derivative_key(source, "thumb")
     assert derivative_key(source, "thumb") != derivative_key(source, "display")
 
 
-def test_missing_or_undecodable_source(storage: LocalStorage) -> None:
+def test_missing_or_undecodable_source(storage: LocalStorage, work: WorkPool) -> None:
     with pytest.raises(ObjectNotFound):
-        get_derivative(storage, "1" * 64, "thumb")
+        get_derivative(storage, "1" * 64, "thumb", work)
     junk = storage.put_bytes(b"this is not an image").key
     with pytest.raises(ImageError, match="not a decodable image"):
-        get_derivative(storage, junk, "thumb")
+        get_derivative(storage, junk, "thumb", work)
     assert not storage.exists(derivative_key(junk, "thumb"))
 
 
