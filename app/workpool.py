@@ -85,10 +85,10 @@ class WorkPool:
             return ThreadPoolExecutor(
                 FALLBACK_THREADS, thread_name_prefix="image-work", initializer=lower_thread_priority
             )
-        # Children fork from a fresh single-threaded server process (a fork of the API
-        # would inherit its threads' locks mid-use). Unlike spawn, which re-runs the
-        # parent's main module in every child (the CLI imports torch: 900 MB each),
-        # the server imports only PRELOAD, so a child starts in milliseconds.
+        # Children fork from a single-threaded server process that imported PRELOAD
+        # once (a fork of the API itself would inherit its threads' locks mid-use).
+        # Each child still re-runs the parent's main script, as spawn does: for
+        # `seagrass serve` that is app.entry, which imports nothing heavy.
         context = multiprocessing.get_context("forkserver")
         context.set_forkserver_preload(list(PRELOAD))
         return ProcessPoolExecutor(
