@@ -101,11 +101,6 @@ class Settings(BaseSettings):
     image_memory_mb: int = Field(default=1024, ge=16)
     image_memory_waiters: int = Field(default=16, ge=0)
     image_memory_wait_s: float = Field(default=20.0, gt=0)
-    # Processes (at lower priority) that make derivatives and crops and fully decode
-    # uploads whose structure cannot vouch for them, so that a burst of huge images
-    # leaves the API process free for quick requests; 0 runs that work on threads of
-    # the API process.
-    work_processes: int = Field(default=2, ge=0, le=32)
     # Open job event streams (GET .../jobs/events) per user; they hold no database
     # connection, but each is a socket and a task.
     event_streams_per_user: int = Field(default=8, ge=1)

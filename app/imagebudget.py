@@ -17,8 +17,9 @@ import io
 import os
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from typing import TypeVar
 
 import anyio.to_thread
 from PIL import Image
@@ -43,6 +44,10 @@ GIVE_BACK_AFTER_BYTES = 64 * MB
 # that a burst of them leaves the CPU to the requests that are quick (Linux sets the
 # priority per thread).
 DECODE_NICENESS = 10
+# Threads making derivatives (thumbnails, display images) at that priority.
+DERIVATIVE_THREADS = 2
+
+T = TypeVar("T")
 
 
 def lower_thread_priority() -> None:
@@ -56,6 +61,7 @@ def lower_thread_priority() -> None:
         pass
 
 
+_derivative_pool: ThreadPoolExecutor | None = None
 _give_back: ThreadPoolExecutor | None = None
 _pool_guard = threading.Lock()
 
@@ -68,6 +74,19 @@ def _give_back_pool() -> ThreadPoolExecutor:
         if _give_back is None:
             _give_back = ThreadPoolExecutor(1, thread_name_prefix="give-back-memory")
     return _give_back
+
+
+def run_at_low_priority(fn: Callable[..., T], *args: object) -> T:
+    """Run ``fn(*args)`` on one of the low-priority derivative threads and wait for it."""
+    global _derivative_pool
+    with _pool_guard:
+        if _derivative_pool is None:
+            _derivative_pool = ThreadPoolExecutor(
+                DERIVATIVE_THREADS,
+                thread_name_prefix="image-derivative",
+                initializer=lower_thread_priority,
+            )
+    return _derivative_pool.submit(fn, *args).result()
 
 
 class BudgetBusy(Exception):

@@ -25,7 +25,6 @@ from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
 from app.ratelimit import RateLimiter
 from app.storage import get_storage
-from app.workpool import WorkPool
 
 log = logging.getLogger(__name__)
 DEFAULT_FRONTEND_DIR = Path(__file__).resolve().parents[1] / "frontend"
@@ -90,8 +89,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_waiting=settings.image_memory_waiters,
         wait_s=settings.image_memory_wait_s,
     )
-    app.state.work_pool = WorkPool(settings.work_processes)
-    app.router.on_shutdown.append(app.state.work_pool.close)
     app.state.job_events = JobEventHub(
         app.state.sessionmaker, per_user_limit=settings.event_streams_per_user
     )

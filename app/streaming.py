@@ -69,7 +69,6 @@ async def receive_upload(
         limits=UploadLimits.from_settings(settings),
         boundary=boundary,
         budget=request.app.state.image_budget,
-        work=request.app.state.work_pool,
     )
     try:
         return await drive_upload(request, processor)

@@ -183,8 +183,8 @@ def _children(pid: int) -> list[int]:
 
 
 def memory_kib(pid: int) -> dict[str, int]:
-    """Resident memory in KiB of the server and every process under it (its image
-    work processes and embedded worker): VmRSS summed, and how many processes."""
+    """Resident memory in KiB of the server and every process under it (its embedded
+    worker and that worker's children): VmRSS summed, and how many processes."""
     total, count, pending = 0, 0, [pid]
     while pending:
         current = pending.pop()
@@ -534,8 +534,8 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
     before, after = result["before"]["VmRSS"], result["after"]["VmRSS"]
     peak = max(result["after"]["VmRSS"], result["peak_sampled"])
     print(
-        f"server RSS ({result['after']['processes']} processes: API, image work, "
-        f"embedded worker) before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
+        f"server RSS ({result['after']['processes']} processes: API and embedded "
+        f"worker) before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
         f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
         f"(after/before {after / before:.2f}, target <= 1.2)"
     )

@@ -206,26 +206,17 @@ def _reader(data: Bytes) -> BinaryIO:
     return io.BufferedReader(_ViewReader(data))
 
 
-def decoded_size(source: bytes | str | Path, max_pixels: int) -> tuple[int, int]:
-    """(width, height) after decoding the whole file (at the smallest scale its format
-    allows); raises ImageError when it does not decode."""
-    loaded = load_image(source, max_pixels=max_pixels, reduce_to=(256, 256))
-    return loaded.width, loaded.height
-
-
 def inspect_image(
     source: str | Path | Bytes,
     *,
     max_pixels: int = DEFAULT_MAX_PIXELS,
     decode_guard: Callable[[int], AbstractContextManager[object]] | None = None,
-    decode: Callable[[bytes | str | Path, int], tuple[int, int]] = decoded_size,
 ) -> ImageInfo:
     """Size, format and integrity of an image file, as cheaply as the format allows.
 
     Only a file the structural rules cannot settle is decoded; that decode runs inside
     ``decode_guard(pixels)`` when given (the pixels its header declares, ``max_pixels``
-    when it declares none), so a caller can account for the memory only decodes take,
-    and through ``decode`` (:func:`decoded_size` or something that runs it elsewhere).
+    when it declares none), so a caller can account for the memory only decodes take.
     Raises ImageError (one line) for anything that is not a whole, usable image.
     """
     name = str(source) if isinstance(source, str | Path) else "uploaded image"
@@ -244,10 +235,12 @@ def inspect_image(
         guard = decode_guard(width * height or max_pixels) if decode_guard else nullcontext()
         with guard:
             # A path is passed on so that the decode's error names the file.
-            width, height = decode(
-                bytes(data) if isinstance(source, memoryview) else source, max_pixels
+            loaded = load_image(
+                bytes(data) if isinstance(source, memoryview) else source,
+                max_pixels=max_pixels,
+                reduce_to=(256, 256),
             )
-        checked = "decoded"
+        width, height, checked = loaded.width, loaded.height, "decoded"
         if not image_format:
             with Image.open(_reader(data)) as image:
                 image_format = image.format or ""

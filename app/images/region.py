@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from fastapi import HTTPException
 from PIL import Image as PILImage
 
-from app.storage.derivatives import FileSource
+from app.storage.base import Storage
 from ml.imageio import load_image
 
 # The longest side of a crop the server renders: about two 4K screens' width, far more
@@ -72,11 +72,12 @@ def check_region(
     return region
 
 
-def render_region(source: FileSource, region: Region, photo_size: tuple[int, int]) -> bytes:
-    """JPEG bytes of ``region`` of a photo (``photo_size`` after EXIF rotation) at
-    ``region.width``. Runs in a work process: ``source`` is a path or the file's bytes.
+def render_region(storage: Storage, key: str, region: Region, photo_size: tuple[int, int]) -> bytes:
+    """JPEG bytes of ``region`` of the stored photo ``key`` (``photo_size`` after EXIF
+    rotation) at ``region.width``.
 
-    Raises ml.errors.ImageError when it is not a decodable image.
+    Raises ObjectNotFound when the file is missing and ml.errors.ImageError when it is
+    not a decodable image.
     """
     reduce_to = None
     if region.scale < 1.0:
@@ -85,7 +86,12 @@ def render_region(source: FileSource, region: Region, photo_size: tuple[int, int
             math.ceil(photo_size[0] * region.scale),
             math.ceil(photo_size[1] * region.scale),
         )
-    loaded = load_image(source, reduce_to=reduce_to)
+    source = storage.local_path(key)
+    if source is not None:
+        loaded = load_image(source, reduce_to=reduce_to)
+    else:
+        with storage.open(key) as handle:
+            loaded = load_image(handle.read(), reduce_to=reduce_to)
     photo = loaded.image
     # The decode may be smaller than the photo (draft scale): map the box onto it.
     fx = photo.width / loaded.width

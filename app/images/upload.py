@@ -29,7 +29,6 @@ from collections.abc import Iterable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from PIL import Image as PILImage
@@ -52,9 +51,8 @@ from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, Upl
 from app.multipart import BodyRefused, MultipartReader, PartHeaders, PartSink, too_large
 from app.projects.models import Project
 from app.storage import ObjectTooLarge, ObjectWriter, Storage, StoredObject
-from app.workpool import WorkerLost, WorkPool
 from ml.errors import ImageError
-from ml.integrity import ImageInfo, decoded_size, inspect_image
+from ml.integrity import ImageInfo, inspect_image
 
 log = logging.getLogger(__name__)
 
@@ -219,11 +217,8 @@ class UploadProcessor:
         limits: UploadLimits,
         boundary: bytes,
         budget: ImageMemoryBudget | None = None,
-        work: WorkPool | None = None,
     ) -> None:
         self.session = session
-        # Where full decodes run (None: on the check threads).
-        self.work = work
         # A file that must be decoded to be checked takes its pixels' worth of the
         # process's image memory (None: unaccounted, for tools that run alone).
         self.budget = budget
@@ -439,14 +434,7 @@ class UploadProcessor:
         (baseline JPEG, PNG), a full decode within the image memory budget otherwise
         (see ml.integrity)."""
         guard = self._decode_guard if self.budget is not None else None
-        decode = self._decode if self.work is not None else decoded_size
-        return inspect_image(
-            data, max_pixels=self.limits.max_pixels, decode_guard=guard, decode=decode
-        )
-
-    def _decode(self, source: bytes | str | Path, max_pixels: int) -> tuple[int, int]:
-        assert self.work is not None
-        return self.work.run(decoded_size, source, max_pixels)
+        return inspect_image(data, max_pixels=self.limits.max_pixels, decode_guard=guard)
 
     def _check_and_put(self, chunks: list[bytes | memoryview]) -> _Checked:
         """Check a file held in memory, then store it. Runs on a check thread."""
@@ -458,8 +446,6 @@ class UploadProcessor:
             return _Checked(rejected=_reason(exc))
         except BudgetBusy as exc:
             return _Checked(rejected=f"not stored: {exc.detail}")
-        except WorkerLost as exc:
-            return _Checked(rejected=f"not stored: {exc}")
         return _Checked(stored=stored, info=info)
 
     def _check_and_commit(self, writer: ObjectWriter) -> _Checked:
@@ -472,9 +458,6 @@ class UploadProcessor:
         except BudgetBusy as exc:
             writer.abort()
             return _Checked(rejected=f"not stored: {exc.detail}")
-        except WorkerLost as exc:
-            writer.abort()
-            return _Checked(rejected=f"not stored: {exc}")
         except BaseException:
             writer.abort()
             raise

@@ -20,7 +20,12 @@ from app.auth.models import Role, User
 from app.deps import MAX_DB_ID, DbId, SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses
 from app.flows.predicting import on_images_uploaded
-from app.imagebudget import DECODE_BYTES_PER_PIXEL, BudgetBusy, ImageMemoryBudget
+from app.imagebudget import (
+    DECODE_BYTES_PER_PIXEL,
+    BudgetBusy,
+    ImageMemoryBudget,
+    run_at_low_priority,
+)
 from app.images import service
 from app.images.ranges import RangeNotSatisfiable, byte_range, object_chunks
 from app.images.region import MAX_REGION_SIDE, check_region, render_region
@@ -36,9 +41,8 @@ from app.images.schemas import (
 )
 from app.labels.service import resolve_label
 from app.storage import ObjectNotFound, Storage
-from app.storage.derivatives import derivative_key, get_derivative, image_source
+from app.storage.derivatives import derivative_key, get_derivative
 from app.streaming import receive_upload
-from app.workpool import WorkerLost, WorkPool
 from ml.errors import ImageError
 
 router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
@@ -251,8 +255,6 @@ def _decode_errors() -> Iterator[None]:
         yield
     except BudgetBusy as exc:
         raise HTTPException(503, exc.detail, {"Retry-After": str(exc.retry_after)}) from None
-    except WorkerLost as exc:
-        raise HTTPException(503, str(exc), {"Retry-After": "5"}) from None
     except ObjectNotFound:
         raise HTTPException(404, "the image's file is missing from storage") from None
     except ImageError as exc:
@@ -272,12 +274,11 @@ def _derivative(
     # give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    work: WorkPool = request.app.state.work_pool
     with _decode_errors():
         key = derivative_key(image.sha256, kind)
         if not storage.exists(key):
             with budget.hold(image.width * image.height * DECODE_BYTES_PER_PIXEL):
-                key = get_derivative(storage, image.sha256, kind, work)
+                key = run_at_low_priority(get_derivative, storage, image.sha256, kind)
     stem = image.original_filename.rsplit(".", 1)[0]
     return _serve(request, storage, key, "image/jpeg", f"{stem}-{kind}.jpg")
 
@@ -336,9 +337,8 @@ def image_region(
     # Decoding may wait for image memory: give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    work: WorkPool = request.app.state.work_pool
     with _decode_errors(), budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
-        data = work.run(render_region, image_source(storage, sha), region, size)
+        data = run_at_low_priority(render_region, storage, sha, region, size)
     return Response(
         data,
         media_type="image/jpeg",

@@ -39,7 +39,6 @@ from app.labels.models import ImageLabel
 from app.multipart import BodyRefused
 from app.projects.models import Project
 from app.storage import Storage
-from app.workpool import WorkPool
 
 METADATA_NAME = "metadata.csv"
 MAX_METADATA_BYTES = 10 * 1024 * 1024
@@ -141,14 +140,12 @@ def import_members(
     limits: UploadLimits,
     overwrite_labels: bool = False,
     budget: ImageMemoryBudget | None = None,
-    work: WorkPool | None = None,
 ) -> ImportReport:
     """Store ``members`` as images of ``project`` and label them from their folders.
 
     An image that already has a different label keeps it unless ``overwrite_labels``;
     the file's entry then says so in ``reason``. Decoding a member to check it takes
-    image memory from ``budget`` as an upload's does (None: a tool running alone), and
-    runs in ``work``'s processes when given.
+    image memory from ``budget`` as an upload's does (None: a tool running alone).
     """
     boundary = b"seagrass-import-" + secrets.token_hex(16).encode()
     # Sizes were checked member by member; the request cap only has to fit them all.
@@ -165,7 +162,6 @@ def import_members(
         ),
         boundary=boundary,
         budget=budget,
-        work=work,
     )
     try:
         result = processor.run(_multipart(archive, members, metadata, boundary))
@@ -249,7 +245,6 @@ def import_zip(
     max_total_bytes: int,
     overwrite_labels: bool = False,
     budget: ImageMemoryBudget | None = None,
-    work: WorkPool | None = None,
 ) -> ImportReport:
     """Import a zip archive (seekable stream); ArchiveError for the archive as a whole."""
     with open_zip(stream) as archive:
@@ -261,5 +256,5 @@ def import_zip(
         return import_members(
             session, storage, project, user, members, _without_metadata(skipped),
             archive=archive, metadata=_metadata_member(archive, None), limits=limits,
-            overwrite_labels=overwrite_labels, budget=budget, work=work,
+            overwrite_labels=overwrite_labels, budget=budget,
         )  # fmt: skip

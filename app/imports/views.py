@@ -148,7 +148,6 @@ async def import_archive(
                     max_total_bytes=settings.max_request_bytes,
                     overwrite_labels=overwrite_labels,
                     budget=request.app.state.image_budget,
-                    work=request.app.state.work_pool,
                 )
             )
         except ArchiveError as exc:

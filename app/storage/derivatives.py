@@ -18,7 +18,6 @@ from typing import Literal
 from PIL import Image
 
 from app.storage.base import Storage, validate_key
-from app.workpool import WorkPool
 from ml.errors import ImageError
 from ml.imageio import load_image
 
@@ -40,40 +39,33 @@ def derivative_key(source_key: str, kind: DerivativeKind) -> str:
     return hashlib.sha256(name.encode()).hexdigest()
 
 
-FileSource = str | bytes
-
-
-def image_source(storage: Storage, key: str) -> FileSource:
-    """What a work process can open for a stored image: its path where the store is a
-    local folder, else its bytes (read here, since a Storage does not travel)."""
-    path = storage.local_path(key)
-    if path is not None:
-        return str(path)
-    with storage.open(key) as handle:
-        return handle.read()
-
-
-def _oriented_size(source: FileSource, name: str) -> tuple[int, int]:
+def _oriented_size(storage: Storage, key: str) -> tuple[int, int]:
     # Reads the header only, so the draft scale can be chosen before decoding.
-    try:
-        with Image.open(source if isinstance(source, str) else io.BytesIO(source)) as image:
-            width, height = image.size
-            orientation = image.getexif().get(0x0112, 1)
-    except Exception as exc:  # Pillow raises many types for bad input
-        raise ImageError(f"stored object {name}: not a decodable image ({exc})") from exc
+    with storage.open(key) as handle:
+        try:
+            with Image.open(handle) as image:
+                width, height = image.size
+                orientation = image.getexif().get(0x0112, 1)
+        except Exception as exc:  # Pillow raises many types for bad input
+            raise ImageError(f"stored object {key}: not a decodable image ({exc})") from exc
     if orientation in (5, 6, 7, 8):
         width, height = height, width
     return width, height
 
 
-def render_derivative(source: FileSource, kind: DerivativeKind, name: str = "image") -> bytes:
-    """JPEG bytes of ``kind`` for an image file (EXIF orientation applied, no
-    upscaling). Runs in a work process: ``source`` is a path or the file's bytes."""
+def render_derivative(storage: Storage, source_key: str, kind: DerivativeKind) -> bytes:
+    """JPEG bytes of ``kind`` for the stored image (EXIF orientation applied, no upscaling)."""
     long_side = LONG_SIDE[kind]
-    width, height = _oriented_size(source, name)
+    width, height = _oriented_size(storage, source_key)
     scale = min(1.0, long_side / max(width, height))
     target = (max(1, round(width * scale)), max(1, round(height * scale)))
-    image = load_image(source, reduce_to=target).image
+    path = storage.local_path(source_key)
+    if path is not None:
+        loaded = load_image(path, reduce_to=target)
+    else:
+        with storage.open(source_key) as handle:
+            loaded = load_image(handle, reduce_to=target)
+    image = loaded.image
     if image.size != target:
         image = image.resize(target, Image.Resampling.LANCZOS, reducing_gap=2.0)
     out = io.BytesIO()
@@ -86,9 +78,8 @@ def _lock_for(key: str) -> threading.Lock:
         return _locks.setdefault(key, threading.Lock())
 
 
-def get_derivative(storage: Storage, key: str, kind: DerivativeKind, work: WorkPool) -> str:
-    """The key of the cached ``kind`` derivative of ``key``, generating it the first time
-    in one of ``work``'s processes.
+def get_derivative(storage: Storage, key: str, kind: DerivativeKind) -> str:
+    """The key of the cached ``kind`` derivative of ``key``, generating it the first time.
 
     Raises ObjectNotFound when the source is missing and ml.errors.ImageError when it is
     not a decodable image.
@@ -98,8 +89,7 @@ def get_derivative(storage: Storage, key: str, kind: DerivativeKind, work: WorkP
         return target
     with _lock_for(target):
         if not storage.exists(target):
-            source = image_source(storage, key)
-            storage.put_bytes(work.run(render_derivative, source, kind, key), key=target)
+            storage.put_bytes(render_derivative(storage, key, kind), key=target)
     with _locks_guard:
         _locks.pop(target, None)
     return target

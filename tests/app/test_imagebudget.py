@@ -179,3 +179,16 @@ def test_memory_is_handed_back_when_a_burst_ends(monkeypatch: pytest.MonkeyPatch
     for _ in range(3):
         budget.release(budget.acquire(MB))
     assert len(calls) == 1
+
+
+def test_decoding_threads_run_at_a_lower_priority() -> None:
+    import os
+
+    from app.imagebudget import DECODE_NICENESS, run_at_low_priority
+
+    def own_priority() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    assert run_at_low_priority(own_priority) >= DECODE_NICENESS
+    # The calling thread keeps its own.
+    assert own_priority() < DECODE_NICENESS
