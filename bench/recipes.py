@@ -114,13 +114,6 @@ RECIPES: dict[str, Recipe] = {
         "EfficientNet-Lite0 ImageNet, templates rebuilt from the cells each label claims",
         {**EFFNET, "refine_rounds": 20},
     ),
-    "effnet-imagenet-refined-20ep": Recipe(
-        "EfficientNet-Lite0 ImageNet, refined templates, 20 epochs",
-        {**EFFNET, "refine_rounds": 20, "epochs": 20},
-    ),
-    "random-refined": Recipe(
-        "random init, templates rebuilt from the cells each label claims", {"refine_rounds": 20}
-    ),
     "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
     "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
     "simclr-crop32": Recipe(

@@ -66,8 +66,8 @@ def _on_process_init(**_: Any) -> None:
 @signals.task_postrun.connect
 def _give_back_memory(**_: Any) -> None:
     # A job that predicted on a 144-megapixel photo leaves gigabytes of freed buffers
-    # in the child's heap (2.6 GB resident after the soak's bursts); the child lives
-    # on to run more jobs, so hand them back to the system between jobs.
+    # in the child's heap (the soak saw a child at 2.6 GB); the child lives on to run
+    # more jobs, so hand them back to the system between jobs.
     give_back_freed_memory()
 
 

@@ -130,9 +130,9 @@ def place_model(model: ModelT, device: torch.device) -> ModelT:
     """Move a model to the training device with channels-last convolution weights.
 
     oneDNN's CPU convolutions, the depthwise ones above all, run faster on that layout:
-    one SeaFeats step (EfficientNet-Lite0, batch 3 at 64 px cells, fp32) took 1.36 s
-    against 2.2 s contiguous on a 2-core AVX-512 Xeon (``bench/precision.py`` compares
-    the layouts). Outputs follow the weights' layout; the maths is the same.
+    ``bench/precision.py`` timed one SeaFeats step (EfficientNet-Lite0, batch 3 at 64 px
+    cells, fp32) at 1.37 s against 2.19 s contiguous on a 2-core AVX-512 Xeon. Outputs
+    follow the weights' layout; the maths is the same.
     """
     model.to(device)
     model.to(memory_format=torch.channels_last)
