@@ -1,7 +1,8 @@
 """Which SeaFeats recipe makes the best map: a thin driver over the trainers.
 
-On two benches with true cell labels, the photographic one (``bench.photographic``:
-crops of real photos) and the procedural one (``ml.synthetic``), trains each recipe
+On benches with true cell labels, the photographic one (``bench.photographic``:
+crops of real photos), the procedural one (``ml.synthetic``) and a sparse procedural
+one (one seagrass class covering a fifth to a half of its images), trains each recipe
 with several seeds and scores every test cell: class-weighted F1 (support-weighted over
 the four classes) and binary F1 (seagrass vs background). Beside them it prints the
 naive baseline (every cell gets its image's label) and, as recipes named
@@ -45,6 +46,8 @@ from ml.training.seafeats import load_cell_grid, predict_cells, train_seafeats
 from ml.training.simclr import train_simclr
 
 CPU = torch.device("cpu")
+BENCHES = ("photographic", "procedural", "sparse")
+FOUR_CLASSES = ("Background", "Ferny", "Rounded", "Strappy")
 
 # What the service's Train SeaFeats job ran when this bench began (10 epochs at 64 px,
 # random init, the trainer's lr, batch, pseudo-label rule and class weights), spelled
@@ -114,6 +117,10 @@ RECIPES: dict[str, Recipe] = {
         "EfficientNet-Lite0 ImageNet, templates rebuilt from the cells each label claims",
         {**EFFNET, "refine_rounds": 20},
     ),
+    "effnet-imagenet-refined-1": Recipe(
+        "EfficientNet-Lite0 ImageNet, one template rebuild per epoch",
+        {**EFFNET, "refine_rounds": 1},
+    ),
     "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
     "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
     "simclr-crop32": Recipe(
@@ -168,6 +175,7 @@ class BenchData:
 
 def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -> BenchData:
     """Write (or reuse) the named bench's surveys under ``work``."""
+    class_names: tuple[str, ...] = FOUR_CLASSES
     if name == "photographic":
         from bench.photographic import make_photographic_survey
 
@@ -184,8 +192,25 @@ def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -
                 folder, images=images, seed=seed, rows=rows, cols=cols, cell_size=(patch, patch)
             )
 
+    elif name == "sparse":
+        # Sparse meadows (a fifth to a half of a seagrass image's cells), one seagrass
+        # class: most cells of a seagrass image are seabed, the hard case for templates.
+        rows, cols, patch, class_names = 3, 4, 32, ("Background", "Strappy")
+
+        def make(folder: Path, images: int, seed: int) -> SyntheticSurvey:
+            return make_survey(
+                folder,
+                images=images,
+                seed=seed,
+                rows=rows,
+                cols=cols,
+                cell_size=(patch, patch),
+                classes=class_names,
+                seagrass_share=(0.2, 0.5),
+            )
+
     else:
-        raise SystemExit(f"unknown bench {name!r}: photographic or procedural")
+        raise SystemExit(f"unknown bench {name!r}: one of {', '.join(BENCHES)}")
     folders = {
         split: work / f"{name}-{split}-{count}"
         for split, count in (("train", train_images), ("test", test_images))
@@ -196,7 +221,7 @@ def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -
             count = train_images if split == "train" else test_images
             surveys[split] = make(folder, count, seed)
         else:
-            surveys[split] = _existing_survey(folder, rows, cols)
+            surveys[split] = _existing_survey(folder, rows, cols, class_names)
     test = surveys["test"]
     paths = find_images(test.root)
     classes = list(test.classes)
@@ -205,9 +230,10 @@ def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -
     return BenchData(name, surveys["train"], test, patch, images, truth)
 
 
-def _existing_survey(folder: Path, rows: int, cols: int) -> SyntheticSurvey:
+def _existing_survey(
+    folder: Path, rows: int, cols: int, classes: tuple[str, ...]
+) -> SyntheticSurvey:
     root = folder / "images"
-    classes = ("Background", "Ferny", "Rounded", "Strappy")
     keys = tuple(p.relative_to(root).as_posix() for p in find_images(root))
     return SyntheticSurvey(root, folder / "cells.csv", classes, rows, cols, keys)
 
@@ -333,7 +359,7 @@ def summary(records: list[dict[str, Any]]) -> str:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--bench", choices=("photographic", "procedural"), default="photographic")
+    parser.add_argument("--bench", choices=BENCHES, default="photographic")
     parser.add_argument("--recipes", default="random,supervised", help="comma-separated")
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated training seeds")
     parser.add_argument("--train-images", type=int, default=64)

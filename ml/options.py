@@ -43,12 +43,13 @@ SEAFEATS_LR = 1e-4
 SEAFEATS_BATCH_SIZE = 3
 SEAFEATS_LABEL_FEATURES = "patch"
 # Rounds of template refinement per epoch (0: the paper's templates, the mean of all
-# cells of each image-level class; see ml.losses.refine_pseudo_labels). Off by default:
-# on the photographic bench it lifted the default recipe to 97.8 +- 0.5 F1 (3 seeds, the
-# supervised bound 99.2), but on the procedural bench it lost 6.5 points (3 seeds), and
-# on a sparse 16-image survey its models missed seagrass on a new survey (the README's
-# "Which recipe makes the best map").
-SEAFEATS_REFINE_ROUNDS = 0
+# cells of each image-level class; see ml.losses.refine_pseudo_labels; it stops early
+# once no cell changes). On the photographic bench it lifted the default recipe from
+# 96.3 +- 1.3 to 97.8 +- 0.5 F1 (3 seeds; the supervised bound 99.2). Where it lost
+# (the procedural bench, a 16-image sparse survey), a model trained on the true cells
+# did no better than the paper's rule either (the README's "Which recipe makes the
+# best map").
+SEAFEATS_REFINE_ROUNDS = 20
 # How SeaFeats encodes cells for its templates: each cell alone, or pooled from the
 # whole-image pass (the paper's way).
 LABEL_FEATURES: tuple[str, ...] = ("whole", "patch")

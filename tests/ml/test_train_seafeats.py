@@ -65,10 +65,14 @@ def test_beats_the_naive_baseline_on_held_out_images(tmp_path: Path) -> None:
         "classes": BINARY,
         "seagrass_share": (0.2, 0.5),
     }
-    train = make_survey(tmp_path / "train", images=16, seed=11, **kwargs)
+    # 32 images: on 16, a model trained on the true cells did not beat the naive
+    # baseline on the held-out images either, so the survey could not tell a better
+    # pseudo-label rule from a worse one.
+    train = make_survey(tmp_path / "train", images=32, seed=11, **kwargs)
     test = make_survey(tmp_path / "test", images=12, seed=12, **kwargs)
-    # Random init: at 32 px cells, per-patch label features keep neighbours out of a
-    # cell's feature, and a moderate encoder rate lets features improve without drift.
+    # The default init and template rule; at 32 px cells, per-patch label features keep
+    # neighbours out of a cell's feature, and a moderate encoder rate lets features
+    # improve without drift.
     bundle = train_seafeats(
         train.root,
         out=tmp_path / "m.pt",
@@ -91,7 +95,7 @@ def test_beats_the_naive_baseline_on_held_out_images(tmp_path: Path) -> None:
     naive = image_labels[:, None, None].expand_as(truth)
     seafeats_f1 = classification_report(truth.flatten(), predicted.flatten(), BINARY).f1
     naive_f1 = classification_report(truth.flatten(), naive.flatten(), BINARY).f1
-    assert seafeats_f1 > naive_f1 + 0.03, (seafeats_f1, naive_f1)
+    assert seafeats_f1 > naive_f1 + 0.05, (seafeats_f1, naive_f1)
 
 
 def test_bundle_records_provenance_and_loads(tiny: SyntheticSurvey, tmp_path: Path) -> None:
