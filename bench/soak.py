@@ -23,7 +23,10 @@ memory (summed over its processes) before the load, its peak, and 60 s after the
 and the CPU model. Targets: no 5xx, image-list p99 under 100 ms while the streams are
 open, RSS after at most 1.2x before, and the server still running. The client runs on
 the same machine and takes CPU from the server: figures from a 2-core machine are
-pessimistic. Not a test: nothing asserts.
+pessimistic. ``--client-niceness 19`` runs the load (not the probe) at the lowest
+priority, the nearest a 2-core machine comes to a load from other machines; compare the
+request counts it prints with a run without it, to see that the same load arrived.
+Not a test: nothing asserts.
 """
 
 from __future__ import annotations
@@ -281,6 +284,7 @@ async def run_load(
     stats: Stats,
     big: bytes,
     without: frozenset[str] = frozenset(),
+    client_niceness: int = 0,
 ) -> None:
     rng = random.Random(7)
     auth = {"Authorization": f"Bearer {token}"}
@@ -380,8 +384,13 @@ async def run_load(
         "cells": cell_saves,
     }
     probe = ListingProbe(base, token, pid, duration)
+    probe.start()
+    if client_niceness:
+        # After the probe started, so only the load drops: the probe is the person whose
+        # wait is measured, the load stands for other people's machines.
+        os.nice(client_niceness)
     await asyncio.gather(
-        probe.run(stats),
+        probe.collect(stats),
         watch_loop_lag(stats, deadline),
         *(run() for name, run in loads.items() if name not in without),
     )
@@ -429,14 +438,17 @@ class ListingProbe:
     def __init__(self, base: str, token: str, pid: int, duration: float) -> None:
         self.args = (base, token, pid, duration)
 
-    async def run(self, stats: Stats) -> None:
+    def start(self) -> None:
+        """Start listing, at the priority the calling process has now."""
         context = multiprocessing.get_context("spawn")
-        ours, theirs = context.Pipe(duplex=False)
-        process = context.Process(target=_probe_main, args=(*self.args, theirs), daemon=True)
-        process.start()
+        self.ours, theirs = context.Pipe(duplex=False)
+        self.process = context.Process(target=_probe_main, args=(*self.args, theirs), daemon=True)
+        self.process.start()
         theirs.close()
-        timed: list[tuple[int, float]] = await asyncio.to_thread(ours.recv)
-        process.join()
+
+    async def collect(self, stats: Stats) -> None:
+        timed: list[tuple[int, float]] = await asyncio.to_thread(self.ours.recv)
+        self.process.join()
         for status, seconds in timed:
             stats.statuses["GET images"][status] += 1
             if status > 0:
@@ -491,7 +503,7 @@ async def soak(
 
     sampler = asyncio.create_task(sample())
     started = time.monotonic()
-    await run_load(base, token, pid, args.duration, stats, big, args.without)
+    await run_load(base, token, pid, args.duration, stats, big, args.without, args.client_niceness)
     load_s = time.monotonic() - started
     stop.set()
     streams = await streams_task
@@ -510,7 +522,10 @@ async def soak(
 
 def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> None:
     stats: Stats = result["stats"]
-    print(f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared with the load client)")
+    print(
+        f"CPU: {cpu_model()} ({os.cpu_count()} logical CPUs, shared with the load client, "
+        f"which ran at niceness {args.client_niceness})"
+    )
     print(
         f"load {result['load_s']:.0f} s, then {args.settle:.0f} s quiet; "
         f"streams: {result['streams']}"
@@ -561,6 +576,15 @@ def main() -> int:
     parser.add_argument("--streams", type=int, default=500)
     parser.add_argument("--viewers", type=int, default=0, help="default: streams / 10 + 1")
     parser.add_argument("--patch-size", type=int, default=32)
+    parser.add_argument(
+        "--client-niceness",
+        type=int,
+        default=0,
+        choices=range(20),
+        metavar="0-19",
+        help="run the load (not the listing probe) this much nicer, so that on a small "
+        "machine the load client takes less CPU from the server it measures",
+    )
     parser.add_argument(
         "--without",
         default="",
