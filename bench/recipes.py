@@ -117,6 +117,14 @@ RECIPES: dict[str, Recipe] = {
         "EfficientNet-Lite0 ImageNet, templates rebuilt from the cells each label claims",
         {**EFFNET, "refine_rounds": 20},
     ),
+    "effnet-imagenet-refined-uniform-weights": Recipe(
+        "the default (refined templates), all class weights 1",
+        {**EFFNET, "refine_rounds": 20, "class_weights": [1.0, 1.0, 1.0, 1.0]},
+    ),
+    "effnet-imagenet-refined-enc-lr-1e-5": Recipe(
+        "the default (refined templates), encoder lr 1e-5 (the paper's)",
+        {**EFFNET, "refine_rounds": 20, "encoder_lr": 1e-5},
+    ),
     "effnet-imagenet-refined-1": Recipe(
         "EfficientNet-Lite0 ImageNet, one template rebuild per epoch",
         {**EFFNET, "refine_rounds": 1},
