@@ -436,15 +436,16 @@ class ListingProbe:
     and a listing timed there would include the time that loop was busy."""
 
     def __init__(self, base: str, token: str, pid: int, duration: float) -> None:
-        self.args = (base, token, pid, duration)
+        context = multiprocessing.get_context("spawn")
+        self.ours, self._theirs = context.Pipe(duplex=False)
+        self.process = context.Process(
+            target=_probe_main, args=(base, token, pid, duration, self._theirs), daemon=True
+        )
 
     def start(self) -> None:
         """Start listing, at the priority the calling process has now."""
-        context = multiprocessing.get_context("spawn")
-        self.ours, theirs = context.Pipe(duplex=False)
-        self.process = context.Process(target=_probe_main, args=(*self.args, theirs), daemon=True)
         self.process.start()
-        theirs.close()
+        self._theirs.close()
 
     async def collect(self, stats: Stats) -> None:
         timed: list[tuple[int, float]] = await asyncio.to_thread(self.ours.recv)

@@ -5,13 +5,21 @@ peaked at 7.7 GB, and the memory stayed with the process)."""
 from __future__ import annotations
 
 import io
+import os
 import threading
 import time
 
 import pytest
 from PIL import Image
 
-from app.imagebudget import MB, BudgetBusy, ImageMemoryBudget, declared_pixels
+from app.imagebudget import (
+    DECODE_NICENESS,
+    MB,
+    BudgetBusy,
+    ImageMemoryBudget,
+    declared_pixels,
+    run_at_low_priority,
+)
 from ml.imageio import load_image
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import png_bytes
@@ -182,10 +190,6 @@ def test_memory_is_handed_back_when_a_burst_ends(monkeypatch: pytest.MonkeyPatch
 
 
 def test_decoding_threads_run_at_a_lower_priority() -> None:
-    import os
-
-    from app.imagebudget import DECODE_NICENESS, run_at_low_priority
-
     def own_priority() -> int:
         return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
 
