@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
 
 from ml.errors import ImageError
 
@@ -42,6 +42,17 @@ class LoadedImage:
     image: Image.Image
     width: int
     height: int
+
+
+def header_orientation(image: Image.Image) -> int:
+    """The EXIF orientation (1-8) of an opened image, from what Pillow read with its
+    header, never decoding the pixels. A PNG's orientation counts only when its eXIf
+    chunk comes before the pixel data (where writers put it): Pillow would decode the
+    whole image to look for one after it, hundreds of megabytes for a large PNG."""
+    if image.format == "PNG" and "exif" not in image.info:
+        return 1
+    orientation = image.getexif().get(0x0112, 1)
+    return orientation if isinstance(orientation, int) and 1 <= orientation <= 8 else 1
 
 
 def _describe(source: ImageSource) -> str:
@@ -80,7 +91,7 @@ def load_image(
                     f"{name}: {width}x{height} px exceeds the limit of {max_pixels:,} pixels "
                     "(possible decompression bomb)"
                 )
-            orientation = image.getexif().get(0x0112, 1)
+            orientation = header_orientation(image)
             if orientation in (5, 6, 7, 8):
                 width, height = height, width
             if reduce_to is not None:
@@ -91,16 +102,12 @@ def load_image(
             reduced = None
             if reduce_to is not None and image.format != "JPEG":
                 reduced = _reduce_early(image, target)
-            if reduced is None:
-                image = ImageOps.exif_transpose(image)
-            else:
-                # The reduced copy carries no EXIF: apply the orientation read above.
+            if reduced is not None:
                 image.close()
-                image = (
-                    reduced
-                    if orientation not in _TRANSPOSE
-                    else reduced.transpose(_TRANSPOSE[orientation])
-                )
+                image = reduced
+            if orientation in _TRANSPOSE:
+                # The orientation read with the header (the reduced copy carries no EXIF).
+                image = image.transpose(_TRANSPOSE[orientation])
     except ImageError:
         raise
     except FileNotFoundError as exc:

@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 
 from ml.errors import ImageError
-from ml.imageio import DEFAULT_MAX_PIXELS, load_image
+from ml.imageio import DEFAULT_MAX_PIXELS, header_orientation, load_image
 
 Checked = Literal["structure", "decoded"]
 # A whole file in memory: bytes, or a view of a buffer the caller reuses.
@@ -155,8 +155,8 @@ def _header(data: Bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
             width, height = image.size
             image_format = image.format or ""
             try:
-                orientation = image.getexif().get(0x0112, 1)
-            except Exception:  # PNG reads past IDAT for eXIf: the structure check decides
+                orientation = header_orientation(image)
+            except Exception:  # unreadable EXIF: the structure check or decode decides
                 orientation = 1
     except Image.DecompressionBombError as exc:
         raise ImageError(f"{name}: too many pixels (decompression bomb): {exc}") from exc

@@ -19,7 +19,7 @@ from PIL import Image
 
 from app.storage.base import Storage, validate_key
 from ml.errors import ImageError
-from ml.imageio import load_image
+from ml.imageio import header_orientation, load_image
 
 DerivativeKind = Literal["thumb", "display"]
 DERIVATIVE_VERSION = 1
@@ -45,7 +45,7 @@ def _oriented_size(storage: Storage, key: str) -> tuple[int, int]:
         try:
             with Image.open(handle) as image:
                 width, height = image.size
-                orientation = image.getexif().get(0x0112, 1)
+                orientation = header_orientation(image)
         except Exception as exc:  # Pillow raises many types for bad input
             raise ImageError(f"stored object {key}: not a decodable image ({exc})") from exc
     if orientation in (5, 6, 7, 8):

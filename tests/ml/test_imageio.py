@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 from ml.errors import ImageError
-from ml.imageio import find_images, load_image
+from ml.imageio import find_images, header_orientation, load_image
 
 
 def _encode(image: Image.Image, fmt: str, **params: object) -> bytes:
@@ -131,6 +131,25 @@ def _png_header(width: int, height: int) -> bytes:
         + _chunk(b"IDAT", zlib.compress(b"\x00" * 64))
         + _chunk(b"IEND", b"")
     )
+
+
+def test_png_orientation_from_exif_before_the_pixels() -> None:
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    data = _encode(Image.open(io.BytesIO(_jpeg(64, 32))), "PNG", exif=exif)
+    assert data.index(b"eXIf") < data.index(b"IDAT")  # where Pillow writes it
+    with Image.open(io.BytesIO(data)) as image:
+        assert header_orientation(image) == 6
+    loaded = load_image(data)
+    assert (loaded.width, loaded.height) == loaded.image.size == (32, 64)
+    assert np.asarray(loaded.image)[5, 16, 0] > 200  # the red left half is on top
+
+
+def test_png_orientation_never_decodes_the_pixels() -> None:
+    # 12000 x 12000 px declared, a few bytes of pixel data: reading the orientation
+    # must not decode (Pillow would allocate 576 MB and then fail on the short data).
+    with Image.open(io.BytesIO(_png_header(12_000, 12_000))) as image:
+        assert header_orientation(image) == 1
 
 
 def test_decompression_bomb_is_refused_before_decoding(tmp_path: Path) -> None:
