@@ -23,6 +23,7 @@ from app.headers import install_http_middleware
 from app.imagebudget import MB, ImageMemoryBudget
 from app.jobs.events import JobEventHub
 from app.jobs.service import install_reaper
+from app.memory import map_images_from_the_system
 from app.ratelimit import RateLimiter
 from app.storage import get_storage
 
@@ -53,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if not settings.secret_key:
         settings = settings.model_copy(update={"secret_key": _stored_secret_key(settings)})
     configure_logging(settings.log_level)
+    map_images_from_the_system()
     app = FastAPI(
         title="Seagrass survey service",
         version="0.1.0",

@@ -1,9 +1,17 @@
-"""Hand freed heap memory back to the system (glibc only).
+"""Where decoded images live, and handing freed heap memory back to the system.
 
-Large buffers freed together (a burst of big image decodes) can stay in the process's
-resident memory: glibc returns only the free top of each heap on its own. The image
-memory budget calls ``give_back_freed_memory`` when it empties after large decodes.
-The process keeps glibc's default heap settings otherwise.
+Pillow keeps a decoded image in blocks (16 MiB by default). Once a few such blocks were
+freed, glibc serves the next ones from its heaps, and ``calloc`` then clears them while
+Pillow holds the GIL: hundreds of milliseconds for a 144-megapixel image, during which
+no other request of the process runs. ``map_images_from_the_system`` makes the blocks
+larger than glibc's biggest heap allocation (32 MiB on 64-bit), so each block of a large
+image is mapped from the system: it arrives cleared, and it is returned the moment the
+image is freed. Images under a block's size are allocated as before.
+
+Other large buffers freed together can still stay in the process's resident memory:
+glibc returns only the free top of each heap on its own. The image memory budget calls
+``give_back_freed_memory`` when it empties after large decodes, the worker after each
+job. The process keeps glibc's default heap settings otherwise.
 """
 
 from __future__ import annotations
@@ -14,7 +22,18 @@ import functools
 import logging
 from collections.abc import Callable
 
+from PIL import Image
+
 log = logging.getLogger(__name__)
+
+# Above glibc's largest mmap threshold (DEFAULT_MMAP_THRESHOLD_MAX, 32 MiB on 64-bit).
+IMAGE_BLOCK_BYTES = 64 * 1024 * 1024
+
+
+def map_images_from_the_system() -> None:
+    """Allocate decoded images in blocks that glibc always maps from the system (see
+    the module's docstring). Pillow's block size is per process: call it at start."""
+    Image.core.set_block_size(IMAGE_BLOCK_BYTES)
 
 
 @functools.cache

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
 from app.installation.service import describe_device, forget_worker, record_heartbeat
-from app.memory import give_back_freed_memory
+from app.memory import give_back_freed_memory, map_images_from_the_system
 from app.models import load_all_models
 from app.queue import ensure_embedded_folders, make_celery
 
@@ -28,6 +28,7 @@ log = logging.getLogger("worker")
 
 # Every table on the metadata, so foreign keys between domains resolve.
 load_all_models()
+map_images_from_the_system()
 settings = get_settings()
 ensure_embedded_folders(settings)
 app = make_celery(settings, "seagrass")

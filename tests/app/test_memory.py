@@ -8,8 +8,11 @@ import sys
 import textwrap
 
 import pytest
+from PIL import Image
 
 from app import memory
+from app.config import Settings
+from app.main import create_app
 
 # Many heap blocks freed together, except the last one, which pins the top of the heap
 # (so glibc's own trimming of the free top cannot give any of it back).
@@ -65,3 +68,41 @@ def test_the_c_library_is_looked_up_once(monkeypatch: pytest.MonkeyPatch) -> Non
     for _ in range(3):
         memory.give_back_freed_memory()
     assert len(lookups) == 1
+
+
+# A large image decoded and dropped: with its blocks mapped from the system, the
+# memory is returned when the image is freed, with no trim.
+DECODE_THEN_DROP = textwrap.dedent(
+    """
+    from pathlib import Path
+    from PIL import Image
+    from app.memory import map_images_from_the_system
+    def rss_mb():
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    map_images_from_the_system()
+    warm = Image.new("RGB", (64, 64))
+    before = rss_mb()
+    for _ in range(3):
+        image = Image.new("RGB", (6000, 6000), (20, 110, 70))  # 144 MB of pixels
+        held = rss_mb()
+        del image
+    print(held - before, rss_mb() - before)
+    """
+)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc mmap threshold")
+def test_large_images_are_returned_when_freed() -> None:
+    done = subprocess.run(
+        [sys.executable, "-c", DECODE_THEN_DROP], capture_output=True, text=True, check=True
+    )
+    held, left = (float(v) for v in done.stdout.split())
+    assert held > 100  # the image was resident
+    assert left < 20  # and went back with it
+
+
+def test_the_service_maps_image_blocks_from_the_system(settings: Settings) -> None:
+    create_app(settings)
+    assert Image.core.get_block_size() == memory.IMAGE_BLOCK_BYTES
