@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import datetime as dt
 import enum
+import hashlib
+import json
 from typing import Any
 
 from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, String, Text
@@ -21,6 +23,12 @@ class JobState(enum.StrEnum):
 
 
 FINISHED_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.cancelled})
+
+
+def inputs_key(inputs: dict[str, Any]) -> str:
+    """The digest of a job's inputs stored in ``Job.inputs_key`` (canonical JSON)."""
+    text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 class JobKind(enum.StrEnum):
@@ -41,6 +49,7 @@ class Job(Base):
         Index("ix_jobs_project_id_state", "project_id", "state"),
         Index("ix_jobs_project_id_updated_at", "project_id", "updated_at"),
         Index("ix_jobs_state_heartbeat_at", "state", "heartbeat_at"),
+        Index("ix_jobs_project_id_kind_inputs_key", "project_id", "kind", "inputs_key"),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -58,6 +67,9 @@ class Job(Base):
     heartbeat_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     inputs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # A digest of ``inputs`` (inputs_key()), so that finding a queued twin of a new
+    # job is one indexed lookup, not a scan of every queued job's inputs.
+    inputs_key: Mapped[str | None] = mapped_column(String(64), nullable=True)
     result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_by: Mapped[int | None] = mapped_column(
         ForeignKey("users.id", ondelete="SET NULL"), nullable=True

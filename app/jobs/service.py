@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, get_settings
 from app.db import utcnow
-from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
+from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState, inputs_key
 from app.queue import QueueClient, QueueUnavailable
 
 log = logging.getLogger(__name__)
@@ -147,6 +147,7 @@ def identical_job(
         select(Job).where(
             Job.project_id == project_id,
             Job.kind == kind,
+            Job.inputs_key == inputs_key(inputs),
             Job.state.in_((JobState.queued.value, JobState.running.value)),
         )
     ):
@@ -215,6 +216,7 @@ def create_job(
         kind=kind,
         state=JobState.queued.value,
         inputs=inputs,
+        inputs_key=inputs_key(inputs),
         created_by=user_id,
         celery_task_id=str(uuid.uuid4()),
         exclusive_key=key,

@@ -15,8 +15,11 @@ from sqlalchemy import inspect, text
 from sqlalchemy.engine import make_url
 
 from app import migrate
-from app.db import create_db_engine
+from app.auth.models import User
+from app.db import create_db_engine, make_sessionmaker
+from app.jobs.models import Job, inputs_key
 from app.models import load_all_models
+from app.projects.models import Project
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -69,6 +72,32 @@ def test_upgrade_downgrade_round_trip(empty_database: str) -> None:
     assert _tables(empty_database) == set()
     migrate.upgrade(empty_database)
     assert _diff(empty_database) == []
+
+
+def test_job_inputs_key_is_filled_for_active_jobs(empty_database: str) -> None:
+    """0009 gives queued and running jobs made before it their inputs digest, the one
+    the service looks twins up by."""
+    migrate.upgrade(empty_database)
+    inputs = {"model_version_id": 3, "image_ids": [5, 9], "skip_existing": True}
+    engine = create_db_engine(empty_database)
+    try:
+        with make_sessionmaker(engine)() as session:
+            user = User(email="owner@example.org", display_name="owner")
+            session.add(user)
+            session.flush()
+            project = Project(name="p", classes=[], prompts={}, created_by=user.id)
+            session.add(project)
+            session.flush()
+            for state in ("queued", "running", "succeeded"):
+                session.add(Job(project_id=project.id, kind="predict", state=state, inputs=inputs))
+            session.commit()
+        migrate.downgrade(empty_database, "0008_image_folder")
+        migrate.upgrade(empty_database)
+        with engine.connect() as connection:
+            keys = dict(connection.execute(text("SELECT state, inputs_key FROM jobs")).all())
+    finally:
+        engine.dispose()
+    assert keys == {"queued": inputs_key(inputs), "running": inputs_key(inputs), "succeeded": None}
 
 
 def test_first_revision_is_0001_initial() -> None:
