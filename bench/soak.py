@@ -63,6 +63,7 @@ from ml.device import cpu_model  # noqa: E402
 PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
 STREAMS_PER_VIEWER = 10
+LISTING_WINDOW_S = 30
 
 
 # ------------------------------------------------------------------ inputs
@@ -185,12 +186,18 @@ def _children(pid: int) -> list[int]:
     return found
 
 
+# A process's depth under `seagrass serve` -> what it is.
+ROLES = ("API", "worker", "worker child")
+
+
 def memory_kib(pid: int) -> dict[str, int]:
     """Resident memory in KiB of the server and every process under it (its embedded
-    worker and that worker's children): VmRSS summed, and how many processes."""
-    total, count, pending = 0, 0, [pid]
+    worker and that worker's children): VmRSS summed, how many processes, and VmRSS by
+    role (ROLES)."""
+    found = {"VmRSS": 0, "processes": 0, **dict.fromkeys(ROLES, 0)}
+    pending = [(pid, 0)]
     while pending:
-        current = pending.pop()
+        current, depth = pending.pop()
         try:
             status = Path(f"/proc/{current}/status").read_text()
         except OSError:
@@ -198,10 +205,11 @@ def memory_kib(pid: int) -> dict[str, int]:
         for line in status.splitlines():
             key, _, rest = line.partition(":")
             if key == "VmRSS":
-                total += int(rest.split()[0])
-        count += 1
-        pending.extend(_children(current))
-    return {"VmRSS": total, "processes": count}
+                found["VmRSS"] += int(rest.split()[0])
+                found[ROLES[min(depth, len(ROLES) - 1)]] += int(rest.split()[0])
+        found["processes"] += 1
+        pending.extend((child, depth + 1) for child in _children(current))
+    return found
 
 
 # ------------------------------------------------------------------ load
@@ -212,6 +220,9 @@ class Stats:
         self.latencies: dict[str, list[float]] = defaultdict(list)
         self.statuses: dict[str, Counter[int]] = defaultdict(Counter)
         self.outcomes: Counter[str] = Counter()
+        # Image-list latencies by LISTING_WINDOW_S of load: does the wait grow as the
+        # project fills up?
+        self.listing_windows: dict[int, list[float]] = defaultdict(list)
 
     async def call(self, route: str, send: Any) -> httpx.Response | None:
         started = time.perf_counter()
@@ -406,12 +417,16 @@ async def watch_loop_lag(stats: Stats, deadline: float) -> None:
         stats.latencies["(load client loop lag)"].append(time.perf_counter() - asked - 0.05)
 
 
-async def _list_images(base: str, token: str, pid: int, duration: float) -> list[tuple[int, float]]:
-    """(status, seconds) of each listing; status -1 for a connection error."""
-    timed: list[tuple[int, float]] = []
+async def _list_images(
+    base: str, token: str, pid: int, duration: float
+) -> list[tuple[int, float, float]]:
+    """(status, seconds, seconds into the load) of each listing; status -1 for a
+    connection error."""
+    timed: list[tuple[int, float, float]] = []
     async with httpx.AsyncClient(
         base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=120
     ) as client:
+        begun = time.perf_counter()
         deadline = time.monotonic() + duration
         while time.monotonic() < deadline:
             started = time.perf_counter()
@@ -420,7 +435,7 @@ async def _list_images(base: str, token: str, pid: int, duration: float) -> list
                 status = response.status_code
             except httpx.HTTPError:
                 status = -1
-            timed.append((status, time.perf_counter() - started))
+            timed.append((status, time.perf_counter() - started, started - begun))
             await asyncio.sleep(0.05)
     return timed
 
@@ -448,12 +463,13 @@ class ListingProbe:
         self._theirs.close()
 
     async def collect(self, stats: Stats) -> None:
-        timed: list[tuple[int, float]] = await asyncio.to_thread(self.ours.recv)
+        timed: list[tuple[int, float, float]] = await asyncio.to_thread(self.ours.recv)
         self.process.join()
-        for status, seconds in timed:
+        for status, seconds, into in timed:
             stats.statuses["GET images"][status] += 1
             if status > 0:
                 stats.latencies["GET images"].append(seconds)
+                stats.listing_windows[int(into // LISTING_WINDOW_S)].append(seconds)
 
 
 async def soak(
@@ -555,6 +571,13 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
         f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
         f"(after/before {after / before:.2f}, target <= 1.2)"
     )
+    print(
+        "  by process, before -> after (MiB): "
+        + ", ".join(
+            f"{role} {result['before'][role] / 1024:.0f} -> {result['after'][role] / 1024:.0f}"
+            for role in ROLES
+        )
+    )
     lag = stats.latencies.get("(load client loop lag)", [])
     if lag:
         print(
@@ -567,6 +590,12 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
             f"image-list p99 with streams open: {_pct(image_lat, 0.99) * 1000:.1f} ms "
             "(target < 100)"
         )
+        windows = ", ".join(
+            f"{n * LISTING_WINDOW_S}-{(n + 1) * LISTING_WINDOW_S} s: "
+            f"{_pct(values, 0.99) * 1000:.0f}"
+            for n, values in sorted(stats.listing_windows.items())
+        )
+        print(f"  p99 ms by {LISTING_WINDOW_S} s of load: {windows}")
     print(f"5xx responses: {errors_5xx} (target 0); server still running: {alive}")
 
 
