@@ -77,10 +77,17 @@ def _escape_like(value: str) -> str:
     return value.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
 
 
+# The image columns a page lists (ImageRead's stored fields), read as plain rows: making
+# an ORM object of each image took most of a listing's time.
+_LISTED_COLUMNS = tuple(
+    getattr(Image, name) for name in ImageRead.model_fields if name in Image.__table__.c
+)
+
+
 def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
     cells = _cells_count().label("cells_reviewed")
     query = (
-        select(Image, ImageLabel.label, cells)
+        select(*_LISTED_COLUMNS, ImageLabel.label.label("label"), cells)
         .outerjoin(ImageLabel, ImageLabel.image_id == Image.id)
         .where(Image.project_id == project.id)
     )
@@ -135,15 +142,22 @@ def review_state(cells: int, total: int) -> ReviewState:
     return "reviewed" if cells >= total else "partly"
 
 
+def _review_fields(project: Project, label: int | None, cells: int) -> dict[str, Any]:
+    """What ImageRead adds to an image's own columns."""
+    return {
+        "label": label,
+        "label_name": (
+            project.class_names[label]
+            if label is not None and label < len(project.classes)
+            else None
+        ),
+        "cells_reviewed": cells,
+        "review_state": review_state(cells, project.grid_rows * project.grid_cols),
+    }
+
+
 def _read(project: Project, image: Image, label: int | None, cells: int) -> ImageRead:
-    out = ImageRead.model_validate(image)
-    out.label = label
-    out.label_name = (
-        project.class_names[label] if label is not None and label < len(project.classes) else None
-    )
-    out.cells_reviewed = cells
-    out.review_state = review_state(cells, project.grid_rows * project.grid_cols)
-    return out
+    return ImageRead.model_validate(image).model_copy(update=_review_fields(project, label, cells))
 
 
 def parse_cursor(cursor: str | None) -> int:
@@ -159,8 +173,13 @@ def list_images(
 ) -> ImagePage:
     after = parse_cursor(cursor)
     query = _filtered(project, filters).where(Image.id > after).order_by(Image.id).limit(limit + 1)
-    rows = session.execute(query).all()
-    items = [_read(project, image, label, cells or 0) for image, label, cells in rows[:limit]]
+    rows = session.execute(query).mappings().all()
+    items = [
+        ImageRead.model_validate(
+            {**row, **_review_fields(project, row["label"], row["cells_reviewed"] or 0)}
+        )
+        for row in rows[:limit]
+    ]
     next_cursor = str(items[-1].id) if len(rows) > limit and items else None
     return ImagePage(items=items, next_cursor=next_cursor)
 
