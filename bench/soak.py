@@ -472,6 +472,17 @@ class ListingProbe:
                 stats.listing_windows[int(into // LISTING_WINDOW_S)].append(seconds)
 
 
+async def wait_for_jobs(client: httpx.AsyncClient, pid: int, timeout_s: float) -> None:
+    """Wait until the project has jobs and none is queued or running."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        jobs = (await client.get(f"/api/v1/projects/{pid}/jobs")).json()["items"]
+        if jobs and all(job["state"] not in ("queued", "running") for job in jobs):
+            return
+        await asyncio.sleep(0.5)
+    print(f"warning: the warm-up's jobs did not finish in {timeout_s:.0f} s", file=sys.stderr)
+
+
 async def soak(
     args: argparse.Namespace, base: str, seeded: dict[str, Any], server_pid: int
 ) -> dict[str, Any]:
@@ -496,6 +507,9 @@ async def soak(
         image_id = up.json()["files"][0]["image_id"]
         await warm.get(f"/api/v1/images/{image_id}/thumbnail")
         await warm.get(f"/api/v1/projects/{pid}/images")
+        # The upload queued predictions: once the worker ran them, it holds its models
+        # too, and what it keeps cached is not counted as memory the load left behind.
+        await wait_for_jobs(warm, pid, timeout_s=300)
     await asyncio.sleep(5)
     before = memory_kib(server_pid)
     stop = asyncio.Event()

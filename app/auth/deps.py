@@ -64,10 +64,14 @@ def check_csrf(request: Request, settings: Settings, session_cookie: str) -> Non
         raise HTTPException(403, f"missing or wrong {CSRF_HEADER} header (CSRF protection)")
 
 
-async def current_user(user: User | None = Depends(optional_user)) -> User:
+def _logged_in(user: User | None) -> User:
     if user is None:
         raise _unauthorised("not logged in: send 'Authorization: Bearer <token>' or log in")
     return user
+
+
+async def current_user(user: User | None = Depends(optional_user)) -> User:
+    return _logged_in(user)
 
 
 CurrentUser = Annotated[User, Depends(current_user)]
@@ -103,9 +107,14 @@ def check_project(session: Session, user: User, project_id: int, minimum: Role) 
 
 
 def require_role(minimum: Role) -> Callable[..., ProjectAccess]:
-    """Dependency for routes with a ``project_id`` path parameter."""
+    """Dependency for routes with a ``project_id`` path parameter. It authenticates the
+    caller itself rather than through CurrentUser: FastAPI runs each sync dependency
+    in its thread pool, and on a busy server every hop waits for a thread and the GIL."""
 
-    def dependency(project_id: DbId, user: CurrentUser, session: SessionDep) -> ProjectAccess:
+    def dependency(
+        project_id: DbId, request: Request, session: SessionDep, settings: SettingsDep
+    ) -> ProjectAccess:
+        user = _logged_in(optional_user(request, session, settings))
         return check_project(session, user, project_id, minimum)
 
     return dependency

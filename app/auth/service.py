@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import delete, func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
 from app.db import utcnow
@@ -168,7 +168,12 @@ def create_api_token(
 
 
 def user_for_api_token(session: Session, plain: str) -> User | None:
-    token = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_secret(plain)))
+    # The user in the same query: this runs on every API request.
+    token = session.scalar(
+        select(ApiToken)
+        .options(joinedload(ApiToken.user))
+        .where(ApiToken.token_hash == hash_secret(plain))
+    )
     now = utcnow()
     if token is None or token.revoked_at is not None or not token.user.is_active:
         return None
@@ -221,7 +226,9 @@ def create_browser_session(session: Session, user: User, days: int) -> str:
 
 def user_for_browser_session(session: Session, plain: str) -> User | None:
     row = session.scalar(
-        select(BrowserSession).where(BrowserSession.token_hash == hash_secret(plain))
+        select(BrowserSession)
+        .options(joinedload(BrowserSession.user))
+        .where(BrowserSession.token_hash == hash_secret(plain))
     )
     if row is None or row.expires_at <= utcnow() or not row.user.is_active:
         return None
