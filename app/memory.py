@@ -3,10 +3,11 @@
 Pillow keeps a decoded image in blocks (16 MiB by default). Once a few such blocks were
 freed, glibc serves the next ones from its heaps, and ``calloc`` then clears them while
 Pillow holds the GIL: tens of milliseconds for a 144-megapixel image, more when several
-decode at once, and no other request of the process runs meanwhile. ``map_images_from_the_system`` makes the blocks
-larger than glibc's biggest heap allocation (32 MiB on 64-bit), so each block of a large
-image is mapped from the system: it arrives cleared, and it is returned the moment the
-image is freed. Images under a block's size are allocated as before.
+decode at once, and no other request of the process runs meanwhile.
+``map_images_from_the_system`` makes the blocks larger than glibc's biggest heap
+allocation (32 MiB on 64-bit), so each block of a large image is mapped from the
+system: it arrives cleared, and it is returned the moment the image is freed. Images
+under a block's size are allocated as before.
 
 Other large buffers freed together can still stay in the process's resident memory:
 glibc returns only the free top of each heap on its own. The image memory budget calls
