@@ -29,6 +29,8 @@ _TRANSPOSE = {
     7: Image.Transpose.TRANSVERSE,
     8: Image.Transpose.ROTATE_90,
 }
+# Orientations shown a quarter turn from how they are stored: width and height swap.
+_QUARTER_TURNS = frozenset({5, 6, 7, 8})
 
 
 @dataclass
@@ -53,6 +55,13 @@ def header_orientation(image: Image.Image) -> int:
         return 1
     orientation = image.getexif().get(0x0112, 1)
     return orientation if isinstance(orientation, int) and 1 <= orientation <= 8 else 1
+
+
+def upright_size(image: Image.Image) -> tuple[int, int]:
+    """Width and height of an opened image as shown upright (header_orientation
+    applied), never decoding the pixels."""
+    width, height = image.size
+    return (height, width) if header_orientation(image) in _QUARTER_TURNS else (width, height)
 
 
 def _describe(source: ImageSource) -> str:
@@ -92,10 +101,10 @@ def load_image(
                     "(possible decompression bomb)"
                 )
             orientation = header_orientation(image)
-            if orientation in (5, 6, 7, 8):
+            if orientation in _QUARTER_TURNS:
                 width, height = height, width
             if reduce_to is not None:
-                target = reduce_to if orientation not in (5, 6, 7, 8) else reduce_to[::-1]
+                target = reduce_to if orientation not in _QUARTER_TURNS else reduce_to[::-1]
             if reduce_to is not None and image.format == "JPEG":
                 image.draft("RGB", target)
             image.load()

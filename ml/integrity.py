@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 
 from ml.errors import ImageError
-from ml.imageio import DEFAULT_MAX_PIXELS, header_orientation, load_image
+from ml.imageio import DEFAULT_MAX_PIXELS, load_image, upright_size
 
 Checked = Literal["structure", "decoded"]
 # A whole file in memory: bytes, or a view of a buffer the caller reuses.
@@ -152,12 +152,11 @@ def check_structure(data: Bytes, image_format: str, name: str = "uploaded image"
 def _header(data: Bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
     try:
         with Image.open(_reader(data)) as image:
-            width, height = image.size
             image_format = image.format or ""
             try:
-                orientation = header_orientation(image)
+                width, height = upright_size(image)
             except Exception:  # unreadable EXIF: the structure check or decode decides
-                orientation = 1
+                width, height = image.size
     except Image.DecompressionBombError as exc:
         raise ImageError(f"{name}: too many pixels (decompression bomb): {exc}") from exc
     except Exception:  # Pillow raises many types; the decode gives the one-line reason
@@ -167,8 +166,6 @@ def _header(data: Bytes, name: str, max_pixels: int) -> tuple[int, int, str]:
             f"{name}: {width}x{height} px exceeds the limit of {max_pixels:,} pixels "
             "(possible decompression bomb)"
         )
-    if orientation in (5, 6, 7, 8):
-        width, height = height, width
     return width, height, image_format
 
 

@@ -19,7 +19,7 @@ from PIL import Image
 
 from app.storage.base import Storage, validate_key
 from ml.errors import ImageError
-from ml.imageio import header_orientation, load_image
+from ml.imageio import load_image, upright_size
 
 DerivativeKind = Literal["thumb", "display"]
 DERIVATIVE_VERSION = 1
@@ -44,13 +44,9 @@ def _oriented_size(storage: Storage, key: str) -> tuple[int, int]:
     with storage.open(key) as handle:
         try:
             with Image.open(handle) as image:
-                width, height = image.size
-                orientation = header_orientation(image)
+                return upright_size(image)
         except Exception as exc:  # Pillow raises many types for bad input
             raise ImageError(f"stored object {key}: not a decodable image ({exc})") from exc
-    if orientation in (5, 6, 7, 8):
-        width, height = height, width
-    return width, height
 
 
 def render_derivative(storage: Storage, source_key: str, kind: DerivativeKind) -> bytes:

@@ -70,6 +70,8 @@ def test_the_c_library_is_looked_up_once(monkeypatch: pytest.MonkeyPatch) -> Non
     assert len(lookups) == 1
 
 
+PILLOW_DEFAULT_BLOCK = 16 * 1024 * 1024
+
 # A large image decoded and dropped: with its blocks mapped from the system, the
 # memory is returned when the image is freed, with no trim.
 DECODE_THEN_DROP = textwrap.dedent(
@@ -104,5 +106,9 @@ def test_large_images_are_returned_when_freed() -> None:
 
 
 def test_the_service_maps_image_blocks_from_the_system(settings: Settings) -> None:
-    create_app(settings)
-    assert Image.core.get_block_size() == memory.IMAGE_BLOCK_BYTES
+    Image.core.set_block_size(PILLOW_DEFAULT_BLOCK)  # as a fresh process starts
+    try:
+        create_app(settings)
+        assert Image.core.get_block_size() == memory.IMAGE_BLOCK_BYTES
+    finally:
+        memory.map_images_from_the_system()
