@@ -383,7 +383,10 @@ def test_metadata_edited_in_the_gallery(
     edited = sorted(images, key=lambda i: i["original_filename"])[:3]
     assert all(i["site"] == "Seawall" and i["latitude"] == -27.385 for i in edited)
     assert all(i["longitude"] is not None for i in edited), "fields left empty are kept"
-    assert page.locator(".tile .site:has-text('Seawall')").count() == 3
+    # The gallery redraws after the dialog closes; count() does not wait for it.
+    seawall = page.locator(".tile .site:has-text('Seawall')")
+    seawall.nth(2).wait_for()
+    assert seawall.count() == 3
     # One image: its values are shown and can be cleared.
     page.click("#select-none")
     page.locator(".tile[data-index='0']").click()
