@@ -40,8 +40,9 @@ from ml.bundle import load_bundle, new_bundle, save_bundle  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from ml.ensemble import ensemble_logits  # noqa: E402
 from ml.imageio import load_image  # noqa: E402
+from ml.inference_plan import candidate_variants  # noqa: E402
 from ml.labels import CellLabel, write_cell_labels  # noqa: E402
-from ml.predict import InferenceNetwork, Predictor, resolve_dtype  # noqa: E402
+from ml.predict import InferenceNetwork, Predictor  # noqa: E402
 from ml.training.common import Progress  # noqa: E402
 from ml.training.seaclip import train_seaclip  # noqa: E402
 from ml.training.seafeats import train_seafeats  # noqa: E402
@@ -210,7 +211,13 @@ def inference_stage(args: argparse.Namespace, work: Path, device: torch.device) 
         say(f"JPEG decode on the GPU (nvjpeg, batch {len(data)}): {gpu_decode:.1f} images/s")
 
     for compile in (False, True) if device.type == "cuda" and not args.no_compile else (False,):
-        predictor = Predictor(bundles, device=device, patch_size=None, compile=compile)
+        predictor = Predictor(
+            bundles,
+            device=device,
+            patch_size=None,
+            compile=compile,
+            plan_cache=work / "plans.json",  # measure here, not a cached choice
+        )
         loaded = [predictor.load(j) for j in jpegs]
 
         def predict_all(predictor: Predictor = predictor, loaded: list[Any] = loaded) -> None:
@@ -220,40 +227,38 @@ def inference_stage(args: argparse.Namespace, work: Path, device: torch.device) 
         rate = timed_rate(predict_all, len(loaded), device, args.runs)
         say(
             f"(a) Predictor, two models, native resolution, decoded photos, "
-            f"{predictor.describe()['precision']}, compile={compile}: {rate:.1f} images/s"
-            + peak_memory(device)
+            f"ran {'/'.join(sorted(predictor.variants_used()))}, compile={compile}: "
+            f"{rate:.1f} images/s" + peak_memory(device)
         )
 
-    # (b) the networks alone on batches already on the device: the GPU's ceiling.
-    dtype = resolve_dtype("auto", device)
-    networks = [
-        InferenceNetwork(
-            b, path=b.meta.inference_path, rows=ROWS, cols=COLS, dtype=dtype, autocast=False
-        )
-        .to(device)
-        .eval()
-        for b in bundles
-    ]
+    # (b) the networks alone on batches already on the device: the GPU's ceiling, for
+    # each precision and layout the Predictor would measure on this device.
     batch = torch.randint(
         0, 256, (args.batch, 3, args.height, args.width), dtype=torch.uint8, device=device
     )
     cell_h, cell_w = args.height // ROWS, args.width // COLS
+    for variant in candidate_variants("auto", device):
+        networks = [
+            InferenceNetwork(b, path=b.meta.inference_path, rows=ROWS, cols=COLS, variant=variant)
+            .to(device)
+            .eval()
+            for b in bundles
+        ]
 
-    def both() -> None:
-        with torch.inference_mode():
-            whole = networks[0](batch.contiguous(memory_format=torch.channels_last))
-            cells = batch.unfold(2, cell_h, cell_h).unfold(3, cell_w, cell_w)
-            cells = cells.permute(0, 2, 3, 1, 4, 5).reshape(-1, 3, cell_h, cell_w)
-            patch = networks[1](cells.contiguous(memory_format=torch.channels_last))
-            ensemble_logits([whole, patch])
+        def both(networks: list[InferenceNetwork] = networks) -> None:
+            with torch.inference_mode():
+                whole = networks[0](batch)
+                cells = batch.unfold(2, cell_h, cell_h).unfold(3, cell_w, cell_w)
+                cells = cells.permute(0, 2, 3, 1, 4, 5).reshape(-1, 3, cell_h, cell_w)
+                ensemble_logits([whole, networks[1](cells)])
 
-    rate = timed_rate(both, args.batch, device, args.runs)
-    verdict = "meets" if rate >= GOAL_IMAGES_PER_S else "misses"
-    say(
-        f"(b) two networks on uint8 batches of {args.batch} on the device, "
-        f"{'fp32' if dtype is None else str(dtype).removeprefix('torch.')}: {rate:.1f} images/s "
-        f"({verdict} the goal of {GOAL_IMAGES_PER_S:.0f})" + peak_memory(device)
-    )
+        rate = timed_rate(both, args.batch, device, args.runs)
+        verdict = "meets" if rate >= GOAL_IMAGES_PER_S else "misses"
+        say(
+            f"(b) two networks on uint8 batches of {args.batch} on the device, "
+            f"{variant.name}: {rate:.1f} images/s "
+            f"({verdict} the goal of {GOAL_IMAGES_PER_S:.0f})" + peak_memory(device)
+        )
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
