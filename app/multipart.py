@@ -143,7 +143,10 @@ class MultipartReader:
 
     def finish(self) -> None:
         """The body is complete: it must have ended with its closing boundary."""
-        self._parser.finalize()
+        try:
+            self._parser.finalize()  # newer python-multipart raises on a body it never parsed
+        except MultipartParseError as exc:
+            raise BodyRefused(400, f"malformed multipart body: {exc}") from exc
         if not self.ended:
             raise BodyRefused(400, "multipart body ended before its closing boundary")
 
