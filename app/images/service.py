@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,17 +22,10 @@ from app.images.schemas import (
 )
 from app.labels.models import ImageLabel, PatchLabel
 from app.labels.schemas import CellRead
+from app.predictions.models import Prediction
 from app.projects.models import Project
 from app.storage import Storage
 from app.storage.derivatives import LONG_SIDE, derivative_key
-
-
-def _prediction_model() -> Any | None:
-    """The workers' Prediction model, when that domain is installed."""
-    try:
-        return importlib.import_module("app.predictions.models").Prediction
-    except ModuleNotFoundError:
-        return None
 
 
 def image_access(
@@ -110,29 +102,18 @@ def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
         query = query.where(_cells_count().between(1, total - 1))
     elif filters.review == "reviewed":
         query = query.where(_cells_count() >= total)
-    prediction = _prediction_model()
-    wants_prediction = (
+    if (
         filters.has_prediction is not None
         or filters.uncertainty_min is not None
         or filters.uncertainty_max is not None
-    )
-    if wants_prediction:
-        if prediction is None:
-            # No predictions can exist yet: only "has_prediction=false" matches anything.
-            if (
-                filters.has_prediction is not False
-                or filters.uncertainty_min is not None
-                or (filters.uncertainty_max is not None)
-            ):
-                query = query.where(Image.id.is_(None))
-        else:
-            condition = prediction.image_id == Image.id
-            if filters.uncertainty_min is not None:
-                condition = and_(condition, prediction.uncertainty >= filters.uncertainty_min)
-            if filters.uncertainty_max is not None:
-                condition = and_(condition, prediction.uncertainty <= filters.uncertainty_max)
-            found = exists().where(condition)
-            query = query.where(not_(found) if filters.has_prediction is False else found)
+    ):
+        condition = Prediction.image_id == Image.id
+        if filters.uncertainty_min is not None:
+            condition = and_(condition, Prediction.uncertainty >= filters.uncertainty_min)
+        if filters.uncertainty_max is not None:
+            condition = and_(condition, Prediction.uncertainty <= filters.uncertainty_max)
+        found = exists().where(condition)
+        query = query.where(not_(found) if filters.has_prediction is False else found)
     return query
 
 
