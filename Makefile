@@ -27,7 +27,7 @@ lint: install
 	$(BIN)/ruff format --check app worker ml tests bench
 
 typecheck: install
-	$(BIN)/mypy app worker ml
+	$(BIN)/mypy app worker ml bench
 
 pytest: install
 	bash tests/ensure_services.sh

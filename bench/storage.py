@@ -46,11 +46,12 @@ from app import migrate  # noqa: E402
 from app.auth import service as auth_service  # noqa: E402
 from app.config import Settings, get_settings  # noqa: E402
 from app.db import create_db_engine, make_sessionmaker  # noqa: E402
+from app.flows.exporting import run_export  # noqa: E402
+from app.flows.predicting import run_predict  # noqa: E402
 from app.jobs.models import Job  # noqa: E402
 from app.jobs.service import run_job  # noqa: E402
 from app.main import create_app  # noqa: E402
-from app.modelversions import service as models  # noqa: E402
-from app.predictions import service as predictions  # noqa: E402
+from app.serving.predictors import process_cache  # noqa: E402
 from app.storage import Storage, get_storage  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from tests.app.helpers import multipart, multipart_headers  # noqa: E402
@@ -191,7 +192,7 @@ def bench_jobs(
         version = add_model_version(session, store, root, survey.project_id, status="active")
 
     def predict(run: int) -> float:
-        models._PREDICTORS.clear()  # the bundle is fetched from the store every run
+        process_cache().clear()  # the bundle is fetched from the store every run
         job_id = new_job(
             factory,
             survey.project_id,
@@ -199,7 +200,7 @@ def bench_jobs(
             {"model_version_id": version.id, "skip_existing": False},
         )
         started = time.perf_counter()
-        state = run_job(factory, job_id, predictions.run_predict, settings)
+        state = run_job(factory, job_id, run_predict, settings)
         elapsed = time.perf_counter() - started
         with factory() as session:
             job = session.get(Job, job_id)
@@ -210,7 +211,7 @@ def bench_jobs(
     def export(run: int) -> float:
         job_id = new_job(factory, survey.project_id, "export", {"format": "cells"})
         started = time.perf_counter()
-        state = run_job(factory, job_id, models.run_export, settings)
+        state = run_job(factory, job_id, run_export, settings)
         with factory() as session:
             job = session.get(Job, job_id)
             assert state == "succeeded" and job is not None and job.result, (state, job)
