@@ -125,6 +125,13 @@ RECIPES: dict[str, Recipe] = {
         "the default (refined templates), encoder lr 1e-5 (the paper's)",
         {**EFFNET, "refine_rounds": 20, "encoder_lr": 1e-5},
     ),
+    "effnet-imagenet-refined-5ep": Recipe(
+        "the default (refined templates), 5 epochs", {**EFFNET, "refine_rounds": 20, "epochs": 5}
+    ),
+    "effnet-imagenet-refined-20ep": Recipe(
+        "the default (refined templates), 20 epochs",
+        {**EFFNET, "refine_rounds": 20, "epochs": 20},
+    ),
     "effnet-imagenet-refined-1": Recipe(
         "EfficientNet-Lite0 ImageNet, one template rebuild per epoch",
         {**EFFNET, "refine_rounds": 1},
