@@ -11,10 +11,11 @@ export function imageUrl(id, kind = "thumbnail") {
 /**
  * Every image of a project matching `filters`, page by page (keyset cursor). Calls
  * onPage(itemsSoFar, done) after each page so screens can render while it loads.
+ * `afterId` lists only images stored after that one (ids grow with every upload).
  */
-export async function loadImages(pid, filters = {}, onPage = () => {}, signal) {
+export async function loadImages(pid, filters = {}, onPage = () => {}, signal, afterId = null) {
   const items = [];
-  let cursor = null;
+  let cursor = afterId === null ? null : String(afterId);
   for (;;) {
     const data = await api.get(`/projects/${pid}/images`, { query: { ...filters, limit: PAGE_LIMIT, cursor }, signal });
     items.push(...data.items);
@@ -22,6 +23,23 @@ export async function loadImages(pid, filters = {}, onPage = () => {}, signal) {
     onPage(items, !cursor);
     if (!cursor) return items;
   }
+}
+
+// An upload going on in the background tells the screen on show which images it stored
+// or tagged, so the gallery grows as files arrive instead of waiting for a reload.
+const IMAGES_CHANGED = "seagrass:images-changed";
+
+export function announceImagesChanged(pid, ids) {
+  if (ids.length) window.dispatchEvent(new CustomEvent(IMAGES_CHANGED, { detail: { pid, ids } }));
+}
+
+/** Calls fn(ids) when images of project `pid` were stored or tagged; returns the unsubscribe. */
+export function onImagesChanged(pid, fn) {
+  const listener = (event) => {
+    if (event.detail.pid === pid) fn(event.detail.ids);
+  };
+  window.addEventListener(IMAGES_CHANGED, listener);
+  return () => window.removeEventListener(IMAGES_CHANGED, listener);
 }
 
 const ORDER_KEY = (pid) => `seagrass.order.${pid}`;

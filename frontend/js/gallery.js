@@ -3,7 +3,7 @@
 
 import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce, fmtPct } from "./ui.js";
-import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue } from "./data.js";
+import { imageUrl, loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue, onImagesChanged } from "./data.js";
 import { navigate } from "./state.js";
 import { editMetadata } from "./metadata-edit.js";
 import { perf } from "./grid-overlay.js";
@@ -305,10 +305,7 @@ export async function render(root, ctx) {
   }
 
   // ---------- data
-  async function reload() {
-    const token = ++loadToken;
-    doneLoading = false;
-    sessionStorage.setItem(`seagrass.gallery.${project.id}`, JSON.stringify({ ...filters, sort: sortKey }));
+  function listQuery() {
     const query = {};
     if (filters.tag === "unlabelled") query.unlabelled = true;
     else if (filters.tag !== "") query.label = filters.tag;
@@ -316,14 +313,53 @@ export async function render(root, ctx) {
     if (filters.site) query.site = filters.site;
     if (filters.filename) query.filename = filters.filename;
     if (filters.confMax) query.uncertainty_min = (1 - Number(filters.confMax)).toFixed(2);
+    return query;
+  }
+
+  async function reload() {
+    const token = ++loadToken;
+    doneLoading = false;
+    sessionStorage.setItem(`seagrass.gallery.${project.id}`, JSON.stringify({ ...filters, sort: sortKey }));
     countEl.textContent = "Loading…";
-    await loadImages(project.id, query, (items, done) => {
+    await loadImages(project.id, listQuery(), (items, done) => {
       if (token !== loadToken) return;
       all = items;
       doneLoading = done;
       apply();
     });
   }
+
+  // Images an upload stored or tagged while the gallery is open: new ones are read by
+  // the keyset cursor past the newest shown, tagged ones one by one. One read at a time;
+  // what arrives meanwhile waits for the next.
+  const changedIds = [];
+  let merging = false;
+  async function mergeChanged(ids) {
+    changedIds.push(...ids);
+    if (merging) return;
+    merging = true;
+    try {
+      while (changedIds.length && doneLoading) {
+        const token = loadToken;
+        const batch = new Set(changedIds.splice(0));
+        const known = new Map(all.map((it) => [it.id, it]));
+        const newest = all.reduce((max, it) => Math.max(max, it.id), 0);
+        const [added, reread] = await Promise.all([
+          [...batch].some((id) => !known.has(id)) ? loadImages(project.id, listQuery(), () => {}, undefined, newest) : [],
+          Promise.all([...batch].filter((id) => known.has(id)).map((id) => api.get(`/images/${id}`))),
+        ]);
+        if (token !== loadToken) continue; // the filters changed: the reload has them all
+        for (const it of reread) Object.assign(known.get(it.id), { label: it.label, label_name: it.label_name });
+        all = all.concat(added.filter((it) => !known.has(it.id)));
+        apply();
+      }
+    } catch (err) {
+      toast(`Gallery not refreshed: ${err.message}`, "warn");
+    } finally {
+      merging = false;
+    }
+  }
+  const stopListening = onImagesChanged(project.id, mergeChanged);
 
   function apply() {
     const keepId = view[focus]?.id;
@@ -527,6 +563,7 @@ export async function render(root, ctx) {
   }).catch(() => {});
   scroller.focus({ preventScroll: true });
   return () => {
+    stopListening();
     window.removeEventListener("resize", onResize);
     ro.disconnect();
     loadToken++;

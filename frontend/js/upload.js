@@ -11,6 +11,7 @@ import { h, clear, toast, fmtBytes, progressBar, stateBadge } from "./ui.js";
 import { checkMetadataCsv, isMetadataCsv } from "./metadata-csv.js";
 import * as saved from "./upload-memory.js";
 import { showUploadProgress, showUploadFinished, hideUpload } from "./upload-strip.js";
+import { announceImagesChanged } from "./data.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
@@ -307,7 +308,9 @@ export async function render(root, ctx) {
     };
     await Promise.all(Array.from({ length: UPLOADS_IN_FLIGHT }, lane));
     // Images sent by an earlier, interrupted try that never got their folder tag.
-    await applyFolderTags(needsTags());
+    const untagged = needsTags();
+    await applyFolderTags(untagged);
+    announceImagesChanged(project.id, sentIds(untagged.filter((it) => it.tagged)));
     running = false;
     refresh();
     const stored = items.filter((it) => it.state === "stored" && !it.earlier).length;
@@ -363,6 +366,7 @@ export async function render(root, ctx) {
       remember();
       await applyFolderTags(batch.filter((it) => !it.tagged));
       remember();
+      announceImagesChanged(project.id, sentIds(batch));
     } catch (err) {
       const reason = err instanceof ApiError && err.status ? `server answered ${err.status}: ${err.message}` : err.message;
       for (const it of batch) {
@@ -371,6 +375,8 @@ export async function render(root, ctx) {
       }
     }
   }
+
+  const sentIds = (list) => list.filter((it) => ["stored", "duplicate"].includes(it.state) && it.imageId).map((it) => it.imageId);
 
   // Folder tags go to images without a tag only: a duplicate keeps a tag someone set.
   async function applyFolderTags(batch) {

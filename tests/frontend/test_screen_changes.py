@@ -230,6 +230,14 @@ def test_upload_goes_on_while_other_screens_are_open(
     assert "Uploading to Upload: 2 of 8 files" in row.inner_text(), row.inner_text()
     assert row.locator("a").get_attribute("href") == f"#/p/{pid}/upload"
     shot(page, shots, "16c-upload-strip-sending-1440")
+    # The open gallery grows as the upload stores files, with their folder tags.
+    page.wait_for_selector("#gallery-count:has-text('2 images · 2 tagged')")
+    uploads.wait_held(1)
+    uploads.release()
+    page.wait_for_selector("#gallery-count:has-text('4 images · 4 tagged')")
+    assert page.locator(".tile").count() == 4
+    shot(page, shots, "16c-gallery-grows-during-upload-1440")
+    assert "Uploading to Upload: 4 of 8 files" in row.inner_text(), row.inner_text()
     require_axe()
     found = axe_violations(page)
     assert not found, found
