@@ -9,12 +9,19 @@ import { ZoomView } from "./zoom.js";
 import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelKinds, kindTitle, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
 import { navigate } from "./state.js";
 
-const SOURCES = [
-  ["human", "Human"],
-  ["seafeats", "SeaFeats"],
-  ["seaclip", "SeaCLIP"],
-  ["ensemble", "Ensemble"],
-];
+/**
+ * The label sources a reviewer switches between: the human labels, then every model kind
+ * that writes predictions (encoders predict nothing), in the registry's order and with
+ * its names; a layer of a kind the registry did not answer for comes last, by its name.
+ */
+function labelSources(kinds, layers) {
+  const sources = [["human", "Human"]];
+  for (const kind of Object.values(kinds)) if (kind.artefact !== "encoder") sources.push([kind.name, kind.title]);
+  for (const key of Object.keys(layers)) {
+    if (key !== "serving" && !sources.some(([k]) => k === key)) sources.push([key, key]);
+  }
+  return sources;
+}
 
 /** Called by the router as soon as a review route is entered: the timing starts here. */
 export function markOpen() {
@@ -49,11 +56,13 @@ export async function render(root, ctx) {
   photo.decoding = "async";
   photo.alt = "";
   photo.src = imageUrl(imageId, "display");
-  const [detail, layers, versions] = await Promise.all([
+  const [detail, layers, versions, kinds] = await Promise.all([
     api.get(`/images/${imageId}`),
     predictionLayers(project.id, imageId).catch(() => ({})),
     modelVersions(project.id).catch(() => []),
+    modelKinds().catch(() => ({})),
   ]);
+  const sources = labelSources(kinds, layers);
   if (!ctx.isCurrent()) return;
 
   const rows = detail.grid_rows ?? project.rows;
@@ -134,7 +143,7 @@ export async function render(root, ctx) {
 
   // Source switch
   const sourceSwitch = h("div", { class: "segmented full", role: "radiogroup", "aria-label": "Labels shown" });
-  for (const [key, label] of SOURCES) {
+  for (const [key, label] of sources) {
     const available = key === "human" || layers[key];
     sourceSwitch.append(h("button", {
       type: "button", role: "radio", "data-source": key, disabled: !available,
@@ -150,7 +159,7 @@ export async function render(root, ctx) {
   const chanceWarning = h("p", { class: "notice small chance-warning", id: "chance-warning", role: "note", hidden: true });
   sourceSwitch.addEventListener("keydown", (e) => {
     if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
-    const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
+    const keys = sources.map(([k]) => k).filter((k) => k === "human" || layers[k]);
     const i = keys.indexOf(state.source);
     const next = keys[(i + (e.key === "ArrowRight" ? 1 : keys.length - 1)) % keys.length];
     setSource(next);
@@ -572,7 +581,6 @@ export async function render(root, ctx) {
       state.saving = false;
       refreshButtons();
       const started = Object.entries(res.trainings_started || {});
-      const kinds = started.length ? await modelKinds().catch(() => ({})) : {};
       toast(started.length
         ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${kindTitle(kinds, k)} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
         : "Saved", "ok", { carry: started.length > 0 });
@@ -793,7 +801,7 @@ export async function render(root, ctx) {
     } else if (e.key === "A") {
       accept(0);
     } else if (e.key === "v") {
-      const keys = SOURCES.map(([k]) => k).filter((k) => k === "human" || layers[k]);
+      const keys = sources.map(([k]) => k).filter((k) => k === "human" || layers[k]);
       setSource(keys[(keys.indexOf(state.source) + 1) % keys.length]);
     }
   };
