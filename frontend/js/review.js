@@ -62,8 +62,8 @@ export async function render(root, ctx) {
     modelVersions(project.id).catch(() => []),
     modelKinds().catch(() => ({})),
   ]);
-  const sources = labelSources(kinds, layers);
   if (!ctx.isCurrent()) return;
+  const sources = labelSources(kinds, layers);
 
   const rows = detail.grid_rows ?? project.rows;
   const cols = detail.grid_cols ?? project.cols;

@@ -275,6 +275,11 @@ export async function render(root, ctx) {
   }
 
   /** Sent images (this time or by an earlier try) still missing their folder tag. */
+  // The ids of the files in `list` that the project now holds (new or already there).
+  function sentIds(list) {
+    return list.filter((it) => ["stored", "duplicate"].includes(it.state) && it.imageId).map((it) => it.imageId);
+  }
+
   function needsTags() {
     if (!folderTag.checked) return [];
     return items.filter((it) => ["stored", "duplicate"].includes(it.state) && it.imageId && it.folderClass !== undefined && !it.tagged);
@@ -375,8 +380,6 @@ export async function render(root, ctx) {
       }
     }
   }
-
-  const sentIds = (list) => list.filter((it) => ["stored", "duplicate"].includes(it.state) && it.imageId).map((it) => it.imageId);
 
   // Folder tags go to images without a tag only: a duplicate keeps a tag someone set.
   async function applyFolderTags(batch) {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -35,7 +36,9 @@ def test_cpu_smoke_prints_every_figure() -> None:
     assert "SeaFeats training, whole 512x320 images" in out
     assert "SeaCLIP training, 64 px cells" in out
     assert "JPEG decode 512x320" in out
-    assert "(a) Predictor, two models" in out and "ran fp32-" in out
+    # (a) names the variant it chose: fp32 here, bf16 where the CPU has bf16 units
+    chosen = r"\(a\) Predictor, two models.* ran (fp32|bf16)-(contiguous|channels_last)"
+    assert re.search(chosen, out), out
     # stage (b) measures every variant the Predictor would choose from on this device
     assert out.count("(b) two networks") >= 2
     assert "gpu_check done" in out
