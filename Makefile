@@ -5,10 +5,11 @@ PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
+NPM_STAMP := node_modules/.installed-stamp
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test lint typecheck pytest clean
+.PHONY: install run test test-fast lint jslint typecheck pytest clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,10 +20,18 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# The JavaScript linter (Biome, pinned in package-lock.json) for frontend/js.
+$(NPM_STAMP): package.json package-lock.json
+	npm ci --no-audit --no-fund --silent
+	touch $(NPM_STAMP)
+
+jslint: $(NPM_STAMP)
+	npx --no-install biome lint
+
 run: install
 	$(BIN)/seagrass serve --host $(HOST) --port $(PORT)
 
-lint: install
+lint: install jslint
 	$(BIN)/ruff check app worker ml tests bench
 	$(BIN)/ruff format --check app worker ml tests bench
 
@@ -38,5 +47,10 @@ pytest: install
 
 test: lint typecheck pytest
 
+# The inner loop: no browser, no end-to-end training, SQLite only (a few minutes).
+test-fast: install
+	$(BIN)/ruff check app worker ml tests bench
+	$(BIN)/python -m pytest -q -m "not browser and not slow and not postgres"
+
 clean:
-	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache
+	rm -rf $(VENV) node_modules .mypy_cache .ruff_cache .pytest_cache

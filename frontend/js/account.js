@@ -133,7 +133,8 @@ function usersCard() {
 }
 
 export async function render(root) {
-  const me = session.me || (session.me = await api.get("/auth/me"));
+  session.me ??= await api.get("/auth/me");
+  const me = session.me;
   const wantsPassword = location.hash.includes("set-password");
   root.append(h("div", { class: "page-head" }, h("h1", {}, "Your account"), h("p", { class: "muted" }, me.email)));
   root.append(passwordCard(me, wantsPassword), tokensCard());

@@ -44,7 +44,10 @@ let renderToken = 0;
 
 async function fetchMe() {
   // No CSRF cookie means no session: skip a request that could only answer 401.
-  if (!csrfToken()) return (session.me = null);
+  if (!csrfToken()) {
+    session.me = null;
+    return null;
+  }
   try {
     session.me = await api.get("/auth/me");
   } catch (err) {

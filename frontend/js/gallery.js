@@ -109,7 +109,7 @@ export async function render(root, ctx) {
       }
     } }, "Site & position…"),
     h("span", { class: "spacer" }), selInfo, h("span", { class: "small muted" }, "Select:"),
-    h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { view.forEach((it) => selected.add(it.id)); paint(); } }, "All"),
+    h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { for (const it of view) selected.add(it.id); paint(); } }, "All"),
     h("button", { type: "button", class: "btn small ghost", id: "select-none", "aria-label": "Clear the selection", onclick: () => { selected.clear(); paint(); } }, "None"),
   );
 
@@ -151,7 +151,7 @@ export async function render(root, ctx) {
     const reviewed = whole.filter((it) => it.cells_reviewed > 0).length;
     const list = [
       ["Upload photos", whole.length > 0, `#/p/${project.id}/upload`],
-      ["Tag each photo (keys 1–" + Math.min(9, classes.length) + ")", whole.length > 0 && tagged === whole.length, null],
+      [`Tag each photo (keys 1–${Math.min(9, classes.length)})`, whole.length > 0 && tagged === whole.length, null],
       ["Press Train", versions.some((v) => v.status === "active"), `#/p/${project.id}/models`],
       ["Every photo predicted", conf.size > 0 && conf.size >= whole.length, `#/p/${project.id}/jobs`],
       ["Review patches", reviewed > 0, `#/p/${project.id}/review`],
@@ -230,7 +230,8 @@ export async function render(root, ctx) {
     if (cur) scroller.setAttribute("aria-activedescendant", `tile-${cur.id}`);
     else scroller.removeAttribute("aria-activedescendant");
     selInfo.textContent = selected.size ? `${selected.size} selected` : "";
-    const spent = (perf.galleryPaintMs = perf.galleryPaintMs || []);
+    perf.galleryPaintMs ??= [];
+    const spent = perf.galleryPaintMs;
     spent.push(performance.now() - t0);
     if (spent.length > 1000) spent.splice(0, 500);
   }
@@ -482,7 +483,7 @@ export async function render(root, ctx) {
         navigate(`/p/${project.id}/review/${cur.id}`);
       }
     } else if ((e.ctrlKey || e.metaKey) && key.toLowerCase() === "a") {
-      view.forEach((it) => selected.add(it.id));
+      for (const it of view) selected.add(it.id);
       paint();
     } else if (key === "Escape") {
       selected.clear();

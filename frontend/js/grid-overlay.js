@@ -27,7 +27,8 @@ export const UNCLASSIFIED = -1;
 const UNCLASSIFIED_STYLE = { rgb: "70, 70, 78", ink: "#fff", code: "?", name: "Unclassified" };
 
 /** Performance marks the browser tests read (window.__seagrassPerf). */
-export const perf = (window.__seagrassPerf = window.__seagrassPerf || { marks: {}, paintFrames: [], drawMs: [] });
+window.__seagrassPerf ??= { marks: {}, paintFrames: [], drawMs: [] };
+export const perf = window.__seagrassPerf;
 export function mark(name) {
   perf.marks[name] = performance.now();
 }

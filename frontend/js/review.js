@@ -6,7 +6,7 @@ import { api, ApiError } from "./api.js";
 import { h, clear, toast, dialog, fmtPct, isTyping } from "./ui.js";
 import { GridOverlay, UNCLASSIFIED, mark, perf } from "./grid-overlay.js";
 import { ZoomView } from "./zoom.js";
-import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelKinds, kindTitle, modelVersions, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
+import { nearChance, imageUrl, loadImageOrder, neighbours, predictionLayers, modelKinds, kindTitle, reviewQueue, saveQueueOrder, savedQueueOrder } from "./data.js";
 import { navigate } from "./state.js";
 
 /**
@@ -34,7 +34,7 @@ export async function render(root, ctx) {
   const project = ctx.project;
   const classes = project.classList;
   const me = ctx.me;
-  let imageId = ctx.params.imageId;
+  const imageId = ctx.params.imageId;
   if (!imageId) {
     // The default order: the review queue (most useful images first), then the rest.
     const [queue, gallery] = await Promise.all([reviewQueue(project.id).catch(() => null), loadImageOrder(project.id)]);
@@ -56,10 +56,9 @@ export async function render(root, ctx) {
   photo.decoding = "async";
   photo.alt = "";
   photo.src = imageUrl(imageId, "display");
-  const [detail, layers, versions, kinds] = await Promise.all([
+  const [detail, layers, kinds] = await Promise.all([
     api.get(`/images/${imageId}`),
     predictionLayers(project.id, imageId).catch(() => ({})),
-    modelVersions(project.id).catch(() => []),
     modelKinds().catch(() => ({})),
   ]);
   if (!ctx.isCurrent()) return;
@@ -381,7 +380,7 @@ export async function render(root, ctx) {
     if (i === overlay.hover && lastHover) showHover(i, lastHover);
   }
   function endStroke() {
-    if (state.stroke && state.stroke.length) {
+    if (state.stroke?.length) {
       state.undo.push(state.stroke);
       state.redo = [];
     }
@@ -520,7 +519,7 @@ export async function render(root, ctx) {
   function setSource(key) {
     if (key !== "human" && !layers[key]) return;
     state.source = key;
-    sourceSwitch.querySelectorAll("button").forEach((b) => b.setAttribute("aria-checked", String(b.dataset.source === key)));
+    for (const b of sourceSwitch.querySelectorAll("button")) b.setAttribute("aria-checked", String(b.dataset.source === key));
     overlay.setCells(Array.from({ length: n }, (_, i) => display(i)));
     acceptAllBtn.disabled = acceptAboveBtn.disabled = key === "human";
     showShownVersion();
@@ -722,14 +721,14 @@ export async function render(root, ctx) {
   }
   canvas.addEventListener("focus", () => {
     // Keyboard focus shows the cell cursor; a mouse click does not.
-    if (canvas.matches(":focus-visible")) overlay.setCursor(overlay.cursor < 0 ? 0 : overlay.cursor, true);
+    if (canvas.matches(":focus-visible")) overlay.setCursor(Math.max(overlay.cursor, 0), true);
   });
   canvas.addEventListener("keyup", () => {
-    if (!overlay.showCursor) overlay.setCursor(overlay.cursor < 0 ? 0 : overlay.cursor, true);
+    if (!overlay.showCursor) overlay.setCursor(Math.max(overlay.cursor, 0), true);
   });
   canvas.addEventListener("blur", () => overlay.setCursor(overlay.cursor, false));
   canvas.addEventListener("keydown", (e) => {
-    const cur = overlay.cursor < 0 ? 0 : overlay.cursor;
+    const cur = Math.max(overlay.cursor, 0);
     const r = Math.floor(cur / cols);
     const c = cur % cols;
     const moves = { ArrowLeft: [0, -1], ArrowRight: [0, 1], ArrowUp: [-1, 0], ArrowDown: [1, 0] };

@@ -133,7 +133,8 @@ export class ZoomView {
       this.region.src = next.src;
       Object.assign(this.region.dataset, { x: r.x, y: r.y, w: r.w, h: r.h, width: r.width });
       this.region.hidden = false;
-      (perf.regions = perf.regions || []).push({ ...r, naturalWidth: next.naturalWidth, naturalHeight: next.naturalHeight });
+      perf.regions ??= [];
+      perf.regions.push({ ...r, naturalWidth: next.naturalWidth, naturalHeight: next.naturalHeight });
     };
     next.src = url;
   }
