@@ -155,7 +155,7 @@ class LoopBench:
             self.train.root,
             out=self.work / f"{name}.pt",
             init=init if init is not None else "random",
-            backbone="resnet18",  # the network the README's loop figures were measured on
+            backbone="resnet18",  # the network docs/benchmarks.md's loop figures were measured on
             epochs=epochs,
             reviewed_weight=self.args.reviewed_weight,
             review_prior=self.args.review_prior,
