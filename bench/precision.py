@@ -32,7 +32,7 @@ def step_seconds(
 ) -> list[float]:
     torch.manual_seed(0)
     model = create_model(4, backbone=backbone).train()
-    if channels_last:  # as the trainers place it (ml.training.common.place_model)
+    if channels_last:  # as the trainers place it (ml.training.runtime.place_model)
         model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     images = torch.randn(batch, 3, 5 * cell, 8 * cell)

@@ -26,7 +26,7 @@ from bench.recipes import build_bench
 from ml.device import cpu_model
 from ml.metrics import classification_report
 from ml.options import SEAFEATS_LABEL_FEATURES
-from ml.training.common import initial_model
+from ml.training.initial import initial_model
 from ml.training.seafeats import (
     extract_cell_features,
     load_cell_grid,

@@ -41,7 +41,7 @@ from ml.imageio import find_images
 from ml.metrics import Report, classification_report
 from ml.patches import load_whole_image
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import checkpoint_path_for
+from ml.training.checkpoint import checkpoint_path_for
 from ml.training.seafeats import load_cell_grid, predict_cells, train_seafeats
 from ml.training.simclr import train_simclr
 

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from ml.api import create_model, list_backbones, predict, train
     from ml.bundle import ModelBundle, load_bundle, save_bundle
-    from ml.errors import BundleError, SeagrassError
+    from ml.errors import BundleError, SeagrassError, TrainingCancelled, TrainingError
     from ml.evaluate import score_images, score_naive
     from ml.image_prediction import ImagePrediction
     from ml.kinds import get_kind, list_kinds
@@ -34,8 +34,8 @@ if TYPE_CHECKING:
     )
     from ml.predict import Predictor
     from ml.synthetic import make_survey
-    from ml.training.common import Progress, TrainingCancelled, TrainingError
     from ml.training.config import SeaClipConfig, SeaFeatsConfig, SimCLRConfig
+    from ml.training.progress import Progress
     from ml.training.seaclip import train_seaclip
     from ml.training.seafeats import train_seafeats
     from ml.training.simclr import train_simclr
@@ -63,9 +63,9 @@ _EXPORTS: dict[str, str] = {
     "Predictor": "ml.predict",
     "ImagePrediction": "ml.image_prediction",
     "make_survey": "ml.synthetic",
-    "Progress": "ml.training.common",
-    "TrainingCancelled": "ml.training.common",
-    "TrainingError": "ml.training.common",
+    "Progress": "ml.training.progress",
+    "TrainingCancelled": "ml.errors",
+    "TrainingError": "ml.errors",
     "SeaClipConfig": "ml.training.config",
     "SeaFeatsConfig": "ml.training.config",
     "SimCLRConfig": "ml.training.config",

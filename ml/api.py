@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ml.bundle import ModelBundle, load_bundle, new_bundle
+from ml.classes import DEFAULT_CLASSES
 from ml.errors import SeagrassError
 from ml.image_prediction import ImagePrediction
 from ml.imageio import ImageSource
@@ -20,7 +21,6 @@ from ml.kinds import get_kind
 from ml.models import BACKBONES, IMAGENET, load_encoder_weights, load_imagenet_weights
 from ml.options import DEFAULT_BACKBONE, DEFAULT_INIT
 from ml.predict import Predictor
-from ml.training.common import DEFAULT_CLASSES
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats
 from ml.training.simclr import train_simclr

@@ -15,3 +15,11 @@ class GridError(SeagrassError):
 
 class BundleError(SeagrassError):
     """A model bundle is missing, corrupt, too new or does not fit the project."""
+
+
+class TrainingError(SeagrassError):
+    """Training cannot start or go on (bad data, bad settings, unusable checkpoint)."""
+
+
+class TrainingCancelled(SeagrassError):
+    """Raised by a progress callback to stop training; the last checkpoint stays valid."""

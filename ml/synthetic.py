@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from ml.classes import DEFAULT_CLASSES
 from ml.errors import SeagrassError
 from ml.grid import grid_cells, validate_grid
 from ml.labels import CellLabel, write_cell_labels
 
-DEFAULT_CLASSES: tuple[str, ...] = ("Background", "Ferny", "Rounded", "Strappy")
 BACKGROUND = "Background"
 
 Rng = np.random.Generator

@@ -23,10 +23,10 @@ from app.labels.models import CLASSIFIED_CELL, ImageLabel, PatchLabel
 from app.projects.models import Project
 from app.storage import Storage, get_storage, scratch_root
 from ml.datasets import class_folder_names
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingCancelled
 from ml.labels import CellLabel, write_cell_labels
 from ml.options import LEGACY_BACKBONE
-from ml.training.common import Progress, TrainingCancelled
+from ml.training.progress import Progress
 
 
 class JobInputError(SeagrassError):

@@ -607,7 +607,7 @@ def run_job(
             except JobCancelled:
                 state, message = JobState.cancelled, "cancelled"
             except Exception as exc:
-                from ml.training.common import TrainingCancelled
+                from ml.errors import TrainingCancelled
 
                 if isinstance(exc, TrainingCancelled):
                     state, message = JobState.cancelled, "cancelled"

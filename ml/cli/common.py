@@ -92,7 +92,7 @@ def require_positive(**values: int | float | None) -> None:
 def run_with_progress(desc: str, trainer: Callable[..., Any], **kwargs: Any) -> Any:
     """Call ``trainer(progress=..., **kwargs)`` with a tqdm bar on stderr."""
     # Imported here, like the trainers in each handler: ``--help`` loads no torch.
-    from ml.training.common import tqdm_progress
+    from ml.training.progress import tqdm_progress
 
     with tqdm_progress(desc) as progress:
         return trainer(progress=progress, **kwargs)

@@ -75,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
         write_pseudo_labels,
     )
     from ml.datasets import scan_labelled_folder
-    from ml.training.common import resolve_device, torch_threads, tqdm_progress
+    from ml.training.progress import tqdm_progress
+    from ml.training.runtime import resolve_device, torch_threads
 
     data = Path(args.data)
     if not data.is_dir():

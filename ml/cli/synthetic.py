@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ml.synthetic import DEFAULT_CLASSES, make_patch_set, make_survey
+from ml.classes import DEFAULT_CLASSES
+from ml.synthetic import make_patch_set, make_survey
 
 
 def _classes(text: str) -> tuple[str, ...]:

@@ -35,7 +35,7 @@ from ml.errors import SeagrassError
 from ml.grid import grid_cells, validate_grid
 from ml.imageio import load_image
 from ml.labels import CellLabel, image_key, write_cell_labels
-from ml.training.common import ProgressCallback, Reporter
+from ml.training.progress import ProgressCallback, Reporter
 
 STAGE = "pseudo-label"
 

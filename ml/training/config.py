@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingError
 from ml.grid import validate_grid
 from ml.models import BACKBONES, DEFAULT_BACKBONE
 from ml.options import (
@@ -32,7 +32,6 @@ from ml.options import (
     SEAFEATS_PATCH_SIZE,
     SEAFEATS_REFINE_ROUNDS,
 )
-from ml.training.common import TrainingError
 
 
 class ConfigError(TrainingError):
@@ -202,3 +201,17 @@ def with_overrides(default: type[Config], config: Config | None, options: dict[s
     if unknown:
         raise ConfigError(f"unknown {default.__name__} field(s) {unknown}; known: {sorted(known)}")
     return dataclasses.replace(base, **options) if options else base
+
+
+# A validation set: a folder of images and the cells CSV that labels them.
+Validation = tuple[str | Path, str | Path]
+
+
+def validation_files(validation: Validation | None) -> tuple[Path, Path] | None:
+    """``validation`` as (images folder, cells CSV) paths; None: no validation."""
+    if validation is None:
+        return None
+    if isinstance(validation, str | Path) or len(validation) != 2:
+        raise TrainingError(f"validation is (images folder, cells CSV), got {validation!r}")
+    images, labels = validation
+    return Path(images), Path(labels)

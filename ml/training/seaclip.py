@@ -24,15 +24,29 @@ import torch
 
 from ml.augment import random_flips, strong_whole_image
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
+from ml.classes import parse_class_weights
 from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
+from ml.errors import TrainingError
 from ml.labels import CellLabels, image_key, match_images, read_cell_labels
 from ml.losses import weighted_cross_entropy
 from ml.metrics import classification_report
 from ml.models import PatchClassifier
 from ml.patches import load_grid_patches, normalize
-from ml.training import common
-from ml.training.common import ProgressCallback, TrainingError, TrainState, Validation
-from ml.training.config import SeaClipConfig, with_overrides
+from ml.training.checkpoint import checkpoint_path_for, run_epochs
+from ml.training.config import SeaClipConfig, Validation, validation_files, with_overrides
+from ml.training.initial import initial_model
+from ml.training.progress import ProgressCallback, Reporter
+from ml.training.provenance import build_provenance
+from ml.training.runtime import (
+    autocast,
+    grad_scaler,
+    optimizer_step,
+    place_model,
+    resolve_device,
+    seed_everything,
+    torch_threads,
+)
+from ml.training.state import TrainState
 
 
 def _match_labels(
@@ -94,7 +108,7 @@ def load_labelled_patches(
     rows: int,
     cols: int,
     patch_size: int,
-    reporter: common.Reporter | None = None,
+    reporter: Reporter | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Every labelled cell cropped and resized: (N, 3, p, p) uint8 and (N,) class indices."""
     patches: list[torch.Tensor] = []
@@ -131,7 +145,7 @@ def _evaluate(
     with torch.inference_mode():
         for start in range(0, patches.shape[0], batch_size):
             batch = normalize(patches[start : start + batch_size].to(device))
-            with common.autocast(device):
+            with autocast(device):
                 predictions.append(model(batch).float().argmax(dim=1).cpu())
     report = classification_report(targets.numpy(), torch.cat(predictions).numpy(), classes)
     return {
@@ -167,7 +181,7 @@ def train_seaclip(
     ``validation`` (an images folder and the cells CSV that labels it) scores each epoch.
     """
     config = with_overrides(SeaClipConfig, config, options)
-    val_files = common.validation_files(validation)
+    val_files = validation_files(validation)
     rows, cols, patch_size = config.rows, config.cols, config.patch_size
     epochs, batch_size, reviewed_weight = config.epochs, config.batch_size, config.reviewed_weight
     augmentation = config.augmentation()
@@ -175,8 +189,8 @@ def train_seaclip(
     classes = config.classes
     out = Path(out)
     root = Path(data_dir)
-    run_device = common.resolve_device(device)
-    reporter = common.Reporter(progress, "seaclip")
+    run_device = resolve_device(device)
+    reporter = Reporter(progress, "seaclip")
     warnings: list[str] = []
 
     start_from = resume_from if resume_from is not None else config.init
@@ -191,7 +205,7 @@ def train_seaclip(
     # without them the class folders give the list (background first).
     class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
     records = scan_images(root)
-    weights = common.parse_class_weights(config.class_weights, class_list)
+    weights = parse_class_weights(config.class_weights, class_list)
 
     pseudo, missing = _match_labels(
         read_cell_labels(pseudo_labels, class_list), records, root, rows, cols, str(pseudo_labels)
@@ -231,8 +245,8 @@ def train_seaclip(
         "pseudo_labels_sha256": file_sha256(pseudo_labels),
         "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
     }
-    with common.torch_threads(num_threads):
-        common.seed_everything(config.seed)
+    with torch_threads(num_threads):
+        seed_everything(config.seed)
         patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
         patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
         val: tuple[torch.Tensor, torch.Tensor] | None = None
@@ -250,11 +264,11 @@ def train_seaclip(
             if not val_cells:
                 raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
             val = load_labelled_patches(val_cells, rows, cols, patch_size)
-        model, init_info = common.initial_model(start_from, class_list, config.backbone)
-        common.place_model(model, run_device)
+        model, init_info = initial_model(start_from, class_list, config.backbone)
+        place_model(model, run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
         state = TrainState(model=model, optimizer=optimizer, config=record)
-        scaler = common.grad_scaler(run_device)
+        scaler = grad_scaler(run_device)
         class_weight = torch.tensor(weights, dtype=torch.float32, device=run_device)
         count = patches.shape[0]
         steps = max(1, -(-count // batch_size))
@@ -272,12 +286,12 @@ def train_seaclip(
                     batch = random_flips(batch)
                 elif augmentation == "strong":
                     batch, _ = strong_whole_image(batch, target[:, None, None])
-                with common.autocast(run_device):
+                with autocast(run_device):
                     logits = model(normalize(batch))
                 loss = weighted_cross_entropy(
                     logits.float(), target, class_weight, patch_weight[index].to(run_device)
                 )
-                common.optimizer_step(optimizer, scaler, loss)
+                optimizer_step(optimizer, scaler, loss)
                 total += loss.item() * index.numel()
                 correct += int((logits.argmax(dim=1) == target).sum())
                 reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
@@ -286,9 +300,9 @@ def train_seaclip(
                 record.update(_evaluate(model, *val, class_list, run_device, max(batch_size, 64)))
             return record
 
-        checkpoint = common.checkpoint_path_for(out)
+        checkpoint = checkpoint_path_for(out)
         started = time.perf_counter()
-        common.run_epochs(
+        run_epochs(
             state,
             epochs=epochs,
             run_epoch=run_epoch,
@@ -297,7 +311,7 @@ def train_seaclip(
             reporter=reporter,
         )
         label_counts = Counter(class_list[int(t)] for t in targets)
-        provenance = common.build_provenance(
+        provenance = build_provenance(
             trainer="seaclip",
             hyperparameters=record,
             files=sorted(labels),

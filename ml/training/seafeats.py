@@ -35,8 +35,9 @@ import torch.nn.functional as F
 
 from ml.augment import flip_grid, strong_whole_image
 from ml.bundle import ModelBundle, load_bundle, new_bundle, save_bundle
+from ml.classes import parse_class_weights
 from ml.datasets import scan_labelled_folder
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingError
 from ml.imageio import find_images
 from ml.labels import image_key, match_images, read_cell_labels
 from ml.losses import (
@@ -47,27 +48,21 @@ from ml.losses import (
 from ml.metrics import classification_report
 from ml.models import PatchClassifier
 from ml.patches import load_many, load_whole_image, normalize
-from ml.training.common import (
-    ProgressCallback,
-    Reporter,
-    TrainingError,
-    TrainState,
-    Validation,
+from ml.training.checkpoint import checkpoint_path_for, run_epochs
+from ml.training.config import SeaFeatsConfig, Validation, validation_files, with_overrides
+from ml.training.initial import initial_model
+from ml.training.progress import ProgressCallback, Reporter
+from ml.training.provenance import build_provenance
+from ml.training.runtime import (
     autocast,
-    build_provenance,
-    checkpoint_path_for,
     grad_scaler,
-    initial_model,
     optimizer_step,
-    parse_class_weights,
     place_model,
     resolve_device,
-    run_epochs,
     seed_everything,
     torch_threads,
-    validation_files,
 )
-from ml.training.config import SeaFeatsConfig, with_overrides
+from ml.training.state import TrainState
 
 # By default the encoder never fine-tunes faster than this (the paper uses 1e-5 for
 # everything over 150 epochs; the weak-supervision bench, at CPU scale and 15 epochs,

@@ -17,28 +17,26 @@ import torch
 from torch import nn
 
 from ml.augment import simclr_views
+from ml.bundle import atomic_torch_save
+from ml.errors import TrainingError
 from ml.imageio import find_images
 from ml.losses import nt_xent
 from ml.models import DEFAULT_BACKBONE, PatchClassifier
 from ml.patches import load_grid_patches, load_many, normalize
-from ml.training.common import (
-    ProgressCallback,
-    Reporter,
-    TrainingError,
-    TrainState,
-    atomic_torch_save,
+from ml.training.checkpoint import checkpoint_path_for, run_epochs
+from ml.training.config import SimCLRConfig, with_overrides
+from ml.training.progress import ProgressCallback, Reporter
+from ml.training.provenance import build_provenance
+from ml.training.runtime import (
     autocast,
-    build_provenance,
-    checkpoint_path_for,
     grad_scaler,
     optimizer_step,
     place_model,
     resolve_device,
-    run_epochs,
     seed_everything,
     torch_threads,
 )
-from ml.training.config import SimCLRConfig, with_overrides
+from ml.training.state import TrainState
 
 ENCODER_FORMAT = "seagrass-encoder"
 PROJECTION_DIM = 128

@@ -12,7 +12,7 @@ import torch
 
 from ml.bundle import load_bundle, new_bundle, save_bundle
 from ml.cli import main as cli_main
-from ml.errors import BundleError
+from ml.errors import BundleError, TrainingError
 from ml.models import (
     BACKBONES,
     PatchClassifier,
@@ -23,7 +23,6 @@ from ml.models import (
 from ml.patches import normalize
 from ml.predict import Predictor
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import TrainingError
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats
 from ml.training.simclr import train_simclr

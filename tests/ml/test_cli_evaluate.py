@@ -12,12 +12,13 @@ import pytest
 import torch
 
 from ml.bundle import new_bundle, save_bundle
+from ml.classes import DEFAULT_CLASSES
 from ml.cli import main
 from ml.datasets import scan_labelled_folder
 from ml.labels import read_cell_labels
 from ml.metrics import classification_report
 from ml.predict import Predictor, PredictResult
-from ml.synthetic import DEFAULT_CLASSES, make_patch_set, make_survey
+from ml.synthetic import make_patch_set, make_survey
 
 CLASSES = list(DEFAULT_CLASSES)
 ROWS, COLS = 2, 3

@@ -24,7 +24,7 @@ from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError
 from ml.labels import read_cell_label_rows
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import torch_threads
+from ml.training.runtime import torch_threads
 from tests.support.tiny_clip import TinyClip, build_tiny_clip
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]

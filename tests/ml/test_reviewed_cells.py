@@ -10,9 +10,9 @@ import torch
 import torch.nn.functional as F
 
 from ml.augment import flip_grid
+from ml.errors import TrainingError
 from ml.losses import weighted_cross_entropy
 from ml.synthetic import make_survey
-from ml.training.common import TrainingError
 from ml.training.seaclip import load_labelled_patches, reviewed_mask
 from ml.training.seafeats import (
     blend_reviewed_templates,

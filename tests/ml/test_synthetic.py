@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from ml.classes import DEFAULT_CLASSES
 from ml.cli import main
 from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError
 from ml.labels import read_cell_labels
-from ml.synthetic import DEFAULT_CLASSES, make_patch_set, make_survey
+from ml.synthetic import make_patch_set, make_survey
 
 
 def _digests(root: Path) -> dict[str, str]:

@@ -11,17 +11,13 @@ import torch
 from ml.bundle import load_bundle
 from ml.cli import main as cli_main
 from ml.datasets import scan_labelled_folder
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingCancelled, TrainingError
 from ml.labels import CellLabel, read_cell_label_rows, read_cell_labels, write_cell_labels
 from ml.metrics import classification_report
 from ml.predict import Predictor
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import (
-    TrainingCancelled,
-    TrainingError,
-    checkpoint_path_for,
-    torch_threads,
-)
+from ml.training.checkpoint import checkpoint_path_for
+from ml.training.runtime import torch_threads
 from ml.training.seaclip import _match_labels, combine_labels, train_seaclip
 
 ROWS, COLS = 4, 5

@@ -11,14 +11,15 @@ import torch
 
 from ml.bundle import ModelBundle, load_bundle, save_bundle
 from ml.cli import main as cli_main
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingCancelled
 from ml.imageio import find_images
 from ml.labels import CellLabel, write_cell_labels
 from ml.metrics import classification_report
 from ml.models import create_model
 from ml.patches import load_whole_image
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import Progress, TrainingCancelled, checkpoint_path_for, load_checkpoint
+from ml.training.checkpoint import checkpoint_path_for, load_checkpoint
+from ml.training.progress import Progress
 from ml.training.seafeats import (
     extract_cell_features,
     load_cell_grid,

@@ -17,11 +17,12 @@ from ml.augment import (
     strong_whole_image,
 )
 from ml.cli import main as cli_main
-from ml.errors import SeagrassError
+from ml.errors import SeagrassError, TrainingCancelled
 from ml.models import create_model, load_encoder_weights
 from ml.synthetic import SyntheticSurvey, make_survey
-from ml.training.common import Progress, TrainingCancelled, checkpoint_path_for, load_checkpoint
+from ml.training.checkpoint import checkpoint_path_for, load_checkpoint
 from ml.training.config import ConfigError, SimCLRConfig
+from ml.training.progress import Progress
 from ml.training.simclr import train_simclr
 
 FAST: dict[str, Any] = {

@@ -13,27 +13,21 @@ import pytest
 import torch
 from torch import nn
 
+from ml.bundle import atomic_torch_save
+from ml.classes import parse_class_weights
+from ml.errors import TrainingCancelled, TrainingError
 from ml.patches import grid_patch_tensor, normalize, whole_image_tensor
-from ml.training.common import (
-    Progress,
-    Reporter,
-    TrainingCancelled,
-    TrainingError,
-    TrainState,
-    atomic_torch_save,
-    build_provenance,
+from ml.training.checkpoint import (
     checkpoint_path_for,
-    data_fingerprint,
-    json_safe,
     load_checkpoint,
-    overall_fraction,
-    parse_class_weights,
-    resolve_device,
     rng_state,
     run_epochs,
-    seed_everything,
     set_rng_state,
 )
+from ml.training.progress import Progress, Reporter, overall_fraction
+from ml.training.provenance import build_provenance, data_fingerprint, json_safe
+from ml.training.runtime import resolve_device, seed_everything
+from ml.training.state import TrainState
 
 
 def _state(seed: int = 0) -> TrainState:

@@ -20,7 +20,7 @@ from app.models import load_all_models
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES, Project
 from ml.errors import SeagrassError
-from ml.training.common import Progress
+from ml.training.progress import Progress
 
 SETTINGS = Settings(job_heartbeat_s=0.05, job_stale_after_s=30, job_max_attempts=2)
 
