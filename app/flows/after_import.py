@@ -6,9 +6,9 @@ from sqlalchemy.orm import Session
 
 from app.auth.models import User
 from app.flows.predicting import on_images_uploaded
+from app.flows.retrain_trigger import on_labels_changed
 from app.imports.service import ImportReport
 from app.projects.models import Project
-from app.retraining.service import on_labels_changed
 
 
 def after_import(session: Session, project: Project, user: User, report: ImportReport) -> None:

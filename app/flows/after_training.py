@@ -23,6 +23,7 @@ from app.config import get_settings
 from app.db import utcnow
 from app.flows.evaluation import score_version
 from app.flows.predicting import refresh_predictions
+from app.flows.promotion import decide_promotion
 from app.jobs.models import Job, JobState
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
@@ -147,7 +148,7 @@ def _score(
                 "scores": evaluation["active"],
             },
         }
-    promote, reason = retraining.decide_promotion(
+    promote, reason = decide_promotion(
         float(evaluation["candidate"]["f1"]), baseline_f1, policy.promote_margin_f1_points
     )
     what_next = ""

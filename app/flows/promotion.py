@@ -1,5 +1,6 @@
-"""Changes of what serves a project, by hand: promote, roll back, a new ensemble. Each
-is a registry write followed by the one prediction refresh, so every screen follows."""
+"""Changes of what serves a project: the rule that promotes a new version after a
+training, and promote, roll back or a new ensemble by hand. Each change is a registry
+write followed by the one prediction refresh, so every screen follows."""
 
 from __future__ import annotations
 
@@ -32,3 +33,22 @@ def create_ensemble(
     ensemble = registry.create_ensemble(session, project_id, component_ids, user_id)
     refresh_predictions(session, project_id, user_id)
     return ensemble
+
+
+def decide_promotion(
+    candidate_f1: float, baseline_f1: float | None, margin_points: float
+) -> tuple[bool, str]:
+    """Promote when the candidate's held-out F1 (0..1) beats the baseline's by at least
+    ``margin_points`` F1 points; without a baseline there is nothing to beat here."""
+    if baseline_f1 is None:
+        return False, "no active model to compare with"
+    gain = 100.0 * (candidate_f1 - baseline_f1)
+    if gain >= margin_points:
+        return True, (
+            f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
+            f"(+{gain:.2f} points, margin {margin_points:g})"
+        )
+    return False, (
+        f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
+        f"({gain:+.2f} points, needs {margin_points:+g})"
+    )

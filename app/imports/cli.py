@@ -12,7 +12,7 @@ from app.auth import service as auth_service
 from app.auth.models import User
 from app.config import get_settings
 from app.db import engine_from_settings, make_sessionmaker
-from app.flows.uploads import after_import
+from app.flows.after_import import after_import
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.projects.models import Project

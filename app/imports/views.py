@@ -18,7 +18,7 @@ from app import multipart
 from app.auth.deps import AnnotatorAccess
 from app.deps import SessionDep, SettingsDep, StorageDep
 from app.errors import problem_responses
-from app.flows.uploads import after_import
+from app.flows.after_import import after_import
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError

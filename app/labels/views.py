@@ -8,6 +8,7 @@ from app.auth.deps import AnnotatorAccess, CurrentUser
 from app.auth.models import Role
 from app.deps import MAX_DB_ID, DbId, SessionDep
 from app.errors import problem_responses
+from app.flows.retrain_trigger import on_labels_changed
 from app.images.service import image_access
 from app.labels import service
 from app.labels.schemas import (
@@ -20,7 +21,6 @@ from app.labels.schemas import (
     ImageLabelWrite,
     LabelEventRead,
 )
-from app.retraining.service import on_labels_changed
 
 router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 422))
 

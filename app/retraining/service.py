@@ -5,11 +5,10 @@
 * The held-out split is a fixed share of the *reviewed* images, chosen by hashing
   (project id, image sha256): an image's place never changes, and the set grows as
   review grows. Held-out images are left out of every training (``training_image_ids``).
-* ``on_labels_changed`` runs after label writes: in auto mode it enqueues trainings whose
-  thresholds have passed, through the job service (whose exclusive key keeps one
-  training per project and kind).
-* ``decide_promotion`` and ``score_predictions`` are the rule and the scores that
-  ``app.flows.after_training`` applies after each training.
+* ``next_training`` says which trainings the thresholds make due; the trigger that
+  enqueues them after label writes is ``app.flows.retrain_trigger``.
+* ``score_predictions`` gives the held-out scores that ``app.flows.after_training``
+  compares (its promotion rule is ``app.flows.promotion.decide_promotion``).
 """
 
 from __future__ import annotations
@@ -19,6 +18,7 @@ import logging
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 from pydantic import ValidationError
 from sqlalchemy import distinct, func, select
 from sqlalchemy.orm import Session
@@ -29,7 +29,6 @@ from app.jobs.models import Job, JobState
 from app.jobs.schemas import PARAMS
 from app.labels.models import CLASSIFIED_CELL, LabelEvent, PatchLabel
 from app.projects.models import Project
-from app.queue import QueueClient
 from app.retraining.models import (
     DEFAULT_HELD_OUT_SHARE,
     DEFAULT_KINDS,
@@ -47,6 +46,7 @@ from app.retraining.schemas import (
     PolicyWrite,
 )
 from ml.kinds import ENSEMBLE_MEMBERS, get_kind
+from ml.metrics import classification_report, cover_error, percent_cover
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ def get_policy(session: Session, project_id: int) -> RetrainingPolicy:
     return policy
 
 
-def _check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+def check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     checked: dict[str, dict[str, Any]] = {}
     for kind, values in params.items():
         if "image_ids" in values:
@@ -114,7 +114,7 @@ def update_policy(
     policy = get_policy(session, project.id)
     values = body.model_dump(exclude_none=True)
     if "train_params" in values:
-        values["train_params"] = _check_train_params(values["train_params"])
+        values["train_params"] = check_train_params(values["train_params"])
     for key, value in values.items():
         setattr(policy, key, value)
     policy.updated_at = utcnow()
@@ -304,76 +304,6 @@ def next_training(session: Session, project: Project, policy: RetrainingPolicy) 
     )
 
 
-def default_queue() -> QueueClient:
-    from app import queue
-
-    return queue.get_queue_client()
-
-
-def evaluate_trigger(
-    session: Session,
-    project: Project,
-    queue: QueueClient | None = None,
-    user_id: int | None = None,
-) -> dict[str, int]:
-    """Enqueue the trainings that are due; returns {kind: job id} of those started."""
-    from app.jobs import service as jobs
-    from app.queue import QueueUnavailable
-
-    policy = get_policy(session, project.id)
-    if policy.mode != RetrainingMode.auto.value or policy.frozen:
-        return {}
-    plan = next_training(session, project, policy)
-    started: dict[str, int] = {}
-    reasons: list[str] = []
-    for status in plan.kinds:
-        if not status.due:
-            continue
-        inputs = _check_train_params({status.kind: dict(policy.train_params.get(status.kind, {}))})
-        try:
-            job = jobs.submit_job(
-                session,
-                queue or default_queue(),
-                project_id=project.id,
-                kind=TRAIN_KINDS[status.kind],
-                inputs=inputs[status.kind],
-                user_id=user_id,
-            )
-        except jobs.JobConflict:  # another request started it a moment ago
-            continue
-        except QueueUnavailable:
-            log.warning("automatic %s training for project %s not queued", status.kind, project.id)
-            continue
-        started[status.kind] = job.id
-        reasons.append(f"{status.kind}: {status.reason}")
-    if started:
-        stored = session.get(RetrainingPolicy, project.id)
-        if stored is not None:
-            stored.last_trigger = {
-                "at": utcnow().isoformat(),
-                "jobs": started,
-                "reason": "; ".join(reasons),
-            }
-            session.commit()
-    return started
-
-
-def on_labels_changed(
-    session: Session,
-    project: Project,
-    user_id: int | None = None,
-    queue: QueueClient | None = None,
-) -> dict[str, int]:
-    """Hook after a committed label or cell change; returns {kind: job id} of the
-    trainings it started, so the save can say so. Never fails the label write."""
-    try:
-        return evaluate_trigger(session, project, queue, user_id=user_id)
-    except Exception:
-        session.rollback()
-        log.exception("retraining trigger for project %s failed", project.id)
-        return {}
-
-
 def policy_read(session: Session, project: Project) -> PolicyRead:
     policy = get_policy(session, project.id)
     return PolicyRead(
@@ -405,26 +335,7 @@ def policy_read(session: Session, project: Project) -> PolicyRead:
     )
 
 
-# ------------------------------------------------------------------ model choice
-
-
-def decide_promotion(
-    candidate_f1: float, baseline_f1: float | None, margin_points: float
-) -> tuple[bool, str]:
-    """Promote when the candidate's held-out F1 (0..1) beats the baseline's by at least
-    ``margin_points`` F1 points; without a baseline there is nothing to beat here."""
-    if baseline_f1 is None:
-        return False, "no active model to compare with"
-    gain = 100.0 * (candidate_f1 - baseline_f1)
-    if gain >= margin_points:
-        return True, (
-            f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
-            f"(+{gain:.2f} points, margin {margin_points:g})"
-        )
-    return False, (
-        f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
-        f"({gain:+.2f} points, needs {margin_points:+g})"
-    )
+# ------------------------------------------------------------------ held-out scores
 
 
 def held_out_truth(
@@ -449,10 +360,6 @@ def score_predictions(
 ) -> dict[str, Any]:
     """Per-class and overall F1, binary (presence) F1 and mean cover error per class
     (percentage points, over the reviewed cells of each image) with ``ml.metrics``."""
-    import numpy as np
-
-    from ml.metrics import classification_report, cover_error, percent_cover
-
     y_true: list[int] = []
     y_pred: list[int] = []
     errors = []
@@ -487,15 +394,13 @@ def score_predictions(
 __all__ = [
     "DEFAULTS",
     "PolicyError",
-    "decide_promotion",
-    "evaluate_trigger",
+    "check_train_params",
     "get_policy",
     "held_out_advice",
     "held_out_image_ids",
     "held_out_rank",
     "is_held_out",
     "next_training",
-    "on_labels_changed",
     "policy_read",
     "score_predictions",
     "training_image_ids",

@@ -7,6 +7,7 @@ from fastapi import APIRouter
 from app.auth.deps import AdminAccess, ViewerAccess
 from app.deps import SessionDep
 from app.errors import ProblemError, problem_responses
+from app.flows.retrain_trigger import on_labels_changed
 from app.jobs.views import QueueDep
 from app.retraining import service
 from app.retraining.schemas import PolicyRead, PolicyWrite
@@ -38,5 +39,5 @@ def put_policy(
         service.update_policy(session, access.project, body, access.user.id)
     except service.PolicyError as exc:
         raise ProblemError(422, exc.detail) from None
-    service.on_labels_changed(session, access.project, access.user.id, queue)
+    on_labels_changed(session, access.project, access.user.id, queue)
     return service.policy_read(session, access.project)

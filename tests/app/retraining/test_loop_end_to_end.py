@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.auth import service as auth_service
 from app.config import Settings
+from app.flows import retrain_trigger
 from app.main import create_app
 from app.retraining import service as retraining
 from ml.labels import read_cell_label_rows
@@ -48,7 +49,7 @@ def test_correct_retrain_promote_refresh(
     )
     app.state.queue = stack.queue
     # Label writes run the trigger in this process: send to the same embedded broker.
-    monkeypatch.setattr(retraining, "default_queue", lambda: stack.queue)
+    monkeypatch.setattr(retrain_trigger, "default_queue", lambda: stack.queue)
     with app.state.sessionmaker() as session:
         user = auth_service.create_user(session, "loop@example.org", "pw-pw-pw-pw")
         _, token = auth_service.create_api_token(session, user, "t")

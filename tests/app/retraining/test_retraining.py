@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
+from app.flows import retrain_trigger
+from app.flows.promotion import decide_promotion
 from app.images.models import Image
 from app.jobs.models import Job
 from app.labels.models import PatchLabel
@@ -33,7 +35,7 @@ class FakeQueue:
 def queue(api: Api, monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
     fake = FakeQueue()
     api.app.state.queue = fake  # the policy endpoint's queue
-    monkeypatch.setattr(service, "default_queue", lambda: fake)  # the label hooks'
+    monkeypatch.setattr(retrain_trigger, "default_queue", lambda: fake)  # the label hooks'
     return fake
 
 
@@ -282,13 +284,13 @@ def test_image_labels_threshold(api: Api, queue: FakeQueue) -> None:
 
 
 def test_promotion_decision_with_margin() -> None:
-    assert service.decide_promotion(0.80, 0.78, 1.0)[0] is True
-    promote, reason = service.decide_promotion(0.785, 0.78, 1.0)
+    assert decide_promotion(0.80, 0.78, 1.0)[0] is True
+    promote, reason = decide_promotion(0.785, 0.78, 1.0)
     assert promote is False and "+0.50 points" in reason
-    assert service.decide_promotion(0.79, 0.78, 1.0)[0] is True  # exactly one point
-    assert service.decide_promotion(0.70, 0.78, 0.0)[0] is False
-    assert service.decide_promotion(0.70, 0.78, -10.0)[0] is True
-    assert service.decide_promotion(0.9, None, 1.0) == (False, "no active model to compare with")
+    assert decide_promotion(0.79, 0.78, 1.0)[0] is True  # exactly one point
+    assert decide_promotion(0.70, 0.78, 0.0)[0] is False
+    assert decide_promotion(0.70, 0.78, -10.0)[0] is True
+    assert decide_promotion(0.9, None, 1.0) == (False, "no active model to compare with")
 
 
 def test_scores_on_hand_made_grids() -> None:
