@@ -8,6 +8,8 @@ STAMP := $(VENV)/.installed-stamp
 NPM_STAMP := node_modules/.installed-stamp
 HOST ?= 127.0.0.1
 PORT ?= 8000
+# Test processes for the full suite (pytest-xdist); each test file runs in one of them.
+PYTEST_WORKERS ?= 2
 
 .PHONY: install run test test-fast lint jslint typecheck pytest clean
 
@@ -43,14 +45,14 @@ pytest: install
 	bash tests/ensure_chromium.sh
 	bash tests/ensure_axe.sh
 	bash tests/ensure_docker_compose.sh
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile
 
 test: lint typecheck pytest
 
 # The inner loop: no browser, no end-to-end training, SQLite only (a few minutes).
 test-fast: install
 	$(BIN)/ruff check app worker ml tests bench
-	$(BIN)/python -m pytest -q -m "not browser and not slow and not postgres"
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) -m "not browser and not slow and not postgres"
 
 clean:
 	rm -rf $(VENV) node_modules .mypy_cache .ruff_cache .pytest_cache

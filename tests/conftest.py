@@ -24,7 +24,12 @@ SAMPLE_PHOTO = SHARED_DIR / "data" / "luderick-example.jpg"
 POSTGRES_URL = os.environ.get(
     "SEAGRASS_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 )
-REDIS_URL = os.environ.get("SEAGRASS_TEST_REDIS_URL", "redis://127.0.0.1:6379/15")
+# Each pytest-xdist process (gw0, gw1, ...) gets a Redis database of its own (15, 14, ...),
+# since the worker tests flush theirs.
+_XDIST_INDEX = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+REDIS_URL = os.environ.get(
+    "SEAGRASS_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{15 - _XDIST_INDEX}"
+)
 
 
 def _port_open(host: str, port: int) -> bool:
