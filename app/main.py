@@ -10,6 +10,7 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from app.api import api_router
+from app.apidocs import install_api_docs
 from app.auth.service import LoginThrottle
 from app.config import Settings, get_settings
 from app.db import engine_from_settings, make_sessionmaker
@@ -60,7 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description="Upload survey images, tag them, review patch maps, train and export.",
         openapi_url="/api/v1/openapi.json",
-        docs_url="/api/docs",
+        docs_url=None,
         redoc_url=None,
         # JSON bodies are read into memory; the upload route sets its own (streamed) limit.
         max_body_size=settings.max_body_bytes,
@@ -104,6 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {"status": "ok"}
 
     app.include_router(api_router())
+    install_api_docs(app, app.openapi_url or "")
     install_reaper(app)  # fails jobs whose worker stopped sending heartbeats
 
     frontend = settings.frontend_dir or DEFAULT_FRONTEND_DIR
