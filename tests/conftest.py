@@ -27,9 +27,7 @@ POSTGRES_URL = os.environ.get(
 # Each pytest-xdist process (gw0, gw1, ...) gets a Redis database of its own (15, 14, ...),
 # since the worker tests flush theirs.
 _XDIST_INDEX = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
-REDIS_URL = os.environ.get(
-    "SEAGRASS_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{15 - _XDIST_INDEX}"
-)
+REDIS_URL = os.environ.get("SEAGRASS_TEST_REDIS_URL", f"redis://127.0.0.1:6379/{15 - _XDIST_INDEX}")
 
 
 def _port_open(host: str, port: int) -> bool:
