@@ -188,7 +188,13 @@ def _create_user(args: argparse.Namespace) -> int:
     try:
         with make_sessionmaker(engine)() as session:
             try:
-                user = auth_service.create_user(session, args.email, password, is_admin=args.admin)
+                user = auth_service.create_user(
+                    session,
+                    args.email,
+                    password,
+                    is_admin=args.admin,
+                    may_create_projects=args.may_create_projects,
+                )
             except auth_service.AuthError as exc:
                 raise SeagrassError(str(exc)) from None
             session.commit()
@@ -205,6 +211,11 @@ def _register_create_user(subparsers: SubParsers) -> None:
     group.add_argument("--password", help="visible in the process list; prefer --password-stdin")
     group.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     parser.add_argument("--admin", action="store_true", help="make the user a site admin")
+    parser.add_argument(
+        "--may-create-projects",
+        action="store_true",
+        help="let the user create projects (site admins always may)",
+    )
     parser.set_defaults(func=_create_user)
 
 

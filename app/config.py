@@ -118,6 +118,22 @@ class Settings(BaseSettings):
     # addresses): a larger burst, refilled no faster than one address may guess.
     login_account_failures_burst: int = Field(default=50, ge=1)
     login_account_failures_per_minute: float = Field(default=5.0, ge=0)
+    # ---- who may do what (one block: accounts are made by site admins only)
+    # "allowed": site admins and the users they allow (PATCH /users/{id}
+    # may_create_projects); "everyone": any signed-in user. A project's creator is its
+    # admin, so this also decides who may run a project of their own.
+    project_creators: Literal["allowed", "everyone"] = "allowed"
+    # Inviting a person who has no account makes one. Site admins always may; project
+    # admins only when this is on.
+    project_admins_may_invite: bool = False
+    # People in one project (members and pending accounts together).
+    project_members_max: int = Field(default=500, ge=1, le=100_000)
+    # While an account's failures from all addresses are spent, an address may still try
+    # its password if it has not failed on that account for this long: the owner gets in
+    # from a clean address and each guessing address is slowed to one try per window.
+    login_quiet_minutes: float = Field(default=15.0, gt=0)
+    # Live (unrevoked, unexpired) API tokens one user may hold; revoke one to make another.
+    api_tokens_per_user: int = Field(default=20, ge=1, le=1000)
     # Cookies always get the Secure flag when set; without it they get it when the
     # public URL is https or a trusted proxy says the request came over https.
     cookie_secure: bool = False

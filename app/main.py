@@ -85,6 +85,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             settings.login_account_failures_burst,
             what="failed logins to this account",
         ),
+        # One failure per quiet window: see LoginThrottle.
+        recent=RateLimiter(
+            1 / settings.login_quiet_minutes, 1, what="failed logins from this address lately"
+        ),
     )
     app.state.image_budget = ImageMemoryBudget(
         settings.image_memory_mb * MB,

@@ -67,6 +67,12 @@ class RateLimiter:
             if bucket is not None:
                 self._refuse_if_empty(bucket)
 
+    def would_refuse(self, key: str) -> bool:
+        """Whether ``check`` would raise now (nothing spent)."""
+        with self._lock:
+            bucket = self._refill(key)
+            return bucket is not None and bucket.tokens < 1.0
+
     def spend(self, key: str) -> None:
         """Spend a token of ``key`` if it has one (count an event, never refuse)."""
         with self._lock:

@@ -64,7 +64,9 @@ def seed_user(database_url: str) -> str:
     load_all_models()
     factory = make_sessionmaker(create_db_engine(database_url))
     with factory() as session:
-        user = auth_service.create_user(session, "bench@example.org", "bench-password")
+        user = auth_service.create_user(
+            session, "bench@example.org", "bench-password", may_create_projects=True
+        )
         session.flush()
         _, token = auth_service.create_api_token(session, user, "first-map")
         session.commit()

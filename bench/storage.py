@@ -114,7 +114,9 @@ def median_of(runs: int, one: Callable[[int], float]) -> tuple[float, list[float
 def bench_upload(settings: Settings, files: int, runs: int) -> tuple[float, list[float]]:
     app = create_app(settings)
     with app.state.sessionmaker() as session:
-        user = auth_service.create_user(session, f"{uuid.uuid4().hex}@bench.org", "pw-pw-pw-pw")
+        user = auth_service.create_user(
+            session, f"{uuid.uuid4().hex}@bench.org", "pw-pw-pw-pw", may_create_projects=True
+        )
         _, token = auth_service.create_api_token(session, user, "bench")
         session.commit()
     headers = {"Authorization": f"Bearer {token}"}

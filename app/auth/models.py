@@ -9,7 +9,7 @@ from __future__ import annotations
 import datetime as dt
 import enum
 
-from sqlalchemy import Boolean, ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy import Boolean, ForeignKey, Integer, String, UniqueConstraint, false
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.db import Base, UTCDateTime, utcnow
@@ -34,6 +34,10 @@ class User(Base):
     password_hash: Mapped[str | None] = mapped_column(String(200), nullable=True)
     is_admin: Mapped[bool] = mapped_column(Boolean, default=False)
     is_active: Mapped[bool] = mapped_column(Boolean, default=True)
+    # Site admins let some users create projects (see Settings.project_creators).
+    may_create_projects: Mapped[bool] = mapped_column(
+        Boolean, default=False, server_default=false()
+    )
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     memberships: Mapped[list[Membership]] = relationship(
@@ -86,6 +90,14 @@ class BrowserSession(Base):
     user: Mapped[User] = relationship()
 
 
+class LinkPurpose(enum.StrEnum):
+    # Signs its user in once.
+    sign_in = "sign_in"
+    # Given to whoever invites a person who already has an account: it tells them so
+    # and signs nobody in (an invite answers the same whether or not the account exists).
+    welcome = "welcome"
+
+
 class LoginLink(Base):
     __tablename__ = "login_links"
 
@@ -95,5 +107,8 @@ class LoginLink(Base):
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     expires_at: Mapped[dt.datetime] = mapped_column(UTCDateTime())
     used_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    purpose: Mapped[str] = mapped_column(
+        String(20), default=LinkPurpose.sign_in.value, server_default=LinkPurpose.sign_in.value
+    )
 
     user: Mapped[User] = relationship()

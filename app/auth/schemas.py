@@ -22,6 +22,8 @@ class UserRead(BaseModel):
     display_name: str
     is_admin: bool
     is_active: bool
+    # Allowed by a site admin to create projects (site admins always may).
+    may_create_projects: bool
     created_at: dt.datetime
 
 
@@ -34,6 +36,9 @@ class MeRead(UserRead):
     memberships: list[MembershipBrief]
     # False for an account made by invitation that has not set a password yet.
     has_password: bool
+    # What the site's settings and this account allow: the web UI explains what not.
+    can_create_projects: bool
+    can_invite_new_people: bool
 
 
 class LoginResponse(BaseModel):
@@ -47,10 +52,14 @@ class UserCreate(BaseModel):
     password: str | None = Field(default=None, min_length=8, max_length=1024)
     display_name: str = Field(default="", max_length=200)
     is_admin: bool = False
+    may_create_projects: bool = False
 
 
 class UserUpdate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
     is_active: bool | None = None
+    may_create_projects: bool | None = None
 
 
 class PasswordChange(BaseModel):

@@ -16,9 +16,17 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session, joinedload
 
-from app.auth.models import ApiToken, BrowserSession, LoginLink, Membership, Role, User
+from app.auth.models import (
+    ApiToken,
+    BrowserSession,
+    LinkPurpose,
+    LoginLink,
+    Membership,
+    Role,
+    User,
+)
 from app.db import utcnow
-from app.ratelimit import RateLimiter
+from app.ratelimit import RateLimiter, Refused
 
 _hasher = PasswordHasher()
 _dummy_hashes: dict[int, str] = {}
@@ -73,6 +81,7 @@ def create_user(
     password: str | None = None,
     *,
     is_admin: bool = False,
+    may_create_projects: bool = False,
     display_name: str = "",
 ) -> User:
     email = normalise_email(email)
@@ -85,6 +94,7 @@ def create_user(
         display_name=display_name or email.split("@", 1)[0],
         password_hash=hash_password(password) if password is not None else None,
         is_admin=is_admin,
+        may_create_projects=may_create_projects,
     )
     session.add(user)
     session.flush()
@@ -107,38 +117,61 @@ class LoginThrottle:
     an account's owner out.
 
     ``pair`` counts failures per (account, client address): one address that hammers
-    an account is refused, even with the right password, while the owner elsewhere
-    still gets in. ``account`` counts failures per account from every address, with a
-    larger burst: it slows guessing spread over many addresses. A refused attempt is
-    not checked and not counted, so one hammering address adds to the account's count
-    only at the rate its own limit lets through.
+    an account is refused, even with the right password. ``account`` counts failures
+    per account from every address: once it is spent the account is under attack, and
+    only addresses that have not failed on it lately (``recent``, one failure per
+    quiet window) may try. So the owner, from an address of their own, still gets in
+    with the right password, and each guessing address gets one try per window. A
+    refused attempt is not checked and not counted.
     """
 
     pair: RateLimiter
     account: RateLimiter
+    recent: RateLimiter
 
     def check(self, email: str, address: str | None) -> tuple[str, str]:
-        """Raise Refused (429) when either limit is spent; returns the keys to pass to
-        ``failed`` when the password then turns out wrong."""
+        """Raise Refused (429) when this address may not try now; returns the keys to
+        pass to ``failed`` when the password then turns out wrong."""
         account_key = normalise_email(email)
         pair_key = f"{account_key}|{address or '-'}"
         self.pair.check(pair_key)
-        self.account.check(account_key)
+        if self.account.would_refuse(account_key):
+            try:
+                self.recent.check(pair_key)
+            except Refused as exc:
+                raise Refused(
+                    "this account has had many failed logins from several addresses, and "
+                    "this address failed on it lately; the right password still signs in "
+                    f"from an address without recent failures; retry in {exc.retry_after} s",
+                    exc.retry_after,
+                ) from None
         return pair_key, account_key
 
     def failed(self, keys: tuple[str, str]) -> None:
         self.pair.spend(keys[0])
         self.account.spend(keys[1])
+        self.recent.spend(keys[0])
 
     def attempt(
         self, session: Session, email: str, password: str, address: str | None
     ) -> User | None:
-        """``authenticate`` within the limits; raises Refused (429) past either."""
+        """``authenticate`` within the limits; raises Refused (429) past them."""
         keys = self.check(email, address)
         user = authenticate(session, email, password)
         if user is None:
             self.failed(keys)
         return user
+
+
+def may_create_projects(user: User, creators: str) -> bool:
+    """Whether ``user`` may create a project (``creators``: Settings.project_creators)."""
+    return creators == "everyone" or user.is_admin or user.may_create_projects
+
+
+def may_invite_new_people(user: User, project_admins_may_invite: bool) -> bool:
+    """Whether a project admin ``user`` may invite people who have no account yet
+    (an invitation makes the account)."""
+    return user.is_admin or project_admins_may_invite
 
 
 def count_users(session: Session) -> int:
@@ -148,11 +181,46 @@ def count_users(session: Session) -> int:
 # --- API tokens ---------------------------------------------------------------
 
 
+class TooManyTokens(AuthError):
+    """The user holds as many live API tokens as one account may."""
+
+
+def live_api_tokens(session: Session, user: User) -> int:
+    now = utcnow()
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(ApiToken)
+            .where(
+                ApiToken.user_id == user.id,
+                ApiToken.revoked_at.is_(None),
+                (ApiToken.expires_at.is_(None)) | (ApiToken.expires_at > now),
+            )
+        )
+        or 0
+    )
+
+
 def create_api_token(
-    session: Session, user: User, name: str, *, expires_in_days: int | None = None
+    session: Session,
+    user: User,
+    name: str,
+    *,
+    expires_in_days: int | None = None,
+    limit: int | None = None,
 ) -> tuple[ApiToken, str]:
     """A new token (valid until revoked, or for ``expires_in_days``); the plain value
-    is returned once and only its hash is stored."""
+    is returned once and only its hash is stored. With ``limit``, raise TooManyTokens
+    when the user already holds that many live ones (the user's row is locked first,
+    so parallel requests on PostgreSQL cannot both pass the count)."""
+    if limit is not None:
+        session.execute(select(User.id).where(User.id == user.id).with_for_update())
+        if live_api_tokens(session, user) >= limit:
+            raise TooManyTokens(
+                f"you already have {limit} live API tokens, the most one account may hold; "
+                "revoke one you no longer use (Revoke on the account screen, or DELETE "
+                "/api/v1/auth/tokens/{id}) and try again"
+            )
     plain = TOKEN_PREFIX + secrets.token_urlsafe(32)
     expires_at = utcnow() + dt.timedelta(days=expires_in_days) if expires_in_days else None
     token = ApiToken(
@@ -251,13 +319,34 @@ def csrf_token_for(secret_key: str, session_token: str) -> str:
 # --- one-time login links -----------------------------------------------------
 
 
-def create_login_link(session: Session, user: User, minutes: int) -> str:
+def spend_login_links(session: Session, user: User) -> None:
+    """Spend every unused sign-in link of ``user`` (a newer link, or a new password,
+    makes the older links worthless)."""
+    session.execute(
+        update(LoginLink)
+        .where(
+            LoginLink.user_id == user.id,
+            LoginLink.used_at.is_(None),
+            LoginLink.purpose == LinkPurpose.sign_in.value,
+        )
+        .values(used_at=utcnow())
+        .execution_options(synchronize_session=False)
+    )
+
+
+def create_login_link(
+    session: Session, user: User, minutes: int, purpose: LinkPurpose = LinkPurpose.sign_in
+) -> str:
+    """A new one-time link; a sign-in link spends the user's older ones."""
+    if purpose == LinkPurpose.sign_in:
+        spend_login_links(session, user)
     plain = secrets.token_urlsafe(32)
     session.add(
         LoginLink(
             user_id=user.id,
             token_hash=hash_secret(plain),
             expires_at=utcnow() + dt.timedelta(minutes=minutes),
+            purpose=purpose.value,
         )
     )
     session.flush()
@@ -276,9 +365,15 @@ class IssuedLink:
     expires_at: dt.datetime
 
 
-def issue_login_link(session: Session, user: User, minutes: int, base_url: str) -> IssuedLink:
+def issue_login_link(
+    session: Session,
+    user: User,
+    minutes: int,
+    base_url: str,
+    purpose: LinkPurpose = LinkPurpose.sign_in,
+) -> IssuedLink:
     """A new one-time login link for ``user``, as shown to whoever passes it on."""
-    plain = create_login_link(session, user, minutes)
+    plain = create_login_link(session, user, minutes, purpose)
     return IssuedLink(
         url=login_link_url(base_url, plain), expires_at=utcnow() + dt.timedelta(minutes=minutes)
     )
@@ -286,15 +381,42 @@ def issue_login_link(session: Session, user: User, minutes: int, base_url: str) 
 
 class LinkRefused(Exception):
     """A login link that cannot be used; ``reason`` is one of unknown, used, expired,
-    inactive."""
+    inactive, or welcome (an invitation of someone who already has an account: it
+    signs nobody in)."""
 
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
 
 
+def _refusal(link: LoginLink | None, now: dt.datetime) -> str | None:
+    if link is None:
+        return "unknown"
+    if link.used_at is not None:
+        return "used"
+    if link.expires_at <= now:
+        return "expired"
+    if not link.user.is_active:
+        return "inactive"
+    return None
+
+
+def peek_login_link(session: Session, plain: str) -> User:
+    """The user a usable sign-in link would sign in, without spending it; raise
+    LinkRefused otherwise."""
+    link = session.scalar(select(LoginLink).where(LoginLink.token_hash == hash_secret(plain)))
+    reason = _refusal(link, utcnow())
+    if reason is not None:
+        raise LinkRefused(reason)
+    assert link is not None
+    if link.purpose != LinkPurpose.sign_in.value:
+        raise LinkRefused(link.purpose)
+    return link.user
+
+
 def consume_login_link(session: Session, plain: str) -> User:
     """Spend a one-time login link and return its user; raise LinkRefused otherwise.
+    Using a sign-in link spends the user's other unused ones too.
 
     Spending is one conditional UPDATE (unused and unexpired -> used), so of parallel
     requests with the same link exactly one changes the row and wins: SQLite takes
@@ -312,13 +434,18 @@ def consume_login_link(session: Session, plain: str) -> User:
         .values(used_at=now)
         .execution_options(synchronize_session=False)
     )
-    link = session.scalar(select(LoginLink).where(LoginLink.token_hash == token_hash))
+    link = session.scalar(
+        select(LoginLink)
+        .where(LoginLink.token_hash == token_hash)
+        .execution_options(populate_existing=True)
+    )
     if getattr(spent, "rowcount", 0) != 1 or link is None:
-        if link is None:
-            raise LinkRefused("unknown")
-        raise LinkRefused("used" if link.used_at is not None else "expired")
+        raise LinkRefused(_refusal(link, now) or "used")
     if not link.user.is_active:
         raise LinkRefused("inactive")
+    if link.purpose != LinkPurpose.sign_in.value:
+        raise LinkRefused(link.purpose)
+    spend_login_links(session, link.user)
     return link.user
 
 
@@ -335,13 +462,14 @@ def set_password(
 ) -> None:
     """Set or change ``user``'s password. Changing one needs the current password; a
     user without one (fresh from a login link) sets it without. The user's other
-    browser sessions end (whoever knew the old password is signed out); the one
-    ``keep_session`` names stays."""
+    browser sessions end (whoever knew the old password is signed out) and unused
+    sign-in links are spent; the session ``keep_session`` names stays."""
     if user.password_hash is not None and not verify_password(
         user.password_hash, current_password or ""
     ):
         raise WrongPassword("the current password is wrong")
     user.password_hash = hash_password(new_password)
+    spend_login_links(session, user)
     others = delete(BrowserSession).where(BrowserSession.user_id == user.id)
     if keep_session is not None:
         others = others.where(BrowserSession.token_hash != hash_secret(keep_session))

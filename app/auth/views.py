@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Query, Request, Response
+import hmac
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Form, HTTPException, Query, Request, Response
 from fastapi.responses import RedirectResponse
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -10,7 +13,7 @@ from sqlalchemy.orm import Session
 from app.auth import service
 from app.auth.deps import CSRF_COOKIE, SESSION_COOKIE, CurrentUser, SiteAdmin, check_csrf
 from app.auth.models import Membership, User
-from app.auth.pages import link_refused_page
+from app.auth.pages import link_refused_page, switch_account_page, switch_refused_page
 from app.auth.schemas import (
     ApiTokenCreate,
     ApiTokenCreated,
@@ -94,24 +97,24 @@ def logout(request: Request, session: SessionDep, settings: SettingsDep) -> Resp
     return out
 
 
-@router.get(
-    "/auth/login-link",
-    status_code=303,
-    response_class=RedirectResponse,
-    responses={
-        303: {"description": "Logged in; redirect to the web UI"},
-        404: {"description": "Unknown link (an HTML page)", "content": {"text/html": {}}},
-        410: {"description": "Used or expired link (an HTML page)", "content": {"text/html": {}}},
-    },
-)
-def use_login_link(
-    request: Request,
-    session: SessionDep,
-    settings: SettingsDep,
-    token: str = Query(min_length=1, max_length=200),
+LinkToken = Annotated[str, Query(min_length=1, max_length=200)]
+_HTML: dict[str, Any] = {"text/html": {}}
+_LINK_PAGES: dict[int | str, dict[str, Any]] = {
+    404: {"description": "Unknown link (an HTML page)", "content": _HTML},
+    410: {"description": "Used or expired link (an HTML page)", "content": _HTML},
+}
+
+
+def _signed_in(request: Request, session: Session) -> tuple[User, str] | None:
+    """The user of this browser's live session and its cookie, if any."""
+    cookie = request.cookies.get(SESSION_COOKIE)
+    user = service.user_for_browser_session(session, cookie) if cookie else None
+    return (user, cookie) if user is not None and cookie else None
+
+
+def _sign_in_with_link(
+    request: Request, session: Session, settings: Settings, token: str
 ) -> Response:
-    """Sign in with a one-time link. A person without a password yet lands on the
-    account screen to set one; a spent or expired link shows a page saying what next."""
     try:
         user = service.consume_login_link(session, token)
     except service.LinkRefused as exc:
@@ -123,6 +126,68 @@ def use_login_link(
     _start_session(request, response, session, user, settings)
     session.commit()
     return response
+
+
+@router.get(
+    "/auth/login-link",
+    status_code=303,
+    response_class=RedirectResponse,
+    responses={
+        200: {"description": "Signed in as someone else: asks first", "content": _HTML},
+        303: {"description": "Logged in; redirect to the web UI"},
+        **_LINK_PAGES,
+    },
+)
+def use_login_link(
+    request: Request, session: SessionDep, settings: SettingsDep, token: LinkToken
+) -> Response:
+    """Sign in with a one-time link. A person without a password yet lands on the
+    account screen to set one; a spent or expired link shows a page saying what next.
+    A browser signed in as someone else is asked first (a page whose form posts back
+    here), so that a link sent by someone else cannot swap the session silently."""
+    current = _signed_in(request, session)
+    if current is not None:
+        try:
+            target = service.peek_login_link(session, token)
+        except service.LinkRefused as exc:
+            return link_refused_page(exc.reason)
+        if target.id != current[0].id:
+            page = switch_account_page(
+                current[0].email,
+                target.email,
+                token,
+                service.csrf_token_for(settings.secret_key, current[1]),
+            )
+            page.headers["Cache-Control"] = "no-store"
+            return page
+    return _sign_in_with_link(request, session, settings, token)
+
+
+@router.post(
+    "/auth/login-link",
+    status_code=303,
+    response_class=RedirectResponse,
+    responses={
+        303: {"description": "Switched accounts; redirect to the web UI"},
+        403: {"description": "Not confirmed from this browser (a page)", "content": _HTML},
+        **_LINK_PAGES,
+    },
+)
+def switch_with_login_link(
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    token: Annotated[str, Form(min_length=1, max_length=200)],
+    csrf_token: Annotated[str, Form(max_length=200)] = "",
+) -> Response:
+    """The switch-account page's confirmation: ends this browser's session and signs
+    in with the link. Only a form carrying the session's CSRF token is believed."""
+    current = _signed_in(request, session)
+    expected = service.csrf_token_for(settings.secret_key, current[1]) if current else ""
+    if current is None or not hmac.compare_digest(csrf_token.encode(), expected.encode()):
+        return switch_refused_page()
+    service.end_browser_session(session, current[1])
+    return _sign_in_with_link(request, session, settings, token)
 
 
 @router.post(
@@ -165,13 +230,17 @@ def change_password(
 
 
 @router.get("/auth/me")
-def me(user: CurrentUser, session: SessionDep) -> MeRead:
+def me(user: CurrentUser, session: SessionDep, settings: SettingsDep) -> MeRead:
     rows = session.scalars(
         select(Membership).where(Membership.user_id == user.id).order_by(Membership.project_id)
     )
     return MeRead(
         **UserRead.model_validate(user).model_dump(),
         has_password=user.password_hash is not None,
+        can_create_projects=service.may_create_projects(user, settings.project_creators),
+        can_invite_new_people=service.may_invite_new_people(
+            user, settings.project_admins_may_invite
+        ),
         memberships=[MembershipBrief(project_id=m.project_id, role=m.role) for m in rows],  # type: ignore[arg-type]
     )
 
@@ -181,11 +250,22 @@ def list_tokens(user: CurrentUser, session: SessionDep) -> list[ApiTokenRead]:
     return [ApiTokenRead.model_validate(t) for t in service.list_api_tokens(session, user)]
 
 
-@router.post("/auth/tokens", status_code=201)
-def create_token(body: ApiTokenCreate, user: CurrentUser, session: SessionDep) -> ApiTokenCreated:
-    token, plain = service.create_api_token(
-        session, user, body.name, expires_in_days=body.expires_in_days
-    )
+@router.post("/auth/tokens", status_code=201, responses=problem_responses(409))
+def create_token(
+    body: ApiTokenCreate, user: CurrentUser, session: SessionDep, settings: SettingsDep
+) -> ApiTokenCreated:
+    """A new API token; 409 when the caller already holds as many live ones as
+    Settings.api_tokens_per_user allows (revoke one first)."""
+    try:
+        token, plain = service.create_api_token(
+            session,
+            user,
+            body.name,
+            expires_in_days=body.expires_in_days,
+            limit=settings.api_tokens_per_user,
+        )
+    except service.TooManyTokens as exc:
+        raise HTTPException(409, str(exc)) from None
     session.commit()
     return ApiTokenCreated(**ApiTokenRead.model_validate(token).model_dump(), token=plain)
 
@@ -216,6 +296,7 @@ def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead
             body.email,
             body.password,
             is_admin=body.is_admin,
+            may_create_projects=body.may_create_projects,
             display_name=body.display_name,
         )
     except service.AuthError as exc:
@@ -226,9 +307,11 @@ def create_user(body: UserCreate, _: SiteAdmin, session: SessionDep) -> UserRead
 
 @router.patch("/users/{user_id}", responses=problem_responses(404, 409))
 def update_user(user_id: DbId, body: UserUpdate, admin: SiteAdmin, session: SessionDep) -> UserRead:
-    """Deactivate or reactivate a user: a deactivated user's sessions, API tokens and
-    login links stop working at once."""
+    """Deactivate or reactivate a user (a deactivated user's sessions, API tokens and
+    login links stop working at once); allow or stop their creating projects."""
     user = _user_or_404(session, user_id)
+    if body.may_create_projects is not None:
+        user.may_create_projects = body.may_create_projects
     if body.is_active is not None:
         if user.id == admin.id and not body.is_active:
             raise HTTPException(409, "you cannot deactivate yourself")

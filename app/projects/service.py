@@ -156,12 +156,23 @@ def _admins(session: Session, project_id: int) -> int:
     )
 
 
-def add_member(session: Session, project: Project, user: User, role: Role) -> Membership:
+def add_member(
+    session: Session, project: Project, user: User, role: Role, *, max_members: int
+) -> Membership:
     existing = session.scalar(
         select(Membership).where(Membership.project_id == project.id, Membership.user_id == user.id)
     )
     if existing is not None:
         raise ProblemError(409, f"{user.email} is already a member ({existing.role})")
+    members = session.scalar(
+        select(func.count()).select_from(Membership).where(Membership.project_id == project.id)
+    )
+    if (members or 0) >= max_members:
+        raise ProblemError(
+            409,
+            f"the project has {max_members} members, the most one project may have; "
+            "remove someone who no longer works on it first",
+        )
     member = Membership(project_id=project.id, user_id=user.id, role=role.value)
     session.add(member)
     session.flush()

@@ -152,10 +152,19 @@ class Api:
     client: TestClient
     users: dict[str, int] = field(default_factory=dict)
 
-    def user(self, email: str, *, admin: bool = False) -> dict[str, str]:
-        """Create a user; return Bearer headers for a fresh API token of theirs."""
+    def user(
+        self, email: str, *, admin: bool = False, may_create_projects: bool = True
+    ) -> dict[str, str]:
+        """Create a user (by default one a site admin let create projects); return
+        Bearer headers for a fresh API token of theirs."""
         with self.app.state.sessionmaker() as session:
-            user = auth_service.create_user(session, email, PASSWORD, is_admin=admin)
+            user = auth_service.create_user(
+                session,
+                email,
+                PASSWORD,
+                is_admin=admin,
+                may_create_projects=may_create_projects,
+            )
             _, token = auth_service.create_api_token(session, user, "tests")
             session.commit()
             self.users[email] = user.id

@@ -80,7 +80,9 @@ def seeded(
         # Generated ids are mostly small: the spare objects get the low ids.
         spare_user = auth_service.create_user(session, "spare@example.org", "spare-password-1")
         spare_token, _ = auth_service.create_api_token(session, spare_user, "spare")
-        user = auth_service.create_user(session, "fuzz@example.org", "fuzz-password-1")
+        user = auth_service.create_user(
+            session, "fuzz@example.org", "fuzz-password-1", may_create_projects=True
+        )
         _, token = auth_service.create_api_token(session, user, "schemathesis")
         session.commit()
         ids: dict[str, int] = {"user_id": spare_user.id, "token_id": spare_token.id}

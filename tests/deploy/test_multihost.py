@@ -254,7 +254,7 @@ def _make_token(cluster: Cluster) -> str:
         "from app.db import create_db_engine, make_sessionmaker\n"
         "factory = make_sessionmaker(create_db_engine(get_settings().database_url))\n"
         "with factory() as session:\n"
-        "    user = service.create_user(session, 'lab@example.org', 'pw-pw-pw-pw')\n"
+        "    user = service.create_user(session, 'lab@example.org', 'pw-pw-pw-pw', may_create_projects=True)\n"
         "    _, token = service.create_api_token(session, user, 'multi-host')\n"
         "    session.commit()\n"
         "print(token)\n"

@@ -50,7 +50,9 @@ def test_correct_retrain_promote_refresh(
     # Label writes run the trigger in this process: send to the same embedded broker.
     monkeypatch.setattr(retraining, "default_queue", lambda: stack.queue)
     with app.state.sessionmaker() as session:
-        user = auth_service.create_user(session, "loop@example.org", "pw-pw-pw-pw")
+        user = auth_service.create_user(
+            session, "loop@example.org", "pw-pw-pw-pw", may_create_projects=True
+        )
         _, token = auth_service.create_api_token(session, user, "t")
         session.commit()
     owner = {"Authorization": f"Bearer {token}"}
