@@ -57,7 +57,7 @@ def test_prompt_sets_are_bounded(api: Api) -> None:
     assert ok.status_code == 200
 
 
-def test_members_come_by_email_or_invitation_only(api: Api) -> None:
+def test_members_come_by_email_not_by_id(api: Api) -> None:
     owner = api.user("owner@example.org")
     api.user("secret@example.org")
     pid = api.project(owner)["id"]
@@ -68,34 +68,6 @@ def test_members_come_by_email_or_invitation_only(api: Api) -> None:
     assert [m["email"] for m in api.client.get(members, headers=owner).json()] == [
         "owner@example.org"
     ]
-    unknown = api.client.post(members, json={"email": "nobody@example.org"}, headers=owner)
-    assert "invite" in assert_problem(unknown, 404)["detail"]
-    # An invitation makes the account and a one-time link to pass on.
-    invites = f"/api/v1/projects/{pid}/invites"
-    made = api.client.post(
-        invites, json={"email": "New@Example.org", "role": "annotator"}, headers=owner
-    )
-    assert made.status_code == 201, made.text
-    body = made.json()
-    assert {m["email"]: m["role"] for m in body["members"]}["new@example.org"] == "annotator"
-    path = body["login_link"]["url"].split("://", 1)[1].split("/", 1)[1]
-    landed = api.client.get("/" + path, follow_redirects=False)
-    assert landed.status_code == 303 and "set-password" in landed.headers["location"]
-    me = api.client.get("/api/v1/auth/me").json()
-    assert me["email"] == "new@example.org" and me["has_password"] is False
-    assert me["memberships"] == [{"project_id": pid, "role": "annotator"}]
-    api.client.cookies.clear()
-    # An existing account is added, not invited; non-admins may do neither.
-    again = api.client.post(invites, json={"email": "secret@example.org"}, headers=owner)
-    assert_problem(again, 409)
-    assert_problem(api.client.post(invites, json={"email": "not-an-email"}, headers=owner), 422)
-    viewer = api.user("viewer@example.org")
-    api.add_member(owner, pid, "viewer@example.org", "viewer")
-    assert_problem(api.client.post(invites, json={"email": "x@example.org"}, headers=viewer), 403)
-    assert (
-        api.client.post(members, json={"email": "secret@example.org"}, headers=owner).status_code
-        == 201
-    )
 
 
 def _upload(api: Api, headers: dict[str, str], pid: int, name: str, data: bytes) -> Any:

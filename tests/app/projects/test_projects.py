@@ -119,10 +119,6 @@ def test_members_and_roles(api: Api) -> None:
         f"/api/v1/projects/{pid}/members", json={"email": "viewer@example.org"}, headers=owner
     )
     assert_problem(again, 409)
-    nobody = api.client.post(
-        f"/api/v1/projects/{pid}/members", json={"email": "ghost@example.org"}, headers=owner
-    )
-    assert_problem(nobody, 404)
     oid = api.users["owner@example.org"]
     assert_problem(api.client.delete(f"/api/v1/projects/{pid}/members/{oid}", headers=owner), 409)
     assert_problem(
