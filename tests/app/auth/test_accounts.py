@@ -93,7 +93,7 @@ def test_hammering_address_does_not_lock_out_the_owner(proxied: Api) -> None:
     api.user("ann@example.org")
     throttle = api.app.state.login_throttle
     now = [1000.0]
-    throttle.pair.clock = throttle.account.clock = lambda: now[0]
+    throttle.pair.clock = throttle.account.clock = throttle.recent.clock = lambda: now[0]
     attacker = {"X-Forwarded-For": "203.0.113.9"}
     owner = {"X-Forwarded-For": "198.51.100.7"}
     wrong = {"email": "ann@example.org", "password": "guess"}
@@ -107,17 +107,18 @@ def test_hammering_address_does_not_lock_out_the_owner(proxied: Api) -> None:
     assert_problem(api.client.post("/api/v1/auth/login", json=right, headers=attacker), 429)
     # ...while the owner elsewhere signs in.
     assert api.client.post("/api/v1/auth/login", json=right, headers=owner).status_code == 200
-    # Guesses spread over many addresses meet the slower per-account limit.
+    # Guesses spread over many addresses spend the account's budget: then each address
+    # gets one try per quiet window, and the owner from a clean one still gets in.
     for n in range(int(throttle.account.burst)):
         api.client.post(
             "/api/v1/auth/login",
             json=wrong,
             headers={"X-Forwarded-For": f"10.0.{n // 200}.{n % 200}"},
         )
-    last = api.client.post(
-        "/api/v1/auth/login", json=wrong, headers={"X-Forwarded-For": "10.9.9.9"}
-    )
-    assert "to this account" in assert_problem(last, 429)["detail"]
+    fresh = {"X-Forwarded-For": "10.9.9.9"}
+    assert_problem(api.client.post("/api/v1/auth/login", json=wrong, headers=fresh), 401)
+    again = api.client.post("/api/v1/auth/login", json=wrong, headers=fresh)
+    assert "failed on it lately" in assert_problem(again, 429)["detail"]
 
 
 def test_invited_person_sets_then_changes_password(api: Api) -> None:

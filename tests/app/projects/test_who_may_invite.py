@@ -75,7 +75,9 @@ def test_everyone_may_create_projects_where_the_site_says_so(settings: Settings)
     with TestClient(app) as client:
         api = Api(app=app, client=client)
         ann = api.user("ann@example.org", may_create_projects=False)
-        assert api.client.post("/api/v1/projects", json={"name": "A"}, headers=ann).status_code == 201
+        assert (
+            api.client.post("/api/v1/projects", json={"name": "A"}, headers=ann).status_code == 201
+        )
     app.state.engine.dispose()
 
 
@@ -132,7 +134,9 @@ def test_invite_links_sign_in_only_the_account_they_made(open_invites: Api) -> N
     api.user("exists@example.org")
     pid = api.project(owner)["id"]
     invites = f"/api/v1/projects/{pid}/invites"
-    made = api.client.post(invites, json={"email": "new@example.org", "role": "annotator"}, headers=owner)
+    made = api.client.post(
+        invites, json={"email": "new@example.org", "role": "annotator"}, headers=owner
+    )
     landed = api.client.get(_path(made.json()["login_link"]["url"]), follow_redirects=False)
     assert landed.status_code == 303 and "set-password" in landed.headers["location"]
     me = api.client.get("/api/v1/auth/me").json()
