@@ -54,7 +54,7 @@ function passwordCard(me, wantsPassword) {
 function tokensCard() {
   const card = h("section", { class: "card", "aria-labelledby": "sec-tokens" },
     h("h2", { id: "sec-tokens" }, "API tokens"),
-    h("p", { class: "muted small" }, "For scripts and instruments: send it as 'Authorization: Bearer <token>'."));
+    h("p", { class: "muted small" }, "For scripts and instruments: send it as 'Authorization: Bearer <token>'. An account holds a limited number of live tokens: revoke those you no longer use."));
   const list = h("div");
   const draw = async () => {
     clear(list);
@@ -95,7 +95,7 @@ function tokensCard() {
 function usersCard() {
   const card = h("section", { class: "card", "aria-labelledby": "sec-users" },
     h("h2", { id: "sec-users" }, "Users"),
-    h("p", { class: "muted small" }, "A sign-in link lets someone in once, e.g. to set a new password they forgot. A deactivated user's sessions and tokens stop at once."));
+    h("p", { class: "muted small" }, "A sign-in link lets someone in once: to set a first password (people added to a project without an account have none yet) or a new one they forgot. Each new link, and each password change, makes older links stop working. A deactivated user's sessions and tokens stop at once. Allow projects lets a user create projects of their own (site admins always can)."));
   const list = h("div");
   const draw = async () => {
     clear(list);
@@ -112,6 +112,21 @@ function usersCard() {
             toast(err.message, "bad");
           }
         } }, "Sign-in link"),
+        h("span", { class: "member-actions" }, u.is_admin ? null : h("button", {
+          type: "button",
+          class: "btn ghost small",
+          "aria-label": `${u.may_create_projects ? "Stop" : "Allow"} projects for ${u.email}`,
+          "aria-pressed": String(Boolean(u.may_create_projects)),
+          onclick: async () => {
+            try {
+              await api.patch(`/users/${u.id}`, { may_create_projects: !u.may_create_projects });
+              toast(u.may_create_projects ? `${u.email} can no longer create projects` : `${u.email} can now create projects`, "ok");
+              draw();
+            } catch (err) {
+              toast(err.message, "bad");
+            }
+          },
+        }, u.may_create_projects ? "Stop projects" : "Allow projects"),
         self ? h("span", { class: "muted small" }, "you") : h("button", {
           type: "button",
           class: `btn ghost small ${u.is_active ? "danger" : ""}`,
@@ -124,7 +139,7 @@ function usersCard() {
               toast(err.message, "bad");
             }
           },
-        }, u.is_active ? "Deactivate" : "Reactivate")));
+        }, u.is_active ? "Deactivate" : "Reactivate"))));
     }
   };
   card.append(list);

@@ -1,9 +1,10 @@
 // Create or edit a project: classes with colours, the patch grid, CLIP prompt sets, members.
 
-import { api, page, ApiError } from "./api.js";
+import { api, page } from "./api.js";
 import { h, clear, toast, dialog, showOnce } from "./ui.js";
 import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
+import { canCreateProjects, canInviteNewPeople, CREATE_PROJECT_HELP, INVITE_HELP } from "./permissions.js";
 
 const DEFAULT_CLASSES = [
   { name: "Background", colour: "#999999" },
@@ -21,6 +22,12 @@ const DEFAULT_PROMPTS = {
 
 export async function render(root, ctx) {
   const existing = ctx.project;
+  if (!existing && !canCreateProjects(session.me)) {
+    root.append(h("div", { class: "page-head" }, h("div", { class: "grow" }, h("h1", {}, "New project"))),
+      h("div", { class: "card" }, h("p", { class: "notice", id: "create-refused" }, CREATE_PROJECT_HELP),
+        h("p", {}, h("a", { class: "btn", href: "#/projects" }, "Back to your projects"))));
+    return;
+  }
   const state = {
     name: existing?.name ?? "",
     description: existing?.description ?? "",
@@ -235,23 +242,28 @@ async function membersCard(project) {
   };
   const email = h("input", { type: "email", id: "m-email", placeholder: "colleague@example.org" });
   const role = h("select", { id: "m-role", "aria-label": "Role" }, ["annotator", "viewer", "admin"].map((r) => h("option", { value: r }, r)));
-  const inviteBtn = h("button", { type: "button", class: "btn small ghost" }, "Invite new person");
+  const mayInvite = canInviteNewPeople(session.me);
+  const inviteBtn = mayInvite ? h("button", { type: "button", class: "btn small ghost" }, "Invite new person") : null;
   const add = h("form", { class: "row", style: { marginTop: "12px" } },
     h("label", { for: "m-email", class: "sr-only" }, "Email of the member to add or invite"), email, role,
     h("button", { type: "submit", class: "btn small" }, "Add member"), inviteBtn);
-  const hint = h("p", { class: "muted small" }, "Add someone who has an account, or invite a new person: the invitation makes their account and gives you a one-time sign-in link to pass on.");
+  const hint = mayInvite
+    ? h("p", { class: "muted small" }, "Add member puts a person in the project. Invite also gives you a one-time link to pass on: a new person signs in with it to set their password; someone who already has an account is told to sign in as usual.")
+    : h("p", { class: "notice small", id: "invite-refused" }, INVITE_HELP);
   add.addEventListener("submit", async (e) => {
     e.preventDefault();
     if (!email.value.trim()) return;
     try {
-      await api.post(`/projects/${project.id}/members`, { email: email.value.trim(), role: role.value });
+      const address = email.value.trim();
+      await api.post(`/projects/${project.id}/members`, { email: address, role: role.value });
       email.value = "";
+      toast(`${address} is now a member (${role.value})`, "ok");
       draw();
     } catch (err) {
-      toast(err instanceof ApiError && err.status === 404 ? "No account with that email: use “Invite new person”." : err.message, "bad");
+      toast(err.message, "bad");
     }
   });
-  inviteBtn.addEventListener("click", async () => {
+  inviteBtn?.addEventListener("click", async () => {
     const address = email.value.trim();
     if (!address) {
       email.focus();
@@ -262,7 +274,7 @@ async function membersCard(project) {
       email.value = "";
       draw();
       await showOnce(`Invitation for ${address}`, made.login_link.url,
-        "Send this link to them privately. It signs them in once, to set their password; it is shown only now.");
+        "Send this link to them privately; it is shown only now. A new person signs in with it once, to set their password; someone who already has an account is told to sign in as usual.");
     } catch (err) {
       toast(err.message, "bad");
     }

@@ -2,25 +2,33 @@
 
 import { api, page } from "./api.js";
 import { h } from "./ui.js";
-import { decorate } from "./state.js";
+import { decorate, session } from "./state.js";
+import { canCreateProjects, CREATE_PROJECT_HELP } from "./permissions.js";
 
 export async function render(root) {
   const data = await api.get("/projects");
   const list = page(data).items.map(decorate);
+  const mayCreate = canCreateProjects(session.me);
+  const newButton = (text) => (mayCreate
+    ? h("a", { class: "btn primary", href: "#/projects/new" }, text)
+    : h("p", { class: "notice", id: "create-refused" }, CREATE_PROJECT_HELP));
   root.append(
     h("div", { class: "page-head" },
       h("div", { class: "grow" },
         h("h1", {}, "Projects"),
         h("p", {}, "Each project is one survey programme: its classes, patch grid and CLIP prompts."),
       ),
-      h("a", { class: "btn primary", href: "#/projects/new" }, "New project"),
+      mayCreate ? newButton("New project") : null,
     ),
   );
+  if (!mayCreate && list.length) root.append(newButton(""));
   if (!list.length) {
     root.append(h("div", { class: "empty" },
       h("h2", {}, "No projects yet"),
-      h("p", {}, "Create a project, upload a survey folder, tag each photo, and the models do the rest."),
-      h("a", { class: "btn primary", href: "#/projects/new" }, "Create your first project"),
+      mayCreate
+        ? h("p", {}, "Create a project, upload a survey folder, tag each photo, and the models do the rest.")
+        : h("p", {}, "You are not a member of any project yet: a project's admin can add you."),
+      newButton("Create your first project"),
     ));
     return;
   }
