@@ -198,7 +198,14 @@ def _create_user(args: argparse.Namespace) -> int:
             except auth_service.AuthError as exc:
                 raise SeagrassError(str(exc)) from None
             session.commit()
-            print(f"created user {user.id} {user.email}{' (site admin)' if user.is_admin else ''}")
+            role = (
+                " (site admin)"
+                if user.is_admin
+                else " (may create projects)"
+                if user.may_create_projects
+                else ""
+            )
+            print(f"created user {user.id} {user.email}{role}")
     finally:
         engine.dispose()
     return 0

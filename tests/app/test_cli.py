@@ -43,6 +43,9 @@ def test_create_user_and_duplicate(
     assert "already exists" in capsys.readouterr().err
     assert cli.main(["create-user", "--email", "bob@example.org", "--password", "short"]) == 1
     assert "at least 8" in capsys.readouterr().err
+    args = ["create-user", "--email", "cy@example.org", "--password", "long enough 1"]
+    assert cli.main([*args, "--may-create-projects"]) == 0
+    assert "cy@example.org (may create projects)" in capsys.readouterr().out
 
 
 def test_first_start_creates_admin_once(cli_database: str) -> None:

@@ -36,7 +36,13 @@ def test_limits_are_explained_and_a_link_asks_before_switching(
     _sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": "Moreton Bay"})
     api(page, service, "POST", "/users", data={"email": LEAD, "password": LEAD_PASSWORD})
-    api(page, service, "POST", f"/projects/{project['id']}/members", data={"email": LEAD, "role": "admin"})
+    api(
+        page,
+        service,
+        "POST",
+        f"/projects/{project['id']}/members",
+        data={"email": LEAD, "role": "admin"},
+    )
     diver = api(page, service, "POST", "/users", data={"email": DIVER})
     link = api(page, service, "POST", f"/users/{diver['id']}/login-link", data={})["url"]
 
