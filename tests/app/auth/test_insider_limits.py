@@ -31,6 +31,14 @@ def proxied(settings: Settings) -> Iterator[Api]:
     yield from _app(settings, trusted_proxies="*")
 
 
+def _freeze(throttle: service.LoginThrottle) -> list[float]:
+    """Every limiter of the throttle on one clock the test moves."""
+    now = [1000.0]
+    for limiter in vars(throttle).values():
+        limiter.clock = lambda: now[0]
+    return now
+
+
 def _login(api: Api, password: str, address: str) -> int:
     response = api.client.post(
         "/api/v1/auth/login",
@@ -44,8 +52,7 @@ def test_guessing_from_many_addresses_does_not_lock_the_owner_out(proxied: Api) 
     api = proxied
     api.user("owner@example.org")
     throttle = api.app.state.login_throttle
-    now = [1000.0]
-    throttle.pair.clock = throttle.account.clock = throttle.recent.clock = lambda: now[0]
+    now = _freeze(throttle)
     for n in range(5):
         codes = [_login(api, "guess", f"203.0.113.{n}") for _ in range(10)]
         assert codes == [401] * 10
@@ -73,8 +80,7 @@ def test_a_guessing_address_gets_one_try_per_quiet_window(proxied: Api) -> None:
     api = proxied
     api.user("owner@example.org")
     throttle = api.app.state.login_throttle
-    now = [1000.0]
-    throttle.pair.clock = throttle.account.clock = throttle.recent.clock = lambda: now[0]
+    now = _freeze(throttle)
     for n in range(int(throttle.account.burst)):
         assert _login(api, "guess", f"10.0.0.{n}") == 401
     assert _login(api, "guess", "10.1.1.1") == 401
