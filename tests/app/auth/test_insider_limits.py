@@ -214,3 +214,17 @@ def test_a_link_signs_in_directly_without_a_session_or_for_the_same_person(api: 
     assert browser.get(spent, follow_redirects=False).status_code == 410
     oversized = browser.post("/api/v1/auth/login-link", data={"token": "x" * 500})
     assert_problem(oversized, 422)
+    assert_problem(browser.post("/api/v1/auth/login-link", json={"token": spent}), 422)
+
+
+def test_a_confirmed_switch_to_a_bad_link_keeps_the_session(api: Api) -> None:
+    api.user("ann@example.org")
+    api.user("bo@example.org")
+    browser = _signed_in_browser(api, "ann@example.org")
+    page = browser.get(_link(api, "bo@example.org"), follow_redirects=False)
+    csrf = re.search(r'name="csrf_token" value="([^"]+)"', page.text)
+    assert csrf
+    form = {"token": "no-such-link", "csrf_token": csrf[1]}
+    unknown = browser.post("/api/v1/auth/login-link", data=form, follow_redirects=False)
+    assert unknown.status_code == 404 and "not valid" in unknown.text
+    assert _me(browser) == "ann@example.org"

@@ -53,9 +53,11 @@ def test_site_admin_allows_a_user_to_create_projects(api: Api) -> None:
     )
     assert_problem(self_allow, 403)
     assert_problem(api.client.patch(f"/api/v1/users/{uid}", json={"x": 1}, headers=admin), 422)
-    allowed = api.client.patch(
-        f"/api/v1/users/{uid}", json={"may_create_projects": True}, headers=admin
-    )
+    maybe = {"may_create_projects": "maybe"}
+    assert_problem(api.client.patch(f"/api/v1/users/{uid}", json=maybe, headers=admin), 422)
+    allow = {"may_create_projects": True}
+    assert_problem(api.client.patch("/api/v1/users/999", json=allow, headers=admin), 404)
+    allowed = api.client.patch(f"/api/v1/users/{uid}", json=allow, headers=admin)
     assert allowed.status_code == 200 and allowed.json()["may_create_projects"] is True
     assert api.client.get("/api/v1/auth/me", headers=ann).json()["can_create_projects"] is True
     assert api.client.post("/api/v1/projects", json={"name": "B"}, headers=ann).status_code == 201
