@@ -22,10 +22,11 @@ depends_on: str | Sequence[str] | None = None
 
 def upgrade() -> None:
     with op.batch_alter_table("users") as batch:
+        # A constant default (not sa.false()), so that SQLite adds the column in place:
+        # rebuilding users would drop the table, and its foreign keys' ON DELETE CASCADE
+        # would empty memberships, tokens, sessions and links with it.
         batch.add_column(
-            sa.Column(
-                "may_create_projects", sa.Boolean(), nullable=False, server_default=sa.false()
-            )
+            sa.Column("may_create_projects", sa.Boolean(), nullable=False, server_default="0")
         )
     with op.batch_alter_table("login_links") as batch:
         batch.add_column(

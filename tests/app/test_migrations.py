@@ -100,6 +100,35 @@ def test_job_inputs_key_is_filled_for_active_jobs(empty_database: str) -> None:
     assert keys == {"queued": inputs_key(inputs), "running": inputs_key(inputs), "succeeded": None}
 
 
+def test_account_limits_migration_keeps_rows_and_allows_nobody(empty_database: str) -> None:
+    """0010 gives every existing user no right to create projects (site admins choose
+    whom to allow) and every existing login link the sign-in purpose."""
+    migrate.upgrade(empty_database, "0009_job_inputs_key")
+    engine = create_db_engine(empty_database)
+    try:
+        with engine.begin() as connection:
+            connection.execute(
+                text(
+                    "INSERT INTO users (email, display_name, is_admin, is_active, created_at)"
+                    " VALUES ('ann@example.org', 'ann', false, true, CURRENT_TIMESTAMP)"
+                )
+            )
+            connection.execute(
+                text(
+                    "INSERT INTO login_links (user_id, token_hash, created_at, expires_at)"
+                    " VALUES (1, 'h', CURRENT_TIMESTAMP, CURRENT_TIMESTAMP)"
+                )
+            )
+        migrate.upgrade(empty_database)
+        with engine.connect() as connection:
+            allowed = connection.execute(text("SELECT may_create_projects FROM users")).all()
+            purposes = connection.execute(text("SELECT purpose FROM login_links")).all()
+    finally:
+        engine.dispose()
+    assert [bool(a) for (a,) in allowed] == [False]
+    assert purposes == [("sign_in",)]
+
+
 def test_first_revision_is_0001_initial() -> None:
     config = migrate.alembic_config("sqlite://")
     from alembic.script import ScriptDirectory
