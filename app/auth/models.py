@@ -44,6 +44,12 @@ class User(Base):
         back_populates="user", cascade="all, delete-orphan"
     )
 
+    @property
+    def has_password(self) -> bool:
+        """False for an account made by an invitation or by adding its e-mail to a
+        project, until its owner sets a password from a sign-in link."""
+        return self.password_hash is not None
+
 
 class Membership(Base):
     __tablename__ = "memberships"

@@ -24,6 +24,8 @@ class UserRead(BaseModel):
     is_active: bool
     # Allowed by a site admin to create projects (site admins always may).
     may_create_projects: bool
+    # False until the person sets one from a sign-in link.
+    has_password: bool
     created_at: dt.datetime
 
 
@@ -34,8 +36,6 @@ class MembershipBrief(BaseModel):
 
 class MeRead(UserRead):
     memberships: list[MembershipBrief]
-    # False for an account made by invitation that has not set a password yet.
-    has_password: bool
     # What the site's settings and this account allow: the web UI explains what not.
     can_create_projects: bool
     can_invite_new_people: bool

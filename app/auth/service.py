@@ -464,9 +464,7 @@ def set_password(
     user without one (fresh from a login link) sets it without. The user's other
     browser sessions end (whoever knew the old password is signed out) and unused
     sign-in links are spent; the session ``keep_session`` names stays."""
-    if user.password_hash is not None and not verify_password(
-        user.password_hash, current_password or ""
-    ):
+    if user.has_password and not verify_password(user.password_hash, current_password or ""):
         raise WrongPassword("the current password is wrong")
     user.password_hash = hash_password(new_password)
     spend_login_links(session, user)

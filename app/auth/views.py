@@ -121,7 +121,7 @@ def _sign_in_with_link(
         session.rollback()
         return link_refused_page(exc.reason)
     response = RedirectResponse(
-        "/" if user.password_hash is not None else "/#/account?set-password", status_code=303
+        "/" if user.has_password else "/#/account?set-password", status_code=303
     )
     _start_session(request, response, session, user, settings)
     session.commit()
@@ -236,7 +236,6 @@ def me(user: CurrentUser, session: SessionDep, settings: SettingsDep) -> MeRead:
     )
     return MeRead(
         **UserRead.model_validate(user).model_dump(),
-        has_password=user.password_hash is not None,
         can_create_projects=service.may_create_projects(user, settings.project_creators),
         can_invite_new_people=service.may_invite_new_people(
             user, settings.project_admins_may_invite

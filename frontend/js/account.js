@@ -103,7 +103,10 @@ function usersCard() {
       const self = u.id === session.me?.id;
       list.append(h("div", { class: "member-row", "data-user": u.email },
         h("span", {}, u.email, u.is_admin ? h("span", { class: "muted" }, " (site admin)") : null,
-          u.is_active ? null : h("span", { class: "chip" }, " deactivated")),
+          u.is_active ? null : h("span", { class: "chip" }, " deactivated"),
+          u.is_active && u.has_password === false
+            ? h("span", { class: "chip", title: "Their account was made for them: a sign-in link lets them set a password." }, " no password yet")
+            : null),
         h("button", { type: "button", class: "btn ghost small", "aria-label": `Sign-in link for ${u.email}`, disabled: !u.is_active, onclick: async () => {
           try {
             const link = await api.post(`/users/${u.id}/login-link`, {});

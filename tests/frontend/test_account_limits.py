@@ -92,6 +92,9 @@ def test_limits_are_explained_and_a_link_asks_before_switching(
     row.locator("button:has-text('Stop projects')").wait_for()
     users = {u["email"]: u for u in api(page, service, "GET", "/users")}
     assert users[LEAD]["may_create_projects"] is True
+    # The diver never set a password: the list says so, beside their sign-in link.
+    assert page.locator(f".member-row[data-user='{DIVER}'] >> text=no password yet").count() == 1
+    assert page.locator(f".member-row[data-user='{LEAD}'] >> text=no password yet").count() == 0
     shot(page, shots, "lim-05-allow-projects", full=True)
 
 

@@ -160,6 +160,7 @@ def test_members_made_without_an_account_cannot_sign_in_until_a_site_admin_says(
     api.add_member(owner, pid, "diver@example.org", "viewer")
     users = api.client.get("/api/v1/users", headers=admin).json()
     diver = next(u for u in users if u["email"] == "diver@example.org")
+    assert diver["has_password"] is False and diver["may_create_projects"] is False
     # No password and no link: nobody holds a way in, so nothing was minted.
     login = {"email": "diver@example.org", "password": ""}
     assert_problem(api.client.post("/api/v1/auth/login", json=login), 401)
