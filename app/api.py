@@ -25,6 +25,7 @@ from app.predictions import views as predictions
 from app.projects import views as projects
 from app.retraining import views as retraining
 from app.review import views as review
+from app.webhooks import views as webhooks
 
 ROUTERS: tuple[APIRouter, ...] = (
     auth.router,
@@ -41,6 +42,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     review.router,
     retraining.router,
     flows.router,
+    webhooks.router,
 )
 
 

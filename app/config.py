@@ -202,6 +202,24 @@ class Settings(BaseSettings):
     predict_batch_max_images: int = Field(default=1000, ge=1)
     predict_results_ttl_s: int = Field(default=7 * 24 * 3600, gt=0)
 
+    # ------------------------------------------------------------ webhooks
+    # Project admins register URLs that are told of events (app.webhooks); at most
+    # this many per project.
+    webhook_max_per_project: int = Field(default=10, ge=1, le=100)
+    # One delivery attempt's time limit; a slower receiver counts as a failure.
+    webhook_timeout_s: float = Field(default=5.0, gt=0, le=60)
+    # Attempts per delivery, the first retry's wait (doubled on each further one) and
+    # the longest wait between attempts.
+    webhook_max_attempts: int = Field(default=5, ge=1, le=20)
+    webhook_retry_base_s: float = Field(default=10.0, gt=0)
+    webhook_retry_max_s: float = Field(default=600.0, gt=0)
+    # Deliveries that failed every attempt, one after another, before a hook is paused.
+    webhook_pause_after_failures: int = Field(default=5, ge=1)
+    # Deliveries kept in each hook's log (older ones are removed).
+    webhook_deliveries_kept: int = Field(default=50, ge=1, le=1000)
+    # An event raised while its job is still finishing waits this long between looks.
+    webhook_job_poll_s: float = Field(default=2.0, gt=0)
+
     @model_validator(mode="before")
     @classmethod
     def _paths_under_data_dir(cls, values: Any) -> Any:

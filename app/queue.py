@@ -51,6 +51,8 @@ TASK_QUEUES: dict[str, str] = {
     "seagrass.export": "cpu",
     # The chain runs its steps in the same worker, so it goes where training runs.
     "seagrass.train": "train",
+    # Webhook deliveries: short HTTP requests, beside exports.
+    "seagrass.deliver_webhook": "cpu",
 }
 
 

@@ -32,7 +32,7 @@ map_images_from_the_system()
 settings = get_settings()
 ensure_embedded_folders(settings)
 app = make_celery(settings, "seagrass")
-app.conf.include = ["worker.tasks.jobs"]
+app.conf.include = ["worker.tasks.jobs", "worker.tasks.webhooks"]
 # Processed message files of the embedded broker older than this are removed at start.
 PROCESSED_KEEP_S = 3600.0
 

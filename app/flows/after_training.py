@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
 from app.db import utcnow
+from app.flows import notify
 from app.flows.evaluation import score_version
 from app.flows.predicting import refresh_predictions
 from app.jobs.models import Job, JobState
@@ -42,14 +43,17 @@ def on_training_succeeded(
 ) -> dict[str, Any] | None:
     """Apply the rules above to training job ``job_id``; returns the stored evaluation
     (None when the job is not a succeeded training). ``refresh=False`` leaves the
-    prediction refresh to the caller (the Train chain predicts at its end). Never
+    prediction refresh to the caller (the Train chain predicts at its end). Then, in
+    whatever state the job ended, the project's webhooks are told its outcome. Never
     raises: a finished training must not turn into a broken task because scoring failed."""
+    evaluation = None
     try:
         with factory() as session:
-            return _decide(session, job_id, queue, refresh)
+            evaluation = _decide(session, job_id, queue, refresh)
     except Exception:
         log.exception("deciding on the model of training job %s failed", job_id)
-        return None
+    notify.training_finished(factory, job_id, evaluation, queue)
+    return evaluation
 
 
 def _decide(

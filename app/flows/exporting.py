@@ -9,6 +9,7 @@ from sqlalchemy.orm import Session
 
 from app.exports import service as exports
 from app.exports.formats import EXPORTS
+from app.flows import notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.jobs.models import Job
 from app.jobs.schemas import ExportParams
@@ -40,10 +41,12 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
             writer.write("".join(pending).encode())
         stored = writer.commit()
     session.commit()
-    return {
+    result = {
         "file_key": stored.key,
         "size": stored.size,
         "format": name,
         "filename": f"project-{project.id}-{fmt.filename}",
         "media_type": fmt.media_type,
     }
+    notify.export_ready(session, job, result)
+    return result

@@ -12,6 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import queue as queues
+from app.flows import notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.images.models import Image
 from app.jobs import service as jobs
@@ -117,6 +118,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
             f"{done_count}/{total} images",
         )
     result["predicted"] = done_count
+    notify.images_predicted(session, job, result)
     return result
 
 

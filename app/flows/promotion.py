@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 from sqlalchemy.orm import Session
 
+from app.flows import notify
 from app.flows.predicting import refresh_predictions
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
@@ -15,12 +16,14 @@ from app.modelversions.models import ModelVersion
 def promote(session: Session, version: ModelVersion, user_id: int | None) -> ModelVersion:
     promoted = registry.promote(session, version, user_id)
     refresh_predictions(session, promoted.project_id, user_id)
+    notify.model_promoted(session, promoted, "by hand", user_id)
     return promoted
 
 
 def rollback(session: Session, project_id: int, kind: str, user_id: int | None) -> ModelVersion:
     restored = registry.rollback(session, project_id, kind, user_id)
     refresh_predictions(session, project_id, user_id)
+    notify.model_promoted(session, restored, "rollback", user_id)
     return restored
 
 
