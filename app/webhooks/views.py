@@ -9,6 +9,7 @@ from app.auth.deps import AdminAccess
 from app.deps import DbId, SessionDep, SettingsDep
 from app.errors import problem_responses
 from app.flows.notify import send_test
+from app.jobs.views import QueueDep
 from app.webhooks import service
 from app.webhooks.schemas import DeliveryRead, WebhookCreate, WebhookCreated, WebhookRead
 
@@ -78,11 +79,13 @@ def rotate_secret(hook_id: DbId, access: AdminAccess, session: SessionDep) -> We
     return _created(WebhookRead.of(hook), hook.secret)
 
 
-@router.post("/{hook_id}/test", status_code=202, responses=problem_responses(409))
-def test_webhook(hook_id: DbId, access: AdminAccess, session: SessionDep) -> DeliveryRead:
+@router.post("/{hook_id}/test", status_code=202, responses=problem_responses(409, 503))
+def test_webhook(
+    hook_id: DbId, access: AdminAccess, session: SessionDep, queue: QueueDep
+) -> DeliveryRead:
     """Queue a ``ping`` delivery to this hook; its log shows how the receiver answered."""
     hook = service.get_hook(session, access.project.id, hook_id)
-    return DeliveryRead.model_validate(send_test(session, hook))
+    return DeliveryRead.model_validate(send_test(session, hook, queue))
 
 
 @router.delete("/{hook_id}", status_code=204, response_class=Response)
