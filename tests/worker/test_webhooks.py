@@ -7,19 +7,22 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
+from app.config import Settings
 from app.flows import notify
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.webhooks import service
 from app.webhooks.models import Webhook, WebhookDelivery, WebhookEvent
 from app.webhooks.schemas import WebhookCreate
+from app.worker_cli import start_embedded_worker, stop_embedded_worker
 from tests.support.factories import make_project
 from tests.support.receiver import Receiver, running_receiver
-from tests.support.worker import WorkerProcess
-from tests.worker.conftest import Stack
+from tests.support.worker import WorkerProcess, worker_env
+from tests.worker.conftest import Stack, make_stack
 
 pytestmark = [pytest.mark.redis, pytest.mark.slow, pytest.mark.timeout(180)]
 
@@ -144,3 +147,29 @@ def test_an_export_job_announces_its_file_after_it_succeeded(
         assert done is not None and done.state == "succeeded" and done.finished_at is not None
         assert done.finished_at.timestamp() <= got.at, "sent only once the job had succeeded"
         assert body["links"]["file"].endswith(f"/jobs/{job.id}/file")
+
+
+def test_the_embedded_worker_of_serve_delivers_too(
+    tmp_path: Path,
+    tiny_clip: tuple[Path, Path],
+    monkeypatch: pytest.MonkeyPatch,
+    receiver: Receiver,
+) -> None:
+    """``seagrass serve`` alone (no Redis): its embedded worker takes the delivery."""
+    solo = make_stack(tmp_path / "solo", "", tiny_clip)
+    for key, value in worker_env(solo.database_url, solo.storage_dir, "", solo.broker_dir).items():
+        monkeypatch.setenv(key, value)
+    process = start_embedded_worker(
+        Settings(broker_url="", broker_dir=solo.broker_dir, worker_torch_threads=1),
+        limit_api_threads=False,
+    )
+    assert process is not None
+    try:
+        with solo.factory() as session:
+            pid = make_project(session, solo.store, tmp_path / "photos", images=1).project_id
+        hook_id, secret = _hook(solo, pid, receiver.url("/ok"))
+        _ping(solo, hook_id)
+        [got] = receiver.wait_for("/ok", timeout_s=60)
+        assert got.signed_with(secret)
+    finally:
+        stop_embedded_worker(process, timeout_s=5)
