@@ -324,6 +324,11 @@ def _count_failure(session: Session, hook: Webhook, settings: Settings, error: s
         hook.active = False
         hook.paused_at = utcnow()
         hook.paused_reason = (
-            f"paused after {hook.consecutive_failures} deliveries in a row failed "
-            f"(each tried {settings.webhook_max_attempts} times); the last: {error}"
+            f"{_count(hook.consecutive_failures, 'delivery', 'deliveries')} in a row failed "
+            f"({_count(settings.webhook_max_attempts, 'attempt', 'attempts')} each); "
+            f"the last one: {error}."
         )[:500]
+
+
+def _count(n: int, one: str, many: str) -> str:
+    return f"{n} {one if n == 1 else many}"

@@ -4,6 +4,7 @@ import { api, page, ApiError } from "./api.js";
 import { h, clear, toast, dialog, showOnce } from "./ui.js";
 import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
+import { webhooksCard } from "./webhooks.js";
 
 const DEFAULT_CLASSES = [
   { name: "Background", colour: "#999999" },
@@ -180,6 +181,8 @@ export async function render(root, ctx) {
   });
   root.append(form);
   if (existing) root.append(await membersCard(existing));
+  // Webhooks carry signing secrets and outside addresses: project admins only.
+  if (existing?.role === "admin") root.append(await webhooksCard(existing));
   nameInput.focus();
 }
 

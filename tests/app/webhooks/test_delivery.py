@@ -149,7 +149,7 @@ def test_a_hook_failing_again_and_again_is_paused(hooks: Hooks, receiver: Receiv
     hook = hooks.webhook(hook_id)
     assert not hook.active and hook.paused_at is not None
     assert hook.paused_reason is not None
-    assert "2 deliveries in a row failed" in hook.paused_reason
+    assert "2 deliveries in a row failed (1 attempt each)" in hook.paused_reason
     assert "answered HTTP 500" in hook.paused_reason
     # What was queued before the pause is not sent, and says why.
     assert hooks.deliver(queued, **once) is None

@@ -216,7 +216,7 @@ def test_a_paused_hook_says_why_and_can_be_resumed(
         hook = session.get(Webhook, hook_id)
         assert hook is not None
         hook.active, hook.consecutive_failures = False, 5
-        hook.paused_reason = "paused after 5 deliveries in a row failed"
+        hook.paused_reason = "5 deliveries in a row failed (5 attempts each)"
         session.commit()
     shown = api.client.get(f"{_base(project_id)}/{hook_id}", headers=owner).json()
     assert shown["state"] == "paused" and "5 deliveries" in shown["paused_reason"]
