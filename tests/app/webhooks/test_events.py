@@ -228,3 +228,19 @@ def test_an_event_with_no_hooks_queues_nothing(env: JobsEnv) -> None:
         found = notify.links(env.survey.project_id)
         assert notify.notify(session, env.survey.project_id, WebhookEvent.ping, {}, found) == []
     assert env.messages() == []
+
+
+def test_a_rollback_is_announced_as_a_promotion(env: JobsEnv, tmp_path: Path) -> None:
+    hook_id = _hook(env, "model.promoted")
+    store = env.api.app.state.storage
+    with env.api.app.state.sessionmaker() as session:
+        first = add_model_version(session, store, tmp_path, env.survey.project_id, seed=1)
+        registry.promote(session, first, None)
+        second = add_model_version(session, store, tmp_path, env.survey.project_id, seed=2)
+        registry.promote(session, second, None)
+    response = env.api.client.post(
+        f"{env.base}/models/rollback", json={"kind": "seafeats"}, headers=env.owner
+    )
+    assert response.status_code == 200, response.text
+    [body] = _sent(env, hook_id)
+    assert body["data"]["how"] == "rollback" and body["data"]["model_version_id"] == first.id
