@@ -102,12 +102,17 @@ def _enqueue(
     session: Session, queue: QueueClient | None, deliveries: Sequence[WebhookDelivery]
 ) -> None:
     client = queue or queues.get_queue_client()
+    down: QueueUnavailable | None = None
     for delivery in deliveries:
-        try:
-            client.send(DELIVER_TASK, {"delivery_id": delivery.id}, str(uuid.uuid4()))
-        except QueueUnavailable as exc:
-            log.warning("webhook delivery %s not queued: %s", delivery.id, exc.detail)
-            webhooks.skip(session, delivery, f"not queued: {exc.detail}")
+        if down is None:
+            try:
+                client.send(DELIVER_TASK, {"delivery_id": delivery.id}, str(uuid.uuid4()))
+                continue
+            except QueueUnavailable as exc:
+                down = exc
+        # One wait for a dead broker is enough: the request that raised it goes on.
+        log.warning("webhook delivery %s not queued: %s", delivery.id, down.detail)
+        webhooks.skip(session, delivery, f"not queued: {down.detail}")
 
 
 # ------------------------------------------------------------------ the events

@@ -5,6 +5,7 @@ URL; only active hooks that asked for the event; never an error for what raised 
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -201,7 +202,7 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
     env: JobsEnv, tmp_path: Path
 ) -> None:
     paused = _hook(env, "model.promoted")
-    active = _hook(env, "model.promoted")
+    active = [_hook(env, "model.promoted") for _ in range(3)]
     factory = env.api.app.state.sessionmaker
     with factory() as session:
         hook = session.get(Webhook, paused)
@@ -215,12 +216,16 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
         dead = get_queue_client(
             Settings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=0.2)
         )
+        started = time.monotonic()
         ids = notify.model_promoted(session, version, "by hand", None, dead)
-    assert len(ids) == 1 and _sent(env, paused) == []
+        # The broker's timeout is waited out once, not once per hook.
+        assert time.monotonic() - started < 2 * 0.2 + 0.5
+    assert len(ids) == 3 and _sent(env, paused) == []
     with factory() as session:
-        delivery = session.get(WebhookDelivery, ids[0])
-        assert delivery is not None and delivery.webhook_id == active
-        assert delivery.status == "skipped" and delivery.error.startswith("not queued")
+        for delivery_id, hook_id in zip(ids, active, strict=True):
+            delivery = session.get(WebhookDelivery, delivery_id)
+            assert delivery is not None and delivery.webhook_id == hook_id
+            assert delivery.status == "skipped" and delivery.error.startswith("not queued")
 
 
 def test_an_event_with_no_hooks_queues_nothing(env: JobsEnv) -> None:
