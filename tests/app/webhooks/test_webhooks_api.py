@@ -258,3 +258,15 @@ def test_a_test_delivery_without_a_broker_says_so(
     assert "not queued" in body["detail"] and "broker" in body["detail"]
     [logged] = api.client.get(f"{_base(project_id)}/{hook_id}/deliveries", headers=owner).json()
     assert logged["status"] == "skipped" and "not queued" in logged["error"]
+
+
+def test_deleting_the_project_removes_its_hooks_and_their_log(
+    api: Api, owner: dict[str, str], project_id: int
+) -> None:
+    hook_id = _create(api, owner, project_id).json()["id"]
+    _deliveries(api, hook_id, 2)
+    response = api.client.delete(f"/api/v1/projects/{project_id}", headers=owner)
+    assert response.status_code == 204, response.text
+    assert _stored(api) == []
+    with api.app.state.sessionmaker() as session:
+        assert session.query(WebhookDelivery).count() == 0
