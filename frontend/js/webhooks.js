@@ -64,7 +64,8 @@ export async function webhooksCard(project) {
     const deliveries = h("div", { class: "webhook-deliveries" });
     const row = h("article", { class: "webhook", "data-webhook": String(hook.id), "aria-label": `Webhook to ${hook.url}` },
       h("div", { class: "row" },
-        stateBadge(hook.state),
+        // Paused stands out: nothing reaches the receiver until someone acts.
+        h("span", { class: `badge ${paused ? "warn" : "ok"}` }, hook.state),
         h("span", { class: "mono webhook-url" }, hook.url)),
       h("p", { class: "small muted" }, `Told of: ${hook.events.map((e) => EVENT_NAMES[e] || e).join(", ")}`),
       paused

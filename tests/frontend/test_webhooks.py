@@ -60,8 +60,9 @@ def _hook_row(page: Any, url: str) -> Any:
     return page.locator(f"article.webhook:has(.webhook-url:text-is('{url}'))")
 
 
-def _reload_until(page: Any, url: str, text: str, timeout_s: float = 30.0) -> Any:
-    """Reload settings until the hook's row shows ``text`` (the worker delivers meanwhile)."""
+def _reload_until(page: Any, url: str, text: str, timeout_s: float = 120.0) -> Any:
+    """Reload settings until the hook's row shows ``text`` (the worker delivers meanwhile;
+    generous, since the service does not wait for its worker, which imports torch)."""
     deadline = time.monotonic() + timeout_s
     while True:
         page.reload()
@@ -71,7 +72,7 @@ def _reload_until(page: Any, url: str, text: str, timeout_s: float = 30.0) -> An
         if text in row.text_content():
             return row
         assert time.monotonic() < deadline, row.text_content()
-        page.wait_for_timeout(500)
+        page.wait_for_timeout(1000)
 
 
 def _add(page: Any, url: str, keep: tuple[str, ...] | None = None) -> str:
@@ -121,7 +122,7 @@ def test_webhooks_in_project_settings(
     row.locator("button:has-text('Send test')").click()
     page.wait_for_selector("text=Test delivery queued")
     row = _reload_until(page, good, "succeeded")
-    [got] = receiver.wait_for("/ok")
+    [got] = receiver.wait_for("/ok", timeout_s=5)
     assert got.signed_with(secret) and got.headers["x-seagrass-event"] == "ping"
     assert "answered HTTP 200" in row.text_content()
 
