@@ -5,6 +5,7 @@ import { h, clear, toast, dialog, showOnce } from "./ui.js";
 import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
 import { canCreateProjects, canInviteNewPeople, CREATE_PROJECT_HELP, INVITE_HELP } from "./permissions.js";
+import { webhooksCard } from "./webhooks.js";
 
 const DEFAULT_CLASSES = [
   { name: "Background", colour: "#999999" },
@@ -187,6 +188,8 @@ export async function render(root, ctx) {
   });
   root.append(form);
   if (existing) root.append(await membersCard(existing));
+  // Webhooks carry signing secrets and outside addresses: project admins only.
+  if (existing?.role === "admin") root.append(await webhooksCard(existing));
   nameInput.focus();
 }
 
