@@ -18,6 +18,7 @@ class Image(Base):
         Index("ix_images_project_id_id", "project_id", "id"),
         Index("ix_images_project_id_site", "project_id", "site"),
         Index("ix_images_project_id_original_filename", "project_id", "original_filename"),
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -50,6 +50,7 @@ class Job(Base):
         Index("ix_jobs_project_id_updated_at", "project_id", "updated_at"),
         Index("ix_jobs_state_heartbeat_at", "state", "heartbeat_at"),
         Index("ix_jobs_project_id_kind_inputs_key", "project_id", "kind", "inputs_key"),
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -26,6 +26,7 @@ class LabelSource(enum.StrEnum):
 
 class ImageLabel(Base):
     __tablename__ = "image_labels"
+    __table_args__ = {"sqlite_autoincrement": True}
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     # One current label per image.
@@ -39,7 +40,7 @@ class ImageLabel(Base):
 
 class PatchLabel(Base):
     __tablename__ = "patch_labels"
-    __table_args__ = (UniqueConstraint("image_id", "row", "col"),)
+    __table_args__ = (UniqueConstraint("image_id", "row", "col"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     image_id: Mapped[int] = mapped_column(ForeignKey("images.id", ondelete="CASCADE"))
@@ -65,7 +66,10 @@ class LabelEvent(Base):
     """One change of an image label (row/col null) or of one patch label."""
 
     __tablename__ = "label_events"
-    __table_args__ = (Index("ix_label_events_image_id_id", "image_id", "id"),)
+    __table_args__ = (
+        Index("ix_label_events_image_id_id", "image_id", "id"),
+        {"sqlite_autoincrement": True},
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     project_id: Mapped[int] = mapped_column(

@@ -33,6 +33,7 @@ class ModelVersion(Base):
     __tablename__ = "model_versions"
     __table_args__ = (
         Index("ix_model_versions_project_id_kind_status", "project_id", "kind", "status"),
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

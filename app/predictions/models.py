@@ -17,6 +17,7 @@ class Prediction(Base):
     __table_args__ = (
         UniqueConstraint("image_id", "model_version_id"),
         Index("ix_predictions_model_version_id", "model_version_id"),
+        {"sqlite_autoincrement": True},
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

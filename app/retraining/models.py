@@ -59,7 +59,7 @@ class PseudoLabelCache(Base):
     re-decided from the cached winning group when the image's label changes."""
 
     __tablename__ = "pseudo_label_cache"
-    __table_args__ = (UniqueConstraint("sha256", "fingerprint"),)
+    __table_args__ = (UniqueConstraint("sha256", "fingerprint"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     sha256: Mapped[str] = mapped_column(String(64))

@@ -11,14 +11,17 @@ import psycopg
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import inspect, text
+from sqlalchemy import Integer, inspect, text
 from sqlalchemy.engine import make_url
 
 from app import migrate
 from app.auth.models import User
 from app.db import create_db_engine, make_sessionmaker
+from app.images.models import Image
 from app.jobs.models import Job, inputs_key
+from app.labels.models import PatchLabel
 from app.models import load_all_models
+from app.modelversions.models import ModelVersion
 from app.projects.models import Project
 
 
@@ -119,3 +122,167 @@ def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) -> None:
             assert connection.execute(text("PRAGMA busy_timeout")).scalar() == 10000
     finally:
         engine.dispose()
+
+
+# ------------------------------------------------------------------ ids never reused
+
+IDS_REVISION = "0010_ids_never_reused"
+PATCH_CELLS = 4
+
+
+def _revision_before(revision: str) -> str:
+    from alembic.script import ScriptDirectory
+
+    found = ScriptDirectory.from_config(migrate.alembic_config("sqlite://")).get_revision(revision)
+    assert found is not None and isinstance(found.down_revision, str)
+    return found.down_revision
+
+
+def _seed(url: str) -> dict[str, int]:
+    """A user, two projects, images with patch labels, three model versions and jobs;
+    returns the newest model version, image and job ids."""
+    engine = create_db_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            user = User(email="owner@example.org", display_name="owner")
+            session.add(user)
+            session.flush()
+            projects = [
+                Project(name=name, classes=[], prompts={}, created_by=user.id) for name in "AB"
+            ]
+            session.add_all(projects)
+            session.flush()
+            images = [
+                Image(
+                    project_id=projects[i % 2].id,
+                    sha256=f"{i:064x}",
+                    original_filename=f"{i}.jpg",
+                    width=8,
+                    height=8,
+                    size_bytes=1,
+                    mime="image/jpeg",
+                )
+                for i in range(3)
+            ]
+            session.add_all(images)
+            session.flush()
+            for cell in range(PATCH_CELLS):
+                session.add(
+                    PatchLabel(image_id=images[0].id, row=cell, col=0, label=1, source="human")
+                )
+            versions = [ModelVersion(project_id=projects[1].id, kind="seafeats") for _ in range(3)]
+            session.add_all(versions)
+            session.add_all(Job(project_id=projects[0].id, kind="predict") for _ in range(2))
+            session.commit()
+            return {
+                "model_versions": versions[-1].id,
+                "images": images[-1].id,
+                "jobs": int(session.scalar(text("SELECT MAX(id) FROM jobs"))),
+            }
+    finally:
+        engine.dispose()
+
+
+def _delete_newest_and_insert(url: str, newest: dict[str, int]) -> dict[str, int]:
+    """Delete the newest model version, image and job; insert one of each; their ids."""
+    engine = create_db_engine(url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            project_id = int(session.scalar(text("SELECT MIN(id) FROM projects")))
+            for table, newest_id in newest.items():
+                session.execute(text(f"DELETE FROM {table} WHERE id = :id"), {"id": newest_id})
+            session.commit()
+            version = ModelVersion(project_id=project_id, kind="seafeats")
+            image = Image(
+                project_id=project_id,
+                sha256="f" * 64,
+                original_filename="new.jpg",
+                width=8,
+                height=8,
+                size_bytes=1,
+                mime="image/jpeg",
+            )
+            job = Job(project_id=project_id, kind="predict")
+            session.add_all([version, image, job])
+            session.commit()
+            return {"model_versions": version.id, "images": image.id, "jobs": job.id}
+    finally:
+        engine.dispose()
+
+
+def _count(url: str, table: str) -> int:
+    engine = create_db_engine(url)
+    try:
+        with engine.connect() as connection:
+            return int(connection.execute(text(f"SELECT COUNT(*) FROM {table}")).scalar_one())
+    finally:
+        engine.dispose()
+
+
+def test_every_integer_id_table_never_reuses_ids_on_sqlite() -> None:
+    """Fresh databases (create_all) get AUTOINCREMENT on every table with an integer id."""
+    for table in load_all_models().sorted_tables:
+        keys = list(table.primary_key.columns)
+        if len(keys) == 1 and isinstance(keys[0].type, Integer) and not keys[0].foreign_keys:
+            assert table.dialect_options["sqlite"]["autoincrement"], table.name
+
+
+def test_deleted_newest_row_id_is_not_reused(empty_database: str) -> None:
+    """A deleted model version, image or job never lends its id to the next insert."""
+    migrate.upgrade(empty_database)
+    newest = _seed(empty_database)
+    again = _delete_newest_and_insert(empty_database, newest)
+    assert {table: again[table] > newest[table] for table in newest} == dict.fromkeys(newest, True)
+
+
+@pytest.mark.parametrize("mark_known", [True, False], ids=["mark-kept", "no-mark"])
+def test_ids_migration_keeps_rows_and_the_high_water_mark(
+    empty_database: str, mark_known: bool
+) -> None:
+    """Upgrading over the revision without AUTOINCREMENT keeps every row (children of
+    the rebuilt parents too) and continues after the largest id SQLite knows of: the
+    kept sequence (a deleted newest id stays used) or, with none, the largest row."""
+    migrate.upgrade(empty_database)
+    newest = _seed(empty_database)
+    engine = create_db_engine(empty_database)
+    try:
+        with engine.begin() as connection:
+            connection.execute(
+                text("DELETE FROM model_versions WHERE id = :id"), {"id": newest["model_versions"]}
+            )
+        migrate.downgrade(empty_database, _revision_before(IDS_REVISION))
+        sqlite = engine.dialect.name == "sqlite"
+        if sqlite:
+            with engine.connect() as connection:
+                schema = connection.execute(
+                    text("SELECT sql FROM sqlite_master WHERE name = 'model_versions'")
+                ).scalar_one()
+            assert "AUTOINCREMENT" not in schema
+            if not mark_known:
+                with engine.begin() as connection:
+                    connection.execute(text("DELETE FROM sqlite_sequence"))
+        migrate.upgrade(empty_database)
+        if sqlite:
+            with engine.connect() as connection:
+                plain = connection.execute(
+                    text(
+                        "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE"
+                        " 'sqlite_%' AND name NOT IN ('alembic_version', 'worker_heartbeats',"
+                        " 'retraining_policies') AND sql NOT LIKE '%AUTOINCREMENT%'"
+                    )
+                ).all()
+            assert plain == []
+    finally:
+        engine.dispose()
+    counts = {t: _count(empty_database, t) for t in ("projects", "images", "patch_labels", "jobs")}
+    assert counts == {"projects": 2, "images": 3, "patch_labels": PATCH_CELLS, "jobs": 2}
+    assert _count(empty_database, "model_versions") == 2
+    again = _delete_newest_and_insert(
+        empty_database, {"images": newest["images"], "jobs": newest["jobs"]}
+    )
+    assert again["images"] > newest["images"] and again["jobs"] > newest["jobs"]
+    # The model version deleted before the migration: SQLite knows its id only from the
+    # kept mark; a PostgreSQL sequence always does.
+    expected = newest["model_versions"] + (1 if mark_known or not sqlite else 0)
+    assert again["model_versions"] == expected
+    assert _diff(empty_database) == []
