@@ -44,7 +44,7 @@ from app.projects.models import Project
 from app.queue import QueueUnavailable
 from app.ratelimit import RateLimiter
 from app.serving import service as serving_service
-from app.serving.predictors import BundleRef, PredictorCache
+from app.serving.predictors import BundleRef, PredictorCache, PredictorConfig
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.grid import grid_cells, validate_grid
 
@@ -93,13 +93,7 @@ def create_state(app: FastAPI) -> InferenceState:
     state = InferenceState(
         settings=settings,
         cache=PredictorCache(
-            app.state.storage,
-            size=settings.predict_cache_size,
-            device=settings.predict_device or None,
-            precision=settings.predict_precision,
-            compile=settings.predict_compile,
-            patch_size=settings.predict_patch_size,
-            max_pixels=settings.max_image_pixels,
+            app.state.storage, PredictorConfig.of(settings), size=settings.predict_cache_size
         ),
         rate=RateLimiter(
             settings.predict_rate_per_minute, settings.predict_rate_burst, what="predictions"

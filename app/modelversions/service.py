@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from app.db import utcnow
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.predictions.models import Prediction
+from app.serving import predictors
 from app.storage import Storage
 from ml.errors import SeagrassError
 
@@ -155,7 +156,8 @@ def create_ensemble(
 
 def delete_version(session: Session, store: Storage, version: ModelVersion) -> None:
     """Delete a version and its predictions; its file goes only when no other version
-    (of any project) still names it."""
+    (of any project) still names it, and then its loaded models leave this process's
+    predictor caches."""
     if version.status == ModelStatus.active.value:
         raise RegistryError(
             f"model version {version.id} is active; promote or roll back to another first"
@@ -174,7 +176,7 @@ def delete_version(session: Session, store: Storage, version: ModelVersion) -> N
         raise RegistryError(
             f"model version {version.id} is part of ensemble version(s) {users}; delete those first"
         )
-    key = version.file_key
+    key, sha256 = version.file_key, version.file_sha256
     session.execute(delete(Prediction).where(Prediction.model_version_id == version.id))
     for child in session.scalars(select(ModelVersion).where(ModelVersion.parent_id == version.id)):
         child.parent_id = None
@@ -187,6 +189,7 @@ def delete_version(session: Session, store: Storage, version: ModelVersion) -> N
     session.commit()
     if key is not None and not still_used:
         store.delete(key)
+        predictors.evict(c for c in (key, sha256) if c)
 
 
 def store_artefact(store: Storage, path: Path) -> tuple[str, int]:

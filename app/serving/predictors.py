@@ -1,21 +1,26 @@
 """The one predictor cache: loaded Predictors kept across requests and jobs, an LRU
-keyed by (model versions, grid, device).
+keyed by what the models are (their bundles' SHA-256), the grid and the configuration.
 
-Bundles are read from storage by file key and their SHA-256 checked against the
-registry before use, so a damaged or swapped file is never served, by the API or by a
-worker. Concurrent requests for the same key wait for one load. The API keeps one cache
-on its app state; a worker process keeps one from ``process_cache``.
+Keys name a bundle's content, never a version id: an id that a deleted version held
+can come back as another version, and must not find the old model. Bundles are read
+from storage by file key and their SHA-256 checked against the registry before use, so
+a damaged or swapped file is never served, by the API or by a worker. Concurrent
+requests for the same key wait for one load. The API keeps one cache on its app state;
+a worker process keeps one from ``process_cache``; both are configured by
+``PredictorConfig.of`` from the same settings, so ``/predict`` and the stored maps
+agree. ``evict`` drops a deleted bundle from every cache of this process.
 """
 
 from __future__ import annotations
 
 import threading
+import weakref
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from types import EllipsisType
 
-from app.config import get_settings
+from app.config import Settings, get_settings
 from app.modelversions.models import ModelVersion
 from app.storage import Storage, get_storage
 from ml.bundle import file_sha256, load_bundle
@@ -36,43 +41,66 @@ class BundleRef:
         assert version.file_key is not None  # members_of refuses versions without a file
         return cls(version.id, version.file_key, version.file_sha256)
 
+    @property
+    def content(self) -> str:
+        """The bundle's identity: its SHA-256 (the file key is one too: files are
+        stored under the SHA-256 of their bytes)."""
+        return self.sha256 or self.file_key
 
-CacheKey = tuple[tuple[int, ...], int, int, str, int]
+
+@dataclass(frozen=True)
+class PredictorConfig:
+    """How Predictors are built, the same for the API and the workers."""
+
+    device: str | None
+    precision: Precision
+    compile: bool
+    # 0: each bundle's own input size; -1: native resolution; else that size.
+    patch_size: int
+    max_pixels: int
+
+    @classmethod
+    def of(cls, settings: Settings) -> PredictorConfig:
+        return cls(
+            device=settings.predict_device or None,
+            precision=settings.predict_precision,
+            compile=settings.predict_compile,
+            patch_size=settings.predict_patch_size,
+            max_pixels=settings.max_image_pixels,
+        )
+
+
+CacheKey = tuple[tuple[str, ...], int, int, PredictorConfig]
+
+# Every cache of this process, so a deleted bundle leaves all of them.
+_ALL_CACHES: weakref.WeakSet[PredictorCache] = weakref.WeakSet()
+_ALL_LOCK = threading.Lock()
+
+
+def evict(contents: Iterable[str]) -> int:
+    """Drop the Predictors that run any of these bundles (by SHA-256) from every cache
+    of this process; returns how many went."""
+    gone = set(contents)
+    with _ALL_LOCK:
+        caches = list(_ALL_CACHES)
+    return sum(cache.evict(gone) for cache in caches)
 
 
 class PredictorCache:
-    def __init__(
-        self,
-        storage: Storage,
-        *,
-        size: int,
-        device: str | None,
-        precision: Precision,
-        compile: bool,
-        patch_size: int,
-        max_pixels: int,
-    ) -> None:
+    def __init__(self, storage: Storage, config: PredictorConfig, *, size: int) -> None:
         self.storage = storage
+        self.config = config
         self.size = size
-        self.device = device
-        self.precision: Precision = precision
-        self.compile = compile
-        # 0: each bundle's own input size; -1: native resolution; else that size.
-        self.patch_size = patch_size
-        self.max_pixels = max_pixels
         self.loads = 0
         self._items: OrderedDict[CacheKey, Predictor] = OrderedDict()
         self._lock = threading.Lock()
         self._loading: dict[CacheKey, threading.Lock] = {}
+        with _ALL_LOCK:
+            _ALL_CACHES.add(self)
 
     def key(self, refs: tuple[BundleRef, ...], rows: int, cols: int) -> CacheKey:
-        return (
-            tuple(ref.version_id for ref in refs),
-            rows,
-            cols,
-            self.device or "auto",
-            self.patch_size,
-        )
+        # The configuration too: tests share loaded Predictors between caches.
+        return (tuple(ref.content for ref in refs), rows, cols, self.config)
 
     def get(self, refs: tuple[BundleRef, ...], rows: int, cols: int) -> Predictor:
         key = self.key(refs, rows, cols)
@@ -103,6 +131,14 @@ class PredictorCache:
         with self._lock:
             self._items.clear()
 
+    def evict(self, contents: set[str]) -> int:
+        """Drop the Predictors that run any of these bundles; returns how many."""
+        with self._lock:
+            keys = [key for key in self._items if contents.intersection(key[0])]
+            for key in keys:
+                del self._items[key]
+        return len(keys)
+
     def _load(self, refs: tuple[BundleRef, ...], rows: int, cols: int) -> Predictor:
         bundles = []
         for ref in refs:
@@ -112,18 +148,19 @@ class PredictorCache:
                         f"the stored file of model version {ref.version_id} fails its SHA-256 check"
                     )
                 bundles.append(load_bundle(path))
+        config = self.config
         patch_size: int | EllipsisType | None = (
-            ... if self.patch_size == 0 else None if self.patch_size < 0 else self.patch_size
+            ... if config.patch_size == 0 else None if config.patch_size < 0 else config.patch_size
         )
         return Predictor(
             bundles,
-            device=self.device or None,
+            device=config.device,
             rows=rows,
             cols=cols,
             patch_size=patch_size,
-            precision=self.precision,
-            compile=self.compile,
-            max_pixels=self.max_pixels,
+            precision=config.precision,
+            compile=config.compile,
+            max_pixels=config.max_pixels,
         )
 
 
@@ -142,12 +179,8 @@ def process_cache() -> PredictorCache:
         if cache is None:
             cache = PredictorCache(
                 get_storage(settings),
-                size=PROCESS_CACHE_SIZE,
-                device=None,
-                precision="auto",
-                compile=False,
-                patch_size=0,
-                max_pixels=settings.max_image_pixels,
+                PredictorConfig.of(settings),
+                size=min(PROCESS_CACHE_SIZE, settings.predict_cache_size),
             )
             _PROCESS_CACHES[where] = cache
         return cache

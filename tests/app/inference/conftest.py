@@ -69,8 +69,8 @@ class InferEnv:
 
 
 # Predictors loaded by earlier tests, by cache key: building one costs seconds on these
-# CPUs, and every test gets the same version ids (1, 2) on a fresh database. Only the
-# tests about loading start from an empty cache.
+# CPUs, and every test registers the same bundles (the key names their SHA-256 and the
+# configuration). Only the tests about loading start from an empty cache.
 _LOADED: dict[Any, Any] = {}
 
 
