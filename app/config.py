@@ -176,12 +176,13 @@ class Settings(BaseSettings):
     weights_mirror: str = ""
 
     # ------------------------------------------------------------ REST inference
-    # Token bucket per API token (or per browser session's user): the sustained rate and
-    # how many requests may arrive at once after a quiet spell. 0 disables the limit.
+    # Token bucket per user (all their API tokens and browser sessions together): the
+    # sustained rate and how many requests may arrive at once after a quiet spell. 0
+    # disables the limit.
     predict_rate_per_minute: float = Field(default=120.0, ge=0)
     predict_rate_burst: int = Field(default=10, ge=1)
-    # Requests of one token being served at the same time, and of everyone together
-    # (so inference cannot take every API thread); more answer 429 at once.
+    # Requests of one user (whichever token) being served at the same time, and of
+    # everyone together (so inference cannot take every API thread); more answer 429.
     predict_max_concurrent_per_token: int = Field(default=2, ge=1)
     predict_max_concurrent: int = Field(default=4, ge=1)
     # Torch intra-op threads for the API process's inference (0: leave torch's default,

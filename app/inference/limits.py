@@ -11,7 +11,7 @@ from app.ratelimit import Refused
 
 
 class ConcurrencyLimiter:
-    """At most ``per_key`` requests in flight per key and ``total`` altogether."""
+    """At most ``per_key`` requests in flight per key (a user) and ``total`` altogether."""
 
     def __init__(self, per_key: int, total: int) -> None:
         self.per_key = per_key
@@ -22,7 +22,7 @@ class ConcurrencyLimiter:
     def acquire(self, key: str) -> None:
         if self._by_key.get(key, 0) >= self.per_key:
             raise Refused(
-                f"at most {self.per_key} predictions per token at a time; wait for one to finish",
+                f"at most {self.per_key} predictions per user at a time; wait for one to finish",
                 1,
             )
         if self.in_flight >= self.total:

@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import datetime as dt
-import hashlib
 import io
 import logging
 import time
@@ -96,7 +95,9 @@ def create_state(app: FastAPI) -> InferenceState:
             app.state.storage, PredictorConfig.of(settings), size=settings.predict_cache_size
         ),
         rate=RateLimiter(
-            settings.predict_rate_per_minute, settings.predict_rate_burst, what="predictions"
+            settings.predict_rate_per_minute,
+            settings.predict_rate_burst,
+            what="predictions per user",
         ),
         concurrency=ConcurrencyLimiter(
             settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
@@ -123,11 +124,9 @@ def get_state(app: FastAPI) -> InferenceState:
     return state
 
 
-def caller_key(authorization: str | None, user: User) -> str:
-    """Rate-limit key: the API token (hashed) or, for browser sessions, the user."""
-    if authorization:
-        _, _, credentials = authorization.partition(" ")
-        return "token:" + hashlib.sha256(credentials.strip().encode()).hexdigest()[:32]
+def caller_key(user: User) -> str:
+    """Rate-limit and concurrency key: the user, whichever of their API tokens or
+    browser sessions sends the request (more tokens do not buy more predictions)."""
     return f"user:{user.id}"
 
 

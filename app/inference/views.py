@@ -1,6 +1,6 @@
 """``POST /predict`` (one image, synchronous) and batch prediction jobs.
 
-Limits, in order: authentication (401), the caller's token bucket and concurrency caps
+Limits, in order: authentication (401), the user's token bucket and concurrency caps
 (429 with Retry-After), then the body (413/415/400), then models and grid (404/422).
 """
 
@@ -114,7 +114,7 @@ async def predict(
     ``model_version_id`` the project's active models answer (SeaFeats and SeaCLIP
     ensembled when both are active). ``Accept: image/png`` returns the overlay PNG."""
     state = service.get_state(request.app)
-    key = service.caller_key(request.headers.get("authorization"), user)
+    key = service.caller_key(user)
     try:
         state.rate.take(key)
         state.concurrency.acquire(key)

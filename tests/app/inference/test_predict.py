@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from app.auth import service as auth_service
+from app.auth.models import User
 from app.inference.service import caller_key
 from ml.image_prediction import ImagePrediction
 from tests.app.conftest import Api, assert_problem
@@ -161,23 +163,25 @@ def test_rate_limit_answers_429_with_retry_after(api: Api, bundle_files: dict[st
     response = post(env, image, project_id=env.project_id)
     body = assert_problem(response, 429)
     assert int(response.headers["retry-after"]) == 10  # one token per 10 s
-    assert "rate limit" in body["detail"]
-    # The limit is per token: another token of the same user is not limited.
-    from app.auth import service as auth_service
+    assert "predictions per user per minute" in body["detail"]
+    # The limit is per user: another token of the same user is limited too (more tokens
+    # buy no more predictions); another user is not.
+    second = second_token(api, "owner@example.org")
+    response = post(env, image, headers=second, project_id=env.project_id)
+    assert "rate limit" in assert_problem(response, 429)["detail"]
+    other = api.user("other@example.org")
+    api.add_member(env.owner, env.project_id, "other@example.org", "viewer")
+    assert post(env, image, headers=other, project_id=env.project_id).status_code == 200
 
+
+def second_token(api: Api, email: str) -> dict[str, str]:
+    """Bearer headers for another API token of an existing user."""
     with api.app.state.sessionmaker() as session:
-        from app.auth.models import User
-
-        user = session.get(User, api.users["owner@example.org"])
+        user = session.get(User, api.users[email])
         assert user is not None
         _, plain = auth_service.create_api_token(session, user, "second")
         session.commit()
-    assert (
-        post(
-            env, image, headers={"Authorization": f"Bearer {plain}"}, project_id=env.project_id
-        ).status_code
-        == 200
-    )
+    return {"Authorization": f"Bearer {plain}"}
 
 
 def test_concurrency_caps_answer_429(api: Api, bundle_files: dict[str, bytes]) -> None:
@@ -190,22 +194,24 @@ def test_concurrency_caps_answer_429(api: Api, bundle_files: dict[str, bytes]) -
     )
     image = jpeg_bytes(80, 60)
     with api.app.state.sessionmaker() as session:
-        from app.auth.models import User
-
         user = session.get(User, api.users["owner@example.org"])
         assert user is not None
-        key = caller_key(env.owner["Authorization"], user)
+        key = caller_key(user)
     limiter = env.state.concurrency
-    limiter.acquire(key)  # one request of this token in flight
+    limiter.acquire(key)  # one request of this user in flight
     response = post(env, image, project_id=env.project_id)
-    assert "per token" in assert_problem(response, 429)["detail"]
+    assert "per user" in assert_problem(response, 429)["detail"]
     assert response.headers["retry-after"] == "1"
+    # Another token of the same user shares the cap.
+    second = second_token(api, "owner@example.org")
+    response = post(env, image, headers=second, project_id=env.project_id)
+    assert "per user" in assert_problem(response, 429)["detail"]
     limiter.release(key)
-    limiter.acquire("token:other-1")
-    limiter.acquire("token:other-2")  # the server-wide cap is reached
+    limiter.acquire("user:other-1")
+    limiter.acquire("user:other-2")  # the server-wide cap is reached
     response = post(env, image, project_id=env.project_id)
     assert "maximum" in assert_problem(response, 429)["detail"]
-    limiter.release("token:other-1")
+    limiter.release("user:other-1")
     assert post(env, image, project_id=env.project_id).status_code == 200
     assert limiter.in_flight == 1  # the finished request gave its slot back
 
