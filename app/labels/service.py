@@ -32,6 +32,7 @@ from app.labels.schemas import (
     ImageLabelRead,
     LabelValue,
 )
+from app.modelversions.models import ModelVersion
 from app.projects.models import Project
 
 
@@ -190,6 +191,29 @@ def cells_state(session: Session, project: Project, image_id: int) -> CellsState
     )
 
 
+def check_model_versions(session: Session, project: Project, ids: set[int | None]) -> None:
+    """404 unless every id names a model version of this project (a cell taken from a
+    prediction names the model that made it; another project's, or none, is refused)."""
+    wanted = {i for i in ids if i is not None}
+    if not wanted:
+        return
+    found = set(
+        session.scalars(
+            select(ModelVersion.id).where(
+                ModelVersion.id.in_(wanted), ModelVersion.project_id == project.id
+            )
+        )
+    )
+    missing = sorted(wanted - found)
+    if missing:
+        raise ProblemError(
+            404,
+            f"model version {missing[0]} not found in project {project.id} (deleted, or "
+            "another project's): reload the image to take cells from its current map, or "
+            "leave model_version_id out",
+        )
+
+
 def write_cells(
     session: Session, project: Project, image: Image, body: CellsWrite, user: User
 ) -> CellsState:
@@ -212,6 +236,7 @@ def write_cells(
         seen.add((cell.row, cell.col))
         label = resolve_cell_label(project, cell.label) if cell.label is not None else None
         resolved.append((cell.row, cell.col, label))
+    check_model_versions(session, project, {c.model_version_id for c in body.cells})
     image_id = image.id
     result = session.execute(
         update(Image)

@@ -7,6 +7,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
+from app.modelversions.models import ModelVersion
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import jpeg_bytes
 
@@ -72,8 +73,17 @@ def test_bulk_image_labels(api: Api) -> None:
     assert_problem(api.client.post(url, json={"items": []}, headers=ann), 422)
 
 
+def _register_version(api: Api, project_id: int) -> int:
+    with api.app.state.sessionmaker() as session:
+        version = ModelVersion(project_id=project_id, kind="seafeats")
+        session.add(version)
+        session.commit()
+        return version.id
+
+
 def test_cells_versioning_and_stale_write_gets_409_with_current_state(api: Api) -> None:
-    ann, _, (image_id,) = _project_with_images(api, grid_rows=2, grid_cols=3)
+    ann, pid, (image_id,) = _project_with_images(api, grid_rows=2, grid_cols=3)
+    version_id = _register_version(api, pid)
     url = f"/api/v1/images/{image_id}/cells"
     assert api.client.get(url, headers=ann).json() == {
         "image_id": image_id,
@@ -113,7 +123,7 @@ def test_cells_versioning_and_stale_write_gets_409_with_current_state(api: Api) 
                     "col": 0,
                     "label": "Strappy",
                     "source": "model",
-                    "model_version_id": 7,
+                    "model_version_id": version_id,
                     "from_prediction": True,
                 },
                 {"row": 1, "col": 2, "label": None},
@@ -126,14 +136,14 @@ def test_cells_versioning_and_stale_write_gets_409_with_current_state(api: Api) 
     assert (cell["label"], cell["source"], cell["model_version_id"], cell["from_prediction"]) == (
         3,
         "model",
-        7,
+        version_id,
         True,
     )
     history = api.client.get(f"/api/v1/images/{image_id}/history", headers=ann).json()
     assert [
         (e["row"], e["col"], e["old_label"], e["new_label"], e["labels_version"]) for e in history
     ] == [(1, 2, 0, None, 2), (0, 0, 1, 3, 2), (1, 2, None, 0, 1), (0, 0, None, 1, 1)]
-    assert history[1]["source"] == "model" and history[1]["model_version_id"] == 7
+    assert history[1]["source"] == "model" and history[1]["model_version_id"] == version_id
     detail = api.client.get(f"/api/v1/images/{image_id}", headers=ann).json()
     assert detail["labels_version"] == 2 and detail["review_state"] == "partly"
 
@@ -157,6 +167,36 @@ def test_invalid_cells_are_422_and_change_nothing(api: Api) -> None:
         api.client.put(url, json={"cells": [{"row": 0, "col": 0, "label": 1}]}, headers=ann), 422
     )
     assert api.client.get(url, headers=ann).json()["version"] == 0
+
+
+def test_cells_naming_a_model_of_another_project_or_none_are_404_and_change_nothing(
+    api: Api,
+) -> None:
+    ann, pid, (image_id,) = _project_with_images(api, grid_rows=2, grid_cols=2)
+    own = _register_version(api, pid)
+    other_project = api.project(ann, name="Another survey")["id"]
+    foreign = _register_version(api, other_project)
+    url = f"/api/v1/images/{image_id}/cells"
+    for bad in (foreign, foreign + 1000):
+        cells = [
+            {"row": 0, "col": 0, "label": 1, "model_version_id": own},
+            {"row": 1, "col": 1, "label": 2, "source": "model", "model_version_id": bad},
+        ]
+        response = api.client.put(url, json={"base_version": 0, "cells": cells}, headers=ann)
+        detail = assert_problem(response, 404)["detail"]
+        assert f"model version {bad} not found in project {pid}" in detail
+    state = api.client.get(url, headers=ann).json()
+    assert state["version"] == 0 and state["cells"] == []
+    assert api.client.get(f"/api/v1/images/{image_id}/history", headers=ann).json() == []
+    ok = api.client.put(
+        url,
+        json={
+            "base_version": 0,
+            "cells": [{"row": 0, "col": 0, "label": 1, "model_version_id": own}],
+        },
+        headers=ann,
+    )
+    assert ok.status_code == 200 and ok.json()["cells"][0]["model_version_id"] == own
 
 
 def test_viewer_cannot_write_labels(api: Api) -> None:
