@@ -13,6 +13,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import Integer, inspect, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session
 
 from app import migrate
 from app.auth.models import User
@@ -85,9 +86,7 @@ def test_job_inputs_key_is_filled_for_active_jobs(empty_database: str) -> None:
     engine = create_db_engine(empty_database)
     try:
         with make_sessionmaker(engine)() as session:
-            user = User(email="owner@example.org", display_name="owner")
-            session.add(user)
-            session.flush()
+            user = _owner(session)
             project = Project(name="p", classes=[], prompts={}, created_by=user.id)
             session.add(project)
             session.flush()
@@ -138,32 +137,38 @@ def _revision_before(revision: str) -> str:
     return found.down_revision
 
 
+def _owner(session: Session) -> User:
+    user = User(email="owner@example.org", display_name="owner")
+    session.add(user)
+    session.flush()
+    return user
+
+
+def _image(project_id: int, sha256: str) -> Image:
+    return Image(
+        project_id=project_id,
+        sha256=sha256,
+        original_filename=f"{sha256[:8]}.jpg",
+        width=8,
+        height=8,
+        size_bytes=1,
+        mime="image/jpeg",
+    )
+
+
 def _seed(url: str) -> dict[str, int]:
     """A user, two projects, images with patch labels, three model versions and jobs;
     returns the newest model version, image and job ids."""
     engine = create_db_engine(url)
     try:
         with make_sessionmaker(engine)() as session:
-            user = User(email="owner@example.org", display_name="owner")
-            session.add(user)
-            session.flush()
+            user = _owner(session)
             projects = [
                 Project(name=name, classes=[], prompts={}, created_by=user.id) for name in "AB"
             ]
             session.add_all(projects)
             session.flush()
-            images = [
-                Image(
-                    project_id=projects[i % 2].id,
-                    sha256=f"{i:064x}",
-                    original_filename=f"{i}.jpg",
-                    width=8,
-                    height=8,
-                    size_bytes=1,
-                    mime="image/jpeg",
-                )
-                for i in range(3)
-            ]
+            images = [_image(projects[i % 2].id, f"{i:064x}") for i in range(3)]
             session.add_all(images)
             session.flush()
             for cell in range(PATCH_CELLS):
@@ -193,15 +198,7 @@ def _delete_newest_and_insert(url: str, newest: dict[str, int]) -> dict[str, int
                 session.execute(text(f"DELETE FROM {table} WHERE id = :id"), {"id": newest_id})
             session.commit()
             version = ModelVersion(project_id=project_id, kind="seafeats")
-            image = Image(
-                project_id=project_id,
-                sha256="f" * 64,
-                original_filename="new.jpg",
-                width=8,
-                height=8,
-                size_bytes=1,
-                mime="image/jpeg",
-            )
+            image = _image(project_id, "f" * 64)
             job = Job(project_id=project_id, kind="predict")
             session.add_all([version, image, job])
             session.commit()
