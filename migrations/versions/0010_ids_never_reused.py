@@ -77,7 +77,8 @@ def _set_high_water(connection: sa.Connection, table: str, mark: int) -> None:
 
 def _check_foreign_keys_off(connection: sa.Connection) -> None:
     # Rebuilding a parent table drops it; with foreign keys on, that drop deletes every
-    # child row through ON DELETE CASCADE. migrations/env.py turns them off on SQLite.
+    # child row through ON DELETE CASCADE. migrations/env.py turns them off on SQLite
+    # (and checks every foreign key before it turns them on again).
     if connection.execute(sa.text("PRAGMA foreign_keys")).scalar():
         raise RuntimeError(
             "SQLite foreign keys are on while tables are rebuilt; run this migration "
@@ -99,9 +100,6 @@ def _rebuild(autoincrement: bool) -> None:
         # Kept on the way down too (SQLite ignores it there), so a downgrade and a new
         # upgrade still never reuse an id.
         _set_high_water(connection, table, mark)
-    problems = connection.execute(sa.text("PRAGMA foreign_key_check")).all()
-    if problems:
-        raise RuntimeError(f"foreign keys broken by the table rebuild: {problems[:5]}")
 
 
 def upgrade() -> None:
