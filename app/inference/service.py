@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import datetime as dt
-import hashlib
 import io
 import logging
 import time
@@ -44,7 +43,7 @@ from app.projects.models import Project
 from app.queue import QueueUnavailable
 from app.ratelimit import RateLimiter
 from app.serving import service as serving_service
-from app.serving.predictors import BundleRef, PredictorCache
+from app.serving.predictors import BundleRef, PredictorCache, PredictorConfig
 from ml.errors import GridError, ImageError, SeagrassError
 from ml.grid import grid_cells, validate_grid
 
@@ -93,16 +92,12 @@ def create_state(app: FastAPI) -> InferenceState:
     state = InferenceState(
         settings=settings,
         cache=PredictorCache(
-            app.state.storage,
-            size=settings.predict_cache_size,
-            device=settings.predict_device or None,
-            precision=settings.predict_precision,
-            compile=settings.predict_compile,
-            patch_size=settings.predict_patch_size,
-            max_pixels=settings.max_image_pixels,
+            app.state.storage, PredictorConfig.of(settings), size=settings.predict_cache_size
         ),
         rate=RateLimiter(
-            settings.predict_rate_per_minute, settings.predict_rate_burst, what="predictions"
+            settings.predict_rate_per_minute,
+            settings.predict_rate_burst,
+            what="predictions per user",
         ),
         concurrency=ConcurrencyLimiter(
             settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
@@ -129,11 +124,9 @@ def get_state(app: FastAPI) -> InferenceState:
     return state
 
 
-def caller_key(authorization: str | None, user: User) -> str:
-    """Rate-limit key: the API token (hashed) or, for browser sessions, the user."""
-    if authorization:
-        _, _, credentials = authorization.partition(" ")
-        return "token:" + hashlib.sha256(credentials.strip().encode()).hexdigest()[:32]
+def caller_key(user: User) -> str:
+    """Rate-limit and concurrency key: the user, whichever of their API tokens or
+    browser sessions sends the request (more tokens do not buy more predictions)."""
     return f"user:{user.id}"
 
 
