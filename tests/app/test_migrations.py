@@ -154,7 +154,7 @@ def test_sqlite_connections_use_wal_and_foreign_keys(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------ ids never reused
 
-IDS_REVISION = "0010_ids_never_reused"
+IDS_REVISION = "0012_ids_never_reused"
 PATCH_CELLS = 4
 
 

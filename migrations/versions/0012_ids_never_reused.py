@@ -10,8 +10,8 @@ by deleting the newest row left no trace, so it is not known here.
 
 PostgreSQL sequences never hand an id out twice: nothing changes there.
 
-Revision ID: 0010_ids_never_reused
-Revises: 0009_job_inputs_key
+Revision ID: 0012_ids_never_reused
+Revises: 0011_webhooks
 Create Date: 2026-12-24 05:20:00
 """
 
@@ -22,8 +22,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0010_ids_never_reused"
-down_revision: str | None = "0009_job_inputs_key"
+revision: str = "0012_ids_never_reused"
+down_revision: str | None = "0011_webhooks"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
