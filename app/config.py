@@ -105,6 +105,20 @@ class Settings(BaseSettings):
     # connection, but each is a socket and a task.
     event_streams_per_user: int = Field(default=8, ge=1)
 
+    # ------------------------------------------------------------ uploads in progress
+    # Image uploads and zip imports streaming in at once, per user and in all (per API
+    # process): past these a request answers 429 (the user's own cap) or 503 (the
+    # server's), with Retry-After, before any of its body is read. A body streaming in
+    # holds no database connection, only a socket. The web UI sends two batches at a
+    # time per upload screen, so four per user leaves room for two screens.
+    uploads_per_user: int = Field(default=4, ge=1)
+    uploads_max_concurrent: int = Field(default=16, ge=1)
+    # An upload whose body brings fewer than upload_min_bytes_per_s bytes a second in
+    # any stretch of upload_stall_timeout_s seconds of waiting for it is cut off with
+    # 408; the files it delivered in full are kept.
+    upload_stall_timeout_s: float = Field(default=30.0, gt=0)
+    upload_min_bytes_per_s: int = Field(default=1024, ge=0)
+
     # ------------------------------------------------------------ accounts
     # Login sessions and one-time login links.
     session_days: int = Field(default=14, gt=0)

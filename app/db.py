@@ -1,12 +1,15 @@
 """Database engine, declarative base, sessions and the FastAPI session dependency.
 
 SQLite (the embedded default) gets WAL mode, foreign keys and a busy timeout on every
-connection; PostgreSQL is used through psycopg 3 (``postgresql+psycopg://``).
+connection, and a new database file readable by its owner only; PostgreSQL is used
+through psycopg 3 (``postgresql+psycopg://``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -71,6 +74,14 @@ def _sqlite_on_connect(dbapi_connection: Any, connection_record: Any) -> None:
         cursor.close()
 
 
+def _create_private(path: Path) -> None:
+    """Create an absent database file with mode 0600, as the secret key is: it holds
+    password hashes and session tokens. SQLite gives its -wal and -shm files the mode
+    of the database file; a file that exists keeps the mode its owner gave it."""
+    with contextlib.suppress(FileExistsError):
+        os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+
+
 def normalise_url(url: str) -> str:
     """Use the psycopg 3 driver for plain ``postgresql://`` URLs."""
     if url.startswith("postgresql://") or url.startswith("postgres://"):
@@ -88,7 +99,9 @@ def create_db_engine(url: str, **kwargs: Any) -> Engine:
             for option in ("pool_size", "max_overflow", "pool_timeout"):
                 kwargs.pop(option, None)
         elif not database.startswith("file:"):
-            Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+            path = Path(database).expanduser()
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _create_private(path)
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "timeout": 10}, **kwargs
         )

@@ -73,8 +73,20 @@ def trusted_proxy_list(settings: Settings) -> list[str]:
 
 def install_http_middleware(app: FastAPI, settings: Settings) -> None:
     """Security headers on every response; the client address and scheme taken from
-    X-Forwarded-For / X-Forwarded-Proto when the peer is a trusted proxy."""
-    app.add_middleware(SecurityHeadersMiddleware, headers=security_headers(settings.map_tile_url))
+    X-Forwarded-For / X-Forwarded-Proto when the peer is a trusted proxy.
+
+    The headers wrap the whole middleware stack, so that the answers made outside the
+    app's own middleware get them too (Starlette's 413 for a body past the limit and
+    its 500, as the request-id layer rewrites them): install after
+    ``app.errors.install_outermost``.
+    """
     proxies = trusted_proxy_list(settings)
     if proxies:
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=proxies)
+    build = app.build_middleware_stack
+    headers = security_headers(settings.map_tile_url)
+
+    def build_with_headers() -> ASGIApp:
+        return SecurityHeadersMiddleware(build(), headers=headers)
+
+    app.build_middleware_stack = build_with_headers  # type: ignore[method-assign]

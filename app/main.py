@@ -94,10 +94,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.job_events = JobEventHub(
         app.state.sessionmaker, per_user_limit=settings.event_streams_per_user
     )
-    install_http_middleware(app, settings)
     install_error_handlers(app)
     document_problems(app)
     install_outermost(app)
+    install_http_middleware(app, settings)  # outside everything, the request-id layer too
 
     @app.get("/healthz", tags=["health"])
     def healthz() -> dict[str, str]:

@@ -9,7 +9,9 @@ decoding:
 - baseline JPEG: the header segments fit in the file, and inside the entropy-coded
   data every 0xFF byte is stuffing (``FF 00``), a restart marker (``FF D0-D7``) or
   fill, up to an end-of-image marker that ends the file;
-- PNG: every chunk fits and its CRC-32 matches, ending with IEND.
+- PNG: every chunk fits and its CRC-32 matches, ending with IEND, and the image data
+  inflates to exactly the rows its header declares (counted, never kept: a header that
+  claims many pixels over a few bytes of data is refused here, not at first display).
 
 Anything these rules cannot settle (progressive JPEG, several scans, data after the
 end marker, TIFF, BMP, WebP) is decoded in full, so the answer never gets weaker
@@ -43,6 +45,19 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # there and a full decode decides.
 _BETWEEN_SCANS = frozenset({0xC4, 0xDA, 0xDB, 0xDC, 0xDD, 0xFE, *range(0xE0, 0xF0)})
 _STANDALONE = frozenset({0x01, *range(0xD0, 0xD8)})
+# PNG colour type -> samples per pixel; Adam7's passes as (x0, y0, dx, dy).
+_PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+_ADAM7 = (
+    (0, 0, 8, 8),
+    (4, 0, 8, 8),
+    (0, 4, 4, 8),
+    (2, 0, 4, 4),
+    (0, 2, 2, 4),
+    (1, 0, 2, 2),
+    (0, 1, 1, 2),
+)
+# Inflated PNG data is counted in pieces of this size, so it is never held whole.
+_INFLATE_STEP = 1024 * 1024
 
 
 @dataclass(frozen=True)
@@ -115,8 +130,71 @@ def _check_jpeg(data: Bytes, name: str) -> None:
     raise _corrupt(name, f"unexpected marker 0xFF{marker:02X} inside the image data")
 
 
+def _png_data_size(ihdr: Bytes) -> int | None:
+    """Bytes the image data of a PNG with this IHDR inflates to (filter bytes included),
+    or None for a header the decoder must judge."""
+    if len(ihdr) != 13:
+        return None
+    width, height, depth, colour, _, _, interlace = struct.unpack(">IIBBBBB", ihdr)
+    samples = _PNG_SAMPLES.get(colour)
+    if samples is None or interlace > 1 or depth not in (1, 2, 4, 8, 16):
+        return None
+    bits = samples * depth
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    total = 0
+    for x0, y0, dx, dy in passes:
+        columns = max(0, -(-(width - x0) // dx))
+        rows = max(0, -(-(height - y0) // dy))
+        if columns and rows:
+            total += rows * (1 + (columns * bits + 7) // 8)
+    return total
+
+
+class _PngData:
+    """Inflates a PNG's IDAT chunks as they come, counting the bytes, keeping none."""
+
+    def __init__(self, expected: int | None, name: str) -> None:
+        self.expected = expected
+        self.name = name
+        self.produced = 0
+        self._inflater = zlib.decompressobj()
+
+    def feed(self, data: Bytes) -> None:
+        if self.expected is None:
+            return
+        pending: Bytes = data
+        try:
+            while pending:
+                self._count(self._inflater.decompress(pending, _INFLATE_STEP))
+                pending = self._inflater.unconsumed_tail
+        except zlib.error as exc:
+            raise _corrupt(self.name, f"its image data does not inflate: {exc}") from exc
+
+    def finish(self) -> None:
+        if self.expected is None:
+            return
+        try:
+            self._count(self._inflater.flush())
+        except zlib.error as exc:
+            raise _corrupt(self.name, f"its image data does not inflate: {exc}") from exc
+        if self.produced < self.expected:
+            raise _corrupt(
+                self.name,
+                f"truncated: its image data holds {self.produced:,} of the "
+                f"{self.expected:,} bytes its header declares",
+            )
+        if not self._inflater.eof:
+            raise _Undecided  # all rows there, the stream unfinished: the decoder decides
+
+    def _count(self, out: bytes) -> None:
+        self.produced += len(out)
+        if self.produced > self.expected:  # type: ignore[operator]
+            raise _Undecided  # more data than rows: decoders ignore or refuse the rest
+
+
 def _check_png(data: Bytes, name: str) -> None:
     pos, size = len(_PNG_SIGNATURE), len(data)
+    image_data: _PngData | None = None
     while True:
         if pos + 12 > size:
             raise _corrupt(name, "truncated: the file ends inside a chunk")
@@ -127,9 +205,16 @@ def _check_png(data: Bytes, name: str) -> None:
         (crc,) = struct.unpack_from(">I", data, end - 4)
         if zlib.crc32(data[pos + 4 : end - 4]) != crc:
             raise _corrupt(name, f"chunk {kind.decode('latin-1')!r} fails its CRC check")
+        if image_data is None:
+            if kind != b"IHDR":
+                raise _corrupt(name, "its first chunk is not IHDR")
+            image_data = _PngData(_png_data_size(data[pos + 8 : end - 4]), name)
+        elif kind == b"IDAT":
+            image_data.feed(data[pos + 8 : end - 4])
         if kind == b"IEND":
             if end != size:
                 raise _Undecided
+            image_data.finish()
             return
         pos = end
 

@@ -304,6 +304,14 @@ class UploadProcessor:
                 batch = []
         if batch:
             self._record_batch(batch)
+        # End the transaction of the lookups too: a connection held until the next
+        # batch would be held while the body streams, for as long as the client takes.
+        self.session.commit()
+
+    def file_refused(self) -> bool:
+        """True while the file being received is already refused (its rest is drained
+        unread), so that a caller making the body can leave that rest out."""
+        return self._open_part is not None and self._open_part.rejected is not None
 
     def end(self) -> None:
         """The body is complete: it must have ended with its closing boundary."""

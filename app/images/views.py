@@ -4,6 +4,7 @@ metadata edit, delete, and the file / thumbnail / display-size downloads."""
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Iterator
 from typing import Any, Literal
 from urllib.parse import quote
@@ -45,6 +46,7 @@ from app.storage.derivatives import derivative_key, get_derivative
 from app.streaming import receive_upload
 from ml.errors import ImageError
 
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["images"], responses=problem_responses(401, 403, 404, 422))
 
 UNLIMITED_BODY = 2**62
@@ -78,10 +80,11 @@ _UPLOAD_BODY: dict[str, Any] = {
 @router.post(
     "/projects/{project_id}/images",
     openapi_extra=_UPLOAD_BODY,
-    responses=problem_responses(400, 413, 415),
+    responses=problem_responses(400, 408, 413, 415, 429, 503),
     summary="Upload many images (and an optional metadata CSV) in one multipart request",
     # The app-wide JSON body limit does not apply: the upload enforces its own limits
-    # (SEAGRASS_MAX_UPLOAD_BYTES per file, SEAGRASS_MAX_REQUEST_BYTES per request).
+    # (SEAGRASS_MAX_UPLOAD_BYTES per file, SEAGRASS_MAX_REQUEST_BYTES per request), its
+    # pace and the uploads in progress per user (see app.streaming).
     max_body_size=UNLIMITED_BODY,
 )
 async def upload_images(
@@ -249,8 +252,9 @@ def image_file(
 
 
 @contextlib.contextmanager
-def _decode_errors() -> Iterator[None]:
-    """What decoding a stored photo may raise, as the answers it means."""
+def _decode_errors(image_id: int) -> Iterator[None]:
+    """What decoding a stored photo may raise, as the answers it means. A decoder's
+    message names the stored file's path: it goes to the log, never to the client."""
     try:
         yield
     except BudgetBusy as exc:
@@ -258,7 +262,12 @@ def _decode_errors() -> Iterator[None]:
     except ObjectNotFound:
         raise HTTPException(404, "the image's file is missing from storage") from None
     except ImageError as exc:
-        raise HTTPException(422, str(exc)) from None
+        log.warning("stored image cannot be decoded", extra={"image_id": image_id, "why": str(exc)})
+        raise HTTPException(
+            422,
+            f"image {image_id}'s stored file cannot be decoded (corrupt, truncated or not "
+            "an image); delete the image and upload the original again",
+        ) from None
 
 
 def _derivative(
@@ -274,7 +283,7 @@ def _derivative(
     # give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    with _decode_errors():
+    with _decode_errors(image_id):
         key = derivative_key(image.sha256, kind)
         if not storage.exists(key):
             with budget.hold(image.width * image.height * DECODE_BYTES_PER_PIXEL):
@@ -337,7 +346,7 @@ def image_region(
     # Decoding may wait for image memory: give the database connection back first.
     session.close()
     budget: ImageMemoryBudget = request.app.state.image_budget
-    with _decode_errors(), budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
+    with _decode_errors(image_id), budget.hold(size[0] * size[1] * DECODE_BYTES_PER_PIXEL):
         data = run_at_low_priority(render_region, storage, sha, region, size)
     return Response(
         data,

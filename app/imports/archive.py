@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import stat
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 from ml.errors import SeagrassError
 from ml.imageio import IMAGE_SUFFIXES
@@ -172,19 +172,27 @@ def folder_members(root: Path) -> tuple[list[Member], list[Skipped]]:
     return members, skipped
 
 
-def read_member(archive: zipfile.ZipFile | None, member: Member) -> Iterator[bytes]:
-    """The member's bytes in chunks (from the archive or from disk)."""
+READ_CHUNK = 256 * 1024
+
+
+def read_member(
+    archive: zipfile.ZipFile | None,
+    member: Member,
+    refused: Callable[[], bool] = lambda: False,
+) -> Iterator[bytes]:
+    """The member's bytes in chunks (from the archive or from disk), until ``refused()``
+    says the rest is not wanted: a member refused from its first bytes (not an image,
+    too many pixels) is not inflated any further."""
     if member.info is not None:
         if archive is None:
             raise ValueError("zip member without its archive")
-        with archive.open(member.info) as handle:
-            while chunk := handle.read(1024 * 1024):
-                yield chunk
-        return
-    if member.source is None:
+        opened: IO[bytes] = archive.open(member.info)
+    elif member.source is not None:
+        opened = member.source.open("rb")
+    else:
         raise ValueError("member has neither a zip entry nor a source path")
-    with member.source.open("rb") as handle:
-        while chunk := handle.read(1024 * 1024):
+    with opened as handle:
+        while not refused() and (chunk := handle.read(READ_CHUNK)):
             yield chunk
 
 

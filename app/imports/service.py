@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import secrets
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO, Literal
@@ -85,8 +85,10 @@ def _multipart(
     members: Sequence[Member],
     metadata: Member | None,
     boundary: bytes,
+    refused: Callable[[], bool],
 ) -> Iterator[bytes]:
-    """A multipart/form-data body with one ``files`` part per member, streamed."""
+    """A multipart/form-data body with one ``files`` part per member, streamed; the
+    rest of a member is left out once ``refused()`` (the pipeline refused it)."""
     if metadata is not None:
         yield b"--" + boundary + b'\r\nContent-Disposition: form-data; name="metadata"; '
         yield b'filename="metadata.csv"\r\nContent-Type: text/csv\r\n\r\n'
@@ -98,7 +100,7 @@ def _multipart(
             + _header_filename(member.path)
             + b'"\r\nContent-Type: application/octet-stream\r\n\r\n'
         )  # fmt: skip
-        yield from read_member(archive, member)
+        yield from read_member(archive, member, refused)
         yield b"\r\n"
     yield b"--" + boundary + b"--\r\n"
 
@@ -164,7 +166,9 @@ def import_members(
         budget=budget,
     )
     try:
-        result = processor.run(_multipart(archive, members, metadata, boundary))
+        result = processor.run(
+            _multipart(archive, members, metadata, boundary, processor.file_refused)
+        )
     except BodyRefused as exc:
         raise ArchiveError(exc.detail, exc.status) from None
     except zipfile.BadZipFile as exc:

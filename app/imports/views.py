@@ -1,12 +1,14 @@
 """``POST /api/v1/projects/{project_id}/imports``: a zip of a DeepSeagrass-style tree.
 
 The archive is streamed to a temporary file (zip needs seeking to its directory), with
-the request limit enforced as bytes arrive, then imported in a worker thread.
+the request limit and pace enforced as bytes arrive and one of the user's upload slots
+held, but no database connection, then imported in a worker thread.
 """
 
 from __future__ import annotations
 
 import tempfile
+from collections.abc import AsyncIterator
 from dataclasses import asdict
 from typing import IO, Any
 
@@ -23,6 +25,7 @@ from app.images.upload import UploadLimits
 from app.imports import service
 from app.imports.archive import ArchiveError
 from app.imports.schemas import ImportedFileRead, ImportResult
+from app.streaming import paced_body, upload_in_progress
 
 router = APIRouter(tags=["imports"])
 
@@ -67,17 +70,28 @@ class _ZipSink:
         return None
 
 
-async def _receive_zip(request: Request, target: IO[bytes], limit: int) -> None:
+def _zip_media(request: Request, limit: int) -> tuple[str, dict[bytes, bytes]]:
+    """The body's media type and its options, refused before any of it is read."""
     media, options = multipart.media_type(request.headers.get("content-type"))
     if media not in ZIP_TYPES and media != multipart.MULTIPART:
         raise HTTPException(
             415, f"send the zip as multipart/form-data (field '{FIELD}') or as application/zip"
         )
     multipart.check_declared_length(request.headers.get("content-length"), limit)
+    return media, options
+
+
+async def _receive_zip(
+    body: AsyncIterator[bytes],
+    media: str,
+    options: dict[bytes, bytes],
+    target: IO[bytes],
+    limit: int,
+) -> None:
     try:
         if media in ZIP_TYPES:
             received = 0
-            async for chunk in request.stream():
+            async for chunk in body:
                 received += len(chunk)
                 if received > limit:
                     raise multipart.BodyRefused(413, multipart.too_large(limit))
@@ -92,9 +106,7 @@ async def _receive_zip(request: Request, target: IO[bytes], limit: int) -> None:
                 return found[0]
 
             boundary = multipart.boundary_of(options)
-            await multipart.MultipartReader(boundary, on_part, max_bytes=limit).read(
-                request.stream()
-            )
+            await multipart.MultipartReader(boundary, on_part, max_bytes=limit).read(body)
             if not found:
                 raise multipart.BodyRefused(422, f"no '{FIELD}' part in the multipart body")
     except ClientDisconnect:
@@ -133,24 +145,27 @@ async def import_archive(
         False, description="replace image labels that differ from the folder's class"
     ),
 ) -> ImportResult:
-    with tempfile.TemporaryFile(prefix="seagrass-import-") as spool:
-        await _receive_zip(request, spool, settings.max_request_bytes)
-        limits = UploadLimits.from_settings(settings)
-        try:
-            report = await anyio.to_thread.run_sync(
-                lambda: service.import_zip(
-                    session,
-                    storage,
-                    access.project,
-                    access.user,
-                    spool,
-                    limits=limits,
-                    max_total_bytes=settings.max_request_bytes,
-                    overwrite_labels=overwrite_labels,
-                    budget=request.app.state.image_budget,
+    media, options = _zip_media(request, settings.max_request_bytes)
+    async with upload_in_progress(request, session, access.user):
+        with tempfile.TemporaryFile(prefix="seagrass-import-") as spool:
+            body = paced_body(request.receive, settings)
+            await _receive_zip(body, media, options, spool, settings.max_request_bytes)
+            limits = UploadLimits.from_settings(settings)
+            try:
+                report = await anyio.to_thread.run_sync(
+                    lambda: service.import_zip(
+                        session,
+                        storage,
+                        access.project,
+                        access.user,
+                        spool,
+                        limits=limits,
+                        max_total_bytes=settings.max_request_bytes,
+                        overwrite_labels=overwrite_labels,
+                        budget=request.app.state.image_budget,
+                    )
                 )
-            )
-        except ArchiveError as exc:
-            raise HTTPException(exc.status, str(exc)) from None
+            except ArchiveError as exc:
+                raise HTTPException(exc.status, str(exc)) from None
     await anyio.to_thread.run_sync(after_import, session, access.project, access.user, report)
     return _result(report)
