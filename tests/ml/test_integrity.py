@@ -129,6 +129,57 @@ def test_whole_png_is_checked_by_its_crcs() -> None:
         inspect_image(bytes(flipped))
 
 
+def _png_chunk(kind: bytes, data: bytes) -> bytes:
+    crc = struct.pack(">I", zlib.crc32(kind + data))
+    return struct.pack(">I", len(data)) + kind + data + crc
+
+
+def _png_with_data(width: int, height: int, raw: bytes) -> bytes:
+    """An RGB PNG declaring ``width`` x ``height`` over image data inflating to ``raw``
+    (every chunk's CRC right: only the amount of data is wrong)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(raw))
+        + _png_chunk(b"IEND", b"")
+    )
+
+
+@pytest.mark.parametrize("mode", ["RGB", "RGBA", "L", "LA", "P", "1", "I;16"])
+@pytest.mark.parametrize("interlace", [False, True])
+def test_whole_pngs_of_every_kind_pass_the_data_count(mode: str, interlace: bool) -> None:
+    png = _encode(_photo(53, 37).convert(mode), "PNG", interlace=interlace)
+    assert inspect_image(png).checked == "structure"
+
+
+def test_png_whose_data_is_missing_is_refused_without_decoding() -> None:
+    # A 12247 x 12247 header over 100 bytes of data: under a 150 Mpx limit, every CRC
+    # right; a decoder would need 450 MB of image memory to find out.
+    bomb = _png_with_data(12247, 12247, bytes(range(100)))
+    with pytest.raises(ImageError, match="holds 100 of the 449,979,274 bytes"):
+        inspect_image(bomb, max_pixels=150_000_000)
+    # One row short, and data that is not a deflate stream.
+    row = 1 + 20 * 3
+    with pytest.raises(ImageError, match="truncated"):
+        inspect_image(_png_with_data(20, 10, b"\x00" * (row * 9)))
+    ihdr = struct.pack(">IIBBBBB", 20, 10, 8, 2, 0, 0, 0)
+    not_deflate = (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", b"not a deflate stream")
+        + _png_chunk(b"IEND", b"")
+    )
+    with pytest.raises(ImageError, match="does not inflate"):
+        inspect_image(not_deflate)
+
+
+def test_png_with_more_data_than_rows_goes_to_the_decoder() -> None:
+    row = 1 + 20 * 3
+    info = inspect_image(_png_with_data(20, 10, b"\x00" * (row * 10 + 500)))
+    assert info.checked == "decoded"
+
+
 def test_other_formats_are_decoded() -> None:
     info = inspect_image(_encode(_photo(64, 48), "BMP"))
     assert (info.width, info.height, info.format, info.checked) == (64, 48, "BMP", "decoded")

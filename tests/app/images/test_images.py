@@ -6,8 +6,9 @@ from typing import Any
 
 import pytest
 
+from app.images.models import Image
 from tests.app.conftest import Api, assert_problem
-from tests.app.helpers import jpeg_bytes
+from tests.app.helpers import jpeg_bytes, png_header_claiming
 
 
 def _upload(api: Api, headers: dict[str, str], pid: int, count: int) -> list[int]:
@@ -234,3 +235,34 @@ def test_prediction_and_uncertainty_filters(api: Api) -> None:
     assert _ids(api, ann, pid, uncertainty_min=0.5) == [unsure]
     assert _ids(api, ann, pid, uncertainty_max=0.5) == [sure]
     assert _ids(api, ann, pid, uncertainty_min=0.9) == []
+
+
+def test_a_stored_file_that_cannot_be_decoded_answers_without_a_server_path(api: Api) -> None:
+    # A file stored before the upload check refused its kind (a PNG header claiming
+    # many pixels over a few bytes): its derivatives fail, and say so in plain words.
+    ann = api.user("ann@example.org")
+    pid = api.project(ann)["id"]
+    claim = png_header_claiming(4000, 3000)
+    stored = api.app.state.storage.put_bytes(claim)
+    with api.app.state.sessionmaker() as session:
+        image = Image(
+            project_id=pid,
+            sha256=stored.key,
+            original_filename="claims.png",
+            width=4000,
+            height=3000,
+            size_bytes=stored.size,
+            mime="image/png",
+        )
+        session.add(image)
+        session.commit()
+        image_id = image.id
+    storage_dir = str(api.app.state.settings.storage_dir)
+    for path in ("thumbnail", "display", "region?x=0&y=0&w=100&h=100"):
+        response = api.client.get(f"/api/v1/images/{image_id}/{path}", headers=ann)
+        body = assert_problem(response, 422)
+        assert storage_dir not in response.text and stored.key not in response.text
+        assert body["detail"] == (
+            f"image {image_id}'s stored file cannot be decoded (corrupt, truncated or not "
+            "an image); delete the image and upload the original again"
+        )

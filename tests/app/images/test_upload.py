@@ -18,8 +18,10 @@ from fastapi.testclient import TestClient
 from PIL import Image as PILImage
 from sqlalchemy import func, select
 
+from app.config import Settings
 from app.images import upload
 from app.images.models import Image
+from app.main import create_app
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import (
     BOUNDARY,
@@ -585,3 +587,29 @@ def test_a_file_another_request_stored_first_becomes_a_duplicate(
     assert files["shared.jpg"]["image_id"] == raced[0]
     listed = api.client.get(f"/api/v1/projects/{pid}/images", headers=ann).json()["items"]
     assert sorted(i["original_filename"] for i in listed) == ["mine.jpg", "other.jpg"]
+
+
+def test_a_png_declaring_many_pixels_over_a_few_bytes_is_refused_at_upload(
+    settings: Settings,
+) -> None:
+    # 12247 x 12247 is under the default 150 Mpx limit; its 100 bytes of image data
+    # used to pass, and its thumbnail then failed with the stored file's path.
+    app = create_app(settings.model_copy(update={"max_image_pixels": 150_000_000}))
+    with TestClient(app) as client:
+        api = Api(app=app, client=client)
+        ann = api.user("ann@example.org")
+        pid = api.project(ann)["id"]
+        claim = png_header_claiming(12247, 12247)
+        response = client.post(
+            f"/api/v1/projects/{pid}/images",
+            content=multipart([("files", "claims.png", claim)]),
+            headers=multipart_headers(ann),
+        )
+        assert response.status_code == 200, response.text
+        (outcome,) = response.json()["files"]
+        assert outcome["status"] == "rejected"
+        assert "truncated: its image data holds" in outcome["reason"]
+        assert str(settings.storage_dir) not in response.text
+        with app.state.sessionmaker() as session:
+            assert session.scalar(select(func.count()).select_from(Image)) == 0
+    app.state.engine.dispose()
