@@ -18,6 +18,7 @@ from app.imagebudget import ImageMemoryBudget
 from app.labels.models import LabelEvent
 from app.main import create_app
 from tests.app.conftest import Api, assert_problem
+from tests.app.helpers import png_header_claiming
 from tests.app.test_imagebudget import bomb_png
 
 
@@ -257,3 +258,32 @@ def test_zip_import_takes_image_memory_for_the_members_it_decodes(api: Api) -> N
     assert "busy" in files["Strappy/late.png"]["reason"]
     assert files["Ferny/p.png"]["status"] == "stored"
     assert budget.in_use == 0
+
+
+def _with_wrong_crc(archive: bytes, name: str) -> bytes:
+    """The archive with ``name``'s CRC-32 in the central directory off by one: reading
+    the member to its end fails, reading part of it does not."""
+    data = bytearray(archive)
+    entry = data.index(b"PK\x01\x02")  # the first central directory entry
+    while data[entry + 46 : entry + 46 + len(name)] != name.encode():
+        entry = data.index(b"PK\x01\x02", entry + 4)
+    crc = int.from_bytes(data[entry + 16 : entry + 20], "little")
+    data[entry + 16 : entry + 20] = ((crc + 1) % 2**32).to_bytes(4, "little")
+    return bytes(data)
+
+
+def test_a_member_refused_from_its_first_bytes_is_not_inflated_further(api: Api) -> None:
+    # A PNG header over the pixel limit, then 1.5 MB of padding whose end does not
+    # match its CRC: inflating it to the end would fail the whole archive.
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    claim = png_header_claiming(20_000, 20_000) + bytes(1_500_000)
+    archive = _with_wrong_crc(
+        _zip({"Dense/claims.png": claim, "Dense/ok.jpg": _jpeg(1)}), "Dense/claims.png"
+    )
+    response = _post(api, pid, owner, archive)
+    assert response.status_code == 200, response.text
+    files = {f["path"]: f for f in response.json()["files"]}
+    assert files["Dense/claims.png"]["status"] == "rejected"
+    assert "too many pixels" in files["Dense/claims.png"]["reason"]
+    assert files["Dense/ok.jpg"]["status"] == "stored"
