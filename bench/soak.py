@@ -16,7 +16,11 @@ with its embedded worker, warms it up (one prediction loads the models), then at
   12000 x 12000 px (with a byte after its end, so the upload check must decode it);
 * asks for thumbnails of what was uploaded (the derivative path decodes the large PNGs);
 * sends synchronous predictions (small JPEGs, now and then the large PNG);
-* saves patch cells (read the version, write a cell).
+* saves patch cells (read the version, write a cell);
+* holds trickling uploads open (``trickles``): each of ``TRICKLERS`` annotator accounts
+  keeps its cap of uploads sending a large Content-Length and then a byte a second,
+  reopening each one the server cuts off (408), and one more per account must be
+  refused (429).
 
 It prints requests by route and status, p50/p99 per route, the server's resident
 memory (summed over its processes) before the load, its peak, and 60 s after the load,
@@ -64,6 +68,11 @@ PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
 STREAMS_PER_VIEWER = 10
 LISTING_WINDOW_S = 30
+# Annotator accounts sending trickling uploads, each holding as many as it may
+# (the default SEAGRASS_UPLOADS_PER_USER), so that other uploads still find room.
+TRICKLERS = 2
+TRICKLES_PER_USER = 4
+TRICKLE_DECLARED_BYTES = 100 * 1024 * 1024
 
 
 # ------------------------------------------------------------------ inputs
@@ -153,13 +162,23 @@ def seed(root: Path, env: dict[str, str], viewers: int, patch_size: int) -> dict
     token, project_id, _ = prepare(root, patch_size)
     engine = create_db_engine(env["SEAGRASS_DATABASE_URL"])
     emails = [f"viewer{n:03d}@example.org" for n in range(viewers)]
+    trickler_tokens = []
     with make_sessionmaker(engine)() as session:
         for email in emails:
             user = auth_service.create_user(session, email, PASSWORD)
             session.add(Membership(project_id=project_id, user_id=user.id, role="viewer"))
+        for n in range(TRICKLERS):
+            user = auth_service.create_user(session, f"trickler{n}@example.org", PASSWORD)
+            session.add(Membership(project_id=project_id, user_id=user.id, role="annotator"))
+            trickler_tokens.append(auth_service.create_api_token(session, user, "soak")[1])
         session.commit()
     engine.dispose()
-    return {"token": token, "project_id": project_id, "viewers": emails}
+    return {
+        "token": token,
+        "project_id": project_id,
+        "viewers": emails,
+        "trickler_tokens": trickler_tokens,
+    }
 
 
 def start_serve(root: Path, env: dict[str, str], port: int) -> subprocess.Popen[bytes]:
@@ -284,7 +303,80 @@ async def hold_streams(
     return opened
 
 
-LOADS = ("uploads", "big", "thumbnails", "predicts", "cells")
+async def _trickle_once(base: str, path: str, token: str, stop: asyncio.Event) -> int:
+    """One upload that declares TRICKLE_DECLARED_BYTES and sends a byte a second until
+    the server answers (its status) or ``stop`` (-2: still open)."""
+    parts = base.removeprefix("http://").split(":")
+    reader, writer = await asyncio.open_connection(parts[0], int(parts[1]))
+    boundary = "soak-trickle"
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: {parts[0]}\r\nAuthorization: Bearer {token}\r\n"
+        f"Content-Type: multipart/form-data; boundary={boundary}\r\n"
+        f"Content-Length: {TRICKLE_DECLARED_BYTES}\r\n\r\n"
+        f'--{boundary}\r\nContent-Disposition: form-data; name="files"; '
+        'filename="slow.jpg"\r\nContent-Type: image/jpeg\r\n\r\n\xff\xd8\xff'
+    )
+    status = -2
+    try:
+        writer.write(head.encode("latin-1"))
+        await writer.drain()
+        answer = asyncio.ensure_future(reader.readline())
+        while not stop.is_set():
+            done, _ = await asyncio.wait({answer}, timeout=1.0)
+            if done:
+                line = answer.result()
+                status = int(line.split()[1]) if line.startswith(b"HTTP/") else -1
+                break
+            writer.write(b"\x00")
+            await writer.drain()
+        answer.cancel()
+    except (ConnectionError, OSError):
+        status = -1
+    finally:
+        writer.close()
+    return status
+
+
+async def trickling_uploads(
+    base: str, pid: int, tokens: list[str], deadline: float, stats: Stats
+) -> None:
+    """TRICKLES_PER_USER trickling uploads per token, each reopened when the server
+    answers it (408 once it falls under the minimum rate), until ``deadline``; then
+    one more per token, which must be refused (429) while the others are open."""
+    stop = asyncio.Event()
+    route = "POST upload (trickle)"
+    path = f"/api/v1/projects/{pid}/images"
+
+    async def lane(token: str) -> None:
+        while not stop.is_set():
+            started = time.perf_counter()
+            status = await _trickle_once(base, path, token, stop)
+            if status != -2:
+                stats.statuses[route][status] += 1
+                stats.latencies[route].append(time.perf_counter() - started)
+            if status in (-1, 429, 503):
+                await asyncio.sleep(1.0)  # refused or cut: do not spin
+
+    lanes = [asyncio.create_task(lane(t)) for t in tokens for _ in range(TRICKLES_PER_USER)]
+    await asyncio.sleep(5)  # let every lane's upload start before the extra one
+    async with httpx.AsyncClient(base_url=base, timeout=30) as client:
+        for token in tokens:
+            extra = await stats.call(
+                "POST upload (past the cap)",
+                client.post(
+                    path,
+                    files=[("files", ("extra.jpg", b"\xff\xd8\xff", "image/jpeg"))],
+                    headers={"Authorization": f"Bearer {token}"},
+                ),
+            )
+            if extra is not None:
+                stats.outcomes[f"upload past a trickler's cap: {extra.status_code}"] += 1
+    await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+    stop.set()
+    await asyncio.gather(*lanes)
+
+
+LOADS = ("uploads", "big", "thumbnails", "predicts", "cells", "trickles")
 
 
 async def run_load(
@@ -296,6 +388,7 @@ async def run_load(
     big: bytes,
     without: frozenset[str] = frozenset(),
     client_niceness: int = 0,
+    trickler_tokens: list[str] | None = None,
 ) -> None:
     rng = random.Random(7)
     auth = {"Authorization": f"Bearer {token}"}
@@ -393,6 +486,7 @@ async def run_load(
         "thumbnails": thumbnails,
         "predicts": predicts,
         "cells": cell_saves,
+        "trickles": lambda: trickling_uploads(base, pid, trickler_tokens or [], deadline, stats),
     }
     probe = ListingProbe(base, token, pid, duration)
     probe.start()
@@ -534,7 +628,17 @@ async def soak(
 
     sampler = asyncio.create_task(sample())
     started = time.monotonic()
-    await run_load(base, token, pid, args.duration, stats, big, args.without, args.client_niceness)
+    await run_load(
+        base,
+        token,
+        pid,
+        args.duration,
+        stats,
+        big,
+        args.without,
+        args.client_niceness,
+        seeded["trickler_tokens"],
+    )
     load_s = time.monotonic() - started
     stop.set()
     streams = await streams_task
