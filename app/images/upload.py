@@ -19,13 +19,10 @@ never reaches the store.
 
 from __future__ import annotations
 
-import csv
-import datetime as dt
 import io
 import logging
-import math
 from collections import deque
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
@@ -46,9 +43,11 @@ from app.imagebudget import (
     lower_thread_priority,
 )
 from app.images.exif import exif_metadata, has_exif
+from app.images.filenames import sanitise_filename, sanitise_folder
+from app.images.metadata import MetadataSink, apply_metadata
 from app.images.models import Image
-from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport, UploadResult
-from app.multipart import BodyRefused, MultipartReader, PartHeaders, PartSink, too_large
+from app.images.schemas import FileOutcome, UploadResult
+from app.multipart import MultipartReader, PartHeaders, PartSink, too_large
 from app.projects.models import Project
 from app.storage import ObjectTooLarge, ObjectWriter, Storage, StoredObject
 from ml.errors import ImageError
@@ -58,7 +57,6 @@ log = logging.getLogger(__name__)
 
 # Enough for the header of any format we accept (JPEG SOF can sit behind big EXIF).
 SNIFF_BYTES = 256 * 1024
-MAX_METADATA_BYTES = 10 * 1024 * 1024
 METADATA_FIELD = "metadata"
 CHECK_THREADS = 4
 # Files up to this size are kept in memory until checked; larger ones are streamed
@@ -76,7 +74,6 @@ MAGIC: list[tuple[bytes, str]] = [
     (b"MM\x00*", "TIFF"),
     (b"BM", "BMP"),
 ]
-METADATA_COLUMNS = ("filename", "site", "latitude", "longitude", "depth", "taken_at")
 
 
 @dataclass
@@ -92,29 +89,6 @@ class UploadLimits:
             max_request_bytes=settings.max_request_bytes,
             max_pixels=settings.max_image_pixels,
         )
-
-
-def sanitise_filename(raw: str) -> str:
-    """The last path component, without control characters (NUL included) or leading dots."""
-    name = raw.replace("\\", "/").rsplit("/", 1)[-1]
-    name = "".join(ch for ch in name if ch.isprintable()).strip().lstrip(".").strip()
-    if not name:
-        return "unnamed"
-    if len(name) > 255:
-        stem, dot, suffix = name.rpartition(".")
-        name = (stem[: 250 - len(suffix)] + dot + suffix) if dot and len(suffix) < 10 else name
-        name = name[:255]
-    return name
-
-
-def sanitise_folder(raw: str) -> str | None:
-    """The folder part of a sent path ("survey/site-a/img.jpg" -> "survey/site-a"), without
-    empty, "." or ".." components or control characters; None when there is none. The
-    start is cut when long: the folders nearest the file tell same-named files apart."""
-    parts = raw.replace("\\", "/").split("/")[:-1]
-    kept = ["".join(ch for ch in p if ch.isprintable()).strip() for p in parts]
-    folder = "/".join(p for p in kept if p and p not in (".", ".."))
-    return folder[-255:].lstrip("/") or None
 
 
 def _format_from_magic(head: bytes) -> str | None:
@@ -189,19 +163,6 @@ class _FileSink:
 
     def end(self) -> None:
         self.processor._file_end(self.part)
-
-
-class _MetadataSink:
-    def __init__(self, into: bytearray) -> None:
-        self.into = into
-
-    def data(self, chunk: memoryview) -> None:
-        if len(self.into) + len(chunk) > MAX_METADATA_BYTES:
-            raise BodyRefused(413, f"metadata CSV exceeds {MAX_METADATA_BYTES:,} bytes")
-        self.into += chunk
-
-    def end(self) -> None:
-        return None
 
 
 class UploadProcessor:
@@ -330,7 +291,11 @@ class UploadProcessor:
         metadata goes to the database)."""
         if self._failure is not None:
             raise self._failure  # a failure while storing a file fails the request
-        report = self._apply_metadata() if self.metadata_seen else None
+        report = (
+            apply_metadata(self.session, self.project_id, bytes(self.metadata), self.outcomes)
+            if self.metadata_seen
+            else None
+        )
         return UploadResult(files=self.outcomes, metadata=report)
 
     def _finish_later(self, part: _Part, checked: Future[_Checked]) -> None:
@@ -343,7 +308,7 @@ class UploadProcessor:
     def _on_part(self, headers: PartHeaders) -> PartSink | None:
         if headers.name == METADATA_FIELD:
             self.metadata_seen = True
-            return _MetadataSink(self.metadata)
+            return MetadataSink(self.metadata)
         if not headers.is_file:
             return None
         # A file part, even when the client left out an empty file name: it gets an
@@ -560,130 +525,6 @@ class UploadProcessor:
             reason=f"same content as image {image_id} ({filename})",
         )
 
-    # --- metadata CSV ----------------------------------------------------------
-
-    def _apply_metadata(self) -> MetadataReport:
-        problems: list[MetadataProblem] = []
-        try:
-            text = bytes(self.metadata).decode("utf-8-sig")
-        except UnicodeDecodeError:
-            return MetadataReport(
-                rows=0, matched=0, problems=[MetadataProblem(line=0, problem="not UTF-8 text")]
-            )
-        reader = csv.DictReader(io.StringIO(text, newline=""))
-        try:
-            # Read in full first: a row the csv module cannot parse refuses the CSV
-            # before any of it is applied.
-            parsed = [(reader.line_num, raw) for raw in reader]
-        except csv.Error as exc:
-            return MetadataReport(
-                rows=0,
-                matched=0,
-                problems=[MetadataProblem(line=reader.line_num, problem=f"not a CSV: {exc}")],
-            )
-        if reader.fieldnames is None:
-            return MetadataReport(rows=0, matched=0, problems=[])
-        columns = {name: (name or "").strip().lower() for name in reader.fieldnames}
-        if "filename" not in columns.values():
-            return MetadataReport(
-                rows=0,
-                matched=0,
-                problems=[MetadataProblem(line=1, problem="no 'filename' column")],
-            )
-        unknown = sorted(set(columns.values()) - set(METADATA_COLUMNS) - {""})
-        if unknown:
-            problems.append(
-                MetadataProblem(line=1, problem=f"ignored unknown columns: {', '.join(unknown)}")
-            )
-        by_name = {
-            o.filename: o.image_id
-            for o in self.outcomes
-            if o.image_id is not None and o.status in ("stored", "duplicate")
-        }
-        rows = 0
-        matched: list[int] = []
-        seen: set[str] = set()
-        for line, raw in parsed:
-            rows += 1
-            row = {columns[k]: (v or "").strip() for k, v in raw.items() if k in columns}
-            filename = sanitise_filename(row.get("filename", ""))
-            if filename in seen:
-                problems.append(
-                    MetadataProblem(
-                        line=line, filename=filename, problem="filename listed more than once"
-                    )
-                )
-                continue
-            seen.add(filename)
-            image = self._match(filename, by_name)
-            if image is None:
-                problems.append(
-                    MetadataProblem(
-                        line=line, filename=filename, problem="no image with this filename"
-                    )
-                )
-                continue
-            try:
-                values = parse_metadata_row(row)
-            except ValueError as exc:
-                problems.append(MetadataProblem(line=line, filename=filename, problem=str(exc)))
-                continue
-            for key, value in values.items():
-                setattr(image, key, value)
-            matched.append(line)
-        self.session.commit()
-        return MetadataReport(
-            rows=rows, matched=len(matched), matched_lines=matched, problems=problems
-        )
-
-    def _match(self, filename: str, by_name: Mapping[str, int | None]) -> Image | None:
-        image_id = by_name.get(filename)
-        if image_id is not None:
-            return self.session.get(Image, image_id)
-        # Not in this request: an image uploaded earlier, if exactly one has that name.
-        found = self.session.scalars(
-            select(Image)
-            .where(Image.project_id == self.project_id, Image.original_filename == filename)
-            .limit(2)
-        ).all()
-        return found[0] if len(found) == 1 else None
-
 
 def _reason(exc: ImageError) -> str:
     return str(exc).removeprefix("uploaded image: ")
-
-
-def _number(value: str, name: str, low: float, high: float) -> float:
-    try:
-        number = float(value)
-    except ValueError:
-        raise ValueError(f"{name} is not a number: {value[:40]!r}") from None
-    if not math.isfinite(number) or not low <= number <= high:
-        raise ValueError(f"{name} {number} is outside {low}..{high}")
-    return number
-
-
-def parse_metadata_row(row: dict[str, str]) -> dict[str, Any]:
-    """The metadata values present in one CSV row; raises ValueError with the reason."""
-    values: dict[str, Any] = {}
-    if any("\x00" in value for value in row.values()):
-        raise ValueError("contains a NUL byte")
-    if row.get("site"):
-        if len(row["site"]) > 200:
-            raise ValueError("site is longer than 200 characters")
-        values["site"] = row["site"]
-    if row.get("latitude"):
-        values["latitude"] = _number(row["latitude"], "latitude", -90, 90)
-    if row.get("longitude"):
-        values["longitude"] = _number(row["longitude"], "longitude", -180, 180)
-    if row.get("depth"):
-        values["depth"] = _number(row["depth"], "depth", -12000, 12000)
-    if row.get("taken_at"):
-        try:
-            taken = dt.datetime.fromisoformat(row["taken_at"].replace("Z", "+00:00"))
-        except ValueError:
-            raise ValueError(
-                f"taken_at is not an ISO 8601 date/time: {row['taken_at'][:40]!r}"
-            ) from None
-        values["taken_at"] = taken if taken.tzinfo else taken.replace(tzinfo=dt.UTC)
-    return values
