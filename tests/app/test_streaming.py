@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import asyncio
 import io
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -322,3 +324,15 @@ def test_a_slow_but_steady_upload_is_not_cut_off(live: Live) -> None:
             assert time.monotonic() - started > 2.0
 
     asyncio.run(scenario())
+
+
+def test_the_default_caps_leave_room_for_the_web_uis_own_uploads() -> None:
+    # The upload screen sends UPLOADS_IN_FLIGHT batches at once; a person may have two
+    # screens uploading (one in the background), and a lab a few people at once.
+    script = (Path(__file__).parents[2] / "frontend" / "js" / "upload.js").read_text()
+    found = re.search(r"const UPLOADS_IN_FLIGHT = (\d+);", script)
+    assert found is not None
+    in_flight = int(found.group(1))
+    defaults = Settings()
+    assert defaults.uploads_per_user >= 2 * in_flight
+    assert defaults.uploads_max_concurrent >= 4 * defaults.uploads_per_user
