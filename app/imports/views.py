@@ -129,7 +129,7 @@ def _result(report: service.ImportReport) -> ImportResult:
 @router.post(
     "/projects/{project_id}/imports",
     openapi_extra=_BODY,
-    responses=problem_responses(400, 401, 403, 404, 413, 415, 422),
+    responses=problem_responses(400, 401, 403, 404, 408, 413, 415, 422, 429, 503),
     summary="Import a zip of a DeepSeagrass-style folder tree (folder names = image labels)",
     # Not the app-wide JSON body limit: the archive is capped at SEAGRASS_MAX_REQUEST_BYTES
     # as it streams in (and its members by SEAGRASS_MAX_UPLOAD_BYTES each).
