@@ -141,7 +141,12 @@ def _upload_files(photo: bytes) -> list[tuple[str, tuple[str, bytes, str]]]:
 
 
 @_with(uploads_per_user=TRICKLES + 10, uploads_max_concurrent=TRICKLES + 10)
-def test_fifty_trickling_uploads_leave_other_users_answered_within_a_second(live: Live) -> None:
+@pytest.mark.parametrize(
+    ("route", "field", "filename"), [("images", "files", "slow.jpg"), ("imports", "file", "a.zip")]
+)
+def test_fifty_trickling_uploads_leave_other_users_answered_within_a_second(
+    live: Live, route: str, field: str, filename: str
+) -> None:
     # Caps above the trickles, and the default pool (10 + 30 overflow, fewer than the
     # trickles): only uploads holding no connection leave room for anyone else.
     async def scenario() -> None:
@@ -152,7 +157,12 @@ def test_fifty_trickling_uploads_leave_other_users_answered_within_a_second(live
             ours = await _project(client, ann)
             stop = asyncio.Event()
             trickles = [
-                Trickle(live, f"/api/v1/projects/{theirs}/images", mallory, _first_part())
+                Trickle(
+                    live,
+                    f"/api/v1/projects/{theirs}/{route}",
+                    mallory,
+                    _first_part(field, filename),
+                )
                 for _ in range(TRICKLES)
             ]
             tasks = [asyncio.create_task(t.run(0.5, stop)) for t in trickles]
