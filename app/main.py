@@ -22,7 +22,7 @@ from app.errors import (
 from app.headers import install_http_middleware
 from app.imagebudget import MB, ImageMemoryBudget
 from app.jobs.events import JobEventHub
-from app.jobs.service import install_reaper
+from app.jobs.reaper import install_reaper
 from app.memory import map_images_from_the_system
 from app.ratelimit import RateLimiter
 from app.storage import get_storage

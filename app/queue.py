@@ -35,23 +35,18 @@ from kombu.utils.encoding import str_to_bytes
 from kombu.utils.json import dumps
 
 from app.config import Settings, get_settings
+from app.jobs.kinds import JOB_KINDS
 
 log = logging.getLogger(__name__)
 
 QUEUES = ("cpu", "train", "inference")
 
-# Task name -> queue. Pseudo-labelling runs CLIP, which wants the GPU workers.
-TASK_QUEUES: dict[str, str] = {
-    "seagrass.pseudo_label": "train",
-    "seagrass.pretrain_simclr": "train",
-    "seagrass.train_seafeats": "train",
-    "seagrass.train_seaclip": "train",
-    "seagrass.predict": "inference",
-    "seagrass.evaluate": "inference",
-    "seagrass.export": "cpu",
-    # The chain runs its steps in the same worker, so it goes where training runs.
-    "seagrass.train": "train",
-}
+# Task name -> queue, as the job-kind registry routes each kind.
+TASK_QUEUES: dict[str, str] = {spec.task_name: spec.queue for spec in JOB_KINDS.values()}
+if not set(TASK_QUEUES.values()) <= set(QUEUES):
+    raise RuntimeError(
+        f"job kinds routed to unknown queues: {set(TASK_QUEUES.values()) - set(QUEUES)}"
+    )
 
 
 class QueueUnavailable(Exception):

@@ -49,7 +49,7 @@ from app.db import create_db_engine, make_sessionmaker  # noqa: E402
 from app.flows.exporting import run_export  # noqa: E402
 from app.flows.predicting import run_predict  # noqa: E402
 from app.jobs.models import Job  # noqa: E402
-from app.jobs.service import run_job  # noqa: E402
+from app.jobs.runner import run_job  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.serving.predictors import process_cache  # noqa: E402
 from app.storage import Storage, get_storage  # noqa: E402

@@ -142,7 +142,7 @@ def _consumed_queues(consumer: Any) -> list[str]:
 
 @signals.worker_ready.connect
 def _on_worker_ready(sender: Any = None, **_: Any) -> None:
-    from app.jobs.service import reap_stale_jobs
+    from app.jobs.reaper import reap_stale_jobs
 
     heartbeat = Heartbeat(getattr(sender, "hostname", "worker"), _consumed_queues(sender))
     heartbeat.thread.start()

@@ -15,8 +15,8 @@ from app.db import utcnow
 from app.flows.training_data import job_params, project_of, storage
 from app.images.models import Image
 from app.jobs.models import Job
-from app.jobs.schemas import EvaluateParams
-from app.jobs.service import JobHandle
+from app.jobs.params import EvaluateParams
+from app.jobs.runner import JobHandle
 from app.labels.models import CLASSIFIED_CELL, PatchLabel
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion

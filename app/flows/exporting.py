@@ -11,8 +11,8 @@ from app.exports import service as exports
 from app.exports.formats import EXPORTS
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.jobs.models import Job
-from app.jobs.schemas import ExportParams
-from app.jobs.service import JobHandle
+from app.jobs.params import ExportParams
+from app.jobs.runner import JobHandle
 from app.serving.service import serving
 
 

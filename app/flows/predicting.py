@@ -16,8 +16,8 @@ from app.flows.training_data import JobInputError, job_params, project_of, stora
 from app.images.models import Image
 from app.jobs import service as jobs
 from app.jobs.models import Job, JobKind
-from app.jobs.schemas import PredictParams
-from app.jobs.service import JobHandle
+from app.jobs.params import PredictParams
+from app.jobs.runner import JobHandle
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction

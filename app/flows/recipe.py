@@ -25,14 +25,14 @@ from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings, get_settings
-from app.flows import predicting, training
-from app.flows.after_training import on_training_succeeded
+from app.flows import predicting
 from app.flows.training_data import JobInputError, job_params, latest_encoder
 from app.installation import service as installation
 from app.jobs import service as jobs
-from app.jobs.models import FINISHED_STATES, Job, JobKind, JobState
-from app.jobs.schemas import TrainRecipeParams
-from app.jobs.service import JobFunction, JobHandle
+from app.jobs.kinds import JOB_KINDS, JobKind
+from app.jobs.models import FINISHED_STATES, Job, JobState
+from app.jobs.params import TrainRecipeParams
+from app.jobs.runner import JobHandle, follow_up_of, run_job, runner_of
 from app.serving.service import ensure_version, serving
 from ml.models import has_packaged_imagenet
 
@@ -53,16 +53,6 @@ class RecipePlan(BaseModel):
     steps: list[RecipeStep]
     # One sentence for the UI before anyone presses Train.
     summary: str
-
-
-TRAININGS = (JobKind.train_seafeats.value, JobKind.train_seaclip.value)
-RUNNERS: dict[str, JobFunction] = {
-    JobKind.pretrain_simclr.value: training.run_pretrain_simclr,
-    JobKind.pseudo_label.value: training.run_pseudo_label,
-    JobKind.train_seafeats.value: training.run_train_seafeats,
-    JobKind.train_seaclip.value: training.run_train_seaclip,
-    JobKind.predict.value: predicting.run_predict,
-}
 
 
 def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -> RecipeStep:
@@ -120,7 +110,7 @@ def plan_recipe(
             step="pseudo_label",
             kind=JobKind.pseudo_label.value,
             title="CLIP pseudo-labels",
-            run=skip_clip is None,
+            run=_runs(JobKind.pseudo_label, skip_clip),
             why="skipped: they need CLIP weights, like SeaCLIP (below)"
             if skip_clip
             else "CLIP labels each cell: SeaCLIP's training labels",
@@ -131,7 +121,7 @@ def plan_recipe(
             step="seaclip",
             kind=JobKind.train_seaclip.value,
             title="SeaCLIP",
-            run=skip_clip is None,
+            run=_runs(JobKind.train_seaclip, skip_clip),
             why=f"skipped: {skip_clip}" if skip_clip else "learns from CLIP's labels",
             how_to_enable=clip.how_to_add if skip_clip else None,
         )
@@ -150,6 +140,10 @@ def plan_recipe(
     if skip_clip:
         summary += f" SeaCLIP will be skipped. {skip_clip} {clip.how_to_add or ''}".rstrip()
     return RecipePlan(steps=steps, summary=summary)
+
+
+def _runs(kind: JobKind, skip_clip: str | None) -> bool:
+    return skip_clip is None or not JOB_KINDS[kind].needs_clip
 
 
 def _inputs(step: RecipeStep, params: TrainRecipeParams) -> dict[str, Any]:
@@ -174,22 +168,10 @@ def _save_plan(factory: sessionmaker[Session], job_id: int, plan: RecipePlan) ->
         session.commit()
 
 
-def runner(factory: sessionmaker[Session], settings: Settings) -> JobFunction:
-    """The ``train`` job's function, running each step with ``settings``."""
-
-    def run(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
-        return run_recipe(factory, settings, session, job, handle)
-
-    return run
-
-
-def run_recipe(
-    factory: sessionmaker[Session],
-    settings: Settings,
-    session: Session,
-    job: Job,
-    handle: JobHandle,
-) -> dict[str, Any]:
+def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
+    """The ``train`` job's runner: each step as its own job, run here with the chain's
+    session factory and settings, and what follows each step's kind."""
+    factory, settings = handle.factory, handle.settings
     params = job_params(job, TrainRecipeParams)
     earlier = RecipePlan.model_validate((job.result or {}).get("plan")) if job.result else None
     plan = earlier or plan_recipe(session, job.project_id, params)
@@ -213,10 +195,12 @@ def run_recipe(
             )
             step.job_id = child.id
             _save_plan(factory, job.id, plan)
-            step.state = jobs.run_job(factory, child.id, RUNNERS[step.kind], settings)
-            if step.kind in TRAININGS:
+            spec = JOB_KINDS[step.kind]
+            step.state = run_job(factory, child.id, runner_of(spec), settings)
+            follow = follow_up_of(spec)
+            if follow is not None:
                 # The chain predicts everything at its end; no separate refresh jobs.
-                on_training_succeeded(factory, child.id, refresh=False)
+                follow(factory, child.id, refresh=False)
         _save_plan(factory, job.id, plan)
         if step.state != JobState.succeeded.value:
             child_job = session.get(Job, step.job_id, populate_existing=True)
@@ -265,7 +249,7 @@ def _predict_all(
         )
         step.job_id = child.id
         _save_plan(factory, job.id, plan)
-        state = jobs.run_job(factory, child.id, predicting.run_predict, settings)
+        state = run_job(factory, child.id, runner_of(JOB_KINDS[JobKind.predict]), settings)
         if state != JobState.succeeded.value:
             break
     return state

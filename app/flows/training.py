@@ -1,7 +1,7 @@
 """The training job runners: SimCLR pretraining, CLIP pseudo-labels, SeaFeats and SeaCLIP.
 
 Each takes ``(session, job, handle)`` and its validated parameter model from
-``app.jobs.schemas``, and returns the job's result JSON. Artefacts are written by the
+``app.jobs.params``, and returns the job's result JSON. Artefacts are written by the
 trainers to a temporary file (they save atomically), then stored by content hash; the
 ModelVersion row is added in the same transaction that marks the job succeeded, so a
 version exists only once its file is complete, and a cancelled or failed job leaves none.
@@ -33,13 +33,13 @@ from app.flows.training_data import (
 )
 from app.installation import service as installation
 from app.jobs.models import Job, JobKind
-from app.jobs.schemas import (
+from app.jobs.params import (
     PretrainParams,
     PseudoLabelParams,
     SeaClipParams,
     SeaFeatsParams,
 )
-from app.jobs.service import JobHandle
+from app.jobs.runner import JobHandle
 from app.modelversions import service as registry
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.projects.models import Project

@@ -18,7 +18,8 @@ from sqlalchemy.orm import Session
 from app.config import get_settings
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
-from app.jobs.service import JobCancelled, JobHandle
+from app.jobs.runner import JobHandle
+from app.jobs.service import JobCancelled
 from app.labels.models import CLASSIFIED_CELL, ImageLabel, PatchLabel
 from app.projects.models import Project
 from app.storage import Storage, get_storage, scratch_root

@@ -14,10 +14,12 @@ from app.errors import ProblemError, problem_responses
 from app.flows.recipe import plan_recipe
 from app.flows.schemas import TrainRead
 from app.images.models import Image
+from app.jobs import inputs
 from app.jobs import service as jobs
-from app.jobs.models import JobKind
-from app.jobs.schemas import JobOut, TrainRecipeParams
-from app.jobs.views import QueueDep, job_problem
+from app.jobs.kinds import JobKind
+from app.jobs.params import TrainRecipeParams
+from app.jobs.schemas import JobOut
+from app.jobs.views import JOB_BODY_BYTES, QueueDep, job_problem
 from app.labels.models import ImageLabel
 from app.queue import QueueUnavailable
 from app.retraining import service as retraining
@@ -54,7 +56,12 @@ def train_plan(access: ViewerAccess, session: SessionDep) -> TrainRead:
     return _read(session, access.project.id, TrainRecipeParams())
 
 
-@router.post("", status_code=202, responses=problem_responses(409, 422, 503))
+@router.post(
+    "",
+    status_code=202,
+    responses=problem_responses(404, 409, 413, 422, 503),
+    max_body_size=JOB_BODY_BYTES,
+)
 def train(
     access: AnnotatorAccess,
     session: SessionDep,
@@ -75,12 +82,15 @@ def train(
             422, "the project has no tagged images yet: upload a folder per class, or tag images"
         )
     try:
+        chain = inputs.check_inputs(
+            session, access.project, JobKind.train, recipe_inputs(session, access.project.id, body)
+        )
         jobs.submit_job(
             session,
             queue,
             project_id=access.project.id,
             kind=JobKind.train.value,
-            inputs=recipe_inputs(session, access.project.id, body),
+            inputs=chain,
             user_id=access.user.id,
         )
     except jobs.JobError as exc:

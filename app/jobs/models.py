@@ -12,6 +12,10 @@ from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, String,
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
+from app.jobs.kinds import JobKind
+
+# The kinds' names, for code that names one kind (their specs: app.jobs.kinds).
+__all__ = ["FINISHED_STATES", "Job", "JobKind", "JobState", "inputs_key"]
 
 
 class JobState(enum.StrEnum):
@@ -29,18 +33,6 @@ def inputs_key(inputs: dict[str, Any]) -> str:
     """The digest of a job's inputs stored in ``Job.inputs_key`` (canonical JSON)."""
     text = json.dumps(inputs, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-class JobKind(enum.StrEnum):
-    pseudo_label = "pseudo_label"
-    pretrain_simclr = "pretrain_simclr"
-    train_seafeats = "train_seafeats"
-    train_seaclip = "train_seaclip"
-    predict = "predict"
-    evaluate = "evaluate"
-    export = "export"
-    # The paper's recipe as one chain of the kinds above (app.flows.recipe).
-    train = "train"
 
 
 class Job(Base):

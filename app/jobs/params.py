@@ -1,34 +1,46 @@
-"""Job request and response bodies; per-kind parameters are validated strictly."""
+"""Each job kind's parameters: strict (unknown keys refused) and bounded (every string,
+list and number has a limit), so a job's inputs stay small whoever sends them. The
+job-kind registry (``app.jobs.kinds``) names the model of each kind; the same model
+checks the API's request, the worker's job before it runs, and is served to the UI."""
 
 from __future__ import annotations
 
-import datetime as dt
-from typing import Any
-
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from app.deps import BodyId
-from app.jobs.models import JobKind
 from ml.models import BACKBONES
 from ml.options import DEFAULT_BACKBONE, REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
 from ml.training.config import SimCLRConfig
 
 MAX_IMAGE_IDS = 100_000
+# Names and choices (a backbone, an export format, an init): short words.
+MAX_NAME_CHARS = 40
 # Ids are bounded like database ids: 2**63 is a 422, not a database error.
 ImageIds = list[BodyId] | None
 
 
-class _Params(BaseModel):
+class JobParams(BaseModel):
+    """Base of every kind's parameters."""
+
     model_config = ConfigDict(extra="forbid")
 
 
-class PseudoLabelParams(_Params):
+def describe_invalid(exc: ValidationError, prefix: str = "params") -> str:
+    """The first problem as "params.<field>: <what is wrong, with its bound>"."""
+    first = exc.errors()[0]
+    where = ".".join(str(part) for part in (prefix, *first.get("loc", ())))
+    if first.get("type") == "extra_forbidden":
+        return f"{where}: unknown parameter; this job kind takes no such key"
+    return f"{where}: {first.get('msg')}"
+
+
+class PseudoLabelParams(JobParams):
     image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
     patch_size: int = Field(default=224, ge=16, le=1024)
     batch_size: int = Field(default=64, ge=1, le=1024)
 
 
-class TrainParams(_Params):
+class TrainParams(JobParams):
     epochs: int = Field(default=10, ge=1, le=1000)
     batch_size: int | None = Field(default=None, ge=1, le=1024)
     lr: float | None = Field(default=None, gt=0, le=1.0)
@@ -37,6 +49,7 @@ class TrainParams(_Params):
     image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
     backbone: str = Field(
         default=DEFAULT_BACKBONE,
+        max_length=MAX_NAME_CHARS,
         description=f"the encoder network, one of {sorted(BACKBONES)}",
     )
 
@@ -77,7 +90,9 @@ class SeaFeatsParams(ClassifierParams):
     # "random", "simclr" (the latest SimCLR encoder of this backbone; Train pretrains
     # one first when there is none) or "model:<id>" (fine-tune a SeaFeats version).
     init: str = Field(
-        default="active", pattern=r"^(active|auto|imagenet|random|simclr|model:[0-9]{1,9})$"
+        default="active",
+        max_length=MAX_NAME_CHARS,
+        pattern=r"^(active|auto|imagenet|random|simclr|model:[0-9]{1,9})$",
     )
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
 
@@ -86,13 +101,17 @@ class SeaClipParams(ClassifierParams):
     # "active" (fine-tune the project's active SeaCLIP model of this backbone, else as
     # "auto"), "auto" (the backbone's packaged ImageNet weights where it has them, else
     # random), "imagenet", "random" or "model:<id>" (fine-tune a SeaCLIP version).
-    init: str = Field(default="active", pattern=r"^(active|auto|imagenet|random|model:[0-9]{1,9})$")
+    init: str = Field(
+        default="active",
+        max_length=MAX_NAME_CHARS,
+        pattern=r"^(active|auto|imagenet|random|model:[0-9]{1,9})$",
+    )
     # The pseudo-label job whose labels to train on; by default the latest succeeded one,
     # or, when there is none, pseudo-labels made by CLIP within this job.
     pseudo_label_job_id: BodyId | None = None
 
 
-class PredictParams(_Params):
+class PredictParams(JobParams):
     # Either a list of image ids, or all images of the project (image_ids left out).
     image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
     # The version to predict with; the project's active model by default.
@@ -101,16 +120,20 @@ class PredictParams(_Params):
     skip_existing: bool = True
 
 
-class EvaluateParams(_Params):
+class EvaluateParams(JobParams):
     model_version_id: BodyId
 
 
-class ExportParams(_Params):
-    format: str = Field(min_length=1, max_length=40, pattern=r"^[a-z0-9_-]+$")
-    options: dict[str, Any] = Field(default_factory=dict)
+class ExportOptions(JobParams):
+    """No format takes options yet; the key stays so jobs stored with ``{}`` still run."""
 
 
-class TrainRecipeParams(_Params):
+class ExportParams(JobParams):
+    format: str = Field(min_length=1, max_length=MAX_NAME_CHARS, pattern=r"^[a-z0-9_-]+$")
+    options: ExportOptions = Field(default_factory=ExportOptions)
+
+
+class TrainRecipeParams(JobParams):
     """The One Train chain: each step's parameters (their own defaults otherwise).
     Images are chosen by the recipe (every tagged image except the held-out ones)."""
 
@@ -133,53 +156,3 @@ class TrainRecipeParams(_Params):
         else:
             self.simclr.backbone = self.seafeats.backbone
         return self
-
-
-PARAMS: dict[str, type[_Params]] = {
-    JobKind.pseudo_label.value: PseudoLabelParams,
-    JobKind.pretrain_simclr.value: PretrainParams,
-    JobKind.train_seafeats.value: SeaFeatsParams,
-    JobKind.train_seaclip.value: SeaClipParams,
-    JobKind.predict.value: PredictParams,
-    JobKind.evaluate.value: EvaluateParams,
-    JobKind.export.value: ExportParams,
-    JobKind.train.value: TrainRecipeParams,
-}
-
-
-class JobSubmit(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    kind: JobKind
-    params: dict[str, Any] = Field(default_factory=dict)
-
-
-class JobOut(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-
-    id: int
-    project_id: int
-    kind: str
-    state: str
-    progress: float
-    stage: str
-    message: str
-    eta_at: dt.datetime | None
-    created_at: dt.datetime
-    updated_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
-    heartbeat_at: dt.datetime | None
-    error: str | None
-    inputs: dict[str, Any]
-    result: dict[str, Any] | None
-    created_by: int | None
-    cancel_requested: bool
-    attempts: int
-    retry_of: int | None
-    worker: str | None
-
-
-class JobList(BaseModel):
-    items: list[JobOut]
-    next_before: int | None = None

@@ -1,4 +1,5 @@
-"""Jobs API: submit, list (with ETag), get, cancel, retry, and server-sent events."""
+"""Jobs API: the job kinds, submit, list (with ETag), get, cancel, retry, and
+server-sent events."""
 
 from __future__ import annotations
 
@@ -10,22 +11,26 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import StreamingResponse
-from pydantic import ValidationError
 from starlette.background import BackgroundTask
 
-from app.auth.deps import AnnotatorAccess, ViewerAccess
+from app.auth.deps import AnnotatorAccess, CurrentUser, ViewerAccess
 from app.deps import DbId, SessionDep, StorageDep
 from app.errors import ProblemError, problem_responses
 from app.jobs import inputs, service
 from app.jobs.events import JobEventHub, TooManyStreams
+from app.jobs.kinds import JOB_KINDS, InvalidParams
 from app.jobs.models import JobState
-from app.jobs.schemas import PARAMS, JobList, JobOut, JobSubmit
+from app.jobs.params import MAX_IMAGE_IDS
+from app.jobs.schemas import JobKindRead, JobList, JobOut, JobSubmit
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
 from app.storage import ObjectNotFound
 
 router = APIRouter(tags=["jobs"])
 
 SSE_KEEPALIVE_S = 15.0
+# A job request's body: room for the most image ids a job takes (ten digits and a
+# comma each), and no more.
+JOB_BODY_BYTES = 64 * 1024 + MAX_IMAGE_IDS * 11
 # Seconds an EventSource waits before reconnecting.
 SSE_RETRY_S = 2
 
@@ -48,19 +53,24 @@ def job_problem(exc: service.JobError) -> ProblemError:
 
 def validate_params(kind: str, params: dict[str, Any]) -> dict[str, Any]:
     try:
-        parsed = PARAMS[kind].model_validate(params)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first.get("loc", ()))
-        raise ProblemError(
-            422,
-            f"params.{where}: {first.get('msg')}" if where else str(first.get("msg")),
-        ) from None
+        parsed = JOB_KINDS[kind].parse(params)
+    except InvalidParams as exc:
+        raise ProblemError(422, str(exc)) from None
     return parsed.model_dump(mode="json", exclude_none=True)
 
 
+@router.get("/job-kinds")
+def job_kinds(user: CurrentUser) -> list[JobKindRead]:
+    """The job-kind registry in its order: each kind's name for people, its parameters'
+    JSON Schema, queue, and how the Jobs screen offers it."""
+    return [JobKindRead.of(spec) for spec in JOB_KINDS.values()]
+
+
 @router.post(
-    "/projects/{project_id}/jobs", status_code=202, responses=problem_responses(404, 409, 422, 503)
+    "/projects/{project_id}/jobs",
+    status_code=202,
+    responses=problem_responses(404, 409, 413, 422, 503),
+    max_body_size=JOB_BODY_BYTES,
 )
 def submit_job(
     body: JobSubmit,

@@ -25,8 +25,8 @@ from sqlalchemy.orm import Session
 
 from app.db import utcnow
 from app.images.models import Image
+from app.jobs.kinds import JOB_KINDS
 from app.jobs.models import Job, JobState
-from app.jobs.schemas import PARAMS
 from app.labels.models import CLASSIFIED_CELL, LabelEvent, PatchLabel
 from app.projects.models import Project
 from app.queue import QueueClient
@@ -99,7 +99,7 @@ def _check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str
                 "labelled image except the held-out ones)"
             )
         try:
-            parsed = PARAMS[TRAIN_KINDS[kind]].model_validate(values)
+            parsed = JOB_KINDS[TRAIN_KINDS[kind]].params.model_validate(values)
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ()))
@@ -394,9 +394,9 @@ def policy_read(session: Session, project: Project) -> PolicyRead:
             **{k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()},
             # What a training uses for a setting train_params leaves out.
             "train_params": {
-                kind: PARAMS[job_kind]().model_dump(
-                    mode="json", exclude_none=True, exclude={"image_ids"}
-                )
+                kind: JOB_KINDS[job_kind]
+                .params()
+                .model_dump(mode="json", exclude_none=True, exclude={"image_ids"})
                 for kind, job_kind in TRAIN_KINDS.items()
             },
         },

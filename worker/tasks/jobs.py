@@ -1,60 +1,30 @@
-"""One task per job kind. A task receives only the job id; the job row holds the inputs,
-and ``app.jobs.service.run_job`` does the lifecycle (running, heartbeat, progress,
-cancellation, final state). The runners live in ``app.flows``. Late acknowledgement and
-reject-on-worker-loss are set in ``app.queue.celery_config``."""
+"""One task per job kind, made from the job-kind registry (``app.jobs.kinds``): its
+name, its runner and what follows it. A task's message holds only the job id; the job
+row holds the inputs, and ``app.jobs.runner.run_task`` checks the message, runs the
+lifecycle (running, heartbeat, progress, cancellation, final state) and the follow-up.
+Late acknowledgement and reject-on-worker-loss are set in ``app.queue.celery_config``."""
 
 from __future__ import annotations
 
-from app.flows import evaluation, exporting, predicting, recipe, training
-from app.flows.after_training import on_training_succeeded
-from app.jobs.service import JobFunction, run_job
+from typing import Any
+
+from celery import Task
+
+from app.jobs.kinds import JOB_KINDS, JobKindSpec
+from app.jobs.runner import follow_up_of, run_task, runner_of
 from worker.celery_app import app, session_factory, settings
 
 
-def _run(job_id: int, function: JobFunction) -> str:
-    return run_job(session_factory(), int(job_id), function, settings)
+def _task(spec: JobKindSpec) -> Task:
+    # Resolved now, so a registry entry naming missing code stops the worker at start.
+    runner_of(spec), follow_up_of(spec)
+
+    def run(*args: Any, **kwargs: Any) -> str:
+        return run_task(session_factory(), settings, spec, args, kwargs)
+
+    run.__name__ = run.__qualname__ = spec.name
+    run.__doc__ = f"The {spec.title} job."
+    return app.task(name=spec.task_name)(run)
 
 
-@app.task(name="seagrass.pseudo_label")
-def pseudo_label(job_id: int) -> str:
-    return _run(job_id, training.run_pseudo_label)
-
-
-@app.task(name="seagrass.pretrain_simclr")
-def pretrain_simclr(job_id: int) -> str:
-    return _run(job_id, training.run_pretrain_simclr)
-
-
-@app.task(name="seagrass.train_seafeats")
-def train_seafeats(job_id: int) -> str:
-    state = _run(job_id, training.run_train_seafeats)
-    on_training_succeeded(session_factory(), int(job_id))
-    return state
-
-
-@app.task(name="seagrass.train_seaclip")
-def train_seaclip(job_id: int) -> str:
-    state = _run(job_id, training.run_train_seaclip)
-    on_training_succeeded(session_factory(), int(job_id))
-    return state
-
-
-@app.task(name="seagrass.predict")
-def predict(job_id: int) -> str:
-    return _run(job_id, predicting.run_predict)
-
-
-@app.task(name="seagrass.evaluate")
-def evaluate(job_id: int) -> str:
-    return _run(job_id, evaluation.run_evaluate)
-
-
-@app.task(name="seagrass.export")
-def export(job_id: int) -> str:
-    return _run(job_id, exporting.run_export)
-
-
-@app.task(name="seagrass.train")
-def train(job_id: int) -> str:
-    """The paper's recipe as one chain of the jobs above (``app.flows.recipe``)."""
-    return _run(job_id, recipe.runner(session_factory(), settings))
+TASKS: dict[str, Task] = {name: _task(spec) for name, spec in JOB_KINDS.items()}
