@@ -9,7 +9,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
 from app.jobs.kinds import JobKind, JobKindSpec
 
@@ -86,9 +86,15 @@ class JobOut(BaseModel):
     attempts: int
     retry_of: int | None
     worker: str | None
+    # Set once summarised: pydantic runs this validator again on an instance nested in
+    # another model (JobList), and a summary must not be summarised twice.
+    _summarised: bool = PrivateAttr(default=False)
 
     @model_validator(mode="after")
     def _bounded_echo(self) -> JobOut:
+        if self._summarised:
+            return self
+        self._summarised = True
         sizes: dict[str, int] = {}
         self.inputs = summarise_inputs(self.inputs, sizes)
         self.input_sizes = sizes

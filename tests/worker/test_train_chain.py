@@ -18,7 +18,7 @@ from app.flows.recipe import plan_recipe
 from app.images.models import Image
 from app.jobs import service as jobs
 from app.jobs.models import Job
-from app.jobs.schemas import TrainRecipeParams
+from app.jobs.params import TrainRecipeParams
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project

@@ -116,7 +116,7 @@ def test_hostile_and_invalid_submissions(jobs_env: JobsEnv) -> None:
         client.post(
             url, json={"kind": "train_seaclip", "params": {"init": "model:99999"}}, headers=owner
         ),
-        422,
+        404,
     )
     assert_problem(
         client.post(url, json={"kind": "export", "params": {"format": "exe"}}, headers=owner), 422
@@ -136,7 +136,7 @@ def test_hostile_and_invalid_submissions(jobs_env: JobsEnv) -> None:
             json={"kind": "pretrain_simclr", "params": {"image_ids": foreign.image_ids}},
             headers=owner,
         ),
-        422,
+        404,
     )
     assert "not images of this project" in body["detail"]
     # Predict without an active model says how to get one.

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import create_db_engine, make_sessionmaker, utcnow
+from app.jobs import reaper, runner
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.models import load_all_models
@@ -61,7 +62,7 @@ def test_success_records_progress_result_and_frees_the_slot(factory: sessionmake
     job_id = new_job(factory)
     seen: list[float] = []
 
-    def work(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def work(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         assert job.state == "running" and job.attempts == 1
         handle.report(0.25, "training", "epoch 1", force=True)
         seen.append(get(factory, job_id).progress)
@@ -70,26 +71,26 @@ def test_success_records_progress_result_and_frees_the_slot(factory: sessionmake
         assert get(factory, job_id).eta_at is not None
         return {"answer": 42}
 
-    assert jobs.run_job(factory, job_id, work, SETTINGS) == "succeeded"
+    assert runner.run_job(factory, job_id, work, SETTINGS) == "succeeded"
     job = get(factory, job_id)
     assert seen == [0.25, 0.75]
     assert job.state == "succeeded" and job.progress == 1.0 and job.result == {"answer": 42}
     assert job.started_at and job.finished_at and job.heartbeat_at and job.exclusive_key is None
     # A second delivery of a finished job does nothing.
-    assert jobs.run_job(factory, job_id, work, SETTINGS) == "skipped"
+    assert runner.run_job(factory, job_id, work, SETTINGS) == "skipped"
 
 
 def test_failures_keep_the_reason(factory: sessionmaker[Session]) -> None:
-    def user_error(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def user_error(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         raise SeagrassError("the project has no labelled images")
 
-    def crash(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def crash(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         raise ValueError("boom")
 
     first, second = new_job(factory), new_job(factory, kind="predict")
-    assert jobs.run_job(factory, first, user_error, SETTINGS) == "failed"
+    assert runner.run_job(factory, first, user_error, SETTINGS) == "failed"
     assert get(factory, first).error == "the project has no labelled images"
-    assert jobs.run_job(factory, second, crash, SETTINGS) == "failed"
+    assert runner.run_job(factory, second, crash, SETTINGS) == "failed"
     assert get(factory, second).error == "ValueError: boom"
 
 
@@ -98,7 +99,7 @@ def test_cancel_flag_stops_the_job_and_discards_its_rows(factory: sessionmaker[S
 
     job_id = new_job(factory)
 
-    def train(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def train(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         session.add(ModelVersion(project_id=job.project_id, kind="seafeats", classes=[]))
         callback = training_progress(handle)
         for step in range(100):
@@ -114,7 +115,7 @@ def test_cancel_flag_stops_the_job_and_discards_its_rows(factory: sessionmaker[S
             )
         raise AssertionError("training went on after cancellation")
 
-    assert jobs.run_job(factory, job_id, train, SETTINGS) == "cancelled"
+    assert runner.run_job(factory, job_id, train, SETTINGS) == "cancelled"
     job = get(factory, job_id)
     assert job.state == "cancelled" and job.exclusive_key is None
     with factory() as session:
@@ -124,23 +125,23 @@ def test_cancel_flag_stops_the_job_and_discards_its_rows(factory: sessionmaker[S
 def test_cancelled_before_start_never_runs(factory: sessionmaker[Session]) -> None:
     job_id = new_job(factory, cancel_requested=True)
 
-    def never(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def never(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         raise AssertionError("ran")
 
-    assert jobs.run_job(factory, job_id, never, SETTINGS) == "skipped"
+    assert runner.run_job(factory, job_id, never, SETTINGS) == "skipped"
     assert get(factory, job_id).state == "cancelled"
 
 
 def test_redelivery_after_worker_loss_is_bounded(factory: sessionmaker[Session]) -> None:
     job_id = new_job(factory, state="running", attempts=1)
 
-    def ok(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def ok(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         return {}
 
-    assert jobs.run_job(factory, job_id, ok, SETTINGS) == "succeeded"
+    assert runner.run_job(factory, job_id, ok, SETTINGS) == "succeeded"
     assert get(factory, job_id).attempts == 2
     lost_twice = new_job(factory, kind="predict", state="running", attempts=2)
-    assert jobs.run_job(factory, lost_twice, ok, SETTINGS) == "skipped"
+    assert runner.run_job(factory, lost_twice, ok, SETTINGS) == "skipped"
     job = get(factory, lost_twice)
     assert job.state == "failed" and "lost 2 times" in (job.error or "")
 
@@ -151,7 +152,7 @@ def test_reaper_fails_only_stale_running_jobs(factory: sessionmaker[Session]) ->
     fresh = new_job(factory, kind="predict", state="running", heartbeat_at=utcnow())
     queued = new_job(factory, kind="export", created_at=old)
     with factory() as session:
-        assert jobs.reap_stale_jobs(session, 60) == [stale]
+        assert reaper.reap_stale_jobs(session, 60) == [stale]
     job = get(factory, stale)
     assert (
         job.state == "failed"
@@ -167,14 +168,14 @@ def test_a_reaped_job_keeps_its_failure_when_the_worker_comes_back(
 ) -> None:
     job_id = new_job(factory)
 
-    def slow(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def slow(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         session.add(ModelVersion(project_id=job.project_id, kind="seafeats", classes=[]))
         with factory() as other:
             future = utcnow() + dt.timedelta(hours=1)
-            assert jobs.reap_stale_jobs(other, 1, now=future) == [job_id]
+            assert reaper.reap_stale_jobs(other, 1, now=future) == [job_id]
         return {"late": True}
 
-    assert jobs.run_job(factory, job_id, slow, SETTINGS) == "discarded"
+    assert runner.run_job(factory, job_id, slow, SETTINGS) == "discarded"
     job = get(factory, job_id)
     assert job.state == "failed" and job.result is None
     with factory() as session:
@@ -189,7 +190,7 @@ def test_heartbeat_thread_keeps_the_job_alive(
     job_id = new_job(factory)
     beats: list[dt.datetime] = []
 
-    def wait(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def wait(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         for _ in range(3):
             time.sleep(0.2)
             beat = get(factory, job_id).heartbeat_at
@@ -197,7 +198,7 @@ def test_heartbeat_thread_keeps_the_job_alive(
             beats.append(beat)
         return {}
 
-    assert jobs.run_job(factory, job_id, wait, SETTINGS) == "succeeded"
+    assert runner.run_job(factory, job_id, wait, SETTINGS) == "succeeded"
     assert beats == sorted(beats) and beats[0] < beats[-1]
 
 
@@ -211,11 +212,11 @@ def test_eta_follows_measured_step_times_not_the_set_up(
 
     job_id = new_job(factory)
     clock = [1000.0]
-    monkeypatch.setattr(jobs.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(runner.time, "monotonic", lambda: clock[0])
     epochs, steps, step_s, set_up_s, store_s = 10, 6, 1.5, 40.0, 2.0
     errors: list[float] = []
 
-    def work(session: Session, job: Job, handle: jobs.JobHandle) -> dict[str, Any]:
+    def work(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
         handle.report(0.0, "preparing data", force=True)
         progress = training_progress(handle)
         # The trainer's set-up reports its own 0-1 (decoding each image) before the first
@@ -241,5 +242,5 @@ def test_eta_follows_measured_step_times_not_the_set_up(
         clock[0] += store_s
         return {}
 
-    assert jobs.run_job(factory, job_id, work, SETTINGS) == "succeeded"
+    assert runner.run_job(factory, job_id, work, SETTINGS) == "succeeded"
     assert errors and max(errors) < 0.30, errors

@@ -8,7 +8,7 @@ from sqlalchemy import select
 
 from app.flows.recipe import plan_recipe
 from app.jobs.models import Job
-from app.jobs.schemas import TrainRecipeParams
+from app.jobs.params import TrainRecipeParams
 from tests.app.conftest import JobsEnv, assert_problem
 
 
