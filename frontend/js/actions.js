@@ -7,56 +7,37 @@ import { h, toast, dialog } from "./ui.js";
 import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
 import { servingOf } from "./data.js";
+import { jobKinds } from "./jobkinds.js";
 
-const ACTIONS = [
-  {
-    kind: "pseudo_label",
-    title: "CLIP pseudo-labels",
-    needsClip: true,
-    text: "Zero-shot CLIP marks each patch of the tagged images as background or seagrass: SeaCLIP's training labels.",
-    params: [["patch_size", "Patch size (px)", 224, 16, 1024]],
-    data: "tagged",
-  },
-  {
-    kind: "pretrain_simclr",
-    title: "Pretrain encoder (SimCLR)",
-    text: "Self-supervised contrastive pretraining on every image's patches; no labels needed.",
-    params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
-    data: "all",
-  },
-  {
-    kind: "train_seafeats",
-    title: "Train SeaFeats",
-    text: "Learns patch maps from the image tags with the feature-similarity loss.",
-    params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
-    // "active" works on a fresh project: the active SeaFeats, else ImageNet weights.
-    choices: [["init", "Start from", [["active", "Active SeaFeats if any, else ImageNet weights"], ["imagenet", "ImageNet weights (EfficientNet-Lite0)"], ["simclr", "The project's SimCLR encoder (pretrain one first)"], ["random", "Random"]]]],
-    data: "tagged",
-  },
-  {
-    kind: "train_seaclip",
-    title: "Train SeaCLIP",
-    needsClip: true,
-    text: "Trains on the latest CLIP pseudo-labels (run those first).",
-    params: [["epochs", "Epochs", 10, 1, 1000], ["patch_size", "Patch size (px)", 64, 16, 1024]],
-    data: "tagged",
-  },
-  {
-    kind: "predict",
-    title: "Predict",
-    text: "Runs what serves the project on its images and stores a grid for each.",
-    params: [],
-    bools: [["skip_existing", "Skip images already predicted by this model", true]],
-    data: "all",
-  },
-];
+/** The registry's kinds that have a step card, as the cards and their forms need them:
+ * each form field with its type, default and bounds from the kind's parameter schema. */
+async function stepActions() {
+  const kinds = await jobKinds();
+  return kinds.list.filter((k) => k.card).map((k) => {
+    const props = k.params_schema.properties || {};
+    return {
+      kind: k.name,
+      title: k.title,
+      text: k.card.text,
+      data: k.card.data,
+      needsClip: k.needs_clip,
+      // A kind that takes a model version predicts with what serves unless told.
+      usesServing: "model_version_id" in props,
+      fields: k.card.fields.map((f) => ({ ...f, schema: props[f.name] || {} })),
+    };
+  });
+}
 
 export async function actionsPanel(project) {
   const plan = await api.get(`/projects/${project.id}/train`).catch(() => null);
   const clipStep = plan?.plan.steps.find((s) => s.step === "seaclip");
   const clipMissing = clipStep && !clipStep.run ? clipStep : null;
   const grid = h("div", { class: "action-grid" });
-  for (const action of ACTIONS) {
+  const actions = await stepActions().catch((err) => {
+    grid.append(h("p", { class: "notice small", role: "alert" }, `The single steps could not be loaded (${err.message}); reload the page to try again.`));
+    return [];
+  });
+  for (const action of actions) {
     const blocked = action.needsClip && clipMissing;
     const btn = h("button", { class: "btn small", type: "button", "data-action": action.kind,
       "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? clipMissing.why : "",
@@ -116,26 +97,24 @@ async function startJob(project, action) {
   }
   const inputs = {};
   const fields = [];
-  for (const [key, label, value, min, max] of action.params) {
-    const id = `job-${key}`;
-    inputs[key] = h("input", { type: "number", id, value: String(value), min: String(min), max: String(max), style: { width: "110px" } });
-    fields.push(h("div", { class: "field" }, h("label", { for: id }, label), inputs[key]));
-  }
-  for (const [key, label, options] of action.choices || []) {
-    const id = `job-${key}`;
-    inputs[key] = h("select", { id }, options.map(([v, t]) => h("option", { value: v }, t)));
-    fields.push(h("div", { class: "field" }, h("label", { for: id }, label), inputs[key]));
-  }
-  for (const [key, label, value] of action.bools || []) {
-    const id = `job-${key}`;
-    inputs[key] = h("input", { type: "checkbox", id, checked: value });
-    fields.push(h("label", { class: "inline-field", for: id }, inputs[key], label));
+  for (const { name, label, choices, schema } of action.fields) {
+    const id = `job-${name}`;
+    if (choices.length) {
+      inputs[name] = h("select", { id }, choices.map(([v, t]) => h("option", { value: v, selected: v === schema.default }, t)));
+      fields.push(h("div", { class: "field" }, h("label", { for: id }, label), inputs[name]));
+    } else if (schema.type === "boolean") {
+      inputs[name] = h("input", { type: "checkbox", id, checked: schema.default ?? false });
+      fields.push(h("label", { class: "inline-field", for: id }, inputs[name], label));
+    } else {
+      inputs[name] = h("input", { type: "number", id, value: String(schema.default ?? ""), min: String(schema.minimum ?? ""), max: String(schema.maximum ?? ""), style: { width: "110px" } });
+      fields.push(h("div", { class: "field" }, h("label", { for: id }, label), inputs[name]));
+    }
   }
   const dataText = action.data === "tagged"
     ? `${stats.tagged} tagged image${stats.tagged === 1 ? "" : "s"} of ${stats.total}`
     : `all ${stats.total} image${stats.total === 1 ? "" : "s"}`;
   const perClass = project.classList.map((c, i) => `${c.name} ${stats.perClass[i] ?? 0}`).join(" · ");
-  const serving = action.kind === "predict" ? await servingOf(project.id).catch(() => null) : null;
+  const serving = action.usesServing ? await servingOf(project.id).catch(() => null) : null;
   const dl = h("dl", { class: "summary" },
     h("dt", {}, "Job"), h("dd", {}, action.title),
     h("dt", {}, "Project"), h("dd", {}, project.name),
@@ -143,7 +122,7 @@ async function startJob(project, action) {
     action.data === "tagged" ? [h("dt", {}, "Tags"), h("dd", {}, perClass)] : null,
     h("dt", {}, "Grid"), h("dd", {}, `${project.rows} × ${project.cols} patches per image`),
     h("dt", {}, "Classes"), h("dd", {}, project.classList.map((c) => c.name).join(", ")),
-    action.kind === "predict" ? [h("dt", {}, "Model"), h("dd", {}, serving?.version_id != null ? `${serving.label} (serving)` : "what serves the project (nothing yet: press Train)")] : null,
+    action.usesServing ? [h("dt", {}, "Model"), h("dd", {}, serving?.version_id != null ? `${serving.label} (serving)` : "what serves the project (nothing yet: press Train)")] : null,
   );
   const warn = action.data === "tagged" && stats.tagged === 0
     ? h("p", { class: "notice small" }, "No image is tagged yet: tag images in the gallery first (keys 1…N).")

@@ -4,21 +4,14 @@
 import { api, BASE } from "./api.js";
 import { h, clear, toast, progressBar, stateBadge, fmtDuration, fmtTime } from "./ui.js";
 import { actionsPanel } from "./actions.js";
+import { jobKinds, jobTitle } from "./jobkinds.js";
 
-export const KIND_LABELS = {
-  pseudo_label: "CLIP pseudo-labels",
-  pretrain_simclr: "SimCLR pretraining",
-  train_seafeats: "Train SeaFeats",
-  train_seaclip: "Train SeaCLIP",
-  predict: "Predict",
-  evaluate: "Evaluate model",
-  export: "Export",
-  train: "Train",
-};
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 
 export async function render(root, ctx) {
   const project = ctx.project;
+  // Without the registry a job shows its kind's registry name instead of its title.
+  const kinds = await jobKinds().catch(() => null);
   const jobs = new Map();
   const views = new Map();
   const listEl = h("div", { id: "job-list", "aria-live": "polite" });
@@ -138,7 +131,7 @@ export async function render(root, ctx) {
     } }, "Retry");
     const update = (j) => {
       current = j;
-      title.textContent = `${KIND_LABELS[j.kind] || j.kind} · #${j.id}`;
+      title.textContent = `${jobTitle(kinds, j.kind)} · #${j.id}`;
       clear(badge).append(stateBadge(j.cancel_requested && !FINISHED.has(j.state) ? "cancelling" : j.state));
       const kind = j.state === "failed" ? "bad" : j.state === "succeeded" ? "ok" : j.state === "cancelled" ? "warn" : "";
       bar.set(j.state === "succeeded" ? 1 : j.progress, kind);
@@ -153,7 +146,8 @@ export async function render(root, ctx) {
       const params = Object.entries(j.inputs || {})
         .filter(([k, v]) => v !== null && typeof v !== "object" && k !== "skip_existing")
         .map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`);
-      if (Array.isArray(j.inputs?.image_ids)) params.unshift(`${j.inputs.image_ids.length} images`);
+      // Long lists come summarised; input_sizes has their full length.
+      if (Array.isArray(j.inputs?.image_ids)) params.unshift(`${j.input_sizes?.image_ids ?? j.inputs.image_ids.length} images`);
       times.textContent = started + took + (params.length ? ` · ${params.join(", ")}` : "") + (j.retry_of ? ` · retry of #${j.retry_of}` : "");
       clear(actions);
       if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
@@ -183,9 +177,10 @@ export async function render(root, ctx) {
           s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
     }
     if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
-    // The Train panel above says what serves; a finished chain changed it.
+    // The Train panel above says what serves; a finished chain (its result names what
+    // serves) changed it.
     const servingLine = document.querySelector("#serving-label");
-    if (j.kind === "train" && j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
+    if (j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
     if (j.result?.held_out_decision) {
       const promoted = j.result.held_out_decision === "promoted";
       box.append(h("p", { "data-decision": j.result.held_out_decision },

@@ -105,7 +105,7 @@ def _other_project(jobs_env: JobsEnv) -> tuple[int, int, int]:
 def test_references_to_another_projects_things_answer_404(jobs_env: JobsEnv) -> None:
     client, owner, url = jobs_env.api.client, jobs_env.owner, f"{jobs_env.base}/jobs"
     seafeats, pseudo, seaclip = _other_project(jobs_env)
-    cases = [
+    cases: list[tuple[dict[str, Any], str]] = [
         ({"kind": "train_seafeats", "params": {"init": f"model:{seafeats}"}}, "params.init"),
         ({"kind": "train_seaclip", "params": {"init": f"model:{seaclip}"}}, "params.init"),
         (
@@ -126,10 +126,11 @@ def test_references_to_another_projects_things_answer_404(jobs_env: JobsEnv) -> 
         problem = assert_problem(client.post(url, json=body, headers=owner), 404)
         assert problem["detail"].startswith(field), problem["detail"]
     # The Train button's own route checks its steps the same way.
-    for body in (
+    steps: list[dict[str, Any]] = [
         {"seaclip": {"pseudo_label_job_id": pseudo}},
         {"seafeats": {"init": f"model:{seafeats}"}},
-    ):
+    ]
+    for body in steps:
         problem = assert_problem(
             client.post(f"{jobs_env.base}/train", json=body, headers=owner), 404
         )
