@@ -346,7 +346,7 @@ def run_task(
     with factory() as session:
         kind = session.scalar(select(Job.kind).where(Job.id == payload.job_id))
     if kind is not None and kind != spec.name:
-        reason = f"it is a {kind} job, but its task message came to {spec.task_name}"
+        reason = f"the job is of kind {kind}, but its task message came to {spec.task_name}"
         return _reject(factory, payload.job_id, spec, reason)
     state = run_job(factory, payload.job_id, runner_of(spec), settings)
     follow = follow_up_of(spec)
