@@ -16,7 +16,10 @@ with its embedded worker, warms it up (one prediction loads the models), then at
   12000 x 12000 px (with a byte after its end, so the upload check must decode it);
 * asks for thumbnails of what was uploaded (the derivative path decodes the large PNGs);
 * sends synchronous predictions (small JPEGs, now and then the large PNG);
-* saves patch cells (read the version, write a cell).
+* saves patch cells (read the version, write a cell);
+* sends hostile job requests (``large-params``): a body past the jobs route's limit,
+  parameters with an unknown key, and the most image ids a job takes, none of the
+  project's; each must be refused (413, 422, 404), and the job list stay small.
 
 It prints requests by route and status, p50/p99 per route, the server's resident
 memory (summed over its processes) before the load, its peak, and 60 s after the load,
@@ -34,6 +37,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import io
+import json
 import multiprocessing
 import os
 import random
@@ -284,7 +288,62 @@ async def hold_streams(
     return opened
 
 
-LOADS = ("uploads", "big", "thumbnails", "predicts", "cells")
+LOADS = ("uploads", "big", "thumbnails", "predicts", "cells", "large-params")
+
+# The large-parameter load's bodies: past the jobs route's body limit, within it but
+# with an unknown key, and 100 000 image ids (the most a job takes) of no image.
+LARGE_BODY_BYTES = 2 * 1024 * 1024
+IN_LIMIT_BYTES = 500 * 1024
+MOST_IMAGE_IDS = 100_000
+# What a job list may weigh after the load: every job is summarised.
+JOB_LIST_TARGET_BYTES = 1024 * 1024
+
+
+def large_param_bodies() -> list[tuple[str, int, bytes]]:
+    """(route, the status that refuses it, JSON body) of each hostile job request."""
+
+    def export(options: dict[str, str]) -> bytes:
+        return json.dumps(
+            {"kind": "export", "params": {"format": "cells", "options": options}}
+        ).encode()
+
+    ids = [2**31 - 1 - i for i in range(MOST_IMAGE_IDS)]
+    return [
+        ("POST job (body past the limit)", 413, export({"x": "y" * LARGE_BODY_BYTES})),
+        ("POST job (unknown key)", 422, export({"x": "y" * IN_LIMIT_BYTES})),
+        (
+            "POST job (100k foreign image ids)",
+            404,
+            json.dumps({"kind": "pretrain_simclr", "params": {"image_ids": ids}}).encode(),
+        ),
+    ]
+
+
+async def large_params(client: httpx.AsyncClient, pid: int, deadline: float, stats: Stats) -> None:
+    """Hostile job requests every 0.5 s; then weigh the project's job list."""
+    bodies = large_param_bodies()
+    n = 0
+    while time.monotonic() < deadline:
+        route, refused, body = bodies[n % len(bodies)]
+        response = await stats.call(
+            route,
+            client.post(
+                f"/api/v1/projects/{pid}/jobs",
+                content=body,
+                headers={"Content-Type": "application/json"},
+            ),
+        )
+        if response is not None and response.status_code != refused:
+            stats.outcomes[f"{route}: answered {response.status_code}, not {refused}"] += 1
+        n += 1
+        await asyncio.sleep(0.5)
+    listing = await stats.call("GET jobs", client.get(f"/api/v1/projects/{pid}/jobs"))
+    if listing is not None:
+        under = len(listing.content) <= JOB_LIST_TARGET_BYTES
+        stats.outcomes[
+            f"job list after the load: {len(listing.content):,} bytes "
+            f"({'within' if under else 'past'} the {JOB_LIST_TARGET_BYTES:,} target)"
+        ] += 1
 
 
 async def run_load(
@@ -393,6 +452,7 @@ async def run_load(
         "thumbnails": thumbnails,
         "predicts": predicts,
         "cells": cell_saves,
+        "large-params": lambda: large_params(client, pid, deadline, stats),
     }
     probe = ListingProbe(base, token, pid, duration)
     probe.start()
