@@ -86,7 +86,7 @@ def test_finder_sees_function_local_imports(tmp_path: Path) -> None:
     """The parser counts an import inside a function body (a cycle's usual hiding place)."""
     source = APP / "flows" / "recipe.py"
     graph_edges = imported(source, app_modules())
-    assert "app.flows.training" in graph_edges
+    assert "app.flows.predicting" in graph_edges
     fake = tmp_path / "m.py"
     fake.write_text("def f():\n    from app.jobs import service\n    import app.queue\n")
     edges = imported(fake, app_modules(), "app.fake")
