@@ -23,6 +23,9 @@ from app.modelversions.models import ModelVersion
 from app.projects.models import Project
 from app.serving.service import serving
 
+# Ids per IN (...) query: PostgreSQL takes at most 65 535 parameters in one statement.
+IDS_PER_QUERY = 10_000
+
 
 class InputError(JobError):
     status = 422
@@ -62,12 +65,21 @@ def _check_references(
     image_ids = params.get("image_ids")
     if image_ids is not None:
         unique = sorted(set(image_ids))
-        found = session.scalar(
-            select(func.count(Image.id)).where(Image.project_id == project.id, Image.id.in_(unique))
+        found = sum(
+            int(
+                session.scalar(
+                    select(func.count(Image.id)).where(
+                        Image.project_id == project.id,
+                        Image.id.in_(unique[start : start + IDS_PER_QUERY]),
+                    )
+                )
+                or 0
+            )
+            for start in range(0, len(unique), IDS_PER_QUERY)
         )
         if found != len(unique):
             raise ReferenceNotFound(
-                f"{where}.image_ids: {len(unique) - int(found or 0)} of the ids are not images "
+                f"{where}.image_ids: {len(unique) - found} of the ids are not images "
                 "of this project"
             )
         params["image_ids"] = unique

@@ -25,12 +25,16 @@ class JobParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-def describe_invalid(exc: ValidationError, prefix: str = "params") -> str:
+def describe_invalid(
+    exc: ValidationError,
+    prefix: str = "params",
+    unknown: str = "unknown parameter; this job kind takes no such key",
+) -> str:
     """The first problem as "params.<field>: <what is wrong, with its bound>"."""
     first = exc.errors()[0]
     where = ".".join(str(part) for part in (prefix, *first.get("loc", ())))
     if first.get("type") == "extra_forbidden":
-        return f"{where}: unknown parameter; this job kind takes no such key"
+        return f"{where}: {unknown}"
     return f"{where}: {first.get('msg')}"
 
 

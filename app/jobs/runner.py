@@ -341,7 +341,8 @@ def run_task(
     try:
         payload = TaskPayload.model_validate(values)
     except ValidationError as exc:
-        reason = f"its task message was malformed ({describe_invalid(exc, 'message')})"
+        problem = describe_invalid(exc, "message", "unexpected key; a task message holds a job_id")
+        reason = f"its task message was malformed ({problem})"
         return _reject(factory, values.get("job_id"), spec, reason)
     with factory() as session:
         kind = session.scalar(select(Job.kind).where(Job.id == payload.job_id))

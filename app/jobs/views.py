@@ -28,9 +28,9 @@ from app.storage import ObjectNotFound
 router = APIRouter(tags=["jobs"])
 
 SSE_KEEPALIVE_S = 15.0
-# A job request's body: room for the most image ids a job takes (ten digits and a
-# comma each), and no more.
-JOB_BODY_BYTES = 64 * 1024 + MAX_IMAGE_IDS * 11
+# A job request's body: room for the most image ids a job takes (ten digits, a comma
+# and some white space each), and no more.
+JOB_BODY_BYTES = 64 * 1024 + MAX_IMAGE_IDS * 16
 # Seconds an EventSource waits before reconnecting.
 SSE_RETRY_S = 2
 

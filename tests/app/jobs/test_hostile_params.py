@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.config import Settings
 from app.jobs.models import Job
+from app.jobs.params import MAX_IMAGE_IDS
 from app.jobs.schemas import ECHO_CHARS, ECHO_ITEMS
 from app.main import create_app
 from app.modelversions.models import ModelVersion
@@ -86,6 +87,20 @@ def test_job_bodies_past_their_route_limit_answer_413(
         assert "too large" in problem["detail"].lower() or "limit" in problem["detail"].lower()
     with app.state.sessionmaker() as session:
         assert session.query(Job).count() == 0
+
+
+def test_the_largest_valid_body_fits_the_route_limit(jobs_env: JobsEnv) -> None:
+    """The most image ids a job takes, each of ten digits, spaced as json.dumps spaces
+    them: refused for what they name (no such images), not for their size."""
+    ids = [2**31 - 1 - i for i in range(MAX_IMAGE_IDS)]
+    body = json.dumps({"kind": "pretrain_simclr", "params": {"image_ids": ids}}).encode()
+    response = jobs_env.api.client.post(
+        f"{jobs_env.base}/jobs",
+        content=body,
+        headers={**jobs_env.owner, "Content-Type": "application/json"},
+    )
+    problem = assert_problem(response, 404)
+    assert problem["detail"].startswith("params.image_ids: 100000 of the ids are not images")
 
 
 def _other_project(jobs_env: JobsEnv) -> tuple[int, int, int]:
