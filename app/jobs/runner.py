@@ -26,6 +26,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import utcnow
+from app.deps import MAX_DB_ID
 from app.jobs.eta import remaining_seconds
 from app.jobs.kinds import JobKindSpec, TaskPayload, get_job_kind, load
 from app.jobs.models import FINISHED_STATES, Job, JobState
@@ -358,7 +359,7 @@ def run_task(
 
 def _reject(factory: sessionmaker[Session], job_id: object, spec: JobKindSpec, reason: str) -> str:
     log.error("%s message rejected for job %r: %s", spec.task_name, job_id, reason)
-    if not isinstance(job_id, int) or isinstance(job_id, bool) or not 0 <= job_id < 2**31:
+    if not isinstance(job_id, int) or isinstance(job_id, bool) or not 0 <= job_id <= MAX_DB_ID:
         return "rejected"
     with factory() as session:
         job = session.get(Job, job_id, with_for_update=True)
