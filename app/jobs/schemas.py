@@ -1,156 +1,61 @@
-"""Job request and response bodies; per-kind parameters are validated strictly."""
+"""Job request and response bodies, and the job-kind registry as the UI reads it.
+
+A job's inputs are echoed as a bounded summary (long lists and strings cut, their full
+sizes named), so a job list or an event stream stays small whatever a job was given.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from app.deps import BodyId
-from app.jobs.models import JobKind
-from ml.models import BACKBONES
-from ml.options import DEFAULT_BACKBONE, REVIEWED_WEIGHT, SEAFEATS_EPOCHS, SEAFEATS_PATCH_SIZE
-from ml.training.config import SimCLRConfig
+from app.jobs.kinds import JobKind, JobKindSpec
 
-MAX_IMAGE_IDS = 100_000
-# Ids are bounded like database ids: 2**63 is a 422, not a database error.
-ImageIds = list[BodyId] | None
-
-
-class _Params(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+# What the summary of a job's inputs keeps: list items, string characters, keys per
+# object, and levels of nesting.
+ECHO_ITEMS = 20
+ECHO_CHARS = 200
+ECHO_KEYS = 50
+ECHO_DEPTH = 4
 
 
-class PseudoLabelParams(_Params):
-    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
-    patch_size: int = Field(default=224, ge=16, le=1024)
-    batch_size: int = Field(default=64, ge=1, le=1024)
-
-
-class TrainParams(_Params):
-    epochs: int = Field(default=10, ge=1, le=1000)
-    batch_size: int | None = Field(default=None, ge=1, le=1024)
-    lr: float | None = Field(default=None, gt=0, le=1.0)
-    patch_size: int = Field(default=64, ge=16, le=1024)
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
-    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
-    backbone: str = Field(
-        default=DEFAULT_BACKBONE,
-        description=f"the encoder network, one of {sorted(BACKBONES)}",
-    )
-
-    @field_validator("backbone")
-    @classmethod
-    def _known_backbone(cls, value: str) -> str:
-        if value not in BACKBONES:
-            raise ValueError(f"unknown backbone {value!r}; expected one of {sorted(BACKBONES)}")
-        return value
-
-
-class PretrainParams(TrainParams):
-    crop_size: int | None = Field(default=None, ge=8, le=1024)
-    colour_jitter: float = Field(
-        default=SimCLRConfig.colour_jitter,
-        ge=0.0,
-        le=1.0,
-        description="colour jitter strength of SimCLR's views (0 turns it off)",
-    )
-
-
-class ClassifierParams(TrainParams):
-    reviewed_weight: float = Field(
-        default=REVIEWED_WEIGHT,
-        ge=1.0,
-        le=100.0,
-        description="how many pseudo-labelled cells one reviewed cell counts for in the loss",
-    )
-
-
-class SeaFeatsParams(ClassifierParams):
-    # The library's measured defaults, so the CLI, the jobs and Train agree.
-    epochs: int = Field(default=SEAFEATS_EPOCHS, ge=1, le=1000)
-    patch_size: int = Field(default=SEAFEATS_PATCH_SIZE, ge=16, le=1024)
-    # "active" (fine-tune the project's active SeaFeats model of this backbone, else as
-    # "auto"), "auto" (the backbone's packaged ImageNet weights where it has them, else
-    # the project's latest SimCLR encoder of this backbone, else random), "imagenet",
-    # "random", "simclr" (the latest SimCLR encoder of this backbone; Train pretrains
-    # one first when there is none) or "model:<id>" (fine-tune a SeaFeats version).
-    init: str = Field(
-        default="active", pattern=r"^(active|auto|imagenet|random|simclr|model:[0-9]{1,9})$"
-    )
-    threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
-
-
-class SeaClipParams(ClassifierParams):
-    # "active" (fine-tune the project's active SeaCLIP model of this backbone, else as
-    # "auto"), "auto" (the backbone's packaged ImageNet weights where it has them, else
-    # random), "imagenet", "random" or "model:<id>" (fine-tune a SeaCLIP version).
-    init: str = Field(default="active", pattern=r"^(active|auto|imagenet|random|model:[0-9]{1,9})$")
-    # The pseudo-label job whose labels to train on; by default the latest succeeded one,
-    # or, when there is none, pseudo-labels made by CLIP within this job.
-    pseudo_label_job_id: BodyId | None = None
-
-
-class PredictParams(_Params):
-    # Either a list of image ids, or all images of the project (image_ids left out).
-    image_ids: ImageIds = Field(default=None, max_length=MAX_IMAGE_IDS)
-    # The version to predict with; the project's active model by default.
-    model_version_id: BodyId | None = None
-    # Skip images that already have a prediction from this version.
-    skip_existing: bool = True
-
-
-class EvaluateParams(_Params):
-    model_version_id: BodyId
-
-
-class ExportParams(_Params):
-    format: str = Field(min_length=1, max_length=40, pattern=r"^[a-z0-9_-]+$")
-    options: dict[str, Any] = Field(default_factory=dict)
-
-
-class TrainRecipeParams(_Params):
-    """The One Train chain: each step's parameters (their own defaults otherwise).
-    Images are chosen by the recipe (every tagged image except the held-out ones)."""
-
-    # SimCLR pretrains SeaFeats' encoder: it runs only when SeaFeats starts from one
-    # (``seafeats.init`` "simclr", or a backbone without packaged ImageNet weights) and
-    # the project has none of that backbone yet, always for SeaFeats' backbone.
-    simclr: PretrainParams = Field(default_factory=PretrainParams)
-    pseudo_label: PseudoLabelParams = Field(default_factory=PseudoLabelParams)
-    seafeats: SeaFeatsParams = Field(default_factory=SeaFeatsParams)
-    seaclip: SeaClipParams = Field(default_factory=SeaClipParams)
-
-    @model_validator(mode="after")
-    def _one_encoder(self) -> TrainRecipeParams:
-        if "backbone" in self.simclr.model_fields_set:
-            if self.simclr.backbone != self.seafeats.backbone:
-                raise ValueError(
-                    f"simclr.backbone {self.simclr.backbone!r} differs from seafeats.backbone "
-                    f"{self.seafeats.backbone!r}: SimCLR pretrains SeaFeats' encoder"
-                )
-        else:
-            self.simclr.backbone = self.seafeats.backbone
-        return self
-
-
-PARAMS: dict[str, type[_Params]] = {
-    JobKind.pseudo_label.value: PseudoLabelParams,
-    JobKind.pretrain_simclr.value: PretrainParams,
-    JobKind.train_seafeats.value: SeaFeatsParams,
-    JobKind.train_seaclip.value: SeaClipParams,
-    JobKind.predict.value: PredictParams,
-    JobKind.evaluate.value: EvaluateParams,
-    JobKind.export.value: ExportParams,
-    JobKind.train.value: TrainRecipeParams,
-}
+def summarise_inputs(value: Any, sizes: dict[str, int], path: str = "", depth: int = 0) -> Any:
+    """``value`` with every list cut to ECHO_ITEMS items, string to ECHO_CHARS and
+    object to ECHO_KEYS keys; the full size of each cut one goes to ``sizes``."""
+    if isinstance(value, str):
+        if len(value) <= ECHO_CHARS:
+            return value
+        sizes[path] = len(value)
+        return value[:ECHO_CHARS] + "…"
+    if isinstance(value, list | dict) and depth >= ECHO_DEPTH:
+        sizes[path] = len(value)
+        return [] if isinstance(value, list) else {}
+    if isinstance(value, list):
+        if len(value) > ECHO_ITEMS:
+            sizes[path] = len(value)
+        return [
+            summarise_inputs(item, sizes, f"{path}.{i}", depth + 1)
+            for i, item in enumerate(value[:ECHO_ITEMS])
+        ]
+    if isinstance(value, dict):
+        if len(value) > ECHO_KEYS:
+            sizes[path] = len(value)
+        return {
+            str(key)[:ECHO_CHARS]: summarise_inputs(
+                item, sizes, f"{path}.{key}" if path else str(key)[:ECHO_CHARS], depth + 1
+            )
+            for key, item in list(value.items())[:ECHO_KEYS]
+        }
+    return value
 
 
 class JobSubmit(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: JobKind
+    # Checked against the kind's schema (``GET /job-kinds`` serves each one).
     params: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -171,15 +76,81 @@ class JobOut(BaseModel):
     finished_at: dt.datetime | None
     heartbeat_at: dt.datetime | None
     error: str | None
+    # A bounded summary of the job's inputs (see summarise_inputs).
     inputs: dict[str, Any]
+    # The full size of each input the summary cut (dotted path -> items or characters).
+    input_sizes: dict[str, int] = Field(default_factory=dict)
     result: dict[str, Any] | None
     created_by: int | None
     cancel_requested: bool
     attempts: int
     retry_of: int | None
     worker: str | None
+    # Set once summarised: pydantic runs this validator again on an instance nested in
+    # another model (JobList), and a summary must not be summarised twice.
+    _summarised: bool = PrivateAttr(default=False)
+
+    @model_validator(mode="after")
+    def _bounded_echo(self) -> JobOut:
+        if self._summarised:
+            return self
+        self._summarised = True
+        sizes: dict[str, int] = {}
+        self.inputs = summarise_inputs(self.inputs, sizes)
+        self.input_sizes = sizes
+        return self
 
 
 class JobList(BaseModel):
     items: list[JobOut]
     next_before: int | None = None
+
+
+class FormFieldRead(BaseModel):
+    name: str
+    label: str
+    choices: list[tuple[str, str]]
+
+
+class JobCardRead(BaseModel):
+    text: str
+    data: Literal["tagged", "all"]
+    fields: list[FormFieldRead]
+
+
+class JobKindRead(BaseModel):
+    name: str
+    title: str
+    queue: str
+    # Whether only one job of the kind runs at a time per project (409 names the other).
+    exclusive: bool
+    # The model kind it trains (``GET /model-kinds``), if any.
+    trains: str | None
+    needs_clip: bool
+    # How the Jobs screen offers it on its own; None where it does not.
+    card: JobCardRead | None
+    # JSON Schema of ``params`` for this kind: unknown keys are refused, sizes bounded.
+    params_schema: dict[str, Any]
+
+    @classmethod
+    def of(cls, spec: JobKindSpec) -> JobKindRead:
+        card = spec.card
+        return cls(
+            name=spec.name,
+            title=spec.title,
+            queue=spec.queue,
+            exclusive=spec.exclusive,
+            trains=spec.trains,
+            needs_clip=spec.needs_clip,
+            card=None
+            if card is None
+            else JobCardRead(
+                text=card.text,
+                data=card.data,
+                fields=[
+                    FormFieldRead(name=f.name, label=f.label, choices=list(f.choices))
+                    for f in card.fields
+                ],
+            ),
+            params_schema=spec.params.model_json_schema(),
+        )

@@ -18,6 +18,7 @@ from app.flows import exporting, notify, predicting
 from app.flows.after_training import on_training_succeeded
 from app.jobs import service as jobs
 from app.jobs.models import Job
+from app.jobs.runner import run_job
 from app.modelversions import service as registry
 from app.queue import QueueClient, get_queue_client
 from app.webhooks import service
@@ -86,7 +87,7 @@ def test_an_export_tells_its_hooks_once_the_job_succeeded(env: JobsEnv, settings
             user_id=None,
         )
         session.commit()
-    assert jobs.run_job(factory, job.id, exporting.run_export, settings) == "succeeded"
+    assert run_job(factory, job.id, exporting.run_export, settings) == "succeeded"
     [body] = _sent(env, wanted)
     assert _sent(env, other) == []
     assert body["event"] == "export.ready" and body["project_id"] == env.survey.project_id
@@ -124,7 +125,7 @@ def test_predicted_images_are_announced_with_their_counts(
             user_id=None,
         )
         session.commit()
-    assert jobs.run_job(factory, job.id, predicting.run_predict, settings) == "succeeded"
+    assert run_job(factory, job.id, predicting.run_predict, settings) == "succeeded"
     [body] = _sent(env, hook_id)
     assert body["event"] == "images.predicted"
     assert body["data"] == {
