@@ -21,6 +21,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "ml.cli.synthetic",
     "ml.cli.train",
     "ml.cli.pseudo_label",
+    "ml.cli.export_onnx",
 )
 
 Registrar = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
