@@ -52,7 +52,15 @@ _REFERENCE_VARIANT = Variant(None, channels_last=False)
 
 
 class OnnxExportError(SeagrassError):
-    """A bundle could not be exported (native resolution, exporter missing or failing)."""
+    """A bundle could not be exported."""
+
+
+class UnsupportedModel(OnnxExportError):
+    """The bundle cannot be expressed as one fixed-size graph (native resolution)."""
+
+
+class ExporterMissing(OnnxExportError):
+    """The onnx / onnxscript packages torch's exporter writes through are not installed."""
 
 
 def adaptive_pool_matrix(size: int, bins: int) -> torch.Tensor:
@@ -75,7 +83,7 @@ def input_shape(bundle: ModelBundle) -> tuple[int, int, int, int]:
     meta = bundle.meta
     side = meta.patch_size
     if side is None:
-        raise OnnxExportError(
+        raise UnsupportedModel(
             "this model runs at native resolution (no patch size), so its input size "
             "changes with every photo; ONNX export needs a model trained at a fixed "
             "patch size"
@@ -154,7 +162,7 @@ def export_onnx(bundle: ModelBundle, out: str | Path, *, source_sha256: str | No
     try:
         import onnx
     except ImportError as exc:
-        raise OnnxExportError(
+        raise ExporterMissing(
             "ONNX export needs the onnx and onnxscript packages: pip install 'seagrass[onnx]'"
         ) from exc
     out = Path(out)
@@ -177,7 +185,7 @@ def export_onnx(bundle: ModelBundle, out: str | Path, *, source_sha256: str | No
                 verbose=False,
             )
     except ImportError as exc:
-        raise OnnxExportError(
+        raise ExporterMissing(
             f"ONNX export needs the onnxscript package ({exc}): pip install 'seagrass[onnx]'"
         ) from exc
     except Exception as exc:  # the exporter raises many types; none is the user's input

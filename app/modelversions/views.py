@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Query, Response
+from fastapi.responses import FileResponse, StreamingResponse
 
 from app.auth.deps import AdminAccess, ViewerAccess
 from app.deps import DbId, SessionDep, StorageDep
 from app.errors import ProblemError, problem_responses
 from app.flows import promotion
-from app.modelversions import service
+from app.images.ranges import object_chunks
+from app.modelversions import onnx, service
 from app.modelversions.models import ModelKind, ModelStatus
 from app.modelversions.schemas import (
     EnsembleRequest,
@@ -48,6 +50,39 @@ def get_version(version_id: DbId, access: ViewerAccess, session: SessionDep) -> 
         )
     except service.RegistryError as exc:
         raise _problem(exc) from None
+
+
+@router.get(
+    "/{version_id}/onnx",
+    response_class=Response,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "The ONNX file"},
+        **problem_responses(404, 409, 503),
+    },
+)
+def download_onnx(
+    version_id: DbId, access: ViewerAccess, session: SessionDep, store: StorageDep
+) -> Response:
+    """The version's model as an ONNX file (grid, input size, normalisation and classes
+    in its metadata) for onnxruntime without torch; built on the first download."""
+    try:
+        source = onnx.onnx_source(service.get_version(session, access.project.id, version_id))
+        project_id = access.project.id
+        session.close()  # no database connection held while the export runs
+        key = onnx.onnx_file(store, source)
+    except service.RegistryError as exc:
+        raise _problem(exc) from None
+    filename = f"project-{project_id}-{source.kind}-{source.version_id}.onnx"
+    headers = {"Content-Disposition": f'attachment; filename="{filename}"'}
+    path = store.local_path(key)
+    if path is not None:
+        return FileResponse(path, media_type="application/octet-stream", headers=headers)
+    size = store.size(key)
+    return StreamingResponse(
+        object_chunks(store, key, 0, size),
+        media_type="application/octet-stream",
+        headers={**headers, "Content-Length": str(size)},
+    )
 
 
 @router.post("/{version_id}/promote", responses=problem_responses(404))

@@ -1,7 +1,8 @@
 // Models: the registry's versions with status, training data and metrics (per-class
-// table and a confusion-matrix heat map), promote, roll back, evaluate, ensemble.
+// table and a confusion-matrix heat map), promote, roll back, evaluate, ensemble, and
+// download a version as ONNX.
 
-import { api, ApiError } from "./api.js";
+import { api, ApiError, request } from "./api.js";
 import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
@@ -83,6 +84,12 @@ export async function render(root, ctx) {
       : null;
     const evaluate = h("button", { class: "btn", type: "button", id: "evaluate", onclick: () => doEvaluate(v) }, "Evaluate…");
     const predict = h("button", { class: "btn", type: "button", id: "predict-with", onclick: () => doPredict(v) }, "Predict with this…");
+    // An ensemble has no file of its own: its members each download theirs.
+    const onnx = v.kind !== "ensemble" && v.file_size
+      ? h("button", { class: "btn", type: "button", id: "download-onnx",
+        title: "The model as an ONNX file, to run with onnxruntime without this service",
+        onclick: (event) => doDownloadOnnx(v, event.currentTarget) }, "Download ONNX")
+      : null;
     const metrics = v.metrics || {};
     const held = metrics.held_out && metrics.held_out.per_class ? metrics.held_out : null;
     const report = held || (metrics.per_class ? metrics : null);
@@ -90,7 +97,7 @@ export async function render(root, ctx) {
       h("section", { class: "card", "aria-labelledby": "d-title" },
         h("div", { class: "row" },
           h("h2", { id: "d-title", style: { margin: 0 } }, `${title(v.kind)} #${v.id}`), stateBadge(v.status),
-          h("span", { class: "spacer" }), evaluate, predict, rollback, promote),
+          h("span", { class: "spacer" }), evaluate, predict, onnx, rollback, promote),
         h("dl", { class: "summary" },
           h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
           v.promoted_at ? [h("dt", {}, "Promoted"), h("dd", {}, fmtTime(v.promoted_at))] : null,
@@ -184,6 +191,30 @@ export async function render(root, ctx) {
       const existing = err instanceof ApiError ? err.problem?.existing_job : null;
       toast(existing ? `Already queued as job #${existing.id}` : err.message, existing ? "ok" : "bad", { carry: Boolean(existing) });
       if (existing) navigate(`/p/${project.id}/jobs`);
+    }
+  }
+
+  async function doDownloadOnnx(v, button) {
+    const label = button.textContent;
+    button.disabled = true;
+    button.textContent = "Preparing ONNX…";
+    try {
+      const res = await request("GET", `/projects/${project.id}/models/${v.id}/onnx`, { raw: true });
+      if (!res.ok) throw new ApiError(res.status, await res.json().catch(() => null));
+      const blob = await res.blob();
+      const name = /filename="([^"]+)"/.exec(res.headers.get("content-disposition") || "")?.[1] || `model-${v.id}.onnx`;
+      const url = URL.createObjectURL(blob);
+      const link = h("a", { href: url, download: name, hidden: true });
+      document.body.append(link);
+      link.click();
+      link.remove();
+      setTimeout(() => URL.revokeObjectURL(url), 60_000);
+      toast(`Saved ${name} (${(blob.size / 1e6).toFixed(1)} MB). Run it with onnxruntime: the grid, input size and classes are in its metadata.`, "ok");
+    } catch (err) {
+      toast(`The ONNX file could not be made: ${err.message}`, "bad");
+    } finally {
+      button.disabled = false;
+      button.textContent = label;
     }
   }
 
