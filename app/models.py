@@ -19,6 +19,7 @@ MODEL_MODULES: list[str] = [
     "app.predictions.models",
     "app.retraining.models",
     "app.installation.models",
+    "app.imports.models",
 ]
 
 

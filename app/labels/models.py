@@ -55,6 +55,11 @@ class PatchLabel(Base):
     model_version_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     # True when a reviewer accepted the model's prediction for this cell unchanged.
     from_prediction: Mapped[bool] = mapped_column(Boolean, default=False)
+    # The point import (CoralNet or points CSV) this human label came from, until a
+    # reviewer changes the cell.
+    point_import_id: Mapped[int | None] = mapped_column(
+        ForeignKey("point_imports.id", ondelete="SET NULL"), nullable=True, index=True
+    )
 
 
 # Reviewed cells that carry a class (not UNCLASSIFIED): what training and scoring read.

@@ -27,6 +27,8 @@ class CellRead(BaseModel):
     reviewed_at: dt.datetime
     model_version_id: int | None
     from_prediction: bool
+    # The point import (CoralNet or points CSV) this label came from, if it did.
+    point_import_id: int | None = None
 
 
 class CellsState(BaseModel):

@@ -5,10 +5,11 @@ Every change writes a LabelEvent in the same transaction as the change itself.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 from fastapi import HTTPException
-from sqlalchemy import select, update
+from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
 from app.auth.models import User
@@ -263,6 +264,7 @@ def write_cells(
             current_row.source = cell.source
             current_row.model_version_id = cell.model_version_id
             current_row.from_prediction = cell.from_prediction
+            current_row.point_import_id = None  # a reviewer's label now, not the import's
         session.add(
             LabelEvent(
                 project_id=project.id,
@@ -280,6 +282,113 @@ def write_cells(
         )
     session.commit()
     return cells_state(session, project, image_id)
+
+
+@dataclass
+class ImportedCells:
+    """What ``import_cells`` did: cells written, already equal, kept (reviewed before)."""
+
+    stored: int = 0
+    unchanged: int = 0
+    kept: int = 0
+    images: list[int] = field(default_factory=list)
+
+
+# Images whose cells are read and written per statement.
+IMPORT_BATCH = 500
+
+
+def import_cells(
+    session: Session,
+    project: Project,
+    cells: Mapping[int, Mapping[tuple[int, int], int]],
+    user: User,
+    *,
+    point_import_id: int,
+    replace_reviewed: bool = False,
+) -> ImportedCells:
+    """Write imported human labels for many images in the session's transaction (the
+    caller commits once, so an import is stored whole or not at all). Cells already
+    reviewed are kept unless ``replace_reviewed``; each changed image's labels version
+    goes up by one, so a reviewer's stale save meets a 409 as after any write."""
+    result = ImportedCells()
+    now = utcnow()
+    image_ids = sorted(cells)
+    for start in range(0, len(image_ids), IMPORT_BATCH):
+        batch = image_ids[start : start + IMPORT_BATCH]
+        existing = {
+            (c.image_id, c.row, c.col): c
+            for c in session.scalars(select(PatchLabel).where(PatchLabel.image_id.in_(batch)))
+        }
+        versions = dict(
+            session.execute(
+                select(Image.id, Image.labels_version).where(Image.id.in_(batch))
+            ).tuples()
+        )
+        new_rows: list[dict[str, object]] = []
+        events: list[dict[str, object]] = []
+        changed: list[int] = []
+        for image_id in batch:
+            version = (versions.get(image_id) or 0) + 1
+            touched = False
+            for (row, col), label in sorted(cells[image_id].items()):
+                current = existing.get((image_id, row, col))
+                if current is not None and current.label == label:
+                    result.unchanged += 1
+                    continue
+                if current is not None and not replace_reviewed:
+                    result.kept += 1
+                    continue
+                touched = True
+                result.stored += 1
+                events.append(
+                    {
+                        "project_id": project.id,
+                        "image_id": image_id,
+                        "row": row,
+                        "col": col,
+                        "old_label": current.label if current is not None else None,
+                        "new_label": label,
+                        "source": LabelSource.human.value,
+                        "user_id": user.id,
+                        "created_at": now,
+                        "labels_version": version,
+                    }
+                )
+                if current is None:
+                    new_rows.append(
+                        {
+                            "image_id": image_id,
+                            "row": row,
+                            "col": col,
+                            "label": label,
+                            "reviewed_by": user.id,
+                            "reviewed_at": now,
+                            "source": LabelSource.human.value,
+                            "from_prediction": False,
+                            "point_import_id": point_import_id,
+                        }
+                    )
+                else:
+                    current.label, current.reviewed_by, current.reviewed_at = label, user.id, now
+                    current.source, current.model_version_id = LabelSource.human.value, None
+                    current.from_prediction, current.point_import_id = False, point_import_id
+            if touched:
+                changed.append(image_id)
+        if new_rows:
+            session.execute(insert(PatchLabel), new_rows)
+        if events:
+            session.execute(insert(LabelEvent), events)
+        if changed:
+            session.execute(
+                update(Image)
+                .where(Image.id.in_(changed))
+                .values(labels_version=Image.labels_version + 1)
+                .execution_options(synchronize_session=False)
+            )
+        session.flush()
+        result.images.extend(changed)
+    return result
 
 
 def history(session: Session, image_id: int, *, limit: int, before: int | None) -> list[LabelEvent]:
