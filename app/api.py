@@ -15,6 +15,7 @@ from app.auth import views as auth
 from app.exports import views as exports
 from app.flows import views as flows
 from app.images import views as images
+from app.imports import point_views as point_imports
 from app.imports import views as imports
 from app.inference import views as inference
 from app.installation import views as installation
@@ -33,6 +34,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     labels.router,
     installation.router,
     imports.router,
+    point_imports.router,
     exports.router,
     modelversions.router,
     predictions.router,

@@ -179,7 +179,7 @@ def parse_points(data: bytes, coordinates: Coordinates = "auto") -> ParsedFile:
     delimiter, fmt, header = _detect(first_line)
     fields = _header_fields(header, fmt)
     ignored = [name.strip() for i, name in enumerate(header) if i not in fields and name.strip()]
-    reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter)
+    reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter, strict=True)
     points: list[ParsedPoint] = []
     problems: list[RowProblem] = []
     rows = 0

@@ -320,11 +320,12 @@ def import_cells(
             (c.image_id, c.row, c.col): c
             for c in session.scalars(select(PatchLabel).where(PatchLabel.image_id.in_(batch)))
         }
-        versions = dict(
-            session.execute(
+        versions: dict[int, int] = {
+            image_id: version
+            for image_id, version in session.execute(
                 select(Image.id, Image.labels_version).where(Image.id.in_(batch))
-            ).tuples()
-        )
+            )
+        }
         new_rows: list[dict[str, object]] = []
         events: list[dict[str, object]] = []
         changed: list[int] = []
