@@ -12,6 +12,7 @@ import { checkMetadataCsv, isMetadataCsv } from "./metadata-csv.js";
 import * as saved from "./upload-memory.js";
 import { showUploadProgress, showUploadFinished, hideUpload } from "./upload-strip.js";
 import { announceImagesChanged } from "./data.js";
+import { pointImportCard } from "./point-import.js";
 
 const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
@@ -141,6 +142,7 @@ export async function render(root, ctx) {
       summary,
       listEl,
     ),
+    pointImportCard(project),
   );
 
   async function setMetadata(file) {
