@@ -36,7 +36,9 @@ def _coralnet(names: list[str]) -> bytes:
 
 
 def _choose(page: Any, name: str, data: bytes) -> None:
-    page.set_input_files("#points-input", files=[{"name": name, "mimeType": "text/csv", "buffer": data}])
+    page.set_input_files(
+        "#points-input", files=[{"name": name, "mimeType": "text/csv", "buffer": data}]
+    )
 
 
 def test_mapping_dialog_imports_coralnet_points(
