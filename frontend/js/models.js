@@ -115,7 +115,9 @@ export async function render(root, ctx) {
           v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
         ),
       ),
-      heldOutCard(v, classes, versions, kinds),
+      // Element.append writes a null as the text "null": a version with no held-out
+      // scores has no card.
+      heldOutCard(v, classes, versions, kinds) || "",
       metricsCard(metrics, report, held, classes),
     );
   }

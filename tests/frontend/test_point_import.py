@@ -1,18 +1,26 @@
 """Point import in a real browser: a CoralNet export chosen on the Upload screen opens
 the mapping dialog (codes, counts, bad rows), the confirmed mapping stores the cells,
-the next import offers the same mapping, and an unreadable file says what to do."""
+the next import offers the same mapping, and an unreadable file says what to do. And
+the Models screen's ONNX download gives a file onnxruntime opens."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
+import onnxruntime as ort
 import pytest
 
+from app.config import Settings
+from app.db import create_db_engine, make_sessionmaker
+from app.models import load_all_models
+from app.storage import get_storage
 from tests.frontend.conftest import Console
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_train_button import import_survey, sign_in, tagged_folder_zip
+from tests.support.factories import CLASSES, add_model_version
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -35,6 +43,14 @@ def _coralnet(names: list[str]) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
+def _signed_in(page: Any, service: Service) -> None:
+    """Sign in unless this module's page already is (the tests share one page)."""
+    page.goto(f"{service.url}/")
+    page.locator("#email").or_(page.get_by_text("New project")).first.wait_for()
+    if page.locator("#email").count():
+        sign_in(page, service)
+
+
 def _choose(page: Any, name: str, data: bytes) -> None:
     page.set_input_files(
         "#points-input", files=[{"name": name, "mimeType": "text/csv", "buffer": data}]
@@ -44,7 +60,7 @@ def _choose(page: Any, name: str, data: bytes) -> None:
 def test_mapping_dialog_imports_coralnet_points(
     page: Any, service: Service, shots: Path, tmp_path: Path, console: Console
 ) -> None:
-    sign_in(page, service)
+    _signed_in(page, service)
     pid = api(
         page, service, "POST", "/projects",
         data={"name": "Points", "grid_rows": ROWS, "grid_cols": COLS},
@@ -126,3 +142,38 @@ def test_mapping_dialog_imports_coralnet_points(
     assert "save it as 'CSV UTF-8'" in error.inner_text()
     shot(page, shots, "65-points-bad-encoding")
     assert console.unexpected() == []
+
+
+def test_models_screen_downloads_a_version_as_onnx(
+    page: Any, service: Service, shots: Path, tmp_path: Path
+) -> None:
+    _signed_in(page, service)
+    pid = api(
+        page, service, "POST", "/projects",
+        data={"name": "ONNX", "grid_rows": 2, "grid_cols": 3},
+    )["id"]  # fmt: skip
+    # A version with a real bundle, written where the running service reads it.
+    store = get_storage(Settings(storage_dir=service.root / "files", data_dir=service.root))
+    load_all_models()
+    engine = create_db_engine(f"sqlite:///{service.root / 'seagrass.db'}")
+    try:
+        with make_sessionmaker(engine)() as session:
+            version = add_model_version(session, store, tmp_path, pid, kind="seaclip")
+            version_id = version.id
+    finally:
+        engine.dispose()
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    button = page.locator("#download-onnx")
+    button.wait_for()
+    with page.expect_download() as download_info:
+        button.click()
+    download = download_info.value
+    assert download.suggested_filename == f"project-{pid}-seaclip-{version_id}.onnx"
+    path = tmp_path / "model.onnx"
+    download.save_as(str(path))
+    saved = page.locator(".toast.ok", has_text="Run it with onnxruntime")
+    saved.wait_for()
+    shot(page, shots, "66-models-onnx-downloaded")
+    model = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    meta = model.get_modelmeta().custom_metadata_map
+    assert json.loads(meta["classes"]) == CLASSES and json.loads(meta["kind"]) == "seaclip"
