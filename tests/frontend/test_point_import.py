@@ -20,6 +20,7 @@ from tests.frontend.conftest import Console
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_train_button import import_survey, sign_in, tagged_folder_zip
+from tests.frontend.test_uploads_reports import axe_violations, require_axe
 from tests.support.factories import CLASSES, add_model_version
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
@@ -103,6 +104,9 @@ def test_mapping_dialog_imports_coralnet_points(
     dialog.locator("select[data-code='Sand']").select_option("Background")
     dialog.locator("select[data-code='SG_Strap']").select_option("Strappy")
     shot(page, shots, "62-points-mapping-chosen")
+    require_axe()
+    found = axe_violations(page)  # the open dialog and the screen under it
+    assert not found, found
     assert import_button.inner_text() == "Import 5 points"  # Off stays skipped
     import_button.click()
 
