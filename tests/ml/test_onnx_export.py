@@ -59,6 +59,19 @@ CASES = {
 }
 
 
+def _as_if_trained(bundle: ModelBundle) -> None:
+    """Give every BatchNorm statistics and an affine part of its own, as training does:
+    a fresh network's (mean 0, variance 1) would hide mistakes in folding them."""
+    with torch.no_grad():
+        for module in bundle.model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                assert module.running_mean is not None and module.running_var is not None
+                module.running_mean.normal_(0.0, 0.1)
+                module.running_var.uniform_(0.5, 1.5)
+                module.weight.uniform_(0.8, 1.2)
+                module.bias.normal_(0.0, 0.05)
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Exported]:
     folder = tmp_path_factory.mktemp("onnx")
@@ -66,6 +79,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Exported]:
     for name, (kind, backbone, patch_size, seed) in CASES.items():
         torch.manual_seed(seed)
         bundle = new_bundle(kind, CLASSES, patch_size=patch_size, backbone=backbone)
+        _as_if_trained(bundle)
         bundle.model.eval()
         bundle_path = folder / f"{name}.pt"
         save_bundle(bundle, bundle_path)
