@@ -66,7 +66,7 @@ export async function render(root, ctx) {
     const v = await api.get(`/projects/${project.id}/models/${id}`);
     if (token !== selectToken) return; // a later click won
     current = v;
-    listEl.querySelectorAll(".version").forEach((b) => b.setAttribute("aria-current", String(Number(b.dataset.version) === id)));
+    for (const b of listEl.querySelectorAll(".version")) b.setAttribute("aria-current", String(Number(b.dataset.version) === id));
     drawDetail(v);
   }
 
@@ -91,7 +91,7 @@ export async function render(root, ctx) {
         onclick: (event) => doDownloadOnnx(v, event.currentTarget) }, "Download ONNX")
       : null;
     const metrics = v.metrics || {};
-    const held = metrics.held_out && metrics.held_out.per_class ? metrics.held_out : null;
+    const held = metrics.held_out?.per_class ? metrics.held_out : null;
     const report = held || (metrics.per_class ? metrics : null);
     detailEl.append(
       h("section", { class: "card", "aria-labelledby": "d-title" },
