@@ -20,6 +20,7 @@ MODEL_MODULES: list[str] = [
     "app.retraining.models",
     "app.installation.models",
     "app.webhooks.models",
+    "app.imports.models",
 ]
 
 

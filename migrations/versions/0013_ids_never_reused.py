@@ -10,8 +10,8 @@ by deleting the newest row left no trace, so it is not known here.
 
 PostgreSQL sequences never hand an id out twice: nothing changes there.
 
-Revision ID: 0012_ids_never_reused
-Revises: 0011_webhooks
+Revision ID: 0013_ids_never_reused
+Revises: 0012_point_imports
 Create Date: 2026-12-24 05:20:00
 """
 
@@ -22,8 +22,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0012_ids_never_reused"
-down_revision: str | None = "0011_webhooks"
+revision: str = "0013_ids_never_reused"
+down_revision: str | None = "0012_point_imports"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
