@@ -184,6 +184,14 @@ export function saveQueueOrder(pid, order) {
   }
 }
 
+/** {ids, queued}: the review order, the queue's images first (the server's ranking), then
+ *  every other image in the gallery's order; `queued` is the queue's length. */
+export function queueOrder(queue, gallery) {
+  const head = (queue?.items || []).map((it) => it.image_id);
+  const inHead = new Set(head);
+  return { ids: [...head, ...gallery.filter((id) => !inHead.has(id))], queued: head.length };
+}
+
 /** {ids, queued}: the remembered review order and how many of its head came from the queue. */
 export function savedQueueOrder(pid) {
   try {

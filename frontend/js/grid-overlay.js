@@ -6,24 +6,11 @@
 // zoom) maps image pixels to the canvas, so the grid stays registered with the photo.
 
 import { hexToRgb, inkFor } from "./palette.js";
+import { splitBounds, UNCLASSIFIED } from "./grid-geometry.js";
 
-/** (start, stop) of each of `parts` near-equal chunks of range(length), as ml.grid.split_bounds. */
-export function splitBounds(length, parts) {
-  const base = Math.floor(length / parts);
-  const extra = length % parts;
-  const out = [];
-  let start = 0;
-  for (let i = 0; i < parts; i++) {
-    const stop = start + base + (i < extra ? 1 : 0);
-    out.push([start, stop]);
-    start = stop;
-  }
-  return out;
-}
+// Re-exported: the screens that draw the grid import them with it.
+export { splitBounds, UNCLASSIFIED };
 
-/** The label value of a cell a reviewer marked as hidden (a fish, the frame): the
- *  server's UNCLASSIFIED. Drawn grey with "?", never counted as a class. */
-export const UNCLASSIFIED = -1;
 const UNCLASSIFIED_STYLE = { rgb: "70, 70, 78", ink: "#fff", code: "?", name: "Unclassified" };
 
 /** Performance marks the browser tests read (window.__seagrassPerf). */

@@ -1,0 +1,156 @@
+// The review screen's decisions that need no DOM: which label sources there are, what
+// the save state and the queue position say, which key does what. review-screen.js shows
+// them.
+
+import { UNCLASSIFIED } from "./grid-geometry.js";
+import { fmtPct } from "./ui.js";
+
+/** The layers the review's hover card and description list, in this order. */
+export const LAYER_KEYS = ["seafeats", "seaclip", "ensemble"];
+
+/**
+ * The label sources a reviewer switches between: the human labels, then every model kind
+ * that writes predictions (encoders predict nothing), in the registry's order and with
+ * its names; a layer of a kind the registry did not answer for comes last, by its name.
+ */
+export function labelSources(kinds, layers) {
+  const sources = [["human", "Human"]];
+  for (const kind of Object.values(kinds)) if (kind.artefact !== "encoder") sources.push([kind.name, kind.title]);
+  for (const key of Object.keys(layers)) {
+    if (key !== "serving" && !sources.some(([k]) => k === key)) sources.push([key, key]);
+  }
+  return sources;
+}
+
+/** The source shown first: the ensemble where there is one, else a member, else the human labels. */
+export function defaultSource(layers) {
+  return layers.ensemble ? "ensemble" : layers.seafeats ? "seafeats" : layers.seaclip ? "seaclip" : "human";
+}
+
+/** The source keys that can be shown: the human labels and every layer this image has. */
+export function shownSources(sources, layers) {
+  return sources.map(([k]) => k).filter((k) => k === "human" || layers[k]);
+}
+
+/** The next (or, with forward false, previous) of `keys` after `current`, wrapping round. */
+export function stepSource(keys, current, forward = true) {
+  const i = keys.indexOf(current);
+  return keys[(i + (forward ? 1 : keys.length - 1)) % keys.length];
+}
+
+export function labelName(classes, l) {
+  return l === UNCLASSIFIED ? "Unclassified" : l === null ? "unreviewed" : classes[l]?.name ?? String(l);
+}
+
+/** A cell in words for screen readers: where, its review, what each model says. */
+export function cellDescription(i, { cols, label, layers, classes }) {
+  const parts = [`Row ${Math.floor(i / cols) + 1}, column ${(i % cols) + 1}`];
+  if (label !== null) parts.push(`reviewed: ${labelName(classes, label)}`);
+  else parts.push("unreviewed");
+  for (const key of LAYER_KEYS) {
+    const layer = layers[key];
+    if (layer) parts.push(`${layer.name}: ${classes[layer.labels[i]]?.name} ${fmtPct(layer.conf[i])}`);
+  }
+  return parts.join(", ");
+}
+
+const changes = (n) => `${n} change${n === 1 ? "" : "s"}`;
+
+/** {className, text} of the save state: saving, out of date (stale), unsaved changes, or saved. */
+export function saveStatus({ saving, stale, dirty }) {
+  const className = `save-state ${saving ? "" : stale ? "stale" : dirty ? "dirty" : "saved"}`;
+  const text = saving ? "Saving…"
+    : stale ? `Out of date: ${stale}${dirty ? `; saving merges your ${changes(dirty)}` : ""}`
+      : dirty ? `${dirty} unsaved change${dirty === 1 ? "" : "s"}` : "Saved";
+  return { className, text };
+}
+
+/** Whether the user `me` saved the cells `current` describes. */
+export function savedBySelf(current, me) {
+  return Boolean(current.saved_by != null && me && current.saved_by === me.id);
+}
+
+/** Who saved the version we did not have: this user in another tab, or someone else. */
+export function savedByText(current, me) {
+  if (savedBySelf(current, me)) return "You saved this image in another tab or window";
+  if (current.saved_by != null) return "Another reviewer saved this image";
+  return "This image was saved elsewhere";
+}
+
+/** Why a tab is out of date, for its save state. */
+export function staleText(current, me) {
+  const who = savedBySelf(current, me) ? "saved in your other tab" : current.saved_by != null ? "another reviewer saved" : "saved elsewhere";
+  return `${who} (version ${current.version})`;
+}
+
+/** {text, title} of the position line: in the queue's head, elsewhere in the order, or nowhere. */
+export function queuePosition(nb, queued, total) {
+  const inQueue = nb.index >= 0 && nb.index < queued;
+  return {
+    text: nb.index < 0 ? "" : inQueue ? `Queue ${nb.index + 1} / ${queued}` : `${nb.index + 1} / ${total}`,
+    title: inQueue ? "Position in the review queue: images the models are least sure about come first" : "",
+  };
+}
+
+/** A queue reason's chip text. */
+export function reasonText(reason, item) {
+  if (reason.code === "contradicts_label") return "contradicts its label";
+  if (reason.code === "models_disagree") return `models disagree on ${item.disagreements} cell${item.disagreements === 1 ? "" : "s"}`;
+  if (reason.code === "uncertain") return "uncertain";
+  return reason.code.replace(/_/g, " ");
+}
+
+/** The queue item's uncertain cells that lie inside this grid. */
+export function queueSpots(item, rows, cols) {
+  return (item.cells || []).filter((c) => c.row < rows && c.col < cols);
+}
+
+/** {text, atFit, atMax} of the zoom: "Fitted", or how much of the original's detail shows. */
+export function zoomStatus(scale, { stageWidth, imageWidth, dpr, maxScale }) {
+  const perPixel = (stageWidth / imageWidth) * scale * dpr;
+  const atFit = scale <= 1.0001;
+  return { text: atFit ? "Fitted" : `${Math.round(perPixel * 100)}% of full detail`, atFit, atMax: scale >= maxScale - 1e-6 };
+}
+
+const GRID_MOVES = { ArrowLeft: [0, -1], ArrowRight: [0, 1], ArrowUp: [-1, 0], ArrowDown: [1, 0] };
+
+/** The cell an arrow key moves the grid cursor to (kept inside the grid); null for other keys. */
+export function gridMove(key, cursor, rows, cols) {
+  const move = GRID_MOVES[key];
+  if (!move) return null;
+  const r = Math.max(0, Math.min(rows - 1, Math.floor(cursor / cols) + move[0]));
+  const c = Math.max(0, Math.min(cols - 1, (cursor % cols) + move[1]));
+  return r * cols + c;
+}
+
+/**
+ * The screen-wide review key `e` (a KeyboardEvent's key and modifiers) as
+ * {action, arg, prevent}, or null for keys the screen leaves alone (browser shortcuts
+ * among them). `unclassified`: whether the project lets cells be Unclassified.
+ */
+export function reviewKeyAction(e, { unclassified }) {
+  const mod = e.ctrlKey || e.metaKey;
+  const key = e.key;
+  if (mod && key.toLowerCase() === "s") return { action: "save", prevent: true };
+  if (mod && key.toLowerCase() === "z") return { action: e.shiftKey ? "redo" : "undo", prevent: true };
+  if (mod && key.toLowerCase() === "y") return { action: "redo", prevent: true };
+  if (mod || e.altKey) return null;
+  if (/^[1-9]$/.test(key)) return { action: "pick", arg: Number(key) - 1, prevent: true };
+  if (key === "u" && unclassified) return { action: "pick", arg: UNCLASSIFIED };
+  const plain = {
+    h: { action: "toggleGrid" },
+    m: { action: "togglePan" },
+    "+": { action: "zoomIn" },
+    "=": { action: "zoomIn" },
+    "-": { action: "zoomOut" },
+    0: { action: "fit" },
+    n: { action: "next", prevent: true },
+    PageDown: { action: "next", prevent: true },
+    p: { action: "prev", prevent: true },
+    PageUp: { action: "prev", prevent: true },
+    a: { action: "acceptAbove" },
+    A: { action: "acceptAll" },
+    v: { action: "nextSource" },
+  };
+  return Object.hasOwn(plain, key) ? plain[key] : null;
+}
