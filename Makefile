@@ -9,7 +9,7 @@ NPM_STAMP := node_modules/.installed-stamp
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test test-fast lint jslint typecheck pytest clean
+.PHONY: install run test test-fast lint jslint jstest typecheck pytest clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ $(NPM_STAMP): package.json package-lock.json
 jslint: $(NPM_STAMP)
 	npx --no-install biome lint
 
+# Unit tests of the web UI's pure modules (state and decisions without DOM), on Node's
+# built-in test runner: no packages needed.
+jstest:
+	node --test tests/frontend/js/
+
 run: install
 	$(BIN)/seagrass serve --host $(HOST) --port $(PORT)
 
@@ -45,10 +50,10 @@ pytest: install
 	bash tests/ensure_docker_compose.sh
 	$(BIN)/python -m pytest
 
-test: lint typecheck pytest
+test: lint typecheck jstest pytest
 
 # The inner loop: no browser, no end-to-end training, SQLite only (a few minutes).
-test-fast: install
+test-fast: install jstest
 	$(BIN)/ruff check app worker ml tests bench
 	$(BIN)/python -m pytest -q -m "not browser and not slow and not postgres"
 
