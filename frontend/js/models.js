@@ -5,9 +5,10 @@ import { api, ApiError } from "./api.js";
 import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
-import { modelKinds, kindTitle, modelVersions, servingOf } from "./data.js";
+import { modelKinds, kindTitle, modelVersions } from "./data.js";
 import { navigate } from "./state.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
+import { showServing, promoteVersion, evaluateVersion } from "./models-actions.js";
 
 export async function render(root, ctx) {
   const project = ctx.project;
@@ -113,30 +114,10 @@ export async function render(root, ctx) {
     );
   }
 
-  /** The serving line of the Train panel, after a change of what serves. */
-  async function showServing() {
-    const serving = await servingOf(project.id).catch(() => null);
-    const line = root.querySelector("#serving-label");
-    if (serving && line) line.textContent = `Serving now: ${serving.label}`;
-  }
-
-  async function doPromote(v) {
-    const active = versions.find((x) => x.kind === v.kind && x.status === "active");
-    const ok = await confirmRun(`Promote ${title(v.kind)} #${v.id}?`, [
-      ["Becomes active", `${title(v.kind)} #${v.id}`],
-      ["Retired", active ? `#${active.id}` : "none"],
-      ["Effect", "What serves the project changes: every image is predicted again, and the gallery, review, cover report and /predict show it"],
-    ], null, "Promote");
-    if (!ok) return;
-    try {
-      await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
-      toast(`#${v.id} is now the active ${title(v.kind)} model`, "ok");
-      await showServing();
-      await load(v.id);
-    } catch (err) {
-      toast(err.message, "bad");
-    }
-  }
+  // Promote and evaluate live in models-actions.js; they see the screen through `page`.
+  const page = { project, root, title, versions: () => versions, load: (id) => load(id) };
+  const doPromote = (v) => promoteVersion(page, v);
+  const doEvaluate = (v) => evaluateVersion(page, v);
 
   async function doRollback(v) {
     const ok = await dialog({ title: `Roll back ${title(v.kind)}?`,
@@ -146,23 +127,8 @@ export async function render(root, ctx) {
     try {
       const back = await api.post(`/projects/${project.id}/models/rollback`, { kind: v.kind });
       toast(`Rolled back: #${back.id} is active again`, "ok");
-      await showServing();
+      await showServing(page);
       await load(back.id);
-    } catch (err) {
-      toast(err.message, "bad");
-    }
-  }
-
-  async function doEvaluate(v) {
-    const ok = await confirmRun(`Evaluate #${v.id}`, [
-      ["Model", `${title(v.kind)} #${v.id}`],
-      ["Data", "reviewed cells of images this version was not trained on"],
-    ], null, "Start evaluation");
-    if (!ok) return;
-    try {
-      const job = await api.post(`/projects/${project.id}/jobs`, { kind: "evaluate", params: { model_version_id: v.id } });
-      toast(`Evaluation queued as job #${job.id}`, "ok", { carry: true });
-      navigate(`/p/${project.id}/jobs`);
     } catch (err) {
       toast(err.message, "bad");
     }
