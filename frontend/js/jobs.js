@@ -47,19 +47,7 @@ export async function render(root, ctx) {
     view.update(job);
     order();
   };
-  const order = () => {
-    const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
-    if (!sorted.length) {
-      clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
-      return;
-    }
-    const empty = listEl.querySelector(".empty");
-    if (empty) empty.remove();
-    sorted.forEach((job, i) => {
-      const el = views.get(job.id).el;
-      if (listEl.children[i] !== el) listEl.insertBefore(el, listEl.children[i] || null);
-    });
-  };
+  const order = () => orderJobs(listEl, jobs, views);
 
   const load = async () => {
     const data = await api.get(`/projects/${project.id}/jobs`, { query: { limit: 50 } });
@@ -171,6 +159,29 @@ export async function render(root, ctx) {
     return { el, update, tick: tickEta };
   }
 
+  /** What became of a job: the Train chain's steps, a training's promotion decision. */
+  function renderOutcome(box, j) {
+    clear(box);
+    const plan = j.result?.plan;
+    if (plan) {
+      box.append(h("ol", { class: "train-steps", "aria-label": `Steps of Train job ${j.id}` }, plan.steps.map((s) =>
+        h("li", { "data-step": s.step, class: s.run ? `step-${s.state || "waiting"}` : "step-skipped" },
+          h("strong", {}, s.title), " · ",
+          s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
+          s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+    }
+    if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
+    // The Train panel above says what serves; a finished chain changed it.
+    const servingLine = document.querySelector("#serving-label");
+    if (j.kind === "train" && j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
+    if (j.result?.held_out_decision) {
+      const promoted = j.result.held_out_decision === "promoted";
+      box.append(h("p", { "data-decision": j.result.held_out_decision },
+        promoted ? `Promoted: ${j.result.decision_reason}.` : `Kept as a candidate: ${j.result.decision_reason}.`,
+        j.result.what_next ? h("div", { class: "muted" }, `What would change that: ${j.result.what_next}.`) : null));
+    }
+  }
+
   return () => {
     window.removeEventListener("seagrass:job", onLocalJob);
     es?.close();
@@ -179,25 +190,17 @@ export async function render(root, ctx) {
   };
 }
 
-/** What became of a job: the Train chain's steps, a training's promotion decision. */
-function renderOutcome(box, j) {
-  clear(box);
-  const plan = j.result?.plan;
-  if (plan) {
-    box.append(h("ol", { class: "train-steps", "aria-label": `Steps of Train job ${j.id}` }, plan.steps.map((s) =>
-      h("li", { "data-step": s.step, class: s.run ? `step-${s.state || "waiting"}` : "step-skipped" },
-        h("strong", {}, s.title), " · ",
-        s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
-        s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+/** Show the jobs' views newest first (moving only those out of place), or say there are none. */
+function orderJobs(listEl, jobs, views) {
+  const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
+  if (!sorted.length) {
+    clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
+    return;
   }
-  if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
-  // The Train panel above says what serves; a finished chain changed it.
-  const servingLine = document.querySelector("#serving-label");
-  if (j.kind === "train" && j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
-  if (j.result?.held_out_decision) {
-    const promoted = j.result.held_out_decision === "promoted";
-    box.append(h("p", { "data-decision": j.result.held_out_decision },
-      promoted ? `Promoted: ${j.result.decision_reason}.` : `Kept as a candidate: ${j.result.decision_reason}.`,
-      j.result.what_next ? h("div", { class: "muted" }, `What would change that: ${j.result.what_next}.`) : null));
-  }
+  const empty = listEl.querySelector(".empty");
+  if (empty) empty.remove();
+  sorted.forEach((job, i) => {
+    const el = views.get(job.id).el;
+    if (listEl.children[i] !== el) listEl.insertBefore(el, listEl.children[i] || null);
+  });
 }
