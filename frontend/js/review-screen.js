@@ -13,6 +13,11 @@ import * as rs from "./review-state.js";
 import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard } from "./review-layout.js";
 import { askMerge } from "./review-merge.js";
 
+/**
+ * `cells` (review-edits.js) holds the labels and their history, `state` the screen's
+ * other choices (source shown, paint class, threshold, saving, staleness), `ui` the
+ * elements review-layout.js built. Every edit goes through `cells`; its `onCell` repaints.
+ */
 export class ReviewScreen {
   constructor(root, { project, me, imageId, detail, layers, kinds, photo }) {
     this.project = project;
@@ -477,7 +482,7 @@ export class ReviewScreen {
 
   /** The grid's own keys: arrows move the cursor (Shift paints), Space paints, Delete unreviews. */
   onGridKey(e) {
-    const { overlay, cells } = this;
+    const { overlay } = this;
     const cur = Math.max(overlay.cursor, 0);
     const moved = rs.gridMove(e.key, cur, this.rows, this.cols);
     if (moved !== null) {
@@ -486,8 +491,7 @@ export class ReviewScreen {
       e.preventDefault();
     } else if (e.key === " " || e.key === "Enter" || e.key === "Delete" || e.key === "Backspace") {
       const paintsClass = e.key === " " || e.key === "Enter";
-      cells.applyBatch([[cur, paintsClass ? this.state.current : null]]);
-      this.refresh();
+      this.applyBatch([[cur, paintsClass ? this.state.current : null]]);
       this.describe(cur);
       e.preventDefault();
     }
