@@ -1,8 +1,8 @@
-// The review screen's elements: the stage (photo, grid canvas, zoom tools), the toolbar
-// and the side panel's cards. Buttons call the screen `s` (review-screen.js); what they
-// show is filled in there.
+// The review screen's elements: the stage (photo, grid canvas, zoom tools), the toolbar,
+// the side panel's cards and the hover card. Buttons call the screen `s`
+// (review-screen.js); what they show is filled in there.
 
-import { h, fmtPct } from "./ui.js";
+import { h, clear, fmtPct } from "./ui.js";
 import { UNCLASSIFIED } from "./grid-geometry.js";
 
 const button = (attrs, ...children) => h("button", { class: "btn small", type: "button", ...attrs }, ...children);
@@ -171,4 +171,27 @@ export function buildLegendCard(classes) {
       h("kbd", {}, "V"), "next label source",
       h("kbd", {}, "Ctrl Z"), "undo (Shift: redo)",
       h("kbd", {}, "Ctrl S"), "save"));
+}
+
+/**
+ * Fill the hover card and place it by the pointer `e`, flipped to the other side near the
+ * stage's edges so it stays inside the photo. `rows`: {name, cls, conf} per model layer.
+ */
+export function showHoverCard({ hover, stage }, e, { title, reviewed, rows }) {
+  const rowsEl = rows.map(({ name, cls, conf }) =>
+    h("tr", {}, h("td", {}, name), h("td", {}, h("span", { class: "dot", style: { background: cls?.colour } }), ` ${cls?.name}`),
+      h("td", { class: "num" }, fmtPct(conf))));
+  clear(hover).append(
+    h("b", {}, title),
+    h("div", {}, reviewed),
+    rowsEl.length ? h("table", { class: "hover-table" }, h("tbody", {}, rowsEl)) : h("div", { class: "muted" }, "No prediction yet"),
+  );
+  hover.hidden = false;
+  const rect = stage.getBoundingClientRect();
+  const x = e.clientX - rect.left;
+  const y = e.clientY - rect.top;
+  const w = hover.offsetWidth + 16;
+  const hh = hover.offsetHeight + 16;
+  hover.style.left = `${x + w > rect.width ? Math.max(0, x - w) : x}px`;
+  hover.style.top = `${y + hh > rect.height ? Math.max(0, y - hh) : y}px`;
 }

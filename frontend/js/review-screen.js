@@ -10,7 +10,7 @@ import { nearChance, imageUrl, neighbours, kindTitle, reviewQueue } from "./data
 import { navigate } from "./state.js";
 import * as edits from "./review-edits.js";
 import * as rs from "./review-state.js";
-import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard } from "./review-layout.js";
+import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard, showHoverCard } from "./review-layout.js";
 import { askMerge } from "./review-merge.js";
 
 /**
@@ -363,34 +363,19 @@ export class ReviewScreen {
   }
 
   showHover(i, e) {
-    const { hover, stage } = this.ui;
     if (i < 0 || this.overlay.invisible) {
-      hover.hidden = true;
+      this.ui.hover.hidden = true;
       return;
     }
-    const rowsEl = [];
-    for (const key of rs.LAYER_KEYS) {
-      const layer = this.layers[key];
-      if (!layer) continue;
-      const cls = this.classes[layer.labels[i]];
-      rowsEl.push(h("tr", {}, h("td", {}, layer.name), h("td", {}, h("span", { class: "dot", style: { background: cls?.colour } }), ` ${cls?.name}`),
-        h("td", { class: "num" }, fmtPct(layer.conf[i]))));
-    }
     const label = this.cells.edits[i];
-    clear(hover).append(
-      h("b", {}, `Row ${Math.floor(i / this.cols) + 1}, column ${(i % this.cols) + 1}`),
-      h("div", {}, label !== null ? `Reviewed: ${this.labelName(label)}` : "Not reviewed"),
-      rowsEl.length ? h("table", { class: "hover-table" }, h("tbody", {}, rowsEl)) : h("div", { class: "muted" }, "No prediction yet"),
-    );
-    hover.hidden = false;
-    const rect = stage.getBoundingClientRect();
-    const x = e.clientX - rect.left;
-    const y = e.clientY - rect.top;
-    const w = hover.offsetWidth + 16;
-    const hh = hover.offsetHeight + 16;
-    // Keep the card inside the photo: flip to the other side of the pointer near edges.
-    hover.style.left = `${x + w > rect.width ? Math.max(0, x - w) : x}px`;
-    hover.style.top = `${y + hh > rect.height ? Math.max(0, y - hh) : y}px`;
+    showHoverCard(this.ui, e, {
+      title: `Row ${Math.floor(i / this.cols) + 1}, column ${(i % this.cols) + 1}`,
+      reviewed: label !== null ? `Reviewed: ${this.labelName(label)}` : "Not reviewed",
+      rows: rs.LAYER_KEYS.filter((key) => this.layers[key]).map((key) => {
+        const layer = this.layers[key];
+        return { name: layer.name, cls: this.classes[layer.labels[i]], conf: layer.conf[i] };
+      }),
+    });
   }
 
   // ---------- saving
