@@ -11,7 +11,7 @@ PORT ?= 8000
 # Test processes for the full suite (pytest-xdist); each test file runs in one of them.
 PYTEST_WORKERS ?= 2
 
-.PHONY: install run test test-fast lint jslint typecheck pytest clean
+.PHONY: install run test test-fast lint jslint jstest typecheck pytest clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ $(NPM_STAMP): package.json package-lock.json
 jslint: $(NPM_STAMP)
 	npx --no-install biome lint
 
+# Unit tests of the web UI's pure modules (state and decisions without DOM), on Node's
+# built-in test runner: no packages needed.
+jstest:
+	node --test tests/frontend/js/
+
 run: install
 	$(BIN)/seagrass serve --host $(HOST) --port $(PORT)
 
@@ -47,10 +52,10 @@ pytest: install
 	bash tests/ensure_docker_compose.sh
 	$(BIN)/python -m pytest -n $(PYTEST_WORKERS) --dist loadfile
 
-test: lint typecheck pytest
+test: lint typecheck jstest pytest
 
 # The inner loop: no browser, no end-to-end training, SQLite only (a few minutes).
-test-fast: install
+test-fast: install jstest
 	$(BIN)/ruff check app worker ml tests bench
 	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) -m "not browser and not slow and not postgres"
 

@@ -40,19 +40,7 @@ export async function render(root, ctx) {
     view.update(job);
     order();
   };
-  const order = () => {
-    const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
-    if (!sorted.length) {
-      clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
-      return;
-    }
-    const empty = listEl.querySelector(".empty");
-    if (empty) empty.remove();
-    sorted.forEach((job, i) => {
-      const el = views.get(job.id).el;
-      if (listEl.children[i] !== el) listEl.insertBefore(el, listEl.children[i] || null);
-    });
-  };
+  const order = () => orderJobs(listEl, jobs, views);
 
   const load = async () => {
     const data = await api.get(`/projects/${project.id}/jobs`, { query: { limit: 50 } });
@@ -195,4 +183,19 @@ export async function render(root, ctx) {
     window.clearInterval(poll);
     window.clearInterval(tick);
   };
+}
+
+/** Show the jobs' views newest first (moving only those out of place), or say there are none. */
+function orderJobs(listEl, jobs, views) {
+  const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
+  if (!sorted.length) {
+    clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
+    return;
+  }
+  const empty = listEl.querySelector(".empty");
+  if (empty) empty.remove();
+  sorted.forEach((job, i) => {
+    const el = views.get(job.id).el;
+    if (listEl.children[i] !== el) listEl.insertBefore(el, listEl.children[i] || null);
+  });
 }

@@ -2,13 +2,14 @@
 // table and a confusion-matrix heat map), promote, roll back, evaluate, ensemble, and
 // download a version as ONNX.
 
-import { api, ApiError, request } from "./api.js";
-import { h, svg, clear, toast, dialog, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
+import { api, ApiError } from "./api.js";
+import { h, svg, clear, toast, confirmRun, fmtTime, fmtNum, stateBadge } from "./ui.js";
 import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
-import { modelKinds, kindTitle, modelVersions, servingOf } from "./data.js";
+import { modelKinds, kindTitle, modelVersions } from "./data.js";
 import { navigate } from "./state.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
+import { promoteVersion, evaluateVersion, rollBackVersion, downloadOnnx } from "./models-actions.js";
 
 export async function render(root, ctx) {
   const project = ctx.project;
@@ -122,60 +123,12 @@ export async function render(root, ctx) {
     );
   }
 
-  /** The serving line of the Train panel, after a change of what serves. */
-  async function showServing() {
-    const serving = await servingOf(project.id).catch(() => null);
-    const line = root.querySelector("#serving-label");
-    if (serving && line) line.textContent = `Serving now: ${serving.label}`;
-  }
-
-  async function doPromote(v) {
-    const active = versions.find((x) => x.kind === v.kind && x.status === "active");
-    const ok = await confirmRun(`Promote ${title(v.kind)} #${v.id}?`, [
-      ["Becomes active", `${title(v.kind)} #${v.id}`],
-      ["Retired", active ? `#${active.id}` : "none"],
-      ["Effect", "What serves the project changes: every image is predicted again, and the gallery, review, cover report and /predict show it"],
-    ], null, "Promote");
-    if (!ok) return;
-    try {
-      await api.post(`/projects/${project.id}/models/${v.id}/promote`, {});
-      toast(`#${v.id} is now the active ${title(v.kind)} model`, "ok");
-      await showServing();
-      await load(v.id);
-    } catch (err) {
-      toast(err.message, "bad");
-    }
-  }
-
-  async function doRollback(v) {
-    const ok = await dialog({ title: `Roll back ${title(v.kind)}?`,
-      body: h("p", {}, `Retires #${v.id} and reactivates the version that was active before it.`),
-      buttons: [{ label: "Cancel", value: false }, { label: "Roll back", value: true, primary: true }] });
-    if (!ok) return;
-    try {
-      const back = await api.post(`/projects/${project.id}/models/rollback`, { kind: v.kind });
-      toast(`Rolled back: #${back.id} is active again`, "ok");
-      await showServing();
-      await load(back.id);
-    } catch (err) {
-      toast(err.message, "bad");
-    }
-  }
-
-  async function doEvaluate(v) {
-    const ok = await confirmRun(`Evaluate #${v.id}`, [
-      ["Model", `${title(v.kind)} #${v.id}`],
-      ["Data", "reviewed cells of images this version was not trained on"],
-    ], null, "Start evaluation");
-    if (!ok) return;
-    try {
-      const job = await api.post(`/projects/${project.id}/jobs`, { kind: "evaluate", params: { model_version_id: v.id } });
-      toast(`Evaluation queued as job #${job.id}`, "ok", { carry: true });
-      navigate(`/p/${project.id}/jobs`);
-    } catch (err) {
-      toast(err.message, "bad");
-    }
-  }
+  // Promote and evaluate live in models-actions.js; they see the screen through `page`.
+  const page = { project, root, title, versions: () => versions, load: (id) => load(id) };
+  const doPromote = (v) => promoteVersion(page, v);
+  const doEvaluate = (v) => evaluateVersion(page, v);
+  const doRollback = (v) => rollBackVersion(page, v);
+  const doDownloadOnnx = (v, button) => downloadOnnx(page, v, button);
 
   async function doPredict(v) {
     const ok = await confirmRun(`Predict with #${v.id}`, [
@@ -193,30 +146,6 @@ export async function render(root, ctx) {
       const existing = err instanceof ApiError ? err.problem?.existing_job : null;
       toast(existing ? `Already queued as job #${existing.id}` : err.message, existing ? "ok" : "bad", { carry: Boolean(existing) });
       if (existing) navigate(`/p/${project.id}/jobs`);
-    }
-  }
-
-  async function doDownloadOnnx(v, button) {
-    const label = button.textContent;
-    button.disabled = true;
-    button.textContent = "Preparing ONNX…";
-    try {
-      const res = await request("GET", `/projects/${project.id}/models/${v.id}/onnx`, { raw: true });
-      if (!res.ok) throw new ApiError(res.status, await res.json().catch(() => null));
-      const blob = await res.blob();
-      const name = /filename="([^"]+)"/.exec(res.headers.get("content-disposition") || "")?.[1] || `model-${v.id}.onnx`;
-      const url = URL.createObjectURL(blob);
-      const link = h("a", { href: url, download: name, hidden: true });
-      document.body.append(link);
-      link.click();
-      link.remove();
-      setTimeout(() => URL.revokeObjectURL(url), 60_000);
-      toast(`Saved ${name} (${(blob.size / 1e6).toFixed(1)} MB). Run it with onnxruntime: the grid, input size and classes are in its metadata.`, "ok");
-    } catch (err) {
-      toast(`The ONNX file could not be made: ${err.message}`, "bad");
-    } finally {
-      button.disabled = false;
-      button.textContent = label;
     }
   }
 

@@ -21,12 +21,30 @@ const DEFAULT_PROMPTS = {
   ],
 };
 
+/** What the form sends: the project's fields as the API names them. */
+function projectBody(state) {
+  return {
+    name: state.name.trim(),
+    description: state.description,
+    classes: state.classes.map((c) => ({ name: c.name.trim(), colour: c.colour.toUpperCase() })),
+    grid_rows: state.rows,
+    grid_cols: state.cols,
+    prompts: state.prompts,
+    unclassified_cells: state.unclassified,
+  };
+}
+
+/** The new-project screen for a person who may not create projects: who can allow it. */
+function showCreateRefused(root) {
+  root.append(h("div", { class: "page-head" }, h("div", { class: "grow" }, h("h1", {}, "New project"))),
+    h("div", { class: "card" }, h("p", { class: "notice", id: "create-refused" }, CREATE_PROJECT_HELP),
+      h("p", {}, h("a", { class: "btn", href: "#/projects" }, "Back to your projects"))));
+}
+
 export async function render(root, ctx) {
   const existing = ctx.project;
   if (!existing && !canCreateProjects(session.me)) {
-    root.append(h("div", { class: "page-head" }, h("div", { class: "grow" }, h("h1", {}, "New project"))),
-      h("div", { class: "card" }, h("p", { class: "notice", id: "create-refused" }, CREATE_PROJECT_HELP),
-        h("p", {}, h("a", { class: "btn", href: "#/projects" }, "Back to your projects"))));
+    showCreateRefused(root);
     return;
   }
   const state = {
@@ -164,15 +182,7 @@ export async function render(root, ctx) {
       errorBox.hidden = false;
       return;
     }
-    const body = {
-      name: state.name.trim(),
-      description: state.description,
-      classes: state.classes.map((c) => ({ name: c.name.trim(), colour: c.colour.toUpperCase() })),
-      grid_rows: state.rows,
-      grid_cols: state.cols,
-      prompts: state.prompts,
-      unclassified_cells: state.unclassified,
-    };
+    const body = projectBody(state);
     save.disabled = true;
     try {
       const saved = existing ? await api.patch(`/projects/${existing.id}`, body) : await api.post("/projects", body);
