@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 
 from app import worker_cli
 from app.auth import service as auth_service
+from app.backup import cli as backup_cli
 from app.config import get_settings
 from app.db import create_db_engine, make_sessionmaker
 from app.imports import cli as import_cli
@@ -28,11 +29,12 @@ from ml.errors import SeagrassError
 if TYPE_CHECKING:
     SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
 
-# seagrass import, seagrass worker, seagrass weights.
+# seagrass import, seagrass worker, seagrass weights, seagrass backup / restore.
 SERVICE_COMMANDS: tuple[Callable[[SubParsers], None], ...] = (
     import_cli.register,
     worker_cli.register,
     weights_cli.register,
+    backup_cli.register,
 )
 
 

@@ -22,14 +22,25 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
-from sqlalchemy.exc import DataError
+from sqlalchemy.exc import DataError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.storage.base import StorageFull
+
 PROBLEM_JSON = "application/problem+json"
 REQUEST_ID_HEADER = "X-Request-ID"
 _REQUEST_ID_RE = re.compile(r"[A-Za-z0-9._-]{1,128}")
+
+INTERNAL_ERROR = "internal server error; quote the request id when reporting it"
+DATABASE_FULL = (
+    "the database's disk is full, so nothing was saved; free some space (or ask the "
+    "administrator to) and try again"
+)
+# SQLite's SQLITE_FULL message, and PostgreSQL's disk_full condition (SQLSTATE 53100).
+_SQLITE_FULL = "database or disk is full"
+_PG_DISK_FULL = "53100"
 
 request_id_var: contextvars.ContextVar[str] = contextvars.ContextVar("request_id", default="-")
 log = logging.getLogger("app.request")
@@ -138,6 +149,12 @@ def document_problems(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+def database_full(exc: OperationalError) -> bool:
+    """Whether the database refused a write because its disk is full."""
+    orig = exc.orig
+    return _SQLITE_FULL in str(orig) or getattr(orig, "sqlstate", None) == _PG_DISK_FULL
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -164,6 +181,19 @@ def install_error_handlers(app: FastAPI) -> None:
             request, 422, "a value in the request cannot be stored (NUL byte or out of range)"
         )
 
+    @app.exception_handler(StorageFull)
+    async def storage_full(request: Request, exc: StorageFull) -> JSONResponse:
+        log.error("the file store is full", extra={"path": request.url.path})
+        return problem_response(request, 507, str(exc))
+
+    @app.exception_handler(OperationalError)
+    async def database_error(request: Request, exc: OperationalError) -> JSONResponse:
+        if not database_full(exc):
+            log.exception("database error", extra={"path": request.url.path})
+            return problem_response(request, 500, INTERNAL_ERROR)
+        log.error("the database's disk is full", extra={"path": request.url.path})
+        return problem_response(request, 507, DATABASE_FULL)
+
     @app.exception_handler(PoolTimeout)
     async def pool_exhausted(request: Request, exc: PoolTimeout) -> JSONResponse:
         log.warning("no database connection free", extra={"path": request.url.path})
@@ -177,9 +207,7 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def unhandled_error(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error", extra={"path": request.url.path})
-        return problem_response(
-            request, 500, "internal server error; quote the request id when reporting it"
-        )
+        return problem_response(request, 500, INTERNAL_ERROR)
 
 
 class RequestIdMiddleware:
@@ -240,7 +268,7 @@ class RequestIdMiddleware:
                 # The error handler already answered (and logged); nothing left to say.
                 return
             log.exception("unhandled error", extra={"path": scope.get("path")})
-            await send_problem(500, "internal server error; quote the request id when reporting it")
+            await send_problem(500, INTERNAL_ERROR)
         finally:
             log.info(
                 "request",

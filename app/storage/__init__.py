@@ -14,7 +14,9 @@ from app.storage.base import (
     ObjectWriter,
     Storage,
     StorageError,
+    StorageFull,
     StoredObject,
+    is_disk_full,
     validate_key,
 )
 from app.storage.local import LocalStorage
@@ -58,8 +60,10 @@ __all__ = [
     "S3Storage",
     "Storage",
     "StorageError",
+    "StorageFull",
     "StoredObject",
     "get_storage",
+    "is_disk_full",
     "scratch_root",
     "validate_key",
 ]

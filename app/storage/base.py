@@ -8,6 +8,7 @@ to the content key), without touching any service.
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import re
 import shutil
@@ -27,6 +28,35 @@ T = TypeVar("T")
 
 class StorageError(SeagrassError):
     """A storage operation failed for a reason the caller can report."""
+
+
+class StorageFull(StorageError):
+    """The disk (or quota) under the store is full; nothing was stored."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            "the file store is full, so nothing was stored; free some space (or ask the "
+            "administrator to) and send it again"
+        )
+
+
+# OS errors that mean "no room left": the disk itself, or the user's quota on it.
+DISK_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    return isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS
+
+
+@contextlib.contextmanager
+def disk_full_as_storage_full() -> Iterator[None]:
+    """Raise StorageFull for a write that ran out of room (callers clean up as usual)."""
+    try:
+        yield
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise StorageFull() from exc
+        raise
 
 
 class InvalidKey(StorageError, ValueError):
@@ -61,9 +91,14 @@ def validate_key(key: str) -> str:
 
     Only hex gets through, so no key can contain ``/``, ``..`` or a NUL byte.
     """
-    if not isinstance(key, str) or _KEY_RE.fullmatch(key) is None:
+    if not isinstance(key, str) or not is_key(key):
         raise InvalidKey(f"invalid storage key {key!r}: expected 64 lowercase hex digits")
     return key
+
+
+def is_key(name: str) -> bool:
+    """Whether ``name`` is a well-formed key (64 lowercase hex digits)."""
+    return _KEY_RE.fullmatch(name) is not None
 
 
 def iter_chunks(
@@ -281,3 +316,8 @@ class Storage(ABC):
         """A filesystem path to the object when the store has one (for sendfile and
         fast decoding), else None. Also None when the object does not exist."""
         return None
+
+    def iter_keys(self) -> Iterator[str]:
+        """Every stored object's key (no temporary ones), in no particular order: for
+        backups (what a backup store holds already) and restores (is the store empty)."""
+        raise NotImplementedError(f"{type(self).__name__} cannot list its objects")

@@ -14,7 +14,7 @@ import os
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import BinaryIO, TypeVar
@@ -26,6 +26,8 @@ from app.storage.base import (
     ObjectWriter,
     Storage,
     StoredObject,
+    disk_full_as_storage_full,
+    is_key,
     validate_key,
 )
 
@@ -65,7 +67,8 @@ class _LocalWriter(LimitedWriter):
     def __init__(self, storage: LocalStorage, max_bytes: int | None, key: str | None) -> None:
         super().__init__(max_bytes, key)
         self._storage = storage
-        fd, name = tempfile.mkstemp(dir=storage.temp_dir, prefix="put-")
+        with disk_full_as_storage_full():
+            fd, name = tempfile.mkstemp(dir=storage.temp_dir, prefix="put-")
         self._path: Path | None = Path(name)
         self._file: BinaryIO | None = os.fdopen(fd, "wb")
 
@@ -74,7 +77,12 @@ class _LocalWriter(LimitedWriter):
 
     def _keep(self, chunk: bytes | memoryview) -> None:
         assert self._file is not None
-        self._file.write(chunk)
+        try:
+            with disk_full_as_storage_full():
+                self._file.write(chunk)
+        except BaseException:
+            self.abort()
+            raise
 
     def written(self) -> bytes:
         if self._file is None or self._path is None:
@@ -87,16 +95,17 @@ class _LocalWriter(LimitedWriter):
             raise ValueError("writer is closed")
         key = self._key or self._hash.hexdigest()
         try:
-            self._file.flush()
-            if self._key is None and self._storage.exists(key):
-                # Same content is already there: keep the existing file.
-                self.abort()
-                return StoredObject(key=key, size=self._size)
-            os.fsync(self._file.fileno())
-            self._file.close()
-            self._file = None
-            self._storage.install(self._path, key)
-            self._path = None
+            with disk_full_as_storage_full():
+                self._file.flush()
+                if self._key is None and self._storage.exists(key):
+                    # Same content is already there: keep the existing file.
+                    self.abort()
+                    return StoredObject(key=key, size=self._size)
+                os.fsync(self._file.fileno())
+                self._file.close()
+                self._file = None
+                self._storage.install(self._path, key)
+                self._path = None
         except BaseException:
             self.abort()
             raise
@@ -185,14 +194,16 @@ class LocalStorage(Storage):
         return StoredObject(key=key, size=len(data))
 
     def _write_new(self, data: memoryview, key: str, *, sync_directory: bool = True) -> None:
-        fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
+        with disk_full_as_storage_full():
+            fd, name = tempfile.mkstemp(dir=self.temp_dir, prefix="put-")
         try:
-            try:
-                _write_all(fd, data)
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            self.install(Path(name), key, sync_directory=sync_directory)
+            with disk_full_as_storage_full():
+                try:
+                    _write_all(fd, data)
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+                self.install(Path(name), key, sync_directory=sync_directory)
         except BaseException:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(name)
@@ -228,6 +239,12 @@ class LocalStorage(Storage):
     def local_path(self, key: str) -> Path | None:
         path = self.path_for(key)
         return path if path.is_file() else None
+
+    def iter_keys(self) -> Iterator[str]:
+        for shard in sorted(self.root.glob("[0-9a-f][0-9a-f]/[0-9a-f][0-9a-f]")):
+            for path in shard.iterdir():
+                if is_key(path.name) and path.name[:4] == shard.parent.name + shard.name:
+                    yield path.name
 
     def clean_temp(self, older_than_s: float = 3600.0) -> int:
         """Remove temporary files left by crashed writers; returns how many."""

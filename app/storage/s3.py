@@ -44,6 +44,7 @@ from app.storage.base import (
     Storage,
     StorageError,
     StoredObject,
+    is_key,
     validate_key,
 )
 
@@ -462,6 +463,16 @@ class S3Storage(Storage):
 
     def delete(self, key: str) -> None:
         self.client.delete_object(Bucket=self.bucket, Key=self.object_name(key))
+
+    def iter_keys(self) -> Iterator[str]:
+        prefix = self._join("")
+        for page in self.client.get_paginator("list_objects_v2").paginate(
+            Bucket=self.bucket, Prefix=prefix
+        ):
+            for item in page.get("Contents", []):
+                shard, _, name = str(item["Key"])[len(prefix) :].partition("/")
+                if is_key(name) and shard == name[:2]:
+                    yield name
 
     # --- upkeep ----------------------------------------------------------------
 

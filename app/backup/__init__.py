@@ -1,0 +1,1 @@
+"""Backups and restores of a whole installation (``seagrass backup`` / ``restore``)."""
