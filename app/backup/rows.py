@@ -50,6 +50,12 @@ def count_rows(connection: Connection, table: Table) -> int:
     return int(connection.execute(select(func.count()).select_from(table)).scalar_one())
 
 
-def all_rows(connection: Connection) -> dict[str, list[tuple[Any, ...]]]:
-    """Every table's rows (for comparisons in tests and checks; holds them all)."""
-    return {table.name: list(iter_rows(connection, table)) for table in reflect(connection)}
+def all_rows(connection: Connection) -> dict[str, list[dict[str, Any]]]:
+    """Every table's rows by column name, in primary-key order (for comparisons in
+    tests and checks: it holds them all in memory)."""
+    return {
+        table.name: [
+            dict(zip(table.c.keys(), row, strict=True)) for row in iter_rows(connection, table)
+        ]
+        for table in reflect(connection)
+    }

@@ -79,7 +79,7 @@ def seed(api: Api, tmp: Path, *, images: int = 6, reviewed: int = 2) -> SurveyPr
     return survey
 
 
-def installation_rows(settings: Settings) -> dict[str, list[tuple[Any, ...]]]:
+def installation_rows(settings: Settings) -> dict[str, list[dict[str, Any]]]:
     engine = create_db_engine(settings.database_url)
     try:
         with engine.connect() as connection:

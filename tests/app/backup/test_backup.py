@@ -49,7 +49,7 @@ def test_second_backup_copies_only_new_files(
     first = service.take_backup(settings, target)
     assert first.reused_objects == 0 and first.copied_objects == len(first.files)
     headers = api.user("late@example.org", admin=True)
-    project_id = installation_rows(settings)["projects"][0][0]
+    project_id = installation_rows(settings)["projects"][0]["id"]
     response = api.client.post(
         f"/api/v1/projects/{project_id}/images",
         files=[("files", ("late.png", png_bytes(64, 48, (1, 2, 3)), "image/png"))],
