@@ -7,16 +7,17 @@ The file is a ``torch.save`` of plain Python data and tensors, so it loads with
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import IO, Any, Literal, cast
 
 import torch
 
-from ml.errors import BundleError
+from ml.errors import BundleError, DiskFull
 from ml.grid import validate_grid
 from ml.kinds import BUNDLE_KINDS, get_kind
 from ml.models import BACKBONES, IMAGENET_MEAN, IMAGENET_STD, PAPER_BACKBONE, PatchClassifier
@@ -117,19 +118,58 @@ def save_bundle(bundle: ModelBundle, path: str | Path) -> str:
     return file_sha256(path)
 
 
+class _WriteErrors:
+    """A file for torch.save that remembers the OS errors of its writes: torch's zip
+    writer turns them into an unhelpful RuntimeError ("unexpected pos ...")."""
+
+    def __init__(self, handle: Any) -> None:
+        self.handle = handle
+        self.error: OSError | None = None
+
+    def write(self, data: Any) -> int:
+        try:
+            return int(self.handle.write(data))
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+
+    def flush(self) -> None:
+        self.handle.flush()
+
+
+_DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def _disk_full(path: Path) -> DiskFull:
+    return DiskFull(
+        f"no space left on the disk to write {path.name}; free some space and run it again"
+    )
+
+
 def atomic_torch_save(payload: Any, path: str | Path) -> None:
-    """torch.save to a temporary file, fsync, then rename: the path is never half-written."""
+    """torch.save to a temporary file, fsync, then rename: the path is never half-written.
+    A full disk raises DiskFull, and nothing is left behind."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    writes: _WriteErrors | None = None
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        if exc.errno in _DISK_FULL:
+            raise _disk_full(path) from exc
+        raise
     try:
         with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
+            writes = _WriteErrors(handle)
+            torch.save(payload, cast(IO[bytes], writes))
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp_name, path)
-    except BaseException:
+    except BaseException as exc:
         Path(tmp_name).unlink(missing_ok=True)
+        cause = writes.error if writes is not None and writes.error is not None else exc
+        if isinstance(cause, OSError) and cause.errno in _DISK_FULL:
+            raise _disk_full(path) from exc
         raise
     with contextlib.suppress(OSError):  # make the rename itself durable where possible
         dir_fd = os.open(path.parent, os.O_RDONLY)

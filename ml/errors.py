@@ -15,3 +15,7 @@ class GridError(SeagrassError):
 
 class BundleError(SeagrassError):
     """A model bundle is missing, corrupt, too new or does not fit the project."""
+
+
+class DiskFull(SeagrassError):
+    """A file could not be written because its disk (or quota) is full."""

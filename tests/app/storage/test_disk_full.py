@@ -1,0 +1,114 @@
+"""A full disk under the file store or the database: writes raise StorageFull and keep
+nothing, uploads answer 507 with a message saying what to do, and everything works
+again once space is freed. On a real size-limited filesystem (tmpfs)."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from app.config import Settings
+from app.images.models import Image
+from app.main import create_app
+from app.storage import LocalStorage, StorageFull
+from tests.app.conftest import Api, assert_problem
+from tests.app.helpers import png_bytes
+from tests.support.small_disk import SmallDisk, small_disk
+
+# Noise does not compress: a photo this size needs this much disk.
+PHOTO = png_bytes(64, 48)
+
+
+@pytest.fixture
+def disk(tmp_path: Path) -> Iterator[SmallDisk]:
+    with small_disk(tmp_path / "small-disk", "4m") as mounted:
+        yield mounted
+
+
+def test_full_store_raises_storage_full_and_keeps_nothing(disk: SmallDisk) -> None:
+    store = LocalStorage(disk.path / "files")
+    disk.fill(leave_bytes=64 * 1024)
+    big = bytes(range(256)) * 4096  # 1 MiB
+    with pytest.raises(StorageFull, match="free some space"):
+        store.put_bytes(big)
+    with pytest.raises(StorageFull), store.open_writer() as writer:
+        for start in range(0, len(big), 65536):
+            writer.write(big[start : start + 65536])
+        writer.commit()
+    with pytest.raises(StorageFull):
+        store.put_stream(iter([big]))
+    assert list(store.iter_keys()) == [] and list(store.temp_dir.iterdir()) == []
+    disk.free()
+    stored = store.put_bytes(big)
+    assert store.read_bytes(stored.key) == big
+
+
+def _upload(api: Api, headers: dict[str, str], project_id: int, data: bytes) -> object:
+    return api.client.post(
+        f"/api/v1/projects/{project_id}/images",
+        files=[("files", ("photo.png", data, "image/png"))],
+        headers=headers,
+    )
+
+
+def _image_count(api: Api) -> int:
+    with api.app.state.sessionmaker() as session:
+        return int(session.scalar(select(func.count(Image.id))) or 0)
+
+
+def test_upload_to_a_full_store_answers_507_and_recovers(
+    settings: Settings, disk: SmallDisk
+) -> None:
+    app = create_app(settings.model_copy(update={"storage_dir": disk.path / "files"}))
+    from fastapi.testclient import TestClient
+
+    with TestClient(app) as client:
+        api = Api(app=app, client=client)
+        owner = api.user("owner@example.org")
+        project = api.project(owner)
+        disk.fill()
+        body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
+        assert "file store is full" in body["detail"] and "free some space" in body["detail"]
+        assert str(disk.path) not in body["detail"]
+        assert _image_count(api) == 0
+        assert disk.files() == []  # no partial file in the store's temp folder
+        disk.free()
+        response = _upload(api, owner, project["id"], PHOTO)
+        assert response.status_code == 200, response.text
+        assert response.json()["files"][0]["status"] == "stored"
+        assert _image_count(api) == 1
+    app.state.engine.dispose()
+
+
+def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
+    sqlite_template: Path, tmp_path: Path, disk: SmallDisk
+) -> None:
+    database = disk.path / "seagrass.db"
+    shutil.copyfile(sqlite_template, database)
+    settings = Settings(
+        data_dir=tmp_path,
+        database_url=f"sqlite:///{database}",
+        storage_dir=tmp_path / "files",
+        secret_key="test-secret",
+        frontend_dir=tmp_path / "no-frontend",
+    )
+    app = create_app(settings)
+    from fastapi.testclient import TestClient
+
+    with TestClient(app) as client:
+        api = Api(app=app, client=client)
+        owner = api.user("owner@example.org")
+        project = api.project(owner)
+        disk.fill()
+        body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
+        assert "database's disk is full" in body["detail"]
+        disk.free()
+        assert _image_count(api) == 0
+        response = _upload(api, owner, project["id"], PHOTO)
+        assert response.status_code == 200, response.text
+        assert _image_count(api) == 1
+    app.state.engine.dispose()
