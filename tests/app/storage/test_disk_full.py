@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from app.config import Settings
@@ -64,8 +65,6 @@ def test_upload_to_a_full_store_answers_507_and_recovers(
     settings: Settings, disk: SmallDisk
 ) -> None:
     app = create_app(settings.model_copy(update={"storage_dir": disk.path / "files"}))
-    from fastapi.testclient import TestClient
-
     with TestClient(app) as client:
         api = Api(app=app, client=client)
         owner = api.user("owner@example.org")
@@ -97,8 +96,6 @@ def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
         frontend_dir=tmp_path / "no-frontend",
     )
     app = create_app(settings)
-    from fastapi.testclient import TestClient
-
     with TestClient(app) as client:
         api = Api(app=app, client=client)
         owner = api.user("owner@example.org")
