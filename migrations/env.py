@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from alembic import context
 from sqlalchemy.engine import Connection
+from sqlalchemy.exc import IntegrityError
 
 from app.config import get_settings
 from app.db import UTCDateTime, create_db_engine, normalise_url
@@ -23,6 +24,39 @@ def _render_item(type_: str, obj: object, autogen_context: object) -> str | bool
     if type_ == "type" and isinstance(obj, UTCDateTime):
         return "sa.DateTime(timezone=True)"
     return False
+
+
+def _without_sqlite_foreign_keys(connection: Connection) -> bool:
+    """Turn SQLite's foreign keys off for the migrations; True when they were on.
+
+    Batch mode recreates a table (new table, copy, drop the old, rename): with foreign
+    keys on, dropping the old ``projects`` would cascade-delete every image, label and
+    membership. The pragma only works outside a transaction, hence the commit."""
+    if connection.dialect.name != "sqlite":
+        return False
+    was_on = bool(connection.exec_driver_sql("PRAGMA foreign_keys").scalar())
+    connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
+    connection.commit()
+    return was_on
+
+
+def _restore_sqlite_foreign_keys(connection: Connection) -> None:
+    """Check that the migrated rows still satisfy every foreign key; turn them back on."""
+    broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+    connection.commit()
+    if broken:
+        raise IntegrityError("PRAGMA foreign_key_check", None, Exception(f"broken: {broken[:5]}"))
+    connection.exec_driver_sql("PRAGMA foreign_keys=ON")
+    connection.commit()
+
+
+def _migrate(connection: Connection) -> None:
+    foreign_keys = _without_sqlite_foreign_keys(connection)
+    _configure(connection)
+    with context.begin_transaction():
+        context.run_migrations()
+    if foreign_keys:
+        _restore_sqlite_foreign_keys(connection)
 
 
 def _configure(connection: Connection) -> None:
@@ -51,16 +85,12 @@ def run_offline() -> None:
 def run_online() -> None:
     connection = config.attributes.get("connection")
     if connection is not None:
-        _configure(connection)
-        with context.begin_transaction():
-            context.run_migrations()
+        _migrate(connection)
         return
     engine = create_db_engine(_url())
     try:
         with engine.connect() as connection:
-            _configure(connection)
-            with context.begin_transaction():
-                context.run_migrations()
+            _migrate(connection)
     finally:
         engine.dispose()
 
