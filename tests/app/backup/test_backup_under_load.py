@@ -162,7 +162,7 @@ def test_backup_while_uploads_and_saves_run(
         review_ids=survey.image_ids[-UNDER_REVIEW:],
     )
     writer.save()  # every image under review has a version before the run
-    for image_id in writer.review_ids[1:]:
+    for _ in writer.review_ids[1:]:
         writer.ops += 1
         writer.save()
     before = installation_rows(settings)
