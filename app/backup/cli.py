@@ -12,9 +12,6 @@ from app.backup import service
 from app.backup.target import BackupError, open_target
 from app.config import get_settings
 
-SubParsers = argparse._SubParsersAction[argparse.ArgumentParser]
-
-
 def _say(message: str) -> None:
     print(message, flush=True)
 
@@ -68,7 +65,7 @@ def _restore(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: SubParsers) -> None:
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     backup = subparsers.add_parser(
         "backup",
         help="write a consistent snapshot of this installation (database, files, models)",

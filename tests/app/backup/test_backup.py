@@ -3,15 +3,25 @@ on SQLite and PostgreSQL, into a folder and into S3; later backups copy only wha
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Callable
 from pathlib import Path
 
+from fastapi.testclient import TestClient
+
 from app.backup import service
-from app.backup.target import BackupTarget
+from app.backup.target import BackupTarget, open_target
 from app.config import Settings
-from tests.app.backup.conftest import assert_same_installation, installation_rows, seed
+from app.main import create_app
+from tests.app.backup.conftest import (
+    assert_same_installation,
+    installation_rows,
+    s3_settings,
+    seed,
+)
 from tests.app.conftest import Api
 from tests.app.helpers import png_bytes
+from tests.support.s3server import S3Server
 
 
 def test_backup_restores_every_row_and_file(
@@ -67,3 +77,24 @@ def test_second_backup_copies_only_new_files(
     newest = empty_installation(settings.database_url)
     service.restore(newest, backup_location(newest))
     assert_same_installation(settings, newest)
+
+
+def test_an_installation_on_s3_restores_onto_s3(
+    settings: Settings,
+    tmp_path: Path,
+    s3_server: S3Server,
+    empty_installation: Callable[..., Settings],
+) -> None:
+    bucket = s3_server.make_bucket(f"live-{secrets.token_hex(4)}")
+    extra = s3_settings(s3_server)
+    source = settings.model_copy(update={"storage_url": f"s3://{bucket}/live", **extra})
+    app = create_app(source)
+    with TestClient(app) as client:
+        seed(Api(app=app, client=client), tmp_path)
+    app.state.engine.dispose()
+    service.take_backup(source, open_target(str(tmp_path / "backups"), source))
+    restored = empty_installation(
+        settings.database_url, storage_url=f"s3://{bucket}/restored", **extra
+    )
+    service.restore(restored, open_target(str(tmp_path / "backups"), restored))
+    assert_same_installation(source, restored)

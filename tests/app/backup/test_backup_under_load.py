@@ -5,6 +5,7 @@ PostgreSQL into S3."""
 
 from __future__ import annotations
 
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -100,7 +101,7 @@ def _target_for(settings: Settings, tmp_path: Path, request: pytest.FixtureReque
         location = str(tmp_path / "backups")
         return lambda s: open_target(location, s)
     server: S3Server = request.getfixturevalue("s3_server")
-    bucket = server.make_bucket("load-backups")
+    bucket = server.make_bucket(f"load-{secrets.token_hex(4)}")
     extra = s3_settings(server)
     return lambda s: open_target(f"s3://{bucket}/site", s.model_copy(update=extra))
 
