@@ -4,14 +4,20 @@ again once space is freed. On a real size-limited filesystem (tmpfs)."""
 
 from __future__ import annotations
 
+import os
+import pwd
+import secrets
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
+import psycopg
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
+from sqlalchemy.engine import make_url
 
+from app import migrate
 from app.config import Settings
 from app.images.models import Image
 from app.main import create_app
@@ -91,6 +97,66 @@ def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
     settings = Settings(
         data_dir=tmp_path,
         database_url=f"sqlite:///{database}",
+        storage_dir=tmp_path / "files",
+        secret_key="test-secret",
+        frontend_dir=tmp_path / "no-frontend",
+    )
+    app = create_app(settings)
+    with TestClient(app) as client:
+        api = Api(app=app, client=client)
+        owner = api.user("owner@example.org")
+        project = api.project(owner)
+        disk.fill()
+        body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
+        assert "database's disk is full" in body["detail"]
+        disk.free()
+        assert _image_count(api) == 0
+        response = _upload(api, owner, project["id"], PHOTO)
+        assert response.status_code == 200, response.text
+        assert _image_count(api) == 1
+    app.state.engine.dispose()
+
+
+@pytest.fixture
+def postgres_on_small_disk(postgres_url: str) -> Iterator[tuple[str, SmallDisk]]:
+    """A new PostgreSQL database whose tables live on a small tmpfs (a tablespace): the
+    server must run on this machine, as the ``postgres`` user."""
+    host = make_url(postgres_url).host
+    try:
+        server_user = pwd.getpwnam("postgres")
+    except KeyError:
+        server_user = None
+    if host not in ("127.0.0.1", "localhost") or server_user is None:
+        pytest.skip("!!! the PostgreSQL server is not local; its disk-full test is NOT run !!!")
+    name = f"seagrass_full_{secrets.token_hex(4)}"
+    admin = make_url(postgres_url).set(drivername="postgresql")
+    dsn = admin.render_as_string(hide_password=False)
+    # Outside pytest's private temp folders, which the server's user cannot enter.
+    with small_disk(Path(f"/tmp/{name}"), "8m") as disk:
+        os.chown(disk.path, server_user.pw_uid, server_user.pw_gid)
+        os.chmod(disk.path, 0o700)
+        with psycopg.connect(dsn, autocommit=True) as connection:
+            connection.execute(f"CREATE TABLESPACE {name} LOCATION '{disk.path}'")
+            connection.execute(f'CREATE DATABASE "{name}" TABLESPACE {name}')
+        try:
+            url = make_url(postgres_url).set(database=name)
+            yield url.render_as_string(hide_password=False), disk
+        finally:
+            disk.free()
+            with psycopg.connect(dsn, autocommit=True) as connection:
+                connection.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+                connection.execute(f"DROP TABLESPACE IF EXISTS {name}")
+
+
+@pytest.mark.postgres
+def test_upload_when_the_postgres_disk_is_full_answers_507_and_recovers(
+    postgres_on_small_disk: tuple[str, SmallDisk], tmp_path: Path
+) -> None:
+    url, disk = postgres_on_small_disk
+    migrate.upgrade(url)
+    settings = Settings(
+        data_dir=tmp_path,
+        database_url=url,
         storage_dir=tmp_path / "files",
         secret_key="test-secret",
         frontend_dir=tmp_path / "no-frontend",
