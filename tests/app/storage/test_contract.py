@@ -304,3 +304,11 @@ def test_prefetch_reads_each_key_and_reports_a_missing_one_when_read(store: Stor
             read(missing)
     with store.prefetch(keys) as read:  # leaving early drops what was not read
         assert read(keys[3]) == blobs[3]
+
+
+def test_iter_keys_lists_every_object_and_no_temporary_one(store: Storage) -> None:
+    keys = {store.put_bytes(f"object {n}".encode()).key for n in range(3)}
+    keys.add(store.put_bytes(b"derived", key="ab" * 32).key)
+    with store.open_writer() as unfinished:
+        unfinished.write(b"still arriving")
+        assert sorted(store.iter_keys()) == sorted(keys) == stored_keys(store)
