@@ -81,7 +81,8 @@ def _artefact_keys(value: Any) -> Iterator[str]:
 
 
 def referenced_files(connection: Connection) -> dict[str, FileRole]:
-    """Every stored object the database refers to, with why."""
+    """Every stored object the database refers to, with why. A new column that holds a
+    storage key belongs here (keys inside job results are found by their ``_key`` name)."""
     found: dict[str, FileRole] = {}
     documents = connection.execute(
         text(

@@ -7,6 +7,7 @@ import logging
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy.exc import OperationalError
 
 from app.errors import JsonFormatter
 from app.main import create_app
@@ -114,3 +115,23 @@ def test_nul_bytes_and_huge_ids_are_client_errors(api: Api) -> None:
     assert_problem(bulk, 422)
     login = api.client.post("/api/v1/auth/login", json={"email": "a\x00@x", "password": "x" * 9})
     assert login.status_code in (401, 422)
+
+
+def test_other_database_errors_stay_500_problems_without_internals(settings: object) -> None:
+    """Only a full disk is 507; any other operational error is a plain 500."""
+    app = create_app(settings)  # type: ignore[arg-type]
+
+    @app.get("/db-down")
+    def db_down() -> None:
+        raise OperationalError("SELECT 1", {}, Exception("connection to 10.0.0.5 refused"))
+
+    @app.get("/db-full")
+    def db_full() -> None:
+        raise OperationalError("INSERT", {}, Exception("database or disk is full"))
+
+    with TestClient(app, raise_server_exceptions=False) as client:
+        down = client.get("/db-down")
+        full = client.get("/db-full")
+    assert "10.0.0.5" not in down.text and "request id" in assert_problem(down, 500)["detail"]
+    assert "database's disk is full" in assert_problem(full, 507)["detail"]
+    app.state.engine.dispose()
