@@ -12,6 +12,7 @@ from app.backup import service
 from app.backup.target import BackupError, open_target
 from app.config import get_settings
 
+
 def _say(message: str) -> None:
     print(message, flush=True)
 

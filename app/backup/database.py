@@ -30,7 +30,7 @@ from sqlalchemy import DateTime, create_engine, inspect, text
 from sqlalchemy.engine import Connection, Engine, make_url
 
 from app.backup.rows import ALEMBIC_TABLE, count_rows, is_json, iter_rows, reflect
-from app.backup.schemas import FileRole
+from app.backup.schemas import Dialect, DumpMethod, FileRole
 from app.backup.target import BackupError
 from app.db import create_db_engine
 
@@ -43,8 +43,8 @@ INSERT_BATCH = 1000
 class DatabaseSnapshot:
     """What one snapshot of the database produced, in files under a scratch folder."""
 
-    dialect: str
-    method: str
+    dialect: Dialect
+    method: DumpMethod
     revision: str
     files: list[tuple[str, Path, int | None]]  # (name, file, rows)
     counts: dict[str, int]
@@ -52,11 +52,13 @@ class DatabaseSnapshot:
     sequences: dict[str, tuple[int, bool]] = field(default_factory=dict)
 
 
-def dialect_of(url: str) -> str:
+def dialect_of(url: str) -> Dialect:
     name = make_url(url).get_backend_name()
-    if name not in ("sqlite", "postgresql"):
-        raise BackupError(f"backups support SQLite and PostgreSQL databases, not {name}")
-    return name
+    if name == "sqlite":
+        return "sqlite"
+    if name == "postgresql":
+        return "postgresql"
+    raise BackupError(f"backups support SQLite and PostgreSQL databases, not {name}")
 
 
 def sqlite_path(url: str) -> Path:

@@ -19,6 +19,10 @@ MANIFEST_VERSION = 1
 # artefact named in a job result or a model's hyperparameters (pseudo-labels, encoders,
 # exports).
 FileRole = Literal["image", "bundle", "artefact"]
+Dialect = Literal["sqlite", "postgresql"]
+# "sqlite-file": the online backup API's copy; "rows-jsonl": each table's rows as
+# gzipped JSON lines read in one read-only snapshot transaction.
+DumpMethod = Literal["sqlite-file", "rows-jsonl"]
 
 
 class FileEntry(BaseModel):
@@ -39,10 +43,8 @@ class DatabaseObject(BaseModel):
 
 
 class DatabaseDump(BaseModel):
-    dialect: Literal["sqlite", "postgresql"]
-    # "sqlite-file": the online backup API's copy; "rows-jsonl": each table's rows as
-    # gzipped JSON lines read in one read-only snapshot transaction.
-    method: Literal["sqlite-file", "rows-jsonl"]
+    dialect: Dialect
+    method: DumpMethod
     objects: list[DatabaseObject]
     # PostgreSQL sequences: name -> [last_value, is_called], so restored ids go on where
     # the source's did (never reusing an id a deleted row had).

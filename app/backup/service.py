@@ -31,7 +31,13 @@ from app.backup.database import (
     snapshot_database,
     sqlite_path,
 )
-from app.backup.objects import copy_objects, fetch_checked, object_checksum, store_file
+from app.backup.objects import (
+    CopyOutcome,
+    copy_objects,
+    fetch_checked,
+    object_checksum,
+    store_file,
+)
 from app.backup.rows import count_rows, reflect
 from app.backup.schemas import (
     MANIFEST_VERSION,
@@ -39,6 +45,7 @@ from app.backup.schemas import (
     DatabaseObject,
     DataFile,
     FileEntry,
+    FileRole,
     Manifest,
 )
 from app.backup.target import BackupError, BackupTarget
@@ -101,6 +108,26 @@ def _check_head(snapshot: DatabaseSnapshot) -> None:
         )
 
 
+def _refuse_incomplete(outcome: CopyOutcome, references: dict[str, FileRole]) -> None:
+    """Raise when a photo or bundle the snapshot needs was missing or damaged."""
+    required = [k for k in outcome.missing if references[k] != "artefact"]
+    problems = []
+    if required:
+        problems.append(
+            f"{len(required)} image files or model bundles the database refers to are "
+            f"not in the file store ({_shown(required)}): deleted while the backup ran, "
+            "or lost; run the backup again, and if they are still missing, the store "
+            "has lost them"
+        )
+    if outcome.damaged:
+        problems.append(
+            f"{len(outcome.damaged)} stored files do not match their checksum "
+            f"({_shown(outcome.damaged)}): the file store is damaged"
+        )
+    if problems:
+        raise BackupError("; ".join(problems) + ". No snapshot was written.")
+
+
 def take_backup(settings: Settings, target: BackupTarget, say: Say = _quiet) -> Manifest:
     """Write one consistent snapshot of the installation into ``target``."""
     started = time.monotonic()
@@ -120,22 +147,7 @@ def take_backup(settings: Settings, target: BackupTarget, say: Say = _quiet) -> 
         references = snapshot.references
         say(f"Copying {len(references)} stored files the snapshot refers to...")
         outcome = copy_objects(store, target.objects, sorted(references), present)
-    required = [k for k in outcome.missing if references[k] != "artefact"]
-    if required or outcome.damaged:
-        problems = []
-        if required:
-            problems.append(
-                f"{len(required)} image files or model bundles the database refers to are "
-                f"not in the file store ({_shown(required)}): deleted while the backup ran, "
-                "or lost; run the backup again, and if they are still missing, the store "
-                "has lost them"
-            )
-        if outcome.damaged:
-            problems.append(
-                f"{len(outcome.damaged)} stored files do not match their checksum "
-                f"({_shown(outcome.damaged)}): the file store is damaged"
-            )
-        raise BackupError("; ".join(problems) + ". No snapshot was written.")
+    _refuse_incomplete(outcome, references)
     data_files = []
     for relative, path in _data_files(settings):
         key, size = store_file(target.objects, path)
@@ -145,8 +157,8 @@ def take_backup(settings: Settings, target: BackupTarget, say: Say = _quiet) -> 
         created_at=created_at,
         revision=snapshot.revision,
         database=DatabaseDump(
-            dialect=snapshot.dialect,  # type: ignore[arg-type]
-            method=snapshot.method,  # type: ignore[arg-type]
+            dialect=snapshot.dialect,
+            method=snapshot.method,
             objects=database,
             sequences=snapshot.sequences,
         ),

@@ -170,3 +170,23 @@ def test_an_older_backup_is_migrated_to_this_version(
     assert migrate.current_revision(restored.database_url) == head
     assert_same_installation(settings, restored)
     assert installation_rows(restored)["images"]
+
+
+def test_backup_refuses_a_store_missing_or_damaging_what_the_database_needs(
+    api: Api, settings: Settings, tmp_path: Path
+) -> None:
+    survey = seed(api, tmp_path)
+    store = get_storage(settings)
+    images = {row["id"]: row["sha256"] for row in installation_rows(settings)["images"]}
+    lost, damaged = images[survey.image_ids[0]], images[survey.image_ids[1]]
+    store.delete(lost)
+    path = store.local_path(damaged)
+    assert path is not None
+    path.write_bytes(b"not the photo")
+    target = open_target(str(tmp_path / "backups"), settings)
+    with pytest.raises(BackupError) as refused:
+        service.take_backup(settings, target)
+    message = str(refused.value)
+    assert lost in message and damaged in message and "No snapshot was written" in message
+    assert target.snapshot_ids() == []
+    assert all(key not in (lost, damaged) for key in target.objects.iter_keys())
