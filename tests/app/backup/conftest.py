@@ -3,6 +3,7 @@ locations (a folder and an S3 prefix), and the comparison of two installations."
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import secrets
 from collections.abc import Callable, Iterator
@@ -117,21 +118,20 @@ def empty_installation(
 ) -> Iterator[Callable[..., Settings]]:
     """Settings of a new, empty installation with the same kind of database as
     ``database_url`` (and, given ``storage_url``, an S3 store)."""
-    with_postgres: list[Any] = []
+    with contextlib.ExitStack() as databases:
 
-    def make(database_url: str, **overrides: Any) -> Settings:
-        root = tmp_path / f"restored-{secrets.token_hex(3)}"
-        if make_url(database_url).get_backend_name() == "sqlite":
-            url = f"sqlite:///{root / 'seagrass.db'}"
-        else:
-            context = fresh_postgres_database(request.getfixturevalue("postgres_url"), "restore")
-            url = context.__enter__()
-            with_postgres.append(context)
-        return Settings(data_dir=root, database_url=url, storage_dir=root / "files", **overrides)
+        def make(database_url: str, **overrides: Any) -> Settings:
+            root = tmp_path / f"restored-{secrets.token_hex(3)}"
+            if make_url(database_url).get_backend_name() == "sqlite":
+                url = f"sqlite:///{root / 'seagrass.db'}"
+            else:
+                server = request.getfixturevalue("postgres_url")
+                url = databases.enter_context(fresh_postgres_database(server, "restore"))
+            return Settings(
+                data_dir=root, database_url=url, storage_dir=root / "files", **overrides
+            )
 
-    yield make
-    for context in with_postgres:
-        context.__exit__(None, None, None)
+        yield make
 
 
 @pytest.fixture(params=["folder", "s3"])
