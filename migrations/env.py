@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from alembic import context
 from sqlalchemy.engine import Connection
-from sqlalchemy.exc import IntegrityError
 
 from app.config import get_settings
 from app.db import UTCDateTime, create_db_engine, normalise_url
@@ -26,39 +25,6 @@ def _render_item(type_: str, obj: object, autogen_context: object) -> str | bool
     return False
 
 
-def _without_sqlite_foreign_keys(connection: Connection) -> bool:
-    """Turn SQLite's foreign keys off for the migrations; True when they were on.
-
-    Batch mode recreates a table (new table, copy, drop the old, rename): with foreign
-    keys on, dropping the old ``projects`` would cascade-delete every image, label and
-    membership. The pragma only works outside a transaction, hence the commit."""
-    if connection.dialect.name != "sqlite":
-        return False
-    was_on = bool(connection.exec_driver_sql("PRAGMA foreign_keys").scalar())
-    connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
-    connection.commit()
-    return was_on
-
-
-def _restore_sqlite_foreign_keys(connection: Connection) -> None:
-    """Check that the migrated rows still satisfy every foreign key; turn them back on."""
-    broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
-    connection.commit()
-    if broken:
-        raise IntegrityError("PRAGMA foreign_key_check", None, Exception(f"broken: {broken[:5]}"))
-    connection.exec_driver_sql("PRAGMA foreign_keys=ON")
-    connection.commit()
-
-
-def _migrate(connection: Connection) -> None:
-    foreign_keys = _without_sqlite_foreign_keys(connection)
-    _configure(connection)
-    with context.begin_transaction():
-        context.run_migrations()
-    if foreign_keys:
-        _restore_sqlite_foreign_keys(connection)
-
-
 def _configure(connection: Connection) -> None:
     context.configure(
         connection=connection,
@@ -68,6 +34,30 @@ def _configure(connection: Connection) -> None:
         compare_type=True,
         render_item=_render_item,
     )
+
+
+def _run(connection: Connection) -> None:
+    """Run the migrations; on SQLite with foreign keys off, since a rebuilt parent
+    table is dropped and a drop with them on deletes every child row (the pragma only
+    takes effect outside a transaction). They are checked before they go back on."""
+    sqlite = connection.dialect.name == "sqlite"
+    if sqlite:
+        connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
+        # The pragma began SQLAlchemy's transaction; Alembic commits only one it began.
+        connection.commit()
+    try:
+        _configure(connection)
+        with context.begin_transaction():
+            context.run_migrations()
+            if sqlite:
+                broken = connection.exec_driver_sql("PRAGMA foreign_key_check").all()
+                if broken:
+                    raise RuntimeError(f"migration broke foreign keys: {broken[:5]}")
+    finally:
+        if sqlite:
+            connection.rollback()  # nothing is pending unless a migration failed
+            connection.exec_driver_sql("PRAGMA foreign_keys=ON")
+            connection.commit()
 
 
 def run_offline() -> None:
@@ -85,12 +75,12 @@ def run_offline() -> None:
 def run_online() -> None:
     connection = config.attributes.get("connection")
     if connection is not None:
-        _migrate(connection)
+        _run(connection)
         return
     engine = create_db_engine(_url())
     try:
         with engine.connect() as connection:
-            _migrate(connection)
+            _run(connection)
     finally:
         engine.dispose()
 

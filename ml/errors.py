@@ -9,13 +9,13 @@ class ImageError(SeagrassError):
     """An image could not be decoded or is not acceptable."""
 
 
+class DiskFull(SeagrassError):
+    """A file could not be written because its disk (or quota) is full."""
+
+
 class GridError(SeagrassError):
     """A patch grid is invalid for the image it is applied to."""
 
 
 class BundleError(SeagrassError):
     """A model bundle is missing, corrupt, too new or does not fit the project."""
-
-
-class DiskFull(SeagrassError):
-    """A file could not be written because its disk (or quota) is full."""
