@@ -9,6 +9,10 @@ class ImageError(SeagrassError):
     """An image could not be decoded or is not acceptable."""
 
 
+class DiskFull(SeagrassError):
+    """A file could not be written because its disk (or quota) is full."""
+
+
 class GridError(SeagrassError):
     """A patch grid is invalid for the image it is applied to."""
 
