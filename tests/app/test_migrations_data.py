@@ -204,6 +204,42 @@ def _check_inputs_key(c: Connection, ids: Ids) -> None:
     assert keys == {ids["job"]: None, ids["queued"]: inputs_key(QUEUED_INPUTS)}
 
 
+def _check_account_limits(c: Connection, ids: Ids) -> None:
+    """0010: users made before it may not create projects; links made before it sign in."""
+    users = Table("users", MetaData(), autoload_with=c)
+    assert set(c.execute(select(users.c.may_create_projects)).scalars()) == {False}
+    links = Table("login_links", MetaData(), autoload_with=c)
+    assert set(c.execute(select(links.c.purpose)).scalars()) <= {"sign_in"}
+
+
+def _seed_account_limits(c: Connection, ids: Ids) -> None:
+    add(c, "users", email="maker@example.org", display_name="maker", may_create_projects=True)
+
+
+def _seed_webhooks(c: Connection, ids: Ids) -> None:
+    """0011: a hook and one delivery in its log."""
+    hook = add(
+        c,
+        "webhooks",
+        project_id=ids["project"],
+        url="https://lab.example.org/hook",
+        events=["training.finished"],
+        secret="s" * 32,
+        active=True,
+    )
+    add(c, "webhook_deliveries", webhook_id=hook, event="training.finished", status="sent")
+
+
+def _seed_point_imports(c: Connection, ids: Ids) -> None:
+    """0012: a point import, a remembered code, and a cell it labelled."""
+    record = add(c, "point_imports", project_id=ids["project"], filename="points.csv")
+    add(c, "point_code_mappings", project_id=ids["project"], code="SG_Strap", label=2)
+    image = add(
+        c, "images", project_id=ids["project"], sha256="7" * 64, width=8, height=8, size_bytes=1
+    )
+    add(c, "patch_labels", image_id=image, row=0, col=0, label=2, point_import_id=record)
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -229,6 +265,11 @@ STEPS: dict[str, Step] = {
     "0007_unclassified_cells": Step(seed=_seed_unclassified, check=_check_unclassified_default),
     "0008_image_folder": Step(seed=_seed_folder),
     "0009_job_inputs_key": Step(check=_check_inputs_key),
+    "0010_account_limits": Step(seed=_seed_account_limits, check=_check_account_limits),
+    "0011_webhooks": Step(seed=_seed_webhooks),
+    "0012_point_imports": Step(seed=_seed_point_imports),
+    # The table rebuilds: the generic check that every row survives covers them.
+    "0013_ids_never_reused": Step(),
 }
 
 
@@ -328,7 +369,7 @@ def test_upgrades_keep_every_row_step_by_step(empty_database: str) -> None:
     rows = _rows(empty_database)
     assert migrate.current_revision(empty_database) == migrate.head_revision()
     assert {t for t, r in rows.items() if not r} == set(), "every table holds seeded rows"
-    assert len(rows["images"]) == 5 and ids["model"] in {r["id"] for r in rows["model_versions"]}
+    assert len(rows["images"]) == 6 and ids["model"] in {r["id"] for r in rows["model_versions"]}
 
 
 def test_downgrades_step_back_keeping_the_rows_of_surviving_tables(empty_database: str) -> None:
