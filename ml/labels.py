@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ml.atomic import atomic_output
 from ml.errors import SeagrassError
 
 REQUIRED_COLUMNS: tuple[str, ...] = ("image", "row", "col", "label")
@@ -132,25 +131,16 @@ def write_cell_labels(path: str | Path, rows: Iterable[CellLabel]) -> Path:
         for name in cell.extra:
             if name not in extra_columns and name not in REQUIRED_COLUMNS:
                 extra_columns.append(name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as handle:
-            writer = csv.writer(handle)
-            writer.writerow([*REQUIRED_COLUMNS, *extra_columns])
-            for cell in rows:
-                if cell.row < 0 or cell.col < 0:
-                    raise SeagrassError(
-                        f"cell of {cell.image}: negative row or column ({cell.row}, {cell.col})"
-                    )
-                extras = [cell.extra.get(name, "") for name in extra_columns]
-                writer.writerow([cell.image, cell.row, cell.col, cell.label, *extras])
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_output(path, "w", encoding="utf-8", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow([*REQUIRED_COLUMNS, *extra_columns])
+        for cell in rows:
+            if cell.row < 0 or cell.col < 0:
+                raise SeagrassError(
+                    f"cell of {cell.image}: negative row or column ({cell.row}, {cell.col})"
+                )
+            extras = [cell.extra.get(name, "") for name in extra_columns]
+            writer.writerow([cell.image, cell.row, cell.col, cell.label, *extras])
     return path
 
 

@@ -27,8 +27,6 @@ import io
 import json
 import logging
 import math
-import os
-import tempfile
 import warnings
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -36,6 +34,7 @@ from typing import Any
 
 import torch
 
+from ml.atomic import atomic_output
 from ml.bundle import ModelBundle, file_sha256, load_bundle
 from ml.ensemble import standardise_logits
 from ml.errors import SeagrassError
@@ -211,17 +210,8 @@ def export_bundle_file(bundle_path: str | Path, out: str | Path) -> Path:
 
 
 def _write_atomically(data: bytes, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_output(path) as handle:
+        handle.write(data)
     return path
 
 
