@@ -27,12 +27,8 @@ from ml.device import cpu_model
 from ml.metrics import classification_report
 from ml.options import SEAFEATS_LABEL_FEATURES
 from ml.training.initial import initial_model
-from ml.training.seafeats import (
-    extract_cell_features,
-    load_cell_grid,
-    load_labelled_images,
-    pseudo_label_cells,
-)
+from ml.training.seafeats import load_cell_grid, load_labelled_images
+from ml.training.seafeats_labels import extract_cell_features, pseudo_label_cells
 
 CPU = torch.device("cpu")
 

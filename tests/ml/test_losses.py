@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from ml.losses import class_templates, nt_xent, refine_pseudo_labels, template_pseudo_labels
-from ml.training.seafeats import pseudo_label_cells, pseudo_label_stats
+from ml.training.seafeats_labels import pseudo_label_cells, pseudo_label_stats
 
 
 def _reference_nt_xent(z1: torch.Tensor, z2: torch.Tensor, t: float) -> float:

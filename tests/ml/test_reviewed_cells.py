@@ -14,12 +14,8 @@ from ml.errors import TrainingError
 from ml.losses import weighted_cross_entropy
 from ml.synthetic import make_survey
 from ml.training.seaclip import load_labelled_patches, reviewed_mask
-from ml.training.seafeats import (
-    blend_reviewed_templates,
-    mark_reviewed,
-    split_marked,
-    train_seafeats,
-)
+from ml.training.seafeats import train_seafeats
+from ml.training.seafeats_labels import blend_reviewed_templates, mark_reviewed, split_marked
 
 
 def test_weighted_cross_entropy_equals_torch_without_sample_weights() -> None:

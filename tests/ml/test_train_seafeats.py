@@ -21,13 +21,12 @@ from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.checkpoint import checkpoint_path_for, load_checkpoint
 from ml.training.progress import Progress
 from ml.training.seafeats import (
-    extract_cell_features,
     load_cell_grid,
     load_labelled_images,
     predict_cells,
-    pseudo_label_cells,
     train_seafeats,
 )
+from ml.training.seafeats_labels import extract_cell_features, pseudo_label_cells
 
 BINARY = ("Background", "Strappy")
 FOUR = ("Background", "Ferny", "Rounded", "Strappy")
