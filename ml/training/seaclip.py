@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -155,6 +156,189 @@ def _evaluate(
     }
 
 
+@dataclass
+class SeaClipLabels:
+    """The cell labels a SeaCLIP run trains on, keyed by image path then (row, col)."""
+
+    pseudo: dict[Path, dict[tuple[int, int], int]]
+    reviewed: dict[Path, dict[tuple[int, int], int]]
+    combined: dict[Path, dict[tuple[int, int], int]]
+    changed: int  # pseudo-labels a reviewed cell replaced or added
+
+
+def _resolve_classes(config: SeaClipConfig, root: Path) -> tuple[list[str], str | Path]:
+    """The run's class list and the model it starts from (a fine-tuned bundle's own classes)."""
+    resume_from, classes = config.resume_from, config.classes
+    start_from = resume_from if resume_from is not None else config.init
+    if resume_from is not None:
+        base = load_bundle(resume_from)
+        if classes is not None and list(classes) != base.meta.classes:
+            raise TrainingError(
+                f"{resume_from} was trained for classes {base.meta.classes}, not {list(classes)}"
+            )
+        classes = base.meta.classes
+    # Only the cells CSV carries labels, so any layout works once the classes are known;
+    # without them the class folders give the list (background first).
+    class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
+    return class_list, start_from
+
+
+def _read_labels(
+    root: Path,
+    records: Sequence[ImageRecord],
+    classes: list[str],
+    config: SeaClipConfig,
+    pseudo_labels: str | Path,
+    cell_labels: str | Path | None,
+    warnings: list[str],
+) -> SeaClipLabels:
+    """The pseudo-labels with reviewed cells laid over them; what does not match warns."""
+    rows, cols = config.rows, config.cols
+    pseudo, missing = _match_labels(
+        read_cell_labels(pseudo_labels, classes), records, root, rows, cols, str(pseudo_labels)
+    )
+    if not pseudo:
+        raise TrainingError(
+            f"none of the images in {pseudo_labels} are under {root} "
+            "(pseudo-label the same folder you train on)"
+        )
+    if missing:
+        warnings.append(f"{len(missing)} image(s) in {pseudo_labels} are not under {root}")
+    unlabelled = [r.path for r in records if r.path not in pseudo]
+    if unlabelled:
+        warnings.append(
+            f"{len(unlabelled)} image(s) have no pseudo-labels, "
+            f"e.g. {image_key(unlabelled[0], root)}"
+        )
+    reviewed: dict[Path, dict[tuple[int, int], int]] = {}
+    if cell_labels is not None:
+        reviewed, missing_reviewed = _match_labels(
+            read_cell_labels(cell_labels, classes), records, root, rows, cols, str(cell_labels)
+        )
+        if missing_reviewed:
+            warnings.append(
+                f"{len(missing_reviewed)} image(s) in {cell_labels} are not under {root}"
+            )
+    combined, changed = combine_labels(pseudo, reviewed)
+    return SeaClipLabels(pseudo, reviewed, combined, changed)
+
+
+def _validation_patches(
+    val_files: tuple[Path, Path], classes: list[str], config: SeaClipConfig
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The labelled cells of the validation folder, cropped like the training cells."""
+    val_root, val_labels = val_files
+    val_cells, _ = _match_labels(
+        read_cell_labels(val_labels, classes),
+        scan_images(val_root),
+        val_root,
+        config.rows,
+        config.cols,
+        str(val_labels),
+    )
+    if not val_cells:
+        raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
+    return load_labelled_patches(val_cells, config.rows, config.cols, config.patch_size)
+
+
+@dataclass
+class SeaClipEpochs:
+    """One SeaCLIP run's patches, model and optimiser, and how each epoch goes: the
+    patches in random batches, then validation. ``run_epoch`` is what
+    :func:`run_epochs` calls."""
+
+    config: SeaClipConfig
+    classes: list[str]
+    patches: torch.Tensor
+    targets: torch.Tensor
+    patch_weight: torch.Tensor
+    class_weight: torch.Tensor
+    val: tuple[torch.Tensor, torch.Tensor] | None
+    model: PatchClassifier
+    state: TrainState
+    device: torch.device
+    reporter: Reporter
+
+    def __post_init__(self) -> None:
+        self.augmentation = self.config.augmentation()
+        self.scaler = grad_scaler(self.device)
+        self.steps = max(1, -(-self.patches.shape[0] // self.config.batch_size))
+
+    def run_epoch(self, epoch: int) -> dict[str, Any]:
+        model, device, batch_size = self.model, self.device, self.config.batch_size
+        model.train()
+        count = self.patches.shape[0]
+        order = torch.randperm(count)
+        total = 0.0
+        correct = 0
+        for step in range(self.steps):
+            index = order[step * batch_size : (step + 1) * batch_size]
+            batch = self.patches[index].to(device).float() / 255.0
+            target = self.targets[index].to(device)
+            if self.augmentation == "flip":
+                batch = random_flips(batch)
+            elif self.augmentation == "strong":
+                batch, _ = strong_whole_image(batch, target[:, None, None])
+            with autocast(device):
+                logits = model(normalize(batch))
+            loss = weighted_cross_entropy(
+                logits.float(), target, self.class_weight, self.patch_weight[index].to(device)
+            )
+            optimizer_step(self.state.optimizer, self.scaler, loss)
+            total += loss.item() * index.numel()
+            correct += int((logits.argmax(dim=1) == target).sum())
+            self.reporter(
+                epoch=epoch,
+                epochs=self.config.epochs,
+                step=step + 1,
+                steps=self.steps,
+                loss=loss.item(),
+            )
+        record: dict[str, Any] = {"loss": total / count, "train_accuracy": correct / count}
+        if self.val is not None:
+            record.update(_evaluate(model, *self.val, self.classes, device, max(batch_size, 64)))
+        return record
+
+
+def _provenance(
+    run: SeaClipEpochs,
+    labels: SeaClipLabels,
+    root: Path,
+    paths: tuple[str | Path, str | Path | None],
+    init_info: dict[str, Any],
+    started: float,
+    warnings: list[str],
+) -> dict[str, Any]:
+    """What the finished run learned from: images, label files and label counts."""
+    pseudo_labels, cell_labels = paths
+    label_counts = Counter(run.classes[int(t)] for t in run.targets)
+    return build_provenance(
+        trainer="seaclip",
+        hyperparameters=run.state.config,
+        files=sorted(labels.combined),
+        root=root,
+        state=run.state,
+        device=run.device,
+        warnings=warnings,
+        extra={
+            **init_info,
+            "pseudo_labels": {"path": str(pseudo_labels), "images": len(labels.pseudo)},
+            "cell_labels": (
+                {
+                    "path": str(cell_labels),
+                    "cells": sum(len(c) for c in labels.reviewed.values()),
+                    "changed": labels.changed,
+                }
+                if cell_labels is not None
+                else None
+            ),
+            "patches": run.patches.shape[0],
+            "label_counts": dict(label_counts),
+            "session_wall_s": time.perf_counter() - started,
+        },
+    )
+
+
 def train_seaclip(
     data_dir: str | Path,
     *,
@@ -182,173 +366,76 @@ def train_seaclip(
     """
     config = with_overrides(SeaClipConfig, config, options)
     val_files = validation_files(validation)
-    rows, cols, patch_size = config.rows, config.cols, config.patch_size
-    epochs, batch_size, reviewed_weight = config.epochs, config.batch_size, config.reviewed_weight
-    augmentation = config.augmentation()
-    resume_from = config.resume_from
-    classes = config.classes
     out = Path(out)
     root = Path(data_dir)
     run_device = resolve_device(device)
     reporter = Reporter(progress, "seaclip")
     warnings: list[str] = []
-
-    start_from = resume_from if resume_from is not None else config.init
-    if resume_from is not None:
-        base = load_bundle(resume_from)
-        if classes is not None and list(classes) != base.meta.classes:
-            raise TrainingError(
-                f"{resume_from} was trained for classes {base.meta.classes}, not {list(classes)}"
-            )
-        classes = base.meta.classes
-    # Only the cells CSV carries labels, so any layout works once the classes are known;
-    # without them the class folders give the list (background first).
-    class_list = list(classes) if classes is not None else scan_labelled_folder(root)[0]
+    class_list, start_from = _resolve_classes(config, root)
     records = scan_images(root)
     weights = parse_class_weights(config.class_weights, class_list)
-
-    pseudo, missing = _match_labels(
-        read_cell_labels(pseudo_labels, class_list), records, root, rows, cols, str(pseudo_labels)
-    )
-    if not pseudo:
-        raise TrainingError(
-            f"none of the images in {pseudo_labels} are under {root} "
-            "(pseudo-label the same folder you train on)"
-        )
-    if missing:
-        warnings.append(f"{len(missing)} image(s) in {pseudo_labels} are not under {root}")
-    unlabelled = [r.path for r in records if r.path not in pseudo]
-    if unlabelled:
-        warnings.append(
-            f"{len(unlabelled)} image(s) have no pseudo-labels, "
-            f"e.g. {image_key(unlabelled[0], root)}"
-        )
-    reviewed: dict[Path, dict[tuple[int, int], int]] = {}
-    if cell_labels is not None:
-        reviewed, missing_reviewed = _match_labels(
-            read_cell_labels(cell_labels, class_list), records, root, rows, cols, str(cell_labels)
-        )
-        if missing_reviewed:
-            warnings.append(
-                f"{len(missing_reviewed)} image(s) in {cell_labels} are not under {root}"
-            )
-    labels, changed = combine_labels(pseudo, reviewed)
-
+    labels = _read_labels(root, records, class_list, config, pseudo_labels, cell_labels, warnings)
     record: dict[str, Any] = {
         "trainer": "seaclip",
         **config.record(),
         "classes": class_list,
         "class_weights": weights,
         "init": str(start_from),
-        "fine_tune": resume_from is not None,
-        "augment": augmentation,
+        "fine_tune": config.resume_from is not None,
+        "augment": config.augmentation(),
         "pseudo_labels_sha256": file_sha256(pseudo_labels),
         "cell_labels_sha256": file_sha256(cell_labels) if cell_labels is not None else None,
     }
     with torch_threads(num_threads):
         seed_everything(config.seed)
-        patches, targets = load_labelled_patches(labels, rows, cols, patch_size, reporter)
-        patch_weight = 1.0 + (reviewed_weight - 1.0) * reviewed_mask(labels, reviewed).float()
-        val: tuple[torch.Tensor, torch.Tensor] | None = None
-        if val_files is not None:
-            val_root, val_labels = val_files
-            val_records = scan_images(val_root)
-            val_cells, _ = _match_labels(
-                read_cell_labels(val_labels, class_list),
-                val_records,
-                val_root,
-                rows,
-                cols,
-                str(val_labels),
-            )
-            if not val_cells:
-                raise TrainingError(f"none of the cells in {val_labels} match images in {val_root}")
-            val = load_labelled_patches(val_cells, rows, cols, patch_size)
+        patches, targets = load_labelled_patches(
+            labels.combined, config.rows, config.cols, config.patch_size, reporter
+        )
+        reviewed = reviewed_mask(labels.combined, labels.reviewed).float()
+        patch_weight = 1.0 + (config.reviewed_weight - 1.0) * reviewed
+        val = _validation_patches(val_files, class_list, config) if val_files is not None else None
         model, init_info = initial_model(start_from, class_list, config.backbone)
         place_model(model, run_device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-        state = TrainState(model=model, optimizer=optimizer, config=record)
-        scaler = grad_scaler(run_device)
-        class_weight = torch.tensor(weights, dtype=torch.float32, device=run_device)
-        count = patches.shape[0]
-        steps = max(1, -(-count // batch_size))
-
-        def run_epoch(epoch: int) -> dict[str, Any]:
-            model.train()
-            order = torch.randperm(count)
-            total = 0.0
-            correct = 0
-            for step in range(steps):
-                index = order[step * batch_size : (step + 1) * batch_size]
-                batch = patches[index].to(run_device).float() / 255.0
-                target = targets[index].to(run_device)
-                if augmentation == "flip":
-                    batch = random_flips(batch)
-                elif augmentation == "strong":
-                    batch, _ = strong_whole_image(batch, target[:, None, None])
-                with autocast(run_device):
-                    logits = model(normalize(batch))
-                loss = weighted_cross_entropy(
-                    logits.float(), target, class_weight, patch_weight[index].to(run_device)
-                )
-                optimizer_step(optimizer, scaler, loss)
-                total += loss.item() * index.numel()
-                correct += int((logits.argmax(dim=1) == target).sum())
-                reporter(epoch=epoch, epochs=epochs, step=step + 1, steps=steps, loss=loss.item())
-            record: dict[str, Any] = {"loss": total / count, "train_accuracy": correct / count}
-            if val is not None:
-                record.update(_evaluate(model, *val, class_list, run_device, max(batch_size, 64)))
-            return record
-
+        run = SeaClipEpochs(
+            config=config,
+            classes=class_list,
+            patches=patches,
+            targets=targets,
+            patch_weight=patch_weight,
+            class_weight=torch.tensor(weights, dtype=torch.float32, device=run_device),
+            val=val,
+            model=model,
+            state=TrainState(model=model, optimizer=optimizer, config=record),
+            device=run_device,
+            reporter=reporter,
+        )
         checkpoint = checkpoint_path_for(out)
         started = time.perf_counter()
         run_epochs(
-            state,
-            epochs=epochs,
-            run_epoch=run_epoch,
+            run.state,
+            epochs=config.epochs,
+            run_epoch=run.run_epoch,
             checkpoint=checkpoint,
             resume=resume,
             reporter=reporter,
         )
-        label_counts = Counter(class_list[int(t)] for t in targets)
-        provenance = build_provenance(
-            trainer="seaclip",
-            hyperparameters=record,
-            files=sorted(labels),
-            root=root,
-            state=state,
-            device=run_device,
-            warnings=warnings,
-            extra={
-                **init_info,
-                "pseudo_labels": {"path": str(pseudo_labels), "images": len(pseudo)},
-                "cell_labels": (
-                    {
-                        "path": str(cell_labels),
-                        "cells": sum(len(c) for c in reviewed.values()),
-                        "changed": changed,
-                    }
-                    if cell_labels is not None
-                    else None
-                ),
-                "patches": count,
-                "label_counts": dict(label_counts),
-                "session_wall_s": time.perf_counter() - started,
-            },
+        provenance = _provenance(
+            run, labels, root, (pseudo_labels, cell_labels), init_info, started, warnings
         )
     bundle = new_bundle(
         "seaclip",
         class_list,
-        rows=rows,
-        cols=cols,
-        patch_size=patch_size,
+        rows=config.rows,
+        cols=config.cols,
+        patch_size=config.patch_size,
         inference_path="patch",
         provenance=provenance,
         backbone=model.backbone,
     )
     bundle.model.load_state_dict({k: v.detach().cpu() for k, v in model.state_dict().items()})
     bundle.model.eval()
-    last = state.history[-1] if state.history else {}
+    last = run.state.history[-1] if run.state.history else {}
     bundle.meta.metrics = {k: v for k, v in last.items() if k.startswith("val_")}
     save_bundle(bundle, out)
     checkpoint.unlink(missing_ok=True)
