@@ -265,6 +265,7 @@ class SeaClipEpochs:
         self.steps = max(1, -(-self.patches.shape[0] // self.config.batch_size))
 
     def run_epoch(self, epoch: int) -> dict[str, Any]:
+        """Train on every patch once, then validate; the epoch's record for the history."""
         model, device, batch_size = self.model, self.device, self.config.batch_size
         model.train()
         count = self.patches.shape[0]

@@ -21,6 +21,9 @@ trained, and a fast encoder drifts until every cell looks like its image's class
 how cells are encoded for the templates (``label_features``: at 32-64 px cells the
 whole-image pass mixes neighbouring cells into each cell's feature; encoding each
 cell alone avoids that).
+
+Here: loading the images, one epoch (:class:`SeaFeatsEpochs`) and saving the bundle;
+the pseudo-labelling itself is in :mod:`ml.training.seafeats_labels`.
 """
 
 from __future__ import annotations
@@ -72,6 +75,8 @@ from ml.training.state import TrainState
 # everything over 150 epochs; the weak-supervision bench, at CPU scale and 15 epochs,
 # keeps 94-98 % pseudo-label accuracy at 1e-4 while 1e-3 drifts to the naive labels).
 ENCODER_LR_CAP = 1e-4
+# Sees each epoch's pseudo-labels: (epoch, labels (N, rows, cols), image keys).
+PseudoLabelHook = Callable[[int, torch.Tensor, list[str]], None]
 
 
 @dataclass
@@ -239,7 +244,7 @@ class SeaFeatsEpochs:
     device: torch.device
     reporter: Reporter
     warnings: list[str]
-    pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None
+    pseudo_label_hook: PseudoLabelHook | None = None
     collapse_reported: bool = False
 
     def __post_init__(self) -> None:
@@ -251,6 +256,7 @@ class SeaFeatsEpochs:
         self.steps = max(1, -(-self.data.images.shape[0] // self.config.batch_size))
 
     def run_epoch(self, epoch: int) -> dict[str, Any]:
+        """Label, train and validate once; the epoch's record for the history."""
         pseudo, templates, epoch_record = self.label_cells(epoch)
         epoch_record["loss"] = self.train_batches(epoch, pseudo, templates.to(self.device))
         optimizer = self.state.optimizer
@@ -365,7 +371,7 @@ def _start_run(
     val_files: tuple[Path, Path] | None,
     device: torch.device,
     reporter: Reporter,
-    pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None,
+    pseudo_label_hook: PseudoLabelHook | None,
 ) -> SeaFeatsEpochs:
     """Load the images (and validation set), build the model, optimiser and run record."""
     rows, cols, patch_size = config.rows, config.cols, config.patch_size
@@ -473,7 +479,7 @@ def train_seafeats(
     device: str | None = None,
     progress: ProgressCallback | None = None,
     num_threads: int | None = None,
-    pseudo_label_hook: Callable[[int, torch.Tensor, list[str]], None] | None = None,
+    pseudo_label_hook: PseudoLabelHook | None = None,
     **options: Any,
 ) -> ModelBundle:
     """Train SeaFeats on ``DIR/<Class>/`` images and save the bundle to ``out``.
