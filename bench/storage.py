@@ -194,7 +194,7 @@ def bench_jobs(
         version = add_model_version(session, store, root, survey.project_id, status="active")
 
     def predict(run: int) -> float:
-        process_cache().clear()  # the bundle is fetched from the store every run
+        process_cache(settings).clear()  # the bundle is fetched from the store every run
         job_id = new_job(
             factory,
             survey.project_id,

@@ -42,7 +42,7 @@ def _factory_for_pid(pid: int) -> sessionmaker[Session]:
     from app.db import engine_from_settings, make_sessionmaker
 
     del pid  # the cache key: a forked child must not reuse its parent's engine
-    return make_sessionmaker(engine_from_settings(get_settings()))
+    return make_sessionmaker(engine_from_settings(settings))
 
 
 def session_factory() -> sessionmaker[Session]:

@@ -19,7 +19,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import get_settings
+from app.config import Settings
 from app.db import utcnow
 from app.flows import notify
 from app.flows.evaluation import score_version
@@ -39,6 +39,7 @@ log = logging.getLogger(__name__)
 def on_training_succeeded(
     factory: sessionmaker[Session],
     job_id: int,
+    settings: Settings,
     queue: QueueClient | None = None,
     refresh: bool = True,
 ) -> dict[str, Any] | None:
@@ -50,7 +51,7 @@ def on_training_succeeded(
     evaluation = None
     try:
         with factory() as session:
-            evaluation = _decide(session, job_id, queue, refresh)
+            evaluation = _decide(session, job_id, settings, queue, refresh)
     except Exception:
         log.exception("deciding on the model of training job %s failed", job_id)
     notify.training_finished(factory, job_id, evaluation, queue)
@@ -58,7 +59,7 @@ def on_training_succeeded(
 
 
 def _decide(
-    session: Session, job_id: int, queue: QueueClient | None, refresh: bool
+    session: Session, job_id: int, settings: Settings, queue: QueueClient | None, refresh: bool
 ) -> dict[str, Any] | None:
     job = session.get(Job, job_id)
     if (
@@ -73,7 +74,7 @@ def _decide(
         return None
     policy = retraining.get_policy(session, project.id)
     baseline = registry.active_version_of_kind(session, project.id, version.kind)
-    if baseline is None and get_settings().auto_promote_first_model:
+    if baseline is None and settings.auto_promote_first_model:
         evaluation = {
             "evaluated_at": utcnow().isoformat(),
             "first_model": True,
@@ -82,7 +83,7 @@ def _decide(
             "what_next": "",
         }
     else:
-        evaluation = _score(session, project, policy, version, baseline)
+        evaluation = _score(session, project, settings, policy, version, baseline)
     promoted = evaluation["decision"] == "promoted"
     if promoted:
         version.note = f"promoted automatically: {evaluation['reason']}"
@@ -113,6 +114,7 @@ def _decide(
 def _score(
     session: Session,
     project: Project,
+    settings: Settings,
     policy: RetrainingPolicy,
     version: ModelVersion,
     baseline: ModelVersion | None,
@@ -138,11 +140,11 @@ def _score(
             + ", or promote it by hand",
         )
         return evaluation
-    evaluation["candidate"] = score_version(session, project, version, truth)
+    evaluation["candidate"] = score_version(session, project, version, truth, settings)
     evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
     baseline_f1 = None
     if baseline is not None:
-        evaluation["active"] = score_version(session, project, baseline, truth)
+        evaluation["active"] = score_version(session, project, baseline, truth, settings)
         baseline_f1 = float(evaluation["active"]["f1"])
         baseline.metrics = {
             **(baseline.metrics or {}),

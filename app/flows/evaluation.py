@@ -11,6 +11,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.db import utcnow
 from app.flows.training_data import job_params, project_of, storage
 from app.images.models import Image
@@ -55,13 +56,14 @@ def score_version(
     project: Project,
     version: ModelVersion,
     truth: Truth,
+    settings: Settings,
     handle: JobHandle | None = None,
 ) -> dict[str, Any]:
     """The version's scores on ``truth`` (reviewed cells by image)."""
     predictor = predictors.predictor_for(
-        runnable_members(session, version), project.grid_rows, project.grid_cols
+        runnable_members(session, version), project.grid_rows, project.grid_cols, settings
     )
-    store = storage()
+    store = storage(settings)
     grids = {}
     images = list(session.scalars(select(Image).where(Image.id.in_(list(truth)))))
     for done, image in enumerate(images, start=1):
@@ -90,7 +92,7 @@ def run_evaluate(session: Session, job: Job, handle: JobHandle) -> dict[str, Any
     }
     if cells:
         handle.report(0.0, "loading model", force=True)
-        summary.update(score_version(session, project, version, cells, handle))
+        summary.update(score_version(session, project, version, cells, handle.settings, handle))
     else:
         summary["note"] = "no reviewed cells on images outside the training set; nothing to score"
     version = session.get(ModelVersion, version.id, populate_existing=True) or version

@@ -25,7 +25,7 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     fmt = EXPORTS[name]
     project = exports.export_project(project_of(session, job.project_id))
     shown = serving(session, project.id).version
-    store = storage()
+    store = storage(handle.settings)
     handle.report(0.0, "exporting", force=True)
     pending: list[str] = []
     size = 0

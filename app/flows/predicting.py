@@ -87,8 +87,10 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
     if total == 0:
         return result
     handle.report(0.0, "loading model", f"model version {version.id}", force=True)
-    predictor = predictors.predictor_for(members, project.grid_rows, project.grid_cols)
-    store = storage()
+    predictor = predictors.predictor_for(
+        members, project.grid_rows, project.grid_cols, handle.settings
+    )
+    store = storage(handle.settings)
     done_count = 0
     for batch in _batches(image_ids, PREDICT_BATCH):
         handle.check_cancel()

@@ -24,7 +24,7 @@ from pydantic import BaseModel
 from sqlalchemy import update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.flows import predicting
 from app.flows.training_data import JobInputError, job_params, latest_encoder
 from app.installation import service as installation
@@ -89,11 +89,11 @@ def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -
 
 
 def plan_recipe(
-    session: Session, project_id: int, params: TrainRecipeParams | None = None
+    session: Session, project_id: int, settings: Settings, params: TrainRecipeParams | None = None
 ) -> RecipePlan:
     """What pressing Train with ``params`` will do for the project, step by step, with
     reasons."""
-    clip = installation.clip_weights(get_settings())
+    clip = installation.clip_weights(settings)
     steps = [
         _simclr_step(session, project_id, params or TrainRecipeParams()),
         RecipeStep(
@@ -174,7 +174,7 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     factory, settings = handle.factory, handle.settings
     params = job_params(job, TrainRecipeParams)
     earlier = RecipePlan.model_validate((job.result or {}).get("plan")) if job.result else None
-    plan = earlier or plan_recipe(session, job.project_id, params)
+    plan = earlier or plan_recipe(session, job.project_id, settings, params)
     session.commit()
     todo = [s for s in plan.steps if s.run]
     for index, step in enumerate(todo):
@@ -200,7 +200,7 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
             follow = follow_up_of(spec)
             if follow is not None:
                 # The chain predicts everything at its end; no separate refresh jobs.
-                follow(factory, child.id, refresh=False)
+                follow(factory, child.id, settings, refresh=False)
         _save_plan(factory, job.id, plan)
         if step.state != JobState.succeeded.value:
             child_job = session.get(Job, step.job_id, populate_existing=True)

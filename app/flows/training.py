@@ -15,7 +15,6 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from app.config import get_settings
 from app.flows.training_data import (
     TRAINER_END,
     JobInputError,
@@ -68,8 +67,8 @@ SIMCLR_LR = 1e-3
 def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     params = job_params(job, PretrainParams)
     project = project_of(session, job.project_id)
-    store = storage()
-    with work_dir() as tmp:
+    store = storage(handle.settings)
+    with work_dir(handle.settings) as tmp:
         handle.report(0.0, "preparing data", force=True)
         folder = build_training_folder(
             session,
@@ -98,7 +97,7 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
             out=out,
             config=config,
             progress=training_progress(handle),
-            num_threads=torch_threads(),
+            num_threads=torch_threads(handle.settings),
         )
         handle.report(TRAINER_END, "storing encoder", force=True)
         key, size = registry.store_artefact(store, out)
@@ -123,7 +122,7 @@ def clip_pseudo_labels(
     """Zero-shot CLIP labels for every cell of the folder's images, written to ``out``
     (a cells CSV with ``prob_<group>`` columns) and stored; returns the summary."""
     # Raises WeightsMissing (plain words, how to add them) before any work is done.
-    model_name, pretrained = installation.clip_for_pseudo_labels(get_settings())
+    model_name, pretrained = installation.clip_for_pseudo_labels(handle.settings)
     handle.report(low, "loading CLIP", force=True)
     clip = load_clip(model_name, pretrained)
     prompts = project_prompts(project, folder.classes, prompts_from_dict)
@@ -145,7 +144,7 @@ def clip_pseudo_labels(
         progress=training_progress(handle, low + 0.02, high),
     )
     write_cell_labels(out, to_cell_labels(labels, prompts))
-    key, size = registry.store_artefact(storage(), out)
+    key, size = registry.store_artefact(storage(handle.settings), out)
     return {
         "cells_key": key,
         "size": size,
@@ -160,10 +159,10 @@ def clip_pseudo_labels(
 def run_pseudo_label(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     params = job_params(job, PseudoLabelParams)
     project = project_of(session, job.project_id)
-    with work_dir() as tmp:
+    with work_dir(handle.settings) as tmp:
         handle.report(0.0, "preparing data", force=True)
         folder = build_training_folder(
-            session, storage(), project, Path(tmp) / "data", params.image_ids
+            session, storage(handle.settings), project, Path(tmp) / "data", params.image_ids
         )
         session.commit()
         return clip_pseudo_labels(
@@ -292,8 +291,8 @@ def _train_model(
 ) -> dict[str, Any]:
     """SeaFeats or SeaCLIP training on the project's tagged images (and reviewed cells)."""
     project = project_of(session, job.project_id)
-    store = storage()
-    with work_dir() as tmp_name:
+    store = storage(handle.settings)
+    with work_dir(handle.settings) as tmp_name:
         tmp = Path(tmp_name)
         handle.report(0.0, "preparing data", force=True)
         # Held-out images stay out of every training.
@@ -347,7 +346,7 @@ def _train_model(
             "out": out,
             "cell_labels": folder.cells_csv,
             "progress": training_progress(handle, low),
-            "num_threads": torch_threads(),
+            "num_threads": torch_threads(handle.settings),
         }
         hyper = params.model_dump(mode="json", exclude={"image_ids"}, exclude_none=True)
         hyper.update(init=init_how, rows=project.grid_rows, cols=project.grid_cols)

@@ -15,7 +15,7 @@ from pydantic import BaseModel, ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from app.config import get_settings
+from app.config import Settings
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
 from app.jobs.runner import JobHandle
@@ -34,8 +34,8 @@ class JobInputError(SeagrassError):
     """A job's inputs do not fit the project's current data (fails the job clearly)."""
 
 
-def storage() -> Storage:
-    return get_storage(get_settings())
+def storage(settings: Settings) -> Storage:
+    return get_storage(settings)
 
 
 Params = TypeVar("Params", bound=BaseModel)
@@ -178,15 +178,15 @@ def training_progress(handle: JobHandle, low: float = 0.05, high: float = TRAINE
     return callback
 
 
-def work_dir() -> tempfile.TemporaryDirectory[str]:
+def work_dir(settings: Settings) -> tempfile.TemporaryDirectory[str]:
     """This job's own scratch folder (see ``scratch_root``), removed when it ends."""
-    base = scratch_root(get_settings())
+    base = scratch_root(settings)
     base.mkdir(parents=True, exist_ok=True)
     return tempfile.TemporaryDirectory(prefix="job-", dir=base)
 
 
-def torch_threads() -> int | None:
-    threads = get_settings().worker_torch_threads
+def torch_threads(settings: Settings) -> int | None:
+    threads = settings.worker_torch_threads
     return threads if threads > 0 else None
 
 

@@ -9,7 +9,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.auth.deps import AnnotatorAccess, ViewerAccess
-from app.deps import SessionDep
+from app.config import Settings
+from app.deps import SessionDep, SettingsDep
 from app.errors import ProblemError, problem_responses
 from app.flows.recipe import plan_recipe
 from app.flows.schemas import TrainRead
@@ -39,21 +40,23 @@ def recipe_inputs(session: Session, project_id: int, body: TrainRecipeParams) ->
     return TrainRecipeParams.model_validate(values).model_dump(mode="json", exclude_none=True)
 
 
-def _read(session: Session, project_id: int, body: TrainRecipeParams) -> TrainRead:
+def _read(
+    session: Session, project_id: int, settings: Settings, body: TrainRecipeParams
+) -> TrainRead:
     """The plan for ``body`` (with the policy's settings), and the latest chain."""
     latest = jobs.list_jobs(session, project_id, kinds=[JobKind.train.value], limit=1)
     params = TrainRecipeParams.model_validate(recipe_inputs(session, project_id, body))
     return TrainRead(
-        plan=plan_recipe(session, project_id, params),
+        plan=plan_recipe(session, project_id, settings, params),
         job=JobOut.model_validate(latest[0]) if latest else None,
         serving=serving(session, project_id).describe(),
     )
 
 
 @router.get("")
-def train_plan(access: ViewerAccess, session: SessionDep) -> TrainRead:
+def train_plan(access: ViewerAccess, session: SessionDep, settings: SettingsDep) -> TrainRead:
     """What Train would run now (skipped steps say why), and the latest Train chain."""
-    return _read(session, access.project.id, TrainRecipeParams())
+    return _read(session, access.project.id, settings, TrainRecipeParams())
 
 
 @router.post(
@@ -65,6 +68,7 @@ def train_plan(access: ViewerAccess, session: SessionDep) -> TrainRead:
 def train(
     access: AnnotatorAccess,
     session: SessionDep,
+    settings: SettingsDep,
     queue: QueueDep,
     body: TrainRecipeParams = Body(default_factory=TrainRecipeParams),
 ) -> TrainRead:
@@ -97,4 +101,4 @@ def train(
         raise job_problem(exc) from None
     except QueueUnavailable as exc:
         raise ProblemError(503, exc.detail) from None
-    return _read(session, access.project.id, body)
+    return _read(session, access.project.id, settings, body)

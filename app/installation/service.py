@@ -14,7 +14,7 @@ import torch
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.db import utcnow
 from app.installation.catalog import CATALOG, WeightKind
 from app.installation.models import WorkerHeartbeat
@@ -149,10 +149,12 @@ def forget_worker(session: Session, hostname: str, pid: int) -> None:
     session.commit()
 
 
-def live_workers(session: Session, within_s: float | None = None) -> list[WorkerHeartbeat]:
+def live_workers(
+    session: Session, settings: Settings, within_s: float | None = None
+) -> list[WorkerHeartbeat]:
     """Workers heard from in the last ``within_s`` seconds (default: three heartbeats)."""
     if within_s is None:
-        within_s = 3 * get_settings().worker_heartbeat_s
+        within_s = 3 * settings.worker_heartbeat_s
     cutoff = utcnow() - dt.timedelta(seconds=within_s)
     query = select(WorkerHeartbeat).where(WorkerHeartbeat.seen_at >= cutoff)
     return list(session.scalars(query.order_by(WorkerHeartbeat.worker_id)))
@@ -167,7 +169,9 @@ def by_queue(workers: list[WorkerHeartbeat]) -> dict[str, list[WorkerHeartbeat]]
     return result
 
 
-def live_queues(session: Session, within_s: float | None = None) -> dict[str, list[str]]:
+def live_queues(
+    session: Session, settings: Settings, within_s: float | None = None
+) -> dict[str, list[str]]:
     """Queue name -> ids of the live workers that consume it."""
-    grouped = by_queue(live_workers(session, within_s))
+    grouped = by_queue(live_workers(session, settings, within_s))
     return {name: [w.worker_id for w in workers] for name, workers in grouped.items()}

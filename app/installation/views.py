@@ -42,7 +42,7 @@ def capabilities(user: CurrentUser, session: SessionDep, settings: SettingsDep) 
                 WorkerRead(name=w.worker_id, device=w.device, seen_at=w.seen_at) for w in workers
             ],
         )
-        for name, workers in service.by_queue(service.live_workers(session)).items()
+        for name, workers in service.by_queue(service.live_workers(session, settings)).items()
     }
     return CapabilitiesRead(
         clip=_weights(service.clip_weights(settings), user),

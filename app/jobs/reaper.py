@@ -12,7 +12,7 @@ from typing import Any
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.db import utcnow
 from app.jobs.models import Job, JobState
 
@@ -107,7 +107,7 @@ def install_reaper(app: Any) -> None:
         with lock:
             users[0] += 1
             if not running:
-                reaper = Reaper(app.state.sessionmaker, get_settings())
+                reaper = Reaper(app.state.sessionmaker, app.state.settings)
                 app.state.job_reaper = reaper
                 running.append(reaper)
                 reaper.start()

@@ -347,7 +347,7 @@ def run_task(
     state = run_job(factory, payload.job_id, runner_of(spec), settings)
     follow = follow_up_of(spec)
     if follow is not None:
-        follow(factory, payload.job_id)
+        follow(factory, payload.job_id, settings)
     return state
 
 

@@ -20,7 +20,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from types import EllipsisType
 
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.modelversions.models import ModelVersion
 from app.storage import Storage, get_storage
 from ml.bundle import file_sha256, load_bundle
@@ -170,9 +170,8 @@ _PROCESS_LOCK = threading.Lock()
 PROCESS_CACHE_SIZE = 2
 
 
-def process_cache() -> PredictorCache:
+def process_cache(settings: Settings) -> PredictorCache:
     """This process's cache for jobs (workers), one per store, made on first use."""
-    settings = get_settings()
     where = settings.storage_url or str(settings.storage_dir.resolve())
     with _PROCESS_LOCK:
         cache = _PROCESS_CACHES.get(where)
@@ -186,6 +185,8 @@ def process_cache() -> PredictorCache:
         return cache
 
 
-def predictor_for(members: Sequence[ModelVersion], rows: int, cols: int) -> Predictor:
+def predictor_for(
+    members: Sequence[ModelVersion], rows: int, cols: int, settings: Settings
+) -> Predictor:
     """A loaded Predictor for ``members`` (see ``app.serving.service.members_of``)."""
-    return process_cache().get(tuple(BundleRef.of(m) for m in members), rows, cols)
+    return process_cache(settings).get(tuple(BundleRef.of(m) for m in members), rows, cols)

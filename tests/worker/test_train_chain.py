@@ -113,7 +113,7 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
 ) -> None:
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=3, name="No CLIP")
-        plan = plan_recipe(session, survey.project_id)
+        plan = plan_recipe(session, survey.project_id, get_settings())
     before = {s.step: s for s in plan.steps}
     # Said before it starts, in plain words, with how to add the weights.
     assert not before["seaclip"].run and before["seaclip"].why.startswith("skipped: ")
@@ -142,7 +142,7 @@ def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_mode
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=4, name="CLIP")
         asked = TrainRecipeParams.model_validate(WITH_SIMCLR)
-        steps = plan_recipe(session, survey.project_id, asked).steps
+        steps = plan_recipe(session, survey.project_id, get_settings(), asked).steps
         assert all(s.run for s in steps), steps
     chain = _train(stack, worker, survey.project_id, WITH_SIMCLR)
     steps = _steps(chain)

@@ -47,7 +47,7 @@ def test_live_queues_follow_heartbeats(api: Api) -> None:
     assert all(queue["live"] for queue in queues.values())
     with api.app.state.sessionmaker() as session:
         service.forget_worker(session, "gpu@lab", 11)
-        assert service.live_queues(session)["train"] == []
+        assert service.live_queues(session, api.app.state.settings)["train"] == []
     queues = api.client.get("/api/v1/capabilities", headers=headers).json()["queues"]
     assert queues["train"] == {"live": False, "workers": []}
 

@@ -71,7 +71,9 @@ def test_asking_for_simclr_or_a_random_init_backbone_plans_the_pretraining(
     assert inputs["simclr"]["colour_jitter"] == 0.8
     with jobs_env.api.app.state.sessionmaker() as session:
         resnet = TrainRecipeParams.model_validate({"seafeats": {"backbone": "resnet18"}})
-        plan = plan_recipe(session, jobs_env.survey.project_id, resnet)
+        plan = plan_recipe(
+            session, jobs_env.survey.project_id, jobs_env.api.app.state.settings, resnet
+        )
     assert plan.steps[0].run  # ResNet-18 has no packaged ImageNet weights: SimCLR pays
     assert resnet.simclr.backbone == "resnet18"
 

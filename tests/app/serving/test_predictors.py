@@ -65,7 +65,7 @@ def test_workers_build_predictors_from_the_predict_settings(
         monkeypatch.setenv(f"SEAGRASS_{name.upper()}", str(value).lower())
     get_settings.cache_clear()
     api_cache = _cache(tmp_path, **changed)
-    assert predictors.process_cache().config == api_cache.config
+    assert predictors.process_cache(get_settings()).config == api_cache.config
     assert api_cache.config != default
 
 

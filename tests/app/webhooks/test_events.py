@@ -155,7 +155,10 @@ def _training(env: JobsEnv, state: str, result: dict[str, Any] | None, error: st
 def test_a_failed_training_tells_its_outcome(env: JobsEnv) -> None:
     hook_id = _hook(env, "training.finished", "model.promoted")
     job_id = _training(env, "failed", None, "RuntimeError: out of memory")
-    assert on_training_succeeded(env.api.app.state.sessionmaker, job_id, _queue(env)) is None
+    assert (
+        on_training_succeeded(env.api.app.state.sessionmaker, job_id, get_settings(), _queue(env))
+        is None
+    )
     [body] = _sent(env, hook_id)
     assert body["event"] == "training.finished"
     assert body["data"]["state"] == "failed" and body["data"]["decision"] is None
@@ -172,7 +175,7 @@ def test_a_first_model_is_promoted_and_both_events_are_sent(env: JobsEnv, tmp_pa
             session, env.api.app.state.storage, tmp_path, env.survey.project_id
         )
     job_id = _training(env, "succeeded", {"model_version_id": version.id})
-    evaluation = on_training_succeeded(factory, job_id, _queue(env))
+    evaluation = on_training_succeeded(factory, job_id, get_settings(), _queue(env))
     assert evaluation is not None and evaluation["decision"] == "promoted"
     finished, promoted = _sent(env, both)
     assert finished["event"] == "training.finished"
