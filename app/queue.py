@@ -34,7 +34,7 @@ from kombu.transport import filesystem as _filesystem
 from kombu.utils.encoding import str_to_bytes
 from kombu.utils.json import dumps
 
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.jobs.kinds import JOB_KINDS
 
 log = logging.getLogger(__name__)
@@ -257,5 +257,5 @@ def _client_for(settings: Settings) -> QueueClient:
     )
 
 
-def get_queue_client(settings: Settings | None = None) -> QueueClient:
-    return _client_for(settings or get_settings())
+def get_queue_client(settings: Settings) -> QueueClient:
+    return _client_for(settings)

@@ -54,7 +54,7 @@ def on_training_succeeded(
             evaluation = _decide(session, job_id, settings, queue, refresh)
     except Exception:
         log.exception("deciding on the model of training job %s failed", job_id)
-    notify.training_finished(factory, job_id, evaluation, queue)
+    notify.training_finished(factory, job_id, evaluation, settings, queue)
     return evaluation
 
 
@@ -103,7 +103,9 @@ def _decide(
     if promoted:
         summary["auto_promoted"] = True
     if promoted and refresh:
-        predict_ids = refresh_predictions(session, project.id, job.created_by, queue=queue)
+        predict_ids = refresh_predictions(
+            session, project.id, job.created_by, settings, queue=queue
+        )
         if predict_ids:
             summary["predict_job_ids"] = predict_ids
     job.result = {**(job.result or {}), **summary}

@@ -48,5 +48,5 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
         "filename": f"project-{project.id}-{fmt.filename}",
         "media_type": fmt.media_type,
     }
-    notify.export_ready(session, job, result)
+    notify.export_ready(session, job, result, handle.settings)
     return result

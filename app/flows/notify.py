@@ -19,7 +19,7 @@ from typing import Any
 from sqlalchemy.orm import Session, sessionmaker
 
 from app import queue as queues
-from app.config import Settings, get_settings
+from app.config import Settings
 from app.db import utcnow
 from app.errors import ProblemError
 from app.jobs.models import FINISHED_STATES, Job, JobState
@@ -34,10 +34,14 @@ DELIVER_TASK = "seagrass.deliver_webhook"
 
 
 def links(
-    project_id: int, *, job_id: int | None = None, version_id: int | None = None
+    project_id: int,
+    settings: Settings,
+    *,
+    job_id: int | None = None,
+    version_id: int | None = None,
 ) -> dict[str, str]:
     """Addresses under the public URL (SEAGRASS_PUBLIC_URL) of what an event is about."""
-    base = get_settings().base_url()
+    base = settings.base_url()
     api = f"{base}/api/v1/projects/{project_id}"
     found = {"project": f"{base}/#/p/{project_id}/gallery"}
     if job_id is not None:
@@ -54,6 +58,7 @@ def notify(
     event: WebhookEvent,
     data: dict[str, Any],
     found_links: dict[str, str],
+    settings: Settings,
     *,
     after_job_id: int | None = None,
     queue: QueueClient | None = None,
@@ -65,7 +70,7 @@ def notify(
         if not hooks:
             return []
         body = webhooks.event_body(event, project_id, data, found_links)
-        kept = get_settings().webhook_deliveries_kept
+        kept = settings.webhook_deliveries_kept
         deliveries = [
             webhooks.record_delivery(session, hook, event, body, kept, after_job_id)
             for hook in hooks
@@ -75,11 +80,13 @@ def notify(
         session.rollback()
         log.exception("webhook event %s of project %s was not recorded", event, project_id)
         return []
-    _enqueue(session, queue, deliveries)
+    _enqueue(session, settings, queue, deliveries)
     return [d.id for d in deliveries]
 
 
-def send_test(session: Session, hook: Webhook, queue: QueueClient | None = None) -> WebhookDelivery:
+def send_test(
+    session: Session, hook: Webhook, settings: Settings, queue: QueueClient | None = None
+) -> WebhookDelivery:
     """Queue a ``ping`` to ``hook`` alone (409 when it is paused, 503 without a broker)."""
     if not hook.active:
         raise ProblemError(409, "this webhook is paused; resume it before sending a test")
@@ -87,21 +94,24 @@ def send_test(session: Session, hook: Webhook, queue: QueueClient | None = None)
         WebhookEvent.ping,
         hook.project_id,
         {"webhook_id": hook.id, "message": "a test delivery from Seagrass"},
-        links(hook.project_id),
+        links(hook.project_id, settings),
     )
-    kept = get_settings().webhook_deliveries_kept
+    kept = settings.webhook_deliveries_kept
     delivery = webhooks.record_delivery(session, hook, WebhookEvent.ping, body, kept)
     session.commit()
-    _enqueue(session, queue, [delivery])
+    _enqueue(session, settings, queue, [delivery])
     if delivery.status == "skipped":
         raise ProblemError(503, delivery.error)
     return delivery
 
 
 def _enqueue(
-    session: Session, queue: QueueClient | None, deliveries: Sequence[WebhookDelivery]
+    session: Session,
+    settings: Settings,
+    queue: QueueClient | None,
+    deliveries: Sequence[WebhookDelivery],
 ) -> None:
-    client = queue or queues.get_queue_client()
+    client = queue or queues.get_queue_client(settings)
     down: QueueUnavailable | None = None
     for delivery in deliveries:
         if down is None:
@@ -118,7 +128,9 @@ def _enqueue(
 # ------------------------------------------------------------------ the events
 
 
-def images_predicted(session: Session, job: Job, result: dict[str, Any]) -> list[int]:
+def images_predicted(
+    session: Session, job: Job, result: dict[str, Any], settings: Settings
+) -> list[int]:
     data = {
         "job_id": job.id,
         "model_version_id": result.get("model_version_id"),
@@ -126,23 +138,37 @@ def images_predicted(session: Session, job: Job, result: dict[str, Any]) -> list
         "skipped_existing": result.get("skipped_existing", 0),
         "failed": len(result.get("failed", [])),
     }
-    found = links(job.project_id, job_id=job.id)
+    found = links(job.project_id, settings, job_id=job.id)
     return notify(
-        session, job.project_id, WebhookEvent.images_predicted, data, found, after_job_id=job.id
+        session,
+        job.project_id,
+        WebhookEvent.images_predicted,
+        data,
+        found,
+        settings,
+        after_job_id=job.id,
     )
 
 
-def export_ready(session: Session, job: Job, result: dict[str, Any]) -> list[int]:
+def export_ready(
+    session: Session, job: Job, result: dict[str, Any], settings: Settings
+) -> list[int]:
     data = {
         "job_id": job.id,
         "format": result.get("format"),
         "filename": result.get("filename"),
         "size": result.get("size"),
     }
-    found = links(job.project_id, job_id=job.id)
+    found = links(job.project_id, settings, job_id=job.id)
     found["file"] = f"{found['job']}/file"
     return notify(
-        session, job.project_id, WebhookEvent.export_ready, data, found, after_job_id=job.id
+        session,
+        job.project_id,
+        WebhookEvent.export_ready,
+        data,
+        found,
+        settings,
+        after_job_id=job.id,
     )
 
 
@@ -151,6 +177,7 @@ def model_promoted(
     version: ModelVersion,
     how: str,
     user_id: int | None,
+    settings: Settings,
     queue: QueueClient | None = None,
 ) -> list[int]:
     """``how``: "by hand", "automatically" (after a training) or "rollback"."""
@@ -160,9 +187,9 @@ def model_promoted(
         "how": how,
         "user_id": user_id,
     }
-    found = links(version.project_id, version_id=version.id)
+    found = links(version.project_id, settings, version_id=version.id)
     return notify(
-        session, version.project_id, WebhookEvent.model_promoted, data, found, queue=queue
+        session, version.project_id, WebhookEvent.model_promoted, data, found, settings, queue=queue
     )
 
 
@@ -170,6 +197,7 @@ def training_finished(
     factory: sessionmaker[Session],
     job_id: int,
     evaluation: dict[str, Any] | None,
+    settings: Settings,
     queue: QueueClient | None = None,
 ) -> list[int]:
     """A training job ended: its outcome, and the promotion when it won one. Never raises."""
@@ -190,13 +218,19 @@ def training_finished(
                 "reason": (evaluation or {}).get("reason"),
                 "what_next": (evaluation or {}).get("what_next"),
             }
-            found = links(job.project_id, job_id=job.id, version_id=version_id)
+            found = links(job.project_id, settings, job_id=job.id, version_id=version_id)
             ids = notify(
-                session, job.project_id, WebhookEvent.training_finished, data, found, queue=queue
+                session,
+                job.project_id,
+                WebhookEvent.training_finished,
+                data,
+                found,
+                settings,
+                queue=queue,
             )
             version = session.get(ModelVersion, version_id) if version_id else None
             if version is not None and data["decision"] == "promoted":
-                ids += model_promoted(session, version, "automatically", None, queue)
+                ids += model_promoted(session, version, "automatically", None, settings, queue)
             return ids
     except Exception:
         log.exception("the webhooks of training job %s were not told", job_id)

@@ -18,6 +18,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.auth.models import User
+from app.config import Settings
 from app.errors import ProblemError
 from app.flows.retrain_trigger import on_labels_changed
 from app.images.models import Image
@@ -200,6 +201,7 @@ def import_points(
     filename: str,
     data: bytes,
     raw_mapping: Mapping[str, LabelValue | None],
+    settings: Settings,
     *,
     coordinates: Coordinates = "auto",
     replace_reviewed: bool = False,
@@ -237,7 +239,7 @@ def import_points(
             "cells of these images changed while the import ran; nothing was stored, "
             "import the file again",
         ) from None
-    started = on_labels_changed(session, project, user.id) if written.stored else {}
+    started = on_labels_changed(session, project, settings, user.id) if written.stored else {}
     remembered = point_records.remembered_mapping(session, project.id)
     base = _file_read(project, filename, read, _codes(project, read, mapping, remembered))
     return PointImportResult(

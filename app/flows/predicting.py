@@ -12,6 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import queue as queues
+from app.config import Settings
 from app.flows import notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.images.models import Image
@@ -120,7 +121,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
             f"{done_count}/{total} images",
         )
     result["predicted"] = done_count
-    notify.images_predicted(session, job, result)
+    notify.images_predicted(session, job, result, handle.settings)
     return result
 
 
@@ -138,6 +139,7 @@ def refresh_predictions(
     session: Session,
     project_id: int,
     user_id: int | None,
+    settings: Settings,
     image_ids: Sequence[int] | None = None,
     queue: QueueClient | None = None,
 ) -> list[int]:
@@ -154,7 +156,7 @@ def refresh_predictions(
         try:
             job = jobs.submit_job(
                 session,
-                queue or queues.get_queue_client(),
+                queue or queues.get_queue_client(settings),
                 project_id=project_id,
                 kind=JobKind.predict.value,
                 inputs=predict_inputs(version_id, image_ids),
@@ -174,9 +176,10 @@ def on_images_uploaded(
     project_id: int,
     image_ids: Sequence[int],
     user_id: int | None,
+    settings: Settings,
     queue: QueueClient | None = None,
 ) -> list[int]:
     """After an upload: predict the new images with what serves the project."""
     if not image_ids:
         return []
-    return refresh_predictions(session, project_id, user_id, image_ids, queue)
+    return refresh_predictions(session, project_id, user_id, settings, image_ids, queue)

@@ -8,33 +8,42 @@ from collections.abc import Sequence
 
 from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.flows import notify
 from app.flows.predicting import refresh_predictions
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
 
 
-def promote(session: Session, version: ModelVersion, user_id: int | None) -> ModelVersion:
+def promote(
+    session: Session, version: ModelVersion, user_id: int | None, settings: Settings
+) -> ModelVersion:
     promoted = registry.promote(session, version, user_id)
-    refresh_predictions(session, promoted.project_id, user_id)
-    notify.model_promoted(session, promoted, "by hand", user_id)
+    refresh_predictions(session, promoted.project_id, user_id, settings)
+    notify.model_promoted(session, promoted, "by hand", user_id, settings)
     return promoted
 
 
-def rollback(session: Session, project_id: int, kind: str, user_id: int | None) -> ModelVersion:
+def rollback(
+    session: Session, project_id: int, kind: str, user_id: int | None, settings: Settings
+) -> ModelVersion:
     restored = registry.rollback(session, project_id, kind, user_id)
-    refresh_predictions(session, project_id, user_id)
-    notify.model_promoted(session, restored, "rollback", user_id)
+    refresh_predictions(session, project_id, user_id, settings)
+    notify.model_promoted(session, restored, "rollback", user_id, settings)
     return restored
 
 
 def create_ensemble(
-    session: Session, project_id: int, component_ids: Sequence[int], user_id: int | None
+    session: Session,
+    project_id: int,
+    component_ids: Sequence[int],
+    user_id: int | None,
+    settings: Settings,
 ) -> ModelVersion:
     """A candidate ensemble; it serves once promoted (or when it is the pair that the
     active SeaFeats and SeaCLIP form), so predictions follow only then."""
     ensemble = registry.create_ensemble(session, project_id, component_ids, user_id)
-    refresh_predictions(session, project_id, user_id)
+    refresh_predictions(session, project_id, user_id, settings)
     return ensemble
 
 

@@ -11,6 +11,7 @@ import logging
 
 from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.db import utcnow
 from app.jobs import service as jobs
 from app.projects.models import Project
@@ -21,13 +22,14 @@ from app.retraining.service import TRAIN_KINDS, check_train_params, get_policy, 
 log = logging.getLogger(__name__)
 
 
-def default_queue() -> QueueClient:
-    return get_queue_client()
+def default_queue(settings: Settings) -> QueueClient:
+    return get_queue_client(settings)
 
 
 def evaluate_trigger(
     session: Session,
     project: Project,
+    settings: Settings,
     queue: QueueClient | None = None,
     user_id: int | None = None,
 ) -> dict[str, int]:
@@ -45,7 +47,7 @@ def evaluate_trigger(
         try:
             job = jobs.submit_job(
                 session,
-                queue or default_queue(),
+                queue or default_queue(settings),
                 project_id=project.id,
                 kind=TRAIN_KINDS[status.kind],
                 inputs=inputs[status.kind],
@@ -73,13 +75,14 @@ def evaluate_trigger(
 def on_labels_changed(
     session: Session,
     project: Project,
+    settings: Settings,
     user_id: int | None = None,
     queue: QueueClient | None = None,
 ) -> dict[str, int]:
     """Hook after a committed label or cell change; returns {kind: job id} of the
     trainings it started, so the save can say so. Never fails the label write."""
     try:
-        return evaluate_trigger(session, project, queue, user_id=user_id)
+        return evaluate_trigger(session, project, settings, queue, user_id=user_id)
     except Exception:
         session.rollback()
         log.exception("retraining trigger for project %s failed", project.id)

@@ -112,7 +112,7 @@ async def upload_images(
     # New images are predicted in the background by what serves the project.
     stored = [f.image_id for f in result.files if f.status == "stored" and f.image_id]
     await anyio.to_thread.run_sync(
-        on_images_uploaded, session, access.project.id, stored, access.user.id
+        on_images_uploaded, session, access.project.id, stored, access.user.id, settings
     )
     return result
 

@@ -63,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
                 session, get_storage(settings), project, user, root,
                 limits=limits, overwrite_labels=args.overwrite_labels,
             )  # fmt: skip
-            after_import(session, project, user, report)
+            after_import(session, project, user, report, settings)
     finally:
         engine.dispose()
     for entry in report.files:

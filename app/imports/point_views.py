@@ -20,7 +20,7 @@ from starlette.requests import ClientDisconnect
 
 from app import multipart
 from app.auth.deps import AnnotatorAccess
-from app.deps import SessionDep
+from app.deps import SessionDep, SettingsDep
 from app.errors import problem_responses
 from app.flows import point_import
 from app.imports.point_schemas import PointFileRead, PointImportResult
@@ -188,6 +188,7 @@ async def import_points(
     request: Request,
     access: AnnotatorAccess,
     session: SessionDep,
+    settings: SettingsDep,
     coordinates: Coordinates = COORDINATES_QUERY,
     replace_reviewed: bool = Query(
         False, description="overwrite cells a reviewer already labelled (default: keep them)"
@@ -206,6 +207,7 @@ async def import_points(
                 _filename(part),
                 bytes(part.content),
                 mapping,
+                settings,
                 coordinates=coordinates,
                 replace_reviewed=replace_reviewed,
             )

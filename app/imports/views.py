@@ -167,5 +167,7 @@ async def import_archive(
                 )
             except ArchiveError as exc:
                 raise HTTPException(exc.status, str(exc)) from None
-    await anyio.to_thread.run_sync(after_import, session, access.project, access.user, report)
+    await anyio.to_thread.run_sync(
+        after_import, session, access.project, access.user, report, settings
+    )
     return _result(report)

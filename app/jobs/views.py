@@ -38,7 +38,7 @@ SSE_RETRY_S = 2
 def queue_client(request: Request) -> QueueClient:
     """The app's queue client (tests and ``create_app`` may set ``app.state.queue``)."""
     client = getattr(request.app.state, "queue", None)
-    return client if client is not None else get_queue_client()
+    return client if client is not None else get_queue_client(request.app.state.settings)
 
 
 QueueDep = Annotated[QueueClient, Depends(queue_client)]

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Query, Response
 
 from app.auth.deps import AnnotatorAccess, CurrentUser
 from app.auth.models import Role
-from app.deps import MAX_DB_ID, DbId, SessionDep
+from app.deps import MAX_DB_ID, DbId, SessionDep, SettingsDep
 from app.errors import problem_responses
 from app.flows.retrain_trigger import on_labels_changed
 from app.images.service import image_access
@@ -37,20 +37,23 @@ def set_label(
     body: ImageLabelWrite,
     user: CurrentUser,
     session: SessionDep,
+    settings: SettingsDep,
 ) -> ImageLabelRead:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.set_image_label(session, access.project, image, body.label, user)
     session.commit()
-    on_labels_changed(session, access.project, user.id)
+    on_labels_changed(session, access.project, settings, user.id)
     return out
 
 
 @router.delete("/images/{image_id}/label", status_code=204, response_class=Response)
-def clear_label(image_id: DbId, user: CurrentUser, session: SessionDep) -> Response:
+def clear_label(
+    image_id: DbId, user: CurrentUser, session: SessionDep, settings: SettingsDep
+) -> Response:
     image, access = image_access(session, user, image_id, Role.annotator)
     service.set_image_label(session, access.project, image, None, user)
     session.commit()
-    on_labels_changed(session, access.project, user.id)
+    on_labels_changed(session, access.project, settings, user.id)
     return Response(status_code=204)
 
 
@@ -59,12 +62,13 @@ def bulk_labels(
     body: BulkImageLabels,
     access: AnnotatorAccess,
     session: SessionDep,
+    settings: SettingsDep,
 ) -> BulkImageLabelsResult:
     out = service.bulk_image_labels(
         session, access.project, body.items, access.user, only_unlabelled=body.only_unlabelled
     )
     session.commit()
-    on_labels_changed(session, access.project, access.user.id)
+    on_labels_changed(session, access.project, settings, access.user.id)
     return out
 
 
@@ -84,10 +88,11 @@ def put_cells(
     body: CellsWrite,
     user: CurrentUser,
     session: SessionDep,
+    settings: SettingsDep,
 ) -> CellsWritten:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.write_cells(session, access.project, image, body, user)
-    started = on_labels_changed(session, access.project, user.id)
+    started = on_labels_changed(session, access.project, settings, user.id)
     return CellsWritten(**out.model_dump(), trainings_started=started)
 
 

@@ -6,7 +6,7 @@ from fastapi import APIRouter, Query, Response
 from fastapi.responses import FileResponse, StreamingResponse
 
 from app.auth.deps import AdminAccess, ViewerAccess
-from app.deps import DbId, SessionDep, StorageDep
+from app.deps import DbId, SessionDep, SettingsDep, StorageDep
 from app.errors import ProblemError, problem_responses
 from app.flows import promotion
 from app.images.ranges import object_chunks
@@ -86,21 +86,29 @@ def download_onnx(
 
 
 @router.post("/{version_id}/promote", responses=problem_responses(404))
-def promote(version_id: DbId, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
+def promote(
+    version_id: DbId, access: AdminAccess, session: SessionDep, settings: SettingsDep
+) -> ModelVersionOut:
     """Make this version the project's active model of its kind (the previous is retired)
     and refresh the stored predictions to what serves now."""
     try:
         version = service.get_version(session, access.project.id, version_id)
-        return ModelVersionOut.model_validate(promotion.promote(session, version, access.user.id))
+        return ModelVersionOut.model_validate(
+            promotion.promote(session, version, access.user.id, settings)
+        )
     except service.RegistryError as exc:
         raise _problem(exc) from None
 
 
 @router.post("/rollback", responses=problem_responses(409))
-def rollback(body: RollbackRequest, access: AdminAccess, session: SessionDep) -> ModelVersionOut:
+def rollback(
+    body: RollbackRequest, access: AdminAccess, session: SessionDep, settings: SettingsDep
+) -> ModelVersionOut:
     """Retire the active version of ``kind`` and reactivate the one promoted before it."""
     try:
-        version = promotion.rollback(session, access.project.id, body.kind.value, access.user.id)
+        version = promotion.rollback(
+            session, access.project.id, body.kind.value, access.user.id, settings
+        )
         return ModelVersionOut.model_validate(version)
     except service.RegistryError as exc:
         raise _problem(exc) from None
@@ -111,11 +119,12 @@ def create_ensemble(
     body: EnsembleRequest,
     access: AdminAccess,
     session: SessionDep,
+    settings: SettingsDep,
 ) -> ModelVersionOut:
     """A candidate ensemble of existing versions (standardised logits averaged)."""
     try:
         version = promotion.create_ensemble(
-            session, access.project.id, body.component_ids, access.user.id
+            session, access.project.id, body.component_ids, access.user.id, settings
         )
         return ModelVersionOut.model_validate(version)
     except service.RegistryError as exc:

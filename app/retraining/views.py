@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.auth.deps import AdminAccess, ViewerAccess
-from app.deps import SessionDep
+from app.deps import SessionDep, SettingsDep
 from app.errors import ProblemError, problem_responses
 from app.flows.retrain_trigger import on_labels_changed
 from app.jobs.views import QueueDep
@@ -31,6 +31,7 @@ def put_policy(
     body: PolicyWrite,
     access: AdminAccess,
     session: SessionDep,
+    settings: SettingsDep,
     queue: QueueDep,
 ) -> PolicyRead:
     """Change the policy (fields left out keep their value); in auto mode the trigger
@@ -39,5 +40,5 @@ def put_policy(
         service.update_policy(session, access.project, body, access.user.id)
     except service.PolicyError as exc:
         raise ProblemError(422, exc.detail) from None
-    on_labels_changed(session, access.project, access.user.id, queue)
+    on_labels_changed(session, access.project, settings, access.user.id, queue)
     return service.policy_read(session, access.project)

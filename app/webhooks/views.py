@@ -81,11 +81,11 @@ def rotate_secret(hook_id: DbId, access: AdminAccess, session: SessionDep) -> We
 
 @router.post("/{hook_id}/test", status_code=202, responses=problem_responses(409, 503))
 def test_webhook(
-    hook_id: DbId, access: AdminAccess, session: SessionDep, queue: QueueDep
+    hook_id: DbId, access: AdminAccess, session: SessionDep, settings: SettingsDep, queue: QueueDep
 ) -> DeliveryRead:
     """Queue a ``ping`` delivery to this hook; its log shows how the receiver answered."""
     hook = service.get_hook(session, access.project.id, hook_id)
-    return DeliveryRead.model_validate(send_test(session, hook, queue))
+    return DeliveryRead.model_validate(send_test(session, hook, settings, queue))
 
 
 @router.delete("/{hook_id}", status_code=204, response_class=Response)

@@ -166,7 +166,9 @@ def test_train_with_tiny_clip_serves_the_ensemble_and_new_photos_carry_both_mode
         assert image is not None
         image.project_id = survey.project_id
         session.commit()
-        queued = on_images_uploaded(session, survey.project_id, [image.id], None, stack.queue)
+        queued = on_images_uploaded(
+            session, survey.project_id, [image.id], None, stack.queue.settings, stack.queue
+        )
     assert len(queued) == 3
     for job_id in queued:
         done = wait_for(stack.factory, job_id, lambda j: j.state in FINISHED, 60, None, worker)

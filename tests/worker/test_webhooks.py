@@ -68,7 +68,7 @@ def _ping(stack: Stack, hook_id: int) -> int:
     with stack.factory() as session:
         hook = session.get(Webhook, hook_id)
         assert hook is not None
-        return notify.send_test(session, hook, stack.queue).id
+        return notify.send_test(session, hook, stack.queue.settings, stack.queue).id
 
 
 def _finished(stack: Stack, delivery_id: int, worker: WorkerProcess) -> WebhookDelivery:

@@ -140,10 +140,10 @@ def test_upload_hook_queues_prediction_only_with_an_active_model(
     pid, image_ids = jobs_env.survey.project_id, jobs_env.survey.image_ids
     monkeypatch.setattr(queue_module, "get_queue_client", lambda settings=None: api.app.state.queue)
     with api.app.state.sessionmaker() as session:
-        assert on_images_uploaded(session, pid, image_ids, None) == []
+        assert on_images_uploaded(session, pid, image_ids, None, api.app.state.settings) == []
         version = add_model_version(session, api.app.state.storage, tmp_path, pid)
         registry.promote(session, version, None)
-        (job_id,) = on_images_uploaded(session, pid, image_ids, None)
+        (job_id,) = on_images_uploaded(session, pid, image_ids, None, api.app.state.settings)
     job = api.client.get(f"{jobs_env.base}/jobs/{job_id}", headers=jobs_env.owner).json()
     assert job["kind"] == "predict" and job["inputs"]["image_ids"] == image_ids
     assert job["inputs"]["model_version_id"] == version.id

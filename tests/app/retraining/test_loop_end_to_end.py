@@ -49,7 +49,7 @@ def test_correct_retrain_promote_refresh(
     )
     app.state.queue = stack.queue
     # Label writes run the trigger in this process: send to the same embedded broker.
-    monkeypatch.setattr(retrain_trigger, "default_queue", lambda: stack.queue)
+    monkeypatch.setattr(retrain_trigger, "default_queue", lambda settings: stack.queue)
     with app.state.sessionmaker() as session:
         user = auth_service.create_user(
             session, "loop@example.org", "pw-pw-pw-pw", may_create_projects=True

@@ -35,7 +35,7 @@ class FakeQueue:
 def queue(api: Api, monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
     fake = FakeQueue()
     api.app.state.queue = fake  # the policy endpoint's queue
-    monkeypatch.setattr(retrain_trigger, "default_queue", lambda: fake)  # the label hooks'
+    monkeypatch.setattr(retrain_trigger, "default_queue", lambda settings: fake)  # the label hooks'
     return fake
 
 

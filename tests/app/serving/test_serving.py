@@ -61,7 +61,10 @@ def _what_every_consumer_answers(env: JobsEnv) -> dict[str, Any]:
     answers: dict[str, Any] = {}
     with api.app.state.sessionmaker() as session:
         # An identical job still queued from before counts: it is what the hook answers.
-        queued = [session.get(Job, i) for i in on_images_uploaded(session, pid, [image], None)]
+        queued = [
+            session.get(Job, i)
+            for i in on_images_uploaded(session, pid, [image], None, api.app.state.settings)
+        ]
         answers["upload hook"] = sorted(j.inputs["model_version_id"] for j in queued if j)
         answers["predict job"] = predict_version(session, pid, None).id
         user = session.scalars(select(User)).first()

@@ -221,7 +221,7 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
             Settings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=0.2)
         )
         started = time.monotonic()
-        ids = notify.model_promoted(session, version, "by hand", None, dead)
+        ids = notify.model_promoted(session, version, "by hand", None, get_settings(), dead)
         # The broker's timeout is waited out once, not once per hook.
         assert time.monotonic() - started < 2 * 0.2 + 0.5
     assert len(ids) == 3 and _sent(env, paused) == []
@@ -234,8 +234,13 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
 
 def test_an_event_with_no_hooks_queues_nothing(env: JobsEnv) -> None:
     with env.api.app.state.sessionmaker() as session:
-        found = notify.links(env.survey.project_id)
-        assert notify.notify(session, env.survey.project_id, WebhookEvent.ping, {}, found) == []
+        found = notify.links(env.survey.project_id, get_settings())
+        assert (
+            notify.notify(
+                session, env.survey.project_id, WebhookEvent.ping, {}, found, get_settings()
+            )
+            == []
+        )
     assert env.messages() == []
 
 
