@@ -35,7 +35,7 @@ PUBLIC = "https://seagrass.example.org"
 def env(
     jobs_env: JobsEnv, settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> Iterator[JobsEnv]:
-    """The flows read the process settings: point them at this test's files and broker."""
+    """A worker's settings (its environment): this test's files and broker, a public URL."""
     for key, value in {
         "SEAGRASS_DATA_DIR": str(settings.data_dir),
         "SEAGRASS_DATABASE_URL": settings.database_url,
@@ -87,7 +87,7 @@ def test_an_export_tells_its_hooks_once_the_job_succeeded(env: JobsEnv, settings
             user_id=None,
         )
         session.commit()
-    assert run_job(factory, job.id, exporting.run_export, settings) == "succeeded"
+    assert run_job(factory, job.id, exporting.run_export, get_settings()) == "succeeded"
     [body] = _sent(env, wanted)
     assert _sent(env, other) == []
     assert body["event"] == "export.ready" and body["project_id"] == env.survey.project_id
@@ -125,7 +125,7 @@ def test_predicted_images_are_announced_with_their_counts(
             user_id=None,
         )
         session.commit()
-    assert run_job(factory, job.id, predicting.run_predict, settings) == "succeeded"
+    assert run_job(factory, job.id, predicting.run_predict, get_settings()) == "succeeded"
     [body] = _sent(env, hook_id)
     assert body["event"] == "images.predicted"
     assert body["data"] == {
