@@ -44,7 +44,7 @@ from PIL import Image  # noqa: E402
 
 from app import migrate  # noqa: E402
 from app.auth import service as auth_service  # noqa: E402
-from app.config import Settings, get_settings  # noqa: E402
+from app.config import Settings  # noqa: E402
 from app.db import create_db_engine, make_sessionmaker  # noqa: E402
 from app.flows.exporting import run_export  # noqa: E402
 from app.flows.predicting import run_predict  # noqa: E402
@@ -93,17 +93,6 @@ def store_settings(kind: str, root: Path, server: S3Server) -> Settings:
             s3_secret_access_key=env["SEAGRASS_S3_SECRET_ACCESS_KEY"],
         )
     return Settings(**values)
-
-
-def use_settings(settings: Settings) -> None:
-    """Job functions read the process's settings (as a worker does): point them here."""
-    for name, value in settings.model_dump().items():
-        key = f"SEAGRASS_{name.upper()}"
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = str(value)
-    get_settings.cache_clear()
 
 
 def median_of(runs: int, one: Callable[[int], float]) -> tuple[float, list[float]]:
@@ -186,7 +175,6 @@ def new_job(factory: Any, project_id: int, kind: str, inputs: dict[str, Any]) ->
 def bench_jobs(
     settings: Settings, root: Path, images: int, runs: int
 ) -> dict[str, tuple[float, list[float]]]:
-    use_settings(settings)
     factory = make_sessionmaker(create_db_engine(settings.database_url))
     store: Storage = get_storage(settings)
     with factory() as session:
