@@ -5,6 +5,10 @@ read this one class: files and database, the web service and accounts, the job q
 and workers, training switches and the REST inference endpoints. Each field is the
 variable of its name upper-cased behind the prefix (``broker_url`` is
 ``SEAGRASS_BROKER_URL``).
+
+Only a process's entry point calls ``get_settings()``; the rest is handed that one
+object (views: ``SettingsDep``; job runners: ``handle.settings``), so an app made with
+``create_app(settings)`` never mixes in the environment.
 """
 
 from __future__ import annotations

@@ -55,7 +55,7 @@ class JobHandle:
     job_id: int
     attempt: int
     factory: sessionmaker[Session]
-    # The worker's settings, for runners that run further jobs (the Train chain).
+    # The worker's settings: what the job's runner and the flows it calls read.
     settings: Settings
     started: float = field(default_factory=time.monotonic)
     cancelled: threading.Event = field(default_factory=threading.Event)
