@@ -25,7 +25,7 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     fmt = EXPORTS[name]
     project = exports.export_project(project_of(session, job.project_id))
     shown = serving(session, project.id).version
-    store = storage()
+    store = storage(handle.settings)
     handle.report(0.0, "exporting", force=True)
     pending: list[str] = []
     size = 0
@@ -48,5 +48,5 @@ def run_export(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
         "filename": f"project-{project.id}-{fmt.filename}",
         "media_type": fmt.media_type,
     }
-    notify.export_ready(session, job, result)
+    notify.export_ready(session, job, result, handle.settings)
     return result

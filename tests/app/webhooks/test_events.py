@@ -35,7 +35,7 @@ PUBLIC = "https://seagrass.example.org"
 def env(
     jobs_env: JobsEnv, settings: Settings, monkeypatch: pytest.MonkeyPatch
 ) -> Iterator[JobsEnv]:
-    """The flows read the process settings: point them at this test's files and broker."""
+    """A worker's settings (its environment): this test's files and broker, a public URL."""
     for key, value in {
         "SEAGRASS_DATA_DIR": str(settings.data_dir),
         "SEAGRASS_DATABASE_URL": settings.database_url,
@@ -87,7 +87,7 @@ def test_an_export_tells_its_hooks_once_the_job_succeeded(env: JobsEnv, settings
             user_id=None,
         )
         session.commit()
-    assert run_job(factory, job.id, exporting.run_export, settings) == "succeeded"
+    assert run_job(factory, job.id, exporting.run_export, get_settings()) == "succeeded"
     [body] = _sent(env, wanted)
     assert _sent(env, other) == []
     assert body["event"] == "export.ready" and body["project_id"] == env.survey.project_id
@@ -125,7 +125,7 @@ def test_predicted_images_are_announced_with_their_counts(
             user_id=None,
         )
         session.commit()
-    assert run_job(factory, job.id, predicting.run_predict, settings) == "succeeded"
+    assert run_job(factory, job.id, predicting.run_predict, get_settings()) == "succeeded"
     [body] = _sent(env, hook_id)
     assert body["event"] == "images.predicted"
     assert body["data"] == {
@@ -155,7 +155,10 @@ def _training(env: JobsEnv, state: str, result: dict[str, Any] | None, error: st
 def test_a_failed_training_tells_its_outcome(env: JobsEnv) -> None:
     hook_id = _hook(env, "training.finished", "model.promoted")
     job_id = _training(env, "failed", None, "RuntimeError: out of memory")
-    assert on_training_succeeded(env.api.app.state.sessionmaker, job_id, _queue(env)) is None
+    assert (
+        on_training_succeeded(env.api.app.state.sessionmaker, job_id, get_settings(), _queue(env))
+        is None
+    )
     [body] = _sent(env, hook_id)
     assert body["event"] == "training.finished"
     assert body["data"]["state"] == "failed" and body["data"]["decision"] is None
@@ -172,7 +175,7 @@ def test_a_first_model_is_promoted_and_both_events_are_sent(env: JobsEnv, tmp_pa
             session, env.api.app.state.storage, tmp_path, env.survey.project_id
         )
     job_id = _training(env, "succeeded", {"model_version_id": version.id})
-    evaluation = on_training_succeeded(factory, job_id, _queue(env))
+    evaluation = on_training_succeeded(factory, job_id, get_settings(), _queue(env))
     assert evaluation is not None and evaluation["decision"] == "promoted"
     finished, promoted = _sent(env, both)
     assert finished["event"] == "training.finished"
@@ -218,7 +221,7 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
             Settings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=0.2)
         )
         started = time.monotonic()
-        ids = notify.model_promoted(session, version, "by hand", None, dead)
+        ids = notify.model_promoted(session, version, "by hand", None, get_settings(), dead)
         # The broker's timeout is waited out once, not once per hook.
         assert time.monotonic() - started < 2 * 0.2 + 0.5
     assert len(ids) == 3 and _sent(env, paused) == []
@@ -231,8 +234,13 @@ def test_paused_hooks_are_not_told_and_a_dead_broker_breaks_nothing(
 
 def test_an_event_with_no_hooks_queues_nothing(env: JobsEnv) -> None:
     with env.api.app.state.sessionmaker() as session:
-        found = notify.links(env.survey.project_id)
-        assert notify.notify(session, env.survey.project_id, WebhookEvent.ping, {}, found) == []
+        found = notify.links(env.survey.project_id, get_settings())
+        assert (
+            notify.notify(
+                session, env.survey.project_id, WebhookEvent.ping, {}, found, get_settings()
+            )
+            == []
+        )
     assert env.messages() == []
 
 
