@@ -46,7 +46,7 @@ class Live:
 
 def _token(app: FastAPI, email: str) -> dict[str, str]:
     with app.state.sessionmaker() as session:
-        user = auth_service.create_user(session, email, PASSWORD)
+        user = auth_service.create_user(session, email, PASSWORD, may_create_projects=True)
         _, token = auth_service.create_api_token(session, user, "tests")
         session.commit()
     return {"Authorization": f"Bearer {token}"}
