@@ -26,6 +26,7 @@ from app.predictions import views as predictions
 from app.projects import views as projects
 from app.retraining import views as retraining
 from app.review import views as review
+from app.uiconfig import views as uiconfig
 from app.webhooks import views as webhooks
 
 ROUTERS: tuple[APIRouter, ...] = (
@@ -45,6 +46,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     retraining.router,
     flows.router,
     webhooks.router,
+    uiconfig.router,
 )
 
 

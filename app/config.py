@@ -16,6 +16,8 @@ from typing import Any, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from ml.grid import MAX_GRID
+
 MB = 1024 * 1024
 DEFAULT_DATA_DIR = Path("./data")
 
@@ -228,7 +230,7 @@ class Settings(BaseSettings):
     predict_patch_size: int = Field(default=0, ge=-1)
     # One synchronous request's body, and the largest grid a caller may ask for.
     predict_max_bytes: int = Field(default=64 * MB, gt=0)
-    predict_max_grid: int = Field(default=64, ge=1)
+    predict_max_grid: int = Field(default=MAX_GRID, ge=1)
     # Batch jobs: files per upload request, and how long results stay fetchable.
     predict_batch_max_images: int = Field(default=1000, ge=1)
     predict_results_ttl_s: int = Field(default=7 * 24 * 3600, gt=0)

@@ -11,6 +11,10 @@ from dataclasses import asdict, dataclass
 
 from ml.errors import GridError
 
+# The most rows (and columns) a project's grid and a prediction request may have: the
+# service's forms, its project schemas and its /predict setting all read this one.
+MAX_GRID = 64
+
 
 @dataclass(frozen=True, slots=True)
 class Cell:

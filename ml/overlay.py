@@ -1,8 +1,7 @@
 """Draw a prediction over its photo: cells tinted by class, labelled, with a legend.
 
-Colours come from the Okabe-Ito palette, which stays distinguishable with the common
-colour-vision deficiencies. Background cells get only a faint grey tint so the
-seagrass stands out, as in the paper's figures.
+Colours come from the Okabe-Ito palette (``ml.palette``). Background cells get only a
+faint grey tint so the seagrass stands out, as in the paper's figures.
 """
 
 from __future__ import annotations
@@ -12,41 +11,25 @@ from collections.abc import Sequence
 from PIL import Image, ImageDraw, ImageFont
 
 from ml.image_prediction import ImagePrediction
+from ml.palette import (
+    BACKGROUND_HEX,
+    OKABE_ITO_HEX,
+    default_colours,
+    hex_to_rgb,
+    is_background,
+)
 
 RGB = tuple[int, int, int]
 
-# Okabe & Ito (2008), without black (used for text outlines) and yellow (kept last:
-# low contrast on sand).
-OKABE_ITO: tuple[RGB, ...] = (
-    (230, 159, 0),  # orange
-    (86, 180, 233),  # sky blue
-    (0, 158, 115),  # bluish green
-    (213, 94, 0),  # vermillion
-    (0, 114, 178),  # blue
-    (204, 121, 167),  # reddish purple
-    (240, 228, 66),  # yellow
-)
-BACKGROUND_COLOUR: RGB = (128, 128, 128)
-BACKGROUND_NAMES = frozenset({"background", "bg", "none", "other"})
+OKABE_ITO: tuple[RGB, ...] = tuple(hex_to_rgb(colour) for colour in OKABE_ITO_HEX)
+BACKGROUND_COLOUR: RGB = hex_to_rgb(BACKGROUND_HEX)
 # Overlays of small photos are upscaled so the cell text stays readable.
 MIN_OVERLAY_WIDTH = 640
 
 
-def is_background(name: str) -> bool:
-    return name.strip().lower() in BACKGROUND_NAMES
-
-
 def default_palette(classes: Sequence[str]) -> list[RGB]:
     """Grey for background classes, Okabe-Ito colours in order for the others."""
-    colours: list[RGB] = []
-    next_colour = 0
-    for name in classes:
-        if is_background(name):
-            colours.append(BACKGROUND_COLOUR)
-        else:
-            colours.append(OKABE_ITO[next_colour % len(OKABE_ITO)])
-            next_colour += 1
-    return colours
+    return [hex_to_rgb(colour) for colour in default_colours(classes)]
 
 
 def short_names(classes: Sequence[str]) -> list[str]:

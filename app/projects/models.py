@@ -9,32 +9,19 @@ from sqlalchemy import JSON, Boolean, ForeignKey, Integer, String, false
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
+from ml.classes import DEFAULT_CLASSES as ML_DEFAULT_CLASSES
+from ml.clip.prompts import BACKGROUND_PROMPTS, SEAGRASS_PROMPTS
+from ml.palette import default_colours
 
-# Okabe-Ito colour-blind-safe palette; Background gets the neutral grey.
-OKABE_ITO = ["#999999", "#E69F00", "#56B4E9", "#009E73", "#F0E442", "#0072B2", "#D55E00"]
+# The library's default classes with their palette colours, and its default CLIP prompts
+# in the form a project stores them.
 DEFAULT_CLASSES: list[dict[str, str]] = [
-    {"name": "Background", "colour": "#999999"},
-    {"name": "Ferny", "colour": "#E69F00"},
-    {"name": "Rounded", "colour": "#56B4E9"},
-    {"name": "Strappy", "colour": "#009E73"},
+    {"name": name, "colour": colour}
+    for name, colour in zip(ML_DEFAULT_CLASSES, default_colours(ML_DEFAULT_CLASSES), strict=True)
 ]
-# The SeaCLIP prompt ensembles from the paper's supplement.
 DEFAULT_PROMPTS: dict[str, list[str]] = {
-    "background": [
-        "a photo of sand",
-        "a photo of water",
-        "a photo of sand or water",
-        "a blurry photo of water",
-        "a blurry photo of sand",
-    ],
-    "seagrass": [
-        "a blurry photo of seagrass",
-        "a photo containing some seagrass",
-        "a photo of underwater plants",
-        "a photo of underwater grass",
-        "a photo of green, grass-like leaves underwater",
-        "a photo of seagrass",
-    ],
+    "background": list(BACKGROUND_PROMPTS),
+    "seagrass": list(SEAGRASS_PROMPTS),
 }
 DEFAULT_ROWS = 5
 DEFAULT_COLS = 8

@@ -12,10 +12,10 @@ from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 from app.serving.schemas import ServingRead
+from ml.grid import MAX_GRID
 
 # Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
 _COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
-MAX_GRID = 64
 UNCLASSIFIED_HELP = (
     "Allow the cell label 'Unclassified' (-1) for cells a fish or the frame hides: "
     "left out of training data, metrics and cover; cover reports their share."

@@ -3,8 +3,6 @@
 
 import { parseCsv } from "./csv.js";
 
-export const METADATA_COLUMNS = ["filename", "site", "latitude", "longitude", "depth", "taken_at"];
-
 async function readHead(file, bytes = 64 * 1024) {
   return file.slice(0, bytes).text();
 }
@@ -21,10 +19,11 @@ export async function isMetadataCsv(file) {
 
 /**
  * {ok, message, columns, rows, matched}: the columns found and how many rows name one of
- * `fileNames`; rows for images already in the project are matched by the server too, so
- * unmatched rows are reported, not refused.
+ * `fileNames`. `known` lists the columns the server reads (ui-config's metadata_columns).
+ * Rows for images already in the project are matched by the server too, so unmatched
+ * rows are reported, not refused.
  */
-export async function checkMetadataCsv(file, fileNames) {
+export async function checkMetadataCsv(file, fileNames, known) {
   let text;
   try {
     text = (await file.text()).replace(/^\uFEFF/, "");
@@ -35,12 +34,12 @@ export async function checkMetadataCsv(file, fileNames) {
   if (!columns.includes("filename")) {
     return { ok: false, columns, message: `${file.name} has no "filename" column (found: ${columns.join(", ") || "none"}); it will not match any image.` };
   }
-  const known = columns.filter((c) => METADATA_COLUMNS.includes(c) && c !== "filename");
-  const unknown = columns.filter((c) => c && !METADATA_COLUMNS.includes(c));
+  const found = columns.filter((c) => known.includes(c) && c !== "filename");
+  const unknown = columns.filter((c) => c && !known.includes(c));
   const rows = parseCsv(text).map((r) => Object.fromEntries(Object.entries(r).map(([k, v]) => [k.trim().toLowerCase(), v.trim()])));
   const names = new Set(fileNames);
   const matched = rows.filter((r) => names.has(r.filename)).length;
-  const parts = [`Columns found: ${known.join(", ") || "none besides filename"}.`];
+  const parts = [`Columns found: ${found.join(", ") || "none besides filename"}.`];
   if (unknown.length) parts.push(`Ignored: ${unknown.join(", ")}.`);
   parts.push(fileNames.length
     ? `${matched} of ${rows.length} rows match the ${fileNames.length} chosen files.`

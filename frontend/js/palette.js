@@ -1,21 +1,14 @@
 // Class colours and letters. Colour is never the only cue: every cell also shows its
-// class letter, and the default colours are the Okabe-Ito set, distinguishable with the
-// common colour-vision deficiencies.
+// class letter. The default colours are the server's Okabe-Ito palette (uiconfig.js),
+// distinguishable with the common colour-vision deficiencies.
 
-export const OKABE_ITO = [
-  "#9a9a8f", // background: neutral sand-grey
-  "#009E73", // bluish green
-  "#E69F00", // orange
-  "#0072B2", // blue
-  "#CC79A7", // reddish purple
-  "#D55E00", // vermillion
-  "#56B4E9", // sky blue
-  "#F0E442", // yellow
-  "#000000",
-];
-
-export function defaultColour(index) {
-  return OKABE_ITO[index % OKABE_ITO.length];
+/**
+ * The colour of class `index` when it has none yet: the background grey for class 0,
+ * then the palette's colours in turn. `palette` is the server's ({background, colours}).
+ */
+export function defaultColour(index, palette) {
+  if (index === 0) return palette.background;
+  return palette.colours[(index - 1) % palette.colours.length];
 }
 
 /** Short unique codes per class: first letter, or more letters when names share it. */

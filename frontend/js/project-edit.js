@@ -6,20 +6,7 @@ import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
 import { canCreateProjects, canInviteNewPeople, CREATE_PROJECT_HELP, INVITE_HELP } from "./permissions.js";
 import { webhooksCard } from "./webhooks.js";
-
-const DEFAULT_CLASSES = [
-  { name: "Background", colour: "#999999" },
-  { name: "Ferny", colour: "#E69F00" },
-  { name: "Rounded", colour: "#56B4E9" },
-  { name: "Strappy", colour: "#009E73" },
-];
-const DEFAULT_PROMPTS = {
-  background: ["a photo of sand", "a photo of water", "a photo of sand or water", "a blurry photo of water", "a blurry photo of sand"],
-  seagrass: [
-    "a blurry photo of seagrass", "a photo containing some seagrass", "a photo of underwater plants",
-    "a photo of underwater grass", "a photo of green, grass-like leaves underwater", "a photo of seagrass",
-  ],
-};
+import { uiConfig } from "./uiconfig.js";
 
 /** What the form sends: the project's fields as the API names them. */
 function projectBody(state) {
@@ -47,13 +34,15 @@ export async function render(root, ctx) {
     showCreateRefused(root);
     return;
   }
+  const config = await uiConfig();
+  const maxGrid = config.grid.max;
   const state = {
     name: existing?.name ?? "",
     description: existing?.description ?? "",
-    classes: (existing?.classes ?? DEFAULT_CLASSES).map((c, i) => ({ name: c.name, colour: c.colour || defaultColour(i) })),
-    rows: existing?.rows ?? 5,
-    cols: existing?.cols ?? 8,
-    prompts: structuredClone(existing?.prompts ?? DEFAULT_PROMPTS),
+    classes: (existing?.classes ?? config.default_classes).map((c) => ({ name: c.name, colour: c.colour })),
+    rows: existing?.rows ?? config.grid.default_rows,
+    cols: existing?.cols ?? config.grid.default_cols,
+    prompts: structuredClone(existing?.prompts ?? config.default_prompts),
     unclassified: Boolean(existing?.unclassified_cells),
   };
 
@@ -92,7 +81,7 @@ export async function render(root, ctx) {
   };
   drawClasses();
   const addClass = h("button", { type: "button", class: "btn small", onclick: () => {
-    state.classes.push({ name: `Class ${state.classes.length}`, colour: defaultColour(state.classes.length) });
+    state.classes.push({ name: `Class ${state.classes.length}`, colour: defaultColour(state.classes.length, config.palette) });
     drawClasses();
     classBox.querySelector(".class-row:last-child input[type=text]")?.select();
   } }, "Add class");
@@ -103,13 +92,13 @@ export async function render(root, ctx) {
     clear(preview);
     preview.style.gridTemplateColumns = `repeat(${state.cols}, 1fr)`;
     preview.style.gridTemplateRows = `repeat(${state.rows}, 1fr)`;
-    for (let i = 0; i < state.rows * state.cols && i < 2500; i++) preview.append(h("span"));
+    for (let i = 0; i < state.rows * state.cols; i++) preview.append(h("span"));
   };
   drawPreview();
   const num = (id, key, label) => h("div", { class: "field" },
     h("label", { for: id }, label),
-    h("input", { type: "number", id, min: "1", max: "50", value: String(state[key]), style: { width: "90px" },
-      oninput: (e) => { const v = Number(e.target.value); if (v >= 1 && v <= 50) { state[key] = Math.round(v); drawPreview(); } } }),
+    h("input", { type: "number", id, min: "1", max: String(maxGrid), value: String(state[key]), style: { width: "90px" },
+      oninput: (e) => { const v = Number(e.target.value); if (v >= 1 && v <= maxGrid) { state[key] = Math.round(v); drawPreview(); } } }),
   );
 
   // ---- prompts

@@ -34,7 +34,7 @@ export class ReviewScreen {
     this.cells = new edits.CellEdits({
       n: this.n, cols: this.cols, cells: detail.cells, version: detail.labels_version ?? 0, onCell: (i) => this.cellChanged(i),
     });
-    this.state = { source: rs.defaultSource(layers), current: 0, saving: false, threshold: 0.8, stale: null, latest: null, acceptedFrom: null };
+    this.state = { source: rs.defaultSource(kinds, layers), current: 0, saving: false, threshold: 0.8, stale: null, latest: null, acceptedFrom: null };
     // Painting defaults to the image's own tag: usually the class the reviewer wants.
     if (detail.label !== null && detail.label !== undefined) this.state.current = detail.label;
     this.lastHover = null;
@@ -224,7 +224,8 @@ export class ReviewScreen {
   accept(min) {
     const layer = this.layers[this.state.source];
     if (!layer) {
-      toast("Choose SeaFeats, SeaCLIP or Ensemble first: there is nothing to accept in the human layer.", "bad");
+      const models = this.sources.filter(([k]) => k !== "human").map(([, title]) => title).join(", ");
+      toast(`Choose a model's labels first (${models}): there is nothing to accept in the human layer.`, "bad");
       return;
     }
     const changes = edits.acceptChanges(this.cells.edits, layer, min);
@@ -359,7 +360,7 @@ export class ReviewScreen {
   // ---------- hover and keyboard description
 
   describe(i) {
-    this.ui.announce.textContent = rs.cellDescription(i, { cols: this.cols, label: this.cells.edits[i], layers: this.layers, classes: this.classes });
+    this.ui.announce.textContent = rs.cellDescription(i, { cols: this.cols, label: this.cells.edits[i], layers: this.layers, classes: this.classes, sources: this.sources });
   }
 
   showHover(i, e) {
@@ -371,7 +372,7 @@ export class ReviewScreen {
     showHoverCard(this.ui, e, {
       title: `Row ${Math.floor(i / this.cols) + 1}, column ${(i % this.cols) + 1}`,
       reviewed: label !== null ? `Reviewed: ${this.labelName(label)}` : "Not reviewed",
-      rows: rs.LAYER_KEYS.filter((key) => this.layers[key]).map((key) => {
+      rows: rs.modelLayerKeys(this.sources, this.layers).map((key) => {
         const layer = this.layers[key];
         return { name: layer.name, cls: this.classes[layer.labels[i]], conf: layer.conf[i] };
       }),

@@ -5,9 +5,6 @@
 import { UNCLASSIFIED } from "./grid-geometry.js";
 import { fmtPct } from "./ui.js";
 
-/** The layers the review's hover card and description list, in this order. */
-export const LAYER_KEYS = ["seafeats", "seaclip", "ensemble"];
-
 /**
  * The label sources a reviewer switches between: the human labels, then every model kind
  * that writes predictions (encoders predict nothing), in the registry's order and with
@@ -22,9 +19,21 @@ export function labelSources(kinds, layers) {
   return sources;
 }
 
-/** The source shown first: the ensemble where there is one, else a member, else the human labels. */
-export function defaultSource(layers) {
-  return layers.ensemble ? "ensemble" : layers.seafeats ? "seafeats" : layers.seaclip ? "seaclip" : "human";
+/**
+ * The source shown first: the registry's ensemble kind where the image has its layer,
+ * else its first ensemble member, else any layer (the registry did not answer), else
+ * the human labels.
+ */
+export function defaultSource(kinds, layers) {
+  const list = Object.values(kinds);
+  const pick = list.find((k) => k.artefact === "ensemble" && layers[k.name])
+    ?? list.find((k) => k.ensemble_member && layers[k.name]);
+  return pick?.name ?? Object.keys(layers).find((k) => k !== "serving") ?? "human";
+}
+
+/** The model layers this image has, in the order of `sources` (the hover card's and description's order). */
+export function modelLayerKeys(sources, layers) {
+  return sources.map(([k]) => k).filter((k) => k !== "human" && layers[k]);
 }
 
 /** The source keys that can be shown: the human labels and every layer this image has. */
@@ -43,13 +52,13 @@ export function labelName(classes, l) {
 }
 
 /** A cell in words for screen readers: where, its review, what each model says. */
-export function cellDescription(i, { cols, label, layers, classes }) {
+export function cellDescription(i, { cols, label, layers, classes, sources }) {
   const parts = [`Row ${Math.floor(i / cols) + 1}, column ${(i % cols) + 1}`];
   if (label !== null) parts.push(`reviewed: ${labelName(classes, label)}`);
   else parts.push("unreviewed");
-  for (const key of LAYER_KEYS) {
+  for (const key of modelLayerKeys(sources, layers)) {
     const layer = layers[key];
-    if (layer) parts.push(`${layer.name}: ${classes[layer.labels[i]]?.name} ${fmtPct(layer.conf[i])}`);
+    parts.push(`${layer.name}: ${classes[layer.labels[i]]?.name} ${fmtPct(layer.conf[i])}`);
   }
   return parts.join(", ");
 }

@@ -1,7 +1,7 @@
 // Shared client state: the signed-in user and the current project (cached per id).
 
 import { api } from "./api.js";
-import { classCodes, defaultColour } from "./palette.js";
+import { classCodes } from "./palette.js";
 
 export const session = { me: null };
 let cached = null;
@@ -25,7 +25,7 @@ export function decorate(project) {
   project.classList = list.map((c, i) => ({
     index: i,
     name: c.name,
-    colour: c.colour || defaultColour(i),
+    colour: c.colour, // the server gives every class one
     code: codes[i],
   }));
   project.rows = project.grid_rows ?? project.rows ?? project.grid?.rows;

@@ -15,6 +15,7 @@ import * as saved from "./upload-memory.js";
 import { showUploadProgress, showUploadFinished, hideUpload } from "./upload-strip.js";
 import { announceImagesChanged } from "./data.js";
 import { pointImportCard } from "./point-import.js";
+import { uiConfig } from "./uiconfig.js";
 import * as us from "./upload-state.js";
 import { buildPickers, buildFileList, addFileRow, showItemState, showResumeOffer } from "./upload-view.js";
 
@@ -122,7 +123,10 @@ class UploadScreen {
   async showCsvCheck() {
     if (!this.metadata) return;
     const names = this.items.filter((it) => it.state !== "skipped").map((it) => it.path.split("/").pop());
-    const check = await checkMetadataCsv(this.metadata, names);
+    const config = await uiConfig().catch(() => null);
+    const check = config
+      ? await checkMetadataCsv(this.metadata, names, config.metadata_columns)
+      : { ok: true, message: "The server did not say which columns it reads, so the CSV was not checked here; it is still sent with the photos." };
     const { csvCheck } = this.ui;
     csvCheck.hidden = false;
     csvCheck.className = `small ${check.ok ? "" : "bad-text"}`;

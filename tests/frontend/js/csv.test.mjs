@@ -38,9 +38,12 @@ test("a CSV is metadata only with a filename column", async () => {
   assert.equal(await isMetadataCsv(csvFile("row,col,label\n0,0,1\n", "cells.csv")), false);
 });
 
+// The columns the server reads come from its ui-config; a few stand in for them here.
+const KNOWN = ["filename", "site", "depth"];
+
 test("checkMetadataCsv says which columns it found and how many rows match the chosen files", async () => {
   const file = csvFile("filename,site,depth,colour\na.jpg,N,3\nb.jpg,S,4\nc.jpg,S,5\n");
-  const check = await checkMetadataCsv(file, ["a.jpg", "c.jpg"]);
+  const check = await checkMetadataCsv(file, ["a.jpg", "c.jpg"], KNOWN);
   assert.equal(check.ok, true);
   assert.equal(check.rows, 3);
   assert.equal(check.matched, 2);
@@ -48,18 +51,18 @@ test("checkMetadataCsv says which columns it found and how many rows match the c
 });
 
 test("checkMetadataCsv before any photo is chosen counts the rows", async () => {
-  const check = await checkMetadataCsv(csvFile("filename\na.jpg\n"), []);
+  const check = await checkMetadataCsv(csvFile("filename\na.jpg\n"), [], KNOWN);
   assert.equal(check.message, "Columns found: none besides filename. 1 rows; choose the photos to see which match.");
 });
 
 test("checkMetadataCsv refuses a CSV without a filename column, naming what it found", async () => {
-  const check = await checkMetadataCsv(csvFile("name,site\na.jpg,N\n"), ["a.jpg"]);
+  const check = await checkMetadataCsv(csvFile("name,site\na.jpg,N\n"), ["a.jpg"], KNOWN);
   assert.equal(check.ok, false);
   assert.match(check.message, /has no "filename" column \(found: name, site\)/);
 });
 
 test("checkMetadataCsv says so when the file cannot be read", async () => {
   const broken = { name: "gone.csv", text: () => Promise.reject(new Error("file was moved")) };
-  const check = await checkMetadataCsv(broken, []);
+  const check = await checkMetadataCsv(broken, [], KNOWN);
   assert.deepEqual(check, { ok: false, message: "Could not read gone.csv: file was moved" });
 });

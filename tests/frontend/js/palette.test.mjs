@@ -1,6 +1,6 @@
 import { test } from "node:test";
 import assert from "node:assert/strict";
-import { classCodes, defaultColour, hexToRgb, inkFor, heat, OKABE_ITO } from "../../../frontend/js/palette.js";
+import { classCodes, defaultColour, hexToRgb, inkFor, heat } from "../../../frontend/js/palette.js";
 
 test("classCodes gives each class its first letter when the letters differ", () => {
   assert.deepEqual(classCodes(["Background", "Dense", "Sparse"]), ["B", "D", "S"]);
@@ -25,9 +25,12 @@ test("codes are unique for any list of names", () => {
   assert.equal(new Set(codes).size, names.length);
 });
 
-test("default colours cycle through the Okabe-Ito set", () => {
-  assert.equal(defaultColour(0), OKABE_ITO[0]);
-  assert.equal(defaultColour(OKABE_ITO.length + 2), OKABE_ITO[2]);
+test("class 0 takes the background colour and the others cycle through the palette", () => {
+  const palette = { background: "#111111", colours: ["#aa0000", "#00bb00", "#0000cc"] };
+  assert.equal(defaultColour(0, palette), "#111111");
+  assert.equal(defaultColour(1, palette), "#aa0000");
+  assert.equal(defaultColour(3, palette), "#0000cc");
+  assert.equal(defaultColour(4, palette), "#aa0000");
 });
 
 test("hexToRgb reads 6- and 3-digit colours and greys out anything else", () => {

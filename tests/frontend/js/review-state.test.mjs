@@ -16,10 +16,17 @@ test("label sources: human, the kinds that predict in registry order, then unkno
   assert.deepEqual(rs.labelSources(kinds, layers), [["human", "Human"], ["seafeats", "SeaFeats"], ["ensemble", "Ensemble"], ["mystery", "mystery"]]);
 });
 
-test("the first source shown is the ensemble, else a member, else the human labels", () => {
-  assert.equal(rs.defaultSource({ seafeats: {}, ensemble: {} }), "ensemble");
-  assert.equal(rs.defaultSource({ seaclip: {} }), "seaclip");
-  assert.equal(rs.defaultSource({}), "human");
+test("the first source shown is the registry's ensemble, else a member, else the human labels", () => {
+  const registry = {
+    seafeats: { name: "seafeats", artefact: "bundle", ensemble_member: true },
+    seaclip: { name: "seaclip", artefact: "bundle", ensemble_member: true },
+    ensemble: { name: "ensemble", artefact: "ensemble", ensemble_member: false },
+  };
+  assert.equal(rs.defaultSource(registry, { seafeats: {}, ensemble: {} }), "ensemble");
+  assert.equal(rs.defaultSource(registry, { seaclip: {} }), "seaclip");
+  assert.equal(rs.defaultSource(registry, {}), "human");
+  // Without the registry any layer the image has comes before the human labels.
+  assert.equal(rs.defaultSource({}, { serving: {}, seaclip: {} }), "seaclip");
 });
 
 test("stepping through sources skips those this image has no layer for and wraps round", () => {
@@ -42,8 +49,9 @@ test("labels are named for people", () => {
 test("a cell is described with its review and each model's label and confidence", () => {
   const classes = [{ name: "Bare" }, { name: "Dense" }];
   const layers = { seafeats: { name: "SeaFeats #3", labels: [0, 1], conf: [0.5, 0.875] } };
-  assert.equal(rs.cellDescription(1, { cols: 2, label: null, layers, classes }), "Row 1, column 2, unreviewed, SeaFeats #3: Dense 88%");
-  assert.equal(rs.cellDescription(0, { cols: 2, label: 1, layers: {}, classes }), "Row 1, column 1, reviewed: Dense");
+  const sources = rs.labelSources(kinds, layers);
+  assert.equal(rs.cellDescription(1, { cols: 2, label: null, layers, classes, sources }), "Row 1, column 2, unreviewed, SeaFeats #3: Dense 88%");
+  assert.equal(rs.cellDescription(0, { cols: 2, label: 1, layers: {}, classes, sources }), "Row 1, column 1, reviewed: Dense");
 });
 
 test("the save state says saving, out of date (and that a save merges), unsaved, or saved", () => {
