@@ -28,6 +28,7 @@ from app.imagebudget import (
     run_at_low_priority,
 )
 from app.images import service
+from app.images.metadata import METADATA_COLUMNS
 from app.images.ranges import RangeNotSatisfiable, byte_range, object_chunks
 from app.images.region import MAX_REGION_SIDE, check_region, render_region
 from app.images.schemas import (
@@ -66,8 +67,8 @@ _UPLOAD_BODY: dict[str, Any] = {
                         "metadata": {
                             "type": "string",
                             "format": "binary",
-                            "description": "Optional CSV: filename, site, latitude, "
-                            "longitude, depth, taken_at (ISO 8601), matched by filename.",
+                            "description": f"Optional CSV: {', '.join(METADATA_COLUMNS)} "
+                            "(taken_at in ISO 8601), matched by filename.",
                         },
                     },
                 }

@@ -13,6 +13,7 @@ from app.auth.models import User
 from app.config import get_settings
 from app.db import engine_from_settings, make_sessionmaker
 from app.flows.after_import import after_import
+from app.images.metadata import METADATA_COLUMNS
 from app.images.upload import UploadLimits
 from app.imports import service
 from app.projects.models import Project
@@ -86,8 +87,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="import a folder tree of images (ROOT/<Class>/*.jpg: folder = image label)",
         description="Import every image under DIR into a project. The nearest enclosing "
         "folder named like a project class gives the image label (Train/Strappy/x.jpg -> "
-        "Strappy); a top-level metadata.csv (filename, site, latitude, longitude, depth, "
-        "taken_at) is applied as on upload. Files already in the project count as "
+        f"Strappy); a top-level metadata.csv ({', '.join(METADATA_COLUMNS)}) is applied "
+        "as on upload. Files already in the project count as "
         "duplicates.",
     )
     parser.add_argument("directory", metavar="DIR")

@@ -13,6 +13,7 @@ from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 from app.serving.schemas import ServingRead
 from ml.grid import MAX_GRID
+from ml.palette import OKABE_ITO_HEX
 
 # Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
 _COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
@@ -24,7 +25,7 @@ UNCLASSIFIED_HELP = (
 
 class ClassDef(BaseModel):
     name: str = Field(min_length=1, max_length=100)
-    colour: str = Field(pattern=_COLOUR.pattern, examples=["#E69F00"])
+    colour: str = Field(pattern=_COLOUR.pattern, examples=[OKABE_ITO_HEX[0]])
 
     @field_validator("name")
     @classmethod

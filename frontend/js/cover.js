@@ -142,7 +142,7 @@ function drawTotals(box, images, classes, serving) {
   const item = (id, term, value, note = "") => [h("dt", {}, term), h("dd", { id }, h("strong", {}, value), note ? h("span", { class: "small muted" }, ` ${note}`) : null)];
   const pct = (v) => `${v.toFixed(1)}%`;
   box.append(
-    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${labelled.length} image${labelled.length === 1 ? "" : "s"} with labels, all classes but ${classes[0]?.name ?? "Background"}`),
+    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${labelled.length} image${labelled.length === 1 ? "" : "s"} with labels, all classes but ${classes[0]?.name ?? "the background class"}`),
     ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${cellsTotal} cells checked by a person`),
     ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${images.length} images (${cellsLabelled - cellsReviewed} from the model)`),
     ...item("mean-uncertainty", "Uncertainty", unc.length ? (unc.reduce((a, b) => a + b, 0) / unc.length).toFixed(2) : "—", unc.length ? `mean over ${unc.length} predicted images (0 certain, 1 guessing); per image below` : "no predictions yet"),

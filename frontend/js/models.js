@@ -17,6 +17,8 @@ export async function render(root, ctx) {
   const isAdmin = project.role === "admin";
   const kinds = await modelKinds().catch(() => ({})); // unnamed kinds show their ids
   const title = (kind) => kindTitle(kinds, kind);
+  // A combination of other versions (no file of its own); its members say so too.
+  const isEnsemble = (v) => kinds[v.kind]?.artefact === "ensemble" || Boolean(v.components?.length);
   let versions = [];
   let current = null;
   const listEl = h("div", { id: "version-list", role: "list" });
@@ -86,7 +88,7 @@ export async function render(root, ctx) {
     const evaluate = h("button", { class: "btn", type: "button", id: "evaluate", onclick: () => doEvaluate(v) }, "Evaluate…");
     const predict = h("button", { class: "btn", type: "button", id: "predict-with", onclick: () => doPredict(v) }, "Predict with this…");
     // An ensemble has no file of its own: its members each download theirs.
-    const onnx = v.kind !== "ensemble" && v.file_size
+    const onnx = !isEnsemble(v) && v.file_size
       ? h("button", { class: "btn", type: "button", id: "download-onnx",
         title: "The model as an ONNX file, to run with onnxruntime without this service",
         onclick: (event) => doDownloadOnnx(v, event.currentTarget) }, "Download ONNX")
@@ -108,7 +110,7 @@ export async function render(root, ctx) {
           h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },
             ts.num_images !== undefined
               ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}`
-              : v.kind === "ensemble" ? "its members' data" : "–"),
+              : isEnsemble(v) ? "its members' data" : "–"),
           ts.images?.length ? [h("dt", {}, "Tags"), h("dd", {}, classes.map((c, i) => `${c.name} ${perClass[i]}`).join(" · "))] : null,
           ts.hash ? [h("dt", {}, "Snapshot"), h("dd", { class: "mono" }, ts.hash.slice(0, 16))] : null,
           Object.keys(v.hyperparameters || {}).length ? [h("dt", {}, "Settings"),
@@ -150,21 +152,21 @@ export async function render(root, ctx) {
   }
 
   async function makeEnsemble() {
-    const pick = (kind) => versions.find((v) => v.kind === kind && v.status === "active") || versions.find((v) => v.kind === kind);
-    const a = pick("seafeats");
-    const b = pick("seaclip");
-    if (!a || !b) {
-      toast("An ensemble needs a SeaFeats and a SeaCLIP version: train both first.", "bad");
+    const parts = ensembleParts(kinds, versions);
+    const refusal = ensembleRefusal(parts);
+    if (refusal) {
+      toast(refusal, "bad");
       return;
     }
+    const { picked } = parts;
     const ok = await confirmRun("Combine into an ensemble", [
-      ["Members", `SeaFeats #${a.id} + SeaCLIP #${b.id}`],
+      ["Members", picked.map((v) => `${title(v.kind)} #${v.id}`).join(" + ")],
       ["Method", "standardised logits averaged, then softmax"],
       ["Status", "a new candidate; promote it to use it"],
     ], null, "Create ensemble");
     if (!ok) return;
     try {
-      const v = await api.post(`/projects/${project.id}/models/ensemble`, { component_ids: [a.id, b.id] });
+      const v = await api.post(`/projects/${project.id}/models/ensemble`, { component_ids: picked.map((v) => v.id) });
       toast(`Ensemble #${v.id} created`, "ok");
       await load(v.id);
     } catch (err) {
@@ -173,6 +175,24 @@ export async function render(root, ctx) {
   }
 
   await load();
+}
+
+/**
+ * What an ensemble would combine: the registry's member kinds in its order, and for
+ * each its active version, else its newest (undefined where the kind has none).
+ */
+function ensembleParts(kinds, versions) {
+  const members = Object.values(kinds).filter((k) => k.ensemble_member);
+  const pick = (kind) => versions.find((v) => v.kind === kind && v.status === "active") || versions.find((v) => v.kind === kind);
+  return { members, picked: members.map((k) => pick(k.name)) };
+}
+
+/** Why no ensemble can be made of these parts, in words; null when it can. */
+function ensembleRefusal({ members, picked }) {
+  if (!members.length) return "The server did not say which models an ensemble combines: reload the page and try again.";
+  if (!picked.some((v) => !v)) return null;
+  const names = members.map((k) => k.title).join(" and a ");
+  return `An ensemble needs a ${names} version: train ${members.length > 2 ? "each" : "both"} first.`;
 }
 
 function headline(metrics) {

@@ -18,6 +18,8 @@ export function buildPickers(s) {
     onchange: (e) => { if (e.target.files[0]) s.setMetadata(e.target.files[0]); e.target.value = ""; } });
   const csvLabel = h("span", { class: "small muted", id: "csv-name" }, "None: site, depth and GPS can be added later.");
   const csvCheck = h("p", { class: "small", id: "csv-check", "aria-live": "polite", hidden: true });
+  // Filled from the server's list of metadata columns (upload.js).
+  const csvColumns = h("code", { id: "csv-columns" }, "…");
   // DeepSeagrass-style folders (ROOT/<Class>/*.jpg): offer the folder name as the tag.
   const folderTag = h("input", { type: "checkbox", id: "folder-tags", onchange: () => { s.folderTagTouched = true; } });
   const folderTagText = h("span", {}, "");
@@ -41,14 +43,14 @@ export function buildPickers(s) {
   });
   const csvCard = h("section", { class: "card", "aria-labelledby": "csv-title" },
     h("h2", { id: "csv-title" }, "Metadata CSV (optional)"),
-    h("p", { class: "muted small" }, "Columns: ", h("code", {}, "filename, site, latitude, longitude, depth, taken_at"), ". Rows are matched by file name."),
+    h("p", { class: "muted small" }, "Columns: ", csvColumns, ". Rows are matched by file name."),
     h("div", { class: "row" },
       h("button", { class: "btn small", type: "button", onclick: () => csvInput.click() }, "Choose CSV…"),
       csvInput, csvLabel),
     csvCheck,
     folderTagRow,
   );
-  return { drop, csvCard, fileInput, dirInput, csvLabel, csvCheck, folderTag, folderTagText, folderTagRow };
+  return { drop, csvCard, fileInput, dirInput, csvLabel, csvCheck, csvColumns, folderTag, folderTagText, folderTagRow };
 }
 
 /** The file list card: overall progress, the summary, the buttons and one row per file. */

@@ -71,6 +71,9 @@ class UploadScreen {
   build(root) {
     const { project } = this;
     const pickers = buildPickers(this);
+    uiConfig()
+      .then((config) => { pickers.csvColumns.textContent = config.metadata_columns.join(", "); })
+      .catch(() => { pickers.csvColumns.textContent = "filename (the server did not list the others; reload to try again)"; });
     const files = buildFileList(this, project);
     const resume = h("section", { class: "card resume-box", id: "resume-upload", role: "region", "aria-labelledby": "resume-title", hidden: true });
     this.ui = { ...pickers, ...files, resume };
