@@ -12,10 +12,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from ml.classes import DEFAULT_CLASSES
 from ml.errors import SeagrassError
 from ml.imageio import IMAGE_SUFFIXES, find_images
 
-BACKGROUND = "Background"
+# DeepSeagrass names its background folder as the default class list does.
+BACKGROUND = DEFAULT_CLASSES[0]
 
 
 @dataclass(frozen=True, slots=True)

@@ -31,7 +31,7 @@ from ml.errors import SeagrassError
 from ml.grid import grid_cells, validate_grid
 from ml.labels import CellLabel, write_cell_labels
 
-BACKGROUND = "Background"
+BACKGROUND = DEFAULT_CLASSES[0]
 
 Rng = np.random.Generator
 # Draws one cell's plant shapes: (alpha draw, shade draw, width, height, rng, scale).

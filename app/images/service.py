@@ -203,7 +203,7 @@ def update_images(session: Session, project: Project, body: ImageBulkUpdate) -> 
         raise HTTPException(404, f"images not found in this project: {shown}")
     values = body.model_dump(exclude_unset=True, exclude={"image_ids"})
     if not values:
-        raise HTTPException(422, "give at least one of site, latitude, longitude, depth, taken_at")
+        raise HTTPException(422, f"give at least one of {', '.join(ImageUpdate.model_fields)}")
     for image in images:
         for key, value in values.items():
             setattr(image, key, value)
