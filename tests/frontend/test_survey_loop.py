@@ -17,6 +17,9 @@ from typing import Any
 
 import pytest
 
+from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_ROWS
+from ml.clip.prompts import SEAGRASS_PROMPTS
+from ml.grid import MAX_GRID
 from tests.frontend.conftest import Console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 
@@ -114,6 +117,18 @@ def test_create_project(page: Any, service: Service, shots: Path) -> None:
     page.fill("#p-desc", "Towed camera transects, June 2024")
     codes = page.locator("#class-list .chip").all_inner_texts()
     assert codes == ["B", "F", "R", "S"]
+    # The form's defaults and limits are the server's tables (GET /ui-config).
+    colours = page.eval_on_selector_all(
+        "#class-list input[type=color]", "els => els.map((e) => e.value.toUpperCase())"
+    )
+    assert colours == [c["colour"].upper() for c in DEFAULT_CLASSES]
+    assert page.get_attribute("#p-rows", "max") == page.get_attribute("#p-cols", "max")
+    assert page.get_attribute("#p-rows", "max") == str(MAX_GRID)
+    assert (page.input_value("#p-rows"), page.input_value("#p-cols")) == (
+        str(DEFAULT_ROWS),
+        str(DEFAULT_COLS),
+    )
+    assert page.input_value("#prompts-seagrass").splitlines() == list(SEAGRASS_PROMPTS)
     shot(page, shots, "03-project-new", full=True)
     page.click("form button[type=submit]")
     page.wait_for_selector("#dropzone")

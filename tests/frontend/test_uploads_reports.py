@@ -23,6 +23,7 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
+from app.images.metadata import METADATA_COLUMNS
 from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, csrf
@@ -151,6 +152,8 @@ def test_interrupted_upload_is_finished_after_reopening(
     page.wait_for_selector("#csv-name:has-text('metadata.csv')")
     page.wait_for_selector(f"#csv-check:has-text('{IMAGES} of {IMAGES} rows match')")
     assert "site, latitude, longitude, depth" in page.inner_text("#csv-check")
+    # The card's help lists the columns the server reads.
+    assert page.inner_text("#csv-columns") == ", ".join(METADATA_COLUMNS)
     # The folder names are the project's class names: folder-as-tag is on by itself.
     assert page.is_checked("#folder-tags")
     assert page.locator(".upload-item").count() == IMAGES
