@@ -47,7 +47,7 @@ def test_every_domain_router_is_mounted() -> None:
     app_dir = Path(api.__file__).parent
     views = sorted(
         ".".join(path.relative_to(app_dir.parent).with_suffix("").parts)
-        for path in app_dir.glob("*/views.py")
+        for path in app_dir.glob("*/*views.py")
         if "\nrouter = " in path.read_text()
     )
     assert views and len(views) == len(api.ROUTERS)
