@@ -19,6 +19,8 @@ def test_background_classes_are_grey_and_the_others_take_the_palette_in_turn() -
 
 def test_the_overlay_draws_the_same_colours() -> None:
     assert hex_to_rgb("#E69F00") == (230, 159, 0)
-    assert OKABE_ITO == tuple(hex_to_rgb(c) for c in OKABE_ITO_HEX)
-    assert BACKGROUND_COLOUR == hex_to_rgb(BACKGROUND_HEX)
-    assert default_palette(DEFAULT_CLASSES) == [hex_to_rgb(c) for c in default_colours(DEFAULT_CLASSES)]
+    assert tuple(hex_to_rgb(c) for c in OKABE_ITO_HEX) == OKABE_ITO
+    assert hex_to_rgb(BACKGROUND_HEX) == BACKGROUND_COLOUR
+    assert default_palette(DEFAULT_CLASSES) == [
+        hex_to_rgb(c) for c in default_colours(DEFAULT_CLASSES)
+    ]
