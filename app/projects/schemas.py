@@ -12,6 +12,7 @@ from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 from app.serving.schemas import ServingRead
+from ml.clip.prompts import MAX_PROMPT_CHARS
 from ml.grid import MAX_GRID
 from ml.palette import OKABE_ITO_HEX
 
@@ -46,7 +47,6 @@ def _check_classes(classes: list[ClassDef]) -> list[ClassDef]:
 # Prompt sets go out with every project listing: bounded like any other text.
 MAX_PROMPT_CLASSES = 64
 MAX_PROMPTS_PER_CLASS = 50
-MAX_PROMPT_CHARS = 300
 PromptText = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT_CHARS)]
 Prompts = Annotated[
     dict[
