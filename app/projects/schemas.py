@@ -12,10 +12,12 @@ from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 from app.serving.schemas import ServingRead
+from ml.clip.prompts import MAX_PROMPT_CHARS
+from ml.grid import MAX_GRID
+from ml.palette import OKABE_ITO_HEX
 
 # Anchored: a colour is put into the page's CSS, so nothing may follow the hex digits.
 _COLOUR = re.compile(r"^#[0-9A-Fa-f]{6}$")
-MAX_GRID = 64
 UNCLASSIFIED_HELP = (
     "Allow the cell label 'Unclassified' (-1) for cells a fish or the frame hides: "
     "left out of training data, metrics and cover; cover reports their share."
@@ -24,7 +26,7 @@ UNCLASSIFIED_HELP = (
 
 class ClassDef(BaseModel):
     name: str = Field(min_length=1, max_length=100)
-    colour: str = Field(pattern=_COLOUR.pattern, examples=["#E69F00"])
+    colour: str = Field(pattern=_COLOUR.pattern, examples=[OKABE_ITO_HEX[0]])
 
     @field_validator("name")
     @classmethod
@@ -45,7 +47,6 @@ def _check_classes(classes: list[ClassDef]) -> list[ClassDef]:
 # Prompt sets go out with every project listing: bounded like any other text.
 MAX_PROMPT_CLASSES = 64
 MAX_PROMPTS_PER_CLASS = 50
-MAX_PROMPT_CHARS = 300
 PromptText = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT_CHARS)]
 Prompts = Annotated[
     dict[
