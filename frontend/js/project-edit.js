@@ -35,6 +35,7 @@ export async function render(root, ctx) {
     return;
   }
   const config = await uiConfig();
+  if (!ctx.isCurrent()) return; // another screen was opened while the defaults loaded
   const maxGrid = config.grid.max;
   const state = {
     name: existing?.name ?? "",

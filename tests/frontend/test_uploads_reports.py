@@ -366,6 +366,8 @@ def test_metadata_edited_in_the_gallery(
     page.goto(f"{service.url}/#/p/{pid}/gallery")
     page.wait_for_selector(".tile")
     page.select_option("#f-sort", "filename")
+    # The gallery redraws in the new order a moment later: select only once it has.
+    page.wait_for_selector(".tile[data-index='0']:has-text('img_0000')")
     page.locator(".tile[data-index='0']").click()
     page.keyboard.press("Shift+ArrowRight")
     page.keyboard.press("Shift+ArrowRight")
