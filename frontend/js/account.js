@@ -2,7 +2,7 @@
 // site admins the user list: sign-in links (to reset a password) and deactivation.
 
 import { api, ApiError } from "./api.js";
-import { h, clear, showOnce, toast, fmtTime } from "./ui.js";
+import { h, clear, copyRow, showOnce, toast, fmtTime } from "./ui.js";
 import { session } from "./state.js";
 
 function passwordCard(me, wantsPassword) {
@@ -51,10 +51,24 @@ function passwordCard(me, wantsPassword) {
   return form;
 }
 
+function docsLink() {
+  return h("a", { href: "/api/docs", target: "_blank", rel: "noopener" }, "The API documentation");
+}
+
+/** A ready curl line that predicts one photo with ``token``: the first thing a script does. */
+function predictExample(token) {
+  const line = `curl -H "Authorization: Bearer ${token}" -F file=@photo.jpg -F project_id=PROJECT_ID ${location.origin}/api/v1/predict`;
+  return h("div", {},
+    h("p", { class: "small" }, "To try it, predict the seagrass cover of one photo from a terminal: put your photo's name in place of photo.jpg, and the project's number (in its address, #/p/NUMBER/…) in place of PROJECT_ID."),
+    copyRow("A curl line for predict", line),
+    h("p", { class: "muted small" }, docsLink(), " describes the answer and every other call."));
+}
+
 function tokensCard() {
   const card = h("section", { class: "card", "aria-labelledby": "sec-tokens" },
-    h("h2", { id: "sec-tokens" }, "API tokens"),
-    h("p", { class: "muted small" }, "For scripts and instruments: send it as 'Authorization: Bearer <token>'. An account holds a limited number of live tokens: revoke those you no longer use."));
+    h("h2", { id: "sec-tokens" }, "API tokens for scripts and robots"),
+    h("p", { class: "muted small" }, "A token lets a script, a camera or an underwater robot use the service as you, without your password: it sends the token as 'Authorization: Bearer <token>'. ",
+      docsLink(), " lists everything a script can do, and you can try each call there. An account holds a limited number of live tokens: revoke those you no longer use."));
   const list = h("div");
   const draw = async () => {
     clear(list);
@@ -82,7 +96,7 @@ function tokensCard() {
       const made = await api.post("/auth/tokens", { name: name.value.trim(), expires_in_days: expiry.value ? Number(expiry.value) : null });
       name.value = "";
       await draw();
-      await showOnce("Your new API token", made.token, "It is shown once: copy it now.");
+      await showOnce("Your new API token", made.token, "It is shown once: copy it now.", predictExample(made.token));
     } catch (err) {
       toast(err.message, "bad");
     }

@@ -89,7 +89,7 @@ function header(project, nav) {
   }
   if (me) {
     bar.append(h("div", { class: "header-right" },
-      h("a", { class: "user", href: "#/account", title: "Your account" }, me.display_name || me.email || ""),
+      h("a", { class: "user", href: "#/account", title: "Your account: password and API tokens" }, me.display_name || me.email || ""),
       h("button", { class: "btn ghost small", type: "button", onclick: signOut }, "Sign out"),
     ));
   }

@@ -107,10 +107,10 @@ export function dialog({ title, body, buttons = [{ label: "OK", value: true, pri
   });
 }
 
-/** Show a one-time link or token with a copy button; it is not shown again. */
-export function showOnce(title, value, note) {
-  const field = h("input", { type: "text", readonly: true, value, class: "mono", style: { width: "100%" }, "aria-label": title });
-  const copy = h("button", { type: "button", class: "btn small", onclick: async () => {
+/** A read-only text field named ``label`` with a copy button beside it. */
+export function copyRow(label, value) {
+  const field = h("input", { type: "text", readonly: true, value, class: "mono", style: { width: "100%" }, "aria-label": label });
+  const copy = h("button", { type: "button", class: "btn small", "aria-label": `Copy ${label}`, onclick: async () => {
     field.select();
     try {
       await navigator.clipboard.writeText(value);
@@ -119,9 +119,15 @@ export function showOnce(title, value, note) {
       document.execCommand?.("copy");
     }
   } }, "Copy");
+  return h("div", { class: "row" }, field, copy);
+}
+
+/** Show a one-time link or token with a copy button; it is not shown again. ``more`` is
+ * shown below the note (what to do with the value next). */
+export function showOnce(title, value, note, more = null) {
   return dialog({
     title,
-    body: h("div", {}, h("div", { class: "row" }, field, copy), h("p", { class: "muted small" }, note)),
+    body: h("div", {}, copyRow(title, value), h("p", { class: "muted small" }, note), more),
   });
 }
 

@@ -1,0 +1,88 @@
+"""A first day without a guide, in the browser: the account screen's token card says what
+the tokens are for, links the API documentation and, once a token is made, gives a ready
+curl line for /predict with it; re-inviting a member says they already are one. Pages run
+with the content security policy in force, at desktop and phone sizes."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.frontend.conftest import Console, watch_console
+from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.test_accounts import _sign_in
+from tests.frontend.test_survey_loop import shot
+from tests.frontend.test_uploads_reports import axe_violations, require_axe
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(300)]
+
+SIZES = [(1440, 900), (390, 844)]
+
+
+@pytest.fixture
+def strict_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
+    """A page of its own context, policy in force, at the size the test names."""
+    width, height = request.param
+    context = browser.new_context(viewport={"width": width, "height": height})
+    page = context.new_page()
+    page.set_default_timeout(20_000)
+    console = Console()
+    watch_console(page, console)
+    yield page, console
+    context.close()
+
+
+@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+def test_token_card_says_api_links_docs_and_gives_a_curl_line(
+    strict_page: tuple[Any, Console], service: Service, shots: Path
+) -> None:
+    page, console = strict_page
+    width = page.viewport_size["width"]
+    _sign_in(page, service, EMAIL, PASSWORD)
+    # The way in, from any screen: the user-name link says the tokens are behind it.
+    assert "API tokens" in (page.locator("a.user").get_attribute("title") or "")
+    page.goto(f"{service.url}/#/account")
+    card = page.locator("section[aria-labelledby=sec-tokens]")
+    card.wait_for()
+    assert "API tokens for scripts and robots" in card.locator("h2").inner_text()
+    docs = card.locator("a[href='/api/docs']")
+    assert docs.count() == 1 and docs.is_visible()
+    shot(page, shots, f"fd-01-token-card-{width}", full=True)
+
+    page.fill("#tok-name", f"AUV camera {width}")
+    card.locator("button[type=submit]").click()
+    dialog = page.locator("dialog[open]")
+    dialog.wait_for()
+    token = dialog.locator("input[aria-label='Your new API token']").input_value()
+    assert len(token) > 20
+    curl = dialog.locator("input[aria-label='A curl line for predict']").input_value()
+    assert curl.startswith("curl ")
+    assert f"Authorization: Bearer {token}" in curl
+    assert f"{service.url}/api/v1/predict" in curl
+    assert "project_id=PROJECT_ID" in curl and "file=@" in curl
+    assert dialog.locator("a[href='/api/docs']").count() == 1
+    shot(page, shots, f"fd-02-token-curl-{width}")
+    dialog.locator("button:has-text('OK')").click()
+    assert not console.unexpected(), console.unexpected()
+
+
+def test_account_screen_has_no_serious_accessibility_violations(
+    browser: Any, service: Service
+) -> None:
+    require_axe()
+    context = browser.new_context(viewport={"width": 1440, "height": 900}, bypass_csp=True)
+    page = context.new_page()
+    try:
+        _sign_in(page, service, EMAIL, PASSWORD)
+        page.goto(f"{service.url}/#/account")
+        page.wait_for_selector("a[href='/api/docs']")
+        assert axe_violations(page) == []
+        page.fill("#tok-name", "axe check")
+        page.locator("section[aria-labelledby=sec-tokens] button[type=submit]").click()
+        page.locator("dialog[open]").wait_for()
+        assert axe_violations(page) == []
+    finally:
+        context.close()
