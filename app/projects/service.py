@@ -163,7 +163,12 @@ def add_member(
         select(Membership).where(Membership.project_id == project.id, Membership.user_id == user.id)
     )
     if existing is not None:
-        raise ProblemError(409, f"{user.email} is already a member ({existing.role})")
+        raise ProblemError(
+            409,
+            f"{user.email} is already a member of this project, as {existing.role}; "
+            "nothing was sent. To give them another role, change their role in the "
+            "member list",
+        )
     members = session.scalar(
         select(func.count()).select_from(Membership).where(Membership.project_id == project.id)
     )

@@ -216,9 +216,10 @@ async function membersCard(project) {
   const card = h("section", { class: "card", "aria-labelledby": "sec-members", style: { marginTop: "16px" } },
     h("h2", { id: "sec-members" }, "Members"));
   const list = h("div");
+  let members = [];
   const draw = async () => {
     clear(list);
-    let members = [];
+    members = [];
     try {
       members = page(await api.get(`/projects/${project.id}/members`)).items;
     } catch (err) {
@@ -239,7 +240,7 @@ async function membersCard(project) {
           role.value = m.role;
         }
       });
-      list.append(h("div", { class: "member-row" },
+      list.append(h("div", { class: "member-row", "data-email": who.toLowerCase() },
         h("span", {}, who, uid === session.me?.id ? h("span", { class: "muted" }, " (you)") : null),
         role,
         h("button", { type: "button", class: "btn ghost small danger", "aria-label": `Remove ${who}`, onclick: async () => {
@@ -263,6 +264,21 @@ async function membersCard(project) {
   const hint = mayInvite
     ? h("p", { class: "muted small" }, "Add member puts a person in the project. Invite also gives you a one-time link to pass on: a new person signs in with it to set their password; someone who already has an account is told to sign in as usual.")
     : h("p", { class: "notice small", id: "invite-refused" }, INVITE_HELP);
+  const already = h("p", { class: "notice small", id: "already-member", role: "status", hidden: true });
+  // A 409 for someone in the list this admin already sees: say so calmly, and point at
+  // their row, rather than an error toast that reads as if nothing could be done.
+  const refused = (err, address) => {
+    const emailOf = (m) => (m.user?.email ?? m.email ?? "").toLowerCase();
+    const known = members.find((m) => emailOf(m) === address.toLowerCase());
+    if (err.status !== 409 || !known) {
+      already.hidden = true;
+      toast(err.message, "bad");
+      return;
+    }
+    already.textContent = `${emailOf(known)} is already a member of this project, as ${known.role}. Nothing was sent. To give them another role, change it in their row above.`;
+    already.hidden = false;
+    list.querySelector(`.member-row[data-email="${CSS.escape(emailOf(known))}"] select`)?.focus();
+  };
   add.addEventListener("submit", async (e) => {
     e.preventDefault();
     if (!email.value.trim()) return;
@@ -270,10 +286,11 @@ async function membersCard(project) {
       const address = email.value.trim();
       await api.post(`/projects/${project.id}/members`, { email: address, role: role.value });
       email.value = "";
+      already.hidden = true;
       toast(`${address} is now a member (${role.value})`, "ok");
       draw();
     } catch (err) {
-      toast(err.message, "bad");
+      refused(err, email.value.trim());
     }
   });
   inviteBtn?.addEventListener("click", async () => {
@@ -285,14 +302,15 @@ async function membersCard(project) {
     try {
       const made = await api.post(`/projects/${project.id}/invites`, { email: address, role: role.value });
       email.value = "";
+      already.hidden = true;
       draw();
       await showOnce(`Invitation for ${address}`, made.login_link.url,
         "Send this link to them privately; it is shown only now. A new person signs in with it once, to set their password; someone who already has an account is told to sign in as usual.");
     } catch (err) {
-      toast(err.message, "bad");
+      refused(err, address);
     }
   });
-  card.append(list, add, hint);
+  card.append(list, add, already, hint);
   await draw();
   return card;
 }

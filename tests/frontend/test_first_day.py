@@ -14,7 +14,7 @@ import pytest
 from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_accounts import _sign_in
-from tests.frontend.test_survey_loop import shot
+from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(300)]
@@ -69,7 +69,49 @@ def test_token_card_says_api_links_docs_and_gives_a_curl_line(
     assert not console.unexpected(), console.unexpected()
 
 
-def test_account_screen_has_no_serious_accessibility_violations(
+@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+def test_inviting_a_member_again_says_they_already_are(
+    strict_page: tuple[Any, Console], service: Service, shots: Path
+) -> None:
+    page, console = strict_page
+    width = page.viewport_size["width"]
+    diver = f"diver{width}@example.org"
+    _sign_in(page, service, EMAIL, PASSWORD)
+    project = api(page, service, "POST", "/projects", data={"name": f"Moreton Bay {width}"})
+    page.goto(f"{service.url}/#/p/{project['id']}/settings")
+    page.wait_for_selector("#m-email")
+    page.fill("#m-email", diver)
+    page.select_option("#m-role", "annotator")
+    page.click("text=Invite new person")
+    page.locator("dialog[open] button:has-text('OK')").click()
+    page.wait_for_selector(f".member-row:has-text('{diver}')")
+    # The 409 is the answer the page expects; the browser logs it as a failed load.
+    console.allowed.append("status of 409")
+    for button in ("Invite new person", "Add member"):
+        page.fill("#m-email", diver.upper())
+        page.select_option("#m-role", "viewer")
+        page.click(f"text={button}")
+        note = page.locator("#already-member")
+        note.wait_for()
+        assert note.get_attribute("role") == "status"
+        text = note.inner_text()
+        assert f"{diver} is already a member of this project, as annotator" in text
+        assert "change it in their row" in text
+        assert page.locator("dialog[open]").count() == 0
+        assert page.locator(".toast.bad").count() == 0
+        focused = page.evaluate("document.activeElement.getAttribute('aria-label')")
+        assert focused == f"Role of {diver}"
+    note.scroll_into_view_if_needed()
+    shot(page, shots, f"fd-03-already-member-{width}")
+    # A real add hides the note again.
+    page.fill("#m-email", f"skipper{width}@example.org")
+    page.click("text=Add member")
+    page.wait_for_selector(f".member-row:has-text('skipper{width}@example.org')")
+    assert page.locator("#already-member").is_hidden()
+    assert not console.unexpected(), console.unexpected()
+
+
+def test_account_and_members_have_no_serious_accessibility_violations(
     browser: Any, service: Service
 ) -> None:
     require_axe()
@@ -83,6 +125,15 @@ def test_account_screen_has_no_serious_accessibility_violations(
         page.fill("#tok-name", "axe check")
         page.locator("section[aria-labelledby=sec-tokens] button[type=submit]").click()
         page.locator("dialog[open]").wait_for()
+        assert axe_violations(page) == []
+        page.locator("dialog[open] button:has-text('OK')").click()
+        project = api(page, service, "POST", "/projects", data={"name": "Axe Bay"})
+        members = f"/projects/{project['id']}/members"
+        api(page, service, "POST", members, data={"email": "axe@example.org"})
+        page.goto(f"{service.url}/#/p/{project['id']}/settings")
+        page.fill("#m-email", "axe@example.org")
+        page.click("button:has-text('Add member')")
+        page.locator("#already-member").wait_for()
         assert axe_violations(page) == []
     finally:
         context.close()

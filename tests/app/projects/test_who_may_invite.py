@@ -185,3 +185,32 @@ def test_a_project_holds_a_bounded_number_of_members(settings: Settings) -> None
         with app.state.sessionmaker() as session:
             assert get_user_by_email(session, "c@example.org") is None  # nothing stored half
     app.state.engine.dispose()
+
+
+def test_inviting_or_adding_a_member_again_says_they_already_are(open_invites: Api) -> None:
+    api = open_invites
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    members = f"/api/v1/projects/{pid}/members"
+    invites = f"/api/v1/projects/{pid}/invites"
+    first = api.client.post(
+        invites, json={"email": "diver@example.org", "role": "annotator"}, headers=owner
+    )
+    assert first.status_code == 201
+    for path in (invites, members):
+        for role in ("annotator", "admin"):
+            again = api.client.post(
+                path, json={"email": "Diver@example.org", "role": role}, headers=owner
+            )
+            detail = assert_problem(again, 409)["detail"]
+            assert "diver@example.org is already a member of this project, as annotator" in detail
+            assert "change their role" in detail and "nothing was sent" in detail
+    listed = api.client.get(members, headers=owner).json()
+    assert {m["email"]: m["role"] for m in listed}["diver@example.org"] == "annotator"
+    # Another project's admin learns nothing from it: there the address is simply added.
+    other = api.user("other@example.org")
+    elsewhere = api.project(other)["id"]
+    added = api.client.post(
+        f"/api/v1/projects/{elsewhere}/invites", json={"email": "diver@example.org"}, headers=other
+    )
+    assert added.status_code == 201
