@@ -33,6 +33,12 @@ from ml.metrics import percent_cover
 _FORMULA_PREFIXES = ("=", "+", "-", "@", "\t", "\r")
 # A cell's columns: its grid position and pixel box, named as ``ml.grid.Cell`` names them.
 _CELL_COLUMNS = tuple(f.name for f in fields(Cell))
+# Column names carry their unit: pixels for boxes and sizes, percent for cover and
+# shares (docs/exports.md lists every column; a test checks it stays complete).
+_PIXEL_FIELDS = frozenset({"x", "y", "w", "h"})
+_CELL_HEADER = tuple(f"{name}_px" if name in _PIXEL_FIELDS else name for name in _CELL_COLUMNS)
+COVER_PREFIX = "cover_pct_"
+UNCLASSIFIED_PCT = "unclassified_pct"
 
 
 @dataclass(frozen=True)
@@ -179,7 +185,7 @@ def _class_columns(project: ExportProject, prefix: str) -> list[str]:
 def cells_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[str]:
     """One row per grid cell: box, label, source, model version, class probabilities."""
     line = _CsvLines()
-    head = ["image_id", "image", *_CELL_COLUMNS, "label", "source", "model_version"]
+    head = ["image_id", "image", *_CELL_HEADER, "label", "source", "model_version"]
     yield line([*head, *_class_columns(project, "prob_")])
     for record in records:
         image = record.image
@@ -203,7 +209,7 @@ def cells_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterato
 def image_labels_csv(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[str]:
     """One row per image with its image-level label (empty when untagged) and metadata."""
     line = _CsvLines()
-    yield line([*_image_header("label"), "depth", "taken_at", "width", "height"])
+    yield line([*_image_header("label"), "depth", "taken_at", "width_px", "height_px"])
     for record in records:
         image = record.image
         yield line(
@@ -288,9 +294,9 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
             "cells_total",
             "model_version",
             "uncertainty",
-            *_class_columns(project, "cover_"),
+            *_class_columns(project, COVER_PREFIX),
             "cells_unclassified",
-            "unclassified_share",
+            UNCLASSIFIED_PCT,
         ]
     )
     for record in records:
@@ -356,8 +362,8 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
             "images_prediction",
             "images_mixed",
             "source",
-            *_class_columns(project, "cover_"),
-            "unclassified_share",
+            *_class_columns(project, COVER_PREFIX),
+            UNCLASSIFIED_PCT,
         ]
     )
     for site in sorted(counts):
@@ -494,11 +500,11 @@ def geojson(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[
             "cells_reviewed": ic.cells_reviewed,
             "cells_labelled": ic.cells_labelled,
             "cells_unclassified": ic.cells_unclassified,
-            "unclassified_share": round(ic.unclassified_share, 4),
+            UNCLASSIFIED_PCT: round(ic.unclassified_share, 4),
             "model_version": ic.model_version,
         }
         for index, name in enumerate(project.classes):
-            properties[f"cover_{name}"] = (
+            properties[f"{COVER_PREFIX}{name}"] = (
                 round(ic.cover[index], 4) if ic.cover is not None else None
             )
         feature = {

@@ -68,20 +68,20 @@ export async function render(root, ctx) {
   ]);
   drawTotals(totals, images, classes, serving);
   const seagrass = (r) => seagrassCover(r, classes);
-  const siteRows = sites.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
+  const siteRows = sites.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
     sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
     after: unclassifiedNote(r),
-    values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
+    values: classes.map((c) => Number(r[`cover_pct_${c.name}`]) || 0),
   }));
   drawBars(siteBox, siteRows, classes, "No site has labelled or predicted cells yet. Tag, review or predict first.");
-  const imageRows = images.filter((r) => classes.some((c) => r[`cover_${c.name}`] !== "")).map((r) => ({
+  const imageRows = images.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.image,
     sub: [r.image_label ? `tag ${r.image_label}` : "untagged", r.site, r.source,
       r.cells_reviewed && r.cells_reviewed !== "0" ? `${r.cells_reviewed} reviewed` : "",
       r.uncertainty !== "" && r.uncertainty !== undefined ? `uncertainty ${Number(r.uncertainty).toFixed(2)}` : ""].filter(Boolean).join(" · "),
     after: unclassifiedNote(r),
-    values: classes.map((c) => Number(r[`cover_${c.name}`]) || 0),
+    values: classes.map((c) => Number(r[`cover_pct_${c.name}`]) || 0),
     href: `#/p/${project.id}/review/${r.image_id}`,
   }));
   let shown = PAGE;
@@ -98,6 +98,11 @@ export async function render(root, ctx) {
     kind: "image", lat: Number(r.latitude), lon: Number(r.longitude), cover: seagrass(r),
     label: r.image, href: `#/p/${project.id}/review/${r.image_id}`,
   }));
+  if (!points.length) {
+    // The GeoJSON holds only positioned images: say so before someone opens an empty map.
+    exportsList.querySelector("[data-export=geojson]")?.parentElement.append(h("p", { class: "notice small", id: "geojson-empty" },
+      "No image has a position yet, so the GeoJSON has no points. Add latitude and longitude (metadata CSV, camera GPS or the gallery's metadata editor), then download it again."));
+  }
   drawCoverMap(mapBox, [...sitePoints(images, seagrass), ...points], {
     width: Math.max(340, Math.min(1100, mapBox.clientWidth || 900)),
     height: (mapBox.clientWidth || 900) < 600 ? 320 : 420,
@@ -107,8 +112,8 @@ export async function render(root, ctx) {
 
 /** Seagrass cover of a cover row: every class but Background (index 0); null unlabelled. */
 export function seagrassCover(row, classes) {
-  if (!classes.some((c) => row[`cover_${c.name}`] !== "")) return null;
-  return classes.slice(1).reduce((s, c) => s + (Number(row[`cover_${c.name}`]) || 0), 0);
+  if (!classes.some((c) => row[`cover_pct_${c.name}`] !== "")) return null;
+  return classes.slice(1).reduce((s, c) => s + (Number(row[`cover_pct_${c.name}`]) || 0), 0);
 }
 
 /** One point per site: the mean position and mean seagrass cover of its images. */
@@ -152,7 +157,7 @@ function drawTotals(box, images, classes, serving) {
 
 /** "5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */
 function unclassifiedNote(r) {
-  const share = Number(r.unclassified_share);
+  const share = Number(r.unclassified_pct);
   return share > 0 ? `${share < 10 ? share.toFixed(1) : Math.round(share)}% unclassified` : "";
 }
 

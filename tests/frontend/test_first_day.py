@@ -111,6 +111,28 @@ def test_inviting_a_member_again_says_they_already_are(
     assert not console.unexpected(), console.unexpected()
 
 
+@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+def test_an_empty_geojson_says_why_beside_its_link(
+    strict_page: tuple[Any, Console], service: Service, shots: Path
+) -> None:
+    page, console = strict_page
+    width = page.viewport_size["width"]
+    _sign_in(page, service, EMAIL, PASSWORD)
+    project = api(page, service, "POST", "/projects", data={"name": f"Unmapped {width}"})
+    page.goto(f"{service.url}/#/p/{project['id']}/cover")
+    page.wait_for_selector("#map-empty")
+    note = page.locator("#export-list li:has(a[data-export=geojson]) #geojson-empty")
+    note.wait_for()
+    assert "No image has a position yet, so the GeoJSON has no points" in note.inner_text()
+    assert "latitude and longitude" in note.inner_text()
+    # The link still downloads the (empty) collection.
+    geo = api(page, service, "GET", f"/projects/{project['id']}/exports/geojson")
+    assert geo == {"type": "FeatureCollection", "features": []}
+    note.scroll_into_view_if_needed()
+    shot(page, shots, f"fd-04-empty-geojson-{width}")
+    assert not console.unexpected(), console.unexpected()
+
+
 def test_account_and_members_have_no_serious_accessibility_violations(
     browser: Any, service: Service
 ) -> None:
@@ -134,6 +156,9 @@ def test_account_and_members_have_no_serious_accessibility_violations(
         page.fill("#m-email", "axe@example.org")
         page.click("button:has-text('Add member')")
         page.locator("#already-member").wait_for()
+        assert axe_violations(page) == []
+        page.goto(f"{service.url}/#/p/{project['id']}/cover")
+        page.locator("#geojson-empty").wait_for()
         assert axe_violations(page) == []
     finally:
         context.close()

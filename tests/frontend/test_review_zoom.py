@@ -383,12 +383,12 @@ def test_unclassified_cell_left_out_of_the_cover(page: Any, service: Service, sh
 
     row = next(r for r in csv.DictReader(io.StringIO(res.text())) if r["image_id"] == str(image_id))
     assert row["cells_unclassified"] == "1"
-    assert float(row["unclassified_share"]) == 2.5
+    assert float(row["unclassified_pct"]) == 2.5
     classified = [v for v in cells.values() if v >= 0]
     assert len(classified) == 39
     for index, name in enumerate(CLASSES):
         expected = 100 * classified.count(index) / 39
-        assert float(row[f"cover_{name}"]) == pytest.approx(expected, abs=1e-3), name
+        assert float(row[f"cover_pct_{name}"]) == pytest.approx(expected, abs=1e-3), name
     page.goto(f"{service.url}/#/p/{pid}/cover")
     page.wait_for_selector(".chart svg rect")
     assert "2.5% unclassified" in (page.locator(".chart").last.text_content() or "")

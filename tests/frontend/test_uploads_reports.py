@@ -280,6 +280,7 @@ def test_cover_report_with_totals_and_map(
     sites = page.locator("#cover-map circle.map-site")
     assert sites.count() == len(SITES)
     assert page.locator("#cover-map circle.map-image").count() == IMAGES
+    assert page.locator("#geojson-empty").count() == 0  # every image has a position
     fills = {sites.nth(i).get_attribute("fill") for i in range(sites.count())}
     assert len(fills) == len(SITES), fills
     assert page.locator("#map-scale text").text_content().strip().endswith(("m", "km"))

@@ -109,7 +109,7 @@ def test_cells_export(survey: dict[str, Any]) -> None:
     ]  # fmt: skip
     assert a[1]["model_version"] == survey["active"]  # the active version wins
     assert float(a[1]["prob_Strappy"]) == pytest.approx(0.9)
-    assert (a[3]["x"], a[3]["y"], a[3]["w"], a[3]["h"]) == ("40", "25", "40", "25")
+    assert (a[3]["x_px"], a[3]["y_px"], a[3]["w_px"], a[3]["h_px"]) == ("40", "25", "40", "25")
     c = by_image[survey["c"]]
     assert {r["label"] for r in c} == {"Ferny"}  # latest (only) prediction
     assert {r["model_version"] for r in c} == {survey["old"]}
@@ -123,16 +123,16 @@ def test_image_labels_and_cover_exports(survey: dict[str, Any]) -> None:
     cover = {r["image"]: r for r in _csv(_get(survey, "cover-images"))}
     a = cover["a.jpg"]
     assert a["source"] == "reviewed+prediction" and a["cells_reviewed"] == "2"
-    assert (float(a["cover_Rounded"]), float(a["cover_Strappy"])) == (25.0, 50.0)
+    assert (float(a["cover_pct_Rounded"]), float(a["cover_pct_Strappy"])) == (25.0, 50.0)
     assert cover["b.jpg"]["source"] == "none"
     assert cover["c.jpg"]["source"] == "prediction"
-    assert float(cover["c.jpg"]["cover_Ferny"]) == 100.0
+    assert float(cover["c.jpg"]["cover_pct_Ferny"]) == 100.0
     sites = {r["site"]: r for r in _csv(_get(survey, "cover-sites"))}
     assert set(sites) == {"North", "South"}
     north = sites["North"]
     assert (north["images"], north["images_labelled"]) == ("2", "1")
-    assert float(north["cover_Strappy"]) == 50.0
-    assert float(sites["South"]["cover_Ferny"]) == 100.0
+    assert float(north["cover_pct_Strappy"]) == 50.0
+    assert float(sites["South"]["cover_pct_Ferny"]) == 100.0
 
 
 def test_coco_coralnet_and_geojson_exports(survey: dict[str, Any], tmp_path: Path) -> None:
@@ -160,7 +160,7 @@ def test_coco_coralnet_and_geojson_exports(survey: dict[str, Any], tmp_path: Pat
     features = {f["properties"]["image"]: f for f in data["features"]}
     assert set(features) == {"a.jpg", "c.jpg"}  # b has no coordinates
     assert features["a.jpg"]["geometry"]["coordinates"] == [153.25, -27.5]
-    assert features["c.jpg"]["properties"]["cover_Ferny"] == 100.0
+    assert features["c.jpg"]["properties"]["cover_pct_Ferny"] == 100.0
 
 
 def test_empty_project_exports_every_kind(api: Api) -> None:

@@ -66,12 +66,12 @@ def _csv(chunks: object) -> list[dict[str, str]]:
 def test_cells_csv_resolves_reviewed_then_predicted() -> None:
     rows = _csv(cells_csv(PROJECT, _records()))
     assert list(rows[0]) == [
-        "image_id", "image", "row", "col", "x", "y", "w", "h", "label", "source",
+        "image_id", "image", "row", "col", "x_px", "y_px", "w_px", "h_px", "label", "source",
         "model_version", "prob_Background", "prob_Ferny", "prob_Rounded", "prob_Strappy",
     ]  # fmt: skip
     assert len(rows) == 12
     a = rows[:4]
-    assert [(r["row"], r["col"], r["x"], r["y"], r["w"], r["h"]) for r in a] == [
+    assert [(r["row"], r["col"], r["x_px"], r["y_px"], r["w_px"], r["h_px"]) for r in a] == [
         ("0", "0", "0", "0", "51", "25"),
         ("0", "1", "51", "0", "50", "25"),
         ("1", "0", "0", "25", "51", "25"),
@@ -133,13 +133,13 @@ def test_cover_per_image_counts_cells_and_says_its_source() -> None:
     assert (a["cells_reviewed"], a["cells_labelled"], a["cells_total"]) == ("1", "4", "4")
     assert a["model_version"] == "seafeats-v2"
     # Cells count equally (as in ml.metrics.percent_cover): 1 Strappy, 2 Ferny, 1 Bg.
-    assert float(a["cover_Strappy"]) == 25.0
-    assert float(a["cover_Ferny"]) == 50.0
-    assert float(a["cover_Background"]) == 25.0
-    assert sum(float(a[f"cover_{n}"]) for n in CLASSES) == pytest.approx(100, abs=1e-3)
-    assert b["source"] == "reviewed" and float(b["cover_Rounded"]) == 100.0
+    assert float(a["cover_pct_Strappy"]) == 25.0
+    assert float(a["cover_pct_Ferny"]) == 50.0
+    assert float(a["cover_pct_Background"]) == 25.0
+    assert sum(float(a[f"cover_pct_{n}"]) for n in CLASSES) == pytest.approx(100, abs=1e-3)
+    assert b["source"] == "reviewed" and float(b["cover_pct_Rounded"]) == 100.0
     assert b["model_version"] == ""
-    assert c["source"] == "none" and c["cover_Background"] == ""
+    assert c["source"] == "none" and c["cover_pct_Background"] == ""
     # The image tag, the position and the prediction's uncertainty come along.
     assert (a["image_label"], b["image_label"]) == ("Strappy", "")
     assert (float(a["latitude"]), float(a["longitude"])) == (-27.4, 153.2)
@@ -154,13 +154,13 @@ def test_cover_per_site_means_labelled_images() -> None:
     assert [r["site"] for r in rows] == ["", "North"]
     unsited, north = rows
     assert (unsited["images"], unsited["images_labelled"], unsited["source"]) == ("1", "0", "none")
-    assert unsited["cover_Ferny"] == ""
+    assert unsited["cover_pct_Ferny"] == ""
     assert (north["images"], north["images_labelled"]) == ("2", "2")
     assert (north["images_reviewed"], north["images_mixed"]) == ("1", "1")
     assert north["source"] == "reviewed+prediction"
     expected_rounded = (0 + 100) / 2
-    assert float(north["cover_Rounded"]) == pytest.approx(expected_rounded)
-    assert sum(float(north[f"cover_{n}"]) for n in CLASSES) == pytest.approx(100, abs=1e-3)
+    assert float(north["cover_pct_Rounded"]) == pytest.approx(expected_rounded)
+    assert sum(float(north[f"cover_pct_{n}"]) for n in CLASSES) == pytest.approx(100, abs=1e-3)
 
 
 def test_coralnet_points_are_cell_centres() -> None:
@@ -215,7 +215,7 @@ def test_geojson_points_with_cover() -> None:
     props = feature["properties"]
     assert props["image"] == "a.jpg" and props["image_label"] == "Strappy"
     assert props["source"] == "reviewed+prediction"
-    assert sum(props[f"cover_{n}"] for n in CLASSES) == pytest.approx(100, abs=1e-2)
+    assert sum(props[f"cover_pct_{n}"] for n in CLASSES) == pytest.approx(100, abs=1e-2)
 
 
 def test_export_registry_names_every_format() -> None:
@@ -224,3 +224,44 @@ def test_export_registry_names_every_format() -> None:
     }  # fmt: skip
     for fmt in EXPORTS.values():
         assert "".join(fmt.render(PROJECT, []))  # a header or an empty collection
+
+
+DOCS = Path(__file__).resolve().parents[3] / "docs" / "exports.md"
+
+
+def _documented_columns() -> dict[str, dict[str, str]]:
+    """docs/exports.md's column tables: export kind -> column -> unit."""
+    tables: dict[str, dict[str, str]] = {}
+    kind = ""
+    for text in DOCS.read_text().splitlines():
+        if text.startswith("## "):
+            kind = text[3:].split(" ", 1)[0]
+        elif kind and text.startswith("| `"):
+            cells = [c.strip() for c in text.strip("|").split("|")]
+            tables.setdefault(kind, {})[cells[0].strip("`")] = cells[-1]
+    return tables
+
+
+@pytest.mark.parametrize("kind", ["cover-images", "cover-sites", "cells", "image-labels"])
+def test_every_csv_column_is_documented_with_its_unit(kind: str) -> None:
+    header = next(csv.reader(io.StringIO("".join(EXPORTS[kind].render(PROJECT, [])))))
+    documented = _documented_columns()[kind]
+    for column in header:
+        generic = column
+        for name in CLASSES:
+            if column.endswith(f"_{name}"):
+                generic = column.removesuffix(name) + "<class>"
+        assert generic in documented, f"{kind}: {column} is not in docs/exports.md"
+        assert documented[generic], f"{kind}: {column} has no unit in docs/exports.md"
+
+
+def test_percent_and_pixel_columns_say_so() -> None:
+    images = next(csv.reader(io.StringIO("".join(cover_per_image_csv(PROJECT, [])))))
+    sites = next(csv.reader(io.StringIO("".join(cover_per_site_csv(PROJECT, [])))))
+    cells = next(csv.reader(io.StringIO("".join(cells_csv(PROJECT, [])))))
+    for header in (images, sites):
+        assert "unclassified_pct" in header and "unclassified_share" not in header
+        assert [f"cover_pct_{n}" for n in CLASSES] == [c for c in header if c.startswith("cover")]
+    assert {"x_px", "y_px", "w_px", "h_px"} <= set(cells)
+    props = json.loads("".join(geojson(PROJECT, _records())))["features"][0]["properties"]
+    assert "unclassified_pct" in props and "cover_pct_Strappy" in props

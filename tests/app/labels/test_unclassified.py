@@ -99,13 +99,13 @@ def test_unclassified_cells_are_left_out_of_cover_training_and_scoring(
 
     # Cover: 3 classified cells (2 Strappy, 1 Ferny); the hidden one is a 25 % share.
     (row,) = _csv(api, ann, pid, "cover-images")
-    assert float(row["cover_Strappy"]) == round(200 / 3, 4)
-    assert round(float(row["cover_Ferny"]), 4) == round(100 / 3, 4)
-    assert float(row["cover_Background"]) == 0
+    assert float(row["cover_pct_Strappy"]) == round(200 / 3, 4)
+    assert round(float(row["cover_pct_Ferny"]), 4) == round(100 / 3, 4)
+    assert float(row["cover_pct_Background"]) == 0
     assert row["cells_unclassified"] == "1"
-    assert float(row["unclassified_share"]) == 25.0
+    assert float(row["unclassified_pct"]) == 25.0
     (site,) = _csv(api, ann, pid, "cover-sites")
-    assert float(site["unclassified_share"]) == 25.0
+    assert float(site["unclassified_pct"]) == 25.0
     # The cells table names it; COCO and CoralNet leave it out.
     labels = {(r["row"], r["col"]): r["label"] for r in _csv(api, ann, pid, "cells")}
     assert labels[("1", "1")] == "Unclassified"
