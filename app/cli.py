@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from app import worker_cli
 from app.auth import service as auth_service
 from app.backup import cli as backup_cli
-from app.config import get_settings
+from app.config import Settings, get_settings
 from app.db import create_db_engine, make_sessionmaker
 from app.imports import cli as import_cli
 from app.installation import cli as weights_cli
@@ -72,6 +72,14 @@ def _first_start_admin(database_url: str, base_url: str) -> str | None:
     return auth_service.login_link_url(base_url, plain)
 
 
+def _announce(settings: Settings, base_url: str) -> None:
+    """Print where the service is, and warn when its links would open only here."""
+    print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
+    warning = settings.model_copy(update={"public_url": base_url}).local_links_warning()
+    if warning:
+        print(f"warning: {warning}.", file=sys.stderr, flush=True)
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -96,7 +104,7 @@ def _serve(args: argparse.Namespace) -> int:
     if link is not None:
         print("Created the first user, admin@localhost (site admin).", flush=True)
         print(f"Log in once with this link (it works one time): {link}", flush=True)
-    print(f"Seagrass service at {base_url}/ (API docs at {base_url}/api/docs)", flush=True)
+    _announce(settings, base_url)
     # The app (made by uvicorn's factory call) builds its links from these.
     os.environ["SEAGRASS_HOST"], os.environ["SEAGRASS_PORT"] = args.host, str(args.port)
     get_settings.cache_clear()

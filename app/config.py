@@ -12,9 +12,14 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Host names a link can carry that lead back to the machine that opens it ("0.0.0.0"
+# and "::" listen everywhere but are no address to visit).
+_LOCAL_HOSTS = frozenset({"", "localhost", "0.0.0.0", "::", "::1"})
 
 MB = 1024 * 1024
 DEFAULT_DATA_DIR = Path("./data")
@@ -290,6 +295,20 @@ class Settings(BaseSettings):
 
     def base_url(self) -> str:
         return self.public_url.rstrip("/") or f"http://{self.host}:{self.port}"
+
+    def local_links_warning(self) -> str | None:
+        """What to tell whoever hands out a link when the links this service makes
+        (invitations, sign-in links, webhook messages) name the server itself, so they
+        open for nobody else; None when they name an address others can reach."""
+        base = self.base_url()
+        host = urlsplit(base).hostname or ""
+        if host not in _LOCAL_HOSTS and not host.startswith("127."):
+            return None
+        return (
+            f"Links start with {base}, which opens only on the server itself: set "
+            "SEAGRASS_PUBLIC_URL to the address people reach the service at (for "
+            "example https://seagrass.example.org) and restart it"
+        )
 
 
 @lru_cache(maxsize=1)

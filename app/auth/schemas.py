@@ -71,6 +71,8 @@ class PasswordChange(BaseModel):
 class LoginLinkRead(BaseModel):
     url: str
     expires_at: dt.datetime
+    # Set when the link names the server itself (no public URL): what to change.
+    warning: str | None = None
 
 
 class ApiTokenCreate(BaseModel):

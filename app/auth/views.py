@@ -331,7 +331,9 @@ def make_login_link(
     user = _user_or_404(session, user_id)
     link = service.issue_login_link(session, user, settings.login_link_minutes, settings.base_url())
     session.commit()
-    return LoginLinkRead(url=link.url, expires_at=link.expires_at)
+    return LoginLinkRead(
+        url=link.url, expires_at=link.expires_at, warning=settings.local_links_warning()
+    )
 
 
 def _user_or_404(session: Session, user_id: int) -> User:

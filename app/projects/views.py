@@ -125,7 +125,9 @@ def invite(
     session.commit()
     return InviteRead(
         members=service.list_members(session, access.project.id),
-        login_link=LoginLinkRead(url=link.url, expires_at=link.expires_at),
+        login_link=LoginLinkRead(
+            url=link.url, expires_at=link.expires_at, warning=settings.local_links_warning()
+        ),
     )
 
 

@@ -2,7 +2,7 @@
 // site admins the user list: sign-in links (to reset a password) and deactivation.
 
 import { api, ApiError } from "./api.js";
-import { h, clear, copyRow, showOnce, toast, fmtTime } from "./ui.js";
+import { h, clear, copyRow, linkWarning, showOnce, toast, fmtTime } from "./ui.js";
 import { session } from "./state.js";
 
 function passwordCard(me, wantsPassword) {
@@ -124,7 +124,7 @@ function usersCard() {
         h("button", { type: "button", class: "btn ghost small", "aria-label": `Sign-in link for ${u.email}`, disabled: !u.is_active, onclick: async () => {
           try {
             const link = await api.post(`/users/${u.id}/login-link`, {});
-            await showOnce(`Sign-in link for ${u.email}`, link.url, `It works once, until ${fmtTime(link.expires_at)}. Pass it on privately.`);
+            await showOnce(`Sign-in link for ${u.email}`, link.url, `It works once, until ${fmtTime(link.expires_at)}. Pass it on privately.`, linkWarning(link));
           } catch (err) {
             toast(err.message, "bad");
           }

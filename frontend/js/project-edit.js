@@ -1,7 +1,7 @@
 // Create or edit a project: classes with colours, the patch grid, CLIP prompt sets, members.
 
 import { api, page } from "./api.js";
-import { h, clear, toast, dialog, showOnce } from "./ui.js";
+import { h, clear, toast, dialog, showOnce, linkWarning } from "./ui.js";
 import { classCodes, defaultColour } from "./palette.js";
 import { invalidateProject, navigate, session } from "./state.js";
 import { canCreateProjects, canInviteNewPeople, CREATE_PROJECT_HELP, INVITE_HELP } from "./permissions.js";
@@ -305,7 +305,8 @@ async function membersCard(project) {
       already.hidden = true;
       draw();
       await showOnce(`Invitation for ${address}`, made.login_link.url,
-        "Send this link to them privately; it is shown only now. A new person signs in with it once, to set their password; someone who already has an account is told to sign in as usual.");
+        "Send this link to them privately; it is shown only now. A new person signs in with it once, to set their password; someone who already has an account is told to sign in as usual.",
+        linkWarning(made.login_link));
     } catch (err) {
       refused(err, address);
     }

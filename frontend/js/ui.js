@@ -131,6 +131,11 @@ export function showOnce(title, value, note, more = null) {
   });
 }
 
+/** A link's warning from the server (it opens only on the server itself), or nothing. */
+export function linkWarning(link) {
+  return link?.warning ? h("p", { class: "notice small", "data-link-warning": "" }, `${link.warning}. Until whoever runs the server does so, this link works only for someone sitting at it.`) : null;
+}
+
 /** Confirm a job start: shows what will run on which data before anything is submitted. */
 export function confirmRun(title, rows, note, confirmLabel = "Start") {
   const dl = h("dl", { class: "summary" });

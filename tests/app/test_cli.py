@@ -96,3 +96,17 @@ def test_serve_without_migrating_refuses_an_old_schema(
     assert cli.main(["serve", "--no-migrate", "--port", "1"]) == 1
     err = capsys.readouterr().err
     assert "database is at revision (empty)" in err and "seagrass db upgrade" in err
+
+
+def test_serve_warns_when_links_would_open_only_on_the_server(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    local = get_settings().model_copy(update={"public_url": "", "host": "0.0.0.0"})
+    cli._announce(local, "http://0.0.0.0:8000")
+    out = capsys.readouterr()
+    assert "Seagrass service at http://0.0.0.0:8000/" in out.out
+    assert "only on the server itself" in out.err and "SEAGRASS_PUBLIC_URL" in out.err
+    public = local.model_copy(update={"public_url": "https://seagrass.example.org"})
+    cli._announce(public, public.base_url())
+    out = capsys.readouterr()
+    assert "https://seagrass.example.org/" in out.out and out.err == ""

@@ -83,6 +83,12 @@ def test_inviting_a_member_again_says_they_already_are(
     page.fill("#m-email", diver)
     page.select_option("#m-role", "annotator")
     page.click("text=Invite new person")
+    # The test service has no public URL: the dialog says the link opens only here.
+    warning = page.locator("dialog[open] [data-link-warning]")
+    warning.wait_for()
+    assert "opens only on the server itself" in warning.inner_text()
+    assert "SEAGRASS_PUBLIC_URL" in warning.inner_text()
+    shot(page, shots, f"fd-05-invite-link-warning-{width}")
     page.locator("dialog[open] button:has-text('OK')").click()
     page.wait_for_selector(f".member-row:has-text('{diver}')")
     # The 409 is the answer the page expects; the browser logs it as a failed load.
