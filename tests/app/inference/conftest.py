@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 
 from app.db import utcnow
-from app.inference.service import InferenceState, get_state
+from app.inference.state import InferenceState, get_state
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES
 from ml.bundle import new_bundle, save_bundle

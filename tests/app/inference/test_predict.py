@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import io
+import logging
 from typing import Any
 
 import numpy as np
@@ -13,7 +14,9 @@ from PIL import Image
 
 from app.auth import service as auth_service
 from app.auth.models import User
-from app.inference.service import caller_key
+from app.inference import running
+from app.inference.state import caller_key
+from app.modelversions.models import ModelVersion
 from ml.image_prediction import ImagePrediction
 from tests.app.conftest import Api, assert_problem
 from tests.app.helpers import jpeg_bytes, multipart, multipart_headers, png_header_claiming
@@ -139,19 +142,42 @@ def test_models_stay_loaded_across_requests(
     assert cache.loads == 2
 
 
-def test_tampered_bundle_is_refused(infer_env: InferEnv, bundle_files: dict[str, bytes]) -> None:
-    storage = infer_env.api.app.state.storage
+def test_tampered_bundle_is_refused(
+    infer_env: InferEnv, bundle_files: dict[str, bytes], caplog: pytest.LogCaptureFixture
+) -> None:
     version = infer_env.register("seafeats", bundle_files["seafeats"], status="candidate")
     with infer_env.api.app.state.sessionmaker() as session:
-        from app.modelversions.models import ModelVersion
-
         row = session.get(ModelVersion, version)
         assert row is not None
         row.file_sha256 = "0" * 64
         session.commit()
-    del storage
-    response = post(infer_env, jpeg_bytes(80, 60), model_version_id=version)
-    assert "SHA-256" in assert_problem(response, 500)["detail"]
+    with caplog.at_level(logging.ERROR, logger="app.inference.running"):
+        response = post(infer_env, jpeg_bytes(80, 60), model_version_id=version)
+    detail = assert_problem(response, 500)["detail"]
+    assert f"model version(s) {version} could not be loaded or run" in detail
+    assert "SHA-256" in caplog.text  # the reason is in the server log
+
+
+def test_unreadable_bundle_answers_without_server_paths(
+    infer_env: InferEnv, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A stored model file that is not a bundle: the reason (which names the file on the
+    server) is logged, and the client is told which version failed and what to do."""
+    garbage = b"not a model bundle" * 64
+    version = infer_env.register("seafeats", garbage, status="candidate")
+    storage_root = str(infer_env.api.app.state.storage.root)
+    with caplog.at_level(logging.ERROR, logger="app.inference.running"):
+        response = post(infer_env, jpeg_bytes(80, 60), model_version_id=version)
+    body = assert_problem(response, 500)
+    assert body["detail"] == (
+        f"model version(s) {version} could not be loaded or run; retry with another "
+        "model_version_id, or ask the administrator to check the server log"
+    )
+    assert storage_root not in response.text and "/" not in body["detail"]
+    assert "not a readable model bundle" in caplog.text
+    # Other versions still answer: the failure stored nothing in the cache.
+    ok = post(infer_env, jpeg_bytes(80, 60), model_version_id=infer_env.versions["seafeats"])
+    assert ok.status_code == 200, ok.text
 
 
 def test_rate_limit_answers_429_with_retry_after(api: Api, bundle_files: dict[str, bytes]) -> None:
@@ -222,11 +248,9 @@ def test_concurrent_requests_share_the_cap(api: Api, bundle_files: dict[str, byt
     import threading
     import time
 
-    from app.inference import service
-
     env = make_env(api, bundle_files, predict_rate_per_minute=0, predict_max_concurrent_per_token=1)
     assert post(env, sample_bytes, project_id=env.project_id).status_code == 200  # warm
-    original = service.infer
+    original = running.infer
     gate = threading.Event()
 
     def slow_infer(*args: Any) -> Any:
@@ -234,7 +258,7 @@ def test_concurrent_requests_share_the_cap(api: Api, bundle_files: dict[str, byt
         return original(*args)
 
     statuses: list[int] = []
-    service.infer = slow_infer  # type: ignore[assignment]
+    running.infer = slow_infer  # type: ignore[assignment]
     try:
         threads = [
             threading.Thread(
@@ -253,7 +277,7 @@ def test_concurrent_requests_share_the_cap(api: Api, bundle_files: dict[str, byt
         for thread in threads:
             thread.join(10)
     finally:
-        service.infer = original  # type: ignore[assignment]
+        running.infer = original  # type: ignore[assignment]
     assert sorted(statuses) == [200, 429, 429]
 
 
@@ -401,17 +425,16 @@ def test_inference_runs_without_holding_a_database_connection(
     """The request reads what it needs (caller, project, models, grid), gives its
     connection back to the pool, and only then waits for image memory and runs the
     models, so slow predictions cannot starve other requests of connections."""
-    from app.inference import service
 
     pool = infer_env.api.app.state.sessionmaker.kw["bind"].pool
     checked_out: list[int] = []
-    real = service.infer
+    real = running.infer
 
     def watched(*args: Any) -> Any:
         checked_out.append(pool.checkedout())
         return real(*args)
 
-    monkeypatch.setattr(service, "infer", watched)
+    monkeypatch.setattr(running, "infer", watched)
     response = post(infer_env, jpeg_bytes(64, 48, (30, 120, 60)), project_id=infer_env.project_id)
     assert response.status_code == 200, response.text
     assert response.json()["model_versions"]  # the answer still names the models

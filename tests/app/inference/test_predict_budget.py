@@ -6,7 +6,7 @@ import os
 import threading
 
 from app.imagebudget import DECODE_NICENESS, ImageMemoryBudget
-from app.inference.service import get_state
+from app.inference.state import get_state
 from tests.app.conftest import assert_problem
 from tests.app.inference.conftest import InferEnv
 from tests.app.test_imagebudget import bomb_png

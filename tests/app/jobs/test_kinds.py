@@ -24,7 +24,7 @@ OTHER_MEANINGS = {
     ("app/flows/views.py", "train"): "the OpenAPI tag of the Train routes",
     ("app/flows/recipe.py", "pseudo_label"): "a step of the Train plan (TrainRecipeParams)",
     ("app/flows/recipe.py", "predict"): "a step of the Train plan",
-    ("app/inference/service.py", "predict"): "a thread name prefix",
+    ("app/inference/state.py", "predict"): "a thread name prefix",
 }
 
 

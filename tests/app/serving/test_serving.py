@@ -14,7 +14,7 @@ from sqlalchemy import select
 from app.auth.models import User
 from app.exports import service as exports
 from app.flows.predicting import on_images_uploaded, predict_version
-from app.inference.service import batch_version
+from app.inference.batch import batch_version
 from app.jobs.models import Job
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
