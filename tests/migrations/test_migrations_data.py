@@ -282,7 +282,7 @@ def revisions() -> list[str]:
 def test_every_migration_has_a_step() -> None:
     missing = [r for r in revisions() if r not in STEPS]
     assert not missing, (
-        f"migrations {missing} have no entry in STEPS of tests/app/test_migrations_data.py: "
+        f"migrations {missing} have no entry in STEPS of tests/migrations/test_migrations_data.py: "
         "add a Step with rows that use what the migration adds (seed) and, when it rewrites "
         "existing rows, a check of that"
     )

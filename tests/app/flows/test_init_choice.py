@@ -11,23 +11,22 @@ import pytest
 from app.flows.training import _init_from
 from app.flows.training_data import JobInputError
 from app.jobs.models import Job
+from tests.app.conftest import Api
 from tests.support.factories import add_model_version, make_project
-from tests.worker.conftest import Stack
-
-pytestmark = [pytest.mark.redis]
 
 EFFNET, RESNET = "efficientnet_lite0", "resnet18"
 
 
-def test_each_init_for_each_backbone(stack: Stack, tmp_path: Path) -> None:
-    with stack.factory() as session:
-        survey = make_project(session, stack.store, tmp_path, images=2, name="Init")
+def test_each_init_for_each_backbone(api: Api, tmp_path: Path) -> None:
+    store = api.app.state.storage
+    with api.app.state.sessionmaker() as session:
+        survey = make_project(session, store, tmp_path, images=2, name="Init")
         job = Job(project_id=survey.project_id, kind="train_seafeats", state="running", inputs={})
         session.add(job)
         session.commit()
 
         def start(init: str, backbone: str) -> tuple[str, int | None, str]:
-            return _init_from(session, stack.store, job, init, backbone, tmp_path)
+            return _init_from(session, store, job, init, backbone, tmp_path)
 
         # A fresh project: ImageNet weights for EfficientNet-Lite0, random for ResNet-18.
         assert start("active", EFFNET)[:2] == ("imagenet", None)
@@ -37,7 +36,7 @@ def test_each_init_for_each_backbone(stack: Stack, tmp_path: Path) -> None:
             start("simclr", EFFNET)
         # A version from before backbones were recorded is a ResNet-18: fine-tuned only
         # by a ResNet-18 job.
-        old = add_model_version(session, stack.store, tmp_path, survey.project_id, status="active")
+        old = add_model_version(session, store, tmp_path, survey.project_id, status="active")
         init, parent, how = start("active", EFFNET)
         assert (init, parent) == ("imagenet", None)
         assert f"the active seafeats model is a {RESNET}, not {EFFNET}" in how
