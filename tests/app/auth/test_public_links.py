@@ -62,9 +62,7 @@ def test_links_without_a_public_url_carry_the_warning(api: Api) -> None:
         assert "SEAGRASS_PUBLIC_URL" in str(link["warning"])
 
 
-def test_every_link_handed_out_uses_the_public_url(
-    settings: Settings, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_every_link_handed_out_uses_the_public_url(settings: Settings) -> None:
     public = settings.model_copy(update={"public_url": PUBLIC + "/"})
     app = create_app(public)
     with TestClient(app) as client:
@@ -74,7 +72,6 @@ def test_every_link_handed_out_uses_the_public_url(
         assert str(link["url"]).startswith(f"{PUBLIC}/api/v1/auth/login-link?token=")
         assert link["warning"] is None
     # Webhook messages (which carry the export and job addresses) build theirs alike.
-    monkeypatch.setattr(notify, "get_settings", lambda: public)
-    found = notify.links(7, job_id=3, version_id=2)
+    found = notify.links(7, public, job_id=3, version_id=2)
     assert found and all(url.startswith(f"{PUBLIC}/") for url in found.values())
     assert "//" not in found["job"].removeprefix("https://")

@@ -50,7 +50,7 @@ SOURCES = {
 # Values that spell a table's entry but mean something else, with the reason.
 OTHER_MEANINGS = {
     ("app/installation/weights.py", "a photo of seagrass"): "a probe that CLIP encodes text",
-    ("app/inference/views.py", 10_000): "a parse bound; /predict's limit is a setting",
+    ("app/inference/body.py", 10_000): "a parse bound; /predict's limit is a setting",
     ("frontend/js/actions.js", "seaclip"): "a step of the Train plan",
     ("ml/synthetic.py", "Ferny"): "how the synthetic surveys draw each default morphotype",
     ("ml/synthetic.py", "Rounded"): "how the synthetic surveys draw each default morphotype",
