@@ -45,9 +45,12 @@ export async function webhooksCard(project) {
       list.append(h("p", { class: "error-box", role: "alert" }, `Could not load the webhooks: ${err.message}. Reload the page to try again.`));
       return;
     }
+    // Rows (with their deliveries) are built before the old ones go, so the list is never
+    // empty while it reloads.
+    const rows = await Promise.all(hooks.map(hookRow));
     clear(list);
     if (!hooks.length) list.append(h("p", { class: "empty" }, "No webhooks yet. Add an address below to be told of events."));
-    for (const hook of hooks) list.append(await hookRow(hook));
+    list.append(...rows);
   };
 
   const act = async (label, run) => {

@@ -145,6 +145,7 @@ def test_webhooks_in_project_settings(
     _hook_row(page, good).locator("button:has-text('Delete')").click()
     page.locator("dialog[open] button:has-text('Delete')").click()
     page.wait_for_selector("text=Webhook deleted")
+    _hook_row(page, good).wait_for(state="detached")  # the list redraws after the toast
     assert _hook_row(page, good).count() == 0 and _hook_row(page, failing).count() == 1
     shot(page, shots, "wh-04-after-delete")
     assert console.unexpected() == []
