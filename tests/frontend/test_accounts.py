@@ -8,9 +8,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from tests.frontend.conftest import Console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
+
+pytestmark = pytest.mark.browser
 
 INVITED = "diver@example.org"
 NEW_PASSWORD = "kelp forest 2024"

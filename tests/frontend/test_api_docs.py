@@ -12,6 +12,8 @@ from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import shot
 
+pytestmark = pytest.mark.browser
+
 
 @pytest.mark.parametrize(("width", "height"), [(1440, 900), (390, 844)])
 def test_api_docs_render_offline_under_the_policy(
