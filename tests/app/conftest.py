@@ -186,12 +186,18 @@ class Api:
         assert response.status_code == 201, response.text
 
 
-@pytest.fixture
-def api(settings: Settings) -> Iterator[Api]:
-    app = create_app(settings)
+def app_with(settings: Settings, **update: Any) -> Iterator[Api]:
+    """An app on ``settings`` with ``update`` applied and its client; the engine is
+    disposed when the generator ends."""
+    app = create_app(settings.model_copy(update=update))
     with TestClient(app) as client:
         yield Api(app=app, client=client)
     app.state.engine.dispose()
+
+
+@pytest.fixture
+def api(settings: Settings) -> Iterator[Api]:
+    yield from app_with(settings)
 
 
 @dataclass

@@ -132,3 +132,13 @@ def watch_console(pg: Any, console: Console) -> None:
 def shots() -> Path:
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)
     return SCREENSHOTS
+
+
+def sign_in(page: Any, service: Service, email: str, password: str) -> None:
+    """Sign in through the login form and wait for the projects screen."""
+    page.goto(f"{service.url}/#/login")
+    page.wait_for_selector("#email")
+    page.fill("#email", email)
+    page.fill("#password", password)
+    page.click("form button[type=submit]")
+    page.wait_for_selector("h1:has-text('Projects')")

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import Console
+from tests.frontend.conftest import Console, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 
@@ -21,15 +21,6 @@ LEAD_PASSWORD = "posidonia meadow 7"
 DIVER = "diver2@example.org"
 
 
-def _sign_in(page: Any, service: Service, email: str, password: str) -> None:
-    page.goto(f"{service.url}/#/login")
-    page.wait_for_selector("#email")
-    page.fill("#email", email)
-    page.fill("#password", password)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("h1:has-text('Projects')")
-
-
 def _me(page: Any, service: Service) -> str:
     return str(page.request.get(f"{service.url}/api/v1/auth/me").json()["email"])
 
@@ -37,7 +28,7 @@ def _me(page: Any, service: Service) -> str:
 def test_limits_are_explained_and_a_link_asks_before_switching(
     browser: Any, page: Any, service: Service, shots: Path, console: Console
 ) -> None:
-    _sign_in(page, service, EMAIL, PASSWORD)
+    sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": "Moreton Bay"})
     api(page, service, "POST", "/users", data={"email": LEAD, "password": LEAD_PASSWORD})
     api(
@@ -55,7 +46,7 @@ def test_limits_are_explained_and_a_link_asks_before_switching(
     lead = context.new_page()
     errors: list[str] = []
     lead.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-    _sign_in(lead, service, LEAD, LEAD_PASSWORD)
+    sign_in(lead, service, LEAD, LEAD_PASSWORD)
     refused = lead.locator("#create-refused")
     refused.wait_for()
     assert "site administrator" in refused.inner_text()

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import Console
+from tests.frontend.conftest import Console, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 
@@ -20,19 +20,10 @@ INVITED = "diver@example.org"
 NEW_PASSWORD = "kelp forest 2024"
 
 
-def _sign_in(page: Any, service: Service, email: str, password: str) -> None:
-    page.goto(f"{service.url}/#/login")
-    page.wait_for_selector("#email")
-    page.fill("#email", email)
-    page.fill("#password", password)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("text=Projects")
-
-
-def test_invite_set_password_and_sign_in(
+def test_invite_set_password_andsign_in(
     browser: Any, page: Any, service: Service, shots: Path, console: Console
 ) -> None:
-    _sign_in(page, service, EMAIL, PASSWORD)
+    sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": "Heron Island"})
     page.goto(f"{service.url}/#/p/{project['id']}/settings")
     page.wait_for_selector("#m-email")
@@ -71,7 +62,7 @@ def test_invite_set_password_and_sign_in(
     context.clear_cookies()
     other.click("text=Go to sign in")
     other.wait_for_selector("#email")
-    _sign_in(other, service, INVITED, NEW_PASSWORD)
+    sign_in(other, service, INVITED, NEW_PASSWORD)
     # The policy is in force in this context: any violation is a console error. The spent
     # link's 410 is the one error the browser reports.
     assert [e for e in errors if "status of 410" not in e] == []

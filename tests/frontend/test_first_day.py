@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.sync_api import expect
 
-from tests.frontend.conftest import Console, watch_console
+from tests.frontend.conftest import Console, sign_in, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
-from tests.frontend.test_accounts import _sign_in
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
@@ -41,7 +41,7 @@ def test_token_card_says_api_links_docs_and_gives_a_curl_line(
 ) -> None:
     page, console = strict_page
     width = page.viewport_size["width"]
-    _sign_in(page, service, EMAIL, PASSWORD)
+    sign_in(page, service, EMAIL, PASSWORD)
     # The way in, from any screen: the user-name link says the tokens are behind it.
     assert "API tokens" in (page.locator("a.user").get_attribute("title") or "")
     page.goto(f"{service.url}/#/account")
@@ -76,7 +76,7 @@ def test_inviting_a_member_again_says_they_already_are(
     page, console = strict_page
     width = page.viewport_size["width"]
     diver = f"diver{width}@example.org"
-    _sign_in(page, service, EMAIL, PASSWORD)
+    sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": f"Moreton Bay {width}"})
     page.goto(f"{service.url}/#/p/{project['id']}/settings")
     page.wait_for_selector("#m-email")
@@ -105,8 +105,8 @@ def test_inviting_a_member_again_says_they_already_are(
         assert "change it in their row" in text
         assert page.locator("dialog[open]").count() == 0
         assert page.locator(".toast.bad").count() == 0
-        focused = page.evaluate("document.activeElement.getAttribute('aria-label')")
-        assert focused == f"Role of {diver}"
+        # Focus moves to their role menu once the member list has redrawn.
+        expect(page.get_by_label(f"Role of {diver}")).to_be_focused()
     note.scroll_into_view_if_needed()
     shot(page, shots, f"fd-03-already-member-{width}")
     # A real add hides the note again.
@@ -123,7 +123,7 @@ def test_an_empty_geojson_says_why_beside_its_link(
 ) -> None:
     page, console = strict_page
     width = page.viewport_size["width"]
-    _sign_in(page, service, EMAIL, PASSWORD)
+    sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": f"Unmapped {width}"})
     page.goto(f"{service.url}/#/p/{project['id']}/cover")
     page.wait_for_selector("#map-empty")
@@ -146,7 +146,7 @@ def test_account_and_members_have_no_serious_accessibility_violations(
     context = browser.new_context(viewport={"width": 1440, "height": 900}, bypass_csp=True)
     page = context.new_page()
     try:
-        _sign_in(page, service, EMAIL, PASSWORD)
+        sign_in(page, service, EMAIL, PASSWORD)
         page.goto(f"{service.url}/#/account")
         page.wait_for_selector("a[href='/api/docs']")
         assert axe_violations(page) == []

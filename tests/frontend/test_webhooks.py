@@ -12,7 +12,7 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import Console, _shared_parts, require_chromium
+from tests.frontend.conftest import Console, _shared_parts, require_chromium, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service, make_service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
@@ -45,15 +45,6 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
 def receiver() -> Iterator[Receiver]:
     with running_receiver() as server:
         yield server
-
-
-def _sign_in(page: Any, service: Service) -> None:
-    page.goto(f"{service.url}/#/login")
-    page.wait_for_selector("#email")
-    page.fill("#email", EMAIL)
-    page.fill("#password", PASSWORD)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("text=Projects")
 
 
 def _hook_row(page: Any, url: str) -> Any:
@@ -94,7 +85,7 @@ def _add(page: Any, url: str, keep: tuple[str, ...] | None = None) -> str:
 def test_webhooks_in_project_settings(
     page: Any, service: Service, shots: Path, console: Console, receiver: Receiver
 ) -> None:
-    _sign_in(page, service)
+    sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": "Moreton Bay"})
     page.goto(f"{service.url}/#/p/{project['id']}/settings")
     page.wait_for_selector("#webhooks >> text=No webhooks yet")

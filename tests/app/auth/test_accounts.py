@@ -8,7 +8,6 @@ import asyncio
 import datetime as dt
 import threading
 from collections.abc import Iterator
-from typing import Any
 
 import httpx
 import pytest
@@ -17,24 +16,16 @@ from fastapi.testclient import TestClient
 from app.auth import service
 from app.auth.models import ApiToken, User
 from app.config import Settings
-from app.main import create_app
-from tests.app.conftest import PASSWORD, Api, assert_problem
+from tests.app.conftest import PASSWORD, Api, app_with, assert_problem
 from tests.app.live import live_server
 
 PARALLEL = 8
 
 
-def _client(settings: Settings, **update: Any) -> Iterator[Api]:
-    app = create_app(settings.model_copy(update=update))
-    with TestClient(app) as client:
-        yield Api(app=app, client=client)
-    app.state.engine.dispose()
-
-
 @pytest.fixture
 def proxied(settings: Settings) -> Iterator[Api]:
     """The app behind a trusted proxy: X-Forwarded-For names the client."""
-    yield from _client(settings, trusted_proxies="*")
+    yield from app_with(settings, trusted_proxies="*")
 
 
 def _link_for(api: Api, email: str) -> str:
@@ -245,7 +236,7 @@ def test_secure_cookies_behind_https(settings: Settings) -> None:
         ]
     ):
         login = {"email": f"ann{n}@example.org", "password": PASSWORD}
-        for api in _client(settings, **update):
+        for api in app_with(settings, **update):
             api.user(login["email"])
             response = api.client.post("/api/v1/auth/login", json=login, headers=headers)
             assert response.status_code == 200
@@ -255,7 +246,7 @@ def test_secure_cookies_behind_https(settings: Settings) -> None:
 def test_ui_and_api_send_security_headers(settings: Settings) -> None:
     from app.main import DEFAULT_FRONTEND_DIR
 
-    for api in _client(settings, frontend_dir=DEFAULT_FRONTEND_DIR):
+    for api in app_with(settings, frontend_dir=DEFAULT_FRONTEND_DIR):
         for path in ("/", "/api/v1/auth/me", "/healthz"):
             headers = api.client.get(path).headers
             csp = headers["content-security-policy"]
@@ -271,7 +262,7 @@ def test_login_links_use_the_public_url(settings: Settings) -> None:
             ({"port": 8765}, "http://127.0.0.1:8765/api/"),
         ]
     ):
-        for api in _client(settings, **update):
+        for api in app_with(settings, **update):
             admin = api.user(f"root{n}@example.org", admin=True)
             uid = api.users[f"root{n}@example.org"]
             link = api.client.post(f"/api/v1/users/{uid}/login-link", headers=admin)

@@ -14,21 +14,13 @@ from fastapi.testclient import TestClient
 from app.auth import service
 from app.auth.models import LoginLink
 from app.config import Settings
-from app.main import create_app
-from tests.app.conftest import PASSWORD, Api, assert_problem
-
-
-def _app(settings: Settings, **update: object) -> Iterator[Api]:
-    app = create_app(settings.model_copy(update=update))
-    with TestClient(app) as client:
-        yield Api(app=app, client=client)
-    app.state.engine.dispose()
+from tests.app.conftest import PASSWORD, Api, app_with, assert_problem
 
 
 @pytest.fixture
 def proxied(settings: Settings) -> Iterator[Api]:
     """Behind a trusted proxy, so X-Forwarded-For names the client's address."""
-    yield from _app(settings, trusted_proxies="*")
+    yield from app_with(settings, trusted_proxies="*")
 
 
 def _freeze(throttle: service.LoginThrottle) -> list[float]:
@@ -135,7 +127,7 @@ def test_a_password_change_spends_links_issued_before_it(api: Api) -> None:
 
 
 def test_api_tokens_per_user_are_capped(settings: Settings) -> None:
-    for api in _app(settings, api_tokens_per_user=3):
+    for api in app_with(settings, api_tokens_per_user=3):
         ann = api.user("ann@example.org")  # holds one token already
         made = [
             api.client.post("/api/v1/auth/tokens", json={"name": f"t{i}"}, headers=ann)
