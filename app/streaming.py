@@ -32,6 +32,7 @@ from app.errors import ProblemError
 from app.images.schemas import UploadResult
 from app.images.upload import UploadLimits, UploadProcessor
 from app.multipart import BodyRefused
+from app.opencounts import OpenCounts
 from app.projects.models import Project
 from app.storage import Storage
 
@@ -55,45 +56,32 @@ class UploadSlots:
     def __init__(self, per_user: int, total: int) -> None:
         self.per_user = per_user
         self.total = total
-        self.in_flight = 0
-        self._by_user: dict[int, int] = {}
+        self._open = OpenCounts()
+
+    @property
+    def in_flight(self) -> int:
+        return self._open.total
 
     def reserve(self, user_id: int) -> Callable[[], None]:
         """Take a slot for ``user_id`` and return the function that gives it back (safe
         to call twice); a ProblemError (429 for the user's cap, 503 for the server's)
         with Retry-After when none is free."""
         retry = {"Retry-After": str(UPLOAD_RETRY_AFTER_S), "Connection": "close"}
-        if self._by_user.get(user_id, 0) >= self.per_user:
+        if self._open.of(user_id) >= self.per_user:
             raise ProblemError(
                 429,
                 f"you already have {self.per_user} uploads or imports in progress; "
                 "wait for one to finish, then send this one again",
                 headers=retry,
             )
-        if self.in_flight >= self.total:
+        if self._open.total >= self.total:
             raise ProblemError(
                 503,
                 f"the server is receiving its maximum of {self.total} uploads at once; "
                 f"retry in {UPLOAD_RETRY_AFTER_S} s",
                 headers=retry,
             )
-        self._by_user[user_id] = self._by_user.get(user_id, 0) + 1
-        self.in_flight += 1
-        released = False
-
-        def release() -> None:
-            nonlocal released
-            if released:
-                return
-            released = True
-            self.in_flight -= 1
-            left = self._by_user[user_id] - 1
-            if left:
-                self._by_user[user_id] = left
-            else:
-                del self._by_user[user_id]
-
-        return release
+        return self._open.hold(user_id)
 
 
 def upload_slots(app: FastAPI) -> UploadSlots:

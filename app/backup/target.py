@@ -20,7 +20,7 @@ from botocore.exceptions import ClientError
 
 from app.backup.schemas import Manifest
 from app.config import Settings
-from app.storage import LocalStorage, S3Storage, Storage, scratch_root
+from app.storage import LocalStorage, Storage, s3_storage
 from app.storage.s3 import parse_s3_url
 from ml.errors import SeagrassError
 
@@ -127,16 +127,7 @@ class S3Target(BackupTarget):
     def __init__(self, url: str, settings: Settings) -> None:
         bucket, prefix = parse_s3_url(url)
         self.description = url
-        self.objects = S3Storage(
-            bucket,
-            f"{prefix}/{OBJECTS}" if prefix else OBJECTS,
-            endpoint_url=settings.s3_endpoint_url or None,
-            region=settings.s3_region or None,
-            access_key_id=settings.s3_access_key_id or None,
-            secret_access_key=settings.s3_secret_access_key or None,
-            part_size=settings.s3_part_size,
-            scratch_dir=scratch_root(settings),
-        )
+        self.objects = s3_storage(bucket, f"{prefix}/{OBJECTS}" if prefix else OBJECTS, settings)
         self.client: Any = self.objects.client
         self.bucket = bucket
         self.manifests = f"{prefix}/{MANIFESTS}/" if prefix else f"{MANIFESTS}/"

@@ -23,6 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.jobs import service
 from app.jobs.schemas import JobOut
+from app.opencounts import OpenCounts
 
 log = logging.getLogger(__name__)
 
@@ -78,32 +79,18 @@ class JobEventHub:
         self.per_user_limit = per_user_limit
         self.poll_s = poll_s
         self._feeds: dict[int, _Feed] = {}
-        self._open: dict[int, int] = {}
+        self._open = OpenCounts()
 
     def open_streams(self, user_id: int) -> int:
-        return self._open.get(user_id, 0)
+        return self._open.of(user_id)
 
     def reserve(self, user_id: int) -> Callable[[], None]:
         """Count one more open stream of ``user_id`` and return the function that ends
         it (safe to call twice); raise TooManyStreams when the user already has the
         most allowed."""
-        if self._open.get(user_id, 0) >= self.per_user_limit:
+        if self._open.of(user_id) >= self.per_user_limit:
             raise TooManyStreams(self.per_user_limit)
-        self._open[user_id] = self._open.get(user_id, 0) + 1
-        released = False
-
-        def release() -> None:
-            nonlocal released
-            if released:
-                return
-            released = True
-            left = self._open[user_id] - 1
-            if left:
-                self._open[user_id] = left
-            else:
-                del self._open[user_id]
-
-        return release
+        return self._open.hold(user_id)
 
     @contextlib.asynccontextmanager
     async def subscribe(self, project_id: int) -> AsyncIterator[asyncio.Queue[bytes | None]]:

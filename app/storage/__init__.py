@@ -33,21 +33,26 @@ def scratch_root(settings: Settings) -> Path:
     return settings.storage_dir.resolve().parent / "tmp"
 
 
+def s3_storage(bucket: str, prefix: str, settings: Settings) -> S3Storage:
+    """Objects under ``prefix`` in ``bucket``, reached with the settings' S3 endpoint
+    and credentials."""
+    return S3Storage(
+        bucket,
+        prefix,
+        endpoint_url=settings.s3_endpoint_url or None,
+        region=settings.s3_region or None,
+        access_key_id=settings.s3_access_key_id or None,
+        secret_access_key=settings.s3_secret_access_key or None,
+        part_size=settings.s3_part_size,
+        scratch_dir=scratch_root(settings),
+    )
+
+
 def get_storage(settings: Settings) -> Storage:
     """The store the settings name: an S3 bucket for an ``s3://`` storage URL, else the
     local folder ``storage_dir``."""
     if settings.storage_url:
-        bucket, prefix = parse_s3_url(settings.storage_url)
-        return S3Storage(
-            bucket,
-            prefix,
-            endpoint_url=settings.s3_endpoint_url or None,
-            region=settings.s3_region or None,
-            access_key_id=settings.s3_access_key_id or None,
-            secret_access_key=settings.s3_secret_access_key or None,
-            part_size=settings.s3_part_size,
-            scratch_dir=scratch_root(settings),
-        )
+        return s3_storage(*parse_s3_url(settings.storage_url), settings)
     return LocalStorage(settings.storage_dir, fsync_directories=settings.storage_fsync_directories)
 
 
@@ -64,6 +69,7 @@ __all__ = [
     "StoredObject",
     "get_storage",
     "is_disk_full",
+    "s3_storage",
     "scratch_root",
     "validate_key",
 ]

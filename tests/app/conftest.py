@@ -144,6 +144,20 @@ def settings(database_url: str, tmp_path: Path) -> Settings:
     )
 
 
+def new_user(
+    app: FastAPI, email: str, *, admin: bool = False, may_create_projects: bool = True
+) -> tuple[int, dict[str, str]]:
+    """Create a user in ``app``'s database; return their id and Bearer headers for a
+    fresh API token of theirs."""
+    with app.state.sessionmaker() as session:
+        user = auth_service.create_user(
+            session, email, PASSWORD, is_admin=admin, may_create_projects=may_create_projects
+        )
+        _, token = auth_service.create_api_token(session, user, "tests")
+        session.commit()
+        return user.id, {"Authorization": f"Bearer {token}"}
+
+
 @dataclass
 class Api:
     """The app, a TestClient, and helpers that make users and tokens directly."""
@@ -157,18 +171,11 @@ class Api:
     ) -> dict[str, str]:
         """Create a user (by default one a site admin let create projects); return
         Bearer headers for a fresh API token of theirs."""
-        with self.app.state.sessionmaker() as session:
-            user = auth_service.create_user(
-                session,
-                email,
-                PASSWORD,
-                is_admin=admin,
-                may_create_projects=may_create_projects,
-            )
-            _, token = auth_service.create_api_token(session, user, "tests")
-            session.commit()
-            self.users[email] = user.id
-        return {"Authorization": f"Bearer {token}"}
+        user_id, headers = new_user(
+            self.app, email, admin=admin, may_create_projects=may_create_projects
+        )
+        self.users[email] = user_id
+        return headers
 
     def project(self, headers: dict[str, str], **body: Any) -> dict[str, Any]:
         response = self.client.post(

@@ -21,11 +21,10 @@ import pytest
 from fastapi import FastAPI
 from PIL import Image as PILImage
 
-from app.auth import service as auth_service
 from app.config import Settings
 from app.main import create_app
 from app.streaming import upload_slots
-from tests.app.conftest import PASSWORD
+from tests.app.conftest import new_user
 from tests.app.helpers import BOUNDARY, jpeg_bytes, multipart
 from tests.app.live import live_server
 
@@ -44,20 +43,12 @@ class Live:
         return int(urlsplit(self.base).port or 0)
 
 
-def _token(app: FastAPI, email: str) -> dict[str, str]:
-    with app.state.sessionmaker() as session:
-        user = auth_service.create_user(session, email, PASSWORD, may_create_projects=True)
-        _, token = auth_service.create_api_token(session, user, "tests")
-        session.commit()
-    return {"Authorization": f"Bearer {token}"}
-
-
 @pytest.fixture
 def live(request: pytest.FixtureRequest, settings: Settings) -> Iterator[Live]:
     """The app on a real uvicorn with the settings changed as the test's indirect
     parameter says (``_with``), and tokens for three users."""
     app = create_app(settings.model_copy(update=getattr(request, "param", {})))
-    tokens = {name: _token(app, f"{name}@example.org") for name in ("mallory", "ann", "bob")}
+    tokens = {name: new_user(app, f"{name}@example.org")[1] for name in ("mallory", "ann", "bob")}
     try:
         with live_server(app) as base:
             yield Live(app=app, base=base, tokens=tokens)

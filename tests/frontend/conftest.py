@@ -64,12 +64,16 @@ def _shared_parts(base: Path) -> tuple[Path, TinyClip]:
 
 
 @contextlib.contextmanager
-def running_service(root: Path, *, tiny_clip: bool = True) -> Iterator[Service]:
-    """A started service (API and worker) under ``root``, stopped afterwards."""
+def running_service(
+    root: Path, *, tiny_clip: bool = True, env: dict[str, str] | None = None
+) -> Iterator[Service]:
+    """A started service (API and worker) under ``root``, with ``env`` added to its
+    environment, stopped afterwards."""
     require_chromium()
     # Folders from tmp_path_factory.mktemp share the session's temporary folder.
     seed, clip = _shared_parts(root.parent)
     svc = make_service(root, tiny_clip=tiny_clip, clip=clip, seed=seed)
+    svc.env.update(env or {})
     try:
         svc.start(worker=True)
         yield svc

@@ -12,8 +12,8 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import Console, _shared_parts, require_chromium, sign_in
-from tests.frontend.server import EMAIL, PASSWORD, Service, make_service
+from tests.frontend.conftest import Console, running_service, sign_in
+from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 from tests.support.receiver import Receiver, running_receiver
@@ -25,20 +25,13 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(300)]
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     """The suite's service, with one attempt per delivery and a pause after one failure,
     so the paused state shows within the test."""
-    require_chromium()
-    root = tmp_path_factory.mktemp("ui-webhooks")
-    seed, clip = _shared_parts(root.parent)
-    svc = make_service(root, clip=clip, seed=seed)
-    svc.env.update(
-        SEAGRASS_WEBHOOK_MAX_ATTEMPTS="1",
-        SEAGRASS_WEBHOOK_PAUSE_AFTER_FAILURES="1",
-        SEAGRASS_WEBHOOK_TIMEOUT_S="2",
-    )
-    try:
-        svc.start(worker=True)
+    env = {
+        "SEAGRASS_WEBHOOK_MAX_ATTEMPTS": "1",
+        "SEAGRASS_WEBHOOK_PAUSE_AFTER_FAILURES": "1",
+        "SEAGRASS_WEBHOOK_TIMEOUT_S": "2",
+    }
+    with running_service(tmp_path_factory.mktemp("ui-webhooks"), env=env) as svc:
         yield svc
-    finally:
-        svc.stop(grace_s=3.0)
 
 
 @pytest.fixture(scope="module")

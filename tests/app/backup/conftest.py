@@ -113,6 +113,13 @@ def assert_same_installation(source: Settings, restored: Settings) -> None:
 
 
 @pytest.fixture
+def seeded(api: Api, tmp_path: Path) -> Api:
+    """The test client of an installation filled by :func:`seed`."""
+    seed(api, tmp_path)
+    return api
+
+
+@pytest.fixture
 def empty_installation(
     request: pytest.FixtureRequest, tmp_path: Path
 ) -> Iterator[Callable[..., Settings]]:

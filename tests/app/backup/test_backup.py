@@ -25,13 +25,11 @@ from tests.support.s3server import S3Server
 
 
 def test_backup_restores_every_row_and_file(
-    api: Api,
+    seeded: Api,
     settings: Settings,
-    tmp_path: Path,
     backup_location: Callable[[Settings], BackupTarget],
     empty_installation: Callable[..., Settings],
 ) -> None:
-    seed(api, tmp_path)
     settings.secret_key_file.write_text("kept-secret")
     manifest = service.take_backup(settings, backup_location(settings))
     assert manifest.revision and manifest.counts["images"] == 6
@@ -48,13 +46,12 @@ def test_backup_restores_every_row_and_file(
 
 
 def test_second_backup_copies_only_new_files(
-    api: Api,
+    seeded: Api,
     settings: Settings,
-    tmp_path: Path,
     backup_location: Callable[[Settings], BackupTarget],
     empty_installation: Callable[..., Settings],
 ) -> None:
-    seed(api, tmp_path)
+    api = seeded
     target = backup_location(settings)
     first = service.take_backup(settings, target)
     assert first.reused_objects == 0 and first.copied_objects == len(first.files)

@@ -8,23 +8,13 @@ import asyncio
 import time
 
 import httpx
-from fastapi import FastAPI
 
-from app.auth import service as auth_service
 from app.config import Settings
 from app.main import create_app
-from tests.app.conftest import PASSWORD
+from tests.app.conftest import new_user
 from tests.app.live import live_server
 
 STREAMS = 24
-
-
-def _token(app: FastAPI, email: str) -> dict[str, str]:
-    with app.state.sessionmaker() as session:
-        user = auth_service.create_user(session, email, PASSWORD, may_create_projects=True)
-        _, token = auth_service.create_api_token(session, user, "tests")
-        session.commit()
-    return {"Authorization": f"Bearer {token}"}
 
 
 async def _open_streams(
@@ -57,8 +47,8 @@ def test_open_streams_leave_the_pool_free_and_are_capped(settings: Settings) -> 
             }
         )
     )
-    owner = _token(app, "owner@example.org")
-    other = _token(app, "other@example.org")
+    _, owner = new_user(app, "owner@example.org")
+    _, other = new_user(app, "other@example.org")
 
     async def scenario(base: str) -> None:
         limits = httpx.Limits(max_connections=200, max_keepalive_connections=0)

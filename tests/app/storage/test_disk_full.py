@@ -89,14 +89,14 @@ def test_upload_to_a_full_store_answers_507_and_recovers(
     app.state.engine.dispose()
 
 
-def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
-    sqlite_template: Path, tmp_path: Path, disk: SmallDisk
+def _assert_upload_answers_507_until_freed(
+    database_url: str, tmp_path: Path, disk: SmallDisk
 ) -> None:
-    database = disk.path / "seagrass.db"
-    shutil.copyfile(sqlite_template, database)
+    """With the database's disk full an upload answers 507 and stores nothing; once
+    space is freed the same upload is stored."""
     settings = Settings(
         data_dir=tmp_path,
-        database_url=f"sqlite:///{database}",
+        database_url=database_url,
         storage_dir=tmp_path / "files",
         secret_key="test-secret",
         frontend_dir=tmp_path / "no-frontend",
@@ -115,6 +115,14 @@ def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
         assert response.status_code == 200, response.text
         assert _image_count(api) == 1
     app.state.engine.dispose()
+
+
+def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
+    sqlite_template: Path, tmp_path: Path, disk: SmallDisk
+) -> None:
+    database = disk.path / "seagrass.db"
+    shutil.copyfile(sqlite_template, database)
+    _assert_upload_answers_507_until_freed(f"sqlite:///{database}", tmp_path, disk)
 
 
 @pytest.fixture
@@ -154,24 +162,4 @@ def test_upload_when_the_postgres_disk_is_full_answers_507_and_recovers(
 ) -> None:
     url, disk = postgres_on_small_disk
     migrate.upgrade(url)
-    settings = Settings(
-        data_dir=tmp_path,
-        database_url=url,
-        storage_dir=tmp_path / "files",
-        secret_key="test-secret",
-        frontend_dir=tmp_path / "no-frontend",
-    )
-    app = create_app(settings)
-    with TestClient(app) as client:
-        api = Api(app=app, client=client)
-        owner = api.user("owner@example.org")
-        project = api.project(owner)
-        disk.fill()
-        body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
-        assert "database's disk is full" in body["detail"]
-        disk.free()
-        assert _image_count(api) == 0
-        response = _upload(api, owner, project["id"], PHOTO)
-        assert response.status_code == 200, response.text
-        assert _image_count(api) == 1
-    app.state.engine.dispose()
+    _assert_upload_answers_507_until_freed(url, tmp_path, disk)
