@@ -8,7 +8,7 @@ import os
 import pwd
 import secrets
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import psycopg
@@ -67,20 +67,22 @@ def _image_count(api: Api) -> int:
         return int(session.scalar(select(func.count(Image.id))) or 0)
 
 
-def test_upload_to_a_full_store_answers_507_and_recovers(
-    settings: Settings, disk: SmallDisk
+def _assert_upload_answers_507_until_freed(
+    settings: Settings, disk: SmallDisk, reason: str, *, while_full: Callable[[], None]
 ) -> None:
-    app = create_app(settings.model_copy(update={"storage_dir": disk.path / "files"}))
+    """With ``disk`` full an upload answers 507 saying ``reason`` and stores nothing
+    (``while_full`` checks more then); once space is freed the same upload is stored."""
+    app = create_app(settings)
     with TestClient(app) as client:
         api = Api(app=app, client=client)
         owner = api.user("owner@example.org")
         project = api.project(owner)
         disk.fill()
         body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
-        assert "file store is full" in body["detail"] and "free some space" in body["detail"]
+        assert reason in body["detail"] and "free some space" in body["detail"]
         assert str(disk.path) not in body["detail"]
         assert _image_count(api) == 0
-        assert disk.files() == []  # no partial file in the store's temp folder
+        while_full()
         disk.free()
         response = _upload(api, owner, project["id"], PHOTO)
         assert response.status_code == 200, response.text
@@ -89,32 +91,28 @@ def test_upload_to_a_full_store_answers_507_and_recovers(
     app.state.engine.dispose()
 
 
-def _assert_upload_answers_507_until_freed(
-    database_url: str, tmp_path: Path, disk: SmallDisk
+def test_upload_to_a_full_store_answers_507_and_recovers(
+    settings: Settings, disk: SmallDisk
 ) -> None:
-    """With the database's disk full an upload answers 507 and stores nothing; once
-    space is freed the same upload is stored."""
-    settings = Settings(
+    def no_partial_file() -> None:
+        assert disk.files() == []  # nothing left in the store's temp folder
+
+    _assert_upload_answers_507_until_freed(
+        settings.model_copy(update={"storage_dir": disk.path / "files"}),
+        disk,
+        "file store is full",
+        while_full=no_partial_file,
+    )
+
+
+def _database_on(url: str, tmp_path: Path) -> Settings:
+    return Settings(
         data_dir=tmp_path,
-        database_url=database_url,
+        database_url=url,
         storage_dir=tmp_path / "files",
         secret_key="test-secret",
         frontend_dir=tmp_path / "no-frontend",
     )
-    app = create_app(settings)
-    with TestClient(app) as client:
-        api = Api(app=app, client=client)
-        owner = api.user("owner@example.org")
-        project = api.project(owner)
-        disk.fill()
-        body = assert_problem(_upload(api, owner, project["id"], PHOTO), 507)
-        assert "database's disk is full" in body["detail"]
-        disk.free()
-        assert _image_count(api) == 0
-        response = _upload(api, owner, project["id"], PHOTO)
-        assert response.status_code == 200, response.text
-        assert _image_count(api) == 1
-    app.state.engine.dispose()
 
 
 def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
@@ -122,7 +120,12 @@ def test_upload_when_the_database_disk_is_full_answers_507_and_recovers(
 ) -> None:
     database = disk.path / "seagrass.db"
     shutil.copyfile(sqlite_template, database)
-    _assert_upload_answers_507_until_freed(f"sqlite:///{database}", tmp_path, disk)
+    _assert_upload_answers_507_until_freed(
+        _database_on(f"sqlite:///{database}", tmp_path),
+        disk,
+        "database's disk is full",
+        while_full=lambda: None,
+    )
 
 
 @pytest.fixture
@@ -162,4 +165,6 @@ def test_upload_when_the_postgres_disk_is_full_answers_507_and_recovers(
 ) -> None:
     url, disk = postgres_on_small_disk
     migrate.upgrade(url)
-    _assert_upload_answers_507_until_freed(url, tmp_path, disk)
+    _assert_upload_answers_507_until_freed(
+        _database_on(url, tmp_path), disk, "database's disk is full", while_full=lambda: None
+    )
