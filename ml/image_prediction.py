@@ -7,11 +7,12 @@ The JSON form, one object per image, patches in row-major order:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
+from ml.calibration import apply_temperature
 from ml.errors import SeagrassError
 from ml.grid import Cell, grid_cells
 
@@ -45,6 +46,13 @@ class ImagePrediction:
     def labels(self) -> np.ndarray:
         """Index of the most probable class per cell, (rows * cols,)."""
         return np.asarray(self.probs.argmax(axis=1))
+
+    def at_temperature(self, temperature: float) -> ImagePrediction:
+        """The same map with its probabilities restated at a fitted temperature
+        (ml.calibration); each model's own probabilities are left as they were."""
+        if temperature == 1.0:
+            return self
+        return replace(self, probs=apply_temperature(self.probs, temperature))
 
     @property
     def label_names(self) -> list[str]:

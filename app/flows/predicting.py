@@ -13,7 +13,7 @@ from sqlalchemy.orm import Session
 
 from app import queue as queues
 from app.config import Settings
-from app.flows import notify
+from app.flows import calibration, notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.images.models import Image
 from app.jobs import service as jobs
@@ -92,6 +92,8 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
         members, project.grid_rows, project.grid_cols, handle.settings
     )
     store = storage(handle.settings)
+    handle.report(0.0, "checking confidence", "against reviewed cells set aside for scoring")
+    temperature = calibration.refit(session, project, version, predictor, store)
     done_count = 0
     for batch in _batches(image_ids, PREDICT_BATCH):
         handle.check_cancel()
@@ -100,7 +102,9 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
         with store.prefetch(image.sha256 for image in images) as read:
             for image in images:
                 try:
-                    prediction = predictor.predict(read(image.sha256), name=str(image.id))
+                    prediction = predictor.predict(
+                        read(image.sha256), name=str(image.id)
+                    ).at_temperature(temperature)
                 except Exception as exc:  # one bad file must not sink the whole job
                     log.warning("predict image %s failed: %s", image.id, exc)
                     result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})

@@ -12,6 +12,7 @@ from app.auth import service as auth_service
 from app.auth.models import User
 from app.errors import ProblemError
 from app.inference.body import PredictParams
+from app.modelversions.calibration import temperature_of
 from app.modelversions.models import ModelVersion
 from app.modelversions.service import RegistryError
 from app.projects.models import Project
@@ -95,6 +96,8 @@ class Choice:
     rows: int
     cols: int
     described: list[dict[str, Any]]
+    # The answering version's fitted temperature (1: its confidence is not checked yet).
+    temperature: float = 1.0
 
     @property
     def version_ids(self) -> str:
@@ -104,4 +107,11 @@ class Choice:
 def choose(session: Session, user: User, params: PredictParams, max_grid: int) -> Choice:
     models = resolve_models(session, user, params.project_id, params.model_version_id)
     rows, cols = check_grid(params.rows, params.cols, models.project, max_grid)
-    return Choice(models.project.id, models.refs, rows, cols, models.describe())
+    return Choice(
+        models.project.id,
+        models.refs,
+        rows,
+        cols,
+        models.describe(),
+        temperature_of(models.version),
+    )

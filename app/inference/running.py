@@ -35,13 +35,14 @@ def infer(
     data: bytes,
     name: str,
     overlay: bool,
+    temperature: float = 1.0,
 ) -> PredictOutcome:
     """Runs in an inference thread: load (or reuse) the Predictor, decode, predict."""
     started = time.perf_counter()
     try:
         predictor = cache.get(refs, rows, cols)
         loaded = predictor.load(data)
-        prediction = predictor.predict(loaded, name=name)
+        prediction = predictor.predict(loaded, name=name).at_temperature(temperature)
     except ImageError as exc:
         raise ProblemError(422, str(exc).removeprefix("uploaded image: ")) from None
     except GridError as exc:
@@ -87,6 +88,7 @@ async def run_inference(
         data,
         name,
         overlay,
+        chosen.temperature,
     )
 
 

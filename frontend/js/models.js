@@ -8,6 +8,7 @@ import { heat } from "./palette.js";
 import { actionsPanel } from "./actions.js";
 import { modelKinds, kindTitle, modelVersions } from "./data.js";
 import { navigate } from "./state.js";
+import { confidenceText } from "./confidence.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
 import { promoteVersion, evaluateVersion, rollBackVersion, downloadOnnx } from "./models-actions.js";
 
@@ -75,9 +76,6 @@ export async function render(root, ctx) {
 
   function drawDetail(v) {
     clear(detailEl);
-    const ts = v.training_set || {};
-    const perClass = new Array(classes.length).fill(0);
-    for (const row of ts.images || []) perClass[row[2]] = (perClass[row[2]] || 0) + 1;
     const promote = h("button", { class: "btn primary", type: "button", id: "promote", disabled: v.status === "active" || !isAdmin,
       title: isAdmin ? "" : "Only project admins promote models", onclick: () => doPromote(v) }, v.status === "active" ? "Active" : "Promote to active");
     // Offered only where the server would do it: an earlier promoted version of this kind.
@@ -101,22 +99,7 @@ export async function render(root, ctx) {
         h("div", { class: "row" },
           h("h2", { id: "d-title", style: { margin: 0 } }, `${title(v.kind)} #${v.id}`), stateBadge(v.status),
           h("span", { class: "spacer" }), evaluate, predict, onnx, rollback, promote),
-        h("dl", { class: "summary" },
-          h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
-          v.promoted_at ? [h("dt", {}, "Promoted"), h("dd", {}, fmtTime(v.promoted_at))] : null,
-          v.note ? [h("dt", {}, "Note"), h("dd", { id: "version-note" }, v.note)] : null,
-          v.parent_id ? [h("dt", {}, "Fine-tuned from"), h("dd", {}, `#${v.parent_id}`)] : null,
-          v.components?.length ? [h("dt", {}, "Members"), h("dd", {}, v.components.map((c) => `#${c}`).join(" + "))] : null,
-          h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },
-            ts.num_images !== undefined
-              ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}`
-              : isEnsemble(v) ? "its members' data" : "–"),
-          ts.images?.length ? [h("dt", {}, "Tags"), h("dd", {}, classes.map((c, i) => `${c.name} ${perClass[i]}`).join(" · "))] : null,
-          ts.hash ? [h("dt", {}, "Snapshot"), h("dd", { class: "mono" }, ts.hash.slice(0, 16))] : null,
-          Object.keys(v.hyperparameters || {}).length ? [h("dt", {}, "Settings"),
-            h("dd", { class: "mono" }, Object.entries(v.hyperparameters).filter(([, x]) => typeof x !== "object").map(([k, x]) => `${k}=${x}`).join("  "))] : null,
-          v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
-        ),
+        versionSummary(v, classes, isEnsemble(v)),
       ),
       // Element.append writes a null as the text "null": a version with no held-out
       // scores has no card.
@@ -193,6 +176,31 @@ function ensembleRefusal({ members, picked }) {
   if (!picked.some((v) => !v)) return null;
   const names = members.map((k) => k.title).join(" and a ");
   return `An ensemble needs a ${names} version: train ${members.length > 2 ? "each" : "both"} first.`;
+}
+
+/** The version's facts: when and from what it was made, what it runs, how sure it is. */
+function versionSummary(v, classes, ensemble) {
+  const ts = v.training_set || {};
+  const perClass = new Array(classes.length).fill(0);
+  for (const row of ts.images || []) perClass[row[2]] = (perClass[row[2]] || 0) + 1;
+  const metrics = v.metrics || {};
+  return h("dl", { class: "summary" },
+    h("dt", {}, "Created"), h("dd", {}, `${fmtTime(v.created_at)}${v.job_id ? ` by job #${v.job_id}` : ""}`),
+    v.promoted_at ? [h("dt", {}, "Promoted"), h("dd", {}, fmtTime(v.promoted_at))] : null,
+    v.note ? [h("dt", {}, "Note"), h("dd", { id: "version-note" }, v.note)] : null,
+    v.parent_id ? [h("dt", {}, "Fine-tuned from"), h("dd", {}, `#${v.parent_id}`)] : null,
+    v.components?.length ? [h("dt", {}, "Members"), h("dd", {}, v.components.map((c) => `#${c}`).join(" + "))] : null,
+    h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },
+      ts.num_images !== undefined
+        ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}`
+        : ensemble ? "its members' data" : "–"),
+    ts.images?.length ? [h("dt", {}, "Tags"), h("dd", {}, classes.map((c, i) => `${c.name} ${perClass[i]}`).join(" · "))] : null,
+    ts.hash ? [h("dt", {}, "Snapshot"), h("dd", { class: "mono" }, ts.hash.slice(0, 16))] : null,
+    Object.keys(v.hyperparameters || {}).length ? [h("dt", {}, "Settings"),
+      h("dd", { class: "mono" }, Object.entries(v.hyperparameters).filter(([, x]) => typeof x !== "object").map(([k, x]) => `${k}=${x}`).join("  "))] : null,
+    [h("dt", {}, "Confidence"), h("dd", { id: "confidence-summary" }, confidenceText(metrics.calibration))],
+    v.file_size ? [h("dt", {}, "Bundle"), h("dd", {}, `${(v.file_size / 1e6).toFixed(1)} MB · sha256 ${v.file_sha256?.slice(0, 12)}`)] : null,
+  );
 }
 
 function headline(metrics) {
