@@ -11,28 +11,34 @@ serves.
 The plan, with the reason for each skipped step, is made before the chain starts
 (``plan_recipe``) and shown by the API and the browser. The chain is one ``train`` job
 whose worker runs each step as its own job row (visible in the job list, with its own
-progress) in the same process; the chain's own progress names the step. Its result
+progress) in the same process; the chain's own progress is its steps' progress and its
+stage names the step. Its result
 holds the plan with each step's job id and state, so a chain re-delivered after its
 worker was lost skips the steps that already succeeded.
 """
 
 from __future__ import annotations
 
+import contextlib
+from dataclasses import dataclass
 from typing import Any
 
 from pydantic import BaseModel
-from sqlalchemy import update
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.flows import predicting
 from app.flows.training_data import JobInputError, job_params, latest_encoder
+from app.images.models import Image
 from app.installation import service as installation
 from app.jobs import service as jobs
 from app.jobs.kinds import JOB_KINDS, JobKind
 from app.jobs.models import FINISHED_STATES, Job, JobState
 from app.jobs.params import TrainRecipeParams
 from app.jobs.runner import JobHandle, follow_up_of, run_job, runner_of
+from app.jobs.service import JobCancelled
+from app.labels.models import ImageLabel
 from app.serving.service import ensure_version, serving
 from ml.models import has_packaged_imagenet
 
@@ -53,6 +59,39 @@ class RecipePlan(BaseModel):
     steps: list[RecipeStep]
     # One sentence for the UI before anyone presses Train.
     summary: str
+
+
+class TrainBlocked(BaseModel):
+    """Why Train cannot start yet, and what to do first."""
+
+    reason: str
+    next_step: str
+
+
+def train_blocker(session: Session, project_id: int) -> TrainBlocked | None:
+    """What stops Train now (every training learns from tagged images), or None."""
+    tagged = session.scalar(
+        select(func.count(ImageLabel.image_id))
+        .join(Image, Image.id == ImageLabel.image_id)
+        .where(Image.project_id == project_id)
+    )
+    if tagged:
+        return None
+    photos = session.scalar(select(func.count(Image.id)).where(Image.project_id == project_id))
+    if not photos:
+        return TrainBlocked(
+            reason="The project has no tagged images yet: it has no photos at all.",
+            next_step="Upload a survey folder with one subfolder per class on the Upload "
+            "screen (each photo arrives tagged with its folder's class), then press Train.",
+        )
+    untagged = (
+        "its one photo has no tag" if photos == 1 else f"none of its {photos} photos has a tag"
+    )
+    return TrainBlocked(
+        reason=f"The project has no tagged images yet: {untagged}.",
+        next_step="Tag photos in the gallery (select them, then press a class's number "
+        "key), then press Train.",
+    )
 
 
 def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -> RecipeStep:
@@ -178,12 +217,14 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     session.commit()
     todo = [s for s in plan.steps if s.run]
     for index, step in enumerate(todo):
-        handle.report(index / len(todo), f"step {index + 1} of {len(todo)}: {step.title}")
+        stage = f"step {index + 1} of {len(todo)}: {step.title}"
+        handle.report(index / len(todo), stage)
         if step.state == JobState.succeeded.value:
             continue  # done before this chain's worker was lost
         _abandon(session, step.job_id)
+        share = _Share(handle, stage, index / len(todo), 1 / len(todo))
         if step.kind == JobKind.predict.value:
-            step.state = _predict_all(factory, settings, session, job, step, plan)
+            step.state = _predict_all(factory, settings, session, job, step, plan, share)
         else:
             child = jobs.create_job(
                 session,
@@ -194,9 +235,10 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
                 message=f"step {index + 1} of {len(todo)} of Train (job #{job.id})",
             )
             step.job_id = child.id
+            step.state = JobState.running.value
             _save_plan(factory, job.id, plan)
             spec = JOB_KINDS[step.kind]
-            step.state = run_job(factory, child.id, runner_of(spec), settings)
+            step.state = run_job(factory, child.id, runner_of(spec), settings, share.report)
             follow = follow_up_of(spec)
             if follow is not None:
                 # The chain predicts everything at its end; no separate refresh jobs.
@@ -218,6 +260,28 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     }
 
 
+@dataclass
+class _Share:
+    """A step's part of its chain's progress: the chain's progress is its steps'
+    progress, each step an equal share, written in the chain's own row (so its job, in
+    the API and on the Jobs screen, says how far the whole chain is)."""
+
+    handle: JobHandle
+    stage: str
+    start: float
+    width: float
+
+    def part(self, index: int, parts: int) -> _Share:
+        """The ``index``-th of ``parts`` equal parts of this share."""
+        width = self.width / parts
+        return _Share(self.handle, self.stage, self.start + index * width, width)
+
+    def report(self, fraction: float) -> None:
+        # A cancelled chain stops before its next step; this step runs to its end.
+        with contextlib.suppress(JobCancelled):
+            self.handle.report(self.start + self.width * fraction, self.stage)
+
+
 def _abandon(session: Session, job_id: int | None) -> None:
     """A step job left running by this chain's lost worker fails, freeing its slot."""
     if job_id is None:
@@ -234,11 +298,13 @@ def _predict_all(
     job: Job,
     step: RecipeStep,
     plan: RecipePlan,
+    share: _Share,
 ) -> str:
     """Predict every image with the serving version and each of its members."""
     answer = ensure_version(session, serving(session, job.project_id), job.created_by)
     state = JobState.succeeded.value
-    for version_id in answer.stored_version_ids:
+    versions = answer.stored_version_ids
+    for part, version_id in enumerate(versions):
         child = jobs.create_job(
             session,
             project_id=job.project_id,
@@ -248,8 +314,11 @@ def _predict_all(
             message=f"last step of Train (job #{job.id})",
         )
         step.job_id = child.id
+        step.state = JobState.running.value
         _save_plan(factory, job.id, plan)
-        state = run_job(factory, child.id, runner_of(JOB_KINDS[JobKind.predict]), settings)
+        predict = runner_of(JOB_KINDS[JobKind.predict])
+        mine = share.part(part, len(versions))
+        state = run_job(factory, child.id, predict, settings, mine.report)
         if state != JobState.succeeded.value:
             break
     return state

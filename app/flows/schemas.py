@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import BaseModel
 
-from app.flows.recipe import RecipePlan
+from app.flows.recipe import RecipePlan, TrainBlocked
 from app.jobs.schemas import JobOut
 from app.serving.schemas import ServingRead
 
@@ -15,3 +15,5 @@ class TrainRead(BaseModel):
     # The latest Train chain of the project (None when it never ran).
     job: JobOut | None
     serving: ServingRead
+    # Why Train cannot start yet and what to do first; None when it can.
+    blocked: TrainBlocked | None = None

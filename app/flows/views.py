@@ -5,23 +5,20 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Body
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.auth.deps import AnnotatorAccess, ViewerAccess
 from app.config import Settings
 from app.deps import SessionDep, SettingsDep
 from app.errors import ProblemError, problem_responses
-from app.flows.recipe import plan_recipe
+from app.flows.recipe import plan_recipe, train_blocker
 from app.flows.schemas import TrainRead
-from app.images.models import Image
 from app.jobs import inputs
 from app.jobs import service as jobs
 from app.jobs.kinds import JobKind
 from app.jobs.params import TrainRecipeParams
 from app.jobs.schemas import JobOut
 from app.jobs.views import JOB_BODY_BYTES, QueueDep, job_problem
-from app.labels.models import ImageLabel
 from app.queue import QueueUnavailable
 from app.retraining import service as retraining
 from app.serving.service import serving
@@ -50,6 +47,7 @@ def _read(
         plan=plan_recipe(session, project_id, settings, params),
         job=JobOut.model_validate(latest[0]) if latest else None,
         serving=serving(session, project_id).describe(),
+        blocked=train_blocker(session, project_id),
     )
 
 
@@ -76,15 +74,9 @@ def train(
     running). Each step's parameters are optional: SeaFeats and SeaCLIP take the
     retraining policy's training settings, the rest their defaults (fit for a new
     project)."""
-    tagged = session.scalar(
-        select(func.count(ImageLabel.image_id))
-        .join(Image, Image.id == ImageLabel.image_id)
-        .where(Image.project_id == access.project.id)
-    )
-    if not tagged:
-        raise ProblemError(
-            422, "the project has no tagged images yet: upload a folder per class, or tag images"
-        )
+    blocked = train_blocker(session, access.project.id)
+    if blocked is not None:
+        raise ProblemError(422, f"{blocked.reason} {blocked.next_step}")
     try:
         chain = inputs.check_inputs(
             session, access.project, JobKind.train, recipe_inputs(session, access.project.id, body)

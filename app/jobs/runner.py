@@ -67,6 +67,8 @@ class JobHandle:
     # loading) does not distort the rate of the steps that remain.
     _origin: tuple[float, float] | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
+    # Told each fraction written: a chain's step reports its progress to its chain.
+    on_progress: Callable[[float], None] | None = None
 
     def check_cancel(self) -> None:
         """Raise JobCancelled when the job's cancel flag is set (one small query)."""
@@ -124,6 +126,8 @@ class JobHandle:
                 )
             )
             session.commit()
+        if self.on_progress is not None:
+            self.on_progress(fraction)
 
     def heartbeat(self) -> None:
         with self.factory() as session:
@@ -229,9 +233,10 @@ def run_job(
     job_id: int,
     function: JobFunction,
     settings: Settings,
+    on_progress: Callable[[float], None] | None = None,
 ) -> str:
     """Run ``function`` as job ``job_id``: the whole worker-side lifecycle. Returns the
-    final state (or "skipped")."""
+    final state (or "skipped"). ``on_progress`` hears each progress fraction written."""
     with factory() as session:
         try:
             job = begin_job(session, job_id, settings)
@@ -250,7 +255,13 @@ def run_job(
             return "failed"
         if job is None:
             return "skipped"
-        handle = JobHandle(job_id=job.id, attempt=job.attempts, factory=factory, settings=settings)
+        handle = JobHandle(
+            job_id=job.id,
+            attempt=job.attempts,
+            factory=factory,
+            settings=settings,
+            on_progress=on_progress,
+        )
         state, error, message, result = JobState.failed, None, None, None
         with _Heartbeat(handle, settings.job_heartbeat_s):
             try:

@@ -10,6 +10,7 @@ from app.flows.recipe import plan_recipe
 from app.jobs.models import Job
 from app.jobs.params import TrainRecipeParams
 from tests.app.conftest import JobsEnv, assert_problem
+from tests.app.helpers import jpeg_bytes
 
 
 def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: JobsEnv) -> None:
@@ -150,3 +151,30 @@ def test_hostile_train_requests(jobs_env: JobsEnv) -> None:
     assert_problem(response, 422)
     assert "no tagged images" in response.json()["detail"]
     assert jobs_env.messages() == []
+
+
+def test_train_says_before_anyone_presses_why_it_cannot_start_and_what_to_do(
+    jobs_env: JobsEnv,
+) -> None:
+    client, owner = jobs_env.api.client, jobs_env.owner
+    empty = jobs_env.api.project(owner)["id"]
+    base = f"/api/v1/projects/{empty}"
+    blocked = client.get(f"{base}/train", headers=owner).json()["blocked"]
+    assert "no photos at all" in blocked["reason"]
+    assert "Upload screen" in blocked["next_step"] and "press Train" in blocked["next_step"]
+    stored = client.post(
+        f"{base}/images",
+        files=[("files", ("a.jpg", jpeg_bytes(), "image/jpeg"))],
+        headers=owner,
+    )
+    assert stored.status_code in (200, 201), stored.text
+    blocked = client.get(f"{base}/train", headers=owner).json()["blocked"]
+    assert blocked["reason"] == "The project has no tagged images yet: its one photo has no tag."
+    assert "Tag photos in the gallery" in blocked["next_step"]
+    # Pressing anyway is refused with the same words, and nothing is queued.
+    refused = client.post(f"{base}/train", headers=owner)
+    assert_problem(refused, 422)
+    assert refused.json()["detail"] == f"{blocked['reason']} {blocked['next_step']}"
+    assert jobs_env.messages() == []
+    # The tagged project can train: nothing blocks it.
+    assert client.get(f"{jobs_env.base}/train", headers=owner).json()["blocked"] is None
