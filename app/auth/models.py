@@ -120,5 +120,9 @@ class LoginLink(Base):
     purpose: Mapped[str] = mapped_column(
         String(20), default=LinkPurpose.sign_in.value, server_default=LinkPurpose.sign_in.value
     )
+    # The project an invitation was for: its user lands there after signing in.
+    project_id: Mapped[int | None] = mapped_column(
+        ForeignKey("projects.id", ondelete="SET NULL"), nullable=True
+    )
 
     user: Mapped[User] = relationship()

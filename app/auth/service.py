@@ -335,9 +335,14 @@ def spend_login_links(session: Session, user: User) -> None:
 
 
 def create_login_link(
-    session: Session, user: User, minutes: int, purpose: LinkPurpose = LinkPurpose.sign_in
+    session: Session,
+    user: User,
+    minutes: int,
+    purpose: LinkPurpose = LinkPurpose.sign_in,
+    project_id: int | None = None,
 ) -> str:
-    """A new one-time link; a sign-in link spends the user's older ones."""
+    """A new one-time link (``project_id``: the project an invitation was for); a
+    sign-in link spends the user's older ones."""
     if purpose == LinkPurpose.sign_in:
         spend_login_links(session, user)
     plain = secrets.token_urlsafe(32)
@@ -347,6 +352,7 @@ def create_login_link(
             token_hash=hash_secret(plain),
             expires_at=utcnow() + dt.timedelta(minutes=minutes),
             purpose=purpose.value,
+            project_id=project_id,
         )
     )
     session.flush()
@@ -371,9 +377,10 @@ def issue_login_link(
     minutes: int,
     base_url: str,
     purpose: LinkPurpose = LinkPurpose.sign_in,
+    project_id: int | None = None,
 ) -> IssuedLink:
     """A new one-time login link for ``user``, as shown to whoever passes it on."""
-    plain = create_login_link(session, user, minutes, purpose)
+    plain = create_login_link(session, user, minutes, purpose, project_id)
     return IssuedLink(
         url=login_link_url(base_url, plain), expires_at=utcnow() + dt.timedelta(minutes=minutes)
     )
@@ -414,8 +421,9 @@ def peek_login_link(session: Session, plain: str) -> User:
     return link.user
 
 
-def consume_login_link(session: Session, plain: str) -> User:
-    """Spend a one-time login link and return its user; raise LinkRefused otherwise.
+def consume_login_link(session: Session, plain: str) -> LoginLink:
+    """Spend a one-time login link and return it (its user signs in); raise LinkRefused
+    otherwise.
     Using a sign-in link spends the user's other unused ones too.
 
     Spending is one conditional UPDATE (unused and unexpired -> used), so of parallel
@@ -446,7 +454,7 @@ def consume_login_link(session: Session, plain: str) -> User:
     if link.purpose != LinkPurpose.sign_in.value:
         raise LinkRefused(link.purpose)
     spend_login_links(session, link.user)
-    return link.user
+    return link
 
 
 # --- account changes ----------------------------------------------------------

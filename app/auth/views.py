@@ -112,17 +112,24 @@ def _signed_in(request: Request, session: Session) -> tuple[User, str] | None:
     return (user, cookie) if user is not None and cookie else None
 
 
+def _after_link(has_password: bool, project_id: int | None) -> str:
+    """Where a link's user lands: the account screen to set a first password (and then
+    the project the invitation was for, or Projects), else that project or Projects."""
+    if not has_password:
+        return "/#/account?set-password" + (f"&project={project_id}" if project_id else "")
+    return f"/#/p/{project_id}/gallery" if project_id else "/"
+
+
 def _sign_in_with_link(
     request: Request, session: Session, settings: Settings, token: str
 ) -> Response:
     try:
-        user = service.consume_login_link(session, token)
+        link = service.consume_login_link(session, token)
     except service.LinkRefused as exc:
         session.rollback()
         return link_refused_page(exc.reason)
-    response = RedirectResponse(
-        "/" if user.has_password else "/#/account?set-password", status_code=303
-    )
+    user = link.user
+    response = RedirectResponse(_after_link(user.has_password, link.project_id), status_code=303)
     _start_session(request, response, session, user, settings)
     session.commit()
     return response

@@ -46,7 +46,10 @@ def invite_member(
 ) -> auth_service.IssuedLink:
     """Add ``email`` to ``project`` and return a one-time link to pass on: for an
     account made here it signs the person in once, to set their password; for one
-    that existed it only says so. The caller commits."""
+    that existed it only says so. Once in, they land in ``project``. The caller
+    commits."""
     user, made = add_person(session, project, email, role, max_members=max_members)
     purpose = LinkPurpose.sign_in if made else LinkPurpose.welcome
-    return auth_service.issue_login_link(session, user, link_minutes, base_url, purpose)
+    return auth_service.issue_login_link(
+        session, user, link_minutes, base_url, purpose, project_id=project.id
+    )

@@ -240,6 +240,11 @@ def _seed_point_imports(c: Connection, ids: Ids) -> None:
     add(c, "patch_labels", image_id=image, row=0, col=0, label=2, point_import_id=record)
 
 
+def _seed_link_project(c: Connection, ids: Ids) -> None:
+    """0014: an invitation's sign-in link naming its project."""
+    add(c, "login_links", user_id=ids["bob"], token_hash="d" * 64, project_id=ids["project"])
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -270,6 +275,7 @@ STEPS: dict[str, Step] = {
     "0012_point_imports": Step(seed=_seed_point_imports),
     # The table rebuilds: the generic check that every row survives covers them.
     "0013_ids_never_reused": Step(),
+    "0014_login_link_project": Step(seed=_seed_link_project),
 }
 
 

@@ -47,7 +47,7 @@ def test_parallel_uses_of_one_link_spend_it_once(api: Api) -> None:
         with api.app.state.sessionmaker() as session:
             barrier.wait()
             try:
-                user = service.consume_login_link(session, plain)
+                user = service.consume_login_link(session, plain).user
                 service.create_browser_session(session, user, 1)
                 session.commit()
                 outcomes.append("won")

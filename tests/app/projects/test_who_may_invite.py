@@ -140,7 +140,9 @@ def test_invite_links_sign_in_only_the_account_they_made(open_invites: Api) -> N
         invites, json={"email": "new@example.org", "role": "annotator"}, headers=owner
     )
     landed = api.client.get(_path(made.json()["login_link"]["url"]), follow_redirects=False)
-    assert landed.status_code == 303 and "set-password" in landed.headers["location"]
+    # They set their password, then land in the project they were invited to.
+    assert landed.status_code == 303
+    assert landed.headers["location"] == f"/#/account?set-password&project={pid}"
     me = api.client.get("/api/v1/auth/me").json()
     assert me["email"] == "new@example.org" and me["has_password"] is False
     assert me["memberships"] == [{"project_id": pid, "role": "annotator"}]
