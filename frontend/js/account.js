@@ -1,11 +1,34 @@
 // Your account: set or change your password, API tokens (optionally expiring), and for
 // site admins the user list: sign-in links (to reset a password) and deactivation.
 
-import { api, ApiError } from "./api.js";
+import { api, ApiError, page } from "./api.js";
 import { h, clear, copyRow, linkWarning, showOnce, toast, fmtTime } from "./ui.js";
-import { session } from "./state.js";
+import { loadProject, navigate, session } from "./state.js";
 
-function passwordCard(me, wantsPassword) {
+const SAVED = "Password saved: from now on, sign in with your email and this password.";
+
+/** After a first password (or one set through a sign-in link): on to the project the
+ * invitation was for, the only project there is, or Projects, saying what comes next. */
+async function goOn(projectId) {
+  let target = projectId;
+  let count = 0;
+  if (!target) {
+    const list = page(await api.get("/projects", { query: { limit: 2 } }).catch(() => [])).items;
+    count = list.length;
+    if (count === 1) target = list[0].id;
+  }
+  const project = target ? await loadProject(target).catch(() => null) : null;
+  if (project) {
+    const which = projectId ? "the project you were invited to" : "your project";
+    toast(`${SAVED} This is ${project.name}, ${which}: its photos are below.`, "ok", { sticky: true });
+    navigate(`/p/${project.id}/gallery`);
+    return;
+  }
+  toast(count ? `${SAVED} Open a project below to start.` : SAVED, "ok", { sticky: true });
+  navigate("/projects");
+}
+
+function passwordCard(me, wantsPassword, projectId) {
   const hasPassword = me.has_password !== false;
   const error = h("div", { class: "error-box", role: "alert", hidden: true });
   const current = h("input", { type: "password", id: "pw-current", autocomplete: "current-password" });
@@ -39,8 +62,13 @@ function passwordCard(me, wantsPassword) {
       if (hasPassword) body.current_password = current.value;
       await api.post("/auth/password", body);
       me.has_password = true;
-      toast("Password saved. Other browsers signed in as you were signed out.", "ok");
       for (const input of [current, next, again]) input.value = "";
+      // Arrived by a one-time link: nothing more to do here.
+      if (!hasPassword || wantsPassword) {
+        await goOn(projectId);
+        return;
+      }
+      toast("Password saved. Other browsers signed in as you were signed out.", "ok");
     } catch (err) {
       error.textContent = err.message;
       error.hidden = false;
@@ -167,9 +195,11 @@ function usersCard() {
 export async function render(root) {
   session.me ??= await api.get("/auth/me");
   const me = session.me;
-  const wantsPassword = location.hash.includes("set-password");
+  const query = new URLSearchParams(location.hash.split("?")[1] || "");
+  const wantsPassword = query.has("set-password");
+  const projectId = /^\d+$/.test(query.get("project") || "") ? Number(query.get("project")) : null;
   root.append(h("div", { class: "page-head" }, h("h1", {}, "Your account"), h("p", { class: "muted" }, me.email)));
-  root.append(passwordCard(me, wantsPassword), tokensCard());
+  root.append(passwordCard(me, wantsPassword, projectId), tokensCard());
   if (me.is_admin) root.append(usersCard());
   if (wantsPassword || me.has_password === false) root.querySelector("#pw-new")?.focus();
 }

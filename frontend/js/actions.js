@@ -1,6 +1,6 @@
-// The primary Train button (the whole recipe as one chain, its plan shown before it
-// starts) and, for experts, one card per step. Each first shows what will run on which
-// data (a summary dialog), and only then submits the job.
+// The Train panel: the primary Train button (train.js) and, for experts, one card per
+// step. Each first shows what will run on which data (a summary dialog), and only then
+// submits the job.
 
 import { api, ApiError } from "./api.js";
 import { h, toast, dialog } from "./ui.js";
@@ -8,6 +8,8 @@ import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
 import { servingOf } from "./data.js";
 import { jobKinds } from "./jobkinds.js";
+import { trainControl } from "./train.js";
+import { plural } from "./words.js";
 
 /** The registry's kinds that have a step card, as the cards and their forms need them:
  * each form field with its type, default and bounds from the kind's parameter schema. */
@@ -47,44 +49,14 @@ export async function actionsPanel(project) {
       blocked ? h("p", { class: "notice small" }, `${clipMissing.why.replace(/^skipped: /, "")} ${clipMissing.how_to_enable || ""}`) : null,
       h("div", {}, btn)));
   }
-  const train = h("button", { class: "btn primary", type: "button", id: "train", "aria-label": "Train",
-    onclick: () => startTrain(project) }, "Train");
   return h("section", { class: "card", "aria-labelledby": "actions-title" },
     h("h2", { id: "actions-title" }, "Train and predict"),
     h("div", { class: "train-main" },
       h("p", {}, "Train runs the whole recipe: every step below, in order, then predicts every image with the result."),
       plan ? h("p", { id: "train-plan", class: clipMissing ? "notice" : "" }, plan.plan.summary) : null,
       plan ? h("p", { class: "small muted", id: "serving-label" }, `Serving now: ${plan.serving.label}`) : null,
-      train),
+      ...trainControl(project, plan)),
     h("details", { class: "expert" }, h("summary", {}, "Steps one at a time (for experts)"), grid));
-}
-
-async function startTrain(project) {
-  let plan;
-  try {
-    plan = await api.get(`/projects/${project.id}/train`);
-  } catch (err) {
-    toast(err.message, "bad");
-    return;
-  }
-  const steps = h("ol", { class: "train-steps" }, plan.plan.steps.map((s) =>
-    h("li", { "data-step": s.step, class: s.run ? "" : "step-skipped" }, h("strong", {}, s.title), " · ",
-      s.run ? s.why : h("span", {}, s.why, s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
-  const ok = await dialog({
-    title: "Train: check before starting",
-    body: h("div", {}, h("p", {}, plan.plan.summary), steps),
-    buttons: [{ label: "Cancel", value: false }, { label: "Start Train", value: true, primary: true }],
-  });
-  if (!ok) return;
-  try {
-    const started = await api.post(`/projects/${project.id}/train`, {});
-    toast(`Train started (job #${started.job.id})`, "ok", { carry: !location.hash.endsWith("/jobs") });
-    window.dispatchEvent(new CustomEvent("seagrass:job", { detail: started.job }));
-    if (!location.hash.endsWith("/jobs")) navigate(`/p/${project.id}/jobs`);
-  } catch (err) {
-    const existing = err instanceof ApiError ? err.problem?.existing_job : null;
-    toast(existing ? `${err.message} (job #${existing.id})` : err.message, "bad");
-  }
 }
 
 async function startJob(project, action) {
@@ -111,8 +83,8 @@ async function startJob(project, action) {
     }
   }
   const dataText = action.data === "tagged"
-    ? `${stats.tagged} tagged image${stats.tagged === 1 ? "" : "s"} of ${stats.total}`
-    : `all ${stats.total} image${stats.total === 1 ? "" : "s"}`;
+    ? `${plural(stats.tagged, "tagged image")} of ${stats.total}`
+    : `all ${plural(stats.total, "image")}`;
   const perClass = project.classList.map((c, i) => `${c.name} ${stats.perClass[i] ?? 0}`).join(" · ");
   const serving = action.usesServing ? await servingOf(project.id).catch(() => null) : null;
   const dl = h("dl", { class: "summary" },

@@ -4,6 +4,7 @@
 // drawn underneath.
 
 import { svg, h } from "./ui.js";
+import { plural } from "./words.js";
 
 const EARTH_M = 40075016.686; // equator length in metres
 const LOW = [233, 225, 200]; // no seagrass: sand
@@ -62,7 +63,7 @@ export function drawCoverMap(box, points, { width = 900, height = 420, tileUrl =
 
   // A group, not an image: the images' circles are links to their review.
   const map = svg("svg", { id: "cover-map", width: "100%", viewBox: `0 0 ${width} ${height}`, role: "group",
-    "aria-label": `Map of ${placed.length} positions coloured by seagrass cover`, class: "cover-map" });
+    "aria-label": `Map of ${plural(placed.length, "position")} coloured by seagrass cover`, class: "cover-map" });
   map.append(svg("rect", { x: 0, y: 0, width, height, fill: "#dbe9ef" }));
   if (tileUrl) drawTiles(map, tileUrl, { x0, y0, x1, y1, scale });
   // Graticule every "nice" step in degrees, for orientation without tiles.

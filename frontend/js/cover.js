@@ -8,6 +8,7 @@ import { inkFor } from "./palette.js";
 import { servingOf } from "./data.js";
 import { parseCsv } from "./csv.js";
 import { drawCoverMap } from "./cover-map.js";
+import { plural } from "./words.js";
 
 const PAGE = 60;
 
@@ -70,7 +71,7 @@ export async function render(root, ctx) {
   const seagrass = (r) => seagrassCover(r, classes);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
-    sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
+    sub: `${r.images_labelled}/${plural(r.images, "image")} · ${r.source}`,
     after: unclassifiedNote(r),
     values: classes.map((c) => Number(r[`cover_pct_${c.name}`]) || 0),
   }));
@@ -89,7 +90,7 @@ export async function render(root, ctx) {
     drawBars(imageBox, imageRows.slice(0, shown), classes, "No image has labelled or predicted cells yet.");
     if (imageRows.length > shown) {
       imageBox.append(h("div", { class: "row", style: { marginTop: "10px" } },
-        h("span", { class: "muted small" }, `${shown} of ${imageRows.length} images`),
+        h("span", { class: "muted small" }, `${shown} of ${plural(imageRows.length, "image")}`),
         h("button", { class: "btn small", type: "button", onclick: () => { shown += PAGE * 4; drawImages(); } }, "Show more")));
     }
   };
@@ -147,9 +148,9 @@ function drawTotals(box, images, classes, serving) {
   const item = (id, term, value, note = "") => [h("dt", {}, term), h("dd", { id }, h("strong", {}, value), note ? h("span", { class: "small muted" }, ` ${note}`) : null)];
   const pct = (v) => `${v.toFixed(1)}%`;
   box.append(
-    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${labelled.length} image${labelled.length === 1 ? "" : "s"} with labels, all classes but ${classes[0]?.name ?? "the background class"}`),
-    ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${cellsTotal} cells checked by a person`),
-    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${images.length} images (${cellsLabelled - cellsReviewed} from the model)`),
+    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${plural(labelled.length, "image")} with labels, all classes but ${classes[0]?.name ?? "the background class"}`),
+    ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${plural(cellsTotal, "cell")} checked by a person`),
+    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${plural(images.length, "image")} (${cellsLabelled - cellsReviewed} from the model)`),
     ...item("mean-uncertainty", "Uncertainty", unc.length ? (unc.reduce((a, b) => a + b, 0) / unc.length).toFixed(2) : "—", unc.length ? `mean over ${unc.length} predicted images (0 certain, 1 guessing); per image below` : "no predictions yet"),
     ...item("cover-model", "Model version", serving?.label || "no model yet", serving?.since ? `serving since ${new Date(serving.since).toLocaleDateString()}` : ""),
   );
@@ -184,7 +185,7 @@ export function drawBars(box, rows, classes, emptyText) {
   const height = top + rows.length * rowH + 8;
   // A chart whose rows are links is a group of them, not one image.
   const chart = svg("svg", { width, height, viewBox: `0 0 ${width} ${height}`, role: rows.some((r) => r.href) ? "group" : "img",
-    "aria-label": `Stacked percent cover for ${rows.length} rows` });
+    "aria-label": `Stacked percent cover for ${plural(rows.length, "row")}` });
   for (const t of [0, 25, 50, 75, 100]) {
     const x = labelW + (barW * t) / 100;
     chart.append(svg("line", { x1: x, x2: x, y1: top - 6, y2: height - 6, stroke: "#e2ddd3" }),

@@ -3,6 +3,7 @@
 // geometry and what each tile says. gallery.js and gallery-grid.js show it.
 
 import { fmtPct } from "./ui.js";
+import { plural } from "./words.js";
 
 export const GAP = 10;
 // Small enough for seven columns (three rows in view) at 1280x720 and two at phone width.
@@ -64,7 +65,7 @@ export function siteNames(all) {
 export const isTagged = (it) => it.label !== null && it.label !== undefined;
 
 export function countText(shown, doneLoading, tagged) {
-  return `${shown} image${shown === 1 ? "" : "s"}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
+  return `${plural(shown, "image")}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
 }
 
 /**
@@ -112,7 +113,7 @@ export function tileFacts(it, { classes, conf, confModel, sharedNames, total }) 
     sig: `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${shared}`,
     label,
     badgeClass: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`,
-    badgeTitle: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells`,
+    badgeTitle: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${plural(total, "cell")}`,
     badgeText: `${state === "reviewed" ? "✓ " : ""}${it.cells_reviewed}/${total}`,
     name: `${where}${it.original_filename}`,
     nameTitle: it.folder ? `${it.folder}/${it.original_filename}` : it.original_filename,

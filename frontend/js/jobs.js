@@ -5,6 +5,8 @@ import { api, BASE } from "./api.js";
 import { h, clear, toast, progressBar, stateBadge, fmtDuration, fmtTime } from "./ui.js";
 import { actionsPanel } from "./actions.js";
 import { jobKinds, jobTitle } from "./jobkinds.js";
+import { paramsText, percent, stageText, stepState, stepText } from "./job-text.js";
+import { OPEN_JOB } from "./train.js";
 
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 
@@ -48,6 +50,10 @@ export async function render(root, ctx) {
     order();
   };
   await load();
+  // Train's button on another screen asked for its running chain.
+  const asked = Number(sessionStorage.getItem(OPEN_JOB));
+  sessionStorage.removeItem(OPEN_JOB);
+  if (asked) showJob(asked);
 
   const connect = () => {
     if (!("EventSource" in window)) {
@@ -90,7 +96,7 @@ export async function render(root, ctx) {
     const err = h("div", { class: "err", role: "alert", hidden: true });
     const outcome = h("div", { class: "outcome small" });
     const actions = h("div", { class: "actions" });
-    const el = h("article", { class: "job", "data-job-id": String(job.id), "aria-label": `Job ${job.id}` },
+    const el = h("article", { class: "job", "data-job-id": String(job.id), "aria-label": `Job ${job.id}`, tabindex: "-1" },
       h("div", {},
         h("div", { class: "row", style: { gap: "10px" } }, title, badge),
         h("div", { class: "meta" }, stage, eta, times),
@@ -124,24 +130,20 @@ export async function render(root, ctx) {
       const kind = j.state === "failed" ? "bad" : j.state === "succeeded" ? "ok" : j.state === "cancelled" ? "warn" : "";
       bar.set(j.state === "succeeded" ? 1 : j.progress, kind);
       bar.classList.toggle("indeterminate", j.state === "queued");
-      pct.textContent = `${Math.round((j.state === "succeeded" ? 1 : j.progress) * 100)}%`;
-      stage.textContent = j.stage ? `Stage: ${j.stage}` : j.state === "queued" ? "Waiting for a worker" : "";
+      pct.textContent = `${percent(j)}%`;
+      stage.textContent = stageText(j);
       msg.textContent = j.message || "";
       err.hidden = !j.error;
       err.textContent = j.error || "";
       const started = j.started_at ? `started ${fmtTime(j.started_at)}` : `submitted ${fmtTime(j.created_at)}`;
       const took = j.finished_at && j.started_at ? ` · took ${fmtDuration((new Date(j.finished_at) - new Date(j.started_at)) / 1000)}` : "";
-      const params = Object.entries(j.inputs || {})
-        .filter(([k, v]) => v !== null && typeof v !== "object" && k !== "skip_existing")
-        .map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`);
-      // Long lists come summarised; input_sizes has their full length.
-      if (Array.isArray(j.inputs?.image_ids)) params.unshift(`${j.input_sizes?.image_ids ?? j.inputs.image_ids.length} images`);
-      times.textContent = started + took + (params.length ? ` · ${params.join(", ")}` : "") + (j.retry_of ? ` · retry of #${j.retry_of}` : "");
+      const params = paramsText(j);
+      times.textContent = started + took + (params ? ` · ${params}` : "") + (j.retry_of ? ` · retry of #${j.retry_of}` : "");
       clear(actions);
       if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
       // A job that cannot succeed by running again (e.g. no CLIP weights) offers no Retry.
       if ((j.state === "failed" || j.state === "cancelled") && j.result?.retryable !== false) actions.append(retryBtn);
-      renderOutcome(outcome, j);
+      renderOutcome(outcome, j, jobs);
       tickEta();
     };
     const tickEta = () => {
@@ -153,36 +155,50 @@ export async function render(root, ctx) {
     return { el, update, tick: tickEta };
   }
 
-  /** What became of a job: the Train chain's steps, a training's promotion decision. */
-  function renderOutcome(box, j) {
-    clear(box);
-    const plan = j.result?.plan;
-    if (plan) {
-      box.append(h("ol", { class: "train-steps", "aria-label": `Steps of Train job ${j.id}` }, plan.steps.map((s) =>
-        h("li", { "data-step": s.step, class: s.run ? `step-${s.state || "waiting"}` : "step-skipped" },
-          h("strong", {}, s.title), " · ",
-          s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
-          s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
-    }
-    if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
-    // The Train panel above says what serves; a finished chain (its result names what
-    // serves) changed it.
-    const servingLine = document.querySelector("#serving-label");
-    if (j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
-    if (j.result?.held_out_decision) {
-      const promoted = j.result.held_out_decision === "promoted";
-      box.append(h("p", { "data-decision": j.result.held_out_decision },
-        promoted ? `Promoted: ${j.result.decision_reason}.` : `Kept as a candidate: ${j.result.decision_reason}.`,
-        j.result.what_next ? h("div", { class: "muted" }, `What would change that: ${j.result.what_next}.`) : null));
-    }
+  /** Bring a job's row into view and focus it (Train's button opens its chain so). */
+  function showJob(id) {
+    const el = views.get(id)?.el;
+    if (!el) return;
+    el.scrollIntoView({ block: "center" });
+    el.focus({ preventScroll: true });
   }
+  const onShowJob = (e) => showJob(e.detail);
+  window.addEventListener("seagrass:show-job", onShowJob);
 
   return () => {
+    window.removeEventListener("seagrass:show-job", onShowJob);
     window.removeEventListener("seagrass:job", onLocalJob);
     es?.close();
     window.clearInterval(poll);
     window.clearInterval(tick);
   };
+}
+
+/** What became of a job: the Train chain's steps (each with its own job's state, from
+ * ``jobs``), a training's promotion decision. */
+function renderOutcome(box, j, jobs) {
+  clear(box);
+  const plan = j.result?.plan;
+  if (plan) {
+    box.append(h("ol", { class: "train-steps", "aria-label": `Steps of Train job ${j.id}` }, plan.steps.map((s) => {
+      const child = s.job_id ? jobs.get(s.job_id) : undefined;
+      const state = stepState(s, j, child).replace(/ /g, "-");
+      return h("li", { "data-step": s.step, class: s.run ? `step-${state}` : "step-skipped" },
+        h("strong", {}, s.title), " · ", stepText(s, j, child),
+        s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null);
+    })));
+  }
+  if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
+  // The Train panel above says what serves; a finished chain (its result names what
+  // serves) changed it.
+  const servingLine = document.querySelector("#serving-label");
+  if (j.result?.serving && servingLine) servingLine.textContent = `Serving now: ${j.result.serving.label}`;
+  if (j.result?.held_out_decision) {
+    const promoted = j.result.held_out_decision === "promoted";
+    box.append(h("p", { "data-decision": j.result.held_out_decision },
+      promoted ? `Promoted: ${j.result.decision_reason}.` : `Kept as a candidate: ${j.result.decision_reason}.`,
+      j.result.what_next ? h("div", { class: "muted" }, `What would change that: ${j.result.what_next}.`) : null));
+  }
 }
 
 /** Show the jobs' views newest first (moving only those out of place), or say there are none. */

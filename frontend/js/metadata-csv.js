@@ -2,6 +2,7 @@
 // and which rows match the chosen files by name, as the server will match them.
 
 import { parseCsv } from "./csv.js";
+import { plural } from "./words.js";
 
 async function readHead(file, bytes = 64 * 1024) {
   return file.slice(0, bytes).text();
@@ -42,7 +43,7 @@ export async function checkMetadataCsv(file, fileNames, known) {
   const parts = [`Columns found: ${found.join(", ") || "none besides filename"}.`];
   if (unknown.length) parts.push(`Ignored: ${unknown.join(", ")}.`);
   parts.push(fileNames.length
-    ? `${matched} of ${rows.length} rows match the ${fileNames.length} chosen files.`
-    : `${rows.length} rows; choose the photos to see which match.`);
+    ? `${matched} of ${plural(rows.length, "row")} match the ${plural(fileNames.length, "chosen file")}.`
+    : `${plural(rows.length, "row")}; choose the photos to see which match.`);
   return { ok: true, columns, rows: rows.length, matched, message: parts.join(" ") };
 }

@@ -3,6 +3,7 @@
 
 import { api } from "./api.js";
 import { h, dialog, toast } from "./ui.js";
+import { plural } from "./words.js";
 
 const FIELDS = [
   ["site", "Site", { type: "text", maxlength: 200 }],
@@ -63,7 +64,7 @@ export async function editMetadata(project, list) {
       continue;
     }
     for (const it of list) Object.assign(it, values);
-    toast(`Saved the metadata of ${list.length} image${list.length === 1 ? "" : "s"}`, "ok");
+    toast(`Saved the metadata of ${plural(list.length, "image")}`, "ok");
     return values;
   }
 }

@@ -10,6 +10,7 @@ import { modelKinds, kindTitle, modelVersions } from "./data.js";
 import { navigate } from "./state.js";
 import { policyPanel, heldOutCard, clipConfusionCard } from "./loop.js";
 import { promoteVersion, evaluateVersion, rollBackVersion, downloadOnnx } from "./models-actions.js";
+import { plural } from "./words.js";
 
 export async function render(root, ctx) {
   const project = ctx.project;
@@ -275,7 +276,7 @@ export function heatmap(matrix, names, { id = "confusion", rowsLabel = "Reviewed
       const x = left + j * cell;
       const y = top + i * cell;
       el.append(svg("rect", { x, y, width: cell - 2, height: cell - 2, rx: 3, fill: heat(share), stroke: i === j ? "#0a4f57" : "none", "stroke-width": i === j ? 1.5 : 0 },
-        svg("title", {}, `${rowsLabel} ${names[i]}, ${colsLabel.toLowerCase()} ${names[j]}: ${count} cells (${(share * 100).toFixed(1)}% of the row)`)));
+        svg("title", {}, `${rowsLabel} ${names[i]}, ${colsLabel.toLowerCase()} ${names[j]}: ${plural(count, "cell")} (${(share * 100).toFixed(1)}% of the row)`)));
       el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 1, "text-anchor": "middle", "font-size": 12, "font-weight": 650,
         fill: share > 0.55 ? "#fff" : "#1d2a30", "pointer-events": "none" }, String(count)));
       el.append(svg("text", { x: x + cell / 2 - 1, y: y + cell / 2 + 14, "text-anchor": "middle", "font-size": 9.5,

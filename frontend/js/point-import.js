@@ -163,7 +163,7 @@ function cellNotes(notes, total, title, id, what) {
 }
 
 function resultDialog(report) {
-  const kept = report.cells_kept ? ` ${report.cells_kept.toLocaleString()} cells a reviewer had labelled were kept.` : "";
+  const kept = report.cells_kept ? ` ${report.cells_kept === 1 ? "1 cell a reviewer had labelled was" : `${report.cells_kept.toLocaleString()} cells a reviewer had labelled were`} kept.` : "";
   const same = report.cells_unchanged ? ` ${report.cells_unchanged.toLocaleString()} already had that label.` : "";
   const trained = Object.keys(report.trainings_started || {}).length ? " Retraining has started under the project's policy." : "";
   return dialog({

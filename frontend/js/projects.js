@@ -4,6 +4,7 @@ import { api, page } from "./api.js";
 import { h } from "./ui.js";
 import { decorate, session } from "./state.js";
 import { canCreateProjects, CREATE_PROJECT_HELP } from "./permissions.js";
+import { plural } from "./words.js";
 
 export async function render(root) {
   const data = await api.get("/projects");
@@ -42,7 +43,7 @@ export async function render(root) {
         h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.name))),
       h("div", { class: "meta" },
         h("span", {}, `Grid ${p.rows} × ${p.cols}`),
-        count !== undefined ? h("span", {}, `${count} images`) : null,
+        count !== undefined ? h("span", {}, plural(count, "image")) : null,
         p.role ? h("span", {}, p.role) : null,
       ),
     ));

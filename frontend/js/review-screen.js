@@ -12,6 +12,7 @@ import * as edits from "./review-edits.js";
 import * as rs from "./review-state.js";
 import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard, showHoverCard } from "./review-layout.js";
 import { askMerge } from "./review-merge.js";
+import { plural } from "./words.js";
 
 /**
  * `cells` (review-edits.js) holds the labels and their history, `state` the screen's
@@ -341,7 +342,7 @@ export class ReviewScreen {
     const tally = edits.tallyLabels(this.cells.edits, this.classes.length);
     tally.counts.forEach((v, i) => { ui.countEls[i].textContent = v ? String(v) : ""; });
     ui.unclassifiedCount.textContent = tally.hidden ? String(tally.hidden) : "";
-    ui.progress.textContent = `${tally.reviewed} of ${this.n} cells reviewed`;
+    ui.progress.textContent = `${tally.reviewed} of ${plural(this.n, "cell")} reviewed`;
   }
 
   refreshButtons() {

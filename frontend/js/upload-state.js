@@ -2,6 +2,8 @@
 // an unfinished upload already sent), how they are cut into batches, what the server's
 // answer means for each file, the progress and the words that report it.
 
+import { plural } from "./words.js";
+
 export const IMAGE_EXT = /\.(jpe?g|png|tiff?|webp|bmp|gif|heic)$/i;
 // States of a file the server has answered for (its bytes count as sent).
 const ANSWERED = ["stored", "duplicate", "rejected"];
@@ -153,5 +155,5 @@ export function csvProgressText({ name, matched, problems, rows, sendingMore }) 
   const open = [...problems.values()].filter((p) => !matched.has(p.line) && !(p.problem === "no image with this filename" && sendingMore));
   const listed = open.length ? `; ${open.length} problem(s): ${open.slice(0, 3).map((p) => `line ${p.line}: ${p.problem}`).join("; ")}` : "";
   const soFar = sendingMore ? " so far" : "";
-  return `${name ?? "CSV"}: ${matched.size} of ${rows} rows matched${soFar}${listed}`;
+  return `${name ?? "CSV"}: ${matched.size} of ${plural(rows, "row")} matched${soFar}${listed}`;
 }

@@ -3,6 +3,7 @@
 // the screen `s` (upload.js).
 
 import { h, clear, fmtBytes, progressBar, stateBadge } from "./ui.js";
+import { plural } from "./words.js";
 
 /** The pickers, the drop zone and the CSV card's controls. */
 export function buildPickers(s) {
@@ -103,7 +104,7 @@ export function showResumeOffer(s, resume, remembered, c) {
   if (!remembered) return;
   resume.append(
     h("h2", { id: "resume-title" }, "An upload did not finish"),
-    h("p", { id: "resume-text" }, `Started ${new Date(remembered.startedAt).toLocaleString()}: ${c.sent} of ${c.total} files reached the server, ${c.unsent} did not${c.untagged ? `, ${c.untagged} still need their folder tag` : ""}. `,
+    h("p", { id: "resume-text" }, `Started ${new Date(remembered.startedAt).toLocaleString()}: ${c.sent} of ${plural(c.total, "file")} reached the server, ${c.unsent} did not${c.untagged ? `, ${c.untagged} still need their folder tag` : ""}. `,
       "Choose the same folder (or files) again to finish it: what was sent is not sent twice."),
     h("div", { class: "row" },
       h("button", { class: "btn primary", type: "button", id: "resume-choose", onclick: () => (remembered.folder ? s.ui.dirInput : s.ui.fileInput).click() }, remembered.folder ? "Choose the folder again…" : "Choose the files again…"),

@@ -18,6 +18,7 @@ import { pointImportCard } from "./point-import.js";
 import { uiConfig } from "./uiconfig.js";
 import * as us from "./upload-state.js";
 import { buildPickers, buildFileList, addFileRow, showItemState, showResumeOffer } from "./upload-view.js";
+import { plural } from "./words.js";
 
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
 const batchFiles = () => window.__seagrassUploadBatchFiles || 16;
@@ -192,7 +193,7 @@ class UploadScreen {
     ui.folderTagRow.hidden = !facts.matched;
     // On by default when every folder holding images is named after a class.
     if (!this.folderTagTouched && !this.running) ui.folderTag.checked = facts.allInClassFolders;
-    ui.folderTagText.textContent = `Tag each image with its folder's class (${facts.matched} images in ${facts.folders} class folder${facts.folders === 1 ? "" : "s"})`;
+    ui.folderTagText.textContent = `Tag each image with its folder's class (${plural(facts.matched, "image")} in ${plural(facts.folders, "class folder")})`;
   }
 
   refresh() {
@@ -208,7 +209,7 @@ class UploadScreen {
     ui.startBtn.hidden = !ui.nextLink.hidden;
     ui.startBtn.disabled = !p.canStart;
     if (running && background.has(project.id)) {
-      showUploadProgress(project.id, project.name, `Uploading to ${project.name}: ${p.sent} of ${p.sendable} files, ${p.percent}%`, p.fraction);
+      showUploadProgress(project.id, project.name, `Uploading to ${project.name}: ${p.sent} of ${plural(p.sendable, "file")}, ${p.percent}%`, p.fraction);
     }
   }
 

@@ -52,7 +52,7 @@ test("checkMetadataCsv says which columns it found and how many rows match the c
 
 test("checkMetadataCsv before any photo is chosen counts the rows", async () => {
   const check = await checkMetadataCsv(csvFile("filename\na.jpg\n"), [], KNOWN);
-  assert.equal(check.message, "Columns found: none besides filename. 1 rows; choose the photos to see which match.");
+  assert.equal(check.message, "Columns found: none besides filename. 1 row; choose the photos to see which match.");
 });
 
 test("checkMetadataCsv refuses a CSV without a filename column, naming what it found", async () => {
