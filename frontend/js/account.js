@@ -20,7 +20,7 @@ async function goOn(projectId) {
   const project = target ? await loadProject(target).catch(() => null) : null;
   if (project) {
     const which = projectId ? "the project you were invited to" : "your project";
-    toast(`${SAVED} This is ${project.name}, ${which}: its photos are below.`, "ok", { sticky: true });
+    toast(`${SAVED} This is ${project.name}, ${which}: the screen below says what comes next.`, "ok", { sticky: true });
     navigate(`/p/${project.id}/gallery`);
     return;
   }

@@ -42,6 +42,6 @@ export function stepState(step, chain, child) {
 export function stepText(step, chain, child) {
   if (!step.run) return step.why;
   const state = stepState(step, chain, child);
-  const how = state === "running" && child?.state === "running" ? `running, ${percent(child)} %` : state;
+  const how = state === "running" && child?.state === "running" ? `running, ${percent(child)}%` : state;
   return `${how}${step.job_id ? ` (job #${step.job_id})` : ""}`;
 }

@@ -205,7 +205,7 @@ function renderOutcome(box, j, jobs) {
 function orderJobs(listEl, jobs, views) {
   const sorted = [...jobs.values()].sort((a, b) => b.id - a.id);
   if (!sorted.length) {
-    clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Start one above: pseudo-labels first, then training, then prediction."));
+    clear(listEl).append(h("div", { class: "empty" }, "No jobs yet. Train (above) starts them: each training step, then a prediction for every photo."));
     return;
   }
   const empty = listEl.querySelector(".empty");

@@ -40,7 +40,7 @@ export function trainControl(project, read) {
     chain = now?.job && RUNNING.has(now.job.state) ? now.job : null;
     const blocked = chain ? null : now?.blocked;
     if (chain) {
-      const done = chain.state === "queued" ? "waiting for a worker" : `${percent(chain)} %`;
+      const done = chain.state === "queued" ? "waiting for a worker" : `${percent(chain)}%`;
       button.textContent = `Train running · ${done}`;
       button.setAttribute("aria-label", `Train is running (job #${chain.id}), ${done}: show it`);
     } else {

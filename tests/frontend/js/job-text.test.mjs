@@ -25,7 +25,7 @@ test("a job's image list is counted in words", () => {
 test("a step says what its own job is doing, never waiting while that job runs", () => {
   const chain = { state: "running" };
   const step = { run: true, state: null, job_id: 2 };
-  assert.equal(stepText(step, chain, { state: "running", progress: 0.45 }), "running, 45 % (job #2)");
+  assert.equal(stepText(step, chain, { state: "running", progress: 0.45 }), "running, 45% (job #2)");
   assert.equal(stepText({ ...step, state: "running" }, chain, undefined), "running (job #2)");
   assert.equal(stepText({ run: true, state: null }, chain, undefined), "waiting");
   assert.equal(stepText({ run: true, state: null }, { state: "failed" }, undefined), "not reached");
