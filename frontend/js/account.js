@@ -13,7 +13,7 @@ async function goOn(projectId) {
   let target = projectId;
   let count = 0;
   if (!target) {
-    const list = page(await api.get("/projects", { query: { limit: 2 } }).catch(() => [])).items;
+    const list = page(await api.get("/projects").catch(() => [])).items;
     count = list.length;
     if (count === 1) target = list[0].id;
   }
