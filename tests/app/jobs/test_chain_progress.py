@@ -45,11 +45,14 @@ def test_the_chain_moves_with_its_running_step_and_names_it_running(
     seen: list[tuple[int, float, list[dict[str, Any]]]] = []
 
     def half_way(session: Session, job: Job, handle: runner.JobHandle) -> dict[str, Any]:
-        handle.report(0.5, "training", "epoch 1 of 2")
+        handle.report(0.2, "training", "epoch 1 of 2")
+        handle.report(0.5, "training", "epoch 2 of 2")
         with factory() as look:
             row = look.get(Job, chain_id)
             assert row is not None and row.result is not None
             seen.append((job.id, row.progress, row.result["plan"]["steps"]))
+            # The chain's time left follows from its steps' measured progress too.
+            assert row.eta_at is not None
         return {}
 
     monkeypatch.setattr(recipe, "runner_of", lambda spec: half_way)
