@@ -42,9 +42,11 @@ class RecipeStep(BaseModel):
     kind: str
     title: str
     run: bool
-    # Why the step is skipped (plain words), or what it does.
+    # What the step gives, or why it is skipped, in a field ecologist's words.
     why: str
-    how_to_enable: str | None = None
+    # The technical detail behind that (what starts from what, how to change it), which
+    # the UI keeps behind a disclosure.
+    detail: str | None = None
     job_id: int | None = None
     state: str | None = None
 
@@ -53,6 +55,10 @@ class RecipePlan(BaseModel):
     steps: list[RecipeStep]
     # One sentence for the UI before anyone presses Train.
     summary: str
+    # What is missing on this server, who can fix it (shown once) and how (for the person
+    # who runs the server, behind a disclosure); None when nothing is.
+    notice: str | None = None
+    notice_how: str | None = None
 
 
 def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -> RecipeStep:
@@ -75,16 +81,25 @@ def _simclr_step(session: Session, project_id: int, params: TrainRecipeParams) -
             "imagenet": f"{backbone}'s ImageNet weights",
         }
         start = starts.get(init, init)
-        step.why = f"skipped: SeaFeats starts from {start}; SimCLR pays for a random init"
-        step.how_to_enable = 'Train with seafeats init "simclr" pretrains one first'
+        step.why = (
+            "skipped, not needed: SeaFeats starts from a network that already learned "
+            "from millions of photos, so a first pass over your photos adds nothing"
+        )
+        step.detail = (
+            f"SeaFeats starts from {start}; SimCLR pretraining pays only for an encoder that "
+            'starts from random weights. Train with seafeats init "simclr" (through the '
+            "API) pretrains one first; docs/job-kinds.md lists the options."
+        )
     elif latest_encoder(session, project_id, backbone) is not None:
-        step.why = f"the project already has a SimCLR {backbone} encoder; SeaFeats starts from it"
+        step.why = (
+            "skipped, not needed: the project already learned what its photos look like "
+            "(an earlier pretraining); SeaFeats starts from that"
+        )
+        step.detail = f"the project's latest SimCLR {backbone} encoder"
     else:
         step.run = True
-        step.why = (
-            "learns what the project's photos look like, without labels, as SeaFeats' "
-            "starting point"
-        )
+        step.why = JOB_KINDS[JobKind.pretrain_simclr].gives
+        step.detail = f"SimCLR contrastive pretraining of a {backbone} encoder, init {init}"
     return step
 
 
@@ -94,56 +109,46 @@ def plan_recipe(
     """What pressing Train with ``params`` will do for the project, step by step, with
     reasons."""
     clip = installation.clip_weights(settings)
+    skip_clip = not clip.available
+    no_clip = "skipped: this server has no CLIP weights"
     steps = [
         _simclr_step(session, project_id, params or TrainRecipeParams()),
-        RecipeStep(
-            step="seafeats",
-            kind=JobKind.train_seafeats.value,
-            title="SeaFeats",
-            run=True,
-            why="learns the patch grid from the image tags",
-        ),
+        _step("seafeats", JobKind.train_seafeats, "SeaFeats", skip_clip),
+        _step("pseudo_label", JobKind.pseudo_label, "CLIP pseudo-labels", skip_clip, no_clip),
+        _step("seaclip", JobKind.train_seaclip, "SeaCLIP", skip_clip, no_clip),
+        _step("predict", JobKind.predict, "Predict every image", skip_clip),
     ]
-    skip_clip = None if clip.available else (clip.reason or "no CLIP weights are installed")
-    steps.append(
-        RecipeStep(
-            step="pseudo_label",
-            kind=JobKind.pseudo_label.value,
-            title="CLIP pseudo-labels",
-            run=_runs(JobKind.pseudo_label, skip_clip),
-            why="skipped: they need CLIP weights, like SeaCLIP (below)"
-            if skip_clip
-            else "CLIP labels each cell: SeaCLIP's training labels",
-        )
-    )
-    steps.append(
-        RecipeStep(
-            step="seaclip",
-            kind=JobKind.train_seaclip.value,
-            title="SeaCLIP",
-            run=_runs(JobKind.train_seaclip, skip_clip),
-            why=f"skipped: {skip_clip}" if skip_clip else "learns from CLIP's labels",
-            how_to_enable=clip.how_to_add if skip_clip else None,
-        )
-    )
-    steps.append(
-        RecipeStep(
-            step="predict",
-            kind=JobKind.predict.value,
-            title="Predict every image",
-            run=True,
-            why="with what serves the project after the trainings: the SeaFeats + SeaCLIP "
-            "ensemble when both are active, else the one active model",
-        )
+    steps[-1].detail = (
+        "with what serves the project after the trainings: the SeaFeats + SeaCLIP "
+        "ensemble when both are active, else the one active model"
     )
     summary = "Train runs: " + ", ".join(s.title for s in steps if s.run) + "."
     if skip_clip:
-        summary += f" SeaCLIP will be skipped. {skip_clip} {clip.how_to_add or ''}".rstrip()
+        summary += " SeaCLIP will be skipped: this server has no CLIP weights."
+        return RecipePlan(
+            steps=steps,
+            summary=summary,
+            notice=clip.reason or installation.CLIP_MISSING,
+            notice_how=clip.how_to_add,
+        )
     return RecipePlan(steps=steps, summary=summary)
 
 
-def _runs(kind: JobKind, skip_clip: str | None) -> bool:
-    return skip_clip is None or not JOB_KINDS[kind].needs_clip
+def _step(name: str, kind: JobKind, title: str, skip_clip: bool, skipped: str = "") -> RecipeStep:
+    """A step that runs (saying what it gives, from the kind's registry entry) unless it
+    needs CLIP and there is none (saying ``skipped``)."""
+    runs = _runs(kind, skip_clip)
+    return RecipeStep(
+        step=name,
+        kind=kind.value,
+        title=title,
+        run=runs,
+        why=JOB_KINDS[kind].gives if runs else skipped,
+    )
+
+
+def _runs(kind: JobKind, skip_clip: bool) -> bool:
+    return not skip_clip or not JOB_KINDS[kind].needs_clip
 
 
 def _inputs(step: RecipeStep, params: TrainRecipeParams) -> dict[str, Any]:

@@ -43,14 +43,20 @@ class WeightStatus:
     how_to_add: str | None
 
 
+# In a field ecologist's words: what is skipped, what still works, who can fix it. The
+# how (commands for the server) is a separate text the UI keeps behind a disclosure.
 CLIP_MISSING = (
-    "No CLIP weights are installed on this server, so SeaCLIP (which learns from CLIP's "
-    "patch labels) is skipped; SeaFeats still makes maps from the image tags alone."
+    "SeaCLIP is skipped: this server has no CLIP weights (the file of a general image "
+    "model that SeaCLIP learns from). SeaFeats still makes patch maps from your image tags. "
+    "The person who runs the server can add the file; the next Train then uses it."
 )
+_CLIP = CATALOG[WeightKind.clip]
 CLIP_HOW_TO_ADD = (
-    "An administrator runs `seagrass weights fetch --kind clip` on the server (it needs "
-    "internet access), or copies OpenAI's ViT-B-32.pt onto it and runs "
-    "`seagrass weights import --kind clip ViT-B-32.pt`."
+    "On the server, run `seagrass weights fetch --kind clip` (it downloads the file and "
+    f"needs internet). A server without internet: download OpenAI's {_CLIP.filename} "
+    f"({round((_CLIP.size or 0) / 1e6)} MB) from {_CLIP.url} on a machine with internet, "
+    f"copy it onto the server and run `seagrass weights import --kind clip {_CLIP.filename}`. "
+    "docs/model-weights.md has the details."
 )
 RESNET_MISSING = (
     "No ImageNet ResNet-18 weights are installed, so encoders start from SimCLR "

@@ -77,6 +77,9 @@ class JobKindSpec:
     # Whether it needs CLIP's weights (the plan and the UI say so when they are missing).
     needs_clip: bool = False
     card: JobCard | None = None
+    # What a job of the kind gives the person who starts it, in their words (Train's plan
+    # says it for each step it runs).
+    gives: str = ""
     # Input keys other code stores beside the parameters (never taken from the API).
     internal_inputs: frozenset[str] = field(default_factory=frozenset)
 
@@ -156,6 +159,10 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             f"{_TRAINING}:run_pseudo_label",
             # CLIP wants the GPU workers.
             queue="train",
+            gives=(
+                "CLIP marks each patch of the tagged photos: the labels "
+                "SeaCLIP learns from"
+            ),
             exclusive=True,
             needs_clip=True,
             card=JobCard(
@@ -171,6 +178,10 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             p.PretrainParams,
             f"{_TRAINING}:run_pretrain_simclr",
             queue="train",
+            gives=(
+                "learns what your photos look like, without tags, as "
+                "SeaFeats' starting point"
+            ),
             exclusive=True,
             card=JobCard(
                 "Self-supervised contrastive pretraining on every image's patches; no "
@@ -185,6 +196,7 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             p.SeaFeatsParams,
             f"{_TRAINING}:run_train_seafeats",
             queue="train",
+            gives="learns to map each patch of a photo from your image tags",
             exclusive=True,
             follows=_AFTER_TRAINING,
             card=JobCard(
@@ -200,6 +212,10 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             p.SeaClipParams,
             f"{_TRAINING}:run_train_seaclip",
             queue="train",
+            gives=(
+                "a second model that learns each patch from CLIP's labels; "
+                "with SeaFeats it makes the combined map"
+            ),
             exclusive=True,
             follows=_AFTER_TRAINING,
             needs_clip=True,
@@ -215,6 +231,7 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             p.PredictParams,
             "app.flows.predicting:run_predict",
             queue="inference",
+            gives="a patch map for every photo, from the model that serves the project",
             card=JobCard(
                 "Runs what serves the project on its images and stores a grid for each.",
                 "all",

@@ -127,6 +127,8 @@ class JobKindRead(BaseModel):
     # The model kind it trains (``GET /model-kinds``), if any.
     trains: str | None
     needs_clip: bool
+    # What a job of it gives the person who starts it, in their words ("" for some).
+    gives: str
     # How the Jobs screen offers it on its own; None where it does not.
     card: JobCardRead | None
     # JSON Schema of ``params`` for this kind: unknown keys are refused, sizes bounded.
@@ -142,6 +144,7 @@ class JobKindRead(BaseModel):
             exclusive=spec.exclusive,
             trains=spec.trains,
             needs_clip=spec.needs_clip,
+            gives=spec.gives,
             card=None
             if card is None
             else JobCardRead(

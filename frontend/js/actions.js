@@ -8,6 +8,7 @@ import { imageStats } from "./stats.js";
 import { navigate } from "./state.js";
 import { servingOf } from "./data.js";
 import { jobKinds } from "./jobkinds.js";
+import { planNotice, stepDetail } from "./plan-view.js";
 
 /** The registry's kinds that have a step card, as the cards and their forms need them:
  * each form field with its type, default and bounds from the kind's parameter schema. */
@@ -40,11 +41,12 @@ export async function actionsPanel(project) {
   for (const action of actions) {
     const blocked = action.needsClip && clipMissing;
     const btn = h("button", { class: "btn small", type: "button", "data-action": action.kind,
-      "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? clipMissing.why : "",
+      "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? "This server has no CLIP weights" : "",
       onclick: () => startJob(project, action) }, "Start…");
     grid.append(h("div", { class: "action-card" },
       h("strong", {}, action.title), h("p", {}, action.text),
-      blocked ? h("p", { class: "notice small" }, `${clipMissing.why.replace(/^skipped: /, "")} ${clipMissing.how_to_enable || ""}`) : null,
+      // The plan's notice above says why and who can fix it; once is enough.
+      blocked ? h("p", { class: "small muted" }, "Needs CLIP weights, which this server lacks (see the note above).") : null,
       h("div", {}, btn)));
   }
   const train = h("button", { class: "btn primary", type: "button", id: "train", "aria-label": "Train",
@@ -53,7 +55,8 @@ export async function actionsPanel(project) {
     h("h2", { id: "actions-title" }, "Train and predict"),
     h("div", { class: "train-main" },
       h("p", {}, "Train runs the whole recipe: every step below, in order, then predicts every image with the result."),
-      plan ? h("p", { id: "train-plan", class: clipMissing ? "notice" : "" }, plan.plan.summary) : null,
+      plan ? h("p", { id: "train-plan" }, plan.plan.summary) : null,
+      plan ? planNotice(plan.plan) : null,
       plan ? h("p", { class: "small muted", id: "serving-label" }, `Serving now: ${plan.serving.label}`) : null,
       train),
     h("details", { class: "expert" }, h("summary", {}, "Steps one at a time (for experts)"), grid));
@@ -69,7 +72,7 @@ async function startTrain(project) {
   }
   const steps = h("ol", { class: "train-steps" }, plan.plan.steps.map((s) =>
     h("li", { "data-step": s.step, class: s.run ? "" : "step-skipped" }, h("strong", {}, s.title), " · ",
-      s.run ? s.why : h("span", {}, s.why, s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+      s.why, stepDetail(s))));
   const ok = await dialog({
     title: "Train: check before starting",
     body: h("div", {}, h("p", {}, plan.plan.summary), steps),

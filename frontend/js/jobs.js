@@ -5,6 +5,7 @@ import { api, BASE } from "./api.js";
 import { h, clear, toast, progressBar, stateBadge, fmtDuration, fmtTime } from "./ui.js";
 import { actionsPanel } from "./actions.js";
 import { jobKinds, jobTitle } from "./jobkinds.js";
+import { stepDetail } from "./plan-view.js";
 
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 
@@ -162,7 +163,7 @@ export async function render(root, ctx) {
         h("li", { "data-step": s.step, class: s.run ? `step-${s.state || "waiting"}` : "step-skipped" },
           h("strong", {}, s.title), " · ",
           s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
-          s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+          s.run ? null : stepDetail(s)))));
     }
     if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
     // The Train panel above says what serves; a finished chain (its result names what

@@ -117,10 +117,10 @@ def test_train_without_clip_weights_skips_seaclip_and_predicts_every_image(
     before = {s.step: s for s in plan.steps}
     # Said before it starts, in plain words, with how to add the weights.
     assert not before["seaclip"].run and before["seaclip"].why.startswith("skipped: ")
-    assert "weights import" in (before["seaclip"].how_to_enable or "")
+    assert "weights import" in (plan.notice_how or "")
     assert "SeaCLIP will be skipped" in plan.summary
     # SeaFeats starts from EfficientNet-Lite0's ImageNet weights: no SimCLR pretext.
-    assert not before["simclr"].run and "ImageNet weights" in before["simclr"].why
+    assert not before["simclr"].run and "ImageNet weights" in (before["simclr"].detail or "")
     env = {**stack.env(), "SEAGRASS_CLIP_PRETRAINED": NO_WEIGHTS}
     worker = WorkerProcess(env, stack.root / "no-clip.log", pool="solo").wait_ready()
     try:

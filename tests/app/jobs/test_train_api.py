@@ -7,6 +7,7 @@ from __future__ import annotations
 from sqlalchemy import select
 
 from app.flows.recipe import plan_recipe
+from app.jobs.kinds import JOB_KINDS
 from app.jobs.models import Job
 from app.jobs.params import TrainRecipeParams
 from tests.app.conftest import JobsEnv, assert_problem
@@ -17,15 +18,29 @@ def test_plan_says_before_it_starts_that_seaclip_is_skipped_and_why(jobs_env: Jo
     steps = {s["step"]: s for s in body["plan"]["steps"]}
     assert list(steps) == ["simclr", "seafeats", "pseudo_label", "seaclip", "predict"]
     assert steps["seafeats"]["run"] and steps["predict"]["run"]
-    # SeaFeats starts from EfficientNet-Lite0's ImageNet weights: no SimCLR by default,
-    # and the plan says how to ask for it.
+    # SeaFeats starts from EfficientNet-Lite0's ImageNet weights: no SimCLR by default.
+    # The reason is in plain words; the technical detail, with how to ask for SimCLR
+    # anyway, is apart (the UI folds it away).
     assert not steps["simclr"]["run"]
-    assert "efficientnet_lite0's ImageNet weights" in steps["simclr"]["why"]
-    assert '"simclr"' in steps["simclr"]["how_to_enable"]
+    why = steps["simclr"]["why"]
+    assert why.startswith("skipped, not needed") and "millions of photos" in why
+    for jargon in ("SimCLR", "init", "ImageNet", "efficientnet", "pays"):
+        assert jargon not in why
+    assert "efficientnet_lite0's ImageNet weights" in steps["simclr"]["detail"]
+    assert '"simclr"' in steps["simclr"]["detail"]
+    # What each step that runs gives, from the job-kind registry.
+    assert steps["seafeats"]["why"] == "learns to map each patch of a photo from your image tags"
     assert not steps["pseudo_label"]["run"] and not steps["seaclip"]["run"]
-    assert steps["pseudo_label"]["why"].startswith("skipped: they need CLIP weights")
-    assert steps["seaclip"]["why"].startswith("skipped: No CLIP weights")
-    assert "seagrass weights import" in steps["seaclip"]["how_to_enable"]
+    no_clip = "skipped: this server has no CLIP weights"
+    assert steps["pseudo_label"]["why"] == steps["seaclip"]["why"] == no_clip
+    # The missing weights are said once, for the whole plan: who can fix it, and how
+    # (also without internet: where the file comes from).
+    plan = body["plan"]
+    assert "The person who runs the server can add" in plan["notice"]
+    assert "seagrass weights import" in plan["notice_how"]
+    assert "ViT-B-32.pt" in plan["notice_how"] and "https://" in plan["notice_how"]
+    assert "without internet" in plan["notice_how"]
+    assert all("weights import" not in (s["detail"] or "") for s in plan["steps"])
     assert "SeaCLIP will be skipped" in body["plan"]["summary"]
     assert body["job"] is None and body["serving"]["label"] == "no model yet"
 
@@ -65,6 +80,7 @@ def test_asking_for_simclr_or_a_random_init_backbone_plans_the_pretraining(
     assert started.status_code == 202, started.text
     steps = {s["step"]: s for s in started.json()["plan"]["steps"]}
     assert steps["simclr"]["run"] and "starting point" in steps["simclr"]["why"]
+    assert steps["simclr"]["why"] == JOB_KINDS["pretrain_simclr"].gives
     inputs = started.json()["job"]["inputs"]
     # SimCLR pretrains SeaFeats' network, whichever it is.
     assert inputs["simclr"]["backbone"] == inputs["seafeats"]["backbone"] == "efficientnet_lite0"
