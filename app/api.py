@@ -13,6 +13,7 @@ from fastapi import APIRouter
 
 from app.auth import views as auth
 from app.exports import views as exports
+from app.flows import progress_views as progress
 from app.flows import views as flows
 from app.images import views as images
 from app.imports import point_views as point_imports
@@ -45,6 +46,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     review.router,
     retraining.router,
     flows.router,
+    progress.router,
     webhooks.router,
     uiconfig.router,
 )
