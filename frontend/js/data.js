@@ -215,3 +215,9 @@ export function nearChance(conf, numClasses) {
   const chance = 1 / numClasses;
   return mean <= chance + NEAR_CHANCE_MARGIN * (1 - chance) ? { mean, chance } : null;
 }
+
+/** Where the project stands, in counts ({images, tagged, models, predicted, reviewed_cells,
+ * reviewed_images, training}); next-step.js turns them into the next step. */
+export function projectProgress(pid) {
+  return api.get(`/projects/${pid}/progress`);
+}

@@ -70,7 +70,7 @@ export function buildBulkBar(s, classes) {
   return { bulk, selInfo };
 }
 
-/** Draw the workflow steps: done ones ticked, the first not done marked current. */
+/** Draw the workflow steps: done ones ticked, the next step (next-step.js) marked current. */
 export function drawSteps(stepsEl, { list, current }) {
   clear(stepsEl).append(...list.map(([text, done, href], i) =>
     h("li", { class: done ? "done" : i === current ? "current" : "", "aria-current": i === current ? "step" : null },

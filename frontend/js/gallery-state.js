@@ -1,6 +1,6 @@
 // The gallery's state without the DOM: filters and the list query they make, sort
-// orders, the selection and focus, the keys, the workflow steps, the virtual grid's
-// geometry and what each tile says. gallery.js and gallery-grid.js show it.
+// orders, the selection and focus, the keys, the virtual grid's geometry and what each
+// tile says. gallery.js and gallery-grid.js show it.
 
 import { fmtPct } from "./ui.js";
 
@@ -65,25 +65,6 @@ export const isTagged = (it) => it.label !== null && it.label !== undefined;
 
 export function countText(shown, doneLoading, tagged) {
   return `${shown} image${shown === 1 ? "" : "s"}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
-}
-
-/**
- * Where the project stands: [text, done, link] per workflow step and the index of the
- * first step not done. `whole`: every image (not just the filtered ones); `predicted`:
- * how many images the serving model predicted.
- */
-export function workflowSteps({ pid, whole, versions, predicted, classes }) {
-  const tagged = whole.filter(isTagged).length;
-  const reviewed = whole.filter((it) => it.cells_reviewed > 0).length;
-  const list = [
-    ["Upload photos", whole.length > 0, `#/p/${pid}/upload`],
-    [`Tag each photo (keys 1–${Math.min(9, classes.length)})`, whole.length > 0 && tagged === whole.length, null],
-    ["Press Train", versions.some((v) => v.status === "active"), `#/p/${pid}/models`],
-    ["Every photo predicted", predicted > 0 && predicted >= whole.length, `#/p/${pid}/jobs`],
-    ["Review patches", reviewed > 0, `#/p/${pid}/review`],
-    ["Cover report", false, `#/p/${pid}/cover`],
-  ];
-  return { list, current: list.findIndex(([, done]) => !done) };
 }
 
 /** {cols, tileW, tileH} of tiles filling `width`. */

@@ -5,12 +5,14 @@
 
 import { api } from "./api.js";
 import { h, clear, toast, isTyping, debounce } from "./ui.js";
-import { loadImages, saveImageOrder, imageConfidence, modelVersions, reviewQueue, onImagesChanged } from "./data.js";
+import { loadImages, saveImageOrder, imageConfidence, reviewQueue, onImagesChanged } from "./data.js";
 import { navigate } from "./state.js";
 import { editMetadata } from "./metadata-edit.js";
 import * as gs from "./gallery-state.js";
 import { VirtualGrid } from "./gallery-grid.js";
 import { buildFilters, buildBulkBar, drawSteps } from "./gallery-panel.js";
+import { workflowSteps } from "./next-step.js";
+import { readNextStep, tagKeys } from "./next-step-view.js";
 
 export async function render(root, ctx) {
   const screen = new GalleryScreen(root, ctx.project);
@@ -39,6 +41,7 @@ class GalleryScreen {
     // Images an upload stored or tagged while the gallery is open, waiting to be read.
     this.changedIds = [];
     this.merging = false;
+    this.stepsToken = 0;
     this.build(root);
     this.grid = new VirtualGrid(this, { scroller: this.ui.scroller, inner: this.ui.inner, classes: this.classes, total: project.rows * project.cols });
     this.stopListening = onImagesChanged(project.id, (ids) => this.mergeChanged(ids));
@@ -60,12 +63,16 @@ class GalleryScreen {
     }, inner);
     const emptyEl = h("div", { class: "empty", hidden: true });
     const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
+    const nextText = h("p", { class: "small next-step", id: "gallery-next", "aria-live": "polite" });
     // Legend: the classes and their keys.
     const legend = h("div", { class: "legend" },
       ...classes.map((c) => h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.index < 9 ? `${c.index + 1} · ${c.name}` : c.name)));
     const servingLine = h("p", { class: "small muted", id: "gallery-serving" });
+    // The project's next step (drawSteps fills it); the review link shows once a model
+    // made patch maps to review, and leads when reviewing is what comes next.
+    const nextLink = h("a", { class: "btn primary", href: "#", id: "next-step", hidden: true });
     // The review screen opens at the head of the review queue when there is one.
-    const reviewLink = h("a", { class: "btn primary", href: `#/p/${project.id}/review`, id: "open-queue" }, "Review patches");
+    const reviewLink = h("a", { class: "btn", href: `#/p/${project.id}/review`, id: "open-queue", hidden: true }, "Review patch maps");
     reviewQueue(project.id).then((q) => {
       if (!q?.total) return;
       reviewLink.textContent = `Review queue · ${q.total}`;
@@ -76,18 +83,29 @@ class GalleryScreen {
         h("div", { class: "grow" }, h("h1", {}, "Gallery"),
           h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
         h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
-        reviewLink),
+        reviewLink, nextLink),
       steps,
+      nextText,
       h("div", { class: "gallery-layout" }, filters.panel, h("div", {}, bulk.bulk, h("div", { class: "gallery-meta" }, legend, servingLine), emptyEl, scroller)),
     );
-    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, servingLine };
+    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, servingLine, nextLink, nextText, reviewLink };
   }
 
-  /** Where the project stands, whatever the filter shows. */
+  /** Where the project stands, whatever the filter shows, and the button to what comes next. */
   async drawSteps() {
-    const versions = await modelVersions(this.project.id).catch(() => []);
-    const whole = gs.hasFilter(this.filters) ? await loadImages(this.project.id).catch(() => this.all) : this.all;
-    drawSteps(this.ui.steps, gs.workflowSteps({ pid: this.project.id, whole, versions, predicted: this.conf.size, classes: this.classes }));
+    const token = ++this.stepsToken;
+    const read = await readNextStep(this.project);
+    if (!read || token !== this.stepsToken) return;
+    const { progress, next } = read;
+    const { nextLink, nextText, reviewLink } = this.ui;
+    nextText.textContent = `Next: ${next.text}`;
+    drawSteps(this.ui.steps, workflowSteps(progress, { pid: this.project.id, keys: tagKeys(this.project) }));
+    const reviewing = next.key === "review" || next.key === "cover";
+    reviewLink.hidden = progress.models === 0;
+    reviewLink.classList.toggle("primary", reviewing);
+    nextLink.hidden = reviewing || next.href.endsWith("/gallery");
+    nextLink.textContent = next.action;
+    nextLink.href = next.href;
   }
 
   // ---------- data
@@ -193,7 +211,6 @@ class GalleryScreen {
     }
     this.grid.paint();
     this.refreshCount();
-    this.drawSteps();
     try {
       if (list.length === 1) {
         if (label === null) await api.del(`/images/${list[0].id}/label`);
@@ -202,6 +219,7 @@ class GalleryScreen {
         await api.post(`/projects/${this.project.id}/image-labels`, { items: list.map((it) => ({ image_id: it.id, label })) });
       }
       if (list.length > 1) toast(`Tagged ${list.length} images as ${label === null ? "untagged" : classes[label].name}`, "ok");
+      this.drawSteps();
       return true;
     } catch (err) {
       for (const [it, l, n] of before) {

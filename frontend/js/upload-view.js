@@ -61,16 +61,19 @@ export function buildFileList(s, project) {
   const summary = h("p", { class: "small", id: "upload-summary", "aria-live": "polite" });
   const startBtn = h("button", { class: "btn primary", type: "button", id: "start-upload", disabled: true, onclick: () => s.start(false) }, "Upload");
   const retryBtn = h("button", { class: "btn", type: "button", id: "retry-failed", hidden: true, onclick: () => s.start(true) }, "Retry failed");
-  const nextLink = h("a", { class: "btn primary", href: `#/p/${project.id}/gallery`, id: "to-gallery", hidden: true }, "Tag them in the gallery →");
+  // What comes next once the upload finished: upload.js fills it from the project's counts.
+  const nextLink = h("a", { class: "btn primary", href: `#/p/${project.id}/gallery`, id: "to-gallery", hidden: true }, "Open the gallery →");
+  const nextText = h("p", { class: "small", id: "upload-next", hidden: true });
   const clearBtn = h("button", { class: "btn ghost", type: "button", disabled: true, onclick: () => s.clearList() }, "Clear list");
   const card = h("section", { class: "card", style: { marginTop: "16px" }, "aria-labelledby": "queue-title" },
     h("div", { class: "row", style: { marginBottom: "12px" } },
       h("h2", { id: "queue-title", style: { margin: 0 } }, "Files"), h("span", { class: "spacer" }), clearBtn, retryBtn, startBtn, nextLink),
     h("div", { class: "overall", style: { marginBottom: "12px" } }, overallBar, overallText),
     summary,
+    nextText,
     listEl,
   );
-  return { card, listEl, overallBar, overallText, summary, startBtn, retryBtn, nextLink, clearBtn };
+  return { card, listEl, overallBar, overallText, summary, startBtn, retryBtn, nextLink, nextText, clearBtn };
 }
 
 /** Give item `it` its row in the list: name, size, progress bar, state and why. */

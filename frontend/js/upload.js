@@ -15,6 +15,7 @@ import * as saved from "./upload-memory.js";
 import { showUploadProgress, showUploadFinished, hideUpload } from "./upload-strip.js";
 import { announceImagesChanged } from "./data.js";
 import { pointImportCard } from "./point-import.js";
+import { readNextStep } from "./next-step-view.js";
 import { uiConfig } from "./uiconfig.js";
 import * as us from "./upload-state.js";
 import { buildPickers, buildFileList, addFileRow, showItemState, showResumeOffer } from "./upload-view.js";
@@ -83,7 +84,7 @@ class UploadScreen {
       h("div", { class: "page-head" },
         h("div", { class: "grow" },
           h("h1", {}, "Upload"),
-          h("p", {}, `Add photos to ${project.name}. Tag them in the gallery afterwards; the models learn from those tags.`)),
+          h("p", {}, `Add photos to ${project.name}. A folder with one subfolder per class arrives tagged with those classes; the models learn from the tags.`)),
       ),
       resume,
       h("div", { class: "grid-2 upload-grid" }, pickers.drop, pickers.csvCard),
@@ -205,6 +206,7 @@ class UploadScreen {
     ui.retryBtn.hidden = !p.canRetry;
     ui.clearBtn.disabled = running || !items.length;
     ui.nextLink.hidden = !p.done;
+    if (!p.done) ui.nextText.hidden = true;
     ui.startBtn.hidden = !ui.nextLink.hidden;
     ui.startBtn.disabled = !p.canStart;
     if (running && background.has(project.id)) {
@@ -251,9 +253,22 @@ class UploadScreen {
     const untagged = this.needsTags();
     await this.applyFolderTags(untagged);
     announceImagesChanged(project.id, us.sentIds(untagged.filter((it) => it.tagged)));
+    await this.showNextStep();
     this.running = false;
     this.refresh();
     this.reportFinished();
+  }
+
+  /** Point the finished upload's link at what the project needs now (its counts say). */
+  async showNextStep() {
+    const { ui } = this;
+    const read = await readNextStep(this.project);
+    ui.nextText.hidden = !read;
+    if (!read) return;
+    ui.nextText.textContent = read.next.text;
+    ui.nextLink.textContent = `${read.next.action} →`;
+    ui.nextLink.href = read.next.href;
+    ui.nextLink.dataset.step = read.next.key;
   }
 
   /** Say how the upload ended: in the strip when the screen was left, and as a toast. */

@@ -1,4 +1,4 @@
-// The gallery's state: filters, sorting, selection, keys, the workflow steps, tiles.
+// The gallery's state: filters, sorting, selection, keys, tiles.
 import { test } from "node:test";
 import assert from "node:assert/strict";
 import * as gs from "../../../frontend/js/gallery-state.js";
@@ -41,23 +41,6 @@ test("shared file names and the site list", () => {
 test("the count line says how many show, whether more are loading, and how many are tagged", () => {
   assert.equal(gs.countText(1, true, 0), "1 image · 0 tagged");
   assert.equal(gs.countText(12, false, 3), "12 images so far… · 3 tagged");
-});
-
-test("workflow steps: done ones and the first not done", () => {
-  const classes = [{}, {}, {}];
-  const empty = gs.workflowSteps({ pid: 4, whole: [], versions: [], predicted: 0, classes });
-  assert.equal(empty.current, 0);
-  assert.equal(empty.list[0][2], "#/p/4/upload");
-  assert.equal(empty.list[1][0], "Tag each photo (keys 1–3)");
-  const tagged = [img(1, { label: 0 }), img(2, { label: 1 })];
-  const training = gs.workflowSteps({ pid: 4, whole: tagged, versions: [{ status: "failed" }], predicted: 0, classes });
-  assert.deepEqual(training.list.map(([, done]) => done), [true, true, false, false, false, false]);
-  assert.equal(training.current, 2);
-  const predicted = gs.workflowSteps({ pid: 4, whole: tagged, versions: [{ status: "active" }], predicted: 2, classes });
-  assert.equal(predicted.current, 4, "next: review patches");
-  const partly = gs.workflowSteps({ pid: 4, whole: [...tagged, img(3)], versions: [], predicted: 2, classes });
-  assert.equal(partly.list[1][1], false, "one untagged photo leaves tagging undone");
-  assert.equal(partly.list[3][1], false, "two of three predicted is not every photo");
 });
 
 test("grid metrics fill the width with tiles at least the minimum wide", () => {
