@@ -128,7 +128,7 @@ def plan_recipe(
         return RecipePlan(
             steps=steps,
             summary=summary,
-            notice=clip.reason or installation.CLIP_MISSING,
+            notice=installation.CLIP_WHO,
             notice_how=clip.how_to_add,
         )
     return RecipePlan(steps=steps, summary=summary)

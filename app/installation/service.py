@@ -43,13 +43,15 @@ class WeightStatus:
     how_to_add: str | None
 
 
-# In a field ecologist's words: what is skipped, what still works, who can fix it. The
-# how (commands for the server) is a separate text the UI keeps behind a disclosure.
-CLIP_MISSING = (
-    "SeaCLIP is skipped: this server has no CLIP weights (the file of a general image "
-    "model that SeaCLIP learns from). SeaFeats still makes patch maps from your image tags. "
-    "The person who runs the server can add the file; the next Train then uses it."
+# In a field ecologist's words: what is skipped, what still works and who can fix it
+# (Train's plan says the last two once, after its summary says SeaCLIP is skipped). The
+# how, commands for the server, is apart: the UI keeps it behind a disclosure.
+CLIP_WHO = (
+    "SeaFeats still makes patch maps from your image tags. The person who runs the server "
+    "can add the CLIP weights (the file of a general image model that SeaCLIP learns from); "
+    "the next Train then uses them."
 )
+CLIP_MISSING = f"SeaCLIP is skipped: this server has no CLIP weights. {CLIP_WHO}"
 _CLIP = CATALOG[WeightKind.clip]
 CLIP_HOW_TO_ADD = (
     "On the server, run `seagrass weights fetch --kind clip` (it downloads the file and "

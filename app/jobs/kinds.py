@@ -159,10 +159,7 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             f"{_TRAINING}:run_pseudo_label",
             # CLIP wants the GPU workers.
             queue="train",
-            gives=(
-                "CLIP marks each patch of the tagged photos: the labels "
-                "SeaCLIP learns from"
-            ),
+            gives=("CLIP marks each patch of the tagged photos: the labels SeaCLIP learns from"),
             exclusive=True,
             needs_clip=True,
             card=JobCard(
@@ -178,10 +175,7 @@ JOB_KINDS: dict[str, JobKindSpec] = {
             p.PretrainParams,
             f"{_TRAINING}:run_pretrain_simclr",
             queue="train",
-            gives=(
-                "learns what your photos look like, without tags, as "
-                "SeaFeats' starting point"
-            ),
+            gives=("learns what your photos look like, without tags, as SeaFeats' starting point"),
             exclusive=True,
             card=JobCard(
                 "Self-supervised contrastive pretraining on every image's patches; no "
