@@ -166,7 +166,7 @@ export async function render(root, ctx) {
           s.run ? `${s.state || "waiting"}${s.job_id ? ` (job #${s.job_id})` : ""}` : s.why,
           s.run ? null : stepDetail(s)))));
     }
-    if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary), j.kind === "train" ? nextStepLine(project, { id: `next-after-${j.id}` }) : ""); // a Train says what next
+    if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary), plan ? nextStepLine(project, { id: `next-after-${j.id}` }) : ""); // a Train says what next
     // The Train panel above says what serves; a finished chain (its result names what
     // serves) changed it.
     const servingLine = document.querySelector("#serving-label");

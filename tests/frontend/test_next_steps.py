@@ -246,15 +246,24 @@ def test_each_prompt_follows_where_the_project_stands(
 
     # An untagged photo uploaded after the model: it waits for its patch map (or, once
     # predicted, review is next again); the bar never goes back to tagging.
-    photo = (Path(__file__).parent / "fixtures" / "thumb.jpg").read_bytes()
-    api(
+    from ml.synthetic import make_survey
+
+    extra = make_survey(
+        tmp_path / "extra", images=1, seed=21, rows=ROWS, cols=COLS, cell_size=(32, 32)
+    )
+    photo = next(extra.root.rglob("*.png")).read_bytes()
+    uploaded = api(
         page,
         service,
         "POST",
         f"/projects/{pid}/images",
-        multipart={"files": {"name": "new.jpg", "mimeType": "image/jpeg", "buffer": photo}},
+        multipart={"files": {"name": "new.png", "mimeType": "image/png", "buffer": photo}},
     )
-    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    assert [f["status"] for f in uploaded["files"]] == ["stored"], uploaded
+    progress = api(page, service, "GET", f"/projects/{pid}/progress")
+    assert (progress["images"], progress["tagged"], progress["models"]) == (images + 1, images, 1)
+    page.reload()  # the same address: a fresh gallery
+    page.wait_for_selector(f"#gallery-count:has-text('{images + 1} images')")
     page.wait_for_selector("ol.steps li[aria-current=step]")
     bar = page.locator("ol.steps li")
     assert "done" in (bar.nth(1).get_attribute("class") or ""), "tagging stays done"
@@ -262,6 +271,8 @@ def test_each_prompt_follows_where_the_project_stands(
     assert any(
         step in current_step(page) for step in ("Every photo predicted", "Review patch maps")
     )
+    assert "untagged" in page.inner_text("#gallery-grid")
+    page.evaluate("window.scrollTo(0, 0)")
     shot(page, shots, "ns-06-gallery-after-untagged-upload-1440")
     assert not console.unexpected(), console.unexpected()
 

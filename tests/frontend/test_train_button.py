@@ -113,7 +113,11 @@ def test_press_train_once(
         assert "SeaCLIP" in plan.inner_text() and "skipped" not in plan.inner_text()
     else:
         assert "SeaCLIP will be skipped" in plan.inner_text()
-        assert "weights import" in plan.inner_text()
+        # Who can add the weights is said once; how, folded, for that person.
+        notice = page.locator("#plan-notice")
+        assert "The person who runs the server can add" in notice.inner_text()
+        notice.locator("summary").click()
+        assert "weights import" in page.inner_text("#plan-notice-how")
         assert page.locator("button[data-action=train_seaclip]").is_disabled()
     shot(page, shots, f"20-train-plan-{tag}")
     page.click("#train")
@@ -133,7 +137,7 @@ def test_press_train_once(
     card.locator(".badge:has-text('succeeded')").wait_for(timeout=30_000)
     steps = card.locator(".train-steps").inner_text()
     if not with_clip:
-        assert "skipped" in steps and "weights import" in steps  # and after
+        assert "skipped: this server has no CLIP weights" in steps  # and after
     shot(page, shots, f"22-train-done-{tag}", full=True)
 
     # Every image has a prediction of what serves, and no job failed.
