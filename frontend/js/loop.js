@@ -195,10 +195,16 @@ export async function clipConfusionCard(project, heatmap) {
   const card = h("section", { class: "card", id: "clip-confusion-card", "aria-labelledby": "cc-title" },
     h("h2", { id: "cc-title" }, "CLIP pseudo-labels vs reviewed cells"));
   let data;
+  let caps;
   try {
-    data = await api.get(`/projects/${project.id}/pseudo-label-confusion`);
+    [data, caps] = await Promise.all([api.get(`/projects/${project.id}/pseudo-label-confusion`), api.get("/capabilities").catch(() => null)]);
   } catch (err) {
     card.append(h("p", { class: "muted" }, err.status === 409 ? err.message : `Not available: ${err.message}`));
+    return card;
+  }
+  // Without CLIP there are no new pseudo-labels to make: the Train card says who can add it.
+  if (!data.cells_compared && caps?.clip && !caps.clip.available) {
+    card.append(h("p", { class: "muted", id: "clip-note" }, "No CLIP pseudo-labels: this server has no CLIP weights (the Train and predict card above says who can add them)."));
     return card;
   }
   const hint = h("p", { class: "small", id: "clip-hint" },

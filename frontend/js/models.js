@@ -46,7 +46,7 @@ export async function render(root, ctx) {
     versions.sort((a, b) => b.id - a.id);
     clear(listEl);
     if (!versions.length) {
-      listEl.append(h("div", { class: "empty", role: "listitem" }, "No models yet. Tag images, then press Train above."));
+      listEl.append(h("div", { class: "empty", role: "listitem" }, "No models yet: Train above makes the first one from the tagged photos."));
       clear(detailEl);
       return;
     }

@@ -132,6 +132,17 @@ def test_plan_says_once_what_is_skipped_and_who_can_fix_it(
     assert "docs/job-kinds.md" in simclr.inner_text()
     shot(page, shots, f"ns-02-train-dialog-{width}")
     dialog.get_by_role("button", name="Cancel").click()
+
+    # The Models screen says it once too, and its CLIP card offers no dead end (editing
+    # prompts and running pseudo-labels again cannot work without the weights).
+    page.goto(f"{service.url}/#/p/{pid}/models")
+    note = page.locator("#clip-note")
+    note.wait_for()
+    assert "this server has no CLIP weights" in note.inner_text()
+    assert page.locator("#edit-prompts").count() == 0
+    assert visible_text(page).count(WHO) == 1
+    note.scroll_into_view_if_needed()
+    shot(page, shots, f"ns-07-models-clip-card-{width}")
     assert not console.unexpected(), console.unexpected()
 
 
