@@ -10,6 +10,7 @@ import { servingOf } from "./data.js";
 import { jobKinds } from "./jobkinds.js";
 import { trainControl } from "./train.js";
 import { plural } from "./words.js";
+import { planNotice } from "./plan-view.js";
 
 /** The registry's kinds that have a step card, as the cards and their forms need them:
  * each form field with its type, default and bounds from the kind's parameter schema. */
@@ -42,18 +43,20 @@ export async function actionsPanel(project) {
   for (const action of actions) {
     const blocked = action.needsClip && clipMissing;
     const btn = h("button", { class: "btn small", type: "button", "data-action": action.kind,
-      "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? clipMissing.why : "",
+      "aria-label": `Start ${action.title}`, disabled: Boolean(blocked), title: blocked ? "This server has no CLIP weights" : "",
       onclick: () => startJob(project, action) }, "Start…");
     grid.append(h("div", { class: "action-card" },
       h("strong", {}, action.title), h("p", {}, action.text),
-      blocked ? h("p", { class: "notice small" }, `${clipMissing.why.replace(/^skipped: /, "")} ${clipMissing.how_to_enable || ""}`) : null,
+      // The plan's notice above says why and who can fix it; once is enough.
+      blocked ? h("p", { class: "small muted" }, "Needs CLIP weights, which this server lacks (see the note above).") : null,
       h("div", {}, btn)));
   }
   return h("section", { class: "card", "aria-labelledby": "actions-title" },
     h("h2", { id: "actions-title" }, "Train and predict"),
     h("div", { class: "train-main" },
       h("p", {}, "Train runs the whole recipe: every step below, in order, then predicts every image with the result."),
-      plan ? h("p", { id: "train-plan", class: clipMissing ? "notice" : "" }, plan.plan.summary) : null,
+      plan ? h("p", { id: "train-plan" }, plan.plan.summary) : null,
+      plan ? planNotice(plan.plan) : null,
       plan ? h("p", { class: "small muted", id: "serving-label" }, `Serving now: ${plan.serving.label}`) : null,
       ...trainControl(project, plan)),
     h("details", { class: "expert" }, h("summary", {}, "Steps one at a time (for experts)"), grid));

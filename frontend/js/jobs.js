@@ -7,6 +7,8 @@ import { actionsPanel } from "./actions.js";
 import { jobKinds, jobTitle } from "./jobkinds.js";
 import { paramsText, percent, stageText, stepState, stepText } from "./job-text.js";
 import { OPEN_JOB } from "./train.js";
+import { stepDetail } from "./plan-view.js";
+import { nextStepLine } from "./next-step-view.js";
 
 const FINISHED = new Set(["succeeded", "failed", "cancelled"]);
 
@@ -143,7 +145,7 @@ export async function render(root, ctx) {
       if (!FINISHED.has(j.state) && !j.cancel_requested) actions.append(cancelBtn);
       // A job that cannot succeed by running again (e.g. no CLIP weights) offers no Retry.
       if ((j.state === "failed" || j.state === "cancelled") && j.result?.retryable !== false) actions.append(retryBtn);
-      renderOutcome(outcome, j, jobs);
+      renderOutcome(outcome, j, jobs, project);
       tickEta();
     };
     const tickEta = () => {
@@ -176,7 +178,7 @@ export async function render(root, ctx) {
 
 /** What became of a job: the Train chain's steps (each with its own job's state, from
  * ``jobs``), a training's promotion decision. */
-function renderOutcome(box, j, jobs) {
+function renderOutcome(box, j, jobs, project) {
   clear(box);
   const plan = j.result?.plan;
   if (plan) {
@@ -185,10 +187,11 @@ function renderOutcome(box, j, jobs) {
       const state = stepState(s, j, child).replace(/ /g, "-");
       return h("li", { "data-step": s.step, class: s.run ? `step-${state}` : "step-skipped" },
         h("strong", {}, s.title), " · ", stepText(s, j, child),
-        s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null);
+        s.run ? null : stepDetail(s));
     })));
   }
-  if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary));
+  // A finished Train says what comes next.
+  if (j.result?.summary) box.append(h("p", { class: "ok-text" }, j.result.summary), plan ? nextStepLine(project, { id: `next-after-${j.id}` }) : "");
   // The Train panel above says what serves; a finished chain (its result names what
   // serves) changed it.
   const servingLine = document.querySelector("#serving-label");

@@ -105,7 +105,7 @@ async function startTrain(project, show) {
   if (now.blocked) return null;
   const steps = h("ol", { class: "train-steps" }, now.plan.steps.map((s) =>
     h("li", { "data-step": s.step, class: s.run ? "" : "step-skipped" }, h("strong", {}, s.title), " · ",
-      s.run ? s.why : h("span", {}, s.why, s.how_to_enable ? h("div", { class: "muted" }, s.how_to_enable) : null))));
+      s.why, stepDetail(s))));
   const ok = await dialog({
     title: "Train: check before starting",
     body: h("div", {}, h("p", {}, now.plan.summary), steps),
