@@ -28,8 +28,17 @@ export function buildFilters(classes, filters, sortKey) {
   nameInput.value = filters.filename;
   confSel.value = filters.confMax;
   sortSel.value = sortKey;
-  const countEl = h("p", { class: "small muted", id: "gallery-count", "aria-live": "polite" }, "Loading…");
-  const panel = h("aside", { class: "card filters", "aria-label": "Filters" },
+  const countEl = h("p", { class: "small muted gallery-count", id: "gallery-count", "aria-live": "polite" }, "Loading…");
+  // At phone width the card folds to one line (a toggle and the count), so the photos
+  // start near the top.
+  const body = h("div", { class: "filters-body", id: "filters-body" });
+  const toggle = h("button", { type: "button", class: "btn small filters-toggle", id: "filters-toggle",
+    "aria-expanded": "false", "aria-controls": "filters-body", onclick: () => {
+      const open = panel.classList.toggle("open");
+      toggle.setAttribute("aria-expanded", String(open));
+    } }, "Filter and sort");
+  const panel = h("aside", { class: "card filters", "aria-label": "Filters" }, toggle, countEl, body);
+  body.append(
     h("h3", {}, "Filter"),
     h("div", { class: "field" }, h("label", { for: "f-tag" }, "Image tag"), tagSel),
     h("div", { class: "field" }, h("label", { for: "f-review" }, "Patch review"), reviewSel),
@@ -38,9 +47,8 @@ export function buildFilters(classes, filters, sortKey) {
     h("div", { class: "field" }, h("label", { for: "f-name" }, "File name"), nameInput),
     h("h3", { style: { marginTop: "6px" } }, "Sort"),
     h("div", { class: "field" }, h("label", { for: "f-sort", class: "sr-only" }, "Sort by"), sortSel),
-    countEl,
-    h("hr"),
-    h("div", { class: "shortcuts small" },
+    h("hr", { class: "keyboard-help" }),
+    h("div", { class: "shortcuts small keyboard-help" },
       h("kbd", {}, `1–${Math.min(9, classes.length)}`), "tag focused / selected",
       h("kbd", {}, "0"), "clear tag",
       h("kbd", {}, "Arrows"), "move",

@@ -39,6 +39,7 @@ export class GridOverlay {
     this.hidden = false; // the "hide overlay" key: nothing drawn, like opacity 0
     this.view = { scale: 1, tx: 0, ty: 0 }; // CSS px: screen = t + scale * fitted
     this.panMode = false; // dragging pans (the zoom handles it) instead of painting
+    this.rectMode = false; // every drag fills a rectangle, as Shift+drag does
     this.preview = new Set(); // cells of the rectangle being dragged out
     this.previewLabel = null;
     this.rectStart = -1;
@@ -389,8 +390,8 @@ export class GridOverlay {
       const i = this.cellAt(e.clientX, e.clientY);
       if (i < 0) return;
       cv.setPointerCapture?.(e.pointerId);
-      if (e.shiftKey) {
-        // Shift+drag: a rectangle, filled on release.
+      if (e.shiftKey || this.rectMode) {
+        // Shift+drag (or the Fill rectangle mode): a rectangle, filled on release.
         this.rectStart = i;
         this.setPreview(i, i);
         e.preventDefault();

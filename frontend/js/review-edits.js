@@ -23,6 +23,8 @@ export class CellEdits {
     this.cols = cols;
     this.version = version;
     this.base = labelsFromCells(cells, n, cols);
+    // The server's rows behind `base` (source, version): what an undo after leaving restores.
+    this.baseCells = cells || [];
     this.edits = this.base.slice();
     this.undoStack = [];
     this.redoStack = [];
@@ -98,6 +100,7 @@ export class CellEdits {
     if (!cells) return;
     this.version = res.version ?? res.current?.version ?? this.version;
     this.base = labelsFromCells(cells, this.n, this.cols);
+    this.baseCells = cells;
   }
 
   /** Show `labels` as the working copy with no history (after a merge or a reload). */
@@ -197,4 +200,24 @@ export function cellPayload(i, { edits, cols, layer, acceptedFrom }) {
     from_prediction: Boolean(fromPrediction),
     model_version_id: fromPrediction ? layer.modelVersionId ?? null : null,
   };
+}
+
+/**
+ * The cell writes that put cells `indices` back as the server's rows `before` had them
+ * (a cell absent there is unreviewed again): the undo of a save made on leaving.
+ */
+export function restoreCells(indices, before, cols) {
+  const byIndex = new Map((before || []).map((c) => [c.row * cols + c.col, c]));
+  return indices.map((i) => {
+    const row = Math.floor(i / cols);
+    const col = i % cols;
+    const old = byIndex.get(i);
+    if (!old) return { row, col, label: null, source: "human", from_prediction: false, model_version_id: null };
+    return { row, col, label: old.label, source: old.source ?? "human", from_prediction: Boolean(old.from_prediction), model_version_id: old.model_version_id ?? null };
+  });
+}
+
+/** What a save on leaving says it kept: "Saved 3 cells on IMG_0012.jpg". */
+export function leaveSummary(count, filename) {
+  return `Saved ${count} cell${count === 1 ? "" : "s"} on ${filename}`;
 }

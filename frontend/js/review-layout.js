@@ -32,7 +32,8 @@ export function buildStage(s, { photo, rows, cols, classes }) {
   const stageTools = h("div", { class: "stage-tools", role: "toolbar", "aria-label": "Zoom and view" },
     zoomOut, zoomIn, zoomFit, zoomNative, zoomLevel, h("span", { class: "spacer" }), panBtn, hideBtn);
   const stageWrap = h("div", { class: "stage-wrap" }, stageTools, stage,
-    h("p", { class: "small stage-hint" }, "Wheel or pinch to zoom; drag with the right button, Alt or Pan to move."));
+    h("p", { class: "small stage-hint" }, h("span", { class: "hint-mouse" }, "Wheel or pinch to zoom; drag with the right button, Alt or Pan to move."),
+      h("span", { class: "hint-touch" }, "Pinch to zoom; drag with two fingers, or turn on Pan, to move.")));
   const announce = h("div", { class: "sr-only", "aria-live": "polite", id: "cell-announce" });
   return { stage, canvas, hover, loading, layer, zoomOut, zoomIn, zoomFit, zoomLevel, panBtn, hideBtn, stageWrap, announce };
 }
@@ -122,11 +123,19 @@ export function buildPaintCard(s, { classes, current, unclassified }) {
       onclick: () => s.pick(UNCLASSIFIED),
     }, h("kbd", {}, "U"), h("span", { class: "sw unclassified" }, "?"), h("span", {}, "Unclassified"), unclassifiedCount));
   }
-  const fillBtn = button({ id: "fill-unreviewed", onclick: () => s.fillUnreviewed() });
-  const card = h("section", { class: "card" }, h("h3", {}, "Paint class"), picker,
-    h("p", { class: "small muted", style: { marginTop: "8px", marginBottom: "8px" } }, "Click or drag across cells to paint; Shift+drag fills a rectangle."),
-    fillBtn);
-  return { card, picker, countEls, unclassifiedCount, fillBtn };
+  const fillBtn = button({ id: "fill-unreviewed", class: "btn small fill-unreviewed", onclick: () => s.fillUnreviewed() });
+  // What a drag does: paint the cells crossed, or fill the rectangle it spans (what
+  // Shift+drag does with a mouse; a touch screen has no Shift).
+  const modeSwitch = h("div", { class: "segmented paint-mode", id: "paint-mode", role: "radiogroup", "aria-label": "What a drag does" },
+    ...[["cells", "Paint cells"], ["rect", "Fill rectangle"]].map(([mode, label]) => h("button", {
+      type: "button", role: "radio", "data-mode": mode, "aria-checked": String(mode === "cells"), onclick: () => s.setRectMode(mode === "rect"),
+    }, label)));
+  const card = h("section", { class: "card paint-card", id: "paint-card" }, h("h3", {}, "Paint class"), picker,
+    h("div", { class: "paint-tools" }, modeSwitch, fillBtn),
+    h("p", { class: "small muted paint-hint" },
+      h("span", { class: "hint-mouse" }, "Click or drag across cells to paint; Shift+drag (or Fill rectangle) fills a rectangle."),
+      h("span", { class: "hint-touch" }, "Tap or drag across cells to paint; with Fill rectangle a drag fills the rectangle it spans.")));
+  return { card, picker, countEls, unclassifiedCount, fillBtn, modeSwitch };
 }
 
 /** The "Accept model labels" card: the confidence slider, accept buttons, progress, clear. */
@@ -157,8 +166,8 @@ export function buildLegendCard(classes) {
     h("div", { class: "legend-row" }, h("span", { class: "sq reviewed" }), "Reviewed by a person (solid, ✓)"),
     h("div", { class: "legend-row", style: { marginTop: "6px" } }, h("span", { class: "sq unreviewed" }), "Model suggestion, not reviewed (hatched)"),
     h("div", { class: "legend-row", style: { marginTop: "6px" } }, h("span", { class: "sq focus" }), "Least sure: look here first (review queue)"),
-    h("hr"),
-    h("div", { class: "shortcuts" },
+    h("hr", { class: "keyboard-help" }),
+    h("div", { class: "shortcuts keyboard-help" },
       h("kbd", {}, `1–${Math.min(9, classes.length)}`), "pick class",
       h("kbd", {}, "Space"), "paint focused cell",
       h("kbd", {}, "Shift drag"), "fill a rectangle",

@@ -12,6 +12,7 @@ import * as edits from "./review-edits.js";
 import * as rs from "./review-state.js";
 import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard, showHoverCard } from "./review-layout.js";
 import { askMerge } from "./review-merge.js";
+import { saveOnLeave } from "./review-leave.js";
 
 /**
  * `cells` (review-edits.js) holds the labels and their history, `state` the screen's
@@ -51,10 +52,10 @@ export class ReviewScreen {
     const show = buildShowCard(this, { sources, layers, source: state.source });
     const paint = buildPaintCard(this, { classes, current: state.current, unclassified: this.project.unclassified_cells });
     const accept = buildAcceptCard(this, state.threshold);
-    this.ui = { ...stage, ...toolbar, ...show, ...paint, ...accept };
-    this.showTag();
     const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
       show.card, paint.card, accept.card, buildLegendCard(classes));
+    this.ui = { ...stage, ...toolbar, ...show, ...paint, ...accept, side };
+    this.showTag();
     root.append(toolbar.toolbar, toolbar.reasonsEl,
       h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
   }
@@ -78,6 +79,8 @@ export class ReviewScreen {
       const w = Math.min(avail, maxH * ratio);
       ui.stage.style.width = `${Math.floor(w)}px`;
       ui.stage.style.height = `${Math.floor(w / ratio)}px`;
+      // Where the tools column starts: at desktop width it ends at the window's foot.
+      ui.side.style.setProperty("--side-top", `${Math.round(ui.side.getBoundingClientRect().top + window.scrollY)}px`);
       this.zoom?.refresh();
     };
     this.fit();
@@ -312,6 +315,12 @@ export class ReviewScreen {
     ui.canvas.dataset.hidden = hidden ? "1" : "0";
   }
 
+  /** Drags fill rectangles (on) or paint the cells crossed (off). */
+  setRectMode(on) {
+    this.overlay.rectMode = on;
+    for (const b of this.ui.modeSwitch.querySelectorAll("button")) b.setAttribute("aria-checked", String((b.dataset.mode === "rect") === on));
+  }
+
   setPanMode(on) {
     this.overlay.panMode = on;
     this.ui.panBtn.setAttribute("aria-pressed", String(on));
@@ -504,6 +513,7 @@ export class ReviewScreen {
       acceptAbove: () => this.accept(this.state.threshold),
       acceptAll: () => this.accept(0),
       nextSource: () => this.stepSource(true),
+      unclassifiedOff: () => toast("U does nothing here: this project has no Unclassified cells. A project admin can allow them in Settings (“Allow Unclassified cells”).", "warn"),
     };
     actions[key.action]();
   }
@@ -553,10 +563,8 @@ export class ReviewScreen {
     this.overlay.destroy();
     const dirty = this.cells.dirty();
     if (dirty.length) {
-      // Leaving by the nav bar: keep the work rather than drop it silently.
-      api.put(`/images/${this.imageId}/cells`, this.payload(dirty))
-        .then(() => toast("Saved your review changes", "ok"))
-        .catch((err) => toast(`Review changes of ${this.detail.original_filename} not saved: ${err.message}`, "bad", { sticky: true }));
+      // Leaving by the nav bar: keep the work, say what was kept and offer its undo.
+      saveOnLeave({ imageId: this.imageId, filename: this.detail.original_filename, body: this.payload(dirty), dirty, before: this.cells.baseCells, cols: this.cols });
     }
   }
 }

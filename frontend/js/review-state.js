@@ -145,7 +145,8 @@ export function reviewKeyAction(e, { unclassified }) {
   if (mod && key.toLowerCase() === "y") return { action: "redo", prevent: true };
   if (mod || e.altKey) return null;
   if (/^[1-9]$/.test(key)) return { action: "pick", arg: Number(key) - 1, prevent: true };
-  if (key === "u" && unclassified) return { action: "pick", arg: UNCLASSIFIED };
+  // Where Unclassified is off, U says so (and how to turn it on) rather than do nothing.
+  if (key === "u") return unclassified ? { action: "pick", arg: UNCLASSIFIED } : { action: "unclassifiedOff" };
   const plain = {
     h: { action: "toggleGrid" },
     m: { action: "togglePan" },

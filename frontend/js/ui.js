@@ -45,26 +45,47 @@ export function clear(el) {
 }
 
 // Toasts belong to the screen that showed them and go when the screen changes; a
-// sticky one (an error that matters) stays across screens until it is dismissed.
+// sticky one (an error that matters) stays across screens until it is dismissed. They
+// stack in one place (the window's foot, right of the photo column at desktop width),
+// at most MAX_TOASTS at once, and the screens keep that place's height free of controls
+// (the --toasts-h the stack reports, read by the CSS).
 let screenGeneration = 0;
 const TOAST_MS = { bad: 7000, warn: 6000 };
+const MAX_TOASTS = 3;
+let toastObserver = null;
+
+function watchToastHeight(box) {
+  if (toastObserver || !("ResizeObserver" in window)) return;
+  toastObserver = new ResizeObserver(() => {
+    const height = box.children.length ? box.getBoundingClientRect().height : 0;
+    document.documentElement.style.setProperty("--toasts-h", `${Math.ceil(height)}px`);
+    document.body.classList.toggle("has-toasts", height > 0);
+  });
+  toastObserver.observe(box);
+}
 
 /**
  * Show a message. opts.sticky: stays, across screens, until dismissed (errors that
  * matter). opts.carry: also outlives the next screen change (said just before
- * navigating, or news that applies wherever the reviewer goes next).
+ * navigating, or news that applies wherever the reviewer goes next). opts.ms: how long a
+ * passing message stays. opts.action: {label, ariaLabel, onclick}, a button that runs
+ * onclick and dismisses the message.
  */
-export function toast(message, kind = "", { sticky = false, carry = false } = {}) {
+export function toast(message, kind = "", { sticky = false, carry = false, ms = 0, action = null } = {}) {
   const box = document.getElementById("toasts");
   if (!box) return null;
+  watchToastHeight(box);
   const text = h("span", { class: "toast-text" }, message);
+  const act = action ? h("button", { type: "button", class: "toast-action", "aria-label": action.ariaLabel || action.label, onclick: () => { item.remove(); action.onclick(); } }, action.label) : null;
   const close = h("button", { type: "button", class: "toast-close", "aria-label": "Dismiss this message", onclick: () => item.remove() }, "×");
-  const item = h("div", { class: `toast ${kind}${sticky ? " sticky" : ""}`, dataset: { screen: String(screenGeneration + (carry ? 1 : 0)) } }, text, close);
+  const item = h("div", { class: `toast ${kind}${sticky ? " sticky" : ""}`, dataset: { screen: String(screenGeneration + (carry ? 1 : 0)) } }, text, act, close);
   box.append(item);
-  // The oldest passing messages make room first; sticky ones are dismissed by hand.
-  const passing = [...box.children].filter((el) => !el.classList.contains("sticky"));
-  while (passing.length > 3) passing.shift().remove();
-  if (!sticky) window.setTimeout(() => item.remove(), TOAST_MS[kind] ?? 3500);
+  // The oldest passing messages make room first, then the oldest sticky ones.
+  while (box.children.length > MAX_TOASTS) {
+    const passing = [...box.children].find((el) => !el.classList.contains("sticky"));
+    (passing || box.firstElementChild).remove();
+  }
+  if (!sticky) window.setTimeout(() => item.remove(), ms || (TOAST_MS[kind] ?? 3500));
   return item;
 }
 

@@ -3,7 +3,7 @@ import { test } from "node:test";
 import assert from "node:assert/strict";
 import {
   CellEdits, labelsFromCells, displayCell, acceptChanges, fillChanges, clearChanges,
-  tallyLabels, majorityLabel, mergePlan, mergedLabels, cellPayload,
+  tallyLabels, majorityLabel, mergePlan, mergedLabels, cellPayload, restoreCells, leaveSummary,
 } from "../../../frontend/js/review-edits.js";
 import { UNCLASSIFIED } from "../../../frontend/js/grid-geometry.js";
 
@@ -138,4 +138,34 @@ test("cellPayload says which model version suggested a label accepted unchanged"
   assert.equal(notAccepted.model_version_id, null);
   assert.deepEqual(cellPayload(2, { edits, cols: 3, layer: undefined, acceptedFrom: null }),
     { row: 0, col: 2, label: null, source: "human", from_prediction: false, model_version_id: null });
+});
+
+test("restoreCells: the undo of a save on leaving puts back the rows the edits started from", () => {
+  const before = [
+    { row: 0, col: 1, label: 2, source: "human", from_prediction: true, model_version_id: 7 },
+    { row: 1, col: 0, label: 0, source: "model", from_prediction: false, model_version_id: null },
+  ];
+  // Cells 1 (row 0 col 1) and 3 (row 1 col 0) had labels; cell 2 was unreviewed.
+  const writes = restoreCells([1, 2, 3], before, 3);
+  assert.deepEqual(writes, [
+    { row: 0, col: 1, label: 2, source: "human", from_prediction: true, model_version_id: 7 },
+    { row: 0, col: 2, label: null, source: "human", from_prediction: false, model_version_id: null },
+    { row: 1, col: 0, label: 0, source: "model", from_prediction: false, model_version_id: null },
+  ]);
+  assert.deepEqual(restoreCells([0], [], 3), [{ row: 0, col: 0, label: null, source: "human", from_prediction: false, model_version_id: null }]);
+});
+
+test("CellEdits keeps the server's rows behind its base, also after a save", () => {
+  const first = [{ row: 0, col: 0, label: 1, source: "human" }];
+  const e = new CellEdits({ n: 4, cols: 2, cells: first });
+  assert.deepEqual(e.baseCells, first);
+  const next = [{ row: 1, col: 1, label: 0, source: "human" }];
+  e.adoptServer({ version: 2, cells: next });
+  assert.deepEqual(e.baseCells, next);
+  assert.equal(e.version, 2);
+});
+
+test("leaveSummary says how many cells were saved on which photo", () => {
+  assert.equal(leaveSummary(3, "IMG_0012.jpg"), "Saved 3 cells on IMG_0012.jpg");
+  assert.equal(leaveSummary(1, "IMG_0012.jpg"), "Saved 1 cell on IMG_0012.jpg");
 });

@@ -120,9 +120,9 @@ test("review keys leave other browser shortcuts alone", () => {
   assert.equal(key("q"), null);
 });
 
-test("review keys: digits pick a class, u Unclassified only where allowed", () => {
+test("review keys: digits pick a class, u Unclassified only where allowed (else it says why)", () => {
   assert.deepEqual(key("3"), { action: "pick", arg: 2, prevent: true });
-  assert.equal(key("u"), null);
+  assert.deepEqual(key("u"), { action: "unclassifiedOff" });
   const allowed = rs.reviewKeyAction({ key: "u" }, { unclassified: true });
   assert.deepEqual(allowed, { action: "pick", arg: UNCLASSIFIED });
 });
