@@ -54,7 +54,7 @@ export class ReviewScreen {
     const accept = buildAcceptCard(this, state.threshold);
     const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
       show.card, paint.card, accept.card, buildLegendCard(classes));
-    this.ui = { ...stage, ...toolbar, ...show, ...paint, ...accept, side };
+    this.ui = { ...stage, ...toolbar, ...show, ...paint, ...accept, side, paintCard: paint.card };
     this.showTag();
     root.append(toolbar.toolbar, toolbar.reasonsEl,
       h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
@@ -74,7 +74,9 @@ export class ReviewScreen {
     });
     this.fit = () => {
       const avail = ui.stageWrap.clientWidth - 20;
-      const maxH = Math.max(240, window.innerHeight - ui.stageWrap.getBoundingClientRect().top - 36);
+      // One column: the paint bar at the window's foot takes its height from the photo's.
+      const bar = getComputedStyle(ui.paintCard).position === "sticky" ? ui.paintCard.offsetHeight + 12 : 0;
+      const maxH = Math.max(240, window.innerHeight - ui.stageWrap.getBoundingClientRect().top - 36 - bar);
       const ratio = detail.width / detail.height;
       const w = Math.min(avail, maxH * ratio);
       ui.stage.style.width = `${Math.floor(w)}px`;

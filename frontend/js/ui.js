@@ -79,6 +79,8 @@ export function toast(message, kind = "", { sticky = false, carry = false, ms = 
   const act = action ? h("button", { type: "button", class: "toast-action", "aria-label": action.ariaLabel || action.label, onclick: () => { item.remove(); action.onclick(); } }, action.label) : null;
   const close = h("button", { type: "button", class: "toast-close", "aria-label": "Dismiss this message", onclick: () => item.remove() }, "×");
   const item = h("div", { class: `toast ${kind}${sticky ? " sticky" : ""}`, dataset: { screen: String(screenGeneration + (carry ? 1 : 0)) } }, text, act, close);
+  // The same message again replaces the one showing: a repeated key adds no pile.
+  for (const el of [...box.children]) if (el.className === item.className && el.firstChild.textContent === text.textContent) el.remove();
   box.append(item);
   // The oldest passing messages make room first, then the oldest sticky ones.
   while (box.children.length > MAX_TOASTS) {
