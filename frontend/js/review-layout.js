@@ -128,8 +128,16 @@ export function buildPaintCard(s, { classes, current, unclassified }) {
   // Shift+drag does with a mouse; a touch screen has no Shift).
   const modeSwitch = h("div", { class: "segmented paint-mode", id: "paint-mode", role: "radiogroup", "aria-label": "What a drag does" },
     ...[["cells", "Paint cells"], ["rect", "Fill rectangle"]].map(([mode, label]) => h("button", {
-      type: "button", role: "radio", "data-mode": mode, "aria-checked": String(mode === "cells"), onclick: () => s.setRectMode(mode === "rect"),
+      type: "button", role: "radio", "data-mode": mode, "aria-checked": String(mode === "cells"), tabindex: mode === "cells" ? "0" : "-1",
+      onclick: () => s.setRectMode(mode === "rect"),
     }, label)));
+  // One tab stop; the arrow keys switch, as in any radio group.
+  modeSwitch.addEventListener("keydown", (e) => {
+    if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
+    s.setRectMode(!s.overlay.rectMode);
+    modeSwitch.querySelector("[aria-checked=true]").focus();
+    e.preventDefault();
+  });
   const card = h("section", { class: "card paint-card", id: "paint-card" }, h("h3", {}, "Paint class"), picker,
     h("div", { class: "paint-tools" }, modeSwitch, fillBtn),
     h("p", { class: "small muted paint-hint" },

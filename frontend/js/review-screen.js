@@ -320,7 +320,11 @@ export class ReviewScreen {
   /** Drags fill rectangles (on) or paint the cells crossed (off). */
   setRectMode(on) {
     this.overlay.rectMode = on;
-    for (const b of this.ui.modeSwitch.querySelectorAll("button")) b.setAttribute("aria-checked", String((b.dataset.mode === "rect") === on));
+    for (const b of this.ui.modeSwitch.querySelectorAll("button")) {
+      const picked = (b.dataset.mode === "rect") === on;
+      b.setAttribute("aria-checked", String(picked));
+      b.tabIndex = picked ? 0 : -1;
+    }
   }
 
   setPanMode(on) {

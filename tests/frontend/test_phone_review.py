@@ -285,6 +285,11 @@ def test_desktop_review_keeps_its_keyboard_help_and_the_rectangle_mode(
         page.mouse.up()
         page.locator(".toast:has-text('Filled 4 cells with Strappy')").wait_for()
         shot(page, shots, "review-desktop")
+        # The mode switch is one radio group: one tab stop, the arrow keys switch.
+        page.locator("#paint-mode [aria-checked=true]").focus()
+        page.keyboard.press("ArrowLeft")
+        assert page.locator("#paint-mode [data-mode=cells]").get_attribute("aria-checked") == "true"
+        assert page.locator("#paint-mode [data-mode=rect]").get_attribute("tabindex") == "-1"
         save(page)
         saved = cells(page, service, image_id)
         assert all(saved[(r, c)] == 3 for r in (2, 3) for c in (4, 5)), saved

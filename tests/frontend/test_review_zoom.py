@@ -487,7 +487,8 @@ def test_phone_width_review_and_zoom(
     )
     assert region["nw"] == region["w"], region
     shot(phone, shots, "review-390-zoom-native")
-    phone.locator(".review-side").scroll_into_view_if_needed()
+    # One column: the tools column has no box of its own, its cards stack below the photo.
+    phone.locator(".review-side .card").first.scroll_into_view_if_needed()
     shot(phone, shots, "review-390-tools", full=True)
     context.close()
     assert csrf(page)

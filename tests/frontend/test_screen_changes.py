@@ -327,13 +327,13 @@ def test_toasts_belong_to_their_screen(
     page.wait_for_selector(f"#grid-canvas[data-ready='1'][data-image='{image_id}']")
     page.click("#fill-unreviewed")
     page.wait_for_selector(".toast:has-text('Filled 6 unreviewed cells')")
-    # Leaving the review: its toast goes; the one about saving on the way is the new
-    # screen's, and an "ok" toast goes by itself.
+    # Leaving the review: its toast goes; the one about saving on the way (with its
+    # Undo) is the new screen's, and an "ok" toast goes by itself.
     page.click("a[data-nav=gallery]")
-    page.wait_for_selector(".toast:has-text('Saved your review changes')")
+    page.wait_for_selector(".toast:has-text('Saved 6 cells on')")
     assert not any("Filled" in t for t in visible_toasts(page)), visible_toasts(page)
-    ok = page.locator(".toast.ok:has-text('Saved your review changes')")
-    ok.wait_for(state="detached", timeout=6_000)
+    ok = page.locator(".toast.ok:has-text('Saved 6 cells on')")
+    ok.wait_for(state="detached", timeout=15_000)
     # A toast said just before a screen change belongs to the screen it leads to.
     page.goto(f"{service.url}/#/p/{pid}/settings")
     page.wait_for_selector("form button[type=submit]")
