@@ -18,6 +18,10 @@ class ConcurrencyLimiter:
         self.total = total
         self._open = OpenCounts()
 
+    @property
+    def in_flight(self) -> int:
+        return self._open.total
+
     def acquire(self, key: str) -> None:
         if self._open.of(key) >= self.per_key:
             raise Refused(
