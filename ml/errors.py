@@ -25,5 +25,10 @@ class TrainingError(SeagrassError):
     """Training cannot start or go on (bad data, bad settings, unusable checkpoint)."""
 
 
+class CheckpointMismatch(TrainingError):
+    """A training checkpoint cannot be resumed (unreadable, other settings, other model);
+    starting the run over is the way on."""
+
+
 class TrainingCancelled(SeagrassError):
     """Raised by a progress callback to stop training; the last checkpoint stays valid."""

@@ -22,7 +22,7 @@ from app.config import get_settings
 from app.installation.service import describe_device, forget_worker, record_heartbeat
 from app.memory import give_back_freed_memory, map_images_from_the_system
 from app.models import load_all_models
-from app.queue import ensure_embedded_folders, make_celery
+from app.queue import ensure_embedded_folders, get_queue_client, make_celery
 
 log = logging.getLogger("worker")
 
@@ -150,7 +150,12 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
     try:
         with session_factory()() as session:
-            reaped = reap_stale_jobs(session, settings.job_stale_after_s)
+            reaped = reap_stale_jobs(
+                session,
+                settings.job_stale_after_s,
+                queue=get_queue_client(settings),
+                max_attempts=settings.job_max_attempts,
+            )
         if reaped:
             log.warning("reaped stale jobs at start-up: %s", reaped)
     except Exception:

@@ -192,6 +192,9 @@ def run_recipe(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
                 inputs=_inputs(step, params),
                 user_id=job.created_by,
                 message=f"step {index + 1} of {len(todo)} of Train (job #{job.id})",
+                # A step restarted after the chain's worker was lost retries the lost
+                # one, so a training goes on from its checkpoint.
+                retry_of=step.job_id,
             )
             step.job_id = child.id
             _save_plan(factory, job.id, plan)

@@ -15,6 +15,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from app.flows.checkpoints import resumed_note, train_resuming, training_dir
 from app.flows.training_data import (
     TRAINER_END,
     JobInputError,
@@ -45,7 +46,7 @@ from app.projects.models import Project
 from app.retraining.pseudo_cache import cached_pseudo_labels
 from app.retraining.service import training_image_ids
 from app.storage import Storage
-from ml.bundle import load_bundle
+from ml.bundle import ModelBundle, load_bundle
 from ml.clip.loader import load_clip
 from ml.clip.prompts import default_prompts, prompts_from_dict
 from ml.clip.pseudo_label import summarise, to_cell_labels
@@ -54,6 +55,7 @@ from ml.kinds import kind_of_job
 from ml.labels import write_cell_labels
 from ml.models import IMAGENET, has_packaged_imagenet
 from ml.options import LEGACY_BACKBONE
+from ml.training.checkpoint import checkpoint_path_for
 from ml.training.config import SeaClipConfig, SeaFeatsConfig, SimCLRConfig
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats
@@ -68,18 +70,18 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
     params = job_params(job, PretrainParams)
     project = project_of(session, job.project_id)
     store = storage(handle.settings)
-    with work_dir(handle.settings) as tmp:
+    with training_dir(handle.settings, session, job) as tmp:
         handle.report(0.0, "preparing data", force=True)
         folder = build_training_folder(
             session,
             store,
             project,
-            Path(tmp) / "data",
+            tmp / "data",
             params.image_ids,
             labelled_only=False,
         )
         session.commit()
-        out = Path(tmp) / "encoder.pt"
+        out = tmp / "encoder.pt"
         config = SimCLRConfig(
             backbone=params.backbone,
             epochs=params.epochs,
@@ -92,16 +94,23 @@ def run_pretrain_simclr(session: Session, job: Job, handle: JobHandle) -> dict[s
             lr=params.lr or SIMCLR_LR,
             seed=params.seed,
         )
-        train_simclr(
-            folder.root,
-            out=out,
-            config=config,
-            progress=training_progress(handle),
-            num_threads=torch_threads(handle.settings),
+        payload = train_resuming(
+            lambda resume: train_simclr(
+                folder.root,
+                out=out,
+                config=config,
+                progress=training_progress(handle),
+                num_threads=torch_threads(handle.settings),
+                resume=resume,
+            ),
+            checkpoint_path_for(out),
+            handle,
         )
-        handle.report(TRAINER_END, "storing encoder", force=True)
+        resumed, note = resumed_note(payload["meta"].get("provenance"))
+        handle.report(TRAINER_END, "storing encoder", note, force=True)
         key, size = registry.store_artefact(store, out)
     return {
+        "resumed_after_epoch": resumed,
         "backbone": params.backbone,
         "encoder_key": key,
         "sha256": key,
@@ -292,8 +301,7 @@ def _train_model(
     """SeaFeats or SeaCLIP training on the project's tagged images (and reviewed cells)."""
     project = project_of(session, job.project_id)
     store = storage(handle.settings)
-    with work_dir(handle.settings) as tmp_name:
-        tmp = Path(tmp_name)
+    with training_dir(handle.settings, session, job) as tmp:
         handle.report(0.0, "preparing data", force=True)
         # Held-out images stay out of every training.
         image_ids = training_image_ids(session, project, params.image_ids)
@@ -344,6 +352,7 @@ def _train_model(
         )
         run: dict[str, Any] = {
             "out": out,
+            "resume": False,
             "cell_labels": folder.cells_csv,
             "progress": training_progress(handle, low),
             "num_threads": torch_threads(handle.settings),
@@ -355,7 +364,9 @@ def _train_model(
         # measured fine-tuning this way).
         if isinstance(params, SeaFeatsParams):
             config = SeaFeatsConfig(threshold=params.threshold, **settings)
-            train_seafeats(folder.root, config=config, **run)
+
+            def train(resume: bool) -> ModelBundle:
+                return train_seafeats(folder.root, config=config, **{**run, "resume": resume})
         else:
             hyper["pseudo_label_job_id"] = pseudo_job_id
             if inline_pseudo is not None:
@@ -363,12 +374,26 @@ def _train_model(
                     k: inline_pseudo[k] for k in ("cells_key", "clip", "label_counts")
                 }
             assert pseudo_csv is not None
-            train_seaclip(
-                folder.root, pseudo_labels=pseudo_csv, config=SeaClipConfig(**settings), **run
-            )
-        handle.report(TRAINER_END, "registering model", force=True)
+            labels, clip_config = pseudo_csv, SeaClipConfig(**settings)
+
+            def train(resume: bool) -> ModelBundle:
+                return train_seaclip(
+                    folder.root,
+                    pseudo_labels=labels,
+                    config=clip_config,
+                    **{**run, "resume": resume},
+                )
+
+        bundle = train_resuming(train, checkpoint_path_for(out), handle)
+        resumed, note = resumed_note(bundle.meta.provenance)
+        handle.report(TRAINER_END, "registering model", note, force=True)
         version = _register(session, store, job, kind, out, folder, hyper, parent_id)
-    return {"model_version_id": version.id, "kind": kind.value, "file_sha256": version.file_sha256}
+    return {
+        "model_version_id": version.id,
+        "kind": kind.value,
+        "file_sha256": version.file_sha256,
+        "resumed_after_epoch": resumed,
+    }
 
 
 def run_train_seafeats(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:

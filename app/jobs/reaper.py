@@ -1,5 +1,6 @@
-"""The reaper: fails running jobs whose worker stopped sending heartbeats (it was killed
-or lost), so a job never stays "running" forever. It runs in the API process
+"""The reaper: running jobs whose worker stopped sending heartbeats (it was killed or
+lost) go back in the queue, a bounded number of times, or fail with the reason, so a
+job never stays "running" forever. It runs in the API process
 (``install_reaper``) and once at each worker's start."""
 
 from __future__ import annotations
@@ -14,15 +15,62 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import utcnow
+from app.jobs.kinds import JOB_KINDS, JobKind, TaskPayload
 from app.jobs.models import Job, JobState
+from app.jobs.service import finish_job
+from app.queue import QueueClient, QueueUnavailable, get_queue_client
 
 log = logging.getLogger(__name__)
 
 
+def _requeue(session: Session, job: Job, now: dt.datetime, reason: str) -> bool:
+    """Put a lost job back in the queue (conditional, like every state change)."""
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job.id, Job.state == JobState.running.value, Job.attempts == job.attempts)
+        .values(
+            state=JobState.queued.value,
+            message=reason,
+            stage="queued again",
+            heartbeat_at=None,
+            eta_at=None,
+            updated_at=now,
+        )
+    )
+    session.commit()
+    return bool(getattr(done, "rowcount", 0))
+
+
+def _fail(session: Session, job: Job, now: dt.datetime, reason: str) -> bool:
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job.id, Job.state == JobState.running.value, Job.attempts == job.attempts)
+        .values(
+            state=JobState.failed.value,
+            error=reason,
+            message=reason,
+            finished_at=now,
+            updated_at=now,
+            exclusive_key=None,
+            eta_at=None,
+        )
+    )
+    session.commit()
+    return bool(getattr(done, "rowcount", 0))
+
+
 def reap_stale_jobs(
-    session: Session, stale_after_s: float, now: dt.datetime | None = None
+    session: Session,
+    stale_after_s: float,
+    now: dt.datetime | None = None,
+    *,
+    queue: QueueClient | None = None,
+    max_attempts: int = 0,
 ) -> list[int]:
-    """Fail running jobs whose heartbeat is older than ``stale_after_s``; return their ids."""
+    """Deal with running jobs whose heartbeat is older than ``stale_after_s``; return
+    their ids. With a ``queue``, one lost fewer than ``max_attempts`` times goes back in
+    the queue (a training then goes on from its last saved epoch); otherwise, or when
+    the queue does not answer, it fails with the reason."""
     now = now or utcnow()
     cutoff = now - dt.timedelta(seconds=stale_after_s)
     stale = list(
@@ -33,32 +81,51 @@ def reap_stale_jobs(
             )
         )
     )
+    # A Train chain runs its steps as jobs in its own process; the chain restarts a lost
+    # step itself, so a step is never queued on its own.
+    chains = set(
+        session.scalars(
+            select(Job.worker).where(
+                Job.state == JobState.running.value, Job.kind == JobKind.train.value
+            )
+        )
+    )
     reaped: list[int] = []
     for job in stale:
         last = job.heartbeat_at or job.started_at or job.created_at
         silent = (now - last).total_seconds()
-        reason = (
+        lost = (
             f"the worker ({job.worker or 'unknown'}) stopped sending heartbeats "
-            f"{silent:.0f}s ago (limit {stale_after_s:.0f}s): it was killed or lost; "
-            "retry the job"
+            f"{silent:.0f}s ago (limit {stale_after_s:.0f}s): it was killed or lost"
         )
+        step = job.kind != JobKind.train.value and job.worker in chains
+        attempts = job.attempts or 0
+        if queue is not None and not step and attempts < max_attempts:
+            reason = f"{lost}; queued again (attempt {attempts + 1} of {max_attempts} comes next)"
+            if _requeue(session, job, now, reason):
+                reaped.append(job.id)
+                log.warning("requeued job %s: %s", job.id, reason)
+                try:
+                    payload = TaskPayload(job_id=job.id).model_dump()
+                    queue.send(JOB_KINDS[job.kind].task_name, payload, str(job.celery_task_id))
+                except QueueUnavailable as exc:
+                    row = session.get(Job, job.id, populate_existing=True)
+                    if row is not None and row.state == JobState.queued.value:
+                        finish_job(
+                            session,
+                            row,
+                            JobState.failed,
+                            error=f"{lost}; not queued again: {exc.detail}",
+                        )
+            continue
+        if step:
+            reason = f"{lost}; the Train chain restarts this step when it runs again"
+        elif attempts >= max_attempts > 0:
+            reason = f"{lost}, {attempts} times; giving up: retry the job"
+        else:
+            reason = f"{lost}; retry the job"
         # Conditional on the state we saw, so a job finishing right now is left alone.
-        done = session.execute(
-            update(Job)
-            .where(
-                Job.id == job.id, Job.state == JobState.running.value, Job.attempts == job.attempts
-            )
-            .values(
-                state=JobState.failed.value,
-                error=reason,
-                message=reason,
-                finished_at=now,
-                updated_at=now,
-                exclusive_key=None,
-                eta_at=None,
-            )
-        )
-        if getattr(done, "rowcount", 0):
+        if _fail(session, job, now, reason):
             reaped.append(job.id)
             log.warning("reaped job %s: %s", job.id, reason)
     session.commit()
@@ -87,7 +154,12 @@ class Reaper:
         while not self._stop.wait(self.settings.reaper_interval_s):
             try:
                 with self.factory() as session:
-                    reap_stale_jobs(session, self.settings.job_stale_after_s)
+                    reap_stale_jobs(
+                        session,
+                        self.settings.job_stale_after_s,
+                        queue=get_queue_client(self.settings),
+                        max_attempts=self.settings.job_max_attempts,
+                    )
             except Exception:  # the reaper must outlive a database hiccup
                 log.exception("job reaper failed")
 

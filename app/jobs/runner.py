@@ -138,7 +138,9 @@ class JobHandle:
                 .returning(Job.cancel_requested)
             ).first()
             session.commit()
-        if row is not None and row[0]:
+        # No row: the job is no longer this attempt's (reaped, queued again, taken over),
+        # so this run stops at its next check; its outcome would be discarded anyway.
+        if row is None or row[0]:
             self.cancelled.set()
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ml.bundle import atomic_torch_save
-from ml.errors import TrainingError
+from ml.errors import CheckpointMismatch, TrainingError
 from ml.training.progress import Reporter
 from ml.training.provenance import json_safe
 from ml.training.state import TrainState
@@ -88,9 +88,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for corrupt files
-        raise TrainingError(f"{path} is not a readable training checkpoint: {exc}") from exc
+        raise CheckpointMismatch(f"{path} is not a readable training checkpoint: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise TrainingError(f"{path} is not a seagrass training checkpoint")
+        raise CheckpointMismatch(f"{path} is not a seagrass training checkpoint")
     return payload
 
 
@@ -109,7 +109,7 @@ def restore_checkpoint(path: str | Path, state: TrainState) -> None:
         if key not in RESUMABLE_DIFFERENCES and saved.get(key) != current.get(key)
     )
     if changed:
-        raise TrainingError(
+        raise CheckpointMismatch(
             f"cannot resume from {path}: it was written with other settings "
             f"({', '.join(changed)}); rerun with the same settings or with resume=False"
         )
@@ -119,7 +119,7 @@ def restore_checkpoint(path: str | Path, state: TrainState) -> None:
         if state.scheduler is not None and payload.get("scheduler") is not None:
             state.scheduler.load_state_dict(payload["scheduler"])
     except (KeyError, RuntimeError, ValueError) as exc:
-        raise TrainingError(f"checkpoint {path} does not fit this model: {exc}") from exc
+        raise CheckpointMismatch(f"checkpoint {path} does not fit this model: {exc}") from exc
     state.epoch = int(payload["epoch"])
     state.history = list(payload.get("history") or [])
     state.extra = dict(payload.get("extra") or {})
@@ -152,18 +152,19 @@ def run_epochs(
             raise TrainingError("resume needs a checkpoint path")
         if Path(checkpoint).is_file():
             restore_checkpoint(checkpoint, state)
+            state.resumed_after = state.epoch
             if reporter is not None:
                 reporter(
                     epoch=state.epoch,
                     epochs=epochs,
                     step=0,
                     steps=1,
-                    message=f"resumed after epoch {state.epoch} from {checkpoint}",
+                    message=f"resumed after epoch {state.epoch} of {epochs} from its checkpoint",
                 )
         else:
             raise TrainingError(f"resume=True but there is no checkpoint at {checkpoint}")
     if state.epoch > epochs:
-        raise TrainingError(
+        raise CheckpointMismatch(
             f"the checkpoint has already run {state.epoch} epochs, more than epochs={epochs}"
         )
     while state.epoch < epochs:
@@ -174,6 +175,7 @@ def run_epochs(
         state.elapsed_s += record["wall_s"]
         state.history.append(json_safe(record))
         state.epoch += 1
+        state.session_epochs += 1
         if checkpoint is not None:
             save_checkpoint(checkpoint, state)
         if reporter is not None:

@@ -110,6 +110,9 @@ def build_provenance(
         },
         "hyperparameters": hyperparameters,
         "epochs_run": state.epoch,
+        # An interrupted run resumed from its checkpoint: where, and what ran after.
+        "resumed_after_epoch": state.resumed_after,
+        "epochs_this_session": state.session_epochs,
         "history": state.history,
         "wall_time_s": round(state.elapsed_s, 3),
         "device": device_description(device),

@@ -23,3 +23,7 @@ class TrainState:
     extra: dict[str, Any] = field(default_factory=dict)
     # Wall time of earlier sessions of a resumed run.
     elapsed_s: float = 0.0
+    # Not stored in checkpoints: the epoch this session resumed after (None: it started
+    # at epoch 0), and how many epochs this session itself ran.
+    resumed_after: int | None = None
+    session_epochs: int = 0

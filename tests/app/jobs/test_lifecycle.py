@@ -18,6 +18,7 @@ from app.jobs import reaper, runner
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.models import load_all_models
+from app.queue import QueueUnavailable
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES, Project
 from ml.errors import SeagrassError
@@ -161,6 +162,65 @@ def test_reaper_fails_only_stale_running_jobs(factory: sessionmaker[Session]) ->
     )
     assert job.exclusive_key is None and job.finished_at is not None
     assert get(factory, fresh).state == "running" and get(factory, queued).state == "queued"
+
+
+class RecordingQueue:
+    """Stands in for the queue client: records what the reaper sends, or is down."""
+
+    def __init__(self, down: bool = False) -> None:
+        self.sent: list[tuple[str, dict[str, Any], str]] = []
+        self.down = down
+
+    def send(self, task_name: str, kwargs: dict[str, Any], task_id: str) -> str:
+        if self.down:
+            raise QueueUnavailable("the job queue (broker) is not reachable")
+        self.sent.append((task_name, kwargs, task_id))
+        return task_id
+
+
+def test_reaper_queues_a_lost_job_again_until_its_attempts_run_out(
+    factory: sessionmaker[Session],
+) -> None:
+    old = utcnow() - dt.timedelta(minutes=10)
+    lost_once = new_job(
+        factory, state="running", heartbeat_at=old, attempts=1, worker="h:1", celery_task_id="t-1"
+    )
+    lost_twice = new_job(
+        factory, kind="predict", state="running", heartbeat_at=old, attempts=2, worker="h:2"
+    )
+    queue = RecordingQueue()
+    with factory() as session:
+        reaped = reaper.reap_stale_jobs(session, 60, queue=queue, max_attempts=2)  # type: ignore[arg-type]
+    assert sorted(reaped) == sorted([lost_once, lost_twice])
+    again = get(factory, lost_once)
+    assert again.state == "queued" and again.exclusive_key is not None  # keeps its slot
+    assert "queued again (attempt 2 of 2" in again.message and again.finished_at is None
+    assert queue.sent == [("seagrass.train_seafeats", {"job_id": lost_once}, "t-1")]
+    given_up = get(factory, lost_twice)
+    assert given_up.state == "failed" and "2 times; giving up" in (given_up.error or "")
+    # The queued job runs as its next attempt.
+    assert runner.run_job(factory, lost_once, lambda s, j, h: {}, SETTINGS) == "succeeded"
+    assert get(factory, lost_once).attempts == 2
+
+
+def test_reaper_fails_what_it_cannot_queue_and_never_queues_a_chain_step(
+    factory: sessionmaker[Session],
+) -> None:
+    old = utcnow() - dt.timedelta(minutes=10)
+    unsent = new_job(factory, kind="export", state="running", heartbeat_at=old, worker="h:3")
+    with factory() as session:
+        reaper.reap_stale_jobs(session, 60, queue=RecordingQueue(down=True), max_attempts=2)  # type: ignore[arg-type]
+    failed = get(factory, unsent)
+    assert failed.state == "failed" and "not queued again" in (failed.error or "")
+    assert failed.exclusive_key is None
+    recorder = RecordingQueue()
+    chain = new_job(factory, kind="train", state="running", heartbeat_at=old, worker="h:5")
+    step = new_job(factory, kind="predict", state="running", heartbeat_at=old, worker="h:5")
+    with factory() as session:
+        reaper.reap_stale_jobs(session, 60, queue=recorder, max_attempts=2)  # type: ignore[arg-type]
+    assert [sent[1]["job_id"] for sent in recorder.sent] == [chain]
+    lost_step = get(factory, step)
+    assert lost_step.state == "failed" and "Train chain restarts" in (lost_step.error or "")
 
 
 def test_a_reaped_job_keeps_its_failure_when_the_worker_comes_back(
