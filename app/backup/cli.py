@@ -10,7 +10,11 @@ import argparse
 
 from app.backup import service
 from app.backup.target import BackupError, open_target
-from app.config import get_settings
+from app.config import Settings, get_settings
+from app.db import create_db_engine, make_sessionmaker
+from app.flows.after_restore import SettledJobs, settle_jobs_after_restore
+from app.models import load_all_models
+from app.queue import get_queue_client
 
 
 def _say(message: str) -> None:
@@ -63,7 +67,21 @@ def _restore(args: argparse.Namespace) -> int:
         f"files and {sum(manifest.counts.values())} database rows, every checksum verified. "
         "Start the service with `seagrass serve`."
     )
+    settled = settle_restored_jobs(settings)
+    if settled.describe():
+        print(settled.describe())
     return 0
+
+
+def settle_restored_jobs(settings: Settings) -> SettledJobs:
+    """The restored jobs that were queued or running (``app.flows.after_restore``)."""
+    load_all_models()
+    engine = create_db_engine(settings.database_url)
+    try:
+        with make_sessionmaker(engine)() as session:
+            return settle_jobs_after_restore(session, get_queue_client(settings))
+    finally:
+        engine.dispose()
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -219,7 +219,12 @@ def begin_job(session: Session, job_id: int, settings: Settings) -> Job | None:
     job.updated_at = now
     job.progress = 0.0
     job.stage = "starting"
-    job.message = ""
+    job.message = (
+        f"attempt {job.attempts} of {settings.job_max_attempts}: the worker of the last "
+        "attempt was lost"
+        if job.attempts > 1
+        else ""
+    )
     job.error = None
     job.worker = worker_name()
     session.commit()

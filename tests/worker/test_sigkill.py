@@ -1,6 +1,7 @@
 """SIGKILL of a worker in the middle of training, with no other worker on the broker:
-the job is never left running: with the solo pool the next worker to start reaps it
-with the reason; with the prefork pool the message is given back and the job completes."""
+the job is never left running: with the solo pool the next worker to start queues it
+again with the reason; with the prefork pool the message is given back and the job
+completes."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from app.jobs import service as jobs
 from app.jobs.models import Job
 from tests.support.factories import make_project
 from tests.support.worker import wait_for
@@ -44,14 +46,26 @@ def test_sigkill_mid_training_never_leaves_a_job_running(stack: Stack, tmp_path:
         assert row is not None and row.state == "running"  # what the kill left behind
     time.sleep(3.5)  # past SEAGRASS_JOB_STALE_AFTER_S=3
 
-    # 2. The next worker to start reaps it with the reason (the API's reaper does the
-    # same periodically) ...
+    # 2. The next worker to start queues it again with the reason (the API's reaper does
+    # the same periodically; test_resume.py follows such a job to its end) ...
     pool = stack.worker("prefork", pool="prefork").wait_ready()
     try:
+        again = wait_for(
+            stack.factory,
+            lost.id,
+            lambda j: j.attempts == 2 or j.state != "running",
+            30,
+            worker=pool,
+        )
+        assert (again.state == "queued" and "stopped sending heartbeats" in again.message) or (
+            again.attempts == 2
+        ), again.message
+        with stack.factory() as session:
+            row = session.get(Job, lost.id)
+            assert row is not None
+            jobs.cancel_job(session, row)  # its 400 epochs would hold the one pool process
         reaped = wait_for(stack.factory, lost.id, lambda j: j.state in FINISHED, 30, worker=pool)
-        assert reaped.state == "failed"
-        assert reaped.error is not None and "stopped sending heartbeats" in reaped.error
-        assert reaped.finished_at is not None and versions_of(stack, lost.id) == 0
+        assert reaped.state == "cancelled" and versions_of(stack, lost.id) == 0
         assert reaped.exclusive_key is None
 
         # 3. ... and with the prefork pool, a killed pool process gives its message back:
