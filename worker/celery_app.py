@@ -19,6 +19,7 @@ from celery import signals
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
+from app.flows.checkpoints import prune_checkpoints
 from app.installation.service import describe_device, forget_worker, record_heartbeat
 from app.memory import give_back_freed_memory, map_images_from_the_system
 from app.models import load_all_models
@@ -160,6 +161,12 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
             log.warning("reaped stale jobs at start-up: %s", reaped)
     except Exception:
         log.exception("start-up reaper failed")
+    try:
+        pruned = prune_checkpoints(settings)
+        if pruned:
+            log.info("removed %s old training checkpoints", len(pruned))
+    except Exception:
+        log.exception("could not prune old training checkpoints")
     _prune_processed()
 
 

@@ -15,7 +15,7 @@ from torch import nn
 
 from ml.bundle import atomic_torch_save
 from ml.classes import parse_class_weights
-from ml.errors import TrainingCancelled, TrainingError
+from ml.errors import CheckpointMismatch, TrainingCancelled, TrainingError
 from ml.patches import grid_patch_tensor, normalize, whole_image_tensor
 from ml.training.checkpoint import (
     checkpoint_path_for,
@@ -115,6 +115,9 @@ def test_interrupted_run_resumes_to_the_same_result(tmp_path: Path) -> None:
     )
     assert second.epoch == reference.epoch == epochs
     assert len(second.history) == epochs
+    # What the resumed session itself did: it went on after epoch 1, ran the other 3.
+    assert (second.resumed_after, second.session_epochs) == (1, epochs - 1)
+    assert (reference.resumed_after, reference.session_epochs) == (None, epochs)
     for key, value in reference.model.state_dict().items():
         assert torch.allclose(value, second.model.state_dict()[key])
     assert [h["loss"] for h in second.history] == pytest.approx(
@@ -132,7 +135,7 @@ def test_resume_refuses_other_settings_and_missing_checkpoint(tmp_path: Path) ->
     )
     other = _state()
     other.config = {"lr": 0.5}
-    with pytest.raises(TrainingError, match="other settings"):
+    with pytest.raises(CheckpointMismatch, match="other settings"):
         run_epochs(
             other, epochs=2, run_epoch=lambda e: {}, checkpoint=tmp_path / "c.ckpt", resume=True
         )
