@@ -107,25 +107,26 @@ def test_killed_training_resumes_from_its_last_epoch(stack: Stack, tmp_path: Pat
 
 
 def test_training_lost_too_often_fails_and_a_retry_resumes(stack: Stack, tmp_path: Path) -> None:
+    # One attempt allowed, so one loss is one too many (the reaper's unit tests count
+    # further attempts); the same worker then runs the Retry.
+    limit = {"SEAGRASS_JOB_MAX_ATTEMPTS": "1"}
     with stack.factory() as session:
         survey = make_project(session, stack.store, tmp_path, images=4, seed=12)
-    job = submit(stack, survey.project_id, "train_seafeats", TRAINING)
-    for attempt in (1, 2):  # job_max_attempts is 2
-        victim = stack.worker(f"lost-{attempt}").wait_ready()
-        try:
-            if attempt == 2:
-                wait_for(stack.factory, job.id, lambda j: j.attempts == 2, 30, worker=victim)
-            kill_after_epoch(stack, job.id, victim, attempt)
-        finally:
-            victim.discard()
-        assert_left_running(stack, job.id)
-        time.sleep(STALE_WAIT_S)
+    victim = stack.worker("lost-once", **limit).wait_ready()
+    try:
+        job = submit(stack, survey.project_id, "train_seafeats", TRAINING)
+        kill_after_epoch(stack, job.id, victim, 2)
+    finally:
+        victim.discard()
+    assert_left_running(stack, job.id)
+    time.sleep(STALE_WAIT_S)
 
-    last = stack.worker("lost-last").wait_ready()
+    last = stack.worker("lost-last", **limit).wait_ready()
     try:
         failed = wait_for(stack.factory, job.id, lambda j: j.state in FINISHED, 30, worker=last)
         assert failed.state == "failed", failed.message
-        assert "2 times; giving up" in (failed.error or "")
+        assert "stopped sending heartbeats" in (failed.error or "")
+        assert "1 times; giving up: retry the job" in (failed.error or "")
         assert failed.exclusive_key is None and versions_of(stack, job.id) == 0
         saved = saved_epoch(checkpoint_of(stack, job.id))
         assert saved >= 2  # the checkpoint waits for a Retry
@@ -138,6 +139,7 @@ def test_training_lost_too_often_fails_and_a_retry_resumes(stack: Stack, tmp_pat
     finally:
         last.discard()
     assert done.state == "succeeded", done.error
+    assert done.retry_of == job.id and done.attempts == 1
     assert saved <= (done.result or {})["resumed_after_epoch"] < EPOCHS
     assert versions_of(stack, retry.id) == 1 and versions_of(stack, job.id) == 0
     assert not checkpoint_of(stack, job.id).parent.exists()
