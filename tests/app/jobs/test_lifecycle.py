@@ -18,9 +18,9 @@ from app.jobs import reaper, runner
 from app.jobs import service as jobs
 from app.jobs.models import Job
 from app.models import load_all_models
-from app.queue import QueueUnavailable
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES, Project
+from app.queue import QueueUnavailable
 from ml.errors import SeagrassError
 from ml.training.progress import Progress
 
