@@ -70,8 +70,9 @@ def settle_jobs_after_restore(session: Session, queue: QueueClient) -> SettledJo
             settled.failed.append(job.id)
             continue
         if down is None:
-            if job.celery_task_id is None:
-                job.celery_task_id = str(uuid.uuid4())
+            # A new task id: a message of the old installation's, should its broker
+            # still hold one, is dropped by the worker.
+            job.celery_task_id = str(uuid.uuid4())
             job.message = "queued again after the restore; waiting for a worker"
             session.commit()
             try:

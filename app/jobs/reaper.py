@@ -8,6 +8,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import threading
+import uuid
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -23,13 +24,17 @@ from app.queue import QueueClient, QueueUnavailable, get_queue_client
 log = logging.getLogger(__name__)
 
 
-def _requeue(session: Session, job: Job, now: dt.datetime, reason: str) -> bool:
-    """Put a lost job back in the queue (conditional, like every state change)."""
+def _requeue(session: Session, job: Job, now: dt.datetime, reason: str) -> str | None:
+    """Put a lost job back in the queue (conditional, like every state change) under a
+    new task id, so the lost worker's message, should the broker hand it back later, is
+    dropped; return that id, or None when the job changed meanwhile."""
+    task_id = str(uuid.uuid4())
     done = session.execute(
         update(Job)
         .where(Job.id == job.id, Job.state == JobState.running.value, Job.attempts == job.attempts)
         .values(
             state=JobState.queued.value,
+            celery_task_id=task_id,
             message=reason,
             stage="queued again",
             heartbeat_at=None,
@@ -38,7 +43,7 @@ def _requeue(session: Session, job: Job, now: dt.datetime, reason: str) -> bool:
         )
     )
     session.commit()
-    return bool(getattr(done, "rowcount", 0))
+    return task_id if getattr(done, "rowcount", 0) else None
 
 
 def _fail(session: Session, job: Job, now: dt.datetime, reason: str) -> bool:
@@ -102,12 +107,13 @@ def reap_stale_jobs(
         attempts = job.attempts or 0
         if queue is not None and not step and attempts < max_attempts:
             reason = f"{lost}; queued again (attempt {attempts + 1} of {max_attempts} comes next)"
-            if _requeue(session, job, now, reason):
+            task_id = _requeue(session, job, now, reason)
+            if task_id is not None:
                 reaped.append(job.id)
                 log.warning("requeued job %s: %s", job.id, reason)
                 try:
                     payload = TaskPayload(job_id=job.id).model_dump()
-                    queue.send(JOB_KINDS[job.kind].task_name, payload, str(job.celery_task_id))
+                    queue.send(JOB_KINDS[job.kind].task_name, payload, task_id)
                 except QueueUnavailable as exc:
                     row = session.get(Job, job.id, populate_existing=True)
                     if row is not None and row.state == JobState.queued.value:

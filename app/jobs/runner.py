@@ -185,15 +185,24 @@ def follow_up_of(spec: JobKindSpec) -> FollowUp | None:
     return None if spec.follows is None else cast(FollowUp, load(spec.follows))
 
 
-def begin_job(session: Session, job_id: int, settings: Settings) -> Job | None:
+def begin_job(
+    session: Session, job_id: int, settings: Settings, task_id: str | None = None
+) -> Job | None:
     """Move a delivered job to running; None when it must not run (finished, cancelled,
-    deleted, or lost its worker too often)."""
+    deleted, lost its worker too often, or ``task_id`` names a stale message)."""
     job = session.get(Job, job_id, with_for_update=True)
     if job is None:
         log.warning("job %s does not exist; dropping its message", job_id)
         return None
     if job.state in FINISHED_STATES:
         log.info("job %s is already %s; ignoring a re-delivery", job_id, job.state)
+        session.rollback()
+        return None
+    if task_id is not None and job.celery_task_id and task_id != job.celery_task_id:
+        # The job was queued again (by the reaper or a restore) under a new task id; the
+        # old message (a broker handing back a dead worker's task late) must not start a
+        # second run beside the new one.
+        log.warning("job %s: dropping stale task message %s", job_id, task_id)
         session.rollback()
         return None
     if job.cancel_requested:
@@ -236,12 +245,13 @@ def run_job(
     job_id: int,
     function: JobFunction,
     settings: Settings,
+    task_id: str | None = None,
 ) -> str:
     """Run ``function`` as job ``job_id``: the whole worker-side lifecycle. Returns the
-    final state (or "skipped")."""
+    final state (or "skipped"). ``task_id``: the delivered message's, when there is one."""
     with factory() as session:
         try:
-            job = begin_job(session, job_id, settings)
+            job = begin_job(session, job_id, settings, task_id)
         except Exception as exc:
             # Never leave a delivered job queued forever because starting it broke.
             session.rollback()
@@ -331,6 +341,7 @@ def run_task(
     spec: JobKindSpec,
     args: Sequence[Any],
     kwargs: Mapping[str, Any],
+    task_id: str | None = None,
 ) -> str:
     """A worker task of kind ``spec``: its message checked against ``TaskPayload``, the
     job run, then what follows the kind. A message that does not fit fails the job it
@@ -351,7 +362,7 @@ def run_task(
     if kind is not None and kind != spec.name:
         reason = f"the job is of kind {kind}, but its task message came to {spec.task_name}"
         return _reject(factory, payload.job_id, spec, reason)
-    state = run_job(factory, payload.job_id, runner_of(spec), settings)
+    state = run_job(factory, payload.job_id, runner_of(spec), settings, task_id)
     follow = follow_up_of(spec)
     if follow is not None:
         follow(factory, payload.job_id, settings)

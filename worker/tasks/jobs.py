@@ -19,12 +19,13 @@ def _task(spec: JobKindSpec) -> Task:
     # Resolved now, so a registry entry naming missing code stops the worker at start.
     runner_of(spec), follow_up_of(spec)
 
-    def run(*args: Any, **kwargs: Any) -> str:
-        return run_task(session_factory(), settings, spec, args, kwargs)
+    def run(self: Task, *args: Any, **kwargs: Any) -> str:
+        task_id = getattr(self.request, "id", None)
+        return run_task(session_factory(), settings, spec, args, kwargs, task_id)
 
     run.__name__ = run.__qualname__ = spec.name
     run.__doc__ = f"The {spec.title} job."
-    return app.task(name=spec.task_name)(run)
+    return app.task(name=spec.task_name, bind=True)(run)
 
 
 TASKS: dict[str, Task] = {name: _task(spec) for name, spec in JOB_KINDS.items()}

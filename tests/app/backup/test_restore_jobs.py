@@ -63,6 +63,7 @@ def _backup_with_jobs(
             session.add(
                 Job(
                     project_id=project.id,
+                    celery_task_id=f"old-{name}",
                     kind=kind,
                     state=state,
                     inputs={"name": name},
@@ -100,7 +101,8 @@ def test_restore_fails_running_jobs_and_queues_queued_ones_again(
     assert len(messages) == 1
     body = json.loads(messages[0].read_text())
     assert body["headers"]["task"] == "seagrass.export"
-    assert body["headers"]["id"] == export.celery_task_id
+    # Under a new task id, so a message the old broker may still hold is dropped.
+    assert body["headers"]["id"] == export.celery_task_id != "old-export"
     get_settings.cache_clear()
 
 
