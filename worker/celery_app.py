@@ -19,10 +19,11 @@ from celery import signals
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import get_settings
+from app.flows.checkpoints import prune_checkpoints
 from app.installation.service import describe_device, forget_worker, record_heartbeat
 from app.memory import give_back_freed_memory, map_images_from_the_system
 from app.models import load_all_models
-from app.queue import ensure_embedded_folders, make_celery
+from app.queue import ensure_embedded_folders, get_queue_client, make_celery
 
 log = logging.getLogger("worker")
 
@@ -150,11 +151,22 @@ def _on_worker_ready(sender: Any = None, **_: Any) -> None:
 
     try:
         with session_factory()() as session:
-            reaped = reap_stale_jobs(session, settings.job_stale_after_s)
+            reaped = reap_stale_jobs(
+                session,
+                settings.job_stale_after_s,
+                queue=get_queue_client(settings),
+                max_attempts=settings.job_max_attempts,
+            )
         if reaped:
             log.warning("reaped stale jobs at start-up: %s", reaped)
     except Exception:
         log.exception("start-up reaper failed")
+    try:
+        pruned = prune_checkpoints(settings)
+        if pruned:
+            log.info("removed %s old training checkpoints", len(pruned))
+    except Exception:
+        log.exception("could not prune old training checkpoints")
     _prune_processed()
 
 

@@ -142,7 +142,9 @@ class JobHandle:
                 .returning(Job.cancel_requested)
             ).first()
             session.commit()
-        if row is not None and row[0]:
+        # No row: the job is no longer this attempt's (reaped, queued again, taken over),
+        # so this run stops at its next check; its outcome would be discarded anyway.
+        if row is None or row[0]:
             self.cancelled.set()
 
 
@@ -187,15 +189,24 @@ def follow_up_of(spec: JobKindSpec) -> FollowUp | None:
     return None if spec.follows is None else cast(FollowUp, load(spec.follows))
 
 
-def begin_job(session: Session, job_id: int, settings: Settings) -> Job | None:
+def begin_job(
+    session: Session, job_id: int, settings: Settings, task_id: str | None = None
+) -> Job | None:
     """Move a delivered job to running; None when it must not run (finished, cancelled,
-    deleted, or lost its worker too often)."""
+    deleted, lost its worker too often, or ``task_id`` names a stale message)."""
     job = session.get(Job, job_id, with_for_update=True)
     if job is None:
         log.warning("job %s does not exist; dropping its message", job_id)
         return None
     if job.state in FINISHED_STATES:
         log.info("job %s is already %s; ignoring a re-delivery", job_id, job.state)
+        session.rollback()
+        return None
+    if task_id is not None and job.celery_task_id and task_id != job.celery_task_id:
+        # The job was queued again (by the reaper or a restore) under a new task id; the
+        # old message (a broker handing back a dead worker's task late) must not start a
+        # second run beside the new one.
+        log.warning("job %s: dropping stale task message %s", job_id, task_id)
         session.rollback()
         return None
     if job.cancel_requested:
@@ -221,7 +232,12 @@ def begin_job(session: Session, job_id: int, settings: Settings) -> Job | None:
     job.updated_at = now
     job.progress = 0.0
     job.stage = "starting"
-    job.message = ""
+    job.message = (
+        f"attempt {job.attempts} of {settings.job_max_attempts}: the worker of the last "
+        "attempt was lost"
+        if job.attempts > 1
+        else ""
+    )
     job.error = None
     job.worker = worker_name()
     session.commit()
@@ -234,12 +250,14 @@ def run_job(
     function: JobFunction,
     settings: Settings,
     on_progress: Callable[[float], None] | None = None,
+    task_id: str | None = None,
 ) -> str:
     """Run ``function`` as job ``job_id``: the whole worker-side lifecycle. Returns the
-    final state (or "skipped"). ``on_progress`` hears each progress fraction written."""
+    final state (or "skipped"). ``on_progress`` hears each progress fraction written;
+    ``task_id``: the delivered message's, when there is one."""
     with factory() as session:
         try:
-            job = begin_job(session, job_id, settings)
+            job = begin_job(session, job_id, settings, task_id)
         except Exception as exc:
             # Never leave a delivered job queued forever because starting it broke.
             session.rollback()
@@ -335,6 +353,7 @@ def run_task(
     spec: JobKindSpec,
     args: Sequence[Any],
     kwargs: Mapping[str, Any],
+    task_id: str | None = None,
 ) -> str:
     """A worker task of kind ``spec``: its message checked against ``TaskPayload``, the
     job run, then what follows the kind. A message that does not fit fails the job it
@@ -355,7 +374,7 @@ def run_task(
     if kind is not None and kind != spec.name:
         reason = f"the job is of kind {kind}, but its task message came to {spec.task_name}"
         return _reject(factory, payload.job_id, spec, reason)
-    state = run_job(factory, payload.job_id, runner_of(spec), settings)
+    state = run_job(factory, payload.job_id, runner_of(spec), settings, task_id=task_id)
     follow = follow_up_of(spec)
     if follow is not None:
         follow(factory, payload.job_id, settings)
