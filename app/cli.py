@@ -54,6 +54,10 @@ UVICORN_LOG_CONFIG: dict[str, object] = {
 }
 
 
+# Seconds a (re)started API process has to answer uvicorn's supervisor.
+API_PROCESS_START_S = 60
+
+
 def _first_start_admin(database_url: str, base_url: str) -> str | None:
     """On an empty database: create an admin and return a one-time login link."""
     settings = get_settings()
@@ -86,6 +90,9 @@ def _serve(args: argparse.Namespace) -> int:
     from app import migrate
 
     settings = get_settings()
+    if args.workers < 1:
+        print(f"error: --workers must be at least 1, got {args.workers}", file=sys.stderr)
+        return 2
     if args.no_migrate:
         # Replicas behind a one-off migrate step: refuse an out-of-date schema instead
         # of racing each other to upgrade it.
@@ -120,6 +127,10 @@ def _serve(args: argparse.Namespace) -> int:
             access_log=False,  # the request-id middleware logs every request as JSON
             # The app reads forwarded headers itself, from SEAGRASS_TRUSTED_PROXIES only.
             proxy_headers=False,
+            workers=args.workers,
+            # A new API process imports torch before it first answers the supervisor's
+            # ping; on a busy machine that takes longer than uvicorn's 5 s.
+            timeout_worker_healthcheck=API_PROCESS_START_S,
         )
     finally:
         worker_cli.stop_embedded_worker(worker)
@@ -145,6 +156,13 @@ def _register_serve(subparsers: SubParsers) -> None:
     serve = subparsers.add_parser("serve", help="migrate the database and run the web service")
     serve.add_argument("--host", default=settings.host)
     serve.add_argument("--port", type=int, default=settings.port)
+    serve.add_argument(
+        "--workers",
+        type=int,
+        default=settings.api_processes,
+        help="API processes on the one port (default SEAGRASS_API_PROCESSES, 1); "
+        "each has its own database pool",
+    )
     serve.add_argument(
         "--no-migrate",
         action="store_true",

@@ -92,6 +92,9 @@ class Settings(BaseSettings):
     # ------------------------------------------------------------ web service
     host: str = "127.0.0.1"
     port: int = 8000
+    # API processes `seagrass serve` runs on its one port (uvicorn's workers); one that
+    # dies is started again while the others go on answering.
+    api_processes: int = Field(default=1, ge=1, le=64)
     # Public base URL used in links the service prints (login links); empty = http://host:port.
     public_url: str = ""
     # Signs CSRF tokens. Without one set, a random key per process is used, which logs

@@ -32,6 +32,10 @@ NAMING_CONVENTION = {
 }
 
 
+# libpq's connect_timeout (whole seconds, at least 2).
+PG_CONNECT_TIMEOUT_S = 5
+
+
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
 
@@ -107,7 +111,10 @@ def create_db_engine(url: str, **kwargs: Any) -> Engine:
         )
         event.listen(engine, "connect", _sqlite_on_connect)
         return engine
-    return create_engine(url, pool_pre_ping=True, **kwargs)
+    # pool_pre_ping replaces connections a database restart closed; the connect timeout
+    # bounds how long a request waits for an unreachable server before its 503.
+    connect_args = {"connect_timeout": PG_CONNECT_TIMEOUT_S, **kwargs.pop("connect_args", {})}
+    return create_engine(url, pool_pre_ping=True, connect_args=connect_args, **kwargs)
 
 
 def engine_from_settings(settings: Settings) -> Engine:

@@ -27,6 +27,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from app.queue import QueueUnavailable
 from app.storage.base import StorageFull
 
 PROBLEM_JSON = "application/problem+json"
@@ -38,9 +39,21 @@ DATABASE_FULL = (
     "the database's disk is full, so nothing was saved; free some space (or ask the "
     "administrator to) and try again"
 )
+DATABASE_DOWN = (
+    "the database is not answering (it may be restarting), so nothing was saved; "
+    "retry in a few seconds"
+)
 # SQLite's SQLITE_FULL message, and PostgreSQL's disk_full condition (SQLSTATE 53100).
 _SQLITE_FULL = "database or disk is full"
 _PG_DISK_FULL = "53100"
+# PostgreSQL conditions that mean "not reachable now, try again": class 08 (connection
+# exception), 57P01-57P03 (shut down by the administrator, crash, cannot connect now).
+_PG_UNAVAILABLE_CLASS = "08"
+_PG_UNAVAILABLE = {"57P01", "57P02", "57P03"}
+# SQLite's busy database (another writer held it past the busy timeout).
+_SQLITE_BUSY = "database is locked"
+# Seconds a client should wait before retrying after a 503 for a dependency that is down.
+RETRY_AFTER_S = 5
 
 request_id_var: contextvars.ContextVar[str] = contextvars.ContextVar("request_id", default="-")
 log = logging.getLogger("app.request")
@@ -155,6 +168,24 @@ def database_full(exc: OperationalError) -> bool:
     return _SQLITE_FULL in str(orig) or getattr(orig, "sqlstate", None) == _PG_DISK_FULL
 
 
+def database_unavailable(exc: OperationalError) -> bool:
+    """Whether the database could not be reached (down, restarting, connection lost)
+    rather than refusing this request: worth a retry, so 503 and not 500."""
+    if exc.connection_invalidated:
+        return True
+    orig = exc.orig
+    sqlstate = getattr(orig, "sqlstate", None)
+    if sqlstate is None:
+        # psycopg raises a bare OperationalError for a refused or lost connection.
+        return type(orig).__module__.startswith("psycopg") or _SQLITE_BUSY in str(orig)
+    return str(sqlstate).startswith(_PG_UNAVAILABLE_CLASS) or sqlstate in _PG_UNAVAILABLE
+
+
+def retry_later(request: Request, detail: str) -> JSONResponse:
+    """503 with Retry-After: a dependency is down for now, and the request did nothing."""
+    return problem_response(request, 503, detail, headers={"Retry-After": str(RETRY_AFTER_S)})
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -188,21 +219,29 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(OperationalError)
     async def database_error(request: Request, exc: OperationalError) -> JSONResponse:
-        if not database_full(exc):
-            log.exception("database error", extra={"path": request.url.path})
-            return problem_response(request, 500, INTERNAL_ERROR)
-        log.error("the database's disk is full", extra={"path": request.url.path})
-        return problem_response(request, 507, DATABASE_FULL)
+        if database_full(exc):
+            log.error("the database's disk is full", extra={"path": request.url.path})
+            return problem_response(request, 507, DATABASE_FULL)
+        if database_unavailable(exc):
+            log.warning(
+                "database unavailable",
+                extra={"path": request.url.path, "error": str(exc.orig)[:200]},
+            )
+            return retry_later(request, DATABASE_DOWN)
+        log.exception("database error", extra={"path": request.url.path})
+        return problem_response(request, 500, INTERNAL_ERROR)
 
     @app.exception_handler(PoolTimeout)
     async def pool_exhausted(request: Request, exc: PoolTimeout) -> JSONResponse:
         log.warning("no database connection free", extra={"path": request.url.path})
-        return problem_response(
-            request,
-            503,
-            "the service is busy (no database connection free); retry shortly",
-            headers={"Retry-After": "5"},
+        return retry_later(
+            request, "the service is busy (no database connection free); retry shortly"
         )
+
+    @app.exception_handler(QueueUnavailable)
+    async def queue_unavailable(request: Request, exc: QueueUnavailable) -> JSONResponse:
+        log.warning("job queue unavailable", extra={"path": request.url.path})
+        return retry_later(request, exc.detail)
 
     @app.exception_handler(Exception)
     async def unhandled_error(request: Request, exc: Exception) -> JSONResponse:

@@ -101,7 +101,7 @@ def send_test(
     session.commit()
     _enqueue(session, settings, queue, [delivery])
     if delivery.status == "skipped":
-        raise ProblemError(503, delivery.error)
+        raise QueueUnavailable(delivery.error)  # 503 with Retry-After (app.errors)
     return delivery
 
 

@@ -22,7 +22,6 @@ from app.jobs.params import TrainRecipeParams
 from app.jobs.schemas import JobOut
 from app.jobs.views import JOB_BODY_BYTES, QueueDep, job_problem
 from app.labels.models import ImageLabel
-from app.queue import QueueUnavailable
 from app.retraining import service as retraining
 from app.serving.service import serving
 
@@ -99,6 +98,4 @@ def train(
         )
     except jobs.JobError as exc:
         raise job_problem(exc) from None
-    except QueueUnavailable as exc:
-        raise ProblemError(503, exc.detail) from None
     return _read(session, access.project.id, settings, body)

@@ -25,7 +25,6 @@ from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
-from app.queue import QueueUnavailable
 from app.serving import service as serving_service
 from ml.grid import grid_cells
 
@@ -136,8 +135,6 @@ def submit_batch(
             },
             user_id=user.id,
         )
-    except QueueUnavailable as exc:
-        raise ProblemError(503, exc.detail) from None
     except jobs.JobError as exc:
         raise ProblemError(exc.status, exc.detail) from None
 

@@ -22,7 +22,7 @@ from app.jobs.kinds import JOB_KINDS, InvalidParams
 from app.jobs.models import JobState
 from app.jobs.params import MAX_IMAGE_IDS
 from app.jobs.schemas import JobKindRead, JobList, JobOut, JobSubmit
-from app.queue import QueueClient, QueueUnavailable, get_queue_client
+from app.queue import QueueClient, get_queue_client
 from app.storage import ObjectNotFound
 
 router = APIRouter(tags=["jobs"])
@@ -93,8 +93,6 @@ def submit_job(
         )
     except service.JobError as exc:
         raise job_problem(exc) from None
-    except QueueUnavailable as exc:
-        raise ProblemError(503, exc.detail) from None
     return JobOut.model_validate(job)
 
 
@@ -231,8 +229,6 @@ def retry_job(
         return JobOut.model_validate(service.retry_job(session, queue, job, access.user.id))
     except service.JobError as exc:
         raise job_problem(exc) from None
-    except QueueUnavailable as exc:
-        raise ProblemError(503, exc.detail) from None
 
 
 @router.get(

@@ -7,6 +7,7 @@ import logging
 
 import pytest
 from fastapi.testclient import TestClient
+import psycopg
 from sqlalchemy.exc import OperationalError
 
 from app.errors import JsonFormatter
@@ -115,6 +116,47 @@ def test_nul_bytes_and_huge_ids_are_client_errors(api: Api) -> None:
     assert_problem(bulk, 422)
     login = api.client.post("/api/v1/auth/login", json={"email": "a\x00@x", "password": "x" * 9})
     assert login.status_code in (401, 422)
+
+
+class _PgError(Exception):
+    """Stands in for a psycopg error: the handler reads only ``sqlstate``."""
+
+    def __init__(self, message: str, sqlstate: str | None) -> None:
+        super().__init__(message)
+        self.sqlstate = sqlstate
+
+
+def test_database_down_answers_503_with_retry_after(settings: object) -> None:
+    """A database that is down or restarting is a reason to retry, not a server bug."""
+    app = create_app(settings)  # type: ignore[arg-type]
+    causes = {
+        "shutdown": _PgError("terminating connection due to administrator command", "57P01"),
+        "starting": _PgError("the database system is starting up", "57P03"),
+        "lost": _PgError("server closed the connection unexpectedly", "08006"),
+        "refused": psycopg.OperationalError("connection refused"),
+        "locked": Exception("database is locked"),
+    }
+
+    @app.get("/db/{cause}")
+    def db(cause: str) -> None:
+        raise OperationalError("SELECT 1", {}, causes[cause])
+
+    @app.get("/invalidated")
+    def invalidated() -> None:
+        raise OperationalError("SELECT 1", {}, Exception("gone"), connection_invalidated=True)
+
+    @app.get("/other")
+    def other() -> None:
+        raise OperationalError("SELECT 1", {}, _PgError("division by zero", "22012"))
+
+    with TestClient(app, raise_server_exceptions=False) as client:
+        for path in [*(f"/db/{c}" for c in causes), "/invalidated"]:
+            response = client.get(path)
+            body = assert_problem(response, 503)
+            assert response.headers["Retry-After"] == "5", path
+            assert "retry" in body["detail"] and "nothing was saved" in body["detail"], path
+        assert_problem(client.get("/other"), 500)
+    app.state.engine.dispose()
 
 
 def test_other_database_errors_stay_500_problems_without_internals(settings: object) -> None:

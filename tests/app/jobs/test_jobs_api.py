@@ -184,6 +184,7 @@ def test_broker_down_answers_503_fast_and_reads_still_work(jobs_env: JobsEnv) ->
     elapsed = time.monotonic() - started
     body = assert_problem(response, 503)
     assert "not reachable" in body["detail"] and "SEAGRASS_BROKER_URL" in body["detail"]
+    assert response.headers["Retry-After"] == "5"
     assert elapsed < 3.0
     listing = api.client.get(f"{jobs_env.base}/jobs", headers=owner)
     assert listing.status_code == 200

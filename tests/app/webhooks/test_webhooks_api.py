@@ -252,10 +252,10 @@ def test_a_test_delivery_without_a_broker_says_so(
         Settings(broker_url="redis://127.0.0.1:1/0", broker_connect_timeout_s=0.2)
     )
     hook_id = _create(api, owner, project_id).json()["id"]
-    body = assert_problem(
-        api.client.post(f"{_base(project_id)}/{hook_id}/test", headers=owner), 503
-    )
+    sent = api.client.post(f"{_base(project_id)}/{hook_id}/test", headers=owner)
+    body = assert_problem(sent, 503)
     assert "not queued" in body["detail"] and "broker" in body["detail"]
+    assert int(sent.headers["Retry-After"]) > 0
     [logged] = api.client.get(f"{_base(project_id)}/{hook_id}/deliveries", headers=owner).json()
     assert logged["status"] == "skipped" and "not queued" in logged["error"]
 
