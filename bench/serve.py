@@ -89,9 +89,12 @@ def free_port() -> int:
         return port
 
 
-def prepare(root: Path, patch_size: int) -> tuple[str, int, list[Path]]:
-    """A migrated database with a user, an API token, a project and two active
-    versions; returns (token, project id, bundle paths)."""
+def prepare(
+    root: Path, patch_size: int, database_url: str | None = None
+) -> tuple[str, int, list[Path]]:
+    """A migrated database (``root``/seagrass.db unless ``database_url`` names one)
+    with a user, an API token, a project and two active versions; returns (token,
+    project id, bundle paths)."""
     from app import migrate
     from app.auth import service as auth_service
     from app.db import create_db_engine, make_sessionmaker, utcnow
@@ -99,7 +102,7 @@ def prepare(root: Path, patch_size: int) -> tuple[str, int, list[Path]]:
     from app.projects.models import DEFAULT_CLASSES, DEFAULT_PROMPTS, Project
     from app.storage import LocalStorage
 
-    url = f"sqlite:///{root / 'seagrass.db'}"
+    url = database_url or f"sqlite:///{root / 'seagrass.db'}"
     migrate.upgrade(url)
     engine = create_db_engine(url)
     store = LocalStorage(root / "files")

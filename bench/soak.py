@@ -34,6 +34,13 @@ pessimistic. ``--client-niceness 19`` runs the load (not the probe) at the lowes
 priority, the nearest a 2-core machine comes to a load from other machines; compare the
 request counts it prints with a run without it, to see that the same load arrived.
 Not a test: nothing asserts.
+
+``--production`` runs the same load against the production process set instead of
+SQLite and the embedded worker: a PostgreSQL cluster and a Redis server of its own
+(``initdb``/``pg_ctl`` and ``redis-server`` must be installed), ``seagrass serve`` with
+``--api-processes`` (2) processes on one port, and a separate ``seagrass worker``. The
+per-user caps (event streams, uploads in progress) are counted per API process, so
+there a client may get past one process's cap by landing on the other.
 """
 
 from __future__ import annotations
@@ -67,6 +74,12 @@ if str(REPO_ROOT) not in sys.path:
 
 from bench.serve import prepare, wait_until_serving  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
+from tests.support.production import (  # noqa: E402
+    PostgresCluster,
+    Production,
+    RedisServer,
+    missing_servers,
+)
 
 PASSWORD = "soak password 1"
 BIG_SIDE = 12_000
@@ -163,7 +176,7 @@ def seed(root: Path, env: dict[str, str], viewers: int, patch_size: int) -> dict
     from app.auth.models import Membership
     from app.db import create_db_engine, make_sessionmaker
 
-    token, project_id, _ = prepare(root, patch_size)
+    token, project_id, _ = prepare(root, patch_size, env["SEAGRASS_DATABASE_URL"])
     engine = create_db_engine(env["SEAGRASS_DATABASE_URL"])
     emails = [f"viewer{n:03d}@example.org" for n in range(viewers)]
     trickler_tokens = []
@@ -211,13 +224,25 @@ def _children(pid: int) -> list[int]:
 
 # A process's depth under `seagrass serve` -> what it is.
 ROLES = ("API", "worker", "worker child")
+# With --production: serve's supervisor and its API processes; the worker and its pool.
+API_ROLES = ("API supervisor", "API")
+WORKER_ROLES = ("worker", "worker child")
+# A process to measure with everything under it, and the role at each depth.
+Tree = tuple[int, tuple[str, ...]]
 
 
-def memory_kib(pid: int) -> dict[str, int]:
-    """Resident memory in KiB of the server and every process under it (its embedded
-    worker and that worker's children): VmRSS summed, how many processes, and VmRSS by
-    role (ROLES)."""
-    found = {"VmRSS": 0, "processes": 0, **dict.fromkeys(ROLES, 0)}
+def memory_kib(trees: list[Tree]) -> dict[str, int]:
+    """Resident memory in KiB of each tree's process and every process under it (the
+    embedded worker and its children, or the API processes): VmRSS summed, how many
+    processes, and VmRSS by role."""
+    found = {"VmRSS": 0, "processes": 0}
+    for pid, roles in trees:
+        found.update({role: found.get(role, 0) for role in roles})
+        _add_tree(found, pid, roles)
+    return found
+
+
+def _add_tree(found: dict[str, int], pid: int, roles: tuple[str, ...]) -> None:
     pending = [(pid, 0)]
     while pending:
         current, depth = pending.pop()
@@ -229,10 +254,9 @@ def memory_kib(pid: int) -> dict[str, int]:
             key, _, rest = line.partition(":")
             if key == "VmRSS":
                 found["VmRSS"] += int(rest.split()[0])
-                found[ROLES[min(depth, len(ROLES) - 1)]] += int(rest.split()[0])
+                found[roles[min(depth, len(roles) - 1)]] += int(rest.split()[0])
         found["processes"] += 1
         pending.extend((child, depth + 1) for child in _children(current))
-    return found
 
 
 # ------------------------------------------------------------------ load
@@ -638,7 +662,7 @@ async def wait_for_jobs(client: httpx.AsyncClient, pid: int, timeout_s: float) -
 
 
 async def soak(
-    args: argparse.Namespace, base: str, seeded: dict[str, Any], server_pid: int
+    args: argparse.Namespace, base: str, seeded: dict[str, Any], trees: list[Tree]
 ) -> dict[str, Any]:
     stats = Stats()
     big = big_png(BIG_SIDE)
@@ -665,7 +689,7 @@ async def soak(
         # too, and what it keeps cached is not counted as memory the load left behind.
         await wait_for_jobs(warm, pid, timeout_s=300)
     await asyncio.sleep(5)
-    before = memory_kib(server_pid)
+    before = memory_kib(trees)
     stop = asyncio.Event()
     streams_task = asyncio.create_task(
         hold_streams(base, pid, seeded["viewers"], args.streams, stats, stop)
@@ -683,7 +707,7 @@ async def soak(
     async def sample() -> None:
         nonlocal peak_rss
         while not stop.is_set():
-            peak_rss = max(peak_rss, memory_kib(server_pid)["VmRSS"])
+            peak_rss = max(peak_rss, memory_kib(trees)["VmRSS"])
             await asyncio.sleep(0.5)
 
     sampler = asyncio.create_task(sample())
@@ -704,7 +728,7 @@ async def soak(
     streams = await streams_task
     await sampler
     await asyncio.sleep(args.settle)
-    after = memory_kib(server_pid)
+    after = memory_kib(trees)
     return {
         "stats": stats,
         "streams": streams,
@@ -743,9 +767,14 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
         print(f"  {what}: {n}")
     before, after = result["before"]["VmRSS"], result["after"]["VmRSS"]
     peak = max(result["after"]["VmRSS"], result["peak_sampled"])
+    which = (
+        f"{args.api_processes} API processes and a separate worker"
+        if args.production
+        else "API and embedded worker"
+    )
     print(
-        f"server RSS ({result['after']['processes']} processes: API and embedded "
-        f"worker) before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
+        f"server RSS ({result['after']['processes']} processes: {which}) "
+        f"before {before / 1024:.0f} MiB, peak {peak / 1024:.0f} MiB, "
         f"{args.settle:.0f} s after {after / 1024:.0f} MiB "
         f"(after/before {after / before:.2f}, target <= 1.2)"
     )
@@ -753,7 +782,8 @@ def report(result: dict[str, Any], args: argparse.Namespace, alive: bool) -> Non
         "  by process, before -> after (MiB): "
         + ", ".join(
             f"{role} {result['before'][role] / 1024:.0f} -> {result['after'][role] / 1024:.0f}"
-            for role in ROLES
+            for role in result["before"]
+            if role not in ("VmRSS", "processes")
         )
     )
     lag = stats.latencies.get("(load client loop lag)", [])
@@ -798,6 +828,15 @@ def main() -> int:
         default="",
         help=f"comma-separated loads to leave out, to find what slows a route: {', '.join(LOADS)}",
     )
+    parser.add_argument(
+        "--production",
+        action="store_true",
+        help="run against PostgreSQL, Redis, a separate worker and several API processes "
+        "(servers of its own) instead of SQLite and the embedded worker",
+    )
+    parser.add_argument(
+        "--api-processes", type=int, default=2, help="API processes with --production"
+    )
     args = parser.parse_args()
     args.without = frozenset(name for name in args.without.split(",") if name)
     if args.without - set(LOADS):
@@ -807,10 +846,14 @@ def main() -> int:
         root = Path(tmp)
         port = _free_port()
         env = _env(root, port)
+        if args.production:
+            return _soak_production(args, root, env, port, viewers)
         seeded = seed(root, env, viewers, args.patch_size)
         server = start_serve(root, env, port)
         try:
-            result = asyncio.run(soak(args, f"http://127.0.0.1:{port}", seeded, server.pid))
+            result = asyncio.run(
+                soak(args, f"http://127.0.0.1:{port}", seeded, [(server.pid, ROLES)])
+            )
             alive = server.poll() is None
         finally:
             os.killpg(server.pid, signal.SIGINT)
@@ -819,9 +862,61 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 os.killpg(server.pid, signal.SIGKILL)
         report(result, args, alive)
-        log = (root / "server.log").read_text(errors="replace")
-        if "Traceback" in log:
-            print("server log has tracebacks; last lines:\n" + log[-2000:])
+        _tracebacks(root / "server.log")
+    return 0
+
+
+def _tracebacks(*logs: Path) -> None:
+    for log in logs:
+        text = log.read_text(errors="replace") if log.exists() else ""
+        if "Traceback" in text:
+            print(f"{log.name} has tracebacks; last lines:\n" + text[-2000:])
+
+
+def _soak_production(
+    args: argparse.Namespace, root: Path, env: dict[str, str], port: int, viewers: int
+) -> int:
+    """The same load against the production process set: a PostgreSQL cluster and a
+    Redis server of its own, ``seagrass serve`` with ``--api-processes`` processes on
+    one port, and a separate ``seagrass worker`` (tests/support/production.py)."""
+    reason = missing_servers()
+    if reason:
+        raise SystemExit(f"--production: {reason}")
+    cluster = PostgresCluster()
+    redis = RedisServer(root / "redis")
+    production: Production | None = None
+    try:
+        cluster.start()
+        redis.start()
+        env = {
+            **env,
+            "SEAGRASS_DATABASE_URL": cluster.create_database("soak"),
+            "SEAGRASS_BROKER_URL": redis.url(0),
+            "SEAGRASS_EMBEDDED_WORKER": "never",
+            "SEAGRASS_API_PROCESSES": str(args.api_processes),
+        }
+        seeded = seed(root, env, viewers, args.patch_size)
+        overrides = {k: v for k, v in env.items() if k.startswith("SEAGRASS_")}
+        production = Production(
+            root,
+            env["SEAGRASS_DATABASE_URL"],
+            redis.url(0),
+            api_processes=args.api_processes,
+            extra_env=overrides,
+            port=port,
+        )
+        api = production.start_api(timeout_s=300)
+        worker = production.start_worker(timeout_s=300)
+        trees: list[Tree] = [(api.process.pid, API_ROLES), (worker.process.pid, WORKER_ROLES)]
+        result = asyncio.run(soak(args, production.base, seeded, trees))
+        alive = api.alive() and worker.alive()
+    finally:
+        if production is not None:
+            production.stop()
+        redis.kill()
+        cluster.remove()
+    report(result, args, alive)
+    _tracebacks(root / "api.log", root / "worker.log")
     return 0
 
 

@@ -90,6 +90,17 @@ def test_parser_lists_service_and_ml_commands() -> None:
     assert len(registering) == len(cli.SERVICE_COMMANDS)
 
 
+def test_serve_refuses_fewer_than_one_api_process(
+    cli_database: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for bad in ("0", "-3"):
+        assert cli.main(["serve", "--workers", bad, "--port", "1"]) == 2
+        assert "--workers must be at least 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["serve", "--workers", "two"])
+    assert "invalid int value" in capsys.readouterr().err
+
+
 def test_serve_without_migrating_refuses_an_old_schema(
     cli_database: str, capsys: pytest.CaptureFixture[str]
 ) -> None:

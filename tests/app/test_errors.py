@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import logging
 
+import psycopg
 import pytest
 from fastapi.testclient import TestClient
-import psycopg
 from sqlalchemy.exc import OperationalError
 
 from app.errors import JsonFormatter
