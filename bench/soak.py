@@ -319,8 +319,11 @@ async def hold_streams(
             opened["open"] += 1
             responses.append(response)
             readers.append(asyncio.create_task(read(response)))
-    extra = await clients[0].get(url)
+    # Streamed and closed at once: with several API processes (--production) it may
+    # land on one where this viewer is under the cap, and then it is a stream too.
+    extra = await clients[0].send(clients[0].build_request("GET", url), stream=True)
     opened["refused_past_cap"] = int(extra.status_code == 429)
+    await extra.aclose()
     await stop.wait()
     for task in readers:
         task.cancel()

@@ -34,6 +34,7 @@ from app.labels.models import ImageLabel, PatchLabel
 from app.storage import LocalStorage
 from app.storage.derivatives import derivative_key
 from tests.app.helpers import BOUNDARY, jpeg_bytes, multipart
+from tests.support.factories import add_model_version
 from tests.support.production import (
     PostgresCluster,
     Production,
@@ -349,6 +350,11 @@ def test_redis_killed_jobs_answer_503_uploads_store_and_work_resumes(stack: Stac
     redis = stack.redis
     with stack.client() as http:
         project_id = _new_project(http, "Redis killed")
+        # An active model: each upload queues predictions of its photos.
+        with stack.session() as session:
+            add_model_version(
+                session, stack.storage(), stack.production.root, project_id, status="active"
+            )
         _upload(http, project_id, _photos(2, salt=3), "before")
         jobs = f"/projects/{project_id}/jobs"
         # A training job: no worker here takes the train queue, so it waits in Redis.
@@ -363,9 +369,13 @@ def test_redis_killed_jobs_answer_503_uploads_store_and_work_resumes(stack: Stac
         assert "not queued" in problem["detail"] or "not reachable" in problem["detail"]
         failed = [j for j in http.get(jobs).json()["items"] if j["kind"] == "export"]
         assert [j["state"] for j in failed] == ["failed"] and "not queued" in failed[0]["error"]
-        # Uploads, tags and reads need no broker.
+        # Uploads, tags and reads need no broker: the upload stores its photos, and only
+        # the predictions it would queue are recorded as not queued.
         outcomes, elapsed = _timed(lambda: _upload(http, project_id, _photos(2, salt=4), "down"))
         assert [o["status"] for o in outcomes] == ["stored", "stored"] and elapsed < 30
+        print(f"an upload while Redis is down: stored in {elapsed:.2f}s")
+        predicts = [j for j in http.get(jobs).json()["items"] if j["kind"] == "predict"]
+        assert any(j["state"] == "failed" and "not queued" in j["error"] for j in predicts)
         tagged = http.put(f"/images/{outcomes[0]['image_id']}/label", json={"label": 1})
         assert tagged.status_code == 200, tagged.text
 
