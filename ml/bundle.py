@@ -45,6 +45,8 @@ class BundleMeta:
     format_version: int = FORMAT_VERSION
     # The encoder family (ml.models.BACKBONES); bundles written before it are ResNet-18.
     backbone: str = LEGACY_BACKBONE
+    # The training photos' feature summary (ml.novelty); None in bundles written before.
+    features: dict[str, Any] | None = None
 
     def validate(self) -> None:
         if self.kind not in BUNDLE_KINDS:

@@ -2,7 +2,8 @@
 
 The JSON form, one object per image, patches in row-major order:
 ``{"image", "width", "height", "rows", "cols", "classes", "patches": [{"row", "col",
-"x", "y", "w", "h", "label", "probs"}]}``.
+"x", "y", "w", "h", "label", "probs"}], "novelty"}``; ``novelty`` (see ml.novelty) is
+there when the predictor measured it.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ class ImagePrediction:
     cells: list[Cell]
     probs: np.ndarray  # (rows * cols, C) float, row-major, rows sum to 1
     model_probs: dict[str, np.ndarray] = field(default_factory=dict)
+    # How unlike the training photos this photo is (ml.novelty); None when not measured.
+    novelty: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         expected = (self.rows * self.cols, len(self.classes))
@@ -56,7 +59,7 @@ class ImagePrediction:
 
     def to_json(self) -> dict[str, Any]:
         labels = self.labels
-        return {
+        record: dict[str, Any] = {
             "image": self.image,
             "width": self.width,
             "height": self.height,
@@ -72,6 +75,9 @@ class ImagePrediction:
                 for index, cell in enumerate(self.cells)
             ],
         }
+        if self.novelty is not None:
+            record["novelty"] = self.novelty
+        return record
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> ImagePrediction:
@@ -94,6 +100,7 @@ class ImagePrediction:
             ]
             probs = np.asarray([p["probs"] for p in patches], dtype=np.float64)
             image = str(data["image"])
+            novelty = data.get("novelty")
         except (KeyError, TypeError, ValueError) as exc:
             raise SeagrassError(f"not a valid prediction record: {exc!r}") from exc
         if probs.shape != (len(cells), len(classes)):
@@ -112,4 +119,5 @@ class ImagePrediction:
             classes=classes,
             cells=cells,
             probs=probs,
+            novelty=novelty if isinstance(novelty, dict) else None,
         )

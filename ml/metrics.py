@@ -188,10 +188,16 @@ def percent_cover(labels: ArrayLike, num_classes: int) -> np.ndarray:
     ``labels`` is (N,) or (rows, cols) of class indices; cells count equally, which is
     exact for even grids and within a pixel row or column otherwise.
     """
+    counts = cell_counts(labels, num_classes)
+    return 100.0 * counts / counts.sum()
+
+
+def cell_counts(labels: ArrayLike, num_classes: int) -> np.ndarray:
+    """Cells per class, (C,) integers, for one image's grid labels (as ``percent_cover``)."""
     flat = _labels(labels, num_classes, "labels")
     if flat.size == 0:
         raise SeagrassError("cannot compute cover of an empty grid")
-    return 100.0 * np.bincount(flat, minlength=num_classes) / flat.size
+    return np.bincount(flat, minlength=num_classes)
 
 
 def cover_error(pred_cover: ArrayLike, true_cover: ArrayLike) -> np.ndarray:

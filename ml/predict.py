@@ -49,6 +49,7 @@ from ml.grid import Cell, grid_cells, validate_grid
 from ml.image_prediction import ImagePrediction
 from ml.imageio import DEFAULT_MAX_PIXELS, ImageSource, LoadedImage, load_image
 from ml.inference_plan import PlanCache, Variant, candidate_variants, measure_variants, plan_key
+from ml.novelty import image_novelty
 from ml.options import PRECISIONS
 
 Precision = Literal["auto", "fp32", "bf16"]
@@ -173,6 +174,11 @@ class InferenceNetwork(nn.Module):
         return x.contiguous(memory_format=self.memory_format)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        logits: torch.Tensor = self.head(self.cell_features(pixels))
+        return logits
+
+    def cell_features(self, pixels: torch.Tensor) -> torch.Tensor:
+        """The fp32 features the head classifies, one row per cell, (N, D)."""
         x = self.normalise(pixels)
         if self.dtype is None:
             features = self.encoder(x)
@@ -187,8 +193,18 @@ class InferenceNetwork(nn.Module):
             pooled = pooled.permute(0, 2, 3, 1).reshape(-1, features.shape[1])
         else:
             pooled = features.mean(dim=(2, 3))
-        logits: torch.Tensor = self.head(pooled)
-        return logits
+        return pooled
+
+
+class _CellFeatures(nn.Module):
+    """A network's cell features as a module of its own: what ``torch.compile`` runs."""
+
+    def __init__(self, network: InferenceNetwork) -> None:
+        super().__init__()
+        self.network = network
+
+    def forward(self, pixels: torch.Tensor) -> torch.Tensor:
+        return self.network.cell_features(pixels)
 
 
 Shape = tuple[int, ...]
@@ -202,6 +218,9 @@ class _Runner:
     bundle: ModelBundle
     path: str
     patch_size: int | None
+    # The head runs apart from the encoder (fp32, on pooled features) so the features
+    # the photo's novelty is measured on come from the same pass as its logits.
+    head: nn.Module
     networks: dict[tuple[Variant, bool], InferenceNetwork] = field(default_factory=dict)
     plans: dict[Shape, Variant] = field(default_factory=dict)
     timings: dict[Shape, dict[str, float]] = field(default_factory=dict)
@@ -308,6 +327,7 @@ class Predictor:
                 bundle=bundle,
                 path=bundle.meta.inference_path,
                 patch_size=bundle.meta.patch_size if patch_size is ... else patch_size,
+                head=copy.deepcopy(bundle.model.head).eval().to(self.device),
             )
             for name, bundle in zip(_model_names(bundles), bundles, strict=True)
         ]
@@ -352,10 +372,18 @@ class Predictor:
 
     def model_logits(self, loaded: LoadedImage) -> dict[str, torch.Tensor]:
         """Each model's fp32 logits, (rows * cols, C) on the CPU, keyed by model name."""
+        return self.model_outputs(loaded)[0]
+
+    def model_outputs(
+        self, loaded: LoadedImage
+    ) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]:
+        """Each model's fp32 logits (rows * cols, C) and the photo's embedding (D,): the
+        mean of the cell features its head classified (``ml.novelty``)."""
         validate_grid(self.rows, self.cols, loaded.width, loaded.height)
         cells = grid_cells(loaded.width, loaded.height, self.rows, self.cols)
         full_size = (loaded.width, loaded.height)
         logits: dict[str, torch.Tensor] = {}
+        embeddings: dict[str, np.ndarray] = {}
         with torch.inference_mode():
             for runner in self._runners:
                 if runner.path == "whole":
@@ -369,8 +397,9 @@ class Predictor:
                 else:
                     crops = patch_pixels(loaded.image, cells, full_size, runner.patch_size)
                     out = self._run_batched(runner, crops)
-                logits[runner.name] = out.float().cpu()
-        return logits
+                logits[runner.name] = runner.head(out).float().cpu()
+                embeddings[runner.name] = out.mean(dim=0).double().cpu().numpy()
+        return logits, embeddings
 
     def predict(
         self, source: LoadedImage | ImageSource, *, name: str | None = None
@@ -404,8 +433,11 @@ class Predictor:
             validate_grid(self.rows, self.cols, loaded.width, loaded.height)
         except GridError as exc:
             raise GridError(f"{name}: {exc}") from exc
-        logits = self.model_logits(loaded)
+        logits, embeddings = self.model_outputs(loaded)
         probs = ensemble_logits(list(logits.values()))
+        novelty = image_novelty(
+            {r.name: (r.bundle.meta.features, embeddings[r.name]) for r in self._runners}
+        )
         return ImagePrediction(
             image=name,
             width=loaded.width,
@@ -416,6 +448,7 @@ class Predictor:
             cells=grid_cells(loaded.width, loaded.height, self.rows, self.cols),
             probs=probs.numpy().astype(np.float64),
             model_probs={key: torch.softmax(value, dim=1).numpy() for key, value in logits.items()},
+            novelty=novelty,
         )
 
     def _run_batched(self, runner: _Runner, crops: np.ndarray) -> torch.Tensor:
@@ -436,12 +469,14 @@ class Predictor:
     def _run(self, runner: _Runner, pixels: torch.Tensor) -> torch.Tensor:
         variant, measured = self._plan(runner, pixels)
         if not self.compile:
-            return measured if measured is not None else self._network(runner, variant)(pixels)
+            if measured is not None:
+                return measured
+            return self._network(runner, variant).cell_features(pixels)
         key = tuple(pixels.shape)
         compiled = runner.compiled.get(key)
         if compiled is None:
             network = self._network(runner, variant, autocast=True)
-            compiled = torch.compile(network, dynamic=False)
+            compiled = torch.compile(_CellFeatures(network), dynamic=False)
             runner.compiled[key] = compiled
         try:
             with _freezing():
@@ -455,7 +490,7 @@ class Predictor:
             self.compile = False
             for item in self._runners:
                 item.compiled.clear()
-            return self._network(runner, variant)(pixels)
+            return self._network(runner, variant).cell_features(pixels)
         return result
 
     def _network(
@@ -494,7 +529,7 @@ class Predictor:
             else:
                 variant, output, seconds = measure_variants(
                     self.candidates,
-                    lambda v: self._network(runner, v)(pixels),
+                    lambda v: self._network(runner, v).cell_features(pixels),
                     lambda: _synchronize(self.device),
                 )
                 self.plan_cache.record(key, variant, seconds)

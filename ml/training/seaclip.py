@@ -35,6 +35,7 @@ from ml.models import PatchClassifier
 from ml.patches import load_grid_patches, normalize
 from ml.training.checkpoint import checkpoint_path_for, run_epochs
 from ml.training.config import SeaClipConfig, Validation, validation_files, with_overrides
+from ml.training.features import training_feature_summary
 from ml.training.initial import initial_model
 from ml.training.progress import ProgressCallback, Reporter
 from ml.training.provenance import build_provenance
@@ -438,6 +439,8 @@ def train_seaclip(
     bundle.model.eval()
     last = run.state.history[-1] if run.state.history else {}
     bundle.meta.metrics = {k: v for k, v in last.items() if k.startswith("val_")}
+    with torch_threads(num_threads):
+        bundle.meta.features = training_feature_summary(bundle, sorted(labels.combined), run_device)
     save_bundle(bundle, out)
     checkpoint.unlink(missing_ok=True)
     return bundle

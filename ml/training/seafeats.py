@@ -48,6 +48,7 @@ from ml.models import PatchClassifier
 from ml.patches import load_many, load_whole_image, normalize
 from ml.training.checkpoint import checkpoint_path_for, run_epochs
 from ml.training.config import SeaFeatsConfig, Validation, validation_files, with_overrides
+from ml.training.features import training_feature_summary
 from ml.training.initial import initial_model
 from ml.training.progress import ProgressCallback, Reporter
 from ml.training.provenance import build_provenance
@@ -527,6 +528,8 @@ def train_seafeats(
     bundle.model = model
     last = run.state.history[-1] if run.state.history else {}
     bundle.meta.metrics = {k: v for k, v in last.items() if k.startswith("val_")}
+    with torch_threads(num_threads):
+        bundle.meta.features = training_feature_summary(bundle, run.data.paths, run_device)
     save_bundle(bundle, out)
     checkpoint_path_for(out).unlink(missing_ok=True)
     return bundle

@@ -207,8 +207,19 @@ def test_prediction_json_is_design_section_4_and_round_trips(sample_photo: Path)
 
     prediction = Predictor([_bundle("seaclip", 15)]).predict(sample_photo, name="a.jpg")
     data = prediction.to_json()
-    assert list(data) == ["image", "width", "height", "rows", "cols", "classes", "patches"]
+    assert list(data) == [
+        "image",
+        "width",
+        "height",
+        "rows",
+        "cols",
+        "classes",
+        "patches",
+        "novelty",
+    ]
     assert data["image"] == "a.jpg" and data["classes"] == CLASSES
+    # An untrained bundle keeps no summary of training photos: its novelty is unknown.
+    assert data["novelty"]["status"] == "unknown"
     first = data["patches"][0]
     assert list(first) == ["row", "col", "x", "y", "w", "h", "label", "probs"]
     assert first["label"] == CLASSES[int(np.argmax(first["probs"]))]
@@ -216,6 +227,7 @@ def test_prediction_json_is_design_section_4_and_round_trips(sample_photo: Path)
     assert back.cells == prediction.cells
     assert np.allclose(back.probs, prediction.probs, atol=1e-6)
     assert np.array_equal(back.labels, prediction.labels)
+    assert back.novelty == data["novelty"]
     broken = dict(data, rows=4)
     with pytest.raises(SeagrassError):
         ImagePrediction.from_json(broken)
