@@ -95,11 +95,11 @@ def valid_summary(summary: Any, dim: int | None = None) -> bool:
 
 
 def distance_percentile(distance: float, quantiles: Sequence[float]) -> float:
-    """Percent of training photos closer than ``distance`` (0..100), read off the 101
+    """Percent of training photos at ``distance`` or closer (0..100), read off the 101
     quantiles of their distances by linear interpolation."""
     levels = QUANTILE_LEVELS
     q = np.maximum.accumulate(np.asarray(quantiles, dtype=np.float64))
-    if distance <= q[0]:
+    if distance < q[0]:
         return 0.0
     if distance >= q[-1]:
         return 100.0

@@ -112,6 +112,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
                     prediction.rows,
                     prediction.cols,
                     prediction.probs,
+                    prediction.novelty,
                 )
                 done_count += 1
         session.commit()

@@ -24,6 +24,7 @@ from app.jobs import service as jobs
 from app.jobs.models import Job, JobKind, JobState
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
+from app.predictions.service import cover_summary
 from app.projects.models import Project
 from app.queue import QueueUnavailable
 from app.serving import service as serving_service
@@ -207,6 +208,11 @@ def prediction_record(image: Image, row: Prediction, classes: list[str]) -> dict
             }
             for i, cell in enumerate(cells)
         ],
+        # As POST /predict answers them; a class list that no longer fits: no cover.
+        "cover": cover_summary(labels.tolist(), classes)
+        if probs.shape[1] == len(classes)
+        else None,
+        "novelty": row.novelty,
     }
 
 

@@ -14,6 +14,7 @@ from typing import Any
 from app.errors import ProblemError
 from app.inference.choice import Choice
 from app.inference.state import InferenceState
+from app.predictions.service import cover_summary
 from app.serving.predictors import BundleRef, PredictorCache
 from ml.errors import GridError, ImageError, SeagrassError
 
@@ -94,6 +95,9 @@ def response_body(
     outcome: PredictOutcome, project_id: int, versions: list[dict[str, Any]], overlay: bool
 ) -> dict[str, Any]:
     body = dict(outcome.prediction)
+    classes = list(body["classes"])
+    index = {name: i for i, name in enumerate(classes)}
+    body["cover"] = cover_summary([index[p["label"]] for p in body["patches"]], classes)
     body["project_id"] = project_id
     body["model_versions"] = versions
     body["inference_ms"] = round(outcome.seconds * 1000, 2)

@@ -7,6 +7,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.predictions.schemas import CoverSummary, Novelty
+
 
 class Patch(BaseModel):
     row: int
@@ -36,6 +38,8 @@ class PredictResponse(BaseModel):
     cols: int
     classes: list[str]
     patches: list[Patch]
+    cover: CoverSummary
+    novelty: Novelty
     project_id: int
     model_versions: list[ModelUsed]
     inference_ms: float

@@ -34,4 +34,6 @@ class Prediction(Base):
     uncertainty: Mapped[float] = mapped_column(Float, index=True)
     # Mean margin between the two most probable classes (1 = certain).
     margin: Mapped[float] = mapped_column(Float)
+    # How unlike the model's training photos the image is (ml.novelty); None before it.
+    novelty: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)

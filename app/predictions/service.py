@@ -4,6 +4,7 @@ predict job and what queues it live in ``app.flows.predicting``."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -15,6 +16,10 @@ from sqlalchemy.orm import Session
 from app.db import utcnow
 from app.images.models import Image
 from app.predictions.models import Prediction
+from ml.metrics import cell_counts, percent_cover
+
+# Percent figures carry the exports' precision (cover-per-image.csv).
+COVER_DECIMALS = 4
 
 
 def image_uncertainty(probs: np.ndarray) -> float:
@@ -47,8 +52,30 @@ def grid_summary(probs: np.ndarray, rows: int, cols: int) -> dict[str, Any]:
     }
 
 
+def cover_summary(labels: Sequence[int], classes: Sequence[str]) -> dict[str, Any]:
+    """Cells and percent cover per class of one predicted grid (``ml.metrics``, as the
+    cover exports count them: every cell counts the same). A model never answers
+    Unclassified (only a reviewer marks a cell so), so its count is 0 here."""
+    counts = cell_counts(np.asarray(labels, dtype=np.int64), len(classes))
+    shares = percent_cover(np.asarray(labels, dtype=np.int64), len(classes))
+    return {
+        "cells": int(counts.sum()),
+        "classes": [
+            {"name": name, "cells": int(count), "percent": round(float(share), COVER_DECIMALS)}
+            for name, count, share in zip(classes, counts, shares, strict=True)
+        ],
+        "unclassified": {"cells": 0, "percent": 0.0},
+    }
+
+
 def upsert_prediction(
-    session: Session, image_id: int, model_version_id: int, rows: int, cols: int, probs: np.ndarray
+    session: Session,
+    image_id: int,
+    model_version_id: int,
+    rows: int,
+    cols: int,
+    probs: np.ndarray,
+    novelty: dict[str, Any] | None = None,
 ) -> None:
     """Insert or replace the prediction of (image, version): re-running a predict task
     rewrites the same row instead of adding one."""
@@ -58,6 +85,7 @@ def upsert_prediction(
         "rows": rows,
         "cols": cols,
         **grid_summary(probs, rows, cols),
+        "novelty": novelty,
         "created_at": utcnow(),
     }
     dialect = session.get_bind().dialect.name
@@ -67,7 +95,16 @@ def upsert_prediction(
     stmt: Any = insert(Prediction).values(**values)
     update = {
         k: stmt.excluded[k]
-        for k in ("rows", "cols", "probs", "labels", "uncertainty", "margin", "created_at")
+        for k in (
+            "rows",
+            "cols",
+            "probs",
+            "labels",
+            "uncertainty",
+            "margin",
+            "novelty",
+            "created_at",
+        )
     }
     session.execute(
         stmt.on_conflict_do_update(index_elements=["image_id", "model_version_id"], set_=update)

@@ -255,6 +255,13 @@ class Step:
     drops: frozenset[str] = field(default_factory=frozenset)
 
 
+def _seed_prediction_novelty(c: Connection, ids: Ids) -> None:
+    """0014: a prediction that says how unlike the training photos its image is."""
+    image = add(c, "images", project_id=ids["project"], sha256="7" * 64, width=8, height=8)
+    novelty = {"status": "unusual", "flagged": True, "percentile": 100.0}
+    add(c, "predictions", image_id=image, model_version_id=ids["model"], novelty=novelty)
+
+
 STEPS: dict[str, Step] = {
     "0001_initial": Step(seed=_seed_core),
     "0002_jobs_models": Step(seed=_seed_jobs_models),
@@ -270,6 +277,7 @@ STEPS: dict[str, Step] = {
     "0012_point_imports": Step(seed=_seed_point_imports),
     # The table rebuilds: the generic check that every row survives covers them.
     "0013_ids_never_reused": Step(),
+    "0014_prediction_novelty": Step(seed=_seed_prediction_novelty),
 }
 
 
