@@ -142,7 +142,7 @@ export async function predictionLayers(pid, imageId) {
         conf.push(p[l]);
       }
     }
-    layers[version.kind] = { name: `${kindTitle(kinds, version.kind)} #${id}`, modelVersionId: id, labels, conf, probs, version };
+    layers[version.kind] = { name: `${kindTitle(kinds, version.kind)} #${id}`, modelVersionId: id, labels, conf, probs, version, novelty: pick.novelty ?? null };
   }
   Object.defineProperty(layers, "serving", { value: serving, enumerable: false });
   return layers;
@@ -214,4 +214,12 @@ export function nearChance(conf, numClasses) {
   const mean = values.reduce((a, b) => a + b, 0) / values.length;
   const chance = 1 / numClasses;
   return mean <= chance + NEAR_CHANCE_MARGIN * (1 - chance) ? { mean, chance } : null;
+}
+
+/** The warning for a stored prediction whose photo is unlike the model's training
+ * photos (the server's `novelty`, see docs/api.md), or null when it is not flagged. */
+export function noveltyWarning(novelty) {
+  if (!novelty?.flagged || !Number.isFinite(novelty.percentile)) return null;
+  const share = novelty.percentile >= 100 ? "any" : `${Math.floor(novelty.percentile)} %`;
+  return `Unlike the training photos: this photo is further from the photos the model learnt from than ${share} of them (flagged past ${novelty.threshold_percentile} %). Another camera, site or water colour? Check its cells closely; reviewing a few such photos and retraining teaches the model this kind.`;
 }

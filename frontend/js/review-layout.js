@@ -82,6 +82,7 @@ export function buildShowCard(s, { sources, layers, source }) {
   // The version whose cells are on screen, by name (the overlay's source).
   const shownVersion = h("p", { class: "small shown-version", id: "shown-version", "aria-live": "polite" });
   const chanceWarning = h("p", { class: "notice small chance-warning", id: "chance-warning", role: "note", hidden: true });
+  const noveltyWarning = h("p", { class: "notice small chance-warning", id: "novelty-warning", role: "note", hidden: true });
   sourceSwitch.addEventListener("keydown", (e) => {
     if (e.key !== "ArrowRight" && e.key !== "ArrowLeft") return;
     const next = s.stepSource(e.key === "ArrowRight");
@@ -91,10 +92,10 @@ export function buildShowCard(s, { sources, layers, source }) {
   const opacity = h("input", { type: "range", id: "opacity", min: "0", max: "100", value: "45", style: { width: "100%" } });
   opacity.addEventListener("input", () => s.overlay.setOpacity(Number(opacity.value) / 100));
   const card = h("section", { class: "card" }, h("h3", {}, "Show"), sourceSwitch, servingNote,
-    shownVersion, chanceWarning,
+    shownVersion, chanceWarning, noveltyWarning,
     h("div", { class: "field", style: { marginTop: "12px", marginBottom: 0 } },
       h("label", { for: "opacity" }, "Overlay opacity (0: nothing drawn)"), opacity));
-  return { card, sourceSwitch, shownVersion, chanceWarning };
+  return { card, sourceSwitch, shownVersion, chanceWarning, noveltyWarning };
 }
 
 /** The "Paint class" card: one button per class (and Unclassified where allowed), with counts. */

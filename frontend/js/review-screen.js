@@ -6,7 +6,7 @@ import { api, ApiError } from "./api.js";
 import { h, clear, toast, fmtPct, dialog, isTyping } from "./ui.js";
 import { GridOverlay, UNCLASSIFIED, mark } from "./grid-overlay.js";
 import { ZoomView } from "./zoom.js";
-import { nearChance, imageUrl, neighbours, kindTitle, reviewQueue } from "./data.js";
+import { nearChance, noveltyWarning, imageUrl, neighbours, kindTitle, reviewQueue } from "./data.js";
 import { navigate } from "./state.js";
 import * as edits from "./review-edits.js";
 import * as rs from "./review-state.js";
@@ -324,6 +324,7 @@ export class ReviewScreen {
     if (!layer) {
       ui.shownVersion.textContent = state.source === "human" ? "Showing reviewed cells only." : "";
       ui.chanceWarning.hidden = true;
+      ui.noveltyWarning.hidden = true;
       return;
     }
     const v = layer.version;
@@ -334,6 +335,9 @@ export class ReviewScreen {
     if (chance) {
       ui.chanceWarning.textContent = `Model barely trained: its confidence averages ${fmtPct(chance.mean)}, close to the ${fmtPct(chance.chance)} of a guess among ${classes.length} classes. Treat its cells as rough suggestions; train longer or review more cells.`;
     }
+    const unlike = noveltyWarning(layer.novelty);
+    ui.noveltyWarning.hidden = !unlike;
+    ui.noveltyWarning.textContent = unlike || "";
   }
 
   refreshCounts() {

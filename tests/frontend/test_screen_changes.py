@@ -4,7 +4,8 @@ progress in a strip that stays on screen) and finishes with every image stored a
 tagged; toasts of one screen are gone on the next, errors that matter stay until
 dismissed; the gallery shows many thumbnails at 1280x720; a two-finger pinch (real
 touch events) zooms a 4624x2600 photo down to the original's own pixels; and a model
-whose confidences sit near chance says so. Screenshots at 1440x900 and 390x844.
+whose confidences sit near chance says so, as does a stored prediction flagged unlike
+the model's training photos. Screenshots at 1440x900 and 390x844.
 
 The photo is the shared underwater frame (904x470) enlarged to a 4624x2600 camera's
 size: real seagrass, but no more detail than the small frame holds.
@@ -13,6 +14,8 @@ size: real seagrass, but no more detail than the small frame holds.
 from __future__ import annotations
 
 import io
+import os
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -38,6 +41,7 @@ SMALL_LAPTOP = {"width": 1280, "height": 720}
 GALLERY_IMAGES = 40
 PINCH_ROWS, PINCH_COLS = 5, 8
 STATE: dict[str, Any] = {}
+COPY_TO = os.environ.get("SEAGRASS_SHOTS_COPY", "")
 
 
 def watch(ctx: Any, console: Console) -> None:
@@ -380,6 +384,27 @@ def test_toasts_belong_to_their_screen(
 # ---------------------------------------------------------------- review: pinch and chance
 
 
+# A stored prediction's novelty (ml.novelty), as a model trained on synthetic surveys
+# answers for this real photo: further than every training photo.
+FLAGGED = {
+    "status": "unusual",
+    "flagged": True,
+    "percentile": 100.0,
+    "distance": 5.83,
+    "threshold_percentile": 99.0,
+    "reason": None,
+    "models": {
+        "seafeats": {
+            "distance": 5.83,
+            "percentile": 100.0,
+            "threshold_distance": 1.96,
+            "training_images": 24,
+            "flagged": True,
+        }
+    },
+}
+
+
 def near_chance_model(service: Service, pid: int, image_id: int, tmp: Path) -> list[float]:
     """An active SeaFeats version with a stored prediction whose confidences sit near a
     guess among four classes (what an untrained model answers); its per-cell maxima."""
@@ -399,7 +424,7 @@ def near_chance_model(service: Service, pid: int, image_id: int, tmp: Path) -> l
         with make_sessionmaker(engine)() as session:
             version = add_model_version(session, store, tmp, pid, status="active")
             version.promoted_at = utcnow()
-            upsert_prediction(session, image_id, version.id, PINCH_ROWS, PINCH_COLS, probs)
+            upsert_prediction(session, image_id, version.id, PINCH_ROWS, PINCH_COLS, probs, FLAGGED)
             session.commit()
     finally:
         engine.dispose()
@@ -565,6 +590,37 @@ def test_near_chance_confidences_carry_a_warning(
         assert warning.inner_text().startswith(expected), warning.inner_text()
         assert "SeaFeats #" in page.inner_text("#shown-version")
         shot(page, shots, f"16c-review-near-chance-{size}", full=size == "390")
+        if size == "1440":
+            require_axe()
+            found = axe_violations(page)
+            assert not found, found
+        ctx.close()
+
+
+def test_a_photo_unlike_the_training_photos_carries_a_warning(
+    browser: Any, context: Any, service: Service, shots: Path
+) -> None:
+    pid, image_id = review_photo()
+    stored = api(STATE["page"], service, "GET", f"/projects/{pid}/images/{image_id}/predictions")
+    assert stored[0]["novelty"] == FLAGGED
+    for size, viewport in (("1440", DESKTOP), ("390", PHONE)):
+        ctx = new_context(browser, context, viewport)
+        page = ctx.new_page()
+        open_review(page, service, pid, image_id)
+        warning = page.locator("#novelty-warning")
+        warning.wait_for()
+        text = warning.inner_text()
+        assert text.startswith(
+            "Unlike the training photos: this photo is further from the "
+            "photos the model learnt from than any of them"
+        ), text
+        assert "flagged past 99 %" in text
+        box = warning.bounding_box()
+        assert box and box["x"] + box["width"] <= viewport["width"]
+        path = shot(page, shots, f"16d-review-unlike-training-{size}", full=size == "390")
+        if COPY_TO:
+            Path(COPY_TO).mkdir(parents=True, exist_ok=True)
+            shutil.copy(path, Path(COPY_TO) / path.name)
         if size == "1440":
             require_axe()
             found = axe_violations(page)

@@ -1,7 +1,7 @@
 // The pure parts of data.js: the review order, neighbours along it, the near-chance check.
 import { test } from "node:test";
 import assert from "node:assert/strict";
-import { queueOrder, neighbours, nearChance } from "../../../frontend/js/data.js";
+import { queueOrder, neighbours, nearChance, noveltyWarning } from "../../../frontend/js/data.js";
 
 test("queueOrder puts the queue first, in the server's ranking, then the rest in the gallery's order", () => {
   const queue = { items: [{ image_id: 7 }, { image_id: 3 }] };
@@ -30,4 +30,14 @@ test("nearChance flags confidences close to a guess among the classes", () => {
   assert.equal(nearChance([], 3), null);
   assert.equal(nearChance([0.5], 1), null);
   assert.equal(nearChance([Number.NaN, 0.9], 3), null, "non-numbers are left out");
+});
+
+test("noveltyWarning speaks only for a flagged photo, in percent of the training photos", () => {
+  assert.equal(noveltyWarning(null), null, "predictions stored before it was measured");
+  assert.equal(noveltyWarning({ status: "unknown", flagged: false, percentile: null }), null);
+  assert.equal(noveltyWarning({ status: "typical", flagged: false, percentile: 60, threshold_percentile: 99 }), null);
+  const beyond = noveltyWarning({ status: "unusual", flagged: true, percentile: 100, threshold_percentile: 99 });
+  assert.match(beyond, /than any of them/);
+  const near = noveltyWarning({ status: "unusual", flagged: true, percentile: 99.6, threshold_percentile: 99 });
+  assert.match(near, /than 99 % of them/);
 });
