@@ -34,8 +34,9 @@ METRIC = "standardised-rms"
 # Flag photos further from the training photos than this percentile of their distances.
 THRESHOLD_PERCENTILE = 99.0
 QUANTILE_LEVELS = np.linspace(0.0, 100.0, 101)
-# Training photos whose embeddings are summarised (an even spread past this many).
-MAX_SUMMARY_IMAGES = 1000
+# Training photos summarised: an even spread past this many (one more inference pass
+# each at the end of training; 300 still leave 3 photos past the 99th percentile).
+MAX_SUMMARY_IMAGES = 300
 # A feature's spread is at least this share of the mean spread over features.
 SPREAD_FLOOR = 0.1
 _DIGITS = 6

@@ -192,6 +192,33 @@ def test_fine_tuning_and_init_from_a_bundle(train_survey: SyntheticSurvey, tmp_p
         **FAST,
     )
     assert from_encoder.meta.provenance["init_kind"] == "encoder"
+    # Two training photos are too few to say what is unlike them (ml.novelty needs 3).
+    assert tuned.meta.features is None and from_encoder.meta.features is None
+
+
+def test_the_bundle_summarises_its_training_photos(
+    test_survey: SyntheticSurvey, tmp_path: Path
+) -> None:
+    bundle = train_seaclip(
+        test_survey.root,
+        pseudo_labels=test_survey.cells_csv,
+        out=tmp_path / "m.pt",
+        epochs=1,
+        augment="none",
+        **FAST,
+    )
+    features = load_bundle(tmp_path / "m.pt").meta.features
+    assert features is not None and bundle.meta.features is not None
+    assert features["images"] == len(test_survey.image_keys) >= 3
+    assert features["mean"].shape == (1280,) and len(features["quantiles"]) == 101
+    # A training photo sits among the training distances, not beyond them all.
+    novelty = (
+        Predictor([bundle], device="cpu", precision="fp32")
+        .predict(test_survey.root / test_survey.image_keys[0])
+        .novelty
+    )
+    assert novelty is not None and novelty["status"] in ("typical", "unusual")
+    assert novelty["percentile"] is not None and novelty["percentile"] < 100.0
 
 
 def test_interrupted_run_resumes_to_the_same_epoch_count(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+from app.inference.schemas import PredictResponse
 from ml.bundle import load_bundle, save_bundle
 from ml.imageio import find_images
 from ml.synthetic import make_survey
@@ -34,6 +35,7 @@ def test_cover_summary_matches_the_patches(infer_env: InferEnv, sample_bytes: by
     response = post(infer_env, sample_bytes, project_id=infer_env.project_id)
     assert response.status_code == 200, response.text
     body = response.json()
+    PredictResponse.model_validate(body)  # the documented schema (JSONResponse skips it)
     cover = body["cover"]
     assert cover["cells"] == len(body["patches"]) == 40
     assert [c["name"] for c in cover["classes"]] == CLASSES
@@ -47,6 +49,7 @@ def test_cover_summary_matches_the_patches(infer_env: InferEnv, sample_bytes: by
 
 def test_models_without_a_summary_answer_unknown(infer_env: InferEnv, sample_bytes: bytes) -> None:
     body = post(infer_env, sample_bytes, project_id=infer_env.project_id).json()
+    PredictResponse.model_validate(body)
     novelty = body["novelty"]
     assert novelty["status"] == "unknown" and novelty["flagged"] is False
     assert novelty["percentile"] is None and novelty["reason"]
@@ -59,6 +62,7 @@ def test_a_model_with_a_summary_measures_the_photo(
     version = infer_env.register("seafeats", summarised_seafeats, status="candidate")
     response = post(infer_env, sample_bytes, model_version_id=version)
     assert response.status_code == 200, response.text
+    PredictResponse.model_validate(response.json())
     novelty = response.json()["novelty"]
     assert novelty["status"] in ("typical", "unusual")
     measured = novelty["models"]["seafeats"]
