@@ -204,3 +204,11 @@ def test_pressing_train_alone_gives_a_model_and_predictions(
         assert version.kind == "seaclip" and version.status == "active"
         assert version.hyperparameters["pseudo_labels"]["label_counts"]
         assert stack.store.exists(version.hyperparameters["pseudo_labels"]["cells_key"])
+        # Each stored prediction says how unlike the 4 training photos its image is.
+        stored = list(
+            session.scalars(select(Prediction).where(Prediction.model_version_id == version.id))
+        )
+        assert len(stored) == 4
+        for row in stored:
+            assert row.novelty is not None and row.novelty["status"] in ("typical", "unusual")
+            assert row.novelty["models"]["seaclip"]["training_images"] == 4
