@@ -257,9 +257,9 @@ class Step:
 
 def _seed_prediction_novelty(c: Connection, ids: Ids) -> None:
     """0014: a prediction that says how unlike the training photos its image is."""
-    image = add(c, "images", project_id=ids["project"], sha256="7" * 64, width=8, height=8)
+    version = add(c, "model_versions", project_id=ids["project"], kind="seaclip")
     novelty = {"status": "unusual", "flagged": True, "percentile": 100.0}
-    add(c, "predictions", image_id=image, model_version_id=ids["model"], novelty=novelty)
+    add(c, "predictions", image_id=ids["image0"], model_version_id=version, novelty=novelty)
 
 
 STEPS: dict[str, Step] = {
