@@ -121,6 +121,8 @@ def _rescale_stored(session: Session, version_id: int, old: float, new: float) -
     for row in session.scalars(select(Prediction).where(Prediction.model_version_id == version_id)):
         stored = np.asarray(row.probs, dtype=np.float64).reshape(row.rows * row.cols, -1)
         rescaled = apply_temperature(stored, new / old)
-        upsert_prediction(session, row.image_id, version_id, row.rows, row.cols, rescaled)
+        upsert_prediction(
+            session, row.image_id, version_id, row.rows, row.cols, rescaled, row.novelty
+        )
         count += 1
     return count

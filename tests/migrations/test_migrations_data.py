@@ -260,6 +260,13 @@ class Step:
     drops: frozenset[str] = field(default_factory=frozenset)
 
 
+def _seed_prediction_novelty(c: Connection, ids: Ids) -> None:
+    """0015: a prediction that says how unlike the training photos its image is."""
+    version = add(c, "model_versions", project_id=ids["project"], kind="seaclip")
+    novelty = {"status": "unusual", "flagged": True, "percentile": 100.0}
+    add(c, "predictions", image_id=ids["image0"], model_version_id=version, novelty=novelty)
+
+
 STEPS: dict[str, Step] = {
     "0001_initial": Step(seed=_seed_core),
     "0002_jobs_models": Step(seed=_seed_jobs_models),
@@ -276,6 +283,7 @@ STEPS: dict[str, Step] = {
     # The table rebuilds: the generic check that every row survives covers them.
     "0013_ids_never_reused": Step(),
     "0014_login_link_project": Step(seed=_seed_link_project),
+    "0015_prediction_novelty": Step(seed=_seed_prediction_novelty),
 }
 
 
