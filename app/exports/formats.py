@@ -79,6 +79,8 @@ class ExportImage:
     depth: float | None = None
     taken_at: dt.datetime | None = None
     image_label: int | None = None
+    # Why no model can map the photo (app.images.mappable); None when one can.
+    unmappable_reason: str | None = None
 
 
 @dataclass(frozen=True)
@@ -297,6 +299,7 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
             *_class_columns(project, COVER_PREFIX),
             "cells_unclassified",
             UNCLASSIFIED_PCT,
+            "cannot_map",
         ]
     )
     for record in records:
@@ -317,6 +320,7 @@ def cover_per_image_csv(project: ExportProject, records: Iterable[ImageRecord]) 
                 *covers,
                 str(ic.cells_unclassified),
                 _percent(ic.unclassified_share),
+                _text(image.unmappable_reason),
             ]
         )
 
@@ -342,9 +346,11 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
                 "reviewed+prediction": 0,
                 "cells": 0,
                 "unclassified": 0,
+                "unmappable": 0,
             },
         )
         tally["images"] += 1
+        tally["unmappable"] += record.image.unmappable_reason is not None
         tally["cells"] += ic.cells_total
         tally["unclassified"] += ic.cells_unclassified
         if ic.cover is None:
@@ -364,6 +370,7 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
             "source",
             *_class_columns(project, COVER_PREFIX),
             UNCLASSIFIED_PCT,
+            "images_unmappable",
         ]
     )
     for site in sorted(counts):
@@ -383,6 +390,7 @@ def cover_per_site_csv(project: ExportProject, records: Iterable[ImageRecord]) -
                 source,
                 *covers,
                 _percent(100.0 * tally["unclassified"] / tally["cells"] if tally["cells"] else 0.0),
+                str(tally["unmappable"]),
             ]
         )
 

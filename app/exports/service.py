@@ -142,6 +142,7 @@ def iter_records(
                     depth=image.depth,
                     taken_at=image.taken_at,
                     image_label=image_labels.get(image.id),
+                    unmappable_reason=image.unmappable_reason,
                 ),
                 reviewed=reviewed.get(image.id, {}),
                 prediction=export_prediction,

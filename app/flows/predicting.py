@@ -15,6 +15,7 @@ from app import queue as queues
 from app.config import Settings
 from app.flows import notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
+from app.images import mappable
 from app.images.models import Image
 from app.jobs import service as jobs
 from app.jobs.models import Job, JobKind
@@ -27,6 +28,7 @@ from app.predictions.service import upsert_prediction
 from app.queue import QueueClient, QueueUnavailable
 from app.serving import predictors
 from app.serving.service import ensure_version, runnable_members, serving
+from ml.errors import GridError, ImageError
 
 log = logging.getLogger(__name__)
 
@@ -53,17 +55,59 @@ def predict_version(session: Session, project_id: int, version_id: int | None) -
     return answer.version
 
 
+def _predicted_message(result: dict[str, Any]) -> str:
+    """How a predict job ended, in words: what was predicted, and what was left out."""
+    predicted, cannot, failed = result["predicted"], result["cannot_map"], len(result["failed"])
+    asked = predicted + failed  # the photos tried that a model can map
+    if asked == 0:
+        noun = "photo" if cannot == 1 else "photos"
+        if cannot:
+            return (
+                f"Nothing to predict: the {cannot} {noun} asked for cannot be mapped "
+                "(too small for the grid or unreadable); the gallery says why"
+            )
+        if result["skipped_existing"]:
+            return f"Nothing new to predict: {result['skipped_existing']} already predicted"
+        return "Nothing to predict: no photos"
+    parts = [f"Predicted {predicted} of {asked} images"]
+    if result["skipped_existing"]:
+        parts.append(f"{result['skipped_existing']} already predicted")
+    if cannot:
+        parts.append(f"{cannot} cannot be mapped (the gallery says why)")
+    if failed:
+        parts.append(f"{failed} failed")
+    return "; ".join(parts)
+
+
+def _mark_unmappable(session: Session, image: Image, exc: Exception, rows: int, cols: int) -> bool:
+    """Mark ``image`` when ``exc`` says its photo can never be mapped (a file that does
+    not decode never will: the key is its content); False for other failures."""
+    if not isinstance(exc, GridError | ImageError):
+        return False
+    if isinstance(exc, GridError):
+        mappable.mark_too_small(image, rows, cols)
+    if image.unmappable is None:  # undecodable, or its file is not the size stored
+        # The decoder names its input first ("<bytes>: corrupt ..."): people need the rest.
+        detail = str(exc).split(": ", 1)[-1]
+        mappable.mark(image, mappable.UNREADABLE, mappable.unreadable_reason(detail))
+    session.add(image)
+    return True
+
+
 def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]:
     """The predict job: the given images (or all of the project's) with one version.
 
-    Predictions are committed a batch at a time and upserted, so a re-delivered task
-    picks up where the last one stopped and never writes a row twice."""
+    Photos no model can map are left out and counted (``cannot_map``); one found
+    unreadable here is marked so. Predictions are committed a batch at a time and
+    upserted, so a re-delivered task picks up where the last one stopped and never
+    writes a row twice."""
     params = job_params(job, PredictParams)
     version = predict_version(session, job.project_id, params.model_version_id)
-    query = select(Image.id).where(Image.project_id == job.project_id)
+    query = select(Image.id, Image.unmappable).where(Image.project_id == job.project_id)
     if params.image_ids is not None:
         query = query.where(Image.id.in_(params.image_ids))
-    image_ids = list(session.scalars(query.order_by(Image.id)))
+    rows = session.execute(query.order_by(Image.id)).all()
+    image_ids = [image_id for image_id, unmappable in rows if unmappable is None]
     skipped = 0
     if params.skip_existing and image_ids:
         done = set(
@@ -83,9 +127,11 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
         "model_version_id": version.id,
         "predicted": 0,
         "skipped_existing": skipped,
+        "cannot_map": len(rows) - len(image_ids) - skipped,
         "failed": [],
     }
     if total == 0:
+        handle.report(1.0, "done", _predicted_message(result), force=True)
         return result
     handle.report(0.0, "loading model", f"model version {version.id}", force=True)
     predictor = predictors.predictor_for(
@@ -93,6 +139,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
     )
     store = storage(handle.settings)
     done_count = 0
+    left_out = result["cannot_map"]
     for batch in _batches(image_ids, PREDICT_BATCH):
         handle.check_cancel()
         images = list(session.scalars(select(Image).where(Image.id.in_(list(batch)))))
@@ -103,7 +150,12 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
                     prediction = predictor.predict(read(image.sha256), name=str(image.id))
                 except Exception as exc:  # one bad file must not sink the whole job
                     log.warning("predict image %s failed: %s", image.id, exc)
-                    result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})
+                    if _mark_unmappable(
+                        session, image, exc, project.grid_rows, project.grid_cols
+                    ):
+                        result["cannot_map"] += 1
+                    else:
+                        result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})
                     continue
                 upsert_prediction(
                     session,
@@ -116,11 +168,12 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
                 done_count += 1
         session.commit()
         handle.report(
-            (done_count + len(result["failed"])) / total,
+            (done_count + len(result["failed"]) + result["cannot_map"] - left_out) / total,
             "predicting",
             f"{done_count}/{total} images",
         )
     result["predicted"] = done_count
+    handle.report(1.0, "done", _predicted_message(result), force=True)
     notify.images_predicted(session, job, result, handle.settings)
     return result
 
@@ -179,7 +232,12 @@ def on_images_uploaded(
     settings: Settings,
     queue: QueueClient | None = None,
 ) -> list[int]:
-    """After an upload: predict the new images with what serves the project."""
+    """After an upload: predict the new images with what serves the project (those no
+    model can map are left out: a job for them alone would predict nothing)."""
+    if image_ids:
+        image_ids = list(
+            session.scalars(select(Image.id).where(Image.id.in_(image_ids), mappable.MAPPABLE))
+        )
     if not image_ids:
         return []
     return refresh_predictions(session, project_id, user_id, settings, image_ids, queue)

@@ -16,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.images import mappable
 from app.images.models import Image
 from app.jobs.models import Job, JobKind, JobState
 from app.jobs.runner import JobHandle
@@ -101,7 +102,7 @@ def build_training_folder(
     query = (
         select(Image, ImageLabel.label)
         .outerjoin(ImageLabel, ImageLabel.image_id == Image.id)
-        .where(Image.project_id == project.id)
+        .where(Image.project_id == project.id, mappable.MAPPABLE)
     )
     if image_ids is not None:
         query = query.where(Image.id.in_(list(image_ids)))

@@ -44,3 +44,8 @@ class Image(Base):
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     # Bumped on every change of this image's patch labels (optimistic concurrency).
     labels_version: Mapped[int] = mapped_column(Integer, default=0)
+    # Why no model can map this photo (app.images.mappable): "too_small" for its grid,
+    # or "unreadable" once a predict job found its stored file does not decode; None
+    # for every photo that can be predicted. The reason is the sentence people see.
+    unmappable: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    unmappable_reason: Mapped[str | None] = mapped_column(String(300), nullable=True)

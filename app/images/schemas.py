@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import BodyId
+from app.images.mappable import UnmappableKind
 from app.labels.schemas import CellRead
 
 ReviewState = Literal["none", "partly", "reviewed"]
@@ -37,6 +38,10 @@ class ImageRead(BaseModel):
     label_name: str | None = None
     cells_reviewed: int = 0
     review_state: ReviewState = "none"
+    # Why no model can map this photo ("too_small" for the grid, or "unreadable"),
+    # in words for people; both null for a photo that can be predicted.
+    unmappable: UnmappableKind | None = None
+    unmappable_reason: str | None = None
 
 
 class ImageDetail(ImageRead):
@@ -79,6 +84,8 @@ class FileOutcome(BaseModel):
     image_id: int | None = None
     sha256: str | None = None
     size_bytes: int
+    # Set on a stored photo that no model can map (too small for the project's grid).
+    unmappable_reason: str | None = None
 
 
 class MetadataProblem(BaseModel):

@@ -44,6 +44,7 @@ from app.imagebudget import (
 )
 from app.images.exif import exif_metadata, has_exif
 from app.images.filenames import sanitise_filename, sanitise_folder
+from app.images.mappable import mark_too_small
 from app.images.metadata import MetadataSink, apply_metadata
 from app.images.models import Image
 from app.images.schemas import FileOutcome, UploadResult
@@ -185,6 +186,7 @@ class UploadProcessor:
         self.budget = budget
         self.storage = storage
         self.project_id = project.id
+        self.grid = (project.grid_rows, project.grid_cols)
         self.user_id = user.id
         self.limits = limits
         self.outcomes: list[FileOutcome] = []
@@ -470,7 +472,13 @@ class UploadProcessor:
                 continue
             first, image = first_with[key]
             if first is part:
-                self._outcome(part, "stored", image_id=image.id, sha256=key)
+                self._outcome(
+                    part,
+                    "stored",
+                    image_id=image.id,
+                    sha256=key,
+                    unmappable_reason=image.unmappable_reason,
+                )
             else:
                 self._duplicate(part, key, image.id, image.original_filename)
 
@@ -492,7 +500,7 @@ class UploadProcessor:
         self._duplicate(part, key, *found)
 
     def _new_image(self, part: _Part, stored: StoredObject, info: ImageInfo) -> Image:
-        return Image(
+        image = Image(
             project_id=self.project_id,
             sha256=stored.key,
             original_filename=part.filename or "unnamed",
@@ -504,6 +512,9 @@ class UploadProcessor:
             uploaded_by=self.user_id,
             **part.exif,
         )
+        # Stored all the same (it can be tagged and seen), but no model can map it.
+        mark_too_small(image, *self.grid)
+        return image
 
     def _existing_many(self, keys: set[str]) -> dict[str, tuple[int, str]]:
         """Images of this project with these content hashes: id and file name."""

@@ -8,6 +8,7 @@ from sqlalchemy.orm import Session
 from app.auth.models import Membership, Role, User
 from app.db import utcnow
 from app.errors import ProblemError
+from app.images import mappable
 from app.images.models import Image
 from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME, ImageLabel, PatchLabel
 from app.projects.models import Project
@@ -99,6 +100,7 @@ def update_project(session: Session, project: Project, body: ProjectUpdate) -> P
                 "grid; changing the grid would orphan them",
             )
         project.grid_rows, project.grid_cols = rows, cols
+        mappable.regrid(session, project.id, rows, cols)
     if body.name is not None:
         project.name = body.name.strip()
     if body.description is not None:

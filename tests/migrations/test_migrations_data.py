@@ -109,6 +109,13 @@ def _seed_core(c: Connection, ids: Ids) -> None:
             user_id=ids["bob"],
             labels_version=1,
         )
+    _seed_tiny_photo(c, ids)
+
+
+def _seed_tiny_photo(c: Connection, ids: Ids) -> None:
+    """A photo narrower than its project's 2 x 3 grid (0014 marks it too small)."""
+    tiny = {"sha256": "1" * 64, "original_filename": "speck.png", "width": 2, "height": 5}
+    ids["tiny"] = add(c, "images", project_id=ids["project"], size_bytes=70, **tiny)
 
 
 def _seed_jobs_models(c: Connection, ids: Ids) -> None:
@@ -240,6 +247,33 @@ def _seed_point_imports(c: Connection, ids: Ids) -> None:
     add(c, "patch_labels", image_id=image, row=0, col=0, label=2, point_import_id=record)
 
 
+def _check_unmappable(c: Connection, ids: Ids) -> None:
+    """0014 marks the photo made before it that is smaller than its grid, and no other."""
+    images = Table("images", MetaData(), autoload_with=c)
+    marked = c.execute(
+        select(images.c.id, images.c.unmappable, images.c.unmappable_reason).where(
+            images.c.unmappable.is_not(None)
+        )
+    ).all()
+    assert [(i, kind) for i, kind, _ in marked] == [(ids["tiny"], "too_small")]
+    assert marked[0][2].startswith("Too small to map: 2x5 px")
+
+
+def _seed_unmappable(c: Connection, ids: Ids) -> None:
+    """0014: a photo whose stored file a predict job could not read."""
+    add(
+        c,
+        "images",
+        project_id=ids["project"],
+        sha256="2" * 64,
+        width=640,
+        height=480,
+        size_bytes=1,
+        unmappable="unreadable",
+        unmappable_reason="Cannot be read: the stored file does not open as a photo (truncated)",
+    )
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -270,6 +304,7 @@ STEPS: dict[str, Step] = {
     "0012_point_imports": Step(seed=_seed_point_imports),
     # The table rebuilds: the generic check that every row survives covers them.
     "0013_ids_never_reused": Step(),
+    "0014_unmappable_images": Step(seed=_seed_unmappable, check=_check_unmappable),
 }
 
 
@@ -369,7 +404,7 @@ def test_upgrades_keep_every_row_step_by_step(empty_database: str) -> None:
     rows = _rows(empty_database)
     assert migrate.current_revision(empty_database) == migrate.head_revision()
     assert {t for t, r in rows.items() if not r} == set(), "every table holds seeded rows"
-    assert len(rows["images"]) == 6 and ids["model"] in {r["id"] for r in rows["model_versions"]}
+    assert len(rows["images"]) == 8 and ids["model"] in {r["id"] for r in rows["model_versions"]}
 
 
 def test_downgrades_step_back_keeping_the_rows_of_surviving_tables(empty_database: str) -> None:
