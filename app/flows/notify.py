@@ -136,6 +136,7 @@ def images_predicted(
         "model_version_id": result.get("model_version_id"),
         "predicted": result.get("predicted", 0),
         "skipped_existing": result.get("skipped_existing", 0),
+        "cannot_map": result.get("cannot_map", 0),
         "failed": len(result.get("failed", [])),
     }
     found = links(job.project_id, settings, job_id=job.id)

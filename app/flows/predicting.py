@@ -58,25 +58,25 @@ def predict_version(session: Session, project_id: int, version_id: int | None) -
 def _predicted_message(result: dict[str, Any]) -> str:
     """How a predict job ended, in words: what was predicted, and what was left out."""
     predicted, cannot, failed = result["predicted"], result["cannot_map"], len(result["failed"])
+    skipped = result["skipped_existing"]
     asked = predicted + failed  # the photos tried that a model can map
-    if asked == 0:
+    if asked == 0 and cannot and not skipped:
         noun = "photo" if cannot == 1 else "photos"
-        if cannot:
-            return (
-                f"Nothing to predict: the {cannot} {noun} asked for cannot be mapped "
-                "(too small for the grid or unreadable); the gallery says why"
-            )
-        if result["skipped_existing"]:
-            return f"Nothing new to predict: {result['skipped_existing']} already predicted"
-        return "Nothing to predict: no photos"
+        return (
+            f"Nothing to predict: the {cannot} {noun} asked for cannot be mapped "
+            "(too small for the grid or unreadable); the gallery says why"
+        )
     parts = [f"Predicted {predicted} of {asked} images"]
-    if result["skipped_existing"]:
-        parts.append(f"{result['skipped_existing']} already predicted")
+    if asked == 0:
+        parts = ["Nothing new to predict" if skipped else "Nothing to predict: no photos"]
+    if skipped:
+        parts.append(f"{skipped} already predicted")
     if cannot:
         parts.append(f"{cannot} cannot be mapped (the gallery says why)")
     if failed:
         parts.append(f"{failed} failed")
-    return "; ".join(parts)
+    head, *rest = parts
+    return head + (": " if asked == 0 else "; ") + "; ".join(rest) if rest else head
 
 
 def _mark_unmappable(session: Session, image: Image, exc: Exception, rows: int, cols: int) -> bool:
@@ -84,11 +84,13 @@ def _mark_unmappable(session: Session, image: Image, exc: Exception, rows: int, 
     not decode never will: the key is its content); False for other failures."""
     if not isinstance(exc, GridError | ImageError):
         return False
+    # The decoder names its input first ("<bytes>: corrupt ..."): people need the rest.
+    detail = str(exc).split(": ", 1)[-1]
     if isinstance(exc, GridError):
         mappable.mark_too_small(image, rows, cols)
-    if image.unmappable is None:  # undecodable, or its file is not the size stored
-        # The decoder names its input first ("<bytes>: corrupt ..."): people need the rest.
-        detail = str(exc).split(": ", 1)[-1]
+        if image.unmappable is None:  # the file is smaller than the size its row holds
+            mappable.mark(image, mappable.TOO_SMALL, f"Too small to map: {detail}.")
+    else:
         mappable.mark(image, mappable.UNREADABLE, mappable.unreadable_reason(detail))
     session.add(image)
     return True

@@ -8,6 +8,7 @@ import { inkFor } from "./palette.js";
 import { servingOf } from "./data.js";
 import { parseCsv } from "./csv.js";
 import { drawCoverMap } from "./cover-map.js";
+import { unmappableNote } from "./unmappable.js";
 
 const PAGE = 60;
 
@@ -66,11 +67,11 @@ export async function render(root, ctx) {
     fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images"), servingP,
     api.get("/capabilities").catch(() => ({})),
   ]);
-  drawTotals(totals, images, classes, serving);
+  drawTotals(totals, images, classes, serving, project.id);
   const seagrass = (r) => seagrassCover(r, classes);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
-    sub: `${r.images_labelled}/${r.images} images · ${r.source}`,
+    sub: [`${r.images_labelled}/${r.images} images`, Number(r.images_unmappable) > 0 ? `${r.images_unmappable} cannot be mapped` : "", r.source].filter(Boolean).join(" · "),
     after: unclassifiedNote(r),
     values: classes.map((c) => Number(r[`cover_pct_${c.name}`]) || 0),
   }));
@@ -136,9 +137,33 @@ function sitePoints(images, seagrass) {
     cover: s.covered ? s.cover / s.covered : null }));
 }
 
-function drawTotals(box, images, classes, serving) {
+/**
+ * The image counts of the summary, made once so its lines agree: `mapped` (the photos a
+ * model can map; their cells make the totals), `withCover` (those of them with labelled
+ * cells: the mean is over these) and `unmappable` (left out, each with why).
+ */
+export function coverCounts(images, classes) {
+  const mapped = images.filter((r) => !r.cannot_map);
+  return {
+    mapped,
+    withCover: mapped.filter((r) => seagrassCover(r, classes) != null),
+    unmappable: images.filter((r) => r.cannot_map),
+  };
+}
+
+/** What the total cover is a mean of, in words (`counts` from coverCounts). */
+export function coverMeanText({ mapped, withCover }, background) {
+  const n = withCover.length;
+  const over = n === mapped.length
+    ? `mean of ${n} image${n === 1 ? "" : "s"}`
+    : `mean of ${n} of ${mapped.length} images (${mapped.length - n} without labelled cells yet)`;
+  return `${over}, all classes but ${background ?? "the background class"}`;
+}
+
+function drawTotals(box, images, classes, serving, pid) {
   const sum = (key) => images.reduce((s, r) => s + (Number(r[key]) || 0), 0);
-  const labelled = images.filter((r) => seagrassCover(r, classes) != null);
+  const counts = coverCounts(images, classes);
+  const labelled = counts.withCover;
   const cover = labelled.length ? labelled.reduce((s, r) => s + seagrassCover(r, classes), 0) / labelled.length : null;
   const cellsTotal = sum("cells_total");
   const cellsReviewed = sum("cells_reviewed");
@@ -147,12 +172,14 @@ function drawTotals(box, images, classes, serving) {
   const item = (id, term, value, note = "") => [h("dt", {}, term), h("dd", { id }, h("strong", {}, value), note ? h("span", { class: "small muted" }, ` ${note}`) : null)];
   const pct = (v) => `${v.toFixed(1)}%`;
   box.append(
-    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), `mean of ${labelled.length} image${labelled.length === 1 ? "" : "s"} with labels, all classes but ${classes[0]?.name ?? "the background class"}`),
+    ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), coverMeanText(counts, classes[0]?.name)),
     ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${cellsTotal} cells checked by a person`),
-    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${images.length} images (${cellsLabelled - cellsReviewed} from the model)`),
+    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${counts.mapped.length} images (${cellsLabelled - cellsReviewed} from the model)`),
     ...item("mean-uncertainty", "Uncertainty", unc.length ? (unc.reduce((a, b) => a + b, 0) / unc.length).toFixed(2) : "—", unc.length ? `mean over ${unc.length} predicted images (0 certain, 1 guessing); per image below` : "no predictions yet"),
     ...item("cover-model", "Model version", serving?.label || "no model yet", serving?.since ? `serving since ${new Date(serving.since).toLocaleDateString()}` : ""),
   );
+  const left = counts.unmappable.map((r) => ({ id: r.image_id, name: r.image, reason: r.cannot_map }));
+  if (left.length) box.append(h("dt", {}, "Left out"), h("dd", { id: "cover-unmappable" }, unmappableNote(left, pid, "cover-unmappable-note")));
 }
 
 /** "5% unclassified" when cells were hidden (a fish, the frame): cover leaves them out. */

@@ -68,22 +68,25 @@ export function countText(shown, doneLoading, tagged) {
 }
 
 /**
- * Where the project stands: [text, done, link] per workflow step and the index of the
- * first step not done. `whole`: every image (not just the filtered ones); `predicted`:
- * how many images the serving model predicted.
+ * Where the project stands: [text, done, link] per workflow step, the index of the
+ * first step not done, and the photos no model can map (left out of tagging and
+ * prediction: they can never be predicted). `whole`: every image (not just the filtered
+ * ones); `predicted`: how many images the serving model predicted.
  */
 export function workflowSteps({ pid, whole, versions, predicted, classes }) {
-  const tagged = whole.filter(isTagged).length;
+  const mappable = whole.filter((it) => !it.unmappable);
+  const tagged = mappable.filter(isTagged).length;
   const reviewed = whole.filter((it) => it.cells_reviewed > 0).length;
   const list = [
     ["Upload photos", whole.length > 0, `#/p/${pid}/upload`],
-    [`Tag each photo (keys 1–${Math.min(9, classes.length)})`, whole.length > 0 && tagged === whole.length, null],
+    [`Tag each photo (keys 1–${Math.min(9, classes.length)})`, mappable.length > 0 && tagged === mappable.length, null],
     ["Press Train", versions.some((v) => v.status === "active"), `#/p/${pid}/models`],
-    ["Every photo predicted", predicted > 0 && predicted >= whole.length, `#/p/${pid}/jobs`],
+    ["Every photo predicted", mappable.length > 0 && predicted >= mappable.length, `#/p/${pid}/jobs`],
     ["Review patches", reviewed > 0, `#/p/${pid}/review`],
     ["Cover report", false, `#/p/${pid}/cover`],
   ];
-  return { list, current: list.findIndex(([, done]) => !done) };
+  const unmappable = whole.filter((it) => it.unmappable).map((it) => ({ id: it.id, name: it.original_filename, reason: it.unmappable_reason || "no model can map it" }));
+  return { list, current: list.findIndex(([, done]) => !done), unmappable };
 }
 
 /** {cols, tileW, tileH} of tiles filling `width`. */
@@ -108,8 +111,11 @@ export function tileFacts(it, { classes, conf, confModel, sharedNames, total }) 
   const state = it.review_state || "none";
   // Same-named files from different folders carry their folder, or they look alike.
   const where = it.folder && shared ? `${it.folder}/` : "";
+  // A photo no model can map says so where its confidence would be (why: in its title).
+  const confText = it.unmappable ? "cannot map" : c !== undefined ? `conf ${fmtPct(c)}` : "conf –";
+  const confTitle = it.unmappable ? it.unmappable_reason || "No model can map this photo" : c === undefined ? "No prediction yet" : confModel ? `Confidence of ${confModel.label}` : "";
   return {
-    sig: `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${shared}`,
+    sig: `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${shared}|${it.unmappable}`,
     label,
     badgeClass: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`,
     badgeTitle: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${total} cells`,
@@ -117,9 +123,9 @@ export function tileFacts(it, { classes, conf, confModel, sharedNames, total }) 
     name: `${where}${it.original_filename}`,
     nameTitle: it.folder ? `${it.folder}/${it.original_filename}` : it.original_filename,
     // Short either way: narrow tiles keep the site name readable beside it.
-    conf: c !== undefined ? `conf ${fmtPct(c)}` : "conf –",
-    confTitle: c === undefined ? "No prediction yet" : confModel ? `Confidence of ${confModel.label}` : "",
-    ariaLabel: `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`,
+    conf: confText,
+    confTitle,
+    ariaLabel: `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}${it.unmappable ? ", cannot be mapped" : ""}`,
   };
 }
 

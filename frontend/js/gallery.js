@@ -11,6 +11,7 @@ import { editMetadata } from "./metadata-edit.js";
 import * as gs from "./gallery-state.js";
 import { VirtualGrid } from "./gallery-grid.js";
 import { buildFilters, buildBulkBar, drawSteps } from "./gallery-panel.js";
+import { unmappableNote } from "./unmappable.js";
 
 export async function render(root, ctx) {
   const screen = new GalleryScreen(root, ctx.project);
@@ -60,6 +61,7 @@ class GalleryScreen {
     }, inner);
     const emptyEl = h("div", { class: "empty", hidden: true });
     const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
+    const unmappableBox = h("div", { id: "gallery-unmappable" });
     // Legend: the classes and their keys.
     const legend = h("div", { class: "legend" },
       ...classes.map((c) => h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.index < 9 ? `${c.index + 1} · ${c.name}` : c.name)));
@@ -77,17 +79,23 @@ class GalleryScreen {
           h("p", {}, "Tag each photo with its main class; the models turn tags into patch maps.")),
         h("a", { class: "btn", href: `#/p/${project.id}/upload` }, "Upload more"),
         reviewLink),
-      steps,
+      steps, unmappableBox,
       h("div", { class: "gallery-layout" }, filters.panel, h("div", {}, bulk.bulk, h("div", { class: "gallery-meta" }, legend, servingLine), emptyEl, scroller)),
     );
-    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, servingLine };
+    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, unmappableBox, servingLine };
   }
 
   /** Where the project stands, whatever the filter shows. */
   async drawSteps() {
     const versions = await modelVersions(this.project.id).catch(() => []);
     const whole = gs.hasFilter(this.filters) ? await loadImages(this.project.id).catch(() => this.all) : this.all;
-    drawSteps(this.ui.steps, gs.workflowSteps({ pid: this.project.id, whole, versions, predicted: this.conf.size, classes: this.classes }));
+    const where = gs.workflowSteps({ pid: this.project.id, whole, versions, predicted: this.conf.size, classes: this.classes });
+    drawSteps(this.ui.steps, where);
+    // Kept open across redraws once someone opened it.
+    const open = this.ui.unmappableBox.querySelector("details")?.open;
+    const note = unmappableNote(where.unmappable, this.project.id, "unmappable-note");
+    if (note) note.open = Boolean(open);
+    clear(this.ui.unmappableBox).append(...(note ? [note] : []));
   }
 
   // ---------- data
@@ -122,7 +130,7 @@ class GalleryScreen {
           Promise.all([...batch].filter((id) => known.has(id)).map((id) => api.get(`/images/${id}`))),
         ]);
         if (token !== this.loadToken) continue; // the filters changed: the reload has them all
-        for (const it of reread) Object.assign(known.get(it.id), { label: it.label, label_name: it.label_name });
+        for (const it of reread) Object.assign(known.get(it.id), { label: it.label, label_name: it.label_name, unmappable: it.unmappable, unmappable_reason: it.unmappable_reason });
         this.all = this.all.concat(added.filter((it) => !known.has(it.id)));
         this.apply();
       }

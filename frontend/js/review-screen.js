@@ -55,7 +55,9 @@ export class ReviewScreen {
     this.showTag();
     const side = h("aside", { class: "review-side", "aria-label": "Review tools" },
       show.card, paint.card, accept.card, buildLegendCard(classes));
-    root.append(toolbar.toolbar, toolbar.reasonsEl,
+    // A photo no model can map says why before anyone waits for its predictions.
+    const unmappable = detail.unmappable ? h("p", { class: "notice", id: "unmappable-reason", role: "status" }, detail.unmappable_reason || "No model can map this photo.") : null;
+    root.append(toolbar.toolbar, toolbar.reasonsEl, unmappable,
       h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
   }
 

@@ -65,6 +65,8 @@ export function outcomeOf(r) {
   const status = String(r.status ?? "stored").toLowerCase();
   if (status === "duplicate") return { state: "duplicate", reason: r.reason || "already in this project", imageId: r.image_id };
   if (status === "rejected") return { state: "rejected", reason: r.reason || "rejected" };
+  // Stored, but no model can map it (too small for the grid): the reason says so.
+  if (r.unmappable_reason) return { state: "stored", reason: r.unmappable_reason, imageId: r.image_id, unmappable: true };
   return { state: "stored", reason: "", imageId: r.image_id };
 }
 
@@ -116,6 +118,7 @@ export function uploadProgress(items, { running, untagged }) {
   const counts = {};
   for (const it of items) counts[it.state] = (counts[it.state] || 0) + 1;
   const tagged = items.filter((it) => it.tagged === "now").length;
+  const unmappable = items.filter((it) => it.state === "stored" && it.unmappable).length;
   const waiting = items.some((it) => it.state === "waiting");
   const finished = items.length && !running && !items.some((it) => ["waiting", "uploading"].includes(it.state));
   return {
@@ -125,7 +128,8 @@ export function uploadProgress(items, { running, untagged }) {
     sent: sendable.filter((it) => [...ANSWERED, "failed"].includes(it.state)).length,
     sendable: sendable.length,
     summary: items.length
-      ? [...Object.entries(counts).map(([k, v]) => `${v} ${k}`), ...(tagged ? [`${tagged} tagged`] : [])].join(" · ")
+      ? [...Object.entries(counts).map(([k, v]) => `${v} ${k}`), ...(tagged ? [`${tagged} tagged`] : []),
+        ...(unmappable ? [`${unmappable} cannot be mapped (too small for the grid; see why below)`] : [])].join(" · ")
       : "",
     canStart: !running && (waiting || untagged > 0),
     canRetry: !running && items.some((it) => it.state === "failed"),
@@ -133,7 +137,7 @@ export function uploadProgress(items, { running, untagged }) {
   };
 }
 
-/** {stored, failed, duplicate, rejected, tagged} of a finished upload (files sent by an earlier try not counted as stored). */
+/** {stored, failed, duplicate, rejected, tagged, unmappable} of a finished upload (files sent by an earlier try not counted as stored). */
 export function uploadOutcome(items) {
   const count = (test) => items.filter(test).length;
   return {
@@ -142,6 +146,7 @@ export function uploadOutcome(items) {
     duplicate: count((it) => it.state === "duplicate"),
     rejected: count((it) => it.state === "rejected"),
     tagged: count((it) => it.tagged === "now"),
+    unmappable: count((it) => it.state === "stored" && it.unmappable && !it.earlier),
   };
 }
 

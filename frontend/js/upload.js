@@ -17,6 +17,7 @@ import { announceImagesChanged } from "./data.js";
 import { pointImportCard } from "./point-import.js";
 import { uiConfig } from "./uiconfig.js";
 import * as us from "./upload-state.js";
+import { unmappableText } from "./unmappable.js";
 import { buildPickers, buildFileList, addFileRow, showItemState, showResumeOffer } from "./upload-view.js";
 
 // Tests may lower the batch size (window.__seagrassUploadBatchFiles) to exercise retries.
@@ -259,8 +260,9 @@ class UploadScreen {
   /** Say how the upload ended: in the strip when the screen was left, and as a toast. */
   reportFinished() {
     const { project, screen } = this;
-    const { stored, failed, duplicate, rejected, tagged } = us.uploadOutcome(this.items);
-    const taggedText = tagged ? `, ${tagged} tagged with their folder's class` : "";
+    const { stored, failed, duplicate, rejected, tagged, unmappable } = us.uploadOutcome(this.items);
+    const taggedText = (tagged ? `, ${tagged} tagged with their folder's class` : "") +
+      (unmappable ? `; ${unmappableText(unmappable)} (the list says why)` : "");
     if (background.has(project.id)) {
       const text = failed
         ? `Upload to ${project.name}: ${failed} file(s) did not reach the server`
@@ -278,7 +280,7 @@ class UploadScreen {
       saved.forget(project.id);
       this.remembered = null;
       // Nothing new stored is not a success to celebrate: say what happened instead.
-      if (stored) toast(`Upload finished: ${stored} stored${taggedText}.`, "ok");
+      if (stored) toast(`Upload finished: ${stored} stored${taggedText}.`, unmappable ? "warn" : "ok");
       else toast(`Upload finished: nothing new stored (${duplicate} already in the project, ${rejected} rejected)${taggedText}.`, tagged ? "" : "warn");
     }
   }
@@ -330,7 +332,7 @@ class UploadScreen {
       for (const it of byId.values()) {
         const name = this.project.classList[it.folderClass].name;
         it.tagged = changed.has(it.imageId) ? "now" : "before";
-        const head = it.state === "duplicate" ? `${it.reason}; ` : "";
+        const head = it.state === "duplicate" || it.unmappable ? `${it.reason}; ` : "";
         it.why.textContent = changed.has(it.imageId) ? `${head}tagged ${name}` : `${head}already tagged`;
       }
     } catch (err) {
@@ -347,7 +349,9 @@ class UploadScreen {
     batch.forEach((it, i) => {
       const outcome = us.outcomeOf(us.outcomeAt(results, i));
       if ("imageId" in outcome) it.imageId = outcome.imageId;
+      it.unmappable = Boolean(outcome.unmappable);
       showItemState(it, outcome.state, outcome.reason);
+      it.row.classList.toggle("unmappable", it.unmappable);
     });
     const meta = res?.metadata;
     if (meta) {

@@ -97,6 +97,7 @@ def test_every_job_kind_succeeds_with_progress(
         "model_version_id": sf_id,
         "predicted": 8,
         "skipped_existing": 0,
+        "cannot_map": 0,
         "failed": [],
     }
     seaclip, _ = run(stack, worker, pid, "train_seaclip", TRAIN)
@@ -128,6 +129,7 @@ def test_every_job_kind_succeeds_with_progress(
         "model_version_id": ensemble.id,
         "predicted": 8,
         "skipped_existing": 0,
+        "cannot_map": 0,
         "failed": [],
     }
     with stack.factory() as session:

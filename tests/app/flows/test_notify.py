@@ -133,6 +133,7 @@ def test_predicted_images_are_announced_with_their_counts(
         "model_version_id": version.id,
         "predicted": len(env.survey.image_ids),
         "skipped_existing": 0,
+        "cannot_map": 0,
         "failed": 0,
     }
 

@@ -60,6 +60,32 @@ test("workflow steps: done ones and the first not done", () => {
   assert.equal(partly.list[3][1], false, "two of three predicted is not every photo");
 });
 
+test("workflow steps leave out photos no model can map, and list them with why", () => {
+  const classes = [{}, {}];
+  const reason = "Too small to map: 1x1 px, but the grid of 5 rows x 8 columns needs at least 8x5 px (a pixel per cell). Upload the full-size photo.";
+  const whole = [img(1, { label: 0 }), img(2, { label: 1 }), img(3, { unmappable: "too_small", unmappable_reason: reason }), img(4, { unmappable: "unreadable" })];
+  const steps = gs.workflowSteps({ pid: 4, whole, versions: [{ status: "active" }], predicted: 2, classes });
+  assert.deepEqual(steps.list.map(([, done]) => done), [true, true, true, true, false, false], "two of two mappable photos tagged and predicted");
+  assert.deepEqual(steps.unmappable, [
+    { id: 3, name: "IMG_3.jpg", reason },
+    { id: 4, name: "IMG_4.jpg", reason: "no model can map it" },
+  ]);
+  const none = gs.workflowSteps({ pid: 4, whole: whole.slice(2), versions: [{ status: "active" }], predicted: 0, classes });
+  assert.equal(none.list[3][1], false, "with nothing mappable, nothing was predicted");
+  assert.equal(gs.workflowSteps({ pid: 4, whole: [], versions: [], predicted: 0, classes }).unmappable.length, 0);
+});
+
+test("a tile of a photo no model can map says so where its confidence would be", () => {
+  const opts = { classes: [{ name: "Dense", colour: "#009E73" }], conf: new Map([[5, 0.9]]), confModel: null, sharedNames: new Set(), total: 40 };
+  const plain = gs.tileFacts(img(5), opts);
+  const tiny = gs.tileFacts(img(5, { unmappable: "too_small", unmappable_reason: "Too small to map: 1x1 px" }), opts);
+  assert.equal(plain.conf, "conf 90%");
+  assert.equal(tiny.conf, "cannot map");
+  assert.equal(tiny.confTitle, "Too small to map: 1x1 px");
+  assert.match(tiny.ariaLabel, /cannot be mapped$/);
+  assert.notEqual(tiny.sig, plain.sig, "a new mark repaints the tile");
+});
+
 test("grid metrics fill the width with tiles at least the minimum wide", () => {
   const m = gs.gridMetrics(1000);
   assert.equal(m.cols, 7);

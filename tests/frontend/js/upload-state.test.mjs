@@ -65,6 +65,9 @@ test("the server's outcome per file: stored, duplicate, rejected, or none (faile
   assert.deepEqual(us.outcomeOf({ status: "duplicate", image_id: 2 }), { state: "duplicate", reason: "already in this project", imageId: 2 });
   assert.deepEqual(us.outcomeOf({ status: "rejected", reason: "too big" }), { state: "rejected", reason: "too big" });
   assert.deepEqual(us.outcomeOf(undefined), { state: "failed", reason: "the server gave no outcome for this file" });
+  // Stored, but too small for the grid: the reason rides along and marks the file.
+  const tiny = "Too small to map: 1x1 px, but the grid of 5 rows x 8 columns needs at least 8x5 px (a pixel per cell). Upload the full-size photo.";
+  assert.deepEqual(us.outcomeOf({ status: "stored", image_id: 4, unmappable_reason: tiny }), { state: "stored", reason: tiny, imageId: 4, unmappable: true });
   const results = [{ index: 1, status: "rejected" }, { status: "stored" }];
   assert.equal(us.outcomeAt(results, 1), results[0], "by the file's position in the request");
   assert.equal(us.outcomeAt([{ status: "stored" }], 0).status, "stored", "else list order");
@@ -118,7 +121,15 @@ test("after an upload: retry what failed, or go on to the gallery once everythin
 
 test("the outcome counts leave out files an earlier try stored", () => {
   const items = [item("stored"), item("stored", { earlier: true }), item("duplicate"), item("rejected"), item("failed"), item("stored", { tagged: "now" })];
-  assert.deepEqual(us.uploadOutcome(items), { stored: 2, failed: 1, duplicate: 1, rejected: 1, tagged: 1 });
+  assert.deepEqual(us.uploadOutcome(items), { stored: 2, failed: 1, duplicate: 1, rejected: 1, tagged: 1, unmappable: 0 });
+});
+
+test("stored photos no model can map are counted apart, in the outcome and the summary", () => {
+  const items = [item("stored"), item("stored", { unmappable: true }), item("stored", { unmappable: true, earlier: true })];
+  assert.equal(us.uploadOutcome(items).unmappable, 1, "an earlier try's file is not counted again");
+  assert.equal(us.uploadOutcome(items).stored, 2);
+  const p = us.uploadProgress(items, { running: false, untagged: 0 });
+  assert.equal(p.summary, "3 stored · 2 cannot be mapped (too small for the grid; see why below)");
 });
 
 test("the CSV line: rows matched by any batch, problems of rows none matched", () => {
