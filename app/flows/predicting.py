@@ -152,9 +152,7 @@ def run_predict(session: Session, job: Job, handle: JobHandle) -> dict[str, Any]
                     prediction = predictor.predict(read(image.sha256), name=str(image.id))
                 except Exception as exc:  # one bad file must not sink the whole job
                     log.warning("predict image %s failed: %s", image.id, exc)
-                    if _mark_unmappable(
-                        session, image, exc, project.grid_rows, project.grid_cols
-                    ):
+                    if _mark_unmappable(session, image, exc, project.grid_rows, project.grid_cols):
                         result["cannot_map"] += 1
                     else:
                         result["failed"].append({"image_id": image.id, "error": str(exc)[:300]})

@@ -154,9 +154,10 @@ export function coverCounts(images, classes) {
 /** What the total cover is a mean of, in words (`counts` from coverCounts). */
 export function coverMeanText({ mapped, withCover }, background) {
   const n = withCover.length;
-  const over = n === mapped.length
-    ? `mean of ${n} image${n === 1 ? "" : "s"}`
-    : `mean of ${n} of ${mapped.length} images (${mapped.length - n} without labelled cells yet)`;
+  const m = mapped.length;
+  const images = (k) => `${k} image${k === 1 ? "" : "s"}`;
+  if (n === 0) return m ? `none of the ${images(m)} has labelled cells yet` : "no photo can be mapped yet";
+  const over = n === m ? `mean of ${images(n)}` : `mean of ${n} of ${images(m)} (${m - n} without labelled cells yet)`;
   return `${over}, all classes but ${background ?? "the background class"}`;
 }
 
@@ -174,7 +175,7 @@ function drawTotals(box, images, classes, serving, pid) {
   box.append(
     ...item("total-cover", "Total seagrass cover", cover == null ? "—" : pct(cover), coverMeanText(counts, classes[0]?.name)),
     ...item("reviewed-share", "Reviewed share", cellsTotal ? pct((100 * cellsReviewed) / cellsTotal) : "—", `${cellsReviewed} of ${cellsTotal} cells checked by a person`),
-    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${counts.mapped.length} images (${cellsLabelled - cellsReviewed} from the model)`),
+    ...item("cell-counts", "Cells", `${cellsLabelled} labelled`, `of ${cellsTotal} in ${counts.mapped.length} image${counts.mapped.length === 1 ? "" : "s"} (${cellsLabelled - cellsReviewed} from the model)`),
     ...item("mean-uncertainty", "Uncertainty", unc.length ? (unc.reduce((a, b) => a + b, 0) / unc.length).toFixed(2) : "—", unc.length ? `mean over ${unc.length} predicted images (0 certain, 1 guessing); per image below` : "no predictions yet"),
     ...item("cover-model", "Model version", serving?.label || "no model yet", serving?.since ? `serving since ${new Date(serving.since).toLocaleDateString()}` : ""),
   );

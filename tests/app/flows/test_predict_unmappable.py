@@ -65,9 +65,9 @@ def _run_predict(env: JobsEnv, params: dict[str, object]) -> Job:
 def test_predict_job_leaves_out_and_marks_what_cannot_be_mapped(
     jobs_env: JobsEnv, tmp_path: Path
 ) -> None:
-    app = jobs_env.api.app
+    app, pid = jobs_env.api.app, jobs_env.survey.project_id
     with app.state.sessionmaker() as session:
-        version = add_model_version(session, app.state.storage, tmp_path, jobs_env.survey.project_id)
+        version = add_model_version(session, app.state.storage, tmp_path, pid)
         version_id = version.id
     whole = io.BytesIO()
     PILImage.new("RGB", (96, 64), (20, 90, 40)).save(whole, format="JPEG", quality=90)

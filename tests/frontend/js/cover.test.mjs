@@ -23,6 +23,8 @@ test("mapped photos without labelled cells yet are named, so the two counts stil
   const counts = coverCounts([row(1, 40), row(2, null), row(3, null)], classes);
   assert.equal(coverMeanText(counts, "Background"), "mean of 1 of 3 images (2 without labelled cells yet), all classes but Background");
   assert.equal(coverMeanText(coverCounts([row(1, 10)], classes), undefined), "mean of 1 image, all classes but the background class");
+  assert.equal(coverMeanText(coverCounts([row(1, null)], classes), "Background"), "none of the 1 image has labelled cells yet");
+  assert.equal(coverMeanText(coverCounts([row(1, null, { cannot_map: "Too small" })], classes), "Background"), "no photo can be mapped yet");
 });
 
 test("the note's count names photos in the plural only when there are several", () => {
