@@ -66,8 +66,7 @@ def test_photos_that_cannot_be_mapped_say_why_everywhere(
     require_axe()
     page, console = sized_page
     width = page.viewport_size["width"]
-    out = Path("/tmp/shots/unpredictable") if Path("/tmp/shots").is_dir() else shots
-    out.mkdir(parents=True, exist_ok=True)
+    out = shots  # SEAGRASS_SCREENSHOTS picks the folder
     sign_in(page, service, EMAIL, PASSWORD)
     project = api(
         page, service, "POST", "/projects",
