@@ -1,5 +1,6 @@
-"""Where a project stands, in counts: images, tagged images, models that answer, images
-they predicted, reviewed cells, and whether a training is under way.
+"""Where a project stands, in counts: images a model can map (and those it cannot),
+tagged images, models that answer, images they predicted, reviewed cells, and whether a
+training is under way.
 
 The browser's one next-step rule (``frontend/js/next-step.js``) reads these, so every
 screen's prompt ("tag the 12 untagged photos", "press Train", "review the patch maps")
@@ -24,7 +25,9 @@ TRAINING_KINDS = [s.name for s in JOB_KINDS.values() if s.trains or s.kind is Jo
 
 
 class ProjectProgress(BaseModel):
+    # Photos a model can map; those it cannot (too small, unreadable) are apart.
     images: int
+    unmappable: int
     tagged: int
     # Models that answer for the project (what serves: one, or an ensemble's members).
     models: int
@@ -38,8 +41,13 @@ class ProjectProgress(BaseModel):
 
 
 def project_progress(session: Session, project_id: int) -> ProjectProgress:
-    in_project = Image.project_id == project_id
+    in_project = (Image.project_id == project_id) & Image.unmappable.is_(None)
     images = session.scalar(select(func.count(Image.id)).where(in_project)) or 0
+    unmappable = session.scalar(
+        select(func.count(Image.id)).where(
+            Image.project_id == project_id, Image.unmappable.is_not(None)
+        )
+    )
     tagged = session.scalar(
         select(func.count(ImageLabel.id))
         .join(Image, Image.id == ImageLabel.image_id)
@@ -69,6 +77,7 @@ def project_progress(session: Session, project_id: int) -> ProjectProgress:
     )
     return ProjectProgress(
         images=images,
+        unmappable=unmappable or 0,
         tagged=tagged or 0,
         models=len(answer.members),
         predicted=predicted or 0,

@@ -68,6 +68,11 @@ export function countText(shown, doneLoading, tagged) {
   return `${plural(shown, "image")}${doneLoading ? "" : " so far…"} · ${tagged} tagged`;
 }
 
+/** The photos no model can map ({id, name, reason}), left out of tagging and prediction. */
+export function unmappablePhotos(whole) {
+  return whole.filter((it) => it.unmappable).map((it) => ({ id: it.id, name: it.original_filename, reason: it.unmappable_reason || "no model can map it" }));
+}
+
 /** {cols, tileW, tileH} of tiles filling `width`. */
 export function gridMetrics(width) {
   const cols = Math.max(1, Math.floor((width + GAP) / (MIN_TILE + GAP)));
@@ -90,8 +95,11 @@ export function tileFacts(it, { classes, conf, confModel, sharedNames, total }) 
   const state = it.review_state || "none";
   // Same-named files from different folders carry their folder, or they look alike.
   const where = it.folder && shared ? `${it.folder}/` : "";
+  // A photo no model can map says so where its confidence would be (why: in its title).
+  const confText = it.unmappable ? "cannot map" : c !== undefined ? `conf ${fmtPct(c)}` : "conf –";
+  const confTitle = it.unmappable ? it.unmappable_reason || "No model can map this photo" : c === undefined ? "No prediction yet" : confModel ? `Confidence of ${confModel.label}` : "";
   return {
-    sig: `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${shared}`,
+    sig: `${it.label}|${it.review_state}|${it.cells_reviewed}|${c}|${it.site}|${shared}|${it.unmappable}`,
     label,
     badgeClass: `badge ${state === "reviewed" ? "ok" : state === "partly" ? "warn" : "neutral"}`,
     badgeTitle: `${REVIEW_LABEL[state]}: ${it.cells_reviewed} of ${plural(total, "cell")}`,
@@ -99,9 +107,9 @@ export function tileFacts(it, { classes, conf, confModel, sharedNames, total }) 
     name: `${where}${it.original_filename}`,
     nameTitle: it.folder ? `${it.folder}/${it.original_filename}` : it.original_filename,
     // Short either way: narrow tiles keep the site name readable beside it.
-    conf: c !== undefined ? `conf ${fmtPct(c)}` : "conf –",
-    confTitle: c === undefined ? "No prediction yet" : confModel ? `Confidence of ${confModel.label}` : "",
-    ariaLabel: `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}`,
+    conf: confText,
+    confTitle,
+    ariaLabel: `${where}${it.original_filename}, ${label ? `tagged ${label.name}` : "untagged"}, ${REVIEW_LABEL[state]}${it.unmappable ? ", cannot be mapped" : ""}`,
   };
 }
 

@@ -13,6 +13,7 @@ import { VirtualGrid } from "./gallery-grid.js";
 import { buildFilters, buildBulkBar, drawSteps } from "./gallery-panel.js";
 import { workflowSteps } from "./next-step.js";
 import { readNextStep, tagKeys } from "./next-step-view.js";
+import { unmappableNote } from "./unmappable.js";
 
 export async function render(root, ctx) {
   const screen = new GalleryScreen(root, ctx.project);
@@ -64,6 +65,7 @@ class GalleryScreen {
     const emptyEl = h("div", { class: "empty", hidden: true });
     const steps = h("ol", { class: "steps", "aria-label": "Survey workflow" });
     const nextText = h("p", { class: "small next-step", id: "gallery-next", "aria-live": "polite" });
+    const unmappableBox = h("div", { id: "gallery-unmappable" });
     // Legend: the classes and their keys.
     const legend = h("div", { class: "legend" },
       ...classes.map((c) => h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), c.index < 9 ? `${c.index + 1} · ${c.name}` : c.name)));
@@ -86,9 +88,10 @@ class GalleryScreen {
         reviewLink, nextLink),
       steps,
       nextText,
+      unmappableBox,
       h("div", { class: "gallery-layout" }, filters.panel, h("div", {}, bulk.bulk, h("div", { class: "gallery-meta" }, legend, servingLine), emptyEl, scroller)),
     );
-    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, servingLine, nextLink, nextText, reviewLink };
+    this.ui = { ...filters, ...bulk, inner, scroller, emptyEl, steps, unmappableBox, servingLine, nextLink, nextText, reviewLink };
   }
 
   /** Where the project stands, whatever the filter shows, and the button to what comes next. */
@@ -106,6 +109,16 @@ class GalleryScreen {
     nextLink.hidden = reviewing || next.href.endsWith("/gallery");
     nextLink.textContent = next.action;
     nextLink.href = next.href;
+    await this.drawUnmappable();
+  }
+
+  /** The photos no model can map, each with why; kept open across redraws once opened. */
+  async drawUnmappable() {
+    const whole = gs.hasFilter(this.filters) ? await loadImages(this.project.id).catch(() => this.all) : this.all;
+    const open = this.ui.unmappableBox.querySelector("details")?.open;
+    const note = unmappableNote(gs.unmappablePhotos(whole), this.project.id, "unmappable-note");
+    if (note) note.open = Boolean(open);
+    clear(this.ui.unmappableBox).append(...(note ? [note] : []));
   }
 
   // ---------- data
@@ -140,7 +153,7 @@ class GalleryScreen {
           Promise.all([...batch].filter((id) => known.has(id)).map((id) => api.get(`/images/${id}`))),
         ]);
         if (token !== this.loadToken) continue; // the filters changed: the reload has them all
-        for (const it of reread) Object.assign(known.get(it.id), { label: it.label, label_name: it.label_name });
+        for (const it of reread) Object.assign(known.get(it.id), { label: it.label, label_name: it.label_name, unmappable: it.unmappable, unmappable_reason: it.unmappable_reason });
         this.all = this.all.concat(added.filter((it) => !known.has(it.id)));
         this.apply();
       }

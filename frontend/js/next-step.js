@@ -8,13 +8,17 @@ export const STEP_KEYS = ["upload", "tag", "train", "predict", "review", "cover"
 const plural = (n, one, many = `${one}s`) => `${n} ${n === 1 ? one : many}`;
 
 /**
- * {key, text, action, href} of the step that comes next for `p` ({images, tagged,
- * models, predicted, reviewed_cells, training}); `keys`: how many classes have a tag key.
+ * {key, text, action, href} of the step that comes next for `p` ({images, unmappable,
+ * tagged, models, predicted, reviewed_cells, training}; `images` counts only the photos a
+ * model can map); `keys`: how many classes have a tag key.
  * Photos without a tag block nothing once a model exists: it predicts them.
  */
 export function nextStep(p, { pid, keys = 9 }) {
   const at = (screen) => `#/p/${pid}/${screen}`;
   const untagged = p.images - p.tagged;
+  if (p.images === 0 && p.unmappable > 0) {
+    return { key: "upload", text: `No model can map the ${plural(p.unmappable, "photo")} uploaded so far (the gallery says why): upload full-size photos.`, action: "Upload photos", href: at("upload") };
+  }
   if (p.images === 0) {
     return { key: "upload", text: "Upload your survey photos: a folder with one subfolder per class arrives tagged.", action: "Upload photos", href: at("upload") };
   }

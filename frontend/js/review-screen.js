@@ -57,7 +57,9 @@ export class ReviewScreen {
       show.card, paint.card, accept.card, buildLegendCard(classes));
     this.ui = { ...stage, ...toolbar, ...show, ...paint, ...accept, side, paintCard: paint.card };
     this.showTag();
-    root.append(toolbar.toolbar, toolbar.reasonsEl,
+    // A photo no model can map says why before anyone waits for its predictions.
+    const unmappable = detail.unmappable ? h("p", { class: "notice", id: "unmappable-reason", role: "status" }, detail.unmappable_reason || "No model can map this photo.") : null;
+    root.append(toolbar.toolbar, toolbar.reasonsEl, unmappable,
       h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
   }
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from app.images.models import Image
-from app.labels.models import PatchLabel
+from app.labels.models import ImageLabel, PatchLabel
 from app.predictions.models import Prediction
 from tests.app.conftest import JobsEnv, assert_problem
 from tests.support.factories import COLS, ROWS, add_model_version
@@ -19,6 +19,7 @@ def test_progress_counts_what_the_project_holds(jobs_env: JobsEnv, tmp_path: Pat
     assert first.status_code == 200, first.text
     assert first.json() == {
         "images": 4,
+        "unmappable": 0,
         "tagged": 4,
         "models": 0,
         "predicted": 0,
@@ -60,11 +61,27 @@ def test_progress_counts_what_the_project_holds(jobs_env: JobsEnv, tmp_path: Pat
                 mime="image/png",
             )
         )
+        # A tagged photo too small for the grid: neither an image to map nor a tag.
+        tiny = Image(
+            project_id=pid,
+            sha256="e" * 64,
+            original_filename="tiny.png",
+            width=1,
+            height=1,
+            size_bytes=1,
+            mime="image/png",
+            unmappable="too_small",
+            unmappable_reason="Too small to map: 1x1 px",
+        )
+        session.add(tiny)
+        session.flush()
+        session.add(ImageLabel(image_id=tiny.id, label=1))
         session.commit()
     started = client.post(f"{base}/train", headers=owner)
     assert started.status_code == 202, started.text
     assert client.get(f"{base}/progress", headers=owner).json() == {
         "images": 5,
+        "unmappable": 1,
         "tagged": 4,
         "models": 1,
         "predicted": 2,

@@ -43,6 +43,27 @@ test("the count line says how many show, whether more are loading, and how many 
   assert.equal(gs.countText(12, false, 3), "12 images so far… · 3 tagged");
 });
 
+test("the photos no model can map are listed with why", () => {
+  const reason = "Too small to map: 1x1 px, but the grid of 5 rows x 8 columns needs at least 8x5 px (a pixel per cell). Upload the full-size photo.";
+  const whole = [img(1, { label: 0 }), img(3, { unmappable: "too_small", unmappable_reason: reason }), img(4, { unmappable: "unreadable" })];
+  assert.deepEqual(gs.unmappablePhotos(whole), [
+    { id: 3, name: "IMG_3.jpg", reason },
+    { id: 4, name: "IMG_4.jpg", reason: "no model can map it" },
+  ]);
+  assert.deepEqual(gs.unmappablePhotos([]), []);
+});
+
+test("a tile of a photo no model can map says so where its confidence would be", () => {
+  const opts = { classes: [{ name: "Dense", colour: "#009E73" }], conf: new Map([[5, 0.9]]), confModel: null, sharedNames: new Set(), total: 40 };
+  const plain = gs.tileFacts(img(5), opts);
+  const tiny = gs.tileFacts(img(5, { unmappable: "too_small", unmappable_reason: "Too small to map: 1x1 px" }), opts);
+  assert.equal(plain.conf, "conf 90%");
+  assert.equal(tiny.conf, "cannot map");
+  assert.equal(tiny.confTitle, "Too small to map: 1x1 px");
+  assert.match(tiny.ariaLabel, /cannot be mapped$/);
+  assert.notEqual(tiny.sig, plain.sig, "a new mark repaints the tile");
+});
+
 test("grid metrics fill the width with tiles at least the minimum wide", () => {
   const m = gs.gridMetrics(1000);
   assert.equal(m.cols, 7);

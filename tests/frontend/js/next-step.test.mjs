@@ -81,3 +81,12 @@ test("the step bar: done ones ticked, the next step current", () => {
     assert.equal(STEP_KEYS[bar.current], nextStep(counts, { pid: 4, keys: 3 }).key, "one rule for both");
   }
 });
+
+test("photos no model can map count for nothing: with only those, upload full-size ones", () => {
+  const p = { images: 0, unmappable: 2, tagged: 0, models: 0, predicted: 0, reviewed_cells: 0, training: false };
+  const next = nextStep(p, { pid: 3 });
+  assert.equal(next.key, "upload");
+  assert.match(next.text, /No model can map the 2 photos/);
+  const mapped = { ...p, images: 2, tagged: 2, models: 1, predicted: 2 };
+  assert.equal(nextStep(mapped, { pid: 3 }).key, "review", "two of two mappable photos predicted");
+});
