@@ -25,6 +25,7 @@ too. Everything is seeded; nothing here knows about the web service.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -302,7 +303,7 @@ def cover_class(percent: float, bounds: Sequence[float] = DEFAULT_COVER_CLASSES)
         raise SeagrassError("cover classes need at least two bounds")
     if not bounds[0] <= percent <= bounds[-1]:
         raise SeagrassError(f"{percent} is outside {bounds[0]}..{bounds[-1]} %")
-    for low, high in zip(bounds, bounds[1:], strict=False):
+    for low, high in itertools.pairwise(bounds):
         if percent <= high:
             return f"{low:g}-{high:g}"
     return f"{bounds[-2]:g}-{bounds[-1]:g}"
