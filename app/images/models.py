@@ -1,13 +1,37 @@
-"""Survey images: one row per uploaded file per project, keyed by content hash."""
+"""Survey images: one row per uploaded file per project, keyed by content hash, and the
+surveys (visits) images belong to."""
 
 from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import BigInteger, Float, ForeignKey, Index, Integer, String, UniqueConstraint
+from sqlalchemy import (
+    BigInteger,
+    Date,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    UniqueConstraint,
+)
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db import Base, UTCDateTime, utcnow
+
+
+class Survey(Base):
+    """One visit of a project's sites: named (often by its date), dated when known."""
+
+    __tablename__ = "surveys"
+    __table_args__ = (UniqueConstraint("project_id", "name"), {"sqlite_autoincrement": True})
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    project_id: Mapped[int] = mapped_column(ForeignKey("projects.id", ondelete="CASCADE"))
+    name: Mapped[str] = mapped_column(String(200))
+    # The day of the visit; None for a named visit nobody dated (trends order those last).
+    date: Mapped[dt.date | None] = mapped_column(Date, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
 
 class Image(Base):
@@ -18,6 +42,7 @@ class Image(Base):
         Index("ix_images_project_id_id", "project_id", "id"),
         Index("ix_images_project_id_site", "project_id", "site"),
         Index("ix_images_project_id_original_filename", "project_id", "original_filename"),
+        Index("ix_images_survey_id", "survey_id"),
         {"sqlite_autoincrement": True},
     )
 
@@ -38,6 +63,11 @@ class Image(Base):
     longitude: Mapped[float | None] = mapped_column(Float, nullable=True)
     depth: Mapped[float | None] = mapped_column(Float, nullable=True)
     taken_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    survey_id: Mapped[int | None] = mapped_column(
+        ForeignKey("surveys.id", ondelete="SET NULL"), nullable=True
+    )
+    # The transect within the site and survey (a line the diver swam), when there is one.
+    transect: Mapped[str | None] = mapped_column(String(200), nullable=True)
     uploaded_by: Mapped[int | None] = mapped_column(
         ForeignKey("users.id", ondelete="SET NULL"), nullable=True
     )

@@ -43,6 +43,10 @@ class Project(Base):
     # Reviewers may mark cells "Unclassified" (hidden by a fish or the frame): such cells
     # are kept out of training data, metrics and cover, and cover reports their share.
     unclassified_cells: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    # Report cover classes (0-5, 5-25, 25-50, 50-75, 75-100 %) beside percent cover.
+    cover_classes: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    # Named groups of classes that cover is also reported for: {"Seagrass": ["Ferny", ...]}.
+    class_groups: Mapped[dict[str, list[str]] | None] = mapped_column(JSON, nullable=True)
     created_by: Mapped[int | None] = mapped_column(
         ForeignKey("users.id", ondelete="SET NULL"), nullable=True
     )

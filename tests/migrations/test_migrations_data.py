@@ -240,6 +240,15 @@ def _seed_point_imports(c: Connection, ids: Ids) -> None:
     add(c, "patch_labels", image_id=image, row=0, col=0, label=2, point_import_id=record)
 
 
+def _seed_surveys(c: Connection, ids: Ids) -> None:
+    """0014: a dated survey, a photo on a transect of it, and a project's cover groups."""
+    survey = add(c, "surveys", project_id=ids["project"], name="2026-03 visit", date=WHEN.date())
+    image = {"sha256": "6" * 64, "width": 8, "height": 8, "size_bytes": 1, "transect": "T1"}
+    add(c, "images", project_id=ids["project"], survey_id=survey, **image)
+    groups = {"Seagrass": ["Ferny", "Strappy"]}
+    add(c, "projects", name="Grouped", classes=[], prompts={}, cover_classes=True, class_groups=groups)
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -270,6 +279,7 @@ STEPS: dict[str, Step] = {
     "0012_point_imports": Step(seed=_seed_point_imports),
     # The table rebuilds: the generic check that every row survives covers them.
     "0013_ids_never_reused": Step(),
+    "0014_surveys": Step(seed=_seed_surveys),
 }
 
 
@@ -369,7 +379,7 @@ def test_upgrades_keep_every_row_step_by_step(empty_database: str) -> None:
     rows = _rows(empty_database)
     assert migrate.current_revision(empty_database) == migrate.head_revision()
     assert {t for t, r in rows.items() if not r} == set(), "every table holds seeded rows"
-    assert len(rows["images"]) == 6 and ids["model"] in {r["id"] for r in rows["model_versions"]}
+    assert len(rows["images"]) == 7 and ids["model"] in {r["id"] for r in rows["model_versions"]}
 
 
 def test_downgrades_step_back_keeping_the_rows_of_surviving_tables(empty_database: str) -> None:
