@@ -14,6 +14,7 @@ from fastapi import APIRouter
 from app.auth import views as auth
 from app.exports import views as exports
 from app.flows import views as flows
+from app.images import survey_views as surveys
 from app.images import views as images
 from app.imports import point_views as point_imports
 from app.imports import views as imports
@@ -33,6 +34,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     auth.router,
     projects.router,
     images.router,
+    surveys.router,
     labels.router,
     installation.router,
     imports.router,

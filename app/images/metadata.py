@@ -1,8 +1,11 @@
-"""The metadata CSV sent beside uploaded images: site, position, depth and time per file.
+"""The metadata CSV sent beside uploaded images: site, survey, transect, position, depth
+and time per file.
 
 Rows are matched to images by file name (the request's own files first, then a
 single earlier image of that name in the project); each row that cannot be applied
-is reported with its line and reason, and the rest are applied.
+is reported with its line and reason, and the rest are applied. A row is applied whole
+or not at all: every value is checked (a site spelt like a known one, a malformed date,
+a survey dated otherwise) before anything of it is stored.
 """
 
 from __future__ import annotations
@@ -17,13 +20,24 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from app.images import surveys
 from app.images.filenames import sanitise_filename
 from app.images.models import Image
 from app.images.schemas import FileOutcome, MetadataProblem, MetadataReport
 from app.multipart import BodyRefused
 
 MAX_METADATA_BYTES = 10 * 1024 * 1024
-METADATA_COLUMNS = ("filename", "site", "latitude", "longitude", "depth", "taken_at")
+METADATA_COLUMNS = (
+    "filename",
+    "site",
+    "survey",
+    "survey_date",
+    "transect",
+    "latitude",
+    "longitude",
+    "depth",
+    "taken_at",
+)
 
 
 class MetadataSink:
@@ -86,6 +100,7 @@ def apply_metadata(
     rows = 0
     matched: list[int] = []
     seen: set[str] = set()
+    sites = surveys.site_spellings(session, project_id)
     for line, raw in parsed:
         rows += 1
         row = {columns[k]: (v or "").strip() for k, v in raw.items() if k in columns}
@@ -106,14 +121,30 @@ def apply_metadata(
             continue
         try:
             values = parse_metadata_row(row)
+            if "site" in values:
+                surveys.check_site(values["site"], sites)
+            _place_in_survey(session, project_id, values)
         except ValueError as exc:
             problems.append(MetadataProblem(line=line, filename=filename, problem=str(exc)))
             continue
         for key, value in values.items():
             setattr(image, key, value)
+        if "site" in values:
+            sites.setdefault(surveys.fold(values["site"]), values["site"])
         matched.append(line)
     session.commit()
     return MetadataReport(rows=rows, matched=len(matched), matched_lines=matched, problems=problems)
+
+
+def _place_in_survey(session: Session, project_id: int, values: dict[str, Any]) -> None:
+    """Turn a row's survey name and date into its survey id (the survey made when new,
+    named by its date when only the date is given); the last check of a row, so a
+    refused row makes no survey."""
+    name = values.pop("survey", None)
+    day = values.pop("survey_date", None)
+    if name is None and day is None:
+        return
+    values["survey_id"] = surveys.survey_named(session, project_id, name or day.isoformat(), day).id
 
 
 def _match(
@@ -146,10 +177,11 @@ def parse_metadata_row(row: dict[str, str]) -> dict[str, Any]:
     values: dict[str, Any] = {}
     if any("\x00" in value for value in row.values()):
         raise ValueError("contains a NUL byte")
-    if row.get("site"):
-        if len(row["site"]) > 200:
-            raise ValueError("site is longer than 200 characters")
-        values["site"] = row["site"]
+    for key in ("site", "survey", "transect"):
+        if row.get(key):
+            values[key] = surveys.clean_name(row[key], key)
+    if row.get("survey_date"):
+        values["survey_date"] = surveys.parse_day(row["survey_date"])
     if row.get("latitude"):
         values["latitude"] = _number(row["latitude"], "latitude", -90, 90)
     if row.get("longitude"):

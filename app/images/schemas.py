@@ -30,6 +30,10 @@ class ImageRead(BaseModel):
     longitude: float | None
     depth: float | None
     taken_at: dt.datetime | None
+    survey_id: int | None = None
+    # The survey's name (its id is survey_id).
+    survey: str | None = None
+    transect: str | None = None
     uploaded_by: int | None
     created_at: dt.datetime
     labels_version: int
@@ -59,6 +63,9 @@ class ImageUpdate(BaseModel):
     longitude: float | None = Field(default=None, ge=-180, le=180)
     depth: float | None = Field(default=None, ge=-12000, le=12000)
     taken_at: dt.datetime | None = None
+    # A survey by name, made when the project has none of that name; null clears.
+    survey: str | None = Field(default=None, max_length=200)
+    transect: str | None = Field(default=None, max_length=200)
 
 
 class ImageBulkUpdate(ImageUpdate):
@@ -99,3 +106,47 @@ class MetadataReport(BaseModel):
 class UploadResult(BaseModel):
     files: list[FileOutcome]
     metadata: MetadataReport | None = None
+
+
+class SiteRead(BaseModel):
+    # None: the images that have no site.
+    name: str | None
+    images: int
+    surveys: int
+    transects: int
+
+
+class SiteRename(BaseModel):
+    """Give every image of site ``name`` the site ``new_name`` (null: no site)."""
+
+    name: str = Field(min_length=1, max_length=200)
+    new_name: str | None = Field(max_length=200)
+
+
+class SiteRenamed(BaseModel):
+    updated: int
+
+
+class SurveyRead(BaseModel):
+    id: int
+    name: str
+    # None: a named visit nobody dated yet.
+    date: dt.date | None
+    images: int
+
+
+class SurveyCreate(BaseModel):
+    name: str = Field(min_length=1, max_length=200)
+    date: dt.date | None = None
+
+
+class SurveyUpdate(BaseModel):
+    name: str | None = Field(default=None, min_length=1, max_length=200)
+    date: dt.date | None = None
+
+
+class SurveysByDate(BaseModel):
+    """Images without a survey put in the survey of the day they were taken."""
+
+    moved: int
+    surveys: list[SurveyRead]

@@ -11,7 +11,8 @@ from sqlalchemy.orm import Session
 
 from app.auth.deps import ProjectAccess, check_project
 from app.auth.models import Role, User
-from app.images.models import Image
+from app.images import surveys
+from app.images.models import Image, Survey
 from app.images.schemas import (
     ImageBulkUpdate,
     ImageDetail,
@@ -50,6 +51,7 @@ class ImageFilters:
     unlabelled: bool | None = None
     review: ReviewState | None = None
     site: str | None = None
+    survey_id: int | None = None
     filename: str | None = None
     has_prediction: bool | None = None
     uncertainty_min: float | None = None
@@ -79,8 +81,11 @@ _LISTED_COLUMNS = tuple(
 def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
     cells = _cells_count().label("cells_reviewed")
     query = (
-        select(*_LISTED_COLUMNS, ImageLabel.label.label("label"), cells)
+        select(
+            *_LISTED_COLUMNS, ImageLabel.label.label("label"), cells, Survey.name.label("survey")
+        )
         .outerjoin(ImageLabel, ImageLabel.image_id == Image.id)
+        .outerjoin(Survey, Survey.id == Image.survey_id)
         .where(Image.project_id == project.id)
     )
     # Every value is a bound parameter: nothing from the request is spliced into SQL.
@@ -92,6 +97,8 @@ def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
         query = query.where(ImageLabel.id.is_not(None))
     if filters.site is not None:
         query = query.where(Image.site == filters.site)
+    if filters.survey_id is not None:
+        query = query.where(Image.survey_id == filters.survey_id)
     if filters.filename:
         pattern = f"%{_escape_like(filters.filename)}%"
         query = query.where(Image.original_filename.like(pattern, escape="\\"))
@@ -173,6 +180,7 @@ def image_detail(session: Session, project: Project, image: Image) -> ImageDetai
         .order_by(PatchLabel.row, PatchLabel.col)
     ).all()
     base = _read(project, image, label_row.label if label_row else None, len(cells))
+    base.survey = surveys.survey_names(session, [image.survey_id]).get(image.survey_id or -1)
     return ImageDetail(
         **base.model_dump(),
         grid_rows=project.grid_rows,
@@ -183,8 +191,32 @@ def image_detail(session: Session, project: Project, image: Image) -> ImageDetai
     )
 
 
+def _metadata_values(session: Session, project_id: int, body: ImageUpdate) -> dict[str, Any]:
+    """The columns an edit sets: a survey named is looked up (or made), names are
+    checked; 422 says what is wrong."""
+    values = body.model_dump(exclude_unset=True, exclude={"image_ids"})
+    try:
+        for key in ("site", "transect"):
+            if values.get(key) is not None:
+                values[key] = surveys.clean_name(values[key], key)
+        if values.get("site") is not None:
+            surveys.check_site(values["site"], surveys.site_spellings(session, project_id))
+        if "survey" in values:
+            name = values.pop("survey")
+            values["survey_id"] = (
+                None
+                if name is None
+                else surveys.survey_named(
+                    session, project_id, surveys.clean_name(name, "survey")
+                ).id
+            )
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from None
+    return values
+
+
 def update_image(session: Session, image: Image, body: ImageUpdate) -> Image:
-    for key, value in body.model_dump(exclude_unset=True).items():
+    for key, value in _metadata_values(session, image.project_id, body).items():
         setattr(image, key, value)
     session.flush()
     return image
@@ -201,9 +233,9 @@ def update_images(session: Session, project: Project, body: ImageBulkUpdate) -> 
     if missing:
         shown = ", ".join(str(i) for i in missing[:20])
         raise HTTPException(404, f"images not found in this project: {shown}")
-    values = body.model_dump(exclude_unset=True, exclude={"image_ids"})
-    if not values:
+    if not body.model_dump(exclude_unset=True, exclude={"image_ids"}):
         raise HTTPException(422, f"give at least one of {', '.join(ImageUpdate.model_fields)}")
+    values = _metadata_values(session, project.id, body)
     for image in images:
         for key, value in values.items():
             setattr(image, key, value)

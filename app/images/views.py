@@ -132,6 +132,7 @@ def list_images(
     ),
     review: ReviewState | None = Query(None, description="patch review state"),
     site: str | None = Query(None, max_length=200),
+    survey_id: int | None = Query(None, ge=0, le=MAX_DB_ID, description="only this survey's"),
     filename: str | None = Query(None, max_length=255, description="substring of the file name"),
     has_prediction: bool | None = None,
     uncertainty_min: float | None = Query(None, ge=0, le=1),
@@ -144,6 +145,7 @@ def list_images(
         unlabelled=unlabelled,
         review=review,
         site=site,
+        survey_id=survey_id,
         filename=filename,
         has_prediction=has_prediction,
         uncertainty_min=uncertainty_min,
@@ -154,7 +156,7 @@ def list_images(
 
 @router.patch(
     "/projects/{project_id}/images",
-    summary="Set site, position, depth or time on many images at once",
+    summary="Set the metadata of many images at once (the columns of a metadata CSV)",
 )
 def update_images(
     body: ImageBulkUpdate, access: AnnotatorAccess, session: SessionDep
