@@ -12,6 +12,7 @@ import functools
 from fastapi import APIRouter
 
 from app.auth import views as auth
+from app.cover import views as cover
 from app.exports import views as exports
 from app.flows import views as flows
 from app.images import survey_views as surveys
@@ -40,6 +41,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     imports.router,
     point_imports.router,
     exports.router,
+    cover.router,
     modelversions.router,
     predictions.router,
     jobs.router,

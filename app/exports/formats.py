@@ -65,6 +65,9 @@ class ExportPrediction:
 
     model_version: str
     probs: Sequence[Sequence[float]]
+    # True when the image was in the model's training set: its reviewed cells then say
+    # nothing honest about the model's errors, so cover correction leaves them out.
+    trained_on: bool = False
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,9 @@ class ExportImage:
     depth: float | None = None
     taken_at: dt.datetime | None = None
     image_label: int | None = None
+    survey: str | None = None
+    survey_date: dt.date | None = None
+    transect: str | None = None
 
 
 @dataclass(frozen=True)

@@ -24,11 +24,12 @@ from app.exports.formats import (
     ImageRecord,
     ReviewedCell,
 )
-from app.images.models import Image
+from app.images.models import Image, Survey
 from app.labels.models import ImageLabel, PatchLabel
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.serving.service import ServingError, members_of
 
 BATCH_SIZE = 500
 
@@ -62,6 +63,18 @@ def _flatten(probs: Sequence[Any], rows: int, cols: int) -> list[list[float]] | 
         return None
 
 
+def _trained_on(session: Session, version: ModelVersion) -> frozenset[int]:
+    """Ids of the images any of the version's models was trained on."""
+    ids: set[int] = set()
+    try:
+        members = members_of(session, version)
+    except ServingError:  # an ensemble with a deleted member: its own list is all we know
+        members = [version]
+    for member in members:
+        ids.update(int(row[0]) for row in (member.training_set or {}).get("images", []))
+    return frozenset(ids)
+
+
 def iter_records(
     session: Session,
     project: ExportProject,
@@ -76,6 +89,10 @@ def iter_records(
         v.id: v
         for v in session.scalars(select(ModelVersion).where(ModelVersion.project_id == project.id))
     }
+    surveys = {
+        s.id: s for s in session.scalars(select(Survey).where(Survey.project_id == project.id))
+    }
+    trained: dict[int, frozenset[int]] = {}
     last_id = 0
     while True:
         images = list(
@@ -118,17 +135,21 @@ def iter_records(
             ):
                 chosen[prediction.image_id] = prediction
         for image in images:
+            survey = surveys.get(image.survey_id) if image.survey_id is not None else None
             best = chosen.get(image.id)
             export_prediction = None
             if best is not None:
                 flat = _flatten(best.probs, project.rows, project.cols)
                 version = versions.get(best.model_version_id)
                 if flat is not None:
+                    if version is not None and version.id not in trained:
+                        trained[version.id] = _trained_on(session, version)
                     export_prediction = ExportPrediction(
                         model_version=model_version_name(version)
                         if version is not None
                         else str(best.model_version_id),
                         probs=flat,
+                        trained_on=version is not None and image.id in trained[version.id],
                     )
             yield ImageRecord(
                 image=ExportImage(
@@ -142,6 +163,9 @@ def iter_records(
                     depth=image.depth,
                     taken_at=image.taken_at,
                     image_label=image_labels.get(image.id),
+                    survey=survey.name if survey is not None else None,
+                    survey_date=survey.date if survey is not None else None,
+                    transect=image.transect,
                 ),
                 reviewed=reviewed.get(image.id, {}),
                 prediction=export_prediction,

@@ -1,4 +1,4 @@
-// Site, position, depth and time of one image or many, edited from the gallery. For many
+// Site, survey, transect, position, depth and time of one image or many, edited from the gallery. For many
 // images an empty field leaves each image's value as it is.
 
 import { api } from "./api.js";
@@ -6,6 +6,8 @@ import { h, dialog, toast } from "./ui.js";
 
 const FIELDS = [
   ["site", "Site", { type: "text", maxlength: 200 }],
+  ["survey", "Survey (a visit: its date, 2026-03-14, or a name)", { type: "text", maxlength: 200 }],
+  ["transect", "Transect", { type: "text", maxlength: 200 }],
   ["latitude", "Latitude (°, −90 to 90)", { type: "number", step: "any", min: -90, max: 90 }],
   ["longitude", "Longitude (°, −180 to 180)", { type: "number", step: "any", min: -180, max: 180 }],
   ["depth", "Depth (m)", { type: "number", step: "any", min: -12000, max: 12000 }],

@@ -1,0 +1,123 @@
+"""The cover report and survey difference through the HTTP API, on both databases."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+import pytest
+
+from app.images.models import Image, Survey
+from app.labels.models import PatchLabel
+from app.modelversions.models import ModelVersion
+from app.predictions.models import Prediction
+from tests.app.conftest import Api, assert_problem
+
+
+@pytest.fixture
+def bay(api: Api) -> dict[str, Any]:
+    """Two sites x two surveys of 2 x 2-cell images, predicted; one image per site and
+    survey also reviewed (the model called its Ferny cells Background)."""
+    owner = api.user("owner@example.org")
+    pid = api.project(owner, grid_rows=2, grid_cols=2)["id"]
+    with api.app.state.sessionmaker() as session:
+        version = ModelVersion(project_id=pid, kind="seafeats", status="active")
+        march = Survey(project_id=pid, name="March", date=dt.date(2026, 3, 1))
+        sept = Survey(project_id=pid, name="Sept", date=dt.date(2026, 9, 1))
+        session.add_all([version, march, sept])
+        session.flush()
+        n = 0
+        for site in ("North", "South"):
+            for survey, ferny in ((march, 1), (sept, 3)):
+                for i in range(5):
+                    n += 1
+                    image = Image(
+                        project_id=pid,
+                        sha256=f"{n:064x}",
+                        original_filename=f"{site}-{survey.name}-{i}.jpg",
+                        width=40,
+                        height=40,
+                        size_bytes=1,
+                        mime="image/jpeg",
+                        site=site,
+                        survey_id=survey.id,
+                        transect=None,
+                    )
+                    session.add(image)
+                    session.flush()
+                    # The truth: `ferny` of the 4 cells are Ferny; the model says Background.
+                    true = [1] * ferny + [0] * (4 - ferny)
+                    said = [0] * 4 if i % 2 == 0 else true
+                    probs = [[[0.9 if k == said[r * 2 + c] else 0.1 / 3 for k in range(4)]
+                              for c in range(2)] for r in range(2)]  # fmt: skip
+                    session.add(
+                        Prediction(
+                            image_id=image.id,
+                            model_version_id=version.id,
+                            rows=2,
+                            cols=2,
+                            probs=probs,
+                            labels=[[0, 0], [0, 0]],
+                            uncertainty=0.1,
+                            margin=0.8,
+                        )
+                    )
+                    if i < 2:
+                        for k in range(4):
+                            session.add(PatchLabel(image_id=image.id, row=k // 2, col=k % 2,
+                                                   label=true[k]))  # fmt: skip
+        session.commit()
+    return {"owner": owner, "pid": pid}
+
+
+def test_cover_report_levels_with_raw_and_corrected(api: Api, bay: dict[str, Any]) -> None:
+    owner, pid = bay["owner"], bay["pid"]
+    out = api.client.get(f"/api/v1/projects/{pid}/cover", headers=owner)
+    assert out.status_code == 200, out.text
+    body = out.json()
+    assert body["classes"] == ["Background", "Ferny", "Rounded", "Strappy"]
+    assert body["correction"]["cells"] == 2 * 2 * 2 * 4
+    assert body["correction"]["uncorrected_classes"] == ["Rounded", "Strappy"]
+    levels = {(lv["level"], lv["site"], lv["survey"]): lv for lv in body["levels"]}
+    north_march = levels[("site_survey", "North", "March")]
+    assert north_march["images"] == 5 and north_march["cells"] == 20
+    assert north_march["cells_reviewed"] == 8 and north_march["unit"] == "image"
+    raw = north_march["raw"]["Ferny"]
+    assert raw["low"] is not None and raw["low"] <= raw["mean"] <= raw["high"]
+    # Reviewed images are known; predicted ones miss Ferny half of the time.
+    assert raw["mean"] < 25.0
+    assert north_march["corrected"]["Rounded"] is None
+    project = levels[("project", None, None)]
+    assert project["images"] == 20
+    assert [lv["survey"] for lv in body["levels"] if lv["level"] == "survey"] == ["March", "Sept"]
+    only = api.client.get(f"/api/v1/projects/{pid}/cover?levels=image", headers=owner).json()
+    assert {lv["level"] for lv in only["levels"]} == {"image"} and len(only["levels"]) == 20
+
+
+def test_survey_difference_api(api: Api, bay: dict[str, Any]) -> None:
+    owner, pid = bay["owner"], bay["pid"]
+    url = f"/api/v1/projects/{pid}/cover/difference"
+    out = api.client.get(url, params={"site": "North", "first": "March", "second": "Sept"},
+                         headers=owner)  # fmt: skip
+    assert out.status_code == 200, out.text
+    change = out.json()["raw"]["Ferny"]
+    assert change["change"] > 0 and change["low"] <= change["change"] <= change["high"]
+    missing = api.client.get(url, params={"site": "Nowhere", "first": "March", "second": "Sept"},
+                             headers=owner)  # fmt: skip
+    assert_problem(missing, 404)
+    same = api.client.get(url, params={"site": "North", "first": "March", "second": "March"},
+                          headers=owner)  # fmt: skip
+    assert_problem(same, 422)
+    assert_problem(api.client.get(url, params={"site": "North"}, headers=owner), 422)
+
+
+def test_cover_refuses_bad_levels_and_strangers(api: Api, bay: dict[str, Any]) -> None:
+    owner, pid = bay["owner"], bay["pid"]
+    for bad in ("planet", "", "site,,moon"):
+        out = api.client.get(f"/api/v1/projects/{pid}/cover", params={"levels": bad},
+                             headers=owner)  # fmt: skip
+        assert_problem(out, 422)
+    stranger = api.user("stranger@example.org")
+    assert_problem(api.client.get(f"/api/v1/projects/{pid}/cover", headers=stranger), 404)
+    assert_problem(api.client.get(f"/api/v1/projects/{pid}/cover"), 401)
+    assert_problem(api.client.get("/api/v1/projects/999999/cover", headers=owner), 404)
