@@ -14,6 +14,8 @@ from ml.errors import TrainingError
 # DeepSeagrass's classes, and the paper's class weights for them.
 DEFAULT_CLASSES: tuple[str, ...] = ("Background", "Ferny", "Rounded", "Strappy")
 DEFAULT_CLASS_WEIGHTS = (1.0, 1.5, 1.2, 1.2)
+# The group of every class but the background, whose cover is the seagrass cover.
+ALL_SEAGRASS = "All seagrass"
 
 
 def default_class_weights(classes: Sequence[str]) -> list[float]:

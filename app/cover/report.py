@@ -25,9 +25,9 @@ from app.cover.schemas import (
 )
 from app.exports.formats import ExportProject, ImageRecord, resolve_cells
 from ml import cover_stats
+from ml.classes import ALL_SEAGRASS
 from ml.cover_stats import Estimate, ImageCells
 
-ALL_SEAGRASS = "All seagrass"
 INTERVAL = (
     "95 % bootstrap interval over the level's images (over its transects where it has "
     f"{cover_stats.MIN_CLUSTERS} or more), {cover_stats.REPLICATES} resamples; corrected "

@@ -6,7 +6,7 @@ import datetime as dt
 import re
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
 
 from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
@@ -76,6 +76,23 @@ class ProjectCreate(BaseModel):
     _classes = field_validator("classes")(_check_classes)
 
 
+COVER_CLASSES_HELP = (
+    "Report cover classes (0-5, 5-25, 25-50, 50-75, 75-100 %) beside percent cover."
+)
+CLASS_GROUPS_HELP = (
+    "Named groups of classes whose summed cover the report also gives, e.g. "
+    '{"Strap-leaved": ["Strappy", "Rounded"]}; every member must be a class of the project. '
+    "All seagrass (every class but the first) is always reported."
+)
+ClassGroups = dict[
+    Annotated[str, StringConstraints(min_length=1, max_length=100, strip_whitespace=True)],
+    Annotated[
+        list[Annotated[str, StringConstraints(min_length=1, max_length=100)]],
+        Field(min_length=1, max_length=64),
+    ],
+]
+
+
 class ProjectUpdate(BaseModel):
     name: str | None = Field(default=None, min_length=1, max_length=200)
     description: str | None = Field(default=None, max_length=2000)
@@ -84,6 +101,8 @@ class ProjectUpdate(BaseModel):
     grid_cols: int | None = Field(default=None, ge=1, le=MAX_GRID)
     prompts: Prompts | None = None
     unclassified_cells: bool | None = Field(default=None, description=UNCLASSIFIED_HELP)
+    cover_classes: bool | None = Field(default=None, description=COVER_CLASSES_HELP)
+    class_groups: ClassGroups | None = Field(default=None, description=CLASS_GROUPS_HELP)
 
     @field_validator("classes")
     @classmethod
@@ -102,6 +121,8 @@ class ProjectRead(BaseModel):
     grid_cols: int
     prompts: dict[str, list[str]]  # as stored (older rows may predate the limits)
     unclassified_cells: bool
+    cover_classes: bool = False
+    class_groups: dict[str, list[str]] | None = None
     created_by: int | None
     created_at: dt.datetime
     updated_at: dt.datetime

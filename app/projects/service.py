@@ -12,6 +12,7 @@ from app.images.models import Image
 from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME, ImageLabel, PatchLabel
 from app.projects.models import Project
 from app.projects.schemas import MemberRead, ProjectCreate, ProjectUpdate
+from ml.classes import ALL_SEAGRASS
 
 
 def create_project(session: Session, body: ProjectCreate, user: User) -> Project:
@@ -58,6 +59,27 @@ def _max_label_in_use(session: Session, project_id: int) -> int | None:
     )
     values = [v for v in (image_max, patch_max) if v is not None]
     return max(values) if values else None
+
+
+MAX_GROUPS = 20
+
+
+def _check_class_groups(project: Project) -> None:
+    """Every group member is a class; no group is named like a class."""
+    names = set(project.class_names)
+    groups = project.class_groups or {}
+    if len(groups) > MAX_GROUPS:
+        raise ProblemError(422, f"class_groups: at most {MAX_GROUPS} groups")
+    for group, members in groups.items():
+        if group in names or group == ALL_SEAGRASS:
+            raise ProblemError(422, f"class_groups: group {group!r} has the name of a class")
+        unknown = [m for m in members if m not in names]
+        if unknown:
+            raise ProblemError(
+                422,
+                f"class_groups: {group!r} names {', '.join(map(repr, unknown))}, not classes "
+                "of this project",
+            )
 
 
 def _check_unclassified_name(project: Project) -> None:
@@ -120,6 +142,11 @@ def update_project(session: Session, project: Project, body: ProjectUpdate) -> P
             )
     if body.unclassified_cells is not None:
         project.unclassified_cells = body.unclassified_cells
+    if body.cover_classes is not None:
+        project.cover_classes = body.cover_classes
+    if "class_groups" in body.model_fields_set:
+        project.class_groups = body.class_groups or None
+    _check_class_groups(project)
     _check_unclassified_name(project)
     project.updated_at = utcnow()
     session.flush()

@@ -121,3 +121,27 @@ def test_cover_refuses_bad_levels_and_strangers(api: Api, bay: dict[str, Any]) -
     assert_problem(api.client.get(f"/api/v1/projects/{pid}/cover", headers=stranger), 404)
     assert_problem(api.client.get(f"/api/v1/projects/{pid}/cover"), 401)
     assert_problem(api.client.get("/api/v1/projects/999999/cover", headers=owner), 404)
+
+
+def test_project_groups_and_cover_classes_show_in_the_report(api: Api, bay: dict[str, Any]) -> None:
+    owner, pid = bay["owner"], bay["pid"]
+    url = f"/api/v1/projects/{pid}"
+    body = {"cover_classes": True, "class_groups": {"Ferny and Rounded": ["Ferny", "Rounded"]}}
+    out = api.client.patch(url, json=body, headers=owner)
+    assert out.status_code == 200, out.text
+    assert out.json()["cover_classes"] is True
+    report = api.client.get(f"{url}/cover?levels=project", headers=owner).json()
+    assert report["groups"]["Ferny and Rounded"] == ["Ferny", "Rounded"]
+    figure = report["levels"][0]["raw"]["Ferny and Rounded"]
+    assert figure["cover_class"] in report["cover_classes"]
+    for bad in (
+        {"class_groups": {"G": ["Eelgrass"]}},
+        {"class_groups": {"Ferny": ["Ferny"]}},
+        {"class_groups": {"All seagrass": ["Ferny"]}},
+        {"class_groups": {"G": []}},
+        {"class_groups": ["Ferny"]},
+        {"cover_classes": "yes please"},
+    ):
+        assert_problem(api.client.patch(url, json=bad, headers=owner), 422)
+    cleared = api.client.patch(url, json={"class_groups": None}, headers=owner)
+    assert cleared.json()["class_groups"] is None
