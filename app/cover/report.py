@@ -53,35 +53,53 @@ class Unit:
         return int(self.cells.reviewed.size)
 
 
+def image_cells(
+    project: ExportProject, record: ImageRecord
+) -> tuple[ImageCells, list[int], list[int]]:
+    """One image's reviewed and predicted cells, and the (reviewed, predicted) pairs its
+    cells give the correction."""
+    n = len(project.classes)
+    reviewed: list[int] = []
+    predicted: list[int] = []
+    truth: list[int] = []
+    guess: list[int] = []
+    honest = record.prediction is not None and not record.prediction.trained_on
+    for rc in resolve_cells(project, record):
+        if rc.label is None or not 0 <= rc.label < n:
+            continue  # unlabelled, or Unclassified: in no class
+        if (rc.cell.row, rc.cell.col) in record.reviewed:
+            reviewed.append(rc.label)
+            if honest and rc.probs is not None and len(rc.probs) == n:
+                truth.append(rc.label)
+                guess.append(int(np.argmax(rc.probs)))
+        else:
+            predicted.append(rc.label)
+    cells = ImageCells(
+        np.asarray(reviewed, dtype=np.int64),
+        np.asarray(predicted, dtype=np.int64),
+        cluster=record.image.transect,
+    )
+    return cells, truth, guess
+
+
 def _units(
     project: ExportProject, records: Iterable[ImageRecord]
 ) -> tuple[list[Unit], np.ndarray, np.ndarray]:
     """Each image's cells, and the (reviewed, predicted) pairs the correction uses."""
-    n = len(project.classes)
     units: list[Unit] = []
     truth: list[int] = []
     guess: list[int] = []
     for record in records:
-        reviewed: list[int] = []
-        predicted: list[int] = []
-        honest = record.prediction is not None and not record.prediction.trained_on
-        for rc in resolve_cells(project, record):
-            if rc.label is None or not 0 <= rc.label < n:
-                continue  # unlabelled, or Unclassified: in no class
-            if (rc.cell.row, rc.cell.col) in record.reviewed:
-                reviewed.append(rc.label)
-                if honest and rc.probs is not None and len(rc.probs) == n:
-                    truth.append(rc.label)
-                    guess.append(int(np.argmax(rc.probs)))
-            else:
-                predicted.append(rc.label)
-        cells = ImageCells(
-            np.asarray(reviewed, dtype=np.int64),
-            np.asarray(predicted, dtype=np.int64),
-            cluster=record.image.transect,
-        )
-        units.append(Unit(record, cells))
+        cells, t, g = image_cells(project, record)
+        truth += t
+        guess += g
+        units.append(Unit(_light(record), cells))
     return units, np.asarray(truth, dtype=np.int64), np.asarray(guess, dtype=np.int64)
+
+
+def _light(record: ImageRecord) -> ImageRecord:
+    """The record without its cells and probabilities: the report keeps only names."""
+    return ImageRecord(record.image)
 
 
 def _key(level: Level, unit: Unit) -> tuple[object, ...]:
@@ -154,7 +172,7 @@ def prepare(
 ) -> Prepared:
     units, truth, guess = _units(project, records)
     correction = cover_stats.estimate_correction(truth, guess, len(project.classes))
-    return Prepared(units, correction, class_groups(project, groups))
+    return Prepared(units, correction, class_groups(project, groups or project.groups))
 
 
 def class_groups(
@@ -255,6 +273,8 @@ def _level_cover(
 def _grouped(level: Level, units: Sequence[Unit]) -> dict[tuple[object, ...], list[Unit]]:
     out: dict[tuple[object, ...], list[Unit]] = {}
     for unit in units:
+        if level == "transect" and unit.record.image.transect is None:
+            continue  # images on no transect belong to no transect row
         out.setdefault(_key(level, unit), []).append(unit)
     return out
 

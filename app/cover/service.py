@@ -18,7 +18,7 @@ from app.serving.service import serving
 def _prepared(session: Session, project: Project) -> tuple[exports.ExportProject, report.Prepared]:
     plain = exports.export_project(project)
     records = exports.iter_records(session, plain, serving(session, project.id).version)
-    return plain, report.prepare(plain, records, project.class_groups)
+    return plain, report.prepare(plain, records)
 
 
 def cover_report(session: Session, project: Project, levels: Sequence[Level]) -> CoverReport:

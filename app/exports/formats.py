@@ -18,7 +18,7 @@ import datetime as dt
 import io
 import json
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -48,6 +48,9 @@ class ExportProject:
     classes: Sequence[str]
     rows: int
     cols: int
+    # The project's named groups of classes, and whether it reports cover classes.
+    groups: Mapping[str, Sequence[str]] | None = None
+    cover_classes: bool = False
 
 
 @dataclass(frozen=True)
@@ -521,24 +524,3 @@ def geojson(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[
         yield ("" if first else ", ") + json.dumps(feature)
         first = False
     yield "]}"
-
-
-Exporter = Callable[[ExportProject, Iterable[ImageRecord]], Iterator[str]]
-
-
-@dataclass(frozen=True)
-class ExportFormat:
-    filename: str
-    media_type: str
-    render: Exporter
-
-
-EXPORTS: dict[str, ExportFormat] = {
-    "cells": ExportFormat("cells.csv", "text/csv", cells_csv),
-    "image-labels": ExportFormat("image-labels.csv", "text/csv", image_labels_csv),
-    "cover-images": ExportFormat("cover-per-image.csv", "text/csv", cover_per_image_csv),
-    "cover-sites": ExportFormat("cover-per-site.csv", "text/csv", cover_per_site_csv),
-    "coco": ExportFormat("coco.json", "application/json", coco_json),
-    "coralnet": ExportFormat("coralnet-points.csv", "text/csv", coralnet_csv),
-    "geojson": ExportFormat("cover.geojson", "application/geo+json", geojson),
-}

@@ -41,6 +41,8 @@ def export_project(project: Project) -> ExportProject:
         classes=list(project.class_names),
         rows=project.grid_rows,
         cols=project.grid_cols,
+        groups=project.class_groups,
+        cover_classes=project.cover_classes,
     )
 
 

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.auth.deps import ViewerAccess
 from app.errors import problem_responses
 from app.exports import service
-from app.exports.formats import EXPORTS
+from app.exports.registry import EXPORTS
 from app.serving.service import serving
 
 router = APIRouter(prefix="/projects/{project_id}/exports", tags=["exports"])
@@ -22,12 +22,14 @@ FLUSH_BYTES = 64 * 1024
 
 
 class ExportKind(enum.StrEnum):
-    """The export names (kept equal to ``formats.EXPORTS``'s keys; a test checks)."""
+    """The export names (kept equal to ``registry.EXPORTS``'s keys; a test checks)."""
 
     cells = "cells"
     image_labels = "image-labels"
     cover_images = "cover-images"
     cover_sites = "cover-sites"
+    cover_surveys = "cover-surveys"
+    cover_levels = "cover-levels"
     coco = "coco"
     coralnet = "coralnet"
     geojson = "geojson"
@@ -59,7 +61,10 @@ def _stream(
         "Streams one of: `cells` (CSV, one row per grid cell: box, label, source "
         "human/model, model version, class probabilities), `image-labels` (CSV), "
         "`cover-images` and `cover-sites` (CSV, percent cover per class; reviewed labels "
-        "where present, else the active or latest prediction, named in `source`), "
+        "where present, else the active or latest prediction, named in `source`; with the "
+        "sample size, 95 % interval and cover corrected for the model's confusions), "
+        "`cover-surveys` (CSV, per survey and per site and survey) and `cover-levels` "
+        "(CSV, every level: project, survey, site, site x survey, transect), "
         "`coco` (COCO JSON, each cell a polygon annotation of its class), `coralnet` "
         "(CoralNet point CSV: Name, Row, Column, Label at cell centres) and `geojson` "
         "(points for images with coordinates, percent cover as properties)."

@@ -8,7 +8,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.exports import service as exports
-from app.exports.formats import EXPORTS
+from app.exports.registry import EXPORTS
 from app.flows import notify
 from app.flows.training_data import JobInputError, job_params, project_of, storage
 from app.jobs.models import Job

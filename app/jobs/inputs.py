@@ -13,7 +13,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from app.exports.formats import EXPORTS
+from app.exports.registry import EXPORTS
 from app.images.models import Image
 from app.jobs.kinds import JOB_KINDS, JobKind
 from app.jobs.models import Job

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import csv
 import datetime as dt
+import io
+import json
 from typing import Any
 
 import pytest
@@ -145,3 +148,52 @@ def test_project_groups_and_cover_classes_show_in_the_report(api: Api, bay: dict
         assert_problem(api.client.patch(url, json=bad, headers=owner), 422)
     cleared = api.client.patch(url, json={"class_groups": None}, headers=owner)
     assert cleared.json()["class_groups"] is None
+
+
+def test_exports_read_back_with_levels_intervals_and_corrected_cover(
+    api: Api, bay: dict[str, Any]
+) -> None:
+    owner, pid = bay["owner"], bay["pid"]
+    with api.app.state.sessionmaker() as session:
+        # A site with one image, positioned, in no survey.
+        session.add(Image(project_id=pid, sha256="f" * 64, original_filename="lone.jpg",
+                          width=40, height=40, size_bytes=1, mime="image/jpeg", site="Lone",
+                          latitude=-27.5, longitude=153.2))  # fmt: skip
+        session.commit()
+
+    def table(kind: str) -> list[dict[str, str]]:
+        out = api.client.get(f"/api/v1/projects/{pid}/exports/{kind}", headers=owner)
+        assert out.status_code == 200, out.text
+        return list(csv.DictReader(io.StringIO(out.text)))
+
+    sites = {r["site"]: r for r in table("cover-sites")}
+    north = sites["North"]
+    assert north["level"] == "site" and north["images_labelled"] == "10"
+    assert north["interval_unit"] == "image" and north["interval_units"] == "10"
+    low, mean, high = (float(north[k]) for k in ("cover_low_pct_Ferny", "cover_pct_Ferny",
+                                                  "cover_high_pct_Ferny"))  # fmt: skip
+    assert low <= mean <= high
+    assert float(north["corrected_pct_Ferny"]) > float(north["cover_pct_Ferny"])
+    # Rounded and Strappy have no reviewed cell: neither they nor All seagrass are corrected.
+    assert north["corrected_pct_All seagrass"] == "" and north["cover_pct_All seagrass"] != ""
+    assert north["corrected_pct_Rounded"] == "" and north["correction_cells"] == "32"
+    # One image and no labelled cell: no interval, and it says so.
+    assert sites["Lone"]["cover_se_pct_Ferny"] == "" and sites["Lone"]["interval_note"]
+    surveys = table("cover-surveys")
+    # March, Sept, and the images in no survey (the lone one), last.
+    assert [r["survey"] for r in surveys if r["level"] == "survey"] == ["March", "Sept", ""]
+    pair = next(r for r in surveys if r["level"] == "site_survey" and r["site"] == "South")
+    assert pair["survey"] == "March" and pair["survey_date"] == "2026-03-01"
+    assert pair["images"] == "5" and pair["cover_se_pct_Ferny"] != ""
+    images = {r["image"]: r for r in table("cover-images")}
+    first = images["North-March-0.jpg"]
+    assert first["level"] == "image" and first["survey"] == "March"
+    assert first["corrected_pct_Ferny"] != "" and first["interval_note"]
+    assert {r["level"] for r in table("cover-levels")} == {
+        "project", "survey", "site", "site_survey"
+    }  # fmt: skip
+    out = api.client.get(f"/api/v1/projects/{pid}/exports/geojson", headers=owner)
+    collection = json.loads(out.text)
+    assert collection["correction_cells"] == 32
+    (lone,) = collection["features"]
+    assert lone["properties"]["level"] == "image" and lone["properties"]["survey"] is None

@@ -196,7 +196,7 @@ def test_export_access_and_bad_kinds(api: Api) -> None:
 
 
 def test_route_kinds_match_the_formats() -> None:
-    from app.exports.formats import EXPORTS
+    from app.exports.registry import EXPORTS
     from app.exports.views import ExportKind
 
     assert {kind.value for kind in ExportKind} == set(EXPORTS)

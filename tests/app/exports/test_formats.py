@@ -12,7 +12,6 @@ import pytest
 from pycocotools.coco import COCO
 
 from app.exports.formats import (
-    EXPORTS,
     ExportImage,
     ExportPrediction,
     ExportProject,
@@ -26,6 +25,8 @@ from app.exports.formats import (
     geojson,
     image_labels_csv,
 )
+from app.exports.registry import EXPORTS
+from ml.classes import ALL_SEAGRASS
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 PROJECT = ExportProject(id=1, name="Moreton Bay", classes=CLASSES, rows=2, cols=2)
@@ -220,7 +221,8 @@ def test_geojson_points_with_cover() -> None:
 
 def test_export_registry_names_every_format() -> None:
     assert set(EXPORTS) == {
-        "cells", "image-labels", "cover-images", "cover-sites", "coco", "coralnet", "geojson",
+        "cells", "image-labels", "cover-images", "cover-sites", "cover-surveys",
+        "cover-levels", "coco", "coralnet", "geojson",
     }  # fmt: skip
     for fmt in EXPORTS.values():
         assert "".join(fmt.render(PROJECT, []))  # a header or an empty collection
@@ -242,13 +244,17 @@ def _documented_columns() -> dict[str, dict[str, str]]:
     return tables
 
 
-@pytest.mark.parametrize("kind", ["cover-images", "cover-sites", "cells", "image-labels"])
+@pytest.mark.parametrize(
+    "kind",
+    ["cover-images", "cover-sites", "cover-surveys", "cover-levels", "cells", "image-labels"],
+)
 def test_every_csv_column_is_documented_with_its_unit(kind: str) -> None:
     header = next(csv.reader(io.StringIO("".join(EXPORTS[kind].render(PROJECT, [])))))
     documented = _documented_columns()[kind]
     for column in header:
         generic = column
-        for name in CLASSES:
+        # Groups of classes (All seagrass) are documented under <class> as classes are.
+        for name in [*CLASSES, ALL_SEAGRASS]:
             if column.endswith(f"_{name}"):
                 generic = column.removesuffix(name) + "<class>"
         assert generic in documented, f"{kind}: {column} is not in docs/exports.md"
