@@ -8,6 +8,7 @@ import { inkFor } from "./palette.js";
 import { servingOf } from "./data.js";
 import { parseCsv } from "./csv.js";
 import { drawCoverMap } from "./cover-map.js";
+import { renderSurveyCover } from "./cover-survey.js";
 
 const PAGE = 60;
 
@@ -53,8 +54,11 @@ export async function render(root, ctx) {
   const mapBox = h("div", { class: "map-box", id: "map-box" });
   const exportsList = h("ul", { class: "export-list", id: "export-list" }, EXPORT_KINDS.map(([kind, label, what]) =>
     h("li", {}, h("a", { class: "btn small", href: exportHref(kind), download: "", "data-export": kind }, label), h("span", { class: "small muted" }, what))));
+  const surveyCard = h("section", { class: "card", "aria-labelledby": "c-survey", id: "survey-cover" },
+    h("h2", { id: "c-survey" }, "Cover by site and survey, with intervals"));
   root.append(
     h("section", { class: "card", "aria-labelledby": "c-summary" }, h("h2", { id: "c-summary" }, "Summary"), totals),
+    surveyCard,
     h("section", { class: "card", "aria-labelledby": "c-map" }, h("h2", { id: "c-map" }, "Map"), mapBox),
     h("section", { class: "card", "aria-labelledby": "c-sites" },
       h("div", { class: "row" }, h("h2", { id: "c-sites", style: { margin: 0 } }, "By site"), h("span", { class: "spacer" }), legend),
@@ -62,11 +66,15 @@ export async function render(root, ctx) {
     h("section", { class: "card", "aria-labelledby": "c-images" }, h("h2", { id: "c-images" }, "By image"), imageBox),
     h("section", { class: "card", "aria-labelledby": "c-exports" }, h("h2", { id: "c-exports" }, "Exports"), exportsList),
   );
+  const surveyDone = renderSurveyCover(surveyCard, project).catch((err) => {
+    surveyCard.append(h("p", { class: "notice" }, `Survey cover not loaded: ${err.message}`));
+  });
   const [sites, images, serving, caps] = await Promise.all([
     fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images"), servingP,
     api.get("/capabilities").catch(() => ({})),
   ]);
   drawTotals(totals, images, classes, serving);
+  await surveyDone;
   const seagrass = (r) => seagrassCover(r, classes);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",
