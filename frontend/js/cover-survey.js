@@ -43,7 +43,8 @@ export function drawTrend(box, rows, classes, which) {
   const boxW = box.clientWidth || 900;
   const width = Math.max(320, Math.min(900, boxW));
   const height = width < 500 ? 260 : 320;
-  const left = 44, right = 12, top = 16, bottom = 48;
+  // Room either side for the first and last survey's names, centred under their points.
+  const left = 84, right = 44, top = 16, bottom = 48;
   const plotW = width - left - right, plotH = height - top - bottom;
   const x = (i) => left + (rows.length === 1 ? plotW / 2 : (plotW * i) / (rows.length - 1));
   const y = (v) => top + plotH * (1 - v / 100);
@@ -51,7 +52,7 @@ export function drawTrend(box, rows, classes, which) {
     "aria-label": `${which} percent cover per survey with 95 % intervals` });
   for (const t of [0, 25, 50, 75, 100]) {
     chart.append(svg("line", { x1: left, x2: width - right, y1: y(t), y2: y(t), stroke: "#e2ddd3" }),
-      svg("text", { x: left - 6, y: y(t) + 4, "text-anchor": "end", "font-size": 11, fill: "#4a565c" }, `${t}%`));
+      svg("text", { x: left - 8, y: y(t) + 4, "text-anchor": "end", "font-size": 11, fill: "#4a565c" }, `${t}%`));
   }
   rows.forEach((r, i) => {
     const label = r.survey ?? "(no survey)";
@@ -90,13 +91,13 @@ function surveyTable(levels) {
   if (!rows.length) return h("div", { class: "empty" }, "No image has a site and labelled cells yet.");
   // Scrolls sideways on a phone: focusable, so a keyboard can scroll it too.
   return h("div", { class: "chart-scroll", tabindex: 0, role: "region", "aria-label": "Cover by site and survey (scrolls sideways)" },
-    h("table", { class: "table", id: "survey-table" },
+    h("table", { class: "data", id: "survey-table" },
     h("thead", {}, h("tr", {}, ["Site", "Survey", "Images", `${GROUP}, raw`, `${GROUP}, corrected`].map((t) => h("th", { scope: "col" }, t)))),
     h("tbody", {}, rows.map((l) => h("tr", {},
       h("td", {}, l.site ?? "(no site)"), h("td", {}, l.survey ?? "(no survey)"),
       h("td", {}, l.unit === "transect" ? `${l.images} (${l.units} transects)` : String(l.images)),
       h("td", {}, figureText(l.raw[GROUP])),
-      h("td", {}, l.corrected ? figureText(l.corrected[GROUP]) : "no correction"))))));
+      h("td", {}, !l.corrected ? "no correction" : l.corrected[GROUP] ? figureText(l.corrected[GROUP]) : "not corrected: a class has no reviewed cell"))))));
 }
 
 /** The survey cover card: correction note, trend per site, difference test, table. */
