@@ -20,7 +20,9 @@ async function fetchCsv(pid, kind) {
 
 // Every export of the project, with one line on what each is for.
 export const EXPORT_KINDS = [
-  ["cover-sites", "Cover per site (CSV)", "Mean percent cover per class for each site: the survey's headline table."],
+  ["cover-sites", "Cover per site (CSV)", "Mean percent cover per class for each site with its 95 % interval and sample size, raw and corrected for the model's errors."],
+  ["cover-surveys", "Cover per survey (CSV)", "The same per survey and per site and survey, then the whole project: the table for trends."],
+  ["cover-levels", "Cover at every level (CSV)", "Project, survey, site, site and survey, and transect rows in one table."],
   ["cover-images", "Cover per image (CSV)", "Percent cover per class for each image, with its tag, position, cell counts, uncertainty and model version."],
   ["cells", "Cells (CSV)", "One row per grid cell: its box, label, whether a person or the model gave it, and class probabilities."],
   ["image-labels", "Image tags (CSV)", "Each image's tag with its site, position, depth and time: the training labels."],

@@ -23,6 +23,7 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
+from app.exports.registry import EXPORTS
 from app.images.metadata import METADATA_COLUMNS
 from tests.frontend.conftest import Console, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
@@ -316,9 +317,7 @@ def test_every_export_downloads_from_the_ui(context: Any, service: Service, shot
     page = STATE["page"]
     links = page.locator("#export-list a[data-export]")
     kinds = [links.nth(i).get_attribute("data-export") for i in range(links.count())]
-    assert sorted(kinds) == sorted(
-        ["cells", "image-labels", "cover-images", "cover-sites", "coco", "coralnet", "geojson"]
-    )
+    assert sorted(kinds) == sorted(EXPORTS)
     for li in page.locator("#export-list li").all():
         assert len(li.locator(".muted").inner_text()) > 20, "each export says what it is for"
     files: dict[str, Path] = {}

@@ -245,8 +245,8 @@ def _seed_surveys(c: Connection, ids: Ids) -> None:
     survey = add(c, "surveys", project_id=ids["project"], name="2026-03 visit", date=WHEN.date())
     image = {"sha256": "6" * 64, "width": 8, "height": 8, "size_bytes": 1, "transect": "T1"}
     add(c, "images", project_id=ids["project"], survey_id=survey, **image)
-    groups = {"Seagrass": ["Ferny", "Strappy"]}
-    add(c, "projects", name="Grouped", classes=[], prompts={}, cover_classes=True, class_groups=groups)
+    cover = {"cover_classes": True, "class_groups": {"Seagrass": ["Ferny", "Strappy"]}}
+    add(c, "projects", name="Grouped", classes=[], prompts={}, **cover)
 
 
 def _nothing(c: Connection, ids: Ids) -> None:
