@@ -12,7 +12,8 @@ const GROUP = "All seagrass";
 /** "12.3 % (8.1–16.0)" or "12.3 % (no interval)"; "—" where there is no figure. */
 export function figureText(f) {
   if (!f) return "—";
-  const mean = `${f.mean.toFixed(1)} %`;
+  // The cover class, where the project reports them, follows the mean.
+  const mean = `${f.mean.toFixed(1)} %${f.cover_class ? ` [${f.cover_class} %]` : ""}`;
   return f.low == null ? `${mean} (no interval)` : `${mean} (${f.low.toFixed(1)}–${f.high.toFixed(1)})`;
 }
 
