@@ -12,9 +12,11 @@ import functools
 from fastapi import APIRouter
 
 from app.auth import views as auth
+from app.cover import views as cover
 from app.exports import views as exports
 from app.flows import progress_views as progress
 from app.flows import views as flows
+from app.images import survey_views as surveys
 from app.images import views as images
 from app.imports import point_views as point_imports
 from app.imports import views as imports
@@ -34,11 +36,13 @@ ROUTERS: tuple[APIRouter, ...] = (
     auth.router,
     projects.router,
     images.router,
+    surveys.router,
     labels.router,
     installation.router,
     imports.router,
     point_imports.router,
     exports.router,
+    cover.router,
     modelversions.router,
     predictions.router,
     jobs.router,

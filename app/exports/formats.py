@@ -18,7 +18,7 @@ import datetime as dt
 import io
 import json
 import math
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -48,6 +48,9 @@ class ExportProject:
     classes: Sequence[str]
     rows: int
     cols: int
+    # The project's named groups of classes, and whether it reports cover classes.
+    groups: Mapping[str, Sequence[str]] | None = None
+    cover_classes: bool = False
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ class ExportPrediction:
 
     model_version: str
     probs: Sequence[Sequence[float]]
+    # True when the image was in the model's training set: its reviewed cells then say
+    # nothing honest about the model's errors, so cover correction leaves them out.
+    trained_on: bool = False
 
 
 @dataclass(frozen=True)
@@ -81,6 +87,9 @@ class ExportImage:
     image_label: int | None = None
     # Why no model can map the photo (app.images.mappable); None when one can.
     unmappable_reason: str | None = None
+    survey: str | None = None
+    survey_date: dt.date | None = None
+    transect: str | None = None
 
 
 @dataclass(frozen=True)
@@ -523,24 +532,3 @@ def geojson(project: ExportProject, records: Iterable[ImageRecord]) -> Iterator[
         yield ("" if first else ", ") + json.dumps(feature)
         first = False
     yield "]}"
-
-
-Exporter = Callable[[ExportProject, Iterable[ImageRecord]], Iterator[str]]
-
-
-@dataclass(frozen=True)
-class ExportFormat:
-    filename: str
-    media_type: str
-    render: Exporter
-
-
-EXPORTS: dict[str, ExportFormat] = {
-    "cells": ExportFormat("cells.csv", "text/csv", cells_csv),
-    "image-labels": ExportFormat("image-labels.csv", "text/csv", image_labels_csv),
-    "cover-images": ExportFormat("cover-per-image.csv", "text/csv", cover_per_image_csv),
-    "cover-sites": ExportFormat("cover-per-site.csv", "text/csv", cover_per_site_csv),
-    "coco": ExportFormat("coco.json", "application/json", coco_json),
-    "coralnet": ExportFormat("coralnet-points.csv", "text/csv", coralnet_csv),
-    "geojson": ExportFormat("cover.geojson", "application/geo+json", geojson),
-}

@@ -10,6 +10,7 @@ import { parseCsv } from "./csv.js";
 import { drawCoverMap } from "./cover-map.js";
 import { plural } from "./words.js";
 import { unmappableNote } from "./unmappable.js";
+import { renderSurveyCover } from "./cover-survey.js";
 
 const PAGE = 60;
 
@@ -21,7 +22,9 @@ async function fetchCsv(pid, kind) {
 
 // Every export of the project, with one line on what each is for.
 export const EXPORT_KINDS = [
-  ["cover-sites", "Cover per site (CSV)", "Mean percent cover per class for each site: the survey's headline table."],
+  ["cover-sites", "Cover per site (CSV)", "Mean percent cover per class for each site with its 95 % interval and sample size, raw and corrected for the model's errors."],
+  ["cover-surveys", "Cover per survey (CSV)", "The same per survey and per site and survey, then the whole project: the table for trends."],
+  ["cover-levels", "Cover at every level (CSV)", "Project, survey, site, site and survey, and transect rows in one table."],
   ["cover-images", "Cover per image (CSV)", "Percent cover per class for each image, with its tag, position, cell counts, uncertainty and model version."],
   ["cells", "Cells (CSV)", "One row per grid cell: its box, label, whether a person or the model gave it, and class probabilities."],
   ["image-labels", "Image tags (CSV)", "Each image's tag with its site, position, depth and time: the training labels."],
@@ -55,8 +58,11 @@ export async function render(root, ctx) {
   const mapBox = h("div", { class: "map-box", id: "map-box" });
   const exportsList = h("ul", { class: "export-list", id: "export-list" }, EXPORT_KINDS.map(([kind, label, what]) =>
     h("li", {}, h("a", { class: "btn small", href: exportHref(kind), download: "", "data-export": kind }, label), h("span", { class: "small muted" }, what))));
+  const surveyCard = h("section", { class: "card", "aria-labelledby": "c-survey", id: "survey-cover" },
+    h("h2", { id: "c-survey" }, "Cover by site and survey, with intervals"));
   root.append(
     h("section", { class: "card", "aria-labelledby": "c-summary" }, h("h2", { id: "c-summary" }, "Summary"), totals),
+    surveyCard,
     h("section", { class: "card", "aria-labelledby": "c-map" }, h("h2", { id: "c-map" }, "Map"), mapBox),
     h("section", { class: "card", "aria-labelledby": "c-sites" },
       h("div", { class: "row" }, h("h2", { id: "c-sites", style: { margin: 0 } }, "By site"), h("span", { class: "spacer" }), legend),
@@ -64,11 +70,15 @@ export async function render(root, ctx) {
     h("section", { class: "card", "aria-labelledby": "c-images" }, h("h2", { id: "c-images" }, "By image"), imageBox),
     h("section", { class: "card", "aria-labelledby": "c-exports" }, h("h2", { id: "c-exports" }, "Exports"), exportsList),
   );
+  const surveyDone = renderSurveyCover(surveyCard, project).catch((err) => {
+    surveyCard.append(h("p", { class: "notice" }, `Survey cover not loaded: ${err.message}`));
+  });
   const [sites, images, serving, caps] = await Promise.all([
     fetchCsv(project.id, "cover-sites"), fetchCsv(project.id, "cover-images"), servingP,
     api.get("/capabilities").catch(() => ({})),
   ]);
   drawTotals(totals, images, classes, serving, project.id);
+  await surveyDone;
   const seagrass = (r) => seagrassCover(r, classes);
   const siteRows = sites.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.site || "(no site)",

@@ -279,6 +279,15 @@ def _seed_unmappable(c: Connection, ids: Ids) -> None:
     )
 
 
+def _seed_surveys(c: Connection, ids: Ids) -> None:
+    """0017: a dated survey, a photo on a transect of it, and a project's cover groups."""
+    survey = add(c, "surveys", project_id=ids["project"], name="2026-03 visit", date=WHEN.date())
+    image = {"sha256": "6" * 64, "width": 8, "height": 8, "size_bytes": 1, "transect": "T1"}
+    add(c, "images", project_id=ids["project"], survey_id=survey, **image)
+    cover = {"cover_classes": True, "class_groups": {"Seagrass": ["Ferny", "Strappy"]}}
+    add(c, "projects", name="Grouped", classes=[], prompts={}, **cover)
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -319,6 +328,7 @@ STEPS: dict[str, Step] = {
     "0014_login_link_project": Step(seed=_seed_link_project),
     "0015_prediction_novelty": Step(seed=_seed_prediction_novelty),
     "0016_unmappable_images": Step(seed=_seed_unmappable, check=_check_unmappable),
+    "0017_surveys": Step(seed=_seed_surveys),
 }
 
 
@@ -418,7 +428,7 @@ def test_upgrades_keep_every_row_step_by_step(empty_database: str) -> None:
     rows = _rows(empty_database)
     assert migrate.current_revision(empty_database) == migrate.head_revision()
     assert {t for t, r in rows.items() if not r} == set(), "every table holds seeded rows"
-    assert len(rows["images"]) == 8 and ids["model"] in {r["id"] for r in rows["model_versions"]}
+    assert len(rows["images"]) == 9 and ids["model"] in {r["id"] for r in rows["model_versions"]}
 
 
 def test_downgrades_step_back_keeping_the_rows_of_surviving_tables(empty_database: str) -> None:
