@@ -444,6 +444,7 @@ export class ReviewScreen {
       current, base: cells.base, edits: cells.edits, version: cells.version, cols: this.cols, classes: this.classes, me: this.me,
     });
     cells.base = theirs;
+    cells.baseCells = current.cells;
     cells.version = current.version;
     this.state.stale = null;
     cells.replaceAll(labels);
