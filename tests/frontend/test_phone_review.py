@@ -165,6 +165,9 @@ def touch_drag(page: Any, start: tuple[float, float], stop: tuple[float, float])
         )
     cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
     cdp.detach()
+    # A finger's next tap comes a moment later; one at once is taken as the end of the
+    # same gesture and clicks nothing.
+    page.wait_for_timeout(500)
 
 
 def save(page: Any, *, tap: bool = False) -> None:
