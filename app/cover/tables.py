@@ -18,17 +18,16 @@ from app.cover import report
 from app.cover.schemas import Figure, Level, LevelCover
 from app.exports import formats
 from app.exports.formats import COVER_PREFIX, ExportProject, ImageRecord
+from app.images.metadata import METADATA_COLUMNS
 from ml import cover_stats
 
 CORRECTED_PREFIX = "corrected_pct_"
 # Per class and group, the spread of raw and of corrected cover.
 _SPREAD = ("se_pct_", "low_pct_", "high_pct_")
+# A row's level, then the metadata columns that name it (site, survey, its date, transect).
 _LEVEL_HEAD = [
     "level",
-    "site",
-    "survey",
-    "survey_date",
-    "transect",
+    *(column for column in METADATA_COLUMNS if column in LevelCover.model_fields),
     "images",
     "interval_unit",
     "interval_units",

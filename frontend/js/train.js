@@ -8,6 +8,7 @@ import { api, ApiError } from "./api.js";
 import { h, clear, toast, dialog } from "./ui.js";
 import { navigate } from "./state.js";
 import { percent } from "./job-text.js";
+import { stepDetail } from "./plan-view.js";
 
 /** Where Train's button leaves the id of the chain the Jobs screen is to open. */
 export const OPEN_JOB = "seagrass.open-job";

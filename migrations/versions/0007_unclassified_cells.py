@@ -21,9 +21,7 @@ depends_on: str | Sequence[str] | None = None
 def upgrade() -> None:
     with op.batch_alter_table("projects") as batch:
         batch.add_column(
-            sa.Column(
-                "unclassified_cells", sa.Boolean(), nullable=False, server_default=sa.false()
-            )
+            sa.Column("unclassified_cells", sa.Boolean(), nullable=False, server_default=sa.false())
         )
 
 

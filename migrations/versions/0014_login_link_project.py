@@ -8,7 +8,8 @@ Create Date: 2026-12-24 08:30:00
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+from collections.abc import Iterator, Sequence
 
 import sqlalchemy as sa
 from alembic import op
@@ -20,7 +21,12 @@ depends_on: str | Sequence[str] | None = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table("login_links") as batch:
+    # The foreign key rebuilds the table on SQLite: it keeps AUTOINCREMENT and its
+    # high-water mark, so a link id is never handed out twice.
+    with (
+        _keeping_ids(),
+        op.batch_alter_table("login_links", table_kwargs={"sqlite_autoincrement": True}) as batch,
+    ):
         batch.add_column(sa.Column("project_id", sa.Integer(), nullable=True))
         batch.create_foreign_key(
             op.f("fk_login_links_project_id_projects"),
@@ -32,6 +38,31 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table("login_links") as batch:
+    with (
+        _keeping_ids(),
+        op.batch_alter_table("login_links", table_kwargs={"sqlite_autoincrement": True}) as batch,
+    ):
         batch.drop_constraint(op.f("fk_login_links_project_id_projects"), type_="foreignkey")
         batch.drop_column("project_id")
+
+
+@contextlib.contextmanager
+def _keeping_ids() -> Iterator[None]:
+    """Restore SQLite's high-water mark of link ids after a rebuild (PostgreSQL's
+    sequence survives a table change)."""
+    connection = op.get_bind()
+    if connection.dialect.name != "sqlite":
+        yield
+        return
+    mark = connection.execute(
+        sa.text("SELECT seq FROM sqlite_sequence WHERE name = 'login_links'")
+    ).scalar()
+    largest = connection.execute(sa.text("SELECT MAX(id) FROM login_links")).scalar()
+    yield
+    keep = max(int(mark or 0), int(largest or 0))
+    if keep:
+        connection.execute(sa.text("DELETE FROM sqlite_sequence WHERE name = 'login_links'"))
+        connection.execute(
+            sa.text("INSERT INTO sqlite_sequence (name, seq) VALUES ('login_links', :mark)"),
+            {"mark": keep},
+        )

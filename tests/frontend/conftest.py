@@ -132,6 +132,36 @@ def watch_console(pg: Any, console: Console) -> None:
     pg.on("pageerror", lambda e: console.errors.append(f"pageerror: {e}"))
 
 
+# The two widths every screen is checked at: a laptop and a phone.
+SIZES = [(1440, 900), (390, 844)]
+
+
+@contextlib.contextmanager
+def sized_context_page(
+    browser: Any, size: tuple[int, int], **options: Any
+) -> Iterator[tuple[Any, Console]]:
+    """A page in a context of its own at ``size`` (options go to ``new_context``), with
+    its console errors recorded."""
+    width, height = size
+    context = browser.new_context(viewport={"width": width, "height": height}, **options)
+    page = context.new_page()
+    page.set_default_timeout(20_000)
+    console = Console()
+    watch_console(page, console)
+    try:
+        yield page, console
+    finally:
+        context.close()
+
+
+@pytest.fixture
+def sized_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
+    """A page of its own context at the size the test names (indirect parameter), the
+    content security policy in force."""
+    with sized_context_page(browser, request.param) as opened:
+        yield opened
+
+
 @pytest.fixture(scope="module")
 def shots() -> Path:
     SCREENSHOTS.mkdir(parents=True, exist_ok=True)

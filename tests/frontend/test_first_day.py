@@ -5,41 +5,25 @@ with the content security policy in force, at desktop and phone sizes."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from playwright.sync_api import expect
 
-from tests.frontend.conftest import Console, sign_in, watch_console
+from tests.frontend.conftest import SIZES, Console, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(300)]
 
-SIZES = [(1440, 900), (390, 844)]
 
-
-@pytest.fixture
-def strict_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
-    """A page of its own context, policy in force, at the size the test names."""
-    width, height = request.param
-    context = browser.new_context(viewport={"width": width, "height": height})
-    page = context.new_page()
-    page.set_default_timeout(20_000)
-    console = Console()
-    watch_console(page, console)
-    yield page, console
-    context.close()
-
-
-@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+@pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])
 def test_token_card_says_api_links_docs_and_gives_a_curl_line(
-    strict_page: tuple[Any, Console], service: Service, shots: Path
+    sized_page: tuple[Any, Console], service: Service, shots: Path
 ) -> None:
-    page, console = strict_page
+    page, console = sized_page
     width = page.viewport_size["width"]
     sign_in(page, service, EMAIL, PASSWORD)
     # The way in, from any screen: the user-name link says the tokens are behind it.
@@ -69,11 +53,11 @@ def test_token_card_says_api_links_docs_and_gives_a_curl_line(
     assert not console.unexpected(), console.unexpected()
 
 
-@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+@pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])
 def test_inviting_a_member_again_says_they_already_are(
-    strict_page: tuple[Any, Console], service: Service, shots: Path
+    sized_page: tuple[Any, Console], service: Service, shots: Path
 ) -> None:
-    page, console = strict_page
+    page, console = sized_page
     width = page.viewport_size["width"]
     diver = f"diver{width}@example.org"
     sign_in(page, service, EMAIL, PASSWORD)
@@ -117,11 +101,11 @@ def test_inviting_a_member_again_says_they_already_are(
     assert not console.unexpected(), console.unexpected()
 
 
-@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+@pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])
 def test_an_empty_geojson_says_why_beside_its_link(
-    strict_page: tuple[Any, Console], service: Service, shots: Path
+    sized_page: tuple[Any, Console], service: Service, shots: Path
 ) -> None:
-    page, console = strict_page
+    page, console = sized_page
     width = page.viewport_size["width"]
     sign_in(page, service, EMAIL, PASSWORD)
     project = api(page, service, "POST", "/projects", data={"name": f"Unmapped {width}"})
@@ -133,7 +117,7 @@ def test_an_empty_geojson_says_why_beside_its_link(
     assert "latitude and longitude" in note.inner_text()
     # The link still downloads the (empty) collection.
     geo = api(page, service, "GET", f"/projects/{project['id']}/exports/geojson")
-    assert geo == {"type": "FeatureCollection", "features": []}
+    assert geo["type"] == "FeatureCollection" and geo["features"] == []
     note.scroll_into_view_if_needed()
     shot(page, shots, f"fd-04-empty-geojson-{width}")
     assert not console.unexpected(), console.unexpected()

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import Console, running_service, sign_in, watch_console
+from tests.frontend.conftest import SIZES, Console, running_service, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_train_button import import_survey, tagged_folder_zip, wait_chain
@@ -21,7 +21,6 @@ from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(600)]
 
-SIZES = [(1440, 900), (390, 844)]
 ROWS, COLS = 2, 3
 TINY = {"epochs": 1, "patch_size": 32, "batch_size": 8}
 # What a field ecologist cannot act on, which must not be in plain view.
@@ -33,18 +32,6 @@ WHO = "The person who runs the server can add"
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     with running_service(tmp_path_factory.mktemp("next-steps"), tiny_clip=False) as svc:
         yield svc
-
-
-@pytest.fixture
-def sized_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
-    width, height = request.param
-    context = browser.new_context(viewport={"width": width, "height": height})
-    page = context.new_page()
-    page.set_default_timeout(20_000)
-    console = Console()
-    watch_console(page, console)
-    yield page, console
-    context.close()
 
 
 def new_project(page: Any, service: Service, name: str) -> int:

@@ -14,14 +14,12 @@ from typing import Any
 import pytest
 from PIL import Image as PILImage
 
-from tests.frontend.conftest import Console, sign_in, watch_console
+from tests.frontend.conftest import SIZES, Console, sign_in, sized_context_page
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import assert_fits, axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
-
-SIZES = [(1440, 900), (390, 844)]
 
 
 def _png(width: int, height: int) -> bytes:
@@ -47,16 +45,10 @@ def _photos(folder: Path) -> list[str]:
 
 @pytest.fixture
 def sized_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
-    width, height = request.param
-    context = browser.new_context(
-        viewport={"width": width, "height": height}, device_scale_factor=1, bypass_csp=True
-    )
-    page = context.new_page()
-    page.set_default_timeout(20_000)
-    console = Console()
-    watch_console(page, console)
-    yield page, console
-    context.close()
+    # Without the policy, so that axe can be injected.
+    options = {"device_scale_factor": 1, "bypass_csp": True}
+    with sized_context_page(browser, request.param, **options) as opened:
+        yield opened
 
 
 @pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])

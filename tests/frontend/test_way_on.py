@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 from playwright.sync_api import expect
 
-from tests.frontend.conftest import Console, running_service, sign_in, watch_console
+from tests.frontend.conftest import SIZES, Console, running_service, sign_in, watch_console
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_train_button import import_survey, tagged_folder_zip
@@ -25,7 +25,6 @@ from tests.frontend.test_uploads_reports import AXE_JS, axe_violations, require_
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(500)]
 
-SIZES = [(1440, 900), (390, 844)]
 PHOTO = Path(__file__).parent / "fixtures" / "thumb.jpg"
 FINISHED = ("succeeded", "failed", "cancelled")
 
@@ -37,29 +36,16 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         yield svc
 
 
-@pytest.fixture
-def strict_page(browser: Any, request: pytest.FixtureRequest) -> Iterator[tuple[Any, Console]]:
-    """A page of its own context, policy in force, at the size the test names."""
-    width, height = request.param
-    context = browser.new_context(viewport={"width": width, "height": height})
-    page = context.new_page()
-    page.set_default_timeout(20_000)
-    console = Console()
-    watch_console(page, console)
-    yield page, console
-    context.close()
-
-
 def upload_photo(page: Any, service: Service, pid: int) -> None:
     photo = {"name": "untagged.jpg", "mimeType": "image/jpeg", "buffer": PHOTO.read_bytes()}
     api(page, service, "POST", f"/projects/{pid}/images", multipart={"files": photo})
 
 
-@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+@pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])
 def test_a_first_password_leads_into_the_invited_project(
-    strict_page: tuple[Any, Console], browser: Any, service: Service, shots: Path
+    sized_page: tuple[Any, Console], browser: Any, service: Service, shots: Path
 ) -> None:
-    page, console = strict_page
+    page, console = sized_page
     width, height = page.viewport_size["width"], page.viewport_size["height"]
     sign_in(page, service, EMAIL, PASSWORD)
     name = f"Jervis Bay {width}"
@@ -103,11 +89,11 @@ def test_a_first_password_leads_into_the_invited_project(
     assert not console.unexpected(), console.unexpected()
 
 
-@pytest.mark.parametrize("strict_page", SIZES, indirect=True, ids=["desktop", "phone"])
+@pytest.mark.parametrize("sized_page", SIZES, indirect=True, ids=["desktop", "phone"])
 def test_train_without_tagged_images_says_why_and_what_next(
-    strict_page: tuple[Any, Console], service: Service, shots: Path
+    sized_page: tuple[Any, Console], service: Service, shots: Path
 ) -> None:
-    page, console = strict_page
+    page, console = sized_page
     width = page.viewport_size["width"]
     sign_in(page, service, EMAIL, PASSWORD)
     pid = api(page, service, "POST", "/projects", data={"name": f"Untagged {width}"})["id"]

@@ -198,13 +198,18 @@ def test_reaper_queues_a_lost_job_again_until_its_attempts_run_out(
     # Under a new task id: the lost worker's message, handed back late, is dropped.
     assert queue.sent == [("seagrass.train_seafeats", {"job_id": lost_once}, again.celery_task_id)]
     assert again.celery_task_id not in (None, "t-1")
-    assert runner.run_job(factory, lost_once, lambda s, j, h: {}, SETTINGS, "t-1") == "skipped"
+    assert (
+        runner.run_job(factory, lost_once, lambda s, j, h: {}, SETTINGS, task_id="t-1") == "skipped"
+    )
     assert get(factory, lost_once).state == "queued"
     given_up = get(factory, lost_twice)
     assert given_up.state == "failed" and "2 times; giving up" in (given_up.error or "")
     # The queued job runs as its next attempt.
     task_id = again.celery_task_id
-    assert runner.run_job(factory, lost_once, lambda s, j, h: {}, SETTINGS, task_id) == "succeeded"
+    assert (
+        runner.run_job(factory, lost_once, lambda s, j, h: {}, SETTINGS, task_id=task_id)
+        == "succeeded"
+    )
     assert get(factory, lost_once).attempts == 2
 
 
