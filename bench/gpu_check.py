@@ -42,7 +42,7 @@ from ml.ensemble import ensemble_logits  # noqa: E402
 from ml.imageio import load_image  # noqa: E402
 from ml.inference_plan import candidate_variants  # noqa: E402
 from ml.labels import CellLabel, write_cell_labels  # noqa: E402
-from ml.predict import InferenceNetwork, Predictor  # noqa: E402
+from ml.predictor import InferenceNetwork, Predictor  # noqa: E402
 from ml.training.progress import Progress  # noqa: E402
 from ml.training.seaclip import train_seaclip  # noqa: E402
 from ml.training.seafeats import train_seafeats  # noqa: E402

@@ -62,7 +62,7 @@ from ml.grid import grid_cells  # noqa: E402
 from ml.imageio import load_image  # noqa: E402
 from ml.inference_plan import PlanCache, Variant  # noqa: E402
 from ml.models import PatchClassifier  # noqa: E402
-from ml.predict import InferenceNetwork, Predictor, pixels_to_tensor, whole_image_pixels  # noqa: E402
+from ml.predictor import InferenceNetwork, Predictor, pixels_to_tensor, whole_image_pixels  # noqa: E402
 from ml.quantize import Int8Gate, Int8Unsupported, int8_gate, quantize_network  # noqa: E402
 from ml.training.seafeats import train_seafeats  # noqa: E402
 

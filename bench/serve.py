@@ -5,7 +5,7 @@ resolution it starts the real server (a ``uvicorn`` subprocess on 127.0.0.1 with
 temporary SQLite database and file store, untrained SeaFeats and SeaCLIP bundles
 registered and active, so every request runs the two-model ensemble), then:
 
-* times single-image inference with ``ml.predict.Predictor`` on the same bundles, image
+* times single-image inference with ``ml.predictor.Predictor`` on the same bundles, image
   and settings (the path bench/inference.py times: decode + both models + ensemble) in
   a fresh process with no server running, before and after the server's series;
 * sends bounded numbers of requests from 1, 2 and 4 client threads (httpx, one
@@ -44,7 +44,7 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from ml.bundle import load_bundle, new_bundle, save_bundle  # noqa: E402
-from ml.predict import Predictor  # noqa: E402
+from ml.predictor import Predictor  # noqa: E402
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 ROWS, COLS = 5, 8

@@ -32,7 +32,7 @@ if TYPE_CHECKING:
         cover_error,
         percent_cover,
     )
-    from ml.predict import Predictor
+    from ml.predictor import Predictor
     from ml.synthetic import make_survey
     from ml.training.config import SeaClipConfig, SeaFeatsConfig, SimCLRConfig
     from ml.training.progress import Progress
@@ -60,7 +60,7 @@ _EXPORTS: dict[str, str] = {
     "confusion_matrix": "ml.metrics",
     "cover_error": "ml.metrics",
     "percent_cover": "ml.metrics",
-    "Predictor": "ml.predict",
+    "Predictor": "ml.predictor",
     "ImagePrediction": "ml.image_prediction",
     "make_survey": "ml.synthetic",
     "Progress": "ml.training.progress",

@@ -20,7 +20,7 @@ from ml.imageio import ImageSource
 from ml.kinds import get_kind
 from ml.models import BACKBONES, IMAGENET, load_encoder_weights, load_imagenet_weights
 from ml.options import DEFAULT_BACKBONE, DEFAULT_INIT
-from ml.predict import Predictor
+from ml.predictor import Predictor
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats
 from ml.training.simclr import train_simclr
@@ -90,7 +90,7 @@ def predict(
     **options: Any,
 ) -> list[ImagePrediction]:
     """Predictions for ``images`` (paths, bytes or decoded images) by one model or the
-    ensemble of several; ``options`` go to :class:`ml.predict.Predictor`."""
+    ensemble of several; ``options`` go to :class:`ml.predictor.Predictor`."""
     bundles = [m if isinstance(m, ModelBundle) else load_bundle(m) for m in models]
     predictor = Predictor(bundles, **options)
     return [predictor.predict(image) for image in images]

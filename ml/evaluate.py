@@ -27,7 +27,7 @@ from ml.errors import SeagrassError
 from ml.image_prediction import ImagePrediction
 from ml.labels import CellLabels, match_images, read_cell_labels
 from ml.metrics import Report, classification_report, cover_error, percent_cover
-from ml.predict import Predictor
+from ml.predictor import Predictor
 
 __all__ = ["Evaluation", "score_images", "score_naive", "score_patch_set"]
 

@@ -1,6 +1,6 @@
 """Export a model bundle to ONNX, so a script with onnxruntime alone can run it.
 
-The graph computes what ``ml.predict.Predictor`` computes for the bundle, from the
+The graph computes what ``ml.predictor.Predictor`` computes for the bundle, from the
 same uint8 pixels the predictor feeds its network, in fp32:
 
 * input ``pixels``: uint8, (N, H, W, 3), the layout numpy gives for a PIL image;
@@ -39,7 +39,7 @@ from ml.bundle import ModelBundle, file_sha256, load_bundle
 from ml.ensemble import standardise_logits
 from ml.errors import SeagrassError
 from ml.inference_plan import Variant
-from ml.predict import InferenceNetwork
+from ml.predictor import InferenceNetwork
 
 ONNX_FORMAT = "seagrass-onnx"
 ONNX_FORMAT_VERSION = 1

@@ -2,7 +2,7 @@
 free of heavy imports (the model kinds are ``ml.kinds``).
 
 The CLI builds its argument parser from these; keeping them apart from ``ml.bundle``
-and ``ml.predict`` means ``seagrass --help`` does not have to import torch.
+and ``ml.predictor`` means ``seagrass --help`` does not have to import torch.
 """
 
 INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")

@@ -19,7 +19,7 @@ import torch
 from torch.ao.quantization import get_default_qconfig_mapping
 from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
-from ml.predict import InferenceNetwork
+from ml.predictor import InferenceNetwork
 
 MIN_SAME_ARGMAX = 0.99
 MAX_PROB_DIFF = 0.02

@@ -79,7 +79,7 @@ PRELOAD = (
     "torch",
     "app.modelversions.service",
     "app.predictions.service",
-    "ml.predict",
+    "ml.predictor",
     "ml.training.seafeats",
     "ml.training.seaclip",
     "ml.training.simclr",

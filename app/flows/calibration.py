@@ -32,7 +32,7 @@ from app.projects.models import Project
 from app.retraining import service as retraining
 from app.storage import Storage
 from ml.calibration import MIN_CELLS, apply_temperature, calibrate
-from ml.predict import Predictor
+from ml.predictor import Predictor
 
 log = logging.getLogger(__name__)
 

@@ -25,7 +25,7 @@ from app.modelversions.models import ModelVersion
 from app.storage import Storage, get_storage
 from ml.bundle import file_sha256, load_bundle
 from ml.errors import BundleError
-from ml.predict import Precision, Predictor
+from ml.predictor import Precision, Predictor
 
 
 @dataclass(frozen=True)

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     # Heavy imports (torch) wait until the command runs, so `seagrass --help` is quick.
     from ml.bundle import load_bundle
     from ml.evaluate import score_images, score_naive, score_patch_set
-    from ml.predict import Predictor
+    from ml.predictor import Predictor
 
     _check_args(args)
     output: dict[str, Any] = {}

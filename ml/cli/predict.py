@@ -145,7 +145,7 @@ def predict_images(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from ml.bundle import load_bundle
-    from ml.predict import Predictor
+    from ml.predictor import Predictor
 
     failures: list[str] = []
 

@@ -17,7 +17,7 @@ import torch
 from ml.bundle import ModelBundle
 from ml.errors import SeagrassError
 from ml.novelty import spread_indices, summarise_embeddings
-from ml.predict import Predictor
+from ml.predictor import Predictor
 
 
 def training_feature_summary(

@@ -21,7 +21,7 @@ from ml.models import (
     load_imagenet_weights,
 )
 from ml.patches import normalize
-from ml.predict import Predictor
+from ml.predictor import Predictor
 from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.seaclip import train_seaclip
 from ml.training.seafeats import train_seafeats

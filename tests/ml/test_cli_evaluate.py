@@ -17,7 +17,7 @@ from ml.cli import main
 from ml.datasets import scan_labelled_folder
 from ml.labels import read_cell_labels
 from ml.metrics import classification_report
-from ml.predict import Predictor, PredictResult
+from ml.predictor import Predictor, PredictResult
 from ml.synthetic import make_patch_set, make_survey
 
 CLASSES = list(DEFAULT_CLASSES)

@@ -21,7 +21,7 @@ from ml.inference_plan import (
     measure_variants,
     plan_key,
 )
-from ml.predict import InferenceNetwork, Predictor
+from ml.predictor import InferenceNetwork, Predictor
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 CPU = torch.device("cpu")
@@ -157,14 +157,14 @@ def test_plan_file_is_written_once_and_reused_by_the_next_predictor(tmp_path: Pa
     def no_measuring(*args: object) -> None:
         raise AssertionError("a cached plan must not be measured again")
 
-    import ml.predict
+    import ml.predictor
 
-    original = ml.predict.measure_variants
-    ml.predict.measure_variants = no_measuring  # type: ignore[assignment]
+    original = ml.predictor.measure_variants
+    ml.predictor.measure_variants = no_measuring  # type: ignore[assignment]
     try:
         again = second.predict(image)
     finally:
-        ml.predict.measure_variants = original
+        ml.predictor.measure_variants = original
     assert second.variants_used() == {other}
     assert np.allclose(again.probs, expected.probs, atol=1e-4)
 

@@ -3,6 +3,7 @@ point reads, the trainers' typed configs and their errors, which name parameters
 
 from __future__ import annotations
 
+import pkgutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,6 +26,13 @@ def test_every_public_name_resolves_and_import_ml_loads_no_torch() -> None:
     assert out.stdout.split() == ["False", "False"]
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
         _ = ml.nope  # type: ignore[attr-defined]
+
+
+def test_no_public_name_is_also_a_submodule() -> None:
+    # Importing a submodule binds its name on the package, so a function exported under
+    # the same name (ml.predict) would turn into that module once anything imported it.
+    submodules = {info.name for info in pkgutil.iter_modules(ml.__path__)}
+    assert not submodules & set(ml.__all__)
 
 
 def test_the_kind_registry_is_what_bundles_the_cli_and_the_service_accept() -> None:

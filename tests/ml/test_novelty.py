@@ -22,7 +22,7 @@ from ml.novelty import (
     summarise_embeddings,
     valid_summary,
 )
-from ml.predict import Predictor
+from ml.predictor import Predictor
 from ml.synthetic import make_survey
 from ml.training.seafeats import train_seafeats
 

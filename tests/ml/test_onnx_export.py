@@ -31,7 +31,7 @@ from ml.onnx_export import (
     export_bundle_file,
     export_onnx,
 )
-from ml.predict import Predictor, patch_pixels, whole_image_pixels
+from ml.predictor import Predictor, patch_pixels, whole_image_pixels
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -11,7 +11,7 @@ from ml.bundle import ModelBundle, new_bundle
 from ml.ensemble import ensemble_logits
 from ml.errors import BundleError, GridError, ImageError, SeagrassError
 from ml.imageio import LoadedImage, load_image
-from ml.predict import Predictor, patch_pixels
+from ml.predictor import Predictor, patch_pixels
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]
 

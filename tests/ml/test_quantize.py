@@ -12,7 +12,7 @@ from ml.bundle import new_bundle
 from ml.ensemble import ensemble_logits
 from ml.imageio import load_image
 from ml.inference_plan import Variant
-from ml.predict import InferenceNetwork, pixels_to_tensor, whole_image_pixels
+from ml.predictor import InferenceNetwork, pixels_to_tensor, whole_image_pixels
 from ml.quantize import MAX_PROB_DIFF, Int8Unsupported, int8_gate, quantize_network
 
 CLASSES = ["Background", "Ferny", "Rounded", "Strappy"]

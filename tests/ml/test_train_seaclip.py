@@ -14,7 +14,7 @@ from ml.datasets import scan_labelled_folder
 from ml.errors import SeagrassError, TrainingCancelled, TrainingError
 from ml.labels import CellLabel, read_cell_label_rows, read_cell_labels, write_cell_labels
 from ml.metrics import classification_report
-from ml.predict import Predictor
+from ml.predictor import Predictor
 from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.checkpoint import checkpoint_path_for
 from ml.training.runtime import torch_threads

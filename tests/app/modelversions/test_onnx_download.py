@@ -16,7 +16,7 @@ from app.modelversions import onnx as onnx_files
 from app.modelversions.models import ModelVersion
 from ml.bundle import load_bundle, new_bundle, save_bundle
 from ml.ensemble import ensemble_logits
-from ml.predict import Predictor, whole_image_pixels
+from ml.predictor import Predictor, whole_image_pixels
 from tests.app.conftest import JobsEnv, assert_problem
 from tests.support.factories import CLASSES, COLS, ROWS, add_model_version
 
