@@ -78,6 +78,7 @@ from tests.support.production import (  # noqa: E402
     PostgresCluster,
     Production,
     RedisServer,
+    children,
     missing_servers,
 )
 
@@ -208,20 +209,6 @@ def start_serve(root: Path, env: dict[str, str], port: int) -> subprocess.Popen[
     return wait_until_serving(process, port, root / "server.log")
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            # The parent pid is the second field after the parenthesised command.
-            if int(stat.rpartition(")")[2].split()[1]) == pid:
-                found.append(int(entry.name))
-    return found
-
-
 # A process's depth under `seagrass serve` -> what it is.
 ROLES = ("API", "worker", "worker child")
 # With --production: serve's supervisor and its API processes; the worker and its pool.
@@ -256,7 +243,7 @@ def _add_tree(found: dict[str, int], pid: int, roles: tuple[str, ...]) -> None:
                 found["VmRSS"] += int(rest.split()[0])
                 found[roles[min(depth, len(roles) - 1)]] += int(rest.split()[0])
         found["processes"] += 1
-        pending.extend((child, depth + 1) for child in _children(current))
+        pending.extend((child, depth + 1) for child in children(current))
 
 
 # ------------------------------------------------------------------ load
