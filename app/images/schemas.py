@@ -157,3 +157,30 @@ class SurveysByDate(BaseModel):
 
     moved: int
     surveys: list[SurveyRead]
+
+
+class SurveyChange(BaseModel):
+    """One row of a surveys edit: a field left out stays as it is; a null date clears it.
+    The date is text so a malformed one is reported on its row."""
+
+    id: BodyId
+    name: str | None = Field(default=None, max_length=400)
+    date: str | None = Field(default=None, max_length=40, description="ISO date, 2026-03-14")
+
+
+class SurveysEdit(BaseModel):
+    surveys: list[SurveyChange] = Field(min_length=1, max_length=1000)
+
+
+class SurveysEdited(BaseModel):
+    updated: int
+    surveys: list[SurveyRead]
+
+
+class Unplaced(BaseModel):
+    """How many of a project's images lack each part of the survey structure."""
+
+    images: int
+    no_site: int
+    no_survey: int
+    no_transect: int

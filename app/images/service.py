@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import HTTPException
 from sqlalchemy import Select, and_, exists, func, not_, select
@@ -45,6 +45,11 @@ def image_access(
     return image, access
 
 
+# A part of the survey structure an image can lack, and the column that holds it.
+MissingPart = Literal["site", "survey", "transect"]
+_MISSING = {"site": Image.site, "survey": Image.survey_id, "transect": Image.transect}
+
+
 @dataclass
 class ImageFilters:
     label: int | None = None
@@ -52,6 +57,7 @@ class ImageFilters:
     review: ReviewState | None = None
     site: str | None = None
     survey_id: int | None = None
+    without: MissingPart | None = None
     filename: str | None = None
     has_prediction: bool | None = None
     uncertainty_min: float | None = None
@@ -99,6 +105,8 @@ def _filtered(project: Project, filters: ImageFilters) -> Select[Any]:
         query = query.where(Image.site == filters.site)
     if filters.survey_id is not None:
         query = query.where(Image.survey_id == filters.survey_id)
+    if filters.without is not None:
+        query = query.where(_MISSING[filters.without].is_(None))
     if filters.filename:
         pattern = f"%{_escape_like(filters.filename)}%"
         query = query.where(Image.original_filename.like(pattern, escape="\\"))

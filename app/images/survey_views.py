@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Response
 from app.auth.deps import AnnotatorAccess, ViewerAccess
 from app.deps import DbId, SessionDep
 from app.errors import problem_responses
-from app.images import surveys
+from app.images import survey_edits, surveys
 from app.images.schemas import (
     SiteRead,
     SiteRename,
@@ -16,7 +16,10 @@ from app.images.schemas import (
     SurveyCreate,
     SurveyRead,
     SurveysByDate,
+    SurveysEdit,
+    SurveysEdited,
     SurveyUpdate,
+    Unplaced,
 )
 
 router = APIRouter(
@@ -49,6 +52,29 @@ def rename_site(body: SiteRename, access: AnnotatorAccess, session: SessionDep) 
 @router.get("/surveys", summary="The project's surveys, dated ones by date")
 def list_surveys(access: ViewerAccess, session: SessionDep) -> list[SurveyRead]:
     return surveys.list_surveys(session, access.project.id)
+
+
+@router.patch(
+    "/surveys",
+    summary="Rename or date many surveys at once; all rows are saved, or none",
+    description=(
+        "Each row names a survey by `id`; `name` and `date` (ISO, 2026-03-14; null clears) "
+        "left out stay as they are. A refused row (unknown survey: 404; empty or taken "
+        "name, malformed date: 422) is reported in `errors` with its row, and nothing is saved."
+    ),
+)
+def edit_surveys(body: SurveysEdit, access: AnnotatorAccess, session: SessionDep) -> SurveysEdited:
+    updated = survey_edits.edit_surveys(session, access.project.id, body.surveys)
+    session.commit()
+    return SurveysEdited(updated=updated, surveys=surveys.list_surveys(session, access.project.id))
+
+
+@router.get(
+    "/surveys/unplaced",
+    summary="How many images have no site, no survey or no transect",
+)
+def unplaced(access: ViewerAccess, session: SessionDep) -> Unplaced:
+    return survey_edits.unplaced(session, access.project.id)
 
 
 @router.post("/surveys", status_code=201, summary="Add a survey (a visit), dated or not")

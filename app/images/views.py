@@ -133,6 +133,9 @@ def list_images(
     review: ReviewState | None = Query(None, description="patch review state"),
     site: str | None = Query(None, max_length=200),
     survey_id: int | None = Query(None, ge=0, le=MAX_DB_ID, description="only this survey's"),
+    without: service.MissingPart | None = Query(
+        None, description="only images with no site, no survey or no transect"
+    ),
     filename: str | None = Query(None, max_length=255, description="substring of the file name"),
     has_prediction: bool | None = None,
     uncertainty_min: float | None = Query(None, ge=0, le=1),
@@ -146,6 +149,7 @@ def list_images(
         review=review,
         site=site,
         survey_id=survey_id,
+        without=without,
         filename=filename,
         has_prediction=has_prediction,
         uncertainty_min=uncertainty_min,
