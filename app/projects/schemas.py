@@ -84,8 +84,11 @@ CLASS_GROUPS_HELP = (
     '{"Strap-leaved": ["Strappy", "Rounded"]}; every member must be a class of the project. '
     "All seagrass (every class but the first) is always reported."
 )
+MAX_GROUP_NAME = 100
 ClassGroups = dict[
-    Annotated[str, StringConstraints(min_length=1, max_length=100, strip_whitespace=True)],
+    Annotated[
+        str, StringConstraints(min_length=1, max_length=MAX_GROUP_NAME, strip_whitespace=True)
+    ],
     Annotated[
         list[Annotated[str, StringConstraints(min_length=1, max_length=100)]],
         Field(min_length=1, max_length=64),

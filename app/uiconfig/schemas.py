@@ -24,3 +24,15 @@ class UiConfigRead(BaseModel):
     palette: PaletteRead
     grid: GridLimitsRead
     metadata_columns: list[str] = Field(description="The columns a metadata CSV may have.")
+    cover: CoverSettingsRead
+
+
+class CoverSettingsRead(BaseModel):
+    cover_classes: list[str] = Field(
+        description="The cover classes (percent) a project may report."
+    )
+    all_seagrass: str = Field(
+        description="The group every report gives: all classes but the first."
+    )
+    max_groups: int = Field(description="The most class groups a project may name.")
+    max_group_name: int = Field(description="The longest a group's name may be.")

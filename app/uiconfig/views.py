@@ -6,10 +6,13 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from app.auth.deps import CurrentUser
+from app.cover.report import COVER_CLASS_NAMES
 from app.images.metadata import METADATA_COLUMNS
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
-from app.projects.schemas import ClassDef
-from app.uiconfig.schemas import GridLimitsRead, PaletteRead, UiConfigRead
+from app.projects.schemas import MAX_GROUP_NAME, ClassDef
+from app.projects.service import MAX_GROUPS
+from app.uiconfig.schemas import CoverSettingsRead, GridLimitsRead, PaletteRead, UiConfigRead
+from ml.classes import ALL_SEAGRASS
 from ml.grid import MAX_GRID
 from ml.palette import BACKGROUND_HEX, OKABE_ITO_HEX
 
@@ -25,4 +28,10 @@ def ui_config(user: CurrentUser) -> UiConfigRead:
         palette=PaletteRead(background=BACKGROUND_HEX, colours=list(OKABE_ITO_HEX)),
         grid=GridLimitsRead(default_rows=DEFAULT_ROWS, default_cols=DEFAULT_COLS, max=MAX_GRID),
         metadata_columns=list(METADATA_COLUMNS),
+        cover=CoverSettingsRead(
+            cover_classes=COVER_CLASS_NAMES,
+            all_seagrass=ALL_SEAGRASS,
+            max_groups=MAX_GROUPS,
+            max_group_name=MAX_GROUP_NAME,
+        ),
     )

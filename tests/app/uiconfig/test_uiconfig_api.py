@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from app.images.metadata import METADATA_COLUMNS
 from app.projects.models import DEFAULT_COLS, DEFAULT_ROWS
-from ml.classes import DEFAULT_CLASSES
+from app.projects.service import MAX_GROUPS
+from ml.classes import ALL_SEAGRASS, DEFAULT_CLASSES
 from ml.clip.prompts import BACKGROUND_PROMPTS, SEAGRASS_PROMPTS
 from ml.grid import MAX_GRID
 from ml.palette import BACKGROUND_HEX, OKABE_ITO_HEX, default_colours
@@ -34,6 +35,12 @@ def test_serves_exactly_the_defined_tables(api: Api) -> None:
         "palette": {"background": BACKGROUND_HEX, "colours": list(OKABE_ITO_HEX)},
         "grid": {"default_rows": DEFAULT_ROWS, "default_cols": DEFAULT_COLS, "max": MAX_GRID},
         "metadata_columns": list(METADATA_COLUMNS),
+        "cover": {
+            "cover_classes": ["0-5", "5-25", "25-50", "50-75", "75-100"],
+            "all_seagrass": ALL_SEAGRASS,
+            "max_groups": MAX_GROUPS,
+            "max_group_name": 100,
+        },
     }
 
 
