@@ -13,6 +13,7 @@ import * as review from "./review.js";
 import * as jobs from "./jobs.js";
 import * as models from "./models.js";
 import * as cover from "./cover.js";
+import * as surveys from "./surveys.js";
 import * as account from "./account.js";
 
 const ROUTES = [
@@ -26,6 +27,7 @@ const ROUTES = [
   { re: /^\/p\/(\d+)\/review(?:\/(\d+))?$/, screen: review, keys: ["pid", "imageId"], nav: "review", title: "Review", full: true },
   { re: /^\/p\/(\d+)\/jobs$/, screen: jobs, keys: ["pid"], nav: "jobs", title: "Jobs" },
   { re: /^\/p\/(\d+)\/models$/, screen: models, keys: ["pid"], nav: "models", title: "Models" },
+  { re: /^\/p\/(\d+)\/surveys$/, screen: surveys, keys: ["pid"], nav: "surveys", title: "Sites and surveys" },
   { re: /^\/p\/(\d+)\/cover$/, screen: cover, keys: ["pid"], nav: "cover", title: "Cover report" },
 ];
 
@@ -35,6 +37,7 @@ const NAV = [
   ["review", "Review"],
   ["jobs", "Jobs"],
   ["models", "Models"],
+  ["surveys", "Sites & surveys"],
   ["cover", "Cover report"],
   ["settings", "Settings"],
 ];

@@ -154,5 +154,5 @@ export async function renderSurveyCover(card, project) {
     h("p", { class: "small muted" }, `Mean percent cover with its 95 % interval; ${report.interval}.`),
     surveyTable(report.levels));
   if (sites.length) draw();
-  else chartBox.append(h("div", { class: "empty" }, "No image has a site and a survey with labelled cells yet. Set sites and surveys in the metadata CSV or the gallery's metadata editor."));
+  else chartBox.append(h("div", { class: "empty" }, "No image has a site and a survey with labelled cells yet. Set sites and surveys on Sites & surveys, in the gallery's metadata editor or in a metadata CSV."));
 }

@@ -11,6 +11,7 @@ import { drawCoverMap } from "./cover-map.js";
 import { plural } from "./words.js";
 import { unmappableNote } from "./unmappable.js";
 import { renderSurveyCover } from "./cover-survey.js";
+import { GROUPINGS, levelRows } from "./cover-by.js";
 
 const PAGE = 60;
 
@@ -47,13 +48,15 @@ export async function render(root, ctx) {
         project.unclassified_cells ? " Cells marked Unclassified (hidden by a fish or the frame) are left out of cover; each row gives their share." : ""),
       servingLine),
     h("div", { class: "row head-actions" },
+      h("a", { class: "btn", href: `#/p/${project.id}/surveys`, id: "cover-structure" }, "Sites, surveys & cover settings"),
       dl("cover-sites", "Download per-site CSV"),
       dl("cover-images", "Download per-image CSV")),
   ));
   const legend = h("div", { class: "legend", "aria-label": "Classes" }, classes.map((c) =>
     h("span", { class: "chip" }, h("span", { class: "dot", style: { background: c.colour } }), `${c.code} · ${c.name}`)));
   const totals = h("dl", { class: "cover-totals", id: "cover-totals" });
-  const siteBox = h("div", { class: "chart chart-scroll" });
+  const siteBox = h("div", { class: "chart chart-scroll", id: "cover-by-box", "aria-live": "polite" });
+  const byChoice = h("select", { id: "cover-by" }, GROUPINGS.map(([value, label]) => h("option", { value }, label)));
   const imageBox = h("div", { class: "chart chart-scroll" });
   const mapBox = h("div", { class: "map-box", id: "map-box" });
   const exportsList = h("ul", { class: "export-list", id: "export-list" }, EXPORT_KINDS.map(([kind, label, what]) =>
@@ -65,7 +68,8 @@ export async function render(root, ctx) {
     surveyCard,
     h("section", { class: "card", "aria-labelledby": "c-map" }, h("h2", { id: "c-map" }, "Map"), mapBox),
     h("section", { class: "card", "aria-labelledby": "c-sites" },
-      h("div", { class: "row" }, h("h2", { id: "c-sites", style: { margin: 0 } }, "By site"), h("span", { class: "spacer" }), legend),
+      h("div", { class: "row" }, h("h2", { id: "c-sites", style: { margin: 0 } }, "Cover per class"),
+        h("label", { class: "row small", for: "cover-by", style: { gap: "6px" } }, "by", byChoice), h("span", { class: "spacer" }), legend),
       siteBox),
     h("section", { class: "card", "aria-labelledby": "c-images" }, h("h2", { id: "c-images" }, "By image"), imageBox),
     h("section", { class: "card", "aria-labelledby": "c-exports" }, h("h2", { id: "c-exports" }, "Exports"), exportsList),
@@ -86,7 +90,22 @@ export async function render(root, ctx) {
     after: unclassifiedNote(r),
     values: classes.map((c) => Number(r[`cover_pct_${c.name}`]) || 0),
   }));
-  drawBars(siteBox, siteRows, classes, "No site has labelled or predicted cells yet. Tag, review or predict first.");
+  drawBars(siteBox, siteRows, classes, GROUPINGS[0][3]);
+  let levels = null;
+  byChoice.addEventListener("change", async () => {
+    const [value, , level, empty] = GROUPINGS.find(([v]) => v === byChoice.value);
+    if (value === "site") {
+      drawBars(siteBox, siteRows, classes, empty);
+      return;
+    }
+    try {
+      levels ||= await api.get(`/projects/${project.id}/cover?levels=survey,site_survey,transect`);
+      drawBars(siteBox, levelRows(levels, level, classes), classes, empty);
+    } catch (err) {
+      levels = null;
+      clear(siteBox).append(h("p", { class: "notice" }, `Cover by ${value.replace("_", " and ")} not loaded: ${err.message}. Choose it again to retry.`));
+    }
+  });
   const imageRows = images.filter((r) => classes.some((c) => r[`cover_pct_${c.name}`] !== "")).map((r) => ({
     label: r.image,
     sub: [r.image_label ? `tag ${r.image_label}` : "untagged", r.site, r.source,

@@ -1,0 +1,186 @@
+"""Sites and surveys in a real browser: the gallery's metadata editor sets survey and
+transect and the cover report groups by them; the Sites and surveys screen lists sites
+and surveys, saves many survey names and dates at once (a refused row is marked and
+nothing is saved), renames a site, places the images with no site, and edits the cover
+settings with plain-word checks. axe finds no serious violation; screenshots at 1440
+and 390 px, and nothing scrolls sideways on the phone."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.frontend.conftest import sign_in
+from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.test_survey_cover import _photo, _seed
+from tests.frontend.test_survey_loop import api
+from tests.frontend.test_uploads_reports import (
+    DESKTOP,
+    PHONE,
+    assert_fits,
+    axe_violations,
+    require_axe,
+)
+
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
+
+
+def _desktop(browser: Any, service: Service) -> tuple[Any, Any]:
+    ctx = browser.new_context(viewport=DESKTOP, device_scale_factor=1, bypass_csp=True)
+    page = ctx.new_page()
+    page.set_default_timeout(20_000)
+    sign_in(page, service, EMAIL, PASSWORD)
+    return ctx, page
+
+
+def _bar_labels(page: Any) -> list[str]:
+    return page.eval_on_selector_all(
+        "#cover-by-box svg title", "els => els.map(e => e.textContent)"
+    )
+
+
+def test_gallery_sets_survey_and_transect_and_the_report_groups_by_them(
+    browser: Any, service: Service, shots: Path
+) -> None:
+    ctx, page = _desktop(browser, service)
+    pid = _seed(page, service)
+    page.goto(f"{service.url}/#/p/{pid}/gallery")
+    page.wait_for_selector(".tile")
+    page.select_option("#f-sort", "filename")
+    page.wait_for_selector(".tile[data-index='0']:has-text('Ch-2026-03-14-0')")
+    page.locator(".tile[data-index='0']").click()
+    page.keyboard.press("Shift+ArrowRight")
+    page.click("#edit-metadata")
+    dialog = page.locator("dialog[open]")
+    assert "Metadata of 2 images" in dialog.inner_text()
+    page.fill("#meta-survey", "Night dive")
+    page.fill("#meta-transect", "T9")
+    dialog.get_by_role("button", name="Save").click()
+    page.wait_for_selector(".toast:has-text('Saved the metadata of 2 images')")
+    page.wait_for_selector("dialog[open]", state="detached")
+    page.goto(f"{service.url}/#/p/{pid}/cover")
+    page.wait_for_selector("#cover-by-box svg")
+    assert "Channel" in _bar_labels(page)
+    page.select_option("#cover-by", "survey")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#cover-by-box svg title')]"
+        ".some(t => t.textContent === 'Night dive')"
+    )
+    assert {"2026-03-14", "2026-09-02", "Night dive"} <= set(_bar_labels(page))
+    page.select_option("#cover-by", "transect")
+    page.wait_for_function(
+        "() => [...document.querySelectorAll('#cover-by-box svg title')]"
+        ".some(t => t.textContent === 'Channel · Night dive · T9')"
+    )
+    assert "North bank · 2026-03-14 · T1" in _bar_labels(page)
+    page.screenshot(path=str(shots / "cover-by-transect-1440.png"), full_page=True)
+    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
+                                storage_state=ctx.storage_state(), is_mobile=True,
+                                has_touch=True)  # fmt: skip
+    small = phone.new_page()
+    small.goto(f"{service.url}/#/p/{pid}/cover")
+    small.wait_for_selector("#cover-by-box svg")
+    small.select_option("#cover-by", "survey")
+    small.wait_for_selector("#cover-by-box svg title:text-is('Night dive')", state="attached")
+    small.wait_for_timeout(300)
+    assert_fits(small)
+    small.locator("#cover-by-box").scroll_into_view_if_needed()
+    small.screenshot(path=str(shots / "cover-by-survey-390.png"))
+    phone.close()
+    ctx.close()
+
+
+def _open_screen(page: Any, service: Service, pid: int) -> None:
+    page.goto(f"{service.url}/#/p/{pid}/surveys")
+    page.wait_for_selector("#survey-list")
+
+
+def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -> None:
+    ctx, page = _desktop(browser, service)
+    pid = _seed(page, service)
+    for n in range(2):  # two photos nobody placed yet
+        photo = {"name": f"loose-{n}.png", "mimeType": "image/png", "buffer": _photo(90 + n)}
+        api(page, service, "POST", f"/projects/{pid}/images", multipart={"files": photo})
+    _open_screen(page, service, pid)
+    assert page.inner_text("#unplaced-site") == "2 images of 18 have no site"
+    assert page.inner_text("#unplaced-survey") == "2 images of 18 have no survey"
+    rows = page.locator("#survey-list tbody tr")
+    assert rows.count() == 2 and "8" in rows.first.inner_text()
+    # A name another survey keeps is refused on its row, and nothing is saved.
+    first, second = rows.nth(0), rows.nth(1)
+    first.locator("input[type=date]").fill("2026-03-15")
+    second.locator("input[type=text]").fill("2026-03-14")
+    page.click("#surveys-save")
+    page.wait_for_selector("#surveys-status.bad")
+    assert "Nothing was saved" in page.inner_text("#surveys-status")
+    assert "already named '2026-03-14'" in second.locator(".row-problem").inner_text()
+    listed = api(page, service, "GET", f"/projects/{pid}/surveys")
+    assert [s["date"] for s in listed] == ["2026-03-14", "2026-09-02"]
+    second.locator("input[type=text]").fill("Spring visit")
+    page.click("#surveys-save")
+    page.wait_for_selector("#surveys-status.ok")
+    status = page.inner_text("#surveys-status")
+    assert "Saved 2 surveys" in status and "“2026-09-02” is now “Spring visit”" in status, status
+    assert "is dated 2026-03-15" in status
+    # Rename a site.
+    page.click("#site-list button[aria-label='Rename site Channel']")
+    page.fill("#site-new-name", "Main channel")
+    page.locator("dialog[open]").get_by_role("button", name="Rename").click()
+    page.wait_for_selector("#sites-status.ok")
+    assert "Renamed the site “Channel” to “Main channel” on 8 images" in page.inner_text(
+        "#sites-status"
+    )
+    assert page.locator("#site-list tr[data-site='Main channel']").count() == 1
+    # The images with no site: listed, then placed with the metadata editor.
+    page.click("[data-show=site]")
+    page.wait_for_selector(".unplaced-list li a:has-text('loose-0.png')")
+    page.click("[data-set=site]")
+    dialog = page.locator("dialog[open]")
+    assert "Metadata of 2 images" in dialog.inner_text()
+    page.fill("#meta-site", "South spit")
+    page.fill("#meta-survey", "Spring visit")
+    dialog.get_by_role("button", name="Save").click()
+    page.wait_for_selector("#unplaced-status.ok")
+    page.wait_for_selector("#all-placed")
+    assert page.locator("#site-list tr[data-site='South spit']").count() == 1
+    # Cover settings: a group without a name is refused in words; then saved.
+    page.check("#cover-classes")
+    page.click("#group-add")
+    page.click("#cover-settings-save")
+    page.wait_for_selector("#cover-settings-status.bad")
+    assert "Group 1 needs a name" in page.inner_text("#cover-settings-status")
+    page.fill("#group-name-0", "Ferny")
+    page.click("#cover-settings-save")
+    assert "a class's name" in page.inner_text("#cover-settings-status")
+    page.fill("#group-name-0", "Strap-leaved")
+    page.click("#cover-settings-save")
+    assert "has no classes" in page.inner_text("#cover-settings-status")
+    page.check("#group-0-class-2")
+    page.check("#group-0-class-3")
+    page.click("#cover-settings-save")
+    page.wait_for_selector("#cover-settings-status.ok")
+    status = page.inner_text("#cover-settings-status")
+    assert "now gives each figure's cover class" in status, status
+    assert "adds the group “Strap-leaved” (Rounded + Strappy)" in status, status
+    project = api(page, service, "GET", f"/projects/{pid}")
+    assert project["cover_classes"] is True
+    assert project["class_groups"] == {"Strap-leaved": ["Rounded", "Strappy"]}
+    page.evaluate("window.scrollTo(0, 0)")
+    page.screenshot(path=str(shots / "sites-surveys-1440.png"), full_page=True)
+    require_axe()
+    found = axe_violations(page)
+    assert not found, found
+    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
+                                storage_state=ctx.storage_state(), is_mobile=True,
+                                has_touch=True)  # fmt: skip
+    small = phone.new_page()
+    _open_screen(small, service, pid)
+    small.wait_for_selector("#group-name-0")
+    small.wait_for_timeout(300)
+    assert_fits(small)
+    small.screenshot(path=str(shots / "sites-surveys-390.png"), full_page=True)
+    assert not axe_violations(small)
+    phone.close()
+    ctx.close()
