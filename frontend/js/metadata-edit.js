@@ -37,6 +37,21 @@ function readForm(inputs, one) {
   return { values: out };
 }
 
+/**
+ * Datalists of the project's sites and surveys for the site and survey fields, filled
+ * when they load: picking a known name keeps a typo from starting a new site or survey.
+ */
+function knownNames(project, inputs) {
+  const lists = { site: h("datalist", { id: "meta-site-names" }), survey: h("datalist", { id: "meta-survey-names" }) };
+  inputs.site.setAttribute("list", lists.site.id);
+  inputs.survey.setAttribute("list", lists.survey.id);
+  const fill = (el, names) => el.append(...names.filter(Boolean).map((name) => h("option", { value: name })));
+  // Suggestions only: without them the fields still take any name.
+  api.get(`/projects/${project.id}/sites`).then((sites) => fill(lists.site, sites.map((s) => s.name))).catch(() => {});
+  api.get(`/projects/${project.id}/surveys`).then((surveys) => fill(lists.survey, surveys.map((s) => s.name))).catch(() => {});
+  return [lists.site, lists.survey];
+}
+
 /** Edit `list`'s metadata; resolves with the values written (or null when cancelled). */
 export async function editMetadata(project, list) {
   const one = list.length === 1 ? list[0] : null;
@@ -46,10 +61,11 @@ export async function editMetadata(project, list) {
     inputs[key] = h("input", { id: `meta-${key}`, ...spec, value: String(was), placeholder: one ? "" : "unchanged", "data-was": String(was) });
     return h("div", { class: "field" }, h("label", { for: `meta-${key}` }, label), inputs[key]);
   });
+  const choices = knownNames(project, inputs);
   const title = one ? `Metadata of ${one.original_filename}` : `Metadata of ${list.length} images`;
   const note = one ? "Empty a field to clear it." : "Fields left empty keep each image's own value.";
   for (;;) {
-    const ok = await dialog({ title, body: [h("p", { class: "small muted" }, note), ...rows],
+    const ok = await dialog({ title, body: [h("p", { class: "small muted" }, note), ...rows, ...choices],
       buttons: [{ label: "Cancel", value: false }, { label: "Save", value: true, primary: true }] });
     if (!ok) return null;
     const { values, error } = readForm(inputs, Boolean(one));

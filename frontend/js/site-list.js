@@ -76,16 +76,28 @@ function partLine(project, part, count, total, { editable, say, refresh }) {
     show.setAttribute("aria-expanded", String(open));
     show.textContent = open ? "Hide them" : "Show them";
     if (!open || list.childElementCount) return;
-    const page = await api.get(`/projects/${project.id}/images`, { query: { without: part, limit: SHOWN } });
+    let page;
+    try {
+      page = await api.get(`/projects/${project.id}/images`, { query: { without: part, limit: SHOWN } });
+    } catch (err) {
+      list.hidden = true;
+      show.textContent = "Show them";
+      show.setAttribute("aria-expanded", "false");
+      say(`The images with ${words} did not load: ${err.message}. Press Show them again to retry.`, "bad");
+      return;
+    }
     list.append(...page.items.map((it) => h("li", {}, h("a", { href: `#/p/${project.id}/review/${it.id}` }, it.original_filename),
       it.site ? ` · ${it.site}` : "", it.survey ? ` · ${it.survey}` : "")));
     if (count > page.items.length) list.append(h("li", { class: "muted" }, `and ${count - page.items.length} more`));
   });
   set?.addEventListener("click", async () => {
-    const items = await loadImages(project.id, { without: part });
-    if (await editMetadata(project, items)) {
+    try {
+      const items = await loadImages(project.id, { without: part });
+      if (!(await editMetadata(project, items))) return;
       await refresh();
-      say(`Saved the metadata of ${plural(items.length, "image")} that had ${words}. The lists below are up to date.`, "ok");
+      say(`Saved the metadata of ${plural(items.length, "image")} that had ${words}. The lists are up to date.`, "ok");
+    } catch (err) {
+      say(`Not done: ${err.message}. Reload the page to see where things stand.`, "bad");
     }
   });
   const text = `${plural(count, "image")} of ${total} ${count === 1 ? "has" : "have"} ${words}`;

@@ -7,6 +7,8 @@ and 390 px, and nothing scrolls sideways on the phone."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +37,27 @@ def _desktop(browser: Any, service: Service) -> tuple[Any, Any]:
     return ctx, page
 
 
+@contextlib.contextmanager
+def _phone(browser: Any, ctx: Any) -> Iterator[Any]:
+    """A phone-sized page signed in as ``ctx`` is."""
+    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
+                                storage_state=ctx.storage_state(), is_mobile=True,
+                                has_touch=True)  # fmt: skip
+    try:
+        yield phone.new_page()
+    finally:
+        phone.close()
+
+
+def _edit_metadata(page: Any, images: int, fields: dict[str, str]) -> None:
+    """Fill the open metadata editor of ``images`` images and save."""
+    dialog = page.locator("dialog[open]")
+    assert f"Metadata of {images} images" in dialog.inner_text()
+    for name, value in fields.items():
+        page.fill(f"#meta-{name}", value)
+    dialog.get_by_role("button", name="Save").click()
+
+
 def _bar_labels(page: Any) -> list[str]:
     return page.eval_on_selector_all(
         "#cover-by-box svg title", "els => els.map(e => e.textContent)"
@@ -53,11 +76,7 @@ def test_gallery_sets_survey_and_transect_and_the_report_groups_by_them(
     page.locator(".tile[data-index='0']").click()
     page.keyboard.press("Shift+ArrowRight")
     page.click("#edit-metadata")
-    dialog = page.locator("dialog[open]")
-    assert "Metadata of 2 images" in dialog.inner_text()
-    page.fill("#meta-survey", "Night dive")
-    page.fill("#meta-transect", "T9")
-    dialog.get_by_role("button", name="Save").click()
+    _edit_metadata(page, 2, {"survey": "Night dive", "transect": "T9"})
     page.wait_for_selector(".toast:has-text('Saved the metadata of 2 images')")
     page.wait_for_selector("dialog[open]", state="detached")
     page.goto(f"{service.url}/#/p/{pid}/cover")
@@ -76,19 +95,15 @@ def test_gallery_sets_survey_and_transect_and_the_report_groups_by_them(
     )
     assert "North bank · 2026-03-14 · T1" in _bar_labels(page)
     page.screenshot(path=str(shots / "cover-by-transect-1440.png"), full_page=True)
-    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
-                                storage_state=ctx.storage_state(), is_mobile=True,
-                                has_touch=True)  # fmt: skip
-    small = phone.new_page()
-    small.goto(f"{service.url}/#/p/{pid}/cover")
-    small.wait_for_selector("#cover-by-box svg")
-    small.select_option("#cover-by", "survey")
-    small.wait_for_selector("#cover-by-box svg title:text-is('Night dive')", state="attached")
-    small.wait_for_timeout(300)
-    assert_fits(small)
-    small.locator("#cover-by-box").scroll_into_view_if_needed()
-    small.screenshot(path=str(shots / "cover-by-survey-390.png"))
-    phone.close()
+    with _phone(browser, ctx) as small:
+        small.goto(f"{service.url}/#/p/{pid}/cover")
+        small.wait_for_selector("#cover-by-box svg")
+        small.select_option("#cover-by", "survey")
+        small.wait_for_selector("#cover-by-box svg title:text-is('Night dive')", state="attached")
+        small.wait_for_timeout(300)
+        assert_fits(small)
+        small.locator("#cover-by-box").scroll_into_view_if_needed()
+        small.screenshot(path=str(shots / "cover-by-survey-390.png"))
     ctx.close()
 
 
@@ -137,11 +152,7 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
     page.click("[data-show=site]")
     page.wait_for_selector(".unplaced-list li a:has-text('loose-0.png')")
     page.click("[data-set=site]")
-    dialog = page.locator("dialog[open]")
-    assert "Metadata of 2 images" in dialog.inner_text()
-    page.fill("#meta-site", "South spit")
-    page.fill("#meta-survey", "Spring visit")
-    dialog.get_by_role("button", name="Save").click()
+    _edit_metadata(page, 2, {"site": "South spit", "survey": "Spring visit"})
     page.wait_for_selector("#unplaced-status.ok")
     page.wait_for_selector("#all-placed")
     assert page.locator("#site-list tr[data-site='South spit']").count() == 1
@@ -172,15 +183,11 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
     require_axe()
     found = axe_violations(page)
     assert not found, found
-    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
-                                storage_state=ctx.storage_state(), is_mobile=True,
-                                has_touch=True)  # fmt: skip
-    small = phone.new_page()
-    _open_screen(small, service, pid)
-    small.wait_for_selector("#group-name-0")
-    small.wait_for_timeout(300)
-    assert_fits(small)
-    small.screenshot(path=str(shots / "sites-surveys-390.png"), full_page=True)
-    assert not axe_violations(small)
-    phone.close()
+    with _phone(browser, ctx) as small:
+        _open_screen(small, service, pid)
+        small.wait_for_selector("#group-name-0")
+        small.wait_for_timeout(300)
+        assert_fits(small)
+        small.screenshot(path=str(shots / "sites-surveys-390.png"), full_page=True)
+        assert not axe_violations(small)
     ctx.close()
