@@ -79,8 +79,20 @@ def _check_class_groups(project: Project) -> None:
             raise ProblemError(
                 422,
                 f"class_groups: {group!r} names {', '.join(map(repr, unknown))}, not classes "
-                "of this project",
+                "of this project; take them out of the group (Sites & surveys, Cover "
+                "settings) or send class_groups with this change",
             )
+
+
+def _groups_renamed(
+    groups: dict[str, list[str]] | None, renamed: dict[str, str]
+) -> dict[str, list[str]] | None:
+    """The class groups after classes were renamed in place (class i keeps its place):
+    a group follows its members' new names. A removed class stays named, so the check
+    below says which group still holds it."""
+    if not groups:
+        return groups
+    return {name: [renamed.get(m, m) for m in members] for name, members in groups.items()}
 
 
 def _check_unclassified_name(project: Project) -> None:
@@ -105,7 +117,10 @@ def update_project(session: Session, project: Project, body: ProjectUpdate) -> P
                 f"a list of {len(body.classes)} classes would orphan them. Relabel or delete "
                 "those labels first, or rename classes instead of removing them",
             )
+        renamed = dict(zip(project.class_names, (c.name for c in body.classes), strict=False))
         project.classes = [c.model_dump() for c in body.classes]
+        if "class_groups" not in body.model_fields_set:
+            project.class_groups = _groups_renamed(project.class_groups, renamed)
     rows = body.grid_rows if body.grid_rows is not None else project.grid_rows
     cols = body.grid_cols if body.grid_cols is not None else project.grid_cols
     if (rows, cols) != (project.grid_rows, project.grid_cols):
