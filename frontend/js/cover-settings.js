@@ -70,7 +70,7 @@ export function coverSettingsCard(project, limits, { editable, say }) {
   };
   const drawGroups = () => {
     clear(list);
-    if (!groups.length) list.append(h("p", { class: "small muted", id: "groups-empty" }, "No groups of your own yet. Add one to report, say, strap-leaved and rounded seagrasses together."));
+    if (!groups.length) list.append(h("p", { class: "small muted", id: "groups-empty" }, editable ? "No groups of your own yet. Add one to report, say, strap-leaved and rounded seagrasses together." : "No groups of your own yet."));
     groups.forEach((g, i) => {
       list.append(groupRow(g, i, classNames, editable, () => { groups.splice(i, 1); drawGroups(); }));
     });
@@ -117,7 +117,7 @@ export function coverSettingsCard(project, limits, { editable, say }) {
     h("h2", { id: "sec-cover-settings" }, "Cover settings"),
     editable ? null : h("p", { class: "notice small", id: "cover-settings-readonly" }, "Only a project admin changes these settings; ask one of them if the report should group classes otherwise."),
     h("label", { class: "row small", style: { gap: "8px", alignItems: "flex-start" } }, check,
-      h("span", {}, h("b", {}, "Report cover classes"), ` beside percent cover: ${limits.cover_classes.join(", ")} %. Each mean in the report and its CSVs then also names its class.`)),
+      h("span", { style: { fontWeight: 400 } }, h("b", {}, "Report cover classes"), ` beside percent cover: ${limits.cover_classes.join(", ")} %. Each mean in the report and its CSVs then also names its class.`)),
     h("h3", {}, "Groups of classes"),
     h("p", { class: "small muted" }, `The report gives the summed cover of each group. “${limits.all_seagrass}” (every class but ${classNames[0]}) is always given.`),
     list,

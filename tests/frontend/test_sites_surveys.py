@@ -191,3 +191,35 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
         small.screenshot(path=str(shots / "sites-surveys-390.png"), full_page=True)
         assert not axe_violations(small)
     ctx.close()
+
+
+def test_an_empty_project_and_a_viewer_are_told_what_to_do(
+    browser: Any, service: Service, shots: Path
+) -> None:
+    ctx, page = _desktop(browser, service)
+    pid = api(page, service, "POST", "/projects", data={"name": "Empty bay"})["id"]
+    page.goto(f"{service.url}/#/p/{pid}/surveys")
+    page.wait_for_selector("#surveys-empty")
+    assert "No surveys yet" in page.inner_text("#surveys-empty")
+    assert "No image has a site yet" in page.inner_text("#sites-empty")
+    assert "Upload a survey folder first" in page.inner_text("#unplaced-card")
+    assert "No groups of your own yet" in page.inner_text("#groups-empty")
+    page.click("#cover-settings-save")
+    assert "Nothing to save" in page.inner_text("#cover-settings-status")
+    page.click("#surveys-by-date")
+    page.wait_for_selector("#surveys-status:has-text('nothing moved')")
+
+    # A viewer (the project as the server would answer a viewer) sees, and may not change.
+    def as_viewer(route: Any) -> None:
+        response = route.fetch()
+        route.fulfill(response=response, json={**response.json(), "role": "viewer"})
+
+    page.route(f"**/api/v1/projects/{pid}", as_viewer)
+    page.reload()
+    page.wait_for_selector("#surveys-readonly")
+    assert "annotators and admins" in page.inner_text("#surveys-readonly")
+    assert "Only a project admin" in page.inner_text("#cover-settings-readonly")
+    assert page.locator("#cover-classes").is_disabled()
+    assert page.locator("#surveys-save, #cover-settings-save, #group-add").count() == 0
+    page.screenshot(path=str(shots / "sites-surveys-viewer-1440.png"), full_page=True)
+    ctx.close()
