@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.server import Service, make_service, seed_database
+from tests.frontend.server import EMAIL, PASSWORD, Service, make_service, seed_database
 from tests.support.tiny_clip import TinyClip, build_tiny_clip
 
 CHROMIUM = Path(os.environ.get("SEAGRASS_CHROMIUM", "/usr/bin/chromium"))
@@ -168,11 +168,21 @@ def shots() -> Path:
     return SCREENSHOTS
 
 
-def sign_in(page: Any, service: Service, email: str, password: str) -> None:
-    """Sign in through the login form and wait for the projects screen."""
+def sign_in(page: Any, service: Service, email: str = EMAIL, password: str = PASSWORD) -> None:
+    """Sign in (as the tests' admin unless told) through the login form and wait for the
+    projects screen."""
     page.goto(f"{service.url}/#/login")
     page.wait_for_selector("#email")
     page.fill("#email", email)
     page.fill("#password", password)
     page.click("form button[type=submit]")
     page.wait_for_selector("h1:has-text('Projects')")
+
+
+@contextlib.contextmanager
+def signed_in_desktop(browser: Any, service: Service) -> Iterator[Any]:
+    """The tests' admin signed in on a desktop-sized page of its own context (the policy
+    bypassed, as on the module's page), closed afterwards."""
+    with sized_context_page(browser, SIZES[0], bypass_csp=True) as (page, _console):
+        sign_in(page, service, EMAIL, PASSWORD)
+        yield page

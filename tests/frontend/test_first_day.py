@@ -11,7 +11,7 @@ from typing import Any
 import pytest
 from playwright.sync_api import expect
 
-from tests.frontend.conftest import SIZES, Console, sign_in
+from tests.frontend.conftest import SIZES, Console, sign_in, signed_in_desktop
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
@@ -127,10 +127,7 @@ def test_account_and_members_have_no_serious_accessibility_violations(
     browser: Any, service: Service
 ) -> None:
     require_axe()
-    context = browser.new_context(viewport={"width": 1440, "height": 900}, bypass_csp=True)
-    page = context.new_page()
-    try:
-        sign_in(page, service, EMAIL, PASSWORD)
+    with signed_in_desktop(browser, service) as page:
         page.goto(f"{service.url}/#/account")
         page.wait_for_selector("a[href='/api/docs']")
         assert axe_violations(page) == []
@@ -150,5 +147,3 @@ def test_account_and_members_have_no_serious_accessibility_violations(
         page.goto(f"{service.url}/#/p/{project['id']}/cover")
         page.locator("#geojson-empty").wait_for()
         assert axe_violations(page) == []
-    finally:
-        context.close()

@@ -13,16 +13,21 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import SIZES, Console, running_service, sign_in
+from tests.frontend.conftest import SIZES, Console, running_service, sign_in, signed_in_desktop
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
-from tests.frontend.test_train_button import import_survey, tagged_folder_zip, wait_chain
+from tests.frontend.test_train_button import (
+    COLS,
+    ROWS,
+    import_survey,
+    tagged_folder_zip,
+    tiny_project,
+    wait_chain,
+)
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow, pytest.mark.timeout(600)]
 
-ROWS, COLS = 2, 3
-TINY = {"epochs": 1, "patch_size": 32, "batch_size": 8}
 # What a field ecologist cannot act on, which must not be in plain view.
 JARGON = ("SimCLR pays", "random init", "seafeats init", "efficientnet_lite0's ImageNet weights")
 WHO = "The person who runs the server can add"
@@ -32,26 +37,6 @@ WHO = "The person who runs the server can add"
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     with running_service(tmp_path_factory.mktemp("next-steps"), tiny_clip=False) as svc:
         yield svc
-
-
-def new_project(page: Any, service: Service, name: str) -> int:
-    pid = int(
-        api(
-            page,
-            service,
-            "POST",
-            "/projects",
-            data={"name": name, "grid_rows": ROWS, "grid_cols": COLS},
-        )["id"]
-    )
-    api(
-        page,
-        service,
-        "PUT",
-        f"/projects/{pid}/retraining-policy",
-        data={"train_params": {"seafeats": TINY, "seaclip": TINY}},
-    )
-    return pid
 
 
 def visible_text(page: Any) -> str:
@@ -66,7 +51,7 @@ def test_plan_says_once_what_is_skipped_and_who_can_fix_it(
     page, console = sized_page
     width = page.viewport_size["width"]
     sign_in(page, service, EMAIL, PASSWORD)
-    pid = new_project(page, service, f"Plan words {width}")
+    pid = tiny_project(page, service, f"Plan words {width}")
     import_survey(page, service, pid, tagged_folder_zip(tmp_path, 4), 4)
     page.goto(f"{service.url}/#/p/{pid}/jobs")
     notice = page.locator("#plan-notice")
@@ -173,7 +158,7 @@ def test_each_prompt_follows_where_the_project_stands(
     page: Any, browser: Any, service: Service, shots: Path, console: Console, tmp_path: Path
 ) -> None:
     sign_in(page, service, EMAIL, PASSWORD)
-    pid = new_project(page, service, "Next steps")
+    pid = tiny_project(page, service, "Next steps")
     images = 4
     # Before anything: the gallery's bar says upload, and nothing offers a review.
     page.goto(f"{service.url}/#/p/{pid}/gallery")
@@ -279,11 +264,8 @@ def test_prompts_have_no_serious_accessibility_violations(
     browser: Any, service: Service, tmp_path: Path
 ) -> None:
     require_axe()
-    context = browser.new_context(viewport={"width": 1440, "height": 900}, bypass_csp=True)
-    page = context.new_page()
-    try:
-        sign_in(page, service, EMAIL, PASSWORD)
-        pid = new_project(page, service, "Axe next steps")
+    with signed_in_desktop(browser, service) as page:
+        pid = tiny_project(page, service, "Axe next steps")
         import_survey(page, service, pid, tagged_folder_zip(tmp_path, 3), 3)
         page.goto(f"{service.url}/#/p/{pid}/jobs")
         page.locator("#plan-notice summary").click()
@@ -292,5 +274,3 @@ def test_prompts_have_no_serious_accessibility_violations(
         page.goto(f"{service.url}/#/p/{pid}/gallery")
         page.wait_for_selector("#next-step:not([hidden])")
         assert axe_violations(page) == []
-    finally:
-        context.close()

@@ -20,8 +20,8 @@ from typing import Any
 import pytest
 
 from tests.conftest import SAMPLE_PHOTO
-from tests.frontend.conftest import Console, running_service, watch_console
-from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.conftest import Console, running_service, sign_in, watch_console
+from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 
@@ -55,15 +55,6 @@ def new_page(browser: Any, viewport: dict[str, int], *, touch: bool = False) -> 
     page = ctx.new_page()
     page.set_default_timeout(20_000)
     return ctx, page
-
-
-def sign_in(page: Any, service: Service) -> None:
-    page.goto(f"{service.url}/")
-    page.wait_for_selector("#email")
-    page.fill("#email", EMAIL)
-    page.fill("#password", PASSWORD)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("text=New project")
 
 
 def shot(page: Any, shots: Path, name: str, *, full: bool = False) -> None:

@@ -16,10 +16,10 @@ from app.config import Settings
 from app.db import create_db_engine, make_sessionmaker
 from app.models import load_all_models
 from app.storage import get_storage
-from tests.frontend.conftest import Console
+from tests.frontend.conftest import Console, sign_in
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, shot
-from tests.frontend.test_train_button import import_survey, sign_in, tagged_folder_zip
+from tests.frontend.test_train_button import import_survey, tagged_folder_zip
 from tests.frontend.test_uploads_reports import axe_violations, require_axe
 from tests.support.factories import CLASSES, add_model_version
 

@@ -25,10 +25,10 @@ from typing import Any
 import pytest
 
 from tests.conftest import SAMPLE_PHOTO
-from tests.frontend.conftest import Console, running_service
+from tests.frontend.conftest import Console, running_service, sign_in
 from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, csrf
-from tests.frontend.test_train_button import import_survey, sign_in, tagged_folder_zip
+from tests.frontend.test_train_button import import_survey, tagged_folder_zip
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
 

@@ -14,12 +14,10 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import sign_in
-from tests.frontend.server import EMAIL, PASSWORD, Service
-from tests.frontend.test_survey_cover import _photo, _seed
+from tests.frontend.server import Service
+from tests.frontend.test_survey_cover import _photo, _seed, desktop_page
 from tests.frontend.test_survey_loop import api
 from tests.frontend.test_uploads_reports import (
-    DESKTOP,
     PHONE,
     assert_fits,
     axe_violations,
@@ -27,14 +25,6 @@ from tests.frontend.test_uploads_reports import (
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
-
-
-def _desktop(browser: Any, service: Service) -> tuple[Any, Any]:
-    ctx = browser.new_context(viewport=DESKTOP, device_scale_factor=1, bypass_csp=True)
-    page = ctx.new_page()
-    page.set_default_timeout(20_000)
-    sign_in(page, service, EMAIL, PASSWORD)
-    return ctx, page
 
 
 @contextlib.contextmanager
@@ -67,7 +57,7 @@ def _bar_labels(page: Any) -> list[str]:
 def test_gallery_sets_survey_and_transect_and_the_report_groups_by_them(
     browser: Any, service: Service, shots: Path
 ) -> None:
-    ctx, page = _desktop(browser, service)
+    ctx, page = desktop_page(browser, service)
     pid = _seed(page, service)
     page.goto(f"{service.url}/#/p/{pid}/gallery")
     page.wait_for_selector(".tile")
@@ -113,7 +103,7 @@ def _open_screen(page: Any, service: Service, pid: int) -> None:
 
 
 def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -> None:
-    ctx, page = _desktop(browser, service)
+    ctx, page = desktop_page(browser, service)
     pid = _seed(page, service)
     for n in range(2):  # two photos nobody placed yet
         photo = {"name": f"loose-{n}.png", "mimeType": "image/png", "buffer": _photo(90 + n)}
@@ -196,7 +186,7 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
 def test_an_empty_project_and_a_viewer_are_told_what_to_do(
     browser: Any, service: Service, shots: Path
 ) -> None:
-    ctx, page = _desktop(browser, service)
+    ctx, page = desktop_page(browser, service)
     pid = api(page, service, "POST", "/projects", data={"name": "Empty bay"})["id"]
     page.goto(f"{service.url}/#/p/{pid}/surveys")
     page.wait_for_selector("#surveys-empty")

@@ -32,7 +32,6 @@ from tests.frontend.test_uploads_reports import (
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
-SHOTS = Path("/tmp/shots/survey")
 SITES = ("North bank", "Channel")
 SURVEYS = (("2026-03-14", 1), ("2026-09-02", 3))  # (survey, Ferny cells of 4)
 PER_LEVEL = 4
@@ -87,12 +86,17 @@ def _seed(page: Any, service: Service) -> int:
     return pid
 
 
-def test_trend_and_survey_table(browser: Any, service: Service) -> None:
-    SHOTS.mkdir(parents=True, exist_ok=True)
+def desktop_page(browser: Any, service: Service) -> tuple[Any, Any]:
+    """A desktop-sized context of its own and its page, signed in as the tests' admin."""
     ctx = browser.new_context(viewport=DESKTOP, device_scale_factor=1, bypass_csp=True)
     page = ctx.new_page()
     page.set_default_timeout(20_000)
     sign_in(page, service, EMAIL, PASSWORD)
+    return ctx, page
+
+
+def test_trend_and_survey_table(browser: Any, service: Service, shots: Path) -> None:
+    ctx, page = desktop_page(browser, service)
     pid = _seed(page, service)
     page.goto(f"{service.url}/#/p/{pid}/cover")
     page.wait_for_selector("#trend-chart")
@@ -111,8 +115,8 @@ def test_trend_and_survey_table(browser: Any, service: Service) -> None:
     )
     text = page.inner_text("#trend-difference")
     assert "percentage points" in text and "interval" in text, text
-    page.locator("#survey-cover").screenshot(path=str(SHOTS / "survey-cover-desktop.png"))
-    page.screenshot(path=str(SHOTS / "cover-report-desktop.png"), full_page=True)
+    page.locator("#survey-cover").screenshot(path=str(shots / "survey-cover-desktop.png"))
+    page.screenshot(path=str(shots / "cover-report-desktop.png"), full_page=True)
     require_axe()
     found = axe_violations(page)
     assert not found, found
@@ -126,7 +130,7 @@ def test_trend_and_survey_table(browser: Any, service: Service) -> None:
     assert_fits(small)
     width = small.evaluate("document.querySelector('#trend-chart').getBoundingClientRect().width")
     assert width <= PHONE["width"]
-    small.locator("#survey-cover").screenshot(path=str(SHOTS / "survey-cover-phone.png"))
+    small.locator("#survey-cover").screenshot(path=str(shots / "survey-cover-phone.png"))
     assert not axe_violations(small)
     phone.close()
     ctx.close()

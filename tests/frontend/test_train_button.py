@@ -16,8 +16,8 @@ from typing import Any
 
 import pytest
 
-from tests.frontend.conftest import running_service
-from tests.frontend.server import EMAIL, PASSWORD, Service
+from tests.frontend.conftest import running_service, sign_in
+from tests.frontend.server import Service
 from tests.frontend.test_survey_loop import api, shot
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(600)]
@@ -64,13 +64,13 @@ def import_survey(page: Any, service: Service, pid: int, archive: bytes, images:
     assert imported["labelled"] == images, imported
 
 
-def sign_in(page: Any, service: Service) -> None:
-    page.goto(f"{service.url}/")
-    page.wait_for_selector("#email")
-    page.fill("#email", EMAIL)
-    page.fill("#password", PASSWORD)
-    page.click("form button[type=submit]")
-    page.wait_for_selector("text=New project")
+def tiny_project(page: Any, service: Service, name: str) -> int:
+    """A new ROWS x COLS project whose trainings run one tiny epoch."""
+    body = {"name": name, "grid_rows": ROWS, "grid_cols": COLS}
+    pid = int(api(page, service, "POST", "/projects", data=body)["id"])
+    policy = {"train_params": {"seafeats": TINY, "seaclip": TINY}}
+    api(page, service, "PUT", f"/projects/{pid}/retraining-policy", data=policy)
+    return pid
 
 
 def wait_chain(page: Any, service: Service, pid: int, timeout_s: float = 400) -> dict[str, Any]:
@@ -89,20 +89,7 @@ def test_press_train_once(
     with_clip = "tiny-clip" in request.node.callspec.id
     tag = "clip" if with_clip else "no-clip"
     sign_in(page, service)
-    pid = api(
-        page,
-        service,
-        "POST",
-        "/projects",
-        data={"name": f"Train {tag}", "grid_rows": ROWS, "grid_cols": COLS},
-    )["id"]
-    api(
-        page,
-        service,
-        "PUT",
-        f"/projects/{pid}/retraining-policy",
-        data={"train_params": {"seafeats": TINY, "seaclip": TINY}},
-    )
+    pid = tiny_project(page, service, f"Train {tag}")
     import_survey(page, service, pid, tagged_folder_zip(tmp_path, 6), 6)
 
     # Before pressing: the plan, and why SeaCLIP will be skipped.

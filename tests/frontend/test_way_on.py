@@ -17,7 +17,14 @@ from typing import Any
 import pytest
 from playwright.sync_api import expect
 
-from tests.frontend.conftest import SIZES, Console, running_service, sign_in, watch_console
+from tests.frontend.conftest import (
+    SIZES,
+    Console,
+    running_service,
+    sign_in,
+    signed_in_desktop,
+    watch_console,
+)
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api, shot
 from tests.frontend.test_train_button import import_survey, tagged_folder_zip
@@ -224,13 +231,8 @@ def test_blocked_train_has_no_serious_accessibility_violations(
     browser: Any, service: Service
 ) -> None:
     require_axe()
-    context = browser.new_context(viewport={"width": 1440, "height": 900}, bypass_csp=True)
-    page = context.new_page()
-    try:
-        sign_in(page, service, EMAIL, PASSWORD)
+    with signed_in_desktop(browser, service) as page:
         pid = api(page, service, "POST", "/projects", data={"name": "Axe untagged"})["id"]
         page.goto(f"{service.url}/#/p/{pid}/jobs")
         page.locator("#train-blocked").wait_for()
         assert axe_violations(page) == []
-    finally:
-        context.close()

@@ -4,29 +4,18 @@ stand-in steps that report half-way."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import create_db_engine, make_sessionmaker
 from app.flows import recipe
 from app.jobs import runner
 from app.jobs.models import Job
-from app.models import load_all_models
 from app.projects.models import DEFAULT_CLASSES, Project
 
 SETTINGS = Settings(job_heartbeat_s=0.05, clip_pretrained="/nonexistent/clip-weights.pt")
-
-
-@pytest.fixture
-def factory(database_url: str) -> Iterator[sessionmaker[Session]]:
-    load_all_models()
-    engine = create_db_engine(database_url)
-    yield make_sessionmaker(engine)
-    engine.dispose()
 
 
 def test_the_chain_moves_with_its_running_step_and_names_it_running(

@@ -4,7 +4,6 @@ databases: success with progress, failures, cancellation, re-delivery, reaping."
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -13,11 +12,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import create_db_engine, make_sessionmaker, utcnow
+from app.db import utcnow
 from app.jobs import reaper, runner
 from app.jobs import service as jobs
 from app.jobs.models import Job
-from app.models import load_all_models
 from app.modelversions.models import ModelVersion
 from app.projects.models import DEFAULT_CLASSES, Project
 from app.queue import QueueUnavailable
@@ -25,14 +23,6 @@ from ml.errors import SeagrassError
 from ml.training.progress import Progress
 
 SETTINGS = Settings(job_heartbeat_s=0.05, job_stale_after_s=30, job_max_attempts=2)
-
-
-@pytest.fixture
-def factory(database_url: str) -> Iterator[sessionmaker[Session]]:
-    load_all_models()
-    engine = create_db_engine(database_url)
-    yield make_sessionmaker(engine)
-    engine.dispose()
 
 
 def new_job(factory: sessionmaker[Session], kind: str = "train_seafeats", **values: Any) -> int:
