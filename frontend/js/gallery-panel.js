@@ -70,7 +70,7 @@ export function buildBulkBar(s, classes) {
   const bulk = h("div", { class: "bulkbar", role: "toolbar", "aria-label": "Tag images" },
     h("strong", { class: "small" }, "Tag as"), bulkButtons,
     h("button", { type: "button", class: "btn small ghost", onclick: () => s.tagImages(s.selection.targets(s.view, true), null) }, "Clear tag"),
-    h("button", { type: "button", class: "btn small", id: "edit-metadata", onclick: () => s.editSelected() }, "Site, survey & position…"),
+    h("button", { type: "button", class: "btn small", id: "edit-metadata", onclick: () => s.editSelected() }, "Site & survey…"),
     h("span", { class: "spacer" }), selInfo, h("span", { class: "small muted" }, "Select:"),
     h("button", { type: "button", class: "btn small ghost", id: "select-all", "aria-label": "Select all images", onclick: () => { s.selection.selectAll(s.view); s.grid.paint(); } }, "All"),
     h("button", { type: "button", class: "btn small ghost", id: "select-none", "aria-label": "Clear the selection", onclick: () => { s.selection.selected.clear(); s.grid.paint(); } }, "None"),

@@ -47,7 +47,7 @@ export function sitesCard(project, { editable, say, refresh }) {
     clear(body);
     const named = sites.filter((s) => s.name != null);
     if (!named.length) {
-      body.append(h("div", { class: "empty", id: "sites-empty" }, "No image has a site yet. Select images in the gallery and press “Site, survey & position…” to give them one, or upload a metadata CSV with a site column."));
+      body.append(h("div", { class: "empty", id: "sites-empty" }, "No image has a site yet. Select images in the gallery and press “Site & survey…” to give them one, or upload a metadata CSV with a site column."));
       return;
     }
     const known = named.map((s) => s.name);

@@ -144,7 +144,7 @@ export function surveysCard(project, { editable, say, refresh }) {
     edited = new Map();
     clear(body);
     if (!list.length) body.append(h("div", { class: "empty", id: "surveys-empty" }, editable
-      ? "No surveys yet. Add one below, make them from the photos' capture dates, or give images a survey in the gallery (“Site, survey & position…”) or a metadata CSV."
+      ? "No surveys yet. Add one below, make them from the photos' capture dates, or give images a survey in the gallery (“Site & survey…”) or a metadata CSV."
       : "No surveys yet. An annotator gives images a survey in the gallery or with a metadata CSV."));
     else {
       body.append(h("div", { class: "chart-scroll", tabindex: 0, role: "region", "aria-label": "Surveys (scrolls sideways)" },

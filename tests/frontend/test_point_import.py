@@ -169,7 +169,8 @@ def test_models_screen_downloads_a_version_as_onnx(
     page.goto(f"{service.url}/#/p/{pid}/models")
     button = page.locator("#download-onnx")
     button.wait_for()
-    with page.expect_download() as download_info:
+    # The service exports the model when asked: seconds on two busy cores.
+    with page.expect_download(timeout=90_000) as download_info:
         button.click()
     download = download_info.value
     assert download.suggested_filename == f"project-{pid}-seaclip-{version_id}.onnx"
