@@ -15,6 +15,7 @@ from app.auth import views as auth
 from app.cover import views as cover
 from app.exports import views as exports
 from app.flows import progress_views as progress
+from app.flows import retrain_views
 from app.flows import views as flows
 from app.images import survey_views as surveys
 from app.images import views as images
@@ -51,6 +52,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     retraining.router,
     flows.router,
     progress.router,
+    retrain_views.router,
     webhooks.router,
     uiconfig.router,
 )

@@ -7,6 +7,8 @@ held-out scoring, the promotion decision, and the prediction refresh.
   reviewed cells; it is promoted when it wins by the policy's margin and the policy
   allows. Without held-out cells it stays a candidate, and says what would change that.
 * After any promotion, stored predictions are refreshed to what serves the project.
+* Then the retraining policy's trigger runs again: reviews saved while it trained may
+  already make the next training due.
 
 The outcome is stored in the version's ``metrics["held_out_eval"]`` (``decision``,
 ``reason``, ``what_next``) and summarised in the training job's result.
@@ -25,6 +27,7 @@ from app.flows import notify
 from app.flows.evaluation import score_version
 from app.flows.predicting import refresh_predictions
 from app.flows.promotion import decide_promotion
+from app.flows.retrain_trigger import evaluate_trigger
 from app.jobs.models import Job, JobState
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
@@ -55,7 +58,26 @@ def on_training_succeeded(
     except Exception:
         log.exception("deciding on the model of training job %s failed", job_id)
     notify.training_finished(factory, job_id, evaluation, settings, queue)
+    _next_retraining(factory, job_id, settings, queue)
     return evaluation
+
+
+def _next_retraining(
+    factory: sessionmaker[Session], job_id: int, settings: Settings, queue: QueueClient | None
+) -> None:
+    """Reviews saved while a training ran counted for the next one: start it now if they
+    pass the threshold. Only after a success: a failed or cancelled training waits for
+    the next save (or Retrain now), so a failing one does not restart itself forever."""
+    try:
+        with factory() as session:
+            job = session.get(Job, job_id)
+            if job is None or job.state != JobState.succeeded.value:
+                return
+            project = session.get(Project, job.project_id)
+            if project is not None:
+                evaluate_trigger(session, project, settings, queue, user_id=job.created_by)
+    except Exception:
+        log.exception("starting the next retraining after job %s failed", job_id)
 
 
 def _decide(

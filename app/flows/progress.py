@@ -14,14 +14,11 @@ from sqlalchemy import distinct, func, select
 from sqlalchemy.orm import Session
 
 from app.images.models import Image
-from app.jobs.kinds import JOB_KINDS, JobKind
+from app.jobs.kinds import TRAINING_JOB_KINDS
 from app.jobs.models import Job, JobState
 from app.labels.models import ImageLabel, PatchLabel
 from app.predictions.models import Prediction
 from app.serving.service import serving
-
-# The kinds whose job makes or remakes a model, and Train's chain, which runs them.
-TRAINING_KINDS = [s.name for s in JOB_KINDS.values() if s.trains or s.kind is JobKind.train]
 
 
 class ProjectProgress(BaseModel):
@@ -71,7 +68,7 @@ def project_progress(session: Session, project_id: int) -> ProjectProgress:
     training = session.scalar(
         select(func.count(Job.id)).where(
             Job.project_id == project_id,
-            Job.kind.in_(TRAINING_KINDS),
+            Job.kind.in_(TRAINING_JOB_KINDS),
             Job.state.in_([JobState.queued.value, JobState.running.value]),
         )
     )

@@ -1,8 +1,9 @@
 """The retraining policy's trigger after label writes.
 
-In auto mode it enqueues the trainings whose thresholds have passed, through the job
-service (whose exclusive key keeps one training per project and kind). Label routes and
-imports call ``on_labels_changed`` after they commit.
+In auto mode it enqueues the training whose threshold has passed, through the job
+service (whose exclusive key keeps one training per project and kind; the policy's
+``next_training`` keeps one per project). Label routes and imports call
+``on_labels_changed`` after they commit; ``retrain_now`` is the by-hand start.
 """
 
 from __future__ import annotations
@@ -14,10 +15,18 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.db import utcnow
 from app.jobs import service as jobs
+from app.jobs.models import Job
 from app.projects.models import Project
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
 from app.retraining.models import RetrainingMode, RetrainingPolicy
-from app.retraining.service import TRAIN_KINDS, check_train_params, get_policy, next_training
+from app.retraining.service import (
+    TRAIN_KINDS,
+    active_training,
+    check_train_params,
+    get_policy,
+    last_training,
+    next_training,
+)
 
 log = logging.getLogger(__name__)
 
@@ -33,43 +42,84 @@ def evaluate_trigger(
     queue: QueueClient | None = None,
     user_id: int | None = None,
 ) -> dict[str, int]:
-    """Enqueue the trainings that are due; returns {kind: job id} of those started."""
+    """Enqueue the first training that is due; returns {kind: job id} of the one started.
+
+    One at a time per project: while a training runs nothing is due, and reviews saved
+    meanwhile count for the next one, which ``after_training`` starts when it succeeds.
+    A burst of saves thus makes one training, however many cross the threshold."""
     policy = get_policy(session, project.id)
     if policy.mode != RetrainingMode.auto.value or policy.frozen:
         return {}
     plan = next_training(session, project, policy)
-    started: dict[str, int] = {}
-    reasons: list[str] = []
     for status in plan.kinds:
         if not status.due:
             continue
-        inputs = check_train_params({status.kind: dict(policy.train_params.get(status.kind, {}))})
         try:
-            job = jobs.submit_job(
-                session,
-                queue or default_queue(settings),
-                project_id=project.id,
-                kind=TRAIN_KINDS[status.kind],
-                inputs=inputs[status.kind],
-                user_id=user_id,
-            )
+            job = _submit(session, project, settings, queue, user_id, policy, status.kind)
         except jobs.JobConflict:  # another request started it a moment ago
-            continue
+            return {}
         except QueueUnavailable:
             log.warning("automatic %s training for project %s not queued", status.kind, project.id)
-            continue
-        started[status.kind] = job.id
-        reasons.append(f"{status.kind}: {status.reason}")
-    if started:
+            return {}
         stored = session.get(RetrainingPolicy, project.id)
         if stored is not None:
             stored.last_trigger = {
                 "at": utcnow().isoformat(),
-                "jobs": started,
-                "reason": "; ".join(reasons),
+                "jobs": {status.kind: job.id},
+                "reason": f"{status.kind}: {status.reason}",
             }
             session.commit()
-    return started
+        return {status.kind: job.id}
+    return {}
+
+
+def retrain_now(
+    session: Session,
+    project: Project,
+    settings: Settings,
+    queue: QueueClient | None,
+    user_id: int | None,
+) -> Job:
+    """Start a retraining by hand, whatever the thresholds: the first of the policy's
+    kinds that has been trained before (Train makes the first model). Raises JobConflict
+    while a training runs, and RetrainRefused when no kind has been trained yet."""
+    policy = get_policy(session, project.id)
+    running = active_training(session, project.id)
+    if running is not None:
+        raise jobs.JobConflict(
+            f"training job #{running.id} is {running.state}; your reviews count for the "
+            "next one, which can start when it ends",
+            running,
+        )
+    for kind in policy.kinds:
+        if last_training(session, project.id, kind) is not None:
+            return _submit(session, project, settings, queue, user_id, policy, kind)
+    raise RetrainRefused("no model to retrain yet: press Train to make the first one")
+
+
+class RetrainRefused(Exception):
+    """Nothing to retrain (the API answers 409)."""
+
+
+def _submit(
+    session: Session,
+    project: Project,
+    settings: Settings,
+    queue: QueueClient | None,
+    user_id: int | None,
+    policy: RetrainingPolicy,
+    kind: str,
+) -> Job:
+    """A training of ``kind`` with the policy's parameters (JobConflict, QueueUnavailable)."""
+    inputs = check_train_params({kind: dict(policy.train_params.get(kind, {}))})
+    return jobs.submit_job(
+        session,
+        queue or default_queue(settings),
+        project_id=project.id,
+        kind=TRAIN_KINDS[kind],
+        inputs=inputs[kind],
+        user_id=user_id,
+    )
 
 
 def on_labels_changed(

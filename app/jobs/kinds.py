@@ -262,6 +262,11 @@ JOB_KINDS: dict[str, JobKindSpec] = {
 if set(JOB_KINDS) != set(JobKind):  # a member without a spec is a mistake made here
     raise RuntimeError(f"job kinds without a spec: {sorted(set(JobKind) - set(JOB_KINDS))}")
 
+# The kinds whose job makes or remakes a model, and Train's chain, which runs them.
+TRAINING_JOB_KINDS: tuple[str, ...] = tuple(
+    s.name for s in JOB_KINDS.values() if s.trains or s.kind is JobKind.train
+)
+
 
 def get_job_kind(name: str) -> JobKindSpec:
     try:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import APIRouter, Query, Response
 
 from app.auth.deps import AnnotatorAccess, CurrentUser
 from app.auth.models import Role
 from app.deps import MAX_DB_ID, DbId, SessionDep, SettingsDep
 from app.errors import problem_responses
+from app.flows.retrain_status import RetrainStatus, retrain_status
 from app.flows.retrain_trigger import on_labels_changed
 from app.images.service import image_access
 from app.labels import service
@@ -22,6 +25,15 @@ from app.labels.schemas import (
     LabelEventRead,
 )
 
+
+class CellsSaved(CellsWritten):
+    """A write's state, and where the project's retraining stands after it (null when
+    that could not be read: the save itself succeeded)."""
+
+    retraining: RetrainStatus | None = None
+
+
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["labels"], responses=problem_responses(401, 403, 404, 422))
 
 
@@ -89,11 +101,17 @@ def put_cells(
     user: CurrentUser,
     session: SessionDep,
     settings: SettingsDep,
-) -> CellsWritten:
+) -> CellsSaved:
     image, access = image_access(session, user, image_id, Role.annotator)
     out = service.write_cells(session, access.project, image, body, user)
     started = on_labels_changed(session, access.project, settings, user.id)
-    return CellsWritten(**out.model_dump(), trainings_started=started)
+    try:
+        status = retrain_status(session, access.project)
+    except Exception:
+        session.rollback()
+        log.exception("retraining status after a save in project %s", access.project.id)
+        status = None
+    return CellsSaved(**out.model_dump(), trainings_started=started, retraining=status)
 
 
 @router.get("/images/{image_id}/history")

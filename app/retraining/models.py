@@ -15,6 +15,10 @@ from ml.kinds import ENSEMBLE_MEMBERS
 
 DEFAULT_MIN_NEW_CELLS = 200
 DEFAULT_MIN_NEW_IMAGE_LABELS = 50
+# One image in five is held out for scoring (DEFAULT_HELD_OUT_SHARE), so five newly
+# reviewed images add, on average, one image to score the new model on and four to
+# train it: the smallest batch that both teaches and tests something new.
+DEFAULT_MIN_NEW_REVIEWED_IMAGES = 5
 DEFAULT_HELD_OUT_SHARE = 0.2
 DEFAULT_PROMOTE_MARGIN_F1_POINTS = 1.0
 DEFAULT_KINDS = list(ENSEMBLE_MEMBERS)
@@ -31,11 +35,16 @@ class RetrainingPolicy(Base):
     project_id: Mapped[int] = mapped_column(
         ForeignKey("projects.id", ondelete="CASCADE"), primary_key=True
     )
-    mode: Mapped[str] = mapped_column(String(16), default=RetrainingMode.manual.value)
+    # A new project retrains by itself after a review batch; "manual" is by hand.
+    mode: Mapped[str] = mapped_column(String(16), default=RetrainingMode.auto.value)
     # Freeze: no automatic training and no automatic promotion (manual actions still work).
     frozen: Mapped[bool] = mapped_column(Boolean, default=False)
     min_new_cells: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_CELLS)
     min_new_image_labels: Mapped[int] = mapped_column(Integer, default=DEFAULT_MIN_NEW_IMAGE_LABELS)
+    # Images with newly reviewed cells: whichever threshold passes first starts a training.
+    min_new_reviewed_images: Mapped[int] = mapped_column(
+        Integer, default=DEFAULT_MIN_NEW_REVIEWED_IMAGES
+    )
     # Model kinds trained automatically, and their job parameters (app.jobs.schemas.TrainParams).
     kinds: Mapped[list[str]] = mapped_column(JSON, default=lambda: list(DEFAULT_KINDS))
     train_params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

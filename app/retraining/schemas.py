@@ -35,6 +35,7 @@ class PolicyWrite(BaseModel):
     frozen: bool | None = None
     min_new_cells: int | None = Field(default=None, ge=1, le=10_000_000)
     min_new_image_labels: int | None = Field(default=None, ge=1, le=10_000_000)
+    min_new_reviewed_images: int | None = Field(default=None, ge=1, le=10_000_000)
     kinds: list[KindName] | None = Field(
         default=None, min_length=1, max_length=len(ENSEMBLE_MEMBERS)
     )
@@ -62,8 +63,11 @@ class KindStatus(BaseModel):
     # A queued or running training of this kind (never two at once).
     active_job_id: int | None
     new_reviewed_cells: int
+    # Images with a newly reviewed (or unreviewed again) cell.
+    new_reviewed_images: int
     new_image_labels: int
     cells_needed: int
+    reviewed_images_needed: int
     image_labels_needed: int
     due: bool
     reason: str
@@ -73,6 +77,8 @@ class NextTraining(BaseModel):
     mode: str
     frozen: bool
     due: bool
+    # The project's queued or running training, which holds back any other.
+    running_job_id: int | None = None
     summary: str
     kinds: list[KindStatus]
 
@@ -90,6 +96,7 @@ class PolicyRead(BaseModel):
     frozen: bool
     min_new_cells: int
     min_new_image_labels: int
+    min_new_reviewed_images: int
     kinds: list[str]
     train_params: dict[str, dict[str, Any]]
     held_out_share: float

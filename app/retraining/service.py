@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.db import utcnow
 from app.images.models import Image
-from app.jobs.kinds import JOB_KINDS
+from app.jobs.kinds import JOB_KINDS, TRAINING_JOB_KINDS
 from app.jobs.models import Job, JobState
 from app.labels.models import CLASSIFIED_CELL, LabelEvent, PatchLabel
 from app.projects.models import Project
@@ -34,6 +34,7 @@ from app.retraining.models import (
     DEFAULT_KINDS,
     DEFAULT_MIN_NEW_CELLS,
     DEFAULT_MIN_NEW_IMAGE_LABELS,
+    DEFAULT_MIN_NEW_REVIEWED_IMAGES,
     DEFAULT_PROMOTE_MARGIN_F1_POINTS,
     RetrainingMode,
     RetrainingPolicy,
@@ -56,10 +57,11 @@ _COUNTED_STATES = (JobState.queued.value, JobState.running.value, JobState.succe
 _ACTIVE_STATES = (JobState.queued.value, JobState.running.value)
 
 DEFAULTS: dict[str, Any] = {
-    "mode": RetrainingMode.manual.value,
+    "mode": RetrainingMode.auto.value,
     "frozen": False,
     "min_new_cells": DEFAULT_MIN_NEW_CELLS,
     "min_new_image_labels": DEFAULT_MIN_NEW_IMAGE_LABELS,
+    "min_new_reviewed_images": DEFAULT_MIN_NEW_REVIEWED_IMAGES,
     "kinds": list(DEFAULT_KINDS),
     "train_params": {},
     "held_out_share": DEFAULT_HELD_OUT_SHARE,
@@ -230,54 +232,92 @@ def last_training(session: Session, project_id: int, kind: str) -> Job | None:
     ).first()
 
 
-def counts_since(session: Session, project_id: int, since: Any) -> tuple[int, int]:
-    """(distinct reviewed cells changed, distinct images whose label changed) after ``since``."""
+def active_training(session: Session, project_id: int) -> Job | None:
+    """The project's queued or running training (of any model, or Train's chain): while
+    one runs no automatic training starts, so a project trains one model at a time."""
+    return session.scalars(
+        select(Job)
+        .where(
+            Job.project_id == project_id,
+            Job.kind.in_(TRAINING_JOB_KINDS),
+            Job.state.in_(_ACTIVE_STATES),
+        )
+        .order_by(Job.id)
+        .limit(1)
+    ).first()
+
+
+def counts_since(
+    session: Session, project_id: int, since: Any, until: Any = None
+) -> tuple[int, int, int]:
+    """(distinct reviewed cells changed, distinct images with a changed reviewed cell,
+    distinct images whose label changed) after ``since`` (and up to ``until``). A cell
+    set back to unreviewed counts as a change: the next training learns without it."""
     base = [LabelEvent.project_id == project_id]
     if since is not None:
         base.append(LabelEvent.created_at > since)
+    if until is not None:
+        base.append(LabelEvent.created_at <= until)
     cells = select(LabelEvent.image_id, LabelEvent.row, LabelEvent.col).where(
         *base, LabelEvent.row.is_not(None)
     )
     n_cells = session.scalar(select(func.count()).select_from(cells.distinct().subquery())) or 0
+    n_images = (
+        session.scalar(
+            select(func.count(distinct(LabelEvent.image_id))).where(
+                *base, LabelEvent.row.is_not(None)
+            )
+        )
+        or 0
+    )
     n_labels = (
         session.scalar(
             select(func.count(distinct(LabelEvent.image_id))).where(*base, LabelEvent.row.is_(None))
         )
         or 0
     )
-    return int(n_cells), int(n_labels)
+    return int(n_cells), int(n_images), int(n_labels)
 
 
 def next_training(session: Session, project: Project, policy: RetrainingPolicy) -> NextTraining:
     """When and why each kind trains next, from the counts since its last training."""
     kinds: list[KindStatus] = []
+    running = active_training(session, project.id)
     for kind in policy.kinds:
         last = last_training(session, project.id, kind)
         since = last.created_at if last is not None else None
-        cells, labels = counts_since(session, project.id, since)
+        cells, images, labels = counts_since(session, project.id, since)
         cells_needed = max(0, policy.min_new_cells - cells)
+        images_needed = max(0, policy.min_new_reviewed_images - images)
         labels_needed = max(0, policy.min_new_image_labels - labels)
-        passed = cells_needed == 0 or labels_needed == 0
+        passed = 0 in (cells_needed, images_needed, labels_needed)
         active = last if last is not None and last.state in _ACTIVE_STATES else None
         what = (
+            f"{images} newly reviewed images (threshold {policy.min_new_reviewed_images}), "
             f"{cells} new reviewed cells (threshold {policy.min_new_cells}) and "
             f"{labels} new image labels (threshold {policy.min_new_image_labels}) "
             + ("since the last training" if last is not None else "so far (never trained)")
         )
         due = False
-        if active is not None:
-            reason = f"training job #{active.id} is {active.state}; the next one waits for it"
+        if running is not None:
+            reason = (
+                f"training job #{running.id} is {running.state}; reviews saved meanwhile "
+                f"count for the next one; {what}"
+            )
         elif policy.mode == RetrainingMode.manual.value:
             reason = f"manual: trains only when started by hand; {what}"
         elif policy.frozen:
             reason = f"frozen: no automatic training; {what}"
+        elif last is None:
+            # Automatic training retrains: the first model comes from Train.
+            reason = f"no model of this kind yet: Train makes the first; {what}"
         elif passed:
             due = True
             reason = f"due now: {what}"
         else:
             reason = (
-                f"starts after {cells_needed} more reviewed cells or "
-                f"{labels_needed} more image labels; {what}"
+                f"starts after {images_needed} more reviewed images, {cells_needed} more "
+                f"reviewed cells or {labels_needed} more image labels; {what}"
             )
         kinds.append(
             KindStatus(
@@ -287,8 +327,10 @@ def next_training(session: Session, project: Project, policy: RetrainingPolicy) 
                 last_training_at=since,
                 active_job_id=active.id if active is not None else None,
                 new_reviewed_cells=cells,
+                new_reviewed_images=images,
                 new_image_labels=labels,
                 cells_needed=cells_needed,
+                reviewed_images_needed=images_needed,
                 image_labels_needed=labels_needed,
                 due=due,
                 reason=reason,
@@ -299,6 +341,7 @@ def next_training(session: Session, project: Project, policy: RetrainingPolicy) 
         mode=policy.mode,
         frozen=policy.frozen,
         due=any(k.due for k in kinds),
+        running_job_id=running.id if running is not None else None,
         summary=summary,
         kinds=kinds,
     )
@@ -312,6 +355,7 @@ def policy_read(session: Session, project: Project) -> PolicyRead:
         frozen=policy.frozen,
         min_new_cells=policy.min_new_cells,
         min_new_image_labels=policy.min_new_image_labels,
+        min_new_reviewed_images=policy.min_new_reviewed_images,
         kinds=list(policy.kinds),
         train_params=dict(policy.train_params or {}),
         held_out_share=policy.held_out_share,
@@ -394,7 +438,9 @@ def score_predictions(
 __all__ = [
     "DEFAULTS",
     "PolicyError",
+    "active_training",
     "check_train_params",
+    "counts_since",
     "get_policy",
     "held_out_advice",
     "held_out_image_ids",

@@ -288,6 +288,20 @@ def _seed_surveys(c: Connection, ids: Ids) -> None:
     add(c, "projects", name="Grouped", classes=[], prompts={}, **cover)
 
 
+def _check_kept_by_hand(c: Connection, ids: Ids) -> None:
+    """0018: a project made before it keeps training by hand (the new automatic default
+    is for projects made after), and one that chose its policy keeps that choice."""
+    policies = Table("retraining_policies", MetaData(), autoload_with=c)
+    rows = {r.project_id: r for r in c.execute(select(policies)).all()}
+    projects = Table("projects", MetaData(), autoload_with=c)
+    assert set(rows) == set(c.execute(select(projects.c.id)).scalars())  # one each now
+    assert all(r.min_new_reviewed_images == 5 for r in rows.values())
+    assert rows[ids["project"]].mode == "auto"  # chosen in 0003's seed
+    assert rows[ids["project"]].kinds == ["seafeats"]
+    others = [r for pid, r in rows.items() if pid != ids["project"]]
+    assert others and all(r.mode == "manual" for r in others)
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -301,6 +315,8 @@ class Step:
     check: Callable[[Connection, Ids], None] = _nothing
     # Tables and "table.column"s the upgrade removes on purpose (their rows are not kept).
     drops: frozenset[str] = field(default_factory=frozenset)
+    # Tables the upgrade adds rows to on purpose (the rows before it are still kept).
+    adds: frozenset[str] = field(default_factory=frozenset)
 
 
 def _seed_prediction_novelty(c: Connection, ids: Ids) -> None:
@@ -329,6 +345,9 @@ STEPS: dict[str, Step] = {
     "0015_prediction_novelty": Step(seed=_seed_prediction_novelty),
     "0016_unmappable_images": Step(seed=_seed_unmappable, check=_check_unmappable),
     "0017_surveys": Step(seed=_seed_surveys),
+    "0018_retrain_by_itself": Step(
+        check=_check_kept_by_hand, adds=frozenset({"retraining_policies"})
+    ),
 }
 
 
@@ -386,17 +405,25 @@ def _dangling(url: str) -> list[str]:
     return found
 
 
-def _assert_kept(before: Rows, after: Rows, drops: frozenset[str], step: str) -> None:
-    """Every row of ``before`` is in ``after``, equal in every column both have."""
+def _assert_kept(
+    before: Rows,
+    after: Rows,
+    drops: frozenset[str],
+    step: str,
+    adds: frozenset[str] = frozenset(),
+) -> None:
+    """Every row of ``before`` is in ``after``, equal in every column both have (tables
+    in ``adds`` may hold more rows after, following the ones before)."""
     for table, rows in before.items():
         if table in drops:
             continue
         assert table in after, f"{step} lost table {table}"
-        assert len(after[table]) == len(rows), f"{step}: {table} has {len(after[table])} rows"
+        now = after[table][: len(rows)] if table in adds else after[table]
+        assert len(now) == len(rows), f"{step}: {table} has {len(after[table])} rows"
         kept = [c for c in (rows[0] if rows else {}) if f"{table}.{c}" not in drops]
         for column in kept:
-            assert column in after[table][0], f"{step} lost column {table}.{column}"
-        projected = [{c: row[c] for c in kept} for row in after[table]]
+            assert column in now[0], f"{step} lost column {table}.{column}"
+        projected = [{c: row[c] for c in kept} for row in now]
         assert projected == [{c: row[c] for c in kept} for row in rows], f"{step}: {table}"
 
 
@@ -416,7 +443,7 @@ def _upgrade_with_data(url: str) -> Ids:
         step = STEPS[revision]
         before = _rows(url) if revision != revisions()[0] else {}
         migrate.upgrade(url, revision)
-        _assert_kept(before, _rows(url), step.drops, revision)
+        _assert_kept(before, _rows(url), step.drops, revision, step.adds)
         _connected(url, lambda c, s=step: s.check(c, ids))
         _connected(url, lambda c, s=step: s.seed(c, ids))
         assert _dangling(url) == [], revision

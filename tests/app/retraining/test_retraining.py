@@ -3,6 +3,7 @@ trigger through label writes, and the promotion decision."""
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 from typing import Any
 
@@ -65,6 +66,39 @@ def review(api: Api, project_id: int, image_ids: list[int]) -> None:
         session.commit()
 
 
+def trained_before(
+    api: Api, project_id: int, kinds: tuple[str, ...] = ("seafeats", "seaclip")
+) -> None:
+    """Finished trainings of ``kinds`` an hour ago: automatic retraining retrains (Train
+    makes a project's first model), counting the reviews since these."""
+    when = dt.datetime.now(dt.UTC) - dt.timedelta(hours=1)
+    with api.app.state.sessionmaker() as session:
+        for kind in kinds:
+            session.add(
+                Job(
+                    project_id=project_id,
+                    kind=f"train_{kind}",
+                    state="succeeded",
+                    created_at=when,
+                    updated_at=when,
+                    finished_at=when,
+                    inputs={},
+                    result={},
+                )
+            )
+        session.commit()
+
+
+def finish_jobs(api: Api, project_id: int, state: str = "succeeded") -> None:
+    with api.app.state.sessionmaker() as session:
+        for job in session.scalars(
+            select(Job).where(Job.project_id == project_id, Job.state.in_(["queued", "running"]))
+        ):
+            job.state, job.exclusive_key = state, None
+            job.finished_at = dt.datetime.now(dt.UTC)
+        session.commit()
+
+
 def put_cells(
     api: Api, headers: dict[str, str], image_id: int, labels: list[int]
 ) -> dict[str, Any]:
@@ -84,13 +118,16 @@ def test_policy_defaults_update_and_access(api: Api) -> None:
     project = api.project(owner, grid_rows=2, grid_cols=3)
     url = f"/api/v1/projects/{project['id']}/retraining-policy"
     body = api.client.get(url, headers=owner).json()
-    assert body["mode"] == "manual" and body["frozen"] is False
+    # A new project retrains by itself after a review batch.
+    assert body["mode"] == "auto" and body["frozen"] is False
     assert (body["min_new_cells"], body["min_new_image_labels"]) == (200, 50)
+    assert body["min_new_reviewed_images"] == 5 == body["defaults"]["min_new_reviewed_images"]
     assert body["defaults"]["min_new_cells"] == 200 and body["held_out_share"] == 0.2
     assert body["promote_margin_f1_points"] == 1.0 and body["kinds"] == ["seafeats", "seaclip"]
     nxt = body["next_training"]
     assert nxt["due"] is False and [k["kind"] for k in nxt["kinds"]] == ["seafeats", "seaclip"]
-    assert "manual" in nxt["kinds"][0]["reason"] and nxt["kinds"][0]["cells_needed"] == 200
+    assert nxt["kinds"][0]["reason"].startswith("no model of this kind yet: Train makes the first")
+    assert nxt["kinds"][0]["cells_needed"] == 200
     assert body["held_out"] == {
         "share": 0.2,
         "reviewed_images": 0,
@@ -114,8 +151,9 @@ def test_policy_defaults_update_and_access(api: Api) -> None:
     assert body["train_params"]["seafeats"]["epochs"] == 2
     assert body["train_params"]["seafeats"]["init"] == "active"  # the job schema's default
     assert body["train_params"]["seafeats"]["reviewed_weight"] == 5.0
-    reason = body["next_training"]["kinds"][0]["reason"]
-    assert "starts after 7 more reviewed cells or 50 more image labels" in reason
+    trained_before(api, project["id"])
+    reason = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]["reason"]
+    assert "starts after 5 more reviewed images, 7 more reviewed cells or 50 more image" in reason
     assert api.client.get(url, headers=owner).json()["min_new_cells"] == 7  # stored
 
     viewer = api.user("viewer@example.org")
@@ -152,7 +190,7 @@ def test_policy_hostile_input(api: Api, body: dict[str, Any]) -> None:
     url = f"/api/v1/projects/{project['id']}/retraining-policy"
     detail = assert_problem(api.client.put(url, json=body, headers=owner), 422)["detail"]
     assert "\n" not in detail
-    assert api.client.get(url, headers=owner).json()["mode"] == "manual"  # nothing stored
+    assert api.client.get(url, headers=owner).json()["updated_at"] is None  # nothing stored
 
 
 def test_policy_hostile_paths(api: Api) -> None:
@@ -200,11 +238,12 @@ def test_held_out_split_is_stable_and_grows(api: Api) -> None:
     assert chosen != [s for s in shas if service.is_held_out(8, s, 0.2)]
 
 
-def test_auto_trigger_enqueues_one_training_per_kind(api: Api, queue: FakeQueue) -> None:
+def test_auto_trigger_enqueues_one_training_at_a_time(api: Api, queue: FakeQueue) -> None:
     owner = api.user("owner@example.org")
     pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
     url = f"/api/v1/projects/{pid}/retraining-policy"
     ids = add_images(api, pid, 4)
+    trained_before(api, pid)
     assert (
         api.client.put(url, json={"mode": "auto", "min_new_cells": 6}, headers=owner).status_code
         == 200
@@ -215,33 +254,32 @@ def test_auto_trigger_enqueues_one_training_per_kind(api: Api, queue: FakeQueue)
     assert status["new_reviewed_cells"] == 4 and status["cells_needed"] == 2
     put_cells(api, owner, ids[0], [2, 1, 0, 0])  # the same cells again: still 4 distinct
     assert queue.sent == []
-    # The save that starts the trainings says so.
+    # The save that starts the training says so; one training at a time per project.
     started = put_cells(api, owner, ids[1], [1, 1, 1, 1])["trainings_started"]
-    kinds = sorted(name for name, _ in queue.sent)
-    assert kinds == ["seagrass.train_seaclip", "seagrass.train_seafeats"]
-    # More labels while those are queued: no second training of a kind.
+    assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"]
+    # More labels while it is queued: no second training, of any kind.
     put_cells(api, owner, ids[2], [1, 1, 1, 1])
     put_cells(api, owner, ids[3], [3, 3, 3, 3])
-    assert len(queue.sent) == 2
+    assert len(queue.sent) == 1
     with api.app.state.sessionmaker() as session:
-        jobs = list(session.scalars(select(Job).where(Job.project_id == pid)))
-        assert sorted(j.kind for j in jobs) == ["train_seaclip", "train_seafeats"]
-        assert started == {j.kind.removeprefix("train_"): j.id for j in jobs}
+        job = session.scalars(select(Job).where(Job.project_id == pid, Job.state == "queued")).one()
+        assert started == {"seafeats": job.id}
     body = api.client.get(url, headers=owner).json()
-    assert set(body["last_trigger"]["jobs"]) == {"seafeats", "seaclip"}
-    assert all(k["active_job_id"] for k in body["next_training"]["kinds"])
-    assert "is queued" in body["next_training"]["kinds"][0]["reason"]
+    assert set(body["last_trigger"]["jobs"]) == {"seafeats"}
+    assert body["next_training"]["running_job_id"] == job.id
+    assert body["next_training"]["kinds"][0]["active_job_id"] == job.id
+    assert all("is queued" in k["reason"] for k in body["next_training"]["kinds"])
     # Once finished, counting starts again from that training.
-    with api.app.state.sessionmaker() as session:
-        for job in session.scalars(select(Job).where(Job.project_id == pid)):
-            job.state, job.exclusive_key = "succeeded", None
-        session.commit()
-    status = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]
-    # The 8 cells written after those trainings were queued count towards the next one.
-    assert status["active_job_id"] is None and status["new_reviewed_cells"] == 8
-    assert status["due"] is True and status["reason"].startswith("due now")
+    finish_jobs(api, pid)
+    kinds = api.client.get(url, headers=owner).json()["next_training"]["kinds"]
+    # The 8 cells written after it was queued count towards the next one.
+    assert kinds[0]["active_job_id"] is None and kinds[0]["new_reviewed_cells"] == 8
+    assert kinds[0]["due"] is True and kinds[0]["reason"].startswith("due now")
     put_cells(api, owner, ids[3], [3, 3, 3, 0])
-    assert len(queue.sent) == 4
+    assert [name for name, _ in queue.sent][1:] == ["seagrass.train_seafeats"]
+    finish_jobs(api, pid)
+    put_cells(api, owner, ids[3], [3, 3, 0, 0])  # seafeats counts afresh; seaclip is due
+    assert [name for name, _ in queue.sent][2:] == ["seagrass.train_seaclip"]
 
 
 def test_frozen_or_manual_never_enqueues(api: Api, queue: FakeQueue) -> None:
@@ -249,7 +287,9 @@ def test_frozen_or_manual_never_enqueues(api: Api, queue: FakeQueue) -> None:
     pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
     url = f"/api/v1/projects/{pid}/retraining-policy"
     ids = add_images(api, pid, 2)
-    put_cells(api, owner, ids[0], [1, 1, 1, 1])  # manual (default)
+    trained_before(api, pid)
+    api.client.put(url, json={"mode": "manual"}, headers=owner)
+    put_cells(api, owner, ids[0], [1, 1, 1, 1])
     api.client.put(url, json={"mode": "auto", "frozen": True, "min_new_cells": 1}, headers=owner)
     put_cells(api, owner, ids[1], [1, 1, 1, 1])
     response = api.client.put(
@@ -260,12 +300,9 @@ def test_frozen_or_manual_never_enqueues(api: Api, queue: FakeQueue) -> None:
     body = api.client.get(url, headers=owner).json()
     assert body["next_training"]["due"] is False
     assert body["next_training"]["kinds"][0]["reason"].startswith("frozen")
-    # Unfreezing evaluates at once: both kinds start (image labels count too).
+    # Unfreezing evaluates at once: the first kind starts, the other waits for it.
     api.client.put(url, json={"frozen": False}, headers=owner)
-    assert sorted(name for name, _ in queue.sent) == [
-        "seagrass.train_seaclip",
-        "seagrass.train_seafeats",
-    ]
+    assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"]
 
 
 def test_image_labels_threshold(api: Api, queue: FakeQueue) -> None:
@@ -273,6 +310,7 @@ def test_image_labels_threshold(api: Api, queue: FakeQueue) -> None:
     pid = api.project(owner)["id"]
     url = f"/api/v1/projects/{pid}/retraining-policy"
     ids = add_images(api, pid, 3)
+    trained_before(api, pid)
     api.client.put(
         url, json={"mode": "auto", "min_new_image_labels": 3, "kinds": ["seafeats"]}, headers=owner
     )
@@ -321,6 +359,7 @@ def test_zip_import_labels_count_towards_automatic_retraining(api: Api, queue: F
     pid = api.project(owner)["id"]
     url = f"/api/v1/projects/{pid}/retraining-policy"
     policy = {"mode": "auto", "min_new_image_labels": 3, "min_new_cells": 1000}
+    trained_before(api, pid)
     assert api.client.put(url, json=policy, headers=owner).status_code == 200
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w") as archive:
@@ -332,10 +371,7 @@ def test_zip_import_labels_count_towards_automatic_retraining(api: Api, queue: F
         headers=owner,
     )
     assert response.status_code == 200, response.text
-    assert sorted(name for name, _ in queue.sent) == [
-        "seagrass.train_seaclip",
-        "seagrass.train_seafeats",
-    ]
+    assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"]
     trigger = api.client.get(url, headers=owner).json()["last_trigger"]
     assert "image labels" in trigger["reason"]
 
