@@ -164,7 +164,7 @@ def _latest_finished(session: Session, project_id: int) -> Job | None:
             Job.kind.in_(list(retraining.TRAIN_KINDS.values())),
             Job.state.in_(list(FINISHED_STATES)),
         )
-        .order_by(Job.finished_at.desc(), Job.id.desc())
+        .order_by(Job.id.desc())
         .limit(1)
     ).first()
 

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from app.flows import retrain_trigger
 from app.flows.promotion import decide_promotion
 from app.images.models import Image
 from app.jobs.models import Job
@@ -19,25 +18,7 @@ from app.labels.models import PatchLabel
 from app.projects.models import Project
 from app.retraining import service
 from tests.app.conftest import Api, assert_problem
-
-
-class FakeQueue:
-    """Records what would be sent to the broker."""
-
-    def __init__(self) -> None:
-        self.sent: list[tuple[str, dict[str, Any]]] = []
-
-    def send(self, task_name: str, kwargs: dict[str, Any], task_id: str) -> str:
-        self.sent.append((task_name, kwargs))
-        return task_id
-
-
-@pytest.fixture
-def queue(api: Api, monkeypatch: pytest.MonkeyPatch) -> FakeQueue:
-    fake = FakeQueue()
-    api.app.state.queue = fake  # the policy endpoint's queue
-    monkeypatch.setattr(retrain_trigger, "default_queue", lambda settings: fake)  # the label hooks'
-    return fake
+from tests.app.retraining.conftest import FakeQueue
 
 
 def add_images(api: Api, project_id: int, count: int, start: int = 0) -> list[int]:
