@@ -219,6 +219,8 @@ def retrain_status(session: Session, project: Project) -> RetrainStatus:
         )
         state: State = "running"
         text = f"Retraining {title} {yours}"
+        if running is None:  # Train's chain: it trains each model in turn
+            text = f"Train is running (job #{job.id}); your reviews count for the next retraining"
         images = cells = None
     else:
         state, text, images, cells = _waiting_text(plan, policy)

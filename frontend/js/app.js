@@ -14,6 +14,7 @@ import * as jobs from "./jobs.js";
 import * as models from "./models.js";
 import * as cover from "./cover.js";
 import * as account from "./account.js";
+import { retrainNotice } from "./retrain-notice.js";
 
 const ROUTES = [
   { re: /^\/login$/, screen: signin, public: true, title: "Sign in" },
@@ -40,6 +41,8 @@ const NAV = [
 ];
 
 let cleanup = null;
+// The retraining watcher of the project shown (its outcome banner sits under the header).
+let stopNotice = null;
 let renderToken = 0;
 
 async function fetchMe() {
@@ -160,7 +163,14 @@ async function route() {
   document.title = `${spec.title}${project ? ` · ${project.name}` : ""} · Seagrass`;
   const main = h("main", { id: "main", class: spec.public ? "bare" : spec.full ? "full" : "", tabindex: "-1" });
   clear(shell);
+  stopNotice?.();
+  stopNotice = null;
   if (!spec.public) shell.append(header(project, spec.nav));
+  if (project && !spec.public) {
+    const [notice, stop] = retrainNotice(project);
+    shell.append(notice);
+    stopNotice = stop;
+  }
   shell.append(main);
   const ctx = { params, project, me: session.me, navigate, token, isCurrent: () => token === renderToken };
   try {

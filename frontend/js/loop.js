@@ -5,6 +5,7 @@
 import { api } from "./api.js";
 import { h, clear, toast, dialog, fmtTime, fmtNum } from "./ui.js";
 import { modelKinds, kindTitle } from "./data.js";
+import { plural } from "./words.js";
 
 // [key, label, min, max]; the defaults come from the server (policy.defaults.train_params).
 const TRAIN_FIELDS = [["epochs", "epochs", 1, 1000], ["patch_size", "patch size (px)", 16, 1024]];
@@ -40,7 +41,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
 
     const mode = h("select", { id: "pol-mode", disabled: !isAdmin },
       h("option", { value: "manual", selected: p.mode === "manual" }, "By hand (train from the buttons above)"),
-      h("option", { value: "auto", selected: p.mode === "auto" }, "Automatically, when enough new labels arrived"));
+      h("option", { value: "auto", selected: p.mode === "auto" }, "Automatically, after a batch of reviews"));
     const kinds = h("div", { class: "row", role: "group", "aria-label": "Models retrained automatically" },
       Object.entries(retrained).map(([k, name]) => check(`pol-kind-${k}`, name, p.kinds.includes(k))));
 
@@ -67,7 +68,8 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
     const form = h("form", { id: "policy-form", "aria-label": "Retraining policy" },
       h("div", { class: "policy-grid" },
         field("pol-mode", "When to train", dflt("mode", (m) => (m === "manual" ? "by hand" : m)), mode),
-        field("pol-cells", "New reviewed cells that start a training", dflt("min_new_cells"), num("pol-cells", p.min_new_cells, { min: "1", step: "1" })),
+        field("pol-images", "Newly reviewed images that start a training", dflt("min_new_reviewed_images"), num("pol-images", p.min_new_reviewed_images, { min: "1", step: "1" })),
+        field("pol-cells", "…or new reviewed cells", dflt("min_new_cells"), num("pol-cells", p.min_new_cells, { min: "1", step: "1" })),
         field("pol-labels", "…or new image labels", dflt("min_new_image_labels"), num("pol-labels", p.min_new_image_labels, { min: "1", step: "1" })),
         field("pol-share", "Held-out share of reviewed images (%)", dflt("held_out_share", (x) => `${fmtNum(x * 100, 0)} %`),
           num("pol-share", fmtNum(p.held_out_share * 100, 0), { min: "0", max: "90", step: "1" })),
@@ -89,6 +91,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
         mode: mode.value,
         frozen: form.querySelector("#pol-frozen").checked,
         auto_promote: form.querySelector("#pol-promote").checked,
+        min_new_reviewed_images: Number(form.querySelector("#pol-images").value),
         min_new_cells: Number(form.querySelector("#pol-cells").value),
         min_new_image_labels: Number(form.querySelector("#pol-labels").value),
         held_out_share: Number(form.querySelector("#pol-share").value) / 100,
@@ -97,7 +100,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
         train_params: Object.fromEntries(Object.keys(retrained).map((k) => [k, { ...(tp[k] || {}),
           ...Object.fromEntries(TRAIN_FIELDS.map(([key]) => [key, Number(form.querySelector(`#pol-${k}-${key}`).value)])) }])),
       };
-      const bad = [["min_new_cells", "New reviewed cells"], ["min_new_image_labels", "New image labels"]]
+      const bad = [["min_new_reviewed_images", "Newly reviewed images"], ["min_new_cells", "New reviewed cells"], ["min_new_image_labels", "New image labels"]]
         .find(([k]) => !Number.isInteger(body[k]) || body[k] < 1);
       if (bad) return toast(`${bad[1]}: a whole number of at least 1`, "bad");
       if (!(body.held_out_share >= 0 && body.held_out_share <= 0.9)) return toast("Held-out share: 0 to 90 %", "bad");
@@ -128,16 +131,23 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
 function plain(next) {
   if (next.frozen) return "none: the policy is frozen, so nothing trains or is promoted automatically.";
   if (next.mode !== "auto") return "when you start it (trainings are by hand; switch to automatic below).";
-  if (next.due) return "now: enough new labels have arrived.";
-  return next.summary || "when enough new labels arrive.";
+  if (next.running_job_id) return `after training job #${next.running_job_id}, which runs now; reviews saved meanwhile count for the next one.`;
+  if (next.due) return "now: enough new reviews have arrived.";
+  return "after a batch of new reviews, as each model's line says.";
 }
 
-function kindText(k, p) {
-  if (k.active_job_id) return `training now (job #${k.active_job_id}); never two of one kind at once.`;
-  const last = k.last_training_at ? `last trained ${fmtTime(k.last_training_at)}` : "never trained";
-  const cells = `${k.new_reviewed_cells} of ${p.min_new_cells} reviewed cells`;
-  const labels = `${k.new_image_labels} of ${p.min_new_image_labels} image labels`;
-  return `${last}; new since then: ${cells} or ${labels}${k.due ? " (due)" : ""}.`;
+/** A kind's line: what arrived since its last training, and what starts the next. */
+export function kindText(k, p) {
+  if (k.active_job_id) return `training now (job #${k.active_job_id}); reviews saved meanwhile count for the next one.`;
+  if (!k.last_training_at) return "never trained: Train makes the first model; retraining follows your reviews after that.";
+  const since = `last trained ${fmtTime(k.last_training_at)}; since then ${plural(k.new_reviewed_images ?? 0, "newly reviewed image")}, ` +
+    `${plural(k.new_reviewed_cells, "reviewed cell")} and ${plural(k.new_image_labels, "image label")}`;
+  if (p.mode !== "auto") return `${since}. By hand: nothing starts until you press Retrain now (Review) or Train.`;
+  if (p.frozen) return `${since}. Frozen: nothing starts by itself.`;
+  if (k.due) return `${since}: due now.`;
+  if (k.reason?.includes("is queued") || k.reason?.includes("is running")) return `${since}; waits for the training that runs.`;
+  return `${since}. The next starts after ${plural(k.reviewed_images_needed ?? 0, "more reviewed image")}, ` +
+    `${plural(k.cells_needed, "more reviewed cell")} or ${plural(k.image_labels_needed, "more image label")}, whichever comes first.`;
 }
 
 const ROWS = [

@@ -14,6 +14,8 @@ import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCar
 import { askMerge } from "./review-merge.js";
 import { plural } from "./words.js";
 import { saveOnLeave } from "./review-leave.js";
+import { announceRetrain, retrainLineEl } from "./retrain-notice.js";
+import { retrainLine } from "./retrain-words.js";
 
 /**
  * `cells` (review-edits.js) holds the labels and their history, `state` the screen's
@@ -59,7 +61,9 @@ export class ReviewScreen {
     this.showTag();
     // A photo no model can map says why before anyone waits for its predictions.
     const unmappable = detail.unmappable ? h("p", { class: "notice", id: "unmappable-reason", role: "status" }, detail.unmappable_reason || "No model can map this photo.") : null;
-    root.append(toolbar.toolbar, toolbar.reasonsEl, unmappable,
+    // What the reviewer's saves lead to: the next retraining, or the one that runs.
+    this.retrain = retrainLineEl(this.project);
+    root.append(toolbar.toolbar, toolbar.reasonsEl, this.retrain.line, unmappable,
       h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
   }
 
@@ -423,8 +427,9 @@ export class ReviewScreen {
       state.saving = false;
       this.refreshButtons();
       const started = Object.entries(res.trainings_started || {});
+      announceRetrain(res.retraining, this.project);
       toast(started.length
-        ? `Saved. Enough new labels: automatic retraining started (${started.map(([k, id]) => `${kindTitle(this.kinds, k)} job #${id}`).join(", ")}); the Jobs screen says when it ends and what became of it.`
+        ? `Saved. ${retrainLine(res.retraining) || `Retraining started (${started.map(([k, id]) => `${kindTitle(this.kinds, k)} job #${id}`).join(", ")}).`} A notice says what became of it.`
         : "Saved", "ok", { carry: started.length > 0 });
       return true;
     } catch (err) {
@@ -566,6 +571,7 @@ export class ReviewScreen {
   }
 
   destroy() {
+    this.retrain.stop();
     document.removeEventListener("keydown", this.onKeyListener);
     window.removeEventListener("focus", this.onFocus);
     document.removeEventListener("visibilitychange", this.onVisible);

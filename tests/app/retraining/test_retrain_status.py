@@ -83,14 +83,16 @@ def test_saves_during_a_retraining_start_the_next_when_it_succeeds(
         put_cells(api, owner, i, ROW)
     (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
     with api.app.state.sessionmaker() as session:
-        session.get(Job, job.id).state = "running"  # type: ignore[union-attr]
+        running = session.get(Job, job.id)
+        assert running is not None
+        running.state = "running"
         session.commit()
     for i in ids[5:11]:  # six more images while it runs: counted, nothing started
         put_cells(api, owner, i, ROW)
     assert len(queue.sent) == 1
     assert status(api, owner, pid)["waiting_corrections"] == 24
     finish_jobs(api, pid)
-    on_training_succeeded(api.app.state.sessionmaker, job.id, api.app.state.settings, queue)
+    on_training_succeeded(api.app.state.sessionmaker, job.id, api.app.state.settings, queue)  # type: ignore[arg-type]
     assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"] * 2
     now = status(api, owner, pid)
     assert now["running"]["corrections"] == 24 and now["running"]["job_id"] != job.id
@@ -110,7 +112,7 @@ def test_a_failed_retraining_says_why_and_keeps_the_corrections(api: Api, queue:
         failed.finished_at = dt.datetime.now(dt.UTC)
         session.commit()
     # The follow-up of a failure starts nothing by itself (a failing one would loop).
-    on_training_succeeded(api.app.state.sessionmaker, job.id, api.app.state.settings, queue)
+    on_training_succeeded(api.app.state.sessionmaker, job.id, api.app.state.settings, queue)  # type: ignore[arg-type]
     assert len(queue.sent) == 1
     outcome = status(api, owner, pid)["outcome"]
     assert outcome["job_id"] == job.id and outcome["decision"] == "failed"
