@@ -145,8 +145,11 @@ def outcome_text(session: Session, job: Job) -> tuple[str, str]:
     if decision == "kept":
         why = ev.get("reason") or result.get("decision_reason") or "it was not compared"
         advice = ev.get("what_next") or result.get("what_next") or ""
+        if advice.startswith("no reviewed held-out image yet"):
+            why = ""  # the advice says it, and what to do
         return decision, (
-            f"Kept the current model: the new {title} ({yours}) is a candidate, {why}"
+            f"Kept the current model: the new {title} ({yours}) is a candidate"
+            + (f", {why}" if why else "")
             + (f"; {advice}" if advice else "")
             + "."
         )

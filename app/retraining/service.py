@@ -201,6 +201,11 @@ def held_out_advice(session: Session, project_id: int, share: float) -> str:
             f"for scoring ({share:.0%} are): upload more photos, review one of the held-out "
             "ones and the next training will be scored"
         )
+    if len(waiting) == 1:
+        return (
+            f"no reviewed held-out image yet: review {waiting[0]}, the image set aside for "
+            "scoring, and the next training will be scored against the active model"
+        )
     shown = ", ".join(waiting[:3]) + (", ..." if len(waiting) > 3 else "")
     return (
         f"no reviewed held-out image yet: review 1 of the {len(waiting)} images set aside "

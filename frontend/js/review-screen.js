@@ -63,8 +63,8 @@ export class ReviewScreen {
     const unmappable = detail.unmappable ? h("p", { class: "notice", id: "unmappable-reason", role: "status" }, detail.unmappable_reason || "No model can map this photo.") : null;
     // What the reviewer's saves lead to: the next retraining, or the one that runs.
     this.retrain = retrainLineEl(this.project);
-    root.append(toolbar.toolbar, toolbar.reasonsEl, this.retrain.line, unmappable,
-      h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
+    root.append(...[toolbar.toolbar, toolbar.reasonsEl, this.retrain.line, unmappable,
+      h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side)].filter(Boolean));
   }
 
   mountOverlay() {

@@ -135,6 +135,10 @@ def test_create_project(page: Any, service: Service, shots: Path) -> None:
     projects = api(page, service, "GET", "/projects")
     assert [p["name"] for p in projects] == ["Moreton Bay winter survey"]
     STATE["pid"] = projects[0]["id"]
+    # This survey trains by hand: its later steps count the versions each training makes.
+    api(
+        page, service, "PUT", f"/projects/{STATE['pid']}/retraining-policy", data={"mode": "manual"}
+    )
     assert [c["name"] for c in projects[0]["classes"]] == CLASSES
 
 
@@ -641,7 +645,7 @@ def test_retraining_policy_panel(page: Any, service: Service, shots: Path) -> No
     # Keyboard: the form is reachable in order.
     page.locator("#pol-mode").focus()
     page.keyboard.press("Tab")
-    assert page.evaluate("document.activeElement.id") == "pol-cells"
+    assert page.evaluate("document.activeElement.id") == "pol-images"
     wanted = policy["min_new_cells"] + 7
     page.fill("#pol-cells", str(wanted))
     page.fill("#pol-margin", "2.5")

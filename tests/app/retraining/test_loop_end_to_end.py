@@ -163,6 +163,7 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
         json={
             "mode": "auto",
             "min_new_cells": len(corrected) * ROWS * COLS,
+            "min_new_reviewed_images": len(corrected),
             "held_out_share": share,
             # Any retrained model wins here, so the refresh is seen; the margin rule
             # itself is tested on hand-made scores.
@@ -187,9 +188,18 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
         assert response.status_code == 200, response.text
     policy = client.get(f"{base}/retraining-policy", headers=owner).json()
     assert policy["held_out"]["image_ids"] == sorted(ids[k] for k in held_keys)
-    triggered = policy["last_trigger"]["jobs"]
-    assert set(triggered) == {"seafeats", "seaclip"}
+    # One training at a time: SeaFeats first; SeaCLIP starts by itself once it succeeded.
+    assert list(policy["last_trigger"]["jobs"]) == ["seafeats"]
+    triggered = {"seafeats": policy["last_trigger"]["jobs"]["seafeats"]}
     sf2 = finish(triggered["seafeats"])["result"]["model_version_id"]
+    policy = wait(
+        client,
+        f"{base}/retraining-policy",
+        owner,
+        lambda p: "seaclip" in p["last_trigger"]["jobs"],
+        60,
+    )
+    triggered["seaclip"] = policy["last_trigger"]["jobs"]["seaclip"]
     sc2 = finish(triggered["seaclip"])["result"]["model_version_id"]
 
     assert version(sf2)["parent_id"] == sf1
