@@ -42,6 +42,20 @@ def setup(api: Api, images: int = 12) -> tuple[dict[str, str], int, list[int]]:
     return owner, pid, add_images(api, pid, images)
 
 
+def first_retraining(
+    api: Api, owner: dict[str, str], pid: int, ids: list[int], *, seafeats_only: bool = False
+) -> Job:
+    """After earlier trainings, five reviewed images start a retraining: that job."""
+    trained_before(api, pid, ("seafeats",) if seafeats_only else ("seafeats", "seaclip"))
+    if seafeats_only:
+        url = f"/api/v1/projects/{pid}/retraining-policy"
+        api.client.put(url, json={"kinds": ["seafeats"]}, headers=owner)
+    for i in ids[:5]:
+        put_cells(api, owner, i, ROW)
+    (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
+    return job
+
+
 def test_new_project_says_what_a_save_leads_to(api: Api, queue: FakeQueue) -> None:
     owner, pid, ids = setup(api)
     # Before any model: automatic retraining waits for Train's first one.
@@ -75,13 +89,7 @@ def test_saves_during_a_retraining_start_the_next_when_it_succeeds(
     api: Api, queue: FakeQueue
 ) -> None:
     owner, pid, ids = setup(api)
-    trained_before(api, pid, ("seafeats",))
-    api.client.put(
-        f"/api/v1/projects/{pid}/retraining-policy", json={"kinds": ["seafeats"]}, headers=owner
-    )
-    for i in ids[:5]:
-        put_cells(api, owner, i, ROW)
-    (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
+    job = first_retraining(api, owner, pid, ids, seafeats_only=True)
     with api.app.state.sessionmaker() as session:
         running = session.get(Job, job.id)
         assert running is not None
@@ -100,10 +108,7 @@ def test_saves_during_a_retraining_start_the_next_when_it_succeeds(
 
 def test_a_failed_retraining_says_why_and_keeps_the_corrections(api: Api, queue: FakeQueue) -> None:
     owner, pid, ids = setup(api)
-    trained_before(api, pid)
-    for i in ids[:5]:
-        put_cells(api, owner, i, ROW)
-    (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
+    job = first_retraining(api, owner, pid, ids)
     with api.app.state.sessionmaker() as session:
         failed = session.get(Job, job.id)
         assert failed is not None
@@ -128,10 +133,7 @@ def test_a_failed_retraining_says_why_and_keeps_the_corrections(api: Api, queue:
 
 def test_a_cancelled_retraining_says_so(api: Api, queue: FakeQueue) -> None:
     owner, pid, ids = setup(api)
-    trained_before(api, pid)
-    for i in ids[:5]:
-        put_cells(api, owner, i, ROW)
-    (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
+    job = first_retraining(api, owner, pid, ids)
     cancel = api.client.post(f"/api/v1/projects/{pid}/jobs/{job.id}/cancel", headers=owner)
     assert cancel.status_code == 200, cancel.text
     outcome = status(api, owner, pid)["outcome"]
@@ -225,13 +227,7 @@ def _finished_with(api: Api, pid: int, job_id: int, evaluation: dict[str, Any]) 
 
 def test_outcome_names_the_scores(api: Api, queue: FakeQueue) -> None:
     owner, pid, ids = setup(api)
-    trained_before(api, pid, ("seafeats",))
-    api.client.put(
-        f"/api/v1/projects/{pid}/retraining-policy", json={"kinds": ["seafeats"]}, headers=owner
-    )
-    for i in ids[:5]:
-        put_cells(api, owner, i, ROW)
-    (job,) = [j for j in jobs_of(api, pid) if j.state == "queued"]
+    job = first_retraining(api, owner, pid, ids, seafeats_only=True)
     better = {
         "decision": "promoted",
         "candidate": {"f1": 0.93},
