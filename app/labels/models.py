@@ -73,6 +73,8 @@ class LabelEvent(Base):
     __tablename__ = "label_events"
     __table_args__ = (
         Index("ix_label_events_image_id_id", "image_id", "id"),
+        # What changed since a training started (the retraining thresholds).
+        Index("ix_label_events_project_id_created_at", "project_id", "created_at"),
         {"sqlite_autoincrement": True},
     )
 

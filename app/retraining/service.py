@@ -263,35 +263,35 @@ def counts_since(
         base.append(LabelEvent.created_at > since)
     if until is not None:
         base.append(LabelEvent.created_at <= until)
-    cells = select(LabelEvent.image_id, LabelEvent.row, LabelEvent.col).where(
-        *base, LabelEvent.row.is_not(None)
+    cells = (
+        select(LabelEvent.image_id, LabelEvent.row, LabelEvent.col)
+        .where(*base, LabelEvent.row.is_not(None))
+        .distinct()
+        .subquery()
     )
-    n_cells = session.scalar(select(func.count()).select_from(cells.distinct().subquery())) or 0
-    n_images = (
-        session.scalar(
-            select(func.count(distinct(LabelEvent.image_id))).where(
-                *base, LabelEvent.row.is_not(None)
-            )
-        )
-        or 0
-    )
+    n_cells, n_images = session.execute(
+        select(func.count(), func.count(distinct(cells.c.image_id))).select_from(cells)
+    ).one()
     n_labels = (
         session.scalar(
             select(func.count(distinct(LabelEvent.image_id))).where(*base, LabelEvent.row.is_(None))
         )
         or 0
     )
-    return int(n_cells), int(n_images), int(n_labels)
+    return int(n_cells or 0), int(n_images or 0), int(n_labels)
 
 
 def next_training(session: Session, project: Project, policy: RetrainingPolicy) -> NextTraining:
     """When and why each kind trains next, from the counts since its last training."""
     kinds: list[KindStatus] = []
     running = active_training(session, project.id)
+    counted: dict[Any, tuple[int, int, int]] = {}  # kinds trained together share a count
     for kind in policy.kinds:
         last = last_training(session, project.id, kind)
         since = last.created_at if last is not None else None
-        cells, images, labels = counts_since(session, project.id, since)
+        if since not in counted:
+            counted[since] = counts_since(session, project.id, since)
+        cells, images, labels = counted[since]
         cells_needed = max(0, policy.min_new_cells - cells)
         images_needed = max(0, policy.min_new_reviewed_images - images)
         labels_needed = max(0, policy.min_new_image_labels - labels)

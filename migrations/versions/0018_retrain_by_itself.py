@@ -1,6 +1,8 @@
 """A new project retrains by itself after a review batch: the policy gains a threshold
 of newly reviewed images, and projects that had no policy of their own keep training by
-hand, as they did so far (the new default is for projects made from now on).
+hand, as they did so far (the new default is for projects made from now on). Label
+events are indexed by project and time: the thresholds count what changed since a
+training started, on every save and every status read.
 
 Revision ID: 0018_retrain_by_itself
 Revises: 0017_surveys
@@ -41,6 +43,9 @@ def upgrade() -> None:
         batch.add_column(
             sa.Column("min_new_reviewed_images", sa.Integer(), nullable=False, server_default="5")
         )
+    op.create_index(
+        "ix_label_events_project_id_created_at", "label_events", ["project_id", "created_at"]
+    )
     connection = op.get_bind()
     policies = sa.table(
         "retraining_policies",
@@ -67,5 +72,6 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    op.drop_index("ix_label_events_project_id_created_at", table_name="label_events")
     with op.batch_alter_table("retraining_policies") as batch:
         batch.drop_column("min_new_reviewed_images")
