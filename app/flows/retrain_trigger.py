@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -50,6 +51,7 @@ def evaluate_trigger(
     policy = get_policy(session, project.id)
     if policy.mode != RetrainingMode.auto.value or policy.frozen:
         return {}
+    _hold_project(session, project)
     plan = next_training(session, project, policy)
     for status in plan.kinds:
         if not status.due:
@@ -57,6 +59,7 @@ def evaluate_trigger(
         try:
             job = _submit(session, project, settings, queue, user_id, policy, status.kind)
         except jobs.JobConflict:  # another request started it a moment ago
+            session.rollback()
             return {}
         except QueueUnavailable:
             log.warning("automatic %s training for project %s not queued", status.kind, project.id)
@@ -70,7 +73,17 @@ def evaluate_trigger(
             }
             session.commit()
         return {status.kind: job.id}
+    session.commit()  # nothing due: let the next save look
     return {}
+
+
+def _hold_project(session: Session, project: Project) -> None:
+    """Lock the project's row until this transaction ends (PostgreSQL; SQLite writes one
+    at a time anyway): two saves at once cannot both see no training running and start
+    one each, of two kinds that the job service's per-kind key would both let through."""
+    # FOR NO KEY UPDATE: rows that only refer to the project (label events) still go in.
+    held = select(Project.id).where(Project.id == project.id).with_for_update(key_share=True)
+    session.execute(held)
 
 
 def retrain_now(
@@ -84,8 +97,10 @@ def retrain_now(
     kinds that has been trained before (Train makes the first model). Raises JobConflict
     while a training runs, and RetrainRefused when no kind has been trained yet."""
     policy = get_policy(session, project.id)
+    _hold_project(session, project)
     running = active_training(session, project.id)
     if running is not None:
+        session.commit()
         raise jobs.JobConflict(
             f"training job #{running.id} is {running.state}; your reviews count for the "
             "next one, which can start when it ends",
@@ -94,6 +109,7 @@ def retrain_now(
     for kind in policy.kinds:
         if last_training(session, project.id, kind) is not None:
             return _submit(session, project, settings, queue, user_id, policy, kind)
+    session.commit()
     raise RetrainRefused("no model to retrain yet: press Train to make the first one")
 
 
