@@ -26,6 +26,9 @@ from ml.kinds import get_kind
 
 State = Literal["manual", "frozen", "no_model", "waiting", "due", "running"]
 _COUNTED = (JobState.queued.value, JobState.running.value, JobState.succeeded.value)
+# How long a succeeded training may wait for its promotion decision before its outcome
+# is shown without one.
+DECIDING = dt.timedelta(minutes=3)
 
 
 class RunningRetrain(BaseModel):
@@ -172,6 +175,19 @@ def _latest_finished(session: Session, project_id: int) -> Job | None:
     ).first()
 
 
+def _deciding(job: Job | None) -> bool:
+    """A training that succeeded a moment ago whose promotion decision is not stored yet
+    (a decision that never comes, because scoring failed, stops waiting after a while)."""
+    if job is None or job.state != JobState.succeeded.value or job.finished_at is None:
+        return False
+    if "held_out_decision" in (job.result or {}):
+        return False
+    finished = job.finished_at
+    if finished.tzinfo is None:
+        finished = finished.replace(tzinfo=dt.UTC)
+    return dt.datetime.now(dt.UTC) - finished < DECIDING
+
+
 def _waiting_text(plan: Any, policy: Any) -> tuple[State, str, int | None, int | None]:
     """(state, sentence, images needed, cells needed) when no training runs."""
     if policy.mode == RetrainingMode.manual.value:
@@ -225,9 +241,16 @@ def retrain_status(session: Session, project: Project) -> RetrainStatus:
         if running is None:  # Train's chain: it trains each model in turn
             text = f"Train is running (job #{job.id}); your reviews count for the next retraining"
         images = cells = None
+    elif _deciding(last := _latest_finished(session, project.id)):
+        # Trained; the promotion decision follows in a moment: no outcome to show yet.
+        assert last is not None
+        state, images, cells = "running", None, None
+        text = f"Comparing the new {_title(last.kind)} with the active model on held-out images"
+        last = None
     else:
         state, text, images, cells = _waiting_text(plan, policy)
-    last = _latest_finished(session, project.id)
+    if job is not None:
+        last = _latest_finished(session, project.id)
     outcome = None
     if last is not None:
         decision, sentence = outcome_text(session, last)

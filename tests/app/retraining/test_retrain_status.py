@@ -100,6 +100,10 @@ def test_saves_during_a_retraining_start_the_next_when_it_succeeds(
     assert len(queue.sent) == 1
     assert status(api, owner, pid)["waiting_corrections"] == 24
     finish_jobs(api, pid)
+    # Trained, not yet decided: no outcome yet, and the screens keep following it.
+    deciding = status(api, owner, pid)
+    assert deciding["state"] == "running" and deciding["outcome"] is None
+    assert deciding["text"].startswith("Comparing the new SeaFeats with the active model")
     on_training_succeeded(api.app.state.sessionmaker, job.id, api.app.state.settings, queue)  # type: ignore[arg-type]
     assert [name for name, _ in queue.sent] == ["seagrass.train_seafeats"] * 2
     now = status(api, owner, pid)
