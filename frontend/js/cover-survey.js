@@ -144,7 +144,8 @@ export async function renderSurveyCover(card, project) {
   siteSel.addEventListener("change", draw);
   whichSel.addEventListener("change", draw);
   const field = (id, label, el) => h("div", { class: "field" }, h("label", { for: id }, label), el);
-  card.append(note,
+  // Element.append writes a null as the text "null": leave out the parts a project without sites lacks.
+  card.append(...[note,
     sites.length ? h("div", { class: "row wrap" }, field("trend-site", "Site", siteSel), field("trend-which", "Cover", whichSel)) : null,
     chartBox,
     sites.length ? h("div", { class: "row wrap" }, field("diff-first", "From survey", firstSel), field("diff-second", "To survey", secondSel),
@@ -152,7 +153,7 @@ export async function renderSurveyCover(card, project) {
     result,
     h("h3", {}, "Every site and survey"),
     h("p", { class: "small muted" }, `Mean percent cover with its 95 % interval; ${report.interval}.`),
-    surveyTable(report.levels));
+    surveyTable(report.levels)].filter(Boolean));
   if (sites.length) draw();
   else chartBox.append(h("div", { class: "empty" }, "No image has a site and a survey with labelled cells yet. Set sites and surveys in the metadata CSV or the gallery's metadata editor."));
 }
