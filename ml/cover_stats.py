@@ -168,7 +168,8 @@ class Estimate:
         mean = float(self.mean[idx].sum())
         if self.replicates is None:
             return GroupEstimate(mean, None, None, None)
-        reps = self.replicates[:, idx].sum(axis=1)
+        # Each class's replicates were widened on their own, so their sum can pass 100 %.
+        reps = np.clip(self.replicates[:, idx].sum(axis=1), 0.0, 100.0)
         low, high = _percentiles(reps)
         return GroupEstimate(mean, float(reps.std(ddof=1)), float(low), float(high))
 

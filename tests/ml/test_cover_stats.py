@@ -161,6 +161,17 @@ def test_one_image_has_no_interval_and_says_so() -> None:
     assert est.group([1]).low is None
 
 
+def test_a_group_interval_stays_within_0_and_100_percent() -> None:
+    # Six images, nearly all seagrass: the summed classes' interval must not pass 100 %.
+    rng = np.random.default_rng(0)
+    shares = [(0, .5, .5, 0), (0, 0, .5, .5), (.6, .2, .2, 0), (0, .3, .3, .4), (.2, .4, .4, 0),
+              (0, .5, 0, .5)]  # fmt: skip
+    images = [ImageCells(np.array([], dtype=int), rng.choice(4, size=6, p=p)) for p in shares]
+    group = level_cover(images, 4, None).group([1, 2, 3])
+    assert group.low is not None and group.high is not None
+    assert 0.0 <= group.low <= group.mean <= group.high <= 100.0
+
+
 def test_no_labelled_cells_gives_no_cover() -> None:
     empty = ImageCells(np.array([], int), np.array([], int))
     est = level_cover([empty], 2, None)
