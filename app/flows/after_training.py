@@ -4,8 +4,11 @@ held-out scoring, the promotion decision, and the prediction refresh.
 * The first model of its kind in a project becomes active at once, so the project is
   useful on day one (off with ``SEAGRASS_AUTO_PROMOTE_FIRST_MODEL=false``).
 * Otherwise the new version and the active one of its kind are scored on the held-out
-  reviewed cells; it is promoted when it wins by the policy's margin and the policy
-  allows. Without held-out cells it stays a candidate, and says what would change that.
+  reviewed cells that neither was trained on; it is promoted when it wins by the
+  policy's margin and the policy allows. Without such cells
+  ``app.flows.promotion.decide_unscored`` decides (a fine-tune of the active model on
+  new corrections is promoted), and the outcome says which image to review so the next
+  training is scored.
 * After any promotion, stored predictions are refreshed to what serves the project.
 
 The outcome is stored in the version's ``metrics["held_out_eval"]`` (``decision``,
@@ -22,9 +25,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.config import Settings
 from app.db import utcnow
 from app.flows import notify
-from app.flows.evaluation import score_version
+from app.flows.evaluation import score_version, trained_on
 from app.flows.predicting import refresh_predictions
-from app.flows.promotion import decide_promotion
+from app.flows.promotion import decide_promotion, decide_unscored, unscored_evaluation
 from app.jobs.models import Job, JobState
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
@@ -123,25 +126,24 @@ def _score(
 ) -> dict[str, Any]:
     """Score ``version`` next to ``baseline`` on the held-out cells and decide."""
     held = retraining.held_out_image_ids(session, project.id, policy.held_out_share)
-    trained_on = {int(row[0]) for row in (version.training_set or {}).get("images", [])}
+    seen = trained_on(session, version) | (
+        trained_on(session, baseline) if baseline is not None else set()
+    )
     evaluation: dict[str, Any] = {
         "evaluated_at": utcnow().isoformat(),
         "held_out_share": policy.held_out_share,
         "held_out_images": len(held),
         "image_ids": held,
-        "trained_on_held_out": sorted(trained_on & set(held)),
+        "trained_on_held_out": sorted(seen & set(held)),
         "margin_f1_points": policy.promote_margin_f1_points,
         "what_next": "",
     }
-    truth = retraining.held_out_truth(session, held)
+    truth = retraining.held_out_truth(session, [i for i in held if i not in seen])
     if not any(truth.values()):
-        evaluation.update(
-            decision="kept",
-            reason="nothing to score it on yet",
-            what_next=retraining.held_out_advice(session, project.id, policy.held_out_share)
-            + ", or promote it by hand",
-        )
-        return evaluation
+        advice = retraining.held_out_advice(session, project.id, policy.held_out_share)
+        promote, reason, what_next = decide_unscored(version, baseline, advice)
+        evaluation.update(unscored_evaluation(version, baseline), advice=advice)
+        return _gate(evaluation, policy, promote, reason, what_next)
     evaluation["candidate"] = score_version(session, project, version, truth, settings)
     evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
     baseline_f1 = None
@@ -159,15 +161,34 @@ def _score(
     promote, reason = decide_promotion(
         float(evaluation["candidate"]["f1"]), baseline_f1, policy.promote_margin_f1_points
     )
-    what_next = ""
+    what_next = (
+        ""
+        if promote
+        else "more reviewed cells may make the next training better; or promote it by hand"
+    )
+    return _gate(evaluation, policy, promote, reason, what_next)
+
+
+def _gate(
+    evaluation: dict[str, Any],
+    policy: RetrainingPolicy,
+    promote: bool,
+    reason: str,
+    what_next: str,
+) -> dict[str, Any]:
+    """The decision as the policy allows it (frozen, or automatic promotion off). An
+    unscored decision keeps its advice on what to review, so scoring can start."""
+    unscored = evaluation.get("scored") is False
+    blocked = ""
     if promote and policy.frozen:
         promote, reason = False, f"the policy is frozen, although {reason}"
-        what_next = "unfreeze the retraining policy or promote it by hand"
+        blocked = "unfreeze the retraining policy or promote it by hand"
     elif promote and not policy.auto_promote:
         promote, reason = False, f"automatic promotion is off, although {reason}"
-        what_next = "turn on automatic promotion in the retraining policy or promote it by hand"
-    elif not promote:
-        what_next = "more reviewed cells may make the next training better; or promote it by hand"
+        blocked = "turn on automatic promotion in the retraining policy or promote it by hand"
+    if blocked:
+        advice = evaluation.get("advice", "")
+        what_next = f"{blocked}; {advice}" if unscored and advice else blocked
     evaluation.update(decision="promoted" if promote else "kept", reason=reason)
     evaluation["what_next"] = what_next
     return evaluation

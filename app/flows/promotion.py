@@ -5,6 +5,7 @@ write followed by the one prediction refresh, so every screen follows."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -64,3 +65,49 @@ def decide_promotion(
         f"held-out F1 {100 * candidate_f1:.2f} vs {100 * baseline_f1:.2f} "
         f"({gain:+.2f} points, needs {margin_points:+g})"
     )
+
+
+def reviewed_cells_in(version: ModelVersion) -> int:
+    """How many reviewed cells the version's training used (its training snapshot)."""
+    return len((version.training_set or {}).get("cells", []))
+
+
+def decide_unscored(
+    candidate: ModelVersion, baseline: ModelVersion | None, advice: str
+) -> tuple[bool, str, str]:
+    """(promote, reason, what next) when no image set aside for scoring is reviewed yet.
+
+    A fine-tune of the active model on more reviewed cells than that model saw is
+    promoted unscored: on simulated first review batches (``bench/promotion_rule.py``)
+    it made the map better on unseen cells far more often than worse, while keeping it
+    changed nothing and scoring by cross-validation cost two extra trainings for the
+    same choice. Anything else (trained from scratch, or no new cells) stays a
+    candidate. Either way the reason says which image to review so the next training
+    is scored, and ``advice`` names it."""
+    if baseline is None:
+        return False, "no active model to compare with", advice
+    new_cells = reviewed_cells_in(candidate) - reviewed_cells_in(baseline)
+    if candidate.parent_id == baseline.id and new_cells > 0:
+        return (
+            True,
+            f"not scored yet (no image marked for scoring is reviewed): it is the active "
+            f"model fine-tuned on {new_cells} more reviewed cells, which in simulated surveys "
+            "made maps better far more often than worse",
+            f"{advice}; if the map got worse, roll back on the Models page",
+        )
+    why = (
+        "it was not fine-tuned from the active model"
+        if candidate.parent_id != baseline.id
+        else "it learnt from no reviewed cell the active model did not see"
+    )
+    return False, f"nothing to score it on yet, and {why}", f"{advice}, or promote it by hand"
+
+
+def unscored_evaluation(candidate: ModelVersion, baseline: ModelVersion | None) -> dict[str, Any]:
+    """What the stored evaluation keeps of an unscored decision's inputs."""
+    return {
+        "scored": False,
+        "fine_tuned_from_active": baseline is not None and candidate.parent_id == baseline.id,
+        "new_reviewed_cells": reviewed_cells_in(candidate)
+        - (reviewed_cells_in(baseline) if baseline is not None else 0),
+    }

@@ -16,6 +16,11 @@ from ml.kinds import ENSEMBLE_MEMBERS
 DEFAULT_MIN_NEW_CELLS = 200
 DEFAULT_MIN_NEW_IMAGE_LABELS = 50
 DEFAULT_HELD_OUT_SHARE = 0.2
+# However small the share, this many images are set aside for scoring (while the project
+# has four times as many, so most photos still train): a share of a small project holds
+# out 0 or 1 image by chance, and a single photo's cells are too alike to tell two
+# models apart by a one-point margin.
+MIN_HELD_OUT_IMAGES = 3
 DEFAULT_PROMOTE_MARGIN_F1_POINTS = 1.0
 DEFAULT_KINDS = list(ENSEMBLE_MEMBERS)
 

@@ -2,9 +2,13 @@
 
 * The policy (manual or auto, thresholds, freeze) is a row per project; a project
   without one uses the defaults.
-* The held-out split is a fixed share of the *reviewed* images, chosen by hashing
-  (project id, image sha256): an image's place never changes, and the set grows as
-  review grows. Held-out images are left out of every training (``training_image_ids``).
+* The held-out split ("set aside for scoring") is a share of the project's images,
+  chosen by hashing (project id, image sha256), and at least ``MIN_HELD_OUT_IMAGES``
+  of them (the lowest-hashed) in a project of four times as many. It is known before
+  any review, so the review queue can show those images early; only their reviewed
+  cells score. Held-out images are left out of every training (``training_image_ids``);
+  scoring also skips any a compared model was trained on (an image can join the set
+  when the project grows past a minimum's step or another image is deleted).
 * ``next_training`` says which trainings the thresholds make due; the trigger that
   enqueues them after label writes is ``app.flows.retrain_trigger``.
 * ``score_predictions`` gives the held-out scores that ``app.flows.after_training``
@@ -35,6 +39,7 @@ from app.retraining.models import (
     DEFAULT_MIN_NEW_CELLS,
     DEFAULT_MIN_NEW_IMAGE_LABELS,
     DEFAULT_PROMOTE_MARGIN_F1_POINTS,
+    MIN_HELD_OUT_IMAGES,
     RetrainingMode,
     RetrainingPolicy,
 )
@@ -135,7 +140,31 @@ def held_out_rank(project_id: int, sha256: str) -> float:
 
 
 def is_held_out(project_id: int, sha256: str, share: float) -> bool:
+    """Whether the share alone sets the image aside (``held_out_set`` adds the minimum)."""
     return held_out_rank(project_id, sha256) < share
+
+
+def held_out_minimum(images: int) -> int:
+    """How many images are set aside for scoring at least, in a project of ``images``."""
+    return min(MIN_HELD_OUT_IMAGES, images // 4)
+
+
+def held_out_set(session: Session, project_id: int, share: float | None = None) -> set[int]:
+    """Ids of the project's images set aside for scoring, reviewed or not: those whose
+    rank falls under ``share``, topped up with the lowest-ranked to the minimum.
+    A share of 0 holds nothing out."""
+    if share is None:
+        share = get_policy(session, project_id).held_out_share
+    if share <= 0:
+        return set()
+    ranked = sorted(
+        (held_out_rank(project_id, str(sha)), int(i))
+        for i, sha in session.execute(
+            select(Image.id, Image.sha256).where(Image.project_id == project_id)
+        )
+    )
+    by_share = {i for rank, i in ranked if rank < share}
+    return by_share | {i for _, i in ranked[: held_out_minimum(len(ranked))]}
 
 
 def reviewed_images(session: Session, project_id: int) -> list[tuple[int, str]]:
@@ -154,19 +183,18 @@ def reviewed_images(session: Session, project_id: int) -> list[tuple[int, str]]:
 
 def held_out_image_ids(session: Session, project_id: int, share: float | None = None) -> list[int]:
     """The reviewed images held out for evaluation (sorted ids)."""
-    if share is None:
-        share = get_policy(session, project_id).held_out_share
-    return [
-        i for i, sha in reviewed_images(session, project_id) if is_held_out(project_id, sha, share)
-    ]
+    held = held_out_set(session, project_id, share)
+    return [i for i, _ in reviewed_images(session, project_id) if i in held]
 
 
 def training_image_ids(
     session: Session, project: Project, requested: Sequence[int] | None
 ) -> list[int] | None:
-    """The images a training may use: ``requested`` (or all) minus the held-out ones.
-    None (= all images) when nothing is held out, so the trainer's own rule applies."""
-    held = set(held_out_image_ids(session, project.id))
+    """The images a training may use: ``requested`` (or all) minus those set aside for
+    scoring, reviewed or not (an image a model learnt from, even by its image label
+    alone, could not score it later). None (= all images) when nothing is held out, so
+    the trainer's own rule applies."""
+    held = held_out_set(session, project.id)
     if not held:
         return None if requested is None else list(requested)
     if requested is None:
@@ -174,41 +202,57 @@ def training_image_ids(
     return [int(i) for i in requested if int(i) not in held]
 
 
+def held_out_waiting(session: Session, project_id: int, share: float) -> list[tuple[int, str]]:
+    """(id, file name) of the images set aside for scoring that have no reviewed cell."""
+    held = held_out_set(session, project_id, share)
+    reviewed = {i for i, _ in reviewed_images(session, project_id)}
+    return [
+        (int(i), name or f"image {i}")
+        for i, name in session.execute(
+            select(Image.id, Image.original_filename)
+            .where(Image.project_id == project_id, Image.id.in_(sorted(held - reviewed)))
+            .order_by(Image.id)
+        )
+    ]
+
+
 def held_out_advice(session: Session, project_id: int, share: float) -> str:
     """What would let a training be scored, in plain words, when no held-out image has
-    reviewed cells yet. Which images are held out is fixed by their content, so the
-    advice names how many unreviewed images are set aside and a few of them."""
+    reviewed cells yet: review one of the images marked for scoring, which the review
+    queue shows first (``app.review.service``)."""
     if share <= 0:
         return (
             "no images are held out for scoring (held-out share 0): set a held-out share in "
             "the retraining policy, or promote by hand"
         )
-    reviewed = {i for i, _ in reviewed_images(session, project_id)}
-    waiting = [
-        name or f"image {i}"
-        for i, sha, name in session.execute(
-            select(Image.id, Image.sha256, Image.original_filename)
-            .where(Image.project_id == project_id)
-            .order_by(Image.id)
+    waiting = held_out_waiting(session, project_id, share)
+    if not waiting and not held_out_set(session, project_id, share):
+        return (
+            "the project has too few photos to set one aside for scoring (1 in 4 at least "
+            "are, once there are 4): upload more photos, review one marked for scoring and "
+            "the next training will be scored"
         )
-        if i not in reviewed and is_held_out(project_id, sha, share)
-    ]
     if not waiting:
         return (
-            "no reviewed held-out image yet, and none of the project's images is set aside "
-            f"for scoring ({share:.0%} are): upload more photos, review one of the held-out "
-            "ones and the next training will be scored"
+            "every image marked for scoring is reviewed, but none can score this model (it "
+            "or the active model was trained on them, or their cells are all Unclassified): "
+            "upload more photos and review one marked for scoring"
         )
-    shown = ", ".join(waiting[:3]) + (", ..." if len(waiting) > 3 else "")
-    return (
-        f"no reviewed held-out image yet: review 1 of the {len(waiting)} images set aside "
-        f"for scoring ({shown}) and the next training will be scored against the active model"
+    names = [name for _, name in waiting]
+    shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+    which = (
+        f"the image marked for scoring ({shown}; the review queue shows it first)"
+        if len(waiting) == 1
+        else f"1 of the {len(waiting)} images marked for scoring ({shown}; the review queue "
+        "shows one first)"
     )
+    return f"review {which} and the next training will be scored against the active model"
 
 
 def held_out_summary(session: Session, project_id: int, share: float) -> HeldOutSummary:
     reviewed = reviewed_images(session, project_id)
-    ids = [i for i, sha in reviewed if is_held_out(project_id, sha, share)]
+    held = held_out_set(session, project_id, share)
+    ids = [i for i, _ in reviewed if i in held]
     return HeldOutSummary(
         share=share, reviewed_images=len(reviewed), held_out_images=len(ids), image_ids=ids
     )
@@ -398,7 +442,10 @@ __all__ = [
     "get_policy",
     "held_out_advice",
     "held_out_image_ids",
+    "held_out_minimum",
     "held_out_rank",
+    "held_out_set",
+    "held_out_waiting",
     "is_held_out",
     "next_training",
     "policy_read",

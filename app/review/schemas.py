@@ -26,6 +26,10 @@ class QueueCell(BaseModel):
 
 class QueueItem(BaseModel):
     image_id: int
+    for_scoring: bool = Field(
+        description="set aside for scoring: its reviewed cells score new models and are "
+        "never used to train"
+    )
     filename: str
     label: int | None
     label_name: str | None
@@ -43,6 +47,7 @@ class ReviewQueue(BaseModel):
     items: list[QueueItem]
     next_cursor: str | None
     total: int
+    for_scoring: int = Field(description="how many of the queued images are set aside for scoring")
     measure: str
     models: dict[str, int]
     classes: list[str]

@@ -14,6 +14,12 @@ Reviewed cells are skipped. A cell's score is its uncertainty plus
 ``TOP_CELLS`` highest-scoring unreviewed cells, plus ``CONTRADICTION_BONUS`` when it
 contradicts its label, so those come first.
 
+Images set aside for scoring (``app.retraining.service.held_out_set``) are woven in:
+the first queued image and every ``SCORING_EVERY``-th after it is one of them, while
+any is left, so a first review batch already lets the next training be scored (and a
+kept candidate's advice, "review 1 of the images marked for scoring", points at the
+queue's head). Each stream keeps its own ranking; the cursor remembers both.
+
 The ensemble is rebuilt from stored probabilities exactly as ``ml.ensemble`` does from
 logits: log-probabilities differ from logits by a per-cell constant, which the
 standardisation removes.
@@ -40,6 +46,7 @@ from app.labels.models import ImageLabel, PatchLabel
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.retraining.service import held_out_set
 from app.serving.service import serving
 from app.storage import Storage
 from ml.datasets import class_folder_names
@@ -49,6 +56,9 @@ DISAGREEMENT_WEIGHT = 0.5
 CONTRADICTION_BONUS = 1.0
 UNCERTAIN_AT = 0.5
 SCORE_DECIMALS = 6
+# One queued image in this many is set aside for scoring (positions 1, 1 + N, ...):
+# about the default held-out share, and 2 of a first batch of 8.
+SCORING_EVERY = 4
 Measure = Literal["entropy", "margin"]
 
 
@@ -159,10 +169,12 @@ class RankedImage:
     cells_total: int
     reasons: list[dict[str, str]]
     cells: list[RankedCell]
+    for_scoring: bool = False
 
     def to_dict(self, classes: Sequence[str]) -> dict[str, Any]:
         return {
             "image_id": self.image_id,
+            "for_scoring": self.for_scoring,
             "filename": self.filename,
             "label": self.label,
             "label_name": classes[self.label]
@@ -337,20 +349,65 @@ def _rank_one(
     )
 
 
-def encode_cursor(item: RankedImage) -> str:
-    return base64.urlsafe_b64encode(f"{item.score!r}:{item.image_id}".encode()).decode().rstrip("=")
+Key = tuple[float, int]  # (score, image id) of the last item taken from a stream
 
 
-def decode_cursor(cursor: str) -> tuple[float, int]:
+def _key(item: RankedImage) -> Key:
+    return item.score, item.image_id
+
+
+def interleave(
+    scoring: Sequence[RankedImage], training: Sequence[RankedImage], position: int = 0
+) -> list[RankedImage]:
+    """The two ranked streams as one queue: an image set aside for scoring at every
+    ``SCORING_EVERY``-th place from the first (``position`` is the place of the first
+    item), the other stream where one runs out."""
+    out: list[RankedImage] = []
+    s = t = 0
+    while s < len(scoring) or t < len(training):
+        slot = (position + len(out)) % SCORING_EVERY == 0
+        if s < len(scoring) and (slot or t >= len(training)):
+            out.append(scoring[s])
+            s += 1
+        else:
+            out.append(training[t])
+            t += 1
+    return out
+
+
+def encode_cursor(position: int, scoring: Key | None, training: Key | None) -> str:
+    parts = [str(position)] + [
+        "-" if key is None else f"{key[0]!r}:{key[1]}" for key in (scoring, training)
+    ]
+    return base64.urlsafe_b64encode("|".join(parts).encode()).decode().rstrip("=")
+
+
+def _decode_key(text: str) -> Key | None:
+    if text == "-":
+        return None
+    score, image_id = text.split(":")
+    value = float(score)
+    if not math.isfinite(value):
+        raise ValueError(score)
+    return value, int(image_id)
+
+
+def decode_cursor(cursor: str) -> tuple[int, Key | None, Key | None]:
+    """(place of the next item, last scoring key, last training key)."""
     try:
         raw = base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)).decode()
-        score, image_id = raw.split(":")
-        value = float(score)
-        if not math.isfinite(value):
-            raise ValueError(score)
-        return value, int(image_id)
+        position, scoring, training = raw.split("|")
+        if int(position) < 0:
+            raise ValueError(position)
+        return int(position), _decode_key(scoring), _decode_key(training)
     except (ValueError, UnicodeDecodeError, binascii.Error):
         raise ProblemError(422, "cursor: not a cursor this endpoint gave out") from None
+
+
+def _after(items: Sequence[RankedImage], key: Key | None) -> list[RankedImage]:
+    if key is None:
+        return list(items)
+    return [item for item in items if (-item.score, item.image_id) > (-key[0], key[1])]
 
 
 def review_queue(
@@ -363,19 +420,31 @@ def review_queue(
     top_cells: int,
 ) -> dict[str, Any]:
     ranked, models = rank_images(session, project, measure, top_cells)
-    start = 0
+    held = held_out_set(session, project.id)
+    for item in ranked:
+        item.for_scoring = item.image_id in held
+    scoring = [item for item in ranked if item.for_scoring]
+    training = [item for item in ranked if not item.for_scoring]
+    scoring_total = len(scoring)
+    position, last_scoring, last_training = 0, None, None
     if cursor is not None:
-        score, image_id = decode_cursor(cursor)
-        key = (-score, image_id)
-        start = next(
-            (i for i, item in enumerate(ranked) if (-item.score, item.image_id) > key), len(ranked)
-        )
-    page = ranked[start : start + limit]
-    more = start + limit < len(ranked)
+        position, last_scoring, last_training = decode_cursor(cursor)
+        scoring, training = _after(scoring, last_scoring), _after(training, last_training)
+    rest = interleave(scoring, training, position)
+    page = rest[:limit]
+    for item in page:
+        if item.for_scoring:
+            last_scoring = _key(item)
+        else:
+            last_training = _key(item)
+    more = len(rest) > limit
     return {
         "items": [item.to_dict(project.class_names) for item in page],
-        "next_cursor": encode_cursor(page[-1]) if more and page else None,
+        "next_cursor": encode_cursor(position + len(page), last_scoring, last_training)
+        if more
+        else None,
         "total": len(ranked),
+        "for_scoring": scoring_total,
         "measure": measure,
         "models": models,
         "classes": project.class_names,

@@ -17,6 +17,7 @@ from app.jobs.models import Job
 from app.labels.models import PatchLabel
 from app.projects.models import Project
 from app.retraining import service
+from app.retraining.schemas import PolicyWrite
 from tests.app.conftest import Api, assert_problem
 
 
@@ -342,19 +343,54 @@ def test_zip_import_labels_count_towards_automatic_retraining(api: Api, queue: F
 
 def test_candidate_advice_names_the_held_out_images_waiting_for_review(api: Api) -> None:
     """Without reviewed held-out images a new version cannot be scored: the advice says
-    how many images are set aside for scoring and names some of them."""
+    how many images are marked for scoring and names some of them."""
     owner = api.user("owner@example.org")
     pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
     ids = add_images(api, pid, 12)
     with api.app.state.sessionmaker() as session:
-        shas = {i: session.get(Image, i).sha256 for i in ids}  # type: ignore[union-attr]
-        held = [i for i in ids if service.is_held_out(pid, shas[i], 0.5)]
+        held = sorted(service.held_out_set(session, pid, 0.5))
         advice = service.held_out_advice(session, pid, 0.5)
-        assert f"review 1 of the {len(held)} images set aside for scoring" in advice
+        assert f"review 1 of the {len(held)} images marked for scoring" in advice
+        assert "the review queue shows one first" in advice
         assert service.held_out_advice(session, pid, 0.0).startswith("no images are held out")
     for image_id in held:
         put_cells(api, owner, image_id, [1, 1, 1, 1])
     with api.app.state.sessionmaker() as session:
-        assert "none of the project's images is set aside" in service.held_out_advice(
+        assert "every image marked for scoring is reviewed" in service.held_out_advice(
             session, pid, 0.5
         )
+
+
+def test_small_projects_set_aside_a_minimum_for_scoring(api: Api) -> None:
+    """A share of a small project may hold out no image by chance: at least
+    ``MIN_HELD_OUT_IMAGES`` are, the lowest-ranked, once there are four times as many;
+    growing the project only adds images the share picks or newcomers of lower rank."""
+    owner = api.user("owner@example.org")
+    pid = api.project(owner)["id"]
+    assert [service.held_out_minimum(n) for n in (0, 3, 4, 8, 11, 12, 500)] == [
+        0, 0, 1, 2, 2, 3, 3
+    ]
+    ids = add_images(api, pid, 3)
+    with api.app.state.sessionmaker() as session:
+        shas = {i: session.get(Image, i).sha256 for i in ids}  # type: ignore[union-attr]
+        by_share = {i for i in ids if service.is_held_out(pid, shas[i], 0.01)}
+        assert service.held_out_set(session, pid, 0.01) == by_share  # 3 photos: none more
+        assert "too few photos" in service.held_out_advice(session, pid, 0.01) or by_share
+    ids += add_images(api, pid, 13, start=3)
+    with api.app.state.sessionmaker() as session:
+        shas = {i: session.get(Image, i).sha256 for i in ids}  # type: ignore[union-attr]
+        held = service.held_out_set(session, pid, 0.01)
+        lowest = sorted(ids, key=lambda i: service.held_out_rank(pid, shas[i]))[:3]
+        assert held == set(lowest) | {i for i in ids if service.is_held_out(pid, shas[i], 0.01)}
+        assert len(held) >= 3
+        assert service.held_out_set(session, pid, 0.0) == set()
+        # Only the reviewed ones score, and training leaves all of them out.
+        assert service.held_out_image_ids(session, pid, 0.01) == []
+    review(api, pid, lowest[:1])
+    with api.app.state.sessionmaker() as session:
+        assert service.held_out_image_ids(session, pid, 0.01) == lowest[:1]
+        project = session.get(Project, pid)
+        assert project is not None
+        service.update_policy(session, project, PolicyWrite(held_out_share=0.01), None)
+        allowed = service.training_image_ids(session, project, None)
+        assert allowed is not None and set(allowed) == set(ids) - held

@@ -3,6 +3,7 @@ with known entropies and disagreements."""
 
 from __future__ import annotations
 
+import base64
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +17,16 @@ from app.jobs.models import Job
 from app.labels.models import ImageLabel, PatchLabel
 from app.modelversions.models import ModelVersion
 from app.predictions.service import upsert_prediction
-from app.review.service import contradiction, ensemble_probs, entropy
+from app.retraining.service import held_out_set
+from app.review.service import (
+    SCORING_EVERY,
+    RankedImage,
+    contradiction,
+    encode_cursor,
+    ensemble_probs,
+    entropy,
+    interleave,
+)
 from ml.ensemble import ensemble_logits
 from ml.labels import CellLabel, write_cell_labels
 from tests.app.conftest import Api, assert_problem
@@ -36,12 +46,20 @@ E_CERTAIN = float(entropy(np.asarray([CERTAIN]))[0])
 
 
 class Survey:
-    """A 2 x 2 project with active SeaFeats, SeaCLIP and ensemble versions."""
+    """A 2 x 2 project with active SeaFeats, SeaCLIP and ensemble versions; nothing is
+    set aside for scoring unless ``held_out_share`` says so (the order is then the
+    models' uncertainty alone)."""
 
-    def __init__(self, api: Api) -> None:
+    def __init__(self, api: Api, held_out_share: float = 0.0) -> None:
         self.api = api
         self.owner = api.user("owner@example.org")
         self.project_id = api.project(self.owner, grid_rows=2, grid_cols=2)["id"]
+        policy = api.client.put(
+            f"/api/v1/projects/{self.project_id}/retraining-policy",
+            json={"held_out_share": held_out_share},
+            headers=self.owner,
+        )
+        assert policy.status_code == 200, policy.text
         self.versions: dict[str, int] = {}
         with api.app.state.sessionmaker() as session:
             for kind in ("seafeats", "seaclip", "ensemble"):
@@ -331,3 +349,63 @@ def test_pseudo_label_confusion(survey: Survey, tmp_path: Path) -> None:
     inline = survey.api.client.get(url, headers=survey.owner).json()
     assert inline["source"] == {"kind": "model_version", "id": survey.versions["seaclip"]}
     assert inline["matrix"] == expected.tolist() and inline["pseudo_label_job_id"] is None
+
+
+def ranked(image_id: int, score: float) -> RankedImage:
+    return RankedImage(image_id, f"{image_id}.jpg", None, score, 0.0, 0.0, 0, 0, 4, [], [])
+
+
+def test_interleave_puts_an_image_for_scoring_first_and_every_fourth() -> None:
+    scoring = [ranked(100 + i, 0.1) for i in range(3)]
+    training = [ranked(i, 0.9) for i in range(8)]
+    order = [item.image_id for item in interleave(scoring, training)]
+    assert SCORING_EVERY == 4
+    assert order == [100, 0, 1, 2, 101, 3, 4, 5, 102, 6, 7]
+    # Among the first 8, two are set aside for scoring, whatever the models' scores.
+    assert sum(1 for i in order[:8] if i >= 100) == 2
+    # A page starting at place 6 continues the same pattern; a stream that runs out
+    # leaves the places to the other.
+    assert [i.image_id for i in interleave(scoring, training[:2], 6)] == [0, 1, 100, 101, 102]
+    assert [i.image_id for i in interleave([], training[:2])] == [0, 1]
+
+
+def test_queue_weaves_in_and_marks_the_images_for_scoring(api: Api) -> None:
+    survey = Survey(api, held_out_share=0.2)
+    ids = [
+        survey.image(f"img_{i:02d}.jpg", 0, ensemble=[UNIFORM if i % 3 else CERTAIN] * 4)
+        for i in range(16)
+    ]
+    with api.app.state.sessionmaker() as session:
+        held = held_out_set(session, survey.project_id)
+    # At least the minimum for a small project, however the share's hash falls.
+    assert len(held) >= 3 and held <= set(ids)
+    body = survey.queue().json()
+    items = body["items"]
+    assert body["total"] == 16 and body["for_scoring"] == len(held)
+    assert {item["image_id"] for item in items if item["for_scoring"]} == held
+    flags = [item["for_scoring"] for item in items]
+    assert flags[0] and sum(flags[:8]) >= 2
+    for place in range(0, 4 * len(held), SCORING_EVERY):
+        assert flags[place], place
+    # Each stream keeps the models' ranking.
+    for stream in (True, False):
+        keys = [(-i["score"], i["image_id"]) for i in items if i["for_scoring"] is stream]
+        assert keys == sorted(keys)
+    # Pages of 3 give the same queue.
+    seen: list[int] = []
+    cursor = None
+    while True:
+        page = survey.queue(limit=3, **({"cursor": cursor} if cursor else {})).json()
+        seen += [item["image_id"] for item in page["items"]]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+    assert seen == [item["image_id"] for item in items]
+
+
+def test_queue_rejects_cursors_it_did_not_give(survey: Survey) -> None:
+    survey.image("a.jpg", 0, ensemble=[UNIFORM] * 4)
+    assert encode_cursor(1, None, (0.5, 3))
+    for raw in (b"-1|-|-", b"1|x:1|-", b"1|nan:1|-", b"1|-", b"1|-|-|-"):
+        cursor = base64.urlsafe_b64encode(raw).decode().rstrip("=")
+        assert "cursor" in assert_problem(survey.queue(cursor=cursor), 422)["detail"]
