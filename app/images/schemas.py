@@ -54,6 +54,11 @@ class ImageDetail(ImageRead):
     label_set_by: int | None = None
     label_set_at: dt.datetime | None = None
     cells: list[CellRead]
+    for_scoring: bool = Field(
+        default=False,
+        description="set aside for scoring: its reviewed cells score new models and are "
+        "never used to train",
+    )
 
 
 class ImagePage(BaseModel):

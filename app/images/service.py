@@ -25,6 +25,7 @@ from app.labels.models import ImageLabel, PatchLabel
 from app.labels.schemas import CellRead
 from app.predictions.models import Prediction
 from app.projects.models import Project
+from app.retraining.service import held_out_set
 from app.storage import Storage
 from app.storage.derivatives import LONG_SIDE, derivative_key
 
@@ -188,6 +189,7 @@ def image_detail(session: Session, project: Project, image: Image) -> ImageDetai
         label_set_by=label_row.set_by if label_row else None,
         label_set_at=label_row.set_at if label_row else None,
         cells=[CellRead.model_validate(c) for c in cells],
+        for_scoring=image.id in held_out_set(session, project.id),
     )
 
 

@@ -78,7 +78,8 @@ class GalleryScreen {
     reviewQueue(project.id).then((q) => {
       if (!q?.total) return;
       reviewLink.textContent = `Review queue · ${q.total}`;
-      reviewLink.title = "Images the models are least sure about, label contradictions first";
+      reviewLink.title = "Images the models are least sure about, label contradictions first" +
+        (q.for_scoring ? `; ${q.for_scoring} of them are set aside for scoring (every fourth, from the first): they check new models and are never used to train` : "");
     }).catch(() => {});
     root.append(
       h("div", { class: "page-head gallery-head" },

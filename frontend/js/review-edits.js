@@ -128,6 +128,19 @@ export function acceptChanges(edits, layer, min) {
   return changes;
 }
 
+/**
+ * What accepting at `min` would do, before it is done: {cells, share (of the image's
+ * cells), expectedErrors}. The cells are exactly acceptChanges'; a cell shown at
+ * confidence p is wrong with probability 1 - p, so the expected number of wrong cells
+ * among them is the sum of (1 - p) (only meaningful where the confidence is calibrated).
+ */
+export function acceptPreview(edits, layer, min) {
+  const changes = acceptChanges(edits, layer, min);
+  let expectedErrors = 0;
+  for (const [i] of changes) expectedErrors += 1 - layer.conf[i];
+  return { cells: changes.length, share: edits.length ? changes.length / edits.length : 0, expectedErrors };
+}
+
 /** `label` for every unreviewed cell. */
 export function fillChanges(edits, label) {
   const changes = [];

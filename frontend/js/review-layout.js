@@ -158,15 +158,24 @@ export function buildAcceptCard(s, threshold) {
     s.state.threshold = value;
     thresholdOut.textContent = fmtPct(value);
     acceptAboveBtn.textContent = `Accept cells ≥ ${fmtPct(value)}`;
+    s.refreshPreview();
   });
+  // What the threshold button would do, said before it is pressed.
+  const acceptPreview = h("p", { class: "small accept-preview", id: "accept-preview", "aria-live": "polite" });
   const clearBtn = h("button", { class: "btn small ghost danger", type: "button", id: "clear-review", onclick: () => s.clearAll() }, "Clear my review");
   const progress = h("div", { class: "small muted num", id: "review-progress" });
   const card = h("section", { class: "card" }, h("h3", {}, "Accept model labels"),
     h("div", { class: "row", style: { gap: "8px" } }, h("label", { for: "threshold", class: "small" }, "Confidence"), slider, thresholdOut),
+    acceptPreview,
     h("div", { class: "row", style: { gap: "8px", marginTop: "8px" } }, acceptAboveBtn, acceptAllBtn),
     h("div", { style: { marginTop: "10px" } }, progress),
     h("div", { class: "row", style: { marginTop: "8px" } }, clearBtn));
-  return { card, acceptAllBtn, acceptAboveBtn, progress };
+  return { card, acceptAllBtn, acceptAboveBtn, progress, acceptPreview };
+}
+
+/** The mark on a photo set aside for scoring (rs.scoringNote's words); null for the others. */
+export function buildScoringNote(note) {
+  return note ? h("p", { class: "notice scoring-note", id: "for-scoring" }, h("b", {}, note.title), ". ", note.text) : null;
 }
 
 /** The legend and the keyboard shortcuts. */

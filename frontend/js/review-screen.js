@@ -10,7 +10,7 @@ import { nearChance, noveltyWarning, imageUrl, neighbours, kindTitle, reviewQueu
 import { navigate } from "./state.js";
 import * as edits from "./review-edits.js";
 import * as rs from "./review-state.js";
-import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard, showHoverCard } from "./review-layout.js";
+import { buildStage, buildToolbar, buildShowCard, buildPaintCard, buildAcceptCard, buildLegendCard, buildScoringNote, showHoverCard } from "./review-layout.js";
 import { askMerge } from "./review-merge.js";
 import { plural } from "./words.js";
 import { saveOnLeave } from "./review-leave.js";
@@ -59,8 +59,9 @@ export class ReviewScreen {
     this.showTag();
     // A photo no model can map says why before anyone waits for its predictions.
     const unmappable = detail.unmappable ? h("p", { class: "notice", id: "unmappable-reason", role: "status" }, detail.unmappable_reason || "No model can map this photo.") : null;
-    root.append(toolbar.toolbar, toolbar.reasonsEl, unmappable,
-      h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side));
+    // Notes that do not apply are null: left out (append would write "null").
+    root.append(...[toolbar.toolbar, buildScoringNote(rs.scoringNote(detail.for_scoring)), toolbar.reasonsEl, unmappable,
+      h("div", { class: "review-layout" }, h("div", {}, stage.stageWrap, stage.announce), side)].filter(Boolean));
   }
 
   mountOverlay() {
@@ -160,6 +161,10 @@ export class ReviewScreen {
       return;
     }
     reasonsEl.append(h("span", { class: "small muted" }, "Why review this image:"));
+    if (it.for_scoring) {
+      reasonsEl.append(h("span", { class: "chip reason for-scoring", "data-reason": "for_scoring",
+        title: "Set aside for scoring: its reviewed cells check new models and are never used to train" }, "for scoring: not used to train"));
+    }
     for (const r of it.reasons || []) {
       reasonsEl.append(h("span", { class: `chip reason ${r.code}`, "data-reason": r.code, title: r.detail }, rs.reasonText(r, it)));
     }
@@ -209,6 +214,14 @@ export class ReviewScreen {
   refresh() {
     this.refreshCounts();
     this.refreshButtons();
+    this.refreshPreview();
+  }
+
+  /** What accepting at the slider's threshold would do (nothing to say for the human layer). */
+  refreshPreview() {
+    const layer = this.layers[this.state.source];
+    this.ui.acceptPreview.hidden = !layer;
+    if (layer) this.ui.acceptPreview.textContent = rs.acceptPreviewText(edits.acceptPreview(this.cells.edits, layer, this.state.threshold), this.state.threshold, Boolean(layer.version?.metrics?.calibration?.checked));
   }
 
   endStroke() {
@@ -272,6 +285,7 @@ export class ReviewScreen {
     for (const b of this.ui.sourceSwitch.querySelectorAll("button")) b.setAttribute("aria-checked", String(b.dataset.source === key));
     this.overlay.setCells(this.displayAll());
     this.ui.acceptAllBtn.disabled = this.ui.acceptAboveBtn.disabled = key === "human";
+    this.refreshPreview();
     this.showShownVersion();
   }
 

@@ -4,6 +4,7 @@
 
 import { UNCLASSIFIED } from "./grid-geometry.js";
 import { fmtPct } from "./ui.js";
+import { plural } from "./words.js";
 
 /**
  * The label sources a reviewer switches between: the human labels, then every model kind
@@ -163,4 +164,31 @@ export function reviewKeyAction(e, { unclassified }) {
     v: { action: "nextSource" },
   };
   return Object.hasOwn(plain, key) ? plain[key] : null;
+}
+
+/** "about 9 cells" for an expected count of wrong cells. */
+function aboutCells(expected) {
+  if (expected < 0.5) return "under 1 cell";
+  return `about ${plural(Math.round(expected), "cell")}`;
+}
+
+/**
+ * The accept preview's line, from acceptPreview's numbers at threshold `min`, e.g.
+ * "Accept ≥ 90%: 612 cells (74%), expected errors about 9 cells". `checked`: whether the
+ * shown version's confidence was checked against reviewed photos (else the expected
+ * errors are only the model's own guess, and the line says so).
+ */
+export function acceptPreviewText({ cells, share, expectedErrors }, min, checked) {
+  if (!cells) return `Accept ≥ ${fmtPct(min)}: no unreviewed cell is that sure.`;
+  const line = `Accept ≥ ${fmtPct(min)}: ${plural(cells, "cell")} (${fmtPct(share)}), expected errors ${aboutCells(expectedErrors)}`;
+  return checked ? `${line}.` : `${line}, if the model's confidence is right: it is not checked against reviewed photos yet.`;
+}
+
+/** The review screen's mark on a photo set aside for scoring (null for the others). */
+export function scoringNote(forScoring) {
+  if (!forScoring) return null;
+  return {
+    title: "For scoring: not used to train",
+    text: "Models never learn from this photo: your review of it checks whether a new model maps unseen photos better than the one in use.",
+  };
 }

@@ -2,7 +2,7 @@
 import { test } from "node:test";
 import assert from "node:assert/strict";
 import {
-  CellEdits, labelsFromCells, displayCell, acceptChanges, fillChanges, clearChanges,
+  CellEdits, labelsFromCells, displayCell, acceptChanges, acceptPreview, fillChanges, clearChanges,
   tallyLabels, majorityLabel, mergePlan, mergedLabels, cellPayload, restoreCells, leaveSummary,
 } from "../../../frontend/js/review-edits.js";
 import { UNCLASSIFIED } from "../../../frontend/js/grid-geometry.js";
@@ -168,4 +168,19 @@ test("CellEdits keeps the server's rows behind its base, also after a save", () 
 test("leaveSummary says how many cells were saved on which photo", () => {
   assert.equal(leaveSummary(3, "IMG_0012.jpg"), "Saved 3 cells on IMG_0012.jpg");
   assert.equal(leaveSummary(1, "IMG_0012.jpg"), "Saved 1 cell on IMG_0012.jpg");
+});
+
+test("acceptPreview counts the cells accepting would take and sums 1 - p over them", () => {
+  // Six cells; cell 1 is reviewed, so it is neither accepted nor counted.
+  const edits = [null, 2, null, null, null, null];
+  const layer = { labels: [0, 1, 1, 2, 0, 3], conf: [0.95, 0.99, 0.9, 0.6, 0.8, 0.5] };
+  const at90 = acceptPreview(edits, layer, 0.9);
+  assert.equal(at90.cells, 2); // cells 0 and 2 (0.9 counts: "at least")
+  assert.equal(at90.share, 2 / 6);
+  assert.ok(Math.abs(at90.expectedErrors - (0.05 + 0.1)) < 1e-12);
+  assert.equal(at90.cells, acceptChanges(edits, layer, 0.9).length);
+  const all = acceptPreview(edits, layer, 0);
+  assert.equal(all.cells, 5);
+  assert.ok(Math.abs(all.expectedErrors - (0.05 + 0.1 + 0.4 + 0.2 + 0.5)) < 1e-12);
+  assert.deepEqual(acceptPreview(edits, layer, 0.999), { cells: 0, share: 0, expectedErrors: 0 });
 });

@@ -136,3 +136,23 @@ test("review keys for the view, the navigation and the model labels", () => {
   assert.equal(key("n").prevent, true, "n would otherwise type into the page");
   assert.equal(key("h").prevent, undefined);
 });
+
+test("the accept preview says how many cells, their share and the expected errors", () => {
+  assert.equal(rs.acceptPreviewText({ cells: 612, share: 0.74, expectedErrors: 9.2 }, 0.9, true),
+    "Accept ≥ 90%: 612 cells (74%), expected errors about 9 cells.");
+  assert.equal(rs.acceptPreviewText({ cells: 1, share: 0.25, expectedErrors: 0.3 }, 0.8, true),
+    "Accept ≥ 80%: 1 cell (25%), expected errors under 1 cell.");
+  assert.equal(rs.acceptPreviewText({ cells: 3, share: 0.5, expectedErrors: 0.6 }, 0.8, true),
+    "Accept ≥ 80%: 3 cells (50%), expected errors about 1 cell.");
+  // Unchecked confidence: the number is the model's own guess, and the line says so.
+  assert.match(rs.acceptPreviewText({ cells: 3, share: 0.5, expectedErrors: 2 }, 0.8, false), /not checked against reviewed photos yet/);
+  assert.equal(rs.acceptPreviewText({ cells: 0, share: 0, expectedErrors: 0 }, 0.95, true), "Accept ≥ 95%: no unreviewed cell is that sure.");
+});
+
+test("a photo set aside for scoring is marked; the others are not", () => {
+  assert.equal(rs.scoringNote(false), null);
+  assert.equal(rs.scoringNote(undefined), null);
+  const note = rs.scoringNote(true);
+  assert.equal(note.title, "For scoring: not used to train");
+  assert.match(note.text, /never learn from this photo/);
+});
