@@ -124,7 +124,8 @@ class Run:
         b = self.bench
         active, active_test, _ = b.fit("active", None)
         init = self.work / "active.pt"
-        candidate, candidate_test, _ = b.fit("candidate", self.cells_csv("all", self.reviewed), init)
+        corrections = self.cells_csv("all", self.reviewed)
+        candidate, candidate_test, _ = b.fit("candidate", corrections, init)
         gain = 100 * (candidate_test.f1 - active_test.f1)
         in_sample = 100 * (self.f1_on(candidate, self.reviewed) - self.f1_on(active, self.reviewed))
         half = len(self.reviewed) // 2
@@ -135,10 +136,11 @@ class Run:
             model, _, _ = b.fit(f"fold{i}", self.cells_csv(f"fold{i}", rest), init)
             cv_gains.append(100 * (self.f1_on(model, fold) - self.f1_on(active, fold)))
         cross_val = statistics.mean(cv_gains)
+        folds_text = ", ".join(f"{g:+.1f}" for g in cv_gains)
         print(
             f"seed {self.seed}: active test F1 {100 * active_test.f1:.1f}, candidate "
             f"{100 * candidate_test.f1:.1f} ({gain:+.1f}); in-sample gain {in_sample:+.1f}, "
-            f"cross-validated gain {cross_val:+.1f} (folds {', '.join(f'{g:+.1f}' for g in cv_gains)})",
+            f"cross-validated gain {cross_val:+.1f} (folds {folds_text})",
             flush=True,
         )
         return {

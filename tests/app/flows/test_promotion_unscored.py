@@ -113,9 +113,7 @@ def test_a_fine_tune_is_promoted_unscored_and_says_what_to_review(
         assert "not scored yet" in (promoted.note or "")
 
 
-def test_a_candidate_kept_unscored_names_the_image_to_review(
-    env: JobsEnv, tmp_path: Path
-) -> None:
+def test_a_candidate_kept_unscored_names_the_image_to_review(env: JobsEnv, tmp_path: Path) -> None:
     evaluation, candidate_id = _outcome(env, tmp_path, fine_tune=False)
     assert evaluation["decision"] == "kept"
     assert "not fine-tuned from the active model" in evaluation["reason"]

@@ -346,7 +346,7 @@ def test_candidate_advice_names_the_held_out_images_waiting_for_review(api: Api)
     how many images are marked for scoring and names some of them."""
     owner = api.user("owner@example.org")
     pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
-    ids = add_images(api, pid, 12)
+    add_images(api, pid, 12)
     with api.app.state.sessionmaker() as session:
         held = sorted(service.held_out_set(session, pid, 0.5))
         advice = service.held_out_advice(session, pid, 0.5)
@@ -367,9 +367,7 @@ def test_small_projects_set_aside_a_minimum_for_scoring(api: Api) -> None:
     growing the project only adds images the share picks or newcomers of lower rank."""
     owner = api.user("owner@example.org")
     pid = api.project(owner)["id"]
-    assert [service.held_out_minimum(n) for n in (0, 3, 4, 8, 11, 12, 500)] == [
-        0, 0, 1, 2, 2, 3, 3
-    ]
+    assert [service.held_out_minimum(n) for n in (0, 3, 4, 8, 11, 12, 500)] == [0, 0, 1, 2, 2, 3, 3]
     ids = add_images(api, pid, 3)
     with api.app.state.sessionmaker() as session:
         shas = {i: session.get(Image, i).sha256 for i in ids}  # type: ignore[union-attr]

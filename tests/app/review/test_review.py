@@ -384,13 +384,14 @@ def test_queue_weaves_in_and_marks_the_images_for_scoring(api: Api) -> None:
     assert body["total"] == 16 and body["for_scoring"] == len(held)
     assert {item["image_id"] for item in items if item["for_scoring"]} == held
     flags = [item["for_scoring"] for item in items]
-    assert flags[0] and sum(flags[:8]) >= 2
-    for place in range(0, 4 * len(held), SCORING_EVERY):
-        assert flags[place], place
-    # Each stream keeps the models' ranking.
+    assert flags[0] and flags[SCORING_EVERY] and sum(flags[:8]) >= 2
+    # Each stream keeps the models' ranking, woven as interleave() weaves them.
+    streams = {}
     for stream in (True, False):
-        keys = [(-i["score"], i["image_id"]) for i in items if i["for_scoring"] is stream]
-        assert keys == sorted(keys)
+        keys = sorted((-i["score"], i["image_id"]) for i in items if i["for_scoring"] is stream)
+        streams[stream] = [ranked(image_id, -score) for score, image_id in keys]
+    woven = interleave(streams[True], streams[False])
+    assert [item["image_id"] for item in items] == [item.image_id for item in woven]
     # Pages of 3 give the same queue.
     seen: list[int] = []
     cursor = None
