@@ -11,8 +11,10 @@ reviewer never saw:
 
 * ``keep``: keep the candidate as a candidate (the map stays the active model's);
 * ``fine-tune``: promote every fine-tune of the active model;
-* ``in-sample``: promote when the candidate beats the active model on the reviewed
-  cells it was trained on (biased: shown to say why not);
+* ``corrections``: promote when the candidate beats the active model by the margin on
+  the corrections it learnt from (cells the active model never saw; the candidate's
+  side is in-sample, so this checks that the fine-tune took them in, not that it
+  generalises) - the service's rule (``app.flows.promotion.decide_unscored``);
 * ``cross-val``: split the reviewed images in two; fine-tune on each half, score it and
   the active model on the other half's cells; promote when the mean gain is at least
   the policy's margin (costs two extra trainings).
@@ -20,7 +22,8 @@ reviewer never saw:
 Prints, per rule, how often it promoted, how often the promoted map was better or
 worse on the test cells than the active one, and the median change of the map's F1.
 
-    .venv/bin/python -m bench.promotion_rule            # the reported run (~4 min on 2 cores)
+    .venv/bin/python -m bench.promotion_rule            # 4 runs, about 7 min on 2 shared cores
+    .venv/bin/python -m bench.promotion_rule --seeds 0,1,2,3,4,5,6,7,8,9  # the reported 10
     .venv/bin/python -m bench.promotion_rule --quick    # smoke run
 """
 
@@ -43,7 +46,7 @@ from ml.labels import CellLabel, image_key, write_cell_labels
 from ml.metrics import classification_report
 from ml.models import PatchClassifier
 
-RULES = ("keep", "fine-tune", "in-sample", "cross-val")
+RULES = ("keep", "fine-tune", "corrections", "cross-val")
 MARGIN_POINTS = 1.0  # the retraining policy's default promote margin
 
 
@@ -127,7 +130,8 @@ class Run:
         corrections = self.cells_csv("all", self.reviewed)
         candidate, candidate_test, _ = b.fit("candidate", corrections, init)
         gain = 100 * (candidate_test.f1 - active_test.f1)
-        in_sample = 100 * (self.f1_on(candidate, self.reviewed) - self.f1_on(active, self.reviewed))
+        reviewed = self.reviewed
+        on_corrections = 100 * (self.f1_on(candidate, reviewed) - self.f1_on(active, reviewed))
         half = len(self.reviewed) // 2
         folds = [self.reviewed[:half], self.reviewed[half:]]
         cv_gains = []
@@ -139,16 +143,17 @@ class Run:
         folds_text = ", ".join(f"{g:+.1f}" for g in cv_gains)
         print(
             f"seed {self.seed}: active test F1 {100 * active_test.f1:.1f}, candidate "
-            f"{100 * candidate_test.f1:.1f} ({gain:+.1f}); in-sample gain {in_sample:+.1f}, "
+            f"{100 * candidate_test.f1:.1f} ({gain:+.1f}); gain on the corrections "
+            f"{on_corrections:+.1f}, "
             f"cross-validated gain {cross_val:+.1f} (folds {folds_text})",
             flush=True,
         )
         return {
             "keep": 0.0,
             "fine-tune": gain,
-            "in-sample": gain if in_sample >= MARGIN_POINTS else 0.0,
+            "corrections": gain if on_corrections >= MARGIN_POINTS else 0.0,
             "cross-val": gain if cross_val >= MARGIN_POINTS else 0.0,
-            "promoted:in-sample": float(in_sample >= MARGIN_POINTS),
+            "promoted:corrections": float(on_corrections >= MARGIN_POINTS),
             "promoted:cross-val": float(cross_val >= MARGIN_POINTS),
         }
 
@@ -158,7 +163,7 @@ def summarise(runs: list[dict[str, float]]) -> None:
         f"\n== {len(runs)} runs: the map each rule leaves serving vs the active model, "
         "on true test cells (F1 points)"
     )
-    print(f"{'rule':<10} {'promoted':>8} {'better':>7} {'worse':>6} {'median':>7} {'mean':>6}")
+    print(f"{'rule':<12} {'promoted':>8} {'better':>7} {'worse':>6} {'median':>7} {'mean':>6}")
     for rule in RULES:
         promoted = [
             {"keep": 0.0, "fine-tune": 1.0}.get(rule, r.get(f"promoted:{rule}", 0.0)) for r in runs
@@ -167,7 +172,7 @@ def summarise(runs: list[dict[str, float]]) -> None:
         better = sum(1 for p, c in zip(promoted, changes, strict=True) if p and c > 0)
         worse = sum(1 for p, c in zip(promoted, changes, strict=True) if p and c < 0)
         print(
-            f"{rule:<10} {int(sum(promoted)):>5}/{len(runs):<2} {better:>7} {worse:>6} "
+            f"{rule:<12} {int(sum(promoted)):>5}/{len(runs):<2} {better:>7} {worse:>6} "
             f"{statistics.median(changes):+7.1f} {statistics.mean(changes):+6.1f}"
         )
 

@@ -6,9 +6,9 @@ held-out scoring, the promotion decision, and the prediction refresh.
 * Otherwise the new version and the active one of its kind are scored on the held-out
   reviewed cells that neither was trained on; it is promoted when it wins by the
   policy's margin and the policy allows. Without such cells
-  ``app.flows.promotion.decide_unscored`` decides (a fine-tune of the active model on
-  new corrections is promoted), and the outcome says which image to review so the next
-  training is scored.
+  ``app.flows.promotion.decide_unscored`` decides (a fine-tune of the active model that
+  beats it on the new corrections is promoted), and the outcome says which image to
+  review so the next training is scored.
 * After any promotion, stored predictions are refreshed to what serves the project.
 
 The outcome is stored in the version's ``metrics["held_out_eval"]`` (``decision``,
@@ -20,6 +20,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
@@ -27,7 +28,8 @@ from app.db import utcnow
 from app.flows import notify
 from app.flows.evaluation import score_version, trained_on
 from app.flows.predicting import refresh_predictions
-from app.flows.promotion import decide_promotion, decide_unscored, unscored_evaluation
+from app.flows.promotion import decide_promotion, decide_unscored, new_corrections
+from app.images.models import Image
 from app.jobs.models import Job, JobState
 from app.modelversions import service as registry
 from app.modelversions.models import ModelVersion
@@ -140,10 +142,7 @@ def _score(
     }
     truth = retraining.held_out_truth(session, [i for i in held if i not in seen])
     if not any(truth.values()):
-        advice = retraining.held_out_advice(session, project.id, policy.held_out_share)
-        promote, reason, what_next = decide_unscored(version, baseline, advice)
-        evaluation.update(unscored_evaluation(version, baseline), advice=advice)
-        return _gate(evaluation, policy, promote, reason, what_next)
+        return _unscored(session, project, settings, policy, version, baseline, evaluation)
     evaluation["candidate"] = score_version(session, project, version, truth, settings)
     evaluation["held_out_cells"] = evaluation["candidate"]["cells"]
     baseline_f1 = None
@@ -166,6 +165,43 @@ def _score(
         if promote
         else "more reviewed cells may make the next training better; or promote it by hand"
     )
+    return _gate(evaluation, policy, promote, reason, what_next)
+
+
+def _unscored(
+    session: Session,
+    project: Project,
+    settings: Settings,
+    policy: RetrainingPolicy,
+    version: ModelVersion,
+    baseline: ModelVersion | None,
+    evaluation: dict[str, Any],
+) -> dict[str, Any]:
+    """Decide without held-out cells: a fine-tune of the active model is checked on the
+    corrections it learnt from and the active model never saw."""
+    advice = retraining.held_out_advice(session, project.id, policy.held_out_share)
+    fine_tuned = baseline is not None and version.parent_id == baseline.id
+    present = set(session.scalars(select(Image.id).where(Image.project_id == project.id)))
+    corrections = {
+        i: {
+            (r, c): lab
+            for (r, c), lab in found.items()
+            if r < project.grid_rows and c < project.grid_cols
+        }
+        for i, found in new_corrections(version, baseline).items()
+        if i in present
+    }
+    cells = sum(len(c) for c in corrections.values())
+    check = None
+    if fine_tuned and cells and baseline is not None:
+        ours = score_version(session, project, version, corrections, settings)
+        theirs = score_version(session, project, baseline, corrections, settings)
+        check = (float(ours["f1"]), float(theirs["f1"]))
+        evaluation["corrections_check"] = {"cells": cells, "candidate": ours, "active": theirs}
+    promote, reason, what_next = decide_unscored(
+        fine_tuned, cells, check, policy.promote_margin_f1_points, advice
+    )
+    evaluation.update(scored=False, fine_tuned_from_active=fine_tuned, advice=advice)
     return _gate(evaluation, policy, promote, reason, what_next)
 
 

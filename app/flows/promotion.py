@@ -5,7 +5,6 @@ write followed by the one prediction refresh, so every screen follows."""
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 from sqlalchemy.orm import Session
 
@@ -67,47 +66,71 @@ def decide_promotion(
     )
 
 
-def reviewed_cells_in(version: ModelVersion) -> int:
-    """How many reviewed cells the version's training used (its training snapshot)."""
-    return len((version.training_set or {}).get("cells", []))
+# The corrections check scores both models on at most this many of the newest corrected
+# images: enough cells to see a fine-tune that did not take them in, at a bounded cost.
+CHECK_IMAGES = 40
+
+Truth = dict[int, dict[tuple[int, int], int]]
+
+
+def _cells(version: ModelVersion) -> set[tuple[int, int, int, int]]:
+    """(image, row, col, label) of the reviewed cells the version's training used."""
+    return {
+        (int(i), int(r), int(c), int(lab))
+        for i, r, c, lab in (version.training_set or {}).get("cells", [])
+    }
+
+
+def new_corrections(candidate: ModelVersion, baseline: ModelVersion | None) -> Truth:
+    """The reviewed cells the candidate learnt from and the baseline never saw (a label
+    changed since counts as new), on the newest ``CHECK_IMAGES`` images, by image."""
+    seen = _cells(baseline) if baseline is not None else set()
+    truth: Truth = {}
+    for image, row, col, label in sorted(_cells(candidate) - seen):
+        truth.setdefault(image, {})[(row, col)] = label
+    return {i: truth[i] for i in sorted(truth)[-CHECK_IMAGES:]}
 
 
 def decide_unscored(
-    candidate: ModelVersion, baseline: ModelVersion | None, advice: str
+    fine_tuned: bool,
+    corrections: int,
+    check: tuple[float, float] | None,
+    margin_points: float,
+    advice: str,
 ) -> tuple[bool, str, str]:
     """(promote, reason, what next) when no image set aside for scoring is reviewed yet.
 
-    A fine-tune of the active model on more reviewed cells than that model saw is
-    promoted unscored: on simulated first review batches (``bench/promotion_rule.py``)
-    it made the map better on unseen cells far more often than worse, while keeping it
-    changed nothing and scoring by cross-validation cost two extra trainings for the
-    same choice. Anything else (trained from scratch, or no new cells) stays a
-    candidate. Either way the reason says which image to review so the next training
-    is scored, and ``advice`` names it."""
-    if baseline is None:
-        return False, "no active model to compare with", advice
-    new_cells = reviewed_cells_in(candidate) - reviewed_cells_in(baseline)
-    if candidate.parent_id == baseline.id and new_cells > 0:
+    ``fine_tuned``: the candidate continued from the active model; ``corrections``: the
+    reviewed cells it learnt from that the active model never saw; ``check``: both
+    models' F1 (candidate, active) on those cells. A fine-tune that beats the active
+    model there by the margin (it took the corrections in) is promoted unscored: on
+    simulated first review batches (``bench/promotion_rule.py``) this left a better map
+    more often than promoting every fine-tune, as often as cross-validation (which costs
+    two extra trainings), while keeping the candidate changed nothing. Either way the
+    advice names the image to review so the next training is scored."""
+    if check is None or not fine_tuned or corrections <= 0:
+        why = (
+            "it was not fine-tuned from the active model"
+            if not fine_tuned
+            else "it learnt from no reviewed cell the active model did not see"
+        )
+        return False, f"nothing to score it on yet, and {why}", f"{advice}, or promote it by hand"
+    candidate_f1, active_f1 = check
+    gain = 100.0 * (candidate_f1 - active_f1)
+    on = (
+        f"on the {corrections} cells reviewed since the active model it scores F1 "
+        f"{100 * candidate_f1:.1f} vs {100 * active_f1:.1f} ({gain:+.1f} points)"
+    )
+    if gain >= margin_points:
         return (
             True,
-            f"not scored yet (no image marked for scoring is reviewed): it is the active "
-            f"model fine-tuned on {new_cells} more reviewed cells, which in simulated surveys "
-            "made maps better far more often than worse",
+            f"not scored yet (no image marked for scoring is reviewed): a fine-tune of the "
+            f"active model that took your corrections in ({on})",
             f"{advice}; if the map got worse, roll back on the Models page",
         )
-    why = (
-        "it was not fine-tuned from the active model"
-        if candidate.parent_id != baseline.id
-        else "it learnt from no reviewed cell the active model did not see"
+    return (
+        False,
+        f"nothing to score it on yet, and it did not take your corrections in ({on}, "
+        f"needs {margin_points:+g})",
+        f"{advice}, or promote it by hand",
     )
-    return False, f"nothing to score it on yet, and {why}", f"{advice}, or promote it by hand"
-
-
-def unscored_evaluation(candidate: ModelVersion, baseline: ModelVersion | None) -> dict[str, Any]:
-    """What the stored evaluation keeps of an unscored decision's inputs."""
-    return {
-        "scored": False,
-        "fine_tuned_from_active": baseline is not None and candidate.parent_id == baseline.id,
-        "new_reviewed_cells": reviewed_cells_in(candidate)
-        - (reviewed_cells_in(baseline) if baseline is not None else 0),
-    }
