@@ -197,13 +197,24 @@ def _loop(client: TestClient, owner: dict[str, str], tmp_path: Path, worker: Any
     assert version(sc2)["parent_id"] == sc1
     assert version(sc2)["hyperparameters"]["init"] == f"model version {sc1}"
     held_ids = {ids[k] for k in held_keys}
+    # Every image set aside for scoring stays out of training, reviewed or not (at this
+    # share the project is past the minimum, so the share alone sets them aside).
+    marked = {ids[k] for k in keys if retraining.is_held_out(pid, shas[ids[k]], share)}
+    assert held_ids <= marked and len(marked) >= 3
     for new, job_id in ((sf2, triggered["seafeats"]), (sc2, triggered["seaclip"])):
         body = evaluated(new)
         trained_on = {row[0] for row in body["training_set"]["images"]}
-        assert not trained_on & held_ids and len(trained_on) == 30 - len(held_ids)
+        assert trained_on == set(ids.values()) - marked
         assert body["training_set"]["num_reviewed_cells"] == len(train_keys) * ROWS * COLS
         result = body["metrics"]["held_out_eval"]
-        assert result["held_out_images"] == 4 and result["held_out_cells"] == 4 * ROWS * COLS
+        # Scored on the held-out images neither model learnt from: the first models
+        # trained under the default share, which set fewer images aside than 0.5.
+        parent = sf1 if new == sf2 else sc1
+        seen = {row[0] for row in version(parent)["training_set"]["images"]} | trained_on
+        unseen = held_ids - seen
+        assert result["trained_on_held_out"] == sorted(held_ids & seen) and unseen
+        assert result["held_out_images"] == 4
+        assert result["held_out_cells"] == len(unseen) * ROWS * COLS
         for side in ("candidate", "active"):
             scores = result[side]
             assert 0.0 <= scores["f1"] <= 1.0 and 0.0 <= scores["binary_f1"] <= 1.0
