@@ -44,7 +44,7 @@ from app.modelversions import service as registry
 from app.modelversions.models import ModelKind, ModelStatus, ModelVersion
 from app.projects.models import Project
 from app.retraining.pseudo_cache import cached_pseudo_labels
-from app.retraining.service import training_image_ids
+from app.retraining.service import held_out_set, training_image_ids
 from app.storage import Storage
 from ml.bundle import ModelBundle, load_bundle
 from ml.clip.loader import load_clip
@@ -306,6 +306,8 @@ def _train_model(
         # Held-out images stay out of every training.
         image_ids = training_image_ids(session, project, params.image_ids)
         folder = build_training_folder(session, store, project, tmp / "data", image_ids)
+        # Said next to the count of images it trained on, so "6 of 8" is explained.
+        folder.snapshot["set_aside_for_scoring"] = len(held_out_set(session, project.id))
         start, parent_id, init_how = _init_from(
             session, store, job, params.init, params.backbone, tmp
         )

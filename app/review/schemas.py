@@ -8,7 +8,9 @@ from pydantic import BaseModel, Field
 
 
 class Reason(BaseModel):
-    code: str = Field(description="contradicts_label | models_disagree | uncertain")
+    code: str = Field(
+        description="for_scoring | contradicts_label | models_disagree | uncertain"
+    )
     detail: str
 
 

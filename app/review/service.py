@@ -59,6 +59,9 @@ SCORE_DECIMALS = 6
 # One queued image in this many is set aside for scoring (positions 1, 1 + N, ...):
 # about the default held-out share, and 2 of a first batch of 8.
 SCORING_EVERY = 4
+SCORING_DETAIL = (
+    "set aside for scoring: its reviewed cells check each new model and are never used to train"
+)
 Measure = Literal["entropy", "margin"]
 
 
@@ -423,6 +426,8 @@ def review_queue(
     held = held_out_set(session, project.id)
     for item in ranked:
         item.for_scoring = item.image_id in held
+        if item.for_scoring:
+            item.reasons.insert(0, {"code": "for_scoring", "detail": SCORING_DETAIL})
     scoring = [item for item in ranked if item.for_scoring]
     training = [item for item in ranked if not item.for_scoring]
     scoring_total = len(scoring)

@@ -193,7 +193,8 @@ function versionSummary(v, classes, ensemble) {
     v.components?.length ? [h("dt", {}, "Members"), h("dd", {}, v.components.map((c) => `#${c}`).join(" + "))] : null,
     h("dt", {}, "Trained on"), h("dd", { id: "training-summary" },
       ts.num_images !== undefined
-        ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}`
+        ? `${ts.num_images} tagged images${ts.num_reviewed_cells ? `, ${ts.num_reviewed_cells} reviewed cells` : ""}` +
+          (ts.set_aside_for_scoring ? ` (not the ${ts.set_aside_for_scoring} photos set aside for scoring)` : "")
         : ensemble ? "its members' data" : "–"),
     ts.images?.length ? [h("dt", {}, "Tags"), h("dd", {}, classes.map((c, i) => `${c.name} ${perClass[i]}`).join(" · "))] : null,
     ts.hash ? [h("dt", {}, "Snapshot"), h("dd", { class: "mono" }, ts.hash.slice(0, 16))] : null,

@@ -161,10 +161,6 @@ export class ReviewScreen {
       return;
     }
     reasonsEl.append(h("span", { class: "small muted" }, "Why review this image:"));
-    if (it.for_scoring) {
-      reasonsEl.append(h("span", { class: "chip reason for-scoring", "data-reason": "for_scoring",
-        title: "Set aside for scoring: its reviewed cells check new models and are never used to train" }, "for scoring: not used to train"));
-    }
     for (const r of it.reasons || []) {
       reasonsEl.append(h("span", { class: `chip reason ${r.code}`, "data-reason": r.code, title: r.detail }, rs.reasonText(r, it)));
     }

@@ -104,6 +104,7 @@ export function queuePosition(nb, queued, total) {
 
 /** A queue reason's chip text. */
 export function reasonText(reason, item) {
+  if (reason.code === "for_scoring") return "for scoring: not used to train";
   if (reason.code === "contradicts_label") return "contradicts its label";
   if (reason.code === "models_disagree") return `models disagree on ${item.disagreements} cell${item.disagreements === 1 ? "" : "s"}`;
   if (reason.code === "uncertain") return "uncertain";

@@ -19,10 +19,10 @@ from app.db import create_db_engine
 from app.models import load_all_models
 from app.modelversions.models import ModelVersion
 from app.predictions.models import Prediction
-from tests.frontend.conftest import sign_in
+from tests.frontend.conftest import SIZES, sign_in, sized_context_page
 from tests.frontend.server import EMAIL, PASSWORD, Service
 from tests.frontend.test_survey_loop import api
-from tests.frontend.test_uploads_reports import DESKTOP, PHONE, assert_fits
+from tests.frontend.test_uploads_reports import assert_fits
 
 pytestmark = [pytest.mark.browser, pytest.mark.timeout(300)]
 
@@ -95,10 +95,24 @@ def _set_threshold(page: Any, percent: int) -> None:
 
 def test_scoring_mark_and_accept_preview(browser: Any, service: Service) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
-    ctx = browser.new_context(viewport=DESKTOP, device_scale_factor=1, bypass_csp=True)
-    page = ctx.new_page()
-    page.set_default_timeout(20_000)
-    sign_in(page, service, EMAIL, PASSWORD)
+    with sized_context_page(browser, SIZES[0], device_scale_factor=1, bypass_csp=True) as (
+        page,
+        console,
+    ):
+        sign_in(page, service, EMAIL, PASSWORD)
+        state = _desktop(page, service)
+        assert not console.unexpected(), console.errors
+    with sized_context_page(
+        browser, SIZES[1], device_scale_factor=1, bypass_csp=True, is_mobile=True,
+        has_touch=True, storage_state=state["storage"],
+    ) as (small, console):  # fmt: skip
+        _phone(small, service, state["pid"], state["head"])
+        assert not console.unexpected(), console.errors
+
+
+def _desktop(page: Any, service: Service) -> dict[str, Any]:
+    """The queue's head marked for scoring, the accept preview and what Accept then
+    does, at 1440 px; what the phone part needs."""
     pid = _seed(page, service)
     queue = api(page, service, "GET", f"/projects/{pid}/review-queue")
     flags = [item["for_scoring"] for item in queue["items"]]
@@ -149,11 +163,11 @@ def test_scoring_mark_and_accept_preview(browser: Any, service: Service) -> None
     assert page.locator("#for-scoring").count() == 0
     assert page.locator("#queue-reasons [data-reason='for_scoring']").count() == 0
 
-    phone = browser.new_context(viewport=PHONE, device_scale_factor=1, bypass_csp=True,
-                                storage_state=ctx.storage_state(), is_mobile=True,
-                                has_touch=True)  # fmt: skip
-    small = phone.new_page()
-    small.set_default_timeout(20_000)
+    return {"pid": pid, "head": head, "storage": page.context.storage_state()}
+
+
+def _phone(small: Any, service: Service, pid: int, head: int) -> None:
+    """The same photo at 390 px: the mark and the preview fit the phone's width."""
     small.goto(f"{service.url}/#/p/{pid}/review/{head}")
     small.wait_for_selector(f"#grid-canvas[data-ready='1'][data-image='{head}']")
     small.wait_for_selector("#queue-reasons [data-reason='for_scoring']")
@@ -164,5 +178,3 @@ def test_scoring_mark_and_accept_preview(browser: Any, service: Service) -> None
     small.locator("#accept-preview").scroll_into_view_if_needed()
     small.wait_for_timeout(200)
     small.screenshot(path=str(SHOTS / "review-accept-preview-phone.png"))
-    phone.close()
-    ctx.close()

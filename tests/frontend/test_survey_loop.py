@@ -298,7 +298,10 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     # The project's first model was promoted by the service itself (and predicted with).
     page.click(f".version[data-version='{seafeats['id']}']")
     page.wait_for_selector(f"#d-title:has-text('SeaFeats #{seafeats['id']}')")
-    page.wait_for_selector("#training-summary:has-text('8 tagged images')")
+    # 8 photos: 2 set aside for scoring, never trained on (by their tags either).
+    page.wait_for_selector(
+        "#training-summary:has-text('6 tagged images (not the 2 photos set aside for scoring)')"
+    )
     assert "automatically" in page.locator("#version-note").inner_text()
     # The first SeaCLIP model became active by itself too: the two serve as an ensemble.
     page.click(f".version[data-version='{seaclip['id']}']")

@@ -6,11 +6,9 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from sqlalchemy import select
 
 from app.config import Settings, get_settings
@@ -25,29 +23,9 @@ from app.webhooks import service
 from app.webhooks.models import Webhook, WebhookDelivery, WebhookEvent
 from app.webhooks.schemas import WebhookCreate
 from tests.app.conftest import JobsEnv
+from tests.app.flows.conftest import PUBLIC
 from tests.support.factories import add_model_version
 from tests.support.receiver import running_receiver
-
-PUBLIC = "https://seagrass.example.org"
-
-
-@pytest.fixture
-def env(
-    jobs_env: JobsEnv, settings: Settings, monkeypatch: pytest.MonkeyPatch
-) -> Iterator[JobsEnv]:
-    """A worker's settings (its environment): this test's files and broker, a public URL."""
-    for key, value in {
-        "SEAGRASS_DATA_DIR": str(settings.data_dir),
-        "SEAGRASS_DATABASE_URL": settings.database_url,
-        "SEAGRASS_STORAGE_DIR": str(settings.storage_dir),
-        "SEAGRASS_BROKER_URL": "",
-        "SEAGRASS_BROKER_DIR": str(jobs_env.broker_dir),
-        "SEAGRASS_PUBLIC_URL": PUBLIC + "/",
-    }.items():
-        monkeypatch.setenv(key, value)
-    get_settings.cache_clear()
-    yield jobs_env
-    get_settings.cache_clear()
 
 
 def _hook(env: JobsEnv, *events: str, url: str = "http://127.0.0.1:9/in") -> int:

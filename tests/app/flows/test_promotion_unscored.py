@@ -5,13 +5,10 @@ is scored (the review queue shows it first)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
-
-from app.config import Settings, get_settings
+from app.config import get_settings
 from app.db import utcnow
 from app.flows.after_training import on_training_succeeded
 from app.flows.promotion import CHECK_IMAGES, decide_unscored, new_corrections
@@ -51,24 +48,6 @@ def test_the_rule_promotes_a_fine_tune_that_took_the_corrections_in() -> None:
         promote, reason, what_next = decide_unscored(*args, ADVICE)  # type: ignore[arg-type]
         assert promote is False and why in reason and reason.startswith("nothing to score")
         assert what_next == f"{ADVICE}, or promote it by hand"
-
-
-@pytest.fixture
-def env(
-    jobs_env: JobsEnv, settings: Settings, monkeypatch: pytest.MonkeyPatch
-) -> Iterator[JobsEnv]:
-    """A worker's settings: this test's files and broker."""
-    for key, value in {
-        "SEAGRASS_DATA_DIR": str(settings.data_dir),
-        "SEAGRASS_DATABASE_URL": settings.database_url,
-        "SEAGRASS_STORAGE_DIR": str(settings.storage_dir),
-        "SEAGRASS_BROKER_URL": "",
-        "SEAGRASS_BROKER_DIR": str(jobs_env.broker_dir),
-    }.items():
-        monkeypatch.setenv(key, value)
-    get_settings.cache_clear()
-    yield jobs_env
-    get_settings.cache_clear()
 
 
 def _outcome(env: JobsEnv, tmp_path: Path, *, fine_tune: bool) -> tuple[dict[str, Any], int]:

@@ -119,6 +119,17 @@ class Survey:
             f"/api/v1/projects/{self.project_id}/review-queue", params=params, headers=self.owner
         )
 
+    def paged(self, limit: int) -> list[int]:
+        """The queue's image ids, read page by page along its cursors."""
+        seen: list[int] = []
+        cursor = None
+        while True:
+            page = self.queue(limit=limit, **({"cursor": cursor} if cursor else {})).json()
+            seen += [item["image_id"] for item in page["items"]]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                return seen
+
 
 @pytest.fixture
 def survey(api: Api) -> Survey:
@@ -185,15 +196,7 @@ def test_queue_order_reasons_and_cells(survey: Survey) -> None:
     assert len(scores[f]["cells"]) == 3
 
     # Keyset pages give the same order.
-    seen: list[int] = []
-    cursor = None
-    while True:
-        page = survey.queue(limit=2, **({"cursor": cursor} if cursor else {})).json()
-        seen += [item["image_id"] for item in page["items"]]
-        cursor = page["next_cursor"]
-        if cursor is None:
-            break
-    assert seen == [d, c, b, a, f]
+    assert survey.paged(2) == [d, c, b, a, f]
     assert len(survey.queue(cells=1).json()["items"][0]["cells"]) == 1
 
     # By margin: certain cells have 1 - margin = 0.04, a uniform cell 1.
@@ -383,6 +386,12 @@ def test_queue_weaves_in_and_marks_the_images_for_scoring(api: Api) -> None:
     items = body["items"]
     assert body["total"] == 16 and body["for_scoring"] == len(held)
     assert {item["image_id"] for item in items if item["for_scoring"]} == held
+    # The mark is the first of the reasons the queue gives, in words.
+    for item in items:
+        codes = [r["code"] for r in item["reasons"]]
+        assert (codes[:1] == ["for_scoring"]) is item["for_scoring"], item
+        if item["for_scoring"]:
+            assert "never used to train" in item["reasons"][0]["detail"]
     flags = [item["for_scoring"] for item in items]
     assert flags[0] and flags[SCORING_EVERY] and sum(flags[:8]) >= 2
     # Each stream keeps the models' ranking, woven as interleave() weaves them.
@@ -393,15 +402,7 @@ def test_queue_weaves_in_and_marks_the_images_for_scoring(api: Api) -> None:
     woven = interleave(streams[True], streams[False])
     assert [item["image_id"] for item in items] == [item.image_id for item in woven]
     # Pages of 3 give the same queue.
-    seen: list[int] = []
-    cursor = None
-    while True:
-        page = survey.queue(limit=3, **({"cursor": cursor} if cursor else {})).json()
-        seen += [item["image_id"] for item in page["items"]]
-        cursor = page["next_cursor"]
-        if cursor is None:
-            break
-    assert seen == [item["image_id"] for item in items]
+    assert survey.paged(3) == [item["image_id"] for item in items]
 
 
 def test_queue_rejects_cursors_it_did_not_give(survey: Survey) -> None:
@@ -410,3 +411,20 @@ def test_queue_rejects_cursors_it_did_not_give(survey: Survey) -> None:
     for raw in (b"-1|-|-", b"1|x:1|-", b"1|nan:1|-", b"1|-", b"1|-|-|-"):
         cursor = base64.urlsafe_b64encode(raw).decode().rstrip("=")
         assert "cursor" in assert_problem(survey.queue(cursor=cursor), 422)["detail"]
+
+
+def test_image_detail_says_whether_it_is_set_aside_for_scoring(api: Api) -> None:
+    survey = Survey(api, held_out_share=0.2)
+    ids = [survey.image(f"p{i}.jpg", 0, ensemble=[UNIFORM] * 4) for i in range(8)]
+    with api.app.state.sessionmaker() as session:
+        held = held_out_set(session, survey.project_id)
+    assert len(held) >= 2  # 8 photos: the minimum is 2
+    for image_id in ids:
+        body = api.client.get(f"/api/v1/images/{image_id}", headers=survey.owner).json()
+        assert body["for_scoring"] is (image_id in held)
+    # Hostile reads: another user's image, an unknown one, not an id.
+    stranger = api.user("stranger@example.org")
+    assert_problem(api.client.get(f"/api/v1/images/{ids[0]}", headers=stranger), 404)
+    assert_problem(api.client.get("/api/v1/images/999999", headers=survey.owner), 404)
+    assert api.client.get("/api/v1/images/abc", headers=survey.owner).status_code == 422
+    assert api.client.get(f"/api/v1/images/{ids[0]}").status_code == 401

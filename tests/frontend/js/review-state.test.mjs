@@ -81,6 +81,7 @@ test("the position says where in the queue, or in the whole order past it", () =
 
 test("queue reasons in words, and only the uncertain cells inside this grid", () => {
   const item = { disagreements: 1, cells: [{ row: 0, col: 0 }, { row: 5, col: 0 }, { row: 1, col: 8 }] };
+  assert.equal(rs.reasonText({ code: "for_scoring" }, item), "for scoring: not used to train");
   assert.equal(rs.reasonText({ code: "contradicts_label" }, item), "contradicts its label");
   assert.equal(rs.reasonText({ code: "models_disagree" }, item), "models disagree on 1 cell");
   assert.equal(rs.reasonText({ code: "models_disagree" }, { disagreements: 3 }), "models disagree on 3 cells");
