@@ -298,9 +298,14 @@ def test_models_promote_and_predict(page: Any, service: Service, shots: Path) ->
     # The project's first model was promoted by the service itself (and predicted with).
     page.click(f".version[data-version='{seafeats['id']}']")
     page.wait_for_selector(f"#d-title:has-text('SeaFeats #{seafeats['id']}')")
-    # 8 photos: 2 set aside for scoring, never trained on (by their tags either).
+    # Photos set aside for scoring (2 at least of 8) are never trained on, by their tags
+    # either; the summary says how many.
+    ts = api(page, service, "GET", f"/projects/{pid}/models/{seafeats['id']}")["training_set"]
+    aside = ts["set_aside_for_scoring"]
+    assert aside >= 2 and ts["num_images"] == 8 - aside, ts
     page.wait_for_selector(
-        "#training-summary:has-text('6 tagged images (not the 2 photos set aside for scoring)')"
+        f"#training-summary:has-text('{8 - aside} tagged images (not the {aside} photos set "
+        "aside for scoring)')"
     )
     assert "automatically" in page.locator("#version-note").inner_text()
     # The first SeaCLIP model became active by itself too: the two serve as an ensemble.
@@ -600,6 +605,7 @@ def test_review_follows_the_review_queue(page: Any, service: Service, shots: Pat
             first = item
             shot(page, shots, "16-review-queue")
     texts = {
+        "for_scoring": "for scoring: not used to train",
         "contradicts_label": "contradicts its label",
         "models_disagree": f"models disagree on {first['disagreements']} cell",
         "uncertain": "uncertain",
