@@ -117,7 +117,9 @@ def test_every_job_kind_succeeds_with_progress(
         assert ensemble is not None and ensemble.components == [sf.id, versions["seaclip"].id]
         assert versions["seaclip"].hyperparameters["pseudo_label_job_id"] == pseudo.id
         assert stack.store.exists(sf.file_key or "") and sf.file_sha256 == sf.file_key
-        assert sf.training_set["num_images"] == 8
+        # Photos set aside for scoring are not trained on (2 of 8 at least).
+        aside = sf.training_set["set_aside_for_scoring"]
+        assert aside >= 2 and sf.training_set["num_images"] == 8 - aside
         assert sf.training_set["num_reviewed_cells"] == 2 * ROWS * 3
         assert sf.hyperparameters["init"].startswith("simclr job")
     for refresh in seaclip.result["predict_job_ids"]:  # type: ignore[index]
@@ -213,4 +215,5 @@ def test_pressing_train_alone_gives_a_model_and_predictions(
         assert len(stored) == 4
         for row in stored:
             assert row.novelty is not None and row.novelty["status"] in ("typical", "unusual")
-            assert row.novelty["models"]["seaclip"]["training_images"] == 4
+            # 4 photos: 1 at least is set aside for scoring, never trained on.
+            assert row.novelty["models"]["seaclip"]["training_images"] < 4
