@@ -23,7 +23,7 @@ Prints, per rule, how often it promoted, how often the promoted map was better o
 worse on the test cells than the active one, and the median change of the map's F1.
 
     .venv/bin/python -m bench.promotion_rule            # 4 runs, about 7 min on 2 shared cores
-    .venv/bin/python -m bench.promotion_rule --seeds 0,1,2,3,4,5,6,7,8,9  # the reported 10 (~11 min)
+    .venv/bin/python -m bench.promotion_rule --seeds 0,1,2,3,4,5,6,7,8,9  # the reported runs
     .venv/bin/python -m bench.promotion_rule --quick    # smoke run
 """
 
