@@ -8,9 +8,7 @@ from pydantic import BaseModel, Field
 
 
 class Reason(BaseModel):
-    code: str = Field(
-        description="for_scoring | contradicts_label | models_disagree | uncertain"
-    )
+    code: str = Field(description="for_scoring | contradicts_label | models_disagree | uncertain")
     detail: str
 
 
