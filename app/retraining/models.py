@@ -20,6 +20,11 @@ DEFAULT_MIN_NEW_IMAGE_LABELS = 50
 # train it: the smallest batch that both teaches and tests something new.
 DEFAULT_MIN_NEW_REVIEWED_IMAGES = 5
 DEFAULT_HELD_OUT_SHARE = 0.2
+# However small the share, this many images are set aside for scoring (while the project
+# has four times as many, so most photos still train): a share of a small project holds
+# out 0 or 1 image by chance, and a single photo's cells are too alike to tell two
+# models apart by a one-point margin.
+MIN_HELD_OUT_IMAGES = 3
 DEFAULT_PROMOTE_MARGIN_F1_POINTS = 1.0
 DEFAULT_KINDS = list(ENSEMBLE_MEMBERS)
 
