@@ -298,6 +298,11 @@ def difference(first: Estimate, second: Estimate, members: Sequence[int]) -> Dif
 DEFAULT_COVER_CLASSES: tuple[float, ...] = (0.0, 5.0, 25.0, 50.0, 75.0, 100.0)
 
 
+def class_name(low: float, high: float) -> str:
+    """A cover class's name from its edges, e.g. ``"5-25"``."""
+    return f"{low:g}-{high:g}"
+
+
 def cover_class(percent: float, bounds: Sequence[float] = DEFAULT_COVER_CLASSES) -> str:
     """The cover class a percentage falls in, e.g. ``"5-25"``; 0 falls in the first."""
     if not bounds or len(bounds) < 2:
@@ -306,5 +311,5 @@ def cover_class(percent: float, bounds: Sequence[float] = DEFAULT_COVER_CLASSES)
         raise SeagrassError(f"{percent} is outside {bounds[0]}..{bounds[-1]} %")
     for low, high in itertools.pairwise(bounds):
         if percent <= high:
-            return f"{low:g}-{high:g}"
-    return f"{bounds[-2]:g}-{bounds[-1]:g}"
+            return class_name(low, high)
+    return class_name(bounds[-2], bounds[-1])

@@ -24,7 +24,7 @@ from app.cover.schemas import (
     SurveyDifference,
 )
 from app.exports.formats import ExportProject, ImageRecord, resolve_cells
-from ml import cover_stats
+from ml import cover_scales, cover_stats
 from ml.classes import ALL_SEAGRASS
 from ml.cover_stats import Estimate, ImageCells
 
@@ -33,12 +33,6 @@ INTERVAL = (
     f"{cover_stats.MIN_CLUSTERS} or more), {cover_stats.REPLICATES} resamples; corrected "
     "cover also resamples the reviewed cells the correction rests on"
 )
-COVER_CLASS_NAMES = [
-    f"{lo:g}-{hi:g}"
-    for lo, hi in zip(
-        cover_stats.DEFAULT_COVER_CLASSES, cover_stats.DEFAULT_COVER_CLASSES[1:], strict=False
-    )
-]
 
 
 @dataclass(frozen=True)
@@ -119,14 +113,21 @@ def _seed(level: str, key: tuple[object, ...]) -> int:
 
 
 def _figure(
-    mean: float, se: float | None, low: float | None, high: float | None, classes: bool
+    mean: float,
+    se: float | None,
+    low: float | None,
+    high: float | None,
+    bounds: Sequence[float] | None,
 ) -> Figure:
+    shown = round(mean, 4)  # the class of the mean as shown: 30.0 on 10-30 is in 10-30
     return Figure(
-        mean=round(mean, 4),
+        mean=shown,
         se=None if se is None else round(se, 4),
         low=None if low is None else round(low, 4),
         high=None if high is None else round(high, 4),
-        cover_class=cover_stats.cover_class(min(100.0, max(0.0, mean))) if classes else None,
+        cover_class=None
+        if bounds is None
+        else cover_stats.cover_class(min(100.0, max(0.0, shown)), bounds),
     )
 
 
@@ -138,6 +139,7 @@ def _figures(
     skip: frozenset[int] = frozenset(),
 ) -> dict[str, Figure | None]:
     """Per class and group; None for one resting on a class in ``skip`` or no cells."""
+    bounds = project.cover_bounds if cover_classes else None
     out: dict[str, Figure | None] = {}
     if est.images == 0:
         return dict.fromkeys([*project.classes, *groups], None)
@@ -148,13 +150,13 @@ def _figures(
         se = float(est.se[index]) if est.se is not None else None
         low = float(est.low[index]) if est.low is not None else None
         high = float(est.high[index]) if est.high is not None else None
-        out[name] = _figure(float(est.mean[index]), se, low, high, cover_classes)
+        out[name] = _figure(float(est.mean[index]), se, low, high, bounds)
     for name, members in groups.items():
         if skip & set(members):
             out[name] = None
             continue
         g = est.group(members)
-        out[name] = _figure(g.mean, g.se, g.low, g.high, cover_classes)
+        out[name] = _figure(g.mean, g.se, g.low, g.high, bounds)
     return out
 
 
@@ -310,7 +312,8 @@ def build(
     return CoverReport(
         classes=list(project.classes),
         groups={g: [project.classes[i] for i in m] for g, m in prepared.groups.items()},
-        cover_classes=COVER_CLASS_NAMES if cover_classes else None,
+        cover_classes=cover_scales.class_names(project.cover_bounds) if cover_classes else None,
+        cover_scale=cover_scales.scale_text(project.cover_bounds) if cover_classes else None,
         interval=INTERVAL,
         correction=_correction_body(project, prepared),
         levels=shown,

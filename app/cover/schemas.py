@@ -54,6 +54,9 @@ class CoverReport(BaseModel):
     classes: list[str]
     groups: dict[str, list[str]]
     cover_classes: list[str] | None
+    cover_scale: str | None = Field(
+        None, description="which scale the cover classes are on, in words, with its classes"
+    )
     interval: str
     correction: Correction
     levels: list[LevelCover]

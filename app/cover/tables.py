@@ -180,10 +180,15 @@ def _image_extra(
         total = None if corrected is None else float(corrected[members].sum())
         extra[CORRECTED_PREFIX + name] = _rounded(total)
     if project.cover_classes:
-        for key in [k for k in extra if k.startswith((COVER_PREFIX, CORRECTED_PREFIX))]:
-            value = extra[key]
+        # Each class's raw cover is in the row already (``formats``); its class is not.
+        shown: dict[str, object] = {
+            COVER_PREFIX + name: None if raw is None else round(float(raw[index]), 4)
+            for index, name in enumerate(project.classes)
+        }
+        shown |= {k: v for k, v in extra.items() if k.startswith((COVER_PREFIX, CORRECTED_PREFIX))}
+        for key, value in shown.items():
             extra[key.replace("_pct_", "_class_")] = (
-                cover_stats.cover_class(min(100.0, max(0.0, value)))
+                cover_stats.cover_class(min(100.0, max(0.0, value)), project.cover_bounds)
                 if isinstance(value, float)
                 else None
             )

@@ -25,6 +25,7 @@ import numpy as np
 
 from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME
 from app.predictions.service import image_uncertainty
+from ml.cover_stats import DEFAULT_COVER_CLASSES
 from ml.errors import GridError
 from ml.grid import Cell, grid_cells
 from ml.metrics import percent_cover
@@ -48,9 +49,11 @@ class ExportProject:
     classes: Sequence[str]
     rows: int
     cols: int
-    # The project's named groups of classes, and whether it reports cover classes.
+    # The project's named groups of classes, whether it reports cover classes, and the
+    # percent edges of its classes.
     groups: Mapping[str, Sequence[str]] | None = None
     cover_classes: bool = False
+    cover_bounds: tuple[float, ...] = DEFAULT_COVER_CLASSES
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,7 @@ def export_project(project: Project) -> ExportProject:
         cols=project.grid_cols,
         groups=project.class_groups,
         cover_classes=project.cover_classes,
+        cover_bounds=project.cover_bounds,
     )
 
 

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Mapped, mapped_column
 from app.db import Base, UTCDateTime, utcnow
 from ml.classes import DEFAULT_CLASSES as ML_DEFAULT_CLASSES
 from ml.clip.prompts import BACKGROUND_PROMPTS, SEAGRASS_PROMPTS
+from ml.cover_stats import DEFAULT_COVER_CLASSES
 from ml.palette import default_colours
 
 # The library's default classes with their palette colours, and its default CLIP prompts
@@ -43,8 +44,10 @@ class Project(Base):
     # Reviewers may mark cells "Unclassified" (hidden by a fish or the frame): such cells
     # are kept out of training data, metrics and cover, and cover reports their share.
     unclassified_cells: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    # Report cover classes (0-5, 5-25, 25-50, 50-75, 75-100 %) beside percent cover.
+    # Report cover classes beside percent cover, on the scale whose percent edges are
+    # ``cover_class_bounds`` (e.g. [0, 10, 30, 70, 100]; None: the default scale).
     cover_classes: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    cover_class_bounds: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
     # Named groups of classes that cover is also reported for: {"Seagrass": ["Ferny", ...]}.
     class_groups: Mapped[dict[str, list[str]] | None] = mapped_column(JSON, nullable=True)
     created_by: Mapped[int | None] = mapped_column(
@@ -52,6 +55,12 @@ class Project(Base):
     )
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    @property
+    def cover_bounds(self) -> tuple[float, ...]:
+        """The percent edges of the project's cover classes."""
+        bounds = self.cover_class_bounds
+        return tuple(float(b) for b in bounds) if bounds else DEFAULT_COVER_CLASSES
 
     @property
     def class_names(self) -> list[str]:

@@ -7,12 +7,15 @@ import re
 from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic_core import PydanticCustomError
 
 from app.auth.models import Role
 from app.auth.schemas import LoginLinkRead
 from app.projects.models import DEFAULT_CLASSES, DEFAULT_COLS, DEFAULT_PROMPTS, DEFAULT_ROWS
 from app.serving.schemas import ServingRead
+from ml import cover_scales
 from ml.clip.prompts import MAX_PROMPT_CHARS
+from ml.errors import SeagrassError
 from ml.grid import MAX_GRID
 from ml.palette import OKABE_ITO_HEX
 
@@ -77,7 +80,13 @@ class ProjectCreate(BaseModel):
 
 
 COVER_CLASSES_HELP = (
-    "Report cover classes (0-5, 5-25, 25-50, 50-75, 75-100 %) beside percent cover."
+    "Report cover classes beside percent cover, on the scale cover_class_bounds gives."
+)
+COVER_CLASS_BOUNDS_HELP = (
+    f"The percent edges of the cover classes, from {cover_scales.LOWEST_EDGE:g} to "
+    f"{cover_scales.HIGHEST_EDGE:g} and increasing, {cover_scales.MIN_BINS} to "
+    f"{cover_scales.MAX_BINS} classes, e.g. [{cover_scales.EXAMPLE}]; null for the default "
+    "scale (0-5, 5-25, 25-50, 50-75, 75-100 %)."
 )
 CLASS_GROUPS_HELP = (
     "Named groups of classes whose summed cover the report also gives, e.g. "
@@ -105,7 +114,21 @@ class ProjectUpdate(BaseModel):
     prompts: Prompts | None = None
     unclassified_cells: bool | None = Field(default=None, description=UNCLASSIFIED_HELP)
     cover_classes: bool | None = Field(default=None, description=COVER_CLASSES_HELP)
+    cover_class_bounds: list[float] | None = Field(
+        default=None, description=COVER_CLASS_BOUNDS_HELP
+    )
     class_groups: ClassGroups | None = Field(default=None, description=CLASS_GROUPS_HELP)
+
+    @field_validator("cover_class_bounds", mode="before")
+    @classmethod
+    def _bounds(cls, value: object) -> object:
+        """Checked before pydantic's coercion, so "5" or NaN is refused in words too."""
+        if value is None:
+            return None
+        try:
+            return list(cover_scales.check_bounds(value))
+        except SeagrassError as err:
+            raise PydanticCustomError("cover_class_bounds", str(err)) from err
 
     @field_validator("classes")
     @classmethod
@@ -125,6 +148,8 @@ class ProjectRead(BaseModel):
     prompts: dict[str, list[str]]  # as stored (older rows may predate the limits)
     unclassified_cells: bool
     cover_classes: bool = False
+    # Null: the default scale.
+    cover_class_bounds: list[float] | None = None
     class_groups: dict[str, list[str]] | None = None
     created_by: int | None
     created_at: dt.datetime

@@ -14,6 +14,7 @@ from app.labels.models import UNCLASSIFIED, UNCLASSIFIED_NAME, ImageLabel, Patch
 from app.projects.models import Project
 from app.projects.schemas import MemberRead, ProjectCreate, ProjectUpdate
 from ml.classes import ALL_SEAGRASS
+from ml.cover_stats import DEFAULT_COVER_CLASSES
 
 
 def create_project(session: Session, body: ProjectCreate, user: User) -> Project:
@@ -161,6 +162,11 @@ def update_project(session: Session, project: Project, body: ProjectUpdate) -> P
         project.unclassified_cells = body.unclassified_cells
     if body.cover_classes is not None:
         project.cover_classes = body.cover_classes
+    if "cover_class_bounds" in body.model_fields_set:
+        bounds = body.cover_class_bounds
+        # The default scale is stored as null, as every project had it.
+        default = bounds is None or tuple(bounds) == DEFAULT_COVER_CLASSES
+        project.cover_class_bounds = None if default else bounds
     if "class_groups" in body.model_fields_set:
         project.class_groups = body.class_groups or None
     _check_class_groups(project)

@@ -27,10 +27,22 @@ class UiConfigRead(BaseModel):
     cover: CoverSettingsRead
 
 
+class CoverScaleRead(BaseModel):
+    key: str = Field(description='"default" is the scale of a project with no scale set.')
+    name: str
+    bounds: list[float] = Field(description="The classes' percent edges.")
+    classes: list[str]
+    note: str = Field(description="How the scale's classes map onto percent cover.")
+
+
 class CoverSettingsRead(BaseModel):
-    cover_classes: list[str] = Field(
-        description="The cover classes (percent) a project may report."
-    )
+    cover_classes: list[str] = Field(description="The default scale's cover classes (percent).")
+    scales: list[CoverScaleRead] = Field(description="Well-known scales a project may choose.")
+    lowest_edge: float = Field(description="A scale's first edge, percent.")
+    highest_edge: float = Field(description="A scale's last edge, percent.")
+    min_bins: int = Field(description="The fewest classes a scale may have.")
+    max_bins: int = Field(description="The most classes a scale may have.")
+    example: str = Field(description="A scale of one's own, as typed.")
     all_seagrass: str = Field(
         description="The group every report gives: all classes but the first."
     )

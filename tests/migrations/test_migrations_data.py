@@ -302,6 +302,12 @@ def _check_kept_by_hand(c: Connection, ids: Ids) -> None:
     assert others and all(r.mode == "manual" for r in others)
 
 
+def _seed_cover_bounds(c: Connection, ids: Ids) -> None:
+    """0019: a project binning cover on a scale of its own."""
+    bounds = {"cover_classes": True, "cover_class_bounds": [0, 10, 30, 70, 100]}
+    add(c, "projects", name="Own scale", classes=[], prompts={}, **bounds)
+
+
 def _nothing(c: Connection, ids: Ids) -> None:
     return None
 
@@ -348,6 +354,7 @@ STEPS: dict[str, Step] = {
     "0018_retrain_by_itself": Step(
         check=_check_kept_by_hand, adds=frozenset({"retraining_policies"})
     ),
+    "0019_cover_class_bounds": Step(seed=_seed_cover_bounds),
 }
 
 

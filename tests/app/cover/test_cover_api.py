@@ -9,6 +9,7 @@ import json
 from typing import Any
 
 import pytest
+from sqlalchemy import select
 
 from app.images.models import Image, Survey
 from app.labels.models import PatchLabel
@@ -197,3 +198,69 @@ def test_exports_read_back_with_levels_intervals_and_corrected_cover(
     assert collection["correction_cells"] == 32
     (lone,) = collection["features"]
     assert lone["properties"]["level"] == "image" and lone["properties"]["survey"] is None
+
+
+def test_a_scale_of_the_projects_own_names_every_class(api: Api, bay: dict[str, Any]) -> None:
+    """Custom cover-class edges: kept, read back, and used by the report, its CSVs and
+    the GeoJSON; bad edges are refused saying what is wrong, strangers are not told."""
+    owner, pid = bay["owner"], bay["pid"]
+    url = f"/api/v1/projects/{pid}"
+    own = [0, 10, 30, 70, 100]
+    names = ["0-10", "10-30", "30-70", "70-100"]
+    out = api.client.patch(url, json={"cover_classes": True, "cover_class_bounds": own},
+                           headers=owner)  # fmt: skip
+    assert out.status_code == 200, out.text
+    assert out.json()["cover_class_bounds"] == own
+    assert api.client.get(url, headers=owner).json()["cover_class_bounds"] == own
+    report = api.client.get(f"{url}/cover?levels=project,site", headers=owner).json()
+    assert report["cover_classes"] == names
+    assert report["cover_scale"] == "the project's own (0-10, 10-30, 30-70, 70-100 %)"
+    figures = [f for level in report["levels"] for f in level["raw"].values() if f]
+    assert figures and all(f["cover_class"] in names for f in figures)
+    ferny = report["levels"][0]["raw"]["Ferny"]  # 30.0 % as shown: the edge is in 10-30
+    assert ferny["mean"] == 30.0 and ferny["cover_class"] == "10-30"
+
+    def rows(kind: str) -> list[dict[str, str]]:
+        text = api.client.get(f"{url}/exports/{kind}", headers=owner).text
+        return list(csv.DictReader(io.StringIO(text)))
+
+    for kind in ("cover-sites", "cover-images", "cover-surveys"):
+        got = {r[k] for r in rows(kind) for k in r if k.startswith("cover_class_") and r[k]}
+        assert got and got <= set(names), (kind, got)
+    with api.app.state.sessionmaker() as session:
+        placed = session.scalars(select(Image).where(Image.project_id == pid)).first()
+        assert placed is not None
+        placed.latitude, placed.longitude = -27.5, 153.2
+        session.commit()
+    collection = json.loads(api.client.get(f"{url}/exports/geojson", headers=owner).text)
+    (feature,) = collection["features"]
+    shown = feature["properties"]
+    assert shown["cover_class_Ferny"] in names and shown["corrected_class_Ferny"] in names
+    assert shown["cover_class_All seagrass"] in names
+    # Back to the default scale: stored as none, named as the default.
+    reset = api.client.patch(url, json={"cover_class_bounds": [0, 5, 25, 50, 75, 100]},
+                             headers=owner)  # fmt: skip
+    assert reset.json()["cover_class_bounds"] is None
+    report = api.client.get(f"{url}/cover?levels=project", headers=owner).json()
+    assert report["cover_scale"].startswith("Braun-Blanquet (0-5, 5-25, 25-50, 50-75, 75-100 %")
+    for bad, words in (
+        ([5, 50, 100], "the first edge must be 0 %, not 5"),
+        ([0, 50, 90], "the last edge must be 100 %, not 90"),
+        ([0, 50, 50, 100], "the edge 50 comes twice"),
+        ([0, 60, 40, 100], "the edges must increase: 40 comes after 60"),
+        (list(range(0, 101, 5)), "a scale has 2 to 10 classes"),
+        ([0, "ten", 100], "edge 2 ('ten') is not a number"),
+        ("0, 10, 100", "as a list of percentages"),
+    ):
+        body = assert_problem(api.client.patch(url, json={"cover_class_bounds": bad},
+                                               headers=owner), 422)  # fmt: skip
+        assert "cover_class_bounds" in body["detail"] and words in body["detail"], body
+    nan = api.client.patch(url, content='{"cover_class_bounds": [0, NaN, 100]}',
+                           headers={**owner, "content-type": "application/json"})  # fmt: skip
+    assert "is not a number" in assert_problem(nan, 422)["detail"]
+    assert api.client.get(url, headers=owner).json()["cover_class_bounds"] is None
+    stranger = api.user("stranger@example.org")
+    assert_problem(api.client.patch(url, json={"cover_class_bounds": own}, headers=stranger), 404)
+    viewer = api.user("viewer@example.org")
+    api.add_member(owner, pid, "viewer@example.org", "viewer")
+    assert_problem(api.client.patch(url, json={"cover_class_bounds": own}, headers=viewer), 403)

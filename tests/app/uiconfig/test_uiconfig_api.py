@@ -8,6 +8,7 @@ from app.projects.models import DEFAULT_COLS, DEFAULT_ROWS
 from app.projects.service import MAX_GROUPS
 from ml.classes import ALL_SEAGRASS, DEFAULT_CLASSES
 from ml.clip.prompts import BACKGROUND_PROMPTS, SEAGRASS_PROMPTS
+from ml.cover_scales import SCALES, class_names
 from ml.grid import MAX_GRID
 from ml.palette import BACKGROUND_HEX, OKABE_ITO_HEX, default_colours
 from tests.app.conftest import Api, assert_problem
@@ -37,6 +38,21 @@ def test_serves_exactly_the_defined_tables(api: Api) -> None:
         "metadata_columns": list(METADATA_COLUMNS),
         "cover": {
             "cover_classes": ["0-5", "5-25", "25-50", "50-75", "75-100"],
+            "scales": [
+                {
+                    "key": s.key,
+                    "name": s.name,
+                    "bounds": list(s.bounds),
+                    "classes": class_names(s.bounds),
+                    "note": s.note,
+                }
+                for s in SCALES
+            ],
+            "lowest_edge": 0.0,
+            "highest_edge": 100.0,
+            "min_bins": 2,
+            "max_bins": 10,
+            "example": "0, 10, 30, 70, 100",
             "all_seagrass": ALL_SEAGRASS,
             "max_groups": MAX_GROUPS,
             "max_group_name": 100,
