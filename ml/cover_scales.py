@@ -54,12 +54,12 @@ def class_names(bounds: Sequence[float]) -> list[str]:
 
 
 def scale_text(bounds: Sequence[float]) -> str:
-    """Which scale ``bounds`` are, in words, with the classes."""
+    """Which scale ``bounds`` are, in words, with the classes: "the Domin scale (...)"."""
     classes = ", ".join(class_names(bounds))
     for scale in SCALES:
         if tuple(bounds) == scale.bounds:
-            return f"{scale.name} ({classes} %; {scale.note})"
-    return f"the project's own ({classes} %)"
+            return f"the {scale.name} scale ({classes} %; {scale.note})"
+    return f"the project's own scale ({classes} %)"
 
 
 def _number(value: object) -> float | None:

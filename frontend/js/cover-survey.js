@@ -153,6 +153,7 @@ export async function renderSurveyCover(card, project) {
     result,
     h("h3", {}, "Every site and survey"),
     h("p", { class: "small muted" }, `Mean percent cover with its 95 % interval; ${report.interval}.`),
+    report.cover_scale ? h("p", { class: "small", id: "cover-scale-used" }, `Cover classes, in brackets after each mean, are on ${report.cover_scale}.`) : null,
     surveyTable(report.levels)].filter(Boolean));
   if (sites.length) draw();
   else chartBox.append(h("div", { class: "empty" }, "No image has a site and a survey with labelled cells yet. Set sites and surveys on Sites & surveys, in the gallery's metadata editor or in a metadata CSV."));

@@ -22,8 +22,8 @@ def test_cover_class_on_a_scale_of_its_own() -> None:
 
 
 def test_the_scale_says_which_it_is() -> None:
-    assert scale_text(DEFAULT_COVER_CLASSES).startswith("Braun-Blanquet (0-5, 5-25,")
-    assert scale_text(OWN) == "the project's own (0-10, 10-30, 30-70, 70-100 %)"
+    assert scale_text(DEFAULT_COVER_CLASSES).startswith("the Braun-Blanquet scale (0-5, 5-25,")
+    assert scale_text(OWN) == "the project's own scale (0-10, 10-30, 30-70, 70-100 %)"
     domin = next(s for s in SCALES if s.key == "domin")
     assert class_names(domin.bounds)[-2:] == ["75-90", "90-100"]
     for scale in SCALES:  # every preset keeps the rules a project's own scale keeps

@@ -214,7 +214,7 @@ def test_a_scale_of_the_projects_own_names_every_class(api: Api, bay: dict[str, 
     assert api.client.get(url, headers=owner).json()["cover_class_bounds"] == own
     report = api.client.get(f"{url}/cover?levels=project,site", headers=owner).json()
     assert report["cover_classes"] == names
-    assert report["cover_scale"] == "the project's own (0-10, 10-30, 30-70, 70-100 %)"
+    assert report["cover_scale"] == "the project's own scale (0-10, 10-30, 30-70, 70-100 %)"
     figures = [f for level in report["levels"] for f in level["raw"].values() if f]
     assert figures and all(f["cover_class"] in names for f in figures)
     ferny = report["levels"][0]["raw"]["Ferny"]  # 30.0 % as shown: the edge is in 10-30
@@ -242,7 +242,7 @@ def test_a_scale_of_the_projects_own_names_every_class(api: Api, bay: dict[str, 
                              headers=owner)  # fmt: skip
     assert reset.json()["cover_class_bounds"] is None
     report = api.client.get(f"{url}/cover?levels=project", headers=owner).json()
-    assert report["cover_scale"].startswith("Braun-Blanquet (0-5, 5-25, 25-50, 50-75, 75-100 %")
+    assert report["cover_scale"].startswith("the Braun-Blanquet scale (0-5, 5-25, 25-50, 50-75, 75-100 %")
     for bad, words in (
         ([5, 50, 100], "the first edge must be 0 %, not 5"),
         ([0, 50, 90], "the last edge must be 100 %, not 90"),
