@@ -8,6 +8,7 @@ and 390 px, and nothing scrolls sideways on the phone."""
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -168,6 +169,30 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
     project = api(page, service, "GET", f"/projects/{pid}")
     assert project["cover_classes"] is True
     assert project["class_groups"] == {"Strap-leaved": ["Rounded", "Strappy"]}
+    # A scale of the project's own: edges that break a rule are refused in words (the
+    # rules ui-config serves), good ones are saved and said, and the report uses them.
+    assert page.is_checked("#cover-scale-default")
+    page.fill("#cover-edges", "0, 10, 30, 70")
+    assert page.is_checked("#cover-scale-own")
+    page.click("#cover-settings-save")
+    page.wait_for_selector("#cover-settings-status.bad")
+    assert "The last edge must be 100 %, not 70" in page.inner_text("#cover-settings-status")
+    page.fill("#cover-edges", "0, 10, 10, 100")
+    page.click("#cover-settings-save")
+    assert "The edge 10 comes twice" in page.inner_text("#cover-settings-status")
+    page.fill("#cover-edges", "0, 10, 30, 70, 100")
+    page.click("#cover-settings-save")
+    page.wait_for_selector("#cover-settings-status.ok")
+    status = page.inner_text("#cover-settings-status")
+    own = "the project's own scale (0-10, 10-30, 30-70, 70-100 %)"
+    assert f"cover classes are now on {own}" in status, status
+    assert api(page, service, "GET", f"/projects/{pid}")["cover_class_bounds"] == [
+        0,
+        10,
+        30,
+        70,
+        100,
+    ]
     page.evaluate("window.scrollTo(0, 0)")
     page.screenshot(path=str(shots / "sites-surveys-1440.png"), full_page=True)
     require_axe()
@@ -180,6 +205,19 @@ def test_sites_and_surveys_screen(browser: Any, service: Service, shots: Path) -
         assert_fits(small)
         small.screenshot(path=str(shots / "sites-surveys-390.png"), full_page=True)
         assert not axe_violations(small)
+        assert small.input_value("#cover-edges") == "0, 10, 30, 70, 100"
+        small.goto(f"{service.url}/#/p/{pid}/cover")
+        small.wait_for_selector("#cover-scale-used")
+        small.locator("#cover-scale-used").scroll_into_view_if_needed()
+        assert_fits(small)
+        small.screenshot(path=str(shots / "cover-scale-390.png"))
+    page.goto(f"{service.url}/#/p/{pid}/cover")
+    page.wait_for_selector("#cover-scale-used")
+    assert own in page.inner_text("#cover-scale-used")
+    shown = page.locator("#cover-scale-used").locator("xpath=..").inner_text()
+    assert re.search(r"\[(0-10|10-30|30-70|70-100) %\]", shown), shown
+    page.locator("#cover-scale-used").scroll_into_view_if_needed()
+    page.screenshot(path=str(shots / "cover-scale-1440.png"))
     ctx.close()
 
 
