@@ -242,7 +242,8 @@ def test_a_scale_of_the_projects_own_names_every_class(api: Api, bay: dict[str, 
                              headers=owner)  # fmt: skip
     assert reset.json()["cover_class_bounds"] is None
     report = api.client.get(f"{url}/cover?levels=project", headers=owner).json()
-    assert report["cover_scale"].startswith("the Braun-Blanquet scale (0-5, 5-25, 25-50, 50-75, 75-100 %")
+    default = "the Braun-Blanquet scale (0-5, 5-25, 25-50, 50-75, 75-100 %"
+    assert report["cover_scale"].startswith(default)
     for bad, words in (
         ([5, 50, 100], "the first edge must be 0 %, not 5"),
         ([0, 50, 90], "the last edge must be 100 %, not 90"),
