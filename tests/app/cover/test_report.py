@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 
 import numpy as np
@@ -157,6 +158,20 @@ def test_one_image_and_no_site_or_survey() -> None:
     assert ferny.cover_class == "75-100"
     assert built.cover_classes == ["0-5", "5-25", "25-50", "50-75", "75-100"]
     assert [lv.survey for lv in built.levels if lv.level == "survey"] == ["March", "Sept", None]
+
+
+def test_figures_are_classed_on_the_projects_own_scale() -> None:
+    recs, _ = records(sites=1)
+    own = dataclasses.replace(PROJECT, cover_classes=True, cover_bounds=(0.0, 40.0, 90.0, 100.0))
+    built = report.build(own, report.prepare(own, recs), ["project"], cover_classes=True)
+    assert built.cover_classes == ["0-40", "40-90", "90-100"]
+    assert built.cover_scale == "the project's own scale (0-40, 40-90, 90-100 %)"
+    for figure in built.levels[0].raw.values():
+        assert figure is not None
+        expected = "0-40" if figure.mean <= 40 else "40-90" if figure.mean <= 90 else "90-100"
+        assert figure.cover_class == expected
+    plain = report.build(own, report.prepare(own, recs), ["project"])
+    assert plain.cover_classes is None and plain.cover_scale is None
 
 
 def test_survey_difference() -> None:
