@@ -12,7 +12,7 @@ import uuid
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -215,16 +215,22 @@ def create_job(
 
 
 def cancel_job(session: Session, job: Job) -> Job:
-    """Queued jobs are cancelled at once; running ones stop at their next batch."""
+    """Queued jobs are cancelled at once; running ones stop at their next batch.
+
+    The flag goes in first and the state is read again after it: a worker starting the
+    job at this moment either sees the flag and does not run it, or already runs it and
+    stops at its next check (writing "cancelled" over a start would leave it running)."""
     if job.state in FINISHED_STATES:
         raise JobStateError(f"job {job.id} is already {job.state}")
+    session.execute(
+        update(Job)
+        .where(Job.id == job.id, Job.state.not_in([s.value for s in FINISHED_STATES]))
+        .values(cancel_requested=True, message="cancelling", updated_at=utcnow())
+    )
+    session.commit()
+    session.refresh(job)
     if job.state == JobState.queued.value:
         finish_job(session, job, JobState.cancelled, message="cancelled before it started")
-        return job
-    job.cancel_requested = True
-    job.message = "cancelling"
-    job.updated_at = utcnow()
-    session.commit()
     return job
 
 

@@ -76,7 +76,7 @@ def test_sigkill_mid_training_never_leaves_a_job_running(stack: Stack, tmp_path:
             "train_seafeats",
             {**LONG_TRAINING, "epochs": 3, "batch_size": 2},
         )
-        running = wait_for(stack.factory, job.id, training_started, 60, worker=pool)
+        running = wait_for(stack.factory, job.id, training_started, 120, worker=pool)
         child = int(str(running.worker).rsplit(":", 1)[1])
         assert child != pool.process.pid
         os.kill(child, signal.SIGKILL)

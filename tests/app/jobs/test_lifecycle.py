@@ -304,3 +304,37 @@ def test_eta_follows_measured_step_times_not_the_set_up(
 
     assert runner.run_job(factory, job_id, work, SETTINGS) == "succeeded"
     assert errors and max(errors) < 0.30, errors
+
+
+def test_cancelling_a_job_a_worker_has_just_started_asks_it_to_stop(
+    factory: sessionmaker[Session],
+) -> None:
+    job_id = new_job(factory)
+    with factory() as caller:
+        seen = caller.get(Job, job_id)
+        assert seen is not None and seen.state == "queued"
+        caller.commit()
+        with factory() as worker:  # a worker takes the job after the caller read it
+            started = worker.get(Job, job_id)
+            assert started is not None
+            started.state = "running"
+            worker.commit()
+        jobs.cancel_job(caller, seen)
+        # Not written over as "cancelled" while it runs: it is asked to stop instead.
+        assert seen.state == "running" and seen.cancel_requested
+    with factory() as session:
+        row = session.get(Job, job_id)
+        assert row is not None and row.state == "running" and row.cancel_requested
+        assert row.message == "cancelling"
+
+
+def test_cancelling_a_queued_job_ends_it_at_once(factory: sessionmaker[Session]) -> None:
+    job_id = new_job(factory)
+    with factory() as session:
+        job = session.get(Job, job_id)
+        assert job is not None
+        jobs.cancel_job(session, job)
+    with factory() as session:
+        row = session.get(Job, job_id)
+        assert row is not None and row.state == "cancelled" and row.exclusive_key is None
+        assert row.message == "cancelled before it started"
