@@ -95,7 +95,8 @@ def _decide(
         or job.kind not in retraining.TRAIN_KINDS.values()
     ):
         return None
-    version = session.get(ModelVersion, (job.result or {}).get("model_version_id"))
+    version_id = (job.result or {}).get("model_version_id")
+    version = session.get(ModelVersion, version_id) if version_id is not None else None
     project = session.get(Project, job.project_id)
     if version is None or project is None:
         return None

@@ -127,9 +127,16 @@ def outcome_text(session: Session, job: Job) -> tuple[str, str]:
     new, old = ev.get("candidate") or {}, ev.get("active") or {}
     scored = isinstance(new.get("f1"), (int, float)) and isinstance(old.get("f1"), (int, float))
     images = _plural(int(ev.get("held_out_images") or 0), "held-out image")
+    if decision == "promoted" and scored:
+        scores = f"held-out F1 {_points(old['f1'])} -> {_points(new['f1'])}"
+        return decision, f"{yours.capitalize()}: {scores}; the new {title} now serves{redone}."
     if decision == "promoted":
-        scores = f"held-out F1 {_points(old['f1'])} -> {_points(new['f1'])}; " if scored else ""
-        return decision, f"{yours.capitalize()}: {scores}the new {title} now serves{redone}."
+        # Promoted on the corrections it learnt from: say it is not scored yet, and how.
+        check = ev.get("what_next") or ""
+        return decision, (
+            f"{yours.capitalize()}: the new {title} now serves{redone}. It is not scored "
+            "yet on photos it did not learn from" + (f": {check}" if check else "") + "."
+        )
     if decision == "kept" and scored:
         gain = 100 * (float(new["f1"]) - float(old["f1"]))
         how = (

@@ -53,10 +53,17 @@ export function retrainNotice(project) {
     box.setAttribute("role", bad ? "alert" : "status");
     box.dataset.job = String(outcome.job_id);
     box.dataset.decision = outcome.decision;
+    // On a phone the notice keeps to three lines above the work until asked for all.
+    const more = h("button", { class: "btn small ghost notice-more", type: "button", "aria-expanded": "false", "aria-controls": "retrain-notice-text", onclick: () => {
+      const open = box.classList.toggle("open");
+      more.setAttribute("aria-expanded", String(open));
+      more.textContent = open ? "Less" : "More";
+    } }, "More");
     clear(box).append(
-      h("p", {}, h("strong", {}, `${head}: `), outcome.text, " ",
+      h("p", { id: "retrain-notice-text" }, h("strong", {}, `${head}: `), outcome.text, " ",
         h("a", { href: `#/p/${project.id}/models` }, "Models"), " · ",
         h("a", { href: `#/p/${project.id}/jobs` }, "Jobs")),
+      more,
       h("button", { class: "btn small ghost", type: "button", id: "retrain-dismiss", "aria-label": "Dismiss this retraining notice", onclick: () => {
         dismiss(project.id, outcome.job_id);
         box.hidden = true;

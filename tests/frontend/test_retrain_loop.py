@@ -114,7 +114,15 @@ def test_review_save_retrain_outcome(
     shot(page, shots, "retrain-03-outcome-cover-1440")
     page.set_viewport_size({"width": 390, "height": 844})
     page.wait_for_timeout(200)
+    # At phone width the notice keeps to a few lines until More opens it whole.
+    folded = notice.bounding_box()
+    assert folded is not None and folded["height"] < 170, folded
     shot(page, shots, "retrain-04-outcome-cover-390")
+    page.click("#retrain-notice .notice-more")
+    opened = notice.bounding_box()
+    assert opened is not None and opened["height"] >= folded["height"], (opened, folded)
+    assert page.locator("#retrain-notice .notice-more").get_attribute("aria-expanded") == "true"
+    shot(page, shots, "retrain-04b-outcome-cover-390-open")
     # The Models screen keeps the history: the first model and the retrained one.
     page.goto(f"{service.url}/#/p/{pid}/models")
     page.locator("#next-training").wait_for()

@@ -260,3 +260,19 @@ def test_outcome_names_the_scores(api: Api, queue: FakeQueue) -> None:
         "Kept the current model: the new SeaFeats (your 20 corrections) scored 0.4 F1 "
         "points lower on 3 held-out images; review more of them."
     )
+
+
+def test_a_promotion_before_anything_is_scored_says_so(api: Api, queue: FakeQueue) -> None:
+    owner, pid, ids = setup(api)
+    job = first_retraining(api, owner, pid, ids, seafeats_only=True)
+    unscored = {
+        "decision": "promoted",
+        "reason": "not scored yet (no image marked for scoring is reviewed)",
+        "what_next": "review img_0005.png, the image marked for scoring",
+    }
+    _finished_with(api, pid, job.id, unscored)
+    assert status(api, owner, pid)["outcome"]["text"] == (
+        "Your 20 corrections: the new SeaFeats now serves; every photo's patch map is being "
+        "redone with it. It is not scored yet on photos it did not learn from: review "
+        "img_0005.png, the image marked for scoring."
+    )
