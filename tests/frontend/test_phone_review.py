@@ -302,7 +302,12 @@ def test_gallery_photos_start_near_the_top(
         sign_in(page, service)
         page.goto(f"{service.url}/#/p/{STATE['pid']}/gallery")
         page.wait_for_selector(".tile")
-        tile = box(page, ".tile")
+        # The gallery places its tiles itself (it is virtualised), so the first photo on
+        # screen is the topmost tile, not the first in the page's order.
+        tile = min(
+            (b for t in page.locator(".tile").all() if (b := t.bounding_box()) is not None),
+            key=lambda b: (b["y"], b["x"]),
+        )
         # The first photo is whole in the first screen (it started 1400 px down at phone width).
         assert tile["y"] + tile["height"] <= viewport["height"] * 0.8, tile
         shot(page, shots, f"gallery-{size}")
