@@ -131,11 +131,17 @@ def test_train_without_tagged_images_says_why_and_what_next(
 
 
 def chain_and_step(page: Any, service: Service, pid: int) -> tuple[dict[str, Any], Any]:
-    """The project's Train chain and its SeaFeats step's job (None before it exists)."""
-    items = api(page, service, "GET", f"/projects/{pid}/jobs", params={"limit": 20})["items"]
-    chain = next(j for j in items if j["kind"] == "train")
-    step = next((j for j in items if j["kind"] == "train_seafeats"), None)
-    return chain, step
+    """The project's Train chain (waited for: Start Train's request may still be on its
+    way) and its SeaFeats step's job (None before it exists)."""
+    deadline = time.monotonic() + 30
+    while True:
+        items = api(page, service, "GET", f"/projects/{pid}/jobs", params={"limit": 20})["items"]
+        chain = next((j for j in items if j["kind"] == "train"), None)
+        if chain is not None:
+            step = next((j for j in items if j["kind"] == "train_seafeats"), None)
+            return chain, step
+        assert time.monotonic() < deadline, "Start Train made no chain"
+        page.wait_for_timeout(250)
 
 
 def test_train_opens_once_then_shows_and_opens_its_running_chain(

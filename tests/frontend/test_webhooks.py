@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from playwright.sync_api import expect
 
 from tests.frontend.conftest import Console, running_service, sign_in
 from tests.frontend.server import EMAIL, PASSWORD, Service
@@ -124,7 +125,9 @@ def test_webhooks_in_project_settings(
     row.locator("button:has-text('Resume')").click()
     page.wait_for_selector("text=Webhook resumed")
     row = _hook_row(page, failing)
-    assert "Paused" not in row.text_content() and row.locator("text=Send test").count() == 1
+    # The list is drawn again after the toast: wait for the row to lose its pause.
+    expect(row).not_to_contain_text("Paused", timeout=10_000)
+    assert row.locator("text=Send test").count() == 1
 
     _hook_row(page, good).locator("button:has-text('Delete')").click()
     page.locator("dialog[open] button:has-text('Delete')").click()
