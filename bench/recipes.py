@@ -24,6 +24,7 @@ F1 does not depend on load, wall time does.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import statistics
@@ -39,14 +40,15 @@ from ml.device import cpu_has_fast_bf16, cpu_model
 from ml.evaluate import score_naive
 from ml.imageio import find_images
 from ml.metrics import Report, classification_report
-from ml.patches import load_whole_image
+from ml.models import PatchClassifier
+from ml.patches import load_whole_image, normalize
 from ml.synthetic import SyntheticSurvey, make_survey
 from ml.training.checkpoint import checkpoint_path_for
 from ml.training.seafeats import load_cell_grid, predict_cells, train_seafeats
 from ml.training.simclr import train_simclr
 
 CPU = torch.device("cpu")
-BENCHES = ("photographic", "procedural", "sparse")
+BENCHES = ("photographic", "procedural", "sparse", "hard")
 FOUR_CLASSES = ("Background", "Ferny", "Rounded", "Strappy")
 
 # What the service's Train SeaFeats job ran when this bench began (10 epochs at 64 px,
@@ -136,6 +138,10 @@ RECIPES: dict[str, Recipe] = {
         "EfficientNet-Lite0 ImageNet, one template rebuild per epoch",
         {**EFFNET, "refine_rounds": 1},
     ),
+    "effnet-imagenet-refined-strong": Recipe(
+        "the default (refined templates), strong colour/contrast/blur/scale augmentation",
+        {**EFFNET, "refine_rounds": 20, "augment": "strong"},
+    ),
     "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
     "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
     "simclr-crop32": Recipe(
@@ -186,6 +192,7 @@ class BenchData:
     patch_size: int
     test_images: torch.Tensor
     truth: torch.Tensor
+    cases: dict[str, torch.Tensor] = field(default_factory=dict)
 
 
 def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -> BenchData:
@@ -198,6 +205,14 @@ def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -
 
         def make(folder: Path, images: int, seed: int) -> SyntheticSurvey:
             return make_photographic_survey(folder, images=images, seed=seed, rows=rows, cols=cols)
+
+    elif name == "hard":
+        from bench.hard_survey import make_hard_survey
+
+        rows, cols, patch = 5, 8, 64
+
+        def make(folder: Path, images: int, seed: int) -> SyntheticSurvey:
+            return make_hard_survey(folder, images=images, seed=seed, rows=rows, cols=cols)
 
     elif name == "procedural":
         rows, cols, patch = 3, 4, 32
@@ -242,7 +257,64 @@ def build_bench(name: str, work: Path, *, train_images: int, test_images: int) -
     classes = list(test.classes)
     truth, _ = load_cell_grid(test.cells_csv, paths, test.root, classes, rows, cols)
     images = torch.stack([load_whole_image(p, rows, cols, patch) for p in paths])
-    return BenchData(name, surveys["train"], test, patch, images, truth)
+    cases = case_masks(test, paths, truth)
+    return BenchData(name, surveys["train"], test, patch, images, truth, cases)
+
+
+def case_masks(
+    survey: SyntheticSurvey, paths: list[Path], truth: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """Which test cells belong to each hard case, (N, rows, cols) masks; none for a
+    bench that does not record its cases (only ``bench.hard_survey`` does)."""
+    folder = survey.root.parent
+    if not (folder / "cell_cases.csv").is_file():
+        return {}
+    index = {p.relative_to(survey.root).as_posix(): i for i, p in enumerate(paths)}
+    purity = torch.ones(truth.shape)
+    minority = torch.zeros(truth.shape, dtype=torch.bool)
+    with (folder / "cell_cases.csv").open(encoding="utf-8") as handle:
+        for row in csv.DictReader(handle):
+            at = (index[row["image"]], int(row["row"]), int(row["col"]))
+            purity[at] = float(row["purity"])
+            minority[at] = row["minority"] == "1"
+    red_cast = torch.ones(len(paths))
+    open_water = torch.zeros(len(paths), dtype=torch.bool)
+    with (folder / "image_cases.csv").open(encoding="utf-8") as handle:
+        for row in csv.DictReader(handle):
+            red_cast[index[row["image"]]] = float(row["red_cast"])
+            open_water[index[row["image"]]] = row["open_water"] == "True"
+    rows = truth.shape[1]
+    row_of = torch.arange(rows).view(1, rows, 1).expand(truth.shape)
+    per_image = (-1, 1, 1)
+    return {
+        "pure cells (purity >= 0.9)": purity >= 0.9,
+        "mixed cells (purity < 0.9)": purity < 0.9,
+        "minority morphotype cells": minority,
+        "seagrass cells": truth > 0,
+        "near rows (bottom 2)": row_of >= rows - 2,
+        "far rows (top 2)": row_of < 2,
+        "strong cast (red x < 0.55)": (red_cast < 0.55).view(per_image).expand(truth.shape),
+        "mild cast (red x >= 0.75)": (red_cast >= 0.75).view(per_image).expand(truth.shape),
+        "photos with open water": open_water.view(per_image).expand(truth.shape),
+    }
+
+
+def case_scores(data: BenchData, predicted: torch.Tensor) -> dict[str, dict[str, float]]:
+    """Accuracy and class-weighted F1 over the cells of each hard case."""
+    out = {}
+    classes = list(data.test.classes)
+    for name, mask in data.cases.items():
+        keep = mask & (data.truth >= 0)
+        if not keep.any():
+            continue
+        truth, guess = data.truth[keep].numpy(), predicted[keep].numpy()
+        report = classification_report(truth, guess, classes)
+        out[name] = {
+            "accuracy": float((truth == guess).mean()),
+            "f1": report.f1,
+            "cells": int(keep.sum()),
+        }
+    return out
 
 
 def _existing_survey(
@@ -304,6 +376,8 @@ def run_recipe(
     predicted = predict_cells(bundle.model, data.test_images, data.train.rows, data.train.cols, CPU)
     timings["total_s"] = time.perf_counter() - started
     report = score(data, predicted)
+    flipped = predict_with_flips(bundle.model, data)
+    flipped_report = score(data, flipped)
     return {
         "bench": data.name,
         "recipe": name,
@@ -311,10 +385,33 @@ def run_recipe(
         "f1": report.f1,
         "binary_f1": report.presence_f1,
         "per_class_f1": {s.name: s.f1 for s in report.per_class},
+        "cases": case_scores(data, predicted),
+        # Test-time flips cost no training: every run is also scored with them.
+        "flips_f1": flipped_report.f1,
+        "flips_binary_f1": flipped_report.presence_f1,
+        "flips_cases": case_scores(data, flipped),
         "collapsed": bool(bundle.meta.provenance.get("collapsed")),
         **{k: round(v, 1) for k, v in timings.items()},
         **machine(),
     }
+
+
+@torch.no_grad()
+def predict_with_flips(
+    model: PatchClassifier, data: BenchData, batch_size: int = 8
+) -> torch.Tensor:
+    """Cells predicted from the mean probabilities of the photo as it is, mirrored left
+    to right and upside down (each mirrored grid turned back before averaging)."""
+    rows, cols = data.train.rows, data.train.cols
+    model.eval()
+    chunks = []
+    for start in range(0, data.test_images.shape[0], batch_size):
+        batch = normalize(data.test_images[start : start + batch_size])
+        probabilities = model.forward_grid(batch, rows, cols).float().softmax(-1)
+        across = model.forward_grid(batch.flip(-1), rows, cols).float().softmax(-1).flip(2)
+        upside = model.forward_grid(batch.flip(-2), rows, cols).float().softmax(-1).flip(1)
+        chunks.append((probabilities + across + upside).argmax(-1))
+    return torch.cat(chunks)
 
 
 def machine() -> dict[str, Any]:
@@ -329,12 +426,16 @@ def machine() -> dict[str, Any]:
 
 def naive_record(data: BenchData) -> dict[str, Any]:
     report = score_naive(data.test.root, data.test.cells_csv, list(data.test.classes)).report()
+    classes = list(data.test.classes)
+    tags = [classes.index(p.parent.name) for p in find_images(data.test.root)]
+    predicted = torch.tensor(tags).view(-1, 1, 1).expand(data.truth.shape)
     return {
         "bench": data.name,
         "recipe": "naive",
         "seed": 0,
         "f1": report.f1,
         "binary_f1": report.presence_f1,
+        "cases": case_scores(data, predicted),
         "total_s": 0.0,
         **machine(),
     }
@@ -372,6 +473,29 @@ def summary(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def case_summary(records: list[dict[str, Any]]) -> str:
+    """Mean accuracy over seeds on each hard case, per recipe (and with test-time flips)."""
+    latest = {(r["bench"], r["recipe"], r["seed"]): r for r in records if r.get("cases")}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for record in latest.values():
+        groups.setdefault((record["bench"], record["recipe"]), []).append(record)
+    lines = []
+    for (bench, recipe), runs in sorted(groups.items()):
+        variants = [("", "cases", "f1")]
+        if all("flips_cases" in r for r in runs):
+            variants.append((" + flips", "flips_cases", "flips_f1"))
+        for suffix, key, f1_key in variants:
+            f1 = statistics.mean(100 * r[f1_key] for r in runs)
+            lines.append(f"{bench} / {recipe}{suffix} ({len(runs)} seeds): F1 {f1:.1f}")
+            for case in runs[0][key]:
+                accuracy = [100 * r[key][case]["accuracy"] for r in runs]
+                cells = runs[0][key][case]["cells"]
+                lines.append(
+                    f"    {case:<30} accuracy {statistics.mean(accuracy):5.1f}  ({cells} cells)"
+                )
+    return "\n".join(lines)
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bench", choices=BENCHES, default="photographic")
@@ -396,7 +520,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<32} {recipe.about}")
         return 0
     if args.summary is not None:
-        print(summary([r for path in args.summary for r in read_results(path)]))
+        records = [r for path in args.summary for r in read_results(path)]
+        print(summary(records))
+        print(case_summary(records))
         return 0
     names = [n.strip() for n in args.recipes.split(",") if n.strip()]
     unknown = [n for n in names if n not in RECIPES]
