@@ -142,6 +142,10 @@ RECIPES: dict[str, Recipe] = {
         "the default (refined templates), strong colour/contrast/blur/scale augmentation",
         {**EFFNET, "refine_rounds": 20, "augment": "strong"},
     ),
+    "effnet-imagenet-refined-present": Recipe(
+        "the default (refined templates), an image's tag read as 'this class is present'",
+        {**EFFNET, "refine_rounds": 20, "tag_rule": "present"},
+    ),
     "effnet-random": Recipe("EfficientNet-Lite0, random init", {"backbone": "efficientnet_lite0"}),
     "simclr": Recipe("SimCLR pretext 10 epochs, then SeaFeats from it", simclr={"epochs": 10}),
     "simclr-crop32": Recipe(

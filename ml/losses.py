@@ -59,6 +59,7 @@ def template_pseudo_labels(
     image_labels: torch.Tensor,
     templates: torch.Tensor,
     threshold: float | None = None,
+    tag_rule: str = "every",
 ) -> torch.Tensor:
     """SeaFeats pseudo-labels for cells (N, D) of images labelled ``image_labels`` (N,).
 
@@ -66,16 +67,25 @@ def template_pseudo_labels(
     background template than to c's template, or (when ``threshold`` is set, as in the
     reference code) when its similarity to background exceeds ``threshold``; otherwise
     it is c. Cells of background images are background.
+
+    ``tag_rule`` "present" reads an image's label as "c is present" rather than "every
+    seagrass cell is c": a cell of a seagrass image takes whichever seagrass class's
+    template it is most similar to (a second morphotype inside the meadow).
     """
     features = F.normalize(features.float(), dim=1)
     templates = F.normalize(templates.float(), dim=1)
     similarity = features @ templates.T  # (N, C) cosines
     to_background = similarity[:, BACKGROUND]
-    to_own = similarity.gather(1, image_labels.long().clamp(min=0)[:, None]).squeeze(1)
+    own = image_labels.long().clamp(min=0)
+    if tag_rule == "present":
+        seagrass = similarity.clone()
+        seagrass[:, BACKGROUND] = float("-inf")
+        own = seagrass.argmax(dim=1)
+    to_own = similarity.gather(1, own[:, None]).squeeze(1)
     is_background = to_background > to_own
     if threshold is not None:
         is_background |= to_background > threshold
-    labels = torch.where(is_background, torch.zeros_like(image_labels), image_labels)
+    labels = torch.where(is_background, torch.zeros_like(image_labels), own)
     return labels.where(image_labels != BACKGROUND, torch.zeros_like(image_labels)).long()
 
 
@@ -87,6 +97,7 @@ def refine_pseudo_labels(
     rounds: int,
     threshold: float | None = None,
     fixed: torch.Tensor | None = None,
+    tag_rule: str = "every",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (N,) from ``templates`` (C, D), then sharpened: each template is
     rebuilt from the cells that carry its label and the cells relabelled, until no
@@ -104,7 +115,7 @@ def refine_pseudo_labels(
         fixed = torch.full_like(image_labels, -1)
 
     def assign(current: torch.Tensor) -> torch.Tensor:
-        labels = template_pseudo_labels(features, image_labels, current, threshold)
+        labels = template_pseudo_labels(features, image_labels, current, threshold, tag_rule)
         return torch.where(fixed >= 0, fixed, labels)
 
     labels = assign(templates)

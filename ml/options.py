@@ -45,6 +45,10 @@ SEAFEATS_LABEL_FEATURES = "patch"
 # cells of each image-level class; see ml.losses.refine_pseudo_labels; it stops early
 # once no cell changes). docs/benchmarks.md says where it helped and where it lost.
 SEAFEATS_REFINE_ROUNDS = 20
+# What an image's tag says about its seagrass cells: "every" one is the tag's class, or
+# the tag's class is "present" and a cell may match another seagrass class better.
+TAG_RULES: tuple[str, ...] = ("every", "present")
+SEAFEATS_TAG_RULE = "every"
 # How SeaFeats encodes cells for its templates: each cell alone, or pooled from the
 # whole-image pass (the paper's way).
 LABEL_FEATURES: tuple[str, ...] = ("whole", "patch")

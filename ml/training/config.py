@@ -31,6 +31,8 @@ from ml.options import (
     SEAFEATS_LR,
     SEAFEATS_PATCH_SIZE,
     SEAFEATS_REFINE_ROUNDS,
+    SEAFEATS_TAG_RULE,
+    TAG_RULES,
 )
 
 
@@ -122,6 +124,8 @@ class SeaFeatsConfig(ClassifierConfig):
     from its own training-mode features. ``review_prior`` lets reviewed cells sharpen the
     templates too. ``refine_rounds`` (0: the paper's image-level templates) rebuilds the
     templates from the cells each label claims, at most that many times per epoch.
+    ``tag_rule`` "every" makes every seagrass cell of an image its tag's class; "present"
+    lets a cell take another seagrass class whose template it matches better.
     """
 
     init: str | Path = SEAFEATS_INIT
@@ -135,6 +139,7 @@ class SeaFeatsConfig(ClassifierConfig):
     online_labels: bool = False
     review_prior: float | None = None
     refine_rounds: int = SEAFEATS_REFINE_ROUNDS
+    tag_rule: str = SEAFEATS_TAG_RULE
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -146,6 +151,10 @@ class SeaFeatsConfig(ClassifierConfig):
             raise ConfigError(f"threshold is a cosine similarity in [-1, 1], got {self.threshold}")
         if self.label_features not in LABEL_FEATURES:
             raise ConfigError(f"label_features must be whole or patch, got {self.label_features!r}")
+        if self.tag_rule not in TAG_RULES:
+            raise ConfigError(
+                f"tag_rule must be one of {', '.join(TAG_RULES)}, got {self.tag_rule!r}"
+            )
         if self.label_features == "patch" and self.patch_size is None:
             raise ConfigError('label_features "patch" needs a fixed patch_size')
 

@@ -292,6 +292,7 @@ class SeaFeatsEpochs:
             config.threshold,
             review_prior=config.review_prior,
             refine_rounds=config.refine_rounds,
+            tag_rule=config.tag_rule,
         )
         stats = pseudo_label_stats(pseudo, data.labels, data.reviewed, self.classes)
         if self.pseudo_label_hook is not None:
@@ -350,6 +351,7 @@ class SeaFeatsEpochs:
                 num_classes,
                 config.threshold,
                 templates=templates,
+                tag_rule=config.tag_rule,
             )
         else:
             targets = grid

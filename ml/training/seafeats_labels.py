@@ -78,6 +78,7 @@ def pseudo_label_cells(
     templates: torch.Tensor | None = None,
     review_prior: float | None = None,
     refine_rounds: int = 0,
+    tag_rule: str = "every",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Pseudo-labels (N, rows, cols) and templates (C, D) for cell features (N, r, c, D).
 
@@ -105,6 +106,7 @@ def pseudo_label_cells(
         rounds=refine_rounds,
         threshold=threshold,
         fixed=reviewed.reshape(-1),
+        tag_rule=tag_rule,
     )
     return labels.view(n, rows, cols), templates
 

@@ -206,3 +206,17 @@ def test_pseudo_label_cells_refines_when_asked() -> None:
     assert plain[1, 0].tolist() == [0, 0, 1, 1, 1, 1, 1]
     assert refined[1, 0].tolist() == [0, 0, 0, 0, 1, 1, 1]
     assert refined[0, 0].tolist() == [0] * 7
+
+
+def test_present_rule_lets_a_cell_take_a_second_seagrass_class() -> None:
+    templates = torch.eye(3)  # background, class 1, class 2
+    # Three cells of an image tagged 1: one like 1, one like 2, one like the seabed.
+    features = torch.tensor([[0.1, 1.0, 0.0], [0.1, 0.2, 1.0], [1.0, 0.1, 0.2]])
+    tags = torch.ones(3, dtype=torch.long)
+    every = template_pseudo_labels(features, tags, templates)
+    present = template_pseudo_labels(features, tags, templates, tag_rule="present")
+    assert every.tolist() == [1, 1, 0]
+    assert present.tolist() == [1, 2, 0]
+    # Background photos stay background under either rule.
+    zero = torch.zeros(3, dtype=torch.long)
+    assert template_pseudo_labels(features, zero, templates, tag_rule="present").tolist() == [0] * 3
