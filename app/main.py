@@ -25,6 +25,7 @@ from app.imagebudget import MB, ImageMemoryBudget
 from app.jobs.events import JobEventHub
 from app.jobs.reaper import install_reaper
 from app.memory import map_images_from_the_system
+from app.opencounts import open_counts
 from app.ratelimit import RateLimiter
 from app.storage import get_storage
 
@@ -97,7 +98,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         wait_s=settings.image_memory_wait_s,
     )
     app.state.job_events = JobEventHub(
-        app.state.sessionmaker, per_user_limit=settings.event_streams_per_user
+        app.state.sessionmaker,
+        per_user_limit=settings.event_streams_per_user,
+        counts=open_counts(settings, "event-streams"),
     )
     install_error_handlers(app)
     document_problems(app)

@@ -2,8 +2,8 @@
 
 A request body streams in for as long as the client takes, so nothing scarce is held
 while it does: the route checks access, gives its database connection back, takes one
-of the few upload slots (per user and for the whole process) and reads the body at a
-pace it enforces, cutting off one that all but stops.
+of the few upload slots (per user in the installation, and in this process) and reads
+the body at a pace it enforces, cutting off one that all but stops.
 
 The body is parsed on the event loop as it arrives: parsing holds the GIL wherever it
 runs, and a worker thread between the socket and the parser only adds a hop per piece.
@@ -32,7 +32,7 @@ from app.errors import ProblemError
 from app.images.schemas import UploadResult
 from app.images.upload import UploadLimits, UploadProcessor
 from app.multipart import BodyRefused
-from app.opencounts import OpenCounts
+from app.opencounts import CapReached, Counts, OpenCounts, open_counts
 from app.projects.models import Project
 from app.storage import Storage
 
@@ -50,13 +50,13 @@ class BodyStalled(BodyRefused):
 
 
 class UploadSlots:
-    """Uploads streaming in at once, at most ``per_user`` per user and ``total`` in all.
-    Used from the event loop only, so plain counters need no lock."""
+    """Uploads streaming in at once, at most ``per_user`` per user (counted by
+    ``counts``: for the installation where it has Redis) and ``total`` in this process."""
 
-    def __init__(self, per_user: int, total: int) -> None:
+    def __init__(self, per_user: int, total: int, counts: Counts | None = None) -> None:
         self.per_user = per_user
         self.total = total
-        self._open = OpenCounts()
+        self._open = counts if counts is not None else OpenCounts()
 
     @property
     def in_flight(self) -> int:
@@ -67,21 +67,23 @@ class UploadSlots:
         to call twice); a ProblemError (429 for the user's cap, 503 for the server's)
         with Retry-After when none is free."""
         retry = {"Retry-After": str(UPLOAD_RETRY_AFTER_S), "Connection": "close"}
-        if self._open.of(user_id) >= self.per_user:
+        try:
+            return self._open.hold(user_id, self.per_user, self.total)
+        except CapReached as exc:
+            full = exc.which
+        if full == "key":
             raise ProblemError(
                 429,
                 f"you already have {self.per_user} uploads or imports in progress; "
                 "wait for one to finish, then send this one again",
                 headers=retry,
             )
-        if self._open.total >= self.total:
-            raise ProblemError(
-                503,
-                f"the server is receiving its maximum of {self.total} uploads at once; "
-                f"retry in {UPLOAD_RETRY_AFTER_S} s",
-                headers=retry,
-            )
-        return self._open.hold(user_id)
+        raise ProblemError(
+            503,
+            f"the server is receiving its maximum of {self.total} uploads at once; "
+            f"retry in {UPLOAD_RETRY_AFTER_S} s",
+            headers=retry,
+        )
 
 
 def upload_slots(app: FastAPI) -> UploadSlots:
@@ -89,7 +91,11 @@ def upload_slots(app: FastAPI) -> UploadSlots:
     slots: UploadSlots | None = getattr(app.state, "upload_slots", None)
     if slots is None:
         settings: Settings = app.state.settings
-        slots = UploadSlots(settings.uploads_per_user, settings.uploads_max_concurrent)
+        slots = UploadSlots(
+            settings.uploads_per_user,
+            settings.uploads_max_concurrent,
+            open_counts(settings, "uploads"),
+        )
         app.state.upload_slots = slots
     return slots
 

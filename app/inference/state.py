@@ -12,6 +12,7 @@ from app.auth.models import User
 from app.config import Settings
 from app.imagebudget import lower_thread_priority
 from app.inference.limits import ConcurrencyLimiter
+from app.opencounts import open_counts
 from app.ratelimit import RateLimiter
 from app.serving.predictors import PredictorCache, PredictorConfig
 
@@ -55,7 +56,9 @@ def create_state(app: FastAPI) -> InferenceState:
             what="predictions per user",
         ),
         concurrency=ConcurrencyLimiter(
-            settings.predict_max_concurrent_per_token, settings.predict_max_concurrent
+            settings.predict_max_concurrent_per_token,
+            settings.predict_max_concurrent,
+            open_counts(settings, "predictions"),
         ),
         # Predictions run at the decode threads' lower priority: a second of inference
         # then delays a quick request (a listing, a cell save) by little on a busy CPU.

@@ -124,7 +124,7 @@ async def predict(
     key = caller_key(user)
     try:
         state.rate.take(key)
-        state.concurrency.acquire(key)
+        release = state.concurrency.acquire(key)
     except Refused as exc:
         return _too_many(request, exc)
     try:
@@ -157,7 +157,7 @@ async def predict(
     except ClientDisconnect:
         raise ProblemError(400, "client disconnected during upload") from None
     finally:
-        state.concurrency.release(key)
+        release()
     if png and outcome.overlay_png is not None:
         return Response(
             outcome.overlay_png,

@@ -23,7 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.jobs import service
 from app.jobs.schemas import JobOut
-from app.opencounts import OpenCounts
+from app.opencounts import CapReached, Counts, OpenCounts
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +66,8 @@ def sse_event(job: dict[str, Any], text: str) -> bytes:
 
 
 class JobEventHub:
-    """Per-project job feeds shared by all event streams of one app instance."""
+    """Per-project job feeds shared by all event streams of one app instance; the
+    per-user cap is counted by ``counts`` (app.opencounts.open_counts)."""
 
     def __init__(
         self,
@@ -74,12 +75,13 @@ class JobEventHub:
         *,
         per_user_limit: int,
         poll_s: float = 1.0,
+        counts: Counts | None = None,
     ) -> None:
         self.sessionmaker = sessionmaker
         self.per_user_limit = per_user_limit
         self.poll_s = poll_s
         self._feeds: dict[int, _Feed] = {}
-        self._open = OpenCounts()
+        self._open = counts if counts is not None else OpenCounts()
 
     def open_streams(self, user_id: int) -> int:
         return self._open.of(user_id)
@@ -88,9 +90,10 @@ class JobEventHub:
         """Count one more open stream of ``user_id`` and return the function that ends
         it (safe to call twice); raise TooManyStreams when the user already has the
         most allowed."""
-        if self._open.of(user_id) >= self.per_user_limit:
-            raise TooManyStreams(self.per_user_limit)
-        return self._open.hold(user_id)
+        try:
+            return self._open.hold(user_id, self.per_user_limit)
+        except CapReached:
+            raise TooManyStreams(self.per_user_limit) from None
 
     @contextlib.asynccontextmanager
     async def subscribe(self, project_id: int) -> AsyncIterator[asyncio.Queue[bytes | None]]:

@@ -22,8 +22,10 @@ from fastapi import FastAPI
 from PIL import Image as PILImage
 
 from app.config import Settings
+from app.errors import ProblemError
 from app.main import create_app
-from app.streaming import upload_slots
+from app.opencounts import RedisCounts, redis_client
+from app.streaming import UploadSlots, upload_slots
 from tests.app.conftest import new_user
 from tests.app.helpers import BOUNDARY, jpeg_bytes, multipart
 from tests.app.live import live_server
@@ -337,3 +339,28 @@ def test_the_default_caps_leave_room_for_the_web_uis_own_uploads() -> None:
     defaults = Settings()
     assert defaults.uploads_per_user >= 2 * in_flight
     assert defaults.uploads_max_concurrent >= 4 * defaults.uploads_per_user
+
+
+@pytest.mark.redis
+def test_two_processes_share_each_users_upload_cap(redis_url: str) -> None:
+    """Slots of two API processes (two counters on one Redis): one user's cap holds for
+    both and answers 429 as before; the total stays each process's own (503)."""
+    cap = f"uploads-test-{time.monotonic_ns()}"
+    one, two = (UploadSlots(2, 3, RedisCounts(redis_client(redis_url), cap)) for _ in range(2))
+    held = [one.reserve(1), two.reserve(1)]
+    try:
+        with pytest.raises(ProblemError) as refused:
+            one.reserve(1)
+        assert refused.value.status == 429
+        assert "you already have 2 uploads or imports in progress" in refused.value.detail
+        held += [one.reserve(2), one.reserve(3)]
+        with pytest.raises(ProblemError) as refused:
+            one.reserve(4)  # this process receives its 3
+        assert refused.value.status == 503
+        held.append(two.reserve(4))  # the other process has room
+        held[0]()
+        held.append(two.reserve(1))
+        assert (one.in_flight, two.in_flight) == (2, 3)
+    finally:
+        for release in held:
+            release()

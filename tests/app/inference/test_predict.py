@@ -224,7 +224,7 @@ def test_concurrency_caps_answer_429(api: Api, bundle_files: dict[str, bytes]) -
         assert user is not None
         key = caller_key(user)
     limiter = env.state.concurrency
-    limiter.acquire(key)  # one request of this user in flight
+    release = limiter.acquire(key)  # one request of this user in flight
     response = post(env, image, project_id=env.project_id)
     assert "per user" in assert_problem(response, 429)["detail"]
     assert response.headers["retry-after"] == "1"
@@ -232,12 +232,12 @@ def test_concurrency_caps_answer_429(api: Api, bundle_files: dict[str, bytes]) -
     second = second_token(api, "owner@example.org")
     response = post(env, image, headers=second, project_id=env.project_id)
     assert "per user" in assert_problem(response, 429)["detail"]
-    limiter.release(key)
-    limiter.acquire("user:other-1")
+    release()
+    release_other = limiter.acquire("user:other-1")
     limiter.acquire("user:other-2")  # the server-wide cap is reached
     response = post(env, image, project_id=env.project_id)
     assert "maximum" in assert_problem(response, 429)["detail"]
-    limiter.release("user:other-1")
+    release_other()
     assert post(env, image, project_id=env.project_id).status_code == 200
     assert limiter.in_flight == 1  # the finished request gave its slot back
 
