@@ -26,8 +26,6 @@ import datetime as dt
 import io
 import os
 import re
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,55 +37,19 @@ import numpy as np
 import torch
 from PIL import Image
 
-from bench.serve import wait_until_serving
+from bench.live_service import (
+    database_url,
+    free_port,
+    installation_env,
+    seed_user,
+    start_serve,
+    stop_serve,
+    tag_by_folder,
+    upload_photos,
+)
 from ml.device import cpu_has_fast_bf16, cpu_model
 from ml.labels import read_cell_labels
 from ml.metrics import classification_report
-
-UPLOAD_BATCH = 16
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def seed_user(database_url: str) -> str:
-    """Migrate the new database and create one user; return an API token for it."""
-    from app import migrate
-    from app.auth import service as auth_service
-    from app.db import create_db_engine, make_sessionmaker
-    from app.models import load_all_models
-
-    migrate.upgrade(database_url)
-    load_all_models()
-    factory = make_sessionmaker(create_db_engine(database_url))
-    with factory() as session:
-        user = auth_service.create_user(
-            session, "bench@example.org", "bench-password", may_create_projects=True
-        )
-        session.flush()
-        _, token = auth_service.create_api_token(session, user, "first-map")
-        session.commit()
-    return token
-
-
-def start_serve(env: dict[str, str], port: int, log: Path) -> subprocess.Popen[bytes]:
-    process = subprocess.Popen(
-        [
-            str(Path(sys.executable).with_name("seagrass")),
-            "serve",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-        ],
-        env=env,
-        stdout=log.open("wb"),
-        stderr=subprocess.STDOUT,
-    )
-    return wait_until_serving(process, port, log)
 
 
 def photo_bytes(path: Path, native: bool) -> tuple[str, bytes]:
@@ -162,20 +124,16 @@ def run(args: argparse.Namespace, work: Path) -> None:
     survey = make_photographic_survey(work / "survey", images=args.images, seed=args.seed)
     data_dir = work / "installation"
     data_dir.mkdir()
-    database_url = f"sqlite:///{data_dir / 'seagrass.db'}"
-    token = seed_user(database_url)
-    env = {
-        **os.environ,
-        "SEAGRASS_DATA_DIR": str(data_dir),
-        "SEAGRASS_DATABASE_URL": database_url,
-        "SEAGRASS_LOG_LEVEL": "WARNING",
-    }
+    token = seed_user(database_url(data_dir), "first-map")
+    env = installation_env(data_dir)
     port = free_port()
     booted = time.perf_counter()
     server = start_serve(env, port, work / "serve.log")
     print(f"seagrass serve up in {time.perf_counter() - booted:.1f} s (not counted)", flush=True)
     photos = sorted(survey.root.rglob("*.png"))
-    payloads = [(p, *photo_bytes(p, args.native)) for p in photos]
+    payloads = [
+        (p.relative_to(survey.root).as_posix(), *photo_bytes(p, args.native)) for p in photos
+    ]
     api = f"http://127.0.0.1:{port}/api/v1"
     try:
         with httpx.Client(headers={"Authorization": f"Bearer {token}"}, timeout=120) as client:
@@ -183,22 +141,9 @@ def run(args: argparse.Namespace, work: Path) -> None:
             project = client.post(f"{api}/projects", json={"name": "first map"}).raise_for_status()
             pid = project.json()["id"]
             classes = [c["name"] for c in project.json()["classes"]]
-            image_ids: dict[str, int] = {}
-            for start in range(0, len(payloads), UPLOAD_BATCH):
-                batch = payloads[start : start + UPLOAD_BATCH]
-                files = [("files", (name, data)) for _, name, data in batch]
-                outcome = client.post(f"{api}/projects/{pid}/images", files=files)
-                for (path, _, _), stored in zip(
-                    batch, outcome.raise_for_status().json()["files"], strict=True
-                ):
-                    if stored["status"] != "stored":
-                        raise SystemExit(f"upload of {path.name}: {stored}")
-                    image_ids[path.relative_to(survey.root).as_posix()] = stored["image_id"]
+            image_ids = upload_photos(client, f"{api}/projects/{pid}", payloads)
             stages.mark(f"upload {len(payloads)} images")
-            items = [{"image_id": i, "label": key.split("/")[0]} for key, i in image_ids.items()]
-            client.post(
-                f"{api}/projects/{pid}/image-labels", json={"items": items}
-            ).raise_for_status()
+            tag_by_folder(client, f"{api}/projects/{pid}", image_ids)
             stages.mark("tag every image")
             job = client.post(f"{api}/projects/{pid}/jobs", json={"kind": "train_seafeats"})
             train = wait_job(
@@ -227,11 +172,7 @@ def run(args: argparse.Namespace, work: Path) -> None:
             version = client.get(f"{api}/projects/{pid}/models/{version_id}").raise_for_status()
             held_out = training_share(train, version.json())
     finally:
-        server.terminate()
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_serve(server)
     print_stages(stages)
     print(
         f"\nTIME TO FIRST MAP: {total / 60:.1f} min for {len(payloads)} images "

@@ -53,7 +53,6 @@ import multiprocessing
 import os
 import random
 import signal
-import socket
 import statistics
 import struct
 import subprocess
@@ -72,7 +71,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from bench.serve import prepare, wait_until_serving  # noqa: E402
+from bench.serve import free_port, prepare, wait_until_serving  # noqa: E402
 from ml.device import cpu_model  # noqa: E402
 from tests.support.production import (  # noqa: E402
     PostgresCluster,
@@ -140,12 +139,6 @@ class JpegPool:
 
 
 # ------------------------------------------------------------------ server
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def _env(root: Path, port: int) -> dict[str, str]:
@@ -834,7 +827,7 @@ def main() -> int:
     viewers = args.viewers or args.streams // STREAMS_PER_VIEWER + 1
     with tempfile.TemporaryDirectory(prefix="seagrass-soak-") as tmp:
         root = Path(tmp)
-        port = _free_port()
+        port = free_port()
         env = _env(root, port)
         if args.production:
             return _soak_production(args, root, env, port, viewers)
