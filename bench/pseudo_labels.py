@@ -6,8 +6,10 @@ photographic and procedural ones) with an initial encoder (by default the packag
 ImageNet EfficientNet-Lite0 the service starts from), applies each template rule, and
 scores the pseudo-labels against the true cells: class-weighted F1, binary F1
 (seagrass vs background), and the share of true seagrass cells called background
-(``sg->bg``), the error that makes a map under-call cover. Seconds per bench, so a rule
-can be screened here before it is trained with ``bench.recipes``.
+(``sg->bg``), the error that makes a map under-call cover, and the share of true
+background cells called seagrass (``bg->sg``), the error that makes it over-call.
+Seconds per bench, so a rule can be screened here before it is trained with
+``bench.recipes``.
 
     .venv/bin/python -m bench.pseudo_labels
     .venv/bin/python -m bench.pseudo_labels --bench procedural --rules paper,refined
@@ -37,12 +39,16 @@ CPU = torch.device("cpu")
 class Rule:
     about: str
     rounds: int = 0
+    tag_rule: str = "every"
 
 
 RULES: dict[str, Rule] = {
     "paper": Rule("the paper's image-level templates"),
     "refined": Rule("templates rebuilt from the cells each label claims (20 rounds)", 20),
     "refined-1": Rule("one rebuild of the templates", 1),
+    "refined-present": Rule(
+        "refined, an image's tag read as 'this class is present'", 20, "present"
+    ),
 }
 
 
@@ -79,12 +85,15 @@ def score_rules(
             len(classes),
             None,
             refine_rounds=rule.rounds,
+            tag_rule=rule.tag_rule,
         )
         report = classification_report(truth[mask].numpy(), labels[mask].numpy(), classes)
         missed = float((labels[seagrass] == 0).float().mean())
+        invented = float((labels[mask & (truth == 0)] > 0).float().mean())
         lines.append(
             f"{bench:<13} {name:<18} F1 {100 * report.f1:5.1f}  binary "
-            f"{100 * report.presence_f1:5.1f}  sg->bg {100 * missed:5.1f} %"
+            f"{100 * report.presence_f1:5.1f}  sg->bg {100 * missed:5.1f} %  "
+            f"bg->sg {100 * invented:5.1f} %"
         )
     return lines
 
