@@ -119,7 +119,8 @@ def calibrate(
     probs: np.ndarray, labels: np.ndarray, groups: np.ndarray, folds: int = FOLDS
 ) -> Calibration | None:
     """Fit a temperature to reviewed cells (``groups``: each cell's image), with its
-    cross-fitted error; None when there are too few cells or images to trust one."""
+    cross-fitted error; None when there are too few cells or images to trust one. A
+    temperature whose cross-fitted error is no better than none is dropped (1.0)."""
     probs, labels = _checked(probs, labels)
     groups = np.asarray(groups)
     if groups.shape != labels.shape:
@@ -136,12 +137,18 @@ def calibrate(
         test = fold == k
         fitted = fit_temperature(probs[~test], labels[~test])
         held[test] = apply_temperature(probs[test], fitted)
+    before = expected_calibration_error(probs, labels)
+    cross_fitted = expected_calibration_error(held, labels)
+    if cross_fitted >= before:
+        # On photos the fit did not see, the temperature made confidence worse (too few
+        # or too unlike photos to fit one): keep the model's own probabilities.
+        temperature, cross_fitted = 1.0, before
     return Calibration(
         temperature=temperature,
         cells=int(labels.size),
         images=int(images.size),
-        ece_before=expected_calibration_error(probs, labels),
-        ece=expected_calibration_error(held, labels),
+        ece_before=before,
+        ece=cross_fitted,
     )
 
 

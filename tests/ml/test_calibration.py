@@ -89,3 +89,16 @@ def test_bad_inputs_are_refused_with_the_reason(
 def test_a_temperature_must_be_positive() -> None:
     with pytest.raises(ValueError, match="positive"):
         apply_temperature(np.ones((1, 2)) / 2, 0.0)
+
+
+def test_a_temperature_that_fails_on_unseen_photos_is_dropped() -> None:
+    # One photo's model is four times too unsure, the other's four times too sure: a
+    # temperature fitted on either makes the other worse, so none is applied.
+    unsure, unsure_labels = _cells(200, 0.25, seed=6)
+    sure, sure_labels = _cells(200, 4.0, seed=7)
+    stated = np.concatenate([unsure, sure])
+    labels = np.concatenate([unsure_labels, sure_labels])
+    result = calibrate(stated, labels, np.repeat([0, 1], 200))
+    assert result is not None
+    assert result.temperature == 1.0
+    assert result.ece == result.ece_before
