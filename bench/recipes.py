@@ -404,17 +404,18 @@ def run_recipe(
 def predict_with_flips(
     model: PatchClassifier, data: BenchData, batch_size: int = 8
 ) -> torch.Tensor:
-    """Cells predicted from the mean probabilities of the photo as it is, mirrored left
-    to right and upside down (each mirrored grid turned back before averaging)."""
+    """Cells predicted from the mean logits of the photo as it is, mirrored left to
+    right and upside down (each mirrored grid turned back first), as ``ml.Predictor``
+    does with ``flips``."""
     rows, cols = data.train.rows, data.train.cols
     model.eval()
     chunks = []
     for start in range(0, data.test_images.shape[0], batch_size):
         batch = normalize(data.test_images[start : start + batch_size])
-        probabilities = model.forward_grid(batch, rows, cols).float().softmax(-1)
-        across = model.forward_grid(batch.flip(-1), rows, cols).float().softmax(-1).flip(2)
-        upside = model.forward_grid(batch.flip(-2), rows, cols).float().softmax(-1).flip(1)
-        chunks.append((probabilities + across + upside).argmax(-1))
+        plain = model.forward_grid(batch, rows, cols).float()
+        across = model.forward_grid(batch.flip(-1), rows, cols).float().flip(2)
+        upside = model.forward_grid(batch.flip(-2), rows, cols).float().flip(1)
+        chunks.append((plain + across + upside).argmax(-1))
     return torch.cat(chunks)
 
 

@@ -6,6 +6,10 @@ and ``ml.predictor`` means ``seagrass --help`` does not have to import torch.
 """
 
 INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")
+# Whether prediction averages each model's logits over the photo as it is, mirrored
+# left to right and upside down (test-time flips: three passes instead of one), chosen
+# with bench/recipes.py on the hard survey (docs/benchmarks.md).
+PREDICT_FLIPS = True
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
 # Training augmentation, one spelling for every trainer: none, random flips, or the
 # strong colour/contrast/blur/scale/flip set (the default when fine-tuning a bundle).

@@ -50,7 +50,7 @@ from ml.image_prediction import ImagePrediction
 from ml.imageio import DEFAULT_MAX_PIXELS, ImageSource, LoadedImage, load_image
 from ml.inference_plan import PlanCache, Variant, candidate_variants, measure_variants, plan_key
 from ml.novelty import image_novelty
-from ml.options import PRECISIONS
+from ml.options import PRECISIONS, PREDICT_FLIPS
 
 Precision = Literal["auto", "fp32", "bf16"]
 MIN_PATCH_SIZE = 32
@@ -283,8 +283,11 @@ class Predictor:
         max_batch: int = DEFAULT_MAX_BATCH,
         max_pixels: int = DEFAULT_MAX_PIXELS,
         plan_cache: PlanCache | str | Path | None = None,
+        flips: bool = PREDICT_FLIPS,
     ) -> None:
-        """``patch_size``: ``...`` uses each bundle's own, None means native resolution."""
+        """``patch_size``: ``...`` uses each bundle's own, None means native resolution.
+        ``flips`` averages each model's logits over the photo as it is, mirrored left to
+        right and upside down (three passes instead of one)."""
         if not bundles:
             raise BundleError("prediction needs at least one model bundle")
         classes = bundles[0].meta.classes
@@ -318,6 +321,7 @@ class Predictor:
         self.candidates = candidate_variants(precision, self.device)
         self.plan_cache = plan_cache if isinstance(plan_cache, PlanCache) else PlanCache(plan_cache)
         self.compile = compile
+        self.flips = flips
         self.max_batch = max_batch
         self.max_pixels = max_pixels
         self._plan_lock = threading.Lock()
@@ -386,20 +390,48 @@ class Predictor:
         embeddings: dict[str, np.ndarray] = {}
         with torch.inference_mode():
             for runner in self._runners:
-                if runner.path == "whole":
-                    size = (
-                        None
-                        if runner.patch_size is None
-                        else (self.cols * runner.patch_size, self.rows * runner.patch_size)
-                    )
-                    pixels = whole_image_pixels(loaded.image, size)
-                    out = self._run(runner, pixels_to_tensor(pixels, self.device))
-                else:
-                    crops = patch_pixels(loaded.image, cells, full_size, runner.patch_size)
-                    out = self._run_batched(runner, crops)
-                logits[runner.name] = runner.head(out).float().cpu()
+                views = self._views(runner, loaded, cells, full_size)
+                out = views[0]
+                logits[runner.name] = (
+                    torch.stack([runner.head(v).float() for v in views]).mean(0).cpu()
+                )
+                # Novelty compares with training photos' features, taken unmirrored.
                 embeddings[runner.name] = out.mean(dim=0).double().cpu().numpy()
         return logits, embeddings
+
+    def _views(
+        self,
+        runner: _Runner,
+        loaded: LoadedImage,
+        cells: Sequence[Cell],
+        full_size: tuple[int, int],
+    ) -> list[torch.Tensor]:
+        """The runner's cell features (rows * cols, D) for the photo, then (with
+        ``flips``) for it mirrored left to right and upside down, each in cell order."""
+        if runner.path == "whole":
+            size = (
+                None
+                if runner.patch_size is None
+                else (self.cols * runner.patch_size, self.rows * runner.patch_size)
+            )
+            pixels = pixels_to_tensor(whole_image_pixels(loaded.image, size), self.device)
+            plain = self._run(runner, pixels)
+            if not self.flips:
+                return [plain]
+            grid = (self.rows, self.cols, plain.shape[-1])
+            across = self._run(runner, pixels.flip(-1)).view(grid).flip(1).reshape(plain.shape)
+            upside = self._run(runner, pixels.flip(-2)).view(grid).flip(0).reshape(plain.shape)
+            return [plain, across, upside]
+        crops = patch_pixels(loaded.image, cells, full_size, runner.patch_size)
+        plain = self._run_batched(runner, crops)
+        if not self.flips:
+            return [plain]
+        # A mirrored crop is the same cell: no reordering.
+        return [
+            plain,
+            self._run_batched(runner, crops[:, :, ::-1]),
+            self._run_batched(runner, crops[:, ::-1]),
+        ]
 
     def predict(
         self, source: LoadedImage | ImageSource, *, name: str | None = None

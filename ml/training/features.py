@@ -27,7 +27,7 @@ def training_feature_summary(
     chosen = [paths[i] for i in spread_indices(len(paths))]
     if len(chosen) < 3:
         return None
-    predictor = Predictor([bundle], device=device, precision="fp32")
+    predictor = Predictor([bundle], device=device, precision="fp32", flips=False)
     embeddings: list[np.ndarray] = []
     for path in chosen:
         try:

@@ -98,7 +98,7 @@ def test_onnxruntime_matches_the_predictor_on_every_cell(
 ) -> None:
     case = exported[name]
     meta = case.bundle.meta
-    predictor = Predictor([case.bundle], precision="fp32")
+    predictor = Predictor([case.bundle], precision="fp32", flips=False)  # one graph run
     loaded = predictor.load(sample_photo)
     expected_logits = predictor.model_logits(loaded)[meta.kind]
     expected_probs = ensemble_logits([expected_logits]).numpy()

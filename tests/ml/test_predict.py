@@ -55,7 +55,7 @@ def test_real_photo_gives_40_patches_covering_it(sample_photo: Path, kind: str) 
 
 def test_whole_path_is_one_pass_pooled_per_cell(sample_photo: Path) -> None:
     bundle = _bundle("seafeats", 1, patch_size=32)
-    predictor = Predictor([bundle], precision="fp32")
+    predictor = Predictor([bundle], precision="fp32", flips=False)
     loaded = load_image(sample_photo)  # full decode: the predictor must resize itself
     logits = predictor.model_logits(loaded)["seafeats"]
     resized = np.asarray(loaded.image.resize((8 * 32, 5 * 32), Image.Resampling.BILINEAR))
@@ -64,18 +64,39 @@ def test_whole_path_is_one_pass_pooled_per_cell(sample_photo: Path) -> None:
     assert torch.allclose(logits, expected.reshape(40, 4), atol=1e-4)
 
 
+def test_flips_average_the_mirrored_photos_cell_by_cell(sample_photo: Path) -> None:
+    bundle = _bundle("seafeats", 1, patch_size=32)
+    loaded = load_image(sample_photo)
+    logits = Predictor([bundle], precision="fp32", flips=True).model_logits(loaded)["seafeats"]
+    resized = np.asarray(loaded.image.resize((8 * 32, 5 * 32), Image.Resampling.BILINEAR))
+    batch = _normalise(resized[None], bundle)
+    with torch.no_grad():
+        plain = bundle.model.forward_grid(batch, 5, 8)
+        # A mirrored photo's grid is mirrored too: turn it back before averaging.
+        across = bundle.model.forward_grid(batch.flip(-1), 5, 8).flip(2)
+        upside = bundle.model.forward_grid(batch.flip(-2), 5, 8).flip(1)
+    expected = ((plain + across + upside) / 3).reshape(40, 4)
+    assert torch.allclose(logits, expected, atol=1e-4)
+    assert not torch.allclose(logits, plain.reshape(40, 4), atol=1e-3)
+
+
 def test_patch_path_classifies_each_cell_alone(sample_photo: Path) -> None:
     bundle = _bundle("seaclip", 2, patch_size=48)
-    predictor = Predictor([bundle], precision="fp32", max_batch=16)  # 40 cells: 3 chunks
     loaded = load_image(sample_photo)
-    logits = predictor.model_logits(loaded)["seaclip"]
     image = loaded.image
-    with torch.no_grad():
-        for index in (0, 17, 39):
-            cell = predictor_cells(loaded)[index]
-            crop = np.asarray(image.resize((48, 48), Image.Resampling.BILINEAR, box=cell.box()))
-            expected = bundle.model(_normalise(crop[None], bundle))[0]
-            assert torch.allclose(logits[index], expected, atol=1e-4)
+    for flips in (False, True):
+        # 40 cells: 3 chunks
+        predictor = Predictor([bundle], precision="fp32", max_batch=16, flips=flips)
+        logits = predictor.model_logits(loaded)["seaclip"]
+        with torch.no_grad():
+            for index in (0, 17, 39):
+                cell = predictor_cells(loaded)[index]
+                box = cell.box()
+                crop = np.asarray(image.resize((48, 48), Image.Resampling.BILINEAR, box=box))
+                views = [crop, crop[:, ::-1], crop[::-1]] if flips else [crop]
+                outputs = [bundle.model(_normalise(v[None].copy(), bundle))[0] for v in views]
+                expected = torch.stack(outputs).mean(0)
+                assert torch.allclose(logits[index], expected, atol=1e-4)
 
 
 def predictor_cells(loaded: LoadedImage) -> list:

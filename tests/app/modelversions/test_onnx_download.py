@@ -53,7 +53,7 @@ def test_download_runs_in_onnxruntime_like_the_version(jobs_env: JobsEnv, tmp_pa
         image = session.get(Image, image_id)
         assert image is not None
         photo = store.read_bytes(image.sha256)
-    predictor = Predictor([bundle], precision="fp32")
+    predictor = Predictor([bundle], precision="fp32", flips=False)  # one graph run
     loaded = predictor.load(photo)
     expected = ensemble_logits([predictor.model_logits(loaded)["seafeats"]]).numpy()
     pixels = whole_image_pixels(loaded.image, (COLS * 32, ROWS * 32))[None]
