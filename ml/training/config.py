@@ -122,6 +122,8 @@ class SeaFeatsConfig(ClassifierConfig):
     from its own training-mode features. ``review_prior`` lets reviewed cells sharpen the
     templates too. ``refine_rounds`` (0: the paper's image-level templates) rebuilds the
     templates from the cells each label claims, at most that many times per epoch.
+    ``freeze_encoder`` trains the head alone (the encoder keeps its weights and its
+    normalisation statistics), for quick fine-tunes of a trained model.
     """
 
     init: str | Path = SEAFEATS_INIT
@@ -135,6 +137,7 @@ class SeaFeatsConfig(ClassifierConfig):
     online_labels: bool = False
     review_prior: float | None = None
     refine_rounds: int = SEAFEATS_REFINE_ROUNDS
+    freeze_encoder: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -310,6 +310,8 @@ class SeaFeatsEpochs:
     def train_batches(self, epoch: int, pseudo: torch.Tensor, templates: torch.Tensor) -> float:
         """One pass over the training images in random batches; the mean loss per image."""
         self.model.train()
+        if self.config.freeze_encoder:
+            self.model.encoder.eval()  # a frozen encoder keeps its batch-norm statistics
         batch_size = self.config.batch_size
         order = torch.randperm(self.data.images.shape[0])
         total, count = 0.0, 0
@@ -397,6 +399,9 @@ def _start_run(
         config.init, class_list, config.resume_from, config.backbone
     )
     place_model(model, device)
+    if config.freeze_encoder:
+        # No gradient reaches the encoder, so its backward pass is skipped too.
+        model.encoder.requires_grad_(False)
     # The feature-similarity labels come from the encoder being trained: fine-tuning it
     # fast (lr far above the paper's 1e-5) lets it drift until every cell looks like its
     # image's class. A separate, lower encoder rate keeps the features' structure while

@@ -242,6 +242,26 @@ def test_init_from_a_bundle_and_from_garbage(tiny: SyntheticSurvey, tmp_path: Pa
         _train(tiny, tmp_path / "m.pt", init=tmp_path / "other.pt")
 
 
+def test_a_frozen_encoder_keeps_its_weights_while_the_head_learns(
+    tiny: SyntheticSurvey, tmp_path: Path
+) -> None:
+    base = _train(tiny, tmp_path / "base.pt", epochs=1)
+    tuned = _train(
+        tiny, tmp_path / "tuned.pt", epochs=2, init=tmp_path / "base.pt", freeze_encoder=True
+    )
+    assert tuned.meta.provenance["hyperparameters"]["freeze_encoder"] is True
+    before, after = base.model.state_dict(), tuned.model.state_dict()
+    encoder = [k for k in before if k.startswith("encoder.")]
+    head = [k for k in before if k.startswith("head.")]
+    assert encoder and head
+    # Weights and batch-norm statistics alike: the encoder ran in eval mode.
+    assert all(torch.equal(before[k], after[k]) for k in encoder)
+    assert any(not torch.equal(before[k], after[k]) for k in head)
+    # Unfrozen, the same fine-tune moves the encoder too.
+    moved = _train(tiny, tmp_path / "moved.pt", epochs=1, init=tmp_path / "base.pt")
+    assert any(not torch.equal(before[k], moved.model.state_dict()[k]) for k in encoder)
+
+
 def _cli(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
     code = cli_main(["train", "seafeats", *argv])
     return code, capsys.readouterr().err
