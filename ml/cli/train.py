@@ -161,6 +161,12 @@ def _register_seafeats(
         "many times per epoch (stops once no cell changes); 0 keeps the paper's "
         f"image-level templates; default {SEAFEATS_REFINE_ROUNDS}",
     )
+    parser.add_argument(
+        "--freeze-encoder",
+        action="store_true",
+        help="train the head alone (the encoder keeps its weights): a quick fine-tune of "
+        "a trained bundle given as --init",
+    )
     parser.set_defaults(func=_run_seafeats)
 
 
@@ -177,6 +183,7 @@ def _run_seafeats(args: argparse.Namespace) -> int:
         encoder_lr=args.encoder_lr,
         label_features=args.label_features,
         refine_rounds=args.refine_rounds,
+        freeze_encoder=args.freeze_encoder,
         threshold=parse_threshold(args.threshold),
     )
     return train_classifier("seafeats", train_seafeats, args, config=config)
