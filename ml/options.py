@@ -41,6 +41,14 @@ SEAFEATS_PATCH_SIZE = 64
 SEAFEATS_LR = 1e-4
 SEAFEATS_BATCH_SIZE = 3
 SEAFEATS_LABEL_FEATURES = "patch"
+# A retraining that continues from the serving model after a review (the automatic
+# trigger and Retrain now, train jobs' ``init: "active"``) is a short fine-tune instead:
+# it starts from a trained model and has only the reviewed cells to take in. Head only
+# (the encoder as Train left it): bench/finetune.py measured it keeping most of the
+# 10-epoch retrain's gain in a small share of its time, and steadier from epoch to epoch
+# than fine-tuning the encoder too (docs/benchmarks.md).
+SEAFEATS_FINETUNE_EPOCHS = 2
+SEAFEATS_FINETUNE_FREEZE_ENCODER = True
 # Rounds of template refinement per epoch (0: the paper's templates, the mean of all
 # cells of each image-level class; see ml.losses.refine_pseudo_labels; it stops early
 # once no cell changes). docs/benchmarks.md says where it helped and where it lost.

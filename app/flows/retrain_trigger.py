@@ -9,6 +9,7 @@ service (whose exclusive key keeps one training per project and kind; the policy
 from __future__ import annotations
 
 import logging
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -17,16 +18,19 @@ from app.config import Settings
 from app.db import utcnow
 from app.jobs import service as jobs
 from app.jobs.models import Job
+from app.modelversions import service as registry
 from app.projects.models import Project
 from app.queue import QueueClient, QueueUnavailable, get_queue_client
 from app.retraining.models import RetrainingMode, RetrainingPolicy
 from app.retraining.service import (
+    FINETUNE_PARAMS,
     TRAIN_KINDS,
     active_training,
     check_train_params,
     get_policy,
     last_training,
     next_training,
+    train_inputs,
 )
 
 log = logging.getLogger(__name__)
@@ -127,15 +131,34 @@ def _submit(
     kind: str,
 ) -> Job:
     """A training of ``kind`` with the policy's parameters (JobConflict, QueueUnavailable)."""
-    inputs = check_train_params({kind: dict(policy.train_params.get(kind, {}))})
     return jobs.submit_job(
         session,
         queue or default_queue(settings),
         project_id=project.id,
         kind=TRAIN_KINDS[kind],
-        inputs=inputs[kind],
+        inputs=retrain_inputs(session, project.id, policy, kind),
         user_id=user_id,
     )
+
+
+def retrain_inputs(
+    session: Session, project_id: int, policy: RetrainingPolicy, kind: str
+) -> dict[str, Any]:
+    """A retraining's job inputs: the policy's train_params, over the short fine-tune
+    schedule when the training continues from the serving model (init "active" and an
+    active version of that backbone); otherwise over the job's own defaults."""
+    given = check_train_params({kind: dict(policy.train_params.get(kind, {}))})[kind]
+    inputs = train_inputs(kind, given)
+    current = registry.active_version_of_kind(session, project_id, kind)
+    continues = (
+        inputs.get("init") == "active"
+        and current is not None
+        and current.file_key is not None
+        and registry.version_backbone(current) == inputs.get("backbone")
+    )
+    if continues:
+        inputs = train_inputs(kind, {**FINETUNE_PARAMS.get(kind, {}), **given})
+    return inputs
 
 
 def on_labels_changed(

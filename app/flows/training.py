@@ -54,7 +54,6 @@ from ml.datasets import class_folder_names
 from ml.kinds import kind_of_job
 from ml.labels import write_cell_labels
 from ml.models import IMAGENET, has_packaged_imagenet
-from ml.options import LEGACY_BACKBONE
 from ml.training.checkpoint import checkpoint_path_for
 from ml.training.config import SeaClipConfig, SeaFeatsConfig, SimCLRConfig
 from ml.training.seaclip import train_seaclip
@@ -242,11 +241,6 @@ def _register(
     return version
 
 
-def version_backbone(version: ModelVersion) -> str:
-    """The backbone a registered version was trained with (older ones: ResNet-18)."""
-    return str((version.hyperparameters or {}).get("backbone", LEGACY_BACKBONE))
-
-
 def _init_from(
     session: Session, store: Storage, job: Job, init: str, backbone: str, tmp: Path
 ) -> tuple[str, int | None, str]:
@@ -258,8 +252,8 @@ def _init_from(
         current = registry.active_version_of_kind(session, job.project_id, kind.value)
         if current is None or current.file_key is None:
             why = f"no active {kind.value} model to fine-tune yet"
-        elif version_backbone(current) != backbone:
-            why = f"the active {kind.value} model is a {version_backbone(current)}, not {backbone}"
+        elif (network := registry.version_backbone(current)) != backbone:
+            why = f"the active {kind.value} model is a {network}, not {backbone}"
         else:
             return _init_from(session, store, job, f"model:{current.id}", backbone, tmp)
         start, parent, how = _init_from(session, store, job, "auto", backbone, tmp)
@@ -365,7 +359,9 @@ def _train_model(
         # changed since (the trainers' bundle init); the usual augmentation (bench/loop.py
         # measured fine-tuning this way).
         if isinstance(params, SeaFeatsParams):
-            config = SeaFeatsConfig(threshold=params.threshold, **settings)
+            config = SeaFeatsConfig(
+                threshold=params.threshold, freeze_encoder=params.freeze_encoder, **settings
+            )
 
             def train(resume: bool) -> ModelBundle:
                 return train_seafeats(folder.root, config=config, **{**run, "resume": resume})

@@ -99,6 +99,10 @@ class SeaFeatsParams(ClassifierParams):
         pattern=r"^(active|auto|imagenet|random|simclr|model:[0-9]{1,9})$",
     )
     threshold: float | None = Field(default=None, ge=-1.0, le=1.0)
+    freeze_encoder: bool = Field(
+        default=False,
+        description="train the head alone, the encoder as it starts (a quick fine-tune)",
+    )
 
 
 class SeaClipParams(ClassifierParams):

@@ -16,6 +16,7 @@ from app.predictions.models import Prediction
 from app.serving import predictors
 from app.storage import Storage
 from ml.errors import SeagrassError
+from ml.options import LEGACY_BACKBONE
 
 
 class RegistryError(SeagrassError):
@@ -62,6 +63,11 @@ def active_version_of_kind(session: Session, project_id: int, kind: str) -> Mode
         .order_by(ModelVersion.id.desc())
         .limit(1)
     ).first()
+
+
+def version_backbone(version: ModelVersion) -> str:
+    """The backbone a registered version was trained with (older ones: ResNet-18)."""
+    return str((version.hyperparameters or {}).get("backbone", LEGACY_BACKBONE))
 
 
 # ------------------------------------------------------------------ registry writes

@@ -53,6 +53,7 @@ from app.retraining.schemas import (
 )
 from ml.kinds import ENSEMBLE_MEMBERS, get_kind
 from ml.metrics import classification_report, cover_error, percent_cover
+from ml.options import SEAFEATS_FINETUNE_EPOCHS, SEAFEATS_FINETUNE_FREEZE_ENCODER
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +73,17 @@ DEFAULTS: dict[str, Any] = {
     "held_out_share": DEFAULT_HELD_OUT_SHARE,
     "auto_promote": True,
     "promote_margin_f1_points": DEFAULT_PROMOTE_MARGIN_F1_POINTS,
+}
+
+
+# What a retraining that continues from the serving model uses where the policy's
+# train_params say nothing: a short fine-tune (ml.options, measured with
+# bench/finetune.py); a first Train and a training from scratch keep the job's schedule.
+FINETUNE_PARAMS: dict[str, dict[str, Any]] = {
+    "seafeats": {
+        "epochs": SEAFEATS_FINETUNE_EPOCHS,
+        "freeze_encoder": SEAFEATS_FINETUNE_FREEZE_ENCODER,
+    }
 }
 
 
@@ -98,6 +110,9 @@ def get_policy(session: Session, project_id: int) -> RetrainingPolicy:
 
 
 def check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The policy's ``train_params`` checked against each kind's job parameters, keeping
+    only the settings given: what is left out follows the defaults, including the
+    retraining's own (``FINETUNE_PARAMS``) when they apply."""
     checked: dict[str, dict[str, Any]] = {}
     for kind, values in params.items():
         if "image_ids" in values:
@@ -111,8 +126,16 @@ def check_train_params(params: dict[str, dict[str, Any]]) -> dict[str, dict[str,
             first = exc.errors()[0]
             where = ".".join(str(p) for p in first.get("loc", ()))
             raise PolicyError(f"train_params.{kind}.{where}: {first.get('msg')}") from None
-        checked[kind] = parsed.model_dump(mode="json", exclude_none=True, exclude={"image_ids"})
+        checked[kind] = parsed.model_dump(
+            mode="json", exclude_none=True, exclude_unset=True, exclude={"image_ids"}
+        )
     return checked
+
+
+def train_inputs(kind: str, values: dict[str, Any]) -> dict[str, Any]:
+    """A ``kind`` training job's inputs for checked ``values``, every default filled in."""
+    parsed = JOB_KINDS[TRAIN_KINDS[kind]].params.model_validate(values)
+    return parsed.model_dump(mode="json", exclude_none=True, exclude={"image_ids"})
 
 
 def update_policy(
@@ -411,12 +434,9 @@ def policy_read(session: Session, project: Project) -> PolicyRead:
         defaults={
             **{k: (list(v) if isinstance(v, list) else v) for k, v in DEFAULTS.items()},
             # What a training uses for a setting train_params leaves out.
-            "train_params": {
-                kind: JOB_KINDS[job_kind]
-                .params()
-                .model_dump(mode="json", exclude_none=True, exclude={"image_ids"})
-                for kind, job_kind in TRAIN_KINDS.items()
-            },
+            "train_params": {kind: train_inputs(kind, {}) for kind in TRAIN_KINDS},
+            # ... and what a retraining that continues from the serving model uses instead.
+            "finetune_params": {kind: dict(values) for kind, values in FINETUNE_PARAMS.items()},
         },
         next_training=next_training(session, project, policy),
         held_out=held_out_summary(session, project.id, policy.held_out_share),

@@ -6,9 +6,8 @@ import { api } from "./api.js";
 import { h, clear, toast, dialog, fmtTime, fmtNum } from "./ui.js";
 import { modelKinds, kindTitle } from "./data.js";
 import { plural } from "./words.js";
+import { TRAIN_FIELDS, trainParams } from "./policy-params.js";
 
-// [key, label, min, max]; the defaults come from the server (policy.defaults.train_params).
-const TRAIN_FIELDS = [["epochs", "epochs", 1, 1000], ["patch_size", "patch size (px)", 16, 1024]];
 
 /** The retraining policy card; `onSaved` runs after a successful save. */
 export async function policyPanel(project, { onSaved = () => {} } = {}) {
@@ -55,14 +54,17 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
       `Held out for scoring: ${held.held_out_images ?? 0} of ${held.reviewed_images ?? 0} reviewed images `,
       `(${fmtNum((held.share ?? p.held_out_share) * 100, 0)} %; never trained on, chosen by a stable hash so the set only grows as review grows).`);
 
-    // The settings automatic retraining trains with (each kind's own defaults otherwise).
+    // The settings automatic retraining trains with; an empty field keeps the default
+    // (a retraining that continues from the serving model has its own, shorter one).
     const tp = p.train_params || {};
     const trainSettings = h("fieldset", { class: "train-settings", id: "pol-train-params" },
       h("legend", {}, "Settings automatic trainings use"),
       h("div", { class: "policy-grid" }, Object.entries(retrained).flatMap(([k, name]) => TRAIN_FIELDS.map(([key, label, min, max]) => {
         const fallback = d.train_params?.[k]?.[key];
-        return field(`pol-${k}-${key}`, `${name}: ${label}`, tp[k]?.[key] === undefined ? ` · default ${fallback}` : "",
-          num(`pol-${k}-${key}`, tp[k]?.[key] ?? fallback, { min: String(min), max: String(max), step: "1" }));
+        const finetune = d.finetune_params?.[k]?.[key];
+        const hint = finetune === undefined ? ` · default ${fallback}` : ` · default ${finetune} when it continues from the serving model, else ${fallback}`;
+        return field(`pol-${k}-${key}`, `${name}: ${label}`, tp[k]?.[key] === undefined ? hint : "",
+          num(`pol-${k}-${key}`, tp[k]?.[key] ?? "", { min: String(min), max: String(max), step: "1", placeholder: `default ${finetune ?? fallback}` }));
       }))));
     const save = h("button", { class: "btn primary", type: "submit", id: "pol-save", disabled: !isAdmin }, "Save policy");
     const form = h("form", { id: "policy-form", "aria-label": "Retraining policy" },
@@ -97,8 +99,7 @@ export async function policyPanel(project, { onSaved = () => {} } = {}) {
         held_out_share: Number(form.querySelector("#pol-share").value) / 100,
         promote_margin_f1_points: Number(form.querySelector("#pol-margin").value),
         kinds: Object.keys(retrained).filter((k) => form.querySelector(`#pol-kind-${k}`).checked),
-        train_params: Object.fromEntries(Object.keys(retrained).map((k) => [k, { ...(tp[k] || {}),
-          ...Object.fromEntries(TRAIN_FIELDS.map(([key]) => [key, Number(form.querySelector(`#pol-${k}-${key}`).value)])) }])),
+        train_params: Object.fromEntries(Object.keys(retrained).map((k) => [k, trainParams(tp[k], (key) => form.querySelector(`#pol-${k}-${key}`).value)])),
       };
       const bad = [["min_new_reviewed_images", "Newly reviewed images"], ["min_new_cells", "New reviewed cells"], ["min_new_image_labels", "New image labels"]]
         .find(([k]) => !Number.isInteger(body[k]) || body[k] < 1);
@@ -249,3 +250,4 @@ export async function clipConfusionCard(project, heatmap) {
   }
   return card;
 }
+

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,8 +19,10 @@ from app.labels.models import PatchLabel
 from app.projects.models import Project
 from app.retraining import service
 from app.retraining.schemas import PolicyWrite
+from ml.options import SEAFEATS_EPOCHS, SEAFEATS_FINETUNE_EPOCHS
 from tests.app.conftest import Api, assert_problem
 from tests.app.retraining.conftest import FakeQueue
+from tests.support.factories import add_model_version
 
 
 def add_images(api: Api, project_id: int, count: int, start: int = 0) -> list[int]:
@@ -130,9 +133,16 @@ def test_policy_defaults_update_and_access(api: Api) -> None:
     body = changed.json()
     assert body["mode"] == "auto" and body["min_new_cells"] == 7
     assert body["min_new_image_labels"] == 50  # left out: kept
-    assert body["train_params"]["seafeats"]["epochs"] == 2
-    assert body["train_params"]["seafeats"]["init"] == "active"  # the job schema's default
-    assert body["train_params"]["seafeats"]["reviewed_weight"] == 5.0
+    # Stored as given; what is left out follows the defaults the policy shows.
+    assert body["train_params"] == {"seafeats": {"epochs": 2, "patch_size": 32}}
+    defaults = body["defaults"]
+    assert defaults["train_params"]["seafeats"]["init"] == "active"  # the job schema's
+    assert defaults["train_params"]["seafeats"]["reviewed_weight"] == 5.0
+    assert defaults["train_params"]["seafeats"]["epochs"] == SEAFEATS_EPOCHS
+    assert defaults["train_params"]["seafeats"]["freeze_encoder"] is False
+    assert defaults["finetune_params"] == {
+        "seafeats": {"epochs": SEAFEATS_FINETUNE_EPOCHS, "freeze_encoder": True}
+    }
     trained_before(api, project["id"])
     reason = api.client.get(url, headers=owner).json()["next_training"]["kinds"][0]["reason"]
     assert "starts after 5 more reviewed images, 7 more reviewed cells or 50 more image" in reason
@@ -161,6 +171,8 @@ def test_policy_defaults_update_and_access(api: Api) -> None:
         {"promote_margin_f1_points": 1e9},
         {"train_params": {"seafeats": {"image_ids": [1]}}},
         {"train_params": {"seafeats": {"epochs": "many"}}},
+        {"train_params": {"seafeats": {"freeze_encoder": "sometimes"}}},
+        {"train_params": {"seaclip": {"freeze_encoder": True}}},
         {"train_params": {"seaclip": {"threshold": 0.5}}},
         {"train_params": {"predict": {}}},
         {"unknown": 1},
@@ -262,6 +274,54 @@ def test_auto_trigger_enqueues_one_training_at_a_time(api: Api, queue: FakeQueue
     finish_jobs(api, pid)
     put_cells(api, owner, ids[3], [3, 3, 0, 0])  # seafeats counts afresh; seaclip is due
     assert [name for name, _ in queue.sent][2:] == ["seagrass.train_seaclip"]
+
+
+def test_a_retraining_from_the_serving_model_is_a_short_fine_tune(
+    api: Api, queue: FakeQueue, tmp_path: Path
+) -> None:
+    owner = api.user("owner@example.org")
+    pid = api.project(owner, grid_rows=1, grid_cols=4)["id"]
+    url = f"/api/v1/projects/{pid}/retraining-policy"
+    ids = add_images(api, pid, 6)
+    trained_before(api, pid, ("seafeats",))
+    policy = {"mode": "auto", "min_new_cells": 4, "kinds": ["seafeats"]}
+    assert api.client.put(url, json=policy, headers=owner).status_code == 200
+
+    def retrain(image_id: int) -> dict[str, Any]:
+        """The inputs of the training a review of ``image_id`` starts."""
+        started = put_cells(api, owner, image_id, [1, 1, 2, 2])["trainings_started"]
+        with api.app.state.sessionmaker() as session:
+            job = session.get(Job, started["seafeats"])
+            assert job is not None
+            inputs = dict(job.inputs)
+        finish_jobs(api, pid)
+        return inputs
+
+    # No serving model to continue from (Train's model was never promoted): the full
+    # schedule, as the training starts afresh.
+    inputs = retrain(ids[0])
+    assert inputs["epochs"] == SEAFEATS_EPOCHS and inputs["freeze_encoder"] is False
+    with api.app.state.sessionmaker() as session:
+        store = api.app.state.storage
+        version = add_model_version(session, store, tmp_path, pid, status="active")
+        version.hyperparameters = {"backbone": "efficientnet_lite0"}
+        session.commit()
+    inputs = retrain(ids[1])
+    assert inputs["epochs"] == SEAFEATS_FINETUNE_EPOCHS and inputs["init"] == "active"
+    assert inputs["freeze_encoder"] is True
+    assert inputs["patch_size"] == 64 and inputs["reviewed_weight"] == 5.0  # the job's
+    # The policy's own settings win over the fine-tune's, one by one.
+    for params, epochs, frozen in (
+        ({"epochs": 7}, 7, True),
+        ({"freeze_encoder": False}, SEAFEATS_FINETUNE_EPOCHS, False),
+        ({"patch_size": 32}, SEAFEATS_FINETUNE_EPOCHS, True),
+        ({"init": "imagenet"}, SEAFEATS_EPOCHS, False),  # from scratch: the full schedule
+    ):
+        saved = api.client.put(url, json={"train_params": {"seafeats": params}}, headers=owner)
+        assert saved.status_code == 200, saved.text
+        inputs = retrain(ids[len(queue.sent)])
+        assert (inputs["epochs"], inputs["freeze_encoder"]) == (epochs, frozen)
+        assert {**inputs, **params} == inputs
 
 
 def test_frozen_or_manual_never_enqueues(api: Api, queue: FakeQueue) -> None:
