@@ -76,7 +76,7 @@ VARIANTS: dict[str, Variant] = {
     "ep3-sample16": Variant("3 epochs, reviewed images + 16 others", {"epochs": 3}, others=16),
     "ep5-sample16": Variant("5 epochs, reviewed images + 16 others", {"epochs": 5}, others=16),
 }
-DEFAULT_VARIANTS = "ep2,ep3,ep1,ep5,ep3-frozen,ep3-sample16,ep10"
+DEFAULT_VARIANTS = "ep2-frozen,ep3-frozen,ep1,ep3,ep10,ep2,ep3-sample16"
 REFERENCE = "ep10"
 
 
