@@ -126,6 +126,8 @@ class SeaFeatsConfig(ClassifierConfig):
     templates from the cells each label claims, at most that many times per epoch.
     ``tag_rule`` "every" makes every seagrass cell of an image its tag's class; "present"
     lets a cell take another seagrass class whose template it matches better.
+    ``freeze_encoder`` trains the head alone (the encoder keeps its weights and its
+    normalisation statistics), for quick fine-tunes of a trained model.
     """
 
     init: str | Path = SEAFEATS_INIT
@@ -140,6 +142,7 @@ class SeaFeatsConfig(ClassifierConfig):
     review_prior: float | None = None
     refine_rounds: int = SEAFEATS_REFINE_ROUNDS
     tag_rule: str = SEAFEATS_TAG_RULE
+    freeze_encoder: bool = False
 
     def __post_init__(self) -> None:
         super().__post_init__()
