@@ -62,6 +62,7 @@ from ml.grid import grid_cells  # noqa: E402
 from ml.imageio import load_image  # noqa: E402
 from ml.inference_plan import PlanCache, Variant  # noqa: E402
 from ml.models import PatchClassifier  # noqa: E402
+from ml.options import DEFAULT_BACKBONE  # noqa: E402
 from ml.predictor import InferenceNetwork, Predictor, pixels_to_tensor, whole_image_pixels  # noqa: E402
 from ml.quantize import Int8Gate, Int8Unsupported, int8_gate, quantize_network  # noqa: E402
 from ml.training.seafeats import train_seafeats  # noqa: E402
@@ -71,8 +72,9 @@ ROWS, COLS = 5, 8
 WIDTH, HEIGHT = 4624, 2600
 TRAIN_CELL_PX, TEST_CELL_PX = 64, 192
 F1_TOLERANCE = 0.5  # points: a size this close to the best F1 counts as as good
-# native: (a) and (b); backbone: (b) for EfficientNet-Lite0; resolution: sizes, ensemble, int8
-SECTIONS = ("native", "backbone", "resolution")
+# native: (a) and (b); backbone: (b) for EfficientNet-Lite0; resolution: sizes, ensemble,
+# int8; flips: the default ensemble with and without test-time flips
+SECTIONS = ("native", "backbone", "resolution", "flips")
 DEFAULT_PHOTO = REPO_ROOT.parent / "shared" / "data" / "luderick-example.jpg"
 
 
@@ -553,6 +555,40 @@ def section_default(
     return eager_s, gate
 
 
+def section_flips(
+    args: argparse.Namespace, device: torch.device, jpeg: bytes
+) -> tuple[float, float]:
+    """Seconds per photo for the service's default ensemble (SeaFeats whole-image and
+    SeaCLIP per cell, EfficientNet-Lite0 at the trained 64 px) in one pass and with
+    test-time flips (three), measured alternately so load moves both alike."""
+    print("\n== test-time flips: the default two-model ensemble at the trained cell size")
+    torch.manual_seed(args.seed)
+    bundles = [
+        new_bundle(
+            kind, CLASSES, rows=ROWS, cols=COLS, patch_size=TRAIN_CELL_PX, backbone=DEFAULT_BACKBONE
+        )
+        for kind in ("seafeats", "seaclip")
+    ]
+    predictors = {
+        flips: Predictor(
+            bundles, device=device, precision=args.precision, plan_cache=args.plans, flips=flips
+        )
+        for flips in (False, True)
+    }
+    times: dict[bool, list[float]] = {False: [], True: []}
+    for predictor in predictors.values():
+        predictor.predict(jpeg)  # measures the inference plan once
+    for _ in range(args.runs):
+        for flips, predictor in predictors.items():
+            times[flips].extend(timed(partial(predictor.predict, jpeg), 1))
+    one, three = statistics.median(times[False]), statistics.median(times[True])
+    print(
+        f"    one pass {one:.3f} s per photo, with flips {three:.3f} s ({three / one:.2f}x); "
+        f"target < 1 s on 2 cores"
+    )
+    return one, three
+
+
 def whole_pixels(source: Path | bytes, size: int | None) -> torch.Tensor:
     """uint8 (1, 3, H, W) of a whole image as the whole-image path sees it at ``size``."""
     target = None if size is None else (COLS * size, ROWS * size)
@@ -679,6 +715,8 @@ def main() -> int:
         else None
     )
 
+    flips = section_flips(args, device, jpeg) if "flips" in args.sections else None
+
     print("\n== summary")
     print(f"cpu                    {device_name(device)}, {torch.get_num_threads()} threads")
     if native is not None:
@@ -703,6 +741,11 @@ def main() -> int:
         )
         if gate is not None:
             print(f"int8                   {'gate passed' if gate.passed else gate.reason}")
+    if flips is not None:
+        print(
+            f"test-time flips        {flips[1]:.3f} s/photo for the default ensemble "
+            f"({flips[1] / flips[0]:.2f}x one pass, {flips[0]:.3f} s; target < 1 s on 2 cores)"
+        )
     print(f"bench wall time        {budget.elapsed():.0f} s; load average {os.getloadavg()}")
     return 0
 
