@@ -36,6 +36,7 @@ from typing import Any
 
 import torch
 
+from ml.bundle import load_bundle
 from ml.device import cpu_has_fast_bf16, cpu_model
 from ml.evaluate import score_naive
 from ml.imageio import find_images
@@ -377,15 +378,26 @@ def run_recipe(
         **settings,
     )
     timings["seafeats_s"] = time.perf_counter() - trained
-    predicted = predict_cells(bundle.model, data.test_images, data.train.rows, data.train.cols, CPU)
+    scores = test_scores(data, bundle.model)
     timings["total_s"] = time.perf_counter() - started
-    report = score(data, predicted)
-    flipped = predict_with_flips(bundle.model, data)
-    flipped_report = score(data, flipped)
     return {
         "bench": data.name,
         "recipe": name,
         "seed": seed,
+        **scores,
+        "collapsed": bool(bundle.meta.provenance.get("collapsed")),
+        **{k: round(v, 1) for k, v in timings.items()},
+        **machine(),
+    }
+
+
+def test_scores(data: BenchData, model: PatchClassifier) -> dict[str, Any]:
+    """A trained model's scores on the test survey, plain and with test-time flips."""
+    predicted = predict_cells(model, data.test_images, data.train.rows, data.train.cols, CPU)
+    report = score(data, predicted)
+    flipped = predict_with_flips(model, data)
+    flipped_report = score(data, flipped)
+    return {
         "f1": report.f1,
         "binary_f1": report.presence_f1,
         "per_class_f1": {s.name: s.f1 for s in report.per_class},
@@ -394,10 +406,25 @@ def run_recipe(
         "flips_f1": flipped_report.f1,
         "flips_binary_f1": flipped_report.presence_f1,
         "flips_cases": case_scores(data, flipped),
-        "collapsed": bool(bundle.meta.provenance.get("collapsed")),
-        **{k: round(v, 1) for k, v in timings.items()},
-        **machine(),
     }
+
+
+def rescore(path: Path, work: Path, train_images: int, test_images: int) -> list[dict[str, Any]]:
+    """The records of ``path`` scored again from the bundles their runs left in ``work``
+    (after the scoring changed); records without a bundle stay as they were."""
+    out = []
+    benches: dict[str, BenchData] = {}
+    for record in read_results(path):
+        bundle_path = work / f"{record['bench']}-{record['recipe']}-{record['seed']}.pt"
+        if bundle_path.is_file():
+            if record["bench"] not in benches:
+                benches[record["bench"]] = build_bench(
+                    record["bench"], work, train_images=train_images, test_images=test_images
+                )
+            model = load_bundle(bundle_path).model
+            record = {**record, **test_scores(benches[record["bench"]], model)}
+        out.append(record)
+    return out
 
 
 @torch.no_grad()
@@ -515,6 +542,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--summary", type=Path, nargs="+", default=None, help="only summarise these files"
     )
     parser.add_argument("--list", action="store_true", help="list the recipes and exit")
+    parser.add_argument(
+        "--rescore",
+        action="store_true",
+        help="score the --results file's runs again from their bundles in --workdir",
+    )
     return parser.parse_args(argv)
 
 
@@ -526,6 +558,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.summary is not None:
         records = [r for path in args.summary for r in read_results(path)]
+        print(summary(records))
+        print(case_summary(records))
+        return 0
+    if args.rescore:
+        if args.results is None:
+            raise SystemExit("--rescore needs --results")
+        records = rescore(args.results, args.workdir, args.train_images, args.test_images)
+        args.results.write_text("".join(json.dumps(r) + "\n" for r in records), encoding="utf-8")
         print(summary(records))
         print(case_summary(records))
         return 0
