@@ -143,6 +143,10 @@ RECIPES: dict[str, Recipe] = {
         "the default (refined templates), strong colour/contrast/blur/scale augmentation",
         {**EFFNET, "refine_rounds": 20, "augment": "strong"},
     ),
+    "effnet-imagenet-refined-cast": Recipe(
+        "the default (refined templates), flips with water colour casts",
+        {**EFFNET, "refine_rounds": 20, "augment": "cast"},
+    ),
     "effnet-imagenet-refined-present": Recipe(
         "the default (refined templates), an image's tag read as 'this class is present'",
         {**EFFNET, "refine_rounds": 20, "tag_rule": "present"},

@@ -11,6 +11,8 @@ torch's global generator, so seeding and checkpointed RNG state make runs repeat
   (SeaFeats training).
 * :func:`strong_whole_image` - the fine-tuning augmentation: per-channel colour gains,
   contrast, brightness, hue/saturation, blur, x/y scale and flips.
+* :func:`water_cast` - water colour casts: per-channel gains, brightness and contrast,
+  and flips; texture, hue and scale are left alone.
 """
 
 from __future__ import annotations
@@ -176,3 +178,18 @@ def strong_whole_image(
     if size != (h, w):
         out = F.interpolate(out, size=size, mode="bilinear", align_corners=False, antialias=True)
     return flip_grid(out.clamp(0, 1), labels)
+
+
+def water_cast(images: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Whole images with their cell grids under another water colour: each sample's
+    channels scaled apart (red 0.6-1.2, green and blue 0.8-1.25, as water absorbs red
+    first), brightness and contrast moved by up to 20 %, and random flips."""
+    b = images.shape[0]
+    device = images.device
+    low = images.new_tensor([0.6, 0.8, 0.8]).view(1, 3, 1, 1)
+    high = images.new_tensor([1.2, 1.25, 1.25]).view(1, 3, 1, 1)
+    gains = low + torch.rand(b, 3, 1, 1, device=device) * (high - low)
+    out = colour_jitter(
+        (images * gains).clamp(0, 1), brightness=0.2, contrast=0.2, saturation=0.0, hue=0.0, p=1.0
+    )
+    return flip_grid(out, labels)

@@ -11,9 +11,10 @@ INFERENCE_PATHS: tuple[str, ...] = ("patch", "whole")
 # with bench/recipes.py on the hard survey (docs/benchmarks.md).
 PREDICT_FLIPS = True
 PRECISIONS: tuple[str, ...] = ("auto", "fp32", "bf16")
-# Training augmentation, one spelling for every trainer: none, random flips, or the
-# strong colour/contrast/blur/scale/flip set (the default when fine-tuning a bundle).
-AUGMENTATIONS: tuple[str, ...] = ("none", "flip", "strong")
+# Training augmentation, one spelling for every trainer: none, random flips, flips with
+# water colour casts, or the strong colour/contrast/blur/scale/flip set (the default
+# when fine-tuning a bundle).
+AUGMENTATIONS: tuple[str, ...] = ("none", "flip", "cast", "strong")
 
 # How many pseudo-labelled cells one reviewed cell counts for when a model is
 # fine-tuned on corrections (the train jobs' default), chosen with bench/loop.py

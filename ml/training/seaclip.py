@@ -23,7 +23,7 @@ from typing import Any
 
 import torch
 
-from ml.augment import random_flips, strong_whole_image
+from ml.augment import random_flips, strong_whole_image, water_cast
 from ml.bundle import ModelBundle, file_sha256, load_bundle, new_bundle, save_bundle
 from ml.classes import parse_class_weights
 from ml.datasets import ImageRecord, scan_images, scan_labelled_folder
@@ -281,6 +281,8 @@ class SeaClipEpochs:
                 batch = random_flips(batch)
             elif self.augmentation == "strong":
                 batch, _ = strong_whole_image(batch, target[:, None, None])
+            elif self.augmentation == "cast":
+                batch, _ = water_cast(batch, target[:, None, None])
             with autocast(device):
                 logits = model(normalize(batch))
             loss = weighted_cross_entropy(

@@ -35,7 +35,7 @@ from typing import Any
 
 import torch
 
-from ml.augment import flip_grid, strong_whole_image
+from ml.augment import flip_grid, strong_whole_image, water_cast
 from ml.bundle import ModelBundle, load_bundle, new_bundle, save_bundle
 from ml.classes import parse_class_weights
 from ml.datasets import scan_labelled_folder
@@ -339,6 +339,8 @@ class SeaFeatsEpochs:
         grid = mark_reviewed(grid, data.reviewed[index], num_classes).to(device)
         if self.augment == "strong":
             batch, grid = strong_whole_image(batch, grid)
+        elif self.augment == "cast":
+            batch, grid = water_cast(batch, grid)
         elif self.augment == "flip":
             batch, grid = flip_grid(batch, grid)
         grid, is_reviewed = split_marked(grid, num_classes)
