@@ -77,7 +77,7 @@ def test_create_model_gives_a_ready_bundle_of_each_kind(tmp_path: Path) -> None:
         (SeaFeatsConfig, {"label_features": "both"}, "label_features must be whole or patch"),
         (SeaFeatsConfig, {"backbone": "vgg"}, "backbone must be one of"),
         (SeaFeatsConfig, {"rows": 0}, "rows, cols:"),
-        (SeaClipConfig, {"augment": "flips"}, "augment must be one of none, flip, strong"),
+        (SeaClipConfig, {"augment": "flips"}, "augment must be one of none, flip, cast, strong"),
         (SeaClipConfig, {"reviewed_weight": float("inf")}, "reviewed_weight must be a positive"),
         (SimCLRConfig, {"batch_size": 1}, "batch_size must be at least 2"),
         (SimCLRConfig, {"temperature": -1.0}, "temperature must be a positive number"),
@@ -91,9 +91,11 @@ def test_configs_refuse_bad_settings_by_field_name(
 
 
 def test_one_augmentation_spelling_for_every_trainer() -> None:
-    assert AUGMENTATIONS == ("none", "flip", "strong")
+    assert AUGMENTATIONS == ("none", "flip", "cast", "strong")
     assert SeaClipConfig().augmentation() == "flip"
+    assert SeaFeatsConfig().augmentation() == "flip"
     assert SeaFeatsConfig(resume_from="base.pt").augmentation() == "strong"
+    assert SeaFeatsConfig(augment="none").augmentation() == "none"
 
 
 def test_trainer_options_override_the_config_and_unknown_ones_are_named(tmp_path: Path) -> None:
