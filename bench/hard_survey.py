@@ -30,7 +30,6 @@ quality, tilt), and ``OUT/SOURCES.txt``::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 from collections.abc import Callable
@@ -41,6 +40,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageFilter
 
+from bench.survey_cli import survey_main
 from ml.grid import grid_cells, validate_grid
 from ml.labels import CellLabel, write_cell_labels
 from ml.synthetic import SyntheticSurvey
@@ -392,24 +392,7 @@ def make_hard_survey(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, help="new folder to write")
-    parser.add_argument("--images", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rows", type=int, default=5)
-    parser.add_argument("--cols", type=int, default=8)
-    parser.add_argument("--cell-px", type=int, default=CELL_PX)
-    args = parser.parse_args(argv)
-    survey = make_hard_survey(
-        args.out,
-        images=args.images,
-        seed=args.seed,
-        rows=args.rows,
-        cols=args.cols,
-        cell_px=args.cell_px,
-    )
-    print(f"{len(survey.image_keys)} images under {survey.root}, cells in {survey.cells_csv}")
-    return 0
+    return survey_main(argv, __doc__.splitlines()[0], make_hard_survey, CELL_PX)
 
 
 if __name__ == "__main__":

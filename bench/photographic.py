@@ -35,7 +35,6 @@ folder is the image-level label), ``OUT/cells.csv`` (``image,row,col,label``) an
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageFilter
 
+from bench.survey_cli import survey_main
 from ml.grid import grid_cells, validate_grid
 from ml.labels import CellLabel, write_cell_labels
 from ml.synthetic import SyntheticSurvey
@@ -236,24 +236,7 @@ def make_photographic_survey(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("out", type=Path, help="new folder to write")
-    parser.add_argument("--images", type=int, default=64)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rows", type=int, default=5)
-    parser.add_argument("--cols", type=int, default=8)
-    parser.add_argument("--cell-px", type=int, default=REFERENCE_CELL_PX)
-    args = parser.parse_args(argv)
-    survey = make_photographic_survey(
-        args.out,
-        images=args.images,
-        seed=args.seed,
-        rows=args.rows,
-        cols=args.cols,
-        cell_px=args.cell_px,
-    )
-    print(f"{len(survey.image_keys)} images under {survey.root}, cells in {survey.cells_csv}")
-    return 0
+    return survey_main(argv, __doc__.splitlines()[0], make_photographic_survey, REFERENCE_CELL_PX)
 
 
 if __name__ == "__main__":
