@@ -8,7 +8,6 @@ import { modelKinds, kindTitle } from "./data.js";
 import { plural } from "./words.js";
 import { TRAIN_FIELDS, trainParams } from "./policy-params.js";
 
-
 /** The retraining policy card; `onSaved` runs after a successful save. */
 export async function policyPanel(project, { onSaved = () => {} } = {}) {
   const isAdmin = project.role === "admin";
@@ -250,4 +249,3 @@ export async function clipConfusionCard(project, heatmap) {
   }
   return card;
 }
-

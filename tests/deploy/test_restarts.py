@@ -40,8 +40,8 @@ from tests.support.production import (
     Production,
     RedisServer,
     Seeded,
-    missing_servers,
     production_set,
+    require_servers,
     wait_until,
 )
 
@@ -94,12 +94,7 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    reason = missing_servers()
-    if reason:
-        message = f"!!! {reason}: the restart tests are NOT being run. !!!"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message)
-        pytest.skip(message)
+    require_servers("the restart tests are")
     root = tmp_path_factory.mktemp("restarts")
     cluster = PostgresCluster()
     redis = RedisServer(root / "redis")

@@ -5,7 +5,6 @@ both of ``seagrass serve``'s two API processes count against one cap in Redis.""
 from __future__ import annotations
 
 import contextlib
-import os
 import socket
 import time
 from collections.abc import Iterator
@@ -18,8 +17,8 @@ from tests.support.production import (
     RedisServer,
     Seeded,
     dump_on_failure,
-    missing_servers,
     production_set,
+    require_servers,
 )
 
 pytestmark = [pytest.mark.slow, pytest.mark.postgres, pytest.mark.redis, pytest.mark.timeout(600)]
@@ -29,12 +28,7 @@ STREAMS = 3
 
 @pytest.fixture(scope="module")
 def running(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Production, Seeded]]:
-    reason = missing_servers()
-    if reason:
-        message = f"!!! {reason}: the shared-cap test is NOT being run. !!!"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message)
-        pytest.skip(message)
+    require_servers("the shared-cap test is")
     root = tmp_path_factory.mktemp("caps")
     cluster = PostgresCluster()
     redis = RedisServer(root / "redis")

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SEAGRASS_BIN = Path(sys.executable).with_name("seagrass")
@@ -84,6 +85,16 @@ def missing_servers() -> str | None:
         except KeyError:
             return "running as root without a 'postgres' user to run PostgreSQL as"
     return None
+
+
+def require_servers(what: str) -> None:
+    """Skip ``what`` loudly where the production set cannot run; on CI, fail instead."""
+    reason = missing_servers()
+    if reason:
+        message = f"!!! {reason}: {what} NOT being run. !!!"
+        if os.environ.get("CI") == "true":
+            pytest.fail(message)
+        pytest.skip(message)
 
 
 class PostgresCluster:
@@ -478,6 +489,7 @@ __all__ = [
     "free_port",
     "missing_servers",
     "production_set",
+    "require_servers",
     "seed_project",
     "wait_until",
 ]
